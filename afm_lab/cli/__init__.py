@@ -1,0 +1,1 @@
+"""The ``afm-lab`` command line. Each ``*_cmds`` module registers its own subcommands."""

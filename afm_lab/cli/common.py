@@ -1,0 +1,76 @@
+"""Shared pieces of the CLI: JSON output, argument parsing helpers, progress lines."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from typing import Any, Callable
+
+import numpy as np
+
+from afm_lab.errors import InputError
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Convert numpy scalars/arrays, tuples and non-finite floats (-> null) for JSON."""
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if isinstance(obj, (np.bool_,)):
+        return bool(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        value = float(obj)
+        return value if math.isfinite(value) else None
+    return obj
+
+
+def emit_json(obj: Any) -> None:
+    """Print exactly one JSON object on stdout."""
+    sys.stdout.write(json.dumps(to_jsonable(obj)) + "\n")
+    sys.stdout.flush()
+
+
+def parse_range(text: str, field: str) -> np.ndarray:
+    """Parse ``start:stop:step`` (stop included when it falls on the grid) or a single
+    value; raises InputError naming ``field``."""
+    try:
+        parts = [float(p) for p in text.split(":")]
+    except ValueError:
+        raise InputError(field, text, "expected START:STOP:STEP or one number") from None
+    if len(parts) == 1:
+        return np.array(parts)
+    if len(parts) != 3:
+        raise InputError(field, text, "expected START:STOP:STEP or one number")
+    start, stop, step = parts
+    if step == 0 or not all(math.isfinite(p) for p in parts):
+        raise InputError(field, text, "step must be a finite non-zero number")
+    n = int(math.floor((stop - start) / step + 1e-9)) + 1
+    if n < 1:
+        raise InputError(field, text, "the range is empty (check the sign of STEP)")
+    return start + step * np.arange(n)
+
+
+def parse_float_list(text: str, field: str) -> list[float]:
+    """Parse ``a,b,c`` into floats; raises InputError naming ``field``."""
+    try:
+        return [float(p) for p in text.split(",") if p.strip()]
+    except ValueError:
+        raise InputError(field, text, "expected comma-separated numbers") from None
+
+
+def progress_line(prefix: str, stream=None) -> Callable[[float, str], None]:
+    """A progress callback ``(fraction, status)`` that prints one line per update to
+    stderr (so ``--json`` stdout stays one object)."""
+    out = stream if stream is not None else sys.stderr
+
+    def report(fraction: float, status: str = "") -> None:
+        out.write(f"{prefix} {100.0 * fraction:5.1f}%  {status}\n")
+        out.flush()
+
+    return report

@@ -1,0 +1,104 @@
+"""Every hardware limit and lab default, in one place.
+
+Each instrument's numbers live in one frozen dataclass; import the module-level instance
+(``FGEN_5421``, ``SCOPE_5122``, ``DAQ_6221``, ``Z_CHAIN``, ``LAB``) rather than repeating a
+number. Sources: the thesis (section 3.3.1, Table 3.1, eq. 16-17, section 3.3.5) and the
+NI data sheets of the PXI-5421, PXI-5122 and PXI-6221.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class FgenLimits:
+    """Arbitrary waveform generator (NI PXI-5421, 16-bit, 100 MS/s)."""
+
+    model: str = "NI PXI-5421"
+    max_sample_rate_hz: float = 100e6
+    #: Waveform lengths must be a multiple of this many samples.
+    waveform_quantum_samples: int = 4
+    #: Smallest waveform the card accepts in script mode.
+    min_waveform_samples: int = 16
+    #: Onboard memory of the standard card; the NI backend reads the real value.
+    memory_bytes: int = 8 * 1024 * 1024
+    bytes_per_sample: int = 2
+    #: Peak output the experiment allows before the drive piezo saturates (thesis eq. 23).
+    output_limit_v: float = 10.0
+    #: Waveforms loaded at once for burst switching (one plays, the next is written).
+    buffers_for_switching: int = 2
+
+    @property
+    def memory_samples(self) -> int:
+        """Onboard memory in samples."""
+        return self.memory_bytes // self.bytes_per_sample
+
+
+@dataclass(frozen=True)
+class ScopeLimits:
+    """Digitizer (NI PXI-5122, 14-bit, 100 MS/s)."""
+
+    model: str = "NI PXI-5122"
+    max_sample_rate_hz: float = 100e6
+    resolution_bits: int = 14
+    #: Record memory per channel of the standard card (thesis: up to 4e6 samples).
+    max_record_samples: int = 4_000_000
+    #: Selectable vertical ranges, volts peak-to-peak.
+    vertical_ranges_vpp: tuple[float, ...] = (0.2, 0.4, 1.0, 2.0, 4.0, 10.0, 20.0)
+    #: The thesis's acquisition rate.
+    default_sample_rate_hz: float = 25e6
+
+
+@dataclass(frozen=True)
+class DaqLimits:
+    """Multifunction DAQ (NI PXI-6221, 16-bit, +/-10 V)."""
+
+    model: str = "NI PXI-6221"
+    resolution_bits: int = 16
+    ao_min_v: float = -10.0
+    ao_max_v: float = 10.0
+    ai_ranges_v: tuple[float, ...] = (0.2, 1.0, 5.0, 10.0)
+
+
+@dataclass(frozen=True)
+class ZChain:
+    """DAQ output -> x50 high-voltage amplifier (TREK 2205) -> Z piezo of the scanner."""
+
+    hv_amplifier_gain: float = 50.0
+    piezo_min_v: float = -220.0
+    piezo_max_v: float = 220.0
+    #: Full Z extension over the whole piezo voltage range (thesis eq. 17: 3.52 um).
+    piezo_extension_nm: float = 3520.0
+
+    @property
+    def piezo_sensitivity_nm_per_v(self) -> float:
+        """Extension per volt at the piezo (after the amplifier)."""
+        return self.piezo_extension_nm / (self.piezo_max_v - self.piezo_min_v)
+
+
+@dataclass(frozen=True)
+class LabDefaults:
+    """Numbers of the thesis rig used as defaults (section 3.3.3, 3.3.5)."""
+
+    resonance_hz: float = 294.9e3
+    #: 0.025 V of drive gives about 24 nm free amplitude at resonance.
+    drive_gain_nm_per_v: float = 24.0 / 0.025
+    #: Photodiode amplitude conversion factor from force calibration.
+    photodiode_nm_per_v: float = 15.0
+    zloop_period_s: float = 0.030
+    zloop_filter_tau_s: float = 2.0
+    zloop_reference_v: float = 0.0
+    #: Thermal drift range of the scanner (section 2.4).
+    drift_nm_per_s_range: tuple[float, float] = field(default=(0.01, 0.2))
+    #: Cycles averaged before / after a Z step (section 4.3.1).
+    step_window_cycles: int = 1000
+    #: Repeats per B/Q setting (section 4.3.1).
+    step_repeats: int = 15
+
+
+FGEN_5421 = FgenLimits()
+SCOPE_5122 = ScopeLimits()
+DAQ_6221 = DaqLimits()
+Z_CHAIN = ZChain()
+LAB = LabDefaults()

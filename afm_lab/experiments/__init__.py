@@ -1,0 +1,1 @@
+"""afm_lab.experiments"""

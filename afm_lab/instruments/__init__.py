@@ -1,0 +1,1 @@
+"""Instrument interfaces (``base``) and backends: ``sim`` (virtual AFM), ``ni``, ``visa``."""

@@ -1,0 +1,196 @@
+"""Instrument interfaces as ``typing.Protocol``s, and the exception hierarchy.
+
+Backends (sim, ni, visa) implement these by shape; no base class is needed. Every method
+that takes a number checks it against the instrument's limits and raises
+``LimitExceeded`` *before* any state changes. Volts, hertz, seconds and samples are in
+the names.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, Protocol, runtime_checkable
+
+import numpy as np
+
+from afm_lab.errors import (  # noqa: F401  (re-exported: the one hierarchy)
+    DriverMissing,
+    InstrumentError,
+    InstrumentTimeout,
+    LimitExceeded,
+    NotConnected,
+)
+
+TriggerMode = Literal["immediate", "software"]
+AcquisitionStatus = Literal["idle", "in_progress", "complete"]
+
+
+@dataclass(frozen=True)
+class GeneratorCapabilities:
+    """What a waveform generator can do; procedures and the GUI read this, never the
+    backend type.
+
+    ``phase_continuous_switching``: a trigger switches waveforms at the end of the current
+    record with no phase jump (PXI-5421 scripts). Without it, switching restarts the
+    output (benchtop AWG): expect a transient and wait for the cantilever to settle.
+    """
+
+    scripting: bool = True
+    phase_continuous_switching: bool = True
+    script_triggers: int = 4
+    max_waveforms: int = 64
+    notes: str = ""
+
+
+@dataclass
+class Record:
+    """One digitizer record: volts, the time base and what produced it."""
+
+    volts: np.ndarray
+    sample_rate_hz: float
+    t0_s: float = 0.0
+    vertical_range_vpp: float = 0.0
+    channel: str = "0"
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.sample_rate_hz
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.volts.shape[0])
+
+    def time_s(self) -> np.ndarray:
+        """Time of each sample in seconds."""
+        return self.t0_s + np.arange(self.n_samples) / self.sample_rate_hz
+
+
+@runtime_checkable
+class WaveformGenerator(Protocol):
+    """Arbitrary waveform generator in script mode (NI PXI-5421 semantics).
+
+    Samples are normalized to [-1, 1]; ``gain_v`` scales them to volts at the output.
+    """
+
+    resource: str
+    capabilities: GeneratorCapabilities
+
+    # -- limits (queried from the instrument) --
+    def max_sample_rate_hz(self) -> float: ...
+    def memory_samples(self) -> int: ...
+    def waveform_quantum_samples(self) -> int: ...
+    def min_waveform_samples(self) -> int: ...
+    def output_limit_v(self) -> float: ...
+
+    # -- configuration --
+    def configure(self, sample_rate_hz: float, gain_v: float) -> None:
+        """Set the sample rate (Hz) and the output gain (peak volts of a full-scale sample)."""
+
+    def sample_rate_hz(self) -> float: ...
+    def gain_v(self) -> float: ...
+
+    # -- waveforms and scripts --
+    def write_waveform(self, name: str, samples_norm: np.ndarray) -> None:
+        """Store a named waveform; raises LimitExceeded for |x| > 1, a length off the
+        quantum or below the minimum, memory overflow, or overwriting the playing one."""
+
+    def delete_waveform(self, name: str) -> None: ...
+    def waveform_names(self) -> list[str]: ...
+    def write_script(self, text: str) -> None:
+        """Store a script (must name only written waveforms)."""
+
+    # -- run --
+    def initiate(self, script_name: str | None = None) -> None: ...
+    def abort(self) -> None: ...
+    def send_script_trigger(self, index: int = 0) -> None:
+        """Software script trigger; in burst mode it takes effect at the end of the
+        current record."""
+
+    def playing(self) -> str | None:
+        """Name of the waveform being output now (None when stopped)."""
+
+    def is_running(self) -> bool: ...
+    def close(self) -> None: ...
+
+
+@runtime_checkable
+class Digitizer(Protocol):
+    """Digitizer (NI PXI-5122 semantics): configure, initiate, poll, fetch."""
+
+    resource: str
+
+    def max_sample_rate_hz(self) -> float: ...
+    def max_record_samples(self) -> int: ...
+    def vertical_ranges_vpp(self) -> tuple[float, ...]: ...
+
+    def configure_vertical(self, range_vpp: float, offset_v: float = 0.0, channel: str = "0") -> None: ...
+    def configure_horizontal(self, sample_rate_hz: float, record_samples: int) -> None: ...
+    def configure_trigger(self, mode: TriggerMode = "immediate") -> None: ...
+
+    def initiate(self) -> None: ...
+    def send_software_trigger(self) -> None: ...
+    def acquisition_status(self) -> AcquisitionStatus: ...
+    def fetch(self, offset_samples: int, num_samples: int, timeout_s: float = 5.0) -> np.ndarray:
+        """Volts of samples [offset, offset + num) of the current record."""
+
+    def record_info(self) -> Record:
+        """Time base of the current record (``volts`` may be empty): sample rate, t0, range."""
+
+    def abort(self) -> None: ...
+    def close(self) -> None: ...
+
+
+@runtime_checkable
+class AnalogIO(Protocol):
+    """On-demand single-point analog I/O (NI PXI-6221 semantics)."""
+
+    resource: str
+
+    def input_channels(self) -> list[str]: ...
+    def output_channels(self) -> list[str]: ...
+    def input_range_v(self, channel: str) -> tuple[float, float]: ...
+    def output_range_v(self, channel: str) -> tuple[float, float]: ...
+    def read(self, channel: str) -> float:
+        """One sample of an analog input, volts."""
+
+    def write(self, channel: str, value_v: float) -> None:
+        """Set an analog output, volts; LimitExceeded outside its range."""
+
+    def close(self) -> None: ...
+
+
+#: Default channel names (the thesis's wiring, Table 3.1): the Nanoscope RMS error signal
+#: comes into AI0, the Z-piezo command (before the x50 amplifier) leaves on AO0.
+ERROR_SIGNAL_CHANNEL = "ai0"
+Z_COMMAND_CHANNEL = "ao0"
+
+
+@dataclass
+class Rig:
+    """The instruments of one set-up, whatever their backends.
+
+    ``plant`` is the ``sim.VirtualAFM`` when the rig is simulated (None on hardware); use
+    it only for ground truth in tests and reports, never for control. ``backend`` names
+    what is live for the status bar (for example ``"sim"`` or ``"ni"``).
+    """
+
+    generator: WaveformGenerator
+    digitizer: Digitizer
+    daq: AnalogIO
+    clock: object
+    backend: str = "sim"
+    plant: object | None = None
+    error_channel: str = ERROR_SIGNAL_CHANNEL
+    z_channel: str = Z_COMMAND_CHANNEL
+
+    def close(self) -> None:
+        """Close every instrument; errors while closing one do not stop the others."""
+        errors = []
+        for inst in (self.generator, self.digitizer, self.daq):
+            try:
+                inst.close()
+            except Exception as exc:  # noqa: BLE001 - keep closing the rest
+                errors.append(exc)
+        if errors:
+            raise errors[0]

@@ -1,0 +1,1 @@
+"""Physics of the virtual AFM: cantilever model, tip-sample forces, fast kernels, studies."""
