@@ -160,6 +160,21 @@ class AnalogIO(Protocol):
     def close(self) -> None: ...
 
 
+@runtime_checkable
+class CoarsePositioner(Protocol):
+    """Coarse sample approach (the Multimode's stepper motor, section 3.3.4 steps 5-6).
+
+    Positive ``move_nm`` brings the sample towards the tip. On the real rig the
+    Nanoscope software drives the motor, so the hardware backend asks the operator.
+    """
+
+    resource: str
+
+    def move_nm(self, delta_nm: float) -> None: ...
+    def position_nm(self) -> float: ...
+    def close(self) -> None: ...
+
+
 #: Default channel names (the thesis's wiring, Table 3.1): the Nanoscope RMS error signal
 #: comes into AI0, the Z-piezo command (before the x50 amplifier) leaves on AO0.
 ERROR_SIGNAL_CHANNEL = "ai0"
@@ -181,13 +196,16 @@ class Rig:
     clock: object
     backend: str = "sim"
     plant: object | None = None
+    positioner: CoarsePositioner | None = None
     error_channel: str = ERROR_SIGNAL_CHANNEL
     z_channel: str = Z_COMMAND_CHANNEL
 
     def close(self) -> None:
         """Close every instrument; errors while closing one do not stop the others."""
         errors = []
-        for inst in (self.generator, self.digitizer, self.daq):
+        for inst in (self.generator, self.digitizer, self.daq, self.positioner):
+            if inst is None:
+                continue
             try:
                 inst.close()
             except Exception as exc:  # noqa: BLE001 - keep closing the rest
