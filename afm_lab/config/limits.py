@@ -95,6 +95,8 @@ class LabDefaults:
     step_window_cycles: int = 1000
     #: Repeats per B/Q setting (section 4.3.1).
     step_repeats: int = 15
+    #: Drive record length used when none is given (100 Hz resolution at 100 MS/s).
+    drive_record_samples: int = 1_000_000
 
 
 FGEN_5421 = FgenLimits()
