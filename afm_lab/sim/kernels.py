@@ -1,0 +1,187 @@
+"""Compiled fixed-step integrator of the normalized cantilever (thesis eq. 12).
+
+    x'' + x'/Q + x = f_drive(tau) + F_ts(x + xs)
+
+Classical RK4 with a whole number of steps per drive period. The drive is tabulated once
+per frequency at the step's start, mid and end points (``drive_half``, length 2N+1), so a
+drive made of any number of harmonics costs nothing per step and is exactly periodic.
+Every period restarts the drive phase at zero (the thesis re-runs its Simulink model one
+period at a time), so a frequency change is phase-continuous, as in the experiments.
+
+Per period the kernels record the maximum and minimum of x (samples plus the extremum
+of the cubic Hermite interpolant where the velocity changes sign, so the peak error is
+O(h^4) rather than O(h^2)) and the first-harmonic Fourier sums.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from afm_lab.sim.forces import tip_sample_force_norm
+
+#: Indices of the ``out`` array filled by :func:`integrate_to_steady`.
+OUT_MAX, OUT_MIN, OUT_H1_COS, OUT_H1_SIN, OUT_MEAN = 0, 1, 2, 3, 4
+OUT_SIZE = 5
+
+
+@njit(cache=True, nogil=True)
+def _accel(x, v, drive, fp, xs_norm, inv_q):
+    return drive - inv_q * v - x + tip_sample_force_norm(x + xs_norm, fp)
+
+
+@njit(cache=True, nogil=True)
+def _hermite_extremum(x0, v0, x1, v1, h):
+    """Value of the cubic Hermite interpolant at its stationary point inside the step
+    (v0 and v1 have opposite signs, so there is exactly one)."""
+    dx = x0 - x1
+    a = 6.0 * dx + 3.0 * h * (v0 + v1)
+    b = -6.0 * dx - h * (4.0 * v0 + 2.0 * v1)
+    c = h * v0
+    if abs(a) < 1e-14 * (abs(b) + abs(c)):
+        s = -c / b
+    else:
+        disc = b * b - 4.0 * a * c
+        if disc < 0.0:
+            disc = 0.0
+        sq = math.sqrt(disc)
+        qq = -0.5 * (b + sq) if b >= 0.0 else -0.5 * (b - sq)
+        s = qq / a
+        if not (0.0 <= s <= 1.0) and qq != 0.0:
+            s = c / qq
+    if s < 0.0:
+        s = 0.0
+    elif s > 1.0:
+        s = 1.0
+    s2 = s * s
+    s3 = s2 * s
+    return (
+        (2.0 * s3 - 3.0 * s2 + 1.0) * x0
+        + (s3 - 2.0 * s2 + s) * h * v0
+        + (-2.0 * s3 + 3.0 * s2) * x1
+        + (s3 - s2) * h * v1
+    )
+
+
+@njit(cache=True, nogil=True)
+def _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, xs_trace, out):
+    """Advance ``state`` = [x, v] by one drive period; fill ``out`` (see OUT_*).
+
+    ``xs_trace`` (length N+1, or length 0) receives x at every step when non-empty.
+    """
+    n = cos_tab.shape[0]
+    x = state[0]
+    v = state[1]
+    pmax = x
+    pmin = x
+    c_sum = 0.0
+    s_sum = 0.0
+    m_sum = 0.0
+    record = xs_trace.shape[0] > 0
+    if record:
+        xs_trace[0] = x
+    hh = 0.5 * h
+    h6 = h / 6.0
+    for i in range(n):
+        c_sum += x * cos_tab[i]
+        s_sum += x * sin_tab[i]
+        m_sum += x
+        d0 = drive_half[2 * i]
+        dm = drive_half[2 * i + 1]
+        d1 = drive_half[2 * i + 2]
+        k1x = v
+        k1v = _accel(x, v, d0, fp, xs_norm, inv_q)
+        k2x = v + hh * k1v
+        k2v = _accel(x + hh * k1x, k2x, dm, fp, xs_norm, inv_q)
+        k3x = v + hh * k2v
+        k3v = _accel(x + hh * k2x, k3x, dm, fp, xs_norm, inv_q)
+        k4x = v + h * k3v
+        k4v = _accel(x + h * k3x, k4x, d1, fp, xs_norm, inv_q)
+        x1 = x + h6 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x)
+        v1 = v + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+        if x1 > pmax:
+            pmax = x1
+        elif x1 < pmin:
+            pmin = x1
+        if v > 0.0 and v1 <= 0.0:
+            xe = _hermite_extremum(x, v, x1, v1, h)
+            if xe > pmax:
+                pmax = xe
+        elif v < 0.0 and v1 >= 0.0:
+            xe = _hermite_extremum(x, v, x1, v1, h)
+            if xe < pmin:
+                pmin = xe
+        x = x1
+        v = v1
+        if record:
+            xs_trace[i + 1] = x
+    state[0] = x
+    state[1] = v
+    out[OUT_MAX] = pmax
+    out[OUT_MIN] = pmin
+    out[OUT_H1_COS] = c_sum
+    out[OUT_H1_SIN] = s_sum
+    out[OUT_MEAN] = m_sum / n
+
+
+@njit(cache=True, nogil=True)
+def integrate_to_steady(
+    state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h,
+    window, tol, min_periods, max_periods, per_max, per_min, out,
+):
+    """Integrate whole periods until the thesis's steady-state test passes.
+
+    Test (Appendix B.2): after at least ``window`` periods, the 2-norm over the last
+    ``window`` periods of (per-period maximum - latest maximum) is below ``tol``, and the
+    same for the minimum. ``tol < 0`` disables the test (runs ``max_periods``).
+    ``per_max`` / ``per_min`` (length >= max_periods) receive each period's extremes.
+    Returns the number of periods integrated; it equals ``max_periods`` when the test
+    never passed (the caller reports that). ``out`` holds the last period's values.
+    """
+    empty = np.empty(0)
+    tol2 = tol * tol
+    n_done = 0
+    while n_done < max_periods:
+        _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, empty, out)
+        per_max[n_done] = out[OUT_MAX]
+        per_min[n_done] = out[OUT_MIN]
+        n_done += 1
+        if tol >= 0.0 and n_done >= window and n_done >= min_periods:
+            last_max = out[OUT_MAX]
+            last_min = out[OUT_MIN]
+            s_max = 0.0
+            s_min = 0.0
+            for j in range(n_done - window, n_done):
+                dmax = per_max[j] - last_max
+                dmin = per_min[j] - last_min
+                s_max += dmax * dmax
+                s_min += dmin * dmin
+                if s_max >= tol2 or s_min >= tol2:
+                    break
+            if s_max < tol2 and s_min < tol2:
+                return n_done
+    return n_done
+
+
+@njit(cache=True, nogil=True)
+def integrate_record(
+    state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, n_periods,
+    per_max, per_min, trace,
+):
+    """Integrate exactly ``n_periods`` periods, storing each period's extremes and, when
+    ``trace`` is non-empty (length n_periods*N + 1), x at every step."""
+    n = cos_tab.shape[0]
+    out = np.empty(OUT_SIZE)
+    record = trace.shape[0] > 0
+    empty = np.empty(0)
+    for p in range(n_periods):
+        if record:
+            _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h,
+                        trace[p * n: (p + 1) * n + 1], out)
+        else:
+            _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, empty, out)
+        per_max[p] = out[OUT_MAX]
+        per_min[p] = out[OUT_MIN]
+    return out
