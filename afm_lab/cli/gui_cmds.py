@@ -1,7 +1,60 @@
-"""Subcommands of afm-lab registered by this module (see cli/main.py)."""
+"""``afm-lab gui``: the operator GUI (see afm_lab/ui and docs/gui.md)."""
 
 from __future__ import annotations
 
+import sys
+
+BACKEND_CHOICES = ("sim", "ni", "visa")
+
 
 def register(sub) -> None:
-    """Add this module's subcommands to the afm-lab parser."""
+    """Add the ``gui`` subcommand to the afm-lab parser."""
+    p = sub.add_parser(
+        "gui",
+        help="operator GUI (drive, Z control, acquisition, experiments, simulation studies)",
+        description="Start the operator GUI. The default backend is the virtual AFM in wall-clock time.",
+    )
+    p.add_argument("--backend", choices=BACKEND_CHOICES, default="sim",
+                   help="instruments to use (default: sim, the virtual AFM)")
+    p.add_argument("--config", metavar="FILE", default=None, help="lab settings (TOML)")
+    p.add_argument("--screenshot", metavar="FILE", default=None,
+                   help="render offscreen, save a PNG after --exit-after-s seconds and exit "
+                        "(a FILE containing {panel} saves one PNG per panel)")
+    p.add_argument("--exit-after-s", metavar="N", type=float, default=None,
+                   help="close the window after N seconds (default with --screenshot: 3)")
+    p.add_argument("--size", metavar="WxH", default=None, help="window size, e.g. 1280x720")
+    p.add_argument("--settings", metavar="FILE", default=None,
+                   help="GUI state file (INI) instead of the per-user default")
+    p.add_argument("--runs", metavar="DIR", default="runs", help="directory for run files (default: runs)")
+    p.set_defaults(func=run)
+
+
+def _parse_size(text: str | None) -> tuple[int, int] | None:
+    from afm_lab.errors import InputError
+
+    if text is None:
+        return None
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError("size", text, "WIDTHxHEIGHT in pixels, e.g. 1280x720") from None
+    if w < 320 or h < 240:
+        raise InputError("size", text, "at least 320x240")
+    return w, h
+
+
+def run(args) -> int:
+    """Start the GUI; returns the exit status."""
+    from afm_lab.errors import InputError
+
+    size = _parse_size(args.size)
+    if args.exit_after_s is not None and args.exit_after_s < 0:
+        raise InputError("exit-after-s", args.exit_after_s, ">= 0 s")
+    try:
+        from afm_lab.ui.app import run_gui
+    except ImportError as exc:
+        sys.stderr.write(f"afm-lab: error: the GUI needs PySide6 and pyqtgraph ({exc}); "
+                         "install them with: pip install 'PySide6-Essentials' pyqtgraph\n")
+        return 1
+    return run_gui(backend=args.backend, config_path=args.config, screenshot=args.screenshot,
+                   exit_after_s=args.exit_after_s, settings_path=args.settings, runs_dir=args.runs, size=size)

@@ -1,0 +1,82 @@
+"""Start the GUI: Qt application, session (backend), main window, screenshot mode."""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+log = logging.getLogger("afm_lab.ui")
+
+
+def ensure_app(offscreen: bool = False):
+    """The process's ``QApplication`` (created on first use). ``offscreen`` selects the
+    offscreen platform when no application exists yet (screenshot mode, CI)."""
+    if offscreen:
+        os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+    from PySide6.QtWidgets import QApplication
+    import pyqtgraph as pg
+
+    app = QApplication.instance()
+    if app is None:
+        app = QApplication([])
+        app.setApplicationName("afm-lab")
+        app.setOrganizationName("afm_lab")
+    # White plots read better in screenshots and print; no antialiasing keeps big
+    # records fast.
+    pg.setConfigOptions(background="w", foreground="k", antialias=False)
+    return app
+
+
+def build_window(backend: str = "sim", config_path: str | None = None, settings_path: str | None = None,
+                 runs_dir: str | Path = "runs", clock=None):
+    """Open the session and build the main window (not shown)."""
+    from afm_lab.ui.main_window import MainWindow
+    from afm_lab.ui.persistence import open_settings
+    from afm_lab.ui.session import Session
+
+    session = Session.open(backend, config_path=config_path, runs_dir=runs_dir, clock=clock)
+    window = MainWindow(session, open_settings(settings_path))
+    return window
+
+
+def run_gui(backend: str = "sim", config_path: str | None = None, screenshot: str | None = None,
+            exit_after_s: float | None = None, settings_path: str | None = None,
+            runs_dir: str | Path = "runs", size: tuple[int, int] | None = None) -> int:
+    """Run the GUI until the window closes; returns the exit status.
+
+    ``screenshot``: render offscreen and save a PNG after ``exit_after_s`` seconds of live
+    operation (a path containing ``{panel}`` saves one PNG per panel), then exit.
+    ``exit_after_s`` alone closes the window after that many seconds.
+    """
+    from PySide6.QtCore import QTimer
+
+    app = ensure_app(offscreen=screenshot is not None)
+    window = build_window(backend, config_path, settings_path, runs_dir)
+    if size is not None:
+        window.resize(*size)
+    window.show()
+    window.start_live(demo=screenshot is not None)
+    status = {"code": 0}
+
+    def finish() -> None:
+        if screenshot is not None:
+            try:
+                if "{panel}" in screenshot:
+                    paths = window.save_panel_screenshots(screenshot)
+                else:
+                    paths = [window.save_screenshot(screenshot)]
+                for p in paths:
+                    print(f"screenshot saved: {p}")
+            except OSError as exc:
+                print(f"afm-lab: error: {exc}")
+                status["code"] = 1
+        window.close()
+        app.quit()
+
+    if screenshot is not None or exit_after_s is not None:
+        delay_s = 3.0 if exit_after_s is None else float(exit_after_s)
+        QTimer.singleShot(int(delay_s * 1000), finish)
+    app.exec()
+    window.shutdown()
+    return status["code"]

@@ -1,0 +1,224 @@
+"""Field validation helper: an invalid entry is marked at the field with the limit text.
+
+The GUI checks nothing itself. A ``ValidatedForm`` hands the parsed field values to a
+validator supplied by the panel (which calls the owning module, e.g. the drive's
+``design_biharmonic``); when that raises ``InputError``, the field named by
+``err.field`` is outlined in red and shows ``err.limit`` beneath it, and the guarded
+buttons (Load, Start, ...) stay disabled until the entries are valid again.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Iterable
+
+from PySide6.QtCore import QObject, QTimer, Signal, Slot
+from PySide6.QtWidgets import QHBoxLayout, QLabel, QLineEdit, QVBoxLayout, QWidget
+
+from afm_lab.errors import InputError
+
+_INVALID_STYLE = "QLineEdit { border: 2px solid #c62828; background: #fff3f3; }"
+_ERROR_LABEL_STYLE = "color: #c62828; font-size: 9pt;"
+
+
+class NumberField(QWidget):
+    """A text entry for one number (or a short list/range text) with its unit and an
+    error line beneath it.
+
+    ``kind`` is ``"float"``, ``"int"`` or ``"text"`` (kept as text, parsed by the owner).
+    """
+
+    edited = Signal()
+
+    def __init__(
+        self,
+        key: str,
+        default: Any,
+        unit: str = "",
+        tooltip: str = "",
+        kind: str = "float",
+        parent: QWidget | None = None,
+    ) -> None:
+        super().__init__(parent)
+        self.key = key
+        self.kind = kind
+        self.edit = QLineEdit(self._format(default), self)
+        self.edit.setObjectName(f"field_{key}")
+        self.edit.setMinimumWidth(70)
+        if tooltip:
+            self.edit.setToolTip(tooltip)
+        self._tooltip = tooltip
+        self.unit_label = QLabel(unit, self)
+        self.error_label = QLabel("", self)
+        self.error_label.setObjectName(f"error_{key}")
+        self.error_label.setStyleSheet(_ERROR_LABEL_STYLE)
+        self.error_label.setWordWrap(True)
+        self.error_label.hide()
+        row = QHBoxLayout()
+        row.setContentsMargins(0, 0, 0, 0)
+        row.addWidget(self.edit, 1)
+        if unit:
+            row.addWidget(self.unit_label)
+        box = QVBoxLayout(self)
+        box.setContentsMargins(0, 0, 0, 0)
+        box.setSpacing(1)
+        box.addLayout(row)
+        box.addWidget(self.error_label)
+        self.edit.textChanged.connect(self.edited)
+
+    @staticmethod
+    def _format(value: Any) -> str:
+        if isinstance(value, float):
+            return f"{value:.10g}"
+        return str(value)
+
+    def text(self) -> str:
+        return self.edit.text().strip()
+
+    def set_text(self, text: str) -> None:
+        self.edit.setText(text)
+
+    def set_value(self, value: Any) -> None:
+        self.edit.setText(self._format(value))
+
+    def value(self) -> Any:
+        """The parsed entry; raises ``InputError`` naming this field when it is not a number."""
+        text = self.text()
+        if self.kind == "text":
+            return text
+        try:
+            number = float(text)
+        except ValueError:
+            raise InputError(self.key, text, "a number is required") from None
+        if not math.isfinite(number):
+            raise InputError(self.key, text, "a finite number is required")
+        if self.kind == "int":
+            if number != int(number):
+                raise InputError(self.key, text, "a whole number is required")
+            return int(number)
+        return number
+
+    # -- marking --
+    def mark_invalid(self, limit: str) -> None:
+        self.edit.setStyleSheet(_INVALID_STYLE)
+        self.edit.setToolTip(limit)
+        self.error_label.setText(limit)
+        self.error_label.show()
+
+    def clear_mark(self) -> None:
+        self.edit.setStyleSheet("")
+        self.edit.setToolTip(self._tooltip)
+        self.error_label.clear()
+        self.error_label.hide()
+
+    def is_marked(self) -> bool:
+        return self.error_label.isVisibleTo(self)
+
+    def error_text(self) -> str:
+        return self.error_label.text() if self.is_marked() else ""
+
+
+class ValidatedForm(QObject):
+    """Validates a set of fields through the owning module and guards buttons.
+
+    ``validate(values)`` receives ``{key: parsed value}`` (plus whatever ``extra()``
+    returns, e.g. combo-box choices) and returns a result (e.g. the designed
+    ``Waveform``) or raises ``InputError``. ``aliases`` maps the module's field names to
+    field keys where they differ. Validation runs ``delay_ms`` after the last edit.
+    """
+
+    validated = Signal(object)  # the validator's result
+    invalidated = Signal(object)  # the InputError
+
+    def __init__(
+        self,
+        fields: dict[str, NumberField],
+        validate: Callable[[dict[str, Any]], Any],
+        guarded: Iterable[QWidget] = (),
+        aliases: dict[str, str] | None = None,
+        form_error: QLabel | None = None,
+        extra: Callable[[], dict[str, Any]] | None = None,
+        delay_ms: int = 150,
+        parent: QObject | None = None,
+    ) -> None:
+        super().__init__(parent)
+        self.fields = fields
+        self._validate = validate
+        self.guarded = list(guarded)
+        self.aliases = dict(aliases or {})
+        self.form_error = form_error
+        self._extra = extra
+        self.result: Any = None
+        self.error: InputError | None = None
+        self._enabled_externally = True
+        self._timer = QTimer(self)
+        self._timer.setSingleShot(True)
+        self._timer.setInterval(delay_ms)
+        self._timer.timeout.connect(self.revalidate)
+        for f in fields.values():
+            f.edited.connect(self._timer.start)
+
+    def schedule(self) -> None:
+        """Re-validate after the debounce delay (connect combo boxes etc. here)."""
+        self._timer.start()
+
+    def set_allowed(self, allowed: bool) -> None:
+        """Extra condition for the guarded buttons (e.g. 'instruments connected')."""
+        self._enabled_externally = allowed
+        self._apply_buttons()
+
+    def is_valid(self) -> bool:
+        return self.error is None and self.result is not None
+
+    def field_for(self, name: str) -> NumberField | None:
+        """The field an ``InputError.field`` refers to (exact key, alias, or case-insensitive)."""
+        if name in self.fields:
+            return self.fields[name]
+        if name in self.aliases:
+            return self.fields.get(self.aliases[name])
+        lowered = {k.lower(): f for k, f in self.fields.items()}
+        return lowered.get(name.lower())
+
+    def values(self) -> dict[str, Any]:
+        """Parsed values of every field; raises ``InputError`` for the first bad one."""
+        out = {key: f.value() for key, f in self.fields.items()}
+        if self._extra is not None:
+            out.update(self._extra())
+        return out
+
+    @Slot()
+    def revalidate(self) -> Any:
+        """Validate now; returns the validator's result or None (fields marked)."""
+        self._timer.stop()
+        for f in self.fields.values():
+            f.clear_mark()
+        if self.form_error is not None:
+            self.form_error.clear()
+        self.result = None
+        try:
+            values = self.values()
+            self.result = self._validate(values)
+            self.error = None
+        except InputError as err:
+            self.error = err
+            self._mark(err)
+        self._apply_buttons()
+        if self.error is None:
+            self.validated.emit(self.result)
+        else:
+            self.invalidated.emit(self.error)
+        return self.result
+
+    def _mark(self, err: InputError) -> None:
+        target = self.field_for(str(err.field))
+        text = str(err.limit) + (f" ({err.detail})" if err.detail else "")
+        if target is not None:
+            target.mark_invalid(text)
+        if self.form_error is not None:
+            # The form-level line names the field, for errors on inputs with no field here.
+            self.form_error.setText(str(err) if target is None else f"{err.field}: {text}")
+
+    def _apply_buttons(self) -> None:
+        ok = self.error is None and self.result is not None and self._enabled_externally
+        for button in self.guarded:
+            button.setEnabled(ok)

@@ -1,0 +1,239 @@
+"""The main window: panels in tabs, the log in a dock, the backend always on show.
+
+The title and the status bar name the live backend. When the backend could not open
+(e.g. no NI runtime), the status bar and a non-blocking dialog say so and offer to start
+the virtual AFM instead. Closing the window stops everything in the safe order (see
+``Session.shutdown``) and saves the layout and every panel's last entries.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+from pathlib import Path
+
+from PySide6.QtCore import QSettings, Qt, QTimer, Slot
+from PySide6.QtGui import QCloseEvent
+from PySide6.QtWidgets import (
+    QDockWidget,
+    QLabel,
+    QMainWindow,
+    QMessageBox,
+    QPushButton,
+    QTabWidget,
+    QWidget,
+)
+
+from afm_lab.ui.log_panel import LogPanel
+from afm_lab.ui.session import SIM_HINT, Session
+from afm_lab.ui.widgets import Panel
+
+log = logging.getLogger("afm_lab.ui")
+
+#: Panels in tab order: (key, "module:Class").
+PANELS = (
+    ("drive", "afm_lab.ui.drive_panel:DrivePanel"),
+    ("z", "afm_lab.ui.z_panel:ZPanel"),
+    ("acquisition", "afm_lab.ui.acquisition_panel:AcquisitionPanel"),
+    ("experiments", "afm_lab.ui.experiments_panel:ExperimentsPanel"),
+    ("studies", "afm_lab.ui.studies_panel:StudiesPanel"),
+)
+
+DEFAULT_SIZE = (1440, 900)
+APP_NAME = "afm_lab"
+
+
+def _load_panel_class(spec: str):
+    module_name, cls_name = spec.split(":")
+    return getattr(importlib.import_module(module_name), cls_name)
+
+
+class MainWindow(QMainWindow):
+    """Tabs of panels, a log dock, and the backend in the title and status bar."""
+
+    def __init__(self, session: Session, qsettings: QSettings, panels=PANELS, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.session = session
+        self.qsettings = qsettings
+        self.setObjectName("afm_lab_main_window")
+        self.resize(*DEFAULT_SIZE)
+        self._closed = False
+
+        self.tabs = QTabWidget(self)
+        self.tabs.setObjectName("panel_tabs")
+        self.tabs.setDocumentMode(True)
+        self.setCentralWidget(self.tabs)
+
+        self.log_panel = LogPanel(self)
+        self.log_dock = QDockWidget("Log: instrument commands and warnings", self)
+        self.log_dock.setObjectName("log_dock")
+        self.log_dock.setWidget(self.log_panel)
+        self.log_dock.setFeatures(QDockWidget.DockWidgetMovable | QDockWidget.DockWidgetFloatable)
+        self.addDockWidget(Qt.BottomDockWidgetArea, self.log_dock)
+        self.resizeDocks([self.log_dock], [150], Qt.Vertical)
+
+        self.backend_status = QLabel(self)
+        self.backend_status.setObjectName("backend_status")
+        self.statusBar().addPermanentWidget(self.backend_status)
+        self.sim_button = QPushButton("Start in simulation", self)
+        self.sim_button.setObjectName("start_sim_button")
+        self.sim_button.clicked.connect(self.switch_to_simulation)
+        self.statusBar().addPermanentWidget(self.sim_button)
+
+        self.panels: dict[str, Panel] = {}
+        for key, spec in panels:
+            self._add_panel(key, spec)
+
+        self.session.rig_changed.connect(self._on_rig_changed)
+        self._update_backend_display()
+        self.restore_settings()
+        self.dialog: QMessageBox | None = None
+        if not session.connected:
+            QTimer.singleShot(0, self._show_backend_problem)
+
+    # -- panels --
+    def _add_panel(self, key: str, spec: str) -> None:
+        try:
+            cls = _load_panel_class(spec)
+            panel = cls(self.session, self)
+        except Exception as exc:  # noqa: BLE001 - one broken panel must not stop the GUI
+            log.error("panel %s could not be built: %s: %s", key, type(exc).__name__, exc)
+            return
+        panel.setObjectName(f"panel_{key}")
+        panel.status_message.connect(self.show_status)
+        self.panels[key] = panel
+        self.tabs.addTab(panel, panel.title)
+
+    def show_panel(self, key: str) -> Panel:
+        panel = self.panels[key]
+        self.tabs.setCurrentWidget(panel)
+        return panel
+
+    # -- backend display --
+    def _update_backend_display(self) -> None:
+        label = self.session.backend_label()
+        self.setWindowTitle(f"{APP_NAME} [{label}]")
+        self.backend_status.setText(f"Backend {label}")
+        self.backend_status.setStyleSheet(
+            "QLabel { padding: 0 6px; font-weight: bold; color: %s; }"
+            % ("#1b5e20" if self.session.connected else "#b00020")
+        )
+        self.sim_button.setVisible(not self.session.connected)
+        if self.session.message:
+            self.statusBar().showMessage(self.session.message)
+
+    @Slot(str)
+    def show_status(self, text: str) -> None:
+        self.statusBar().showMessage(text, 10000)
+
+    def _show_backend_problem(self) -> None:
+        box = QMessageBox(QMessageBox.Warning, "Instruments not available",
+                          f"{self.session.message}\n\nOr press 'Start in simulation' to use the virtual AFM now.",
+                          QMessageBox.NoButton, self)
+        box.setObjectName("backend_problem_dialog")
+        sim = box.addButton("Start in simulation", QMessageBox.AcceptRole)
+        box.addButton(QMessageBox.Close)
+        sim.clicked.connect(self.switch_to_simulation)
+        box.setWindowModality(Qt.WindowModal)
+        self.dialog = box
+        box.open()  # non-blocking: the window stays usable and tests are not stuck
+
+    @Slot()
+    def switch_to_simulation(self) -> None:
+        """Open the virtual AFM in place of the backend that failed."""
+        fresh = Session.open("sim", runs_dir=self.session.runs_dir)
+        if fresh.rig is None:
+            self.show_status(f"simulation could not start either: {fresh.message}")
+            return
+        self.session.settings = fresh.settings
+        self.session.replace_rig(fresh.rig, "sim")
+        if self.dialog is not None:
+            self.dialog.close()
+
+    @Slot()
+    def _on_rig_changed(self) -> None:
+        self._update_backend_display()
+        self.statusBar().showMessage(f"now using {self.session.backend_label()}", 10000)
+
+    # -- persistence --
+    def save_settings(self) -> None:
+        s = self.qsettings
+        s.setValue("window/geometry", self.saveGeometry())
+        s.setValue("window/state", self.saveState())
+        s.setValue("window/tab", self.tabs.currentIndex())
+        for panel in self.panels.values():
+            panel.save_state(s)
+        s.sync()
+
+    def restore_settings(self) -> None:
+        s = self.qsettings
+        geometry = s.value("window/geometry")
+        if geometry is not None:
+            self.restoreGeometry(geometry)
+        state = s.value("window/state")
+        if state is not None:
+            self.restoreState(state)
+        for panel in self.panels.values():
+            panel.restore_state(s)
+        try:
+            tab = int(s.value("window/tab", 0))
+        except (TypeError, ValueError):
+            tab = 0
+        if 0 <= tab < self.tabs.count():
+            self.tabs.setCurrentIndex(tab)
+
+    # -- screenshots --
+    def save_screenshot(self, path: str | Path) -> Path:
+        """Render the window (works offscreen) and save it as PNG."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if not self.grab().save(str(path)):
+            raise OSError(f"could not write {path}")
+        return path
+
+    def save_panel_screenshots(self, pattern: str) -> list[Path]:
+        """One PNG per panel; ``pattern`` contains ``{panel}`` (e.g. ``docs/screenshots/{panel}.png``)."""
+        out = []
+        current = self.tabs.currentIndex()
+        for key, panel in self.panels.items():
+            self.tabs.setCurrentWidget(panel)
+            out.append(self.save_screenshot(pattern.format(panel=key)))
+        self.tabs.setCurrentIndex(current)
+        return out
+
+    def start_live(self, demo: bool = False) -> None:
+        """Let each panel start live operation (only on the virtual AFM)."""
+        if not self.session.connected or self.session.backend != "sim":
+            return
+        for panel in self.panels.values():
+            try:
+                panel.start_live(demo)
+            except Exception as exc:  # noqa: BLE001 - a panel failing to start is logged
+                log.warning("panel %s could not start: %s", panel.title, exc)
+
+    # -- closing --
+    def shutdown(self) -> dict:
+        """Save state, stop procedures, hold Z, drive off, close instruments (once)."""
+        if self._closed:
+            return {}
+        self._closed = True
+        self.save_settings()
+        # Procedures first (they make the rig safe and finalize their run files), then
+        # each panel's own stop/save, then the rest of the safe order in the session.
+        self.session.runner.shutdown()
+        for panel in self.panels.values():
+            try:
+                panel.shutdown()
+            except Exception as exc:  # noqa: BLE001 - keep closing
+                log.warning("panel %s shutdown failed: %s", panel.title, exc)
+        done = self.session.shutdown()
+        self.log_panel.flush()
+        self.log_panel.detach()
+        return done
+
+    def closeEvent(self, event: QCloseEvent) -> None:  # noqa: N802 - Qt name
+        self.shutdown()
+        event.accept()
+
+
+__all__ = ["MainWindow", "PANELS", "SIM_HINT"]

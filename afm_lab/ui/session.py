@@ -1,0 +1,171 @@
+"""The live session behind one window: the rig, the backend name, the workers and the
+shutdown order.
+
+Opening a backend calls the rig builder (``afm_lab.instruments.rig``); a missing vendor
+runtime (``DriverMissing``) or any other instrument error leaves the session without a
+rig and with a one-line message telling the operator how to start in simulation, instead
+of a traceback. Shutdown order (DESIGN.md "Threads"): cancel procedures and wait for the
+workers, stop the Z loop holding Z, switch the drive off, close the instruments.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any, Callable
+
+from PySide6.QtCore import QObject, Signal
+
+from afm_lab.errors import AfmLabError, DriverMissing
+from afm_lab.ui.workers import JobRunner
+
+log = logging.getLogger("afm_lab.ui.session")
+
+BACKENDS = ("sim", "ni", "visa")
+
+BACKEND_LABELS = {
+    "sim": "virtual AFM (simulation, wall clock)",
+    "ni": "NI PXI hardware",
+    "visa": "VISA instruments",
+}
+
+SIM_HINT = "start in simulation with:  afm-lab gui --backend sim"
+
+
+def load_settings(config_path: str | None, backend: str | None):
+    """Lab settings from ``config_path`` (TOML) or the defaults, with ``backend`` applied."""
+    from afm_lab.config import settings as settings_mod
+
+    if config_path:
+        loader = getattr(settings_mod, "load_settings", None) or getattr(settings_mod, "load")
+        settings = loader(config_path)
+    else:
+        factory = getattr(settings_mod, "default_settings", None) or getattr(settings_mod, "Settings")
+        settings = factory()
+    if backend:
+        with_backend = getattr(settings_mod, "with_backend", None)
+        if callable(with_backend):
+            settings = with_backend(settings, backend)
+        else:
+            import dataclasses
+
+            settings = dataclasses.replace(settings, backend=backend)
+    return settings
+
+
+class Session(QObject):
+    """Rig + workers of one GUI window. ``rig`` is None when the backend could not open."""
+
+    rig_changed = Signal()
+
+    def __init__(self, rig=None, backend: str = "sim", message: str = "", settings: Any = None,
+                 runs_dir: str | Path = "runs", parent: QObject | None = None) -> None:
+        super().__init__(parent)
+        self.rig = rig
+        self.backend = backend
+        self.message = message
+        self.settings = settings
+        self.runs_dir = Path(runs_dir)
+        self.runner = JobRunner(parent=self)
+        #: The running Z loop, if any (set by the Z panel; procedures get it too).
+        self.zloop = None
+        #: Called at shutdown before the rig closes (panels register their own stop/save).
+        self._shutdown_hooks: list[Callable[[], None]] = []
+        self.closed = False
+
+    # -- construction --
+    @classmethod
+    def open(cls, backend: str = "sim", config_path: str | None = None, runs_dir: str | Path = "runs",
+             clock=None, parent: QObject | None = None) -> "Session":
+        """Open ``backend`` (sim, ni, visa). Never raises for instrument problems: the
+        returned session then has ``rig=None`` and a ``message``."""
+        from afm_lab.clock import WallClock
+
+        clock = clock if clock is not None else WallClock()
+        try:
+            settings = load_settings(config_path, backend)
+        except AfmLabError as exc:
+            return cls(None, backend, f"cannot read the settings: {exc}", None, runs_dir, parent)
+        except OSError as exc:
+            return cls(None, backend, f"cannot read {config_path}: {exc}", None, runs_dir, parent)
+        try:
+            from afm_lab.instruments.rig import build_rig
+
+            rig = build_rig(settings, clock=clock)
+        except DriverMissing as exc:
+            log.warning("%s", exc)
+            return cls(None, backend, f"{exc}. To {SIM_HINT}", settings, runs_dir, parent)
+        except ImportError as exc:
+            log.warning("backend %s unavailable: %s", backend, exc)
+            return cls(None, backend, f"the {backend} backend is not available ({exc}). To {SIM_HINT}",
+                       settings, runs_dir, parent)
+        except AfmLabError as exc:
+            log.warning("cannot open the %s backend: %s", backend, exc)
+            return cls(None, backend, f"cannot open the {backend} instruments: {exc}. To {SIM_HINT}",
+                       settings, runs_dir, parent)
+        log.info("backend %s open", backend)
+        return cls(rig, getattr(rig, "backend", backend), "", settings, runs_dir, parent)
+
+    def replace_rig(self, rig, backend: str) -> None:
+        """Adopt a newly opened rig (e.g. the operator switched to simulation)."""
+        self.rig = rig
+        self.backend = backend
+        self.message = ""
+        self.rig_changed.emit()
+
+    @property
+    def connected(self) -> bool:
+        return self.rig is not None and not self.closed
+
+    def backend_label(self) -> str:
+        label = BACKEND_LABELS.get(self.backend, self.backend)
+        return f"{self.backend}: {label}" if self.connected else f"{self.backend}: not connected"
+
+    def new_run_path(self, kind: str) -> Path:
+        """A fresh run file name under ``runs_dir`` (the directory is created)."""
+        import datetime as _dt
+
+        self.runs_dir.mkdir(parents=True, exist_ok=True)
+        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        path = self.runs_dir / f"{kind}-{stamp}.h5"
+        n = 1
+        while path.exists():
+            path = self.runs_dir / f"{kind}-{stamp}-{n}.h5"
+            n += 1
+        return path
+
+    # -- shutdown --
+    def add_shutdown_hook(self, hook: Callable[[], None]) -> None:
+        self._shutdown_hooks.append(hook)
+
+    def shutdown(self, timeout_s: float = 15.0) -> dict:
+        """Stop everything in the safe order; returns what was done (for the log)."""
+        done: dict[str, Any] = {}
+        if self.closed:
+            return done
+        done["workers_stopped"] = self.runner.shutdown(timeout_s)
+        for hook in self._shutdown_hooks:
+            try:
+                hook()
+            except Exception as exc:  # noqa: BLE001 - keep shutting down
+                log.warning("shutdown step failed: %s", exc)
+        if self.rig is not None:
+            if self.zloop is not None:
+                try:
+                    self.zloop.stop()
+                    done["zloop"] = "stopped, Z held"
+                except Exception as exc:  # noqa: BLE001
+                    done["zloop"] = f"error: {exc}"
+            try:
+                self.rig.generator.abort()
+                done["drive"] = "off"
+            except Exception as exc:  # noqa: BLE001
+                done["drive"] = f"error: {exc}"
+            try:
+                self.rig.close()
+                done["instruments"] = "closed"
+            except Exception as exc:  # noqa: BLE001
+                done["instruments"] = f"error: {exc}"
+        self.closed = True
+        log.info("shutdown: %s", done)
+        return done

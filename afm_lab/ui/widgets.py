@@ -1,0 +1,140 @@
+"""Small shared widgets: the panel base class and a job progress box (bar, status,
+time remaining, cancel)."""
+
+from __future__ import annotations
+
+from PySide6.QtCore import QSettings, Qt, Signal, Slot
+from PySide6.QtWidgets import (
+    QFormLayout,
+    QGroupBox,
+    QHBoxLayout,
+    QLabel,
+    QProgressBar,
+    QPushButton,
+    QWidget,
+)
+
+from afm_lab.ui.workers import Job
+
+
+class Panel(QWidget):
+    """Base of every panel: a title, state persistence and a shutdown hook.
+
+    Subclasses list their persistent widgets in ``persistent()``; ``shutdown()`` stops
+    whatever the panel started (called by the main window on close, in order).
+    """
+
+    title = "panel"
+    status_message = Signal(str)
+
+    def persistent(self) -> dict[str, QWidget]:
+        return {}
+
+    def save_state(self, settings: QSettings) -> None:
+        from afm_lab.ui.persistence import save_widgets
+
+        save_widgets(settings, self.settings_group(), self.persistent())
+
+    def restore_state(self, settings: QSettings) -> None:
+        from afm_lab.ui.persistence import restore_widgets
+
+        restore_widgets(settings, self.settings_group(), self.persistent())
+
+    def settings_group(self) -> str:
+        return "panel_" + type(self).__name__
+
+    def shutdown(self) -> None:
+        """Stop what this panel runs (jobs are cancelled by the window before this)."""
+
+    def start_live(self, demo: bool = False) -> None:
+        """Called once the window is shown. On the virtual AFM a panel may start live
+        operation (``demo``: screenshot mode, show representative content)."""
+
+
+def format_duration(seconds: float | None) -> str:
+    if seconds is None:
+        return "--"
+    seconds = max(0.0, float(seconds))
+    if seconds < 60:
+        return f"{seconds:.0f} s"
+    minutes, sec = divmod(int(round(seconds)), 60)
+    if minutes < 60:
+        return f"{minutes} min {sec:02d} s"
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours} h {minutes:02d} min"
+
+
+class ProgressBox(QWidget):
+    """Progress of one job: bar, status text, elapsed / remaining time and a Cancel
+    button. ``bind(job)`` follows a job until it is done."""
+
+    cancel_requested = Signal()
+
+    def __init__(self, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.bar = QProgressBar(self)
+        self.bar.setRange(0, 1000)
+        self.bar.setValue(0)
+        self.bar.setTextVisible(True)
+        self.bar.setFormat("%p%")
+        self.status = QLabel("idle", self)
+        self.status.setMinimumWidth(120)
+        self.status.setTextInteractionFlags(Qt.TextSelectableByMouse)
+        self.eta = QLabel("", self)
+        self.cancel_button = QPushButton("Cancel", self)
+        self.cancel_button.setEnabled(False)
+        self.cancel_button.clicked.connect(self._cancel)
+        row = QHBoxLayout(self)
+        row.setContentsMargins(0, 0, 0, 0)
+        row.addWidget(self.bar, 2)
+        row.addWidget(self.status, 3)
+        row.addWidget(self.eta)
+        row.addWidget(self.cancel_button)
+        self.job: Job | None = None
+
+    def bind(self, job: Job) -> None:
+        self.job = job
+        self.bar.setValue(0)
+        self.status.setText("starting...")
+        self.eta.setText("")
+        self.cancel_button.setEnabled(True)
+        job.progress.connect(self._on_progress)
+        job.succeeded.connect(lambda _r: self._finish("done"))
+        job.cancelled.connect(lambda: self._finish("cancelled"))
+        job.failed.connect(lambda e: self._finish(f"failed: {e}"))
+
+    @Slot(float, str)
+    def _on_progress(self, fraction: float, status: str) -> None:
+        self.bar.setValue(int(round(1000 * fraction)))
+        if status:
+            self.status.setText(status)
+        if self.job is not None:
+            self.eta.setText(
+                f"{format_duration(self.job.elapsed_s())} elapsed, {format_duration(self.job.remaining_s())} left"
+            )
+
+    def _finish(self, text: str) -> None:
+        self.cancel_button.setEnabled(False)
+        if text == "done":
+            self.bar.setValue(1000)
+        self.status.setText(text)
+        if self.job is not None:
+            self.eta.setText(f"{format_duration(self.job.elapsed_s())}")
+        self.job = None
+
+    def _cancel(self) -> None:
+        if self.job is not None:
+            self.job.cancel()
+            self.status.setText("cancelling...")
+        self.cancel_requested.emit()
+
+
+def form_group(title: str, rows: list[tuple[str, QWidget]], parent: QWidget | None = None) -> QGroupBox:
+    """A group box with a form layout of (label, widget) rows."""
+    box = QGroupBox(title, parent)
+    form = QFormLayout(box)
+    form.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
+    form.setLabelAlignment(Qt.AlignRight | Qt.AlignVCenter)
+    for label, widget in rows:
+        form.addRow(label, widget)
+    return box

@@ -1,0 +1,167 @@
+"""GUI shell: workers (progress, cancel, coalescing), log view, settings persistence,
+field validation, backend display when the instruments are missing."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import pytest
+from PySide6.QtWidgets import QPushButton
+
+from afm_lab.errors import Cancelled, InputError
+from afm_lab.ui.fields import NumberField, ValidatedForm
+from afm_lab.ui.main_window import MainWindow
+from afm_lab.ui.persistence import open_settings, restore_widgets, save_widgets
+from afm_lab.ui.session import SIM_HINT, Session
+from afm_lab.ui.workers import JobRunner
+
+
+def test_job_progress_is_coalesced_and_result_delivered(qtbot):
+    runner = JobRunner()
+    seen = []
+
+    def work(ctx):
+        for i in range(20000):  # far more reports than the GUI should ever see
+            ctx.report((i + 1) / 20000, f"step {i}")
+        return 42
+
+    job = runner.submit(work, "count")
+    job.progress.connect(lambda f, s: seen.append(f))
+    with qtbot.waitSignal(job.succeeded, timeout=5000) as blocker:
+        pass
+    assert blocker.args == [42]
+    assert seen and seen[-1] == pytest.approx(1.0)
+    assert len(seen) < 200  # coalesced by the refresh timer, not one signal per report
+    runner.shutdown()
+
+
+def test_job_cancel_and_failure(qtbot):
+    runner = JobRunner()
+    started = threading.Event()
+
+    def slow(ctx):
+        started.set()
+        while True:
+            ctx.check_cancel()
+            time.sleep(0.005)
+
+    job = runner.submit(slow, "slow")
+    assert started.wait(2)
+    with qtbot.waitSignal(job.cancelled, timeout=5000):
+        job.cancel()
+    assert job.state == "cancelled"
+
+    def broken(ctx):
+        raise InputError("x", 1, "x < 0")
+
+    job2 = runner.submit(broken, "broken")
+    with qtbot.waitSignal(job2.failed, timeout=5000) as blocker:
+        pass
+    assert isinstance(blocker.args[0], InputError)
+    runner.shutdown()
+
+
+def test_shutdown_delivers_outcome_without_event_loop(qtbot):
+    runner = JobRunner()
+    got = []
+
+    def slow(ctx):
+        while not ctx.cancelled:
+            time.sleep(0.002)
+        raise Cancelled("stop")
+
+    job = runner.submit(slow, "slow")
+    job.cancelled.connect(lambda: got.append("cancelled"))
+    assert runner.shutdown(timeout_s=5)
+    assert got == ["cancelled"]  # delivered synchronously at shutdown
+
+
+def test_validated_form_marks_the_field_and_guards_the_button(qtbot):
+    f = NumberField("freq_hz", 1000.0, "Hz")
+    b = NumberField("B", 0.0)
+    button = QPushButton("Load")
+    qtbot.addWidget(f)
+    qtbot.addWidget(b)
+    qtbot.addWidget(button)
+
+    def validate(values):
+        if abs(values["B"]) >= 75:
+            raise InputError("B", values["B"], "|B| < 75")
+        return values
+
+    form = ValidatedForm({"freq_hz": f, "B": b}, validate, guarded=[button])
+    assert form.revalidate() is not None and button.isEnabled()
+    b.set_text("80")
+    form.revalidate()
+    assert not button.isEnabled()
+    assert b.is_marked() and "|B| < 75" in b.error_text()
+    assert not f.is_marked()
+    f.set_text("abc")  # malformed text is refused at its own field
+    form.revalidate()
+    assert f.is_marked() and "number" in f.error_text()
+    f.set_text("1000")
+    b.set_text("3")
+    form.revalidate()
+    assert button.isEnabled() and not b.is_marked() and not f.is_marked()
+
+
+def test_widget_state_round_trip(qtbot, tmp_path):
+    path = str(tmp_path / "gui.ini")
+    f = NumberField("freq_hz", 1.0)
+    qtbot.addWidget(f)
+    f.set_text("294900")
+    s = open_settings(path)
+    save_widgets(s, "g", {"freq": f})
+    s.sync()
+    g = NumberField("freq_hz", 1.0)
+    qtbot.addWidget(g)
+    restore_widgets(open_settings(path), "g", {"freq": g})
+    assert g.text() == "294900"
+
+
+def test_missing_backend_shows_message_and_simulation_hint(qtbot, tmp_path):
+    session = Session(None, "ni", f"the NI-FGEN driver runtime is not installed. To {SIM_HINT}")
+    window = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=())
+    qtbot.addWidget(window)
+    assert "ni: not connected" in window.windowTitle()
+    assert "not connected" in window.backend_status.text()
+    assert "--backend sim" in window.statusBar().currentMessage()
+    assert not window.sim_button.isHidden()
+    qtbot.waitUntil(lambda: window.dialog is not None, timeout=2000)
+    assert "--backend sim" in window.dialog.text()
+    window.dialog.close()
+    window.close()
+
+
+def test_log_view_shows_instrument_lines_and_warnings(qtbot, tmp_path):
+    session = Session(None, "sim", "")
+    window = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=())
+    qtbot.addWidget(window)
+    logging.getLogger("afm_lab.instruments.test").info("write_waveform drive0 (4096 samples)")
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        warnings.warn("piezo creep model is approximate")
+    text = window.log_panel.text()
+    assert "write_waveform drive0" in text
+    assert "piezo creep model is approximate" in text
+    assert window.log_panel.n_warnings >= 1
+    window.close()
+
+
+def test_window_layout_persists(qtbot, tmp_path):
+    path = str(tmp_path / "gui.ini")
+    w1 = MainWindow(Session(None, "sim", ""), open_settings(path), panels=())
+    qtbot.addWidget(w1)
+    w1.show()
+    qtbot.waitExposed(w1)
+    w1.resize(700, 500)  # inside the 800x600 offscreen screen
+    qtbot.waitUntil(lambda: w1.width() == 700)
+    w1.close()
+    w2 = MainWindow(Session(None, "sim", ""), open_settings(path), panels=())
+    qtbot.addWidget(w2)
+    assert (w2.width(), w2.height()) == (700, 500)
+    w2.close()
