@@ -1,7 +1,144 @@
-"""Subcommands of afm-lab registered by this module (see cli/main.py)."""
+"""``afm-lab drive design`` and ``afm-lab drive plan`` (drive-signal design, sweep plans)."""
 
 from __future__ import annotations
 
+import argparse
+import sys
+
+import numpy as np
+
+from afm_lab.cli.common import emit_json
+from afm_lab.config.limits import FGEN_5421, LAB
+from afm_lab.errors import InputError
+from afm_lab.sim.params import CantileverModel
+
+#: Keys of ``drive design --json`` (the issue's list; ``script`` only with --script).
+DESIGN_KEYS = ("freq_hz", "freq_error_hz", "cycles", "samples", "peak_v", "gain_v", "max_B")
+#: Extra keys of a trajectory design (exact values and the thesis's approximations).
+TRAJECTORY_KEYS = ("A_v", "B", "phase1_rad", "phase2_rad", "A_approx_v", "A_approx_force_nN", "B_approx")
+
 
 def register(sub) -> None:
-    """Add this module's subcommands to the afm-lab parser."""
+    """Add ``drive design`` and ``drive plan`` to the afm-lab parser."""
+    drive = sub.add_parser("drive", help="design drive waveforms, sweep plans and FGEN scripts")
+    drive_sub = drive.add_subparsers(dest="drive_command", metavar="SUBCOMMAND", parser_class=type(drive))
+    drive.set_defaults(func=lambda args: (drive.print_help(), 2)[1])
+
+    d = drive_sub.add_parser("design", help="design one drive record (direct A, B or a trajectory K, gamma)")
+    d.add_argument("--freq-hz", type=float, required=True, help="requested drive frequency (Hz)")
+    d.add_argument("--drive-v", type=float, help="direct design: first-harmonic amplitude A (V)")
+    d.add_argument("--B", type=float, default=None, help="direct design: 2nd-harmonic ratio B (eq. 22); 0 = tapping")
+    d.add_argument("--K-nm", type=float, help="trajectory design: free amplitude K (nm, eq. 18)")
+    d.add_argument("--gamma", type=float, default=0.0, help="trajectory design: valley parameter, -1/4 < gamma < 1/4")
+    d.add_argument("--Q", type=float, default=CantileverModel.q, help="quality factor (trajectory design)")
+    d.add_argument("--k", type=float, default=CantileverModel.k_n_per_m, help="cantilever stiffness (N/m)")
+    d.add_argument("--drive-gain-nm-per-v", type=float, default=LAB.drive_gain_nm_per_v,
+                   help="free amplitude per drive volt at resonance (nm/V)")
+    d.add_argument("--resonance-hz", type=float, default=None, help="resonance (default: the drive frequency)")
+    d.add_argument("--fs", type=float, default=FGEN_5421.max_sample_rate_hz, help="sample rate (S/s)")
+    d.add_argument("--samples", type=int, default=LAB.drive_record_samples, help="record length N")
+    d.add_argument("--min-freq-error", action="store_true",
+                   help="choose N <= --samples that minimizes the frequency error")
+    d.add_argument("--memory-bytes", type=int, default=FGEN_5421.memory_bytes,
+                   help="generator memory (default: the standard 5421's)")
+    d.add_argument("--output-limit-v", type=float, default=FGEN_5421.output_limit_v, help="peak output limit (V)")
+    d.add_argument("--name", default="drive", help="waveform name")
+    d.add_argument("--script", action="store_true",
+                   help="also emit the burst-switching script (NAME, then NAME_next on each trigger)")
+    d.add_argument("--out", default=None, help="write the normalized samples to this .npy file")
+    d.add_argument("--json", action="store_true", help="print one JSON object")
+    d.set_defaults(func=_design)
+
+    p = drive_sub.add_parser("plan", help="plan a frequency sweep (quantized points, settle and acquire times)")
+    p.add_argument("--start-hz", type=float, required=True)
+    p.add_argument("--stop-hz", type=float, required=True)
+    p.add_argument("--step-hz", type=float, required=True)
+    p.add_argument("--direction", default="up", help="up, down or up-down")
+    p.add_argument("--fs", type=float, default=FGEN_5421.max_sample_rate_hz, help="sample rate (S/s)")
+    p.add_argument("--samples", type=int, default=LAB.drive_record_samples, help="record length N")
+    p.add_argument("--Q", type=float, default=CantileverModel.q, help="quality factor (settle >= 8Q cycles)")
+    p.add_argument("--memory-bytes", type=int, default=FGEN_5421.memory_bytes)
+    p.add_argument("--acquire-cycles", type=int, default=LAB.step_window_cycles)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_plan)
+
+
+def _memory_samples(memory_bytes: int) -> int:
+    if memory_bytes <= 0:
+        raise InputError("memory_bytes", memory_bytes, "a whole number of bytes > 0")
+    return memory_bytes // FGEN_5421.bytes_per_sample
+
+
+def _print_lines(result: dict) -> None:
+    for key, value in result.items():
+        if key == "script":
+            sys.stdout.write("script:\n" + value)
+        else:
+            sys.stdout.write(f"{key}: {value}\n")
+
+
+def _design(args: argparse.Namespace) -> int:
+    from afm_lab.drive import burst_script, design_biharmonic, design_trajectory
+
+    memory = _memory_samples(args.memory_bytes)
+    common = dict(
+        sample_rate_hz=args.fs, n_samples=args.samples, memory_samples=memory,
+        output_limit_v=args.output_limit_v, name=args.name, minimize_freq_error=args.min_freq_error,
+    )
+    if (args.drive_v is None) == (args.K_nm is None):
+        raise InputError("drive", "both" if args.drive_v is not None else "neither",
+                         "give either --drive-v [--B] (direct) or --K-nm [--gamma] (trajectory)")
+    extra: dict = {}
+    if args.K_nm is not None:
+        if args.B is not None:
+            raise InputError("B", args.B, "not used with --K-nm (B follows from --gamma)")
+        design = design_trajectory(
+            args.K_nm, args.gamma, args.Q, args.k, args.drive_gain_nm_per_v, args.freq_hz,
+            resonance_hz=args.resonance_hz, **common,
+        )
+        wave = design.waveform
+        extra = {key: getattr(design, key) for key in TRAJECTORY_KEYS}
+    else:
+        wave = design_biharmonic(args.freq_hz, args.drive_v, args.B or 0.0, **common)
+    result = {
+        "freq_hz": wave.freq_hz,
+        "freq_error_hz": wave.freq_error_hz,
+        "cycles": wave.cycles,
+        "samples": wave.n_samples,
+        "peak_v": wave.peak_v,
+        "gain_v": wave.gain_v,
+        "max_B": wave.max_B,
+        **extra,
+    }
+    if args.script:
+        result["script"] = burst_script([wave.name, f"{wave.name}_next"])
+    if args.out:
+        with open(args.out, "wb") as fh:
+            np.save(fh, wave.samples_norm)
+    if args.json:
+        emit_json(result)
+    else:
+        _print_lines(result)
+    return 0
+
+
+def _plan(args: argparse.Namespace) -> int:
+    from afm_lab.drive import plan_sweep
+
+    plan = plan_sweep(
+        args.start_hz, args.stop_hz, args.step_hz, args.direction, sample_rate_hz=args.fs,
+        n_samples=args.samples, Q=args.Q, memory_samples=_memory_samples(args.memory_bytes),
+        acquire_cycles=args.acquire_cycles,
+    )
+    result = plan.as_dict()
+    if args.json:
+        emit_json(result)
+    else:
+        points = result.pop("points")
+        _print_lines(result)
+        for pt in points:
+            sys.stdout.write(
+                f"{pt['index']:5d} {pt['leg']:>4} {pt['requested_hz']:.3f} Hz -> {pt['freq_hz']:.3f} Hz "
+                f"(error {pt['freq_error_hz']:+.3f} Hz) settle {pt['settle_s']:.6g} s acquire {pt['acquire_s']:.6g} s\n"
+            )
+    return 0
