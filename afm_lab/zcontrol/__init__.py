@@ -1,0 +1,35 @@
+"""Z-piezo drift control (thesis section 3.3.3.2, Figure 3.16).
+
+- ``controller``: ``ZController`` (continuous TF or PI -> ZOH discrete state space, feedback
+  low-pass, reference, operator step, limits, anti-windup, bumpless enable/hold).
+- ``loop``: ``ZLoop``, the deadline-timed loop thread on a ``Rig`` and its clock.
+- ``resolution``: Z-chain scale, command limits and the eq. 16 resolution.
+"""
+
+from afm_lab.zcontrol.controller import (
+    DiscreteSS,
+    TickResult,
+    ZController,
+    check_continuous_tf,
+    default_pi_gains,
+    discretize_zoh,
+    low_pass_zoh,
+)
+from afm_lab.zcontrol.loop import HISTORY_FIELDS, ZLoop, ZLoopReport
+from afm_lab.zcontrol.resolution import z_command_limits_v, z_nm_per_daq_v, z_resolution_nm
+
+__all__ = [
+    "DiscreteSS",
+    "HISTORY_FIELDS",
+    "TickResult",
+    "ZController",
+    "ZLoop",
+    "ZLoopReport",
+    "check_continuous_tf",
+    "default_pi_gains",
+    "discretize_zoh",
+    "low_pass_zoh",
+    "z_command_limits_v",
+    "z_nm_per_daq_v",
+    "z_resolution_nm",
+]

@@ -1,0 +1,377 @@
+"""The deadline-timed Z loop: read the error on AI, tick the controller, write Z on AO.
+
+Scheduling: tick ``k`` is due at ``t0 + k * period`` on the rig's clock (``WallClock`` =
+``time.perf_counter``; ``VirtualClock`` jumps, so the loop runs as fast as the CPU allows
+and deterministically). The next deadline is the previous one plus a period, never "work
+then sleep(period)", so the schedule does not drift. A tick that starts more than one
+period late is an overrun: it is logged and counted, the deadlines already missed are
+skipped (no catch-up burst) and the schedule stays on the same grid.
+
+Threads: ``start()`` runs the loop in its own daemon thread; ``stop()`` (safe from any
+thread, any number of times) ends it, holds the last Z and returns a ``ZLoopReport``.
+``run_for(duration_s)`` runs the same ticks in the caller's thread (virtual-clock tests,
+the headless demo, the CLI).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from afm_lab.config.limits import LAB
+from afm_lab.errors import InputError
+from afm_lab.zcontrol.controller import ZController
+from afm_lab.zcontrol.resolution import z_resolution_nm
+
+log = logging.getLogger("afm_lab.zcontrol")
+
+#: Per-tick record fields (float arrays unless listed in ``_BOOL_FIELDS``).
+HISTORY_FIELDS = (
+    "t_s",  # when the tick started, clock seconds
+    "deadline_s",  # when it was due
+    "error_v",  # error signal read on AI
+    "filtered_error_v",  # after the feedback low-pass
+    "control_v",  # controller contribution
+    "step_v",  # operator step in effect
+    "output_v",  # Z command written on AO
+    "period_s",  # start-to-start time since the previous tick (NaN for the first)
+    "jitter_s",  # start - deadline
+    "compute_s",  # read + controller + write, perf_counter seconds
+    "overrun",
+    "saturated",
+    "enabled",
+)
+_BOOL_FIELDS = ("overrun", "saturated", "enabled")
+
+
+class _History:
+    """Growable per-tick arrays; keeps the newest ``max_ticks`` (drops the oldest half
+    when full). Appends and copies are under a lock (the GUI reads while the loop runs)."""
+
+    def __init__(self, max_ticks: int) -> None:
+        self.max_ticks = int(max_ticks)
+        self._lock = threading.Lock()
+        self._n = 0
+        self._cap = 0
+        self._data: dict[str, np.ndarray] = {}
+        self._grow(min(4096, self.max_ticks))
+
+    def _grow(self, cap: int) -> None:
+        new = {
+            name: np.zeros(cap, dtype=bool if name in _BOOL_FIELDS else float) for name in HISTORY_FIELDS
+        }
+        for name, arr in self._data.items():
+            new[name][: self._n] = arr[: self._n]
+        self._data, self._cap = new, cap
+
+    def append(self, row: tuple) -> None:
+        with self._lock:
+            if self._n == self._cap:
+                if self._cap < self.max_ticks:
+                    self._grow(min(2 * self._cap, self.max_ticks))
+                else:
+                    keep = self._n // 2
+                    for arr in self._data.values():
+                        arr[:keep] = arr[self._n - keep : self._n]
+                    self._n = keep
+            i = self._n
+            for arr, value in zip(self._data.values(), row):
+                arr[i] = value
+            self._n += 1
+
+    def copy(self) -> dict[str, np.ndarray]:
+        with self._lock:
+            return {name: arr[: self._n].copy() for name, arr in self._data.items()}
+
+    def __len__(self) -> int:
+        return self._n
+
+
+@dataclass
+class ZLoopReport:
+    """Summary of a run (volts, seconds, nanometres as named)."""
+
+    ticks: int
+    duration_s: float
+    period_mean_s: float
+    period_p99_s: float
+    jitter_p50_s: float
+    jitter_p99_s: float
+    jitter_max_s: float
+    overruns: int
+    missed_ticks: int
+    compute_mean_s: float
+    compute_max_s: float
+    error_rms_v: float
+    filtered_error_rms_v: float
+    z_travel_nm: float
+    last_output_v: float
+    saturated_ticks: int
+    fault: str | None = None
+    settings: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _pct(a: np.ndarray, q: float) -> float:
+    return float(np.percentile(a, q)) if a.size else math.nan
+
+
+class ZLoop:
+    """Z drift loop on a ``Rig``: reads ``rig.daq.read(rig.error_channel)``, writes
+    ``rig.daq.write(rig.z_channel, volts)``, times itself on ``rig.clock``.
+
+    ``controller`` defaults to ``ZController.default(period_s)``; if given, its period must
+    equal ``period_s`` (when ``period_s`` is given). ``filter_tau_s`` and ``reference_v``,
+    when given, are set on the controller. ``initial_output_v`` is where Z starts (the
+    loop takes over bumplessly from there).
+    """
+
+    def __init__(
+        self,
+        rig,
+        controller: ZController | None = None,
+        *,
+        period_s: float | None = None,
+        filter_tau_s: float | None = None,
+        reference_v: float | None = None,
+        initial_output_v: float = 0.0,
+        history_max_ticks: int = 2_000_000,
+    ) -> None:
+        if controller is None:
+            controller = ZController.default(LAB.zloop_period_s if period_s is None else period_s)
+        if period_s is not None and not math.isclose(period_s, controller.period_s, rel_tol=1e-12):
+            raise InputError("period_s", period_s, f"equal to the controller's period {controller.period_s} s",
+                             "the controller was discretized for its own period")
+        self.rig = rig
+        self.controller = controller
+        self.period_s = controller.period_s
+        self.clock = rig.clock
+        self._daq = rig.daq
+        self._ai = rig.error_channel
+        self._ao = rig.z_channel
+        for name, chans, what in ((self._ai, "input_channels", "error_channel"),
+                                  (self._ao, "output_channels", "z_channel")):
+            available = list(getattr(self._daq, chans)())
+            if name not in available:
+                raise InputError(what, name, f"one of {available}")
+        lo, hi = controller.output_limits_v
+        rlo, rhi = self._daq.output_range_v(self._ao)
+        if rlo > lo or rhi < hi:
+            controller.set_output_limits_v(max(lo, rlo), min(hi, rhi))
+        if filter_tau_s is not None:
+            controller.set_filter_tau_s(filter_tau_s)
+        if reference_v is not None:
+            controller.set_reference_v(reference_v)
+        controller.set_initial_output_v(initial_output_v)
+        self._history = _History(history_max_ticks)
+        self._t0: float | None = None  # deadline grid origin
+        self._k = 0  # index of the next deadline
+        self._prev_start: float | None = None
+        self._ticks = 0
+        self._overruns = 0
+        self._missed = 0
+        self._fault: str | None = None
+        self._thread: threading.Thread | None = None
+        self._stop_event = threading.Event()
+        self._stop_lock = threading.Lock()
+        self._report: ZLoopReport | None = None
+
+    # -- operator actions (any thread) ---------------------------------------------------
+    def enable(self) -> None:
+        """Close the loop (bumpless)."""
+        self.controller.enable()
+
+    def hold(self) -> None:
+        """Freeze the controller's contribution; the step still applies."""
+        self.controller.hold()
+
+    disable = hold
+
+    def step_nm(self, dz_nm: float) -> float:
+        """Add a Z step of ``dz_nm`` (positive: sample towards the tip) at the next tick;
+        returns the total step in volts."""
+        return self.controller.add_step_nm(dz_nm)
+
+    def set_step_v(self, step_v: float) -> None:
+        """Set the total operator step (DAQ volts) from the next tick."""
+        self.controller.set_step_v(step_v)
+
+    @property
+    def z_resolution_nm(self) -> float:
+        """Smallest Z move of the chain (thesis eq. 16), nm."""
+        return z_resolution_nm()
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    @property
+    def ticks(self) -> int:
+        return self._ticks
+
+    # -- running --------------------------------------------------------------------------
+    def start(self, enabled: bool = True) -> None:
+        """Run the loop in its own thread until ``stop()``."""
+        if self.running:
+            raise InputError("start", "running", "the loop is not already running")
+        self._stop_event.clear()
+        self._report = None
+        if enabled:
+            self.controller.enable()
+        self._thread = threading.Thread(target=self._thread_main, name="zloop", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> ZLoopReport:
+        """End the loop, hold the last Z, return the report. Safe from any thread and
+        more than once (later calls return the same report)."""
+        self._stop_event.set()
+        thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout_s)
+        with self._stop_lock:
+            if self._report is None:
+                self._hold_last_z()
+                self._report = self.report()
+                self._t0 = None  # a restart starts a new deadline grid
+            return self._report
+
+    def run_for(self, duration_s: float) -> ZLoopReport:
+        """Run ticks in this thread for ``duration_s`` of clock time (every deadline in
+        [now, now + duration)); the clock ends at now + duration. Can be called again to
+        continue on the same deadline grid. Returns the report so far (the loop keeps
+        control; call ``stop()`` to hold and finish)."""
+        if not (math.isfinite(duration_s) and duration_s >= 0):
+            raise InputError("duration_s", duration_s, "a finite number of seconds >= 0")
+        if self.running:
+            raise InputError("run_for", "running", "the loop thread is not running")
+        t_end = self.clock.now() + duration_s
+        if self._t0 is None:
+            self._anchor()
+        while self._t0 + self._k * self.period_s < t_end - 1e-9 * self.period_s:
+            self._tick_guarded()
+        self.clock.sleep_until(t_end)
+        return self.report()
+
+    def run_ticks(self, n_ticks: int) -> ZLoopReport:
+        """Run exactly ``n_ticks`` ticks in this thread; returns the report so far."""
+        if self._t0 is None:
+            self._anchor()
+        for _ in range(int(n_ticks)):
+            self._tick_guarded()
+        return self.report()
+
+    def _anchor(self) -> None:
+        self._t0 = self.clock.now()
+        self._k = 0
+        self._prev_start = None
+
+    def _thread_main(self) -> None:
+        self._anchor()
+        try:
+            while not self._stop_event.is_set():
+                self._tick_guarded()
+        except Exception:  # noqa: BLE001 - recorded in the report; Z is held below
+            pass
+
+    def _tick_guarded(self) -> None:
+        try:
+            self._tick()
+        except Exception as exc:
+            self._fault = f"{type(exc).__name__}: {exc}"
+            log.error("Z loop stopped by a fault at tick %d: %s", self._ticks, self._fault)
+            self._hold_last_z()
+            raise
+
+    def _tick(self) -> None:
+        period = self.period_s
+        deadline = self._t0 + self._k * period
+        self.clock.sleep_until(deadline)
+        t_start = self.clock.now()
+        jitter = t_start - deadline
+        c0 = time.perf_counter()
+        error_v = float(self._daq.read(self._ai))
+        res = self.controller.tick(error_v)
+        self._daq.write(self._ao, res.output_v)
+        compute = time.perf_counter() - c0
+        overrun = jitter > period
+        k_next = self._k + 1
+        if overrun:
+            # Skip the deadlines already gone; stay on the grid.
+            k_next = max(k_next, int(math.floor((t_start - self._t0) / period)) + 1)
+            self._overruns += 1
+            self._missed += k_next - self._k - 1
+            log.warning("Z loop overrun at tick %d: started %.3f ms late (period %.3f ms), %d deadline(s) skipped",
+                        self._ticks, 1e3 * jitter, 1e3 * period, k_next - self._k - 1)
+        actual_period = math.nan if self._prev_start is None else t_start - self._prev_start
+        self._history.append((
+            t_start, deadline, error_v, res.filtered_error_v, res.control_v, res.step_v, res.output_v,
+            actual_period, jitter, compute, overrun, res.saturated, res.enabled,
+        ))
+        self._prev_start = t_start
+        self._k = k_next
+        self._ticks += 1
+
+    def _hold_last_z(self) -> None:
+        self.controller.hold()
+        try:
+            self._daq.write(self._ao, self.controller.last_output_v)
+        except Exception as exc:  # noqa: BLE001 - the report carries it
+            self._fault = self._fault or f"hold failed: {type(exc).__name__}: {exc}"
+
+    # -- what happened ----------------------------------------------------------------
+    def history(self) -> dict[str, np.ndarray]:
+        """Copies of the per-tick arrays (``HISTORY_FIELDS``) for strip charts and files."""
+        return self._history.copy()
+
+    def health(self) -> dict:
+        """Timing health: ticks, period mean/p99, jitter p50/p99/max, overruns, compute."""
+        h = self._history.copy()
+        periods = h["period_s"][np.isfinite(h["period_s"])]
+        jit = h["jitter_s"]
+        return {
+            "ticks": self._ticks,
+            "period_mean_s": float(periods.mean()) if periods.size else math.nan,
+            "period_p99_s": _pct(periods, 99),
+            "jitter_p50_s": _pct(jit, 50),
+            "jitter_p99_s": _pct(jit, 99),
+            "jitter_max_s": float(jit.max()) if jit.size else math.nan,
+            "overruns": self._overruns,
+            "missed_ticks": self._missed,
+            "compute_mean_s": float(h["compute_s"].mean()) if h["compute_s"].size else math.nan,
+            "compute_max_s": float(h["compute_s"].max()) if h["compute_s"].size else math.nan,
+        }
+
+    def report(self) -> ZLoopReport:
+        """Report of everything recorded so far."""
+        h = self._history.copy()
+        hl = self.health()
+        out = h["output_v"]
+        err = h["error_v"][np.isfinite(h["error_v"])]
+        ferr = h["filtered_error_v"][np.isfinite(h["filtered_error_v"])]
+        return ZLoopReport(
+            ticks=self._ticks,
+            duration_s=float(h["t_s"][-1] - h["t_s"][0] + self.period_s) if out.size else 0.0,
+            period_mean_s=hl["period_mean_s"],
+            period_p99_s=hl["period_p99_s"],
+            jitter_p50_s=hl["jitter_p50_s"],
+            jitter_p99_s=hl["jitter_p99_s"],
+            jitter_max_s=hl["jitter_max_s"],
+            overruns=self._overruns,
+            missed_ticks=self._missed,
+            compute_mean_s=hl["compute_mean_s"],
+            compute_max_s=hl["compute_max_s"],
+            error_rms_v=float(np.sqrt(np.mean(err**2))) if err.size else math.nan,
+            filtered_error_rms_v=float(np.sqrt(np.mean(ferr**2))) if ferr.size else math.nan,
+            z_travel_nm=float((out.max() - out.min()) * self.controller.nm_per_v) if out.size else 0.0,
+            last_output_v=self.controller.last_output_v,
+            saturated_ticks=int(np.count_nonzero(h["saturated"])),
+            fault=self._fault,
+            settings=self.controller.settings(),
+        )
