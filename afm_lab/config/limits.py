@@ -59,6 +59,9 @@ class DaqLimits:
     ao_min_v: float = -10.0
     ao_max_v: float = 10.0
     ai_ranges_v: tuple[float, ...] = (0.2, 1.0, 5.0, 10.0)
+    #: Analog inputs ai0..ai15 and outputs ao0..ao1 of the PXI-6221.
+    ai_channel_count: int = 16
+    ao_channel_count: int = 2
 
 
 @dataclass(frozen=True)
