@@ -1,0 +1,186 @@
+"""ZLoop against the small lag + drift plant: deadlines, overruns, threads, stop/hold,
+faults, closed loop vs open loop."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+from test_zcontrol_plant import make_rig
+
+from afm_lab.clock import VirtualClock, WallClock
+from afm_lab.config.limits import LAB
+from afm_lab.errors import InputError, InstrumentError
+from afm_lab.zcontrol import HISTORY_FIELDS, ZController, ZLoop, z_resolution_nm
+
+PERIOD = LAB.zloop_period_s
+
+
+def test_deadlines_do_not_drift_over_n_ticks_even_with_slow_io():
+    # Each read costs 7 ms of (virtual) time: "work then sleep(period)" would drift 7 ms
+    # per tick; the deadline loop must not.
+    rig = make_rig(clock=VirtualClock(start_s=12.5), on_read=lambda p: p.clock.advance(0.007))
+    loop = ZLoop(rig)
+    n = 1000
+    loop.run_ticks(n + 1)
+    h = loop.history()
+    assert h["deadline_s"][-1] - h["deadline_s"][0] == pytest.approx(n * PERIOD, abs=1e-9)
+    np.testing.assert_allclose(np.diff(h["deadline_s"]), PERIOD, rtol=1e-9)
+    np.testing.assert_array_equal(h["t_s"], h["deadline_s"])  # every tick starts on time
+    assert loop.health()["overruns"] == 0
+    assert loop.health()["jitter_max_s"] == 0.0
+    assert loop.health()["period_mean_s"] == pytest.approx(PERIOD)
+
+
+def test_an_overrun_is_counted_and_skipped_without_catch_up_burst():
+    state = {"n": 0}
+
+    def slow_once(plant):
+        state["n"] += 1
+        if state["n"] == 10:
+            plant.clock.advance(2.5 * PERIOD)  # this tick's I/O takes 2.5 periods
+
+    rig = make_rig(on_read=slow_once)
+    loop = ZLoop(rig)
+    loop.run_ticks(30)
+    h = loop.history()
+    # Tick index 9 (due at 9 periods) runs 2.5 periods; tick index 10, due at 10
+    # periods, starts at 11.5: late by 1.5 periods -> overrun; deadline 11 is skipped.
+    assert h["jitter_s"][10] == pytest.approx(1.5 * PERIOD)
+    assert h["overrun"][10]
+    assert loop.report().overruns == 1 and loop.report().missed_ticks == 1
+    np.testing.assert_allclose(h["deadline_s"][11] - h["deadline_s"][10], 2 * PERIOD)
+    # No burst: one tick per grid deadline, only the late one is off its deadline, and
+    # the loop is back on time at once (a catch-up would run missed ticks back to back).
+    assert np.all(np.diff(h["deadline_s"]) >= PERIOD - 1e-12)
+    assert np.count_nonzero(h["jitter_s"] > 1e-12) == 1
+    assert h["t_s"][11] == pytest.approx(12 * PERIOD)
+    k = np.round(h["deadline_s"] / PERIOD)
+    np.testing.assert_allclose(h["deadline_s"], k * PERIOD, atol=1e-12)
+
+
+def test_run_for_covers_every_deadline_and_ends_the_clock_at_the_end():
+    rig = make_rig()
+    loop = ZLoop(rig)
+    rep = loop.run_for(3.0)
+    assert rep.ticks == 100
+    assert rig.clock.now() == pytest.approx(3.0)
+    rep = loop.run_for(1.5)  # continues on the same grid
+    assert rep.ticks == 150
+    np.testing.assert_allclose(np.diff(loop.history()["t_s"]), PERIOD, rtol=1e-9)
+    assert set(loop.history()) == set(HISTORY_FIELDS)
+
+
+def test_closed_loop_holds_the_setpoint_against_drift_and_open_loop_does_not():
+    drift = max(LAB.drift_nm_per_s_range)
+    closed = make_rig(drift_nm_per_s=drift)
+    loop = ZLoop(closed)
+    rep = loop.run_for(120.0)
+    # Type-1 loop against a ramp: constant lag of drift / (K ki) in gap; bound 0.3 nm.
+    err_nm = loop.history()["error_v"] / closed.daq.v_per_nm
+    assert np.max(np.abs(err_nm)) < 0.3
+    assert rep.z_travel_nm == pytest.approx(drift * 120.0, rel=0.02)
+    assert rep.overruns == 0 and rep.fault is None
+
+    open_rig = make_rig(drift_nm_per_s=drift)
+    loop_open = ZLoop(open_rig)
+    loop_open.hold()
+    loop_open.run_for(60.0)
+    open_err_nm = loop_open.history()["error_v"][-1] / open_rig.daq.v_per_nm
+    assert open_err_nm == pytest.approx(-drift * 60.0, rel=0.02)
+
+
+def test_step_changes_the_gap_then_the_integrator_removes_it():
+    rig = make_rig()
+    loop = ZLoop(rig)
+    loop.run_for(1.0)
+    gap_before = rig.daq.gap_nm()
+    loop.step_nm(0.75)
+    loop.run_ticks(1)
+    assert rig.daq.gap_nm() == pytest.approx(gap_before - 0.75, abs=1e-9)
+    loop.run_for(60.0)
+    assert rig.daq.gap_nm() == pytest.approx(gap_before, abs=0.01)
+
+
+def test_threaded_stop_from_another_thread_twice_holds_the_last_z():
+    rig = make_rig(drift_nm_per_s=0.2)
+    loop = ZLoop(rig)
+    loop.start()
+    while loop.ticks < 500:
+        threading.Event().wait(0.001)
+    reports = []
+    stopper = threading.Thread(target=lambda: reports.append(loop.stop()))
+    stopper.start()
+    stopper.join()
+    assert not loop.running
+    again = loop.stop()
+    assert again is reports[0]
+    n_writes = len(rig.daq.writes)
+    rig.clock.advance(10.0)
+    assert len(rig.daq.writes) == n_writes  # nothing writes after stop
+    assert rig.daq.z_v == again.last_output_v != 0.0
+    assert not loop.controller.enabled
+    assert again.ticks >= 500
+
+
+def test_stop_from_inside_the_loop_thread_does_not_deadlock():
+    holder = {}
+
+    def stop_now(plant):
+        if plant.reads == 50:
+            holder["report"] = holder["loop"].stop()
+
+    rig = make_rig(on_read=stop_now)
+    loop = ZLoop(rig)
+    holder["loop"] = loop
+    loop.start()
+    loop._thread.join(5.0)
+    assert not loop.running
+    assert holder["report"].ticks == 49
+    assert loop.stop() is holder["report"]
+
+
+def test_a_daq_fault_stops_the_loop_and_holds_z():
+    def fail(plant):
+        if plant.reads == 20:
+            raise InstrumentError("AI read failed")
+
+    rig = make_rig(drift_nm_per_s=0.2, on_read=fail)
+    loop = ZLoop(rig)
+    loop.start()
+    loop._thread.join(5.0)
+    rep = loop.stop()
+    assert rep.ticks == 19
+    assert "AI read failed" in rep.fault
+    assert rig.daq.z_v == rep.last_output_v
+    with pytest.raises(InstrumentError):  # run_for raises it in the caller's thread
+        ZLoop(make_rig(on_read=fail)).run_for(5.0)
+
+
+def test_wall_clock_thread_runs_and_reports_health():
+    rig = make_rig(clock=WallClock())
+    loop = ZLoop(rig, ZController.default(0.01))
+    loop.start()
+    rig.clock.sleep(0.25)
+    rep = loop.stop()
+    assert rep.ticks >= 3
+    health = loop.health()
+    assert set(health) >= {"period_mean_s", "jitter_p50_s", "jitter_p99_s", "jitter_max_s", "overruns"}
+    assert np.isfinite(rep.period_mean_s) and rep.jitter_max_s >= 0.0
+
+
+def test_loop_checks_channels_period_and_narrows_limits_to_the_daq():
+    rig = make_rig()
+    with pytest.raises(InputError):
+        ZLoop(rig, ZController.default(0.03), period_s=0.01)
+    rig.error_channel = "ai7"
+    with pytest.raises(InputError):
+        ZLoop(rig)
+    rig = make_rig()
+    rig.daq.output_range_v = lambda ch: (-2.0, 3.0)
+    loop = ZLoop(rig)
+    assert loop.controller.output_limits_v == (-2.0, 3.0)
+    assert loop.z_resolution_nm == z_resolution_nm()
+    with pytest.raises(InputError):
+        loop.run_for(float("nan"))
