@@ -1,7 +1,205 @@
-"""Subcommands of afm-lab registered by this module (see cli/main.py)."""
+"""Simulation subcommands: ``sweep``, ``sensitivity``, ``step``, ``figures``."""
 
 from __future__ import annotations
 
+import argparse
+import sys
+
+import numpy as np
+
+from afm_lab.cli.common import emit_json, parse_float_list, parse_range, progress_line
+from afm_lab.errors import InputError
+from afm_lab.sim.params import FORCE_MODELS, CantileverModel
+from afm_lab.sim.steady import IntegrationSettings, check_beta, check_xs
+from afm_lab.sim.drives import check_b
+
+
+def _add_common(p: argparse.ArgumentParser, xs_help: str) -> None:
+    p.add_argument("--xs", required=True, help=xs_help)
+    p.add_argument("--B", dest="b", type=float, default=0.0,
+                   help="bi-harmonic second-harmonic gain B (|B| < 3Q/4; 0 = single harmonic)")
+    p.add_argument("--force", choices=[k for k in FORCE_MODELS if k != "none"], default="dmt",
+                   help="tip-sample force model (default dmt)")
+    p.add_argument("--q", type=float, default=None, help="quality factor (default: thesis 100)")
+    p.add_argument("--steps-per-period", type=int, default=None, help="RK4 steps per drive period")
+    p.add_argument("--tol", type=float, default=None, help="steady-state tolerance (normalized by A0)")
+    p.add_argument("--max-periods", type=int, default=None, help="give up a frequency point after this many periods")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+
+def _model(args) -> CantileverModel:
+    kw = {"force_model": args.force}
+    if args.q is not None:
+        kw["q"] = args.q
+    model = CantileverModel(**kw)
+    check_b(args.b, model.q)
+    return model
+
+
+def _settings(args) -> IntegrationSettings:
+    kw = {}
+    if args.steps_per_period is not None:
+        kw["steps_per_period"] = args.steps_per_period
+    if args.tol is not None:
+        kw["tol"] = args.tol
+    if args.max_periods is not None:
+        kw["max_periods"] = args.max_periods
+    return IntegrationSettings(**kw)
+
+
+def _progress(prefix: str, quiet: bool = False):
+    """A progress callback printing a line to stderr at every further 10 %."""
+    if quiet:
+        return None
+    line = progress_line(prefix)
+    state = {"next": 0.0}
+
+    def report(fraction: float, status: str = "") -> None:
+        if fraction >= state["next"] or fraction >= 1.0:
+            state["next"] = fraction + 0.1
+            line(fraction, status)
+
+    return report
+
+
+def _warn_max(hit_betas, label: str) -> None:
+    if hit_betas:
+        sys.stderr.write(f"afm-lab: warning: {label}: steady state not reached within --max-periods at "
+                         f"{len(hit_betas)} point(s), first beta={hit_betas[0]:.4f}\n")
+
+
+def cmd_sweep(args) -> int:
+    from afm_lab.sim import studies
+
+    model = _model(args)
+    xs_list = parse_float_list(args.xs, "xs")
+    if not xs_list:
+        raise InputError("xs", args.xs, "xs > 0 (normalized by A0)")
+    for xs in xs_list:
+        check_xs(xs)
+    betas = parse_range(args.beta, "beta")
+    studies.check_betas(betas)
+    settings = _settings(args)
+    progress = _progress("sweep", args.quiet)
+    if len(xs_list) == 1:
+        results = [studies.amplitude_sweep(model, betas, xs_list[0], args.b, args.direction,
+                                           settings=settings, progress=progress)]
+    else:
+        results = studies.amplitude_sweeps(model, betas, xs_list, args.b, args.direction, settings=settings,
+                                           scheduler=args.scheduler, max_workers=args.workers,
+                                           progress=progress)
+    for r in results:
+        _warn_max(r.hit_max_betas, f"sweep xs={r.xs_norm:g}")
+    if args.json:
+        if len(results) == 1:
+            emit_json(results[0].to_json())
+        else:
+            keys = ("beta", "amplitude", "amplitude_h1", "drop_beta", "jump_beta", "periods",
+                    "hit_max_periods", "last_high_beta", "segment")
+            out = {k: [r.to_json()[k] for r in results] for k in keys}
+            out.update(xs=xs_list, B=args.b, direction=args.direction)
+            emit_json(out)
+    else:
+        for r in results:
+            print(f"xs={r.xs_norm:g} B={r.B:g} {r.direction}: {len(r.beta)} points, "
+                  f"drop_beta={r.drop_beta}, jump_beta={r.jump_beta}, periods={r.periods_total}")
+            for b, a, h, s in zip(r.beta, r.amplitude, r.amplitude_h1, r.segment):
+                print(f"  {s:7s} beta={b:.4f}  A/A0={a:.6f}  A1/A0={h:.6f}")
+    return 0
+
+
+def _sens_args(args):
+    model = _model(args)
+    xs = check_xs(float(_one_float(args.xs, "xs")))
+    beta = check_beta(args.beta)
+    return model, xs, beta
+
+
+def _one_float(text: str, field: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise InputError(field, text, "one number") from None
+
+
+def cmd_sensitivity(args) -> int:
+    from afm_lab.sim import studies
+
+    model, xs, beta = _sens_args(args)
+    res = studies.sensitivity(model, beta, xs, args.dxs, args.b, settings=_settings(args),
+                              progress=_progress("sensitivity", args.quiet))
+    _warn_max([beta] if res.hit_max_periods else [], "sensitivity")
+    if args.json:
+        emit_json(res.to_json())
+    else:
+        print(f"S={res.sensitivity:.6f}  A_before/A0={res.amplitude_before:.6f}  "
+              f"A_after/A0={res.amplitude_after:.6f}")
+    return 0
+
+
+def cmd_step(args) -> int:
+    from afm_lab.sim import studies
+
+    model, xs, beta = _sens_args(args)
+    res = studies.step_response(model, beta, xs, args.dxs, args.b, settings=_settings(args),
+                                step_tau=args.step_tau, post_tau=args.post_tau,
+                                progress=_progress("step", args.quiet))
+    _warn_max([beta] if res.hit_max_periods else [], "step")
+    if args.trace_csv:
+        np.savetxt(args.trace_csv, np.column_stack([res.tau, res.x]), delimiter=",",
+                   header="tau (normalized time),x/A0 (deflection)", comments="")
+    if args.json:
+        emit_json(res.to_json())
+    else:
+        print(f"S={res.sensitivity:.6f}  A_before/A0={res.amplitude_before:.6f}  "
+              f"A_after/A0={res.amplitude_after:.6f}  settling={res.settling_periods} periods "
+              f"({res.settling_tau:.1f} tau)")
+    return 0
+
+
+def cmd_figures(args) -> int:
+    from afm_lab.sim.figures import write_figures
+
+    only = [x.strip() for x in args.only.split(",") if x.strip()] if args.only else None
+    paths = write_figures(args.out, only=only, scheduler=args.scheduler, max_workers=args.workers,
+                          stream=sys.stderr)
+    if args.json:
+        emit_json({"figures": paths, "out": args.out})
+    else:
+        for p in paths:
+            print(p)
+    return 0
+
 
 def register(sub) -> None:
-    """Add this module's subcommands to the afm-lab parser."""
+    """Add sweep, sensitivity, step and figures to the afm-lab parser."""
+    p = sub.add_parser("sweep", help="amplitude response over beta (forward/reverse/both)")
+    _add_common(p, "normalized offset(s) xs = gap/A0, comma-separated for several")
+    p.add_argument("--beta", default="0.9:1.1:0.001", help="START:STOP:STEP of beta = omega/omega0")
+    p.add_argument("--direction", choices=["forward", "reverse", "both"], default="forward")
+    p.add_argument("--scheduler", default=None, help="Dask scheduler address for several xs")
+    p.add_argument("--workers", type=int, default=None, help="local worker processes for several xs")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.set_defaults(func=cmd_sweep)
+
+    for name, helptext, func in (("sensitivity", "sensitivity S (eq. 14) by a step in xs", cmd_sensitivity),
+                                 ("step", "time history of a step in sample height (Fig 4.6)", cmd_step)):
+        p = sub.add_parser(name, help=helptext)
+        _add_common(p, "normalized offset xs = gap/A0 before the step")
+        p.add_argument("--beta", type=float, default=1.0, help="drive frequency beta = omega/omega0")
+        p.add_argument("--dxs", type=float, default=-0.1 if name == "sensitivity" else -0.0375,
+                       help="step in xs (negative: sample rises towards the tip)")
+        p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+        if name == "step":
+            p.add_argument("--step-tau", type=float, default=1000.0, help="step time in the trace (tau)")
+            p.add_argument("--post-tau", type=float, default=3000.0, help="trace length after the step (tau)")
+            p.add_argument("--trace-csv", default=None, help="write the deflection trace to this CSV")
+        p.set_defaults(func=func)
+
+    p = sub.add_parser("figures", help="write thesis figures 3.6-4.7 (PNG + CSV)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--only", default=None, help="comma-separated figure numbers, e.g. 3.6,4.6")
+    p.add_argument("--scheduler", default=None, help="Dask scheduler address")
+    p.add_argument("--workers", type=int, default=None, help="local worker processes")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.set_defaults(func=cmd_figures)

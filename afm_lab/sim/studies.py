@@ -27,7 +27,7 @@ import numpy as np
 
 from afm_lab.errors import Cancelled, InputError
 from afm_lab.sim.drives import Drive
-from afm_lab.sim.params import CantileverModel
+from afm_lab.sim.params import FP_A0, CantileverModel
 from afm_lab.sim.steady import (
     IntegrationSettings,
     PointResult,
@@ -107,7 +107,8 @@ class SweepResult:
     the ascending grid followed by the descending grid (``segment`` says which).
     ``drop_beta`` is the first forward frequency on the low branch after a fall from the
     high branch (``last_high_beta`` the point before it); ``jump_beta`` the first reverse
-    frequency on the high branch after a rise. None when there is none.
+    frequency on the high branch after a rise (see :func:`find_drop`, :func:`find_jump`;
+    the high branch is the one in repulsive contact). None when there is none.
     """
 
     xs_norm: float
@@ -120,6 +121,7 @@ class SweepResult:
     periods: np.ndarray
     hit_max_periods: np.ndarray
     segment: list
+    contact: np.ndarray  #: True where the tip reached repulsive contact (gap < a0)
     drop_beta: Optional[float] = None
     last_high_beta: Optional[float] = None
     jump_beta: Optional[float] = None
@@ -152,28 +154,38 @@ class SweepResult:
             "hit_max_periods": self.hit_max_betas,
             "last_high_beta": self.last_high_beta,
             "segment": self.segment,
+            "contact": self.contact,
             "xs": self.xs_norm,
             "B": self.B,
             "direction": self.direction,
         }
 
 
-def find_drop(betas, amps, jump_fraction: float = JUMP_FRACTION):
-    """Index of the first point that fell by more than ``jump_fraction`` of the previous
-    amplitude (None if none)."""
+def find_drop(amps, contact, jump_fraction: float = JUMP_FRACTION):
+    """Index of the first point that left the high-amplitude branch: the tip lost
+    repulsive contact (``contact`` True -> False) while the amplitude fell, or the
+    amplitude fell by more than ``jump_fraction``. None if none."""
     for k in range(1, len(amps)):
-        if amps[k] < (1.0 - jump_fraction) * amps[k - 1]:
+        fell = amps[k] < amps[k - 1]
+        if fell and ((contact[k - 1] and not contact[k]) or amps[k] < (1.0 - jump_fraction) * amps[k - 1]):
             return k
     return None
 
 
-def find_jump(betas, amps, jump_fraction: float = JUMP_FRACTION):
-    """Index of the first point that rose so that the previous one is less than
-    (1 - ``jump_fraction``) of it (None if none)."""
+def find_jump(amps, contact, jump_fraction: float = JUMP_FRACTION):
+    """Index of the first point that reached the high-amplitude branch: repulsive
+    contact began (False -> True) while the amplitude rose, or the amplitude rose so
+    that the previous one is below (1 - ``jump_fraction``) of it. None if none."""
     for k in range(1, len(amps)):
-        if amps[k - 1] < (1.0 - jump_fraction) * amps[k]:
+        rose = amps[k] > amps[k - 1]
+        if rose and ((contact[k] and not contact[k - 1]) or amps[k - 1] < (1.0 - jump_fraction) * amps[k]):
             return k
     return None
+
+
+def in_contact(point: PointResult, xs_norm: float, a0_norm: float) -> bool:
+    """True when the tip reached the repulsive range (gap < a0) during the period."""
+    return point.x_min + xs_norm < a0_norm
 
 
 def _sweep_segment(solver, state, betas, xs_norm, progress, cancel, lo, hi, label,
@@ -189,8 +201,12 @@ def _sweep_segment(solver, state, betas, xs_norm, progress, cancel, lo, hi, labe
         p = solver.settle(state, float(b), xs_norm)
         points.append(p)
         throttle((i + 1) / n, f"{label} beta={b:.4f} A/A0={p.amplitude:.4f}")
-        if stop_at_drop and i > 0 and p.amplitude < (1.0 - jump_fraction) * points[-2].amplitude:
-            break
+        if stop_at_drop and i > 0:
+            a0n = solver.fp[FP_A0]
+            prev = points[-2]
+            c = [in_contact(prev, xs_norm, a0n), in_contact(p, xs_norm, a0n)]
+            if find_drop([prev.amplitude, p.amplitude], c, jump_fraction) == 1:
+                break
     return points, states
 
 
@@ -244,15 +260,17 @@ def amplitude_sweep(
         periods=np.array([p.periods for p in points], dtype=np.int64),
         hit_max_periods=np.array([p.hit_max_periods for p in points], dtype=bool),
         segment=segment, final_state=state.copy(),
+        contact=np.array([in_contact(p, xs_norm, solver.fp[FP_A0]) for p in points], dtype=bool),
     )
-    fb, fa, _ = res.segment_arrays("forward")
-    k = find_drop(fb, fa, jump_fraction) if fb.size else None
+    seg = np.array(segment)
+    fwd, rev = seg == "forward", seg == "reverse"
+    k = find_drop(res.amplitude[fwd], res.contact[fwd], jump_fraction) if fwd.any() else None
     if k is not None:
+        fb = res.beta[fwd]
         res.drop_beta, res.last_high_beta = float(fb[k]), float(fb[k - 1])
-    rb, ra, _ = res.segment_arrays("reverse")
-    k = find_jump(rb, ra, jump_fraction) if rb.size else None
+    k = find_jump(res.amplitude[rev], res.contact[rev], jump_fraction) if rev.any() else None
     if k is not None:
-        res.jump_beta = float(rb[k])
+        res.jump_beta = float(res.beta[rev][k])
     return res
 
 
@@ -322,8 +340,8 @@ def prepare_state(solver: SteadyStateSolver, beta: float, xs_norm: float, *,
         grid = np.array([beta])
     state = np.zeros(2)
     pts, _ = _sweep_segment(solver, state, grid, xs_norm, progress, cancel, 0.0, 1.0, "prepare")
-    amps = [p.amplitude for p in pts]
-    k = find_drop(grid, amps)
+    a0n = solver.fp[FP_A0]
+    k = find_drop([p.amplitude for p in pts], [in_contact(p, xs_norm, a0n) for p in pts])
     return (state, pts[-1], sum(p.periods for p in pts), any(p.hit_max_periods for p in pts),
             None if k is None else float(grid[k]))
 
@@ -523,7 +541,8 @@ def peak_sensitivity_point(
                                  0.0, 1.0, "peak", stop_at_drop=True, keep_states=True)
     periods = sum(p.periods for p in pts)
     hit = any(p.hit_max_periods for p in pts)
-    k = find_drop(grid[: len(pts)], [p.amplitude for p in pts])
+    a0n = solver.fp[FP_A0]
+    k = find_drop([p.amplitude for p in pts], [in_contact(p, xs_norm, a0n) for p in pts])
     if k is None:
         return PeakSensitivityPoint(xs_norm, float(drive.b), None, None, None, None, None, periods, hit)
     high = pts[k - 1]
