@@ -85,8 +85,8 @@ def test_biharmonic_harmonics_and_B_sign():
 
 
 def test_frequency_is_quantized_to_whole_cycles_per_record():
-    # The thesis's own example: N = 4e6 samples at t_s = 1 us gives 0.25 Hz... it prints
-    # 25 Hz; its formula f0 = 1/(N ts) gives 0.25 Hz. We follow the formula.
+    # Thesis section 3.3.3.1: N = 4e6 samples at t_s = 1 us. It prints a resolution of
+    # 25 Hz, but its own formula 1/(N t_s) gives 0.25 Hz; we follow the formula.
     f, cycles = quantize_frequency(1000.3, 1e6, 4_000_000)
     assert 1e6 / 4_000_000 == 0.25 and f == pytest.approx(1000.25) and cycles == 4001
     wave = design_biharmonic(294_917.0, 0.025, 1.0, FS, 1_000_000)
