@@ -270,11 +270,16 @@ class ZController:
             self._last_output_v = float(output_v)
             self._bumpless_pending = True
 
-    def set_step_v(self, step_v: float) -> None:
-        """Set the operator step (V, added to the controller output) from the next tick."""
+    def check_step_v(self, step_v: float) -> float:
+        """Raise LimitExceeded unless ``step_v`` is a finite step within the output span."""
         span = self.output_limits_v[1] - self.output_limits_v[0]
         if not (isinstance(step_v, (int, float)) and math.isfinite(step_v) and abs(step_v) <= span):
             raise LimitExceeded("step_v", step_v, f"|step| <= {span} V (the output span)")
+        return float(step_v)
+
+    def set_step_v(self, step_v: float) -> None:
+        """Set the operator step (V, added to the controller output) from the next tick."""
+        self.check_step_v(step_v)
         with self._lock:
             self._pending_step_v = float(step_v)
 
