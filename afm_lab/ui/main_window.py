@@ -70,7 +70,7 @@ class MainWindow(QMainWindow):
         self.log_dock.setWidget(self.log_panel)
         self.log_dock.setFeatures(QDockWidget.DockWidgetMovable | QDockWidget.DockWidgetFloatable)
         self.addDockWidget(Qt.BottomDockWidgetArea, self.log_dock)
-        self.resizeDocks([self.log_dock], [150], Qt.Vertical)
+        self.resizeDocks([self.log_dock], [110], Qt.Vertical)
 
         self.backend_status = QLabel(self)
         self.backend_status.setObjectName("backend_status")

@@ -1,0 +1,491 @@
+"""Simulation studies panel: amplitude-response sweeps, sensitivity, step response and peak
+sensitivity from the physics core (``afm_lab.sim.studies``), curves overlaid, exported as
+PNG or CSV. Presets reproduce the thesis's Figures 3.6 to 4.7 at a click.
+
+The panel only collects parameters, calls the study functions on a worker thread and
+plots what they return.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from PySide6.QtCore import Qt, Slot
+from PySide6.QtWidgets import (
+    QCheckBox,
+    QComboBox,
+    QFileDialog,
+    QFormLayout,
+    QGroupBox,
+    QHBoxLayout,
+    QLabel,
+    QPushButton,
+    QScrollArea,
+    QSplitter,
+    QTableWidget,
+    QTableWidgetItem,
+    QVBoxLayout,
+    QWidget,
+)
+
+from afm_lab.cli.common import parse_float_list, parse_range
+from afm_lab.errors import InputError
+from afm_lab.sim import studies
+from afm_lab.sim.drives import check_b
+from afm_lab.sim.linear import free_amplitude_norm
+from afm_lab.sim.params import CantileverModel
+from afm_lab.sim.steady import check_beta, check_xs
+from afm_lab.ui import plots
+from afm_lab.ui.fields import NumberField, ValidatedForm
+from afm_lab.ui.widgets import Panel, ProgressBox
+
+log = logging.getLogger("afm_lab.ui.studies")
+
+STUDIES = {
+    "sweep": "Amplitude response sweep",
+    "sensitivity": "Sensitivity S (eq. 14)",
+    "step": "Step response (time history)",
+    "peak": "Peak sensitivity (Fig. 4.7)",
+}
+
+_DEFAULT_MODEL = CantileverModel()
+
+#: Thesis figures as parameter presets (the numbers are the figures' own captions).
+PRESETS: dict[str, dict] = {
+    "Figure 3.6: sweep at xs = 0.4": dict(study="sweep", xs="0.4", B="0", beta="0.9:1.5:0.002", direction="both",
+                                         free=True),
+    "Figure 3.7: several distances": dict(study="sweep", xs="0.2, 0.4, 0.6, 0.8", B="0", beta="0.9:1.65:0.0025",
+                                          direction="forward", free=True),
+    "Figure 4.2: step xs 0.8 -> 0.7": dict(study="step", xs="0.8", B="0", beta_step="1.0", dxs="-0.1"),
+    "Figure 4.3: sensitivity vs xs at beta = 1": dict(study="sensitivity", xs="0.5, 0.6, 0.7, 0.8, 0.9",
+                                                     B="0, 2, 10", beta="1.0", dxs="-0.1"),
+    "Figure 4.4: high-amplitude branch vs B at xs = 0.5": dict(study="sweep", xs="0.5", B="0, 2, 5, 10",
+                                                              beta="0.9:1.8:0.005", direction="forward"),
+    "Figure 4.5: single vs bi-harmonic (B = 2)": dict(study="sweep", xs="0.5", B="0, 2", beta="0.9:1.6:0.002",
+                                                     direction="both"),
+    "Figure 4.6: step, single beta = 1.2": dict(study="step", xs="0.5", B="0", beta_step="1.2", dxs="-0.0375"),
+    "Figure 4.6: step, bi-harmonic B = 10, beta = 1.5": dict(study="step", xs="0.5", B="10", beta_step="1.5",
+                                                            dxs="-0.0375"),
+    "Figure 4.7: peak sensitivity vs xs": dict(study="peak", xs="0.3, 0.5, 0.7, 0.9", B="0, 5, 10",
+                                             dxs="-0.0375"),
+}
+
+
+@dataclass
+class Curve:
+    """One plotted curve and a one-line summary for the results table."""
+
+    label: str
+    x: np.ndarray
+    y: np.ndarray
+    x_name: str
+    y_name: str
+    summary: str = ""
+    style: dict = field(default_factory=dict)
+
+
+@dataclass
+class StudySpec:
+    """A validated request: what to run, with parsed values."""
+
+    study: str
+    model: CantileverModel
+    xs_values: list[float]
+    B_values: list[float]
+    betas: np.ndarray
+    direction: str
+    dxs: float
+    beta_step: float
+    free: bool
+
+    def n_tasks(self) -> int:
+        n = len(self.xs_values) * len(self.B_values)
+        if self.study == "sensitivity" and self.betas.size > 1:
+            n *= self.betas.size
+        return n
+
+
+def validate_spec(values: dict) -> StudySpec:
+    """Parse and check the panel's entries with the sim module's own checks."""
+    model = CantileverModel(q=values["q"], free_amplitude_nm=values["free_amplitude_nm"])
+    xs_values = parse_float_list(values["xs"], "xs")
+    if not xs_values:
+        raise InputError("xs", values["xs"], "one or more xs > 0, comma-separated")
+    for xs in xs_values:
+        check_xs(xs)
+    b_values = parse_float_list(values["B"], "B")
+    if not b_values:
+        raise InputError("B", values["B"], "one or more B values, comma-separated")
+    for b in b_values:
+        check_b(b, model.q)
+    study = values["study"]
+    betas = studies.check_betas(parse_range(values["beta"], "beta"))
+    beta_step = check_beta(values["beta_step"], "beta_step")
+    dxs = values["dxs"]
+    if study in ("sensitivity", "step", "peak"):
+        if dxs == 0:
+            raise InputError("dxs", dxs, "a non-zero step in xs")
+        for xs in xs_values:
+            if xs + dxs <= 0:
+                raise InputError("dxs", dxs, f"xs + dxs > 0 (xs = {xs:g})")
+    return StudySpec(study, model, xs_values, b_values, betas, values["direction"], dxs, beta_step,
+                     bool(values.get("free")))
+
+
+def run_study(spec: StudySpec, ctx) -> list[Curve]:
+    """Run the study on a worker (``ctx`` is a ``JobContext``); publishes partial curves."""
+    curves: list[Curve] = []
+    n = max(1, spec.n_tasks())
+    done = [0]
+
+    def sub(fraction: float, status: str = "") -> None:
+        ctx.report((done[0] + fraction) / n, status)
+
+    model, cancel = spec.model, ctx.cancel_event
+    if spec.study == "sweep":
+        if spec.free:
+            curves.append(Curve("free response", spec.betas,
+                                free_amplitude_norm(spec.betas, model.q, model.drive_amplitude_norm),
+                                "beta", "A/A0", "linear cantilever, no tip-sample force",
+                                {"style": Qt.DashLine}))
+        for b in spec.B_values:
+            for xs in spec.xs_values:
+                r = studies.amplitude_sweep(model, spec.betas, xs, b, spec.direction, progress=sub, cancel=cancel)
+                for seg in ("forward", "reverse"):
+                    bx, amp, _ = r.segment_arrays(seg)
+                    if bx.size:
+                        summary = _branch_summary(seg, r.drop_beta if seg == "forward" else r.jump_beta)
+                        curves.append(Curve(f"xs={xs:g} B={b:g} {seg}", bx, amp, "beta", "A/A0", summary,
+                                            {"style": Qt.SolidLine if seg == "forward" else Qt.DotLine}))
+                done[0] += 1
+                ctx.publish(list(curves))
+    elif spec.study == "sensitivity":
+        by_xs = spec.betas.size == 1 and len(spec.xs_values) > 1
+        if by_xs:
+            beta = float(spec.betas[0])
+            for b in spec.B_values:
+                s_vals = []
+                for xs in spec.xs_values:
+                    s_vals.append(studies.sensitivity(model, beta, xs, spec.dxs, b, progress=sub,
+                                                      cancel=cancel).sensitivity)
+                    done[0] += 1
+                    partial = curves + [Curve(f"B/Q={b / model.q:g} (B={b:g})", np.array(spec.xs_values[: len(s_vals)]),
+                                              np.array(s_vals), "xs", "S")]
+                    ctx.publish(partial)
+                curves.append(Curve(f"B/Q={b / model.q:g} (B={b:g})", np.array(spec.xs_values), np.array(s_vals),
+                                    "xs", "S", f"beta = {beta:g}, max S = {max(s_vals):.4g}"))
+        else:
+            for b in spec.B_values:
+                for xs in spec.xs_values:
+                    s_vals = []
+                    for beta in spec.betas:
+                        s_vals.append(studies.sensitivity(model, float(beta), xs, spec.dxs, b, progress=sub,
+                                                          cancel=cancel).sensitivity)
+                        done[0] += 1
+                        ctx.publish(curves + [Curve(f"xs={xs:g} B={b:g}", spec.betas[: len(s_vals)],
+                                                    np.array(s_vals), "beta", "S")])
+                    curves.append(Curve(f"xs={xs:g} B={b:g}", spec.betas, np.array(s_vals), "beta", "S",
+                                        f"max S = {max(s_vals):.4g}"))
+    elif spec.study == "step":
+        for b in spec.B_values:
+            for xs in spec.xs_values:
+                r = studies.step_response(model, spec.beta_step, xs, spec.dxs, b, progress=sub, cancel=cancel)
+                curves.append(Curve(f"xs={xs:g}->{xs + spec.dxs:g} B={b:g} beta={spec.beta_step:g}",
+                                    r.period_tau, r.period_amplitude, "tau", "A/A0 per period",
+                                    f"S = {r.sensitivity:.4g}, settling {r.settling_tau:.0f} tau "
+                                    f"({r.settling_periods} periods)"))
+                done[0] += 1
+                ctx.publish(list(curves))
+    elif spec.study == "peak":
+        for b in spec.B_values:
+            s_vals, xs_done = [], []
+            for xs in spec.xs_values:
+                p = studies.peak_sensitivity_point(model, xs, b, dxs=spec.dxs, progress=sub, cancel=cancel)
+                done[0] += 1
+                if p.sensitivity is not None:
+                    s_vals.append(p.sensitivity)
+                    xs_done.append(xs)
+                ctx.publish(curves + [Curve(f"B={b:g}", np.array(xs_done), np.array(s_vals), "xs", "peak S")])
+            curves.append(Curve(f"B={b:g}", np.array(xs_done), np.array(s_vals), "xs", "peak S",
+                                f"{len(s_vals)} of {len(spec.xs_values)} distances have a drop"))
+    ctx.report(1.0, "done")
+    return curves
+
+
+def _branch_summary(segment: str, beta) -> str:
+    what = "drop" if segment == "forward" else "jump"
+    return f"{what} at beta = {beta:.4f}" if beta is not None else f"no {what} in the range"
+
+
+def write_curves_csv(path: str | Path, curves: list[Curve]) -> Path:
+    """One row per point: curve label, x name, x, y name, y."""
+    path = Path(path)
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["curve", "x_name", "x", "y_name", "y"])
+        for c in curves:
+            for x, y in zip(np.asarray(c.x, float), np.asarray(c.y, float)):
+                w.writerow([c.label, c.x_name, f"{x:.10g}", c.y_name, f"{y:.10g}"])
+    return path
+
+
+class StudiesPanel(Panel):
+    """Run simulation studies and overlay their curves."""
+
+    title = "Simulation studies"
+
+    def __init__(self, session, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.session = session
+        self.curves: list[Curve] = []
+        self._live: list[Curve] = []
+        self._overlay_base: list[Curve] = []
+        self.job = None
+        self._sized = False
+        self._restored_splitter = False
+
+        self.preset = QComboBox(self)
+        self.preset.setObjectName("study_preset")
+        self.preset.addItem("(choose a thesis figure)")
+        self.preset.addItems(list(PRESETS))
+        self.preset.setSizeAdjustPolicy(QComboBox.AdjustToMinimumContentsLengthWithIcon)
+        self.preset.setMinimumContentsLength(16)
+        self.preset.activated.connect(self._apply_preset)
+        self.study = QComboBox(self)
+        self.study.setObjectName("study_kind")
+        for key, label in STUDIES.items():
+            self.study.addItem(label, key)
+        self.direction = QComboBox(self)
+        self.direction.setObjectName("study_direction")
+        self.direction.addItems(["forward", "reverse", "both"])
+        self.free = QCheckBox("overlay the free response", self)
+        self.free.setChecked(True)
+        self.overlay = QCheckBox("keep earlier curves", self)
+
+        self.f_q = NumberField("q", _DEFAULT_MODEL.q, "", "quality factor Q")
+        self.f_a0 = NumberField("free_amplitude_nm", _DEFAULT_MODEL.free_amplitude_nm, "nm", "free amplitude A0")
+        self.f_xs = NumberField("xs", "0.4", "x A0", "tip-sample distances, comma-separated", kind="text")
+        self.f_b = NumberField("B", "0", "", "bi-harmonic gains B, comma-separated (|B| < 3Q/4)", kind="text")
+        self.f_beta = NumberField("beta", "0.9:1.1:0.002", "", "beta range START:STOP:STEP or one value",
+                                  kind="text")
+        self.f_beta_step = NumberField("beta_step", 1.0, "", "drive frequency of the step response")
+        self.f_dxs = NumberField("dxs", studies.PEAK_DXS, "x A0", "step in xs (negative: sample rises)")
+
+        self.form_layout = QFormLayout()
+        self.form_layout.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
+        rows = [("Preset", self.preset), ("Study", self.study), ("Q", self.f_q), ("A0", self.f_a0),
+                ("xs", self.f_xs), ("B", self.f_b), ("beta", self.f_beta), ("Direction", self.direction),
+                ("beta (step)", self.f_beta_step), ("dxs", self.f_dxs), ("", self.free), ("", self.overlay)]
+        for label, w in rows:
+            self.form_layout.addRow(label, w)
+        self.form_error = QLabel(self)
+        self.form_error.setWordWrap(True)
+        self.form_error.setStyleSheet("color: #c62828;")
+
+        self.run_button = QPushButton("Run study", self)
+        self.run_button.setObjectName("study_run")
+        self.run_button.clicked.connect(self.start)
+        self.png_button = QPushButton("Export PNG...", self)
+        self.png_button.clicked.connect(lambda: self._export_dialog("png"))
+        self.csv_button = QPushButton("Export CSV...", self)
+        self.csv_button.clicked.connect(lambda: self._export_dialog("csv"))
+        self.clear_button = QPushButton("Clear", self)
+        self.clear_button.clicked.connect(self.clear)
+        self.progress = ProgressBox(self)
+
+        self.fields = {"q": self.f_q, "free_amplitude_nm": self.f_a0, "xs": self.f_xs, "B": self.f_b,
+                       "beta": self.f_beta, "beta_step": self.f_beta_step, "dxs": self.f_dxs}
+        self.form = ValidatedForm(
+            self.fields, validate_spec, guarded=[self.run_button], form_error=self.form_error,
+            aliases={"beta_start": "beta", "beta_stop": "beta", "free_amplitude_nm": "free_amplitude_nm"},
+            extra=lambda: {"study": self.study.currentData(), "direction": self.direction.currentText(),
+                           "free": self.free.isChecked()}, parent=self)
+        self.study.currentIndexChanged.connect(self._on_study_changed)
+        self.direction.currentIndexChanged.connect(self.form.schedule)
+
+        controls = QWidget(self)
+        cl = QVBoxLayout(controls)
+        box = QGroupBox("Study", controls)
+        box.setLayout(self.form_layout)
+        cl.addWidget(box)
+        cl.addWidget(self.form_error)
+        buttons = QHBoxLayout()
+        buttons.addWidget(self.run_button)
+        buttons.addWidget(self.clear_button)
+        cl.addLayout(buttons)
+        exports = QHBoxLayout()
+        exports.addWidget(self.png_button)
+        exports.addWidget(self.csv_button)
+        cl.addLayout(exports)
+        cl.addStretch(1)
+        scroll = QScrollArea(self)
+        scroll.setWidgetResizable(True)
+        scroll.setHorizontalScrollBarPolicy(Qt.ScrollBarAlwaysOff)
+        scroll.setWidget(controls)
+        scroll.setMinimumWidth(300)
+
+        self.plot = plots.make_plot(self, si_prefix=False)  # normalized numbers, no "x0.001"
+        self.plot.setObjectName("study_plot")
+        self.legend = self.plot.addLegend(offset=(-10, 10))
+        self.table = QTableWidget(0, 2, self)
+        self.table.setHorizontalHeaderLabels(["curve", "result"])
+        self.table.horizontalHeader().setStretchLastSection(True)
+        self.table.verticalHeader().setVisible(False)
+
+        right = QSplitter(Qt.Vertical, self)
+        right.addWidget(self.plot)
+        right.addWidget(self.table)
+        right.setStretchFactor(0, 4)
+        right.setStretchFactor(1, 1)
+
+        self.right_splitter = right
+        self.splitter = QSplitter(Qt.Horizontal, self)
+        self.splitter.addWidget(scroll)
+        self.splitter.addWidget(right)
+        self.splitter.setStretchFactor(1, 1)
+        self.splitter.setSizes([340, 900])
+        outer = QVBoxLayout(self)
+        outer.setContentsMargins(4, 4, 4, 4)
+        outer.addWidget(self.splitter, 1)
+        outer.addWidget(self.progress)
+        self._on_study_changed()
+
+    def showEvent(self, event) -> None:  # noqa: N802 - Qt name
+        super().showEvent(event)
+        if not self._sized:
+            # First show: most of the height to the plot (sizeHints would favour the table),
+            # unless the operator's own splitter sizes were restored.
+            self._sized = True
+            if not self._restored_splitter:
+                h = max(200, self.right_splitter.height())
+                self.right_splitter.setSizes([int(0.78 * h), int(0.22 * h)])
+
+    # -- persistence --
+    def persistent(self):
+        return {"study": self.study, "direction": self.direction, "free": self.free, "overlay": self.overlay,
+                "splitter": self.splitter, "right_splitter": self.right_splitter, **self.fields}
+
+    def restore_state(self, settings) -> None:
+        super().restore_state(settings)
+        self._restored_splitter = settings.contains(f"{self.settings_group()}/right_splitter")
+        self._on_study_changed()
+
+    # -- form --
+    def _on_study_changed(self, *_args) -> None:
+        study = self.study.currentData()
+        visible = {
+            "sweep": {"beta", "direction", "free"},
+            "sensitivity": {"beta", "dxs"},
+            "step": {"beta_step", "dxs"},
+            "peak": {"dxs"},
+        }[study]
+        for key, w in (("beta", self.f_beta), ("direction", self.direction), ("free", self.free),
+                       ("beta_step", self.f_beta_step), ("dxs", self.f_dxs)):
+            self.form_layout.setRowVisible(w, key in visible)
+        self.form.revalidate()
+
+    @Slot(int)
+    def _apply_preset(self, index: int) -> None:
+        name = self.preset.itemText(index)
+        preset = PRESETS.get(name)
+        if preset is None:
+            return
+        self.apply_preset(name)
+
+    def apply_preset(self, name: str) -> None:
+        """Fill the entries from a thesis-figure preset (does not start it)."""
+        p = PRESETS[name]
+        self.preset.setCurrentText(name)
+        self.study.setCurrentIndex(self.study.findData(p["study"]))
+        for key in ("xs", "B", "beta", "beta_step", "dxs"):
+            if key in p:
+                self.fields[key].set_text(str(p[key]))
+        if "direction" in p:
+            self.direction.setCurrentText(p["direction"])
+        self.free.setChecked(bool(p.get("free", False)))
+        self.form.revalidate()
+
+    # -- running --
+    @Slot()
+    def start(self) -> None:
+        spec = self.form.revalidate()
+        if spec is None or (self.job is not None and self.job.is_running()):
+            return
+        self._overlay_base = list(self.curves) if self.overlay.isChecked() else []
+        self.curves = list(self._overlay_base)
+        self._redraw()
+        self.run_button.setEnabled(False)
+        log.info("study %s: xs=%s B=%s", spec.study, spec.xs_values, spec.B_values)
+        self.job = self.session.runner.submit(lambda ctx: run_study(spec, ctx), f"study {spec.study}")
+        self.progress.bind(self.job)
+        self.job.partial.connect(self._on_partial)
+        self.job.succeeded.connect(self._on_done)
+        self.job.failed.connect(self._on_failed)
+        self.job.done.connect(lambda: self.form.revalidate())
+
+    @Slot(object)
+    def _on_partial(self, curves) -> None:
+        self.curves = self._overlay_base + list(curves)
+        self._redraw()
+
+    @Slot(object)
+    def _on_done(self, curves) -> None:
+        self.curves = self._overlay_base + list(curves)
+        self._redraw()
+        self.status_message.emit(f"study done: {len(curves)} curves")
+
+    @Slot(object)
+    def _on_failed(self, exc) -> None:
+        if isinstance(exc, InputError):
+            self.form._mark(exc)
+        self.status_message.emit(f"study failed: {exc}")
+
+    @Slot()
+    def clear(self) -> None:
+        self.curves = []
+        self._overlay_base = []
+        self._redraw()
+
+    def _redraw(self) -> None:
+        self.plot.clear()
+        self.legend.clear()
+        for i, c in enumerate(self.curves):
+            pen = plots.pen(i, 2, c.style.get("style", Qt.SolidLine))
+            symbol = "o" if len(c.x) <= 30 else None
+            self.plot.plot(np.asarray(c.x, float), np.asarray(c.y, float), pen=pen, name=c.label, symbol=symbol,
+                           symbolSize=5, symbolBrush=pen.color())
+        if self.curves:
+            self.plot.setLabel("bottom", self.curves[-1].x_name)
+            self.plot.setLabel("left", self.curves[-1].y_name)
+        self.table.setRowCount(len(self.curves))
+        for row, c in enumerate(self.curves):
+            self.table.setItem(row, 0, QTableWidgetItem(c.label))
+            self.table.setItem(row, 1, QTableWidgetItem(c.summary))
+        self.table.resizeColumnToContents(0)
+
+    # -- export --
+    def export_png(self, path: str | Path) -> Path:
+        from pyqtgraph.exporters import ImageExporter
+
+        path = Path(path)
+        exporter = ImageExporter(self.plot.plotItem)
+        exporter.parameters()["width"] = 1200
+        exporter.export(str(path))
+        return path
+
+    def export_csv(self, path: str | Path) -> Path:
+        return write_curves_csv(path, self.curves)
+
+    def _export_dialog(self, kind: str) -> None:
+        if not self.curves:
+            self.status_message.emit("nothing to export yet: run a study first")
+            return
+        filt = "PNG image (*.png)" if kind == "png" else "CSV table (*.csv)"
+        path, _ = QFileDialog.getSaveFileName(self, f"Export {kind.upper()}", f"study.{kind}", filt)
+        if path:
+            out = self.export_png(path) if kind == "png" else self.export_csv(path)
+            self.status_message.emit(f"exported {out}")

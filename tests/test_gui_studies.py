@@ -1,0 +1,103 @@
+"""Simulation studies panel: run a sweep on a worker, overlay, export PNG/CSV, refuse bad
+entries at the field."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+from afm_lab.sim.studies import amplitude_sweep
+from afm_lab.sim.params import CantileverModel
+from afm_lab.ui.persistence import open_settings
+from afm_lab.ui.session import Session
+from afm_lab.ui.studies_panel import PRESETS, StudiesPanel
+
+
+@pytest.fixture
+def panel(qtbot):
+    session = Session(None, "sim", "")
+    p = StudiesPanel(session)
+    qtbot.addWidget(p)
+    yield p
+    session.shutdown()
+
+
+def _run(qtbot, panel):
+    panel.form.revalidate()
+    assert panel.run_button.isEnabled()
+    panel.start()
+    with qtbot.waitSignal(panel.job.done, timeout=30000):
+        pass
+
+
+def test_sweep_runs_on_worker_and_matches_the_sim_core(qtbot, panel, tmp_path):
+    panel.f_xs.set_text("0.4")
+    panel.f_b.set_text("0")
+    panel.f_beta.set_text("0.95:1.05:0.01")
+    panel.direction.setCurrentText("forward")
+    panel.free.setChecked(False)
+    _run(qtbot, panel)
+    assert [c.label for c in panel.curves] == ["xs=0.4 B=0 forward"]
+    expected = amplitude_sweep(CantileverModel(), np.arange(0.95, 1.05 + 1e-9, 0.01), 0.4, 0.0, "forward")
+    np.testing.assert_allclose(panel.curves[0].y, expected.amplitude, rtol=1e-9)
+    assert panel.table.rowCount() == 1
+    assert panel.progress.bar.value() == 1000
+
+    # overlay a second distance, keeping the first
+    panel.overlay.setChecked(True)
+    panel.f_xs.set_text("0.8")
+    _run(qtbot, panel)
+    assert [c.label for c in panel.curves] == ["xs=0.4 B=0 forward", "xs=0.8 B=0 forward"]
+
+    png = panel.export_png(tmp_path / "sweep.png")
+    assert png.stat().st_size > 1000 and png.read_bytes()[:4] == b"\x89PNG"
+    rows = list(csv.reader(open(panel.export_csv(tmp_path / "sweep.csv"))))
+    assert rows[0] == ["curve", "x_name", "x", "y_name", "y"]
+    assert len(rows) == 1 + 2 * 11
+    assert rows[1][0] == "xs=0.4 B=0 forward" and float(rows[1][2]) == pytest.approx(0.95)
+
+
+def test_invalid_entries_are_refused_at_the_field(qtbot, panel):
+    panel.f_b.set_text("80")  # |B| < 3Q/4 = 75 at Q = 100
+    panel.form.revalidate()
+    assert not panel.run_button.isEnabled()
+    assert panel.f_b.is_marked() and "3Q/4" in panel.f_b.error_text()
+    panel.f_b.set_text("2")
+    panel.f_xs.set_text("0.4, -1")
+    panel.form.revalidate()
+    assert panel.f_xs.is_marked() and "xs > 0" in panel.f_xs.error_text()
+    assert not panel.f_b.is_marked()
+    panel.f_xs.set_text("0.4")
+    panel.f_beta.set_text("1.1:0.9:0.01")  # empty range
+    panel.form.revalidate()
+    assert panel.f_beta.is_marked() and not panel.run_button.isEnabled()
+    panel.f_beta.set_text("0.9:1.1:0.01")
+    panel.form.revalidate()
+    assert panel.run_button.isEnabled()
+
+
+def test_presets_fill_the_entries_and_persist(qtbot, panel, tmp_path):
+    panel.apply_preset("Figure 4.7: peak sensitivity vs xs")
+    assert panel.study.currentData() == "peak"
+    assert panel.f_xs.text() == PRESETS["Figure 4.7: peak sensitivity vs xs"]["xs"]
+    assert panel.f_beta.isHidden()  # peak sensitivity has no beta range
+    settings = open_settings(str(tmp_path / "gui.ini"))
+    panel.save_state(settings)
+    other = StudiesPanel(Session(None, "sim", ""))
+    qtbot.addWidget(other)
+    other.restore_state(settings)
+    assert other.study.currentData() == "peak"
+    assert other.f_xs.text() == panel.f_xs.text()
+
+
+def test_cancel_stops_a_study(qtbot, panel):
+    panel.f_xs.set_text("0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8")
+    panel.f_beta.set_text("0.9:1.6:0.001")
+    panel.direction.setCurrentText("both")
+    panel.form.revalidate()
+    panel.start()
+    with qtbot.waitSignal(panel.job.cancelled, timeout=30000):
+        panel.progress.cancel_button.click()
+    assert "cancelled" in panel.progress.status.text()
