@@ -1,0 +1,236 @@
+"""Read AFM images: plain-text matrices, ``.npy`` / ``.npz`` and Gwyddion ``.gwy``.
+
+``load_image(path)`` returns an ``ImageSet``: named channels (2-D float arrays, rows =
+scan lines), with a ``trace_retrace()`` pair when both scan directions are present.
+
+GWY reader (own implementation of the published format; little-endian throughout): the
+file is the magic ``GWYP`` followed by one serialized object. An object is its type name
+(NUL-terminated), a uint32 byte size of its components, then the components: name
+(NUL-terminated), a one-character type and the value. Types: ``b`` bool (1 byte), ``c``
+char, ``i`` int32, ``q`` int64, ``d`` float64, ``s`` NUL-terminated string, ``o`` nested
+object; upper case ``C I Q D S O`` are arrays preceded by a uint32 count. Images are
+``GwyDataField`` objects (``xres``, ``yres``, ``xreal``, ``yreal``, ``data`` as ``D`` of
+yres*xres values, row by row) stored in the top ``GwyContainer`` under ``/N/data``, with
+their title under ``/N/data/title``.
+"""
+
+from __future__ import annotations
+
+import re
+import struct
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from afm_lab.errors import InputError
+
+GWY_MAGIC = b"GWYP"
+_SCALARS = {"b": ("<?", 1), "c": ("<c", 1), "i": ("<i", 4), "q": ("<q", 8), "d": ("<d", 8)}
+_ARRAYS = {"C": np.dtype("S1"), "I": np.dtype("<i4"), "Q": np.dtype("<i8"), "D": np.dtype("<f8")}
+
+
+class GwyFormatError(InputError):
+    """The bytes are not a well-formed GWY file."""
+
+    def __init__(self, detail: str, offset: int) -> None:
+        super().__init__("gwy file", f"byte {offset}", "a well-formed Gwyddion GWYP file", detail)
+
+
+@dataclass
+class GwyObject:
+    """A deserialized GWY object: its type name and its components in file order."""
+
+    type_name: str
+    components: dict = field(default_factory=dict)
+
+    def __getitem__(self, key):
+        return self.components[key]
+
+    def get(self, key, default=None):
+        return self.components.get(key, default)
+
+
+class _Reader:
+    def __init__(self, buf: bytes) -> None:
+        self.buf = buf
+        self.pos = 0
+
+    def need(self, n: int) -> None:
+        if self.pos + n > len(self.buf):
+            raise GwyFormatError(f"truncated: {n} more bytes needed", self.pos)
+
+    def cstring(self) -> str:
+        end = self.buf.find(b"\0", self.pos)
+        if end < 0:
+            raise GwyFormatError("unterminated string", self.pos)
+        raw = self.buf[self.pos:end]
+        self.pos = end + 1
+        return raw.decode("utf-8", errors="replace")
+
+    def unpack(self, fmt: str, size: int):
+        self.need(size)
+        (value,) = struct.unpack_from(fmt, self.buf, self.pos)
+        self.pos += size
+        return value
+
+    def obj(self) -> GwyObject:
+        name = self.cstring()
+        size = self.unpack("<I", 4)
+        end = self.pos + size
+        if end > len(self.buf):
+            raise GwyFormatError(f"object {name!r} claims {size} bytes beyond the end", self.pos)
+        out = GwyObject(name)
+        while self.pos < end:
+            key = self.cstring()
+            self.need(1)
+            kind = chr(self.buf[self.pos])
+            self.pos += 1
+            out.components[key] = self.value(kind, key)
+        if self.pos != end:
+            raise GwyFormatError(f"object {name!r} size mismatch", self.pos)
+        return out
+
+    def value(self, kind: str, key: str):
+        if kind in _SCALARS:
+            fmt, size = _SCALARS[kind]
+            v = self.unpack(fmt, size)
+            return v.decode("latin-1") if kind == "c" else v
+        if kind == "s":
+            return self.cstring()
+        if kind == "o":
+            return self.obj()
+        if kind in _ARRAYS:
+            count = self.unpack("<I", 4)
+            dtype = _ARRAYS[kind]
+            nbytes = count * dtype.itemsize
+            self.need(nbytes)
+            arr = np.frombuffer(self.buf, dtype=dtype, count=count, offset=self.pos).copy()
+            self.pos += nbytes
+            return arr
+        if kind == "S":
+            return [self.cstring() for _ in range(self.unpack("<I", 4))]
+        if kind == "O":
+            return [self.obj() for _ in range(self.unpack("<I", 4))]
+        raise GwyFormatError(f"unknown component type {kind!r} for {key!r}", self.pos - 1)
+
+
+def parse_gwy(buf: bytes) -> GwyObject:
+    """Deserialize the top object of a GWY file's bytes (raises GwyFormatError)."""
+    if buf[:4] != GWY_MAGIC:
+        raise GwyFormatError(f"magic {buf[:4]!r}, expected {GWY_MAGIC!r}", 0)
+    reader = _Reader(buf)
+    reader.pos = 4
+    top = reader.obj()
+    return top
+
+
+def _datafield_array(df: GwyObject) -> np.ndarray:
+    try:
+        xres, yres, data = int(df["xres"]), int(df["yres"]), df["data"]
+    except (KeyError, TypeError):
+        raise GwyFormatError("GwyDataField without xres/yres/data", 0) from None
+    if not isinstance(data, np.ndarray) or data.size != xres * yres:
+        raise GwyFormatError(f"GwyDataField data holds {getattr(data, 'size', '?')} values, not {xres}x{yres}", 0)
+    return data.reshape(yres, xres).astype(float)
+
+
+@dataclass
+class ImageSet:
+    """Channels read from one file (name -> 2-D array) plus the pixel size when known."""
+
+    path: Path
+    channels: dict[str, np.ndarray]
+    pixel_size: float | None = None
+    pixel_unit: str = ""
+
+    def first(self) -> np.ndarray:
+        return next(iter(self.channels.values()))
+
+    def trace_retrace(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(trace, retrace) when the file holds both directions of one channel, else None.
+
+        Recognized names: ``trace``/``retrace``, and ``X``/``X retrace`` style titles
+        (case-insensitive, with "trace"/"forward" and "retrace"/"backward")."""
+        names = list(self.channels)
+        back = [n for n in names if re.search(r"retrace|backward|\bbwd\b", n, re.I)]
+        for b in back:
+            stem = re.sub(r"[\s_\-()\[\]]*(retrace|backward|bwd)[\s_\-()\[\]]*", " ", b, flags=re.I).strip().lower()
+            for n in names:
+                if n == b or n in back:
+                    continue
+                other = re.sub(r"[\s_\-()\[\]]*(trace|forward|fwd)[\s_\-()\[\]]*", " ", n, flags=re.I).strip().lower()
+                if other == stem and self.channels[n].shape == self.channels[b].shape:
+                    return self.channels[n], self.channels[b]
+        return None
+
+
+def _read_gwy(p: Path) -> ImageSet:
+    top = parse_gwy(p.read_bytes())
+    channels: dict[str, np.ndarray] = {}
+    pixel = None
+    unit = ""
+    keys = sorted((k for k in top.components if re.fullmatch(r"/\d+/data", k)), key=lambda k: int(k.split("/")[1]))
+    for key in keys:
+        df = top[key]
+        if not isinstance(df, GwyObject) or df.type_name != "GwyDataField":
+            continue
+        title = top.get(key + "/title", f"channel {key.split('/')[1]}")
+        channels[str(title)] = _datafield_array(df)
+        if pixel is None and df.get("xreal") is not None:
+            pixel = float(df["xreal"]) / int(df["xres"])
+            si = df.get("si_unit_xy")
+            unit = si.get("unitstr", "") if isinstance(si, GwyObject) else ""
+    if not channels:
+        raise InputError("gwy file", str(p), "at least one GwyDataField channel (/N/data)")
+    return ImageSet(p, channels, pixel, unit)
+
+
+def load_image(path: str | Path) -> ImageSet:
+    """Read an image file by extension: ``.gwy``; ``.npy`` (2-D, or 3-D with two layers =
+    trace, retrace); ``.npz`` (each 2-D array a channel); anything else as a whitespace/
+    comma separated text matrix (``#`` comments allowed, e.g. Gwyddion ASCII export).
+    Raises InputError with one line for missing, unreadable or non-2-D data."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError("image file", str(p), "an existing file")
+    ext = p.suffix.lower()
+    try:
+        if ext == ".gwy":
+            return _read_gwy(p)
+        if ext == ".npy":
+            arr = np.load(p, allow_pickle=False)
+            if arr.ndim == 3 and arr.shape[0] == 2:
+                return ImageSet(p, {"trace": arr[0].astype(float), "retrace": arr[1].astype(float)})
+            return ImageSet(p, {"image": _check2d(arr, p)})
+        if ext == ".npz":
+            with np.load(p, allow_pickle=False) as z:
+                chans = {k: _check2d(z[k], p) for k in z.files}
+            if not chans:
+                raise InputError("image file", str(p), "at least one 2-D array")
+            return ImageSet(p, chans)
+        return ImageSet(p, {"image": _check2d(_load_text(p), p)})
+    except InputError:
+        raise
+    except (OSError, ValueError, EOFError) as exc:
+        raise InputError("image file", str(p), "a readable image (.gwy, .npy, .npz or a text matrix)",
+                         str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
+
+
+def _load_text(p: Path) -> np.ndarray:
+    text = p.read_text(errors="strict")
+    delim = "," if "," in text else None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        return np.loadtxt(p, delimiter=delim, comments="#", ndmin=2)
+
+
+def _check2d(arr: np.ndarray, p: Path) -> np.ndarray:
+    a = np.asarray(arr)
+    if a.ndim != 2 or min(a.shape) < 2 or a.dtype.kind not in "biuf":
+        raise InputError("image file", str(p), "a numeric 2-D matrix of at least 2 x 2", f"got shape {a.shape}")
+    a = a.astype(float)
+    if not np.all(np.isfinite(a)):
+        raise InputError("image file", str(p), "finite values only")
+    return a

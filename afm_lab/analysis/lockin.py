@@ -1,0 +1,78 @@
+"""Digital lock-in: amplitude and phase of the drive frequency and its harmonics.
+
+For ``v(t) = A cos(2 pi n f t + phi)`` the complex demodulate ``(2/N) sum v exp(-j 2 pi n f t)``
+over a whole number of drive cycles is ``A exp(j phi)``. Time zero is the first sample of
+the array. ``lockin`` gives one value for the whole record; ``lockin_series`` one value per
+block of cycles (the amplitude envelope, e.g. across a Z step).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from afm_lab.errors import InputError
+
+
+@dataclass
+class LockinResult:
+    """Amplitude (units of the input, peak) and phase (rad, cosine reference) at ``harmonic``
+    times the drive frequency; arrays for ``lockin_series``, floats for ``lockin``."""
+
+    harmonic: int
+    freq_hz: float
+    amplitude: np.ndarray | float
+    phase_rad: np.ndarray | float
+    time_s: np.ndarray | float
+
+
+def _check(volts, sample_rate_hz, freq_hz, harmonic):
+    x = np.asarray(volts, dtype=float)
+    if x.ndim != 1 or x.size == 0:
+        raise InputError("volts", x.shape, "a non-empty 1-D array")
+    if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
+        raise InputError("sample_rate_hz", sample_rate_hz, "> 0")
+    if isinstance(harmonic, bool) or not isinstance(harmonic, (int, np.integer)) or harmonic < 1:
+        raise InputError("harmonic", harmonic, "an integer >= 1")
+    if not (math.isfinite(freq_hz) and 0 < harmonic * freq_hz < sample_rate_hz / 2):
+        raise InputError("freq_hz", freq_hz, f"0 < harmonic * f < Nyquist = {sample_rate_hz / 2:g} Hz")
+    return x
+
+
+def lockin(volts: np.ndarray, sample_rate_hz: float, freq_hz: float, harmonic: int = 1) -> LockinResult:
+    """Amplitude and phase at ``harmonic * freq_hz`` over the largest whole number of drive
+    cycles in the record (at least one cycle needed)."""
+    x = _check(volts, sample_rate_hz, freq_hz, harmonic)
+    period = sample_rate_hz / freq_hz
+    n_cycles = int(x.size // period)
+    if n_cycles < 1:
+        raise InputError("volts", x.size, f"at least one cycle ({period:.1f} samples)")
+    n = int(round(n_cycles * period))
+    n = min(n, x.size)
+    t = np.arange(n) / sample_rate_hz
+    z = 2.0 / n * np.dot(x[:n], np.exp(-2j * np.pi * harmonic * freq_hz * t))
+    return LockinResult(harmonic, float(harmonic * freq_hz), float(abs(z)), float(np.angle(z)), float(t[-1] / 2))
+
+
+def lockin_series(volts: np.ndarray, sample_rate_hz: float, freq_hz: float, harmonic: int = 1,
+                  cycles_per_point: int = 10) -> LockinResult:
+    """Amplitude and phase per block of ``cycles_per_point`` drive cycles (vectorized).
+
+    Blocks start at whole-cycle boundaries rounded to samples; ``time_s`` is each block's
+    centre. Phase is relative to the record's first sample.
+    """
+    x = _check(volts, sample_rate_hz, freq_hz, harmonic)
+    if isinstance(cycles_per_point, bool) or not isinstance(cycles_per_point, (int, np.integer)) or cycles_per_point < 1:
+        raise InputError("cycles_per_point", cycles_per_point, "an integer >= 1")
+    period = sample_rate_hz / freq_hz
+    block = int(round(cycles_per_point * period))
+    n_blocks = x.size // block
+    if n_blocks < 1:
+        raise InputError("volts", x.size, f"at least {block} samples ({cycles_per_point} cycles)")
+    t = np.arange(n_blocks * block) / sample_rate_hz
+    prod = x[: n_blocks * block] * np.exp(-2j * np.pi * harmonic * freq_hz * t)
+    z = 2.0 / block * prod.reshape(n_blocks, block).sum(axis=1)
+    centres = (np.arange(n_blocks) * block + block / 2) / sample_rate_hz
+    return LockinResult(harmonic, float(harmonic * freq_hz), np.abs(z), np.angle(z), centres)
