@@ -525,8 +525,10 @@ def peak_sensitivity_point(
     cancel=None,
 ) -> PeakSensitivityPoint:
     """Forward sweep from ``beta_start`` until the drop; at the last high-branch beta
-    step the offset by ``dxs`` and return the sensitivity there. If no drop happens
-    before ``beta_stop`` the result has ``beta_peak=None``."""
+    step the offset by ``dxs`` and return the sensitivity there (``beta_peak``). If the
+    step knocks the orbit off the high branch, the next lower beta of the sweep is used,
+    so ``beta_peak`` is the highest beta whose high state survives the step. If no drop
+    happens before ``beta_stop`` the result has ``beta_peak=None``."""
     xs_norm = check_xs(xs_norm)
     dxs = _check_dxs(xs_norm, dxs)
     check_beta(beta_start, "beta_start")
@@ -545,16 +547,27 @@ def peak_sensitivity_point(
     k = find_drop([p.amplitude for p in pts], [in_contact(p, xs_norm, a0n) for p in pts])
     if k is None:
         return PeakSensitivityPoint(xs_norm, float(drive.b), None, None, None, None, None, periods, hit)
-    high = pts[k - 1]
-    st = states[k].copy()  # state after settling at the last high-branch point
-    after = solver.settle(st, high.beta, xs_norm + dxs)
+    # Step at the last high-branch point; near the drop the step's transient can knock
+    # the orbit onto the low branch, so back off in beta until the high state survives.
+    j = k - 1
+    while True:
+        high = pts[j]
+        st = states[j + 1].copy()  # state after settling at point j
+        after = solver.settle(st, high.beta, xs_norm + dxs)
+        periods += after.periods
+        lost = find_drop([high.amplitude, after.amplitude],
+                         [in_contact(high, xs_norm, a0n), in_contact(after, xs_norm + dxs, a0n)]) == 1
+        if not lost or j == 0:
+            break
+        _check_cancel(cancel)
+        j -= 1
     if progress is not None:
         progress(1.0, f"peak xs={xs_norm:g} B={drive.b:g} done")
     return PeakSensitivityPoint(
         xs_norm=xs_norm, B=float(drive.b), beta_peak=high.beta, drop_beta=pts[k].beta,
         sensitivity=(after.amplitude - high.amplitude) / dxs,
         amplitude_before=high.amplitude, amplitude_after=after.amplitude,
-        periods=periods + after.periods, hit_max_periods=hit or after.hit_max_periods,
+        periods=periods, hit_max_periods=hit or after.hit_max_periods,
     )
 
 

@@ -1,0 +1,308 @@
+"""The thesis's numerical figures (3.6, 3.7, 4.3-4.7) recomputed: PNG + CSV per figure.
+
+:func:`write_figures` computes every figure's data (the independent studies of a figure
+run in parallel through :func:`afm_lab.sim.parallel.run_grid`), writes ``fig_X_Y.png``
+with labelled axes, units and legends, and ``fig_X_Y.csv`` with the plotted data, and
+prints one progress line per figure.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import csv
+import multiprocessing
+import os
+import sys
+import time
+from typing import Callable
+
+import numpy as np
+
+from afm_lab.sim import studies
+from afm_lab.sim.linear import free_amplitude_norm
+from afm_lab.sim.params import CantileverModel
+from afm_lab.sim.parallel import default_workers, run_grid
+
+BETA_LABEL = r"normalized drive frequency $\beta = \omega/\omega_0$"
+AMP_LABEL = r"normalized amplitude $A/A_0$ (half peak-to-peak)"
+XS_LABEL = r"normalized tip-sample distance $x_s/A_0$"
+
+#: Figure numbers in the order they are written.
+FIGURES = ("3.6", "3.7", "4.3", "4.4", "4.5", "4.6", "4.7")
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _write_csv(path: str, header: list[str], rows) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(header)
+        for row in rows:
+            w.writerow(["" if v is None else (f"{v:.8g}" if isinstance(v, float) else v) for v in row])
+
+
+def _sweep_rows(results, label_fn):
+    rows = []
+    for r in results:
+        for b, a, h, s in zip(r.beta, r.amplitude, r.amplitude_h1, r.segment):
+            rows.append([label_fn(r), s, float(b), float(a), float(h)])
+    return rows
+
+
+def _finish(fig, ax, path_png: str) -> None:
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path_png, dpi=110)
+    _pyplot().close(fig)
+
+
+# --- individual figures -------------------------------------------------------------------
+def fig_3_6(model, out_dir, grid_kw):
+    """Amplitude response at xs = 0.4: forward sweep (from rest at 0.9), reverse sweep
+    (from rest at 1.1, i.e. on the low branch) and the free response."""
+    betas = np.round(np.arange(0.9, 1.1 + 1e-9, 0.001), 6)
+    tasks = [dict(model=model, betas=betas, xs_norm=0.4, direction=d) for d in ("forward", "reverse")]
+    fwd, rev = run_grid(studies.amplitude_sweep, tasks, **grid_kw)
+    free = free_amplitude_norm(betas, model.q, model.drive_amplitude_norm)
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    ax.plot(betas, free, "k:", label="free response (linear theory)")
+    ax.plot(fwd.beta, fwd.amplitude, "-", color="tab:blue", label=r"forward sweep, $x_s=0.4$")
+    ax.plot(rev.beta, rev.amplitude, "--", color="tab:red", label=r"reverse sweep, $x_s=0.4$")
+    if rev.jump_beta is not None:
+        ax.axvline(rev.jump_beta, color="tab:red", lw=0.8, alpha=0.5)
+        ax.annotate(f"reverse jump β={rev.jump_beta:.3f}", (rev.jump_beta, 0.9), fontsize=8,
+                    xytext=(5, 0), textcoords="offset points")
+    ax.set_xlabel(BETA_LABEL)
+    ax.set_ylabel(AMP_LABEL)
+    ax.set_title(r"Fig 3.6: amplitude response at $x_s = 0.4$ (single harmonic, DMT)")
+    ax.legend(loc="upper left")
+    _finish(fig, ax, os.path.join(out_dir, "fig_3_6.png"))
+    rows = _sweep_rows([fwd, rev], lambda r: "xs=0.4")
+    rows += [["free", "analytic", float(b), float(a), float(a)] for b, a in zip(betas, free)]
+    _write_csv(os.path.join(out_dir, "fig_3_6.csv"), ["curve", "segment", "beta", "amplitude_norm", "amplitude_h1_norm"], rows)
+    return {"drop_beta": fwd.drop_beta, "jump_beta": rev.jump_beta}
+
+
+def fig_3_7(model, out_dir, grid_kw):
+    """Forward sweeps at several xs: the drop frequency rises as xs falls."""
+    xs_values = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
+    betas = np.round(np.arange(0.9, 1.65 + 1e-9, 0.002), 6)
+    tasks = [dict(model=model, betas=betas, xs_norm=xs, direction="forward", stop_at_drop=True) for xs in xs_values]
+    res = run_grid(studies.amplitude_sweep, tasks, **grid_kw)
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    free = free_amplitude_norm(betas, model.q, model.drive_amplitude_norm)
+    ax.plot(betas, free, "k:", label="free response")
+    for r in res:
+        drop = "none" if r.drop_beta is None else f"{r.drop_beta:.3f}"
+        ax.plot(r.beta, r.amplitude, label=fr"$x_s={r.xs_norm:g}$ (drop β={drop})")
+    ax.set_xlabel(BETA_LABEL)
+    ax.set_ylabel(AMP_LABEL)
+    ax.set_ylim(0, 1.05)
+    ax.set_title("Fig 3.7: forward sweeps at several tip-sample distances")
+    ax.legend(fontsize=8, loc="upper right")
+    _finish(fig, ax, os.path.join(out_dir, "fig_3_7.png"))
+    _write_csv(os.path.join(out_dir, "fig_3_7.csv"), ["xs_norm", "segment", "beta", "amplitude_norm", "amplitude_h1_norm"],
+               _sweep_rows(res, lambda r: r.xs_norm))
+    return {"drop_beta": {r.xs_norm: r.drop_beta for r in res}}
+
+
+def fig_4_3(model, out_dir, grid_kw):
+    """Sensitivity at beta = 1 vs xs for several B/Q (step of -0.1 in xs)."""
+    b_over_q = (0.0, 0.05, 0.1, 0.2)
+    xs_values = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+    tasks = [dict(model=model, beta=1.0, xs_norm=xs, dxs=-0.1, B=bq * model.q) for bq in b_over_q for xs in xs_values]
+    res = run_grid(studies.sensitivity, tasks, **grid_kw)
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    rows = []
+    for i, bq in enumerate(b_over_q):
+        part = res[i * len(xs_values):(i + 1) * len(xs_values)]
+        ax.plot(xs_values, [r.sensitivity for r in part], "o-", label=f"B/Q = {bq:g}")
+        rows += [[bq, r.xs_norm, r.dxs, r.amplitude_before, r.amplitude_after, r.sensitivity] for r in part]
+    ax.set_xlabel(XS_LABEL + r" before the step ($\Delta x_s = -0.1$)")
+    ax.set_ylabel(r"sensitivity $S = \Delta(A/A_0)/\Delta x_s$ (dimensionless)")
+    ax.set_title(r"Fig 4.3: sensitivity at $\beta = 1$")
+    ax.legend()
+    _finish(fig, ax, os.path.join(out_dir, "fig_4_3.png"))
+    _write_csv(os.path.join(out_dir, "fig_4_3.csv"),
+               ["B_over_Q", "xs_norm", "dxs", "amplitude_before", "amplitude_after", "sensitivity"], rows)
+    return {}
+
+
+def fig_4_4(model, out_dir, grid_kw):
+    """Forward sweeps at xs = 0.5 for several B."""
+    b_values = (0.0, 2.0, 5.0, 10.0)
+    betas = np.round(np.arange(0.9, 1.8 + 1e-9, 0.002), 6)
+    tasks = [dict(model=model, betas=betas, xs_norm=0.5, B=b, stop_at_drop=True) for b in b_values]
+    res = run_grid(studies.amplitude_sweep, tasks, **grid_kw)
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for r in res:
+        drop = "none" if r.drop_beta is None else f"{r.drop_beta:.3f}"
+        ax.plot(r.beta, r.amplitude, label=f"B = {r.B:g} (drop β={drop})")
+    ax.set_xlabel(BETA_LABEL)
+    ax.set_ylabel(AMP_LABEL)
+    ax.set_title(r"Fig 4.4: forward sweeps at $x_s = 0.5$, bi-harmonic drive")
+    ax.legend(loc="upper left")
+    _finish(fig, ax, os.path.join(out_dir, "fig_4_4.png"))
+    _write_csv(os.path.join(out_dir, "fig_4_4.csv"), ["B", "segment", "beta", "amplitude_norm", "amplitude_h1_norm"],
+               _sweep_rows(res, lambda r: r.B))
+    return {"drop_beta": {r.B: r.drop_beta for r in res}}
+
+
+def fig_4_5(model, out_dir, grid_kw):
+    """Forward (0.9 -> 1.6) then reverse (1.6 -> 0.9) sweeps at several xs, B = 0 and 2."""
+    xs_values = (0.3, 0.5, 0.7)
+    b_values = (0.0, 2.0)
+    betas = np.round(np.arange(0.9, 1.6 + 1e-9, 0.002), 6)
+    tasks = [dict(model=model, betas=betas, xs_norm=xs, B=b, direction="both") for b in b_values for xs in xs_values]
+    res = run_grid(studies.amplitude_sweep, tasks, **grid_kw)
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True)
+    for ax, b in zip(axes, b_values):
+        for r in [r for r in res if r.B == b]:
+            fb, fa, _ = r.segment_arrays("forward")
+            rb, ra, _ = r.segment_arrays("reverse")
+            (line,) = ax.plot(fb, fa, "-", label=fr"$x_s={r.xs_norm:g}$ forward")
+            ax.plot(rb, ra, "--", color=line.get_color(), label=fr"$x_s={r.xs_norm:g}$ reverse")
+        ax.set_xlabel(BETA_LABEL)
+        ax.set_title(f"{'single harmonic (B = 0)' if b == 0 else f'bi-harmonic B = {b:g}'}")
+        ax.legend(fontsize=8, loc="upper left")
+        ax.grid(True, alpha=0.3)
+    axes[0].set_ylabel(AMP_LABEL)
+    fig.suptitle("Fig 4.5: forward and reverse sweeps, single vs bi-harmonic drive")
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "fig_4_5.png"), dpi=110)
+    plt.close(fig)
+    rows = _sweep_rows(res, lambda r: f"B={r.B:g};xs={r.xs_norm:g}")
+    _write_csv(os.path.join(out_dir, "fig_4_5.csv"), ["curve", "segment", "beta", "amplitude_norm", "amplitude_h1_norm"], rows)
+    return {"drop_beta": {f"B={r.B:g},xs={r.xs_norm:g}": r.drop_beta for r in res}}
+
+
+def fig_4_6(model, out_dir, grid_kw):
+    """Time history across a 0.75 nm step in sample height at tau ~ 1000: single harmonic
+    at beta = 1.2, bi-harmonic B = 10 at beta = 1.5 (xs = 0.5)."""
+    a0_nm = model.free_amplitude_nm
+    dxs = -0.75 / a0_nm
+    cases = [("single harmonic, β = 1.2", dict(beta=1.2, B=0.0)), ("bi-harmonic B = 10, β = 1.5", dict(beta=1.5, B=10.0))]
+    tasks = [dict(model=model, xs_norm=0.5, dxs=dxs, post_tau=2000.0, trace_decimation=2, **kw) for _, kw in cases]
+    res = run_grid(studies.step_response, tasks, **grid_kw)
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7))
+    rows = []
+    for col, ((title, _), r) in enumerate(zip(cases, res)):
+        ax = axes[0, col]
+        ax.plot(r.tau, r.x * a0_nm, lw=0.3, color="tab:blue")
+        ax.axvline(r.step_tau, color="tab:red", lw=0.8, label=f"step {dxs * a0_nm:+.2f} nm in $x_s$")
+        ax.set_xlabel(r"normalized time $\tau = \omega_0 t$")
+        ax.set_ylabel("tip deflection x (nm)")
+        ax.set_title(f"({'ab'[col]}) {title}")
+        ax.legend(loc="lower right", fontsize=8)
+        ax.grid(True, alpha=0.3)
+        ax = axes[1, col]
+        pp_nm = 2 * r.period_amplitude * a0_nm
+        ax.plot(r.period_tau, pp_nm, ".-", ms=2, lw=0.8, label="peak-to-peak per period")
+        ax.axvline(r.step_tau, color="tab:red", lw=0.8)
+        ax.axvline(r.step_tau + r.settling_tau, color="k", ls=":", lw=0.8,
+                   label=fr"settled (2 %) after {r.settling_tau:.0f} $\tau$")
+        change = 2 * (r.amplitude_after - r.amplitude_before) * a0_nm
+        ax.set_xlabel(r"normalized time $\tau = \omega_0 t$")
+        ax.set_ylabel("peak-to-peak amplitude (nm)")
+        ax.set_title(f"({'cd'[col]}) change {change:+.2f} nm p-p, S = {r.sensitivity:.2f}")
+        ax.legend(loc="upper right", fontsize=8)
+        ax.grid(True, alpha=0.3)
+        rows += [[title, "period", float(t), float(a)] for t, a in zip(r.period_tau, pp_nm)]
+    fig.suptitle("Fig 4.6: response to a 0.75 nm step in sample height ($x_s$ = 0.5)")
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "fig_4_6.png"), dpi=110)
+    plt.close(fig)
+    for (title, _), r in zip(cases, res):
+        rows += [[title, "trace", float(t), float(x * a0_nm)] for t, x in zip(r.tau[::4], r.x[::4])]
+    _write_csv(os.path.join(out_dir, "fig_4_6.csv"), ["case", "kind", "tau", "value_nm"], rows)
+    return {"sensitivity": [r.sensitivity for r in res], "settling_tau": [r.settling_tau for r in res]}
+
+
+def fig_4_7(model, out_dir, grid_kw):
+    """Peak sensitivity (at the highest beta of the high-amplitude state) vs xs."""
+    xs_values = (0.3, 0.4, 0.5, 0.6, 0.7)
+    b_values = (0.0, 2.0, 5.0, 10.0)
+    res = studies.peak_sensitivity(model, xs_values, b_values, beta_step=0.004, **grid_kw)
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    rows = []
+    for i, b in enumerate(b_values):
+        part = res[i * len(xs_values):(i + 1) * len(xs_values)]
+        ax.plot([p.xs_norm for p in part], [np.nan if p.sensitivity is None else p.sensitivity for p in part],
+                "o-", label=f"B = {b:g}")
+        rows += [[b, p.xs_norm, p.beta_peak, p.drop_beta, p.amplitude_before, p.amplitude_after, p.sensitivity]
+                 for p in part]
+    ax.set_xlabel(XS_LABEL)
+    ax.set_ylabel(r"peak sensitivity $S = \Delta(A/A_0)/\Delta x_s$ (dimensionless)")
+    ax.set_title(r"Fig 4.7: sensitivity at the highest $\beta$ of the high-amplitude state")
+    ax.legend()
+    _finish(fig, ax, os.path.join(out_dir, "fig_4_7.png"))
+    _write_csv(os.path.join(out_dir, "fig_4_7.csv"),
+               ["B", "xs_norm", "beta_peak", "drop_beta", "amplitude_before", "amplitude_after", "sensitivity"], rows)
+    return {}
+
+
+FIGURE_FUNCS: dict[str, Callable] = {
+    "3.6": fig_3_6, "3.7": fig_3_7, "4.3": fig_4_3, "4.4": fig_4_4,
+    "4.5": fig_4_5, "4.6": fig_4_6, "4.7": fig_4_7,
+}
+
+
+def _fmt(v):
+    """Short text of a progress value (floats to 4 significant digits)."""
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k}: {_fmt(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    if isinstance(v, (float, np.floating)):
+        return f"{float(v):.4g}"
+    return str(v)
+
+
+def write_figures(out_dir: str, *, only=None, model: CantileverModel | None = None, executor=None,
+                  scheduler: str | None = None, max_workers: int | None = None, stream=None) -> list[str]:
+    """Compute and write the figures (``only``: subset of :data:`FIGURES`). Returns the
+    PNG paths. One progress line per figure goes to ``stream`` (default stderr)."""
+    from afm_lab.errors import InputError
+
+    names = list(FIGURES) if not only else list(only)
+    for n in names:
+        if n not in FIGURE_FUNCS:
+            raise InputError("only", n, f"one of {', '.join(FIGURES)}")
+    model = model or CantileverModel()
+    out = stream if stream is not None else sys.stderr
+    os.makedirs(out_dir, exist_ok=True)
+    own = None
+    if executor in (None, "process") and scheduler is None:
+        # One pool for all figures: worker start-up (imports, cached kernels) is paid once.
+        own = executor = cf.ProcessPoolExecutor(max_workers or default_workers(),
+                                                mp_context=multiprocessing.get_context("spawn"))
+    grid_kw = dict(executor=executor, scheduler=scheduler, max_workers=max_workers)
+    paths = []
+    try:
+        for i, name in enumerate(names):
+            t0 = time.perf_counter()
+            info = FIGURE_FUNCS[name](model, out_dir, grid_kw)
+            path = os.path.join(out_dir, f"fig_{name.replace('.', '_')}.png")
+            paths.append(path)
+            extra = "" if not info else " " + ", ".join(f"{k}={_fmt(v)}" for k, v in info.items())
+            out.write(f"figures [{i + 1}/{len(names)}] Fig {name} -> {path} "
+                      f"({time.perf_counter() - t0:.1f} s){extra}\n")
+            out.flush()
+    finally:
+        if own is not None:
+            own.shutdown(wait=True, cancel_futures=True)
+    return paths
