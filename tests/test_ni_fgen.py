@@ -283,3 +283,28 @@ def test_driver_errors_become_instrument_errors(gen, monkeypatch):
     gen.write_waveform("A", sine())
     with pytest.raises(InstrumentError, match="NI-FGEN write script failed: -1074118000: Hardware fault second line"):
         gen.write_script("script s\n  generate A\nend script\n")
+
+
+def test_exact_call_sequence_of_a_burst_switching_session(clock):
+    """Protocol-level: the calls NI-FGEN receives, in order (the order the driver needs:
+    SCRIPT mode before waveforms and scripts, script_to_generate before initiate)."""
+    g = NiFgen("PXI1Slot2", driver_module=fake_nifgen, clock=clock)
+    g.configure(FS, 0.025)
+    g.write_waveform("A", sine())
+    g.write_waveform("B", sine())
+    g.write_script(BURST)
+    g.initiate()
+    clock.advance(2 * N / FS)
+    g.send_script_trigger(0)
+    clock.advance(1 * N / FS)
+    g.write_waveform("A", sine(amp=0.2))  # A finished its record; B plays
+    log = list(dev(g).log)
+    g.close()
+    assert log == [
+        "set output_mode SCRIPT",
+        *[f"set ScriptTrigger{i}.script_trigger_type SOFTWARE_EDGE" for i in range(4)],
+        f"set arb_sample_rate {FS}", "set arb_gain 0.025",
+        f"allocate A {N}", f"write A {N}@0", f"allocate B {N}", f"write B {N}@0",
+        "script ['burst']", "set script_to_generate burst", "initiate",
+        "trigger ScriptTrigger0", "seek A 0", f"write A {N}@0",
+    ]

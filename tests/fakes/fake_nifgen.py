@@ -155,7 +155,7 @@ def _device_property(name: str, check=None, idle=False):
         dev.check_open()
         if check is not None:
             check(dev, value)
-        dev.log.append(f"set {name}")
+        dev.log.append(f"set {name} {getattr(value, 'name', value)}")
         setattr(dev, name, value)
 
     return property(getter, setter)
@@ -237,6 +237,7 @@ class _SessionBase:
         if not isinstance(value, ScriptTriggerType):
             raise TypeError("script_trigger_type must be nifgen.ScriptTriggerType")
         self._device.trigger_types[self._trigger_index()] = value
+        self._device.log.append(f"set {self._rep_cap}.script_trigger_type {value.name}")
 
     def _trigger_index(self) -> int:
         m = re.fullmatch(r"ScriptTrigger([0-9]+)", self._rep_cap)
