@@ -57,6 +57,7 @@ def run_grid(
         return results
     own = None
     client = None
+    cancelled = False
     if scheduler is not None:
         try:
             from distributed import Client
@@ -89,10 +90,12 @@ def run_grid(
             if cancel is not None and cancel.is_set():
                 for fut in pending:
                     fut.cancel()
+                cancelled = True
                 raise Cancelled("grid cancelled")
         return results
     finally:
         if own is not None:
-            own.shutdown(wait=True, cancel_futures=True)
+            # After a cancel, do not block on tasks that are already running.
+            own.shutdown(wait=not cancelled, cancel_futures=True)
         if client is not None:
             client.close()

@@ -1,0 +1,81 @@
+"""CLI surface of the simulation subcommands (issue 2): JSON keys, exit status 2."""
+
+import csv
+import json
+import os
+
+import pytest
+
+from afm_lab.cli.main import main
+
+
+def _run_json(capsys, argv):
+    rc = main(argv)
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    lines = [l for l in out.splitlines() if l.strip()]
+    assert len(lines) == 1  # exactly one JSON object on stdout
+    return json.loads(lines[0]), err
+
+
+def test_sweep_json_keys(capsys):
+    obj, err = _run_json(capsys, ["sweep", "--xs", "0.5", "--B", "0", "--beta", "0.9:1.0:0.01",
+                                  "--direction", "both", "--json"])
+    for key in ("beta", "amplitude", "amplitude_h1", "drop_beta", "jump_beta", "periods"):
+        assert key in obj
+    assert len(obj["beta"]) == len(obj["amplitude"]) == len(obj["periods"]) == 22
+    assert obj["drop_beta"] is None
+    assert "sweep" in err  # progress on stderr
+
+
+def test_sweep_lj_and_several_xs(capsys):
+    obj, _ = _run_json(capsys, ["sweep", "--xs", "0.5,0.7", "--beta", "0.95:1.0:0.01", "--force", "lj",
+                                "--workers", "1", "--json", "--quiet"])
+    assert obj["xs"] == [0.5, 0.7] and len(obj["amplitude"]) == 2 and len(obj["amplitude"][0]) == 6
+
+
+def test_sensitivity_json(capsys):
+    obj, _ = _run_json(capsys, ["sensitivity", "--xs", "0.8", "--B", "0", "--beta", "1.0", "--dxs", "-0.1", "--json"])
+    assert set(["sensitivity", "amplitude_before", "amplitude_after"]) <= set(obj)
+    assert obj["sensitivity"] == pytest.approx(1.0, abs=0.05)
+
+
+def test_step_json(capsys, tmp_path):
+    trace = tmp_path / "trace.csv"
+    obj, _ = _run_json(capsys, ["step", "--xs", "0.5", "--B", "10", "--beta", "1.5", "--dxs", "-0.0375",
+                                "--post-tau", "1200", "--trace-csv", str(trace), "--json", "--quiet"])
+    assert set(["sensitivity", "amplitude_before", "amplitude_after", "settling_periods"]) <= set(obj)
+    assert obj["settling_periods"] > 0 and obj["sensitivity"] > 1.5
+    assert trace.read_text().startswith("tau")
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["sweep", "--xs", "0.5", "--B", "75"], "B=75.0 is out of range: |B| < 3Q/4 = 75"),
+    (["sweep", "--xs", "0.5", "--B", "-76"], "|B| < 3Q/4"),
+    (["sweep", "--xs", "0", "--beta", "1"], "xs=0.0 is out of range: xs > 0"),
+    (["sweep", "--xs", "0.5", "--beta", "1.1:0.9:0.01"], "the range is empty"),
+    (["sweep", "--xs", "0.5", "--beta", "0:1:0.5"], "beta=0.0 is out of range: beta > 0"),
+    (["sensitivity", "--xs", "0.5", "--beta", "-1"], "beta=-1.0 is out of range: beta > 0"),
+    (["step", "--xs", "-0.2", "--beta", "1"], "xs=-0.2"),
+])
+def test_bad_arguments_exit_2_with_one_line(capsys, argv, needle):
+    rc = main(argv + ["--json"])
+    out, err = capsys.readouterr()
+    assert rc == 2 and out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0]
+
+
+def test_figures_subset(capsys, tmp_path):
+    rc = main(["figures", "--out", str(tmp_path), "--only", "3.6,4.6", "--workers", "1"])
+    out, err = capsys.readouterr()
+    assert rc == 0
+    assert err.count("figures [") == 2  # one progress line per figure
+    for name in ("fig_3_6", "fig_4_6"):
+        png = tmp_path / f"{name}.png"
+        assert png.stat().st_size > 20_000
+        with open(tmp_path / f"{name}.csv") as fh:
+            rows = list(csv.reader(fh))
+        assert len(rows) > 100
+    rc = main(["figures", "--out", str(tmp_path), "--only", "9.9"])
+    assert rc == 2
