@@ -8,7 +8,7 @@ import pytest
 
 from afm_lab.clock import VirtualClock
 from afm_lab.config.limits import FGEN_5421
-from afm_lab.errors import InputError, InstrumentError, LimitExceeded, NotConnected
+from afm_lab.errors import InstrumentError, LimitExceeded, NotConnected
 from afm_lab.fgen_script import ScriptSyntaxError
 from afm_lab.instruments.base import WaveformGenerator
 from afm_lab.instruments.ni_fgen import NiFgen
@@ -131,7 +131,7 @@ def test_waveform_rules_checked_before_driver(gen, samples, limit_text):
 
 
 def test_bad_waveform_name(gen):
-    with pytest.raises(InputError):
+    with pytest.raises(LimitExceeded, match="identifier"):
         gen.write_waveform("not a name", sine())
 
 
@@ -150,7 +150,7 @@ def test_memory_overflow_checked_before_driver(monkeypatch, clock):
 
 def test_script_must_name_written_waveforms(gen):
     gen.write_waveform("A", sine())
-    with pytest.raises(InstrumentError, match="not written: \\['B'\\]"):
+    with pytest.raises(LimitExceeded, match="not written: \\['B'\\]"):
         gen.write_script(BURST)
     assert not any(e.startswith("script") for e in dev(gen).log)
 
@@ -169,7 +169,7 @@ def test_initiate_sets_script_and_starts(gen):
 
 
 def test_initiate_unknown_script(gen):
-    with pytest.raises(InstrumentError, match="no script"):
+    with pytest.raises(LimitExceeded, match="a written script"):
         gen.initiate("nope")
 
 
@@ -203,7 +203,7 @@ def test_two_triggers_in_one_record_latch_once(gen, clock):
 
 def test_trigger_rules(gen):
     loaded(gen)
-    with pytest.raises(InstrumentError, match="only while generating"):
+    with pytest.raises(LimitExceeded, match="only while generating"):
         gen.send_script_trigger(0)
     gen.initiate()
     with pytest.raises(LimitExceeded):
@@ -223,15 +223,15 @@ def test_cannot_rewrite_the_playing_waveform_but_can_the_other(gen, clock):
 def test_no_resize_delete_script_or_configure_while_generating(gen):
     loaded(gen).initiate()
     before = list(dev(gen).log)
-    with pytest.raises(InstrumentError, match="abort"):
+    with pytest.raises(LimitExceeded, match="abort"):
         gen.write_waveform("B", sine(2 * N))
-    with pytest.raises(InstrumentError, match="abort"):
+    with pytest.raises(LimitExceeded, match="abort"):
         gen.delete_waveform("B")
-    with pytest.raises(InstrumentError, match="abort"):
+    with pytest.raises(LimitExceeded, match="abort"):
         gen.write_script(BURST)
-    with pytest.raises(InstrumentError, match="abort"):
+    with pytest.raises(LimitExceeded, match="abort"):
         gen.configure(FS, 0.1)
-    with pytest.raises(InstrumentError, match="abort"):
+    with pytest.raises(LimitExceeded, match="abort"):
         gen.initiate()
     assert dev(gen).log == before
 
@@ -242,9 +242,9 @@ def test_abort_then_delete(gen):
     assert not gen.is_running() and gen.playing() is None
     gen.delete_waveform("B")
     assert gen.waveform_names() == ["A"]
-    with pytest.raises(InstrumentError, match="deleted"):
+    with pytest.raises(LimitExceeded, match="deleted"):
         gen.initiate("burst")
-    with pytest.raises(InputError):
+    with pytest.raises(LimitExceeded, match="a written waveform"):
         gen.delete_waveform("B")
 
 
@@ -308,3 +308,23 @@ def test_exact_call_sequence_of_a_burst_switching_session(clock):
         "script ['burst']", "set script_to_generate burst", "initiate",
         "trigger ScriptTrigger0", "seek A 0", f"write A {N}@0",
     ]
+
+
+def test_drive_module_burst_script_cycles_on_hardware_backend(gen, clock):
+    """The drive module's burst script text goes to the card unchanged and the host-side
+    bookkeeping follows its three-buffer cycle."""
+    from afm_lab.drive import burst_script
+
+    for name in ("A", "B", "C"):
+        gen.write_waveform(name, sine())
+    text = burst_script(["A", "B", "C"])
+    gen.write_script(text)
+    assert dev(gen).scripts == {"main": ["A", "B", "C"]}
+    gen.initiate("main")
+    seen = [gen.playing()]
+    for _ in range(4):
+        clock.advance(0.5 * N / FS)
+        gen.send_script_trigger(0)
+        clock.advance(1.0 * N / FS)
+        seen.append(gen.playing())
+    assert seen == ["A", "B", "C", "A", "B"]

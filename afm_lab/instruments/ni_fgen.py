@@ -29,15 +29,11 @@ import numpy as np
 from afm_lab.clock import WallClock
 from afm_lab.config.limits import FGEN_5421
 from afm_lab.errors import InputError, InstrumentError, LimitExceeded, NotConnected
-from afm_lab.fgen_script import Script, parse_scripts, waveform_names
+from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Script, parse_scripts, waveform_names
 from afm_lab.instruments.base import GeneratorCapabilities
 from afm_lab.instruments.ni_common import NIFGEN, driver_errors, load_driver
 from afm_lab.instruments.ni_common import runtime_present as _runtime_present
 from afm_lab.instruments.ni_fgen_playback import PlaybackLog, finished_at, playing_at
-
-
-#: afm_lab configures at most this many software script triggers (the 5421 has 4).
-FGEN_5421_SCRIPT_TRIGGERS = GeneratorCapabilities().script_triggers
 
 
 def runtime_present() -> bool:
@@ -80,7 +76,7 @@ class NiFgen:
         drv, s = self._drv, self._session
         with self._call("configure script mode"):
             s.output_mode = drv.OutputMode.SCRIPT
-            n_triggers = min(int(s.script_triggers_count), FGEN_5421_SCRIPT_TRIGGERS)
+            n_triggers = min(int(s.script_triggers_count), SCRIPT_TRIGGER_COUNT)
             for i in range(n_triggers):
                 s.script_triggers[i].script_trigger_type = drv.ScriptTriggerType.SOFTWARE_EDGE
             self._memory_bytes = int(s.memory_size)
@@ -105,9 +101,11 @@ class NiFgen:
         return self._session
 
     def _require_idle(self, what: str) -> None:
+        # LimitExceeded (an InstrumentError) like the simulated generator, so procedures
+        # catch the same class whatever the backend
         if self.is_running():
-            raise InstrumentError(f"{what} is not allowed while the PXI-5421 is generating; "
-                                  f"call abort() first")
+            raise LimitExceeded(what, "while generating", "not allowed while the PXI-5421 is "
+                                "generating; call abort() first")
 
     # ------------------------------------------------------------------ limits
     def max_sample_rate_hz(self) -> float:
@@ -165,7 +163,7 @@ class NiFgen:
     # ------------------------------------------------------------------ waveforms
     def _check_samples(self, name: str, samples_norm) -> np.ndarray:
         if not isinstance(name, str) or not name.isidentifier():
-            raise InputError("name", name, "an identifier (letters, digits, _)")
+            raise LimitExceeded("name", name, "an identifier (letters, digits, _)")
         data = np.ascontiguousarray(samples_norm, dtype=np.float64)
         if data.ndim != 1:
             raise InputError("samples_norm", data.shape, "a 1-D array")
@@ -184,7 +182,7 @@ class NiFgen:
     def write_waveform(self, name: str, samples_norm: np.ndarray) -> None:
         """Store a named waveform (normalized samples). Raises LimitExceeded for |x| > 1,
         a length off the quantum or below the minimum, memory overflow, or rewriting the
-        waveform being played; InstrumentError for resizing one while generating."""
+        waveform being played or resizing one while generating."""
         s = self._open()
         data = self._check_samples(name, samples_norm)
         n = data.shape[0]
@@ -218,7 +216,7 @@ class NiFgen:
         """Remove a waveform from the card (not while generating; the driver forbids it)."""
         s = self._open()
         if name not in self._lengths:
-            raise InputError("name", name, f"a written waveform: {sorted(self._lengths)}")
+            raise LimitExceeded("name", name, f"a written waveform {sorted(self._lengths)}")
         self._require_idle(f"deleting waveform {name!r}")
         with self._call(f"delete waveform {name!r}"):
             s.channels[self._channel].delete_waveform(name)
@@ -230,15 +228,15 @@ class NiFgen:
 
     def write_script(self, text: str) -> None:
         """Store one or more ``script NAME ... end script`` blocks. Raises
-        ScriptSyntaxError (an InputError) for bad syntax, InstrumentError for a script
+        ScriptSyntaxError (an InputError) for bad syntax, LimitExceeded for a script
         naming a waveform not written, or while generating."""
         s = self._open()
         scripts = parse_scripts(text)
         for script in scripts:
             missing = sorted(waveform_names(script) - set(self._lengths))
             if missing:
-                raise InstrumentError(f"script {script.name!r} names waveforms that are not "
-                                      f"written: {missing} (written: {sorted(self._lengths)})")
+                raise LimitExceeded("script", script.name, f"only written waveforms "
+                                    f"{sorted(self._lengths)}; not written: {missing}")
         self._require_idle("writing a script")
         with self._call("write script"):
             s.channels[self._channel].write_script(text)
@@ -252,12 +250,11 @@ class NiFgen:
         s = self._open()
         name = script_name if script_name is not None else self._last_script
         if name not in self._scripts:
-            raise InstrumentError(f"no script {name!r} has been written "
-                                  f"(written: {sorted(self._scripts)})")
+            raise LimitExceeded("script_name", name, f"a written script {sorted(self._scripts)}")
         script = self._scripts[name]
         missing = sorted(waveform_names(script) - set(self._lengths))
         if missing:
-            raise InstrumentError(f"script {name!r} names deleted waveforms: {missing}")
+            raise LimitExceeded("script", name, f"waveforms deleted since it was written: {missing}")
         self._require_idle("initiating again")
         with self._call("initiate"):
             s.script_to_generate = name
@@ -281,7 +278,8 @@ class NiFgen:
         if not isinstance(index, int) or not 0 <= index < n:
             raise LimitExceeded("index", index, f"0 <= index < {n}")
         if not self.is_running():
-            raise InstrumentError("script triggers can be sent only while generating; call initiate() first")
+            raise LimitExceeded("send_script_trigger", "stopped", "only while generating; "
+                                "call initiate() first")
         with self._call(f"send script trigger {index}"):
             s.send_software_edge_trigger(self._drv.Trigger.SCRIPT, f"ScriptTrigger{index}")
         self._log.add_trigger(index, self._clock.now())
