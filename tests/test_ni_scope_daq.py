@@ -154,7 +154,7 @@ def test_daq_more_channels_and_range(monkeypatch):
 def test_daq_rules_before_driver(daq):
     with pytest.raises(LimitExceeded) as err:
         daq.write("ao0", 10.5)
-    assert err.value.field == "ao0 value_v"
+    assert err.value.field == "value_v" and "ao0" in str(err.value)
     assert "ao0" not in str(fake_nidaqmx.OUTPUT_V)
     with pytest.raises(LimitExceeded):
         daq.write("ao0", float("nan"))

@@ -16,7 +16,7 @@ from types import ModuleType
 import numpy as np
 
 from afm_lab.config.limits import DAQ_6221
-from afm_lab.errors import InputError, LimitExceeded, NotConnected
+from afm_lab.errors import LimitExceeded, NotConnected
 from afm_lab.instruments.base import ERROR_SIGNAL_CHANNEL, Z_COMMAND_CHANNEL
 from afm_lab.instruments.ni_common import NIDAQMX, driver_errors, load_driver
 from afm_lab.instruments.ni_common import runtime_present as _runtime_present
@@ -31,7 +31,7 @@ def _check_channel(kind: str, channel: str) -> None:
     count = DAQ_6221.ai_channel_count if kind == "ai" else DAQ_6221.ao_channel_count
     valid = [f"{kind}{i}" for i in range(count)]
     if channel not in valid:
-        raise InputError("channel", channel, f"one of {kind}0..{kind}{count - 1}")
+        raise LimitExceeded("channel", channel, f"one of {kind}0..{kind}{count - 1}")
 
 
 class NiDaq:
@@ -113,12 +113,12 @@ class NiDaq:
 
     def _input_task(self, channel: str):
         if channel not in self._ai_tasks:
-            raise InputError("channel", channel, f"an opened input: {list(self._ai_tasks)}")
+            raise LimitExceeded("channel", channel, f"an opened input: {list(self._ai_tasks)}")
         return self._ai_tasks[channel]
 
     def _output_task(self, channel: str):
         if channel not in self._ao_tasks:
-            raise InputError("channel", channel, f"an opened output: {list(self._ao_tasks)}")
+            raise LimitExceeded("channel", channel, f"an opened output: {list(self._ao_tasks)}")
         return self._ao_tasks[channel]
 
     # ------------------------------------------------------------------ I/O
@@ -140,7 +140,7 @@ class NiDaq:
         task = self._output_task(channel)
         lo, hi = DAQ_6221.ao_min_v, DAQ_6221.ao_max_v
         if not np.isfinite(value_v) or not lo <= value_v <= hi:
-            raise LimitExceeded(f"{channel} value_v", value_v, f"{lo:g} V <= value_v <= {hi:g} V")
+            raise LimitExceeded("value_v", value_v, f"{lo:g} <= V <= {hi:g} on {channel}")
         with self._call(f"write {self._physical(channel)}"):
             task.write(float(value_v), auto_start=True)
 

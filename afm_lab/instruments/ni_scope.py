@@ -22,7 +22,7 @@ import numpy as np
 
 from afm_lab.clock import WallClock
 from afm_lab.config.limits import SCOPE_5122
-from afm_lab.errors import InputError, InstrumentError, LimitExceeded, NotConnected
+from afm_lab.errors import InputError, LimitExceeded, NotConnected
 from afm_lab.instruments.base import AcquisitionStatus, Record, TriggerMode
 from afm_lab.instruments.ni_common import NISCOPE, driver_errors, load_driver
 from afm_lab.instruments.ni_common import runtime_present as _runtime_present
@@ -75,7 +75,9 @@ class NiScope:
 
     def _require_idle(self, what: str) -> None:
         if self._initiated:
-            raise InstrumentError(f"{what} is not allowed during an acquisition; call abort() first")
+            # LimitExceeded (an InstrumentError) like the simulated digitizer
+            raise LimitExceeded(what, "during an acquisition", "not allowed during an "
+                                "acquisition; call abort() first")
 
     # ------------------------------------------------------------------ limits
     def max_sample_rate_hz(self) -> float:
@@ -97,7 +99,7 @@ class NiScope:
         coupling, on ``channel`` ("0" or "1"); that channel is the one fetched."""
         s = self._open()
         if channel not in SCOPE_CHANNELS:
-            raise InputError("channel", channel, f"one of {SCOPE_CHANNELS}")
+            raise LimitExceeded("channel", channel, f"one of {SCOPE_CHANNELS}")
         ranges = self.vertical_ranges_vpp()
         if range_vpp not in ranges:
             raise LimitExceeded("range_vpp", range_vpp, f"one of {ranges} Vpp")
@@ -134,7 +136,7 @@ class NiScope:
         ``send_software_trigger`` (a software reference trigger with no pretrigger samples)."""
         s = self._open()
         if mode not in ("immediate", "software"):
-            raise InputError("mode", mode, "'immediate' or 'software'")
+            raise LimitExceeded("mode", mode, "'immediate' or 'software'")
         self._require_idle("changing the trigger")
         with self._call("configure trigger"):
             if mode == "immediate":
@@ -156,9 +158,10 @@ class NiScope:
     def send_software_trigger(self) -> None:
         s = self._open()
         if not self._initiated:
-            raise InstrumentError("send_software_trigger before initiate()")
+            raise LimitExceeded("send_software_trigger", "not armed", "initiate() first (before initiate)")
         if self._trigger != "software":
-            raise InstrumentError("the trigger is 'immediate'; configure_trigger('software') first")
+            raise LimitExceeded("send_software_trigger", "immediate trigger",
+                                "configure_trigger('software') first")
         with self._call("send software trigger"):
             s.send_software_trigger_edge(self._drv.WhichTrigger.REFERENCE)
         self._triggered = True
@@ -181,7 +184,7 @@ class NiScope:
         InstrumentTimeout when the data is not there within ``timeout_s``."""
         s = self._open()
         if not self._initiated:
-            raise InstrumentError("fetch before initiate(): no record to fetch")
+            raise LimitExceeded("fetch", "no record", "initiate() an acquisition first (fetch before initiate)")
         n_rec = self._record_samples
         if int(offset_samples) != offset_samples or int(num_samples) != num_samples:
             raise InputError("offset_samples/num_samples", (offset_samples, num_samples), "integers")
