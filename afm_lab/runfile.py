@@ -363,40 +363,50 @@ def open_run(path: str | os.PathLike) -> RunData:
         f = h5py.File(p, "r")
     except OSError as exc:
         raise InputError("run file", str(p), "an HDF5 run file", str(exc).splitlines()[0]) from None
-    with f:
-        if _attr_str(f.attrs.get("format", "")) != FORMAT_NAME:
-            raise InputError("run file", str(p), f"an HDF5 file with format={FORMAT_NAME!r}")
-        data = RunData(
-            path=p,
-            run_id=_attr_str(f.attrs["run_id"]),
-            software_version=_attr_str(f.attrs["software_version"]),
-            created_utc=_attr_str(f.attrs["created_utc"]),
-            finished_utc=_attr_str(f.attrs.get("finished_utc", "")),
-            note=_attr_str(f.attrs.get("note", "")),
-            complete=bool(f.attrs.get("complete", False)),
-            settings=json.loads(_attr_str(f.attrs["settings_json"])),
+    try:
+        with f:
+            return _read_run(f, p)
+    except InputError:
+        raise
+    except (KeyError, OSError, ValueError, TypeError) as exc:  # damaged or foreign layout
+        raise InputError("run file", str(p), "a readable afm_lab run file",
+                         (str(exc).splitlines() or [type(exc).__name__])[0]) from None
+
+
+def _read_run(f: h5py.File, p: Path) -> RunData:
+    if _attr_str(f.attrs.get("format", "")) != FORMAT_NAME:
+        raise InputError("run file", str(p), f"an HDF5 file with format={FORMAT_NAME!r}")
+    data = RunData(
+        path=p,
+        run_id=_attr_str(f.attrs["run_id"]),
+        software_version=_attr_str(f.attrs["software_version"]),
+        created_utc=_attr_str(f.attrs["created_utc"]),
+        finished_utc=_attr_str(f.attrs.get("finished_utc", "")),
+        note=_attr_str(f.attrs.get("note", "")),
+        complete=bool(f.attrs.get("complete", False)),
+        settings=json.loads(_attr_str(f.attrs["settings_json"])),
+    )
+    for name, ds in f[_RECORDS].items():
+        a = ds.attrs
+        data.records[name] = Record(
+            volts=ds[()], sample_rate_hz=float(a["sample_rate_hz"]), t0_s=float(a["t0_s"]),
+            vertical_range_vpp=float(a["vertical_range_vpp"]), channel=_attr_str(a["channel"]),
+            meta=json.loads(_attr_str(a["meta_json"])),
         )
-        for name, ds in f[_RECORDS].items():
-            a = ds.attrs
-            data.records[name] = Record(
-                volts=ds[()], sample_rate_hz=float(a["sample_rate_hz"]), t0_s=float(a["t0_s"]),
-                vertical_range_vpp=float(a["vertical_range_vpp"]), channel=_attr_str(a["channel"]),
-                meta=json.loads(_attr_str(a["meta_json"])),
-            )
-        for name, grp in f[_TABLES].items():
-            order = json.loads(_attr_str(grp.attrs["columns_json"]))
-            cols, units = {}, {}
-            for c in order:
-                ds = grp[c]
-                v = ds[()]
-                if h5py.check_string_dtype(ds.dtype) is not None:
-                    v = np.array([s.decode() if isinstance(s, bytes) else s for s in v])
-                cols[c] = v
-                units[c] = _attr_str(ds.attrs.get("units", ""))
-            data.tables[name] = cols
-            data.table_units[name] = units
-        for name, text in f[_RESULTS].attrs.items():
-            data.results[name] = json.loads(_attr_str(text))
+    for name, grp in f[_TABLES].items():
+        order = json.loads(_attr_str(grp.attrs["columns_json"]))
+        cols, units = {}, {}
+        for c in order:
+            ds = grp[c]
+            v = ds[()]
+            if h5py.check_string_dtype(ds.dtype) is not None:
+                v = np.array([s.decode() if isinstance(s, bytes) else s for s in v])
+            cols[c] = v
+            units[c] = _attr_str(ds.attrs.get("units", ""))
+        data.tables[name] = cols
+        data.table_units[name] = units
+    for name, text in f[_RESULTS].attrs.items():
+        data.results[name] = json.loads(_attr_str(text))
     return data
 
 

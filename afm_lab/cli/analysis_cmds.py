@@ -1,7 +1,246 @@
-"""Subcommands of afm-lab registered by this module (see cli/main.py)."""
+"""``afm-lab analyze record|groups|image`` and ``afm-lab runs show|export``.
+
+Every unreadable or malformed input raises InputError, which ``cli/main.py`` turns into
+exit status 2 with one line; nothing is ever written over an existing file.
+"""
 
 from __future__ import annotations
 
+import argparse
+import math
+import sys
+from pathlib import Path
+
+from afm_lab.cli.common import emit_json
+from afm_lab.errors import InputError
+
+#: Record-meta / settings keys read from run files (what writers should store).
+FREQ_META_KEYS = ("freq_hz", "drive_freq_hz")
+STEP_META_KEYS = ("z_step_nm", "step_nm")
+GROUP_KEYS = ("label", "n", "mean", "variance", "p_student", "p_welch", "change_percent")
+
 
 def register(sub) -> None:
-    """Add this module's subcommands to the afm-lab parser."""
+    """Add ``analyze`` and ``runs`` to the afm-lab parser."""
+    an = sub.add_parser("analyze", help="analyse records, group tables and images")
+    an_sub = an.add_subparsers(dest="analyze_command", metavar="WHAT", parser_class=type(an))
+    an.set_defaults(func=lambda args: _missing(an))
+
+    r = an_sub.add_parser("record", help="per-cycle amplitude, Z step, before/after means, sensitivity")
+    r.add_argument("file", help="run file (.h5) or text record (one value per line)")
+    r.add_argument("--record", help="record name inside a run file (default: the first)")
+    r.add_argument("--fs", type=float, help="sample rate, Hz (text records; required there)")
+    r.add_argument("--freq-hz", type=float, help="drive frequency, Hz (default: from the run, else estimated)")
+    r.add_argument("--bandwidth-hz", type=float, help="band-pass width, Hz (default 20 %% of the frequency)")
+    r.add_argument("--order", type=int, default=2, help="Butterworth prototype order (default 2)")
+    r.add_argument("--no-filter", action="store_true", help="skip the band-pass")
+    r.add_argument("--step-cycle", type=int, help="manual step onset, cycle index")
+    r.add_argument("--step-time-s", type=float, help="manual step onset, seconds from the record start")
+    r.add_argument("--window-cycles", type=int, help="cycles per window (default LAB.step_window_cycles)")
+    r.add_argument("--settle-cycles", type=int, help="cycles skipped after the step (default: one window)")
+    r.add_argument("--step-nm", type=float, help="Z step size, nm, for the sensitivity (default: from the run)")
+    r.add_argument("--json", action="store_true", help="print one JSON object")
+    r.set_defaults(func=cmd_analyze_record)
+
+    g = an_sub.add_parser("groups", help="group means, variances, t-tests against the baseline (Tables 4.2-4.4)")
+    g.add_argument("file", help="CSV: label column, iteration, value columns (e.g. afm_lab/data/table_4_1.csv)")
+    g.add_argument("--column", default="change", help="value column (default: change)")
+    g.add_argument("--label-column", help="group label column (default: the first column)")
+    g.add_argument("--baseline", help="baseline group label (default: the first group)")
+    g.add_argument("--json", action="store_true", help="print one JSON object")
+    g.set_defaults(func=cmd_analyze_groups)
+
+    i = an_sub.add_parser("image", help="Fourier sharpness radius (B.3) and trace/retrace RMS")
+    i.add_argument("file", help="image: .gwy, .npy, .npz or a text matrix")
+    i.add_argument("--retrace", help="a second file holding the retrace image")
+    i.add_argument("--channel", help="channel name (.gwy/.npz; default: the first)")
+    i.add_argument("--threshold", type=float, help="threshold on log(1+|F|) (default: Appendix B.3's)")
+    i.add_argument("--flip-retrace", action="store_true", help="retrace lines are stored right-to-left")
+    i.add_argument("--json", action="store_true", help="print one JSON object")
+    i.set_defaults(func=cmd_analyze_image)
+
+    runs = sub.add_parser("runs", help="inspect and export run files")
+    runs_sub = runs.add_subparsers(dest="runs_command", metavar="WHAT", parser_class=type(runs))
+    runs.set_defaults(func=lambda args: _missing(runs))
+    s = runs_sub.add_parser("show", help="list what a run file holds")
+    s.add_argument("file")
+    s.add_argument("--settings", action="store_true", help="include the full settings snapshot")
+    s.add_argument("--json", action="store_true", help="print one JSON object")
+    s.set_defaults(func=cmd_runs_show)
+    e = runs_sub.add_parser("export", help="export a record as text, one value per line (thesis format)")
+    e.add_argument("file")
+    e.add_argument("out", help="output text file (must not exist)")
+    e.add_argument("--record", help="record name (default: the first)")
+    e.add_argument("--json", action="store_true", help="print one JSON object")
+    e.set_defaults(func=cmd_runs_export)
+
+
+def _missing(parser: argparse.ArgumentParser) -> int:
+    parser.print_help(sys.stderr)
+    return 2
+
+
+def _positive(name: str, value, integer: bool = False):
+    if value is None:
+        return None
+    if not math.isfinite(value) or value <= 0:
+        raise InputError(name, value, "> 0")
+    return value
+
+
+def _is_hdf5(path: Path) -> bool:
+    try:
+        with path.open("rb") as fh:
+            return fh.read(8) == b"\x89HDF\r\n\x1a\n"
+    except OSError as exc:
+        raise InputError("file", str(path), "a readable file", str(exc)) from None
+
+
+def _lookup(mapping: dict, keys) -> float | None:
+    for k in keys:
+        v = mapping.get(k) if isinstance(mapping, dict) else None
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
+            return float(v)
+    return None
+
+
+def cmd_analyze_record(args) -> int:
+    from afm_lab.analysis.record import analyze_record
+    from afm_lab.config.limits import LAB
+    from afm_lab.runfile import open_run, read_text_record
+
+    path = Path(args.file)
+    if not path.is_file():
+        raise InputError("file", str(path), "an existing run file or text record")
+    freq_hz = _positive("--freq-hz", args.freq_hz)
+    step_nm = args.step_nm
+    name = args.record
+    if _is_hdf5(path):
+        run = open_run(path)
+        rec = run.record(args.record)
+        name = name or next(k for k, v in run.records.items() if v is rec)
+        if freq_hz is None:
+            freq_hz = _lookup(rec.meta, FREQ_META_KEYS) or _lookup(run.settings.get("drive", {}), FREQ_META_KEYS)
+        if step_nm is None:
+            step_nm = _lookup(rec.meta, STEP_META_KEYS)
+        if args.fs is not None:
+            raise InputError("--fs", args.fs, "only for text records (a run file stores its sample rate)")
+    else:
+        if args.fs is None:
+            raise InputError("--fs", None, "the sample rate in Hz, required for a text record")
+        rec = read_text_record(path, _positive("--fs", args.fs))
+    res = analyze_record(
+        rec, freq_hz=freq_hz, bandwidth_hz=_positive("--bandwidth-hz", args.bandwidth_hz), order=args.order,
+        apply_filter=not args.no_filter, step_cycle=args.step_cycle, step_time_s=args.step_time_s,
+        window_cycles=LAB.step_window_cycles if args.window_cycles is None else args.window_cycles,
+        settle_cycles=args.settle_cycles, step_nm=step_nm)
+    out = {"file": str(path), "record": name} | res.as_dict()
+    if args.json:
+        emit_json(out)
+    else:
+        b, a = res.step.before, res.step.after
+        print(f"{path}: {res.cycles.n_cycles} cycles at {res.freq_hz:.1f} Hz ({res.freq_source})")
+        print(f"step ({res.step.step.method}) at cycle {res.step.step.onset_cycle} "
+              f"= {out['step']['time_s'] * 1e3:.3f} ms")
+        print(f"before: {b.mean:.6f} V  hist95 [{b.interval_hist[0]:.6f}, {b.interval_hist[1]:.6f}]  "
+              f"t95 [{b.interval_t[0]:.6f}, {b.interval_t[1]:.6f}]  ({b.n_cycles} cycles)")
+        print(f"after:  {a.mean:.6f} V  hist95 [{a.interval_hist[0]:.6f}, {a.interval_hist[1]:.6f}]  "
+              f"t95 [{a.interval_t[0]:.6f}, {a.interval_t[1]:.6f}]  ({a.n_cycles} cycles)")
+        sens = "n/a (give --step-nm)" if res.step.sensitivity is None else f"{res.step.sensitivity:.6g} V/nm"
+        print(f"change: {res.step.change:.6f} V   sensitivity: {sens}")
+    return 0
+
+
+def cmd_analyze_groups(args) -> int:
+    from afm_lab.analysis.stats import group_statistics
+    from afm_lab.analysis.tables import read_group_csv
+
+    groups = read_group_csv(args.file, value_column=args.column, label_column=args.label_column)
+    result = group_statistics(groups, baseline=args.baseline)
+    rows = [{k: g.as_dict()[k] for k in GROUP_KEYS} for g in result]
+    if args.json:
+        emit_json({"groups": rows})
+    else:
+        print(f"{'label':>8} {'n':>3} {'mean':>12} {'variance':>14} {'p_student':>10} {'p_welch':>10} {'change %':>9}")
+        for r in rows:
+            ps = "-" if r["p_student"] is None else f"{r['p_student']:.4f}"
+            pw = "-" if r["p_welch"] is None else f"{r['p_welch']:.4f}"
+            print(f"{r['label']:>8} {r['n']:>3} {r['mean']:>12.6g} {r['variance']:>14.6g} {ps:>10} {pw:>10} "
+                  f"{r['change_percent']:>9.2f}")
+    return 0
+
+
+def _pick_channel(img, name: str | None):
+    if name is None:
+        return img.first()
+    if name not in img.channels:
+        raise InputError("--channel", name, f"one of {list(img.channels)}")
+    return img.channels[name]
+
+
+def cmd_analyze_image(args) -> int:
+    from afm_lab.analysis.images import THESIS_THRESHOLD, sharpness_radius, trace_retrace_rms
+    from afm_lab.analysis.io_images import load_image
+
+    img = load_image(args.file)
+    threshold = THESIS_THRESHOLD if args.threshold is None else args.threshold
+    if not math.isfinite(threshold):
+        raise InputError("--threshold", args.threshold, "a finite number")
+    pair = None
+    if args.retrace:
+        pair = (_pick_channel(img, args.channel), load_image(args.retrace).first())
+    elif args.channel is None:
+        pair = img.trace_retrace()
+    main_image = pair[0] if pair is not None else _pick_channel(img, args.channel)
+    out = {"sharpness_radius": sharpness_radius(main_image, threshold=threshold)}
+    if pair is not None:
+        out["trace_retrace_rms"] = trace_retrace_rms(pair[0], pair[1], flip_retrace=args.flip_retrace)[0]
+    if args.json:
+        emit_json(out)
+    else:
+        print(f"sharpness radius: {out['sharpness_radius']:.5f} (normalized frequency)")
+        if "trace_retrace_rms" in out:
+            print(f"trace-retrace RMS: {out['trace_retrace_rms']:.6g}")
+    return 0
+
+
+def cmd_runs_show(args) -> int:
+    from afm_lab.runfile import open_run
+
+    run = open_run(args.file)
+    out = run.summary()
+    if args.settings:
+        out["settings"] = run.settings
+    if args.json:
+        emit_json(out)
+    else:
+        print(f"{out['path']}  run {out['run_id']}  afm_lab {out['software_version']}  "
+              f"{'complete' if out['complete'] else 'INCOMPLETE'}")
+        print(f"created {out['created_utc']}  finished {out['finished_utc'] or '-'}")
+        if out["note"]:
+            print(f"note: {out['note']}")
+        print(f"settings: {', '.join(out['settings_sections']) or '-'}")
+        for r in out["records"]:
+            print(f"record {r['name']}: {r['n_samples']} samples at {r['sample_rate_hz']:g} Hz "
+                  f"({r['duration_s'] * 1e3:.3f} ms), range {r['vertical_range_vpp']:g} Vpp")
+        for t in out["tables"]:
+            print(f"table {t['name']}: {t['n_rows']} rows, columns {', '.join(t['columns'])}")
+        if out["results"]:
+            print(f"results: {', '.join(out['results'])}")
+    return 0
+
+
+def cmd_runs_export(args) -> int:
+    from afm_lab.runfile import export_text, open_run
+
+    out_path = Path(args.out)
+    if out_path.exists():
+        raise InputError("out", str(out_path), "a file name that does not exist yet", "refusing to overwrite")
+    run = open_run(args.file)
+    rec = run.record(args.record)
+    written = export_text(rec, out_path)
+    if args.json:
+        emit_json({"file": str(written), "n_samples": rec.n_samples, "sample_rate_hz": rec.sample_rate_hz})
+    else:
+        print(f"wrote {rec.n_samples} values to {written} (sample rate {rec.sample_rate_hz:g} Hz)")
+    return 0
