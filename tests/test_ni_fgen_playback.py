@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 from afm_lab.fgen_script import parse_script
 from afm_lab.instruments.ni_fgen_playback import PlaybackLog, finished_at, playing_at
 

@@ -154,3 +154,14 @@ def test_module_level_names_exist():
     real_info = niscope.waveform_info.WaveformInfo()
     for field in ("samples", "x_increment", "relative_initial_x", "absolute_initial_x", "channel", "record"):
         assert hasattr(real_info, field) and hasattr(fake_niscope.WaveformInfo(), field)
+
+
+def test_backends_import_the_drivers_lazily():
+    import subprocess
+    import sys
+
+    code = ("import sys, afm_lab.instruments.ni_fgen, afm_lab.instruments.ni_scope, "
+            "afm_lab.instruments.ni_daq; "
+            "print(sorted(m for m in ('nifgen', 'niscope', 'nidaqmx') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
