@@ -1,0 +1,167 @@
+"""Rig builders: the simulated rig (virtual AFM + simulated instruments) and a rig from
+settings that chooses ``sim``, ``ni`` or ``visa`` per instrument.
+
+Backends are imported lazily by module name, so a missing NI runtime or a VISA backend
+that is not installed only matters when it is chosen (``DriverMissing`` /
+``InstrumentError`` with one clear message) or listed (``backend_table``).
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+
+from afm_lab.clock import VirtualClock, WallClock
+from afm_lab.config.settings import INSTRUMENT_BACKENDS, RigSettings
+from afm_lab.errors import InstrumentError
+from afm_lab.instruments.base import Rig
+from afm_lab.instruments.sim_daq import SimDaq
+from afm_lab.instruments.sim_fgen import SimFgen
+from afm_lab.instruments.sim_positioner import SimPositioner
+from afm_lab.instruments.sim_scope import SimScope
+from afm_lab.sim.virtual_afm import VirtualAFM, VirtualAFMConfig
+
+#: (backend, instrument) -> (module, class, runtime name). Imported only when used.
+BACKEND_CLASSES = {
+    ("sim", "generator"): ("afm_lab.instruments.sim_fgen", "SimFgen", "virtual AFM"),
+    ("sim", "digitizer"): ("afm_lab.instruments.sim_scope", "SimScope", "virtual AFM"),
+    ("sim", "daq"): ("afm_lab.instruments.sim_daq", "SimDaq", "virtual AFM"),
+    ("sim", "positioner"): ("afm_lab.instruments.sim_positioner", "SimPositioner", "virtual AFM"),
+    ("ni", "generator"): ("afm_lab.instruments.ni_fgen", "NiFgen", "NI-FGEN"),
+    ("ni", "digitizer"): ("afm_lab.instruments.ni_scope", "NiScope", "NI-SCOPE"),
+    ("ni", "daq"): ("afm_lab.instruments.ni_daq", "NiDaq", "NI-DAQmx"),
+    ("visa", "generator"): ("afm_lab.instruments.visa_awg", "VisaAwg", "VISA (pyvisa)"),
+    ("visa", "digitizer"): ("afm_lab.instruments.visa_scope", "VisaScope", "VISA (pyvisa)"),
+}
+
+
+def build_sim_rig(*, clock=None, seed: int = 0, config: VirtualAFMConfig | None = None) -> Rig:
+    """A complete simulated rig: ``VirtualAFM`` plant, ``SimFgen``, ``SimScope``,
+    ``SimDaq`` and ``SimPositioner`` sharing one clock (``VirtualClock`` by default).
+
+    ``seed`` seeds the plant's noise when ``config`` is None (a given ``config`` keeps its
+    own ``seed``). ``rig.plant`` is the ``VirtualAFM`` (ground truth only).
+    """
+    clock = clock if clock is not None else VirtualClock()
+    cfg = config if config is not None else VirtualAFMConfig(seed=seed)
+    plant = VirtualAFM(cfg, clock)
+    return Rig(
+        generator=SimFgen(plant),
+        digitizer=SimScope(plant),
+        daq=SimDaq(plant),
+        clock=clock,
+        backend="sim",
+        plant=plant,
+        positioner=SimPositioner(plant),
+    )
+
+
+def _import_backend(backend: str, instrument: str):
+    module_name, class_name, runtime = BACKEND_CLASSES[(backend, instrument)]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name != module_name:
+            raise
+        raise InstrumentError(
+            f"the {backend} backend for the {instrument} ({module_name}) is not part of this "
+            f"installation; run with --backend sim to use the virtual AFM") from None
+    return getattr(module, class_name)
+
+
+def build_rig(settings: RigSettings | None = None, clock=None) -> Rig:
+    """The rig the settings describe. Simulated instruments share one ``VirtualAFM``
+    (config from ``settings.plant``); hardware ones open their resource (``ni``, ``visa``).
+
+    The clock is ``clock`` if given, else ``VirtualClock`` for ``settings.clock ==
+    "virtual"`` (only allowed when every instrument is simulated) and ``WallClock``
+    otherwise. Raises ``DriverMissing`` (no NI runtime) or ``InstrumentError``; anything
+    already opened is closed again first.
+    """
+    settings = settings if settings is not None else RigSettings()
+    settings.validate()
+    if clock is None:
+        virtual = settings.clock == "virtual" and settings.all_sim
+        clock = VirtualClock() if virtual else WallClock()
+    plant = None
+    if any(getattr(settings, n).backend == "sim" for n in INSTRUMENT_BACKENDS):
+        plant = VirtualAFM(settings.plant_config(), clock)
+    opened: dict[str, object] = {}
+    try:
+        for name in INSTRUMENT_BACKENDS:
+            inst = getattr(settings, name)
+            resource = inst.resource_for(name)
+            if inst.backend == "sim":
+                cls = _import_backend("sim", name)
+                opened[name] = cls(plant, resource=resource)
+            elif inst.backend == "ni":
+                cls = _import_backend("ni", name)
+                kwargs = {"clock": clock} if name == "generator" else {}
+                opened[name] = cls(resource, dict(inst.options), **kwargs)
+            else:
+                cls = _import_backend("visa", name)
+                opened[name] = cls(resource, **dict(inst.options))
+    except BaseException:
+        for obj in opened.values():
+            try:
+                obj.close()
+            except Exception:  # noqa: BLE001 - the first error is the one to report
+                pass
+        raise
+    backends = {getattr(settings, n).backend for n in INSTRUMENT_BACKENDS}
+    label = backends.pop() if len(backends) == 1 else ", ".join(
+        f"{n}={getattr(settings, n).backend}" for n in INSTRUMENT_BACKENDS)
+    return Rig(
+        generator=opened["generator"],
+        digitizer=opened["digitizer"],
+        daq=opened["daq"],
+        clock=clock,
+        backend=label,
+        plant=plant,
+        positioner=SimPositioner(plant) if plant is not None else None,
+    )
+
+
+def _runtime_status(backend: str, module_name: str) -> tuple[bool, bool, str]:
+    """(importable, runtime_present, detail) without opening anything."""
+    if backend == "sim":
+        return True, True, "always available"
+    if importlib.util.find_spec(module_name) is None:
+        if backend == "visa":
+            ok = importlib.util.find_spec("pyvisa") is not None
+            return False, ok, "backend module not installed" + ("; pyvisa present" if ok else "")
+        return False, False, "backend module not installed"
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as exc:  # noqa: BLE001 - report, never crash the listing
+        return False, False, f"import failed: {exc}"
+    probe = getattr(module, "runtime_present", None)
+    if probe is not None:
+        try:
+            ok = bool(probe())
+        except Exception as exc:  # noqa: BLE001
+            return True, False, f"runtime check failed: {exc}"
+        return True, ok, "runtime found" if ok else "driver runtime not found"
+    if backend == "visa":
+        ok = importlib.util.find_spec("pyvisa") is not None
+        return True, ok, "pyvisa importable" if ok else "pyvisa not installed"
+    return True, False, "no runtime check"
+
+
+def backend_table() -> list[dict]:
+    """One row per (backend, instrument): ``backend``, ``instrument``, ``module``,
+    ``class``, ``runtime``, ``importable``, ``runtime_present``, ``detail``."""
+    rows = []
+    for (backend, instrument), (module_name, class_name, runtime) in BACKEND_CLASSES.items():
+        importable, present, detail = _runtime_status(backend, module_name)
+        rows.append({
+            "backend": backend,
+            "instrument": instrument,
+            "module": module_name,
+            "class": class_name,
+            "runtime": runtime,
+            "importable": importable,
+            "runtime_present": present,
+            "detail": detail,
+        })
+    return rows

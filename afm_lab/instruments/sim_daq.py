@@ -1,0 +1,89 @@
+"""Simulated multifunction DAQ (NI PXI-6221 rules) wired to the virtual AFM.
+
+``"ai0"`` reads the Nanoscope RMS error signal; ``"ao0"`` writes the Z command (volts
+before the x50 high-voltage amplifier). Both are +/-10 V; writing outside the output range
+raises ``LimitExceeded`` before anything changes. With the plant's ``quantize`` flag on,
+both directions are rounded to 16-bit codes (section 3.3.1, eq. 16); reads are clipped at
+the input range.
+"""
+
+from __future__ import annotations
+
+import math
+
+from afm_lab.config.limits import DAQ_6221, DaqLimits
+from afm_lab.errors import LimitExceeded, NotConnected
+from afm_lab.instruments.base import ERROR_SIGNAL_CHANNEL, Z_COMMAND_CHANNEL
+
+
+def quantize_v(value_v: float, lo_v: float, hi_v: float, bits: int) -> float:
+    """Round a voltage to the nearest code of a ``bits`` converter spanning [lo, hi]."""
+    codes = 2**bits - 1
+    step = (hi_v - lo_v) / codes
+    code = min(max(round((value_v - lo_v) / step), 0), codes)
+    return lo_v + code * step
+
+
+class SimDaq:
+    """``AnalogIO`` backed by a ``VirtualAFM`` plant."""
+
+    def __init__(self, plant, resource: str = "sim-daq", limits: DaqLimits = DAQ_6221) -> None:
+        self.plant = plant
+        self.resource = resource
+        self._limits = limits
+        self._ai_range = (-max(limits.ai_ranges_v), max(limits.ai_ranges_v))
+        self._ao_range = (limits.ao_min_v, limits.ao_max_v)
+        self._ao_v = {Z_COMMAND_CHANNEL: 0.0}
+        self._open = True
+
+    def _check_open(self) -> None:
+        if not self._open:
+            raise NotConnected(f"DAQ {self.resource!r} is closed")
+
+    def input_channels(self) -> list[str]:
+        return [ERROR_SIGNAL_CHANNEL]
+
+    def output_channels(self) -> list[str]:
+        return [Z_COMMAND_CHANNEL]
+
+    def input_range_v(self, channel: str) -> tuple[float, float]:
+        self._check_channel(channel, self.input_channels())
+        return self._ai_range
+
+    def output_range_v(self, channel: str) -> tuple[float, float]:
+        self._check_channel(channel, self.output_channels())
+        return self._ao_range
+
+    @staticmethod
+    def _check_channel(channel: str, allowed: list[str]) -> None:
+        if channel not in allowed:
+            raise LimitExceeded("channel", channel, f"one of {allowed}")
+
+    def read(self, channel: str) -> float:
+        """One sample of the error signal, volts."""
+        self._check_open()
+        self._check_channel(channel, self.input_channels())
+        lo, hi = self._ai_range
+        value = min(max(self.plant.error_signal_v(), lo), hi)
+        if self.plant.config.quantize:
+            value = quantize_v(value, lo, hi, self._limits.resolution_bits)
+        return float(value)
+
+    def write(self, channel: str, value_v: float) -> None:
+        """Set the Z command (volts, before the amplifier)."""
+        self._check_open()
+        self._check_channel(channel, self.output_channels())
+        lo, hi = self._ao_range
+        if not (math.isfinite(value_v) and lo <= value_v <= hi):
+            raise LimitExceeded("value_v", value_v, f"{lo:g} <= V <= {hi:g} on {channel}")
+        if self.plant.config.quantize:
+            value_v = quantize_v(value_v, lo, hi, self._limits.resolution_bits)
+        self.plant.set_z_command_v(float(value_v))
+        self._ao_v[channel] = float(value_v)
+
+    def output_v(self, channel: str = Z_COMMAND_CHANNEL) -> float:
+        """Last value written to an output (after quantization), volts."""
+        return self._ao_v[channel]
+
+    def close(self) -> None:
+        self._open = False

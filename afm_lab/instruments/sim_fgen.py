@@ -1,0 +1,230 @@
+"""Simulated arbitrary waveform generator (NI PXI-5421 rules) feeding the virtual AFM.
+
+Rules enforced, each raising ``LimitExceeded`` BEFORE any state changes:
+samples outside [-1, 1] or not finite; a length off the waveform quantum or below the
+minimum; the sum of stored waveforms above the memory; overwriting or deleting the
+waveform being generated (or deleting one the running script uses); a script that
+generates a waveform not written; configuring while running; a sample rate outside
+(0, max]; a gain outside (0, output limit]. Script text that does not parse raises
+``ScriptSyntaxError`` (an ``InputError``) with the line number.
+
+Burst semantics come from ``afm_lab.sim.fgen_player``: a software script trigger takes
+effect at the end of the current record, so switching is phase continuous.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from afm_lab.config.limits import FGEN_5421, FgenLimits
+from afm_lab.errors import LimitExceeded, NotConnected
+from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Script, parse_scripts, waveform_names
+from afm_lab.instruments.base import GeneratorCapabilities
+from afm_lab.sim.fgen_player import FgenPlayer
+
+#: Waveforms the simulated card stores at once.
+MAX_WAVEFORMS = 64
+
+
+class _WaveTable(dict):
+    """name -> samples, keyed case-insensitively (names are case-insensitive on the card)."""
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return dict.__getitem__(self, name.lower())
+
+    def __contains__(self, name) -> bool:
+        return isinstance(name, str) and dict.__contains__(self, name.lower())
+
+
+class SimFgen:
+    """``WaveformGenerator`` backed by a ``VirtualAFM`` plant."""
+
+    capabilities = GeneratorCapabilities(
+        scripting=True,
+        phase_continuous_switching=True,
+        script_triggers=SCRIPT_TRIGGER_COUNT,
+        max_waveforms=MAX_WAVEFORMS,
+        notes="simulated PXI-5421 (virtual AFM)",
+    )
+
+    def __init__(self, plant, resource: str = "sim-fgen", limits: FgenLimits = FGEN_5421,
+                 memory_samples: int | None = None) -> None:
+        self.plant = plant
+        self.resource = resource
+        self._limits = limits
+        self._memory = int(memory_samples if memory_samples is not None else limits.memory_samples)
+        self._fs = limits.max_sample_rate_hz
+        self._gain_v = 1.0
+        self._waveforms = _WaveTable()  # lower-case name -> samples
+        self._names: dict[str, str] = {}  # lower-case name -> name as written
+        self._scripts: dict[str, Script] = {}
+        self._running_script: Script | None = None
+        self._open = True
+
+    # ------------------------------------------------------------------ limits
+    def max_sample_rate_hz(self) -> float:
+        return self._limits.max_sample_rate_hz
+
+    def memory_samples(self) -> int:
+        return self._memory
+
+    def waveform_quantum_samples(self) -> int:
+        return self._limits.waveform_quantum_samples
+
+    def min_waveform_samples(self) -> int:
+        return self._limits.min_waveform_samples
+
+    def output_limit_v(self) -> float:
+        return self._limits.output_limit_v
+
+    def memory_used_samples(self) -> int:
+        """Samples taken by the stored waveforms."""
+        return sum(len(w) for w in self._waveforms.values())
+
+    # ------------------------------------------------------------------ helpers
+    def _check_open(self) -> None:
+        if not self._open:
+            raise NotConnected(f"generator {self.resource!r} is closed")
+
+    def _check_stopped(self, what: str) -> None:
+        if self.is_running():
+            raise LimitExceeded(what, "while generating", "abort the generation first")
+
+    # ------------------------------------------------------------------ configuration
+    def configure(self, sample_rate_hz: float, gain_v: float) -> None:
+        """Sample rate (Hz) and gain (peak volts of a full-scale sample); stopped only."""
+        self._check_open()
+        fs, gain = float(sample_rate_hz), float(gain_v)
+        if not (math.isfinite(fs) and 0 < fs <= self._limits.max_sample_rate_hz):
+            raise LimitExceeded("sample_rate_hz", sample_rate_hz,
+                                f"0 < fs <= {self._limits.max_sample_rate_hz:g} Hz")
+        if not (math.isfinite(gain) and 0 < gain <= self._limits.output_limit_v):
+            raise LimitExceeded("gain_v", gain_v, f"0 < gain <= {self._limits.output_limit_v:g} V")
+        self._check_stopped("configure")
+        self._fs, self._gain_v = fs, gain
+
+    def sample_rate_hz(self) -> float:
+        return self._fs
+
+    def gain_v(self) -> float:
+        return self._gain_v
+
+    # ------------------------------------------------------------------ waveforms
+    def write_waveform(self, name: str, samples_norm) -> None:
+        """Store a named waveform (normalized samples)."""
+        self._check_open()
+        if not (isinstance(name, str) and name.isidentifier()):
+            raise LimitExceeded("name", name, "a waveform name is an identifier")
+        data = np.array(samples_norm, dtype=np.float64).ravel()
+        n = data.size
+        q, n_min = self._limits.waveform_quantum_samples, self._limits.min_waveform_samples
+        if n < n_min:
+            raise LimitExceeded("samples", n, f">= {n_min} samples")
+        if n % q:
+            raise LimitExceeded("samples", n, f"a multiple of {q} samples")
+        if not np.all(np.isfinite(data)) or np.max(np.abs(data)) > 1.0:
+            bad = float(np.nanmax(np.abs(np.where(np.isfinite(data), data, np.inf))))
+            raise LimitExceeded("samples_norm", bad, "every sample in [-1, 1] (normalized data)")
+        key = name.lower()
+        used = self.memory_used_samples() - (len(self._waveforms[key]) if key in self._waveforms else 0)
+        if used + n > self._memory:
+            raise LimitExceeded("samples", n, f"memory: {self._memory - used} samples free "
+                                f"of {self._memory}")
+        if key not in self._waveforms and len(self._waveforms) >= MAX_WAVEFORMS:
+            raise LimitExceeded("waveforms", len(self._waveforms) + 1, f"<= {MAX_WAVEFORMS} stored")
+        if key == (self.playing() or "").lower():
+            raise LimitExceeded("name", name, "cannot overwrite the waveform being generated")
+        data.setflags(write=False)
+        with self.plant.lock:
+            self.plant.sync()
+            dict.__setitem__(self._waveforms, key, data)
+            self._names[key] = name
+
+    def delete_waveform(self, name: str) -> None:
+        self._check_open()
+        if name not in self._waveforms:
+            raise LimitExceeded("name", name, f"a written waveform ({self.waveform_names()})")
+        key = name.lower()
+        if self._running_script is not None and key in {n.lower() for n in waveform_names(self._running_script)}:
+            raise LimitExceeded("name", name, "the running script uses this waveform")
+        with self.plant.lock:
+            self.plant.sync()
+            dict.__delitem__(self._waveforms, key)
+            del self._names[key]
+
+    def waveform_names(self) -> list[str]:
+        return sorted(self._names.values())
+
+    def waveform(self, name: str) -> np.ndarray:
+        """The stored samples of a waveform (read-only array)."""
+        return self._waveforms[name]
+
+    # ------------------------------------------------------------------ scripts
+    def write_script(self, text: str) -> None:
+        """Store every ``script ... end script`` block of ``text``; each may generate only
+        written waveforms."""
+        self._check_open()
+        scripts = parse_scripts(text)
+        for script in scripts:
+            missing = sorted(n for n in waveform_names(script) if n not in self._waveforms)
+            if missing:
+                raise LimitExceeded("script", script.name,
+                                    f"generates only written waveforms (not written: {', '.join(missing)})")
+            if self._running_script is not None and script.name == self._running_script.name:
+                raise LimitExceeded("script", script.name, "cannot overwrite the running script")
+        for script in scripts:
+            self._scripts[script.name] = script
+
+    def script_names(self) -> list[str]:
+        return sorted(self._scripts)
+
+    # ------------------------------------------------------------------ run
+    def initiate(self, script_name: str | None = None) -> None:
+        """Start generating ``script_name`` (or the only stored script) now."""
+        self._check_open()
+        if self.is_running():
+            raise LimitExceeded("initiate", "while generating", "abort the generation first")
+        if script_name is None:
+            if len(self._scripts) != 1:
+                raise LimitExceeded("script_name", None, f"name one of {sorted(self._scripts)}")
+            script_name = next(iter(self._scripts))
+        if script_name not in self._scripts:
+            raise LimitExceeded("script_name", script_name, f"a written script ({sorted(self._scripts)})")
+        script = self._scripts[script_name]
+        missing = sorted(n for n in waveform_names(script) if n not in self._waveforms)
+        if missing:
+            raise LimitExceeded("script", script_name, f"waveforms deleted since: {', '.join(missing)}")
+        player = FgenPlayer(script, self._waveforms)
+        self.plant.start_generation(player, self._fs, self._gain_v)
+        self._running_script = script
+
+    def abort(self) -> None:
+        self._check_open()
+        if self._running_script is not None:
+            self.plant.stop_generation()
+        self._running_script = None
+
+    def send_script_trigger(self, index: int = 0) -> None:
+        """Software script trigger ``index``; takes effect at the end of the current record."""
+        self._check_open()
+        if not (isinstance(index, int) and 0 <= index < SCRIPT_TRIGGER_COUNT):
+            raise LimitExceeded("index", index, f"0 <= index < {SCRIPT_TRIGGER_COUNT}")
+        if not self.is_running():
+            raise LimitExceeded("send_script_trigger", "stopped", "initiate the generation first")
+        self.plant.send_trigger(index)
+
+    def playing(self) -> str | None:
+        if self._running_script is None:
+            return None
+        return self.plant.playing()
+
+    def is_running(self) -> bool:
+        return self._running_script is not None and self.plant.generating
+
+    def close(self) -> None:
+        if self._open and self._running_script is not None:
+            self.plant.stop_generation()
+        self._running_script = None
+        self._open = False

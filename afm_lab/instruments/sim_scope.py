@@ -1,0 +1,171 @@
+"""Simulated digitizer (NI PXI-5122 rules) recording the virtual AFM.
+
+Channel ``"0"`` is the photodiode (deflection / ``photodiode_nm_per_v``), channel ``"1"``
+the generator output (drive monitor). Rules enforced before any state change
+(``LimitExceeded``): sample rate in (0, 100 MS/s], record length in
+[1, ``SCOPE_5122.max_record_samples``], a vertical range from the card's list, fetch
+ranges inside the record. Samples are clipped at the vertical range and, when the plant's
+``quantize`` flag is on, rounded to 14-bit codes.
+
+Acquisition is asynchronous like the hardware: ``initiate`` (and, in ``software`` trigger
+mode, ``send_software_trigger``) fixes the record's start time t0 on the clock;
+``acquisition_status`` is ``in_progress`` until the clock passes the end of the window;
+``fetch`` waits on the clock (``sleep_until``; instant on a virtual clock) for the samples
+it asks for and raises ``InstrumentTimeout`` if they would not be ready in ``timeout_s``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from afm_lab.config.limits import SCOPE_5122, ScopeLimits
+from afm_lab.errors import InstrumentTimeout, LimitExceeded, NotConnected
+from afm_lab.instruments.base import Record
+from afm_lab.sim.virtual_afm import DRIVE_MONITOR_CHANNEL, PHOTODIODE_CHANNEL
+
+CHANNELS = (PHOTODIODE_CHANNEL, DRIVE_MONITOR_CHANNEL)
+
+
+class SimScope:
+    """``Digitizer`` backed by a ``VirtualAFM`` plant."""
+
+    def __init__(self, plant, resource: str = "sim-scope", limits: ScopeLimits = SCOPE_5122) -> None:
+        self.plant = plant
+        self.resource = resource
+        self._limits = limits
+        self._range_vpp = 4.0 if 4.0 in limits.vertical_ranges_vpp else limits.vertical_ranges_vpp[-1]
+        self._offset_v = 0.0
+        self._channel = PHOTODIODE_CHANNEL
+        self._fs = limits.default_sample_rate_hz
+        self._n = 1_000_000 if limits.max_record_samples >= 1_000_000 else limits.max_record_samples
+        self._trigger = "immediate"
+        self._armed = False
+        self._capture = None
+        self._open = True
+
+    # ------------------------------------------------------------------ limits
+    def max_sample_rate_hz(self) -> float:
+        return self._limits.max_sample_rate_hz
+
+    def max_record_samples(self) -> int:
+        return self._limits.max_record_samples
+
+    def vertical_ranges_vpp(self) -> tuple[float, ...]:
+        return self._limits.vertical_ranges_vpp
+
+    def _check_open(self) -> None:
+        if not self._open:
+            raise NotConnected(f"digitizer {self.resource!r} is closed")
+
+    # ------------------------------------------------------------------ configuration
+    def configure_vertical(self, range_vpp: float, offset_v: float = 0.0, channel: str = "0") -> None:
+        """Vertical range (V peak-to-peak, one of the card's ranges), offset and the channel
+        to acquire (``"0"`` photodiode, ``"1"`` drive monitor)."""
+        self._check_open()
+        if range_vpp not in self._limits.vertical_ranges_vpp:
+            raise LimitExceeded("range_vpp", range_vpp, f"one of {self._limits.vertical_ranges_vpp} V")
+        if not (math.isfinite(offset_v) and abs(offset_v) <= range_vpp / 2):
+            raise LimitExceeded("offset_v", offset_v, f"|offset| <= {range_vpp / 2:g} V")
+        if str(channel) not in CHANNELS:
+            raise LimitExceeded("channel", channel, f"one of {CHANNELS}")
+        self._range_vpp, self._offset_v, self._channel = float(range_vpp), float(offset_v), str(channel)
+
+    def configure_horizontal(self, sample_rate_hz: float, record_samples: int) -> None:
+        self._check_open()
+        if not (math.isfinite(sample_rate_hz) and 0 < sample_rate_hz <= self._limits.max_sample_rate_hz):
+            raise LimitExceeded("sample_rate_hz", sample_rate_hz,
+                                f"0 < fs <= {self._limits.max_sample_rate_hz:g} Hz")
+        if not (int(record_samples) == record_samples and 1 <= record_samples <= self._limits.max_record_samples):
+            raise LimitExceeded("record_samples", record_samples,
+                                f"1 <= N <= {self._limits.max_record_samples} (record memory)")
+        self._fs, self._n = float(sample_rate_hz), int(record_samples)
+
+    def configure_trigger(self, mode: str = "immediate") -> None:
+        self._check_open()
+        if mode not in ("immediate", "software"):
+            raise LimitExceeded("mode", mode, "'immediate' or 'software'")
+        self._trigger = mode
+
+    def sample_rate_hz(self) -> float:
+        return self._fs
+
+    def record_samples(self) -> int:
+        return self._n
+
+    # ------------------------------------------------------------------ acquisition
+    def initiate(self) -> None:
+        """Arm; in immediate mode the record starts now."""
+        self._check_open()
+        self.plant.cancel_capture()
+        self._capture = None
+        self._armed = True
+        if self._trigger == "immediate":
+            self._start()
+
+    def send_software_trigger(self) -> None:
+        self._check_open()
+        if not self._armed or self._capture is not None:
+            raise LimitExceeded("send_software_trigger", "not armed", "initiate in software trigger mode first")
+        self._start()
+
+    def _start(self) -> None:
+        with self.plant.lock:
+            now = self.plant.clock.now()
+            self._capture = self.plant.start_capture(now, self._fs, self._n, self._channel)
+
+    def acquisition_status(self) -> str:
+        self._check_open()
+        if self._capture is None:
+            return "in_progress" if self._armed else "idle"
+        self.plant.sync()
+        return "complete" if self._capture.complete else "in_progress"
+
+    def fetch(self, offset_samples: int, num_samples: int, timeout_s: float = 5.0) -> np.ndarray:
+        """Volts of samples [offset, offset + num) of the current record."""
+        self._check_open()
+        cap = self._capture
+        if cap is None:
+            raise LimitExceeded("fetch", "no record", "initiate (and trigger) an acquisition first")
+        if not (0 <= offset_samples and num_samples >= 1 and offset_samples + num_samples <= cap.n_samples):
+            raise LimitExceeded("samples", (offset_samples, num_samples), f"inside the record of {cap.n_samples}")
+        need = offset_samples + num_samples
+        clock = self.plant.clock
+        t_ready = cap.sample_time_s(need - 1) + 1e-12
+        if t_ready > clock.now():
+            if t_ready - clock.now() > timeout_s:
+                raise InstrumentTimeout(
+                    f"fetch of {num_samples} samples at {offset_samples} needs "
+                    f"{t_ready - clock.now():.3g} s > timeout {timeout_s:g} s")
+            clock.sleep_until(t_ready)
+        self.plant.sync()
+        if cap.filled < need:
+            raise InstrumentTimeout(f"fetch: only {cap.filled} of {need} samples are ready")
+        return self._digitize(cap.volts[offset_samples:need])
+
+    def _digitize(self, volts: np.ndarray) -> np.ndarray:
+        lo = self._offset_v - self._range_vpp / 2
+        hi = self._offset_v + self._range_vpp / 2
+        out = np.clip(volts, lo, hi)
+        if self.plant.config.quantize:
+            lsb = self._range_vpp / 2**self._limits.resolution_bits
+            codes = np.clip(np.round((out - lo) / lsb), 0, 2**self._limits.resolution_bits - 1)
+            out = lo + codes * lsb
+        return out
+
+    def record_info(self) -> Record:
+        cap = self._capture
+        t0 = cap.t0_s if cap is not None else 0.0
+        return Record(np.zeros(0), self._fs, t0_s=t0, vertical_range_vpp=self._range_vpp,
+                      channel=self._channel, meta={"offset_v": self._offset_v, "resource": self.resource})
+
+    def abort(self) -> None:
+        self.plant.cancel_capture()
+        self._capture = None
+        self._armed = False
+
+    def close(self) -> None:
+        if self._open:
+            self.abort()
+        self._open = False

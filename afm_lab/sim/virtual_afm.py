@@ -1,0 +1,679 @@
+"""The virtual AFM: a cantilever driven by the simulated generator's actual sample stream,
+a Z piezo chain, a sample surface, a photodiode and the Nanoscope RMS error signal.
+
+The plant is *lazy*: it integrates up to ``clock.now()`` whenever an instrument reads or
+writes it (``sync()``), under one re-entrant lock, so any number of threads may share it.
+
+Time stepping (multi-rate), and what it approximates:
+
+* Digitizer windows are integrated sample by sample (every RK4 step, including any Z
+  change made inside the window): exact to the integrator's accuracy.
+* Outside a window, over a stretch where the drive repeats (the same waveform record
+  looping, a hold, or the generator off), the plant integrates whole drive periods from
+  its current state ("head") until the state changes by less than ``settle_tol_norm``
+  from one period to the next, then *skips* whole periods (the orbit is periodic, so the
+  state is carried over unchanged; the skip may be a fractional number of samples), and
+  finally integrates ``tail_periods`` periods with the real, time-varying gap so drift and
+  creep reach the state. The cantilever is never re-settled from scratch: a small Z change
+  converges within a few head periods.
+* Approximations, stated: (1) during a skip the gap is taken as frozen at its value at the
+  start of the skip; the tail then relaxes the state towards the orbit at the final gap by
+  ``exp(-pi * tail / Q)`` (0.6 at 16 periods, Q = 100): with 0.2 nm/s drift and a 30 ms
+  advance that leaves a lag of a few picometres, far below the 0.19 nm DAQ resolution;
+  (2) a transient not settled after ``max_settle_cycles`` is carried over the skip as is
+  (counted in ``unsettled_skips``); (3) over a skip the RMS converter moves exactly
+  (first-order exponential) towards the variance of the last head period; (4) the drive
+  between samples is linearly interpolated (the generator's reconstruction filter), and
+  the generator's own 16-bit DAC quantization is not modelled.
+
+Units: the cantilever state is normalized (lengths / A0 = ``model.free_amplitude_nm``,
+time * omega0); everything public is in nm, V, s and Hz.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.signal import lfilter
+
+from afm_lab.clock import VirtualClock
+from afm_lab.config.limits import Z_CHAIN
+from afm_lab.errors import InputError, InstrumentError
+from afm_lab.sim import stream_kernel as sk
+from afm_lab.sim.fgen_player import FgenPlayer
+from afm_lab.sim.linear import transfer_norm
+from afm_lab.sim.virtual_afm_config import SampleSurface, VirtualAFMConfig, demo_config  # noqa: F401
+
+#: Longest kernel call, samples: the gap (drift, creep) is linear inside one call.
+_CHUNK_SAMPLES = 1 << 16
+#: Relative size of a Fourier bin that counts as part of a waveform (finds the period).
+_BIN_THRESHOLD = 1e-4
+#: Digitizer channels of the virtual AFM.
+PHOTODIODE_CHANNEL = "0"
+DRIVE_MONITOR_CHANNEL = "1"
+
+
+def fundamental_period_samples(samples: np.ndarray, fallback: float) -> float:
+    """Period (samples) of a record holding an integer number of cycles K of its
+    fundamental: N / gcd(significant Fourier bins). A constant record returns
+    ``fallback``."""
+    n = len(samples)
+    spec = np.abs(np.fft.rfft(samples))[1:]
+    if n < 2 or spec.size == 0 or spec.max() <= 1e-12 * max(1.0, float(np.abs(samples).max())):
+        return float(fallback)
+    bins = np.nonzero(spec > _BIN_THRESHOLD * spec.max())[0] + 1
+    k = int(np.gcd.reduce(bins))
+    return n / k
+
+
+class Capture:
+    """One digitizer window being filled by the plant: ``n_samples`` at ``sample_rate_hz``
+    from ``t0_s`` on ``channel``. ``filled`` samples are ready in ``volts`` (analog volts
+    at the digitizer input, before the digitizer's own quantization)."""
+
+    def __init__(self, t0_s: float, sample_rate_hz: float, n_samples: int, channel: str,
+                 noise_v: np.ndarray | None, bandwidth_hz: float | None) -> None:
+        self.t0_s = float(t0_s)
+        self.sample_rate_hz = float(sample_rate_hz)
+        self.n_samples = int(n_samples)
+        self.channel = channel
+        self.x_norm = np.zeros(self.n_samples)
+        self.drive_norm = np.zeros(self.n_samples)
+        self.volts = np.zeros(self.n_samples)
+        self.computed = 0  # samples integrated
+        self.filled = 0  # samples converted to volts
+        self._noise = noise_v
+        self._lp = None
+        if bandwidth_hz is not None:
+            a = math.exp(-2.0 * math.pi * bandwidth_hz / self.sample_rate_hz)
+            self._lp = (np.array([1.0 - a]), np.array([1.0, -a]))
+        self._zi = None
+
+    @property
+    def t_end_s(self) -> float:
+        return self.t0_s + self.n_samples / self.sample_rate_hz
+
+    def sample_time_s(self, k: int) -> float:
+        return self.t0_s + k / self.sample_rate_hz
+
+    def convert(self, to_volts_x: float, to_volts_drive: float) -> None:
+        """Turn newly integrated samples into volts (band limit, then noise)."""
+        a, b = self.filled, self.computed
+        if b <= a:
+            return
+        if self.channel == DRIVE_MONITOR_CHANNEL:
+            self.volts[a:b] = self.drive_norm[a:b] * to_volts_drive
+        else:
+            seg = self.x_norm[a:b] * to_volts_x
+            if self._lp is not None:
+                if self._zi is None:
+                    self._zi = np.array([seg[0] * -self._lp[1][1]])
+                seg, self._zi = lfilter(self._lp[0], self._lp[1], seg, zi=self._zi)
+            if self._noise is not None:
+                seg = seg + self._noise[a:b]
+            self.volts[a:b] = seg
+        self.filled = b
+
+    @property
+    def complete(self) -> bool:
+        return self.filled >= self.n_samples
+
+
+@dataclass
+class _Generation:
+    player: FgenPlayer
+    sample_rate_hz: float
+    gain_v: float
+    t_start_s: float
+    pos_samples: float = 0.0
+
+
+@dataclass
+class _Run:
+    """A stretch of unchanging drive in "run coordinates": position 0 is the start of the
+    current record (or of the hold), positions in generator samples."""
+
+    samples: np.ndarray | None  # record samples, None for a constant hold
+    record_len: float  # samples per record (inf for a hold)
+    hold_value: float
+    next_value: float  # sample after the end of the run
+    run_end: float  # position where the run ends (inf: open-ended)
+    fs: float
+    t_origin_s: float  # time of position 0
+    period: float  # fundamental drive period, samples
+    drive_scale: float  # normalized force per normalized sample
+
+
+class VirtualAFM:
+    """The simulated microscope. See the module docstring for the time stepping.
+
+    Instruments call ``sync()`` (under ``lock``) before every read or write. Ground truth
+    for tests and reports: ``gap_nm()``, ``z_extension_nm()``, ``amplitude_nm()``,
+    ``free_amplitude_nm``, ``error_signal_v()``, ``error_setpoint_v`` (settable).
+    """
+
+    def __init__(self, config: VirtualAFMConfig | None = None, clock=None) -> None:
+        self.config = config if config is not None else VirtualAFMConfig()
+        self.clock = clock if clock is not None else VirtualClock()
+        self.lock = threading.RLock()
+        cfg = self.config
+        self._rng = np.random.default_rng(cfg.seed)
+        self._q = cfg.q_value
+        self._inv_q = 1.0 / self._q
+        self._omega0 = 2.0 * math.pi * cfg.resonance_hz
+        self._a0_nm = cfg.model.free_amplitude_nm
+        self._fp = cfg.model.force_params()
+        self._state = sk.new_state()
+        self._t = self.clock.now()
+        self._gen: _Generation | None = None
+        self._idle_fs = 100e6
+        self._capture: Capture | None = None
+        self._z_cmd_v = 0.0
+        self._creep_nm = 0.0
+        self._creep_t = self._t
+        self._coarse_nm = 0.0
+        self._offset_nm = 0.0  # set_gap_nm adjusts this (test set-up)
+        self._drift_rate = cfg.drift_nm_per_s
+        self._drift_nm = 0.0
+        self._drift_t = self._t
+        self._surface = cfg.surface
+        self._xy_nm = (0.0, 0.0)
+        self.error_setpoint_v = cfg.error_setpoint_v
+        self._period_cache: dict[int, tuple[np.ndarray, float]] = {}
+        self.skipped_periods = 0.0
+        self.unsettled_skips = 0
+        self.integrated_steps = 0
+
+    # ================================================================ public: time
+    def sync(self) -> None:
+        """Integrate the plant up to ``clock.now()``."""
+        with self.lock:
+            self._advance_to(self.clock.now())
+
+    @property
+    def time_s(self) -> float:
+        """Plant time (s): how far it has been integrated."""
+        return self._t
+
+    # ================================================================ Z chain and gap
+    def _piezo_v(self) -> float:
+        v = self._z_cmd_v * Z_CHAIN.hv_amplifier_gain
+        return min(max(v, Z_CHAIN.piezo_min_v), Z_CHAIN.piezo_max_v)
+
+    def _piezo_nm(self) -> float:
+        return self._piezo_v() * Z_CHAIN.piezo_sensitivity_nm_per_v
+
+    def _creep_at(self, t: float) -> float:
+        cfg = self.config
+        if cfg.creep_fraction == 0.0:
+            return 0.0
+        target = cfg.creep_fraction * self._piezo_nm()
+        return target + (self._creep_nm - target) * math.exp(-(t - self._creep_t) / cfg.creep_tau_s)
+
+    def _drift_at(self, t: float) -> float:
+        return self._drift_nm + self._drift_rate * (t - self._drift_t)
+
+    def _gap_nm_at(self, t: float) -> float:
+        top = self._piezo_nm() + self._creep_at(t) + self._drift_at(t) + self._coarse_nm
+        top += self._surface.height_at_nm(*self._xy_nm)
+        return self.config.initial_gap_nm + self._offset_nm - top
+
+    def _gap_norm_at(self, t: float) -> float:
+        return self._gap_nm_at(t) / self._a0_nm
+
+    @property
+    def z_saturated(self) -> bool:
+        """True when the Z command asks for more than the piezo's voltage range."""
+        v = self._z_cmd_v * Z_CHAIN.hv_amplifier_gain
+        return not (Z_CHAIN.piezo_min_v <= v <= Z_CHAIN.piezo_max_v)
+
+    def set_z_command_v(self, volts: float) -> None:
+        """DAQ Z command (volts before the x50 amplifier); takes effect now."""
+        with self.lock:
+            self.sync()
+            self._creep_nm = self._creep_at(self._t)
+            self._creep_t = self._t
+            self._z_cmd_v = float(volts)
+
+    @property
+    def z_command_v(self) -> float:
+        return self._z_cmd_v
+
+    def move_coarse_nm(self, delta_nm: float) -> None:
+        """Coarse positioner step; positive brings the sample towards the tip."""
+        if not math.isfinite(delta_nm):
+            raise InputError("delta_nm", delta_nm, "a finite number")
+        with self.lock:
+            self.sync()
+            self._coarse_nm += float(delta_nm)
+
+    @property
+    def coarse_nm(self) -> float:
+        return self._coarse_nm
+
+    def set_drift_nm_per_s(self, rate_nm_per_s: float) -> None:
+        """Thermal drift rate from now on (positive: sample moves towards the tip)."""
+        if not math.isfinite(rate_nm_per_s):
+            raise InputError("drift_nm_per_s", rate_nm_per_s, "a finite number")
+        with self.lock:
+            self.sync()
+            self._drift_nm = self._drift_at(self._t)
+            self._drift_t = self._t
+            self._drift_rate = float(rate_nm_per_s)
+
+    @property
+    def drift_nm_per_s(self) -> float:
+        return self._drift_rate
+
+    def set_surface(self, surface: SampleSurface) -> None:
+        """Replace the sample topography (takes effect now)."""
+        with self.lock:
+            self.sync()
+            self._surface = surface
+
+    def set_lateral_nm(self, x_nm: float, y_nm: float) -> None:
+        """Lateral tip position over the surface (the scanner's XY), nm."""
+        with self.lock:
+            self.sync()
+            self._xy_nm = (float(x_nm), float(y_nm))
+
+    def set_gap_nm(self, gap_nm: float) -> None:
+        """Test/demo set-up: shift the sample so the gap is ``gap_nm`` now (the Z command,
+        coarse position and drift keep their values)."""
+        if not math.isfinite(gap_nm):
+            raise InputError("gap_nm", gap_nm, "a finite number")
+        with self.lock:
+            self.sync()
+            self._offset_nm += float(gap_nm) - self._gap_nm_at(self._t)
+
+    # ================================================================ ground truth
+    def gap_nm(self) -> float:
+        """Tip-sample distance now: cantilever rest position above the surface, nm."""
+        with self.lock:
+            self.sync()
+            return self._gap_nm_at(self._t)
+
+    def z_extension_nm(self) -> float:
+        """Z piezo extension now (commanded after saturation, plus creep), nm."""
+        with self.lock:
+            self.sync()
+            return self._piezo_nm() + self._creep_at(self._t)
+
+    def deflection_nm(self) -> float:
+        """Instantaneous tip deflection now, nm."""
+        with self.lock:
+            self.sync()
+            return float(self._state[sk.ST_X] * self._a0_nm)
+
+    def error_signal_v(self) -> float:
+        """Nanoscope RMS error now: RMS photodiode AC volts minus ``error_setpoint_v``
+        (plus ``error_noise_v`` noise)."""
+        with self.lock:
+            self.sync()
+            err = self.rms_amplitude_v() - self.error_setpoint_v
+            if self.config.error_noise_v > 0:
+                err += self.config.error_noise_v * float(self._rng.standard_normal())
+            return err
+
+    def rms_amplitude_v(self) -> float:
+        """The RMS converter's output (photodiode AC RMS, V, with its time constant)."""
+        ms = max(float(self._state[sk.ST_MS]), 0.0)
+        return math.sqrt(ms) * self._a0_nm / self.config.photodiode_nm_per_v
+
+    @property
+    def free_amplitude_nm(self) -> float:
+        """Linear (far from the sample) steady amplitude of the drive now playing, nm:
+        first-harmonic drive volts x drive gain x |G(j beta)| / Q. 0 when not driving."""
+        with self.lock:
+            self.sync()
+            run = self._current_run(self._t + 1.0)
+            if run.samples is None:
+                return 0.0
+            n = len(run.samples)
+            cycles = n / run.period
+            coef = np.fft.rfft(run.samples)[int(round(cycles))] * 2.0 / n
+            beta = (cycles / n) * run.fs / self.config.resonance_hz
+            g = abs(transfer_norm(beta, self._q))
+            return float(abs(coef) * self._gen.gain_v * self.config.drive_gain_nm_per_v * g / self._q)
+
+    def amplitude_nm(self, settle: bool = True) -> float:
+        """First-harmonic amplitude (nm) of the steady orbit for the drive and gap now
+        (computed on a copy of the state; the plant is not changed)."""
+        return self.orbit(settle=settle)["amplitude_nm"]
+
+    def orbit(self, settle: bool = True) -> dict:
+        """Steady orbit for the drive and gap now, on a copy of the state: keys
+        ``amplitude_nm`` (first harmonic), ``peak_amplitude_nm`` (half peak-to-peak),
+        ``mean_nm``, ``min_gap_nm`` (closest tip approach), ``settled``."""
+        with self.lock:
+            self.sync()
+            state = self._state.copy()
+            run = self._current_run(self._t + 1.0)
+            gap = self._gap_norm_at(self._t)
+            settled = self._settle_copy(state, run, gap) if settle else False
+            n_out = 256
+            out_x = np.zeros(n_out)
+            out_d = np.zeros(n_out)
+            start = self._pos_now(run)
+            cap = (start, run.period / n_out, n_out)
+            self._span(run, state, start, start + run.period, sk.new_stats(), frozen_gap=gap, outputs=(out_x, out_d, cap))
+            c1 = np.fft.rfft(out_x)[1] * 2.0 / n_out
+            return {
+                "amplitude_nm": float(abs(c1) * self._a0_nm),
+                "peak_amplitude_nm": float((out_x.max() - out_x.min()) / 2 * self._a0_nm),
+                "mean_nm": float(out_x.mean() * self._a0_nm),
+                "min_gap_nm": float((out_x.min() + gap) * self._a0_nm),
+                "settled": bool(settled),
+            }
+
+    def settle_now(self) -> bool:
+        """Test/demo set-up: put the cantilever (and the RMS converter) on the steady
+        orbit of the drive and gap now, without moving time. Returns True if settled."""
+        with self.lock:
+            self.sync()
+            run = self._current_run(self._t + 1.0)
+            stats = sk.new_stats()
+            gap = self._gap_norm_at(self._t)
+            ok = self._settle_copy(self._state, run, gap, stats=stats)
+            n = max(stats[sk.SS_N], 1.0)
+            mean = stats[sk.SS_SUM_X] / n
+            self._state[sk.ST_DC] = mean
+            self._state[sk.ST_MS] = max(stats[sk.SS_SUM_XX] / n - mean * mean, 0.0)
+            return ok
+
+    def engage(self, amplitude_nm: float, step_nm: float = 1.0) -> float:
+        """Test/demo set-up: approach (on the high-amplitude branch) to the gap where the
+        steady amplitude is ``amplitude_nm``, settle there and return that gap (nm).
+        Raises InputError if the free amplitude is not above the target."""
+        with self.lock:
+            free = self.amplitude_nm()
+            if not (0 < amplitude_nm < free):
+                raise InputError("amplitude_nm", amplitude_nm, f"0 < A < free amplitude {free:.3g} nm")
+            gap = max(free * 1.5, 2.0)
+            self.set_gap_nm(gap)
+            self.settle_now()
+            hi = gap
+            while self.amplitude_nm() > amplitude_nm:
+                hi = gap
+                gap -= step_nm
+                self.set_gap_nm(gap)
+                self.settle_now()
+                if gap < -free:
+                    raise InstrumentError("virtual AFM: engage found no gap for that amplitude")
+            lo = gap
+            for _ in range(30):
+                mid = 0.5 * (lo + hi)
+                self.set_gap_nm(hi)
+                self.settle_now()
+                self.set_gap_nm(mid)
+                self.settle_now()
+                if self.amplitude_nm() > amplitude_nm:
+                    hi = mid
+                else:
+                    lo = mid
+                if hi - lo < 1e-4:
+                    break
+            self.set_gap_nm(hi)
+            self.settle_now()
+            return hi
+
+    # ================================================================ generator side
+    def start_generation(self, player: FgenPlayer, sample_rate_hz: float, gain_v: float) -> None:
+        """The simulated generator starts playing ``player`` now."""
+        with self.lock:
+            self.sync()
+            self._gen = _Generation(player, float(sample_rate_hz), float(gain_v), self._t)
+
+    def stop_generation(self, idle_sample_rate_hz: float | None = None) -> None:
+        """The generator stops now (output 0 V)."""
+        with self.lock:
+            self.sync()
+            if self._gen is not None:
+                self._idle_fs = self._gen.sample_rate_hz
+            if idle_sample_rate_hz:
+                self._idle_fs = float(idle_sample_rate_hz)
+            self._gen = None
+
+    def send_trigger(self, index: int) -> None:
+        """Software script trigger, latched now."""
+        with self.lock:
+            self.sync()
+            if self._gen is not None:
+                self._gen.player.latch(index)
+
+    def playing(self) -> str | None:
+        """Waveform being output now (None when stopped or holding)."""
+        with self.lock:
+            self.sync()
+            return self._gen.player.playing() if self._gen is not None else None
+
+    @property
+    def generating(self) -> bool:
+        return self._gen is not None
+
+    # ================================================================ digitizer side
+    def start_capture(self, t0_s: float, sample_rate_hz: float, n_samples: int,
+                      channel: str = PHOTODIODE_CHANNEL) -> Capture:
+        """Start filling a digitizer window that begins at ``t0_s`` (>= plant time)."""
+        if channel not in (PHOTODIODE_CHANNEL, DRIVE_MONITOR_CHANNEL):
+            raise InputError("channel", channel, f"'{PHOTODIODE_CHANNEL}' (photodiode) or "
+                             f"'{DRIVE_MONITOR_CHANNEL}' (drive monitor)")
+        with self.lock:
+            self.sync()
+            cfg = self.config
+            noise = None
+            if cfg.photodiode_noise_v > 0 and channel == PHOTODIODE_CHANNEL:
+                noise = cfg.photodiode_noise_v * self._rng.standard_normal(int(n_samples))
+            bw = cfg.photodiode_bandwidth_hz if channel == PHOTODIODE_CHANNEL else None
+            cap = Capture(max(t0_s, self._t), sample_rate_hz, n_samples, channel, noise, bw)
+            self._capture = cap
+            return cap
+
+    def cancel_capture(self) -> None:
+        with self.lock:
+            self._capture = None
+
+    def _convert(self, cap: Capture) -> None:
+        gain = self._gen.gain_v if self._gen is not None else 0.0
+        cap.convert(self._a0_nm / self.config.photodiode_nm_per_v, gain)
+
+    # ================================================================ integration
+    def _pos_now(self, run: _Run) -> float:
+        return (self._t - run.t_origin_s) * run.fs
+
+    def _current_run(self, t_limit: float) -> _Run:
+        """The drive from now on, as long as it does not change."""
+        res_samples = lambda fs: fs / self.config.resonance_hz  # noqa: E731
+        gen = self._gen
+        if gen is None:
+            fs = self._idle_fs
+            return _Run(None, math.inf, 0.0, 0.0, math.inf, fs, self._t, res_samples(fs), 0.0)
+        fs = gen.sample_rate_hz
+        scale = gen.gain_v * self.config.drive_gain_nm_per_v * self._inv_q / self._a0_nm
+        player = gen.player
+        it = player.item()
+        t_origin = self._t - it.offset / fs
+        run_end = it.offset + player.run_samples()
+        if it.kind != "record":
+            nxt = player.peek_next_value() if math.isfinite(run_end) else it.value
+            return _Run(None, math.inf, it.value, nxt, run_end, fs, t_origin, res_samples(fs), scale)
+        samples = it.samples
+        cached = self._period_cache.get(id(samples))
+        if cached is None or cached[0] is not samples:
+            period = fundamental_period_samples(samples, res_samples(fs))
+            self._period_cache[id(samples)] = (samples, period)
+        else:
+            period = cached[1]
+        nxt = player.peek_next_value() if math.isfinite(run_end) else float(samples[0])
+        return _Run(samples, float(len(samples)), it.value, nxt, run_end, fs, t_origin, period, scale)
+
+    def _advance_to(self, t_end: float) -> None:
+        while self._t < t_end:
+            run = self._current_run(t_end)
+            u = self._pos_now(run)
+            n_end = (t_end - self._t) * run.fs
+            n = min(run.run_end - u, n_end)
+            if n > 0:
+                self._play(run, u, u + n)
+            else:
+                n = max(run.run_end - u, 0.0)  # float residue at an item's end
+            if self._gen is not None:
+                self._gen.player.advance(max(n, 1e-12))
+                self._gen.pos_samples += n
+                self._t = self._gen.t_start_s + self._gen.pos_samples / self._gen.sample_rate_hz
+            else:
+                self._t += n / run.fs
+            if n >= n_end - 1e-9:
+                self._t = max(self._t, t_end)
+                break
+        if self._capture is not None:
+            self._convert(self._capture)
+
+    def _play(self, run: _Run, u_a: float, u_b: float) -> None:
+        """Integrate run positions [u_a, u_b): digitizer windows fully, the rest with
+        period skipping."""
+        u = u_a
+        while u < u_b - 1e-9:
+            cap = self._capture
+            if cap is not None and cap.computed < cap.n_samples:
+                p_next = (cap.sample_time_s(cap.computed) - run.t_origin_s) * run.fs
+                p_last = (cap.sample_time_s(cap.n_samples - 1) - run.t_origin_s) * run.fs
+                if p_next > u:
+                    stop = min(p_next, u_b)
+                    self._free(run, u, stop)
+                    u = stop
+                    continue
+                stop = min(p_last + 1e-6, u_b)
+                self._span(run, self._state, u, stop, sk.new_stats(), capture=cap)
+                u = stop
+                continue
+            self._free(run, u, u_b)
+            return
+
+    def _free(self, run: _Run, u_a: float, u_b: float) -> None:
+        cfg = self.config
+        p = run.period
+        tail = cfg.tail_periods
+        if u_b - u_a <= (tail + 2) * p:
+            self._span(run, self._state, u_a, u_b, sk.new_stats())
+            return
+        max_cycles = cfg.max_settle_cycles if cfg.max_settle_cycles is not None else 6 * self._q
+        head_max = max(1, int(math.ceil(max_cycles * (run.fs / cfg.resonance_hz) / p)))
+        u = u_a
+        converged = False
+        stats = sk.new_stats()
+        prev = self._state.copy()
+        for _ in range(head_max):
+            if u_b - u < (tail + 2) * p:
+                break
+            stats = sk.new_stats()
+            self._span(run, self._state, u, u + p, stats)
+            u += p
+            dx = abs(self._state[sk.ST_X] - prev[sk.ST_X]) + abs(self._state[sk.ST_V] - prev[sk.ST_V])
+            prev = self._state.copy()
+            if dx < cfg.settle_tol_norm:
+                converged = True
+                break
+        q = math.floor((u_b - u) / p) - tail
+        if q > 0 and stats[sk.SS_N] > 0:
+            dt = q * p / run.fs
+            n = stats[sk.SS_N]
+            mean = stats[sk.SS_SUM_X] / n
+            var = max(stats[sk.SS_SUM_XX] / n - mean * mean, 0.0)
+            st = self._state
+            st[sk.ST_DC] = mean + (st[sk.ST_DC] - mean) * math.exp(-dt / cfg.ac_coupling_tau_s)
+            st[sk.ST_MS] = var + (st[sk.ST_MS] - var) * math.exp(-dt / cfg.rms_tau_s)
+            u += q * p
+            self.skipped_periods += q
+            if not converged:
+                self.unsettled_skips += 1
+        self._span(run, self._state, u, u_b, sk.new_stats())
+
+    def _settle_copy(self, state, run: _Run, gap_norm: float, stats=None) -> bool:
+        """Integrate whole periods on ``state`` (in place) at a frozen gap until settled."""
+        cfg = self.config
+        p = run.period
+        max_cycles = cfg.max_settle_cycles if cfg.max_settle_cycles is not None else 6 * self._q
+        head_max = max(2, int(math.ceil(max_cycles * (run.fs / cfg.resonance_hz) / p)))
+        u = self._pos_now(run)
+        prev = state.copy()
+        for _ in range(head_max):
+            st = sk.new_stats()
+            self._span(run, state, u, u + p, st, frozen_gap=gap_norm)
+            # Whole periods return to the same drive phase: keep the start position.
+            dx = abs(state[sk.ST_X] - prev[sk.ST_X]) + abs(state[sk.ST_V] - prev[sk.ST_V])
+            prev = state.copy()
+            if stats is not None:
+                stats[:] = st
+            if dx < cfg.settle_tol_norm:
+                return True
+        return False
+
+    def _span(self, run: _Run, state, u_a: float, u_b: float, stats, capture: Capture | None = None,
+              frozen_gap: float | None = None, outputs=None) -> None:
+        """Integrate [u_a, u_b) every step, split at record ends and into chunks."""
+        fs = run.fs
+        hs = self._omega0 / fs  # normalized time per sample
+        cfg = self.config
+        u = u_a
+        if capture is not None:
+            k_first = capture.computed
+        else:
+            k_first = 0
+        while u < u_b - 1e-9:
+            if math.isfinite(run.record_len):
+                r = math.floor((u + 1e-9) / run.record_len)
+                rec0 = r * run.record_len
+                stop = min(u_b, rec0 + run.record_len, u + _CHUNK_SAMPLES)
+            else:
+                rec0 = 0.0
+                stop = min(u_b, u + _CHUNK_SAMPLES)
+            length = stop - u
+            n_steps = max(1, int(math.ceil(length * hs / cfg.max_step_norm - 1e-9)))
+            du = length / n_steps
+            h = du * hs
+            if frozen_gap is not None:
+                g0, g1 = frozen_gap, frozen_gap
+            else:
+                g0 = self._gap_norm_at(run.t_origin_s + u / fs)
+                g1 = self._gap_norm_at(run.t_origin_s + stop / fs)
+            if run.samples is not None:
+                drive, n_drive = run.samples, len(run.samples)
+                at_end = abs(stop - (rec0 + run.record_len)) < 1e-6
+                nxt = run.next_value if (at_end and stop >= run.run_end - 1e-6) else float(run.samples[0])
+            else:
+                drive, n_drive, nxt = _EMPTY, 0, run.next_value
+            dt_step = du / fs
+            a_dc = -math.expm1(-dt_step / cfg.ac_coupling_tau_s)
+            a_ms = -math.expm1(-dt_step / cfg.rms_tau_s)
+            if capture is not None:
+                out_x, out_d = capture.x_norm, capture.drive_norm
+                count = capture.n_samples
+                pos0 = (capture.t0_s - (run.t_origin_s + rec0 / fs)) * fs
+                dpos = fs / capture.sample_rate_hz
+            elif outputs is not None:
+                out_x, out_d, (p0, dp, count) = outputs
+                pos0 = p0 - rec0
+                dpos = dp
+            else:
+                out_x, out_d, count, pos0, dpos = _EMPTY, _EMPTY, 0, 0.0, 1.0
+            saved = state.copy()
+            k = sk.integrate_stream(state, drive, n_drive, nxt, run.hold_value, run.drive_scale,
+                                    u - rec0, du, n_steps, h, self._inv_q, g0, (g1 - g0) / n_steps,
+                                    self._fp, a_dc, a_ms, out_x, out_d, k_first, count, pos0, dpos, stats)
+            if not (math.isfinite(state[0]) and math.isfinite(state[1])):
+                state[:] = saved
+                raise InstrumentError(
+                    f"virtual AFM: integration diverged at gap {g0 * self._a0_nm:.3g} nm "
+                    "(tip driven far into the sample)")
+            self.integrated_steps += n_steps
+            k_first = k
+            if capture is not None:
+                capture.computed = k
+            u = stop
+
+
+_EMPTY = np.zeros(1)

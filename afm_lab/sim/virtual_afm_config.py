@@ -1,0 +1,182 @@
+"""Settings of the virtual AFM (``VirtualAFMConfig``) and the sample surface model.
+
+Every imperfection (photodiode noise and band limit, thermal drift, piezo creep, DAQ and
+digitizer quantization, error-signal noise) is an explicit field, OFF by default so unit
+tests see the ideal instrument; ``demo_config()`` switches them on with thesis-like values.
+Random numbers come from one ``numpy.random.Generator`` seeded with ``seed``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from afm_lab.config.limits import LAB
+from afm_lab.errors import InputError
+from afm_lab.sim.params import THESIS_MODEL, CantileverModel
+
+SURFACE_KINDS = ("flat", "step", "map")
+
+
+@dataclass(frozen=True)
+class SampleSurface:
+    """Sample topography under the tip: height (nm, positive = towards the tip) at the
+    lateral position (x_nm, y_nm).
+
+    ``flat``: constant ``height_nm``. ``step``: ``height_nm`` for x < ``step_x_nm`` and
+    ``height_nm + step_height_nm`` beyond. ``map``: a 2-D array ``height_map_nm[iy, ix]``
+    with pixel size ``pixel_nm`` (origin at pixel 0), bilinear between pixels, clamped at
+    the edges.
+    """
+
+    kind: str = "flat"
+    height_nm: float = 0.0
+    step_x_nm: float = 0.0
+    step_height_nm: float = 0.0
+    height_map_nm: np.ndarray | None = field(default=None, compare=False, repr=False)
+    pixel_nm: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in SURFACE_KINDS:
+            raise InputError("surface.kind", self.kind, f"one of {SURFACE_KINDS}")
+        if self.kind == "map":
+            if self.height_map_nm is None or np.ndim(self.height_map_nm) != 2:
+                raise InputError("surface.height_map_nm", None, "a 2-D array of heights in nm")
+            if not self.pixel_nm > 0:
+                raise InputError("surface.pixel_nm", self.pixel_nm, "> 0")
+
+    def height_at_nm(self, x_nm: float, y_nm: float) -> float:
+        """Surface height (nm) at the lateral position."""
+        if self.kind == "flat":
+            return float(self.height_nm)
+        if self.kind == "step":
+            return float(self.height_nm + (self.step_height_nm if x_nm >= self.step_x_nm else 0.0))
+        hm = np.asarray(self.height_map_nm, dtype=float)
+        ny, nx = hm.shape
+        fx = min(max(x_nm / self.pixel_nm, 0.0), nx - 1.0)
+        fy = min(max(y_nm / self.pixel_nm, 0.0), ny - 1.0)
+        ix, iy = min(int(fx), nx - 2) if nx > 1 else 0, min(int(fy), ny - 2) if ny > 1 else 0
+        tx, ty = fx - ix, fy - iy
+        ix1, iy1 = min(ix + 1, nx - 1), min(iy + 1, ny - 1)
+        top = hm[iy, ix] * (1 - tx) + hm[iy, ix1] * tx
+        bot = hm[iy1, ix] * (1 - tx) + hm[iy1, ix1] * tx
+        return float(top * (1 - ty) + bot * ty + self.height_nm)
+
+
+@dataclass(frozen=True)
+class VirtualAFMConfig:
+    """Everything that defines one virtual microscope. Units are in the names.
+
+    * ``model``: cantilever and tip-sample force (its ``free_amplitude_nm`` is the
+      normalization length A0 of the kernels and of the force constants, not the drive).
+    * ``resonance_hz`` and ``q`` (None: ``model.q``) set omega0 and the damping.
+    * ``drive_gain_nm_per_v``: free amplitude per generator volt AT RESONANCE.
+    * ``photodiode_nm_per_v``: deflection per photodiode volt.
+    * ``initial_gap_nm``: tip rest position above the surface with Z = 0 V, coarse 0.
+    * ``error_setpoint_v``: the Nanoscope amplitude setpoint (RMS volts).
+    * ``rms_tau_s``: time constant of the RMS converter's averaging; ``ac_coupling_tau_s``
+      the high-pass that removes the mean deflection before squaring.
+    * Imperfections (all off by default): ``drift_nm_per_s`` (sample moves towards the tip
+      at this rate when positive), ``creep_fraction`` and ``creep_tau_s`` (after a Z
+      change the piezo keeps moving by this fraction of it, first order), photodiode
+      ``photodiode_noise_v`` (white, RMS per digitizer sample) and
+      ``photodiode_bandwidth_hz`` (one-pole low-pass; None = unlimited),
+      ``error_noise_v`` (RMS on every error-signal read), ``quantize`` (16-bit DAQ,
+      14-bit digitizer codes; clipping at the ranges always applies).
+    * Numerics: ``max_step_norm`` (largest RK4 step, normalized time),
+      ``settle_tol_norm`` (per-period state change below which the orbit counts as
+      settled), ``max_settle_cycles`` (None: 6 Q) and ``tail_periods`` (integrated at the
+      end of every skip so drift and creep reach the state).
+    """
+
+    model: CantileverModel = THESIS_MODEL
+    resonance_hz: float = LAB.resonance_hz
+    q: float | None = None
+    drive_gain_nm_per_v: float = LAB.drive_gain_nm_per_v
+    photodiode_nm_per_v: float = LAB.photodiode_nm_per_v
+    initial_gap_nm: float = 1000.0
+    error_setpoint_v: float = 0.0
+    rms_tau_s: float = 1e-3
+    ac_coupling_tau_s: float = 1e-3
+    drift_nm_per_s: float = 0.0
+    creep_fraction: float = 0.0
+    creep_tau_s: float = 1.0
+    photodiode_noise_v: float = 0.0
+    photodiode_bandwidth_hz: float | None = None
+    error_noise_v: float = 0.0
+    quantize: bool = False
+    surface: SampleSurface = field(default_factory=SampleSurface)
+    seed: int = 0
+    max_step_norm: float = 2.0 * math.pi / 80.0
+    settle_tol_norm: float = 1e-6
+    max_settle_cycles: int | None = None
+    tail_periods: int = 16
+
+    def __post_init__(self) -> None:
+        positive = {
+            "resonance_hz": self.resonance_hz,
+            "drive_gain_nm_per_v": self.drive_gain_nm_per_v,
+            "photodiode_nm_per_v": self.photodiode_nm_per_v,
+            "rms_tau_s": self.rms_tau_s,
+            "ac_coupling_tau_s": self.ac_coupling_tau_s,
+            "creep_tau_s": self.creep_tau_s,
+            "max_step_norm": self.max_step_norm,
+            "settle_tol_norm": self.settle_tol_norm,
+        }
+        if self.q is not None:
+            positive["q"] = self.q
+        if self.photodiode_bandwidth_hz is not None:
+            positive["photodiode_bandwidth_hz"] = self.photodiode_bandwidth_hz
+        for name, value in positive.items():
+            if not (math.isfinite(value) and value > 0):
+                raise InputError(name, value, "a finite number > 0")
+        for name in ("photodiode_noise_v", "error_noise_v", "creep_fraction"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise InputError(name, value, "a finite number >= 0")
+        for name in ("initial_gap_nm", "error_setpoint_v", "drift_nm_per_s"):
+            if not math.isfinite(getattr(self, name)):
+                raise InputError(name, getattr(self, name), "a finite number")
+        if self.max_step_norm > 0.5:
+            raise InputError("max_step_norm", self.max_step_norm, "<= 0.5 (RK4 accuracy)")
+        if not (int(self.tail_periods) == self.tail_periods and self.tail_periods >= 1):
+            raise InputError("tail_periods", self.tail_periods, "a whole number >= 1")
+        if self.max_settle_cycles is not None and not self.max_settle_cycles >= 1:
+            raise InputError("max_settle_cycles", self.max_settle_cycles, ">= 1")
+
+    @property
+    def q_value(self) -> float:
+        """The quality factor in use."""
+        return float(self.q if self.q is not None else self.model.q)
+
+    def with_(self, **changes) -> "VirtualAFMConfig":
+        """A validated copy with some fields changed."""
+        return replace(self, **changes)
+
+    def as_dict(self) -> dict:
+        """Plain dict for settings snapshots (the height map is summarized)."""
+        d = asdict(self)
+        surf = d.pop("surface")
+        if surf.get("height_map_nm") is not None:
+            surf["height_map_nm"] = f"array{np.shape(surf['height_map_nm'])}"
+        d["surface"] = surf
+        d["q"] = self.q_value
+        return d
+
+
+def demo_config(seed: int = 0, **changes) -> VirtualAFMConfig:
+    """Imperfections ON with thesis-like values (section 2.4 drift, 16/14-bit
+    quantization, photodiode noise and a 5 MHz band limit)."""
+    base = VirtualAFMConfig(
+        drift_nm_per_s=0.1,
+        creep_fraction=0.02,
+        creep_tau_s=2.0,
+        photodiode_noise_v=0.005,
+        photodiode_bandwidth_hz=5e6,
+        error_noise_v=0.001,
+        quantize=True,
+        seed=seed,
+    )
+    return replace(base, **changes) if changes else base
