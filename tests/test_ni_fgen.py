@@ -260,19 +260,16 @@ def test_finite_script_ends(gen, clock):
 
 def test_close_twice_and_use_after_close(gen):
     loaded(gen).initiate()
+    d = dev(gen)
     gen.close()
-    assert dev_log_closed(gen)
-    gen.close()  # harmless
+    assert d.log[-2:] == ["abort", "close"] and not d.open  # stopped, then closed
+    gen.close()  # harmless: the fake (like nifgen) would fail on a closed handle
     for call in (lambda: gen.playing(), lambda: gen.write_waveform("A", sine()),
                  lambda: gen.configure(FS, 1.0), lambda: gen.initiate(), lambda: gen.abort(),
-                 lambda: gen.memory_samples()):
+                 lambda: gen.memory_samples(), lambda: gen.send_script_trigger(0),
+                 lambda: gen.is_running(), lambda: gen.waveform_names()):
         with pytest.raises(NotConnected):
             call()
-
-
-def dev_log_closed(gen):
-    # the session reference is dropped after close; the fake recorded abort then close
-    return gen._session is None
 
 
 def test_driver_errors_become_instrument_errors(gen, monkeypatch):
