@@ -1,0 +1,321 @@
+"""Procedure framework shared by every experiment (tune, calibrate, approach, ...).
+
+A procedure takes a rig (any backend), reports progress as ``progress(fraction, status)``,
+can be cancelled cooperatively (a ``threading.Event``) at any point, writes its results
+into one run file and returns a result object. The GUI, the CLI and the demo all run the
+same ``Procedure.run``.
+
+Safe state. If a procedure is cancelled or fails, ``make_safe`` leaves the rig in the
+thesis's shutdown order (section 3.3.3, DESIGN.md "Threads"): stop the Z loop holding the
+last Z command, then switch the drive off (abort the generator) and abort the digitizer.
+The run file is still finalized (so it is valid), with ``status`` = ``"cancelled"`` or
+``"failed"`` in its ``procedure`` result.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import threading
+import time
+import traceback
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from afm_lab.errors import Cancelled, InputError
+
+ProgressFn = Callable[[float, str], None]
+
+STATUS_COMPLETED = "completed"
+STATUS_CANCELLED = "cancelled"
+STATUS_FAILED = "failed"
+
+
+class Progress:
+    """Progress of one procedure: forwards ``(fraction, status)`` to a callback and
+    estimates the time remaining from the wall time spent so far.
+
+    ``sub(start, stop)`` returns a child whose 0..1 maps onto ``start..stop`` of this one,
+    so the demo can give each procedure its share of the bar.
+    """
+
+    def __init__(self, callback: ProgressFn | None = None, start: float = 0.0, stop: float = 1.0,
+                 parent: "Progress | None" = None, time_fn: Callable[[], float] = time.perf_counter) -> None:
+        self._callback = callback
+        self._start = float(start)
+        self._stop = float(stop)
+        self._parent = parent
+        self._time_fn = time_fn
+        self._t0 = time_fn()
+        self.fraction = 0.0
+        self.status = ""
+
+    def __call__(self, fraction: float, status: str = "") -> None:
+        fraction = min(max(float(fraction), 0.0), 1.0)
+        self.fraction = fraction
+        self.status = status
+        overall = self._start + (self._stop - self._start) * fraction
+        if self._parent is not None:
+            self._parent(overall, status)
+        elif self._callback is not None:
+            self._callback(overall, status)
+
+    def sub(self, start: float, stop: float) -> "Progress":
+        """A child progress covering ``start..stop`` (fractions of this one)."""
+        return Progress(None, start, stop, parent=self, time_fn=self._time_fn)
+
+    def elapsed_s(self) -> float:
+        """Wall seconds since this progress was created."""
+        return self._time_fn() - self._t0
+
+    def remaining_s(self) -> float | None:
+        """Estimated wall seconds left (linear in the fraction done); None before any
+        progress has been made."""
+        if self.fraction <= 1e-6:
+            return None
+        return self.elapsed_s() * (1.0 - self.fraction) / self.fraction
+
+
+def as_progress(progress: ProgressFn | Progress | None) -> Progress:
+    """Wrap a plain callback (or None) into a ``Progress``."""
+    if isinstance(progress, Progress):
+        return progress
+    return Progress(progress)
+
+
+class Context:
+    """What a running procedure uses besides the rig: progress, cancel, the run file.
+
+    ``check()`` raises ``Cancelled`` when the cancel event is set; ``sleep(dt_s)`` waits
+    on the rig's clock in small slices, checking for cancel.
+    """
+
+    def __init__(self, rig, progress: Progress, cancel: threading.Event, writer) -> None:
+        self.rig = rig
+        self.progress = progress
+        self.cancel = cancel
+        self.writer = writer
+        self.clock = rig.clock
+
+    def check(self) -> None:
+        """Raise ``Cancelled`` if the operator asked to stop."""
+        if self.cancel.is_set():
+            raise Cancelled("cancelled by the operator")
+
+    def report(self, fraction: float, status: str = "") -> None:
+        """Report progress, then check for cancel (so every report is a cancel point)."""
+        self.progress(fraction, status)
+        self.check()
+
+    def sleep(self, dt_s: float, slice_s: float = 0.05) -> None:
+        """Wait ``dt_s`` seconds of rig time, checking for cancel every ``slice_s``."""
+        t_end = self.clock.now() + dt_s
+        while True:
+            self.check()
+            now = self.clock.now()
+            if now >= t_end:
+                return
+            self.clock.sleep_until(min(t_end, now + slice_s))
+
+
+@dataclass
+class ProcedureResult:
+    """Common part of every procedure's result.
+
+    ``status`` is ``"completed"``, ``"cancelled"`` or ``"failed"``; ``run_path`` is the run
+    file written (None when no run directory was given); ``safe_state`` says what
+    ``make_safe`` did when the procedure did not complete.
+    """
+
+    status: str = STATUS_COMPLETED
+    run_path: str | None = None
+    elapsed_s: float = 0.0
+    rig_time_s: float = 0.0
+    message: str = ""
+    safe_state: dict = field(default_factory=dict)
+
+    @property
+    def completed(self) -> bool:
+        return self.status == STATUS_COMPLETED
+
+    def to_dict(self) -> dict:
+        """JSON-able dict of the result (numpy arrays are left to ``to_jsonable``)."""
+        return asdict(self)
+
+
+def params_dict(params: Any) -> dict:
+    """Settings snapshot of a parameter dataclass."""
+    if is_dataclass(params):
+        return {f.name: getattr(params, f.name) for f in fields(params)}
+    return dict(params or {})
+
+
+def make_safe(rig, zloop=None) -> dict:
+    """Put the rig in its safe state and say what was done.
+
+    Order (DESIGN.md): stop the Z loop holding the last Z command, then switch the drive
+    off and abort the digitizer. Every step is attempted even if an earlier one fails.
+    """
+    done: dict[str, Any] = {}
+    if zloop is not None:
+        try:
+            if hasattr(zloop, "hold"):
+                zloop.hold()
+            if hasattr(zloop, "stop"):
+                zloop.stop()
+            done["zloop"] = "stopped, Z held"
+        except Exception as exc:  # noqa: BLE001 - keep making the rest safe
+            done["zloop"] = f"error: {exc}"
+    try:
+        done["z_command_v"] = float(last_z_command_v(rig))
+    except Exception:  # noqa: BLE001 - not every backend can report it
+        done["z_command_v"] = None
+    try:
+        rig.generator.abort()
+        done["drive"] = "off"
+    except Exception as exc:  # noqa: BLE001
+        done["drive"] = f"error: {exc}"
+    try:
+        rig.digitizer.abort()
+        done["digitizer"] = "aborted"
+    except Exception as exc:  # noqa: BLE001
+        done["digitizer"] = f"error: {exc}"
+    return done
+
+
+def last_z_command_v(rig) -> float:
+    """The Z command (DAQ volts) the rig holds now, from the DAQ backend when it can say."""
+    daq = rig.daq
+    for name in ("output_v", "output_value", "last_output_v"):
+        fn = getattr(daq, name, None)
+        if callable(fn):
+            return float(fn(rig.z_channel))
+    values = getattr(daq, "outputs", None) or getattr(daq, "_outputs", None)
+    if isinstance(values, dict) and rig.z_channel in values:
+        return float(values[rig.z_channel])
+    raise AttributeError("the DAQ backend does not report its output")
+
+
+def _utc_now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+class Procedure:
+    """Base class: subclasses set ``name`` and implement ``execute(ctx) -> result``.
+
+    ``run(rig, progress=None, cancel=None, run_path=None, zloop=None)`` validates the
+    parameters (``InputError`` before anything touches an instrument), opens the run file,
+    runs ``execute``, and on cancel or failure puts the rig in the safe state; the run file
+    is finalized in every case. Cancel returns a result with ``status="cancelled"``;
+    other errors are re-raised after the run file is closed.
+    """
+
+    name = "procedure"
+
+    def __init__(self, params) -> None:
+        self.params = params
+        self.zloop = None  # set by procedures that own or use a Z loop
+
+    # -- to implement --
+    def validate(self, rig) -> None:
+        """Check parameters against the rig's limits; raise InputError/LimitExceeded."""
+
+    def execute(self, ctx: Context) -> ProcedureResult:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def partial_result(self) -> ProcedureResult:
+        """Result object to return when cancelled (subclasses return what they have)."""
+        return ProcedureResult()
+
+    def write_results(self, writer, result: ProcedureResult) -> None:
+        """Write ``result`` (complete or partial) into the run file; called on success,
+        cancel and failure alike."""
+
+    # -- framework --
+    def settings(self, rig) -> dict:
+        """Settings snapshot written into the run file."""
+        snap = {"procedure": self.name, "params": params_dict(self.params), "backend": getattr(rig, "backend", "")}
+        plant = getattr(rig, "plant", None)
+        cfg = getattr(plant, "config", None)
+        if cfg is not None and is_dataclass(cfg):
+            try:
+                snap["plant"] = _jsonable_dataclass(cfg)
+            except Exception:  # noqa: BLE001 - best effort snapshot
+                pass
+        return snap
+
+    def run(self, rig, progress: ProgressFn | Progress | None = None, cancel: threading.Event | None = None,
+            run_path: str | Path | None = None, zloop=None) -> ProcedureResult:
+        """Run the procedure on ``rig``; see the class docstring."""
+        from afm_lab.runfile import RunWriter  # runfile sits below experiments
+
+        self.validate(rig)
+        if zloop is not None:
+            self.zloop = zloop
+        prog = as_progress(progress)
+        cancel = cancel if cancel is not None else threading.Event()
+        writer = RunWriter(run_path, note=f"afm_lab {self.name}", settings=self.settings(rig)) if run_path else None
+        ctx = Context(rig, prog, cancel, writer)
+        t0 = time.perf_counter()
+        rig_t0 = rig.clock.now()
+        status, message, error = STATUS_COMPLETED, "", None
+        safe: dict = {}
+        try:
+            result = self.execute(ctx)
+        except Cancelled as exc:
+            safe = make_safe(rig, self.zloop)
+            result = self.partial_result()
+            status, message = STATUS_CANCELLED, str(exc)
+        except Exception as exc:
+            safe = make_safe(rig, self.zloop)
+            result = self.partial_result()
+            status, message, error = STATUS_FAILED, f"{type(exc).__name__}: {exc}", exc
+        result.status = status
+        result.message = message or result.message
+        result.safe_state = safe
+        result.elapsed_s = time.perf_counter() - t0
+        result.rig_time_s = rig.clock.now() - rig_t0
+        if writer is not None:
+            try:
+                try:
+                    self.write_results(writer, result)
+                except Exception as exc:  # noqa: BLE001 - a partial result may not write fully
+                    if status == STATUS_COMPLETED:
+                        raise
+                    result.message += f" (partial results not all written: {exc})"
+                info = {"name": self.name, "status": status, "message": result.message, "safe_state": safe,
+                        "elapsed_s": result.elapsed_s, "rig_time_s": result.rig_time_s, "finished_utc": _utc_now()}
+                if error is not None:
+                    info["traceback"] = "".join(traceback.format_exception(error))[-4000:]
+                writer.add_result("procedure", info)
+                writer.finalize()
+                result.run_path = str(writer.path)
+            except BaseException:
+                if writer.is_open:
+                    writer.abort()
+                raise
+        if error is not None:
+            raise error
+        if status == STATUS_COMPLETED:
+            prog(1.0, f"{self.name} done")
+        return result
+
+
+def _jsonable_dataclass(obj) -> dict:
+    out = {}
+    for f in fields(obj):
+        v = getattr(obj, f.name)
+        if is_dataclass(v):
+            v = _jsonable_dataclass(v)
+        elif isinstance(v, (tuple, list)):
+            v = list(v)
+        elif not isinstance(v, (int, float, str, bool, type(None), dict)):
+            v = repr(v)
+        out[f.name] = v
+    return out
+
+
+def require(cond: bool, field_name: str, value: Any, limit: str) -> None:
+    """Raise ``InputError(field_name, value, limit)`` unless ``cond``."""
+    if not cond:
+        raise InputError(field_name, value, limit)

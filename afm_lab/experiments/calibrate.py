@@ -1,0 +1,231 @@
+"""Force calibration (thesis section 3.3.2, Figures 3.11-3.12): with the tip oscillating,
+ramp the Z piezo towards the sample and back (a triangle), record the amplitude (volts)
+against Z (nm), and take the amplitude conversion factor (nm/V) from the slope of the
+contact region.
+
+In the contact (tapping) region the tip meets the surface at the bottom of each swing,
+so the amplitude shrinks by one nanometre per nanometre of extension: the slope of
+amplitude (V) against Z (nm) is -1 / factor. The fit uses the points between
+``fit_low_fraction`` and ``fit_high_fraction`` of the free amplitude, away from the
+rounded knee where the tip starts to touch and the floor where it barely moves.
+
+Before the ramp the surface is found: Z steps up from full retraction by a fraction of
+the free amplitude at a time (so a single step can never press the tip in) until the
+amplitude starts to fall. If the surface is beyond the Z range and the rig has a coarse
+positioner, Z is retracted and the sample moved closer by less than the Z range, which
+is safe by construction, and the search repeats.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import stats
+
+from afm_lab.config.limits import LAB
+from afm_lab.errors import InputError, InstrumentError
+from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
+from afm_lab.experiments.drive_control import DriveControl
+from afm_lab.experiments.measure import AmplitudeMeter
+from afm_lab.experiments.zaxis import ZAxis
+
+
+@dataclass
+class CalibrateParams:
+    """Force-calibration request (Hz, V, nm, s)."""
+
+    freq_hz: float = LAB.resonance_hz
+    drive_v: float = 0.025
+    ramp_step_nm: float = 1.0
+    search_step_fraction: float = 0.4
+    touch_fraction: float = 0.9
+    stop_fraction: float = 0.08
+    fit_low_fraction: float = 0.2
+    fit_high_fraction: float = 0.8
+    back_off_nm: float | None = None
+    creep_wait_s: float = 6.0
+    max_coarse_moves: int = 10
+    retract_leg: bool = True
+    photodiode_nm_per_v_guess: float = LAB.photodiode_nm_per_v
+    cycles_per_block: int = 100
+    digitizer_rate_hz: float = 10e6
+    settle_rel_tol: float = 3e-3
+
+
+@dataclass
+class CalibrateResult(ProcedureResult):
+    """Conversion factor (nm/V) from the contact slope, and the curve behind it."""
+
+    conversion_nm_per_v: float = math.nan
+    slope_v_per_nm: float = math.nan
+    slope_stderr_v_per_nm: float = math.nan
+    fit_r2: float = math.nan
+    fit_points: int = 0
+    free_amplitude_v: float = math.nan
+    free_amplitude_nm: float = math.nan
+    contact_z_nm: float = math.nan
+    freq_hz: float = math.nan
+    drive_v: float = math.nan
+    coarse_moves: int = 0
+    z_approach_nm: list = field(default_factory=list)
+    amplitude_approach_v: list = field(default_factory=list)
+    z_retract_nm: list = field(default_factory=list)
+    amplitude_retract_v: list = field(default_factory=list)
+    fit_z_nm: list = field(default_factory=list)
+
+    def summary(self) -> dict:
+        d = self.to_dict()
+        for k in ("z_approach_nm", "amplitude_approach_v", "z_retract_nm", "amplitude_retract_v", "fit_z_nm"):
+            d.pop(k)
+        return d
+
+
+def fit_contact_slope(z_nm, amplitude_v, free_amplitude_v: float, low_fraction: float = 0.2,
+                      high_fraction: float = 0.8) -> dict:
+    """Straight-line fit of amplitude (V) against Z (nm) over the contact region.
+
+    Returns ``slope_v_per_nm``, ``intercept_v``, ``stderr``, ``r2``, ``n`` and
+    ``conversion_nm_per_v`` (= -1/slope). Raises InputError with fewer than 3 points in
+    the region or a non-negative slope.
+    """
+    z = np.asarray(z_nm, dtype=float)
+    a = np.asarray(amplitude_v, dtype=float)
+    sel = (a >= low_fraction * free_amplitude_v) & (a <= high_fraction * free_amplitude_v)
+    if np.count_nonzero(sel) < 3:
+        raise InputError("contact region", int(np.count_nonzero(sel)),
+                         f">= 3 points with amplitude in {low_fraction:g}..{high_fraction:g} of free",
+                         "use a smaller ramp_step_nm")
+    fit = stats.linregress(z[sel], a[sel])
+    if not fit.slope < 0:
+        raise InputError("contact slope", fit.slope, "< 0 V/nm (amplitude must fall as Z extends)")
+    return {"slope_v_per_nm": float(fit.slope), "intercept_v": float(fit.intercept),
+            "stderr": float(fit.stderr), "r2": float(fit.rvalue**2), "n": int(np.count_nonzero(sel)),
+            "conversion_nm_per_v": float(-1.0 / fit.slope), "z_nm": z[sel].tolist()}
+
+
+class Calibrate(Procedure):
+    """Force calibration; ``Calibrate(CalibrateParams(...)).run(rig, ...)``.
+
+    Leaves the drive on at the calibration frequency and Z retracted by ``back_off_nm``
+    below the touch point (out of contact); ``self.z_touch_nm`` tells where the surface
+    was found.
+    """
+
+    name = "calibrate"
+
+    def __init__(self, params: CalibrateParams | None = None) -> None:
+        super().__init__(params or CalibrateParams())
+        self._res = CalibrateResult()
+        self.drive: DriveControl | None = None
+
+    def validate(self, rig) -> None:
+        p = self.params
+        require(p.ramp_step_nm > 0, "ramp_step_nm", p.ramp_step_nm, "> 0 nm")
+        require(0 < p.search_step_fraction <= 0.5, "search_step_fraction", p.search_step_fraction, "0 < f <= 0.5")
+        require(0 < p.stop_fraction < p.fit_low_fraction < p.fit_high_fraction < p.touch_fraction < 1,
+                "fit fractions", (p.stop_fraction, p.fit_low_fraction, p.fit_high_fraction, p.touch_fraction),
+                "0 < stop < fit_low < fit_high < touch < 1")
+        require(p.creep_wait_s >= 0, "creep_wait_s", p.creep_wait_s, ">= 0 s")
+        require(p.photodiode_nm_per_v_guess > 0, "photodiode_nm_per_v_guess", p.photodiode_nm_per_v_guess, "> 0")
+        DriveControl(rig).design(p.freq_hz, p.drive_v)
+
+    def partial_result(self) -> CalibrateResult:
+        return self._res
+
+    def execute(self, ctx: Context) -> CalibrateResult:
+        p, res, rig = self.params, self._res, ctx.rig
+        if self.zloop is not None:  # the ramp drives Z directly: the loop must let go
+            self.zloop.stop()
+        z = self.z = ZAxis(rig, self.zloop)
+        drive = self.drive = DriveControl(rig)
+        guess_v = p.drive_v * LAB.drive_gain_nm_per_v / p.photodiode_nm_per_v_guess
+        meter = AmplitudeMeter(rig, p.digitizer_rate_hz, p.cycles_per_block, expected_peak_v=guess_v, cancel=ctx.cancel)
+        wf = drive.set(p.freq_hz, p.drive_v, 0.0, sleep=ctx.sleep)
+        f = res.freq_hz = wf.freq_hz
+        res.drive_v = p.drive_v
+
+        def read(zn: float) -> float:
+            z.set_nm(zn)
+            r, _, _ = meter.wait_steady(f, rel_tol=p.settle_rel_tol, check=ctx.check)
+            return r.amplitude_v
+
+        ctx.report(0.02, "calibrate: free amplitude (Z retracted)")
+        a_free = read(z.min_nm)
+        res.free_amplitude_v = a_free
+        if not a_free > 0:
+            raise InstrumentError("no oscillation seen at the photodiode: check the drive")
+        a_free_nm_guess = a_free * p.photodiode_nm_per_v_guess
+        search_step = p.search_step_fraction * a_free_nm_guess
+        # -- find the surface --
+        z_touch = None
+        while z_touch is None:
+            zn = z.min_nm
+            while zn < z.max_nm - 1e-9:
+                zn = min(zn + search_step, z.max_nm)
+                ctx.report(0.05 + 0.25 * (zn - z.min_nm) / (z.max_nm - z.min_nm), f"calibrate: searching Z {zn:.0f} nm")
+                if read(zn) < p.touch_fraction * a_free:
+                    z_touch = zn
+                    break
+            if z_touch is not None:
+                break
+            if rig.positioner is None or res.coarse_moves >= p.max_coarse_moves:
+                z.retract_fully()
+                raise InputError("surface", "not found", f"within the Z range {z.min_nm:.0f}..{z.max_nm:.0f} nm",
+                                 f"after {res.coarse_moves} coarse moves; approach the sample first")
+            # Retract, then move the sample closer by less than the Z range: the gap at
+            # full retraction ends larger than it was at full extension.
+            z.retract_fully()
+            rig.positioner.move_nm((z.max_nm - z.min_nm) - 2.0 * a_free_nm_guess)
+            res.coarse_moves += 1
+        back_off = p.back_off_nm if p.back_off_nm is not None else 2.0 * a_free_nm_guess + 20.0
+        z_start = z.clamp_nm(z_touch - back_off)
+        ctx.report(0.3, f"calibrate: surface near Z {z_touch:.0f} nm; waiting {p.creep_wait_s:g} s for creep")
+        z.set_nm(z_start)
+        ctx.sleep(p.creep_wait_s)
+        # -- the triangle: towards the sample, then back --
+        max_travel = back_off + 2.0 * a_free_nm_guess
+        n_max = int(math.ceil(max_travel / p.ramp_step_nm))
+        zn = z_start
+        for i in range(n_max + 1):
+            zn = z.clamp_nm(z_start + i * p.ramp_step_nm)
+            a = read(zn)
+            res.z_approach_nm.append(zn)
+            res.amplitude_approach_v.append(a)
+            ctx.report(0.3 + 0.45 * i / n_max, f"calibrate: approach Z {zn:.1f} nm, {a:.3f} V")
+            if a < p.stop_fraction * a_free or zn >= z.max_nm:
+                break
+        if p.retract_leg:
+            n_back = len(res.z_approach_nm)
+            for i, zb in enumerate(res.z_approach_nm[::-1]):
+                a = read(zb)
+                res.z_retract_nm.append(zb)
+                res.amplitude_retract_v.append(a)
+                ctx.report(0.75 + 0.2 * (i + 1) / n_back, f"calibrate: retract Z {zb:.1f} nm, {a:.3f} V")
+        z.set_nm(z_start)
+        self.z_touch_nm = z_touch
+        fit = fit_contact_slope(res.z_approach_nm, res.amplitude_approach_v, a_free,
+                                p.fit_low_fraction, p.fit_high_fraction)
+        res.slope_v_per_nm = fit["slope_v_per_nm"]
+        res.slope_stderr_v_per_nm = fit["stderr"]
+        res.fit_r2 = fit["r2"]
+        res.fit_points = fit["n"]
+        res.fit_z_nm = fit["z_nm"]
+        res.conversion_nm_per_v = fit["conversion_nm_per_v"]
+        res.free_amplitude_nm = a_free * res.conversion_nm_per_v
+        res.contact_z_nm = (a_free - fit["intercept_v"]) / fit["slope_v_per_nm"]
+        return res
+
+    def write_results(self, writer, result: CalibrateResult) -> None:
+        if result.z_approach_nm:
+            writer.add_table("approach", {"z_nm": np.array(result.z_approach_nm),
+                                          "amplitude_v": np.array(result.amplitude_approach_v)},
+                             units={"z_nm": "nm", "amplitude_v": "V"})
+        if result.z_retract_nm:
+            writer.add_table("retract", {"z_nm": np.array(result.z_retract_nm),
+                                         "amplitude_v": np.array(result.amplitude_retract_v)},
+                             units={"z_nm": "nm", "amplitude_v": "V"})
+        writer.add_result("calibration", result.summary())
+        if self.drive is not None and self.drive.current is not None:
+            writer.update_settings(drive=self.drive.current.as_dict())

@@ -1,0 +1,132 @@
+"""Amplitude measurements the procedures share: a digitizer record of the photodiode,
+its amplitude at the drive frequency, and waiting for steady state from the signal.
+
+Amplitude here is the first-harmonic (lock-in) amplitude of the photodiode signal in
+volts (peak, not RMS): a least-squares fit of ``c + a cos + b sin`` at the drive
+frequency over whole cycles. It is robust to the photodiode noise and to the small
+second-harmonic content of a bi-harmonic drive.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from afm_lab.acquisition import acquire_record
+from afm_lab.errors import InputError
+
+
+@dataclass
+class AmplitudeReading:
+    """One amplitude measurement: peak volts at the drive frequency and its standard
+    error (from the fit residual), the record's start time and length."""
+
+    amplitude_v: float
+    stderr_v: float
+    phase_rad: float
+    t0_s: float
+    n_cycles: float
+    clipped: bool = False
+
+
+def lockin(volts: np.ndarray, sample_rate_hz: float, freq_hz: float, t0_s: float = 0.0) -> tuple[float, float, float]:
+    """First-harmonic amplitude (peak, same units as ``volts``), phase (rad) and the
+    amplitude's standard error, by linear least squares at ``freq_hz``."""
+    v = np.asarray(volts, dtype=float)
+    n = v.size
+    if n < 8:
+        raise InputError("record samples", n, ">= 8 samples")
+    t = t0_s + np.arange(n) / float(sample_rate_hz)
+    w = 2.0 * math.pi * float(freq_hz) * t
+    c, s = np.cos(w), np.sin(w)
+    design = np.column_stack([np.ones(n), c, s])
+    coef, *_ = np.linalg.lstsq(design, v, rcond=None)
+    resid = v - design @ coef
+    sigma = float(np.sqrt(np.sum(resid**2) / max(n - 3, 1)))
+    amp = float(math.hypot(coef[1], coef[2]))
+    phase = float(math.atan2(-coef[2], coef[1]))
+    stderr = sigma * math.sqrt(2.0 / n)
+    return amp, phase, stderr
+
+
+def choose_range_vpp(ranges_vpp, expected_peak_v: float, headroom: float = 1.3) -> float:
+    """Smallest digitizer range that holds ``expected_peak_v`` with ``headroom``."""
+    ranges = sorted(float(r) for r in ranges_vpp)
+    need = 2.0 * abs(expected_peak_v) * headroom
+    for r in ranges:
+        if r >= need:
+            return r
+    return ranges[-1]
+
+
+class AmplitudeMeter:
+    """Measures the photodiode amplitude at the drive frequency with the rig's digitizer.
+
+    ``sample_rate_hz`` and ``cycles`` set each record; the vertical range adapts (a
+    clipped record is repeated on the next larger range).
+    """
+
+    def __init__(self, rig, sample_rate_hz: float, cycles: int = 200, expected_peak_v: float = 2.0,
+                 cancel=None) -> None:
+        self.rig = rig
+        self.sample_rate_hz = float(sample_rate_hz)
+        self.cycles = int(cycles)
+        self.ranges = tuple(sorted(float(r) for r in rig.digitizer.vertical_ranges_vpp()))
+        self.range_vpp = choose_range_vpp(self.ranges, expected_peak_v)
+        self.cancel = cancel
+        self.records_taken = 0
+
+    def n_samples(self, freq_hz: float, cycles: int | None = None) -> int:
+        cycles = self.cycles if cycles is None else int(cycles)
+        return max(64, int(round(cycles * self.sample_rate_hz / freq_hz)))
+
+    def record(self, freq_hz: float, cycles: int | None = None):
+        """Acquire a record of ``cycles`` drive cycles (adapting the range); returns the
+        ``Record``."""
+        n = self.n_samples(freq_hz, cycles)
+        while True:
+            rec = acquire_record(self.rig.digitizer, sample_rate_hz=self.sample_rate_hz, record_samples=n,
+                                 vertical_range_vpp=self.range_vpp, clock=self.rig.clock, cancel=self.cancel,
+                                 poll_interval_s=max(n / self.sample_rate_hz / 4.0, 1e-5))
+            self.records_taken += 1
+            peak = float(np.max(np.abs(rec.volts))) if rec.n_samples else 0.0
+            clipped = peak >= 0.995 * self.range_vpp / 2.0
+            idx = self.ranges.index(self.range_vpp)
+            if clipped and idx + 1 < len(self.ranges):
+                self.range_vpp = self.ranges[idx + 1]
+                continue
+            # Shrink the range when the signal uses less than a fifth of it (resolution).
+            if not clipped and idx > 0 and 2.0 * peak * 1.3 < self.ranges[idx - 1]:
+                self.range_vpp = self.ranges[idx - 1]
+            rec.meta["clipped"] = bool(clipped)
+            return rec
+
+    def read(self, freq_hz: float, cycles: int | None = None) -> AmplitudeReading:
+        """One amplitude reading at ``freq_hz``."""
+        rec = self.record(freq_hz, cycles)
+        amp, phase, err = lockin(rec.volts, rec.sample_rate_hz, freq_hz, rec.t0_s)
+        return AmplitudeReading(amp, err, phase, rec.t0_s, rec.n_samples * freq_hz / rec.sample_rate_hz,
+                                bool(rec.meta.get("clipped", False)))
+
+    def wait_steady(self, freq_hz: float, rel_tol: float = 2e-3, min_blocks: int = 2, max_blocks: int = 30,
+                    cycles: int | None = None, check=None) -> tuple[AmplitudeReading, int, bool]:
+        """Read blocks of ``cycles`` cycles until two consecutive amplitudes agree within
+        ``rel_tol`` (or within 4 combined standard errors when noise dominates).
+
+        Returns (last reading, blocks read, converged). ``check`` is called between blocks
+        (the procedure's cancel point).
+        """
+        prev = None
+        for i in range(1, max_blocks + 1):
+            if check is not None:
+                check()
+            cur = self.read(freq_hz, cycles)
+            if prev is not None and i >= min_blocks:
+                diff = abs(cur.amplitude_v - prev.amplitude_v)
+                noise = 4.0 * math.hypot(cur.stderr_v, prev.stderr_v)
+                if diff <= max(rel_tol * max(cur.amplitude_v, 1e-12), noise):
+                    return cur, i, True
+            prev = cur
+        return cur, max_blocks, False

@@ -1,0 +1,126 @@
+"""Z piezo access for procedures: direct Z commands (force curves, approach) and running
+the Z loop while a procedure waits.
+
+``ZAxis`` writes the Z command (DAQ volts before the x50 amplifier) within the chain's
+limits (``afm_lab.zcontrol.resolution``) and remembers the last value per rig, because
+the ``AnalogIO`` protocol has no read-back of an output. Positive extension brings the
+sample towards the tip (COMMON.md).
+
+``LoopDriver`` lets time pass with the Z loop in control: on a virtual clock it runs the
+loop's ticks in the procedure's thread (``ZLoop.run_for``: deterministic, fast); on a
+wall clock it starts the loop thread once and simply waits.
+"""
+
+from __future__ import annotations
+
+import math
+
+from afm_lab.errors import LimitExceeded
+from afm_lab.zcontrol import ZController, ZLoop, z_command_limits_v, z_nm_per_daq_v
+
+#: Last Z command written per rig (``id(rig)`` -> volts); the DAQ starts at 0 V.
+_LAST_Z_V: dict[int, float] = {}
+
+
+class ZAxis:
+    """Direct Z command on ``rig.daq`` / ``rig.z_channel`` (volts and nm)."""
+
+    def __init__(self, rig, zloop=None) -> None:
+        self.rig = rig
+        lo, hi = z_command_limits_v()
+        rlo, rhi = rig.daq.output_range_v(rig.z_channel)
+        self.min_v, self.max_v = max(lo, rlo), min(hi, rhi)
+        self.nm_per_v = z_nm_per_daq_v()
+        if zloop is not None:
+            _LAST_Z_V[id(rig)] = float(zloop.controller.last_output_v)
+
+    @property
+    def z_v(self) -> float:
+        """The Z command in effect (DAQ volts)."""
+        return _LAST_Z_V.get(id(self.rig), 0.0)
+
+    @property
+    def z_nm(self) -> float:
+        """Extension in nm for the command in effect (0 V = 0 nm)."""
+        return self.z_v * self.nm_per_v
+
+    @property
+    def min_nm(self) -> float:
+        return self.min_v * self.nm_per_v
+
+    @property
+    def max_nm(self) -> float:
+        return self.max_v * self.nm_per_v
+
+    def set_v(self, z_v: float) -> float:
+        """Write the Z command; LimitExceeded outside the chain's range."""
+        if not (math.isfinite(z_v) and self.min_v - 1e-12 <= z_v <= self.max_v + 1e-12):
+            raise LimitExceeded("z_command_v", z_v, f"{self.min_v:g}..{self.max_v:g} V (piezo range)")
+        z_v = min(max(z_v, self.min_v), self.max_v)
+        self.rig.daq.write(self.rig.z_channel, z_v)
+        _LAST_Z_V[id(self.rig)] = float(z_v)
+        return z_v
+
+    def set_nm(self, z_nm: float) -> float:
+        """Set the extension in nm (clamped to the range when within 1e-9 of it)."""
+        return self.set_v(z_nm / self.nm_per_v) * self.nm_per_v
+
+    def clamp_nm(self, z_nm: float) -> float:
+        return min(max(z_nm, self.min_nm), self.max_nm)
+
+    def retract_fully(self) -> float:
+        """Lowest extension (sample furthest from the tip); always safe."""
+        return self.set_v(self.min_v)
+
+    def note_loop_output(self, zloop) -> None:
+        """Record the Z command the loop left (after it ran or stopped)."""
+        _LAST_Z_V[id(self.rig)] = float(zloop.controller.last_output_v)
+
+
+def make_zloop(rig, z_start_v: float, reference_v: float, kp: float | None = None, ki: float | None = None,
+               filter_tau_s: float | None = None) -> ZLoop:
+    """A Z loop starting bumplessly at ``z_start_v`` with ``reference_v``; the default PI
+    of the chain unless ``kp``/``ki`` are given."""
+    if kp is None or ki is None:
+        controller = ZController.default()
+    else:
+        controller = ZController.from_pi(kp, ki)
+    return ZLoop(rig, controller, filter_tau_s=filter_tau_s, reference_v=reference_v, initial_output_v=z_start_v)
+
+
+class LoopDriver:
+    """Lets rig time pass with ``zloop`` in control (see the module docstring).
+
+    ``advance(dt_s, check)`` runs for ``dt_s`` seconds of rig time in slices, calling
+    ``check()`` (a procedure's cancel point) between slices.
+    """
+
+    def __init__(self, rig, zloop: ZLoop) -> None:
+        self.rig = rig
+        self.zloop = zloop
+        self.threaded = not getattr(rig.clock, "is_virtual", False)
+
+    def ensure_running(self) -> None:
+        if self.threaded and not self.zloop.running:
+            self.zloop.start(enabled=self.zloop.controller.enabled)
+
+    def advance(self, dt_s: float, check=None, slice_s: float = 0.3) -> None:
+        t_end = self.rig.clock.now() + dt_s
+        while True:
+            if check is not None:
+                check()
+            now = self.rig.clock.now()
+            if now >= t_end - 1e-12:
+                break
+            step = min(slice_s, t_end - now)
+            if self.threaded:
+                self.ensure_running()
+                self.rig.clock.sleep(step)
+            else:
+                self.zloop.run_for(step)
+        _LAST_Z_V[id(self.rig)] = float(self.zloop.controller.last_output_v)
+
+    def last_tick_s(self) -> float | None:
+        """Clock time of the latest tick (None before the first)."""
+        t = self.zloop.history()["t_s"]
+        return float(t[-1]) if t.size else None
