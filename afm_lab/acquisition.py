@@ -222,12 +222,13 @@ class Acquisition:
 
     ``start()`` launches it; ``progress`` (0..1) and ``status`` are readable from any thread;
     ``cancel()`` asks it to stop; ``wait(timeout_s)`` joins; ``result()`` returns the Record
-    or raises the worker's exception; ``exception`` holds it (None on success). An optional
-    ``on_done(acquisition)`` runs on the worker thread when it finishes (GUIs forward it
-    through a queued signal).
+    or raises the worker's exception; ``exception`` holds it (None on success). Optional
+    ``on_progress(fraction, status)`` and ``on_done(acquisition)`` run on the worker thread
+    (GUIs forward them through queued signals, or poll ``progress`` on a timer).
     """
 
-    def __init__(self, digitizer: Digitizer, on_done: Callable[["Acquisition"], None] | None = None, **kwargs) -> None:
+    def __init__(self, digitizer: Digitizer, on_done: Callable[["Acquisition"], None] | None = None,
+                 on_progress: ProgressFn | None = None, **kwargs) -> None:
         validate_request(digitizer,
                          kwargs.get("sample_rate_hz", SCOPE_5122.default_sample_rate_hz),
                          kwargs.get("record_samples", SCOPE_5122.max_record_samples),
@@ -238,6 +239,7 @@ class Acquisition:
         self._digitizer = digitizer
         self._kwargs = kwargs
         self._on_done = on_done
+        self._on_progress = on_progress
         self._cancel = threading.Event()
         self._lock = threading.Lock()
         self._progress = 0.0
@@ -254,6 +256,8 @@ class Acquisition:
         with self._lock:
             self._progress = float(fraction)
             self._status = status
+        if self._on_progress is not None:
+            self._on_progress(fraction, status)
 
     def _run(self) -> None:
         try:

@@ -22,12 +22,15 @@ for 32 MB records and gains nothing over flush-per-item for the failure modes ab
 
 Settings are stored as one JSON string (``settings_json``), so any JSON-able nested dict
 round-trips exactly (floats are written with ``repr`` precision; tuples come back as
-lists, NaN/inf are kept).
+lists, NaN/inf are kept). Dataclass instances, numpy values, paths and enums inside the
+snapshot are converted on the way in (a dataclass becomes a dict of its fields).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
+import enum
 import json
 import math
 import os
@@ -55,7 +58,14 @@ def _utc_now() -> str:
 
 
 def _json_default(obj: Any) -> Any:
-    """Make numpy scalars/arrays JSON-able (everything else must already be)."""
+    """Make numpy scalars/arrays, dataclass instances (e.g. ``CantileverModel``, the limit
+    dataclasses), paths and enums JSON-able; anything else must already be."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    if isinstance(obj, enum.Enum):
+        return obj.value
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     if isinstance(obj, np.bool_):

@@ -179,12 +179,15 @@ def test_partial_record_goes_into_the_run_file(tmp_path):
 def test_worker_result_and_progress():
     dig = FakeDigitizer()
     done = threading.Event()
-    acq = Acquisition(dig, on_done=lambda a: done.set(), sample_rate_hz=25e6, record_samples=50_000,
+    ticks = []
+    acq = Acquisition(dig, on_done=lambda a: done.set(), on_progress=lambda f, s="": ticks.append(f),
+                      sample_rate_hz=25e6, record_samples=50_000,
                       vertical_range_vpp=1.0, chunk_samples=10_000, clock=dig.clock).start()
     rec = acq.result(timeout_s=30)
     assert done.wait(5)
     assert acq.progress == 1.0 and acq.status == "complete" and acq.exception is None
     assert np.array_equal(rec.volts, dig.signal())
+    assert ticks == [0.0, 0.2, 0.4, 0.6, 0.8, 1.0, 1.0]
 
 
 def test_worker_cancel_keeps_partial_record():

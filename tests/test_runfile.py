@@ -216,3 +216,15 @@ def test_text_export_one_value_per_line_round_trips(tmp_path):
     (tmp_path / "empty.txt").write_text("")
     with pytest.raises(InputError):
         read_text_record(tmp_path / "empty.txt", 25e6)
+
+
+def test_dataclass_and_numpy_settings_are_stored_as_plain_values(tmp_path):
+    from afm_lab.config.limits import SCOPE_5122
+
+    with RunWriter(tmp_path / "r.h5", settings={"digitizer_limits": SCOPE_5122, "n": np.int64(3),
+                                                "v": np.array([1.5, 2.5]), "p": tmp_path}) as run:
+        pass
+    s = open_run(tmp_path / "r.h5").settings
+    assert s["digitizer_limits"]["max_record_samples"] == SCOPE_5122.max_record_samples
+    assert s["digitizer_limits"]["vertical_ranges_vpp"] == list(SCOPE_5122.vertical_ranges_vpp)
+    assert s["n"] == 3 and s["v"] == [1.5, 2.5] and s["p"] == str(tmp_path)
