@@ -14,8 +14,8 @@ def register(sub) -> None:
         help="operator GUI (drive, Z control, acquisition, experiments, simulation studies)",
         description="Start the operator GUI. The default backend is the virtual AFM in wall-clock time.",
     )
-    p.add_argument("--backend", choices=BACKEND_CHOICES, default="sim",
-                   help="instruments to use (default: sim, the virtual AFM)")
+    p.add_argument("--backend", choices=BACKEND_CHOICES, default=None,
+                   help="instruments to use (default: the --config file's, else sim: the virtual AFM)")
     p.add_argument("--config", metavar="FILE", default=None, help="lab settings (TOML)")
     p.add_argument("--screenshot", metavar="FILE", default=None,
                    help="render offscreen, save a PNG after --exit-after-s seconds and exit "

@@ -28,7 +28,7 @@ def ensure_app(offscreen: bool = False):
     return app
 
 
-def build_window(backend: str = "sim", config_path: str | None = None, settings_path: str | None = None,
+def build_window(backend: str | None = "sim", config_path: str | None = None, settings_path: str | None = None,
                  runs_dir: str | Path = "runs", clock=None):
     """Open the session and build the main window (not shown)."""
     from afm_lab.ui.main_window import MainWindow
@@ -40,7 +40,7 @@ def build_window(backend: str = "sim", config_path: str | None = None, settings_
     return window
 
 
-def run_gui(backend: str = "sim", config_path: str | None = None, screenshot: str | None = None,
+def run_gui(backend: str | None = "sim", config_path: str | None = None, screenshot: str | None = None,
             exit_after_s: float | None = None, settings_path: str | None = None,
             runs_dir: str | Path = "runs", size: tuple[int, int] | None = None) -> int:
     """Run the GUI until the window closes; returns the exit status.

@@ -33,24 +33,24 @@ SIM_HINT = "start in simulation with:  afm-lab gui --backend sim"
 
 
 def load_settings(config_path: str | None, backend: str | None):
-    """Lab settings from ``config_path`` (TOML) or the defaults, with ``backend`` applied."""
-    from afm_lab.config import settings as settings_mod
+    """Rig settings from ``config_path`` (TOML) or the defaults. ``backend`` (sim, ni,
+    visa) puts every instrument on that backend, keeping the file's plant settings and
+    seed; None keeps the file's backends (or sim without a file)."""
+    import dataclasses
 
-    if config_path:
-        loader = getattr(settings_mod, "load_settings", None) or getattr(settings_mod, "load")
-        settings = loader(config_path)
-    else:
-        factory = getattr(settings_mod, "default_settings", None) or getattr(settings_mod, "Settings")
-        settings = factory()
+    from afm_lab.config.settings import RigSettings, load_rig_settings
+
+    settings = load_rig_settings(config_path) if config_path else RigSettings()
     if backend:
-        with_backend = getattr(settings_mod, "with_backend", None)
-        if callable(with_backend):
-            settings = with_backend(settings, backend)
-        else:
-            import dataclasses
-
-            settings = dataclasses.replace(settings, backend=backend)
+        base = RigSettings.with_backend(backend)
+        settings = dataclasses.replace(settings, generator=base.generator, digitizer=base.digitizer, daq=base.daq)
     return settings
+
+
+def settings_backend(settings) -> str:
+    """One word for the status bar: the generator's backend, or 'mixed'."""
+    names = {settings.generator.backend, settings.digitizer.backend, settings.daq.backend}
+    return names.pop() if len(names) == 1 else "mixed"
 
 
 class Session(QObject):
@@ -75,19 +75,23 @@ class Session(QObject):
 
     # -- construction --
     @classmethod
-    def open(cls, backend: str = "sim", config_path: str | None = None, runs_dir: str | Path = "runs",
+    def open(cls, backend: str | None = "sim", config_path: str | None = None, runs_dir: str | Path = "runs",
              clock=None, parent: QObject | None = None) -> "Session":
-        """Open ``backend`` (sim, ni, visa). Never raises for instrument problems: the
-        returned session then has ``rig=None`` and a ``message``."""
+        """Open ``backend`` (sim, ni, visa; None: what the config file says, else sim).
+        Never raises for instrument problems: the returned session then has ``rig=None``
+        and a ``message``."""
         from afm_lab.clock import WallClock
 
         clock = clock if clock is not None else WallClock()
         try:
             settings = load_settings(config_path, backend)
+            backend = settings_backend(settings) if backend is None else backend
+        except ImportError as exc:
+            return cls(None, backend or "sim", f"the settings module is not available ({exc})", None, runs_dir, parent)
         except AfmLabError as exc:
-            return cls(None, backend, f"cannot read the settings: {exc}", None, runs_dir, parent)
+            return cls(None, backend or "sim", f"cannot read the settings: {exc}", None, runs_dir, parent)
         except OSError as exc:
-            return cls(None, backend, f"cannot read {config_path}: {exc}", None, runs_dir, parent)
+            return cls(None, backend or "sim", f"cannot read {config_path}: {exc}", None, runs_dir, parent)
         try:
             from afm_lab.instruments.rig import build_rig
 
@@ -103,12 +107,16 @@ class Session(QObject):
             log.warning("cannot open the %s backend: %s", backend, exc)
             return cls(None, backend, f"cannot open the {backend} instruments: {exc}. To {SIM_HINT}",
                        settings, runs_dir, parent)
+        from afm_lab.ui.instrument_log import log_rig
+
         log.info("backend %s open", backend)
-        return cls(rig, getattr(rig, "backend", backend), "", settings, runs_dir, parent)
+        return cls(log_rig(rig), getattr(rig, "backend", backend), "", settings, runs_dir, parent)
 
     def replace_rig(self, rig, backend: str) -> None:
         """Adopt a newly opened rig (e.g. the operator switched to simulation)."""
-        self.rig = rig
+        from afm_lab.ui.instrument_log import log_rig
+
+        self.rig = log_rig(rig)
         self.backend = backend
         self.message = ""
         self.rig_changed.emit()

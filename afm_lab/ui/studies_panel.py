@@ -54,25 +54,30 @@ STUDIES = {
 
 _DEFAULT_MODEL = CantileverModel()
 
-#: Thesis figures as parameter presets (the numbers are the figures' own captions).
+#: Thesis figures as parameter presets (the same parameters as ``afm_lab.sim.figures``).
 PRESETS: dict[str, dict] = {
-    "Figure 3.6: sweep at xs = 0.4": dict(study="sweep", xs="0.4", B="0", beta="0.9:1.5:0.002", direction="both",
-                                         free=True),
-    "Figure 3.7: several distances": dict(study="sweep", xs="0.2, 0.4, 0.6, 0.8", B="0", beta="0.9:1.65:0.0025",
-                                          direction="forward", free=True),
-    "Figure 4.2: step xs 0.8 -> 0.7": dict(study="step", xs="0.8", B="0", beta_step="1.0", dxs="-0.1"),
-    "Figure 4.3: sensitivity vs xs at beta = 1": dict(study="sensitivity", xs="0.5, 0.6, 0.7, 0.8, 0.9",
-                                                     B="0, 2, 10", beta="1.0", dxs="-0.1"),
-    "Figure 4.4: high-amplitude branch vs B at xs = 0.5": dict(study="sweep", xs="0.5", B="0, 2, 5, 10",
-                                                              beta="0.9:1.8:0.005", direction="forward"),
-    "Figure 4.5: single vs bi-harmonic (B = 2)": dict(study="sweep", xs="0.5", B="0, 2", beta="0.9:1.6:0.002",
-                                                     direction="both"),
+    "Figure 3.6: sweep at xs = 0.4": dict(study="sweep", xs="0.4", B="0", beta="0.9:1.1:0.001",
+                                         direction="forward + reverse", free=True),
+    "Figure 3.7: several distances": dict(study="sweep", xs="0.2, 0.3, 0.4, 0.5, 0.6, 0.7", B="0",
+                                          beta="0.9:1.65:0.002", direction="forward", free=True),
+    "Figure 4.2: step xs 0.8 -> 0.7 at beta = 1": dict(study="step", xs="0.8", B="0", beta_step="1.0", dxs="-0.1"),
+    "Figure 4.3: sensitivity vs xs at beta = 1": dict(study="sensitivity", xs="0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0",
+                                                     B="0, 5, 10, 20", beta="1.0", dxs="-0.1"),
+    "Figure 4.4: forward sweeps vs B at xs = 0.5": dict(study="sweep", xs="0.5", B="0, 2, 5, 10",
+                                                       beta="0.9:1.8:0.002", direction="forward", free=False),
+    "Figure 4.5: single vs bi-harmonic (B = 2)": dict(study="sweep", xs="0.3, 0.5, 0.7", B="0, 2",
+                                                     beta="0.9:1.6:0.002", direction="both", free=False),
     "Figure 4.6: step, single beta = 1.2": dict(study="step", xs="0.5", B="0", beta_step="1.2", dxs="-0.0375"),
     "Figure 4.6: step, bi-harmonic B = 10, beta = 1.5": dict(study="step", xs="0.5", B="10", beta_step="1.5",
                                                             dxs="-0.0375"),
-    "Figure 4.7: peak sensitivity vs xs": dict(study="peak", xs="0.3, 0.5, 0.7, 0.9", B="0, 5, 10",
+    "Figure 4.7: peak sensitivity vs xs": dict(study="peak", xs="0.3, 0.4, 0.5, 0.6, 0.7", B="0, 2, 5, 10",
                                              dxs="-0.0375"),
 }
+
+#: Sweep directions: the study's own three, plus forward and reverse each from rest.
+DIRECTIONS = ("forward", "reverse", "both", "forward + reverse")
+#: Frequency step of the peak-sensitivity search (as in ``afm_lab.sim.figures`` Fig. 4.7).
+PEAK_BETA_STEP = 0.004
 
 
 @dataclass
@@ -151,16 +156,21 @@ def run_study(spec: StudySpec, ctx) -> list[Curve]:
             curves.append(Curve("free response", spec.betas,
                                 free_amplitude_norm(spec.betas, model.q, model.drive_amplitude_norm),
                                 "beta", "A/A0", "linear cantilever, no tip-sample force",
-                                {"style": Qt.DashLine}))
+                                {"style": Qt.DotLine}))
         for b in spec.B_values:
             for xs in spec.xs_values:
-                r = studies.amplitude_sweep(model, spec.betas, xs, b, spec.direction, progress=sub, cancel=cancel)
-                for seg in ("forward", "reverse"):
-                    bx, amp, _ = r.segment_arrays(seg)
-                    if bx.size:
-                        summary = _branch_summary(seg, r.drop_beta if seg == "forward" else r.jump_beta)
-                        curves.append(Curve(f"xs={xs:g} B={b:g} {seg}", bx, amp, "beta", "A/A0", summary,
-                                            {"style": Qt.SolidLine if seg == "forward" else Qt.DotLine}))
+                directions = ["forward", "reverse"] if spec.direction == "forward + reverse" else [spec.direction]
+                for k, direction in enumerate(directions):
+                    def part(f, status="", k=k, m=len(directions)):
+                        sub((k + f) / m, status)
+
+                    r = studies.amplitude_sweep(model, spec.betas, xs, b, direction, progress=part, cancel=cancel)
+                    for seg in ("forward", "reverse"):
+                        bx, amp, _ = r.segment_arrays(seg)
+                        if bx.size:
+                            summary = _branch_summary(seg, r.drop_beta if seg == "forward" else r.jump_beta)
+                            curves.append(Curve(f"xs={xs:g} B={b:g} {seg}", bx, amp, "beta", "A/A0", summary,
+                                                {"style": Qt.SolidLine if seg == "forward" else Qt.DashLine}))
                 done[0] += 1
                 ctx.publish(list(curves))
     elif spec.study == "sensitivity":
@@ -204,7 +214,8 @@ def run_study(spec: StudySpec, ctx) -> list[Curve]:
         for b in spec.B_values:
             s_vals, xs_done = [], []
             for xs in spec.xs_values:
-                p = studies.peak_sensitivity_point(model, xs, b, dxs=spec.dxs, progress=sub, cancel=cancel)
+                p = studies.peak_sensitivity_point(model, xs, b, dxs=spec.dxs, beta_step=PEAK_BETA_STEP,
+                                                   progress=sub, cancel=cancel)
                 done[0] += 1
                 if p.sensitivity is not None:
                     s_vals.append(p.sensitivity)
@@ -245,8 +256,6 @@ class StudiesPanel(Panel):
         self._live: list[Curve] = []
         self._overlay_base: list[Curve] = []
         self.job = None
-        self._sized = False
-        self._restored_splitter = False
 
         self.preset = QComboBox(self)
         self.preset.setObjectName("study_preset")
@@ -261,7 +270,9 @@ class StudiesPanel(Panel):
             self.study.addItem(label, key)
         self.direction = QComboBox(self)
         self.direction.setObjectName("study_direction")
-        self.direction.addItems(["forward", "reverse", "both"])
+        self.direction.addItems(list(DIRECTIONS))
+        self.direction.setToolTip("both: forward then reverse carrying the state; forward + reverse: "
+                                  "two sweeps, each from rest")
         self.free = QCheckBox("overlay the free response", self)
         self.free.setChecked(True)
         self.overlay = QCheckBox("keep earlier curves", self)
@@ -354,15 +365,10 @@ class StudiesPanel(Panel):
         outer.addWidget(self.progress)
         self._on_study_changed()
 
-    def showEvent(self, event) -> None:  # noqa: N802 - Qt name
-        super().showEvent(event)
-        if not self._sized:
-            # First show: most of the height to the plot (sizeHints would favour the table),
-            # unless the operator's own splitter sizes were restored.
-            self._sized = True
-            if not self._restored_splitter:
-                h = max(200, self.right_splitter.height())
-                self.right_splitter.setSizes([int(0.78 * h), int(0.22 * h)])
+    def first_show(self) -> None:
+        # Most of the height to the plot (size hints would favour the table).
+        if "right_splitter" not in self.restored_keys:
+            self.share_splitter(self.right_splitter, (0.78, 0.22))
 
     # -- persistence --
     def persistent(self):
@@ -371,7 +377,6 @@ class StudiesPanel(Panel):
 
     def restore_state(self, settings) -> None:
         super().restore_state(settings)
-        self._restored_splitter = settings.contains(f"{self.settings_group()}/right_splitter")
         self._on_study_changed()
 
     # -- form --

@@ -26,6 +26,7 @@ class Panel(QWidget):
 
     title = "panel"
     status_message = Signal(str)
+    restored_keys: set = set()
 
     def persistent(self) -> dict[str, QWidget]:
         return {}
@@ -38,7 +39,26 @@ class Panel(QWidget):
     def restore_state(self, settings: QSettings) -> None:
         from afm_lab.ui.persistence import restore_widgets
 
-        restore_widgets(settings, self.settings_group(), self.persistent())
+        group = self.settings_group()
+        self.restored_keys = {k for k in self.persistent() if settings.contains(f"{group}/{k}")}
+        restore_widgets(settings, group, self.persistent())
+
+    def showEvent(self, event) -> None:  # noqa: N802 - Qt name
+        super().showEvent(event)
+        if not getattr(self, "_first_show_done", False):
+            self._first_show_done = True
+            self.first_show()
+
+    def first_show(self) -> None:
+        """Called once, when the panel is first shown (sizes are known by then): set
+        initial splitter sizes unless the operator's were restored (``restored_keys``)."""
+
+    @staticmethod
+    def share_splitter(splitter, fractions) -> None:
+        """Split a splitter's current length by ``fractions``."""
+        total = splitter.height() if splitter.orientation() == Qt.Vertical else splitter.width()
+        total = max(total, 100)
+        splitter.setSizes([int(f * total) for f in fractions])
 
     def settings_group(self) -> str:
         return "panel_" + type(self).__name__
@@ -91,9 +111,11 @@ class ProgressBox(QWidget):
         row.addWidget(self.eta)
         row.addWidget(self.cancel_button)
         self.job: Job | None = None
+        self._last_status = ""
 
     def bind(self, job: Job) -> None:
         self.job = job
+        self._last_status = ""
         self.bar.setValue(0)
         self.status.setText("starting...")
         self.eta.setText("")
@@ -107,6 +129,7 @@ class ProgressBox(QWidget):
     def _on_progress(self, fraction: float, status: str) -> None:
         self.bar.setValue(int(round(1000 * fraction)))
         if status:
+            self._last_status = status
             self.status.setText(status)
         if self.job is not None:
             self.eta.setText(
@@ -117,6 +140,8 @@ class ProgressBox(QWidget):
         self.cancel_button.setEnabled(False)
         if text == "done":
             self.bar.setValue(1000)
+            if self._last_status:
+                text = f"done: {self._last_status}"
         self.status.setText(text)
         if self.job is not None:
             self.eta.setText(f"{format_duration(self.job.elapsed_s())}")

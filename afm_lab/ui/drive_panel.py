@@ -1,0 +1,580 @@
+"""Drive panel: design a single, bi-harmonic or trajectory-shaped drive, see the quantized
+frequency, peak volts and largest B, plot one period and the predicted free trajectory,
+load it as the next waveform and switch at the record boundary; plan frequency sweeps.
+
+Design and checks come from ``afm_lab.drive``; loading and switching from
+``afm_lab.experiments.drive_control.DriveControl`` (two waveform slots in a burst script,
+gain shared by both). Instrument calls run on workers; the panel polls which waveform is
+playing at a few hertz.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from PySide6.QtCore import Qt, QTimer, Slot
+from PySide6.QtWidgets import (
+    QCheckBox,
+    QComboBox,
+    QFormLayout,
+    QGridLayout,
+    QGroupBox,
+    QHBoxLayout,
+    QLabel,
+    QPushButton,
+    QScrollArea,
+    QSplitter,
+    QTableWidget,
+    QTableWidgetItem,
+    QVBoxLayout,
+    QWidget,
+)
+
+from afm_lab.config.limits import FGEN_5421, LAB
+from afm_lab.drive import DIRECTIONS, design_biharmonic, design_trajectory, free_response_nm, plan_sweep
+from afm_lab.drive.design import valley_trajectory
+from afm_lab.drive.waveform import evaluate
+from afm_lab.errors import InputError
+from afm_lab.sim.params import CantileverModel
+from afm_lab.ui import plots
+from afm_lab.ui.fields import NumberField, ValidatedForm
+from afm_lab.ui.widgets import Panel, ProgressBox
+
+log = logging.getLogger("afm_lab.ui.drive")
+
+MODES = {"single": "Single harmonic", "biharmonic": "Bi-harmonic A[cos + B cos 2]", "trajectory": "Trajectory (K, gamma)"}
+_MODEL = CantileverModel()
+#: Default record: the DriveControl default (10 MS/s, 100 Hz resolution at 1e5 samples).
+DEFAULT_RATE_HZ = FGEN_5421.max_sample_rate_hz / 10
+DEFAULT_SAMPLES = LAB.drive_record_samples // 10
+#: Default drive amplitude: 0.025 V gives about 24 nm free amplitude (section 3.3.5).
+DEFAULT_DRIVE_V = 24.0 / LAB.drive_gain_nm_per_v
+
+
+@dataclass
+class DriveDesign:
+    """A validated design: the waveform plus what the plots need."""
+
+    mode: str
+    waveform: object
+    beta: float
+    Q: float
+    drive_gain_nm_per_v: float
+    target_nm: tuple | None = None  # trajectory mode: the requested free trajectory harmonics
+    trajectory: object | None = None
+
+    def describe(self) -> str:
+        wf = self.waveform
+        return f"{wf.freq_hz / 1e3:.4f} kHz, A={wf.drive_v:.4g} V, B={wf.B:.4g}"
+
+
+def _generator_limits(session) -> dict:
+    """Memory and output limit from the live generator (None: the drive module's defaults)."""
+    if not session.connected:
+        return {}
+    gen = session.rig.generator
+    return {"memory_samples": int(gen.memory_samples()), "output_limit_v": float(gen.output_limit_v())}
+
+
+def design_from_values(values: dict, limits: dict) -> DriveDesign:
+    """Call the drive module with the panel's entries; raises InputError naming the field."""
+    mode = values["mode"]
+    n = values["n_samples"]
+    common = dict(sample_rate_hz=values["sample_rate_hz"], n_samples=n,
+                  minimize_freq_error=values["minimize_freq_error"], **limits)
+    q, gain, f0 = values["Q"], values["drive_gain_nm_per_v"], values["resonance_hz"]
+    for key in ("Q", "drive_gain_nm_per_v", "resonance_hz"):
+        if not values[key] > 0:
+            raise InputError(key, values[key], "must be a finite number > 0")
+    if mode == "trajectory":
+        t = design_trajectory(values["K_nm"], values["gamma"], q, values["k_n_per_m"], gain, values["freq_hz"],
+                              resonance_hz=f0, name="next", **common)
+        return DriveDesign(mode, t.waveform, t.beta, q, gain, valley_trajectory(t.K_nm, t.gamma), t)
+    b = values["B"] if mode == "biharmonic" else 0.0
+    wf = design_biharmonic(values["freq_hz"], values["drive_v"], b, name="next", **common)
+    return DriveDesign(mode, wf, wf.freq_hz / f0, q, gain)
+
+
+class DrivePanel(Panel):
+    """Design, load and switch the cantilever drive."""
+
+    title = "Drive"
+
+    def __init__(self, session, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.session = session
+        self.control = None  # DriveControl, created with the first load
+        self.playing: DriveDesign | None = None
+        self.queued: DriveDesign | None = None
+        self._queued_slot: str | None = None
+        self.design: DriveDesign | None = None
+        self.plan = None
+        self._busy = False
+
+        self.mode = QComboBox(self)
+        self.mode.setObjectName("drive_mode")
+        for key, label in MODES.items():
+            self.mode.addItem(label, key)
+        self.mode.setCurrentIndex(1)
+        self.mode.setSizeAdjustPolicy(QComboBox.AdjustToMinimumContentsLengthWithIcon)
+        self.mode.setMinimumContentsLength(10)
+        self.minimize = QCheckBox("least-error N", self)
+        self.minimize.setToolTip("choose the record length N (up to the entry) with the least frequency error")
+        self.f = {
+            "freq_hz": NumberField("freq_hz", LAB.resonance_hz, "Hz", "drive frequency (quantized to the record)"),
+            "drive_v": NumberField("drive_v", DEFAULT_DRIVE_V, "V", "first-harmonic amplitude A"),
+            "B": NumberField("B", 0.0, "", "second-harmonic gain B (eq. 22)"),
+            "K_nm": NumberField("K_nm", 20.0, "nm", "trajectory amplitude K (eq. 18)"),
+            "gamma": NumberField("gamma", 0.1, "", "valley parameter: broad 0..1/4, narrow -1/4..0"),
+            "Q": NumberField("Q", _MODEL.q, "", "quality factor (from tuning)"),
+            "k_n_per_m": NumberField("k_n_per_m", _MODEL.k_n_per_m, "N/m", "cantilever stiffness"),
+            "drive_gain_nm_per_v": NumberField("drive_gain_nm_per_v", LAB.drive_gain_nm_per_v, "nm/V",
+                                               "free amplitude per volt at resonance (from calibration)"),
+            "resonance_hz": NumberField("resonance_hz", LAB.resonance_hz, "Hz", "cantilever resonance (from tuning)"),
+            "sample_rate_hz": NumberField("sample_rate_hz", DEFAULT_RATE_HZ, "S/s", "generator sample rate"),
+            "n_samples": NumberField("n_samples", DEFAULT_SAMPLES, "samples", "record length N", kind="int"),
+        }
+        self.design_rows = QFormLayout()
+        self.design_rows.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
+        self.design_rows.addRow("Mode", self.mode)
+        labels = {"freq_hz": "Frequency", "drive_v": "A", "B": "B", "K_nm": "K", "gamma": "gamma", "Q": "Q",
+                  "k_n_per_m": "k", "drive_gain_nm_per_v": "Drive gain", "resonance_hz": "Resonance",
+                  "sample_rate_hz": "Sample rate", "n_samples": "Record length"}
+        for key, w in self.f.items():
+            self.design_rows.addRow(labels[key], w)
+        self.design_rows.addRow("", self.minimize)
+        design_box = QGroupBox("Design", self)
+        design_box.setLayout(self.design_rows)
+
+        # design results
+        self.r = {k: QLabel("-", self) for k in ("freq", "error", "cycles", "record", "peak", "max_B", "max_A")}
+        for lab in self.r.values():
+            lab.setTextInteractionFlags(Qt.TextSelectableByMouse)
+        res_form = QFormLayout()
+        for key, label in (("freq", "Quantized f"), ("error", "Frequency error"), ("cycles", "Cycles / record"),
+                           ("record", "Record"), ("peak", "Peak output"), ("max_B", "Largest B"),
+                           ("max_A", "Largest A")):
+            res_form.addRow(label, self.r[key])
+        res_box = QGroupBox("Design result", self)
+        res_box.setLayout(res_form)
+        self.form_error = QLabel(self)
+        self.form_error.setWordWrap(True)
+        self.form_error.setStyleSheet("color: #c62828;")
+
+        # generator
+        self.load_button = QPushButton("Load next", self)
+        self.load_button.setObjectName("drive_load")
+        self.load_button.setToolTip("write the design as the next waveform (starts the drive if it is off)")
+        self.switch_button = QPushButton("Switch", self)
+        self.switch_button.setObjectName("drive_switch")
+        self.switch_button.setToolTip("script trigger: the queued waveform plays from the end of the current record")
+        self.stop_button = QPushButton("Drive off", self)
+        self.load_button.clicked.connect(self.load_next)
+        self.switch_button.clicked.connect(self.switch)
+        self.stop_button.clicked.connect(self.drive_off)
+        self.playing_label = QLabel("off", self)
+        self.playing_label.setObjectName("drive_playing")
+        self.queued_label = QLabel("none", self)
+        self.queued_label.setObjectName("drive_queued")
+        for lab in (self.playing_label, self.queued_label):
+            lab.setWordWrap(True)
+        gen_grid = QGridLayout()
+        gen_grid.addWidget(QLabel("Playing:", self), 0, 0)
+        gen_grid.addWidget(self.playing_label, 0, 1, 1, 2)
+        gen_grid.addWidget(QLabel("Queued:", self), 1, 0)
+        gen_grid.addWidget(self.queued_label, 1, 1, 1, 2)
+        gen_grid.addWidget(self.load_button, 2, 0)
+        gen_grid.addWidget(self.switch_button, 2, 1)
+        gen_grid.addWidget(self.stop_button, 2, 2)
+        gen_grid.setColumnStretch(1, 1)
+        gen_box = QGroupBox("Generator", self)
+        gen_box.setLayout(gen_grid)
+
+        # sweep plan
+        self.p = {
+            "start_hz": NumberField("start_hz", LAB.resonance_hz - 5e3, "Hz"),
+            "stop_hz": NumberField("stop_hz", LAB.resonance_hz + 5e3, "Hz"),
+            "step_hz": NumberField("step_hz", 100.0, "Hz"),
+        }
+        self.direction = QComboBox(self)
+        self.direction.addItems(list(DIRECTIONS))
+        self.plan_button = QPushButton("Plan sweep", self)
+        self.plan_button.clicked.connect(self.make_plan)
+        self.play_button = QPushButton("Play sweep", self)
+        self.play_button.setObjectName("drive_play_sweep")
+        self.play_button.setToolTip("step the drive through the plan (switching at record boundaries)")
+        self.play_button.clicked.connect(self.play_sweep)
+        self.play_button.setEnabled(False)
+        self.plan_summary = QLabel("", self)
+        self.plan_summary.setWordWrap(True)
+        plan_form = QFormLayout()
+        plan_form.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
+        plan_form.addRow("Start", self.p["start_hz"])
+        plan_form.addRow("Stop", self.p["stop_hz"])
+        plan_form.addRow("Step", self.p["step_hz"])
+        plan_form.addRow("Direction", self.direction)
+        plan_buttons = QHBoxLayout()
+        plan_buttons.addWidget(self.plan_button)
+        plan_buttons.addWidget(self.play_button)
+        plan_form.addRow(plan_buttons)
+        plan_form.addRow(self.plan_summary)
+        plan_box = QGroupBox("Frequency sweep plan", self)
+        plan_box.setLayout(plan_form)
+
+        # plots
+        self.drive_plot = plots.make_plot(self, "time", "drive", "s", "V", title="One period of the drive")
+        self.drive_curve = self.drive_plot.plot(pen=plots.pen(0, 2))
+        self.traj_plot = plots.make_plot(self, "time", "free deflection", "s", "m",
+                                         title="Predicted free trajectory")
+        self.traj_legend = self.traj_plot.addLegend(offset=(-10, 10))
+        self.traj_curve = self.traj_plot.plot(pen=plots.pen(1, 2), name="predicted (linear model)")
+        self.target_curve = self.traj_plot.plot(pen=plots.pen(2, 1.5, Qt.DashLine))
+        self.plan_table = QTableWidget(0, 5, self)
+        self.plan_table.setHorizontalHeaderLabels(["#", "leg", "f (Hz)", "error (Hz)", "settle + acquire (ms)"])
+        self.plan_table.horizontalHeader().setStretchLastSection(True)
+        self.plan_table.verticalHeader().setVisible(False)
+        self.plan_progress = ProgressBox(self)
+        plan_form.addRow(self.plan_progress)
+
+        # three columns: design entries | result, generator, sweep plan | plots
+        col1 = QWidget(self)
+        l1 = QVBoxLayout(col1)
+        l1.setContentsMargins(0, 0, 0, 0)
+        l1.addWidget(design_box)
+        l1.addWidget(self.form_error)
+        l1.addStretch(1)
+        col2 = QWidget(self)
+        l2 = QVBoxLayout(col2)
+        l2.setContentsMargins(0, 0, 0, 0)
+        l2.addWidget(gen_box)
+        l2.addWidget(res_box)
+        l2.addWidget(plan_box)
+        l2.addStretch(1)
+
+        right = QSplitter(Qt.Vertical, self)
+        right.addWidget(self.drive_plot)
+        right.addWidget(self.traj_plot)
+        right.addWidget(self.plan_table)
+        self.right_splitter = right
+        self.splitter = QSplitter(Qt.Horizontal, self)
+        for col in (col1, col2):
+            scroll = QScrollArea(self)
+            scroll.setWidgetResizable(True)
+            scroll.setHorizontalScrollBarPolicy(Qt.ScrollBarAlwaysOff)
+            scroll.setFrameShape(QScrollArea.NoFrame)
+            scroll.setWidget(col)
+            scroll.setMinimumWidth(300)
+            self.splitter.addWidget(scroll)
+        self.splitter.addWidget(right)
+        self.splitter.setStretchFactor(2, 1)
+        self.splitter.setSizes([330, 340, 700])
+        outer = QVBoxLayout(self)
+        outer.setContentsMargins(4, 4, 4, 4)
+        outer.addWidget(self.splitter, 1)
+
+        self.form = ValidatedForm(
+            self.f, lambda v: design_from_values(v, _generator_limits(self.session)),
+            guarded=[self.load_button], form_error=self.form_error,
+            aliases={"peak_v": "drive_v", "K": "K_nm", "memory_samples": "n_samples", "output_limit_v": "drive_v",
+                     "min_samples": "n_samples"},
+            extra=lambda: {"mode": self.mode.currentData(), "minimize_freq_error": self.minimize.isChecked()},
+            parent=self)
+        self.form.validated.connect(self._show_design)
+        self.form.invalidated.connect(self._clear_design)
+        self.mode.currentIndexChanged.connect(self._on_mode)
+        self.minimize.toggled.connect(self.form.schedule)
+        self.plan_form = ValidatedForm(self.p, self._plan_from_values, guarded=[self.plan_button],
+                                       form_error=self.plan_summary,
+                                       extra=lambda: {"direction": self.direction.currentText()}, parent=self)
+        self.direction.currentIndexChanged.connect(self.plan_form.schedule)
+
+        self._poll = QTimer(self)
+        self._poll.setInterval(200)  # 5 Hz: which waveform plays
+        self._poll.timeout.connect(self._poll_generator)
+        self._poll.start()
+        session.rig_changed.connect(self._on_rig_changed)
+        self._on_mode()
+        self.plan_form.revalidate()
+        self._update_buttons()
+
+    def first_show(self) -> None:
+        if "right_splitter" not in self.restored_keys:
+            self.share_splitter(self.right_splitter, (0.4, 0.4, 0.2))
+
+    # -- persistence --
+    def persistent(self):
+        return {"mode": self.mode, "minimize": self.minimize, "direction": self.direction,
+                "splitter": self.splitter, "right_splitter": self.right_splitter, **self.f,
+                **{f"plan_{k}": w for k, w in self.p.items()}}
+
+    def restore_state(self, settings) -> None:
+        super().restore_state(settings)
+        self._on_mode()
+        self.plan_form.revalidate()
+
+    # -- design --
+    def _on_mode(self, *_args) -> None:
+        mode = self.mode.currentData()
+        show = {"single": {"drive_v"}, "biharmonic": {"drive_v", "B"}, "trajectory": {"K_nm", "gamma", "k_n_per_m"}}
+        for key in ("drive_v", "B", "K_nm", "gamma", "k_n_per_m"):
+            self.design_rows.setRowVisible(self.f[key], key in show[mode])
+        self.form.revalidate()
+
+    @Slot(object)
+    def _show_design(self, d: DriveDesign) -> None:
+        self.design = d
+        wf = d.waveform
+        self.r["freq"].setText(f"{wf.freq_hz:.6f} Hz")
+        self.r["error"].setText(f"{wf.freq_error_hz:+.4g} Hz (requested {wf.requested_freq_hz:g} Hz)")
+        self.r["cycles"].setText(f"{wf.cycles} in {wf.n_samples} samples")
+        self.r["record"].setText(f"{wf.record_s * 1e3:.4g} ms at {wf.sample_rate_hz / 1e6:g} MS/s")
+        self.r["peak"].setText(f"{wf.peak_v:.5g} V (limit {wf.output_limit_v:g} V)")
+        self.r["max_B"].setText(f"{wf.max_B:.5g}" if math.isfinite(wf.max_B) else "none fits")
+        self.r["max_A"].setText(f"{wf.max_drive_v:.5g} V for B = {wf.B:.4g}")
+        theta = np.linspace(0.0, 2 * math.pi, 400)
+        t_s = theta / (2 * math.pi * wf.freq_hz)
+        self.drive_curve.setData(t_s, evaluate(wf.harmonics, theta))
+        free = free_response_nm(wf.harmonics, d.beta, d.Q, d.drive_gain_nm_per_v)
+        self.traj_curve.setData(t_s, evaluate(free, theta) * 1e-9)
+        self.traj_legend.removeItem(self.target_curve)
+        if d.target_nm is not None:
+            self.target_curve.setData(t_s, evaluate(d.target_nm, theta) * 1e-9)
+            self.traj_legend.addItem(self.target_curve, "requested trajectory (eq. 18)")
+        else:
+            self.target_curve.setData([], [])
+        self._update_buttons()
+
+    @Slot(object)
+    def _clear_design(self, _err) -> None:
+        self.design = None
+        for lab in self.r.values():
+            lab.setText("-")
+        self._update_buttons()
+
+    # -- generator --
+    def _update_buttons(self) -> None:
+        connected = self.session.connected
+        self.form.set_allowed(connected and not self._busy)
+        self.switch_button.setEnabled(connected and not self._busy and self.queued is not None)
+        self.stop_button.setEnabled(connected and not self._busy and self.playing is not None)
+        self.play_button.setEnabled(connected and not self._busy and self.plan is not None)
+
+    def _drive_control(self, d: DriveDesign):
+        from afm_lab.experiments.drive_control import DriveControl
+
+        wf = d.waveform
+        dc = self.control
+        if dc is None or dc.rig is not self.session.rig or dc.sample_rate_hz != wf.sample_rate_hz:
+            dc = DriveControl(self.session.rig, sample_rate_hz=wf.sample_rate_hz, n_samples=wf.n_samples)
+            self.control = dc
+        return dc
+
+    @Slot()
+    def load_next(self) -> None:
+        """Write the current design as the next waveform; if the drive is off (or the new
+        record needs another sample rate or more gain) the generator restarts with it."""
+        d = self.form.revalidate()
+        if d is None or not self.session.connected or self._busy:
+            return
+        dc = self._drive_control(d)
+        self._busy = True
+        self._update_buttons()
+
+        def work(ctx):
+            return self._load_on_worker(dc, d)
+
+        job = self.session.runner.submit(work, "drive load")
+        job.succeeded.connect(lambda outcome: self._loaded(d, outcome))
+        job.failed.connect(self._failed)
+        job.done.connect(self._job_done)
+
+    @staticmethod
+    def _load_on_worker(dc, d: DriveDesign):
+        wf = d.waveform
+        gen = dc.gen
+        can_queue = (dc.caps.scripting and dc.caps.phase_continuous_switching and dc.running
+                     and dc.current is not None and wf.peak_v <= float(gen.gain_v()) * (1 + 1e-12))
+        if not can_queue:
+            dc._restart(wf)  # noqa: SLF001 - DriveControl has no public 'start with this Waveform'
+            dc.current = wf
+            log.info("drive started: %s (%d samples at %g S/s, gain %.4g V)", d.describe(), wf.n_samples,
+                     wf.sample_rate_hz, float(gen.gain_v()))
+            return ("started", dc._slot)  # noqa: SLF001
+        from afm_lab.experiments.drive_control import WAVEFORM_NAMES
+
+        playing = gen.playing() or dc._slot  # noqa: SLF001
+        nxt = WAVEFORM_NAMES[1] if playing == WAVEFORM_NAMES[0] else WAVEFORM_NAMES[0]
+        # Overwrite in place: the running script names both slots, so the slot cannot be
+        # deleted; writing a waveform that is not playing is allowed.
+        gen.write_waveform(nxt, dc._scaled(wf, float(gen.gain_v())))  # noqa: SLF001
+        log.info("queued %s in %s: %s", wf.name, nxt, d.describe())
+        return ("queued", nxt)
+
+    def _loaded(self, d: DriveDesign, outcome) -> None:
+        kind, slot = outcome
+        if kind == "started":
+            self.playing, self.queued, self._queued_slot = d, None, None
+            self.status_message.emit(f"drive on: {d.describe()}")
+        else:
+            self.queued, self._queued_slot = d, slot
+            self.status_message.emit(f"queued: {d.describe()} (press Switch)")
+        self._refresh_labels()
+
+    @Slot()
+    def switch(self) -> None:
+        """Send the script trigger: the queued waveform plays from the next record boundary."""
+        if self.queued is None or not self.session.connected or self._busy:
+            return
+        gen = self.session.rig.generator
+        self._busy = True
+        self._update_buttons()
+
+        def work(ctx):
+            gen.send_script_trigger(0)
+            log.info("script trigger 0 sent: switch to %s at the end of the current record", self._queued_slot)
+            return True
+
+        job = self.session.runner.submit(work, "drive switch")
+        job.failed.connect(self._failed)
+        job.done.connect(self._job_done)
+        self.queued_label.setText(f"{self.queued.describe()} - switching at the record boundary...")
+
+    @Slot()
+    def drive_off(self) -> None:
+        if not self.session.connected or self.control is None:
+            return
+        dc = self.control
+        job = self.session.runner.submit(lambda ctx: dc.stop(), "drive off")
+        job.succeeded.connect(lambda _r: self._off())
+        job.failed.connect(self._failed)
+
+    def _off(self) -> None:
+        self.playing = self.queued = None
+        self._queued_slot = None
+        self._refresh_labels()
+        self.status_message.emit("drive off")
+
+    def _failed(self, exc) -> None:
+        if isinstance(exc, InputError):
+            self.form._mark(exc)  # noqa: SLF001 - same marking as validation
+        self.status_message.emit(f"drive: {exc}")
+
+    def _job_done(self) -> None:
+        self._busy = False
+        self._update_buttons()
+
+    @Slot()
+    def _poll_generator(self) -> None:
+        """Follow the generator: when the queued slot plays, it becomes 'playing'."""
+        if not self.session.connected or self.control is None or self._busy:
+            return
+        if self.queued is not None and self._queued_slot is not None:
+            try:
+                now = self.session.rig.generator.playing()
+            except Exception:  # noqa: BLE001 - shown on the next successful poll
+                return
+            if now == self._queued_slot:
+                self.playing, self.queued = self.queued, None
+                self.control.current = self.playing.waveform
+                self.control._slot = self._queued_slot  # noqa: SLF001
+                self._queued_slot = None
+                self._refresh_labels()
+                self.status_message.emit(f"now playing: {self.playing.describe()}")
+
+    def _refresh_labels(self) -> None:
+        self.playing_label.setText(self.playing.describe() if self.playing else "off")
+        self.queued_label.setText(self.queued.describe() if self.queued else "none")
+        self._update_buttons()
+
+    def _on_rig_changed(self) -> None:
+        self.control = None
+        self.playing = self.queued = None
+        self._refresh_labels()
+        self.form.revalidate()
+
+    # -- sweep plan --
+    def _plan_from_values(self, v: dict):
+        d = self.design
+        rate = d.waveform.sample_rate_hz if d else DEFAULT_RATE_HZ
+        n = d.waveform.n_samples if d else DEFAULT_SAMPLES
+        q = d.Q if d else _MODEL.q
+        return plan_sweep(v["start_hz"], v["stop_hz"], v["step_hz"], v["direction"], sample_rate_hz=rate,
+                          n_samples=n, Q=q, **({"memory_samples": _generator_limits(self.session)["memory_samples"]}
+                                               if self.session.connected else {}))
+
+    @Slot()
+    def make_plan(self) -> None:
+        plan = self.plan_form.revalidate()
+        if plan is None:
+            return
+        self.plan = plan
+        pts = plan.points
+        self.plan_table.setRowCount(len(pts))
+        for row, p in enumerate(pts):
+            for col, text in enumerate((str(p.index), p.leg, f"{p.freq_hz:.3f}", f"{p.freq_error_hz:+.3g}",
+                                        f"{(p.settle_s + p.acquire_s) * 1e3:.3g}")):
+                self.plan_table.setItem(row, col, QTableWidgetItem(text))
+        self.plan_summary.setStyleSheet("")
+        self.plan_summary.setText(f"{len(pts)} points, resolution {plan.resolution_hz:g} Hz, "
+                                  f"settle {plan.settle_cycles} cycles; total {plan.total_s:.3g} s")
+        self.status_message.emit(f"sweep plan: {len(pts)} points, {plan.total_s:.3g} s")
+        self._update_buttons()
+
+    @Slot()
+    def play_sweep(self) -> None:
+        """Step the drive through the plan: each point is switched in at a record boundary
+        (``DriveControl.set``) and held for its settle + acquisition time."""
+        d = self.form.revalidate()
+        plan = self.plan
+        if plan is None or d is None or not self.session.connected or self._busy:
+            return
+        if d.mode == "trajectory":
+            self.status_message.emit("sweeps play the single or bi-harmonic drive; choose that mode")
+            return
+        dc = self._drive_control(d)
+        drive_v, b = d.waveform.drive_v, d.waveform.B
+        self._busy = True
+        self._update_buttons()
+
+        def work(ctx):
+            clock = self.session.rig.clock
+
+            def sleep(dt_s):
+                ctx.check_cancel()
+                clock.sleep(dt_s)
+
+            last = None
+            for i, p in enumerate(plan.points):
+                ctx.check_cancel()
+                last = dc.set(p.requested_hz, drive_v, b, sleep=sleep)
+                ctx.report(i / len(plan.points), f"{p.leg} {last.freq_hz:.1f} Hz ({i + 1}/{len(plan.points)})")
+                t_end = clock.now() + p.settle_s + p.acquire_s
+                while clock.now() < t_end:
+                    sleep(min(0.02, max(0.0, t_end - clock.now())))
+            ctx.report(1.0, f"sweep done at {last.freq_hz:.1f} Hz")
+            return last
+
+        log.info("sweep: %d points %g..%g Hz, A=%.4g V, B=%.4g", len(plan.points), plan.start_hz, plan.stop_hz,
+                 drive_v, b)
+        job = self.session.runner.submit(work, "drive sweep")
+        self.plan_progress.bind(job)
+        job.succeeded.connect(lambda wf: self._swept(d, wf))
+        job.failed.connect(self._failed)
+        job.done.connect(self._job_done)
+
+    def _swept(self, d: DriveDesign, wf) -> None:
+        self.playing = DriveDesign(d.mode, wf, wf.freq_hz / d.waveform.freq_hz * d.beta, d.Q, d.drive_gain_nm_per_v)
+        self.queued = None
+        self._refresh_labels()
+
+    # -- lifecycle --
+    def start_live(self, demo: bool = False) -> None:
+        """On the virtual AFM, switch the default drive on so the microscope is live."""
+        if self.playing is None and self.form.is_valid():
+            self.load_next()
+
+    def shutdown(self) -> None:
+        self._poll.stop()
