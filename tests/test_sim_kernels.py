@@ -115,3 +115,22 @@ def test_max_periods_hit_is_reported():
     assert p.hit_max_periods and p.periods == 150
     r = studies.amplitude_sweep(MODEL, [1.0, 1.001], 10.0, settings=IntegrationSettings(max_periods=150, tol=1e-12))
     assert r.hit_max_betas == [1.0, 1.001]
+
+
+def test_lennard_jones_contact_is_stable_and_converged():
+    """The LJ wall (1/d^8) is > 1000 k stiff at 0.7 a0: sub-steps near the sample keep
+    fixed-step RK4 stable, and doubling the step count still changes < 1e-4 A0."""
+    lj = MODEL.with_(force_model="lj")
+    xs, beta = 0.4, 1.1
+    amps = []
+    for steps in (DEFAULT_STEPS_PER_PERIOD, 2 * DEFAULT_STEPS_PER_PERIOD):
+        r = studies.amplitude_sweep(lj, np.arange(0.9, beta + 1e-9, 0.005), xs,
+                                    settings=IntegrationSettings(steps_per_period=steps))
+        assert not r.hit_max_periods.any()
+        amps.append(r.amplitude[-1])
+    assert 0.4 < amps[0] < 0.5  # high branch, bounded
+    assert abs(amps[0] - amps[1]) < 1e-4
+    # Without sub-steps the same sweep goes unstable (amplitude explodes).
+    r = studies.amplitude_sweep(lj, np.arange(0.9, beta + 1e-9, 0.005), xs,
+                                settings=IntegrationSettings(max_h_omega=0.0, max_periods=300))
+    assert not np.all(r.amplitude < 1.0)

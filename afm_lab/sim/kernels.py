@@ -8,6 +8,10 @@ drive made of any number of harmonics costs nothing per step and is exactly peri
 Every period restarts the drive phase at zero (the thesis re-runs its Simulink model one
 period at a time), so a frequency change is phase-continuous, as in the experiments.
 
+Steps that may reach the stiff part of the tip-sample force are split into sub-steps so
+that h * omega_contact stays below ``max_h_omega`` (``<= 0`` disables this); the DMT
+contact (~40 k) rarely needs it, the Lennard-Jones wall (1/d^8, > 1000 k) does.
+
 Per period the kernels record the maximum and minimum of x (samples plus the extremum
 of the cubic Hermite interpolant where the velocity changes sign, so the peak error is
 O(h^4) rather than O(h^2)) and the first-harmonic Fourier sums.
@@ -66,10 +70,84 @@ def _hermite_extremum(x0, v0, x1, v1, h):
 
 
 @njit(cache=True, nogil=True)
-def _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, xs_trace, out):
+def _rk4(x, v, h, d0, dm, d1, fp, xs_norm, inv_q):
+    """One classical RK4 step with the drive at the start, middle and end of the step."""
+    hh = 0.5 * h
+    k1x = v
+    k1v = _accel(x, v, d0, fp, xs_norm, inv_q)
+    k2x = v + hh * k1v
+    k2v = _accel(x + hh * k1x, k2x, dm, fp, xs_norm, inv_q)
+    k3x = v + hh * k2v
+    k3v = _accel(x + hh * k2x, k3x, dm, fp, xs_norm, inv_q)
+    k4x = v + h * k3v
+    k4v = _accel(x + h * k3x, k4x, d1, fp, xs_norm, inv_q)
+    h6 = h / 6.0
+    return (x + h6 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x),
+            v + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v))
+
+
+@njit(cache=True, nogil=True)
+def _drive_at(s, d0, dm, d1):
+    """Quadratic (Lagrange) interpolation of the drive inside a step, s in [0, 1]."""
+    return d0 * (1.0 - s) * (1.0 - 2.0 * s) + dm * 4.0 * s * (1.0 - s) + d1 * s * (2.0 * s - 1.0)
+
+
+@njit(cache=True, nogil=True)
+def _substeps(x, v, h, fp, xs_norm, max_h_omega):
+    """Sub-steps needed so that h_sub * omega_contact <= ``max_h_omega`` near the wall.
+
+    Only when the tip may reach the force's stiff range (gap below 2 a0) during the step;
+    the local contact stiffness is a central difference of the force.
+    """
+    a0 = fp[2]
+    gap = x + xs_norm + min(0.0, v * h)
+    if gap > 2.0 * a0:
+        return 1
+    g = gap if gap > 0.3 * a0 else 0.3 * a0
+    dg = 1e-4 * a0
+    stiff = (tip_sample_force_norm(g - dg, fp) - tip_sample_force_norm(g + dg, fp)) / (2.0 * dg)
+    omega = math.sqrt(1.0 + (stiff if stiff > 0.0 else 0.0))
+    m = int(math.ceil(h * omega / max_h_omega))
+    if m < 1:
+        return 1
+    return m if m < 256 else 256
+
+
+@njit(cache=True, nogil=True)
+def _substep_block(x, v, h, m, d0, dm, d1, fp, xs_norm, inv_q, pmax, pmin):
+    """One step of length h as ``m`` RK4 sub-steps (drive interpolated), tracking the
+    period's extremes. Returns (x, v, pmax, pmin)."""
+    hs = h / m
+    for j in range(m):
+        s0 = j / m
+        e0 = _drive_at(s0, d0, dm, d1)
+        em = _drive_at(s0 + 0.5 / m, d0, dm, d1)
+        e1 = _drive_at(s0 + 1.0 / m, d0, dm, d1)
+        x1, v1 = _rk4(x, v, hs, e0, em, e1, fp, xs_norm, inv_q)
+        if x1 > pmax:
+            pmax = x1
+        elif x1 < pmin:
+            pmin = x1
+        if v > 0.0 and v1 <= 0.0:
+            xe = _hermite_extremum(x, v, x1, v1, hs)
+            if xe > pmax:
+                pmax = xe
+        elif v < 0.0 and v1 >= 0.0:
+            xe = _hermite_extremum(x, v, x1, v1, hs)
+            if xe < pmin:
+                pmin = xe
+        x = x1
+        v = v1
+    return x, v, pmax, pmin
+
+
+@njit(cache=True, nogil=True)
+def _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, max_h_omega, xs_trace, out):
     """Advance ``state`` = [x, v] by one drive period; fill ``out`` (see OUT_*).
 
     ``xs_trace`` (length N+1, or length 0) receives x at every step when non-empty.
+    Steps that may reach the stiff part of the tip-sample force are split into
+    sub-steps (see :func:`_substeps`), so a stiff contact (Lennard-Jones) stays stable.
     """
     n = cos_tab.shape[0]
     x = state[0]
@@ -82,6 +160,7 @@ def _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, xs_t
     record = xs_trace.shape[0] > 0
     if record:
         xs_trace[0] = x
+    a0_zone = 2.0 * fp[2]
     hh = 0.5 * h
     h6 = h / 6.0
     for i in range(n):
@@ -91,30 +170,37 @@ def _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, xs_t
         d0 = drive_half[2 * i]
         dm = drive_half[2 * i + 1]
         d1 = drive_half[2 * i + 2]
-        k1x = v
-        k1v = _accel(x, v, d0, fp, xs_norm, inv_q)
-        k2x = v + hh * k1v
-        k2v = _accel(x + hh * k1x, k2x, dm, fp, xs_norm, inv_q)
-        k3x = v + hh * k2v
-        k3v = _accel(x + hh * k2x, k3x, dm, fp, xs_norm, inv_q)
-        k4x = v + h * k3v
-        k4v = _accel(x + h * k3x, k4x, d1, fp, xs_norm, inv_q)
-        x1 = x + h6 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x)
-        v1 = v + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
-        if x1 > pmax:
-            pmax = x1
-        elif x1 < pmin:
-            pmin = x1
-        if v > 0.0 and v1 <= 0.0:
-            xe = _hermite_extremum(x, v, x1, v1, h)
-            if xe > pmax:
-                pmax = xe
-        elif v < 0.0 and v1 >= 0.0:
-            xe = _hermite_extremum(x, v, x1, v1, h)
-            if xe < pmin:
-                pmin = xe
-        x = x1
-        v = v1
+        m = 1
+        if max_h_omega > 0.0 and x + xs_norm + min(0.0, v * h) <= a0_zone:
+            m = _substeps(x, v, h, fp, xs_norm, max_h_omega)
+        if m > 1:
+            x, v, pmax, pmin = _substep_block(x, v, h, m, d0, dm, d1, fp, xs_norm, inv_q, pmax, pmin)
+        else:
+            # Fast path (inline RK4): most steps of every period.
+            k1x = v
+            k1v = _accel(x, v, d0, fp, xs_norm, inv_q)
+            k2x = v + hh * k1v
+            k2v = _accel(x + hh * k1x, k2x, dm, fp, xs_norm, inv_q)
+            k3x = v + hh * k2v
+            k3v = _accel(x + hh * k2x, k3x, dm, fp, xs_norm, inv_q)
+            k4x = v + h * k3v
+            k4v = _accel(x + h * k3x, k4x, d1, fp, xs_norm, inv_q)
+            x1 = x + h6 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x)
+            v1 = v + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+            if x1 > pmax:
+                pmax = x1
+            elif x1 < pmin:
+                pmin = x1
+            if v > 0.0 and v1 <= 0.0:
+                xe = _hermite_extremum(x, v, x1, v1, h)
+                if xe > pmax:
+                    pmax = xe
+            elif v < 0.0 and v1 >= 0.0:
+                xe = _hermite_extremum(x, v, x1, v1, h)
+                if xe < pmin:
+                    pmin = xe
+            x = x1
+            v = v1
         if record:
             xs_trace[i + 1] = x
     state[0] = x
@@ -128,7 +214,7 @@ def _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, xs_t
 
 @njit(cache=True, nogil=True)
 def integrate_to_steady(
-    state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h,
+    state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, max_h_omega,
     window, tol, min_periods, max_periods, per_max, per_min, out,
 ):
     """Integrate whole periods until the thesis's steady-state test passes.
@@ -144,7 +230,7 @@ def integrate_to_steady(
     tol2 = tol * tol
     n_done = 0
     while n_done < max_periods:
-        _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, empty, out)
+        _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, max_h_omega, empty, out)
         per_max[n_done] = out[OUT_MAX]
         per_min[n_done] = out[OUT_MIN]
         n_done += 1
@@ -167,7 +253,7 @@ def integrate_to_steady(
 
 @njit(cache=True, nogil=True)
 def integrate_record(
-    state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, n_periods,
+    state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, max_h_omega, n_periods,
     per_max, per_min, trace,
 ):
     """Integrate exactly ``n_periods`` periods, storing each period's extremes and, when
@@ -178,10 +264,10 @@ def integrate_record(
     empty = np.empty(0)
     for p in range(n_periods):
         if record:
-            _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h,
+            _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, max_h_omega,
                         trace[p * n: (p + 1) * n + 1], out)
         else:
-            _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, empty, out)
+            _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, max_h_omega, empty, out)
         per_max[p] = out[OUT_MAX]
         per_min[p] = out[OUT_MIN]
     return out

@@ -26,6 +26,9 @@ DEFAULT_TOL = 1e-4
 DEFAULT_WINDOW = 100
 #: Periods after which a frequency point gives up (reported, never silent).
 DEFAULT_MAX_PERIODS = 4000
+#: Largest h * omega_contact of an RK4 (sub-)step near the sample (RK4 is stable to 2.8;
+#: this keeps the stiff Lennard-Jones contact accurate). 0 disables sub-stepping.
+DEFAULT_MAX_H_OMEGA = 0.4
 
 
 @dataclass(frozen=True)
@@ -36,6 +39,7 @@ class IntegrationSettings:
     tol: float = DEFAULT_TOL
     window: int = DEFAULT_WINDOW
     max_periods: int = DEFAULT_MAX_PERIODS
+    max_h_omega: float = DEFAULT_MAX_H_OMEGA
 
     def __post_init__(self) -> None:
         if not (int(self.steps_per_period) == self.steps_per_period and self.steps_per_period >= 16):
@@ -46,6 +50,8 @@ class IntegrationSettings:
             raise InputError("window", self.window, "a whole number >= 2")
         if not (int(self.max_periods) == self.max_periods and self.max_periods >= self.window):
             raise InputError("max_periods", self.max_periods, f"a whole number >= window ({self.window})")
+        if not (self.max_h_omega >= 0 and math.isfinite(self.max_h_omega)):
+            raise InputError("max_h_omega", self.max_h_omega, "a finite number >= 0")
 
 
 @dataclass(frozen=True)
@@ -104,7 +110,7 @@ class SteadyStateSolver:
         t = self.tables(beta)
         n = kernels.integrate_to_steady(
             state, t.drive_half, t.cos_tab, t.sin_tab, self.fp, float(xs_norm), self.inv_q, t.h,
-            s.window, s.tol, int(min_periods), s.max_periods, self._per_max, self._per_min, self._out,
+            float(s.max_h_omega), s.window, s.tol, int(min_periods), s.max_periods, self._per_max, self._per_min, self._out,
         )
         return self._point(beta, n, n >= s.max_periods)
 
@@ -132,7 +138,7 @@ class SteadyStateSolver:
         buf = np.empty(n_periods * self.settings.steps_per_period + 1) if trace else np.empty(0)
         out = kernels.integrate_record(
             state, t.drive_half, t.cos_tab, t.sin_tab, self.fp, float(xs_norm), self.inv_q, t.h,
-            int(n_periods), per_max, per_min, buf,
+            float(self.settings.max_h_omega), int(n_periods), per_max, per_min, buf,
         )
         self._out[:] = out
         return per_max, per_min, (buf if trace else None), self._point(beta, n_periods, False)
