@@ -203,11 +203,18 @@ def max_B_for(harmonics: tuple[Harmonic, ...], output_limit_v: float) -> float:
     if a1 <= 0:
         return float("nan")
     sign = -1.0 if signed_B(harmonics) < 0 else 1.0
+    orders = {n for n, _, _ in harmonics}
+    h = {n: p for n, _, p in harmonics}
+    if orders <= {1, 2} and (2 not in h or abs(math.sin(h[2] - 2 * h[1])) < 1e-15):
+        # A[cos + B cos 2] peaks at A(1 + |B|) (at cos = +-1), so eq. 23 exactly.
+        return float("nan") if a1 > output_limit_v else sign * (output_limit_v / a1 - 1.0)
     at_zero = true_peak(_with_B(harmonics, 0.0))
     if at_zero > output_limit_v:
         return float("nan")
     others = sum(a for n, a, _ in harmonics if n != 2)
     b_hi = (output_limit_v + others) / a1 + 1.0  # peak >= b a1 - others > limit here
+    if not math.isfinite(b_hi):
+        return sign * math.inf
     f = lambda b: true_peak(_with_B(harmonics, sign * b)) - output_limit_v  # noqa: E731
     if f(b_hi) <= 0:
         return sign * b_hi
@@ -230,7 +237,7 @@ def quantize_frequency(
             "freq_hz", freq_hz,
             f">= {0.5 * resolution:g} Hz (half a cycle per record: fs/N = {resolution:g} Hz)",
         )
-    return cycles * resolution, cycles
+    return cycles * float(sample_rate_hz) / n_samples, cycles
 
 
 def choose_record_length(
