@@ -9,6 +9,11 @@ Layout of a run file (all names are plain HDF5, readable from MATLAB ``h5read``)
     /tables/<name>/<col> one 1-D dataset per column; attrs: units; group attrs: columns_json
     /results             attrs: one JSON string per named result dict
 
+Conventions for writers (``afm-lab analyze record`` reads them): put the drive frequency
+in the record meta as ``freq_hz`` (or the settings as ``drive.freq_hz``) and a Z step size
+as ``z_step_nm``; settings sections are named ``drive``, ``generator``, ``digitizer``,
+``zloop`` and ``plant``.
+
 Crash safety. A ``RunWriter`` writes to a hidden temporary file in the destination
 directory (``.<name>.<uuid>.part``) and only gives it the final name in ``finalize``;
 the final name is claimed with ``os.link`` (fails if the name exists, so an existing file
@@ -420,18 +425,26 @@ def _read_run(f: h5py.File, p: Path) -> RunData:
     return data
 
 
-def export_text(record: Record, path: str | os.PathLike, fmt: str = "%.17g") -> Path:
+def export_text(record: Record, path: str | os.PathLike, fmt: str | None = None) -> Path:
     """Write a record as the thesis's text format: one voltage per line, nothing else.
 
-    The default ``fmt`` (17 significant digits) reads back bit-exactly. Refuses to overwrite
-    (InputError). Written to a temporary name and renamed, like run files.
+    By default each value is written as Python's shortest round-trip form (reads back
+    bit-exactly; about 5 s for 4 M samples); ``fmt`` (e.g. ``"%.6e"``) trades exactness
+    for size. Refuses to overwrite (InputError). Written to a temporary name and renamed,
+    like run files.
     """
     p = Path(path)
     _refuse_existing(p)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.parent / f".{p.name}.{uuid.uuid4().hex[:8]}.part"
+    volts = np.asarray(record.volts, dtype=float).ravel()
     try:
-        np.savetxt(tmp, np.asarray(record.volts).ravel(), fmt=fmt)
+        with open(tmp, "w", encoding="ascii", newline="\n") as fh:
+            for start in range(0, volts.size, 1 << 18):
+                chunk = volts[start:start + (1 << 18)]
+                lines = map(repr, chunk.tolist()) if fmt is None else (fmt % v for v in chunk.tolist())
+                fh.write("\n".join(lines))
+                fh.write("\n")
         try:
             os.link(tmp, p)
         except FileExistsError:
