@@ -228,3 +228,35 @@ def test_dataclass_and_numpy_settings_are_stored_as_plain_values(tmp_path):
     assert s["digitizer_limits"]["max_record_samples"] == SCOPE_5122.max_record_samples
     assert s["digitizer_limits"]["vertical_ranges_vpp"] == list(SCOPE_5122.vertical_ranges_vpp)
     assert s["n"] == 3 and s["v"] == [1.5, 2.5] and s["p"] == str(tmp_path)
+
+
+def test_abort_can_keep_the_partial_file_for_inspection(tmp_path):
+    run = RunWriter(tmp_path / "r.h5", keep_partial_on_abort=True)
+    run.add_record("a", _record(10))
+    run.abort()
+    assert not (tmp_path / "r.h5").exists()
+    assert open_run(run.tmp_path).record("a").n_samples == 10 and not open_run(run.tmp_path).complete
+    run.abort()  # idempotent
+    with RunWriter(tmp_path / "s.h5") as run2:
+        run2.add_record("a", _record(10))
+    assert run2.close is not None and not run2.is_open
+
+
+from hypothesis import HealthCheck, given, settings as hsettings, strategies as st  # noqa: E402
+
+_json_leaf = st.none() | st.booleans() | st.integers(-2**63, 2**63 - 1) | st.floats(allow_nan=False) | st.text(max_size=20)
+_json_tree = st.recursive(_json_leaf, lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=8), kids, max_size=4),
+                          max_leaves=25)
+
+
+@hsettings(max_examples=40, derandomize=True, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(snapshot=st.dictionaries(st.text(max_size=8), _json_tree, max_size=5))
+def test_any_json_settings_round_trip_exactly(tmp_path, snapshot):
+    import uuid as _uuid
+
+    path = tmp_path / f"{_uuid.uuid4().hex}.h5"
+    with RunWriter(path, settings=snapshot):
+        pass
+    back = open_run(path).settings
+    assert back == snapshot
+    assert json.dumps(back) == json.dumps(snapshot)  # same key order, same float text

@@ -5,6 +5,10 @@ window of ``round(fs / f)`` + 1 samples. With a non-integer number of samples pe
 (25 MS/s / 294.9 kHz = 84.8) fixed windows would drift against the signal, so here cycle
 k starts at sample ``floor(start + k * fs / f)`` and each window spans ``ceil(fs / f) + 1``
 samples: it always holds one whole period plus one sample, as in B.1.
+
+B.1 writes the amplitude as ``(|min| + max) / 2`` (or ``|min - max| / 2`` when the maximum
+is negative); that is ``(max - min) / 2`` whenever the cycle crosses zero, which a
+band-passed signal always does, so ``(max - min) / 2`` is used throughout.
 """
 
 from __future__ import annotations

@@ -44,8 +44,10 @@ def histogram_interval(values: Sequence[float], bins: int = HIST_BINS,
     centres = 0.5 * (edges[:-1] + edges[1:])
     cdf = np.cumsum(counts) / counts.sum()
     lo_p, hi_p = (1 - confidence) / 2, (1 + confidence) / 2
+    # The last CDF value is 1, so both searches always find a bin (argmax of a bool array
+    # is its first True, B.1's while loop).
     lo = centres[int(np.argmax(cdf > lo_p))]
-    hi = centres[int(np.argmax(cdf > hi_p - 1e-12))] if np.any(cdf > hi_p - 1e-12) else centres[-1]
+    hi = centres[int(np.argmax(cdf > hi_p))]
     return float(lo), float(hi)
 
 
