@@ -1,7 +1,228 @@
-"""Subcommands of afm-lab registered by this module (see cli/main.py)."""
+"""``afm-lab zloop``: run the Z drift loop (sim or hardware, virtual or wall clock)."""
 
 from __future__ import annotations
 
+import argparse
+import math
+import sys
+
+from afm_lab.cli.common import emit_json, parse_float_list, progress_line
+from afm_lab.config.limits import LAB
+from afm_lab.errors import InputError
+
+#: Keys of ``zloop --json`` (the issue's list); a step adds ``STEP_KEYS``.
+ZLOOP_KEYS = ("error_rms_v", "z_travel_nm", "periods", "overruns", "period_mean_s", "period_p99_s")
+STEP_KEYS = ("amplitude_before_v", "amplitude_after_v")
+
 
 def register(sub) -> None:
-    """Add this module's subcommands to the afm-lab parser."""
+    """Add ``zloop`` to the afm-lab parser."""
+    p = sub.add_parser("zloop", help="run the Z-piezo drift loop and report its error and timing")
+    p.add_argument("--backend", default="sim", choices=("sim", "ni"), help="instrument backend (default sim)")
+    p.add_argument("--clock", default="virtual", choices=("virtual", "wall"),
+                   help="virtual: as fast as the CPU allows; wall: real time")
+    p.add_argument("--duration-s", type=float, default=60.0, help="how long to run (s of the chosen clock)")
+    p.add_argument("--drift-nm-per-s", type=float, default=0.0,
+                   help="sim: thermal drift of the gap (nm/s; section 2.4 gives 0.01-0.2)")
+    p.add_argument("--period-s", type=float, default=LAB.zloop_period_s, help="loop period (s)")
+    p.add_argument("--kp", type=float, default=None, help="proportional gain (V/V); default from the chain")
+    p.add_argument("--ki", type=float, default=None, help="integral gain (V/(V s)); default from the chain")
+    p.add_argument("--num", default=None, help="controller numerator in s, comma-separated (instead of PI)")
+    p.add_argument("--den", default=None, help="controller denominator in s, comma-separated")
+    p.add_argument("--filter-tau-s", type=float, default=LAB.zloop_filter_tau_s, help="feedback low-pass (s)")
+    p.add_argument("--reference-v", type=float, default=LAB.zloop_reference_v, help="reference of the error (V)")
+    p.add_argument("--polarity", type=int, default=1, choices=(1, -1),
+                   help="+1: negative error lowers Z (retracts), the chain's sign")
+    p.add_argument("--open-loop", action="store_true", help="hold the controller (drift is not corrected)")
+    p.add_argument("--step-nm", type=float, default=None,
+                   help="operator Z step (nm, positive = sample towards the tip)")
+    p.add_argument("--at-s", type=float, default=None, help="when to apply the step (default: half-way)")
+    p.add_argument("--setpoint-v", type=float, default=None,
+                   help="amplitude setpoint (V RMS) to report amplitudes on hardware (sim knows its own)")
+    p.add_argument("--seed", type=int, default=0, help="sim: random seed")
+    p.add_argument("--plant-numerics", default="fast", choices=("fast", "default"),
+                   help="sim: 'fast' = FAST_PLANT_NUMERICS (same error trace to ~1e-5 V, ~5x cheaper)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_zloop)
+
+
+def _controller(args):
+    from afm_lab.zcontrol import ZController, default_pi_gains
+
+    kw = dict(filter_tau_s=args.filter_tau_s, reference_v=args.reference_v, polarity=args.polarity)
+    if args.num is not None or args.den is not None:
+        if args.num is None or args.den is None:
+            raise InputError("den" if args.den is None else "num", None, "give both --num and --den")
+        if args.kp is not None or args.ki is not None:
+            raise InputError("kp", args.kp, "either --kp/--ki or --num/--den, not both")
+        return ZController.from_tf(parse_float_list(args.num, "num"), parse_float_list(args.den, "den"),
+                                   args.period_s, **kw)
+    kp0, ki0 = default_pi_gains(filter_tau_s=args.filter_tau_s)
+    return ZController.from_pi(kp0 if args.kp is None else args.kp, ki0 if args.ki is None else args.ki,
+                               args.period_s, **kw)
+
+
+#: Plant numerics for long virtual-clock runs: one tail period and a looser settle test
+#: (2 pm on a 20 nm orbit). The error trace agrees with the default numerics to ~1e-5 V
+#: (tests/test_zcontrol_sim.py) at about a fifth of the cost per 30 ms tick.
+FAST_PLANT_NUMERICS = {"tail_periods": 1, "settle_tol_norm": 1e-4}
+#: Sim set-up: free amplitude (thesis section 3.3.5: about 24 nm) and the setpoint as a
+#: fraction of it.
+SIM_FREE_AMPLITUDE_NM = 24.0
+SIM_SETPOINT_RATIO = 0.75
+
+
+def prepare_sim_tapping(rig, free_amplitude_nm: float = SIM_FREE_AMPLITUDE_NM,
+                        setpoint_ratio: float = SIM_SETPOINT_RATIO) -> float:
+    """Simulated rig only: drive the cantilever at resonance (single harmonic) for
+    ``free_amplitude_nm``, engage it at ``setpoint_ratio`` of that amplitude
+    (``VirtualAFM.engage``, a test/demo set-up) and make that RMS amplitude the error
+    setpoint, so the error reads 0 V. Returns the engaged gap (nm)."""
+    from afm_lab.drive.design import design_biharmonic
+    from afm_lab.drive.script import burst_script
+
+    if not (0.0 < setpoint_ratio < 1.0):
+        raise InputError("setpoint_ratio", setpoint_ratio, "0 < ratio < 1")
+    plant = rig.plant
+    wf = design_biharmonic(plant.config.resonance_hz, free_amplitude_nm / plant.config.drive_gain_nm_per_v, 0.0,
+                           name="zloop_drive")
+    gen = rig.generator
+    gen.configure(wf.sample_rate_hz, wf.gain_v)
+    gen.write_waveform(wf.name, wf.samples_norm)
+    gen.write_script(burst_script([wf.name], script_name="zloop"))
+    gen.initiate("zloop")
+    gap_nm = plant.engage(setpoint_ratio * plant.amplitude_nm())
+    plant.error_setpoint_v = plant.rms_amplitude_v()
+    return gap_nm
+
+
+def build_zloop_sim_rig(clock=None, *, drift_nm_per_s: float = 0.0, seed: int = 0, fast_numerics: bool = True,
+                        **config):
+    """A simulated rig in tapping at the setpoint (``prepare_sim_tapping``), with drift."""
+    from afm_lab.instruments.rig import build_sim_rig
+    from afm_lab.sim.virtual_afm import VirtualAFMConfig
+
+    if not (math.isfinite(drift_nm_per_s) and abs(drift_nm_per_s) <= MAX_DRIFT_NM_PER_S):
+        raise InputError("drift_nm_per_s", drift_nm_per_s, f"|drift| <= {MAX_DRIFT_NM_PER_S} nm/s")
+    numerics = dict(FAST_PLANT_NUMERICS) if fast_numerics else {}
+    numerics.update(config)
+    cfg = VirtualAFMConfig(seed=seed, **numerics)
+    rig = build_sim_rig(clock=clock, config=cfg)
+    try:
+        prepare_sim_tapping(rig)
+        rig.plant.set_drift_nm_per_s(drift_nm_per_s)  # drift starts once engaged
+    except BaseException:
+        rig.close()
+        raise
+    return rig
+
+
+#: Largest drift the CLI accepts (nm/s): 50x the thesis's worst case, to stress the loop.
+MAX_DRIFT_NM_PER_S = 10.0
+
+
+def _build_rig(args):
+    from afm_lab.clock import VirtualClock, WallClock
+
+    clock = VirtualClock() if args.clock == "virtual" else WallClock()
+    if args.backend == "sim":
+        return build_zloop_sim_rig(clock, drift_nm_per_s=args.drift_nm_per_s, seed=args.seed,
+                                   fast_numerics=args.plant_numerics == "fast")
+    if args.clock == "virtual":
+        raise InputError("clock", args.clock, "wall with --backend ni (hardware runs in real time)")
+    from afm_lab.config.settings import RigSettings
+    from afm_lab.instruments.rig import build_rig
+
+    return build_rig(RigSettings.with_backend("ni", clock="wall"), clock=clock)
+
+
+def _setpoint_v(args, rig) -> float | None:
+    if args.setpoint_v is not None:
+        return args.setpoint_v
+    plant = getattr(rig, "plant", None)
+    value = getattr(plant, "error_setpoint_v", None) if plant is not None else None
+    return None if value is None else float(value)
+
+
+def _zloop(args: argparse.Namespace) -> int:
+    from afm_lab.zcontrol import ZLoop
+    from afm_lab.zcontrol.summary import error_around_step
+
+    if not (math.isfinite(args.duration_s) and args.duration_s > 0):
+        raise InputError("duration_s", args.duration_s, "a finite number of seconds > 0")
+    at_s = None
+    if args.step_nm is not None:
+        at_s = args.duration_s / 2 if args.at_s is None else args.at_s
+        if not (math.isfinite(at_s) and 0 < at_s < args.duration_s):
+            raise InputError("at_s", at_s, f"0 < at_s < duration_s ({args.duration_s} s)")
+    elif args.at_s is not None:
+        raise InputError("at_s", args.at_s, "only with --step-nm")
+    controller = _controller(args)
+    rig = _build_rig(args)
+    try:
+        loop = ZLoop(rig, controller)
+        if args.step_nm is not None:
+            # Refuse a step the output cannot take before anything runs.
+            controller.check_step_v(args.step_nm / controller.nm_per_v)
+        if args.open_loop:
+            loop.hold()
+        report = _run(loop, rig, args, at_s)
+        result = {
+            "error_rms_v": report.error_rms_v,
+            "z_travel_nm": report.z_travel_nm,
+            "periods": report.ticks,
+            "overruns": report.overruns,
+            "period_mean_s": report.period_mean_s,
+            "period_p99_s": report.period_p99_s,
+        }
+        if at_s is not None:
+            around = error_around_step(loop.history(), at_s)
+            setpoint = _setpoint_v(args, rig)
+            if setpoint is None:
+                raise InputError("setpoint_v", None, "give --setpoint-v to report amplitudes on hardware")
+            result["amplitude_before_v"] = around["error_before_v"] + setpoint
+            result["amplitude_after_v"] = around["error_after_v"] + setpoint
+    finally:
+        rig.close()
+    if args.json:
+        emit_json(result)
+    else:
+        for key, value in result.items():
+            sys.stdout.write(f"{key}: {value}\n")
+        if report.fault:
+            sys.stdout.write(f"fault: {report.fault}\n")
+    return 1 if report.fault else 0
+
+
+def _run(loop, rig, args, at_s):
+    """Virtual clock: ``run_for`` in chunks (progress on stderr). Wall clock: the loop's
+    own thread, this thread only waits and applies the step."""
+    progress = progress_line("zloop")
+    clock = rig.clock
+    t0 = clock.now()
+    marks = [(at_s, "step")] if at_s is not None else []
+    marks.append((args.duration_s, "end"))
+    if clock.is_virtual:
+        done = 0.0
+        for mark_s, what in marks:
+            while done < mark_s - 1e-12:
+                chunk = min(mark_s - done, max(args.duration_s / 10, args.period_s))
+                loop.run_for(chunk)
+                done += chunk
+                progress(done / args.duration_s, f"t={done:.1f} s")
+            if what == "step":
+                loop.step_nm(args.step_nm)
+        return loop.stop()
+    loop.start(enabled=not args.open_loop)
+    if args.open_loop:
+        loop.hold()
+    try:
+        for mark_s, what in marks:
+            while clock.now() - t0 < mark_s and loop.running:
+                clock.sleep(min(1.0, max(0.0, mark_s - (clock.now() - t0))))
+                progress(min(1.0, (clock.now() - t0) / args.duration_s), f"t={clock.now() - t0:.1f} s")
+            if what == "step":
+                loop.step_nm(args.step_nm)
+    finally:
+        report = loop.stop()
+    return report
