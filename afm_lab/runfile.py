@@ -325,6 +325,8 @@ class RunData:
     tables: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
     table_units: dict[str, dict[str, str]] = field(default_factory=dict)
     results: dict[str, dict] = field(default_factory=dict)
+    #: Records whose write never finished (only in ``.part`` files left by a crash).
+    incomplete_records: list[str] = field(default_factory=list)
 
     def record(self, name: str | None = None) -> Record:
         """The named record (or the only/first one when ``name`` is None)."""
@@ -359,6 +361,7 @@ class RunData:
                 for n, cols in self.tables.items()
             ],
             "results": sorted(self.results),
+            "incomplete_records": list(self.incomplete_records),
         }
 
 
@@ -403,6 +406,9 @@ def _read_run(f: h5py.File, p: Path) -> RunData:
     )
     for name, ds in f[_RECORDS].items():
         a = ds.attrs
+        if "written_utc" not in a:  # the last attribute add_record writes
+            data.incomplete_records.append(name)
+            continue
         data.records[name] = Record(
             volts=ds[()], sample_rate_hz=float(a["sample_rate_hz"]), t0_s=float(a["t0_s"]),
             vertical_range_vpp=float(a["vertical_range_vpp"]), channel=_attr_str(a["channel"]),
@@ -423,6 +429,26 @@ def _read_run(f: h5py.File, p: Path) -> RunData:
     for name, text in f[_RESULTS].attrs.items():
         data.results[name] = json.loads(_attr_str(text))
     return data
+
+
+def recover_run(part_path: str | os.PathLike, path: str | os.PathLike, note: str | None = None) -> Path:
+    """Salvage a ``.part`` file left by a crash into a new run file at ``path``.
+
+    Copies the settings, every completely written record, the tables and results; keeps
+    the run id; marks the result ``recovered_from`` (with the names of incomplete records
+    left out). ``path`` must not exist. Returns the new path.
+    """
+    src = open_run(part_path)
+    with RunWriter(path, note=src.note if note is None else note, settings=src.settings, run_id=src.run_id) as run:
+        for name, rec in src.records.items():
+            run.add_record(name, rec)
+        for name, cols in src.tables.items():
+            run.add_table(name, cols, units=src.table_units.get(name))
+        for name, res in src.results.items():
+            run.add_result(name, res)
+        run.add_result("recovered_from", {"path": str(part_path), "created_utc": src.created_utc,
+                                          "incomplete_records": src.incomplete_records})
+    return Path(path)
 
 
 def export_text(record: Record, path: str | os.PathLike, fmt: str | None = None) -> Path:

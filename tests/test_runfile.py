@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import textwrap
@@ -16,7 +15,7 @@ import pytest
 import afm_lab
 from afm_lab.errors import InputError
 from afm_lab.instruments.base import Record
-from afm_lab.runfile import RunWriter, export_text, open_run, read_text_record
+from afm_lab.runfile import RunWriter, export_text, open_run, read_text_record, recover_run
 
 SETTINGS = {
     "drive": {"freq_hz": 294_900.123456789, "A_v": 0.025, "B": 0.1, "harmonics": [1, 2], "name": "bi-harmonic"},
@@ -173,6 +172,11 @@ def test_killed_writer_leaves_no_final_file_and_earlier_runs_intact(tmp_path):
     assert not survivor.complete
     assert np.array_equal(survivor.record("r0").volts, np.zeros(200_000))
     assert np.array_equal(survivor.record("r1").volts, np.ones(200_000))
+    assert "r2" not in survivor.records  # half-written: never offered as data
+    saved = recover_run(parts[0], tmp_path / "recovered.h5")
+    rec = open_run(saved)
+    assert rec.complete and rec.run_id == survivor.run_id and list(rec.records) == ["r0", "r1"]
+    assert rec.results["recovered_from"]["path"] == str(parts[0])
 
 
 def test_duplicate_and_bad_names_rejected(tmp_path):
@@ -260,3 +264,14 @@ def test_any_json_settings_round_trip_exactly(tmp_path, snapshot):
     back = open_run(path).settings
     assert back == snapshot
     assert json.dumps(back) == json.dumps(snapshot)  # same key order, same float text
+
+
+def test_half_written_record_is_listed_not_loaded(tmp_path):
+    run = RunWriter(tmp_path / "r.h5")
+    run.add_record("ok", _record(10))
+    run._file["records"].create_dataset("half", data=np.zeros(5))  # as if killed before its attributes
+    run._file.flush()
+    data = open_run(run.tmp_path)
+    assert list(data.records) == ["ok"] and data.incomplete_records == ["half"]
+    assert data.summary()["incomplete_records"] == ["half"]
+    run.abort()

@@ -80,7 +80,7 @@ def _missing(parser: argparse.ArgumentParser) -> int:
     return 2
 
 
-def _positive(name: str, value, integer: bool = False):
+def _positive(name: str, value):
     if value is None:
         return None
     if not math.isfinite(value) or value <= 0:
