@@ -107,3 +107,53 @@ SCOPE_5122 = ScopeLimits()
 DAQ_6221 = DaqLimits()
 Z_CHAIN = ZChain()
 LAB = LabDefaults()
+
+
+# ----------------------------------------------------------------------------- benchtop (VISA)
+#: Benchtop arbitrary waveform generator (Keysight 33500B series, 16-bit, standard 1 MSa
+#: arbitrary memory per channel, 8 samples minimum, any length). Peak output into a high
+#: impedance load (the drive piezo): 20 Vpp, i.e. the same +/-10 V as the PXI card.
+AWG_33500B = FgenLimits(
+    model="Keysight 33500B (SCPI subset)",
+    max_sample_rate_hz=250e6,
+    waveform_quantum_samples=1,
+    min_waveform_samples=8,
+    memory_bytes=1_000_000 * 2,
+    bytes_per_sample=2,
+    output_limit_v=10.0,
+    buffers_for_switching=1,
+)
+
+#: Benchtop oscilloscope (Keysight InfiniiVision-style, 8-bit ADC, 4 Mpts, 8 vertical
+#: divisions of 1 mV/div .. 5 V/div in 1-2-5 steps -> these full-scale ranges).
+SCOPE_INFINIIVISION = ScopeLimits(
+    model="Keysight InfiniiVision (SCPI subset)",
+    max_sample_rate_hz=5e9,
+    resolution_bits=8,
+    max_record_samples=4_000_000,
+    vertical_ranges_vpp=(0.008, 0.016, 0.04, 0.08, 0.16, 0.4, 0.8, 1.6, 4.0, 8.0, 16.0, 40.0),
+    default_sample_rate_hz=25e6,
+)
+
+
+@dataclass(frozen=True)
+class ScpiInstrumentLimits:
+    """Numbers of the benchtop SCPI instruments beyond ``AWG_33500B`` / ``SCOPE_INFINIIVISION``."""
+
+    #: Smallest amplitude of the 33500B into a high-impedance load, volts peak-to-peak.
+    awg_min_vpp: float = 0.002
+    #: DAC code of a full-scale (+1.0) sample in ``DATA:ARB:DAC`` (int16 codes).
+    awg_dac_full_scale: int = 32767
+    #: Longest arbitrary-waveform name the 33500B accepts.
+    awg_name_max_chars: int = 12
+    #: Arbitrary waveforms held in volatile memory at once.
+    awg_max_waveforms: int = 32
+    #: Error queue depths (33500B: 20; InfiniiVision: 30); one more error gives -350.
+    awg_error_queue: int = 20
+    scope_error_queue: int = 30
+    #: Default TCP ports of the raw SCPI socket ("SOCKET" VISA resources).
+    awg_port: int = 5025
+    scope_port: int = 5026
+
+
+SCPI = ScpiInstrumentLimits()
