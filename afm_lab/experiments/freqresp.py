@@ -1,0 +1,230 @@
+"""Frequency response at a held tip-sample distance (thesis sections 3.3.4 steps 7-9,
+3.3.5 and 4.3.2, Figure 4.11).
+
+For each distance (given as the amplitude fraction the Z loop sets at the reference
+frequency, or the Z held as it is) the loop is held, then for each B the drive frequency
+is stepped (0.1 kHz by default) with burst switching (``DriveControl``), the procedure
+waits for steady state checked from the signal (consecutive block amplitudes agree), and
+acquires a record of ``acquire_cycles`` cycles whose amplitude is recorded: the
+first-harmonic (lock-in) amplitude and the thesis's half peak-to-peak per cycle
+(``afm_lab.analysis.amplitude``), both in volts.
+
+Each sweep starts from rest (the drive is switched off and the cantilever rings down
+first), like the physics core's sweeps, so both see the same branch history. The drop
+(forward) and jump (reverse) frequencies use the physics core's branch criterion
+(``afm_lab.sim.studies.find_drop`` / ``find_jump``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from afm_lab.analysis.amplitude import per_cycle_amplitude
+from afm_lab.analysis.lockin import lockin
+from afm_lab.config.limits import LAB
+from afm_lab.drive import plan_sweep
+from afm_lab.errors import InputError
+from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
+from afm_lab.experiments.drive_control import DriveControl
+from afm_lab.experiments.measure import AmplitudeMeter
+from afm_lab.experiments.zaxis import LoopDriver, ZAxis
+from afm_lab.sim.studies import find_drop, find_jump
+
+
+@dataclass
+class FreqRespParams:
+    """Frequency-response request (Hz, V; B as in eq. 22; fractions of free amplitude).
+
+    ``setpoint_fractions``: distances, each set by the Z loop holding that fraction of
+    ``free_amplitude_v`` at ``reference_hz`` before it is held; None holds the current Z.
+    ``error_per_amplitude``: d(error signal)/d(amplitude), from the approach (an RMS
+    converter gives 1/sqrt(2)).
+    """
+
+    start_hz: float = LAB.resonance_hz - 3e3
+    stop_hz: float = LAB.resonance_hz + 6e3
+    step_hz: float = 100.0
+    direction: str = "up"
+    drive_v: float = 0.025
+    B_values: tuple = (0.0,)
+    setpoint_fractions: tuple | None = None
+    reference_hz: float = LAB.resonance_hz
+    free_amplitude_v: float | None = None
+    error_per_amplitude: float = 1.0 / math.sqrt(2.0)
+    distance_settle_s: float = 6.0
+    rest_s: float = 2e-3
+    acquire_cycles: int = 300
+    cycles_per_block: int = 100
+    settle_rel_tol: float = 2e-3
+    max_settle_blocks: int = 40
+    digitizer_rate_hz: float = 10e6
+
+
+@dataclass
+class FreqRespCurve:
+    """One sweep: a distance, a B, the amplitude at each frequency in run order."""
+
+    label: str
+    B: float
+    setpoint_fraction: float | None
+    z_nm: float
+    gap_nm_true: float | None
+    freq_hz: list = field(default_factory=list)
+    leg: list = field(default_factory=list)
+    amplitude_v: list = field(default_factory=list)
+    amplitude_p2p_v: list = field(default_factory=list)
+    settle_blocks: list = field(default_factory=list)
+    converged: list = field(default_factory=list)
+    drop_freq_hz: float | None = None
+    last_high_freq_hz: float | None = None
+    jump_freq_hz: float | None = None
+
+    def legs(self, name: str):
+        """(freq_hz, amplitude_v) arrays of the 'up' or 'down' leg."""
+        idx = [i for i, g in enumerate(self.leg) if g == name]
+        return np.array(self.freq_hz)[idx], np.array(self.amplitude_v)[idx]
+
+    def find_branches(self) -> None:
+        """Drop (up leg) and jump (down leg) frequencies by the physics core's criterion."""
+        f, a = self.legs("up")
+        k = find_drop(f, a) if f.size > 1 else None
+        self.drop_freq_hz = float(f[k]) if k is not None else None
+        self.last_high_freq_hz = float(f[k - 1]) if k is not None else None
+        f, a = self.legs("down")
+        k = find_jump(f, a) if f.size > 1 else None
+        self.jump_freq_hz = float(f[k]) if k is not None else None
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class FreqRespResult(ProcedureResult):
+    curves: list = field(default_factory=list)
+    free_amplitude_v: float | None = None
+
+    def summary(self) -> dict:
+        d = self.to_dict()
+        d["curves"] = [{k: v for k, v in c.items() if not isinstance(v, list)} for c in d["curves"]]
+        return d
+
+
+class FreqResp(Procedure):
+    """Frequency response; needs ``zloop`` (from the approach) when distances are set."""
+
+    name = "freqresp"
+
+    def __init__(self, params: FreqRespParams | None = None) -> None:
+        super().__init__(params or FreqRespParams())
+        self._res = FreqRespResult()
+        self.drive: DriveControl | None = None
+
+    def validate(self, rig) -> None:
+        p = self.params
+        require(len(p.B_values) >= 1, "B_values", p.B_values, "at least one B")
+        require(p.acquire_cycles >= 20, "acquire_cycles", p.acquire_cycles, ">= 20")
+        require(p.cycles_per_block >= 20, "cycles_per_block", p.cycles_per_block, ">= 20")
+        if p.setpoint_fractions is not None:
+            for s in p.setpoint_fractions:
+                require(0.05 < s < 1.0, "setpoint_fractions", s, "0.05 < fraction < 1")
+            require(p.free_amplitude_v is not None and p.free_amplitude_v > 0, "free_amplitude_v",
+                    p.free_amplitude_v, "> 0 V (needed to set distances by amplitude)")
+        drive = DriveControl(rig)
+        self.plan = plan_sweep(p.start_hz, p.stop_hz, p.step_hz, p.direction, sample_rate_hz=drive.sample_rate_hz,
+                               n_samples=drive.n_samples, acquire_cycles=p.acquire_cycles,
+                               digitizer_rate_hz=p.digitizer_rate_hz)
+        for b in p.B_values:
+            drive.design(p.stop_hz, p.drive_v, float(b))  # peak within the output limit
+
+    def partial_result(self) -> FreqRespResult:
+        return self._res
+
+    def _set_distance(self, ctx: Context, runner: LoopDriver, fraction: float) -> None:
+        """Let the loop hold ``fraction`` of the free amplitude at the reference frequency."""
+        p = self.params
+        loop = runner.zloop
+        target = fraction * p.free_amplitude_v
+        self.drive.set(p.reference_hz, p.drive_v, 0.0, sleep=ctx.sleep)
+        loop.enable()
+        for _ in range(3):
+            r, _, _ = self.meter.wait_steady(self.drive.current.freq_hz, check=ctx.check)
+            if abs(r.amplitude_v - target) < 2e-3 * p.free_amplitude_v:
+                break
+            ref = loop.controller.reference_v + p.error_per_amplitude * (target - r.amplitude_v)
+            loop.controller.set_reference_v(ref)
+            runner.advance(p.distance_settle_s, check=ctx.check)
+        loop.hold()
+
+    def execute(self, ctx: Context) -> FreqRespResult:
+        p, res, rig = self.params, self._res, ctx.rig
+        res.free_amplitude_v = p.free_amplitude_v
+        drive = self.drive = DriveControl(rig)
+        peaks = [drive.design(p.stop_hz, p.drive_v, float(b)).peak_v for b in p.B_values]
+        drive.gain_headroom = max(peaks) / min(peaks)
+        guess = (p.free_amplitude_v or p.drive_v * LAB.drive_gain_nm_per_v / LAB.photodiode_nm_per_v)
+        self.meter = AmplitudeMeter(rig, p.digitizer_rate_hz, p.cycles_per_block, expected_peak_v=guess,
+                                    cancel=ctx.cancel)
+        z = ZAxis(rig, self.zloop)
+        runner = LoopDriver(rig, self.zloop) if self.zloop is not None else None
+        distances = list(p.setpoint_fractions) if p.setpoint_fractions is not None else [None]
+        if distances[0] is not None and runner is None:
+            raise InputError("zloop", None, "a running Z loop (run the approach first) to set distances")
+        n_sweeps = len(distances) * len(p.B_values)
+        n_points = len(self.plan.points)
+        k_sweep = 0
+        for frac in distances:
+            if frac is not None:
+                ctx.report(k_sweep / n_sweeps, f"freqresp: setting distance {frac:g} of free amplitude")
+                self._set_distance(ctx, runner, frac)
+            elif self.zloop is not None:
+                self.zloop.hold()
+            if self.zloop is not None:
+                z.note_loop_output(self.zloop)
+            plant = getattr(rig, "plant", None)
+            for b in p.B_values:
+                b = float(b)
+                label = (f"A/A0={frac:g}" if frac is not None else "held Z") + f", B={b:g}"
+                curve = FreqRespCurve(label, b, frac, z.z_nm, None)
+                res.curves.append(curve)
+                # Start from rest, like the physics core's sweeps.
+                drive.stop()
+                ctx.sleep(p.rest_s)
+                if plant is not None:
+                    curve.gap_nm_true = float(plant.gap_nm())
+                for i, pt in enumerate(self.plan.points):
+                    frac_done = (k_sweep + i / n_points) / n_sweeps
+                    ctx.report(frac_done, f"freqresp {label}: {pt.freq_hz / 1e3:.1f} kHz ({pt.leg})")
+                    wf = drive.set(pt.freq_hz, p.drive_v, b, sleep=ctx.sleep)
+                    _, blocks, ok = self.meter.wait_steady(wf.freq_hz, rel_tol=p.settle_rel_tol,
+                                                           max_blocks=p.max_settle_blocks, check=ctx.check)
+                    rec = self.meter.record(wf.freq_hz, p.acquire_cycles)
+                    li = lockin(rec.volts, rec.sample_rate_hz, wf.freq_hz)
+                    cyc = per_cycle_amplitude(rec.volts, rec.sample_rate_hz, wf.freq_hz)
+                    curve.freq_hz.append(wf.freq_hz)
+                    curve.leg.append(pt.leg)
+                    curve.amplitude_v.append(float(li.amplitude))
+                    curve.amplitude_p2p_v.append(float(np.mean(cyc.amplitude_v)))
+                    curve.settle_blocks.append(int(blocks))
+                    curve.converged.append(bool(ok))
+                curve.find_branches()
+                k_sweep += 1
+        # Leave the drive at the reference frequency, single harmonic, and the loop held.
+        drive.set(p.reference_hz, p.drive_v, 0.0, sleep=ctx.sleep)
+        return res
+
+    def write_results(self, writer, result: FreqRespResult) -> None:
+        for i, c in enumerate(result.curves):
+            if not c.freq_hz:
+                continue
+            writer.add_table(f"curve{i}", {"freq_hz": np.array(c.freq_hz), "leg": np.array(c.leg),
+                                           "amplitude_v": np.array(c.amplitude_v),
+                                           "amplitude_p2p_v": np.array(c.amplitude_p2p_v),
+                                           "settle_blocks": np.array(c.settle_blocks),
+                                           "converged": np.array(c.converged)},
+                             units={"freq_hz": "Hz", "amplitude_v": "V", "amplitude_p2p_v": "V"})
+            writer.add_result(f"curve{i}", {k: v for k, v in c.to_dict().items() if not isinstance(v, list)})
+        writer.add_result("freqresp", result.summary())
+        writer.update_settings(plan=self.plan.as_dict() if hasattr(self, "plan") else {})

@@ -1,0 +1,263 @@
+"""Step-sensitivity series (thesis section 4.3.1, Tables 4.1-4.4).
+
+For each B/Q in a list, repeat N times (default 15, ``LAB.step_repeats``): with the Z
+loop holding the amplitude setpoint, hold the loop, record the photodiode for at least
+``window_cycles`` (default 1000) steady cycles, apply a Z step through the loop (the
+operator step, added at the loop's next tick), keep recording for the transient plus at
+least ``window_cycles`` cycles, then measure the amplitude change with
+``afm_lab.analysis.record.analyze_record`` (band-pass, per-cycle amplitude, windows
+before and after the step). The step is removed and the loop re-enabled between repeats.
+Finally ``afm_lab.analysis.stats.group_statistics`` compares every group with B = 0.
+
+Timing. The step takes effect at a loop tick (every 30 ms), so the record must straddle
+a tick. On a virtual clock the loop runs in this thread and the record is started a
+known time before the next tick. On a wall clock (loop thread) the record also covers
+one whole loop period, so the tick falls inside it wherever it lands. Either way the
+step time is the tick's time from the loop history, given to the analysis as the manual
+step onset (the thesis marked it by hand); the detected onset is recorded beside it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from afm_lab.analysis.record import analyze_record
+from afm_lab.analysis.stats import group_statistics
+from afm_lab.config.limits import LAB
+from afm_lab.errors import InputError, InstrumentTimeout
+from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
+from afm_lab.experiments.drive_control import DriveControl
+from afm_lab.experiments.measure import AmplitudeMeter, choose_range_vpp
+from afm_lab.experiments.zaxis import LoopDriver, ZAxis
+from afm_lab.instruments.base import Record
+
+
+@dataclass
+class SeriesParams:
+    """Step-sensitivity series request. ``q`` converts B/Q to B (from tuning);
+    ``step_nm`` positive moves the sample towards the tip (the amplitude falls)."""
+
+    freq_hz: float = LAB.resonance_hz
+    drive_v: float = 0.025
+    q: float = 100.0
+    b_over_q: tuple = (0.0, 0.05, 0.1, 0.15)
+    repeats: int = LAB.step_repeats
+    step_nm: float = 0.75
+    window_cycles: int = LAB.step_window_cycles
+    transient_cycles: int = 300
+    margin_cycles: int = 100
+    group_settle_s: float = 6.0
+    repeat_settle_s: float = 0.3
+    digitizer_rate_hz: float = 10e6
+    bandwidth_hz: float | None = None
+    save_records: bool = True
+
+
+@dataclass
+class SeriesRow:
+    b_over_q: float
+    B: float
+    iteration: int
+    before_v: float
+    after_v: float
+    change_v: float
+    sensitivity_v_per_nm: float
+    step_cycle: int
+    detected_cycle: int
+    z_nm: float
+    gap_nm_true: float | None
+
+
+@dataclass
+class SeriesResult(ProcedureResult):
+    rows: list = field(default_factory=list)
+    groups: list = field(default_factory=list)
+    step_nm: float = math.nan
+    freq_hz: float = math.nan
+
+    def changes_by_group(self) -> dict[str, list[float]]:
+        """Amplitude changes (V) per B/Q label, in run order."""
+        out: dict[str, list[float]] = {}
+        for r in self.rows:
+            out.setdefault(f"{r.b_over_q:g}", []).append(r.change_v)
+        return out
+
+    def summary(self) -> dict:
+        d = self.to_dict()
+        d.pop("rows")
+        return d
+
+
+class Series(Procedure):
+    """Step-sensitivity series; needs ``zloop`` (the approach's loop)."""
+
+    name = "series"
+
+    def __init__(self, params: SeriesParams | None = None) -> None:
+        super().__init__(params or SeriesParams())
+        self._res = SeriesResult()
+        self.drive: DriveControl | None = None
+        self._records: list[tuple[str, Record, dict]] = []
+
+    def validate(self, rig) -> None:
+        p = self.params
+        require(len(p.b_over_q) >= 1, "b_over_q", p.b_over_q, "at least one B/Q")
+        require(p.repeats >= 2, "repeats", p.repeats, ">= 2 (the statistics need two per group)")
+        require(p.window_cycles >= 10, "window_cycles", p.window_cycles, ">= 10")
+        require(math.isfinite(p.step_nm) and p.step_nm != 0, "step_nm", p.step_nm, "a non-zero step in nm")
+        require(p.q > 0, "q", p.q, "> 0")
+        drive = DriveControl(rig)
+        for bq in p.b_over_q:
+            drive.design(p.freq_hz, p.drive_v, float(bq) * p.q)
+        n = self._record_samples(rig, wall=not getattr(rig.clock, "is_virtual", False))
+        max_n = int(rig.digitizer.max_record_samples())
+        if n > max_n:
+            raise InputError("window_cycles", p.window_cycles, f"a record within {max_n} samples (needs {n})")
+
+    def partial_result(self) -> SeriesResult:
+        return self._res
+
+    def _pre_cycles(self) -> int:
+        return self.params.window_cycles + self.params.margin_cycles
+
+    def _post_cycles(self) -> int:
+        p = self.params
+        return p.transient_cycles + p.window_cycles + p.margin_cycles
+
+    def _record_samples(self, rig, wall: bool) -> int:
+        p = self.params
+        t = (self._pre_cycles() + self._post_cycles()) / p.freq_hz
+        if wall:
+            t += LAB.zloop_period_s
+        return int(math.ceil(t * p.digitizer_rate_hz))
+
+    # -- one repeat ----------------------------------------------------------------------
+    def _acquire_step(self, ctx: Context, runner: LoopDriver, f_hz: float, range_vpp: float):
+        """Record across one Z step applied by the loop; returns (Record, step time from
+        the record start in s)."""
+        p, rig, loop = self.params, ctx.rig, runner.zloop
+        dig = rig.digitizer
+        pre_s = self._pre_cycles() / f_hz
+        n = self._record_samples(rig, wall=runner.threaded)
+        loop.hold()
+        if not runner.threaded:
+            period = loop.period_s
+            last = runner.last_tick_s()
+            t_next = (last + period) if last is not None else rig.clock.now()
+            while t_next - rig.clock.now() < pre_s:
+                loop.run_for(max(t_next - rig.clock.now(), 0.0) + 1e-6)
+                t_next = runner.last_tick_s() + period
+            rig.clock.sleep_until(t_next - pre_s)
+        dig.configure_vertical(range_vpp)
+        dig.configure_horizontal(p.digitizer_rate_hz, n)
+        dig.configure_trigger("immediate")
+        dig.initiate()
+        t0 = dig.record_info().t0_s
+        n_ticks = loop.ticks
+        if runner.threaded:  # the loop thread ticks on its own: leave the "before" window first
+            rig.clock.sleep(pre_s)
+        loop.step_nm(p.step_nm)
+        t_end = t0 + n / p.digitizer_rate_hz
+        if runner.threaded:
+            while dig.acquisition_status() != "complete":
+                ctx.check()
+                if rig.clock.now() > t_end + 5.0:
+                    raise InstrumentTimeout("the step record did not complete")
+                rig.clock.sleep(1e-3)
+        else:
+            loop.run_for(max(t_end - rig.clock.now(), 0.0) + 1e-6)
+            if dig.acquisition_status() != "complete":
+                raise InstrumentTimeout("the step record did not complete")
+        volts = np.asarray(dig.fetch(0, n), dtype=float)
+        info = dig.record_info()
+        hist = loop.history()
+        new = loop.ticks - n_ticks
+        ticks = hist["t_s"][-new:] if new > 0 else np.array([])
+        applied = [t for t in ticks if t >= t0]
+        if not applied:
+            raise InstrumentTimeout("no Z loop tick fell inside the step record")
+        rec = Record(volts=volts, sample_rate_hz=info.sample_rate_hz, t0_s=info.t0_s,
+                     vertical_range_vpp=info.vertical_range_vpp, channel=info.channel)
+        return rec, float(applied[0] - t0)
+
+    def execute(self, ctx: Context) -> SeriesResult:
+        p, res, rig = self.params, self._res, ctx.rig
+        if self.zloop is None:
+            raise InputError("zloop", None, "a Z loop holding the amplitude (run the approach first)")
+        res.step_nm = p.step_nm
+        runner = LoopDriver(rig, self.zloop)
+        z = ZAxis(rig, self.zloop)
+        drive = self.drive = DriveControl(rig)
+        b_values = [float(bq) * p.q for bq in p.b_over_q]
+        peaks = [drive.design(p.freq_hz, p.drive_v, b).peak_v for b in b_values]
+        drive.gain_headroom = max(peaks) / peaks[0]
+        guess = p.drive_v * LAB.drive_gain_nm_per_v / LAB.photodiode_nm_per_v
+        meter = AmplitudeMeter(rig, p.digitizer_rate_hz, 100, expected_peak_v=guess, cancel=ctx.cancel)
+        plant = getattr(rig, "plant", None)
+        total = len(b_values) * p.repeats
+        k = 0
+        for bq, b in zip(p.b_over_q, b_values):
+            ctx.report(k / total, f"series B/Q={bq:g}: settling")
+            wf = drive.set(p.freq_hz, p.drive_v, b, sleep=ctx.sleep)
+            res.freq_hz = wf.freq_hz
+            self.zloop.enable()
+            runner.advance(p.group_settle_s, check=ctx.check)
+            r = meter.read(wf.freq_hz)
+            range_vpp = choose_range_vpp(rig.digitizer.vertical_ranges_vpp(), r.amplitude_v * (1 + b / p.q), 1.5)
+            for it in range(1, p.repeats + 1):
+                ctx.report(k / total, f"series B/Q={bq:g}: repeat {it}/{p.repeats}")
+                self.zloop.set_step_v(0.0)
+                self.zloop.enable()
+                runner.advance(p.repeat_settle_s, check=ctx.check)
+                gap = float(plant.gap_nm()) if plant is not None else None
+                rec, t_step = self._acquire_step(ctx, runner, wf.freq_hz, range_vpp)
+                ana = analyze_record(rec, freq_hz=wf.freq_hz, bandwidth_hz=p.bandwidth_hz, step_time_s=t_step,
+                                     window_cycles=p.window_cycles, settle_cycles=p.transient_cycles,
+                                     step_nm=p.step_nm)
+                try:
+                    detected = analyze_record(rec, freq_hz=wf.freq_hz, bandwidth_hz=p.bandwidth_hz,
+                                              window_cycles=p.window_cycles,
+                                              settle_cycles=p.transient_cycles).step.step.onset_cycle
+                except InputError:
+                    detected = -1
+                s = ana.step
+                res.rows.append(SeriesRow(float(bq), b, it, s.before.mean, s.after.mean, s.change,
+                                          float(s.sensitivity) if s.sensitivity is not None else math.nan,
+                                          int(s.step.onset_cycle), int(detected), z.z_nm, gap))
+                if p.save_records:
+                    self._records.append((f"bq{bq:g}_rep{it:02d}", rec,
+                                          {"b_over_q": float(bq), "B": b, "iteration": it, "step_nm": p.step_nm,
+                                           "step_time_s": t_step, "freq_hz": wf.freq_hz}))
+                z.note_loop_output(self.zloop)
+                k += 1
+        self.zloop.set_step_v(0.0)
+        self.zloop.enable()
+        drive.set(p.freq_hz, p.drive_v, 0.0, sleep=ctx.sleep)
+        res.groups = [g.as_dict() for g in group_statistics(res.changes_by_group())]
+        return res
+
+    def write_results(self, writer, result: SeriesResult) -> None:
+        for name, rec, meta in self._records:
+            writer.add_record(name, rec, meta=meta)
+        if result.rows:
+            cols = {k: np.array([getattr(r, k) if getattr(r, k) is not None else math.nan for r in result.rows])
+                    for k in SeriesRow.__dataclass_fields__}
+            writer.add_table("steps", cols, units={"before_v": "V", "after_v": "V", "change_v": "V",
+                                                   "sensitivity_v_per_nm": "V/nm", "z_nm": "nm",
+                                                   "gap_nm_true": "nm"})
+        if result.groups:
+            writer.add_table("groups", {
+                "label": np.array([g["label"] for g in result.groups]),
+                "n": np.array([g["n"] for g in result.groups]),
+                "mean": np.array([g["mean"] for g in result.groups]),
+                "variance": np.array([g["variance"] for g in result.groups]),
+                "p_student": np.array([math.nan if g["p_student"] is None else g["p_student"] for g in result.groups]),
+                "p_welch": np.array([math.nan if g["p_welch"] is None else g["p_welch"] for g in result.groups]),
+                "change_percent": np.array([g["change_percent"] for g in result.groups]),
+            }, units={"mean": "V", "variance": "V^2", "change_percent": "%"})
+        writer.add_result("series", result.summary())
+        if self.zloop is not None:
+            writer.update_settings(zloop=self.zloop.controller.settings())
