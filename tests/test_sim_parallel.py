@@ -42,6 +42,12 @@ def test_dask_local_cluster():
                                   host="127.0.0.1", dashboard_address=None) as cluster:
         assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
         res = run_grid(studies.amplitude_sweep, _tasks()[:2], scheduler=cluster.scheduler_address)
+        # The CLI path: afm-lab sweep --scheduler ADDRESS with several xs.
+        from afm_lab.cli.main import main
+
+        rc = main(["sweep", "--xs", "0.4,0.6", "--beta", "0.98:1.02:0.004", "--scheduler",
+                   cluster.scheduler_address, "--json", "--quiet"])
+        assert rc == 0
     serial = run_grid(studies.amplitude_sweep, _tasks()[:2], executor="serial")
     for a, b in zip(serial, res):
         assert np.array_equal(a.amplitude, b.amplitude)

@@ -108,6 +108,12 @@ def cmd_sweep(args) -> int:
     return 0
 
 
+def _warn_prep_drop(drop_beta, beta: float) -> None:
+    if drop_beta is not None:
+        sys.stderr.write(f"afm-lab: warning: the preparing forward sweep fell off the high-amplitude branch "
+                         f"at beta={drop_beta:.4f} (< {beta:g}); the result is on the low branch\n")
+
+
 def _sens_args(args):
     model = _model(args)
     xs = check_xs(float(_one_float(args.xs, "xs")))
@@ -129,6 +135,7 @@ def cmd_sensitivity(args) -> int:
     res = studies.sensitivity(model, beta, xs, args.dxs, args.b, settings=_settings(args),
                               progress=_progress("sensitivity", args.quiet))
     _warn_max([beta] if res.hit_max_periods else [], "sensitivity")
+    _warn_prep_drop(res.prep_drop_beta, beta)
     if args.json:
         emit_json(res.to_json())
     else:
@@ -145,6 +152,7 @@ def cmd_step(args) -> int:
                                 step_tau=args.step_tau, post_tau=args.post_tau,
                                 progress=_progress("step", args.quiet))
     _warn_max([beta] if res.hit_max_periods else [], "step")
+    _warn_prep_drop(res.prep_drop_beta, beta)
     if args.trace_csv:
         np.savetxt(args.trace_csv, np.column_stack([res.tau, res.x]), delimiter=",",
                    header="tau (normalized time),x/A0 (deflection)", comments="")

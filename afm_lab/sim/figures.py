@@ -48,7 +48,20 @@ def _write_csv(path: str, header: list[str], rows) -> None:
             w.writerow(["" if v is None else (f"{v:.8g}" if isinstance(v, float) else v) for v in row])
 
 
+#: Frequencies where a study hit the max period count (filled per figure, reported).
+_HITS: list[float] = []
+
+
+def _note_hits(results) -> None:
+    for r in results:
+        if isinstance(r, studies.SweepResult):
+            _HITS.extend(r.hit_max_betas)
+        elif getattr(r, "hit_max_periods", False):
+            _HITS.append(float(getattr(r, "beta", None) or getattr(r, "beta_peak", None) or 0.0))
+
+
 def _sweep_rows(results, label_fn):
+    _note_hits(results)
     rows = []
     for r in results:
         for b, a, h, s in zip(r.beta, r.amplitude, r.amplitude_h1, r.segment):
@@ -121,6 +134,7 @@ def fig_4_3(model, out_dir, grid_kw):
     xs_values = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
     tasks = [dict(model=model, beta=1.0, xs_norm=xs, dxs=-0.1, B=bq * model.q) for bq in b_over_q for xs in xs_values]
     res = run_grid(studies.sensitivity, tasks, **grid_kw)
+    _note_hits(res)
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     rows = []
@@ -196,6 +210,7 @@ def fig_4_6(model, out_dir, grid_kw):
     cases = [("single harmonic, β = 1.2", dict(beta=1.2, B=0.0)), ("bi-harmonic B = 10, β = 1.5", dict(beta=1.5, B=10.0))]
     tasks = [dict(model=model, xs_norm=0.5, dxs=dxs, post_tau=2000.0, trace_decimation=2, **kw) for _, kw in cases]
     res = run_grid(studies.step_response, tasks, **grid_kw)
+    _note_hits(res)
     plt = _pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(11, 7))
     rows = []
@@ -236,6 +251,7 @@ def fig_4_7(model, out_dir, grid_kw):
     xs_values = (0.3, 0.4, 0.5, 0.6, 0.7)
     b_values = (0.0, 2.0, 5.0, 10.0)
     res = studies.peak_sensitivity(model, xs_values, b_values, beta_step=0.004, **grid_kw)
+    _note_hits(res)
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     rows = []
@@ -295,7 +311,10 @@ def write_figures(out_dir: str, *, only=None, model: CantileverModel | None = No
     try:
         for i, name in enumerate(names):
             t0 = time.perf_counter()
+            _HITS.clear()
             info = FIGURE_FUNCS[name](model, out_dir, grid_kw)
+            if _HITS:
+                info = dict(info, max_periods_hit=f"{len(_HITS)} point(s), first beta={_HITS[0]:.4f}")
             path = os.path.join(out_dir, f"fig_{name.replace('.', '_')}.png")
             paths.append(path)
             extra = "" if not info else " " + ", ".join(f"{k}={_fmt(v)}" for k, v in info.items())
