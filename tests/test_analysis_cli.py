@@ -161,3 +161,14 @@ def test_console_entry_point_runs_groups():
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert len(json.loads(proc.stdout)["groups"]) == 8
+
+
+def test_runs_recover(capsys, tmp_path):
+    run = RunWriter(tmp_path / "crashed.h5", keep_partial_on_abort=True)
+    run.add_record("a", Record(np.arange(5.0), FS))
+    run.abort()
+    code, out, err = run_cli(capsys, "runs", "recover", str(run.tmp_path), str(tmp_path / "saved.h5"), "--json")
+    assert code == 0, err
+    assert one_json(out)["records"] == ["a"]
+    code, out, err = run_cli(capsys, "runs", "recover", str(run.tmp_path), str(tmp_path / "saved.h5"))
+    assert code == 2 and "refusing to overwrite" in err

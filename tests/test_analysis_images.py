@@ -181,3 +181,14 @@ def test_text_npy_npz_readers(tmp_path):
     for bad in ("bad.txt", "row.txt", "bin.npy", "missing.txt"):
         with pytest.raises(InputError):
             load_image(tmp_path / bad)
+
+
+def test_png_picture_read_as_gray_like_rgb2gray(tmp_path):
+    from matplotlib import image as mpimg
+
+    rng = np.random.default_rng(7)
+    rgb = rng.integers(0, 256, size=(12, 16, 3)).astype(np.uint8)
+    mpimg.imsave(tmp_path / "shot.png", rgb)
+    gray = load_image(tmp_path / "shot.png").first()
+    expected = rgb.astype(float) @ np.array([0.2989, 0.5870, 0.1140])
+    assert gray.shape == (12, 16) and np.allclose(gray, expected, atol=1e-3)

@@ -189,7 +189,8 @@ def _read_gwy(p: Path) -> ImageSet:
 
 def load_image(path: str | Path) -> ImageSet:
     """Read an image file by extension: ``.gwy``; ``.npy`` (2-D, or 3-D with two layers =
-    trace, retrace); ``.npz`` (each 2-D array a channel); anything else as a whitespace/
+    trace, retrace); ``.npz`` (each 2-D array a channel); ``.png``/``.jpg``/... pictures
+    (converted to grey like MATLAB's ``rgb2gray``); anything else as a whitespace/
     comma separated text matrix (``#`` comments allowed, e.g. Gwyddion ASCII export).
     Raises InputError with one line for missing, unreadable or non-2-D data."""
     p = Path(path)
@@ -204,6 +205,8 @@ def load_image(path: str | Path) -> ImageSet:
             if arr.ndim == 3 and arr.shape[0] == 2:
                 return ImageSet(p, {"trace": arr[0].astype(float), "retrace": arr[1].astype(float)})
             return ImageSet(p, {"image": _check2d(arr, p)})
+        if ext in RASTER_EXTENSIONS:
+            return ImageSet(p, {"image": _read_raster(p)})
         if ext == ".npz":
             with np.load(p, allow_pickle=False) as z:
                 chans = {k: _check2d(z[k], p) for k in z.files}
@@ -216,6 +219,23 @@ def load_image(path: str | Path) -> ImageSet:
     except (OSError, ValueError, EOFError) as exc:
         raise InputError("image file", str(p), "a readable image (.gwy, .npy, .npz or a text matrix)",
                          str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
+
+
+#: Screenshots / exported pictures (the thesis's B.3 read a JPEG): converted to grey.
+RASTER_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+#: MATLAB ``rgb2gray`` weights (ITU-R BT.601 luma).
+RGB_TO_GRAY = (0.2989, 0.5870, 0.1140)
+
+
+def _read_raster(p: Path) -> np.ndarray:
+    from matplotlib import image as mpimg  # matplotlib reads PNG itself and others via Pillow
+
+    arr = np.asarray(mpimg.imread(p), dtype=float)
+    if arr.ndim == 3:
+        arr = arr[..., :3] @ np.asarray(RGB_TO_GRAY)
+    if arr.max() <= 1.0 and p.suffix.lower() == ".png":
+        arr = arr * 255.0  # PNGs come back as 0..1 floats; B.3 works on 0..255 grey levels
+    return _check2d(arr, p)
 
 
 def _load_text(p: Path) -> np.ndarray:

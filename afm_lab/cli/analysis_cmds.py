@@ -1,4 +1,4 @@
-"""``afm-lab analyze record|groups|image`` and ``afm-lab runs show|export``.
+"""``afm-lab analyze record|groups|image`` and ``afm-lab runs show|export|recover``.
 
 Every unreadable or malformed input raises InputError, which ``cli/main.py`` turns into
 exit status 2 with one line; nothing is ever written over an existing file.
@@ -73,6 +73,11 @@ def register(sub) -> None:
     e.add_argument("--record", help="record name (default: the first)")
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=cmd_runs_export)
+    rc = runs_sub.add_parser("recover", help="salvage the .part file a crash left into a new run file")
+    rc.add_argument("part", help="the .<name>.<id>.part file")
+    rc.add_argument("out", help="new run file (must not exist)")
+    rc.add_argument("--json", action="store_true", help="print one JSON object")
+    rc.set_defaults(func=cmd_runs_recover)
 
 
 def _missing(parser: argparse.ArgumentParser) -> int:
@@ -243,4 +248,17 @@ def cmd_runs_export(args) -> int:
         emit_json({"file": str(written), "n_samples": rec.n_samples, "sample_rate_hz": rec.sample_rate_hz})
     else:
         print(f"wrote {rec.n_samples} values to {written} (sample rate {rec.sample_rate_hz:g} Hz)")
+    return 0
+
+
+def cmd_runs_recover(args) -> int:
+    from afm_lab.runfile import open_run, recover_run
+
+    written = recover_run(args.part, args.out)
+    summary = open_run(written).summary()
+    if args.json:
+        emit_json({"file": str(written), "records": [r["name"] for r in summary["records"]],
+                   "incomplete_records": open_run(args.part).incomplete_records})
+    else:
+        print(f"recovered {len(summary['records'])} records into {written}")
     return 0
