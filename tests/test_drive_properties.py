@@ -36,14 +36,15 @@ def _check_accepted(wave, output_limit_v, memory_samples):
         assert abs(wave.max_B) >= abs(wave.B) * (1 - 1e-9)
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=200, deadline=None, derandomize=True, database=None)
 @given(
-    freq_hz=st.floats(1e3, 3e7),
-    drive_v=st.one_of(st.floats(1e-3, 1.0), st.floats(1.0, 20.0)),
+    freq_hz=st.one_of(st.floats(1e3, 1e6), st.floats(1e3, 3e7)),
+    drive_v=st.one_of(st.floats(1e-3, 1.0), st.floats(1e-3, 0.3), st.floats(1.0, 20.0)),
     B=st.one_of(st.floats(-10.0, 10.0), st.floats(-100.0, 100.0), st.just(0.0)),
-    sample_rate_hz=st.one_of(st.floats(1e5, 1e8), st.floats(1e8, 2e8)),
-    n_samples=st.one_of(st.integers(0, 40_000), st.integers(1, 10_000).map(lambda k: 4 * k)),
-    memory_samples=st.one_of(st.integers(16, 100_000), st.just(LIM.memory_samples)),
+    # Biased towards valid requests so both branches (accept, refuse) are well exercised.
+    sample_rate_hz=st.one_of(st.floats(1e6, 1e8), st.floats(1e5, 1e8), st.floats(1e8, 2e8)),
+    n_samples=st.one_of(st.integers(1, 10_000).map(lambda k: 4 * k), st.integers(0, 40_000)),
+    memory_samples=st.one_of(st.just(LIM.memory_samples), st.integers(16, 100_000)),
 )
 def test_biharmonic_accepted_iff_within_every_limit(freq_hz, drive_v, B, sample_rate_hz, n_samples, memory_samples):
     peak = drive_v * (1 + abs(B))
@@ -75,7 +76,7 @@ def test_biharmonic_accepted_iff_within_every_limit(freq_hz, drive_v, B, sample_
     assert wave.peak_v == np.float64(peak) or abs(wave.peak_v - peak) < 1e-12 * peak
 
 
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=80, deadline=None, derandomize=True, database=None)
 @given(
     harmonics=st.lists(
         st.tuples(st.integers(1, 6), st.floats(-3.0, 3.0), st.floats(-10.0, 10.0)),
@@ -98,7 +99,7 @@ def test_any_accepted_general_design_respects_every_limit(harmonics, freq_hz, n_
     assert np.max(np.abs(dense)) <= wave.peak_v * (1 + 1e-9)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60, deadline=None, derandomize=True, database=None)
 @given(
     K_nm=st.floats(1.0, 400.0),
     gamma=st.floats(-0.2499, 0.2499),
@@ -117,4 +118,4 @@ def test_any_accepted_trajectory_design_respects_every_limit(K_nm, gamma, Q, gai
 
 def test_property_run_accepted_some_designs():
     # Runs after the property test in file order; the strategies must reach valid designs.
-    assert len(ACCEPTED) >= 10
+    assert len(ACCEPTED) >= 20

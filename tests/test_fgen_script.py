@@ -165,7 +165,7 @@ def _repeat(children):
 _stmt = st.recursive(_simple, _repeat, max_leaves=12)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60, deadline=None, derandomize=True, database=None)
 @given(name=_names, body=st.lists(_stmt, min_size=1, max_size=5), forever_tail=st.booleans())
 def test_round_trip_property(name, body, forever_tail):
     if forever_tail:
