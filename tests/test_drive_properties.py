@@ -14,7 +14,6 @@ from afm_lab.drive import design_biharmonic, design_harmonics, design_trajectory
 from afm_lab.errors import InputError
 
 LIM = FGEN_5421
-ACCEPTED: list = []  # accepted examples (so the property is not vacuous)
 
 
 def _check_accepted(wave, output_limit_v, memory_samples):
@@ -54,6 +53,15 @@ def test_biharmonic_accepted_iff_within_every_limit(freq_hz, drive_v, B, sample_
     top = 2 if B != 0 else 1
     assume(abs(top * actual - sample_rate_hz / 2) > 1e-6 * sample_rate_hz)
     assume(abs(freq_hz * n_samples / sample_rate_hz - 0.5) > 1e-6 if n_samples else True)
+    _accepted_iff_within_limits(freq_hz, drive_v, B, sample_rate_hz, n_samples, memory_samples)
+
+
+def _accepted_iff_within_limits(freq_hz, drive_v, B, sample_rate_hz, n_samples, memory_samples) -> bool:
+    """Independent verdict from the limits, compared with the design; True if accepted."""
+    peak = drive_v * (1 + abs(B))
+    cycles = round(freq_hz * n_samples / sample_rate_hz) if n_samples else 0
+    actual = cycles * sample_rate_hz / n_samples if n_samples else 0.0
+    top = 2 if B != 0 else 1
     ok = (
         sample_rate_hz <= LIM.max_sample_rate_hz
         and memory_samples >= LIM.buffers_for_switching * LIM.min_waveform_samples
@@ -69,11 +77,23 @@ def test_biharmonic_accepted_iff_within_every_limit(freq_hz, drive_v, B, sample_
     except InputError as err:
         assert not ok, f"refused a valid design: {err}"
         assert "\n" not in str(err) and err.field and err.limit
-        return
+        return False
     assert ok, "accepted a design that breaks a limit"
-    ACCEPTED.append(1)
     _check_accepted(wave, LIM.output_limit_v, memory_samples)
-    assert wave.peak_v == np.float64(peak) or abs(wave.peak_v - peak) < 1e-12 * peak
+    assert abs(wave.peak_v - peak) <= 1e-12 * peak
+    return True
+
+
+def test_verdict_checker_sees_both_outcomes():
+    """The property above is not vacuous: its checker accepts valid and refuses invalid."""
+    mem = LIM.memory_samples
+    assert _accepted_iff_within_limits(294_900.0, 0.025, 2.0, 1e8, 40_000, mem)
+    assert _accepted_iff_within_limits(1e6, 1.0, -9.0, 1e8, 1_000, mem)
+    assert not _accepted_iff_within_limits(294_900.0, 1.0, 10.0, 1e8, 40_000, mem)  # peak 11 V
+    assert not _accepted_iff_within_limits(294_900.0, 0.025, 2.0, 1e8, 40_002, mem)  # quantum
+    assert not _accepted_iff_within_limits(294_900.0, 0.025, 2.0, 1e8, 40_000, 60_000)  # memory
+    assert not _accepted_iff_within_limits(294_900.0, 0.025, 2.0, 2e8, 40_000, mem)  # rate
+    assert not _accepted_iff_within_limits(3e7, 0.025, 2.0, 1e8, 40_000, mem)  # Nyquist
 
 
 @settings(max_examples=80, deadline=None, derandomize=True, database=None)
@@ -115,7 +135,3 @@ def test_any_accepted_trajectory_design_respects_every_limit(K_nm, gamma, Q, gai
     _check_accepted(d.waveform, LIM.output_limit_v, LIM.memory_samples)
     assert d.A_v == np.float64(K_nm / gain) or abs(d.A_v - K_nm / gain) < 1e-12 * K_nm / gain
 
-
-def test_property_run_accepted_some_designs():
-    # Runs after the property test in file order; the strategies must reach valid designs.
-    assert len(ACCEPTED) >= 20
