@@ -96,6 +96,8 @@ def test_plan_refusals(args, kwargs, field, text):
     with pytest.raises(InputError) as info:
         plan_sweep(*args, **kwargs)
     assert info.value.field == field
+    hardware = {"n_samples", "sample_rate_hz", "step_hz", "freq_hz", "acquire_cycles", "digitizer_rate_hz"}
+    assert isinstance(info.value, LimitExceeded) == (field in hardware and "> 0" not in text)
     assert text in str(info.value) and "\n" not in str(info.value)
 
 
