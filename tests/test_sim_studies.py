@@ -20,7 +20,7 @@ BETAS = np.round(np.arange(0.9, 1.1 + 1e-9, 0.001), 6)
 @pytest.mark.parametrize("force", ["dmt", "lj", "none"])
 def test_free_response_matches_linear_theory(force):
     model = MODEL.with_(force_model=force)
-    r = studies.amplitude_sweep(model, BETAS, 50.0, settings=IntegrationSettings(tol=1e-5))
+    r = studies.amplitude_sweep(model, BETAS, 50.0)  # default settings
     expected = free_amplitude_norm(BETAS, model.q, model.drive_amplitude_norm)
     assert np.max(np.abs(r.amplitude / expected - 1)) < 1e-4
     assert np.max(np.abs(r.amplitude_h1 / expected - 1)) < 1e-4
