@@ -229,7 +229,7 @@ class DrivePanel(Panel):
         self.drive_curve = self.drive_plot.plot(pen=plots.pen(0, 2))
         self.traj_plot = plots.make_plot(self, "time", "free deflection", "s", "m",
                                          title="Predicted free trajectory")
-        self.traj_legend = self.traj_plot.addLegend(offset=(-10, 10))
+        self.traj_legend = plots.add_legend(self.traj_plot)
         self.traj_curve = self.traj_plot.plot(pen=plots.pen(1, 2), name="predicted (linear model)")
         self.target_curve = self.traj_plot.plot(pen=plots.pen(2, 1.5, Qt.DashLine))
         self.plan_table = QTableWidget(0, 5, self)
@@ -296,6 +296,7 @@ class DrivePanel(Panel):
         self._poll.timeout.connect(self._poll_generator)
         self._poll.start()
         session.rig_changed.connect(self._on_rig_changed)
+        session.snapshot_sections["drive"] = self.snapshot
         self._on_mode()
         self.plan_form.revalidate()
         self._update_buttons()
@@ -314,6 +315,19 @@ class DrivePanel(Panel):
         super().restore_state(settings)
         self._on_mode()
         self.plan_form.revalidate()
+
+    def snapshot(self) -> dict:
+        """The drive for the run files: what plays, what is queued, the model numbers."""
+        def one(d: DriveDesign | None):
+            if d is None:
+                return None
+            out = {"mode": d.mode, "beta": d.beta, "Q": d.Q, "drive_gain_nm_per_v": d.drive_gain_nm_per_v,
+                   "waveform": d.waveform.as_dict()}
+            if d.trajectory is not None:
+                out["trajectory"] = {k: v for k, v in d.trajectory.as_dict().items() if k != "waveform"}
+            return out
+
+        return {"playing": one(self.playing), "queued": one(self.queued)}
 
     # -- design --
     def _on_mode(self, *_args) -> None:

@@ -36,6 +36,12 @@ def make_plot(parent=None, x_label: str = "", y_label: str = "", x_units: str | 
     return w
 
 
+def add_legend(plot: pg.PlotWidget, top_right: bool = True):
+    """A legend on a half-transparent white box (readable over curves)."""
+    return plot.addLegend(offset=(-10, 10) if top_right else (10, 10), brush=pg.mkBrush(255, 255, 255, 210),
+                          pen=pg.mkPen("#bbbbbb"))
+
+
 def configure_long_record(plot: pg.PlotWidget) -> None:
     """Settings that keep a multi-million-sample trace smooth to zoom and pan: peak
     downsampling to the screen resolution and drawing only what is in view."""

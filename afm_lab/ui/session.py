@@ -71,6 +71,8 @@ class Session(QObject):
         self.zloop = None
         #: Called at shutdown before the rig closes (panels register their own stop/save).
         self._shutdown_hooks: list[Callable[[], None]] = []
+        #: Sections of the settings snapshot written into run files: name -> provider.
+        self.snapshot_sections: dict[str, Callable[[], Any]] = {}
         self.closed = False
 
     # -- construction --
@@ -141,6 +143,23 @@ class Session(QObject):
             path = self.runs_dir / f"{kind}-{stamp}-{n}.h5"
             n += 1
         return path
+
+    def settings_snapshot(self) -> dict:
+        """Every setting that produced a measurement: backend, rig settings, the virtual
+        AFM's config when simulated, and each panel's section (drive, Z loop, ...)."""
+        snap: dict[str, Any] = {"backend": self.backend}
+        if self.settings is not None:
+            snap["rig"] = self.settings
+        plant = getattr(self.rig, "plant", None) if self.rig is not None else None
+        cfg = getattr(plant, "config", None)
+        if cfg is not None:
+            snap["plant"] = cfg
+        for name, provider in self.snapshot_sections.items():
+            try:
+                snap[name] = provider()
+            except Exception as exc:  # noqa: BLE001 - a snapshot must never stop a save
+                snap[name] = {"error": str(exc)}
+        return snap
 
     # -- shutdown --
     def add_shutdown_hook(self, hook: Callable[[], None]) -> None:

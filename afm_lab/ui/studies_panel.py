@@ -341,7 +341,7 @@ class StudiesPanel(Panel):
 
         self.plot = plots.make_plot(self, si_prefix=False)  # normalized numbers, no "x0.001"
         self.plot.setObjectName("study_plot")
-        self.legend = self.plot.addLegend(offset=(-10, 10))
+        self.legend = plots.add_legend(self.plot)
         self.table = QTableWidget(0, 2, self)
         self.table.setHorizontalHeaderLabels(["curve", "result"])
         self.table.horizontalHeader().setStretchLastSection(True)

@@ -187,6 +187,7 @@ class Job(QObject):
             self.result = value
             self.succeeded.emit(value)
         elif kind == "cancelled":
+            self.error = value  # the Cancelled exception (it may carry partial data)
             self.cancelled.emit()
         else:
             self.error = value

@@ -1,0 +1,518 @@
+"""Acquisition panel: sample rate, record length, vertical range and trigger; Acquire with
+progress and cancel; the record plotted with peak downsampling (a 4 M-sample record stays
+smooth to zoom and pan), an expanded view of a selected section (Figure 3.18), the
+band-pass filtered signal and the per-cycle amplitude; save to a run file, export text,
+reopen a run file.
+
+Acquiring is ``afm_lab.acquisition.acquire_record``; the filtered signal and amplitudes
+come from ``afm_lab.analysis``; files from ``afm_lab.runfile``. Nothing acquired is lost:
+a record that was not saved (or a partial one left by a cancel) is saved to the runs
+directory when the window closes.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyqtgraph as pg
+from PySide6.QtCore import Qt, Slot
+from PySide6.QtWidgets import (
+    QCheckBox,
+    QComboBox,
+    QFileDialog,
+    QFormLayout,
+    QGroupBox,
+    QHBoxLayout,
+    QLabel,
+    QLineEdit,
+    QPushButton,
+    QScrollArea,
+    QSplitter,
+    QVBoxLayout,
+    QWidget,
+)
+
+from afm_lab import acquisition
+from afm_lab.analysis.amplitude import estimate_frequency, per_cycle_amplitude
+from afm_lab.analysis.filters import DEFAULT_RELATIVE_BANDWIDTH, bandpass
+from afm_lab.config.limits import SCOPE_5122
+from afm_lab.errors import InputError
+from afm_lab.instruments.base import Record
+from afm_lab.ui import plots
+from afm_lab.ui.fields import NumberField, ValidatedForm
+from afm_lab.ui.widgets import Panel, ProgressBox
+
+log = logging.getLogger("afm_lab.ui.acquisition")
+
+#: Default record length: 1 M samples (40 ms at 25 MS/s); the card takes up to 4 M.
+DEFAULT_RECORD_SAMPLES = 1_000_000
+#: Cycles shown in the expanded view at first (the thesis's Figure 3.18 shows a few tens).
+EXPANDED_CYCLES = 30
+RECORD_NAME = "photodiode"
+
+
+@dataclass
+class RecordAnalysisView:
+    """What the plots show besides the raw record: filtered signal and cycle amplitudes."""
+
+    freq_hz: float
+    freq_source: str
+    bandwidth_hz: float
+    filtered_v: np.ndarray | None
+    cycle_time_s: np.ndarray
+    cycle_amplitude_v: np.ndarray
+
+
+def analyze_for_display(record: Record, freq_hz: float | None, bandwidth_hz: float | None,
+                        apply_filter: bool) -> RecordAnalysisView:
+    """Band-pass and per-cycle amplitude of a record, by the analysis module (worker)."""
+    volts = np.asarray(record.volts, dtype=float)
+    fs = float(record.sample_rate_hz)
+    source = "given"
+    if freq_hz is None:
+        freq_hz = estimate_frequency(volts, fs)
+        source = "estimated"
+    bw = bandwidth_hz if bandwidth_hz is not None else DEFAULT_RELATIVE_BANDWIDTH * freq_hz
+    filtered = bandpass(volts, fs, freq_hz, bw) if apply_filter else None
+    cycles = per_cycle_amplitude(filtered if filtered is not None else volts, fs, freq_hz)
+    return RecordAnalysisView(float(freq_hz), source, float(bw), filtered, cycles.time_s, cycles.amplitude_v)
+
+
+def save_record_run(path: Path, record: Record, settings: dict, note: str = "",
+                    view: RecordAnalysisView | None = None, meta: dict | None = None) -> Path:
+    """One run file holding the record, its settings and (if present) the per-cycle
+    amplitudes; written atomically by ``RunWriter``."""
+    from afm_lab.runfile import RunWriter
+
+    with RunWriter(path, note=note, settings=settings) as run:
+        run.add_record(RECORD_NAME, record, meta=meta or {})
+        if view is not None:
+            run.add_table("per_cycle_amplitude", {"time_s": view.cycle_time_s, "amplitude_v": view.cycle_amplitude_v},
+                          units={"time_s": "s", "amplitude_v": "V"})
+            run.add_result("analysis", {"freq_hz": view.freq_hz, "freq_source": view.freq_source,
+                                        "bandwidth_hz": view.bandwidth_hz, "filtered": view.filtered_v is not None,
+                                        "mean_amplitude_v": float(np.mean(view.cycle_amplitude_v))})
+    return Path(path)
+
+
+class AcquisitionPanel(Panel):
+    """Acquire, look at and save digitizer records."""
+
+    title = "Acquisition"
+
+    def __init__(self, session, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.session = session
+        self.record: Record | None = None
+        self.view: RecordAnalysisView | None = None
+        self.unsaved = False
+        self.saved_path: Path | None = None
+        self.job = None
+        self.analysis_job = None
+
+        dig = session.rig.digitizer if session.connected else None
+        ranges = dig.vertical_ranges_vpp() if dig is not None else SCOPE_5122.vertical_ranges_vpp
+        self.f = {
+            "sample_rate_hz": NumberField("sample_rate_hz", SCOPE_5122.default_sample_rate_hz, "S/s"),
+            "record_samples": NumberField("record_samples", DEFAULT_RECORD_SAMPLES, "samples", kind="int"),
+        }
+        self.vrange = QComboBox(self)
+        self.vrange.setObjectName("acq_vertical_range")
+        for r in ranges:
+            self.vrange.addItem(f"{r:g} Vpp", float(r))
+        self.vrange.setCurrentIndex(max(0, self.vrange.findData(10.0)))
+        self.trigger = QComboBox(self)
+        self.trigger.addItems(list(acquisition.TRIGGER_MODES))
+        self.trigger.setToolTip("immediate, or a software reference trigger (section 3.3.3.3)")
+
+        self.acquire_button = QPushButton("Acquire", self)
+        self.acquire_button.setObjectName("acq_acquire")
+        self.acquire_button.clicked.connect(self.acquire)
+        self.progress = ProgressBox(self)
+        self.form_error = QLabel(self)
+        self.form_error.setWordWrap(True)
+        self.form_error.setStyleSheet("color: #c62828;")
+
+        acq_form = QFormLayout()
+        acq_form.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
+        acq_form.addRow("Sample rate", self.f["sample_rate_hz"])
+        acq_form.addRow("Record length", self.f["record_samples"])
+        acq_form.addRow("Vertical range", self.vrange)
+        acq_form.addRow("Trigger", self.trigger)
+        acq_form.addRow(self.acquire_button)
+        acq_form.addRow(self.form_error)
+        acq_box = QGroupBox("Digitizer", self)
+        acq_box.setLayout(acq_form)
+
+        # analysis display
+        self.a = {
+            "freq_hz": NumberField("freq_hz", "", "Hz", "drive frequency; empty: estimated from the spectrum",
+                                   kind="text"),
+            "bandwidth_hz": NumberField("bandwidth_hz", "", "Hz", "band-pass width; empty: 20 % of f", kind="text"),
+        }
+        self.show_filtered = QCheckBox("band-pass filtered signal", self)
+        self.show_filtered.setChecked(True)
+        self.analyze_button = QPushButton("Analyse again", self)
+        self.analyze_button.clicked.connect(self.analyze)
+        self.analysis_info = QLabel("", self)
+        self.analysis_info.setWordWrap(True)
+        an_form = QFormLayout()
+        an_form.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
+        an_form.addRow("Drive f", self.a["freq_hz"])
+        an_form.addRow("Bandwidth", self.a["bandwidth_hz"])
+        an_form.addRow(self.show_filtered)
+        an_form.addRow(self.analyze_button)
+        an_form.addRow(self.analysis_info)
+        an_box = QGroupBox("Filter and per-cycle amplitude", self)
+        an_box.setLayout(an_form)
+
+        # files
+        self.note = QLineEdit(self)
+        self.note.setPlaceholderText("note stored with the run")
+        self.save_button = QPushButton("Save run file", self)
+        self.save_button.setObjectName("acq_save")
+        self.save_button.clicked.connect(lambda: self.save())
+        self.export_button = QPushButton("Export text...", self)
+        self.export_button.clicked.connect(self._export_dialog)
+        self.open_button = QPushButton("Open run...", self)
+        self.open_button.clicked.connect(self._open_dialog)
+        self.file_info = QLabel("no record", self)
+        self.file_info.setObjectName("acq_file_info")
+        self.file_info.setWordWrap(True)
+        self.file_info.setTextInteractionFlags(Qt.TextSelectableByMouse)
+        file_form = QFormLayout()
+        file_form.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
+        file_form.addRow("Note", self.note)
+        row = QHBoxLayout()
+        row.addWidget(self.save_button)
+        row.addWidget(self.export_button)
+        file_form.addRow(row)
+        file_form.addRow(self.open_button)
+        file_form.addRow(self.file_info)
+        file_box = QGroupBox("Run file", self)
+        file_box.setLayout(file_form)
+
+        left = QWidget(self)
+        ll = QVBoxLayout(left)
+        ll.setContentsMargins(0, 0, 0, 0)
+        ll.addWidget(acq_box)
+        ll.addWidget(an_box)
+        ll.addWidget(file_box)
+        ll.addStretch(1)
+        scroll = QScrollArea(self)
+        scroll.setWidgetResizable(True)
+        scroll.setHorizontalScrollBarPolicy(Qt.ScrollBarAlwaysOff)
+        scroll.setFrameShape(QScrollArea.NoFrame)
+        scroll.setWidget(left)
+        scroll.setMinimumWidth(300)
+
+        # plots
+        self.full_plot = plots.make_plot(self, "time since the record start", "photodiode", "s", "V",
+                                         title="Record (drag the shaded section to expand it)")
+        plots.configure_long_record(self.full_plot)
+        self.full_curve = plots.curve_for_long_record(self.full_plot, 0)
+        self.region = pg.LinearRegionItem(brush=pg.mkBrush(255, 165, 0, 40))
+        self.region.setZValue(10)
+        self.full_plot.addItem(self.region)
+        self.region.hide()
+        self.region.sigRegionChanged.connect(self._update_expanded)
+        self.expanded_plot = plots.make_plot(self, "time", "photodiode", "s", "V",
+                                             title="Expanded view of the selected section (Fig. 3.18)")
+        plots.add_legend(self.expanded_plot)
+        self.expanded_raw = self.expanded_plot.plot(pen=plots.pen(0, 1), name="raw")
+        self.expanded_filtered = self.expanded_plot.plot(pen=plots.pen(1, 1.5), name="band-pass filtered")
+        self.cycle_plot = plots.make_plot(self, "time", "amplitude", "s", "V", title="Per-cycle amplitude")
+        plots.configure_long_record(self.cycle_plot)
+        self.cycle_curve = plots.curve_for_long_record(self.cycle_plot, 2)
+
+        right = QSplitter(Qt.Vertical, self)
+        right.addWidget(self.full_plot)
+        right.addWidget(self.expanded_plot)
+        right.addWidget(self.cycle_plot)
+        self.right_splitter = right
+        self.splitter = QSplitter(Qt.Horizontal, self)
+        self.splitter.addWidget(scroll)
+        self.splitter.addWidget(right)
+        self.splitter.setStretchFactor(1, 1)
+        self.splitter.setSizes([340, 1000])
+        outer = QVBoxLayout(self)
+        outer.setContentsMargins(4, 4, 4, 4)
+        outer.addWidget(self.splitter, 1)
+        outer.addWidget(self.progress)
+
+        self.form = ValidatedForm(self.f, self._validate, guarded=[self.acquire_button], form_error=self.form_error,
+                                  extra=lambda: {"vertical_range_vpp": self.vrange.currentData(),
+                                                 "trigger": self.trigger.currentText()}, parent=self)
+        self.vrange.currentIndexChanged.connect(self.form.schedule)
+        self.trigger.currentIndexChanged.connect(self.form.schedule)
+        self.analysis_form = ValidatedForm(self.a, self._validate_analysis, guarded=[self.analyze_button],
+                                           parent=self)
+        self.show_filtered.toggled.connect(self._update_expanded)
+        session.snapshot_sections["acquisition"] = self.snapshot
+        session.rig_changed.connect(self.form.revalidate)
+        self.form.revalidate()
+        self.analysis_form.revalidate()
+        self._update_buttons()
+
+    # -- persistence / snapshot --
+    def persistent(self):
+        return {"vertical_range": self.vrange, "trigger": self.trigger, "show_filtered": self.show_filtered,
+                "splitter": self.splitter, "right_splitter": self.right_splitter, **self.f,
+                **{f"analysis_{k}": w for k, w in self.a.items()}}
+
+    def restore_state(self, settings) -> None:
+        super().restore_state(settings)
+        self.form.revalidate()
+        self.analysis_form.revalidate()
+
+    def first_show(self) -> None:
+        if "right_splitter" not in self.restored_keys:
+            self.share_splitter(self.right_splitter, (0.4, 0.35, 0.25))
+
+    def snapshot(self) -> dict:
+        return {"sample_rate_hz": self.f["sample_rate_hz"].text(), "record_samples": self.f["record_samples"].text(),
+                "vertical_range_vpp": self.vrange.currentData(), "trigger": self.trigger.currentText()}
+
+    # -- validation --
+    def _validate(self, v: dict) -> dict:
+        if not self.session.connected:
+            raise InputError("digitizer", None, "instruments connected")
+        acquisition.validate_request(self.session.rig.digitizer, v["sample_rate_hz"], v["record_samples"],
+                                     v["vertical_range_vpp"], v["trigger"], acquisition.DEFAULT_CHUNK_SAMPLES,
+                                     acquisition.DEFAULT_TIMEOUT_S)
+        return v
+
+    @staticmethod
+    def _optional_positive(key: str, text: str) -> float | None:
+        if not text:
+            return None
+        try:
+            value = float(text)
+        except ValueError:
+            raise InputError(key, text, "a number > 0, or empty") from None
+        if not value > 0:
+            raise InputError(key, text, "a number > 0, or empty")
+        return value
+
+    def _validate_analysis(self, v: dict) -> dict:
+        return {"freq_hz": self._optional_positive("freq_hz", v["freq_hz"]),
+                "bandwidth_hz": self._optional_positive("bandwidth_hz", v["bandwidth_hz"])}
+
+    def _update_buttons(self) -> None:
+        running = self.job is not None and self.job.is_running()
+        self.form.set_allowed(self.session.connected and not running)
+        have = self.record is not None
+        self.save_button.setEnabled(have and self.unsaved)
+        self.export_button.setEnabled(have)
+        self.analysis_form.set_allowed(have and not (self.analysis_job is not None and self.analysis_job.is_running()))
+
+    # -- acquiring --
+    @Slot()
+    def acquire(self) -> None:
+        """Acquire one record on a worker; progress, cancel; the plots follow."""
+        v = self.form.revalidate()
+        if v is None or (self.job is not None and self.job.is_running()):
+            return
+        rig = self.session.rig
+        kwargs = dict(sample_rate_hz=v["sample_rate_hz"], record_samples=v["record_samples"],
+                      vertical_range_vpp=v["vertical_range_vpp"], trigger=v["trigger"], clock=rig.clock)
+
+        def work(ctx):
+            return acquisition.acquire_record(rig.digitizer, progress=ctx.report, cancel=ctx.cancel_event, **kwargs)
+
+        self.job = self.session.runner.submit(work, "acquisition")
+        self.progress.bind(self.job)
+        self.job.succeeded.connect(self._on_record)
+        self.job.cancelled.connect(self._on_cancelled)
+        self.job.failed.connect(self._on_failed)
+        self.job.done.connect(self._update_buttons)
+        self._update_buttons()
+
+    def _on_cancelled(self) -> None:
+        exc = self.job.error if self.job is not None else None
+        rec = getattr(exc, "record", None)
+        if rec is not None and rec.n_samples > 0:
+            self.set_record(rec, unsaved=True)
+            self.status_message.emit(f"acquisition cancelled: kept {rec.n_samples} samples (not saved yet)")
+        else:
+            self.status_message.emit("acquisition cancelled")
+
+    def _on_failed(self, exc) -> None:
+        rec = getattr(exc, "record", None)
+        if rec is not None and rec.n_samples > 0:
+            self.set_record(rec, unsaved=True)
+        if isinstance(exc, InputError):
+            self.form._mark(exc)  # noqa: SLF001
+        self.status_message.emit(f"acquisition failed: {exc}")
+
+    @Slot(object)
+    def _on_record(self, rec: Record) -> None:
+        self.set_record(rec, unsaved=True)
+        self.status_message.emit(f"acquired {rec.n_samples} samples at {rec.sample_rate_hz / 1e6:g} MS/s")
+
+    def set_record(self, rec: Record, unsaved: bool, path: Path | None = None) -> None:
+        """Show a record (new, partial or reopened) and analyse it on a worker."""
+        self.record = rec
+        self.view = None
+        self.unsaved = unsaved
+        self.saved_path = path
+        t = self._t(rec)
+        self.full_curve.setData(t, np.asarray(rec.volts, dtype=float))
+        self.full_plot.enableAutoRange()
+        if rec.n_samples > 1:
+            self.region.show()
+            span = min(t[-1] - t[0], EXPANDED_CYCLES / self._guess_freq_hz(rec))
+            self.region.setRegion((0.0, span))
+        self.cycle_curve.setData([], [])
+        self.expanded_filtered.setData([], [])
+        partial = " (partial)" if rec.meta.get("partial") else ""
+        where = f"saved: {path}" if path else "not saved yet"
+        self.file_info.setText(f"{rec.n_samples} samples{partial}, {rec.n_samples / rec.sample_rate_hz * 1e3:.4g} ms; "
+                               f"{where}")
+        self._update_expanded()
+        self._update_buttons()
+        self.analyze()
+
+    @staticmethod
+    def _t(rec: Record) -> np.ndarray:
+        """Time since the record's first sample (its clock time t0 is in the file)."""
+        return np.arange(rec.n_samples) / rec.sample_rate_hz
+
+    def _guess_freq_hz(self, rec: Record) -> float:
+        v = self.analysis_form.result or {}
+        if v.get("freq_hz"):
+            return float(v["freq_hz"])
+        return rec.sample_rate_hz / 100.0  # ~ 100 samples per cycle until the analysis knows
+
+    # -- analysis --
+    @Slot()
+    def analyze(self) -> None:
+        rec = self.record
+        v = self.analysis_form.revalidate()
+        if rec is None or v is None:
+            return
+        apply_filter = self.show_filtered.isChecked()
+        job = self.session.runner.submit(
+            lambda ctx: analyze_for_display(rec, v["freq_hz"], v["bandwidth_hz"], apply_filter), "record analysis")
+        self.analysis_job = job
+        job.succeeded.connect(lambda view, rec=rec: self._on_view(rec, view))
+        job.failed.connect(self._on_analysis_failed)
+        job.done.connect(self._update_buttons)
+        self._update_buttons()
+
+    def _on_view(self, rec: Record, view: RecordAnalysisView) -> None:
+        if rec is not self.record:
+            return  # a newer record arrived meanwhile
+        self.view = view
+        self.cycle_curve.setData(view.cycle_time_s, view.cycle_amplitude_v)
+        self.cycle_plot.enableAutoRange()
+        a = view.cycle_amplitude_v
+        self.analysis_info.setText(
+            f"f = {view.freq_hz:.1f} Hz ({view.freq_source}), band {view.bandwidth_hz:.4g} Hz; "
+            f"{a.size} cycles, amplitude {a.mean():.4g} V +- {a.std():.2g} V")
+        lo, hi = self.region.getRegion()
+        if view.freq_source == "estimated" and rec.n_samples > 1:
+            self.region.setRegion((0.0, min(EXPANDED_CYCLES / view.freq_hz, rec.n_samples / rec.sample_rate_hz)))
+        self._update_expanded()
+
+    def _on_analysis_failed(self, exc) -> None:
+        if isinstance(exc, InputError):
+            self.analysis_form._mark(exc)  # noqa: SLF001
+        self.analysis_info.setText(f"analysis failed: {exc}")
+
+    @Slot()
+    def _update_expanded(self, *_args) -> None:
+        rec = self.record
+        if rec is None or rec.n_samples == 0:
+            self.expanded_raw.setData([], [])
+            return
+        lo, hi = self.region.getRegion()
+        i0 = max(0, int(np.floor(lo * rec.sample_rate_hz)))
+        i1 = min(rec.n_samples, int(np.ceil(hi * rec.sample_rate_hz)) + 1)
+        if i1 <= i0:
+            return
+        t = np.arange(i0, i1) / rec.sample_rate_hz
+        self.expanded_raw.setData(t, np.asarray(rec.volts[i0:i1], dtype=float))
+        self.expanded_plot.enableAutoRange()
+        if self.view is not None and self.view.filtered_v is not None and self.show_filtered.isChecked():
+            self.expanded_filtered.setData(t, self.view.filtered_v[i0:i1])
+        else:
+            self.expanded_filtered.setData([], [])
+
+    # -- files --
+    def save(self, path: str | Path | None = None) -> Path | None:
+        """Write the record (and its analysis) to a run file; returns the path.
+
+        Synchronous: h5py writes ~32 MB in well under a second, and the caller (button,
+        shutdown) needs the file on disk when this returns.
+        """
+        rec = self.record
+        if rec is None:
+            return None
+        path = Path(path) if path is not None else self.session.new_run_path("acquisition")
+        try:
+            out = save_record_run(path, rec, self.session.settings_snapshot(), self.note.text(), self.view,
+                                  meta={"partial": bool(rec.meta.get("partial", False))})
+        except (InputError, OSError) as exc:
+            self.status_message.emit(f"could not save: {exc}")
+            log.warning("could not save the record: %s", exc)
+            return None
+        self.unsaved = False
+        self.saved_path = out
+        self.file_info.setText(f"{rec.n_samples} samples; saved: {out}")
+        log.info("record saved to %s", out)
+        self.status_message.emit(f"saved {out}")
+        self._update_buttons()
+        return out
+
+    def export_text(self, path: str | Path) -> Path:
+        from afm_lab.runfile import export_text
+
+        out = export_text(self.record, path)
+        log.info("record exported as text to %s", out)
+        return out
+
+    def open_run(self, path: str | Path) -> Record:
+        """Show the record of a run file (the thesis's offline look at an acquisition)."""
+        from afm_lab.runfile import open_run
+
+        data = open_run(path)
+        rec = data.record(RECORD_NAME if RECORD_NAME in data.records else None)
+        self.set_record(rec, unsaved=False, path=Path(path))
+        return rec
+
+    def _export_dialog(self) -> None:
+        if self.record is None:
+            return
+        path, _ = QFileDialog.getSaveFileName(self, "Export text (one value per line)", "record.txt",
+                                              "Text (*.txt)")
+        if path:
+            try:
+                self.status_message.emit(f"exported {self.export_text(path)}")
+            except InputError as exc:
+                self.status_message.emit(str(exc))
+
+    def _open_dialog(self) -> None:
+        path, _ = QFileDialog.getOpenFileName(self, "Open run file", str(self.session.runs_dir), "Run files (*.h5)")
+        if path:
+            try:
+                self.open_run(path)
+            except InputError as exc:
+                self.status_message.emit(str(exc))
+
+    # -- lifecycle --
+    def start_live(self, demo: bool = False) -> None:
+        if demo and self.record is None:
+            from PySide6.QtCore import QTimer
+
+            QTimer.singleShot(800, self.acquire)  # after the drive has started
+
+    def shutdown(self) -> None:
+        """Nothing acquired is lost: an unsaved (or partial) record goes to a run file."""
+        if self.record is not None and self.unsaved:
+            out = self.save()
+            if out is not None:
+                log.info("unsaved record kept in %s", out)

@@ -1,0 +1,133 @@
+"""Acquisition panel against the virtual AFM: acquire with progress, save, reopen the run
+file; export text; downsampled plotting of long records; closing during an acquisition
+keeps what was acquired in a valid run file."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from afm_lab.runfile import open_run, read_text_record
+from afm_lab.ui.main_window import MainWindow
+from afm_lab.ui.persistence import open_settings
+from afm_lab.ui.session import Session
+
+PANELS = (("drive", "afm_lab.ui.drive_panel:DrivePanel"),
+          ("acquisition", "afm_lab.ui.acquisition_panel:AcquisitionPanel"))
+
+
+@pytest.fixture
+def window(qtbot, tmp_path):
+    session = Session.open("sim", runs_dir=tmp_path / "runs")
+    assert session.connected, session.message
+    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=PANELS)
+    qtbot.addWidget(w)
+    w.show()
+    drive = w.panels["drive"]
+    drive.load_next()
+    qtbot.waitUntil(lambda: drive.playing is not None, timeout=10000)
+    session.rig.clock.sleep(0.02)  # let the cantilever settle
+    yield w
+    w.close()
+
+
+def _acquire(qtbot, panel, samples: int):
+    panel.f["record_samples"].set_text(str(samples))
+    panel.form.revalidate()
+    assert panel.acquire_button.isEnabled()
+    seen = []
+    panel.acquire()
+    panel.job.progress.connect(lambda f, s: seen.append(f))
+    with qtbot.waitSignal(panel.job.succeeded, timeout=20000):
+        pass
+    qtbot.waitUntil(lambda: panel.view is not None, timeout=20000)  # the analysis follows
+    return seen
+
+
+def test_acquire_with_progress_save_and_reopen(qtbot, window, tmp_path):
+    panel = window.show_panel("acquisition")
+    seen = _acquire(qtbot, panel, 600_000)  # 3 fetch chunks of 2^18 samples
+    assert seen and seen[-1] == pytest.approx(1.0)
+    assert panel.progress.bar.value() == 1000 and "600000/600000" in panel.progress.status.text()
+    rec = panel.record
+    assert rec.n_samples == 600_000 and panel.unsaved
+    # the drive (294.9 kHz, 0.025 V -> ~24 nm -> ~1.6 V amplitude) is what the analysis finds
+    assert panel.view.freq_hz == pytest.approx(294_900, rel=1e-3)
+    assert np.median(panel.view.cycle_amplitude_v) == pytest.approx(1.6, rel=0.1)
+    x, y = panel.cycle_curve.getData()
+    assert y.size == panel.view.cycle_amplitude_v.size
+    # the expanded view shows the selected section only, raw and filtered
+    ex, ey = panel.expanded_raw.getData()
+    assert 0 < ex.size < rec.n_samples and panel.expanded_filtered.getData()[1].size == ex.size
+
+    panel.note.setText("gui test record")
+    path = panel.save()
+    assert path is not None and path.exists() and not panel.unsaved
+    run = open_run(path)
+    assert run.complete and run.note == "gui test record"
+    np.testing.assert_array_equal(run.record("photodiode").volts, rec.volts)
+    assert run.record("photodiode").sample_rate_hz == rec.sample_rate_hz
+    assert {"acquisition", "drive", "plant", "rig", "backend"} <= set(run.settings)
+    assert run.tables["per_cycle_amplitude"]["amplitude_v"].size == panel.view.cycle_amplitude_v.size
+
+    text = panel.export_text(tmp_path / "record.txt")
+    back = read_text_record(text, rec.sample_rate_hz)
+    np.testing.assert_array_equal(back.volts, rec.volts)
+
+    # reopen in the panel
+    panel.record = None
+    reopened = panel.open_run(path)
+    np.testing.assert_array_equal(reopened.volts, rec.volts)
+    assert not panel.unsaved and str(path) in panel.file_info.text()
+
+
+def test_long_record_plot_is_downsampled(qtbot, window):
+    panel = window.show_panel("acquisition")
+    _acquire(qtbot, panel, 4_000_000)  # the card's maximum
+    item = panel.full_plot.getPlotItem()
+    assert item.ctrl.downsampleCheck.isChecked() and item.ctrl.autoDownsampleCheck.isChecked()
+    assert item.ctrl.peakRadio.isChecked() and item.ctrl.clipToViewCheck.isChecked()
+    qtbot.wait(50)
+    drawn_x, _ = panel.full_curve.curve.getData()  # what is actually drawn
+    assert 0 < drawn_x.size < 100_000  # a few points per pixel, not 4 M
+
+
+def test_invalid_entries_refused_at_the_field(qtbot, window):
+    panel = window.show_panel("acquisition")
+    panel.f["record_samples"].set_text("5000000")  # above the 4 M-sample record memory
+    panel.form.revalidate()
+    assert panel.f["record_samples"].is_marked() and not panel.acquire_button.isEnabled()
+    assert "4000000" in panel.f["record_samples"].error_text()
+    panel.f["record_samples"].set_text("100000")
+    panel.f["sample_rate_hz"].set_text("2e8")
+    panel.form.revalidate()
+    assert panel.f["sample_rate_hz"].is_marked() and not panel.acquire_button.isEnabled()
+    panel.f["sample_rate_hz"].set_text("25e6")
+    panel.form.revalidate()
+    assert panel.acquire_button.isEnabled()
+
+
+def test_closing_during_acquisition_keeps_a_valid_run_file(qtbot, tmp_path):
+    session = Session.open("sim", runs_dir=tmp_path / "runs")
+    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=PANELS)
+    qtbot.addWidget(w)
+    w.show()
+    drive = w.panels["drive"]
+    drive.load_next()
+    qtbot.waitUntil(lambda: drive.playing is not None, timeout=10000)
+    panel = w.show_panel("acquisition")
+    panel.f["record_samples"].set_text("4000000")
+    panel.form.revalidate()
+    panel.acquire()
+    qtbot.waitUntil(lambda: panel.progress.bar.value() > 0, timeout=20000)  # samples are arriving
+    w.close()  # cancels the acquisition, keeps the samples fetched so far
+    files = sorted((tmp_path / "runs").glob("acquisition-*.h5"))
+    assert len(files) == 1
+    run = open_run(files[0])
+    assert run.complete
+    rec = run.record("photodiode")
+    assert 0 < rec.n_samples <= 4_000_000
+    if rec.n_samples < 4_000_000:
+        assert rec.meta["partial"] is True
+    assert not list((tmp_path / "runs").glob(".*.part"))  # no half-written files left
+    assert not session.rig.generator.is_running() if session.rig is not None else True
