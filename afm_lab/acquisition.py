@@ -138,50 +138,57 @@ def acquire_record(digitizer: Digitizer, sample_rate_hz: float = SCOPE_5122.defa
             raise err from cause
         raise err
 
-    digitizer.configure_vertical(float(vertical_range_vpp), offset_v=offset_v, channel=channel)
-    digitizer.configure_horizontal(float(sample_rate_hz), record_samples)
-    digitizer.configure_trigger(trigger)
-    digitizer.initiate()
-    if trigger == "software":
-        digitizer.send_software_trigger()
-    report(0.0, "acquiring")
+    try:
+        digitizer.configure_vertical(float(vertical_range_vpp), offset_v=offset_v, channel=channel)
+        digitizer.configure_horizontal(float(sample_rate_hz), record_samples)
+        digitizer.configure_trigger(trigger)
+        digitizer.initiate()
+        if trigger == "software":
+            digitizer.send_software_trigger()
+        report(0.0, "acquiring")
 
-    if wait_for_complete:
-        now = clock.now if clock is not None else time.perf_counter
-        sleep = clock.sleep if clock is not None else time.sleep
-        deadline = now() + record_samples / float(sample_rate_hz) + timeout_s
-        while True:
+        if wait_for_complete:
+            now = clock.now if clock is not None else time.perf_counter
+            sleep = clock.sleep if clock is not None else time.sleep
+            deadline = now() + record_samples / float(sample_rate_hz) + timeout_s
+            while True:
+                if is_cancelled():
+                    fail(AcquisitionCancelled, "acquisition cancelled while waiting for the record", None)
+                try:
+                    status = digitizer.acquisition_status()
+                except InstrumentError as exc:
+                    fail(PartialAcquisition, f"digitizer status query failed: {exc}", exc)
+                if status == "complete":
+                    break
+                if now() > deadline:
+                    fail(PartialAcquisition, f"the record did not complete within {timeout_s:g} s beyond its "
+                         f"{record_samples / sample_rate_hz:g} s duration (status {status!r}); 0 of "
+                         f"{record_samples} samples fetched", InstrumentTimeout("acquisition_status"))
+                sleep(poll_interval_s)
+
+        while fetched < record_samples:
             if is_cancelled():
-                fail(AcquisitionCancelled, "acquisition cancelled while waiting for the record", None)
+                fail(AcquisitionCancelled, f"acquisition cancelled after {fetched} of {record_samples} samples", None)
+            n = min(int(chunk_samples), record_samples - fetched)
             try:
-                status = digitizer.acquisition_status()
-            except InstrumentError as exc:
-                fail(PartialAcquisition, f"digitizer status query failed: {exc}", exc)
-            if status == "complete":
-                break
-            if now() > deadline:
-                fail(PartialAcquisition, f"the record did not complete within {timeout_s:g} s beyond its "
-                     f"{record_samples / sample_rate_hz:g} s duration (status {status!r}); 0 of "
-                     f"{record_samples} samples fetched", InstrumentTimeout("acquisition_status"))
-            sleep(poll_interval_s)
+                data = np.asarray(digitizer.fetch(fetched, n, timeout_s=timeout_s), dtype=float).ravel()
+            except Exception as exc:  # noqa: BLE001 - any backend failure keeps the partial data
+                kind = "timed out" if isinstance(exc, (InstrumentTimeout, TimeoutError)) else "failed"
+                fail(PartialAcquisition, f"fetch of samples {fetched}..{fetched + n} {kind} ({exc}); kept "
+                     f"{fetched} of {record_samples} samples", exc)
+            if data.size == 0:
+                fail(PartialAcquisition, f"fetch at sample {fetched} returned no data; kept {fetched} of "
+                     f"{record_samples} samples", None)
+            data = data[:n]
+            chunks.append(data)
+            fetched += data.size
+            report(fetched / record_samples, f"{fetched}/{record_samples} samples")
 
-    while fetched < record_samples:
-        if is_cancelled():
-            fail(AcquisitionCancelled, f"acquisition cancelled after {fetched} of {record_samples} samples", None)
-        n = min(int(chunk_samples), record_samples - fetched)
-        try:
-            data = np.asarray(digitizer.fetch(fetched, n, timeout_s=timeout_s), dtype=float).ravel()
-        except Exception as exc:  # noqa: BLE001 - any backend failure keeps the partial data
-            kind = "timed out" if isinstance(exc, (InstrumentTimeout, TimeoutError)) else "failed"
-            fail(PartialAcquisition, f"fetch of samples {fetched}..{fetched + n} {kind} ({exc}); kept "
-                 f"{fetched} of {record_samples} samples", exc)
-        if data.size == 0:
-            fail(PartialAcquisition, f"fetch at sample {fetched} returned no data; kept {fetched} of "
-                 f"{record_samples} samples", None)
-        data = data[:n]
-        chunks.append(data)
-        fetched += data.size
-        report(fetched / record_samples, f"{fetched}/{record_samples} samples")
+    except (PartialAcquisition, AcquisitionCancelled):
+        raise
+    except BaseException:  # configuration errors, KeyboardInterrupt: leave the card idle
+        _safe_abort(digitizer)
+        raise
 
     meta["finished_utc"] = _dt.datetime.now(_dt.timezone.utc).isoformat()
     return _build_record(digitizer, chunks, sample_rate_hz, vertical_range_vpp, meta)

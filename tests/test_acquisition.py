@@ -228,3 +228,15 @@ def test_worker_failure_is_raised_from_result():
 def test_worker_refuses_bad_request_at_construction():
     with pytest.raises(LimitExceeded):
         Acquisition(FakeDigitizer(), sample_rate_hz=1e9, record_samples=10, vertical_range_vpp=1.0)
+
+
+def test_unexpected_error_leaves_the_digitizer_aborted():
+    dig = FakeDigitizer()
+
+    def progress(fraction, status=""):
+        if fraction > 0.3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        acquire_record(dig, 25e6, 1000, 1.0, chunk_samples=400, clock=dig.clock, progress=progress)
+    assert dig.aborted
