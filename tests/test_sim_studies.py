@@ -162,3 +162,25 @@ def test_progress_and_cancel():
 
     with pytest.raises(Cancelled):
         studies.amplitude_sweep(MODEL, np.arange(0.9, 1.0, 0.001), 0.5, progress=stop_half, cancel=ev)
+
+
+def test_free_biharmonic_trajectory_matches_design_rule():
+    """Section 4.1: B = 3 gamma Q gives the broad-valley trajectory sin + gamma sin(2 tau - 90deg)
+    with half peak-to-peak K = 1 (P3). This needs |G(2j)| = 1/(3k) for large Q; the thesis
+    prints |G(2j)| ~ Q/(3K), which contradicts its own formula Q/(k sqrt(9Q^2 + 4)) and its
+    result B = 3 gamma Q. We follow the formula."""
+    gamma = 0.2
+    b = 3 * gamma * MODEL.q
+    s = SteadyStateSolver(MODEL, Drive.biharmonic(b, MODEL.q))
+    state = np.zeros(2)
+    p = s.settle(state, 1.0, 50.0)
+    assert p.amplitude == pytest.approx(1.0, abs=2e-3)  # P3: amplitude does not scale with gamma
+    g2 = abs(1.0 / (1 - 4 + 2j / MODEL.q))
+    assert g2 == pytest.approx(1.0 / 3.0, rel=1e-4)
+    # Second harmonic of the steady trajectory is gamma (x2 = A B |G(2j)| = K gamma).
+    _, _, trace, _ = s.run_periods(state, 1.0, 50.0, 1, trace=True)
+    n = s.settings.steps_per_period
+    spec = np.fft.rfft(trace[:n]) * 2 / n
+    assert abs(spec[2]) == pytest.approx(gamma, rel=2e-3)
+    assert abs(spec[1]) == pytest.approx(1.0, rel=2e-3)
+
