@@ -152,7 +152,10 @@ def test_bad_arguments_raise_input_error(call, field):
 
 def test_progress_and_cancel():
     seen = []
-    studies.amplitude_sweep(MODEL, np.arange(0.9, 1.0, 0.001), 0.5, progress=lambda f, s: seen.append(f))
+    points = []
+    r = studies.amplitude_sweep(MODEL, np.arange(0.9, 1.0, 0.001), 0.5, progress=lambda f, s: seen.append(f),
+                                on_point=lambda seg, p: points.append((seg, p.beta, p.amplitude)))
+    assert [p[2] for p in points] == list(r.amplitude) and points[0][0] == "forward"
     assert seen[-1] == pytest.approx(1.0) and all(np.diff(seen) > 0) and len(seen) <= 101
     ev = threading.Event()
 

@@ -174,7 +174,7 @@ def in_contact(point: PointResult, xs_norm: float, a0_norm: float) -> bool:
 
 
 def _sweep_segment(solver, state, betas, xs_norm, progress, cancel, lo, hi, label,
-                   stop_at_drop=False, jump_fraction=JUMP_FRACTION, keep_states=False):
+                   stop_at_drop=False, jump_fraction=JUMP_FRACTION, keep_states=False, on_point=None):
     points: list[PointResult] = []
     states = []
     throttle = _Throttle(progress, lo, hi)
@@ -185,6 +185,8 @@ def _sweep_segment(solver, state, betas, xs_norm, progress, cancel, lo, hi, labe
             states.append(state.copy())
         p = solver.settle(state, float(b), xs_norm)
         points.append(p)
+        if on_point is not None:
+            on_point(label, p)
         throttle((i + 1) / n, f"{label} beta={b:.4f} A/A0={p.amplitude:.4f}")
         if stop_at_drop and i > 0:
             a0n = solver.fp[FP_A0]
@@ -209,6 +211,7 @@ def amplitude_sweep(
     stop_at_drop: bool = False,
     progress: Progress = None,
     cancel=None,
+    on_point: Optional[Callable[[str, PointResult], None]] = None,
 ) -> SweepResult:
     """Steady-state amplitude response over a grid of ``betas`` at offset ``xs_norm``.
 
@@ -217,7 +220,8 @@ def amplitude_sweep(
     each frequency to the next; the first point starts from ``initial_state`` ([x, v],
     default rest). ``B`` is the bi-harmonic gain (|B| < 3Q/4); ``harmonics`` overrides
     it with any [(n, amplitude, phase_rad)] list. ``stop_at_drop`` ends a forward sweep
-    at the drop. Raises InputError for bad arguments, Cancelled when ``cancel`` is set.
+    at the drop. ``on_point(segment, PointResult)`` is called after every frequency (for
+    live plots). Raises InputError for bad arguments, Cancelled when ``cancel`` is set.
     """
     xs_norm = check_xs(xs_norm)
     grid = np.unique(check_betas(betas))  # ascending, duplicates removed
@@ -234,7 +238,7 @@ def amplitude_sweep(
         lo, hi = j / len(plan), (j + 1) / len(plan)
         pts, _ = _sweep_segment(solver, state, g, xs_norm, progress, cancel, lo, hi, label,
                                 stop_at_drop=stop_at_drop and label == "forward",
-                                jump_fraction=jump_fraction)
+                                jump_fraction=jump_fraction, on_point=on_point)
         points += pts
         segment += [label] * len(pts)
     res = SweepResult(
