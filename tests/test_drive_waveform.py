@@ -229,3 +229,12 @@ def test_as_dict_snapshot():
         assert key in snap
     assert snap["name"] == "wfmA" and snap["B"] == 2.0 and "samples_norm" not in snap
     assert wave.record_s == pytest.approx(4e-4)
+
+
+def test_default_record_length_is_the_least_frequency_error_that_fits():
+    # 294.9 kHz at 100 MS/s is exact for N = 1e6 and 2e6; 2e6 is the longest that
+    # double-buffers in the standard 8 MB (2 097 152 samples per buffer).
+    wave = design_biharmonic(294_900.0, 0.025, 2.0, FS)
+    assert wave.n_samples == 2_000_000 and wave.freq_error_hz == 0.0
+    small = design_biharmonic(294_900.0, 0.025, 2.0, FS, memory_samples=2_000_000)
+    assert small.n_samples == 1_000_000 and small.freq_error_hz == 0.0

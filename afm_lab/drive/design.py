@@ -47,15 +47,15 @@ def _record_length(
     minimize_freq_error: bool,
     fgen: FgenLimits,
 ) -> int:
-    """Check N (or choose it when None or when minimizing the frequency error, with N as
-    the upper bound)."""
+    """Check N, or choose it: None -> the N of least frequency error that fits in memory
+    (ties: the longest); with ``minimize_freq_error`` the same search up to N."""
     check_positive("freq_hz", freq_hz)
     if n_samples is None or minimize_freq_error:
         if n_samples is not None:
             check_record_length(n_samples, memory_samples, fgen)
         return choose_record_length(
             freq_hz, sample_rate_hz, memory_samples,
-            max_samples=n_samples, minimize_error=minimize_freq_error, fgen=fgen,
+            max_samples=n_samples, minimize_error=True, fgen=fgen,
         )
     return check_record_length(n_samples, memory_samples, fgen)
 
@@ -72,8 +72,9 @@ def design_harmonics(
     fgen: FgenLimits = FGEN_5421,
 ) -> Waveform:
     """A record of sum_n a_n cos(n w t + phi_n), ``harmonics`` = (n, amplitude_v,
-    phase_rad). ``n_samples`` None picks the longest record that fits (or, with
-    ``minimize_freq_error``, the N <= n_samples of least frequency error). Raises
+    phase_rad). ``n_samples`` None picks the record of least frequency error that fits
+    in memory (ties: the longest); with ``minimize_freq_error`` the N <= n_samples of least
+    frequency error. Raises
     InputError / LimitExceeded naming field, value and limit."""
     rate = check_sample_rate(sample_rate_hz, fgen)
     limit = check_output_limit(output_limit_v, fgen)
