@@ -34,6 +34,15 @@ def test_sweep_lj_and_several_xs(capsys):
     assert obj["xs"] == [0.5, 0.7] and len(obj["amplitude"]) == 2 and len(obj["amplitude"][0]) == 6
 
 
+def test_sweep_general_harmonics_equal_b(capsys):
+    a, _ = _run_json(capsys, ["sweep", "--xs", "0.5", "--B", "3", "--beta", "1.0:1.01:0.005", "--json", "--quiet"])
+    b, _ = _run_json(capsys, ["sweep", "--xs", "0.5", "--harmonics", "1:1:0,2:3:0", "--beta", "1.0:1.01:0.005",
+                              "--json", "--quiet"])
+    assert a["amplitude"] == b["amplitude"]
+    assert main(["sweep", "--xs", "0.5", "--harmonics", "0:1:0"]) == 2
+    assert main(["sweep", "--xs", "0.5", "--harmonics", "1:x"]) == 2
+
+
 def test_sensitivity_json(capsys):
     obj, _ = _run_json(capsys, ["sensitivity", "--xs", "0.8", "--B", "0", "--beta", "1.0", "--dxs", "-0.1", "--json"])
     assert set(["sensitivity", "amplitude_before", "amplitude_after"]) <= set(obj)

@@ -18,6 +18,9 @@ def _add_common(p: argparse.ArgumentParser, xs_help: str) -> None:
     p.add_argument("--xs", required=True, help=xs_help)
     p.add_argument("--B", dest="b", type=float, default=0.0,
                    help="bi-harmonic second-harmonic gain B (|B| < 3Q/4; 0 = single harmonic)")
+    p.add_argument("--harmonics", default=None,
+                   help="general periodic drive N:AMPLITUDE:PHASE_RAD,... (amplitudes relative to A; "
+                        "overrides --B), e.g. 1:1:0,3:0.5:1.57")
     p.add_argument("--force", choices=[k for k in FORCE_MODELS if k != "none"], default="dmt",
                    help="tip-sample force model (default dmt)")
     p.add_argument("--q", type=float, default=None, help="quality factor (default: thesis 100)")
@@ -34,6 +37,24 @@ def _model(args) -> CantileverModel:
     model = CantileverModel(**kw)
     check_b(args.b, model.q)
     return model
+
+
+def _harmonics(args):
+    """Parse --harmonics into [(n, amplitude, phase_rad)] (None when not given)."""
+    if not args.harmonics:
+        return None
+    terms = []
+    for part in args.harmonics.split(","):
+        fields = part.split(":")
+        try:
+            if len(fields) != 3:
+                raise ValueError
+            terms.append((int(fields[0]), float(fields[1]), float(fields[2])))
+        except ValueError:
+            raise InputError("harmonics", part, "N:AMPLITUDE:PHASE_RAD with a whole number N >= 1") from None
+    from afm_lab.sim.drives import Drive
+
+    return Drive.from_list(terms)
 
 
 def _settings(args) -> IntegrationSettings:
@@ -83,9 +104,10 @@ def cmd_sweep(args) -> int:
     progress = _progress("sweep", args.quiet)
     if len(xs_list) == 1:
         results = [studies.amplitude_sweep(model, betas, xs_list[0], args.b, args.direction,
-                                           settings=settings, progress=progress)]
+                                           harmonics=_harmonics(args), settings=settings, progress=progress)]
     else:
         results = studies.amplitude_sweeps(model, betas, xs_list, args.b, args.direction, settings=settings,
+                                           harmonics=_harmonics(args),
                                            scheduler=args.scheduler, max_workers=args.workers,
                                            progress=progress)
     for r in results:
@@ -132,7 +154,8 @@ def cmd_sensitivity(args) -> int:
     from afm_lab.sim import studies
 
     model, xs, beta = _sens_args(args)
-    res = studies.sensitivity(model, beta, xs, args.dxs, args.b, settings=_settings(args),
+    res = studies.sensitivity(model, beta, xs, args.dxs, args.b, harmonics=_harmonics(args),
+                              settings=_settings(args),
                               progress=_progress("sensitivity", args.quiet))
     _warn_max([beta] if res.hit_max_periods else [], "sensitivity")
     _warn_prep_drop(res.prep_drop_beta, beta)
@@ -148,7 +171,8 @@ def cmd_step(args) -> int:
     from afm_lab.sim import studies
 
     model, xs, beta = _sens_args(args)
-    res = studies.step_response(model, beta, xs, args.dxs, args.b, settings=_settings(args),
+    res = studies.step_response(model, beta, xs, args.dxs, args.b, harmonics=_harmonics(args),
+                                settings=_settings(args),
                                 step_tau=args.step_tau, post_tau=args.post_tau,
                                 progress=_progress("step", args.quiet))
     _warn_max([beta] if res.hit_max_periods else [], "step")
