@@ -93,6 +93,8 @@ def test_biharmonic_step_changes_more_than_single():
     d_single = abs(single.amplitude_after - single.amplitude_before)
     d_bi = abs(bi.amplitude_after - bi.amplitude_before)
     assert d_bi > 1.5 * d_single
+    # The thesis reads "over 3 nm peak-to-peak" for the bi-harmonic case: 2 * dA * A0.
+    assert 2 * d_bi * MODEL.free_amplitude_nm == pytest.approx(3.0, rel=0.1)
     # Settling is unchanged by the drive shape (about 8Q = 800 tau).
     for r in (single, bi):
         assert 300 < r.settling_tau < 1200
