@@ -134,11 +134,11 @@ class SimFgen:
                                 f"of {self._memory}")
         if key not in self._waveforms and len(self._waveforms) >= MAX_WAVEFORMS:
             raise LimitExceeded("waveforms", len(self._waveforms) + 1, f"<= {MAX_WAVEFORMS} stored")
-        if key == (self.playing() or "").lower():
-            raise LimitExceeded("name", name, "cannot overwrite the waveform being generated")
         data.setflags(write=False)
         with self.plant.lock:
-            self.plant.sync()
+            self.plant.sync()  # under the lock: the player cannot move on meanwhile
+            if key == (self.playing() or "").lower():
+                raise LimitExceeded("name", name, "cannot overwrite the waveform being generated")
             dict.__setitem__(self._waveforms, key, data)
             self._names[key] = name
 

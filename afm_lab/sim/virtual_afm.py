@@ -11,20 +11,25 @@ Time stepping (multi-rate), and what it approximates:
 * Outside a window, over a stretch where the drive repeats (the same waveform record
   looping, a hold, or the generator off), the plant integrates whole drive periods from
   its current state ("head") until the state changes by less than ``settle_tol_norm``
-  from one period to the next, then *skips* whole periods (the orbit is periodic, so the
+  from one period to the next for ``settle_confirm_periods`` periods in a row (tapping
+  transients ring, so one calm period is not enough), then *skips* whole periods (the orbit is periodic, so the
   state is carried over unchanged; the skip may be a fractional number of samples), and
   finally integrates ``tail_periods`` periods with the real, time-varying gap so drift and
   creep reach the state. The cantilever is never re-settled from scratch: a small Z change
   converges within a few head periods.
-* Approximations, stated: (1) during a skip the gap is taken as frozen at its value at the
-  start of the skip; the tail then relaxes the state towards the orbit at the final gap by
-  ``exp(-pi * tail / Q)`` (0.6 at 16 periods, Q = 100): with 0.2 nm/s drift and a 30 ms
-  advance that leaves a lag of a few picometres, far below the 0.19 nm DAQ resolution;
-  (2) a transient not settled after ``max_settle_cycles`` is carried over the skip as is
-  (counted in ``unsettled_skips``); (3) over a skip the RMS converter moves exactly
-  (first-order exponential) towards the variance of the last head period; (4) the drive
-  between samples is linearly interpolated (the generator's reconstruction filter), and
-  the generator's own 16-bit DAC quantization is not modelled.
+* Approximations, stated: (1) the head is integrated with the gap of the end of the skip
+  (drift and creep time-shifted by the skip, at most the drift of one advance, e.g. 6 pm
+  for 0.2 nm/s over 30 ms), so the skipped stretch is on the orbit of the gap at its end
+  rather than following the gap continuously, and the transient of a Z change sees the
+  gap offset by that much; (2) a transient not settled after ``max_settle_cycles`` is
+  carried over the skip as is (counted in ``unsettled_skips``); (3) over a skip the RMS
+  converter and the AC coupling relax exactly (first order) towards the mean and
+  variance of the last head period; (4) the drive between samples is linearly
+  interpolated (the generator's reconstruction filter), and the generator's own 16-bit
+  DAC quantization is not modelled.
+* Steps sit on a grid of whole fractions of the drive period anchored at the record
+  start, so the (small, contact-driven) RK4 error repeats identically every period and
+  the orbit does not depend on how time was cut into syncs and skips.
 
 Units: the cantilever state is normalized (lengths / A0 = ``model.free_amplitude_nm``,
 time * omega0); everything public is in nm, V, s and Hz.
@@ -319,8 +324,10 @@ class VirtualAFM:
             return err
 
     def rms_amplitude_v(self) -> float:
-        """The RMS converter's output (photodiode AC RMS, V, with its time constant)."""
-        ms = max(float(self._state[sk.ST_MS]), 0.0)
+        """The RMS converter's output now (photodiode AC RMS, V, with its time constant)."""
+        with self.lock:
+            self.sync()
+            ms = max(float(self._state[sk.ST_MS]), 0.0)
         return math.sqrt(ms) * self._a0_nm / self.config.photodiode_nm_per_v
 
     @property
@@ -554,6 +561,13 @@ class VirtualAFM:
             return
 
     def _free(self, run: _Run, u_a: float, u_b: float) -> None:
+        """Integrate [u_a, u_b) with no digitizer window: head, skip, tail.
+
+        The head is integrated with the gap it will have at the END of the skip (time
+        shifted by the expected skip), so after the skip the state already sits on the
+        orbit of the current gap and drift needs no catching up; the Z changes and the
+        transient they start are integrated in full at the head.
+        """
         cfg = self.config
         p = run.period
         tail = cfg.tail_periods
@@ -562,30 +576,33 @@ class VirtualAFM:
             return
         max_cycles = cfg.max_settle_cycles if cfg.max_settle_cycles is not None else 6 * self._q
         head_max = max(1, int(math.ceil(max_cycles * (run.fs / cfg.resonance_hz) / p)))
+        shift_s = (u_b - u_a - (tail + 1) * p) / run.fs
         u = u_a
         converged = False
+        calm = 0
         stats = sk.new_stats()
         prev = self._state.copy()
         for _ in range(head_max):
             if u_b - u < (tail + 2) * p:
                 break
             stats = sk.new_stats()
-            self._span(run, self._state, u, u + p, stats)
+            self._span(run, self._state, u, u + p, stats, gap_shift_s=shift_s)
             u += p
             dx = abs(self._state[sk.ST_X] - prev[sk.ST_X]) + abs(self._state[sk.ST_V] - prev[sk.ST_V])
             prev = self._state.copy()
-            if dx < cfg.settle_tol_norm:
+            calm = calm + 1 if dx < cfg.settle_tol_norm else 0
+            if calm >= cfg.settle_confirm_periods:
                 converged = True
                 break
         q = math.floor((u_b - u) / p) - tail
         if q > 0 and stats[sk.SS_N] > 0:
+            # Over the skip the orbit (and so the converter's input) is that of the last
+            # head period; the converter relaxes exactly towards it.
+            mean0, var0 = _mean_var(stats)
             dt = q * p / run.fs
-            n = stats[sk.SS_N]
-            mean = stats[sk.SS_SUM_X] / n
-            var = max(stats[sk.SS_SUM_XX] / n - mean * mean, 0.0)
             st = self._state
-            st[sk.ST_DC] = mean + (st[sk.ST_DC] - mean) * math.exp(-dt / cfg.ac_coupling_tau_s)
-            st[sk.ST_MS] = var + (st[sk.ST_MS] - var) * math.exp(-dt / cfg.rms_tau_s)
+            st[sk.ST_DC] = _lowpass_ramp(st[sk.ST_DC], mean0, 0.0, dt, cfg.ac_coupling_tau_s)
+            st[sk.ST_MS] = _lowpass_ramp(st[sk.ST_MS], var0, 0.0, dt, cfg.rms_tau_s)
             u += q * p
             self.skipped_periods += q
             if not converged:
@@ -600,6 +617,7 @@ class VirtualAFM:
         head_max = max(2, int(math.ceil(max_cycles * (run.fs / cfg.resonance_hz) / p)))
         u = self._pos_now(run)
         prev = state.copy()
+        calm = 0
         for _ in range(head_max):
             st = sk.new_stats()
             self._span(run, state, u, u + p, st, frozen_gap=gap_norm)
@@ -608,21 +626,28 @@ class VirtualAFM:
             prev = state.copy()
             if stats is not None:
                 stats[:] = st
-            if dx < cfg.settle_tol_norm:
+            calm = calm + 1 if dx < cfg.settle_tol_norm else 0
+            if calm >= cfg.settle_confirm_periods:
                 return True
         return False
 
     def _span(self, run: _Run, state, u_a: float, u_b: float, stats, capture: Capture | None = None,
-              frozen_gap: float | None = None, outputs=None) -> None:
-        """Integrate [u_a, u_b) every step, split at record ends and into chunks."""
+              frozen_gap: float | None = None, outputs=None, gap_shift_s: float = 0.0) -> None:
+        """Integrate [u_a, u_b) every step, split at record ends and into chunks.
+
+        Steps sit on a grid of ``period / m`` samples anchored at the record start (m the
+        fewest steps per period within ``max_step_norm``), with partial steps only where
+        a span starts or ends off the grid. The RK4 error in tapping (the contact force is
+        not smooth) then repeats identically every period, so the plant reaches the same
+        orbit however its time is cut into syncs, records and skips.
+        """
         fs = run.fs
         hs = self._omega0 / fs  # normalized time per sample
         cfg = self.config
+        m = max(1, int(math.ceil(run.period * hs / cfg.max_step_norm - 1e-9)))
+        grid = run.period / m
         u = u_a
-        if capture is not None:
-            k_first = capture.computed
-        else:
-            k_first = 0
+        k_first = capture.computed if capture is not None else 0
         while u < u_b - 1e-9:
             if math.isfinite(run.record_len):
                 r = math.floor((u + 1e-9) / run.record_len)
@@ -631,24 +656,12 @@ class VirtualAFM:
             else:
                 rec0 = 0.0
                 stop = min(u_b, u + _CHUNK_SAMPLES)
-            length = stop - u
-            n_steps = max(1, int(math.ceil(length * hs / cfg.max_step_norm - 1e-9)))
-            du = length / n_steps
-            h = du * hs
-            if frozen_gap is not None:
-                g0, g1 = frozen_gap, frozen_gap
-            else:
-                g0 = self._gap_norm_at(run.t_origin_s + u / fs)
-                g1 = self._gap_norm_at(run.t_origin_s + stop / fs)
             if run.samples is not None:
                 drive, n_drive = run.samples, len(run.samples)
                 at_end = abs(stop - (rec0 + run.record_len)) < 1e-6
                 nxt = run.next_value if (at_end and stop >= run.run_end - 1e-6) else float(run.samples[0])
             else:
                 drive, n_drive, nxt = _EMPTY, 0, run.next_value
-            dt_step = du / fs
-            a_dc = -math.expm1(-dt_step / cfg.ac_coupling_tau_s)
-            a_ms = -math.expm1(-dt_step / cfg.rms_tau_s)
             if capture is not None:
                 out_x, out_d = capture.x_norm, capture.drive_norm
                 count = capture.n_samples
@@ -660,20 +673,51 @@ class VirtualAFM:
                 dpos = dp
             else:
                 out_x, out_d, count, pos0, dpos = _EMPTY, _EMPTY, 0, 0.0, 1.0
-            saved = state.copy()
-            k = sk.integrate_stream(state, drive, n_drive, nxt, run.hold_value, run.drive_scale,
-                                    u - rec0, du, n_steps, h, self._inv_q, g0, (g1 - g0) / n_steps,
-                                    self._fp, a_dc, a_ms, out_x, out_d, k_first, count, pos0, dpos, stats)
-            if not (math.isfinite(state[0]) and math.isfinite(state[1])):
-                state[:] = saved
-                raise InstrumentError(
-                    f"virtual AFM: integration diverged at gap {g0 * self._a0_nm:.3g} nm "
-                    "(tip driven far into the sample)")
-            self.integrated_steps += n_steps
-            k_first = k
+            a, b = u - rec0, stop - rec0
+            j0 = math.ceil(a / grid - 1e-7)
+            j1 = math.floor(b / grid + 1e-7)
+            if j1 <= j0:
+                pieces = ((a, b - a, 1),)
+            else:
+                pieces = ((a, j0 * grid - a, 1), (j0 * grid, grid, j1 - j0), (j1 * grid, b - j1 * grid, 1))
+            for p_start, du, n_steps in pieces:
+                if du <= 1e-7:
+                    continue
+                p_end = p_start + du * n_steps
+                if frozen_gap is not None:
+                    g0 = g1 = frozen_gap
+                else:
+                    g0 = self._gap_norm_at(run.t_origin_s + (rec0 + p_start) / fs + gap_shift_s)
+                    g1 = self._gap_norm_at(run.t_origin_s + (rec0 + p_end) / fs + gap_shift_s)
+                dt_step = du / fs
+                a_dc = -math.expm1(-dt_step / cfg.ac_coupling_tau_s)
+                a_ms = -math.expm1(-dt_step / cfg.rms_tau_s)
+                saved = state.copy()
+                k_first = sk.integrate_stream(
+                    state, drive, n_drive, nxt, run.hold_value, run.drive_scale, p_start, du, n_steps,
+                    du * hs, self._inv_q, g0, (g1 - g0) / n_steps, self._fp, a_dc, a_ms,
+                    out_x, out_d, k_first, count, pos0, dpos, stats)
+                if not (math.isfinite(state[0]) and math.isfinite(state[1])):
+                    state[:] = saved
+                    raise InstrumentError(
+                        f"virtual AFM: integration diverged at gap {g0 * self._a0_nm:.3g} nm "
+                        "(tip driven far into the sample)")
+                self.integrated_steps += n_steps
             if capture is not None:
-                capture.computed = k
+                capture.computed = k_first
             u = stop
 
 
 _EMPTY = np.zeros(1)
+
+
+def _mean_var(stats) -> tuple[float, float]:
+    n = stats[sk.SS_N]
+    mean = stats[sk.SS_SUM_X] / n
+    return mean, max(stats[sk.SS_SUM_XX] / n - mean * mean, 0.0)
+
+
+def _lowpass_ramp(y0: float, u0: float, rate: float, dt: float, tau: float) -> float:
+    """First-order low-pass y' = (u - y)/tau after ``dt`` with the input ramping
+    u(t) = u0 + rate t (exact)."""
+    return u0 + rate * (dt - tau) + (y0 - u0 + rate * tau) * math.exp(-dt / tau)

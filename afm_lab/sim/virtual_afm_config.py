@@ -87,7 +87,7 @@ class VirtualAFMConfig:
       14-bit digitizer codes; clipping at the ranges always applies).
     * Numerics: ``max_step_norm`` (largest RK4 step, normalized time),
       ``settle_tol_norm`` (per-period state change below which the orbit counts as
-      settled), ``max_settle_cycles`` (None: 6 Q) and ``tail_periods`` (integrated at the
+      settled, for ``settle_confirm_periods`` periods in a row), ``max_settle_cycles`` (None: 6 Q) and ``tail_periods`` (integrated at the
       end of every skip so drift and creep reach the state).
     """
 
@@ -111,6 +111,7 @@ class VirtualAFMConfig:
     seed: int = 0
     max_step_norm: float = 2.0 * math.pi / 80.0
     settle_tol_norm: float = 1e-6
+    settle_confirm_periods: int = 8
     max_settle_cycles: int | None = None
     tail_periods: int = 16
 
@@ -141,8 +142,10 @@ class VirtualAFMConfig:
                 raise InputError(name, getattr(self, name), "a finite number")
         if self.max_step_norm > 0.5:
             raise InputError("max_step_norm", self.max_step_norm, "<= 0.5 (RK4 accuracy)")
-        if not (int(self.tail_periods) == self.tail_periods and self.tail_periods >= 1):
-            raise InputError("tail_periods", self.tail_periods, "a whole number >= 1")
+        for name in ("tail_periods", "settle_confirm_periods"):
+            value = getattr(self, name)
+            if not (int(value) == value and value >= 1):
+                raise InputError(name, value, "a whole number >= 1")
         if self.max_settle_cycles is not None and not self.max_settle_cycles >= 1:
             raise InputError("max_settle_cycles", self.max_settle_cycles, ">= 1")
 
