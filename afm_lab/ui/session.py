@@ -57,6 +57,7 @@ class Session(QObject):
     """Rig + workers of one GUI window. ``rig`` is None when the backend could not open."""
 
     rig_changed = Signal()
+    zloop_changed = Signal()
 
     def __init__(self, rig=None, backend: str = "sim", message: str = "", settings: Any = None,
                  runs_dir: str | Path = "runs", parent: QObject | None = None) -> None:
@@ -122,6 +123,15 @@ class Session(QObject):
         self.backend = backend
         self.message = ""
         self.rig_changed.emit()
+
+    def set_zloop(self, zloop) -> None:
+        """Make ``zloop`` the session's Z loop (the Z panel shows it; procedures get it).
+        A different loop that was running is stopped first, holding Z."""
+        old = self.zloop
+        if old is not None and old is not zloop and getattr(old, "running", False):
+            old.stop()
+        self.zloop = zloop
+        self.zloop_changed.emit()
 
     @property
     def connected(self) -> bool:

@@ -1,0 +1,434 @@
+"""Z control panel: PI or transfer-function controller, filter time constant, period and
+reference; start / enable / hold / stop (holding Z); operator steps up and down in nm;
+live strip charts of the error, the filtered error and the Z output in V and nm
+(refreshed at 10 Hz from the loop's history); loop health (period, jitter, overruns) and
+the Z resolution of the chain (eq. 16).
+
+The controller and the deadline-timed loop are ``afm_lab.zcontrol``; the loop runs in its
+own thread, the panel only reads its history on a timer.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+from PySide6.QtCore import Qt, QTimer, Slot
+from PySide6.QtWidgets import (
+    QComboBox,
+    QFormLayout,
+    QGridLayout,
+    QGroupBox,
+    QHBoxLayout,
+    QLabel,
+    QPushButton,
+    QScrollArea,
+    QSplitter,
+    QVBoxLayout,
+    QWidget,
+)
+
+from afm_lab.cli.common import parse_float_list
+from afm_lab.config.limits import LAB
+from afm_lab.errors import InputError
+from afm_lab.ui import plots
+from afm_lab.ui.fields import NumberField, ValidatedForm
+from afm_lab.ui.widgets import Panel
+from afm_lab.zcontrol import ZController, ZLoop, default_pi_gains, z_nm_per_daq_v, z_resolution_nm
+
+log = logging.getLogger("afm_lab.ui.z")
+
+#: Strip-chart refresh (the issue asks for at least 10 Hz).
+CHART_HZ = 10.0
+#: Time windows the strip charts can show, seconds (0 = everything recorded).
+WINDOWS_S = {"10 s": 10.0, "30 s": 30.0, "2 min": 120.0, "10 min": 600.0, "all": 0.0}
+
+_KP, _KI = default_pi_gains()
+
+
+def controller_from_values(v: dict) -> ZController:
+    """Build (and so validate) the controller the entries describe."""
+    kw = dict(filter_tau_s=v["filter_tau_s"], reference_v=v["reference_v"], polarity=int(v["polarity"]))
+    if v["kind"] == "pi":
+        return ZController.from_pi(v["kp"], v["ki"], v["period_s"], **kw)
+    num = parse_float_list(v["num"], "num")
+    den = parse_float_list(v["den"], "den")
+    return ZController.from_tf(num, den, v["period_s"], **kw)
+
+
+class ZPanel(Panel):
+    """Run the Z drift loop and watch it."""
+
+    title = "Z control"
+
+    def __init__(self, session, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.session = session
+        self._last_ticks = -1
+        self._nm_per_v = z_nm_per_daq_v()
+
+        self.kind = QComboBox(self)
+        self.kind.setObjectName("z_kind")
+        self.kind.addItem("PI: kp + ki/s", "pi")
+        self.kind.addItem("Transfer function num(s)/den(s)", "tf")
+        self.kind.setSizeAdjustPolicy(QComboBox.AdjustToMinimumContentsLengthWithIcon)
+        self.kind.setMinimumContentsLength(10)
+        self.polarity = QComboBox(self)
+        self.polarity.addItem("+1 (error < 0 retracts)", 1)
+        self.polarity.addItem("-1 (inverted chain)", -1)
+        self.f = {
+            "kp": NumberField("kp", _KP, "V/V", "proportional gain"),
+            "ki": NumberField("ki", _KI, "V/(V s)", "integral gain"),
+            "num": NumberField("num", f"{_KP:.6g}, {_KI:.6g}", "", "numerator coefficients, highest power of s first",
+                               kind="text"),
+            "den": NumberField("den", "1, 0", "", "denominator coefficients, highest power of s first", kind="text"),
+            "period_s": NumberField("period_s", LAB.zloop_period_s, "s", "loop period (deadline scheduled)"),
+            "filter_tau_s": NumberField("filter_tau_s", LAB.zloop_filter_tau_s, "s", "feedback low-pass time constant"),
+            "reference_v": NumberField("reference_v", LAB.zloop_reference_v, "V", "reference of the RMS error"),
+        }
+        self.ctl_rows = QFormLayout()
+        self.ctl_rows.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
+        self.ctl_rows.addRow("Controller", self.kind)
+        for label, key in (("kp", "kp"), ("ki", "ki"), ("num(s)", "num"), ("den(s)", "den"), ("Period", "period_s"),
+                           ("Filter tau", "filter_tau_s"), ("Reference", "reference_v")):
+            self.ctl_rows.addRow(label, self.f[key])
+        self.ctl_rows.addRow("Polarity", self.polarity)
+        self.form_error = QLabel(self)
+        self.form_error.setWordWrap(True)
+        self.form_error.setStyleSheet("color: #c62828;")
+        self.ctl_rows.addRow(self.form_error)
+        ctl_box = QGroupBox("Controller", self)
+        ctl_box.setLayout(self.ctl_rows)
+
+        self.start_button = QPushButton("Start loop", self)
+        self.start_button.setObjectName("z_start")
+        self.start_button.setToolTip("start the loop thread with these settings (bumpless from the present Z)")
+        self.start_button.clicked.connect(self.start_loop)
+        self.apply_button = QPushButton("Apply filter/reference", self)
+        self.apply_button.setToolTip("change the filter time constant and the reference of the running loop")
+        self.apply_button.clicked.connect(self.apply_live)
+        self.enable_button = QPushButton("Enable", self)
+        self.enable_button.setObjectName("z_enable")
+        self.enable_button.clicked.connect(self.enable)
+        self.hold_button = QPushButton("Hold", self)
+        self.hold_button.setObjectName("z_hold")
+        self.hold_button.clicked.connect(self.hold)
+        self.stop_button = QPushButton("Stop (hold Z)", self)
+        self.stop_button.setObjectName("z_stop")
+        self.stop_button.clicked.connect(self.stop_loop)
+        self.state_label = QLabel("no loop", self)
+        self.state_label.setObjectName("z_state")
+        grid = QGridLayout()
+        grid.addWidget(self.start_button, 0, 0)
+        grid.addWidget(self.apply_button, 0, 1)
+        grid.addWidget(self.enable_button, 1, 0)
+        grid.addWidget(self.hold_button, 1, 1)
+        grid.addWidget(self.stop_button, 2, 0, 1, 2)
+        grid.addWidget(self.state_label, 3, 0, 1, 2)
+        loop_box = QGroupBox("Loop", self)
+        loop_box.setLayout(grid)
+
+        self.step = NumberField("dz_nm", 1.0, "nm", "Z step added to the controller output")
+        self.step_up = QPushButton("Step up (towards tip)", self)
+        self.step_up.setObjectName("z_step_up")
+        self.step_down = QPushButton("Step down", self)
+        self.step_down.setObjectName("z_step_down")
+        self.step_up.clicked.connect(lambda: self.apply_step(+1))
+        self.step_down.clicked.connect(lambda: self.apply_step(-1))
+        self.step_total = QLabel("total step 0 nm", self)
+        step_form = QFormLayout()
+        step_form.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
+        step_form.addRow("Step", self.step)
+        row = QHBoxLayout()
+        row.addWidget(self.step_up)
+        row.addWidget(self.step_down)
+        step_form.addRow(row)
+        step_form.addRow(self.step_total)
+        step_box = QGroupBox("Operator step", self)
+        step_box.setLayout(step_form)
+
+        self.h = {k: QLabel("-", self) for k in ("ticks", "period", "jitter", "overruns", "compute", "output",
+                                                  "resolution")}
+        self.h["resolution"].setText(f"{z_resolution_nm():.4g} nm (eq. 16: 16-bit DAQ, x50, 3.52 um)")
+        for lab in self.h.values():
+            lab.setWordWrap(True)
+        health_form = QFormLayout()
+        for key, label in (("ticks", "Ticks"), ("period", "Period"), ("jitter", "Jitter"), ("overruns", "Overruns"),
+                           ("compute", "Compute"), ("output", "Z output"), ("resolution", "Z resolution")):
+            health_form.addRow(label, self.h[key])
+        health_box = QGroupBox("Loop health", self)
+        health_box.setLayout(health_form)
+
+        left = QWidget(self)
+        ll = QVBoxLayout(left)
+        ll.setContentsMargins(0, 0, 0, 0)
+        ll.addWidget(ctl_box)
+        ll.addStretch(1)
+        mid = QWidget(self)
+        ml = QVBoxLayout(mid)
+        ml.setContentsMargins(0, 0, 0, 0)
+        ml.addWidget(loop_box)
+        ml.addWidget(step_box)
+        ml.addWidget(health_box)
+        ml.addStretch(1)
+
+        # strip charts
+        self.window = QComboBox(self)
+        self.window.addItems(list(WINDOWS_S))
+        self.window.setCurrentText("30 s")
+        self.err_plot = plots.make_plot(self, "", "error", None, "V", title="RMS error signal")
+        plots.add_legend(self.err_plot)
+        self.err_curve = self.err_plot.plot(pen=plots.pen(0, 1), name="error")
+        self.ferr_curve = self.err_plot.plot(pen=plots.pen(1, 2), name="filtered error")
+        self.zv_plot = plots.make_plot(self, "", "Z command", None, "V", title="Z output (DAQ volts)")
+        self.zv_curve = self.zv_plot.plot(pen=plots.pen(2, 2))
+        self.znm_plot = plots.make_plot(self, "time, relative to the latest tick", "Z extension", "s", "m",
+                                        title="Z output (extension, + = sample towards the tip)")
+        self.znm_curve = self.znm_plot.plot(pen=plots.pen(3, 2))
+        for p in (self.err_plot, self.zv_plot):
+            p.setXLink(self.znm_plot)
+        charts = QWidget(self)
+        cl = QVBoxLayout(charts)
+        cl.setContentsMargins(0, 0, 0, 0)
+        top = QHBoxLayout()
+        top.addWidget(QLabel("Window:", self))
+        top.addWidget(self.window)
+        top.addStretch(1)
+        cl.addLayout(top)
+        self.chart_splitter = QSplitter(Qt.Vertical, self)
+        for p in (self.err_plot, self.zv_plot, self.znm_plot):
+            self.chart_splitter.addWidget(p)
+        cl.addWidget(self.chart_splitter, 1)
+
+        self.splitter = QSplitter(Qt.Horizontal, self)
+        for col in (left, mid):
+            scroll = QScrollArea(self)
+            scroll.setWidgetResizable(True)
+            scroll.setHorizontalScrollBarPolicy(Qt.ScrollBarAlwaysOff)
+            scroll.setFrameShape(QScrollArea.NoFrame)
+            scroll.setWidget(col)
+            scroll.setMinimumWidth(280)
+            self.splitter.addWidget(scroll)
+        self.splitter.addWidget(charts)
+        self.splitter.setStretchFactor(2, 1)
+        self.splitter.setSizes([320, 320, 700])
+        outer = QVBoxLayout(self)
+        outer.setContentsMargins(4, 4, 4, 4)
+        outer.addWidget(self.splitter)
+
+        self.form = ValidatedForm(self.f, controller_from_values, guarded=[self.start_button],
+                                  form_error=self.form_error,
+                                  extra=lambda: {"kind": self.kind.currentData(),
+                                                 "polarity": self.polarity.currentData()}, parent=self)
+        self.kind.currentIndexChanged.connect(self._on_kind)
+        self.polarity.currentIndexChanged.connect(self.form.schedule)
+        self.step_form = ValidatedForm({"dz_nm": self.step}, self._validate_step,
+                                       guarded=[self.step_up, self.step_down], aliases={"step_v": "dz_nm"},
+                                       parent=self)
+
+        self._timer = QTimer(self)
+        self._timer.setInterval(int(1000 / CHART_HZ))
+        self._timer.timeout.connect(self.refresh)
+        self._timer.start()
+        session.zloop_changed.connect(self._on_loop_changed)
+        session.snapshot_sections["zloop"] = self.snapshot
+        self._on_kind()
+        self.step_form.revalidate()
+        self._update_buttons()
+
+    # -- persistence --
+    def persistent(self):
+        return {"kind": self.kind, "polarity": self.polarity, "window": self.window, "splitter": self.splitter,
+                "chart_splitter": self.chart_splitter, "step": self.step, **self.f}
+
+    def restore_state(self, settings) -> None:
+        super().restore_state(settings)
+        self._on_kind()
+        self.step_form.revalidate()
+
+    def snapshot(self) -> dict:
+        loop = self.loop
+        if loop is None:
+            return {"running": False}
+        return {"running": loop.running, "controller": loop.controller.settings(),
+                "enabled": loop.controller.enabled, "step_v": loop.controller.step_v,
+                "last_output_v": loop.controller.last_output_v, "health": loop.health()}
+
+    @property
+    def loop(self) -> ZLoop | None:
+        return self.session.zloop
+
+    # -- form --
+    def _on_kind(self, *_args) -> None:
+        pi = self.kind.currentData() == "pi"
+        for key in ("kp", "ki"):
+            self.ctl_rows.setRowVisible(self.f[key], pi)
+        for key in ("num", "den"):
+            self.ctl_rows.setRowVisible(self.f[key], not pi)
+        self.form.revalidate()
+
+    def _validate_step(self, v: dict) -> float:
+        dz = v["dz_nm"]
+        if not dz > 0:
+            raise InputError("dz_nm", dz, "a step size > 0 nm (use Step up / Step down for the sign)")
+        ctl = self.loop.controller if self.loop is not None else self.form.result
+        if ctl is not None:
+            try:
+                ctl.check_step_v(dz / self._nm_per_v)
+            except InputError as exc:  # the controller speaks volts; the entry is in nm
+                lo, hi = ctl.output_limits_v
+                raise InputError("dz_nm", dz, f"|step| <= {(hi - lo) * self._nm_per_v:.6g} nm (the Z output span)",
+                                 exc.limit) from None
+        return dz
+
+    def _update_buttons(self) -> None:
+        loop = self.loop
+        running = loop is not None and loop.running
+        connected = self.session.connected
+        self.form.set_allowed(connected and not running)
+        self.apply_button.setEnabled(running)
+        self.enable_button.setEnabled(running and not loop.controller.enabled)
+        self.hold_button.setEnabled(running and loop.controller.enabled)
+        self.stop_button.setEnabled(running)
+        self.step_form.set_allowed(running)
+        if loop is None:
+            self.state_label.setText("no loop")
+        elif running:
+            self.state_label.setText("running, " + ("enabled" if loop.controller.enabled else "held"))
+        else:
+            self.state_label.setText(f"stopped, Z held at {loop.controller.last_output_v:.5g} V")
+
+    # -- actions --
+    @Slot()
+    def start_loop(self) -> None:
+        """Start a loop with the entered controller, bumplessly from the present Z."""
+        ctl = self.form.revalidate()
+        if ctl is None or not self.session.connected:
+            return
+        if self.loop is not None and self.loop.running:
+            return
+        from afm_lab.experiments.zaxis import ZAxis
+
+        rig = self.session.rig
+        z_start = self.loop.controller.last_output_v if self.loop is not None else ZAxis(rig).z_v
+        try:
+            loop = ZLoop(rig, ctl, initial_output_v=z_start)
+            loop.start(enabled=True)
+        except InputError as exc:
+            self.form._mark(exc)  # noqa: SLF001
+            self.status_message.emit(f"Z loop: {exc}")
+            return
+        log.info("Z loop started: %s, from %.5g V", ctl.settings(), z_start)
+        self._last_ticks = -1
+        self.session.set_zloop(loop)
+        self.status_message.emit("Z loop running")
+
+    @Slot()
+    def apply_live(self) -> None:
+        loop = self.loop
+        if loop is None:
+            return
+        try:
+            loop.controller.set_filter_tau_s(self.f["filter_tau_s"].value())
+            loop.controller.set_reference_v(self.f["reference_v"].value())
+        except InputError as exc:
+            self.form._mark(exc)  # noqa: SLF001
+            return
+        log.info("Z loop: filter tau %.4g s, reference %.4g V", loop.controller.filter_tau_s,
+                 loop.controller.reference_v)
+
+    @Slot()
+    def enable(self) -> None:
+        if self.loop is not None:
+            self.loop.enable()
+            log.info("Z loop enabled")
+        self._update_buttons()
+
+    @Slot()
+    def hold(self) -> None:
+        if self.loop is not None:
+            self.loop.hold()
+            log.info("Z loop held")
+        self._update_buttons()
+
+    @Slot()
+    def stop_loop(self) -> None:
+        loop = self.loop
+        if loop is None:
+            return
+        report = loop.stop()
+        from afm_lab.experiments.zaxis import ZAxis
+
+        ZAxis(self.session.rig, loop)  # procedures continue from the held Z
+        log.info("Z loop stopped, Z held at %.5g V: %d ticks, %d overruns", report.last_output_v, report.ticks,
+                 report.overruns)
+        self.refresh(force=True)
+        self._update_buttons()
+
+    def apply_step(self, sign: int) -> None:
+        dz = self.step_form.revalidate()
+        loop = self.loop
+        if dz is None or loop is None or not loop.running:
+            return
+        try:
+            total_v = loop.step_nm(sign * dz)
+        except InputError as exc:
+            self.step.mark_invalid(exc.limit)
+            return
+        log.info("Z step %+g nm (total %.4g nm = %.5g V)", sign * dz, total_v * self._nm_per_v, total_v)
+        self.step_total.setText(f"total step {total_v * self._nm_per_v:+.4g} nm ({total_v:+.5g} V)")
+
+    def _on_loop_changed(self) -> None:
+        self._last_ticks = -1
+        self.refresh(force=True)
+        self._update_buttons()
+
+    # -- charts --
+    @Slot()
+    def refresh(self, force: bool = False) -> None:
+        """Strip charts and health from the loop's history (timer, 10 Hz)."""
+        loop = self.loop
+        if loop is None:
+            return
+        ticks = loop.ticks
+        if ticks == self._last_ticks and not force:
+            return
+        self._last_ticks = ticks
+        h = loop.history()
+        t = h["t_s"]
+        if t.size:
+            window = WINDOWS_S.get(self.window.currentText(), 30.0)
+            i0 = 0 if window <= 0 else int(np.searchsorted(t, t[-1] - window))
+            x = t[i0:] - t[-1]
+            self.err_curve.setData(x, h["error_v"][i0:])
+            self.ferr_curve.setData(x, h["filtered_error_v"][i0:])
+            self.zv_curve.setData(x, h["output_v"][i0:])
+            self.znm_curve.setData(x, h["output_v"][i0:] * self._nm_per_v * 1e-9)
+        hl = loop.health()
+
+        def ms(v):
+            return "-" if not math.isfinite(v) else f"{1e3 * v:.3g} ms"
+
+        self.h["ticks"].setText(str(hl["ticks"]))
+        self.h["period"].setText(f"{ms(hl['period_mean_s'])} mean, {ms(hl['period_p99_s'])} p99")
+        self.h["jitter"].setText(f"{ms(hl['jitter_p50_s'])} p50, {ms(hl['jitter_p99_s'])} p99, "
+                                 f"{ms(hl['jitter_max_s'])} max")
+        self.h["overruns"].setText(f"{hl['overruns']} ({hl['missed_ticks']} ticks missed)")
+        self.h["compute"].setText(f"{ms(hl['compute_mean_s'])} mean, {ms(hl['compute_max_s'])} max")
+        out_v = loop.controller.last_output_v
+        self.h["output"].setText(f"{out_v:+.5g} V = {out_v * self._nm_per_v:+.4g} nm")
+        self._update_buttons()
+
+    # -- lifecycle --
+    def start_live(self, demo: bool = False) -> None:
+        """Screenshot mode on the virtual AFM: run the loop so the charts move."""
+        if demo and self.loop is None and self.form.is_valid():
+            self.start_loop()
+
+    def shutdown(self) -> None:
+        """Stop the loop holding Z (the window's safe order does this before closing)."""
+        self._timer.stop()
+        loop = self.loop
+        if loop is not None and loop.running:
+            self.stop_loop()

@@ -1,0 +1,105 @@
+"""Z control panel against the virtual AFM (wall clock): start the loop, apply a step and
+see the strip charts move; hold/enable; health and resolution; invalid controllers
+refused at the field; closing the window stops the loop holding Z."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from afm_lab.ui.main_window import MainWindow
+from afm_lab.ui.persistence import open_settings
+from afm_lab.ui.session import Session
+from afm_lab.zcontrol import z_nm_per_daq_v, z_resolution_nm
+
+PANELS = (("drive", "afm_lab.ui.drive_panel:DrivePanel"), ("z", "afm_lab.ui.z_panel:ZPanel"))
+
+
+@pytest.fixture
+def window(qtbot, tmp_path):
+    session = Session.open("sim", runs_dir=tmp_path / "runs")
+    assert session.connected, session.message
+    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=PANELS)
+    qtbot.addWidget(w)
+    w.show()
+    yield w
+    w.close()
+
+
+def test_loop_step_moves_the_charts_and_close_holds_z(qtbot, window):
+    z = window.show_panel("z")
+    z.form.revalidate()
+    assert z.start_button.isEnabled() and not z.step_up.isEnabled()
+    z.start_loop()
+    loop = window.session.zloop
+    assert loop is not None and loop.running
+    qtbot.waitUntil(lambda: loop.ticks >= 5, timeout=5000)
+    assert "running, enabled" in z.state_label.text()
+    assert z.step_up.isEnabled()
+
+    # a +10 nm step: the Z output jumps by 10 nm / (nm per DAQ volt)
+    before = loop.controller.last_output_v
+    z.step.set_text("10")
+    z.step_form.revalidate()
+    ticks_at_step = loop.ticks
+    z.apply_step(+1)
+    qtbot.waitUntil(lambda: loop.ticks >= ticks_at_step + 5, timeout=5000)
+    h = loop.history()
+    assert h["step_v"][-1] == pytest.approx(10.0 / z_nm_per_daq_v())
+    assert "+10 nm" in z.step_total.text()
+
+    # the charts follow the history (timer at 10 Hz), in V and in nm
+    qtbot.waitUntil(lambda: z.zv_curve.getData()[0] is not None and z.zv_curve.getData()[0].size >= ticks_at_step + 3,
+                    timeout=3000)
+    x, zv = z.zv_curve.getData()
+    _, znm = z.znm_curve.getData()
+    assert x[-1] == 0.0 and np.all(np.diff(x) > 0)
+    np.testing.assert_allclose(znm, zv * z_nm_per_daq_v() * 1e-9)
+    assert zv[-1] - before > 0.9 * 10.0 / z_nm_per_daq_v()  # the step shows up in the Z chart
+    assert z.err_curve.getData()[1].size == zv.size and z.ferr_curve.getData()[1].size == zv.size
+    assert int(z.h["ticks"].text()) >= ticks_at_step
+    assert "ms" in z.h["period"].text() and "p99" in z.h["jitter"].text()
+    assert f"{z_resolution_nm():.4g} nm" in z.h["resolution"].text()
+
+    # hold freezes the controller part; enable closes the loop again
+    z.hold()
+    qtbot.waitUntil(lambda: not loop.history()["enabled"][-1], timeout=3000)
+    z.enable()
+    qtbot.waitUntil(lambda: bool(loop.history()["enabled"][-1]), timeout=3000)
+
+    # closing the window: loop stopped, Z held at its last output
+    rig = window.session.rig
+    window.close()
+    assert not loop.running
+    held = loop.controller.last_output_v
+    daq = rig.daq.wrapped if hasattr(rig.daq, "wrapped") else rig.daq
+    assert daq.output_v(rig.z_channel) == pytest.approx(held, abs=1e-3)
+    assert not loop.controller.enabled
+
+
+def test_invalid_controller_refused_at_the_field(qtbot, window):
+    z = window.show_panel("z")
+    z.f["period_s"].set_text("0")
+    z.form.revalidate()
+    assert z.f["period_s"].is_marked() and not z.start_button.isEnabled()
+    z.f["period_s"].set_text("0.03")
+    z.f["filter_tau_s"].set_text("-1")
+    z.form.revalidate()
+    assert z.f["filter_tau_s"].is_marked() and ">= 0" in z.f["filter_tau_s"].error_text()
+    z.f["filter_tau_s"].set_text("2")
+    z.kind.setCurrentIndex(z.kind.findData("tf"))
+    z.f["den"].set_text("1, -1")  # pole in the right half plane
+    z.form.revalidate()
+    assert z.f["den"].is_marked() and "Re(s) < 0" in z.f["den"].error_text()
+    assert not z.start_button.isEnabled()
+    z.f["den"].set_text("1, 0")
+    z.form.revalidate()
+    assert z.start_button.isEnabled()
+    z.start_loop()
+    loop = window.session.zloop
+    qtbot.waitUntil(lambda: loop.ticks >= 2, timeout=5000)
+    z.step.set_text("5000")  # beyond the output span of the Z command
+    z.step_form.revalidate()
+    assert z.step.is_marked() and not z.step_up.isEnabled()
+    z.stop_loop()
+    assert not loop.running and "Z held" in z.state_label.text()
