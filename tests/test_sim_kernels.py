@@ -51,13 +51,13 @@ def test_hermite_extremum_finds_peak_between_samples():
 
 def test_drive_tables_biharmonic_and_general_list():
     q = MODEL.q
-    t = drive_tables(Drive.biharmonic(2.0, q), 1.3, q, 64)
+    t = drive_tables(Drive.biharmonic(2.0, q), 1.3, MODEL.drive_amplitude_norm, 64)
     tau = np.arange(129) * t.h / 2
     expected = (np.cos(1.3 * tau) + 2.0 * np.cos(2 * 1.3 * tau)) / q
     assert np.allclose(t.drive_half, expected, atol=1e-13)
     assert t.drive_half[0] == pytest.approx(t.drive_half[-1])  # exactly periodic
     general = Drive.from_list([(1, 1.0, 0.0), (3, 0.5, math.pi / 3)])
-    g = drive_tables(general, 1.0, q, 64)
+    g = drive_tables(general, 1.0, MODEL.drive_amplitude_norm, 64)
     tau1 = np.arange(129) * g.h / 2
     assert np.allclose(g.drive_half, (np.cos(tau1) + 0.5 * np.cos(3 * tau1 + math.pi / 3)) / q, atol=1e-13)
 

@@ -87,8 +87,11 @@ class DriveTables:
     sin_tab: np.ndarray
 
 
-def drive_tables(drive: Drive, beta: float, q: float, steps_per_period: int) -> DriveTables:
-    """Tabulate ``drive`` at ``beta`` for ``steps_per_period`` RK4 steps per period."""
+def drive_tables(drive: Drive, beta: float, amplitude_norm: float, steps_per_period: int) -> DriveTables:
+    """Tabulate ``drive`` at ``beta`` for ``steps_per_period`` RK4 steps per period.
+
+    ``amplitude_norm`` is the normalized drive A (``CantileverModel.drive_amplitude_norm``,
+    1/Q: unit free amplitude at resonance)."""
     n = int(steps_per_period)
     period = 2.0 * math.pi / beta
     h = period / n
@@ -96,6 +99,6 @@ def drive_tables(drive: Drive, beta: float, q: float, steps_per_period: int) -> 
     values = np.zeros(2 * n + 1)
     for k, amp, ph in drive.harmonics:
         values += amp * np.cos(k * phase + ph)
-    values /= q
+    values *= amplitude_norm
     step_phase = phase[: 2 * n : 2]
     return DriveTables(beta, h, values, np.cos(step_phase), np.sin(step_phase))

@@ -100,7 +100,7 @@ class SteadyStateSolver:
     def tables(self, beta: float) -> DriveTables:
         t = self._tables.get(beta)
         if t is None:
-            t = drive_tables(self.drive, beta, self.model.q, self.settings.steps_per_period)
+            t = drive_tables(self.drive, beta, self.model.drive_amplitude_norm, self.settings.steps_per_period)
             self._tables[beta] = t
         return t
 
