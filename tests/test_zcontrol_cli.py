@@ -1,0 +1,95 @@
+"""``afm-lab zloop``: JSON keys, virtual and wall clock, the step, refusals."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from afm_lab.cli.main import main
+from afm_lab.cli.zloop_cmds import STEP_KEYS, ZLOOP_KEYS
+from afm_lab.config.limits import LAB
+
+V_PER_NM = 1.0 / LAB.photodiode_nm_per_v / math.sqrt(2.0)
+
+
+def _run(capsys, *argv) -> tuple[int, dict | None, str]:
+    rc = main(["zloop", *argv])
+    out, err = capsys.readouterr()
+    lines = [line for line in out.splitlines() if line.strip()]
+    return rc, (json.loads(lines[0]) if lines and lines[0].startswith("{") else None), err
+
+
+def test_virtual_drift_run_prints_exactly_the_issue_keys(capsys):
+    rc, res, err = _run(capsys, "--backend", "sim", "--clock", "virtual", "--duration-s", "300",
+                        "--drift-nm-per-s", "0.2", "--json")
+    assert rc == 0
+    assert tuple(res) == ZLOOP_KEYS
+    assert res["periods"] == 10_000 and res["overruns"] == 0
+    assert res["period_mean_s"] == pytest.approx(LAB.zloop_period_s)
+    assert res["period_p99_s"] == pytest.approx(LAB.zloop_period_s)
+    assert res["error_rms_v"] < 0.014
+    assert res["z_travel_nm"] == pytest.approx(0.2 * 300, rel=0.02)
+    assert "zloop" in err  # progress went to stderr, stdout holds one object
+
+
+def test_open_loop_does_not_move_z(capsys):
+    rc, res, _ = _run(capsys, "--duration-s", "20", "--drift-nm-per-s", "0.2", "--open-loop", "--json")
+    assert rc == 0
+    assert res["z_travel_nm"] == 0.0
+    assert res["error_rms_v"] > 0.05
+
+
+def test_wall_clock_run_gives_the_same_keys(capsys):
+    rc, res, _ = _run(capsys, "--backend", "sim", "--clock", "wall", "--duration-s", "0.6", "--json")
+    assert rc == 0
+    assert tuple(res) == ZLOOP_KEYS
+    assert res["periods"] >= 5
+    assert res["period_mean_s"] > 0 and res["period_p99_s"] >= res["period_mean_s"] * 0.5
+
+
+def test_step_adds_the_amplitude_before_and_after(capsys):
+    rc, res, _ = _run(capsys, "--step-nm", "0.75", "--at-s", "5", "--duration-s", "10", "--json")
+    assert rc == 0
+    assert tuple(res) == ZLOOP_KEYS + STEP_KEYS
+    # Sample 0.75 nm closer: the RMS amplitude drops by ~0.75 nm worth of volts (the
+    # default PI has taken out a few percent by the end of the after-window).
+    drop_nm = (res["amplitude_before_v"] - res["amplitude_after_v"]) / V_PER_NM
+    assert 0.65 < drop_nm < 0.76
+    assert res["amplitude_before_v"] == pytest.approx(0.75 * 24.0 * V_PER_NM, rel=0.01)
+
+
+def test_pi_and_tf_entries_from_the_command_line(capsys):
+    rc, res, _ = _run(capsys, "--duration-s", "30", "--drift-nm-per-s", "0.2", "--num", "0.05,0.04",
+                      "--den", "1,0", "--json")
+    assert rc == 0 and res["error_rms_v"] < 0.02
+    rc, res2, _ = _run(capsys, "--duration-s", "30", "--drift-nm-per-s", "0.2", "--kp", "0.05", "--ki", "0.04",
+                       "--json")
+    assert rc == 0 and res2["error_rms_v"] == pytest.approx(res["error_rms_v"], rel=1e-9)
+
+
+@pytest.mark.parametrize(
+    "argv, field",
+    [
+        (["--duration-s", "-1"], "duration_s"),
+        (["--step-nm", "0.75", "--at-s", "12", "--duration-s", "10"], "at_s"),
+        (["--at-s", "2"], "at_s"),
+        (["--num", "1,2,3", "--den", "1,1"], "num"),
+        (["--num", "1"], "den"),
+        (["--kp", "-1"], "kp"),
+        (["--drift-nm-per-s", "50"], "drift_nm_per_s"),
+        (["--step-nm", "5000", "--duration-s", "2"], "step_v"),
+        (["--backend", "ni", "--clock", "virtual"], "clock"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line(capsys, argv, field):
+    rc, res, err = _run(capsys, *argv, "--json")
+    assert rc == 2 and res is None
+    assert field in err and len(err.strip().splitlines()) == 1
+
+
+def test_ni_backend_without_the_runtime_names_it(capsys):
+    rc, res, err = _run(capsys, "--backend", "ni", "--clock", "wall", "--duration-s", "1", "--json")
+    assert rc == 1 and res is None
+    assert "driver runtime" in err and "--backend sim" in err
