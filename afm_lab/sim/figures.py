@@ -221,7 +221,9 @@ def fig_4_6(model, out_dir, grid_kw):
         ax.set_xlabel(r"normalized time $\tau = \omega_0 t$")
         ax.set_ylabel("tip deflection x (nm)")
         ax.set_title(f"({'ab'[col]}) {title}")
-        ax.legend(loc="lower right", fontsize=8)
+        lo_nm, hi_nm = float(np.min(r.x)) * a0_nm, float(np.max(r.x)) * a0_nm
+        ax.set_ylim(lo_nm - 0.05 * (hi_nm - lo_nm), hi_nm + 0.3 * (hi_nm - lo_nm))  # room for the legend
+        ax.legend(loc="upper right", fontsize=8)
         ax.grid(True, alpha=0.3)
         ax = axes[1, col]
         pp_nm = 2 * r.period_amplitude * a0_nm
@@ -241,7 +243,7 @@ def fig_4_6(model, out_dir, grid_kw):
     fig.savefig(os.path.join(out_dir, "fig_4_6.png"), dpi=110)
     plt.close(fig)
     for (title, _), r in zip(cases, res):
-        rows += [[title, "trace", float(t), float(x * a0_nm)] for t, x in zip(r.tau[::4], r.x[::4])]
+        rows += [[title, "trace", float(t), float(x * a0_nm)] for t, x in zip(r.tau[::5], r.x[::5])]
     _write_csv(os.path.join(out_dir, "fig_4_6.csv"), ["case", "kind", "tau", "value_nm"], rows)
     return {"sensitivity": [r.sensitivity for r in res], "settling_tau": [r.settling_tau for r in res]}
 
