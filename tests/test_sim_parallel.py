@@ -66,3 +66,14 @@ def test_cancel_and_bad_executor():
 def test_task_error_is_raised():
     with pytest.raises(InputError):
         run_grid(studies.amplitude_sweep, [dict(model=MODEL, betas=[1.0], xs_norm=-1.0)], executor="thread")
+
+
+def test_sweep_grid_order_and_validation():
+    res = studies.sweep_grid(MODEL, BETAS, [0.4, 0.6], [0.0, 2.0], ["forward", "reverse"], executor="thread")
+    assert [(r.B, r.direction, r.xs_norm) for r in res][:3] == [(0.0, "forward", 0.4), (0.0, "forward", 0.6),
+                                                               (0.0, "reverse", 0.4)]
+    assert len(res) == 8
+    with pytest.raises(InputError):
+        studies.sweep_grid(MODEL, BETAS, [0.4], [100.0])
+    with pytest.raises(InputError):
+        studies.sweep_grid(MODEL, BETAS, [0.4], directions=["sideways"])

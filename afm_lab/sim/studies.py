@@ -14,7 +14,8 @@ amplitudes / A0). Long studies accept ``progress(fraction, status)`` and a coope
   settling time.
 * :func:`peak_sensitivity` - sensitivity at the highest beta of the high-amplitude state,
   for a grid of xs and B (Figure 4.7).
-* :func:`afm_lab.sim.parallel.run_grid` runs any of them over a parameter grid.
+* :func:`sweep_grid` - sweeps over xs x B x direction in parallel;
+  :func:`afm_lab.sim.parallel.run_grid` runs any study over any parameter grid.
 """
 
 from __future__ import annotations
@@ -47,11 +48,12 @@ from afm_lab.sim.sweep import (
     find_jump,
     in_contact,
     make_drive,
+    sweep_grid,
 )
 
 __all__ = [
     "SweepResult", "SensitivityResult", "StepResult", "PeakSensitivityPoint",
-    "amplitude_sweep", "amplitude_sweeps", "sensitivity", "step_response",
+    "amplitude_sweep", "amplitude_sweeps", "sweep_grid", "sensitivity", "step_response",
     "peak_sensitivity_point", "peak_sensitivity", "run_grid", "make_drive", "prepare_state",
     "find_drop", "find_jump", "in_contact", "settling_periods", "check_betas",
     "IntegrationSettings", "Drive", "JUMP_FRACTION", "PEAK_DXS", "PREP_START_BETA",

@@ -273,3 +273,23 @@ def amplitude_sweeps(model, betas, xs_values: Sequence[float], B: float = 0.0, d
                     max_workers=max_workers, progress=progress, cancel=cancel)
 
 
+
+
+def sweep_grid(model, betas, xs_values: Sequence[float], B_values: Sequence[float] = (0.0,),
+               directions: Sequence[str] = ("forward",), *, executor=None, scheduler: str | None = None,
+               max_workers: int | None = None, progress: Progress = None, cancel=None,
+               **kwargs) -> list[SweepResult]:
+    """:func:`amplitude_sweep` over the grid B x direction x xs (that nesting order, xs
+    innermost), in parallel through ``run_grid``. Arguments are validated first."""
+    for b in B_values:
+        make_drive(model, b)
+    for xs in xs_values:
+        check_xs(xs)
+    for d in directions:
+        if d not in ("forward", "reverse", "both"):
+            raise InputError("direction", d, "forward, reverse or both")
+    grid = np.asarray(check_betas(betas), float)
+    tasks = [dict(model=model, betas=grid, xs_norm=float(xs), B=float(b), direction=d, **kwargs)
+             for b in B_values for d in directions for xs in xs_values]
+    return run_grid(amplitude_sweep, tasks, executor=executor, scheduler=scheduler,
+                    max_workers=max_workers, progress=progress, cancel=cancel)
