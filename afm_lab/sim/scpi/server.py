@@ -1,0 +1,267 @@
+"""Threaded raw-socket SCPI servers (the "SOCKET" VISA resource, port 5025 style).
+
+``ScpiServer`` serves one ``ScpiInstrument`` to any number of clients (up to
+``max_clients`` at once, one thread each); every client has its own input framing, the
+instrument (and its error queue) is shared, as on a LAN instrument. A client that
+disconnects, also in the middle of a command or block, is closed and forgotten. Any byte
+sequence is survivable: framing and parse faults become SCPI errors, an exception in a
+handler becomes -200, and nothing a client sends can stop the accept loop.
+
+``SimInstrumentServers`` puts the AWG and the oscilloscope in front of one
+``VirtualAFM``. By default the servers bind only to 127.0.0.1; another host is refused
+(``InputError``) unless ``allow_remote`` is set.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import socket
+import threading
+
+from afm_lab.clock import WallClock
+from afm_lab.config.limits import AWG_33500B, SCPI
+from afm_lab.errors import InputError, InstrumentError
+from afm_lab.sim.scpi.awg import Awg33500
+from afm_lab.sim.scpi.errors import ScpiError
+from afm_lab.sim.scpi.instrument import ScpiInstrument
+from afm_lab.sim.scpi.parser import Fault, MessageFramer
+from afm_lab.sim.scpi.scope import InfiniiVisionScope
+
+DEFAULT_HOST = "127.0.0.1"
+#: How often blocking socket calls wake up to look at the stop flag, seconds.
+_POLL_S = 0.1
+_RECV_BYTES = 1 << 16
+#: Text part of one program message (outside blocks), bytes.
+MAX_MESSAGE_BYTES = 1 << 20
+#: Largest block accepted: a full arbitrary memory of float32 values, with room to spare.
+MAX_BLOCK_BYTES = 8 * AWG_33500B.memory_samples + 1024
+
+
+def is_loopback(host: str) -> bool:
+    """True when every address ``host`` resolves to is a loopback address."""
+    try:
+        infos = socket.getaddrinfo(host, None)
+    except (socket.gaierror, UnicodeError):
+        return False
+    addrs = {info[4][0] for info in infos}
+    return bool(addrs) and all(ipaddress.ip_address(a.split("%")[0]).is_loopback for a in addrs)
+
+
+def check_host(host: str, allow_remote: bool) -> None:
+    """Raise InputError for a host that is not loopback unless ``allow_remote``."""
+    if not isinstance(host, str) or not host:
+        raise InputError("host", host, "a host name or address")
+    if not allow_remote and not is_loopback(host):
+        raise InputError("host", host, "a loopback address such as 127.0.0.1",
+                         "serving the virtual AFM on the network needs --allow-remote")
+
+
+class _Client:
+    def __init__(self, sock: socket.socket, addr) -> None:
+        self.sock = sock
+        self.addr = addr
+        self.thread: threading.Thread | None = None
+
+
+class ScpiServer:
+    """One instrument on one TCP port. ``port=0`` picks a free port (see ``.port``).
+
+    Use as a context manager or call ``start()`` / ``stop()``.
+    """
+
+    def __init__(self, instrument: ScpiInstrument, host: str = DEFAULT_HOST, port: int = 0,
+                 allow_remote: bool = False, max_clients: int = 16, name: str = "scpi") -> None:
+        check_host(host, allow_remote)
+        if not (isinstance(port, int) and 0 <= port <= 65535):
+            raise InputError("port", port, "0 .. 65535 (0: any free port)")
+        self.instrument = instrument
+        self.host = host
+        self.port = port
+        self.max_clients = int(max_clients)
+        self.name = name
+        self._listener: socket.socket | None = None
+        self._stop = threading.Event()
+        self._accept_thread: threading.Thread | None = None
+        self._clients: set[_Client] = set()
+        self._lock = threading.Lock()
+        self.connections = 0  # accepted so far
+        self.refused = 0  # turned away (too many clients)
+
+    @property
+    def client_count(self) -> int:
+        with self._lock:
+            return len(self._clients)
+
+    @property
+    def bound_address(self) -> tuple[str, int]:
+        """The address the listening socket is bound to."""
+        if self._listener is None:
+            raise InstrumentError(f"{self.name} server is not running")
+        return self._listener.getsockname()[:2]
+
+    def resource(self) -> str:
+        """VISA resource string of this server (``TCPIP::host::port::SOCKET``)."""
+        return f"TCPIP::{self.host}::{self.port}::SOCKET"
+
+    def start(self) -> "ScpiServer":
+        """Bind, listen and start accepting; raises InstrumentError if the port is taken."""
+        if self._listener is not None:
+            return self
+        family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
+        sock = socket.socket(family, socket.SOCK_STREAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind((self.host, self.port))
+            sock.listen(8)
+        except OSError as exc:
+            sock.close()
+            raise InstrumentError(f"{self.name} server cannot listen on {self.host}:{self.port}: {exc}") from None
+        sock.settimeout(_POLL_S)
+        self._listener = sock
+        self.port = sock.getsockname()[1]
+        self._stop.clear()
+        self.instrument.closing.clear()
+        self._accept_thread = threading.Thread(target=self._accept_loop, name=f"{self.name}-accept", daemon=True)
+        self._accept_thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop accepting, close every client and join the threads."""
+        self._stop.set()
+        self.instrument.closing.set()
+        if self._accept_thread is not None:
+            self._accept_thread.join(timeout_s)
+        if self._listener is not None:
+            self._listener.close()
+        with self._lock:
+            clients = list(self._clients)
+        for client in clients:
+            try:
+                client.sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+        for client in clients:
+            if client.thread is not None:
+                client.thread.join(timeout_s)
+        self._listener = None
+        self._accept_thread = None
+
+    def __enter__(self) -> "ScpiServer":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ threads
+    def _accept_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                sock, addr = self._listener.accept()
+            except socket.timeout:
+                continue
+            except OSError:
+                if self._stop.is_set():
+                    return
+                continue
+            with self._lock:
+                full = len(self._clients) >= self.max_clients
+            if full:
+                self.refused += 1
+                sock.close()
+                continue
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            sock.settimeout(_POLL_S)
+            client = _Client(sock, addr)
+            client.thread = threading.Thread(target=self._serve, args=(client,), daemon=True,
+                                             name=f"{self.name}-client-{self.connections}")
+            with self._lock:
+                self._clients.add(client)
+                self.connections += 1
+            client.thread.start()
+
+    def _serve(self, client: _Client) -> None:
+        framer = MessageFramer(MAX_MESSAGE_BYTES, MAX_BLOCK_BYTES)
+        inst = self.instrument
+        try:
+            while not self._stop.is_set():
+                try:
+                    data = client.sock.recv(_RECV_BYTES)
+                except socket.timeout:
+                    continue
+                if not data:
+                    return  # the client closed (maybe mid-message: the partial input is dropped)
+                for item in framer.feed(data):
+                    if isinstance(item, Fault):
+                        inst.errors.push(ScpiError(item.code, item.detail))
+                        continue
+                    try:
+                        response = inst.execute(item)
+                    except Exception as exc:  # noqa: BLE001 - keep serving whatever happened
+                        inst.errors.push(ScpiError(-200, f"internal: {type(exc).__name__}"))
+                        response = b""
+                    if response:
+                        self._send(client, response)
+        except OSError:
+            return  # reset by the peer, or shut down by stop()
+        finally:
+            try:
+                client.sock.close()
+            except OSError:
+                pass
+            with self._lock:
+                self._clients.discard(client)
+
+    def _send(self, client: _Client, data: bytes) -> None:
+        view = memoryview(data)
+        while view and not self._stop.is_set():
+            try:
+                sent = client.sock.send(view)
+            except socket.timeout:
+                continue
+            view = view[sent:]
+
+
+class SimInstrumentServers:
+    """The virtual AFM's AWG and oscilloscope on two ports (``awg_port``, ``scope_port``;
+    0 = any free port). ``plant`` is a ``VirtualAFM`` (one on a ``WallClock`` is made
+    from ``config`` when None)."""
+
+    def __init__(self, plant=None, host: str = DEFAULT_HOST, awg_port: int = SCPI.awg_port,
+                 scope_port: int = SCPI.scope_port, allow_remote: bool = False, config=None) -> None:
+        check_host(host, allow_remote)
+        if plant is None:
+            from afm_lab.sim.virtual_afm import VirtualAFM
+
+            plant = VirtualAFM(config, WallClock())
+        self.plant = plant
+        self.awg = Awg33500(plant)
+        self.scope = InfiniiVisionScope(plant)
+        self.awg_server = ScpiServer(self.awg, host, awg_port, allow_remote, name="awg")
+        self.scope_server = ScpiServer(self.scope, host, scope_port, allow_remote, name="scope")
+
+    def start(self) -> "SimInstrumentServers":
+        self.awg_server.start()
+        try:
+            self.scope_server.start()
+        except BaseException:
+            self.awg_server.stop()
+            raise
+        return self
+
+    def stop(self) -> None:
+        """Stop both servers, switch the drive off and end the acquisition."""
+        self.scope_server.stop()
+        self.awg_server.stop()
+        self.scope.close()
+        self.awg.close()
+
+    @property
+    def resources(self) -> dict[str, str]:
+        """VISA resource strings: ``{"generator": ..., "digitizer": ...}``."""
+        return {"generator": self.awg_server.resource(), "digitizer": self.scope_server.resource()}
+
+    def __enter__(self) -> "SimInstrumentServers":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
