@@ -27,8 +27,8 @@ from numba import njit
 from afm_lab.sim.forces import tip_sample_force_norm
 
 #: Indices of the ``out`` array filled by :func:`integrate_to_steady`.
-OUT_MAX, OUT_MIN, OUT_H1_COS, OUT_H1_SIN, OUT_MEAN = 0, 1, 2, 3, 4
-OUT_SIZE = 5
+OUT_MAX, OUT_MIN, OUT_H1_COS, OUT_H1_SIN, OUT_MEAN, OUT_CONVERGED = 0, 1, 2, 3, 4, 5
+OUT_SIZE = 6
 
 
 @njit(cache=True, nogil=True)
@@ -223,12 +223,14 @@ def integrate_to_steady(
     ``window`` periods of (per-period maximum - latest maximum) is below ``tol``, and the
     same for the minimum. ``tol < 0`` disables the test (runs ``max_periods``).
     ``per_max`` / ``per_min`` (length >= max_periods) receive each period's extremes.
-    Returns the number of periods integrated; it equals ``max_periods`` when the test
-    never passed (the caller reports that). ``out`` holds the last period's values.
+    Returns the number of periods integrated. ``out`` holds the last period's values and
+    ``out[OUT_CONVERGED]`` is 1.0 when the test passed, 0.0 when ``max_periods`` ran out
+    (the caller reports that).
     """
     empty = np.empty(0)
     tol2 = tol * tol
     n_done = 0
+    out[OUT_CONVERGED] = 0.0
     while n_done < max_periods:
         _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, max_h_omega, empty, out)
         per_max[n_done] = out[OUT_MAX]
@@ -247,7 +249,9 @@ def integrate_to_steady(
                 if s_max >= tol2 or s_min >= tol2:
                     break
             if s_max < tol2 and s_min < tol2:
+                out[OUT_CONVERGED] = 1.0
                 return n_done
+    out[OUT_CONVERGED] = 0.0
     return n_done
 
 
@@ -259,7 +263,7 @@ def integrate_record(
     """Integrate exactly ``n_periods`` periods, storing each period's extremes and, when
     ``trace`` is non-empty (length n_periods*N + 1), x at every step."""
     n = cos_tab.shape[0]
-    out = np.empty(OUT_SIZE)
+    out = np.zeros(OUT_SIZE)
     record = trace.shape[0] > 0
     empty = np.empty(0)
     for p in range(n_periods):

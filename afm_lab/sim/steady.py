@@ -112,7 +112,7 @@ class SteadyStateSolver:
             state, t.drive_half, t.cos_tab, t.sin_tab, self.fp, float(xs_norm), self.inv_q, t.h,
             float(s.max_h_omega), s.window, s.tol, int(min_periods), s.max_periods, self._per_max, self._per_min, self._out,
         )
-        return self._point(beta, n, n >= s.max_periods)
+        return self._point(beta, n, self._out[kernels.OUT_CONVERGED] == 0.0)
 
     def _point(self, beta: float, periods: int, hit: bool) -> PointResult:
         out = self._out
