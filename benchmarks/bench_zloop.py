@@ -1,9 +1,18 @@
 """Z-loop timing in real time (wall clock) against the virtual AFM.
 
-Two runs of ``--duration-s`` each (default 60 s): idle, then while another thread keeps
-computing 4 M-sample digitizer records at 25 MS/s. Prints the period mean, jitter
-p50/p99/max (start - deadline), compute time and overruns of each, and the ratio of the
-loaded p99 jitter to the idle one. Target (issue 5): p99 jitter < 2 ms, no overruns.
+Runs of ``--duration-s`` each (default 60 s), the loop on an engaged simulated rig with
+the plant's default numerics:
+
+* ``idle``: nothing else runs.
+* ``record (separate plant)``: another thread keeps computing 4 M-sample digitizer
+  records at 25 MS/s on a second virtual AFM (virtual clock, so as fast as the CPU
+  allows): pure CPU / GIL load next to the loop.
+* ``record (same plant)``: the digitizer of the loop's own rig records back to back (wall
+  clock), so the loop's AI reads share the plant lock with the record's integration.
+
+Prints the period mean, jitter p50/p99/max (tick start - deadline), compute time (read +
+controller + write, includes waiting for the plant lock) and overruns of each, and the
+loaded / idle p99 jitter ratios. Target (issue 5): p99 jitter < 2 ms and no overruns.
 
     .venv/bin/python benchmarks/bench_zloop.py [--duration-s 60] [--record-samples 4000000]
 """
@@ -14,17 +23,17 @@ import argparse
 import threading
 import time
 
-from afm_lab.clock import WallClock
+from afm_lab.clock import VirtualClock, WallClock
 from afm_lab.config.limits import LAB, SCOPE_5122
 from afm_lab.zcontrol import ZLoop
 
 JITTER_TARGET_S = 2e-3
 
 
-def _rig(seed: int):
-    from afm_lab.instruments.rig import build_sim_rig
+def _rig(seed: int, clock=None):
+    from afm_lab.cli.zloop_cmds import build_zloop_sim_rig
 
-    return build_sim_rig(clock=WallClock(), seed=seed)
+    return build_zloop_sim_rig(WallClock() if clock is None else clock, seed=seed, fast_numerics=False)
 
 
 def _record_worker(rig, samples: int, stop: threading.Event, counts: dict) -> None:
@@ -44,14 +53,16 @@ def _record_worker(rig, samples: int, stop: threading.Event, counts: dict) -> No
         counts["seconds"] += time.perf_counter() - t0
 
 
-def run_case(duration_s: float, load_samples: int | None, seed: int = 0) -> dict:
+def run_case(duration_s: float, load_samples: int | None, same_plant: bool = False, seed: int = 0) -> dict:
     rig = _rig(seed)
     loop = ZLoop(rig)
     stop = threading.Event()
     counts = {"records": 0, "seconds": 0.0}
     worker = None
+    load_rig = None
     if load_samples:
-        worker = threading.Thread(target=_record_worker, args=(rig, load_samples, stop, counts), daemon=True)
+        load_rig = rig if same_plant else _rig(seed + 1, clock=VirtualClock())
+        worker = threading.Thread(target=_record_worker, args=(load_rig, load_samples, stop, counts), daemon=True)
         worker.start()
     loop.start()
     time.sleep(duration_s)
@@ -60,6 +71,8 @@ def run_case(duration_s: float, load_samples: int | None, seed: int = 0) -> dict
     if worker is not None:
         worker.join(30.0)
     rig.close()
+    if load_rig is not None and load_rig is not rig:
+        load_rig.close()
     return {"report": report, **counts}
 
 
@@ -81,14 +94,24 @@ def main(argv=None) -> int:
     ap.add_argument("--duration-s", type=float, default=60.0, help="seconds per case (default 60)")
     ap.add_argument("--record-samples", type=int, default=SCOPE_5122.max_record_samples,
                     help="digitizer record length of the load thread")
+    ap.add_argument("--cases", default="idle,separate,same",
+                    help="comma-separated subset of idle, separate, same")
     args = ap.parse_args(argv)
-    idle = run_case(args.duration_s, None)
-    _print("idle", idle)
-    loaded = run_case(args.duration_s, args.record_samples)
-    _print(f"with {args.record_samples / 1e6:g} M-sample records", loaded)
-    ri, rl = idle["report"], loaded["report"]
-    if ri.jitter_p99_s > 0:
-        print(f"loaded / idle p99 jitter: {rl.jitter_p99_s / ri.jitter_p99_s:.2f}")
+    cases = set(args.cases.split(","))
+    mega = f"{args.record_samples / 1e6:g} M-sample"
+    results = {}
+    for case, label in (("idle", "idle"), ("separate", f"{mega} records, separate plant"),
+                        ("same", f"{mega} records, same plant")):
+        if case not in cases:
+            continue
+        load = None if case == "idle" else args.record_samples
+        results[case] = run_case(args.duration_s, load, same_plant=case == "same")
+        _print(label, results[case])
+    if "idle" in results and results["idle"]["report"].jitter_p99_s > 0:
+        p99_idle = results["idle"]["report"].jitter_p99_s
+        for case in ("separate", "same"):
+            if case in results:
+                print(f"p99 jitter {case} / idle: {results[case]['report'].jitter_p99_s / p99_idle:.2f}")
     return 0
 
 

@@ -159,11 +159,16 @@ def test_a_daq_fault_stops_the_loop_and_holds_z():
 
 
 def test_wall_clock_thread_runs_and_reports_health():
+    import sys
+
     rig = make_rig(clock=WallClock())
     loop = ZLoop(rig, ZController.default(0.01))
+    before = sys.getswitchinterval()
     loop.start()
+    assert sys.getswitchinterval() == pytest.approx(min(before, 5e-4))  # GIL handed back fast
     rig.clock.sleep(0.25)
     rep = loop.stop()
+    assert sys.getswitchinterval() == before
     assert rep.ticks >= 3
     health = loop.health()
     assert set(health) >= {"period_mean_s", "jitter_p50_s", "jitter_p99_s", "jitter_max_s", "overruns"}

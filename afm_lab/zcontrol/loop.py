@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, field
@@ -131,6 +132,12 @@ class ZLoop:
     equal ``period_s`` (when ``period_s`` is given). ``filter_tau_s`` and ``reference_v``,
     when given, are set on the controller. ``initial_output_v`` is where Z starts (the
     loop takes over bumplessly from there).
+
+    ``gil_switch_interval_s``: while the loop thread runs on a wall clock, the
+    interpreter's thread switch interval (``sys.setswitchinterval``, process-wide, default
+    5 ms) is lowered to this, so a busy Python thread (a digitizer record being computed)
+    hands the GIL back to a waking loop within about this time instead of 5 ms. The
+    previous value is restored by ``stop()``. ``None`` leaves it alone.
     """
 
     def __init__(
@@ -143,6 +150,7 @@ class ZLoop:
         reference_v: float | None = None,
         initial_output_v: float = 0.0,
         history_max_ticks: int = 2_000_000,
+        gil_switch_interval_s: float | None = 5e-4,
     ) -> None:
         if controller is None:
             controller = ZController.default(LAB.zloop_period_s if period_s is None else period_s)
@@ -182,6 +190,10 @@ class ZLoop:
         self._stop_event = threading.Event()
         self._stop_lock = threading.Lock()
         self._report: ZLoopReport | None = None
+        if gil_switch_interval_s is not None and not (0 < gil_switch_interval_s <= 0.1):
+            raise InputError("gil_switch_interval_s", gil_switch_interval_s, "0 < interval <= 0.1 s, or None")
+        self._switch_interval_s = gil_switch_interval_s
+        self._saved_switch_interval_s: float | None = None
 
     # -- operator actions (any thread) ---------------------------------------------------
     def enable(self) -> None:
@@ -225,6 +237,9 @@ class ZLoop:
         self._report = None
         if enabled:
             self.controller.enable()
+        if self._switch_interval_s is not None and not self.clock.is_virtual:
+            self._saved_switch_interval_s = sys.getswitchinterval()
+            sys.setswitchinterval(min(self._switch_interval_s, self._saved_switch_interval_s))
         self._thread = threading.Thread(target=self._thread_main, name="zloop", daemon=True)
         self._thread.start()
 
@@ -236,6 +251,9 @@ class ZLoop:
         if thread is not None and thread is not threading.current_thread():
             thread.join(timeout_s)
         with self._stop_lock:
+            if self._saved_switch_interval_s is not None:
+                sys.setswitchinterval(self._saved_switch_interval_s)
+                self._saved_switch_interval_s = None
             if self._report is None:
                 self._hold_last_z()
                 self._report = self.report()
