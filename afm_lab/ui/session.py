@@ -139,6 +139,8 @@ class Session(QObject):
 
     def backend_label(self) -> str:
         label = BACKEND_LABELS.get(self.backend, self.backend)
+        if self.backend == "sim" and self.rig is not None and getattr(self.rig.clock, "is_virtual", False):
+            label = "virtual AFM (simulation, virtual clock)"
         return f"{self.backend}: {label}" if self.connected else f"{self.backend}: not connected"
 
     def new_run_path(self, kind: str) -> Path:

@@ -1,0 +1,475 @@
+"""Experiments panel: tune, calibrate, approach, frequency response and the
+step-sensitivity series from ``afm_lab.experiments``.
+
+The entry form of each procedure is built from its parameter dataclass (names, defaults
+and types come from there, so the GUI repeats none of them); the procedure's own
+``validate`` checks the entries against the rig before Start is enabled. A run goes on a
+worker: progress with time remaining, cancel, live plots of the result as it grows, a
+results table, and the run file the procedure writes. After an approach the Z loop it
+hands over to becomes the session's loop (Z panel, frequency response, series).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+from PySide6.QtCore import Qt, Slot
+from PySide6.QtWidgets import (
+    QCheckBox,
+    QComboBox,
+    QFormLayout,
+    QGroupBox,
+    QHBoxLayout,
+    QLabel,
+    QPushButton,
+    QScrollArea,
+    QSplitter,
+    QStackedWidget,
+    QTableWidget,
+    QTableWidgetItem,
+    QVBoxLayout,
+    QWidget,
+)
+
+from afm_lab.cli.common import parse_float_list
+from afm_lab.errors import InputError
+from afm_lab.experiments.base import ProcedureResult
+from afm_lab.ui import plots
+from afm_lab.ui.fields import NumberField, ValidatedForm
+from afm_lab.ui.widgets import Panel, ProgressBox
+
+log = logging.getLogger("afm_lab.ui.experiments")
+
+Series = list[tuple[str, np.ndarray, np.ndarray, dict]]  # (label, x, y, style)
+
+
+@dataclass(frozen=True)
+class ExperimentSpec:
+    """Where a procedure lives and how its (partial) result is plotted."""
+
+    key: str
+    title: str
+    module: str
+    procedure: str
+    params: str
+    x_label: str
+    y_label: str
+    live: Callable[[Any], Series]
+    needs_loop: bool = False
+
+    def classes(self):
+        mod = importlib.import_module(self.module)
+        return getattr(mod, self.procedure), getattr(mod, self.params)
+
+
+def _arr(values) -> np.ndarray:
+    return np.array(list(values), dtype=float)
+
+
+def _tune_live(res) -> Series:
+    f, a = _arr(res.freqs_hz), _arr(res.amplitudes_v)
+    out: Series = [("measured", f, a, {"symbol": "o", "line": False})]  # coarse, then fine points
+    if math.isfinite(res.f0_hz) and f.size:
+        from afm_lab.experiments.tune import oscillator_amplitude
+
+        ff = np.linspace(f.min(), f.max(), 400)
+        out.append((f"fit f0={res.f0_hz / 1e3:.3f} kHz, Q={res.q:.1f}", ff,
+                    oscillator_amplitude(ff, res.f0_hz, res.q, res.peak_amplitude_v), {}))
+    return out
+
+
+def _calibrate_live(res) -> Series:
+    out: Series = [("approach", _arr(res.z_approach_nm), _arr(res.amplitude_approach_v), {"symbol": "o"})]
+    if res.z_retract_nm:
+        out.append(("retract", _arr(res.z_retract_nm), _arr(res.amplitude_retract_v), {"symbol": "t"}))
+    return out
+
+
+def _approach_live(res) -> Series:
+    return [("amplitude", _arr(res.trace_step), _arr(res.trace_amplitude_v), {"symbol": "o"})]
+
+
+def _freqresp_live(res) -> Series:
+    out: Series = []
+    for c in list(res.curves):
+        for leg, style in (("up", Qt.SolidLine), ("down", Qt.DashLine)):
+            idx = [i for i, g in enumerate(list(c.leg)) if g == leg]
+            if idx:
+                f, a = _arr(c.freq_hz), _arr(c.amplitude_v)
+                n = min(f.size, a.size)
+                keep = [i for i in idx if i < n]
+                out.append((f"{c.label} {leg}", f[keep], a[keep], {"style": style, "symbol": "o"}))
+    return out
+
+
+def _series_live(res) -> Series:
+    groups: dict[float, list] = {}
+    for r in list(res.rows):
+        groups.setdefault(r.b_over_q, []).append((r.iteration, r.change_v))
+    return [(f"B/Q={bq:g}", _arr(i for i, _ in rows), _arr(c for _, c in rows), {"symbol": "o"})
+            for bq, rows in groups.items()]
+
+
+EXPERIMENTS = (
+    ExperimentSpec("tune", "Tune (resonance, Q, drive)", "afm_lab.experiments.tune", "Tune", "TuneParams",
+                   "drive frequency (Hz)", "amplitude (V)", _tune_live),
+    ExperimentSpec("calibrate", "Calibrate (force curve, nm/V)", "afm_lab.experiments.calibrate", "Calibrate",
+                   "CalibrateParams", "Z extension (nm)", "amplitude (V)", _calibrate_live),
+    ExperimentSpec("approach", "Approach (engage, hand over to the Z loop)", "afm_lab.experiments.approach",
+                   "Approach", "ApproachParams", "step", "amplitude (V)", _approach_live),
+    ExperimentSpec("freqresp", "Frequency response", "afm_lab.experiments.freqresp", "FreqResp",
+                   "FreqRespParams", "drive frequency (Hz)", "first-harmonic amplitude (V)", _freqresp_live),
+    ExperimentSpec("series", "Step-sensitivity series (B/Q groups)", "afm_lab.experiments.series", "Series",
+                   "SeriesParams", "repeat", "amplitude change (V)", _series_live, needs_loop=True),
+)
+
+
+# ----------------------------------------------------------------------------- forms
+def _kind(annotation: str, default: Any) -> tuple[str, bool]:
+    """(kind, optional) of a parameter from its annotation text and default."""
+    optional = "None" in annotation
+    if isinstance(default, bool) or annotation.startswith("bool"):
+        return "bool", optional
+    if isinstance(default, tuple) or annotation.startswith("tuple"):
+        return "tuple", optional
+    if isinstance(default, int) or annotation.startswith("int"):
+        return "int", optional
+    if isinstance(default, str) or annotation.startswith("str"):
+        return "str", optional
+    return "float", optional
+
+
+class ParamsForm(QWidget):
+    """Entry fields for one parameter dataclass (booleans as check boxes)."""
+
+    def __init__(self, params_cls, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.params_cls = params_cls
+        self.fields: dict[str, NumberField] = {}
+        self.checks: dict[str, QCheckBox] = {}
+        self.kinds: dict[str, tuple[str, bool]] = {}
+        layout = QFormLayout(self)
+        layout.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
+        for f in dataclasses.fields(params_cls):
+            default = f.default if f.default is not dataclasses.MISSING else (
+                f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+            kind, optional = _kind(str(f.type), default)
+            self.kinds[f.name] = (kind, optional)
+            if kind == "bool":
+                box = QCheckBox(self)
+                box.setChecked(bool(default))
+                box.setObjectName(f"param_{f.name}")
+                self.checks[f.name] = box
+                layout.addRow(f.name, box)
+                continue
+            text = "" if default is None else (", ".join(f"{v:g}" for v in default) if kind == "tuple"
+                                               else f"{default:.10g}" if isinstance(default, float) else str(default))
+            hint = {"tuple": "comma-separated numbers", "str": "text"}.get(kind, kind)
+            if optional:
+                hint += "; empty = automatic"
+            field = NumberField(f.name, text, "", hint, kind="text")
+            self.fields[f.name] = field
+            layout.addRow(f.name, field)
+
+    def values(self, v: dict) -> Any:
+        """Build the parameter dataclass from the parsed text values; InputError names the field."""
+        kwargs: dict[str, Any] = {}
+        for name, (kind, optional) in self.kinds.items():
+            if kind == "bool":
+                kwargs[name] = self.checks[name].isChecked()
+                continue
+            text = str(v[name]).strip()
+            if text == "" and optional:
+                kwargs[name] = None
+                continue
+            if kind == "tuple":
+                kwargs[name] = tuple(parse_float_list(text, name))
+                if not kwargs[name]:
+                    raise InputError(name, text, "one or more comma-separated numbers")
+            elif kind == "str":
+                kwargs[name] = text
+            else:
+                try:
+                    number = float(text)
+                except ValueError:
+                    raise InputError(name, text, "a number" + (" (or empty)" if optional else "")) from None
+                if kind == "int":
+                    if number != int(number):
+                        raise InputError(name, text, "a whole number")
+                    number = int(number)
+                kwargs[name] = number
+        return self.params_cls(**kwargs)
+
+    def set_value(self, name: str, value: Any) -> None:
+        if name in self.fields:
+            kind, _ = self.kinds[name]
+            if kind == "tuple":
+                self.fields[name].set_text(", ".join(f"{v:g}" for v in value))
+            else:
+                self.fields[name].set_value(value)
+        elif name in self.checks:
+            self.checks[name].setChecked(bool(value))
+
+
+class ExperimentsPanel(Panel):
+    """Run the headless procedures with progress, cancel, live plots and run files."""
+
+    title = "Experiments"
+
+    def __init__(self, session, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.session = session
+        self.job = None
+        self.procedure = None
+        self.result = None
+        self.specs = {s.key: s for s in EXPERIMENTS}
+        self.param_forms: dict[str, ParamsForm] = {}
+        self.validators: dict[str, ValidatedForm] = {}
+
+        self.choice = QComboBox(self)
+        self.choice.setObjectName("experiment_choice")
+        self.choice.setSizeAdjustPolicy(QComboBox.AdjustToMinimumContentsLengthWithIcon)
+        self.choice.setMinimumContentsLength(14)
+        self.stack = QStackedWidget(self)
+        self.start_button = QPushButton("Start", self)
+        self.start_button.setObjectName("experiment_start")
+        self.start_button.clicked.connect(self.start)
+        self.form_error = QLabel(self)
+        self.form_error.setWordWrap(True)
+        self.form_error.setStyleSheet("color: #c62828;")
+        self.progress = ProgressBox(self)
+        self.run_label = QLabel("", self)
+        self.run_label.setObjectName("experiment_run_file")
+        self.run_label.setWordWrap(True)
+        self.run_label.setTextInteractionFlags(Qt.TextSelectableByMouse)
+
+        for spec in EXPERIMENTS:
+            try:
+                proc_cls, params_cls = spec.classes()
+            except (ImportError, AttributeError) as exc:
+                log.error("experiment %s unavailable: %s", spec.key, exc)
+                continue
+            form = ParamsForm(params_cls, self)
+            scroll = QScrollArea(self)
+            scroll.setWidgetResizable(True)
+            scroll.setHorizontalScrollBarPolicy(Qt.ScrollBarAlwaysOff)
+            scroll.setFrameShape(QScrollArea.NoFrame)
+            scroll.setWidget(form)
+            self.stack.addWidget(scroll)
+            self.choice.addItem(spec.title, spec.key)
+            self.param_forms[spec.key] = form
+            validator = ValidatedForm(form.fields, lambda v, k=spec.key: self._validate(k, v),
+                                      guarded=[self.start_button], form_error=self.form_error, parent=self)
+            for box in form.checks.values():
+                box.toggled.connect(validator.schedule)
+            self.validators[spec.key] = validator
+        self.choice.currentIndexChanged.connect(self._on_choice)
+
+        left = QWidget(self)
+        ll = QVBoxLayout(left)
+        ll.setContentsMargins(0, 0, 0, 0)
+        ll.addWidget(self.choice)
+        box = QGroupBox("Parameters", self)
+        bl = QVBoxLayout(box)
+        bl.setContentsMargins(4, 4, 4, 4)
+        bl.addWidget(self.stack)
+        ll.addWidget(box, 1)
+        ll.addWidget(self.form_error)
+        row = QHBoxLayout()
+        row.addWidget(self.start_button)
+        ll.addLayout(row)
+        ll.addWidget(self.run_label)
+        left.setMinimumWidth(300)
+
+        self.plot = plots.make_plot(self, "", "")
+        self.plot.setObjectName("experiment_plot")
+        self.legend = plots.add_legend(self.plot)
+        for axis in ("bottom", "left"):
+            self.plot.getAxis(axis).enableAutoSIPrefix(False)
+        self.table = QTableWidget(0, 2, self)
+        self.table.setObjectName("experiment_results")
+        self.table.setHorizontalHeaderLabels(["result", "value"])
+        self.table.horizontalHeader().setStretchLastSection(True)
+        self.table.verticalHeader().setVisible(False)
+        right = QSplitter(Qt.Vertical, self)
+        right.addWidget(self.plot)
+        right.addWidget(self.table)
+        self.right_splitter = right
+        self.splitter = QSplitter(Qt.Horizontal, self)
+        self.splitter.addWidget(left)
+        self.splitter.addWidget(right)
+        self.splitter.setStretchFactor(1, 1)
+        self.splitter.setSizes([360, 900])
+        outer = QVBoxLayout(self)
+        outer.setContentsMargins(4, 4, 4, 4)
+        outer.addWidget(self.splitter, 1)
+        outer.addWidget(self.progress)
+
+        session.rig_changed.connect(self._revalidate)
+        session.zloop_changed.connect(self._revalidate)
+        self._on_choice()
+
+    # -- persistence --
+    def persistent(self):
+        out: dict[str, QWidget] = {"experiment": self.choice, "splitter": self.splitter,
+                                   "right_splitter": self.right_splitter}
+        for key, form in self.param_forms.items():
+            out.update({f"{key}.{n}": w for n, w in form.fields.items()})
+            out.update({f"{key}.{n}": w for n, w in form.checks.items()})
+        return out
+
+    def restore_state(self, settings) -> None:
+        super().restore_state(settings)
+        self._on_choice()
+
+    def first_show(self) -> None:
+        if "right_splitter" not in self.restored_keys:
+            self.share_splitter(self.right_splitter, (0.7, 0.3))
+
+    # -- choice and validation --
+    @property
+    def key(self) -> str:
+        return self.choice.currentData()
+
+    def _on_choice(self, *_args) -> None:
+        idx = self.choice.currentIndex()
+        if idx >= 0:
+            self.stack.setCurrentIndex(idx)
+        spec = self.specs.get(self.key)
+        if spec is not None:
+            self.plot.setLabel("bottom", spec.x_label)
+            self.plot.setLabel("left", spec.y_label)
+        self._revalidate()
+
+    def _revalidate(self) -> None:
+        v = self.validators.get(self.key)
+        if v is not None:
+            running = self.job is not None and self.job.is_running()
+            v.set_allowed(self.session.connected and not running)
+            v.revalidate()
+
+    def _validate(self, key: str, values: dict):
+        params = self.param_forms[key].values(values)
+        if not self.session.connected:
+            raise InputError("instruments", None, "connected instruments (see the status bar)")
+        spec = self.specs[key]
+        if spec.needs_loop and self.session.zloop is None:
+            raise InputError("zloop", None, "a Z loop holding the amplitude: run the approach (or start the loop)")
+        proc_cls, _ = spec.classes()
+        proc = proc_cls(params)
+        proc.validate(self.session.rig)
+        return proc
+
+    def set_params(self, key: str, **values) -> None:
+        """Fill entries of one procedure (tests, and results carried over)."""
+        form = self.param_forms[key]
+        for name, value in values.items():
+            form.set_value(name, value)
+        self.validators[key].revalidate()
+
+    # -- running --
+    @Slot()
+    def start(self) -> None:
+        key = self.key
+        validator = self.validators[key]
+        proc = validator.revalidate()
+        if proc is None or (self.job is not None and self.job.is_running()):
+            return
+        spec = self.specs[key]
+        rig = self.session.rig
+        run_path = self.session.new_run_path(key)
+        zloop = self.session.zloop
+        self.procedure = proc
+        self.result = None
+        self._clear_plot()
+        self.table.setRowCount(0)
+        self.run_label.setText(f"writing {run_path}")
+        live = spec.live
+
+        def work(ctx):
+            def progress(fraction, status=""):
+                ctx.report(fraction, status)
+                try:
+                    ctx.publish(live(proc.partial_result()))
+                except Exception:  # noqa: BLE001 - a live view must never stop a procedure
+                    pass
+
+            return proc.run(rig, progress=progress, cancel=ctx.cancel_event, run_path=run_path, zloop=zloop)
+
+        log.info("experiment %s started, run file %s", key, run_path)
+        self.job = self.session.runner.submit(work, f"experiment {key}")
+        self.progress.bind(self.job)
+        self.job.partial.connect(self._draw)
+        self.job.succeeded.connect(lambda res, k=key: self._finished(k, res))
+        self.job.failed.connect(self._failed)
+        self.job.done.connect(self._revalidate)
+        self._revalidate()
+
+    def _finished(self, key: str, res) -> None:
+        self.result = res
+        spec = self.specs[key]
+        try:
+            self._draw(spec.live(res))
+        except Exception as exc:  # noqa: BLE001
+            log.warning("could not plot the %s result: %s", key, exc)
+        summary = res.summary() if hasattr(res, "summary") else res.to_dict()
+        self._fill_table(summary)
+        self.run_label.setText(f"run file: {res.run_path}" if res.run_path else "no run file")
+        loop = getattr(res, "zloop", None)
+        if loop is not None:
+            self.session.set_zloop(loop)  # the approach's loop now holds the amplitude
+        self.status_message.emit(f"{key}: {res.status}" + (f" ({res.message})" if res.message else ""))
+        if res.status != "completed":
+            self.progress.status.setText(f"{res.status}: {res.message}")
+
+    def _failed(self, exc) -> None:
+        if isinstance(exc, InputError):
+            self.validators[self.key]._mark(exc)  # noqa: SLF001
+        self.run_label.setText(f"failed: {exc}")
+        self.status_message.emit(f"experiment failed: {exc}")
+
+    def _clear_plot(self) -> None:
+        self.plot.clear()
+        self.legend.clear()
+
+    @Slot(object)
+    def _draw(self, series: Series) -> None:
+        self._clear_plot()
+        for i, (label, x, y, style) in enumerate(series):
+            n = min(len(x), len(y))
+            if n == 0:
+                continue
+            pen = plots.pen(i, 2, style.get("style", Qt.SolidLine))
+            symbol = style.get("symbol")
+            self.plot.plot(np.asarray(x[:n], float), np.asarray(y[:n], float),
+                           pen=pen if style.get("line", True) else None, name=label, symbol=symbol,
+                           symbolSize=6, symbolBrush=pen.color(), symbolPen=None)
+
+    def _fill_table(self, summary: dict) -> None:
+        rows = []
+        common = [f.name for f in dataclasses.fields(ProcedureResult)]
+        ordered = [k for k in summary if k not in common] + [k for k in common if k in summary]
+        for k in ordered:
+            v = summary[k]
+            if isinstance(v, (list, dict)) and k != "safe_state":
+                continue
+            if isinstance(v, float):
+                text = f"{v:.6g}"
+            else:
+                text = str(v)
+            rows.append((k, text))
+        self.table.setRowCount(len(rows))
+        for r, (k, text) in enumerate(rows):
+            self.table.setItem(r, 0, QTableWidgetItem(k))
+            self.table.setItem(r, 1, QTableWidgetItem(text))
+        self.table.resizeColumnToContents(0)
+
+    def shutdown(self) -> None:
+        """Procedures were cancelled by the window (they make the rig safe and finalize
+        their run files); nothing else to stop here."""

@@ -1,0 +1,105 @@
+"""Experiments panel against the virtual AFM: a quick frequency response with progress,
+live plot, results table and run file; entries refused at the field; closing during an
+experiment leaves a valid run file and a held Z."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from afm_lab.clock import VirtualClock
+from afm_lab.runfile import open_run
+from afm_lab.ui.experiments_panel import ExperimentsPanel
+from afm_lab.ui.main_window import MainWindow
+from afm_lab.ui.persistence import open_settings
+from afm_lab.ui.session import Session
+
+
+@pytest.fixture
+def panel(qtbot, tmp_path):
+    # A virtual clock: the procedure runs deterministically and faster than real time.
+    session = Session.open("sim", runs_dir=tmp_path / "runs", clock=VirtualClock())
+    assert session.connected, session.message
+    p = ExperimentsPanel(session)
+    qtbot.addWidget(p)
+    yield p
+    session.shutdown()
+
+
+def _choose(panel, key):
+    panel.choice.setCurrentIndex(panel.choice.findData(key))
+    assert panel.key == key
+
+
+def test_quick_frequency_response(qtbot, panel):
+    _choose(panel, "freqresp")
+    panel.set_params("freqresp", start_hz=294_500, stop_hz=295_300, step_hz=100, direction="up")
+    assert panel.start_button.isEnabled(), panel.form_error.text()
+    partials = []
+    panel.start()
+    panel.job.partial.connect(lambda s: partials.append(s))
+    with qtbot.waitSignal(panel.job.succeeded, timeout=60000):
+        pass
+    res = panel.result
+    assert res.status == "completed"
+    assert partials  # the plot grew while the sweep ran
+    curve = res.curves[0]
+    assert len(curve.freq_hz) == 9
+    peak = int(np.argmax(curve.amplitude_v))
+    assert curve.freq_hz[peak] == pytest.approx(294_900, abs=150)  # the free resonance
+    # the plot shows the measured curve, the table the results, the run file exists
+    items = panel.plot.getPlotItem().listDataItems()
+    assert items and items[0].getData()[0].size == 9
+    rows = {panel.table.item(r, 0).text(): panel.table.item(r, 1).text() for r in range(panel.table.rowCount())}
+    assert rows["status"] == "completed"
+    run = open_run(res.run_path)
+    assert run.complete and run.results["procedure"]["status"] == "completed"
+    np.testing.assert_allclose(run.tables["curve0"]["amplitude_v"], curve.amplitude_v)
+    assert str(res.run_path) in panel.run_label.text()
+    assert panel.progress.bar.value() == 1000
+
+
+def test_entries_refused_at_the_field(qtbot, panel):
+    _choose(panel, "tune")
+    panel.set_params("tune", span_hz=400_000)  # wider than the nominal frequency
+    assert not panel.start_button.isEnabled()
+    field = panel.param_forms["tune"].fields["span_hz"]
+    assert field.is_marked() and "span < nominal_hz" in field.error_text()
+    panel.set_params("tune", span_hz=20_000, sweep_drive_v=20.0)  # above the 10 V output
+    assert panel.param_forms["tune"].fields["sweep_drive_v"].is_marked()
+    panel.set_params("tune", sweep_drive_v=0.01)
+    assert panel.start_button.isEnabled()
+    _choose(panel, "freqresp")
+    panel.set_params("freqresp", B_values=(0.0, 500.0))  # A(1+B) above the output limit
+    assert not panel.start_button.isEnabled()
+    _choose(panel, "series")  # needs a Z loop (from the approach)
+    assert not panel.start_button.isEnabled() and "approach" in panel.form_error.text()
+
+
+def test_closing_during_an_experiment_keeps_the_run_file_and_holds_z(qtbot, tmp_path):
+    session = Session.open("sim", runs_dir=tmp_path / "runs")  # wall clock, as the GUI runs
+    panels = (("z", "afm_lab.ui.z_panel:ZPanel"), ("experiments", "afm_lab.ui.experiments_panel:ExperimentsPanel"))
+    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=panels)
+    qtbot.addWidget(w)
+    w.show()
+    z = w.show_panel("z")
+    z.start_loop()
+    loop = session.zloop
+    qtbot.waitUntil(lambda: loop.ticks >= 3, timeout=5000)
+    exp = w.show_panel("experiments")
+    _choose(exp, "freqresp")
+    exp.set_params("freqresp", start_hz=290_000, stop_hz=300_000, step_hz=100)  # a long sweep
+    exp.start()
+    qtbot.waitUntil(lambda: exp.progress.bar.value() > 0, timeout=30000)
+    assert exp.job.is_running()
+    rig = session.rig
+    w.close()
+    files = sorted((tmp_path / "runs").glob("freqresp-*.h5"))
+    assert len(files) == 1
+    run = open_run(files[0])
+    assert run.complete and run.results["procedure"]["status"] == "cancelled"
+    assert run.results["procedure"]["safe_state"]["zloop"] == "stopped, Z held"
+    assert not loop.running and not loop.controller.enabled
+    daq = rig.daq.wrapped if hasattr(rig.daq, "wrapped") else rig.daq
+    assert daq.output_v(rig.z_channel) == pytest.approx(loop.controller.last_output_v, abs=1e-3)
+    assert not list((tmp_path / "runs").glob(".*.part"))
