@@ -70,6 +70,20 @@ def test_run_for_covers_every_deadline_and_ends_the_clock_at_the_end():
     assert rep.ticks == 150
     np.testing.assert_allclose(np.diff(loop.history()["t_s"]), PERIOD, rtol=1e-9)
     assert set(loop.history()) == set(HISTORY_FIELDS)
+    last = loop.history(last_n=10)
+    assert len(last["t_s"]) == 10 and last["t_s"][-1] == loop.history()["t_s"][-1]
+    with pytest.raises(InputError):
+        loop.history(last_n=-1)
+
+
+def test_history_keeps_the_newest_ticks_when_full():
+    loop = ZLoop(make_rig(), history_max_ticks=5000)
+    loop.run_ticks(12_000)
+    h = loop.history()
+    assert 2500 <= len(h["t_s"]) <= 5000
+    assert h["t_s"][-1] == pytest.approx(11_999 * PERIOD)
+    np.testing.assert_allclose(np.diff(h["t_s"]), PERIOD, rtol=1e-9)
+    assert loop.report().ticks == 12_000
 
 
 def test_closed_loop_holds_the_setpoint_against_drift_and_open_loop_does_not():

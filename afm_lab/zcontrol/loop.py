@@ -85,9 +85,10 @@ class _History:
                 arr[i] = value
             self._n += 1
 
-    def copy(self) -> dict[str, np.ndarray]:
+    def copy(self, fields=HISTORY_FIELDS, last_n: int | None = None) -> dict[str, np.ndarray]:
         with self._lock:
-            return {name: arr[: self._n].copy() for name, arr in self._data.items()}
+            start = 0 if last_n is None else max(self._n - int(last_n), 0)
+            return {name: self._data[name][start : self._n].copy() for name in fields}
 
     def __len__(self) -> int:
         return self._n
@@ -214,6 +215,10 @@ class ZLoop:
     def set_step_v(self, step_v: float) -> None:
         """Set the total operator step (DAQ volts) from the next tick."""
         self.controller.set_step_v(step_v)
+
+    def set_reference_v(self, reference_v: float) -> None:
+        """Change the reference the filtered error is held at (V), from the next tick."""
+        self.controller.set_reference_v(reference_v)
 
     @property
     def z_resolution_nm(self) -> float:
@@ -344,13 +349,16 @@ class ZLoop:
             self._fault = self._fault or f"hold failed: {type(exc).__name__}: {exc}"
 
     # -- what happened ----------------------------------------------------------------
-    def history(self) -> dict[str, np.ndarray]:
-        """Copies of the per-tick arrays (``HISTORY_FIELDS``) for strip charts and files."""
-        return self._history.copy()
+    def history(self, last_n: int | None = None) -> dict[str, np.ndarray]:
+        """Copies of the per-tick arrays (``HISTORY_FIELDS``) for strip charts and files;
+        ``last_n`` limits them to the newest ticks (cheap to poll from a GUI timer)."""
+        if last_n is not None and not (int(last_n) == last_n and last_n >= 0):
+            raise InputError("last_n", last_n, "a whole number >= 0, or None")
+        return self._history.copy(last_n=last_n)
 
     def health(self) -> dict:
         """Timing health: ticks, period mean/p99, jitter p50/p99/max, overruns, compute."""
-        h = self._history.copy()
+        h = self._history.copy(("period_s", "jitter_s", "compute_s"))
         periods = h["period_s"][np.isfinite(h["period_s"])]
         jit = h["jitter_s"]
         return {
