@@ -166,7 +166,8 @@ def test_a_daq_fault_stops_the_loop_and_holds_z():
     loop._thread.join(5.0)
     rep = loop.stop()
     assert rep.ticks == 19
-    assert "AI read failed" in rep.fault
+    assert "AI read failed" in rep.fault and loop.fault == rep.fault
+    assert rep.settings["z_resolution_nm"] == z_resolution_nm()
     assert rig.daq.z_v == rep.last_output_v
     with pytest.raises(InstrumentError):  # run_for raises it in the caller's thread
         ZLoop(make_rig(on_read=fail)).run_for(5.0)

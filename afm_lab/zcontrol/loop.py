@@ -233,6 +233,11 @@ class ZLoop:
     def ticks(self) -> int:
         return self._ticks
 
+    @property
+    def fault(self) -> str | None:
+        """Why the loop stopped on its own (an instrument error), else None."""
+        return self._fault
+
     # -- running --------------------------------------------------------------------------
     def start(self, enabled: bool = True) -> None:
         """Run the loop in its own thread until ``stop()``."""
@@ -399,5 +404,6 @@ class ZLoop:
             last_output_v=self.controller.last_output_v,
             saturated_ticks=int(np.count_nonzero(h["saturated"])),
             fault=self._fault,
-            settings=self.controller.settings(),
+            settings={**self.controller.settings(), "z_resolution_nm": z_resolution_nm(),
+                      "error_channel": self._ai, "z_channel": self._ao},
         )
