@@ -1,7 +1,79 @@
-"""Subcommands of afm-lab registered by this module (see cli/main.py)."""
+"""``afm-lab serve-sim``: the virtual AFM as a benchtop AWG and oscilloscope on raw SCPI
+sockets (loopback only unless ``--allow-remote``), in wall-clock time, until Ctrl-C or
+SIGTERM; both stop cleanly (exit status 0).
+
+``--json`` prints one JSON object on stdout once the servers listen: ``host``,
+``awg_port``, ``scope_port``, ``resources`` (``generator``, ``digitizer``: VISA resource
+strings for ``[rig.generator]`` / ``[rig.digitizer]`` with ``backend = "visa"``).
+Port 0 picks a free port (the JSON / the stderr line tell which).
+"""
 
 from __future__ import annotations
 
+import signal
+import sys
+import threading
+
+from afm_lab.cli.common import emit_json
+from afm_lab.config.limits import SCPI
+
+
+def _serve_sim(args) -> int:
+    from afm_lab.clock import WallClock
+    from afm_lab.config.settings import load_rig_settings, plant_config_from
+    from afm_lab.errors import InputError
+    from afm_lab.sim.scpi.server import SimInstrumentServers, check_host
+    from afm_lab.sim.virtual_afm import VirtualAFM
+
+    check_host(args.host, args.allow_remote)
+    for field, port in (("awg_port", args.awg_port), ("scope_port", args.scope_port)):
+        if not 0 <= port <= 65535:
+            raise InputError(field, port, "0 .. 65535 (0: any free port)")
+    if args.awg_port == args.scope_port and args.awg_port != 0:
+        raise InputError("scope_port", args.scope_port, "a port other than --awg-port")
+    if args.duration_s is not None and not args.duration_s >= 0:
+        raise InputError("duration_s", args.duration_s, ">= 0")
+    overrides = dict(load_rig_settings(args.config).plant) if args.config else {}
+    if args.demo:
+        overrides["demo"] = True
+    plant = VirtualAFM(plant_config_from(overrides, args.seed), WallClock())
+    stop = threading.Event()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    servers = SimInstrumentServers(plant, args.host, args.awg_port, args.scope_port, args.allow_remote)
+    try:
+        servers.start()
+        res = servers.resources
+        sys.stderr.write(f"afm-lab serve-sim: AWG {res['generator']}, scope {res['digitizer']} "
+                         "(Ctrl-C or SIGTERM stops)\n")
+        sys.stderr.flush()
+        if args.json:
+            emit_json({"host": args.host, "awg_port": servers.awg_server.port,
+                       "scope_port": servers.scope_server.port, "resources": res})
+        stop.wait(args.duration_s)
+    finally:
+        servers.stop()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    sys.stderr.write("afm-lab serve-sim: stopped\n")
+    return 0
+
 
 def register(sub) -> None:
-    """Add this module's subcommands to the afm-lab parser."""
+    """Add ``serve-sim`` to the afm-lab parser."""
+    p = sub.add_parser("serve-sim", help="serve the virtual AFM as SCPI AWG + oscilloscope on loopback sockets")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; "
+                   "a non-loopback address needs --allow-remote)")
+    p.add_argument("--awg-port", type=int, default=SCPI.awg_port, help=f"AWG port (default {SCPI.awg_port})")
+    p.add_argument("--scope-port", type=int, default=SCPI.scope_port,
+                   help=f"oscilloscope port (default {SCPI.scope_port})")
+    p.add_argument("--allow-remote", action="store_true", help="allow binding a non-loopback address")
+    p.add_argument("--seed", type=int, default=0, help="seed of the virtual AFM's noise")
+    p.add_argument("--demo", action="store_true", help="imperfections on (noise, drift, quantization)")
+    p.add_argument("--config", default=None, help="TOML file whose [rig.plant] overrides the virtual AFM")
+    p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds "
+                   "(default: until Ctrl-C / SIGTERM)")
+    p.add_argument("--json", action="store_true", help="print one JSON object (ports, resources) when serving")
+    p.set_defaults(func=_serve_sim)

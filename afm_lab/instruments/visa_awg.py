@@ -1,0 +1,324 @@
+"""``WaveformGenerator`` over pyvisa for a Keysight 33500B-style benchtop AWG (SCPI on a
+raw socket, e.g. ``TCPIP::127.0.0.1::5025::SOCKET``; ``afm-lab serve-sim`` serves one).
+
+What a benchtop AWG cannot do that the PXI-5421 does, and what this backend does instead
+(``capabilities`` says so, so procedures and the drive panel never look at the type):
+
+* No phase-continuous switching between records. Selecting another waveform restarts
+  the output from that waveform's first sample: the drive jumps in phase and the
+  cantilever rings for about 8Q/omega0 (eq. 15). Procedures must wait for it to settle
+  after every switch (``DriveControl`` restarts and then waits for steady state).
+* No NI-FGEN scripts. The backend emulates the subset procedures use, in software:
+  ``write_script`` accepts burst scripts only (``afm_lab.drive.burst_script``: a
+  ``repeat forever`` of ``generate`` / ``repeat until scriptTriggerN`` + ``generate``);
+  ``initiate(script)`` outputs its first waveform; ``send_script_trigger(N)`` selects the
+  next waveform at once (a restart, not at the end of the record). Without a script,
+  "write next waveform, switch = select it": ``initiate(None)`` and a trigger output the
+  waveform written most recently.
+* One gain for everything (``VOLT`` is Vpp, so gain_v = Vpp / 2); the offset is kept 0.
+* No per-waveform delete in volatile memory: ``delete_waveform`` forgets the waveform at
+  once and frees the instrument's memory (``DATA:VOL:CLE`` and a re-upload of the kept
+  waveforms) as soon as the output is off.
+
+Every request is checked against ``AWG_33500B`` (samples in [-1, 1], at least 8 samples,
+memory, name rules, rate and amplitude ranges) and raises ``LimitExceeded`` before
+anything is sent; errors the instrument queues (``SYST:ERR?``) raise ``InstrumentError``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from afm_lab.config.limits import AWG_33500B, SCPI, FgenLimits
+from afm_lab.errors import LimitExceeded, NotConnected
+from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Generate, Repeat, Script, parse_scripts
+from afm_lab.instruments.base import GeneratorCapabilities
+from afm_lab.instruments.visa_common import ScpiSession
+from afm_lab.sim.scpi.awg import MIN_SAMPLE_RATE_HZ, valid_waveform_name
+
+DEFAULT_RESOURCE = f"TCPIP::127.0.0.1::{SCPI.awg_port}::SOCKET"
+
+
+def burst_sequence(script: Script) -> tuple[list[str], int | None]:
+    """(waveform names in play order, trigger index or None) of a burst-shaped script;
+    LimitExceeded for any other script (the benchtop emulation plays only these)."""
+    shape = ("burst scripts only: 'repeat forever' around 'generate NAME' or "
+             "'repeat until scriptTriggerN' + 'generate NAME' blocks")
+    body = script.body
+    if len(body) != 1 or not isinstance(body[0], Repeat) or not body[0].forever:
+        raise LimitExceeded("script", script.name, shape)
+    names: list[str] = []
+    triggers: set[int] = set()
+    for stmt in body[0].body:
+        if isinstance(stmt, Generate):
+            names.append(stmt.waveform)
+        elif (isinstance(stmt, Repeat) and stmt.until_trigger is not None and len(stmt.body) == 1
+              and isinstance(stmt.body[0], Generate)):
+            names.append(stmt.body[0].waveform)
+            triggers.add(stmt.until_trigger)
+        else:
+            raise LimitExceeded("script", script.name, shape)
+    if len(triggers) > 1:
+        raise LimitExceeded("script", script.name, "one script trigger for every block")
+    return names, (triggers.pop() if triggers else None)
+
+
+class VisaAwg:
+    """33500B-style AWG, channel 1. ``visa_library`` "" = pyvisa's default (falls back to
+    pyvisa-py), "@py" = pyvisa-py; ``reset`` sends ``*RST;*CLS`` and clears the
+    instrument's volatile waveforms on open; ``log(text)`` sees the SCPI traffic."""
+
+    capabilities = GeneratorCapabilities(
+        scripting=False,
+        phase_continuous_switching=False,
+        script_triggers=SCRIPT_TRIGGER_COUNT,
+        max_waveforms=SCPI.awg_max_waveforms,
+        notes=("benchtop AWG over VISA: switching restarts the output (phase jump; wait for "
+               "the cantilever to settle); no scripts: burst scripts are emulated in software "
+               "(a trigger selects the next waveform at once); without a script the waveform "
+               "written last is the one initiate/trigger selects"),
+    )
+
+    def __init__(self, resource: str = DEFAULT_RESOURCE, visa_library: str = "", timeout_s: float = 5.0,
+                 resource_manager=None, reset: bool = True, limits: FgenLimits = AWG_33500B, log=None) -> None:
+        self.resource = resource
+        self._limits = limits
+        self._io = ScpiSession(resource, visa_library, timeout_s, resource_manager, log)
+        try:
+            self.idn = self._io.query("*IDN?")
+            if reset:
+                self._io.write("*RST;*CLS")
+                self._io.write("FORM:BORD NORM;:SOUR1:DATA:VOL:CLE")
+            self._io.check("open")
+            self._fs = float(self._io.query("SOUR1:FUNC:ARB:SRAT?"))
+            self._gain_v = float(self._io.query("SOUR1:VOLT?")) / 2.0
+        except BaseException:
+            self._io.close()
+            raise
+        self._waves: dict[str, tuple[str, np.ndarray]] = {}  # lower name -> (name, int16 codes)
+        self._order: list[str] = []  # lower names, oldest written first
+        self._stale_samples = 0  # deleted here, still in the instrument's memory
+        self._scripts: dict[str, tuple[list[str], int | None]] = {}
+        self._sequence: list[str] | None = None  # script being emulated
+        self._seq_index = 0
+        self._seq_trigger: int | None = None
+
+    # ------------------------------------------------------------------ limits
+    def max_sample_rate_hz(self) -> float:
+        return self._limits.max_sample_rate_hz
+
+    def memory_samples(self) -> int:
+        return self._limits.memory_samples
+
+    def waveform_quantum_samples(self) -> int:
+        return self._limits.waveform_quantum_samples
+
+    def min_waveform_samples(self) -> int:
+        return self._limits.min_waveform_samples
+
+    def output_limit_v(self) -> float:
+        return self._limits.output_limit_v
+
+    def memory_used_samples(self) -> int:
+        """Samples of instrument memory taken (kept waveforms + deleted, not yet freed)."""
+        return sum(len(c) for _, c in self._waves.values()) + self._stale_samples
+
+    def _check_open(self) -> None:
+        if not self._io.is_open:
+            raise NotConnected(f"generator {self.resource!r} is closed")
+
+    # ------------------------------------------------------------------ configuration
+    def configure(self, sample_rate_hz: float, gain_v: float) -> None:
+        """Sample rate (Sa/s) and gain (peak volts of a full-scale sample = Vpp / 2)."""
+        self._check_open()
+        fs, gain = float(sample_rate_hz), float(gain_v)
+        if not (math.isfinite(fs) and MIN_SAMPLE_RATE_HZ <= fs <= self._limits.max_sample_rate_hz):
+            raise LimitExceeded("sample_rate_hz", sample_rate_hz,
+                                f"{MIN_SAMPLE_RATE_HZ:g} <= fs <= {self._limits.max_sample_rate_hz:g} Hz")
+        lo = SCPI.awg_min_vpp / 2.0
+        if not (math.isfinite(gain) and lo <= gain <= self._limits.output_limit_v):
+            raise LimitExceeded("gain_v", gain_v, f"{lo:g} <= gain <= {self._limits.output_limit_v:g} V "
+                                "(peak; the AWG sets Vpp = 2 gain)")
+        if self.is_running():
+            raise LimitExceeded("configure", "while generating", "abort the generation first")
+        self._io.write(f"SOUR1:VOLT:OFFS 0;:SOUR1:FUNC:ARB:SRAT {fs:.15g};:SOUR1:VOLT {2.0 * gain:.15g}")
+        self._io.check("configure")
+        self._fs, self._gain_v = fs, gain
+
+    def sample_rate_hz(self) -> float:
+        return self._fs
+
+    def gain_v(self) -> float:
+        return self._gain_v
+
+    # ------------------------------------------------------------------ waveforms
+    def write_waveform(self, name: str, samples_norm) -> None:
+        """Store a named waveform as int16 DAC codes (``DATA:ARB:DAC``, binary block)."""
+        self._check_open()
+        if not (isinstance(name, str) and valid_waveform_name(name)):
+            raise LimitExceeded("name", name, f"a letter, then letters, digits or _; at most "
+                                f"{SCPI.awg_name_max_chars} characters")
+        data = np.asarray(samples_norm, dtype=np.float64).ravel()
+        n = data.size
+        if n < self._limits.min_waveform_samples:
+            raise LimitExceeded("samples", n, f">= {self._limits.min_waveform_samples} samples")
+        if n % self._limits.waveform_quantum_samples:
+            raise LimitExceeded("samples", n, f"a multiple of {self._limits.waveform_quantum_samples} samples")
+        if not np.all(np.isfinite(data)) or np.max(np.abs(data)) > 1.0:
+            bad = float(np.nanmax(np.abs(np.where(np.isfinite(data), data, np.inf))))
+            raise LimitExceeded("samples_norm", bad, "every sample in [-1, 1] (normalized data)")
+        key = name.lower()
+        mem = self._limits.memory_samples
+        kept = sum(len(c) for k, (_, c) in self._waves.items() if k != key)
+        if kept + n > mem:
+            raise LimitExceeded("samples", n, f"memory: {mem - kept} samples free of {mem}")
+        if key not in self._waves and len(self._waves) >= SCPI.awg_max_waveforms:
+            raise LimitExceeded("waveforms", len(self._waves) + 1, f"<= {SCPI.awg_max_waveforms} stored")
+        playing = self.playing()
+        if key == (playing or "").lower():
+            raise LimitExceeded("name", name, "cannot overwrite the waveform being generated")
+        if kept + self._stale_samples + n > mem:
+            # Deleted waveforms stay in the instrument's memory until a clear.
+            if playing is not None:
+                raise LimitExceeded("samples", n, f"memory: {mem - kept - self._stale_samples} samples "
+                                    "free until the output is off (deleted waveforms are freed then)")
+            self._compact()
+        codes = np.round(data * SCPI.awg_dac_full_scale).astype(np.int16)
+        self._upload(name, codes)
+        self._waves[key] = (name, codes)
+        if key in self._order:
+            self._order.remove(key)
+        self._order.append(key)
+
+    def _upload(self, name: str, codes: np.ndarray) -> None:
+        self._io.write_block(f"SOUR1:DATA:ARB:DAC {name},", codes, datatype="h", big_endian=True)
+        self._io.check(f"write_waveform {name!r}")
+
+    def _compact(self) -> None:
+        """Free deleted waveforms' memory: clear the volatile memory, re-upload the rest."""
+        self._io.write("SOUR1:DATA:VOL:CLE")
+        self._io.check("clear waveform memory")
+        self._stale_samples = 0
+        for key in self._order:
+            name, codes = self._waves[key]
+            self._upload(name, codes)
+
+    def delete_waveform(self, name: str) -> None:
+        self._check_open()
+        key = name.lower() if isinstance(name, str) else name
+        if key not in self._waves:
+            raise LimitExceeded("name", name, f"a written waveform ({self.waveform_names()})")
+        if key == (self.playing() or "").lower():
+            raise LimitExceeded("name", name, "cannot delete the waveform being generated")
+        if self._sequence is not None and key in {n.lower() for n in self._sequence}:
+            raise LimitExceeded("name", name, "the running script uses this waveform")
+        self._stale_samples += len(self._waves.pop(key)[1])
+        self._order.remove(key)
+        if not self.is_running():
+            self._compact()
+
+    def waveform_names(self) -> list[str]:
+        return sorted(name for name, _ in self._waves.values())
+
+    # ------------------------------------------------------------------ scripts (emulated)
+    def write_script(self, text: str) -> None:
+        """Store burst scripts (see the module docstring); each may name only written
+        waveforms. LimitExceeded for other script shapes."""
+        self._check_open()
+        parsed = {}
+        for script in parse_scripts(text):
+            names, trigger = burst_sequence(script)
+            missing = sorted(n for n in names if n.lower() not in self._waves)
+            if missing:
+                raise LimitExceeded("script", script.name,
+                                    f"generates only written waveforms (not written: {', '.join(missing)})")
+            parsed[script.name] = (names, trigger)
+        self._scripts.update(parsed)
+
+    def script_names(self) -> list[str]:
+        return sorted(self._scripts)
+
+    # ------------------------------------------------------------------ run
+    def _select(self, name: str) -> None:
+        self._io.write(f"SOUR1:FUNC ARB;:SOUR1:FUNC:ARB {name};:OUTP1 ON")
+        self._io.check(f"output {name!r}")
+
+    def initiate(self, script_name: str | None = None) -> None:
+        """Output the script's first waveform (or, with no script, the waveform written
+        last) from its first sample."""
+        self._check_open()
+        if self.is_running():
+            raise LimitExceeded("initiate", "while generating", "abort the generation first")
+        if script_name is None and len(self._scripts) == 1:
+            script_name = next(iter(self._scripts))
+        if script_name is not None:
+            if script_name not in self._scripts:
+                raise LimitExceeded("script_name", script_name, f"a written script ({sorted(self._scripts)})")
+            names, trigger = self._scripts[script_name]
+            missing = sorted(n for n in names if n.lower() not in self._waves)
+            if missing:
+                raise LimitExceeded("script", script_name, f"waveforms deleted since: {', '.join(missing)}")
+            self._select(self._waves[names[0].lower()][0])
+            self._sequence, self._seq_index, self._seq_trigger = names, 0, trigger
+            return
+        if not self._order:
+            raise LimitExceeded("initiate", "no waveform", "write a waveform first")
+        self._select(self._waves[self._order[-1]][0])
+        self._sequence = None
+
+    def abort(self) -> None:
+        self._check_open()
+        self._io.write("OUTP1 OFF")
+        self._io.check("abort")
+        self._sequence = None
+        if self._stale_samples:
+            self._compact()
+
+    def send_script_trigger(self, index: int = 0) -> None:
+        """Switch now (restarting the output): to the script's next waveform, or without
+        a script to the waveform written last."""
+        self._check_open()
+        if isinstance(index, bool) or not (isinstance(index, int) and 0 <= index < SCRIPT_TRIGGER_COUNT):
+            raise LimitExceeded("index", index, f"0 <= index < {SCRIPT_TRIGGER_COUNT}")
+        if not self.is_running():
+            raise LimitExceeded("send_script_trigger", "stopped", "initiate the generation first")
+        if self._sequence is not None:
+            if self._seq_trigger is not None and index != self._seq_trigger:
+                return  # the script does not wait for this trigger (as on the card)
+            self._seq_index = (self._seq_index + 1) % len(self._sequence)
+            self._select(self._waves[self._sequence[self._seq_index].lower()][0])
+            return
+        self._select(self._waves[self._order[-1]][0])
+
+    def playing(self) -> str | None:
+        """Name of the waveform being output (asked from the instrument), None when off."""
+        self._check_open()
+        answer = self._io.query("OUTP1?;:SOUR1:FUNC:ARB?")
+        state, _, name = answer.partition(";")
+        if state.strip() not in ("1", "ON"):
+            return None
+        name = name.strip().strip('"')
+        entry = self._waves.get(name.lower())
+        return entry[0] if entry is not None else (name or None)
+
+    def is_running(self) -> bool:
+        self._check_open()
+        return self._io.query("OUTP1?").strip() in ("1", "ON")
+
+    def errors(self) -> list[str]:
+        """Drain the instrument's error queue (``SYST:ERR?`` entries)."""
+        self._check_open()
+        return self._io.errors()
+
+    def close(self) -> None:
+        """Switch the output off and close the session (idempotent)."""
+        if not self._io.is_open:
+            return
+        try:
+            self._io.write("OUTP1 OFF")
+        except Exception:  # noqa: BLE001 - closing must not fail on a dead link
+            pass
+        finally:
+            self._io.close()

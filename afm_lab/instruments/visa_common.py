@@ -1,0 +1,162 @@
+"""What the VISA backends share: opening a pyvisa session on a raw socket, translating
+pyvisa errors, and draining the instrument's SCPI error queue.
+
+pyvisa is imported lazily, so afm_lab works without it until a ``visa`` backend is
+chosen. The VISA library is ``visa_library`` if given (``"@py"`` is pyvisa-py), else
+pyvisa's default, falling back to pyvisa-py when no vendor VISA is installed.
+"""
+
+from __future__ import annotations
+
+from afm_lab.errors import InstrumentError, InstrumentTimeout, NotConnected
+
+#: Errors drained per check at most (an instrument's queue is 20-30 deep).
+_MAX_DRAIN = 64
+
+
+def _import_pyvisa():
+    try:
+        import pyvisa
+    except ImportError:
+        raise InstrumentError(
+            "the visa backend needs the Python packages pyvisa and pyvisa-py "
+            "(pip install pyvisa pyvisa-py), or run with --backend sim") from None
+    return pyvisa
+
+
+def open_resource(resource: str, visa_library: str = "", timeout_s: float = 5.0, resource_manager=None):
+    """(resource_manager, session) for ``resource`` with ``\\n`` read/write terminations
+    (raw SCPI sockets). Raises InstrumentError when it cannot connect.
+
+    The resource manager is never closed here: pyvisa shares one resource-manager
+    session between all its instances, so closing it would close the other backend's
+    session too; closing a backend closes only its own session."""
+    pyvisa = _import_pyvisa()
+    rm = resource_manager
+    if rm is None:
+        try:
+            rm = pyvisa.ResourceManager(visa_library) if visa_library else pyvisa.ResourceManager()
+        except (OSError, ValueError) as exc:
+            if visa_library:
+                raise InstrumentError(f"VISA library {visa_library!r} is not available: {exc}") from None
+            rm = pyvisa.ResourceManager("@py")
+    try:
+        session = rm.open_resource(resource, read_termination="\n", write_termination="\n",
+                                   timeout=int(round(timeout_s * 1000)))
+    except Exception as exc:  # noqa: BLE001 - pyvisa raises several types here
+        raise InstrumentError(f"cannot open VISA resource {resource!r}: {exc}") from None
+    return rm, session
+
+
+class ScpiSession:
+    """A pyvisa session with SCPI helpers that raise afm_lab errors.
+
+    ``write``/``query``/``query_block``/``write_block`` translate pyvisa's errors
+    (timeouts become ``InstrumentTimeout``, a lost connection ``InstrumentError``);
+    ``check`` reads ``SYST:ERR?`` until ``0`` and raises ``InstrumentError`` listing the
+    errors. ``log`` (if given) receives every line sent (``"> ..."``) and read (``"< ..."``).
+    """
+
+    def __init__(self, resource: str, visa_library: str = "", timeout_s: float = 5.0,
+                 resource_manager=None, log=None) -> None:
+        self.resource = resource
+        self._rm, self._session = open_resource(resource, visa_library, timeout_s, resource_manager)
+        self._log = log
+        self.timeout_s = float(timeout_s)
+
+    @property
+    def is_open(self) -> bool:
+        return self._session is not None
+
+    def _s(self):
+        if self._session is None:
+            raise NotConnected(f"VISA resource {self.resource!r} is closed")
+        return self._session
+
+    def _translate(self, exc: Exception, what: str) -> Exception:
+        pyvisa = _import_pyvisa()
+        if isinstance(exc, pyvisa.errors.VisaIOError) and exc.error_code == pyvisa.constants.StatusCode.error_timeout:
+            return InstrumentTimeout(f"{self.resource}: no answer to {what!r} within {self.timeout_s:g} s")
+        return InstrumentError(f"{self.resource}: {what!r} failed: {exc}")
+
+    def _note(self, text: str) -> None:
+        if self._log is not None:
+            self._log(text)
+
+    def set_timeout(self, timeout_s: float) -> None:
+        self._s().timeout = int(round(max(timeout_s, 0.001) * 1000))
+        self.timeout_s = float(timeout_s)
+
+    def write(self, command: str) -> None:
+        self._note("> " + command)
+        try:
+            self._s().write(command)
+        except (NotConnected, InstrumentError):
+            raise
+        except Exception as exc:  # noqa: BLE001
+            raise self._translate(exc, command) from None
+
+    def query(self, command: str) -> str:
+        self._note("> " + command)
+        try:
+            answer = self._s().query(command).strip()
+        except (NotConnected, InstrumentError):
+            raise
+        except Exception as exc:  # noqa: BLE001
+            raise self._translate(exc, command) from None
+        self._note("< " + answer)
+        return answer
+
+    def write_block(self, header: str, values, datatype: str, big_endian: bool) -> None:
+        """``header`` followed by an IEEE 488.2 definite-length block of ``values``."""
+        self._note(f"> {header}<block of {len(values)} {datatype}>")
+        try:
+            self._s().write_binary_values(header, values, datatype=datatype, is_big_endian=big_endian)
+        except (NotConnected, InstrumentError):
+            raise
+        except Exception as exc:  # noqa: BLE001
+            raise self._translate(exc, header) from None
+
+    def query_block(self, command: str, datatype: str, big_endian: bool):
+        """The definite-length block answering ``command`` as a numpy array."""
+        import numpy as np
+
+        self._note("> " + command)
+        try:
+            data = self._s().query_binary_values(command, datatype=datatype, is_big_endian=big_endian,
+                                                 container=np.array)
+        except (NotConnected, InstrumentError):
+            raise
+        except Exception as exc:  # noqa: BLE001
+            raise self._translate(exc, command) from None
+        self._note(f"< <block of {len(data)} {datatype}>")
+        return data
+
+    def errors(self) -> list[str]:
+        """Drain ``SYST:ERR?``; the entries other than ``0,...``."""
+        out = []
+        for _ in range(_MAX_DRAIN):
+            entry = self.query("SYST:ERR?")
+            code = entry.split(",", 1)[0].strip()
+            try:
+                if int(code) == 0:
+                    break
+            except ValueError:
+                out.append(entry)
+                break
+            out.append(entry)
+        return out
+
+    def check(self, what: str) -> None:
+        """Raise InstrumentError if the instrument queued errors (after ``what``)."""
+        errs = self.errors()
+        if errs:
+            raise InstrumentError(f"{self.resource}: {what} failed: {'; '.join(errs)}")
+
+    def close(self) -> None:
+        session, self._session = self._session, None
+        if session is not None:
+            try:
+                session.close()
+            except Exception:  # noqa: BLE001 - the connection may be gone already
+                pass
