@@ -204,3 +204,16 @@ def test_loop_checks_channels_period_and_narrows_limits_to_the_daq():
     assert loop.z_resolution_nm == z_resolution_nm()
     with pytest.raises(InputError):
         loop.run_for(float("nan"))
+
+
+def test_virtual_clock_runs_are_deterministic_in_the_thread_and_in_run_ticks():
+    direct = ZLoop(make_rig(drift_nm_per_s=0.2))
+    direct.run_ticks(3000)
+    threaded = ZLoop(make_rig(drift_nm_per_s=0.2))
+    threaded.start()
+    while threaded.ticks < 3000:
+        threading.Event().wait(0.001)
+    threaded.stop()
+    a, b = direct.history(), threaded.history()
+    for name in ("t_s", "deadline_s", "error_v", "filtered_error_v", "output_v", "jitter_s"):
+        np.testing.assert_array_equal(a[name], b[name][:3000])
