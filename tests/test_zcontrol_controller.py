@@ -300,3 +300,11 @@ def test_output_never_leaves_its_limits(actions, kp, ki, limits, tau, anti_windu
         out = ctl.tick(error_v).output_v
         assert lo <= out <= hi
         assert math.isfinite(out)
+
+
+def test_numpy_scalars_are_accepted_and_bools_refused():
+    ctl = ZController.from_pi(np.float32(0.1), np.int64(1), np.float64(PERIOD))
+    ctl.set_step_v(np.float64(0.01))
+    assert ctl.tick(np.float64(0.0)).output_v == pytest.approx(0.01)
+    with pytest.raises(InputError):
+        ZController.from_pi(True, 1.0)

@@ -142,8 +142,19 @@ def low_pass_zoh(tau_s: float, period_s: float) -> DiscreteSS:
     return discretize_zoh([1.0], [tau_s, 1.0], period_s)
 
 
+def _real(value) -> float | None:
+    """``value`` as a finite float (numpy scalars included), else None."""
+    if isinstance(value, bool):
+        return None
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
+
+
 def _check_period(period_s: float) -> None:
-    if not (isinstance(period_s, (int, float)) and math.isfinite(period_s) and period_s > 0):
+    if not ((_real(period_s) or 0.0) > 0):
         raise InputError("period_s", period_s, "a finite number of seconds > 0")
 
 
@@ -213,7 +224,7 @@ class ZController:
 
         The sign of the action is ``polarity`` (see the module docstring)."""
         for name, value in (("kp", kp), ("ki", ki)):
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            if _real(value) is None or value < 0:
                 raise InputError(name, value, "a finite number >= 0 (set the sign with polarity)")
         if kp == 0 and ki == 0:
             raise InputError("ki", ki, "kp and ki cannot both be 0")
@@ -244,7 +255,7 @@ class ZController:
 
     def set_reference_v(self, reference_v: float) -> None:
         """Reference the filtered error is compared with (V, default 0)."""
-        if not (isinstance(reference_v, (int, float)) and math.isfinite(reference_v)):
+        if _real(reference_v) is None:
             raise InputError("reference_v", reference_v, "a finite number of volts")
         with self._lock:
             self.reference_v = float(reference_v)
@@ -273,7 +284,7 @@ class ZController:
     def check_step_v(self, step_v: float) -> float:
         """Raise LimitExceeded unless ``step_v`` is a finite step within the output span."""
         span = self.output_limits_v[1] - self.output_limits_v[0]
-        if not (isinstance(step_v, (int, float)) and math.isfinite(step_v) and abs(step_v) <= span):
+        if _real(step_v) is None or abs(step_v) > span:
             raise LimitExceeded("step_v", step_v, f"|step| <= {span} V (the output span)")
         return float(step_v)
 
@@ -286,7 +297,7 @@ class ZController:
     def add_step_nm(self, dz_nm: float) -> float:
         """Add ``dz_nm`` of Z extension to the step (positive = sample towards the tip,
         gap smaller); returns the new step in volts. Applied at the next tick."""
-        if not (isinstance(dz_nm, (int, float)) and math.isfinite(dz_nm)):
+        if _real(dz_nm) is None:
             raise InputError("dz_nm", dz_nm, "a finite number of nm")
         with self._lock:
             base = self._step_v if self._pending_step_v is None else self._pending_step_v
