@@ -77,6 +77,95 @@ def _accel(x, v, f_drive, gap, fp, inv_q):
 
 
 @njit(cache=True, nogil=True)
+def _rk4(x, v, da, dm, db, gap, h_norm, fp, inv_q):
+    """One classical RK4 step with the drive at the start, middle and end of the step."""
+    half = 0.5 * h_norm
+    k1x = v
+    k1v = _accel(x, v, da, gap, fp, inv_q)
+    k2x = v + half * k1v
+    k2v = _accel(x + half * k1x, k2x, dm, gap, fp, inv_q)
+    k3x = v + half * k2v
+    k3v = _accel(x + half * k2x, k3x, dm, gap, fp, inv_q)
+    k4x = v + h_norm * k3v
+    k4v = _accel(x + h_norm * k3x, k4x, db, gap, fp, inv_q)
+    xb = x + (h_norm / 6.0) * (k1x + 2.0 * k2x + 2.0 * k3x + k4x)
+    vb = v + (h_norm / 6.0) * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+    return xb, vb
+
+
+@njit(cache=True, nogil=True)
+def settle_periods(state, drive, n_drive, hold_value, drive_scale, u0, du, m, max_periods,
+                   tol, confirm, h_norm, inv_q, gap0, gap_slope, fp, alpha_dc, alpha_ms,
+                   last_stats):
+    """Integrate whole drive periods of ``m`` steps of ``du`` samples from ``u0`` (a
+    position inside a record that repeats, so positions wrap modulo ``n_drive``) until
+    the state at the period boundary changes by less than ``tol`` (|dx| + |dv|) for
+    ``confirm`` periods in a row, or ``max_periods``. ``last_stats`` receives the
+    statistics of the last period. Returns the number of periods integrated, negative
+    when it stopped without settling.
+    """
+    x = state[0]
+    v = state[1]
+    dc = state[2]
+    ms = state[3]
+    calm = 0
+    step = 0
+    wrap = float(n_drive) if n_drive > 0 else 0.0
+    for period in range(max_periods):
+        x_start = x
+        v_start = v
+        n = 0.0
+        sx = 0.0
+        sxx = 0.0
+        xmax = -np.inf
+        xmin = np.inf
+        for j in range(m):
+            ua = u0 + (period * m + j) * du
+            if wrap > 0.0:
+                ua = ua - wrap * math.floor(ua / wrap)
+            gap = gap0 + gap_slope * (step + 0.5)
+            da = drive_scale * _drive_at(drive, n_drive, drive[0], hold_value, ua)
+            dm = drive_scale * _drive_at(drive, n_drive, drive[0], hold_value, ua + 0.5 * du)
+            db = drive_scale * _drive_at(drive, n_drive, drive[0], hold_value, ua + du)
+            x, v = _rk4(x, v, da, dm, db, gap, h_norm, fp, inv_q)
+            dc += alpha_dc * (x - dc)
+            ac = x - dc
+            ms += alpha_ms * (ac * ac - ms)
+            n += 1.0
+            sx += x
+            sxx += x * x
+            if x > xmax:
+                xmax = x
+            if x < xmin:
+                xmin = x
+            step += 1
+        last_stats[0] = n
+        last_stats[1] = sx
+        last_stats[2] = sxx
+        last_stats[3] = xmax
+        last_stats[4] = xmin
+        if not (math.isfinite(x) and math.isfinite(v)):
+            state[0] = x
+            state[1] = v
+            return -(period + 1)
+        if abs(x - x_start) + abs(v - v_start) < tol:
+            calm += 1
+        else:
+            calm = 0
+        if calm >= confirm:
+            state[0] = x
+            state[1] = v
+            state[2] = dc
+            state[3] = ms
+            return period + 1
+    state[0] = x
+    state[1] = v
+    state[2] = dc
+    state[3] = ms
+    return -max_periods
+
+
+@njit(cache=True, nogil=True)
 def integrate_stream(
     state,
     drive,
@@ -107,7 +196,9 @@ def integrate_stream(
 
     Outputs: record samples ``k`` in ``[out_first, out_count)`` sit at positions
     ``out_pos0 + k * out_dpos``; every one that falls inside the integrated span is written
-    (deflection, normalized, to ``out_x[k]``; drive sample value to ``out_drive[k]``).
+    (deflection, normalized, to ``out_x[k]``; drive sample value to ``out_drive[k]``;
+    an output array shorter than ``out_count`` is skipped, so a caller that needs only
+    one of them passes a 1-element array for the other).
     Returns the index of the first output not yet written.
     """
     x = state[0]
@@ -115,23 +206,13 @@ def integrate_stream(
     dc = state[2]
     ms = state[3]
     k = out_first
-    half = 0.5 * h_norm
     for step in range(n_steps):
         ua = u0 + step * du
         gap = gap0 + gap_slope * (step + 0.5)
         da = drive_scale * _drive_at(drive, n_drive, next_value, hold_value, ua)
         dm = drive_scale * _drive_at(drive, n_drive, next_value, hold_value, ua + 0.5 * du)
         db = drive_scale * _drive_at(drive, n_drive, next_value, hold_value, ua + du)
-        k1x = v
-        k1v = _accel(x, v, da, gap, fp, inv_q)
-        k2x = v + half * k1v
-        k2v = _accel(x + half * k1x, k2x, dm, gap, fp, inv_q)
-        k3x = v + half * k2v
-        k3v = _accel(x + half * k2x, k3x, dm, gap, fp, inv_q)
-        k4x = v + h_norm * k3v
-        k4v = _accel(x + h_norm * k3x, k4x, db, gap, fp, inv_q)
-        xb = x + (h_norm / 6.0) * (k1x + 2.0 * k2x + 2.0 * k3x + k4x)
-        vb = v + (h_norm / 6.0) * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+        xb, vb = _rk4(x, v, da, dm, db, gap, h_norm, fp, inv_q)
         ub = ua + du
         # Outputs inside (ua, ub] (the first one of a record may sit exactly at ua).
         while k < out_count:
@@ -149,8 +230,10 @@ def integrate_stream(
             h10 = th3 - 2.0 * th2 + th
             h01 = -2.0 * th3 + 3.0 * th2
             h11 = th3 - th2
-            out_x[k] = h00 * x + h10 * h_norm * v + h01 * xb + h11 * h_norm * vb
-            out_drive[k] = _drive_at(drive, n_drive, next_value, hold_value, pos)
+            if k < out_x.shape[0]:
+                out_x[k] = h00 * x + h10 * h_norm * v + h01 * xb + h11 * h_norm * vb
+            if k < out_drive.shape[0]:
+                out_drive[k] = _drive_at(drive, n_drive, next_value, hold_value, pos)
             k += 1
         x = xb
         v = vb

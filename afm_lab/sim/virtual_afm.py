@@ -12,7 +12,7 @@ Time stepping (multi-rate), and what it approximates:
   looping, a hold, or the generator off), the plant integrates whole drive periods from
   its current state ("head") until the state changes by less than ``settle_tol_norm``
   from one period to the next for ``settle_confirm_periods`` periods in a row (tapping
-  transients ring, so one calm period is not enough), then *skips* whole periods (the orbit is periodic, so the
+  transients ring, so one calm period is not enough), then *skips* whole periods (the
   state is carried over unchanged; the skip may be a fractional number of samples), and
   finally integrates ``tail_periods`` periods with the real, time-varying gap so drift and
   creep reach the state. The cantilever is never re-settled from scratch: a small Z change
@@ -85,8 +85,11 @@ class Capture:
         self.sample_rate_hz = float(sample_rate_hz)
         self.n_samples = int(n_samples)
         self.channel = channel
-        self.x_norm = np.zeros(self.n_samples)
-        self.drive_norm = np.zeros(self.n_samples)
+        # Only the channel's own quantity is kept (a 1-element array tells the kernel to
+        # skip the other one), so a 4 M-sample record costs two arrays, not three.
+        monitor = channel == DRIVE_MONITOR_CHANNEL
+        self.x_norm = np.zeros(1 if monitor else self.n_samples)
+        self.drive_norm = np.zeros(self.n_samples if monitor else 1)
         self.volts = np.zeros(self.n_samples)
         self.computed = 0  # samples integrated
         self.filled = 0  # samples converted to volts
@@ -560,6 +563,93 @@ class VirtualAFM:
             self._free(run, u, u_b)
             return
 
+    def _grid(self, run: _Run) -> tuple[int, float]:
+        """Steps per drive period and the step in samples (see ``_span``)."""
+        hs = self._omega0 / run.fs
+        m = max(1, int(math.ceil(run.period * hs / self.config.max_step_norm - 1e-9)))
+        return m, run.period / m
+
+    def _head_budget(self, run: _Run) -> int:
+        cfg = self.config
+        max_cycles = cfg.max_settle_cycles if cfg.max_settle_cycles is not None else 6 * self._q
+        return max(1, int(math.ceil(max_cycles * (run.fs / cfg.resonance_hz) / run.period)))
+
+    def _settle_kernel(self, run: _Run, state, u: float, max_periods: int, g0: float, g1: float,
+                       stats, confirm: int | None = None) -> int:
+        """Whole periods from grid position ``u`` until settled (compiled loop); the gap
+        moves linearly from g0 to g1 over ``max_periods``. Returns periods (< 0: not
+        settled)."""
+        cfg = self.config
+        m, grid = self._grid(run)
+        rec_pos = u - math.floor(u / run.record_len) * run.record_len if math.isfinite(run.record_len) else u
+        if run.samples is not None:
+            drive, n_drive = run.samples, len(run.samples)
+        else:
+            drive, n_drive = _EMPTY, 0
+        dt_step = grid / run.fs
+        n = sk.settle_periods(
+            state, drive, n_drive, run.hold_value, run.drive_scale, rec_pos, grid, m, int(max_periods),
+            cfg.settle_tol_norm, int(confirm or cfg.settle_confirm_periods), grid * self._omega0 / run.fs, self._inv_q,
+            g0, (g1 - g0) / (max_periods * m), self._fp,
+            -math.expm1(-dt_step / cfg.ac_coupling_tau_s), -math.expm1(-dt_step / cfg.rms_tau_s), stats)
+        if not (math.isfinite(state[0]) and math.isfinite(state[1])):
+            raise InstrumentError(
+                f"virtual AFM: integration diverged at gap {g0 * self._a0_nm:.3g} nm "
+                "(tip driven far into the sample)")
+        self.integrated_steps += abs(n) * m
+        return n
+
+    def _settle_head(self, run: _Run, state, u: float, max_periods: int, g0: float, g1: float,
+                     stats) -> int:
+        """Settle the orbit from grid position ``u``: whole periods, accelerated by
+        extrapolating the period map to its fixed point once the transient is small.
+
+        Near a stable periodic orbit the map from one period boundary to the next is
+        linear, s_k+1 - s* = M (s_k - s*), with M a 2x2 matrix (x, v). Three period
+        differences give M; a fourth must agree with M's prediction (within 10 %), so the
+        map is shown to be linear there, before the state jumps to the fixed point s*
+        (only a small jump is allowed). ``settle_confirm_periods`` calm periods must then
+        follow, else plain integration goes on: the result is the orbit plain integration
+        converges to. Returns periods integrated (< 0: not settled)."""
+        cfg = self.config
+        confirm = cfg.settle_confirm_periods
+        done = 0
+        chunk = 32
+
+        def gap_at(k):
+            return g0 + (g1 - g0) * min(k, max_periods) / max_periods
+
+        while max_periods - done >= 4 + confirm:
+            states = [state[:2].copy()]
+            for _k in range(4):
+                self._settle_kernel(run, state, u + done * run.period, 1, gap_at(done), gap_at(done + 1),
+                                    stats, confirm=10**9)
+                done += 1
+                states.append(state[:2].copy())
+            d = np.diff(np.array(states), axis=0)  # d[k] = s[k+1] - s[k]
+            size = np.abs(d[-1]).sum()
+            if cfg.settle_tol_norm <= size < 1e-3:
+                a = np.column_stack((d[0], d[1]))
+                if abs(np.linalg.det(a)) > 1e-300:
+                    m = np.column_stack((d[1], d[2])) @ np.linalg.inv(a)
+                    predicted = m @ d[2]
+                    lhs = np.eye(2) - m
+                    if (np.abs(predicted - d[3]).sum() < 0.1 * size and abs(np.linalg.det(lhs)) > 1e-12
+                            and np.all(np.abs(np.linalg.eigvals(m)) < 1.0)):
+                        fixed = np.linalg.solve(lhs, states[-1] - m @ states[-2])
+                        if np.abs(fixed - states[-1]).sum() < 1e-2:
+                            state[:2] = fixed
+            budget = min(confirm + chunk, max_periods - done)
+            n = self._settle_kernel(run, state, u + done * run.period, max(budget, 1),
+                                    gap_at(done), gap_at(done + budget), stats)
+            done += abs(n)
+            if n > 0:
+                return done
+        rest = max(max_periods - done, 1)
+        n = self._settle_kernel(run, state, u + done * run.period, rest, gap_at(done), g1, stats)
+        done += abs(n)
+        return done if n > 0 else -done
+
     def _free(self, run: _Run, u_a: float, u_b: float) -> None:
         """Integrate [u_a, u_b) with no digitizer window: head, skip, tail.
 
@@ -571,29 +661,23 @@ class VirtualAFM:
         cfg = self.config
         p = run.period
         tail = cfg.tail_periods
-        if u_b - u_a <= (tail + 2) * p:
+        m, grid = self._grid(run)
+        if u_b - u_a <= (tail + 3) * p:
             self._span(run, self._state, u_a, u_b, sk.new_stats())
             return
-        max_cycles = cfg.max_settle_cycles if cfg.max_settle_cycles is not None else 6 * self._q
-        head_max = max(1, int(math.ceil(max_cycles * (run.fs / cfg.resonance_hz) / p)))
-        shift_s = (u_b - u_a - (tail + 1) * p) / run.fs
-        u = u_a
-        converged = False
-        calm = 0
+        u = math.ceil(u_a / grid - 1e-7) * grid  # onto the period-locked step grid
+        if u > u_a + 1e-7:
+            self._span(run, self._state, u_a, u, sk.new_stats())
+        else:
+            u = u_a
+        head_max = min(self._head_budget(run), int((u_b - u) / p) - tail - 1)
         stats = sk.new_stats()
-        prev = self._state.copy()
-        for _ in range(head_max):
-            if u_b - u < (tail + 2) * p:
-                break
-            stats = sk.new_stats()
-            self._span(run, self._state, u, u + p, stats, gap_shift_s=shift_s)
-            u += p
-            dx = abs(self._state[sk.ST_X] - prev[sk.ST_X]) + abs(self._state[sk.ST_V] - prev[sk.ST_V])
-            prev = self._state.copy()
-            calm = calm + 1 if dx < cfg.settle_tol_norm else 0
-            if calm >= cfg.settle_confirm_periods:
-                converged = True
-                break
+        n = self._settle_head(
+            run, self._state, u, head_max,
+            *(self._gap_norm_at(run.t_origin_s + pos / run.fs + (u_b - u - (tail + 1) * p) / run.fs)
+              for pos in (u, u + head_max * p)),
+            stats)
+        u += abs(n) * p
         q = math.floor((u_b - u) / p) - tail
         if q > 0 and stats[sk.SS_N] > 0:
             # Over the skip the orbit (and so the converter's input) is that of the last
@@ -605,31 +689,18 @@ class VirtualAFM:
             st[sk.ST_MS] = _lowpass_ramp(st[sk.ST_MS], var0, 0.0, dt, cfg.rms_tau_s)
             u += q * p
             self.skipped_periods += q
-            if not converged:
+            if n < 0:
                 self.unsettled_skips += 1
         self._span(run, self._state, u, u_b, sk.new_stats())
 
     def _settle_copy(self, state, run: _Run, gap_norm: float, stats=None) -> bool:
         """Integrate whole periods on ``state`` (in place) at a frozen gap until settled."""
-        cfg = self.config
-        p = run.period
-        max_cycles = cfg.max_settle_cycles if cfg.max_settle_cycles is not None else 6 * self._q
-        head_max = max(2, int(math.ceil(max_cycles * (run.fs / cfg.resonance_hz) / p)))
+        st = sk.new_stats() if stats is None else stats
         u = self._pos_now(run)
-        prev = state.copy()
-        calm = 0
-        for _ in range(head_max):
-            st = sk.new_stats()
-            self._span(run, state, u, u + p, st, frozen_gap=gap_norm)
-            # Whole periods return to the same drive phase: keep the start position.
-            dx = abs(state[sk.ST_X] - prev[sk.ST_X]) + abs(state[sk.ST_V] - prev[sk.ST_V])
-            prev = state.copy()
-            if stats is not None:
-                stats[:] = st
-            calm = calm + 1 if dx < cfg.settle_tol_norm else 0
-            if calm >= cfg.settle_confirm_periods:
-                return True
-        return False
+        total = max(2, self._head_budget(run))
+        # Whole periods from u keep the drive phase of u: time does not move.
+        n = self._settle_head(run, state, u, total, gap_norm, gap_norm, st)
+        return n > 0
 
     def _span(self, run: _Run, state, u_a: float, u_b: float, stats, capture: Capture | None = None,
               frozen_gap: float | None = None, outputs=None, gap_shift_s: float = 0.0) -> None:
@@ -644,8 +715,7 @@ class VirtualAFM:
         fs = run.fs
         hs = self._omega0 / fs  # normalized time per sample
         cfg = self.config
-        m = max(1, int(math.ceil(run.period * hs / cfg.max_step_norm - 1e-9)))
-        grid = run.period / m
+        m, grid = self._grid(run)
         u = u_a
         k_first = capture.computed if capture is not None else 0
         while u < u_b - 1e-9:

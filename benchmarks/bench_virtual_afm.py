@@ -1,0 +1,114 @@
+"""Benchmark: the virtual AFM through the simulated instruments.
+
+Targets (issue 4): a 4 M-sample digitizer record at 25 MS/s (about 47 000 cantilever
+cycles) in under 1 s; advancing the plant by 30 ms (one Z-loop period, with drift and a
+small Z write each period) in under 3 ms of compute.
+
+Same-process references, so ratios compare between machines: the physics core's
+``SteadyStateSolver.run_periods`` over the same number of cycles (200 steps per period),
+and the same 30 ms advanced in 10 us syncs (short enough that nothing is skipped).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from afm_lab.config.limits import LAB, SCOPE_5122
+from afm_lab.drive import burst_script, design_biharmonic
+from afm_lab.instruments.rig import build_sim_rig
+from afm_lab.sim.drives import Drive
+from afm_lab.sim.steady import SteadyStateSolver
+from afm_lab.sim.virtual_afm import VirtualAFMConfig
+
+RECORD_TARGET_S = 1.0
+ADVANCE_TARGET_S = 3e-3
+N_RECORD = SCOPE_5122.max_record_samples
+FS_DIG = SCOPE_5122.default_sample_rate_hz
+
+
+def _rig(gen_fs: float, config: VirtualAFMConfig | None = None):
+    rig = build_sim_rig(config=config)
+    w = design_biharmonic(LAB.resonance_hz, 0.025, 0.0, sample_rate_hz=gen_fs,
+                          n_samples=LAB.drive_record_samples if gen_fs >= 1e8 else 250_000, name="A")
+    g = rig.generator
+    g.configure(w.sample_rate_hz, w.gain_v)
+    g.write_waveform("A", w.samples_norm)
+    g.write_script(burst_script(["A"]))
+    g.initiate()
+    rig.clock.advance(0.01)
+    rig.plant.sync()
+    return rig
+
+
+def bench_record(gen_fs: float) -> float:
+    rig = _rig(gen_fs)
+    s = rig.digitizer
+    s.configure_vertical(4.0)
+    s.configure_horizontal(FS_DIG, N_RECORD)
+    t = time.perf_counter()
+    s.initiate()
+    s.fetch(0, N_RECORD)
+    return time.perf_counter() - t
+
+
+def bench_advance(n_periods: int = 100) -> tuple[np.ndarray, float, float]:
+    cfg = VirtualAFMConfig(drift_nm_per_s=0.2, quantize=True)
+    rig = _rig(100e6, cfg)
+    plant = rig.plant
+    plant.engage(0.8 * plant.free_amplitude_nm)
+    plant.error_setpoint_v = plant.rms_amplitude_v()
+    z_v = 0.0
+    times = []
+    for _ in range(n_periods):
+        t = time.perf_counter()
+        rig.clock.advance(LAB.zloop_period_s)
+        err = rig.daq.read("ai0")
+        z_v += 0.02 * err  # gentle integral action: error < 0 (too close) retracts
+        rig.daq.write("ao0", z_v)
+        times.append(time.perf_counter() - t)
+    # Reference: the same 30 ms integrated in full (10 us syncs are never skipped).
+    t = time.perf_counter()
+    for _ in range(int(LAB.zloop_period_s / 1e-5)):
+        rig.clock.advance(1e-5)
+        plant.sync()
+    full_s = time.perf_counter() - t
+    return np.array(times), full_s, plant.amplitude_nm() / plant.free_amplitude_nm
+
+
+def reference_cycles(cycles: int) -> float:
+    solver = SteadyStateSolver(VirtualAFMConfig().model, Drive.single())
+    state = np.zeros(2)
+    solver.run_periods(state, 1.0, 5.0, 10)  # compile / warm
+    t = time.perf_counter()
+    solver.run_periods(state, 1.0, 5.0, cycles)
+    return time.perf_counter() - t
+
+
+def main() -> int:
+    bench_record(25e6)  # compile and warm the kernels
+    cycles = int(N_RECORD / FS_DIG * LAB.resonance_hz)
+    ok = True
+    ref_s = reference_cycles(cycles)
+    print(f"reference: physics-core run_periods over {cycles} cycles: {ref_s * 1e3:.1f} ms")
+    for gen_fs in (25e6, 100e6):
+        rec_s = bench_record(gen_fs)
+        ok &= rec_s < RECORD_TARGET_S
+        print(f"record {N_RECORD} samples at {FS_DIG / 1e6:g} MS/s ({cycles} cycles), generator "
+              f"{gen_fs / 1e6:g} MS/s: {rec_s * 1e3:.0f} ms (target < {RECORD_TARGET_S * 1e3:.0f} ms, "
+              f"{rec_s / ref_s:.2f} x reference)")
+    times, full_s, rel_amp = bench_advance()
+    mean_s, p99_s = times.mean(), np.quantile(times, 0.99)
+    ok &= p99_s < ADVANCE_TARGET_S
+    print(f"advance 30 ms (drift 0.2 nm/s, Z write each period, engaged at A/A0 = {rel_amp:.2f}): "
+          f"mean {mean_s * 1e3:.3f} ms, p99 {p99_s * 1e3:.3f} ms, max {times.max() * 1e3:.3f} ms "
+          f"(target < {ADVANCE_TARGET_S * 1e3:.0f} ms); full integration of 30 ms: "
+          f"{full_s * 1e3:.1f} ms ({full_s / mean_s:.0f} x slower)")
+    print("OK" if ok else "TARGET MISSED")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
