@@ -276,3 +276,50 @@ def test_positioner_and_closed_instruments(rig):
         rig.daq.read("ai0")
     with pytest.raises(NotConnected):
         rig.positioner.move_nm(1.0)
+
+
+def test_a_z_loop_thread_and_acquisitions_share_the_plant_safely():
+    import threading
+
+    rig = build_sim_rig()
+    _running(rig)
+    errors, reads = [], []
+
+    def zloop():
+        try:
+            z = 0.0
+            for _ in range(200):
+                rig.clock.sleep(0.03)
+                reads.append(rig.daq.read("ai0"))
+                z = -z + 1e-4
+                rig.daq.write("ao0", z)
+        except Exception as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    th = threading.Thread(target=zloop)
+    th.start()
+    s = rig.digitizer
+    s.configure_horizontal(25e6, 50_000)
+    records = []
+    for _ in range(5):
+        s.initiate()
+        records.append(s.fetch(0, 50_000, timeout_s=1.0))
+        assert s.acquisition_status() == "complete"
+    th.join(timeout=60)
+    assert not th.is_alive() and not errors
+    assert len(reads) == 200 and all(np.isfinite(reads))
+    assert all(np.all(np.isfinite(r)) and np.ptp(r) > 0.1 for r in records)
+    assert rig.plant.time_s == pytest.approx(rig.clock.now())
+
+
+def test_the_plant_runs_on_the_wall_clock_too():
+    import time
+
+    from afm_lab.clock import WallClock
+
+    rig = build_sim_rig(clock=WallClock())
+    _running(rig)
+    time.sleep(0.02)
+    v = rig.daq.read("ai0")
+    assert v > 0.1  # the cantilever rings up in real time (no setpoint: error = RMS)
+    assert rig.plant.time_s > 0.02
