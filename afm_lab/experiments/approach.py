@@ -231,8 +231,10 @@ class Approach(Procedure):
         # Fine: the amplitude has started to fall. 26 nm motor steps; each extension back
         # to the previous contact point uses fine probes and stops at the setpoint.
         ctx.report(0.7, f"approach: amplitude falling ({a_hit / a_free:.2f} of free); fine steps")
+        # Each fine step backs Z off by more than the step first, so even a coarse probe
+        # that overshot the setpoint is redone gently with fine probes.
         fine_probe = p.fine_probe_step_nm
-        stop = hit if a_hit <= setpoint_v else None
+        stop = None
         z_ref = z_hit
         while stop is None:
             if res.fine_steps >= p.max_fine_steps:
@@ -251,6 +253,8 @@ class Approach(Procedure):
         res.reference_v = res.error_stop_v + slope * (setpoint_v - res.stop_amplitude_v)
         loop = make_zloop(rig, self.z.z_v, res.reference_v, p.kp, p.ki, p.filter_tau_s)
         self.zloop = loop
+        ctx.use_loop(loop)
+        self.meter.clock = ctx.clock
         runner = LoopDriver(rig, loop)
         runner.advance(p.handover_s, check=ctx.check)
         res.engaged = True

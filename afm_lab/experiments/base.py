@@ -97,6 +97,13 @@ class Context:
         self.writer = writer
         self.clock = rig.clock
 
+    def use_loop(self, zloop) -> None:
+        """Wait through ``zloop`` from now on (its ticks run while the procedure waits on
+        a virtual clock; see ``zaxis.loop_clock``)."""
+        from afm_lab.experiments.zaxis import loop_clock
+
+        self.clock = loop_clock(self.rig, zloop)
+
     def check(self) -> None:
         """Raise ``Cancelled`` if the operator asked to stop."""
         if self.cancel.is_set():

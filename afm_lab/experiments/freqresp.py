@@ -11,8 +11,10 @@ first-harmonic (lock-in) amplitude and the thesis's half peak-to-peak per cycle
 
 Each sweep starts from rest (the drive is switched off and the cantilever rings down
 first), like the physics core's sweeps, so both see the same branch history. The drop
-(forward) and jump (reverse) frequencies use the physics core's branch criterion
-(``afm_lab.sim.studies.find_drop`` / ``find_jump``).
+(forward) and jump (reverse) frequencies use the physics core's amplitude criterion
+(a fall or rise between neighbouring points by more than
+``afm_lab.sim.studies.JUMP_FRACTION`` of the larger amplitude); the physics core also
+uses contact, which a measurement cannot see.
 """
 
 from __future__ import annotations
@@ -31,7 +33,25 @@ from afm_lab.experiments.base import Context, Procedure, ProcedureResult, requir
 from afm_lab.experiments.drive_control import DriveControl
 from afm_lab.experiments.measure import AmplitudeMeter
 from afm_lab.experiments.zaxis import LoopDriver, ZAxis
-from afm_lab.sim.studies import find_drop, find_jump
+from afm_lab.sim.studies import JUMP_FRACTION
+
+
+def drop_index(amplitudes, jump_fraction: float = JUMP_FRACTION) -> int | None:
+    """Index of the first point that fell below (1 - jump_fraction) of the one before."""
+    a = np.asarray(amplitudes, dtype=float)
+    for k in range(1, a.size):
+        if a[k] < (1.0 - jump_fraction) * a[k - 1]:
+            return k
+    return None
+
+
+def jump_index(amplitudes, jump_fraction: float = JUMP_FRACTION) -> int | None:
+    """Index of the first point whose predecessor is below (1 - jump_fraction) of it."""
+    a = np.asarray(amplitudes, dtype=float)
+    for k in range(1, a.size):
+        if a[k - 1] < (1.0 - jump_fraction) * a[k]:
+            return k
+    return None
 
 
 @dataclass
@@ -90,11 +110,11 @@ class FreqRespCurve:
     def find_branches(self) -> None:
         """Drop (up leg) and jump (down leg) frequencies by the physics core's criterion."""
         f, a = self.legs("up")
-        k = find_drop(f, a) if f.size > 1 else None
+        k = drop_index(a) if f.size > 1 else None
         self.drop_freq_hz = float(f[k]) if k is not None else None
         self.last_high_freq_hz = float(f[k - 1]) if k is not None else None
         f, a = self.legs("down")
-        k = find_jump(f, a) if f.size > 1 else None
+        k = jump_index(a) if f.size > 1 else None
         self.jump_freq_hz = float(f[k]) if k is not None else None
 
     def to_dict(self) -> dict:
@@ -165,8 +185,10 @@ class FreqResp(Procedure):
         peaks = [drive.design(p.stop_hz, p.drive_v, float(b)).peak_v for b in p.B_values]
         drive.gain_headroom = max(peaks) / min(peaks)
         guess = (p.free_amplitude_v or p.drive_v * LAB.drive_gain_nm_per_v / LAB.photodiode_nm_per_v)
+        if self.zloop is not None:
+            ctx.use_loop(self.zloop)
         self.meter = AmplitudeMeter(rig, p.digitizer_rate_hz, p.cycles_per_block, expected_peak_v=guess,
-                                    cancel=ctx.cancel)
+                                    cancel=ctx.cancel, clock=ctx.clock)
         z = ZAxis(rig, self.zloop)
         runner = LoopDriver(rig, self.zloop) if self.zloop is not None else None
         distances = list(p.setpoint_fractions) if p.setpoint_fractions is not None else [None]

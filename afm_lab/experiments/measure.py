@@ -69,8 +69,9 @@ class AmplitudeMeter:
     """
 
     def __init__(self, rig, sample_rate_hz: float, cycles: int = 200, expected_peak_v: float = 2.0,
-                 cancel=None) -> None:
+                 cancel=None, clock=None) -> None:
         self.rig = rig
+        self.clock = clock if clock is not None else rig.clock
         self.sample_rate_hz = float(sample_rate_hz)
         self.cycles = int(cycles)
         self.ranges = tuple(sorted(float(r) for r in rig.digitizer.vertical_ranges_vpp()))
@@ -88,7 +89,7 @@ class AmplitudeMeter:
         n = self.n_samples(freq_hz, cycles)
         while True:
             rec = acquire_record(self.rig.digitizer, sample_rate_hz=self.sample_rate_hz, record_samples=n,
-                                 vertical_range_vpp=self.range_vpp, clock=self.rig.clock, cancel=self.cancel,
+                                 vertical_range_vpp=self.range_vpp, clock=self.clock, cancel=self.cancel,
                                  poll_interval_s=max(n / self.sample_rate_hz / 4.0, 1e-5))
             self.records_taken += 1
             peak = float(np.max(np.abs(rec.volts))) if rec.n_samples else 0.0

@@ -32,13 +32,23 @@ from afm_lab.experiments.base import Context, Procedure, ProcedureResult, requir
 from afm_lab.experiments.drive_control import DriveControl
 from afm_lab.experiments.measure import AmplitudeMeter, choose_range_vpp
 from afm_lab.experiments.zaxis import LoopDriver, ZAxis
+from afm_lab.zcontrol import z_resolution_nm
 from afm_lab.instruments.base import Record
 
 
 @dataclass
 class SeriesParams:
     """Step-sensitivity series request. ``q`` converts B/Q to B (from tuning);
-    ``step_nm`` positive moves the sample towards the tip (the amplitude falls)."""
+    ``step_nm`` positive moves the sample towards the tip (the amplitude falls).
+
+    ``quantize_step`` rounds the step to a whole number of Z-chain codes (thesis eq. 16,
+    ``z_resolution_nm``): a step that is not a whole number of DAQ codes moves by one
+    code more or less depending on where the loop's output sits, which scatters the
+    changes by 1/6 for a 0.75 nm step. After a change of B the loop settles for at least
+    ``group_settle_s`` and until the amplitude moves by less than
+    ``group_settle_rel_tol`` per ``group_settle_s``, or by less than 1.5 Z codes' worth
+    of amplitude (the loop dithers between codes; ``photodiode_nm_per_v`` converts), at
+    most ``group_settle_max_s``."""
 
     freq_hz: float = LAB.resonance_hz
     drive_v: float = 0.025
@@ -49,8 +59,12 @@ class SeriesParams:
     window_cycles: int = LAB.step_window_cycles
     transient_cycles: int = 300
     margin_cycles: int = 100
-    group_settle_s: float = 6.0
+    group_settle_s: float = 3.0
+    group_settle_max_s: float = 40.0
+    group_settle_rel_tol: float = 1e-3
     repeat_settle_s: float = 0.3
+    quantize_step: bool = True
+    photodiode_nm_per_v: float = LAB.photodiode_nm_per_v
     digitizer_rate_hz: float = 10e6
     bandwidth_hz: float | None = None
     save_records: bool = True
@@ -109,6 +123,9 @@ class Series(Procedure):
         require(p.window_cycles >= 10, "window_cycles", p.window_cycles, ">= 10")
         require(math.isfinite(p.step_nm) and p.step_nm != 0, "step_nm", p.step_nm, "a non-zero step in nm")
         require(p.q > 0, "q", p.q, "> 0")
+        if p.quantize_step:
+            require(abs(p.step_nm) >= z_resolution_nm() / 2, "step_nm", p.step_nm,
+                    f"at least half a Z code ({z_resolution_nm():.4g} nm)")
         drive = DriveControl(rig)
         for bq in p.b_over_q:
             drive.design(p.freq_hz, p.drive_v, float(bq) * p.q)
@@ -119,6 +136,36 @@ class Series(Procedure):
 
     def partial_result(self) -> SeriesResult:
         return self._res
+
+    @property
+    def records(self) -> list[tuple[str, Record, dict]]:
+        """The step records taken: (name, Record, meta)."""
+        return list(self._records)
+
+    def actual_step_nm(self) -> float:
+        """The step applied: ``step_nm``, or the nearest whole number of Z codes."""
+        p = self.params
+        if not p.quantize_step:
+            return float(p.step_nm)
+        lsb = z_resolution_nm()
+        return round(p.step_nm / lsb) * lsb
+
+    def _settle_group(self, ctx: Context, runner: LoopDriver, meter: AmplitudeMeter, f_hz: float):
+        """Run the loop until the amplitude is steady (see SeriesParams); returns the
+        last reading."""
+        p = self.params
+        runner.advance(p.group_settle_s, check=ctx.check)
+        prev = meter.read(f_hz)
+        waited = p.group_settle_s
+        code_v = 1.5 * z_resolution_nm() / p.photodiode_nm_per_v
+        while waited < p.group_settle_max_s:
+            runner.advance(p.group_settle_s, check=ctx.check)
+            waited += p.group_settle_s
+            cur = meter.read(f_hz)
+            if abs(cur.amplitude_v - prev.amplitude_v) <= max(p.group_settle_rel_tol * cur.amplitude_v, code_v):
+                return cur
+            prev = cur
+        return prev
 
     def _pre_cycles(self) -> int:
         return self.params.window_cycles + self.params.margin_cycles
@@ -159,7 +206,7 @@ class Series(Procedure):
         n_ticks = loop.ticks
         if runner.threaded:  # the loop thread ticks on its own: leave the "before" window first
             rig.clock.sleep(pre_s)
-        loop.step_nm(p.step_nm)
+        loop.step_nm(self.step_nm)
         t_end = t0 + n / p.digitizer_rate_hz
         if runner.threaded:
             while dig.acquisition_status() != "complete":
@@ -187,7 +234,7 @@ class Series(Procedure):
         p, res, rig = self.params, self._res, ctx.rig
         if self.zloop is None:
             raise InputError("zloop", None, "a Z loop holding the amplitude (run the approach first)")
-        res.step_nm = p.step_nm
+        res.step_nm = self.step_nm = self.actual_step_nm()
         runner = LoopDriver(rig, self.zloop)
         z = ZAxis(rig, self.zloop)
         drive = self.drive = DriveControl(rig)
@@ -195,7 +242,9 @@ class Series(Procedure):
         peaks = [drive.design(p.freq_hz, p.drive_v, b).peak_v for b in b_values]
         drive.gain_headroom = max(peaks) / peaks[0]
         guess = p.drive_v * LAB.drive_gain_nm_per_v / LAB.photodiode_nm_per_v
-        meter = AmplitudeMeter(rig, p.digitizer_rate_hz, 100, expected_peak_v=guess, cancel=ctx.cancel)
+        ctx.use_loop(self.zloop)
+        meter = AmplitudeMeter(rig, p.digitizer_rate_hz, 100, expected_peak_v=guess, cancel=ctx.cancel,
+                               clock=ctx.clock)
         plant = getattr(rig, "plant", None)
         total = len(b_values) * p.repeats
         k = 0
@@ -204,8 +253,7 @@ class Series(Procedure):
             wf = drive.set(p.freq_hz, p.drive_v, b, sleep=ctx.sleep)
             res.freq_hz = wf.freq_hz
             self.zloop.enable()
-            runner.advance(p.group_settle_s, check=ctx.check)
-            r = meter.read(wf.freq_hz)
+            r = self._settle_group(ctx, runner, meter, wf.freq_hz)
             range_vpp = choose_range_vpp(rig.digitizer.vertical_ranges_vpp(), r.amplitude_v * (1 + b / p.q), 1.5)
             for it in range(1, p.repeats + 1):
                 ctx.report(k / total, f"series B/Q={bq:g}: repeat {it}/{p.repeats}")
@@ -216,7 +264,7 @@ class Series(Procedure):
                 rec, t_step = self._acquire_step(ctx, runner, wf.freq_hz, range_vpp)
                 ana = analyze_record(rec, freq_hz=wf.freq_hz, bandwidth_hz=p.bandwidth_hz, step_time_s=t_step,
                                      window_cycles=p.window_cycles, settle_cycles=p.transient_cycles,
-                                     step_nm=p.step_nm)
+                                     step_nm=self.step_nm)
                 try:
                     detected = analyze_record(rec, freq_hz=wf.freq_hz, bandwidth_hz=p.bandwidth_hz,
                                               window_cycles=p.window_cycles,
@@ -229,7 +277,7 @@ class Series(Procedure):
                                           int(s.step.onset_cycle), int(detected), z.z_nm, gap))
                 if p.save_records:
                     self._records.append((f"bq{bq:g}_rep{it:02d}", rec,
-                                          {"b_over_q": float(bq), "B": b, "iteration": it, "step_nm": p.step_nm,
+                                          {"b_over_q": float(bq), "B": b, "iteration": it, "step_nm": self.step_nm,
                                            "step_time_s": t_step, "freq_hz": wf.freq_hz}))
                 z.note_loop_output(self.zloop)
                 k += 1

@@ -88,6 +88,40 @@ def make_zloop(rig, z_start_v: float, reference_v: float, kp: float | None = Non
     return ZLoop(rig, controller, filter_tau_s=filter_tau_s, reference_v=reference_v, initial_output_v=z_start_v)
 
 
+class LoopClock:
+    """The rig's virtual clock seen through a Z loop: waiting runs the loop's ticks
+    (``ZLoop.run_for``) instead of jumping over them, as the loop thread would tick on
+    real hardware while a procedure waits. Only for a virtual clock and a loop that is not
+    running in its own thread."""
+
+    is_virtual = True
+
+    def __init__(self, clock, zloop: ZLoop) -> None:
+        self._clock = clock
+        self.zloop = zloop
+
+    def now(self) -> float:
+        return self._clock.now()
+
+    def sleep_until(self, t_s: float) -> None:
+        dt = t_s - self._clock.now()
+        if dt > 0:
+            self.zloop.run_for(dt)
+
+    def sleep(self, dt_s: float) -> None:
+        if dt_s > 0:
+            self.zloop.run_for(dt_s)
+
+
+def loop_clock(rig, zloop):
+    """The clock a procedure should wait on while ``zloop`` is in control: a
+    ``LoopClock`` on a virtual clock, the rig's own clock otherwise (the loop thread then
+    ticks by itself)."""
+    if zloop is not None and getattr(rig.clock, "is_virtual", False) and not zloop.running:
+        return LoopClock(rig.clock, zloop)
+    return rig.clock
+
+
 class LoopDriver:
     """Lets rig time pass with ``zloop`` in control (see the module docstring).
 

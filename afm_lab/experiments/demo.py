@@ -1,0 +1,219 @@
+"""The headless demo: the whole study against the virtual AFM, in virtual time, with
+noise and drift on and a fixed seed.
+
+tune -> calibrate -> approach -> frequency response (B = 0 and one bi-harmonic B) ->
+step-sensitivity series for B/Q in {0, 0.05, 0.1, 0.15} -> report (``report.html`` with
+PNG figures and ``summary.json`` in the output directory, one run file per procedure in
+``DIR/runs``).
+
+``quick`` shrinks the sweeps and repeats for tests (< 1 min); the full demo keeps the
+thesis's 15 repeats and 1000-cycle windows (< 5 min on a 2-core machine).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from afm_lab.config.limits import LAB
+from afm_lab.errors import InputError
+from afm_lab.experiments.approach import Approach, ApproachParams
+from afm_lab.experiments.base import STATUS_COMPLETED, Progress, as_progress, make_safe
+from afm_lab.experiments.calibrate import Calibrate, CalibrateParams
+from afm_lab.experiments.freqresp import FreqResp, FreqRespParams
+from afm_lab.experiments.series import Series, SeriesParams
+from afm_lab.experiments.tune import Tune, TuneParams
+
+#: B/Q of the step-sensitivity series (thesis Table 4.4's settings).
+SERIES_B_OVER_Q = (0.0, 0.05, 0.1, 0.15)
+#: The bi-harmonic B of the frequency-response comparison: a small B, as in Figure 4.11,
+#: whose drop frequency stays inside the sweep.
+FREQRESP_B = 2.0
+#: Nominal resonance entered for tuning (the cantilever box's range centre, section 3.3.2).
+TUNE_NOMINAL_HZ = 300e3
+
+
+@dataclass
+class DemoSettings:
+    """Everything the demo varies between quick and full."""
+
+    quick: bool = False
+    seed: int = 0
+    target_free_amplitude_nm: float = 24.0
+    setpoint_fraction: float = 0.8
+    freqresp_start_hz: float = 290e3
+    freqresp_stop_hz: float = 366e3
+    freqresp_step_hz: float = 200.0
+    freqresp_acquire_cycles: int = 300
+    series_repeats: int = LAB.step_repeats
+    series_window_cycles: int = LAB.step_window_cycles
+    series_step_nm: float = 0.75
+    tune_coarse_points: int = 31
+    tune_fine_points: int = 31
+
+    @classmethod
+    def for_mode(cls, quick: bool, seed: int = 0) -> "DemoSettings":
+        if not quick:
+            return cls(quick=False, seed=seed)
+        return cls(quick=True, seed=seed, freqresp_step_hz=1000.0, freqresp_acquire_cycles=150,
+                   series_repeats=4, series_window_cycles=400, tune_coarse_points=15, tune_fine_points=15)
+
+
+@dataclass
+class DemoResult:
+    """Results of every stage, the run files and the report's paths."""
+
+    out_dir: str
+    status: str = STATUS_COMPLETED
+    message: str = ""
+    settings: dict = field(default_factory=dict)
+    results: dict = field(default_factory=dict)  # stage -> ProcedureResult
+    run_files: list = field(default_factory=list)
+    report_html: str | None = None
+    summary_json: str | None = None
+    summary: dict = field(default_factory=dict)
+    elapsed_s: float = 0.0
+    rig_time_s: float = 0.0
+    #: Live objects for the report (not serialized): the series' step records and the loop.
+    series_records: list = field(default_factory=list, repr=False)
+    zloop: object = field(default=None, repr=False)
+
+
+def demo_rig(seed: int = 0):
+    """The demo's virtual AFM: imperfections on (``demo_config``), virtual clock, and the
+    physics core's integration step (``IntegrationSettings.steps_per_period``) so the
+    frequency response can be compared with the core's sweep: at the plant's default
+    80 steps per period the drop frequencies come out 1-6 kHz low."""
+    from afm_lab.instruments.rig import build_sim_rig
+    from afm_lab.sim.steady import IntegrationSettings
+    from afm_lab.sim.virtual_afm_config import demo_config
+
+    steps = IntegrationSettings().steps_per_period
+    return build_sim_rig(config=demo_config(seed=seed, max_step_norm=2.0 * math.pi / steps))
+
+
+def run_demo(out_dir: str | Path, quick: bool = False, seed: int = 0, progress=None,
+             cancel: threading.Event | None = None, rig=None, write_report: bool = True) -> DemoResult:
+    """Run the whole demo into ``out_dir`` (must not hold a previous demo's report).
+
+    ``progress(fraction, status)`` receives overall progress; ``cancel`` stops it at the
+    next cancel point (the rig is left safe, the run files written so far are valid).
+    Returns a ``DemoResult``; raises InputError for an unusable ``out_dir``.
+    """
+    out = Path(out_dir)
+    if (out / "summary.json").exists() or (out / "report.html").exists():
+        raise InputError("out", str(out), "a directory without a previous demo report", "refusing to overwrite")
+    runs = out / "runs"
+    runs.mkdir(parents=True, exist_ok=True)
+    s = DemoSettings.for_mode(quick, seed)
+    prog = as_progress(progress)
+    cancel = cancel if cancel is not None else threading.Event()
+    rig = rig if rig is not None else demo_rig(seed)
+    t0 = time.perf_counter()
+    rig_t0 = rig.clock.now()
+    demo = DemoResult(out_dir=str(out), settings=dict(s.__dict__))
+    shares = {"tune": (0.0, 0.06), "calibrate": (0.06, 0.12), "approach": (0.12, 0.18),
+              "freqresp": (0.18, 0.48), "series": (0.48, 0.95)}
+    zloop = None
+
+    def stage(name: str, proc, **kw):
+        lo, hi = shares[name]
+        path = runs / f"{len(demo.results) + 1:02d}_{name}.h5"
+        res = proc.run(rig, progress=prog.sub(lo, hi), cancel=cancel, run_path=path, **kw)
+        demo.results[name] = res
+        if res.run_path:
+            demo.run_files.append(res.run_path)
+        if res.status != STATUS_COMPLETED:
+            demo.status, demo.message = res.status, f"{name}: {res.message}"
+        return res
+
+    try:
+        tune = stage("tune", Tune(TuneParams(nominal_hz=TUNE_NOMINAL_HZ, span_hz=30e3,
+                                             coarse_points=s.tune_coarse_points, fine_points=s.tune_fine_points,
+                                             target_free_amplitude_nm=s.target_free_amplitude_nm)))
+        if tune.completed:
+            cal = stage("calibrate", Calibrate(CalibrateParams(freq_hz=tune.f0_hz, drive_v=tune.drive_v)))
+        if demo.status == STATUS_COMPLETED:
+            # Tuning converted nm to volts with the lab's nominal factor; now that the
+            # factor is calibrated, scale the drive to the requested free amplitude.
+            factor = cal.conversion_nm_per_v
+            drive_v = tune.drive_v * s.target_free_amplitude_nm / (cal.free_amplitude_v * factor)
+            demo.settings["drive_v"] = drive_v
+            demo.settings["photodiode_nm_per_v"] = factor
+            appr = stage("approach", Approach(ApproachParams(freq_hz=tune.f0_hz, drive_v=drive_v,
+                                                             setpoint_fraction=s.setpoint_fraction,
+                                                             photodiode_nm_per_v=factor)))
+            zloop = getattr(appr, "zloop", None)
+        if demo.status == STATUS_COMPLETED:
+            err_slope = (appr.error_free_v - appr.error_stop_v) / (appr.free_amplitude_v - appr.stop_amplitude_v)
+            stage("freqresp", FreqResp(FreqRespParams(
+                start_hz=s.freqresp_start_hz, stop_hz=s.freqresp_stop_hz, step_hz=s.freqresp_step_hz,
+                direction="up", drive_v=drive_v, B_values=(0.0, FREQRESP_B),
+                setpoint_fractions=(s.setpoint_fraction,), reference_hz=tune.f0_hz,
+                free_amplitude_v=appr.free_amplitude_v, error_per_amplitude=err_slope,
+                acquire_cycles=s.freqresp_acquire_cycles)), zloop=zloop)
+        if demo.status == STATUS_COMPLETED:
+            series = Series(SeriesParams(
+                freq_hz=tune.f0_hz, drive_v=drive_v, q=tune.q, b_over_q=SERIES_B_OVER_Q,
+                repeats=s.series_repeats, step_nm=s.series_step_nm, window_cycles=s.series_window_cycles,
+                photodiode_nm_per_v=factor, save_records=True))
+            stage("series", series, zloop=zloop)
+            demo.series_records = series.records
+    finally:
+        if demo.status != STATUS_COMPLETED or cancel.is_set():
+            make_safe(rig, zloop)
+    demo.zloop = zloop
+    demo.elapsed_s = time.perf_counter() - t0
+    demo.rig_time_s = rig.clock.now() - rig_t0
+    if write_report:
+        from afm_lab.experiments.report import write_report as _write
+
+        prog(0.96, "report: figures")
+        demo.report_html, demo.summary_json, demo.summary = _write(out, demo, rig)
+        demo.elapsed_s = time.perf_counter() - t0
+        # elapsed_s in the summary includes the report itself
+        demo.summary["elapsed_s"] = demo.elapsed_s
+        Path(demo.summary_json).write_text(json.dumps(demo.summary, indent=2, default=_json_default))
+    prog(1.0, "demo done" if demo.status == STATUS_COMPLETED else f"demo {demo.status}")
+    return demo
+
+
+def _json_default(obj):
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    raise TypeError(type(obj).__name__)
+
+
+def terminal_progress(stream=None, min_interval_s: float = 0.5):
+    """A progress callback for the terminal: one line per stage change or at most every
+    ``min_interval_s`` wall seconds, with the elapsed time and an estimate of the rest."""
+    import sys
+
+    out = stream if stream is not None else sys.stderr
+    state = {"last_t": -1e9, "last_stage": None, "t0": time.perf_counter()}
+
+    def report(fraction: float, status: str = "") -> None:
+        now = time.perf_counter()
+        stage = status.split(":")[0].split(" ")[0]
+        if stage == state["last_stage"] and now - state["last_t"] < min_interval_s and fraction < 1.0:
+            return
+        state["last_t"], state["last_stage"] = now, stage
+        elapsed = now - state["t0"]
+        eta = f", ~{elapsed * (1 - fraction) / fraction:4.0f} s left" if fraction > 0.02 else ""
+        out.write(f"[{100 * fraction:5.1f}%] {elapsed:5.1f} s{eta}  {status}\n")
+        out.flush()
+
+    return report
+
+
+__all__ = ["DemoResult", "DemoSettings", "Progress", "demo_rig", "run_demo", "terminal_progress"]

@@ -1,0 +1,368 @@
+"""The demo's report: ``DIR/report.html`` with PNG figures (matplotlib, Agg) and
+``DIR/summary.json``.
+
+It shows the resonance found (sweep + fit), the force calibration (amplitude vs Z, the
+contact-region fit), the approach trace, the frequency-response curves (with the physics
+core's sweep for the same parameters overlaid when the rig is simulated: ground truth,
+never used for control), one step record, the sensitivity table with significance, and
+the run files written.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from afm_lab.experiments.tune import oscillator_amplitude  # noqa: E402
+
+#: Significance level for the sensitivity table (one-sided t-test vs B = 0).
+ALPHA = 0.05
+
+
+def _fmt(v, spec: str = ".4g") -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return format(v, spec)
+
+
+def _save(fig, path: Path) -> str:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path.name
+
+
+def fig_tune(res, path: Path) -> str:
+    f = np.array(res.freqs_hz)
+    a = np.array(res.amplitudes_v)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    ax.plot(f / 1e3, a, "o", ms=4, label="measured (lock-in, V)")
+    if math.isfinite(res.f0_hz):
+        ff = np.linspace(f.min(), f.max(), 600)
+        ax.plot(ff / 1e3, oscillator_amplitude(ff, res.f0_hz, res.q, res.peak_amplitude_v), "-",
+                label=f"fit: f0 = {res.f0_hz / 1e3:.3f} kHz, Q = {res.q:.1f}")
+        ax.axvline(res.f0_hz / 1e3, color="0.6", lw=0.8, ls="--")
+    ax.set_xlabel("drive frequency (kHz)")
+    ax.set_ylabel("photodiode amplitude (V)")
+    ax.set_title(f"Tuning (sweep drive {res.sweep_drive_v * 1e3:.1f} mV)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def fig_calibration(res, path: Path) -> str:
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    za, aa = np.array(res.z_approach_nm), np.array(res.amplitude_approach_v)
+    ax.plot(za, aa, ".-", ms=4, label="approach (extend)")
+    if res.z_retract_nm:
+        ax.plot(res.z_retract_nm, res.amplitude_retract_v, ".--", ms=3, label="retract")
+    if math.isfinite(res.slope_v_per_nm) and res.fit_z_nm:
+        zf = np.array(res.fit_z_nm)
+        zz = np.linspace(zf.min() - 3, zf.max() + 3, 50)
+        a_at = res.free_amplitude_v + res.slope_v_per_nm * (zz - res.contact_z_nm)
+        ax.plot(zz, a_at, "k-", lw=1.2,
+                label=f"contact fit: {res.slope_v_per_nm * 1e3:.2f} mV/nm -> {res.conversion_nm_per_v:.2f} nm/V")
+    ax.set_xlabel("Z piezo extension (nm, towards the sample)")
+    ax.set_ylabel("amplitude (V)")
+    ax.set_title("Force calibration (amplitude vs Z, cf. thesis Fig. 3.12)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def fig_approach(res, path: Path) -> str:
+    fig, ax1 = plt.subplots(figsize=(6.4, 4.0))
+    step = np.array(res.trace_step)
+    ax1.plot(step, np.array(res.trace_amplitude_v) / res.free_amplitude_v, ".", ms=3, color="C0")
+    ax1.axhline(res.setpoint_fraction, color="C3", ls="--", lw=0.8, label=f"requested {res.setpoint_fraction:g}")
+    ax1.set_xlabel("probe number")
+    ax1.set_ylabel("amplitude / free amplitude", color="C0")
+    ax1.set_ylim(0, 1.1)
+    ax2 = ax1.twinx()
+    ax2.plot(step, np.array(res.trace_positioner_nm), "-", color="C1", lw=1, label="coarse travel")
+    ax2.plot(step, np.array(res.trace_z_nm), "-", color="C2", lw=0.8, label="Z extension")
+    ax2.set_ylabel("nm")
+    lines = ax1.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
+    labels = ax1.get_legend_handles_labels()[1] + ax2.get_legend_handles_labels()[1]
+    ax1.legend(lines, labels, fontsize=8, loc="lower left")
+    ax1.set_title(f"Approach: {res.coarse_steps} coarse + {res.fine_steps} fine steps, "
+                  f"loop holds {res.loop_fraction:.3f} of free")
+    return _save(fig, path)
+
+
+def fig_freqresp(res, path: Path, core_curves: dict | None = None) -> str:
+    fig, ax = plt.subplots(figsize=(7.0, 4.4))
+    a_free = res.free_amplitude_v or 1.0
+    for i, c in enumerate(res.curves):
+        f = np.array(c.freq_hz)
+        a = np.array(c.amplitude_v) / a_free
+        ax.plot(f / 1e3, a, ".-", ms=3, lw=0.8, color=f"C{i}", label=f"measured {c.label}")
+        if c.drop_freq_hz:
+            ax.axvline(c.drop_freq_hz / 1e3, color=f"C{i}", ls=":", lw=1)
+        if core_curves and i in core_curves:
+            cf, ca, _ = core_curves[i]
+            ax.plot(cf / 1e3, ca, "--", lw=1.0, color=f"C{i}", alpha=0.7, label=f"physics core {c.label}")
+    ax.set_xlabel("drive frequency (kHz)")
+    ax.set_ylabel("amplitude / free amplitude (first harmonic)")
+    ax.set_title("Frequency response at a held distance (dotted: drop frequency)")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def fig_series(res, path: Path) -> str:
+    groups = res.changes_by_group()
+    labels = list(groups)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for i, lab in enumerate(labels):
+        v = np.array(groups[lab]) * 1e3
+        ax.plot(np.full(v.size, i) + np.linspace(-0.12, 0.12, v.size), v, "o", ms=3, alpha=0.6, color=f"C{i}")
+        if v.size >= 2:
+            half = 1.96 * v.std(ddof=1) / math.sqrt(v.size)
+            ax.errorbar(i + 0.25, v.mean(), yerr=half, fmt="s", color="k", ms=5, capsize=3)
+    ax.set_xticks(range(len(labels)), [f"B/Q={lab}" for lab in labels])
+    ax.set_ylabel(f"amplitude change for a {res.step_nm:g} nm step (mV)")
+    ax.set_title("Step sensitivity (squares: mean and 95 % interval)")
+    ax.grid(alpha=0.3, axis="y")
+    return _save(fig, path)
+
+
+def fig_step_record(record, meta: dict, path: Path, window_cycles: int, settle_cycles: int) -> str:
+    from afm_lab.analysis.record import analyze_record
+
+    ana = analyze_record(record, freq_hz=meta["freq_hz"], step_time_s=meta["step_time_s"],
+                         window_cycles=window_cycles, settle_cycles=settle_cycles)
+    t = ana.cycles.time_s * 1e3
+    a = ana.cycles.amplitude_v
+    s = ana.step
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    ax.plot(t, a, "-", lw=0.6, label="per-cycle amplitude (band-passed)")
+    for w, col, name in ((s.before, "C2", "before"), (s.after, "C3", "after")):
+        t0 = t[w.first_cycle]
+        t1 = t[min(w.first_cycle + w.n_cycles - 1, t.size - 1)]
+        ax.hlines(w.mean, t0, t1, colors=col, lw=2, label=f"{name}: {w.mean:.4f} V ({w.n_cycles} cycles)")
+    ax.axvline(t[s.step.onset_cycle], color="k", ls="--", lw=0.8, label="Z step")
+    ax.set_xlabel("time in record (ms)")
+    ax.set_ylabel("amplitude (V)")
+    ax.set_title(f"One step record: B/Q = {meta['b_over_q']:g}, step {meta['step_nm']:g} nm (cf. Fig. 4.10)")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def fig_zloop(zloop, path: Path) -> str:
+    h = zloop.history()
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(6.4, 4.4), sharex=True)
+    t = h["t_s"]
+    ax1.plot(t, h["error_v"], lw=0.5, label="error")
+    ax1.plot(t, h["filtered_error_v"], lw=1.0, label="filtered")
+    ax1.axhline(zloop.controller.reference_v, color="k", lw=0.6, ls="--", label="reference")
+    ax1.set_ylabel("error signal (V)")
+    ax1.legend(fontsize=7)
+    ax2.plot(t, h["output_v"] * zloop.controller.nm_per_v, lw=0.8, color="C2")
+    ax2.set_ylabel("Z command (nm)")
+    ax2.set_xlabel("rig time (s)")
+    ax1.set_title(f"Z loop: {zloop.ticks} ticks of {zloop.period_s * 1e3:.0f} ms")
+    return _save(fig, path)
+
+
+def physics_core_curves(freq_result, tune, rig) -> dict:
+    """The physics core's forward sweep for each measured curve, at the true gap of the
+    simulated plant (ground truth), normalized by the free amplitude of the drive."""
+    from afm_lab.sim.studies import amplitude_sweep
+
+    plant = getattr(rig, "plant", None)
+    if plant is None:
+        return {}
+    cfg = plant.config
+    out = {}
+    for i, c in enumerate(freq_result.curves):
+        if c.gap_nm_true is None or not c.freq_hz:
+            continue
+        a_free_nm = freq_result.free_amplitude_v * cfg.photodiode_nm_per_v
+        model = cfg.model.with_(free_amplitude_nm=a_free_nm, q=cfg.q_value)
+        f, _ = c.legs("up")
+        if f.size < 2:
+            continue
+        sw = amplitude_sweep(model, f / cfg.resonance_hz, c.gap_nm_true / a_free_nm, B=c.B)
+        out[i] = (f, sw.amplitude_h1, None if sw.drop_beta is None else sw.drop_beta * cfg.resonance_hz)
+    return out
+
+
+def _table(rows: list[list[str]], header: list[str]) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def build_summary(demo, core_curves: dict) -> dict:
+    """The JSON summary of a demo run (every number the report shows)."""
+    r = demo.results
+    out = {"status": demo.status, "message": demo.message, "settings": demo.settings,
+           "elapsed_s": demo.elapsed_s, "rig_time_s": demo.rig_time_s, "run_files": list(demo.run_files)}
+    if "tune" in r:
+        t = r["tune"]
+        out["resonance"] = {"f0_hz": t.f0_hz, "q": t.q, "f0_stderr_hz": t.f0_stderr_hz, "q_stderr": t.q_stderr,
+                            "max_reading_hz": t.max_reading_hz, "drive_v": t.drive_v,
+                            "free_amplitude_nm": t.free_amplitude_nm, "status": t.status}
+    if "calibrate" in r:
+        c = r["calibrate"]
+        out["calibration"] = {"conversion_nm_per_v": c.conversion_nm_per_v, "slope_v_per_nm": c.slope_v_per_nm,
+                              "fit_r2": c.fit_r2, "fit_points": c.fit_points,
+                              "free_amplitude_v": c.free_amplitude_v, "free_amplitude_nm": c.free_amplitude_nm,
+                              "status": c.status}
+    if "approach" in r:
+        a = r["approach"]
+        out["approach"] = {"engaged": a.engaged, "coarse_steps": a.coarse_steps, "fine_steps": a.fine_steps,
+                           "positioner_travel_nm": a.positioner_travel_nm, "stop_fraction": a.stop_fraction,
+                           "loop_fraction": a.loop_fraction, "setpoint_fraction": a.setpoint_fraction,
+                           "status": a.status}
+    if "freqresp" in r:
+        fr = r["freqresp"]
+        curves = []
+        for i, c in enumerate(fr.curves):
+            entry = {"label": c.label, "B": c.B, "setpoint_fraction": c.setpoint_fraction,
+                     "gap_nm_true": c.gap_nm_true, "drop_freq_hz": c.drop_freq_hz,
+                     "last_high_freq_hz": c.last_high_freq_hz, "points": len(c.freq_hz),
+                     "all_converged": bool(all(c.converged)) if c.converged else None,
+                     "freq_hz": c.freq_hz, "amplitude_norm": (np.array(c.amplitude_v) / fr.free_amplitude_v).tolist()}
+            if i in core_curves:
+                f, a, drop_hz = core_curves[i]
+                meas = np.array(c.legs("up")[1]) / fr.free_amplitude_v
+                entry["core_amplitude_norm"] = a.tolist()
+                both_high = (meas > 0.3) & (a > 0.3)  # away from the drop itself
+                entry["max_abs_diff_vs_core_high_branch"] = float(np.max(np.abs(meas - a)[both_high])) if both_high.any() else None
+                entry["core_drop_freq_hz"] = drop_hz
+            curves.append(entry)
+        out["frequency_response"] = {"status": fr.status, "curves": curves}
+    if "series" in r:
+        s = r["series"]
+        groups = []
+        for g in s.groups:
+            p = g["p_welch"]
+            groups.append(dict(g, significant=(p is not None and p < ALPHA), probability_more_sensitive=(
+                None if g["p_student"] is None else 1.0 - g["p_student"])))
+        out["sensitivity"] = {"status": s.status, "step_nm": s.step_nm, "alpha": ALPHA, "groups": groups,
+                              "changes_v": s.changes_by_group()}
+    return out
+
+
+def write_report(out_dir: str | Path, demo, rig) -> tuple[str, str, dict]:
+    """Write figures, ``report.html`` and ``summary.json`` into ``out_dir``; returns
+    (html path, json path, summary dict)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    r = demo.results
+    figs: dict[str, str] = {}
+    core = {}
+    if "tune" in r and r["tune"].freqs_hz:
+        figs["tune"] = fig_tune(r["tune"], out / "tune.png")
+    if "calibrate" in r and r["calibrate"].z_approach_nm:
+        figs["calibration"] = fig_calibration(r["calibrate"], out / "calibration.png")
+    if "approach" in r and r["approach"].trace_step:
+        figs["approach"] = fig_approach(r["approach"], out / "approach.png")
+    if "freqresp" in r and r["freqresp"].curves:
+        core = physics_core_curves(r["freqresp"], r.get("tune"), rig)
+        figs["freqresp"] = fig_freqresp(r["freqresp"], out / "freqresp.png", core)
+    series_proc_records = getattr(demo, "series_records", None)
+    if "series" in r and r["series"].rows:
+        figs["series"] = fig_series(r["series"], out / "sensitivity.png")
+    if series_proc_records:
+        name, rec, meta = series_proc_records[-1]
+        s = demo.settings
+        figs["step"] = fig_step_record(rec, meta, out / "step_record.png", s["series_window_cycles"], 300)
+    zloop = getattr(demo, "zloop", None)
+    if zloop is not None and zloop.ticks:
+        figs["zloop"] = fig_zloop(zloop, out / "zloop.png")
+    summary = build_summary(demo, core)
+    summary["figures"] = figs
+    json_path = out / "summary.json"
+    json_path.write_text(json.dumps(summary, indent=2, default=_default))
+    html_path = out / "report.html"
+    html_path.write_text(_html(summary, figs))
+    return str(html_path), str(json_path), summary
+
+
+def _default(obj):
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    raise TypeError(type(obj).__name__)
+
+
+def _html(summary: dict, figs: dict) -> str:
+    parts = ["<!doctype html><html><head><meta charset='utf-8'><title>afm_lab demo report</title>",
+             "<style>body{font-family:sans-serif;max-width:960px;margin:auto;padding:1em}"
+             "table{border-collapse:collapse;margin:0.5em 0}td,th{border:1px solid #aaa;padding:3px 8px;"
+             "text-align:right}th{background:#eee}img{max-width:100%}.bad{color:#b00}</style></head><body>",
+             "<h1>afm_lab headless demo (virtual AFM)</h1>",
+             f"<p>Status: <b>{html.escape(summary['status'])}</b> {html.escape(summary.get('message', ''))}. "
+             f"Mode: {'quick' if summary['settings'].get('quick') else 'full'}, seed {summary['settings'].get('seed')}; "
+             f"{summary['rig_time_s']:.1f} s of rig (virtual) time in {summary['elapsed_s']:.1f} s of wall time. "
+             "Noise, drift, creep and quantization are on.</p>"]
+    if "resonance" in summary:
+        t = summary["resonance"]
+        parts.append("<h2>1. Tuning</h2>" + _table([[
+            _fmt(t["f0_hz"] / 1e3, ".4f"), _fmt(t["f0_stderr_hz"], ".2g"), _fmt(t["q"], ".2f"), _fmt(t["q_stderr"], ".2g"),
+            _fmt(t["drive_v"] * 1e3, ".3f"), _fmt(t["free_amplitude_nm"], ".2f")]],
+            ["f0 (kHz)", "+- (Hz)", "Q", "+-", "drive (mV)", "free amplitude (nm, nominal factor)"]))
+    if "tune" in figs:
+        parts.append(f"<img src='{figs['tune']}' alt='tuning sweep'>")
+    if "calibration" in summary:
+        c = summary["calibration"]
+        parts.append("<h2>2. Force calibration</h2>" + _table([[
+            _fmt(c["conversion_nm_per_v"], ".3f"), _fmt(c["slope_v_per_nm"] * 1e3, ".3f"), _fmt(c["fit_r2"], ".5f"),
+            str(c["fit_points"]), _fmt(c["free_amplitude_v"], ".4f"), _fmt(c["free_amplitude_nm"], ".2f")]],
+            ["factor (nm/V)", "slope (mV/nm)", "r^2", "points", "free amplitude (V)", "free amplitude (nm)"]))
+    if "calibration" in figs:
+        parts.append(f"<img src='{figs['calibration']}' alt='force calibration'>")
+    if "approach" in summary:
+        a = summary["approach"]
+        parts.append("<h2>3. Approach and hand-over to the Z loop</h2>" + _table([[
+            str(a["coarse_steps"]), str(a["fine_steps"]), _fmt(a["positioner_travel_nm"], ".0f"),
+            _fmt(a["stop_fraction"], ".3f"), _fmt(a["setpoint_fraction"], ".3f"), _fmt(a["loop_fraction"], ".4f")]],
+            ["coarse steps (250 nm)", "fine steps (26 nm)", "travel (nm)", "stopped at A/A0", "requested", "loop holds"]))
+    if "approach" in figs:
+        parts.append(f"<img src='{figs['approach']}' alt='approach'>")
+    if "frequency_response" in summary:
+        rows = []
+        for c in summary["frequency_response"]["curves"]:
+            rows.append([html.escape(c["label"]), _fmt(c["gap_nm_true"], ".2f"),
+                         _fmt(c["drop_freq_hz"] / 1e3 if c["drop_freq_hz"] else None, ".1f"),
+                         _fmt(c.get("core_drop_freq_hz", None) and c["core_drop_freq_hz"] / 1e3, ".1f"),
+                         _fmt(c.get("max_abs_diff_vs_core_high_branch"), ".3f"), str(c["points"])])
+        parts.append("<h2>4. Frequency response</h2>" + _table(
+            rows, ["curve", "true gap (nm)", "drop (kHz)", "physics core drop (kHz)", "max |A diff| vs core, high branch (A/A0)",
+                   "points"]))
+    if "freqresp" in figs:
+        parts.append(f"<img src='{figs['freqresp']}' alt='frequency response'>")
+    if "sensitivity" in summary:
+        s = summary["sensitivity"]
+        rows = []
+        for g in s["groups"]:
+            sig = "baseline" if g["p_welch"] is None else ("yes" if g["significant"] else "<span class='bad'>no</span>")
+            rows.append([html.escape(g["label"]), str(g["n"]), _fmt(g["mean"] * 1e3, ".4f"),
+                         _fmt(g["variance"] * 1e6, ".3g"), _fmt(g["change_percent"], ".1f"),
+                         _fmt(g["p_student"], ".2g"), _fmt(g["p_welch"], ".2g"),
+                         _fmt(g["probability_more_sensitive"], ".3f"), sig])
+        parts.append(f"<h2>5. Step sensitivity ({s['step_nm']:g} nm steps)</h2>" + _table(
+            rows, ["B/Q", "n", "mean change (mV)", "variance (mV^2)", "vs B=0 (%)", "p Student", "p Welch",
+                   "P(more sensitive)", f"significant (Welch, p < {s['alpha']:g})"]))
+    for key, alt in (("series", "sensitivity"), ("step", "step record"), ("zloop", "Z loop")):
+        if key in figs:
+            parts.append(f"<img src='{figs[key]}' alt='{alt}'>")
+    parts.append("<h2>Run files</h2><ul>" + "".join(
+        f"<li><code>{html.escape(str(p))}</code></li>" for p in summary["run_files"]) + "</ul>")
+    parts.append("<p>summary.json holds every number on this page.</p></body></html>")
+    return "\n".join(parts)
