@@ -9,7 +9,8 @@ command is -113; one that matches except for its suffix is -114.
 ``ScpiInstrument.execute(message)`` runs one program message unit by unit and returns
 the response bytes (units' answers joined by ``;``, a newline at the end), or ``b""``.
 Every error goes to the instrument's one error queue; a query that fails answers
-nothing (SCPI). A header without a leading colon after ``;`` is first tried relative to
+nothing (SCPI); after a command error (-1xx) the rest of the message is skipped, after
+an execution error (-2xx) the next unit still runs. A header without a leading colon after ``;`` is first tried relative to
 the previous command's path (SCPI compound headers), then from the root.
 
 Handlers run under ``lock`` (one command at a time per instrument, whichever client sent
@@ -299,6 +300,8 @@ class ScpiInstrument:
                 answer = self._run_unit(unit, path)
             except ScpiError as err:
                 self.errors.push(err)
+                if -199 <= err.code <= -100:
+                    break  # a command error discards the rest of the message (IEEE 488.2)
                 continue
             except Exception as exc:  # noqa: BLE001 - a bug must not take the instrument down
                 self.errors.push(ScpiError(-200, f"internal: {type(exc).__name__}: {exc}"[:200]))

@@ -82,7 +82,7 @@ class MessageFramer:
     def _drop_to_newline(self, code: int, detail: str, out: list) -> None:
         out.append(Fault(code, detail))
         self._discard = True
-        del self._buf[:]
+        del self._buf[:self._pos]  # the rest is searched for the next newline
         self._pos = 0
         self._reset_message()
 
