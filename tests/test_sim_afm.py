@@ -166,6 +166,8 @@ def test_period_skipping_matches_full_integration_after_a_z_step_with_drift():
 def test_engaged_amplitude_falls_when_the_sample_comes_closer():
     plant = _engaged(VirtualAFMConfig())
     a0 = plant.amplitude_nm()
+    assert a0 == pytest.approx(0.8 * plant.free_amplitude_nm, rel=1e-3)  # engage() hit its target
+    assert plant.gap_nm() < plant.free_amplitude_nm
     plant.set_z_command_v(2.5e-3)  # 1 nm closer
     plant.clock.advance(0.01)
     assert plant.amplitude_nm() == pytest.approx(a0 - 1.0, abs=0.15)  # slope ~1 in tapping
@@ -234,3 +236,25 @@ def test_integration_refuses_to_diverge_silently():
         plant.clock.advance(1e-3)
         plant.sync()
     assert "diverged" in str(info.value)
+
+
+def test_snapshot_is_plain_data_with_the_live_set_up():
+    import json
+
+    plant = VirtualAFM(VirtualAFMConfig(drift_nm_per_s=0.1, seed=5), VirtualClock())
+    plant.set_z_command_v(0.25)
+    plant.clock.advance(2.0)
+    snap = plant.snapshot()
+    json.dumps(snap)  # plain data for the run file
+    assert snap["config"]["seed"] == 5 and snap["config"]["q"] == 100.0
+    assert snap["z_command_v"] == 0.25 and snap["time_s"] == 2.0
+    assert snap["gap_nm"] == pytest.approx(1000.0 - 100.0 - 0.2)
+
+
+def test_rewritten_waveforms_are_not_kept_alive_by_the_period_cache():
+    plant = _driven(VirtualAFMConfig())
+    for k in range(10):
+        plant._gen.player._waveforms["A"] = _cosine(295 + k)  # a sweep rewriting its record
+        plant.clock.advance(2e-3)
+        plant.sync()
+    assert len(plant._period_cache) <= 4

@@ -49,6 +49,8 @@ from afm_lab.sim.fgen_player import FgenPlayer
 
 #: Longest kernel call, samples: the gap (drift, creep) is linear inside one call.
 _CHUNK_SAMPLES = 1 << 16
+#: Waveforms whose period is remembered (a sweep rewrites waveforms: keep few alive).
+_PERIOD_CACHE_SIZE = 4
 #: Relative size of a Fourier bin that counts as part of a waveform (finds the period).
 _BIN_THRESHOLD = 1e-4
 #: Digitizer channels of the virtual AFM.
@@ -176,6 +178,8 @@ class PlantStepper:
         cached = self._period_cache.get(id(samples))
         if cached is None or cached[0] is not samples:
             period = fundamental_period_samples(samples, res_samples(fs))
+            if len(self._period_cache) >= _PERIOD_CACHE_SIZE:  # never pin rewritten waveforms
+                self._period_cache.pop(next(iter(self._period_cache)))
             self._period_cache[id(samples)] = (samples, period)
         else:
             period = cached[1]

@@ -310,6 +310,23 @@ class VirtualAFM(PlantStepper):
             self.settle_now()
             return hi
 
+    def snapshot(self) -> dict:
+        """Settings snapshot for run files: the config plus the live set-up (gap, Z,
+        coarse position, drift rate, setpoint, plant time)."""
+        with self.lock:
+            self.sync()
+            return {
+                "config": self.config.as_dict(),
+                "time_s": self._t,
+                "gap_nm": self._gap_nm_at(self._t),
+                "z_command_v": self._z_cmd_v,
+                "z_extension_nm": self._piezo_nm() + self._creep_at(self._t),
+                "coarse_nm": self._coarse_nm,
+                "drift_nm_per_s": self._drift_rate,
+                "error_setpoint_v": self.error_setpoint_v,
+                "surface": {"kind": self._surface.kind, "lateral_nm": list(self._xy_nm)},
+            }
+
     # ================================================================ generator side
     def start_generation(self, player: FgenPlayer, sample_rate_hz: float, gain_v: float) -> None:
         """The simulated generator starts playing ``player`` now."""
