@@ -103,3 +103,29 @@ def test_closing_during_an_experiment_keeps_the_run_file_and_holds_z(qtbot, tmp_
     daq = rig.daq.wrapped if hasattr(rig.daq, "wrapped") else rig.daq
     assert daq.output_v(rig.z_channel) == pytest.approx(loop.controller.last_output_v, abs=1e-3)
     assert not list((tmp_path / "runs").glob(".*.part"))
+
+
+def test_tune_results_carry_over_to_the_drive_and_the_next_procedures(qtbot, tmp_path):
+    session = Session.open("sim", runs_dir=tmp_path / "runs", clock=VirtualClock())
+    panels = (("drive", "afm_lab.ui.drive_panel:DrivePanel"),
+              ("experiments", "afm_lab.ui.experiments_panel:ExperimentsPanel"))
+    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=panels)
+    qtbot.addWidget(w)
+    exp = w.show_panel("experiments")
+    _choose(exp, "tune")
+    exp.set_params("tune", coarse_points=11, fine_points=9, nominal_hz=295_500)
+    exp.start()
+    with qtbot.waitSignal(exp.job.succeeded, timeout=60000):
+        pass
+    res = exp.result
+    assert res.status == "completed" and res.f0_hz == pytest.approx(294_900, rel=1e-3)
+    drive = w.panels["drive"]
+    assert float(drive.f["resonance_hz"].text()) == pytest.approx(res.f0_hz)
+    assert float(drive.f["Q"].text()) == pytest.approx(res.q)
+    assert float(drive.f["drive_v"].text()) == pytest.approx(res.drive_v)
+    assert "set by tune" in drive.playing_label.text()  # the drive panel follows the generator
+    approach = exp.param_forms["approach"].fields
+    assert float(approach["freq_hz"].text()) == pytest.approx(res.f0_hz)
+    assert float(approach["drive_v"].text()) == pytest.approx(res.drive_v)
+    assert float(exp.param_forms["series"].fields["q"].text()) == pytest.approx(res.q)
+    w.close()

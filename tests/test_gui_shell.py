@@ -129,6 +129,7 @@ def test_missing_backend_shows_message_and_simulation_hint(qtbot, tmp_path):
     assert "not connected" in window.backend_status.text()
     assert "--backend sim" in window.statusBar().currentMessage()
     assert not window.sim_button.isHidden()
+    assert not window.banner.isHidden() and "NI-FGEN" in window.banner_text.text()
     qtbot.waitUntil(lambda: window.dialog is not None, timeout=2000)
     assert "--backend sim" in window.dialog.text()
     window.dialog.close()

@@ -29,7 +29,6 @@ from PySide6.QtWidgets import (
     QLabel,
     QLineEdit,
     QPushButton,
-    QScrollArea,
     QSplitter,
     QVBoxLayout,
     QWidget,
@@ -43,7 +42,7 @@ from afm_lab.errors import InputError
 from afm_lab.instruments.base import Record
 from afm_lab.ui import plots
 from afm_lab.ui.fields import NumberField, ValidatedForm
-from afm_lab.ui.widgets import Panel, ProgressBox
+from afm_lab.ui.widgets import ColumnScroll, Panel, ProgressBox
 
 log = logging.getLogger("afm_lab.ui.acquisition")
 
@@ -52,6 +51,8 @@ DEFAULT_RECORD_SAMPLES = 1_000_000
 #: Cycles shown in the expanded view at first (the thesis's Figure 3.18 shows a few tens).
 EXPANDED_CYCLES = 30
 RECORD_NAME = "photodiode"
+#: Record of the screenshot demo (10 ms at 25 MS/s; shows hundreds of cycles).
+DEMO_RECORD_SAMPLES = 250_000
 
 
 @dataclass
@@ -202,12 +203,7 @@ class AcquisitionPanel(Panel):
         ll.addWidget(an_box)
         ll.addWidget(file_box)
         ll.addStretch(1)
-        scroll = QScrollArea(self)
-        scroll.setWidgetResizable(True)
-        scroll.setHorizontalScrollBarPolicy(Qt.ScrollBarAlwaysOff)
-        scroll.setFrameShape(QScrollArea.NoFrame)
-        scroll.setWidget(left)
-        scroll.setMinimumWidth(300)
+        scroll = ColumnScroll(left, self)
 
         # plots
         self.full_plot = plots.make_plot(self, "time since the record start", "photodiode", "s", "V",
@@ -508,6 +504,8 @@ class AcquisitionPanel(Panel):
         if demo and self.record is None:
             from PySide6.QtCore import QTimer
 
+            self.f["record_samples"].set_value(DEMO_RECORD_SAMPLES)  # a small file at close
+            self.form.revalidate()
             QTimer.singleShot(800, self.acquire)  # after the drive has started
 
     def shutdown(self) -> None:

@@ -52,6 +52,13 @@ def run_gui(backend: str | None = "sim", config_path: str | None = None, screens
     from PySide6.QtCore import QTimer
 
     app = ensure_app(offscreen=screenshot is not None)
+    tmp_settings = None
+    if screenshot is not None and settings_path is None:
+        # Screenshots show the defaults and leave the operator's saved state alone.
+        import tempfile
+
+        tmp_settings = tempfile.TemporaryDirectory(prefix="afm-lab-gui-")
+        settings_path = str(Path(tmp_settings.name) / "gui.ini")
     window = build_window(backend, config_path, settings_path, runs_dir)
     if size is not None:
         window.resize(*size)
@@ -79,4 +86,6 @@ def run_gui(backend: str | None = "sim", config_path: str | None = None, screens
         QTimer.singleShot(int(delay_s * 1000), finish)
     app.exec()
     window.shutdown()
+    if tmp_settings is not None:
+        tmp_settings.cleanup()
     return status["code"]

@@ -25,7 +25,6 @@ from PySide6.QtWidgets import (
     QHBoxLayout,
     QLabel,
     QPushButton,
-    QScrollArea,
     QSplitter,
     QTableWidget,
     QTableWidgetItem,
@@ -41,7 +40,7 @@ from afm_lab.errors import InputError
 from afm_lab.sim.params import CantileverModel
 from afm_lab.ui import plots
 from afm_lab.ui.fields import NumberField, ValidatedForm
-from afm_lab.ui.widgets import Panel, ProgressBox
+from afm_lab.ui.widgets import ColumnScroll, Panel, ProgressBox
 
 log = logging.getLogger("afm_lab.ui.drive")
 
@@ -261,13 +260,7 @@ class DrivePanel(Panel):
         self.right_splitter = right
         self.splitter = QSplitter(Qt.Horizontal, self)
         for col in (col1, col2):
-            scroll = QScrollArea(self)
-            scroll.setWidgetResizable(True)
-            scroll.setHorizontalScrollBarPolicy(Qt.ScrollBarAlwaysOff)
-            scroll.setFrameShape(QScrollArea.NoFrame)
-            scroll.setWidget(col)
-            scroll.setMinimumWidth(300)
-            self.splitter.addWidget(scroll)
+            self.splitter.addWidget(ColumnScroll(col, self))
         self.splitter.addWidget(right)
         self.splitter.setStretchFactor(2, 1)
         self.splitter.setSizes([330, 340, 700])
@@ -296,6 +289,8 @@ class DrivePanel(Panel):
         self._poll.timeout.connect(self._poll_generator)
         self._poll.start()
         session.rig_changed.connect(self._on_rig_changed)
+        session.drive_changed.connect(self._on_drive_set_elsewhere)
+        session.lab_values_changed.connect(self._on_lab_values)
         session.snapshot_sections["drive"] = self.snapshot
         self._on_mode()
         self.plan_form.revalidate()
@@ -482,8 +477,14 @@ class DrivePanel(Panel):
 
     @Slot()
     def _poll_generator(self) -> None:
-        """Follow the generator: when the queued slot plays, it becomes 'playing'."""
+        """Follow the generator: when the queued slot plays, it becomes 'playing'; when
+        something switched the drive off (a procedure's safe state), show it off."""
         if not self.session.connected or self.control is None or self._busy:
+            return
+        if self.playing is not None and not self.control.running:
+            self.playing = self.queued = None
+            self._queued_slot = None
+            self._refresh_labels()
             return
         if self.queued is not None and self._queued_slot is not None:
             try:
@@ -497,6 +498,35 @@ class DrivePanel(Panel):
                 self._queued_slot = None
                 self._refresh_labels()
                 self.status_message.emit(f"now playing: {self.playing.describe()}")
+
+    @Slot(object, str)
+    def _on_drive_set_elsewhere(self, dc, source: str) -> None:
+        """A procedure played its own drive: follow its DriveControl (slots, gain)."""
+        self.control = dc
+        self.queued, self._queued_slot = None, None
+        wf = dc.current if dc.running else None
+        if wf is None:
+            self.playing = None
+        else:
+            d = self.design
+            q = d.Q if d else _MODEL.q
+            gain = d.drive_gain_nm_per_v if d else LAB.drive_gain_nm_per_v
+            try:
+                f0 = float(self.f["resonance_hz"].value())
+            except InputError:
+                f0 = LAB.resonance_hz
+            self.playing = DriveDesign("biharmonic", wf, wf.freq_hz / f0, q, gain)
+        self._refresh_labels()
+        if self.playing is not None:
+            self.playing_label.setText(f"{self.playing.describe()} (set by {source})")
+
+    @Slot(dict)
+    def _on_lab_values(self, values: dict) -> None:
+        """Tuning results become the design entries (resonance, Q, drive, gain)."""
+        for key, value in values.items():
+            if key in self.f:
+                self.f[key].set_value(float(value))
+        self.form.revalidate()
 
     def _refresh_labels(self) -> None:
         self.playing_label.setText(self.playing.describe() if self.playing else "off")

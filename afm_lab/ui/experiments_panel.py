@@ -28,7 +28,6 @@ from PySide6.QtWidgets import (
     QHBoxLayout,
     QLabel,
     QPushButton,
-    QScrollArea,
     QSplitter,
     QStackedWidget,
     QTableWidget,
@@ -42,7 +41,7 @@ from afm_lab.errors import InputError
 from afm_lab.experiments.base import ProcedureResult
 from afm_lab.ui import plots
 from afm_lab.ui.fields import NumberField, ValidatedForm
-from afm_lab.ui.widgets import Panel, ProgressBox
+from afm_lab.ui.widgets import ColumnScroll, Panel, ProgressBox
 
 log = logging.getLogger("afm_lab.ui.experiments")
 
@@ -114,6 +113,17 @@ def _series_live(res) -> Series:
         groups.setdefault(r.b_over_q, []).append((r.iteration, r.change_v))
     return [(f"B/Q={bq:g}", _arr(i for i, _ in rows), _arr(c for _, c in rows), {"symbol": "o"})
             for bq, rows in groups.items()]
+
+
+#: Results that feed the entries of the next procedures: result field -> parameter names.
+CARRY_OVER = {
+    "tune": {"f0_hz": ("freq_hz", "reference_hz", "nominal_hz"), "drive_v": ("drive_v",), "q": ("q",)},
+    "calibrate": {"conversion_nm_per_v": ("photodiode_nm_per_v",)},
+    "approach": {"free_amplitude_v": ("free_amplitude_v",)},
+}
+#: Tune results for the Drive panel's entries.
+DRIVE_VALUES = {"f0_hz": ("freq_hz", "resonance_hz"), "q": ("Q",), "drive_v": ("drive_v",),
+                "drive_gain_nm_per_v": ("drive_gain_nm_per_v",)}
 
 
 EXPERIMENTS = (
@@ -256,12 +266,7 @@ class ExperimentsPanel(Panel):
                 log.error("experiment %s unavailable: %s", spec.key, exc)
                 continue
             form = ParamsForm(params_cls, self)
-            scroll = QScrollArea(self)
-            scroll.setWidgetResizable(True)
-            scroll.setHorizontalScrollBarPolicy(Qt.ScrollBarAlwaysOff)
-            scroll.setFrameShape(QScrollArea.NoFrame)
-            scroll.setWidget(form)
-            self.stack.addWidget(scroll)
+            self.stack.addWidget(ColumnScroll(form, self))
             self.choice.addItem(spec.title, spec.key)
             self.param_forms[spec.key] = form
             validator = ValidatedForm(form.fields, lambda v, k=spec.key: self._validate(k, v),
@@ -290,6 +295,7 @@ class ExperimentsPanel(Panel):
         self.plot = plots.make_plot(self, "", "")
         self.plot.setObjectName("experiment_plot")
         self.legend = plots.add_legend(self.plot)
+        self.legend.setVisible(False)
         for axis in ("bottom", "left"):
             self.plot.getAxis(axis).enableAutoSIPrefix(False)
         self.table = QTableWidget(0, 2, self)
@@ -424,9 +430,33 @@ class ExperimentsPanel(Panel):
         loop = getattr(res, "zloop", None)
         if loop is not None:
             self.session.set_zloop(loop)  # the approach's loop now holds the amplitude
+        drive = getattr(self.procedure, "drive", None)
+        if drive is not None:
+            self.session.drive_changed.emit(drive, key)
+        if res.status == "completed":
+            self._carry_over(key, res)
         self.status_message.emit(f"{key}: {res.status}" + (f" ({res.message})" if res.message else ""))
         if res.status != "completed":
             self.progress.status.setText(f"{res.status}: {res.message}")
+
+    def _carry_over(self, key: str, res) -> None:
+        """Measured values become the entries of the procedures that need them."""
+        updates: dict[str, float] = {}
+        for field_name, targets in CARRY_OVER.get(key, {}).items():
+            value = getattr(res, field_name, None)
+            if isinstance(value, (int, float)) and math.isfinite(value):
+                for t in targets:
+                    updates[t] = float(value)
+        for other, form in self.param_forms.items():
+            changed = {n: v for n, v in updates.items() if n in form.fields}
+            if changed:
+                self.set_params(other, **changed)
+        drive_values = {t: float(getattr(res, f)) for f, targets in DRIVE_VALUES.items() for t in targets
+                        if key == "tune" and isinstance(getattr(res, f, None), float) and math.isfinite(getattr(res, f))}
+        if drive_values:
+            self.session.lab_values_changed.emit(drive_values)
+        if updates:
+            log.info("%s results carried over: %s", key, {k: f"{v:.6g}" for k, v in updates.items()})
 
     def _failed(self, exc) -> None:
         if isinstance(exc, InputError):
@@ -437,6 +467,7 @@ class ExperimentsPanel(Panel):
     def _clear_plot(self) -> None:
         self.plot.clear()
         self.legend.clear()
+        self.legend.setVisible(False)
 
     @Slot(object)
     def _draw(self, series: Series) -> None:
@@ -450,6 +481,7 @@ class ExperimentsPanel(Panel):
             self.plot.plot(np.asarray(x[:n], float), np.asarray(y[:n], float),
                            pen=pen if style.get("line", True) else None, name=label, symbol=symbol,
                            symbolSize=6, symbolBrush=pen.color(), symbolPen=None)
+            self.legend.setVisible(True)
 
     def _fill_table(self, summary: dict) -> None:
         rows = []
@@ -469,6 +501,15 @@ class ExperimentsPanel(Panel):
             self.table.setItem(r, 0, QTableWidgetItem(k))
             self.table.setItem(r, 1, QTableWidgetItem(text))
         self.table.resizeColumnToContents(0)
+
+    def start_live(self, demo: bool = False) -> None:
+        """Screenshot mode: tune the virtual cantilever once the drive panel's demo has
+        acquired (the tune leaves the drive at the resonance it finds)."""
+        if demo and self.job is None:
+            from PySide6.QtCore import QTimer
+
+            self.choice.setCurrentIndex(self.choice.findData("tune"))
+            QTimer.singleShot(1500, self.start)
 
     def shutdown(self) -> None:
         """Procedures were cancelled by the window (they make the rig safe and finalize

@@ -15,12 +15,16 @@ from pathlib import Path
 from PySide6.QtCore import QSettings, Qt, QTimer, Slot
 from PySide6.QtGui import QCloseEvent
 from PySide6.QtWidgets import (
+    QApplication,
     QDockWidget,
+    QFrame,
+    QHBoxLayout,
     QLabel,
     QMainWindow,
     QMessageBox,
     QPushButton,
     QTabWidget,
+    QVBoxLayout,
     QWidget,
 )
 
@@ -62,7 +66,27 @@ class MainWindow(QMainWindow):
         self.tabs = QTabWidget(self)
         self.tabs.setObjectName("panel_tabs")
         self.tabs.setDocumentMode(True)
-        self.setCentralWidget(self.tabs)
+        # A banner above the tabs says (in full) why there are no instruments.
+        self.banner = QFrame(self)
+        self.banner.setObjectName("backend_banner")
+        self.banner.setStyleSheet("#backend_banner { background: #fff4e5; border: 1px solid #f0a040; }")
+        self.banner_text = QLabel(self.banner)
+        self.banner_text.setObjectName("backend_banner_text")
+        self.banner_text.setWordWrap(True)
+        self.banner_text.setTextInteractionFlags(Qt.TextSelectableByMouse)
+        banner_sim = QPushButton("Start in simulation", self.banner)
+        banner_sim.clicked.connect(self.switch_to_simulation)
+        bl = QHBoxLayout(self.banner)
+        bl.setContentsMargins(8, 4, 8, 4)
+        bl.addWidget(self.banner_text, 1)
+        bl.addWidget(banner_sim)
+        central = QWidget(self)
+        cl = QVBoxLayout(central)
+        cl.setContentsMargins(0, 0, 0, 0)
+        cl.setSpacing(2)
+        cl.addWidget(self.banner)
+        cl.addWidget(self.tabs, 1)
+        self.setCentralWidget(central)
 
         self.log_panel = LogPanel(self)
         self.log_dock = QDockWidget("Log: instrument commands and warnings", self)
@@ -119,8 +143,10 @@ class MainWindow(QMainWindow):
             % ("#1b5e20" if self.session.connected else "#b00020")
         )
         self.sim_button.setVisible(not self.session.connected)
-        if self.session.message:
-            self.statusBar().showMessage(self.session.message)
+        self.banner.setVisible(not self.session.connected)
+        if not self.session.connected:
+            self.banner_text.setText(self.session.message or "No instruments are connected.")
+            self.statusBar().showMessage(f"no instruments; {SIM_HINT}")
 
     @Slot(str)
     def show_status(self, text: str) -> None:
@@ -197,6 +223,10 @@ class MainWindow(QMainWindow):
         current = self.tabs.currentIndex()
         for key, panel in self.panels.items():
             self.tabs.setCurrentWidget(panel)
+            # Let the newly shown tab lay itself out (posted layout requests, scroll areas)
+            # before it is rendered; GUI thread only.
+            for _ in range(3):
+                QApplication.processEvents()
             out.append(self.save_screenshot(pattern.format(panel=key)))
         self.tabs.setCurrentIndex(current)
         return out

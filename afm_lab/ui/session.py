@@ -58,6 +58,10 @@ class Session(QObject):
 
     rig_changed = Signal()
     zloop_changed = Signal()
+    #: A procedure left the generator playing: (DriveControl, who set it).
+    drive_changed = Signal(object, str)
+    #: Measured lab values (tune, calibration) for the panels' entries: {name: value}.
+    lab_values_changed = Signal(dict)
 
     def __init__(self, rig=None, backend: str = "sim", message: str = "", settings: Any = None,
                  runs_dir: str | Path = "runs", parent: QObject | None = None) -> None:

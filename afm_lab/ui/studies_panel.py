@@ -24,7 +24,6 @@ from PySide6.QtWidgets import (
     QHBoxLayout,
     QLabel,
     QPushButton,
-    QScrollArea,
     QSplitter,
     QTableWidget,
     QTableWidgetItem,
@@ -41,7 +40,7 @@ from afm_lab.sim.params import CantileverModel
 from afm_lab.sim.steady import check_beta, check_xs
 from afm_lab.ui import plots
 from afm_lab.ui.fields import NumberField, ValidatedForm
-from afm_lab.ui.widgets import Panel, ProgressBox
+from afm_lab.ui.widgets import ColumnScroll, Panel, ProgressBox
 
 log = logging.getLogger("afm_lab.ui.studies")
 
@@ -74,6 +73,8 @@ PRESETS: dict[str, dict] = {
                                              dxs="-0.0375"),
 }
 
+#: The preset the screenshot mode runs.
+DEMO_PRESET = "Figure 3.7: several distances"
 #: Sweep directions: the study's own three, plus forward and reverse each from rest.
 DIRECTIONS = ("forward", "reverse", "both", "forward + reverse")
 #: Frequency step of the peak-sensitivity search (as in ``afm_lab.sim.figures`` Fig. 4.7).
@@ -333,15 +334,12 @@ class StudiesPanel(Panel):
         exports.addWidget(self.csv_button)
         cl.addLayout(exports)
         cl.addStretch(1)
-        scroll = QScrollArea(self)
-        scroll.setWidgetResizable(True)
-        scroll.setHorizontalScrollBarPolicy(Qt.ScrollBarAlwaysOff)
-        scroll.setWidget(controls)
-        scroll.setMinimumWidth(300)
+        scroll = ColumnScroll(controls, self)
 
         self.plot = plots.make_plot(self, si_prefix=False)  # normalized numbers, no "x0.001"
         self.plot.setObjectName("study_plot")
         self.legend = plots.add_legend(self.plot)
+        self.legend.setVisible(False)
         self.table = QTableWidget(0, 2, self)
         self.table.setHorizontalHeaderLabels(["curve", "result"])
         self.table.horizontalHeader().setStretchLastSection(True)
@@ -463,6 +461,7 @@ class StudiesPanel(Panel):
             symbol = "o" if len(c.x) <= 30 else None
             self.plot.plot(np.asarray(c.x, float), np.asarray(c.y, float), pen=pen, name=c.label, symbol=symbol,
                            symbolSize=5, symbolBrush=pen.color())
+        self.legend.setVisible(bool(self.curves))
         if self.curves:
             self.plot.setLabel("bottom", self.curves[-1].x_name)
             self.plot.setLabel("left", self.curves[-1].y_name)
@@ -471,6 +470,12 @@ class StudiesPanel(Panel):
             self.table.setItem(row, 0, QTableWidgetItem(c.label))
             self.table.setItem(row, 1, QTableWidgetItem(c.summary))
         self.table.resizeColumnToContents(0)
+
+    def start_live(self, demo: bool = False) -> None:
+        """Screenshot mode: show a thesis figure (Fig. 3.7 takes about a second)."""
+        if demo and not self.curves:
+            self.apply_preset(DEMO_PRESET)
+            self.start()
 
     # -- export --
     def export_png(self, path: str | Path) -> Path:

@@ -3,9 +3,10 @@ time remaining, cancel)."""
 
 from __future__ import annotations
 
-from PySide6.QtCore import QSettings, Qt, Signal, Slot
+from PySide6.QtCore import QSettings, QSize, Qt, Signal, Slot
 from PySide6.QtWidgets import (
     QFormLayout,
+    QScrollArea,
     QGroupBox,
     QHBoxLayout,
     QLabel,
@@ -152,6 +153,35 @@ class ProgressBox(QWidget):
             self.job.cancel()
             self.status.setText("cancelling...")
         self.cancel_requested.emit()
+
+
+class ColumnScroll(QScrollArea):
+    """A vertically scrolling column of controls that is never narrower than its
+    contents (so a splitter cannot clip fields, units or buttons)."""
+
+    def __init__(self, content: QWidget, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.setWidgetResizable(True)
+        self.setHorizontalScrollBarPolicy(Qt.ScrollBarAlwaysOff)
+        self.setFrameShape(QScrollArea.NoFrame)
+        self.setWidget(content)
+
+    def _extra_width(self) -> int:
+        return self.verticalScrollBar().sizeHint().width() + 2 * self.frameWidth() + 2
+
+    def minimumSizeHint(self) -> QSize:  # noqa: N802 - Qt name
+        base = super().minimumSizeHint()
+        w = self.widget()
+        if w is None:
+            return base
+        return QSize(w.minimumSizeHint().width() + self._extra_width(), base.height())
+
+    def sizeHint(self) -> QSize:  # noqa: N802 - Qt name
+        base = super().sizeHint()
+        w = self.widget()
+        if w is None:
+            return base
+        return QSize(w.sizeHint().width() + self._extra_width(), base.height())
 
 
 def form_group(title: str, rows: list[tuple[str, QWidget]], parent: QWidget | None = None) -> QGroupBox:

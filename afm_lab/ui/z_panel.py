@@ -23,7 +23,6 @@ from PySide6.QtWidgets import (
     QHBoxLayout,
     QLabel,
     QPushButton,
-    QScrollArea,
     QSplitter,
     QVBoxLayout,
     QWidget,
@@ -34,7 +33,7 @@ from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
 from afm_lab.ui import plots
 from afm_lab.ui.fields import NumberField, ValidatedForm
-from afm_lab.ui.widgets import Panel
+from afm_lab.ui.widgets import ColumnScroll, Panel
 from afm_lab.zcontrol import ZController, ZLoop, default_pi_gains, z_nm_per_daq_v, z_resolution_nm
 
 log = logging.getLogger("afm_lab.ui.z")
@@ -203,13 +202,7 @@ class ZPanel(Panel):
 
         self.splitter = QSplitter(Qt.Horizontal, self)
         for col in (left, mid):
-            scroll = QScrollArea(self)
-            scroll.setWidgetResizable(True)
-            scroll.setHorizontalScrollBarPolicy(Qt.ScrollBarAlwaysOff)
-            scroll.setFrameShape(QScrollArea.NoFrame)
-            scroll.setWidget(col)
-            scroll.setMinimumWidth(280)
-            self.splitter.addWidget(scroll)
+            self.splitter.addWidget(ColumnScroll(col, self))
         self.splitter.addWidget(charts)
         self.splitter.setStretchFactor(2, 1)
         self.splitter.setSizes([320, 320, 700])
