@@ -258,3 +258,25 @@ def test_rewritten_waveforms_are_not_kept_alive_by_the_period_cache():
         plant.clock.advance(2e-3)
         plant.sync()
     assert len(plant._period_cache) <= 4
+
+
+@pytest.mark.parametrize("field, value", [
+    ("resonance_hz", 0.0), ("q", -1.0), ("drive_gain_nm_per_v", float("nan")),
+    ("photodiode_noise_v", -0.1), ("photodiode_bandwidth_hz", 0.0), ("max_step_norm", 1.0),
+    ("tail_periods", 0), ("settle_confirm_periods", 1.5), ("initial_gap_nm", float("inf")),
+])
+def test_config_refuses_bad_values_naming_the_field(field, value):
+    from afm_lab.errors import InputError
+
+    with pytest.raises(InputError) as info:
+        VirtualAFMConfig(**{field: value})
+    assert info.value.field == field
+
+
+def test_surface_refuses_unknown_kinds_and_bad_maps():
+    from afm_lab.errors import InputError
+
+    with pytest.raises(InputError):
+        SampleSurface("wavy")
+    with pytest.raises(InputError):
+        SampleSurface("map", height_map_nm=np.zeros(5))

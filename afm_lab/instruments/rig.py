@@ -122,14 +122,23 @@ def build_rig(settings: RigSettings | None = None, clock=None) -> Rig:
     )
 
 
+def _visa_runtime() -> tuple[bool, str]:
+    """pyvisa plus a VISA library: pyvisa-py (pure Python) is enough for TCPIP sockets."""
+    if importlib.util.find_spec("pyvisa") is None:
+        return False, "pyvisa not installed"
+    if importlib.util.find_spec("pyvisa_py") is None:
+        return False, "pyvisa installed, no pyvisa-py (needs NI-VISA)"
+    return True, "pyvisa + pyvisa-py importable"
+
+
 def _runtime_status(backend: str, module_name: str) -> tuple[bool, bool, str]:
     """(importable, runtime_present, detail) without opening anything."""
     if backend == "sim":
         return True, True, "always available"
     if importlib.util.find_spec(module_name) is None:
         if backend == "visa":
-            ok = importlib.util.find_spec("pyvisa") is not None
-            return False, ok, "backend module not installed" + ("; pyvisa present" if ok else "")
+            ok, detail = _visa_runtime()
+            return False, ok, f"backend module not installed; {detail}"
         return False, False, "backend module not installed"
     try:
         module = importlib.import_module(module_name)
@@ -143,8 +152,7 @@ def _runtime_status(backend: str, module_name: str) -> tuple[bool, bool, str]:
             return True, False, f"runtime check failed: {exc}"
         return True, ok, "runtime found" if ok else "driver runtime not found"
     if backend == "visa":
-        ok = importlib.util.find_spec("pyvisa") is not None
-        return True, ok, "pyvisa importable" if ok else "pyvisa not installed"
+        return (True, *_visa_runtime())
     return True, False, "no runtime check"
 
 
