@@ -158,7 +158,7 @@ class PlantStepper:
     def _pos_now(self, run: _Run) -> float:
         return (self._t - run.t_origin_s) * run.fs
 
-    def _current_run(self, t_limit: float) -> _Run:
+    def _current_run(self) -> _Run:
         """The drive from now on, as long as it does not change."""
         res_samples = lambda fs: fs / self.config.resonance_hz  # noqa: E731
         gen = self._gen
@@ -188,7 +188,7 @@ class PlantStepper:
 
     def _advance_to(self, t_end: float) -> None:
         while self._t < t_end:
-            run = self._current_run(t_end)
+            run = self._current_run()
             u = self._pos_now(run)
             n_end = (t_end - self._t) * run.fs
             n = min(run.run_end - u, n_end)

@@ -219,7 +219,7 @@ class VirtualAFM(PlantStepper):
         first-harmonic drive volts x drive gain x |G(j beta)| / Q. 0 when not driving."""
         with self.lock:
             self.sync()
-            run = self._current_run(self._t + 1.0)
+            run = self._current_run()
             if run.samples is None:
                 return 0.0
             n = len(run.samples)
@@ -241,7 +241,7 @@ class VirtualAFM(PlantStepper):
         with self.lock:
             self.sync()
             state = self._state.copy()
-            run = self._current_run(self._t + 1.0)
+            run = self._current_run()
             gap = self._gap_norm_at(self._t)
             settled = self._settle_copy(state, run, gap) if settle else False
             n_out = 256
@@ -264,7 +264,7 @@ class VirtualAFM(PlantStepper):
         orbit of the drive and gap now, without moving time. Returns True if settled."""
         with self.lock:
             self.sync()
-            run = self._current_run(self._t + 1.0)
+            run = self._current_run()
             stats = sk.new_stats()
             gap = self._gap_norm_at(self._t)
             ok = self._settle_copy(self._state, run, gap, stats=stats)
