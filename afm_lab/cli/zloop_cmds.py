@@ -23,7 +23,7 @@ def register(sub) -> None:
                    help="virtual: as fast as the CPU allows; wall: real time")
     p.add_argument("--duration-s", type=float, default=60.0, help="how long to run (s of the chosen clock)")
     p.add_argument("--drift-nm-per-s", type=float, default=0.0,
-                   help="sim: thermal drift of the gap (nm/s; section 2.4 gives 0.01-0.2)")
+                   help="sim: thermal drift, positive = sample towards the tip (nm/s; section 2.4: 0.01-0.2)")
     p.add_argument("--period-s", type=float, default=LAB.zloop_period_s, help="loop period (s)")
     p.add_argument("--kp", type=float, default=None, help="proportional gain (V/V); default from the chain")
     p.add_argument("--ki", type=float, default=None, help="integral gain (V/(V s)); default from the chain")
@@ -35,7 +35,8 @@ def register(sub) -> None:
                    help="+1: negative error lowers Z (retracts), the chain's sign")
     p.add_argument("--open-loop", action="store_true", help="hold the controller (drift is not corrected)")
     p.add_argument("--step-nm", type=float, default=None,
-                   help="operator Z step (nm, positive = sample towards the tip)")
+                   help="operator Z step (nm, positive = sample towards the tip); for a clean step lower "
+                        "the integral gain as the thesis does, e.g. --kp 0 --ki 0.004")
     p.add_argument("--at-s", type=float, default=None, help="when to apply the step (default: half-way)")
     p.add_argument("--setpoint-v", type=float, default=None,
                    help="amplitude setpoint (V RMS) to report amplitudes on hardware (sim knows its own)")
