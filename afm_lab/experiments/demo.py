@@ -99,9 +99,11 @@ def demo_rig(seed: int = 0):
 
 
 def run_demo(out_dir: str | Path, quick: bool = False, seed: int = 0, progress=None,
-             cancel: threading.Event | None = None, rig=None, write_report: bool = True) -> DemoResult:
+             cancel: threading.Event | None = None, rig=None, write_report: bool = True,
+             settings: DemoSettings | None = None) -> DemoResult:
     """Run the whole demo into ``out_dir`` (must not hold a previous demo's report).
 
+    ``settings`` overrides what ``quick`` selects (tests use an even smaller demo).
     ``progress(fraction, status)`` receives overall progress; ``cancel`` stops it at the
     next cancel point (the rig is left safe, the run files written so far are valid).
     Returns a ``DemoResult``; raises InputError for an unusable ``out_dir``.
@@ -111,10 +113,10 @@ def run_demo(out_dir: str | Path, quick: bool = False, seed: int = 0, progress=N
         raise InputError("out", str(out), "a directory without a previous demo report", "refusing to overwrite")
     runs = out / "runs"
     runs.mkdir(parents=True, exist_ok=True)
-    s = DemoSettings.for_mode(quick, seed)
+    s = settings if settings is not None else DemoSettings.for_mode(quick, seed)
     prog = as_progress(progress)
     cancel = cancel if cancel is not None else threading.Event()
-    rig = rig if rig is not None else demo_rig(seed)
+    rig = rig if rig is not None else demo_rig(s.seed)
     t0 = time.perf_counter()
     rig_t0 = rig.clock.now()
     demo = DemoResult(out_dir=str(out), settings=dict(s.__dict__))

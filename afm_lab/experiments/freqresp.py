@@ -61,7 +61,10 @@ class FreqRespParams:
     ``setpoint_fractions``: distances, each set by the Z loop holding that fraction of
     ``free_amplitude_v`` at ``reference_hz`` before it is held; None holds the current Z.
     ``error_per_amplitude``: d(error signal)/d(amplitude), from the approach (an RMS
-    converter gives 1/sqrt(2)).
+    converter gives 1/sqrt(2)). ``record_resolution_hz`` (None: ``step_hz``) sets the
+    drive record length N = fs / resolution: the shortest records that still hold every
+    frequency of the plan, so each burst switch waits at most 1/resolution and the held
+    distance drifts as little as possible during the sweep.
     """
 
     start_hz: float = LAB.resonance_hz - 3e3
@@ -81,6 +84,7 @@ class FreqRespParams:
     settle_rel_tol: float = 2e-3
     max_settle_blocks: int = 40
     digitizer_rate_hz: float = 10e6
+    record_resolution_hz: float | None = None
 
 
 @dataclass
@@ -92,6 +96,7 @@ class FreqRespCurve:
     setpoint_fraction: float | None
     z_nm: float
     gap_nm_true: float | None
+    gap_nm_true_points: list = field(default_factory=list)
     freq_hz: list = field(default_factory=list)
     leg: list = field(default_factory=list)
     amplitude_v: list = field(default_factory=list)
@@ -152,7 +157,7 @@ class FreqResp(Procedure):
                 require(0.05 < s < 1.0, "setpoint_fractions", s, "0.05 < fraction < 1")
             require(p.free_amplitude_v is not None and p.free_amplitude_v > 0, "free_amplitude_v",
                     p.free_amplitude_v, "> 0 V (needed to set distances by amplitude)")
-        drive = DriveControl(rig)
+        drive = self._drive_control(rig)
         self.plan = plan_sweep(p.start_hz, p.stop_hz, p.step_hz, p.direction, sample_rate_hz=drive.sample_rate_hz,
                                n_samples=drive.n_samples, acquire_cycles=p.acquire_cycles,
                                digitizer_rate_hz=p.digitizer_rate_hz)
@@ -161,6 +166,15 @@ class FreqResp(Procedure):
 
     def partial_result(self) -> FreqRespResult:
         return self._res
+
+    def _drive_control(self, rig) -> DriveControl:
+        p = self.params
+        res_hz = p.record_resolution_hz if p.record_resolution_hz is not None else p.step_hz
+        require(res_hz > 0, "record_resolution_hz", res_hz, "> 0 Hz")
+        base = DriveControl(rig)
+        quantum = int(rig.generator.waveform_quantum_samples())
+        n = max(int(round(base.sample_rate_hz / res_hz / quantum)) * quantum, int(rig.generator.min_waveform_samples()))
+        return DriveControl(rig, sample_rate_hz=base.sample_rate_hz, n_samples=n)
 
     def _set_distance(self, ctx: Context, runner: LoopDriver, fraction: float) -> None:
         """Let the loop hold ``fraction`` of the free amplitude at the reference frequency."""
@@ -181,7 +195,7 @@ class FreqResp(Procedure):
     def execute(self, ctx: Context) -> FreqRespResult:
         p, res, rig = self.params, self._res, ctx.rig
         res.free_amplitude_v = p.free_amplitude_v
-        drive = self.drive = DriveControl(rig)
+        drive = self.drive = self._drive_control(rig)
         peaks = [drive.design(p.stop_hz, p.drive_v, float(b)).peak_v for b in p.B_values]
         drive.gain_headroom = max(peaks) / min(peaks)
         guess = (p.free_amplitude_v or p.drive_v * LAB.drive_gain_nm_per_v / LAB.photodiode_nm_per_v)
@@ -231,6 +245,8 @@ class FreqResp(Procedure):
                     curve.amplitude_p2p_v.append(float(np.mean(cyc.amplitude_v)))
                     curve.settle_blocks.append(int(blocks))
                     curve.converged.append(bool(ok))
+                    if plant is not None:
+                        curve.gap_nm_true_points.append(float(plant.gap_nm()))
                 curve.find_branches()
                 k_sweep += 1
         # Leave the drive at the reference frequency, single harmonic, and the loop held.
@@ -245,8 +261,10 @@ class FreqResp(Procedure):
                                            "amplitude_v": np.array(c.amplitude_v),
                                            "amplitude_p2p_v": np.array(c.amplitude_p2p_v),
                                            "settle_blocks": np.array(c.settle_blocks),
-                                           "converged": np.array(c.converged)},
-                             units={"freq_hz": "Hz", "amplitude_v": "V", "amplitude_p2p_v": "V"})
+                                           "converged": np.array(c.converged),
+                                           **({"gap_nm_true": np.array(c.gap_nm_true_points)}
+                                              if len(c.gap_nm_true_points) == len(c.freq_hz) else {})},
+                             units={"freq_hz": "Hz", "amplitude_v": "V", "amplitude_p2p_v": "V", "gap_nm_true": "nm"})
             writer.add_result(f"curve{i}", {k: v for k, v in c.to_dict().items() if not isinstance(v, list)})
         writer.add_result("freqresp", result.summary())
         writer.update_settings(plan=self.plan.as_dict() if hasattr(self, "plan") else {})

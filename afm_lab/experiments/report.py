@@ -108,7 +108,7 @@ def fig_freqresp(res, path: Path, core_curves: dict | None = None) -> str:
         if c.drop_freq_hz:
             ax.axvline(c.drop_freq_hz / 1e3, color=f"C{i}", ls=":", lw=1)
         if core_curves and i in core_curves:
-            cf, ca, _ = core_curves[i]
+            cf, ca, _, _ = core_curves[i]
             ax.plot(cf / 1e3, ca, "--", lw=1.0, color=f"C{i}", alpha=0.7, label=f"physics core {c.label}")
     ax.set_xlabel("drive frequency (kHz)")
     ax.set_ylabel("amplitude / free amplitude (first harmonic)")
@@ -174,9 +174,13 @@ def fig_zloop(zloop, path: Path) -> str:
     return _save(fig, path)
 
 
-def physics_core_curves(freq_result, tune, rig) -> dict:
+def physics_core_curves(freq_result, tune, rig, at: str = "drop") -> dict:
     """The physics core's forward sweep for each measured curve, at the true gap of the
-    simulated plant (ground truth), normalized by the free amplitude of the drive."""
+    simulated plant (ground truth), normalized by the free amplitude of the drive.
+
+    The distance is held by holding Z, so thermal drift changes the true gap during a
+    sweep; ``at="drop"`` uses the gap at the last point on the high branch (where the
+    drop frequency is decided), ``at="start"`` the gap when the sweep began."""
     from afm_lab.sim.studies import amplitude_sweep
 
     plant = getattr(rig, "plant", None)
@@ -192,8 +196,11 @@ def physics_core_curves(freq_result, tune, rig) -> dict:
         f, _ = c.legs("up")
         if f.size < 2:
             continue
-        sw = amplitude_sweep(model, f / cfg.resonance_hz, c.gap_nm_true / a_free_nm, B=c.B)
-        out[i] = (f, sw.amplitude_h1, None if sw.drop_beta is None else sw.drop_beta * cfg.resonance_hz)
+        gap = c.gap_nm_true
+        if at == "drop" and c.last_high_freq_hz is not None and len(c.gap_nm_true_points) == len(c.freq_hz):
+            gap = c.gap_nm_true_points[c.freq_hz.index(c.last_high_freq_hz)]
+        sw = amplitude_sweep(model, f / cfg.resonance_hz, gap / a_free_nm, B=c.B)
+        out[i] = (f, sw.amplitude_h1, None if sw.drop_beta is None else sw.drop_beta * cfg.resonance_hz, gap)
     return out
 
 
@@ -229,13 +236,16 @@ def build_summary(demo, core_curves: dict) -> dict:
         fr = r["freqresp"]
         curves = []
         for i, c in enumerate(fr.curves):
+            gaps = c.gap_nm_true_points
             entry = {"label": c.label, "B": c.B, "setpoint_fraction": c.setpoint_fraction,
-                     "gap_nm_true": c.gap_nm_true, "drop_freq_hz": c.drop_freq_hz,
+                     "gap_nm_true": c.gap_nm_true,
+                     "gap_drift_nm": (gaps[-1] - gaps[0]) if gaps else None, "drop_freq_hz": c.drop_freq_hz,
                      "last_high_freq_hz": c.last_high_freq_hz, "points": len(c.freq_hz),
                      "all_converged": bool(all(c.converged)) if c.converged else None,
                      "freq_hz": c.freq_hz, "amplitude_norm": (np.array(c.amplitude_v) / fr.free_amplitude_v).tolist()}
             if i in core_curves:
-                f, a, drop_hz = core_curves[i]
+                f, a, drop_hz, core_gap = core_curves[i]
+                entry["core_gap_nm"] = core_gap
                 meas = np.array(c.legs("up")[1]) / fr.free_amplitude_v
                 entry["core_amplitude_norm"] = a.tolist()
                 both_high = (meas > 0.3) & (a > 0.3)  # away from the drop itself
@@ -338,12 +348,15 @@ def _html(summary: dict, figs: dict) -> str:
     if "frequency_response" in summary:
         rows = []
         for c in summary["frequency_response"]["curves"]:
-            rows.append([html.escape(c["label"]), _fmt(c["gap_nm_true"], ".2f"),
+            rows.append([html.escape(c["label"]), _fmt(c["gap_nm_true"], ".2f"), _fmt(c["gap_drift_nm"], ".2f"),
+                         _fmt(c.get("core_gap_nm"), ".2f"),
                          _fmt(c["drop_freq_hz"] / 1e3 if c["drop_freq_hz"] else None, ".1f"),
                          _fmt(c.get("core_drop_freq_hz", None) and c["core_drop_freq_hz"] / 1e3, ".1f"),
                          _fmt(c.get("max_abs_diff_vs_core_high_branch"), ".3f"), str(c["points"])])
-        parts.append("<h2>4. Frequency response</h2>" + _table(
-            rows, ["curve", "true gap (nm)", "drop (kHz)", "physics core drop (kHz)", "max |A diff| vs core, high branch (A/A0)",
+        parts.append("<h2>4. Frequency response</h2><p>Z is held during each sweep, so thermal drift moves the "
+                     "true gap (simulation ground truth); the physics core's sweep is run at the gap of the "
+                     "last high-branch point, where the drop is decided.</p>" + _table(
+            rows, ["curve", "true gap at start (nm)", "gap drift in sweep (nm)", "core run at gap (nm)", "drop (kHz)", "physics core drop (kHz)", "max |A diff| vs core, high branch (A/A0)",
                    "points"]))
     if "freqresp" in figs:
         parts.append(f"<img src='{figs['freqresp']}' alt='frequency response'>")
