@@ -1,9 +1,10 @@
 """The Z loop against the virtual AFM (virtual clock): drift for 10 simulated minutes,
 open-loop drift-away, the operator step, saturation and recovery with anti-windup.
 
-The plant runs with ``FAST_PLANT_NUMERICS`` (one tail period, 1e-4 settle tolerance) so
-the 20 000-tick run stays affordable; ``test_fast_numerics_give_the_same_error_trace``
-checks it against the plant's default numerics.
+The 10-minute run (20 000 ticks) uses the plant's default numerics (about 7 s); the
+shorter tests use ``FAST_PLANT_NUMERICS`` (one tail period, 1e-4 settle tolerance, about
+half the cost), which ``test_fast_numerics_give_the_same_error_trace`` checks against the
+default numerics.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ def test_engaged_rig_reads_zero_error_at_the_setpoint():
 
 
 def test_loop_holds_the_amplitude_for_ten_minutes_of_drift():
-    rig = build_zloop_sim_rig(drift_nm_per_s=DRIFT)
+    rig = build_zloop_sim_rig(drift_nm_per_s=DRIFT, fast_numerics=False)
     loop = ZLoop(rig)
     rep = loop.run_for(600.0)
     h = loop.history()
@@ -42,16 +43,15 @@ def test_loop_holds_the_amplitude_for_ten_minutes_of_drift():
     _, ki = default_pi_gains()
     e_ss = DRIFT / (z_nm_per_daq_v() * ki)
     assert h["error_v"][-1] == pytest.approx(-e_ss, rel=0.03)
-    # The bound reached: |error| <= 0.014 V over the whole run (the start transient
-    # overshoots e_ss = 0.0121 V by ~12 %), i.e. the RMS amplitude stays within 0.30 nm
-    # of the setpoint while 120 nm drift by.
-    bound_v = 0.014
+    # The bound reached: |error| <= 0.0135 V over the whole run (the start transient
+    # overshoots e_ss = 0.0121 V by 10 %; measured 0.01328 V), i.e. the RMS amplitude
+    # stays within 0.29 nm of the setpoint while 120 nm drift by.
+    bound_v = 0.0135
     assert np.max(np.abs(h["error_v"])) <= bound_v
-    assert bound_v / V_PER_NM < 0.30
-    # After the first 30 s it sits at -e_ss (99.8 % of ticks within 5 %).
+    assert bound_v / V_PER_NM < 0.29
+    # After the first 30 s it sits at -e_ss: every tick within 1 %.
     steady = h["error_v"][h["t_s"] > 30.0]
-    lo, hi = np.percentile(steady, [0.1, 99.9])
-    assert -1.05 * e_ss < lo < hi < -0.95 * e_ss
+    assert np.all(np.abs(steady + e_ss) < 0.01 * e_ss)
     assert rep.z_travel_nm == pytest.approx(DRIFT * 600.0, rel=0.01)  # the loop took up the drift
     assert rig.plant.amplitude_nm() == pytest.approx(SIM_SETPOINT_RATIO * 24.0, abs=0.3)
 
