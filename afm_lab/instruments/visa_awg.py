@@ -317,7 +317,7 @@ class VisaAwg:
         if not self._io.is_open:
             return
         try:
-            self._io.write("OUTP1 OFF")
+            self._io.query("OUTP1 OFF;*OPC?")  # answered: the output is off before we leave
         except Exception:  # noqa: BLE001 - closing must not fail on a dead link
             pass
         finally:
