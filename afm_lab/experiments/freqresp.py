@@ -173,7 +173,9 @@ class FreqResp(Procedure):
         require(res_hz > 0, "record_resolution_hz", res_hz, "> 0 Hz")
         base = DriveControl(rig)
         quantum = int(rig.generator.waveform_quantum_samples())
-        n = max(int(round(base.sample_rate_hz / res_hz / quantum)) * quantum, int(rig.generator.min_waveform_samples()))
+        # Round N up: the resolution fs/N must not exceed the step.
+        n = max(int(math.ceil(base.sample_rate_hz / res_hz / quantum - 1e-9)) * quantum,
+                int(rig.generator.min_waveform_samples()))
         return DriveControl(rig, sample_rate_hz=base.sample_rate_hz, n_samples=n)
 
     def _set_distance(self, ctx: Context, runner: LoopDriver, fraction: float) -> None:
