@@ -159,6 +159,18 @@ def test_client_disconnecting_mid_block_is_cleaned_up(servers):
     assert c.query("*IDN?").startswith("afm_lab,")
 
 
+def test_client_disconnecting_while_waiting_for_a_record_is_cleaned_up(servers):
+    s = servers.connect("scope")
+    assert s.query(":ACQ:SRAT 1e3;:ACQ:POIN 20000;:DIG;:OPER:COND?") == "8"  # a 20 s record
+    s.send(b":WAV:DATA?\n")  # waits for the record
+    time.sleep(0.2)
+    s.close()
+    assert _wait_for(lambda: servers.scope_server.client_count == 0, timeout_s=3.0)
+    t = servers.connect("scope")
+    assert t.errors() == [-410]  # the abandoned query
+    assert t.query("*IDN?").startswith("afm_lab,")
+
+
 def test_wire_errors_answer_through_syst_err_and_the_connection_keeps_serving(servers):
     a = servers.connect()
     cases = [
@@ -206,9 +218,12 @@ def test_fuzz_random_bytes_and_command_lines_then_idn_answers(servers):
              ":ACQ:SRAT", ":ACQ:POIN", ":WAV:SOUR", ":WAV:FORM", ":WAV:BYT", ":WAV:POIN", ":WAV:PRE?",
              ":DIG", ":CHAN1:RANG", ":CHAN2:OFFS", ":OPER:COND?", "SOUR9:VOLT", "::", ";", "?"]
     params = ["", "ON", "OFF", "NORM", "SWAP", "ARB", "SIN", "w", "w1", "CHAN1", "CHAN2", "CHAN5",
-              "WORD", "BYTE", "ASC", "LSBF", "MSBF", "MAX", "MIN", "1", "0", "-1", "0.5", "1e12",
-              "1e6", "25e6", "1000", "10000", "nan", "'str'", '"q', "#15ab", "#0xyz", "#H1F", "1 MHZ",
-              "0,0,0,0,0,0,0,0", "0.1,0.2,0.3,0.4,0.5,0.6,0.7,0.8", "#216" + "\x0a" * 16]
+              "WORD", "BYTE", "ASC", "LSBF", "MSBF", "MAX", "MIN", "0", "-1", "1e12", "1e6", "25e6",
+              "nan", "'str'", '"q', "#15ab", "#0xyz", "#H1F", "1 MHZ", "0,0,0,0,0,0,0,0",
+              "0.1,0.2,0.3,0.4,0.5,0.6,0.7,0.8", "#216" + "\x0a" * 16]
+    # Records stay short (<= 10 ms), so no query waits long for one.
+    params_for = {":ACQ:SRAT": ["1e6", "25e6", "5e9", "1e12", "-1", "0", "MAX", "ON"],
+                  ":ACQ:POIN": ["0", "1", "100", "10000", "5e6", "1.5", "CHAN1"]}
     n_bytes = n_lines = 0
     for _ in range(60):  # random byte strings, a fresh connection each
         if time.monotonic() > t_end:
@@ -225,9 +240,11 @@ def test_fuzz_random_bytes_and_command_lines_then_idn_answers(servers):
         for _ in range(150):
             if time.monotonic() > t_end:
                 break
-            line = " ".join([str(rng.choice(words)), str(rng.choice(params))])
-            if rng.random() < 0.3:
-                line += ";" + " ".join([str(rng.choice(words)), str(rng.choice(params))])
+            units = []
+            for _ in range(1 + int(rng.random() < 0.3)):
+                word = str(rng.choice(words))
+                units.append(word + " " + str(rng.choice(params_for.get(word, params))))
+            line = ";".join(units)
             c.send(line.encode() + b"\n")
             n_lines += 1
         # Whatever came back, a sentinel query on the same connection answers (the

@@ -35,10 +35,11 @@ from afm_lab.config.limits import AWG_33500B, SCPI, FgenLimits
 from afm_lab.errors import LimitExceeded, NotConnected
 from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Generate, Repeat, Script, parse_scripts
 from afm_lab.instruments.base import GeneratorCapabilities
-from afm_lab.instruments.visa_common import ScpiSession
+from afm_lab.instruments.visa_common import ScpiSession, visa_runtime_present
 from afm_lab.sim.scpi.awg import MIN_SAMPLE_RATE_HZ, valid_waveform_name
 
 DEFAULT_RESOURCE = f"TCPIP::127.0.0.1::{SCPI.awg_port}::SOCKET"
+runtime_present = visa_runtime_present  # probed by ``afm-lab instruments list``
 
 
 def burst_sequence(script: Script) -> tuple[list[str], int | None]:

@@ -24,6 +24,23 @@ def _import_pyvisa():
     return pyvisa
 
 
+def visa_runtime_present() -> bool:
+    """True when pyvisa and a VISA library for it (pyvisa-py, or a vendor VISA that
+    pyvisa finds) are installed; nothing is opened."""
+    import importlib.util
+
+    if importlib.util.find_spec("pyvisa") is None:
+        return False
+    if importlib.util.find_spec("pyvisa_py") is not None:
+        return True
+    try:
+        import pyvisa.util
+
+        return bool(pyvisa.util.get_system_details().get("backends"))
+    except Exception:  # noqa: BLE001 - a probe never raises
+        return False
+
+
 def open_resource(resource: str, visa_library: str = "", timeout_s: float = 5.0, resource_manager=None):
     """(resource_manager, session) for ``resource`` with ``\\n`` read/write terminations
     (raw SCPI sockets). Raises InstrumentError when it cannot connect.

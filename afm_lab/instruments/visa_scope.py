@@ -25,9 +25,10 @@ import numpy as np
 from afm_lab.config.limits import SCOPE_INFINIIVISION, SCPI, ScopeLimits
 from afm_lab.errors import InstrumentError, InstrumentTimeout, LimitExceeded, NotConnected
 from afm_lab.instruments.base import Record
-from afm_lab.instruments.visa_common import ScpiSession
+from afm_lab.instruments.visa_common import ScpiSession, visa_runtime_present
 
 DEFAULT_RESOURCE = f"TCPIP::127.0.0.1::{SCPI.scope_port}::SOCKET"
+runtime_present = visa_runtime_present  # probed by ``afm-lab instruments list``
 #: Digitizer channel -> scope channel.
 CHANNELS = {"0": 1, "1": 2}
 #: Time allowed on top of the record's own duration for the transfer, seconds.

@@ -239,6 +239,7 @@ class ScpiInstrument:
         self.tree = CommandTree()
         self.closing = threading.Event()
         self.executed = 0  # units executed (with or without error), for tests and logs
+        self._requester = threading.local()  # per thread: "is the sender gone?" callable
         tree = self.tree
         tree.add("*IDN", query_handler=lambda a: self._no_args(a) or self.idn())
         tree.add("*RST", set_handler=lambda a: self._no_args(a) or self.reset())
@@ -282,8 +283,16 @@ class ScpiInstrument:
     def push_error(self, code: int, detail: str = "") -> None:
         self.errors.push(ScpiError(code, detail))
 
-    def execute(self, message: bytes) -> bytes:
-        """Run one program message; the response line (or ``b""``)."""
+    def requester_gone(self) -> bool:
+        """True when the client whose message is running has disconnected (waiting
+        handlers give up then)."""
+        check = getattr(self._requester, "gone", None)
+        return bool(check()) if check is not None else False
+
+    def execute(self, message: bytes, gone=None) -> bytes:
+        """Run one program message; the response line (or ``b""``). ``gone()`` (optional)
+        tells whether the sender has disconnected, so a long wait can stop early."""
+        self._requester.gone = gone
         responses: list[bytes] = []
         path: list[str] = []
         units = parse_units(message)

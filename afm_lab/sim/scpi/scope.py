@@ -198,6 +198,8 @@ class InfiniiVisionScope(ScpiInstrument):
             while clock.now() < t_end:
                 if self.closing.is_set():
                     raise ScpiError(-200, "instrument shutting down")
+                if self.requester_gone():
+                    raise ScpiError(-410, "the client disconnected while waiting for the record")
                 clock.sleep_until(min(t_end, clock.now() + 0.05))
             self.plant.sync()
         if self.acquired is not acq:

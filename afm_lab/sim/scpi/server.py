@@ -56,6 +56,16 @@ def check_host(host: str, allow_remote: bool) -> None:
                          "serving the virtual AFM on the network needs --allow-remote")
 
 
+def _peer_gone(sock: socket.socket) -> bool:
+    """True when the peer has closed the connection (peeks, consumes nothing)."""
+    try:
+        return sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
+    except (BlockingIOError, socket.timeout):
+        return False
+    except OSError:
+        return True
+
+
 class _Client:
     def __init__(self, sock: socket.socket, addr) -> None:
         self.sock = sock
@@ -195,7 +205,7 @@ class ScpiServer:
                         inst.errors.push(ScpiError(item.code, item.detail))
                         continue
                     try:
-                        response = inst.execute(item)
+                        response = inst.execute(item, gone=lambda: _peer_gone(client.sock))
                     except Exception as exc:  # noqa: BLE001 - keep serving whatever happened
                         inst.errors.push(ScpiError(-200, f"internal: {type(exc).__name__}"))
                         response = b""
