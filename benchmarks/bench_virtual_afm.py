@@ -4,7 +4,8 @@ Targets (issue 4): a 4 M-sample digitizer record at 25 MS/s (about 47 000 cantil
 cycles) in under 1 s; advancing the plant by 30 ms (one Z-loop period, with drift and a
 small Z write each period) in under 3 ms of compute.
 
-Same-process references, so ratios compare between machines: the physics core's
+Times are CPU time of the calling thread (``time.thread_time``): compute, without the
+waits a shared machine adds. Same-process references, so ratios compare between machines: the physics core's
 ``SteadyStateSolver.run_periods`` over the same number of cycles (200 steps per period),
 and the same 30 ms advanced in 10 us syncs (short enough that nothing is skipped).
 """
@@ -48,13 +49,13 @@ def bench_record(gen_fs: float) -> float:
     s = rig.digitizer
     s.configure_vertical(4.0)
     s.configure_horizontal(FS_DIG, N_RECORD)
-    t = time.perf_counter()
+    t = time.thread_time()
     s.initiate()
     s.fetch(0, N_RECORD)
-    return time.perf_counter() - t
+    return time.thread_time() - t
 
 
-def bench_advance(n_periods: int = 100) -> tuple[np.ndarray, float, float]:
+def bench_advance(n_periods: int = 300) -> tuple[np.ndarray, float, float]:
     cfg = VirtualAFMConfig(drift_nm_per_s=0.2, quantize=True)
     rig = _rig(100e6, cfg)
     plant = rig.plant
@@ -63,18 +64,19 @@ def bench_advance(n_periods: int = 100) -> tuple[np.ndarray, float, float]:
     z_v = 0.0
     times = []
     for _ in range(n_periods):
-        t = time.perf_counter()
+        # CPU time of this thread: "compute", not the waits of a shared, loaded machine.
+        t = time.thread_time()
         rig.clock.advance(LAB.zloop_period_s)
         err = rig.daq.read("ai0")
         z_v += 0.02 * err  # gentle integral action: error < 0 (too close) retracts
         rig.daq.write("ao0", z_v)
-        times.append(time.perf_counter() - t)
+        times.append(time.thread_time() - t)
     # Reference: the same 30 ms integrated in full (10 us syncs are never skipped).
-    t = time.perf_counter()
+    t = time.thread_time()
     for _ in range(int(LAB.zloop_period_s / 1e-5)):
         rig.clock.advance(1e-5)
         plant.sync()
-    full_s = time.perf_counter() - t
+    full_s = time.thread_time() - t
     return np.array(times), full_s, plant.amplitude_nm() / plant.free_amplitude_nm
 
 
@@ -82,9 +84,9 @@ def reference_cycles(cycles: int) -> float:
     solver = SteadyStateSolver(VirtualAFMConfig().model, Drive.single())
     state = np.zeros(2)
     solver.run_periods(state, 1.0, 5.0, 10)  # compile / warm
-    t = time.perf_counter()
+    t = time.thread_time()
     solver.run_periods(state, 1.0, 5.0, cycles)
-    return time.perf_counter() - t
+    return time.thread_time() - t
 
 
 def main() -> int:
