@@ -62,7 +62,31 @@ def open_resource(resource: str, visa_library: str = "", timeout_s: float = 5.0,
                                    timeout=int(round(timeout_s * 1000)))
     except Exception as exc:  # noqa: BLE001 - pyvisa raises several types here
         raise InstrumentError(f"cannot open VISA resource {resource!r}: {exc}") from None
+    if "SOCKET" in resource.upper():
+        _set_nodelay(pyvisa, rm, session)
     return rm, session
+
+
+def _set_nodelay(pyvisa, rm, session) -> bool:
+    """Switch Nagle's algorithm off on a raw socket (best effort; True if it is off).
+
+    Without it every "write, then query" pair waits for the peer's delayed ACK (about
+    40 ms on Linux). NI-VISA has VI_ATTR_TCPIP_NODELAY on by default; pyvisa-py 0.8
+    leaves it off and refuses to set it, so its socket is set directly."""
+    const = pyvisa.constants
+    try:
+        session.set_visa_attribute(const.VI_ATTR_TCPIP_NODELAY, const.VI_TRUE)
+        return True
+    except Exception:  # noqa: BLE001 - not supported by this VISA library
+        pass
+    try:
+        import socket
+
+        sock = rm.visalib.sessions[session.session].interface
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        return True
+    except Exception:  # noqa: BLE001 - another VISA library: leave its default
+        return False
 
 
 class ScpiSession:
