@@ -8,21 +8,20 @@ import time
 
 import numpy as np
 import pytest
+import pyvisa
 from scipy.optimize import minimize_scalar
 
-pyvisa = pytest.importorskip("pyvisa")  # a declared dependency: present in the venv
-
-from afm_lab.config.limits import AWG_33500B, SCPI  # noqa: E402
-from afm_lab.config.settings import InstrumentSettings, RigSettings  # noqa: E402
-from afm_lab.drive import burst_script, design_biharmonic  # noqa: E402
-from afm_lab.errors import InstrumentError, InstrumentTimeout, LimitExceeded, NotConnected  # noqa: E402
-from afm_lab.experiments.drive_control import DriveControl  # noqa: E402
-from afm_lab.instruments.base import Digitizer, WaveformGenerator  # noqa: E402
-from afm_lab.instruments.rig import build_rig  # noqa: E402
-from afm_lab.instruments.visa_awg import VisaAwg  # noqa: E402
-from afm_lab.instruments.visa_scope import VisaScope  # noqa: E402
-from afm_lab.sim.linear import transfer_norm  # noqa: E402
-from afm_lab.sim.scpi.server import SimInstrumentServers  # noqa: E402
+from afm_lab.config.limits import AWG_33500B, SCPI
+from afm_lab.config.settings import InstrumentSettings, RigSettings
+from afm_lab.drive import burst_script, design_biharmonic
+from afm_lab.errors import InstrumentError, InstrumentTimeout, LimitExceeded, NotConnected
+from afm_lab.experiments.drive_control import DriveControl
+from afm_lab.instruments.base import Digitizer, WaveformGenerator
+from afm_lab.instruments.rig import build_rig
+from afm_lab.instruments.visa_awg import VisaAwg
+from afm_lab.instruments.visa_scope import VisaScope
+from afm_lab.sim.linear import transfer_norm
+from afm_lab.sim.scpi.server import SimInstrumentServers
 
 AWG_FS = 10e6
 AWG_N = 100_000  # 100 Hz frequency resolution
