@@ -205,15 +205,20 @@ def _freqresp(args) -> int:
     rig = _rig(args)
     b_values = tuple(parse_float_list(args.B, "B"))
     try:
-        appr = _approach_first(args, rig)
         distances = (tuple(parse_float_list(args.distances, "distances")) if args.distances
                      else (args.setpoint,))
+
+        def params(free_v: float, slope: float) -> FreqRespParams:
+            return FreqRespParams(start_hz=args.start_hz, stop_hz=args.stop_hz, step_hz=args.step_hz,
+                                  direction=args.direction, drive_v=args.drive_v, B_values=b_values,
+                                  setpoint_fractions=distances, reference_hz=args.freq_hz,
+                                  free_amplitude_v=free_v, error_per_amplitude=slope,
+                                  acquire_cycles=args.acquire_cycles)
+
+        FreqResp(params(1.0, 1.0)).validate(rig)  # refuse bad input before the approach
+        appr = _approach_first(args, rig)
         slope = (appr.error_free_v - appr.error_stop_v) / (appr.free_amplitude_v - appr.stop_amplitude_v)
-        proc = FreqResp(FreqRespParams(start_hz=args.start_hz, stop_hz=args.stop_hz, step_hz=args.step_hz,
-                                       direction=args.direction, drive_v=args.drive_v, B_values=b_values,
-                                       setpoint_fractions=distances, reference_hz=args.freq_hz,
-                                       free_amplitude_v=appr.free_amplitude_v, error_per_amplitude=slope,
-                                       acquire_cycles=args.acquire_cycles))
+        proc = FreqResp(params(appr.free_amplitude_v, slope))
         res = proc.run(rig, progress=_progress(args, "freqresp"), run_path=_run_path(args, "freqresp"),
                        zloop=appr.zloop)
         make_safe(rig, appr.zloop)
@@ -230,11 +235,12 @@ def _series(args) -> int:
 
     rig = _rig(args)
     try:
-        appr = _approach_first(args, rig)
         proc = Series(SeriesParams(freq_hz=args.freq_hz, drive_v=args.drive_v, q=args.q,
                                    b_over_q=tuple(parse_float_list(args.b_over_q, "b-over-q")),
                                    repeats=args.repeats, step_nm=args.step_nm, window_cycles=args.window_cycles,
                                    photodiode_nm_per_v=args.photodiode_nm_per_v, save_records=bool(args.run_file)))
+        proc.validate(rig)  # refuse bad input before the approach moves anything
+        appr = _approach_first(args, rig)
         res = proc.run(rig, progress=_progress(args, "series"), run_path=_run_path(args, "series"), zloop=appr.zloop)
         make_safe(rig, appr.zloop)
         summary = res.summary()

@@ -1,0 +1,121 @@
+"""The headless demo and the experiment CLI (issue 7).
+
+The demo runs once, through ``afm-lab demo --out DIR --quick --json``, with the quick
+settings shrunk further for the test (fewer points and repeats; the stages, the B/Q set
+and the report are the same). The full demo's timing is in
+benchmarks/bench_experiments.py.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from afm_lab.cli.experiment_cmds import DEMO_KEYS
+from afm_lab.cli.main import main
+from afm_lab.errors import InputError
+from afm_lab.experiments import demo as demo_mod
+from afm_lab.experiments.demo import SERIES_B_OVER_Q, DemoSettings, run_demo
+from afm_lab.runfile import open_run
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+_QUICK = DemoSettings.for_mode  # the real one (the fixture patches the class attribute)
+
+
+def tiny_settings(quick: bool, seed: int = 0) -> DemoSettings:
+    base = _QUICK(True, seed)
+    return replace(base, freqresp_start_hz=291e3, freqresp_stop_hz=363e3, freqresp_step_hz=3000.0,
+                   freqresp_acquire_cycles=60, series_repeats=2, series_window_cycles=120,
+                   tune_coarse_points=9, tune_fine_points=9)
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "out"
+    mp = pytest.MonkeyPatch()
+    mp.setattr(demo_mod.DemoSettings, "for_mode", staticmethod(tiny_settings))
+    import io
+    import sys
+
+    buf = io.StringIO()
+    mp.setattr(sys, "stdout", buf)
+    try:
+        rc = main(["demo", "--out", str(out), "--quick", "--seed", "7", "--json"])
+    finally:
+        mp.undo()
+    return rc, buf.getvalue(), out
+
+
+def test_demo_cli_prints_one_json_object(demo_run):
+    rc, stdout, out = demo_run
+    assert rc == 0
+    lines = [ln for ln in stdout.splitlines() if ln.strip()]
+    assert len(lines) == 1
+    obj = json.loads(lines[0])
+    assert tuple(obj) == DEMO_KEYS
+    assert obj["status"] == "completed"
+    assert Path(obj["report_html"]) == out / "report.html"
+    assert obj["f0_hz"] == pytest.approx(294.9e3, abs=0.01 * 294.9e3 / 100)
+    assert obj["conversion_nm_per_v"] == pytest.approx(15.0, rel=0.01)
+    assert [g["label"] for g in obj["groups"]] == [f"{b:g}" for b in SERIES_B_OVER_Q]
+
+
+def test_demo_report_figures_summary_and_run_files(demo_run):
+    _, _, out = demo_run
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("resonance", "calibration", "approach", "frequency_response", "sensitivity", "run_files", "figures"):
+        assert key in summary
+    assert summary["settings"]["seed"] == 7 and summary["settings"]["quick"] is True
+    html = (out / "report.html").read_text()
+    assert set(summary["figures"]) == {"tune", "calibration", "approach", "freqresp", "series", "step", "zloop"}
+    for name in summary["figures"].values():
+        png = out / name
+        assert png.read_bytes()[:8] == PNG_MAGIC and png.stat().st_size > 10_000
+        assert f"src='{name}'" in html
+    # Stages, in order, each with a complete run file.
+    names = [Path(p).name for p in summary["run_files"]]
+    assert names == ["01_tune.h5", "02_calibrate.h5", "03_approach.h5", "04_freqresp.h5", "05_series.h5"]
+    for p in summary["run_files"]:
+        run = open_run(p)
+        assert run.complete and run.results["procedure"]["status"] == "completed"
+        assert str(p) in html
+    # Noise, drift, creep and quantization were on.
+    plant = open_run(summary["run_files"][0]).settings["plant"]
+    assert plant["photodiode_noise_v"] > 0 and plant["drift_nm_per_s"] > 0 and plant["quantize"] is True
+    assert summary["approach"]["loop_fraction"] == pytest.approx(0.8, abs=0.02)
+    curves = summary["frequency_response"]["curves"]
+    assert [c["B"] for c in curves] == [0.0, demo_mod.FREQRESP_B]
+    assert curves[1]["drop_freq_hz"] > curves[0]["drop_freq_hz"]
+    for c in curves:
+        assert abs(c["drop_freq_hz"] - c["core_drop_freq_hz"]) <= 2 * 3000.0
+    groups = summary["sensitivity"]["groups"]
+    assert groups[0]["p_welch"] is None
+    assert groups[-1]["change_percent"] > 5.0
+    assert "significant" in html and "p Welch" in html
+
+
+def test_demo_refuses_to_overwrite_a_report(tmp_path):
+    (tmp_path / "summary.json").write_text("{}")
+    with pytest.raises(InputError, match="refusing to overwrite"):
+        run_demo(tmp_path)
+    assert main(["demo", "--out", str(tmp_path), "--quick"]) == 2
+
+
+def test_calibrate_cli_json(capsys):
+    assert main(["calibrate", "--ideal", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["status"] == "completed"
+    assert out["conversion_nm_per_v"] == pytest.approx(15.0, rel=0.01)
+    assert "z_approach_nm" not in out
+
+
+def test_procedure_cli_bad_input_is_one_line_exit_2(capsys):
+    assert main(["tune", "--span-hz", "-5", "--json"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "span_hz" in err[0]
+    assert main(["series", "--repeats", "1", "--ideal", "--json"]) == 2
