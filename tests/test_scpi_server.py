@@ -94,7 +94,7 @@ def test_servers_bind_only_to_loopback_by_default(servers):
     assert ScpiServer.__init__.__defaults__[0] == LOOPBACK
 
 
-@pytest.mark.parametrize("host", ["0.0.0.0", "192.0.2.10", "::", "not-a-host.invalid"])
+@pytest.mark.parametrize("host", ["0.0.0.0", "192.0.2.10", "::", "", "10.1.2.3"])  # literals: no lookups
 def test_non_loopback_host_is_refused_without_allow_remote(host):
     with pytest.raises(InputError) as err:
         SimInstrumentServers(host=host, awg_port=0, scope_port=0)

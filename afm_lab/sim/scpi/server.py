@@ -38,7 +38,12 @@ MAX_BLOCK_BYTES = 8 * AWG_33500B.memory_samples + 1024
 
 
 def is_loopback(host: str) -> bool:
-    """True when every address ``host`` resolves to is a loopback address."""
+    """True when ``host`` is a loopback address, or a name all of whose addresses are
+    (address literals are decided without any name lookup)."""
+    try:
+        return ipaddress.ip_address(host.split("%")[0]).is_loopback
+    except ValueError:
+        pass
     try:
         infos = socket.getaddrinfo(host, None)
     except (socket.gaierror, UnicodeError):
