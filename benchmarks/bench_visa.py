@@ -41,8 +41,9 @@ def main() -> None:
     args = parser.parse_args()
     with SimInstrumentServers(awg_port=0, scope_port=0) as srv:
         rm = pyvisa.ResourceManager("@py")
-        awg = rm.open_resource(srv.resources["generator"], read_termination="\n", write_termination="\n", timeout=60000)
-        scope = rm.open_resource(srv.resources["digitizer"], read_termination="\n", write_termination="\n", timeout=60000)
+        opts = {"read_termination": "\n", "write_termination": "\n", "timeout": 60000}
+        awg = rm.open_resource(srv.resources["generator"], **opts)
+        scope = rm.open_resource(srv.resources["digitizer"], **opts)
         raw = socket.create_connection(("127.0.0.1", srv.awg_server.port))
 
         def raw_opc() -> None:

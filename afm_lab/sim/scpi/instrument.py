@@ -10,8 +10,9 @@ command is -113; one that matches except for its suffix is -114.
 the response bytes (units' answers joined by ``;``, a newline at the end), or ``b""``.
 Every error goes to the instrument's one error queue; a query that fails answers
 nothing (SCPI); after a command error (-1xx) the rest of the message is skipped, after
-an execution error (-2xx) the next unit still runs. A header without a leading colon after ``;`` is first tried relative to
-the previous command's path (SCPI compound headers), then from the root.
+an execution error (-2xx) the next unit still runs. A header without a leading colon
+after ``;`` is first tried relative to the previous command's path (SCPI compound
+headers), then from the root.
 
 Handlers run under ``lock`` (one command at a time per instrument, whichever client sent
 it); a handler that waits for the plant releases it with ``unlocked()``.
@@ -244,7 +245,8 @@ class ScpiInstrument:
         tree.add("*IDN", query_handler=lambda a: self._no_args(a) or self.idn())
         tree.add("*RST", set_handler=lambda a: self._no_args(a) or self.reset())
         tree.add("*CLS", set_handler=lambda a: self._no_args(a) or self.errors.clear())
-        tree.add("*OPC", set_handler=lambda a: self._no_args(a), query_handler=lambda a: self._no_args(a) or self.wait_complete() or "1")
+        tree.add("*OPC", set_handler=lambda a: self._no_args(a),
+                 query_handler=lambda a: self._no_args(a) or self.wait_complete() or "1")
         tree.add("*WAI", set_handler=lambda a: self._no_args(a) or self.wait_complete())
         tree.add("*TST", query_handler=lambda a: self._no_args(a) or "0")
         tree.add("SYSTem:ERRor[:NEXT]", query_handler=lambda a: self._no_args(a) or self.errors.pop())
