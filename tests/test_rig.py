@@ -14,7 +14,6 @@ from afm_lab.config.settings import (
     RigSettings,
     dumps_toml,
     load_rig_settings,
-    plant_config_from,
     save_rig_settings,
 )
 from afm_lab.errors import DriverMissing, InputError, InstrumentError
@@ -23,6 +22,7 @@ from afm_lab.instruments.rig import backend_table, build_rig, build_sim_rig
 from afm_lab.instruments.sim_daq import SimDaq
 from afm_lab.instruments.sim_fgen import SimFgen
 from afm_lab.instruments.sim_scope import SimScope
+from afm_lab.sim.virtual_afm_config import plant_config_from
 from afm_lab.sim.virtual_afm import VirtualAFM, VirtualAFMConfig
 
 

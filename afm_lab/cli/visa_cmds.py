@@ -20,7 +20,8 @@ from afm_lab.config.limits import SCPI
 
 def _serve_sim(args) -> int:
     from afm_lab.clock import WallClock
-    from afm_lab.config.settings import load_rig_settings, plant_config_from
+    from afm_lab.config.settings import load_rig_settings
+    from afm_lab.sim.virtual_afm_config import plant_config_from
     from afm_lab.errors import InputError
     from afm_lab.sim.scpi.server import SimInstrumentServers, check_host
     from afm_lab.sim.virtual_afm import VirtualAFM

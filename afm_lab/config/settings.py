@@ -109,43 +109,6 @@ class RigSettings:
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
 
-    def plant_config(self):
-        """The ``VirtualAFMConfig`` these settings describe (defaults + ``plant``)."""
-        return plant_config_from(self.plant, self.seed)
-
-
-def plant_config_from(overrides: dict, seed: int = 0):
-    """Build a ``VirtualAFMConfig`` from a dict of field overrides (``demo = true`` starts
-    from ``demo_config``; ``surface`` is a table of ``SampleSurface`` fields; ``model`` a
-    table of ``CantileverModel`` fields). Unknown keys raise InputError."""
-    from afm_lab.sim.params import THESIS_MODEL
-    from afm_lab.sim.virtual_afm_config import SampleSurface, VirtualAFMConfig, demo_config
-
-    ov = dict(overrides or {})
-    demo = bool(ov.pop("demo", False))
-    base = demo_config(seed=seed) if demo else VirtualAFMConfig(seed=seed)
-    names = {f.name for f in dataclasses.fields(VirtualAFMConfig)}
-    changes: dict[str, Any] = {}
-    for key, value in ov.items():
-        if key not in names:
-            raise InputError(f"rig.plant.{key}", value, f"a field of VirtualAFMConfig ({', '.join(sorted(names))})")
-        if key == "surface":
-            if not isinstance(value, dict):
-                raise InputError("rig.plant.surface", value, "a table of SampleSurface fields")
-            try:
-                value = SampleSurface(**value)
-            except TypeError as exc:
-                raise InputError("rig.plant.surface", value, "fields kind, height_nm, step_x_nm, step_height_nm", str(exc)) from None
-        elif key == "model":
-            if not isinstance(value, dict):
-                raise InputError("rig.plant.model", value, "a table of CantileverModel fields")
-            try:
-                value = THESIS_MODEL.with_(**value)
-            except TypeError as exc:
-                raise InputError("rig.plant.model", value, "fields of CantileverModel", str(exc)) from None
-        changes[key] = value
-    return base.with_(**changes) if changes else base
-
 
 # ----------------------------------------------------------------------------- TOML I/O
 def _instrument_from(d: Any, name: str) -> InstrumentSettings:

@@ -20,6 +20,7 @@ from afm_lab.instruments.sim_fgen import SimFgen
 from afm_lab.instruments.sim_positioner import SimPositioner
 from afm_lab.instruments.sim_scope import SimScope
 from afm_lab.sim.virtual_afm import VirtualAFM, VirtualAFMConfig
+from afm_lab.sim.virtual_afm_config import plant_config_from
 
 #: (backend, instrument) -> (module, class, runtime name). Imported only when used.
 BACKEND_CLASSES = {
@@ -85,7 +86,7 @@ def build_rig(settings: RigSettings | None = None, clock=None) -> Rig:
         clock = VirtualClock() if virtual else WallClock()
     plant = None
     if any(getattr(settings, n).backend == "sim" for n in INSTRUMENT_BACKENDS):
-        plant = VirtualAFM(settings.plant_config(), clock)
+        plant = VirtualAFM(plant_config_from(settings.plant, settings.seed), clock)
     opened: dict[str, object] = {}
     try:
         for name in INSTRUMENT_BACKENDS:

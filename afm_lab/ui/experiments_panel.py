@@ -36,7 +36,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from afm_lab.cli.common import parse_float_list
+from afm_lab.parsing import parse_float_list
 from afm_lab.errors import InputError
 from afm_lab.experiments.base import ProcedureResult
 from afm_lab.ui import plots

@@ -31,7 +31,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from afm_lab.cli.common import parse_float_list, parse_range
+from afm_lab.parsing import parse_float_list, parse_range
 from afm_lab.errors import InputError
 from afm_lab.sim import studies
 from afm_lab.sim.drives import check_b

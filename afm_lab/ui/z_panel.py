@@ -28,7 +28,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from afm_lab.cli.common import parse_float_list
+from afm_lab.parsing import parse_float_list
 from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
 from afm_lab.ui import plots
