@@ -15,6 +15,7 @@ controller + write, includes waiting for the plant lock) and overruns of each, a
 loaded / idle p99 jitter ratios. Target (issue 5): p99 jitter < 2 ms and no overruns.
 
     .venv/bin/python benchmarks/bench_zloop.py [--duration-s 60] [--record-samples 4000000]
+        [--cases idle,separate,same] [--realtime-priority 10]
 """
 
 from __future__ import annotations
@@ -53,9 +54,10 @@ def _record_worker(rig, samples: int, stop: threading.Event, counts: dict) -> No
         counts["seconds"] += time.perf_counter() - t0
 
 
-def run_case(duration_s: float, load_samples: int | None, same_plant: bool = False, seed: int = 0) -> dict:
+def run_case(duration_s: float, load_samples: int | None, same_plant: bool = False, seed: int = 0,
+             realtime_priority: int | None = None) -> dict:
     rig = _rig(seed)
-    loop = ZLoop(rig)
+    loop = ZLoop(rig, realtime_priority=realtime_priority)
     stop = threading.Event()
     counts = {"records": 0, "seconds": 0.0}
     worker = None
@@ -66,6 +68,7 @@ def run_case(duration_s: float, load_samples: int | None, same_plant: bool = Fal
         worker.start()
     loop.start()
     time.sleep(duration_s)
+    priority = loop.health()["thread_priority"]
     report = loop.stop()
     stop.set()
     if worker is not None:
@@ -73,12 +76,12 @@ def run_case(duration_s: float, load_samples: int | None, same_plant: bool = Fal
     rig.close()
     if load_rig is not None and load_rig is not rig:
         load_rig.close()
-    return {"report": report, **counts}
+    return {"report": report, "priority": priority, **counts}
 
 
 def _print(label: str, res: dict) -> None:
     r = res["report"]
-    print(f"{label}: ticks {r.ticks}, period mean {1e3 * r.period_mean_s:.4f} ms "
+    print(f"{label} [{res['priority']}]: ticks {r.ticks}, period mean {1e3 * r.period_mean_s:.4f} ms "
           f"(target {1e3 * LAB.zloop_period_s:.1f} ms), jitter p50 {1e3 * r.jitter_p50_s:.3f} ms, "
           f"p99 {1e3 * r.jitter_p99_s:.3f} ms, max {1e3 * r.jitter_max_s:.3f} ms, overruns {r.overruns}, "
           f"compute mean {1e6 * r.compute_mean_s:.0f} us / max {1e3 * r.compute_max_s:.2f} ms"
@@ -96,6 +99,8 @@ def main(argv=None) -> int:
                     help="digitizer record length of the load thread")
     ap.add_argument("--cases", default="idle,separate,same",
                     help="comma-separated subset of idle, separate, same")
+    ap.add_argument("--realtime-priority", type=int, default=None,
+                    help="run the loop thread at SCHED_FIFO with this priority (1-99) if the OS allows")
     args = ap.parse_args(argv)
     cases = set(args.cases.split(","))
     mega = f"{args.record_samples / 1e6:g} M-sample"
@@ -105,7 +110,8 @@ def main(argv=None) -> int:
         if case not in cases:
             continue
         load = None if case == "idle" else args.record_samples
-        results[case] = run_case(args.duration_s, load, same_plant=case == "same")
+        results[case] = run_case(args.duration_s, load, same_plant=case == "same",
+                                 realtime_priority=args.realtime_priority)
         _print(label, results[case])
     if "idle" in results and results["idle"]["report"].jitter_p99_s > 0:
         p99_idle = results["idle"]["report"].jitter_p99_s

@@ -217,3 +217,24 @@ def test_virtual_clock_runs_are_deterministic_in_the_thread_and_in_run_ticks():
     a, b = direct.history(), threaded.history()
     for name in ("t_s", "deadline_s", "error_v", "filtered_error_v", "output_v", "jitter_s"):
         np.testing.assert_array_equal(a[name], b[name][:3000])
+
+
+def test_realtime_priority_is_asked_for_in_the_loop_thread_only():
+    import os
+
+    seen = []
+    rig = make_rig(clock=WallClock(), on_read=lambda p: seen.append(os.sched_getscheduler(0)))
+    loop = ZLoop(rig, ZController.default(0.01), realtime_priority=5)
+    loop.start()
+    rig.clock.sleep(0.1)
+    prio = loop.health()["thread_priority"]
+    loop.stop()
+    assert prio in ("normal", "SCHED_FIFO 5")
+    assert seen and all(p == (os.SCHED_FIFO if prio == "SCHED_FIFO 5" else os.SCHED_OTHER) for p in seen)
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the caller's thread is untouched
+    # A virtual clock never asks; bad priorities are refused.
+    vloop = ZLoop(make_rig(), realtime_priority=5)
+    vloop.run_ticks(3)
+    assert vloop.health()["thread_priority"] == "caller"
+    with pytest.raises(InputError):
+        ZLoop(make_rig(), realtime_priority=0)

@@ -40,6 +40,8 @@ def register(sub) -> None:
     p.add_argument("--at-s", type=float, default=None, help="when to apply the step (default: half-way)")
     p.add_argument("--setpoint-v", type=float, default=None,
                    help="amplitude setpoint (V RMS) to report amplitudes on hardware (sim knows its own)")
+    p.add_argument("--realtime-priority", type=int, default=None,
+                   help="wall clock: run the loop thread at SCHED_FIFO with this priority (1-99) if allowed")
     p.add_argument("--seed", type=int, default=0, help="sim: random seed")
     p.add_argument("--plant-numerics", default="fast", choices=("fast", "default"),
                    help="sim: 'fast' = FAST_PLANT_NUMERICS (same error trace to ~1e-5 V, ~5x cheaper)")
@@ -161,7 +163,7 @@ def _zloop(args: argparse.Namespace) -> int:
     controller = _controller(args)
     rig = _build_rig(args)
     try:
-        loop = ZLoop(rig, controller)
+        loop = ZLoop(rig, controller, realtime_priority=args.realtime_priority)
         if args.step_nm is not None:
             # Refuse a step the output cannot take before anything runs.
             controller.check_step_v(args.step_nm / controller.nm_per_v)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import sys
 import threading
 import time
@@ -139,6 +140,11 @@ class ZLoop:
     5 ms) is lowered to this, so a busy Python thread (a digitizer record being computed)
     hands the GIL back to a waking loop within about this time instead of 5 ms. The
     previous value is restored by ``stop()``. ``None`` leaves it alone.
+
+    ``realtime_priority`` (1-99, opt-in, wall clock only): the loop thread asks Linux for
+    ``SCHED_FIFO`` at this priority so other processes cannot delay its wake-ups; when
+    the OS refuses (no permission, not Linux) it runs at normal priority and says so in
+    ``health()["thread_priority"]``.
     """
 
     def __init__(
@@ -152,6 +158,7 @@ class ZLoop:
         initial_output_v: float = 0.0,
         history_max_ticks: int = 2_000_000,
         gil_switch_interval_s: float | None = 5e-4,
+        realtime_priority: int | None = None,
     ) -> None:
         if controller is None:
             controller = ZController.default(LAB.zloop_period_s if period_s is None else period_s)
@@ -195,6 +202,10 @@ class ZLoop:
             raise InputError("gil_switch_interval_s", gil_switch_interval_s, "0 < interval <= 0.1 s, or None")
         self._switch_interval_s = gil_switch_interval_s
         self._saved_switch_interval_s: float | None = None
+        if realtime_priority is not None and not (isinstance(realtime_priority, int) and 1 <= realtime_priority <= 99):
+            raise InputError("realtime_priority", realtime_priority, "a whole number 1..99, or None")
+        self._realtime_priority = realtime_priority
+        self._thread_priority = "caller"  # what the ticks ran at: caller / normal / SCHED_FIFO n
 
     # -- operator actions (any thread) ---------------------------------------------------
     def enable(self) -> None:
@@ -300,7 +311,19 @@ class ZLoop:
         self._k = 0
         self._prev_start = None
 
+    def _raise_priority(self) -> None:
+        self._thread_priority = "normal"
+        if self._realtime_priority is None or self.clock.is_virtual:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._realtime_priority))
+        except (AttributeError, OSError) as exc:  # not Linux, or not permitted
+            log.info("Z loop: SCHED_FIFO %d refused (%s); running at normal priority", self._realtime_priority, exc)
+            return
+        self._thread_priority = f"SCHED_FIFO {self._realtime_priority}"
+
     def _thread_main(self) -> None:
+        self._raise_priority()
         self._anchor()
         try:
             while not self._stop_event.is_set():
@@ -377,6 +400,7 @@ class ZLoop:
             "missed_ticks": self._missed,
             "compute_mean_s": float(h["compute_s"].mean()) if h["compute_s"].size else math.nan,
             "compute_max_s": float(h["compute_s"].max()) if h["compute_s"].size else math.nan,
+            "thread_priority": self._thread_priority,
         }
 
     def report(self) -> ZLoopReport:
