@@ -300,6 +300,17 @@ def test_closed_backends_raise_not_connected_and_switch_the_output_off(servers, 
             call()
 
 
+def test_default_visa_library_and_a_missing_one(servers):
+    awg = VisaAwg(servers.resources["generator"])  # pyvisa's default, falling back to pyvisa-py
+    try:
+        assert awg.idn.startswith("afm_lab,") and not awg.is_running()
+    finally:
+        awg.close()
+    with pytest.raises(InstrumentError) as err:
+        VisaScope(servers.resources["digitizer"], visa_library="@no_such_visa")
+    assert "@no_such_visa" in str(err.value)
+
+
 def test_connection_failures_are_instrument_errors(rm):
     dead = socket.socket()
     dead.bind(("127.0.0.1", 0))
