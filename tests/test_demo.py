@@ -18,7 +18,7 @@ from afm_lab.cli.experiment_cmds import DEMO_KEYS
 from afm_lab.cli.main import main
 from afm_lab.errors import InputError
 from afm_lab.experiments import demo as demo_mod
-from afm_lab.experiments.demo import SERIES_B_OVER_Q, DemoSettings, run_demo
+from afm_lab.experiments.demo import SERIES_B_OVER_Q, DemoSettings, run_demo, set_aside_previous
 from afm_lab.runfile import open_run
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -99,11 +99,17 @@ def test_demo_report_figures_summary_and_run_files(demo_run):
     assert "significant" in html and "p Welch" in html
 
 
-def test_demo_refuses_to_overwrite_a_report(tmp_path):
-    (tmp_path / "summary.json").write_text("{}")
-    with pytest.raises(InputError, match="refusing to overwrite"):
-        run_demo(tmp_path)
-    assert main(["demo", "--out", str(tmp_path), "--quick"]) == 2
+def test_demo_keeps_a_previous_demo_instead_of_overwriting(tmp_path):
+    out = tmp_path / "demo"
+    out.mkdir()
+    (out / "summary.json").write_text("{}")
+    moved = set_aside_previous(out)
+    assert moved is not None and moved.name.startswith("demo-") and (moved / "summary.json").read_text() == "{}"
+    assert not out.exists()
+    assert set_aside_previous(out) is None  # nothing there: nothing to keep
+    out.write_text("a file")
+    with pytest.raises(InputError, match="out"):
+        run_demo(out)
 
 
 def test_calibrate_cli_json(capsys):

@@ -19,14 +19,16 @@ from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
 
 #: Keys of ``demo --json``.
-DEMO_KEYS = ("status", "message", "out", "report_html", "summary_json", "run_files", "elapsed_s",
+DEMO_KEYS = ("status", "message", "out", "previous_out", "report_html", "summary_json", "run_files", "elapsed_s",
              "rig_time_s", "f0_hz", "q", "conversion_nm_per_v", "loop_fraction", "drop_freq_hz", "groups")
 
 
 def register(sub) -> None:
     """Add the experiment subcommands to the afm-lab parser."""
     p = sub.add_parser("demo", help="the whole study against the virtual AFM -> DIR/report.html")
-    p.add_argument("--out", required=True, help="output directory (report.html, summary.json, runs/)")
+    p.add_argument("--out", required=True,
+                   help="output directory (report.html, summary.json, runs/); an earlier demo there is "
+                        "renamed to DIR-<timestamp>, never overwritten")
     p.add_argument("--quick", action="store_true", help="smaller sweeps and series (about 1 min)")
     p.add_argument("--seed", type=int, default=0, help="noise seed of the virtual AFM")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -260,6 +262,7 @@ def _demo(args) -> int:
         "status": demo.status,
         "message": demo.message,
         "out": str(Path(args.out)),
+        "previous_out": demo.previous_out,
         "report_html": demo.report_html,
         "summary_json": demo.summary_json,
         "run_files": demo.run_files,

@@ -83,6 +83,28 @@ class DemoResult:
     #: Live objects for the report (not serialized): the series' step records and the loop.
     series_records: list = field(default_factory=list, repr=False)
     zloop: object = field(default=None, repr=False)
+    previous_out: str | None = None
+
+
+def set_aside_previous(out: Path) -> Path | None:
+    """Rename a non-empty ``out`` to ``<out>-<UTC time of its newest file>`` (with a
+    counter if taken) and return the new name; None when ``out`` is absent or empty.
+    Raises InputError when ``out`` is a file."""
+    if out.exists() and not out.is_dir():
+        raise InputError("out", str(out), "a directory (or a name that does not exist yet)")
+    if not out.exists() or not any(out.iterdir()):
+        return None
+    import datetime as _dt
+
+    newest = max((p.stat().st_mtime for p in out.rglob("*")), default=out.stat().st_mtime)
+    stamp = _dt.datetime.fromtimestamp(newest, _dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    target = out.with_name(f"{out.name}-{stamp}")
+    k = 1
+    while target.exists():
+        k += 1
+        target = out.with_name(f"{out.name}-{stamp}-{k}")
+    out.rename(target)
+    return target
 
 
 def demo_rig(seed: int = 0):
@@ -101,7 +123,9 @@ def demo_rig(seed: int = 0):
 def run_demo(out_dir: str | Path, quick: bool = False, seed: int = 0, progress=None,
              cancel: threading.Event | None = None, rig=None, write_report: bool = True,
              settings: DemoSettings | None = None) -> DemoResult:
-    """Run the whole demo into ``out_dir`` (must not hold a previous demo's report).
+    """Run the whole demo into ``out_dir``. A non-empty ``out_dir`` (an earlier demo) is
+    first renamed to ``<out_dir>-<timestamp>`` (``set_aside_previous``): nothing is
+    overwritten and ``make demo`` can be run again.
 
     ``settings`` overrides what ``quick`` selects (tests use an even smaller demo).
     ``progress(fraction, status)`` receives overall progress; ``cancel`` stops it at the
@@ -109,8 +133,7 @@ def run_demo(out_dir: str | Path, quick: bool = False, seed: int = 0, progress=N
     Returns a ``DemoResult``; raises InputError for an unusable ``out_dir``.
     """
     out = Path(out_dir)
-    if (out / "summary.json").exists() or (out / "report.html").exists():
-        raise InputError("out", str(out), "a directory without a previous demo report", "refusing to overwrite")
+    previous = set_aside_previous(out)
     runs = out / "runs"
     runs.mkdir(parents=True, exist_ok=True)
     s = settings if settings is not None else DemoSettings.for_mode(quick, seed)
@@ -120,6 +143,9 @@ def run_demo(out_dir: str | Path, quick: bool = False, seed: int = 0, progress=N
     t0 = time.perf_counter()
     rig_t0 = rig.clock.now()
     demo = DemoResult(out_dir=str(out), settings=dict(s.__dict__))
+    demo.previous_out = str(previous) if previous is not None else None
+    if previous is not None:
+        prog(0.0, f"demo: the previous demo in {out} was kept as {previous}")
     shares = {"tune": (0.0, 0.06), "calibrate": (0.06, 0.12), "approach": (0.12, 0.18),
               "freqresp": (0.18, 0.48), "series": (0.48, 0.95)}
     zloop = None

@@ -129,7 +129,7 @@ def fig_series(res, path: Path) -> str:
             half = 1.96 * v.std(ddof=1) / math.sqrt(v.size)
             ax.errorbar(i + 0.25, v.mean(), yerr=half, fmt="s", color="k", ms=5, capsize=3)
     ax.set_xticks(range(len(labels)), [f"B/Q={lab}" for lab in labels])
-    ax.set_ylabel(f"amplitude change for a {res.step_nm:g} nm step (mV)")
+    ax.set_ylabel(f"amplitude change for a {res.step_nm:.3f} nm step (mV)")
     ax.set_title("Step sensitivity (squares: mean and 95 % interval)")
     ax.grid(alpha=0.3, axis="y")
     return _save(fig, path)
@@ -152,7 +152,7 @@ def fig_step_record(record, meta: dict, path: Path, window_cycles: int, settle_c
     ax.axvline(t[s.step.onset_cycle], color="k", ls="--", lw=0.8, label="Z step")
     ax.set_xlabel("time in record (ms)")
     ax.set_ylabel("amplitude (V)")
-    ax.set_title(f"One step record: B/Q = {meta['b_over_q']:g}, step {meta['step_nm']:g} nm (cf. Fig. 4.10)")
+    ax.set_title(f"One step record: B/Q = {meta['b_over_q']:g}, step {meta['step_nm']:.3f} nm (cf. Fig. 4.10)")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     return _save(fig, path)
@@ -369,7 +369,7 @@ def _html(summary: dict, figs: dict) -> str:
                          _fmt(g["variance"] * 1e6, ".3g"), _fmt(g["change_percent"], ".1f"),
                          _fmt(g["p_student"], ".2g"), _fmt(g["p_welch"], ".2g"),
                          _fmt(g["probability_more_sensitive"], ".3f"), sig])
-        parts.append(f"<h2>5. Step sensitivity ({s['step_nm']:g} nm steps)</h2>" + _table(
+        parts.append(f"<h2>5. Step sensitivity ({s['step_nm']:.3f} nm steps, a whole number of Z codes)</h2>" + _table(
             rows, ["B/Q", "n", "mean change (mV)", "variance (mV^2)", "vs B=0 (%)", "p Student", "p Welch",
                    "P(more sensitive)", f"significant (Welch, p < {s['alpha']:g})"]))
     for key, alt in (("series", "sensitivity"), ("step", "step record"), ("zloop", "Z loop")):
