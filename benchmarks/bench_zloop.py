@@ -38,18 +38,16 @@ def _rig(seed: int, clock=None):
 
 
 def _record_worker(rig, samples: int, stop: threading.Event, counts: dict) -> None:
+    """Back-to-back records: initiate, then fetch the whole record (the fetch waits on
+    the rig's clock: instantly on a virtual clock, in real time on the wall clock)."""
     dig = rig.digitizer
     dig.configure_horizontal(SCOPE_5122.default_sample_rate_hz, samples)
     dig.configure_trigger("immediate")
     while not stop.is_set():
         t0 = time.perf_counter()
         dig.initiate()
-        while dig.acquisition_status() != "complete" and not stop.is_set():
-            time.sleep(0.005)
-        if stop.is_set():
-            dig.abort()
-            break
-        dig.fetch(0, samples)
+        volts = dig.fetch(0, samples, timeout_s=30.0)
+        assert volts.shape[0] == samples
         counts["records"] += 1
         counts["seconds"] += time.perf_counter() - t0
 
