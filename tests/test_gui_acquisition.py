@@ -54,11 +54,12 @@ def test_acquire_with_progress_save_and_reopen(qtbot, window, tmp_path):
     # the drive (294.9 kHz, 0.025 V -> ~24 nm -> ~1.6 V amplitude) is what the analysis finds
     assert panel.view.freq_hz == pytest.approx(294_900, rel=1e-3)
     assert np.median(panel.view.cycle_amplitude_v) == pytest.approx(1.6, rel=0.1)
-    x, y = panel.cycle_curve.getData()
-    assert y.size == panel.view.cycle_amplitude_v.size
+    y = panel.cycle_curve.yData  # the data given to the plot (what is drawn is downsampled)
+    np.testing.assert_array_equal(y, panel.view.cycle_amplitude_v)
+    assert panel.full_trace.overview.n_samples == rec.n_samples
     # the expanded view shows the selected section only, raw and filtered
-    ex, ey = panel.expanded_raw.getData()
-    assert 0 < ex.size < rec.n_samples and panel.expanded_filtered.getData()[1].size == ex.size
+    ex = panel.expanded_raw.xData
+    assert 0 < ex.size < rec.n_samples and panel.expanded_filtered.yData.size == ex.size
 
     panel.note.setText("gui test record")
     path = panel.save()
@@ -87,9 +88,22 @@ def test_long_record_plot_is_downsampled(qtbot, window):
     item = panel.full_plot.getPlotItem()
     assert item.ctrl.downsampleCheck.isChecked() and item.ctrl.autoDownsampleCheck.isChecked()
     assert item.ctrl.peakRadio.isChecked() and item.ctrl.clipToViewCheck.isChecked()
+    trace = panel.full_trace
     qtbot.wait(50)
-    drawn_x, _ = panel.full_curve.curve.getData()  # what is actually drawn
-    assert 0 < drawn_x.size < 100_000  # a few points per pixel, not 4 M
+    assert 0 < trace.drawn_points() <= 2 * 8192 + 2  # the min/max envelope, not 4 M points
+    # the envelope holds every sample's extremes
+    assert trace.overview.y.max() == panel.record.volts.max() and trace.overview.y.min() == panel.record.volts.min()
+    # zoom in: the raw samples of the visible span are drawn (peak-downsampled, clipped)
+    vb = panel.full_plot.getViewBox()
+    vb.setXRange(0.010, 0.011, padding=0)  # 1 ms = 25 000 samples
+    qtbot.wait(50)
+    x, y = trace.detail_item.xData, trace.detail_item.yData  # the raw samples given to the item
+    assert x[0] <= 0.010 and x[-1] >= 0.011 and len(x) <= trace.detail_samples
+    i = int(round(x[0] / panel.record.dt_s))
+    np.testing.assert_array_equal(y[:100], panel.record.volts[i:i + 100])
+    vb.setXRange(0.0, 0.16, padding=0)  # zoom out again: back to the envelope
+    qtbot.wait(50)
+    assert trace._shown is None and (trace.detail_item.xData is None or trace.detail_item.xData.size == 0)
 
 
 def test_invalid_entries_refused_at_the_field(qtbot, window):

@@ -49,14 +49,14 @@ def test_loop_step_moves_the_charts_and_close_holds_z(qtbot, window):
     assert "+10 nm" in z.step_total.text()
 
     # the charts follow the history (timer at 10 Hz), in V and in nm
-    qtbot.waitUntil(lambda: z.zv_curve.getData()[0] is not None and z.zv_curve.getData()[0].size >= ticks_at_step + 3,
+    qtbot.waitUntil(lambda: z.zv_curve.xData is not None and z.zv_curve.xData.size >= ticks_at_step + 3,
                     timeout=3000)
-    x, zv = z.zv_curve.getData()
-    _, znm = z.znm_curve.getData()
+    x, zv = z.zv_curve.xData, z.zv_curve.yData
+    znm = z.znm_curve.yData
     assert x[-1] == 0.0 and np.all(np.diff(x) > 0)
     np.testing.assert_allclose(znm, zv * z_nm_per_daq_v() * 1e-9)
     assert zv[-1] - before > 0.9 * 10.0 / z_nm_per_daq_v()  # the step shows up in the Z chart
-    assert z.err_curve.getData()[1].size == zv.size and z.ferr_curve.getData()[1].size == zv.size
+    assert z.err_curve.yData.size == zv.size and z.ferr_curve.yData.size == zv.size
     assert int(z.h["ticks"].text()) >= ticks_at_step
     assert "ms" in z.h["period"].text() and "p99" in z.h["jitter"].text()
     assert f"{z_resolution_nm():.4g} nm" in z.h["resolution"].text()

@@ -208,8 +208,7 @@ class AcquisitionPanel(Panel):
         # plots
         self.full_plot = plots.make_plot(self, "time since the record start", "photodiode", "s", "V",
                                          title="Record (drag the shaded section to expand it)")
-        plots.configure_long_record(self.full_plot)
-        self.full_curve = plots.curve_for_long_record(self.full_plot, 0)
+        self.full_trace = plots.LongRecordCurve(self.full_plot, 0)
         self.region = pg.LinearRegionItem(brush=pg.mkBrush(255, 165, 0, 40))
         self.region.setZValue(10)
         self.full_plot.addItem(self.region)
@@ -317,7 +316,9 @@ class AcquisitionPanel(Panel):
                       vertical_range_vpp=v["vertical_range_vpp"], trigger=v["trigger"], clock=rig.clock)
 
         def work(ctx):
-            return acquisition.acquire_record(rig.digitizer, progress=ctx.report, cancel=ctx.cancel_event, **kwargs)
+            rec = acquisition.acquire_record(rig.digitizer, progress=ctx.report, cancel=ctx.cancel_event, **kwargs)
+            # The plot's envelope is made here, so the GUI thread never scans 4 M samples.
+            return rec, plots.Overview.of(rec.volts, rec.dt_s)
 
         self.job = self.session.runner.submit(work, "acquisition")
         self.progress.bind(self.job)
@@ -345,22 +346,22 @@ class AcquisitionPanel(Panel):
         self.status_message.emit(f"acquisition failed: {exc}")
 
     @Slot(object)
-    def _on_record(self, rec: Record) -> None:
-        self.set_record(rec, unsaved=True)
+    def _on_record(self, outcome) -> None:
+        rec, overview = outcome
+        self.set_record(rec, unsaved=True, overview=overview)
         self.status_message.emit(f"acquired {rec.n_samples} samples at {rec.sample_rate_hz / 1e6:g} MS/s")
 
-    def set_record(self, rec: Record, unsaved: bool, path: Path | None = None) -> None:
+    def set_record(self, rec: Record, unsaved: bool, path: Path | None = None,
+                   overview: plots.Overview | None = None) -> None:
         """Show a record (new, partial or reopened) and analyse it on a worker."""
         self.record = rec
         self.view = None
         self.unsaved = unsaved
         self.saved_path = path
-        t = self._t(rec)
-        self.full_curve.setData(t, np.asarray(rec.volts, dtype=float))
-        self.full_plot.enableAutoRange()
+        self.full_trace.set_record(rec.volts, rec.dt_s, overview)
         if rec.n_samples > 1:
             self.region.show()
-            span = min(t[-1] - t[0], EXPANDED_CYCLES / self._guess_freq_hz(rec))
+            span = min((rec.n_samples - 1) * rec.dt_s, EXPANDED_CYCLES / self._guess_freq_hz(rec))
             self.region.setRegion((0.0, span))
         self.cycle_curve.setData([], [])
         self.expanded_filtered.setData([], [])
@@ -371,11 +372,6 @@ class AcquisitionPanel(Panel):
         self._update_expanded()
         self._update_buttons()
         self.analyze()
-
-    @staticmethod
-    def _t(rec: Record) -> np.ndarray:
-        """Time since the record's first sample (its clock time t0 is in the file)."""
-        return np.arange(rec.n_samples) / rec.sample_rate_hz
 
     def _guess_freq_hz(self, rec: Record) -> float:
         v = self.analysis_form.result or {}

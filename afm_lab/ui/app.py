@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 from pathlib import Path
 
 log = logging.getLogger("afm_lab.ui")
+
+#: Interpreter thread switch interval while the GUI runs (seconds; Python's default is 5 ms).
+GUI_SWITCH_INTERVAL_S = 0.001
 
 
 def ensure_app(offscreen: bool = False):
@@ -22,6 +26,10 @@ def ensure_app(offscreen: bool = False):
         app = QApplication([])
         app.setApplicationName("afm-lab")
         app.setOrganizationName("afm_lab")
+        # Workers computing records hold the GIL in turns; a short switch interval hands
+        # it back to the event loop within ~1 ms instead of 5 ms per busy thread.
+        if sys.getswitchinterval() > GUI_SWITCH_INTERVAL_S:
+            sys.setswitchinterval(GUI_SWITCH_INTERVAL_S)
     # White plots read better in screenshots and print; no antialiasing keeps big
     # records fast.
     pg.setConfigOptions(background="w", foreground="k", antialias=False)

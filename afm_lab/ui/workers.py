@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import logging
+import os
 import threading
 import time
 from typing import Any, Callable
@@ -196,6 +197,19 @@ class Job(QObject):
         self.done.emit()
 
 
+#: Scheduling niceness of worker threads (Linux: per thread): the event loop and the Z
+#: loop thread preempt workers when the cores are busy.
+WORKER_NICE = 5
+
+
+def _lower_worker_priority() -> None:
+    """Thread initializer: raise this worker thread's nice value (best effort)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WORKER_NICE)
+    except (AttributeError, OSError):  # not Linux, or not allowed: keep the default
+        pass
+
+
 class JobRunner(QObject):
     """Owns the worker threads and the jobs in flight (so they are not garbage collected)."""
 
@@ -204,7 +218,8 @@ class JobRunner(QObject):
 
     def __init__(self, max_workers: int = 3, parent: QObject | None = None) -> None:
         super().__init__(parent)
-        self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="afm-ui")
+        self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="afm-ui",
+                                                               initializer=_lower_worker_priority)
         self._jobs: list[Job] = []
 
     def submit(self, fn: Callable[[JobContext], Any], name: str = "job") -> Job:
