@@ -33,6 +33,9 @@ from afm_lab.experiments.drive_control import DriveControl
 from afm_lab.experiments.measure import AmplitudeMeter, choose_range_vpp
 from afm_lab.experiments.zaxis import LoopDriver, ZAxis
 from afm_lab.zcontrol import z_resolution_nm
+
+#: Records tried per repeat when the loop thread applies the step too late in one.
+MAX_STEP_ATTEMPTS = 3
 from afm_lab.instruments.base import Record
 
 
@@ -177,20 +180,23 @@ class Series(Procedure):
     def _record_samples(self, rig, wall: bool) -> int:
         p = self.params
         t = (self._pre_cycles() + self._post_cycles()) / p.freq_hz
-        if wall:
-            t += LAB.zloop_period_s
+        if wall:  # the tick comes up to a period later, or late (jitter, a slow plant): 5 periods
+            t += 5.0 * LAB.zloop_period_s
         return int(math.ceil(t * p.digitizer_rate_hz))
 
     # -- one repeat ----------------------------------------------------------------------
     def _acquire_step(self, ctx: Context, runner: LoopDriver, f_hz: float, range_vpp: float):
         """Record across one Z step applied by the loop; returns (Record, step time from
-        the record start in s)."""
+        the record start in s), or None when (loop thread only) the tick that applied the
+        step came too late in the record to leave the "after" window."""
         p, rig, loop = self.params, ctx.rig, runner.zloop
         dig = rig.digitizer
         pre_s = self._pre_cycles() / f_hz
+        post_s = self._post_cycles() / f_hz
         n = self._record_samples(rig, wall=runner.threaded)
         loop.hold()
         if not runner.threaded:
+            # Start the record a known time before the next tick.
             period = loop.period_s
             last = runner.last_tick_s()
             t_next = (last + period) if last is not None else rig.clock.now()
@@ -203,12 +209,15 @@ class Series(Procedure):
         dig.configure_trigger("immediate")
         dig.initiate()
         t0 = dig.record_info().t0_s
-        n_ticks = loop.ticks
         if runner.threaded:  # the loop thread ticks on its own: leave the "before" window first
             rig.clock.sleep(pre_s)
+        t_request = rig.clock.now()
         loop.step_nm(self.step_nm)
         t_end = t0 + n / p.digitizer_rate_hz
         if runner.threaded:
+            # Do not poll during the record: a simulated plant computes the record when it
+            # is polled, and the loop's tick must reach the plant while the window is open.
+            rig.clock.sleep_until(t_end)
             while dig.acquisition_status() != "complete":
                 ctx.check()
                 if rig.clock.now() > t_end + 5.0:
@@ -220,15 +229,49 @@ class Series(Procedure):
                 raise InstrumentTimeout("the step record did not complete")
         volts = np.asarray(dig.fetch(0, n), dtype=float)
         info = dig.record_info()
-        hist = loop.history()
-        new = loop.ticks - n_ticks
-        ticks = hist["t_s"][-new:] if new > 0 else np.array([])
-        applied = [t for t in ticks if t >= t0]
-        if not applied:
-            raise InstrumentTimeout("no Z loop tick fell inside the step record")
         rec = Record(volts=volts, sample_rate_hz=info.sample_rate_hz, t0_s=info.t0_s,
                      vertical_range_vpp=info.vertical_range_vpp, channel=info.channel)
-        return rec, float(applied[0] - t0)
+        if runner.threaded:
+            # The tick's start time is not when Z moved in the plant (a simulated plant
+            # may lag real time while it computes the record): find the step in the signal.
+            return rec, None
+        hist = loop.history()
+        after = np.flatnonzero(hist["t_s"] >= t_request - 1e-12)
+        # The tick that applied the step: the first one after the request whose step differs.
+        applied = [int(i) for i in after if i > 0 and hist["step_v"][i] != hist["step_v"][i - 1]]
+        if not applied:
+            raise InstrumentTimeout("no Z loop tick applied the step inside the record")
+        t_step = float(hist["t_s"][applied[0]])
+        if t_end - t_step < post_s:
+            raise InstrumentTimeout("the loop applied the step too late in the record")
+        return rec, t_step - t0
+
+    def _measure_step(self, ctx: Context, runner: LoopDriver, f_hz: float, range_vpp: float):
+        """One step record and its analysis: (record, analysis, step time s, detected
+        onset cycle), or None when (loop thread) the record holds no usable step."""
+        p = self.params
+        rec, t_step = self._acquire_step(ctx, runner, f_hz, range_vpp)
+        kw = dict(freq_hz=f_hz, bandwidth_hz=p.bandwidth_hz, window_cycles=p.window_cycles,
+                  settle_cycles=p.transient_cycles)
+        try:
+            auto = analyze_record(rec, **kw, step_nm=self.step_nm)
+        except InputError:
+            auto = None
+        detected = auto.step.step.onset_cycle if auto is not None else -1
+        if t_step is not None:
+            ana = analyze_record(rec, **kw, step_time_s=t_step, step_nm=self.step_nm)
+            return rec, ana, t_step, detected
+        if auto is None:
+            return None
+        st = auto.step
+        n_cycles = auto.cycles.n_cycles
+        half = [0.5 * (w.interval_t[1] - w.interval_t[0]) for w in (st.before, st.after)]
+        plausible = (st.step.onset_cycle >= p.window_cycles
+                     and n_cycles - st.step.onset_cycle >= p.transient_cycles + p.window_cycles
+                     and abs(st.change) > 5.0 * math.hypot(*half))
+        if not plausible:
+            return None
+        return rec, auto, float(auto.cycles.time_s[st.step.onset_cycle]), detected
 
     def execute(self, ctx: Context) -> SeriesResult:
         p, res, rig = self.params, self._res, ctx.rig
@@ -261,16 +304,18 @@ class Series(Procedure):
                 self.zloop.enable()
                 runner.advance(p.repeat_settle_s, check=ctx.check)
                 gap = float(plant.gap_nm()) if plant is not None else None
-                rec, t_step = self._acquire_step(ctx, runner, wf.freq_hz, range_vpp)
-                ana = analyze_record(rec, freq_hz=wf.freq_hz, bandwidth_hz=p.bandwidth_hz, step_time_s=t_step,
-                                     window_cycles=p.window_cycles, settle_cycles=p.transient_cycles,
-                                     step_nm=self.step_nm)
-                try:
-                    detected = analyze_record(rec, freq_hz=wf.freq_hz, bandwidth_hz=p.bandwidth_hz,
-                                              window_cycles=p.window_cycles,
-                                              settle_cycles=p.transient_cycles).step.step.onset_cycle
-                except InputError:
-                    detected = -1
+                got = None
+                for _attempt in range(MAX_STEP_ATTEMPTS):
+                    got = self._measure_step(ctx, runner, wf.freq_hz, range_vpp)
+                    if got is not None:
+                        break
+                    self.zloop.set_step_v(0.0)  # no usable step in the record: undo, settle, retry
+                    self.zloop.enable()
+                    runner.advance(p.repeat_settle_s, check=ctx.check)
+                if got is None:
+                    raise InstrumentTimeout(f"no usable Z step in {MAX_STEP_ATTEMPTS} records (the loop "
+                                            "applied it too late each time)")
+                rec, ana, t_step, detected = got
                 s = ana.step
                 res.rows.append(SeriesRow(float(bq), b, it, s.before.mean, s.after.mean, s.change,
                                           float(s.sensitivity) if s.sensitivity is not None else math.nan,
