@@ -13,7 +13,7 @@ import logging
 from pathlib import Path
 
 from PySide6.QtCore import QSettings, Qt, QTimer, Slot
-from PySide6.QtGui import QCloseEvent
+from PySide6.QtGui import QCloseEvent, QImage
 from PySide6.QtWidgets import (
     QApplication,
     QDockWidget,
@@ -213,7 +213,10 @@ class MainWindow(QMainWindow):
         """Render the window (works offscreen) and save it as PNG."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        if not self.grab().save(str(path)):
+        # A 256-colour palette and the strongest PNG compression keep documentation
+        # screenshots small (a widget screenshot has few colours).
+        image = self.grab().toImage().convertToFormat(QImage.Format_Indexed8, Qt.AutoColor | Qt.ThresholdDither)
+        if not image.save(str(path), "PNG", 0):
             raise OSError(f"could not write {path}")
         return path
 
