@@ -125,3 +125,21 @@ def test_procedure_cli_bad_input_is_one_line_exit_2(capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "span_hz" in err[0]
     assert main(["series", "--repeats", "1", "--ideal", "--json"]) == 2
+
+
+def test_demo_reports_a_failed_stage_and_leaves_the_rig_safe(tmp_path, monkeypatch):
+    from afm_lab.experiments.approach import Approach
+
+    def broken(self, ctx):
+        raise RuntimeError("positioner jammed")
+
+    monkeypatch.setattr(Approach, "execute", broken)
+    rig = demo_mod.demo_rig(0)
+    demo = run_demo(tmp_path / "d", settings=tiny_settings(True), rig=rig)
+    assert not rig.generator.is_running()
+    assert demo.status == "failed" and "approach" in demo.message and "jammed" in demo.message
+    assert set(demo.results) == {"tune", "calibrate", "approach"}
+    summary = json.loads(Path(demo.summary_json).read_text())
+    assert summary["status"] == "failed" and summary["approach"]["status"] == "failed"
+    assert open_run(demo.run_files[-1]).results["procedure"]["status"] == "failed"
+    assert (tmp_path / "d" / "report.html").exists() and "tune" in summary["figures"]

@@ -153,7 +153,12 @@ def run_demo(out_dir: str | Path, quick: bool = False, seed: int = 0, progress=N
     def stage(name: str, proc, **kw):
         lo, hi = shares[name]
         path = runs / f"{len(demo.results) + 1:02d}_{name}.h5"
-        res = proc.run(rig, progress=prog.sub(lo, hi), cancel=cancel, run_path=path, **kw)
+        try:
+            res = proc.run(rig, progress=prog.sub(lo, hi), cancel=cancel, run_path=path, **kw)
+        except Exception as exc:  # noqa: BLE001 - the report shows what the stages got
+            res = proc.partial_result()
+            res.status, res.message = "failed", f"{type(exc).__name__}: {exc}"
+            res.run_path = str(path) if path.exists() else None
         demo.results[name] = res
         if res.run_path:
             demo.run_files.append(res.run_path)
