@@ -166,3 +166,26 @@ def test_window_layout_persists(qtbot, tmp_path):
     qtbot.addWidget(w2)
     assert (w2.width(), w2.height()) == (700, 500)
     w2.close()
+
+
+def test_last_parameters_and_tab_persist_across_sessions(qtbot, tmp_path):
+    path = str(tmp_path / "gui.ini")
+    panels = (("drive", "afm_lab.ui.drive_panel:DrivePanel"), ("studies", "afm_lab.ui.studies_panel:StudiesPanel"))
+    w1 = MainWindow(Session(None, "sim", ""), open_settings(path), panels=panels)
+    qtbot.addWidget(w1)
+    w1.panels["drive"].f["B"].set_text("2.5")
+    w1.panels["drive"].mode.setCurrentIndex(w1.panels["drive"].mode.findData("trajectory"))
+    w1.panels["studies"].f_xs.set_text("0.3, 0.6")
+    w1.panels["drive"].splitter.setSizes([300, 310, 500])
+    saved_sizes = w1.panels["drive"].splitter.sizes()
+    w1.show_panel("studies")
+    w1.close()
+    w2 = MainWindow(Session(None, "sim", ""), open_settings(path), panels=panels)
+    qtbot.addWidget(w2)
+    assert w2.panels["drive"].f["B"].text() == "2.5"
+    assert w2.panels["drive"].mode.currentData() == "trajectory"
+    assert w2.panels["studies"].f_xs.text() == "0.3, 0.6"
+    assert w2.tabs.currentWidget() is w2.panels["studies"]
+    assert "splitter" in w2.panels["drive"].restored_keys
+    assert sum(w2.panels["drive"].splitter.sizes()) > 0 and len(saved_sizes) == 3
+    w2.close()
