@@ -159,3 +159,13 @@ def test_approach_needs_a_positioner():
     rig.positioner = None
     with pytest.raises(InputError, match="positioner"):
         Approach().run(rig)
+
+
+def test_procedures_are_deterministic_for_a_seed():
+    def tune_once():
+        rig = build_sim_rig(config=demo_config(seed=11))
+        return Tune(TuneParams(coarse_points=7, fine_points=7)).run(rig).summary()
+
+    a, b = tune_once(), tune_once()
+    for key in ("f0_hz", "q", "drive_v", "free_amplitude_v"):
+        assert a[key] == b[key]

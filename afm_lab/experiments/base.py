@@ -244,7 +244,9 @@ class Procedure:
         snap = {"procedure": self.name, "params": params_dict(self.params), "backend": getattr(rig, "backend", "")}
         plant = getattr(rig, "plant", None)
         cfg = getattr(plant, "config", None)
-        if cfg is not None and is_dataclass(cfg):
+        if cfg is not None and hasattr(cfg, "as_dict"):
+            snap["plant"] = cfg.as_dict()
+        elif cfg is not None and is_dataclass(cfg):
             try:
                 snap["plant"] = _jsonable_dataclass(cfg)
             except Exception:  # noqa: BLE001 - best effort snapshot

@@ -31,9 +31,13 @@ class AmplitudeReading:
     clipped: bool = False
 
 
-def lockin(volts: np.ndarray, sample_rate_hz: float, freq_hz: float, t0_s: float = 0.0) -> tuple[float, float, float]:
+def fit_amplitude(volts: np.ndarray, sample_rate_hz: float, freq_hz: float, t0_s: float = 0.0) -> tuple[float, float, float]:
     """First-harmonic amplitude (peak, same units as ``volts``), phase (rad) and the
-    amplitude's standard error, by linear least squares at ``freq_hz``."""
+    amplitude's standard error, by linear least squares at ``freq_hz``.
+
+    Unlike ``afm_lab.analysis.lockin.lockin`` (a demodulation over whole cycles) this
+    also gives the standard error from the fit residual, which the steady-state test
+    needs to tell settling from noise."""
     v = np.asarray(volts, dtype=float)
     n = v.size
     if n < 8:
@@ -107,7 +111,7 @@ class AmplitudeMeter:
     def read(self, freq_hz: float, cycles: int | None = None) -> AmplitudeReading:
         """One amplitude reading at ``freq_hz``."""
         rec = self.record(freq_hz, cycles)
-        amp, phase, err = lockin(rec.volts, rec.sample_rate_hz, freq_hz, rec.t0_s)
+        amp, phase, err = fit_amplitude(rec.volts, rec.sample_rate_hz, freq_hz, rec.t0_s)
         return AmplitudeReading(amp, err, phase, rec.t0_s, rec.n_samples * freq_hz / rec.sample_rate_hz,
                                 bool(rec.meta.get("clipped", False)))
 
