@@ -129,3 +129,37 @@ def test_tune_results_carry_over_to_the_drive_and_the_next_procedures(qtbot, tmp
     assert float(approach["drive_v"].text()) == pytest.approx(res.drive_v)
     assert float(exp.param_forms["series"].fields["q"].text()) == pytest.approx(res.q)
     w.close()
+
+
+def test_approach_hands_its_loop_to_the_session_and_the_series_uses_it(qtbot, tmp_path):
+    session = Session.open("sim", runs_dir=tmp_path / "runs", clock=VirtualClock())
+    panels = (("z", "afm_lab.ui.z_panel:ZPanel"), ("experiments", "afm_lab.ui.experiments_panel:ExperimentsPanel"))
+    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=panels)
+    qtbot.addWidget(w)
+    exp = w.show_panel("experiments")
+    _choose(exp, "series")
+    assert not exp.start_button.isEnabled()  # no loop yet
+    _choose(exp, "approach")
+    exp.start()
+    with qtbot.waitSignal(exp.job.succeeded, timeout=60000):
+        pass
+    assert exp.result.status == "completed" and exp.result.engaged
+    assert session.zloop is exp.result.zloop
+    z = w.panels["z"]
+    z.refresh(force=True)
+    assert int(z.h["ticks"].text()) == session.zloop.ticks > 0  # the Z panel shows the approach's loop
+    free_v = exp.result.free_amplitude_v
+    assert float(exp.param_forms["freqresp"].fields["free_amplitude_v"].text()) == pytest.approx(free_v)
+    _choose(exp, "series")
+    exp.set_params("series", b_over_q=(0.0,), repeats=2)
+    assert exp.start_button.isEnabled(), exp.form_error.text()
+    exp.start()
+    with qtbot.waitSignal(exp.job.succeeded, timeout=60000):
+        pass
+    res = exp.result
+    assert res.status == "completed" and len(res.rows) == 2
+    assert all(np.isfinite(r.change_v) for r in res.rows)
+    items = exp.plot.getPlotItem().listDataItems()
+    assert items and items[0].yData.size == 2
+    assert open_run(res.run_path).complete
+    w.close()
