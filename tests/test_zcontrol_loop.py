@@ -33,7 +33,7 @@ def test_deadlines_do_not_drift_over_n_ticks_even_with_slow_io():
     assert loop.health()["period_mean_s"] == pytest.approx(PERIOD)
 
 
-def test_an_overrun_is_counted_and_skipped_without_catch_up_burst():
+def test_an_overrun_is_counted_and_skipped_without_catch_up_burst(caplog):
     state = {"n": 0}
 
     def slow_once(plant):
@@ -43,7 +43,11 @@ def test_an_overrun_is_counted_and_skipped_without_catch_up_burst():
 
     rig = make_rig(on_read=slow_once)
     loop = ZLoop(rig)
-    loop.run_ticks(30)
+    with caplog.at_level("WARNING", logger="afm_lab.zcontrol"):
+        loop.run_ticks(30)
+    assert [r.getMessage() for r in caplog.records if "overrun" in r.getMessage()] == [
+        "Z loop overrun at tick 10: started 45.000 ms late (period 30.000 ms), 1 deadline(s) skipped"
+    ]
     h = loop.history()
     # Tick index 9 (due at 9 periods) runs 2.5 periods; tick index 10, due at 10
     # periods, starts at 11.5: late by 1.5 periods -> overrun; deadline 11 is skipped.
