@@ -266,7 +266,8 @@ class ZLoop:
 
     def stop(self, timeout_s: float = 5.0) -> ZLoopReport:
         """End the loop, hold the last Z, return the report. Safe from any thread and
-        more than once (later calls return the same report)."""
+        more than once (later calls return the same report). Waits up to ``timeout_s``
+        for a tick in progress (an instrument call) to finish."""
         self._stop_event.set()
         thread = self._thread
         if thread is not None and thread is not threading.current_thread():
@@ -285,7 +286,8 @@ class ZLoop:
         """Run ticks in this thread for ``duration_s`` of clock time (every deadline in
         [now, now + duration)); the clock ends at now + duration. Can be called again to
         continue on the same deadline grid. Returns the report so far (the loop keeps
-        control; call ``stop()`` to hold and finish)."""
+        control; call ``stop()`` to hold and finish). After ``stop()`` the controller is
+        held: call ``enable()`` to close the loop again."""
         if not (math.isfinite(duration_s) and duration_s >= 0):
             raise InputError("duration_s", duration_s, "a finite number of seconds >= 0")
         if self.running:
