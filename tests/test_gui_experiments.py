@@ -35,14 +35,16 @@ def test_quick_frequency_response(qtbot, panel):
     _choose(panel, "freqresp")
     panel.set_params("freqresp", start_hz=294_500, stop_hz=295_300, step_hz=100, direction="up")
     assert panel.start_button.isEnabled(), panel.form_error.text()
-    partials = []
+    partials, etas = [], []
     panel.start()
     panel.job.partial.connect(lambda s: partials.append(s))
+    panel.job.progress.connect(lambda f, s: etas.append(panel.progress.eta.text()))
     with qtbot.waitSignal(panel.job.succeeded, timeout=60000):
         pass
     res = panel.result
     assert res.status == "completed"
     assert partials  # the plot grew while the sweep ran
+    assert any("left" in e for e in etas)  # progress shows the time remaining
     curve = res.curves[0]
     assert len(curve.freq_hz) == 9
     peak = int(np.argmax(curve.amplitude_v))

@@ -189,3 +189,19 @@ def test_last_parameters_and_tab_persist_across_sessions(qtbot, tmp_path):
     assert "splitter" in w2.panels["drive"].restored_keys
     assert sum(w2.panels["drive"].splitter.sizes()) > 0 and len(saved_sizes) == 3
     w2.close()
+
+
+def test_config_file_sets_the_rig_and_a_bad_one_is_a_message(qtbot, tmp_path):
+    cfg = tmp_path / "lab.toml"
+    cfg.write_text('[rig]\nseed = 3\n[rig.plant]\ninitial_gap_nm = 500.0\n')
+    session = Session.open(None, config_path=str(cfg), runs_dir=tmp_path / "runs")
+    assert session.connected and session.backend == "sim"
+    assert session.rig.plant.config.initial_gap_nm == 500.0
+    assert session.settings_snapshot()["rig"].seed == 3
+    session.shutdown()
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[rig.plant]\nno_such_field = 1\n')
+    broken = Session.open(None, config_path=str(bad), runs_dir=tmp_path / "runs")
+    assert not broken.connected and "no_such_field" in broken.message
+    missing = Session.open("sim", config_path=str(tmp_path / "nope.toml"), runs_dir=tmp_path / "runs")
+    assert not missing.connected and "nope.toml" in missing.message

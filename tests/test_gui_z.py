@@ -28,6 +28,7 @@ def window(qtbot, tmp_path):
 
 def test_loop_step_moves_the_charts_and_close_holds_z(qtbot, window):
     z = window.show_panel("z")
+    assert z._timer.interval() <= 100  # strip charts refresh at >= 10 Hz
     z.form.revalidate()
     assert z.start_button.isEnabled() and not z.step_up.isEnabled()
     z.start_loop()

@@ -114,6 +114,10 @@ class Session(QObject):
             log.warning("cannot open the %s backend: %s", backend, exc)
             return cls(None, backend, f"cannot open the {backend} instruments: {exc}. To {SIM_HINT}",
                        settings, runs_dir, parent)
+        except Exception as exc:  # noqa: BLE001 - a driver's own exception: still one line, no traceback
+            log.warning("cannot open the %s backend: %s: %s", backend, type(exc).__name__, exc)
+            return cls(None, backend, f"cannot open the {backend} instruments ({type(exc).__name__}: {exc}). "
+                       f"To {SIM_HINT}", settings, runs_dir, parent)
         from afm_lab.ui.instrument_log import log_rig
 
         log.info("backend %s open", backend)
