@@ -95,7 +95,21 @@ def test_frequency_response_up_down_at_held_z_finds_jump(engaged):
     assert c.jump_freq_hz < c.drop_freq_hz
     assert abs(c.drop_freq_hz - core.drop_beta * cfg.resonance_hz) <= 2500.0
     assert abs(c.jump_freq_hz - core.jump_beta * cfg.resonance_hz) <= 2500.0
-    # One start from rest; every later change (and the return to the reference
-    # frequency at the end) was a phase-continuous burst switch.
+    # One start from rest; every later frequency change was a phase-continuous burst switch.
     assert proc.drive.restarts == 1
-    assert proc.drive.switches == len(c.freq_hz)
+    assert proc.drive.switches == len(c.freq_hz) - 1
+
+
+def test_distance_is_set_at_the_reference_frequency_whatever_the_sweep_step(engaged):
+    rig, appr = engaged
+    # 4 kHz records cannot play 294.9 kHz (they would give 296 kHz, 20 % less free
+    # amplitude): the distance must still be set at the reference frequency itself.
+    params = FreqRespParams(start_hz=300e3, stop_hz=320e3, step_hz=4000.0, B_values=(0.0,),
+                            setpoint_fractions=(0.7,), reference_hz=294.9e3,
+                            free_amplitude_v=appr.free_amplitude_v, acquire_cycles=60)
+    proc = FreqResp(params)
+    res = proc.run(rig, zloop=appr.zloop)
+    assert res.completed
+    assert proc.ref_drive.current.freq_hz == pytest.approx(294.9e3)
+    a_free_nm = appr.free_amplitude_v * rig.plant.config.photodiode_nm_per_v
+    assert rig.plant.amplitude_nm() / a_free_nm == pytest.approx(0.7, abs=0.01)

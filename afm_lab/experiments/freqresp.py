@@ -178,15 +178,24 @@ class FreqResp(Procedure):
                 int(rig.generator.min_waveform_samples()))
         return DriveControl(rig, sample_rate_hz=base.sample_rate_hz, n_samples=n)
 
+    def _reference_drive(self, ctx: Context) -> None:
+        """Drive at the reference frequency with the generator's fine default records (the
+        sweep's short records could not hit it: 1 kHz off resonance is 20 % less free
+        amplitude at Q = 100). Restarts the output: both record sets share its slots."""
+        p = self.params
+        self.drive.stop()
+        self.ref_drive.current = None
+        self.ref_drive.set(p.reference_hz, p.drive_v, 0.0, sleep=ctx.sleep)
+
     def _set_distance(self, ctx: Context, runner: LoopDriver, fraction: float) -> None:
         """Let the loop hold ``fraction`` of the free amplitude at the reference frequency."""
         p = self.params
         loop = runner.zloop
         target = fraction * p.free_amplitude_v
-        self.drive.set(p.reference_hz, p.drive_v, 0.0, sleep=ctx.sleep)
+        self._reference_drive(ctx)
         loop.enable()
         for _ in range(3):
-            r, _, _ = self.meter.wait_steady(self.drive.current.freq_hz, check=ctx.check)
+            r, _, _ = self.meter.wait_steady(self.ref_drive.current.freq_hz, check=ctx.check)
             if abs(r.amplitude_v - target) < 2e-3 * p.free_amplitude_v:
                 break
             ref = loop.controller.reference_v + p.error_per_amplitude * (target - r.amplitude_v)
@@ -198,6 +207,7 @@ class FreqResp(Procedure):
         p, res, rig = self.params, self._res, ctx.rig
         res.free_amplitude_v = p.free_amplitude_v
         drive = self.drive = self._drive_control(rig)
+        self.ref_drive = DriveControl(rig)
         peaks = [drive.design(p.stop_hz, p.drive_v, float(b)).peak_v for b in p.B_values]
         drive.gain_headroom = max(peaks) / min(peaks)
         guess = (p.free_amplitude_v or p.drive_v * LAB.drive_gain_nm_per_v / LAB.photodiode_nm_per_v)
@@ -252,7 +262,7 @@ class FreqResp(Procedure):
                 curve.find_branches()
                 k_sweep += 1
         # Leave the drive at the reference frequency, single harmonic, and the loop held.
-        drive.set(p.reference_hz, p.drive_v, 0.0, sleep=ctx.sleep)
+        self._reference_drive(ctx)
         return res
 
     def write_results(self, writer, result: FreqRespResult) -> None:
