@@ -14,6 +14,7 @@ wall clock it starts the loop thread once and simply waits.
 from __future__ import annotations
 
 import math
+import weakref
 
 from afm_lab.errors import LimitExceeded
 from afm_lab.zcontrol import ZController, ZLoop, z_command_limits_v, z_nm_per_daq_v
@@ -32,11 +33,18 @@ class ZAxis:
         self.min_v, self.max_v = max(lo, rlo), min(hi, rhi)
         self.nm_per_v = z_nm_per_daq_v()
         if zloop is not None:
-            _LAST_Z_V[id(rig)] = float(zloop.controller.last_output_v)
+            _remember(rig, zloop.controller.last_output_v)
 
     @property
     def z_v(self) -> float:
-        """The Z command in effect (DAQ volts)."""
+        """The Z command in effect (DAQ volts): the DAQ's read-back when the backend has
+        one (``output_v``), else the last value written through a ``ZAxis`` or a loop."""
+        readback = getattr(self.rig.daq, "output_v", None)
+        if callable(readback):
+            try:
+                return float(readback(self.rig.z_channel))
+            except Exception:  # noqa: BLE001 - fall back to what was written
+                pass
         return _LAST_Z_V.get(id(self.rig), 0.0)
 
     @property
@@ -58,7 +66,7 @@ class ZAxis:
             raise LimitExceeded("z_command_v", z_v, f"{self.min_v:g}..{self.max_v:g} V (piezo range)")
         z_v = min(max(z_v, self.min_v), self.max_v)
         self.rig.daq.write(self.rig.z_channel, z_v)
-        _LAST_Z_V[id(self.rig)] = float(z_v)
+        _remember(self.rig, z_v)
         return z_v
 
     def set_nm(self, z_nm: float) -> float:
@@ -74,7 +82,14 @@ class ZAxis:
 
     def note_loop_output(self, zloop) -> None:
         """Record the Z command the loop left (after it ran or stopped)."""
-        _LAST_Z_V[id(self.rig)] = float(zloop.controller.last_output_v)
+        _remember(self.rig, zloop.controller.last_output_v)
+
+
+def _remember(rig, z_v: float) -> None:
+    key = id(rig)
+    if key not in _LAST_Z_V:
+        weakref.finalize(rig, _LAST_Z_V.pop, key, None)  # ids are reused after a rig dies
+    _LAST_Z_V[key] = float(z_v)
 
 
 def make_zloop(rig, z_start_v: float, reference_v: float, kp: float | None = None, ki: float | None = None,
@@ -152,7 +167,7 @@ class LoopDriver:
                 self.rig.clock.sleep(step)
             else:
                 self.zloop.run_for(step)
-        _LAST_Z_V[id(self.rig)] = float(self.zloop.controller.last_output_v)
+        _remember(self.rig, self.zloop.controller.last_output_v)
 
     def last_tick_s(self) -> float | None:
         """Clock time of the latest tick (None before the first)."""
