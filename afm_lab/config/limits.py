@@ -100,6 +100,8 @@ class LabDefaults:
     step_repeats: int = 15
     #: Drive record length used when none is given (100 Hz resolution at 100 MS/s).
     drive_record_samples: int = 1_000_000
+    #: Drive amplitude (first harmonic, V) of the thesis's experiments (section 3.3.5).
+    drive_v: float = 0.025
 
 
 FGEN_5421 = FgenLimits()

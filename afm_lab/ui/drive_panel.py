@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from PySide6.QtCore import Qt, QTimer, Slot
@@ -32,70 +31,26 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from afm_lab.config.limits import FGEN_5421, LAB
-from afm_lab.drive import DIRECTIONS, design_biharmonic, design_trajectory, free_response_nm, plan_sweep
-from afm_lab.drive.design import valley_trajectory
+from afm_lab.config.limits import LAB
+from afm_lab.drive import DIRECTIONS, free_response_nm, plan_sweep
 from afm_lab.drive.waveform import evaluate
 from afm_lab.errors import InputError
-from afm_lab.sim.params import CantileverModel
+from afm_lab.sim.params import THESIS_MODEL
 from afm_lab.ui import plots
+from afm_lab.ui.drive_entries import (
+    DEFAULT_DRIVE_V,
+    DEFAULT_RATE_HZ,
+    DEFAULT_SAMPLES,
+    MODES,
+    DriveDesign,
+    design_from_values,
+    generator_limits,
+    load_next,
+)
 from afm_lab.ui.fields import NumberField, ValidatedForm
 from afm_lab.ui.widgets import ColumnScroll, Panel, ProgressBox
 
 log = logging.getLogger("afm_lab.ui.drive")
-
-MODES = {"single": "Single harmonic", "biharmonic": "Bi-harmonic A[cos + B cos 2]", "trajectory": "Trajectory (K, gamma)"}
-_MODEL = CantileverModel()
-#: Default record: the DriveControl default (10 MS/s, 100 Hz resolution at 1e5 samples).
-DEFAULT_RATE_HZ = FGEN_5421.max_sample_rate_hz / 10
-DEFAULT_SAMPLES = LAB.drive_record_samples // 10
-#: Default drive amplitude: 0.025 V gives about 24 nm free amplitude (section 3.3.5).
-DEFAULT_DRIVE_V = 24.0 / LAB.drive_gain_nm_per_v
-
-
-@dataclass
-class DriveDesign:
-    """A validated design: the waveform plus what the plots need."""
-
-    mode: str
-    waveform: object
-    beta: float
-    Q: float
-    drive_gain_nm_per_v: float
-    target_nm: tuple | None = None  # trajectory mode: the requested free trajectory harmonics
-    trajectory: object | None = None
-
-    def describe(self) -> str:
-        wf = self.waveform
-        return f"{wf.freq_hz / 1e3:.4f} kHz, A={wf.drive_v:.4g} V, B={wf.B:.4g}"
-
-
-def _generator_limits(session) -> dict:
-    """Memory and output limit from the live generator (None: the drive module's defaults)."""
-    if not session.connected:
-        return {}
-    gen = session.rig.generator
-    return {"memory_samples": int(gen.memory_samples()), "output_limit_v": float(gen.output_limit_v())}
-
-
-def design_from_values(values: dict, limits: dict) -> DriveDesign:
-    """Call the drive module with the panel's entries; raises InputError naming the field."""
-    mode = values["mode"]
-    n = values["n_samples"]
-    common = dict(sample_rate_hz=values["sample_rate_hz"], n_samples=n,
-                  minimize_freq_error=values["minimize_freq_error"], **limits)
-    q, gain, f0 = values["Q"], values["drive_gain_nm_per_v"], values["resonance_hz"]
-    for key in ("Q", "drive_gain_nm_per_v", "resonance_hz"):
-        if not values[key] > 0:
-            raise InputError(key, values[key], "must be a finite number > 0")
-    if mode == "trajectory":
-        t = design_trajectory(values["K_nm"], values["gamma"], q, values["k_n_per_m"], gain, values["freq_hz"],
-                              resonance_hz=f0, name="next", **common)
-        return DriveDesign(mode, t.waveform, t.beta, q, gain, valley_trajectory(t.K_nm, t.gamma), t)
-    b = values["B"] if mode == "biharmonic" else 0.0
-    wf = design_biharmonic(values["freq_hz"], values["drive_v"], b, name="next", **common)
-    return DriveDesign(mode, wf, wf.freq_hz / f0, q, gain)
-
 
 class DrivePanel(Panel):
     """Design, load and switch the cantilever drive."""
@@ -128,8 +83,8 @@ class DrivePanel(Panel):
             "B": NumberField("B", 0.0, "", "second-harmonic gain B (eq. 22)"),
             "K_nm": NumberField("K_nm", 20.0, "nm", "trajectory amplitude K (eq. 18)"),
             "gamma": NumberField("gamma", 0.1, "", "valley parameter: broad 0..1/4, narrow -1/4..0"),
-            "Q": NumberField("Q", _MODEL.q, "", "quality factor (from tuning)"),
-            "k_n_per_m": NumberField("k_n_per_m", _MODEL.k_n_per_m, "N/m", "cantilever stiffness"),
+            "Q": NumberField("Q", THESIS_MODEL.q, "", "quality factor (from tuning)"),
+            "k_n_per_m": NumberField("k_n_per_m", THESIS_MODEL.k_n_per_m, "N/m", "cantilever stiffness"),
             "drive_gain_nm_per_v": NumberField("drive_gain_nm_per_v", LAB.drive_gain_nm_per_v, "nm/V",
                                                "free amplitude per volt at resonance (from calibration)"),
             "resonance_hz": NumberField("resonance_hz", LAB.resonance_hz, "Hz", "cantilever resonance (from tuning)"),
@@ -269,7 +224,7 @@ class DrivePanel(Panel):
         outer.addWidget(self.splitter, 1)
 
         self.form = ValidatedForm(
-            self.f, lambda v: design_from_values(v, _generator_limits(self.session)),
+            self.f, lambda v: design_from_values(v, generator_limits(self.session)),
             guarded=[self.load_button], form_error=self.form_error,
             aliases={"peak_v": "drive_v", "K": "K_nm", "memory_samples": "n_samples", "output_limit_v": "drive_v",
                      "min_samples": "n_samples"},
@@ -393,34 +348,12 @@ class DrivePanel(Panel):
         self._update_buttons()
 
         def work(ctx):
-            return self._load_on_worker(dc, d)
+            return load_next(dc, d)
 
         job = self.session.runner.submit(work, "drive load")
         job.succeeded.connect(lambda outcome: self._loaded(d, outcome))
         job.failed.connect(self._failed)
         job.done.connect(self._job_done)
-
-    @staticmethod
-    def _load_on_worker(dc, d: DriveDesign):
-        wf = d.waveform
-        gen = dc.gen
-        can_queue = (dc.caps.scripting and dc.caps.phase_continuous_switching and dc.running
-                     and dc.current is not None and wf.peak_v <= float(gen.gain_v()) * (1 + 1e-12))
-        if not can_queue:
-            dc._restart(wf)  # noqa: SLF001 - DriveControl has no public 'start with this Waveform'
-            dc.current = wf
-            log.info("drive started: %s (%d samples at %g S/s, gain %.4g V)", d.describe(), wf.n_samples,
-                     wf.sample_rate_hz, float(gen.gain_v()))
-            return ("started", dc._slot)  # noqa: SLF001
-        from afm_lab.experiments.drive_control import WAVEFORM_NAMES
-
-        playing = gen.playing() or dc._slot  # noqa: SLF001
-        nxt = WAVEFORM_NAMES[1] if playing == WAVEFORM_NAMES[0] else WAVEFORM_NAMES[0]
-        # Overwrite in place: the running script names both slots, so the slot cannot be
-        # deleted; writing a waveform that is not playing is allowed.
-        gen.write_waveform(nxt, dc._scaled(wf, float(gen.gain_v())))  # noqa: SLF001
-        log.info("queued %s in %s: %s", wf.name, nxt, d.describe())
-        return ("queued", nxt)
 
     def _loaded(self, d: DriveDesign, outcome) -> None:
         kind, slot = outcome
@@ -509,7 +442,7 @@ class DrivePanel(Panel):
             self.playing = None
         else:
             d = self.design
-            q = d.Q if d else _MODEL.q
+            q = d.Q if d else THESIS_MODEL.q
             gain = d.drive_gain_nm_per_v if d else LAB.drive_gain_nm_per_v
             try:
                 f0 = float(self.f["resonance_hz"].value())
@@ -544,9 +477,9 @@ class DrivePanel(Panel):
         d = self.design
         rate = d.waveform.sample_rate_hz if d else DEFAULT_RATE_HZ
         n = d.waveform.n_samples if d else DEFAULT_SAMPLES
-        q = d.Q if d else _MODEL.q
+        q = d.Q if d else THESIS_MODEL.q
         return plan_sweep(v["start_hz"], v["stop_hz"], v["step_hz"], v["direction"], sample_rate_hz=rate,
-                          n_samples=n, Q=q, **({"memory_samples": _generator_limits(self.session)["memory_samples"]}
+                          n_samples=n, Q=q, **({"memory_samples": generator_limits(self.session)["memory_samples"]}
                                                if self.session.connected else {}))
 
     @Slot()

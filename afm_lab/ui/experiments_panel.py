@@ -451,8 +451,12 @@ class ExperimentsPanel(Panel):
             changed = {n: v for n, v in updates.items() if n in form.fields}
             if changed:
                 self.set_params(other, **changed)
-        drive_values = {t: float(getattr(res, f)) for f, targets in DRIVE_VALUES.items() for t in targets
-                        if key == "tune" and isinstance(getattr(res, f, None), float) and math.isfinite(getattr(res, f))}
+        drive_values = {}
+        if key == "tune":
+            for f, targets in DRIVE_VALUES.items():
+                value = getattr(res, f, None)
+                if isinstance(value, float) and math.isfinite(value):
+                    drive_values.update({t: value for t in targets})
         if drive_values:
             self.session.lab_values_changed.emit(drive_values)
         if updates:

@@ -38,7 +38,8 @@ class QueueLogHandler(logging.Handler):
         super().__init__(level=logging.DEBUG)
         self._lines: collections.deque[tuple[int, str]] = collections.deque(maxlen=maxlen)
         self._lock2 = threading.Lock()
-        self.setFormatter(logging.Formatter("%(asctime)s.%(msecs)03d %(levelname)-7s %(name)s: %(message)s", "%H:%M:%S"))
+        self.setFormatter(logging.Formatter("%(asctime)s.%(msecs)03d %(levelname)-7s %(name)s: %(message)s",
+                                            "%H:%M:%S"))
 
     def emit(self, record: logging.LogRecord) -> None:
         try:

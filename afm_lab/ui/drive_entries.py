@@ -1,0 +1,91 @@
+"""What the Drive panel's entries mean: the call into ``afm_lab.drive`` that designs (and
+so validates) the drive, and loading a design as the next waveform through
+``afm_lab.experiments.drive_control.DriveControl``."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+from afm_lab.config.limits import FGEN_5421, LAB
+from afm_lab.drive import design_biharmonic, design_trajectory
+from afm_lab.drive.design import valley_trajectory
+from afm_lab.drive.limits import check_positive
+from afm_lab.experiments.drive_control import WAVEFORM_NAMES
+
+log = logging.getLogger("afm_lab.ui.drive")
+
+MODES = {"single": "Single harmonic", "biharmonic": "Bi-harmonic A[cos + B cos 2]",
+         "trajectory": "Trajectory (K, gamma)"}
+#: Default record: the DriveControl default (10 MS/s, 100 Hz resolution at 1e5 samples).
+DEFAULT_RATE_HZ = FGEN_5421.max_sample_rate_hz / 10
+DEFAULT_SAMPLES = LAB.drive_record_samples // 10
+#: Default drive amplitude (0.025 V: about 24 nm free amplitude at resonance).
+DEFAULT_DRIVE_V = LAB.drive_v
+
+
+@dataclass
+class DriveDesign:
+    """A validated design: the waveform plus what the plots need."""
+
+    mode: str
+    waveform: object
+    beta: float
+    Q: float
+    drive_gain_nm_per_v: float
+    target_nm: tuple | None = None  # trajectory mode: the requested free trajectory harmonics
+    trajectory: object | None = None
+
+    def describe(self) -> str:
+        wf = self.waveform
+        return f"{wf.freq_hz / 1e3:.4f} kHz, A={wf.drive_v:.4g} V, B={wf.B:.4g}"
+
+
+def generator_limits(session) -> dict:
+    """Memory and output limit from the live generator (None: the drive module's defaults)."""
+    if not session.connected:
+        return {}
+    gen = session.rig.generator
+    return {"memory_samples": int(gen.memory_samples()), "output_limit_v": float(gen.output_limit_v())}
+
+
+def design_from_values(values: dict, limits: dict) -> DriveDesign:
+    """Call the drive module with the panel's entries; raises InputError naming the field."""
+    mode = values["mode"]
+    n = values["n_samples"]
+    common = dict(sample_rate_hz=values["sample_rate_hz"], n_samples=n,
+                  minimize_freq_error=values["minimize_freq_error"], **limits)
+    q, gain, f0 = values["Q"], values["drive_gain_nm_per_v"], values["resonance_hz"]
+    for key in ("Q", "drive_gain_nm_per_v", "resonance_hz"):  # the prediction plot needs them
+        check_positive(key, values[key])
+    if mode == "trajectory":
+        t = design_trajectory(values["K_nm"], values["gamma"], q, values["k_n_per_m"], gain, values["freq_hz"],
+                              resonance_hz=f0, name="next", **common)
+        return DriveDesign(mode, t.waveform, t.beta, q, gain, valley_trajectory(t.K_nm, t.gamma), t)
+    b = values["B"] if mode == "biharmonic" else 0.0
+    wf = design_biharmonic(values["freq_hz"], values["drive_v"], b, name="next", **common)
+    return DriveDesign(mode, wf, wf.freq_hz / f0, q, gain)
+
+
+def load_next(dc, d: DriveDesign) -> tuple[str, str]:
+    """Write design ``d`` as the next waveform with ``dc`` (a ``DriveControl``), on a
+    worker thread. Returns ("queued", slot) when it waits for the script trigger, or
+    ("started", slot) when the generator was (re)started with it: drive off, burst
+    switching unsupported, or the record needs more gain than is configured."""
+    wf = d.waveform
+    gen = dc.gen
+    can_queue = (dc.caps.scripting and dc.caps.phase_continuous_switching and dc.running
+                 and dc.current is not None and wf.peak_v <= float(gen.gain_v()) * (1 + 1e-12))
+    if not can_queue:
+        dc._restart(wf)  # noqa: SLF001 - DriveControl has no public 'start with this Waveform'
+        dc.current = wf
+        log.info("drive started: %s (%d samples at %g S/s, gain %.4g V)", d.describe(), wf.n_samples,
+                 wf.sample_rate_hz, float(gen.gain_v()))
+        return ("started", dc._slot)  # noqa: SLF001
+    playing = gen.playing() or dc._slot  # noqa: SLF001
+    nxt = WAVEFORM_NAMES[1] if playing == WAVEFORM_NAMES[0] else WAVEFORM_NAMES[0]
+    # Overwrite in place: the running script names both slots, so the slot cannot be
+    # deleted; writing a waveform that is not playing is allowed.
+    gen.write_waveform(nxt, dc._scaled(wf, float(gen.gain_v())))  # noqa: SLF001
+    log.info("queued %s in %s: %s", wf.name, nxt, d.describe())
+    return ("queued", nxt)
