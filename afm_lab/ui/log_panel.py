@@ -64,11 +64,13 @@ class LogPanel(QWidget):
     def __init__(self, parent: QWidget | None = None) -> None:
         super().__init__(parent)
         self.handler = QueueLogHandler()
+        self._previous_levels: dict[str, int] = {}
         for name in self.LOGGERS:
             logger = logging.getLogger(name)
             logger.addHandler(self.handler)
+            self._previous_levels[name] = logger.level
             if logger.level == logging.NOTSET or logger.level > logging.DEBUG:
-                logger.setLevel(logging.DEBUG)
+                logger.setLevel(logging.DEBUG)  # the view filters; restored on detach
         # Route warnings.warn into the log (like logging.captureWarnings, but re-installed
         # for every panel and undone on detach).
         self._previous_showwarning = warnings.showwarning
@@ -146,4 +148,7 @@ class LogPanel(QWidget):
         if warnings.showwarning is self._showwarning:
             warnings.showwarning = self._previous_showwarning
         for name in self.LOGGERS:
-            logging.getLogger(name).removeHandler(self.handler)
+            logger = logging.getLogger(name)
+            logger.removeHandler(self.handler)
+            if name in self._previous_levels:
+                logger.setLevel(self._previous_levels.pop(name))
