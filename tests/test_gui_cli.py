@@ -42,3 +42,12 @@ def test_missing_ni_runtime_is_a_message_not_a_traceback(tmp_path):
 def test_bad_size_is_refused_with_exit_2(capsys):
     assert main(["gui", "--size", "big"]) == 2
     assert "WIDTHxHEIGHT" in capsys.readouterr().err
+
+
+def test_no_display_is_a_clear_message(tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv("QT_QPA_PLATFORM", raising=False)
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(sys, "platform", "linux")
+    assert main(["gui", "--runs", str(tmp_path)]) == 1
+    assert "--screenshot" in capsys.readouterr().err

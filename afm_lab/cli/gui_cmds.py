@@ -43,6 +43,15 @@ def _parse_size(text: str | None) -> tuple[int, int] | None:
     return w, h
 
 
+def _no_display() -> bool:
+    """True on Linux without an X11/Wayland display and no Qt platform chosen."""
+    import os
+
+    if not sys.platform.startswith("linux") or os.environ.get("QT_QPA_PLATFORM"):
+        return False
+    return not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
 def run(args) -> int:
     """Start the GUI; returns the exit status."""
     from afm_lab.errors import InputError
@@ -50,6 +59,11 @@ def run(args) -> int:
     size = _parse_size(args.size)
     if args.exit_after_s is not None and args.exit_after_s < 0:
         raise InputError("exit-after-s", args.exit_after_s, ">= 0 s")
+    if args.screenshot is None and _no_display():
+        sys.stderr.write("afm-lab: error: no display to open the window on (DISPLAY / WAYLAND_DISPLAY are not set); "
+                         "run it on a desktop, or render offscreen with --screenshot FILE --exit-after-s N "
+                         "(or QT_QPA_PLATFORM=offscreen)\n")
+        return 1
     try:
         from afm_lab.ui.app import run_gui
     except ImportError as exc:
