@@ -48,8 +48,9 @@ class DemoSettings:
     target_free_amplitude_nm: float = 24.0
     setpoint_fraction: float = 0.8
     freqresp_start_hz: float = 290e3
-    freqresp_stop_hz: float = 366e3
-    freqresp_step_hz: float = 200.0
+    freqresp_stop_hz: float = 385e3
+    freqresp_step_hz: float = 250.0
+    freqresp_distances: tuple = (0.8, 0.7)
     freqresp_acquire_cycles: int = 300
     series_repeats: int = LAB.step_repeats
     series_window_cycles: int = LAB.step_window_cycles
@@ -61,7 +62,8 @@ class DemoSettings:
     def for_mode(cls, quick: bool, seed: int = 0) -> "DemoSettings":
         if not quick:
             return cls(quick=False, seed=seed)
-        return cls(quick=True, seed=seed, freqresp_step_hz=1000.0, freqresp_acquire_cycles=150,
+        return cls(quick=True, seed=seed, freqresp_stop_hz=366e3, freqresp_step_hz=1000.0,
+                   freqresp_distances=(0.8,), freqresp_acquire_cycles=150,
                    series_repeats=4, series_window_cycles=400, tune_coarse_points=15, tune_fine_points=15)
 
 
@@ -188,7 +190,7 @@ def run_demo(out_dir: str | Path, quick: bool = False, seed: int = 0, progress=N
             stage("freqresp", FreqResp(FreqRespParams(
                 start_hz=s.freqresp_start_hz, stop_hz=s.freqresp_stop_hz, step_hz=s.freqresp_step_hz,
                 direction="up", drive_v=drive_v, B_values=(0.0, FREQRESP_B),
-                setpoint_fractions=(s.setpoint_fraction,), reference_hz=tune.f0_hz,
+                setpoint_fractions=tuple(s.freqresp_distances), reference_hz=tune.f0_hz,
                 free_amplitude_v=appr.free_amplitude_v, error_per_amplitude=err_slope,
                 acquire_cycles=s.freqresp_acquire_cycles)), zloop=zloop)
         if demo.status == STATUS_COMPLETED:

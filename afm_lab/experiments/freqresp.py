@@ -218,6 +218,7 @@ class FreqResp(Procedure):
         z = ZAxis(rig, self.zloop)
         runner = LoopDriver(rig, self.zloop) if self.zloop is not None else None
         distances = list(p.setpoint_fractions) if p.setpoint_fractions is not None else [None]
+        ref0 = self.zloop.controller.reference_v if self.zloop is not None else None
         if distances[0] is not None and runner is None:
             raise InputError("zloop", None, "a running Z loop (run the approach first) to set distances")
         n_sweeps = len(distances) * len(p.B_values)
@@ -261,8 +262,11 @@ class FreqResp(Procedure):
                         curve.gap_nm_true_points.append(float(plant.gap_nm()))
                 curve.find_branches()
                 k_sweep += 1
-        # Leave the drive at the reference frequency, single harmonic, and the loop held.
+        # Leave the drive at the reference frequency, single harmonic, and the loop held
+        # with the reference it had (the next procedure's enable returns to that distance).
         self._reference_drive(ctx)
+        if ref0 is not None:
+            self.zloop.controller.set_reference_v(ref0)
         return res
 
     def write_results(self, writer, result: FreqRespResult) -> None:
