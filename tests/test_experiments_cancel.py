@@ -134,3 +134,18 @@ def test_progress_sub_ranges_and_time_remaining():
     assert got == [(0.75, "half of the second half")]
     assert child.remaining_s() == pytest.approx(1.0)  # half done after 1 s: 1 s to go
     assert Progress().remaining_s() is None
+
+
+def test_ctrl_c_leaves_the_rig_safe_and_the_file_valid_then_propagates(rig, tmp_path):
+    calls = []
+
+    def interrupt(f, status=""):
+        calls.append(f)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        Tune(TuneParams(coarse_points=9, fine_points=9)).run(rig, progress=interrupt, run_path=tmp_path / "k.h5")
+    assert not rig.generator.is_running()
+    run = open_run(tmp_path / "k.h5")
+    assert run.complete and run.results["procedure"]["status"] == "cancelled"

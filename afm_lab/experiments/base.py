@@ -275,6 +275,10 @@ class Procedure:
             safe = make_safe(rig, self.zloop)
             result = self.partial_result()
             status, message = STATUS_CANCELLED, str(exc)
+        except KeyboardInterrupt as exc:  # Ctrl-C in the CLI: safe, file kept, then re-raised
+            safe = make_safe(rig, self.zloop)
+            result = self.partial_result()
+            status, message, error = STATUS_CANCELLED, "interrupted (Ctrl-C)", exc
         except Exception as exc:
             safe = make_safe(rig, self.zloop)
             result = self.partial_result()
