@@ -86,6 +86,7 @@ class DemoResult:
     series_records: list = field(default_factory=list, repr=False)
     zloop: object = field(default=None, repr=False)
     previous_out: str | None = None
+    stage_times: dict = field(default_factory=dict)  # stage -> (start, end) rig seconds
 
 
 def set_aside_previous(out: Path) -> Path | None:
@@ -148,13 +149,19 @@ def run_demo(out_dir: str | Path, quick: bool = False, seed: int = 0, progress=N
     demo.previous_out = str(previous) if previous is not None else None
     if previous is not None:
         prog(0.0, f"demo: the previous demo in {out} was kept as {previous}")
-    shares = {"tune": (0.0, 0.06), "calibrate": (0.06, 0.12), "approach": (0.12, 0.18),
-              "freqresp": (0.18, 0.48), "series": (0.48, 0.95)}
+    # Each stage's share of the progress bar, from measured stage times (bench_experiments).
+    if s.quick:
+        shares = {"tune": (0.0, 0.05), "calibrate": (0.05, 0.15), "approach": (0.15, 0.27),
+                  "freqresp": (0.27, 0.46), "series": (0.46, 0.9)}
+    else:
+        shares = {"tune": (0.0, 0.02), "calibrate": (0.02, 0.05), "approach": (0.05, 0.08),
+                  "freqresp": (0.08, 0.76), "series": (0.76, 0.96)}
     zloop = None
 
     def stage(name: str, proc, **kw):
         lo, hi = shares[name]
         path = runs / f"{len(demo.results) + 1:02d}_{name}.h5"
+        t_start = rig.clock.now()
         try:
             res = proc.run(rig, progress=prog.sub(lo, hi), cancel=cancel, run_path=path, **kw)
         except Exception as exc:  # noqa: BLE001 - the report shows what the stages got
@@ -162,6 +169,7 @@ def run_demo(out_dir: str | Path, quick: bool = False, seed: int = 0, progress=N
             res.status, res.message = "failed", f"{type(exc).__name__}: {exc}"
             res.run_path = str(path) if path.exists() else None
         demo.results[name] = res
+        demo.stage_times[name] = (t_start, rig.clock.now())
         if res.run_path:
             demo.run_files.append(res.run_path)
         if res.status != STATUS_COMPLETED:
@@ -209,7 +217,7 @@ def run_demo(out_dir: str | Path, quick: bool = False, seed: int = 0, progress=N
     if write_report:
         from afm_lab.experiments.report import write_report as _write
 
-        prog(0.96, "report: figures")
+        prog(0.96 if not s.quick else 0.9, "report: figures")
         demo.report_html, demo.summary_json, demo.summary = _write(out, demo, rig)
         demo.elapsed_s = time.perf_counter() - t0
         # elapsed_s in the summary includes the report itself

@@ -158,9 +158,15 @@ def fig_step_record(record, meta: dict, path: Path, window_cycles: int, settle_c
     return _save(fig, path)
 
 
-def fig_zloop(zloop, path: Path) -> str:
+def fig_zloop(zloop, path: Path, stage_times: dict | None = None) -> str:
     h = zloop.history()
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(6.4, 4.4), sharex=True)
+    for k, (name, (t0, t1)) in enumerate((stage_times or {}).items()):
+        if name in ("freqresp", "series"):  # the stages the loop takes part in
+            for ax in (ax1, ax2):
+                ax.axvspan(t0, t1, color=f"C{k}", alpha=0.08, lw=0)
+            ax2.text(0.5 * (t0 + t1), 1.0, name, transform=ax2.get_xaxis_transform(), ha="center",
+                     va="top", fontsize=7, color="0.3")
     t = h["t_s"]
     ax1.plot(t, h["error_v"], lw=0.5, label="error")
     ax1.plot(t, h["filtered_error_v"], lw=1.0, label="filtered")
@@ -291,7 +297,7 @@ def write_report(out_dir: str | Path, demo, rig) -> tuple[str, str, dict]:
         figs["step"] = fig_step_record(rec, meta, out / "step_record.png", s["series_window_cycles"], 300)
     zloop = getattr(demo, "zloop", None)
     if zloop is not None and zloop.ticks:
-        figs["zloop"] = fig_zloop(zloop, out / "zloop.png")
+        figs["zloop"] = fig_zloop(zloop, out / "zloop.png", getattr(demo, "stage_times", None))
     summary = build_summary(demo, core)
     summary["figures"] = figs
     json_path = out / "summary.json"
