@@ -169,3 +169,17 @@ def test_procedures_are_deterministic_for_a_seed():
     a, b = tune_once(), tune_once()
     for key in ("f0_hz", "q", "drive_v", "free_amplitude_v"):
         assert a[key] == b[key]
+
+
+def test_tune_moves_the_span_when_the_peak_is_outside_it():
+    rig = build_sim_rig(config=VirtualAFMConfig(resonance_hz=301.2e3))
+    res = Tune(TuneParams(nominal_hz=285e3, span_hz=20e3, coarse_points=9, fine_points=9)).run(rig)
+    assert res.completed and res.span_moves == 1
+    assert abs(res.f0_hz - 301.2e3) < 0.01 * 301.2e3 / 100.0
+
+
+def test_tune_gives_up_with_a_clear_message_when_no_peak_is_found():
+    rig = build_sim_rig(config=VirtualAFMConfig(resonance_hz=400e3))
+    with pytest.raises(InputError, match="span that holds the resonance"):
+        Tune(TuneParams(nominal_hz=285e3, span_hz=10e3, coarse_points=5, fine_points=5, max_span_moves=1)).run(rig)
+    assert not rig.generator.is_running()

@@ -81,6 +81,8 @@ class TuneParams:
 
     ``target_free_amplitude_nm`` is converted to photodiode volts with
     ``photodiode_nm_per_v`` (the calibration's factor; the lab default until calibrated).
+    When the largest coarse reading is at an edge of the span, the span is moved there
+    (up to ``max_span_moves`` times) before the fine pass.
     """
 
     nominal_hz: float = LAB.resonance_hz
@@ -94,6 +96,7 @@ class TuneParams:
     cycles_per_block: int = 150
     digitizer_rate_hz: float = 10e6
     settle_rel_tol: float = 2e-3
+    max_span_moves: int = 3
 
 
 @dataclass
@@ -113,6 +116,7 @@ class TuneResult(ProcedureResult):
     free_amplitude_nm: float = math.nan
     drive_gain_nm_per_v: float = math.nan
     photodiode_nm_per_v: float = math.nan
+    span_moves: int = 0
     freqs_hz: list = field(default_factory=list)
     amplitudes_v: list = field(default_factory=list)
     stderr_v: list = field(default_factory=list)
@@ -170,14 +174,28 @@ class Tune(Procedure):
                                cancel=ctx.cancel)
         n_total = p.coarse_points + p.fine_points + 1
         done = 0
-        coarse = np.linspace(p.nominal_hz - p.span_hz / 2, p.nominal_hz + p.span_hz / 2, p.coarse_points)
-        for f in coarse:
-            ctx.report(done / n_total, f"tune coarse {f / 1e3:.2f} kHz")
-            f_act, r = self._measure(ctx, drive, meter, float(f), p.sweep_drive_v)
-            res.freqs_hz.append(f_act)
-            res.amplitudes_v.append(r.amplitude_v)
-            res.stderr_v.append(r.stderr_v)
-            done += 1
+        centre = p.nominal_hz
+        for attempt in range(p.max_span_moves + 1):
+            coarse = np.linspace(centre - p.span_hz / 2, centre + p.span_hz / 2, p.coarse_points)
+            first = len(res.freqs_hz)
+            for f in coarse:
+                ctx.report(min(done / n_total, 0.5), f"tune coarse {f / 1e3:.2f} kHz")
+                f_act, r = self._measure(ctx, drive, meter, float(f), p.sweep_drive_v)
+                res.freqs_hz.append(f_act)
+                res.amplitudes_v.append(r.amplitude_v)
+                res.stderr_v.append(r.stderr_v)
+                done += 1
+            k = int(np.argmax(res.amplitudes_v[first:]))
+            if 0 < k < p.coarse_points - 1:
+                break
+            # The peak is at an edge of the span (section 3.3.2: "increase the sweep width"):
+            # move the span so that edge becomes its centre, and sweep again.
+            if attempt == p.max_span_moves:
+                raise InputError("nominal_hz", p.nominal_hz, "a span that holds the resonance peak",
+                                 f"the amplitude still rises at {coarse[k] / 1e3:.2f} kHz after "
+                                 f"{p.max_span_moves} moves of the {p.span_hz / 1e3:g} kHz span")
+            centre = float(coarse[k])
+            res.span_moves += 1
         i = int(np.argmax(res.amplitudes_v))
         f_peak = res.freqs_hz[i]
         try:
