@@ -97,7 +97,7 @@ def test_missing_backend_module_is_a_clear_instrument_error(monkeypatch):
 
 def test_settings_validation_names_the_field():
     with pytest.raises(InputError, match="rig.daq.backend"):
-        RigSettings(daq=InstrumentSettings("visa"))  # there is no VISA DAQ
+        RigSettings(daq=InstrumentSettings("gpib"))
     with pytest.raises(InputError, match="rig.generator.backend"):
         RigSettings(generator=InstrumentSettings("gpib"))
     with pytest.raises(InputError, match="rig.clock"):
@@ -105,8 +105,9 @@ def test_settings_validation_names_the_field():
     with pytest.raises(InputError):
         RigSettings.with_backend("usb")
     visa = RigSettings.with_backend("visa")
-    assert (visa.generator.backend, visa.digitizer.backend, visa.daq.backend) == ("visa", "visa", "sim")
+    assert (visa.generator.backend, visa.digitizer.backend, visa.daq.backend) == ("visa", "visa", "visa")
     assert visa.generator.resource_for("generator").startswith("TCPIP::127.0.0.1")
+    assert visa.daq.resource_for("daq") == "TCPIP::127.0.0.1::5027::SOCKET"  # serve-sim's DAQ
 
 
 def test_toml_round_trip_keeps_other_tables(tmp_path):

@@ -1,10 +1,13 @@
-"""``afm-lab serve-sim``: the virtual AFM as a benchtop AWG and oscilloscope on raw SCPI
-sockets (loopback only unless ``--allow-remote``), in wall-clock time, until Ctrl-C or
-SIGTERM; both stop cleanly (exit status 0).
+"""``afm-lab serve-sim``: the virtual AFM as a benchtop AWG, oscilloscope and DAQ (error
+signal in, Z command out) on raw SCPI sockets (loopback only unless ``--allow-remote``),
+in wall-clock time, until Ctrl-C or SIGTERM; both stop cleanly (exit status 0). All three
+front the same virtual AFM, so a rig with ``backend = "visa"`` for the generator,
+digitizer and DAQ drives, records and Z-controls one cantilever.
 
 ``--json`` prints one JSON object on stdout once the servers listen: ``host``,
-``awg_port``, ``scope_port``, ``resources`` (``generator``, ``digitizer``: VISA resource
-strings for ``[rig.generator]`` / ``[rig.digitizer]`` with ``backend = "visa"``).
+``awg_port``, ``scope_port``, ``resources`` (``generator``, ``digitizer``, ``daq``: VISA
+resource strings for ``[rig.generator]`` / ``[rig.digitizer]`` / ``[rig.daq]`` with
+``backend = "visa"``; the DAQ's port is the one in ``resources.daq``).
 Port 0 picks a free port (the JSON / the stderr line tell which).
 """
 
@@ -27,11 +30,14 @@ def _serve_sim(args) -> int:
     from afm_lab.sim.virtual_afm import VirtualAFM
 
     check_host(args.host, args.allow_remote)
-    for field, port in (("awg_port", args.awg_port), ("scope_port", args.scope_port)):
+    ports = (("awg_port", args.awg_port), ("scope_port", args.scope_port), ("daq_port", args.daq_port))
+    for field, port in ports:
         if not 0 <= port <= 65535:
             raise InputError(field, port, "0 .. 65535 (0: any free port)")
-    if args.awg_port == args.scope_port and args.awg_port != 0:
-        raise InputError("scope_port", args.scope_port, "a port other than --awg-port")
+    for i, (field, port) in enumerate(ports):
+        for other, other_port in ports[:i]:
+            if port == other_port and port != 0:
+                raise InputError(field, port, f"a port other than --{other.replace('_', '-')}")
     if args.duration_s is not None and not args.duration_s >= 0:
         raise InputError("duration_s", args.duration_s, ">= 0")
     overrides = dict(load_rig_settings(args.config).plant) if args.config else {}
@@ -43,12 +49,13 @@ def _serve_sim(args) -> int:
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
-    servers = SimInstrumentServers(plant, args.host, args.awg_port, args.scope_port, args.allow_remote)
+    servers = SimInstrumentServers(plant, args.host, args.awg_port, args.scope_port, args.allow_remote,
+                                   daq_port=args.daq_port)
     try:
         servers.start()
         res = servers.resources
-        sys.stderr.write(f"afm-lab serve-sim: AWG {res['generator']}, scope {res['digitizer']} "
-                         "(Ctrl-C or SIGTERM stops)\n")
+        sys.stderr.write(f"afm-lab serve-sim: AWG {res['generator']}, scope {res['digitizer']}, "
+                         f"DAQ {res['daq']} (Ctrl-C or SIGTERM stops)\n")
         sys.stderr.flush()
         if args.json:
             emit_json({"host": args.host, "awg_port": servers.awg_server.port,
@@ -64,12 +71,14 @@ def _serve_sim(args) -> int:
 
 def register(sub) -> None:
     """Add ``serve-sim`` to the afm-lab parser."""
-    p = sub.add_parser("serve-sim", help="serve the virtual AFM as SCPI AWG + oscilloscope on loopback sockets")
+    p = sub.add_parser("serve-sim", help="serve the virtual AFM as SCPI AWG + oscilloscope + DAQ on loopback sockets")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; "
                    "a non-loopback address needs --allow-remote)")
     p.add_argument("--awg-port", type=int, default=SCPI.awg_port, help=f"AWG port (default {SCPI.awg_port})")
     p.add_argument("--scope-port", type=int, default=SCPI.scope_port,
                    help=f"oscilloscope port (default {SCPI.scope_port})")
+    p.add_argument("--daq-port", type=int, default=SCPI.daq_port,
+                   help=f"DAQ port: error signal in (101), Z command out (201) (default {SCPI.daq_port})")
     p.add_argument("--allow-remote", action="store_true", help="allow binding a non-loopback address")
     p.add_argument("--seed", type=int, default=0, help="seed of the virtual AFM's noise")
     p.add_argument("--demo", action="store_true", help="imperfections on (noise, drift, quantization)")

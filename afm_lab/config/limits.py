@@ -156,6 +156,22 @@ class ScpiInstrumentLimits:
     #: Default TCP ports of the raw SCPI socket ("SOCKET" VISA resources).
     awg_port: int = 5025
     scope_port: int = 5026
+    #: Benchtop DAQ (``afm_lab.sim.scpi.daq``): its port and error queue depth.
+    daq_port: int = 5027
+    daq_error_queue: int = 20
 
 
 SCPI = ScpiInstrumentLimits()
+
+#: Benchtop multifunction DAQ (Keysight U2300A / 34970A-style SCPI subset): one analog
+#: input (channel 101, the error signal) with bipolar ranges up to +/-10 V and one analog
+#: output (channel 201, the Z command), both 16-bit, the output +/-10 V like the PXI-6221.
+DAQ_BENCHTOP = DaqLimits(
+    model="Keysight U2300A/34970A-style DAQ (SCPI subset)",
+    resolution_bits=16,
+    ao_min_v=-10.0,
+    ao_max_v=10.0,
+    ai_ranges_v=(1.25, 2.5, 5.0, 10.0),
+    ai_channel_count=1,
+    ao_channel_count=1,
+)

@@ -13,7 +13,7 @@ File layout (every key optional)::
     backend = "sim"
     resource = "PXI1Slot3"
     [rig.daq]
-    backend = "sim"              # "sim" or "ni"
+    backend = "sim"              # "sim", "ni" or "visa"
     resource = "Dev1"
     [rig.plant]                  # fields of afm_lab.sim.virtual_afm_config.VirtualAFMConfig
     drift_nm_per_s = 0.1
@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from afm_lab.config.limits import SCPI
 from afm_lab.errors import InputError
 
 BACKENDS = ("sim", "ni", "visa")
@@ -41,13 +42,15 @@ BACKENDS = ("sim", "ni", "visa")
 INSTRUMENT_BACKENDS = {
     "generator": ("sim", "ni", "visa"),
     "digitizer": ("sim", "ni", "visa"),
-    "daq": ("sim", "ni"),
+    "daq": ("sim", "ni", "visa"),
 }
 #: Resource names of the thesis's PXI chassis (MAX names) used when none is given.
 DEFAULT_RESOURCES = {
     "sim": {"generator": "sim-fgen", "digitizer": "sim-scope", "daq": "sim-daq"},
     "ni": {"generator": "PXI1Slot2", "digitizer": "PXI1Slot3", "daq": "Dev1"},
-    "visa": {"generator": "TCPIP::127.0.0.1::5025::SOCKET", "digitizer": "TCPIP::127.0.0.1::5026::SOCKET"},
+    "visa": {"generator": f"TCPIP::127.0.0.1::{SCPI.awg_port}::SOCKET",
+             "digitizer": f"TCPIP::127.0.0.1::{SCPI.scope_port}::SOCKET",
+             "daq": f"TCPIP::127.0.0.1::{SCPI.daq_port}::SOCKET"},
 }
 CLOCKS = ("virtual", "wall")
 
@@ -99,8 +102,8 @@ class RigSettings:
 
     @classmethod
     def with_backend(cls, backend: str, **kw) -> "RigSettings":
-        """Every instrument on ``backend`` (the DAQ stays ``sim`` for ``visa``, which has
-        no DAQ), e.g. for ``--backend ni``."""
+        """Every instrument on ``backend``, e.g. for ``--backend ni`` (``visa``: the
+        benchtop AWG, scope and DAQ, e.g. the three servers of ``afm-lab serve-sim``)."""
         if backend not in BACKENDS:
             raise InputError("backend", backend, f"one of {BACKENDS}")
         daq = backend if backend in INSTRUMENT_BACKENDS["daq"] else "sim"

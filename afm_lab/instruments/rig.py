@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import logging
 
 from afm_lab.clock import VirtualClock, WallClock
 from afm_lab.config.settings import INSTRUMENT_BACKENDS, RigSettings
@@ -33,6 +34,7 @@ BACKEND_CLASSES = {
     ("ni", "daq"): ("afm_lab.instruments.ni_daq", "NiDaq", "NI-DAQmx"),
     ("visa", "generator"): ("afm_lab.instruments.visa_awg", "VisaAwg", "VISA (pyvisa)"),
     ("visa", "digitizer"): ("afm_lab.instruments.visa_scope", "VisaScope", "VISA (pyvisa)"),
+    ("visa", "daq"): ("afm_lab.instruments.visa_daq", "VisaDaq", "VISA (pyvisa)"),
 }
 
 
@@ -78,6 +80,10 @@ def build_rig(settings: RigSettings | None = None, clock=None) -> Rig:
     "virtual"`` (only allowed when every instrument is simulated) and ``WallClock``
     otherwise. Raises ``DriverMissing`` (no NI runtime) or ``InstrumentError``; anything
     already opened is closed again first.
+
+    A rig mixing ``visa`` with ``sim`` instruments is built as asked, with a warning: the
+    simulated ones run a local virtual AFM, not the one behind the VISA servers. A rig
+    without simulated instruments has no ``plant`` and no coarse ``positioner``.
     """
     settings = settings if settings is not None else RigSettings()
     settings.validate()
@@ -110,6 +116,10 @@ def build_rig(settings: RigSettings | None = None, clock=None) -> Rig:
                 pass
         raise
     backends = {getattr(settings, n).backend for n in INSTRUMENT_BACKENDS}
+    if {"visa", "sim"} <= backends:
+        logging.getLogger("afm_lab.instruments").warning(
+            "rig mixes visa and sim instruments: the sim ones drive a local virtual AFM, not the "
+            "one behind the VISA resources (set [rig.daq] backend = \"visa\" for serve-sim's DAQ)")
     label = backends.pop() if len(backends) == 1 else ", ".join(
         f"{n}={getattr(settings, n).backend}" for n in INSTRUMENT_BACKENDS)
     return Rig(

@@ -1,5 +1,7 @@
 """What the VISA backends share: opening a pyvisa session on a raw socket, translating
-pyvisa errors, and draining the instrument's SCPI error queue.
+pyvisa errors, draining the instrument's SCPI error queue, numeric queries, and the
+open / closed life cycle of a backend (``ScpiBackend``: identify, reset, set up, check;
+``NotConnected`` once closed).
 
 pyvisa is imported lazily, so afm_lab works without it until a ``visa`` backend is
 chosen. The VISA library is ``visa_library`` if given (``"@py"`` is pyvisa-py), else
@@ -173,6 +175,25 @@ class ScpiSession:
         self._note(f"< <block of {len(data)} {datatype}>")
         return data
 
+    def query_float(self, command: str) -> float:
+        """The number answering ``command``. InstrumentError for an answer that is not a
+        number; when the instrument does not answer (a query it refused answers nothing)
+        the errors it queued are raised as InstrumentError, else the InstrumentTimeout."""
+        try:
+            answer = self.query(command)
+        except InstrumentTimeout as timeout:
+            try:
+                errs = self.errors()
+            except InstrumentError:
+                errs = []
+            if errs:
+                raise InstrumentError(f"{self.resource}: {command!r} failed: {'; '.join(errs)}") from None
+            raise timeout
+        try:
+            return float(answer)
+        except ValueError:
+            raise InstrumentError(f"{self.resource}: {command!r} answered {answer[:60]!r}, not a number") from None
+
     def errors(self) -> list[str]:
         """Drain ``SYST:ERR?``; the entries other than ``0,...``."""
         out = []
@@ -201,3 +222,41 @@ class ScpiSession:
                 session.close()
             except Exception:  # noqa: BLE001 - the connection may be gone already
                 pass
+
+
+class ScpiBackend:
+    """Life cycle shared by the VISA backends: ``__init__`` opens the session, reads
+    ``*IDN?`` (``idn``), sends ``*RST;*CLS`` when ``reset``, runs ``setup()`` (the
+    backend's own configuration commands), checks the error queue, and closes the
+    session again if any of that fails. ``kind`` names the instrument in messages."""
+
+    kind = "instrument"
+
+    def __init__(self, resource: str, visa_library: str = "", timeout_s: float = 5.0,
+                 resource_manager=None, reset: bool = True, log=None, setup=None) -> None:
+        self.resource = resource
+        self._timeout_s = float(timeout_s)
+        self._io = ScpiSession(resource, visa_library, timeout_s, resource_manager, log)
+        try:
+            self.idn = self._io.query("*IDN?")
+            if reset:
+                self._io.write("*RST;*CLS")
+            if setup is not None:
+                setup()
+            self._io.check("open")
+        except BaseException:
+            self._io.close()
+            raise
+
+    def _check_open(self) -> None:
+        if not self._io.is_open:
+            raise NotConnected(f"{self.kind} {self.resource!r} is closed")
+
+    def errors(self) -> list[str]:
+        """Drain the instrument's error queue (``SYST:ERR?`` entries)."""
+        self._check_open()
+        return self._io.errors()
+
+    def close(self) -> None:
+        """Close the session (idempotent)."""
+        self._io.close()

@@ -3,7 +3,8 @@
 ``parser`` (framing by block length, program units), ``errors`` (SCPI numbers, the error
 queue), ``instrument`` (command tree, common commands), ``awg`` (Keysight 33500B-style
 subset driving the cantilever), ``scope`` (InfiniiVision-style subset recording the
-photodiode), ``server`` (threaded loopback servers, ``SimInstrumentServers``).
+photodiode), ``daq`` (U2300A/34970A-style subset: error signal in, Z command out),
+``server`` (threaded loopback servers, ``SimInstrumentServers``).
 """
 
 from afm_lab.sim.scpi.errors import ErrorQueue, ScpiError

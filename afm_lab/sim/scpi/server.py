@@ -7,8 +7,8 @@ disconnects, also in the middle of a command or block, is closed and forgotten. 
 sequence is survivable: framing and parse faults become SCPI errors, an exception in a
 handler becomes -200, and nothing a client sends can stop the accept loop.
 
-``SimInstrumentServers`` puts the AWG and the oscilloscope in front of one
-``VirtualAFM``. By default the servers bind only to 127.0.0.1; another host is refused
+``SimInstrumentServers`` puts the AWG, the oscilloscope and the DAQ (error signal in,
+Z command out) in front of one ``VirtualAFM``. By default the servers bind only to 127.0.0.1; another host is refused
 (``InputError``) unless ``allow_remote`` is set.
 """
 
@@ -22,6 +22,7 @@ from afm_lab.clock import WallClock
 from afm_lab.config.limits import AWG_33500B, SCPI
 from afm_lab.errors import InputError, InstrumentError
 from afm_lab.sim.scpi.awg import Awg33500
+from afm_lab.sim.scpi.daq import BenchtopDaq
 from afm_lab.sim.scpi.errors import ScpiError
 from afm_lab.sim.scpi.instrument import ScpiInstrument
 from afm_lab.sim.scpi.parser import Fault, MessageFramer
@@ -237,13 +238,20 @@ class ScpiServer:
 
 
 class SimInstrumentServers:
-    """The virtual AFM's AWG and oscilloscope on two ports (``awg_port``, ``scope_port``;
-    0 = any free port). ``plant`` is a ``VirtualAFM`` (one on a ``WallClock`` is made
-    from ``config`` when None)."""
+    """The virtual AFM's AWG, oscilloscope and DAQ on three ports (``awg_port``,
+    ``scope_port``, ``daq_port``; 0 = any free port). ``plant`` is a ``VirtualAFM`` (one
+    on a ``WallClock`` is made from ``config`` when None); all three front that one plant.
+
+    ``daq_port=None`` means ``SCPI.daq_port``, or any free port when ``awg_port`` and
+    ``scope_port`` are both 0 (set-ups that ask for ephemeral ports get one for the DAQ
+    too, so they never collide on the fixed default)."""
 
     def __init__(self, plant=None, host: str = DEFAULT_HOST, awg_port: int = SCPI.awg_port,
-                 scope_port: int = SCPI.scope_port, allow_remote: bool = False, config=None) -> None:
+                 scope_port: int = SCPI.scope_port, allow_remote: bool = False, config=None,
+                 daq_port: int | None = None) -> None:
         check_host(host, allow_remote)
+        if daq_port is None:
+            daq_port = 0 if awg_port == 0 and scope_port == 0 else SCPI.daq_port
         if plant is None:
             from afm_lab.sim.virtual_afm import VirtualAFM
 
@@ -251,29 +259,41 @@ class SimInstrumentServers:
         self.plant = plant
         self.awg = Awg33500(plant)
         self.scope = InfiniiVisionScope(plant)
+        self.daq = BenchtopDaq(plant)
         self.awg_server = ScpiServer(self.awg, host, awg_port, allow_remote, name="awg")
         self.scope_server = ScpiServer(self.scope, host, scope_port, allow_remote, name="scope")
+        self.daq_server = ScpiServer(self.daq, host, daq_port, allow_remote, name="daq")
+
+    def _servers(self) -> tuple[ScpiServer, ...]:
+        return (self.awg_server, self.scope_server, self.daq_server)
 
     def start(self) -> "SimInstrumentServers":
-        self.awg_server.start()
+        """Start the three servers (all or none: a port that is taken stops the others)."""
+        started = []
         try:
-            self.scope_server.start()
+            for server in self._servers():
+                server.start()
+                started.append(server)
         except BaseException:
-            self.awg_server.stop()
+            for server in reversed(started):
+                server.stop()
             raise
         return self
 
     def stop(self) -> None:
-        """Stop both servers, switch the drive off and end the acquisition."""
-        self.scope_server.stop()
-        self.awg_server.stop()
+        """Stop the servers, switch the drive off and end the acquisition (the Z command
+        keeps its value)."""
+        for server in reversed(self._servers()):
+            server.stop()
+        self.daq.close()
         self.scope.close()
         self.awg.close()
 
     @property
     def resources(self) -> dict[str, str]:
-        """VISA resource strings: ``{"generator": ..., "digitizer": ...}``."""
-        return {"generator": self.awg_server.resource(), "digitizer": self.scope_server.resource()}
+        """VISA resource strings: ``{"generator": ..., "digitizer": ..., "daq": ...}``."""
+        return {"generator": self.awg_server.resource(), "digitizer": self.scope_server.resource(),
+                "daq": self.daq_server.resource()}
 
     def __enter__(self) -> "SimInstrumentServers":
         return self.start()

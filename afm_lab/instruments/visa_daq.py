@@ -1,0 +1,117 @@
+"""``AnalogIO`` over pyvisa for a benchtop multifunction DAQ (Keysight U2300A /
+34970A-style SCPI on a raw socket, e.g. ``TCPIP::127.0.0.1::5027::SOCKET``;
+``afm-lab serve-sim`` serves one that fronts the same virtual AFM as its AWG and scope).
+
+Mapping of the thesis's wiring (Table 3.1) onto the instrument's channel numbers:
+``"ai0"`` (the Nanoscope RMS error signal) is channel 101, ``"ao0"`` (the Z-piezo command
+before the x50 amplifier) is channel 201. ``read`` sends ``MEAS:VOLT:DC? <range>,(@101)``
+(the range in every reading, so another client cannot change what this backend reads);
+``write`` sends ``SOUR:VOLT <V>,(@201)`` and checks ``SYST:ERR?``; ``output_v`` reads the
+output back (``SOUR:VOLT? (@201)``: the quantized value the instrument outputs), which
+``experiments.zaxis`` uses as the Z read-back.
+
+Requests are checked against ``DAQ_BENCHTOP`` (channels, +/-10 V output, input ranges)
+and raise ``LimitExceeded`` before anything is sent; errors the instrument queues raise
+``InstrumentError``. Closing leaves the output at its last value (like DAQmx).
+"""
+
+from __future__ import annotations
+
+import math
+
+from afm_lab.config.limits import DAQ_BENCHTOP, SCPI, DaqLimits
+from afm_lab.errors import LimitExceeded
+from afm_lab.instruments.base import ERROR_SIGNAL_CHANNEL, Z_COMMAND_CHANNEL
+from afm_lab.instruments.visa_common import ScpiBackend, visa_runtime_present
+from afm_lab.sim.scpi.daq import INPUT_CHANNEL, OUTPUT_CHANNEL
+
+DEFAULT_RESOURCE = f"TCPIP::127.0.0.1::{SCPI.daq_port}::SOCKET"
+runtime_present = visa_runtime_present  # probed by ``afm-lab instruments list``
+#: Logical channel -> instrument channel number.
+INPUTS = {ERROR_SIGNAL_CHANNEL: INPUT_CHANNEL}
+OUTPUTS = {Z_COMMAND_CHANNEL: OUTPUT_CHANNEL}
+
+
+class VisaDaq(ScpiBackend):
+    """U2300A/34970A-style DAQ. ``visa_library`` "" = pyvisa's default (falls back to
+    pyvisa-py), "@py" = pyvisa-py; ``reset`` sends ``*RST;*CLS`` on open (``*RST`` sets
+    the output to 0 V); ``ai_range_v`` is the +/- input range (one of
+    ``limits.ai_ranges_v``, default the widest); ``log(text)`` sees the SCPI traffic."""
+
+    kind = "DAQ"
+
+    def __init__(self, resource: str = DEFAULT_RESOURCE, visa_library: str = "", timeout_s: float = 5.0,
+                 resource_manager=None, reset: bool = True, log=None, limits: DaqLimits = DAQ_BENCHTOP,
+                 ai_range_v: float | None = None) -> None:
+        self._limits = limits
+        range_v = max(limits.ai_ranges_v) if ai_range_v is None else ai_range_v
+        self._check_ai_range(range_v)
+        self._ai_range_v = float(range_v)
+        super().__init__(resource, visa_library, timeout_s, resource_manager, reset, log,
+                         setup=self._send_range)
+
+    # ------------------------------------------------------------------ channels
+    def input_channels(self) -> list[str]:
+        return list(INPUTS)
+
+    def output_channels(self) -> list[str]:
+        return list(OUTPUTS)
+
+    @staticmethod
+    def _channel(channel: str, table: dict[str, int]) -> int:
+        if channel not in table:
+            raise LimitExceeded("channel", channel, f"one of {list(table)}")
+        return table[channel]
+
+    def input_range_v(self, channel: str) -> tuple[float, float]:
+        self._channel(channel, INPUTS)
+        return (-self._ai_range_v, self._ai_range_v)
+
+    def output_range_v(self, channel: str) -> tuple[float, float]:
+        self._channel(channel, OUTPUTS)
+        return (self._limits.ao_min_v, self._limits.ao_max_v)
+
+    def _check_ai_range(self, range_v: float) -> None:
+        if range_v not in self._limits.ai_ranges_v:
+            raise LimitExceeded("ai_range_v", range_v, f"one of {self._limits.ai_ranges_v} V")
+
+    def _send_range(self) -> None:
+        self._io.write(f"VOLT:RANG {self._ai_range_v:.15g},(@{INPUT_CHANNEL})")
+
+    def configure_input_range_v(self, range_v: float, channel: str = ERROR_SIGNAL_CHANNEL) -> None:
+        """Select the +/- input range (volts, one of ``limits.ai_ranges_v``)."""
+        self._check_open()
+        self._channel(channel, INPUTS)
+        self._check_ai_range(range_v)
+        self._ai_range_v = float(range_v)
+        self._send_range()
+        self._io.check("configure_input_range_v")
+
+    # ------------------------------------------------------------------ I/O
+    def read(self, channel: str) -> float:
+        """One reading of analog input ``channel`` (the error signal), volts."""
+        self._check_open()
+        number = self._channel(channel, INPUTS)
+        return self._io.query_float(f"MEAS:VOLT:DC? {self._ai_range_v:.15g},(@{number})")
+
+    def write(self, channel: str, value_v: float) -> None:
+        """Set analog output ``channel`` (the Z command) to ``value_v`` volts.
+
+        Raises LimitExceeded outside the output range, before anything is sent."""
+        self._check_open()
+        number = self._channel(channel, OUTPUTS)
+        lo, hi = self._limits.ao_min_v, self._limits.ao_max_v
+        try:
+            volts = float(value_v)
+        except (TypeError, ValueError):
+            volts = math.nan
+        if not (math.isfinite(volts) and lo <= volts <= hi):
+            raise LimitExceeded("value_v", value_v, f"{lo:g} <= V <= {hi:g} on {channel}")
+        self._io.write(f"SOUR:VOLT {volts:.15g},(@{number})")
+        self._io.check("write")
+
+    def output_v(self, channel: str = Z_COMMAND_CHANNEL) -> float:
+        """The output's value as the instrument reports it (after its quantization), volts."""
+        self._check_open()
+        number = self._channel(channel, OUTPUTS)
+        return self._io.query_float(f"SOUR:VOLT? (@{number})")
