@@ -5,6 +5,12 @@ before the x50 high-voltage amplifier). Both are +/-10 V; writing outside the ou
 raises ``LimitExceeded`` before anything changes. With the plant's ``quantize`` flag on,
 both directions are rounded to 16-bit codes (section 3.3.1, eq. 16); reads are clipped at
 the input range.
+
+Like the real card, the DAQ never waits for the digitizer: reads and writes go through
+``VirtualAFM.daq_error_signal_v`` / ``set_z_command_v``, which wait at most one digitizer
+chunk for the plant. While a record is being integrated the plant may lag the clock
+(wall clock): a read then returns the error signal as of the latest integrated instant,
+and a write is applied at the clock time it was made (see ``afm_lab.sim.virtual_afm``).
 """
 
 from __future__ import annotations
@@ -60,11 +66,12 @@ class SimDaq:
             raise LimitExceeded("channel", channel, f"one of {allowed}")
 
     def read(self, channel: str) -> float:
-        """One sample of the error signal, volts."""
+        """One sample of the error signal, volts (as of the plant's latest integrated
+        instant when a digitizer record holds it behind the clock)."""
         self._check_open()
         self._check_channel(channel, self.input_channels())
         lo, hi = self._ai_range
-        value = min(max(self.plant.error_signal_v(), lo), hi)
+        value = min(max(self.plant.daq_error_signal_v(), lo), hi)
         if self.plant.config.quantize:
             value = quantize_v(value, lo, hi, self._limits.resolution_bits)
         return float(value)

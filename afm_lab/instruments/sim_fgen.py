@@ -135,6 +135,7 @@ class SimFgen:
         if key not in self._waveforms and len(self._waveforms) >= MAX_WAVEFORMS:
             raise LimitExceeded("waveforms", len(self._waveforms) + 1, f"<= {MAX_WAVEFORMS} stored")
         data.setflags(write=False)
+        self.plant.sync()  # the bulk outside the lock below (hands over between record chunks)
         with self.plant.lock:
             self.plant.sync()  # under the lock: the player cannot move on meanwhile
             if key == (self.playing() or "").lower():
@@ -149,6 +150,7 @@ class SimFgen:
         key = name.lower()
         if self._running_script is not None and key in {n.lower() for n in waveform_names(self._running_script)}:
             raise LimitExceeded("name", name, "the running script uses this waveform")
+        self.plant.sync()  # the bulk outside the lock below (hands over between record chunks)
         with self.plant.lock:
             self.plant.sync()
             dict.__delitem__(self._waveforms, key)

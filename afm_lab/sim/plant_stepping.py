@@ -53,6 +53,9 @@ _CHUNK_SAMPLES = 1 << 16
 _PERIOD_CACHE_SIZE = 4
 #: Relative size of a Fourier bin that counts as part of a waveform (finds the period).
 _BIN_THRESHOLD = 1e-4
+#: Simulated time per digitizer chunk, s: a record is integrated in chunks of this length
+#: and the plant lock is handed over between two (about 1.4 ms of compute at 25 MS/s).
+CAPTURE_CHUNK_S = 1e-3
 #: Digitizer channels of the virtual AFM.
 PHOTODIODE_CHANNEL = "0"
 DRIVE_MONITOR_CHANNEL = "1"
@@ -89,6 +92,9 @@ class Capture:
         self.drive_norm = np.zeros(self.n_samples if monitor else 1)
         self.volts = np.zeros(self.n_samples)
         self.computed = 0  # samples integrated
+        #: Samples per integration chunk (chunk ends at multiples of it: the cut points
+        #: do not depend on which thread integrates or when).
+        self.chunk_samples = max(1, int(round(CAPTURE_CHUNK_S * self.sample_rate_hz)))
         self.filled = 0  # samples converted to volts
         self._noise = noise_v
         self._lp = None
@@ -186,14 +192,57 @@ class PlantStepper:
         nxt = player.peek_next_value() if math.isfinite(run_end) else float(samples[0])
         return _Run(samples, float(len(samples)), it.value, nxt, run_end, fs, t_origin, period, scale)
 
-    def _advance_to(self, t_end: float) -> None:
+    def _advance_to(self, t_end: float, *, hand_over: bool = False,
+                    capture_chunks: float = math.inf) -> None:
+        """Integrate up to ``t_end`` (s), applying the queued Z commands at their times.
+
+        ``capture_chunks``: how many digitizer chunks this call may finish before it
+        stops short of ``t_end`` (the DAQ side on a wall clock takes one). ``hand_over``:
+        between two chunks let waiting threads have the lock (the caller holds it once).
+        """
+        chunks = 0
+        while True:
+            self._apply_due_z_commands()
+            if self._t >= t_end:
+                break
+            t_stop = min(t_end, self._z_queue[0][0]) if self._z_queue else t_end
+            if not self._advance_until(t_stop):
+                continue
+            chunks += 1
+            cap = self._capture
+            if cap is not None:
+                self._convert(cap)
+            if chunks >= capture_chunks:
+                break
+            if hand_over and cap is not None:
+                self._between_chunks(cap)
+        if self._capture is not None:
+            self._convert(self._capture)
+
+    def _apply_due_z_commands(self) -> None:
+        while self._z_queue and self._z_queue[0][0] <= self._t:
+            _t_w, volts = self._z_queue.pop(0)
+            self._apply_z_command_v(volts)
+
+    def _between_chunks(self, cap: Capture) -> None:
+        """Hand the lock to waiting threads (DAQ reads) between two digitizer chunks, and
+        tell the chunk listener (with the lock released)."""
+        hook = self.on_capture_chunk
+        self.lock.hand_over((lambda: hook(cap)) if hook is not None else None)
+
+    def _advance_until(self, t_end: float) -> bool:
+        """Integrate towards ``t_end``; True if it stopped early at the end of a digitizer
+        chunk (time is then the chunk's end)."""
         while self._t < t_end:
             run = self._current_run()
             u = self._pos_now(run)
             n_end = (t_end - self._t) * run.fs
             n = min(run.run_end - u, n_end)
+            chunk_end = False
             if n > 0:
-                self._play(run, u, u + n)
+                reached = self._play(run, u, u + n)
+                if reached < u + n - 1e-9:
+                    n, chunk_end = reached - u, True
             else:
                 n = max(run.run_end - u, 0.0)  # float residue at an item's end
             if self._gen is not None:
@@ -202,15 +251,17 @@ class PlantStepper:
                 self._t = self._gen.t_start_s + self._gen.pos_samples / self._gen.sample_rate_hz
             else:
                 self._t += n / run.fs
+            if chunk_end:
+                return True
             if n >= n_end - 1e-9:
                 self._t = max(self._t, t_end)
                 break
-        if self._capture is not None:
-            self._convert(self._capture)
+        return False
 
-    def _play(self, run: _Run, u_a: float, u_b: float) -> None:
+    def _play(self, run: _Run, u_a: float, u_b: float) -> float:
         """Integrate run positions [u_a, u_b): digitizer windows fully, the rest with
-        period skipping."""
+        period skipping. Stops early (returning the position reached) at the end of a
+        digitizer chunk that is not the window's last; otherwise returns ``u_b``."""
         u = u_a
         while u < u_b - 1e-9:
             cap = self._capture
@@ -222,12 +273,22 @@ class PlantStepper:
                     self._free(run, u, stop)
                     u = stop
                     continue
+                k_chunk = (cap.computed // cap.chunk_samples + 1) * cap.chunk_samples
+                if k_chunk < cap.n_samples:
+                    # Chunk ends sit on the period-locked step grid (no partial steps).
+                    _m, grid = self._grid(run)
+                    p_chunk = (cap.sample_time_s(k_chunk - 1) - run.t_origin_s) * run.fs
+                    p_chunk = math.ceil(p_chunk / grid - 1e-7) * grid
+                    if u + 1e-9 < p_chunk < u_b - 1e-9:
+                        self._span(run, self._state, u, p_chunk, sk.new_stats(), capture=cap)
+                        return p_chunk
                 stop = min(p_last + 1e-6, u_b)
                 self._span(run, self._state, u, stop, sk.new_stats(), capture=cap)
                 u = stop
                 continue
             self._free(run, u, u_b)
-            return
+            return u_b
+        return u_b
 
     def _grid(self, run: _Run) -> tuple[int, float]:
         """Steps per drive period and the step in samples (see ``_span``)."""

@@ -2,10 +2,32 @@
 a Z piezo chain, a sample surface, a photodiode and the Nanoscope RMS error signal.
 
 The plant is *lazy*: it integrates up to ``clock.now()`` whenever an instrument reads or
-writes it (``sync()``), under one re-entrant lock, so any number of threads may share it.
-Time stepping (lazy, multi-rate, with the approximations it makes) is documented in
-``afm_lab.sim.plant_stepping``: digitizer windows are integrated step by step, everything
-else settles the orbit, skips whole drive periods and integrates a tail.
+writes it (``sync()``), under one re-entrant lock (``PlantLock``), so any number of
+threads may share it. Time stepping (lazy, multi-rate, with the approximations it makes)
+is documented in ``afm_lab.sim.plant_stepping``: digitizer windows are integrated step by
+step, everything else settles the orbit, skips whole drive periods and integrates a tail.
+
+The DAQ never waits for the digitizer (as on the real rig). A digitizer window is
+integrated in chunks of ``CAPTURE_CHUNK_S`` of simulated time, and the integrating thread
+hands the lock over between two chunks. The DAQ side (``daq_error_signal_v``,
+``set_z_command_v``) therefore waits at most one chunk for the lock, and it never
+integrates a window that another thread is integrating:
+
+* a read then returns the error signal *as of the latest integrated instant*
+  (``time_s``), which may be behind the clock: in wall-clock mode the simulator
+  integrating every sample of a 25 MS/s record is slower than real time (about 1.4x), so
+  during a capture the plant lags the clock and the error signal is that of the latest
+  integrated instant; on a wall clock a DAQ call that finds no other thread integrating
+  finishes at most one chunk itself (bounded work, so a window nobody fetches still
+  moves on);
+* a Z write made while the plant is behind the clock is time-stamped with the clock time
+  of the call and applied exactly at that instant when the integration gets there, so a
+  digitizer record still integrates every sample of its window, including any Z step
+  inside it.
+
+On a ``VirtualClock`` with one thread nothing lags: the DAQ side integrates up to now as
+every other call does, so results are deterministic (chunk ends sit at fixed sample
+indices on the period-locked step grid, whoever integrates).
 
 Units: the cantilever state is normalized (lengths / A0 = ``model.free_amplitude_nm``,
 time * omega0); everything public is in nm, V, s and Hz.
@@ -13,6 +35,7 @@ time * omega0); everything public is in nm, V, s and Hz.
 
 from __future__ import annotations
 
+import bisect
 import math
 import threading
 
@@ -24,7 +47,9 @@ from afm_lab.errors import InputError, InstrumentError
 from afm_lab.sim import stream_kernel as sk
 from afm_lab.sim.fgen_player import FgenPlayer
 from afm_lab.sim.linear import transfer_norm
+from afm_lab.sim.plant_lock import PlantLock
 from afm_lab.sim.plant_stepping import (  # noqa: F401  (re-exported)
+    CAPTURE_CHUNK_S,
     DRIVE_MONITOR_CHANNEL,
     PHOTODIODE_CHANNEL,
     Capture,
@@ -38,15 +63,24 @@ from afm_lab.sim.virtual_afm_config import SampleSurface, VirtualAFMConfig, demo
 class VirtualAFM(PlantStepper):
     """The simulated microscope (time stepping: ``afm_lab.sim.plant_stepping``).
 
-    Instruments call ``sync()`` (under ``lock``) before every read or write. Ground truth
-    for tests and reports: ``gap_nm()``, ``z_extension_nm()``, ``amplitude_nm()``,
-    ``free_amplitude_nm``, ``error_signal_v()``, ``error_setpoint_v`` (settable).
+    Instruments call ``sync()`` (under ``lock``) before every read or write; the DAQ
+    uses ``daq_error_signal_v()`` and ``set_z_command_v()``, which never wait for a
+    digitizer record (module docstring). Ground truth for tests and reports:
+    ``gap_nm()``, ``z_extension_nm()``, ``amplitude_nm()``, ``free_amplitude_nm``,
+    ``error_signal_v()``, ``error_setpoint_v`` (settable).
+
+    ``on_capture_chunk``: optional ``callable(capture)`` called after each integrated
+    digitizer chunk (not the last) with the lock released (a progress monitor; tests use
+    it to act while a record is being computed).
     """
 
     def __init__(self, config: VirtualAFMConfig | None = None, clock=None) -> None:
         self.config = config if config is not None else VirtualAFMConfig()
         self.clock = clock if clock is not None else VirtualClock()
-        self.lock = threading.RLock()
+        self.lock = PlantLock()
+        self.on_capture_chunk = None
+        self._z_queue: list[tuple[float, float]] = []  # (clock time s, volts), time order
+        self._sync_threads: dict[int, int] = {}  # thread id -> nested full syncs running
         cfg = self.config
         self._rng = np.random.default_rng(cfg.seed)
         self._q = cfg.q_value
@@ -77,9 +111,39 @@ class VirtualAFM(PlantStepper):
 
     # ================================================================ public: time
     def sync(self) -> None:
-        """Integrate the plant up to ``clock.now()``."""
+        """Integrate the plant up to ``clock.now()`` (between two digitizer chunks the
+        lock is handed to waiting threads when this call is not nested in a held lock)."""
         with self.lock:
+            self._sync_now()
+
+    def _sync_now(self) -> None:
+        """``sync`` for a caller holding the lock. Held once (not nested), the lock is
+        handed over between digitizer chunks, and this thread counts as integrating."""
+        if not self.lock.held_once():
             self._advance_to(self.clock.now())
+            return
+        me = threading.get_ident()
+        self._sync_threads[me] = self._sync_threads.get(me, 0) + 1
+        try:
+            self._advance_to(self.clock.now(), hand_over=True)
+        finally:
+            left = self._sync_threads[me] - 1
+            if left:
+                self._sync_threads[me] = left
+            else:
+                del self._sync_threads[me]
+
+    def _daq_sync(self) -> None:
+        """How far the DAQ side integrates (caller holds the lock): nothing while another
+        thread is integrating (the latest integrated instant is the answer); up to now on
+        a virtual clock; on a wall clock up to now but at most one digitizer chunk."""
+        me = threading.get_ident()
+        if any(tid != me for tid in self._sync_threads):
+            return
+        if self.clock.is_virtual:
+            self._sync_now()
+        else:
+            self._advance_to(self.clock.now(), capture_chunks=1)
 
     @property
     def time_s(self) -> float:
@@ -115,27 +179,43 @@ class VirtualAFM(PlantStepper):
     @property
     def z_saturated(self) -> bool:
         """True when the Z command asks for more than the piezo's voltage range."""
-        v = self._z_cmd_v * Z_CHAIN.hv_amplifier_gain
+        v = self.z_command_v * Z_CHAIN.hv_amplifier_gain
         return not (Z_CHAIN.piezo_min_v <= v <= Z_CHAIN.piezo_max_v)
 
     def set_z_command_v(self, volts: float) -> None:
-        """DAQ Z command (volts before the x50 amplifier); takes effect now."""
+        """DAQ Z command (volts before the x50 amplifier), effective at the clock time of
+        the call. Never waits for a digitizer record: when the plant is behind the clock
+        (a record being integrated) the command is queued with that time and applied
+        exactly there by the integration."""
+        t_call = self.clock.now()
+        volts = float(volts)
         with self.lock:
-            self.sync()
-            self._creep_nm = self._creep_at(self._t)
-            self._creep_t = self._t
-            self._z_cmd_v = float(volts)
+            self._daq_sync()
+            if self._t >= t_call:
+                self._apply_due_z_commands()
+                self._apply_z_command_v(volts)
+            else:
+                bisect.insort(self._z_queue, (t_call, volts), key=lambda e: e[0])
+
+    def _apply_z_command_v(self, volts: float) -> None:
+        """Set the Z command at plant time (caller holds the lock and has integrated)."""
+        self._creep_nm = self._creep_at(self._t)
+        self._creep_t = self._t
+        self._z_cmd_v = volts
 
     @property
     def z_command_v(self) -> float:
-        return self._z_cmd_v
+        """The Z command the DAQ outputs now (the latest written, even if the plant has
+        not integrated up to its time yet), volts."""
+        queue = self._z_queue
+        return queue[-1][1] if queue else self._z_cmd_v
 
     def move_coarse_nm(self, delta_nm: float) -> None:
         """Coarse positioner step; positive brings the sample towards the tip."""
         if not math.isfinite(delta_nm):
             raise InputError("delta_nm", delta_nm, "a finite number")
         with self.lock:
-            self.sync()
+            self._sync_now()
             self._coarse_nm += float(delta_nm)
 
     @property
@@ -147,7 +227,7 @@ class VirtualAFM(PlantStepper):
         if not math.isfinite(rate_nm_per_s):
             raise InputError("drift_nm_per_s", rate_nm_per_s, "a finite number")
         with self.lock:
-            self.sync()
+            self._sync_now()
             self._drift_nm = self._drift_at(self._t)
             self._drift_t = self._t
             self._drift_rate = float(rate_nm_per_s)
@@ -159,13 +239,13 @@ class VirtualAFM(PlantStepper):
     def set_surface(self, surface: SampleSurface) -> None:
         """Replace the sample topography (takes effect now)."""
         with self.lock:
-            self.sync()
+            self._sync_now()
             self._surface = surface
 
     def set_lateral_nm(self, x_nm: float, y_nm: float) -> None:
         """Lateral tip position over the surface (the scanner's XY), nm."""
         with self.lock:
-            self.sync()
+            self._sync_now()
             self._xy_nm = (float(x_nm), float(y_nm))
 
     def set_gap_nm(self, gap_nm: float) -> None:
@@ -174,51 +254,65 @@ class VirtualAFM(PlantStepper):
         if not math.isfinite(gap_nm):
             raise InputError("gap_nm", gap_nm, "a finite number")
         with self.lock:
-            self.sync()
+            self._sync_now()
             self._offset_nm += float(gap_nm) - self._gap_nm_at(self._t)
 
     # ================================================================ ground truth
     def gap_nm(self) -> float:
         """Tip-sample distance now: cantilever rest position above the surface, nm."""
         with self.lock:
-            self.sync()
+            self._sync_now()
             return self._gap_nm_at(self._t)
 
     def z_extension_nm(self) -> float:
         """Z piezo extension now (commanded after saturation, plus creep), nm."""
         with self.lock:
-            self.sync()
+            self._sync_now()
             return self._piezo_nm() + self._creep_at(self._t)
 
     def deflection_nm(self) -> float:
         """Instantaneous tip deflection now, nm."""
         with self.lock:
-            self.sync()
+            self._sync_now()
             return float(self._state[sk.ST_X] * self._a0_nm)
 
     def error_signal_v(self) -> float:
         """Nanoscope RMS error now: RMS photodiode AC volts minus ``error_setpoint_v``
         (plus ``error_noise_v`` noise)."""
         with self.lock:
-            self.sync()
-            err = self.rms_amplitude_v() - self.error_setpoint_v
-            if self.config.error_noise_v > 0:
-                err += self.config.error_noise_v * float(self._rng.standard_normal())
-            return err
+            self._sync_now()
+            return self._error_at_plant_time()
+
+    def daq_error_signal_v(self) -> float:
+        """The error signal as the DAQ samples it: like ``error_signal_v()`` but never
+        waiting for a digitizer record (at most one chunk): when the plant is behind the
+        clock it is the error as of the latest integrated instant (``time_s``)."""
+        with self.lock:
+            self._daq_sync()
+            return self._error_at_plant_time()
+
+    def _error_at_plant_time(self) -> float:
+        err = self._rms_v() - self.error_setpoint_v
+        if self.config.error_noise_v > 0:
+            err += self.config.error_noise_v * float(self._rng.standard_normal())
+        return err
+
+    def _rms_v(self) -> float:
+        ms = max(float(self._state[sk.ST_MS]), 0.0)
+        return math.sqrt(ms) * self._a0_nm / self.config.photodiode_nm_per_v
 
     def rms_amplitude_v(self) -> float:
         """The RMS converter's output now (photodiode AC RMS, V, with its time constant)."""
         with self.lock:
-            self.sync()
-            ms = max(float(self._state[sk.ST_MS]), 0.0)
-        return math.sqrt(ms) * self._a0_nm / self.config.photodiode_nm_per_v
+            self._sync_now()
+            return self._rms_v()
 
     @property
     def free_amplitude_nm(self) -> float:
         """Linear (far from the sample) steady amplitude of the drive now playing, nm:
         first-harmonic drive volts x drive gain x |G(j beta)| / Q. 0 when not driving."""
         with self.lock:
-            self.sync()
+            self._sync_now()
             run = self._current_run()
             if run.samples is None:
                 return 0.0
@@ -239,7 +333,7 @@ class VirtualAFM(PlantStepper):
         ``amplitude_nm`` (first harmonic), ``peak_amplitude_nm`` (half peak-to-peak),
         ``mean_nm``, ``min_gap_nm`` (closest tip approach), ``settled``."""
         with self.lock:
-            self.sync()
+            self._sync_now()
             state = self._state.copy()
             run = self._current_run()
             gap = self._gap_norm_at(self._t)
@@ -263,7 +357,7 @@ class VirtualAFM(PlantStepper):
         """Test/demo set-up: put the cantilever (and the RMS converter) on the steady
         orbit of the drive and gap now, without moving time. Returns True if settled."""
         with self.lock:
-            self.sync()
+            self._sync_now()
             run = self._current_run()
             stats = sk.new_stats()
             gap = self._gap_norm_at(self._t)
@@ -314,7 +408,7 @@ class VirtualAFM(PlantStepper):
         """Settings snapshot for run files: the config plus the live set-up (gap, Z,
         coarse position, drift rate, setpoint, plant time)."""
         with self.lock:
-            self.sync()
+            self._sync_now()
             return {
                 "config": self.config.as_dict(),
                 "time_s": self._t,
@@ -331,13 +425,13 @@ class VirtualAFM(PlantStepper):
     def start_generation(self, player: FgenPlayer, sample_rate_hz: float, gain_v: float) -> None:
         """The simulated generator starts playing ``player`` now."""
         with self.lock:
-            self.sync()
+            self._sync_now()
             self._gen = _Generation(player, float(sample_rate_hz), float(gain_v), self._t)
 
     def stop_generation(self, idle_sample_rate_hz: float | None = None) -> None:
         """The generator stops now (output 0 V)."""
         with self.lock:
-            self.sync()
+            self._sync_now()
             if self._gen is not None:
                 self._idle_fs = self._gen.sample_rate_hz
             if idle_sample_rate_hz:
@@ -347,14 +441,14 @@ class VirtualAFM(PlantStepper):
     def send_trigger(self, index: int) -> None:
         """Software script trigger, latched now."""
         with self.lock:
-            self.sync()
+            self._sync_now()
             if self._gen is not None:
                 self._gen.player.latch(index)
 
     def playing(self) -> str | None:
         """Waveform being output now (None when stopped or holding)."""
         with self.lock:
-            self.sync()
+            self._sync_now()
             return self._gen.player.playing() if self._gen is not None else None
 
     @property
@@ -369,7 +463,7 @@ class VirtualAFM(PlantStepper):
             raise InputError("channel", channel, f"'{PHOTODIODE_CHANNEL}' (photodiode) or "
                              f"'{DRIVE_MONITOR_CHANNEL}' (drive monitor)")
         with self.lock:
-            self.sync()
+            self._sync_now()
             cfg = self.config
             noise = None
             if cfg.photodiode_noise_v > 0 and channel == PHOTODIODE_CHANNEL:
