@@ -18,6 +18,7 @@ and raise ``LimitExceeded`` before anything is sent; errors the instrument queue
 from __future__ import annotations
 
 import math
+import numbers
 
 from afm_lab.config.limits import DAQ_BENCHTOP, SCPI, DaqLimits
 from afm_lab.errors import LimitExceeded
@@ -101,13 +102,10 @@ class VisaDaq(ScpiBackend):
         self._check_open()
         number = self._channel(channel, OUTPUTS)
         lo, hi = self._limits.ao_min_v, self._limits.ao_max_v
-        try:
-            volts = float(value_v)
-        except (TypeError, ValueError):
-            volts = math.nan
+        volts = float(value_v) if isinstance(value_v, numbers.Real) else math.nan
         if not (math.isfinite(volts) and lo <= volts <= hi):
             raise LimitExceeded("value_v", value_v, f"{lo:g} <= V <= {hi:g} on {channel}")
-        self._io.write(f"SOUR:VOLT {volts:.15g},(@{number})")
+        self._io.write(f"SOUR:VOLT {volts:.17g},(@{number})")  # 17 digits: the exact double
         self._io.check("write")
 
     def output_v(self, channel: str = Z_COMMAND_CHANNEL) -> float:
