@@ -53,17 +53,17 @@ class RawClient:
 
 
 def _server_threads() -> list[threading.Thread]:
-    return [t for t in threading.enumerate() if t.name.startswith(("awg-", "scope-"))]
+    return [t for t in threading.enumerate() if t.name.startswith(("awg-", "scope-", "daq-"))]
 
 
 @pytest.fixture
 def servers():
-    srv = SimInstrumentServers(awg_port=0, scope_port=0)
+    srv = SimInstrumentServers(awg_port=0, scope_port=0, daq_port=0)
     srv.start()
     clients: list[RawClient] = []
 
     def connect(which: str = "awg") -> RawClient:
-        server = srv.awg_server if which == "awg" else srv.scope_server
+        server = {"awg": srv.awg_server, "scope": srv.scope_server, "daq": srv.daq_server}[which]
         c = RawClient(server.port)
         clients.append(c)
         return c
@@ -90,6 +90,8 @@ def _wait_for(predicate, timeout_s: float = 5.0) -> bool:
 def test_servers_bind_only_to_loopback_by_default(servers):
     assert servers.awg_server.bound_address == (LOOPBACK, servers.awg_server.port)
     assert servers.scope_server.bound_address[0] == LOOPBACK
+    assert servers.daq_server.bound_address == (LOOPBACK, servers.daq_server.port)
+    assert servers.resources["daq"] == f"TCPIP::127.0.0.1::{servers.daq_server.port}::SOCKET"
     assert servers.resources["generator"] == f"TCPIP::127.0.0.1::{servers.awg_server.port}::SOCKET"
     assert ScpiServer.__init__.__defaults__[0] == LOOPBACK
 
@@ -216,11 +218,14 @@ def test_fuzz_random_bytes_and_command_lines_then_idn_answers(servers):
              "SOUR1:DATA:ARB", "SOUR1:DATA:ARB:DAC", "SOUR1:FUNC", "SOUR1:FUNC:ARB",
              "SOUR1:FUNC:ARB:SRAT", "SOUR1:VOLT", "SOUR1:VOLT:OFFS", "OUTP1", "OUTP1?", "VOLT?",
              ":ACQ:SRAT", ":ACQ:POIN", ":WAV:SOUR", ":WAV:FORM", ":WAV:BYT", ":WAV:POIN", ":WAV:PRE?",
-             ":DIG", ":CHAN1:RANG", ":CHAN2:OFFS", ":OPER:COND?", "SOUR9:VOLT", "::", ";", "?"]
+             ":DIG", ":CHAN1:RANG", ":CHAN2:OFFS", ":OPER:COND?", "SOUR9:VOLT", "::", ";", "?",
+             "MEAS?", "MEAS:VOLT:DC?", "VOLT:RANG", "SENS:VOLT:RANG?", "SOUR:VOLT", "SOUR:VOLT?"]
     params = ["", "ON", "OFF", "NORM", "SWAP", "ARB", "SIN", "w", "w1", "CHAN1", "CHAN2", "CHAN5",
               "WORD", "BYTE", "ASC", "LSBF", "MSBF", "MAX", "MIN", "0", "-1", "1e12", "1e6", "25e6",
               "nan", "'str'", '"q', "#15ab", "#0xyz", "#H1F", "1 MHZ", "0,0,0,0,0,0,0,0",
-              "0.1,0.2,0.3,0.4,0.5,0.6,0.7,0.8", "#216" + "\x0a" * 16]
+              "0.1,0.2,0.3,0.4,0.5,0.6,0.7,0.8", "#216" + "\x0a" * 16,
+              "(@101)", "(@201)", "(@101,101)", "(@101:103)", "(@", "(@201", ")", "(@1x)", "1,(@101)",
+              "0.05,(@201)", "(@101),1", "((@101))", "'(@101)'"]
     # Records stay short (<= 10 ms), so no query waits long for one.
     params_for = {":ACQ:SRAT": ["1e6", "25e6", "5e9", "1e12", "-1", "0", "MAX", "ON"],
                   ":ACQ:POIN": ["0", "1", "100", "10000", "5e6", "1.5", "CHAN1"]}
@@ -228,13 +233,13 @@ def test_fuzz_random_bytes_and_command_lines_then_idn_answers(servers):
     for _ in range(60):  # random byte strings, a fresh connection each
         if time.monotonic() > t_end:
             break
-        c = servers.connect(["awg", "scope"][int(rng.integers(2))])
+        c = servers.connect(["awg", "scope", "daq"][int(rng.integers(3))])
         for _ in range(int(rng.integers(1, 6))):
             blob = rng.integers(0, 256, size=int(rng.integers(1, 300)), dtype=np.uint8).tobytes()
             c.send(blob)
             n_bytes += 1
         c.close()
-    for which in ("awg", "scope"):
+    for which in ("awg", "scope", "daq"):
         c = servers.connect(which)
         c.sock.settimeout(10.0)
         for _ in range(150):
@@ -252,8 +257,9 @@ def test_fuzz_random_bytes_and_command_lines_then_idn_answers(servers):
         c.send(b"\n" * 8 + b"*CLS;*IDN?\n")
         while b"afm_lab," not in c.readline():
             pass
-    assert n_bytes > 50 and n_lines > 200
-    for which in ("awg", "scope"):
+    assert n_bytes > 50 and n_lines > 300
+    assert servers.daq.executed > 100  # the DAQ's command tree was exercised, not only its framing
+    for which in ("awg", "scope", "daq"):
         fresh = servers.connect(which)
         assert fresh.query("*IDN?").startswith("afm_lab,")
         assert fresh.query("*OPC?") == "1"
@@ -263,17 +269,21 @@ def test_stop_closes_clients_and_joins_threads():
     srv = SimInstrumentServers(awg_port=0, scope_port=0).start()
     a = RawClient(srv.awg_server.port)
     b = RawClient(srv.scope_server.port)
-    assert a.query("*IDN?") and b.query("*IDN?")
+    d = RawClient(srv.daq_server.port)
+    assert a.query("*IDN?") and b.query("*IDN?") and d.query("*IDN?")
     a.send(b"SOUR1:DATA:ARB:DAC x,#210abc")  # a block in progress
-    assert len(_server_threads()) >= 4
+    d.send(b"SOUR:VOLT 0.1,(@2")  # a channel list in progress
+    assert len(_server_threads()) >= 6
     srv.stop()
     assert _server_threads() == []
     with pytest.raises((ConnectionError, OSError)):
         a.readline()
     a.close()
     b.close()
-    with pytest.raises(OSError):
-        socket.create_connection((LOOPBACK, srv.awg_server.port), timeout=1.0).close()
+    d.close()
+    for port in (srv.awg_server.port, srv.daq_server.port):
+        with pytest.raises(OSError):
+            socket.create_connection((LOOPBACK, port), timeout=1.0).close()
 
 
 def test_server_turns_away_clients_beyond_the_limit(servers):
