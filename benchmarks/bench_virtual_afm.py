@@ -4,6 +4,12 @@ Targets (issue 4): a 4 M-sample digitizer record at 25 MS/s (about 47 000 cantil
 cycles) in under 1 s; advancing the plant by 30 ms (one Z-loop period, with drift and a
 small Z write each period) in under 3 ms of compute.
 
+Records on the same plant (wall clock, as in the GUI): a thread takes 4 M-sample records
+back to back while this thread reads the error signal and writes Z through the DAQ every
+5 ms; the DAQ read+write latency p50/p99/max (wall time) is printed, against the same
+calls with no record running and against "full-sync" reads (``plant.sync()`` before the
+read: what the DAQ did before records were chunked, it waited for the record).
+
 Times are CPU time of the calling thread (``time.thread_time``): compute, without the
 waits a shared machine adds. Same-process references, so ratios compare between machines: the physics core's
 ``SteadyStateSolver.run_periods`` over the same number of cycles (200 steps per period),
@@ -13,10 +19,12 @@ and the same 30 ms advanced in 10 us syncs (short enough that nothing is skipped
 from __future__ import annotations
 
 import sys
+import threading
 import time
 
 import numpy as np
 
+from afm_lab.clock import WallClock
 from afm_lab.config.limits import LAB, SCOPE_5122
 from afm_lab.drive import burst_script, design_biharmonic
 from afm_lab.instruments.rig import build_sim_rig
@@ -80,6 +88,62 @@ def bench_advance(n_periods: int = 300) -> tuple[np.ndarray, float, float]:
     return np.array(times), full_s, plant.amplitude_nm() / plant.free_amplitude_nm
 
 
+def bench_same_plant(records: int = 3, full_sync: bool = False, idle_s: float = 0.0) -> dict:
+    """DAQ read+write latency (wall s) every 5 ms on a wall-clock rig while another
+    thread takes ``records`` 4 M-sample records on the same plant (``idle_s`` > 0: no
+    records, that long). ``full_sync``: sync the plant before each read (old DAQ path)."""
+    rig = build_sim_rig(clock=WallClock())
+    w = design_biharmonic(LAB.resonance_hz, 0.025, 0.0, sample_rate_hz=100e6,
+                          n_samples=LAB.drive_record_samples, name="A")
+    g = rig.generator
+    g.configure(w.sample_rate_hz, w.gain_v)
+    g.write_waveform("A", w.samples_norm)
+    g.write_script(burst_script(["A"]))
+    g.initiate()
+    plant = rig.plant
+    plant.engage(0.8 * plant.free_amplitude_nm)
+    plant.error_setpoint_v = plant.rms_amplitude_v()
+    s = rig.digitizer
+    s.configure_vertical(4.0)
+    s.configure_horizontal(FS_DIG, N_RECORD)
+    done = threading.Event()
+    record_s: list[float] = []
+
+    def take_records():
+        try:
+            for _ in range(records):
+                t = time.perf_counter()
+                s.initiate()
+                s.fetch(0, N_RECORD, timeout_s=30.0)
+                record_s.append(time.perf_counter() - t)
+        finally:
+            done.set()
+
+    lags, lat = [], []
+    z_v = rig.daq.output_v()
+    worker = threading.Thread(target=take_records, daemon=True) if not idle_s else None
+    t_idle_end = time.perf_counter() + idle_s
+    if worker is not None:
+        worker.start()
+    while not done.is_set() if worker is not None else time.perf_counter() < t_idle_end:
+        t = time.perf_counter()
+        if full_sync:
+            plant.sync()
+        err = rig.daq.read("ai0")
+        rig.daq.write("ao0", z_v)
+        lat.append(time.perf_counter() - t)
+        lags.append(rig.clock.now() - plant.time_s)
+        rig.clock.sleep(5e-3)
+    if worker is not None:
+        worker.join(60.0)
+    assert abs(err) < 10.0
+    rig.close()
+    lat_a = np.array(lat)
+    return {"p50": np.quantile(lat_a, 0.5), "p99": np.quantile(lat_a, 0.99), "max": lat_a.max(),
+            "reads": lat_a.size, "record_s": np.mean(record_s) if record_s else 0.0,
+            "lag_max": max(lags)}
+
+
 def reference_cycles(cycles: int) -> float:
     solver = SteadyStateSolver(VirtualAFMConfig().model, Drive.single())
     state = np.zeros(2)
@@ -108,6 +172,17 @@ def main() -> int:
           f"mean {mean_s * 1e3:.3f} ms, p99 {p99_s * 1e3:.3f} ms, max {times.max() * 1e3:.3f} ms "
           f"(target < {ADVANCE_TARGET_S * 1e3:.0f} ms); full integration of 30 ms: "
           f"{full_s * 1e3:.1f} ms ({full_s / mean_s:.0f} x slower)")
+    idle = bench_same_plant(idle_s=0.5)
+    same = bench_same_plant()
+    old = bench_same_plant(full_sync=True)
+    for label, r in (("no record", idle), (f"{N_RECORD / 1e6:g} M-sample records on the same plant", same),
+                     ("same, full-sync reads (DAQ path before chunked records)", old)):
+        extra = (f"; {r['record_s']:.2f} s per record, plant behind the clock by up to "
+                 f"{r['lag_max'] * 1e3:.0f} ms" if r["record_s"] else "")
+        print(f"DAQ read+write latency, {label}: p50 {r['p50'] * 1e3:.3f} ms, p99 {r['p99'] * 1e3:.3f} ms, "
+              f"max {r['max'] * 1e3:.3f} ms over {r['reads']} reads{extra}")
+    print(f"same-plant p99 latency / no-record p99: {same['p99'] / idle['p99']:.1f}; "
+          f"full-sync p99 / chunked p99: {old['p99'] / same['p99']:.0f}")
     print("OK" if ok else "TARGET MISSED")
     return 0 if ok else 1
 

@@ -280,3 +280,19 @@ def test_surface_refuses_unknown_kinds_and_bad_maps():
         SampleSurface("wavy")
     with pytest.raises(InputError):
         SampleSurface("map", height_map_nm=np.zeros(5))
+
+
+def test_engage_with_loose_fast_numerics_lands_on_the_requested_amplitude():
+    """Ground truth and engage settle tightly whatever the running plant's tolerance: with
+    settle_tol_norm 1e-4 the free amplitude used to read 0.2 % low (an engage at 0.75 of
+    it landed at 17.96 nm, not 18 nm)."""
+    gaps = []
+    for numerics in ({}, {"tail_periods": 1, "settle_tol_norm": 1e-4}):
+        plant = _driven(VirtualAFMConfig(resonance_hz=295e3, **numerics))
+        plant.clock.advance(0.005)
+        free = plant.amplitude_nm()
+        assert free == pytest.approx(24.0, rel=2e-4)
+        gaps.append(plant.engage(0.75 * free))
+        assert plant.amplitude_nm() == pytest.approx(18.0, rel=2e-4)
+        assert plant.config.settle_tol_norm == numerics.get("settle_tol_norm", 1e-6)
+    assert gaps[1] == pytest.approx(gaps[0], abs=1e-3)

@@ -151,6 +151,7 @@ def test_a_z_write_while_the_plant_lags_lands_exactly_at_its_clock_time_in_the_r
     daq_l.read("ai0")
     assert cap.computed in (2 * CHUNK, 2 * CHUNK + 1)
     assert lagging.time_s < t0 + 2.5e-3
+    lagging.clock.t = cap.t_end_s  # the window is over: the fetch integrates the rest
     rec_lagging = scope_l.fetch(0, n)
     assert lagging.z_command_v == 5e-3 and lagging.time_s >= cap.sample_time_s(n - 1)
 

@@ -11,7 +11,9 @@ Acquisition is asynchronous like the hardware: ``initiate`` (and, in ``software`
 mode, ``send_software_trigger``) fixes the record's start time t0 on the clock;
 ``acquisition_status`` is ``in_progress`` until the clock passes the end of the window;
 ``fetch`` waits on the clock (``sleep_until``; instant on a virtual clock) for the samples
-it asks for and raises ``InstrumentTimeout`` if they would not be ready in ``timeout_s``.
+it asks for and raises ``InstrumentTimeout`` if they would not be ready in ``timeout_s``;
+on a wall clock it integrates the record while waiting (the digitizer's thread pays for
+the record, never the DAQ's: see ``afm_lab.sim.virtual_afm``).
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ from afm_lab.instruments.base import Record
 from afm_lab.sim.virtual_afm import DRIVE_MONITOR_CHANNEL, PHOTODIODE_CHANNEL
 
 CHANNELS = (PHOTODIODE_CHANNEL, DRIVE_MONITOR_CHANNEL)
+#: On a wall clock, how long a fetch that has caught up with the acquisition sleeps, s.
+_WALL_POLL_S = 1e-3
 
 
 class SimScope:
@@ -138,11 +142,25 @@ class SimScope:
                 raise InstrumentTimeout(
                     f"fetch of {num_samples} samples at {offset_samples} needs "
                     f"{t_ready - clock.now():.3g} s > timeout {timeout_s:g} s")
-            clock.sleep_until(t_ready)
+            self._wait_for(t_ready)
         self.plant.sync()
         if cap.filled < need:
             raise InstrumentTimeout(f"fetch: only {cap.filled} of {need} samples are ready")
         return self._digitize(cap.volts[offset_samples:need])
+
+    def _wait_for(self, t_ready: float) -> None:
+        """Wait on the clock until ``t_ready``. On a wall clock the record is integrated
+        while it is being acquired (this thread pays for it, handing the plant over to
+        the DAQ between chunks), so the fetch returns about when the compute is done
+        rather than compute time after the window's end."""
+        clock = self.plant.clock
+        if clock.is_virtual:
+            clock.sleep_until(t_ready)
+            return
+        while clock.now() < t_ready:
+            self.plant.sync()
+            if self.plant.time_s >= clock.now():  # caught up: wait for more samples
+                clock.sleep(min(_WALL_POLL_S, max(t_ready - clock.now(), 0.0)))
 
     def _digitize(self, volts: np.ndarray) -> np.ndarray:
         lo = self._offset_v - self._range_vpp / 2

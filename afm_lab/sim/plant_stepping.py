@@ -290,6 +290,11 @@ class PlantStepper:
             return u_b
         return u_b
 
+    def _settle_tol(self) -> float:
+        """Settle tolerance in use (``settle_tol_override`` while ``engage`` runs)."""
+        override = getattr(self, "_settle_tol_override", None)
+        return override if override is not None else self.config.settle_tol_norm
+
     def _grid(self, run: _Run) -> tuple[int, float]:
         """Steps per drive period and the step in samples (see ``_span``)."""
         hs = self._omega0 / run.fs
@@ -316,7 +321,7 @@ class PlantStepper:
         dt_step = grid / run.fs
         n = sk.settle_periods(
             state, drive, n_drive, run.hold_value, run.drive_scale, rec_pos, grid, m, int(max_periods),
-            cfg.settle_tol_norm, int(confirm or cfg.settle_confirm_periods), grid * self._omega0 / run.fs, self._inv_q,
+            self._settle_tol(), int(confirm or cfg.settle_confirm_periods), grid * self._omega0 / run.fs, self._inv_q,
             g0, (g1 - g0) / (max_periods * m), self._fp,
             -math.expm1(-dt_step / cfg.ac_coupling_tau_s), -math.expm1(-dt_step / cfg.rms_tau_s), stats)
         if not (math.isfinite(state[0]) and math.isfinite(state[1])):
@@ -355,7 +360,7 @@ class PlantStepper:
                 states.append(state[:2].copy())
             d = np.diff(np.array(states), axis=0)  # d[k] = s[k+1] - s[k]
             size = np.abs(d[-1]).sum()
-            if cfg.settle_tol_norm <= size < 1e-3:
+            if self._settle_tol() <= size < 1e-3:
                 a = np.column_stack((d[0], d[1]))
                 if abs(np.linalg.det(a)) > 1e-300:
                     m = np.column_stack((d[1], d[2])) @ np.linalg.inv(a)

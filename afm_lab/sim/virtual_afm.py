@@ -36,6 +36,7 @@ time * omega0); everything public is in nm, V, s and Hz.
 from __future__ import annotations
 
 import bisect
+import contextlib
 import math
 import threading
 
@@ -57,7 +58,12 @@ from afm_lab.sim.plant_stepping import (  # noqa: F401  (re-exported)
     _Generation,
     fundamental_period_samples,
 )
-from afm_lab.sim.virtual_afm_config import SampleSurface, VirtualAFMConfig, demo_config  # noqa: F401
+from afm_lab.sim.virtual_afm_config import (  # noqa: F401
+    DEFAULT_SETTLE_TOL_NORM,
+    SampleSurface,
+    VirtualAFMConfig,
+    demo_config,
+)
 
 
 class VirtualAFM(PlantStepper):
@@ -108,6 +114,7 @@ class VirtualAFM(PlantStepper):
         self.skipped_periods = 0.0
         self.unsettled_skips = 0
         self.integrated_steps = 0
+        self._settle_tol_override: float | None = None
 
     # ================================================================ public: time
     def sync(self) -> None:
@@ -328,11 +335,26 @@ class VirtualAFM(PlantStepper):
         (computed on a copy of the state; the plant is not changed)."""
         return self.orbit(settle=settle)["amplitude_nm"]
 
+    @contextlib.contextmanager
+    def _tight_settle(self):
+        """Ground truth and set-up (``orbit``, ``settle_now``, ``engage``) settle orbits to
+        ``DEFAULT_SETTLE_TOL_NORM`` at least, even when ``config.settle_tol_norm`` is
+        looser (fast numerics, for the running plant only): a loosely settled orbit
+        still carries part of its transient (at 1e-4 the free amplitude read 0.2 % low,
+        so an engage at 0.75 of it landed at 17.96 nm instead of 18 nm)."""
+        with self.lock:
+            saved = self._settle_tol_override
+            self._settle_tol_override = min(self.config.settle_tol_norm, DEFAULT_SETTLE_TOL_NORM)
+            try:
+                yield
+            finally:
+                self._settle_tol_override = saved
+
     def orbit(self, settle: bool = True) -> dict:
         """Steady orbit for the drive and gap now, on a copy of the state: keys
         ``amplitude_nm`` (first harmonic), ``peak_amplitude_nm`` (half peak-to-peak),
         ``mean_nm``, ``min_gap_nm`` (closest tip approach), ``settled``."""
-        with self.lock:
+        with self.lock, self._tight_settle():
             self._sync_now()
             state = self._state.copy()
             run = self._current_run()
@@ -356,7 +378,7 @@ class VirtualAFM(PlantStepper):
     def settle_now(self) -> bool:
         """Test/demo set-up: put the cantilever (and the RMS converter) on the steady
         orbit of the drive and gap now, without moving time. Returns True if settled."""
-        with self.lock:
+        with self.lock, self._tight_settle():
             self._sync_now()
             run = self._current_run()
             stats = sk.new_stats()
@@ -371,8 +393,11 @@ class VirtualAFM(PlantStepper):
     def engage(self, amplitude_nm: float, step_nm: float = 1.0) -> float:
         """Test/demo set-up: approach (on the high-amplitude branch) to the gap where the
         steady amplitude is ``amplitude_nm``, settle there and return that gap (nm).
-        Raises InputError if the free amplitude is not above the target."""
-        with self.lock:
+        Raises InputError if the free amplitude is not above the target.
+
+        Like ``orbit`` and ``settle_now``, settles to ``DEFAULT_SETTLE_TOL_NORM``
+        at least (``_tight_settle``)."""
+        with self.lock, self._tight_settle():
             free = self.amplitude_nm()
             if not (0 < amplitude_nm < free):
                 raise InputError("amplitude_nm", amplitude_nm, f"0 < A < free amplitude {free:.3g} nm")

@@ -20,6 +20,9 @@ from afm_lab.errors import InputError
 from afm_lab.sim.params import THESIS_MODEL, CantileverModel
 
 SURFACE_KINDS = ("flat", "step", "map")
+#: Default per-period state change below which an orbit counts as settled (normalized);
+#: ``VirtualAFM.engage`` never settles more loosely than this.
+DEFAULT_SETTLE_TOL_NORM = 1e-6
 
 
 @dataclass(frozen=True)
@@ -112,7 +115,7 @@ class VirtualAFMConfig:
     surface: SampleSurface = field(default_factory=SampleSurface)
     seed: int = 0
     max_step_norm: float = 2.0 * math.pi / 80.0
-    settle_tol_norm: float = 1e-6
+    settle_tol_norm: float = DEFAULT_SETTLE_TOL_NORM
     settle_confirm_periods: int = 8
     max_settle_cycles: int | None = None
     tail_periods: int = 16
