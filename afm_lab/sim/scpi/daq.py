@@ -66,6 +66,8 @@ def expressions_to_strings(message: bytes) -> bytes:
     blocks turned into a double-quoted string (inner double quotes doubled). An
     expression that is not closed before the end of its program unit (``;``) is left as
     it is (the parser then reports the syntax error)."""
+    if b"(" not in message:
+        return message
     out = bytearray()
     i, n = 0, len(message)
     quote = None
