@@ -308,3 +308,17 @@ def test_numpy_scalars_are_accepted_and_bools_refused():
     assert ctl.tick(np.float64(0.0)).output_v == pytest.approx(0.01)
     with pytest.raises(InputError):
         ZController.from_pi(True, 1.0)
+
+
+@pytest.mark.parametrize("kp", [0.0, 1.0])
+@pytest.mark.parametrize("anti_windup", [False, True])
+def test_an_absurd_reading_cannot_overflow_the_output_or_poison_the_state(kp, anti_windup):
+    """A reading at the float limit (a broken cable, a driver glitch) once overflowed the
+    filter to NaN; the output must stay finite and within limits, and the loop usable."""
+    ctl = ZController.from_pi(kp, 1.0, PERIOD, filter_tau_s=0.1, output_limits_v=(0.0, 1.0),
+                              anti_windup=anti_windup)
+    for error_v in (1.7976931348623157e308, -1.7976931348623157e308, 1e300):
+        out = ctl.tick(error_v).output_v
+        assert math.isfinite(out) and 0.0 <= out <= 1.0
+    outs = [ctl.tick(0.01).output_v for _ in range(50)]
+    assert all(math.isfinite(o) and 0.0 <= o <= 1.0 for o in outs)

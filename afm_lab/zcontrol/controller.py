@@ -363,8 +363,17 @@ class ZController:
             self._last_output_v = out
             return TickResult(math.nan, out - step, step, out, False, enabled)
 
-        filtered = self._filter(error_v)
+        saved = (self._xf.copy() if hasattr(self._xf, "copy") else self._xf, self._filter_primed)
+        with np.errstate(over="ignore", invalid="ignore"):
+            filtered = self._filter(error_v)
         e_c = self.polarity * (filtered - ref)
+        if not math.isfinite(e_c):
+            # An absurd reading (|e| near the float limit) overflowed the filter: treat it
+            # like a non-finite reading, so the state stays usable and the output finite.
+            self._xf, self._filter_primed = saved
+            out = min(max(self._last_output_v, lo), hi)
+            self._last_output_v = out
+            return TickResult(math.nan, out - step, step, out, False, enabled)
         ss = self.ss
         if enabled:
             if self._bumpless_pending:
@@ -376,8 +385,18 @@ class ZController:
         raw = control + step
         out = min(max(raw, lo), hi)
         saturated = out != raw
+        if not math.isfinite(raw):
+            raw = hi if raw > 0 else lo  # overflowed control: saturate, keep the state
+            out, saturated = raw, True
+            self._last_output_v = out
+            if enabled:
+                self._held_control_v = out - step
+            return TickResult(filtered, control, step, out, saturated, enabled)
         if enabled and ss.n_states:
-            x_next = ss.a @ self._x + ss.b * e_c
+            with np.errstate(over="ignore", invalid="ignore"):
+                x_next = ss.a @ self._x + ss.b * e_c
+            if not np.all(np.isfinite(x_next)):
+                x_next = self._x  # never let an overflow poison the integrator
             if saturated and self.anti_windup:
                 # Conditional integration: do not let the state push further into the limit.
                 delta = float(ss.c @ (x_next - self._x))
