@@ -1,0 +1,60 @@
+"""Drive switching in procedures follows the generator's capabilities, never its backend
+type: burst switching with phase-continuous scripts, restart-and-settle otherwise."""
+
+from __future__ import annotations
+
+import pytest
+
+from afm_lab.errors import LimitExceeded
+from afm_lab.experiments.drive_control import WAVEFORM_NAMES, DriveControl
+from afm_lab.experiments.tune import Tune, TuneParams
+from afm_lab.instruments.base import GeneratorCapabilities
+from afm_lab.instruments.rig import build_sim_rig
+
+
+def test_phase_continuous_generator_switches_at_the_record_end():
+    rig = build_sim_rig()
+    drive = DriveControl(rig)
+    first = drive.set(294.9e3, 0.025)
+    assert drive.restarts == 1 and rig.generator.playing() == WAVEFORM_NAMES[0]
+    t0 = rig.clock.now()
+    second = drive.set(295.9e3, 0.025)
+    assert drive.switches == 1 and drive.restarts == 1
+    assert rig.generator.playing() == WAVEFORM_NAMES[1]
+    # The switch waited for the end of the playing record, no longer than one record.
+    assert 0 < rig.clock.now() - t0 <= first.record_s * 1.2
+    assert second.freq_hz == pytest.approx(295.9e3)
+
+
+def test_a_larger_peak_than_the_gain_restarts_unless_headroom_was_reserved():
+    rig = build_sim_rig()
+    drive = DriveControl(rig)
+    drive.set(294.9e3, 0.025)
+    drive.set(294.9e3, 0.025, B=10.0)  # peak ~11x the gain: must reconfigure
+    assert drive.restarts == 2 and drive.switches == 0
+    roomy = DriveControl(build_sim_rig(), gain_headroom=12.0)
+    roomy.set(294.9e3, 0.025)
+    roomy.set(294.9e3, 0.025, B=10.0)
+    assert roomy.restarts == 1 and roomy.switches == 1
+
+
+def test_generator_without_phase_continuous_switching_restarts_and_tune_still_works():
+    rig = build_sim_rig()
+    rig.generator.capabilities = GeneratorCapabilities(phase_continuous_switching=False,
+                                                       notes="benchtop-like test double")
+    drive = DriveControl(rig)
+    drive.set(294.9e3, 0.025)
+    drive.set(295.9e3, 0.025)
+    assert drive.restarts == 2 and drive.switches == 0
+    proc = Tune(TuneParams(coarse_points=9, fine_points=9))
+    res = proc.run(rig)
+    assert res.completed and proc.drive.switches == 0
+    assert abs(res.f0_hz - 294.9e3) < 0.01 * 294.9e3 / 100
+    assert res.q == pytest.approx(100.0, rel=0.02)
+
+
+def test_drive_refuses_a_peak_above_the_output_limit_before_touching_the_generator():
+    rig = build_sim_rig()
+    with pytest.raises(LimitExceeded, match="peak_v"):
+        DriveControl(rig).set(294.9e3, 2.0, B=10.0)
+    assert not rig.generator.is_running()
