@@ -58,3 +58,31 @@ def test_drive_refuses_a_peak_above_the_output_limit_before_touching_the_generat
     with pytest.raises(LimitExceeded, match="peak_v"):
         DriveControl(rig).set(294.9e3, 2.0, B=10.0)
     assert not rig.generator.is_running()
+
+
+def test_tune_over_visa_against_serve_sim_finds_the_resonance():
+    """Any backend: the benchtop AWG and scope over real pyvisa + pyvisa-py (SCPI server of
+    the virtual AFM on 127.0.0.1, wall clock); switching by restart."""
+    from afm_lab.config.settings import InstrumentSettings, RigSettings
+    from afm_lab.instruments.rig import build_rig
+    from afm_lab.sim.scpi.server import SimInstrumentServers
+
+    srv = SimInstrumentServers(awg_port=0, scope_port=0).start()
+    try:
+        res = srv.resources
+        settings = RigSettings(InstrumentSettings("visa", res["generator"], {"visa_library": "@py"}),
+                               InstrumentSettings("visa", res["digitizer"], {"visa_library": "@py"}),
+                               InstrumentSettings("sim"), clock="wall")
+        rig = build_rig(settings)
+        try:
+            assert not rig.generator.capabilities.phase_continuous_switching
+            proc = Tune(TuneParams(coarse_points=9, fine_points=9))
+            out = proc.run(rig)
+            assert out.completed and proc.drive.switches == 0 and proc.drive.restarts >= 18
+            assert abs(out.f0_hz - 294.9e3) < 0.01 * 294.9e3 / 100
+            assert out.q == pytest.approx(100.0, rel=0.02)
+            assert out.free_amplitude_nm == pytest.approx(24.0, rel=0.01)
+        finally:
+            rig.close()
+    finally:
+        srv.stop()
