@@ -371,3 +371,13 @@ def test_z_loop_on_a_full_visa_rig_holds_the_amplitude_against_drift(servers):
         plant.set_drift_nm_per_s(0.0)
         rig.close()
     assert not servers.awg.output_on
+
+
+def test_daq_opened_on_the_wrong_instrument_fails_clearly_and_closes_its_session(servers, rm):
+    with pytest.raises(InstrumentError, match="open failed") as err:
+        VisaDaq(servers.resources["generator"], resource_manager=rm, reset=False)  # the AWG port
+    assert "-10" in str(err.value)  # the AWG refused the channel-list syntax (-102 / -113)
+    t_end = time.monotonic() + 5.0
+    while servers.awg_server.client_count and time.monotonic() < t_end:
+        time.sleep(0.01)
+    assert servers.awg_server.client_count == 0  # the failed open closed its session
