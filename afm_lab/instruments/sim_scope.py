@@ -115,9 +115,10 @@ class SimScope:
         self._start()
 
     def _start(self) -> None:
-        with self.plant.lock:
-            now = self.plant.clock.now()
-            self._capture = self.plant.start_capture(now, self._fs, self._n, self._channel)
+        # Not under the plant lock: the record's arrays are allocated outside it, and
+        # start_capture starts the window at max(now, plant time) anyway.
+        now = self.plant.clock.now()
+        self._capture = self.plant.start_capture(now, self._fs, self._n, self._channel)
 
     def acquisition_status(self) -> str:
         self._check_open()

@@ -66,6 +66,11 @@ from afm_lab.sim.virtual_afm_config import (  # noqa: F401
 )
 
 
+#: Noise samples drawn per call (a concurrent error-signal read waits at most that long
+#: for the shared generator).
+_NOISE_PIECE = 1 << 16
+
+
 class VirtualAFM(PlantStepper):
     """The simulated microscope (time stepping: ``afm_lab.sim.plant_stepping``).
 
@@ -487,14 +492,21 @@ class VirtualAFM(PlantStepper):
         if channel not in (PHOTODIODE_CHANNEL, DRIVE_MONITOR_CHANNEL):
             raise InputError("channel", channel, f"'{PHOTODIODE_CHANNEL}' (photodiode) or "
                              f"'{DRIVE_MONITOR_CHANNEL}' (drive monitor)")
+        cfg = self.config
+        n = int(n_samples)
+        bw = cfg.photodiode_bandwidth_hz if channel == PHOTODIODE_CHANNEL else None
+        # Arrays (and the noise, drawn in pieces: the same stream as one draw) are made
+        # before taking the lock, so a DAQ read never waits for a 4 M-sample allocation.
+        noise = None
+        if cfg.photodiode_noise_v > 0 and channel == PHOTODIODE_CHANNEL:
+            noise = np.empty(n)
+            for a in range(0, n, _NOISE_PIECE):
+                self._rng.standard_normal(out=noise[a:a + _NOISE_PIECE])
+            noise *= cfg.photodiode_noise_v
+        cap = Capture(t0_s, sample_rate_hz, n, channel, noise, bw)
         with self.lock:
             self._sync_now()
-            cfg = self.config
-            noise = None
-            if cfg.photodiode_noise_v > 0 and channel == PHOTODIODE_CHANNEL:
-                noise = cfg.photodiode_noise_v * self._rng.standard_normal(int(n_samples))
-            bw = cfg.photodiode_bandwidth_hz if channel == PHOTODIODE_CHANNEL else None
-            cap = Capture(max(t0_s, self._t), sample_rate_hz, n_samples, channel, noise, bw)
+            cap.t0_s = max(float(t0_s), self._t)
             self._capture = cap
             return cap
 
