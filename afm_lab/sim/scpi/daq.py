@@ -152,12 +152,12 @@ class BenchtopDaq(ScpiInstrument):
         self.output_v = float(value_v)
 
     def reading_v(self) -> float:
-        """One reading of the error signal now (clipped to the range, quantized when the
-        plant's ``quantize`` flag is on), volts."""
-        # The DAQ side of the plant never waits for a digitizer record (as on the real
-        # rig) where the plant offers that read; plain error_signal_v() otherwise.
-        sample = getattr(self.plant, "daq_error_signal_v", None) or self.plant.error_signal_v
-        value = min(max(sample(), -self.range_v), self.range_v)
+        """One reading of the error signal (``VirtualAFM.daq_error_signal_v``: now, or as
+        of the latest integrated instant while a digitizer record holds the plant behind
+        the clock), clipped to the range, quantized when the plant's ``quantize`` flag is
+        on; volts."""
+        # The plant's DAQ-side read never waits for a digitizer record (as on the real rig).
+        value = min(max(self.plant.daq_error_signal_v(), -self.range_v), self.range_v)
         if self.plant.config.quantize:
             value = quantize_v(value, -self.range_v, self.range_v, self.limits.resolution_bits)
         return float(value)
