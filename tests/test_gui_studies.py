@@ -101,3 +101,27 @@ def test_cancel_stops_a_study(qtbot, panel):
     with qtbot.waitSignal(panel.job.cancelled, timeout=30000):
         panel.progress.cancel_button.click()
     assert "cancelled" in panel.progress.status.text()
+
+
+def test_sensitivity_by_xs_and_step_response(qtbot, panel):
+    from afm_lab.sim.studies import sensitivity, step_response
+
+    panel.study.setCurrentIndex(panel.study.findData("sensitivity"))
+    panel.f_xs.set_text("0.6, 0.8")
+    panel.f_b.set_text("0")
+    panel.f_beta.set_text("1.0")  # one beta, several xs: S against xs (Fig. 4.3)
+    panel.f_dxs.set_text("-0.1")
+    _run(qtbot, panel)
+    (curve,) = panel.curves
+    assert curve.x_name == "xs" and list(curve.x) == [0.6, 0.8]
+    model = CantileverModel()
+    assert curve.y[1] == pytest.approx(sensitivity(model, 1.0, 0.8, -0.1, 0.0).sensitivity, rel=1e-9)
+
+    panel.study.setCurrentIndex(panel.study.findData("step"))
+    panel.f_xs.set_text("0.8")
+    panel.f_beta_step.set_text("1.0")
+    _run(qtbot, panel)
+    (curve,) = panel.curves
+    ref = step_response(model, 1.0, 0.8, -0.1, 0.0)
+    np.testing.assert_allclose(curve.y, ref.period_amplitude)
+    assert f"{ref.settling_tau:.0f} tau" in curve.summary
