@@ -205,3 +205,18 @@ def test_config_file_sets_the_rig_and_a_bad_one_is_a_message(qtbot, tmp_path):
     assert not broken.connected and "no_such_field" in broken.message
     missing = Session.open("sim", config_path=str(tmp_path / "nope.toml"), runs_dir=tmp_path / "runs")
     assert not missing.connected and "nope.toml" in missing.message
+
+
+def test_menus_and_reset_layout(qtbot, tmp_path):
+    panels = (("studies", "afm_lab.ui.studies_panel:StudiesPanel"),)
+    w = MainWindow(Session(None, "sim", ""), open_settings(str(tmp_path / "gui.ini")), panels=panels)
+    qtbot.addWidget(w)
+    w.show()
+    titles = [a.text() for a in w.menuBar().actions()]
+    assert titles == ["&File", "&View"]
+    w.log_dock.hide()
+    w.reset_layout()
+    assert w.log_dock.isVisible()
+    shot = w.save_screenshot(tmp_path / "w.png")
+    assert shot.read_bytes()[:4] == b"\x89PNG"
+    w.close()

@@ -13,10 +13,11 @@ import logging
 from pathlib import Path
 
 from PySide6.QtCore import QSettings, Qt, QTimer, Slot
-from PySide6.QtGui import QCloseEvent, QImage
+from PySide6.QtGui import QAction, QCloseEvent, QImage, QKeySequence
 from PySide6.QtWidgets import (
     QApplication,
     QDockWidget,
+    QFileDialog,
     QFrame,
     QHBoxLayout,
     QLabel,
@@ -110,6 +111,8 @@ class MainWindow(QMainWindow):
 
         self.session.rig_changed.connect(self._on_rig_changed)
         self._update_backend_display()
+        self._default_state = self.saveState()  # for View > Reset layout
+        self._build_menus()
         self.restore_settings()
         self.dialog: QMessageBox | None = None
         if not session.connected:
@@ -132,6 +135,44 @@ class MainWindow(QMainWindow):
         panel = self.panels[key]
         self.tabs.setCurrentWidget(panel)
         return panel
+
+    # -- menus --
+    def _build_menus(self) -> None:
+        file_menu = self.menuBar().addMenu("&File")
+        if "acquisition" in self.panels:
+            open_run = QAction("&Open run file...", self)
+            open_run.setShortcut(QKeySequence.Open)
+            open_run.triggered.connect(lambda: (self.show_panel("acquisition"),
+                                                self.panels["acquisition"]._open_dialog()))  # noqa: SLF001
+            file_menu.addAction(open_run)
+        shot = QAction("Save window &screenshot...", self)
+        shot.triggered.connect(self._screenshot_dialog)
+        file_menu.addAction(shot)
+        file_menu.addSeparator()
+        quit_action = QAction("&Quit", self)
+        quit_action.setShortcut(QKeySequence.Quit)
+        quit_action.triggered.connect(self.close)
+        file_menu.addAction(quit_action)
+        view_menu = self.menuBar().addMenu("&View")
+        view_menu.addAction(self.log_dock.toggleViewAction())
+        reset = QAction("&Reset layout", self)
+        reset.triggered.connect(self.reset_layout)
+        view_menu.addAction(reset)
+
+    @Slot()
+    def reset_layout(self) -> None:
+        """Default window size, docks and splitter positions (entries are kept)."""
+        self.resize(*DEFAULT_SIZE)
+        self.restoreState(self._default_state)
+        self.log_dock.show()
+        for panel in self.panels.values():
+            panel.restored_keys = set()
+            panel.first_show()
+
+    def _screenshot_dialog(self) -> None:
+        path, _ = QFileDialog.getSaveFileName(self, "Save window screenshot", "afm_lab.png", "PNG image (*.png)")
+        if path:
+            self.show_status(f"saved {self.save_screenshot(path)}")
 
     # -- backend display --
     def _update_backend_display(self) -> None:

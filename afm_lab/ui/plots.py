@@ -36,9 +36,13 @@ def make_plot(parent=None, x_label: str = "", y_label: str = "", x_units: str | 
     return w
 
 
-def add_legend(plot: pg.PlotWidget, top_right: bool = True):
+#: Legend offsets by corner (pyqtgraph: negative = from the right / bottom edge).
+LEGEND_CORNERS = {"top right": (-10, 10), "top left": (10, 10), "bottom right": (-10, -10), "bottom left": (10, -10)}
+
+
+def add_legend(plot: pg.PlotWidget, corner: str = "top right"):
     """A legend on a half-transparent white box (readable over curves)."""
-    return plot.addLegend(offset=(-10, 10) if top_right else (10, 10), brush=pg.mkBrush(255, 255, 255, 210),
+    return plot.addLegend(offset=LEGEND_CORNERS[corner], brush=pg.mkBrush(255, 255, 255, 210),
                           pen=pg.mkPen("#bbbbbb"))
 
 

@@ -177,7 +177,7 @@ class ZPanel(Panel):
         self.window.addItems(list(WINDOWS_S))
         self.window.setCurrentText("30 s")
         self.err_plot = plots.make_plot(self, "", "error", None, "V", title="RMS error signal")
-        plots.add_legend(self.err_plot)
+        plots.add_legend(self.err_plot, "bottom right")
         self.err_curve = self.err_plot.plot(pen=plots.pen(0, 1), name="error")
         self.ferr_curve = self.err_plot.plot(pen=plots.pen(1, 2), name="filtered error")
         self.zv_plot = plots.make_plot(self, "", "Z command", None, "V", title="Z output (DAQ volts)")
