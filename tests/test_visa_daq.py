@@ -381,3 +381,33 @@ def test_daq_opened_on_the_wrong_instrument_fails_clearly_and_closes_its_session
     while servers.awg_server.client_count and time.monotonic() < t_end:
         time.sleep(0.01)
     assert servers.awg_server.client_count == 0  # the failed open closed its session
+
+
+def test_approach_on_a_full_visa_rig_engages_the_servers_cantilever(rm):
+    from afm_lab.experiments.approach import Approach, ApproachParams
+    from afm_lab.instruments.sim_positioner import SimPositioner
+
+    srv = SimInstrumentServers(awg_port=0, scope_port=0, config=VirtualAFMConfig(initial_gap_nm=2400.0)).start()
+    try:
+        rig = build_rig(_visa_settings(srv))
+        # No SCPI instrument moves the coarse motor (the Nanoscope drives it): a stand-in
+        # on the server's plant, so the approach moves the cantilever the VISA
+        # instruments drive, record and Z-control.
+        rig.positioner = SimPositioner(srv.plant)
+        proc = Approach(ApproachParams(freq_hz=294.9e3, drive_v=0.025, setpoint_fraction=0.7, handover_s=2.0))
+        try:
+            res = proc.run(rig)
+            assert res.engaged and res.coarse_steps >= 1
+            assert res.loop_fraction == pytest.approx(0.7, abs=0.01)  # measured through the VISA scope
+            report = proc.zloop.stop()
+            assert report.fault is None
+            # Ground truth on the server's plant: the amplitude the loop holds, with the Z
+            # command the VISA DAQ wrote.
+            assert srv.plant.amplitude_nm() / 24.0 == pytest.approx(0.7, abs=0.01)
+            assert srv.plant.z_command_v == pytest.approx(proc.zloop.controller.last_output_v, abs=1e-12)
+        finally:
+            if proc.zloop is not None:
+                proc.zloop.stop()
+            rig.close()
+    finally:
+        srv.stop()
