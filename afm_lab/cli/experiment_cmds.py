@@ -40,7 +40,7 @@ def register(sub) -> None:
     p.add_argument("--span-hz", type=float, default=20e3, help="width of the coarse sweep (Hz)")
     p.add_argument("--points", type=int, default=21, help="points of the coarse and of the fine sweep")
     p.add_argument("--sweep-drive-v", type=float, default=0.01, help="drive amplitude during the sweep (V)")
-    p.add_argument("--target-nm", type=float, default=24.0, help="requested free amplitude (nm)")
+    p.add_argument("--target-nm", type=float, default=LAB.free_amplitude_nm, help="requested free amplitude (nm)")
     p.add_argument("--photodiode-nm-per-v", type=float, default=LAB.photodiode_nm_per_v,
                    help="amplitude conversion factor used for --target-nm (nm/V)")
     p.set_defaults(func=_tune)
@@ -77,7 +77,7 @@ def register(sub) -> None:
     _drive(p)
     _approach_args(p)
     p.add_argument("--q", type=float, default=100.0, help="quality factor to convert B/Q to B")
-    p.add_argument("--b-over-q", default="0,0.05,0.1,0.15", help="B/Q values, comma-separated")
+    p.add_argument("--b-over-q", default=",".join(f"{b:g}" for b in LAB.series_b_over_q), help="B/Q values, comma-separated")
     p.add_argument("--repeats", type=int, default=LAB.step_repeats, help="repeats per B/Q")
     p.add_argument("--step-nm", type=float, default=0.75, help="Z step (nm, positive = towards the tip)")
     p.add_argument("--window-cycles", type=int, default=LAB.step_window_cycles,
@@ -96,7 +96,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 def _drive(p: argparse.ArgumentParser) -> None:
     p.add_argument("--freq-hz", type=float, default=LAB.resonance_hz, help="drive frequency (Hz), from tuning")
-    p.add_argument("--drive-v", type=float, default=0.025, help="drive amplitude A (V)")
+    p.add_argument("--drive-v", type=float, default=LAB.drive_v, help="drive amplitude A (V)")
 
 
 def _approach_args(p: argparse.ArgumentParser) -> None:

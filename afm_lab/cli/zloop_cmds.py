@@ -71,7 +71,7 @@ def _controller(args):
 FAST_PLANT_NUMERICS = {"tail_periods": 1, "settle_tol_norm": 1e-4}
 #: Sim set-up: free amplitude (thesis section 3.3.5: about 24 nm) and the setpoint as a
 #: fraction of it.
-SIM_FREE_AMPLITUDE_NM = 24.0
+SIM_FREE_AMPLITUDE_NM = LAB.free_amplitude_nm
 SIM_SETPOINT_RATIO = 0.75
 
 

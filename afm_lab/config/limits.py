@@ -102,6 +102,14 @@ class LabDefaults:
     drive_record_samples: int = 1_000_000
     #: Drive amplitude (first harmonic, V) of the thesis's experiments (section 3.3.5).
     drive_v: float = 0.025
+    #: B/Q settings of the step-sensitivity series (Table 4.4).
+    series_b_over_q: tuple[float, ...] = (0.0, 0.05, 0.1, 0.15)
+
+    @property
+    def free_amplitude_nm(self) -> float:
+        """Free amplitude at resonance (nm) of the default drive: ``drive_v`` x
+        ``drive_gain_nm_per_v`` (section 3.3.5: about 24 nm)."""
+        return self.drive_gain_nm_per_v * self.drive_v
 
 
 FGEN_5421 = FgenLimits()

@@ -27,7 +27,7 @@ from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError, InstrumentError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import AmplitudeMeter
+from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter
 from afm_lab.experiments.zaxis import LoopDriver, ZAxis, make_zloop
 
 #: Thesis section 3.3.4: motor steps of 250 nm, then 26 nm once the amplitude falls.
@@ -44,7 +44,7 @@ class ApproachParams:
     """Approach request (Hz, V, nm, s; fractions of the free amplitude)."""
 
     freq_hz: float = LAB.resonance_hz
-    drive_v: float = 0.025
+    drive_v: float = LAB.drive_v
     setpoint_fraction: float = 0.8
     coarse_step_nm: float = COARSE_STEP_NM
     fine_step_nm: float = FINE_STEP_NM
@@ -62,7 +62,7 @@ class ApproachParams:
     filter_tau_s: float | None = None
     photodiode_nm_per_v: float = LAB.photodiode_nm_per_v
     cycles_per_block: int = 100
-    digitizer_rate_hz: float = 10e6
+    digitizer_rate_hz: float = PROCEDURE_DIGITIZER_RATE_HZ
     settle_rel_tol: float = 3e-3
 
 

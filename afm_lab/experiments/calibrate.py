@@ -28,7 +28,7 @@ from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError, InstrumentError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import AmplitudeMeter
+from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter
 from afm_lab.experiments.zaxis import ZAxis
 
 
@@ -37,7 +37,7 @@ class CalibrateParams:
     """Force-calibration request (Hz, V, nm, s)."""
 
     freq_hz: float = LAB.resonance_hz
-    drive_v: float = 0.025
+    drive_v: float = LAB.drive_v
     ramp_step_nm: float = 1.0
     search_step_fraction: float = 0.4
     touch_fraction: float = 0.9
@@ -50,7 +50,7 @@ class CalibrateParams:
     retract_leg: bool = True
     photodiode_nm_per_v_guess: float = LAB.photodiode_nm_per_v
     cycles_per_block: int = 100
-    digitizer_rate_hz: float = 10e6
+    digitizer_rate_hz: float = PROCEDURE_DIGITIZER_RATE_HZ
     settle_rel_tol: float = 3e-3
 
 

@@ -31,7 +31,8 @@ from afm_lab.experiments.series import Series, SeriesParams
 from afm_lab.experiments.tune import Tune, TuneParams
 
 #: B/Q of the step-sensitivity series (thesis Table 4.4's settings).
-SERIES_B_OVER_Q = (0.0, 0.05, 0.1, 0.15)
+SERIES_B_OVER_Q = LAB.series_b_over_q
+
 #: The bi-harmonic B of the frequency-response comparison: a small B, as in Figure 4.11,
 #: whose drop frequency stays inside the sweep.
 FREQRESP_B = 2.0
@@ -45,7 +46,7 @@ class DemoSettings:
 
     quick: bool = False
     seed: int = 0
-    target_free_amplitude_nm: float = 24.0
+    target_free_amplitude_nm: float = LAB.free_amplitude_nm
     setpoint_fraction: float = 0.8
     freqresp_start_hz: float = 290e3
     freqresp_stop_hz: float = 385e3

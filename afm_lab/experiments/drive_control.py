@@ -23,6 +23,7 @@ import numpy as np
 from afm_lab.config.limits import FGEN_5421, LAB
 from afm_lab.drive import burst_script, design_biharmonic
 from afm_lab.errors import InstrumentTimeout
+from afm_lab.sim.linear import settling_time_norm
 
 WAVEFORM_NAMES = ("drivea", "driveb")
 SCRIPT_NAME = "burst"
@@ -142,4 +143,4 @@ class DriveControl:
         """Time for the free cantilever to settle after a change (8Q normalized time units
         at the current frequency, eq. 15)."""
         f = self.current.freq_hz if self.current is not None else LAB.resonance_hz
-        return 8.0 * q / (2.0 * math.pi * f)
+        return settling_time_norm(q) / (2.0 * math.pi * f)

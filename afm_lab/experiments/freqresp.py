@@ -31,7 +31,7 @@ from afm_lab.drive import plan_sweep
 from afm_lab.errors import InputError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import AmplitudeMeter
+from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter
 from afm_lab.experiments.zaxis import LoopDriver, ZAxis
 from afm_lab.sim.studies import JUMP_FRACTION
 
@@ -71,7 +71,7 @@ class FreqRespParams:
     stop_hz: float = LAB.resonance_hz + 6e3
     step_hz: float = 100.0
     direction: str = "up"
-    drive_v: float = 0.025
+    drive_v: float = LAB.drive_v
     B_values: tuple = (0.0,)
     setpoint_fractions: tuple | None = None
     reference_hz: float = LAB.resonance_hz
@@ -83,7 +83,7 @@ class FreqRespParams:
     cycles_per_block: int = 100
     settle_rel_tol: float = 2e-3
     max_settle_blocks: int = 40
-    digitizer_rate_hz: float = 10e6
+    digitizer_rate_hz: float = PROCEDURE_DIGITIZER_RATE_HZ
     record_resolution_hz: float | None = None
 
 

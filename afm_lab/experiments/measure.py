@@ -17,6 +17,10 @@ import numpy as np
 from afm_lab.acquisition import acquire_record
 from afm_lab.errors import InputError
 
+#: Digitizer sample rate the procedures record the photodiode at (S/s): > 30 samples per
+#: cycle near resonance, records of a few hundred cycles stay short.
+PROCEDURE_DIGITIZER_RATE_HZ = 10e6
+
 
 @dataclass
 class AmplitudeReading:

@@ -30,7 +30,7 @@ from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError, InstrumentTimeout
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import AmplitudeMeter, choose_range_vpp
+from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, choose_range_vpp
 from afm_lab.experiments.zaxis import LoopDriver, ZAxis
 from afm_lab.zcontrol import z_resolution_nm
 
@@ -54,9 +54,9 @@ class SeriesParams:
     most ``group_settle_max_s``."""
 
     freq_hz: float = LAB.resonance_hz
-    drive_v: float = 0.025
+    drive_v: float = LAB.drive_v
     q: float = 100.0
-    b_over_q: tuple = (0.0, 0.05, 0.1, 0.15)
+    b_over_q: tuple = LAB.series_b_over_q
     repeats: int = LAB.step_repeats
     step_nm: float = 0.75
     window_cycles: int = LAB.step_window_cycles
@@ -68,7 +68,7 @@ class SeriesParams:
     repeat_settle_s: float = 0.3
     quantize_step: bool = True
     photodiode_nm_per_v: float = LAB.photodiode_nm_per_v
-    digitizer_rate_hz: float = 10e6
+    digitizer_rate_hz: float = PROCEDURE_DIGITIZER_RATE_HZ
     bandwidth_hz: float | None = None
     save_records: bool = True
 

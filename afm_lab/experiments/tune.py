@@ -20,7 +20,7 @@ from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError, LimitExceeded
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import AmplitudeMeter
+from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter
 from afm_lab.sim.linear import transfer_norm
 
 
@@ -91,10 +91,10 @@ class TuneParams:
     fine_points: int = 25
     fine_linewidths: float = 3.0
     sweep_drive_v: float = 0.01
-    target_free_amplitude_nm: float = 24.0
+    target_free_amplitude_nm: float = LAB.free_amplitude_nm
     photodiode_nm_per_v: float = LAB.photodiode_nm_per_v
     cycles_per_block: int = 150
-    digitizer_rate_hz: float = 10e6
+    digitizer_rate_hz: float = PROCEDURE_DIGITIZER_RATE_HZ
     settle_rel_tol: float = 2e-3
     max_span_moves: int = 3
 
