@@ -237,3 +237,37 @@ def test_plant_lock_is_reentrant_and_hands_over_only_when_held_once():
     waiter.join(5.0)
     with pytest.raises(RuntimeError):
         lock.release()
+
+
+def test_a_wall_clock_fetch_integrates_the_record_while_it_is_acquired():
+    """On a non-virtual clock the fetch integrates what has been acquired so far while it
+    waits (the digitizer's thread pays for the record): the plant follows the clock
+    during the window, and the record matches the virtual-clock one (the syncs' partial
+    steps aside)."""
+    plant, _daq, scope = _engaged(HandClock())
+    n = 5 * CHUNK
+    scope.configure_horizontal(DIG_FS, n)
+    scope.initiate()
+    cap = scope._capture
+    seen = []
+    clock = plant.clock
+    sleep = clock.sleep
+
+    def sleep_and_note(dt_s):  # the fetch sleeps only when it has caught up
+        seen.append((cap.computed, clock.now()))
+        sleep(dt_s)
+
+    clock.sleep = sleep_and_note
+    volts = scope.fetch(0, n)
+    # Each time the fetch waited, every sample acquired so far was already integrated:
+    # the record is computed while it is acquired, not after the window ends.
+    assert len(seen) >= 4
+    for computed, t in seen:
+        acquired = min(n, int(np.floor((t - cap.t0_s) * DIG_FS + 1e-6)) + 1)
+        assert abs(computed - acquired) <= 1
+    assert seen[-1][0] > 3 * CHUNK
+    ref_plant, _d, ref_scope = _engaged(VirtualClock())
+    ref_scope.configure_horizontal(DIG_FS, n)
+    ref_scope.initiate()
+    ref = ref_scope.fetch(0, n)
+    assert np.allclose(volts, ref, rtol=0, atol=5e-5 * np.abs(ref).max())

@@ -9,7 +9,13 @@ normalization constants) and its ``_gap_norm_at(t)`` and ``_convert(capture)``.
 Time stepping (multi-rate), and what it approximates:
 
 * Digitizer windows are integrated sample by sample (every RK4 step, including any Z
-  change made inside the window): exact to the integrator's accuracy.
+  change made inside the window): exact to the integrator's accuracy. They are
+  integrated in chunks of ``CAPTURE_CHUNK_S`` (ending after fixed sample indices, on the
+  step grid below, so the cut points do not depend on which thread integrates); between
+  two chunks ``_advance_to`` may hand the plant lock to waiting threads, and it never
+  keeps local state across that (each piece restarts from the plant's own state).
+* Z commands queued by the DAQ while the plant lagged the clock (``_z_queue``, clock
+  time and volts) are applied exactly at their times: integration stops there.
 * Outside a window, over a stretch where the drive repeats (the same waveform record
   looping, a hold, or the generator off), the plant integrates whole drive periods from
   its current state ("head") until the state changes by less than ``settle_tol_norm``
