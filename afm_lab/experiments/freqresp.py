@@ -33,25 +33,19 @@ from afm_lab.experiments.base import Context, Procedure, ProcedureResult, requir
 from afm_lab.experiments.drive_control import DriveControl
 from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter
 from afm_lab.experiments.zaxis import LoopDriver, ZAxis
-from afm_lab.sim.studies import JUMP_FRACTION
+from afm_lab.sim.studies import JUMP_FRACTION, find_drop, find_jump
 
 
 def drop_index(amplitudes, jump_fraction: float = JUMP_FRACTION) -> int | None:
-    """Index of the first point that fell below (1 - jump_fraction) of the one before."""
-    a = np.asarray(amplitudes, dtype=float)
-    for k in range(1, a.size):
-        if a[k] < (1.0 - jump_fraction) * a[k - 1]:
-            return k
-    return None
+    """Index of the first point that fell below (1 - jump_fraction) of the one before
+    (``afm_lab.sim.studies.find_drop`` without contact; amplitudes are >= 0)."""
+    return find_drop(np.asarray(amplitudes, dtype=float), None, jump_fraction)
 
 
 def jump_index(amplitudes, jump_fraction: float = JUMP_FRACTION) -> int | None:
-    """Index of the first point whose predecessor is below (1 - jump_fraction) of it."""
-    a = np.asarray(amplitudes, dtype=float)
-    for k in range(1, a.size):
-        if a[k - 1] < (1.0 - jump_fraction) * a[k]:
-            return k
-    return None
+    """Index of the first point whose predecessor is below (1 - jump_fraction) of it
+    (``afm_lab.sim.studies.find_jump`` without contact; amplitudes are >= 0)."""
+    return find_jump(np.asarray(amplitudes, dtype=float), None, jump_fraction)
 
 
 @dataclass

@@ -146,24 +146,28 @@ class SweepResult:
         }
 
 
-def find_drop(amps, contact, jump_fraction: float = JUMP_FRACTION):
+def find_drop(amps, contact=None, jump_fraction: float = JUMP_FRACTION):
     """Index of the first point that left the high-amplitude branch: the tip lost
     repulsive contact (``contact`` True -> False) while the amplitude fell, or the
-    amplitude fell by more than ``jump_fraction``. None if none."""
+    amplitude fell by more than ``jump_fraction``. ``contact`` None (a measurement,
+    which cannot see contact) uses the amplitude criterion alone. None if none."""
     for k in range(1, len(amps)):
         fell = amps[k] < amps[k - 1]
-        if fell and ((contact[k - 1] and not contact[k]) or amps[k] < (1.0 - jump_fraction) * amps[k - 1]):
+        lost = contact is not None and contact[k - 1] and not contact[k]
+        if fell and (lost or amps[k] < (1.0 - jump_fraction) * amps[k - 1]):
             return k
     return None
 
 
-def find_jump(amps, contact, jump_fraction: float = JUMP_FRACTION):
+def find_jump(amps, contact=None, jump_fraction: float = JUMP_FRACTION):
     """Index of the first point that reached the high-amplitude branch: repulsive
     contact began (False -> True) while the amplitude rose, or the amplitude rose so
-    that the previous one is below (1 - ``jump_fraction``) of it. None if none."""
+    that the previous one is below (1 - ``jump_fraction``) of it. ``contact`` None uses
+    the amplitude criterion alone. None if none."""
     for k in range(1, len(amps)):
         rose = amps[k] > amps[k - 1]
-        if rose and ((contact[k] and not contact[k - 1]) or amps[k - 1] < (1.0 - jump_fraction) * amps[k]):
+        began = contact is not None and contact[k] and not contact[k - 1]
+        if rose and (began or amps[k - 1] < (1.0 - jump_fraction) * amps[k]):
             return k
     return None
 
