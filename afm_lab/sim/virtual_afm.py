@@ -346,8 +346,10 @@ class VirtualAFM(PlantStepper):
         ``DEFAULT_SETTLE_TOL_NORM`` at least, even when ``config.settle_tol_norm`` is
         looser (fast numerics, for the running plant only): a loosely settled orbit
         still carries part of its transient (at 1e-4 the free amplitude read 0.2 % low,
-        so an engage at 0.75 of it landed at 17.96 nm instead of 18 nm)."""
+        so an engage at 0.75 of it landed at 17.96 nm instead of 18 nm). The running
+        plant is first integrated up to now with its own tolerance."""
         with self.lock:
+            self._sync_now()
             saved = self._settle_tol_override
             self._settle_tol_override = min(self.config.settle_tol_norm, DEFAULT_SETTLE_TOL_NORM)
             try:
@@ -359,7 +361,7 @@ class VirtualAFM(PlantStepper):
         """Steady orbit for the drive and gap now, on a copy of the state: keys
         ``amplitude_nm`` (first harmonic), ``peak_amplitude_nm`` (half peak-to-peak),
         ``mean_nm``, ``min_gap_nm`` (closest tip approach), ``settled``."""
-        with self.lock, self._tight_settle():
+        with self._tight_settle():
             self._sync_now()
             state = self._state.copy()
             run = self._current_run()
@@ -383,7 +385,7 @@ class VirtualAFM(PlantStepper):
     def settle_now(self) -> bool:
         """Test/demo set-up: put the cantilever (and the RMS converter) on the steady
         orbit of the drive and gap now, without moving time. Returns True if settled."""
-        with self.lock, self._tight_settle():
+        with self._tight_settle():
             self._sync_now()
             run = self._current_run()
             stats = sk.new_stats()
@@ -402,7 +404,7 @@ class VirtualAFM(PlantStepper):
 
         Like ``orbit`` and ``settle_now``, settles to ``DEFAULT_SETTLE_TOL_NORM``
         at least (``_tight_settle``)."""
-        with self.lock, self._tight_settle():
+        with self._tight_settle():
             free = self.amplitude_nm()
             if not (0 < amplitude_nm < free):
                 raise InputError("amplitude_nm", amplitude_nm, f"0 < A < free amplitude {free:.3g} nm")
