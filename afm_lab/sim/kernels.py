@@ -114,6 +114,26 @@ def _substeps(x, v, h, fp, xs_norm, max_h_omega):
 
 
 @njit(cache=True, nogil=True)
+def _track_extremes(x, v, x1, v1, h, pmax, pmin):
+    """The period's extremes after a step (x, v) -> (x1, v1) of length h: the new point,
+    and where the velocity changed sign the Hermite-interpolated turning point.
+    Returns (pmax, pmin)."""
+    if x1 > pmax:
+        pmax = x1
+    elif x1 < pmin:
+        pmin = x1
+    if v > 0.0 and v1 <= 0.0:
+        xe = _hermite_extremum(x, v, x1, v1, h)
+        if xe > pmax:
+            pmax = xe
+    elif v < 0.0 and v1 >= 0.0:
+        xe = _hermite_extremum(x, v, x1, v1, h)
+        if xe < pmin:
+            pmin = xe
+    return pmax, pmin
+
+
+@njit(cache=True, nogil=True)
 def _substep_block(x, v, h, m, d0, dm, d1, fp, xs_norm, inv_q, pmax, pmin):
     """One step of length h as ``m`` RK4 sub-steps (drive interpolated), tracking the
     period's extremes. Returns (x, v, pmax, pmin)."""
@@ -124,18 +144,7 @@ def _substep_block(x, v, h, m, d0, dm, d1, fp, xs_norm, inv_q, pmax, pmin):
         em = _drive_at(s0 + 0.5 / m, d0, dm, d1)
         e1 = _drive_at(s0 + 1.0 / m, d0, dm, d1)
         x1, v1 = _rk4(x, v, hs, e0, em, e1, fp, xs_norm, inv_q)
-        if x1 > pmax:
-            pmax = x1
-        elif x1 < pmin:
-            pmin = x1
-        if v > 0.0 and v1 <= 0.0:
-            xe = _hermite_extremum(x, v, x1, v1, hs)
-            if xe > pmax:
-                pmax = xe
-        elif v < 0.0 and v1 >= 0.0:
-            xe = _hermite_extremum(x, v, x1, v1, hs)
-            if xe < pmin:
-                pmin = xe
+        pmax, pmin = _track_extremes(x, v, x1, v1, hs, pmax, pmin)
         x = x1
         v = v1
     return x, v, pmax, pmin
@@ -176,7 +185,7 @@ def _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, max_
         if m > 1:
             x, v, pmax, pmin = _substep_block(x, v, h, m, d0, dm, d1, fp, xs_norm, inv_q, pmax, pmin)
         else:
-            # Fast path (inline RK4): most steps of every period.
+            # Fast path (inline RK4, measurably faster than calling _rk4): most steps of every period.
             k1x = v
             k1v = _accel(x, v, d0, fp, xs_norm, inv_q)
             k2x = v + hh * k1v
@@ -187,18 +196,7 @@ def _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, max_
             k4v = _accel(x + h * k3x, k4x, d1, fp, xs_norm, inv_q)
             x1 = x + h6 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x)
             v1 = v + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
-            if x1 > pmax:
-                pmax = x1
-            elif x1 < pmin:
-                pmin = x1
-            if v > 0.0 and v1 <= 0.0:
-                xe = _hermite_extremum(x, v, x1, v1, h)
-                if xe > pmax:
-                    pmax = xe
-            elif v < 0.0 and v1 >= 0.0:
-                xe = _hermite_extremum(x, v, x1, v1, h)
-                if xe < pmin:
-                    pmin = xe
+            pmax, pmin = _track_extremes(x, v, x1, v1, h, pmax, pmin)
             x = x1
             v = v1
         if record:
