@@ -122,14 +122,14 @@ def test_tune_results_carry_over_to_the_drive_and_the_next_procedures(qtbot, tmp
     res = exp.result
     assert res.status == "completed" and res.f0_hz == pytest.approx(294_900, rel=1e-3)
     drive = w.panels["drive"]
-    assert float(drive.f["resonance_hz"].text()) == pytest.approx(res.f0_hz)
-    assert float(drive.f["Q"].text()) == pytest.approx(res.q)
-    assert float(drive.f["drive_v"].text()) == pytest.approx(res.drive_v)
+    assert float(drive.f["resonance_hz"].text()) == pytest.approx(res.f0_hz, rel=1e-6)
+    assert float(drive.f["Q"].text()) == pytest.approx(res.q, rel=1e-6)
+    assert float(drive.f["drive_v"].text()) == pytest.approx(res.drive_v, rel=1e-6)
     assert "set by tune" in drive.playing_label.text()  # the drive panel follows the generator
     approach = exp.param_forms["approach"].fields
-    assert float(approach["freq_hz"].text()) == pytest.approx(res.f0_hz)
-    assert float(approach["drive_v"].text()) == pytest.approx(res.drive_v)
-    assert float(exp.param_forms["series"].fields["q"].text()) == pytest.approx(res.q)
+    assert float(approach["freq_hz"].text()) == pytest.approx(res.f0_hz, rel=1e-6)
+    assert float(approach["drive_v"].text()) == pytest.approx(res.drive_v, rel=1e-6)
+    assert float(exp.param_forms["series"].fields["q"].text()) == pytest.approx(res.q, rel=1e-6)
     w.close()
 
 
@@ -151,7 +151,7 @@ def test_approach_hands_its_loop_to_the_session_and_the_series_uses_it(qtbot, tm
     z.refresh(force=True)
     assert int(z.h["ticks"].text()) == session.zloop.ticks > 0  # the Z panel shows the approach's loop
     free_v = exp.result.free_amplitude_v
-    assert float(exp.param_forms["freqresp"].fields["free_amplitude_v"].text()) == pytest.approx(free_v)
+    assert float(exp.param_forms["freqresp"].fields["free_amplitude_v"].text()) == pytest.approx(free_v, rel=1e-6)
     _choose(exp, "series")
     exp.set_params("series", b_over_q=(0.0,), repeats=2)
     assert exp.start_button.isEnabled(), exp.form_error.text()

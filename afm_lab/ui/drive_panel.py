@@ -193,18 +193,18 @@ class DrivePanel(Panel):
         self.plan_progress = ProgressBox(self)
         plan_form.addRow(self.plan_progress)
 
-        # three columns: design entries | result, generator, sweep plan | plots
+        # three columns: design entries and result | generator, sweep plan | plots
         col1 = QWidget(self)
         l1 = QVBoxLayout(col1)
         l1.setContentsMargins(0, 0, 0, 0)
         l1.addWidget(design_box)
         l1.addWidget(self.form_error)
+        l1.addWidget(res_box)
         l1.addStretch(1)
         col2 = QWidget(self)
         l2 = QVBoxLayout(col2)
         l2.setContentsMargins(0, 0, 0, 0)
         l2.addWidget(gen_box)
-        l2.addWidget(res_box)
         l2.addWidget(plan_box)
         l2.addStretch(1)
 
@@ -458,7 +458,7 @@ class DrivePanel(Panel):
         """Tuning results become the design entries (resonance, Q, drive, gain)."""
         for key, value in values.items():
             if key in self.f:
-                self.f[key].set_value(float(value))
+                self.f[key].set_text(f"{float(value):.7g}")  # measured values: 7 digits are plenty
         self.form.revalidate()
 
     def _refresh_labels(self) -> None:
@@ -495,6 +495,7 @@ class DrivePanel(Panel):
                                         f"{(p.settle_s + p.acquire_s) * 1e3:.3g}")):
                 self.plan_table.setItem(row, col, QTableWidgetItem(text))
         self.plan_summary.setStyleSheet("")
+        self.plan_summary.show()
         self.plan_summary.setText(f"{len(pts)} points, resolution {plan.resolution_hz:g} Hz, "
                                   f"settle {plan.settle_cycles} cycles; total {plan.total_s:.3g} s")
         self.status_message.emit(f"sweep plan: {len(pts)} points, {plan.total_s:.3g} s")

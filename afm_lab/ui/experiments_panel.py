@@ -446,7 +446,7 @@ class ExperimentsPanel(Panel):
             value = getattr(res, field_name, None)
             if isinstance(value, (int, float)) and math.isfinite(value):
                 for t in targets:
-                    updates[t] = float(value)
+                    updates[t] = float(f"{float(value):.7g}")  # measured values: 7 digits are plenty
         for other, form in self.param_forms.items():
             changed = {n: v for n, v in updates.items() if n in form.fields}
             if changed:

@@ -194,6 +194,7 @@ class ValidatedForm(QObject):
             f.clear_mark()
         if self.form_error is not None:
             self.form_error.clear()
+            self.form_error.hide()  # takes no room while there is nothing to say
         self.result = None
         try:
             values = self.values()
@@ -217,6 +218,7 @@ class ValidatedForm(QObject):
         if self.form_error is not None:
             # The form-level line names the field, for errors on inputs with no field here.
             self.form_error.setText(str(err) if target is None else f"{err.field}: {text}")
+            self.form_error.show()
 
     def _apply_buttons(self) -> None:
         ok = self.error is None and self.result is not None and self._enabled_externally
