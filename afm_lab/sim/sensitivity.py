@@ -96,6 +96,39 @@ def prepare_state(solver: SteadyStateSolver, beta: float, xs_norm: float, *,
             None if k is None else float(grid[k]))
 
 
+def _check_step(beta: float, xs_norm: float, dxs: float) -> tuple[float, float, float]:
+    """The checked (beta, xs_norm, dxs) of a step in the offset."""
+    beta = check_beta(beta)
+    xs_norm = check_xs(xs_norm)
+    return beta, xs_norm, _check_dxs(xs_norm, dxs)
+
+
+def _prepared_solver(model, beta, xs_norm, B, harmonics, settings, prep_start_beta, prep_step_beta,
+                     progress, share, cancel):
+    """Drive, solver and the state prepared on the high branch at (beta, xs_norm) (see
+    :func:`prepare_state`; progress 0 .. ``share``). Returns (drive, solver, state,
+    before, periods, hit, drop)."""
+    drive = make_drive(model, B, harmonics)
+    solver = SteadyStateSolver(model, drive, settings)
+    state, before, periods, hit, drop = prepare_state(
+        solver, beta, xs_norm, start_beta=prep_start_beta, step_beta=prep_step_beta,
+        progress=_Throttle(progress, 0.0, share), cancel=cancel)
+    _check_cancel(cancel)
+    return drive, solver, state, before, periods, hit, drop
+
+
+def _step_fields(beta, xs_norm, dxs, drive, before, after, drop) -> dict:
+    """The :class:`SensitivityResult` fields of a step from ``before`` to ``after``
+    (eq. 14; amplitudes are already / A0), except ``periods`` and ``hit_max_periods``."""
+    return dict(
+        beta=beta, xs_norm=xs_norm, dxs=dxs, B=float(drive.b),
+        sensitivity=(after.amplitude - before.amplitude) / dxs,
+        amplitude_before=before.amplitude, amplitude_after=after.amplitude,
+        amplitude_h1_before=before.amplitude_h1, amplitude_h1_after=after.amplitude_h1,
+        prep_drop_beta=drop,
+    )
+
+
 def sensitivity(
     model: CantileverModel,
     beta: float,
@@ -117,25 +150,15 @@ def sensitivity(
     ``xs_norm + dxs`` and integrated to steady state again. A negative ``dxs`` is a
     sample rising towards the tip. Raises InputError, Cancelled.
     """
-    beta = check_beta(beta)
-    xs_norm = check_xs(xs_norm)
-    dxs = _check_dxs(xs_norm, dxs)
-    drive = make_drive(model, B, harmonics)
-    solver = SteadyStateSolver(model, drive, settings)
-    state, before, periods, hit, drop = prepare_state(
-        solver, beta, xs_norm, start_beta=prep_start_beta, step_beta=prep_step_beta,
-        progress=_Throttle(progress, 0.0, 0.9), cancel=cancel)
-    _check_cancel(cancel)
+    beta, xs_norm, dxs = _check_step(beta, xs_norm, dxs)
+    drive, solver, state, before, periods, hit, drop = _prepared_solver(
+        model, beta, xs_norm, B, harmonics, settings, prep_start_beta, prep_step_beta, progress, 0.9, cancel)
     after = solver.settle(state, beta, xs_norm + dxs)
     if progress is not None:
         progress(1.0, f"sensitivity beta={beta:.4f} done")
     return SensitivityResult(
-        beta=beta, xs_norm=xs_norm, dxs=dxs, B=float(drive.b),
-        sensitivity=(after.amplitude - before.amplitude) / dxs,
-        amplitude_before=before.amplitude, amplitude_after=after.amplitude,
-        amplitude_h1_before=before.amplitude_h1, amplitude_h1_after=after.amplitude_h1,
+        **_step_fields(beta, xs_norm, dxs, drive, before, after, drop),
         periods=periods + after.periods, hit_max_periods=hit or after.hit_max_periods,
-        prep_drop_beta=drop,
     )
 
 
@@ -197,17 +220,11 @@ def step_response(
     continues for ``post_tau``; then integration continues to steady state for
     ``amplitude_after``. Raises InputError, Cancelled.
     """
-    beta = check_beta(beta)
-    xs_norm = check_xs(xs_norm)
-    dxs = _check_dxs(xs_norm, dxs)
+    beta, xs_norm, dxs = _check_step(beta, xs_norm, dxs)
     if not (step_tau >= 0 and post_tau > 0):
         raise InputError("post_tau", post_tau, "step_tau >= 0 and post_tau > 0")
-    drive = make_drive(model, B, harmonics)
-    solver = SteadyStateSolver(model, drive, settings)
-    state, before, periods, hit, drop = prepare_state(
-        solver, beta, xs_norm, start_beta=prep_start_beta, step_beta=prep_step_beta,
-        progress=_Throttle(progress, 0.0, 0.8), cancel=cancel)
-    _check_cancel(cancel)
+    drive, solver, state, before, periods, hit, drop = _prepared_solver(
+        model, beta, xs_norm, B, harmonics, settings, prep_start_beta, prep_step_beta, progress, 0.8, cancel)
     period = 2.0 * math.pi / beta
     n_pre = int(round(step_tau / period))
     n_post = max(1, int(math.ceil(post_tau / period)))
@@ -226,12 +243,9 @@ def step_response(
     tau = np.arange(x.size) * (period / n)
     dec = max(1, int(trace_decimation))
     return StepResult(
-        beta=beta, xs_norm=xs_norm, dxs=dxs, B=float(drive.b),
-        sensitivity=(after.amplitude - before.amplitude) / dxs,
-        amplitude_before=before.amplitude, amplitude_after=after.amplitude,
-        amplitude_h1_before=before.amplitude_h1, amplitude_h1_after=after.amplitude_h1,
+        **_step_fields(beta, xs_norm, dxs, drive, before, after, drop),
         periods=periods + n_pre + n_post + after.periods,
-        hit_max_periods=hit or after.hit_max_periods, prep_drop_beta=drop,
+        hit_max_periods=hit or after.hit_max_periods,
         step_tau=n_pre * period, settling_periods=int(n_settle), settling_tau=n_settle * period,
         tau=tau[::dec], x=x[::dec],
         period_tau=np.arange(n_pre + n_post) * period,
