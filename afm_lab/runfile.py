@@ -62,9 +62,10 @@ def _utc_now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="microseconds")
 
 
-def _json_default(obj: Any) -> Any:
-    """Make numpy scalars/arrays, dataclass instances (e.g. ``CantileverModel``, the limit
-    dataclasses), paths and enums JSON-able; anything else must already be."""
+def json_default(obj: Any) -> Any:
+    """``json.dumps(default=...)`` for afm_lab data: make numpy scalars/arrays, dataclass
+    instances (e.g. ``CantileverModel``, the limit dataclasses), paths and enums JSON-able;
+    anything else must already be (TypeError)."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
     if isinstance(obj, os.PathLike):
@@ -80,6 +81,9 @@ def _json_default(obj: Any) -> Any:
     if isinstance(obj, np.floating):
         return float(obj)
     raise TypeError(f"{type(obj).__name__} is not JSON-able")
+
+
+_json_default = json_default
 
 
 def _to_json(value: Any, field_name: str) -> str:

@@ -19,8 +19,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
 from afm_lab.experiments.approach import Approach, ApproachParams
@@ -217,25 +215,16 @@ def run_demo(out_dir: str | Path, quick: bool = False, seed: int = 0, progress=N
     demo.rig_time_s = rig.clock.now() - rig_t0
     if write_report:
         from afm_lab.experiments.report import write_report as _write
+        from afm_lab.runfile import json_default
 
         prog(0.96 if not s.quick else 0.9, "report: figures")
         demo.report_html, demo.summary_json, demo.summary = _write(out, demo, rig)
         demo.elapsed_s = time.perf_counter() - t0
         # elapsed_s in the summary includes the report itself
         demo.summary["elapsed_s"] = demo.elapsed_s
-        Path(demo.summary_json).write_text(json.dumps(demo.summary, indent=2, default=_json_default))
+        Path(demo.summary_json).write_text(json.dumps(demo.summary, indent=2, default=json_default))
     prog(1.0, "demo done" if demo.status == STATUS_COMPLETED else f"demo {demo.status}")
     return demo
-
-
-def _json_default(obj):
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    raise TypeError(type(obj).__name__)
 
 
 def terminal_progress(stream=None, min_interval_s: float = 0.5):

@@ -22,6 +22,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from afm_lab.experiments.tune import oscillator_amplitude  # noqa: E402
+from afm_lab.runfile import json_default  # noqa: E402
 
 #: Significance level for the sensitivity table (one-sided t-test vs B = 0).
 ALPHA = 0.05
@@ -301,20 +302,10 @@ def write_report(out_dir: str | Path, demo, rig) -> tuple[str, str, dict]:
     summary = build_summary(demo, core)
     summary["figures"] = figs
     json_path = out / "summary.json"
-    json_path.write_text(json.dumps(summary, indent=2, default=_default))
+    json_path.write_text(json.dumps(summary, indent=2, default=json_default))
     html_path = out / "report.html"
     html_path.write_text(_html(summary, figs))
     return str(html_path), str(json_path), summary
-
-
-def _default(obj):
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    raise TypeError(type(obj).__name__)
 
 
 def _html(summary: dict, figs: dict) -> str:
