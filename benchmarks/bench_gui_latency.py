@@ -38,7 +38,12 @@ def main() -> int:
     ap.add_argument("--idle-s", type=float, default=2.0, help="length of each idle phase (s)")
     ap.add_argument("--only", default="acquire,sweep,study,zloop",
                     help="comma-separated subset of the busy load (to find what costs latency)")
+    ap.add_argument("--worker-nice", type=int, default=None, help="override the worker threads' nice value")
     args = ap.parse_args()
+    if args.worker_nice is not None:
+        import afm_lab.ui.workers as workers
+
+        workers.WORKER_NICE = args.worker_nice
 
     from PySide6.QtCore import QElapsedTimer, QEventLoop, QTimer
 
@@ -117,7 +122,9 @@ def main() -> int:
     if "study" in load:
         studies.apply_preset("Figure 3.7: several distances")
         studies.start()
+    cpu0, wall0 = time.thread_time(), time.perf_counter()
     busy = stats("busy", run_for(args.busy_s))
+    gui_cpu = (time.thread_time() - cpu0) / (time.perf_counter() - wall0)
     while acq.job is not None and acq.job.is_running():
         run_for(0.1)
     after = stats("after", run_for(args.idle_s))
@@ -127,6 +134,8 @@ def main() -> int:
 
     print(f"records acquired while busy: {records['n']} x 4 M samples; Z loop ticks {health.get('ticks', 0)}, "
           f"overruns {health.get('overruns', 0)}")
+    print(f"event-loop thread CPU while busy: {100 * gui_cpu:.0f} % of one core; load average "
+          f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     ratio = busy["p99"] / max(idle["p99"], 1e-3)
     print(f"busy/idle p99 ratio: {ratio:.1f}")
     ok = busy["p99"] < TARGET_P99_MS

@@ -384,6 +384,9 @@ class ZPanel(Panel):
         loop = self.loop
         if loop is None:
             return
+        if not force and not self.isVisible():
+            self._update_buttons()
+            return  # charts of a hidden tab are redrawn when it is shown
         ticks = loop.ticks
         if ticks == self._last_ticks and not force:
             return
@@ -412,6 +415,10 @@ class ZPanel(Panel):
         out_v = loop.controller.last_output_v
         self.h["output"].setText(f"{out_v:+.5g} V = {out_v * self._nm_per_v:+.4g} nm")
         self._update_buttons()
+
+    def showEvent(self, event) -> None:  # noqa: N802 - Qt name
+        super().showEvent(event)
+        self.refresh(force=True)
 
     # -- lifecycle --
     def start_live(self, demo: bool = False) -> None:
