@@ -8,7 +8,7 @@ from scipy import signal
 
 from afm_lab.analysis.amplitude import estimate_frequency, per_cycle_amplitude
 from afm_lab.analysis.filters import bandpass, bandpass_sos, magnitude_response
-from afm_lab.analysis.lockin import lockin, lockin_series
+from afm_lab.analysis.lockin import fit_amplitude, lockin, lockin_series
 from afm_lab.analysis.record import analyze_record
 from afm_lab.analysis.steps import detect_step, step_response
 from afm_lab.config.limits import LAB, SCOPE_5122
@@ -164,6 +164,22 @@ def test_lockin_amplitude_and_phase_at_f_and_2f():
     r1, r2 = lockin(x, FS, F, 1), lockin(x, FS, F, 2)
     assert r1.amplitude == pytest.approx(0.3, rel=2e-3) and r1.phase_rad == pytest.approx(0.7, abs=5e-3)
     assert r2.amplitude == pytest.approx(0.05, rel=1e-2) and r2.phase_rad == pytest.approx(-1.1, abs=2e-2)
+
+
+def test_fit_amplitude_agrees_with_the_lockin_and_gives_its_stderr():
+    """The least-squares fit (the procedures' meter) and the demodulation measure the same
+    first harmonic with the same phase convention; the fit's stderr follows the noise."""
+    n = 20_000
+    t = np.arange(n) / FS
+    rng = np.random.default_rng(4)
+    x = 0.3 * np.cos(2 * np.pi * F * t + 0.7) + 0.05 * np.cos(2 * np.pi * 2 * F * t - 1.1) + 0.2
+    amp, phase, err = fit_amplitude(x + rng.normal(0, 0.01, n), FS, F)
+    ref = lockin(x, FS, F, 1)
+    assert amp == pytest.approx(ref.amplitude, rel=2e-3) and phase == pytest.approx(ref.phase_rad, abs=5e-3)
+    resid_rms = np.sqrt(0.01**2 + 0.05**2 / 2)  # noise plus the unfitted 2f line
+    assert err == pytest.approx(resid_rms * np.sqrt(2.0 / n), rel=0.05)
+    with pytest.raises(InputError, match="record samples"):
+        fit_amplitude(np.zeros(7), FS, F)
 
 
 def test_lockin_series_follows_the_step_envelope():

@@ -3,7 +3,8 @@
 For ``v(t) = A cos(2 pi n f t + phi)`` the complex demodulate ``(2/N) sum v exp(-j 2 pi n f t)``
 over a whole number of drive cycles is ``A exp(j phi)``. Time zero is the first sample of
 the array. ``lockin`` gives one value for the whole record; ``lockin_series`` one value per
-block of cycles (the amplitude envelope, e.g. across a Z step).
+block of cycles (the amplitude envelope, e.g. across a Z step); ``fit_amplitude`` the
+same first-harmonic amplitude by least squares, with its standard error.
 """
 
 from __future__ import annotations
@@ -76,3 +77,28 @@ def lockin_series(volts: np.ndarray, sample_rate_hz: float, freq_hz: float, harm
     z = 2.0 / block * prod.reshape(n_blocks, block).sum(axis=1)
     centres = (np.arange(n_blocks) * block + block / 2) / sample_rate_hz
     return LockinResult(harmonic, float(harmonic * freq_hz), np.abs(z), np.angle(z), centres)
+
+
+def fit_amplitude(volts: np.ndarray, sample_rate_hz: float, freq_hz: float, t0_s: float = 0.0) -> tuple[float, float, float]:
+    """First-harmonic amplitude (peak, same units as ``volts``), phase (rad) and the
+    amplitude's standard error, by linear least squares at ``freq_hz``.
+
+    Unlike :func:`lockin` (a demodulation over whole cycles) this fits an offset too,
+    takes any record length and phase reference ``t0_s``, and gives the standard error
+    from the fit residual, which the procedures' steady-state test needs to tell
+    settling from noise. Same phase convention as :func:`lockin`."""
+    v = np.asarray(volts, dtype=float)
+    n = v.size
+    if n < 8:
+        raise InputError("record samples", n, ">= 8 samples")
+    t = t0_s + np.arange(n) / float(sample_rate_hz)
+    w = 2.0 * math.pi * float(freq_hz) * t
+    c, s = np.cos(w), np.sin(w)
+    design = np.column_stack([np.ones(n), c, s])
+    coef, *_ = np.linalg.lstsq(design, v, rcond=None)
+    resid = v - design @ coef
+    sigma = float(np.sqrt(np.sum(resid**2) / max(n - 3, 1)))
+    amp = float(math.hypot(coef[1], coef[2]))
+    phase = float(math.atan2(-coef[2], coef[1]))
+    stderr = sigma * math.sqrt(2.0 / n)
+    return amp, phase, stderr

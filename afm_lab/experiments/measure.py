@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from afm_lab.acquisition import acquire_record
-from afm_lab.errors import InputError
+from afm_lab.analysis.lockin import fit_amplitude  # noqa: F401  (re-exported; the fit lives with the lock-in)
 
 #: Digitizer sample rate the procedures record the photodiode at (S/s): > 30 samples per
 #: cycle near resonance, records of a few hundred cycles stay short.
@@ -33,30 +33,6 @@ class AmplitudeReading:
     t0_s: float
     n_cycles: float
     clipped: bool = False
-
-
-def fit_amplitude(volts: np.ndarray, sample_rate_hz: float, freq_hz: float, t0_s: float = 0.0) -> tuple[float, float, float]:
-    """First-harmonic amplitude (peak, same units as ``volts``), phase (rad) and the
-    amplitude's standard error, by linear least squares at ``freq_hz``.
-
-    Unlike ``afm_lab.analysis.lockin.lockin`` (a demodulation over whole cycles) this
-    also gives the standard error from the fit residual, which the steady-state test
-    needs to tell settling from noise."""
-    v = np.asarray(volts, dtype=float)
-    n = v.size
-    if n < 8:
-        raise InputError("record samples", n, ">= 8 samples")
-    t = t0_s + np.arange(n) / float(sample_rate_hz)
-    w = 2.0 * math.pi * float(freq_hz) * t
-    c, s = np.cos(w), np.sin(w)
-    design = np.column_stack([np.ones(n), c, s])
-    coef, *_ = np.linalg.lstsq(design, v, rcond=None)
-    resid = v - design @ coef
-    sigma = float(np.sqrt(np.sum(resid**2) / max(n - 3, 1)))
-    amp = float(math.hypot(coef[1], coef[2]))
-    phase = float(math.atan2(-coef[2], coef[1]))
-    stderr = sigma * math.sqrt(2.0 / n)
-    return amp, phase, stderr
 
 
 def choose_range_vpp(ranges_vpp, expected_peak_v: float, headroom: float = 1.3) -> float:
