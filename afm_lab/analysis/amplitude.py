@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
+from afm_lab.analysis.checks import check_below_nyquist, check_sample_rate, check_signal
 from afm_lab.errors import InputError
 
 
@@ -51,13 +52,9 @@ class CycleAmplitudes:
 
 
 def _check(volts: np.ndarray, sample_rate_hz: float, freq_hz: float) -> np.ndarray:
-    x = np.asarray(volts, dtype=float)
-    if x.ndim != 1 or x.size == 0:
-        raise InputError("volts", x.shape, "a non-empty 1-D array")
-    if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
-        raise InputError("sample_rate_hz", sample_rate_hz, "> 0")
-    if not (math.isfinite(freq_hz) and 0 < freq_hz < sample_rate_hz / 2):
-        raise InputError("freq_hz", freq_hz, f"0 < f < Nyquist = {sample_rate_hz / 2:g} Hz")
+    x = check_signal(volts)
+    check_sample_rate(sample_rate_hz)
+    check_below_nyquist("freq_hz", freq_hz, freq_hz, sample_rate_hz)
     return x
 
 

@@ -14,6 +14,7 @@ import math
 import numpy as np
 from scipy import signal
 
+from afm_lab.analysis.checks import check_below_nyquist, check_sample_rate, check_signal
 from afm_lab.errors import InputError
 
 #: Default band-pass order (per side of the band-pass prototype) and relative bandwidth.
@@ -33,10 +34,8 @@ def bandpass_sos(center_hz: float, sample_rate_hz: float, bandwidth_hz: float | 
     the Nyquist frequency.
     """
     fs = float(sample_rate_hz)
-    if not (math.isfinite(fs) and fs > 0):
-        raise InputError("sample_rate_hz", sample_rate_hz, "> 0")
-    if not (math.isfinite(center_hz) and 0 < center_hz < fs / 2):
-        raise InputError("center_hz", center_hz, f"0 < f < Nyquist = {fs / 2:g} Hz")
+    check_sample_rate(fs, sample_rate_hz)
+    check_below_nyquist("center_hz", center_hz, center_hz, fs)
     bw = DEFAULT_RELATIVE_BANDWIDTH * center_hz if bandwidth_hz is None else float(bandwidth_hz)
     if not (math.isfinite(bw) and bw > 0):
         raise InputError("bandwidth_hz", bandwidth_hz, "> 0")
@@ -55,9 +54,7 @@ def bandpass(volts: np.ndarray, sample_rate_hz: float, center_hz: float, bandwid
              order: int = DEFAULT_ORDER) -> np.ndarray:
     """Zero-phase band-pass of a 1-D signal (forward-backward, so the order doubles and the
     phase is zero). Units follow the input; returns float64 of the same length."""
-    x = np.asarray(volts, dtype=float)
-    if x.ndim != 1 or x.size == 0:
-        raise InputError("volts", x.shape, "a non-empty 1-D array")
+    x = check_signal(volts)
     sos = bandpass_sos(center_hz, sample_rate_hz, bandwidth_hz, order)
     # Pad about 3 settling times of the narrow filter, capped by the record length.
     padlen = int(min(x.size - 1, 3 * sample_rate_hz / max(bandwidth_hz or DEFAULT_RELATIVE_BANDWIDTH * center_hz, 1e-9)))

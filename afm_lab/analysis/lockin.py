@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from afm_lab.analysis.checks import check_below_nyquist, check_sample_rate, check_signal
 from afm_lab.errors import InputError
 
 
@@ -30,15 +31,11 @@ class LockinResult:
 
 
 def _check(volts, sample_rate_hz, freq_hz, harmonic):
-    x = np.asarray(volts, dtype=float)
-    if x.ndim != 1 or x.size == 0:
-        raise InputError("volts", x.shape, "a non-empty 1-D array")
-    if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
-        raise InputError("sample_rate_hz", sample_rate_hz, "> 0")
+    x = check_signal(volts)
+    check_sample_rate(sample_rate_hz)
     if isinstance(harmonic, bool) or not isinstance(harmonic, (int, np.integer)) or harmonic < 1:
         raise InputError("harmonic", harmonic, "an integer >= 1")
-    if not (math.isfinite(freq_hz) and 0 < harmonic * freq_hz < sample_rate_hz / 2):
-        raise InputError("freq_hz", freq_hz, f"0 < harmonic * f < Nyquist = {sample_rate_hz / 2:g} Hz")
+    check_below_nyquist("freq_hz", freq_hz, harmonic * freq_hz, sample_rate_hz, "harmonic * f")
     return x
 
 

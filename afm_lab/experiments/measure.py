@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from afm_lab.acquisition import acquire_record
-from afm_lab.analysis.lockin import fit_amplitude  # noqa: F401  (re-exported; the fit lives with the lock-in)
+from afm_lab.analysis.lockin import fit_amplitude  # also re-exported: the fit lives with the lock-in
 
 #: Digitizer sample rate the procedures record the photodiode at (S/s): > 30 samples per
 #: cycle near resonance, records of a few hundred cycles stay short.
