@@ -13,7 +13,7 @@ import threading
 import time
 
 #: Longest a hand-over waits for a waiting thread to take the lock, s.
-HAND_OVER_MAX_WAIT_S = 0.01
+HAND_OVER_MAX_WAIT_S = 2e-3
 #: Poll interval while handing over, s.
 _HAND_OVER_POLL_S = 2e-5
 

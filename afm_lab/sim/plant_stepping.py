@@ -211,7 +211,8 @@ class PlantStepper:
             self._apply_due_z_commands()
             if self._t >= t_end:
                 break
-            t_stop = min(t_end, self._z_queue[0][0]) if self._z_queue else t_end
+            with self._z_lock:
+                t_stop = min(t_end, self._z_queue[0][0]) if self._z_queue else t_end
             if not self._advance_until(t_stop):
                 continue
             chunks += 1
@@ -226,14 +227,18 @@ class PlantStepper:
             self._convert(self._capture)
 
     def _apply_due_z_commands(self) -> None:
-        while self._z_queue and self._z_queue[0][0] <= self._t:
-            _t_w, volts = self._z_queue.pop(0)
+        while True:
+            with self._z_lock:
+                if not (self._z_queue and self._z_queue[0][0] <= self._t):
+                    return
+                _t_w, volts = self._z_queue.pop(0)
             self._apply_z_command_v(volts)
 
     def _between_chunks(self, cap: Capture) -> None:
         """Hand the lock to waiting threads (DAQ reads) between two digitizer chunks, and
         tell the chunk listener (with the lock released)."""
         hook = self.on_capture_chunk
+        self._publish_latest()
         self.lock.hand_over((lambda: hook(cap)) if hook is not None else None)
 
     def _advance_until(self, t_end: float) -> bool:

@@ -10,8 +10,10 @@ step, everything else settles the orbit, skips whole drive periods and integrate
 The DAQ never waits for the digitizer (as on the real rig). A digitizer window is
 integrated in chunks of ``CAPTURE_CHUNK_S`` of simulated time, and the integrating thread
 hands the lock over between two chunks. The DAQ side (``daq_error_signal_v``,
-``set_z_command_v``) therefore waits at most one chunk for the lock, and it never
-integrates a window that another thread is integrating:
+``set_z_command_v``) never integrates a window that another thread is integrating, and
+while one does it does not even take the lock (it reads the state published at the
+latest chunk end and queues its writes), so a preempted integrating thread cannot stall
+it either; otherwise it waits at most one chunk for the lock:
 
 * a read then returns the error signal *as of the latest integrated instant*
   (``time_s``), which may be behind the clock: in wall-clock mode the simulator
@@ -91,7 +93,13 @@ class VirtualAFM(PlantStepper):
         self.lock = PlantLock()
         self.on_capture_chunk = None
         self._z_queue: list[tuple[float, float]] = []  # (clock time s, volts), time order
-        self._sync_threads: dict[int, int] = {}  # thread id -> nested full syncs running
+        self._z_lock = threading.Lock()  # guards _z_queue (the DAQ queues without `lock`)
+        self._sync_depths: dict[int, int] = {}  # thread id -> nested full syncs running
+        # Ids of the threads integrating, replaced (never mutated) under `lock` so the DAQ
+        # side may read it without the lock; and (plant time s, RMS mean square) as of
+        # the latest chunk end, published for reads made while another thread integrates.
+        self._sync_tids: frozenset[int] = frozenset()
+        self._latest: tuple[float, float] = (self.clock.now(), 0.0)
         cfg = self.config
         self._rng = np.random.default_rng(cfg.seed)
         self._q = cfg.q_value
@@ -135,22 +143,36 @@ class VirtualAFM(PlantStepper):
             self._advance_to(self.clock.now())
             return
         me = threading.get_ident()
-        self._sync_threads[me] = self._sync_threads.get(me, 0) + 1
+        depths = self._sync_depths
+        depths[me] = depths.get(me, 0) + 1
+        self._sync_tids = frozenset(depths)
+        self._publish_latest()
         try:
             self._advance_to(self.clock.now(), hand_over=True)
         finally:
-            left = self._sync_threads[me] - 1
+            left = depths[me] - 1
             if left:
-                self._sync_threads[me] = left
+                depths[me] = left
             else:
-                del self._sync_threads[me]
+                del depths[me]
+            self._sync_tids = frozenset(depths)
+
+    def _publish_latest(self) -> None:
+        """Publish (plant time, RMS mean square) for DAQ reads that do not take the lock
+        (caller holds it; called when a sync starts and at every digitizer chunk end)."""
+        self._latest = (self._t, float(self._state[sk.ST_MS]))
+
+    def _integrating_elsewhere(self) -> bool:
+        """True while another thread is inside a (hand-over) sync: the DAQ then neither
+        integrates nor takes the lock (safe without the lock: the set is replaced)."""
+        me = threading.get_ident()
+        return any(tid != me for tid in self._sync_tids)
 
     def _daq_sync(self) -> None:
         """How far the DAQ side integrates (caller holds the lock): nothing while another
         thread is integrating (the latest integrated instant is the answer); up to now on
         a virtual clock; on a wall clock up to now but at most one digitizer chunk."""
-        me = threading.get_ident()
-        if any(tid != me for tid in self._sync_threads):
+        if self._integrating_elsewhere():
             return
         if self.clock.is_virtual:
             self._sync_now()
@@ -201,13 +223,20 @@ class VirtualAFM(PlantStepper):
         exactly there by the integration."""
         t_call = self.clock.now()
         volts = float(volts)
+        if self._integrating_elsewhere():  # the plant is behind t_call: queue, lock-free
+            self._queue_z_command(t_call, volts)
+            return
         with self.lock:
             self._daq_sync()
             if self._t >= t_call:
                 self._apply_due_z_commands()
                 self._apply_z_command_v(volts)
             else:
-                bisect.insort(self._z_queue, (t_call, volts), key=lambda e: e[0])
+                self._queue_z_command(t_call, volts)
+
+    def _queue_z_command(self, t_s: float, volts: float) -> None:
+        with self._z_lock:
+            bisect.insort(self._z_queue, (t_s, volts), key=lambda e: e[0])
 
     def _apply_z_command_v(self, volts: float) -> None:
         """Set the Z command at plant time (caller holds the lock and has integrated)."""
@@ -219,8 +248,8 @@ class VirtualAFM(PlantStepper):
     def z_command_v(self) -> float:
         """The Z command the DAQ outputs now (the latest written, even if the plant has
         not integrated up to its time yet), volts."""
-        queue = self._z_queue
-        return queue[-1][1] if queue else self._z_cmd_v
+        with self._z_lock:
+            return self._z_queue[-1][1] if self._z_queue else self._z_cmd_v
 
     def move_coarse_nm(self, delta_nm: float) -> None:
         """Coarse positioner step; positive brings the sample towards the tip."""
@@ -298,13 +327,21 @@ class VirtualAFM(PlantStepper):
     def daq_error_signal_v(self) -> float:
         """The error signal as the DAQ samples it: like ``error_signal_v()`` but never
         waiting for a digitizer record (at most one chunk): when the plant is behind the
-        clock it is the error as of the latest integrated instant (``time_s``)."""
+        clock it is the error as of the latest integrated instant (``time_s``). While
+        another thread integrates a record it does not even take the lock: it answers
+        from the state published at the latest chunk end."""
+        if self._integrating_elsewhere():
+            return self._error_from_ms(self._latest[1])
         with self.lock:
             self._daq_sync()
             return self._error_at_plant_time()
 
     def _error_at_plant_time(self) -> float:
-        err = self._rms_v() - self.error_setpoint_v
+        return self._error_from_ms(float(self._state[sk.ST_MS]))
+
+    def _error_from_ms(self, mean_square: float) -> float:
+        rms_v = math.sqrt(max(mean_square, 0.0)) * self._a0_nm / self.config.photodiode_nm_per_v
+        err = rms_v - self.error_setpoint_v
         if self.config.error_noise_v > 0:
             err += self.config.error_noise_v * float(self._rng.standard_normal())
         return err
