@@ -146,12 +146,18 @@ def _finish(args, result, summary: dict) -> int:
     return 0 if result.status == "completed" else (130 if result.status == "cancelled" else 1)
 
 
-def _approach_first(args, rig):
-    from afm_lab.experiments.approach import Approach, ApproachParams
+def _approach_params(args):
+    """The approach the approach/freqresp/series commands run, from their shared options."""
+    from afm_lab.experiments.approach import ApproachParams
 
-    res = Approach(ApproachParams(freq_hz=args.freq_hz, drive_v=args.drive_v, setpoint_fraction=args.setpoint,
-                                  photodiode_nm_per_v=args.photodiode_nm_per_v)).run(
-        rig, progress=_progress(args, "approach"))
+    return ApproachParams(freq_hz=args.freq_hz, drive_v=args.drive_v, setpoint_fraction=args.setpoint,
+                          photodiode_nm_per_v=args.photodiode_nm_per_v)
+
+
+def _approach_first(args, rig):
+    from afm_lab.experiments.approach import Approach
+
+    res = Approach(_approach_params(args)).run(rig, progress=_progress(args, "approach"))
     if not res.completed:
         raise InputError("approach", res.status, "a completed approach before the measurement", res.message)
     return res
@@ -186,13 +192,12 @@ def _calibrate(args) -> int:
 
 
 def _approach(args) -> int:
-    from afm_lab.experiments.approach import Approach, ApproachParams
+    from afm_lab.experiments.approach import Approach
     from afm_lab.experiments.base import make_safe
 
     rig = _rig(args)
     try:
-        proc = Approach(ApproachParams(freq_hz=args.freq_hz, drive_v=args.drive_v, setpoint_fraction=args.setpoint,
-                                       photodiode_nm_per_v=args.photodiode_nm_per_v))
+        proc = Approach(_approach_params(args))
         res = proc.run(rig, progress=_progress(args, "approach"), run_path=_run_path(args, "approach"))
         make_safe(rig, proc.zloop)  # the command ends: hold Z, drive off
         return _finish(args, res, res.summary())
