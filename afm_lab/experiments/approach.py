@@ -27,7 +27,7 @@ from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError, InstrumentError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter
+from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, expected_amplitude_v
 from afm_lab.experiments.zaxis import LoopDriver, ZAxis, make_zloop
 
 #: Thesis section 3.3.4: motor steps of 250 nm, then 26 nm once the amplitude falls.
@@ -196,7 +196,7 @@ class Approach(Procedure):
         drive = self.drive = DriveControl(rig)
         wf = drive.set(p.freq_hz, p.drive_v, 0.0, sleep=ctx.sleep)
         self.f = wf.freq_hz
-        guess_v = p.drive_v * LAB.drive_gain_nm_per_v / p.photodiode_nm_per_v
+        guess_v = expected_amplitude_v(p.drive_v, p.photodiode_nm_per_v)
         self.meter = AmplitudeMeter(rig, p.digitizer_rate_hz, p.cycles_per_block, expected_peak_v=guess_v,
                                     cancel=ctx.cancel)
         res.setpoint_fraction = p.setpoint_fraction

@@ -28,7 +28,7 @@ from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError, InstrumentError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter
+from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, expected_amplitude_v
 from afm_lab.experiments.zaxis import ZAxis
 
 
@@ -140,7 +140,7 @@ class Calibrate(Procedure):
             self.zloop.stop()
         z = self.z = ZAxis(rig, self.zloop)
         drive = self.drive = DriveControl(rig)
-        guess_v = p.drive_v * LAB.drive_gain_nm_per_v / p.photodiode_nm_per_v_guess
+        guess_v = expected_amplitude_v(p.drive_v, p.photodiode_nm_per_v_guess)
         meter = AmplitudeMeter(rig, p.digitizer_rate_hz, p.cycles_per_block, expected_peak_v=guess_v, cancel=ctx.cancel)
         wf = drive.set(p.freq_hz, p.drive_v, 0.0, sleep=ctx.sleep)
         f = res.freq_hz = wf.freq_hz

@@ -31,7 +31,7 @@ from afm_lab.drive import plan_sweep
 from afm_lab.errors import InputError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter
+from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, expected_amplitude_v
 from afm_lab.experiments.zaxis import LoopDriver, ZAxis
 from afm_lab.sim.studies import JUMP_FRACTION, find_drop, find_jump
 
@@ -204,7 +204,7 @@ class FreqResp(Procedure):
         self.ref_drive = DriveControl(rig)
         peaks = [drive.design(p.stop_hz, p.drive_v, float(b)).peak_v for b in p.B_values]
         drive.gain_headroom = max(peaks) / min(peaks)
-        guess = (p.free_amplitude_v or p.drive_v * LAB.drive_gain_nm_per_v / LAB.photodiode_nm_per_v)
+        guess = (p.free_amplitude_v or expected_amplitude_v(p.drive_v))
         if self.zloop is not None:
             ctx.use_loop(self.zloop)
         self.meter = AmplitudeMeter(rig, p.digitizer_rate_hz, p.cycles_per_block, expected_peak_v=guess,

@@ -16,7 +16,10 @@ import numpy as np
 
 from afm_lab.acquisition import acquire_record
 from afm_lab.analysis.lockin import fit_amplitude  # also re-exported: the fit lives with the lock-in
+from afm_lab.config.limits import LAB
 
+#: Digitizer range headroom over the expected peak (2 x peak x headroom <= range).
+RANGE_HEADROOM = 1.3
 #: Digitizer sample rate the procedures record the photodiode at (S/s): > 30 samples per
 #: cycle near resonance, records of a few hundred cycles stay short.
 PROCEDURE_DIGITIZER_RATE_HZ = 10e6
@@ -35,7 +38,14 @@ class AmplitudeReading:
     clipped: bool = False
 
 
-def choose_range_vpp(ranges_vpp, expected_peak_v: float, headroom: float = 1.3) -> float:
+def expected_amplitude_v(drive_v: float, photodiode_nm_per_v: float = LAB.photodiode_nm_per_v) -> float:
+    """Rough photodiode amplitude (V peak) of the free cantilever driven at resonance with
+    ``drive_v``: the lab drive gain (nm/V) over the photodiode factor (nm/V). A starting
+    guess for the digitizer range, before anything has been measured."""
+    return drive_v * LAB.drive_gain_nm_per_v / photodiode_nm_per_v
+
+
+def choose_range_vpp(ranges_vpp, expected_peak_v: float, headroom: float = RANGE_HEADROOM) -> float:
     """Smallest digitizer range that holds ``expected_peak_v`` with ``headroom``."""
     ranges = sorted(float(r) for r in ranges_vpp)
     need = 2.0 * abs(expected_peak_v) * headroom
@@ -83,7 +93,7 @@ class AmplitudeMeter:
                 self.range_vpp = self.ranges[idx + 1]
                 continue
             # Shrink the range when the signal uses less than a fifth of it (resolution).
-            if not clipped and idx > 0 and 2.0 * peak * 1.3 < self.ranges[idx - 1]:
+            if not clipped and idx > 0 and 2.0 * peak * RANGE_HEADROOM < self.ranges[idx - 1]:
                 self.range_vpp = self.ranges[idx - 1]
             rec.meta["clipped"] = bool(clipped)
             return rec

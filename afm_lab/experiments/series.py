@@ -30,7 +30,7 @@ from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError, InstrumentTimeout
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, choose_range_vpp
+from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, choose_range_vpp, expected_amplitude_v
 from afm_lab.experiments.zaxis import LoopDriver, ZAxis
 from afm_lab.zcontrol import z_resolution_nm
 
@@ -284,7 +284,7 @@ class Series(Procedure):
         b_values = [float(bq) * p.q for bq in p.b_over_q]
         peaks = [drive.design(p.freq_hz, p.drive_v, b).peak_v for b in b_values]
         drive.gain_headroom = max(peaks) / peaks[0]
-        guess = p.drive_v * LAB.drive_gain_nm_per_v / LAB.photodiode_nm_per_v
+        guess = expected_amplitude_v(p.drive_v)
         ctx.use_loop(self.zloop)
         meter = AmplitudeMeter(rig, p.digitizer_rate_hz, 100, expected_peak_v=guess, cancel=ctx.cancel,
                                clock=ctx.clock)

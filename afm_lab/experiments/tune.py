@@ -20,7 +20,7 @@ from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError, LimitExceeded
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter
+from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, expected_amplitude_v
 from afm_lab.sim.linear import transfer_norm
 
 
@@ -169,7 +169,7 @@ class Tune(Procedure):
         res.sweep_drive_v = p.sweep_drive_v
         res.photodiode_nm_per_v = p.photodiode_nm_per_v
         drive = self.drive = DriveControl(rig)
-        expected_v = p.sweep_drive_v * LAB.drive_gain_nm_per_v / p.photodiode_nm_per_v
+        expected_v = expected_amplitude_v(p.sweep_drive_v, p.photodiode_nm_per_v)
         meter = AmplitudeMeter(rig, p.digitizer_rate_hz, p.cycles_per_block, expected_peak_v=expected_v,
                                cancel=ctx.cancel)
         n_total = p.coarse_points + p.fine_points + 1
