@@ -76,6 +76,9 @@ def _fetch_in_thread(scope: SimScope, n: int) -> tuple[threading.Thread, dict]:
 
 @pytest.mark.parametrize("clock_kind", ["virtual", "wall"])
 def test_a_daq_read_during_a_record_returns_before_the_record_is_computed(clock_kind):
+    """A record is being integrated by another thread (the first chunk is done and that
+    thread holds the plant lock): a DAQ read and write return at once, the read with
+    the error as of the latest integrated instant, the write queued for its time."""
     clock = VirtualClock() if clock_kind == "virtual" else WallClock()
     plant, daq, scope = _engaged(clock)
     n = 8 * CHUNK
@@ -85,8 +88,11 @@ def test_a_daq_read_during_a_record_returns_before_the_record_is_computed(clock_
 
     def on_chunk(cap):
         if not first_chunk.is_set():
-            first_chunk.set()
-            read_done.wait(30.0)  # the integrating thread stays here until the read is done
+            # The integrating thread holds the plant (as if preempted mid-chunk) until
+            # the read is done: the DAQ side must not need the lock meanwhile.
+            with plant.lock:
+                first_chunk.set()
+                seen["read_while_locked"] = read_done.wait(10.0)
 
     plant.on_capture_chunk = on_chunk
     scope.initiate()
@@ -107,6 +113,7 @@ def test_a_daq_read_during_a_record_returns_before_the_record_is_computed(clock_
     assert seen["plant_t"] < cap.t_end_s and seen["plant_t"] < seen["clock_t"]
     assert np.isfinite(value) and abs(value) < 0.1
     assert seen["queued_z"] == 1e-4  # the command the DAQ outputs, applied later
+    assert seen["read_while_locked"]
     assert cap.complete and plant.z_command_v == 1e-4
 
 

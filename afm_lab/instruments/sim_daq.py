@@ -7,8 +7,8 @@ both directions are rounded to 16-bit codes (section 3.3.1, eq. 16); reads are c
 the input range.
 
 Like the real card, the DAQ never waits for the digitizer: reads and writes go through
-``VirtualAFM.daq_error_signal_v`` / ``set_z_command_v``, which wait at most one digitizer
-chunk for the plant. While a record is being integrated the plant may lag the clock
+``VirtualAFM.daq_error_signal_v`` / ``set_z_command_v``, which take no lock while another
+thread integrates a record and otherwise wait at most one digitizer chunk for the plant. While a record is being integrated the plant may lag the clock
 (wall clock): a read then returns the error signal as of the latest integrated instant,
 and a write is applied at the clock time it was made (see ``afm_lab.sim.virtual_afm``).
 """
