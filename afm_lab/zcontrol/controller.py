@@ -299,9 +299,7 @@ class ZController:
         gap smaller); returns the new step in volts. Applied at the next tick."""
         if _real(dz_nm) is None:
             raise InputError("dz_nm", dz_nm, "a finite number of nm")
-        with self._lock:
-            base = self._step_v if self._pending_step_v is None else self._pending_step_v
-        new = base + dz_nm / self._nm_per_v
+        new = self.step_v + dz_nm / self._nm_per_v
         self.set_step_v(new)
         return new
 
