@@ -45,7 +45,7 @@ def main() -> None:
         return np.cos(2 * np.pi * f0 * t) + 2.0 * np.cos(4 * np.pi * f0 * t)
 
     ref = _best(reference, args.repeats)
-    bi = _best(lambda: design_biharmonic(f0, 0.025, 2.0, fs, n), args.repeats)
+    bi = _best(lambda: design_biharmonic(f0, LAB.drive_v, 2.0, fs, n), args.repeats)
     traj = _best(lambda: design_trajectory(20.0, 0.1, 100.0, 7.5, LAB.drive_gain_nm_per_v, f0,
                                            sample_rate_hz=fs, n_samples=n), args.repeats)
     search = _best(lambda: choose_record_length(f0 + 17.3, fs), args.repeats)
