@@ -411,3 +411,36 @@ def test_approach_on_a_full_visa_rig_engages_the_servers_cantilever(rm):
             rig.close()
     finally:
         srv.stop()
+
+
+def test_one_daq_shared_by_two_threads_never_mixes_up_answers(servers, daq):
+    import threading
+
+    servers.plant.error_setpoint_v = 0.3  # reads are -0.3 V; outputs are written > 0
+    written = [0.01 * (1 + k % 5) for k in range(150)]
+    problems: list[str] = []
+
+    def writer():
+        try:
+            for v in written:
+                daq.write("ao0", v)
+        except Exception as exc:  # noqa: BLE001 - reported below
+            problems.append(repr(exc))
+
+    def reader():
+        try:
+            for _ in range(150):
+                err = daq.read("ai0")
+                out = daq.output_v("ao0")
+                if abs(err + 0.3) > 1e-6 or not (out == 0.0 or min(abs(out - v) for v in written) < 1e-12):
+                    problems.append(f"read {err!r}, output {out!r}")
+        except Exception as exc:  # noqa: BLE001
+            problems.append(repr(exc))
+
+    threads = [threading.Thread(target=writer), threading.Thread(target=reader)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert problems == []
+    assert daq.output_v("ao0") == written[-1] and daq.errors() == []

@@ -10,6 +10,9 @@ pyvisa's default, falling back to pyvisa-py when no vendor VISA is installed.
 
 from __future__ import annotations
 
+import functools
+import threading
+
 from afm_lab.errors import InstrumentError, InstrumentTimeout, NotConnected
 
 #: Errors drained per check at most (an instrument's queue is 20-30 deep).
@@ -91,8 +94,24 @@ def _set_nodelay(pyvisa, rm, session) -> bool:
         return False
 
 
+def _locked(method):
+    """Run a ``ScpiSession`` method under the session's lock (one exchange at a time)."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        with self.lock:
+            return method(self, *args, **kwargs)
+
+    return wrapper
+
+
 class ScpiSession:
     """A pyvisa session with SCPI helpers that raise afm_lab errors.
+
+    Thread-safe: every exchange (a write, a query's write and read, an error-queue
+    drain) holds ``lock``, a re-entrant lock; a backend holds it around several
+    exchanges that belong together (a setting and its ``SYST:ERR?`` check), so a Z-loop
+    thread and a procedure's thread sharing one DAQ never read each other's answers.
 
     ``write``/``query``/``query_block``/``write_block`` translate pyvisa's errors
     (timeouts become ``InstrumentTimeout``, a lost connection ``InstrumentError``);
@@ -103,6 +122,7 @@ class ScpiSession:
     def __init__(self, resource: str, visa_library: str = "", timeout_s: float = 5.0,
                  resource_manager=None, log=None) -> None:
         self.resource = resource
+        self.lock = threading.RLock()
         self._rm, self._session = open_resource(resource, visa_library, timeout_s, resource_manager)
         self._log = log
         self.timeout_s = float(timeout_s)
@@ -126,10 +146,12 @@ class ScpiSession:
         if self._log is not None:
             self._log(text)
 
+    @_locked
     def set_timeout(self, timeout_s: float) -> None:
         self._s().timeout = int(round(max(timeout_s, 0.001) * 1000))
         self.timeout_s = float(timeout_s)
 
+    @_locked
     def write(self, command: str) -> None:
         self._note("> " + command)
         try:
@@ -139,6 +161,7 @@ class ScpiSession:
         except Exception as exc:  # noqa: BLE001
             raise self._translate(exc, command) from None
 
+    @_locked
     def query(self, command: str) -> str:
         self._note("> " + command)
         try:
@@ -150,6 +173,7 @@ class ScpiSession:
         self._note("< " + answer)
         return answer
 
+    @_locked
     def write_block(self, header: str, values, datatype: str, big_endian: bool) -> None:
         """``header`` followed by an IEEE 488.2 definite-length block of ``values``."""
         self._note(f"> {header}<block of {len(values)} {datatype}>")
@@ -160,6 +184,7 @@ class ScpiSession:
         except Exception as exc:  # noqa: BLE001
             raise self._translate(exc, header) from None
 
+    @_locked
     def query_block(self, command: str, datatype: str, big_endian: bool):
         """The definite-length block answering ``command`` as a numpy array."""
         import numpy as np
@@ -175,6 +200,7 @@ class ScpiSession:
         self._note(f"< <block of {len(data)} {datatype}>")
         return data
 
+    @_locked
     def query_float(self, command: str) -> float:
         """The number answering ``command``. InstrumentError for an answer that is not a
         number; when the instrument does not answer (a query it refused answers nothing)
@@ -194,6 +220,7 @@ class ScpiSession:
         except ValueError:
             raise InstrumentError(f"{self.resource}: {command!r} answered {answer[:60]!r}, not a number") from None
 
+    @_locked
     def errors(self) -> list[str]:
         """Drain ``SYST:ERR?``; the entries other than ``0,...``."""
         out = []
@@ -209,13 +236,14 @@ class ScpiSession:
             out.append(entry)
         return out
 
+    @_locked
     def check(self, what: str) -> None:
         """Raise InstrumentError if the instrument queued errors (after ``what``)."""
         errs = self.errors()
         if errs:
             raise InstrumentError(f"{self.resource}: {what} failed: {'; '.join(errs)}")
 
-    def close(self) -> None:
+    def close(self) -> None:  # not locked: closing may interrupt a thread waiting for an answer
         session, self._session = self._session, None
         if session is not None:
             try:

@@ -10,7 +10,8 @@ before the x50 amplifier) is channel 201. ``read`` sends ``MEAS:VOLT:DC? <range>
 output back (``SOUR:VOLT? (@201)``: the quantized value the instrument outputs), which
 ``experiments.zaxis`` uses as the Z read-back.
 
-Requests are checked against ``DAQ_BENCHTOP`` (channels, +/-10 V output, input ranges)
+One backend may be shared by threads (the Z loop and a procedure): every exchange
+holds the session's lock. Requests are checked against ``DAQ_BENCHTOP`` (channels, +/-10 V output, input ranges)
 and raise ``LimitExceeded`` before anything is sent; errors the instrument queues raise
 ``InstrumentError``. Closing leaves the output at its last value (like DAQmx).
 """
@@ -85,8 +86,9 @@ class VisaDaq(ScpiBackend):
         self._channel(channel, INPUTS)
         self._check_ai_range(range_v)
         self._ai_range_v = float(range_v)
-        self._send_range()
-        self._io.check("configure_input_range_v")
+        with self._io.lock:
+            self._send_range()
+            self._io.check("configure_input_range_v")
 
     # ------------------------------------------------------------------ I/O
     def read(self, channel: str) -> float:
@@ -105,8 +107,9 @@ class VisaDaq(ScpiBackend):
         volts = float(value_v) if isinstance(value_v, numbers.Real) else math.nan
         if not (math.isfinite(volts) and lo <= volts <= hi):
             raise LimitExceeded("value_v", value_v, f"{lo:g} <= V <= {hi:g} on {channel}")
-        self._io.write(f"SOUR:VOLT {volts:.17g},(@{number})")  # 17 digits: the exact double
-        self._io.check("write")
+        with self._io.lock:  # the setting and its check as one exchange (thread-safe)
+            self._io.write(f"SOUR:VOLT {volts:.17g},(@{number})")  # 17 digits: the exact double
+            self._io.check("write")
 
     def output_v(self, channel: str = Z_COMMAND_CHANNEL) -> float:
         """The output's value as the instrument reports it (after its quantization), volts."""
