@@ -33,10 +33,8 @@ from afm_lab.drive.waveform import (
     wrap_phase,
 )
 from afm_lab.errors import InputError
+X
 from afm_lab.sim.linear import transfer_norm
-
-#: The valley parameter range of eq. 18 (broad: 0 <= gamma < 1/4, narrow: -1/4 < gamma <= 0).
-GAMMA_LIMIT = 0.25
 
 
 def _record_length(

@@ -21,7 +21,7 @@ from afm_lab.errors import InputError, LimitExceeded
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
 from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, expected_amplitude_v
-from afm_lab.sim.linear import transfer_norm
+from afm_lab.sim.linear import free_amplitude_norm
 
 
 @dataclass
@@ -40,7 +40,7 @@ class ResonanceFit:
 def oscillator_amplitude(freq_hz, f0_hz: float, q: float, peak_amplitude_v: float):
     """Driven damped oscillator amplitude at ``freq_hz`` with ``peak_amplitude_v`` at f0."""
     beta = np.asarray(freq_hz, dtype=float) / f0_hz
-    return peak_amplitude_v / q * np.abs(transfer_norm(beta, q))
+    return free_amplitude_norm(beta, q, peak_amplitude_v / q)  # |G| x drive; |G(1)| = Q
 
 
 def fit_resonance(freqs_hz, amplitudes_v, stderr_v=None) -> ResonanceFit:

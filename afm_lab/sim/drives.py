@@ -21,9 +21,14 @@ import numpy as np
 from afm_lab.errors import InputError
 
 
+#: The valley parameter range of eq. 18 (broad: 0 <= gamma < 1/4, narrow: -1/4 < gamma <= 0).
+GAMMA_LIMIT = 0.25
+
+
 def b_limit(q: float) -> float:
-    """Largest |B| the bi-harmonic drive allows: 3Q/4 (thesis section 4.1, gamma < 1/4)."""
-    return 0.75 * q
+    """Largest |B| the bi-harmonic drive allows: 3Q/4 (thesis section 4.1: B ~ 3 gamma Q
+    with gamma < ``GAMMA_LIMIT``)."""
+    return 3.0 * GAMMA_LIMIT * q
 
 
 def check_b(b: float, q: float) -> float:
