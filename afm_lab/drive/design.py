@@ -33,7 +33,7 @@ from afm_lab.drive.waveform import (
     wrap_phase,
 )
 from afm_lab.errors import InputError
-X
+from afm_lab.sim.drives import GAMMA_LIMIT  # the same limit sets the sim's B range
 from afm_lab.sim.linear import transfer_norm
 
 
