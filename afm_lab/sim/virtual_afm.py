@@ -163,10 +163,16 @@ class VirtualAFM(PlantStepper):
         self._latest = (self._t, float(self._state[sk.ST_MS]))
 
     def _integrating_elsewhere(self) -> bool:
-        """True while another thread is inside a (hand-over) sync: the DAQ then neither
-        integrates nor takes the lock (safe without the lock: the set is replaced)."""
+        """True while another thread is inside a (hand-over) sync: the DAQ then does not
+        integrate (safe without the lock: the set is replaced, never mutated)."""
         me = threading.get_ident()
         return any(tid != me for tid in self._sync_tids)
+
+    def _record_in_progress_elsewhere(self) -> bool:
+        """True while another thread integrates a digitizer window not yet computed: the
+        DAQ then does not even take the lock (ordinary syncs are short: it waits)."""
+        cap = self._capture
+        return cap is not None and cap.computed < cap.n_samples and self._integrating_elsewhere()
 
     def _daq_sync(self) -> None:
         """How far the DAQ side integrates (caller holds the lock): nothing while another
@@ -223,7 +229,9 @@ class VirtualAFM(PlantStepper):
         exactly there by the integration."""
         t_call = self.clock.now()
         volts = float(volts)
-        if self._integrating_elsewhere():  # the plant is behind t_call: queue, lock-free
+        # A record is being integrated elsewhere: the plant is behind t_call (but for a
+        # sync that began after t_call: then at most one chunk late). Queue, lock-free.
+        if self._record_in_progress_elsewhere():
             self._queue_z_command(t_call, volts)
             return
         with self.lock:
@@ -330,7 +338,7 @@ class VirtualAFM(PlantStepper):
         clock it is the error as of the latest integrated instant (``time_s``). While
         another thread integrates a record it does not even take the lock: it answers
         from the state published at the latest chunk end."""
-        if self._integrating_elsewhere():
+        if self._record_in_progress_elsewhere():
             return self._error_from_ms(self._latest[1])
         with self.lock:
             self._daq_sync()
