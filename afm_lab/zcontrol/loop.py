@@ -29,6 +29,7 @@ from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
 from afm_lab.zcontrol.controller import ZController
 from afm_lab.zcontrol.resolution import z_resolution_nm
+from afm_lab.zcontrol.summary import rms
 
 log = logging.getLogger("afm_lab.zcontrol")
 
@@ -410,8 +411,6 @@ class ZLoop:
         h = self._history.copy()
         hl = self.health()
         out = h["output_v"]
-        err = h["error_v"][np.isfinite(h["error_v"])]
-        ferr = h["filtered_error_v"][np.isfinite(h["filtered_error_v"])]
         return ZLoopReport(
             ticks=self._ticks,
             duration_s=float(h["t_s"][-1] - h["t_s"][0] + self.period_s) if out.size else 0.0,
@@ -424,8 +423,8 @@ class ZLoop:
             missed_ticks=self._missed,
             compute_mean_s=hl["compute_mean_s"],
             compute_max_s=hl["compute_max_s"],
-            error_rms_v=float(np.sqrt(np.mean(err**2))) if err.size else math.nan,
-            filtered_error_rms_v=float(np.sqrt(np.mean(ferr**2))) if ferr.size else math.nan,
+            error_rms_v=rms(h["error_v"]),
+            filtered_error_rms_v=rms(h["filtered_error_v"]),
             z_travel_nm=float((out.max() - out.min()) * self.controller.nm_per_v) if out.size else 0.0,
             last_output_v=self.controller.last_output_v,
             saturated_ticks=int(np.count_nonzero(h["saturated"])),
