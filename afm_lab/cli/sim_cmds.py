@@ -11,6 +11,7 @@ from afm_lab.cli.common import emit_json, parse_float_list, parse_range, progres
 from afm_lab.errors import InputError
 from afm_lab.sim.params import FORCE_MODELS, CantileverModel
 from afm_lab.sim.steady import IntegrationSettings, check_beta, check_xs
+from afm_lab.sim.sweep import PEAK_DXS
 from afm_lab.sim.drives import check_b
 
 
@@ -219,7 +220,7 @@ def register(sub) -> None:
         p = sub.add_parser(name, help=helptext)
         _add_common(p, "normalized offset xs = gap/A0 before the step")
         p.add_argument("--beta", type=float, default=1.0, help="drive frequency beta = omega/omega0")
-        p.add_argument("--dxs", type=float, default=-0.1 if name == "sensitivity" else -0.0375,
+        p.add_argument("--dxs", type=float, default=-0.1 if name == "sensitivity" else PEAK_DXS,
                        help="step in xs (negative: sample rises towards the tip)")
         p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
         if name == "step":
