@@ -80,6 +80,14 @@ def per_cycle_amplitude(volts: np.ndarray, sample_rate_hz: float, freq_hz: float
                            sample_rate_hz=float(sample_rate_hz), freq_hz=float(freq_hz))
 
 
+def drive_frequency(volts: np.ndarray, sample_rate_hz: float, freq_hz: float | None) -> tuple[float, str]:
+    """The drive frequency to analyse at and where it came from: ``(freq_hz, "given")``,
+    or when ``freq_hz`` is None ``(estimate_frequency(volts, sample_rate_hz), "estimated")``."""
+    if freq_hz is None:
+        return estimate_frequency(volts, sample_rate_hz), "estimated"
+    return freq_hz, "given"
+
+
 def estimate_frequency(volts: np.ndarray, sample_rate_hz: float, min_hz: float = 0.0) -> float:
     """Frequency (Hz) of the strongest spectral line above ``min_hz`` (Hann window,
     parabolic interpolation of the log magnitude; accuracy a small fraction of fs/N)."""

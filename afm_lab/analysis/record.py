@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from afm_lab.analysis.amplitude import CycleAmplitudes, estimate_frequency, per_cycle_amplitude
+from afm_lab.analysis.amplitude import CycleAmplitudes, drive_frequency, per_cycle_amplitude
 from afm_lab.analysis.filters import DEFAULT_ORDER, bandpass
 from afm_lab.analysis.lockin import lockin
 from afm_lab.analysis.steps import StepResult, step_response
@@ -65,10 +65,7 @@ def analyze_record(record: Record, freq_hz: float | None = None, bandwidth_hz: f
     ``steps.step_response`` (clipped to the record). Raises InputError."""
     volts = np.asarray(record.volts, dtype=float)
     fs = float(record.sample_rate_hz)
-    source = "given"
-    if freq_hz is None:
-        freq_hz = estimate_frequency(volts, fs)
-        source = "estimated"
+    freq_hz, source = drive_frequency(volts, fs, freq_hz)
     x = bandpass(volts, fs, freq_hz, bandwidth_hz, order) if apply_filter else volts
     cycles = per_cycle_amplitude(x, fs, freq_hz)
     if step_time_s is not None:
