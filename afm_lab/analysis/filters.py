@@ -24,6 +24,11 @@ DEFAULT_ORDER = 2
 DEFAULT_RELATIVE_BANDWIDTH = 0.2
 
 
+def bandwidth_or_default(center_hz: float, bandwidth_hz: float | None) -> float:
+    """``bandwidth_hz`` (Hz), or ``DEFAULT_RELATIVE_BANDWIDTH * center_hz`` when None."""
+    return DEFAULT_RELATIVE_BANDWIDTH * center_hz if bandwidth_hz is None else float(bandwidth_hz)
+
+
 def bandpass_sos(center_hz: float, sample_rate_hz: float, bandwidth_hz: float | None = None,
                  order: int = DEFAULT_ORDER) -> np.ndarray:
     """Butterworth band-pass as second-order sections.
@@ -36,7 +41,7 @@ def bandpass_sos(center_hz: float, sample_rate_hz: float, bandwidth_hz: float | 
     fs = float(sample_rate_hz)
     check_sample_rate(fs, sample_rate_hz)
     check_below_nyquist("center_hz", center_hz, center_hz, fs)
-    bw = DEFAULT_RELATIVE_BANDWIDTH * center_hz if bandwidth_hz is None else float(bandwidth_hz)
+    bw = bandwidth_or_default(center_hz, bandwidth_hz)
     if not (math.isfinite(bw) and bw > 0):
         raise InputError("bandwidth_hz", bandwidth_hz, "> 0")
     if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or not 1 <= order <= 10:
@@ -57,7 +62,7 @@ def bandpass(volts: np.ndarray, sample_rate_hz: float, center_hz: float, bandwid
     x = check_signal(volts)
     sos = bandpass_sos(center_hz, sample_rate_hz, bandwidth_hz, order)
     # Pad about 3 settling times of the narrow filter, capped by the record length.
-    padlen = int(min(x.size - 1, 3 * sample_rate_hz / max(bandwidth_hz or DEFAULT_RELATIVE_BANDWIDTH * center_hz, 1e-9)))
+    padlen = int(min(x.size - 1, 3 * sample_rate_hz / max(bandwidth_or_default(center_hz, bandwidth_hz), 1e-9)))
     return signal.sosfiltfilt(sos, x, padlen=max(padlen, 0))
 
 
