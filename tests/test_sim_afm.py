@@ -229,7 +229,9 @@ def test_a_record_integrates_a_z_step_inside_its_window():
 
 
 def test_integration_refuses_to_diverge_silently():
-    plant = _driven(VirtualAFMConfig())
+    # A coarse step (80 per period) makes RK4 unstable in a 2 um indentation; the guard
+    # must turn that into an error instead of NaNs in the records.
+    plant = _driven(VirtualAFMConfig(max_step_norm=2.0 * math.pi / 80.0))
     plant.clock.advance(1e-3)
     plant.set_gap_nm(-2000.0)  # tip pushed 2 um into the sample
     with pytest.raises(Exception) as info:

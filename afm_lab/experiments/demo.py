@@ -13,7 +13,6 @@ thesis's 15 repeats and 1000-cycle windows (< 5 min on a 2-core machine).
 from __future__ import annotations
 
 import json
-import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -110,16 +109,13 @@ def set_aside_previous(out: Path) -> Path | None:
 
 
 def demo_rig(seed: int = 0):
-    """The demo's virtual AFM: imperfections on (``demo_config``), virtual clock, and the
-    physics core's integration step (``IntegrationSettings.steps_per_period``) so the
-    frequency response can be compared with the core's sweep: at the plant's default
-    80 steps per period the drop frequencies come out 1-6 kHz low."""
+    """The demo's virtual AFM: imperfections on (``demo_config``), virtual clock. The
+    plant integrates with the physics core's converged step by default, so the frequency
+    response can be compared with the core's sweep."""
     from afm_lab.instruments.rig import build_sim_rig
-    from afm_lab.sim.steady import IntegrationSettings
     from afm_lab.sim.virtual_afm_config import demo_config
 
-    steps = IntegrationSettings().steps_per_period
-    return build_sim_rig(config=demo_config(seed=seed, max_step_norm=2.0 * math.pi / steps))
+    return build_sim_rig(config=demo_config(seed=seed))
 
 
 def run_demo(out_dir: str | Path, quick: bool = False, seed: int = 0, progress=None,

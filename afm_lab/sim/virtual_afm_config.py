@@ -18,6 +18,7 @@ import numpy as np
 from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
 from afm_lab.sim.params import THESIS_MODEL, CantileverModel
+from afm_lab.sim.steady import DEFAULT_STEPS_PER_PERIOD
 
 SURFACE_KINDS = ("flat", "step", "map")
 #: Default per-period state change below which an orbit counts as settled (normalized);
@@ -90,7 +91,8 @@ class VirtualAFMConfig:
       ``photodiode_bandwidth_hz`` (one-pole low-pass; None = unlimited),
       ``error_noise_v`` (RMS on every error-signal read), ``quantize`` (16-bit DAQ,
       14-bit digitizer codes; clipping at the ranges always applies).
-    * Numerics: ``max_step_norm`` (largest RK4 step, normalized time),
+    * Numerics: ``max_step_norm`` (largest RK4 step, normalized time; default: the
+      physics core's ``DEFAULT_STEPS_PER_PERIOD`` per drive period at resonance),
       ``settle_tol_norm`` (per-period state change below which the orbit counts as
       settled, for ``settle_confirm_periods`` periods in a row), ``max_settle_cycles`` (None: 6 Q) and ``tail_periods`` (integrated at the
       end of every skip so drift and creep reach the state).
@@ -114,7 +116,9 @@ class VirtualAFMConfig:
     quantize: bool = False
     surface: SampleSurface = field(default_factory=SampleSurface)
     seed: int = 0
-    max_step_norm: float = 2.0 * math.pi / 80.0
+    #: The physics core's converged step (doubling it changes amplitudes < 1e-4 A0), so
+    #: the virtual AFM and the studies agree; coarser steps shift drop frequencies.
+    max_step_norm: float = 2.0 * math.pi / DEFAULT_STEPS_PER_PERIOD
     settle_tol_norm: float = DEFAULT_SETTLE_TOL_NORM
     settle_confirm_periods: int = 8
     max_settle_cycles: int | None = None
