@@ -74,7 +74,8 @@ def test_z_command_moves_the_gap_by_the_chain_gain_and_saturates_at_the_piezo_ra
     plant = VirtualAFM(VirtualAFMConfig(), VirtualClock())
     gap0 = plant.gap_nm()
     plant.set_z_command_v(1.0)
-    nm_per_v = Z_CHAIN.hv_amplifier_gain * Z_CHAIN.piezo_sensitivity_nm_per_v  # 400 nm/V
+    nm_per_v = Z_CHAIN.z_nm_per_daq_v
+    assert nm_per_v == pytest.approx(50 * 3520.0 / 440.0)  # gain x sensitivity: 400 nm/V
     assert plant.gap_nm() == pytest.approx(gap0 - nm_per_v)
     assert plant.z_extension_nm() == pytest.approx(nm_per_v)
     plant.set_z_command_v(-2.5)

@@ -79,6 +79,12 @@ class ZChain:
         """Extension per volt at the piezo (after the amplifier)."""
         return self.piezo_extension_nm / (self.piezo_max_v - self.piezo_min_v)
 
+    @property
+    def z_nm_per_daq_v(self) -> float:
+        """Z extension (nm) per volt of DAQ output: amplifier gain x piezo sensitivity.
+        Positive extension moves the sample towards the tip (reduces the gap)."""
+        return self.hv_amplifier_gain * self.piezo_sensitivity_nm_per_v
+
 
 @dataclass(frozen=True)
 class LabDefaults:

@@ -191,12 +191,11 @@ class VirtualAFM(PlantStepper):
         return self._t
 
     # ================================================================ Z chain and gap
-    def _piezo_v(self) -> float:
-        v = self._z_cmd_v * Z_CHAIN.hv_amplifier_gain
-        return min(max(v, Z_CHAIN.piezo_min_v), Z_CHAIN.piezo_max_v)
-
     def _piezo_nm(self) -> float:
-        return self._piezo_v() * Z_CHAIN.piezo_sensitivity_nm_per_v
+        # the amplifier's output saturates at the piezo's voltage range (referred to the DAQ side)
+        gain = Z_CHAIN.hv_amplifier_gain
+        v = min(max(self._z_cmd_v, Z_CHAIN.piezo_min_v / gain), Z_CHAIN.piezo_max_v / gain)
+        return v * Z_CHAIN.z_nm_per_daq_v
 
     def _creep_at(self, t: float) -> float:
         cfg = self.config

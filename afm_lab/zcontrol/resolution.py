@@ -21,8 +21,9 @@ from afm_lab.config.limits import DAQ_6221, Z_CHAIN, DaqLimits, ZChain
 def z_nm_per_daq_v(chain: ZChain = Z_CHAIN) -> float:
     """Z extension (nm) per volt of DAQ output: amplifier gain x piezo sensitivity.
 
-    Positive extension moves the sample towards the tip (reduces the gap)."""
-    return chain.hv_amplifier_gain * chain.piezo_sensitivity_nm_per_v
+    Positive extension moves the sample towards the tip (reduces the gap). The formula
+    is ``ZChain.z_nm_per_daq_v`` (``afm_lab.config.limits``)."""
+    return chain.z_nm_per_daq_v
 
 
 def z_command_limits_v(daq: DaqLimits = DAQ_6221, chain: ZChain = Z_CHAIN) -> tuple[float, float]:
