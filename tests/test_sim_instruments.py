@@ -11,7 +11,9 @@ from afm_lab.errors import InputError, InstrumentTimeout, LimitExceeded, NotConn
 from afm_lab.fgen_script import ScriptSyntaxError
 from afm_lab.instruments.base import AnalogIO, CoarsePositioner, Digitizer, WaveformGenerator
 from afm_lab.instruments.rig import build_sim_rig
-from afm_lab.instruments.sim_daq import quantize_v
+from afm_lab.instruments import sim_daq
+from afm_lab.sim.quantize import digitize_v, quantize_v
+from afm_lab.sim.scpi import daq as scpi_daq
 from afm_lab.instruments.sim_fgen import SimFgen
 from afm_lab.sim.virtual_afm import VirtualAFMConfig
 
@@ -252,12 +254,22 @@ def test_daq_quantizes_to_16_bits_when_enabled():
     # One code moves Z by 20 V / (2^16 - 1) x 50 x 8 nm/V = 0.122 nm. The thesis's eq. 17
     # prints 0.19 nm, but its own numbers, 10 x 3.52e-6 / (4.2 x 2^16), give 0.128 nm:
     # we trust the formula, which agrees with the chain within 5 %.
-    code_nm = step_v * Z_CHAIN.hv_amplifier_gain * Z_CHAIN.piezo_sensitivity_nm_per_v
+    code_nm = step_v * Z_CHAIN.z_nm_per_daq_v
     assert code_nm == pytest.approx(0.1221, rel=1e-3)
     thesis_formula_nm = 10 * 3.52e-6 / (4.2 * 2**16) * 1e9
     assert thesis_formula_nm == pytest.approx(0.128, rel=2e-3)
     assert code_nm == pytest.approx(thesis_formula_nm, rel=0.05)
     assert quantize_v(20.0, -10.0, 10.0, 16) == 10.0
+
+
+def test_one_quantization_rule_per_converter_kind():
+    # the DAQ's end codes are its range ends; the digitizer's top code is one LSB below the top
+    assert sim_daq.quantize_v is quantize_v and scpi_daq.quantize_v is quantize_v
+    assert quantize_v(-20.0, -10.0, 10.0, 16) == -10.0
+    assert quantize_v(0.3, -1.0, 1.0, 2) == pytest.approx(1.0 / 3.0)  # codes -1, -1/3, 1/3, 1
+    out = digitize_v(np.array([-5.0, -0.26, 0.1, 0.26, 5.0]), 0.0, 1.0, 2)
+    np.testing.assert_allclose(out, [-0.5, -0.25, 0.0, 0.25, 0.25])  # lsb 0.25 from -0.5
+    np.testing.assert_allclose(digitize_v(np.array([0.1, 9.0]), 0.0, 1.0, 2, quantize=False), [0.1, 0.5])
 
 
 def test_positioner_and_closed_instruments(rig):

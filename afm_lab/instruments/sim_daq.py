@@ -20,14 +20,7 @@ import math
 from afm_lab.config.limits import DAQ_6221, DaqLimits
 from afm_lab.errors import LimitExceeded, NotConnected
 from afm_lab.instruments.base import ERROR_SIGNAL_CHANNEL, Z_COMMAND_CHANNEL
-
-
-def quantize_v(value_v: float, lo_v: float, hi_v: float, bits: int) -> float:
-    """Round a voltage to the nearest code of a ``bits`` converter spanning [lo, hi]."""
-    codes = 2**bits - 1
-    step = (hi_v - lo_v) / codes
-    code = min(max(round((value_v - lo_v) / step), 0), codes)
-    return lo_v + code * step
+from afm_lab.sim.quantize import quantize_v  # noqa: F401 - re-exported (was defined here)
 
 
 class SimDaq:

@@ -25,6 +25,7 @@ import numpy as np
 from afm_lab.config.limits import SCOPE_5122, ScopeLimits
 from afm_lab.errors import InstrumentTimeout, LimitExceeded, NotConnected
 from afm_lab.instruments.base import Record
+from afm_lab.sim.quantize import digitize_v
 from afm_lab.sim.virtual_afm import DRIVE_MONITOR_CHANNEL, PHOTODIODE_CHANNEL
 
 CHANNELS = (PHOTODIODE_CHANNEL, DRIVE_MONITOR_CHANNEL)
@@ -164,14 +165,8 @@ class SimScope:
                 clock.sleep(min(_WALL_POLL_S, max(t_ready - clock.now(), 0.0)))
 
     def _digitize(self, volts: np.ndarray) -> np.ndarray:
-        lo = self._offset_v - self._range_vpp / 2
-        hi = self._offset_v + self._range_vpp / 2
-        out = np.clip(volts, lo, hi)
-        if self.plant.config.quantize:
-            lsb = self._range_vpp / 2**self._limits.resolution_bits
-            codes = np.clip(np.round((out - lo) / lsb), 0, 2**self._limits.resolution_bits - 1)
-            out = lo + codes * lsb
-        return out
+        return digitize_v(volts, self._offset_v, self._range_vpp, self._limits.resolution_bits,
+                          self.plant.config.quantize)
 
     def record_info(self) -> Record:
         cap = self._capture

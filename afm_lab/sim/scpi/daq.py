@@ -40,6 +40,7 @@ import math
 import re
 
 from afm_lab.config.limits import DAQ_BENCHTOP, SCPI, DaqLimits
+from afm_lab.sim.quantize import quantize_v  # noqa: F401 - re-exported (was defined here)
 from afm_lab.sim.scpi.errors import ScpiError
 from afm_lab.sim.scpi.instrument import Args, ScpiInstrument, format_float
 
@@ -50,15 +51,6 @@ _LIST = re.compile(r"^\(\s*@\s*(.*?)\s*\)$", re.S)
 _NUMBER = re.compile(r"^[0-9]{1,6}$")
 #: Most channels one list may name (a bound on the work a malformed list can cause).
 MAX_LIST_CHANNELS = 64
-
-
-def quantize_v(value_v: float, lo_v: float, hi_v: float, bits: int) -> float:
-    """Nearest code of a ``bits`` converter spanning [lo, hi] (codes 0 .. 2^bits - 1),
-    volts; values outside are clipped to the end codes."""
-    codes = 2**bits - 1
-    step = (hi_v - lo_v) / codes
-    code = min(max(round((value_v - lo_v) / step), 0), codes)
-    return lo_v + code * step
 
 
 def expressions_to_strings(message: bytes) -> bytes:

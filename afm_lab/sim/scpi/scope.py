@@ -31,6 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from afm_lab.config.limits import SCOPE_INFINIIVISION, SCPI
+from afm_lab.sim.quantize import digitize_v
 from afm_lab.sim.scpi.errors import ScpiError
 from afm_lab.sim.scpi.instrument import Args, ScpiInstrument, definite_block, format_float
 from afm_lab.sim.virtual_afm import DRIVE_MONITOR_CHANNEL, PHOTODIODE_CHANNEL
@@ -237,14 +238,8 @@ class InfiniiVisionScope(ScpiInstrument):
     def _volts(self, acq: _Acquired, k: int) -> np.ndarray:
         n = self._points(acq, k)
         volts = np.asarray(acq.capture.volts[: n * k: k], dtype=np.float64)
-        lo = acq.offset_v - acq.range_vpp / 2
-        hi = acq.offset_v + acq.range_vpp / 2
-        volts = np.clip(volts, lo, hi)
-        if self.plant.config.quantize:
-            lsb = acq.range_vpp / 2**self.limits.resolution_bits
-            top = 2**self.limits.resolution_bits - 1
-            volts = lo + np.clip(np.round((volts - lo) / lsb), 0, top) * lsb
-        return volts
+        return digitize_v(volts, acq.offset_v, acq.range_vpp, self.limits.resolution_bits,
+                          self.plant.config.quantize)
 
     def _data(self, a: Args) -> bytes:
         a.count(0)
