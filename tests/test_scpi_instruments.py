@@ -184,6 +184,7 @@ AWG_ERRORS = [
     (b"SOUR1:DATA:ARB:DAC w,#216" + bytes(16) + b",1", -108),
     (b"SOUR1:DATA:ARB:DAC #14abcd,#14abcd", -104),
     (b"SOUR1:DATA:ARB:DAC w,#" + b"0" + bytes(3), -161),  # indefinite block of 3 bytes: odd
+    (b"SOUR1:DATA:ARB w,#16" + bytes(6), -161),  # 6 bytes: not whole float32 values
 ]
 
 

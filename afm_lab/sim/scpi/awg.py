@@ -140,35 +140,31 @@ class Awg33500(ScpiInstrument):
     def _dtype(self, code: str) -> np.dtype:
         return np.dtype((">" if self.byte_order == "NORM" else "<") + code)
 
-    def _data_dac(self, a: Args) -> None:
+    def _data_values(self, a: Args, code: str, what: str, item) -> tuple[str, np.ndarray]:
+        """(name, values) of ``DATA:ARB[:DAC] <name>,<block | list>``: a definite-length
+        block of ``code`` values (byte order from ``FORM:BORD``) or a list read with
+        ``item(a, index)``."""
         if len(a) < 2:
             raise ScpiError(-109, a.header)
         name = a.name(0)
         if a.params[1].kind == "block":
             a.count(2)
             raw = a.block(1)
-            if len(raw) % 2:
-                raise ScpiError(-161, f"{len(raw)} bytes is not a whole number of int16 values")
-            codes = np.frombuffer(raw, dtype=self._dtype("i2")).astype(np.float64)
-        else:
-            codes = np.array([a.integer(i) for i in range(1, len(a))], dtype=np.float64)
-            if codes.size and (codes.min() < -32768 or codes.max() > 32767):
-                raise ScpiError(-222, "DAC codes are -32768 .. 32767")
+            dtype = self._dtype(code)
+            if len(raw) % dtype.itemsize:
+                raise ScpiError(-161, f"{len(raw)} bytes is not a whole number of {what} values")
+            return name, np.frombuffer(raw, dtype=dtype).astype(np.float64)
+        return name, np.array([item(a, i) for i in range(1, len(a))], dtype=np.float64)
+
+    def _data_dac(self, a: Args) -> None:
+        name, codes = self._data_values(a, "i2", "int16", Args.integer)
+        if codes.size and (codes.min() < -32768 or codes.max() > 32767):
+            raise ScpiError(-222, "DAC codes are -32768 .. 32767")
         full = float(SCPI.awg_dac_full_scale)
         self._store(name, np.clip(codes / full, -1.0, 1.0))
 
     def _data_arb(self, a: Args) -> None:
-        if len(a) < 2:
-            raise ScpiError(-109, a.header)
-        name = a.name(0)
-        if a.params[1].kind == "block":
-            a.count(2)
-            raw = a.block(1)
-            if len(raw) % 4:
-                raise ScpiError(-161, f"{len(raw)} bytes is not a whole number of float32 values")
-            values = np.frombuffer(raw, dtype=self._dtype("f4")).astype(np.float64)
-        else:
-            values = np.array([a.number(i) for i in range(1, len(a))], dtype=np.float64)
+        name, values = self._data_values(a, "f4", "float32", Args.number)
         if values.size and not (np.all(np.isfinite(values)) and np.max(np.abs(values)) <= 1.0):
             raise ScpiError(-222, "values are -1 .. +1")
         self._store(name, values)
