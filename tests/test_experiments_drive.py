@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from afm_lab.errors import LimitExceeded
+from afm_lab.errors import InputError, LimitExceeded
 from afm_lab.experiments.drive_control import WAVEFORM_NAMES, DriveControl
 from afm_lab.experiments.tune import Tune, TuneParams
 from afm_lab.instruments.base import GeneratorCapabilities
@@ -58,6 +58,84 @@ def test_drive_refuses_a_peak_above_the_output_limit_before_touching_the_generat
     with pytest.raises(LimitExceeded, match="peak_v"):
         DriveControl(rig).set(294.9e3, 2.0, B=10.0)
     assert not rig.generator.is_running()
+
+
+def test_start_queue_switch_public_api_with_phase_continuous_switching():
+    rig = build_sim_rig()
+    drive = DriveControl(rig)
+    assert drive.playing is None and drive.queued is None and drive.playing_slot is None
+    first, second = drive.design(294.9e3, 0.025), drive.design(295.9e3, 0.0125)
+    assert drive.start(first) == WAVEFORM_NAMES[0]
+    assert drive.playing is first and drive.playing_slot == WAVEFORM_NAMES[0] and drive.restarts == 1
+    assert drive.can_switch_continuously(second)
+    slot = drive.queue(second)
+    assert slot == WAVEFORM_NAMES[1] and drive.queued is second and drive.queued_slot == slot
+    assert not drive.switch_restarts
+    rig.clock.sleep(5 * first.record_s)  # queued only: nothing changes however long we wait
+    assert rig.generator.playing() == WAVEFORM_NAMES[0] and drive.playing is first
+    t0 = rig.clock.now()
+    assert drive.switch() is second
+    assert 0 < rig.clock.now() - t0 <= first.record_s * 1.2  # at the end of the record playing
+    assert rig.generator.playing() == slot and drive.playing is second and drive.queued is None
+    assert drive.switches == 1 and drive.restarts == 1
+    # the next queue goes into the slot that is now idle (the first one)
+    third = drive.design(294.9e3, 0.02)
+    assert drive.queue(third) == WAVEFORM_NAMES[0]
+    drive.stop()
+    assert drive.playing is None and drive.queued is None and not rig.generator.is_running()
+
+
+def test_switch_without_waiting_is_followed_by_the_playing_readout():
+    rig = build_sim_rig()
+    drive = DriveControl(rig)
+    first = drive.design(294.9e3, 0.025)
+    drive.start(first)
+    second = drive.design(295.9e3, 0.025)
+    drive.queue(second)
+    assert drive.switch(wait=False) is second
+    assert drive.playing is first and drive.queued is second  # the record boundary is still ahead
+    rig.clock.sleep(1.5 * first.record_s)
+    assert drive.playing is second and drive.queued is None and drive.playing_slot == WAVEFORM_NAMES[1]
+
+
+def test_queue_without_phase_continuous_switching_waits_and_switch_restarts():
+    rig = build_sim_rig()
+    rig.generator.capabilities = GeneratorCapabilities(phase_continuous_switching=False,
+                                                       notes="benchtop-like test double")
+    drive = DriveControl(rig)
+    first, second = drive.design(294.9e3, 0.025), drive.design(295.9e3, 0.025)
+    drive.start(first)
+    assert not drive.can_switch_continuously(second)
+    assert drive.queue(second) is None  # nothing written: the switch will restart
+    assert drive.switch_restarts and drive.queued is second and drive.queued_slot is None
+    assert drive.playing is first and drive.restarts == 1
+    assert drive.switch() is second
+    assert drive.restarts == 2 and drive.switches == 0 and drive.playing is second and drive.queued is None
+
+
+def test_queue_needing_more_gain_switches_by_restart():
+    rig = build_sim_rig()
+    drive = DriveControl(rig)
+    drive.start(drive.design(294.9e3, 0.025))
+    bigger = drive.design(294.9e3, 0.025, B=10.0)
+    assert drive.queue(bigger) is None and drive.switch_restarts
+    drive.switch()
+    assert drive.restarts == 2 and drive.playing is bigger
+    assert float(rig.generator.gain_v()) >= bigger.peak_v
+
+
+def test_public_api_refuses_misuse_before_touching_the_generator():
+    rig = build_sim_rig()
+    drive = DriveControl(rig)
+    wf = drive.design(294.9e3, 0.025)
+    with pytest.raises(InputError, match="queue"):
+        drive.queue(wf)  # drive off: nothing to queue behind
+    with pytest.raises(InputError, match="switch"):
+        drive.switch()  # nothing queued
+    other = DriveControl(rig, sample_rate_hz=drive.sample_rate_hz / 2).design(294.9e3, 0.025)
+    with pytest.raises(InputError, match="sample_rate_hz"):
+        drive.start(other)
+    assert not rig.generator.is_running() and drive.restarts == 0
 
 
 def test_tune_over_visa_against_serve_sim_finds_the_resonance():

@@ -126,3 +126,44 @@ def test_sweep_plan_and_play(qtbot, panel, session):
     panel.p["step_hz"].set_text("10")  # below the 100 Hz record resolution
     panel.plan_form.revalidate()
     assert panel.p["step_hz"].is_marked() and not panel.plan_button.isEnabled()
+
+
+def test_load_next_without_phase_continuous_switching_waits_for_switch(qtbot, panel, session):
+    """A generator that cannot switch at the record boundary: Load next only queues (the
+    drive keeps playing), Switch restarts the generator with the queued waveform."""
+    from afm_lab.instruments.base import GeneratorCapabilities
+
+    session.rig.generator.capabilities = GeneratorCapabilities(phase_continuous_switching=False,
+                                                               notes="benchtop-like test double")
+    panel.load_next()
+    _wait_idle(qtbot, panel)
+    first = _ptp_v(session)
+    assert panel.control.restarts == 1
+    panel.f["drive_v"].set_text("0.0125")
+    panel.form.revalidate()
+    panel.load_next()
+    _wait_idle(qtbot, panel)
+    assert "Switch restarts the generator" in panel.queued_label.text()
+    assert panel.control.restarts == 1 and _ptp_v(session) == pytest.approx(first, rel=0.02)
+    panel.switch()
+    qtbot.waitUntil(lambda: panel.queued is None and not panel._busy, timeout=5000)
+    assert panel.control.restarts == 2 and panel.control.switches == 0
+    assert "A=0.0125 V" in panel.playing_label.text()
+    assert _ptp_v(session) == pytest.approx(first / 2, rel=0.05)
+
+
+def test_gui_uses_only_public_names_of_other_objects():
+    """No ``obj._private`` access in afm_lab/ui (only ``self._x`` of the GUI's own classes)."""
+    import re
+    from pathlib import Path
+
+    import afm_lab.ui
+
+    pattern = re.compile(r"(?<!\bself)\.\_[a-z]\w*")
+    hits = []
+    for path in Path(afm_lab.ui.__file__).parent.glob("*.py"):
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            code = line.split("#", 1)[0]
+            if pattern.search(code):
+                hits.append(f"{path.name}:{n}: {line.strip()}")
+    assert hits == []

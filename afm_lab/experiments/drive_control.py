@@ -12,6 +12,17 @@ Switching follows the generator's capabilities, never its backend type:
 The generator's gain (peak volts of a full-scale sample) is one setting for every loaded
 waveform, so a record whose own peak is lower is rescaled to the current gain; a record
 that needs more gain than is configured forces a restart.
+
+Public API (procedures use ``set``; the GUI's Drive panel the finer steps):
+
+* ``design(freq_hz, drive_v, B)`` -> ``Waveform`` (checked, nothing loaded);
+* ``set(freq_hz, drive_v, B, sleep)``: design, then queue + switch, or start;
+* ``start(waveform)``: (re)start the generator with a designed ``Waveform``;
+* ``queue(waveform)``: make it the next waveform without changing what plays;
+* ``switch(sleep, wait)``: play the queued waveform (script trigger at the record
+  boundary, or a restart when the generator cannot switch phase-continuously);
+* ``playing`` / ``queued`` (``Waveform`` or None), ``playing_slot`` / ``queued_slot``,
+  ``switch_restarts``, ``can_switch_continuously(waveform)``, ``running``, ``stop()``.
 """
 
 from __future__ import annotations
@@ -22,7 +33,7 @@ import numpy as np
 
 from afm_lab.config.limits import FGEN_5421, LAB
 from afm_lab.drive import burst_script, design_biharmonic
-from afm_lab.errors import InstrumentTimeout
+from afm_lab.errors import InputError, InstrumentTimeout
 from afm_lab.sim.linear import settling_time_norm
 
 WAVEFORM_NAMES = ("drivea", "driveb")
@@ -48,6 +59,8 @@ class DriveControl:
         self.gain_headroom = float(gain_headroom)
         self.current = None  # Waveform playing (or about to play)
         self._slot = None  # name of the waveform slot playing
+        self._queued = None  # Waveform waiting for switch()
+        self._queued_slot = None  # slot it was written to (None: switch() restarts)
         self.restarts = 0
         self.switches = 0
 
@@ -60,6 +73,7 @@ class DriveControl:
 
     @property
     def running(self) -> bool:
+        """True while the generator outputs (False if it cannot say)."""
         try:
             return bool(self.gen.is_running())
         except Exception:  # noqa: BLE001
@@ -75,23 +89,61 @@ class DriveControl:
         generator when the design breaks a limit.
         """
         wf = self.design(freq_hz, drive_v, B)
-        sleep = sleep or self.rig.clock.sleep
-        can_switch = (self.caps.scripting and self.caps.phase_continuous_switching and self.running
-                      and self.current is not None and wf.peak_v <= self._gain_v() * (1 + 1e-12))
-        if can_switch:
-            self._switch(wf, sleep)
+        if self.can_switch_continuously(wf):
+            self.queue(wf)
+            self.switch(sleep)
         else:
-            self._restart(wf)
-        self.current = wf
+            self.start(wf)
         return wf
 
-    def _gain_v(self) -> float:
-        return float(self.gen.gain_v())
+    # -- read-outs ---------------------------------------------------------------------------
+    @property
+    def playing(self):
+        """The ``Waveform`` the generator outputs now, or None when it is off. A queued
+        waveform whose switch has happened (``switch(wait=False)``) counts as playing."""
+        if not self.running:
+            return None
+        self._follow_switch()
+        return self.current
 
-    def _scaled(self, wf, gain_v: float) -> np.ndarray:
-        return np.clip(wf.samples_norm * (wf.gain_v / gain_v), -1.0, 1.0)
+    @property
+    def queued(self):
+        """The ``Waveform`` waiting for ``switch()``, or None."""
+        self._follow_switch()
+        return self._queued
 
-    def _restart(self, wf) -> None:
+    @property
+    def playing_slot(self) -> str | None:
+        """Name of the waveform slot playing (``WAVEFORM_NAMES``), None when off."""
+        return self._slot if self.playing is not None else None
+
+    @property
+    def queued_slot(self) -> str | None:
+        """Slot the queued waveform was written to; None when nothing is queued or when
+        the switch will restart the generator (no phase-continuous switching)."""
+        return self._queued_slot if self.queued is not None else None
+
+    @property
+    def switch_restarts(self) -> bool:
+        """True when ``switch()`` will restart the generator instead of switching at the
+        record boundary (only meaningful while something is queued)."""
+        return self.queued is not None and self._queued_slot is None
+
+    def can_switch_continuously(self, wf) -> bool:
+        """Whether ``wf`` can be queued into the idle slot and switched in at the record
+        boundary: the generator scripts with phase-continuous switching, it is playing a
+        record of this DriveControl, and ``wf``'s peak fits the configured gain."""
+        return bool(self.caps.scripting and self.caps.phase_continuous_switching and self.running
+                    and self.current is not None and wf.peak_v <= self._gain_v() * (1 + 1e-12))
+
+    # -- actions -------------------------------------------------------------------------
+    def start(self, wf) -> str:
+        """(Re)start the generator with the ``Waveform`` ``wf`` (from ``design`` or
+        ``afm_lab.drive``): abort, delete the old waveforms, set the gain (``wf``'s peak
+        times ``gain_headroom``, within the output limit), write the slots, initiate.
+        Anything queued is dropped. Returns the slot playing. The output jumps: expect a
+        transient. Raises InputError if ``wf`` has another sample rate than this control."""
+        self._check_rate(wf)
         gen = self.gen
         try:
             gen.abort()
@@ -112,15 +164,59 @@ class DriveControl:
             gen.write_waveform(WAVEFORM_NAMES[0], samples)
             gen.initiate(None)
         self._slot = WAVEFORM_NAMES[0]
+        self.current = wf
+        self._queued = self._queued_slot = None
         self.restarts += 1
+        return self._slot
 
-    def _switch(self, wf, sleep) -> None:
-        gen = self.gen
-        playing = gen.playing() or self._slot
+    def queue(self, wf) -> str | None:
+        """Make ``wf`` the next waveform without changing what plays.
+
+        When ``can_switch_continuously(wf)``, ``wf`` is written (rescaled to the present
+        gain) into the slot that is not playing and the slot name is returned; ``switch()``
+        then changes over at the end of the current record. Otherwise (benchtop AWG,
+        ``wf`` needs more gain) nothing is written, None is returned and ``switch()`` will
+        restart the generator with it. Queuing again replaces the queued waveform.
+        Raises InputError when the drive is off (use ``start``) or the sample rate differs.
+        """
+        self._check_rate(wf)
+        if self.playing is None:
+            raise InputError("queue", "drive off", "a playing drive to queue behind (start it first)")
+        if not self.can_switch_continuously(wf):
+            self._queued, self._queued_slot = wf, None
+            return None
+        playing = self.gen.playing() or self._slot
         nxt = WAVEFORM_NAMES[1] if playing == WAVEFORM_NAMES[0] else WAVEFORM_NAMES[0]
-        gen.write_waveform(nxt, self._scaled(wf, self._gain_v()))
+        # Overwrite in place: the running script names both slots, so the idle slot cannot
+        # be deleted; writing a waveform that is not playing is allowed.
+        self.gen.write_waveform(nxt, self._scaled(wf, self._gain_v()))
+        self._queued, self._queued_slot = wf, nxt
+        return nxt
+
+    def switch(self, sleep=None, wait: bool = True):
+        """Play the queued waveform; returns it.
+
+        With phase-continuous switching (``capabilities.phase_continuous_switching`` and
+        a slot written by ``queue``) this sends the script trigger: the change happens at
+        the end of the record playing now, with no phase jump. ``wait`` True waits for it
+        with ``sleep(dt_s)`` (default: the rig clock's) and raises InstrumentTimeout if
+        the generator has not switched within three records; ``wait`` False returns at
+        once and ``playing`` follows the generator. Otherwise the generator restarts with
+        the queued waveform (``start``). Raises InputError when nothing is queued.
+        """
+        wf, nxt = self.queued, self._queued_slot
+        if wf is None:
+            raise InputError("switch", None, "a queued waveform (queue one first)")
+        if nxt is None:
+            self.start(wf)
+            return wf
+        gen = self.gen
         gen.send_script_trigger(0)
+        self.switches += 1
+        if not wait:
+            return wf
         # The switch happens at the end of the record playing now: wait for it.
+        sleep = sleep or self.rig.clock.sleep
         record_s = self.current.record_s if self.current is not None else wf.record_s
         waited = 0.0
         step = record_s / 8.0
@@ -129,15 +225,40 @@ class DriveControl:
                 raise InstrumentTimeout(f"generator did not switch to {nxt!r} within {waited:.4g} s")
             sleep(step)
             waited += step
-        self._slot = nxt
-        self.switches += 1
+        self._follow_switch()
+        return wf
+
+    def _follow_switch(self) -> None:
+        """Promote the queued waveform once its slot plays (after the script trigger)."""
+        nxt = self._queued_slot
+        if self._queued is None or nxt is None:
+            return
+        try:
+            now = self.gen.playing()
+        except Exception:  # noqa: BLE001 - asked again on the next read-out
+            return
+        if now == nxt:
+            self.current, self._slot = self._queued, nxt
+            self._queued = self._queued_slot = None
+
+    def _check_rate(self, wf) -> None:
+        if not math.isclose(float(wf.sample_rate_hz), self.sample_rate_hz, rel_tol=1e-12):
+            raise InputError("sample_rate_hz", wf.sample_rate_hz,
+                             f"the DriveControl's {self.sample_rate_hz:g} S/s (make a DriveControl for this rate)")
+
+    def _gain_v(self) -> float:
+        return float(self.gen.gain_v())
+
+    def _scaled(self, wf, gain_v: float) -> np.ndarray:
+        return np.clip(wf.samples_norm * (wf.gain_v / gain_v), -1.0, 1.0)
 
     def stop(self) -> None:
-        """Switch the drive off."""
+        """Switch the drive off (anything queued is dropped)."""
         try:
             self.gen.abort()
         finally:
             self.current = None
+            self._queued = self._queued_slot = None
 
     def settle_s(self, q: float) -> float:
         """Time for the free cantilever to settle after a change (8Q normalized time units

@@ -179,7 +179,7 @@ class AcquisitionPanel(Panel):
         self.export_button = QPushButton("Export text", self)
         self.export_button.clicked.connect(self._export_dialog)
         self.open_button = QPushButton("Open run", self)
-        self.open_button.clicked.connect(self._open_dialog)
+        self.open_button.clicked.connect(self.open_dialog)
         self.file_info = QLabel("no record", self)
         self.file_info.setObjectName("acq_file_info")
         self.file_info.setWordWrap(True)
@@ -342,7 +342,7 @@ class AcquisitionPanel(Panel):
         if rec is not None and rec.n_samples > 0:
             self.set_record(rec, unsaved=True)
         if isinstance(exc, InputError):
-            self.form._mark(exc)  # noqa: SLF001
+            self.form.mark_error(exc)
         self.status_message.emit(f"acquisition failed: {exc}")
 
     @Slot(object)
@@ -412,7 +412,7 @@ class AcquisitionPanel(Panel):
 
     def _on_analysis_failed(self, exc) -> None:
         if isinstance(exc, InputError):
-            self.analysis_form._mark(exc)  # noqa: SLF001
+            self.analysis_form.mark_error(exc)
         self.analysis_info.setText(f"analysis failed: {exc}")
 
     @Slot()
@@ -487,7 +487,7 @@ class AcquisitionPanel(Panel):
             except InputError as exc:
                 self.status_message.emit(str(exc))
 
-    def _open_dialog(self) -> None:
+    def open_dialog(self) -> None:
         path, _ = QFileDialog.getOpenFileName(self, "Open run file", str(self.session.runs_dir), "Run files (*.h5)")
         if path:
             try:

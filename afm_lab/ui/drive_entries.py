@@ -11,7 +11,6 @@ from afm_lab.config.limits import FGEN_5421, LAB
 from afm_lab.drive import design_biharmonic, design_trajectory
 from afm_lab.drive.design import valley_trajectory
 from afm_lab.drive.limits import check_positive
-from afm_lab.experiments.drive_control import WAVEFORM_NAMES
 
 log = logging.getLogger("afm_lab.ui.drive")
 
@@ -67,25 +66,20 @@ def design_from_values(values: dict, limits: dict) -> DriveDesign:
     return DriveDesign(mode, wf, wf.freq_hz / f0, q, gain)
 
 
-def load_next(dc, d: DriveDesign) -> tuple[str, str]:
-    """Write design ``d`` as the next waveform with ``dc`` (a ``DriveControl``), on a
-    worker thread. Returns ("queued", slot) when it waits for the script trigger, or
-    ("started", slot) when the generator was (re)started with it: drive off, burst
-    switching unsupported, or the record needs more gain than is configured."""
-    wf = d.waveform
-    gen = dc.gen
-    can_queue = (dc.caps.scripting and dc.caps.phase_continuous_switching and dc.running
-                 and dc.current is not None and wf.peak_v <= float(gen.gain_v()) * (1 + 1e-12))
-    if not can_queue:
-        dc._restart(wf)  # noqa: SLF001 - DriveControl has no public 'start with this Waveform'
-        dc.current = wf
-        log.info("drive started: %s (%d samples at %g S/s, gain %.4g V)", d.describe(), wf.n_samples,
-                 wf.sample_rate_hz, float(gen.gain_v()))
-        return ("started", dc._slot)  # noqa: SLF001
-    playing = gen.playing() or dc._slot  # noqa: SLF001
-    nxt = WAVEFORM_NAMES[1] if playing == WAVEFORM_NAMES[0] else WAVEFORM_NAMES[0]
-    # Overwrite in place: the running script names both slots, so the slot cannot be
-    # deleted; writing a waveform that is not playing is allowed.
-    gen.write_waveform(nxt, dc._scaled(wf, float(gen.gain_v())))  # noqa: SLF001
-    log.info("queued %s in %s: %s", wf.name, nxt, d.describe())
-    return ("queued", nxt)
+def load_next(dc, d: DriveDesign) -> tuple[str, str | None]:
+    """Make design ``d`` the next waveform with ``dc`` (a ``DriveControl``), on a worker
+    thread. Returns ("started", slot) when the drive was off and the generator started
+    with it, or ("queued", slot) when it waits for Switch: ``slot`` is the idle waveform
+    slot it was written to, or None when Switch will restart the generator (no
+    phase-continuous switching, or the record needs more gain than is configured)."""
+    if dc.playing is None:
+        slot = dc.start(d.waveform)
+        log.info("drive started: %s (%d samples at %g S/s)", d.describe(), d.waveform.n_samples,
+                 d.waveform.sample_rate_hz)
+        return ("started", slot)
+    slot = dc.queue(d.waveform)
+    if slot is None:
+        log.info("queued %s: Switch restarts the generator with it", d.describe())
+    else:
+        log.info("queued %s in %s", d.describe(), slot)
+    return ("queued", slot)

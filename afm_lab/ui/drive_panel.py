@@ -2,10 +2,12 @@
 frequency, peak volts and largest B, plot one period and the predicted free trajectory,
 load it as the next waveform and switch at the record boundary; plan frequency sweeps.
 
-Design and checks come from ``afm_lab.drive``; loading and switching from
+Design and checks come from ``afm_lab.drive``; loading and switching from the public
+``start`` / ``queue`` / ``switch`` / ``playing`` / ``queued`` of
 ``afm_lab.experiments.drive_control.DriveControl`` (two waveform slots in a burst script,
-gain shared by both). Instrument calls run on workers; the panel polls which waveform is
-playing at a few hertz.
+gain shared by both; a restart where the generator cannot switch phase-continuously).
+Instrument calls run on workers; the panel polls at a few hertz whether the drive is
+still on (a procedure's safe state may have switched it off).
 """
 
 from __future__ import annotations
@@ -63,7 +65,6 @@ class DrivePanel(Panel):
         self.control = None  # DriveControl, created with the first load
         self.playing: DriveDesign | None = None
         self.queued: DriveDesign | None = None
-        self._queued_slot: str | None = None
         self.design: DriveDesign | None = None
         self.plan = None
         self._busy = False
@@ -358,31 +359,47 @@ class DrivePanel(Panel):
     def _loaded(self, d: DriveDesign, outcome) -> None:
         kind, slot = outcome
         if kind == "started":
-            self.playing, self.queued, self._queued_slot = d, None, None
+            self.playing, self.queued = d, None
             self.status_message.emit(f"drive on: {d.describe()}")
         else:
-            self.queued, self._queued_slot = d, slot
-            self.status_message.emit(f"queued: {d.describe()} (press Switch)")
+            self.queued = d
+            how = "at the record boundary" if slot is not None else "by restarting the generator"
+            self.status_message.emit(f"queued: {d.describe()} (press Switch: it plays {how})")
         self._refresh_labels()
 
     @Slot()
     def switch(self) -> None:
-        """Send the script trigger: the queued waveform plays from the next record boundary."""
-        if self.queued is None or not self.session.connected or self._busy:
+        """Play the queued waveform: the script trigger switches at the end of the current
+        record (``DriveControl.switch``), or the generator restarts when it cannot switch
+        phase-continuously. The worker waits for the change."""
+        if self.queued is None or self.control is None or not self.session.connected or self._busy:
             return
-        gen = self.session.rig.generator
+        dc = self.control
+        clock = self.session.rig.clock
         self._busy = True
         self._update_buttons()
 
         def work(ctx):
-            gen.send_script_trigger(0)
-            log.info("script trigger 0 sent: switch to %s at the end of the current record", self._queued_slot)
-            return True
+            def sleep(dt_s):
+                ctx.check_cancel()
+                clock.sleep(dt_s)
+
+            restart = dc.switch_restarts
+            wf = dc.switch(sleep=sleep)
+            log.info("switched to %s%s", wf.name, " (generator restarted)" if restart else " at the record boundary")
+            return wf
 
         job = self.session.runner.submit(work, "drive switch")
+        job.succeeded.connect(lambda _wf: self._switched())
         job.failed.connect(self._failed)
         job.done.connect(self._job_done)
-        self.queued_label.setText(f"{self.queued.describe()} - switching at the record boundary...")
+        self.queued_label.setText(f"{self.queued.describe()} - switching...")
+
+    def _switched(self) -> None:
+        self.playing, self.queued = self.queued, None
+        self._refresh_labels()
+        if self.playing is not None:
+            self.status_message.emit(f"now playing: {self.playing.describe()}")
 
     @Slot()
     def drive_off(self) -> None:
@@ -395,14 +412,14 @@ class DrivePanel(Panel):
 
     def _off(self) -> None:
         self.playing = self.queued = None
-        self._queued_slot = None
         self._refresh_labels()
         self.status_message.emit("drive off")
 
     def _failed(self, exc) -> None:
         if isinstance(exc, InputError):
-            self.form._mark(exc)  # noqa: SLF001 - same marking as validation
+            self.form.mark_error(exc)  # same marking as validation
         self.status_message.emit(f"drive: {exc}")
+        self._refresh_labels()
 
     def _job_done(self) -> None:
         self._busy = False
@@ -410,34 +427,20 @@ class DrivePanel(Panel):
 
     @Slot()
     def _poll_generator(self) -> None:
-        """Follow the generator: when the queued slot plays, it becomes 'playing'; when
-        something switched the drive off (a procedure's safe state), show it off."""
+        """Follow the generator: when something switched the drive off (a procedure's safe
+        state), show it off."""
         if not self.session.connected or self.control is None or self._busy:
             return
-        if self.playing is not None and not self.control.running:
+        if self.playing is not None and self.control.playing is None:
             self.playing = self.queued = None
-            self._queued_slot = None
             self._refresh_labels()
-            return
-        if self.queued is not None and self._queued_slot is not None:
-            try:
-                now = self.session.rig.generator.playing()
-            except Exception:  # noqa: BLE001 - shown on the next successful poll
-                return
-            if now == self._queued_slot:
-                self.playing, self.queued = self.queued, None
-                self.control.current = self.playing.waveform
-                self.control._slot = self._queued_slot  # noqa: SLF001
-                self._queued_slot = None
-                self._refresh_labels()
-                self.status_message.emit(f"now playing: {self.playing.describe()}")
 
     @Slot(object, str)
     def _on_drive_set_elsewhere(self, dc, source: str) -> None:
         """A procedure played its own drive: follow its DriveControl (slots, gain)."""
         self.control = dc
-        self.queued, self._queued_slot = None, None
-        wf = dc.current if dc.running else None
+        self.queued = None
+        wf = dc.playing
         if wf is None:
             self.playing = None
         else:
@@ -463,7 +466,10 @@ class DrivePanel(Panel):
 
     def _refresh_labels(self) -> None:
         self.playing_label.setText(self.playing.describe() if self.playing else "off")
-        self.queued_label.setText(self.queued.describe() if self.queued else "none")
+        queued = self.queued.describe() if self.queued else "none"
+        if self.queued is not None and self.control is not None and self.control.switch_restarts:
+            queued += " (Switch restarts the generator)"
+        self.queued_label.setText(queued)
         self._update_buttons()
 
     def _on_rig_changed(self) -> None:

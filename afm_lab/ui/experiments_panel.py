@@ -464,7 +464,7 @@ class ExperimentsPanel(Panel):
 
     def _failed(self, exc) -> None:
         if isinstance(exc, InputError):
-            self.validators[self.key]._mark(exc)  # noqa: SLF001
+            self.validators[self.key].mark_error(exc)
         self.run_label.setText(f"failed: {exc}")
         self.status_message.emit(f"experiment failed: {exc}")
 

@@ -202,7 +202,7 @@ class ValidatedForm(QObject):
             self.error = None
         except InputError as err:
             self.error = err
-            self._mark(err)
+            self.mark_error(err)
         self._apply_buttons()
         if self.error is None:
             self.validated.emit(self.result)
@@ -210,7 +210,9 @@ class ValidatedForm(QObject):
             self.invalidated.emit(self.error)
         return self.result
 
-    def _mark(self, err: InputError) -> None:
+    def mark_error(self, err: InputError) -> None:
+        """Mark the field ``err.field`` names with ``err.limit`` (and the form-level line);
+        for errors that arrive later, e.g. from a worker that ran the module."""
         target = self.field_for(str(err.field))
         text = str(err.limit) + (f" ({err.detail})" if err.detail else "")
         if target is not None:

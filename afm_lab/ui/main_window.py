@@ -143,7 +143,7 @@ class MainWindow(QMainWindow):
             open_run = QAction("&Open run file...", self)
             open_run.setShortcut(QKeySequence.Open)
             open_run.triggered.connect(lambda: (self.show_panel("acquisition"),
-                                                self.panels["acquisition"]._open_dialog()))  # noqa: SLF001
+                                                self.panels["acquisition"].open_dialog()))
             file_menu.addAction(open_run)
         shot = QAction("Save window &screenshot...", self)
         shot.triggered.connect(self._screenshot_dialog)

@@ -444,7 +444,7 @@ class StudiesPanel(Panel):
     @Slot(object)
     def _on_failed(self, exc) -> None:
         if isinstance(exc, InputError):
-            self.form._mark(exc)
+            self.form.mark_error(exc)
         self.status_message.emit(f"study failed: {exc}")
 
     @Slot()

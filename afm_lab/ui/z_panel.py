@@ -309,7 +309,7 @@ class ZPanel(Panel):
             loop = ZLoop(rig, ctl, initial_output_v=z_start)
             loop.start(enabled=True)
         except InputError as exc:
-            self.form._mark(exc)  # noqa: SLF001
+            self.form.mark_error(exc)
             self.status_message.emit(f"Z loop: {exc}")
             return
         log.info("Z loop started: %s, from %.5g V", ctl.settings(), z_start)
@@ -326,7 +326,7 @@ class ZPanel(Panel):
             loop.controller.set_filter_tau_s(self.f["filter_tau_s"].value())
             loop.controller.set_reference_v(self.f["reference_v"].value())
         except InputError as exc:
-            self.form._mark(exc)  # noqa: SLF001
+            self.form.mark_error(exc)
             return
         log.info("Z loop: filter tau %.4g s, reference %.4g V", loop.controller.filter_tau_s,
                  loop.controller.reference_v)
