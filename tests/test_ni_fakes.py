@@ -3,6 +3,8 @@ would fail here too), and such driver refusals reach the caller as InstrumentErr
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -58,7 +60,8 @@ def test_fake_fgen_rules():
 
 def test_driver_refusal_the_backend_did_not_foresee_is_an_instrument_error():
     gen = NiFgen("PXI1Slot2", driver_module=fake_nifgen, clock=VirtualClock())
-    gen._quantum = 1  # pretend the card reported a quantum of 1: the fake still refuses
+    # pretend the card reported a quantum of 1: the fake still refuses
+    gen._rules = dataclasses.replace(gen._rules, quantum_samples=1)
     with pytest.raises(InstrumentError, match="NI-FGEN write waveform 'A' failed: .*quantum"):
         gen.write_waveform("A", np.zeros(66))
     gen.close()

@@ -28,12 +28,13 @@ import numpy as np
 
 from afm_lab.clock import WallClock
 from afm_lab.config.limits import FGEN_5421
-from afm_lab.errors import InputError, InstrumentError, LimitExceeded, NotConnected
+from afm_lab.errors import InstrumentError, LimitExceeded, NotConnected
 from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Script, parse_scripts, waveform_names
 from afm_lab.instruments.base import GeneratorCapabilities
 from afm_lab.instruments.ni_common import NIFGEN, driver_errors, load_driver
 from afm_lab.instruments.ni_common import runtime_present as _runtime_present
 from afm_lab.instruments.ni_fgen_playback import PlaybackLog, finished_at, playing_at
+from afm_lab.instruments.waveform_rules import WaveformRules
 
 
 def runtime_present() -> bool:
@@ -79,9 +80,11 @@ class NiFgen:
             n_triggers = min(int(s.script_triggers_count), SCRIPT_TRIGGER_COUNT)
             for i in range(n_triggers):
                 s.script_triggers[i].script_trigger_type = drv.ScriptTriggerType.SOFTWARE_EDGE
-            self._memory_bytes = int(s.memory_size)
-            self._quantum = int(s.waveform_quantum)
-            self._min_samples = int(s.min_waveform_size)
+            # the waveform rules with the card's own numbers; NI-FGEN names are compared
+            # as written and the driver counts the waveforms
+            self._rules = WaveformRules(
+                quantum_samples=int(s.waveform_quantum), min_samples=int(s.min_waveform_size),
+                memory_samples=int(s.memory_size) // FGEN_5421.bytes_per_sample, fold_case=False)
             max_waveforms = int(s.max_num_waveforms)
             self._sample_rate_hz = float(s.arb_sample_rate)
             self._gain_v = float(s.arb_gain)
@@ -116,17 +119,17 @@ class NiFgen:
     def memory_samples(self) -> int:
         """Onboard memory in samples, from the card's ``memory_size`` (bytes)."""
         self._open()
-        return self._memory_bytes // FGEN_5421.bytes_per_sample
+        return self._rules.memory_samples
 
     def waveform_quantum_samples(self) -> int:
         """Waveform lengths must be a multiple of this (the card's ``waveform_quantum``)."""
         self._open()
-        return self._quantum
+        return self._rules.quantum_samples
 
     def min_waveform_samples(self) -> int:
         """Shortest waveform the card accepts (``min_waveform_size``)."""
         self._open()
-        return self._min_samples
+        return self._rules.min_samples
 
     def output_limit_v(self) -> float:
         """Largest allowed peak output, volts (the experiment's limit)."""
@@ -162,22 +165,8 @@ class NiFgen:
 
     # ------------------------------------------------------------------ waveforms
     def _check_samples(self, name: str, samples_norm) -> np.ndarray:
-        if not isinstance(name, str) or not name.isidentifier():
-            raise LimitExceeded("name", name, "an identifier (letters, digits, _)")
-        data = np.ascontiguousarray(samples_norm, dtype=np.float64)
-        if data.ndim != 1:
-            raise InputError("samples_norm", data.shape, "a 1-D array")
-        n = data.shape[0]
-        if n < self._min_samples:
-            raise LimitExceeded("samples", n, f">= {self._min_samples} samples")
-        if n % self._quantum:
-            raise LimitExceeded("samples", n, f"a multiple of {self._quantum} samples")
-        if not np.all(np.isfinite(data)):
-            raise LimitExceeded("samples_norm", "non-finite", "finite values in [-1, 1]")
-        peak = float(np.max(np.abs(data)))
-        if peak > 1.0:
-            raise LimitExceeded("samples_norm", peak, "|x| <= 1 (normalized)")
-        return data
+        """The checked samples (``waveform_rules``, with the card's quantum and minimum)."""
+        return self._rules.check_waveform(name, samples_norm)
 
     def write_waveform(self, name: str, samples_norm: np.ndarray) -> None:
         """Store a named waveform (normalized samples). Raises LimitExceeded for |x| > 1,
@@ -187,16 +176,13 @@ class NiFgen:
         data = self._check_samples(name, samples_norm)
         n = data.shape[0]
         old = self._lengths.get(name)
-        if self.is_running() and name == self.playing():
-            raise LimitExceeded("name", name, "not the waveform being output now",
-                                "write the other buffer, trigger, then rewrite this one")
+        if self.is_running():
+            self._rules.check_not_playing(name, self.playing())
         if old is not None and old != n:
             self._require_idle(f"resizing waveform {name!r} ({old} -> {n} samples)")
         if old is None or old != n:
             used = sum(v for k, v in self._lengths.items() if k != name)
-            total = self.memory_samples()
-            if used + n > total:
-                raise LimitExceeded("samples", n, f"<= {total - used} free of {total} samples of memory")
+            self._rules.check_room(name, n, used, self._lengths)
         with self._call(f"write waveform {name!r}"):
             if old == n:
                 s.channels[self._channel].set_next_write_position(name, self._drv.RelativeTo.START, 0)

@@ -22,6 +22,7 @@ from afm_lab.config.limits import FGEN_5421, FgenLimits
 from afm_lab.errors import LimitExceeded, NotConnected
 from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Script, parse_scripts, waveform_names
 from afm_lab.instruments.base import GeneratorCapabilities
+from afm_lab.instruments.waveform_rules import WaveformRules
 from afm_lab.sim.fgen_player import FgenPlayer
 
 #: Waveforms the simulated card stores at once.
@@ -54,7 +55,8 @@ class SimFgen:
         self.plant = plant
         self.resource = resource
         self._limits = limits
-        self._memory = int(memory_samples if memory_samples is not None else limits.memory_samples)
+        self._rules = WaveformRules.from_limits(limits, memory_samples, max_waveforms=MAX_WAVEFORMS)
+        self._memory = self._rules.memory_samples
         self._fs = limits.max_sample_rate_hz
         self._gain_v = 1.0
         self._waveforms = _WaveTable()  # lower-case name -> samples
@@ -115,31 +117,16 @@ class SimFgen:
     def write_waveform(self, name: str, samples_norm) -> None:
         """Store a named waveform (normalized samples)."""
         self._check_open()
-        if not (isinstance(name, str) and name.isidentifier()):
-            raise LimitExceeded("name", name, "a waveform name is an identifier")
-        data = np.array(samples_norm, dtype=np.float64).ravel()
-        n = data.size
-        q, n_min = self._limits.waveform_quantum_samples, self._limits.min_waveform_samples
-        if n < n_min:
-            raise LimitExceeded("samples", n, f">= {n_min} samples")
-        if n % q:
-            raise LimitExceeded("samples", n, f"a multiple of {q} samples")
-        if not np.all(np.isfinite(data)) or np.max(np.abs(data)) > 1.0:
-            bad = float(np.nanmax(np.abs(np.where(np.isfinite(data), data, np.inf))))
-            raise LimitExceeded("samples_norm", bad, "every sample in [-1, 1] (normalized data)")
-        key = name.lower()
+        rules = self._rules
+        data = rules.check_waveform(name, samples_norm)
+        key = rules.key(name)
         used = self.memory_used_samples() - (len(self._waveforms[key]) if key in self._waveforms else 0)
-        if used + n > self._memory:
-            raise LimitExceeded("samples", n, f"memory: {self._memory - used} samples free "
-                                f"of {self._memory}")
-        if key not in self._waveforms and len(self._waveforms) >= MAX_WAVEFORMS:
-            raise LimitExceeded("waveforms", len(self._waveforms) + 1, f"<= {MAX_WAVEFORMS} stored")
+        rules.check_room(name, data.shape[0], used, self._waveforms)
         data.setflags(write=False)
         self.plant.sync()  # the bulk outside the lock below (hands over between record chunks)
         with self.plant.lock:
             self.plant.sync()  # under the lock: the player cannot move on meanwhile
-            if key == (self.playing() or "").lower():
-                raise LimitExceeded("name", name, "cannot overwrite the waveform being generated")
+            rules.check_not_playing(name, self.playing())
             dict.__setitem__(self._waveforms, key, data)
             self._names[key] = name
 

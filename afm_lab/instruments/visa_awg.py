@@ -36,6 +36,7 @@ from afm_lab.errors import LimitExceeded, NotConnected
 from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Generate, Repeat, Script, parse_scripts
 from afm_lab.instruments.base import GeneratorCapabilities
 from afm_lab.instruments.visa_common import ScpiSession, visa_runtime_present
+from afm_lab.instruments.waveform_rules import WaveformRules
 from afm_lab.sim.scpi.awg import MIN_SAMPLE_RATE_HZ, valid_waveform_name
 
 DEFAULT_RESOURCE = f"TCPIP::127.0.0.1::{SCPI.awg_port}::SOCKET"
@@ -86,6 +87,9 @@ class VisaAwg:
                  resource_manager=None, reset: bool = True, limits: FgenLimits = AWG_33500B, log=None) -> None:
         self.resource = resource
         self._limits = limits
+        self._rules = WaveformRules.from_limits(
+            limits, max_waveforms=SCPI.awg_max_waveforms, name_ok=valid_waveform_name,
+            name_rule=f"a letter, then letters, digits or _; at most {SCPI.awg_name_max_chars} characters")
         self._io = ScpiSession(resource, visa_library, timeout_s, resource_manager, log)
         try:
             self.idn = self._io.query("*IDN?")
@@ -158,28 +162,15 @@ class VisaAwg:
     def write_waveform(self, name: str, samples_norm) -> None:
         """Store a named waveform as int16 DAC codes (``DATA:ARB:DAC``, binary block)."""
         self._check_open()
-        if not (isinstance(name, str) and valid_waveform_name(name)):
-            raise LimitExceeded("name", name, f"a letter, then letters, digits or _; at most "
-                                f"{SCPI.awg_name_max_chars} characters")
-        data = np.asarray(samples_norm, dtype=np.float64).ravel()
-        n = data.size
-        if n < self._limits.min_waveform_samples:
-            raise LimitExceeded("samples", n, f">= {self._limits.min_waveform_samples} samples")
-        if n % self._limits.waveform_quantum_samples:
-            raise LimitExceeded("samples", n, f"a multiple of {self._limits.waveform_quantum_samples} samples")
-        if not np.all(np.isfinite(data)) or np.max(np.abs(data)) > 1.0:
-            bad = float(np.nanmax(np.abs(np.where(np.isfinite(data), data, np.inf))))
-            raise LimitExceeded("samples_norm", bad, "every sample in [-1, 1] (normalized data)")
-        key = name.lower()
-        mem = self._limits.memory_samples
+        rules = self._rules
+        data = rules.check_waveform(name, samples_norm)
+        n = data.shape[0]
+        key = rules.key(name)
+        mem = rules.memory_samples
         kept = sum(len(c) for k, (_, c) in self._waves.items() if k != key)
-        if kept + n > mem:
-            raise LimitExceeded("samples", n, f"memory: {mem - kept} samples free of {mem}")
-        if key not in self._waves and len(self._waves) >= SCPI.awg_max_waveforms:
-            raise LimitExceeded("waveforms", len(self._waves) + 1, f"<= {SCPI.awg_max_waveforms} stored")
+        rules.check_room(name, n, kept, self._waves)
         playing = self.playing()
-        if key == (playing or "").lower():
-            raise LimitExceeded("name", name, "cannot overwrite the waveform being generated")
+        rules.check_not_playing(name, playing)
         if kept + self._stale_samples + n > mem:
             # Deleted waveforms stay in the instrument's memory until a clear.
             if playing is not None:

@@ -1,0 +1,99 @@
+"""The waveform rules every generator backend checks before it stores a waveform.
+
+One set of checks for the PXI-5421 (``ni_fgen``), the simulated 5421 (``sim_fgen``) and
+the benchtop AWG (``visa_awg``), parameterized by the instrument's numbers
+(``WaveformRules``): a valid name, a 1-D array of finite normalized samples with |x| <= 1,
+a length that is a multiple of the waveform quantum and at least the minimum, room in
+the waveform memory (and in the waveform count where the backend counts), and never
+overwriting the waveform being generated. Each check raises ``LimitExceeded`` (an
+``InputError`` for a sample array that is not 1-D) naming the field, the value and the
+limit, before anything reaches the instrument.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from afm_lab.config.limits import FgenLimits
+from afm_lab.errors import InputError, LimitExceeded
+
+#: The NI-FGEN / simulated-card name rule.
+IDENTIFIER_RULE = "an identifier (letters, digits, _)"
+
+
+@dataclass(frozen=True)
+class WaveformRules:
+    """Limits one generator imposes on its waveforms.
+
+    ``quantum_samples``/``min_samples``/``memory_samples``: length rules and memory (in
+    samples); ``max_waveforms``: how many may be stored (None: not counted here);
+    ``name_ok``/``name_rule``: the name test and its wording; ``fold_case``: names are
+    case-insensitive on the instrument (then ``key`` lower-cases them)."""
+
+    quantum_samples: int
+    min_samples: int
+    memory_samples: int
+    max_waveforms: int | None = None
+    name_ok: Callable[[str], bool] = str.isidentifier
+    name_rule: str = IDENTIFIER_RULE
+    fold_case: bool = True
+
+    @classmethod
+    def from_limits(cls, limits: FgenLimits, memory_samples: int | None = None, **kwargs) -> "WaveformRules":
+        """Rules from an ``FgenLimits`` (``memory_samples`` overrides its memory)."""
+        memory = limits.memory_samples if memory_samples is None else int(memory_samples)
+        return cls(limits.waveform_quantum_samples, limits.min_waveform_samples, memory, **kwargs)
+
+    def key(self, name: str) -> str:
+        """The name as the instrument compares it."""
+        return name.lower() if self.fold_case else name
+
+    def check_name(self, name) -> None:
+        """LimitExceeded("name") unless ``name`` is a string the instrument accepts."""
+        if not (isinstance(name, str) and self.name_ok(name)):
+            raise LimitExceeded("name", name, self.name_rule)
+
+    def check_samples(self, samples_norm) -> np.ndarray:
+        """The samples as a new float64 1-D array. InputError("samples_norm") if not 1-D;
+        LimitExceeded("samples") for a length below the minimum or off the quantum,
+        LimitExceeded("samples_norm") for a value not finite or with |x| > 1."""
+        data = np.array(samples_norm, dtype=np.float64)
+        if data.ndim != 1:
+            raise InputError("samples_norm", data.shape, "a 1-D array")
+        n = data.shape[0]
+        if n < self.min_samples:
+            raise LimitExceeded("samples", n, f">= {self.min_samples} samples")
+        if n % self.quantum_samples:
+            raise LimitExceeded("samples", n, f"a multiple of {self.quantum_samples} samples")
+        if not np.all(np.isfinite(data)):
+            raise LimitExceeded("samples_norm", "non-finite", "finite values with |x| <= 1 (normalized)")
+        peak = float(np.max(np.abs(data)))
+        if peak > 1.0:
+            raise LimitExceeded("samples_norm", peak, "|x| <= 1 (normalized)")
+        return data
+
+    def check_waveform(self, name, samples_norm) -> np.ndarray:
+        """``check_name`` then ``check_samples``; the checked samples."""
+        self.check_name(name)
+        return self.check_samples(samples_norm)
+
+    def check_room(self, name: str, n: int, used_by_others: int, stored_keys) -> None:
+        """LimitExceeded("samples") when ``n`` samples do not fit next to the
+        ``used_by_others`` samples the other waveforms take; LimitExceeded("waveforms")
+        when a new name would exceed ``max_waveforms`` (``stored_keys``: the stored keys)."""
+        free = self.memory_samples - used_by_others
+        if n > free:
+            raise LimitExceeded("samples", n, f"memory: {free} samples free of {self.memory_samples}")
+        stored = len(stored_keys)
+        if self.max_waveforms is not None and self.key(name) not in stored_keys and stored >= self.max_waveforms:
+            raise LimitExceeded("waveforms", stored + 1, f"<= {self.max_waveforms} stored")
+
+    def check_not_playing(self, name: str, playing: str | None) -> None:
+        """LimitExceeded("name") when ``name`` is the waveform being generated."""
+        if playing is not None and self.key(name) == self.key(playing):
+            raise LimitExceeded("name", name, "cannot overwrite the waveform being generated "
+                                "(it is being output now)",
+                                "write the other buffer, trigger, then rewrite this one")
