@@ -1,5 +1,6 @@
-"""The shared waveform rules (``instruments.waveform_rules``): the same bad waveform is
-refused with the same field, value and limit by the simulated 5421 and the NI backend."""
+"""The shared instrument rules: ``instruments.waveform_rules`` (the same bad waveform is
+refused with the same field, value and limit by the simulated 5421 and the NI backend)
+and ``instruments.digitizer_rules`` (likewise for the simulated 5122 and NI-SCOPE)."""
 
 from __future__ import annotations
 
@@ -7,12 +8,14 @@ import numpy as np
 import pytest
 
 from afm_lab.clock import VirtualClock
-from afm_lab.config.limits import AWG_33500B, FGEN_5421
+from afm_lab.config.limits import AWG_33500B, FGEN_5421, SCOPE_5122
 from afm_lab.errors import InputError, LimitExceeded
+from afm_lab.instruments.digitizer_rules import check_fetch_window
 from afm_lab.instruments.ni_fgen import NiFgen
+from afm_lab.instruments.ni_scope import NiScope
 from afm_lab.instruments.rig import build_sim_rig
 from afm_lab.instruments.waveform_rules import WaveformRules
-from fakes import fake_nifgen
+from fakes import fake_nifgen, fake_niscope
 
 RULES = WaveformRules.from_limits(FGEN_5421, memory_samples=2000, max_waveforms=2)
 
@@ -73,3 +76,49 @@ def test_sim_and_ni_generators_refuse_alike(samples):
         assert gen.waveform_names() == []
     ni.close()
     assert errors[0] == errors[1]
+
+
+# ---------------------------------------------------------------- digitizer rules
+def _scopes():
+    sim = build_sim_rig().digitizer
+    ni = NiScope("PXI1Slot3", driver_module=fake_niscope, clock=VirtualClock())
+    return sim, ni
+
+
+@pytest.mark.parametrize("call, field", [
+    (lambda s: s.configure_vertical(3.0, 0.0, "0"), "range_vpp"),
+    (lambda s: s.configure_vertical(2.0, 1.5, "0"), "offset_v"),
+    (lambda s: s.configure_vertical(2.0, float("nan"), "0"), "offset_v"),
+    (lambda s: s.configure_vertical(2.0, 0.0, "7"), "channel"),
+    (lambda s: s.configure_horizontal(2e8, 1000), "sample_rate_hz"),
+    (lambda s: s.configure_horizontal(0.0, 1000), "sample_rate_hz"),
+    (lambda s: s.configure_horizontal(1e6, SCOPE_5122.max_record_samples + 1), "record_samples"),
+    (lambda s: s.configure_horizontal(1e6, 10.5), "record_samples"),
+    (lambda s: s.configure_trigger("edge"), "mode"),
+])
+def test_sim_and_ni_digitizers_refuse_alike(call, field):
+    messages = []
+    for scope in _scopes():
+        with pytest.raises(LimitExceeded) as err:
+            call(scope)
+        assert err.value.field == field
+        messages.append(str(err.value))
+        scope.close()
+    assert messages[0] == messages[1]
+
+
+def test_fetch_window_rule():
+    check_fetch_window(0, 10, 10)
+    with pytest.raises(LimitExceeded, match="record length"):
+        check_fetch_window(5, 6, 10)
+    with pytest.raises(LimitExceeded):
+        check_fetch_window(-1, 2, 10)
+    with pytest.raises(InputError):
+        check_fetch_window(0.5, 2, 10)
+    sim, ni = _scopes()
+    for scope in (sim, ni):
+        scope.configure_horizontal(1e6, 100)
+        scope.initiate()
+        with pytest.raises(LimitExceeded, match=r"offset \+ num <= 100 \(record length\)"):
+            scope.fetch(50, 51)
+        scope.close()

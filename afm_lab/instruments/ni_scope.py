@@ -24,6 +24,8 @@ from afm_lab.clock import WallClock
 from afm_lab.config.limits import SCOPE_5122
 from afm_lab.errors import InputError, LimitExceeded, NotConnected
 from afm_lab.instruments.base import AcquisitionStatus, Record, TriggerMode
+from afm_lab.instruments.digitizer_rules import (check_fetch_window, check_horizontal, check_trigger_mode,
+                                                 check_vertical)
 from afm_lab.instruments.ni_common import NISCOPE, driver_errors, load_driver
 from afm_lab.instruments.ni_common import runtime_present as _runtime_present
 
@@ -98,13 +100,8 @@ class NiScope:
         """Range (volts peak-to-peak, one of ``vertical_ranges_vpp``), offset (V), DC
         coupling, on ``channel`` ("0" or "1"); that channel is the one fetched."""
         s = self._open()
-        if channel not in SCOPE_CHANNELS:
-            raise LimitExceeded("channel", channel, f"one of {SCOPE_CHANNELS}")
-        ranges = self.vertical_ranges_vpp()
-        if range_vpp not in ranges:
-            raise LimitExceeded("range_vpp", range_vpp, f"one of {ranges} Vpp")
-        if not np.isfinite(offset_v) or abs(offset_v) > range_vpp / 2:
-            raise LimitExceeded("offset_v", offset_v, f"|offset_v| <= {range_vpp / 2:g} V (half the range)")
+        range_vpp, offset_v, channel = check_vertical(range_vpp, offset_v, channel, self.vertical_ranges_vpp(),
+                                                      SCOPE_CHANNELS)
         self._require_idle("changing the vertical range")
         with self._call("configure vertical"):
             ch = s.channels[channel]
@@ -117,12 +114,7 @@ class NiScope:
     def configure_horizontal(self, sample_rate_hz: float, record_samples: int) -> None:
         """Sample rate (Hz, <= max) and record length (samples, <= memory)."""
         s = self._open()
-        max_fs = self.max_sample_rate_hz()
-        if not np.isfinite(sample_rate_hz) or not 0 < sample_rate_hz <= max_fs:
-            raise LimitExceeded("sample_rate_hz", sample_rate_hz, f"0 < sample_rate_hz <= {max_fs:g}")
-        max_n = self.max_record_samples()
-        if int(record_samples) != record_samples or not 1 <= record_samples <= max_n:
-            raise LimitExceeded("record_samples", record_samples, f"an integer in [1, {max_n}]")
+        check_horizontal(sample_rate_hz, record_samples, self.max_sample_rate_hz(), self.max_record_samples())
         self._require_idle("changing the timing")
         with self._call("configure horizontal timing"):
             s.configure_horizontal_timing(min_sample_rate=float(sample_rate_hz),
@@ -135,8 +127,7 @@ class NiScope:
         """``"immediate"``: the record starts at initiate; ``"software"``: at
         ``send_software_trigger`` (a software reference trigger with no pretrigger samples)."""
         s = self._open()
-        if mode not in ("immediate", "software"):
-            raise LimitExceeded("mode", mode, "'immediate' or 'software'")
+        check_trigger_mode(mode)
         self._require_idle("changing the trigger")
         with self._call("configure trigger"):
             if mode == "immediate":
@@ -185,12 +176,7 @@ class NiScope:
         s = self._open()
         if not self._initiated:
             raise LimitExceeded("fetch", "no record", "initiate() an acquisition first (fetch before initiate)")
-        n_rec = self._record_samples
-        if int(offset_samples) != offset_samples or int(num_samples) != num_samples:
-            raise InputError("offset_samples/num_samples", (offset_samples, num_samples), "integers")
-        if offset_samples < 0 or num_samples < 1 or offset_samples + num_samples > n_rec:
-            raise LimitExceeded("offset_samples + num_samples", offset_samples + num_samples,
-                                f"0 <= offset, num >= 1, offset + num <= {n_rec} (record length)")
+        check_fetch_window(offset_samples, num_samples, self._record_samples)
         if not timeout_s >= 0:
             raise InputError("timeout_s", timeout_s, ">= 0")
         with self._call("fetch"):

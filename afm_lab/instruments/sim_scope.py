@@ -18,13 +18,13 @@ the record, never the DAQ's: see ``afm_lab.sim.virtual_afm``).
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from afm_lab.config.limits import SCOPE_5122, ScopeLimits
 from afm_lab.errors import InstrumentTimeout, LimitExceeded, NotConnected
 from afm_lab.instruments.base import Record
+from afm_lab.instruments.digitizer_rules import (check_fetch_window, check_horizontal, check_trigger_mode,
+                                                 check_vertical)
 from afm_lab.sim.quantize import digitize_v
 from afm_lab.sim.virtual_afm import DRIVE_MONITOR_CHANNEL, PHOTODIODE_CHANNEL
 
@@ -69,29 +69,17 @@ class SimScope:
         """Vertical range (V peak-to-peak, one of the card's ranges), offset and the channel
         to acquire (``"0"`` photodiode, ``"1"`` drive monitor)."""
         self._check_open()
-        if range_vpp not in self._limits.vertical_ranges_vpp:
-            raise LimitExceeded("range_vpp", range_vpp, f"one of {self._limits.vertical_ranges_vpp} V")
-        if not (math.isfinite(offset_v) and abs(offset_v) <= range_vpp / 2):
-            raise LimitExceeded("offset_v", offset_v, f"|offset| <= {range_vpp / 2:g} V")
-        if str(channel) not in CHANNELS:
-            raise LimitExceeded("channel", channel, f"one of {CHANNELS}")
-        self._range_vpp, self._offset_v, self._channel = float(range_vpp), float(offset_v), str(channel)
+        self._range_vpp, self._offset_v, self._channel = check_vertical(
+            range_vpp, offset_v, channel, self._limits.vertical_ranges_vpp, CHANNELS)
 
     def configure_horizontal(self, sample_rate_hz: float, record_samples: int) -> None:
         self._check_open()
-        if not (math.isfinite(sample_rate_hz) and 0 < sample_rate_hz <= self._limits.max_sample_rate_hz):
-            raise LimitExceeded("sample_rate_hz", sample_rate_hz,
-                                f"0 < fs <= {self._limits.max_sample_rate_hz:g} Hz")
-        if not (int(record_samples) == record_samples and 1 <= record_samples <= self._limits.max_record_samples):
-            raise LimitExceeded("record_samples", record_samples,
-                                f"1 <= N <= {self._limits.max_record_samples} (record memory)")
-        self._fs, self._n = float(sample_rate_hz), int(record_samples)
+        self._fs, self._n = check_horizontal(sample_rate_hz, record_samples, self._limits.max_sample_rate_hz,
+                                             self._limits.max_record_samples)
 
     def configure_trigger(self, mode: str = "immediate") -> None:
         self._check_open()
-        if mode not in ("immediate", "software"):
-            raise LimitExceeded("mode", mode, "'immediate' or 'software'")
-        self._trigger = mode
+        self._trigger = check_trigger_mode(mode)
 
     def sample_rate_hz(self) -> float:
         return self._fs
@@ -134,8 +122,7 @@ class SimScope:
         cap = self._capture
         if cap is None:
             raise LimitExceeded("fetch", "no record", "initiate (and trigger) an acquisition first")
-        if not (0 <= offset_samples and num_samples >= 1 and offset_samples + num_samples <= cap.n_samples):
-            raise LimitExceeded("samples", (offset_samples, num_samples), f"inside the record of {cap.n_samples}")
+        check_fetch_window(offset_samples, num_samples, cap.n_samples)
         need = offset_samples + num_samples
         clock = self.plant.clock
         t_ready = cap.sample_time_s(need - 1) + 1e-12

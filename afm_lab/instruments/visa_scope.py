@@ -17,7 +17,6 @@ anything is sent; errors the scope queues (``SYST:ERR?``) raise ``InstrumentErro
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
@@ -25,6 +24,8 @@ import numpy as np
 from afm_lab.config.limits import SCOPE_INFINIIVISION, SCPI, ScopeLimits
 from afm_lab.errors import InstrumentError, InstrumentTimeout, LimitExceeded, NotConnected
 from afm_lab.instruments.base import Record
+from afm_lab.instruments.digitizer_rules import (check_fetch_window, check_horizontal, check_trigger_mode,
+                                                 check_vertical)
 from afm_lab.instruments.visa_common import ScpiSession, visa_runtime_present
 
 DEFAULT_RESOURCE = f"TCPIP::127.0.0.1::{SCPI.scope_port}::SOCKET"
@@ -95,34 +96,22 @@ class VisaScope:
         """Full-scale range (V peak-to-peak, one of ``vertical_ranges_vpp``), centre
         offset (V) and the channel (``"0"`` photodiode, ``"1"`` drive monitor)."""
         self._check_open()
-        if range_vpp not in self._limits.vertical_ranges_vpp:
-            raise LimitExceeded("range_vpp", range_vpp, f"one of {self._limits.vertical_ranges_vpp} V")
-        if not (math.isfinite(offset_v) and abs(offset_v) <= range_vpp / 2):
-            raise LimitExceeded("offset_v", offset_v, f"|offset| <= {range_vpp / 2:g} V")
-        if str(channel) not in CHANNELS:
-            raise LimitExceeded("channel", channel, f"one of {tuple(CHANNELS)}")
-        self._range_vpp, self._offset_v, self._channel = float(range_vpp), float(offset_v), str(channel)
+        self._range_vpp, self._offset_v, self._channel = check_vertical(
+            range_vpp, offset_v, channel, self._limits.vertical_ranges_vpp, CHANNELS)
         self._send_vertical()
         self._io.check("configure_vertical")
 
     def configure_horizontal(self, sample_rate_hz: float, record_samples: int) -> None:
         """Sample rate (Sa/s) and record length (samples)."""
         self._check_open()
-        if not (math.isfinite(sample_rate_hz) and 0 < sample_rate_hz <= self._limits.max_sample_rate_hz):
-            raise LimitExceeded("sample_rate_hz", sample_rate_hz,
-                                f"0 < fs <= {self._limits.max_sample_rate_hz:g} Hz")
-        if not (int(record_samples) == record_samples and 1 <= record_samples <= self._limits.max_record_samples):
-            raise LimitExceeded("record_samples", record_samples,
-                                f"1 <= N <= {self._limits.max_record_samples} (record memory)")
-        self._fs, self._n = float(sample_rate_hz), int(record_samples)
+        self._fs, self._n = check_horizontal(sample_rate_hz, record_samples, self._limits.max_sample_rate_hz,
+                                             self._limits.max_record_samples)
         self._send_horizontal()
         self._io.check("configure_horizontal")
 
     def configure_trigger(self, mode: str = "immediate") -> None:
         self._check_open()
-        if mode not in ("immediate", "software"):
-            raise LimitExceeded("mode", mode, "'immediate' or 'software'")
-        self._trigger = mode
+        self._trigger = check_trigger_mode(mode)
 
     def sample_rate_hz(self) -> float:
         return self._fs
@@ -181,8 +170,7 @@ class VisaScope:
         self._check_open()
         if self._started_at is None:
             raise LimitExceeded("fetch", "no record", "initiate (and trigger) an acquisition first")
-        if not (0 <= offset_samples and num_samples >= 1 and offset_samples + num_samples <= self._n):
-            raise LimitExceeded("samples", (offset_samples, num_samples), f"inside the record of {self._n}")
+        check_fetch_window(offset_samples, num_samples, self._n)
         if self._record is None:
             self._record = self._fetch_record(timeout_s)
         volts = self._record[0]
