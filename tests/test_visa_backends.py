@@ -19,6 +19,7 @@ from afm_lab.experiments.drive_control import DriveControl
 from afm_lab.instruments.base import Digitizer, WaveformGenerator
 from afm_lab.instruments.rig import build_rig
 from afm_lab.instruments.visa_awg import VisaAwg
+from afm_lab.instruments.visa_common import ScpiBackend
 from afm_lab.instruments.visa_scope import VisaScope
 from afm_lab.sim.linear import transfer_norm
 from afm_lab.sim.scpi.server import SimInstrumentServers
@@ -298,6 +299,12 @@ def test_closed_backends_raise_not_connected_and_switch_the_output_off(servers, 
                  lambda: scope.initiate(), lambda: scope.fetch(0, 1)):
         with pytest.raises(NotConnected):
             call()
+    # the life cycle is visa_common.ScpiBackend's (the DAQ's too)
+    assert isinstance(awg, ScpiBackend) and isinstance(scope, ScpiBackend)
+    with pytest.raises(NotConnected, match="generator .* is closed"):
+        awg.errors()
+    with pytest.raises(NotConnected, match="digitizer .* is closed"):
+        scope.errors()
 
 
 def test_default_visa_library_and_a_missing_one(servers):

@@ -32,10 +32,10 @@ import math
 import numpy as np
 
 from afm_lab.config.limits import AWG_33500B, SCPI, FgenLimits
-from afm_lab.errors import LimitExceeded, NotConnected
+from afm_lab.errors import LimitExceeded
 from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Generate, Repeat, Script, parse_scripts
 from afm_lab.instruments.base import GeneratorCapabilities
-from afm_lab.instruments.visa_common import ScpiSession, visa_runtime_present
+from afm_lab.instruments.visa_common import ScpiBackend, visa_runtime_present
 from afm_lab.instruments.waveform_rules import WaveformRules
 from afm_lab.sim.scpi.awg import MIN_SAMPLE_RATE_HZ, valid_waveform_name
 
@@ -67,11 +67,12 @@ def burst_sequence(script: Script) -> tuple[list[str], int | None]:
     return names, (triggers.pop() if triggers else None)
 
 
-class VisaAwg:
+class VisaAwg(ScpiBackend):
     """33500B-style AWG, channel 1. ``visa_library`` "" = pyvisa's default (falls back to
     pyvisa-py), "@py" = pyvisa-py; ``reset`` sends ``*RST;*CLS`` and clears the
     instrument's volatile waveforms on open; ``log(text)`` sees the SCPI traffic."""
 
+    kind = "generator"
     capabilities = GeneratorCapabilities(
         scripting=False,
         phase_continuous_switching=False,
@@ -85,23 +86,18 @@ class VisaAwg:
 
     def __init__(self, resource: str = DEFAULT_RESOURCE, visa_library: str = "", timeout_s: float = 5.0,
                  resource_manager=None, reset: bool = True, limits: FgenLimits = AWG_33500B, log=None) -> None:
-        self.resource = resource
         self._limits = limits
         self._rules = WaveformRules.from_limits(
             limits, max_waveforms=SCPI.awg_max_waveforms, name_ok=valid_waveform_name,
             name_rule=f"a letter, then letters, digits or _; at most {SCPI.awg_name_max_chars} characters")
-        self._io = ScpiSession(resource, visa_library, timeout_s, resource_manager, log)
-        try:
-            self.idn = self._io.query("*IDN?")
+
+        def setup() -> None:
             if reset:
-                self._io.write("*RST;*CLS")
                 self._io.write("FORM:BORD NORM;:SOUR1:DATA:VOL:CLE")
-            self._io.check("open")
             self._fs = float(self._io.query("SOUR1:FUNC:ARB:SRAT?"))
             self._gain_v = float(self._io.query("SOUR1:VOLT?")) / 2.0
-        except BaseException:
-            self._io.close()
-            raise
+
+        super().__init__(resource, visa_library, timeout_s, resource_manager, reset, log, setup=setup)
         self._waves: dict[str, tuple[str, np.ndarray]] = {}  # lower name -> (name, int16 codes)
         self._order: list[str] = []  # lower names, oldest written first
         self._stale_samples = 0  # deleted here, still in the instrument's memory
@@ -129,10 +125,6 @@ class VisaAwg:
     def memory_used_samples(self) -> int:
         """Samples of instrument memory taken (kept waveforms + deleted, not yet freed)."""
         return sum(len(c) for _, c in self._waves.values()) + self._stale_samples
-
-    def _check_open(self) -> None:
-        if not self._io.is_open:
-            raise NotConnected(f"generator {self.resource!r} is closed")
 
     # ------------------------------------------------------------------ configuration
     def configure(self, sample_rate_hz: float, gain_v: float) -> None:
@@ -299,11 +291,6 @@ class VisaAwg:
         self._check_open()
         return self._io.query("OUTP1?").strip() in ("1", "ON")
 
-    def errors(self) -> list[str]:
-        """Drain the instrument's error queue (``SYST:ERR?`` entries)."""
-        self._check_open()
-        return self._io.errors()
-
     def close(self) -> None:
         """Switch the output off and close the session (idempotent)."""
         if not self._io.is_open:
@@ -313,4 +300,4 @@ class VisaAwg:
         except Exception:  # noqa: BLE001 - closing must not fail on a dead link
             pass
         finally:
-            self._io.close()
+            super().close()

@@ -22,11 +22,11 @@ import time
 import numpy as np
 
 from afm_lab.config.limits import SCOPE_INFINIIVISION, SCPI, ScopeLimits
-from afm_lab.errors import InstrumentError, InstrumentTimeout, LimitExceeded, NotConnected
+from afm_lab.errors import InstrumentError, InstrumentTimeout, LimitExceeded
 from afm_lab.instruments.base import Record
 from afm_lab.instruments.digitizer_rules import (check_fetch_window, check_horizontal, check_trigger_mode,
                                                  check_vertical)
-from afm_lab.instruments.visa_common import ScpiSession, visa_runtime_present
+from afm_lab.instruments.visa_common import ScpiBackend, visa_runtime_present
 
 DEFAULT_RESOURCE = f"TCPIP::127.0.0.1::{SCPI.scope_port}::SOCKET"
 runtime_present = visa_runtime_present  # probed by ``afm-lab instruments list``
@@ -36,17 +36,16 @@ CHANNELS = {"0": 1, "1": 2}
 _TRANSFER_MARGIN_S = 5.0
 
 
-class VisaScope:
+class VisaScope(ScpiBackend):
     """InfiniiVision-style scope. ``visa_library`` "" = pyvisa's default (falls back to
     pyvisa-py), "@py" = pyvisa-py; ``reset`` sends ``*RST;*CLS`` on open."""
+
+    kind = "digitizer"
 
     def __init__(self, resource: str = DEFAULT_RESOURCE, visa_library: str = "", timeout_s: float = 5.0,
                  resource_manager=None, reset: bool = True, limits: ScopeLimits = SCOPE_INFINIIVISION,
                  log=None) -> None:
-        self.resource = resource
         self._limits = limits
-        self._timeout_s = float(timeout_s)
-        self._io = ScpiSession(resource, visa_library, timeout_s, resource_manager, log)
         self._range_vpp = 4.0 if 4.0 in limits.vertical_ranges_vpp else limits.vertical_ranges_vpp[-1]
         self._offset_v = 0.0
         self._channel = "0"
@@ -56,17 +55,12 @@ class VisaScope:
         self._armed = False
         self._started_at: float | None = None  # perf_counter when :DIG was sent
         self._record: tuple[np.ndarray, list[float]] | None = None  # volts, preamble
-        try:
-            self.idn = self._io.query("*IDN?")
-            if reset:
-                self._io.write("*RST;*CLS")
-            self._io.write(":WAV:FORM WORD;:WAV:BYT LSBF")
-            self._send_vertical()
-            self._send_horizontal()
-            self._io.check("open")
-        except BaseException:
-            self._io.close()
-            raise
+        super().__init__(resource, visa_library, timeout_s, resource_manager, reset, log, setup=self._setup)
+
+    def _setup(self) -> None:
+        self._io.write(":WAV:FORM WORD;:WAV:BYT LSBF")
+        self._send_vertical()
+        self._send_horizontal()
 
     # ------------------------------------------------------------------ limits
     def max_sample_rate_hz(self) -> float:
@@ -77,10 +71,6 @@ class VisaScope:
 
     def vertical_ranges_vpp(self) -> tuple[float, ...]:
         return self._limits.vertical_ranges_vpp
-
-    def _check_open(self) -> None:
-        if not self._io.is_open:
-            raise NotConnected(f"digitizer {self.resource!r} is closed")
 
     # ------------------------------------------------------------------ configuration
     def _send_vertical(self) -> None:
@@ -192,12 +182,7 @@ class VisaScope:
         self._started_at = None
         self._record = None
 
-    def errors(self) -> list[str]:
-        """Drain the scope's error queue (``SYST:ERR?`` entries)."""
-        self._check_open()
-        return self._io.errors()
-
     def close(self) -> None:
         """Close the session (idempotent)."""
         self.abort()
-        self._io.close()
+        super().close()
