@@ -59,7 +59,11 @@ def test_acquire_with_progress_save_and_reopen(qtbot, window, tmp_path):
     assert panel.view.freq_hz == pytest.approx(294_900, rel=1e-3)
     assert np.median(panel.view.cycle_amplitude_v) == pytest.approx(1.6, rel=0.1)
     y = panel.cycle_curve.yData  # the data given to the plot (what is drawn is downsampled)
-    np.testing.assert_array_equal(y, panel.view.cycle_amplitude_v)
+    view = panel.view
+    # filter settling is left out of the plot at both ends (about 2/bw: 10 cycles at 20 %)
+    assert view.edge_cycles == int(np.ceil(2.0 * view.freq_hz / view.bandwidth_hz)) == 10
+    np.testing.assert_array_equal(y, view.cycle_amplitude_v[view.edge_cycles:-view.edge_cycles])
+    assert "10 filter-settling cycles" in panel.analysis_info.text()
     assert panel.full_trace.overview.n_samples == rec.n_samples
     # the expanded view shows the selected section only, raw and filtered
     ex = panel.expanded_raw.xData
@@ -149,3 +153,26 @@ def test_closing_during_acquisition_keeps_a_valid_run_file(qtbot, tmp_path):
         assert rec.meta["partial"] is True
     assert not list((tmp_path / "runs").glob(".*.part"))  # no half-written files left
     assert not session.rig.generator.is_running() if session.rig is not None else True
+
+
+def test_display_analysis_is_the_analysis_modules_own():
+    """Frequency estimate, default band and per-cycle amplitudes are analyze_record's: a
+    record with a 20 % amplitude step gives the same numbers both ways."""
+    from afm_lab.analysis.record import analyze_record
+    from afm_lab.instruments.base import Record
+    from afm_lab.ui.acquisition_panel import analyze_for_display
+
+    fs, f = 25e6, 294_900.0
+    t = np.arange(200_000) / fs
+    rng = np.random.default_rng(7)
+    volts = np.where(t < t[-1] / 2, 1.6, 1.3) * np.sin(2 * np.pi * f * t) + 0.01 * rng.standard_normal(t.size)
+    rec = Record(volts, fs)
+    view = analyze_for_display(rec, None, None, True)
+    ref = analyze_record(rec)
+    assert view.freq_source == ref.freq_source == "estimated" and view.freq_hz == ref.freq_hz
+    assert view.bandwidth_hz == pytest.approx(0.2 * view.freq_hz)
+    np.testing.assert_array_equal(view.cycle_amplitude_v, ref.cycles.amplitude_v)
+    shown = view.cycle_amplitude_v[view.shown]
+    assert shown.max() < 1.65 and shown.min() > 1.25  # no filter edge spikes left in the display
+    given = analyze_for_display(rec, 295_000.0, 30e3, False)
+    assert given.freq_source == "given" and given.bandwidth_hz == 30e3 and given.edge_cycles == 0

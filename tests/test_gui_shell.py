@@ -220,3 +220,29 @@ def test_menus_and_reset_layout(qtbot, tmp_path):
     shot = w.save_screenshot(tmp_path / "w.png")
     assert shot.read_bytes()[:4] == b"\x89PNG"
     w.close()
+
+
+def test_session_shutdown_order_is_make_safe_then_close(qtbot):
+    """Workers, panel hooks, then experiments.base.make_safe (Z loop stopped holding Z,
+    drive off, digitizer aborted), then the instruments closed."""
+    from types import SimpleNamespace
+
+    calls = []
+
+    def rec(name, value=None):
+        return lambda *a, **k: (calls.append(name), value)[1]
+
+    rig = SimpleNamespace(generator=SimpleNamespace(abort=rec("generator.abort")),
+                          digitizer=SimpleNamespace(abort=rec("digitizer.abort")),
+                          daq=SimpleNamespace(output_v=rec("daq.output_v", 0.25)), z_channel="ao0",
+                          close=rec("rig.close"), clock=None)
+    session = Session(rig, "sim", "")
+    session.runner.shutdown = rec("workers", True)
+    session.add_shutdown_hook(rec("panel hook"))
+    session.zloop = SimpleNamespace(hold=rec("zloop.hold"), stop=rec("zloop.stop"))
+    done = session.shutdown()
+    assert calls == ["workers", "panel hook", "zloop.hold", "zloop.stop", "daq.output_v", "generator.abort",
+                     "digitizer.abort", "rig.close"]
+    assert done["zloop"] == "stopped, Z held" and done["z_command_v"] == 0.25 and done["drive"] == "off"
+    assert done["instruments"] == "closed" and not session.connected
+    assert session.shutdown() == {}  # once

@@ -19,30 +19,18 @@ from pathlib import Path
 import numpy as np
 import pyqtgraph as pg
 from PySide6.QtCore import Qt, Slot
-from PySide6.QtWidgets import (
-    QCheckBox,
-    QComboBox,
-    QFileDialog,
-    QFormLayout,
-    QGroupBox,
-    QHBoxLayout,
-    QLabel,
-    QLineEdit,
-    QPushButton,
-    QSplitter,
-    QVBoxLayout,
-    QWidget,
-)
+from PySide6.QtWidgets import QCheckBox, QComboBox, QFileDialog, QLabel, QLineEdit, QWidget
 
 from afm_lab import acquisition
-from afm_lab.analysis.amplitude import estimate_frequency, per_cycle_amplitude
-from afm_lab.analysis.filters import DEFAULT_RELATIVE_BANDWIDTH, bandpass
+from afm_lab.analysis.amplitude import drive_frequency, per_cycle_amplitude
+from afm_lab.analysis.filters import bandpass, bandwidth_or_default
 from afm_lab.config.limits import SCOPE_5122
 from afm_lab.errors import InputError
 from afm_lab.instruments.base import Record
 from afm_lab.ui import plots
 from afm_lab.ui.fields import NumberField, ValidatedForm
-from afm_lab.ui.widgets import ColumnScroll, Panel, ProgressBox
+from afm_lab.ui.widgets import (Panel, ProgressBox, column, error_label, form_group, make_button, panel_layout,
+                                vsplit)
 
 log = logging.getLogger("afm_lab.ui.acquisition")
 
@@ -55,9 +43,20 @@ RECORD_NAME = "photodiode"
 DEMO_RECORD_SAMPLES = 250_000
 
 
+#: Cycles of filter settling left out of the per-cycle display at each end of a filtered
+#: record, in band-pass time constants: ``ceil(EDGE_SETTLING_PER_BANDWIDTH * f / bw)``
+#: cycles (about 10 at the default 20 % band). A zero-phase filter rings in from both
+#: ends of the record over roughly 1/bw; measured on the virtual AFM, the amplitude is
+#: within its noise after 2/bw at 2 %, 5 % and 20 % bands.
+EDGE_SETTLING_PER_BANDWIDTH = 2.0
+
+
 @dataclass
 class RecordAnalysisView:
-    """What the plots show besides the raw record: filtered signal and cycle amplitudes."""
+    """What the plots show besides the raw record: filtered signal and cycle amplitudes.
+
+    ``cycle_*`` hold every cycle (saved to the run file); ``edge_cycles`` at each end are
+    filter settling and left out of the plot and the statistics (``shown``)."""
 
     freq_hz: float
     freq_source: str
@@ -65,21 +64,34 @@ class RecordAnalysisView:
     filtered_v: np.ndarray | None
     cycle_time_s: np.ndarray
     cycle_amplitude_v: np.ndarray
+    edge_cycles: int = 0
+
+    @property
+    def shown(self) -> slice:
+        """The cycles the plot and the statistics use (filter settling trimmed)."""
+        return slice(self.edge_cycles, self.cycle_amplitude_v.size - self.edge_cycles)
+
+
+def edge_settling_cycles(freq_hz: float, bandwidth_hz: float, n_cycles: int) -> int:
+    """Cycles of band-pass settling to leave out at each end of a filtered record (see
+    ``EDGE_SETTLING_PER_BANDWIDTH``), at most a quarter of the record's cycles."""
+    edge = int(np.ceil(EDGE_SETTLING_PER_BANDWIDTH * freq_hz / bandwidth_hz))
+    return max(0, min(edge, (n_cycles - 1) // 4))
 
 
 def analyze_for_display(record: Record, freq_hz: float | None, bandwidth_hz: float | None,
                         apply_filter: bool) -> RecordAnalysisView:
-    """Band-pass and per-cycle amplitude of a record, by the analysis module (worker)."""
+    """Band-pass and per-cycle amplitude of a record, by the analysis module (worker):
+    the frequency and default band are ``analysis.amplitude.drive_frequency`` and
+    ``analysis.filters.bandwidth_or_default``, as in ``analysis.record.analyze_record``."""
     volts = np.asarray(record.volts, dtype=float)
     fs = float(record.sample_rate_hz)
-    source = "given"
-    if freq_hz is None:
-        freq_hz = estimate_frequency(volts, fs)
-        source = "estimated"
-    bw = bandwidth_hz if bandwidth_hz is not None else DEFAULT_RELATIVE_BANDWIDTH * freq_hz
+    freq_hz, source = drive_frequency(volts, fs, freq_hz)
+    bw = bandwidth_or_default(freq_hz, bandwidth_hz)
     filtered = bandpass(volts, fs, freq_hz, bw) if apply_filter else None
     cycles = per_cycle_amplitude(filtered if filtered is not None else volts, fs, freq_hz)
-    return RecordAnalysisView(float(freq_hz), source, float(bw), filtered, cycles.time_s, cycles.amplitude_v)
+    edge = edge_settling_cycles(freq_hz, bw, cycles.n_cycles) if apply_filter else 0
+    return RecordAnalysisView(float(freq_hz), source, float(bw), filtered, cycles.time_s, cycles.amplitude_v, edge)
 
 
 def save_record_run(path: Path, record: Record, settings: dict, note: str = "",
@@ -95,7 +107,8 @@ def save_record_run(path: Path, record: Record, settings: dict, note: str = "",
                           units={"time_s": "s", "amplitude_v": "V"})
             run.add_result("analysis", {"freq_hz": view.freq_hz, "freq_source": view.freq_source,
                                         "bandwidth_hz": view.bandwidth_hz, "filtered": view.filtered_v is not None,
-                                        "mean_amplitude_v": float(np.mean(view.cycle_amplitude_v))})
+                                        "mean_amplitude_v": float(np.mean(view.cycle_amplitude_v[view.shown])),
+                                        "edge_cycles_not_in_mean": view.edge_cycles})
     return Path(path)
 
 
@@ -129,24 +142,12 @@ class AcquisitionPanel(Panel):
         self.trigger.addItems(list(acquisition.TRIGGER_MODES))
         self.trigger.setToolTip("immediate, or a software reference trigger (section 3.3.3.3)")
 
-        self.acquire_button = QPushButton("Acquire", self)
-        self.acquire_button.setObjectName("acq_acquire")
-        self.acquire_button.clicked.connect(self.acquire)
+        self.acquire_button = make_button("Acquire", self, self.acquire, "acq_acquire")
         self.progress = ProgressBox(self)
-        self.form_error = QLabel(self)
-        self.form_error.setWordWrap(True)
-        self.form_error.setStyleSheet("color: #c62828;")
-
-        acq_form = QFormLayout()
-        acq_form.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
-        acq_form.addRow("Sample rate", self.f["sample_rate_hz"])
-        acq_form.addRow("Record length", self.f["record_samples"])
-        acq_form.addRow("Vertical range", self.vrange)
-        acq_form.addRow("Trigger", self.trigger)
-        acq_form.addRow(self.acquire_button)
-        acq_form.addRow(self.form_error)
-        acq_box = QGroupBox("Digitizer", self)
-        acq_box.setLayout(acq_form)
+        self.form_error = error_label(self)
+        acq_box = form_group("Digitizer", [
+            ("Sample rate", self.f["sample_rate_hz"]), ("Record length", self.f["record_samples"]),
+            ("Vertical range", self.vrange), ("Trigger", self.trigger), self.acquire_button, self.form_error], self)
 
         # analysis display
         self.a = {
@@ -156,54 +157,25 @@ class AcquisitionPanel(Panel):
         }
         self.show_filtered = QCheckBox("band-pass filtered signal", self)
         self.show_filtered.setChecked(True)
-        self.analyze_button = QPushButton("Analyse again", self)
-        self.analyze_button.clicked.connect(self.analyze)
+        self.analyze_button = make_button("Analyse again", self, self.analyze)
         self.analysis_info = QLabel("", self)
         self.analysis_info.setWordWrap(True)
-        an_form = QFormLayout()
-        an_form.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
-        an_form.addRow("Drive f", self.a["freq_hz"])
-        an_form.addRow("Bandwidth", self.a["bandwidth_hz"])
-        an_form.addRow(self.show_filtered)
-        an_form.addRow(self.analyze_button)
-        an_form.addRow(self.analysis_info)
-        an_box = QGroupBox("Filter and per-cycle amplitude", self)
-        an_box.setLayout(an_form)
+        an_box = form_group("Filter and per-cycle amplitude", [
+            ("Drive f", self.a["freq_hz"]), ("Bandwidth", self.a["bandwidth_hz"]), self.show_filtered,
+            self.analyze_button, self.analysis_info], self)
 
         # files
         self.note = QLineEdit(self)
         self.note.setPlaceholderText("note stored with the run")
-        self.save_button = QPushButton("Save run", self)
-        self.save_button.setObjectName("acq_save")
-        self.save_button.clicked.connect(lambda: self.save())
-        self.export_button = QPushButton("Export text", self)
-        self.export_button.clicked.connect(self._export_dialog)
-        self.open_button = QPushButton("Open run", self)
-        self.open_button.clicked.connect(self.open_dialog)
+        self.save_button = make_button("Save run", self, lambda: self.save(), "acq_save")
+        self.export_button = make_button("Export text", self, self._export_dialog)
+        self.open_button = make_button("Open run", self, self.open_dialog)
         self.file_info = QLabel("no record", self)
         self.file_info.setObjectName("acq_file_info")
         self.file_info.setWordWrap(True)
         self.file_info.setTextInteractionFlags(Qt.TextSelectableByMouse)
-        file_form = QFormLayout()
-        file_form.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
-        file_form.addRow("Note", self.note)
-        row = QHBoxLayout()
-        row.addWidget(self.save_button)
-        row.addWidget(self.export_button)
-        row.addWidget(self.open_button)
-        file_form.addRow(row)
-        file_form.addRow(self.file_info)
-        file_box = QGroupBox("Run file", self)
-        file_box.setLayout(file_form)
-
-        left = QWidget(self)
-        ll = QVBoxLayout(left)
-        ll.setContentsMargins(0, 0, 0, 0)
-        ll.addWidget(acq_box)
-        ll.addWidget(an_box)
-        ll.addWidget(file_box)
-        ll.addStretch(1)
-        scroll = ColumnScroll(left, self)
+        file_box = form_group("Run file", [("Note", self.note), [self.save_button, self.export_button,
+                                                                 self.open_button], self.file_info], self)
 
         # plots
         self.full_plot = plots.make_plot(self, "time since the record start", "photodiode", "s", "V",
@@ -214,29 +186,20 @@ class AcquisitionPanel(Panel):
         self.full_plot.addItem(self.region)
         self.region.hide()
         self.region.sigRegionChanged.connect(self._update_expanded)
-        self.expanded_plot = plots.make_plot(self, "time", "photodiode", "s", "V",
-                                             title="Expanded view of the selected section (Fig. 3.18)")
-        plots.add_legend(self.expanded_plot)
+        # The key is in the title: a legend box would cover the curve (it fills the view).
+        self.expanded_plot = plots.make_plot(self, "time", "photodiode", "s", "V")
+        plots.title_with_key(self.expanded_plot, "Expanded view of the selected section (Fig. 3.18):",
+                             (("raw", 0), ("band-pass filtered", 1)))
         self.expanded_raw = self.expanded_plot.plot(pen=plots.pen(0, 1), name="raw")
         self.expanded_filtered = self.expanded_plot.plot(pen=plots.pen(1, 1.5), name="band-pass filtered")
-        self.cycle_plot = plots.make_plot(self, "time", "amplitude", "s", "V", title="Per-cycle amplitude")
+        self.cycle_plot = plots.make_plot(self, "time", "amplitude", "s", "V",
+                                          title="Per-cycle amplitude (half peak-to-peak of each drive cycle)")
         plots.configure_long_record(self.cycle_plot)
         self.cycle_curve = plots.curve_for_long_record(self.cycle_plot, 2)
 
-        right = QSplitter(Qt.Vertical, self)
-        right.addWidget(self.full_plot)
-        right.addWidget(self.expanded_plot)
-        right.addWidget(self.cycle_plot)
-        self.right_splitter = right
-        self.splitter = QSplitter(Qt.Horizontal, self)
-        self.splitter.addWidget(scroll)
-        self.splitter.addWidget(right)
-        self.splitter.setStretchFactor(1, 1)
-        self.splitter.setSizes([340, 1000])
-        outer = QVBoxLayout(self)
-        outer.setContentsMargins(4, 4, 4, 4)
-        outer.addWidget(self.splitter, 1)
-        outer.addWidget(self.progress)
+        self.right_splitter = vsplit(self, self.full_plot, self.expanded_plot, self.cycle_plot)
+        self.splitter = panel_layout(self, (column(self, acq_box, an_box, file_box),), self.right_splitter,
+                                     [340, 1000], below=(self.progress,))
 
         self.form = ValidatedForm(self.f, self._validate, guarded=[self.acquire_button], form_error=self.form_error,
                                   extra=lambda: {"vertical_range_vpp": self.vrange.currentData(),
@@ -399,12 +362,14 @@ class AcquisitionPanel(Panel):
         if rec is not self.record:
             return  # a newer record arrived meanwhile
         self.view = view
-        self.cycle_curve.setData(view.cycle_time_s, view.cycle_amplitude_v)
+        shown = view.shown
+        self.cycle_curve.setData(view.cycle_time_s[shown], view.cycle_amplitude_v[shown])
         self.cycle_plot.enableAutoRange()
-        a = view.cycle_amplitude_v
+        a = view.cycle_amplitude_v[shown]
+        edges = f" ({view.edge_cycles} filter-settling cycles at each end not shown)" if view.edge_cycles else ""
         self.analysis_info.setText(
             f"f = {view.freq_hz:.1f} Hz ({view.freq_source}), band {view.bandwidth_hz:.4g} Hz; "
-            f"{a.size} cycles, amplitude {a.mean():.4g} V +- {a.std():.2g} V")
+            f"{a.size} cycles{edges}, amplitude {a.mean():.4g} V +- {a.std():.2g} V")
         lo, hi = self.region.getRegion()
         if view.freq_source == "estimated" and rec.n_samples > 1:
             self.region.setRegion((0.0, min(EXPANDED_CYCLES / view.freq_hz, rec.n_samples / rec.sample_rate_hz)))

@@ -17,21 +17,7 @@ import math
 
 import numpy as np
 from PySide6.QtCore import Qt, QTimer, Slot
-from PySide6.QtWidgets import (
-    QCheckBox,
-    QComboBox,
-    QFormLayout,
-    QGridLayout,
-    QGroupBox,
-    QHBoxLayout,
-    QLabel,
-    QPushButton,
-    QSplitter,
-    QTableWidget,
-    QTableWidgetItem,
-    QVBoxLayout,
-    QWidget,
-)
+from PySide6.QtWidgets import QCheckBox, QComboBox, QGridLayout, QGroupBox, QLabel, QTableWidgetItem, QWidget
 
 from afm_lab.config.limits import LAB
 from afm_lab.drive import DIRECTIONS, free_response_nm, plan_sweep
@@ -50,7 +36,8 @@ from afm_lab.ui.drive_entries import (
     load_next,
 )
 from afm_lab.ui.fields import NumberField, ValidatedForm
-from afm_lab.ui.widgets import ColumnScroll, Panel, ProgressBox
+from afm_lab.ui.widgets import (Panel, ProgressBox, column, error_label, form_group, make_button, make_table,
+                                panel_layout, vsplit)
 
 log = logging.getLogger("afm_lab.ui.drive")
 
@@ -92,44 +79,30 @@ class DrivePanel(Panel):
             "sample_rate_hz": NumberField("sample_rate_hz", DEFAULT_RATE_HZ, "S/s", "generator sample rate"),
             "n_samples": NumberField("n_samples", DEFAULT_SAMPLES, "samples", "record length N", kind="int"),
         }
-        self.design_rows = QFormLayout()
-        self.design_rows.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
-        self.design_rows.addRow("Mode", self.mode)
         labels = {"freq_hz": "Frequency", "drive_v": "A", "B": "B", "K_nm": "K", "gamma": "gamma", "Q": "Q",
                   "k_n_per_m": "k", "drive_gain_nm_per_v": "Drive gain", "resonance_hz": "Resonance",
                   "sample_rate_hz": "Sample rate", "n_samples": "Record length"}
-        for key, w in self.f.items():
-            self.design_rows.addRow(labels[key], w)
-        self.design_rows.addRow("", self.minimize)
-        design_box = QGroupBox("Design", self)
-        design_box.setLayout(self.design_rows)
+        design_box = form_group("Design", [("Mode", self.mode), *((labels[k], w) for k, w in self.f.items()),
+                                           ("", self.minimize)], self)
+        self.design_rows = design_box.layout()
 
         # design results
         self.r = {k: QLabel("-", self) for k in ("freq", "error", "cycles", "record", "peak", "max_B", "max_A")}
         for lab in self.r.values():
             lab.setTextInteractionFlags(Qt.TextSelectableByMouse)
-        res_form = QFormLayout()
-        for key, label in (("freq", "Quantized f"), ("error", "Frequency error"), ("cycles", "Cycles / record"),
-                           ("record", "Record"), ("peak", "Peak output"), ("max_B", "Largest B"),
-                           ("max_A", "Largest A")):
-            res_form.addRow(label, self.r[key])
-        res_box = QGroupBox("Design result", self)
-        res_box.setLayout(res_form)
-        self.form_error = QLabel(self)
-        self.form_error.setWordWrap(True)
-        self.form_error.setStyleSheet("color: #c62828;")
+        res_box = form_group("Design result", [
+            (label, self.r[key]) for key, label in (
+                ("freq", "Quantized f"), ("error", "Frequency error"), ("cycles", "Cycles / record"),
+                ("record", "Record"), ("peak", "Peak output"), ("max_B", "Largest B"), ("max_A", "Largest A"))], self)
+        self.form_error = error_label(self)
 
         # generator
-        self.load_button = QPushButton("Load next", self)
-        self.load_button.setObjectName("drive_load")
-        self.load_button.setToolTip("write the design as the next waveform (starts the drive if it is off)")
-        self.switch_button = QPushButton("Switch", self)
-        self.switch_button.setObjectName("drive_switch")
-        self.switch_button.setToolTip("script trigger: the queued waveform plays from the end of the current record")
-        self.stop_button = QPushButton("Drive off", self)
-        self.load_button.clicked.connect(self.load_next)
-        self.switch_button.clicked.connect(self.switch)
-        self.stop_button.clicked.connect(self.drive_off)
+        self.load_button = make_button("Load next", self, self.load_next, "drive_load",
+                                       "write the design as the next waveform (starts the drive if it is off)")
+        self.switch_button = make_button("Switch", self, self.switch, "drive_switch",
+                                         "script trigger: the queued waveform plays from the end of the current "
+                                         "record (a generator without phase-continuous switching restarts)")
+        self.stop_button = make_button("Drive off", self, self.drive_off)
         self.playing_label = QLabel("off", self)
         self.playing_label.setObjectName("drive_playing")
         self.queued_label = QLabel("none", self)
@@ -156,28 +129,17 @@ class DrivePanel(Panel):
         }
         self.direction = QComboBox(self)
         self.direction.addItems(list(DIRECTIONS))
-        self.plan_button = QPushButton("Plan sweep", self)
-        self.plan_button.clicked.connect(self.make_plan)
-        self.play_button = QPushButton("Play sweep", self)
-        self.play_button.setObjectName("drive_play_sweep")
-        self.play_button.setToolTip("step the drive through the plan (switching at record boundaries)")
-        self.play_button.clicked.connect(self.play_sweep)
+        self.plan_button = make_button("Plan sweep", self, self.make_plan)
+        self.play_button = make_button("Play sweep", self, self.play_sweep, "drive_play_sweep",
+                                       "step the drive through the plan (switching at record boundaries)")
         self.play_button.setEnabled(False)
         self.plan_summary = QLabel("", self)
         self.plan_summary.setWordWrap(True)
-        plan_form = QFormLayout()
-        plan_form.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
-        plan_form.addRow("Start", self.p["start_hz"])
-        plan_form.addRow("Stop", self.p["stop_hz"])
-        plan_form.addRow("Step", self.p["step_hz"])
-        plan_form.addRow("Direction", self.direction)
-        plan_buttons = QHBoxLayout()
-        plan_buttons.addWidget(self.plan_button)
-        plan_buttons.addWidget(self.play_button)
-        plan_form.addRow(plan_buttons)
-        plan_form.addRow(self.plan_summary)
-        plan_box = QGroupBox("Frequency sweep plan", self)
-        plan_box.setLayout(plan_form)
+        self.plan_progress = ProgressBox(self)
+        plan_box = form_group("Frequency sweep plan", [
+            ("Start", self.p["start_hz"]), ("Stop", self.p["stop_hz"]), ("Step", self.p["step_hz"]),
+            ("Direction", self.direction), [self.plan_button, self.play_button], self.plan_summary,
+            self.plan_progress], self)
 
         # plots
         self.drive_plot = plots.make_plot(self, "time", "drive", "s", "V", title="One period of the drive")
@@ -187,42 +149,12 @@ class DrivePanel(Panel):
         self.traj_legend = plots.add_legend(self.traj_plot)
         self.traj_curve = self.traj_plot.plot(pen=plots.pen(1, 2), name="predicted (linear model)")
         self.target_curve = self.traj_plot.plot(pen=plots.pen(2, 1.5, Qt.DashLine))
-        self.plan_table = QTableWidget(0, 5, self)
-        self.plan_table.setHorizontalHeaderLabels(["#", "leg", "f (Hz)", "error (Hz)", "settle + acquire (ms)"])
-        self.plan_table.horizontalHeader().setStretchLastSection(True)
-        self.plan_table.verticalHeader().setVisible(False)
-        self.plan_progress = ProgressBox(self)
-        plan_form.addRow(self.plan_progress)
+        self.plan_table = make_table(self, ["#", "leg", "f (Hz)", "error (Hz)", "settle + acquire (ms)"])
 
         # three columns: design entries and result | generator, sweep plan | plots
-        col1 = QWidget(self)
-        l1 = QVBoxLayout(col1)
-        l1.setContentsMargins(0, 0, 0, 0)
-        l1.addWidget(design_box)
-        l1.addWidget(self.form_error)
-        l1.addWidget(res_box)
-        l1.addStretch(1)
-        col2 = QWidget(self)
-        l2 = QVBoxLayout(col2)
-        l2.setContentsMargins(0, 0, 0, 0)
-        l2.addWidget(gen_box)
-        l2.addWidget(plan_box)
-        l2.addStretch(1)
-
-        right = QSplitter(Qt.Vertical, self)
-        right.addWidget(self.drive_plot)
-        right.addWidget(self.traj_plot)
-        right.addWidget(self.plan_table)
-        self.right_splitter = right
-        self.splitter = QSplitter(Qt.Horizontal, self)
-        for col in (col1, col2):
-            self.splitter.addWidget(ColumnScroll(col, self))
-        self.splitter.addWidget(right)
-        self.splitter.setStretchFactor(2, 1)
-        self.splitter.setSizes([330, 340, 700])
-        outer = QVBoxLayout(self)
-        outer.setContentsMargins(4, 4, 4, 4)
-        outer.addWidget(self.splitter, 1)
+        self.right_splitter = vsplit(self, self.drive_plot, self.traj_plot, self.plan_table)
+        self.splitter = panel_layout(self, (column(self, design_box, self.form_error, res_box),
+                                            column(self, gen_box, plan_box)), self.right_splitter, [330, 340, 700])
 
         self.form = ValidatedForm(
             self.f, lambda v: design_from_values(v, generator_limits(self.session)),

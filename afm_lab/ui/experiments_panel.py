@@ -20,28 +20,16 @@ from typing import Any, Callable
 
 import numpy as np
 from PySide6.QtCore import Qt, Slot
-from PySide6.QtWidgets import (
-    QCheckBox,
-    QComboBox,
-    QFormLayout,
-    QGroupBox,
-    QHBoxLayout,
-    QLabel,
-    QPushButton,
-    QSplitter,
-    QStackedWidget,
-    QTableWidget,
-    QTableWidgetItem,
-    QVBoxLayout,
-    QWidget,
-)
+from PySide6.QtWidgets import (QCheckBox, QComboBox, QFormLayout, QGroupBox, QLabel, QStackedWidget,
+                               QTableWidgetItem, QVBoxLayout, QWidget)
 
 from afm_lab.parsing import parse_float_list
 from afm_lab.errors import InputError
 from afm_lab.experiments.base import ProcedureResult
 from afm_lab.ui import plots
 from afm_lab.ui.fields import NumberField, ValidatedForm
-from afm_lab.ui.widgets import ColumnScroll, Panel, ProgressBox
+from afm_lab.ui.widgets import (ColumnScroll, Panel, ProgressBox, column, error_label, hbox, make_button,
+                                make_table, panel_layout, vsplit)
 
 log = logging.getLogger("afm_lab.ui.experiments")
 
@@ -247,12 +235,8 @@ class ExperimentsPanel(Panel):
         self.choice.setSizeAdjustPolicy(QComboBox.AdjustToMinimumContentsLengthWithIcon)
         self.choice.setMinimumContentsLength(14)
         self.stack = QStackedWidget(self)
-        self.start_button = QPushButton("Start", self)
-        self.start_button.setObjectName("experiment_start")
-        self.start_button.clicked.connect(self.start)
-        self.form_error = QLabel(self)
-        self.form_error.setWordWrap(True)
-        self.form_error.setStyleSheet("color: #c62828;")
+        self.start_button = make_button("Start", self, self.start, "experiment_start")
+        self.form_error = error_label(self)
         self.progress = ProgressBox(self)
         self.run_label = QLabel("", self)
         self.run_label.setObjectName("experiment_run_file")
@@ -276,46 +260,22 @@ class ExperimentsPanel(Panel):
             self.validators[spec.key] = validator
         self.choice.currentIndexChanged.connect(self._on_choice)
 
-        left = QWidget(self)
-        ll = QVBoxLayout(left)
-        ll.setContentsMargins(0, 0, 0, 0)
-        ll.addWidget(self.choice)
         box = QGroupBox("Parameters", self)
         bl = QVBoxLayout(box)
         bl.setContentsMargins(4, 4, 4, 4)
         bl.addWidget(self.stack)
-        ll.addWidget(box, 1)
-        ll.addWidget(self.form_error)
-        row = QHBoxLayout()
-        row.addWidget(self.start_button)
-        ll.addLayout(row)
-        ll.addWidget(self.run_label)
+        left = column(self, self.choice, (box, 1), self.form_error, hbox(self.start_button), self.run_label,
+                      stretch=False)
         left.setMinimumWidth(300)
 
-        self.plot = plots.make_plot(self, "", "")
+        self.plot = plots.make_plot(self, si_prefix=False)  # the procedures' own units
         self.plot.setObjectName("experiment_plot")
         self.legend = plots.add_legend(self.plot)
         self.legend.setVisible(False)
-        for axis in ("bottom", "left"):
-            self.plot.getAxis(axis).enableAutoSIPrefix(False)
-        self.table = QTableWidget(0, 2, self)
-        self.table.setObjectName("experiment_results")
-        self.table.setHorizontalHeaderLabels(["result", "value"])
-        self.table.horizontalHeader().setStretchLastSection(True)
-        self.table.verticalHeader().setVisible(False)
-        right = QSplitter(Qt.Vertical, self)
-        right.addWidget(self.plot)
-        right.addWidget(self.table)
-        self.right_splitter = right
-        self.splitter = QSplitter(Qt.Horizontal, self)
-        self.splitter.addWidget(left)
-        self.splitter.addWidget(right)
-        self.splitter.setStretchFactor(1, 1)
-        self.splitter.setSizes([360, 900])
-        outer = QVBoxLayout(self)
-        outer.setContentsMargins(4, 4, 4, 4)
-        outer.addWidget(self.splitter, 1)
-        outer.addWidget(self.progress)
+        self.table = make_table(self, ["result", "value"], "experiment_results")
+        self.right_splitter = vsplit(self, self.plot, self.table)
+        self.splitter = panel_layout(self, (left,), self.right_splitter, [360, 900], below=(self.progress,),
+                                     scroll=False)
 
         session.rig_changed.connect(self._revalidate)
         session.zloop_changed.connect(self._revalidate)

@@ -287,20 +287,23 @@ class MainWindow(QMainWindow):
 
     # -- closing --
     def shutdown(self) -> dict:
-        """Save state, stop procedures, hold Z, drive off, close instruments (once)."""
+        """Stop procedures, hold Z, drive off, close instruments, save state (once)."""
         if self._closed:
             return {}
         self._closed = True
-        self.save_settings()
         # Procedures first (they make the rig safe and finalize their run files), then
-        # each panel's own stop/save, then the rest of the safe order in the session.
-        self.session.runner.shutdown()
-        for panel in self.panels.values():
-            try:
-                panel.shutdown()
-            except Exception as exc:  # noqa: BLE001 - keep closing
-                log.warning("panel %s shutdown failed: %s", panel.title, exc)
-        done = self.session.shutdown()
+        # each panel's own stop/save, then the rest of the safe order in the session
+        # (Z loop holding Z, drive off, instruments closed); the window state last.
+        try:
+            self.session.runner.shutdown()
+            for panel in self.panels.values():
+                try:
+                    panel.shutdown()
+                except Exception as exc:  # noqa: BLE001 - keep closing
+                    log.warning("panel %s shutdown failed: %s", panel.title, exc)
+            done = self.session.shutdown()
+        finally:
+            self.save_settings()
         self.log_panel.flush()
         self.log_panel.detach()
         return done

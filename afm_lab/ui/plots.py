@@ -46,6 +46,14 @@ def add_legend(plot: pg.PlotWidget, corner: str = "top right"):
                           pen=pg.mkPen("#bbbbbb"))
 
 
+def title_with_key(plot: pg.PlotWidget, title: str, key) -> None:
+    """Title the plot with a colour key of its curves, ``key`` = ((name, colour index),
+    ...): for plots whose curves fill the whole view, where a legend box would cover
+    them."""
+    names = ", ".join(f'<span style="color:{color(i)}">&#9644; {name}</span>' for name, i in key)
+    plot.setTitle(f"{title} {names}")
+
+
 def configure_long_record(plot: pg.PlotWidget) -> None:
     """Settings that keep a multi-million-sample trace smooth to zoom and pan: peak
     downsampling to the screen resolution and drawing only what is in view."""

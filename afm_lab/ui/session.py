@@ -5,7 +5,8 @@ Opening a backend calls the rig builder (``afm_lab.instruments.rig``); a missing
 runtime (``DriverMissing``) or any other instrument error leaves the session without a
 rig and with a one-line message telling the operator how to start in simulation, instead
 of a traceback. Shutdown order (DESIGN.md "Threads"): cancel procedures and wait for the
-workers, stop the Z loop holding Z, switch the drive off, close the instruments.
+workers, then ``experiments.base.make_safe`` (stop the Z loop holding Z, switch the drive
+off, abort the digitizer), then close the instruments.
 """
 
 from __future__ import annotations
@@ -186,7 +187,9 @@ class Session(QObject):
         self._shutdown_hooks.append(hook)
 
     def shutdown(self, timeout_s: float = 15.0) -> dict:
-        """Stop everything in the safe order; returns what was done (for the log)."""
+        """Stop everything in the safe order: workers (procedures cancel and make the rig
+        safe themselves), the panels' hooks, ``make_safe`` (Z loop stopped holding Z,
+        drive off, digitizer aborted), instruments closed. Returns what was done."""
         done: dict[str, Any] = {}
         if self.closed:
             return done
@@ -197,17 +200,11 @@ class Session(QObject):
             except Exception as exc:  # noqa: BLE001 - keep shutting down
                 log.warning("shutdown step failed: %s", exc)
         if self.rig is not None:
-            if self.zloop is not None:
-                try:
-                    self.zloop.stop()
-                    done["zloop"] = "stopped, Z held"
-                except Exception as exc:  # noqa: BLE001
-                    done["zloop"] = f"error: {exc}"
-            try:
-                self.rig.generator.abort()
-                done["drive"] = "off"
-            except Exception as exc:  # noqa: BLE001
-                done["drive"] = f"error: {exc}"
+            # The procedures' own safe state: stop the loop holding Z, drive off, digitizer
+            # aborted (experiments.base.make_safe), then close the instruments.
+            from afm_lab.experiments.base import make_safe
+
+            done.update(make_safe(self.rig, self.zloop))
             try:
                 self.rig.close()
                 done["instruments"] = "closed"

@@ -15,21 +15,7 @@ from pathlib import Path
 
 import numpy as np
 from PySide6.QtCore import Qt, Slot
-from PySide6.QtWidgets import (
-    QCheckBox,
-    QComboBox,
-    QFileDialog,
-    QFormLayout,
-    QGroupBox,
-    QHBoxLayout,
-    QLabel,
-    QPushButton,
-    QSplitter,
-    QTableWidget,
-    QTableWidgetItem,
-    QVBoxLayout,
-    QWidget,
-)
+from PySide6.QtWidgets import QCheckBox, QComboBox, QFileDialog, QTableWidgetItem, QWidget
 
 from afm_lab.parsing import parse_float_list, parse_range
 from afm_lab.errors import InputError
@@ -40,7 +26,8 @@ from afm_lab.sim.params import CantileverModel
 from afm_lab.sim.steady import check_beta, check_xs
 from afm_lab.ui import plots
 from afm_lab.ui.fields import NumberField, ValidatedForm
-from afm_lab.ui.widgets import ColumnScroll, Panel, ProgressBox
+from afm_lab.ui.widgets import (Panel, ProgressBox, column, error_label, form_group, hbox, make_button, make_table,
+                                panel_layout, vsplit)
 
 log = logging.getLogger("afm_lab.ui.studies")
 
@@ -287,26 +274,17 @@ class StudiesPanel(Panel):
         self.f_beta_step = NumberField("beta_step", 1.0, "", "drive frequency of the step response")
         self.f_dxs = NumberField("dxs", studies.PEAK_DXS, "x A0", "step in xs (negative: sample rises)")
 
-        self.form_layout = QFormLayout()
-        self.form_layout.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
-        rows = [("Preset", self.preset), ("Study", self.study), ("Q", self.f_q), ("A0", self.f_a0),
-                ("xs", self.f_xs), ("B", self.f_b), ("beta", self.f_beta), ("Direction", self.direction),
-                ("beta (step)", self.f_beta_step), ("dxs", self.f_dxs), ("", self.free), ("", self.overlay)]
-        for label, w in rows:
-            self.form_layout.addRow(label, w)
-        self.form_error = QLabel(self)
-        self.form_error.setWordWrap(True)
-        self.form_error.setStyleSheet("color: #c62828;")
+        box = form_group("Study", [
+            ("Preset", self.preset), ("Study", self.study), ("Q", self.f_q), ("A0", self.f_a0), ("xs", self.f_xs),
+            ("B", self.f_b), ("beta", self.f_beta), ("Direction", self.direction), ("beta (step)", self.f_beta_step),
+            ("dxs", self.f_dxs), ("", self.free), ("", self.overlay)], self)
+        self.form_layout = box.layout()
+        self.form_error = error_label(self)
 
-        self.run_button = QPushButton("Run study", self)
-        self.run_button.setObjectName("study_run")
-        self.run_button.clicked.connect(self.start)
-        self.png_button = QPushButton("Export PNG...", self)
-        self.png_button.clicked.connect(lambda: self._export_dialog("png"))
-        self.csv_button = QPushButton("Export CSV...", self)
-        self.csv_button.clicked.connect(lambda: self._export_dialog("csv"))
-        self.clear_button = QPushButton("Clear", self)
-        self.clear_button.clicked.connect(self.clear)
+        self.run_button = make_button("Run study", self, self.start, "study_run")
+        self.png_button = make_button("Export PNG...", self, lambda: self._export_dialog("png"))
+        self.csv_button = make_button("Export CSV...", self, lambda: self._export_dialog("csv"))
+        self.clear_button = make_button("Clear", self, self.clear)
         self.progress = ProgressBox(self)
 
         self.fields = {"q": self.f_q, "free_amplitude_nm": self.f_a0, "xs": self.f_xs, "B": self.f_b,
@@ -319,48 +297,18 @@ class StudiesPanel(Panel):
         self.study.currentIndexChanged.connect(self._on_study_changed)
         self.direction.currentIndexChanged.connect(self.form.schedule)
 
-        controls = QWidget(self)
-        cl = QVBoxLayout(controls)
-        box = QGroupBox("Study", controls)
-        box.setLayout(self.form_layout)
-        cl.addWidget(box)
-        cl.addWidget(self.form_error)
-        buttons = QHBoxLayout()
-        buttons.addWidget(self.run_button)
-        buttons.addWidget(self.clear_button)
-        cl.addLayout(buttons)
-        exports = QHBoxLayout()
-        exports.addWidget(self.png_button)
-        exports.addWidget(self.csv_button)
-        cl.addLayout(exports)
-        cl.addStretch(1)
-        scroll = ColumnScroll(controls, self)
+        controls = column(self, box, self.form_error, hbox(self.run_button, self.clear_button),
+                          hbox(self.png_button, self.csv_button))
 
         self.plot = plots.make_plot(self, si_prefix=False)  # normalized numbers, no "x0.001"
         self.plot.setObjectName("study_plot")
         self.legend = plots.add_legend(self.plot)
         self.legend.setVisible(False)
-        self.table = QTableWidget(0, 2, self)
-        self.table.setHorizontalHeaderLabels(["curve", "result"])
-        self.table.horizontalHeader().setStretchLastSection(True)
-        self.table.verticalHeader().setVisible(False)
-
-        right = QSplitter(Qt.Vertical, self)
-        right.addWidget(self.plot)
-        right.addWidget(self.table)
-        right.setStretchFactor(0, 4)
-        right.setStretchFactor(1, 1)
-
-        self.right_splitter = right
-        self.splitter = QSplitter(Qt.Horizontal, self)
-        self.splitter.addWidget(scroll)
-        self.splitter.addWidget(right)
-        self.splitter.setStretchFactor(1, 1)
-        self.splitter.setSizes([340, 900])
-        outer = QVBoxLayout(self)
-        outer.setContentsMargins(4, 4, 4, 4)
-        outer.addWidget(self.splitter, 1)
-        outer.addWidget(self.progress)
+        self.table = make_table(self, ["curve", "result"])
+        self.right_splitter = vsplit(self, self.plot, self.table)
+        self.right_splitter.setStretchFactor(0, 4)
+        self.right_splitter.setStretchFactor(1, 1)
+        self.splitter = panel_layout(self, (controls,), self.right_splitter, [340, 900], below=(self.progress,))
         self._on_study_changed()
 
     def first_show(self) -> None:

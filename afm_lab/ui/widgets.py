@@ -1,17 +1,24 @@
-"""Small shared widgets: the panel base class and a job progress box (bar, status,
-time remaining, cancel)."""
+"""Small shared widgets: the panel base class, a job progress box (bar, status, time
+remaining, cancel), a scrolling control column and the layout helpers every panel uses
+(form group boxes, buttons, error line, columns, splitters, the panel layout)."""
 
 from __future__ import annotations
+
+from typing import Callable, Iterable, Union
 
 from PySide6.QtCore import QSettings, QSize, Qt, Signal, Slot
 from PySide6.QtWidgets import (
     QFormLayout,
-    QScrollArea,
     QGroupBox,
     QHBoxLayout,
     QLabel,
+    QLayout,
     QProgressBar,
     QPushButton,
+    QScrollArea,
+    QSplitter,
+    QTableWidget,
+    QVBoxLayout,
     QWidget,
 )
 
@@ -166,30 +173,127 @@ class ColumnScroll(QScrollArea):
         self.setFrameShape(QScrollArea.NoFrame)
         self.setWidget(content)
 
-    def _extra_width(self) -> int:
-        return self.verticalScrollBar().sizeHint().width() + 2 * self.frameWidth() + 2
+    def _content_width(self, base: QSize, content: QSize) -> QSize:
+        extra = self.verticalScrollBar().sizeHint().width() + 2 * self.frameWidth() + 2
+        return QSize(content.width() + extra, base.height())
 
     def minimumSizeHint(self) -> QSize:  # noqa: N802 - Qt name
-        base = super().minimumSizeHint()
         w = self.widget()
-        if w is None:
-            return base
-        return QSize(w.minimumSizeHint().width() + self._extra_width(), base.height())
+        base = super().minimumSizeHint()
+        return base if w is None else self._content_width(base, w.minimumSizeHint())
 
     def sizeHint(self) -> QSize:  # noqa: N802 - Qt name
-        base = super().sizeHint()
         w = self.widget()
-        if w is None:
-            return base
-        return QSize(w.sizeHint().width() + self._extra_width(), base.height())
+        base = super().sizeHint()
+        return base if w is None else self._content_width(base, w.sizeHint())
 
 
-def form_group(title: str, rows: list[tuple[str, QWidget]], parent: QWidget | None = None) -> QGroupBox:
-    """A group box with a form layout of (label, widget) rows."""
+# -- layout helpers shared by the panels ----------------------------------------------------
+Row = Union[QWidget, QLayout, tuple, list]
+
+
+def form_group(title: str, rows: Iterable[Row], parent: QWidget | None = None) -> QGroupBox:
+    """A group box with a growing form layout (``box.layout()``). Each row is
+    ``(label, widget)``, a widget or layout spanning the row, or a list of widgets
+    side by side."""
     box = QGroupBox(title, parent)
     form = QFormLayout(box)
     form.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
-    form.setLabelAlignment(Qt.AlignRight | Qt.AlignVCenter)
-    for label, widget in rows:
-        form.addRow(label, widget)
+    for row in rows:
+        if isinstance(row, tuple):
+            form.addRow(*row)
+        elif isinstance(row, list):
+            form.addRow(hbox(*row))
+        else:
+            form.addRow(row)
     return box
+
+
+def hbox(*widgets: QWidget) -> QHBoxLayout:
+    """Widgets side by side (a row of buttons)."""
+    row = QHBoxLayout()
+    for w in widgets:
+        row.addWidget(w)
+    return row
+
+
+def make_button(text: str, parent: QWidget, slot: Callable | None = None, name: str | None = None,
+                tooltip: str | None = None) -> QPushButton:
+    """A push button with an optional object name (tests find it), tooltip and slot."""
+    b = QPushButton(text, parent)
+    if name:
+        b.setObjectName(name)
+    if tooltip:
+        b.setToolTip(tooltip)
+    if slot is not None:
+        b.clicked.connect(slot)
+    return b
+
+
+def error_label(parent: QWidget) -> QLabel:
+    """The red, wrapping form-level error line (hidden by ``ValidatedForm`` when empty)."""
+    lab = QLabel(parent)
+    lab.setWordWrap(True)
+    lab.setStyleSheet("color: #c62828;")
+    return lab
+
+
+def column(parent: QWidget, *items, stretch: bool = True) -> QWidget:
+    """A borderless vertical stack of group boxes / widgets / layouts (an item may be
+    ``(widget, stretch factor)``), with the spare height at the bottom unless
+    ``stretch`` is False."""
+    w = QWidget(parent)
+    lay = QVBoxLayout(w)
+    lay.setContentsMargins(0, 0, 0, 0)
+    for item in items:
+        item, factor = item if isinstance(item, tuple) else (item, 0)
+        if isinstance(item, QLayout):
+            lay.addLayout(item, factor)
+        else:
+            lay.addWidget(item, factor)
+    if stretch:
+        lay.addStretch(1)
+    return w
+
+
+def make_table(parent: QWidget, headers: Iterable[str], name: str | None = None) -> QTableWidget:
+    """A read-only-looking results table: the given column headers, no row numbers, the
+    last column stretched."""
+    headers = list(headers)
+    table = QTableWidget(0, len(headers), parent)
+    if name:
+        table.setObjectName(name)
+    table.setHorizontalHeaderLabels(headers)
+    table.horizontalHeader().setStretchLastSection(True)
+    table.verticalHeader().setVisible(False)
+    return table
+
+
+def vsplit(parent: QWidget, *widgets: QWidget) -> QSplitter:
+    """A vertical splitter of ``widgets`` (plots stacked above each other)."""
+    sp = QSplitter(Qt.Vertical, parent)
+    for w in widgets:
+        sp.addWidget(w)
+    return sp
+
+
+def panel_layout(panel: QWidget, columns: Iterable[QWidget], main: QWidget, sizes: list[int],
+                 below: Iterable[QWidget] = (), scroll: bool = True) -> QSplitter:
+    """The panels' common layout: control ``columns`` (each in a ``ColumnScroll`` unless
+    ``scroll`` is False) and the ``main`` area (plots) side by side in a horizontal
+    splitter that gives ``main`` the spare width, ``below`` it full-width widgets (a
+    progress box). Returns the splitter (persisted by the panel)."""
+    splitter = QSplitter(Qt.Horizontal, panel)
+    n = 0
+    for col in columns:
+        splitter.addWidget(ColumnScroll(col, panel) if scroll else col)
+        n += 1
+    splitter.addWidget(main)
+    splitter.setStretchFactor(n, 1)
+    splitter.setSizes(list(sizes))
+    outer = QVBoxLayout(panel)
+    outer.setContentsMargins(4, 4, 4, 4)
+    outer.addWidget(splitter, 1)
+    for w in below:
+        outer.addWidget(w)
+    return splitter

@@ -14,26 +14,16 @@ import logging
 import math
 
 import numpy as np
-from PySide6.QtCore import Qt, QTimer, Slot
-from PySide6.QtWidgets import (
-    QComboBox,
-    QFormLayout,
-    QGridLayout,
-    QGroupBox,
-    QHBoxLayout,
-    QLabel,
-    QPushButton,
-    QSplitter,
-    QVBoxLayout,
-    QWidget,
-)
+from PySide6.QtCore import QTimer, Slot
+from PySide6.QtWidgets import QComboBox, QGridLayout, QGroupBox, QLabel, QWidget
 
 from afm_lab.parsing import parse_float_list
 from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
 from afm_lab.ui import plots
 from afm_lab.ui.fields import NumberField, ValidatedForm
-from afm_lab.ui.widgets import ColumnScroll, Panel
+from afm_lab.ui.widgets import (Panel, column, error_label, form_group, hbox, make_button, panel_layout,
+                                vsplit)
 from afm_lab.zcontrol import ZController, ZLoop, default_pi_gains, z_nm_per_daq_v, z_resolution_nm
 
 log = logging.getLogger("afm_lab.ui.z")
@@ -86,36 +76,22 @@ class ZPanel(Panel):
             "filter_tau_s": NumberField("filter_tau_s", LAB.zloop_filter_tau_s, "s", "feedback low-pass time constant"),
             "reference_v": NumberField("reference_v", LAB.zloop_reference_v, "V", "reference of the RMS error"),
         }
-        self.ctl_rows = QFormLayout()
-        self.ctl_rows.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
-        self.ctl_rows.addRow("Controller", self.kind)
-        for label, key in (("kp", "kp"), ("ki", "ki"), ("num(s)", "num"), ("den(s)", "den"), ("Period", "period_s"),
-                           ("Filter tau", "filter_tau_s"), ("Reference", "reference_v")):
-            self.ctl_rows.addRow(label, self.f[key])
-        self.ctl_rows.addRow("Polarity", self.polarity)
-        self.form_error = QLabel(self)
-        self.form_error.setWordWrap(True)
-        self.form_error.setStyleSheet("color: #c62828;")
-        self.ctl_rows.addRow(self.form_error)
-        ctl_box = QGroupBox("Controller", self)
-        ctl_box.setLayout(self.ctl_rows)
+        self.form_error = error_label(self)
+        ctl_box = form_group("Controller", [
+            ("Controller", self.kind),
+            *((label, self.f[key]) for label, key in (
+                ("kp", "kp"), ("ki", "ki"), ("num(s)", "num"), ("den(s)", "den"), ("Period", "period_s"),
+                ("Filter tau", "filter_tau_s"), ("Reference", "reference_v"))),
+            ("Polarity", self.polarity), self.form_error], self)
+        self.ctl_rows = ctl_box.layout()
 
-        self.start_button = QPushButton("Start loop", self)
-        self.start_button.setObjectName("z_start")
-        self.start_button.setToolTip("start the loop thread with these settings (bumpless from the present Z)")
-        self.start_button.clicked.connect(self.start_loop)
-        self.apply_button = QPushButton("Apply filter/reference", self)
-        self.apply_button.setToolTip("change the filter time constant and the reference of the running loop")
-        self.apply_button.clicked.connect(self.apply_live)
-        self.enable_button = QPushButton("Enable", self)
-        self.enable_button.setObjectName("z_enable")
-        self.enable_button.clicked.connect(self.enable)
-        self.hold_button = QPushButton("Hold", self)
-        self.hold_button.setObjectName("z_hold")
-        self.hold_button.clicked.connect(self.hold)
-        self.stop_button = QPushButton("Stop (hold Z)", self)
-        self.stop_button.setObjectName("z_stop")
-        self.stop_button.clicked.connect(self.stop_loop)
+        self.start_button = make_button("Start loop", self, self.start_loop, "z_start",
+                                        "start the loop thread with these settings (bumpless from the present Z)")
+        self.apply_button = make_button("Apply filter/reference", self, self.apply_live, None,
+                                        "change the filter time constant and the reference of the running loop")
+        self.enable_button = make_button("Enable", self, self.enable, "z_enable")
+        self.hold_button = make_button("Hold", self, self.hold, "z_hold")
+        self.stop_button = make_button("Stop (hold Z)", self, self.stop_loop, "z_stop")
         self.state_label = QLabel("no loop", self)
         self.state_label.setObjectName("z_state")
         grid = QGridLayout()
@@ -129,48 +105,21 @@ class ZPanel(Panel):
         loop_box.setLayout(grid)
 
         self.step = NumberField("dz_nm", 1.0, "nm", "Z step added to the controller output")
-        self.step_up = QPushButton("Step up (towards tip)", self)
-        self.step_up.setObjectName("z_step_up")
-        self.step_down = QPushButton("Step down", self)
-        self.step_down.setObjectName("z_step_down")
-        self.step_up.clicked.connect(lambda: self.apply_step(+1))
-        self.step_down.clicked.connect(lambda: self.apply_step(-1))
+        self.step_up = make_button("Step up (towards tip)", self, lambda: self.apply_step(+1), "z_step_up")
+        self.step_down = make_button("Step down", self, lambda: self.apply_step(-1), "z_step_down")
         self.step_total = QLabel("total step 0 nm", self)
-        step_form = QFormLayout()
-        step_form.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
-        step_form.addRow("Step", self.step)
-        row = QHBoxLayout()
-        row.addWidget(self.step_up)
-        row.addWidget(self.step_down)
-        step_form.addRow(row)
-        step_form.addRow(self.step_total)
-        step_box = QGroupBox("Operator step", self)
-        step_box.setLayout(step_form)
+        step_box = form_group("Operator step", [("Step", self.step), [self.step_up, self.step_down],
+                                                self.step_total], self)
 
         self.h = {k: QLabel("-", self) for k in ("ticks", "period", "jitter", "overruns", "compute", "output",
                                                   "resolution")}
         self.h["resolution"].setText(f"{z_resolution_nm():.4g} nm (eq. 16: 16-bit DAQ, x50, 3.52 um)")
         for lab in self.h.values():
             lab.setWordWrap(True)
-        health_form = QFormLayout()
-        for key, label in (("ticks", "Ticks"), ("period", "Period"), ("jitter", "Jitter"), ("overruns", "Overruns"),
-                           ("compute", "Compute"), ("output", "Z output"), ("resolution", "Z resolution")):
-            health_form.addRow(label, self.h[key])
-        health_box = QGroupBox("Loop health", self)
-        health_box.setLayout(health_form)
-
-        left = QWidget(self)
-        ll = QVBoxLayout(left)
-        ll.setContentsMargins(0, 0, 0, 0)
-        ll.addWidget(ctl_box)
-        ll.addStretch(1)
-        mid = QWidget(self)
-        ml = QVBoxLayout(mid)
-        ml.setContentsMargins(0, 0, 0, 0)
-        ml.addWidget(loop_box)
-        ml.addWidget(step_box)
-        ml.addWidget(health_box)
-        ml.addStretch(1)
+        health_box = form_group("Loop health", [
+            (label, self.h[key]) for key, label in (
+                ("ticks", "Ticks"), ("period", "Period"), ("jitter", "Jitter"), ("overruns", "Overruns"),
+                ("compute", "Compute"), ("output", "Z output"), ("resolution", "Z resolution"))], self)
 
         # strip charts
         self.window = QComboBox(self)
@@ -187,28 +136,13 @@ class ZPanel(Panel):
         self.znm_curve = self.znm_plot.plot(pen=plots.pen(3, 2))
         for p in (self.err_plot, self.zv_plot):
             p.setXLink(self.znm_plot)
-        charts = QWidget(self)
-        cl = QVBoxLayout(charts)
-        cl.setContentsMargins(0, 0, 0, 0)
-        top = QHBoxLayout()
-        top.addWidget(QLabel("Window:", self))
-        top.addWidget(self.window)
+        top = hbox(QLabel("Window:", self), self.window)
         top.addStretch(1)
-        cl.addLayout(top)
-        self.chart_splitter = QSplitter(Qt.Vertical, self)
-        for p in (self.err_plot, self.zv_plot, self.znm_plot):
-            self.chart_splitter.addWidget(p)
-        cl.addWidget(self.chart_splitter, 1)
+        self.chart_splitter = vsplit(self, self.err_plot, self.zv_plot, self.znm_plot)
+        charts = column(self, top, self.chart_splitter, stretch=False)
 
-        self.splitter = QSplitter(Qt.Horizontal, self)
-        for col in (left, mid):
-            self.splitter.addWidget(ColumnScroll(col, self))
-        self.splitter.addWidget(charts)
-        self.splitter.setStretchFactor(2, 1)
-        self.splitter.setSizes([320, 320, 700])
-        outer = QVBoxLayout(self)
-        outer.setContentsMargins(4, 4, 4, 4)
-        outer.addWidget(self.splitter)
+        self.splitter = panel_layout(self, (column(self, ctl_box), column(self, loop_box, step_box, health_box)),
+                                     charts, [320, 320, 700])
 
         self.form = ValidatedForm(self.f, controller_from_values, guarded=[self.start_button],
                                   form_error=self.form_error,
