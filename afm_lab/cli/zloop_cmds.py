@@ -1,4 +1,11 @@
-"""``afm-lab zloop``: run the Z drift loop (sim or hardware, virtual or wall clock)."""
+"""``afm-lab zloop``: run the Z drift loop (sim, NI or VISA rig, virtual or wall clock).
+
+The rig is ``--backend sim|ni|visa`` (every instrument on that backend, default
+resources) or ``--config FILE`` (a rig TOML, ``afm_lab.config.settings``). A simulated rig
+is driven and engaged here (``prepare_sim_tapping``); on hardware, including the benchtop
+rig ``afm-lab serve-sim`` serves, the loop only reads the error input and writes the Z
+output: the drive and the engage are the operator's.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +17,8 @@ from afm_lab.cli.common import emit_json, parse_float_list, progress_line
 from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
 
+#: Backends ``--backend`` offers (every instrument on the one backend).
+ZLOOP_BACKENDS = ("sim", "ni", "visa")
 #: Keys of ``zloop --json`` (the issue's list); a step adds ``STEP_KEYS``.
 ZLOOP_KEYS = ("error_rms_v", "z_travel_nm", "periods", "overruns", "period_mean_s", "period_p99_s")
 STEP_KEYS = ("amplitude_before_v", "amplitude_after_v")
@@ -18,12 +27,18 @@ STEP_KEYS = ("amplitude_before_v", "amplitude_after_v")
 def register(sub) -> None:
     """Add ``zloop`` to the afm-lab parser."""
     p = sub.add_parser("zloop", help="run the Z-piezo drift loop and report its error and timing")
-    p.add_argument("--backend", default="sim", choices=("sim", "ni"), help="instrument backend (default sim)")
-    p.add_argument("--clock", default="virtual", choices=("virtual", "wall"),
-                   help="virtual: as fast as the CPU allows; wall: real time")
+    p.add_argument("--backend", default=None, choices=ZLOOP_BACKENDS,
+                   help="every instrument on this backend (default sim; visa: the benchtop AWG, scope and "
+                        "DAQ, e.g. afm-lab serve-sim on 127.0.0.1)")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="rig TOML ([rig] table: backends, resources, clock, seed, plant) instead of --backend")
+    p.add_argument("--clock", default=None, choices=("virtual", "wall"),
+                   help="virtual: as fast as the CPU allows; wall: real time (default: virtual for a "
+                        "simulated rig, wall on hardware)")
     p.add_argument("--duration-s", type=float, default=60.0, help="how long to run (s of the chosen clock)")
-    p.add_argument("--drift-nm-per-s", type=float, default=0.0,
-                   help="sim: thermal drift, positive = sample towards the tip (nm/s; section 2.4: 0.01-0.2)")
+    p.add_argument("--drift-nm-per-s", type=float, default=None,
+                   help="sim: thermal drift, positive = sample towards the tip (nm/s; section 2.4: 0.01-0.2; "
+                        "default 0, or the config's [rig.plant] drift_nm_per_s)")
     p.add_argument("--period-s", type=float, default=LAB.zloop_period_s, help="loop period (s)")
     p.add_argument("--kp", type=float, default=None, help="proportional gain (V/V); default from the chain")
     p.add_argument("--ki", type=float, default=None, help="integral gain (V/(V s)); default from the chain")
@@ -42,7 +57,7 @@ def register(sub) -> None:
                    help="amplitude setpoint (V RMS) to report amplitudes on hardware (sim knows its own)")
     p.add_argument("--realtime-priority", type=int, default=None,
                    help="wall clock: run the loop thread at SCHED_FIFO with this priority (1-99) if allowed")
-    p.add_argument("--seed", type=int, default=0, help="sim: random seed")
+    p.add_argument("--seed", type=int, default=None, help="sim: random seed (default 0, or the config's seed)")
     p.add_argument("--plant-numerics", default="fast", choices=("fast", "default"),
                    help="sim: 'fast' = FAST_PLANT_NUMERICS (same error trace to ~1e-5 V, ~5x cheaper)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -105,13 +120,27 @@ def build_zloop_sim_rig(clock=None, *, drift_nm_per_s: float = 0.0, seed: int = 
     from afm_lab.instruments.rig import build_sim_rig
     from afm_lab.sim.virtual_afm import VirtualAFMConfig
 
-    if not (math.isfinite(drift_nm_per_s) and abs(drift_nm_per_s) <= MAX_DRIFT_NM_PER_S):
-        raise InputError("drift_nm_per_s", drift_nm_per_s, f"|drift| <= {MAX_DRIFT_NM_PER_S} nm/s")
+    _check_drift(drift_nm_per_s)
     numerics = dict(FAST_PLANT_NUMERICS) if fast_numerics else {}
     numerics.update(config)
     cfg = VirtualAFMConfig(seed=seed, **numerics)
-    rig = build_sim_rig(clock=clock, config=cfg)
+    return _engage_with_drift(build_sim_rig(clock=clock, config=cfg), drift_nm_per_s)
+
+
+#: Largest drift the CLI accepts (nm/s): 50x the thesis's worst case, to stress the loop.
+MAX_DRIFT_NM_PER_S = 10.0
+
+
+def _check_drift(drift_nm_per_s: float) -> None:
+    if not (math.isfinite(drift_nm_per_s) and abs(drift_nm_per_s) <= MAX_DRIFT_NM_PER_S):
+        raise InputError("drift_nm_per_s", drift_nm_per_s, f"|drift| <= {MAX_DRIFT_NM_PER_S} nm/s")
+
+
+def _engage_with_drift(rig, drift_nm_per_s: float):
+    """``prepare_sim_tapping`` with the drift held, then the drift from the engaged state
+    on; the rig is closed again if that fails."""
     try:
+        rig.plant.set_drift_nm_per_s(0.0)
         prepare_sim_tapping(rig)
         rig.plant.set_drift_nm_per_s(drift_nm_per_s)  # drift starts once engaged
     except BaseException:
@@ -120,23 +149,66 @@ def build_zloop_sim_rig(clock=None, *, drift_nm_per_s: float = 0.0, seed: int = 
     return rig
 
 
-#: Largest drift the CLI accepts (nm/s): 50x the thesis's worst case, to stress the loop.
-MAX_DRIFT_NM_PER_S = 10.0
+def zloop_rig_settings(args):
+    """The ``RigSettings`` that ``--config`` / ``--backend`` name (``--backend`` alone: every
+    instrument on it, default resources; both: the backend must be the config's)."""
+    from afm_lab.config.settings import INSTRUMENT_BACKENDS, RigSettings, load_rig_settings
+
+    if args.config is None:
+        return RigSettings.with_backend(args.backend or "sim")
+    settings = load_rig_settings(args.config)
+    backends = {getattr(settings, n).backend for n in INSTRUMENT_BACKENDS}
+    if args.backend is not None and backends != {args.backend}:
+        raise InputError("backend", args.backend,
+                         f"the config's backends ({', '.join(sorted(backends))}); give --backend or --config")
+    return settings
 
 
 def _build_rig(args):
     from afm_lab.clock import VirtualClock, WallClock
 
-    clock = VirtualClock() if args.clock == "virtual" else WallClock()
-    if args.backend == "sim":
-        return build_zloop_sim_rig(clock, drift_nm_per_s=args.drift_nm_per_s, seed=args.seed,
+    settings = zloop_rig_settings(args)
+    simulated = settings.all_sim
+    if simulated:
+        clock_name = args.clock or (settings.clock if args.config is not None else "virtual")
+        drift = args.drift_nm_per_s
+        if drift is None:
+            drift = float(settings.plant.get("drift_nm_per_s", 0.0)) if args.config is not None else 0.0
+        _check_drift(drift)
+    else:
+        clock_name = args.clock or "wall"
+        if clock_name == "virtual":
+            raise InputError("clock", clock_name, "wall on hardware (a non-sim backend runs in real time)")
+        if args.drift_nm_per_s is not None:
+            raise InputError("drift_nm_per_s", args.drift_nm_per_s,
+                             "only on a simulated rig (a served or real plant drifts where it runs)")
+    clock = VirtualClock() if clock_name == "virtual" else WallClock()
+    if simulated and args.config is None:
+        return build_zloop_sim_rig(clock, drift_nm_per_s=drift, seed=args.seed or 0,
                                    fast_numerics=args.plant_numerics == "fast")
-    if args.clock == "virtual":
-        raise InputError("clock", args.clock, "wall with --backend ni (hardware runs in real time)")
-    from afm_lab.config.settings import RigSettings
+    from afm_lab.config.settings import INSTRUMENT_BACKENDS
     from afm_lab.instruments.rig import build_rig
 
-    return build_rig(RigSettings.with_backend("ni", clock="wall"), clock=clock)
+    if simulated:
+        if args.seed is not None:
+            settings.seed = args.seed
+        if args.plant_numerics == "fast":  # the config's own numerics win
+            settings.plant = {**FAST_PLANT_NUMERICS, **settings.plant}
+        return _engage_with_drift(build_rig(settings, clock=clock), drift)
+    for name in INSTRUMENT_BACKENDS:
+        inst = getattr(settings, name)
+        if inst.backend == "visa":
+            # No *RST on open: it would switch the operator's drive off and jump Z.
+            inst.options.setdefault("reset", False)
+    return build_rig(settings, clock=clock)
+
+
+def _initial_z_v(rig) -> float:
+    """Where the loop takes Z over: the DAQ's present output on hardware that can read
+    it back (bumpless), 0 V on a simulated rig (engaged at Z = 0)."""
+    if rig.plant is not None or not hasattr(rig.daq, "output_v"):
+        return 0.0
+    return float(rig.daq.output_v(rig.z_channel))
 
 
 def _setpoint_v(args, rig) -> float | None:
@@ -163,7 +235,7 @@ def _zloop(args: argparse.Namespace) -> int:
     controller = _controller(args)
     rig = _build_rig(args)
     try:
-        loop = ZLoop(rig, controller, realtime_priority=args.realtime_priority)
+        loop = ZLoop(rig, controller, realtime_priority=args.realtime_priority, initial_output_v=_initial_z_v(rig))
         if args.step_nm is not None:
             # Refuse a step the output cannot take before anything runs.
             controller.check_step_v(args.step_nm / controller.nm_per_v)
