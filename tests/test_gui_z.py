@@ -34,6 +34,9 @@ def test_loop_step_moves_the_charts_and_close_holds_z(qtbot, window):
     z.start_loop()
     loop = window.session.zloop
     assert loop is not None and loop.running
+    asked = []  # the charts poll only the newest ticks, never the whole history
+    history = loop.history
+    loop.history = lambda last_n=None: (asked.append(last_n), history(last_n=last_n))[1]
     qtbot.waitUntil(lambda: loop.ticks >= 5, timeout=5000)
     assert "running, enabled" in z.state_label.text()
     assert z.step_up.isEnabled()
@@ -45,7 +48,7 @@ def test_loop_step_moves_the_charts_and_close_holds_z(qtbot, window):
     ticks_at_step = loop.ticks
     z.apply_step(+1)
     qtbot.waitUntil(lambda: loop.ticks >= ticks_at_step + 5, timeout=5000)
-    h = loop.history()
+    h = history()
     assert h["step_v"][-1] == pytest.approx(10.0 / z_nm_per_daq_v())
     assert "+10 nm" in z.step_total.text()
 
@@ -59,14 +62,20 @@ def test_loop_step_moves_the_charts_and_close_holds_z(qtbot, window):
     assert zv[-1] - before > 0.9 * 10.0 / z_nm_per_daq_v()  # the step shows up in the Z chart
     assert z.err_curve.yData.size == zv.size and z.ferr_curve.yData.size == zv.size
     assert int(z.h["ticks"].text()) >= ticks_at_step
-    assert "ms" in z.h["period"].text() and "p99" in z.h["jitter"].text()
+    qtbot.waitUntil(lambda: "ms" in z.h["period"].text(), timeout=3000)  # health: a few times a second
+    assert "p99" in z.h["jitter"].text() and "ms" in z.h["jitter"].text()
     assert f"{z_resolution_nm():.4g} nm" in z.h["resolution"].text()
+    assert asked and set(asked) == {int(np.ceil(30.0 / loop.period_s)) + 2}  # the 30 s window
+    z.window.setCurrentText("10 s")
+    n_asked = len(asked)
+    qtbot.waitUntil(lambda: len(asked) > n_asked, timeout=3000)
+    assert asked[-1] == int(np.ceil(10.0 / loop.period_s)) + 2
 
     # hold freezes the controller part; enable closes the loop again
     z.hold()
-    qtbot.waitUntil(lambda: not loop.history()["enabled"][-1], timeout=3000)
+    qtbot.waitUntil(lambda: not history()["enabled"][-1], timeout=3000)
     z.enable()
-    qtbot.waitUntil(lambda: bool(loop.history()["enabled"][-1]), timeout=3000)
+    qtbot.waitUntil(lambda: bool(history()["enabled"][-1]), timeout=3000)
 
     # closing the window: loop stopped, Z held at its last output
     rig = window.session.rig

@@ -1,7 +1,8 @@
 """Z control panel: PI or transfer-function controller, filter time constant, period and
 reference; start / enable / hold / stop (holding Z); operator steps up and down in nm;
 live strip charts of the error, the filtered error and the Z output in V and nm
-(refreshed at 10 Hz from the loop's history); loop health (period, jitter, overruns) and
+(refreshed at 10 Hz from the newest ticks of the loop's history, ``ZLoop.history(last_n=...)``,
+so the cost does not grow with the run); loop health (period, jitter, overruns) and
 the Z resolution of the chain (eq. 16).
 
 The controller and the deadline-timed loop are ``afm_lab.zcontrol``; the loop runs in its
@@ -33,7 +34,18 @@ CHART_HZ = 10.0
 #: Time windows the strip charts can show, seconds (0 = everything recorded).
 WINDOWS_S = {"10 s": 10.0, "30 s": 30.0, "2 min": 120.0, "10 min": 600.0, "all": 0.0}
 
+#: Loop-health labels are refreshed every this many chart refreshes (2 Hz at 10 Hz).
+HEALTH_EVERY = 5
+
 _KP, _KI = default_pi_gains()
+
+
+def history_ticks(window_s: float, period_s: float) -> int | None:
+    """Ticks to ask ``ZLoop.history(last_n=...)`` for so that a strip-chart window of
+    ``window_s`` is covered (a margin of two ticks); None for "all" (``window_s`` <= 0)."""
+    if window_s <= 0:
+        return None
+    return int(math.ceil(window_s / period_s)) + 2
 
 
 def controller_from_values(v: dict) -> ZController:
@@ -55,6 +67,7 @@ class ZPanel(Panel):
         super().__init__(parent)
         self.session = session
         self._last_ticks = -1
+        self._refreshes = 0
         self._nm_per_v = z_nm_per_daq_v()
 
         self.kind = QComboBox(self)
@@ -314,7 +327,8 @@ class ZPanel(Panel):
     # -- charts --
     @Slot()
     def refresh(self, force: bool = False) -> None:
-        """Strip charts and health from the loop's history (timer, 10 Hz)."""
+        """Strip charts from the newest ticks of the loop's history, ticks and Z output
+        (timer, 10 Hz); the loop-health statistics every ``HEALTH_EVERY`` refreshes."""
         loop = self.loop
         if loop is None:
             return
@@ -325,30 +339,35 @@ class ZPanel(Panel):
         if ticks == self._last_ticks and not force:
             return
         self._last_ticks = ticks
-        h = loop.history()
+        window = WINDOWS_S.get(self.window.currentText(), 30.0)
+        h = loop.history(last_n=history_ticks(window, loop.period_s))  # only the ticks on show
         t = h["t_s"]
         if t.size:
-            window = WINDOWS_S.get(self.window.currentText(), 30.0)
             i0 = 0 if window <= 0 else int(np.searchsorted(t, t[-1] - window))
             x = t[i0:] - t[-1]
             self.err_curve.setData(x, h["error_v"][i0:])
             self.ferr_curve.setData(x, h["filtered_error_v"][i0:])
             self.zv_curve.setData(x, h["output_v"][i0:])
             self.znm_curve.setData(x, h["output_v"][i0:] * self._nm_per_v * 1e-9)
-        hl = loop.health()
+        self.h["ticks"].setText(str(ticks))
+        out_v = loop.controller.last_output_v
+        self.h["output"].setText(f"{out_v:+.5g} V = {out_v * self._nm_per_v:+.4g} nm")
+        self._refreshes += 1
+        if force or self._refreshes % HEALTH_EVERY == 1:
+            self._show_health(loop)
+        self._update_buttons()
+
+    def _show_health(self, loop) -> None:
+        hl = loop.health()  # statistics over the whole run: a few times a second is enough
 
         def ms(v):
             return "-" if not math.isfinite(v) else f"{1e3 * v:.3g} ms"
 
-        self.h["ticks"].setText(str(hl["ticks"]))
         self.h["period"].setText(f"{ms(hl['period_mean_s'])} mean, {ms(hl['period_p99_s'])} p99")
         self.h["jitter"].setText(f"{ms(hl['jitter_p50_s'])} p50, {ms(hl['jitter_p99_s'])} p99, "
                                  f"{ms(hl['jitter_max_s'])} max")
         self.h["overruns"].setText(f"{hl['overruns']} ({hl['missed_ticks']} ticks missed)")
         self.h["compute"].setText(f"{ms(hl['compute_mean_s'])} mean, {ms(hl['compute_max_s'])} max")
-        out_v = loop.controller.last_output_v
-        self.h["output"].setText(f"{out_v:+.5g} V = {out_v * self._nm_per_v:+.4g} nm")
-        self._update_buttons()
 
     def showEvent(self, event) -> None:  # noqa: N802 - Qt name
         super().showEvent(event)
