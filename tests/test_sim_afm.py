@@ -299,3 +299,12 @@ def test_engage_with_loose_fast_numerics_lands_on_the_requested_amplitude():
         assert plant.amplitude_nm() == pytest.approx(18.0, rel=2e-4)
         assert plant.config.settle_tol_norm == numerics.get("settle_tol_norm", 1e-6)
     assert gaps[1] == pytest.approx(gaps[0], abs=1e-3)
+
+
+def test_the_stream_integrator_steps_with_the_period_kernels_rk4():
+    # one right-hand side and RK4 step of eq. 12 for the whole sim layer
+    from afm_lab.sim import kernels
+    from afm_lab.sim import stream_kernel as sk
+
+    assert sk._rk4 is kernels._rk4
+    assert not hasattr(sk, "_accel")

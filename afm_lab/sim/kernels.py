@@ -31,8 +31,11 @@ OUT_MAX, OUT_MIN, OUT_H1_COS, OUT_H1_SIN, OUT_MEAN, OUT_CONVERGED = 0, 1, 2, 3, 
 OUT_SIZE = 6
 
 
+# ``_accel`` and ``_rk4`` are the one right-hand side and RK4 step of eq. 12; the
+# sampled-drive integrator (``sim.stream_kernel``) calls them too.
 @njit(cache=True, nogil=True)
 def _accel(x, v, drive, fp, xs_norm, inv_q):
+    """x'' of eq. 12 at (x, v) with drive force ``drive`` and rest gap ``xs_norm``."""
     return drive - inv_q * v - x + tip_sample_force_norm(x + xs_norm, fp)
 
 
@@ -185,7 +188,8 @@ def _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, max_
         if m > 1:
             x, v, pmax, pmin = _substep_block(x, v, h, m, d0, dm, d1, fp, xs_norm, inv_q, pmax, pmin)
         else:
-            # Fast path (inline RK4, measurably faster than calling _rk4): most steps of every period.
+            # Fast path: most steps of every period. RK4 written out (as _rk4): calling
+            # _rk4 here, even with inline="always", made the sweep ~50 % slower.
             k1x = v
             k1v = _accel(x, v, d0, fp, xs_norm, inv_q)
             k2x = v + hh * k1v

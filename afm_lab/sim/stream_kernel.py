@@ -30,7 +30,7 @@ import math
 import numpy as np
 from numba import njit
 
-from afm_lab.sim.forces import tip_sample_force_norm
+from afm_lab.sim.kernels import _rk4  # the one RK4 step of eq. 12 (compiled into these kernels)
 
 #: Indices in the state array passed to ``integrate_stream``.
 ST_X, ST_V, ST_DC, ST_MS = 0, 1, 2, 3
@@ -72,28 +72,6 @@ def _drive_at(drive, n_drive, next_value, hold_value, u):
 
 
 @njit(cache=True, nogil=True)
-def _accel(x, v, f_drive, gap, fp, inv_q):
-    return -v * inv_q - x + f_drive + tip_sample_force_norm(x + gap, fp)
-
-
-@njit(cache=True, nogil=True)
-def _rk4(x, v, da, dm, db, gap, h_norm, fp, inv_q):
-    """One classical RK4 step with the drive at the start, middle and end of the step."""
-    half = 0.5 * h_norm
-    k1x = v
-    k1v = _accel(x, v, da, gap, fp, inv_q)
-    k2x = v + half * k1v
-    k2v = _accel(x + half * k1x, k2x, dm, gap, fp, inv_q)
-    k3x = v + half * k2v
-    k3v = _accel(x + half * k2x, k3x, dm, gap, fp, inv_q)
-    k4x = v + h_norm * k3v
-    k4v = _accel(x + h_norm * k3x, k4x, db, gap, fp, inv_q)
-    xb = x + (h_norm / 6.0) * (k1x + 2.0 * k2x + 2.0 * k3x + k4x)
-    vb = v + (h_norm / 6.0) * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
-    return xb, vb
-
-
-@njit(cache=True, nogil=True)
 def settle_periods(state, drive, n_drive, hold_value, drive_scale, u0, du, m, max_periods,
                    tol, confirm, h_norm, inv_q, gap0, gap_slope, fp, alpha_dc, alpha_ms,
                    last_stats):
@@ -127,7 +105,7 @@ def settle_periods(state, drive, n_drive, hold_value, drive_scale, u0, du, m, ma
             da = drive_scale * _drive_at(drive, n_drive, drive[0], hold_value, ua)
             dm = drive_scale * _drive_at(drive, n_drive, drive[0], hold_value, ua + 0.5 * du)
             db = drive_scale * _drive_at(drive, n_drive, drive[0], hold_value, ua + du)
-            x, v = _rk4(x, v, da, dm, db, gap, h_norm, fp, inv_q)
+            x, v = _rk4(x, v, h_norm, da, dm, db, fp, gap, inv_q)
             dc += alpha_dc * (x - dc)
             ac = x - dc
             ms += alpha_ms * (ac * ac - ms)
@@ -212,7 +190,7 @@ def integrate_stream(
         da = drive_scale * _drive_at(drive, n_drive, next_value, hold_value, ua)
         dm = drive_scale * _drive_at(drive, n_drive, next_value, hold_value, ua + 0.5 * du)
         db = drive_scale * _drive_at(drive, n_drive, next_value, hold_value, ua + du)
-        xb, vb = _rk4(x, v, da, dm, db, gap, h_norm, fp, inv_q)
+        xb, vb = _rk4(x, v, h_norm, da, dm, db, fp, gap, inv_q)
         ub = ua + du
         # Outputs inside (ua, ub] (the first one of a record may sit exactly at ua).
         while k < out_count:
