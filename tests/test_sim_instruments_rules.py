@@ -14,7 +14,7 @@ from afm_lab.instruments.digitizer_rules import check_fetch_window
 from afm_lab.instruments.ni_fgen import NiFgen
 from afm_lab.instruments.ni_scope import NiScope
 from afm_lab.instruments.rig import build_sim_rig
-from afm_lab.instruments.waveform_rules import WaveformRules
+from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gain
 from fakes import fake_nifgen, fake_niscope
 
 RULES = WaveformRules.from_limits(FGEN_5421, memory_samples=2000, max_waveforms=2)
@@ -122,3 +122,25 @@ def test_fetch_window_rule():
         with pytest.raises(LimitExceeded, match=r"offset \+ num <= 100 \(record length\)"):
             scope.fetch(50, 51)
         scope.close()
+
+
+@pytest.mark.parametrize("fs, gain, field", [(0.0, 1.0, "sample_rate_hz"), (2e8, 1.0, "sample_rate_hz"),
+                                             (float("nan"), 1.0, "sample_rate_hz"), (1e6, 0.0, "gain_v"),
+                                             (1e6, 10.5, "gain_v"), (1e6, float("inf"), "gain_v")])
+def test_sim_and_ni_generators_check_rate_and_gain_alike(fs, gain, field):
+    sim = build_sim_rig().generator
+    ni = NiFgen("PXI1Slot2", driver_module=fake_nifgen, clock=VirtualClock())
+    messages = []
+    for gen in (sim, ni):
+        with pytest.raises(LimitExceeded) as err:
+            gen.configure(fs, gain)
+        assert err.value.field == field
+        messages.append(str(err.value))
+    ni.close()
+    assert messages[0] == messages[1]
+
+
+def test_rate_and_gain_minimums_are_inclusive():
+    assert check_rate_and_gain(1.0, 0.001, 10.0, 5.0, min_sample_rate_hz=1.0, min_gain_v=0.001) == (1.0, 0.001)
+    with pytest.raises(LimitExceeded, match=r"0.001 <= gain_v <= 5 V \(note\)"):
+        check_rate_and_gain(1.0, 0.0009, 10.0, 5.0, min_gain_v=0.001, gain_note=" (note)")

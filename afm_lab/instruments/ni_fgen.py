@@ -34,7 +34,7 @@ from afm_lab.instruments.base import GeneratorCapabilities
 from afm_lab.instruments.ni_common import NIFGEN, driver_errors, load_driver
 from afm_lab.instruments.ni_common import runtime_present as _runtime_present
 from afm_lab.instruments.ni_fgen_playback import PlaybackLog, finished_at, playing_at
-from afm_lab.instruments.waveform_rules import WaveformRules
+from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gain
 
 
 def runtime_present() -> bool:
@@ -141,12 +141,7 @@ class NiFgen:
         """Set ``arb_sample_rate`` (Hz) and ``arb_gain`` (peak volts of a full-scale
         sample). Raises LimitExceeded outside (0, max] / (0, output limit]."""
         s = self._open()
-        max_fs = self.max_sample_rate_hz()
-        if not np.isfinite(sample_rate_hz) or not 0 < sample_rate_hz <= max_fs:
-            raise LimitExceeded("sample_rate_hz", sample_rate_hz, f"0 < sample_rate_hz <= {max_fs:g}")
-        limit_v = self.output_limit_v()
-        if not np.isfinite(gain_v) or not 0 < gain_v <= limit_v:
-            raise LimitExceeded("gain_v", gain_v, f"0 < gain_v <= {limit_v:g} V")
+        check_rate_and_gain(sample_rate_hz, gain_v, self.max_sample_rate_hz(), self.output_limit_v())
         self._require_idle("changing the sample rate or gain")
         with self._call("configure"):
             s.arb_sample_rate = float(sample_rate_hz)

@@ -14,15 +14,13 @@ effect at the end of the current record, so switching is phase continuous.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from afm_lab.config.limits import FGEN_5421, FgenLimits
 from afm_lab.errors import LimitExceeded, NotConnected
 from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Script, parse_scripts, waveform_names
 from afm_lab.instruments.base import GeneratorCapabilities
-from afm_lab.instruments.waveform_rules import WaveformRules
+from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gain
 from afm_lab.sim.fgen_player import FgenPlayer
 
 #: Waveforms the simulated card stores at once.
@@ -98,12 +96,8 @@ class SimFgen:
     def configure(self, sample_rate_hz: float, gain_v: float) -> None:
         """Sample rate (Hz) and gain (peak volts of a full-scale sample); stopped only."""
         self._check_open()
-        fs, gain = float(sample_rate_hz), float(gain_v)
-        if not (math.isfinite(fs) and 0 < fs <= self._limits.max_sample_rate_hz):
-            raise LimitExceeded("sample_rate_hz", sample_rate_hz,
-                                f"0 < fs <= {self._limits.max_sample_rate_hz:g} Hz")
-        if not (math.isfinite(gain) and 0 < gain <= self._limits.output_limit_v):
-            raise LimitExceeded("gain_v", gain_v, f"0 < gain <= {self._limits.output_limit_v:g} V")
+        fs, gain = check_rate_and_gain(sample_rate_hz, gain_v, self._limits.max_sample_rate_hz,
+                                       self._limits.output_limit_v)
         self._check_stopped("configure")
         self._fs, self._gain_v = fs, gain
 

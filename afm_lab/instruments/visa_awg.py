@@ -27,8 +27,6 @@ anything is sent; errors the instrument queues (``SYST:ERR?``) raise ``Instrumen
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from afm_lab.config.limits import AWG_33500B, SCPI, FgenLimits
@@ -36,7 +34,7 @@ from afm_lab.errors import LimitExceeded
 from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Generate, Repeat, Script, parse_scripts
 from afm_lab.instruments.base import GeneratorCapabilities
 from afm_lab.instruments.visa_common import ScpiBackend, visa_runtime_present
-from afm_lab.instruments.waveform_rules import WaveformRules
+from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gain
 from afm_lab.sim.scpi.awg import MIN_SAMPLE_RATE_HZ, valid_waveform_name
 
 DEFAULT_RESOURCE = f"TCPIP::127.0.0.1::{SCPI.awg_port}::SOCKET"
@@ -130,14 +128,10 @@ class VisaAwg(ScpiBackend):
     def configure(self, sample_rate_hz: float, gain_v: float) -> None:
         """Sample rate (Sa/s) and gain (peak volts of a full-scale sample = Vpp / 2)."""
         self._check_open()
-        fs, gain = float(sample_rate_hz), float(gain_v)
-        if not (math.isfinite(fs) and MIN_SAMPLE_RATE_HZ <= fs <= self._limits.max_sample_rate_hz):
-            raise LimitExceeded("sample_rate_hz", sample_rate_hz,
-                                f"{MIN_SAMPLE_RATE_HZ:g} <= fs <= {self._limits.max_sample_rate_hz:g} Hz")
-        lo = SCPI.awg_min_vpp / 2.0
-        if not (math.isfinite(gain) and lo <= gain <= self._limits.output_limit_v):
-            raise LimitExceeded("gain_v", gain_v, f"{lo:g} <= gain <= {self._limits.output_limit_v:g} V "
-                                "(peak; the AWG sets Vpp = 2 gain)")
+        fs, gain = check_rate_and_gain(sample_rate_hz, gain_v, self._limits.max_sample_rate_hz,
+                                       self._limits.output_limit_v, min_sample_rate_hz=MIN_SAMPLE_RATE_HZ,
+                                       min_gain_v=SCPI.awg_min_vpp / 2.0,
+                                       gain_note=" (peak; the AWG sets Vpp = 2 gain)")
         if self.is_running():
             raise LimitExceeded("configure", "while generating", "abort the generation first")
         self._io.write(f"SOUR1:VOLT:OFFS 0;:SOUR1:FUNC:ARB:SRAT {fs:.15g};:SOUR1:VOLT {2.0 * gain:.15g}")

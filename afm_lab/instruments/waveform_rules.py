@@ -5,13 +5,15 @@ the benchtop AWG (``visa_awg``), parameterized by the instrument's numbers
 (``WaveformRules``): a valid name, a 1-D array of finite normalized samples with |x| <= 1,
 a length that is a multiple of the waveform quantum and at least the minimum, room in
 the waveform memory (and in the waveform count where the backend counts), and never
-overwriting the waveform being generated. Each check raises ``LimitExceeded`` (an
+overwriting the waveform being generated; and the sample rate and gain of ``configure``
+(``check_rate_and_gain``). Each check raises ``LimitExceeded`` (an
 ``InputError`` for a sample array that is not 1-D) naming the field, the value and the
 limit, before anything reaches the instrument.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -97,3 +99,21 @@ class WaveformRules:
             raise LimitExceeded("name", name, "cannot overwrite the waveform being generated "
                                 "(it is being output now)",
                                 "write the other buffer, trigger, then rewrite this one")
+
+
+def check_rate_and_gain(sample_rate_hz: float, gain_v: float, max_sample_rate_hz: float, output_limit_v: float,
+                        min_sample_rate_hz: float | None = None, min_gain_v: float | None = None,
+                        gain_note: str = "") -> tuple[float, float]:
+    """(sample_rate_hz, gain_v) as floats after checking the generator's timing and gain:
+    0 < rate <= max (Hz) and 0 < gain <= output limit (peak V of a full-scale sample); a
+    ``min_*`` given makes that bound ``min <= value`` instead. Raises LimitExceeded
+    ("sample_rate_hz" / "gain_v"); ``gain_note`` is added to the gain's limit text."""
+    fs, gain = float(sample_rate_hz), float(gain_v)
+    low = "0 <" if min_sample_rate_hz is None else f"{min_sample_rate_hz:g} <="
+    if not (math.isfinite(fs) and fs <= max_sample_rate_hz
+            and (fs > 0 if min_sample_rate_hz is None else fs >= min_sample_rate_hz)):
+        raise LimitExceeded("sample_rate_hz", sample_rate_hz, f"{low} sample_rate_hz <= {max_sample_rate_hz:g} Hz")
+    low = "0 <" if min_gain_v is None else f"{min_gain_v:g} <="
+    if not (math.isfinite(gain) and gain <= output_limit_v and (gain > 0 if min_gain_v is None else gain >= min_gain_v)):
+        raise LimitExceeded("gain_v", gain_v, f"{low} gain_v <= {output_limit_v:g} V{gain_note}")
+    return fs, gain
