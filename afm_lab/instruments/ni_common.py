@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from types import ModuleType
 from typing import Iterator
 
-from afm_lab.errors import DriverMissing, InstrumentError, InstrumentTimeout
+from afm_lab.errors import DriverMissing, InstrumentError, InstrumentTimeout, NotConnected
 
 
 @dataclass(frozen=True)
@@ -123,3 +123,21 @@ def runtime_present(driver: NiDriver) -> bool:
     except Exception:  # noqa: BLE001 - any failure to load means "not usable"
         return False
     return True
+
+
+class NiSessionBackend:
+    """Plumbing of the backends that hold one nimi-python session (``NiFgen``,
+    ``NiScope``): ``_call(operation)`` wraps a driver call so its errors become afm_lab
+    errors (``driver_errors``); ``_open()`` is the session, or ``NotConnected`` once
+    closed. Subclasses set ``_driver`` and, in ``__init__``, ``resource``, ``_drv``
+    (the driver module) and ``_session``."""
+
+    _driver: NiDriver
+
+    def _call(self, operation: str):
+        return driver_errors(self._driver, self._drv, operation)
+
+    def _open(self):
+        if self._session is None:
+            raise NotConnected(f"{self._driver.runtime} session {self.resource!r} is closed")
+        return self._session

@@ -28,10 +28,10 @@ import numpy as np
 
 from afm_lab.clock import WallClock
 from afm_lab.config.limits import FGEN_5421
-from afm_lab.errors import InstrumentError, LimitExceeded, NotConnected
+from afm_lab.errors import InstrumentError, LimitExceeded
 from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Script, parse_scripts, waveform_names
 from afm_lab.instruments.base import GeneratorCapabilities
-from afm_lab.instruments.ni_common import NIFGEN, driver_errors, load_driver
+from afm_lab.instruments.ni_common import NIFGEN, NiSessionBackend, load_driver
 from afm_lab.instruments.ni_common import runtime_present as _runtime_present
 from afm_lab.instruments.ni_fgen_playback import PlaybackLog, finished_at, playing_at
 from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gain
@@ -42,7 +42,7 @@ def runtime_present() -> bool:
     return _runtime_present(NIFGEN)
 
 
-class NiFgen:
+class NiFgen(NiSessionBackend):
     """A PXI-5421 in script mode.
 
     ``resource``: NI-FGEN resource name (e.g. ``"PXI1Slot2"``); ``options``: the
@@ -50,6 +50,8 @@ class NiFgen:
     channel; ``clock``: host time source for the playing-waveform bookkeeping.
     Raises ``DriverMissing`` without the runtime, ``InstrumentError`` if the card refuses.
     """
+
+    _driver = NIFGEN
 
     def __init__(self, resource: str, options: dict | None = None, *,
                  driver_module: ModuleType | None = None, channel: str = "0",
@@ -95,14 +97,6 @@ class NiFgen:
                   "script and trigger times (the card cannot report it)")
 
     # ------------------------------------------------------------------ plumbing
-    def _call(self, operation: str):
-        return driver_errors(NIFGEN, self._drv, operation)
-
-    def _open(self):
-        if self._session is None:
-            raise NotConnected(f"NI-FGEN session {self.resource!r} is closed")
-        return self._session
-
     def _require_idle(self, what: str) -> None:
         # LimitExceeded (an InstrumentError) like the simulated generator, so procedures
         # catch the same class whatever the backend

@@ -22,11 +22,11 @@ import numpy as np
 
 from afm_lab.clock import WallClock
 from afm_lab.config.limits import SCOPE_5122
-from afm_lab.errors import InputError, LimitExceeded, NotConnected
+from afm_lab.errors import InputError, LimitExceeded
 from afm_lab.instruments.base import AcquisitionStatus, Record, TriggerMode
 from afm_lab.instruments.digitizer_rules import (check_fetch_window, check_horizontal, check_trigger_mode,
                                                  check_vertical)
-from afm_lab.instruments.ni_common import NISCOPE, driver_errors, load_driver
+from afm_lab.instruments.ni_common import NISCOPE, NiSessionBackend, load_driver
 from afm_lab.instruments.ni_common import runtime_present as _runtime_present
 
 #: Input channels of the PXI-5122.
@@ -38,12 +38,14 @@ def runtime_present() -> bool:
     return _runtime_present(NISCOPE)
 
 
-class NiScope:
+class NiScope(NiSessionBackend):
     """A PXI-5122 acquiring one record at a time on one channel.
 
     ``resource``: NI-SCOPE resource name (``"PXI1Slot3"``); ``options``: driver options;
     ``clock``: host time used for ``Record.t0_s`` (the trigger instant as the host saw it).
     """
+
+    _driver = NISCOPE
 
     def __init__(self, resource: str, options: dict | None = None, *,
                  driver_module: ModuleType | None = None, clock=None) -> None:
@@ -67,14 +69,6 @@ class NiScope:
             self._record_samples = int(self._session.horz_record_length)
 
     # ------------------------------------------------------------------ plumbing
-    def _call(self, operation: str):
-        return driver_errors(NISCOPE, self._drv, operation)
-
-    def _open(self):
-        if self._session is None:
-            raise NotConnected(f"NI-SCOPE session {self.resource!r} is closed")
-        return self._session
-
     def _require_idle(self, what: str) -> None:
         if self._initiated:
             # LimitExceeded (an InstrumentError) like the simulated digitizer
