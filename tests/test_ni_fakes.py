@@ -114,3 +114,11 @@ def test_scope_timeout_surfaces_as_instrument_timeout():
     with pytest.raises(InstrumentTimeout):
         scope.fetch(0, 10, timeout_s=0.0)
     scope.close()
+
+
+def test_each_fake_driver_has_its_own_error_tree():
+    assert not issubclass(fake_nifgen.DriverError, fake_niscope.Error)
+    assert fake_nifgen.errors.DriverError is fake_nifgen.DriverError
+    err = fake_niscope.DriverError(-1, "text")
+    assert str(err) == "-1: text" and err.code == -1
+    assert "NI-FGEN" in str(fake_nifgen.DriverNotInstalledError())

@@ -30,12 +30,12 @@ the next ``generate`` in text order (cyclically) after each script trigger.
 from __future__ import annotations
 
 import re
-import types
 from enum import Enum
 
 import numpy as np
 
 from afm_lab.config.limits import FGEN_5421
+from fakes.nimi_errors import nimi_errors
 
 
 class OutputMode(Enum):
@@ -63,24 +63,8 @@ class RelativeTo(Enum):
     CURRENT = 1
 
 
-class Error(Exception):
-    """Base error class for NI-FGEN"""
-
-
-class DriverError(Error):
-    def __init__(self, code, description):
-        self.code = code
-        self.description = description
-        super().__init__(str(code) + ": " + description)
-
-
-class DriverNotInstalledError(Error):
-    def __init__(self):
-        super().__init__("The NI-FGEN runtime could not be loaded.")
-
-
-errors = types.SimpleNamespace(Error=Error, DriverError=DriverError,
-                               DriverNotInstalledError=DriverNotInstalledError)
+errors = nimi_errors("NI-FGEN")
+Error, DriverError, DriverNotInstalledError = errors.Error, errors.DriverError, errors.DriverNotInstalledError
 
 # Codes in the NI-FGEN range; the text is what matters to afm_lab.
 _INVALID_VALUE = -1074135024

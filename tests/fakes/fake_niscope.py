@@ -28,12 +28,12 @@ the vertical range and quantized to 14 bits like the card.
 from __future__ import annotations
 
 import math
-import types
 from enum import Enum
 
 import numpy as np
 
 from afm_lab.config.limits import SCOPE_5122
+from fakes.nimi_errors import nimi_errors
 
 
 class VerticalCoupling(Enum):
@@ -63,24 +63,8 @@ class WhichTrigger(Enum):
     ADVANCE = 3
 
 
-class Error(Exception):
-    """Base error class for NI-SCOPE"""
-
-
-class DriverError(Error):
-    def __init__(self, code, description):
-        self.code = code
-        self.description = description
-        super().__init__(str(code) + ": " + description)
-
-
-class DriverNotInstalledError(Error):
-    def __init__(self):
-        super().__init__("The NI-SCOPE runtime could not be loaded.")
-
-
-errors = types.SimpleNamespace(Error=Error, DriverError=DriverError,
-                               DriverNotInstalledError=DriverNotInstalledError)
+errors = nimi_errors("NI-SCOPE")
+Error, DriverError, DriverNotInstalledError = errors.Error, errors.DriverError, errors.DriverNotInstalledError
 
 
 class WaveformInfo:
