@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from hypothesis import assume, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from afm_lab.config.limits import FGEN_5421
@@ -35,7 +35,8 @@ def _check_accepted(wave, output_limit_v, memory_samples):
         assert abs(wave.max_B) >= abs(wave.B) * (1 - 1e-9)
 
 
-@settings(max_examples=200, deadline=None, derandomize=True, database=None)
+@settings(max_examples=200, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(
     freq_hz=st.one_of(st.floats(1e3, 1e6), st.floats(1e3, 3e7)),
     drive_v=st.one_of(st.floats(1e-3, 1.0), st.floats(1e-3, 0.3), st.floats(1.0, 20.0)),
@@ -96,7 +97,8 @@ def test_verdict_checker_sees_both_outcomes():
     assert not _accepted_iff_within_limits(3e7, 0.025, 2.0, 1e8, 40_000, mem)  # Nyquist
 
 
-@settings(max_examples=80, deadline=None, derandomize=True, database=None)
+@settings(max_examples=80, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(
     harmonics=st.lists(
         st.tuples(st.integers(1, 6), st.floats(-3.0, 3.0), st.floats(-10.0, 10.0)),
@@ -119,7 +121,8 @@ def test_any_accepted_general_design_respects_every_limit(harmonics, freq_hz, n_
     assert np.max(np.abs(dense)) <= wave.peak_v * (1 + 1e-9)
 
 
-@settings(max_examples=60, deadline=None, derandomize=True, database=None)
+@settings(max_examples=60, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(
     K_nm=st.floats(1.0, 400.0),
     gamma=st.floats(-0.2499, 0.2499),

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from afm_lab.errors import InputError
@@ -165,7 +165,8 @@ def _repeat(children):
 _stmt = st.recursive(_simple, _repeat, max_leaves=12)
 
 
-@settings(max_examples=60, deadline=None, derandomize=True, database=None)
+@settings(max_examples=60, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(name=_names, body=st.lists(_stmt, min_size=1, max_size=5), forever_tail=st.booleans())
 def test_round_trip_property(name, body, forever_tail):
     if forever_tail:

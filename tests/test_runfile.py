@@ -253,7 +253,7 @@ _json_tree = st.recursive(_json_leaf, lambda kids: st.lists(kids, max_size=4) | 
                           max_leaves=25)
 
 
-@hsettings(max_examples=40, derandomize=True, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@hsettings(max_examples=40, derandomize=True, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(snapshot=st.dictionaries(st.text(max_size=8), _json_tree, max_size=5))
 def test_any_json_settings_round_trip_exactly(tmp_path, snapshot):
     import uuid as _uuid

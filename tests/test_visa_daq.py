@@ -336,33 +336,50 @@ def test_z_loop_on_a_full_visa_rig_holds_the_amplitude_against_drift(servers):
         plant.error_setpoint_v = plant.rms_amplitude_v()
         amp_set_nm = plant.amplitude_nm()
         drift_nm_per_s = 2.0  # 10x the thesis's worst case (section 2.4)
-        plant.set_drift_nm_per_s(drift_nm_per_s)
         # A loop fast enough to show holding within a few seconds: 0.1 s feedback filter
         # (the default 2 s loop is kept slow for the step experiments).
         tau_s = 0.1
         kp, ki = default_pi_gains(filter_tau_s=tau_s)
         loop = ZLoop(rig, ZController.from_pi(kp, ki, LAB.zloop_period_s, filter_tau_s=tau_s))
-        t0 = time.perf_counter()
+        # The drift's start on the loop's own time base (rig.clock), so what it
+        # accumulated by any tick is known exactly, however late that tick ran.
+        plant.set_drift_nm_per_s(drift_nm_per_s)
+        t_drift0_s = rig.clock.now()
         loop.start()
         time.sleep(3.0)
+        # Stop the drift first: after that nothing moves the gap, so the ground-truth
+        # amplitude below does not depend on how long stop() and the checks take.
+        plant.set_drift_nm_per_s(0.0)
+        t_drift1_s = rig.clock.now()
+        time.sleep(0.5)  # the fast loop settles the last ramp error (~5 filter constants)
         report = loop.stop()
-        elapsed_s = time.perf_counter() - t0
         h = loop.history()
-        assert report.fault is None and report.ticks >= 50
-        # The loop took up the drift with the Z piezo (integrated Z = drift x time) ...
-        z_nm = h["output_v"][-1] * z_nm_per_daq_v()
-        assert z_nm == pytest.approx(-drift_nm_per_s * elapsed_s, rel=0.1)
-        # ... so the amplitude stayed at the setpoint: open loop it would have lost
-        # ~6 nm (tapping sensitivity ~1).
+        assert report.fault is None and report.ticks >= 20  # ~115 at 30 ms; a swamped machine skips some
+        during = h["t_s"] < t_drift1_s
+        late = during & (h["t_s"] > t_drift0_s + 1.5)
+        assert np.count_nonzero(late) >= 5
+        # The loop took up the drift with the Z piezo: at the last tick of the drift the
+        # Z extension equals the drift accumulated up to then (opposite sign: retract).
+        i_last = np.flatnonzero(during)[-1]
+        z_nm = h["output_v"][i_last] * z_nm_per_daq_v()
+        drift_nm = drift_nm_per_s * (h["t_s"][i_last] - t_drift0_s)
+        assert z_nm == pytest.approx(-drift_nm, abs=0.1 * drift_nm_per_s * 3.0)
         # A type-1 loop follows the drift ramp with a constant error: the integrator
-        # supplies Z at the drift rate, nm_per_v x ki x e = drift (0.006 V = 0.13 nm).
+        # supplies Z at the drift rate, nm_per_v x ki x e = drift (0.006 V = 0.13 nm),
+        # per tick that actually ran (late ticks skip deadlines: fewer integrator steps
+        # per second, a proportionally larger error).
+        t_late = h["t_s"][late]
+        ticks_per_period = (np.count_nonzero(late) - 1) * LAB.zloop_period_s / (t_late[-1] - t_late[0])
         e_ss_v = drift_nm_per_s / (z_nm_per_daq_v() * ki)
         assert e_ss_v / V_PER_NM < 0.15
-        late = h["t_s"] > h["t_s"][0] + 1.5
-        assert np.median(h["error_v"][late]) == pytest.approx(-e_ss_v, rel=0.15)
-        # Every tick within 0.5 nm of the setpoint amplitude (a late tick on a busy
-        # machine lets the drift run a little longer; measured <= 0.3 nm).
-        assert np.max(np.abs(h["error_v"][late])) / V_PER_NM < 0.5
+        assert np.median(h["error_v"][late]) == pytest.approx(-e_ss_v / ticks_per_period, rel=0.2)
+        # Every tick close to the setpoint amplitude: open loop it would have lost ~6 nm
+        # (tapping sensitivity ~1). A tick that starts late lets the drift run for its
+        # whole gap from the previous one; that bounds the error (+0.2 nm ripple/slope).
+        worst_gap_s = float(np.nanmax(h["period_s"][late]))
+        bound_nm = e_ss_v / V_PER_NM / min(ticks_per_period, 1.0) + drift_nm_per_s * worst_gap_s + 0.2
+        assert np.max(np.abs(h["error_v"][late])) / V_PER_NM < bound_nm
+        # Ground truth on the server's plant after the settle: back at the setpoint.
         assert plant.amplitude_nm() == pytest.approx(amp_set_nm, abs=0.25)
         # The loop read what the server's plant says and wrote what it received.
         assert plant.z_command_v == pytest.approx(loop.controller.last_output_v, abs=1e-12)

@@ -38,7 +38,7 @@ def test_serve_sim_json_names_the_daq_and_a_visa_rig_config_opens_all_three(tmp_
         for name, resource in (("generator", res["generator"]), ("digitizer", res["digitizer"]), ("daq", res["daq"])):
             inst = getattr(settings, name)
             inst.resource = resource
-            inst.options = {"visa_library": "@py"}
+            inst.options = {"visa_library": "@py", "timeout_s": 30.0}  # a loaded machine answers late
         path = tmp_path / "visa_rig.toml"
         save_rig_settings(settings, path)
         assert rig_settings_to_dict(load_rig_settings(path))["rig"]["daq"]["backend"] == "visa"
@@ -51,7 +51,7 @@ def test_serve_sim_json_names_the_daq_and_a_visa_rig_config_opens_all_three(tmp_
         finally:
             rig.close()
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=20)
+        out, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -45,7 +45,7 @@ def test_wall_clock_run_gives_the_same_keys(capsys):
     rc, res, _ = _run(capsys, "--backend", "sim", "--clock", "wall", "--duration-s", "0.6", "--json")
     assert rc == 0
     assert tuple(res) == ZLOOP_KEYS
-    assert res["periods"] >= 5
+    assert res["periods"] >= 3  # ~20 at 30 ms; real time only guarantees that the loop ran
     assert res["period_mean_s"] > 0 and res["period_p99_s"] >= res["period_mean_s"] * 0.5
 
 

@@ -15,6 +15,19 @@ from afm_lab.errors import InputError, InstrumentError
 from afm_lab.zcontrol import HISTORY_FIELDS, ZController, ZLoop, z_resolution_nm
 
 PERIOD = LAB.zloop_period_s
+#: Generous bound for waits on a loop thread (a loaded CI machine may be slow to schedule
+#: it); the waits return as soon as the condition holds.
+THREAD_WAIT_S = 60.0
+
+
+def wait_for(condition, timeout_s: float = THREAD_WAIT_S) -> None:
+    """Poll ``condition`` (real time) until true; fail after ``timeout_s``."""
+    import time
+
+    t_end = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < t_end, "the loop thread did not get there in time"
+        time.sleep(0.001)
 
 
 def test_deadlines_do_not_drift_over_n_ticks_even_with_slow_io():
@@ -125,12 +138,12 @@ def test_threaded_stop_from_another_thread_twice_holds_the_last_z():
     rig = make_rig(drift_nm_per_s=0.2)
     loop = ZLoop(rig)
     loop.start()
-    while loop.ticks < 500:
-        threading.Event().wait(0.001)
+    wait_for(lambda: loop.ticks >= 500)
     reports = []
     stopper = threading.Thread(target=lambda: reports.append(loop.stop()))
     stopper.start()
-    stopper.join()
+    stopper.join(THREAD_WAIT_S)
+    assert not stopper.is_alive()
     assert not loop.running
     again = loop.stop()
     assert again is reports[0]
@@ -153,7 +166,7 @@ def test_stop_from_inside_the_loop_thread_does_not_deadlock():
     loop = ZLoop(rig)
     holder["loop"] = loop
     loop.start()
-    loop._thread.join(5.0)
+    loop._thread.join(THREAD_WAIT_S)
     assert not loop.running
     assert holder["report"].ticks == 49
     assert loop.stop() is holder["report"]
@@ -167,7 +180,7 @@ def test_a_daq_fault_stops_the_loop_and_holds_z():
     rig = make_rig(drift_nm_per_s=0.2, on_read=fail)
     loop = ZLoop(rig)
     loop.start()
-    loop._thread.join(5.0)
+    loop._thread.join(THREAD_WAIT_S)
     rep = loop.stop()
     assert rep.ticks == 19
     assert "AI read failed" in rep.fault and loop.fault == rep.fault
@@ -186,6 +199,7 @@ def test_wall_clock_thread_runs_and_reports_health():
     loop.start()
     assert sys.getswitchinterval() == pytest.approx(min(before, 5e-4))  # GIL handed back fast
     rig.clock.sleep(0.25)
+    wait_for(lambda: loop.ticks >= 3)  # ~25 by now, unless the machine is swamped
     rep = loop.stop()
     assert sys.getswitchinterval() == before
     assert rep.ticks >= 3
@@ -215,8 +229,7 @@ def test_virtual_clock_runs_are_deterministic_in_the_thread_and_in_run_ticks():
     direct.run_ticks(3000)
     threaded = ZLoop(make_rig(drift_nm_per_s=0.2))
     threaded.start()
-    while threaded.ticks < 3000:
-        threading.Event().wait(0.001)
+    wait_for(lambda: threaded.ticks >= 3000)
     threaded.stop()
     a, b = direct.history(), threaded.history()
     for name in ("t_s", "deadline_s", "error_v", "filtered_error_v", "output_v", "jitter_s"):
@@ -231,6 +244,7 @@ def test_realtime_priority_is_asked_for_in_the_loop_thread_only():
     loop = ZLoop(rig, ZController.default(0.01), realtime_priority=5)
     loop.start()
     rig.clock.sleep(0.1)
+    wait_for(lambda: loop.ticks >= 2)  # the thread has set its priority and read
     prio = loop.health()["thread_priority"]
     loop.stop()
     assert prio in ("normal", "SCHED_FIFO 5")

@@ -1,10 +1,9 @@
 """The Z loop against the virtual AFM (virtual clock): drift for 10 simulated minutes,
 open-loop drift-away, the operator step, saturation and recovery with anti-windup.
 
-The 10-minute run (20 000 ticks) uses the plant's default numerics (about 7 s); the
-shorter tests use ``FAST_PLANT_NUMERICS`` (one tail period, 1e-4 settle tolerance, about
-half the cost), which ``test_fast_numerics_give_the_same_error_trace`` checks against the
-default numerics.
+Every run, the 10-minute one (20 000 ticks) included, uses ``FAST_PLANT_NUMERICS`` (one
+tail period, 1e-4 settle tolerance, a fraction of the cost), which
+``test_fast_numerics_give_the_same_error_trace`` checks against the default numerics.
 """
 
 from __future__ import annotations
@@ -33,7 +32,10 @@ def test_engaged_rig_reads_zero_error_at_the_setpoint():
 
 
 def test_loop_holds_the_amplitude_for_ten_minutes_of_drift():
-    rig = build_zloop_sim_rig(drift_nm_per_s=DRIFT, fast_numerics=False)
+    # FAST_PLANT_NUMERICS (the default numerics' error trace, see
+    # test_fast_numerics_give_the_same_error_trace) at about a third of the cost: the
+    # bounds below are the loop's, and it meets them on these numerics too.
+    rig = build_zloop_sim_rig(drift_nm_per_s=DRIFT, fast_numerics=True)
     loop = ZLoop(rig)
     rep = loop.run_for(600.0)
     h = loop.history()
