@@ -83,6 +83,10 @@ def test_z_command_moves_the_gap_by_the_chain_gain_and_saturates_at_the_piezo_ra
     plant.set_z_command_v(9.0)  # 450 V asked, the piezo stops at 220 V
     assert plant.z_saturated
     assert plant.z_extension_nm() == pytest.approx(Z_CHAIN.piezo_max_v * Z_CHAIN.piezo_sensitivity_nm_per_v)
+    assert Z_CHAIN.piezo_range_daq_v == pytest.approx((-4.4, 4.4))  # +/-220 V / 50
+    plant.set_z_command_v(-4.4)  # at the end of the range: not saturated
+    assert not plant.z_saturated
+    assert plant.z_extension_nm() == pytest.approx(Z_CHAIN.piezo_min_v * Z_CHAIN.piezo_sensitivity_nm_per_v)
 
 
 def test_coarse_positioner_and_set_gap():

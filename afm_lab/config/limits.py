@@ -85,6 +85,12 @@ class ZChain:
         Positive extension moves the sample towards the tip (reduces the gap)."""
         return self.hv_amplifier_gain * self.piezo_sensitivity_nm_per_v
 
+    @property
+    def piezo_range_daq_v(self) -> tuple[float, float]:
+        """The piezo's voltage range referred to the DAQ output (piezo volts / amplifier
+        gain): beyond it the amplifier output saturates."""
+        return self.piezo_min_v / self.hv_amplifier_gain, self.piezo_max_v / self.hv_amplifier_gain
+
 
 @dataclass(frozen=True)
 class LabDefaults:

@@ -192,10 +192,9 @@ class VirtualAFM(PlantStepper):
 
     # ================================================================ Z chain and gap
     def _piezo_nm(self) -> float:
-        # the amplifier's output saturates at the piezo's voltage range (referred to the DAQ side)
-        gain = Z_CHAIN.hv_amplifier_gain
-        v = min(max(self._z_cmd_v, Z_CHAIN.piezo_min_v / gain), Z_CHAIN.piezo_max_v / gain)
-        return v * Z_CHAIN.z_nm_per_daq_v
+        # the amplifier's output saturates at the piezo's voltage range
+        lo, hi = Z_CHAIN.piezo_range_daq_v
+        return min(max(self._z_cmd_v, lo), hi) * Z_CHAIN.z_nm_per_daq_v
 
     def _creep_at(self, t: float) -> float:
         cfg = self.config
@@ -218,8 +217,8 @@ class VirtualAFM(PlantStepper):
     @property
     def z_saturated(self) -> bool:
         """True when the Z command asks for more than the piezo's voltage range."""
-        v = self.z_command_v * Z_CHAIN.hv_amplifier_gain
-        return not (Z_CHAIN.piezo_min_v <= v <= Z_CHAIN.piezo_max_v)
+        lo, hi = Z_CHAIN.piezo_range_daq_v
+        return not (lo <= self.z_command_v <= hi)
 
     def set_z_command_v(self, volts: float) -> None:
         """DAQ Z command (volts before the x50 amplifier), effective at the clock time of

@@ -29,9 +29,8 @@ def z_nm_per_daq_v(chain: ZChain = Z_CHAIN) -> float:
 def z_command_limits_v(daq: DaqLimits = DAQ_6221, chain: ZChain = Z_CHAIN) -> tuple[float, float]:
     """Allowed DAQ output range (V) for the Z command: the DAQ's AO range intersected with
     the piezo range referred to the DAQ side (piezo volts / amplifier gain)."""
-    lo = max(daq.ao_min_v, chain.piezo_min_v / chain.hv_amplifier_gain)
-    hi = min(daq.ao_max_v, chain.piezo_max_v / chain.hv_amplifier_gain)
-    return lo, hi
+    piezo_lo, piezo_hi = chain.piezo_range_daq_v
+    return max(daq.ao_min_v, piezo_lo), min(daq.ao_max_v, piezo_hi)
 
 
 def eq16_resolution(v_d: float, extension: float, v_s: float, bits: int) -> float:
