@@ -60,10 +60,13 @@ def test_acquire_with_progress_save_and_reopen(qtbot, window, tmp_path):
     assert np.median(panel.view.cycle_amplitude_v) == pytest.approx(1.6, rel=0.1)
     y = panel.cycle_curve.yData  # the data given to the plot (what is drawn is downsampled)
     view = panel.view
-    # filter settling is left out of the plot at both ends (about 2/bw: 10 cycles at 20 %)
-    assert view.edge_cycles == int(np.ceil(2.0 * view.freq_hz / view.bandwidth_hz)) == 10
+    # filter settling is left out of the plot at both ends: ln(1e4) / (pi bw sin(pi/4)),
+    # 21 cycles at the default 20 % band
+    assert view.edge_cycles == 21
     np.testing.assert_array_equal(y, view.cycle_amplitude_v[view.edge_cycles:-view.edge_cycles])
-    assert "10 filter-settling cycles" in panel.analysis_info.text()
+    assert "21 filter-settling cycles" in panel.analysis_info.text()
+    lo, _ = panel.region.getRegion()  # the expanded view starts past the settling too
+    assert lo == pytest.approx(view.cycle_time_s[view.edge_cycles])
     assert panel.full_trace.overview.n_samples == rec.n_samples
     # the expanded view shows the selected section only, raw and filtered
     ex = panel.expanded_raw.xData
@@ -174,5 +177,11 @@ def test_display_analysis_is_the_analysis_modules_own():
     np.testing.assert_array_equal(view.cycle_amplitude_v, ref.cycles.amplitude_v)
     shown = view.cycle_amplitude_v[view.shown]
     assert shown.max() < 1.65 and shown.min() > 1.25  # no filter edge spikes left in the display
+    # a steady tone: what is shown is flat to the edge tolerance (the raw ends are not)
+    steady = analyze_for_display(Record(np.sin(2 * np.pi * f * t + 0.7), fs), f, None, True)
+    a = steady.cycle_amplitude_v
+    e = steady.edge_cycles
+    assert np.ptp(a[steady.shown]) < 5e-4 * np.median(a)
+    assert np.ptp(a[e - 8:-(e - 8)]) > 2e-3 * np.median(a)  # 8 cycles fewer trimmed: the ringing shows
     given = analyze_for_display(rec, 295_000.0, 30e3, False)
     assert given.freq_source == "given" and given.bandwidth_hz == 30e3 and given.edge_cycles == 0

@@ -150,6 +150,9 @@ def test_approach_hands_its_loop_to_the_session_and_the_series_uses_it(qtbot, tm
     z = w.panels["z"]
     z.refresh(force=True)
     assert int(z.h["ticks"].text()) == session.zloop.ticks > 0  # the Z panel shows the approach's loop
+    # ... and its settings: the reference the hand-over chose, not the entry's default
+    assert float(z.f["reference_v"].text()) == pytest.approx(exp.result.reference_v, rel=1e-9)
+    assert float(z.f["kp"].text()) == pytest.approx(session.zloop.controller.settings()["kp"], rel=1e-9)
     free_v = exp.result.free_amplitude_v
     assert float(exp.param_forms["freqresp"].fields["free_amplitude_v"].text()) == pytest.approx(free_v, rel=1e-6)
     _choose(exp, "series")

@@ -7,6 +7,7 @@ import logging
 import threading
 import time
 
+import numpy as np
 import pytest
 from PySide6.QtWidgets import QPushButton
 
@@ -246,3 +247,35 @@ def test_session_shutdown_order_is_make_safe_then_close(qtbot):
     assert done["zloop"] == "stopped, Z held" and done["z_command_v"] == 0.25 and done["drive"] == "off"
     assert done["instruments"] == "closed" and not session.connected
     assert session.shutdown() == {}  # once
+
+
+def test_screenshot_demo_engages_before_the_z_loop_is_shown(qtbot, tmp_path):
+    """The live demo runs the Approach procedure (the Experiments panel's own path) after a
+    free record, so the Z panel shows the approach's loop holding the amplitude, then
+    acquires in contact. A virtual clock keeps it fast."""
+    from afm_lab.clock import VirtualClock
+    from afm_lab.ui.demo import LiveDemo
+    from afm_lab.ui.main_window import PANELS
+
+    session = Session.open("sim", runs_dir=tmp_path / "runs", clock=VirtualClock())
+    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=PANELS)
+    qtbot.addWidget(w)
+    w.show()
+    acq = w.panels["acquisition"]
+    demo = LiveDemo(w)
+    stages = []
+    demo.start()
+    qtbot.waitUntil(lambda: (stages.append(demo.stage) or True) and demo.stage in ("engaged", "done"),
+                    timeout=60000)
+    assert "approach" in stages
+    res = w.panels["experiments"].result
+    assert res.status == "completed" and res.engaged
+    assert session.zloop is res.zloop  # the Z panel shows the loop the approach handed over to
+    z = w.panels["z"]
+    assert float(z.f["reference_v"].text()) == pytest.approx(res.reference_v, rel=1e-9)
+    qtbot.waitUntil(lambda: acq.view is not None and acq.job is not None and not acq.job.is_running(),
+                    timeout=30000)
+    # the record on show was taken in contact: its amplitude is the approach's setpoint
+    assert np.median(acq.view.cycle_amplitude_v) == pytest.approx(res.loop_amplitude_v, rel=0.05)
+    assert res.loop_amplitude_v < 0.9 * res.free_amplitude_v
+    w.close()

@@ -13,6 +13,7 @@ directory when the window closes.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,7 +24,7 @@ from PySide6.QtWidgets import QCheckBox, QComboBox, QFileDialog, QLabel, QLineEd
 
 from afm_lab import acquisition
 from afm_lab.analysis.amplitude import drive_frequency, per_cycle_amplitude
-from afm_lab.analysis.filters import bandpass, bandwidth_or_default
+from afm_lab.analysis.filters import DEFAULT_ORDER, bandpass, bandwidth_or_default
 from afm_lab.config.limits import SCOPE_5122
 from afm_lab.errors import InputError
 from afm_lab.instruments.base import Record
@@ -39,16 +40,11 @@ DEFAULT_RECORD_SAMPLES = 1_000_000
 #: Cycles shown in the expanded view at first (the thesis's Figure 3.18 shows a few tens).
 EXPANDED_CYCLES = 30
 RECORD_NAME = "photodiode"
-#: Record of the screenshot demo (10 ms at 25 MS/s; shows hundreds of cycles).
-DEMO_RECORD_SAMPLES = 250_000
 
 
-#: Cycles of filter settling left out of the per-cycle display at each end of a filtered
-#: record, in band-pass time constants: ``ceil(EDGE_SETTLING_PER_BANDWIDTH * f / bw)``
-#: cycles (about 10 at the default 20 % band). A zero-phase filter rings in from both
-#: ends of the record over roughly 1/bw; measured on the virtual AFM, the amplitude is
-#: within its noise after 2/bw at 2 %, 5 % and 20 % bands.
-EDGE_SETTLING_PER_BANDWIDTH = 2.0
+#: Relative size of the filter's edge transient that the per-cycle display still shows
+#: (1e-4: below the photodiode noise of a 10 ms record).
+EDGE_TOLERANCE = 1e-4
 
 
 @dataclass
@@ -72,10 +68,19 @@ class RecordAnalysisView:
         return slice(self.edge_cycles, self.cycle_amplitude_v.size - self.edge_cycles)
 
 
-def edge_settling_cycles(freq_hz: float, bandwidth_hz: float, n_cycles: int) -> int:
-    """Cycles of band-pass settling to leave out at each end of a filtered record (see
-    ``EDGE_SETTLING_PER_BANDWIDTH``), at most a quarter of the record's cycles."""
-    edge = int(np.ceil(EDGE_SETTLING_PER_BANDWIDTH * freq_hz / bandwidth_hz))
+def edge_settling_cycles(freq_hz: float, bandwidth_hz: float, n_cycles: int, order: int = DEFAULT_ORDER,
+                         tolerance: float = EDGE_TOLERANCE) -> int:
+    """Cycles of band-pass settling to leave out at each end of a filtered record (at
+    most a quarter of the record's cycles).
+
+    The zero-phase filter rings in from both ends of the record. The envelope of a
+    Butterworth band-pass of -3 dB width ``bandwidth_hz`` and prototype ``order`` n is the
+    order-n low-pass of cut-off bw/2, whose slowest pole decays as
+    ``exp(-pi bw sin(pi / 2n) t)``; after ``ln(1 / tolerance) / (pi bw sin(pi / 2n))``
+    seconds the transient is below ``tolerance`` (21 cycles at the default 20 % band).
+    """
+    settle_s = math.log(1.0 / tolerance) / (math.pi * bandwidth_hz * math.sin(math.pi / (2 * order)))
+    edge = int(math.ceil(settle_s * freq_hz))
     return max(0, min(edge, (n_cycles - 1) // 4))
 
 
@@ -269,11 +274,12 @@ class AcquisitionPanel(Panel):
 
     # -- acquiring --
     @Slot()
-    def acquire(self) -> None:
-        """Acquire one record on a worker; progress, cancel; the plots follow."""
+    def acquire(self):
+        """Acquire one record on a worker; progress, cancel; the plots follow. Returns the
+        ``Job`` (None when the entries are invalid or an acquisition is running)."""
         v = self.form.revalidate()
         if v is None or (self.job is not None and self.job.is_running()):
-            return
+            return None
         rig = self.session.rig
         kwargs = dict(sample_rate_hz=v["sample_rate_hz"], record_samples=v["record_samples"],
                       vertical_range_vpp=v["vertical_range_vpp"], trigger=v["trigger"], clock=rig.clock)
@@ -290,6 +296,7 @@ class AcquisitionPanel(Panel):
         self.job.failed.connect(self._on_failed)
         self.job.done.connect(self._update_buttons)
         self._update_buttons()
+        return self.job
 
     def _on_cancelled(self) -> None:
         exc = self.job.error if self.job is not None else None
@@ -370,9 +377,10 @@ class AcquisitionPanel(Panel):
         self.analysis_info.setText(
             f"f = {view.freq_hz:.1f} Hz ({view.freq_source}), band {view.bandwidth_hz:.4g} Hz; "
             f"{a.size} cycles{edges}, amplitude {a.mean():.4g} V +- {a.std():.2g} V")
-        lo, hi = self.region.getRegion()
         if view.freq_source == "estimated" and rec.n_samples > 1:
-            self.region.setRegion((0.0, min(EXPANDED_CYCLES / view.freq_hz, rec.n_samples / rec.sample_rate_hz)))
+            # The first cycles past the filter's settling (the record start when unfiltered).
+            t0 = float(view.cycle_time_s[view.edge_cycles]) if view.cycle_time_s.size else 0.0
+            self.region.setRegion((t0, min(t0 + EXPANDED_CYCLES / view.freq_hz, rec.n_samples / rec.sample_rate_hz)))
         self._update_expanded()
 
     def _on_analysis_failed(self, exc) -> None:
@@ -461,14 +469,6 @@ class AcquisitionPanel(Panel):
                 self.status_message.emit(str(exc))
 
     # -- lifecycle --
-    def start_live(self, demo: bool = False) -> None:
-        if demo and self.record is None:
-            from PySide6.QtCore import QTimer
-
-            self.f["record_samples"].set_value(DEMO_RECORD_SAMPLES)  # a small file at close
-            self.form.revalidate()
-            QTimer.singleShot(800, self.acquire)  # after the drive has started
-
     def shutdown(self) -> None:
         """Nothing acquired is lost: an unsaved (or partial) record goes to a run file."""
         if self.record is not None and self.unsaved:

@@ -146,9 +146,9 @@ class DrivePanel(Panel):
         self.drive_curve = self.drive_plot.plot(pen=plots.pen(0, 2))
         self.traj_plot = plots.make_plot(self, "time", "free deflection", "s", "m",
                                          title="Predicted free trajectory")
-        self.traj_legend = plots.add_legend(self.traj_plot)
+        # The key is in the title (set with the design): a legend box would cover the curve.
         self.traj_curve = self.traj_plot.plot(pen=plots.pen(1, 2), name="predicted (linear model)")
-        self.target_curve = self.traj_plot.plot(pen=plots.pen(2, 1.5, Qt.DashLine))
+        self.target_curve = self.traj_plot.plot(pen=plots.pen(2, 1.5, Qt.DashLine), name="requested (eq. 18)")
         self.plan_table = make_table(self, ["#", "leg", "f (Hz)", "error (Hz)", "settle + acquire (ms)"])
 
         # three columns: design entries and result | generator, sweep plan | plots
@@ -236,12 +236,13 @@ class DrivePanel(Panel):
         self.drive_curve.setData(t_s, evaluate(wf.harmonics, theta))
         free = free_response_nm(wf.harmonics, d.beta, d.Q, d.drive_gain_nm_per_v)
         self.traj_curve.setData(t_s, evaluate(free, theta) * 1e-9)
-        self.traj_legend.removeItem(self.target_curve)
+        key = [("predicted (linear model)", 1)]
         if d.target_nm is not None:
             self.target_curve.setData(t_s, evaluate(d.target_nm, theta) * 1e-9)
-            self.traj_legend.addItem(self.target_curve, "requested trajectory (eq. 18)")
+            key.append(("requested (eq. 18), dashed", 2))
         else:
             self.target_curve.setData([], [])
+        plots.title_with_key(self.traj_plot, "Predicted free trajectory:", key)
         self._update_buttons()
 
     @Slot(object)
@@ -488,9 +489,12 @@ class DrivePanel(Panel):
 
     # -- lifecycle --
     def start_live(self, demo: bool = False) -> None:
-        """On the virtual AFM, switch the default drive on so the microscope is live."""
+        """On the virtual AFM, switch the default drive on so the microscope is live;
+        ``demo`` (screenshot mode) also plans the default sweep (nothing is played)."""
         if self.playing is None and self.form.is_valid():
             self.load_next()
+        if demo and self.plan is None:
+            self.make_plan()
 
     def shutdown(self) -> None:
         self._poll.stop()

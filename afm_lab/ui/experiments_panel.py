@@ -78,8 +78,21 @@ def _calibrate_live(res) -> Series:
     return out
 
 
+#: Approach trace points taken once the amplitude has started to fall.
+_ENGAGING_KINDS = ("fine", "loop")
+
+
 def _approach_live(res) -> Series:
-    return [("amplitude", _arr(res.trace_step), _arr(res.trace_amplitude_v), {"symbol": "o"})]
+    # Sample travel towards the tip: the coarse positioner's travel plus the Z extension
+    # (both reduce the gap). Points of the fine steps and the loop in a second colour.
+    n = min(len(res.trace_positioner_nm), len(res.trace_z_nm), len(res.trace_amplitude_v), len(res.trace_kind))
+    x = _arr(res.trace_positioner_nm[:n]) + _arr(res.trace_z_nm[:n])
+    a = _arr(res.trace_amplitude_v[:n])
+    engaging = np.array([k in _ENGAGING_KINDS for k in list(res.trace_kind[:n])], dtype=bool)
+    out: Series = [("free / coarse approach", x[~engaging], a[~engaging], {"symbol": "o", "line": False})]
+    if engaging.any():
+        out.append(("fine steps and Z loop", x[engaging], a[engaging], {"symbol": "o", "line": False}))
+    return out
 
 
 def _freqresp_live(res) -> Series:
@@ -120,7 +133,8 @@ EXPERIMENTS = (
     ExperimentSpec("calibrate", "Calibrate (force curve, nm/V)", "afm_lab.experiments.calibrate", "Calibrate",
                    "CalibrateParams", "Z extension (nm)", "amplitude (V)", _calibrate_live),
     ExperimentSpec("approach", "Approach (engage, hand over to the Z loop)", "afm_lab.experiments.approach",
-                   "Approach", "ApproachParams", "step", "amplitude (V)", _approach_live),
+                   "Approach", "ApproachParams", "sample travel towards the tip: coarse + Z (nm)", "amplitude (V)",
+                   _approach_live),
     ExperimentSpec("freqresp", "Frequency response", "afm_lab.experiments.freqresp", "FreqResp",
                    "FreqRespParams", "drive frequency (Hz)", "first-harmonic amplitude (V)", _freqresp_live),
     ExperimentSpec("series", "Step-sensitivity series (B/Q groups)", "afm_lab.experiments.series", "Series",
@@ -270,7 +284,7 @@ class ExperimentsPanel(Panel):
 
         self.plot = plots.make_plot(self, si_prefix=False)  # the procedures' own units
         self.plot.setObjectName("experiment_plot")
-        self.legend = plots.add_legend(self.plot)
+        self.legend = plots.add_side_legend(self.plot)  # curves of a sweep fill the view
         self.legend.setVisible(False)
         self.table = make_table(self, ["result", "value"], "experiment_results")
         self.right_splitter = vsplit(self, self.plot, self.table)
@@ -340,13 +354,23 @@ class ExperimentsPanel(Panel):
         self.validators[key].revalidate()
 
     # -- running --
+    def run(self, key: str, **params):
+        """Choose procedure ``key``, fill ``params`` into its entries and start it (the
+        Start button's path). Returns the ``Job`` or None (entries refused, or busy)."""
+        self.choice.setCurrentIndex(self.choice.findData(key))
+        if params:
+            self.set_params(key, **params)
+        return self.start()
+
     @Slot()
-    def start(self) -> None:
+    def start(self):
+        """Start the chosen procedure on a worker; returns the ``Job`` (None when the
+        entries are invalid or a procedure is running)."""
         key = self.key
         validator = self.validators[key]
         proc = validator.revalidate()
         if proc is None or (self.job is not None and self.job.is_running()):
-            return
+            return None
         spec = self.specs[key]
         rig = self.session.rig
         run_path = self.session.new_run_path(key)
@@ -376,6 +400,7 @@ class ExperimentsPanel(Panel):
         self.job.failed.connect(self._failed)
         self.job.done.connect(self._revalidate)
         self._revalidate()
+        return self.job
 
     def _finished(self, key: str, res) -> None:
         self.result = res
@@ -445,7 +470,7 @@ class ExperimentsPanel(Panel):
             self.plot.plot(np.asarray(x[:n], float), np.asarray(y[:n], float),
                            pen=pen if style.get("line", True) else None, name=label, symbol=symbol,
                            symbolSize=6, symbolBrush=pen.color(), symbolPen=None)
-            self.legend.setVisible(True)
+        self.legend.setVisible(len(self.legend.items) > 1)  # one curve: the axis labels say it all
 
     def _fill_table(self, summary: dict) -> None:
         rows = []
@@ -465,15 +490,6 @@ class ExperimentsPanel(Panel):
             self.table.setItem(r, 0, QTableWidgetItem(k))
             self.table.setItem(r, 1, QTableWidgetItem(text))
         self.table.resizeColumnToContents(0)
-
-    def start_live(self, demo: bool = False) -> None:
-        """Screenshot mode: tune the virtual cantilever once the drive panel's demo has
-        acquired (the tune leaves the drive at the resonance it finds)."""
-        if demo and self.job is None:
-            from PySide6.QtCore import QTimer
-
-            self.choice.setCurrentIndex(self.choice.findData("tune"))
-            QTimer.singleShot(1500, self.start)
 
     def shutdown(self) -> None:
         """Procedures were cancelled by the window (they make the rig safe and finalize

@@ -115,6 +115,7 @@ class MainWindow(QMainWindow):
         self._build_menus()
         self.restore_settings()
         self.dialog: QMessageBox | None = None
+        self.demo = None  # the screenshot mode's LiveDemo
         if not session.connected:
             QTimer.singleShot(0, self._show_backend_problem)
 
@@ -276,7 +277,9 @@ class MainWindow(QMainWindow):
         return out
 
     def start_live(self, demo: bool = False) -> None:
-        """Let each panel start live operation (only on the virtual AFM)."""
+        """Let each panel start live operation (only on the virtual AFM); ``demo``
+        (screenshot mode) also runs the live demo (``afm_lab.ui.demo``: free record,
+        approach, engaged record, a Z step)."""
         if not self.session.connected or self.session.backend != "sim":
             return
         for panel in self.panels.values():
@@ -284,6 +287,11 @@ class MainWindow(QMainWindow):
                 panel.start_live(demo)
             except Exception as exc:  # noqa: BLE001 - a panel failing to start is logged
                 log.warning("panel %s could not start: %s", panel.title, exc)
+        if demo:
+            from afm_lab.ui.demo import LiveDemo
+
+            self.demo = LiveDemo(self)
+            self.demo.start()
 
     # -- closing --
     def shutdown(self) -> dict:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pyqtgraph as pg
 from PySide6.QtCore import Qt
+from PySide6.QtWidgets import QSizePolicy
 
 #: Colour cycle with good contrast on white (Tableau 10).
 PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf",
@@ -44,6 +45,19 @@ def add_legend(plot: pg.PlotWidget, corner: str = "top right"):
     """A legend on a half-transparent white box (readable over curves)."""
     return plot.addLegend(offset=LEGEND_CORNERS[corner], brush=pg.mkBrush(255, 255, 255, 210),
                           pen=pg.mkPen("#bbbbbb"))
+
+
+def add_side_legend(plot: pg.PlotWidget):
+    """A legend beside the plot's view box (right of it), so it never covers a curve
+    however many there are; curves plotted with ``name=`` join it, as with
+    ``addLegend``. It takes width only while it has entries."""
+    item = plot.getPlotItem()
+    legend = pg.LegendItem(offset=None, brush=pg.mkBrush(255, 255, 255, 0), pen=None)
+    legend.setSizePolicy(QSizePolicy.Fixed, QSizePolicy.Fixed)  # its own height, at the top
+    item.layout.addItem(legend, 2, 4)
+    item.layout.setAlignment(legend, Qt.AlignTop | Qt.AlignLeft)
+    item.legend = legend
+    return legend
 
 
 def title_with_key(plot: pg.PlotWidget, title: str, key) -> None:

@@ -211,7 +211,7 @@ def run_study(spec: StudySpec, ctx) -> list[Curve]:
                 ctx.publish(curves + [Curve(f"B={b:g}", np.array(xs_done), np.array(s_vals), "xs", "peak S")])
             curves.append(Curve(f"B={b:g}", np.array(xs_done), np.array(s_vals), "xs", "peak S",
                                 f"{len(s_vals)} of {len(spec.xs_values)} distances have a drop"))
-    ctx.report(1.0, "done")
+    ctx.report(1.0, f"{len(curves)} curves")
     return curves
 
 
@@ -302,7 +302,7 @@ class StudiesPanel(Panel):
 
         self.plot = plots.make_plot(self, si_prefix=False)  # normalized numbers, no "x0.001"
         self.plot.setObjectName("study_plot")
-        self.legend = plots.add_legend(self.plot)
+        self.legend = plots.add_side_legend(self.plot)  # many curves fill the view: keep it beside
         self.legend.setVisible(False)
         self.table = make_table(self, ["curve", "result"])
         self.right_splitter = vsplit(self, self.plot, self.table)

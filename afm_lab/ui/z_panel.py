@@ -138,8 +138,9 @@ class ZPanel(Panel):
         self.window = QComboBox(self)
         self.window.addItems(list(WINDOWS_S))
         self.window.setCurrentText("30 s")
-        self.err_plot = plots.make_plot(self, "", "error", None, "V", title="RMS error signal")
-        plots.add_legend(self.err_plot, "bottom right")
+        # The key is in the title: the curves fill the view, a legend box would cover them.
+        self.err_plot = plots.make_plot(self, "", "error", None, "V")
+        plots.title_with_key(self.err_plot, "RMS error signal:", (("error", 0), ("filtered error", 1)))
         self.err_curve = self.err_plot.plot(pen=plots.pen(0, 1), name="error")
         self.ferr_curve = self.err_plot.plot(pen=plots.pen(1, 2), name="filtered error")
         self.zv_plot = plots.make_plot(self, "", "Z command", None, "V", title="Z output (DAQ volts)")
@@ -239,6 +240,23 @@ class ZPanel(Panel):
         else:
             self.state_label.setText(f"stopped, Z held at {loop.controller.last_output_v:.5g} V")
 
+    def show_controller(self, ctl) -> None:
+        """Show a controller's settings in the entries (the session's loop may come from a
+        procedure, e.g. the approach's hand-over with its own reference)."""
+        st = ctl.settings()
+        pi = st.get("kp") is not None and st.get("ki") is not None
+        self.kind.setCurrentIndex(self.kind.findData("pi" if pi else "tf"))
+        if pi:
+            self.f["kp"].set_text(f"{st['kp']:.10g}")
+            self.f["ki"].set_text(f"{st['ki']:.10g}")
+        else:
+            self.f["num"].set_text(", ".join(f"{v:.10g}" for v in st["num"]))
+            self.f["den"].set_text(", ".join(f"{v:.10g}" for v in st["den"]))
+        for key in ("period_s", "filter_tau_s", "reference_v"):
+            self.f[key].set_text(f"{st[key]:.10g}")
+        self.polarity.setCurrentIndex(self.polarity.findData(int(st["polarity"])))
+        self.form.revalidate()
+
     # -- actions --
     @Slot()
     def start_loop(self) -> None:
@@ -321,6 +339,8 @@ class ZPanel(Panel):
 
     def _on_loop_changed(self) -> None:
         self._last_ticks = -1
+        if self.loop is not None:
+            self.show_controller(self.loop.controller)
         self.refresh(force=True)
         self._update_buttons()
 
@@ -374,11 +394,6 @@ class ZPanel(Panel):
         self.refresh(force=True)
 
     # -- lifecycle --
-    def start_live(self, demo: bool = False) -> None:
-        """Screenshot mode on the virtual AFM: run the loop so the charts move."""
-        if demo and self.loop is None and self.form.is_valid():
-            self.start_loop()
-
     def shutdown(self) -> None:
         """Stop the loop holding Z (the window's safe order does this before closing)."""
         self._timer.stop()
