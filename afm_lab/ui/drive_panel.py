@@ -173,7 +173,7 @@ class DrivePanel(Panel):
         self.direction.currentIndexChanged.connect(self.plan_form.schedule)
 
         self._poll = QTimer(self)
-        self._poll.setInterval(200)  # 5 Hz: which waveform plays
+        self._poll.setInterval(200)  # 5 Hz: is the drive still on
         self._poll.timeout.connect(self._poll_generator)
         self._poll.start()
         session.rig_changed.connect(self._on_rig_changed)
