@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test figures bench gui clean
+.PHONY: demo test figures bench gui clean clean-cache
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -27,5 +27,10 @@ bench: $(STAMP)
 gui: $(STAMP)
 	$(BIN)/afm-lab gui
 
-clean:
+# numba's cache only notices changes to the file a kernel is defined in; after editing a
+# kernel another module inlines (sim/forces.py, sim/kernels.py), drop the cache.
+clean-cache:
+	find afm_lab -name '*.nbi' -delete -o -name '*.nbc' -delete
+
+clean: clean-cache
 	rm -rf $(VENV) runs .pytest_cache .hypothesis

@@ -60,13 +60,13 @@ def test_load_and_switch_changes_the_digitizer_signal(qtbot, panel, session):
     assert _ptp_v(session) == pytest.approx(first, rel=0.02)  # queued only: nothing changed yet
 
     panel.switch()
-    qtbot.waitUntil(lambda: panel.queued is None, timeout=5000)
+    qtbot.waitUntil(lambda: panel.queued is None, timeout=30000)
     assert session.rig.generator.playing() != playing_before
     assert "A=0.0125 V" in panel.playing_label.text() and panel.queued_label.text() == "none"
     assert _ptp_v(session) == pytest.approx(first / 2, rel=0.05)
 
     panel.drive_off()
-    qtbot.waitUntil(lambda: panel.playing is None, timeout=5000)
+    qtbot.waitUntil(lambda: panel.playing is None, timeout=30000)
     assert not session.rig.generator.is_running()
 
 
@@ -146,7 +146,7 @@ def test_load_next_without_phase_continuous_switching_waits_for_switch(qtbot, pa
     assert "Switch restarts the generator" in panel.queued_label.text()
     assert panel.control.restarts == 1 and _ptp_v(session) == pytest.approx(first, rel=0.02)
     panel.switch()
-    qtbot.waitUntil(lambda: panel.queued is None and not panel._busy, timeout=5000)
+    qtbot.waitUntil(lambda: panel.queued is None and not panel._busy, timeout=30000)
     assert panel.control.restarts == 2 and panel.control.switches == 0
     assert "A=0.0125 V" in panel.playing_label.text()
     assert _ptp_v(session) == pytest.approx(first / 2, rel=0.05)

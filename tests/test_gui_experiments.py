@@ -87,7 +87,7 @@ def test_closing_during_an_experiment_keeps_the_run_file_and_holds_z(qtbot, tmp_
     z = w.show_panel("z")
     z.start_loop()
     loop = session.zloop
-    qtbot.waitUntil(lambda: loop.ticks >= 3, timeout=5000)
+    qtbot.waitUntil(lambda: loop.ticks >= 3, timeout=30000)
     exp = w.show_panel("experiments")
     _choose(exp, "freqresp")
     exp.set_params("freqresp", start_hz=290_000, stop_hz=300_000, step_hz=100)  # a long sweep

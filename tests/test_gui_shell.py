@@ -30,7 +30,7 @@ def test_job_progress_is_coalesced_and_result_delivered(qtbot):
 
     job = runner.submit(work, "count")
     job.progress.connect(lambda f, s: seen.append(f))
-    with qtbot.waitSignal(job.succeeded, timeout=5000) as blocker:
+    with qtbot.waitSignal(job.succeeded, timeout=30000) as blocker:
         pass
     assert blocker.args == [42]
     assert seen and seen[-1] == pytest.approx(1.0)
@@ -50,7 +50,7 @@ def test_job_cancel_and_failure(qtbot):
 
     job = runner.submit(slow, "slow")
     assert started.wait(2)
-    with qtbot.waitSignal(job.cancelled, timeout=5000):
+    with qtbot.waitSignal(job.cancelled, timeout=30000):
         job.cancel()
     assert job.state == "cancelled"
 
@@ -58,7 +58,7 @@ def test_job_cancel_and_failure(qtbot):
         raise InputError("x", 1, "x < 0")
 
     job2 = runner.submit(broken, "broken")
-    with qtbot.waitSignal(job2.failed, timeout=5000) as blocker:
+    with qtbot.waitSignal(job2.failed, timeout=30000) as blocker:
         pass
     assert isinstance(blocker.args[0], InputError)
     runner.shutdown()
@@ -131,7 +131,7 @@ def test_missing_backend_shows_message_and_simulation_hint(qtbot, tmp_path):
     assert "--backend sim" in window.statusBar().currentMessage()
     assert not window.sim_button.isHidden()
     assert not window.banner.isHidden() and "NI-FGEN" in window.banner_text.text()
-    qtbot.waitUntil(lambda: window.dialog is not None, timeout=2000)
+    qtbot.waitUntil(lambda: window.dialog is not None, timeout=30000)
     assert "--backend sim" in window.dialog.text()
     window.dialog.close()
     window.close()

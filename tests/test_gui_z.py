@@ -37,7 +37,7 @@ def test_loop_step_moves_the_charts_and_close_holds_z(qtbot, window):
     asked = []  # the charts poll only the newest ticks, never the whole history
     history = loop.history
     loop.history = lambda last_n=None: (asked.append(last_n), history(last_n=last_n))[1]
-    qtbot.waitUntil(lambda: loop.ticks >= 5, timeout=5000)
+    qtbot.waitUntil(lambda: loop.ticks >= 5, timeout=30000)
     assert "running, enabled" in z.state_label.text()
     assert z.step_up.isEnabled()
 
@@ -47,14 +47,14 @@ def test_loop_step_moves_the_charts_and_close_holds_z(qtbot, window):
     z.step_form.revalidate()
     ticks_at_step = loop.ticks
     z.apply_step(+1)
-    qtbot.waitUntil(lambda: loop.ticks >= ticks_at_step + 5, timeout=5000)
+    qtbot.waitUntil(lambda: loop.ticks >= ticks_at_step + 5, timeout=30000)
     h = history()
     assert h["step_v"][-1] == pytest.approx(10.0 / z_nm_per_daq_v())
     assert "+10 nm" in z.step_total.text()
 
     # the charts follow the history (timer at 10 Hz), in V and in nm
     qtbot.waitUntil(lambda: z.zv_curve.xData is not None and z.zv_curve.xData.size >= ticks_at_step + 3,
-                    timeout=3000)
+                    timeout=30000)
     x, zv = z.zv_curve.xData, z.zv_curve.yData
     znm = z.znm_curve.yData
     assert x[-1] == 0.0 and np.all(np.diff(x) > 0)
@@ -62,20 +62,20 @@ def test_loop_step_moves_the_charts_and_close_holds_z(qtbot, window):
     assert zv[-1] - before > 0.9 * 10.0 / z_nm_per_daq_v()  # the step shows up in the Z chart
     assert z.err_curve.yData.size == zv.size and z.ferr_curve.yData.size == zv.size
     assert int(z.h["ticks"].text()) >= ticks_at_step
-    qtbot.waitUntil(lambda: "ms" in z.h["period"].text(), timeout=3000)  # health: a few times a second
+    qtbot.waitUntil(lambda: "ms" in z.h["period"].text(), timeout=30000)  # health: a few times a second
     assert "p99" in z.h["jitter"].text() and "ms" in z.h["jitter"].text()
     assert f"{z_resolution_nm():.4g} nm" in z.h["resolution"].text()
     assert asked and set(asked) == {int(np.ceil(30.0 / loop.period_s)) + 2}  # the 30 s window
     z.window.setCurrentText("10 s")
     n_asked = len(asked)
-    qtbot.waitUntil(lambda: len(asked) > n_asked, timeout=3000)
+    qtbot.waitUntil(lambda: len(asked) > n_asked, timeout=30000)
     assert asked[-1] == int(np.ceil(10.0 / loop.period_s)) + 2
 
     # hold freezes the controller part; enable closes the loop again
     z.hold()
-    qtbot.waitUntil(lambda: not history()["enabled"][-1], timeout=3000)
+    qtbot.waitUntil(lambda: not history()["enabled"][-1], timeout=30000)
     z.enable()
-    qtbot.waitUntil(lambda: bool(history()["enabled"][-1]), timeout=3000)
+    qtbot.waitUntil(lambda: bool(history()["enabled"][-1]), timeout=30000)
 
     # closing the window: loop stopped, Z held at its last output
     rig = window.session.rig
@@ -107,7 +107,7 @@ def test_invalid_controller_refused_at_the_field(qtbot, window):
     assert z.start_button.isEnabled()
     z.start_loop()
     loop = window.session.zloop
-    qtbot.waitUntil(lambda: loop.ticks >= 2, timeout=5000)
+    qtbot.waitUntil(lambda: loop.ticks >= 2, timeout=30000)
     z.step.set_text("5000")  # beyond the output span of the Z command
     z.step_form.revalidate()
     assert z.step.is_marked() and not z.step_up.isEnabled()

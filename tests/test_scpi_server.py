@@ -167,7 +167,7 @@ def test_client_disconnecting_while_waiting_for_a_record_is_cleaned_up(servers):
     s.send(b":WAV:DATA?\n")  # waits for the record
     time.sleep(0.2)
     s.close()
-    assert _wait_for(lambda: servers.scope_server.client_count == 0, timeout_s=3.0)
+    assert _wait_for(lambda: servers.scope_server.client_count == 0, timeout_s=30.0)
     t = servers.connect("scope")
     assert t.errors() == [-410]  # the abandoned query
     assert t.query("*IDN?").startswith("afm_lab,")

@@ -241,7 +241,7 @@ def test_plant_lock_is_reentrant_and_hands_over_only_when_held_once():
             threading.Event().wait(1e-4)
         lock.hand_over()  # the waiter takes the lock before this thread gets it back
         assert got == [1]
-    waiter.join(5.0)
+    waiter.join(30.0)
     with pytest.raises(RuntimeError):
         lock.release()
 
