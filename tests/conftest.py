@@ -7,3 +7,23 @@ import os
 
 os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+
+import gc
+
+import pytest
+
+
+@pytest.fixture(autouse=True)
+def _collect_qt_garbage_in_the_main_thread(request):
+    """GUI tests: no automatic garbage collection while workers run (the main window
+    installs the GUI-thread collector, see afm_lab/ui/gui_gc.py); afterwards collect in
+    the main thread, once qtbot has closed the widgets, and re-enable it."""
+    if "qtbot" not in request.fixturenames:
+        yield
+        return
+    gc.disable()
+    yield
+    from afm_lab.ui import gui_gc
+
+    gui_gc.uninstall()

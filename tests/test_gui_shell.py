@@ -279,3 +279,47 @@ def test_screenshot_demo_engages_before_the_z_loop_is_shown(qtbot, tmp_path):
     assert np.median(acq.view.cycle_amplitude_v) == pytest.approx(res.loop_amplitude_v, rel=0.05)
     assert res.loop_amplitude_v < 0.9 * res.free_amplitude_v
     w.close()
+
+
+def test_garbage_is_collected_only_in_the_gui_thread(qtbot, tmp_path):
+    """A worker collecting a reference cycle that holds Qt objects deadlocked the GUI
+    (seen in CI). The main window turns automatic collection off and collects on a GUI
+    timer; a worker that allocates heavily then never runs the collector."""
+    import gc
+    import threading
+
+    from afm_lab.ui import gui_gc
+    from afm_lab.ui.main_window import MainWindow
+    from afm_lab.ui.persistence import open_settings
+    from afm_lab.ui.session import Session
+
+    gui_gc.uninstall()  # start from Python's default
+    assert gc.isenabled()
+    session = Session.open("sim", runs_dir=tmp_path / "runs")
+    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")),
+                   panels=(("drive", "afm_lab.ui.drive_panel:DrivePanel"),))
+    qtbot.addWidget(w)
+    assert gui_gc.installed() and not gc.isenabled()
+
+    collected_in = []
+
+    def note(phase, info):
+        if phase == "start":
+            collected_in.append(threading.current_thread().name)
+
+    gc.callbacks.append(note)
+    try:
+        def churn():
+            for _ in range(20000):
+                a, b = [], []
+                a.append(b)
+                b.append(a)  # cyclic garbage: what triggers a generation-0 collection
+
+        worker = threading.Thread(target=churn, name="worker")
+        worker.start()
+        worker.join(60.0)
+        assert "worker" not in collected_in
+        qtbot.waitUntil(lambda: threading.main_thread().name in collected_in, timeout=30000)
+    finally:
+        gc.callbacks.remove(note)
+    w.close()

@@ -29,6 +29,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
+from afm_lab.ui import gui_gc
 from afm_lab.ui.log_panel import LogPanel
 from afm_lab.ui.session import SIM_HINT, Session
 from afm_lab.ui.widgets import Panel
@@ -58,6 +59,7 @@ class MainWindow(QMainWindow):
 
     def __init__(self, session: Session, qsettings: QSettings, panels=PANELS, parent: QWidget | None = None) -> None:
         super().__init__(parent)
+        gui_gc.install()  # workers must never collect cycles that hold Qt objects
         self.session = session
         self.qsettings = qsettings
         self.setObjectName("afm_lab_main_window")
