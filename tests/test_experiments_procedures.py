@@ -183,3 +183,21 @@ def test_tune_gives_up_with_a_clear_message_when_no_peak_is_found():
     with pytest.raises(InputError, match="span that holds the resonance"):
         Tune(TuneParams(nominal_hz=285e3, span_hz=10e3, coarse_points=5, fine_points=5, max_span_moves=1)).run(rig)
     assert not rig.generator.is_running()
+
+
+def test_every_result_summary_leaves_out_exactly_its_measured_arrays():
+    """One summary rule (ProcedureResult.ARRAY_FIELDS): scalars stay, arrays go to the
+    run file only."""
+    from dataclasses import fields
+
+    from afm_lab.experiments.approach import ApproachResult
+    from afm_lab.experiments.calibrate import CalibrateResult
+    from afm_lab.experiments.series import SeriesResult
+    from afm_lab.experiments.tune import TuneResult
+
+    for cls in (ApproachResult, CalibrateResult, TuneResult, SeriesResult):
+        result = cls()
+        summary = result.summary()
+        names = {f.name for f in fields(cls)}
+        assert cls.ARRAY_FIELDS and set(cls.ARRAY_FIELDS) <= names
+        assert set(summary) == names - set(cls.ARRAY_FIELDS)

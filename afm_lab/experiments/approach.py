@@ -93,12 +93,7 @@ class ApproachResult(ProcedureResult):
     trace_z_nm: list = field(default_factory=list)
     trace_amplitude_v: list = field(default_factory=list)
 
-    def summary(self) -> dict:
-        d = self.to_dict()
-        for k in list(d):
-            if k.startswith("trace_"):
-                d.pop(k)
-        return d
+    ARRAY_FIELDS = ("trace_step", "trace_kind", "trace_positioner_nm", "trace_z_nm", "trace_amplitude_v")
 
 
 class Approach(Procedure):

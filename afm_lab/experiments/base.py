@@ -20,7 +20,7 @@ import time
 import traceback
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, ClassVar, Callable
 
 from afm_lab.errors import Cancelled, InputError
 
@@ -145,9 +145,19 @@ class ProcedureResult:
     def completed(self) -> bool:
         return self.status == STATUS_COMPLETED
 
+    #: Fields holding measured arrays, left out of ``summary()`` (the run file keeps them).
+    ARRAY_FIELDS: ClassVar[tuple[str, ...]] = ()
+
     def to_dict(self) -> dict:
         """JSON-able dict of the result (numpy arrays are left to ``to_jsonable``)."""
         return asdict(self)
+
+    def summary(self) -> dict:
+        """The scalar results (no measured arrays), for JSON output and the report."""
+        d = self.to_dict()
+        for k in self.ARRAY_FIELDS:
+            d.pop(k, None)
+        return d
 
 
 def params_dict(params: Any) -> dict:

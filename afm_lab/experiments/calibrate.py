@@ -75,11 +75,7 @@ class CalibrateResult(ProcedureResult):
     amplitude_retract_v: list = field(default_factory=list)
     fit_z_nm: list = field(default_factory=list)
 
-    def summary(self) -> dict:
-        d = self.to_dict()
-        for k in ("z_approach_nm", "amplitude_approach_v", "z_retract_nm", "amplitude_retract_v", "fit_z_nm"):
-            d.pop(k)
-        return d
+    ARRAY_FIELDS = ("z_approach_nm", "amplitude_approach_v", "z_retract_nm", "amplitude_retract_v", "fit_z_nm")
 
 
 def fit_contact_slope(z_nm, amplitude_v, free_amplitude_v: float, low_fraction: float = 0.2,

@@ -102,10 +102,7 @@ class SeriesResult(ProcedureResult):
             out.setdefault(f"{r.b_over_q:g}", []).append(r.change_v)
         return out
 
-    def summary(self) -> dict:
-        d = self.to_dict()
-        d.pop("rows")
-        return d
+    ARRAY_FIELDS = ("rows",)
 
 
 class Series(Procedure):

@@ -121,12 +121,7 @@ class TuneResult(ProcedureResult):
     amplitudes_v: list = field(default_factory=list)
     stderr_v: list = field(default_factory=list)
 
-    def summary(self) -> dict:
-        """Scalar results (no sweep arrays), for JSON and the report."""
-        d = self.to_dict()
-        for k in ("freqs_hz", "amplitudes_v", "stderr_v"):
-            d.pop(k)
-        return d
+    ARRAY_FIELDS = ("freqs_hz", "amplitudes_v", "stderr_v")
 
 
 class Tune(Procedure):
