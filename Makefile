@@ -28,7 +28,7 @@ gui: $(STAMP)
 	$(BIN)/afm-lab gui
 
 # numba's cache only notices changes to the file a kernel is defined in; after editing a
-# kernel another module inlines (sim/forces.py, sim/kernels.py), drop the cache.
+# kernel another module inlines (sim/physics/forces.py, sim/physics/kernels.py), drop the cache.
 clean-cache:
 	find afm_lab -name '*.nbi' -delete -o -name '*.nbc' -delete
 

@@ -24,7 +24,7 @@ def scipy_point(model, beta, xs_norm, state, tol, window, max_periods, samples_p
     """Steady state at one beta with solve_ivp LSODA, one period per call."""
     from scipy.integrate import solve_ivp
 
-    from afm_lab.sim.forces import tip_sample_force_norm
+    from afm_lab.sim.physics.forces import tip_sample_force_norm
 
     fp = model.force_params()
     inv_q = 1.0 / model.q
@@ -55,9 +55,9 @@ def scipy_point(model, beta, xs_norm, state, tol, window, max_periods, samples_p
 _COMPILE_SNIPPET = """
 import time
 t0 = time.perf_counter()
-from afm_lab.sim import studies
-from afm_lab.sim.params import CantileverModel
-from afm_lab.sim.steady import IntegrationSettings
+from afm_lab.sim.physics import studies
+from afm_lab.sim.physics.params import CantileverModel
+from afm_lab.sim.physics.steady import IntegrationSettings
 t1 = time.perf_counter()
 studies.amplitude_sweep(CantileverModel(), [1.0], 0.4, settings=IntegrationSettings(max_periods=100))
 print(time.perf_counter() - t1)
@@ -85,9 +85,10 @@ def main() -> None:
     args = ap.parse_args()
 
     t0 = time.perf_counter()
-    from afm_lab.sim import kernels, studies
-    from afm_lab.sim.params import CantileverModel
-    from afm_lab.sim.steady import IntegrationSettings
+    from afm_lab.sim.physics import kernels
+from afm_lab.sim.physics import studies
+    from afm_lab.sim.physics.params import CantileverModel
+    from afm_lab.sim.physics.steady import IntegrationSettings
 
     model = CantileverModel()
     settings = IntegrationSettings()

@@ -28,9 +28,9 @@ from afm_lab.clock import WallClock
 from afm_lab.config.limits import LAB, SCOPE_5122
 from afm_lab.drive import burst_script, design_biharmonic
 from afm_lab.instruments.rig import build_sim_rig
-from afm_lab.sim.drives import Drive
-from afm_lab.sim.steady import SteadyStateSolver
-from afm_lab.sim.virtual_afm import VirtualAFMConfig
+from afm_lab.sim.physics.drives import Drive
+from afm_lab.sim.physics.steady import SteadyStateSolver
+from afm_lab.sim.plant.virtual_afm import VirtualAFMConfig
 
 RECORD_TARGET_S = 1.0
 ADVANCE_TARGET_S = 3e-3

@@ -22,7 +22,7 @@ from afm_lab.config.limits import AWG_33500B
 from afm_lab.config.settings import InstrumentSettings, RigSettings
 from afm_lab.experiments.drive_control import DriveControl
 from afm_lab.instruments.rig import build_rig
-from afm_lab.sim.scpi.server import SimInstrumentServers
+from afm_lab.sim.emulators.server import SimInstrumentServers
 
 
 def _best(fn, repeats: int) -> float:

@@ -23,9 +23,9 @@ from afm_lab.drive import design_biharmonic
 from afm_lab.instruments.sim_daq import SimDaq
 from afm_lab.instruments.visa_awg import VisaAwg
 from afm_lab.instruments.visa_daq import VisaDaq
-from afm_lab.sim.fgen_player import FgenPlayer
-from afm_lab.sim.scpi.server import SimInstrumentServers
-from afm_lab.sim.virtual_afm import VirtualAFM
+from afm_lab.sim.plant.fgen_player import FgenPlayer
+from afm_lab.sim.emulators.server import SimInstrumentServers
+from afm_lab.sim.plant.virtual_afm import VirtualAFM
 from afm_lab.fgen_script import parse_script
 
 

@@ -1,5 +1,5 @@
 """Trajectory design (eq. 18-22) and the general Fourier-coefficient design, checked by
-passing the designed record through the linear cantilever model (sim.linear)."""
+passing the designed record through the linear cantilever model (sim.physics.linear)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from afm_lab.drive import (
 )
 from afm_lab.drive.waveform import evaluate
 from afm_lab.errors import InputError, LimitExceeded
-from afm_lab.sim.linear import transfer_norm
+from afm_lab.sim.physics.linear import transfer_norm
 
 FS = 100e6
 F0 = 295e3  # 118 whole cycles in 40 000 samples at 100 MS/s, so beta = 1 exactly

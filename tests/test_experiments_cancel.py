@@ -15,7 +15,7 @@ from afm_lab.experiments.series import Series, SeriesParams
 from afm_lab.experiments.tune import Tune, TuneParams
 from afm_lab.instruments.rig import build_sim_rig
 from afm_lab.runfile import open_run
-from afm_lab.sim.virtual_afm_config import VirtualAFMConfig
+from afm_lab.sim.plant.config import VirtualAFMConfig
 
 
 def cancel_at(event: threading.Event, fraction: float, seen: list):

@@ -143,7 +143,7 @@ def test_tune_over_visa_against_serve_sim_finds_the_resonance():
     the virtual AFM on 127.0.0.1, wall clock); switching by restart."""
     from afm_lab.config.settings import InstrumentSettings, RigSettings
     from afm_lab.instruments.rig import build_rig
-    from afm_lab.sim.scpi.server import SimInstrumentServers
+    from afm_lab.sim.emulators.server import SimInstrumentServers
 
     srv = SimInstrumentServers(awg_port=0, scope_port=0).start()
     try:

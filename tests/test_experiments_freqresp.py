@@ -21,9 +21,9 @@ from afm_lab.experiments.approach import Approach, ApproachParams
 from afm_lab.experiments.freqresp import FreqResp, FreqRespParams, drop_index, jump_index
 from afm_lab.instruments.rig import build_sim_rig
 from afm_lab.runfile import open_run
-from afm_lab.sim.steady import IntegrationSettings
-from afm_lab.sim.studies import amplitude_sweep
-from afm_lab.sim.virtual_afm_config import VirtualAFMConfig
+from afm_lab.sim.physics.steady import IntegrationSettings
+from afm_lab.sim.physics.studies import amplitude_sweep
+from afm_lab.sim.plant.config import VirtualAFMConfig
 
 STEP_HZ = 2000.0
 

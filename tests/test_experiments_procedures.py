@@ -24,7 +24,7 @@ from afm_lab.experiments.calibrate import Calibrate, CalibrateParams, fit_contac
 from afm_lab.experiments.tune import Tune, TuneParams, fit_resonance, oscillator_amplitude
 from afm_lab.instruments.rig import build_sim_rig
 from afm_lab.runfile import open_run
-from afm_lab.sim.virtual_afm_config import VirtualAFMConfig, demo_config
+from afm_lab.sim.plant.config import VirtualAFMConfig, demo_config
 
 
 def test_fit_resonance_recovers_f0_and_q_from_noisy_points():

@@ -20,9 +20,9 @@ from afm_lab.experiments.approach import Approach, ApproachParams
 from afm_lab.experiments.series import Series, SeriesParams
 from afm_lab.instruments.rig import build_sim_rig
 from afm_lab.runfile import open_run
-from afm_lab.sim.steady import IntegrationSettings
-from afm_lab.sim.studies import sensitivity
-from afm_lab.sim.virtual_afm_config import VirtualAFMConfig
+from afm_lab.sim.physics.steady import IntegrationSettings
+from afm_lab.sim.physics.studies import sensitivity
+from afm_lab.sim.plant.config import VirtualAFMConfig
 from afm_lab.zcontrol import z_resolution_nm
 
 

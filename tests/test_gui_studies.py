@@ -8,8 +8,8 @@ import csv
 import numpy as np
 import pytest
 
-from afm_lab.sim.studies import amplitude_sweep
-from afm_lab.sim.params import CantileverModel
+from afm_lab.sim.physics.studies import amplitude_sweep
+from afm_lab.sim.physics.params import CantileverModel
 from afm_lab.ui.persistence import open_settings
 from afm_lab.ui.session import Session
 from afm_lab.ui.studies_panel import PRESETS, StudiesPanel
@@ -104,7 +104,7 @@ def test_cancel_stops_a_study(qtbot, panel):
 
 
 def test_sensitivity_by_xs_and_step_response(qtbot, panel):
-    from afm_lab.sim.studies import sensitivity, step_response
+    from afm_lab.sim.physics.studies import sensitivity, step_response
 
     panel.study.setCurrentIndex(panel.study.findData("sensitivity"))
     panel.f_xs.set_text("0.6, 0.8")

@@ -63,7 +63,7 @@ def test_every_import_points_down():
 def test_gui_holds_no_physics_or_instrument_backends():
     """The GUI calls the layers below through their public modules; it never imports the
     numba kernels or a concrete instrument backend directly."""
-    forbidden = ("afm_lab.sim.kernels", "afm_lab.sim.stream_kernel", "afm_lab.sim.forces",
+    forbidden = ("afm_lab.sim.physics.kernels", "afm_lab.sim.physics.stream_kernel", "afm_lab.sim.physics.forces",
                  "afm_lab.instruments.ni_", "afm_lab.instruments.visa_", "afm_lab.instruments.sim_")
     bad = []
     for path in sorted((ROOT / "ui").rglob("*.py")):
@@ -71,3 +71,73 @@ def test_gui_holds_no_physics_or_instrument_backends():
             if target.startswith(forbidden):
                 bad.append(f"{path.name}:{lineno} imports {target}")
     assert not bad, "\n".join(bad)
+
+
+#: Modules outside ``afm_lab/sim/`` that may import the virtual plant or the emulators:
+#: the simulated backends (they are the instrument side of the plant), the rig builder
+#: (only inside functions, when a simulated instrument is built) and ``serve-sim``.
+PLANT_IMPORTERS = {"afm_lab.instruments.sim_fgen", "afm_lab.instruments.sim_scope",
+                   "afm_lab.instruments.sim_daq", "afm_lab.instruments.sim_positioner"}
+LAZY_PLANT_IMPORTERS = {"afm_lab.instruments.rig", "afm_lab.cli.visa_cmds"}
+EMULATOR_IMPORTERS = {"afm_lab.cli.visa_cmds"}
+
+
+def _module_name(path: Path) -> str:
+    return ".".join(path.relative_to(ROOT.parent).with_suffix("").parts)
+
+
+def _top_level_imports(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    names = set()
+    for node in tree.body:
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module)
+        elif isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+    return names
+
+
+def test_sim_has_three_rooms():
+    """``sim/`` holds physics, the plant and the emulators, nothing else at its top."""
+    sim = ROOT / "sim"
+    top = sorted(p.name for p in sim.iterdir() if not p.name.startswith("__pycache__"))
+    assert top == ["__init__.py", "emulators", "physics", "plant"], top
+
+
+def test_physics_imports_no_plant_or_emulator():
+    bad = []
+    for path in sorted((ROOT / "sim" / "physics").rglob("*.py")):
+        for lineno, target in _imports(path):
+            if target.startswith(("afm_lab.sim.plant", "afm_lab.sim.emulators")):
+                bad.append(f"{path.name}:{lineno} imports {target}")
+    assert not bad, "\n".join(bad)
+
+
+def test_plant_and_emulators_imported_only_where_allowed():
+    """Nothing outside ``sim/`` imports ``sim.plant`` or ``sim.emulators`` except the
+    simulated backends, the rig builder (lazily) and the command that serves them; the
+    hardware drivers (ni_*, visa_*) import neither."""
+    bad = []
+    for path in sorted(ROOT.rglob("*.py")):
+        module = _module_name(path)
+        if module.startswith("afm_lab.sim"):
+            continue
+        top = _top_level_imports(path)
+        for lineno, target in _imports(path):
+            plant = target.startswith("afm_lab.sim.plant")
+            emulator = target.startswith("afm_lab.sim.emulators")
+            if not (plant or emulator):
+                continue
+            if emulator and module in EMULATOR_IMPORTERS:
+                continue
+            if plant and module in PLANT_IMPORTERS:
+                continue
+            if plant and module in LAZY_PLANT_IMPORTERS and target not in top:
+                continue
+            bad.append(f"{module}:{lineno} imports {target}")
+    assert not bad, "\n".join(bad)
+
+
+def test_rig_builder_imports_no_simulator_at_module_level():
+    top = _top_level_imports(ROOT / "instruments" / "rig.py")
+    assert not {t for t in top if t.startswith(("afm_lab.sim", "afm_lab.instruments.sim_"))}, top

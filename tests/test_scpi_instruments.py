@@ -10,10 +10,10 @@ import pytest
 
 from afm_lab.clock import VirtualClock
 from afm_lab.config.limits import AWG_33500B, SCOPE_INFINIIVISION, SCPI
-from afm_lab.sim.linear import transfer_norm
-from afm_lab.sim.scpi.awg import Awg33500
-from afm_lab.sim.scpi.scope import InfiniiVisionScope
-from afm_lab.sim.virtual_afm import VirtualAFM, VirtualAFMConfig
+from afm_lab.sim.physics.linear import transfer_norm
+from afm_lab.sim.emulators.awg import Awg33500
+from afm_lab.sim.emulators.scope import InfiniiVisionScope
+from afm_lab.sim.plant.virtual_afm import VirtualAFM, VirtualAFMConfig
 
 FS = 10e6
 N = 10_000

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from afm_lab.sim.scpi.errors import ErrorQueue, ScpiError
-from afm_lab.sim.scpi.parser import Fault, MessageFramer, parse_units
+from afm_lab.sim.emulators.errors import ErrorQueue, ScpiError
+from afm_lab.sim.emulators.parser import Fault, MessageFramer, parse_units
 
 
 def _block(payload: bytes) -> bytes:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from afm_lab.errors import InputError, InstrumentError
-from afm_lab.sim.scpi.server import ScpiServer, SimInstrumentServers, check_host, is_loopback
+from afm_lab.sim.emulators.server import ScpiServer, SimInstrumentServers, check_host, is_loopback
 
 LOOPBACK = "127.0.0.1"
 

@@ -11,9 +11,9 @@ import pytest
 from afm_lab.clock import VirtualClock
 from afm_lab.config.limits import LAB, Z_CHAIN
 from afm_lab.fgen_script import parse_script
-from afm_lab.sim.fgen_player import FgenPlayer
-from afm_lab.sim.linear import transfer_norm
-from afm_lab.sim.virtual_afm import SampleSurface, VirtualAFM, VirtualAFMConfig, fundamental_period_samples
+from afm_lab.sim.plant.fgen_player import FgenPlayer
+from afm_lab.sim.physics.linear import transfer_norm
+from afm_lab.sim.plant.virtual_afm import SampleSurface, VirtualAFM, VirtualAFMConfig, fundamental_period_samples
 
 FS = 100e6
 N_REC = 100_000  # 1 ms records
@@ -307,8 +307,8 @@ def test_engage_with_loose_fast_numerics_lands_on_the_requested_amplitude():
 
 def test_the_stream_integrator_steps_with_the_period_kernels_rk4():
     # one right-hand side and RK4 step of eq. 12 for the whole sim layer
-    from afm_lab.sim import kernels
-    from afm_lab.sim import stream_kernel as sk
+    from afm_lab.sim.physics import kernels
+    from afm_lab.sim.physics import stream_kernel as sk
 
     assert sk._rk4 is kernels._rk4
     assert not hasattr(sk, "_accel")

@@ -17,9 +17,9 @@ from afm_lab.clock import VirtualClock, WallClock
 from afm_lab.fgen_script import parse_script
 from afm_lab.instruments.sim_daq import SimDaq
 from afm_lab.instruments.sim_scope import SimScope
-from afm_lab.sim.fgen_player import FgenPlayer
-from afm_lab.sim.plant_lock import PlantLock
-from afm_lab.sim.virtual_afm import CAPTURE_CHUNK_S, VirtualAFM, VirtualAFMConfig
+from afm_lab.sim.plant.fgen_player import FgenPlayer
+from afm_lab.sim.plant.lock import PlantLock
+from afm_lab.sim.plant.virtual_afm import CAPTURE_CHUNK_S, VirtualAFM, VirtualAFMConfig
 
 GEN_FS = 100e6
 DIG_FS = 25e6

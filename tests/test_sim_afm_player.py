@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from afm_lab.fgen_script import parse_script
-from afm_lab.sim.fgen_player import FgenPlayer
+from afm_lab.sim.plant.fgen_player import FgenPlayer
 
 N = 16
 

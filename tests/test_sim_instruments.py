@@ -12,10 +12,10 @@ from afm_lab.fgen_script import ScriptSyntaxError
 from afm_lab.instruments.base import AnalogIO, CoarsePositioner, Digitizer, WaveformGenerator
 from afm_lab.instruments.rig import build_sim_rig
 from afm_lab.instruments import sim_daq
-from afm_lab.sim.quantize import digitize_v, quantize_v
-from afm_lab.sim.scpi import daq as scpi_daq
+from afm_lab.sim.plant.quantize import digitize_v, quantize_v
+from afm_lab.sim.emulators import daq as scpi_daq
 from afm_lab.instruments.sim_fgen import SimFgen
-from afm_lab.sim.virtual_afm import VirtualAFMConfig
+from afm_lab.sim.plant.virtual_afm import VirtualAFMConfig
 
 SCRIPT = "script main\nrepeat forever\nrepeat until scriptTrigger0\ngenerate A\nend repeat\n" \
          "repeat until scriptTrigger0\ngenerate B\nend repeat\nend repeat\nend script"

@@ -13,10 +13,10 @@ from scipy.signal import hilbert
 from afm_lab.config.limits import LAB
 from afm_lab.drive import burst_script, design_biharmonic
 from afm_lab.instruments.rig import build_sim_rig
-from afm_lab.sim.drives import Drive
-from afm_lab.sim.linear import transfer_norm
-from afm_lab.sim.steady import SteadyStateSolver
-from afm_lab.sim.virtual_afm import VirtualAFMConfig
+from afm_lab.sim.physics.drives import Drive
+from afm_lab.sim.physics.linear import transfer_norm
+from afm_lab.sim.physics.steady import SteadyStateSolver
+from afm_lab.sim.plant.virtual_afm import VirtualAFMConfig
 
 DIG_FS = 25e6  # the thesis's acquisition rate
 

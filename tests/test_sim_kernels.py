@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from afm_lab.errors import InputError
-from afm_lab.sim import kernels
-from afm_lab.sim.drives import Drive, drive_tables
-from afm_lab.sim.forces import tip_sample_force_norm
-from afm_lab.sim.params import CantileverModel
-from afm_lab.sim.steady import DEFAULT_STEPS_PER_PERIOD, IntegrationSettings, SteadyStateSolver
-from afm_lab.sim import studies
+from afm_lab.sim.physics import kernels
+from afm_lab.sim.physics.drives import Drive, drive_tables
+from afm_lab.sim.physics.forces import tip_sample_force_norm
+from afm_lab.sim.physics.params import CantileverModel
+from afm_lab.sim.physics.steady import DEFAULT_STEPS_PER_PERIOD, IntegrationSettings, SteadyStateSolver
+from afm_lab.sim.physics import studies
 
 
 MODEL = CantileverModel()

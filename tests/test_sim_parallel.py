@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from afm_lab.errors import Cancelled, InputError
-from afm_lab.sim import studies
-from afm_lab.sim.parallel import run_grid
-from afm_lab.sim.params import CantileverModel
+from afm_lab.sim.physics import studies
+from afm_lab.sim.physics.parallel import run_grid
+from afm_lab.sim.physics.params import CantileverModel
 
 MODEL = CantileverModel()
 BETAS = np.arange(0.98, 1.02, 0.004)

@@ -21,8 +21,8 @@ from afm_lab.instruments.rig import build_rig
 from afm_lab.instruments.visa_awg import VisaAwg
 from afm_lab.instruments.visa_common import ScpiBackend
 from afm_lab.instruments.visa_scope import VisaScope
-from afm_lab.sim.linear import transfer_norm
-from afm_lab.sim.scpi.server import SimInstrumentServers
+from afm_lab.sim.physics.linear import transfer_norm
+from afm_lab.sim.emulators.server import SimInstrumentServers
 
 AWG_FS = 10e6
 AWG_N = 100_000  # 100 Hz frequency resolution

@@ -24,8 +24,8 @@ from afm_lab.instruments.sim_daq import SimDaq
 from afm_lab.instruments.visa_awg import VisaAwg
 from afm_lab.instruments.visa_common import ScpiSession
 from afm_lab.instruments.visa_daq import VisaDaq
-from afm_lab.sim.scpi.server import SimInstrumentServers
-from afm_lab.sim.virtual_afm import VirtualAFMConfig
+from afm_lab.sim.emulators.server import SimInstrumentServers
+from afm_lab.sim.plant.virtual_afm import VirtualAFMConfig
 from afm_lab.zcontrol import ZController, ZLoop, default_pi_gains, z_nm_per_daq_v
 
 AWG_FS = 10e6

@@ -7,9 +7,9 @@ import pytest
 
 from afm_lab.clock import VirtualClock
 from afm_lab.config.limits import SCPI
-from afm_lab.sim.scpi.daq import BenchtopDaq, expressions_to_strings, parse_channel_list
-from afm_lab.sim.scpi.errors import ScpiError
-from afm_lab.sim.virtual_afm import VirtualAFM
+from afm_lab.sim.emulators.daq import BenchtopDaq, expressions_to_strings, parse_channel_list
+from afm_lab.sim.emulators.errors import ScpiError
+from afm_lab.sim.plant.virtual_afm import VirtualAFM
 
 
 @pytest.mark.parametrize("message, expected", [

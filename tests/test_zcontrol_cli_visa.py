@@ -20,7 +20,7 @@ from afm_lab.config.limits import AWG_33500B, LAB
 from afm_lab.config.settings import InstrumentSettings, RigSettings, dumps_toml
 from afm_lab.drive import design_biharmonic
 from afm_lab.instruments.visa_awg import VisaAwg
-from afm_lab.sim.scpi.server import SimInstrumentServers
+from afm_lab.sim.emulators.server import SimInstrumentServers
 from afm_lab.zcontrol import default_pi_gains, z_nm_per_daq_v
 
 #: RMS photodiode volts per nm of (first-harmonic) amplitude.

@@ -10,7 +10,7 @@ import numpy as np
 from afm_lab.cli.common import emit_json
 from afm_lab.config.limits import FGEN_5421, LAB
 from afm_lab.errors import InputError
-from afm_lab.sim.params import CantileverModel
+from afm_lab.sim.physics.params import CantileverModel
 
 #: Keys of ``drive design --json`` (the issue's list; ``script`` only with --script).
 DESIGN_KEYS = ("freq_hz", "freq_error_hz", "cycles", "samples", "peak_v", "gain_v", "max_B")

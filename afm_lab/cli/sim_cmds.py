@@ -9,10 +9,10 @@ import numpy as np
 
 from afm_lab.cli.common import emit_json, parse_float_list, parse_range, progress_line
 from afm_lab.errors import InputError
-from afm_lab.sim.params import FORCE_MODELS, CantileverModel
-from afm_lab.sim.steady import IntegrationSettings, check_beta, check_xs
-from afm_lab.sim.sweep import PEAK_DXS
-from afm_lab.sim.drives import check_b
+from afm_lab.sim.physics.params import FORCE_MODELS, CantileverModel
+from afm_lab.sim.physics.steady import IntegrationSettings, check_beta, check_xs
+from afm_lab.sim.physics.sweep import PEAK_DXS
+from afm_lab.sim.physics.drives import check_b
 
 
 def _add_common(p: argparse.ArgumentParser, xs_help: str) -> None:
@@ -53,7 +53,7 @@ def _harmonics(args):
             terms.append((int(fields[0]), float(fields[1]), float(fields[2])))
         except ValueError:
             raise InputError("harmonics", part, "N:AMPLITUDE:PHASE_RAD with a whole number N >= 1") from None
-    from afm_lab.sim.drives import Drive
+    from afm_lab.sim.physics.drives import Drive
 
     return Drive.from_list(terms)
 
@@ -91,7 +91,7 @@ def _warn_max(hit_betas, label: str) -> None:
 
 
 def cmd_sweep(args) -> int:
-    from afm_lab.sim import studies
+    from afm_lab.sim.physics import studies
 
     model = _model(args)
     xs_list = parse_float_list(args.xs, "xs")
@@ -152,7 +152,7 @@ def _one_float(text: str, field: str) -> float:
 
 
 def cmd_sensitivity(args) -> int:
-    from afm_lab.sim import studies
+    from afm_lab.sim.physics import studies
 
     model, xs, beta = _sens_args(args)
     res = studies.sensitivity(model, beta, xs, args.dxs, args.b, harmonics=_harmonics(args),
@@ -169,7 +169,7 @@ def cmd_sensitivity(args) -> int:
 
 
 def cmd_step(args) -> int:
-    from afm_lab.sim import studies
+    from afm_lab.sim.physics import studies
 
     model, xs, beta = _sens_args(args)
     res = studies.step_response(model, beta, xs, args.dxs, args.b, harmonics=_harmonics(args),
@@ -191,7 +191,7 @@ def cmd_step(args) -> int:
 
 
 def cmd_figures(args) -> int:
-    from afm_lab.sim.figures import write_figures
+    from afm_lab.sim.physics.figures import write_figures
 
     only = [x.strip() for x in args.only.split(",") if x.strip()] if args.only else None
     paths = write_figures(args.out, only=only, scheduler=args.scheduler, max_workers=args.workers,

@@ -24,10 +24,10 @@ from afm_lab.config.limits import SCPI
 def _serve_sim(args) -> int:
     from afm_lab.clock import WallClock
     from afm_lab.config.settings import load_rig_settings
-    from afm_lab.sim.virtual_afm_config import plant_config_from
+    from afm_lab.sim.plant.config import plant_config_from
     from afm_lab.errors import InputError
-    from afm_lab.sim.scpi.server import SimInstrumentServers, check_host
-    from afm_lab.sim.virtual_afm import VirtualAFM
+    from afm_lab.sim.emulators.server import SimInstrumentServers, check_host
+    from afm_lab.sim.plant.virtual_afm import VirtualAFM
 
     check_host(args.host, args.allow_remote)
     ports = (("awg_port", args.awg_port), ("scope_port", args.scope_port), ("daq_port", args.daq_port))

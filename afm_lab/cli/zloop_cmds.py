@@ -118,13 +118,11 @@ def build_zloop_sim_rig(clock=None, *, drift_nm_per_s: float = 0.0, seed: int = 
                         **config):
     """A simulated rig in tapping at the setpoint (``prepare_sim_tapping``), with drift."""
     from afm_lab.instruments.rig import build_sim_rig
-    from afm_lab.sim.virtual_afm import VirtualAFMConfig
 
     _check_drift(drift_nm_per_s)
     numerics = dict(FAST_PLANT_NUMERICS) if fast_numerics else {}
     numerics.update(config)
-    cfg = VirtualAFMConfig(seed=seed, **numerics)
-    return _engage_with_drift(build_sim_rig(clock=clock, config=cfg), drift_nm_per_s)
+    return _engage_with_drift(build_sim_rig(clock=clock, plant=numerics, seed=seed), drift_nm_per_s)
 
 
 #: Largest drift the CLI accepts (nm/s): 50x the thesis's worst case, to stress the loop.

@@ -10,6 +10,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+#: The valley parameter range of the trajectory design (thesis eq. 18; broad valley
+#: 0 <= gamma < 1/4, narrow -1/4 < gamma <= 0). It also bounds the bi-harmonic B
+#: (|B| < 3 gamma_max Q, section 4.1), so the drive designer and the simulator share it.
+GAMMA_LIMIT = 0.25
+
 
 @dataclass(frozen=True)
 class FgenLimits:
@@ -176,7 +181,7 @@ class ScpiInstrumentLimits:
     #: Default TCP ports of the raw SCPI socket ("SOCKET" VISA resources).
     awg_port: int = 5025
     scope_port: int = 5026
-    #: Benchtop DAQ (``afm_lab.sim.scpi.daq``): its port and error queue depth.
+    #: Benchtop DAQ (``afm_lab.sim.emulators.daq``): its port and error queue depth.
     daq_port: int = 5027
     daq_error_queue: int = 20
 

@@ -15,7 +15,7 @@ File layout (every key optional)::
     [rig.daq]
     backend = "sim"              # "sim", "ni" or "visa"
     resource = "Dev1"
-    [rig.plant]                  # fields of afm_lab.sim.virtual_afm_config.VirtualAFMConfig
+    [rig.plant]                  # fields of afm_lab.sim.plant.config.VirtualAFMConfig
     drift_nm_per_s = 0.1
     demo = false                 # true: start from demo_config() (imperfections on)
 

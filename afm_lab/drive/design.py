@@ -4,7 +4,7 @@ from any periodic trajectory given as Fourier coefficients (inverting G per harm
 Units: volts at the generator output, nm of tip deflection, Hz. The drive gain
 ``drive_gain_nm_per_v`` is the free amplitude per volt at resonance (from tuning); since
 |G(j1)| = Q in the normalized model, one volt at harmonic n gives a deflection of
-``drive_gain / Q * G(j n beta)`` nm, with G = ``afm_lab.sim.linear.transfer_norm``.
+``drive_gain / Q * G(j n beta)`` nm, with G = ``afm_lab.sim.physics.linear.transfer_norm``.
 
 Phases use the engine's convention cos(n w t + phase). The thesis's eq. 19 uses sines:
 its phi1 = phi2 = 90 deg are phases 0 and 0 here, i.e. A[cos wt + B cos 2wt] (eq. 22).
@@ -16,7 +16,7 @@ import math
 from dataclasses import dataclass
 from typing import Iterable
 
-from afm_lab.config.limits import FGEN_5421, FgenLimits
+from afm_lab.config.limits import FGEN_5421, GAMMA_LIMIT, FgenLimits
 from afm_lab.drive.limits import (
     check_output_limit,
     check_positive,
@@ -33,8 +33,7 @@ from afm_lab.drive.waveform import (
     wrap_phase,
 )
 from afm_lab.errors import InputError
-from afm_lab.sim.drives import GAMMA_LIMIT  # the same limit sets the sim's B range
-from afm_lab.sim.linear import transfer_norm
+from afm_lab.sim.physics.linear import transfer_norm
 
 
 def _record_length(
@@ -129,7 +128,7 @@ def invert_linear_model(
     trajectory: Iterable[Harmonic], beta: float, Q: float, drive_gain_nm_per_v: float
 ) -> tuple[Harmonic, ...]:
     """Drive harmonics (V) whose free response is ``trajectory`` (nm): per harmonic
-    D_n = X_n Q / (g G(j n beta)), the exact linear model of ``sim.linear``."""
+    D_n = X_n Q / (g G(j n beta)), the exact linear model of ``sim.physics.linear``."""
     out = []
     for n, amp_nm, phase in trajectory:
         g = complex(transfer_norm(n * beta, Q))

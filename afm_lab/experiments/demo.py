@@ -113,9 +113,8 @@ def demo_rig(seed: int = 0):
     plant integrates with the physics core's converged step by default, so the frequency
     response can be compared with the core's sweep."""
     from afm_lab.instruments.rig import build_sim_rig
-    from afm_lab.sim.virtual_afm_config import demo_config
 
-    return build_sim_rig(config=demo_config(seed=seed))
+    return build_sim_rig(plant={"demo": True}, seed=seed)
 
 
 def run_demo(out_dir: str | Path, quick: bool = False, seed: int = 0, progress=None,

@@ -34,7 +34,7 @@ import numpy as np
 from afm_lab.config.limits import FGEN_5421, LAB
 from afm_lab.drive import burst_script, design_biharmonic
 from afm_lab.errors import InputError, InstrumentTimeout
-from afm_lab.sim.linear import settling_time_norm
+from afm_lab.sim.physics.linear import settling_time_norm
 
 WAVEFORM_NAMES = ("drivea", "driveb")
 SCRIPT_NAME = "burst"

@@ -13,7 +13,7 @@ Each sweep starts from rest (the drive is switched off and the cantilever rings 
 first), like the physics core's sweeps, so both see the same branch history. The drop
 (forward) and jump (reverse) frequencies use the physics core's amplitude criterion
 (a fall or rise between neighbouring points by more than
-``afm_lab.sim.studies.JUMP_FRACTION`` of the larger amplitude); the physics core also
+``afm_lab.sim.physics.studies.JUMP_FRACTION`` of the larger amplitude); the physics core also
 uses contact, which a measurement cannot see.
 """
 
@@ -33,18 +33,18 @@ from afm_lab.experiments.base import Context, Procedure, ProcedureResult, requir
 from afm_lab.experiments.drive_control import DriveControl
 from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, expected_amplitude_v
 from afm_lab.experiments.zaxis import LoopDriver, ZAxis
-from afm_lab.sim.studies import JUMP_FRACTION, find_drop, find_jump
+from afm_lab.sim.physics.studies import JUMP_FRACTION, find_drop, find_jump
 
 
 def drop_index(amplitudes, jump_fraction: float = JUMP_FRACTION) -> int | None:
     """Index of the first point that fell below (1 - jump_fraction) of the one before
-    (``afm_lab.sim.studies.find_drop`` without contact; amplitudes are >= 0)."""
+    (``afm_lab.sim.physics.studies.find_drop`` without contact; amplitudes are >= 0)."""
     return find_drop(np.asarray(amplitudes, dtype=float), None, jump_fraction)
 
 
 def jump_index(amplitudes, jump_fraction: float = JUMP_FRACTION) -> int | None:
     """Index of the first point whose predecessor is below (1 - jump_fraction) of it
-    (``afm_lab.sim.studies.find_jump`` without contact; amplitudes are >= 0)."""
+    (``afm_lab.sim.physics.studies.find_jump`` without contact; amplitudes are >= 0)."""
     return find_jump(np.asarray(amplitudes, dtype=float), None, jump_fraction)
 
 

@@ -188,7 +188,7 @@ def physics_core_curves(freq_result, tune, rig, at: str = "drop") -> dict:
     The distance is held by holding Z, so thermal drift changes the true gap during a
     sweep; ``at="drop"`` uses the gap at the last point on the high branch (where the
     drop frequency is decided), ``at="start"`` the gap when the sweep began."""
-    from afm_lab.sim.studies import amplitude_sweep
+    from afm_lab.sim.physics.studies import amplitude_sweep
 
     plant = getattr(rig, "plant", None)
     if plant is None:

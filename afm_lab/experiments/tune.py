@@ -2,7 +2,7 @@
 resonance, fit the driven-oscillator amplitude for f0 and Q, then set the drive amplitude
 that gives a requested free amplitude at f0.
 
-The fit is the linear cantilever's amplitude (``afm_lab.sim.linear.transfer_norm``):
+The fit is the linear cantilever's amplitude (``afm_lab.sim.physics.linear.transfer_norm``):
 A(f) = A_res / Q * |G(f / f0)|, fitted with ``scipy.optimize.curve_fit`` in (f0, Q,
 A_res), not the frequency of the largest reading. The sweep is two passes: a coarse one
 over the whole span to find the peak, then a fine one over a few line widths around it.
@@ -21,7 +21,7 @@ from afm_lab.errors import InputError, LimitExceeded
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
 from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, expected_amplitude_v
-from afm_lab.sim.linear import free_amplitude_norm
+from afm_lab.sim.physics.linear import free_amplitude_norm
 
 
 @dataclass

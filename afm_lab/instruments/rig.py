@@ -15,13 +15,12 @@ import logging
 from afm_lab.clock import VirtualClock, WallClock
 from afm_lab.config.settings import INSTRUMENT_BACKENDS, RigSettings
 from afm_lab.errors import InstrumentError
+from typing import TYPE_CHECKING
+
 from afm_lab.instruments.base import Rig
-from afm_lab.instruments.sim_daq import SimDaq
-from afm_lab.instruments.sim_fgen import SimFgen
-from afm_lab.instruments.sim_positioner import SimPositioner
-from afm_lab.instruments.sim_scope import SimScope
-from afm_lab.sim.virtual_afm import VirtualAFM, VirtualAFMConfig
-from afm_lab.sim.virtual_afm_config import plant_config_from
+
+if TYPE_CHECKING:  # the simulator is imported only when a simulated instrument is built
+    from afm_lab.sim.plant.config import VirtualAFMConfig
 
 #: (backend, instrument) -> (module, class, runtime name). Imported only when used.
 BACKEND_CLASSES = {
@@ -38,15 +37,27 @@ BACKEND_CLASSES = {
 }
 
 
-def build_sim_rig(*, clock=None, seed: int = 0, config: VirtualAFMConfig | None = None) -> Rig:
+def build_sim_rig(*, clock=None, seed: int = 0, config: VirtualAFMConfig | None = None,
+                  plant: dict | None = None) -> Rig:
     """A complete simulated rig: ``VirtualAFM`` plant, ``SimFgen``, ``SimScope``,
     ``SimDaq`` and ``SimPositioner`` sharing one clock (``VirtualClock`` by default).
 
-    ``seed`` seeds the plant's noise when ``config`` is None (a given ``config`` keeps its
-    own ``seed``). ``rig.plant`` is the ``VirtualAFM`` (ground truth only).
+    The plant's configuration is ``config`` if given (it keeps its own ``seed``), else
+    built from ``plant``, the same field overrides as a rig file's ``[rig.plant]`` table
+    (``{"demo": True}`` turns the imperfections on), seeded with ``seed``: callers above
+    the instruments layer describe the plant without importing the simulator.
+    ``rig.plant`` is the ``VirtualAFM`` (ground truth only). Raises InputError for an
+    unknown plant field.
     """
+    from afm_lab.instruments.sim_daq import SimDaq
+    from afm_lab.instruments.sim_fgen import SimFgen
+    from afm_lab.instruments.sim_positioner import SimPositioner
+    from afm_lab.instruments.sim_scope import SimScope
+    from afm_lab.sim.plant.config import plant_config_from
+    from afm_lab.sim.plant.virtual_afm import VirtualAFM
+
     clock = clock if clock is not None else VirtualClock()
-    cfg = config if config is not None else VirtualAFMConfig(seed=seed)
+    cfg = config if config is not None else plant_config_from(plant or {}, seed)
     plant = VirtualAFM(cfg, clock)
     return Rig(
         generator=SimFgen(plant),
@@ -92,6 +103,9 @@ def build_rig(settings: RigSettings | None = None, clock=None) -> Rig:
         clock = VirtualClock() if virtual else WallClock()
     plant = None
     if any(getattr(settings, n).backend == "sim" for n in INSTRUMENT_BACKENDS):
+        from afm_lab.sim.plant.config import plant_config_from
+        from afm_lab.sim.plant.virtual_afm import VirtualAFM
+
         plant = VirtualAFM(plant_config_from(settings.plant, settings.seed), clock)
     opened: dict[str, object] = {}
     try:
@@ -129,7 +143,7 @@ def build_rig(settings: RigSettings | None = None, clock=None) -> Rig:
         clock=clock,
         backend=label,
         plant=plant,
-        positioner=SimPositioner(plant) if plant is not None else None,
+        positioner=_import_backend("sim", "positioner")(plant) if plant is not None else None,
     )
 
 

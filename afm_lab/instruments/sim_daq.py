@@ -10,7 +10,7 @@ Like the real card, the DAQ never waits for the digitizer: reads and writes go t
 ``VirtualAFM.daq_error_signal_v`` / ``set_z_command_v``, which take no lock while another
 thread integrates a record and otherwise wait at most one digitizer chunk for the plant. While a record is being integrated the plant may lag the clock
 (wall clock): a read then returns the error signal as of the latest integrated instant,
-and a write is applied at the clock time it was made (see ``afm_lab.sim.virtual_afm``).
+and a write is applied at the clock time it was made (see ``afm_lab.sim.plant.virtual_afm``).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import math
 from afm_lab.config.limits import DAQ_6221, DaqLimits
 from afm_lab.errors import LimitExceeded, NotConnected
 from afm_lab.instruments.base import ERROR_SIGNAL_CHANNEL, Z_COMMAND_CHANNEL
-from afm_lab.sim.quantize import quantize_v  # noqa: F401 - re-exported (was defined here)
+from afm_lab.sim.plant.quantize import quantize_v  # noqa: F401 - re-exported (was defined here)
 
 
 class SimDaq:

@@ -8,7 +8,7 @@ generates a waveform not written; configuring while running; a sample rate outsi
 (0, max]; a gain outside (0, output limit]. Script text that does not parse raises
 ``ScriptSyntaxError`` (an ``InputError``) with the line number.
 
-Burst semantics come from ``afm_lab.sim.fgen_player``: a software script trigger takes
+Burst semantics come from ``afm_lab.sim.plant.fgen_player``: a software script trigger takes
 effect at the end of the current record, so switching is phase continuous.
 """
 
@@ -21,7 +21,7 @@ from afm_lab.errors import LimitExceeded, NotConnected
 from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Script, parse_scripts, waveform_names
 from afm_lab.instruments.base import GeneratorCapabilities
 from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gain
-from afm_lab.sim.fgen_player import FgenPlayer
+from afm_lab.sim.plant.fgen_player import FgenPlayer
 
 #: Waveforms the simulated card stores at once.
 MAX_WAVEFORMS = 64

@@ -13,7 +13,7 @@ mode, ``send_software_trigger``) fixes the record's start time t0 on the clock;
 ``fetch`` waits on the clock (``sleep_until``; instant on a virtual clock) for the samples
 it asks for and raises ``InstrumentTimeout`` if they would not be ready in ``timeout_s``;
 on a wall clock it integrates the record while waiting (the digitizer's thread pays for
-the record, never the DAQ's: see ``afm_lab.sim.virtual_afm``).
+the record, never the DAQ's: see ``afm_lab.sim.plant.virtual_afm``).
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ from afm_lab.errors import InstrumentTimeout, LimitExceeded, NotConnected
 from afm_lab.instruments.base import Record
 from afm_lab.instruments.digitizer_rules import (check_fetch_window, check_horizontal, check_trigger_mode,
                                                  check_vertical)
-from afm_lab.sim.quantize import digitize_v
-from afm_lab.sim.virtual_afm import DRIVE_MONITOR_CHANNEL, PHOTODIODE_CHANNEL
+from afm_lab.sim.plant.quantize import digitize_v
+from afm_lab.sim.plant.virtual_afm import DRIVE_MONITOR_CHANNEL, PHOTODIODE_CHANNEL
 
 CHANNELS = (PHOTODIODE_CHANNEL, DRIVE_MONITOR_CHANNEL)
 #: On a wall clock, how long a fetch that has caught up with the acquisition sleeps, s.

@@ -35,7 +35,20 @@ from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Generate, Repeat, Script, 
 from afm_lab.instruments.base import GeneratorCapabilities
 from afm_lab.instruments.visa_common import ScpiBackend, visa_runtime_present
 from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gain
-from afm_lab.sim.scpi.awg import MIN_SAMPLE_RATE_HZ, valid_waveform_name
+
+#: The backend's own reading of the 33500B programming guide (never the emulator's
+#: constants, so a misunderstanding shared by both cannot pass the tests): the lowest
+#: arbitrary-waveform sample rate, and the rule for arbitrary waveform names.
+MIN_SAMPLE_RATE_HZ = 1e-6
+WAVEFORM_NAME_MAX_CHARS = 12
+
+
+def valid_waveform_name(name: str) -> bool:
+    """33500B arbitrary waveform names: a letter, then letters, digits or '_', at most
+    ``WAVEFORM_NAME_MAX_CHARS`` characters."""
+    return (0 < len(name) <= WAVEFORM_NAME_MAX_CHARS and name[0].isascii() and name[0].isalpha()
+            and all(c.isascii() and (c.isalnum() or c == "_") for c in name))
+
 
 DEFAULT_RESOURCE = f"TCPIP::127.0.0.1::{SCPI.awg_port}::SOCKET"
 runtime_present = visa_runtime_present  # probed by ``afm-lab instruments list``
@@ -87,7 +100,7 @@ class VisaAwg(ScpiBackend):
         self._limits = limits
         self._rules = WaveformRules.from_limits(
             limits, max_waveforms=SCPI.awg_max_waveforms, name_ok=valid_waveform_name,
-            name_rule=f"a letter, then letters, digits or _; at most {SCPI.awg_name_max_chars} characters")
+            name_rule=f"a letter, then letters, digits or _; at most {WAVEFORM_NAME_MAX_CHARS} characters")
 
         def setup() -> None:
             if reset:

@@ -25,11 +25,13 @@ from afm_lab.config.limits import DAQ_BENCHTOP, SCPI, DaqLimits
 from afm_lab.errors import LimitExceeded
 from afm_lab.instruments.base import ERROR_SIGNAL_CHANNEL, Z_COMMAND_CHANNEL
 from afm_lab.instruments.visa_common import ScpiBackend, visa_runtime_present
-from afm_lab.sim.scpi.daq import INPUT_CHANNEL, OUTPUT_CHANNEL
 
 DEFAULT_RESOURCE = f"TCPIP::127.0.0.1::{SCPI.daq_port}::SOCKET"
 runtime_present = visa_runtime_present  # probed by ``afm-lab instruments list``
-#: Logical channel -> instrument channel number.
+#: U2300A-series channel numbers (the backend's own, from the programming guide: analog
+#: inputs 101..., analog outputs 201...). Logical channel -> instrument channel number.
+INPUT_CHANNEL = 101
+OUTPUT_CHANNEL = 201
 INPUTS = {ERROR_SIGNAL_CHANNEL: INPUT_CHANNEL}
 OUTPUTS = {Z_COMMAND_CHANNEL: OUTPUT_CHANNEL}
 

@@ -23,7 +23,7 @@ from afm_lab.config.limits import LAB
 from afm_lab.drive import DIRECTIONS, free_response_nm, plan_sweep
 from afm_lab.drive.waveform import evaluate
 from afm_lab.errors import InputError
-from afm_lab.sim.params import THESIS_MODEL
+from afm_lab.sim.physics.params import THESIS_MODEL
 from afm_lab.ui import plots
 from afm_lab.ui.drive_entries import (
     DEFAULT_DRIVE_V,

@@ -1,5 +1,5 @@
 """Simulation studies panel: amplitude-response sweeps, sensitivity, step response and peak
-sensitivity from the physics core (``afm_lab.sim.studies``), curves overlaid, exported as
+sensitivity from the physics core (``afm_lab.sim.physics.studies``), curves overlaid, exported as
 PNG or CSV. Presets reproduce the thesis's Figures 3.6 to 4.7 at a click.
 
 The panel only collects parameters, calls the study functions on a worker thread and
@@ -19,11 +19,11 @@ from PySide6.QtWidgets import QCheckBox, QComboBox, QFileDialog, QTableWidgetIte
 
 from afm_lab.parsing import parse_float_list, parse_range
 from afm_lab.errors import InputError
-from afm_lab.sim import studies
-from afm_lab.sim.drives import check_b
-from afm_lab.sim.linear import free_amplitude_norm
-from afm_lab.sim.params import CantileverModel
-from afm_lab.sim.steady import check_beta, check_xs
+from afm_lab.sim.physics import studies
+from afm_lab.sim.physics.drives import check_b
+from afm_lab.sim.physics.linear import free_amplitude_norm
+from afm_lab.sim.physics.params import CantileverModel
+from afm_lab.sim.physics.steady import check_beta, check_xs
 from afm_lab.ui import plots
 from afm_lab.ui.fields import NumberField, ValidatedForm
 from afm_lab.ui.widgets import (Panel, ProgressBox, column, error_label, form_group, hbox, make_button, make_table,
@@ -40,7 +40,7 @@ STUDIES = {
 
 _DEFAULT_MODEL = CantileverModel()
 
-#: Thesis figures as parameter presets (the same parameters as ``afm_lab.sim.figures``).
+#: Thesis figures as parameter presets (the same parameters as ``afm_lab.sim.physics.figures``).
 PRESETS: dict[str, dict] = {
     "Figure 3.6: sweep at xs = 0.4": dict(study="sweep", xs="0.4", B="0", beta="0.9:1.1:0.001",
                                          direction="forward + reverse", free=True),
@@ -64,7 +64,7 @@ PRESETS: dict[str, dict] = {
 DEMO_PRESET = "Figure 3.7: several distances"
 #: Sweep directions: the study's own three, plus forward and reverse each from rest.
 DIRECTIONS = ("forward", "reverse", "both", "forward + reverse")
-#: Frequency step of the peak-sensitivity search (as in ``afm_lab.sim.figures`` Fig. 4.7).
+#: Frequency step of the peak-sensitivity search (as in ``afm_lab.sim.physics.figures`` Fig. 4.7).
 PEAK_BETA_STEP = 0.004
 
 

@@ -4,7 +4,7 @@ a Z piezo chain, a sample surface, a photodiode and the Nanoscope RMS error sign
 The plant is *lazy*: it integrates up to ``clock.now()`` whenever an instrument reads or
 writes it (``sync()``), under one re-entrant lock (``PlantLock``), so any number of
 threads may share it. Time stepping (lazy, multi-rate, with the approximations it makes)
-is documented in ``afm_lab.sim.plant_stepping``: digitizer windows are integrated step by
+is documented in ``afm_lab.sim.plant.stepping``: digitizer windows are integrated step by
 step, everything else settles the orbit, skips whole drive periods and integrates a tail.
 
 The DAQ never waits for the digitizer (as on the real rig). A digitizer window is
@@ -47,11 +47,11 @@ import numpy as np
 from afm_lab.clock import VirtualClock
 from afm_lab.config.limits import Z_CHAIN
 from afm_lab.errors import InputError, InstrumentError
-from afm_lab.sim import stream_kernel as sk
-from afm_lab.sim.fgen_player import FgenPlayer
-from afm_lab.sim.linear import transfer_norm
-from afm_lab.sim.plant_lock import PlantLock
-from afm_lab.sim.plant_stepping import (  # noqa: F401  (re-exported)
+from afm_lab.sim.physics import stream_kernel as sk
+from afm_lab.sim.plant.fgen_player import FgenPlayer
+from afm_lab.sim.physics.linear import transfer_norm
+from afm_lab.sim.plant.lock import PlantLock
+from afm_lab.sim.plant.stepping import (  # noqa: F401  (re-exported)
     CAPTURE_CHUNK_S,
     DRIVE_MONITOR_CHANNEL,
     PHOTODIODE_CHANNEL,
@@ -60,7 +60,7 @@ from afm_lab.sim.plant_stepping import (  # noqa: F401  (re-exported)
     _Generation,
     fundamental_period_samples,
 )
-from afm_lab.sim.virtual_afm_config import (  # noqa: F401
+from afm_lab.sim.plant.config import (  # noqa: F401
     DEFAULT_SETTLE_TOL_NORM,
     SampleSurface,
     VirtualAFMConfig,
@@ -74,7 +74,7 @@ _NOISE_PIECE = 1 << 16
 
 
 class VirtualAFM(PlantStepper):
-    """The simulated microscope (time stepping: ``afm_lab.sim.plant_stepping``).
+    """The simulated microscope (time stepping: ``afm_lab.sim.plant.stepping``).
 
     Instruments call ``sync()`` (under ``lock``) before every read or write; the DAQ
     uses ``daq_error_signal_v()`` and ``set_z_command_v()``, which never wait for a

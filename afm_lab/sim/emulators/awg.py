@@ -29,9 +29,9 @@ import numpy as np
 
 from afm_lab.config.limits import AWG_33500B, SCPI
 from afm_lab.fgen_script import parse_script
-from afm_lab.sim.fgen_player import FgenPlayer
-from afm_lab.sim.scpi.errors import ScpiError
-from afm_lab.sim.scpi.instrument import Args, ScpiInstrument, format_float
+from afm_lab.sim.plant.fgen_player import FgenPlayer
+from afm_lab.sim.emulators.errors import ScpiError
+from afm_lab.sim.emulators.instrument import Args, ScpiInstrument, format_float
 
 #: Slowest arbitrary sample rate of the 33500B, Sa/s.
 MIN_SAMPLE_RATE_HZ = 1e-6

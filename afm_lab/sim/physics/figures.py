@@ -1,7 +1,7 @@
 """The thesis's numerical figures (3.6, 3.7, 4.3-4.7) recomputed: PNG + CSV per figure.
 
 :func:`write_figures` computes every figure's data (the independent studies of a figure
-run in parallel through :func:`afm_lab.sim.parallel.run_grid`), writes ``fig_X_Y.png``
+run in parallel through :func:`afm_lab.sim.physics.parallel.run_grid`), writes ``fig_X_Y.png``
 with labelled axes, units and legends, and ``fig_X_Y.csv`` with the plotted data, and
 prints one progress line per figure.
 """
@@ -18,10 +18,10 @@ from typing import Callable
 
 import numpy as np
 
-from afm_lab.sim import studies
-from afm_lab.sim.linear import free_amplitude_norm
-from afm_lab.sim.params import CantileverModel
-from afm_lab.sim.parallel import default_workers, run_grid
+from afm_lab.sim.physics import studies
+from afm_lab.sim.physics.linear import free_amplitude_norm
+from afm_lab.sim.physics.params import CantileverModel
+from afm_lab.sim.physics.parallel import default_workers, run_grid
 
 BETA_LABEL = r"normalized drive frequency $\beta = \omega/\omega_0$"
 AMP_LABEL = r"normalized amplitude $A/A_0$ (half peak-to-peak)"

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from afm_lab.sim.params import FORCE_DMT, FORCE_LJ, FP_A0, FP_C_ATT, FP_C_LJ, FP_C_REP, FP_MODEL
+from afm_lab.sim.physics.params import FORCE_DMT, FORCE_LJ, FP_A0, FP_C_ATT, FP_C_LJ, FP_C_REP, FP_MODEL
 
 
 @njit(cache=True, nogil=True)

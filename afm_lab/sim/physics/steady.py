@@ -13,9 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from afm_lab.errors import InputError
-from afm_lab.sim import kernels
-from afm_lab.sim.drives import Drive, DriveTables, drive_tables
-from afm_lab.sim.params import CantileverModel
+from afm_lab.sim.physics import kernels
+from afm_lab.sim.physics.drives import Drive, DriveTables, drive_tables
+from afm_lab.sim.physics.params import CantileverModel
 
 #: RK4 steps per drive period. Chosen by tests/test_sim_convergence.py: doubling it
 #: changes steady amplitudes by < 1e-4 A0 at the thesis parameters (DMT contact included).

@@ -23,7 +23,7 @@ import math
 import re
 from dataclasses import dataclass, field
 
-from afm_lab.sim.scpi.errors import ScpiError
+from afm_lab.sim.emulators.errors import ScpiError
 
 NL = 0x0A
 _WS = b" \t\r"

@@ -24,7 +24,7 @@ import math
 import numpy as np
 from numba import njit
 
-from afm_lab.sim.forces import tip_sample_force_norm
+from afm_lab.sim.physics.forces import tip_sample_force_norm
 
 #: Indices of the ``out`` array filled by :func:`integrate_to_steady`.
 OUT_MAX, OUT_MIN, OUT_H1_COS, OUT_H1_SIN, OUT_MEAN, OUT_CONVERGED = 0, 1, 2, 3, 4, 5
@@ -32,7 +32,7 @@ OUT_SIZE = 6
 
 
 # ``_accel`` and ``_rk4`` are the one right-hand side and RK4 step of eq. 12; the
-# sampled-drive integrator (``sim.stream_kernel``) calls them too.
+# sampled-drive integrator (``sim.physics.stream_kernel``) calls them too.
 @njit(cache=True, nogil=True)
 def _accel(x, v, drive, fp, xs_norm, inv_q):
     """x'' of eq. 12 at (x, v) with drive force ``drive`` and rest gap ``xs_norm``."""

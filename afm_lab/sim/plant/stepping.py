@@ -1,7 +1,7 @@
 """Time stepping of the virtual AFM: the lazy, multi-rate integration behind ``sync()``.
 
 ``PlantStepper`` is the part of ``VirtualAFM`` that advances the cantilever through the
-generator's sample stream; ``VirtualAFM`` (``afm_lab.sim.virtual_afm``) adds the Z chain,
+generator's sample stream; ``VirtualAFM`` (``afm_lab.sim.plant.virtual_afm``) adds the Z chain,
 the ground truth and the instrument-facing calls. The stepper expects the attributes
 ``VirtualAFM.__init__`` sets (``_state``, ``_t``, ``_gen``, ``_capture``, ``config``, the
 normalization constants) and its ``_gap_norm_at(t)`` and ``_convert(capture)``.
@@ -50,8 +50,8 @@ import numpy as np
 from scipy.signal import lfilter
 
 from afm_lab.errors import InstrumentError
-from afm_lab.sim import stream_kernel as sk
-from afm_lab.sim.fgen_player import FgenPlayer
+from afm_lab.sim.physics import stream_kernel as sk
+from afm_lab.sim.plant.fgen_player import FgenPlayer
 
 #: Longest kernel call, samples: the gap (drift, creep) is linear inside one call.
 _CHUNK_SAMPLES = 1 << 16

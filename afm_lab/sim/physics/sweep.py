@@ -1,6 +1,6 @@
 """Amplitude-response sweeps over beta (thesis sections 3.2.4, 4.2.2) and branch changes.
 
-Part of the public simulation API re-exported by :mod:`afm_lab.sim.studies`.
+Part of the public simulation API re-exported by :mod:`afm_lab.sim.physics.studies`.
 """
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from afm_lab.errors import Cancelled, InputError
-from afm_lab.sim.drives import Drive
-from afm_lab.sim.parallel import run_grid
-from afm_lab.sim.params import FP_A0, CantileverModel
-from afm_lab.sim.steady import (
+from afm_lab.sim.physics.drives import Drive
+from afm_lab.sim.physics.parallel import run_grid
+from afm_lab.sim.physics.params import FP_A0, CantileverModel
+from afm_lab.sim.physics.steady import (
     IntegrationSettings,
     PointResult,
     SteadyStateSolver,

@@ -21,12 +21,12 @@ import threading
 from afm_lab.clock import WallClock
 from afm_lab.config.limits import AWG_33500B, SCPI
 from afm_lab.errors import InputError, InstrumentError
-from afm_lab.sim.scpi.awg import Awg33500
-from afm_lab.sim.scpi.daq import BenchtopDaq
-from afm_lab.sim.scpi.errors import ScpiError
-from afm_lab.sim.scpi.instrument import ScpiInstrument
-from afm_lab.sim.scpi.parser import Fault, MessageFramer
-from afm_lab.sim.scpi.scope import InfiniiVisionScope
+from afm_lab.sim.emulators.awg import Awg33500
+from afm_lab.sim.emulators.daq import BenchtopDaq
+from afm_lab.sim.emulators.errors import ScpiError
+from afm_lab.sim.emulators.instrument import ScpiInstrument
+from afm_lab.sim.emulators.parser import Fault, MessageFramer
+from afm_lab.sim.emulators.scope import InfiniiVisionScope
 
 DEFAULT_HOST = "127.0.0.1"
 #: How often blocking socket calls wake up to look at the stop flag, seconds.
@@ -253,7 +253,7 @@ class SimInstrumentServers:
         if daq_port is None:
             daq_port = 0 if awg_port == 0 and scope_port == 0 else SCPI.daq_port
         if plant is None:
-            from afm_lab.sim.virtual_afm import VirtualAFM
+            from afm_lab.sim.plant.virtual_afm import VirtualAFM
 
             plant = VirtualAFM(config, WallClock())
         self.plant = plant

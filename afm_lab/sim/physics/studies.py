@@ -1,6 +1,6 @@
 """Numerical studies of the thesis (sections 3.2 and 4.2): the public simulation API.
 
-Every function takes a :class:`~afm_lab.sim.params.CantileverModel` (SI inputs) and
+Every function takes a :class:`~afm_lab.sim.physics.params.CantileverModel` (SI inputs) and
 normalized study parameters (``beta`` = omega/omega0, ``xs_norm`` = offset / A0,
 amplitudes / A0). Long studies accept ``progress(fraction, status)`` and a cooperative
 ``cancel`` (anything with ``is_set()``, e.g. ``threading.Event``); cancelling raises
@@ -15,14 +15,14 @@ amplitudes / A0). Long studies accept ``progress(fraction, status)`` and a coope
 * :func:`peak_sensitivity` - sensitivity at the highest beta of the high-amplitude state,
   for a grid of xs and B (Figure 4.7).
 * :func:`sweep_grid` - sweeps over xs x B x direction in parallel;
-  :func:`afm_lab.sim.parallel.run_grid` runs any study over any parameter grid.
+  :func:`afm_lab.sim.physics.parallel.run_grid` runs any study over any parameter grid.
 """
 
 from __future__ import annotations
 
-from afm_lab.sim.drives import Drive
-from afm_lab.sim.parallel import run_grid
-from afm_lab.sim.sensitivity import (
+from afm_lab.sim.physics.drives import Drive
+from afm_lab.sim.physics.parallel import run_grid
+from afm_lab.sim.physics.sensitivity import (
     PeakSensitivityPoint,
     SensitivityResult,
     StepResult,
@@ -33,8 +33,8 @@ from afm_lab.sim.sensitivity import (
     settling_periods,
     step_response,
 )
-from afm_lab.sim.steady import IntegrationSettings
-from afm_lab.sim.sweep import (
+from afm_lab.sim.physics.steady import IntegrationSettings
+from afm_lab.sim.physics.sweep import (
     JUMP_FRACTION,
     PEAK_DXS,
     PREP_START_BETA,

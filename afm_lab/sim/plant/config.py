@@ -17,8 +17,8 @@ import numpy as np
 
 from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
-from afm_lab.sim.params import THESIS_MODEL, CantileverModel
-from afm_lab.sim.steady import DEFAULT_STEPS_PER_PERIOD
+from afm_lab.sim.physics.params import THESIS_MODEL, CantileverModel
+from afm_lab.sim.physics.steady import DEFAULT_STEPS_PER_PERIOD
 
 SURFACE_KINDS = ("flat", "step", "map")
 #: Default per-period state change below which an orbit counts as settled (normalized);

@@ -28,8 +28,8 @@ from dataclasses import dataclass
 from typing import Callable
 
 from afm_lab import __version__
-from afm_lab.sim.scpi.errors import ErrorQueue, ScpiError
-from afm_lab.sim.scpi.parser import Param, Unit, parse_units
+from afm_lab.sim.emulators.errors import ErrorQueue, ScpiError
+from afm_lab.sim.emulators.parser import Param, Unit, parse_units
 
 _NODE = re.compile(r"^([A-Z]+)([a-z]*)(?:\{([0-9,]+)\})?$")
 

@@ -1,6 +1,6 @@
 """Sensitivity (eq. 14), step response (Figure 4.6) and peak sensitivity (Figure 4.7).
 
-Part of the public simulation API re-exported by :mod:`afm_lab.sim.studies`.
+Part of the public simulation API re-exported by :mod:`afm_lab.sim.physics.studies`.
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from afm_lab.errors import InputError
-from afm_lab.sim.parallel import run_grid
-from afm_lab.sim.params import FP_A0, CantileverModel
-from afm_lab.sim.steady import (
+from afm_lab.sim.physics.parallel import run_grid
+from afm_lab.sim.physics.params import FP_A0, CantileverModel
+from afm_lab.sim.physics.steady import (
     IntegrationSettings,
     SteadyStateSolver,
     check_beta,
@@ -23,7 +23,7 @@ from afm_lab.sim.steady import (
 
 Progress = Optional[Callable[[float, str], None]]
 
-from afm_lab.sim.sweep import (
+from afm_lab.sim.physics.sweep import (
     PEAK_DXS,
     PREP_START_BETA,
     PREP_STEP_BETA,
@@ -339,7 +339,7 @@ def peak_sensitivity(model: CantileverModel, xs_values: Sequence[float], B_value
                      executor=None, scheduler: str | None = None, max_workers: int | None = None,
                      progress: Progress = None, cancel=None, **kwargs) -> list[PeakSensitivityPoint]:
     """:func:`peak_sensitivity_point` for every (B, xs) pair (B outer, xs inner), run in
-    parallel through :func:`afm_lab.sim.parallel.run_grid`."""
+    parallel through :func:`afm_lab.sim.physics.parallel.run_grid`."""
     for b in B_values:
         make_drive(model, b)  # validate before starting workers
     for xs in xs_values:

@@ -30,7 +30,7 @@ import math
 import numpy as np
 from numba import njit
 
-from afm_lab.sim.kernels import _rk4  # the one RK4 step of eq. 12 (compiled into these kernels)
+from afm_lab.sim.physics.kernels import _rk4  # the one RK4 step of eq. 12 (compiled into these kernels)
 
 #: Indices in the state array passed to ``integrate_stream``.
 ST_X, ST_V, ST_DC, ST_MS = 0, 1, 2, 3

@@ -18,11 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from afm_lab.config.limits import GAMMA_LIMIT
 from afm_lab.errors import InputError
 
 
-#: The valley parameter range of eq. 18 (broad: 0 <= gamma < 1/4, narrow: -1/4 < gamma <= 0).
-GAMMA_LIMIT = 0.25
 
 
 def b_limit(q: float) -> float:

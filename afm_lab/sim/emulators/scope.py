@@ -31,10 +31,10 @@ from __future__ import annotations
 import numpy as np
 
 from afm_lab.config.limits import SCOPE_INFINIIVISION, SCPI
-from afm_lab.sim.quantize import digitize_v
-from afm_lab.sim.scpi.errors import ScpiError
-from afm_lab.sim.scpi.instrument import Args, ScpiInstrument, definite_block, format_float
-from afm_lab.sim.virtual_afm import DRIVE_MONITOR_CHANNEL, PHOTODIODE_CHANNEL
+from afm_lab.sim.plant.quantize import digitize_v
+from afm_lab.sim.emulators.errors import ScpiError
+from afm_lab.sim.emulators.instrument import Args, ScpiInstrument, definite_block, format_float
+from afm_lab.sim.plant.virtual_afm import DRIVE_MONITOR_CHANNEL, PHOTODIODE_CHANNEL
 
 #: Scope channel number -> plant channel.
 CHANNELS = {1: PHOTODIODE_CHANNEL, 2: DRIVE_MONITOR_CHANNEL}
