@@ -79,6 +79,24 @@ def test_shutdown_delivers_outcome_without_event_loop(qtbot):
     assert got == ["cancelled"]  # delivered synchronously at shutdown
 
 
+def test_job_submitted_during_shutdown_is_refused_as_cancelled(qtbot):
+    """A handler of an outcome delivered at shutdown (the screenshot demo's next stage)
+    may submit another job: it must end as cancelled, never raise from the pool."""
+    runner = JobRunner()
+    ran = []
+    first = runner.submit(lambda ctx: 1, "first")
+    later = []
+    first.succeeded.connect(lambda _r: later.append(runner.submit(lambda ctx: ran.append(1), "next")))
+    assert first.wait(5)
+    runner.shutdown(timeout_s=5)
+    assert not runner.accepting
+    assert len(later) == 1
+    with qtbot.waitSignal(later[0].cancelled, timeout=5000):
+        pass
+    assert later[0].state == "cancelled" and "closing" in str(later[0].error)
+    assert ran == []
+
+
 def test_validated_form_marks_the_field_and_guards_the_button(qtbot):
     f = NumberField("freq_hz", 1000.0, "Hz")
     b = NumberField("B", 0.0)

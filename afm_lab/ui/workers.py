@@ -118,6 +118,14 @@ class Job(QObject):
         self._future = executor.submit(self._run)
         return self
 
+    def refuse(self, reason: str) -> "Job":
+        """Never run: the job ends as cancelled (``Cancelled(reason)``), delivered through
+        the event loop like any outcome, so callers that connect after ``submit`` see it."""
+        self.state = "running"
+        self._outcome = ("cancelled", Cancelled(reason))
+        QTimer.singleShot(0, self._deliver)
+        return self
+
     def cancel(self) -> None:
         """Ask the worker to stop at its next cancel check."""
         self.context.cancel_event.set()
@@ -221,16 +229,28 @@ class JobRunner(QObject):
         self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="afm-ui",
                                                                initializer=_lower_worker_priority)
         self._jobs: list[Job] = []
+        self._closed = False
+
+    @property
+    def accepting(self) -> bool:
+        """False once ``shutdown`` began: new jobs are refused (ended as cancelled)."""
+        return not self._closed
 
     def submit(self, fn: Callable[[JobContext], Any], name: str = "job") -> Job:
         """Start ``fn(context)`` on a worker thread and return its ``Job``.
 
         Connect to the job's signals right after this call: the outcome arrives through
-        the event loop, never before control returns to it.
+        the event loop, never before control returns to it. After ``shutdown`` began
+        (the window is closing) the job does not run and ends as cancelled: an outcome
+        delivered during shutdown (a procedure's last result) may trigger a handler
+        that starts the next job.
         """
         # No Qt parent: the job is owned by Python, kept alive by ``_jobs`` until it is
         # done and then freed with the last reference (no deleteLater/parent races).
         job = Job(fn, name=name)
+        if self._closed:
+            log.info("%s not started: shutting down", name)
+            return job.refuse("not started: the window is closing")
         self._jobs.append(job)
         job.done.connect(self._on_job_done)
         job.start(self._executor)
@@ -262,7 +282,9 @@ class JobRunner(QObject):
 
     def shutdown(self, timeout_s: float = 10.0) -> bool:
         """Cancel everything, wait for the workers, deliver their outcomes now (so the
-        panels' handlers keep what was acquired), stop the pool."""
+        panels' handlers keep what was acquired), stop the pool. Jobs submitted from
+        then on are refused (``submit``)."""
+        self._closed = True
         self.cancel_all()
         ok = self.wait_all(timeout_s)
         for job in list(self._jobs):
