@@ -23,14 +23,13 @@ import numpy as np
 
 from afm_lab.config.limits import SCOPE_5122
 from afm_lab.errors import Cancelled, InputError, InstrumentError, InstrumentTimeout, LimitExceeded
-from afm_lab.instruments.base import Digitizer, Record
+from afm_lab.instruments.base import TRIGGER_MODES, Digitizer, Record
 
 #: Samples per fetch call: 2^18 keeps each chunk ~2 MB and gives ~16 progress steps for a
 #: full 4 M-sample record.
 DEFAULT_CHUNK_SAMPLES = 1 << 18
 #: Extra time allowed for the record to complete, beyond its own duration.
 DEFAULT_TIMEOUT_S = 5.0
-TRIGGER_MODES = ("immediate", "software")
 
 ProgressFn = Callable[[float, str], None]
 

@@ -9,7 +9,7 @@ the names.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, Protocol, runtime_checkable
+from typing import Literal, Protocol, get_args, runtime_checkable
 
 import numpy as np
 
@@ -21,7 +21,10 @@ from afm_lab.errors import (  # noqa: F401  (re-exported: the one hierarchy)
     NotConnected,
 )
 
+#: Trigger modes of the ``Digitizer`` protocol; defined here only (``digitizer_rules`` and
+#: ``acquisition`` import them).
 TriggerMode = Literal["immediate", "software"]
+TRIGGER_MODES: tuple[str, ...] = get_args(TriggerMode)
 AcquisitionStatus = Literal["idle", "in_progress", "complete"]
 
 

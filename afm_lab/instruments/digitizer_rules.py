@@ -13,9 +13,7 @@ import math
 from collections.abc import Collection, Sequence
 
 from afm_lab.errors import InputError, LimitExceeded
-
-#: Trigger modes of the ``Digitizer`` protocol.
-TRIGGER_MODES = ("immediate", "software")
+from afm_lab.instruments.base import TRIGGER_MODES
 
 
 def check_vertical(range_vpp: float, offset_v: float, channel: str, ranges_vpp: Sequence[float],
@@ -47,7 +45,7 @@ def check_horizontal(sample_rate_hz: float, record_samples: int, max_sample_rate
 def check_trigger_mode(mode: str) -> str:
     """``mode`` if it is one of ``TRIGGER_MODES``, else LimitExceeded("mode")."""
     if mode not in TRIGGER_MODES:
-        raise LimitExceeded("mode", mode, "'immediate' or 'software'")
+        raise LimitExceeded("mode", mode, " or ".join(repr(m) for m in TRIGGER_MODES))
     return mode
 
 
