@@ -1,7 +1,9 @@
-"""Shared pieces of the CLI: JSON output, argument parsing helpers, progress lines."""
+"""Shared pieces of the CLI: the parser class, options generated from parameter
+descriptions, JSON output, argument parsing helpers, progress lines."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import sys
@@ -9,7 +11,83 @@ from typing import Any, Callable
 
 import numpy as np
 
+from afm_lab.config.params import describe
 from afm_lab.parsing import parse_float_list, parse_range  # noqa: F401  (re-exported)
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors and exit status 2, and options that may be added
+    only when the (sub)command is used (``defer``): a procedure's options come from its
+    parameter dataclass, whose module is slow to import, so ``afm-lab --help`` and the
+    other commands do not pay for it."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._deferred: list[Callable[[argparse.ArgumentParser], None]] = []
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+    def defer(self, add_options: Callable[[argparse.ArgumentParser], None]) -> None:
+        """Call ``add_options(self)`` before this parser parses or prints its help."""
+        self._deferred.append(add_options)
+
+    def populate(self) -> None:
+        """Add the deferred options now (idempotent)."""
+        while self._deferred:
+            self._deferred.pop(0)(self)
+
+    def parse_known_args(self, args=None, namespace=None):  # type: ignore[override]
+        self.populate()
+        return super().parse_known_args(args, namespace)
+
+    def format_help(self) -> str:
+        self.populate()
+        return super().format_help()
+
+
+def add_param_options(parser: argparse.ArgumentParser, params_cls, *, only=None, skip=(),
+                      taken=()) -> list[str]:
+    """Add one option per described field of the dataclass ``params_cls``
+    (``afm_lab.config.params``): ``--field-name`` (and the description's shorter ``cli``
+    name), the field's type, its default, and ``Param.help_text`` as the help. Fields
+    in ``skip`` or ``taken`` (already added from another class), or not in ``only``
+    when given, are left out. Returns the field names added (the ``args`` attributes)."""
+    added = []
+    for d in describe(params_cls):
+        if d.name in skip or d.name in taken or (only is not None and d.name not in only):
+            continue
+        names = [d.option] + ([f"--{d.cli}"] if d.cli else [])
+        text = d.help_text().replace("%", "%%")
+        if d.kind == "bool":
+            action = parser.add_argument(*names, dest=d.name, action=argparse.BooleanOptionalAction,
+                                         default=d.default)
+            action.help = text  # without argparse's own "(default: ...)": the text says it
+        elif d.kind == "floats":  # comma-separated text, parsed (and named in errors) by params_from_args
+            parser.add_argument(*names, dest=d.name, default=d.default, metavar="X,Y,...", help=text)
+        elif d.kind == "str":
+            parser.add_argument(*names, dest=d.name, default=d.default, choices=d.choices or None, help=text)
+        else:
+            parser.add_argument(*names, dest=d.name, type=int if d.kind == "int" else float, default=d.default,
+                                metavar="N" if d.kind == "int" else "X", help=text)
+        added.append(d.name)
+    return added
+
+
+def params_from_args(args: argparse.Namespace, params_cls, skip=(), **overrides):
+    """An instance of ``params_cls`` from the options ``add_param_options`` added (fields
+    absent from ``args`` or in ``skip`` keep their defaults; ``overrides`` win). Text of
+    a ``"floats"`` field is parsed; raises InputError naming the field."""
+    kwargs = {}
+    for d in describe(params_cls):
+        if d.name in skip or not hasattr(args, d.name):
+            continue
+        value = getattr(args, d.name)
+        if isinstance(value, str) and d.kind == "floats":
+            value = d.parse(value)
+        kwargs[d.name] = value
+    kwargs.update(overrides)
+    return params_cls(**kwargs)
 
 
 def to_jsonable(obj: Any) -> Any:

@@ -14,8 +14,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from afm_lab.cli.common import emit_json, parse_float_list
-from afm_lab.config.limits import LAB
+from afm_lab.cli.common import add_param_options, emit_json, params_from_args
 from afm_lab.errors import InputError
 
 #: Keys of ``demo --json``.
@@ -34,55 +33,79 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_demo)
 
-    p = sub.add_parser("tune", help="find the resonance (fit of f0 and Q) and set the drive amplitude")
-    _common(p)
-    p.add_argument("--nominal-hz", type=float, default=LAB.resonance_hz, help="centre of the sweep (Hz)")
-    p.add_argument("--span-hz", type=float, default=20e3, help="width of the coarse sweep (Hz)")
-    p.add_argument("--points", type=int, default=21, help="points of the coarse and of the fine sweep")
-    p.add_argument("--sweep-drive-v", type=float, default=0.01, help="drive amplitude during the sweep (V)")
-    p.add_argument("--target-nm", type=float, default=LAB.free_amplitude_nm, help="requested free amplitude (nm)")
-    p.add_argument("--photodiode-nm-per-v", type=float, default=LAB.photodiode_nm_per_v,
-                   help="amplitude conversion factor used for --target-nm (nm/V)")
-    p.set_defaults(func=_tune)
+    for name, help_text in PROCEDURE_HELP.items():
+        p = sub.add_parser(name, help=help_text)
+        _common(p)
+        if hasattr(p, "defer"):
+            p.defer(lambda parser, n=name: add_procedure_options(parser, n))
+        else:
+            add_procedure_options(p, name)
+        p.set_defaults(func=_HANDLERS[name])
 
-    p = sub.add_parser("calibrate", help="force calibration: amplitude vs Z, conversion factor nm/V")
-    _common(p)
-    _drive(p)
-    p.add_argument("--ramp-step-nm", type=float, default=1.0, help="Z step of the force curve (nm)")
-    p.set_defaults(func=_calibrate)
 
-    p = sub.add_parser("approach", help="coarse/fine approach to a fraction of the free amplitude, then the Z loop")
-    _common(p)
-    _drive(p)
-    _approach_args(p)
-    p.set_defaults(func=_approach)
+#: The procedure commands, in help order.
+PROCEDURE_HELP = {
+    "tune": "find the resonance (fit of f0 and Q) and set the drive amplitude",
+    "calibrate": "force calibration: amplitude vs Z, conversion factor nm/V",
+    "approach": "coarse/fine approach to a fraction of the free amplitude, then the Z loop",
+    "freqresp": "frequency response at held distances (approaches first)",
+    "series": "step-sensitivity series over B/Q with group statistics (approaches first)",
+}
+#: The approach options of the commands that approach first (freqresp, series); the
+#: measurement shares the drive and the conversion factor with it.
+APPROACH_FIRST = ("freq_hz", "drive_v", "setpoint_fraction", "photodiode_nm_per_v")
+#: Fields a command sets itself instead of taking an option: freqresp's reference is
+#: ``--freq-hz`` and the free amplitude and error slope come from its approach; the series
+#: keeps its records when there is a run file.
+DERIVED = {"freqresp": ("reference_hz", "free_amplitude_v", "error_per_amplitude"),
+           "series": ("save_records",)}
 
-    p = sub.add_parser("freqresp", help="frequency response at held distances (approaches first)")
-    _common(p)
-    _drive(p)
-    _approach_args(p)
-    p.add_argument("--start-hz", type=float, default=290e3, help="first frequency (Hz)")
-    p.add_argument("--stop-hz", type=float, default=340e3, help="last frequency (Hz)")
-    p.add_argument("--step-hz", type=float, default=500.0, help="frequency step (Hz; the thesis uses 100)")
-    p.add_argument("--direction", default="up", choices=("up", "down", "up-down"))
-    p.add_argument("--B", default="0", help="bi-harmonic B values, comma-separated (eq. 22)")
-    p.add_argument("--distances", default=None,
-                   help="amplitude fractions the loop sets before each sweep, comma-separated "
-                        "(default: the approach's setpoint)")
-    p.add_argument("--acquire-cycles", type=int, default=300, help="cycles acquired per frequency")
-    p.set_defaults(func=_freqresp)
 
-    p = sub.add_parser("series", help="step-sensitivity series over B/Q with group statistics (approaches first)")
-    _common(p)
-    _drive(p)
-    _approach_args(p)
-    p.add_argument("--q", type=float, default=100.0, help="quality factor to convert B/Q to B")
-    p.add_argument("--b-over-q", default=",".join(f"{b:g}" for b in LAB.series_b_over_q), help="B/Q values, comma-separated")
-    p.add_argument("--repeats", type=int, default=LAB.step_repeats, help="repeats per B/Q")
-    p.add_argument("--step-nm", type=float, default=0.75, help="Z step (nm, positive = towards the tip)")
-    p.add_argument("--window-cycles", type=int, default=LAB.step_window_cycles,
-                   help="cycles averaged before and after the step")
-    p.set_defaults(func=_series)
+def procedure_options(name: str) -> list[tuple[type, tuple[str, ...]]]:
+    """(parameter dataclass, fields given as options) of procedure command ``name``, in
+    option order. An option shared by two classes (``--drive-v``) comes from the first
+    and sets the field of both. Raises KeyError for an unknown command."""
+    from afm_lab.config.params import describe
+    from afm_lab.experiments.approach import ApproachParams
+
+    if name == "tune":
+        from afm_lab.experiments.tune import TuneParams as cls
+    elif name == "calibrate":
+        from afm_lab.experiments.calibrate import CalibrateParams as cls
+    elif name == "approach":
+        cls = ApproachParams
+    elif name == "freqresp":
+        from afm_lab.experiments.freqresp import FreqRespParams as cls
+    elif name == "series":
+        from afm_lab.experiments.series import SeriesParams as cls
+    else:
+        raise KeyError(name)
+    out: list[tuple[type, tuple[str, ...]]] = []
+    taken: set[str] = set()
+    if name in ("freqresp", "series"):
+        out.append((ApproachParams, APPROACH_FIRST))
+        taken.update(APPROACH_FIRST)
+    own = tuple(d.name for d in describe(cls) if d.name not in taken and d.name not in DERIVED.get(name, ()))
+    out.append((cls, own))
+    return out
+
+
+def add_procedure_options(p: argparse.ArgumentParser, name: str) -> None:
+    """Add the options of procedure command ``name``, generated from the parameter
+    descriptions (``procedure_options``)."""
+    for cls, names in procedure_options(name):
+        add_param_options(p, cls, only=names)
+    if name == "tune":
+        p.add_argument("--points", type=int, default=None,
+                       help="shorthand: sets both --coarse-points and --fine-points")
+
+
+def procedure_parser(name: str) -> argparse.ArgumentParser:
+    """A stand-alone parser holding only the procedure options of command ``name`` (for
+    tests and documentation)."""
+    p = argparse.ArgumentParser(prog=f"afm-lab {name}")
+    add_procedure_options(p, name)
+    return p
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -92,17 +115,6 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ideal", action="store_true", help="sim: imperfections off (noise, drift, creep, quantization)")
     p.add_argument("--run-file", default=None, help="write the run file here (.h5; must not exist)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-
-
-def _drive(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--freq-hz", type=float, default=LAB.resonance_hz, help="drive frequency (Hz), from tuning")
-    p.add_argument("--drive-v", type=float, default=LAB.drive_v, help="drive amplitude A (V)")
-
-
-def _approach_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--setpoint", type=float, default=0.8, help="amplitude fraction to stop at")
-    p.add_argument("--photodiode-nm-per-v", type=float, default=LAB.photodiode_nm_per_v,
-                   help="amplitude conversion factor (nm/V), from calibration")
 
 
 def _rig(args):
@@ -147,11 +159,10 @@ def _finish(args, result, summary: dict) -> int:
 
 
 def _approach_params(args):
-    """The approach the approach/freqresp/series commands run, from their shared options."""
+    """The approach the approach/freqresp/series commands run, from their options."""
     from afm_lab.experiments.approach import ApproachParams
 
-    return ApproachParams(freq_hz=args.freq_hz, drive_v=args.drive_v, setpoint_fraction=args.setpoint,
-                          photodiode_nm_per_v=args.photodiode_nm_per_v)
+    return params_from_args(args, ApproachParams)
 
 
 def _approach_first(args, rig):
@@ -166,13 +177,11 @@ def _approach_first(args, rig):
 def _tune(args) -> int:
     from afm_lab.experiments.tune import Tune, TuneParams
 
+    points = {} if args.points is None else {"coarse_points": args.points, "fine_points": args.points}
+    params = params_from_args(args, TuneParams, **points)
     rig = _rig(args)
     try:
-        res = Tune(TuneParams(nominal_hz=args.nominal_hz, span_hz=args.span_hz, coarse_points=args.points,
-                              fine_points=args.points, sweep_drive_v=args.sweep_drive_v,
-                              target_free_amplitude_nm=args.target_nm,
-                              photodiode_nm_per_v=args.photodiode_nm_per_v)).run(
-            rig, progress=_progress(args, "tune"), run_path=_run_path(args, "tune"))
+        res = Tune(params).run(rig, progress=_progress(args, "tune"), run_path=_run_path(args, "tune"))
         return _finish(args, res, res.summary())
     finally:
         rig.close()
@@ -181,11 +190,10 @@ def _tune(args) -> int:
 def _calibrate(args) -> int:
     from afm_lab.experiments.calibrate import Calibrate, CalibrateParams
 
+    params = params_from_args(args, CalibrateParams)
     rig = _rig(args)
     try:
-        res = Calibrate(CalibrateParams(freq_hz=args.freq_hz, drive_v=args.drive_v,
-                                        ramp_step_nm=args.ramp_step_nm)).run(
-            rig, progress=_progress(args, "calibrate"), run_path=_run_path(args, "calibrate"))
+        res = Calibrate(params).run(rig, progress=_progress(args, "calibrate"), run_path=_run_path(args, "calibrate"))
         return _finish(args, res, res.summary())
     finally:
         rig.close()
@@ -195,9 +203,10 @@ def _approach(args) -> int:
     from afm_lab.experiments.approach import Approach
     from afm_lab.experiments.base import make_safe
 
+    params = _approach_params(args)
     rig = _rig(args)
     try:
-        proc = Approach(_approach_params(args))
+        proc = Approach(params)
         res = proc.run(rig, progress=_progress(args, "approach"), run_path=_run_path(args, "approach"))
         make_safe(rig, proc.zloop)  # the command ends: hold Z, drive off
         return _finish(args, res, res.summary())
@@ -209,19 +218,15 @@ def _freqresp(args) -> int:
     from afm_lab.experiments.base import make_safe
     from afm_lab.experiments.freqresp import FreqResp, FreqRespParams
 
+    # Without distances the loop sets the approach's setpoint before the sweep.
+    distances = params_from_args(args, FreqRespParams).setpoint_fractions or (args.setpoint_fraction,)
+
+    def params(free_v: float, slope: float) -> FreqRespParams:
+        return params_from_args(args, FreqRespParams, setpoint_fractions=distances, reference_hz=args.freq_hz,
+                                drive_v=args.drive_v, free_amplitude_v=free_v, error_per_amplitude=slope)
+
     rig = _rig(args)
-    b_values = tuple(parse_float_list(args.B, "B"))
     try:
-        distances = (tuple(parse_float_list(args.distances, "distances")) if args.distances
-                     else (args.setpoint,))
-
-        def params(free_v: float, slope: float) -> FreqRespParams:
-            return FreqRespParams(start_hz=args.start_hz, stop_hz=args.stop_hz, step_hz=args.step_hz,
-                                  direction=args.direction, drive_v=args.drive_v, B_values=b_values,
-                                  setpoint_fractions=distances, reference_hz=args.freq_hz,
-                                  free_amplitude_v=free_v, error_per_amplitude=slope,
-                                  acquire_cycles=args.acquire_cycles)
-
         FreqResp(params(1.0, 1.0)).validate(rig)  # refuse bad input before the approach
         appr = _approach_first(args, rig)
         slope = (appr.error_free_v - appr.error_stop_v) / (appr.free_amplitude_v - appr.stop_amplitude_v)
@@ -240,12 +245,10 @@ def _series(args) -> int:
     from afm_lab.experiments.base import make_safe
     from afm_lab.experiments.series import Series, SeriesParams
 
+    params = params_from_args(args, SeriesParams, save_records=bool(args.run_file))
     rig = _rig(args)
     try:
-        proc = Series(SeriesParams(freq_hz=args.freq_hz, drive_v=args.drive_v, q=args.q,
-                                   b_over_q=tuple(parse_float_list(args.b_over_q, "b-over-q")),
-                                   repeats=args.repeats, step_nm=args.step_nm, window_cycles=args.window_cycles,
-                                   photodiode_nm_per_v=args.photodiode_nm_per_v, save_records=bool(args.run_file)))
+        proc = Series(params)
         proc.validate(rig)  # refuse bad input before the approach moves anything
         appr = _approach_first(args, rig)
         res = proc.run(rig, progress=_progress(args, "series"), run_path=_run_path(args, "series"), zloop=appr.zloop)
@@ -255,6 +258,9 @@ def _series(args) -> int:
         return _finish(args, res, summary)
     finally:
         rig.close()
+
+
+_HANDLERS = {"tune": _tune, "calibrate": _calibrate, "approach": _approach, "freqresp": _freqresp, "series": _series}
 
 
 def _demo(args) -> int:

@@ -7,6 +7,7 @@ import importlib
 import sys
 
 from afm_lab import __version__
+from afm_lab.cli.common import Parser
 from afm_lab.errors import Cancelled, InputError, InstrumentError
 
 #: Modules that register subcommands, in help order.
@@ -22,17 +23,10 @@ COMMAND_MODULES = (
 )
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors and exit status 2."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="afm-lab", description="Bi-harmonic tapping-mode AFM: control, simulation, analysis.")
+    parser = Parser(prog="afm-lab", description="Bi-harmonic tapping-mode AFM: control, simulation, analysis.")
     parser.add_argument("--version", action="version", version=f"afm-lab {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     for name in COMMAND_MODULES:
         module = importlib.import_module(f"afm_lab.cli.{name}")
         module.register(sub)

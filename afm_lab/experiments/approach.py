@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from afm_lab.config.limits import LAB
+from afm_lab.config.params import param, validate_params
 from afm_lab.errors import InputError, InstrumentError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
@@ -43,27 +44,56 @@ class AmplitudeCollapse(InstrumentError):
 class ApproachParams:
     """Approach request (Hz, V, nm, s; fractions of the free amplitude)."""
 
-    freq_hz: float = LAB.resonance_hz
-    drive_v: float = LAB.drive_v
-    setpoint_fraction: float = 0.8
-    coarse_step_nm: float = COARSE_STEP_NM
-    fine_step_nm: float = FINE_STEP_NM
-    detect_fraction: float = 0.95
-    collapse_fraction: float = 0.15
-    probe_step_fraction: float = 0.3
-    fine_probe_step_nm: float = 1.0
-    z_work_fraction: float = 0.7
-    max_coarse_steps: int = 400
-    max_fine_steps: int = 60
-    handover_s: float = 8.0
-    error_reads: int = 8
-    kp: float | None = None
-    ki: float | None = None
-    filter_tau_s: float | None = None
-    photodiode_nm_per_v: float = LAB.photodiode_nm_per_v
-    cycles_per_block: int = 100
-    digitizer_rate_hz: float = PROCEDURE_DIGITIZER_RATE_HZ
-    settle_rel_tol: float = 3e-3
+    freq_hz: float = param(LAB.resonance_hz, unit="Hz", label="drive frequency", min=0, min_inclusive=False,
+                           help="drive frequency, from tuning")
+    drive_v: float = param(LAB.drive_v, unit="V", label="drive amplitude", min=0, min_inclusive=False,
+                           help="drive amplitude A, from tuning")
+    setpoint_fraction: float = param(0.8, unit="", label="setpoint", min=0, max=1, min_inclusive=False,
+                                     max_inclusive=False, cli="setpoint",
+                                     help="amplitude fraction of free to stop at and hold with the Z loop "
+                                          "(between collapse and detect)")
+    coarse_step_nm: float = param(COARSE_STEP_NM, unit="nm", label="coarse step", min=0, min_inclusive=False,
+                                  help="positioner step while the amplitude is free (less than the Z work range)")
+    fine_step_nm: float = param(FINE_STEP_NM, unit="nm", label="fine step", min=0, min_inclusive=False,
+                                help="positioner step once the amplitude falls (at most the coarse step)")
+    detect_fraction: float = param(0.95, unit="", label="detect fraction", min=0, max=1, min_inclusive=False,
+                                   max_inclusive=False,
+                                   help="amplitude fraction of free that switches to fine steps")
+    collapse_fraction: float = param(0.15, unit="", label="collapse fraction", min=0, max=1,
+                                     min_inclusive=False, max_inclusive=False,
+                                     help="amplitude fraction of free below which Z retracts fully and the "
+                                          "approach ends")
+    probe_step_fraction: float = param(0.3, unit="", label="probe step", min=0, max=0.5, min_inclusive=False,
+                                       help="Z extension step as a fraction of the free amplitude")
+    fine_probe_step_nm: float = param(1.0, unit="nm", label="fine probe step", min=0, min_inclusive=False,
+                                      help="Z extension step near the setpoint")
+    z_work_fraction: float = param(0.7, unit="", label="Z work fraction", min=0.2, max=0.9,
+                                   help="fraction of the Z range the approach works in")
+    max_coarse_steps: int = param(400, unit="", label="coarse steps", min=1,
+                                  help="positioner coarse steps allowed")
+    max_fine_steps: int = param(60, unit="", label="fine steps", min=1, help="positioner fine steps allowed")
+    handover_s: float = param(8.0, unit="s", label="hand-over time", min=0,
+                              help="time the Z loop runs before its amplitude is measured")
+    error_reads: int = param(8, unit="", label="error reads", min=1,
+                             help="readings of the error signal averaged at free and at the stop")
+    kp: float | None = param(None, unit="V/V", label="loop Kp", kind="float", min=0,
+                             none_means="the chain's default PI (also when Ki is empty)",
+                             help="proportional gain of the Z loop's PI")
+    ki: float | None = param(None, unit="V/(V s)", label="loop Ki", kind="float", min=0,
+                             none_means="the chain's default PI (also when Kp is empty)",
+                             help="integral gain of the Z loop's PI")
+    filter_tau_s: float | None = param(None, unit="s", label="loop filter", kind="float", min=0,
+                                       none_means="the loop's default",
+                                       help="time constant of the Z loop's error filter")
+    photodiode_nm_per_v: float = param(LAB.photodiode_nm_per_v, unit="nm/V", label="amplitude conversion",
+                                       min=0, min_inclusive=False,
+                                       help="amplitude conversion factor, from calibration")
+    cycles_per_block: int = param(100, unit="cycles", label="cycles per reading", min=1,
+                                  help="drive cycles per amplitude reading")
+    digitizer_rate_hz: float = param(PROCEDURE_DIGITIZER_RATE_HZ, unit="S/s", label="digitizer rate",
+                                     min=0, min_inclusive=False, help="digitizer sample rate of the readings")
+    settle_rel_tol: float = param(3e-3, unit="", label="settle tolerance", min=0, min_inclusive=False,
+                                  help="relative change between readings that counts as steady")
 
 
 @dataclass
@@ -109,14 +139,10 @@ class Approach(Procedure):
 
     def validate(self, rig) -> None:
         p = self.params
-        require(0 < p.collapse_fraction < p.setpoint_fraction < p.detect_fraction < 1, "fractions",
+        validate_params(p)
+        require(p.collapse_fraction < p.setpoint_fraction < p.detect_fraction, "fractions",
                 (p.collapse_fraction, p.setpoint_fraction, p.detect_fraction), "0 < collapse < setpoint < detect < 1")
-        require(p.coarse_step_nm > 0 and p.fine_step_nm > 0, "step_nm", (p.coarse_step_nm, p.fine_step_nm), "> 0 nm")
         require(p.fine_step_nm <= p.coarse_step_nm, "fine_step_nm", p.fine_step_nm, f"<= coarse_step_nm {p.coarse_step_nm:g}")
-        require(0 < p.probe_step_fraction <= 0.5, "probe_step_fraction", p.probe_step_fraction, "0 < f <= 0.5")
-        require(p.fine_probe_step_nm > 0, "fine_probe_step_nm", p.fine_probe_step_nm, "> 0 nm")
-        require(0.2 <= p.z_work_fraction <= 0.9, "z_work_fraction", p.z_work_fraction, "0.2..0.9 of the Z range")
-        require(p.handover_s >= 0, "handover_s", p.handover_s, ">= 0 s")
         if rig.positioner is None:
             raise InputError("positioner", None, "a rig with a coarse positioner (the approach moves the sample)")
         z = ZAxis(rig)

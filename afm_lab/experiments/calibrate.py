@@ -25,6 +25,7 @@ import numpy as np
 from scipy import stats
 
 from afm_lab.config.limits import LAB
+from afm_lab.config.params import param, validate_params
 from afm_lab.errors import InputError, InstrumentError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
@@ -36,22 +37,43 @@ from afm_lab.experiments.zaxis import ZAxis
 class CalibrateParams:
     """Force-calibration request (Hz, V, nm, s)."""
 
-    freq_hz: float = LAB.resonance_hz
-    drive_v: float = LAB.drive_v
-    ramp_step_nm: float = 1.0
-    search_step_fraction: float = 0.4
-    touch_fraction: float = 0.9
-    stop_fraction: float = 0.08
-    fit_low_fraction: float = 0.2
-    fit_high_fraction: float = 0.8
-    back_off_nm: float | None = None
-    creep_wait_s: float = 6.0
-    max_coarse_moves: int = 10
-    retract_leg: bool = True
-    photodiode_nm_per_v_guess: float = LAB.photodiode_nm_per_v
-    cycles_per_block: int = 100
-    digitizer_rate_hz: float = PROCEDURE_DIGITIZER_RATE_HZ
-    settle_rel_tol: float = 3e-3
+    freq_hz: float = param(LAB.resonance_hz, unit="Hz", label="drive frequency", min=0, min_inclusive=False,
+                           help="drive frequency, from tuning")
+    drive_v: float = param(LAB.drive_v, unit="V", label="drive amplitude", min=0, min_inclusive=False,
+                           help="drive amplitude A, from tuning")
+    ramp_step_nm: float = param(1.0, unit="nm", label="ramp step", min=0, min_inclusive=False,
+                                help="Z step of the force curve")
+    search_step_fraction: float = param(0.4, unit="", label="search step", min=0, max=0.5, min_inclusive=False,
+                                        help="Z step of the surface search, as a fraction of the free amplitude")
+    touch_fraction: float = param(0.9, unit="", label="touch fraction", min=0, max=1, min_inclusive=False,
+                                  max_inclusive=False,
+                                  help="amplitude fraction of free that marks the surface (above fit_high)")
+    stop_fraction: float = param(0.08, unit="", label="stop fraction", min=0, max=1, min_inclusive=False,
+                                 max_inclusive=False,
+                                 help="amplitude fraction of free at which the ramp turns back (below fit_low)")
+    fit_low_fraction: float = param(0.2, unit="", label="fit from", min=0, max=1, min_inclusive=False,
+                                    max_inclusive=False,
+                                    help="lowest amplitude fraction of free in the slope fit")
+    fit_high_fraction: float = param(0.8, unit="", label="fit to", min=0, max=1, min_inclusive=False,
+                                     max_inclusive=False,
+                                     help="highest amplitude fraction of free in the slope fit")
+    back_off_nm: float | None = param(None, unit="nm", label="back-off", kind="float", min=0,
+                                      none_means="twice the free amplitude + 20 nm",
+                                      help="Z retraction below the touch point where the ramp starts")
+    creep_wait_s: float = param(6.0, unit="s", label="creep wait", min=0,
+                                help="wait for piezo creep before the ramp")
+    max_coarse_moves: int = param(10, unit="", label="coarse moves", min=0,
+                                  help="positioner moves allowed while searching for the surface")
+    retract_leg: bool = param(True, unit="", label="retract leg", help="record the way back as well")
+    photodiode_nm_per_v_guess: float = param(LAB.photodiode_nm_per_v, unit="nm/V", label="conversion guess",
+                                             min=0, min_inclusive=False,
+                                             help="conversion factor assumed before the fit (sizes the search steps)")
+    cycles_per_block: int = param(100, unit="cycles", label="cycles per reading", min=1,
+                                  help="drive cycles per amplitude reading")
+    digitizer_rate_hz: float = param(PROCEDURE_DIGITIZER_RATE_HZ, unit="S/s", label="digitizer rate",
+                                     min=0, min_inclusive=False, help="digitizer sample rate of the readings")
+    settle_rel_tol: float = param(3e-3, unit="", label="settle tolerance", min=0, min_inclusive=False,
+                                  help="relative change between readings that counts as steady")
 
 
 @dataclass
@@ -118,13 +140,10 @@ class Calibrate(Procedure):
 
     def validate(self, rig) -> None:
         p = self.params
-        require(p.ramp_step_nm > 0, "ramp_step_nm", p.ramp_step_nm, "> 0 nm")
-        require(0 < p.search_step_fraction <= 0.5, "search_step_fraction", p.search_step_fraction, "0 < f <= 0.5")
-        require(0 < p.stop_fraction < p.fit_low_fraction < p.fit_high_fraction < p.touch_fraction < 1,
+        validate_params(p)
+        require(p.stop_fraction < p.fit_low_fraction < p.fit_high_fraction < p.touch_fraction,
                 "fit fractions", (p.stop_fraction, p.fit_low_fraction, p.fit_high_fraction, p.touch_fraction),
                 "0 < stop < fit_low < fit_high < touch < 1")
-        require(p.creep_wait_s >= 0, "creep_wait_s", p.creep_wait_s, ">= 0 s")
-        require(p.photodiode_nm_per_v_guess > 0, "photodiode_nm_per_v_guess", p.photodiode_nm_per_v_guess, "> 0")
         DriveControl(rig).design(p.freq_hz, p.drive_v)
 
     def partial_result(self) -> CalibrateResult:

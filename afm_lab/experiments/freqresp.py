@@ -27,7 +27,9 @@ import numpy as np
 from afm_lab.analysis.amplitude import per_cycle_amplitude
 from afm_lab.analysis.lockin import lockin
 from afm_lab.config.limits import LAB
+from afm_lab.config.params import param, validate_params
 from afm_lab.drive import plan_sweep
+from afm_lab.drive.plan import DIRECTIONS
 from afm_lab.errors import InputError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
@@ -61,24 +63,45 @@ class FreqRespParams:
     distance drifts as little as possible during the sweep.
     """
 
-    start_hz: float = LAB.resonance_hz - 3e3
-    stop_hz: float = LAB.resonance_hz + 6e3
-    step_hz: float = 100.0
-    direction: str = "up"
-    drive_v: float = LAB.drive_v
-    B_values: tuple = (0.0,)
-    setpoint_fractions: tuple | None = None
-    reference_hz: float = LAB.resonance_hz
-    free_amplitude_v: float | None = None
-    error_per_amplitude: float = 1.0 / math.sqrt(2.0)
-    distance_settle_s: float = 6.0
-    rest_s: float = 2e-3
-    acquire_cycles: int = 300
-    cycles_per_block: int = 100
-    settle_rel_tol: float = 2e-3
-    max_settle_blocks: int = 40
-    digitizer_rate_hz: float = PROCEDURE_DIGITIZER_RATE_HZ
-    record_resolution_hz: float | None = None
+    start_hz: float = param(LAB.resonance_hz - 3e3, unit="Hz", label="start frequency", min=0, min_inclusive=False,
+                            help="first frequency of the sweep")
+    stop_hz: float = param(LAB.resonance_hz + 6e3, unit="Hz", label="stop frequency", min=0, min_inclusive=False,
+                           help="last frequency of the sweep")
+    step_hz: float = param(100.0, unit="Hz", label="frequency step", min=0, min_inclusive=False,
+                           help="frequency step (the thesis uses 100 Hz)")
+    direction: str = param("up", unit="", label="direction", choices=DIRECTIONS,
+                           help="sweep direction (up-down: up, then back down)")
+    drive_v: float = param(LAB.drive_v, unit="V", label="drive amplitude", min=0, min_inclusive=False,
+                           help="drive amplitude A")
+    B_values: tuple = param((0.0,), unit="", label="B values", min_items=1, cli="B",
+                            help="bi-harmonic B values (eq. 22), one sweep each")
+    setpoint_fractions: tuple | None = param(None, unit="", label="distances", kind="floats", min=0.05, max=1.0,
+                                             min_inclusive=False, max_inclusive=False, cli="distances",
+                                             none_means="hold the Z as it is (after an approach: its setpoint)",
+                                             help="amplitude fractions of free the Z loop sets before each sweep")
+    reference_hz: float = param(LAB.resonance_hz, unit="Hz", label="reference frequency", min=0,
+                                min_inclusive=False, help="drive frequency at which the distances are set")
+    free_amplitude_v: float | None = param(None, unit="V", label="free amplitude", kind="float", min=0,
+                                           min_inclusive=False, none_means="unknown (no distances can be set)",
+                                           help="free amplitude at the reference frequency, from the approach")
+    error_per_amplitude: float = param(1.0 / math.sqrt(2.0), unit="V/V", label="error per amplitude",
+                                       help="change of the error signal per volt of amplitude, from the approach")
+    distance_settle_s: float = param(6.0, unit="s", label="distance settle", min=0,
+                                     help="loop time per correction while a distance is set")
+    rest_s: float = param(2e-3, unit="s", label="rest", min=0, help="drive off before each sweep (ring-down)")
+    acquire_cycles: int = param(300, unit="cycles", label="acquired cycles", min=20,
+                                help="cycles acquired per frequency")
+    cycles_per_block: int = param(100, unit="cycles", label="cycles per reading", min=20,
+                                  help="drive cycles per steady-state reading")
+    settle_rel_tol: float = param(2e-3, unit="", label="settle tolerance", min=0, min_inclusive=False,
+                                  help="relative change between readings that counts as steady")
+    max_settle_blocks: int = param(40, unit="", label="settle readings", min=1,
+                                   help="readings allowed per frequency before moving on unsettled")
+    digitizer_rate_hz: float = param(PROCEDURE_DIGITIZER_RATE_HZ, unit="S/s", label="digitizer rate",
+                                     min=0, min_inclusive=False, help="digitizer sample rate of the readings")
+    record_resolution_hz: float | None = param(None, unit="Hz", label="record resolution", kind="float", min=0,
+                                               min_inclusive=False, none_means="the frequency step",
+                                               help="frequency resolution of the drive records")
 
 
 @dataclass
@@ -143,12 +166,8 @@ class FreqResp(Procedure):
 
     def validate(self, rig) -> None:
         p = self.params
-        require(len(p.B_values) >= 1, "B_values", p.B_values, "at least one B")
-        require(p.acquire_cycles >= 20, "acquire_cycles", p.acquire_cycles, ">= 20")
-        require(p.cycles_per_block >= 20, "cycles_per_block", p.cycles_per_block, ">= 20")
+        validate_params(p)
         if p.setpoint_fractions is not None:
-            for s in p.setpoint_fractions:
-                require(0.05 < s < 1.0, "setpoint_fractions", s, "0.05 < fraction < 1")
             require(p.free_amplitude_v is not None and p.free_amplitude_v > 0, "free_amplitude_v",
                     p.free_amplitude_v, "> 0 V (needed to set distances by amplitude)")
         drive = self._drive_control(rig)

@@ -27,6 +27,7 @@ import numpy as np
 from afm_lab.analysis.record import analyze_record
 from afm_lab.analysis.stats import group_statistics
 from afm_lab.config.limits import LAB
+from afm_lab.config.params import param, validate_params
 from afm_lab.errors import InputError, InstrumentTimeout
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
@@ -53,24 +54,44 @@ class SeriesParams:
     of amplitude (the loop dithers between codes; ``photodiode_nm_per_v`` converts), at
     most ``group_settle_max_s``."""
 
-    freq_hz: float = LAB.resonance_hz
-    drive_v: float = LAB.drive_v
-    q: float = 100.0
-    b_over_q: tuple = LAB.series_b_over_q
-    repeats: int = LAB.step_repeats
-    step_nm: float = 0.75
-    window_cycles: int = LAB.step_window_cycles
-    transient_cycles: int = 300
-    margin_cycles: int = 100
-    group_settle_s: float = 3.0
-    group_settle_max_s: float = 40.0
-    group_settle_rel_tol: float = 1e-3
-    repeat_settle_s: float = 0.3
-    quantize_step: bool = True
-    photodiode_nm_per_v: float = LAB.photodiode_nm_per_v
-    digitizer_rate_hz: float = PROCEDURE_DIGITIZER_RATE_HZ
-    bandwidth_hz: float | None = None
-    save_records: bool = True
+    freq_hz: float = param(LAB.resonance_hz, unit="Hz", label="drive frequency", min=0, min_inclusive=False,
+                           help="drive frequency, from tuning")
+    drive_v: float = param(LAB.drive_v, unit="V", label="drive amplitude", min=0, min_inclusive=False,
+                           help="drive amplitude A, from tuning")
+    q: float = param(100.0, unit="", label="quality factor", min=0, min_inclusive=False,
+                     help="quality factor that converts B/Q to B, from tuning")
+    b_over_q: tuple = param(LAB.series_b_over_q, unit="", label="B/Q values", min_items=1,
+                            help="B/Q of each group; every group is compared with B = 0")
+    repeats: int = param(LAB.step_repeats, unit="", label="repeats", min=2,
+                         limit_note="(the statistics need two per group)", help="steps per B/Q group")
+    step_nm: float = param(0.75, unit="nm", label="Z step",
+                           help="Z step, non-zero; positive moves the sample towards the tip")
+    window_cycles: int = param(LAB.step_window_cycles, unit="cycles", label="window", min=10,
+                               help="cycles averaged before and after the step")
+    transient_cycles: int = param(300, unit="cycles", label="transient", min=0,
+                                  help="cycles left out after the step (the loop's transient)")
+    margin_cycles: int = param(100, unit="cycles", label="margin", min=0,
+                               help="extra cycles recorded at each end")
+    group_settle_s: float = param(3.0, unit="s", label="group settle", min=0,
+                                  help="least settling time of the loop after a change of B")
+    group_settle_max_s: float = param(40.0, unit="s", label="group settle max", min=0,
+                                      help="most settling time of the loop after a change of B")
+    group_settle_rel_tol: float = param(1e-3, unit="", label="group settle tolerance", min=0,
+                                        min_inclusive=False,
+                                        help="relative amplitude change per group_settle_s that counts as settled")
+    repeat_settle_s: float = param(0.3, unit="s", label="repeat settle", min=0,
+                                   help="loop time between repeats, after the step is removed")
+    quantize_step: bool = param(True, unit="", label="whole Z codes",
+                                help="round the step to a whole number of Z-chain codes")
+    photodiode_nm_per_v: float = param(LAB.photodiode_nm_per_v, unit="nm/V", label="amplitude conversion",
+                                       min=0, min_inclusive=False,
+                                       help="amplitude conversion factor, from calibration")
+    digitizer_rate_hz: float = param(PROCEDURE_DIGITIZER_RATE_HZ, unit="S/s", label="digitizer rate",
+                                     min=0, min_inclusive=False, help="digitizer sample rate of the records")
+    bandwidth_hz: float | None = param(None, unit="Hz", label="band-pass width", kind="float", min=0,
+                                       min_inclusive=False, none_means="the analysis default (relative to f)",
+                                       help="band-pass bandwidth of the record analysis")
+    save_records: bool = param(True, unit="", label="save records", help="keep each step's record in the run file")
 
 
 @dataclass
@@ -118,11 +139,8 @@ class Series(Procedure):
 
     def validate(self, rig) -> None:
         p = self.params
-        require(len(p.b_over_q) >= 1, "b_over_q", p.b_over_q, "at least one B/Q")
-        require(p.repeats >= 2, "repeats", p.repeats, ">= 2 (the statistics need two per group)")
-        require(p.window_cycles >= 10, "window_cycles", p.window_cycles, ">= 10")
-        require(math.isfinite(p.step_nm) and p.step_nm != 0, "step_nm", p.step_nm, "a non-zero step in nm")
-        require(p.q > 0, "q", p.q, "> 0")
+        validate_params(p)
+        require(p.step_nm != 0, "step_nm", p.step_nm, "a non-zero step in nm")
         if p.quantize_step:
             require(abs(p.step_nm) >= z_resolution_nm() / 2, "step_nm", p.step_nm,
                     f"at least half a Z code ({z_resolution_nm():.4g} nm)")

@@ -17,6 +17,7 @@ import numpy as np
 from scipy.optimize import curve_fit
 
 from afm_lab.config.limits import LAB
+from afm_lab.config.params import param, validate_params
 from afm_lab.errors import InputError, LimitExceeded
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
@@ -85,18 +86,32 @@ class TuneParams:
     (up to ``max_span_moves`` times) before the fine pass.
     """
 
-    nominal_hz: float = LAB.resonance_hz
-    span_hz: float = 20e3
-    coarse_points: int = 21
-    fine_points: int = 25
-    fine_linewidths: float = 3.0
-    sweep_drive_v: float = 0.01
-    target_free_amplitude_nm: float = LAB.free_amplitude_nm
-    photodiode_nm_per_v: float = LAB.photodiode_nm_per_v
-    cycles_per_block: int = 150
-    digitizer_rate_hz: float = PROCEDURE_DIGITIZER_RATE_HZ
-    settle_rel_tol: float = 2e-3
-    max_span_moves: int = 3
+    nominal_hz: float = param(LAB.resonance_hz, unit="Hz", label="nominal resonance", min=0, min_inclusive=False,
+                              help="centre of the coarse sweep")
+    span_hz: float = param(20e3, unit="Hz", label="sweep span", min=0, min_inclusive=False,
+                           help="width of the coarse sweep (less than the nominal frequency)")
+    coarse_points: int = param(21, unit="", label="coarse points", min=5, help="frequencies of the coarse sweep")
+    fine_points: int = param(25, unit="", label="fine points", min=5,
+                             help="frequencies of the fine sweep around the coarse peak")
+    fine_linewidths: float = param(3.0, unit="", label="fine half-width", min=0, min_inclusive=False,
+                                   help="half-width of the fine sweep in line widths f0/Q")
+    sweep_drive_v: float = param(0.01, unit="V", label="sweep drive", min=0, min_inclusive=False,
+                                 help="drive amplitude during the sweep (within the output limit)")
+    target_free_amplitude_nm: float = param(LAB.free_amplitude_nm, unit="nm", label="target free amplitude",
+                                            min=0, min_inclusive=False, cli="target-nm",
+                                            help="free amplitude the drive is set for at f0")
+    photodiode_nm_per_v: float = param(LAB.photodiode_nm_per_v, unit="nm/V", label="amplitude conversion",
+                                       min=0, min_inclusive=False,
+                                       help="photodiode factor that converts the target amplitude to volts")
+    cycles_per_block: int = param(150, unit="cycles", label="cycles per reading", min=20,
+                                  help="drive cycles per amplitude reading")
+    digitizer_rate_hz: float = param(PROCEDURE_DIGITIZER_RATE_HZ, unit="S/s", label="digitizer rate",
+                                     min=0, min_inclusive=False,
+                                     help="digitizer sample rate of the readings (up to the digitizer's maximum)")
+    settle_rel_tol: float = param(2e-3, unit="", label="settle tolerance", min=0, min_inclusive=False,
+                                  help="relative change between readings that counts as steady")
+    max_span_moves: int = param(3, unit="", label="span moves", min=0,
+                                help="times the span may move to an edge holding the peak")
 
 
 @dataclass
@@ -135,14 +150,8 @@ class Tune(Procedure):
 
     def validate(self, rig) -> None:
         p = self.params
-        require(p.nominal_hz > 0 and math.isfinite(p.nominal_hz), "nominal_hz", p.nominal_hz, "> 0 Hz")
-        require(0 < p.span_hz < p.nominal_hz, "span_hz", p.span_hz, f"0 < span < nominal_hz ({p.nominal_hz:g} Hz)")
-        require(p.coarse_points >= 5, "coarse_points", p.coarse_points, ">= 5")
-        require(p.fine_points >= 5, "fine_points", p.fine_points, ">= 5")
-        require(p.sweep_drive_v > 0, "sweep_drive_v", p.sweep_drive_v, "> 0 V")
-        require(p.target_free_amplitude_nm > 0, "target_free_amplitude_nm", p.target_free_amplitude_nm, "> 0 nm")
-        require(p.photodiode_nm_per_v > 0, "photodiode_nm_per_v", p.photodiode_nm_per_v, "> 0 nm/V")
-        require(p.cycles_per_block >= 20, "cycles_per_block", p.cycles_per_block, ">= 20 cycles")
+        validate_params(p)
+        require(p.span_hz < p.nominal_hz, "span_hz", p.span_hz, f"0 < span < nominal_hz ({p.nominal_hz:g} Hz)")
         limit = float(rig.generator.output_limit_v())
         if p.sweep_drive_v > limit:
             raise LimitExceeded("sweep_drive_v", p.sweep_drive_v, f"<= {limit:g} V output limit")

@@ -1,9 +1,10 @@
 """Experiments panel: tune, calibrate, approach, frequency response and the
 step-sensitivity series from ``afm_lab.experiments``.
 
-The entry form of each procedure is built from its parameter dataclass (names, defaults
-and types come from there, so the GUI repeats none of them); the procedure's own
-``validate`` checks the entries against the rig before Start is enabled. A run goes on a
+The entry form of each procedure is generated from its parameter dataclass's
+descriptions (``afm_lab.config.params``: label, unit, tooltip, default, kind and limits,
+the same the CLI options are generated from), so the GUI repeats none of them; the
+procedure's own ``validate`` checks the entries against the rig before Start is enabled. A run goes on a
 worker: progress with time remaining, cancel, live plots of the result as it grows, a
 results table, and the run file the procedure writes. After an approach the Z loop it
 hands over to becomes the session's loop (Z panel, frequency response, series).
@@ -12,7 +13,6 @@ hands over to becomes the session's loop (Z panel, frequency response, series).
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import logging
 import math
 from dataclasses import dataclass
@@ -23,9 +23,14 @@ from PySide6.QtCore import Qt, Slot
 from PySide6.QtWidgets import (QCheckBox, QComboBox, QFormLayout, QGroupBox, QLabel, QStackedWidget,
                                QTableWidgetItem, QVBoxLayout, QWidget)
 
-from afm_lab.parsing import parse_float_list
+from afm_lab.config.params import Param, describe
 from afm_lab.errors import InputError
+from afm_lab.experiments.approach import Approach, ApproachParams
 from afm_lab.experiments.base import ProcedureResult
+from afm_lab.experiments.calibrate import Calibrate, CalibrateParams
+from afm_lab.experiments.freqresp import FreqResp, FreqRespParams
+from afm_lab.experiments.series import Series, SeriesParams
+from afm_lab.experiments.tune import Tune, TuneParams, oscillator_amplitude
 from afm_lab.ui import plots
 from afm_lab.ui.fields import NumberField, ValidatedForm
 from afm_lab.ui.widgets import (ColumnScroll, Panel, ProgressBox, column, error_label, hbox, make_button,
@@ -33,46 +38,39 @@ from afm_lab.ui.widgets import (ColumnScroll, Panel, ProgressBox, column, error_
 
 log = logging.getLogger("afm_lab.ui.experiments")
 
-Series = list[tuple[str, np.ndarray, np.ndarray, dict]]  # (label, x, y, style)
+PlotSeries = list[tuple[str, np.ndarray, np.ndarray, dict]]  # (label, x, y, style)
 
 
 @dataclass(frozen=True)
 class ExperimentSpec:
-    """Where a procedure lives and how its (partial) result is plotted."""
+    """A procedure, its parameter dataclass and how its (partial) result is plotted."""
 
     key: str
     title: str
-    module: str
-    procedure: str
-    params: str
+    procedure: type
+    params: type
     x_label: str
     y_label: str
-    live: Callable[[Any], Series]
+    live: Callable[[Any], PlotSeries]
     needs_loop: bool = False
-
-    def classes(self):
-        mod = importlib.import_module(self.module)
-        return getattr(mod, self.procedure), getattr(mod, self.params)
 
 
 def _arr(values) -> np.ndarray:
     return np.array(list(values), dtype=float)
 
 
-def _tune_live(res) -> Series:
+def _tune_live(res) -> PlotSeries:
     f, a = _arr(res.freqs_hz), _arr(res.amplitudes_v)
-    out: Series = [("measured", f, a, {"symbol": "o", "line": False})]  # coarse, then fine points
+    out: PlotSeries = [("measured", f, a, {"symbol": "o", "line": False})]  # coarse, then fine points
     if math.isfinite(res.f0_hz) and f.size:
-        from afm_lab.experiments.tune import oscillator_amplitude
-
         ff = np.linspace(f.min(), f.max(), 400)
         out.append((f"fit f0={res.f0_hz / 1e3:.3f} kHz, Q={res.q:.1f}", ff,
                     oscillator_amplitude(ff, res.f0_hz, res.q, res.peak_amplitude_v), {}))
     return out
 
 
-def _calibrate_live(res) -> Series:
-    out: Series = [("approach", _arr(res.z_approach_nm), _arr(res.amplitude_approach_v), {"symbol": "o"})]
+def _calibrate_live(res) -> PlotSeries:
+    out: PlotSeries = [("approach", _arr(res.z_approach_nm), _arr(res.amplitude_approach_v), {"symbol": "o"})]
     if res.z_retract_nm:
         out.append(("retract", _arr(res.z_retract_nm), _arr(res.amplitude_retract_v), {"symbol": "t"}))
     return out
@@ -82,21 +80,21 @@ def _calibrate_live(res) -> Series:
 _ENGAGING_KINDS = ("fine", "loop")
 
 
-def _approach_live(res) -> Series:
+def _approach_live(res) -> PlotSeries:
     # Sample travel towards the tip: the coarse positioner's travel plus the Z extension
     # (both reduce the gap). Points of the fine steps and the loop in a second colour.
     n = min(len(res.trace_positioner_nm), len(res.trace_z_nm), len(res.trace_amplitude_v), len(res.trace_kind))
     x = _arr(res.trace_positioner_nm[:n]) + _arr(res.trace_z_nm[:n])
     a = _arr(res.trace_amplitude_v[:n])
     engaging = np.array([k in _ENGAGING_KINDS for k in list(res.trace_kind[:n])], dtype=bool)
-    out: Series = [("free / coarse approach", x[~engaging], a[~engaging], {"symbol": "o", "line": False})]
+    out: PlotSeries = [("free / coarse approach", x[~engaging], a[~engaging], {"symbol": "o", "line": False})]
     if engaging.any():
         out.append(("fine steps and Z loop", x[engaging], a[engaging], {"symbol": "o", "line": False}))
     return out
 
 
-def _freqresp_live(res) -> Series:
-    out: Series = []
+def _freqresp_live(res) -> PlotSeries:
+    out: PlotSeries = []
     for c in list(res.curves):
         for leg, style in (("up", Qt.SolidLine), ("down", Qt.DashLine)):
             idx = [i for i, g in enumerate(list(c.leg)) if g == leg]
@@ -108,7 +106,7 @@ def _freqresp_live(res) -> Series:
     return out
 
 
-def _series_live(res) -> Series:
+def _series_live(res) -> PlotSeries:
     groups: dict[float, list] = {}
     for r in list(res.rows):
         groups.setdefault(r.b_over_q, []).append((r.iteration, r.change_v))
@@ -128,103 +126,63 @@ DRIVE_VALUES = {"f0_hz": ("freq_hz", "resonance_hz"), "q": ("Q",), "drive_v": ("
 
 
 EXPERIMENTS = (
-    ExperimentSpec("tune", "Tune (resonance, Q, drive)", "afm_lab.experiments.tune", "Tune", "TuneParams",
+    ExperimentSpec("tune", "Tune (resonance, Q, drive)", Tune, TuneParams,
                    "drive frequency (Hz)", "amplitude (V)", _tune_live),
-    ExperimentSpec("calibrate", "Calibrate (force curve, nm/V)", "afm_lab.experiments.calibrate", "Calibrate",
-                   "CalibrateParams", "Z extension (nm)", "amplitude (V)", _calibrate_live),
-    ExperimentSpec("approach", "Approach (engage, hand over to the Z loop)", "afm_lab.experiments.approach",
-                   "Approach", "ApproachParams", "sample travel towards the tip: coarse + Z (nm)", "amplitude (V)",
-                   _approach_live),
-    ExperimentSpec("freqresp", "Frequency response", "afm_lab.experiments.freqresp", "FreqResp",
-                   "FreqRespParams", "drive frequency (Hz)", "first-harmonic amplitude (V)", _freqresp_live),
-    ExperimentSpec("series", "Step-sensitivity series (B/Q groups)", "afm_lab.experiments.series", "Series",
-                   "SeriesParams", "repeat", "amplitude change (V)", _series_live, needs_loop=True),
+    ExperimentSpec("calibrate", "Calibrate (force curve, nm/V)", Calibrate, CalibrateParams,
+                   "Z extension (nm)", "amplitude (V)", _calibrate_live),
+    ExperimentSpec("approach", "Approach (engage, hand over to the Z loop)", Approach, ApproachParams,
+                   "sample travel towards the tip: coarse + Z (nm)", "amplitude (V)", _approach_live),
+    ExperimentSpec("freqresp", "Frequency response", FreqResp, FreqRespParams,
+                   "drive frequency (Hz)", "first-harmonic amplitude (V)", _freqresp_live),
+    ExperimentSpec("series", "Step-sensitivity series (B/Q groups)", Series, SeriesParams,
+                   "repeat", "amplitude change (V)", _series_live, needs_loop=True),
 )
 
 
 # ----------------------------------------------------------------------------- forms
-def _kind(annotation: str, default: Any) -> tuple[str, bool]:
-    """(kind, optional) of a parameter from its annotation text and default."""
-    optional = "None" in annotation
-    if isinstance(default, bool) or annotation.startswith("bool"):
-        return "bool", optional
-    if isinstance(default, tuple) or annotation.startswith("tuple"):
-        return "tuple", optional
-    if isinstance(default, int) or annotation.startswith("int"):
-        return "int", optional
-    if isinstance(default, str) or annotation.startswith("str"):
-        return "str", optional
-    return "float", optional
-
-
 class ParamsForm(QWidget):
-    """Entry fields for one parameter dataclass (booleans as check boxes)."""
+    """Entry fields for one parameter dataclass, generated from its descriptions
+    (``afm_lab.config.params``): the label, the unit beside the entry, the tooltip
+    (``Param.help_text``, the CLI's ``--help`` line), the default and, on every
+    validation, the kind and limits. Booleans are check boxes."""
 
     def __init__(self, params_cls, parent: QWidget | None = None) -> None:
         super().__init__(parent)
         self.params_cls = params_cls
         self.fields: dict[str, NumberField] = {}
         self.checks: dict[str, QCheckBox] = {}
-        self.kinds: dict[str, tuple[str, bool]] = {}
+        self.descriptions: dict[str, Param] = {d.name: d for d in describe(params_cls)}
         layout = QFormLayout(self)
         layout.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
-        for f in dataclasses.fields(params_cls):
-            default = f.default if f.default is not dataclasses.MISSING else (
-                f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
-            kind, optional = _kind(str(f.type), default)
-            self.kinds[f.name] = (kind, optional)
-            if kind == "bool":
+        for d in self.descriptions.values():
+            label = QLabel(d.label, self)
+            label.setToolTip(d.help_text())
+            if d.kind == "bool":
                 box = QCheckBox(self)
-                box.setChecked(bool(default))
-                box.setObjectName(f"param_{f.name}")
-                self.checks[f.name] = box
-                layout.addRow(f.name, box)
+                box.setChecked(bool(d.default))
+                box.setObjectName(f"param_{d.name}")
+                box.setToolTip(d.help_text())
+                self.checks[d.name] = box
+                layout.addRow(label, box)
                 continue
-            text = "" if default is None else (", ".join(f"{v:g}" for v in default) if kind == "tuple"
-                                               else f"{default:.10g}" if isinstance(default, float) else str(default))
-            hint = {"tuple": "comma-separated numbers", "str": "text"}.get(kind, kind)
-            if optional:
-                hint += "; empty = automatic"
-            field = NumberField(f.name, text, "", hint, kind="text")
-            self.fields[f.name] = field
-            layout.addRow(f.name, field)
+            field = NumberField(d.name, d.format(d.default), d.unit, d.help_text(), kind="text")
+            self.fields[d.name] = field
+            layout.addRow(label, field)
 
     def values(self, v: dict) -> Any:
-        """Build the parameter dataclass from the parsed text values; InputError names the field."""
+        """Build the parameter dataclass from the entries' text, each parsed and checked
+        against its description; InputError names the field."""
         kwargs: dict[str, Any] = {}
-        for name, (kind, optional) in self.kinds.items():
-            if kind == "bool":
+        for name, d in self.descriptions.items():
+            if d.kind == "bool":
                 kwargs[name] = self.checks[name].isChecked()
-                continue
-            text = str(v[name]).strip()
-            if text == "" and optional:
-                kwargs[name] = None
-                continue
-            if kind == "tuple":
-                kwargs[name] = tuple(parse_float_list(text, name))
-                if not kwargs[name]:
-                    raise InputError(name, text, "one or more comma-separated numbers")
-            elif kind == "str":
-                kwargs[name] = text
             else:
-                try:
-                    number = float(text)
-                except ValueError:
-                    raise InputError(name, text, "a number" + (" (or empty)" if optional else "")) from None
-                if kind == "int":
-                    if number != int(number):
-                        raise InputError(name, text, "a whole number")
-                    number = int(number)
-                kwargs[name] = number
+                kwargs[name] = d.parse(v[name])
         return self.params_cls(**kwargs)
 
     def set_value(self, name: str, value: Any) -> None:
         if name in self.fields:
-            kind, _ = self.kinds[name]
-            if kind == "tuple":
-                self.fields[name].set_text(", ".join(f"{v:g}" for v in value))
-            else:
-                self.fields[name].set_value(value)
+            self.fields[name].set_text(self.descriptions[name].format(value))
         elif name in self.checks:
             self.checks[name].setChecked(bool(value))
 
@@ -258,12 +216,7 @@ class ExperimentsPanel(Panel):
         self.run_label.setTextInteractionFlags(Qt.TextSelectableByMouse)
 
         for spec in EXPERIMENTS:
-            try:
-                proc_cls, params_cls = spec.classes()
-            except (ImportError, AttributeError) as exc:
-                log.error("experiment %s unavailable: %s", spec.key, exc)
-                continue
-            form = ParamsForm(params_cls, self)
+            form = ParamsForm(spec.params, self)
             self.stack.addWidget(ColumnScroll(form, self))
             self.choice.addItem(spec.title, spec.key)
             self.param_forms[spec.key] = form
@@ -341,8 +294,7 @@ class ExperimentsPanel(Panel):
         spec = self.specs[key]
         if spec.needs_loop and self.session.zloop is None:
             raise InputError("zloop", None, "a Z loop holding the amplitude: run the approach (or start the loop)")
-        proc_cls, _ = spec.classes()
-        proc = proc_cls(params)
+        proc = spec.procedure(params)
         proc.validate(self.session.rig)
         return proc
 
@@ -459,7 +411,7 @@ class ExperimentsPanel(Panel):
         self.legend.setVisible(False)
 
     @Slot(object)
-    def _draw(self, series: Series) -> None:
+    def _draw(self, series: PlotSeries) -> None:
         self._clear_plot()
         for i, (label, x, y, style) in enumerate(series):
             n = min(len(x), len(y))

@@ -1,0 +1,257 @@
+"""One description per procedure parameter, carried in dataclass field metadata.
+
+A parameter dataclass declares each field with ``param(default, unit=..., label=...,
+help=..., min=..., max=...)``. The description (``Param``) is the single source of the
+field's default, unit, limits, label and help text: the CLI options
+(``afm_lab.cli.common.add_param_options``), the GUI forms
+(``afm_lab.ui.experiments_panel.ParamsForm``) and the per-field validation
+(``validate_params``) are all generated from it, so ``--help`` and the GUI tooltips say
+the same thing (``Param.help_text``).
+
+Kinds: ``"float"``, ``"int"``, ``"bool"``, ``"str"`` and ``"floats"`` (a tuple of
+numbers, entered comma-separated). Cross-field limits (``span_hz < nominal_hz``) and
+limits that depend on the rig stay in the procedures' ``validate``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from numbers import Integral, Real
+from typing import Any
+
+from afm_lab.errors import InputError
+from afm_lab.parsing import parse_float_list
+
+#: Key of the description in ``dataclasses.Field.metadata``.
+METADATA_KEY = "afm_lab.param"
+KINDS = ("float", "int", "bool", "str", "floats")
+
+
+@dataclass(frozen=True)
+class Param:
+    """Description of one parameter. ``unit`` is ``""`` for a unitless one (given
+    explicitly: ``param`` requires it). ``min``/``max`` bound the value (each element
+    for ``"floats"``), inclusive unless ``min_inclusive``/``max_inclusive`` is False;
+    ``optional`` allows None, whose meaning ``none_means`` states; ``choices`` lists the
+    allowed values; ``min_items`` the fewest elements of a ``"floats"`` value;
+    ``limit_note`` is appended to the limit text (why the limit is there). ``cli`` is an
+    extra, shorter option name kept for the command line (e.g. ``"target-nm"``)."""
+
+    default: Any
+    unit: str
+    label: str
+    help: str
+    kind: str
+    name: str = ""
+    min: float | None = None
+    max: float | None = None
+    min_inclusive: bool = True
+    max_inclusive: bool = True
+    optional: bool = False
+    none_means: str = ""
+    choices: tuple = ()
+    min_items: int = 0
+    limit_note: str = ""
+    cli: str = ""
+
+    # -- texts -------------------------------------------------------------------------
+    @property
+    def option(self) -> str:
+        """The command-line option generated from the field name (``--span-hz``)."""
+        return "--" + self.name.replace("_", "-")
+
+    def limit_text(self) -> str:
+        """The allowed values, in the field's unit: ``"> 0 Hz"``, ``"0 < x <= 0.5"``,
+        ``"one of up, down"``; empty when anything of the kind goes."""
+        unit = f" {self.unit}" if self.unit else ""
+        lo_op = ">=" if self.min_inclusive else ">"
+        hi_op = "<=" if self.max_inclusive else "<"
+        if self.min is not None and self.max is not None:
+            text = (f"{_num(self.min)} {'<=' if self.min_inclusive else '<'} x {hi_op} "
+                    f"{_num(self.max)}{unit}")
+        elif self.min is not None:
+            text = f"{lo_op} {_num(self.min)}{unit}"
+        elif self.max is not None:
+            text = f"{hi_op} {_num(self.max)}{unit}"
+        elif self.choices:
+            text = "one of " + ", ".join(str(c) for c in self.choices)
+        else:
+            text = ""
+        if self.kind == "floats":
+            many = "one or more" if self.min_items <= 1 else f"{self.min_items} or more"
+            text = f"{many} comma-separated numbers" + (f", each {text}" if text else "")
+        if self.limit_note:
+            text = f"{text} {self.limit_note}" if text else self.limit_note
+        return text
+
+    def help_text(self) -> str:
+        """The one help line of the CLI option and the GUI tooltip: help (unit), limits,
+        what None (an empty entry, an option not given) means, and the default."""
+        parts = [f"{self.help} [{self.unit}]" if self.unit else self.help]
+        limit = self.limit_text()
+        if limit:
+            parts.append(limit)
+        if self.optional:
+            parts.append(f"unset: {self.none_means}" if self.none_means else "may be unset")
+        parts.append(f"default {self.format(self.default) or 'unset'}")
+        return "; ".join(parts)
+
+    def format(self, value: Any) -> str:
+        """``value`` as the text of an entry (``""`` for None; floats to 10 digits)."""
+        if value is None:
+            return ""
+        if self.kind == "floats":
+            return ",".join(f"{float(v):g}" for v in value)
+        if isinstance(value, bool):
+            return str(value)
+        if isinstance(value, float):
+            return f"{value:.10g}"
+        return str(value)
+
+    # -- parsing and checking ---------------------------------------------------------
+    def parse(self, text: str) -> Any:
+        """Parse an entry's text into a value of the field's kind, then ``check`` it.
+        Empty text is None for an optional field. Raises InputError naming the field."""
+        text = str(text).strip()
+        if text == "" and self.optional:
+            return None
+        if self.kind == "floats":
+            return self.check(tuple(parse_float_list(text, self.name)))
+        if self.kind == "str":
+            return self.check(text)
+        if self.kind == "bool":
+            low = text.lower()
+            if low not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
+                raise InputError(self.name, text, "true or false")
+            return self.check(low in ("true", "1", "yes", "on"))
+        try:
+            number = float(text)
+        except ValueError:
+            raise InputError(self.name, text, "a number" + (" (or empty)" if self.optional else "")) from None
+        if self.kind == "int":
+            if not math.isfinite(number) or number != int(number):
+                raise InputError(self.name, text, "a whole number")
+            return self.check(int(number))
+        return self.check(number)
+
+    def check(self, value: Any) -> Any:
+        """``value`` if it is of the field's kind and within its limits, else
+        InputError(name, value, limit) with the limit in the field's unit."""
+        if value is None:
+            if self.optional:
+                return None
+            raise InputError(self.name, value, "a value is required")
+        if self.kind == "bool":
+            if not isinstance(value, (bool, int)) or value not in (0, 1):
+                raise InputError(self.name, value, "true or false")
+            return value
+        if self.kind == "str":
+            if not isinstance(value, str):
+                raise InputError(self.name, value, "text")
+            if self.choices and value not in self.choices:
+                raise InputError(self.name, value, self.limit_text())
+            return value
+        if self.kind == "floats":
+            try:
+                items = tuple(value)
+            except TypeError:
+                raise InputError(self.name, value, self.limit_text()) from None
+            if len(items) < max(self.min_items, 1):
+                raise InputError(self.name, value, self.limit_text())
+            for item in items:
+                self._check_number(item, value)
+            return value
+        self._check_number(value, value)
+        return value
+
+    def _check_number(self, number: Any, shown: Any) -> None:
+        if isinstance(number, bool) or not isinstance(number, Real):
+            raise InputError(self.name, shown, "a number")
+        if not math.isfinite(float(number)):
+            raise InputError(self.name, shown, "a finite number" + (f", {self.limit_text()}" if self.limit_text() else ""))
+        if self.kind == "int" and not (isinstance(number, Integral) or float(number).is_integer()):
+            raise InputError(self.name, shown, "a whole number")
+        ok = True
+        if self.min is not None:
+            ok = number >= self.min if self.min_inclusive else number > self.min
+        if ok and self.max is not None:
+            ok = number <= self.max if self.max_inclusive else number < self.max
+        if ok and self.choices and number not in self.choices:
+            ok = False
+        if not ok:
+            raise InputError(self.name, shown, self.limit_text())
+
+
+def _num(x: float) -> str:
+    return f"{x:g}"
+
+
+def _kind_of(default: Any) -> str:
+    if isinstance(default, bool):
+        return "bool"
+    if isinstance(default, Integral):
+        return "int"
+    if isinstance(default, Real):
+        return "float"
+    if isinstance(default, str):
+        return "str"
+    if isinstance(default, tuple):
+        return "floats"
+    raise TypeError(f"cannot tell the kind of parameter default {default!r}; give kind=")
+
+
+def param(default: Any, *, unit: str, label: str, help: str, kind: str | None = None,
+          min: float | None = None, max: float | None = None, min_inclusive: bool = True,
+          max_inclusive: bool = True, optional: bool | None = None, none_means: str = "",
+          choices: tuple = (), min_items: int = 0, limit_note: str = "", cli: str = ""):
+    """A dataclass field whose metadata holds the parameter's description (``Param``).
+
+    ``unit`` is required (``""`` for a unitless value). ``kind`` defaults from the
+    default's type (a None default needs it); ``optional`` defaults to ``default is
+    None``. Raises TypeError for an unknown kind or a default outside the limits.
+    """
+    if kind is None:
+        kind = _kind_of(default)
+    if kind not in KINDS:
+        raise TypeError(f"parameter kind {kind!r} is not one of {KINDS}")
+    if optional is None:
+        optional = default is None
+    desc = Param(default=default, unit=unit, label=label, help=help, kind=kind, min=min, max=max,
+                 min_inclusive=min_inclusive, max_inclusive=max_inclusive, optional=optional,
+                 none_means=none_means, choices=tuple(choices), min_items=min_items, limit_note=limit_note,
+                 cli=cli, name=label)
+    try:
+        desc.check(default)
+    except InputError as err:
+        raise TypeError(f"parameter default breaks its own limits: {err}") from None
+    return dataclasses.field(default=default, metadata={METADATA_KEY: desc})
+
+
+def describe(params_cls) -> tuple[Param, ...]:
+    """The descriptions of a parameter dataclass (class or instance), in field order,
+    each with its ``name``. Raises TypeError for a field declared without ``param``."""
+    out = []
+    for f in dataclasses.fields(params_cls):
+        desc = f.metadata.get(METADATA_KEY)
+        if desc is None:
+            raise TypeError(f"{getattr(params_cls, '__name__', type(params_cls).__name__)}.{f.name} "
+                            "has no parameter description (declare it with param(...))")
+        out.append(dataclasses.replace(desc, name=f.name))
+    return tuple(out)
+
+
+def description(params_cls, name: str) -> Param:
+    """The description of field ``name``; KeyError when there is none."""
+    for desc in describe(params_cls):
+        if desc.name == name:
+            return desc
+    raise KeyError(name)
+
+
+def validate_params(params) -> None:
+    """Check every described field of the dataclass instance ``params`` against its
+    kind and limits; raises InputError(field, value, limit) for the first that breaks one."""
+    for desc in describe(params):
+        desc.check(getattr(params, desc.name))
