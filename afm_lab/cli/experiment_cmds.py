@@ -14,7 +14,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from afm_lab.cli.common import add_param_options, emit_json, params_from_args
+from afm_lab.cli.common import Parser, add_param_options, emit_json, params_from_args
 from afm_lab.errors import InputError
 
 #: Keys of ``demo --json``.
@@ -36,7 +36,7 @@ def register(sub) -> None:
     for name, help_text in PROCEDURE_HELP.items():
         p = sub.add_parser(name, help=help_text)
         _common(p)
-        if hasattr(p, "defer"):
+        if isinstance(p, Parser):  # added when the command is used: the procedures are slow to import
             p.defer(lambda parser, n=name: add_procedure_options(parser, n))
         else:
             add_procedure_options(p, name)
