@@ -30,7 +30,7 @@ from afm_lab.drive import burst_script, design_biharmonic
 from afm_lab.instruments.rig import build_sim_rig
 from afm_lab.sim.physics.drives import Drive
 from afm_lab.sim.physics.steady import SteadyStateSolver
-from afm_lab.sim.plant.virtual_afm import VirtualAFMConfig
+from afm_lab.sim.plant.config import VirtualAFMConfig
 
 RECORD_TARGET_S = 1.0
 ADVANCE_TARGET_S = 3e-3

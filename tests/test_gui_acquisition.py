@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 
 from afm_lab.runfile import open_run, read_text_record
+from afm_lab.ui.acquisition_panel import AcquisitionPanel
+from afm_lab.ui.drive_panel import DrivePanel
 from afm_lab.ui.main_window import MainWindow
 from afm_lab.ui.persistence import open_settings
 from afm_lab.ui.session import Session
 
-PANELS = (("drive", "afm_lab.ui.drive_panel:DrivePanel"),
-          ("acquisition", "afm_lab.ui.acquisition_panel:AcquisitionPanel"))
+PANELS = (("drive", DrivePanel), ("acquisition", AcquisitionPanel))
 
 
 @pytest.fixture

@@ -9,10 +9,12 @@ import pytest
 
 from afm_lab.clock import VirtualClock
 from afm_lab.runfile import open_run
+from afm_lab.ui.drive_panel import DrivePanel
 from afm_lab.ui.experiments_panel import ExperimentsPanel
 from afm_lab.ui.main_window import MainWindow
 from afm_lab.ui.persistence import open_settings
 from afm_lab.ui.session import Session
+from afm_lab.ui.z_panel import ZPanel
 
 
 @pytest.fixture
@@ -80,7 +82,7 @@ def test_entries_refused_at_the_field(qtbot, panel):
 
 def test_closing_during_an_experiment_keeps_the_run_file_and_holds_z(qtbot, tmp_path):
     session = Session.open("sim", runs_dir=tmp_path / "runs")  # wall clock, as the GUI runs
-    panels = (("z", "afm_lab.ui.z_panel:ZPanel"), ("experiments", "afm_lab.ui.experiments_panel:ExperimentsPanel"))
+    panels = (("z", ZPanel), ("experiments", ExperimentsPanel))
     w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=panels)
     qtbot.addWidget(w)
     w.show()
@@ -109,8 +111,8 @@ def test_closing_during_an_experiment_keeps_the_run_file_and_holds_z(qtbot, tmp_
 
 def test_tune_results_carry_over_to_the_drive_and_the_next_procedures(qtbot, tmp_path):
     session = Session.open("sim", runs_dir=tmp_path / "runs", clock=VirtualClock())
-    panels = (("drive", "afm_lab.ui.drive_panel:DrivePanel"),
-              ("experiments", "afm_lab.ui.experiments_panel:ExperimentsPanel"))
+    panels = (("drive", DrivePanel),
+              ("experiments", ExperimentsPanel))
     w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=panels)
     qtbot.addWidget(w)
     exp = w.show_panel("experiments")
@@ -135,7 +137,7 @@ def test_tune_results_carry_over_to_the_drive_and_the_next_procedures(qtbot, tmp
 
 def test_approach_hands_its_loop_to_the_session_and_the_series_uses_it(qtbot, tmp_path):
     session = Session.open("sim", runs_dir=tmp_path / "runs", clock=VirtualClock())
-    panels = (("z", "afm_lab.ui.z_panel:ZPanel"), ("experiments", "afm_lab.ui.experiments_panel:ExperimentsPanel"))
+    panels = (("z", ZPanel), ("experiments", ExperimentsPanel))
     w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=panels)
     qtbot.addWidget(w)
     exp = w.show_panel("experiments")

@@ -12,10 +12,12 @@ import pytest
 from PySide6.QtWidgets import QPushButton
 
 from afm_lab.errors import Cancelled, InputError
+from afm_lab.ui.drive_panel import DrivePanel
 from afm_lab.ui.fields import NumberField, ValidatedForm
 from afm_lab.ui.main_window import MainWindow
 from afm_lab.ui.persistence import open_settings, restore_widgets, save_widgets
 from afm_lab.ui.session import SIM_HINT, Session
+from afm_lab.ui.studies_panel import StudiesPanel
 from afm_lab.ui.workers import JobRunner
 
 
@@ -171,7 +173,7 @@ def test_window_layout_persists(qtbot, tmp_path):
 
 def test_last_parameters_and_tab_persist_across_sessions(qtbot, tmp_path):
     path = str(tmp_path / "gui.ini")
-    panels = (("drive", "afm_lab.ui.drive_panel:DrivePanel"), ("studies", "afm_lab.ui.studies_panel:StudiesPanel"))
+    panels = (("drive", DrivePanel), ("studies", StudiesPanel))
     w1 = MainWindow(Session(None, "sim", ""), open_settings(path), panels=panels)
     qtbot.addWidget(w1)
     w1.panels["drive"].f["B"].set_text("2.5")
@@ -209,7 +211,7 @@ def test_config_file_sets_the_rig_and_a_bad_one_is_a_message(qtbot, tmp_path):
 
 
 def test_menus_and_reset_layout(qtbot, tmp_path):
-    panels = (("studies", "afm_lab.ui.studies_panel:StudiesPanel"),)
+    panels = (("studies", StudiesPanel),)
     w = MainWindow(Session(None, "sim", ""), open_settings(str(tmp_path / "gui.ini")), panels=panels)
     qtbot.addWidget(w)
     w.show()
@@ -297,7 +299,7 @@ def test_garbage_is_collected_only_in_the_gui_thread(qtbot, tmp_path):
     assert gc.isenabled()
     session = Session.open("sim", runs_dir=tmp_path / "runs")
     w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")),
-                   panels=(("drive", "afm_lab.ui.drive_panel:DrivePanel"),))
+                   panels=(("drive", DrivePanel),))
     qtbot.addWidget(w)
     assert gui_gc.installed() and not gc.isenabled()
 

@@ -7,12 +7,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from afm_lab.ui.drive_panel import DrivePanel
 from afm_lab.ui.main_window import MainWindow
 from afm_lab.ui.persistence import open_settings
 from afm_lab.ui.session import Session
+from afm_lab.ui.z_panel import ZPanel
 from afm_lab.zcontrol import z_nm_per_daq_v, z_resolution_nm
 
-PANELS = (("drive", "afm_lab.ui.drive_panel:DrivePanel"), ("z", "afm_lab.ui.z_panel:ZPanel"))
+PANELS = (("drive", DrivePanel), ("z", ZPanel))
 
 
 @pytest.fixture

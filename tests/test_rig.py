@@ -22,8 +22,8 @@ from afm_lab.instruments.rig import backend_table, build_rig, build_sim_rig
 from afm_lab.instruments.sim_daq import SimDaq
 from afm_lab.instruments.sim_fgen import SimFgen
 from afm_lab.instruments.sim_scope import SimScope
-from afm_lab.sim.plant.config import plant_config_from
-from afm_lab.sim.plant.virtual_afm import VirtualAFM, VirtualAFMConfig
+from afm_lab.sim.plant.config import VirtualAFMConfig, plant_config_from
+from afm_lab.sim.plant.virtual_afm import VirtualAFM
 
 
 def test_build_sim_rig_shares_one_plant_and_clock():

@@ -13,7 +13,8 @@ from afm_lab.config.limits import AWG_33500B, SCOPE_INFINIIVISION, SCPI
 from afm_lab.sim.physics.linear import transfer_norm
 from afm_lab.sim.emulators.awg import Awg33500
 from afm_lab.sim.emulators.scope import InfiniiVisionScope
-from afm_lab.sim.plant.virtual_afm import VirtualAFM, VirtualAFMConfig
+from afm_lab.sim.plant.config import VirtualAFMConfig
+from afm_lab.sim.plant.virtual_afm import VirtualAFM
 
 FS = 10e6
 N = 10_000

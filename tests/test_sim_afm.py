@@ -13,7 +13,9 @@ from afm_lab.config.limits import LAB, Z_CHAIN
 from afm_lab.fgen_script import parse_script
 from afm_lab.sim.plant.fgen_player import FgenPlayer
 from afm_lab.sim.physics.linear import transfer_norm
-from afm_lab.sim.plant.virtual_afm import SampleSurface, VirtualAFM, VirtualAFMConfig, fundamental_period_samples
+from afm_lab.sim.plant.config import SampleSurface, VirtualAFMConfig
+from afm_lab.sim.plant.stepping import fundamental_period_samples
+from afm_lab.sim.plant.virtual_afm import VirtualAFM
 
 FS = 100e6
 N_REC = 100_000  # 1 ms records
@@ -261,10 +263,10 @@ def test_snapshot_is_plain_data_with_the_live_set_up():
 def test_rewritten_waveforms_are_not_kept_alive_by_the_period_cache():
     plant = _driven(VirtualAFMConfig())
     for k in range(10):
-        plant._gen.player._waveforms["A"] = _cosine(295 + k)  # a sweep rewriting its record
+        plant._stepper.gen.player._waveforms["A"] = _cosine(295 + k)  # a sweep rewriting its record
         plant.clock.advance(2e-3)
         plant.sync()
-    assert len(plant._period_cache) <= 4
+    assert len(plant._stepper._period_cache) <= 4
 
 
 @pytest.mark.parametrize("field, value", [

@@ -19,7 +19,9 @@ from afm_lab.instruments.sim_daq import SimDaq
 from afm_lab.instruments.sim_scope import SimScope
 from afm_lab.sim.plant.fgen_player import FgenPlayer
 from afm_lab.sim.plant.lock import PlantLock
-from afm_lab.sim.plant.virtual_afm import CAPTURE_CHUNK_S, VirtualAFM, VirtualAFMConfig
+from afm_lab.sim.plant.capture import CAPTURE_CHUNK_S
+from afm_lab.sim.plant.config import VirtualAFMConfig
+from afm_lab.sim.plant.virtual_afm import VirtualAFM
 
 GEN_FS = 100e6
 DIG_FS = 25e6

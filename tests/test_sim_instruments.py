@@ -15,7 +15,7 @@ from afm_lab.instruments import sim_daq
 from afm_lab.sim.plant.quantize import digitize_v, quantize_v
 from afm_lab.sim.emulators import daq as scpi_daq
 from afm_lab.instruments.sim_fgen import SimFgen
-from afm_lab.sim.plant.virtual_afm import VirtualAFMConfig
+from afm_lab.sim.plant.config import VirtualAFMConfig
 
 SCRIPT = "script main\nrepeat forever\nrepeat until scriptTrigger0\ngenerate A\nend repeat\n" \
          "repeat until scriptTrigger0\ngenerate B\nend repeat\nend repeat\nend script"

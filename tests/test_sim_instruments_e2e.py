@@ -16,7 +16,7 @@ from afm_lab.instruments.rig import build_sim_rig
 from afm_lab.sim.physics.drives import Drive
 from afm_lab.sim.physics.linear import transfer_norm
 from afm_lab.sim.physics.steady import SteadyStateSolver
-from afm_lab.sim.plant.virtual_afm import VirtualAFMConfig
+from afm_lab.sim.plant.config import VirtualAFMConfig
 
 DIG_FS = 25e6  # the thesis's acquisition rate
 

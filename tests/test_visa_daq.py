@@ -25,7 +25,7 @@ from afm_lab.instruments.visa_awg import VisaAwg
 from afm_lab.instruments.visa_common import ScpiSession
 from afm_lab.instruments.visa_daq import VisaDaq
 from afm_lab.sim.emulators.server import SimInstrumentServers
-from afm_lab.sim.plant.virtual_afm import VirtualAFMConfig
+from afm_lab.sim.plant.config import VirtualAFMConfig
 from afm_lab.zcontrol import ZController, ZLoop, default_pi_gains, z_nm_per_daq_v
 
 AWG_FS = 10e6

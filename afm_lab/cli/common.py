@@ -1,4 +1,4 @@
-"""Shared pieces of the CLI: JSON output, argument parsing helpers, progress lines."""
+"""Shared pieces of the CLI: JSON output and progress lines (argument parsing: ``afm_lab.parsing``)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ from typing import Any, Callable
 
 import numpy as np
 
-from afm_lab.parsing import parse_float_list, parse_range  # noqa: F401  (re-exported)
 
 
 def to_jsonable(obj: Any) -> Any:

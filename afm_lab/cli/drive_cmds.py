@@ -12,7 +12,7 @@ from afm_lab.config.limits import FGEN_5421, LAB
 from afm_lab.errors import InputError
 from afm_lab.sim.physics.params import CantileverModel
 
-#: Keys of ``drive design --json`` (the issue's list; ``script`` only with --script).
+#: Keys of ``drive design --json`` (stable; ``script`` only with --script).
 DESIGN_KEYS = ("freq_hz", "freq_error_hz", "cycles", "samples", "peak_v", "gain_v", "max_B")
 #: Extra keys of a trajectory design (exact values and the thesis's approximations).
 TRAJECTORY_KEYS = ("A_v", "B", "phase1_rad", "phase2_rad", "A_approx_v", "A_approx_force_nN", "B_approx")

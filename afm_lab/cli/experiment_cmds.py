@@ -14,9 +14,10 @@ import argparse
 import sys
 from pathlib import Path
 
-from afm_lab.cli.common import emit_json, parse_float_list
+from afm_lab.cli.common import emit_json
 from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
+from afm_lab.parsing import parse_float_list
 
 #: Keys of ``demo --json``.
 DEMO_KEYS = ("status", "message", "out", "previous_out", "report_html", "summary_json", "run_files", "elapsed_s",

@@ -7,8 +7,9 @@ import sys
 
 import numpy as np
 
-from afm_lab.cli.common import emit_json, parse_float_list, parse_range, progress_line
+from afm_lab.cli.common import emit_json, progress_line
 from afm_lab.errors import InputError
+from afm_lab.parsing import parse_float_list, parse_range
 from afm_lab.sim.physics.params import FORCE_MODELS, CantileverModel
 from afm_lab.sim.physics.steady import IntegrationSettings, check_beta, check_xs
 from afm_lab.sim.physics.sweep import PEAK_DXS

@@ -13,13 +13,14 @@ import argparse
 import math
 import sys
 
-from afm_lab.cli.common import emit_json, parse_float_list, progress_line
+from afm_lab.cli.common import emit_json, progress_line
 from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
+from afm_lab.parsing import parse_float_list
 
 #: Backends ``--backend`` offers (every instrument on the one backend).
 ZLOOP_BACKENDS = ("sim", "ni", "visa")
-#: Keys of ``zloop --json`` (the issue's list); a step adds ``STEP_KEYS``.
+#: Keys of ``zloop --json`` (stable: scripts read them); a step adds ``STEP_KEYS``.
 ZLOOP_KEYS = ("error_rms_v", "z_travel_nm", "periods", "overruns", "period_mean_s", "period_p99_s")
 STEP_KEYS = ("amplitude_before_v", "amplitude_after_v")
 

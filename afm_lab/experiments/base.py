@@ -6,10 +6,10 @@ into one run file and returns a result object. The GUI, the CLI and the demo all
 same ``Procedure.run``.
 
 Safe state. If a procedure is cancelled or fails, ``make_safe`` leaves the rig in the
-thesis's shutdown order (section 3.3.3, DESIGN.md "Threads"): stop the Z loop holding the
-last Z command, then switch the drive off (abort the generator) and abort the digitizer.
-The run file is still finalized (so it is valid), with ``status`` = ``"cancelled"`` or
-``"failed"`` in its ``procedure`` result.
+thesis's shutdown order (section 3.3.3; docs/architecture.md, "Threads and processes"):
+stop the Z loop holding the last Z command, then switch the drive off (abort the
+generator) and abort the digitizer. The run file is still finalized (so it is valid),
+with ``status`` = ``"cancelled"`` or ``"failed"`` in its ``procedure`` result.
 """
 
 from __future__ import annotations
@@ -170,7 +170,7 @@ def params_dict(params: Any) -> dict:
 def make_safe(rig, zloop=None) -> dict:
     """Put the rig in its safe state and say what was done.
 
-    Order (DESIGN.md): stop the Z loop holding the last Z command, then switch the drive
+    Order (thesis section 3.3.3): stop the Z loop holding the last Z command, then switch the drive
     off and abort the digitizer. Every step is attempted even if an earlier one fails.
     """
     done: dict[str, Any] = {}

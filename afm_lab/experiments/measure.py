@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from afm_lab.acquisition import acquire_record
-from afm_lab.analysis.lockin import fit_amplitude  # also re-exported: the fit lives with the lock-in
+from afm_lab.analysis.lockin import fit_amplitude
 from afm_lab.config.limits import LAB
 
 #: Digitizer range headroom over the expected peak (2 x peak x headroom <= range).

@@ -4,7 +4,7 @@ the Z loop while a procedure waits.
 ``ZAxis`` writes the Z command (DAQ volts before the x50 amplifier) within the chain's
 limits (``afm_lab.zcontrol.resolution``) and remembers the last value per rig, because
 the ``AnalogIO`` protocol has no read-back of an output. Positive extension brings the
-sample towards the tip (COMMON.md).
+sample towards the tip (``config.limits.ZChain``).
 
 ``LoopDriver`` lets time pass with the Z loop in control: on a virtual clock it runs the
 loop's ticks in the procedure's thread (``ZLoop.run_for``: deterministic, fast); on a

@@ -13,14 +13,6 @@ from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
 
-from afm_lab.errors import (  # noqa: F401  (re-exported: the one hierarchy)
-    DriverMissing,
-    InstrumentError,
-    InstrumentTimeout,
-    LimitExceeded,
-    NotConnected,
-)
-
 TriggerMode = Literal["immediate", "software"]
 AcquisitionStatus = Literal["idle", "in_progress", "complete"]
 
@@ -164,8 +156,11 @@ class AnalogIO(Protocol):
 class CoarsePositioner(Protocol):
     """Coarse sample approach (the Multimode's stepper motor, section 3.3.4 steps 5-6).
 
-    Positive ``move_nm`` brings the sample towards the tip. On the real rig the
-    Nanoscope software drives the motor, so the hardware backend asks the operator.
+    Positive ``move_nm`` brings the sample towards the tip. The only backend is the
+    simulated one (``instruments.sim_positioner.SimPositioner``, moving the virtual AFM's
+    sample). On the real rig the Nanoscope software drives the motor and no backend
+    exists: a hardware ``Rig`` has ``positioner=None``, and procedures that move the
+    sample (``experiments.approach``) refuse such a rig with an ``InputError``.
     """
 
     resource: str

@@ -26,7 +26,7 @@ from afm_lab.instruments.base import Record
 from afm_lab.instruments.digitizer_rules import (check_fetch_window, check_horizontal, check_trigger_mode,
                                                  check_vertical)
 from afm_lab.sim.plant.quantize import digitize_v
-from afm_lab.sim.plant.virtual_afm import DRIVE_MONITOR_CHANNEL, PHOTODIODE_CHANNEL
+from afm_lab.sim.plant.capture import DRIVE_MONITOR_CHANNEL, PHOTODIODE_CHANNEL
 
 CHANNELS = (PHOTODIODE_CHANNEL, DRIVE_MONITOR_CHANNEL)
 #: On a wall clock, how long a fetch that has caught up with the acquisition sleeps, s.

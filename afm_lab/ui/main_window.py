@@ -8,7 +8,6 @@ the virtual AFM instead. Closing the window stops everything in the safe order (
 
 from __future__ import annotations
 
-import importlib
 import logging
 from pathlib import Path
 
@@ -30,28 +29,28 @@ from PySide6.QtWidgets import (
 )
 
 from afm_lab.ui import gui_gc
+from afm_lab.ui.acquisition_panel import AcquisitionPanel
+from afm_lab.ui.drive_panel import DrivePanel
+from afm_lab.ui.experiments_panel import ExperimentsPanel
 from afm_lab.ui.log_panel import LogPanel
 from afm_lab.ui.session import SIM_HINT, Session
+from afm_lab.ui.studies_panel import StudiesPanel
 from afm_lab.ui.widgets import Panel
+from afm_lab.ui.z_panel import ZPanel
 
 log = logging.getLogger("afm_lab.ui")
 
-#: Panels in tab order: (key, "module:Class").
+#: Panels in tab order: (key, Panel subclass built as ``cls(session, window)``).
 PANELS = (
-    ("drive", "afm_lab.ui.drive_panel:DrivePanel"),
-    ("z", "afm_lab.ui.z_panel:ZPanel"),
-    ("acquisition", "afm_lab.ui.acquisition_panel:AcquisitionPanel"),
-    ("experiments", "afm_lab.ui.experiments_panel:ExperimentsPanel"),
-    ("studies", "afm_lab.ui.studies_panel:StudiesPanel"),
+    ("drive", DrivePanel),
+    ("z", ZPanel),
+    ("acquisition", AcquisitionPanel),
+    ("experiments", ExperimentsPanel),
+    ("studies", StudiesPanel),
 )
 
 DEFAULT_SIZE = (1440, 900)
 APP_NAME = "afm_lab"
-
-
-def _load_panel_class(spec: str):
-    module_name, cls_name = spec.split(":")
-    return getattr(importlib.import_module(module_name), cls_name)
 
 
 class MainWindow(QMainWindow):
@@ -108,8 +107,8 @@ class MainWindow(QMainWindow):
         self.statusBar().addPermanentWidget(self.sim_button)
 
         self.panels: dict[str, Panel] = {}
-        for key, spec in panels:
-            self._add_panel(key, spec)
+        for key, cls in panels:
+            self._add_panel(key, cls)
 
         self.session.rig_changed.connect(self._on_rig_changed)
         self._update_backend_display()
@@ -122,9 +121,8 @@ class MainWindow(QMainWindow):
             QTimer.singleShot(0, self._show_backend_problem)
 
     # -- panels --
-    def _add_panel(self, key: str, spec: str) -> None:
+    def _add_panel(self, key: str, cls: type[Panel]) -> None:
         try:
-            cls = _load_panel_class(spec)
             panel = cls(self.session, self)
         except Exception as exc:  # noqa: BLE001 - one broken panel must not stop the GUI
             log.error("panel %s could not be built: %s: %s", key, type(exc).__name__, exc)

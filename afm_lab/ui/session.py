@@ -4,20 +4,27 @@ shutdown order.
 Opening a backend calls the rig builder (``afm_lab.instruments.rig``); a missing vendor
 runtime (``DriverMissing``) or any other instrument error leaves the session without a
 rig and with a one-line message telling the operator how to start in simulation, instead
-of a traceback. Shutdown order (DESIGN.md "Threads"): cancel procedures and wait for the
-workers, then ``experiments.base.make_safe`` (stop the Z loop holding Z, switch the drive
-off, abort the digitizer), then close the instruments.
+of a traceback. Shutdown order (docs/architecture.md, "Threads and processes"): cancel
+procedures and wait for the workers, then ``experiments.base.make_safe`` (stop the Z loop
+holding Z, switch the drive off, abort the digitizer), then close the instruments.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import datetime
 import logging
 from pathlib import Path
 from typing import Any, Callable
 
 from PySide6.QtCore import QObject, Signal
 
+from afm_lab.clock import WallClock
+from afm_lab.config.settings import RigSettings, load_rig_settings
 from afm_lab.errors import AfmLabError, DriverMissing
+from afm_lab.experiments.base import make_safe
+from afm_lab.instruments.rig import build_rig
+from afm_lab.ui.instrument_log import log_rig
 from afm_lab.ui.workers import JobRunner
 
 log = logging.getLogger("afm_lab.ui.session")
@@ -37,10 +44,6 @@ def load_settings(config_path: str | None, backend: str | None):
     """Rig settings from ``config_path`` (TOML) or the defaults. ``backend`` (sim, ni,
     visa) puts every instrument on that backend, keeping the file's plant settings and
     seed; None keeps the file's backends (or sim without a file)."""
-    import dataclasses
-
-    from afm_lab.config.settings import RigSettings, load_rig_settings
-
     settings = load_rig_settings(config_path) if config_path else RigSettings()
     if backend:
         base = RigSettings.with_backend(backend)
@@ -88,21 +91,15 @@ class Session(QObject):
         """Open ``backend`` (sim, ni, visa; None: what the config file says, else sim).
         Never raises for instrument problems: the returned session then has ``rig=None``
         and a ``message``."""
-        from afm_lab.clock import WallClock
-
         clock = clock if clock is not None else WallClock()
         try:
             settings = load_settings(config_path, backend)
             backend = settings_backend(settings) if backend is None else backend
-        except ImportError as exc:
-            return cls(None, backend or "sim", f"the settings module is not available ({exc})", None, runs_dir, parent)
         except AfmLabError as exc:
             return cls(None, backend or "sim", f"cannot read the settings: {exc}", None, runs_dir, parent)
         except OSError as exc:
             return cls(None, backend or "sim", f"cannot read {config_path}: {exc}", None, runs_dir, parent)
         try:
-            from afm_lab.instruments.rig import build_rig
-
             rig = build_rig(settings, clock=clock)
         except DriverMissing as exc:
             log.warning("%s", exc)
@@ -119,15 +116,11 @@ class Session(QObject):
             log.warning("cannot open the %s backend: %s: %s", backend, type(exc).__name__, exc)
             return cls(None, backend, f"cannot open the {backend} instruments ({type(exc).__name__}: {exc}). "
                        f"To {SIM_HINT}", settings, runs_dir, parent)
-        from afm_lab.ui.instrument_log import log_rig
-
         log.info("backend %s open", backend)
         return cls(log_rig(rig), getattr(rig, "backend", backend), "", settings, runs_dir, parent)
 
     def replace_rig(self, rig, backend: str) -> None:
         """Adopt a newly opened rig (e.g. the operator switched to simulation)."""
-        from afm_lab.ui.instrument_log import log_rig
-
         self.rig = log_rig(rig)
         self.backend = backend
         self.message = ""
@@ -154,10 +147,8 @@ class Session(QObject):
 
     def new_run_path(self, kind: str) -> Path:
         """A fresh run file name under ``runs_dir`` (the directory is created)."""
-        import datetime as _dt
-
         self.runs_dir.mkdir(parents=True, exist_ok=True)
-        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
         path = self.runs_dir / f"{kind}-{stamp}.h5"
         n = 1
         while path.exists():
@@ -202,8 +193,6 @@ class Session(QObject):
         if self.rig is not None:
             # The procedures' own safe state: stop the loop holding Z, drive off, digitizer
             # aborted (experiments.base.make_safe), then close the instruments.
-            from afm_lab.experiments.base import make_safe
-
             done.update(make_safe(self.rig, self.zloop))
             try:
                 self.rig.close()

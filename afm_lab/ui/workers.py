@@ -25,7 +25,7 @@ from afm_lab.errors import Cancelled
 
 log = logging.getLogger("afm_lab.ui.workers")
 
-#: Upper bound of GUI refreshes driven by worker output (the issue: plots <= 30 Hz).
+#: Upper bound of GUI refreshes driven by worker output (plots need no more than 30 Hz).
 REFRESH_HZ = 20.0
 
 

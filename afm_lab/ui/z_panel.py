@@ -29,7 +29,7 @@ from afm_lab.zcontrol import ZController, ZLoop, default_pi_gains, z_nm_per_daq_
 
 log = logging.getLogger("afm_lab.ui.z")
 
-#: Strip-chart refresh (the issue asks for at least 10 Hz).
+#: Strip-chart refresh, Hz (10 Hz or more looks live to the operator).
 CHART_HZ = 10.0
 #: Time windows the strip charts can show, seconds (0 = everything recorded).
 WINDOWS_S = {"10 s": 10.0, "30 s": 30.0, "2 min": 120.0, "10 min": 600.0, "all": 0.0}

@@ -8,7 +8,7 @@ One ``tick(error_v)`` per loop period (thesis Figure 3.16):
     u_ctrl   = C(z) e_c                          ZOH discretization of C(s)
     output   = clip(u_ctrl + step, limits)        DAQ volts to the x50 amplifier
 
-Sign convention (COMMON.md): the error is RMS amplitude - setpoint; tip too close ->
+Sign convention: the error is RMS amplitude - setpoint; tip too close ->
 negative error -> the Z command must go DOWN (retract). With ``polarity = +1`` (default)
 and a controller with positive low-frequency gain, a negative error lowers the output, so
 positive PI gains are the stable choice against the plant (Z up -> gap down -> amplitude

@@ -40,7 +40,7 @@ import math
 import re
 
 from afm_lab.config.limits import DAQ_BENCHTOP, SCPI, DaqLimits
-from afm_lab.sim.plant.quantize import quantize_v  # noqa: F401 - re-exported (was defined here)
+from afm_lab.sim.plant.quantize import quantize_v
 from afm_lab.sim.emulators.errors import ScpiError
 from afm_lab.sim.emulators.instrument import Args, ScpiInstrument, format_float
 

@@ -34,7 +34,7 @@ from afm_lab.config.limits import SCOPE_INFINIIVISION, SCPI
 from afm_lab.sim.plant.quantize import digitize_v
 from afm_lab.sim.emulators.errors import ScpiError
 from afm_lab.sim.emulators.instrument import Args, ScpiInstrument, definite_block, format_float
-from afm_lab.sim.plant.virtual_afm import DRIVE_MONITOR_CHANNEL, PHOTODIODE_CHANNEL
+from afm_lab.sim.plant.capture import DRIVE_MONITOR_CHANNEL, PHOTODIODE_CHANNEL
 
 #: Scope channel number -> plant channel.
 CHANNELS = {1: PHOTODIODE_CHANNEL, 2: DRIVE_MONITOR_CHANNEL}

@@ -25,7 +25,11 @@ import numpy as np
 from numba import njit
 
 from afm_lab.sim.physics.forces import tip_sample_force_norm
+from afm_lab.sim.physics.params import FP_A0
 
+#: Indices of the [x, v] state array the period kernels advance (normalized deflection
+#: and velocity).
+STATE_X, STATE_V = 0, 1
 #: Indices of the ``out`` array filled by :func:`integrate_to_steady`.
 OUT_MAX, OUT_MIN, OUT_H1_COS, OUT_H1_SIN, OUT_MEAN, OUT_CONVERGED = 0, 1, 2, 3, 4, 5
 OUT_SIZE = 6
@@ -102,7 +106,7 @@ def _substeps(x, v, h, fp, xs_norm, max_h_omega):
     Only when the tip may reach the force's stiff range (gap below 2 a0) during the step;
     the local contact stiffness is a central difference of the force.
     """
-    a0 = fp[2]
+    a0 = fp[FP_A0]
     gap = x + xs_norm + min(0.0, v * h)
     if gap > 2.0 * a0:
         return 1
@@ -162,8 +166,8 @@ def _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, max_
     sub-steps (see :func:`_substeps`), so a stiff contact (Lennard-Jones) stays stable.
     """
     n = cos_tab.shape[0]
-    x = state[0]
-    v = state[1]
+    x = state[STATE_X]
+    v = state[STATE_V]
     pmax = x
     pmin = x
     c_sum = 0.0
@@ -172,7 +176,7 @@ def _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, max_
     record = xs_trace.shape[0] > 0
     if record:
         xs_trace[0] = x
-    a0_zone = 2.0 * fp[2]
+    a0_zone = 2.0 * fp[FP_A0]
     hh = 0.5 * h
     h6 = h / 6.0
     for i in range(n):
@@ -205,8 +209,8 @@ def _one_period(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, max_
             v = v1
         if record:
             xs_trace[i + 1] = x
-    state[0] = x
-    state[1] = v
+    state[STATE_X] = x
+    state[STATE_V] = v
     out[OUT_MAX] = pmax
     out[OUT_MIN] = pmin
     out[OUT_H1_COS] = c_sum

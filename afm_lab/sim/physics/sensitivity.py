@@ -1,6 +1,6 @@
 """Sensitivity (eq. 14), step response (Figure 4.6) and peak sensitivity (Figure 4.7).
 
-Part of the public simulation API re-exported by :mod:`afm_lab.sim.physics.studies`.
+Part of the public simulation API that :mod:`afm_lab.sim.physics.studies` gathers.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from afm_lab.errors import InputError
+from afm_lab.sim.physics.kernels import STATE_X
 from afm_lab.sim.physics.parallel import run_grid
 from afm_lab.sim.physics.params import FP_A0, CantileverModel
 from afm_lab.sim.physics.steady import (
@@ -229,7 +230,7 @@ def step_response(
     n_pre = int(round(step_tau / period))
     n_post = max(1, int(math.ceil(post_tau / period)))
     max_pre, min_pre, tr_pre, _ = solver.run_periods(state, beta, xs_norm, n_pre, trace=True) if n_pre else (
-        np.zeros(0), np.zeros(0), np.zeros(1) + state[0], None)
+        np.zeros(0), np.zeros(0), np.zeros(1) + state[STATE_X], None)
     max_post, min_post, tr_post, _ = solver.run_periods(state, beta, xs_norm + dxs, n_post, trace=True)
     after = solver.settle(state, beta, xs_norm + dxs)
     if progress is not None:

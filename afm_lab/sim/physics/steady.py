@@ -17,12 +17,12 @@ from afm_lab.sim.physics import kernels
 from afm_lab.sim.physics.drives import Drive, DriveTables, drive_tables
 from afm_lab.sim.physics.params import CantileverModel
 
-#: RK4 steps per drive period. Chosen by tests/test_sim_convergence.py: doubling it
-#: changes steady amplitudes by < 1e-4 A0 at the thesis parameters (DMT contact included).
+#: RK4 steps per drive period: doubling it changes steady amplitudes by < 1e-4 A0 at the
+#: thesis parameters, DMT contact included (tests/test_sim_kernels.py checks it).
 DEFAULT_STEPS_PER_PERIOD = 200
 #: Steady-state tolerance: 2-norm over the window of per-period extreme deviations, in A0.
 #: The thesis uses 1e-2 in Appendix B.2 (and quotes 0.001 in section 3.2.3); 1e-4 is
-#: what the 1e-4 relative agreement with the linear theory needs (tests/test_sim_studies).
+#: what the 1e-4 relative agreement with the linear theory needs (tests/test_sim_studies.py).
 DEFAULT_TOL = 1e-4
 #: Periods in the steady-state window (Appendix B.2 uses the last 100 periods).
 DEFAULT_WINDOW = 100

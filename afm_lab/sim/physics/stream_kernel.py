@@ -82,10 +82,10 @@ def settle_periods(state, drive, n_drive, hold_value, drive_scale, u0, du, m, ma
     statistics of the last period. Returns the number of periods integrated, negative
     when it stopped without settling.
     """
-    x = state[0]
-    v = state[1]
-    dc = state[2]
-    ms = state[3]
+    x = state[ST_X]
+    v = state[ST_V]
+    dc = state[ST_DC]
+    ms = state[ST_MS]
     calm = 0
     step = 0
     wrap = float(n_drive) if n_drive > 0 else 0.0
@@ -117,29 +117,29 @@ def settle_periods(state, drive, n_drive, hold_value, drive_scale, u0, du, m, ma
             if x < xmin:
                 xmin = x
             step += 1
-        last_stats[0] = n
-        last_stats[1] = sx
-        last_stats[2] = sxx
-        last_stats[3] = xmax
-        last_stats[4] = xmin
+        last_stats[SS_N] = n
+        last_stats[SS_SUM_X] = sx
+        last_stats[SS_SUM_XX] = sxx
+        last_stats[SS_MAX_X] = xmax
+        last_stats[SS_MIN_X] = xmin
         if not (math.isfinite(x) and math.isfinite(v)):
-            state[0] = x
-            state[1] = v
+            state[ST_X] = x
+            state[ST_V] = v
             return -(period + 1)
         if abs(x - x_start) + abs(v - v_start) < tol:
             calm += 1
         else:
             calm = 0
         if calm >= confirm:
-            state[0] = x
-            state[1] = v
-            state[2] = dc
-            state[3] = ms
+            state[ST_X] = x
+            state[ST_V] = v
+            state[ST_DC] = dc
+            state[ST_MS] = ms
             return period + 1
-    state[0] = x
-    state[1] = v
-    state[2] = dc
-    state[3] = ms
+    state[ST_X] = x
+    state[ST_V] = v
+    state[ST_DC] = dc
+    state[ST_MS] = ms
     return -max_periods
 
 
@@ -179,10 +179,10 @@ def integrate_stream(
     one of them passes a 1-element array for the other).
     Returns the index of the first output not yet written.
     """
-    x = state[0]
-    v = state[1]
-    dc = state[2]
-    ms = state[3]
+    x = state[ST_X]
+    v = state[ST_V]
+    dc = state[ST_DC]
+    ms = state[ST_MS]
     k = out_first
     for step in range(n_steps):
         ua = u0 + step * du
@@ -218,15 +218,15 @@ def integrate_stream(
         dc += alpha_dc * (x - dc)
         ac = x - dc
         ms += alpha_ms * (ac * ac - ms)
-        stats[0] += 1.0
-        stats[1] += x
-        stats[2] += x * x
-        if x > stats[3]:
-            stats[3] = x
-        if x < stats[4]:
-            stats[4] = x
-    state[0] = x
-    state[1] = v
-    state[2] = dc
-    state[3] = ms
+        stats[SS_N] += 1.0
+        stats[SS_SUM_X] += x
+        stats[SS_SUM_XX] += x * x
+        if x > stats[SS_MAX_X]:
+            stats[SS_MAX_X] = x
+        if x < stats[SS_MIN_X]:
+            stats[SS_MIN_X] = x
+    state[ST_X] = x
+    state[ST_V] = v
+    state[ST_DC] = dc
+    state[ST_MS] = ms
     return k

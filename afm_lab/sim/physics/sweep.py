@@ -1,6 +1,6 @@
 """Amplitude-response sweeps over beta (thesis sections 3.2.4, 4.2.2) and branch changes.
 
-Part of the public simulation API re-exported by :mod:`afm_lab.sim.physics.studies`.
+Part of the public simulation API that :mod:`afm_lab.sim.physics.studies` gathers.
 """
 
 from __future__ import annotations
@@ -127,7 +127,7 @@ class SweepResult:
         return self.beta[idx], self.amplitude[idx], self.amplitude_h1[idx]
 
     def to_json(self) -> dict:
-        """The CLI's JSON object (keys named by issue 2, plus context)."""
+        """The CLI's JSON object (``afm-lab sweep --json``: stable keys, plus context)."""
         return {
             "beta": self.beta,
             "amplitude": self.amplitude,

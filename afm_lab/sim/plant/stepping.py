@@ -1,21 +1,23 @@
 """Time stepping of the virtual AFM: the lazy, multi-rate integration behind ``sync()``.
 
-``PlantStepper`` is the part of ``VirtualAFM`` that advances the cantilever through the
-generator's sample stream; ``VirtualAFM`` (``afm_lab.sim.plant.virtual_afm``) adds the Z chain,
-the ground truth and the instrument-facing calls. The stepper expects the attributes
-``VirtualAFM.__init__`` sets (``_state``, ``_t``, ``_gen``, ``_capture``, ``config``, the
-normalization constants) and its ``_gap_norm_at(t)`` and ``_convert(capture)``.
+``PlantStepper`` advances the cantilever through the generator's sample stream. It holds
+the cantilever state, the plant time, the generation playing and the digitizer window
+being filled; it is given the configuration and a gap function (class docstring).
+``VirtualAFM`` (``afm_lab.sim.plant.virtual_afm``) owns one and adds the Z chain (whose
+commands it applies between two ``advance_until`` calls), the lock, the ground truth and
+the instrument-facing calls.
 
 Time stepping (multi-rate), and what it approximates:
 
 * Digitizer windows are integrated sample by sample (every RK4 step, including any Z
   change made inside the window): exact to the integrator's accuracy. They are
   integrated in chunks of ``CAPTURE_CHUNK_S`` (ending after fixed sample indices, on the
-  step grid below, so the cut points do not depend on which thread integrates); between
-  two chunks ``_advance_to`` may hand the plant lock to waiting threads, and it never
-  keeps local state across that (each piece restarts from the plant's own state).
-* Z commands queued by the DAQ while the plant lagged the clock (``_z_queue``, clock
-  time and volts) are applied exactly at their times: integration stops there.
+  step grid below, so the cut points do not depend on which thread integrates);
+  ``advance_until`` returns at each chunk end so the owner may hand the plant lock to
+  waiting threads, and it keeps no local state across calls (each call restarts from the
+  stepper's own state).
+* Z commands queued by the DAQ while the plant lagged the clock are applied exactly at
+  their times: the owner integrates up to each one, applies it, and goes on.
 * Outside a window, over a stretch where the drive repeats (the same waveform record
   looping, a hold, or the generator off), the plant integrates whole drive periods from
   its current state ("head") until the state changes by less than ``settle_tol_norm``
@@ -47,10 +49,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import lfilter
 
 from afm_lab.errors import InstrumentError
 from afm_lab.sim.physics import stream_kernel as sk
+from afm_lab.sim.plant.capture import Capture
 from afm_lab.sim.plant.fgen_player import FgenPlayer
 
 #: Longest kernel call, samples: the gap (drift, creep) is linear inside one call.
@@ -59,12 +61,8 @@ _CHUNK_SAMPLES = 1 << 16
 _PERIOD_CACHE_SIZE = 4
 #: Relative size of a Fourier bin that counts as part of a waveform (finds the period).
 _BIN_THRESHOLD = 1e-4
-#: Simulated time per digitizer chunk, s: a record is integrated in chunks of this length
-#: and the plant lock is handed over between two (about 1.4 ms of compute at 25 MS/s).
-CAPTURE_CHUNK_S = 1e-3
-#: Digitizer channels of the virtual AFM.
-PHOTODIODE_CHANNEL = "0"
-DRIVE_MONITOR_CHANNEL = "1"
+#: The (x, v) part of the stream state: the period map acts on it.
+_XV = slice(sk.ST_X, sk.ST_V + 1)
 
 
 def fundamental_period_samples(samples: np.ndarray, fallback: float) -> float:
@@ -78,65 +76,6 @@ def fundamental_period_samples(samples: np.ndarray, fallback: float) -> float:
     bins = np.nonzero(spec > _BIN_THRESHOLD * spec.max())[0] + 1
     k = int(np.gcd.reduce(bins))
     return n / k
-
-
-class Capture:
-    """One digitizer window being filled by the plant: ``n_samples`` at ``sample_rate_hz``
-    from ``t0_s`` on ``channel``. ``filled`` samples are ready in ``volts`` (analog volts
-    at the digitizer input, before the digitizer's own quantization)."""
-
-    def __init__(self, t0_s: float, sample_rate_hz: float, n_samples: int, channel: str,
-                 noise_v: np.ndarray | None, bandwidth_hz: float | None) -> None:
-        self.t0_s = float(t0_s)
-        self.sample_rate_hz = float(sample_rate_hz)
-        self.n_samples = int(n_samples)
-        self.channel = channel
-        # Only the channel's own quantity is kept (a 1-element array tells the kernel to
-        # skip the other one), so a 4 M-sample record costs two arrays, not three.
-        monitor = channel == DRIVE_MONITOR_CHANNEL
-        self.x_norm = np.zeros(1 if monitor else self.n_samples)
-        self.drive_norm = np.zeros(self.n_samples if monitor else 1)
-        self.volts = np.zeros(self.n_samples)
-        self.computed = 0  # samples integrated
-        #: Samples per integration chunk (chunk ends at multiples of it: the cut points
-        #: do not depend on which thread integrates or when).
-        self.chunk_samples = max(1, int(round(CAPTURE_CHUNK_S * self.sample_rate_hz)))
-        self.filled = 0  # samples converted to volts
-        self._noise = noise_v
-        self._lp = None
-        if bandwidth_hz is not None:
-            a = math.exp(-2.0 * math.pi * bandwidth_hz / self.sample_rate_hz)
-            self._lp = (np.array([1.0 - a]), np.array([1.0, -a]))
-        self._zi = None
-
-    @property
-    def t_end_s(self) -> float:
-        return self.t0_s + self.n_samples / self.sample_rate_hz
-
-    def sample_time_s(self, k: int) -> float:
-        return self.t0_s + k / self.sample_rate_hz
-
-    def convert(self, to_volts_x: float, to_volts_drive: float) -> None:
-        """Turn newly integrated samples into volts (band limit, then noise)."""
-        a, b = self.filled, self.computed
-        if b <= a:
-            return
-        if self.channel == DRIVE_MONITOR_CHANNEL:
-            self.volts[a:b] = self.drive_norm[a:b] * to_volts_drive
-        else:
-            seg = self.x_norm[a:b] * to_volts_x
-            if self._lp is not None:
-                if self._zi is None:
-                    self._zi = np.array([seg[0] * -self._lp[1][1]])
-                seg, self._zi = lfilter(self._lp[0], self._lp[1], seg, zi=self._zi)
-            if self._noise is not None:
-                seg = seg + self._noise[a:b]
-            self.volts[a:b] = seg
-        self.filled = b
-
-    @property
-    def complete(self) -> bool:
-        return self.filled >= self.n_samples
 
 
 @dataclass
@@ -165,23 +104,84 @@ class _Run:
 
 
 class PlantStepper:
-    """Integration engine of ``VirtualAFM`` (see the module docstring)."""
+    """The cantilever of the virtual AFM and its time stepping (module docstring).
 
-    def _pos_now(self, run: _Run) -> float:
-        return (self._t - run.t_origin_s) * run.fs
+    Owns the integration state:
 
-    def _current_run(self) -> _Run:
+    * ``state``: the normalized cantilever and RMS-converter state
+      (``stream_kernel.ST_*``: x, v, AC-coupling mean, mean square);
+    * ``t_s``: plant time, s (how far it has been integrated);
+    * ``gen``: the generation playing (``_Generation``: player, rate, gain, start), or None
+      (output 0 V, stepped at ``idle_fs``, Hz);
+    * ``capture``: the digitizer window being filled (``capture.Capture``), or None;
+    * ``settle_tol_override``: a settle tolerance used instead of
+      ``config.settle_tol_norm`` while not None;
+    * counters ``integrated_steps``, ``skipped_periods``, ``unsettled_skips``.
+
+    Collaborators, passed in: ``config`` (the ``VirtualAFMConfig``: resonance, Q, force
+    model, step and settle settings, drive gain, converter time constants, photodiode
+    sensitivity) and ``gap_norm_at`` (``callable(t_s) -> float``: the rest gap over
+    A0 at plant time ``t_s``; the owner's Z chain, drift, creep and surface). The stepper
+    knows nothing of Z commands, threads or locks: the owner (``VirtualAFM``) calls it
+    holding the plant lock, applies Z commands between calls, and stops at digitizer
+    chunk ends to hand the lock over.
+    """
+
+    def __init__(self, config, t0_s: float, gap_norm_at) -> None:
+        self.config = config
+        self._gap_norm_at = gap_norm_at
+        self._q = config.q_value
+        self._inv_q = 1.0 / self._q
+        self._omega0 = 2.0 * math.pi * config.resonance_hz
+        self._a0_nm = config.model.free_amplitude_nm
+        self._fp = config.model.force_params()
+        self.state = sk.new_state()
+        self.t_s = float(t0_s)
+        self.gen: _Generation | None = None
+        self.idle_fs = 100e6
+        self.capture: Capture | None = None
+        self.settle_tol_override: float | None = None
+        self._period_cache: dict[int, tuple[np.ndarray, float]] = {}
+        self.integrated_steps = 0
+        self.skipped_periods = 0.0
+        self.unsettled_skips = 0
+
+    def start_generation(self, player: FgenPlayer, sample_rate_hz: float, gain_v: float) -> None:
+        """The generator starts playing ``player`` at plant time."""
+        self.gen = _Generation(player, float(sample_rate_hz), float(gain_v), self.t_s)
+
+    def stop_generation(self, idle_sample_rate_hz: float | None = None) -> None:
+        """The generator stops at plant time (0 V, stepped at its last rate or at
+        ``idle_sample_rate_hz``)."""
+        if self.gen is not None:
+            self.idle_fs = self.gen.sample_rate_hz
+        if idle_sample_rate_hz:
+            self.idle_fs = float(idle_sample_rate_hz)
+        self.gen = None
+
+    def convert_capture(self) -> None:
+        """Turn the capture's newly integrated samples into volts (no-op without one)."""
+        cap = self.capture
+        if cap is None:
+            return
+        gain = self.gen.gain_v if self.gen is not None else 0.0
+        cap.convert(self._a0_nm / self.config.photodiode_nm_per_v, gain)
+
+    def pos_now(self, run: _Run) -> float:
+        return (self.t_s - run.t_origin_s) * run.fs
+
+    def current_run(self) -> _Run:
         """The drive from now on, as long as it does not change."""
         res_samples = lambda fs: fs / self.config.resonance_hz  # noqa: E731
-        gen = self._gen
+        gen = self.gen
         if gen is None:
-            fs = self._idle_fs
-            return _Run(None, math.inf, 0.0, 0.0, math.inf, fs, self._t, res_samples(fs), 0.0)
+            fs = self.idle_fs
+            return _Run(None, math.inf, 0.0, 0.0, math.inf, fs, self.t_s, res_samples(fs), 0.0)
         fs = gen.sample_rate_hz
         scale = gen.gain_v * self.config.drive_gain_nm_per_v * self._inv_q / self._a0_nm
         player = gen.player
         it = player.item()
-        t_origin = self._t - it.offset / fs
+        t_origin = self.t_s - it.offset / fs
         run_end = it.offset + player.run_samples()
         if it.kind != "record":
             nxt = player.peek_next_value() if math.isfinite(run_end) else it.value
@@ -198,56 +198,13 @@ class PlantStepper:
         nxt = player.peek_next_value() if math.isfinite(run_end) else float(samples[0])
         return _Run(samples, float(len(samples)), it.value, nxt, run_end, fs, t_origin, period, scale)
 
-    def _advance_to(self, t_end: float, *, hand_over: bool = False,
-                    capture_chunks: float = math.inf) -> None:
-        """Integrate up to ``t_end`` (s), applying the queued Z commands at their times.
-
-        ``capture_chunks``: how many digitizer chunks this call may finish before it
-        stops short of ``t_end`` (the DAQ side on a wall clock takes one). ``hand_over``:
-        between two chunks let waiting threads have the lock (the caller holds it once).
-        """
-        chunks = 0
-        while True:
-            self._apply_due_z_commands()
-            if self._t >= t_end:
-                break
-            with self._z_lock:
-                t_stop = min(t_end, self._z_queue[0][0]) if self._z_queue else t_end
-            if not self._advance_until(t_stop):
-                continue
-            chunks += 1
-            cap = self._capture
-            if cap is not None:
-                self._convert(cap)
-            if chunks >= capture_chunks:
-                break
-            if hand_over and cap is not None:
-                self._between_chunks(cap)
-        if self._capture is not None:
-            self._convert(self._capture)
-
-    def _apply_due_z_commands(self) -> None:
-        while True:
-            with self._z_lock:
-                if not (self._z_queue and self._z_queue[0][0] <= self._t):
-                    return
-                _t_w, volts = self._z_queue.pop(0)
-            self._apply_z_command_v(volts)
-
-    def _between_chunks(self, cap: Capture) -> None:
-        """Hand the lock to waiting threads (DAQ reads) between two digitizer chunks, and
-        tell the chunk listener (with the lock released)."""
-        hook = self.on_capture_chunk
-        self._publish_latest()
-        self.lock.hand_over((lambda: hook(cap)) if hook is not None else None)
-
-    def _advance_until(self, t_end: float) -> bool:
+    def advance_until(self, t_end: float) -> bool:
         """Integrate towards ``t_end``; True if it stopped early at the end of a digitizer
         chunk (time is then the chunk's end)."""
-        while self._t < t_end:
-            run = self._current_run()
-            u = self._pos_now(run)
-            n_end = (t_end - self._t) * run.fs
+        while self.t_s < t_end:
+            run = self.current_run()
+            u = self.pos_now(run)
+            n_end = (t_end - self.t_s) * run.fs
             n = min(run.run_end - u, n_end)
             chunk_end = False
             if n > 0:
@@ -256,16 +213,16 @@ class PlantStepper:
                     n, chunk_end = reached - u, True
             else:
                 n = max(run.run_end - u, 0.0)  # float residue at an item's end
-            if self._gen is not None:
-                self._gen.player.advance(max(n, 1e-12))
-                self._gen.pos_samples += n
-                self._t = self._gen.t_start_s + self._gen.pos_samples / self._gen.sample_rate_hz
+            if self.gen is not None:
+                self.gen.player.advance(max(n, 1e-12))
+                self.gen.pos_samples += n
+                self.t_s = self.gen.t_start_s + self.gen.pos_samples / self.gen.sample_rate_hz
             else:
-                self._t += n / run.fs
+                self.t_s += n / run.fs
             if chunk_end:
                 return True
             if n >= n_end - 1e-9:
-                self._t = max(self._t, t_end)
+                self.t_s = max(self.t_s, t_end)
                 break
         return False
 
@@ -275,7 +232,7 @@ class PlantStepper:
         digitizer chunk that is not the window's last; otherwise returns ``u_b``."""
         u = u_a
         while u < u_b - 1e-9:
-            cap = self._capture
+            cap = self.capture
             if cap is not None and cap.computed < cap.n_samples:
                 p_next = (cap.sample_time_s(cap.computed) - run.t_origin_s) * run.fs
                 p_last = (cap.sample_time_s(cap.n_samples - 1) - run.t_origin_s) * run.fs
@@ -291,10 +248,10 @@ class PlantStepper:
                     p_chunk = (cap.sample_time_s(k_chunk - 1) - run.t_origin_s) * run.fs
                     p_chunk = math.ceil(p_chunk / grid - 1e-7) * grid
                     if u + 1e-9 < p_chunk < u_b - 1e-9:
-                        self._span(run, self._state, u, p_chunk, sk.new_stats(), capture=cap)
+                        self.span(run, self.state, u, p_chunk, sk.new_stats(), capture=cap)
                         return p_chunk
                 stop = min(p_last + 1e-6, u_b)
-                self._span(run, self._state, u, stop, sk.new_stats(), capture=cap)
+                self.span(run, self.state, u, stop, sk.new_stats(), capture=cap)
                 u = stop
                 continue
             self._free(run, u, u_b)
@@ -303,11 +260,11 @@ class PlantStepper:
 
     def _settle_tol(self) -> float:
         """Settle tolerance in use (``settle_tol_override`` while ``engage`` runs)."""
-        override = getattr(self, "_settle_tol_override", None)
+        override = self.settle_tol_override
         return override if override is not None else self.config.settle_tol_norm
 
     def _grid(self, run: _Run) -> tuple[int, float]:
-        """Steps per drive period and the step in samples (see ``_span``)."""
+        """Steps per drive period and the step in samples (see ``span``)."""
         hs = self._omega0 / run.fs
         m = max(1, int(math.ceil(run.period * hs / self.config.max_step_norm - 1e-9)))
         return m, run.period / m
@@ -335,7 +292,7 @@ class PlantStepper:
             self._settle_tol(), int(confirm or cfg.settle_confirm_periods), grid * self._omega0 / run.fs, self._inv_q,
             g0, (g1 - g0) / (max_periods * m), self._fp,
             -math.expm1(-dt_step / cfg.ac_coupling_tau_s), -math.expm1(-dt_step / cfg.rms_tau_s), stats)
-        if not (math.isfinite(state[0]) and math.isfinite(state[1])):
+        if not (math.isfinite(state[sk.ST_X]) and math.isfinite(state[sk.ST_V])):
             raise InstrumentError(
                 f"virtual AFM: integration diverged at gap {g0 * self._a0_nm:.3g} nm "
                 "(tip driven far into the sample)")
@@ -363,12 +320,12 @@ class PlantStepper:
             return g0 + (g1 - g0) * min(k, max_periods) / max_periods
 
         while max_periods - done >= 4 + confirm:
-            states = [state[:2].copy()]
+            states = [state[_XV].copy()]
             for _k in range(4):
                 self._settle_kernel(run, state, u + done * run.period, 1, gap_at(done), gap_at(done + 1),
                                     stats, confirm=10**9)
                 done += 1
-                states.append(state[:2].copy())
+                states.append(state[_XV].copy())
             d = np.diff(np.array(states), axis=0)  # d[k] = s[k+1] - s[k]
             size = np.abs(d[-1]).sum()
             if self._settle_tol() <= size < 1e-3:
@@ -381,7 +338,7 @@ class PlantStepper:
                             and np.all(np.abs(np.linalg.eigvals(m)) < 1.0)):
                         fixed = np.linalg.solve(lhs, states[-1] - m @ states[-2])
                         if np.abs(fixed - states[-1]).sum() < 1e-2:
-                            state[:2] = fixed
+                            state[_XV] = fixed
             budget = min(confirm + chunk, max_periods - done)
             n = self._settle_kernel(run, state, u + done * run.period, max(budget, 1),
                                     gap_at(done), gap_at(done + budget), stats)
@@ -406,17 +363,17 @@ class PlantStepper:
         tail = cfg.tail_periods
         m, grid = self._grid(run)
         if u_b - u_a <= (tail + 3) * p:
-            self._span(run, self._state, u_a, u_b, sk.new_stats())
+            self.span(run, self.state, u_a, u_b, sk.new_stats())
             return
         u = math.ceil(u_a / grid - 1e-7) * grid  # onto the period-locked step grid
         if u > u_a + 1e-7:
-            self._span(run, self._state, u_a, u, sk.new_stats())
+            self.span(run, self.state, u_a, u, sk.new_stats())
         else:
             u = u_a
         head_max = min(self._head_budget(run), int((u_b - u) / p) - tail - 1)
         stats = sk.new_stats()
         n = self._settle_head(
-            run, self._state, u, head_max,
+            run, self.state, u, head_max,
             *(self._gap_norm_at(run.t_origin_s + pos / run.fs + (u_b - u - (tail + 1) * p) / run.fs)
               for pos in (u, u + head_max * p)),
             stats)
@@ -427,25 +384,25 @@ class PlantStepper:
             # head period; the converter relaxes exactly towards it.
             mean0, var0 = _mean_var(stats)
             dt = q * p / run.fs
-            st = self._state
+            st = self.state
             st[sk.ST_DC] = _lowpass_ramp(st[sk.ST_DC], mean0, 0.0, dt, cfg.ac_coupling_tau_s)
             st[sk.ST_MS] = _lowpass_ramp(st[sk.ST_MS], var0, 0.0, dt, cfg.rms_tau_s)
             u += q * p
             self.skipped_periods += q
             if n < 0:
                 self.unsettled_skips += 1
-        self._span(run, self._state, u, u_b, sk.new_stats())
+        self.span(run, self.state, u, u_b, sk.new_stats())
 
-    def _settle_copy(self, state, run: _Run, gap_norm: float, stats=None) -> bool:
+    def settle_copy(self, state, run: _Run, gap_norm: float, stats=None) -> bool:
         """Integrate whole periods on ``state`` (in place) at a frozen gap until settled."""
         st = sk.new_stats() if stats is None else stats
-        u = self._pos_now(run)
+        u = self.pos_now(run)
         total = max(2, self._head_budget(run))
         # Whole periods from u keep the drive phase of u: time does not move.
         n = self._settle_head(run, state, u, total, gap_norm, gap_norm, st)
         return n > 0
 
-    def _span(self, run: _Run, state, u_a: float, u_b: float, stats, capture: Capture | None = None,
+    def span(self, run: _Run, state, u_a: float, u_b: float, stats, capture: Capture | None = None,
               frozen_gap: float | None = None, outputs=None, gap_shift_s: float = 0.0) -> None:
         """Integrate [u_a, u_b) every step, split at record ends and into chunks.
 
@@ -510,7 +467,7 @@ class PlantStepper:
                     state, drive, n_drive, nxt, run.hold_value, run.drive_scale, p_start, du, n_steps,
                     du * hs, self._inv_q, g0, (g1 - g0) / n_steps, self._fp, a_dc, a_ms,
                     out_x, out_d, k_first, count, pos0, dpos, stats)
-                if not (math.isfinite(state[0]) and math.isfinite(state[1])):
+                if not (math.isfinite(state[sk.ST_X]) and math.isfinite(state[sk.ST_V])):
                     state[:] = saved
                     raise InstrumentError(
                         f"virtual AFM: integration diverged at gap {g0 * self._a0_nm:.3g} nm "

@@ -48,24 +48,12 @@ from afm_lab.clock import VirtualClock
 from afm_lab.config.limits import Z_CHAIN
 from afm_lab.errors import InputError, InstrumentError
 from afm_lab.sim.physics import stream_kernel as sk
-from afm_lab.sim.plant.fgen_player import FgenPlayer
 from afm_lab.sim.physics.linear import transfer_norm
+from afm_lab.sim.plant.capture import DRIVE_MONITOR_CHANNEL, PHOTODIODE_CHANNEL, Capture
+from afm_lab.sim.plant.config import DEFAULT_SETTLE_TOL_NORM, SampleSurface, VirtualAFMConfig
+from afm_lab.sim.plant.fgen_player import FgenPlayer
 from afm_lab.sim.plant.lock import PlantLock
-from afm_lab.sim.plant.stepping import (  # noqa: F401  (re-exported)
-    CAPTURE_CHUNK_S,
-    DRIVE_MONITOR_CHANNEL,
-    PHOTODIODE_CHANNEL,
-    Capture,
-    PlantStepper,
-    _Generation,
-    fundamental_period_samples,
-)
-from afm_lab.sim.plant.config import (  # noqa: F401
-    DEFAULT_SETTLE_TOL_NORM,
-    SampleSurface,
-    VirtualAFMConfig,
-    demo_config,
-)
+from afm_lab.sim.plant.stepping import PlantStepper
 
 
 #: Noise samples drawn per call (a concurrent error-signal read waits at most that long
@@ -73,8 +61,9 @@ from afm_lab.sim.plant.config import (  # noqa: F401
 _NOISE_PIECE = 1 << 16
 
 
-class VirtualAFM(PlantStepper):
-    """The simulated microscope (time stepping: ``afm_lab.sim.plant.stepping``).
+class VirtualAFM:
+    """The simulated microscope. Its cantilever and time stepping are a ``PlantStepper``
+    (``afm_lab.sim.plant.stepping``) it owns and calls under ``lock``.
 
     Instruments call ``sync()`` (under ``lock``) before every read or write; the DAQ
     uses ``daq_error_signal_v()`` and ``set_z_command_v()``, which never wait for a
@@ -99,35 +88,40 @@ class VirtualAFM(PlantStepper):
         # side may read it without the lock; and (plant time s, RMS mean square) as of
         # the latest chunk end, published for reads made while another thread integrates.
         self._sync_tids: frozenset[int] = frozenset()
-        self._latest: tuple[float, float] = (self.clock.now(), 0.0)
         cfg = self.config
         self._rng = np.random.default_rng(cfg.seed)
         self._q = cfg.q_value
-        self._inv_q = 1.0 / self._q
-        self._omega0 = 2.0 * math.pi * cfg.resonance_hz
         self._a0_nm = cfg.model.free_amplitude_nm
-        self._fp = cfg.model.force_params()
-        self._state = sk.new_state()
-        self._t = self.clock.now()
-        self._gen: _Generation | None = None
-        self._idle_fs = 100e6
-        self._capture: Capture | None = None
+        t0 = self.clock.now()
         self._z_cmd_v = 0.0
         self._creep_nm = 0.0
-        self._creep_t = self._t
+        self._creep_t = t0
         self._coarse_nm = 0.0
         self._offset_nm = 0.0  # set_gap_nm adjusts this (test set-up)
         self._drift_rate = cfg.drift_nm_per_s
         self._drift_nm = 0.0
-        self._drift_t = self._t
+        self._drift_t = t0
         self._surface = cfg.surface
         self._xy_nm = (0.0, 0.0)
         self.error_setpoint_v = cfg.error_setpoint_v
-        self._period_cache: dict[int, tuple[np.ndarray, float]] = {}
-        self.skipped_periods = 0.0
-        self.unsettled_skips = 0
-        self.integrated_steps = 0
-        self._settle_tol_override: float | None = None
+        #: The cantilever, the generation playing, the capture and the plant time.
+        self._stepper = PlantStepper(cfg, t0, self._gap_norm_at)
+        self._latest: tuple[float, float] = (t0, 0.0)
+
+    @property
+    def skipped_periods(self) -> float:
+        """Drive periods skipped so far (carried over without integrating)."""
+        return self._stepper.skipped_periods
+
+    @property
+    def unsettled_skips(self) -> int:
+        """Skips made with the transient not settled (see ``stepping``)."""
+        return self._stepper.unsettled_skips
+
+    @property
+    def integrated_steps(self) -> int:
+        """RK4 steps integrated so far."""
+        return self._stepper.integrated_steps
 
     # ================================================================ public: time
     def sync(self) -> None:
@@ -157,10 +151,51 @@ class VirtualAFM(PlantStepper):
                 del depths[me]
             self._sync_tids = frozenset(depths)
 
+    def _advance_to(self, t_end: float, *, hand_over: bool = False,
+                    capture_chunks: float = math.inf) -> None:
+        """Integrate up to ``t_end`` (s), applying the queued Z commands at their times.
+
+        ``capture_chunks``: how many digitizer chunks this call may finish before it
+        stops short of ``t_end`` (the DAQ side on a wall clock takes one). ``hand_over``:
+        between two chunks let waiting threads have the lock (the caller holds it once).
+        """
+        chunks = 0
+        while True:
+            self._apply_due_z_commands()
+            if self._stepper.t_s >= t_end:
+                break
+            with self._z_lock:
+                t_stop = min(t_end, self._z_queue[0][0]) if self._z_queue else t_end
+            if not self._stepper.advance_until(t_stop):
+                continue
+            chunks += 1
+            cap = self._stepper.capture
+            self._stepper.convert_capture()
+            if chunks >= capture_chunks:
+                break
+            if hand_over and cap is not None:
+                self._between_chunks(cap)
+        self._stepper.convert_capture()
+
+    def _apply_due_z_commands(self) -> None:
+        while True:
+            with self._z_lock:
+                if not (self._z_queue and self._z_queue[0][0] <= self._stepper.t_s):
+                    return
+                _t_w, volts = self._z_queue.pop(0)
+            self._apply_z_command_v(volts)
+
+    def _between_chunks(self, cap: Capture) -> None:
+        """Hand the lock to waiting threads (DAQ reads) between two digitizer chunks, and
+        tell the chunk listener (with the lock released)."""
+        hook = self.on_capture_chunk
+        self._publish_latest()
+        self.lock.hand_over((lambda: hook(cap)) if hook is not None else None)
+
     def _publish_latest(self) -> None:
         """Publish (plant time, RMS mean square) for DAQ reads that do not take the lock
         (caller holds it; called when a sync starts and at every digitizer chunk end)."""
-        self._latest = (self._t, float(self._state[sk.ST_MS]))
+        self._latest = (self._stepper.t_s, float(self._stepper.state[sk.ST_MS]))
 
     def _integrating_elsewhere(self) -> bool:
         """True while another thread is inside a (hand-over) sync: the DAQ then does not
@@ -171,7 +206,7 @@ class VirtualAFM(PlantStepper):
     def _record_in_progress_elsewhere(self) -> bool:
         """True while another thread integrates a digitizer window not yet computed: the
         DAQ then does not even take the lock (ordinary syncs are short: it waits)."""
-        cap = self._capture
+        cap = self._stepper.capture
         return cap is not None and cap.computed < cap.n_samples and self._integrating_elsewhere()
 
     def _daq_sync(self) -> None:
@@ -188,7 +223,7 @@ class VirtualAFM(PlantStepper):
     @property
     def time_s(self) -> float:
         """Plant time (s): how far it has been integrated."""
-        return self._t
+        return self._stepper.t_s
 
     # ================================================================ Z chain and gap
     def _piezo_nm(self) -> float:
@@ -234,7 +269,7 @@ class VirtualAFM(PlantStepper):
             return
         with self.lock:
             self._daq_sync()
-            if self._t >= t_call:
+            if self._stepper.t_s >= t_call:
                 self._apply_due_z_commands()
                 self._apply_z_command_v(volts)
             else:
@@ -246,8 +281,8 @@ class VirtualAFM(PlantStepper):
 
     def _apply_z_command_v(self, volts: float) -> None:
         """Set the Z command at plant time (caller holds the lock and has integrated)."""
-        self._creep_nm = self._creep_at(self._t)
-        self._creep_t = self._t
+        self._creep_nm = self._creep_at(self._stepper.t_s)
+        self._creep_t = self._stepper.t_s
         self._z_cmd_v = volts
 
     @property
@@ -275,8 +310,8 @@ class VirtualAFM(PlantStepper):
             raise InputError("drift_nm_per_s", rate_nm_per_s, "a finite number")
         with self.lock:
             self._sync_now()
-            self._drift_nm = self._drift_at(self._t)
-            self._drift_t = self._t
+            self._drift_nm = self._drift_at(self._stepper.t_s)
+            self._drift_t = self._stepper.t_s
             self._drift_rate = float(rate_nm_per_s)
 
     @property
@@ -302,26 +337,26 @@ class VirtualAFM(PlantStepper):
             raise InputError("gap_nm", gap_nm, "a finite number")
         with self.lock:
             self._sync_now()
-            self._offset_nm += float(gap_nm) - self._gap_nm_at(self._t)
+            self._offset_nm += float(gap_nm) - self._gap_nm_at(self._stepper.t_s)
 
     # ================================================================ ground truth
     def gap_nm(self) -> float:
         """Tip-sample distance now: cantilever rest position above the surface, nm."""
         with self.lock:
             self._sync_now()
-            return self._gap_nm_at(self._t)
+            return self._gap_nm_at(self._stepper.t_s)
 
     def z_extension_nm(self) -> float:
         """Z piezo extension now (commanded after saturation, plus creep), nm."""
         with self.lock:
             self._sync_now()
-            return self._piezo_nm() + self._creep_at(self._t)
+            return self._piezo_nm() + self._creep_at(self._stepper.t_s)
 
     def deflection_nm(self) -> float:
         """Instantaneous tip deflection now, nm."""
         with self.lock:
             self._sync_now()
-            return float(self._state[sk.ST_X] * self._a0_nm)
+            return float(self._stepper.state[sk.ST_X] * self._a0_nm)
 
     def error_signal_v(self) -> float:
         """Nanoscope RMS error now: RMS photodiode AC volts minus ``error_setpoint_v``
@@ -343,7 +378,7 @@ class VirtualAFM(PlantStepper):
             return self._error_at_plant_time()
 
     def _error_at_plant_time(self) -> float:
-        return self._error_from_ms(float(self._state[sk.ST_MS]))
+        return self._error_from_ms(float(self._stepper.state[sk.ST_MS]))
 
     def _error_from_ms(self, mean_square: float) -> float:
         rms_v = math.sqrt(max(mean_square, 0.0)) * self._a0_nm / self.config.photodiode_nm_per_v
@@ -353,7 +388,7 @@ class VirtualAFM(PlantStepper):
         return err
 
     def _rms_v(self) -> float:
-        ms = max(float(self._state[sk.ST_MS]), 0.0)
+        ms = max(float(self._stepper.state[sk.ST_MS]), 0.0)
         return math.sqrt(ms) * self._a0_nm / self.config.photodiode_nm_per_v
 
     def rms_amplitude_v(self) -> float:
@@ -368,7 +403,7 @@ class VirtualAFM(PlantStepper):
         first-harmonic drive volts x drive gain x |G(j beta)| / Q. 0 when not driving."""
         with self.lock:
             self._sync_now()
-            run = self._current_run()
+            run = self._stepper.current_run()
             if run.samples is None:
                 return 0.0
             n = len(run.samples)
@@ -376,7 +411,7 @@ class VirtualAFM(PlantStepper):
             coef = np.fft.rfft(run.samples)[int(round(cycles))] * 2.0 / n
             beta = (cycles / n) * run.fs / self.config.resonance_hz
             g = abs(transfer_norm(beta, self._q))
-            return float(abs(coef) * self._gen.gain_v * self.config.drive_gain_nm_per_v * g / self._q)
+            return float(abs(coef) * self._stepper.gen.gain_v * self.config.drive_gain_nm_per_v * g / self._q)
 
     def amplitude_nm(self, settle: bool = True) -> float:
         """First-harmonic amplitude (nm) of the steady orbit for the drive and gap now
@@ -393,12 +428,12 @@ class VirtualAFM(PlantStepper):
         plant is first integrated up to now with its own tolerance."""
         with self.lock:
             self._sync_now()
-            saved = self._settle_tol_override
-            self._settle_tol_override = min(self.config.settle_tol_norm, DEFAULT_SETTLE_TOL_NORM)
+            saved = self._stepper.settle_tol_override
+            self._stepper.settle_tol_override = min(self.config.settle_tol_norm, DEFAULT_SETTLE_TOL_NORM)
             try:
                 yield
             finally:
-                self._settle_tol_override = saved
+                self._stepper.settle_tol_override = saved
 
     def orbit(self, settle: bool = True) -> dict:
         """Steady orbit for the drive and gap now, on a copy of the state: keys
@@ -406,16 +441,16 @@ class VirtualAFM(PlantStepper):
         ``mean_nm``, ``min_gap_nm`` (closest tip approach), ``settled``."""
         with self._tight_settle():
             self._sync_now()
-            state = self._state.copy()
-            run = self._current_run()
-            gap = self._gap_norm_at(self._t)
-            settled = self._settle_copy(state, run, gap) if settle else False
+            state = self._stepper.state.copy()
+            run = self._stepper.current_run()
+            gap = self._gap_norm_at(self._stepper.t_s)
+            settled = self._stepper.settle_copy(state, run, gap) if settle else False
             n_out = 256
             out_x = np.zeros(n_out)
             out_d = np.zeros(n_out)
-            start = self._pos_now(run)
+            start = self._stepper.pos_now(run)
             cap = (start, run.period / n_out, n_out)
-            self._span(run, state, start, start + run.period, sk.new_stats(), frozen_gap=gap, outputs=(out_x, out_d, cap))
+            self._stepper.span(run, state, start, start + run.period, sk.new_stats(), frozen_gap=gap, outputs=(out_x, out_d, cap))
             c1 = np.fft.rfft(out_x)[1] * 2.0 / n_out
             return {
                 "amplitude_nm": float(abs(c1) * self._a0_nm),
@@ -430,14 +465,14 @@ class VirtualAFM(PlantStepper):
         orbit of the drive and gap now, without moving time. Returns True if settled."""
         with self._tight_settle():
             self._sync_now()
-            run = self._current_run()
+            run = self._stepper.current_run()
             stats = sk.new_stats()
-            gap = self._gap_norm_at(self._t)
-            ok = self._settle_copy(self._state, run, gap, stats=stats)
+            gap = self._gap_norm_at(self._stepper.t_s)
+            ok = self._stepper.settle_copy(self._stepper.state, run, gap, stats=stats)
             n = max(stats[sk.SS_N], 1.0)
             mean = stats[sk.SS_SUM_X] / n
-            self._state[sk.ST_DC] = mean
-            self._state[sk.ST_MS] = max(stats[sk.SS_SUM_XX] / n - mean * mean, 0.0)
+            self._stepper.state[sk.ST_DC] = mean
+            self._stepper.state[sk.ST_MS] = max(stats[sk.SS_SUM_XX] / n - mean * mean, 0.0)
             return ok
 
     def engage(self, amplitude_nm: float, step_nm: float = 1.0) -> float:
@@ -486,10 +521,10 @@ class VirtualAFM(PlantStepper):
             self._sync_now()
             return {
                 "config": self.config.as_dict(),
-                "time_s": self._t,
-                "gap_nm": self._gap_nm_at(self._t),
+                "time_s": self._stepper.t_s,
+                "gap_nm": self._gap_nm_at(self._stepper.t_s),
                 "z_command_v": self._z_cmd_v,
-                "z_extension_nm": self._piezo_nm() + self._creep_at(self._t),
+                "z_extension_nm": self._piezo_nm() + self._creep_at(self._stepper.t_s),
                 "coarse_nm": self._coarse_nm,
                 "drift_nm_per_s": self._drift_rate,
                 "error_setpoint_v": self.error_setpoint_v,
@@ -501,34 +536,30 @@ class VirtualAFM(PlantStepper):
         """The simulated generator starts playing ``player`` now."""
         with self.lock:
             self._sync_now()
-            self._gen = _Generation(player, float(sample_rate_hz), float(gain_v), self._t)
+            self._stepper.start_generation(player, sample_rate_hz, gain_v)
 
     def stop_generation(self, idle_sample_rate_hz: float | None = None) -> None:
         """The generator stops now (output 0 V)."""
         with self.lock:
             self._sync_now()
-            if self._gen is not None:
-                self._idle_fs = self._gen.sample_rate_hz
-            if idle_sample_rate_hz:
-                self._idle_fs = float(idle_sample_rate_hz)
-            self._gen = None
+            self._stepper.stop_generation(idle_sample_rate_hz)
 
     def send_trigger(self, index: int) -> None:
         """Software script trigger, latched now."""
         with self.lock:
             self._sync_now()
-            if self._gen is not None:
-                self._gen.player.latch(index)
+            if self._stepper.gen is not None:
+                self._stepper.gen.player.latch(index)
 
     def playing(self) -> str | None:
         """Waveform being output now (None when stopped or holding)."""
         with self.lock:
             self._sync_now()
-            return self._gen.player.playing() if self._gen is not None else None
+            return self._stepper.gen.player.playing() if self._stepper.gen is not None else None
 
     @property
     def generating(self) -> bool:
-        return self._gen is not None
+        return self._stepper.gen is not None
 
     # ================================================================ digitizer side
     def start_capture(self, t0_s: float, sample_rate_hz: float, n_samples: int,
@@ -551,14 +582,10 @@ class VirtualAFM(PlantStepper):
         cap = Capture(t0_s, sample_rate_hz, n, channel, noise, bw)
         with self.lock:
             self._sync_now()
-            cap.t0_s = max(float(t0_s), self._t)
-            self._capture = cap
+            cap.t0_s = max(float(t0_s), self._stepper.t_s)
+            self._stepper.capture = cap
             return cap
 
     def cancel_capture(self) -> None:
         with self.lock:
-            self._capture = None
-
-    def _convert(self, cap: Capture) -> None:
-        gain = self._gen.gain_v if self._gen is not None else 0.0
-        cap.convert(self._a0_nm / self.config.photodiode_nm_per_v, gain)
+            self._stepper.capture = None
