@@ -1,4 +1,4 @@
-"""The package's layers (DESIGN.md): imports point down only.
+"""The package's layers (docs/architecture.md, "Layers"): imports point down only.
 
 Every ``import afm_lab.X`` anywhere in a module (lazy imports inside functions too) must
 name a layer at or below the module's own. The CLI sits on top and may use anything.

@@ -3,22 +3,31 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 
 from afm_lab import __version__
+from afm_lab.cli import (
+    analysis_cmds,
+    drive_cmds,
+    experiment_cmds,
+    gui_cmds,
+    instrument_cmds,
+    sim_cmds,
+    visa_cmds,
+    zloop_cmds,
+)
 from afm_lab.errors import Cancelled, InputError, InstrumentError
 
-#: Modules that register subcommands, in help order.
+#: Modules that register subcommands (``module.register(subparsers)``), in help order.
 COMMAND_MODULES = (
-    "sim_cmds",  # sweep, sensitivity, step, figures
-    "drive_cmds",  # drive design, drive plan
-    "instrument_cmds",  # instruments list
-    "zloop_cmds",  # zloop
-    "analysis_cmds",  # analyze, runs
-    "experiment_cmds",  # demo, tune, calibrate, approach, freqresp, series
-    "visa_cmds",  # serve-sim
-    "gui_cmds",  # gui
+    sim_cmds,  # sweep, sensitivity, step, figures
+    drive_cmds,  # drive design, drive plan
+    instrument_cmds,  # instruments list
+    zloop_cmds,  # zloop
+    analysis_cmds,  # analyze, runs
+    experiment_cmds,  # demo, tune, calibrate, approach, freqresp, series
+    visa_cmds,  # serve-sim
+    gui_cmds,  # gui
 )
 
 
@@ -33,8 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="afm-lab", description="Bi-harmonic tapping-mode AFM: control, simulation, analysis.")
     parser.add_argument("--version", action="version", version=f"afm-lab {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for name in COMMAND_MODULES:
-        module = importlib.import_module(f"afm_lab.cli.{name}")
+    for module in COMMAND_MODULES:
         module.register(sub)
     return parser
 

@@ -47,12 +47,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
 from afm_lab.errors import InstrumentError
 from afm_lab.sim.physics import stream_kernel as sk
 from afm_lab.sim.plant.capture import Capture
+from afm_lab.sim.plant.config import VirtualAFMConfig
 from afm_lab.sim.plant.fgen_player import FgenPlayer
 
 #: Longest kernel call, samples: the gap (drift, creep) is linear inside one call.
@@ -80,6 +82,8 @@ def fundamental_period_samples(samples: np.ndarray, fallback: float) -> float:
 
 @dataclass
 class _Generation:
+    """The generator's output since ``t_start_s``: ``pos_samples`` played so far."""
+
     player: FgenPlayer
     sample_rate_hz: float
     gain_v: float
@@ -125,9 +129,13 @@ class PlantStepper:
     knows nothing of Z commands, threads or locks: the owner (``VirtualAFM``) calls it
     holding the plant lock, applies Z commands between calls, and stops at digitizer
     chunk ends to hand the lock over.
+
+    Calls: ``advance_until`` (integrate, stopping at chunk ends), ``convert_capture``,
+    ``start_generation`` / ``stop_generation``; for ground truth on a copy of the state,
+    ``current_run``, ``pos_now``, ``settle_copy`` and ``span``.
     """
 
-    def __init__(self, config, t0_s: float, gap_norm_at) -> None:
+    def __init__(self, config: VirtualAFMConfig, t0_s: float, gap_norm_at: Callable[[float], float]) -> None:
         self.config = config
         self._gap_norm_at = gap_norm_at
         self._q = config.q_value
@@ -168,6 +176,7 @@ class PlantStepper:
         cap.convert(self._a0_nm / self.config.photodiode_nm_per_v, gain)
 
     def pos_now(self, run: _Run) -> float:
+        """Plant time as a position of ``run`` (generator samples)."""
         return (self.t_s - run.t_origin_s) * run.fs
 
     def current_run(self) -> _Run:

@@ -8,7 +8,7 @@ is documented in ``afm_lab.sim.plant.stepping``: digitizer windows are integrate
 step, everything else settles the orbit, skips whole drive periods and integrates a tail.
 
 The DAQ never waits for the digitizer (as on the real rig). A digitizer window is
-integrated in chunks of ``CAPTURE_CHUNK_S`` of simulated time, and the integrating thread
+integrated in chunks of ``capture.CAPTURE_CHUNK_S`` of simulated time, and the integrating thread
 hands the lock over between two chunks. The DAQ side (``daq_error_signal_v``,
 ``set_z_command_v``) never integrates a window that another thread is integrating, and
 while one does it does not even take the lock (it reads the state published at the
@@ -441,16 +441,18 @@ class VirtualAFM:
         ``mean_nm``, ``min_gap_nm`` (closest tip approach), ``settled``."""
         with self._tight_settle():
             self._sync_now()
-            state = self._stepper.state.copy()
-            run = self._stepper.current_run()
-            gap = self._gap_norm_at(self._stepper.t_s)
-            settled = self._stepper.settle_copy(state, run, gap) if settle else False
+            stepper = self._stepper
+            state = stepper.state.copy()
+            run = stepper.current_run()
+            gap = self._gap_norm_at(stepper.t_s)
+            settled = stepper.settle_copy(state, run, gap) if settle else False
             n_out = 256
             out_x = np.zeros(n_out)
             out_d = np.zeros(n_out)
-            start = self._stepper.pos_now(run)
+            start = stepper.pos_now(run)
             cap = (start, run.period / n_out, n_out)
-            self._stepper.span(run, state, start, start + run.period, sk.new_stats(), frozen_gap=gap, outputs=(out_x, out_d, cap))
+            stepper.span(run, state, start, start + run.period, sk.new_stats(), frozen_gap=gap,
+                         outputs=(out_x, out_d, cap))
             c1 = np.fft.rfft(out_x)[1] * 2.0 / n_out
             return {
                 "amplitude_nm": float(abs(c1) * self._a0_nm),
@@ -465,14 +467,15 @@ class VirtualAFM:
         orbit of the drive and gap now, without moving time. Returns True if settled."""
         with self._tight_settle():
             self._sync_now()
-            run = self._stepper.current_run()
+            stepper = self._stepper
+            run = stepper.current_run()
             stats = sk.new_stats()
-            gap = self._gap_norm_at(self._stepper.t_s)
-            ok = self._stepper.settle_copy(self._stepper.state, run, gap, stats=stats)
+            gap = self._gap_norm_at(stepper.t_s)
+            ok = stepper.settle_copy(stepper.state, run, gap, stats=stats)
             n = max(stats[sk.SS_N], 1.0)
             mean = stats[sk.SS_SUM_X] / n
-            self._stepper.state[sk.ST_DC] = mean
-            self._stepper.state[sk.ST_MS] = max(stats[sk.SS_SUM_XX] / n - mean * mean, 0.0)
+            stepper.state[sk.ST_DC] = mean
+            stepper.state[sk.ST_MS] = max(stats[sk.SS_SUM_XX] / n - mean * mean, 0.0)
             return ok
 
     def engage(self, amplitude_nm: float, step_nm: float = 1.0) -> float:
