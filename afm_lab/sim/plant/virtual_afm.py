@@ -159,23 +159,26 @@ class VirtualAFM:
         stops short of ``t_end`` (the DAQ side on a wall clock takes one). ``hand_over``:
         between two chunks let waiting threads have the lock (the caller holds it once).
         """
+        stepper = self._stepper
         chunks = 0
         while True:
             self._apply_due_z_commands()
-            if self._stepper.t_s >= t_end:
+            if stepper.t_s >= t_end:
                 break
             with self._z_lock:
                 t_stop = min(t_end, self._z_queue[0][0]) if self._z_queue else t_end
-            if not self._stepper.advance_until(t_stop):
+            if not stepper.advance_until(t_stop):
                 continue
             chunks += 1
-            cap = self._stepper.capture
-            self._stepper.convert_capture()
+            cap = stepper.capture
+            if cap is not None:
+                stepper.convert_capture()
             if chunks >= capture_chunks:
                 break
             if hand_over and cap is not None:
                 self._between_chunks(cap)
-        self._stepper.convert_capture()
+        if stepper.capture is not None:
+            stepper.convert_capture()
 
     def _apply_due_z_commands(self) -> None:
         while True:
