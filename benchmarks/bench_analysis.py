@@ -1,5 +1,5 @@
 """Benchmark: analyse a 4 M-sample record (band-pass, per-cycle amplitude, step detection)
-and write it to a run file. Targets (issue 6): analysis < 1 s, run-file write < 0.5 s.
+and write it to a run file. Targets: analysis < 1 s, run-file write < 0.5 s.
 
 Prints measured figures and, as a same-process reference, the time of one plain numpy pass
 over the record (``np.abs(x).sum()``) so the ratio is comparable between machines.

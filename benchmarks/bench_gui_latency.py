@@ -1,4 +1,4 @@
-"""GUI event-loop latency while acquiring and sweeping (issue: p99 < 50 ms).
+"""GUI event-loop latency while acquiring and sweeping (target: p99 < 50 ms).
 
 The window runs offscreen against the virtual AFM in wall-clock time. A 5 ms QTimer
 probes the event loop: its lateness (time between ticks minus 5 ms) is what an operator

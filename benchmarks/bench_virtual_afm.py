@@ -1,6 +1,6 @@
 """Benchmark: the virtual AFM through the simulated instruments.
 
-Targets (issue 4): a 4 M-sample digitizer record at 25 MS/s (about 47 000 cantilever
+Targets: a 4 M-sample digitizer record at 25 MS/s (about 47 000 cantilever
 cycles) in under 1 s; advancing the plant by 30 ms (one Z-loop period, with drift and a
 small Z write each period) in under 3 ms of compute.
 

@@ -12,7 +12,7 @@ the plant's default numerics:
 
 Prints the period mean, jitter p50/p99/max (tick start - deadline), compute time (read +
 controller + write, includes waiting for the plant lock) and overruns of each, and the
-loaded / idle p99 jitter ratios. Target (issue 5): p99 jitter < 2 ms and no overruns.
+loaded / idle p99 jitter ratios. Target: p99 jitter < 2 ms and no overruns.
 
     .venv/bin/python benchmarks/bench_zloop.py [--duration-s 60] [--record-samples 4000000]
         [--cases idle,separate,same] [--realtime-priority 10]

@@ -1,3 +1,5 @@
-"""The virtual AFM: the plant behind the simulated instruments (cantilever integrated
-through the generator's sample stream, Z chain, drift, ground truth), the FGEN script
-player and the converters' quantization."""
+"""The virtual AFM: the plant behind the simulated instruments (``virtual_afm``: Z chain,
+drift, ground truth, the instruments' calls; ``stepping``: the cantilever integrated
+through the generator's sample stream; ``capture``: the digitizer window being filled),
+the FGEN script player, the plant lock, the configuration and the converters'
+quantization."""
