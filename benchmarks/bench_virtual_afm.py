@@ -1,6 +1,6 @@
 """Benchmark: the virtual AFM through the simulated instruments.
 
-Targets (issue 4): a 4 M-sample digitizer record at 25 MS/s (about 47 000 cantilever
+Targets: a 4 M-sample digitizer record at 25 MS/s (about 47 000 cantilever
 cycles) in under 1 s; advancing the plant by 30 ms (one Z-loop period, with drift and a
 small Z write each period) in under 3 ms of compute.
 
@@ -30,7 +30,7 @@ from afm_lab.drive import burst_script, design_biharmonic
 from afm_lab.instruments.rig import build_sim_rig
 from afm_lab.sim.physics.drives import Drive
 from afm_lab.sim.physics.steady import SteadyStateSolver
-from afm_lab.sim.plant.virtual_afm import VirtualAFMConfig
+from afm_lab.sim.plant.config import VirtualAFMConfig
 
 RECORD_TARGET_S = 1.0
 ADVANCE_TARGET_S = 3e-3

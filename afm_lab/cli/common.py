@@ -12,7 +12,6 @@ from typing import Any, Callable
 import numpy as np
 
 from afm_lab.config.params import describe
-from afm_lab.parsing import parse_float_list, parse_range  # noqa: F401  (re-exported)
 
 
 class Parser(argparse.ArgumentParser):
