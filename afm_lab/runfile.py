@@ -1,13 +1,55 @@
-"""HDF5 run files: one file per run, written atomically; and the thesis's text export.
+"""HDF5 run files: one file per run, written atomically; exports (text, CSV, Gwyddion).
 
-Layout of a run file (all names are plain HDF5, readable from MATLAB ``h5read``)::
+Layout of a run file (format ``afm_lab.run/2``; plain HDF5 readable from MATLAB
+``h5read``, and NeXus-style so h5web / silx / nexpy plot records, tables and images
+without knowing afm_lab)::
 
-    /                    attrs: format, run_id (uuid4), software_version, created_utc,
-                                finished_utc, note, settings_json, complete (bool)
-    /records/<name>      float dataset of volts; attrs: units="V", sample_rate_hz, dt_s,
-                         t0_s, vertical_range_vpp, channel, time_units="s", meta_json
-    /tables/<name>/<col> one 1-D dataset per column; attrs: units; group attrs: columns_json
-    /results             attrs: one JSON string per named result dict
+    /                        NX_class=NXroot, default=<the entry to show first>
+                             attrs: format, run_id (uuid4), software_version, git_commit
+                             ("" when unknown), git_dirty (absent when unknown),
+                             provenance_json, created_utc, finished_utc, note,
+                             settings_json, complete (bool)
+    /provenance              NX_class=NXcollection; attrs: python, <package>_version
+                             (installed packages only; ``afm_lab.provenance``)
+    /settings/<section>      NX_class=NXcollection; one attribute per scalar setting
+                             (nested keys joined with "."; short numeric/string lists as
+                             arrays); top-level scalars as attributes of /settings
+    /records                 NX_class=NXentry, default=<first record>
+    /records/<name>          NX_class=NXdata, signal="volts", axes="time"; attrs:
+                             sample_rate_hz, dt_s, t0_s, vertical_range_vpp, channel,
+                             meta_json, stored_as, written_utc (written last)
+    /records/<name>/volts    the samples; units="V". From an integer digitizer: the
+                             codes (uint16) with scale_factor, add_offset (V) and
+                             resolution_bits, volts = add_offset + code * scale_factor
+                             (the CF packing convention); otherwise float64 volts.
+    /records/<name>/time     float64 seconds of each sample, t0_s + i * dt_s; units="s"
+    /tables                  NX_class=NXentry
+    /tables/<name>           NX_class=NXdata (signal = 2nd numeric column, axes = 1st,
+                             auxiliary_signals = the other numeric ones, unless the
+                             writer names them); columns_json (column order)
+    /tables/<name>/<col>     one 1-D dataset per column; attrs: units
+    /images                  NX_class=NXentry
+    /images/<name>           NX_class=NXdata, signal="data", axes=["y", "x"]; attrs:
+                             x_real, y_real, x_offset, y_offset (xy_units), xy_units,
+                             z_units, title
+    /images/<name>/data      2-D float64, rows = scan lines (y); units=z_units
+    /images/<name>/x, /y     pixel-centre coordinates; units=xy_units
+    /results                 NX_class=NXcollection; attrs: one JSON string per result
+
+Large datasets (>= ``COMPRESS_MIN_SAMPLES`` values) are chunked and stored with the
+byte-shuffle + deflate filters (lossless, in every HDF5 build and MATLAB); smaller ones
+are contiguous. ``benchmarks/bench_runfile.py`` measures size and time on a 4 M record.
+
+Integer codes. A record is stored as codes only when every sample lies exactly on a
+digitizer's code grid: lo = offset_v - range/2, lsb = range / 2^bits (the convention of
+``sim.plant.quantize.digitize_v``), with ``bits`` from the record meta
+(``resolution_bits``) or else each known digitizer's resolution (``config.limits``) and
+``offset_v`` from the meta (default 0). The writer checks that ``lo + code * lsb``
+reproduces every float bit for bit, so reading gives back exactly the volts written;
+anything else (no grid, NaN, a driver's own scaling) stays float64.
+
+Older files. ``afm_lab.run/1`` files (records as one float dataset ``/records/<name>``
+with the time base in its attributes, no NeXus attributes) still read with ``open_run``.
 
 Conventions for writers (``afm-lab analyze record`` reads them): put the drive frequency
 in the record meta as ``freq_hz`` (or the settings as ``drive.freq_hz``) and a Z step size
@@ -24,11 +66,14 @@ readable with ``open_run`` (the tests kill a writer mid-record and read it back)
 record that fails while being written (exception) is deleted again before the error
 propagates, so the run can continue. Copy-on-finalize was rejected: it doubles the I/O
 for 32 MB records and gains nothing over flush-per-item for the failure modes above.
+Exports (``export_text``, ``export_csv``, ``export_gwy``, ``export_gsf``) use the same
+temporary-name-then-link path and refuse an existing target.
 
-Settings are stored as one JSON string (``settings_json``), so any JSON-able nested dict
-round-trips exactly (floats are written with ``repr`` precision; tuples come back as
-lists, NaN/inf are kept). Dataclass instances, numpy values, paths and enums inside the
-snapshot are converted on the way in (a dataclass becomes a dict of its fields).
+Settings are stored exactly as one JSON string (``settings_json``), so any JSON-able
+nested dict round-trips (floats are written with ``repr`` precision; tuples come back as
+lists, NaN/inf are kept); the ``/settings`` attributes are a browsable copy. Dataclass
+instances, numpy values, paths and enums inside the snapshot are converted on the way
+in (a dataclass becomes a dict of its fields).
 """
 
 from __future__ import annotations
@@ -48,14 +93,33 @@ from typing import Any, Mapping
 import h5py
 import numpy as np
 
-import afm_lab
+from afm_lab.config.limits import SCOPE_5122, SCOPE_INFINIIVISION
 from afm_lab.errors import InputError
 from afm_lab.instruments.base import Record
+from afm_lab.provenance import provenance
 
-FORMAT_NAME = "afm_lab.run/1"
+FORMAT_NAME = "afm_lab.run/2"
+#: Formats ``open_run`` reads (run/1: records as plain float datasets, no NeXus attributes).
+READ_FORMATS = ("afm_lab.run/1", FORMAT_NAME)
 _RECORDS = "records"
 _TABLES = "tables"
+_IMAGES = "images"
 _RESULTS = "results"
+_SETTINGS = "settings"
+_PROVENANCE = "provenance"
+
+#: Datasets with at least this many values are chunked and compressed (smaller ones gain
+#: little and pay the chunk index); ``benchmarks/bench_runfile.py`` has the figures.
+COMPRESS_MIN_SAMPLES = 1 << 14
+#: Values per chunk (2^18 = 0.5 MB of codes, 2 MB of float64; the acquisition's fetch size).
+CHUNK_SAMPLES = 1 << 18
+#: deflate level: level 1 compresses codes and time axes as well as level 4 (measured),
+#: at about half the write time.
+DEFLATE_LEVEL = 1
+#: Digitizer resolutions tried when a record's meta does not name one, coarsest first.
+KNOWN_DIGITIZER_BITS = tuple(sorted({SCOPE_INFINIIVISION.resolution_bits, SCOPE_5122.resolution_bits}))
+#: Settings lists up to this length are copied as array attributes under /settings.
+SETTINGS_ATTR_MAX_ITEMS = 1024
 
 
 def _utc_now() -> str:
@@ -104,6 +168,149 @@ def _refuse_existing(path: Path, field_name: str = "path") -> None:
         raise InputError(field_name, str(path), "a file name that does not exist yet", "refusing to overwrite")
 
 
+def _storage_kw(n_values: int, shape: tuple | None = None) -> dict:
+    """h5py ``create_dataset`` keywords: chunked + shuffle + deflate for large data."""
+    if n_values < COMPRESS_MIN_SAMPLES:
+        return {}
+    if shape is not None and len(shape) == 2:  # images: chunks of whole rows
+        rows = max(1, min(shape[0], CHUNK_SAMPLES // max(shape[1], 1)))
+        chunks: tuple = (rows, shape[1])
+    else:
+        chunks = (min(n_values, CHUNK_SAMPLES),)
+    return {"chunks": chunks, "shuffle": True, "compression": "gzip", "compression_opts": DEFLATE_LEVEL}
+
+
+def code_grid(record: Record) -> tuple[np.ndarray, float, float, int] | None:
+    """(codes as uint16, lsb V, lo V, bits) when every sample of ``record`` lies exactly
+    on a digitizer code grid (see the module docstring), else None.
+
+    The grid is lo = offset_v - range/2, lsb = range / 2^bits over ``record.vertical_range_vpp``;
+    ``bits`` from ``record.meta["resolution_bits"]`` or each of ``KNOWN_DIGITIZER_BITS``.
+    Exactness is checked: ``lo + codes * lsb`` equals the volts bit for bit.
+    """
+    volts = np.asarray(record.volts)
+    rng = float(record.vertical_range_vpp or 0.0)
+    meta = record.meta or {}
+    if volts.dtype != np.float64 or volts.size == 0 or not (rng > 0 and math.isfinite(rng)):
+        return None
+    offset = meta.get("offset_v", 0.0)
+    if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not math.isfinite(offset):
+        return None
+    bits_meta = meta.get("resolution_bits")
+    if isinstance(bits_meta, (int, np.integer)) and not isinstance(bits_meta, bool):
+        candidates: tuple = (int(bits_meta),)
+    else:
+        candidates = KNOWN_DIGITIZER_BITS
+    for bits in candidates:
+        if not 1 <= bits <= 16:
+            continue
+        # Same expressions as the digitizer (sim.plant.quantize.digitize_v) and the reader.
+        lo = float(offset) - rng / 2
+        lsb = rng / 2**bits
+        head = volts[:1024]
+        if not np.array_equal(lo + np.round((head - lo) / lsb) * lsb, head):
+            continue  # cheap rejection before the full pass
+        codes_f = np.round((volts - lo) / lsb)
+        if codes_f.min() < 0 or codes_f.max() > 2**bits - 1:
+            continue
+        if np.array_equal(lo + codes_f * lsb, volts):
+            return codes_f.astype(np.uint16), lsb, lo, bits
+    return None
+
+
+def _settings_attr_value(value: Any) -> Any:
+    """The HDF5 attribute form of one setting, or None to leave it to the JSON copy."""
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value) if -2**63 <= int(value) < 2**63 else None
+    if isinstance(value, (float, np.floating)):
+        return float(value)
+    if isinstance(value, str):
+        return value
+    if isinstance(value, enum.Enum):
+        return _settings_attr_value(value.value)
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    if isinstance(value, (list, tuple, np.ndarray)) and 0 < len(value) <= SETTINGS_ATTR_MAX_ITEMS:
+        items = list(value)
+        if all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+               for v in items):
+            return np.asarray(items, dtype=float if any(isinstance(v, (float, np.floating)) for v in items) else np.int64)
+        if all(isinstance(v, str) for v in items):
+            return np.asarray(items, dtype=h5py.string_dtype())
+    return None
+
+
+def _flatten(mapping: Mapping, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in mapping.items():
+        name = f"{prefix}{key}"
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            value = json_default(value)
+        if isinstance(value, Mapping):
+            out.update(_flatten(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+def _write_settings_groups(f: h5py.File, settings: Mapping) -> None:
+    """Replace ``/settings`` with one NXcollection per section holding scalar attributes."""
+    if _SETTINGS in f:
+        del f[_SETTINGS]
+    top = f.create_group(_SETTINGS)
+    top.attrs["NX_class"] = "NXcollection"
+    for section, content in settings.items():
+        if dataclasses.is_dataclass(content) and not isinstance(content, type):
+            content = json_default(content)
+        if isinstance(content, Mapping):
+            gname = _safe_h5_name(str(section))
+            if gname in top:  # two sections mapping to one HDF5 name ("a/b", "a_b"): JSON only
+                continue
+            target = top.create_group(gname)
+            target.attrs["NX_class"] = "NXcollection"
+            items = _flatten(content)
+        else:
+            target, items = top, {str(section): content}
+        for key, value in items.items():
+            v = _settings_attr_value(value)
+            if v is None:
+                continue
+            if not key or key == "NX_class" or key in target.attrs:
+                continue
+            try:
+                target.attrs[key] = v
+            except Exception:  # noqa: BLE001 - e.g. over the attribute size limit, a name HDF5 refuses
+                pass  # settings_json holds it exactly
+
+
+def _safe_h5_name(name: str) -> str:
+    name = name.replace("/", "_")
+    return name if name not in ("", ".", "..") else f"_{name}"
+
+
+def _write_provenance(f: h5py.File) -> dict:
+    prov = provenance()
+    f.attrs["software_version"] = str(prov["software_version"])
+    f.attrs["git_commit"] = prov["git_commit"] or ""
+    if prov["git_dirty"] is not None:
+        f.attrs["git_dirty"] = bool(prov["git_dirty"])
+    f.attrs["provenance_json"] = json.dumps(prov)
+    grp = f.create_group(_PROVENANCE)
+    grp.attrs["NX_class"] = "NXcollection"
+    grp.attrs["python"] = prov["python"]
+    grp.attrs["python_implementation"] = prov["python_implementation"]
+    for name, version in prov["packages"].items():
+        if version is not None:
+            grp.attrs[f"{name}_version"] = version
+    return prov
+
+
+def _numeric(ds_or_array) -> bool:
+    return np.dtype(ds_or_array.dtype).kind in "biuf"
+
+
 class RunWriter:
     """Write one run file. Use as a context manager::
 
@@ -130,17 +337,23 @@ class RunWriter:
         self._file: h5py.File | None = h5py.File(self.tmp_path, "w-")
         self._closed = False
         f = self._file
+        f.attrs["NX_class"] = "NXroot"
         f.attrs["format"] = FORMAT_NAME
         f.attrs["run_id"] = self.run_id
-        f.attrs["software_version"] = afm_lab.__version__
+        #: ``afm_lab.provenance.provenance()`` of the writing process (also in the file).
+        self.provenance = _write_provenance(f)
         f.attrs["created_utc"] = _utc_now()
         f.attrs["finished_utc"] = ""
         f.attrs["note"] = str(note)
         f.attrs["complete"] = False
-        f.attrs["settings_json"] = _to_json(dict(settings or {}), "settings")
-        f.create_group(_RECORDS)
-        f.create_group(_TABLES)
-        f.create_group(_RESULTS)
+        try:
+            self._store_settings(dict(settings or {}))
+        except BaseException:
+            self.abort()
+            raise
+        for name, nx_class in ((_RECORDS, "NXentry"), (_TABLES, "NXentry"), (_IMAGES, "NXentry"),
+                               (_RESULTS, "NXcollection")):
+            f.create_group(name).attrs["NX_class"] = nx_class
         f.flush()
 
     # -- context manager --
@@ -171,19 +384,35 @@ class RunWriter:
         f.attrs["note"] = str(note)
         f.flush()
 
+    def _store_settings(self, settings: dict) -> None:
+        f = self._f()
+        text = _to_json(settings, "settings")  # raises before anything is changed
+        f.attrs["settings_json"] = text
+        _write_settings_groups(f, json.loads(text))
+
     def set_settings(self, settings: Mapping) -> None:
         """Replace the settings snapshot (any JSON-able nested dict, stored exactly)."""
-        f = self._f()
-        f.attrs["settings_json"] = _to_json(dict(settings), "settings")
-        f.flush()
+        self._store_settings(dict(settings))
+        self._f().flush()
 
     def update_settings(self, **sections: Any) -> None:
         """Set top-level sections of the snapshot (``drive=..., zloop=...``), keeping others."""
         f = self._f()
         current = json.loads(f.attrs["settings_json"])
         current.update(sections)
-        f.attrs["settings_json"] = _to_json(current, "settings")
+        self._store_settings(current)
         f.flush()
+
+    def _set_default(self) -> None:
+        """NeXus ``default`` chain: the root shows records, else images, else tables."""
+        f = self._f()
+        for entry in (_RECORDS, _IMAGES, _TABLES):
+            grp = f[entry]
+            if len(grp):
+                f.attrs["default"] = entry
+                if "default" not in grp.attrs or grp.attrs["default"] not in grp:
+                    grp.attrs["default"] = next(iter(grp))
+                return
 
     def add_record(self, name: str, record: Record, meta: Mapping | None = None) -> None:
         """Store a digitizer record as ``/records/<name>`` (volts, units and time base).
@@ -205,29 +434,53 @@ class RunWriter:
         all_meta = dict(record.meta or {})
         all_meta.update(meta or {})
         meta_json = _to_json(all_meta, "record meta")
+        grid = code_grid(Record(volts, record.sample_rate_hz, record.t0_s, record.vertical_range_vpp,
+                                record.channel, all_meta))
+        fs = float(record.sample_rate_hz)
         try:
-            ds = grp.create_dataset(name, data=volts)
+            g = grp.create_group(name)
+            g.attrs["NX_class"] = "NXdata"
+            g.attrs["signal"] = "volts"
+            g.attrs["axes"] = "time"
+            kw = _storage_kw(volts.size)
+            if grid is not None:
+                codes, lsb, lo, bits = grid
+                ds = g.create_dataset("volts", data=codes, **kw)
+                ds.attrs["scale_factor"] = lsb
+                ds.attrs["add_offset"] = lo
+                ds.attrs["resolution_bits"] = bits
+                stored_as = f"uint16 codes ({bits}-bit)"
+            else:
+                ds = g.create_dataset("volts", data=volts, **kw)
+                stored_as = str(volts.dtype)
             ds.attrs["units"] = "V"
-            ds.attrs["time_units"] = "s"
-            ds.attrs["sample_rate_hz"] = float(record.sample_rate_hz)
-            ds.attrs["dt_s"] = 1.0 / float(record.sample_rate_hz)
-            ds.attrs["t0_s"] = float(record.t0_s)
-            ds.attrs["vertical_range_vpp"] = float(record.vertical_range_vpp)
-            ds.attrs["channel"] = str(record.channel)
-            ds.attrs["meta_json"] = meta_json
-            ds.attrs["written_utc"] = _utc_now()
+            ds.attrs["long_name"] = f"channel {record.channel} (V)"
+            t = g.create_dataset("time", data=float(record.t0_s) + np.arange(volts.size) / fs, **kw)
+            t.attrs["units"] = "s"
+            g.attrs["sample_rate_hz"] = fs
+            g.attrs["dt_s"] = 1.0 / fs
+            g.attrs["t0_s"] = float(record.t0_s)
+            g.attrs["vertical_range_vpp"] = float(record.vertical_range_vpp)
+            g.attrs["channel"] = str(record.channel)
+            g.attrs["meta_json"] = meta_json
+            g.attrs["stored_as"] = stored_as
+            g.attrs["written_utc"] = _utc_now()
         except BaseException:
             if name in grp:
                 del grp[name]
             raise
+        self._set_default()
         f.flush()
 
     def add_table(self, name: str, columns: Mapping[str, Any] | np.ndarray,
-                  units: Mapping[str, str] | None = None) -> None:
+                  units: Mapping[str, str] | None = None, signal: str | None = None,
+                  axes: str | None = None) -> None:
         """Store a table of equal-length 1-D columns as ``/tables/<name>``.
 
         ``columns``: a dict name -> 1-D array, or a structured numpy array. ``units`` maps
-        column names to unit strings ("" when missing).
+        column names to unit strings ("" when missing). ``signal`` / ``axes``: the
+        numeric columns a NeXus viewer plots (default: the second numeric column against
+        the first).
         """
         f = self._f()
         _check_name(name, "table name")
@@ -252,18 +505,71 @@ class RunWriter:
                 _check_name(c, "column name")
                 if v.dtype.kind == "U":
                     v = v.astype(h5py.string_dtype())
-                ds = grp.create_dataset(c, data=v)
+                ds = grp.create_dataset(c, data=v, **_storage_kw(v.size))
                 ds.attrs["units"] = str(units.get(c, ""))
+            _table_nexus(grp, cols, signal, axes)
         except BaseException:
             if name in grp_all:
                 del grp_all[name]
             raise
+        self._set_default()
+        f.flush()
+
+    def add_image(self, name: str, data: Any, x_real: float | None = None, y_real: float | None = None,
+                  xy_units: str = "m", z_units: str = "", x_offset: float = 0.0, y_offset: float = 0.0,
+                  title: str | None = None) -> None:
+        """Store a 2-D image (rows = scan lines) as ``/images/<name>``.
+
+        ``x_real`` / ``y_real``: the scan's width and height in ``xy_units`` (default one
+        unit per pixel); ``x_offset`` / ``y_offset``: its origin; ``z_units``: the values'
+        unit. Raises InputError for a duplicate name, non-2-D or non-finite data or a
+        size that is not > 0.
+        """
+        f = self._f()
+        _check_name(name, "image name")
+        arr = np.asarray(data)
+        if arr.ndim != 2 or min(arr.shape) < 1 or arr.dtype.kind not in "biuf":
+            raise InputError("image", getattr(arr, "shape", None), "a numeric 2-D array")
+        arr = arr.astype(np.float64)
+        ny, nx = arr.shape
+        x_real = float(nx if x_real is None else x_real)
+        y_real = float(ny if y_real is None else y_real)
+        for field_name, v in (("x_real", x_real), ("y_real", y_real)):
+            if not (v > 0 and math.isfinite(v)):
+                raise InputError(field_name, v, "> 0")
+        for field_name, v in (("x_offset", x_offset), ("y_offset", y_offset)):
+            if not math.isfinite(v):
+                raise InputError(field_name, v, "a finite number")
+        grp_all = f[_IMAGES]
+        if name in grp_all:
+            raise InputError("image name", name, "a name not used yet in this run")
+        try:
+            g = grp_all.create_group(name)
+            g.attrs["NX_class"] = "NXdata"
+            g.attrs["signal"] = "data"
+            g.attrs["axes"] = np.array(["y", "x"], dtype=h5py.string_dtype())
+            ds = g.create_dataset("data", data=arr, **_storage_kw(arr.size, arr.shape))
+            ds.attrs["units"] = str(z_units)
+            x = g.create_dataset("x", data=float(x_offset) + (np.arange(nx) + 0.5) * (x_real / nx))
+            y = g.create_dataset("y", data=float(y_offset) + (np.arange(ny) + 0.5) * (y_real / ny))
+            x.attrs["units"] = y.attrs["units"] = str(xy_units)
+            for key, v in (("x_real", x_real), ("y_real", y_real), ("x_offset", float(x_offset)),
+                           ("y_offset", float(y_offset)), ("xy_units", str(xy_units)), ("z_units", str(z_units)),
+                           ("title", str(title if title is not None else name))):
+                g.attrs[key] = v
+        except BaseException:
+            if name in grp_all:
+                del grp_all[name]
+            raise
+        self._set_default()
         f.flush()
 
     def add_result(self, name: str, result: Mapping) -> None:
         """Store a small JSON-able result dict under ``/results`` (replaces the same name)."""
         f = self._f()
         _check_name(name, "result name")
+        if name == "NX_class":
+            raise InputError("result name", name, "a name other than NX_class (the group's NeXus class)")
         f[_RESULTS].attrs[name] = _to_json(dict(result), "result")
         f.flush()
 
@@ -314,6 +620,20 @@ class RunWriter:
 
 
 @dataclass
+class RunImage:
+    """One image of a run file: ``data`` (rows = scan lines, y) and its geometry."""
+
+    data: np.ndarray
+    x_real: float
+    y_real: float
+    xy_units: str = "m"
+    z_units: str = ""
+    x_offset: float = 0.0
+    y_offset: float = 0.0
+    title: str = ""
+
+
+@dataclass
 class RunData:
     """Everything a run file holds, loaded into memory (see ``open_run``)."""
 
@@ -331,6 +651,12 @@ class RunData:
     results: dict[str, dict] = field(default_factory=dict)
     #: Records whose write never finished (only in ``.part`` files left by a crash).
     incomplete_records: list[str] = field(default_factory=list)
+    images: dict[str, RunImage] = field(default_factory=dict)
+    #: ``afm_lab.provenance.provenance()`` of the writer ({} for afm_lab.run/1 files).
+    provenance: dict = field(default_factory=dict)
+    format: str = FORMAT_NAME
+    #: How each record is stored ("uint16 codes (14-bit)", "float64").
+    record_storage: dict[str, str] = field(default_factory=dict)
 
     def record(self, name: str | None = None) -> Record:
         """The named record (or the only/first one when ``name`` is None)."""
@@ -366,7 +692,36 @@ class RunData:
             ],
             "results": sorted(self.results),
             "incomplete_records": list(self.incomplete_records),
+            "images": [
+                {"name": n, "shape": list(im.data.shape), "x_real": im.x_real, "y_real": im.y_real,
+                 "xy_units": im.xy_units, "z_units": im.z_units}
+                for n, im in self.images.items()
+            ],
+            "format": self.format,
+            "provenance": self.provenance,
+            "record_storage": dict(self.record_storage),
         }
+
+
+def _table_nexus(grp: h5py.Group, cols: Mapping[str, np.ndarray], signal: str | None, axes: str | None) -> None:
+    numeric = [c for c, v in cols.items() if _numeric(v)]
+    for field_name, col in (("signal", signal), ("axes", axes)):
+        if col is not None and col not in numeric:
+            raise InputError(field_name, col, f"a numeric column, one of {numeric}")
+    if not numeric:
+        grp.attrs["NX_class"] = "NXcollection"
+        return
+    if axes is None and len(numeric) >= 2 and numeric[0] != signal:
+        axes = numeric[0]
+    if signal is None:
+        signal = next((c for c in numeric if c != axes), numeric[0])
+    grp.attrs["NX_class"] = "NXdata"
+    grp.attrs["signal"] = signal
+    if axes is not None and axes != signal:
+        grp.attrs["axes"] = axes
+    aux = [c for c in numeric if c not in (signal, axes)]
+    if aux:
+        grp.attrs["auxiliary_signals"] = np.array(aux, dtype=h5py.string_dtype())
 
 
 def _attr_str(value: Any) -> str:
@@ -395,9 +750,30 @@ def open_run(path: str | os.PathLike) -> RunData:
                          (str(exc).splitlines() or [type(exc).__name__])[0]) from None
 
 
+def _read_record_v1(ds: h5py.Dataset) -> Record:
+    a = ds.attrs
+    return Record(volts=ds[()], sample_rate_hz=float(a["sample_rate_hz"]), t0_s=float(a["t0_s"]),
+                  vertical_range_vpp=float(a["vertical_range_vpp"]), channel=_attr_str(a["channel"]),
+                  meta=json.loads(_attr_str(a["meta_json"])))
+
+
+def _read_record_v2(g: h5py.Group) -> Record:
+    a = g.attrs
+    ds = g[_attr_str(a.get("signal", "volts"))]
+    raw = ds[()]
+    if "scale_factor" in ds.attrs:  # integer codes: the float view (the writer checked it is exact)
+        volts = float(ds.attrs["add_offset"]) + raw.astype(np.float64) * float(ds.attrs["scale_factor"])
+    else:
+        volts = raw
+    return Record(volts=volts, sample_rate_hz=float(a["sample_rate_hz"]), t0_s=float(a["t0_s"]),
+                  vertical_range_vpp=float(a["vertical_range_vpp"]), channel=_attr_str(a["channel"]),
+                  meta=json.loads(_attr_str(a["meta_json"])))
+
+
 def _read_run(f: h5py.File, p: Path) -> RunData:
-    if _attr_str(f.attrs.get("format", "")) != FORMAT_NAME:
-        raise InputError("run file", str(p), f"an HDF5 file with format={FORMAT_NAME!r}")
+    fmt = _attr_str(f.attrs.get("format", ""))
+    if fmt not in READ_FORMATS:
+        raise InputError("run file", str(p), f"an HDF5 file with format in {READ_FORMATS}")
     data = RunData(
         path=p,
         run_id=_attr_str(f.attrs["run_id"]),
@@ -407,17 +783,26 @@ def _read_run(f: h5py.File, p: Path) -> RunData:
         note=_attr_str(f.attrs.get("note", "")),
         complete=bool(f.attrs.get("complete", False)),
         settings=json.loads(_attr_str(f.attrs["settings_json"])),
+        provenance=json.loads(_attr_str(f.attrs["provenance_json"])) if "provenance_json" in f.attrs else {},
+        format=fmt,
     )
-    for name, ds in f[_RECORDS].items():
-        a = ds.attrs
-        if "written_utc" not in a:  # the last attribute add_record writes
+    for name, obj in f[_RECORDS].items():
+        if "written_utc" not in obj.attrs:  # the last attribute add_record writes
             data.incomplete_records.append(name)
             continue
-        data.records[name] = Record(
-            volts=ds[()], sample_rate_hz=float(a["sample_rate_hz"]), t0_s=float(a["t0_s"]),
-            vertical_range_vpp=float(a["vertical_range_vpp"]), channel=_attr_str(a["channel"]),
-            meta=json.loads(_attr_str(a["meta_json"])),
-        )
+        if isinstance(obj, h5py.Dataset):  # afm_lab.run/1
+            data.records[name] = _read_record_v1(obj)
+            data.record_storage[name] = str(obj.dtype)
+        else:
+            data.records[name] = _read_record_v2(obj)
+            data.record_storage[name] = _attr_str(obj.attrs.get("stored_as", ""))
+    for name, g in (f[_IMAGES].items() if _IMAGES in f else ()):
+        a = g.attrs
+        data.images[name] = RunImage(
+            data=g["data"][()], x_real=float(a["x_real"]), y_real=float(a["y_real"]),
+            xy_units=_attr_str(a.get("xy_units", "")), z_units=_attr_str(a.get("z_units", "")),
+            x_offset=float(a.get("x_offset", 0.0)), y_offset=float(a.get("y_offset", 0.0)),
+            title=_attr_str(a.get("title", name)))
     for name, grp in f[_TABLES].items():
         order = json.loads(_attr_str(grp.attrs["columns_json"]))
         cols, units = {}, {}
@@ -431,6 +816,8 @@ def _read_run(f: h5py.File, p: Path) -> RunData:
         data.tables[name] = cols
         data.table_units[name] = units
     for name, text in f[_RESULTS].attrs.items():
+        if name == "NX_class":
+            continue
         data.results[name] = json.loads(_attr_str(text))
     return data
 
@@ -448,6 +835,9 @@ def recover_run(part_path: str | os.PathLike, path: str | os.PathLike, note: str
             run.add_record(name, rec)
         for name, cols in src.tables.items():
             run.add_table(name, cols, units=src.table_units.get(name))
+        for name, im in src.images.items():
+            run.add_image(name, im.data, x_real=im.x_real, y_real=im.y_real, xy_units=im.xy_units,
+                          z_units=im.z_units, x_offset=im.x_offset, y_offset=im.y_offset, title=im.title)
         for name, res in src.results.items():
             run.add_result(name, res)
         run.add_result("recovered_from", {"path": str(part_path), "created_utc": src.created_utc,

@@ -64,8 +64,8 @@ def test_round_trip_every_dataset_and_setting_exactly(tmp_path):
     assert list(data.tables["sweep"]["label"]) == ["x"] * 101
     assert data.results["step"] == {"change_v": 0.0212345678901234, "ok": True, "list": [1, 2.5]}
     with h5py.File(path, "r") as f:  # plain HDF5 for MATLAB users: units and time base
-        ds = f["records/a"]
-        assert ds.attrs["units"] == "V" and ds.attrs["dt_s"] == 1 / 25e6
+        g = f["records/a"]  # afm_lab.run/2: an NXdata group (run/1: the dataset itself)
+        assert g["volts"].attrs["units"] == "V" and g.attrs["dt_s"] == 1 / 25e6
     summary = data.summary()
     assert [r["name"] for r in summary["records"]] == ["a", "b"]
     assert summary["records"][0]["n_samples"] == 1000
