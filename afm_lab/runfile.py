@@ -22,7 +22,10 @@ without knowing afm_lab)::
                              codes (uint16) with scale_factor, add_offset (V) and
                              resolution_bits, volts = add_offset + code * scale_factor
                              (the CF packing convention); otherwise float64 volts.
-    /records/<name>/time     float64 seconds of each sample, t0_s + i * dt_s; units="s"
+    /records/<name>/time     float32 seconds since t0_s of each sample (i * dt_s) with
+                             add_offset = t0_s; units="s" (a plotting axis: adjacent samples
+                             stay distinct up to 2^24 samples; the exact time base is
+                             t0_s + i * dt_s from the group attributes)
     /tables                  NX_class=NXentry
     /tables/<name>           NX_class=NXdata (signal = 2nd numeric column, axes = 1st,
                              auxiliary_signals = the other numeric ones, unless the
@@ -36,9 +39,11 @@ without knowing afm_lab)::
     /images/<name>/x, /y     pixel-centre coordinates; units=xy_units
     /results                 NX_class=NXcollection; attrs: one JSON string per result
 
-Large datasets (>= ``COMPRESS_MIN_SAMPLES`` values) are chunked and stored with the
-byte-shuffle + deflate filters (lossless, in every HDF5 build and MATLAB); smaller ones
-are contiguous. ``benchmarks/bench_runfile.py`` measures size and time on a 4 M record.
+Large datasets (>= ``COMPRESS_MIN_SAMPLES`` values: code records, time axes, table
+columns, images) are chunked and stored with the byte-shuffle + deflate filters
+(lossless, in every HDF5 build and MATLAB); smaller ones, and float64 record samples
+(noise does not compress), are contiguous. ``benchmarks/bench_runfile.py`` measures size
+and time on a 4 M record.
 
 Integer codes. A record is stored as codes only when every sample lies exactly on a
 digitizer's code grid: lo = offset_v - range/2, lsb = range / 2^bits (the convention of
@@ -450,13 +455,17 @@ class RunWriter:
                 ds.attrs["add_offset"] = lo
                 ds.attrs["resolution_bits"] = bits
                 stored_as = f"uint16 codes ({bits}-bit)"
-            else:
-                ds = g.create_dataset("volts", data=volts, **kw)
+            else:  # float samples of a noisy signal barely compress (bench_runfile): contiguous
+                ds = g.create_dataset("volts", data=volts)
                 stored_as = str(volts.dtype)
             ds.attrs["units"] = "V"
             ds.attrs["long_name"] = f"channel {record.channel} (V)"
-            t = g.create_dataset("time", data=float(record.t0_s) + np.arange(volts.size) / fs, **kw)
+            # float32 time since t0 (add_offset = t0_s): adjacent samples stay distinct up to
+            # 2^24 samples and it compresses 30x; the exact time base is t0_s/dt_s above.
+            t = g.create_dataset("time", data=(np.arange(volts.size) / fs).astype(np.float32), **kw)
+            t.attrs["add_offset"] = float(record.t0_s)
             t.attrs["units"] = "s"
+            t.attrs["long_name"] = "time since t0_s (s)"
             g.attrs["sample_rate_hz"] = fs
             g.attrs["dt_s"] = 1.0 / fs
             g.attrs["t0_s"] = float(record.t0_s)
