@@ -31,8 +31,8 @@ def _nexus_plot_data(path):
     and ``axes``; packed integers unpacked by the CF rule (add_offset + v * scale_factor)."""
     def unpack(ds):
         v = ds[()]
-        if "scale_factor" in ds.attrs:
-            v = ds.attrs.get("add_offset", 0.0) + v.astype(np.float64) * ds.attrs["scale_factor"]
+        if "scale_factor" in ds.attrs or "add_offset" in ds.attrs:
+            v = ds.attrs.get("add_offset", 0.0) + v.astype(np.float64) * ds.attrs.get("scale_factor", 1.0)
         return v
 
     with h5py.File(path, "r") as f:
