@@ -84,7 +84,8 @@ def test_analyze_groups_json_keys_exact(capsys):
     assert list(d) == ["groups"]
     assert [g["label"] for g in d["groups"]] == ["0", "0.01", "0.02", "0.03", "0.04", "0.05", "0.1", "0.15"]
     for g in d["groups"]:
-        assert list(g) == ["label", "n", "mean", "variance", "p_student", "p_welch", "change_percent"]
+        assert list(g) == ["label", "n", "mean", "variance", "p_student", "p_welch", "change_percent",
+                           "p_dunnett", "p_holm"]  # issue 18 added the corrected p-values at the end
     assert d["groups"][0]["p_student"] is None and d["groups"][0]["change_percent"] == 0.0
     assert d["groups"][6]["change_percent"] == pytest.approx(1.0, abs=0.05)
     code, out, _ = run_cli(capsys, "analyze", "groups", str(TABLE_4_1_CSV), "--baseline", "0.04",

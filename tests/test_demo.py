@@ -97,6 +97,20 @@ def test_demo_report_figures_summary_and_run_files(demo_run):
     assert groups[0]["p_welch"] is None
     assert groups[-1]["change_percent"] > 5.0
     assert "significant" in html and "p Welch" in html
+    # Issue 18: corrected p-values decide significance and the report says which.
+    assert summary["sensitivity"]["significance_p"] == "p_holm"
+    assert all(("p_dunnett" in g and "p_holm" in g) for g in groups)
+    for g in groups[1:]:
+        assert g["significant"] == (g["p_holm"] < summary["sensitivity"]["alpha"])
+    assert "Welch, Holm-adjusted" in html and "p Dunnett" in html
+    # Provenance in summary.json and in every run file; quantized records stored as codes.
+    from afm_lab.provenance import provenance
+
+    assert summary["provenance"] == provenance()
+    assert "commit" in html or "not a git checkout" in html
+    series_run = open_run(summary["run_files"][-1])
+    assert series_run.provenance == provenance()
+    assert series_run.records and all(v.startswith("uint16 codes") for v in series_run.record_storage.values())
 
 
 def test_demo_keeps_a_previous_demo_instead_of_overwriting(tmp_path):

@@ -8,6 +8,12 @@
 - ``group_statistics``: per drive setting (e.g. 15 repeats per B/Q, Table 4.1) the mean,
   sample variance (n - 1), one-sided two-sample t-tests against the baseline group
   (Student: equal variances; Welch: unequal), and the percentage change of the mean.
+  Comparing k settings with one baseline makes k tests, so two corrections for multiple
+  comparisons come with them: Dunnett's many-to-one test (``scipy.stats.dunnett``; pooled
+  variance, like Student's) and Holm's step-down adjustment of the Welch p-values
+  (``holm_adjust``; no equal-variance assumption, so the demo report decides
+  significance with it). On Table 4.1, B/Q = 0.03 against B = 0 has a two-sided Welch
+  p of 0.010 but a two-sided Dunnett p of 0.10.
 """
 
 from __future__ import annotations
@@ -20,6 +26,10 @@ import numpy as np
 from scipy import stats
 
 from afm_lab.errors import InputError
+
+#: Seed of the quasi-Monte-Carlo integration inside ``scipy.stats.dunnett`` (its p-values
+#: are integrals of a multivariate t; a fixed seed makes them reproducible).
+DUNNETT_SEED = 0
 
 #: Appendix B.1: ``hist(cc, 100)`` and the 2.5 % / 97.5 % cumulative points.
 HIST_BINS = 100
@@ -68,6 +78,9 @@ class GroupStat:
     ``p_student`` / ``p_welch``: one-sided p-value of "this group's mean exceeds the
     baseline's" (``alternative``); ``1 - p`` is what the thesis's Table 4.3 calls the
     probability that the bi-harmonic drive is more sensitive. None for the baseline.
+    ``p_dunnett``: Dunnett's many-to-one p-value (same ``alternative``); ``p_holm``: the
+    Welch p-value Holm-adjusted over all groups compared with the baseline. None for
+    the baseline.
     """
 
     label: str
@@ -77,10 +90,28 @@ class GroupStat:
     p_student: float | None
     p_welch: float | None
     change_percent: float
+    p_dunnett: float | None = None
+    p_holm: float | None = None
 
     def as_dict(self) -> dict:
         return {"label": self.label, "n": self.n, "mean": self.mean, "variance": self.variance,
-                "p_student": self.p_student, "p_welch": self.p_welch, "change_percent": self.change_percent}
+                "p_student": self.p_student, "p_welch": self.p_welch, "change_percent": self.change_percent,
+                "p_dunnett": self.p_dunnett, "p_holm": self.p_holm}
+
+
+def holm_adjust(pvalues: Sequence[float]) -> list[float]:
+    """Holm's step-down adjusted p-values, in the order given: sort ascending, multiply
+    the i-th smallest (0-based) by (m - i), carry the running maximum, cap at 1.
+    Reject at level alpha exactly where the adjusted value is <= alpha."""
+    p = np.asarray(pvalues, dtype=float)
+    if p.ndim != 1 or not np.all((p >= 0) & (p <= 1)):
+        raise InputError("pvalues", p.tolist(), "1-D p-values in [0, 1]")
+    m = p.size
+    order = np.argsort(p, kind="stable")
+    adjusted = np.minimum(1.0, np.maximum.accumulate((m - np.arange(m)) * p[order]))
+    out = np.empty(m)
+    out[order] = adjusted
+    return out.tolist()
 
 
 def group_values(labels: Iterable, values: Iterable[float]) -> dict[str, np.ndarray]:
@@ -122,4 +153,14 @@ def group_statistics(groups: dict[str, Sequence[float]], baseline: str | None = 
             p_w = float(stats.ttest_ind(x, base, equal_var=False, alternative=alternative).pvalue)
         change = 100.0 * (float(x.mean()) - base_mean) / base_mean if base_mean != 0 else float("nan")
         out.append(GroupStat(label, int(x.size), float(x.mean()), float(x.var(ddof=1)), p_s, p_w, change))
+    others = [g for g in out if g.label != base_label]
+    if others:
+        p_dunnett = stats.dunnett(*(data[g.label] for g in others), control=base, alternative=alternative,
+                                  random_state=DUNNETT_SEED).pvalue
+        # NaN Welch p (constant groups) stays NaN; Holm runs over the defined ones.
+        defined = [g for g in others if g.p_welch is not None and math.isfinite(g.p_welch)]
+        for g, p_h in zip(defined, holm_adjust([g.p_welch for g in defined])):
+            g.p_holm = float(p_h)
+        for g, p_d in zip(others, p_dunnett):
+            g.p_dunnett = float(p_d)
     return out

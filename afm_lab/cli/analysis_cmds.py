@@ -17,7 +17,7 @@ from afm_lab.errors import InputError
 #: Record-meta / settings keys read from run files (what writers should store).
 FREQ_META_KEYS = ("freq_hz", "drive_freq_hz")
 STEP_META_KEYS = ("z_step_nm", "step_nm")
-GROUP_KEYS = ("label", "n", "mean", "variance", "p_student", "p_welch", "change_percent")
+GROUP_KEYS = ("label", "n", "mean", "variance", "p_student", "p_welch", "change_percent", "p_dunnett", "p_holm")
 
 
 def register(sub) -> None:
@@ -166,12 +166,18 @@ def cmd_analyze_groups(args) -> int:
     if args.json:
         emit_json({"groups": rows})
     else:
-        print(f"{'label':>8} {'n':>3} {'mean':>12} {'variance':>14} {'p_student':>10} {'p_welch':>10} {'change %':>9}")
+        print(f"{'label':>8} {'n':>3} {'mean':>12} {'variance':>14} {'p_student':>10} {'p_welch':>10} "
+              f"{'p_dunnett':>10} {'p_holm':>10} {'change %':>9}")
+
+        def fmt(v) -> str:
+            return "-" if v is None else f"{v:.4f}"
+
         for r in rows:
-            ps = "-" if r["p_student"] is None else f"{r['p_student']:.4f}"
-            pw = "-" if r["p_welch"] is None else f"{r['p_welch']:.4f}"
-            print(f"{r['label']:>8} {r['n']:>3} {r['mean']:>12.6g} {r['variance']:>14.6g} {ps:>10} {pw:>10} "
+            print(f"{r['label']:>8} {r['n']:>3} {r['mean']:>12.6g} {r['variance']:>14.6g} {fmt(r['p_student']):>10} "
+                  f"{fmt(r['p_welch']):>10} {fmt(r['p_dunnett']):>10} {fmt(r['p_holm']):>10} "
                   f"{r['change_percent']:>9.2f}")
+        print("one-sided (group mean > baseline); p_dunnett: Dunnett many-to-one; "
+              "p_holm: Welch p Holm-adjusted over the comparisons")
     return 0
 
 

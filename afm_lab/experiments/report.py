@@ -22,10 +22,15 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from afm_lab.experiments.tune import oscillator_amplitude  # noqa: E402
+from afm_lab.provenance import provenance  # noqa: E402
 from afm_lab.runfile import json_default  # noqa: E402
 
 #: Significance level for the sensitivity table (one-sided t-test vs B = 0).
 ALPHA = 0.05
+#: The p-value the "significant" column uses: Welch's (no equal-variance assumption),
+#: Holm-adjusted for the several B/Q settings compared with the same B = 0 baseline.
+SIGNIFICANCE_KEY = "p_holm"
+SIGNIFICANCE_TEST = "Welch, Holm-adjusted"
 
 
 def _fmt(v, spec: str = ".4g") -> str:
@@ -221,7 +226,8 @@ def build_summary(demo, core_curves: dict) -> dict:
     """The JSON summary of a demo run (every number the report shows)."""
     r = demo.results
     out = {"status": demo.status, "message": demo.message, "settings": demo.settings,
-           "elapsed_s": demo.elapsed_s, "rig_time_s": demo.rig_time_s, "run_files": list(demo.run_files)}
+           "elapsed_s": demo.elapsed_s, "rig_time_s": demo.rig_time_s, "run_files": list(demo.run_files),
+           "provenance": provenance()}
     if "tune" in r:
         t = r["tune"]
         out["resonance"] = {"f0_hz": t.f0_hz, "q": t.q, "f0_stderr_hz": t.f0_stderr_hz, "q_stderr": t.q_stderr,
@@ -263,12 +269,14 @@ def build_summary(demo, core_curves: dict) -> dict:
     if "series" in r:
         s = r["series"]
         groups = []
+        n_comparisons = sum(1 for g in s.groups if g.get("p_welch") is not None)
         for g in s.groups:
-            p = g["p_welch"]
+            p = g.get(SIGNIFICANCE_KEY)  # corrected for the k comparisons with B = 0
             groups.append(dict(g, significant=(p is not None and p < ALPHA), probability_more_sensitive=(
                 None if g["p_student"] is None else 1.0 - g["p_student"])))
         out["sensitivity"] = {"status": s.status, "step_nm": s.step_nm, "alpha": ALPHA, "groups": groups,
-                              "changes_v": s.changes_by_group()}
+                              "significance_p": SIGNIFICANCE_KEY, "significance_test": SIGNIFICANCE_TEST,
+                              "comparisons": n_comparisons, "changes_v": s.changes_by_group()}
     return out
 
 
@@ -308,6 +316,17 @@ def write_report(out_dir: str | Path, demo, rig) -> tuple[str, str, dict]:
     return str(html_path), str(json_path), summary
 
 
+def _provenance_line(p: dict) -> str:
+    if not p:
+        return ""
+    commit = p.get("git_commit")
+    state = "not a git checkout" if commit is None else (
+        f"commit {commit[:12]}" + (" (modified working tree)" if p.get("git_dirty") else ""))
+    pkgs = ", ".join(f"{k} {v}" for k, v in p.get("packages", {}).items() if v is not None)
+    return (f"<p>Written by afm_lab {html.escape(str(p.get('software_version')))}, {html.escape(state)}; "
+            f"Python {html.escape(str(p.get('python')))}; {html.escape(pkgs)}.</p>")
+
+
 def _html(summary: dict, figs: dict) -> str:
     parts = ["<!doctype html><html><head><meta charset='utf-8'><title>afm_lab demo report</title>",
              "<style>body{font-family:sans-serif;max-width:960px;margin:auto;padding:1em}"
@@ -317,7 +336,8 @@ def _html(summary: dict, figs: dict) -> str:
              f"<p>Status: <b>{html.escape(summary['status'])}</b> {html.escape(summary.get('message', ''))}. "
              f"Mode: {'quick' if summary['settings'].get('quick') else 'full'}, seed {summary['settings'].get('seed')}; "
              f"{summary['rig_time_s']:.1f} s of rig (virtual) time in {summary['elapsed_s']:.1f} s of wall time. "
-             "Noise, drift, creep and quantization are on.</p>"]
+             "Noise, drift, creep and quantization are on.</p>",
+             _provenance_line(summary.get("provenance", {}))]
     if "resonance" in summary:
         t = summary["resonance"]
         parts.append("<h2>1. Tuning</h2>" + _table([[
@@ -365,10 +385,16 @@ def _html(summary: dict, figs: dict) -> str:
             rows.append([html.escape(g["label"]), str(g["n"]), _fmt(g["mean"] * 1e3, ".4f"),
                          _fmt(g["variance"] * 1e6, ".3g"), _fmt(g["change_percent"], ".1f"),
                          _fmt(g["p_student"], ".2g"), _fmt(g["p_welch"], ".2g"),
+                         _fmt(g.get("p_dunnett"), ".2g"), _fmt(g.get("p_holm"), ".2g"),
                          _fmt(g["probability_more_sensitive"], ".3f"), sig])
         parts.append(f"<h2>5. Step sensitivity ({s['step_nm']:.3f} nm steps, a whole number of Z codes)</h2>" + _table(
             rows, ["B/Q", "n", "mean change (mV)", "variance (mV^2)", "vs B=0 (%)", "p Student", "p Welch",
-                   "P(more sensitive)", f"significant (Welch, p < {s['alpha']:g})"]))
+                   "p Dunnett", "p Welch-Holm", "P(more sensitive)",
+                   f"significant ({s['significance_test']}, {s['comparisons']} comparisons, p < {s['alpha']:g})"]))
+        parts.append("<p>p-values are one-sided (mean change greater than at B = 0). Student and Welch are "
+                     "per-pair tests; Dunnett's many-to-one test and Holm's adjustment of the Welch p-values "
+                     "correct for testing several B/Q against the same baseline. The significance column "
+                     "uses the Holm-adjusted Welch value.</p>")
     for key, alt in (("series", "sensitivity"), ("step", "step record"), ("zloop", "Z loop")):
         if key in figs:
             parts.append(f"<img src='{figs[key]}' alt='{alt}'>")
