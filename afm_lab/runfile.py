@@ -854,26 +854,18 @@ def recover_run(part_path: str | os.PathLike, path: str | os.PathLike, note: str
     return Path(path)
 
 
-def export_text(record: Record, path: str | os.PathLike, fmt: str | None = None) -> Path:
-    """Write a record as the thesis's text format: one voltage per line, nothing else.
-
-    By default each value is written as Python's shortest round-trip form (reads back
-    bit-exactly; about 5 s for 4 M samples); ``fmt`` (e.g. ``"%.6e"``) trades exactness
-    for size. Refuses to overwrite (InputError). Written to a temporary name and renamed,
-    like run files.
-    """
+def _atomic_write(path: str | os.PathLike, write, mode: str = "wb", **open_kw) -> Path:
+    """Write a new file through a hidden temporary name in the same directory, then claim
+    the final name with ``os.link`` (which refuses an existing name); the temporary name
+    is always removed. ``write(fh)`` fills the file. Raises InputError for an existing
+    ``path`` (before and at the moment of claiming)."""
     p = Path(path)
     _refuse_existing(p)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.parent / f".{p.name}.{uuid.uuid4().hex[:8]}.part"
-    volts = np.asarray(record.volts, dtype=float).ravel()
     try:
-        with open(tmp, "w", encoding="ascii", newline="\n") as fh:
-            for start in range(0, volts.size, 1 << 18):
-                chunk = volts[start:start + (1 << 18)]
-                lines = map(repr, chunk.tolist()) if fmt is None else (fmt % v for v in chunk.tolist())
-                fh.write("\n".join(lines))
-                fh.write("\n")
+        with open(tmp, mode, **open_kw) as fh:
+            write(fh)
         try:
             os.link(tmp, p)
         except FileExistsError:
@@ -885,6 +877,109 @@ def export_text(record: Record, path: str | os.PathLike, fmt: str | None = None)
         if tmp.exists():
             os.unlink(tmp)
     return p
+
+
+def _cells(column: Any, fmt: str | None) -> list[str]:
+    if isinstance(column, np.ndarray) and column.dtype.kind in "biuf":
+        if fmt is not None and column.dtype.kind == "f":
+            return [fmt % v for v in column.tolist()]
+        return list(map(repr, column.tolist()))  # shortest form that reads back exactly
+    return [_csv_cell(v) for v in column]
+
+
+def _write_lines(fh, columns: list, fmt: str | None) -> None:
+    """Rows of comma-separated cells, written in blocks of 2^18 rows."""
+    n = len(columns[0])
+    for start in range(0, n, 1 << 18):
+        parts = [_cells(c[start:start + (1 << 18)], fmt) for c in columns]
+        rows = parts[0] if len(parts) == 1 else (",".join(row) for row in zip(*parts))
+        fh.write("\n".join(rows))
+        fh.write("\n")
+
+
+def _csv_cell(value: Any) -> str:
+    text = value.decode() if isinstance(value, bytes) else str(value)
+    if any(ch in text for ch in ',"\n\r'):
+        text = '"' + text.replace('"', '""') + '"'
+    return text
+
+
+def export_text(record: Record, path: str | os.PathLike, fmt: str | None = None) -> Path:
+    """Write a record as the thesis's text format: one voltage per line, nothing else.
+
+    By default each value is written as Python's shortest round-trip form (reads back
+    bit-exactly; about 5 s for 4 M samples); ``fmt`` (e.g. ``"%.6e"``) trades exactness
+    for size. Refuses to overwrite (InputError). Written to a temporary name and renamed,
+    like run files.
+    """
+    volts = np.asarray(record.volts, dtype=float).ravel()
+    return _atomic_write(path, lambda fh: _write_lines(fh, [volts], fmt), "w", encoding="ascii", newline="\n")
+
+
+def export_record_csv(record: Record, path: str | os.PathLike, fmt: str | None = None) -> Path:
+    """Write a record as CSV: header ``time_s,volts``, then one sample per row (time =
+    t0_s + i / sample_rate_hz; values in shortest round-trip form unless ``fmt``).
+    Refuses to overwrite (InputError); written atomically."""
+    volts = np.asarray(record.volts, dtype=float).ravel()
+    time_s = float(record.t0_s) + np.arange(volts.size) / float(record.sample_rate_hz)
+
+    def write(fh):
+        fh.write("time_s,volts\n")
+        if volts.size:
+            _write_lines(fh, [time_s, volts], fmt)
+
+    return _atomic_write(path, write, "w", encoding="ascii", newline="\n")
+
+
+def export_table_csv(columns: Mapping[str, Any], path: str | os.PathLike) -> Path:
+    """Write a table (name -> 1-D column) as CSV with a header row of the column names
+    (``afm-lab analyze groups`` reads the ``groups`` table back). Numbers in shortest
+    round-trip form; text quoted when needed. Refuses to overwrite; written atomically."""
+    cols = {str(k): np.asarray(v) for k, v in columns.items()}
+    if not cols:
+        raise InputError("table", 0, "at least one column")
+
+    def write(fh):
+        fh.write(",".join(_csv_cell(c) for c in cols) + "\n")
+        if len(next(iter(cols.values()))):
+            _write_lines(fh, list(cols.values()), None)
+
+    return _atomic_write(path, write, "w", encoding="utf-8", newline="\n")
+
+
+def export_gwy(image: RunImage, path: str | os.PathLike) -> Path:
+    """Write an image as a Gwyddion ``.gwy`` file (one GwyDataField channel, with its
+    title, real size, offsets and SI units; prefixed units such as nm are converted to
+    the base unit, as Gwyddion expects). Uses the ``gwyfile`` package. Refuses to
+    overwrite; written atomically."""
+    from gwyfile.objects import GwyContainer, GwyDataField
+
+    from afm_lab.analysis.io_images import si_base_unit
+
+    xy_unit, xy_factor = si_base_unit(image.xy_units)
+    z_unit, z_factor = si_base_unit(image.z_units)
+    data = np.ascontiguousarray(np.asarray(image.data, dtype=np.float64) * z_factor)
+    field = GwyDataField(data, xreal=float(image.x_real) * xy_factor, yreal=float(image.y_real) * xy_factor,
+                         xoff=float(image.x_offset) * xy_factor, yoff=float(image.y_offset) * xy_factor,
+                         si_unit_xy=xy_unit, si_unit_z=z_unit)
+    container = GwyContainer()
+    container["/0/data/title"] = image.title or "image"
+    container["/0/data"] = field
+    return _atomic_write(path, lambda fh: fh.write(b"GWYP" + container.serialize()))
+
+
+def export_gsf(image: RunImage, path: str | os.PathLike) -> Path:
+    """Write an image as a Gwyddion Simple Field ``.gsf`` file (own writer of the
+    published format: ``afm_lab.analysis.io_images.gsf_bytes``). The samples are stored
+    as float32, as the format defines. Refuses to overwrite; written atomically."""
+    from afm_lab.analysis.io_images import gsf_bytes, si_base_unit
+
+    xy_unit, xy_factor = si_base_unit(image.xy_units)
+    z_unit, z_factor = si_base_unit(image.z_units)
+    buf = gsf_bytes(np.asarray(image.data, dtype=np.float64) * z_factor, x_real=image.x_real * xy_factor,
+                    y_real=image.y_real * xy_factor, x_offset=image.x_offset * xy_factor,
+                    y_offset=image.y_offset * xy_factor, xy_units=xy_unit, z_units=z_unit, title=image.title)
+    return _atomic_write(path, lambda fh: fh.write(buf))
 
 
 def read_text_record(path: str | os.PathLike, sample_rate_hz: float) -> Record:

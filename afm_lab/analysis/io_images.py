@@ -1,4 +1,5 @@
-"""Read AFM images: plain-text matrices, ``.npy`` / ``.npz`` and Gwyddion ``.gwy``.
+"""Read AFM images: plain-text matrices, ``.npy`` / ``.npz``, Gwyddion ``.gwy`` and
+Gwyddion Simple Field ``.gsf``; write ``.gsf``.
 
 ``load_image(path)`` returns an ``ImageSet``: named channels (2-D float arrays, rows =
 scan lines), with a ``trace_retrace()`` pair when both scan directions are present.
@@ -11,11 +12,22 @@ char, ``i`` int32, ``q`` int64, ``d`` float64, ``s`` NUL-terminated string, ``o`
 object; upper case ``C I Q D S O`` are arrays preceded by a uint32 count. Images are
 ``GwyDataField`` objects (``xres``, ``yres``, ``xreal``, ``yreal``, ``data`` as ``D`` of
 yres*xres values, row by row) stored in the top ``GwyContainer`` under ``/N/data``, with
-their title under ``/N/data/title``.
+their title under ``/N/data/title``. The reader keeps each field's real size (``xreal``
+x ``yreal``: pixels need not be square), offsets (``xoff``/``yoff``) and units
+(``si_unit_xy`` / ``si_unit_z``: ``GwySIUnit`` objects with a ``unitstr``).
+
+GSF (Gwyddion Simple Field 1.0, Gwyddion's documented single-channel format; own reader
+and writer): the line ``Gwyddion Simple Field 1.0``, then ``Name = Value`` lines (``XRes``
+and ``YRes`` required; ``XReal``/``YReal`` default 1, ``XOffset``/``YOffset`` default 0,
+``Title``, ``XYUnits``, ``ZUnits``; UTF-8; LF line ends), then 1 to 4 NUL bytes so that
+the data starts at a multiple of 4 bytes, then XRes*YRes little-endian float32 values,
+row by row from the top. Units are written as base SI units without a prefix (m, not
+nm), as Gwyddion recommends; ``si_base_unit`` converts.
 """
 
 from __future__ import annotations
 
+import math
 import re
 import struct
 import warnings
@@ -136,14 +148,34 @@ def _datafield_array(df: GwyObject) -> np.ndarray:
     return data.reshape(yres, xres).astype(float)
 
 
+@dataclass(frozen=True)
+class ChannelGeometry:
+    """Physical size of one channel: ``x_real`` x ``y_real`` (width, height) and the
+    origin in ``xy_unit``; the values' unit ``z_unit`` ("" when the file has none)."""
+
+    x_real: float
+    y_real: float
+    x_offset: float = 0.0
+    y_offset: float = 0.0
+    xy_unit: str = ""
+    z_unit: str = ""
+
+
 @dataclass
 class ImageSet:
-    """Channels read from one file (name -> 2-D array) plus the pixel size when known."""
+    """Channels read from one file (name -> 2-D array) plus the pixel size when known.
+
+    ``pixel_size`` / ``pixel_size_y``: the first channel's pixel width / height (they
+    differ for non-square pixels); ``geometry``: every channel's real size and units
+    (formats that carry them: .gwy, .gsf)."""
 
     path: Path
     channels: dict[str, np.ndarray]
     pixel_size: float | None = None
     pixel_unit: str = ""
+    pixel_size_y: float | None = None
+    z_unit: str = ""
+    geometry: dict[str, ChannelGeometry] = field(default_factory=dict)
 
     def first(self) -> np.ndarray:
         return next(iter(self.channels.values()))
@@ -166,29 +198,130 @@ class ImageSet:
         return None
 
 
+def _unitstr(si) -> str:
+    return str(si.get("unitstr", "")) if isinstance(si, GwyObject) else ""
+
+
+def _real(df: GwyObject, key: str, default: float) -> float:
+    v = df.get(key)
+    if v is None:
+        return default
+    v = float(v)
+    if not math.isfinite(v) or (key in ("xreal", "yreal") and v <= 0):
+        raise GwyFormatError(f"GwyDataField {key} = {v!r}", 0)
+    return v
+
+
 def _read_gwy(p: Path) -> ImageSet:
     top = parse_gwy(p.read_bytes())
     channels: dict[str, np.ndarray] = {}
-    pixel = None
-    unit = ""
+    geometry: dict[str, ChannelGeometry] = {}
     keys = sorted((k for k in top.components if re.fullmatch(r"/\d+/data", k)), key=lambda k: int(k.split("/")[1]))
     for key in keys:
         df = top[key]
         if not isinstance(df, GwyObject) or df.type_name != "GwyDataField":
             continue
-        title = top.get(key + "/title", f"channel {key.split('/')[1]}")
-        channels[str(title)] = _datafield_array(df)
-        if pixel is None and df.get("xreal") is not None:
-            pixel = float(df["xreal"]) / int(df["xres"])
-            si = df.get("si_unit_xy")
-            unit = si.get("unitstr", "") if isinstance(si, GwyObject) else ""
+        title = str(top.get(key + "/title", f"channel {key.split('/')[1]}"))
+        arr = _datafield_array(df)
+        channels[title] = arr
+        # Gwyddion's defaults for a field without them: 1 x 1 in no unit.
+        geometry[title] = ChannelGeometry(_real(df, "xreal", 1.0), _real(df, "yreal", 1.0), _real(df, "xoff", 0.0),
+                                          _real(df, "yoff", 0.0), _unitstr(df.get("si_unit_xy")),
+                                          _unitstr(df.get("si_unit_z")))
     if not channels:
         raise InputError("gwy file", str(p), "at least one GwyDataField channel (/N/data)")
-    return ImageSet(p, channels, pixel, unit)
+    return _with_geometry(ImageSet(p, channels), geometry)
+
+
+def _with_geometry(img: ImageSet, geometry: dict[str, ChannelGeometry]) -> ImageSet:
+    img.geometry = geometry
+    first = next(iter(img.channels))
+    g = geometry[first]
+    ny, nx = img.channels[first].shape
+    img.pixel_size, img.pixel_size_y = g.x_real / nx, g.y_real / ny
+    img.pixel_unit, img.z_unit = g.xy_unit, g.z_unit
+    return img
+
+
+GSF_MAGIC = b"Gwyddion Simple Field 1.0\n"
+#: SI prefixes ``si_base_unit`` strips (u and the micro sign both mean 1e-6).
+SI_PREFIXES = {"f": 1e-15, "p": 1e-12, "n": 1e-9, "u": 1e-6, "\u00b5": 1e-6, "\u03bc": 1e-6, "m": 1e-3,
+               "k": 1e3, "M": 1e6, "G": 1e9}
+#: Base units a prefix may be stripped from (anything else is passed through unchanged).
+SI_BASE_UNITS = ("m", "V", "A", "N", "Hz", "s", "W", "F", "rad")
+
+
+def si_base_unit(unit: str) -> tuple[str, float]:
+    """(base unit, factor): "nm" -> ("m", 1e-9), "mV" -> ("V", 1e-3), "m" -> ("m", 1.0);
+    unknown units are returned unchanged with factor 1 (values in ``unit`` times the
+    factor are in the base unit)."""
+    u = str(unit or "").strip()
+    if u in SI_BASE_UNITS or len(u) < 2:
+        return u, 1.0
+    if u[0] in SI_PREFIXES and u[1:] in SI_BASE_UNITS:
+        return u[1:], SI_PREFIXES[u[0]]
+    return u, 1.0
+
+
+def gsf_bytes(data, x_real: float | None = None, y_real: float | None = None, x_offset: float = 0.0,
+              y_offset: float = 0.0, xy_units: str = "", z_units: str = "", title: str = "") -> bytes:
+    """The bytes of a GSF file holding ``data`` (2-D, rows from the top) as float32.
+    ``x_real``/``y_real``: width/height in ``xy_units`` (default: one per pixel). Raises
+    InputError for non-2-D or non-finite data, or a size that is not > 0."""
+    arr = np.asarray(data, dtype=float)
+    if arr.ndim != 2 or min(arr.shape) < 1 or not np.all(np.isfinite(arr)):
+        raise InputError("gsf data", getattr(arr, "shape", None), "a finite 2-D array")
+    ny, nx = arr.shape
+    x_real = float(nx if x_real is None else x_real)
+    y_real = float(ny if y_real is None else y_real)
+    for name, v in (("x_real", x_real), ("y_real", y_real)):
+        if not (v > 0 and math.isfinite(v)):
+            raise InputError(name, v, "> 0")
+    fields = [("XRes", str(nx)), ("YRes", str(ny)), ("XReal", repr(x_real)), ("YReal", repr(y_real)),
+              ("XOffset", repr(float(x_offset))), ("YOffset", repr(float(y_offset)))]
+    for name, text in (("Title", title), ("XYUnits", xy_units), ("ZUnits", z_units)):
+        text = " ".join(str(text or "").split())  # one line, no NUL
+        if text:
+            fields.append((name, text.replace("\0", "")))
+    header = GSF_MAGIC + "".join(f"{k} = {v}\n" for k, v in fields).encode("utf-8")
+    header += b"\0" * (4 - len(header) % 4)  # 1..4 NULs: the data starts at a multiple of 4
+    return header + arr.astype("<f4").tobytes()
+
+
+def parse_gsf(buf: bytes, where: str = "gsf file") -> tuple[np.ndarray, ChannelGeometry, str]:
+    """(data as float64, geometry, title) of the bytes of a GSF file; InputError when malformed."""
+    if not buf.startswith(GSF_MAGIC):
+        raise InputError(where, buf[:len(GSF_MAGIC)], "a file starting with 'Gwyddion Simple Field 1.0'")
+    end = buf.find(b"\0", len(GSF_MAGIC))
+    if end < 0:
+        raise InputError(where, "no NUL", "a header ended by NUL padding")
+    head: dict[str, str] = {}
+    for line in buf[len(GSF_MAGIC):end].decode("utf-8", errors="replace").split("\n"):
+        if "=" in line:
+            k, v = line.split("=", 1)
+            head[k.strip()] = v.strip()
+    start = (end // 4 + 1) * 4
+    try:
+        nx, ny = int(head["XRes"]), int(head["YRes"])
+        geom = ChannelGeometry(float(head.get("XReal", 1.0)), float(head.get("YReal", 1.0)),
+                               float(head.get("XOffset", 0.0)), float(head.get("YOffset", 0.0)),
+                               head.get("XYUnits", ""), head.get("ZUnits", ""))
+    except (KeyError, ValueError) as exc:
+        raise InputError(where, str(exc), "XRes, YRes (integers) and numeric XReal/YReal/offsets") from None
+    if nx < 1 or ny < 1 or len(buf) - start != 4 * nx * ny or buf[end:start].strip(b"\0"):
+        raise InputError(where, f"{len(buf) - start} data bytes", f"{4 * nx * ny} bytes of {nx}x{ny} float32 after the padding")
+    data = np.frombuffer(buf, dtype="<f4", count=nx * ny, offset=start).reshape(ny, nx).astype(np.float64)
+    return data, geom, head.get("Title", "")
+
+
+def _read_gsf(p: Path) -> ImageSet:
+    data, geom, title = parse_gsf(p.read_bytes(), str(p))
+    name = title or "image"
+    return _with_geometry(ImageSet(p, {name: _check2d(data, p)}), {name: geom})
 
 
 def load_image(path: str | Path) -> ImageSet:
-    """Read an image file by extension: ``.gwy``; ``.npy`` (2-D, or 3-D with two layers =
+    """Read an image file by extension: ``.gwy``; ``.gsf``; ``.npy`` (2-D, or 3-D with two layers =
     trace, retrace); ``.npz`` (each 2-D array a channel); ``.png``/``.jpg``/... pictures
     (converted to grey like MATLAB's ``rgb2gray``); anything else as a whitespace/
     comma separated text matrix (``#`` comments allowed, e.g. Gwyddion ASCII export).
@@ -200,6 +333,8 @@ def load_image(path: str | Path) -> ImageSet:
     try:
         if ext == ".gwy":
             return _read_gwy(p)
+        if ext == ".gsf":
+            return _read_gsf(p)
         if ext == ".npy":
             arr = np.load(p, allow_pickle=False)
             if arr.ndim == 3 and arr.shape[0] == 2:

@@ -17,6 +17,9 @@ from afm_lab.errors import InputError
 #: Record-meta / settings keys read from run files (what writers should store).
 FREQ_META_KEYS = ("freq_hz", "drive_freq_hz")
 STEP_META_KEYS = ("z_step_nm", "step_nm")
+#: ``runs export --format`` choices and what each can hold.
+EXPORT_FORMATS = ("text", "csv", "gwy", "gsf")
+EXPORT_KINDS = {"text": ("records",), "csv": ("records", "tables"), "gwy": ("images",), "gsf": ("images",)}
 GROUP_KEYS = ("label", "n", "mean", "variance", "p_student", "p_welch", "change_percent", "p_dunnett", "p_holm")
 
 
@@ -67,10 +70,15 @@ def register(sub) -> None:
     s.add_argument("--settings", action="store_true", help="include the full settings snapshot")
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.set_defaults(func=cmd_runs_show)
-    e = runs_sub.add_parser("export", help="export a record as text, one value per line (thesis format)")
+    e = runs_sub.add_parser("export", help="export a record (text, CSV), a table (CSV) or an image (Gwyddion .gwy/.gsf)")
     e.add_argument("file")
-    e.add_argument("out", help="output text file (must not exist)")
-    e.add_argument("--record", help="record name (default: the first)")
+    e.add_argument("out", help="output file (must not exist)")
+    e.add_argument("--format", choices=EXPORT_FORMATS,
+                   help="text: one value per line (thesis format); csv: time_s,volts rows or a table; gwy/gsf: "
+                        "an image for Gwyddion (default: from OUT's extension, else text)")
+    e.add_argument("--dataset", help="record, table or image name, or records/NAME, tables/NAME, images/NAME "
+                                     "(default: the first record; the first image for gwy/gsf)")
+    e.add_argument("--record", help="record name (same as --dataset records/NAME)")
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=cmd_runs_export)
     rc = runs_sub.add_parser("recover", help="salvage the .part file a crash left into a new run file")
@@ -241,19 +249,73 @@ def cmd_runs_show(args) -> int:
     return 0
 
 
+def _export_format(args, out_path: Path) -> str:
+    if args.format:
+        return args.format
+    ext = out_path.suffix.lower().lstrip(".")
+    return ext if ext in ("csv", "gwy", "gsf") else "text"
+
+
+def _pick_dataset(run, fmt: str, name: str | None) -> tuple[str, str]:
+    """(kind, name) of the dataset to export: kind is records, tables or images."""
+    kinds = EXPORT_KINDS[fmt]
+    held = {"records": run.records, "tables": run.tables, "images": run.images}
+    if name is None:
+        for kind in kinds:
+            if held[kind]:
+                return kind, next(iter(held[kind]))
+        raise InputError("--dataset", None, f"a run with a dataset that {fmt} can hold ({' or '.join(kinds)})",
+                         str(run.path))
+    prefix, sep, rest = name.partition("/")
+    kind, bare = (prefix, rest) if sep and prefix in held else ("", name)
+    found = [k for k in ((kind,) if kind else held) if bare in held[k]]
+    everything = [f"{k}/{n}" for k in held for n in held[k]]
+    if not found:
+        raise InputError("--dataset", name, f"one of {everything}")
+    if len(found) > 1:
+        raise InputError("--dataset", name, f"one of {[f'{k}/{bare}' for k in found]} (the name is ambiguous)")
+    if found[0] not in kinds:
+        raise InputError("--format", fmt, f"a format for {found[0]} ({', '.join(f for f, ks in EXPORT_KINDS.items() if found[0] in ks)})",
+                         f"{found[0]}/{bare} cannot be written as {fmt}")
+    return found[0], bare
+
+
 def cmd_runs_export(args) -> int:
-    from afm_lab.runfile import export_text, open_run
+    from afm_lab import runfile
 
     out_path = Path(args.out)
     if out_path.exists():
         raise InputError("out", str(out_path), "a file name that does not exist yet", "refusing to overwrite")
-    run = open_run(args.file)
-    rec = run.record(args.record)
-    written = export_text(rec, out_path)
-    if args.json:
-        emit_json({"file": str(written), "n_samples": rec.n_samples, "sample_rate_hz": rec.sample_rate_hz})
+    fmt = _export_format(args, out_path)
+    if args.record is not None and args.dataset is not None:
+        raise InputError("--record", args.record, "either --record or --dataset, not both")
+    name = f"records/{args.record}" if args.record is not None else args.dataset
+    run = runfile.open_run(args.file)
+    kind, name = _pick_dataset(run, fmt, name)
+    out: dict = {"format": fmt, "dataset": f"{kind}/{name}"}
+    if kind == "records":
+        rec = run.records[name]
+        write = runfile.export_text if fmt == "text" else runfile.export_record_csv
+        written = write(rec, out_path)
+        out |= {"n_samples": rec.n_samples, "sample_rate_hz": rec.sample_rate_hz}
+        line = f"wrote {rec.n_samples} samples of {kind}/{name} to {written} as {fmt} (sample rate {rec.sample_rate_hz:g} Hz)"
+    elif kind == "tables":
+        cols = run.tables[name]
+        written = runfile.export_table_csv(cols, out_path)
+        n_rows = int(len(next(iter(cols.values())))) if cols else 0
+        out |= {"n_rows": n_rows, "columns": list(cols)}
+        line = f"wrote {n_rows} rows of {kind}/{name} ({', '.join(cols)}) to {written}"
     else:
-        print(f"wrote {rec.n_samples} values to {written} (sample rate {rec.sample_rate_hz:g} Hz)")
+        im = run.images[name]
+        written = (runfile.export_gwy if fmt == "gwy" else runfile.export_gsf)(im, out_path)
+        out |= {"shape": list(im.data.shape), "x_real": im.x_real, "y_real": im.y_real, "xy_units": im.xy_units,
+                "z_units": im.z_units}
+        line = (f"wrote {kind}/{name} ({im.data.shape[1]} x {im.data.shape[0]} px, {im.x_real:g} x {im.y_real:g} "
+                f"{im.xy_units}) to {written} as {fmt}")
+    if args.json:
+        emit_json({"file": str(written)} | out)
+    else:
+        print(line)
     return 0
 
 
