@@ -119,6 +119,8 @@ def acquire_record(digitizer: Digitizer, sample_rate_hz: float = SCOPE_5122.defa
     meta = {
         "requested_sample_rate_hz": float(sample_rate_hz),
         "requested_samples": record_samples,
+        # the vertical offset places the digitizer's code grid (run files store codes)
+        "offset_v": float(offset_v),
         "trigger": trigger,
         "digitizer": str(getattr(digitizer, "resource", "")),
         "chunk_samples": int(chunk_samples),

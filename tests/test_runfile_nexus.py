@@ -209,3 +209,20 @@ def test_format1_file_recovers_into_format2(tmp_path):
     assert data.format == "afm_lab.run/2"
     assert np.array_equal(data.record().volts, _fixture_volts())
     assert data.record_storage["photodiode"] == "uint16 codes (14-bit)"  # it was on the 14-bit grid
+
+
+@pytest.mark.parametrize("offset_v", [0.0, 0.1])
+def test_sim_digitizer_records_land_as_codes(tmp_path, offset_v):
+    """End to end: the simulated PXI-5122 quantizes to 14 bits; the acquisition's meta
+    carries the vertical offset, so the run file stores codes and reads back exactly."""
+    from afm_lab.acquisition import acquire_to_run
+    from afm_lab.instruments.rig import build_sim_rig
+
+    rig = build_sim_rig(seed=1, plant={"quantize": True})
+    with RunWriter(tmp_path / "sim.h5") as run:
+        rec = acquire_to_run(run, "photodiode", rig.digitizer, sample_rate_hz=25e6, record_samples=20_000,
+                             vertical_range_vpp=1.0, offset_v=offset_v, clock=rig.clock)
+    back = open_run(tmp_path / "sim.h5")
+    # (an undriven cantilever gives a flat record, which also sits on the coarser 8-bit grid)
+    assert back.record_storage["photodiode"] in ("uint16 codes (14-bit)", "uint16 codes (8-bit)")
+    assert np.array_equal(back.record().volts, rec.volts)
