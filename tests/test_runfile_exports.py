@@ -218,3 +218,15 @@ def test_export_from_a_format1_file(capsys, tmp_path):
     code, out, err = _cli(capsys, "runs", "export", str(src), str(tmp_path / "o.csv"), "--json")
     assert code == 0, err
     assert json.loads(out)["n_samples"] == 512
+
+
+def test_runs_show_lists_images_storage_and_provenance(capsys, run_path):
+    path, _ = run_path
+    code, out, err = _cli(capsys, "runs", "show", str(path))
+    assert code == 0, err
+    assert "stored as uint16 codes (14-bit)" in out and "image height: 9 x 6 px" in out
+    assert "written by afm_lab" in out and "afm_lab.run/2" in out
+    code, out, err = _cli(capsys, "runs", "show", str(path), "--json")
+    d = json.loads(out)
+    assert d["record_storage"] == {"photodiode": "uint16 codes (14-bit)"} and d["provenance"]["packages"]["h5py"]
+    assert [i["name"] for i in d["images"]] == ["height", "photodiode"]

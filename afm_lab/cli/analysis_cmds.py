@@ -235,15 +235,25 @@ def cmd_runs_show(args) -> int:
     else:
         print(f"{out['path']}  run {out['run_id']}  afm_lab {out['software_version']}  "
               f"{'complete' if out['complete'] else 'INCOMPLETE'}")
-        print(f"created {out['created_utc']}  finished {out['finished_utc'] or '-'}")
+        print(f"created {out['created_utc']}  finished {out['finished_utc'] or '-'}  ({out['format']})")
+        prov = out["provenance"]
+        if prov:
+            commit = prov.get("git_commit")
+            state = "no git checkout" if commit is None else commit[:12] + (" (modified)" if prov.get("git_dirty") else "")
+            print(f"written by afm_lab {prov.get('software_version')} [{state}], Python {prov.get('python')}, "
+                  + ", ".join(f"{k} {v}" for k, v in prov.get("packages", {}).items() if v))
         if out["note"]:
             print(f"note: {out['note']}")
         print(f"settings: {', '.join(out['settings_sections']) or '-'}")
         for r in out["records"]:
             print(f"record {r['name']}: {r['n_samples']} samples at {r['sample_rate_hz']:g} Hz "
-                  f"({r['duration_s'] * 1e3:.3f} ms), range {r['vertical_range_vpp']:g} Vpp")
+                  f"({r['duration_s'] * 1e3:.3f} ms), range {r['vertical_range_vpp']:g} Vpp, "
+                  f"stored as {out['record_storage'].get(r['name'], '?')}")
         for t in out["tables"]:
             print(f"table {t['name']}: {t['n_rows']} rows, columns {', '.join(t['columns'])}")
+        for im in out["images"]:
+            print(f"image {im['name']}: {im['shape'][1]} x {im['shape'][0]} px, {im['x_real']:g} x {im['y_real']:g} "
+                  f"{im['xy_units']}, values in {im['z_units'] or '-'}")
         if out["results"]:
             print(f"results: {', '.join(out['results'])}")
     return 0
