@@ -465,7 +465,7 @@ class RunWriter:
             t = g.create_dataset("time", data=(np.arange(volts.size) / fs).astype(np.float32), **kw)
             t.attrs["add_offset"] = float(record.t0_s)
             t.attrs["units"] = "s"
-            t.attrs["long_name"] = "time since t0_s (s)"
+            t.attrs["long_name"] = "time (s)"
             g.attrs["sample_rate_hz"] = fs
             g.attrs["dt_s"] = 1.0 / fs
             g.attrs["t0_s"] = float(record.t0_s)
