@@ -241,7 +241,8 @@ def _settings_attr_value(value: Any) -> Any:
         items = list(value)
         if all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
                for v in items):
-            return np.asarray(items, dtype=float if any(isinstance(v, (float, np.floating)) for v in items) else np.int64)
+            is_float = any(isinstance(v, (float, np.floating)) for v in items)
+            return np.asarray(items, dtype=float if is_float else np.int64)
         if all(isinstance(v, str) for v in items):
             return np.asarray(items, dtype=h5py.string_dtype())
     return None

@@ -142,8 +142,8 @@ def test_export_record_text_and_csv(capsys, run_path, tmp_path):
     d = json.loads(out)
     assert d["format"] == "text" and d["dataset"] == "records/photodiode" and d["n_samples"] == 300
     assert np.array_equal(np.loadtxt(tmp_path / "r.txt"), volts)
-    code, out, err = _cli(capsys, "runs", "export", str(path), str(tmp_path / "r.csv"), "--dataset", "records/photodiode",
-                          "--json")
+    code, out, err = _cli(capsys, "runs", "export", str(path), str(tmp_path / "r.csv"),
+                          "--dataset", "records/photodiode", "--json")
     assert code == 0, err
     assert json.loads(out)["format"] == "csv"
     with open(tmp_path / "r.csv", newline="") as fh:

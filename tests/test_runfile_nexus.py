@@ -174,7 +174,8 @@ def test_tables_and_images_carry_nexus_attributes(tmp_path):
         assert _h5_str(f.attrs["default"]) == "images"  # no record: the image is shown first
     data = open_run(tmp_path / "r.h5")
     im = data.images["height"]
-    assert np.array_equal(im.data, img) and (im.x_real, im.y_real, im.z_units, im.title) == (4e-6, 1.5e-6, "m", "Height")
+    assert np.array_equal(im.data, img)
+    assert (im.x_real, im.y_real, im.z_units, im.title) == (4e-6, 1.5e-6, "m", "Height")
     assert data.summary()["images"][0]["shape"] == [3, 4]
 
 

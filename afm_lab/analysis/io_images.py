@@ -309,7 +309,8 @@ def parse_gsf(buf: bytes, where: str = "gsf file") -> tuple[np.ndarray, ChannelG
     except (KeyError, ValueError) as exc:
         raise InputError(where, str(exc), "XRes, YRes (integers) and numeric XReal/YReal/offsets") from None
     if nx < 1 or ny < 1 or len(buf) - start != 4 * nx * ny or buf[end:start].strip(b"\0"):
-        raise InputError(where, f"{len(buf) - start} data bytes", f"{4 * nx * ny} bytes of {nx}x{ny} float32 after the padding")
+        raise InputError(where, f"{len(buf) - start} data bytes",
+                         f"{4 * nx * ny} bytes of {nx}x{ny} float32 after the padding")
     data = np.frombuffer(buf, dtype="<f4", count=nx * ny, offset=start).reshape(ny, nx).astype(np.float64)
     return data, geom, head.get("Title", "")
 

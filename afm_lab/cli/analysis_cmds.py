@@ -239,7 +239,8 @@ def cmd_runs_show(args) -> int:
         prov = out["provenance"]
         if prov:
             commit = prov.get("git_commit")
-            state = "no git checkout" if commit is None else commit[:12] + (" (modified)" if prov.get("git_dirty") else "")
+            modified = " (modified)" if prov.get("git_dirty") else ""
+            state = "no git checkout" if commit is None else commit[:12] + modified
             print(f"written by afm_lab {prov.get('software_version')} [{state}], Python {prov.get('python')}, "
                   + ", ".join(f"{k} {v}" for k, v in prov.get("packages", {}).items() if v))
         if out["note"]:
@@ -285,7 +286,8 @@ def _pick_dataset(run, fmt: str, name: str | None) -> tuple[str, str]:
     if len(found) > 1:
         raise InputError("--dataset", name, f"one of {[f'{k}/{bare}' for k in found]} (the name is ambiguous)")
     if found[0] not in kinds:
-        raise InputError("--format", fmt, f"a format for {found[0]} ({', '.join(f for f, ks in EXPORT_KINDS.items() if found[0] in ks)})",
+        fits = ", ".join(f for f, ks in EXPORT_KINDS.items() if found[0] in ks)
+        raise InputError("--format", fmt, f"a format for {found[0]} ({fits})",
                          f"{found[0]}/{bare} cannot be written as {fmt}")
     return found[0], bare
 
@@ -308,7 +310,8 @@ def cmd_runs_export(args) -> int:
         write = runfile.export_text if fmt == "text" else runfile.export_record_csv
         written = write(rec, out_path)
         out |= {"n_samples": rec.n_samples, "sample_rate_hz": rec.sample_rate_hz}
-        line = f"wrote {rec.n_samples} samples of {kind}/{name} to {written} as {fmt} (sample rate {rec.sample_rate_hz:g} Hz)"
+        line = (f"wrote {rec.n_samples} samples of {kind}/{name} to {written} as {fmt} "
+                f"(sample rate {rec.sample_rate_hz:g} Hz)")
     elif kind == "tables":
         cols = run.tables[name]
         written = runfile.export_table_csv(cols, out_path)

@@ -347,8 +347,8 @@ class Series(Procedure):
                 "p_student": np.array([math.nan if g["p_student"] is None else g["p_student"] for g in result.groups]),
                 "p_welch": np.array([math.nan if g["p_welch"] is None else g["p_welch"] for g in result.groups]),
                 "change_percent": np.array([g["change_percent"] for g in result.groups]),
-                "p_dunnett": np.array([math.nan if g.get("p_dunnett") is None else g["p_dunnett"] for g in result.groups]),
-                "p_holm": np.array([math.nan if g.get("p_holm") is None else g["p_holm"] for g in result.groups]),
+                **{k: np.array([math.nan if g.get(k) is None else g[k] for g in result.groups])
+                   for k in ("p_dunnett", "p_holm")},
             }, units={"mean": "V", "variance": "V^2", "change_percent": "%"})
         writer.add_result("series", result.summary())
         if self.zloop is not None:
