@@ -39,10 +39,11 @@ without knowing afm_lab)::
     /images/<name>/x, /y     pixel-centre coordinates; units=xy_units
     /results                 NX_class=NXcollection; attrs: one JSON string per result
 
-Large datasets (>= ``COMPRESS_MIN_SAMPLES`` values: code records, time axes, table
-columns, images) are chunked and stored with the byte-shuffle + deflate filters
-(lossless, in every HDF5 build and MATLAB); smaller ones, and float64 record samples
-(noise does not compress), are contiguous. ``benchmarks/bench_runfile.py`` measures size
+Large datasets (>= ``COMPRESS_MIN_SAMPLES`` values: time axes, table columns, images)
+are chunked and stored with the byte-shuffle + deflate filters (lossless, in every HDF5
+build and MATLAB); smaller ones and record samples are contiguous: a noisy signal's
+samples barely compress (float64 to ~80 %, 16-bit codes to ~58 %) and deflating a 4 M
+record's codes costs ~0.5 s on a path that procedures and the GUI wait on. ``benchmarks/bench_runfile.py`` measures size
 and time on a 4 M record.
 
 Integer codes. A record is stored as codes only when every sample lies exactly on a
@@ -451,12 +452,12 @@ class RunWriter:
             kw = _storage_kw(volts.size)
             if grid is not None:
                 codes, lsb, lo, bits = grid
-                ds = g.create_dataset("volts", data=codes, **kw)
+                ds = g.create_dataset("volts", data=codes)  # contiguous: see the module docstring
                 ds.attrs["scale_factor"] = lsb
                 ds.attrs["add_offset"] = lo
                 ds.attrs["resolution_bits"] = bits
                 stored_as = f"uint16 codes ({bits}-bit)"
-            else:  # float samples of a noisy signal barely compress (bench_runfile): contiguous
+            else:
                 ds = g.create_dataset("volts", data=volts)
                 stored_as = str(volts.dtype)
             ds.attrs["units"] = "V"

@@ -77,7 +77,8 @@ def test_integer_codes_round_trip_exactly(tmp_path, bits, range_vpp, offset_v):
     with h5py.File(tmp_path / "r.h5", "r") as f:
         ds = f["records/r/volts"]
         assert ds.dtype == np.uint16 and ds.attrs["resolution_bits"] == bits
-        assert ds.compression == "gzip" and ds.shuffle  # large enough to compress
+        assert ds.compression is None  # samples stay contiguous (fast writes; see runfile)
+        assert f["records/r/time"].compression == "gzip"  # the regular time axis compresses
         assert ds.attrs["scale_factor"] == range_vpp / 2**bits
     back = open_run(tmp_path / "r.h5")
     got = back.record("r").volts
