@@ -19,15 +19,14 @@ File layout (every key optional)::
     drift_nm_per_s = 0.1
     demo = false                 # true: start from demo_config() (imperfections on)
 
-Reading uses ``tomllib``; writing uses ``dumps_toml`` (a small writer for nested tables of
-strings, numbers, booleans and lists of those). Other sections of the same file (other
-areas' settings) are kept when saving with ``save_rig_settings``.
+Reading uses ``tomllib``; writing uses ``tomlkit``: ``save_rig_settings`` edits the
+``[rig]`` table of an operator's file in place, keeping its comments, its formatting and
+its other tables (other areas' settings); ``dumps_toml`` writes a fresh document.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -156,52 +155,63 @@ def load_rig_settings(path: str | os.PathLike) -> RigSettings:
     return rig_settings_from_dict(data)
 
 
-def _toml_key(key: str) -> str:
-    return key if key.replace("_", "").replace("-", "").isalnum() else _toml_str(key)
+def _without_none(d: dict) -> dict:
+    return {k: (_without_none(v) if isinstance(v, dict) else v) for k, v in d.items() if v is not None}
 
 
-def _toml_str(s: str) -> str:
-    out = s.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n").replace("\t", "\\t")
-    return f'"{out}"'
-
-
-def _toml_value(v: Any, where: str) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return _toml_str(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x, where) for x in v) + "]"
-    raise InputError(where, v, "a TOML string, number, boolean or list")
+def _check_toml_values(d: dict, prefix: str) -> None:
+    for k, v in d.items():
+        where = f"{prefix}.{k}" if prefix else str(k)
+        if isinstance(v, dict):
+            _check_toml_values(v, where)
+        elif isinstance(v, (list, tuple)):
+            _check_toml_values({f"{k}[{i}]": x for i, x in enumerate(v)}, prefix)
+        elif not isinstance(v, (bool, int, float, str)):
+            raise InputError(where, v, "a TOML string, number, boolean or list")
 
 
 def dumps_toml(data: dict) -> str:
     """TOML text for nested dicts of strings, numbers, booleans and lists (``None``
-    values are left out: TOML has no null)."""
-    lines: list[str] = []
+    values are left out: TOML has no null). Keys that are not bare ASCII are quoted.
+    Raises InputError naming the first value TOML cannot hold."""
+    import tomlkit  # lazy: only writers of rig files need it
 
-    def table(d: dict, prefix: str) -> None:
-        scalars = [(k, v) for k, v in d.items() if not isinstance(v, dict) and v is not None]
-        subs = [(k, v) for k, v in d.items() if isinstance(v, dict)]
-        if prefix and (scalars or not subs):
-            lines.append(f"[{prefix}]")
-        for k, v in scalars:
-            lines.append(f"{_toml_key(str(k))} = {_toml_value(v, f'{prefix}.{k}' if prefix else str(k))}")
-        if prefix and (scalars or not subs):
-            lines.append("")
-        for k, v in subs:
-            table(v, f"{prefix}.{_toml_key(str(k))}" if prefix else _toml_key(str(k)))
+    clean = _without_none(data)
+    _check_toml_values(clean, "")
+    return tomlkit.dumps(clean)
 
-    table(data, "")
-    return "\n".join(lines).rstrip() + "\n"
+
+def _is_table(item: Any) -> bool:
+    return isinstance(item, dict)  # tomlkit's Table and InlineTable are dicts too
+
+
+def _plain(item: Any) -> Any:
+    """The Python value of a tomlkit item (booleans come back as plain ``bool``)."""
+    return item.unwrap() if hasattr(item, "unwrap") else item
+
+
+def _update_table(table: Any, new: dict) -> None:
+    """Make ``table`` (a tomlkit table) hold exactly ``new``, editing in place so the
+    comments, order and formatting of unchanged keys (and of sub-tables) stay."""
+    import tomlkit
+
+    for key in [k for k in table if k not in new or new[k] is None]:
+        del table[key]
+    for key, value in new.items():
+        if value is None:
+            continue
+        if isinstance(value, dict):
+            if key in table and _is_table(table[key]):
+                _update_table(table[key], value)
+            else:
+                if key in table:
+                    del table[key]
+                sub = tomlkit.table()
+                _update_table(sub, value)
+                sub.add(tomlkit.nl())
+                table[key] = sub
+        elif key not in table or _plain(table[key]) != value or type(_plain(table[key])) is not type(value):
+            table[key] = value  # tomlkit keeps the replaced key's trailing comment
 
 
 def rig_settings_to_dict(settings: RigSettings) -> dict:
@@ -214,15 +224,33 @@ def rig_settings_to_dict(settings: RigSettings) -> dict:
 
 
 def save_rig_settings(settings: RigSettings, path: str | os.PathLike) -> None:
-    """Write the ``[rig]`` table (keeping the file's other tables), atomically."""
+    """Write the ``[rig]`` table into ``path``, atomically, editing the file in place:
+    every comment, the order and formatting of what did not change, and the file's other
+    tables (datetimes, arrays of tables, ...) are kept. Raises InputError on a file that
+    is not valid TOML."""
+    import tomlkit
+    from tomlkit.exceptions import ParseError
+
     p = Path(path)
-    data: dict = {}
+    new = rig_settings_to_dict(settings)
+    _check_toml_values(new, "")
     if p.exists():
+        text = p.read_text(encoding="utf-8")
         try:
-            data = tomllib.loads(p.read_text(encoding="utf-8"))
-        except tomllib.TOMLDecodeError as exc:
+            tomllib.loads(text)  # the reader's verdict: tomlkit is more lenient in places
+            doc = tomlkit.parse(text)
+        except (tomllib.TOMLDecodeError, ParseError) as exc:
             raise InputError("config", str(p), "valid TOML", str(exc)) from None
-    data.update(rig_settings_to_dict(settings))
+    else:
+        doc = tomlkit.document()
+    if "rig" in doc and _is_table(doc["rig"]):
+        _update_table(doc["rig"], new["rig"])
+    else:
+        if "rig" in doc:
+            del doc["rig"]
+        rig = tomlkit.table()
+        _update_table(rig, new["rig"])
+        doc["rig"] = rig
     tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(dumps_toml(data), encoding="utf-8")
+    tmp.write_text(tomlkit.dumps(doc), encoding="utf-8")
     os.replace(tmp, p)

@@ -22,6 +22,26 @@ from afm_lab.errors import (  # noqa: F401  (re-exported: the one hierarchy)
 )
 
 TriggerMode = Literal["immediate", "software"]
+
+
+class Closing:
+    """Mixin: ``with Backend(...) as inst:`` closes the instrument on exit (also when the
+    block raises; the block's exception is the one that propagates)."""
+
+    def close(self) -> None:  # pragma: no cover - every backend defines its own
+        raise NotImplementedError
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+            return
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - the block's error is the one to report
+            pass
 AcquisitionStatus = Literal["idle", "in_progress", "complete"]
 
 
@@ -199,6 +219,20 @@ class Rig:
     positioner: CoarsePositioner | None = None
     error_channel: str = ERROR_SIGNAL_CHANNEL
     z_channel: str = Z_COMMAND_CHANNEL
+
+    def __enter__(self) -> "Rig":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        """``with build_rig(...) as rig:`` closes every instrument on exit; when the block
+        raised, its exception propagates, not one from closing."""
+        if exc_type is None:
+            self.close()
+            return
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - the block's error is the one to report
+            pass
 
     def close(self) -> None:
         """Close every instrument; errors while closing one do not stop the others."""

@@ -28,6 +28,7 @@ from types import ModuleType
 from typing import Iterator
 
 from afm_lab.errors import DriverMissing, InstrumentError, InstrumentTimeout, NotConnected
+from afm_lab.instruments.base import Closing
 
 
 @dataclass(frozen=True)
@@ -125,7 +126,7 @@ def runtime_present(driver: NiDriver) -> bool:
     return True
 
 
-class NiSessionBackend:
+class NiSessionBackend(Closing):
     """Plumbing of the backends that hold one nimi-python session (``NiFgen``,
     ``NiScope``): ``_call(operation)`` wraps a driver call so its errors become afm_lab
     errors (``driver_errors``); ``_open()`` is the session, or ``NotConnected`` once

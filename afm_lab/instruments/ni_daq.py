@@ -17,7 +17,7 @@ import numpy as np
 
 from afm_lab.config.limits import DAQ_6221
 from afm_lab.errors import LimitExceeded, NotConnected
-from afm_lab.instruments.base import ERROR_SIGNAL_CHANNEL, Z_COMMAND_CHANNEL
+from afm_lab.instruments.base import Closing, ERROR_SIGNAL_CHANNEL, Z_COMMAND_CHANNEL
 from afm_lab.instruments.ni_common import NIDAQMX, driver_errors, load_driver
 from afm_lab.instruments.ni_common import runtime_present as _runtime_present
 
@@ -34,7 +34,7 @@ def _check_channel(kind: str, channel: str) -> None:
         raise LimitExceeded("channel", channel, f"one of {kind}0..{kind}{count - 1}")
 
 
-class NiDaq:
+class NiDaq(Closing):
     """A PXI-6221: named analog inputs and outputs, single-point read and write.
 
     ``resource``: DAQmx device name (``"Dev1"``, ``"PXI1Slot4"``); ``inputs`` /

@@ -19,11 +19,11 @@ import math
 
 from afm_lab.config.limits import DAQ_6221, DaqLimits
 from afm_lab.errors import LimitExceeded, NotConnected
-from afm_lab.instruments.base import ERROR_SIGNAL_CHANNEL, Z_COMMAND_CHANNEL
+from afm_lab.instruments.base import Closing, ERROR_SIGNAL_CHANNEL, Z_COMMAND_CHANNEL
 from afm_lab.sim.plant.quantize import quantize_v  # noqa: F401 - re-exported (was defined here)
 
 
-class SimDaq:
+class SimDaq(Closing):
     """``AnalogIO`` backed by a ``VirtualAFM`` plant."""
 
     def __init__(self, plant, resource: str = "sim-daq", limits: DaqLimits = DAQ_6221) -> None:

@@ -19,7 +19,7 @@ import numpy as np
 from afm_lab.config.limits import FGEN_5421, FgenLimits
 from afm_lab.errors import LimitExceeded, NotConnected
 from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Script, parse_scripts, waveform_names
-from afm_lab.instruments.base import GeneratorCapabilities
+from afm_lab.instruments.base import Closing, GeneratorCapabilities
 from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gain
 from afm_lab.sim.plant.fgen_player import FgenPlayer
 
@@ -37,7 +37,7 @@ class _WaveTable(dict):
         return isinstance(name, str) and dict.__contains__(self, name.lower())
 
 
-class SimFgen:
+class SimFgen(Closing):
     """``WaveformGenerator`` backed by a ``VirtualAFM`` plant."""
 
     capabilities = GeneratorCapabilities(

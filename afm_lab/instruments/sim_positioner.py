@@ -9,9 +9,10 @@ from __future__ import annotations
 import math
 
 from afm_lab.errors import InputError, NotConnected
+from afm_lab.instruments.base import Closing
 
 
-class SimPositioner:
+class SimPositioner(Closing):
     """``CoarsePositioner`` backed by a ``VirtualAFM`` plant."""
 
     def __init__(self, plant, resource: str = "sim-positioner") -> None:

@@ -22,7 +22,7 @@ import numpy as np
 
 from afm_lab.config.limits import SCOPE_5122, ScopeLimits
 from afm_lab.errors import InstrumentTimeout, LimitExceeded, NotConnected
-from afm_lab.instruments.base import Record
+from afm_lab.instruments.base import Closing, Record
 from afm_lab.instruments.digitizer_rules import (check_fetch_window, check_horizontal, check_trigger_mode,
                                                  check_vertical)
 from afm_lab.sim.plant.quantize import digitize_v
@@ -33,7 +33,7 @@ CHANNELS = (PHOTODIODE_CHANNEL, DRIVE_MONITOR_CHANNEL)
 _WALL_POLL_S = 1e-3
 
 
-class SimScope:
+class SimScope(Closing):
     """``Digitizer`` backed by a ``VirtualAFM`` plant."""
 
     def __init__(self, plant, resource: str = "sim-scope", limits: ScopeLimits = SCOPE_5122) -> None:

@@ -14,6 +14,7 @@ import functools
 import threading
 
 from afm_lab.errors import InstrumentError, InstrumentTimeout, NotConnected
+from afm_lab.instruments.base import Closing
 
 #: Errors drained per check at most (an instrument's queue is 20-30 deep).
 _MAX_DRAIN = 64
@@ -252,7 +253,7 @@ class ScpiSession:
                 pass
 
 
-class ScpiBackend:
+class ScpiBackend(Closing):
     """Life cycle shared by the VISA backends: ``__init__`` opens the session, reads
     ``*IDN?`` (``idn``), sends ``*RST;*CLS`` when ``reset``, runs ``setup()`` (the
     backend's own configuration commands), checks the error queue, and closes the
