@@ -5,6 +5,8 @@ from __future__ import annotations
 import sys
 
 BACKEND_CHOICES = ("sim", "ni", "visa")
+#: What the ``gui`` extra installs (``pip install 'afm_lab[gui]'``).
+GUI_MODULES = ("PySide6", "pyqtgraph", "shiboken6")
 
 
 def register(sub) -> None:
@@ -59,16 +61,21 @@ def run(args) -> int:
     size = _parse_size(args.size)
     if args.exit_after_s is not None and args.exit_after_s < 0:
         raise InputError("exit-after-s", args.exit_after_s, ">= 0 s")
+    try:
+        import PySide6  # noqa: F401 - the gui extra; afm_lab.ui imports them lazily
+        import pyqtgraph  # noqa: F401
+    except ImportError as exc:
+        if (exc.name or "").split(".")[0] not in GUI_MODULES:
+            raise
+        sys.stderr.write(f"afm-lab: error: the GUI needs the gui extra ({exc.name} is not installed): "
+                         "pip install 'afm_lab[gui]'\n")
+        return 1
+    from afm_lab.ui.app import run_gui
+
     if args.screenshot is None and _no_display():
         sys.stderr.write("afm-lab: error: no display to open the window on (DISPLAY / WAYLAND_DISPLAY are not set); "
                          "run it on a desktop, or render offscreen with --screenshot FILE --exit-after-s N "
                          "(or QT_QPA_PLATFORM=offscreen)\n")
-        return 1
-    try:
-        from afm_lab.ui.app import run_gui
-    except ImportError as exc:
-        sys.stderr.write(f"afm-lab: error: the GUI needs PySide6 and pyqtgraph ({exc}); "
-                         "install them with: pip install 'PySide6-Essentials' pyqtgraph\n")
         return 1
     return run_gui(backend=args.backend, config_path=args.config, screenshot=args.screenshot,
                    exit_after_s=args.exit_after_s, settings_path=args.settings, runs_dir=args.runs, size=size)

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import logging
 import sys
+from typing import Iterator
 
 from afm_lab import __version__
 from afm_lab.errors import Cancelled, InputError, InstrumentError
@@ -29,6 +32,27 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+CONSOLE_FORMAT = "afm-lab: %(levelname)s: %(name)s: %(message)s"
+
+
+def _add_log_options(parser: argparse.ArgumentParser, top: bool) -> None:
+    """``--log-file`` / ``--log-level`` on ``parser`` and every subcommand below it, so they
+    work before or after the subcommand's name."""
+    default = None if top else argparse.SUPPRESS  # a subcommand's omission keeps the top's value
+    parser.add_argument("--log-file", metavar="FILE", default=default,
+                        help="append afm_lab's log to FILE (level --log-level, default INFO); "
+                             "warnings still go to stderr")
+    parser.add_argument("--log-level", metavar="LEVEL", type=str.upper, choices=LOG_LEVELS, default=default,
+                        help=f"log level, one of {', '.join(LOG_LEVELS)} (default: INFO with --log-file, "
+                             "else WARNING on stderr)")
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                _add_log_options(child, top=False)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="afm-lab", description="Bi-harmonic tapping-mode AFM: control, simulation, analysis.")
     parser.add_argument("--version", action="version", version=f"afm-lab {__version__}")
@@ -36,7 +60,44 @@ def build_parser() -> argparse.ArgumentParser:
     for name in COMMAND_MODULES:
         module = importlib.import_module(f"afm_lab.cli.{name}")
         module.register(sub)
+    _add_log_options(parser, top=True)
     return parser
+
+
+@contextlib.contextmanager
+def logging_to(log_file: str | None, level_name: str | None) -> Iterator[None]:
+    """Handlers on the ``afm_lab`` logger for one command: ``log_file`` (appended) at
+    ``level_name`` (default INFO), stderr at WARNING (or ``level_name`` without a file).
+    Removed again on exit, so ``main`` can run many times in one process (tests)."""
+    logger = logging.getLogger("afm_lab")
+    handlers: list[logging.Handler] = []
+    if log_file:
+        try:
+            file_handler: logging.Handler = logging.FileHandler(log_file, encoding="utf-8")
+        except OSError as exc:
+            raise InputError("log-file", log_file, "a file that can be written", str(exc)) from None
+        file_handler.setLevel(level_name or "INFO")
+        handlers.append(file_handler)
+        console_level = "WARNING"
+    else:
+        console_level = level_name or "WARNING"
+    console = logging.StreamHandler(sys.stderr)
+    console.setLevel(console_level)
+    handlers.append(console)
+    console.setFormatter(logging.Formatter(CONSOLE_FORMAT))
+    for h in handlers:
+        if h is not console:
+            h.setFormatter(logging.Formatter(LOG_FORMAT))
+        logger.addHandler(h)
+    old_level = logger.level
+    logger.setLevel(min(h.level for h in handlers))
+    try:
+        yield
+    finally:
+        logger.setLevel(old_level)
+        for h in handlers:
+            logger.removeHandler(h)
+            h.close()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -46,7 +107,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        result = args.func(args)
+        with logging_to(args.log_file, args.log_level):
+            logging.getLogger("afm_lab.cli").info("afm-lab %s: %s", __version__, " ".join(
+                sys.argv[1:] if argv is None else argv))
+            result = args.func(args)
     except InputError as exc:
         sys.stderr.write(f"afm-lab: error: {exc}\n")
         return 2

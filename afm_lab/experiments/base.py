@@ -15,6 +15,7 @@ The run file is still finalized (so it is valid), with ``status`` = ``"cancelled
 from __future__ import annotations
 
 import datetime as _dt
+import logging
 import threading
 import time
 import traceback
@@ -25,6 +26,8 @@ from typing import Any, ClassVar, Callable
 from afm_lab.errors import Cancelled, InputError
 
 ProgressFn = Callable[[float, str], None]
+
+log = logging.getLogger("afm_lab.experiments")
 
 STATUS_COMPLETED = "completed"
 STATUS_CANCELLED = "cancelled"
@@ -111,6 +114,8 @@ class Context:
 
     def report(self, fraction: float, status: str = "") -> None:
         """Report progress, then check for cancel (so every report is a cancel point)."""
+        if status and status != self.progress.status:  # a new step, not every point
+            log.debug("%s (%.0f %%)", status, 100.0 * fraction)
         self.progress(fraction, status)
         self.check()
 
@@ -268,18 +273,23 @@ class Procedure:
         """Run the procedure on ``rig``; see the class docstring."""
         from afm_lab.runfile import RunWriter  # runfile sits below experiments
 
+        log.info("%s: start on the %s rig, %s", self.name, getattr(rig, "backend", "?"), self.params)
         self.validate(rig)
+        log.info("%s: parameters valid", self.name)
         if zloop is not None:
             self.zloop = zloop
         prog = as_progress(progress)
         cancel = cancel if cancel is not None else threading.Event()
         writer = RunWriter(run_path, note=f"afm_lab {self.name}", settings=self.settings(rig)) if run_path else None
+        if writer is not None:
+            log.info("%s: writing the run file %s", self.name, run_path)
         ctx = Context(rig, prog, cancel, writer)
         t0 = time.perf_counter()
         rig_t0 = rig.clock.now()
         status, message, error = STATUS_COMPLETED, "", None
         safe: dict = {}
         try:
+            log.info("%s: executing", self.name)
             result = self.execute(ctx)
         except Cancelled as exc:
             safe = make_safe(rig, self.zloop)
@@ -298,6 +308,10 @@ class Procedure:
         result.safe_state = safe
         result.elapsed_s = time.perf_counter() - t0
         result.rig_time_s = rig.clock.now() - rig_t0
+        if status == STATUS_COMPLETED:
+            log.info("%s: completed in %.3g s (rig time %.3g s)", self.name, result.elapsed_s, result.rig_time_s)
+        else:
+            log.warning("%s: %s (%s); rig made safe: %s", self.name, status, message, safe)
         if writer is not None:
             try:
                 try:
@@ -313,6 +327,7 @@ class Procedure:
                 writer.add_result("procedure", info)
                 writer.finalize()
                 result.run_path = str(writer.path)
+                log.info("%s: run file written: %s", self.name, result.run_path)
             except BaseException:
                 if writer.is_open:
                     writer.abort()

@@ -1,5 +1,7 @@
-"""The demo's report: ``DIR/report.html`` with PNG figures (matplotlib, Agg) and
-``DIR/summary.json``.
+"""The demo's report: ``DIR/report.html`` with PNG figures and ``DIR/summary.json``.
+
+Figures are drawn on matplotlib ``Figure`` objects, never through pyplot, so importing or
+running this leaves an interactive session's backend alone.
 
 It shows the resonance found (sweep + fit), the force calibration (amplitude vs Z, the
 contact-region fit), the approach trace, the frequency-response curves (with the physics
@@ -15,14 +17,11 @@ import json
 import math
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from afm_lab.experiments.tune import oscillator_amplitude  # noqa: E402
-from afm_lab.runfile import json_default  # noqa: E402
+from afm_lab.experiments.tune import oscillator_amplitude
+from afm_lab.runfile import json_default
 
 #: Significance level for the sensitivity table (one-sided t-test vs B = 0).
 ALPHA = 0.05
@@ -34,17 +33,23 @@ def _fmt(v, spec: str = ".4g") -> str:
     return format(v, spec)
 
 
+def _subplots(*args, figsize=None, **kw):
+    """``(fig, axes)`` on a bare ``Figure``: no pyplot, so the caller's matplotlib backend
+    (an interactive session's) is never switched and no figure is left open."""
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(*args, **kw)
+
+
 def _save(fig, path: Path) -> str:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path.name
 
 
 def fig_tune(res, path: Path) -> str:
     f = np.array(res.freqs_hz)
     a = np.array(res.amplitudes_v)
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    fig, ax = _subplots(figsize=(6.4, 4.0))
     ax.plot(f / 1e3, a, "o", ms=4, label="measured (lock-in, V)")
     if math.isfinite(res.f0_hz):
         ff = np.linspace(f.min(), f.max(), 600)
@@ -60,7 +65,7 @@ def fig_tune(res, path: Path) -> str:
 
 
 def fig_calibration(res, path: Path) -> str:
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    fig, ax = _subplots(figsize=(6.4, 4.0))
     za, aa = np.array(res.z_approach_nm), np.array(res.amplitude_approach_v)
     ax.plot(za, aa, ".-", ms=4, label="approach (extend)")
     if res.z_retract_nm:
@@ -80,7 +85,7 @@ def fig_calibration(res, path: Path) -> str:
 
 
 def fig_approach(res, path: Path) -> str:
-    fig, ax1 = plt.subplots(figsize=(6.4, 4.0))
+    fig, ax1 = _subplots(figsize=(6.4, 4.0))
     step = np.array(res.trace_step)
     ax1.plot(step, np.array(res.trace_amplitude_v) / res.free_amplitude_v, ".", ms=3, color="C0")
     ax1.axhline(res.setpoint_fraction, color="C3", ls="--", lw=0.8, label=f"requested {res.setpoint_fraction:g}")
@@ -100,7 +105,7 @@ def fig_approach(res, path: Path) -> str:
 
 
 def fig_freqresp(res, path: Path, core_curves: dict | None = None) -> str:
-    fig, ax = plt.subplots(figsize=(7.0, 4.4))
+    fig, ax = _subplots(figsize=(7.0, 4.4))
     a_free = res.free_amplitude_v or 1.0
     for i, c in enumerate(res.curves):
         f = np.array(c.freq_hz)
@@ -122,7 +127,7 @@ def fig_freqresp(res, path: Path, core_curves: dict | None = None) -> str:
 def fig_series(res, path: Path) -> str:
     groups = res.changes_by_group()
     labels = list(groups)
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    fig, ax = _subplots(figsize=(6.4, 4.0))
     for i, lab in enumerate(labels):
         v = np.array(groups[lab]) * 1e3
         ax.plot(np.full(v.size, i) + np.linspace(-0.12, 0.12, v.size), v, "o", ms=3, alpha=0.6, color=f"C{i}")
@@ -144,7 +149,7 @@ def fig_step_record(record, meta: dict, path: Path, window_cycles: int, settle_c
     t = ana.cycles.time_s * 1e3
     a = ana.cycles.amplitude_v
     s = ana.step
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    fig, ax = _subplots(figsize=(6.4, 4.0))
     ax.plot(t, a, "-", lw=0.6, label="per-cycle amplitude (band-passed)")
     for w, col, name in ((s.before, "C2", "before"), (s.after, "C3", "after")):
         t0 = t[w.first_cycle]
@@ -161,7 +166,7 @@ def fig_step_record(record, meta: dict, path: Path, window_cycles: int, settle_c
 
 def fig_zloop(zloop, path: Path, stage_times: dict | None = None) -> str:
     h = zloop.history()
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(6.4, 4.4), sharex=True)
+    fig, (ax1, ax2) = _subplots(2, 1, figsize=(6.4, 4.4), sharex=True)
     for k, (name, (t0, t1)) in enumerate((stage_times or {}).items()):
         if name in ("freqresp", "series"):  # the stages the loop takes part in
             for ax in (ax1, ax2):

@@ -31,13 +31,13 @@ XS_LABEL = r"normalized tip-sample distance $x_s/A_0$"
 FIGURES = ("3.6", "3.7", "4.3", "4.4", "4.5", "4.6", "4.7")
 
 
-def _pyplot():
-    import matplotlib
+def _subplots(*args, figsize=None, **kw):
+    """``(fig, axes)`` on a bare ``Figure`` (imported here: matplotlib only loads when a
+    figure is drawn). No pyplot, so an interactive session's backend is never switched."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(*args, **kw)
 
 
 def _write_csv(path: str, header: list[str], rows) -> None:
@@ -73,7 +73,6 @@ def _finish(fig, ax, path_png: str) -> None:
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
     fig.savefig(path_png, dpi=110)
-    _pyplot().close(fig)
 
 
 # --- individual figures -------------------------------------------------------------------
@@ -84,8 +83,7 @@ def fig_3_6(model, out_dir, grid_kw):
     tasks = [dict(model=model, betas=betas, xs_norm=0.4, direction=d) for d in ("forward", "reverse")]
     fwd, rev = run_grid(studies.amplitude_sweep, tasks, **grid_kw)
     free = free_amplitude_norm(betas, model.q, model.drive_amplitude_norm)
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = _subplots(figsize=(7, 4.5))
     ax.plot(betas, free, "k:", label="free response (linear theory)")
     ax.plot(fwd.beta, fwd.amplitude, "-", color="tab:blue", label=r"forward sweep, $x_s=0.4$")
     ax.plot(rev.beta, rev.amplitude, "--", color="tab:red", label=r"reverse sweep, $x_s=0.4$")
@@ -110,8 +108,7 @@ def fig_3_7(model, out_dir, grid_kw):
     betas = np.round(np.arange(0.9, 1.65 + 1e-9, 0.002), 6)
     tasks = [dict(model=model, betas=betas, xs_norm=xs, direction="forward", stop_at_drop=True) for xs in xs_values]
     res = run_grid(studies.amplitude_sweep, tasks, **grid_kw)
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = _subplots(figsize=(7, 4.5))
     free = free_amplitude_norm(betas, model.q, model.drive_amplitude_norm)
     ax.plot(betas, free, "k:", label="free response")
     for r in res:
@@ -135,8 +132,7 @@ def fig_4_3(model, out_dir, grid_kw):
     tasks = [dict(model=model, beta=1.0, xs_norm=xs, dxs=-0.1, B=bq * model.q) for bq in b_over_q for xs in xs_values]
     res = run_grid(studies.sensitivity, tasks, **grid_kw)
     _note_hits(res)
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = _subplots(figsize=(7, 4.5))
     rows = []
     for i, bq in enumerate(b_over_q):
         part = res[i * len(xs_values):(i + 1) * len(xs_values)]
@@ -158,8 +154,7 @@ def fig_4_4(model, out_dir, grid_kw):
     betas = np.round(np.arange(0.9, 1.8 + 1e-9, 0.002), 6)
     tasks = [dict(model=model, betas=betas, xs_norm=0.5, B=b, stop_at_drop=True) for b in b_values]
     res = run_grid(studies.amplitude_sweep, tasks, **grid_kw)
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = _subplots(figsize=(7, 4.5))
     for r in res:
         drop = "none" if r.drop_beta is None else f"{r.drop_beta:.3f}"
         ax.plot(r.beta, r.amplitude, label=f"B = {r.B:g} (drop β={drop})")
@@ -180,8 +175,7 @@ def fig_4_5(model, out_dir, grid_kw):
     betas = np.round(np.arange(0.9, 1.6 + 1e-9, 0.002), 6)
     tasks = [dict(model=model, betas=betas, xs_norm=xs, B=b, direction="both") for b in b_values for xs in xs_values]
     res = run_grid(studies.amplitude_sweep, tasks, **grid_kw)
-    plt = _pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True)
+    fig, axes = _subplots(1, 2, figsize=(11, 4.5), sharey=True)
     for ax, b in zip(axes, b_values):
         for r in [r for r in res if r.B == b]:
             fb, fa, _ = r.segment_arrays("forward")
@@ -196,7 +190,6 @@ def fig_4_5(model, out_dir, grid_kw):
     fig.suptitle("Fig 4.5: forward and reverse sweeps, single vs bi-harmonic drive")
     fig.tight_layout()
     fig.savefig(os.path.join(out_dir, "fig_4_5.png"), dpi=110)
-    plt.close(fig)
     rows = _sweep_rows(res, lambda r: f"B={r.B:g};xs={r.xs_norm:g}")
     _write_csv(os.path.join(out_dir, "fig_4_5.csv"), ["curve", "segment", "beta", "amplitude_norm", "amplitude_h1_norm"], rows)
     return {"drop_beta": {f"B={r.B:g},xs={r.xs_norm:g}": r.drop_beta for r in res}}
@@ -211,8 +204,7 @@ def fig_4_6(model, out_dir, grid_kw):
     tasks = [dict(model=model, xs_norm=0.5, dxs=dxs, post_tau=2000.0, trace_decimation=2, **kw) for _, kw in cases]
     res = run_grid(studies.step_response, tasks, **grid_kw)
     _note_hits(res)
-    plt = _pyplot()
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7))
+    fig, axes = _subplots(2, 2, figsize=(11, 7))
     rows = []
     for col, ((title, _), r) in enumerate(zip(cases, res)):
         ax = axes[0, col]
@@ -241,7 +233,6 @@ def fig_4_6(model, out_dir, grid_kw):
     fig.suptitle("Fig 4.6: response to a 0.75 nm step in sample height ($x_s$ = 0.5)")
     fig.tight_layout()
     fig.savefig(os.path.join(out_dir, "fig_4_6.png"), dpi=110)
-    plt.close(fig)
     for (title, _), r in zip(cases, res):
         rows += [[title, "trace", float(t), float(x * a0_nm)] for t, x in zip(r.tau[::5], r.x[::5])]
     _write_csv(os.path.join(out_dir, "fig_4_6.csv"), ["case", "kind", "tau", "value_nm"], rows)
@@ -254,8 +245,7 @@ def fig_4_7(model, out_dir, grid_kw):
     b_values = (0.0, 2.0, 5.0, 10.0)
     res = studies.peak_sensitivity(model, xs_values, b_values, beta_step=0.004, **grid_kw)
     _note_hits(res)
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = _subplots(figsize=(7, 4.5))
     rows = []
     for i, b in enumerate(b_values):
         part = res[i * len(xs_values):(i + 1) * len(xs_values)]
