@@ -1,22 +1,28 @@
-# Two entry points: `make demo` (the main job) and `make test`. Each builds .venv when missing.
+# Two entry points: `make demo` (the main job) and `make test`. Each builds .venv when missing,
+# with every extra (GUI, NI, VISA, Dask, test tools): a core `pip install .` is smaller.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test figures bench gui clean clean-cache
+.PHONY: demo test lint figures bench gui clean clean-cache
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test,dask]'
+	$(BIN)/python -m pip install --quiet -e '.[test,all]'
 	touch $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/afm-lab demo --out runs/demo
 
-test: $(STAMP)
+# Lint and type-check first; pytest runs last so its closing line ends the output.
+test: lint
 	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check afm_lab tests
+	$(BIN)/mypy
 
 figures: $(STAMP)
 	$(BIN)/afm-lab figures --out runs/figures

@@ -40,7 +40,6 @@ def record_response_harmonics(wave, beta, q, gain):
 def p1_to_p4(harm, K):
     """Check P1-P4 of section 4.1 on a trajectory given by its harmonics (theta = w t)."""
     theta = np.linspace(-math.pi, math.pi, 200_001)[:-1]
-    x = evaluate(harm, theta)
     d1 = evaluate([(n, -n * a, p + math.pi / 2) for n, a, p in harm], theta)  # derivative
     d2 = evaluate([(n, -(n**2) * a, p) for n, a, p in harm], theta)
     # Stationary points: sign changes of the derivative over one period (circular).

@@ -226,7 +226,7 @@ def test_dataclass_and_numpy_settings_are_stored_as_plain_values(tmp_path):
     from afm_lab.config.limits import SCOPE_5122
 
     with RunWriter(tmp_path / "r.h5", settings={"digitizer_limits": SCOPE_5122, "n": np.int64(3),
-                                                "v": np.array([1.5, 2.5]), "p": tmp_path}) as run:
+                                                "v": np.array([1.5, 2.5]), "p": tmp_path}):
         pass
     s = open_run(tmp_path / "r.h5").settings
     assert s["digitizer_limits"]["max_record_samples"] == SCOPE_5122.max_record_samples

@@ -2,7 +2,6 @@
 
 import csv
 import json
-import os
 
 import pytest
 
@@ -13,7 +12,7 @@ def _run_json(capsys, argv):
     rc = main(argv)
     out, err = capsys.readouterr()
     assert rc == 0, err
-    lines = [l for l in out.splitlines() if l.strip()]
+    lines = [line for line in out.splitlines() if line.strip()]
     assert len(lines) == 1  # exactly one JSON object on stdout
     return json.loads(lines[0]), err
 

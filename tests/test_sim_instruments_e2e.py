@@ -4,7 +4,6 @@ the digitized signal."""
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest

@@ -11,7 +11,7 @@ from afm_lab.sim.physics import studies
 from afm_lab.sim.physics.drives import Drive
 from afm_lab.sim.physics.linear import free_amplitude_norm, settling_time_norm
 from afm_lab.sim.physics.params import CantileverModel
-from afm_lab.sim.physics.steady import IntegrationSettings, SteadyStateSolver
+from afm_lab.sim.physics.steady import SteadyStateSolver
 
 MODEL = CantileverModel()
 BETAS = np.round(np.arange(0.9, 1.1 + 1e-9, 0.001), 6)

@@ -130,7 +130,7 @@ def test_pyvisa_loads_biharmonic_int16_blocks_and_the_scope_sees_the_predicted_o
     assert amp2_nm == pytest.approx(lin2 * _interp_gain(2 * wf.freq_hz), rel=0.02)  # 600x smaller
 
     # The drive monitor shows what the generator plays: A and A*B at f and 2f.
-    scope.write(f":ACQ:POIN 50000;:WAV:POIN 50000;:CHAN2:RANG 0.16;:WAV:SOUR CHAN2;:DIG")
+    scope.write(":ACQ:POIN 50000;:WAV:POIN 50000;:CHAN2:RANG 0.16;:WAV:SOUR CHAN2;:DIG")
     mon = scope.query_binary_values(":WAV:DATA?", datatype="H", is_big_endian=False, container=np.array)
     pre2 = [float(v) for v in scope.query(":WAV:PRE?").split(",")]
     mon_v = (mon - pre2[9]) * pre2[7] + pre2[8]

@@ -33,7 +33,7 @@ def _values(values, name: str = "values", min_n: int = 1) -> np.ndarray:
     return x
 
 
-def histogram_interval(values: Sequence[float], bins: int = HIST_BINS,
+def histogram_interval(values: Sequence[float] | np.ndarray, bins: int = HIST_BINS,
                        confidence: float = CONFIDENCE) -> tuple[float, float]:
     """(low, high) by Appendix B.1: bin centres of the first bins whose CDF exceeds
     (1 - confidence)/2 and (1 + confidence)/2. Units of ``values``."""
@@ -51,7 +51,7 @@ def histogram_interval(values: Sequence[float], bins: int = HIST_BINS,
     return float(lo), float(hi)
 
 
-def t_interval(values: Sequence[float], confidence: float = CONFIDENCE) -> tuple[float, float]:
+def t_interval(values: Sequence[float] | np.ndarray, confidence: float = CONFIDENCE) -> tuple[float, float]:
     """Student-t confidence interval of the mean of ``values`` (needs >= 2 values)."""
     x = _values(values, min_n=2)
     if not 0 < confidence < 1:

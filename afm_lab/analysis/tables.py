@@ -45,7 +45,7 @@ def read_group_csv(path: str | Path, value_column: str = "change",
     for i, row in enumerate(rows, start=2):
         raw = row.get(value_column)
         try:
-            value = float(raw)
+            value = float(raw)  # type: ignore[arg-type]  # None raises TypeError: reported below
         except (TypeError, ValueError):
             raise InputError(f"{p.name} line {i} column {value_column}", raw, "a number") from None
         groups.setdefault(str(row[label_column]).strip(), []).append(value)

@@ -34,6 +34,7 @@ def burst_script(waveform_names: Iterable[str], trigger: int = 0, script_name: s
         raise InputError("trigger", trigger, f"a script trigger 0..{SCRIPT_TRIGGER_COUNT - 1}")
     if len(set(n.lower() for n in names)) != len(names):
         raise InputError("waveform_names", names, "each name once (names are case-insensitive on the card)")
+    body: tuple[Generate | Repeat, ...]
     if len(names) == 1:
         body = (Generate(names[0], 0),)
     else:

@@ -32,11 +32,11 @@ from afm_lab.experiments.base import Context, Procedure, ProcedureResult, requir
 from afm_lab.experiments.drive_control import DriveControl
 from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, choose_range_vpp, expected_amplitude_v
 from afm_lab.experiments.zaxis import LoopDriver, ZAxis
+from afm_lab.instruments.base import Record
 from afm_lab.zcontrol import z_resolution_nm
 
 #: Records tried per repeat when the loop thread applies the step too late in one.
 MAX_STEP_ATTEMPTS = 3
-from afm_lab.instruments.base import Record
 
 
 @dataclass

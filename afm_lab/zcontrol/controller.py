@@ -178,6 +178,10 @@ class ZController:
     +/-4.4 V); narrower limits are allowed, wider ones raise ``LimitExceeded``.
     """
 
+    #: PI gains when built by ``from_pi`` (None for any other transfer function).
+    kp: float | None = None
+    ki: float | None = None
+
     def __init__(
         self,
         num,

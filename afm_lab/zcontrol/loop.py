@@ -296,6 +296,7 @@ class ZLoop:
         t_end = self.clock.now() + duration_s
         if self._t0 is None:
             self._anchor()
+        assert self._t0 is not None  # set by _anchor
         while self._t0 + self._k * self.period_s < t_end - 1e-9 * self.period_s:
             self._tick_guarded()
         self.clock.sleep_until(t_end)
@@ -345,6 +346,7 @@ class ZLoop:
 
     def _tick(self) -> None:
         period = self.period_s
+        assert self._t0 is not None, "the loop is anchored before its first tick"
         deadline = self._t0 + self._k * period
         self.clock.sleep_until(deadline)
         t_start = self.clock.now()

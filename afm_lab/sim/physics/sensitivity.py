@@ -20,9 +20,6 @@ from afm_lab.sim.physics.steady import (
     check_beta,
     check_xs,
 )
-
-Progress = Optional[Callable[[float, str], None]]
-
 from afm_lab.sim.physics.sweep import (
     PEAK_DXS,
     PREP_START_BETA,
@@ -35,6 +32,8 @@ from afm_lab.sim.physics.sweep import (
     in_contact,
     make_drive,
 )
+
+Progress = Optional[Callable[[float, str], None]]
 
 # ---------------------------------------------------------------------------------------
 # sensitivity and step response
