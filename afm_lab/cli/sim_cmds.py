@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 
 import numpy as np
@@ -104,6 +105,12 @@ def cmd_sweep(args) -> int:
     settings = _settings(args)
     progress = _progress("sweep", args.quiet)
     if len(xs_list) == 1:
+        if args.scheduler is not None or args.workers is not None:
+            # One sweep is one task: it runs here, in this process, not on the cluster.
+            logging.getLogger("afm_lab.cli").warning(
+                "--%s is not used for a single --xs (one sweep runs in this process); give several "
+                "comma-separated xs to spread sweeps over %s", "scheduler" if args.scheduler else "workers",
+                "the Dask cluster" if args.scheduler else "worker processes")
         results = [studies.amplitude_sweep(model, betas, xs_list[0], args.b, args.direction,
                                            harmonics=_harmonics(args), settings=settings, progress=progress)]
     else:
