@@ -286,7 +286,8 @@ class Procedure:
         ctx = Context(rig, prog, cancel, writer)
         t0 = time.perf_counter()
         rig_t0 = rig.clock.now()
-        status, message, error = STATUS_COMPLETED, "", None
+        status, message = STATUS_COMPLETED, ""
+        error: BaseException | None = None
         safe: dict = {}
         try:
             log.info("%s: executing", self.name)

@@ -136,7 +136,7 @@ def run_grid(
             if progress is not None:
                 progress((i + 1) / len(tasks), f"{i + 1}/{len(tasks)} tasks done")
         return finish()
-    own = None
+    own: cf.Executor | None = None
     client = None
     cancelled = False
     if scheduler is not None:
