@@ -21,9 +21,6 @@ from afm_lab.sim.physics.steady import (
     check_beta,
     check_xs,
 )
-
-Progress = Optional[Callable[[float, str], None]]
-
 from afm_lab.sim.physics.sweep import (
     PEAK_DXS,
     PREP_START_BETA,
@@ -36,6 +33,8 @@ from afm_lab.sim.physics.sweep import (
     in_contact,
     make_drive,
 )
+
+Progress = Optional[Callable[[float, str], None]]
 
 # ---------------------------------------------------------------------------------------
 # sensitivity and step response
