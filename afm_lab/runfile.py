@@ -564,10 +564,12 @@ class RunWriter:
             x = g.create_dataset("x", data=float(x_offset) + (np.arange(nx) + 0.5) * (x_real / nx))
             y = g.create_dataset("y", data=float(y_offset) + (np.arange(ny) + 0.5) * (y_real / ny))
             x.attrs["units"] = y.attrs["units"] = str(xy_units)
-            for key, v in (("x_real", x_real), ("y_real", y_real), ("x_offset", float(x_offset)),
-                           ("y_offset", float(y_offset)), ("xy_units", str(xy_units)), ("z_units", str(z_units)),
-                           ("title", str(title if title is not None else name))):
-                g.attrs[key] = v
+            attrs: tuple[tuple[str, float | str], ...] = (
+                ("x_real", x_real), ("y_real", y_real), ("x_offset", float(x_offset)),
+                ("y_offset", float(y_offset)), ("xy_units", str(xy_units)), ("z_units", str(z_units)),
+                ("title", str(title if title is not None else name)))
+            for key, attr_value in attrs:
+                g.attrs[key] = attr_value
         except BaseException:
             if name in grp_all:
                 del grp_all[name]

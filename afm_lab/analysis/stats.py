@@ -159,7 +159,7 @@ def group_statistics(groups: dict[str, Sequence[float]], baseline: str | None = 
                                   random_state=DUNNETT_SEED).pvalue
         # NaN Welch p (constant groups) stays NaN; Holm runs over the defined ones.
         defined = [g for g in others if g.p_welch is not None and math.isfinite(g.p_welch)]
-        for g, p_h in zip(defined, holm_adjust([g.p_welch for g in defined])):
+        for g, p_h in zip(defined, holm_adjust([float(g.p_welch) for g in defined if g.p_welch is not None])):
             g.p_holm = float(p_h)
         for g, p_d in zip(others, p_dunnett):
             g.p_dunnett = float(p_d)

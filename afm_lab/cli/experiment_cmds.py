@@ -16,7 +16,6 @@ from pathlib import Path
 
 from afm_lab.cli.common import Parser, add_param_options, emit_json, params_from_args
 from afm_lab.errors import InputError
-from afm_lab.parsing import parse_float_list
 
 #: Keys of ``demo --json``.
 DEMO_KEYS = ("status", "message", "out", "previous_out", "report_html", "summary_json", "run_files", "elapsed_s",

@@ -173,11 +173,12 @@ class Param:
             raise InputError(self.name, shown, "a finite number" + (f", {self.limit_text()}" if self.limit_text() else ""))
         if self.kind == "int" and not (isinstance(number, Integral) or float(number).is_integer()):
             raise InputError(self.name, shown, "a whole number")
+        value = float(number)
         ok = True
         if self.min is not None:
-            ok = number >= self.min if self.min_inclusive else number > self.min
+            ok = value >= self.min if self.min_inclusive else value > self.min
         if ok and self.max is not None:
-            ok = number <= self.max if self.max_inclusive else number < self.max
+            ok = value <= self.max if self.max_inclusive else value < self.max
         if ok and self.choices and number not in self.choices:
             ok = False
         if not ok:
