@@ -1,21 +1,154 @@
-"""Clocks: who decides what time it is.
+"""Clocks: who decides what time it is, and who runs periodic work (the Z loop's tick).
 
-``WallClock`` is real time (``time.perf_counter``). ``VirtualClock`` is simulated time:
-``sleep_until`` returns at once having moved time forward, so loops and procedures run
-deterministically and as fast as the CPU allows. The virtual AFM reads the clock and
-integrates its plant up to ``now()`` lazily, whenever an instrument is read.
+Both clocks offer the same API: ``now()``, ``sleep_until(t_s)``, ``sleep(dt_s)``, and the
+registration of tasks: ``every(period_s, fn, start_s=None)`` (``fn(tick)`` on a fixed
+deadline grid) and ``schedule(t_s, fn)`` (``fn()`` once). Both return a ``Task`` handle
+(``cancel()``). Code that waits just sleeps on its clock; it never asks which clock it
+has.
+
+``WallClock`` is real time (``time.perf_counter``); each registered task runs in its own
+daemon thread, deadline-timed (a short spin before each deadline keeps sub-millisecond
+jitter).
+
+``VirtualClock`` is simulated time and a small discrete-event scheduler: tasks wait in a
+time-ordered queue and run inside ``sleep_until`` of whichever thread is waiting. A
+``sleep_until(t)`` runs every task due before ``t`` in time order (``now()`` reads the
+task's due time while it runs, or later if earlier work already moved time past it),
+then sets ``now() = t``. So loops and procedures run deterministically and as fast as the
+CPU allows, and a procedure waiting on the clock sees the Z loop tick meanwhile, as the
+loop thread would on the real rig. Rules:
+
+* one task runs at a time: a thread that wants to sleep while another thread's task is
+  running waits (in real time) for that task to return;
+* a task may sleep (its I/O takes time): that nested sleep advances time and runs other
+  due tasks, never the running task itself (it is out of the queue while it runs), so a
+  task that sleeps cannot recurse; its own next run, if already due, starts late
+  (lateness is visible to the task as ``now() - tick.due_s``);
+* an exception in a task cancels it (``Task.error``) and is raised from the
+  ``sleep_until`` that ran it.
+
+The virtual AFM reads the clock and integrates its plant up to ``now()`` lazily.
+
+Grid rule shared by both clocks (``next_grid_index``): run ``k`` of a periodic task is
+due at ``start_s + k * period_s``; the next due is one period later, except after a run
+that started more than one period late: the deadlines already gone are skipped (no
+catch-up burst) and the schedule stays on the same grid.
 """
 
 from __future__ import annotations
 
+import heapq
+import itertools
+import logging
+import math
 import threading
 import time
-from typing import Protocol, runtime_checkable
+from dataclasses import dataclass
+from typing import Callable, Protocol, runtime_checkable
+
+log = logging.getLogger("afm_lab.clock")
+
+#: A task due less than this before a ``sleep_until`` target waits for the next sleep
+#: (float noise in grid arithmetic must not decide whether a deadline is "before t"), s.
+DUE_TOLERANCE_S = 1e-9
+
+
+@dataclass(frozen=True)
+class Tick:
+    """What a periodic task is told about its run: the grid deadline it is due at (clock
+    s), its grid index, and how many deadlines will be skipped after it because it
+    started more than one period late (0 when on time)."""
+
+    due_s: float
+    index: int
+    skipped: int
+
+
+def next_grid_index(k: int, t_start_s: float, start_s: float, period_s: float) -> int:
+    """Grid index of the run after run ``k`` (due at ``start_s + k * period_s``) that
+    started at ``t_start_s``: ``k + 1``, or past every deadline already gone when the run
+    started more than one period late."""
+    k_next = k + 1
+    if t_start_s - (start_s + k * period_s) > period_s:
+        k_next = max(k_next, int(math.floor((t_start_s - start_s) / period_s)) + 1)
+    return k_next
+
+
+class Task:
+    """Handle of a registered task. ``cancel()`` stops further runs; ``active`` is True
+    until it is cancelled or has failed (``error``) or, for a one-shot, has run."""
+
+    def __init__(self, clock, fn: Callable, start_s: float, period_s: float | None, name: str) -> None:
+        if period_s is not None and not (math.isfinite(period_s) and period_s > 0):
+            raise ValueError(f"period_s must be a finite number > 0, not {period_s!r}")
+        if not math.isfinite(start_s):
+            raise ValueError(f"start_s must be finite, not {start_s!r}")
+        self.name = name
+        self.period_s = period_s
+        self.start_s = float(start_s)
+        self.error: BaseException | None = None
+        self._clock = clock
+        self._fn = fn
+        self._k = 0
+        self._done = threading.Event()
+        self._run_lock = threading.RLock()  # held while fn runs: cancel() waits for it
+        self._thread: threading.Thread | None = None
+
+    @property
+    def active(self) -> bool:
+        return not self._done.is_set()
+
+    @property
+    def runs(self) -> int:
+        """Grid index of the next run (periodic), i.e. runs made plus deadlines skipped."""
+        return self._k
+
+    @property
+    def next_due_s(self) -> float | None:
+        """When the next run is due (clock s), None once inactive."""
+        if not self.active:
+            return None
+        return self.start_s if self.period_s is None else self.start_s + self._k * self.period_s
+
+    def cancel(self, timeout_s: float = 5.0) -> None:
+        """No further runs. From another thread, waits up to ``timeout_s`` for a run in
+        progress to return; from inside the task, returns at once."""
+        self._done.set()
+        thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout_s)
+        if self._run_lock.acquire(timeout=timeout_s):
+            self._run_lock.release()
+
+    def _run_once(self) -> bool:
+        """Run the task now (the clock decided it is due); True if it should run again."""
+        with self._run_lock:
+            if self._done.is_set():
+                return False
+            if self.period_s is None:
+                self._done.set()
+                try:
+                    self._fn()
+                except BaseException as exc:
+                    self.error = exc
+                    raise
+                return False
+            due = self.start_s + self._k * self.period_s
+            k_next = next_grid_index(self._k, self._clock.now(), self.start_s, self.period_s)
+            try:
+                self._fn(Tick(due, self._k, k_next - self._k - 1))
+            except BaseException as exc:
+                self.error = exc
+                self._done.set()
+                raise
+            finally:
+                self._k = k_next
+            return not self._done.is_set()
 
 
 @runtime_checkable
 class Clock(Protocol):
-    """Source of time in seconds since the clock's start."""
+    """Source of time in seconds since the clock's start, and runner of periodic tasks."""
 
     is_virtual: bool
 
@@ -23,15 +156,22 @@ class Clock(Protocol):
         """Seconds since the clock started."""
 
     def sleep_until(self, t_s: float) -> None:
-        """Block (or, for a virtual clock, jump) until ``now() >= t_s``."""
+        """Block (or, for a virtual clock, run what is due and jump) until ``now() >= t_s``."""
 
     def sleep(self, dt_s: float) -> None:
         """Same as ``sleep_until(now() + dt_s)``."""
 
+    def every(self, period_s: float, fn: Callable[[Tick], None], start_s: float | None = None, *,
+              name: str = "task", thread_init: Callable[[], None] | None = None) -> Task:
+        """Run ``fn(tick)`` at ``start_s + k * period_s`` (default start: now)."""
+
+    def schedule(self, t_s: float, fn: Callable[[], None], *, name: str = "task") -> Task:
+        """Run ``fn()`` once at ``t_s``."""
+
 
 class WallClock:
     """Real time from ``time.perf_counter``; sleeps with a short spin before the deadline
-    so a 30 ms loop keeps sub-millisecond jitter."""
+    so a 30 ms loop keeps sub-millisecond jitter. Each task gets its own daemon thread."""
 
     is_virtual = False
 
@@ -43,47 +183,154 @@ class WallClock:
         return time.perf_counter() - self._t0
 
     def sleep_until(self, t_s: float) -> None:
-        while True:
-            remaining = t_s - self.now()
-            if remaining <= 0:
-                return
-            if remaining > self._spin_s:
-                time.sleep(remaining - self._spin_s)
-            else:
-                time.sleep(0)  # yield the GIL while spinning the last ~ms
+        self._wait_until(t_s, None)
 
     def sleep(self, dt_s: float) -> None:
         self.sleep_until(self.now() + dt_s)
 
+    def _wait_until(self, t_s: float, stop: threading.Event | None) -> bool:
+        """Sleep until ``t_s``; False if ``stop`` was set first."""
+        while True:
+            if stop is not None and stop.is_set():
+                return False
+            remaining = t_s - self.now()
+            if remaining <= 0:
+                return True
+            if remaining > self._spin_s:
+                if stop is not None:
+                    stop.wait(remaining - self._spin_s)
+                else:
+                    time.sleep(remaining - self._spin_s)
+            else:
+                time.sleep(0)  # yield the GIL while spinning the last ~ms
+
+    def every(self, period_s: float, fn: Callable[[Tick], None], start_s: float | None = None, *,
+              name: str = "task", thread_init: Callable[[], None] | None = None) -> Task:
+        """Run ``fn(tick)`` on the grid ``start_s + k * period_s`` in a new daemon thread
+        named ``name``. ``thread_init()`` runs first in that thread (thread priority);
+        returns once it has. An exception in ``fn`` ends the task (``Task.error``)."""
+        task = Task(self, fn, self.now() if start_s is None else start_s, period_s, name)
+        self._start_thread(task, thread_init)
+        return task
+
+    def schedule(self, t_s: float, fn: Callable[[], None], *, name: str = "task") -> Task:
+        """Run ``fn()`` once at ``t_s`` in a new daemon thread."""
+        task = Task(self, fn, t_s, None, name)
+        self._start_thread(task, None)
+        return task
+
+    def _start_thread(self, task: Task, thread_init) -> None:
+        started = threading.Event()
+
+        def main() -> None:
+            try:
+                if thread_init is not None:
+                    thread_init()
+            finally:
+                started.set()
+            try:
+                while self._wait_until(task.next_due_s or 0.0, task._done) and task._run_once():
+                    pass
+            except BaseException as exc:  # noqa: BLE001 - the task's owner reads Task.error
+                log.debug("task %s ended by %s: %s", task.name, type(exc).__name__, exc)
+
+        task._thread = threading.Thread(target=main, name=task.name, daemon=True)
+        task._thread.start()
+        started.wait()
+
 
 class VirtualClock:
-    """Simulated time. ``sleep_until`` advances time instantly; thread-safe.
+    """Simulated time and a discrete-event scheduler (module docstring); thread-safe.
 
-    Several threads may share one virtual clock (the Z loop and a procedure); time only
-    moves forward, and ``advance`` lets a test step it explicitly.
+    Several threads may share one virtual clock (the GUI, a procedure); time only moves
+    forward, and ``advance`` lets a test step it explicitly (running what is due).
     """
 
     is_virtual = True
 
     def __init__(self, start_s: float = 0.0) -> None:
         self._t = float(start_s)
-        self._lock = threading.Lock()
+        self._cond = threading.Condition(threading.Lock())
+        self._queue: list[tuple[float, int, Task]] = []
+        self._seq = itertools.count()
+        self._runner: int | None = None  # thread id of the thread running a task
 
     def now(self) -> float:
-        with self._lock:
+        with self._cond:
             return self._t
 
     def sleep_until(self, t_s: float) -> None:
-        with self._lock:
-            if t_s > self._t:
-                self._t = float(t_s)
+        me = threading.get_ident()
+        cond = self._cond
+        with cond:
+            while True:
+                if self._runner is not None and self._runner != me:
+                    cond.wait()  # another thread's task is running: time is its to move
+                    continue
+                task = self._pop_due(t_s)
+                if task is None:
+                    if t_s > self._t:
+                        self._t = float(t_s)
+                    cond.notify_all()
+                    return
+                due = task.next_due_s
+                if due > self._t:
+                    self._t = due
+                outer, self._runner = self._runner, me
+                cond.release()
+                again = False
+                try:
+                    again = task._run_once()
+                finally:
+                    cond.acquire()
+                    self._runner = outer
+                    if again:
+                        self._push(task)
+                    cond.notify_all()
 
     def sleep(self, dt_s: float) -> None:
-        with self._lock:
-            if dt_s > 0:
-                self._t += float(dt_s)
+        self.sleep_until(self.now() + max(float(dt_s), 0.0))
 
     def advance(self, dt_s: float) -> float:
-        """Move time forward by ``dt_s`` and return the new time."""
+        """Move time forward by ``dt_s`` (running what is due) and return the new time."""
         self.sleep(dt_s)
         return self.now()
+
+    def every(self, period_s: float, fn: Callable[[Tick], None], start_s: float | None = None, *,
+              name: str = "task", thread_init: Callable[[], None] | None = None) -> Task:
+        """Run ``fn(tick)`` at ``start_s + k * period_s`` (default start: now) inside the
+        sleeps that pass those times. ``thread_init`` is not called: the task has no
+        thread of its own."""
+        task = Task(self, fn, self.now() if start_s is None else start_s, period_s, name)
+        with self._cond:
+            self._push(task)
+        return task
+
+    def schedule(self, t_s: float, fn: Callable[[], None], *, name: str = "task") -> Task:
+        """Run ``fn()`` once, inside the sleep that passes ``t_s``."""
+        task = Task(self, fn, t_s, None, name)
+        with self._cond:
+            self._push(task)
+        return task
+
+    def pending(self) -> int:
+        """Number of active tasks waiting in the queue."""
+        with self._cond:
+            return sum(1 for _, _, task in self._queue if task.active)
+
+    # caller holds self._cond
+    def _push(self, task: Task) -> None:
+        heapq.heappush(self._queue, (task.next_due_s, next(self._seq), task))
+
+    def _pop_due(self, t_s: float) -> Task | None:
+        q = self._queue
+        while q:
+            due, _, task = q[0]
+            if not task.active:
+                heapq.heappop(q)
+                continue
+            if due < t_s - DUE_TOLERANCE_S:
+                heapq.heappop(q)
+                return task
+            return None
+        return None

@@ -30,6 +30,20 @@ def wait_for(condition, timeout_s: float = THREAD_WAIT_S) -> None:
         time.sleep(0.001)
 
 
+def let_time_pass_in_a_thread(clock, until):
+    """A thread that lets virtual time pass (a period at a time) until ``until()``: on
+    a virtual clock the loop ticks inside whoever sleeps, so this stands for a procedure
+    waiting while the test's thread acts."""
+
+    def run():
+        while not until():
+            clock.sleep(PERIOD)
+
+    t = threading.Thread(target=run, name="time-passes", daemon=True)
+    t.start()
+    return t
+
+
 def test_deadlines_do_not_drift_over_n_ticks_even_with_slow_io():
     # Each read costs 7 ms of (virtual) time: "work then sleep(period)" would drift 7 ms
     # per tick; the deadline loop must not.
@@ -138,6 +152,7 @@ def test_threaded_stop_from_another_thread_twice_holds_the_last_z():
     rig = make_rig(drift_nm_per_s=0.2)
     loop = ZLoop(rig)
     loop.start()
+    passer = let_time_pass_in_a_thread(rig.clock, lambda: not loop.running)
     wait_for(lambda: loop.ticks >= 500)
     reports = []
     stopper = threading.Thread(target=lambda: reports.append(loop.stop()))
@@ -145,6 +160,7 @@ def test_threaded_stop_from_another_thread_twice_holds_the_last_z():
     stopper.join(THREAD_WAIT_S)
     assert not stopper.is_alive()
     assert not loop.running
+    passer.join(THREAD_WAIT_S)
     again = loop.stop()
     assert again is reports[0]
     n_writes = len(rig.daq.writes)
@@ -166,7 +182,7 @@ def test_stop_from_inside_the_loop_thread_does_not_deadlock():
     loop = ZLoop(rig)
     holder["loop"] = loop
     loop.start()
-    loop._thread.join(THREAD_WAIT_S)
+    let_time_pass_in_a_thread(rig.clock, lambda: not loop.running).join(THREAD_WAIT_S)
     assert not loop.running
     assert holder["report"].ticks == 49
     assert loop.stop() is holder["report"]
@@ -180,7 +196,9 @@ def test_a_daq_fault_stops_the_loop_and_holds_z():
     rig = make_rig(drift_nm_per_s=0.2, on_read=fail)
     loop = ZLoop(rig)
     loop.start()
-    loop._thread.join(THREAD_WAIT_S)
+    with pytest.raises(InstrumentError):  # raised in the thread whose sleep ran the tick
+        while loop.running:
+            rig.clock.sleep(PERIOD)
     rep = loop.stop()
     assert rep.ticks == 19
     assert "AI read failed" in rep.fault and loop.fault == rep.fault
@@ -227,9 +245,12 @@ def test_loop_checks_channels_period_and_narrows_limits_to_the_daq():
 def test_virtual_clock_runs_are_deterministic_in_the_thread_and_in_run_ticks():
     direct = ZLoop(make_rig(drift_nm_per_s=0.2))
     direct.run_ticks(3000)
-    threaded = ZLoop(make_rig(drift_nm_per_s=0.2))
+    threaded_rig = make_rig(drift_nm_per_s=0.2)
+    threaded = ZLoop(threaded_rig)
     threaded.start()
-    wait_for(lambda: threaded.ticks >= 3000)
+    other = threading.Thread(target=threaded.run_ticks, args=(3000,))  # the same sleeps, another thread
+    other.start()
+    other.join(THREAD_WAIT_S)
     threaded.stop()
     a, b = direct.history(), threaded.history()
     for name in ("t_s", "deadline_s", "error_v", "filtered_error_v", "output_v", "jitter_s"):

@@ -268,31 +268,20 @@ def _zloop(args: argparse.Namespace) -> int:
 
 
 def _run(loop, rig, args, at_s):
-    """Virtual clock: ``run_for`` in chunks (progress on stderr). Wall clock: the loop's
-    own thread, this thread only waits and applies the step."""
+    """Start the loop on the rig's clock and let ``duration_s`` pass in slices (progress
+    on stderr), applying the step at ``at_s``; the clock runs the ticks (the loop's own
+    thread on a wall clock, inside these sleeps on a virtual one)."""
     progress = progress_line("zloop")
     clock = rig.clock
     t0 = clock.now()
     marks = [(at_s, "step")] if at_s is not None else []
     marks.append((args.duration_s, "end"))
-    if clock.is_virtual:
-        done = 0.0
-        for mark_s, what in marks:
-            while done < mark_s - 1e-12:
-                chunk = min(mark_s - done, max(args.duration_s / 10, args.period_s))
-                loop.run_for(chunk)
-                done += chunk
-                progress(done / args.duration_s, f"t={done:.1f} s")
-            if what == "step":
-                loop.step_nm(args.step_nm)
-        return loop.stop()
+    slice_s = min(1.0, max(args.duration_s / 10, args.period_s))
     loop.start(enabled=not args.open_loop)
-    if args.open_loop:
-        loop.hold()
     try:
         for mark_s, what in marks:
-            while clock.now() - t0 < mark_s and loop.running:
-                clock.sleep(min(1.0, max(0.0, mark_s - (clock.now() - t0))))
+            while clock.now() - t0 < mark_s - 1e-12 and loop.running:
+                clock.sleep_until(min(t0 + mark_s, clock.now() + slice_s))
                 progress(min(1.0, (clock.now() - t0) / args.duration_s), f"t={clock.now() - t0:.1f} s")
             if what == "step":
                 loop.step_nm(args.step_nm)

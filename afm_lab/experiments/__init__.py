@@ -18,5 +18,5 @@ a result object with ``status``.
   HTML/PNG/JSON report.
 * helpers: ``drive_control.DriveControl`` (designs, loads and switches drive records by
   the generator's capabilities), ``measure.AmplitudeMeter``, ``zaxis.ZAxis`` /
-  ``LoopDriver`` / ``LoopClock``.
+  ``run_loop_for``.
 """

@@ -28,7 +28,7 @@ from afm_lab.errors import InputError, InstrumentError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
 from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, expected_amplitude_v
-from afm_lab.experiments.zaxis import LoopDriver, ZAxis, make_zloop
+from afm_lab.experiments.zaxis import ZAxis, make_zloop, run_loop_for
 
 #: Thesis section 3.3.4: motor steps of 250 nm, then 26 nm once the amplitude falls.
 COARSE_STEP_NM = 250.0
@@ -248,10 +248,7 @@ class Approach(Procedure):
         res.reference_v = res.error_stop_v + slope * (setpoint_v - res.stop_amplitude_v)
         loop = make_zloop(rig, self.z.z_v, res.reference_v, p.kp, p.ki, p.filter_tau_s)
         self.zloop = loop
-        ctx.use_loop(loop)
-        self.meter.clock = ctx.clock
-        runner = LoopDriver(rig, loop)
-        runner.advance(p.handover_s, check=ctx.check)
+        run_loop_for(ctx, loop, p.handover_s)
         res.engaged = True
         r, _, _ = self.meter.wait_steady(self.f, rel_tol=p.settle_rel_tol, check=ctx.check)
         res.loop_amplitude_v = r.amplitude_v

@@ -87,7 +87,8 @@ class Context:
     """What a running procedure uses besides the rig: progress, cancel, the run file.
 
     ``check()`` raises ``Cancelled`` when the cancel event is set; ``sleep(dt_s)`` waits
-    on the rig's clock in small slices, checking for cancel.
+    on the rig's clock in small slices, checking for cancel (a running Z loop ticks
+    meanwhile, whichever the clock: ``afm_lab.clock``).
     """
 
     def __init__(self, rig, progress: Progress, cancel: threading.Event, writer) -> None:
@@ -96,13 +97,6 @@ class Context:
         self.cancel = cancel
         self.writer = writer
         self.clock = rig.clock
-
-    def use_loop(self, zloop) -> None:
-        """Wait through ``zloop`` from now on (its ticks run while the procedure waits on
-        a virtual clock; see ``zaxis.loop_clock``)."""
-        from afm_lab.experiments.zaxis import loop_clock
-
-        self.clock = loop_clock(self.rig, zloop)
 
     def check(self) -> None:
         """Raise ``Cancelled`` if the operator asked to stop."""

@@ -32,7 +32,7 @@ from afm_lab.errors import InputError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
 from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, expected_amplitude_v
-from afm_lab.experiments.zaxis import LoopDriver, ZAxis
+from afm_lab.experiments.zaxis import ZAxis, run_loop_for
 from afm_lab.sim.physics.studies import JUMP_FRACTION, find_drop, find_jump
 
 
@@ -181,10 +181,9 @@ class FreqResp(Procedure):
         self.ref_drive.current = None
         self.ref_drive.set(p.reference_hz, p.drive_v, 0.0, sleep=ctx.sleep)
 
-    def _set_distance(self, ctx: Context, runner: LoopDriver, fraction: float) -> None:
+    def _set_distance(self, ctx: Context, loop, fraction: float) -> None:
         """Let the loop hold ``fraction`` of the free amplitude at the reference frequency."""
         p = self.params
-        loop = runner.zloop
         target = fraction * p.free_amplitude_v
         self._reference_drive(ctx)
         loop.enable()
@@ -194,7 +193,7 @@ class FreqResp(Procedure):
                 break
             ref = loop.controller.reference_v + p.error_per_amplitude * (target - r.amplitude_v)
             loop.controller.set_reference_v(ref)
-            runner.advance(p.distance_settle_s, check=ctx.check)
+            run_loop_for(ctx, loop, p.distance_settle_s)
         loop.hold()
 
     def execute(self, ctx: Context) -> FreqRespResult:
@@ -206,14 +205,13 @@ class FreqResp(Procedure):
         drive.gain_headroom = max(peaks) / min(peaks)
         guess = (p.free_amplitude_v or expected_amplitude_v(p.drive_v))
         if self.zloop is not None:
-            ctx.use_loop(self.zloop)
+            self.zloop.ensure_running()  # it ticks (held or holding a distance) while the sweep waits
         self.meter = AmplitudeMeter(rig, p.digitizer_rate_hz, p.cycles_per_block, expected_peak_v=guess,
                                     cancel=ctx.cancel, clock=ctx.clock)
         z = ZAxis(rig, self.zloop)
-        runner = LoopDriver(rig, self.zloop) if self.zloop is not None else None
         distances = list(p.setpoint_fractions) if p.setpoint_fractions is not None else [None]
         ref0 = self.zloop.controller.reference_v if self.zloop is not None else None
-        if distances[0] is not None and runner is None:
+        if distances[0] is not None and self.zloop is None:
             raise InputError("zloop", None, "a running Z loop (run the approach first) to set distances")
         n_sweeps = len(distances) * len(p.B_values)
         n_points = len(self.plan.points)
@@ -221,7 +219,7 @@ class FreqResp(Procedure):
         for frac in distances:
             if frac is not None:
                 ctx.report(k_sweep / n_sweeps, f"freqresp: setting distance {frac:g} of free amplitude")
-                self._set_distance(ctx, runner, frac)
+                self._set_distance(ctx, self.zloop, frac)
             elif self.zloop is not None:
                 self.zloop.hold()
             if self.zloop is not None:

@@ -10,11 +10,13 @@ before and after the step). The step is removed and the loop re-enabled between 
 Finally ``afm_lab.analysis.stats.group_statistics`` compares every group with B = 0.
 
 Timing. The step takes effect at a loop tick (every 30 ms), so the record must straddle
-a tick. On a virtual clock the loop runs in this thread and the record is started a
-known time before the next tick. On a wall clock (loop thread) the record also covers
-one whole loop period, so the tick falls inside it wherever it lands. Either way the
-step time is the tick's time from the loop history, given to the analysis as the manual
-step onset (the thesis marked it by hand); the detected onset is recorded beside it.
+a tick: the procedure picks the first tick at least the "before" window ahead, starts
+the record that window (plus a slack for the loop's recent jitter) before it, requests
+the step, and waits on the clock (the loop ticks meanwhile, whichever the clock). The
+step time is when that tick wrote Z (``z_written_s`` in the loop history; the plant
+applies a Z write at the clock time of the call), given to the analysis as the manual
+step onset (the thesis marked it by hand); the detected onset is recorded beside it. A
+record whose step landed elsewhere (a late tick) is taken again.
 """
 
 from __future__ import annotations
@@ -31,11 +33,17 @@ from afm_lab.errors import InputError, InstrumentTimeout
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
 from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, choose_range_vpp, expected_amplitude_v
-from afm_lab.experiments.zaxis import LoopDriver, ZAxis
+from afm_lab.experiments.zaxis import ZAxis, run_loop_for
 from afm_lab.zcontrol import z_resolution_nm
 
-#: Records tried per repeat when the loop thread applies the step too late in one.
+#: Records tried per repeat when the loop applies the step outside the planned window.
 MAX_STEP_ATTEMPTS = 3
+#: Record slack before and after the planned tick: this many times the loop's largest
+#: recent jitter, at most ``MAX_SLACK_PERIODS`` loop periods.
+SLACK_JITTER_FACTOR = 4.0
+MAX_SLACK_PERIODS = 1.0
+#: Ticks the recent jitter is taken over.
+JITTER_TICKS = 200
 from afm_lab.instruments.base import Record
 
 
@@ -129,7 +137,7 @@ class Series(Procedure):
         drive = DriveControl(rig)
         for bq in p.b_over_q:
             drive.design(p.freq_hz, p.drive_v, float(bq) * p.q)
-        n = self._record_samples(rig, wall=not getattr(rig.clock, "is_virtual", False))
+        n = self._record_samples(MAX_SLACK_PERIODS * LAB.zloop_period_s)
         max_n = int(rig.digitizer.max_record_samples())
         if n > max_n:
             raise InputError("window_cycles", p.window_cycles, f"a record within {max_n} samples (needs {n})")
@@ -150,16 +158,16 @@ class Series(Procedure):
         lsb = z_resolution_nm()
         return round(p.step_nm / lsb) * lsb
 
-    def _settle_group(self, ctx: Context, runner: LoopDriver, meter: AmplitudeMeter, f_hz: float):
+    def _settle_group(self, ctx: Context, meter: AmplitudeMeter, f_hz: float):
         """Run the loop until the amplitude is steady (see SeriesParams); returns the
         last reading."""
         p = self.params
-        runner.advance(p.group_settle_s, check=ctx.check)
+        run_loop_for(ctx, self.zloop, p.group_settle_s)
         prev = meter.read(f_hz)
         waited = p.group_settle_s
         code_v = 1.5 * z_resolution_nm() / p.photodiode_nm_per_v
         while waited < p.group_settle_max_s:
-            runner.advance(p.group_settle_s, check=ctx.check)
+            run_loop_for(ctx, self.zloop, p.group_settle_s)
             waited += p.group_settle_s
             cur = meter.read(f_hz)
             if abs(cur.amplitude_v - prev.amplitude_v) <= max(p.group_settle_rel_tol * cur.amplitude_v, code_v):
@@ -174,80 +182,83 @@ class Series(Procedure):
         p = self.params
         return p.transient_cycles + p.window_cycles + p.margin_cycles
 
-    def _record_samples(self, rig, wall: bool) -> int:
+    def _record_samples(self, slack_s: float) -> int:
+        """Samples of a step record: the windows plus ``slack_s`` on each side."""
         p = self.params
-        t = (self._pre_cycles() + self._post_cycles()) / p.freq_hz
-        if wall:  # the tick comes up to a period later, or late (jitter, a slow plant): 5 periods
-            t += 5.0 * LAB.zloop_period_s
+        t = (self._pre_cycles() + self._post_cycles()) / p.freq_hz + 2.0 * slack_s
         return int(math.ceil(t * p.digitizer_rate_hz))
 
+    def _slack_s(self, loop) -> float:
+        """How early the record starts and how much longer it lasts than the windows:
+        ``SLACK_JITTER_FACTOR`` times the loop's largest recent jitter (0 on a clock
+        that runs ticks on time), within ``MAX_SLACK_PERIODS`` periods."""
+        jitter = loop.history(last_n=JITTER_TICKS)["jitter_s"]
+        cap = MAX_SLACK_PERIODS * loop.period_s
+        if jitter.size == 0 or not np.all(np.isfinite(jitter)):
+            return cap
+        return min(SLACK_JITTER_FACTOR * max(float(jitter.max()), 0.0), cap)
+
     # -- one repeat ----------------------------------------------------------------------
-    def _acquire_step(self, ctx: Context, runner: LoopDriver, f_hz: float, range_vpp: float):
+    def _acquire_step(self, ctx: Context, f_hz: float, range_vpp: float):
         """Record across one Z step applied by the loop; returns (Record, step time from
-        the record start in s), or None when (loop thread only) the tick that applied the
-        step came too late in the record to leave the "after" window."""
-        p, rig, loop = self.params, ctx.rig, runner.zloop
-        dig = rig.digitizer
+        the record start in s), or None when the step did not land where planned (a late
+        tick: too little of the record before or after it)."""
+        p, rig, loop = self.params, ctx.rig, self.zloop
+        clock, dig = rig.clock, rig.digitizer
         pre_s = self._pre_cycles() / f_hz
         post_s = self._post_cycles() / f_hz
-        n = self._record_samples(rig, wall=runner.threaded)
+        slack_s = self._slack_s(loop)
+        n = self._record_samples(slack_s)
         loop.hold()
-        if not runner.threaded:
-            # Start the record a known time before the next tick.
-            period = loop.period_s
-            last = runner.last_tick_s()
-            t_next = (last + period) if last is not None else rig.clock.now()
-            while t_next - rig.clock.now() < pre_s:
-                loop.run_for(max(t_next - rig.clock.now(), 0.0) + 1e-6)
-                t_next = runner.last_tick_s() + period
-            rig.clock.sleep_until(t_next - pre_s)
+        loop.ensure_running()
+        period = loop.period_s
+        # The tick that will apply the step: the first one far enough ahead.
+        t_tick = loop.next_tick_s()
+        while t_tick - clock.now() < pre_s + slack_s:
+            t_tick += period
+        clock.sleep_until(t_tick - pre_s - slack_s)
         dig.configure_vertical(range_vpp)
         dig.configure_horizontal(p.digitizer_rate_hz, n)
         dig.configure_trigger("immediate")
         dig.initiate()
         t0 = dig.record_info().t0_s
-        if runner.threaded:  # the loop thread ticks on its own: leave the "before" window first
-            rig.clock.sleep(pre_s)
-        t_request = rig.clock.now()
-        loop.step_nm(self.step_nm)
         t_end = t0 + n / p.digitizer_rate_hz
-        if runner.threaded:
-            # Do not poll during the record: a simulated plant computes the record when it
-            # is polled, and the loop's tick must reach the plant while the window is open.
-            rig.clock.sleep_until(t_end)
-            while dig.acquisition_status() != "complete":
-                ctx.check()
-                if rig.clock.now() > t_end + 5.0:
-                    raise InstrumentTimeout("the step record did not complete")
-                rig.clock.sleep(1e-3)
-        else:
-            loop.run_for(max(t_end - rig.clock.now(), 0.0) + 1e-6)
-            if dig.acquisition_status() != "complete":
+        # Request the step after the tick before the planned one (records longer than a
+        # period wait into the record first; the step applies at the next tick).
+        clock.sleep_until(t_tick - 0.5 * period)
+        t_request = clock.now()
+        loop.step_nm(self.step_nm)
+        # Do not poll during the record: a simulated plant computes the record when it
+        # is polled, and the loop's tick must reach the plant while the window is open.
+        clock.sleep_until(t_end)
+        while dig.acquisition_status() != "complete":
+            ctx.check()
+            if clock.now() > t_end + 5.0:
                 raise InstrumentTimeout("the step record did not complete")
+            clock.sleep(1e-3)
         volts = np.asarray(dig.fetch(0, n), dtype=float)
         info = dig.record_info()
         rec = Record(volts=volts, sample_rate_hz=info.sample_rate_hz, t0_s=info.t0_s,
                      vertical_range_vpp=info.vertical_range_vpp, channel=info.channel)
-        if runner.threaded:
-            # The tick's start time is not when Z moved in the plant (a simulated plant
-            # may lag real time while it computes the record): find the step in the signal.
-            return rec, None
-        hist = loop.history()
+        hist = loop.history(last_n=int(math.ceil((clock.now() - t_request) / period)) + 4)
         after = np.flatnonzero(hist["t_s"] >= t_request - 1e-12)
         # The tick that applied the step: the first one after the request whose step differs.
         applied = [int(i) for i in after if i > 0 and hist["step_v"][i] != hist["step_v"][i - 1]]
         if not applied:
-            raise InstrumentTimeout("no Z loop tick applied the step inside the record")
-        t_step = float(hist["t_s"][applied[0]])
-        if t_end - t_step < post_s:
-            raise InstrumentTimeout("the loop applied the step too late in the record")
+            return None
+        t_step = float(hist["z_written_s"][applied[0]])
+        if t_step - t0 < pre_s - 1e-12 or t_end - t_step < post_s:
+            return None
         return rec, t_step - t0
 
-    def _measure_step(self, ctx: Context, runner: LoopDriver, f_hz: float, range_vpp: float):
+    def _measure_step(self, ctx: Context, f_hz: float, range_vpp: float):
         """One step record and its analysis: (record, analysis, step time s, detected
-        onset cycle), or None when (loop thread) the record holds no usable step."""
+        onset cycle), or None when the record holds no usable step."""
         p = self.params
-        rec, t_step = self._acquire_step(ctx, runner, f_hz, range_vpp)
+        got = self._acquire_step(ctx, f_hz, range_vpp)
+        if got is None:
+            return None
+        rec, t_step = got
         kw = dict(freq_hz=f_hz, bandwidth_hz=p.bandwidth_hz, window_cycles=p.window_cycles,
                   settle_cycles=p.transient_cycles)
         try:
@@ -255,34 +266,20 @@ class Series(Procedure):
         except InputError:
             auto = None
         detected = auto.step.step.onset_cycle if auto is not None else -1
-        if t_step is not None:
-            ana = analyze_record(rec, **kw, step_time_s=t_step, step_nm=self.step_nm)
-            return rec, ana, t_step, detected
-        if auto is None:
-            return None
-        st = auto.step
-        n_cycles = auto.cycles.n_cycles
-        half = [0.5 * (w.interval_t[1] - w.interval_t[0]) for w in (st.before, st.after)]
-        plausible = (st.step.onset_cycle >= p.window_cycles
-                     and n_cycles - st.step.onset_cycle >= p.transient_cycles + p.window_cycles
-                     and abs(st.change) > 5.0 * math.hypot(*half))
-        if not plausible:
-            return None
-        return rec, auto, float(auto.cycles.time_s[st.step.onset_cycle]), detected
+        ana = analyze_record(rec, **kw, step_time_s=t_step, step_nm=self.step_nm)
+        return rec, ana, t_step, detected
 
     def execute(self, ctx: Context) -> SeriesResult:
         p, res, rig = self.params, self._res, ctx.rig
         if self.zloop is None:
             raise InputError("zloop", None, "a Z loop holding the amplitude (run the approach first)")
         res.step_nm = self.step_nm = self.actual_step_nm()
-        runner = LoopDriver(rig, self.zloop)
         z = ZAxis(rig, self.zloop)
         drive = self.drive = DriveControl(rig)
         b_values = [float(bq) * p.q for bq in p.b_over_q]
         peaks = [drive.design(p.freq_hz, p.drive_v, b).peak_v for b in b_values]
         drive.gain_headroom = max(peaks) / peaks[0]
         guess = expected_amplitude_v(p.drive_v)
-        ctx.use_loop(self.zloop)
         meter = AmplitudeMeter(rig, p.digitizer_rate_hz, 100, expected_peak_v=guess, cancel=ctx.cancel,
                                clock=ctx.clock)
         plant = getattr(rig, "plant", None)
@@ -293,25 +290,25 @@ class Series(Procedure):
             wf = drive.set(p.freq_hz, p.drive_v, b, sleep=ctx.sleep)
             res.freq_hz = wf.freq_hz
             self.zloop.enable()
-            r = self._settle_group(ctx, runner, meter, wf.freq_hz)
+            r = self._settle_group(ctx, meter, wf.freq_hz)
             range_vpp = choose_range_vpp(rig.digitizer.vertical_ranges_vpp(), r.amplitude_v * (1 + b / p.q), 1.5)
             for it in range(1, p.repeats + 1):
                 ctx.report(k / total, f"series B/Q={bq:g}: repeat {it}/{p.repeats}")
                 self.zloop.set_step_v(0.0)
                 self.zloop.enable()
-                runner.advance(p.repeat_settle_s, check=ctx.check)
+                run_loop_for(ctx, self.zloop, p.repeat_settle_s)
                 gap = float(plant.gap_nm()) if plant is not None else None
                 got = None
                 for _attempt in range(MAX_STEP_ATTEMPTS):
-                    got = self._measure_step(ctx, runner, wf.freq_hz, range_vpp)
+                    got = self._measure_step(ctx, wf.freq_hz, range_vpp)
                     if got is not None:
                         break
                     self.zloop.set_step_v(0.0)  # no usable step in the record: undo, settle, retry
                     self.zloop.enable()
-                    runner.advance(p.repeat_settle_s, check=ctx.check)
+                    run_loop_for(ctx, self.zloop, p.repeat_settle_s)
                 if got is None:
                     raise InstrumentTimeout(f"no usable Z step in {MAX_STEP_ATTEMPTS} records (the loop "
-                                            "applied it too late each time)")
+                                            "applied it outside the planned window each time)")
                 rec, ana, t_step, detected = got
                 s = ana.step
                 res.rows.append(SeriesRow(float(bq), b, it, s.before.mean, s.after.mean, s.change,

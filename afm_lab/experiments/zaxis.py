@@ -1,14 +1,15 @@
-"""Z piezo access for procedures: direct Z commands (force curves, approach) and running
-the Z loop while a procedure waits.
+"""Z piezo access for procedures: direct Z commands (force curves, approach) and the Z
+loop a procedure hands over to.
 
 ``ZAxis`` writes the Z command (DAQ volts before the x50 amplifier) within the chain's
 limits (``afm_lab.zcontrol.resolution``) and remembers the last value per rig, because
 the ``AnalogIO`` protocol has no read-back of an output. Positive extension brings the
-sample towards the tip (COMMON.md).
+sample towards the tip.
 
-``LoopDriver`` lets time pass with the Z loop in control: on a virtual clock it runs the
-loop's ticks in the procedure's thread (``ZLoop.run_for``: deterministic, fast); on a
-wall clock it starts the loop thread once and simply waits.
+Letting time pass with the loop in control needs nothing special: the procedure makes
+sure the loop runs (``ZLoop.ensure_running``) and waits on the rig's clock; the clock
+runs the loop's ticks meanwhile (its own thread on a wall clock, inside the wait on a
+virtual clock; ``afm_lab.clock``).
 """
 
 from __future__ import annotations
@@ -103,73 +104,9 @@ def make_zloop(rig, z_start_v: float, reference_v: float, kp: float | None = Non
     return ZLoop(rig, controller, filter_tau_s=filter_tau_s, reference_v=reference_v, initial_output_v=z_start_v)
 
 
-class LoopClock:
-    """The rig's virtual clock seen through a Z loop: waiting runs the loop's ticks
-    (``ZLoop.run_for``) instead of jumping over them, as the loop thread would tick on
-    real hardware while a procedure waits. Only for a virtual clock and a loop that is not
-    running in its own thread."""
-
-    is_virtual = True
-
-    def __init__(self, clock, zloop: ZLoop) -> None:
-        self._clock = clock
-        self.zloop = zloop
-
-    def now(self) -> float:
-        return self._clock.now()
-
-    def sleep_until(self, t_s: float) -> None:
-        dt = t_s - self._clock.now()
-        if dt > 0:
-            self.zloop.run_for(dt)
-
-    def sleep(self, dt_s: float) -> None:
-        if dt_s > 0:
-            self.zloop.run_for(dt_s)
-
-
-def loop_clock(rig, zloop):
-    """The clock a procedure should wait on while ``zloop`` is in control: a
-    ``LoopClock`` on a virtual clock, the rig's own clock otherwise (the loop thread then
-    ticks by itself)."""
-    if zloop is not None and getattr(rig.clock, "is_virtual", False) and not zloop.running:
-        return LoopClock(rig.clock, zloop)
-    return rig.clock
-
-
-class LoopDriver:
-    """Lets rig time pass with ``zloop`` in control (see the module docstring).
-
-    ``advance(dt_s, check)`` runs for ``dt_s`` seconds of rig time in slices, calling
-    ``check()`` (a procedure's cancel point) between slices.
-    """
-
-    def __init__(self, rig, zloop: ZLoop) -> None:
-        self.rig = rig
-        self.zloop = zloop
-        self.threaded = not getattr(rig.clock, "is_virtual", False)
-
-    def ensure_running(self) -> None:
-        if self.threaded and not self.zloop.running:
-            self.zloop.start(enabled=self.zloop.controller.enabled)
-
-    def advance(self, dt_s: float, check=None, slice_s: float = 0.3) -> None:
-        t_end = self.rig.clock.now() + dt_s
-        while True:
-            if check is not None:
-                check()
-            now = self.rig.clock.now()
-            if now >= t_end - 1e-12:
-                break
-            step = min(slice_s, t_end - now)
-            if self.threaded:
-                self.ensure_running()
-                self.rig.clock.sleep(step)
-            else:
-                self.zloop.run_for(step)
-        _remember(self.rig, self.zloop.controller.last_output_v)
-
-    def last_tick_s(self) -> float | None:
-        """Clock time of the latest tick (None before the first)."""
-        t = self.zloop.history()["t_s"]
-        return float(t[-1]) if t.size else None
+def run_loop_for(ctx, zloop: ZLoop, dt_s: float) -> None:
+    """Let ``dt_s`` seconds of rig time pass with ``zloop`` in control (started if it is
+    not running, keeping its enabled/held state), checking ``ctx`` for cancel."""
+    zloop.ensure_running()
+    ctx.sleep(dt_s)
+    _remember(ctx.rig, zloop.controller.last_output_v)

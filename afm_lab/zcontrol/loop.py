@@ -1,16 +1,20 @@
 """The deadline-timed Z loop: read the error on AI, tick the controller, write Z on AO.
 
-Scheduling: tick ``k`` is due at ``t0 + k * period`` on the rig's clock (``WallClock`` =
-``time.perf_counter``; ``VirtualClock`` jumps, so the loop runs as fast as the CPU allows
-and deterministically). The next deadline is the previous one plus a period, never "work
-then sleep(period)", so the schedule does not drift. A tick that starts more than one
-period late is an overrun: it is logged and counted, the deadlines already missed are
-skipped (no catch-up burst) and the schedule stays on the same grid.
+Scheduling: ``start()`` registers the tick with the rig's clock as a periodic task
+(``clock.every``, ``afm_lab.clock``): tick ``k`` is due at ``t0 + k * period``. The next
+deadline is the previous one plus a period, never "work then sleep(period)", so the
+schedule does not drift. A tick that starts more than one period late is an overrun: it
+is logged and counted, the deadlines already missed are skipped (no catch-up burst) and
+the schedule stays on the same grid (``clock.next_grid_index``).
 
-Threads: ``start()`` runs the loop in its own daemon thread; ``stop()`` (safe from any
-thread, any number of times) ends it, holds the last Z and returns a ``ZLoopReport``.
-``run_for(duration_s)`` runs the same ticks in the caller's thread (virtual-clock tests,
-the headless demo, the CLI).
+Who runs the ticks is the clock's business, not the loop's: a ``WallClock`` runs them in
+the task's own daemon thread (named ``zloop``; it lowers the interpreter's switch
+interval and may ask for real-time priority), a ``VirtualClock`` inside the
+``sleep``/``sleep_until`` of whichever thread lets time pass (a procedure waiting, a
+test), deterministically and as fast as the CPU allows. ``stop()`` (safe from any
+thread, any number of times) cancels the task, holds the last Z and returns a
+``ZLoopReport``. ``run_for(duration_s)`` / ``run_ticks(n)`` start the loop if needed and
+let that much time / that many ticks pass (tests, the CLI).
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from afm_lab.clock import DUE_TOLERANCE_S
 from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
 from afm_lab.zcontrol.controller import ZController
@@ -45,6 +50,7 @@ HISTORY_FIELDS = (
     "period_s",  # start-to-start time since the previous tick (NaN for the first)
     "jitter_s",  # start - deadline
     "compute_s",  # read + controller + write, perf_counter seconds
+    "z_written_s",  # clock time the Z command was written (when the plant's Z moved)
     "overrun",
     "saturated",
     "enabled",
@@ -136,13 +142,13 @@ class ZLoop:
     when given, are set on the controller. ``initial_output_v`` is where Z starts (the
     loop takes over bumplessly from there).
 
-    ``gil_switch_interval_s``: while the loop thread runs on a wall clock, the
+    ``gil_switch_interval_s``: while the loop has a thread of its own (wall clock), the
     interpreter's thread switch interval (``sys.setswitchinterval``, process-wide, default
     5 ms) is lowered to this, so a busy Python thread (a digitizer record being computed)
     hands the GIL back to a waking loop within about this time instead of 5 ms. The
     previous value is restored by ``stop()``. ``None`` leaves it alone.
 
-    ``realtime_priority`` (1-99, opt-in, wall clock only): the loop thread asks Linux for
+    ``realtime_priority`` (1-99, opt-in, own thread only): the loop thread asks Linux for
     ``SCHED_FIFO`` at this priority so other processes cannot delay its wake-ups; when
     the OS refuses (no permission, not Linux) it runs at normal priority and says so in
     ``health()["thread_priority"]``.
@@ -195,8 +201,7 @@ class ZLoop:
         self._overruns = 0
         self._missed = 0
         self._fault: str | None = None
-        self._thread: threading.Thread | None = None
-        self._stop_event = threading.Event()
+        self._task = None  # the clock's handle of the registered tick
         self._stop_lock = threading.Lock()
         self._report: ZLoopReport | None = None
         if gil_switch_interval_s is not None and not (0 < gil_switch_interval_s <= 0.1):
@@ -239,7 +244,7 @@ class ZLoop:
 
     @property
     def running(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
+        return self._task is not None and self._task.active
 
     @property
     def ticks(self) -> int:
@@ -252,27 +257,30 @@ class ZLoop:
 
     # -- running --------------------------------------------------------------------------
     def start(self, enabled: bool = True) -> None:
-        """Run the loop in its own thread until ``stop()``."""
+        """Register the tick with the clock (first tick now) until ``stop()``;
+        ``enabled`` closes the loop first (False keeps the controller as it is)."""
         if self.running:
             raise InputError("start", "running", "the loop is not already running")
-        self._stop_event.clear()
         self._report = None
         if enabled:
             self.controller.enable()
-        if self._switch_interval_s is not None and not self.clock.is_virtual:
-            self._saved_switch_interval_s = sys.getswitchinterval()
-            sys.setswitchinterval(min(self._switch_interval_s, self._saved_switch_interval_s))
-        self._thread = threading.Thread(target=self._thread_main, name="zloop", daemon=True)
-        self._thread.start()
+        if self._t0 is None:
+            self._anchor()
+        self._task = self.clock.every(self.period_s, self._tick_guarded, start_s=self._t0 + self._k * self.period_s,
+                                      name="zloop", thread_init=self._thread_init)
+
+    def ensure_running(self) -> None:
+        """``start`` unless running, keeping the controller's enabled/held state."""
+        if not self.running:
+            self.start(enabled=False)
 
     def stop(self, timeout_s: float = 5.0) -> ZLoopReport:
         """End the loop, hold the last Z, return the report. Safe from any thread and
         more than once (later calls return the same report). Waits up to ``timeout_s``
         for a tick in progress (an instrument call) to finish."""
-        self._stop_event.set()
-        thread = self._thread
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout_s)
+        task = self._task
+        if task is not None:
+            task.cancel(timeout_s)
         with self._stop_lock:
             if self._saved_switch_interval_s is not None:
                 sys.setswitchinterval(self._saved_switch_interval_s)
@@ -284,39 +292,59 @@ class ZLoop:
             return self._report
 
     def run_for(self, duration_s: float) -> ZLoopReport:
-        """Run ticks in this thread for ``duration_s`` of clock time (every deadline in
-        [now, now + duration)); the clock ends at now + duration. Can be called again to
-        continue on the same deadline grid. Returns the report so far (the loop keeps
-        control; call ``stop()`` to hold and finish). After ``stop()`` the controller is
-        held: call ``enable()`` to close the loop again."""
+        """Let ``duration_s`` of clock time pass with the loop running (started if it is
+        not, keeping the controller's state): every deadline in [now, now + duration)
+        ticks; the clock ends at now + duration. Can be called again to continue on the
+        same deadline grid. Returns the report so far (the loop keeps control; call
+        ``stop()`` to hold and finish). A fault of the loop is raised here. After
+        ``stop()`` the controller is held: call ``enable()`` to close the loop again."""
         if not (math.isfinite(duration_s) and duration_s >= 0):
             raise InputError("duration_s", duration_s, "a finite number of seconds >= 0")
-        if self.running:
-            raise InputError("run_for", "running", "the loop thread is not running")
         t_end = self.clock.now() + duration_s
-        if self._t0 is None:
-            self._anchor()
-        while self._t0 + self._k * self.period_s < t_end - 1e-9 * self.period_s:
-            self._tick_guarded()
+        self.ensure_running()
         self.clock.sleep_until(t_end)
+        self._raise_fault()
         return self.report()
 
     def run_ticks(self, n_ticks: int) -> ZLoopReport:
-        """Run exactly ``n_ticks`` ticks in this thread; returns the report so far."""
-        if self._t0 is None:
-            self._anchor()
-        for _ in range(int(n_ticks)):
-            self._tick_guarded()
+        """Let exactly ``n_ticks`` more ticks run (the clock ends just after the last
+        one's start, or after its I/O); returns the report so far."""
+        target = self._ticks + int(n_ticks)
+        self.ensure_running()
+        while self._ticks < target and self.running:
+            due = self._task.next_due_s
+            self.clock.sleep_until(due + 2 * DUE_TOLERANCE_S)
+            if self._ticks < target and self._task.next_due_s == due:
+                self.clock.sleep(1e-4)  # the tick runs in the loop's own thread: give it time
+        self._raise_fault()
         return self.report()
+
+    def next_tick_s(self) -> float | None:
+        """Clock time the next tick is due (None when not running)."""
+        task = self._task
+        return task.next_due_s if task is not None else None
+
+    def _raise_fault(self) -> None:
+        task = self._task
+        if task is not None and task.error is not None and isinstance(task.error, Exception):
+            raise task.error
 
     def _anchor(self) -> None:
         self._t0 = self.clock.now()
         self._k = 0
         self._prev_start = None
 
+    def _thread_init(self) -> None:
+        """Run by the clock in the loop's own thread (a wall clock's), before the first
+        tick: hand the GIL back fast and ask for real-time priority when configured."""
+        if self._switch_interval_s is not None:
+            self._saved_switch_interval_s = sys.getswitchinterval()
+            sys.setswitchinterval(min(self._switch_interval_s, self._saved_switch_interval_s))
+        self._raise_priority()
+
     def _raise_priority(self) -> None:
         self._thread_priority = "normal"
-        if self._realtime_priority is None or self.clock.is_virtual:
+        if self._realtime_priority is None:
             return
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._realtime_priority))
@@ -325,51 +353,41 @@ class ZLoop:
             return
         self._thread_priority = f"SCHED_FIFO {self._realtime_priority}"
 
-    def _thread_main(self) -> None:
-        self._raise_priority()
-        self._anchor()
+    def _tick_guarded(self, tick) -> None:
         try:
-            while not self._stop_event.is_set():
-                self._tick_guarded()
-        except Exception:  # noqa: BLE001 - recorded in the report; Z is held below
-            pass
-
-    def _tick_guarded(self) -> None:
-        try:
-            self._tick()
+            self._tick(tick)
         except Exception as exc:
             self._fault = f"{type(exc).__name__}: {exc}"
             log.error("Z loop stopped by a fault at tick %d: %s", self._ticks, self._fault)
             self._hold_last_z()
             raise
 
-    def _tick(self) -> None:
+    def _tick(self, tick) -> None:
+        """One tick, due at ``tick.due_s`` (the clock calls it; ``tick.skipped``: the
+        deadlines the clock skips after it because it started more than a period late)."""
         period = self.period_s
-        deadline = self._t0 + self._k * period
-        self.clock.sleep_until(deadline)
+        deadline = tick.due_s
         t_start = self.clock.now()
         jitter = t_start - deadline
         c0 = time.perf_counter()
         error_v = float(self._daq.read(self._ai))
         res = self.controller.tick(error_v)
+        t_write = self.clock.now()
         self._daq.write(self._ao, res.output_v)
         compute = time.perf_counter() - c0
         overrun = jitter > period
-        k_next = self._k + 1
         if overrun:
-            # Skip the deadlines already gone; stay on the grid.
-            k_next = max(k_next, int(math.floor((t_start - self._t0) / period)) + 1)
             self._overruns += 1
-            self._missed += k_next - self._k - 1
+            self._missed += tick.skipped
             log.warning("Z loop overrun at tick %d: started %.3f ms late (period %.3f ms), %d deadline(s) skipped",
-                        self._ticks, 1e3 * jitter, 1e3 * period, k_next - self._k - 1)
+                        self._ticks, 1e3 * jitter, 1e3 * period, tick.skipped)
         actual_period = math.nan if self._prev_start is None else t_start - self._prev_start
         self._history.append((
             t_start, deadline, error_v, res.filtered_error_v, res.control_v, res.step_v, res.output_v,
-            actual_period, jitter, compute, overrun, res.saturated, res.enabled,
+            actual_period, jitter, compute, t_write, overrun, res.saturated, res.enabled,
         ))
         self._prev_start = t_start
-        self._k = k_next
+        self._k = tick.index + 1 + tick.skipped
         self._ticks += 1
 
     def _hold_last_z(self) -> None:

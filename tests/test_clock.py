@@ -1,0 +1,211 @@
+"""The clocks' scheduler (``afm_lab.clock``): due tasks run in time order inside
+``sleep_until`` of a virtual clock, periodic tasks tick on a grid that skips missed
+deadlines, cancellation, two threads sharing one clock, tasks that sleep; the wall clock
+runs the same registrations in threads. And: no procedure or Z-loop code asks which
+clock it has."""
+
+from __future__ import annotations
+
+import re
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from afm_lab.clock import Clock, Tick, VirtualClock, WallClock, next_grid_index
+
+#: Generous bound for real-time waits on threads (they return as soon as satisfied).
+THREAD_WAIT_S = 60.0
+
+
+def test_due_tasks_run_in_time_order_with_now_at_their_due_time():
+    clock = VirtualClock(start_s=1.0)
+    seen = []
+    for t in (1.7, 1.2, 1.5, 2.5):
+        clock.schedule(t, lambda t=t: seen.append((t, clock.now())))
+    clock.sleep_until(2.0)
+    assert seen == [(1.2, 1.2), (1.5, 1.5), (1.7, 1.7)]
+    assert clock.now() == 2.0 and clock.pending() == 1
+    clock.sleep(1.0)
+    assert seen[-1] == (2.5, 2.5) and clock.now() == 3.0 and clock.pending() == 0
+    assert isinstance(clock, Clock) and isinstance(WallClock(), Clock)
+
+
+def test_equal_due_times_run_in_registration_order_and_a_task_at_the_target_waits():
+    clock = VirtualClock()
+    seen = []
+    clock.schedule(0.5, lambda: seen.append("a"))
+    clock.schedule(0.5, lambda: seen.append("b"))
+    clock.schedule(1.0, lambda: seen.append("at target"))
+    clock.sleep_until(1.0)  # "due before t": the task at exactly t runs on the next sleep
+    assert seen == ["a", "b"]
+    clock.sleep(0.0)
+    assert seen == ["a", "b"]
+    clock.sleep(1e-6)
+    assert seen == ["a", "b", "at target"]
+
+
+def test_periodic_tick_count_over_a_sleep_and_the_ticks_it_is_told():
+    clock = VirtualClock(start_s=2.0)
+    ticks: list[Tick] = []
+    task = clock.every(0.03, lambda tick: ticks.append(tick))
+    clock.sleep(3.0)  # deadlines 2.00, 2.03, ..., 4.97: 100 of them
+    assert len(ticks) == 100 and task.runs == 100
+    assert [t.index for t in ticks] == list(range(100))
+    assert ticks[-1].due_s == pytest.approx(2.0 + 99 * 0.03)
+    assert all(t.skipped == 0 for t in ticks)
+    assert task.next_due_s == pytest.approx(5.0)
+    clock.sleep(1.5)
+    assert len(ticks) == 150  # continues on the same grid
+
+
+def test_a_late_run_skips_the_deadlines_already_gone_without_a_burst():
+    clock = VirtualClock()
+    seen = []
+
+    def tick(t: Tick) -> None:
+        seen.append((t.index, t.due_s, clock.now(), t.skipped))
+        if t.index == 3:
+            clock.sleep(0.25)  # this run's I/O takes 2.5 periods
+
+    clock.every(0.1, tick)
+    clock.sleep(1.0)
+    idx = [s[0] for s in seen]
+    # Run 3 ends at 0.55; run 4 (due 0.4) starts at 0.55, 1.5 periods late: deadline 5
+    # is skipped, run 6 is on time.
+    assert idx == [0, 1, 2, 3, 4, 6, 7, 8, 9]
+    late = seen[4]
+    assert late[1] == pytest.approx(0.4) and late[2] == pytest.approx(0.55) and late[3] == 1
+    assert seen[5][2] == pytest.approx(0.6)
+    assert next_grid_index(4, 0.55, 0.0, 0.1) == 6 and next_grid_index(4, 0.45, 0.0, 0.1) == 5
+
+
+def test_cancel_stops_a_task_also_from_inside_it():
+    clock = VirtualClock()
+    n = {"a": 0, "b": 0}
+    a = clock.every(0.1, lambda t: n.__setitem__("a", n["a"] + 1))
+    b_holder = {}
+
+    def b(t: Tick) -> None:
+        n["b"] += 1
+        if n["b"] == 3:
+            b_holder["task"].cancel()
+
+    b_holder["task"] = clock.every(0.1, b)
+    clock.sleep(0.55)
+    a.cancel()
+    clock.sleep(1.0)
+    assert n == {"a": 6, "b": 3}
+    assert not a.active and not b_holder["task"].active and a.next_due_s is None
+    assert clock.pending() == 0
+    one = clock.schedule(5.0, lambda: n.__setitem__("a", -1))
+    one.cancel()
+    clock.sleep(10.0)
+    assert n["a"] == 6
+
+
+def test_a_failing_task_is_cancelled_and_raises_in_the_thread_that_ran_it():
+    clock = VirtualClock()
+    runs = []
+
+    def tick(t: Tick) -> None:
+        runs.append(t.index)
+        if t.index == 2:
+            raise RuntimeError("I/O failed")
+
+    task = clock.every(0.1, tick)
+    with pytest.raises(RuntimeError, match="I/O failed"):
+        clock.sleep(1.0)
+    assert runs == [0, 1, 2] and not task.active and isinstance(task.error, RuntimeError)
+    assert clock.now() == pytest.approx(0.2)  # time stopped at the failing run
+    clock.sleep(1.0)  # nothing left to run
+    assert runs == [0, 1, 2]
+
+
+def test_a_task_that_sleeps_runs_other_tasks_meanwhile_but_never_itself():
+    clock = VirtualClock()
+    fast, slow = [], []
+
+    def slow_task(t: Tick) -> None:
+        slow.append(clock.now())
+        clock.sleep(0.35)  # a long instrument call: the fast task keeps ticking inside it
+        slow.append(clock.now())
+
+    clock.every(1.0, slow_task, start_s=0.5)
+    clock.every(0.1, lambda t: fast.append(round(clock.now(), 9)))
+    clock.sleep(1.0)
+    assert slow == [pytest.approx(0.5), pytest.approx(0.85)]
+    # Every fast deadline ran once, in order, on time (also those inside the slow sleep).
+    assert fast == [round(0.1 * k, 9) for k in range(10)]
+
+
+def test_two_threads_sharing_the_clock_each_tick_runs_once_in_order():
+    clock = VirtualClock()
+    ticks = []
+    running = threading.Event()
+    overlaps = []
+
+    def tick(t: Tick) -> None:
+        if running.is_set():
+            overlaps.append(t.index)
+        running.set()
+        ticks.append((t.index, clock.now()))
+        time.sleep(1e-4)  # give the other thread a chance to interfere
+        running.clear()
+
+    clock.every(0.01, tick)
+
+    def sleeper(step_s: float) -> None:
+        for _ in range(200):
+            clock.sleep(step_s)
+
+    threads = [threading.Thread(target=sleeper, args=(s,)) for s in (0.005, 0.007)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(THREAD_WAIT_S)
+    assert not overlaps  # one task at a time
+    idx = [i for i, _ in ticks]
+    assert idx == list(range(len(idx)))  # each deadline once, in order, none skipped
+    times = [t for _, t in ticks]
+    assert times == sorted(times)
+    assert len(idx) == int(clock.now() / 0.01 - 1e-9) + 1 or len(idx) == int(clock.now() / 0.01)
+
+
+def test_wall_clock_runs_registrations_in_threads_with_thread_init():
+    clock = WallClock()
+    seen, names = [], []
+    init_thread = {}
+
+    def init() -> None:
+        init_thread["name"] = threading.current_thread().name
+
+    task = clock.every(0.01, lambda t: (seen.append(t), names.append(threading.current_thread().name)),
+                       name="ticker", thread_init=init)
+    assert init_thread["name"] == "ticker"  # run in the task's thread, before every() returned
+    done = threading.Event()
+    clock.schedule(clock.now() + 0.02, done.set, name="once")
+    assert done.wait(THREAD_WAIT_S)
+    t_end = time.monotonic() + THREAD_WAIT_S
+    while len(seen) < 3:
+        assert time.monotonic() < t_end
+        time.sleep(0.005)
+    task.cancel()
+    n = len(seen)
+    time.sleep(0.05)
+    assert len(seen) == n and not task.active
+    assert set(names) == {"ticker"}
+    assert [t.index for t in seen] == sorted(t.index for t in seen)
+
+
+def test_no_procedure_or_z_loop_code_asks_which_clock_it_has():
+    root = Path(__file__).resolve().parents[1] / "afm_lab"
+    offenders = []
+    for pkg in ("experiments", "zcontrol"):
+        for path in sorted((root / pkg).rglob("*.py")):
+            for n, line in enumerate(path.read_text().splitlines(), 1):
+                # Asking: the flag, or naming a clock class in code (prose may name them).
+                if re.search(r"is_virtual|import .*(VirtualClock|WallClock)|isinstance\(.*Clock", line):
+                    offenders.append(f"{path.relative_to(root)}:{n}: {line.strip()}")
+    assert not offenders, "\n".join(offenders)
