@@ -21,6 +21,7 @@ record whose step landed elsewhere (a late tick) is taken again.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 
@@ -36,12 +37,14 @@ from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMe
 from afm_lab.experiments.zaxis import ZAxis, run_loop_for
 from afm_lab.zcontrol import z_resolution_nm
 
+log = logging.getLogger("afm_lab.experiments.series")
+
 #: Records tried per repeat when the loop applies the step outside the planned window.
 MAX_STEP_ATTEMPTS = 3
 #: Record slack before and after the planned tick: this many times the loop's largest
 #: recent jitter, at most ``MAX_SLACK_PERIODS`` loop periods.
 SLACK_JITTER_FACTOR = 4.0
-MAX_SLACK_PERIODS = 1.0
+MAX_SLACK_PERIODS = 3.0
 #: Ticks the recent jitter is taken over.
 JITTER_TICKS = 200
 from afm_lab.instruments.base import Record
@@ -223,9 +226,13 @@ class Series(Procedure):
         dig.initiate()
         t0 = dig.record_info().t0_s
         t_end = t0 + n / p.digitizer_rate_hz
+        while t_tick - t0 < pre_s:  # started late (a busy machine): a later tick, if the slack allows
+            t_tick += period
         # Request the step after the tick before the planned one (records longer than a
         # period wait into the record first; the step applies at the next tick).
         clock.sleep_until(t_tick - 0.5 * period)
+        while loop.running and loop.next_tick_s() < t_tick - 1e-9:
+            clock.sleep(1e-4)  # the tick before the planned one has not finished (a late loop thread)
         t_request = clock.now()
         loop.step_nm(self.step_nm)
         # Do not poll during the record: a simulated plant computes the record when it
@@ -241,13 +248,16 @@ class Series(Procedure):
         rec = Record(volts=volts, sample_rate_hz=info.sample_rate_hz, t0_s=info.t0_s,
                      vertical_range_vpp=info.vertical_range_vpp, channel=info.channel)
         hist = loop.history(last_n=int(math.ceil((clock.now() - t_request) / period)) + 4)
-        after = np.flatnonzero(hist["t_s"] >= t_request - 1e-12)
-        # The tick that applied the step: the first one after the request whose step differs.
+        after = np.flatnonzero(hist["z_written_s"] >= t_request - 1e-12)
+        # The tick that applied the step: the first one writing after the request whose step differs.
         applied = [int(i) for i in after if i > 0 and hist["step_v"][i] != hist["step_v"][i - 1]]
         if not applied:
+            log.info("series: no loop tick applied the step inside the record; taking it again")
             return None
         t_step = float(hist["z_written_s"][applied[0]])
         if t_step - t0 < pre_s - 1e-12 or t_end - t_step < post_s:
+            log.info("series: the step landed %.3f ms into a %.3f ms record (planned %.3f ms, slack %.3f ms); "
+                     "taking it again", 1e3 * (t_step - t0), 1e3 * (t_end - t0), 1e3 * (t_tick - t0), 1e3 * slack_s)
             return None
         return rec, t_step - t0
 
