@@ -209,3 +209,28 @@ def test_no_procedure_or_z_loop_code_asks_which_clock_it_has():
                 if re.search(r"is_virtual|import .*(VirtualClock|WallClock)|isinstance\(.*Clock", line):
                     offenders.append(f"{path.relative_to(root)}:{n}: {line.strip()}")
     assert not offenders, "\n".join(offenders)
+
+
+@pytest.mark.parametrize("clock_cls", [VirtualClock, WallClock])
+def test_one_waiting_code_path_runs_the_z_loop_on_either_clock(clock_cls):
+    from test_zcontrol_plant import make_rig
+
+    from afm_lab.zcontrol import ZController, ZLoop
+
+    def procedure_step(rig, loop) -> None:  # what a procedure does: make sure it runs, wait
+        loop.ensure_running()
+        rig.clock.sleep(0.3)
+
+    rig = make_rig(clock=clock_cls(), drift_nm_per_s=0.2)
+    loop = ZLoop(rig, ZController.default(0.03))
+    procedure_step(rig, loop)
+    if clock_cls is VirtualClock:
+        assert loop.ticks == 10  # deadlines 0, 0.03, ..., 0.27, run inside the sleep
+    else:
+        t_end = time.monotonic() + THREAD_WAIT_S
+        while loop.ticks < 3:  # the loop thread ticks by itself (~10 unless the machine is swamped)
+            assert time.monotonic() < t_end
+            time.sleep(0.01)
+    rep = loop.stop()
+    assert rep.ticks >= 3 and not loop.running
+    assert rig.daq.z_v == rep.last_output_v
