@@ -47,6 +47,8 @@ SLACK_JITTER_FACTOR = 4.0
 MAX_SLACK_PERIODS = 3.0
 #: Ticks the recent jitter is taken over.
 JITTER_TICKS = 200
+#: Clock-time comparisons of planned and actual times tolerate float rounding, s.
+TIME_TOL_S = 1e-9
 from afm_lab.instruments.base import Record
 
 
@@ -226,7 +228,7 @@ class Series(Procedure):
         dig.initiate()
         t0 = dig.record_info().t0_s
         t_end = t0 + n / p.digitizer_rate_hz
-        while t_tick - t0 < pre_s:  # started late (a busy machine): a later tick, if the slack allows
+        while t_tick - t0 < pre_s - TIME_TOL_S:  # started late (a busy machine): a later tick, if the slack allows
             t_tick += period
         # Request the step after the tick before the planned one (records longer than a
         # period wait into the record first; the step applies at the next tick).
@@ -255,7 +257,7 @@ class Series(Procedure):
             log.info("series: no loop tick applied the step inside the record; taking it again")
             return None
         t_step = float(hist["z_written_s"][applied[0]])
-        if t_step - t0 < pre_s - 1e-12 or t_end - t_step < post_s:
+        if t_step - t0 < pre_s - TIME_TOL_S or t_end - t_step < post_s - TIME_TOL_S:
             log.info("series: the step landed %.3f ms into a %.3f ms record (planned %.3f ms, slack %.3f ms); "
                      "taking it again", 1e3 * (t_step - t0), 1e3 * (t_end - t0), 1e3 * (t_tick - t0), 1e3 * slack_s)
             return None

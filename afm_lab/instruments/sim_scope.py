@@ -10,9 +10,9 @@ ranges inside the record. Samples are clipped at the vertical range and, when th
 Acquisition is asynchronous like the hardware: ``initiate`` (and, in ``software`` trigger
 mode, ``send_software_trigger``) fixes the record's start time t0 on the clock;
 ``acquisition_status`` is ``in_progress`` until the clock passes the end of the window;
-``fetch`` waits on the clock for the samples it asks for (instant on a virtual clock) and
-raises ``InstrumentTimeout`` if they would not be ready in ``timeout_s``; it integrates
-the record while waiting (the digitizer's thread pays for
+``fetch`` waits on the clock (``sleep_until``; instant on a virtual clock) for the samples
+it asks for and raises ``InstrumentTimeout`` if they would not be ready in ``timeout_s``;
+on a wall clock it integrates the record while waiting (the digitizer's thread pays for
 the record, never the DAQ's: see ``afm_lab.sim.plant.virtual_afm``).
 """
 
@@ -29,8 +29,8 @@ from afm_lab.sim.plant.quantize import digitize_v
 from afm_lab.sim.plant.virtual_afm import DRIVE_MONITOR_CHANNEL, PHOTODIODE_CHANNEL
 
 CHANNELS = (PHOTODIODE_CHANNEL, DRIVE_MONITOR_CHANNEL)
-#: How long a fetch that has caught up with the acquisition sleeps, clock s.
-_FETCH_POLL_S = 1e-3
+#: On a wall clock, how long a fetch that has caught up with the acquisition sleeps, s.
+_WALL_POLL_S = 1e-3
 
 
 class SimScope:
@@ -138,16 +138,18 @@ class SimScope:
         return self._digitize(cap.volts[offset_samples:need])
 
     def _wait_for(self, t_ready: float) -> None:
-        """Wait on the clock until ``t_ready``, integrating the record while it is being
-        acquired (this thread pays for it, handing the plant over to the DAQ between
-        chunks): on a wall clock the fetch returns about when the compute is done rather
-        than compute time after the window's end; on a virtual clock the same steps
-        cost no clock time and the clock's tasks (the Z loop) run in between."""
+        """Wait on the clock until ``t_ready``. On a wall clock the record is integrated
+        while it is being acquired (this thread pays for it, handing the plant over to
+        the DAQ between chunks), so the fetch returns about when the compute is done
+        rather than compute time after the window's end."""
         clock = self.plant.clock
+        if clock.is_virtual:
+            clock.sleep_until(t_ready)
+            return
         while clock.now() < t_ready:
             self.plant.sync()
             if self.plant.time_s >= clock.now():  # caught up: wait for more samples
-                clock.sleep(min(_FETCH_POLL_S, max(t_ready - clock.now(), 0.0)))
+                clock.sleep(min(_WALL_POLL_S, max(t_ready - clock.now(), 0.0)))
 
     def _digitize(self, volts: np.ndarray) -> np.ndarray:
         return digitize_v(volts, self._offset_v, self._range_vpp, self._limits.resolution_bits,
