@@ -142,7 +142,7 @@ class Series(Procedure):
         drive = DriveControl(rig)
         for bq in p.b_over_q:
             drive.design(p.freq_hz, p.drive_v, float(bq) * p.q)
-        n = self._record_samples(MAX_SLACK_PERIODS * LAB.zloop_period_s)
+        n = self._record_samples(0.0)  # the slack shrinks to what the record memory leaves
         max_n = int(rig.digitizer.max_record_samples())
         if n > max_n:
             raise InputError("window_cycles", p.window_cycles, f"a record within {max_n} samples (needs {n})")
@@ -193,12 +193,16 @@ class Series(Procedure):
         t = (self._pre_cycles() + self._post_cycles()) / p.freq_hz + 2.0 * slack_s
         return int(math.ceil(t * p.digitizer_rate_hz))
 
-    def _slack_s(self, loop) -> float:
+    def _slack_s(self, loop, max_samples: int) -> float:
         """How early the record starts and how much longer it lasts than the windows:
         ``SLACK_JITTER_FACTOR`` times the loop's largest recent jitter (0 on a clock
-        that runs ticks on time), within ``MAX_SLACK_PERIODS`` periods."""
+        that runs ticks on time), within ``MAX_SLACK_PERIODS`` periods and within what
+        the digitizer's record memory (``max_samples``) leaves."""
+        p = self.params
         jitter = loop.history(last_n=JITTER_TICKS)["jitter_s"]
         cap = MAX_SLACK_PERIODS * loop.period_s
+        memory_s = (max_samples - 1) / p.digitizer_rate_hz - (self._pre_cycles() + self._post_cycles()) / p.freq_hz
+        cap = max(min(cap, 0.5 * memory_s), 0.0)
         if jitter.size == 0 or not np.all(np.isfinite(jitter)):
             return cap
         return min(SLACK_JITTER_FACTOR * max(float(jitter.max()), 0.0), cap)
@@ -212,7 +216,7 @@ class Series(Procedure):
         clock, dig = rig.clock, rig.digitizer
         pre_s = self._pre_cycles() / f_hz
         post_s = self._post_cycles() / f_hz
-        slack_s = self._slack_s(loop)
+        slack_s = self._slack_s(loop, int(dig.max_record_samples()))
         n = self._record_samples(slack_s)
         loop.hold()
         loop.ensure_running()
