@@ -148,7 +148,12 @@ class Task:
 
 @runtime_checkable
 class Clock(Protocol):
-    """Source of time in seconds since the clock's start, and runner of periodic tasks."""
+    """Source of time in seconds since the clock's start, and runner of periodic tasks.
+
+    ``is_virtual`` is read only behind the simulated backends (how much work the virtual
+    AFM does per DAQ call, how the simulated digitizer waits for a record) and for the
+    GUI's backend label; procedures and the Z loop never ask.
+    """
 
     is_virtual: bool
 
@@ -224,14 +229,17 @@ class WallClock:
 
         def main() -> None:
             try:
-                if thread_init is not None:
-                    thread_init()
-            finally:
-                started.set()
-            try:
+                try:
+                    if thread_init is not None:
+                        thread_init()
+                finally:
+                    started.set()
                 while self._wait_until(task.next_due_s or 0.0, task._done) and task._run_once():
                     pass
             except BaseException as exc:  # noqa: BLE001 - the task's owner reads Task.error
+                if task.error is None:
+                    task.error = exc
+                task._done.set()
                 log.debug("task %s ended by %s: %s", task.name, type(exc).__name__, exc)
 
         task._thread = threading.Thread(target=main, name=task.name, daemon=True)

@@ -2,7 +2,7 @@
 
 - ``controller``: ``ZController`` (continuous TF or PI -> ZOH discrete state space, feedback
   low-pass, reference, operator step, limits, anti-windup, bumpless enable/hold).
-- ``loop``: ``ZLoop``, the deadline-timed loop thread on a ``Rig`` and its clock.
+- ``loop``: ``ZLoop``, the deadline-timed loop on a ``Rig``, its tick a periodic task of the rig's clock.
 - ``resolution``: Z-chain scale, command limits and the eq. 16 resolution.
 """
 
