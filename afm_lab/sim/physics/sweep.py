@@ -36,6 +36,8 @@ JUMP_FRACTION = 0.4
 SETTLING_BAND = 0.02
 #: Step in xs for peak sensitivity (0.75 nm at A0 = 20 nm, Figure 4.6).
 PEAK_DXS = -0.0375
+#: How a sweep finds each steady state (see :func:`amplitude_sweep`).
+SWEEP_METHODS = ("integrate", "shooting")
 
 
 def _check_cancel(cancel) -> None:
@@ -111,6 +113,7 @@ class SweepResult:
     last_high_beta: Optional[float] = None
     jump_beta: Optional[float] = None
     final_state: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    method: str = "integrate"  #: "integrate" (to steady state) or "shooting" (Newton on the period map)
 
     @property
     def periods_total(self) -> int:
@@ -143,6 +146,7 @@ class SweepResult:
             "xs": self.xs_norm,
             "B": self.B,
             "direction": self.direction,
+            "method": self.method,
         }
 
 
@@ -216,6 +220,7 @@ def amplitude_sweep(
     progress: Progress = None,
     cancel=None,
     on_point: Optional[Callable[[str, PointResult], None]] = None,
+    method: str = "integrate",
 ) -> SweepResult:
     """Steady-state amplitude response over a grid of ``betas`` at offset ``xs_norm``.
 
@@ -225,14 +230,24 @@ def amplitude_sweep(
     default rest). ``B`` is the bi-harmonic gain (|B| < 3Q/4); ``harmonics`` overrides
     it with any [(n, amplitude, phase_rad)] list. ``stop_at_drop`` ends a forward sweep
     at the drop. ``on_point(segment, PointResult)`` is called after every frequency (for
-    live plots). Raises InputError for bad arguments, Cancelled when ``cancel`` is set.
+    live plots). ``method``: "integrate" (integrate each point to steady state) or
+    "shooting" (Newton on the period map from the previous orbit, integrating only where
+    a fold was passed: same branches, much faster; see :mod:`.shooting`).
+    Raises InputError for bad arguments, Cancelled when ``cancel`` is set.
     """
     xs_norm = check_xs(xs_norm)
     grid = np.unique(check_betas(betas))  # ascending, duplicates removed
     if direction not in ("forward", "reverse", "both"):
         raise InputError("direction", direction, "forward, reverse or both")
+    if method not in SWEEP_METHODS:
+        raise InputError("method", method, " or ".join(SWEEP_METHODS))
     drive = make_drive(model, B, harmonics)
-    solver = SteadyStateSolver(model, drive, settings)
+    if method == "shooting":
+        from afm_lab.sim.physics.shooting import ShootingSolver  # imports this module
+
+        solver = ShootingSolver(model, drive, settings)
+    else:
+        solver = SteadyStateSolver(model, drive, settings)
     state = np.zeros(2) if initial_state is None else np.array(initial_state, dtype=float)
     plan = {"forward": [("forward", grid)], "reverse": [("reverse", grid[::-1])],
             "both": [("forward", grid), ("reverse", grid[::-1])]}[direction]
@@ -252,7 +267,7 @@ def amplitude_sweep(
         amplitude_h1=np.array([p.amplitude_h1 for p in points]),
         periods=np.array([p.periods for p in points], dtype=np.int64),
         hit_max_periods=np.array([p.hit_max_periods for p in points], dtype=bool),
-        segment=segment, final_state=state.copy(),
+        segment=segment, final_state=state.copy(), method=method,
         contact=np.array([in_contact(p, xs_norm, solver.fp[FP_A0]) for p in points], dtype=bool),
     )
     seg = np.array(segment)
