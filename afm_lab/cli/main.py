@@ -11,7 +11,7 @@ from afm_lab.errors import Cancelled, InputError, InstrumentError
 
 #: Modules that register subcommands, in help order.
 COMMAND_MODULES = (
-    "sim_cmds",  # sweep, sensitivity, step, figures
+    "sim_cmds",  # sweep, branches, sensitivity, step, figures
     "drive_cmds",  # drive design, drive plan
     "instrument_cmds",  # instruments list
     "zloop_cmds",  # zloop

@@ -1,4 +1,4 @@
-"""Simulation subcommands: ``sweep``, ``sensitivity``, ``step``, ``figures``."""
+"""Simulation subcommands: ``sweep``, ``branches``, ``sensitivity``, ``step``, ``figures``."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from afm_lab.cli.common import emit_json, parse_float_list, parse_range, progres
 from afm_lab.errors import InputError
 from afm_lab.sim.physics.params import FORCE_MODELS, CantileverModel
 from afm_lab.sim.physics.steady import IntegrationSettings, check_beta, check_xs
-from afm_lab.sim.physics.sweep import PEAK_DXS
+from afm_lab.sim.physics.sweep import PEAK_DXS, SWEEP_METHODS
 from afm_lab.sim.physics.drives import check_b
 
 
@@ -105,10 +105,11 @@ def cmd_sweep(args) -> int:
     progress = _progress("sweep", args.quiet)
     if len(xs_list) == 1:
         results = [studies.amplitude_sweep(model, betas, xs_list[0], args.b, args.direction,
-                                           harmonics=_harmonics(args), settings=settings, progress=progress)]
+                                           harmonics=_harmonics(args), settings=settings, progress=progress,
+                                           method=args.method)]
     else:
         results = studies.amplitude_sweeps(model, betas, xs_list, args.b, args.direction, settings=settings,
-                                           harmonics=_harmonics(args),
+                                           harmonics=_harmonics(args), method=args.method,
                                            scheduler=args.scheduler, max_workers=args.workers,
                                            progress=progress)
     for r in results:
@@ -120,7 +121,7 @@ def cmd_sweep(args) -> int:
             keys = ("beta", "amplitude", "amplitude_h1", "drop_beta", "jump_beta", "periods",
                     "hit_max_periods", "last_high_beta", "segment")
             out = {k: [r.to_json()[k] for r in results] for k in keys}
-            out.update(xs=xs_list, B=args.b, direction=args.direction)
+            out.update(xs=xs_list, B=args.b, direction=args.direction, method=args.method)
             emit_json(out)
     else:
         for r in results:
@@ -128,6 +129,59 @@ def cmd_sweep(args) -> int:
                   f"drop_beta={r.drop_beta}, jump_beta={r.jump_beta}, periods={r.periods_total}")
             for b, a, h, s in zip(r.beta, r.amplitude, r.amplitude_h1, r.segment):
                 print(f"  {s:7s} beta={b:.4f}  A/A0={a:.6f}  A1/A0={h:.6f}")
+    return 0
+
+
+def _parse_lo_hi(text: str, field: str):
+    """'LO:HI' -> (lo, hi) with lo < hi; raises InputError."""
+    parts = text.split(":")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        lo, hi = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise InputError(field, text, "LO:HI") from None
+    if not hi > lo:
+        raise InputError(field, text, "LO < HI")
+    return lo, hi
+
+
+def cmd_branches(args) -> int:
+    from afm_lab.sim.physics.continuation import continue_branch
+
+    model = _model(args)
+    if ":" in args.beta and ":" not in args.xs:
+        parameter = "beta"
+        lo, hi = _parse_lo_hi(args.beta, "beta")
+        fixed = dict(xs_norm=check_xs(_one_float(args.xs, "xs")))
+    elif ":" in args.xs and ":" not in args.beta:
+        parameter = "xs"
+        lo, hi = _parse_lo_hi(args.xs, "xs")
+        fixed = dict(beta=check_beta(_one_float(args.beta, "beta")))
+    else:
+        raise InputError("beta/xs", f"{args.beta} / {args.xs}", "one of them LO:HI (the continued one), the other one number")
+    settings = _settings(args) if (args.steps_per_period or args.tol or args.max_periods) else None
+    br = continue_branch(model, parameter, lo, hi, B=args.b, harmonics=_harmonics(args), settings=settings,
+                         progress=_progress("branches", args.quiet), **fixed)
+    if br.failure is not None:
+        f = br.failure
+        sys.stderr.write(f"afm-lab: warning: branches: Newton failed at beta={f['beta']:.6g}, xs={f['xs']:.6g} "
+                         f"(residual {f['residual']}); the branch ends there\n")
+    if br.branch_jump_flags:
+        sys.stderr.write(f"afm-lab: warning: branches: {len(br.branch_jump_flags)} step(s) flagged as a possible "
+                         f"branch jump (see branch_jump_flags)\n")
+    if args.json:
+        emit_json(br.to_json())
+    else:
+        fixed_txt = f"xs={br.xs:g}" if parameter == "beta" else f"beta={br.beta:g}"
+        print(f"{fixed_txt} B={br.B:g}: {len(br.values)} points, {len(br.folds)} fold(s), "
+              f"{len(br.period_doublings)} period doubling(s)")
+        for f in br.folds:
+            print(f"  fold ({f.kind}) beta={f.beta:.6f} xs={f.xs:.6f} A/A0={f.amplitude:.6f}")
+        for p in br.period_doublings:
+            print(f"  period doubling beta={p.beta:.6f} xs={p.xs:.6f} A/A0={p.amplitude:.6f}")
+        for v, a, st, mu in zip(br.values, br.amplitude, br.stable, br.multiplier_max):
+            print(f"  {parameter}={v:.6f}  A/A0={a:.6f}  {'stable  ' if st else 'unstable'}  |mu|max={mu:.5f}")
     return 0
 
 
@@ -205,7 +259,7 @@ def cmd_figures(args) -> int:
 
 
 def register(sub) -> None:
-    """Add sweep, sensitivity, step and figures to the afm-lab parser."""
+    """Add sweep, branches, sensitivity, step and figures to the afm-lab parser."""
     p = sub.add_parser("sweep", help="amplitude response over beta (forward/reverse/both)")
     _add_common(p, "normalized offset(s) xs = gap/A0, comma-separated for several")
     p.add_argument("--beta", default="0.9:1.1:0.001", help="START:STOP:STEP of beta = omega/omega0")
@@ -213,7 +267,16 @@ def register(sub) -> None:
     p.add_argument("--scheduler", default=None, help="Dask scheduler address for several xs")
     p.add_argument("--workers", type=int, default=None, help="local worker processes for several xs")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.add_argument("--method", choices=list(SWEEP_METHODS), default="shooting",
+                   help="shooting: Newton on the period map from the previous orbit (default, faster, same "
+                        "branches); integrate: integrate every point to steady state")
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("branches", help="periodic-orbit branches by continuation: stable and unstable, folds")
+    _add_common(p, "fixed normalized offset xs, or LO:HI to continue in xs")
+    p.add_argument("--beta", default="0.9:1.8", help="LO:HI of beta to continue in, or one beta with --xs LO:HI")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.set_defaults(func=cmd_branches)
 
     for name, helptext, func in (("sensitivity", "sensitivity S (eq. 14) by a step in xs", cmd_sensitivity),
                                  ("step", "time history of a step in sample height (Fig 4.6)", cmd_step)):

@@ -34,7 +34,7 @@ import numpy as np
 
 from afm_lab.errors import InputError
 from afm_lab.sim.physics.params import CantileverModel
-from afm_lab.sim.physics.shooting import NEWTON_MAX_STEP, NEWTON_TOL, Orbit, PeriodMap, ShootingFailed, linear_state
+from afm_lab.sim.physics.shooting import NEWTON_ACCEPT_TOL, NEWTON_MAX_STEP, NEWTON_TOL, Orbit, PeriodMap, ShootingFailed, linear_state
 from afm_lab.sim.physics.steady import IntegrationSettings, SteadyStateSolver, check_beta, check_xs
 
 #: Continuation parameters.
@@ -49,6 +49,11 @@ MAX_TURN_RAD = 0.5
 MAX_CORRECTION = 0.5
 #: Points after which a continuation gives up (reported as a failure).
 MAX_POINTS = 5000
+#: RK4 steps per period of the continuation (when no settings are given). At 200 (the
+#: sweeps' default) the fixed-step discretization leaves a cluster of spurious small folds
+#: at the high-branch fold in deep contact (xs 0.5, beta 1.32); at 400 there is one fold,
+#: within 3e-4 of the drop of integrate sweeps at 400 and 800 steps per period.
+CONTINUATION_STEPS_PER_PERIOD = 400
 
 
 @dataclass
@@ -162,7 +167,7 @@ class _Continuer:
             g = float(np.dot(t, y - y_pred))
             if not math.isfinite(res):
                 break
-            if res < NEWTON_TOL and abs(g) < NEWTON_TOL:
+            if (res < NEWTON_TOL or (it == CORRECTOR_MAX_ITER and res < NEWTON_ACCEPT_TOL)) and abs(g) < 1e-7:
                 return y, jac, out, res, it
             a = np.empty((3, 3))
             a[:2, :] = jac
@@ -283,6 +288,8 @@ def continue_branch(
     if not (0 < ds and 0 < ds_max):
         raise InputError("ds", ds, "> 0")
     drive = make_drive(model, B, harmonics)
+    if settings is None:
+        settings = IntegrationSettings(steps_per_period=CONTINUATION_STEPS_PER_PERIOD)
     pmap = PeriodMap(model, drive, settings)
     cont = _Continuer(pmap, parameter, fixed)
     p0, direction = (lo, 1.0) if parameter == "beta" else (hi, -1.0)

@@ -39,8 +39,12 @@ from afm_lab.sim.physics.variational import JAC_PARAM, newton_fixed, period_map_
 
 #: Newton stops when |P(u) - u| (2-norm, in A0 and A0 per normalized time) is below this.
 NEWTON_TOL = 1e-9
-#: Newton gives up (reported) after this many period evaluations.
-NEWTON_MAX_ITER = 25
+#: Newton gives up (reported) after this many period evaluations...
+NEWTON_MAX_ITER = 30
+#: ...unless the residual is below this by then: where the orbit's contact crossing sits
+#: at a step boundary the located map is only Hoelder-smooth and Newton ends linearly;
+#: 1e-7 still puts the amplitude within ~1e-5 A0 (the residual is reported).
+NEWTON_ACCEPT_TOL = 1e-7
 #: Longest Newton step in state space (A0): keeps a poor guess from leaping to a far orbit.
 NEWTON_MAX_STEP = 0.25
 #: A sweep point whose Newton solution lies farther than this (A0) from the predictor
@@ -153,7 +157,7 @@ class PeriodMap:
                                    self.inv_q, h, self.max_h_omega, tol, max_iter, NEWTON_MAX_STEP,
                                    self._jac, self._out)
             self.evaluations += it
-            if res < tol:
+            if res < tol or (it >= max_iter and res < max(tol, NEWTON_ACCEPT_TOL)):
                 return self.orbit(u, beta, xs_norm, self._jac.copy(), self._out, it, res)
             raise ShootingFailed(beta, xs_norm, res, it)
         res = math.inf
@@ -163,7 +167,7 @@ class PeriodMap:
             res = math.hypot(r[0], r[1])
             if not math.isfinite(res):
                 break
-            if res < tol:
+            if res < tol or (it == max_iter and res < max(tol, NEWTON_ACCEPT_TOL)):
                 return self.orbit(u, beta, xs_norm, jac, out, it, res)
             du = -np.linalg.solve(jac[:, :2] - np.eye(2), r)
             step = math.hypot(du[0], du[1])
