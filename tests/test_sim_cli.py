@@ -88,3 +88,47 @@ def test_figures_subset(capsys, tmp_path):
         assert len(rows) > 100
     rc = main(["figures", "--out", str(tmp_path), "--only", "9.9"])
     assert rc == 2
+
+
+def test_sweep_method_key_and_both_methods_agree(capsys):
+    argv = ["sweep", "--xs", "0.4", "--beta", "0.95:1.05:0.01", "--json", "--quiet"]
+    default, _ = _run_json(capsys, argv)
+    integ, _ = _run_json(capsys, argv + ["--method", "integrate"])
+    assert default["method"] == "shooting" and integ["method"] == "integrate"
+    assert set(default) == set(integ)
+    assert max(abs(a - b) for a, b in zip(default["amplitude"], integ["amplitude"])) < 1e-4
+    assert sum(default["periods"]) < sum(integ["periods"])
+
+
+BRANCH_KEYS = ("beta", "amplitude", "amplitude_h1", "stable", "multiplier_max", "folds", "period_doublings",
+               "xs", "B")
+
+
+def test_branches_json_keys_beta_direction(capsys):
+    obj, err = _run_json(capsys, ["branches", "--xs", "0.5", "--B", "0", "--beta", "0.9:1.8", "--json"])
+    for key in BRANCH_KEYS:
+        assert key in obj
+    n = len(obj["beta"])
+    assert n == len(obj["amplitude"]) == len(obj["amplitude_h1"]) == len(obj["stable"]) == len(obj["multiplier_max"])
+    assert obj["xs"] == 0.5 and obj["B"] == 0.0
+    assert {f["kind"] for f in obj["folds"]} == {"drop", "jump"}
+    assert all(set(f) >= {"beta", "amplitude", "kind"} for f in obj["folds"])
+    assert False in obj["stable"] and True in obj["stable"]
+    assert "branches" in err
+
+
+def test_branches_json_keys_xs_direction(capsys):
+    obj, _ = _run_json(capsys, ["branches", "--beta", "1.0", "--xs", "0.3:1.2", "--harmonics", "1:1:0,2:2:0",
+                                "--json", "--quiet"])
+    for key in BRANCH_KEYS:
+        assert key in obj
+    assert obj["beta"] == 1.0 and len(obj["xs"]) == len(obj["amplitude"]) and obj["B"] == 2.0
+
+
+@pytest.mark.parametrize("argv", [["branches", "--xs", "0.5", "--beta", "1.0"],
+                                  ["branches", "--xs", "0.2:0.5", "--beta", "0.9:1.0"],
+                                  ["branches", "--xs", "0.5", "--beta", "1.2:0.9"]])
+def test_branches_bad_ranges_exit_2(capsys, argv):
+    assert main(argv) == 2
+    _, err = capsys.readouterr()
+    assert len([l for l in err.splitlines() if l.strip()]) == 1

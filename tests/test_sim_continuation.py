@@ -9,6 +9,7 @@ from afm_lab.sim.physics.continuation import CONTINUATION_STEPS_PER_PERIOD, cont
 from afm_lab.sim.physics.drives import Drive
 from afm_lab.sim.physics.linear import free_amplitude_norm
 from afm_lab.sim.physics.params import CantileverModel
+from afm_lab.sim.physics.shooting import PeriodMap
 from afm_lab.sim.physics.steady import IntegrationSettings, SteadyStateSolver
 
 MODEL = CantileverModel()
@@ -91,6 +92,7 @@ def test_unstable_points_leave_stable_points_stay():
     orbit leaves for a stable branch, a stable one stays."""
     br = branch(0.5)
     solver = SteadyStateSolver(MODEL, Drive.single(), SETTINGS)
+    pmap = PeriodMap(MODEL, Drive.single(), SETTINGS)
     rng = np.random.default_rng(19)
     unstable = np.flatnonzero(~br.stable & (br.values > 1.05) & (br.values < 1.25))[::10]
     stable = np.flatnonzero(br.stable & (br.values > 1.05) & (br.values < 1.25))[::10]
@@ -99,13 +101,13 @@ def test_unstable_points_leave_stable_points_stay():
         state = br.states[i] + 1e-4 * rng.standard_normal(2)
         beta = float(br.values[i])
         pmax, pmin, _, last = solver.run_periods(state, beta, 0.5, 2500)
-        moved = abs(last.amplitude - br.amplitude[i])
+        moved = float(np.linalg.norm(state - br.states[i]))  # run_periods updates state
         if leaves:
-            assert moved > 0.02
-            others = br.amplitude[br.stable & (np.abs(br.values - beta) < 0.005)]
-            assert np.min(np.abs(others - last.amplitude)) < 2e-3  # on a stable branch
+            assert moved > 1e-2  # left the orbit (the perturbation was 1e-4) ...
+            end = pmap.newton(state, beta, 0.5)  # ... for the stable orbit it settled near
+            assert end.stable and np.linalg.norm(end.state - state) < 1e-3
         else:
-            assert moved < 1e-4
+            assert moved < 1e-3 and abs(last.amplitude - br.amplitude[i]) < 1e-4
 
 
 def test_far_from_the_sample_continuation_is_the_linear_resonance():
