@@ -292,9 +292,9 @@ def register(sub) -> None:
             p.add_argument("--trace-csv", default=None, help="write the deflection trace to this CSV")
         p.set_defaults(func=func)
 
-    p = sub.add_parser("figures", help="write thesis figures 3.6-4.7 (PNG + CSV)")
+    p = sub.add_parser("figures", help="write thesis figures 3.6-4.7 and the fold map (PNG + CSV)")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--only", default=None, help="comma-separated figure numbers, e.g. 3.6,4.6")
+    p.add_argument("--only", default=None, help="comma-separated figure numbers (or folds), e.g. 3.6,4.6,folds")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address")
     p.add_argument("--workers", type=int, default=None, help="local worker processes")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")

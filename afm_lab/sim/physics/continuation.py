@@ -9,9 +9,9 @@ branch, unstable middle branch, stable low branch.
 
 * Folds: a real Floquet multiplier crosses +1, i.e. det(M - I) (the p-component of the
   unoriented tangent) changes sign between two points; refined by regula falsi on the
-  arclength until |det(M - I)| is at round-off. A fold where the high-amplitude stable
-  branch ends is a ``drop`` (the response falls to the other branch), one where the
-  low-amplitude stable branch ends a ``jump``.
+  arclength until |det(M - I)| is at round-off. Each fold is classified as a sweep
+  meets it: integrating from the fold orbit just past the fold, the response falls
+  (``drop``) or rises (``jump``); between two unstable parts it is a ``fold``.
 * Period doubling: a real multiplier crosses -1, det(M + I) changes sign; refined the
   same way. (A complex pair cannot leave the unit circle: their product is exp(-T/Q).)
 * Step control: the step grows after easy corrections and shrinks after hard ones,
@@ -47,6 +47,8 @@ CORRECTOR_MAX_ITER = 8
 MAX_TURN_RAD = 0.5
 #: Largest corrector displacement, in units of the step (branch-jump check).
 MAX_CORRECTION = 0.5
+#: How far past a fold (in its parameter) the drop/jump probe integrates.
+FOLD_PROBE = 1e-3
 #: Points after which a continuation gives up (reported as a failure).
 MAX_POINTS = 5000
 #: RK4 steps per period of the continuation (when no settings are given). At 200 (the
@@ -65,6 +67,8 @@ class Special:
     amplitude: float
     kind: str
     multipliers: tuple = ()
+    stable_side: float | None = None  #: parameter of the stable neighbour (None: both unstable)
+    state: tuple = ()  #: orbit initial state at the fold
 
     def to_json(self, pd: bool = False) -> dict:
         d = {"beta": self.beta, "amplitude": self.amplitude}
@@ -234,8 +238,25 @@ def _refine(cont: _Continuer, y0, t0, s_hi, f_lo, f_hi, test):
     return None if best is None else cont.orbit(*best)
 
 
-def _unstable_count(orbit: Orbit) -> int:
-    return sum(1 for m in orbit.multipliers if abs(m) > 1.0)
+def _classify_by_sweep(folds, pmap: PeriodMap, cont: "_Continuer") -> None:
+    """Classify each fold as a sweep meets it: integrate from the fold orbit just beyond
+    the fold (where its stable branch no longer exists, ``FOLD_PROBE`` past it) until
+    steady; the response falling is a ``drop``, rising a ``jump``. (The neighbours'
+    amplitudes alone mislead where the amplitude is extremal at the fold.) Folds without a
+    stable side are ``fold``."""
+    solver = SteadyStateSolver(pmap.model, pmap.drive, pmap.settings)
+    for f in folds:
+        if f.stable_side is None:
+            f.kind = "fold"
+            continue
+        p = f.beta if cont.parameter == "beta" else f.xs
+        beyond = p + math.copysign(FOLD_PROBE, p - f.stable_side)
+        if beyond <= 0:
+            continue
+        state = np.array(f.state, dtype=float)
+        b, xs = cont.bx(beyond)
+        end = solver.settle(state, b, xs)
+        f.kind = "drop" if end.amplitude < f.amplitude else "jump"
 
 
 def continue_branch(
@@ -333,13 +354,10 @@ def continue_branch(
         if dm0 * dm1 < 0:
             f = _refine(cont, y, t, ds, dm0, dm1, _det_minus)
             if f is not None:
-                u_prev, u_new = _unstable_count(prev), _unstable_count(orb)
-                if u_prev == u_new:
-                    kind = "fold"
-                else:
-                    stable_side, unstable_side = (prev, orb) if u_prev < u_new else (orb, prev)
-                    kind = "drop" if stable_side.amplitude > unstable_side.amplitude else "jump"
-                folds.append(Special(f.beta, f.xs_norm, f.amplitude, kind, f.multipliers))
+                side = prev if prev.stable else (orb if orb.stable else None)
+                p_side = None if side is None else (side.beta if parameter == "beta" else side.xs_norm)
+                folds.append(Special(f.beta, f.xs_norm, f.amplitude, "fold", f.multipliers, p_side,
+                                     tuple(f.state)))
         dp0, dp1 = _det_plus(prev.jac), _det_plus(jac_new)
         if dp0 * dp1 < 0:
             f = _refine(cont, y, t, ds, dp0, dp1, _det_plus)
@@ -373,6 +391,7 @@ def continue_branch(
         failure = {"beta": b_, "xs": x_, "residual": None, "parameter": parameter,
                    "reason": f"more than {MAX_POINTS} points"}
     vals = np.array([o.beta if parameter == "beta" else o.xs_norm for o in orbits])
+    _classify_by_sweep(folds, pmap, cont)
     return Branch(
         parameter=parameter, values=vals, beta=None if parameter == "beta" else fixed,
         xs=fixed if parameter == "beta" else None, B=float(drive.b), harmonics=drive.as_list(),

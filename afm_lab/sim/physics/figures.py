@@ -1,5 +1,10 @@
 """The thesis's numerical figures (3.6, 3.7, 4.3-4.7) recomputed: PNG + CSV per figure.
 
+The amplitude-response figures (3.6, 3.7, 4.4, 4.5) also show the continued branches of
+periodic orbits (:mod:`.continuation`): unstable branches dashed, folds marked (drop
+down-triangle, jump up-triangle), written to ``fig_X_Y_branches.csv``; ``folds`` is the
+fold beta versus xs for several B (the bistability region as a map).
+
 :func:`write_figures` computes every figure's data (the independent studies of a figure
 run in parallel through :func:`afm_lab.sim.physics.parallel.run_grid`), writes ``fig_X_Y.png``
 with labelled axes, units and legends, and ``fig_X_Y.csv`` with the plotted data, and
@@ -27,8 +32,8 @@ BETA_LABEL = r"normalized drive frequency $\beta = \omega/\omega_0$"
 AMP_LABEL = r"normalized amplitude $A/A_0$ (half peak-to-peak)"
 XS_LABEL = r"normalized tip-sample distance $x_s/A_0$"
 
-#: Figure numbers in the order they are written.
-FIGURES = ("3.6", "3.7", "4.3", "4.4", "4.5", "4.6", "4.7")
+#: Figure numbers in the order they are written ("folds": the fold map of issue 19).
+FIGURES = ("3.6", "3.7", "4.3", "4.4", "4.5", "4.6", "4.7", "folds")
 
 
 def _pyplot():
@@ -76,6 +81,47 @@ def _finish(fig, ax, path_png: str) -> None:
     _pyplot().close(fig)
 
 
+def _branches(model, grid_kw, cases, beta_lo=0.9, beta_hi=1.8):
+    """Continued branches for [(xs, B), ...] (in parallel, like the sweeps)."""
+    from afm_lab.sim.physics.continuation import continue_branch
+
+    tasks = [dict(model=model, parameter="beta", lo=beta_lo, hi=beta_hi, xs_norm=float(xs), B=float(b))
+             for xs, b in cases]
+    return run_grid(continue_branch, tasks, **grid_kw)
+
+
+def _draw_branch(ax, br, color, label=None) -> None:
+    """Stable parts thin solid, unstable parts dashed, folds as triangles."""
+    first = True
+    for stable, v, a in br.segments():
+        ax.plot(v, a, "-" if stable else "--", color=color, lw=0.8 if stable else 1.0, alpha=0.8,
+                label=(label if (first and label) else None))
+        first = False
+    for f in br.folds:
+        ax.plot([f.beta], [f.amplitude], "v" if f.kind == "drop" else "^", color=color, ms=6, mec="k", mew=0.5)
+    for p in br.period_doublings:
+        ax.plot([p.beta], [p.amplitude], "s", color=color, ms=5, mec="k", mew=0.5)
+
+
+def _write_branches_csv(path: str, branches, label_fn) -> None:
+    rows = []
+    for br in branches:
+        for v, a, h, st, mu in zip(br.values, br.amplitude, br.amplitude_h1, br.stable, br.multiplier_max):
+            rows.append([label_fn(br), "orbit", float(v), float(a), float(h), bool(st), float(mu)])
+        for f in br.folds:
+            rows.append([label_fn(br), f"fold_{f.kind}", f.beta, f.amplitude, None, None, None])
+        for p in br.period_doublings:
+            rows.append([label_fn(br), "period_doubling", p.beta, p.amplitude, None, None, None])
+    _write_csv(path, ["curve", "kind", "beta", "amplitude_norm", "amplitude_h1_norm", "stable", "multiplier_max"],
+               rows)
+
+
+def _fold_legend(ax) -> None:
+    ax.plot([], [], "k--", lw=1.0, label="unstable branch (continuation)")
+    ax.plot([], [], "kv", ms=6, label="fold: drop")
+    ax.plot([], [], "k^", ms=6, label="fold: jump")
+
+
 # --- individual figures -------------------------------------------------------------------
 def fig_3_6(model, out_dir, grid_kw):
     """Amplitude response at xs = 0.4: forward sweep (from rest at 0.9), reverse sweep
@@ -83,12 +129,18 @@ def fig_3_6(model, out_dir, grid_kw):
     betas = np.round(np.arange(0.9, 1.1 + 1e-9, 0.001), 6)
     tasks = [dict(model=model, betas=betas, xs_norm=0.4, direction=d) for d in ("forward", "reverse")]
     fwd, rev = run_grid(studies.amplitude_sweep, tasks, **grid_kw)
+    # continued past the plotted range so the unstable branch (from the drop at ~1.4) shows
     free = free_amplitude_norm(betas, model.q, model.drive_amplitude_norm)
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     ax.plot(betas, free, "k:", label="free response (linear theory)")
     ax.plot(fwd.beta, fwd.amplitude, "-", color="tab:blue", label=r"forward sweep, $x_s=0.4$")
-    ax.plot(rev.beta, rev.amplitude, "--", color="tab:red", label=r"reverse sweep, $x_s=0.4$")
+    ax.plot(rev.beta, rev.amplitude, ":", color="tab:red", lw=2, label=r"reverse sweep, $x_s=0.4$")
+    (br,) = _branches(model, grid_kw, [(0.4, 0.0)], 0.9, 1.5)
+    ax.set_xlim(0.9, 1.1)
+    _draw_branch(ax, br, "tab:gray", "continued branches (stable solid)")
+    _fold_legend(ax)
+    _write_branches_csv(os.path.join(out_dir, "fig_3_6_branches.csv"), [br], lambda b: "xs=0.4")
     if rev.jump_beta is not None:
         ax.axvline(rev.jump_beta, color="tab:red", lw=0.8, alpha=0.5)
         ax.annotate(f"reverse jump β={rev.jump_beta:.3f}", (rev.jump_beta, 0.9), fontsize=8,
@@ -96,12 +148,13 @@ def fig_3_6(model, out_dir, grid_kw):
     ax.set_xlabel(BETA_LABEL)
     ax.set_ylabel(AMP_LABEL)
     ax.set_title(r"Fig 3.6: amplitude response at $x_s = 0.4$ (single harmonic, DMT)")
-    ax.legend(loc="upper left")
+    ax.legend(loc="upper left", fontsize=8)
     _finish(fig, ax, os.path.join(out_dir, "fig_3_6.png"))
     rows = _sweep_rows([fwd, rev], lambda r: "xs=0.4")
     rows += [["free", "analytic", float(b), float(a), float(a)] for b, a in zip(betas, free)]
     _write_csv(os.path.join(out_dir, "fig_3_6.csv"), ["curve", "segment", "beta", "amplitude_norm", "amplitude_h1_norm"], rows)
-    return {"drop_beta": fwd.drop_beta, "jump_beta": rev.jump_beta}
+    return {"drop_beta": fwd.drop_beta, "jump_beta": rev.jump_beta,
+            "folds": [f"{f.kind} {f.beta:.4f}" for f in br.folds]}
 
 
 def fig_3_7(model, out_dir, grid_kw):
@@ -114,9 +167,13 @@ def fig_3_7(model, out_dir, grid_kw):
     fig, ax = plt.subplots(figsize=(7, 4.5))
     free = free_amplitude_norm(betas, model.q, model.drive_amplitude_norm)
     ax.plot(betas, free, "k:", label="free response")
-    for r in res:
+    brs = _branches(model, grid_kw, [(xs, 0.0) for xs in xs_values], 0.9, 1.65)
+    for r, br in zip(res, brs):
         drop = "none" if r.drop_beta is None else f"{r.drop_beta:.3f}"
-        ax.plot(r.beta, r.amplitude, label=fr"$x_s={r.xs_norm:g}$ (drop β={drop})")
+        (line,) = ax.plot(r.beta, r.amplitude, label=fr"$x_s={r.xs_norm:g}$ (drop β={drop})")
+        _draw_branch(ax, br, line.get_color())
+    _fold_legend(ax)
+    _write_branches_csv(os.path.join(out_dir, "fig_3_7_branches.csv"), brs, lambda b: f"xs={b.xs:g}")
     ax.set_xlabel(BETA_LABEL)
     ax.set_ylabel(AMP_LABEL)
     ax.set_ylim(0, 1.05)
@@ -160,13 +217,17 @@ def fig_4_4(model, out_dir, grid_kw):
     res = run_grid(studies.amplitude_sweep, tasks, **grid_kw)
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for r in res:
+    brs = _branches(model, grid_kw, [(0.5, b) for b in b_values], 0.9, 1.8)
+    for r, br in zip(res, brs):
         drop = "none" if r.drop_beta is None else f"{r.drop_beta:.3f}"
-        ax.plot(r.beta, r.amplitude, label=f"B = {r.B:g} (drop β={drop})")
+        (line,) = ax.plot(r.beta, r.amplitude, label=f"B = {r.B:g} (drop β={drop})")
+        _draw_branch(ax, br, line.get_color())
+    _fold_legend(ax)
+    _write_branches_csv(os.path.join(out_dir, "fig_4_4_branches.csv"), brs, lambda b: f"B={b.B:g}")
     ax.set_xlabel(BETA_LABEL)
     ax.set_ylabel(AMP_LABEL)
     ax.set_title(r"Fig 4.4: forward sweeps at $x_s = 0.5$, bi-harmonic drive")
-    ax.legend(loc="upper left")
+    ax.legend(loc="upper left", fontsize=8)
     _finish(fig, ax, os.path.join(out_dir, "fig_4_4.png"))
     _write_csv(os.path.join(out_dir, "fig_4_4.csv"), ["B", "segment", "beta", "amplitude_norm", "amplitude_h1_norm"],
                _sweep_rows(res, lambda r: r.B))
@@ -180,14 +241,17 @@ def fig_4_5(model, out_dir, grid_kw):
     betas = np.round(np.arange(0.9, 1.6 + 1e-9, 0.002), 6)
     tasks = [dict(model=model, betas=betas, xs_norm=xs, B=b, direction="both") for b in b_values for xs in xs_values]
     res = run_grid(studies.amplitude_sweep, tasks, **grid_kw)
+    brs = _branches(model, grid_kw, [(xs, b) for b in b_values for xs in xs_values], 0.9, 1.6)
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True)
     for ax, b in zip(axes, b_values):
-        for r in [r for r in res if r.B == b]:
+        for r, br in [(r, br) for r, br in zip(res, brs) if r.B == b]:
             fb, fa, _ = r.segment_arrays("forward")
             rb, ra, _ = r.segment_arrays("reverse")
             (line,) = ax.plot(fb, fa, "-", label=fr"$x_s={r.xs_norm:g}$ forward")
-            ax.plot(rb, ra, "--", color=line.get_color(), label=fr"$x_s={r.xs_norm:g}$ reverse")
+            ax.plot(rb, ra, ":", lw=2, color=line.get_color(), label=fr"$x_s={r.xs_norm:g}$ reverse")
+            _draw_branch(ax, br, line.get_color())
+        _fold_legend(ax)
         ax.set_xlabel(BETA_LABEL)
         ax.set_title(f"{'single harmonic (B = 0)' if b == 0 else f'bi-harmonic B = {b:g}'}")
         ax.legend(fontsize=8, loc="upper left")
@@ -199,6 +263,7 @@ def fig_4_5(model, out_dir, grid_kw):
     plt.close(fig)
     rows = _sweep_rows(res, lambda r: f"B={r.B:g};xs={r.xs_norm:g}")
     _write_csv(os.path.join(out_dir, "fig_4_5.csv"), ["curve", "segment", "beta", "amplitude_norm", "amplitude_h1_norm"], rows)
+    _write_branches_csv(os.path.join(out_dir, "fig_4_5_branches.csv"), brs, lambda b: f"B={b.B:g};xs={b.xs:g}")
     return {"drop_beta": {f"B={r.B:g},xs={r.xs_norm:g}": r.drop_beta for r in res}}
 
 
@@ -273,9 +338,37 @@ def fig_4_7(model, out_dir, grid_kw):
     return {}
 
 
+def fig_folds(model, out_dir, grid_kw):
+    """Fold beta versus xs for several B: where the response is bistable (issue 19)."""
+    xs_values = (0.3, 0.4, 0.5, 0.6, 0.7)
+    b_values = (0.0, 2.0, 5.0, 10.0)
+    brs = _branches(model, grid_kw, [(xs, b) for b in b_values for xs in xs_values], 0.9, 2.0)
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    rows = []
+    for i, b in enumerate(b_values):
+        part = brs[i * len(xs_values):(i + 1) * len(xs_values)]
+        # the high branch's end (largest drop beta) and the low branch's end below it
+        drops = [max((f.beta for f in br.folds if f.kind == "drop"), default=np.nan) for br in part]
+        jumps = [max((f.beta for f in br.folds if f.kind == "jump" and f.beta < d), default=np.nan)
+                 for br, d in zip(part, drops)]
+        (line,) = ax.plot(xs_values, drops, "v-", label=f"B = {b:g}: drop fold (high branch ends)")
+        ax.plot(xs_values, jumps, "^--", color=line.get_color(), label=f"B = {b:g}: jump fold (low branch ends)")
+        ax.fill_between(xs_values, jumps, drops, color=line.get_color(), alpha=0.08)
+        for br in part:
+            rows += [[b, br.xs, f.kind, f.beta, f.amplitude] for f in br.folds]
+    ax.set_xlabel(XS_LABEL)
+    ax.set_ylabel(r"fold frequency $\beta$")
+    ax.set_title("Fold map: bistable between the jump and drop folds")
+    ax.legend(fontsize=7, loc="upper right")
+    _finish(fig, ax, os.path.join(out_dir, "fig_folds.png"))
+    _write_csv(os.path.join(out_dir, "fig_folds.csv"), ["B", "xs_norm", "kind", "beta", "amplitude_norm"], rows)
+    return {"folds": len(rows)}
+
+
 FIGURE_FUNCS: dict[str, Callable] = {
     "3.6": fig_3_6, "3.7": fig_3_7, "4.3": fig_4_3, "4.4": fig_4_4,
-    "4.5": fig_4_5, "4.6": fig_4_6, "4.7": fig_4_7,
+    "4.5": fig_4_5, "4.6": fig_4_6, "4.7": fig_4_7, "folds": fig_folds,
 }
 
 
