@@ -125,3 +125,26 @@ def test_sensitivity_by_xs_and_step_response(qtbot, panel):
     ref = step_response(model, 1.0, 0.8, -0.1, 0.0)
     np.testing.assert_allclose(curve.y, ref.period_amplitude)
     assert f"{ref.settling_tau:.0f} tau" in curve.summary
+
+
+def test_branches_study_shows_unstable_branch_and_folds(qtbot, panel):
+    from afm_lab.sim.physics.studies import continue_branch
+    from afm_lab.ui.studies_panel import PRESETS as _P
+
+    assert any(p["study"] == "branches" for p in _P.values())
+    panel.study.setCurrentIndex(panel.study.findData("branches"))
+    panel.f_xs.set_text("0.5")
+    panel.f_b.set_text("0")
+    panel.f_beta.set_text("0.9:1.8:0.1")
+    _run(qtbot, panel)
+    labels = [c.label for c in panel.curves]
+    assert any("unstable" in l for l in labels) and any("stable #1" in l for l in labels)
+    folds = [c for c in panel.curves if c.label.endswith("folds")]
+    assert len(folds) == 1 and "drop" in folds[0].summary and "jump" in folds[0].summary
+    expected = continue_branch(CantileverModel(), "beta", 0.9, 1.8, xs_norm=0.5)
+    np.testing.assert_allclose(folds[0].x, [f.beta for f in expected.folds], rtol=1e-9)
+    dashed = [c for c in panel.curves if "unstable" in c.label]
+    from PySide6.QtCore import Qt
+
+    assert all(c.style["style"] == Qt.DashLine for c in dashed)
+    assert panel.table.rowCount() == len(panel.curves)

@@ -1,4 +1,5 @@
-"""Simulation studies panel: amplitude-response sweeps, sensitivity, step response and peak
+"""Simulation studies panel: amplitude-response sweeps, branches and folds (continuation of
+periodic orbits: unstable parts dashed, folds as triangles), sensitivity, step response and peak
 sensitivity from the physics core (``afm_lab.sim.physics.studies``), curves overlaid, exported as
 PNG or CSV. Presets reproduce the thesis's Figures 3.6 to 4.7 at a click.
 
@@ -33,6 +34,7 @@ log = logging.getLogger("afm_lab.ui.studies")
 
 STUDIES = {
     "sweep": "Amplitude response sweep",
+    "branches": "Branches and folds (continuation)",
     "sensitivity": "Sensitivity S (eq. 14)",
     "step": "Step response (time history)",
     "peak": "Peak sensitivity (Fig. 4.7)",
@@ -53,6 +55,8 @@ PRESETS: dict[str, dict] = {
                                                        beta="0.9:1.8:0.002", direction="forward", free=False),
     "Figure 4.5: single vs bi-harmonic (B = 2)": dict(study="sweep", xs="0.3, 0.5, 0.7", B="0, 2",
                                                      beta="0.9:1.6:0.002", direction="both", free=False),
+    "Branches and folds at xs = 0.5 (B = 0, 2)": dict(study="branches", xs="0.5", B="0, 2",
+                                                      beta="0.9:1.8:0.01"),
     "Figure 4.6: step, single beta = 1.2": dict(study="step", xs="0.5", B="0", beta_step="1.2", dxs="-0.0375"),
     "Figure 4.6: step, bi-harmonic B = 10, beta = 1.5": dict(study="step", xs="0.5", B="10", beta_step="1.5",
                                                             dxs="-0.0375"),
@@ -161,6 +165,16 @@ def run_study(spec: StudySpec, ctx) -> list[Curve]:
                                                 {"style": Qt.SolidLine if seg == "forward" else Qt.DashLine}))
                 done[0] += 1
                 ctx.publish(list(curves))
+    elif spec.study == "branches":
+        lo, hi = float(np.min(spec.betas)), float(np.max(spec.betas))
+        if not hi > lo:
+            raise InputError("beta", f"{lo:g}", "a range START:STOP (the continuation runs from START to STOP)")
+        for b in spec.B_values:
+            for xs in spec.xs_values:
+                br = studies.continue_branch(model, "beta", lo, hi, xs_norm=xs, B=b, progress=sub, cancel=cancel)
+                curves += branch_curves(br)
+                done[0] += 1
+                ctx.publish(list(curves))
     elif spec.study == "sensitivity":
         by_xs = spec.betas.size == 1 and len(spec.xs_values) > 1
         if by_xs:
@@ -212,6 +226,29 @@ def run_study(spec: StudySpec, ctx) -> list[Curve]:
             curves.append(Curve(f"B={b:g}", np.array(xs_done), np.array(s_vals), "xs", "peak S",
                                 f"{len(s_vals)} of {len(spec.xs_values)} distances have a drop"))
     ctx.report(1.0, f"{len(curves)} curves")
+    return curves
+
+
+def branch_curves(br) -> list[Curve]:
+    """Curves of a continued branch: stable parts solid, unstable dashed, folds as points."""
+    name = f"xs={br.xs:g} B={br.B:g}"
+    curves = []
+    for k, (stable, v, a) in enumerate(br.segments()):
+        kind = "stable" if stable else "unstable"
+        curves.append(Curve(f"{name} {kind} #{k + 1}", v, a, "beta", "A/A0",
+                            f"{len(v)} orbits, |mu|max {'< 1' if stable else '> 1'}",
+                            {"style": Qt.SolidLine if stable else Qt.DashLine}))
+    if br.folds:
+        text = ", ".join(f"{f.kind} {f.beta:.4f}" for f in br.folds)
+        curves.append(Curve(f"{name} folds", np.array([f.beta for f in br.folds]),
+                            np.array([f.amplitude for f in br.folds]), "beta", "A/A0", f"folds: {text}",
+                            {"points_only": True, "symbol": "t"}))
+    if br.period_doublings:
+        curves.append(Curve(f"{name} period doublings", np.array([p.beta for p in br.period_doublings]),
+                            np.array([p.amplitude for p in br.period_doublings]), "beta", "A/A0",
+                            f"{len(br.period_doublings)} period doubling(s)", {"points_only": True, "symbol": "s"}))
+    if br.failure is not None:
+        curves[-1].summary += f"; Newton failed at beta={br.failure['beta']:.4f}"
     return curves
 
 
@@ -330,6 +367,7 @@ class StudiesPanel(Panel):
         study = self.study.currentData()
         visible = {
             "sweep": {"beta", "direction", "free"},
+            "branches": {"beta"},
             "sensitivity": {"beta", "dxs"},
             "step": {"beta_step", "dxs"},
             "peak": {"dxs"},
@@ -407,6 +445,10 @@ class StudiesPanel(Panel):
         for i, c in enumerate(self.curves):
             pen = plots.pen(i, 2, c.style.get("style", Qt.SolidLine))
             symbol = "o" if len(c.x) <= 30 else None
+            if c.style.get("points_only"):  # folds, period doublings: markers only
+                self.plot.plot(np.asarray(c.x, float), np.asarray(c.y, float), pen=None, name=c.label,
+                               symbol=c.style.get("symbol", "o"), symbolSize=10, symbolBrush=pen.color())
+                continue
             self.plot.plot(np.asarray(c.x, float), np.asarray(c.y, float), pen=pen, name=c.label, symbol=symbol,
                            symbolSize=5, symbolBrush=pen.color())
         self.legend.setVisible(bool(self.curves))

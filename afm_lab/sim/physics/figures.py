@@ -360,7 +360,7 @@ def fig_folds(model, out_dir, grid_kw):
     ax.set_xlabel(XS_LABEL)
     ax.set_ylabel(r"fold frequency $\beta$")
     ax.set_title("Fold map: bistable between the jump and drop folds")
-    ax.legend(fontsize=7, loc="upper right")
+    ax.legend(fontsize=7, loc="center right")
     _finish(fig, ax, os.path.join(out_dir, "fig_folds.png"))
     _write_csv(os.path.join(out_dir, "fig_folds.csv"), ["B", "xs_norm", "kind", "beta", "amplitude_norm"], rows)
     return {"folds": len(rows)}

@@ -14,12 +14,15 @@ amplitudes / A0). Long studies accept ``progress(fraction, status)`` and a coope
   settling time.
 * :func:`peak_sensitivity` - sensitivity at the highest beta of the high-amplitude state,
   for a grid of xs and B (Figure 4.7).
+* :func:`continue_branch` - periodic-orbit branches over beta or xs by continuation:
+  stable and unstable parts, folds (drop / jump) and period doublings.
 * :func:`sweep_grid` - sweeps over xs x B x direction in parallel;
   :func:`afm_lab.sim.physics.parallel.run_grid` runs any study over any parameter grid.
 """
 
 from __future__ import annotations
 
+from afm_lab.sim.physics.continuation import Branch, continue_branch, fold_map
 from afm_lab.sim.physics.drives import Drive
 from afm_lab.sim.physics.parallel import run_grid
 from afm_lab.sim.physics.sensitivity import (
@@ -52,6 +55,7 @@ from afm_lab.sim.physics.sweep import (
 )
 
 __all__ = [
+    "Branch", "continue_branch", "fold_map",
     "SweepResult", "SensitivityResult", "StepResult", "PeakSensitivityPoint",
     "amplitude_sweep", "amplitude_sweeps", "sweep_grid", "sensitivity", "step_response",
     "peak_sensitivity_point", "peak_sensitivity", "run_grid", "make_drive", "prepare_state",
