@@ -47,8 +47,12 @@ CORRECTOR_MAX_ITER = 8
 MAX_TURN_RAD = 0.5
 #: Largest corrector displacement, in units of the step (branch-jump check).
 MAX_CORRECTION = 0.5
-#: How far past a fold (in its parameter) the drop/jump probe integrates.
+#: How far past a fold (in its parameter) the drop/jump probe integrates, the amplitude
+#: change (A0) that decides it, and the periods it may take (in chunks).
 FOLD_PROBE = 1e-3
+FOLD_PROBE_DEPARTURE = 0.01
+FOLD_PROBE_MAX_PERIODS = 4000
+FOLD_PROBE_CHUNK = 50
 #: Points after which a continuation gives up (reported as a failure).
 MAX_POINTS = 5000
 #: RK4 steps per period of the continuation (when no settings are given). At 200 (the
@@ -146,12 +150,11 @@ class _Continuer:
 
     @staticmethod
     def tangent(jac, prev=None):
-        a = jac[0].copy()
-        b = jac[1].copy()
-        a[0] -= 1.0
-        b[1] -= 1.0
-        t = np.cross(a, b)
-        t /= np.linalg.norm(t)
+        # cross product of the rows of [M - I | dP/dp], written out (np.cross is slow here)
+        a0, a1, a2 = jac[0, 0] - 1.0, jac[0, 1], jac[0, 2]
+        b0, b1, b2 = jac[1, 0], jac[1, 1] - 1.0, jac[1, 2]
+        t = np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+        t /= math.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
         if prev is not None and np.dot(t, prev) < 0:
             t = -t
         return t
@@ -173,14 +176,8 @@ class _Continuer:
                 break
             if (res < NEWTON_TOL or (it == CORRECTOR_MAX_ITER and res < NEWTON_ACCEPT_TOL)) and abs(g) < 1e-7:
                 return y, jac, out, res, it
-            a = np.empty((3, 3))
-            a[:2, :] = jac
-            a[0, 0] -= 1.0
-            a[1, 1] -= 1.0
-            a[2, :] = t
-            try:
-                dy = -np.linalg.solve(a, np.array([r[0], r[1], g]))
-            except np.linalg.LinAlgError:
+            dy = _solve3(jac, t, r[0], r[1], g)
+            if dy is None:
                 break
             n = np.linalg.norm(dy)
             if n > NEWTON_MAX_STEP:
@@ -192,6 +189,28 @@ class _Continuer:
     def orbit(self, y, jac, out, iters, res) -> Orbit:
         beta, xs = self.bx(y[2])
         return self.pmap.orbit(y[:2], beta, xs, jac, out, iters, res)
+
+
+def _solve3(jac, t, r0, r1, g):
+    """-[[M - I | dP/dp]; t]^-1 (r0, r1, g) by Cramer's rule (None when singular)."""
+    a = ((jac[0, 0] - 1.0, jac[0, 1], jac[0, 2]), (jac[1, 0], jac[1, 1] - 1.0, jac[1, 2]), (t[0], t[1], t[2]))
+    rhs = (r0, r1, g)
+
+    def det(m):
+        return (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+                - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+                + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
+
+    d = det(a)
+    if d == 0.0 or not math.isfinite(d):
+        return None
+    out = np.empty(3)
+    for k in range(3):
+        m = [list(row) for row in a]
+        for i in range(3):
+            m[i][k] = rhs[i]
+        out[k] = -det(m) / d
+    return out
 
 
 def _det_minus(jac):
@@ -240,14 +259,14 @@ def _refine(cont: _Continuer, y0, t0, s_hi, f_lo, f_hi, test):
 
 def _classify_by_sweep(folds, pmap: PeriodMap, cont: "_Continuer") -> None:
     """Classify each fold as a sweep meets it: integrate from the fold orbit just beyond
-    the fold (where its stable branch no longer exists, ``FOLD_PROBE`` past it) until
-    steady; the response falling is a ``drop``, rising a ``jump``. (The neighbours'
-    amplitudes alone mislead where the amplitude is extremal at the fold.) Folds without a
-    stable side are ``fold``."""
+    the fold (``FOLD_PROBE`` past it, where its stable branch no longer exists) until the
+    per-period amplitude has left the fold amplitude by ``FOLD_PROBE_DEPARTURE``: falling
+    is a ``drop``, rising a ``jump``. (The neighbours' amplitudes alone mislead where the
+    amplitude is extremal at the fold.) A fold without a stable side is a ``fold``; one
+    the probe never leaves keeps ``fold``."""
     solver = SteadyStateSolver(pmap.model, pmap.drive, pmap.settings)
     for f in folds:
         if f.stable_side is None:
-            f.kind = "fold"
             continue
         p = f.beta if cont.parameter == "beta" else f.xs
         beyond = p + math.copysign(FOLD_PROBE, p - f.stable_side)
@@ -255,8 +274,13 @@ def _classify_by_sweep(folds, pmap: PeriodMap, cont: "_Continuer") -> None:
             continue
         state = np.array(f.state, dtype=float)
         b, xs = cont.bx(beyond)
-        end = solver.settle(state, b, xs)
-        f.kind = "drop" if end.amplitude < f.amplitude else "jump"
+        for _ in range(FOLD_PROBE_MAX_PERIODS // FOLD_PROBE_CHUNK):
+            pmax, pmin, _, _ = solver.run_periods(state, b, xs, FOLD_PROBE_CHUNK)
+            gone = np.flatnonzero(np.abs(0.5 * (pmax - pmin) - f.amplitude) > FOLD_PROBE_DEPARTURE)
+            if gone.size:
+                a = 0.5 * (pmax[gone[0]] - pmin[gone[0]])
+                f.kind = "drop" if a < f.amplitude else "jump"
+                break
 
 
 def continue_branch(
@@ -381,10 +405,10 @@ def continue_branch(
             except ShootingFailed:
                 orbits.pop()
             break
-        # step control
-        if it <= 2 and turn < 0.5 * MAX_TURN_RAD:
-            ds = min(ds_max, 1.6 * ds)
-        elif it >= 5:
+        # step control (it counts period evaluations: 3 = predictor, one correction, check)
+        if it <= 3 and turn < 0.5 * MAX_TURN_RAD:
+            ds = min(ds_max, 1.5 * ds)
+        elif it >= 6:
             ds = max(DS_MIN, 0.6 * ds)
     else:
         b_, x_ = cont.bx(y[2])
