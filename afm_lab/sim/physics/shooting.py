@@ -19,7 +19,11 @@ contact gap a0). So the Newton and the continuation (:mod:`.continuation`) are o
 SteadyStateSolver` (``settle``) so the sweeps of :mod:`.sweep` run on it unchanged:
 each point is Newton from the previous orbit (secant predictor); where that orbit no
 longer exists or has lost stability (a fold was passed) it integrates from the previous
-state exactly as the integrate method does, then polishes the result by Newton.
+state exactly as the integrate method does, then polishes the result by Newton. Its orbits
+are those of the contact-located map (:mod:`.variational`), within ~1e-5 A0 of the
+integrate kernel's. It follows a stable orbit up to its fold, so its drop or jump can
+differ from an integrate sweep's by one step: that sweep may leave a step early (the
+previous state outside the shrinking basin) or late (its unlocated contact moves the fold).
 """
 
 from __future__ import annotations
