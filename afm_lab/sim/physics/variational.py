@@ -187,13 +187,12 @@ def _herm_turn(x0, v0, x1, v1, h):
 
 
 @njit(cache=True, nogil=True)
-def _pieces(x, v, h, d0, dm, d1, fp, xs, inv_q, cuts, last, mode0):
+def _pieces(x, v, h, d0, dm, d1, fp, xs, inv_q, cuts, last, mode0, dummy_t, dummy):
     """State only: RK4 pieces 0..``last`` of a step split at ``cuts`` (fractions, cuts[0]
     = 0), alternating contact sides from ``mode0``. Returns (x, v) after piece ``last``.
     A piece of negative length (a cut perturbed past its neighbour or the step's end, for
-    the difference quotients) is integrated backwards, the smooth extension."""
-    dummy_t = np.zeros((2, 3))
-    dummy = np.zeros(3)
+    the difference quotients) is integrated backwards, the smooth extension. ``dummy_t``
+    (2x3) and ``dummy`` (3) are scratch arrays (no tangent is carried)."""
     mode = mode0
     for k in range(last + 1):
         sa = cuts[k]
@@ -209,7 +208,7 @@ def _pieces(x, v, h, d0, dm, d1, fp, xs, inv_q, cuts, last, mode0):
 
 
 @njit(cache=True, nogil=True)
-def _located_step(x, v, h, d0, dm, d1, fp, xs, inv_q, tan, dh, dxs, ncol, trial, pmax, pmin):
+def _located_step(x, v, h, d0, dm, d1, fp, xs, inv_q, tan, dh, dxs, ncol, trial, pmax, pmin, scratch_t, scratch):
     """One step of length h with the DMT contact switch located inside it.
 
     The step is first taken on the side of the contact where it starts. If the gap
@@ -262,7 +261,7 @@ def _located_step(x, v, h, d0, dm, d1, fp, xs, inv_q, tan, dh, dxs, ncol, trial,
     # the end of every piece but the last is a0 to round-off.
     for k in range(n_cut):
         for _ in range(8):
-            xe, ve = _pieces(x, v, h, d0, dm, d1, fp, xs, inv_q, cuts, k, mode0)
+            xe, ve = _pieces(x, v, h, d0, dm, d1, fp, xs, inv_q, cuts, k, mode0, scratch_t, scratch)
             err = xe - level
             if abs(err) < 1e-15 or ve == 0.0:
                 break
@@ -310,17 +309,17 @@ def _located_step(x, v, h, d0, dm, d1, fp, xs, inv_q, tan, dh, dxs, ncol, trial,
         for r in range(2):
             eps = 1e-6 if r == 0 else 0.25e-6
             cuts[k + 1] = keep + eps
-            xp, vp = _pieces(x0_, v0_, h, d0, dm, d1, fp, xs, inv_q, cuts, n_p - 1, mode0)
-            xkp, _ = _pieces(x0_, v0_, h, d0, dm, d1, fp, xs, inv_q, cuts, k, mode0)
+            xp, vp = _pieces(x0_, v0_, h, d0, dm, d1, fp, xs, inv_q, cuts, n_p - 1, mode0, scratch_t, scratch)
+            xkp, _ = _pieces(x0_, v0_, h, d0, dm, d1, fp, xs, inv_q, cuts, k, mode0, scratch_t, scratch)
             x1p = 0.0
             if k == 0 and n_cut == 2:
-                x1p, _ = _pieces(x0_, v0_, h, d0, dm, d1, fp, xs, inv_q, cuts, 1, mode0)
+                x1p, _ = _pieces(x0_, v0_, h, d0, dm, d1, fp, xs, inv_q, cuts, 1, mode0, scratch_t, scratch)
             cuts[k + 1] = keep - eps
-            xm, vm = _pieces(x0_, v0_, h, d0, dm, d1, fp, xs, inv_q, cuts, n_p - 1, mode0)
-            xkm, _ = _pieces(x0_, v0_, h, d0, dm, d1, fp, xs, inv_q, cuts, k, mode0)
+            xm, vm = _pieces(x0_, v0_, h, d0, dm, d1, fp, xs, inv_q, cuts, n_p - 1, mode0, scratch_t, scratch)
+            xkm, _ = _pieces(x0_, v0_, h, d0, dm, d1, fp, xs, inv_q, cuts, k, mode0, scratch_t, scratch)
             x1m = 0.0
             if k == 0 and n_cut == 2:
-                x1m, _ = _pieces(x0_, v0_, h, d0, dm, d1, fp, xs, inv_q, cuts, 1, mode0)
+                x1m, _ = _pieces(x0_, v0_, h, d0, dm, d1, fp, xs, inv_q, cuts, 1, mode0, scratch_t, scratch)
             w = -1.0 if r == 0 else 2.0  # D = 2 D(eps/4) - D(eps)
             if r == 0:
                 dend[k, 0] = 0.0
@@ -369,6 +368,8 @@ def period_map_var(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, m
     dxs = np.zeros(3)
     dxs[2] = dxs_dparam
     trial = np.empty((2, 3))
+    scratch_t = np.zeros((2, 3))
+    scratch = np.zeros(3)
     # Without a parameter the third column is skipped (a third less work per step).
     ncol = 2 if (dh_dparam == 0.0 and dxs_dparam == 0.0) else 3
     pmax = x
@@ -397,7 +398,7 @@ def period_map_var(state, drive_half, cos_tab, sin_tab, fp, xs_norm, inv_q, h, m
                 em = _drive_at(s0 + 0.5 / m, d0, dm, d1)
                 e1 = _drive_at(s0 + 1.0 / m, d0, dm, d1)
                 x, v, pmax, pmin = _located_step(x, v, hs, e0, em, e1, fp, xs_norm, inv_q, jac, dh, dxs,
-                                                 ncol, trial, pmax, pmin)
+                                                 ncol, trial, pmax, pmin, scratch_t, scratch)
         else:
             # Far from the sample (gap > 2 a0 all step): one smooth force law.
             dh[2] = dh_dparam
