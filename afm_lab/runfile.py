@@ -43,8 +43,8 @@ Large datasets (>= ``COMPRESS_MIN_SAMPLES`` values: time axes, table columns, im
 are chunked and stored with the byte-shuffle + deflate filters (lossless, in every HDF5
 build and MATLAB); smaller ones and record samples are contiguous: a noisy signal's
 samples barely compress (float64 to ~80 %, 16-bit codes to ~58 %) and deflating a 4 M
-record's codes costs ~0.5 s on a path that procedures and the GUI wait on. ``benchmarks/bench_runfile.py`` measures size
-and time on a 4 M record.
+record's codes costs ~0.5 s on a path that procedures and the GUI wait on.
+``benchmarks/bench_runfile.py`` measures size and time on a 4 M record.
 
 Integer codes. A record is stored as codes only when every sample lies exactly on a
 digitizer's code grid: lo = offset_v - range/2, lsb = range / 2^bits (the convention of

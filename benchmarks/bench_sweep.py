@@ -86,7 +86,7 @@ def main() -> None:
 
     t0 = time.perf_counter()
     from afm_lab.sim.physics import kernels
-from afm_lab.sim.physics import studies
+    from afm_lab.sim.physics import studies
     from afm_lab.sim.physics.params import CantileverModel
     from afm_lab.sim.physics.steady import IntegrationSettings
 
