@@ -5,7 +5,8 @@ front the same virtual AFM, so a rig with ``backend = "visa"`` for the generator
 digitizer and DAQ drives, records and Z-controls one cantilever.
 
 ``--json`` prints one JSON object on stdout once the servers listen: ``host``,
-``awg_port``, ``scope_port``, ``resources`` (``generator``, ``digitizer``, ``daq``: VISA
+``awg_port``, ``scope_port``, ``models`` (``awg``, ``scope``, ``daq``: the ``*IDN?`` model
+of each), ``resources`` (``generator``, ``digitizer``, ``daq``: VISA
 resource strings for ``[rig.generator]`` / ``[rig.digitizer]`` / ``[rig.daq]`` with
 ``backend = "visa"``; the DAQ's port is the one in ``resources.daq``).
 Port 0 picks a free port (the JSON / the stderr line tell which).
@@ -19,6 +20,10 @@ import threading
 
 from afm_lab.cli.common import emit_json
 from afm_lab.config.limits import SCPI
+
+#: Default models (kept in step with afm_lab.sim.emulators; not imported here so the CLI
+#: parser does not load the simulator).
+AWG_DEFAULT, SCOPE_DEFAULT, DAQ_DEFAULT = "33522B", "DSOX3024T", "U2351A"
 
 
 def _serve_sim(args) -> int:
@@ -50,7 +55,8 @@ def _serve_sim(args) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
     servers = SimInstrumentServers(plant, args.host, args.awg_port, args.scope_port, args.allow_remote,
-                                   daq_port=args.daq_port)
+                                   daq_port=args.daq_port, awg_model=args.awg_model,
+                                   scope_model=args.scope_model, daq_model=args.daq_model)
     try:
         servers.start()
         res = servers.resources
@@ -59,7 +65,9 @@ def _serve_sim(args) -> int:
         sys.stderr.flush()
         if args.json:
             emit_json({"host": args.host, "awg_port": servers.awg_server.port,
-                       "scope_port": servers.scope_server.port, "resources": res})
+                       "scope_port": servers.scope_server.port, "resources": res,
+                       "models": {"awg": servers.awg.model, "scope": servers.scope.model,
+                                  "daq": servers.daq.model}})
         stop.wait(args.duration_s)
     finally:
         servers.stop()
@@ -79,6 +87,12 @@ def register(sub) -> None:
                    help=f"oscilloscope port (default {SCPI.scope_port})")
     p.add_argument("--daq-port", type=int, default=SCPI.daq_port,
                    help=f"DAQ port: error signal in (101), Z command out (201) (default {SCPI.daq_port})")
+    p.add_argument("--awg-model", default=AWG_DEFAULT, help=f"33500B model the AWG answers as "
+                   f"(*IDN?, channels, limits; default {AWG_DEFAULT}; e.g. 33511B, 33522B)")
+    p.add_argument("--scope-model", default=SCOPE_DEFAULT, help=f"InfiniiVision model of the scope "
+                   f"(default {SCOPE_DEFAULT}; e.g. DSOX1102G, DSOX3024T)")
+    p.add_argument("--daq-model", default=DAQ_DEFAULT, help=f"U2300A model of the DAQ (default {DAQ_DEFAULT}; "
+                   "e.g. U2331A)")
     p.add_argument("--allow-remote", action="store_true", help="allow binding a non-loopback address")
     p.add_argument("--seed", type=int, default=0, help="seed of the virtual AFM's noise")
     p.add_argument("--demo", action="store_true", help="imperfections on (noise, drift, quantization)")

@@ -233,26 +233,38 @@ class ScpiInstrument:
     manufacturer = "afm_lab"
     model = "SCPI instrument"
     serial = "SIM0"
+    firmware = ""
 
     def __init__(self, error_queue_depth: int) -> None:
         self.errors = ErrorQueue(error_queue_depth)
         self.lock = threading.Lock()
         self.tree = CommandTree()
+        #: (spec, "set"/"query"/"set/query", description) of every command, in the order
+        #: registered: the source of docs/emulators.md.
+        self.command_table: list[tuple[str, str, str]] = []
         self.closing = threading.Event()
         self.executed = 0  # units executed (with or without error), for tests and logs
         self._requester = threading.local()  # per thread: "is the sender gone?" callable
-        tree = self.tree
-        tree.add("*IDN", query_handler=lambda a: self._no_args(a) or self.idn())
-        tree.add("*RST", set_handler=lambda a: self._no_args(a) or self.reset())
-        tree.add("*CLS", set_handler=lambda a: self._no_args(a) or self.errors.clear())
-        tree.add("*OPC", set_handler=lambda a: self._no_args(a),
-                 query_handler=lambda a: self._no_args(a) or self.wait_complete() or "1")
-        tree.add("*WAI", set_handler=lambda a: self._no_args(a) or self.wait_complete())
-        tree.add("*TST", query_handler=lambda a: self._no_args(a) or "0")
-        tree.add("SYSTem:ERRor[:NEXT]", query_handler=lambda a: self._no_args(a) or self.errors.pop())
-        tree.add("SYSTem:VERSion", query_handler=lambda a: self._no_args(a) or "1999.0")
+        add = self.add
+        add("*IDN", None, lambda a: self._no_args(a) or self.idn(), "identity: maker,model,serial,firmware")
+        add("*RST", lambda a: self._no_args(a) or self.reset(), None, "reset to the power-on defaults")
+        add("*CLS", lambda a: self._no_args(a) or self.errors.clear(), None, "clear the error queue")
+        add("*OPC", lambda a: self._no_args(a), lambda a: self._no_args(a) or self.wait_complete() or "1",
+            "operation complete (the query waits for pending operations)")
+        add("*WAI", lambda a: self._no_args(a) or self.wait_complete(), None, "wait for pending operations")
+        add("*TST", None, lambda a: self._no_args(a) or "0", "self-test (0 = passed)")
+        add("SYSTem:ERRor[:NEXT]", None, lambda a: self._no_args(a) or self.errors.pop(),
+            "oldest error of the queue (0,\"No error\" when empty)")
+        add("SYSTem:VERSion", None, lambda a: self._no_args(a) or "1999.0", "SCPI version")
         self._register()
         self.reset()
+
+    def add(self, spec: str, set_handler: Callable | None = None, query_handler: Callable | None = None,
+            what: str = "") -> None:
+        """Register a command (see ``CommandTree.add``) and its row of ``command_table``."""
+        self.tree.add(spec, set_handler, query_handler)
+        forms = "/".join(f for f, h in (("set", set_handler), ("query", query_handler)) if h is not None)
+        self.command_table.append((spec, forms, what))
 
     # -- to override ------------------------------------------------------------------
     def _register(self) -> None:
@@ -270,7 +282,8 @@ class ScpiInstrument:
         args.count(0)
 
     def idn(self) -> str:
-        return f"{self.manufacturer},{self.model},{self.serial},{__version__}"
+        """``*IDN?``: manufacturer, model, serial number, firmware (IEEE 488.2 form)."""
+        return f"{self.manufacturer},{self.model},{self.serial},{self.firmware or __version__}"
 
     @contextlib.contextmanager
     def unlocked(self):

@@ -30,6 +30,7 @@ _WS = b" \t\r"
 _MNEMONIC = re.compile(rb"[A-Za-z][A-Za-z0-9_]*")
 _NUMBER = re.compile(rb"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[ \t]*[eE][ \t]*[+-]?[0-9]+)?")
 _SUFFIX = re.compile(rb"[ \t]*(/?[A-Za-z][A-Za-z/]*)")
+_SPECIAL = re.compile(rb"[\n\"'#]")
 _NONDECIMAL = {b"H": (16, rb"[0-9A-Fa-f]+"), b"Q": (8, rb"[0-7]+"), b"B": (2, rb"[01]+")}
 #: Longest program mnemonic (SCPI: 12 characters; the 33500B also allows that).
 MAX_MNEMONIC_CHARS = 12
@@ -109,6 +110,16 @@ class MessageFramer:
                 self._pos = self._block_end
                 self._block_end = 0
                 continue
+            if self._quote is None:
+                # Skip plain text in one step (a byte-wise loop is slow for long text uploads).
+                m = _SPECIAL.search(buf, self._pos)
+                j = m.start() if m else len(buf)
+                if j > self._pos:
+                    self._text += j - self._pos
+                    self._pos = j
+                    if self._text > self.max_message_bytes:
+                        self._drop_to_newline(-363, f"program message longer than {self.max_message_bytes} bytes", out)
+                    continue
             c = buf[self._pos]
             if c == NL:
                 out.append(bytes(buf[: self._pos]))

@@ -19,8 +19,11 @@ import socket
 import threading
 
 from afm_lab.clock import WallClock
-from afm_lab.config.limits import AWG_33500B, SCPI
+from afm_lab.config.limits import SCPI
 from afm_lab.errors import InputError, InstrumentError
+from afm_lab.sim.emulators import awg as _awg
+from afm_lab.sim.emulators import daq as _daq
+from afm_lab.sim.emulators import scope as _scope
 from afm_lab.sim.emulators.awg import Awg33500
 from afm_lab.sim.emulators.daq import BenchtopDaq
 from afm_lab.sim.emulators.errors import ScpiError
@@ -32,10 +35,12 @@ DEFAULT_HOST = "127.0.0.1"
 #: How often blocking socket calls wake up to look at the stop flag, seconds.
 _POLL_S = 0.1
 _RECV_BYTES = 1 << 16
-#: Text part of one program message (outside blocks), bytes.
-MAX_MESSAGE_BYTES = 1 << 20
+_AWG_MEMORY = max(m.memory_samples for m in _awg.MODELS.values())
+#: Text part of one program message (outside blocks), bytes: a text upload of a full
+#: arbitrary memory (``DATA:ARB`` values such as ``-0.12345678901234567,``: 24 bytes each).
+MAX_MESSAGE_BYTES = 24 * _AWG_MEMORY + 4096
 #: Largest block accepted: a full arbitrary memory of float32 values, with room to spare.
-MAX_BLOCK_BYTES = 8 * AWG_33500B.memory_samples + 1024
+MAX_BLOCK_BYTES = 8 * _AWG_MEMORY + 1024
 
 
 def is_loopback(host: str) -> bool:
@@ -244,11 +249,20 @@ class SimInstrumentServers:
 
     ``daq_port=None`` means ``SCPI.daq_port``, or any free port when ``awg_port`` and
     ``scope_port`` are both 0 (set-ups that ask for ephemeral ports get one for the DAQ
-    too, so they never collide on the fixed default)."""
+    too, so they never collide on the fixed default).
+
+    ``awg_model`` / ``scope_model`` / ``daq_model``: the model each instrument is (its
+    ``*IDN?``, channels and limits): keys of ``awg.MODELS`` (33509B .. 33522B),
+    ``scope.MODELS`` (DSOX1102G, DSO-X 2024A, DSOX3024T ...), ``daq.MODELS`` (U2331A ...)."""
 
     def __init__(self, plant=None, host: str = DEFAULT_HOST, awg_port: int = SCPI.awg_port,
                  scope_port: int = SCPI.scope_port, allow_remote: bool = False, config=None,
-                 daq_port: int | None = None) -> None:
+                 daq_port: int | None = None, awg_model: str = _awg.DEFAULT_MODEL,
+                 scope_model: str = _scope.DEFAULT_MODEL, daq_model: str = _daq.DEFAULT_MODEL) -> None:
+        for field, value, table in (("awg_model", awg_model, _awg.MODELS), ("scope_model", scope_model,
+                                    _scope.MODELS), ("daq_model", daq_model, _daq.MODELS)):
+            if value not in table:
+                raise InputError(field, value, f"one of {sorted(table)}")
         check_host(host, allow_remote)
         if daq_port is None:
             daq_port = 0 if awg_port == 0 and scope_port == 0 else SCPI.daq_port
@@ -257,9 +271,9 @@ class SimInstrumentServers:
 
             plant = VirtualAFM(config, WallClock())
         self.plant = plant
-        self.awg = Awg33500(plant)
-        self.scope = InfiniiVisionScope(plant)
-        self.daq = BenchtopDaq(plant)
+        self.awg = Awg33500(plant, awg_model)
+        self.scope = InfiniiVisionScope(plant, scope_model)
+        self.daq = BenchtopDaq(plant, daq_model)
         self.awg_server = ScpiServer(self.awg, host, awg_port, allow_remote, name="awg")
         self.scope_server = ScpiServer(self.scope, host, scope_port, allow_remote, name="scope")
         self.daq_server = ScpiServer(self.daq, host, daq_port, allow_remote, name="daq")
