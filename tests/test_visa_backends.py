@@ -11,7 +11,7 @@ import pytest
 import pyvisa
 from scipy.optimize import minimize_scalar
 
-from afm_lab.config.limits import AWG_33500B, SCPI
+from afm_lab.config.limits import AWG_33500B
 from afm_lab.config.settings import InstrumentSettings, RigSettings
 from afm_lab.drive import burst_script, design_biharmonic
 from afm_lab.errors import InstrumentError, InstrumentTimeout, LimitExceeded, NotConnected
@@ -28,6 +28,8 @@ AWG_FS = 10e6
 AWG_N = 100_000  # 100 Hz frequency resolution
 SCOPE_FS = 25e6
 SCOPE_N = 250_000  # 10 ms
+#: 33500B ``DATA:ARB:DAC`` code of +1.0 (the programming guide; not the emulator's constant).
+DAC_FULL_SCALE = 32767
 
 
 @pytest.fixture(scope="module")
@@ -92,23 +94,26 @@ def _peak_freq(volts: np.ndarray, fs: float, f_guess: float) -> float:
 def test_pyvisa_loads_biharmonic_int16_blocks_and_the_scope_sees_the_predicted_orbit(servers, sessions):
     wf = design_biharmonic(295.03e3, 0.025, 0.5, sample_rate_hz=AWG_FS, n_samples=AWG_N, fgen=AWG_33500B)
     assert wf.freq_hz == pytest.approx(295.0e3)  # quantized: 2950 cycles in the record
-    codes = np.round(wf.samples_norm * SCPI.awg_dac_full_scale).astype(np.int16)
+    codes = np.round(wf.samples_norm * DAC_FULL_SCALE).astype(np.int16)
     assert codes.astype(">i2").tobytes().count(b"\n") > 100  # payload bytes equal to the terminator
     awg = sessions("awg")
     scope = sessions("scope")
     awg.write("*RST;*CLS;:FORM:BORD NORM;:SOUR1:DATA:VOL:CLE")
     awg.write_binary_values("SOUR1:DATA:ARB:DAC bihar,", codes, datatype="h", is_big_endian=True)
     awg.write(f"SOUR1:FUNC ARB;:SOUR1:FUNC:ARB bihar;:SOUR1:FUNC:ARB:SRAT {AWG_FS:g}")
-    awg.write(f"SOUR1:VOLT {2 * wf.gain_v:.12g};:SOUR1:VOLT:OFFS 0;:OUTP1 ON")
+    # The piezo is a high-impedance load: without OUTP1:LOAD INF it would see twice VOLT.
+    awg.write(f"OUTP1:LOAD INF;:SOUR1:VOLT {2 * wf.gain_v:.12g};:SOUR1:VOLT:OFFS 0;:OUTP1 ON")
     assert awg.query("SYST:ERR?") == '0,"No error"'
     assert awg.query("OUTP1?;:SOUR1:FUNC:ARB?") == '1;"bihar"'
-    _, stored = servers.awg.waveforms["BIHAR"]
-    assert np.array_equal(np.round(stored * SCPI.awg_dac_full_scale), codes)  # every code arrived
+    _, stored = servers.awg.channels[1].waveforms["BIHAR"]
+    assert np.array_equal(np.round(stored * DAC_FULL_SCALE), codes)  # every code arrived
     time.sleep(0.05)  # the cantilever settles in ~2.7 ms (8Q / omega0)
 
     scope.write("*RST;*CLS")
-    scope.write(f":ACQ:SRAT {SCOPE_FS:g};:ACQ:POIN {SCOPE_N};:WAV:POIN {SCOPE_N};:CHAN1:RANG 4")
-    scope.write(":WAV:SOUR CHAN1;:WAV:FORM WORD;:WAV:BYT LSBF;:DIG")
+    span = SCOPE_N / SCOPE_FS  # the scope picks 400 MSa/s for 10 ms and decimates by 16
+    scope.write(f":TIM:REF LEFT;:TIM:RANG {span:g};:TIM:POS {span / 10:g};:WAV:POIN:MODE RAW;"
+                f":WAV:POIN {SCOPE_N};:CHAN1:RANG 4")
+    scope.write(":WAV:SOUR CHAN1;:WAV:FORM WORD;:WAV:BYT LSBF;:DIG CHAN1")
     pre = [float(v) for v in scope.query(":WAV:PRE?").split(",")]
     data = scope.query_binary_values(":WAV:DATA?", datatype="H", is_big_endian=False, container=np.array)
     assert scope.query("SYST:ERR?") == '0,"No error"'
@@ -130,7 +135,9 @@ def test_pyvisa_loads_biharmonic_int16_blocks_and_the_scope_sees_the_predicted_o
     assert amp2_nm == pytest.approx(lin2 * _interp_gain(2 * wf.freq_hz), rel=0.02)  # 600x smaller
 
     # The drive monitor shows what the generator plays: A and A*B at f and 2f.
-    scope.write(f":ACQ:POIN 50000;:WAV:POIN 50000;:CHAN2:RANG 0.16;:WAV:SOUR CHAN2;:DIG")
+    span = 50_000 / SCOPE_FS
+    scope.write(f":TIM:RANG {span:g};:TIM:POS {span / 10:g};:WAV:POIN 50000;:CHAN2:RANG 0.16;:WAV:SOUR CHAN2;"
+                ":DIG CHAN2")
     mon = scope.query_binary_values(":WAV:DATA?", datatype="H", is_big_endian=False, container=np.array)
     pre2 = [float(v) for v in scope.query(":WAV:PRE?").split(",")]
     mon_v = (mon - pre2[9]) * pre2[7] + pre2[8]
@@ -148,14 +155,14 @@ def test_pyvisa_error_cases_answer_and_the_server_keeps_serving(sessions):
                           ("SOUR1:VOLT 1,2", -108), ("SOUR1:VOLT", -109), ("OUTP1 SIDEWAYS", -224)]:
         awg.write(command)
         assert awg.query("SYST:ERR?").startswith(f"{code},")
-        assert awg.query("*IDN?").startswith("afm_lab,")
+        assert awg.query("*IDN?").startswith("Keysight Technologies,33522B,")
     awg.write_raw(b"SOUR1:DATA:ARB:DAC odd,#13\n\n\n\n")  # 3 bytes, all 0x0A: not int16
     assert awg.query("SYST:ERR?").startswith("-161,")
     scope.write("*RST;*CLS")
     scope.write(":WAV:DATA?")  # nothing digitized: no answer, an error instead
-    assert scope.query("SYST:ERR?").startswith("-221,")
-    scope.write(":ACQ:POIN 0")
     assert scope.query("SYST:ERR?").startswith("-222,")
+    scope.write(":ACQ:POIN 1000")  # query only on the InfiniiVision
+    assert scope.query("SYST:ERR?").startswith("-113,")
     assert scope.query("*OPC?") == "1"
 
 
@@ -169,7 +176,7 @@ def test_backends_implement_the_protocols_and_state_the_benchtop_capabilities(ba
     assert awg.max_sample_rate_hz() == AWG_33500B.max_sample_rate_hz
     assert awg.waveform_quantum_samples() == 1 and awg.min_waveform_samples() == 8
     assert awg.output_limit_v() == 10.0 and awg.memory_samples() == AWG_33500B.memory_samples
-    assert awg.idn.startswith("afm_lab,") and scope.idn.startswith("afm_lab,")
+    assert awg.idn.split(",")[1] == "33522B" and scope.idn.split(",")[1] == "DSOX3024T"
 
 
 def test_awg_refuses_bad_requests_before_sending_anything(backends, servers):
@@ -202,7 +209,7 @@ def test_awg_write_initiate_playing_and_switch_by_restart(backends, servers):
     wf = design_biharmonic(295e3, 0.025, 0.0, sample_rate_hz=AWG_FS, n_samples=AWG_N // 10, fgen=AWG_33500B)
     awg.configure(AWG_FS, wf.gain_v)
     assert awg.sample_rate_hz() == AWG_FS and awg.gain_v() == pytest.approx(wf.gain_v)
-    assert float(servers.awg.vpp) == pytest.approx(2 * wf.gain_v)
+    assert float(servers.awg.channels[1].vpp_open) == pytest.approx(2 * wf.gain_v)
     awg.write_waveform("first", wf.samples_norm)
     assert awg.playing() is None and not awg.is_running()
     awg.initiate()
@@ -290,11 +297,11 @@ def test_closed_backends_raise_not_connected_and_switch_the_output_off(servers, 
     scope = VisaScope(servers.resources["digitizer"], resource_manager=rm)
     awg.write_waveform("w", np.zeros(16))
     awg.initiate()
-    assert servers.awg.output_on
+    assert servers.awg.channels[1].output
     awg.close()
     scope.close()
     awg.close()  # idempotent
-    assert not servers.awg.output_on
+    assert not servers.awg.channels[1].output
     for call in (lambda: awg.playing(), lambda: awg.write_waveform("x", np.zeros(16)),
                  lambda: scope.initiate(), lambda: scope.fetch(0, 1)):
         with pytest.raises(NotConnected):
@@ -310,7 +317,7 @@ def test_closed_backends_raise_not_connected_and_switch_the_output_off(servers, 
 def test_default_visa_library_and_a_missing_one(servers):
     awg = VisaAwg(servers.resources["generator"])  # pyvisa's default, falling back to pyvisa-py
     try:
-        assert awg.idn.startswith("afm_lab,") and not awg.is_running()
+        assert awg.idn.startswith("Keysight Technologies,") and not awg.is_running()
     finally:
         awg.close()
     with pytest.raises(InstrumentError) as err:
@@ -418,4 +425,4 @@ def test_build_rig_with_visa_backends_and_drive_control_restarts(servers):
         assert wf1.freq_hz != wf2.freq_hz
     finally:
         rig.close()
-    assert not servers.awg.output_on
+    assert not servers.awg.channels[1].output

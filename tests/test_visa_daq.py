@@ -82,23 +82,29 @@ def _drive_at_resonance(servers, rm, free_amplitude_nm: float = 24.0) -> VisaAwg
 # ----------------------------------------------------------------------------- protocol
 def test_raw_pyvisa_reads_the_error_signal_and_sets_the_z_command(servers, raw):
     plant = servers.plant
-    assert raw.query("*IDN?").startswith("afm_lab,Virtual U2300A")
+    assert raw.query("*IDN?").split(",")[:2] == ["Keysight Technologies", "U2351A"]
     plant.error_setpoint_v = 0.3  # no drive: RMS 0, so the error is minus the setpoint
     # (the idle cantilever's residual RMS is below a microvolt)
     assert float(raw.query("MEAS:VOLT:DC? (@101)")) == pytest.approx(-0.3, abs=1e-6)
-    assert float(raw.query("MEAS? 1,(@101)")) == pytest.approx(-0.3, abs=1e-6)  # 1 V -> the 1.25 V range
-    assert float(raw.query("VOLT:RANG? (@101)")) == 1.25
+    raw.write("ROUT:CHAN:RANG 1.25,(@101)")
+    assert float(raw.query("MEAS? (@101)")) == pytest.approx(-0.3, abs=1e-6)
+    assert float(raw.query("ROUT:CHAN:RANG? (@101)")) == 1.25
     assert [float(v) for v in raw.query("MEAS? (@101,101)").split(",")] == pytest.approx([-0.3, -0.3], abs=1e-6)
     plant.error_setpoint_v = 2.0
     assert float(raw.query("MEAS? (@101)")) == -1.25  # the input saturates at its range
-    raw.write("VOLT:RANG 10,(@101)")
+    raw.write("ROUT:CHAN:POL UNIP,(@101)")
+    assert float(raw.query("MEAS? (@101)")) == 0.0  # unipolar: 0 .. range
+    raw.write("ROUT:CHAN:POL BIP,(@101);:ROUT:CHAN:RANG 10,(@101)")
     assert float(raw.query("MEAS? (@101)")) == pytest.approx(-2.0, abs=1e-6)
+    assert float(raw.query("MEAS? (@102)")) == 0.0  # an input with nothing connected
     raw.write("SOUR:VOLT -0.25,(@201)")
     assert float(raw.query("SOUR:VOLT? (@201)")) == -0.25
     assert plant.z_command_v == -0.25
     assert raw.query("SOUR:VOLT 0.5;SOUR:VOLT?") == "+5.000000000000000E-01"  # list optional
+    raw.write("ROUT:SCAN (@101:103);:ACQ:SRAT 2000;:ACQ:POIN 500")
+    assert raw.query("ROUT:SCAN?;:ACQ:SRAT?;:ACQ:POIN?") == "(@101,102,103);+2.000000000000000E+03;500"
     assert raw.query("*RST;*OPC?") == "1"
-    assert plant.z_command_v == 0.0 and float(raw.query("VOLT:RANG?")) == max(DAQ_BENCHTOP.ai_ranges_v)
+    assert plant.z_command_v == 0.0 and float(raw.query("ROUT:CHAN:RANG?")) == 10.0
     assert raw.query("SYST:ERR?") == '0,"No error"'
 
 
@@ -108,25 +114,27 @@ def test_every_error_answers_through_syst_err_and_the_server_keeps_serving(serve
     cases = [
         ("FOO:BAR", -113),
         ("MEAS:CURR? (@101)", -113),
-        ("MEAS? (@102)", -224),  # no such input
+        ("MEAS? (@117)", -224),  # no such input (the U2351A has 101..116)
         ("MEAS? (@201)", -224),  # an output is not an input
         ("SOUR:VOLT 1,(@101)", -224),  # an input is not an output
         ("MEAS? (@1x1)", -104),
         ("MEAS? (@101", -102),  # unterminated list
         ("MEAS? (@101:999999)", -224),
-        ("MEAS? 20,(@101)", -222),  # above the widest range
-        ("MEAS? ON,(@101)", -104),
-        ("MEAS? 1,0.001,1,(@101)", -108),
-        ("MEAS? (@101),1", -104),  # the list goes last
+        ("MEAS? 1,(@101)", -108),  # the U2300A's MEAS? takes a channel list only
+        ("ROUT:CHAN:RANG 20,(@101)", -224),  # not one of the ranges
+        ("ROUT:CHAN:RANG 3,(@101)", -224),
+        ("ROUT:CHAN:RANG ON,(@101)", -104),
+        ("ROUT:CHAN:POL SIDEWAYS,(@101)", -224),
+        ("ROUT:CHAN:RANG (@101)", -109),
+        ("ACQ:SRAT 1e9", -222),
         ("SOUR:VOLT 10.5,(@201)", -222),
         ("SOUR:VOLT -11", -222),
         ("SOUR:VOLT ON,(@201)", -104),
         ("SOUR:VOLT 1 HZ,(@201)", -131),
         ("SOUR:VOLT (@201)", -109),
         ("SOUR:VOLT 1,2,(@201)", -108),
-        ("SOUR:VOLT? 1", -108),
-        ("VOLT:RANG (@101)", -109),
-        ("VOLT:RANG 3e3", -222),
+        ("SOUR:VOLT? 1", -104),
+        ("VOLT:RANG 1,(@101)", -113),  # a 34970A command, not the U2300A's
         ("*IDN 1", -113),  # *IDN is query only
     ]
     for command, code in cases:
@@ -134,7 +142,7 @@ def test_every_error_answers_through_syst_err_and_the_server_keeps_serving(serve
         entry = raw.query("SYST:ERR?")
         assert entry.startswith(f"{code},"), (command, entry)
         assert raw.query("SYST:ERR?") == '0,"No error"'
-        assert raw.query("*IDN?").startswith("afm_lab,")
+        assert raw.query("*IDN?").startswith("Keysight Technologies,")
     assert plant.z_command_v == pytest.approx(0.1)  # no refused command moved Z
     raw.write_raw(b"MEAS? #15(@10)\n\x00\xff(@\n")  # a block, then raw junk
     codes = [raw.query("SYST:ERR?").split(",")[0] for _ in range(3)]
@@ -210,12 +218,12 @@ def test_moving_z_in_tapping_changes_the_error_by_the_amplitude_change(servers, 
 # ----------------------------------------------------------------------------- backend
 def test_visa_daq_implements_analog_io_with_the_benchtop_limits(daq, servers):
     assert isinstance(daq, AnalogIO)
-    assert daq.idn.startswith("afm_lab,Virtual U2300A")
+    assert daq.idn.split(",")[:2] == ["Keysight Technologies", "U2351A"]
     assert daq.input_channels() == ["ai0"] and daq.output_channels() == ["ao0"]
     assert daq.output_range_v("ao0") == (DAQ_BENCHTOP.ao_min_v, DAQ_BENCHTOP.ao_max_v) == (-10.0, 10.0)
     assert daq.input_range_v("ai0") == (-10.0, 10.0)
     daq.configure_input_range_v(2.5)
-    assert daq.input_range_v("ai0") == (-2.5, 2.5) and servers.daq.range_v == 2.5
+    assert daq.input_range_v("ai0") == (-2.5, 2.5) and servers.daq.range_v[101] == 2.5
     servers.plant.error_setpoint_v = 4.0
     assert daq.read("ai0") == -2.5  # saturates at the range it selected
     assert daq.errors() == []
@@ -239,7 +247,7 @@ def test_refused_query_raises_the_instruments_error_not_a_bare_timeout(servers, 
     session = ScpiSession(servers.resources["daq"], resource_manager=rm, timeout_s=0.3)
     try:
         with pytest.raises(InstrumentError, match="-224"):
-            session.query_float("MEAS? (@102)")  # refused: no answer, the queue says why
+            session.query_float("MEAS? (@117)")  # refused: no answer, the queue says why
         with pytest.raises(InstrumentError, match="not a number"):
             session.query_float("*IDN?")
         assert session.query_float("*OPC?") == 1.0
@@ -387,11 +395,11 @@ def test_z_loop_on_a_full_visa_rig_holds_the_amplitude_against_drift(servers):
     finally:
         plant.set_drift_nm_per_s(0.0)
         rig.close()
-    assert not servers.awg.output_on
+    assert not servers.awg.channels[1].output
 
 
 def test_daq_opened_on_the_wrong_instrument_fails_clearly_and_closes_its_session(servers, rm):
-    with pytest.raises(InstrumentError, match="open failed") as err:
+    with pytest.raises(InstrumentError, match="failed") as err:
         VisaDaq(servers.resources["generator"], resource_manager=rm, reset=False)  # the AWG port
     assert "-10" in str(err.value)  # the AWG refused the channel-list syntax (-102 / -113)
     t_end = time.monotonic() + 5.0

@@ -100,7 +100,7 @@ def test_zloop_on_the_served_visa_rig_takes_up_the_servers_drift(servers, tmp_pa
         assert res["error_rms_v"] / V_PER_NM < 0.5
         # The served instruments were not reset on open (the drive kept playing until
         # the rig closed at the end, which switched it off as every backend does).
-        assert not servers.awg.output_on
+        assert not servers.awg.channels[1].output
     finally:
         awg.close()
 

@@ -139,9 +139,11 @@ LAB = LabDefaults()
 # ----------------------------------------------------------------------------- benchtop (VISA)
 #: Benchtop arbitrary waveform generator (Keysight 33500B series, 16-bit, standard 1 MSa
 #: arbitrary memory per channel, 8 samples minimum, any length). Peak output into a high
-#: impedance load (the drive piezo): 20 Vpp, i.e. the same +/-10 V as the PXI card.
+#: impedance load (the drive piezo, with ``OUTP:LOAD INF`` set): 20 Vpp, i.e. the same
+#: +/-10 V as the PXI card. (The VISA backend's reading; it lowers the sample rate to
+#: what the connected model reports.)
 AWG_33500B = FgenLimits(
-    model="Keysight 33500B (SCPI subset)",
+    model="Keysight 33500B series",
     max_sample_rate_hz=250e6,
     waveform_quantum_samples=1,
     min_waveform_samples=8,
@@ -151,10 +153,11 @@ AWG_33500B = FgenLimits(
     buffers_for_switching=1,
 )
 
-#: Benchtop oscilloscope (Keysight InfiniiVision-style, 8-bit ADC, 4 Mpts, 8 vertical
-#: divisions of 1 mV/div .. 5 V/div in 1-2-5 steps -> these full-scale ranges).
+#: Benchtop oscilloscope (Keysight InfiniiVision 3000 T X-series, 8-bit ADC, 4 Mpts, 8
+#: vertical divisions of 1 mV/div .. 5 V/div in 1-2-5 steps -> these full-scale ranges).
+#: (The VISA backend's reading.)
 SCOPE_INFINIIVISION = ScopeLimits(
-    model="Keysight InfiniiVision (SCPI subset)",
+    model="Keysight InfiniiVision X-series",
     max_sample_rate_hz=5e9,
     resolution_bits=8,
     max_record_samples=4_000_000,
@@ -164,35 +167,26 @@ SCOPE_INFINIIVISION = ScopeLimits(
 
 
 @dataclass(frozen=True)
-class ScpiInstrumentLimits:
-    """Numbers of the benchtop SCPI instruments beyond ``AWG_33500B`` / ``SCOPE_INFINIIVISION``."""
+class ScpiNetwork:
+    """Network settings of the benchtop SCPI instruments (what ``afm-lab serve-sim`` and
+    the VISA backends' default resources agree on). Instrument behaviour is not here:
+    each VISA backend keeps its own reading of its programming guide, and so does each
+    emulator (``afm_lab.sim.emulators``), so a misreading shared by both cannot pass."""
 
-    #: Smallest amplitude of the 33500B into a high-impedance load, volts peak-to-peak.
-    awg_min_vpp: float = 0.002
-    #: DAC code of a full-scale (+1.0) sample in ``DATA:ARB:DAC`` (int16 codes).
-    awg_dac_full_scale: int = 32767
-    #: Longest arbitrary-waveform name the 33500B accepts.
-    awg_name_max_chars: int = 12
-    #: Arbitrary waveforms held in volatile memory at once.
-    awg_max_waveforms: int = 32
-    #: Error queue depths (33500B: 20; InfiniiVision: 30); one more error gives -350.
-    awg_error_queue: int = 20
-    scope_error_queue: int = 30
     #: Default TCP ports of the raw SCPI socket ("SOCKET" VISA resources).
     awg_port: int = 5025
     scope_port: int = 5026
-    #: Benchtop DAQ (``afm_lab.sim.emulators.daq``): its port and error queue depth.
     daq_port: int = 5027
-    daq_error_queue: int = 20
 
 
-SCPI = ScpiInstrumentLimits()
+SCPI = ScpiNetwork()
 
-#: Benchtop multifunction DAQ (Keysight U2300A / 34970A-style SCPI subset): one analog
-#: input (channel 101, the error signal) with bipolar ranges up to +/-10 V and one analog
-#: output (channel 201, the Z command), both 16-bit, the output +/-10 V like the PXI-6221.
+#: Benchtop multifunction DAQ (Keysight U2300A series, e.g. U2351A): one analog input
+#: used (channel 101, the error signal) with bipolar ranges up to +/-10 V and one analog
+#: output (channel 201, the Z command), 16-bit, the output +/-10 V like the PXI-6221.
+#: (The VISA backend's reading; the emulator keeps its own per-model table.)
 DAQ_BENCHTOP = DaqLimits(
-    model="Keysight U2300A/34970A-style DAQ (SCPI subset)",
+    model="Keysight U2300A series DAQ",
     resolution_bits=16,
     ao_min_v=-10.0,
     ao_max_v=10.0,

@@ -121,7 +121,8 @@ def build_rig(settings: RigSettings | None = None, clock=None) -> Rig:
                 opened[name] = cls(resource, dict(inst.options), **kwargs)
             else:
                 cls = _import_backend("visa", name)
-                opened[name] = cls(resource, **dict(inst.options))
+                kwargs = {"clock": clock} if name == "digitizer" else {}  # Record.t0_s on the rig's clock
+                opened[name] = cls(resource, **kwargs, **dict(inst.options))
     except BaseException:
         for obj in opened.values():
             try:

@@ -20,6 +20,18 @@ What a benchtop AWG cannot do that the PXI-5421 does, and what this backend does
   once and frees the instrument's memory (``DATA:VOL:CLE`` and a re-upload of the kept
   waveforms) as soon as the output is off.
 
+Settings the backend relies on are set explicitly on open and read back (a 33500B
+powers up with a 50 ohm *load setting*, which would drive the high-impedance piezo
+input at twice the intended voltage): ``OUTP1 OFF``, ``OUTP1:LOAD INF``,
+``SOUR1:VOLT:UNIT VPP``, ``SOUR1:VOLT:OFFS 0``, ``SOUR1:BURS:STAT OFF``, ``TRIG1:SOUR IMM``,
+``SOUR1:FUNC:ARB:ADV SRAT``, ``SOUR1:FUNC:ARB:FILT NORM``, ``FORM:BORD NORM``; the load,
+unit and burst state are queried back and checked, and so are the sample rate and the
+amplitude after every ``configure``. The highest sample rate is the lower of
+``limits`` and what the instrument answers to ``FUNC:ARB:SRAT? MAX`` (33511B: 160 MSa/s).
+
+Uploads are ``DATA:ARB:DAC <name>,<int16 binary block>`` by default (``text_upload=True``:
+comma-separated DAC codes, accepted up to the instrument's memory, ~8x the bytes).
+
 Every request is checked against ``AWG_33500B`` (samples in [-1, 1], at least 8 samples,
 memory, name rules, rate and amplitude ranges) and raises ``LimitExceeded`` before
 anything is sent; errors the instrument queues (``SYST:ERR?``) raise ``InstrumentError``.
@@ -30,7 +42,7 @@ from __future__ import annotations
 import numpy as np
 
 from afm_lab.config.limits import AWG_33500B, SCPI, FgenLimits
-from afm_lab.errors import LimitExceeded
+from afm_lab.errors import InstrumentError, LimitExceeded
 from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Generate, Repeat, Script, parse_scripts
 from afm_lab.instruments.base import GeneratorCapabilities
 from afm_lab.instruments.visa_common import ScpiBackend, visa_runtime_present
@@ -38,9 +50,17 @@ from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gai
 
 #: The backend's own reading of the 33500B programming guide (never the emulator's
 #: constants, so a misunderstanding shared by both cannot pass the tests): the lowest
-#: arbitrary-waveform sample rate, and the rule for arbitrary waveform names.
+#: arbitrary-waveform sample rate, the rule for arbitrary waveform names, the smallest
+#: amplitude into a high-impedance load, the DAC code of +1.0, the waveforms volatile
+#: memory holds, and what ``OUTP:LOAD? `` answers for INFinity.
 MIN_SAMPLE_RATE_HZ = 1e-6
 WAVEFORM_NAME_MAX_CHARS = 12
+MIN_VPP = 0.002
+DAC_FULL_SCALE = 32767
+MAX_WAVEFORMS = 32
+LOAD_INFINITY = 9.9e37
+#: Relative difference a read-back may have from what was set (NR3 round trip).
+_READBACK_RTOL = 1e-9
 
 
 def valid_waveform_name(name: str) -> bool:
@@ -88,7 +108,7 @@ class VisaAwg(ScpiBackend):
         scripting=False,
         phase_continuous_switching=False,
         script_triggers=SCRIPT_TRIGGER_COUNT,
-        max_waveforms=SCPI.awg_max_waveforms,
+        max_waveforms=MAX_WAVEFORMS,
         notes=("benchtop AWG over VISA: switching restarts the output (phase jump; wait for "
                "the cantilever to settle); no scripts: burst scripts are emulated in software "
                "(a trigger selects the next waveform at once); without a script the waveform "
@@ -96,17 +116,28 @@ class VisaAwg(ScpiBackend):
     )
 
     def __init__(self, resource: str = DEFAULT_RESOURCE, visa_library: str = "", timeout_s: float = 5.0,
-                 resource_manager=None, reset: bool = True, limits: FgenLimits = AWG_33500B, log=None) -> None:
+                 resource_manager=None, reset: bool = True, limits: FgenLimits = AWG_33500B, log=None,
+                 text_upload: bool = False) -> None:
         self._limits = limits
+        self._text_upload = bool(text_upload)
+        self._max_fs = limits.max_sample_rate_hz
         self._rules = WaveformRules.from_limits(
-            limits, max_waveforms=SCPI.awg_max_waveforms, name_ok=valid_waveform_name,
+            limits, max_waveforms=MAX_WAVEFORMS, name_ok=valid_waveform_name,
             name_rule=f"a letter, then letters, digits or _; at most {WAVEFORM_NAME_MAX_CHARS} characters")
 
         def setup() -> None:
             if reset:
-                self._io.write("FORM:BORD NORM;:SOUR1:DATA:VOL:CLE")
-            self._fs = float(self._io.query("SOUR1:FUNC:ARB:SRAT?"))
-            self._gain_v = float(self._io.query("SOUR1:VOLT?")) / 2.0
+                self._io.write("SOUR1:DATA:VOL:CLE")
+            # Every setting the drive relies on, explicitly (a 33500B powers up at a 50 ohm
+            # load setting and keeps whatever a previous user left).
+            self._io.write("OUTP1 OFF;:OUTP1:LOAD INF;:SOUR1:VOLT:UNIT VPP;:SOUR1:VOLT:OFFS 0;"
+                           ":SOUR1:BURS:STAT OFF;:TRIG1:SOUR IMM;:SOUR1:FUNC:ARB:ADV SRAT;"
+                           ":SOUR1:FUNC:ARB:FILT NORM;:FORM:BORD NORM")
+            self._io.check("set up the output")
+            self._verify()
+            self._max_fs = min(limits.max_sample_rate_hz, self._io.query_float("SOUR1:FUNC:ARB:SRAT? MAX"))
+            self._fs = self._io.query_float("SOUR1:FUNC:ARB:SRAT?")
+            self._gain_v = self._io.query_float("SOUR1:VOLT?") / 2.0
 
         super().__init__(resource, visa_library, timeout_s, resource_manager, reset, log, setup=setup)
         self._waves: dict[str, tuple[str, np.ndarray]] = {}  # lower name -> (name, int16 codes)
@@ -119,7 +150,21 @@ class VisaAwg(ScpiBackend):
 
     # ------------------------------------------------------------------ limits
     def max_sample_rate_hz(self) -> float:
-        return self._limits.max_sample_rate_hz
+        """Highest arbitrary sample rate: the lower of ``limits`` and the instrument's."""
+        return self._max_fs
+
+    def _verify(self) -> None:
+        """Read back the settings the drive's voltage and timing depend on."""
+        answer = self._io.query("OUTP1:LOAD?;:SOUR1:VOLT:UNIT?;:SOUR1:BURS:STAT?;:TRIG1:SOUR?")
+        fields = [f.strip() for f in answer.split(";")]
+        try:
+            load = float(fields[0])
+        except (ValueError, IndexError):
+            raise InstrumentError(f"{self.resource}: OUTP1:LOAD? answered {answer[:60]!r}") from None
+        if len(fields) != 4 or load < LOAD_INFINITY / 10 or fields[1] != "VPP" or fields[2] not in ("0", "OFF") \
+                or fields[3] != "IMM":
+            raise InstrumentError(f"{self.resource}: the output is not set up as needed (load INF, unit VPP, "
+                                  f"burst off, trigger IMM): read back {answer[:80]!r}")
 
     def memory_samples(self) -> int:
         return self._limits.memory_samples
@@ -141,14 +186,24 @@ class VisaAwg(ScpiBackend):
     def configure(self, sample_rate_hz: float, gain_v: float) -> None:
         """Sample rate (Sa/s) and gain (peak volts of a full-scale sample = Vpp / 2)."""
         self._check_open()
-        fs, gain = check_rate_and_gain(sample_rate_hz, gain_v, self._limits.max_sample_rate_hz,
+        fs, gain = check_rate_and_gain(sample_rate_hz, gain_v, self._max_fs,
                                        self._limits.output_limit_v, min_sample_rate_hz=MIN_SAMPLE_RATE_HZ,
-                                       min_gain_v=SCPI.awg_min_vpp / 2.0,
+                                       min_gain_v=MIN_VPP / 2.0,
                                        gain_note=" (peak; the AWG sets Vpp = 2 gain)")
         if self.is_running():
             raise LimitExceeded("configure", "while generating", "abort the generation first")
-        self._io.write(f"SOUR1:VOLT:OFFS 0;:SOUR1:FUNC:ARB:SRAT {fs:.15g};:SOUR1:VOLT {2.0 * gain:.15g}")
-        self._io.check("configure")
+        with self._io.lock:
+            self._io.write(f"SOUR1:VOLT:OFFS 0;:SOUR1:FUNC:ARB:SRAT {fs:.15g};:SOUR1:VOLT {2.0 * gain:.15g}")
+            self._io.check("configure")
+            answer = self._io.query("SOUR1:FUNC:ARB:SRAT?;:SOUR1:VOLT?")
+        try:
+            got_fs, got_vpp = (float(x) for x in answer.split(";"))
+        except ValueError:
+            raise InstrumentError(f"{self.resource}: SRAT?/VOLT? answered {answer[:60]!r}") from None
+        if not (np.isclose(got_fs, fs, rtol=_READBACK_RTOL, atol=0) and
+                np.isclose(got_vpp, 2.0 * gain, rtol=_READBACK_RTOL, atol=0)):
+            raise InstrumentError(f"{self.resource}: configure read back {got_fs:g} Sa/s, {got_vpp:g} Vpp "
+                                  f"instead of {fs:g} Sa/s, {2.0 * gain:g} Vpp")
         self._fs, self._gain_v = fs, gain
 
     def sample_rate_hz(self) -> float:
@@ -176,7 +231,7 @@ class VisaAwg(ScpiBackend):
                 raise LimitExceeded("samples", n, f"memory: {mem - kept - self._stale_samples} samples "
                                     "free until the output is off (deleted waveforms are freed then)")
             self._compact()
-        codes = np.round(data * SCPI.awg_dac_full_scale).astype(np.int16)
+        codes = np.round(data * DAC_FULL_SCALE).astype(np.int16)
         self._upload(name, codes)
         self._waves[key] = (name, codes)
         if key in self._order:
@@ -184,7 +239,12 @@ class VisaAwg(ScpiBackend):
         self._order.append(key)
 
     def _upload(self, name: str, codes: np.ndarray) -> None:
-        self._io.write_block(f"SOUR1:DATA:ARB:DAC {name},", codes, datatype="h", big_endian=True)
+        """``DATA:ARB:DAC``: a big-endian int16 block (``FORM:BORD NORM``), or the codes as
+        text with ``text_upload``."""
+        if self._text_upload:
+            self._io.write(f"SOUR1:DATA:ARB:DAC {name}," + ",".join(map(str, codes.tolist())))
+        else:
+            self._io.write_block(f"SOUR1:DATA:ARB:DAC {name},", codes, datatype="h", big_endian=True)
         self._io.check(f"write_waveform {name!r}")
 
     def _compact(self) -> None:

@@ -1,19 +1,24 @@
-"""``AnalogIO`` over pyvisa for a benchtop multifunction DAQ (Keysight U2300A /
-34970A-style SCPI on a raw socket, e.g. ``TCPIP::127.0.0.1::5027::SOCKET``;
-``afm-lab serve-sim`` serves one that fronts the same virtual AFM as its AWG and scope).
+"""``AnalogIO`` over pyvisa for a Keysight U2300A-series multifunction DAQ (SCPI on a raw
+socket, e.g. ``TCPIP::127.0.0.1::5027::SOCKET``; ``afm-lab serve-sim`` serves one that
+fronts the same virtual AFM as its AWG and scope).
 
-Mapping of the thesis's wiring (Table 3.1) onto the instrument's channel numbers:
-``"ai0"`` (the Nanoscope RMS error signal) is channel 101, ``"ao0"`` (the Z-piezo command
-before the x50 amplifier) is channel 201. ``read`` sends ``MEAS:VOLT:DC? <range>,(@101)``
-(the range in every reading, so another client cannot change what this backend reads);
-``write`` sends ``SOUR:VOLT <V>,(@201)`` and checks ``SYST:ERR?``; ``output_v`` reads the
-output back (``SOUR:VOLT? (@201)``: the quantized value the instrument outputs), which
-``experiments.zaxis`` uses as the Z read-back.
+The backend's own reading of the U2300A Series Programmer's Reference (never the
+emulator's constants). Mapping of the thesis's wiring (Table 3.1) onto the instrument's
+channel numbers: ``"ai0"`` (the Nanoscope RMS error signal) is channel 101, ``"ao0"``
+(the Z-piezo command before the x50 amplifier) is channel 201.
 
-One backend may be shared by threads (the Z loop and a procedure): every exchange
-holds the session's lock. Requests are checked against ``DAQ_BENCHTOP`` (channels, +/-10 V output, input ranges)
-and raise ``LimitExceeded`` before anything is sent; errors the instrument queues raise
-``InstrumentError``. Closing leaves the output at its last value (like DAQmx).
+On open (and ``configure_input_range_v``) the backend sets what it relies on,
+``ROUT:CHAN:POL BIP`` for 101 and 201 and ``ROUT:CHAN:RANG <range>,(@101)``, and reads
+both back (``ROUT:CHAN:RANG? (@101)``, ``ROUT:CHAN:POL? (@101,201)``). ``read`` sends
+``MEAS:VOLT? (@101)``; ``write`` sends ``SOUR:VOLT <V>,(@201)`` and checks ``SYST:ERR?``;
+``output_v`` reads the output back (``SOUR:VOLT? (@201)``: the quantized value the
+instrument outputs), which ``experiments.zaxis`` uses as the Z read-back.
+
+One backend may be shared by threads (the Z loop and a procedure): every exchange holds
+the session's lock. Requests are checked against ``DAQ_BENCHTOP`` (channels, +/-10 V
+output, input ranges) and raise ``LimitExceeded`` before anything is sent; errors the
+instrument queues raise ``InstrumentError``. Closing leaves the output at its last value
+(like DAQmx).
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ import math
 import numbers
 
 from afm_lab.config.limits import DAQ_BENCHTOP, SCPI, DaqLimits
-from afm_lab.errors import LimitExceeded
+from afm_lab.errors import InstrumentError, LimitExceeded
 from afm_lab.instruments.base import ERROR_SIGNAL_CHANNEL, Z_COMMAND_CHANNEL
 from afm_lab.instruments.visa_common import ScpiBackend, visa_runtime_present
 
@@ -80,7 +85,21 @@ class VisaDaq(ScpiBackend):
             raise LimitExceeded("ai_range_v", range_v, f"one of {self._limits.ai_ranges_v} V")
 
     def _send_range(self) -> None:
-        self._io.write(f"VOLT:RANG {self._ai_range_v:.15g},(@{INPUT_CHANNEL})")
+        """Polarity and range of the input (and the output's polarity), read back."""
+        with self._io.lock:
+            self._io.write(f"ROUT:CHAN:POL BIP,(@{INPUT_CHANNEL},{OUTPUT_CHANNEL});"
+                           f":ROUT:CHAN:RANG {self._ai_range_v:.15g},(@{INPUT_CHANNEL})")
+            self._io.check("set the input range")
+            answer = self._io.query(f"ROUT:CHAN:RANG? (@{INPUT_CHANNEL});:ROUT:CHAN:POL? (@{INPUT_CHANNEL},"
+                                    f"{OUTPUT_CHANNEL})")
+        rng, _, pol = answer.partition(";")
+        try:
+            ok = math.isclose(float(rng), self._ai_range_v, rel_tol=1e-9)
+        except ValueError:
+            ok = False
+        if not ok or [p.strip() for p in pol.split(",")] != ["BIP", "BIP"]:
+            raise InstrumentError(f"{self.resource}: input range / polarity read back {answer[:60]!r}, "
+                                  f"expected {self._ai_range_v:g} V bipolar")
 
     def configure_input_range_v(self, range_v: float, channel: str = ERROR_SIGNAL_CHANNEL) -> None:
         """Select the +/- input range (volts, one of ``limits.ai_ranges_v``)."""
@@ -97,7 +116,7 @@ class VisaDaq(ScpiBackend):
         """One reading of analog input ``channel`` (the error signal), volts."""
         self._check_open()
         number = self._channel(channel, INPUTS)
-        return self._io.query_float(f"MEAS:VOLT:DC? {self._ai_range_v:.15g},(@{number})")
+        return self._io.query_float(f"MEAS:VOLT? (@{number})")
 
     def write(self, channel: str, value_v: float) -> None:
         """Set analog output ``channel`` (the Z command) to ``value_v`` volts.

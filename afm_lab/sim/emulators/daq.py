@@ -211,7 +211,7 @@ class BenchtopDaq(ScpiInstrument):
     def _channels(self, a: Args, allowed: tuple[int, ...], n_values: int, required: bool = False) -> list[int]:
         """Channels of the list that follows exactly ``n_values`` value parameters
         (default: the first allowed channel, unless ``required``)."""
-        if len(a) < n_values:
+        if len(a) < n_values or (len(a) == n_values and n_values and self._is_list(a, n_values - 1)):
             raise ScpiError(-109, a.header)
         for i in range(n_values):
             if self._is_list(a, i):
