@@ -14,6 +14,9 @@ import pytest
 from afm_lab.errors import InputError, InstrumentError
 from afm_lab.sim.emulators.server import ScpiServer, SimInstrumentServers, check_host, is_loopback
 
+#: How *IDN? of the served instruments begins (33500B / U2300A, InfiniiVision).
+IDN_MAKERS = ("Keysight Technologies,", "KEYSIGHT TECHNOLOGIES,")
+
 LOOPBACK = "127.0.0.1"
 
 
@@ -120,8 +123,8 @@ def test_port_in_use_is_an_instrument_error(servers):
 # ----------------------------------------------------------------------------- serving
 def test_several_clients_share_the_instrument_and_its_error_queue(servers):
     a, b, c = servers.connect(), servers.connect(), servers.connect("scope")
-    assert a.query("*IDN?").startswith("afm_lab,Virtual 33500B")
-    assert c.query("*IDN?").startswith("afm_lab,Virtual InfiniiVision")
+    assert a.query("*IDN?").startswith("Keysight Technologies,33522B,")
+    assert c.query("*IDN?").startswith("KEYSIGHT TECHNOLOGIES,DSOX3024T,")
     assert a.query("SOUR1:VOLT 0.4;*OPC?") == "1"  # done before b asks
     assert float(b.query("SOUR1:VOLT?")) == pytest.approx(0.4)
     assert a.query("*OPC?;NOPE") == "1"
@@ -158,19 +161,22 @@ def test_client_disconnecting_mid_block_is_cleaned_up(servers):
     b.close()
     assert _wait_for(lambda: servers.awg_server.client_count == 0)
     c = servers.connect()
-    assert c.query("*IDN?").startswith("afm_lab,")
+    assert c.query("*IDN?").startswith(IDN_MAKERS)
 
 
 def test_client_disconnecting_while_waiting_for_a_record_is_cleaned_up(servers):
     s = servers.connect("scope")
-    assert s.query(":ACQ:SRAT 1e3;:ACQ:POIN 20000;:DIG;:OPER:COND?") == "8"  # a 20 s record
+    # A 20 s record (the scope samples 200 kSa/s for 20 s; the 1000 points of the
+    # transfer are computed).
+    s.send(b":TIM:RANG 20;:DIG CHAN1\n")
+    assert _wait_for(lambda: servers.scope.acquired is not None)
     s.send(b":WAV:DATA?\n")  # waits for the record
     time.sleep(0.2)
     s.close()
     assert _wait_for(lambda: servers.scope_server.client_count == 0, timeout_s=30.0)
     t = servers.connect("scope")
     assert t.errors() == [-410]  # the abandoned query
-    assert t.query("*IDN?").startswith("afm_lab,")
+    assert t.query("*IDN?").startswith(IDN_MAKERS)
 
 
 def test_wire_errors_answer_through_syst_err_and_the_connection_keeps_serving(servers):
@@ -189,11 +195,11 @@ def test_wire_errors_answer_through_syst_err_and_the_connection_keeps_serving(se
     for data, codes in cases:
         a.send(data)
         assert a.errors() == codes, data
-        assert a.query("*IDN?").startswith("afm_lab,")
+        assert a.query("*IDN?").startswith(IDN_MAKERS)
     s = servers.connect("scope")
     s.send(b":WAV:DATA?\n")  # nothing acquired: no answer, an error instead
-    assert s.errors() == [-221]
-    s.send(b":CHAN3:RANG 1\n")
+    assert s.errors() == [-222]
+    s.send(b":CHAN5:RANG 1\n")
     assert s.errors() == [-114]
 
 
@@ -207,7 +213,7 @@ def test_binary_block_with_terminator_bytes_over_the_wire(servers):
         a.send(msg[i:i + 1])
     assert a.errors() == []
     assert a.query("DATA:VOL:CAT?") == '"nl"'
-    _, stored = servers.awg.waveforms["NL"]
+    _, stored = servers.awg.channels[1].waveforms["NL"]
     assert np.array_equal(np.round(stored * 32767), codes.astype(float))
 
 
@@ -217,9 +223,11 @@ def test_fuzz_random_bytes_and_command_lines_then_idn_answers(servers):
     words = ["*IDN?", "*RST", "*CLS", "*OPC?", "SYST:ERR?", "FORM:BORD", "SOUR1:DATA:VOL:CLE",
              "SOUR1:DATA:ARB", "SOUR1:DATA:ARB:DAC", "SOUR1:FUNC", "SOUR1:FUNC:ARB",
              "SOUR1:FUNC:ARB:SRAT", "SOUR1:VOLT", "SOUR1:VOLT:OFFS", "OUTP1", "OUTP1?", "VOLT?",
-             ":ACQ:SRAT", ":ACQ:POIN", ":WAV:SOUR", ":WAV:FORM", ":WAV:BYT", ":WAV:POIN", ":WAV:PRE?",
+             ":ACQ:SRAT?", ":ACQ:POIN?", ":TIM:RANG", ":TIM:SCAL", ":WAV:SOUR", ":WAV:FORM", ":WAV:BYT", ":WAV:POIN", ":WAV:PRE?",
              ":DIG", ":CHAN1:RANG", ":CHAN2:OFFS", ":OPER:COND?", "SOUR9:VOLT", "::", ";", "?",
-             "MEAS?", "MEAS:VOLT:DC?", "VOLT:RANG", "SENS:VOLT:RANG?", "SOUR:VOLT", "SOUR:VOLT?"]
+             "MEAS?", "MEAS:VOLT:DC?", "ROUT:CHAN:RANG", "ROUT:CHAN:POL", "ROUT:SCAN", "ACQ:SRAT",
+             "SOUR:VOLT", "SOUR:VOLT?", "FREQ", "BURS:STAT", "TRIG:SOUR", "*TRG", "OUTP:LOAD", ":RUN", ":STOP",
+             ":SING", ":WAV:POIN:MODE", ":CHAN1:SCAL", ":CHAN1?", ":TIM?"]
     params = ["", "ON", "OFF", "NORM", "SWAP", "ARB", "SIN", "w", "w1", "CHAN1", "CHAN2", "CHAN5",
               "WORD", "BYTE", "ASC", "LSBF", "MSBF", "MAX", "MIN", "0", "-1", "1e12", "1e6", "25e6",
               "nan", "'str'", '"q', "#15ab", "#0xyz", "#H1F", "1 MHZ", "0,0,0,0,0,0,0,0",
@@ -227,8 +235,8 @@ def test_fuzz_random_bytes_and_command_lines_then_idn_answers(servers):
               "(@101)", "(@201)", "(@101,101)", "(@101:103)", "(@", "(@201", ")", "(@1x)", "1,(@101)",
               "0.05,(@201)", "(@101),1", "((@101))", "'(@101)'"]
     # Records stay short (<= 10 ms), so no query waits long for one.
-    params_for = {":ACQ:SRAT": ["1e6", "25e6", "5e9", "1e12", "-1", "0", "MAX", "ON"],
-                  ":ACQ:POIN": ["0", "1", "100", "10000", "5e6", "1.5", "CHAN1"]}
+    params_for = {":TIM:RANG": ["1e-6", "1e-3", "0.01", "1e12", "-1", "0", "MAX", "ON"],
+                  ":TIM:SCAL": ["1e-9", "1e-4", "1e-3", "1e3", "1.5", "CHAN1"]}
     n_bytes = n_lines = 0
     for _ in range(60):  # random byte strings, a fresh connection each
         if time.monotonic() > t_end:
@@ -255,13 +263,13 @@ def test_fuzz_random_bytes_and_command_lines_then_idn_answers(servers):
         # Whatever came back, a sentinel query on the same connection answers (the
         # newlines first complete any short block a random line left open).
         c.send(b"\n" * 8 + b"*CLS;*IDN?\n")
-        while b"afm_lab," not in c.readline():
+        while not c.readline().upper().startswith(b"KEYSIGHT TECHNOLOGIES,"):
             pass
     assert n_bytes > 50 and n_lines > 300
     assert servers.daq.executed > 100  # the DAQ's command tree was exercised, not only its framing
     for which in ("awg", "scope", "daq"):
         fresh = servers.connect(which)
-        assert fresh.query("*IDN?").startswith("afm_lab,")
+        assert fresh.query("*IDN?").startswith(IDN_MAKERS)
         assert fresh.query("*OPC?") == "1"
 
 

@@ -37,7 +37,7 @@ def test_serve_sim_serves_pyvisa_until_signalled(sig):
         try:
             for res in info["resources"].values():
                 inst = rm.open_resource(res, read_termination="\n", write_termination="\n", timeout=10000)
-                assert inst.query("*IDN?").startswith("afm_lab,Virtual")
+                assert inst.query("*IDN?").upper().startswith("KEYSIGHT TECHNOLOGIES,")
                 inst.close()
         finally:
             rm.close()

@@ -6,8 +6,7 @@ from __future__ import annotations
 import pytest
 
 from afm_lab.clock import VirtualClock
-from afm_lab.config.limits import SCPI
-from afm_lab.sim.emulators.daq import BenchtopDaq, expressions_to_strings, parse_channel_list
+from afm_lab.sim.emulators.daq import ERROR_QUEUE_DEPTH, BenchtopDaq, expressions_to_strings, parse_channel_list
 from afm_lab.sim.emulators.errors import ScpiError
 from afm_lab.sim.plant.virtual_afm import VirtualAFM
 
@@ -40,17 +39,17 @@ def test_power_on_keeps_the_plants_z_and_rst_zeroes_it():
     plant = VirtualAFM(clock=VirtualClock())
     plant.set_z_command_v(0.2)
     daq = BenchtopDaq(plant)
-    assert plant.z_command_v == 0.2 and daq.output_v == 0.2  # nothing moves at start-up
+    assert plant.z_command_v == 0.2 and daq.output_v[201] == 0.2  # nothing moves at start-up
     assert daq.execute(b"SOUR:VOLT?") == b"+2.000000000000000E-01\n"
-    assert daq.execute(b"*RST;SOUR:VOLT?;VOLT:RANG?") == b"+0.000000000000000E+00;+1.000000000000000E+01\n"
+    assert daq.execute(b"*RST;SOUR:VOLT?;:ROUT:CHAN:RANG?") == b"+0.000000000000000E+00;+1.000000000000000E+01\n"
     assert plant.z_command_v == 0.0
 
 
 def test_error_queue_overflows_like_the_other_instruments():
     daq = BenchtopDaq(VirtualAFM(clock=VirtualClock()))
-    for _ in range(SCPI.daq_error_queue + 5):
-        daq.execute(b"MEAS? (@999)")
+    for _ in range(ERROR_QUEUE_DEPTH + 5):
+        daq.execute(b"MEAS? (@999)")  # no such channel
     codes = daq.errors.codes()
-    assert len(codes) == SCPI.daq_error_queue and codes[:-1] == [-224] * (SCPI.daq_error_queue - 1)
+    assert len(codes) == ERROR_QUEUE_DEPTH and codes[:-1] == [-224] * (ERROR_QUEUE_DEPTH - 1)
     assert codes[-1] == -350
     assert daq.execute(b"*CLS;SYST:ERR?") == b'0,"No error"\n'

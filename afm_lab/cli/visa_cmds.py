@@ -5,8 +5,7 @@ front the same virtual AFM, so a rig with ``backend = "visa"`` for the generator
 digitizer and DAQ drives, records and Z-controls one cantilever.
 
 ``--json`` prints one JSON object on stdout once the servers listen: ``host``,
-``awg_port``, ``scope_port``, ``models`` (``awg``, ``scope``, ``daq``: the ``*IDN?`` model
-of each), ``resources`` (``generator``, ``digitizer``, ``daq``: VISA
+``awg_port``, ``scope_port``, ``resources`` (``generator``, ``digitizer``, ``daq``: VISA
 resource strings for ``[rig.generator]`` / ``[rig.digitizer]`` / ``[rig.daq]`` with
 ``backend = "visa"``; the DAQ's port is the one in ``resources.daq``).
 Port 0 picks a free port (the JSON / the stderr line tell which).
@@ -60,14 +59,13 @@ def _serve_sim(args) -> int:
     try:
         servers.start()
         res = servers.resources
-        sys.stderr.write(f"afm-lab serve-sim: AWG {res['generator']}, scope {res['digitizer']}, "
-                         f"DAQ {res['daq']} (Ctrl-C or SIGTERM stops)\n")
+        sys.stderr.write(f"afm-lab serve-sim: AWG {res['generator']} ({servers.awg.model}), scope "
+                         f"{res['digitizer']} ({servers.scope.model}), DAQ {res['daq']} ({servers.daq.model}) "
+                         "(Ctrl-C or SIGTERM stops)\n")
         sys.stderr.flush()
         if args.json:
             emit_json({"host": args.host, "awg_port": servers.awg_server.port,
-                       "scope_port": servers.scope_server.port, "resources": res,
-                       "models": {"awg": servers.awg.model, "scope": servers.scope.model,
-                                  "daq": servers.daq.model}})
+                       "scope_port": servers.scope_server.port, "resources": res})
         stop.wait(args.duration_s)
     finally:
         servers.stop()
