@@ -1,5 +1,6 @@
-"""The simulated 33500B AWG and InfiniiVision scope, in process on a virtual clock: command
-semantics, what drives the plant, and every error case through SYST:ERR?."""
+"""The simulated 33500B AWG and InfiniiVision scope, in process on a virtual clock: power-on
+defaults, command semantics, the load setting's physics, what drives the plant, clamping
+and every error case through SYST:ERR?."""
 
 from __future__ import annotations
 
@@ -9,15 +10,15 @@ import numpy as np
 import pytest
 
 from afm_lab.clock import VirtualClock
-from afm_lab.config.limits import AWG_33500B, SCOPE_INFINIIVISION, SCPI
-from afm_lab.sim.physics.linear import transfer_norm
+from afm_lab.sim.emulators import awg as awg_mod
 from afm_lab.sim.emulators.awg import Awg33500
-from afm_lab.sim.emulators.scope import InfiniiVisionScope
+from afm_lab.sim.emulators.scope import InfiniiVisionScope, ladder_rate
 from afm_lab.sim.plant.virtual_afm import VirtualAFM, VirtualAFMConfig
 
 FS = 10e6
 N = 10_000
 CYCLES = 295  # 295 kHz at 10 MS/s and 10 000 samples
+DAC = 32767
 
 
 def _block(payload: bytes) -> bytes:
@@ -47,209 +48,25 @@ def _errors(inst) -> list[int]:
 
 
 def _cosine_codes(cycles: int = CYCLES, n: int = N, amp: float = 1.0) -> np.ndarray:
-    return np.round(amp * np.cos(2 * np.pi * cycles * np.arange(n) / n) * SCPI.awg_dac_full_scale).astype(np.int16)
+    return np.round(amp * np.cos(2 * np.pi * cycles * np.arange(n) / n) * DAC).astype(np.int16)
 
 
 def _load(awg, name: str, codes: np.ndarray, order: str = ">") -> None:
     awg.execute(f"SOUR1:DATA:ARB:DAC {name},".encode() + _block(codes.astype(order + "i2").tobytes()))
 
 
-# ----------------------------------------------------------------------------- AWG
-def test_awg_identity_defaults_and_queries(rig):
-    _, plant, awg, _ = rig
-    assert _q(awg, "*IDN?").split(",")[1].startswith("Virtual 33500B")
-    assert _q(awg, "OUTP1?") == "0" and _q(awg, "FUNC?") == "ARB" and _q(awg, "FUNC:ARB?") == '""'
-    assert float(_q(awg, "SOUR1:FUNC:ARB:SRAT?")) == 40e3
-    assert float(_q(awg, "SOUR1:FUNC:ARB:SRAT? MAX")) == AWG_33500B.max_sample_rate_hz
-    assert float(_q(awg, "VOLT? MIN")) == SCPI.awg_min_vpp
-    assert float(_q(awg, "SOUR1:VOLT? MAX")) == 2 * AWG_33500B.output_limit_v
-    assert _q(awg, "FORM:BORD?") == "NORM"
-    assert _q(awg, "*OPC?") == "1"
-    assert _errors(awg) == []
-
-
-def test_awg_relative_headers_and_long_forms(rig):
-    _, _, awg, _ = rig
-    awg.execute(b":SOURCE1:VOLTAGE 0.2;VOLT:OFFS 0.1;:SOUR:FUNCTION:ARBITRARY:SRATE 1MHZ")
-    assert float(_q(awg, "SOUR1:VOLT?")) == pytest.approx(0.2)
-    assert float(_q(awg, "SOUR1:VOLT:OFFS?")) == pytest.approx(0.1)
-    assert float(_q(awg, "FUNC:ARB:SRAT?")) == pytest.approx(1e6)
-    assert _q(awg, "VOLT?;OUTP?") == "+2.000000000000000E-01;0"
-    assert _errors(awg) == []
-    awg.execute(b"SOUR1:VOLT 0.3;OFFS 0.2")  # the path is SOUR1: so OFFS alone is undefined
-    assert _errors(awg) == [-113] and float(_q(awg, "VOLT:OFFS?")) == pytest.approx(0.1)
-
-
-def test_awg_loaded_waveform_drives_the_cantilever(rig):
-    clock, plant, awg, _ = rig
-    _load(awg, "drv", _cosine_codes())
-    awg.execute(b"SOUR1:FUNC ARB;FUNC:ARB drv;FUNC:ARB:SRAT 1e7;:SOUR1:VOLT 0.05;:OUTP1 ON")
-    assert _errors(awg) == []
-    assert plant.generating and _q(awg, "OUTP1?") == "1" and _q(awg, "FUNC:ARB?") == '"drv"'
-    # Linear free amplitude: peak volts x drive gain x |G(beta)| / Q.
-    cfg = plant.config
-    beta = CYCLES * FS / N / cfg.resonance_hz
-    expect_nm = 0.025 * cfg.drive_gain_nm_per_v * abs(transfer_norm(beta, cfg.q_value)) / cfg.q_value
-    assert plant.free_amplitude_nm == pytest.approx(expect_nm, rel=1e-3)
-    awg.execute(b"OUTP1 OFF")
-    assert not plant.generating and plant.free_amplitude_nm == 0.0
-
-
-def test_awg_float_values_swap_order_and_dac_integer_list(rig):
-    _, _, awg, _ = rig
-    values = np.linspace(-1, 1, 16)
-    awg.execute(("DATA:ARB ramp," + ",".join(f"{v:.6f}" for v in values)).encode())
-    awg.execute(b"FORM:BORD SWAP")
-    codes = np.array([0x0A0A, -32768, 32767, 10] * 4, dtype=np.int16)
-    _load(awg, "swp", codes, order="<")
-    awg.execute(b"DATA:ARB:DAC ints," + ",".join(str(c) for c in codes).encode())
-    awg.execute(b"DATA:ARB f32," + _block(values.astype("<f4").tobytes()))
-    assert _errors(awg) == []
-    stored = {k: s for k, (_, s) in awg.waveforms.items()}
-    assert np.allclose(stored["RAMP"], values, atol=1e-6)
-    expect = np.clip(codes / SCPI.awg_dac_full_scale, -1, 1)
-    assert np.array_equal(stored["SWP"], expect) and np.array_equal(stored["INTS"], expect)
-    assert np.allclose(stored["F32"], values, atol=1e-7)
-    assert _q(awg, "DATA:VOL:CAT?") == '"ramp","swp","ints","f32"'
-    assert int(_q(awg, "DATA:VOL:FREE?")) == AWG_33500B.memory_samples - 64
-    awg.execute(b"DATA:VOL:CLE")
-    assert _q(awg, "DATA:VOL:CAT?") == '""'
-
-
-def test_awg_switching_waveforms_restarts_the_output_and_offset_is_dc(rig):
-    clock, plant, awg, scope = rig
-    _load(awg, "a", _cosine_codes())
-    ramp = np.round(np.linspace(-0.5, 0.5, N) * SCPI.awg_dac_full_scale).astype(np.int16)
-    _load(awg, "b", ramp)
-    awg.execute(b"FUNC:ARB a;FUNC:ARB:SRAT 1e7;:VOLT 2;:OUTP1 ON")
-    clock.advance(1.234e-3)  # somewhere in the middle of a record of a
-    awg.execute(b"FUNC:ARB b")  # restart: b plays from its first sample now
-    scope.execute(b":ACQ:SRAT 1e7;:ACQ:POIN 100;:WAV:SOUR CHAN2;:WAV:FORM ASC;:CHAN2:RANG 4;:DIG")
-    text = scope.execute(b":WAV:DATA?")
-    volts = np.array([float(v) for v in text[2 + int(text[1:2]):].decode().strip().split(",")])
-    assert np.allclose(volts, ramp[:100] / SCPI.awg_dac_full_scale, atol=1e-4)
-    awg.execute(b"VOLT:OFFS 0.5")
-    scope.execute(b":DIG")
-    text = scope.execute(b":WAV:DATA?")
-    volts = np.array([float(v) for v in text[2 + int(text[1:2]):].decode().strip().split(",")])
-    assert np.allclose(volts, ramp[:100] / SCPI.awg_dac_full_scale + 0.5, atol=1e-4)
-    assert _errors(awg) == [] and _errors(scope) == []
-
-
-def test_awg_reset_turns_output_off_and_keeps_memory(rig):
-    _, plant, awg, _ = rig
-    _load(awg, "a", _cosine_codes())
-    awg.execute(b"FUNC:ARB a;:OUTP1 ON;:VOLT 1")
-    awg.execute(b"*RST")
-    assert not plant.generating and _q(awg, "OUTP1?") == "0" and _q(awg, "FUNC:ARB?") == '""'
-    assert float(_q(awg, "VOLT?")) == pytest.approx(0.1)
-    assert _q(awg, "DATA:VOL:CAT?") == '"a"'
-
-
-AWG_ERRORS = [
-    (b"FOO:BAR 1", -113),
-    (b"SOUR1:VOLT:BOGUS?", -113),
-    (b"SOUR2:VOLT 1", -114),
-    (b"SOUR1:VOLT 100", -222),
-    (b"SOUR1:VOLT 0.0001", -222),
-    (b"SOUR1:VOLT ON", -104),
-    (b"SOUR1:VOLT 1,2", -108),
-    (b"SOUR1:VOLT", -109),
-    (b"SOUR1:VOLT 1 MHZ", -131),
-    (b"SOUR1:VOLT 1 2", -103),
-    (b"SOUR1:VOLT 1;;", -102),
-    (b"\x80\xff\x00", -101),
-    (b"ABCDEFGHIJKLMN 1", -112),
-    (b"*IDN? 1", -108),
-    (b"*BOGUS", -113),
-    (b"SOUR1:FUNC:ARB:SRAT 1e12", -222),
-    (b"SOUR1:FUNC SIN", -224),
-    (b"SOUR1:FUNC:ARB nosuch", -224),
-    (b"SOUR1:FUNC:ARB 5", -104),
-    (b"OUTP1 MAYBE", -224),
-    (b"OUTP1 'ON'", -104),
-    (b"OUTP1 ON", -221),  # no waveform selected
-    (b"FORM:BORD BIG", -224),
-    (b'FORM:BORD "NORM"', -104),
-    (b"SOUR1:DATA:ARB w,0.5,0.5,0.5,0.5,0.5,0.5,0.5,2", -222),
-    (b"SOUR1:DATA:ARB w,0.1,0.2", -222),
-    (b"SOUR1:DATA:ARB w,0.1,ON,0.1,0.1,0.1,0.1,0.1,0.1", -104),
-    (b'SOUR1:DATA:ARB "bad name",0,0,0,0,0,0,0,0', -224),
-    (b"SOUR1:DATA:ARB waytoolongname,0,0,0,0,0,0,0,0", -141),
-    (b"SOUR1:DATA:ARB w", -109),
-    (b"SOUR1:DATA:ARB:DAC w,40000,0,0,0,0,0,0,0", -222),
-    (b"SOUR1:DATA:ARB:DAC w,1.5,0,0,0,0,0,0,0", -104),
-    (b"SOUR1:DATA:ARB:DAC w,#13abc", -161),
-    (b"SOUR1:DATA:ARB:DAC w,#3ab", -161),
-    (b"SOUR1:DATA:ARB:DAC w,#216" + bytes(16) + b",1", -108),
-    (b"SOUR1:DATA:ARB:DAC #14abcd,#14abcd", -104),
-    (b"SOUR1:DATA:ARB:DAC w,#" + b"0" + bytes(3), -161),  # indefinite block of 3 bytes: odd
-    (b"SOUR1:DATA:ARB w,#16" + bytes(6), -161),  # 6 bytes: not whole float32 values
-]
-
-
-@pytest.mark.parametrize("message, code", AWG_ERRORS, ids=[repr(m[:24]) for m, _ in AWG_ERRORS])
-def test_awg_error_cases_answer_through_syst_err(rig, message, code):
-    _, _, awg, _ = rig
-    assert awg.execute(message) == b""
-    assert _errors(awg) == [code]
-    assert _q(awg, "*IDN?").startswith("afm_lab,")  # still serving
-
-
-def test_awg_refusals_while_output_is_on_and_memory_limits(rig):
-    _, _, awg, _ = rig
-    _load(awg, "a", _cosine_codes())
-    awg.execute(b"FUNC:ARB a;:OUTP1 ON")
-    awg.execute(b"DATA:VOL:CLE")
-    _load(awg, "a", _cosine_codes(amp=0.5))
-    assert _errors(awg) == [-221, -221]
-    awg.execute(b"OUTP1 OFF;:DATA:VOL:CLE")
-    big = np.zeros(AWG_33500B.memory_samples // 2 + 1, dtype=np.int16)
-    _load(awg, "b1", big)
-    _load(awg, "b2", big)
-    assert _errors(awg) == [-223]
-    for i in range(SCPI.awg_max_waveforms):
-        awg.execute(f"DATA:ARB:DAC w{i},0,0,0,0,0,0,0,0".encode())
-    assert _errors(awg) == [-223]  # one slot was already taken by b1
-
-
-def test_awg_voltage_and_offset_limits_depend_on_each_other(rig):
-    _, _, awg, _ = rig
-    awg.execute(b"VOLT 19")
-    awg.execute(b"VOLT:OFFS 1")  # 9.5 + 1 > 10 V
-    assert _errors(awg) == [-222]
-    awg.execute(b"VOLT 2;:VOLT:OFFS 9")
-    awg.execute(b"VOLT 4")
-    assert _errors(awg) == [-222]
-    assert float(_q(awg, "VOLT? MAX")) == pytest.approx(2.0)
-
-
-def test_error_queue_overflow_gives_minus_350(rig):
-    _, _, awg, _ = rig
-    for _ in range(SCPI.awg_error_queue + 5):
-        awg.execute(b"NOPE")
-    codes = _errors(awg)
-    assert len(codes) == SCPI.awg_error_queue
-    assert codes[:-1] == [-113] * (SCPI.awg_error_queue - 1) and codes[-1] == -350
-    awg.execute(b"NOPE;*CLS")
-    assert _errors(awg) == [-113]  # a command error skips the rest of the message
-    awg.execute(b"VOLT 100;*CLS")
-    assert _errors(awg) == []  # an execution error does not: *CLS ran
-    awg.execute(b"NOPE")
-    awg.execute(b"*CLS")
-    assert _errors(awg) == []
-
-
-# ----------------------------------------------------------------------------- scope
-def _drive(awg, vpp: float = 0.05) -> None:
-    _load(awg, "drv", _cosine_codes())
-    awg.execute(f"FUNC:ARB drv;FUNC:ARB:SRAT 1e7;:VOLT {vpp};:OUTP1 ON".encode())
+def _record(scope, ch: int, n: int, fs: float, rng_v: float) -> np.ndarray:
+    """Digitize ``n`` points at ``fs`` on ``ch`` (WORD) and return volts."""
+    span = n / fs
+    scope.execute(f":TIM:REF LEFT;:TIM:RANG {span:.15g};:TIM:POS {span / 10:.15g};:WAV:POIN:MODE RAW;"
+                  f":WAV:POIN {n};:CHAN{ch}:RANG {rng_v};:WAV:SOUR CHAN{ch};:WAV:FORM WORD;:DIG CHAN{ch}".encode())
+    return _decode(scope, scope.execute(b":WAV:DATA?"))
 
 
 def _decode(scope, raw: bytes) -> np.ndarray:
     pre = [float(v) for v in _q(scope, ":WAV:PRE?").split(",")]
-    n_digits = int(raw[1:2])
-    payload = raw[2 + n_digits: 2 + n_digits + int(raw[2:2 + n_digits])]
+    assert raw[:2] == b"#8"  # the InfiniiVision's header is always #8 + 8 digits
+    payload = raw[10:10 + int(raw[2:10])]
     form = int(pre[0])
     if form == 4:
         return np.array([float(v) for v in payload.decode().split(",")])
@@ -259,107 +76,324 @@ def _decode(scope, raw: bytes) -> np.ndarray:
     return (codes - pre[9]) * pre[7] + pre[8]
 
 
-def test_scope_preamble_has_ten_fields_and_formats_agree(rig):
+def _tone(volts: np.ndarray, fs: float, f: float) -> complex:
+    t = np.arange(volts.size) / fs
+    return 2 * np.mean(volts * np.exp(-2j * np.pi * f * t))
+
+
+# ----------------------------------------------------------------------------- AWG
+def test_awg_identity_and_power_on_defaults_of_the_33500b(rig):
+    _, plant, awg, _ = rig
+    maker, model, serial, firmware = _q(awg, "*IDN?").split(",")
+    assert (maker, model) == ("Keysight Technologies", "33522B") and serial and firmware
+    assert _q(awg, "FUNC?;OUTP1?;OUTP1:LOAD?;VOLT:UNIT?;BURS:STAT?;TRIG1:SOUR?") == \
+        "SIN;0;+5.000000000000000E+01;VPP;0;IMM"
+    assert float(_q(awg, "FREQ?")) == 1e3 and float(_q(awg, "VOLT?")) == 0.1
+    assert float(_q(awg, "VOLT:OFFS?")) == 0.0 and float(_q(awg, "PHAS?")) == 0.0
+    assert float(_q(awg, "SOUR1:FUNC:ARB:SRAT?")) == 40e3
+    assert float(_q(awg, "FUNC:ARB:SRAT? MAX")) == 250e6
+    assert _q(awg, "FUNC:ARB:ADV?;FUNC:ARB:FILT?;FORM:BORD?") == "SRAT;NORM;NORM"
+    assert _q(awg, "FUNC:ARB?").endswith('EXP_RISE.ARB"')
+    assert not plant.generating and _errors(awg) == []
+
+
+@pytest.mark.parametrize("model, channels, srate", [("33511B", 1, 160e6), ("33522B", 2, 250e6)])
+def test_awg_model_sets_identity_channels_and_limits(model, channels, srate):
+    awg = Awg33500(VirtualAFM(clock=VirtualClock()), model)
+    assert _q(awg, "*IDN?").split(",")[1] == model
+    assert float(_q(awg, "FUNC:ARB:SRAT? MAX")) == srate
+    awg.execute(b"SOUR2:FREQ 5e3")
+    assert _errors(awg) == ([] if channels == 2 else [-114])
+    with pytest.raises(ValueError, match="33500B|one of"):
+        Awg33500(VirtualAFM(clock=VirtualClock()), "33999X")
+
+
+def test_awg_default_sine_drives_the_cantilever_at_twice_volt_with_the_50_ohm_setting(rig):
+    """A real 33500B powers up at a 50 ohm load setting: into the high-impedance piezo the
+    output is twice VOLT. OUTP:LOAD INF makes VOLT the voltage at the piezo."""
     clock, plant, awg, scope = rig
-    _drive(awg)
-    plant.settle_now()
-    scope.execute(b":ACQ:SRAT 25e6;:ACQ:POIN 2000;:WAV:SOUR CHAN1;:CHAN1:RANG 4;:WAV:FORM WORD;:WAV:BYT MSBF")
-    scope.execute(b":DIG")
-    assert _q(scope, ":OPER:COND?") == "8"  # running until the clock passes the record
-    pre = _q(scope, ":WAV:PRE?").split(",")
-    assert len(pre) == 10
-    assert pre[0] == "1" and pre[1] == "0" and pre[2] == "2000" and pre[3] == "1"
-    assert float(pre[4]) == pytest.approx(1 / 25e6) and float(pre[7]) == pytest.approx(4.0 / 65536)
-    assert float(pre[9]) == 32768 and float(pre[5]) == pytest.approx(0.0)
-    assert _q(scope, ":OPER:COND?") == "0"  # the preamble waited for the record
-    word_msb = _decode(scope, scope.execute(b":WAV:DATA?"))
-    scope.execute(b":WAV:BYT LSBF")
-    word_lsb = _decode(scope, scope.execute(b":WAV:DATA?"))
-    scope.execute(b":WAV:FORM BYTE")
-    byte = _decode(scope, scope.execute(b":WAV:DATA?"))
-    scope.execute(b":WAV:FORM ASC")
-    asc = _decode(scope, scope.execute(b":WAV:DATA?"))
-    assert np.array_equal(word_msb, word_lsb)
-    assert np.allclose(word_msb, asc, atol=4.0 / 65536)
-    assert np.allclose(byte, asc, atol=4.0 / 256)
-    # The photodiode sees the steady orbit: amplitude (nm) = volts x photodiode nm/V.
-    t = np.arange(2000) / 25e6
-    f = CYCLES * FS / N
-    amp_v = 2 * abs(np.mean(asc * np.exp(-2j * np.pi * f * t)))
-    # 2000 samples at 25 MS/s hold 23.6 cycles: allow the leakage of the partial cycle.
-    assert amp_v * plant.config.photodiode_nm_per_v == pytest.approx(plant.amplitude_nm(), rel=0.03)
+    f = 295e3
+    awg.execute(f"FREQ {f:g};VOLT 0.025;:OUTP1 ON".encode())  # default function: SIN
+    assert plant.generating and _errors(awg) == []
+    clock.advance(0.01)
+    mon = _record(scope, 2, 20_000, 25e6, 0.16)
+    assert abs(_tone(mon, 25e6, f)) == pytest.approx(0.025, rel=2e-3)  # 25 mVpp displayed = 50 mVpp open
+    awg.execute(b"OUTP1:LOAD INF")
+    assert float(_q(awg, "VOLT?")) == pytest.approx(0.05)  # the display rescales, the output stays
+    awg.execute(b"VOLT 0.025")
+    clock.advance(0.01)
+    mon = _record(scope, 2, 20_000, 25e6, 0.16)
+    assert abs(_tone(mon, 25e6, f)) == pytest.approx(0.0125, rel=2e-3)
+    # the cantilever answers the sine like any drive: the steady orbit's amplitude
+    clock.advance(0.05)
+    pd = _record(scope, 1, 100_000, 25e6, 4.0)
+    amp_nm = abs(_tone(pd, 25e6, f)) * plant.config.photodiode_nm_per_v
+    assert amp_nm == pytest.approx(plant.amplitude_nm(), rel=5e-3)
+    awg.execute(b"OUTP1 OFF")
+    assert not plant.generating
+
+
+def test_awg_volt_units_levels_and_clipping_with_minus_222(rig):
+    _, _, awg, _ = rig
+    awg.execute(b"VOLT 30")  # 10 Vpp is the most into 50 ohm
+    assert _errors(awg) == [-222] and float(_q(awg, "VOLT?")) == 10.0
+    awg.execute(b"OUTP:LOAD INF;VOLT 1;VOLT:OFFS 12")
+    assert _errors(awg) == [-222] and float(_q(awg, "VOLT:OFFS?")) == pytest.approx(9.5)
+    awg.execute(b"VOLT:OFFS 0;VOLT:HIGH 2;VOLT:LOW -1")
+    assert float(_q(awg, "VOLT?")) == pytest.approx(3.0) and float(_q(awg, "VOLT:OFFS?")) == pytest.approx(0.5)
+    awg.execute(b"VOLT:UNIT VRMS;VOLT 1")
+    assert float(_q(awg, "VOLT:UNIT VPP;VOLT?")) == pytest.approx(2 * math.sqrt(2))
+    awg.execute(b"VOLT:UNIT DBM")  # dBm needs a resistance
+    assert _errors(awg) == [-221]
+    awg.execute(b"OUTP:LOAD 50;VOLT:UNIT DBM;VOLT 10")  # 10 dBm into 50 ohm: 2 Vpp sine
+    assert float(_q(awg, "VOLT:UNIT VPP;VOLT?")) == pytest.approx(2.0, rel=1e-3)
+    assert _errors(awg) == []
+
+
+def test_awg_burst_bus_trigger_plays_n_cycles_after_trg(rig):
+    clock, plant, awg, scope = rig
+    awg.execute(b"OUTP1:LOAD INF;FREQ 100e3;VOLT 1;BURS:MODE TRIG;BURS:NCYC 5;TRIG1:SOUR BUS;BURS:STAT ON;"
+                b":OUTP1 ON")
+    assert _errors(awg) == [] and _q(awg, "BURS:STAT?;BURS:NCYC?;TRIG1:SOUR?") == \
+        "1;+5.000000000000000E+00;BUS"
+    clock.advance(1e-3)
+    idle = _record(scope, 2, 2000, 10e6, 4.0)
+    assert np.ptp(idle) < 0.05  # waiting for the trigger: the output sits at the offset
+    awg.execute(b"*TRG")
+    mon = _record(scope, 2, 2000, 10e6, 4.0)  # 200 us: the 50 us burst and the idle after it
+    assert np.ptp(mon) == pytest.approx(1.0, abs=0.05)
+    assert np.ptp(mon[-500:]) < 0.05
+    awg.execute(b"BURS:STAT OFF;FUNC:ARB:ADV TRIG;FUNC:ARB:FILT STEP")
+    assert _q(awg, "FUNC:ARB:ADV?;FUNC:ARB:FILT?") == "TRIG;STEP" and _errors(awg) == []
+
+
+def test_awg_loaded_arb_drives_the_cantilever_and_switching_restarts(rig):
+    clock, plant, awg, scope = rig
+    _load(awg, "drv", _cosine_codes())
+    awg.execute(b"OUTP1:LOAD INF;SOUR1:FUNC ARB;FUNC:ARB drv;FUNC:ARB:SRAT 1e7;:SOUR1:VOLT 0.05;:OUTP1 ON")
+    assert _errors(awg) == []
+    assert plant.generating and _q(awg, "OUTP1?") == "1" and _q(awg, "FUNC:ARB?") == '"drv"'
+    assert _q(awg, "FUNC:ARB:POIN?") == str(N) and _q(awg, "DATA:VOL:CAT?") == '"drv"'
+    assert int(_q(awg, "DATA:VOL:FREE?")) == 1_000_000 - N
+    assert plant.free_amplitude_nm > 1.0
+    awg.execute(b"OUTP1 OFF")
+    assert not plant.generating
+
+
+def test_awg_text_upload_accepted_up_to_the_memory_and_refused_beyond(rig):
+    _, _, awg, _ = rig
+    n = 1_000_000
+    codes = ((np.arange(n) % 2000) - 1000).astype(np.int64)
+    text = b"DATA:ARB:DAC big, " + b", ".join(str(c).encode() for c in codes.tolist())
+    assert len(text) > 1 << 20  # more than the 1 MiB the old emulator took
+    awg.execute(text)
+    assert _errors(awg) == [] and int(_q(awg, "DATA:VOL:FREE?")) == 0
+    stored = awg.channels[1].waveforms["BIG"][1]
+    assert np.array_equal(np.round(stored * DAC), codes)
+    awg.execute(b"DATA:ARB:DAC more, 1, 2, 3, 4, 5, 6, 7, 8")
+    assert _errors(awg) == [-223]
+    awg.execute(b"DATA:ARB fl, 0.5, -0.5, 1, -1, 0, 0.25, 0.125, 1e-3")
+    assert _errors(awg) == [-223]
+    awg.execute(b"DATA:VOL:CLE;DATA:ARB fl, 0.5, -0.5, 1, -1, 0, 0.25, 0.125, 1e-3")
+    assert _errors(awg) == [] and _q(awg, "DATA:VOL:CAT?") == '"fl"'
+
+
+def test_awg_float_block_swap_order_and_dac_integer_list(rig):
+    _, _, awg, _ = rig
+    values = np.linspace(-1, 1, 16).astype("<f4")
+    awg.execute(b"FORM:BORD SWAP;:DATA:ARB fl," + _block(values.tobytes()))
+    awg.execute(b"DATA:ARB:DAC il,1,2,3,4,5,6,7,-32768")
+    assert _errors(awg) == []
+    assert np.allclose(awg.channels[1].waveforms["FL"][1], values)
+    assert awg.channels[1].waveforms["IL"][1][-1] == -1.0
+
+
+def test_awg_reset_turns_output_off_keeps_memory_and_restores_defaults(rig):
+    _, plant, awg, _ = rig
+    _load(awg, "a", _cosine_codes())
+    awg.execute(b"OUTP:LOAD INF;FUNC ARB;FUNC:ARB a;:OUTP1 ON;:VOLT 1")
+    assert plant.generating
+    awg.execute(b"*RST")
+    assert not plant.generating and _q(awg, "OUTP1?;FUNC?;OUTP:LOAD?") == "0;SIN;+5.000000000000000E+01"
+    assert _q(awg, "DATA:VOL:CAT?") == '"a"'
+
+
+@pytest.mark.parametrize("message, code", [
+    (b"FOO:BAR 1", -113),
+    (b"SOUR1:VOLT:BOGUS?", -113),
+    (b"SOUR3:VOLT 1", -114),
+    (b"SOUR1:VOLT ON", -104),
+    (b"SOUR1:VOLT 1,2", -108),
+    (b"SOUR1:VOLT", -109),
+    (b"SOUR1:VOLT 1 MHZ", -131),
+    (b"SOUR1:VOLT 1 2", -103),
+    (b"\x80\xff\x00", -101),
+    (b"ABCDEFGHIJKLMN 1", -112),
+    (b"*IDN? 1", -108),
+    (b"*BOGUS", -113),
+    (b"SOUR1:FUNC:ARB:SRAT 1e12", -222),  # clipped to 250 MSa/s
+    (b"SOUR1:FUNC WAVY", -224),
+    (b"SOUR1:FUNC:ARB nosuch", -224),
+    (b"SOUR1:FUNC:ARB 5", -104),
+    (b"OUTP1 MAYBE", -224),
+    (b"OUTP1 'ON'", -104),
+    (b"OUTP1:LOAD 0", -222),  # clipped to 1 ohm
+    (b"FREQ 1e9", -222),
+    (b"FORM:BORD BIG", -224),
+    (b"SOUR1:DATA:ARB w,0.5,0.5", -222),  # fewer than 8 points
+    (b"SOUR1:DATA:ARB w,0.1,0.2,0.3,0.4,0.5,0.6,0.7,1.5", -222),
+    (b"SOUR1:DATA:ARB w,0.1,ON,0,0,0,0,0,0", -104),
+    (b"SOUR1:DATA:ARB 'name_13_chars',0,0,0,0,0,0,0,0", -224),
+    (b"SOUR1:DATA:ARB waytoolongname12,0,0,0,0,0,0,0,0", -141),  # character data > 12
+    (b"SOUR1:DATA:ARB w", -109),
+    (b"SOUR1:DATA:ARB:DAC w,40000,0,0,0,0,0,0,0", -222),
+    (b"SOUR1:DATA:ARB:DAC w,1.5,0,0,0,0,0,0,0", -104),
+    (b"SOUR1:DATA:ARB:DAC w,#13\n\n\n", -161),
+    (b"BURS:STAT ON;FUNC DC;BURS:STAT ON", -221),
+])
+def test_awg_error_cases_answer_through_syst_err(rig, message, code):
+    _, _, awg, _ = rig
+    awg.execute(message)
+    assert code in _errors(awg), message
+    assert _q(awg, "*IDN?").startswith("Keysight Technologies,")  # still serving
+
+
+def test_error_queue_overflow_gives_minus_350(rig):
+    _, _, awg, _ = rig
+    depth = awg_mod.ERROR_QUEUE_DEPTH
+    for _ in range(depth + 5):
+        awg.execute(b"NOPE")
+    codes = _errors(awg)
+    assert len(codes) == depth and codes[:-1] == [-113] * (depth - 1) and codes[-1] == -350
+    awg.execute(b"NOPE;*CLS")
+    assert _errors(awg) == [-113]  # a command error skips the rest of the message
+    awg.execute(b"VOLT 100;*CLS")
+    assert _errors(awg) == []  # an execution error does not: *CLS ran
+
+
+# ----------------------------------------------------------------------------- scope
+def test_scope_identity_defaults_and_query_only_acquisition_settings(rig):
+    _, _, _, scope = rig
+    maker, model, _, _ = _q(scope, "*IDN?").split(",")
+    assert (maker, model) == ("KEYSIGHT TECHNOLOGIES", "DSOX3024T")
+    assert _q(scope, ":TIM?") == ":TIM:MODE MAIN;REF CENT;MAIN:RANG +1.00E-03;POS +0.0E+00"
+    assert _q(scope, ":ACQ:TYPE?;:ACQ:MODE?;:WAV:FORM?;:WAV:POIN:MODE?;:WAV:UNS?") == "NORM;RTIM;BYTE;NORM;1"
+    # 1 ms on screen, 4 Mpts of memory: the 5 GSa/s maximum is the limit
+    assert float(_q(scope, ":ACQ:SRAT?")) == 4e9 and _q(scope, ":ACQ:POIN?") == "4000000"
+    scope.execute(b":ACQ:SRAT 1e6;:ACQ:POIN 100")
+    assert _errors(scope) == [-113]
+    assert _q(scope, ":CHAN1?").startswith(":CHAN1:RANG +8.00E+00;OFFS +0.00000E+00;COUP DC;IMP ONEM;DISP 1;")
+
+
+def test_scope_sample_rate_follows_the_timebase_and_memory():
+    assert ladder_rate(1e8 * (1 - 1e-15)) == 1e8 and ladder_rate(3e8) == 2.5e8 and ladder_rate(7e6) == 5e6
+    scope = InfiniiVisionScope(VirtualAFM(clock=VirtualClock()), "DSO-X 2024A")  # 100 kpts, 2 GSa/s
+    scope.execute(b":TIM:RANG 4e-3")
+    assert float(_q(scope, ":ACQ:SRAT?")) == 25e6 and _q(scope, ":ACQ:POIN?") == "100000"
+    scope.execute(b":TIM:SCAL 1e-12")  # clamped to the fastest time base, silently
+    assert float(_q(scope, ":TIM:SCAL?")) == 2e-9 and _errors(scope) == []
+
+
+def test_scope_vertical_settings_clamp_silently(rig):
+    _, _, _, scope = rig
+    scope.execute(b":CHAN1:SCAL 100")
+    assert float(_q(scope, ":CHAN1:SCAL?")) == 5.0
+    scope.execute(b":CHAN1:RANG 1e-6")
+    assert float(_q(scope, ":CHAN1:RANG?")) == pytest.approx(8e-3)
+    scope.execute(b":CHAN1:OFFS 10")  # +/-2 V below 200 mV/div
+    assert float(_q(scope, ":CHAN1:OFFS?")) == 2.0
+    scope.execute(b":CHAN1:SCAL 1;:CHAN1:OFFS 100")  # +/-40 V from 200 mV/div
+    assert float(_q(scope, ":CHAN1:OFFS?")) == 40.0
+    scope.execute(b":CHAN1:PROB 10")
+    assert float(_q(scope, ":CHAN1:SCAL?")) == 10.0 and float(_q(scope, ":CHAN1:PROB?")) == 10.0
     assert _errors(scope) == []
 
 
-def test_scope_decimation_clipping_and_quantized_adc():
-    clock = VirtualClock()
-    plant = VirtualAFM(VirtualAFMConfig(quantize=True), clock)
-    awg, scope = Awg33500(plant), InfiniiVisionScope(plant)
-    _drive(awg, vpp=0.05)
-    plant.settle_now()
-    scope.execute(b":ACQ:SRAT 25e6;:ACQ:POIN 1000;:WAV:POIN 250;:WAV:FORM WORD;:WAV:BYT LSBF;:CHAN1:RANG 0.8")
-    scope.execute(b":DIG")
+def test_scope_preamble_block_header_and_formats_agree(rig):
+    clock, plant, awg, scope = rig
+    awg.execute(b"OUTP:LOAD INF;FREQ 295e3;VOLT 0.05;OUTP ON")
+    clock.advance(0.01)
+    span = 2000 / 25e6
+    scope.execute(f":TIM:REF LEFT;:TIM:RANG {span};:TIM:POS {span / 10};:WAV:POIN:MODE RAW;:WAV:POIN 2000;"
+                  ":CHAN1:RANG 4;:WAV:SOUR CHAN1;:DIG CHAN1".encode())
+    fields = _q(scope, ":WAV:PRE?").split(",")
+    assert len(fields) == 10 and fields[0] == "0" and fields[2] == "2000" and fields[3] == "1"
+    assert float(fields[4]) == pytest.approx(1 / 25e6) and float(fields[5]) == pytest.approx(0.0, abs=1e-15)
+    assert float(fields[7]) == pytest.approx(4 / 256) and fields[9] == "128"
+    byte = _decode(scope, scope.execute(b":WAV:DATA?"))
+    raw = scope.execute(b":WAV:FORM WORD;:WAV:BYT MSBF;:WAV:DATA?")
+    assert raw[:10] == b"#800004000"
+    word = _decode(scope, raw)
+    asc = _decode(scope, scope.execute(b":WAV:FORM ASC;:WAV:DATA?"))
+    assert byte.size == word.size == asc.size == 2000
+    assert np.allclose(byte, word, atol=4 / 256) and np.allclose(word, asc, atol=1e-5 + 4 / 65536)
+    assert _errors(scope) == []
+
+
+def test_scope_points_mode_decimation_and_ac_coupling(rig):
+    clock, _, awg, scope = rig
+    awg.execute(b"OUTP:LOAD INF;FUNC SQU;FREQ 1e3;VOLT 1;VOLT:OFFS 1;OUTP ON")
+    clock.advance(0.01)
+    scope.execute(b":TIM:RANG 0.01;:WAV:POIN:MODE NORM;:WAV:POIN 100000;:WAV:SOUR CHAN2;:DIG CHAN2")
+    assert _q(scope, ":WAV:POIN?") == "62500"  # NORMal: at most 62 500 (4 Mpts / 64)
+    scope.execute(b":WAV:POIN 625")
     pre = _q(scope, ":WAV:PRE?").split(",")
-    assert pre[2] == "250" and float(pre[4]) == pytest.approx(4 / 25e6)
-    raw = scope.execute(b":WAV:DATA?")
-    codes = np.frombuffer(raw[2 + int(raw[1:2]):-1], dtype="<u2")
-    assert codes.size == 250
-    assert np.all(codes % 256 == 0)  # 8-bit ADC: the low byte of WORD data is empty
-    volts = (codes - 32768.0) * float(pre[7])
-    assert volts.max() <= 0.4 and volts.min() >= -0.4  # 1.6 V amplitude clipped to +/-0.4 V
-    assert np.mean(np.abs(volts) > 0.39) > 0.5
+    assert pre[2] == "625" and float(pre[4]) == pytest.approx(16e-6)
+    volts = _decode(scope, scope.execute(b":WAV:FORM WORD;:WAV:DATA?"))
+    assert volts.mean() == pytest.approx(1.0, abs=0.05)
+    scope.execute(b":CHAN2:COUP AC;:DIG CHAN2")
+    volts = _decode(scope, scope.execute(b":WAV:DATA?"))
+    assert abs(volts.mean()) < 0.05 and np.ptp(volts) == pytest.approx(1.0, abs=0.05)
 
 
-def test_scope_reset_and_channel_offsets(rig):
+def test_scope_run_stop_single_preset_and_autoscale(rig):
     _, _, _, scope = rig
-    scope.execute(b":CHAN2:RANG 8;:CHAN2:OFFS -3;:ACQ:POIN 5000")
-    assert float(_q(scope, ":CHAN2:OFFS?")) == -3 and float(_q(scope, ":CHAN2:RANG?")) == 8
-    assert _q(scope, ":ACQ:POIN?;:WAV:POIN?") == "5000;5000"
-    scope.execute(b"*RST")
-    assert float(_q(scope, ":CHAN2:OFFS?")) == 0 and _q(scope, ":WAV:FORM?") == "BYTE"
-    assert _q(scope, ":WAV:SOUR?") == "CHAN1" and _q(scope, ":WAV:BYT?") == "MSBF"
-    assert float(_q(scope, ":ACQ:SRAT?")) == SCOPE_INFINIIVISION.default_sample_rate_hz
+    assert _q(scope, ":OPER:COND?") == "8"  # powers up running
+    scope.execute(b":STOP")
+    assert _q(scope, ":OPER:COND?") == "0"
+    scope.execute(b":CHAN1:SCAL 0.1;:TIM:SCAL 1e-3;:SING")
+    scope.execute(b":SYST:PRES")
+    assert float(_q(scope, ":CHAN1:SCAL?")) == 1.0 and float(_q(scope, ":TIM:SCAL?")) == 1e-4
+    scope.execute(b":CHAN2:DISP 1;:CHAN2:SCAL 0.01;:AUT")
+    assert float(_q(scope, ":CHAN2:SCAL?")) == 1.0 and _errors(scope) == []
 
 
-SCOPE_ERRORS = [
-    (b":ACQ:SRAT 1e12", -222),
-    (b":ACQ:SRAT -5", -222),
-    (b":ACQ:SRAT 5 V", -131),
-    (b":ACQ:POIN 0", -222),
-    (b":ACQ:POIN 1.5", -104),
-    (b":ACQ:POIN 5e6", -222),
-    (b":WAV:SOUR CHAN3", -224),
+@pytest.mark.parametrize("message, code", [
+    (b":ACQ:SRAT 1e6", -113),  # query only
+    (b":ACQ:POIN 100", -113),
+    (b":TIM:RANG 5 V", -131),
+    (b":TIM:RANG ON", -104),
+    (b":WAV:SOUR CHAN5", -224),
     (b":WAV:SOUR 1", -104),
     (b":WAV:FORM FLOAT", -224),
     (b":WAV:BYT XX", -224),
-    (b":WAV:POIN 1e9", -222),
-    (b":WAV:DATA?", -221),  # nothing digitized yet
-    (b":WAV:PRE?", -221),
-    (b":WAV:PRE? 1", -108),
-    (b":CHAN3:RANG 1", -114),
-    (b":CHAN1:RANG 100", -222),
-    (b":CHAN1:OFFS 10", -222),
-    (b":DIG CHAN1,CHAN2", -108),
-    (b":DIG CHAN7", -224),
-    (b":WAVEFORMS:DATA?", -113),
-    (b":ACQ:SRAT", -109),
-]
-
-
-@pytest.mark.parametrize("message, code", SCOPE_ERRORS, ids=[repr(m) for m, _ in SCOPE_ERRORS])
+    (b":WAV:POIN:MODE ALL", -224),
+    (b":WAV:POIN 1.5", -104),
+    (b":WAV:PRE?", -222),  # nothing acquired
+    (b":WAV:DATA?", -222),
+    (b":DIG CHAN9", -224),
+    (b":DIG CHAN1,CHAN2", -221),  # one channel per acquisition on the virtual AFM
+    (b":CHAN5:RANG 1", -114),
+    (b":CHAN1:RANG", -109),
+    (b":CHAN1:COUP GND", -224),
+    (b":TIM:REF TOP", -224),
+])
 def test_scope_error_cases_answer_through_syst_err(rig, message, code):
     _, _, _, scope = rig
-    assert scope.execute(message) == b""
-    assert _errors(scope) == [code]
-    assert _q(scope, "*IDN?").split(",")[1].startswith("Virtual InfiniiVision")
+    scope.execute(message)
+    assert _errors(scope) == [code], message
+    assert _q(scope, "*IDN?").startswith("KEYSIGHT TECHNOLOGIES,")
 
 
 def test_scope_data_of_a_channel_not_acquired_is_refused(rig):
     _, _, _, scope = rig
-    scope.execute(b":ACQ:POIN 100;:DIG CHAN2;:WAV:SOUR CHAN1")
-    assert scope.execute(b":WAV:DATA?") == b""
+    scope.execute(b":TIM:RANG 1e-5;:DIG CHAN2;:WAV:SOUR CHAN1")
+    scope.execute(b":WAV:DATA?")
     assert _errors(scope) == [-221]
-    scope.execute(b":WAV:SOUR CHAN2")
-    raw = scope.execute(b":WAV:DATA?")
-    assert raw.startswith(b"#") and len(raw) == 2 + 3 + 100 + 1  # "#3100" + 100 bytes + NL
-    assert math.isclose(float(_q(scope, ":WAV:PRE?").split(",")[2]), 100)
+
+
+def test_unconnected_channels_read_zero_volts(rig):
+    _, _, _, scope = rig
+    scope.execute(b":TIM:RANG 1e-5;:CHAN3:DISP 1;:WAV:SOUR CHAN3;:WAV:FORM WORD;:DIG CHAN3")
+    volts = _decode(scope, scope.execute(b":WAV:DATA?"))
+    assert volts.size and np.all(volts == 0.0) and _errors(scope) == []

@@ -26,7 +26,8 @@ Simplification, stated: the plant records one channel at a time, so an acquisiti
 the ``:DIG`` source (or the ``:WAV:SOUR`` channel); and only the points the transfer will
 return with the ``:WAV:POIN`` setting of that moment are computed (computing the whole
 memory at the full rate would be many times slower): asking for more points after
-``:DIG`` returns those.
+``:DIG`` returns those, and fewer points come from them by a whole factor (at most as
+many as asked for; the instrument would decimate the full record).
 
 Vertical: ``:CHANn:SCALe`` (V/div, 8 divisions) or ``:CHANn:RANGe`` (full scale),
 1 mV/div .. 5 V/div times the probe ratio; ``:CHANn:OFFSet`` (the centre), +/-2 V below
