@@ -52,7 +52,10 @@ class _Exchange:
 
     def write_binary_values(self, header: str, values, datatype: str, is_big_endian: bool) -> None:
         block = pyvisa.util.to_ieee_block(values, datatype, is_big_endian)
-        assert self._next(header.encode("ascii") + block) is None
+        assert self._next(header.encode("ascii") + block + b"\n") is None
+
+    def write_raw(self, message: bytes) -> None:
+        assert self._next(message) is None
 
     def query_binary_values(self, text: str, datatype: str, is_big_endian: bool, container):
         raw = self._next(text)
@@ -131,7 +134,7 @@ def test_awg_configure_upload_initiate_and_close_exchanges():
         ("SOUR1:FUNC:ARB:SRAT?;:SOUR1:VOLT?", "+1.000000000000000E+07;+1.000000000000000E+00"),
         ("OUTP1?;:SOUR1:FUNC:ARB?", '0;"INT:\\BUILTIN\\EXP_RISE.ARB"'),
         # DATA:ARB:DAC with a big-endian int16 block (FORM:BORD NORM): the binary default
-        (b"SOUR1:DATA:ARB:DAC w1," + _block(codes.astype(">i2").tobytes()), None),
+        (b"SOUR1:DATA:ARB:DAC w1," + _block(codes.astype(">i2").tobytes()) + b"\n", None),
         ("SYST:ERR?", OK),
         ("OUTP1?", "0"),
         ("SOUR1:FUNC ARB;:SOUR1:FUNC:ARB w1;:OUTP1 ON", None),

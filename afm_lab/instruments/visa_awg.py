@@ -231,7 +231,7 @@ class VisaAwg(ScpiBackend):
                 raise LimitExceeded("samples", n, f"memory: {mem - kept - self._stale_samples} samples "
                                     "free until the output is off (deleted waveforms are freed then)")
             self._compact()
-        codes = np.round(data * DAC_FULL_SCALE).astype(np.int16)
+        codes = np.rint(data * DAC_FULL_SCALE).astype(np.int16)
         self._upload(name, codes)
         self._waves[key] = (name, codes)
         if key in self._order:
@@ -244,7 +244,7 @@ class VisaAwg(ScpiBackend):
         if self._text_upload:
             self._io.write(f"SOUR1:DATA:ARB:DAC {name}," + ",".join(map(str, codes.tolist())))
         else:
-            self._io.write_block(f"SOUR1:DATA:ARB:DAC {name},", codes, datatype="h", big_endian=True)
+            self._io.write_block_bytes(f"SOUR1:DATA:ARB:DAC {name},", codes.astype(">i2").tobytes())
         self._io.check(f"write_waveform {name!r}")
 
     def _compact(self) -> None:

@@ -185,6 +185,20 @@ class ScpiSession:
             raise self._translate(exc, header) from None
 
     @_locked
+    def write_block_bytes(self, header: str, payload: bytes) -> None:
+        """``header`` + an IEEE 488.2 definite-length block of ``payload`` (bytes already in
+        the instrument's order) + the terminator, in one raw write (no per-value packing)."""
+        self._note(f"> {header}<block of {len(payload)} bytes>")
+        digits = str(len(payload)).encode("ascii")
+        message = b"".join((header.encode("ascii"), b"#", str(len(digits)).encode("ascii"), digits, payload, b"\n"))
+        try:
+            self._s().write_raw(message)
+        except (NotConnected, InstrumentError):
+            raise
+        except Exception as exc:  # noqa: BLE001
+            raise self._translate(exc, header) from None
+
+    @_locked
     def query_block(self, command: str, datatype: str, big_endian: bool):
         """The definite-length block answering ``command`` as a numpy array."""
         import numpy as np

@@ -70,9 +70,9 @@ class WaveformRules:
             raise LimitExceeded("samples", n, f">= {self.min_samples} samples")
         if n % self.quantum_samples:
             raise LimitExceeded("samples", n, f"a multiple of {self.quantum_samples} samples")
-        if not np.all(np.isfinite(data)):
+        peak = float(np.max(np.abs(data)))  # one pass: NaN propagates, inf is > 1
+        if not np.isfinite(peak):
             raise LimitExceeded("samples_norm", "non-finite", "finite values with |x| <= 1 (normalized)")
-        peak = float(np.max(np.abs(data)))
         if peak > 1.0:
             raise LimitExceeded("samples_norm", peak, "|x| <= 1 (normalized)")
         return data

@@ -579,19 +579,28 @@ class Awg33500(ScpiInstrument):
             if len(raw) % dtype.itemsize:
                 raise ScpiError(-161, f"{len(raw)} bytes is not a whole number of {what} values")
             return name, np.frombuffer(raw, dtype=dtype).astype(np.float64)
-        params = a.params[1:]
-        if any(p.kind != "num" or p.unit for p in params):
-            raise ScpiError(-104, f"{a.header}: numbers expected")
-        values = np.fromiter((p.value for p in params), dtype=np.float64, count=len(params))
+        parts = []
+        for p in a.params[1:]:
+            if p.kind == "numlist":
+                parts.append(p.value)
+            elif p.kind == "num" and not p.unit:
+                parts.append(np.array([p.value]))
+            else:
+                raise ScpiError(-104, f"{a.header}: numbers expected")
+        values = np.concatenate(parts)
+        if not np.all(np.isfinite(values)):
+            raise ScpiError(-120, f"{a.header}: numbers must be finite")
         if integer and np.any(values != np.floor(values)):
             raise ScpiError(-104, f"{a.header}: whole DAC codes expected")
         return name, values
 
     def _data_dac(self, a: Args) -> None:
         name, codes = self._values(a, "i2", "int16", True)
-        if codes.size and (codes.min() < -32768 or codes.max() > 32767):
+        if a.params[1].kind != "block" and codes.size and (codes.min() < -32768 or codes.max() > 32767):
             raise ScpiError(-222, "Data out of range; DAC codes are -32768 .. 32767")
-        self._store(self._ch(a), name, np.clip(codes / DAC_FULL_SCALE, -1.0, 1.0))
+        samples = codes * (1.0 / DAC_FULL_SCALE)
+        np.maximum(samples, -1.0, out=samples)  # -32768 is -1 too
+        self._store(self._ch(a), name, samples)
 
     def _data_arb(self, a: Args) -> None:
         name, values = self._values(a, "f4", "float32", False)

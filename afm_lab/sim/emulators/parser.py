@@ -23,6 +23,8 @@ import math
 import re
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from afm_lab.sim.emulators.errors import ScpiError
 
 NL = 0x0A
@@ -31,6 +33,9 @@ _MNEMONIC = re.compile(rb"[A-Za-z][A-Za-z0-9_]*")
 _NUMBER = re.compile(rb"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[ \t]*[eE][ \t]*[+-]?[0-9]+)?")
 _SUFFIX = re.compile(rb"[ \t]*(/?[A-Za-z][A-Za-z/]*)")
 _SPECIAL = re.compile(rb"[\n\"'#]")
+_PLAIN = rb"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?"
+#: A long run of plain numbers (no suffix) up to the end of the unit: parsed in one go.
+_NUM_RUN = re.compile(_PLAIN + rb"(?:[ \t]*,[ \t]*" + _PLAIN + rb"){63,}[ \t]*(?=;|$)")
 _NONDECIMAL = {b"H": (16, rb"[0-9A-Fa-f]+"), b"Q": (8, rb"[0-7]+"), b"B": (2, rb"[01]+")}
 #: Longest program mnemonic (SCPI: 12 characters; the 33500B also allows that).
 MAX_MNEMONIC_CHARS = 12
@@ -177,7 +182,9 @@ class MessageFramer:
 # ============================================================================ parsing
 @dataclass
 class Param:
-    """One parameter: ``kind`` is ``num``, ``char``, ``str`` or ``block``. Numbers carry
+    """One parameter: ``kind`` is ``num``, ``char``, ``str``, ``block`` or ``numlist`` (64 or
+    more plain numbers in a row, e.g. a text waveform upload: ``value`` a float64 array,
+    one ``Param`` for the whole run). Numbers carry
     ``value`` (float, multiplier applied) and ``unit`` (unit class such as ``"HZ"``, or
     ``""``); character data ``value`` is the upper-case text; strings and blocks the
     decoded text / raw bytes."""
@@ -347,7 +354,13 @@ def parse_units(msg: bytes):
         i = _skip_ws(msg, i)
         if i < len(msg) and msg[i] != 0x3B:
             while True:
-                param, i = _parse_param(msg, i)
+                run = _NUM_RUN.match(msg, i) if msg[i] in b"+-.0123456789" else None
+                if run is not None:
+                    values = np.array(run.group().replace(b" ", b"").replace(b"\t", b"").split(b","))
+                    param = Param("numlist", values.astype(np.float64))
+                    i = run.end()
+                else:
+                    param, i = _parse_param(msg, i)
                 unit.params.append(param)
                 i = _skip_ws(msg, i)
                 if i >= len(msg) or msg[i] == 0x3B:

@@ -34,7 +34,7 @@ from afm_lab.sim.emulators.scope import InfiniiVisionScope
 DEFAULT_HOST = "127.0.0.1"
 #: How often blocking socket calls wake up to look at the stop flag, seconds.
 _POLL_S = 0.1
-_RECV_BYTES = 1 << 16
+_RECV_BYTES = 1 << 20  # large: a 2 MB waveform block arrives in few calls
 _AWG_MEMORY = max(m.memory_samples for m in _awg.MODELS.values())
 #: Text part of one program message (outside blocks), bytes: a text upload of a full
 #: arbitrary memory (``DATA:ARB`` values such as ``-0.12345678901234567,``: 24 bytes each).
