@@ -301,3 +301,19 @@ def test_backends_and_emulators_share_no_code_and_no_instrument_constants():
         assert limits <= {"afm_lab.config.limits.SCPI"}, (path.name, limits)  # network settings only
     # What both may read: ports, nothing about an instrument's behaviour.
     assert {f.name for f in dataclasses.fields(SCPI)} == {"awg_port", "scope_port", "daq_port"}
+
+
+def test_awg_attached_with_reset_false_leaves_a_running_output_playing():
+    ex = _Exchange([
+        ("*IDN?", "Keysight Technologies,33522B,MY52000002,4.00-1.19-2.00-58-00"),
+        ("OUTP1?", "1"),
+        ("OUTP1:LOAD INF;:SOUR1:VOLT:UNIT VPP;:FORM:BORD NORM", None),  # display-only settings
+        ("SYST:ERR?", OK),
+        ("OUTP1:LOAD?;:SOUR1:VOLT:UNIT?;:SOUR1:BURS:STAT?;:TRIG1:SOUR?", "+9.900000000000000E+37;VPP;0;IMM"),
+        ("SOUR1:FUNC:ARB:SRAT? MAX", "+2.500000000000000E+08"),
+        ("SOUR1:FUNC:ARB:SRAT?", "+1.000000000000000E+07"),
+        ("SOUR1:VOLT?", "+5.000000000000000E-02"),
+        ("SYST:ERR?", OK),
+    ])
+    awg = VisaAwg("TCPIP::192.0.2.1::5025::SOCKET", resource_manager=_Manager(ex), reset=False)
+    assert ex.done() and awg.gain_v() == pytest.approx(0.025)

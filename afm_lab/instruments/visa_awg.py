@@ -22,7 +22,8 @@ What a benchtop AWG cannot do that the PXI-5421 does, and what this backend does
 
 Settings the backend relies on are set explicitly on open and read back (a 33500B
 powers up with a 50 ohm *load setting*, which would drive the high-impedance piezo
-input at twice the intended voltage): ``OUTP1 OFF``, ``OUTP1:LOAD INF``,
+input at twice the intended voltage; opened with ``reset=False`` on an output that is
+on, only the load, unit and byte order are sent, so the drive keeps playing): ``OUTP1 OFF``, ``OUTP1:LOAD INF``,
 ``SOUR1:VOLT:UNIT VPP``, ``SOUR1:VOLT:OFFS 0``, ``SOUR1:BURS:STAT OFF``, ``TRIG1:SOUR IMM``,
 ``SOUR1:FUNC:ARB:ADV SRAT``, ``SOUR1:FUNC:ARB:FILT NORM``, ``FORM:BORD NORM``; the load,
 unit and burst state are queried back and checked, and so are the sample rate and the
@@ -129,10 +130,16 @@ class VisaAwg(ScpiBackend):
             if reset:
                 self._io.write("SOUR1:DATA:VOL:CLE")
             # Every setting the drive relies on, explicitly (a 33500B powers up at a 50 ohm
-            # load setting and keeps whatever a previous user left).
-            self._io.write("OUTP1 OFF;:OUTP1:LOAD INF;:SOUR1:VOLT:UNIT VPP;:SOUR1:VOLT:OFFS 0;"
-                           ":SOUR1:BURS:STAT OFF;:TRIG1:SOUR IMM;:SOUR1:FUNC:ARB:ADV SRAT;"
-                           ":SOUR1:FUNC:ARB:FILT NORM;:FORM:BORD NORM")
+            # load setting and keeps whatever a previous user left). Attached to an output
+            # that is on (reset=False), only what does not change the output is sent (the
+            # load setting and the unit only change the displayed numbers); the read-back
+            # still refuses a running output in another mode.
+            if reset or self._io.query("OUTP1?").strip() in ("0", "OFF"):
+                self._io.write("OUTP1 OFF;:OUTP1:LOAD INF;:SOUR1:VOLT:UNIT VPP;:SOUR1:VOLT:OFFS 0;"
+                               ":SOUR1:BURS:STAT OFF;:TRIG1:SOUR IMM;:SOUR1:FUNC:ARB:ADV SRAT;"
+                               ":SOUR1:FUNC:ARB:FILT NORM;:FORM:BORD NORM")
+            else:
+                self._io.write("OUTP1:LOAD INF;:SOUR1:VOLT:UNIT VPP;:FORM:BORD NORM")
             self._io.check("set up the output")
             self._verify()
             self._max_fs = min(limits.max_sample_rate_hz, self._io.query_float("SOUR1:FUNC:ARB:SRAT? MAX"))

@@ -42,7 +42,7 @@ OUTPUTS = {Z_COMMAND_CHANNEL: OUTPUT_CHANNEL}
 
 
 class VisaDaq(ScpiBackend):
-    """U2300A/34970A-style DAQ. ``visa_library`` "" = pyvisa's default (falls back to
+    """U2300A-series DAQ. ``visa_library`` "" = pyvisa's default (falls back to
     pyvisa-py), "@py" = pyvisa-py; ``reset`` sends ``*RST;*CLS`` on open (``*RST`` sets
     the output to 0 V); ``ai_range_v`` is the +/- input range (one of
     ``limits.ai_ranges_v``, default the widest); ``log(text)`` sees the SCPI traffic."""
