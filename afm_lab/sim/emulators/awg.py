@@ -20,7 +20,7 @@ power-on 50 ohm setting and the set value with ``OUTP:LOAD INF``. Changing the l
 setting rescales the displayed amplitude and offset, the output stays the same (as on
 the instrument). Limits: 20 Vpp open circuit, |offset| + Vpp/2 <= 10 V open circuit,
 at least 2 mVpp open circuit; a value outside them is clipped to the limit with -222
-"Data out of range; value clipped to ... limit" (the 33500B's behaviour).
+"value clipped to ... limit" (the 33500B's behaviour).
 
 What reaches the plant (channel 1, output on): SIN, SQU, TRI, RAMP, PULS, DC, NOIS,
 PRBS and ARB as sample records with phase, amplitude and offset applied, played by the
@@ -104,6 +104,11 @@ _BYTE_ORDER = {"NORM": "NORM", "NORMAL": "NORM", "SWAP": "SWAP", "SWAPPED": "SWA
 _IDLE = "idle"
 _BURST = "burst"
 _LOOP = "loop"
+#: Longest burst record the simulator synthesizes, samples.
+_MAX_BURST_SAMPLES = 1 << 22
+_BUS_ENDLESS_SCRIPT = parse_script(
+    f"script endless\nrepeat until scriptTrigger0\ngenerate {_IDLE}\nend repeat\nrepeat forever\n"
+    f"generate {_BURST}\nend repeat\nend script")
 _LOOP_SCRIPT = parse_script(f"script play\nrepeat forever\ngenerate {_LOOP}\nend repeat\nend script")
 _BUS_BURST_SCRIPT = parse_script(
     f"script bus\nrepeat forever\nrepeat until scriptTrigger0\ngenerate {_IDLE}\nend repeat\n"
@@ -234,15 +239,28 @@ class Awg33500(ScpiInstrument):
         else:
             base, fs = self._period(ch, _PERIOD_SAMPLES), ch.freq_hz * _PERIOD_SAMPLES
         shift = ch.offset_open / peak
-        if not ch.burst:
+        idle = np.full(16, shift)
+        if not ch.burst or (ch.burst_ncycles >= INFINITY and ch.trig_source == "IMM"):
             return {_LOOP: base + shift}, fs, peak, _LOOP_SCRIPT
+        if ch.burst_ncycles >= INFINITY:  # triggered once, then endless
+            script = _BUS_ENDLESS_SCRIPT if ch.trig_source == "BUS" else _LOOP_SCRIPT
+            waves = {_IDLE: idle, _BURST: base + shift} if ch.trig_source == "BUS" else {_LOOP: idle}
+            return waves, fs, peak, script
         cycles = ch.burst_ncycles
-        n_burst = int(round(len(base) * min(cycles, 1e6)))
+        if ch.func not in ("ARB", "NOIS", "PRBS") and cycles * len(base) > _MAX_BURST_SAMPLES:
+            per = max(16, int(_MAX_BURST_SAMPLES // cycles))  # fewer points per period for long bursts
+            base, fs = self._period(ch, per), ch.freq_hz * per
+        n_burst = int(round(len(base) * cycles))
+        if n_burst > _MAX_BURST_SAMPLES:
+            raise ScpiError(-221, f"the simulator plays bursts of at most "
+                            f"{_MAX_BURST_SAMPLES} samples")
         reps = int(math.ceil(n_burst / len(base)))
         burst = np.tile(base, reps)[:n_burst] + shift
-        idle = np.full(16, shift)
         if ch.trig_source == "IMM":
             n_period = max(int(round(ch.burst_period_s * fs)), n_burst + 1)
+            if n_period > _MAX_BURST_SAMPLES:
+                raise ScpiError(-221, f"the simulator plays burst periods of at most "
+                                f"{_MAX_BURST_SAMPLES} samples ({_MAX_BURST_SAMPLES / fs:g} s here)")
             rec = np.concatenate([burst, np.full(n_period - n_burst, shift)])
             return {_LOOP: rec}, fs, peak, _LOOP_SCRIPT
         if ch.trig_source == "BUS":
@@ -300,7 +318,7 @@ class Awg33500(ScpiInstrument):
         if ch.unit == "VRMS":
             return value * crest
         if ch.load_ohms >= INFINITY:
-            raise ScpiError(-221, "Settings conflict; dBm is not available with OUTP:LOAD INF")
+            raise ScpiError(-221, "dBm is not available with OUTP:LOAD INF")
         return math.sqrt(ch.load_ohms * 1e-3 * 10 ** (value / 10.0)) * crest
 
     def _from_vpp(self, ch: _Channel, vpp: float) -> float:
@@ -404,7 +422,7 @@ class Awg33500(ScpiInstrument):
         ch.func = a.choice(0, FUNCTIONS)
         if ch.freq_hz > self._max_freq(ch):
             ch.freq_hz = self._max_freq(ch)
-            self.push_error(-221, "Settings conflict; frequency reduced for the function")
+            self.push_error(-221, "frequency reduced for the function")
         self._changed(ch)
 
     def _set_freq(self, a: Args) -> None:
@@ -422,7 +440,7 @@ class Awg33500(ScpiInstrument):
         ch = self._ch(a)
         unit = a.choice(0, {"VPP": "VPP", "VRMS": "VRMS", "DBM": "DBM"})
         if unit == "DBM" and ch.load_ohms >= INFINITY:
-            raise ScpiError(-221, "Settings conflict; dBm is not available with OUTP:LOAD INF")
+            raise ScpiError(-221, "dBm is not available with OUTP:LOAD INF")
         ch.unit = unit
 
     def _set_volt(self, a: Args) -> None:
@@ -466,7 +484,7 @@ class Awg33500(ScpiInstrument):
         ch = self._ch(a)
         k = ch.factor()
         if high - low < OPEN_MIN_VPP / k:
-            raise ScpiError(-221, "Settings conflict; high level must be above low level")
+            raise ScpiError(-221, "high level must be above low level")
         lim = OPEN_MAX_PEAK_V / k
         high, low = self._clip(a, high, -lim, lim), self._clip(a, low, -lim, lim)
         ch.vpp_open, ch.offset_open = (high - low) * k, (high + low) / 2 * k
@@ -531,7 +549,7 @@ class Awg33500(ScpiInstrument):
         elif name.upper() in ch.waveforms:
             ch.arb = ch.waveforms[name.upper()][0]
         else:
-            raise ScpiError(-224, f"Illegal parameter value; {name[:20]!r} is not in volatile memory")
+            raise ScpiError(-224, f"{name[:20]!r} is not in volatile memory")
         if ch.func == "ARB":
             self._changed(ch)
 
@@ -539,7 +557,7 @@ class Awg33500(ScpiInstrument):
         a.count(0)
         ch = self._ch(a)
         if ch.output and ch.func == "ARB" and ch.arb != _BUILTIN:
-            raise ScpiError(-221, "Settings conflict; turn the output off before clearing waveform memory")
+            raise ScpiError(-221, "turn the output off before clearing waveform memory")
         ch.waveforms.clear()
         ch.arb = _BUILTIN
 
@@ -558,11 +576,11 @@ class Awg33500(ScpiInstrument):
         key = name.upper()
         used = self.memory_used(ch) - (len(ch.waveforms[key][1]) if key in ch.waveforms else 0)
         if used + n > self.spec.memory_samples:
-            raise ScpiError(-223, f"Too much data; {n} points, {self.spec.memory_samples - used} free")
+            raise ScpiError(-223, f"{n} points, {self.spec.memory_samples - used} free")
         if key not in ch.waveforms and len(ch.waveforms) >= MAX_ARB_WAVEFORMS:
             raise ScpiError(-223, f"at most {MAX_ARB_WAVEFORMS} waveforms in volatile memory")
         if ch.output and ch.func == "ARB" and key == ch.arb.upper():
-            raise ScpiError(-221, f"Settings conflict; {name} is being output")
+            raise ScpiError(-221, f"{name} is being output")
         samples = np.ascontiguousarray(samples, dtype=np.float64)
         samples.setflags(write=False)
         ch.waveforms[key] = (name, samples)
@@ -597,7 +615,7 @@ class Awg33500(ScpiInstrument):
     def _data_dac(self, a: Args) -> None:
         name, codes = self._values(a, "i2", "int16", True)
         if a.params[1].kind != "block" and codes.size and (codes.min() < -32768 or codes.max() > 32767):
-            raise ScpiError(-222, "Data out of range; DAC codes are -32768 .. 32767")
+            raise ScpiError(-222, "DAC codes are -32768 .. 32767")
         samples = codes * (1.0 / DAC_FULL_SCALE)
         np.maximum(samples, -1.0, out=samples)  # -32768 is -1 too
         self._store(self._ch(a), name, samples)
@@ -605,7 +623,7 @@ class Awg33500(ScpiInstrument):
     def _data_arb(self, a: Args) -> None:
         name, values = self._values(a, "f4", "float32", False)
         if values.size and not (np.all(np.isfinite(values)) and np.max(np.abs(values)) <= 1.0):
-            raise ScpiError(-222, "Data out of range; values are -1 .. +1")
+            raise ScpiError(-222, "values are -1 .. +1")
         self._store(self._ch(a), name, values)
 
     def _set_burst(self, a: Args) -> None:
@@ -613,7 +631,7 @@ class Awg33500(ScpiInstrument):
         ch = self._ch(a)
         on = a.boolean(0)
         if on and ch.func in ("NOIS", "DC", "PRBS"):
-            raise ScpiError(-221, f"Settings conflict; burst is not available for {ch.func}")
+            raise ScpiError(-221, f"burst is not available for {ch.func}")
         ch.burst = on
         self._changed(ch)
 

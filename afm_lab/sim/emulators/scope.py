@@ -513,7 +513,7 @@ class InfiniiVisionScope(ScpiInstrument):
 
     def _digitize(self, a: Args) -> None:
         if len(a) > 1:
-            raise ScpiError(-221, "Settings conflict; the virtual AFM records one channel per acquisition")
+            raise ScpiError(-221, "the virtual AFM records one channel per acquisition")
         ch = self._channel_param(a, 0) if len(a) else self._source_for_run()
         self.chan[ch].display = True
         self.running = False
@@ -551,9 +551,9 @@ class InfiniiVisionScope(ScpiInstrument):
     def _ready(self) -> _Acquired:
         acq = self.acquired
         if acq is None:
-            raise ScpiError(-222, "Data out of range; no acquired data (:DIGitize first)")
+            raise ScpiError(-222, "no acquired data (:DIGitize first)")
         if acq.channel != self.source:
-            raise ScpiError(-221, f"Settings conflict; CHAN{self.source} was not acquired (CHAN{acq.channel} was)")
+            raise ScpiError(-221, f"CHAN{self.source} was not acquired (CHAN{acq.channel} was)")
         self.wait_complete()
         return acq
 
