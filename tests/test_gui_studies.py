@@ -138,7 +138,7 @@ def test_branches_study_shows_unstable_branch_and_folds(qtbot, panel):
     panel.f_beta.set_text("0.9:1.8:0.1")
     _run(qtbot, panel)
     labels = [c.label for c in panel.curves]
-    assert any("unstable" in l for l in labels) and any("stable #1" in l for l in labels)
+    assert any("unstable" in lab for lab in labels) and any("stable #1" in lab for lab in labels)
     folds = [c for c in panel.curves if c.label.endswith("folds")]
     assert len(folds) == 1 and "drop" in folds[0].summary and "jump" in folds[0].summary
     expected = continue_branch(CantileverModel(), "beta", 0.9, 1.8, xs_norm=0.5)

@@ -130,4 +130,4 @@ def test_branches_json_keys_xs_direction(capsys):
 def test_branches_bad_ranges_exit_2(capsys, argv):
     assert main(argv) == 2
     _, err = capsys.readouterr()
-    assert len([l for l in err.splitlines() if l.strip()]) == 1
+    assert len([line for line in err.splitlines() if line.strip()]) == 1
