@@ -104,7 +104,7 @@ class Branch:
     evaluations: int = 0
 
     def to_json(self) -> dict:
-        """The CLI's JSON object (keys named by issue 19, plus context)."""
+        """The CLI's JSON object (the `afm-lab branches` keys, plus context)."""
         out = {
             "amplitude": self.amplitude, "amplitude_h1": self.amplitude_h1, "stable": self.stable,
             "multiplier_max": self.multiplier_max,

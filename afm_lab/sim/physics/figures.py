@@ -32,7 +32,7 @@ BETA_LABEL = r"normalized drive frequency $\beta = \omega/\omega_0$"
 AMP_LABEL = r"normalized amplitude $A/A_0$ (half peak-to-peak)"
 XS_LABEL = r"normalized tip-sample distance $x_s/A_0$"
 
-#: Figure numbers in the order they are written ("folds": the fold map of issue 19).
+#: Figure numbers in the order they are written ("folds": the fold map).
 FIGURES = ("3.6", "3.7", "4.3", "4.4", "4.5", "4.6", "4.7", "folds")
 
 
