@@ -85,3 +85,16 @@ def test_cli_groups_json_has_corrected_values(capsys):
     assert main(["analyze", "groups", str(TABLE_4_1_CSV)]) == 0
     text = capsys.readouterr().out
     assert "p_dunnett" in text and "p_holm" in text and "Holm-adjusted" in text
+
+
+def test_dunnett_is_never_below_the_unadjusted_p():
+    """Far-apart groups: scipy's numerical integration returns 0 for the adjusted p; the
+    reported value is floored at the unadjusted (pooled-variance, Student) p, never 0."""
+    rng = np.random.default_rng(7)
+    groups = {"0": rng.normal(1.0, 0.01, 30), "a": rng.normal(1.5, 0.01, 30), "b": rng.normal(1.2, 0.01, 30)}
+    raw = stats.dunnett(groups["a"], groups["b"], control=groups["0"], alternative="greater",
+                        random_state=DUNNETT_SEED).pvalue
+    assert np.all(raw == 0.0)  # what scipy gives here: below its integration accuracy
+    for g in group_statistics(groups, baseline="0"):
+        if g.label != "0":
+            assert 0.0 < g.p_dunnett and g.p_dunnett >= g.p_student

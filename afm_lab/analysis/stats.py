@@ -162,5 +162,9 @@ def group_statistics(groups: dict[str, Sequence[float]], baseline: str | None = 
         for g, p_h in zip(defined, holm_adjust([float(g.p_welch) for g in defined if g.p_welch is not None])):
             g.p_holm = float(p_h)
         for g, p_d in zip(others, p_dunnett):
-            g.p_dunnett = float(p_d)
+            # scipy integrates the multivariate t numerically and returns 0 below its
+            # accuracy (~1e-6); a many-to-one adjusted p is never below the unadjusted p
+            # of the same pooled-variance statistic (Student), so that is its floor.
+            floor = g.p_student if g.p_student is not None and math.isfinite(g.p_student) else 0.0
+            g.p_dunnett = max(float(p_d), floor)
     return out
