@@ -460,8 +460,12 @@ class RunWriter:
             else:
                 ds = g.create_dataset("volts", data=volts)
                 stored_as = str(volts.dtype)
+            # units describe the unpacked values (CF); a viewer that ignores the packing
+            # shows the codes, so the label says how to get volts from them.
             ds.attrs["units"] = "V"
-            ds.attrs["long_name"] = f"channel {record.channel} (V)"
+            ds.attrs["long_name"] = (f"channel {record.channel} (V)" if grid is None else
+                                     f"channel {record.channel}: {grid[3]}-bit codes "
+                                     f"(V = add_offset + code * scale_factor)")
             # float32 time since t0 (add_offset = t0_s): adjacent samples stay distinct up to
             # 2^24 samples and it compresses 30x; the exact time base is t0_s/dt_s above.
             t = g.create_dataset("time", data=(np.arange(volts.size) / fs).astype(np.float32), **kw)
