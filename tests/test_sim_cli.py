@@ -60,10 +60,10 @@ def test_step_json(capsys, tmp_path):
 @pytest.mark.parametrize("argv,needle", [
     (["sweep", "--xs", "0.5", "--B", "75"], "B=75.0 is out of range: |B| < 3Q/4 = 75"),
     (["sweep", "--xs", "0.5", "--B", "-76"], "|B| < 3Q/4"),
-    (["sweep", "--xs", "0", "--beta", "1"], "xs=0.0 is out of range: xs > 0"),
+    (["sweep", "--xs", "0", "--beta", "1"], "xs=0.0 is out of range: a finite xs > 0"),
     (["sweep", "--xs", "0.5", "--beta", "1.1:0.9:0.01"], "the range is empty"),
-    (["sweep", "--xs", "0.5", "--beta", "0:1:0.5"], "beta=0.0 is out of range: beta > 0"),
-    (["sensitivity", "--xs", "0.5", "--beta", "-1"], "beta=-1.0 is out of range: beta > 0"),
+    (["sweep", "--xs", "0.5", "--beta", "0:1:0.5"], "beta=0.0 is out of range: a finite beta > 0"),
+    (["sensitivity", "--xs", "0.5", "--beta", "-1"], "beta=-1.0 is out of range: a finite beta > 0"),
     (["step", "--xs", "-0.2", "--beta", "1"], "xs=-0.2"),
 ])
 def test_bad_arguments_exit_2_with_one_line(capsys, argv, needle):

@@ -98,7 +98,7 @@ def cmd_sweep(args) -> int:
     model = _model(args)
     xs_list = parse_float_list(args.xs, "xs")
     if not xs_list:
-        raise InputError("xs", args.xs, "xs > 0 (normalized by A0)")
+        raise InputError("xs", args.xs, "one or more finite xs > 0 (normalized by A0)")
     for xs in xs_list:
         check_xs(xs)
     betas = parse_range(args.beta, "beta")

@@ -73,14 +73,14 @@ class PointResult:
 def check_xs(xs_norm: float) -> float:
     """Validate a normalized tip-sample offset (xs > 0)."""
     if not (math.isfinite(xs_norm) and xs_norm > 0):
-        raise InputError("xs", xs_norm, "xs > 0 (normalized by A0)")
+        raise InputError("xs", xs_norm, "a finite xs > 0 (normalized by A0)")
     return float(xs_norm)
 
 
 def check_beta(beta: float, field: str = "beta") -> float:
     """Validate a normalized drive frequency (beta > 0)."""
     if not (math.isfinite(beta) and beta > 0):
-        raise InputError(field, beta, "beta > 0")
+        raise InputError(field, beta, "a finite beta > 0")
     return float(beta)
 
 

@@ -18,6 +18,7 @@ from afm_lab.sim.physics.steady import (
     IntegrationSettings,
     PointResult,
     SteadyStateSolver,
+    check_beta,
     check_xs,
 )
 
@@ -77,9 +78,8 @@ def check_betas(betas) -> np.ndarray:
     arr = np.atleast_1d(np.asarray(betas, dtype=float))
     if arr.size == 0:
         raise InputError("beta", "[]", "a non-empty range of beta > 0")
-    bad = arr[~(np.isfinite(arr) & (arr > 0))]
-    if bad.size:
-        raise InputError("beta", float(bad[0]), "beta > 0")
+    for beta in arr:  # the first bad one, in the single beta check's words
+        check_beta(float(beta))
     return arr
 
 
