@@ -370,8 +370,7 @@ def test_scope_run_stop_single_preset_and_autoscale(rig):
     (b":WAV:BYT XX", -224),
     (b":WAV:POIN:MODE ALL", -224),
     (b":WAV:POIN 1.5", -104),
-    (b":WAV:PRE?", -222),  # nothing acquired
-    (b":WAV:DATA?", -222),
+    (b":STOP;:WAV:DATA?", -222),  # stopped with nothing ever acquired: no answer
     (b":DIG CHAN9", -224),
     (b":DIG CHAN1,CHAN2", -221),  # one channel per acquisition on the virtual AFM
     (b":CHAN5:RANG 1", -114),
@@ -398,3 +397,61 @@ def test_unconnected_channels_read_zero_volts(rig):
     scope.execute(b":TIM:RANG 1e-5;:CHAN3:DISP 1;:WAV:SOUR CHAN3;:WAV:FORM WORD;:DIG CHAN3")
     volts = _decode(scope, scope.execute(b":WAV:DATA?"))
     assert volts.size and np.all(volts == 0.0) and _errors(scope) == []
+
+
+# ----------------------------------------------------------------------------- scope run control
+def _monitor_setup(awg, scope) -> None:
+    """A 295 kHz sine on the drive monitor, CHAN2 as the source, 10 us records in WORD."""
+    awg.execute(b"OUTP1:LOAD INF;FREQ 295e3;VOLT 1;:OUTP1 ON")
+    scope.execute(b":CHAN2:DISP 1;:CHAN2:RANG 4;:WAV:SOUR CHAN2;:WAV:FORM WORD;:TIM:RANG 1e-5")
+
+
+def test_scope_powers_up_running_and_answers_waveform_queries_without_digitize(rig):
+    _, _, _, scope = rig
+    pre = _q(scope, ":WAV:PRE?").split(",")  # a real scope shows the running acquisition
+    assert pre[:4] == ["0", "0", "1000", "1"] and float(pre[4]) == pytest.approx(1e-6)  # 1 ms / 1000
+    volts = _decode(scope, scope.execute(b":WAV:DATA?"))
+    assert volts.size == 1000 and _q(scope, ":OPER:COND?") == "8" and _errors(scope) == []
+    for reset in (b"*RST", b":SYST:PRES"):
+        scope.execute(reset + b";:TIM:RANG 1e-5")
+        assert _decode(scope, scope.execute(b":WAV:DATA?")).size == 1000 and _errors(scope) == []
+
+
+def test_scope_reads_while_running_take_new_records_and_stop_freezes_the_last(rig):
+    clock, plant, awg, scope = rig
+    _monitor_setup(awg, scope)
+    first = scope.execute(b":WAV:DATA?")
+    t_first = scope.acquired.capture.t0_s
+    clock.advance(1.3e-6)  # not a whole period of 295 kHz: a later record differs
+    second = scope.execute(b":WAV:DATA?")
+    assert scope.acquired.capture.t0_s > t_first and second != first  # running: a new record each read
+    scope.execute(b":STOP")
+    clock.advance(1.3e-6)
+    frozen = [scope.execute(b":WAV:DATA?") for _ in range(2)]
+    assert frozen == [second, second] and _q(scope, ":OPER:COND?") == "0"
+    scope.execute(b":RUN")
+    clock.advance(1.3e-6)
+    again = scope.execute(b":WAV:DATA?")
+    assert scope.acquired.capture.t0_s > t_first and again != second and _errors(scope) == []
+
+
+def test_scope_preamble_before_data_while_running_describes_the_same_record(rig):
+    _, _, awg, scope = rig
+    _monitor_setup(awg, scope)
+    scope.execute(b":WAV:PRE?")
+    acq = scope.acquired
+    scope.execute(b":WAV:DATA?")
+    assert scope.acquired is acq  # the preamble's record is the one transferred
+    scope.execute(b":TIM:RANG 2e-5;:WAV:POIN 500")  # new settings: a new record of them
+    pre = _q(scope, ":WAV:PRE?").split(",")
+    assert scope.acquired is not acq and pre[2] == "500" and float(pre[4]) == pytest.approx(4e-8)
+    assert _errors(scope) == []
+
+
+def test_scope_stopped_with_nothing_acquired_preamble_from_settings_data_refused(rig):
+    _, _, _, scope = rig
+    scope.execute(b":STOP;:TIM:REF LEFT;:TIM:RANG 1e-4;:WAV:POIN 1000")
+    pre = _q(scope, ":WAV:PRE?").split(",")
+    assert pre[2] == "1000" and float(pre[4]) == pytest.approx(1e-7) and float(pre[5]) == pytest.approx(-1e-5)
+    assert float(_q(scope, ":WAV:XINC?")) == pytest.approx(1e-7) and scope.acquired is None
+    assert scope.execute(b":WAV:DATA?") == b"" and _errors(scope) == [-222]

@@ -158,8 +158,8 @@ def test_pyvisa_error_cases_answer_and_the_server_keeps_serving(sessions):
         assert awg.query("*IDN?").startswith("Keysight Technologies,33522B,")
     awg.write_raw(b"SOUR1:DATA:ARB:DAC odd,#13\n\n\n\n")  # 3 bytes, all 0x0A: not int16
     assert awg.query("SYST:ERR?").startswith("-161,")
-    scope.write("*RST;*CLS")
-    scope.write(":WAV:DATA?")  # nothing digitized: no answer, an error instead
+    scope.write("*RST;*CLS;:STOP")
+    scope.write(":WAV:DATA?")  # stopped with nothing acquired: no answer, an error instead
     assert scope.query("SYST:ERR?").startswith("-222,")
     scope.write(":ACQ:POIN 1000")  # query only on the InfiniiVision
     assert scope.query("SYST:ERR?").startswith("-113,")

@@ -20,7 +20,17 @@ more than asked for.
 Run control: ``:DIGitize [CHANn]`` acquires one record now and stops (the trigger is the
 instant of ``:DIG``: the virtual AFM has no trigger circuit, as with ``:TRIG:SWE AUTO`` on a
 signal that never crosses the level); ``:SINGle`` the same without holding the queries;
-``:RUN`` starts acquiring (``:OPER:COND?`` bit 3 set until ``:STOP``); ``:STOP``.
+``:RUN`` starts acquiring (``:OPER:COND?`` bit 3 set until ``:STOP``); ``:STOP`` freezes
+the last record. The scope powers up running (also after ``*RST``, ``:SYST:PRES``,
+``:AUToscale``): while running, ``:WAV:DATA?`` / ``:WAV:PRE?`` answer from the current
+acquisition, which is the record not yet transferred by ``:WAV:DATA?`` if it was taken
+with today's timebase, channel and ``:WAV:POIN`` settings, else a new one taken then (as
+``:DIG`` does, without stopping): so each ``:WAV:DATA?`` while running is a later record,
+and a ``:WAV:PRE?`` before it describes the record it returns. Stopped, the queries return
+the last record again and again; stopped with nothing ever acquired, ``:WAV:DATA?``
+answers nothing and queues -222, while ``:WAV:PRE?`` (and ``:WAV:XINC?`` etc.) describes
+the record the current settings would give (also when the ``:WAV:SOUR`` channel was not
+the one acquired; ``:WAV:DATA?`` then queues -221).
 ``:WAV:DATA?``, ``:WAV:PRE?`` and ``*OPC?`` wait for the record being acquired.
 Simplification, stated: the plant records one channel at a time, so an acquisition covers
 the ``:DIG`` source (or the ``:WAV:SOUR`` channel); and only the points the transfer will
@@ -143,6 +153,12 @@ class _Acquired:
         self.chan = _Chan(**vars(chan))
         self.rate_hz, self.points, self.k = rate_hz, points, k
         self.xorigin_s, self.n = xorigin_s, n
+        #: Set once :WAV:DATA? has returned it: while running, the next read takes a new one.
+        self.transferred = False
+
+    def settings(self) -> tuple:
+        """What decides the record's samples (compared to today's while running)."""
+        return (self.channel, vars(self.chan), self.rate_hz, self.points, self.k, self.xorigin_s, self.n)
 
 
 class InfiniiVisionScope(ScpiInstrument):
@@ -486,17 +502,22 @@ class InfiniiVisionScope(ScpiInstrument):
         self.plant.sync()
         return not self.acquired.capture.complete
 
-    def _acquire(self, ch: int) -> None:
+    def _plan(self, ch: int) -> _Acquired:
+        """The acquisition of ``ch`` today's settings give, with no capture started."""
         rate, points = self.sample_rate_hz(), self.record_points()
         want = self._wanted_points()
         k = max(1, math.ceil(points / want))
-        n = points // k
-        cap = None
+        return _Acquired(None, ch, self.chan[ch], rate, points, k, self.xorigin_s(), points // k)
+
+    def _acquire(self, ch: int) -> None:
+        """Start one record of ``ch`` now (:DIG, :RUN, :SINGle and reads while running)."""
+        acq = self._plan(ch)
         with self.plant.lock:
             self.plant.cancel_capture()
             if ch in WIRED:
-                cap = self.plant.start_capture(self.plant.clock.now(), rate / k, n, WIRED[ch])
-        self.acquired = _Acquired(cap, ch, self.chan[ch], rate, points, k, self.xorigin_s(), n)
+                acq.capture = self.plant.start_capture(self.plant.clock.now(), acq.rate_hz / acq.k, acq.n,
+                                                       WIRED[ch])
+        self.acquired = acq
 
     def _source_for_run(self) -> int:
         if self.chan[self.source].display:
@@ -548,12 +569,32 @@ class InfiniiVisionScope(ScpiInstrument):
         if self.acquired is not acq:
             raise ScpiError(-221, "the acquisition was restarted meanwhile")
 
-    def _ready(self) -> _Acquired:
+    def _current(self) -> _Acquired | None:
+        """The record the waveform queries answer from: while running, the one not yet
+        transferred if today's settings took it, else a new one started now; stopped, the
+        last one (None if nothing was ever acquired)."""
         acq = self.acquired
+        if self.running and (acq is None or acq.transferred
+                             or acq.settings() != self._plan(self.source).settings()):
+            self._acquire(self.source)
+            acq = self.acquired
+        return acq
+
+    def _ready(self) -> _Acquired:
+        acq = self._current()
         if acq is None:
-            raise ScpiError(-222, "no acquired data (:DIGitize first)")
+            raise ScpiError(-222, "no acquired data (stopped: :RUN, :SINGle or :DIGitize first)")
         if acq.channel != self.source:
             raise ScpiError(-221, f"CHAN{self.source} was not acquired (CHAN{acq.channel} was)")
+        self.wait_complete()
+        return acq
+
+    def _described(self) -> _Acquired:
+        """The record :WAV:PRE? describes: the current one, or (stopped, none of the
+        :WAV:SOUR channel) the one today's settings would give."""
+        acq = self._current()
+        if acq is None or acq.channel != self.source:
+            return self._plan(self.source)
         self.wait_complete()
         return acq
 
@@ -579,11 +620,11 @@ class InfiniiVisionScope(ScpiInstrument):
 
     def _preamble(self, a: Args) -> str:
         a.count(0)
-        return ",".join(self._preamble_fields(self._ready()))
+        return ",".join(self._preamble_fields(self._described()))
 
     def _pre_field(self, a: Args, i: int) -> str:
         a.count(0)
-        return self._preamble_fields(self._ready())[i]
+        return self._preamble_fields(self._described())[i]
 
     def volts(self, acq: _Acquired) -> np.ndarray:
         """The transferred record in volts at the probe tip (before the transfer's codes)."""
@@ -604,6 +645,7 @@ class InfiniiVisionScope(ScpiInstrument):
         acq = self._ready()
         bits, yinc, yorg, yref = self._scaling(acq)
         volts = self.volts(acq)
+        acq.transferred = True
         if self.form == "ASC":
             return infiniivision_block(",".join(f"{v:+.6E}" for v in volts).encode("ascii"))
         lo = 0 if self.unsigned else -(2 ** (bits - 1))
