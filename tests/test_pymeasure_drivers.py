@@ -195,3 +195,39 @@ def test_dsox1102g_byte_and_word_download_equal_the_emulators_record(servers, sc
     assert pre["yincrement"] == pytest.approx(4.0 / 2**bits)
     assert np.allclose(volts, expected, atol=pre["yincrement"] / 2 + 1e-12)
     _no_errors(scope)
+
+
+def test_dsox1102g_preamble_and_download_on_a_fresh_server_without_digitize():
+    """The driver's ``waveform_preamble`` and ``download_data`` do not digitize: a fresh
+    scope is running and answers from the current acquisition."""
+    srv = SimInstrumentServers(awg_port=0, scope_port=0, awg_model="33522B", scope_model="DSOX1102G").start()
+    try:
+        s = _open(KeysightDSOX1102G, srv.resources["digitizer"])
+        try:
+            pre = s.waveform_preamble
+            assert pre["points"] == 1000 and pre["xincrement"] == pytest.approx(1e-6)  # 1 ms on screen
+            arr, pre2 = s.download_data(source="channel1", points=1000)
+            assert arr.size == pre2["points"] == 1000  # the preamble is read before the switch to ASCii
+            assert np.allclose(arr, srv.scope.volts(srv.scope.acquired), rtol=1e-6, atol=1e-12)
+            _no_errors(s)
+        finally:
+            s.adapter.close()
+    finally:
+        srv.stop()
+
+
+def test_dsox1102g_stop_freezes_the_data_and_run_takes_new_records(servers, scope):
+    _drive(servers)
+    scope.timebase_setup(offset=0.0, horizontal_range=1e-5)
+    scope.run()
+    first, _ = scope.download_data(source="channel2", points=1000)
+    t_first = servers.scope.acquired.capture.t0_s
+    scope.stop()
+    frozen = [scope.download_data(source="channel2", points=1000)[0] for _ in range(2)]
+    assert servers.scope.acquired.capture.t0_s >= t_first
+    assert np.array_equal(frozen[0], frozen[1])
+    t_frozen = servers.scope.acquired.capture.t0_s
+    scope.run()
+    later, _ = scope.download_data(source="channel2", points=1000)
+    assert servers.scope.acquired.capture.t0_s > t_frozen and not np.array_equal(later, frozen[0])
+    _no_errors(scope)
