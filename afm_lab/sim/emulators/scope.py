@@ -267,8 +267,9 @@ class InfiniiVisionScope(ScpiInstrument):
             "sample rate the timebase gives, Sa/s (query only)")
         add(":ACQuire:POINts", None, lambda a: self._no_args(a) or str(self.record_points()),
             "points of the acquisition record (query only)")
-        add(":RUN", lambda a: self._no_args(a) or self._start(run=True), None, "acquire continuously")
-        add(":STOP", lambda a: self._no_args(a) or self._stop(), None, "stop acquiring")
+        add(":RUN", lambda a: self._no_args(a) or self._start(run=True), None,
+            "acquire continuously (the power-on state): each waveform read is a current record")
+        add(":STOP", lambda a: self._no_args(a) or self._stop(), None, "stop acquiring: waveform reads return the last record")
         add(":SINGle", lambda a: self._no_args(a) or self._start(run=False), None, "acquire one record")
         add(":DIGitize", self._digitize, None, "acquire one record of [CHANn] now, then stop")
         add(":AUToscale", lambda a: self._autoscale(a), None,
@@ -303,8 +304,8 @@ class InfiniiVisionScope(ScpiInstrument):
         add(":WAVeform:YINCrement", None, lambda a: self._pre_field(a, 7), "volts per code")
         add(":WAVeform:YORigin", None, lambda a: self._pre_field(a, 8), "volts at yreference")
         add(":WAVeform:YREFerence", None, lambda a: self._pre_field(a, 9), "code of yorigin")
-        add(":WAVeform:PREamble", None, self._preamble, "ten fields (see docstring)")
-        add(":WAVeform:DATA", None, self._data, "the record as an #8 block")
+        add(":WAVeform:PREamble", None, self._preamble, "ten fields (see docstring); stopped with none: of the settings")
+        add(":WAVeform:DATA", None, self._data, "the current record as an #8 block (stopped with none: -222)")
 
     def _c(self, a: Args) -> _Chan:
         return self.chan[a.suffixes[0]]
