@@ -13,7 +13,7 @@ import argparse
 import math
 import sys
 
-from afm_lab.cli.common import emit_json, progress_line
+from afm_lab.cli.common import add_param_options, emit_json, progress_line
 from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
 from afm_lab.parsing import parse_float_list
@@ -40,13 +40,9 @@ def register(sub) -> None:
     p.add_argument("--drift-nm-per-s", type=float, default=None,
                    help="sim: thermal drift, positive = sample towards the tip (nm/s; section 2.4: 0.01-0.2; "
                         "default 0, or the config's [rig.plant] drift_nm_per_s)")
-    p.add_argument("--period-s", type=float, default=LAB.zloop_period_s, help="loop period (s)")
-    p.add_argument("--kp", type=float, default=None, help="proportional gain (V/V); default from the chain")
-    p.add_argument("--ki", type=float, default=None, help="integral gain (V/(V s)); default from the chain")
-    p.add_argument("--num", default=None, help="controller numerator in s, comma-separated (instead of PI)")
-    p.add_argument("--den", default=None, help="controller denominator in s, comma-separated")
-    p.add_argument("--filter-tau-s", type=float, default=LAB.zloop_filter_tau_s, help="feedback low-pass (s)")
-    p.add_argument("--reference-v", type=float, default=LAB.zloop_reference_v, help="reference of the error (V)")
+    # --kp --ki --num --den --period-s --filter-tau-s --reference-v: from the Z panel's
+    # descriptions (zcontrol.settings), added when the command is used (the import is slow).
+    p.defer(_add_controller_options)
     p.add_argument("--polarity", type=int, default=1, choices=(1, -1),
                    help="+1: negative error lowers Z (retracts), the chain's sign")
     p.add_argument("--open-loop", action="store_true", help="hold the controller (drift is not corrected)")
@@ -63,6 +59,12 @@ def register(sub) -> None:
                    help="sim: 'fast' = FAST_PLANT_NUMERICS (same error trace to ~1e-5 V, ~5x cheaper)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_zloop)
+
+
+def _add_controller_options(parser) -> None:
+    from afm_lab.zcontrol.settings import ZLoopSettings
+
+    add_param_options(parser, ZLoopSettings)
 
 
 def _controller(args):

@@ -15,6 +15,7 @@ from typing import Any, Callable, Iterable
 from PySide6.QtCore import QObject, QTimer, Signal, Slot
 from PySide6.QtWidgets import QHBoxLayout, QLabel, QLineEdit, QVBoxLayout, QWidget
 
+from afm_lab.config.params import Param
 from afm_lab.errors import InputError
 
 _INVALID_STYLE = "QLineEdit { border: 2px solid #c62828; background: #fff3f3; }"
@@ -116,6 +117,17 @@ class NumberField(QWidget):
 
     def error_text(self) -> str:
         return self.error_label.text() if self.is_marked() else ""
+
+
+def number_field_from(d: Param, key: str | None = None, parent: QWidget | None = None) -> NumberField:
+    """A ``NumberField`` generated from a parameter description: its default (as
+    ``Param.format`` writes it), its unit beside the entry and ``Param.help_text`` (the
+    CLI's ``--help`` line) as the tooltip. ``key`` (default the field name) names the
+    entry. A required number parses as one; an optional or a list field stays text for
+    the owner to parse (``Param.parse``: empty is None)."""
+    numeric = d.kind in ("float", "int") and not d.optional
+    return NumberField(key or d.name, d.format(d.default), d.unit, d.help_text(),
+                       kind=d.kind if numeric else "text", parent=parent)
 
 
 class ValidatedForm(QObject):

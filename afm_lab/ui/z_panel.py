@@ -18,14 +18,14 @@ import numpy as np
 from PySide6.QtCore import QTimer, Slot
 from PySide6.QtWidgets import QComboBox, QGridLayout, QGroupBox, QLabel, QWidget
 
-from afm_lab.parsing import parse_float_list
-from afm_lab.config.limits import LAB
+from afm_lab.config.params import describe
 from afm_lab.errors import InputError
 from afm_lab.ui import plots
-from afm_lab.ui.fields import NumberField, ValidatedForm
+from afm_lab.ui.fields import ValidatedForm, number_field_from
 from afm_lab.ui.widgets import (Panel, column, error_label, form_group, hbox, make_button, panel_layout,
                                 vsplit)
 from afm_lab.zcontrol import ZController, ZLoop, default_pi_gains, z_nm_per_daq_v, z_resolution_nm
+from afm_lab.zcontrol.settings import ZLoopSettings, ZStepSettings
 
 log = logging.getLogger("afm_lab.ui.z")
 
@@ -37,7 +37,10 @@ WINDOWS_S = {"10 s": 10.0, "30 s": 30.0, "2 min": 120.0, "10 min": 600.0, "all":
 #: Loop-health labels are refreshed every this many chart refreshes (2 Hz at 10 Hz).
 HEALTH_EVERY = 5
 
-_KP, _KI = default_pi_gains()
+#: The controller entries' descriptions (defaults, units, tooltips), shared with ``afm-lab zloop``.
+Z_FIELDS = {d.name: d for d in describe(ZLoopSettings)}
+#: The operator step entry's description.
+STEP_FIELD = describe(ZStepSettings)[0]
 
 
 def history_ticks(window_s: float, period_s: float) -> int | None:
@@ -49,12 +52,18 @@ def history_ticks(window_s: float, period_s: float) -> int | None:
 
 
 def controller_from_values(v: dict) -> ZController:
-    """Build (and so validate) the controller the entries describe."""
+    """Build (and so validate) the controller the entries describe. An empty kp or ki is
+    the chain's PI gain for the filter tau; an empty num or den is the PI controller's
+    (kp, ki) over (1, 0) (``ZLoopSettings``)."""
     kw = dict(filter_tau_s=v["filter_tau_s"], reference_v=v["reference_v"], polarity=int(v["polarity"]))
+    given = {k: Z_FIELDS[k].parse(v[k]) for k in ("kp", "ki", "num", "den")}
+    kp0, ki0 = default_pi_gains(filter_tau_s=v["filter_tau_s"])
+    kp = kp0 if given["kp"] is None else given["kp"]
+    ki = ki0 if given["ki"] is None else given["ki"]
     if v["kind"] == "pi":
-        return ZController.from_pi(v["kp"], v["ki"], v["period_s"], **kw)
-    num = parse_float_list(v["num"], "num")
-    den = parse_float_list(v["den"], "den")
+        return ZController.from_pi(kp, ki, v["period_s"], **kw)
+    num = (kp, ki) if given["num"] is None else given["num"]
+    den = (1.0, 0.0) if given["den"] is None else given["den"]
     return ZController.from_tf(num, den, v["period_s"], **kw)
 
 
@@ -79,22 +88,12 @@ class ZPanel(Panel):
         self.polarity = QComboBox(self)
         self.polarity.addItem("+1 (error < 0 retracts)", 1)
         self.polarity.addItem("-1 (inverted chain)", -1)
-        self.f = {
-            "kp": NumberField("kp", _KP, "V/V", "proportional gain"),
-            "ki": NumberField("ki", _KI, "V/(V s)", "integral gain"),
-            "num": NumberField("num", f"{_KP:.6g}, {_KI:.6g}", "", "numerator coefficients, highest power of s first",
-                               kind="text"),
-            "den": NumberField("den", "1, 0", "", "denominator coefficients, highest power of s first", kind="text"),
-            "period_s": NumberField("period_s", LAB.zloop_period_s, "s", "loop period (deadline scheduled)"),
-            "filter_tau_s": NumberField("filter_tau_s", LAB.zloop_filter_tau_s, "s", "feedback low-pass time constant"),
-            "reference_v": NumberField("reference_v", LAB.zloop_reference_v, "V", "reference of the RMS error"),
-        }
+        self.f = {name: number_field_from(d) for name, d in Z_FIELDS.items()}
         self.form_error = error_label(self)
         ctl_box = form_group("Controller", [
             ("Controller", self.kind),
-            *((label, self.f[key]) for label, key in (
-                ("kp", "kp"), ("ki", "ki"), ("num(s)", "num"), ("den(s)", "den"), ("Period", "period_s"),
-                ("Filter tau", "filter_tau_s"), ("Reference", "reference_v"))),
+            *((Z_FIELDS[key].label, self.f[key]) for key in (
+                "kp", "ki", "num", "den", "period_s", "filter_tau_s", "reference_v")),
             ("Polarity", self.polarity), self.form_error], self)
         self.ctl_rows = ctl_box.layout()
 
@@ -117,11 +116,11 @@ class ZPanel(Panel):
         loop_box = QGroupBox("Loop", self)
         loop_box.setLayout(grid)
 
-        self.step = NumberField("dz_nm", 1.0, "nm", "Z step added to the controller output")
+        self.step = number_field_from(STEP_FIELD)
         self.step_up = make_button("Step up (towards tip)", self, lambda: self.apply_step(+1), "z_step_up")
         self.step_down = make_button("Step down", self, lambda: self.apply_step(-1), "z_step_down")
         self.step_total = QLabel("total step 0 nm", self)
-        step_box = form_group("Operator step", [("Step", self.step), [self.step_up, self.step_down],
+        step_box = form_group("Operator step", [(STEP_FIELD.label, self.step), [self.step_up, self.step_down],
                                                 self.step_total], self)
 
         self.h = {k: QLabel("-", self) for k in ("ticks", "period", "jitter", "overruns", "compute", "output",
