@@ -5,6 +5,7 @@ limit kind and names the field."""
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
 
@@ -235,3 +236,67 @@ def test_trigger_modes_are_defined_once():
     assert base.TRIGGER_MODES == ("immediate", "software")
     assert digitizer_rules.TRIGGER_MODES is base.TRIGGER_MODES
     assert acquisition.TRIGGER_MODES is base.TRIGGER_MODES
+
+
+# ------------------------------------------------ instrument panels and their commands
+def _subcommand(*names):
+    """The parser of ``afm-lab NAME [SUBNAME]``, its deferred options added."""
+    parser = build_parser()
+    for name in names:
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        parser = sub.choices[name]
+    parser.populate()
+    return parser
+
+
+def _check_field(field, d: Param, label: str | None = None) -> None:
+    """The GUI entry shows the description: default, unit, tooltip (and the row label)."""
+    assert field.text() == d.format(d.default), d.name
+    assert field.unit_label.text() == d.unit, d.name
+    assert field.edit.toolTip() == d.help_text(), d.name
+    if label is not None:
+        assert label == d.label, d.name
+
+
+def _check_option(parser, d: Param, option: str | None = None) -> None:
+    """The CLI option shows the description: name, default and help."""
+    action = _action(parser, d.name)
+    assert (option or d.option) in action.option_strings
+    assert action.help.replace("%%", "%") == d.help_text()
+    assert action.default == d.default
+
+
+@pytest.fixture
+def sim_session(tmp_path):
+    from afm_lab.ui.session import Session
+
+    session = Session.open("sim", runs_dir=tmp_path / "runs")
+    assert session.connected, session.message
+    yield session
+    session.shutdown()
+
+
+def test_z_panel_fields_and_zloop_options_come_from_one_description(qtbot, sim_session):
+    from afm_lab.ui.z_panel import ZPanel
+    from afm_lab.zcontrol.settings import ZLoopSettings, ZStepSettings
+
+    z = ZPanel(sim_session)
+    qtbot.addWidget(z)
+    parser = _subcommand("zloop")
+    descs = describe(ZLoopSettings)
+    assert set(z.f) == {d.name for d in descs}
+    for d in descs:
+        field = z.f[d.name]
+        _check_field(field, d, z.ctl_rows.labelForField(field).text())
+        _check_option(parser, d)
+    step = describe(ZStepSettings)[0]
+    _check_field(z.step, step)
+    # the same default controller: empty gains are the chain's PI gains in both
+    ctl = z.form.revalidate()
+    assert ctl is not None
+    from afm_lab.cli.zloop_cmds import _controller
+
+    cli_ctl = _controller(parser.parse_args([]))
+    for key in ("kp", "ki", "period_s", "filter_tau_s", "reference_v", "polarity"):
+        assert ctl.settings()[key] == pytest.approx(cli_ctl.settings()[key]), key
+    z.shutdown()
