@@ -7,10 +7,9 @@ import sys
 
 import numpy as np
 
-from afm_lab.cli.common import emit_json
+from afm_lab.cli.common import add_param_options, emit_json
 from afm_lab.config.limits import FGEN_5421, LAB
 from afm_lab.errors import InputError
-from afm_lab.sim.physics.params import CantileverModel
 
 #: Keys of ``drive design --json`` (stable; ``script`` only with --script).
 DESIGN_KEYS = ("freq_hz", "freq_error_hz", "cycles", "samples", "peak_v", "gain_v", "max_B")
@@ -30,10 +29,9 @@ def register(sub) -> None:
     d.add_argument("--B", type=float, default=None, help="direct design: 2nd-harmonic ratio B (eq. 22); 0 = tapping")
     d.add_argument("--K-nm", type=float, help="trajectory design: free amplitude K (nm, eq. 18)")
     d.add_argument("--gamma", type=float, default=0.0, help="trajectory design: valley parameter, -1/4 < gamma < 1/4")
-    d.add_argument("--Q", type=float, default=CantileverModel.q, help="quality factor (trajectory design)")
-    d.add_argument("--k", type=float, default=CantileverModel.k_n_per_m, help="cantilever stiffness (N/m)")
-    d.add_argument("--drive-gain-nm-per-v", type=float, default=LAB.drive_gain_nm_per_v,
-                   help="free amplitude per drive volt at resonance (nm/V)")
+    # --Q, --k (--k-n-per-m), --drive-gain-nm-per-v: the Drive panel's descriptions
+    # (drive.entries), added when the command is used (the drive package is slow to import).
+    d.defer(lambda parser: _add_entry_options(parser, CANTILEVER_OPTIONS))
     d.add_argument("--resonance-hz", type=float, default=None, help="resonance (default: the drive frequency)")
     d.add_argument("--fs", type=float, default=FGEN_5421.max_sample_rate_hz, help="sample rate (S/s)")
     d.add_argument("--samples", type=int, default=LAB.drive_record_samples, help="record length N")
@@ -56,11 +54,22 @@ def register(sub) -> None:
     p.add_argument("--direction", default="up", help="up, down or up-down")
     p.add_argument("--fs", type=float, default=FGEN_5421.max_sample_rate_hz, help="sample rate (S/s)")
     p.add_argument("--samples", type=int, default=LAB.drive_record_samples, help="record length N")
-    p.add_argument("--Q", type=float, default=CantileverModel.q, help="quality factor (settle >= 8Q cycles)")
+    p.defer(lambda parser: _add_entry_options(parser, ("Q",)))  # the settle time is >= 8Q cycles
     p.add_argument("--memory-bytes", type=int, default=FGEN_5421.memory_bytes)
     p.add_argument("--acquire-cycles", type=int, default=LAB.step_window_cycles)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_plan)
+
+
+#: Drive-panel entries ``drive design`` takes as options (the others keep the command's
+#: own defaults: a required frequency, A or K choosing the design, the full-rate record).
+CANTILEVER_OPTIONS = ("Q", "k_n_per_m", "drive_gain_nm_per_v")
+
+
+def _add_entry_options(parser, names) -> None:
+    from afm_lab.drive.entries import DriveEntries
+
+    add_param_options(parser, DriveEntries, only=names)
 
 
 def _memory_samples(memory_bytes: int) -> int:
@@ -93,7 +102,7 @@ def _design(args: argparse.Namespace) -> int:
         if args.B is not None:
             raise InputError("B", args.B, "not used with --K-nm (B follows from --gamma)")
         design = design_trajectory(
-            args.K_nm, args.gamma, args.Q, args.k, args.drive_gain_nm_per_v, args.freq_hz,
+            args.K_nm, args.gamma, args.Q, args.k_n_per_m, args.drive_gain_nm_per_v, args.freq_hz,
             resonance_hz=args.resonance_hz, **common,
         )
         wave = design.waveform

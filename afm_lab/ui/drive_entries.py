@@ -7,9 +7,10 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-from afm_lab.config.limits import FGEN_5421, LAB
+from afm_lab.config.params import description
 from afm_lab.drive import design_biharmonic, design_trajectory
 from afm_lab.drive.design import valley_trajectory
+from afm_lab.drive.entries import DriveEntries
 from afm_lab.drive.limits import check_positive
 
 log = logging.getLogger("afm_lab.ui.drive")
@@ -17,10 +18,11 @@ log = logging.getLogger("afm_lab.ui.drive")
 MODES = {"single": "Single harmonic", "biharmonic": "Bi-harmonic A[cos + B cos 2]",
          "trajectory": "Trajectory (K, gamma)"}
 #: Default record: the DriveControl default (10 MS/s, 100 Hz resolution at 1e5 samples).
-DEFAULT_RATE_HZ = FGEN_5421.max_sample_rate_hz / 10
-DEFAULT_SAMPLES = LAB.drive_record_samples // 10
+#: (The entries' descriptions, ``afm_lab.drive.entries.DriveEntries``, hold them.)
+DEFAULT_RATE_HZ = description(DriveEntries, "sample_rate_hz").default
+DEFAULT_SAMPLES = description(DriveEntries, "n_samples").default
 #: Default drive amplitude (0.025 V: about 24 nm free amplitude at resonance).
-DEFAULT_DRIVE_V = LAB.drive_v
+DEFAULT_DRIVE_V = description(DriveEntries, "drive_v").default
 
 
 @dataclass

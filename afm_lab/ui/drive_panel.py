@@ -20,6 +20,8 @@ from PySide6.QtCore import Qt, QTimer, Slot
 from PySide6.QtWidgets import QCheckBox, QComboBox, QGridLayout, QGroupBox, QLabel, QTableWidgetItem, QWidget
 
 from afm_lab.config.limits import LAB
+from afm_lab.config.params import describe
+from afm_lab.drive.entries import DriveEntries
 from afm_lab.drive import DIRECTIONS, free_response_nm, plan_sweep
 from afm_lab.drive.waveform import evaluate
 from afm_lab.errors import InputError
@@ -35,11 +37,14 @@ from afm_lab.ui.drive_entries import (
     generator_limits,
     load_next,
 )
-from afm_lab.ui.fields import NumberField, ValidatedForm
+from afm_lab.ui.fields import NumberField, ValidatedForm, number_field_from
 from afm_lab.ui.widgets import (Panel, ProgressBox, column, error_label, form_group, make_button, make_table,
                                 panel_layout, vsplit)
 
 log = logging.getLogger("afm_lab.ui.drive")
+
+#: The design entries' descriptions (defaults, units, tooltips), shared with ``afm-lab drive``.
+DRIVE_FIELDS = {d.name: d for d in describe(DriveEntries)}
 
 class DrivePanel(Panel):
     """Design, load and switch the cantilever drive."""
@@ -65,24 +70,8 @@ class DrivePanel(Panel):
         self.mode.setMinimumContentsLength(10)
         self.minimize = QCheckBox("least-error N", self)
         self.minimize.setToolTip("choose the record length N (up to the entry) with the least frequency error")
-        self.f = {
-            "freq_hz": NumberField("freq_hz", LAB.resonance_hz, "Hz", "drive frequency (quantized to the record)"),
-            "drive_v": NumberField("drive_v", DEFAULT_DRIVE_V, "V", "first-harmonic amplitude A"),
-            "B": NumberField("B", 0.0, "", "second-harmonic gain B (eq. 22)"),
-            "K_nm": NumberField("K_nm", 20.0, "nm", "trajectory amplitude K (eq. 18)"),
-            "gamma": NumberField("gamma", 0.1, "", "valley parameter: broad 0..1/4, narrow -1/4..0"),
-            "Q": NumberField("Q", THESIS_MODEL.q, "", "quality factor (from tuning)"),
-            "k_n_per_m": NumberField("k_n_per_m", THESIS_MODEL.k_n_per_m, "N/m", "cantilever stiffness"),
-            "drive_gain_nm_per_v": NumberField("drive_gain_nm_per_v", LAB.drive_gain_nm_per_v, "nm/V",
-                                               "free amplitude per volt at resonance (from calibration)"),
-            "resonance_hz": NumberField("resonance_hz", LAB.resonance_hz, "Hz", "cantilever resonance (from tuning)"),
-            "sample_rate_hz": NumberField("sample_rate_hz", DEFAULT_RATE_HZ, "S/s", "generator sample rate"),
-            "n_samples": NumberField("n_samples", DEFAULT_SAMPLES, "samples", "record length N", kind="int"),
-        }
-        labels = {"freq_hz": "Frequency", "drive_v": "A", "B": "B", "K_nm": "K", "gamma": "gamma", "Q": "Q",
-                  "k_n_per_m": "k", "drive_gain_nm_per_v": "Drive gain", "resonance_hz": "Resonance",
-                  "sample_rate_hz": "Sample rate", "n_samples": "Record length"}
-        design_box = form_group("Design", [("Mode", self.mode), *((labels[k], w) for k, w in self.f.items()),
+        self.f = {name: number_field_from(d) for name, d in DRIVE_FIELDS.items()}
+        design_box = form_group("Design", [("Mode", self.mode), *((DRIVE_FIELDS[k].label, w) for k, w in self.f.items()),
                                            ("", self.minimize)], self)
         self.design_rows = design_box.layout()
 

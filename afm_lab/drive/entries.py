@@ -1,0 +1,37 @@
+"""Descriptions of the drive design's entries (``afm_lab.config.params``): the Drive
+panel's fields are generated from them, and ``afm-lab drive design``/``plan`` take the
+cantilever entries they share with it (Q, k, drive gain) from the same descriptions. The
+limits are the designers' (``design_biharmonic``/``design_trajectory`` raise InputError);
+the descriptions carry defaults, units and help."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from afm_lab.config.limits import FGEN_5421, LAB
+from afm_lab.config.params import param
+from afm_lab.sim.physics.params import THESIS_MODEL
+
+
+@dataclass(frozen=True)
+class DriveEntries:
+    """One drive design: frequency and either A, B (direct) or K, gamma (trajectory);
+    the cantilever (Q, k, drive gain, resonance) and the record (sample rate, length).
+    The record default is the DriveControl's (10 MS/s, 100 Hz resolution at 1e5 samples)."""
+
+    freq_hz: float = param(LAB.resonance_hz, unit="Hz", label="Frequency",
+                           help="drive frequency (quantized to the record)")
+    drive_v: float = param(LAB.drive_v, unit="V", label="A", help="first-harmonic amplitude A")
+    B: float = param(0.0, unit="", label="B", help="second-harmonic gain B (eq. 22)")
+    K_nm: float = param(20.0, unit="nm", label="K", help="trajectory amplitude K (eq. 18)")
+    gamma: float = param(0.1, unit="", label="gamma", help="valley parameter: broad 0..1/4, narrow -1/4..0")
+    Q: float = param(THESIS_MODEL.q, unit="", label="Q", help="quality factor (from tuning)")
+    k_n_per_m: float = param(THESIS_MODEL.k_n_per_m, unit="N/m", label="k", help="cantilever stiffness", cli="k")
+    drive_gain_nm_per_v: float = param(LAB.drive_gain_nm_per_v, unit="nm/V", label="Drive gain",
+                                       help="free amplitude per drive volt at resonance (from calibration)")
+    resonance_hz: float = param(LAB.resonance_hz, unit="Hz", label="Resonance",
+                                help="cantilever resonance (from tuning)")
+    sample_rate_hz: float = param(FGEN_5421.max_sample_rate_hz / 10, unit="S/s", label="Sample rate",
+                                  help="generator sample rate")
+    n_samples: int = param(LAB.drive_record_samples // 10, unit="samples", label="Record length",
+                           help="record length N")
