@@ -300,3 +300,23 @@ def test_z_panel_fields_and_zloop_options_come_from_one_description(qtbot, sim_s
     for key in ("kp", "ki", "period_s", "filter_tau_s", "reference_v", "polarity"):
         assert ctl.settings()[key] == pytest.approx(cli_ctl.settings()[key]), key
     z.shutdown()
+
+
+def test_drive_panel_fields_and_drive_options_come_from_one_description(qtbot, sim_session):
+    from afm_lab.cli.drive_cmds import CANTILEVER_OPTIONS
+    from afm_lab.drive.entries import DriveEntries
+    from afm_lab.ui.drive_panel import DrivePanel
+
+    drive = DrivePanel(sim_session)
+    qtbot.addWidget(drive)
+    descs = describe(DriveEntries)
+    assert set(drive.f) == {d.name for d in descs}
+    for d in descs:
+        field = drive.f[d.name]
+        _check_field(field, d, drive.design_rows.labelForField(field).text())
+    design, plan = _subcommand("drive", "design"), _subcommand("drive", "plan")
+    for name in CANTILEVER_OPTIONS:
+        _check_option(design, description(DriveEntries, name))
+    _check_option(plan, description(DriveEntries, "Q"))
+    assert "--k" in _action(design, "k_n_per_m").option_strings  # the option name of before
+    drive.shutdown()
