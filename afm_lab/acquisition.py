@@ -17,11 +17,13 @@ import datetime as _dt
 import math
 import threading
 import time
+from dataclasses import dataclass
 from typing import Callable, Mapping
 
 import numpy as np
 
 from afm_lab.config.limits import SCOPE_5122
+from afm_lab.config.params import param
 from afm_lab.errors import Cancelled, InputError, InstrumentError, InstrumentTimeout, LimitExceeded
 from afm_lab.instruments.base import TRIGGER_MODES, Digitizer, Record
 
@@ -32,6 +34,33 @@ DEFAULT_CHUNK_SAMPLES = 1 << 18
 DEFAULT_TIMEOUT_S = 5.0
 
 ProgressFn = Callable[[float, str], None]
+
+
+@dataclass(frozen=True)
+class AcquisitionSettings:
+    """One acquisition request as the Acquisition panel's entries describe it
+    (``afm_lab.config.params``: defaults, units, tooltips). The limits are the digitizer's
+    and ``validate_request`` checks them against the connected card."""
+
+    sample_rate_hz: float = param(SCOPE_5122.default_sample_rate_hz, unit="S/s", label="Sample rate",
+                                  help="digitizer sample rate")
+    record_samples: int = param(1_000_000, unit="samples", label="Record length",
+                                help="record length (1 M samples: 40 ms at 25 MS/s; the card takes up to 4 M)")
+    vertical_range_vpp: float = param(10.0, unit="Vpp", label="Vertical range",
+                                      help="input range, peak to peak (one of the digitizer's ranges)")
+    trigger: str = param("immediate", unit="", label="Trigger", choices=TRIGGER_MODES,
+                         help="immediate, or a software reference trigger (section 3.3.3.3)")
+
+
+@dataclass(frozen=True)
+class RecordAnalysisSettings:
+    """How a record is shown analysed: the drive frequency and the band-pass width
+    (``afm_lab.analysis``), each estimated or derived when unset."""
+
+    freq_hz: float | None = param(None, unit="Hz", label="Drive f", kind="float", help="drive frequency", min=0,
+                                  min_inclusive=False, none_means="estimated from the spectrum")
+    bandwidth_hz: float | None = param(None, unit="Hz", label="Bandwidth", kind="float", help="band-pass width",
+                                       min=0, min_inclusive=False, none_means="20 % of f")
 
 
 class PartialAcquisition(InstrumentError):

@@ -320,3 +320,32 @@ def test_drive_panel_fields_and_drive_options_come_from_one_description(qtbot, s
     _check_option(plan, description(DriveEntries, "Q"))
     assert "--k" in _action(design, "k_n_per_m").option_strings  # the option name of before
     drive.shutdown()
+
+
+def test_acquisition_panel_fields_come_from_one_description(qtbot, sim_session):
+    from afm_lab import acquisition
+    from afm_lab.ui.acquisition_panel import AcquisitionPanel
+
+    acq = AcquisitionPanel(sim_session)
+    qtbot.addWidget(acq)
+    digitizer_rows = acq.f["sample_rate_hz"].parentWidget().layout()
+    for d in describe(acquisition.AcquisitionSettings):
+        if d.name in acq.f:
+            _check_field(acq.f[d.name], d, digitizer_rows.labelForField(acq.f[d.name]).text())
+    vrange = description(acquisition.AcquisitionSettings, "vertical_range_vpp")
+    trigger = description(acquisition.AcquisitionSettings, "trigger")
+    assert acq.vrange.currentData() == vrange.default and acq.vrange.toolTip() == vrange.help_text()
+    assert acq.trigger.currentText() == trigger.default and acq.trigger.toolTip() == trigger.help_text()
+    assert tuple(acq.trigger.itemText(i) for i in range(acq.trigger.count())) == trigger.choices
+    assert set(acq.a) == {d.name for d in describe(acquisition.RecordAnalysisSettings)}
+    for d in describe(acquisition.RecordAnalysisSettings):
+        _check_field(acq.a[d.name], d)
+    # the analysis entries are checked by the descriptions: empty is unset, the limit in Hz
+    acq.a["bandwidth_hz"].set_text("-5")
+    acq.analysis_form.revalidate()
+    assert acq.a["bandwidth_hz"].error_text() == description(acquisition.RecordAnalysisSettings,
+                                                              "bandwidth_hz").limit_text()
+    acq.a["bandwidth_hz"].set_text("")
+    acq.analysis_form.revalidate()
+    assert not acq.a["bandwidth_hz"].is_marked()
+    acq.shutdown()

@@ -26,17 +26,22 @@ from afm_lab import acquisition
 from afm_lab.analysis.amplitude import drive_frequency, per_cycle_amplitude
 from afm_lab.analysis.filters import DEFAULT_ORDER, bandpass, bandwidth_or_default
 from afm_lab.config.limits import SCOPE_5122
+from afm_lab.config.params import describe
 from afm_lab.errors import InputError
 from afm_lab.instruments.base import Record
 from afm_lab.ui import plots
-from afm_lab.ui.fields import NumberField, ValidatedForm
+from afm_lab.ui.fields import ValidatedForm, number_field_from
 from afm_lab.ui.widgets import (Panel, ProgressBox, column, error_label, form_group, make_button, panel_layout,
                                 vsplit)
 
 log = logging.getLogger("afm_lab.ui.acquisition")
 
+#: The entries' descriptions (defaults, units, tooltips): ``acquisition.AcquisitionSettings``
+#: and ``acquisition.RecordAnalysisSettings``.
+ACQ_FIELDS = {d.name: d for d in describe(acquisition.AcquisitionSettings)}
+ANALYSIS_FIELDS = {d.name: d for d in describe(acquisition.RecordAnalysisSettings)}
 #: Default record length: 1 M samples (40 ms at 25 MS/s); the card takes up to 4 M.
-DEFAULT_RECORD_SAMPLES = 1_000_000
+DEFAULT_RECORD_SAMPLES = ACQ_FIELDS["record_samples"].default
 #: Cycles shown in the expanded view at first (the thesis's Figure 3.18 shows a few tens).
 EXPANDED_CYCLES = 30
 RECORD_NAME = "photodiode"
@@ -134,39 +139,36 @@ class AcquisitionPanel(Panel):
 
         dig = session.rig.digitizer if session.connected else None
         ranges = dig.vertical_ranges_vpp() if dig is not None else SCOPE_5122.vertical_ranges_vpp
-        self.f = {
-            "sample_rate_hz": NumberField("sample_rate_hz", SCOPE_5122.default_sample_rate_hz, "S/s"),
-            "record_samples": NumberField("record_samples", DEFAULT_RECORD_SAMPLES, "samples", kind="int"),
-        }
+        self.f = {key: number_field_from(ACQ_FIELDS[key]) for key in ("sample_rate_hz", "record_samples")}
         self.vrange = QComboBox(self)
         self.vrange.setObjectName("acq_vertical_range")
         for r in ranges:
             self.vrange.addItem(f"{r:g} Vpp", float(r))
-        self.vrange.setCurrentIndex(max(0, self.vrange.findData(10.0)))
+        self.vrange.setCurrentIndex(max(0, self.vrange.findData(ACQ_FIELDS["vertical_range_vpp"].default)))
+        self.vrange.setToolTip(ACQ_FIELDS["vertical_range_vpp"].help_text())
         self.trigger = QComboBox(self)
-        self.trigger.addItems(list(acquisition.TRIGGER_MODES))
-        self.trigger.setToolTip("immediate, or a software reference trigger (section 3.3.3.3)")
+        self.trigger.addItems(list(ACQ_FIELDS["trigger"].choices))
+        self.trigger.setCurrentText(ACQ_FIELDS["trigger"].default)
+        self.trigger.setToolTip(ACQ_FIELDS["trigger"].help_text())
 
         self.acquire_button = make_button("Acquire", self, self.acquire, "acq_acquire")
         self.progress = ProgressBox(self)
         self.form_error = error_label(self)
         acq_box = form_group("Digitizer", [
-            ("Sample rate", self.f["sample_rate_hz"]), ("Record length", self.f["record_samples"]),
-            ("Vertical range", self.vrange), ("Trigger", self.trigger), self.acquire_button, self.form_error], self)
+            *((ACQ_FIELDS[key].label, widget) for key, widget in (
+                ("sample_rate_hz", self.f["sample_rate_hz"]), ("record_samples", self.f["record_samples"]),
+                ("vertical_range_vpp", self.vrange), ("trigger", self.trigger))),
+            self.acquire_button, self.form_error], self)
 
         # analysis display
-        self.a = {
-            "freq_hz": NumberField("freq_hz", "", "Hz", "drive frequency; empty: estimated from the spectrum",
-                                   kind="text"),
-            "bandwidth_hz": NumberField("bandwidth_hz", "", "Hz", "band-pass width; empty: 20 % of f", kind="text"),
-        }
+        self.a = {name: number_field_from(d) for name, d in ANALYSIS_FIELDS.items()}
         self.show_filtered = QCheckBox("band-pass filtered signal", self)
         self.show_filtered.setChecked(True)
         self.analyze_button = make_button("Analyse again", self, self.analyze)
         self.analysis_info = QLabel("", self)
         self.analysis_info.setWordWrap(True)
         an_box = form_group("Filter and per-cycle amplitude", [
-            ("Drive f", self.a["freq_hz"]), ("Bandwidth", self.a["bandwidth_hz"]), self.show_filtered,
+            *((ANALYSIS_FIELDS[key].label, w) for key, w in self.a.items()), self.show_filtered,
             self.analyze_button, self.analysis_info], self)
 
         # files
@@ -248,21 +250,9 @@ class AcquisitionPanel(Panel):
                                      acquisition.DEFAULT_TIMEOUT_S)
         return v
 
-    @staticmethod
-    def _optional_positive(key: str, text: str) -> float | None:
-        if not text:
-            return None
-        try:
-            value = float(text)
-        except ValueError:
-            raise InputError(key, text, "a number > 0, or empty") from None
-        if not value > 0:
-            raise InputError(key, text, "a number > 0, or empty")
-        return value
-
     def _validate_analysis(self, v: dict) -> dict:
-        return {"freq_hz": self._optional_positive("freq_hz", v["freq_hz"]),
-                "bandwidth_hz": self._optional_positive("bandwidth_hz", v["bandwidth_hz"])}
+        # each entry parsed and checked by its description (> 0 Hz; empty is unset)
+        return {name: d.parse(v[name]) for name, d in ANALYSIS_FIELDS.items()}
 
     def _update_buttons(self) -> None:
         running = self.job is not None and self.job.is_running()
