@@ -28,7 +28,6 @@ from afm_lab.errors import InputError
 from afm_lab.sim.physics.params import THESIS_MODEL
 from afm_lab.ui import plots
 from afm_lab.ui.drive_entries import (
-    DEFAULT_DRIVE_V,
     DEFAULT_RATE_HZ,
     DEFAULT_SAMPLES,
     MODES,
