@@ -28,7 +28,7 @@ from afm_lab.config.params import param, validate_params
 from afm_lab.errors import InputError, InstrumentError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, expected_amplitude_v
+from afm_lab.experiments.measure import digitizer_rate_param, photodiode_param, AmplitudeMeter, expected_amplitude_v
 from afm_lab.experiments.zaxis import ZAxis, make_zloop, run_loop_for
 
 #: Thesis section 3.3.4: motor steps of 250 nm, then 26 nm once the amplitude falls.
@@ -85,13 +85,10 @@ class ApproachParams:
     filter_tau_s: float | None = param(None, unit="s", label="loop filter", kind="float", min=0,
                                        none_means="the loop's default",
                                        help="time constant of the Z loop's error filter")
-    photodiode_nm_per_v: float = param(LAB.photodiode_nm_per_v, unit="nm/V", label="amplitude conversion",
-                                       min=0, min_inclusive=False,
-                                       help="amplitude conversion factor, from calibration")
+    photodiode_nm_per_v: float = photodiode_param()
     cycles_per_block: int = param(100, unit="cycles", label="cycles per reading", min=1,
                                   help="drive cycles per amplitude reading")
-    digitizer_rate_hz: float = param(PROCEDURE_DIGITIZER_RATE_HZ, unit="S/s", label="digitizer rate",
-                                     min=0, min_inclusive=False, help="digitizer sample rate of the readings")
+    digitizer_rate_hz: float = digitizer_rate_param()
     settle_rel_tol: float = param(3e-3, unit="", label="settle tolerance", min=0, min_inclusive=False,
                                   help="relative change between readings that counts as steady")
 

@@ -29,7 +29,7 @@ from afm_lab.config.params import param, validate_params
 from afm_lab.errors import InputError, InstrumentError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, expected_amplitude_v
+from afm_lab.experiments.measure import digitizer_rate_param, AmplitudeMeter, expected_amplitude_v
 from afm_lab.experiments.zaxis import ZAxis
 
 
@@ -70,8 +70,7 @@ class CalibrateParams:
                                              help="conversion factor assumed before the fit (sizes the search steps)")
     cycles_per_block: int = param(100, unit="cycles", label="cycles per reading", min=1,
                                   help="drive cycles per amplitude reading")
-    digitizer_rate_hz: float = param(PROCEDURE_DIGITIZER_RATE_HZ, unit="S/s", label="digitizer rate",
-                                     min=0, min_inclusive=False, help="digitizer sample rate of the readings")
+    digitizer_rate_hz: float = digitizer_rate_param()
     settle_rel_tol: float = param(3e-3, unit="", label="settle tolerance", min=0, min_inclusive=False,
                                   help="relative change between readings that counts as steady")
 

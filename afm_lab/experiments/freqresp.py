@@ -33,7 +33,7 @@ from afm_lab.drive.plan import DIRECTIONS
 from afm_lab.errors import InputError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, expected_amplitude_v
+from afm_lab.experiments.measure import digitizer_rate_param, AmplitudeMeter, expected_amplitude_v
 from afm_lab.experiments.zaxis import ZAxis, run_loop_for
 from afm_lab.sim.physics.studies import JUMP_FRACTION, find_drop, find_jump
 
@@ -97,8 +97,7 @@ class FreqRespParams:
                                   help="relative change between readings that counts as steady")
     max_settle_blocks: int = param(40, unit="", label="settle readings", min=1,
                                    help="readings allowed per frequency before moving on unsettled")
-    digitizer_rate_hz: float = param(PROCEDURE_DIGITIZER_RATE_HZ, unit="S/s", label="digitizer rate",
-                                     min=0, min_inclusive=False, help="digitizer sample rate of the readings")
+    digitizer_rate_hz: float = digitizer_rate_param()
     record_resolution_hz: float | None = param(None, unit="Hz", label="record resolution", kind="float", min=0,
                                                min_inclusive=False, none_means="the frequency step",
                                                help="frequency resolution of the drive records")

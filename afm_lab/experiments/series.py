@@ -34,7 +34,7 @@ from afm_lab.config.params import param, validate_params
 from afm_lab.errors import InputError, InstrumentTimeout
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, choose_range_vpp, expected_amplitude_v
+from afm_lab.experiments.measure import digitizer_rate_param, photodiode_param, AmplitudeMeter, choose_range_vpp, expected_amplitude_v
 from afm_lab.experiments.zaxis import ZAxis, run_loop_for
 from afm_lab.instruments.base import Record
 from afm_lab.zcontrol import z_resolution_nm
@@ -96,11 +96,8 @@ class SeriesParams:
                                    help="loop time between repeats, after the step is removed")
     quantize_step: bool = param(True, unit="", label="whole Z codes",
                                 help="round the step to a whole number of Z-chain codes")
-    photodiode_nm_per_v: float = param(LAB.photodiode_nm_per_v, unit="nm/V", label="amplitude conversion",
-                                       min=0, min_inclusive=False,
-                                       help="amplitude conversion factor, from calibration")
-    digitizer_rate_hz: float = param(PROCEDURE_DIGITIZER_RATE_HZ, unit="S/s", label="digitizer rate",
-                                     min=0, min_inclusive=False, help="digitizer sample rate of the records")
+    photodiode_nm_per_v: float = photodiode_param()
+    digitizer_rate_hz: float = digitizer_rate_param("records")
     bandwidth_hz: float | None = param(None, unit="Hz", label="band-pass width", kind="float", min=0,
                                        min_inclusive=False, none_means="the analysis default (relative to f)",
                                        help="band-pass bandwidth of the record analysis")

@@ -21,7 +21,7 @@ from afm_lab.config.params import param, validate_params
 from afm_lab.errors import InputError, LimitExceeded
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import PROCEDURE_DIGITIZER_RATE_HZ, AmplitudeMeter, expected_amplitude_v
+from afm_lab.experiments.measure import digitizer_rate_param, photodiode_param, AmplitudeMeter, expected_amplitude_v
 from afm_lab.sim.physics.linear import free_amplitude_norm
 
 
@@ -100,14 +100,10 @@ class TuneParams:
     target_free_amplitude_nm: float = param(LAB.free_amplitude_nm, unit="nm", label="target free amplitude",
                                             min=0, min_inclusive=False, cli="target-nm",
                                             help="free amplitude the drive is set for at f0")
-    photodiode_nm_per_v: float = param(LAB.photodiode_nm_per_v, unit="nm/V", label="amplitude conversion",
-                                       min=0, min_inclusive=False,
-                                       help="photodiode factor that converts the target amplitude to volts")
+    photodiode_nm_per_v: float = photodiode_param("photodiode factor that converts the target amplitude to volts")
     cycles_per_block: int = param(150, unit="cycles", label="cycles per reading", min=20,
                                   help="drive cycles per amplitude reading")
-    digitizer_rate_hz: float = param(PROCEDURE_DIGITIZER_RATE_HZ, unit="S/s", label="digitizer rate",
-                                     min=0, min_inclusive=False,
-                                     help="digitizer sample rate of the readings (up to the digitizer's maximum)")
+    digitizer_rate_hz: float = digitizer_rate_param()
     settle_rel_tol: float = param(2e-3, unit="", label="settle tolerance", min=0, min_inclusive=False,
                                   help="relative change between readings that counts as steady")
     max_span_moves: int = param(3, unit="", label="span moves", min=0,
