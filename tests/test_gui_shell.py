@@ -343,3 +343,27 @@ def test_garbage_is_collected_only_in_the_gui_thread(qtbot, tmp_path):
     finally:
         gc.callbacks.remove(note)
     w.close()
+
+
+def test_screenshot_demo_takes_its_first_record_only_once_the_drive_is_on(qtbot, tmp_path, monkeypatch):
+    """On a busy machine the Drive panel's load job can take seconds: the demo's first
+    record must wait for it (a record of a cantilever at rest was shown otherwise)."""
+    from afm_lab.clock import VirtualClock
+    from afm_lab.ui import demo as demo_mod
+    from afm_lab.ui.demo import LiveDemo
+    from afm_lab.ui.drive_panel import DrivePanel
+    from afm_lab.ui.main_window import PANELS
+
+    loading = {"on": True}
+    monkeypatch.setattr(DrivePanel, "loading", property(lambda self: loading["on"]))
+    monkeypatch.setattr(demo_mod, "FIRST_RECORD_DELAY_MS", 10)
+    session = Session.open("sim", runs_dir=tmp_path / "runs", clock=VirtualClock())
+    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=PANELS)
+    qtbot.addWidget(w)
+    demo = LiveDemo(w)
+    demo.start()
+    qtbot.wait(600)
+    assert demo.stage == "waiting" and w.panels["acquisition"].job is None
+    loading["on"] = False
+    qtbot.waitUntil(lambda: w.panels["acquisition"].job is not None, timeout=10000)
+    w.close()

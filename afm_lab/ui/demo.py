@@ -27,8 +27,12 @@ log = logging.getLogger("afm_lab.ui.demo")
 #: Record length of the demo acquisitions (10 ms at 25 MS/s: hundreds of cycles, a small
 #: run file at close).
 DEMO_RECORD_SAMPLES = 250_000
-#: Wait after the window is shown before the first record (the drive settles meanwhile).
+#: Wait after the drive is on before the first record (the cantilever settles meanwhile).
 FIRST_RECORD_DELAY_MS = 800
+#: How often the demo looks whether the drive is on yet, and for how long at most (the
+#: drive is loaded on a worker; a busy machine can take seconds).
+DRIVE_POLL_MS = 100
+DRIVE_WAIT_MAX_MS = 20_000
 #: Approach entries of the demo: a shorter hand-over than the default (wall clock).
 DEMO_APPROACH = {"handover_s": 2.0}
 #: Operator Z step once engaged (nm, sample towards the tip) and when (ms after the
@@ -50,8 +54,23 @@ class LiveDemo(QObject):
         return self.window.panels.get(key)
 
     def start(self) -> None:
-        """Begin with the free-oscillation record."""
+        """Begin with the free-oscillation record, once the drive is on."""
         self.stage = "waiting"
+        self._drive_waited_ms = 0
+        QTimer.singleShot(DRIVE_POLL_MS, self._wait_for_drive)
+
+    def _wait_for_drive(self) -> None:
+        # A record taken before the drive's load job (started by the Drive panel's
+        # start_live) finished shows a cantilever at rest, not a microscope at work:
+        # the settling delay starts only when it is done.
+        drive = self._panel("drive")
+        loading = drive is not None and drive.loading
+        if loading and self._drive_waited_ms < DRIVE_WAIT_MAX_MS:
+            self._drive_waited_ms += DRIVE_POLL_MS
+            QTimer.singleShot(DRIVE_POLL_MS, self._wait_for_drive)
+            return
+        if loading:
+            log.warning("demo: the drive did not come on within %d s", DRIVE_WAIT_MAX_MS // 1000)
         QTimer.singleShot(FIRST_RECORD_DELAY_MS, self._free_record)
 
     def _acquire(self, then) -> bool:

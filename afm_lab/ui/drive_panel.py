@@ -259,6 +259,11 @@ class DrivePanel(Panel):
         return dc
 
     @Slot()
+    @property
+    def loading(self) -> bool:
+        """True while a drive load or switch runs on a worker."""
+        return self._busy
+
     def load_next(self) -> None:
         """Write the current design as the next waveform; if the drive is off (or the new
         record needs another sample rate or more gain) the generator restarts with it."""
