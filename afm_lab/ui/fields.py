@@ -126,8 +126,12 @@ def number_field_from(d: Param, key: str | None = None, parent: QWidget | None =
     entry. A required number parses as one; an optional or a list field stays text for
     the owner to parse (``Param.parse``: empty is None)."""
     numeric = d.kind in ("float", "int") and not d.optional
-    return NumberField(key or d.name, d.format(d.default), d.unit, d.help_text(),
-                       kind=d.kind if numeric else "text", parent=parent)
+    field = NumberField(key or d.name, d.format(d.default), d.unit, d.help_text(),
+                        kind=d.kind if numeric else "text", parent=parent)
+    if d.optional and d.none_means:
+        # an empty optional entry means something: say what, in the entry itself
+        field.edit.setPlaceholderText(f"empty: {d.none_means}")
+    return field
 
 
 class ValidatedForm(QObject):

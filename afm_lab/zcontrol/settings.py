@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from afm_lab.config.limits import LAB
 from afm_lab.config.params import param
 
-_PI_NOTE = "the chain's PI gain for the filter tau (default_pi_gains)"
+_PI_NOTE = "the PI gain matched to the Z chain and the filter tau"
 
 
 @dataclass(frozen=True)
