@@ -197,7 +197,7 @@ def test_wire_errors_answer_through_syst_err_and_the_connection_keeps_serving(se
         assert a.errors() == codes, data
         assert a.query("*IDN?").startswith(IDN_MAKERS)
     s = servers.connect("scope")
-    s.send(b":WAV:DATA?\n")  # nothing acquired: no answer, an error instead
+    s.send(b":STOP;:WAV:DATA?\n")  # stopped with nothing acquired: no answer, an error instead
     assert s.errors() == [-222]
     s.send(b":CHAN5:RANG 1\n")
     assert s.errors() == [-114]
