@@ -37,6 +37,8 @@ class Closing:
             self.close()
         except Exception:  # noqa: BLE001 - the block's error is the one to report
             pass
+
+
 AcquisitionStatus = Literal["idle", "in_progress", "complete"]
 
 
@@ -200,12 +202,13 @@ Z_COMMAND_CHANNEL = "ao0"
 
 
 @dataclass
-class Rig:
+class Rig(Closing):
     """The instruments of one set-up, whatever their backends.
 
     ``plant`` is the ``sim.VirtualAFM`` when the rig is simulated (None on hardware); use
     it only for ground truth in tests and reports, never for control. ``backend`` names
-    what is live for the status bar (for example ``"sim"`` or ``"ni"``).
+    what is live for the status bar (for example ``"sim"`` or ``"ni"``). ``with build_rig(...) as
+    rig:`` closes every instrument on exit (``Closing``).
     """
 
     generator: WaveformGenerator
