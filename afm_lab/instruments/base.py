@@ -221,20 +221,6 @@ class Rig(Closing):
     error_channel: str = ERROR_SIGNAL_CHANNEL
     z_channel: str = Z_COMMAND_CHANNEL
 
-    def __enter__(self) -> "Rig":
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        """``with build_rig(...) as rig:`` closes every instrument on exit; when the block
-        raised, its exception propagates, not one from closing."""
-        if exc_type is None:
-            self.close()
-            return
-        try:
-            self.close()
-        except Exception:  # noqa: BLE001 - the block's error is the one to report
-            pass
-
     def close(self) -> None:
         """Close every instrument; errors while closing one do not stop the others."""
         errors = []
