@@ -68,3 +68,26 @@ class LimitExceeded(InstrumentError, InputError):
 
 class Cancelled(AfmLabError):
     """A procedure or acquisition was cancelled by the operator."""
+
+
+class InstrumentBusy(AfmLabError):
+    """An instrument is held by another job (``instruments.ownership``); nothing was sent.
+
+    ``resource`` is what was asked for (``"digitizer"``), ``holder`` who holds it
+    (``"the approach"``), ``requester`` who asked. ``str(err)`` is one line naming the
+    holder: ``"the approach holds the digitizer (the acquisition cannot start)"``.
+    """
+
+    def __init__(self, resource: str, holder: str, requester: str = "", what: str = "") -> None:
+        self.resource = resource
+        self.holder = holder
+        self.requester = requester
+        msg = f"{holder} holds {what or 'the ' + resource}"
+        if requester:
+            msg += f" ({requester} cannot start)"
+        super().__init__(msg)
+
+
+class ReadbackUnavailable(InstrumentError):
+    """The instrument cannot say what it is doing now (e.g. a DAQ output not written since
+    the session opened on a device without an internal read-back channel)."""

@@ -7,7 +7,8 @@
 * Every test file the package names (``tests/test_x.py``) exists.
 * First-party modules are imported with ``import`` statements: no
   ``importlib.import_module("afm_lab....")`` (literal or f-string) and no
-  ``"afm_lab.module:Class"`` strings, except in the rig builder's backend registry
+  ``"afm_lab.module:Class"`` strings, except in the backend registry
+  (``config/backends.py`` names each backend class) and the rig builder
   (``instruments/rig.py`` imports a backend only when it is used).
 """
 
@@ -24,7 +25,7 @@ REPO = PACKAGE.parent
 #: Documents the package once cited that the repository does not hold.
 MISSING_DOCS = ("DESIGN.md", "COMMON.md")
 #: The one module that may import first-party modules by name (its backend table).
-IMPORT_BY_NAME_ALLOWED = {"afm_lab/instruments/rig.py"}
+IMPORT_BY_NAME_ALLOWED = {"afm_lab/instruments/rig.py", "afm_lab/config/backends.py"}
 _TEST_FILE = re.compile(r"\b(?:tests/)?(test_\w+\.py)\b")
 _ISSUE_NUMBER = re.compile(r"\bissues?\s*#?\d+", re.IGNORECASE)
 _MODULE_CLASS = re.compile(r"^afm_lab(\.\w+)+:\w+$")

@@ -129,11 +129,35 @@ class LabDefaults:
         return self.drive_gain_nm_per_v * self.drive_v
 
 
+@dataclass(frozen=True)
+class SafetyDefaults:
+    """Withdraw and STOP (``experiments.safety``): the defaults a rig file can override
+    (``[rig] safe_state``, ``withdraw_slew_nm_per_s``, ``withdraw_coarse_steps``)."""
+
+    #: Z slew while withdrawing: the full 3.52 um piezo range in about 0.7 s, slow
+    #: enough for the x50 amplifier and the piezo (no ringing), fast against drift.
+    withdraw_slew_nm_per_s: float = 5000.0
+    #: DAQ update interval of the withdraw ramp (each write moves Z by slew x interval).
+    withdraw_update_s: float = 0.002
+    #: Coarse-positioner steps taken away from the tip after Z is retracted.
+    withdraw_coarse_steps: int = 4
+    #: One coarse step of the Multimode's stepper as the approach uses it (section 3.3.4).
+    coarse_step_nm: float = 250.0
+    #: What the rig does after a failure, a lost instrument or closing the application.
+    safe_state: str = "withdraw"
+    #: The two safe states: ``hold`` keeps Z where it is with the drive off; ``withdraw``
+    #: also ramps Z to the retracted end and backs the positioner off.
+    safe_states: tuple[str, ...] = ("withdraw", "hold")
+    #: STOP reaches the safe state within this time (``benchmarks/bench_stop.py``).
+    stop_deadline_s: float = 0.100
+
+
 FGEN_5421 = FgenLimits()
 SCOPE_5122 = ScopeLimits()
 DAQ_6221 = DaqLimits()
 Z_CHAIN = ZChain()
 LAB = LabDefaults()
+SAFETY = SafetyDefaults()
 
 
 # ----------------------------------------------------------------------------- benchtop (VISA)

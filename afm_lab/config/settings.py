@@ -33,16 +33,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from afm_lab.config.limits import SCPI
+from afm_lab.config.backends import BACKEND_NAMES, backends_for
+from afm_lab.config.limits import SAFETY, SCPI
 from afm_lab.errors import InputError
 
-BACKENDS = ("sim", "ni", "visa")
-#: Which backends exist for each instrument.
-INSTRUMENT_BACKENDS = {
-    "generator": ("sim", "ni", "visa"),
-    "digitizer": ("sim", "ni", "visa"),
-    "daq": ("sim", "ni", "visa"),
-}
+BACKENDS = BACKEND_NAMES
+#: Which backends exist for each instrument a rig file names (from ``config.backends``;
+#: the coarse positioner follows the plant: only simulated rigs have one).
+INSTRUMENT_BACKENDS = {name: backends_for(name) for name in ("generator", "digitizer", "daq")}
 #: Resource names of the thesis's PXI chassis (MAX names) used when none is given.
 DEFAULT_RESOURCES = {
     "sim": {"generator": "sim-fgen", "digitizer": "sim-scope", "daq": "sim-daq"},
@@ -78,6 +76,11 @@ class RigSettings:
     clock: str = "virtual"
     seed: int = 0
     plant: dict = field(default_factory=dict)
+    #: What the rig does after a failure, a lost instrument or closing the application:
+    #: ``withdraw`` (Z to the retracted end, positioner backed off) or ``hold``.
+    safe_state: str = SAFETY.safe_state
+    withdraw_slew_nm_per_s: float = SAFETY.withdraw_slew_nm_per_s
+    withdraw_coarse_steps: int = SAFETY.withdraw_coarse_steps
 
     def __post_init__(self) -> None:
         self.validate()
@@ -94,6 +97,14 @@ class RigSettings:
             raise InputError("rig.clock", self.clock, f"one of {CLOCKS}")
         if not (isinstance(self.seed, int) and not isinstance(self.seed, bool)):
             raise InputError("rig.seed", self.seed, "an integer")
+        if self.safe_state not in SAFETY.safe_states:
+            raise InputError("rig.safe_state", self.safe_state, f"one of {SAFETY.safe_states}")
+        slew = self.withdraw_slew_nm_per_s
+        if isinstance(slew, bool) or not isinstance(slew, (int, float)) or not (0 < slew <= 1e6):
+            raise InputError("rig.withdraw_slew_nm_per_s", slew, "0 < nm/s <= 1e6")
+        steps = self.withdraw_coarse_steps
+        if isinstance(steps, bool) or not isinstance(steps, int) or not (0 <= steps <= 1000):
+            raise InputError("rig.withdraw_coarse_steps", steps, "an integer 0..1000")
 
     @property
     def all_sim(self) -> bool:
@@ -129,10 +140,12 @@ def rig_settings_from_dict(data: dict) -> RigSettings:
     rig = data.get("rig", {})
     if not isinstance(rig, dict):
         raise InputError("rig", rig, "a table")
-    unknown = set(rig) - {"generator", "digitizer", "daq", "clock", "seed", "plant"}
+    keys = ("generator", "digitizer", "daq", "clock", "seed", "plant", "safe_state", "withdraw_slew_nm_per_s",
+            "withdraw_coarse_steps")
+    unknown = set(rig) - set(keys)
     if unknown:
         key = sorted(unknown)[0]
-        raise InputError(f"rig.{key}", rig[key], "keys generator, digitizer, daq, clock, seed, plant")
+        raise InputError(f"rig.{key}", rig[key], f"keys {', '.join(keys)}")
     return RigSettings(
         generator=_instrument_from(rig.get("generator"), "generator"),
         digitizer=_instrument_from(rig.get("digitizer"), "digitizer"),
@@ -140,6 +153,9 @@ def rig_settings_from_dict(data: dict) -> RigSettings:
         clock=rig.get("clock", "virtual"),
         seed=rig.get("seed", 0),
         plant=dict(rig.get("plant", {})),
+        safe_state=rig.get("safe_state", SAFETY.safe_state),
+        withdraw_slew_nm_per_s=rig.get("withdraw_slew_nm_per_s", SAFETY.withdraw_slew_nm_per_s),
+        withdraw_coarse_steps=rig.get("withdraw_coarse_steps", SAFETY.withdraw_coarse_steps),
     )
 
 

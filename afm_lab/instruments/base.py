@@ -1,9 +1,51 @@
-"""Instrument interfaces as ``typing.Protocol``s, and the exception hierarchy.
+"""Instrument interfaces as ``typing.Protocol``s, and the backend contract.
 
-Backends (sim, ni, visa) implement these by shape; no base class is needed. Every method
-that takes a number checks it against the instrument's limits and raises
-``LimitExceeded`` *before* any state changes. Volts, hertz, seconds and samples are in
-the names.
+Backends (``sim``, ``ni``, ``visa``; the registry is ``config.backends``) implement these
+by shape; no base class is needed. The contract below holds on every backend and is
+checked, method by method, by ``tests/contract/`` (sim, NI on fakes of the drivers,
+VISA against an in-process ``serve-sim``) and, its non-destructive part, by
+``afm-lab rig check`` against whatever rig is connected.
+
+Construction. One shape: ``Class(resource, options=None, *, clock=None, plant=None)``
+plus keyword-only hooks for tests (``driver_module``, ``resource_manager``, ``limits``).
+``resource`` names the instrument (MAX name, VISA resource, ``"sim-fgen"``); ``options``
+is the rig file's ``options`` table (NI: driver session options; VISA: ``visa_library``,
+``timeout_s``, ``reset``, ...; unknown keys raise ``InputError``); ``clock`` is the rig's
+clock (record times, playback estimates); ``plant`` is the virtual AFM and is required by
+simulated instruments only. Opening either succeeds or raises (``DriverMissing`` without
+a runtime, ``InstrumentError`` otherwise) with nothing left open.
+
+Limits. Every method that takes a number checks it against the instrument's limits and
+raises ``LimitExceeded`` *before anything is sent* and before any state changes.
+
+Errors. ``LimitExceeded`` / ``InputError`` for a request the instrument cannot take;
+``InstrumentError`` (``InstrumentTimeout``, ``NotConnected``, ``DriverMissing``) for the
+instrument or its driver failing; ``ReadbackUnavailable`` when a read-back is asked of
+an instrument that cannot tell. Errors are one line and name the instrument.
+
+Read-back. Queries report what the instrument is doing, not what was last asked:
+``WaveformGenerator.playback()`` (playing and queued records with what their writer said
+they hold, sample rate, gain), ``AnalogIO.output_v()`` (the present output), the
+positioner's ``position_nm()``. Where a backend can only report what it wrote since the
+session opened, its docstring says so; where it cannot tell at all it raises
+``ReadbackUnavailable`` (never a guess such as 0 V).
+
+Generation. ``initiate(None)`` starts the script written last (``write_script``), on every
+backend; ``LimitExceeded`` when no script is written, when it names a waveform deleted
+since, or when the generator is already running (``abort`` first). ``abort`` is harmless
+when stopped.
+
+Close. ``close()`` releases the session and may be called any number of times; after it
+every other method raises ``NotConnected``. Outputs keep their last value on close (DAQ:
+like DAQmx; generator: the output is switched off by ``abort``, which the safe state does
+first). Every backend is a context manager (``Closing``): ``with Class(...) as inst:``
+closes on exit, also when the block raises (the block's error propagates).
+
+Threads. One instrument may be used from several threads (the Z loop and a procedure):
+each call is atomic. Who may use an instrument is not the backend's business: jobs hold
+leases on the rig (``instruments.ownership``) before they send anything.
+
+Volts, hertz, seconds and samples are in the names.
 """
 
 from __future__ import annotations
@@ -12,6 +54,9 @@ from dataclasses import dataclass, field
 from typing import Literal, Protocol, get_args, runtime_checkable
 
 import numpy as np
+
+from afm_lab.config.limits import SAFETY
+from afm_lab.instruments.ownership import Lease, Ownership
 
 #: Trigger modes of the ``Digitizer`` protocol; defined here only (``digitizer_rules`` and
 #: ``acquisition`` import them).
@@ -57,6 +102,29 @@ class GeneratorCapabilities:
     script_triggers: int = 4
     max_waveforms: int = 64
     notes: str = ""
+
+
+@dataclass(frozen=True)
+class Playback:
+    """What a generator is outputting now (read back from the instrument or its driver's
+    state, not from what the caller last asked).
+
+    ``playing`` / ``queued``: the waveform output now and the one the next script trigger
+    (or the script's next step) switches to, None when there is none. ``playing_info`` /
+    ``queued_info``: what the writer of those waveforms declared they hold
+    (``write_waveform(..., info=...)``: e.g. ``freq_hz``, ``drive_v``, ``B``,
+    ``harmonics``), empty when nothing was declared. ``sample_rate_hz`` and ``gain_v`` are
+    the instrument's settings in effect.
+    """
+
+    running: bool
+    script: str | None
+    playing: str | None
+    queued: str | None
+    sample_rate_hz: float
+    gain_v: float
+    playing_info: dict = field(default_factory=dict)
+    queued_info: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -108,9 +176,10 @@ class WaveformGenerator(Protocol):
     def gain_v(self) -> float: ...
 
     # -- waveforms and scripts --
-    def write_waveform(self, name: str, samples_norm: np.ndarray) -> None:
+    def write_waveform(self, name: str, samples_norm: np.ndarray, info: dict | None = None) -> None:
         """Store a named waveform; raises LimitExceeded for |x| > 1, a length off the
-        quantum or below the minimum, memory overflow, or overwriting the playing one."""
+        quantum or below the minimum, memory overflow, or overwriting the playing one.
+        ``info`` (JSON-able) is what the waveform holds, reported back by ``playback``."""
 
     def delete_waveform(self, name: str) -> None: ...
     def waveform_names(self) -> list[str]: ...
@@ -126,6 +195,9 @@ class WaveformGenerator(Protocol):
 
     def playing(self) -> str | None:
         """Name of the waveform being output now (None when stopped)."""
+
+    def playback(self) -> Playback:
+        """What is being output now and what is queued (see ``Playback``)."""
 
     def is_running(self) -> bool: ...
     def close(self) -> None: ...
@@ -174,6 +246,10 @@ class AnalogIO(Protocol):
     def write(self, channel: str, value_v: float) -> None:
         """Set an analog output, volts; LimitExceeded outside its range."""
 
+    def output_v(self, channel: str) -> float:
+        """The output's present value, volts (read back; the backend's docstring says
+        how). ``ReadbackUnavailable`` when the backend cannot tell."""
+
     def close(self) -> None: ...
 
 
@@ -209,6 +285,10 @@ class Rig(Closing):
     it only for ground truth in tests and reports, never for control. ``backend`` names
     what is live for the status bar (for example ``"sim"`` or ``"ni"``). ``with build_rig(...) as
     rig:`` closes every instrument on exit (``Closing``).
+
+    ``ownership`` holds who uses which instrument (``lease``); ``safe_state``,
+    ``withdraw_slew_nm_per_s`` and ``withdraw_coarse_steps`` configure what
+    ``experiments.safety`` does after a failure, a lost instrument, STOP or closing.
     """
 
     generator: WaveformGenerator
@@ -220,6 +300,22 @@ class Rig(Closing):
     positioner: CoarsePositioner | None = None
     error_channel: str = ERROR_SIGNAL_CHANNEL
     z_channel: str = Z_COMMAND_CHANNEL
+    safe_state: str = SAFETY.safe_state
+    withdraw_slew_nm_per_s: float = SAFETY.withdraw_slew_nm_per_s
+    withdraw_coarse_steps: int = SAFETY.withdraw_coarse_steps
+    ownership: Ownership = field(default_factory=Ownership)
+
+    def lease(self, holder: str, *resources: str, cancel=None) -> Lease:
+        """Hold ``resources`` (``"generator"``, ``"digitizer"``, ``"z"``,
+        ``"positioner"``) for ``holder``; ``InstrumentBusy`` naming the present holder
+        when one is taken (``instruments.ownership``)."""
+        return self.ownership.acquire(holder, resources, cancel=cancel)
+
+    def z_output_v(self) -> float:
+        """Where Z is: the DAQ's present Z command output (volts before the amplifier),
+        read back from the DAQ. The one answer to "where is Z" that every caller uses;
+        ``ReadbackUnavailable`` when the DAQ cannot tell (never assumed 0 V)."""
+        return float(self.daq.output_v(self.z_channel))
 
     def close(self) -> None:
         """Close every instrument; errors while closing one do not stop the others."""

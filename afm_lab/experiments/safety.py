@@ -1,0 +1,174 @@
+"""WITHDRAW, STOP and the rig's safe state: the one implementation the procedures, the
+CLI (``afm-lab withdraw``, ``--safe-state``) and the GUI's safety buttons call.
+
+Safe states (``config.limits.SAFETY.safe_states``, per rig ``Rig.safe_state``):
+
+* ``hold``: the thesis's shutdown order (section 3.3.3): the Z loop stops holding its
+  last Z command, the drive is switched off (generator aborted), the digitizer aborted.
+  The tip stays where it was: on the surface if it was engaged.
+* ``withdraw`` (default): ``hold``, then Z ramps to the fully retracted end at
+  ``Rig.withdraw_slew_nm_per_s`` and the coarse positioner backs off
+  ``Rig.withdraw_coarse_steps`` steps.
+
+Safety overrides ownership: these functions act on the instruments whoever holds them
+(a STOP must not wait for a stuck job), after asking every holder to stop
+(``Ownership.cancel_all``). One safe-state action runs at a time per rig
+(``Ownership.safety``); a second one waiting behind it finds Z already retracted.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from typing import Any, Callable
+
+from afm_lab.config.limits import SAFETY
+from afm_lab.errors import InputError, ReadbackUnavailable
+from afm_lab.zcontrol import z_command_limits_v, z_nm_per_daq_v
+
+SAFE_STATES = SAFETY.safe_states
+
+
+@dataclass
+class WithdrawResult:
+    """Where the withdraw left the rig: Z output (DAQ volts) and extension (nm), the
+    coarse steps taken away from the tip, and the rig-clock seconds it took (on hardware
+    and on a wall clock these are wall seconds). The keys of ``afm-lab withdraw --json``."""
+
+    z_output_v: float
+    z_extension_nm: float
+    coarse_steps: int
+    elapsed_s: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def check_safe_state(value: str) -> str:
+    """``value`` if it names a safe state, else InputError."""
+    if value not in SAFE_STATES:
+        raise InputError("safe_state", value, f"one of {SAFE_STATES}")
+    return value
+
+
+def _stop_loop(zloop) -> str:
+    if zloop is None:
+        return "none"
+    zloop.hold()
+    zloop.stop()
+    return "stopped, Z held"
+
+
+def withdraw(rig, *, zloop=None, slew_nm_per_s: float | None = None, coarse_steps: int | None = None,
+             progress: Callable[[float, str], None] | None = None) -> WithdrawResult:
+    """Retract the tip: stop ``zloop`` (holding Z), ramp the Z command to the fully
+    retracted end (lowest extension) at ``slew_nm_per_s`` (default the rig's), then move
+    the coarse positioner ``coarse_steps`` steps of ``SAFETY.coarse_step_nm`` away from
+    the tip (default the rig's; none on a rig without a positioner).
+
+    The ramp starts from the read-back Z (``Rig.z_output_v``); when the DAQ cannot tell,
+    Z is set to the retracted end in one write (the safe direction). Not cancellable:
+    a withdraw always finishes. Raises InputError for a bad slew or step count."""
+    slew = rig.withdraw_slew_nm_per_s if slew_nm_per_s is None else slew_nm_per_s
+    steps = rig.withdraw_coarse_steps if coarse_steps is None else coarse_steps
+    if isinstance(slew, bool) or not isinstance(slew, (int, float)) or not (math.isfinite(slew) and 0 < slew <= 1e6):
+        raise InputError("withdraw_slew_nm_per_s", slew, "0 < nm/s <= 1e6")
+    if isinstance(steps, bool) or not isinstance(steps, int) or not 0 <= steps <= 1000:
+        raise InputError("withdraw_coarse_steps", steps, "an integer 0..1000")
+    report = progress or (lambda fraction, status: None)
+    clock = rig.clock
+    t0 = clock.now()
+    with rig.ownership.safety:
+        _stop_loop(zloop)
+        lo_v, hi_v = z_command_limits_v()
+        rlo, rhi = rig.daq.output_range_v(rig.z_channel)
+        target_v = max(lo_v, rlo)
+        nm_per_v = z_nm_per_daq_v()
+        try:
+            z_v = rig.z_output_v()
+        except ReadbackUnavailable:
+            z_v = None
+        if z_v is None or z_v <= target_v:
+            rig.daq.write(rig.z_channel, target_v)
+        else:
+            dt_s = SAFETY.withdraw_update_s
+            dv = slew / nm_per_v * dt_s
+            n = max(1, math.ceil((z_v - target_v) / dv))
+            start = clock.now()
+            for k in range(1, n + 1):
+                v = target_v if k == n else z_v - k * dv
+                rig.daq.write(rig.z_channel, v)
+                if k % 25 == 0:
+                    report(0.9 * k / n, f"withdrawing Z: {v * nm_per_v:.0f} nm")
+                clock.sleep_until(start + k * dt_s)
+        done_steps = 0
+        positioner = getattr(rig, "positioner", None)
+        if positioner is not None:
+            for _ in range(steps):
+                positioner.move_nm(-SAFETY.coarse_step_nm)
+                done_steps += 1
+        report(1.0, "withdrawn")
+        z_now = rig.z_output_v()
+    return WithdrawResult(z_output_v=z_now, z_extension_nm=z_now * nm_per_v, coarse_steps=done_steps,
+                          elapsed_s=clock.now() - t0)
+
+
+def make_safe(rig, zloop=None, safe_state: str | None = None) -> dict:
+    """Put the rig in its safe state (``safe_state``, default the rig's) and say what was
+    done: ``safe_state``, ``zloop``, ``drive``, ``digitizer``, ``z_command_v`` and, for
+    ``withdraw``, ``withdraw`` (a ``WithdrawResult`` dict). Every step is attempted even
+    if an earlier one fails; a failed step reads ``"error: ..."``."""
+    state = check_safe_state(rig.safe_state if safe_state is None else safe_state)
+    done: dict[str, Any] = {"safe_state": state}
+    with rig.ownership.safety:
+        try:
+            done["zloop"] = _stop_loop(zloop)
+        except Exception as exc:  # noqa: BLE001 - keep making the rest safe
+            done["zloop"] = f"error: {exc}"
+        try:
+            rig.generator.abort()
+            done["drive"] = "off"
+        except Exception as exc:  # noqa: BLE001
+            done["drive"] = f"error: {exc}"
+        try:
+            rig.digitizer.abort()
+            done["digitizer"] = "aborted"
+        except Exception as exc:  # noqa: BLE001
+            done["digitizer"] = f"error: {exc}"
+        if state == "withdraw":
+            try:
+                done["withdraw"] = withdraw(rig).to_dict()
+            except Exception as exc:  # noqa: BLE001
+                done["withdraw"] = f"error: {exc}"
+        try:
+            done["z_command_v"] = rig.z_output_v()
+        except Exception:  # noqa: BLE001 - a DAQ that cannot tell (ReadbackUnavailable) or is gone
+            done["z_command_v"] = None
+    return done
+
+
+def stop_all(rig, *, zloop=None, safe_state: str | None = None) -> dict:
+    """STOP: ask every job holding an instrument to stop (``Ownership.cancel_all``), then
+    put the rig in its safe state (``make_safe``) without waiting for the jobs. Returns
+    ``make_safe``'s dict plus ``cancelled`` (the holders asked) and ``hold_reached_s``
+    (wall seconds from the request until the loop, the drive and the digitizer were
+    stopped; ``benchmarks/bench_stop.py`` holds it against ``SAFETY.stop_deadline_s``)."""
+    t0 = time.perf_counter()
+    asked = rig.ownership.cancel_all()
+    state = check_safe_state(rig.safe_state if safe_state is None else safe_state)
+    done = make_safe(rig, zloop, "hold")
+    done["hold_reached_s"] = time.perf_counter() - t0
+    if state == "withdraw":
+        with rig.ownership.safety:
+            try:
+                done["withdraw"] = withdraw(rig).to_dict()
+            except Exception as exc:  # noqa: BLE001
+                done["withdraw"] = f"error: {exc}"
+            try:
+                done["z_command_v"] = rig.z_output_v()
+            except Exception:  # noqa: BLE001
+                done["z_command_v"] = None
+    done["safe_state"] = state
+    done["cancelled"] = asked
+    return done

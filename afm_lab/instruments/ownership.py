@@ -1,0 +1,191 @@
+"""Who holds which instrument: one owner per resource of a rig, for as long as it is used.
+
+Every user of instruments (a procedure, a drive sweep, an acquisition, the Z loop, a GUI
+action, the withdraw) acquires the resources it uses from ``rig.ownership`` before it
+sends anything, and releases them when it is done. A conflicting request raises
+``InstrumentBusy`` at once, naming the holder ("the approach holds the digitizer"); the
+running job is not touched. Different resources are independent: the Z loop holding the
+DAQ's Z channels and an acquisition holding the digitizer run together.
+
+Resources (``RESOURCES``): ``generator``, ``digitizer``, ``z`` (the DAQ's error input and
+Z output, i.e. what the Z loop uses) and ``positioner``.
+
+Borrowing. A procedure that works through a running Z loop takes the loop's lease over
+explicitly (``borrow``): while borrowed, the resource's holder is the borrower, the
+lender's lease is ``lent`` and its own requests (``Lease.require``) are refused; the
+lender gets it back when the borrower releases.
+
+STOP. ``cancel_all`` calls every active lease's ``cancel`` callback (borrowers first) so
+the jobs unwind; ``experiments.safety`` then puts the rig in its safe state.
+
+The same object serves every backend: ownership is a property of the rig, not of a
+driver.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Callable, Iterable
+
+from afm_lab.errors import InputError, InstrumentBusy
+
+#: Resource name -> how a message names it.
+RESOURCES: dict[str, str] = {
+    "generator": "the generator",
+    "digitizer": "the digitizer",
+    "z": "the DAQ's Z channels",
+    "positioner": "the coarse positioner",
+}
+ALL_RESOURCES: tuple[str, ...] = tuple(RESOURCES)
+
+
+class Lease:
+    """What one holder holds. Release it (or leave its ``with`` block) when done;
+    releasing twice is harmless.
+
+    ``holder`` names the job in messages (``"the approach"``); ``cancel`` (optional) is
+    called by STOP from another thread and must only ask the job to stop.
+    """
+
+    def __init__(self, ownership: "Ownership", holder: str, resources: frozenset[str],
+                 cancel: Callable[[], None] | None, lender: "Lease | None" = None) -> None:
+        self._ownership = ownership
+        self.holder = holder
+        self.resources = resources
+        self.cancel = cancel
+        self.lender = lender
+        self.borrower: Lease | None = None
+        self.released = False
+
+    @property
+    def active(self) -> bool:
+        """Held and not lent to a borrower."""
+        return not self.released and self.borrower is None
+
+    def require(self, action: str = "") -> None:
+        """Raise ``InstrumentBusy`` unless this lease may act now (held, not lent)."""
+        if self.released:
+            raise InstrumentBusy(sorted(self.resources)[0], "nobody", action or self.holder,
+                                 what=f"{_names(self.resources)} any more (the lease was released)")
+        if self.borrower is not None:
+            b = self.borrower
+            while b.borrower is not None:
+                b = b.borrower
+            raise InstrumentBusy(sorted(self.resources)[0], b.holder, action,
+                                 what=f"{_names(self.resources)} (borrowed from {self.holder})")
+
+    def release(self) -> None:
+        """Give the resources back (to the lender when borrowed)."""
+        self._ownership._release(self)
+
+    def __enter__(self) -> "Lease":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+    def __repr__(self) -> str:
+        state = "released" if self.released else ("lent" if self.borrower else "active")
+        return f"Lease({self.holder!r}, {sorted(self.resources)}, {state})"
+
+
+def _names(resources: Iterable[str]) -> str:
+    return " and ".join(RESOURCES[r] for r in sorted(resources))
+
+
+class Ownership:
+    """The leases of one rig (thread-safe)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.RLock()
+        self._held: dict[str, Lease] = {}  # resource -> the lease that owns it (the lender when lent)
+        #: Held while a safe state (STOP, withdraw) is applied: one at a time per rig.
+        self.safety = threading.RLock()
+
+    @staticmethod
+    def _check_names(resources: Iterable[str]) -> frozenset[str]:
+        wanted = frozenset(resources)
+        unknown = sorted(wanted - set(RESOURCES))
+        if unknown:
+            raise InputError("resource", unknown[0], f"one of {list(RESOURCES)}")
+        if not wanted:
+            raise InputError("resources", (), "at least one resource")
+        return wanted
+
+    def acquire(self, holder: str, resources: Iterable[str], *,
+                cancel: Callable[[], None] | None = None) -> Lease:
+        """Hold ``resources`` for ``holder``: all of them or none. Raises
+        ``InstrumentBusy`` naming the present holder of the first one taken, and
+        ``InputError`` for an unknown resource name."""
+        wanted = self._check_names(resources)
+        with self._lock:
+            for r in sorted(wanted):
+                if r in self._held:
+                    raise InstrumentBusy(r, self.holder_of(r) or "?", holder, what=RESOURCES[r])
+            lease = Lease(self, holder, wanted, cancel)
+            for r in wanted:
+                self._held[r] = lease
+            return lease
+
+    def borrow(self, lease: Lease, holder: str, *, cancel: Callable[[], None] | None = None) -> Lease:
+        """Take over ``lease``'s resources for ``holder`` until the returned lease is
+        released. Raises ``InstrumentBusy`` when ``lease`` is released or already lent."""
+        with self._lock:
+            lease.require(holder)
+            child = Lease(self, holder, lease.resources, cancel, lender=lease)
+            lease.borrower = child
+            return child
+
+    def _release(self, lease: Lease) -> None:
+        with self._lock:
+            if lease.released:
+                return
+            if lease.borrower is not None:  # a lender going away takes its borrower with it
+                self._release(lease.borrower)
+            lease.released = True
+            if lease.lender is not None:
+                lease.lender.borrower = None
+                return
+            for r in lease.resources:
+                if self._held.get(r) is lease:
+                    del self._held[r]
+
+    def holder_of(self, resource: str) -> str | None:
+        """Who acts on ``resource`` now (the borrower when lent), None when free."""
+        with self._lock:
+            lease = self._held.get(resource)
+            if lease is None:
+                return None
+            while lease.borrower is not None:
+                lease = lease.borrower
+            return lease.holder
+
+    def holders(self) -> dict[str, str]:
+        """Resource -> holder for every held resource (for status displays)."""
+        with self._lock:
+            return {r: h for r in RESOURCES if (h := self.holder_of(r)) is not None}
+
+    def leases(self) -> list[Lease]:
+        """Every unreleased lease, borrowers before their lenders."""
+        with self._lock:
+            out: list[Lease] = []
+            for top in dict.fromkeys(self._held.values()):
+                chain = [top]
+                while chain[-1].borrower is not None:
+                    chain.append(chain[-1].borrower)
+                out.extend(reversed(chain))
+            return out
+
+    def cancel_all(self) -> list[str]:
+        """Ask every job holding something to stop (its ``cancel`` callback); returns the
+        holders asked. Does not wait and does not release: each job releases as it
+        unwinds."""
+        asked = []
+        for lease in self.leases():
+            if lease.cancel is not None:
+                try:
+                    lease.cancel()
+                except Exception:  # noqa: BLE001 - keep asking the others
+                    pass
+                asked.append(lease.holder)
+        return asked
