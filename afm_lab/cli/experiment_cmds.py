@@ -201,7 +201,7 @@ def _calibrate(args) -> int:
 
 def _approach(args) -> int:
     from afm_lab.experiments.approach import Approach
-    from afm_lab.experiments.base import make_safe
+    from afm_lab.experiments.safety import make_safe
 
     params = _approach_params(args)
     rig = _rig(args)
@@ -215,7 +215,7 @@ def _approach(args) -> int:
 
 
 def _freqresp(args) -> int:
-    from afm_lab.experiments.base import make_safe
+    from afm_lab.experiments.safety import make_safe
     from afm_lab.experiments.freqresp import FreqResp, FreqRespParams
 
     # Without distances the loop sets the approach's setpoint before the sweep.
@@ -242,7 +242,7 @@ def _freqresp(args) -> int:
 
 
 def _series(args) -> int:
-    from afm_lab.experiments.base import make_safe
+    from afm_lab.experiments.safety import make_safe
     from afm_lab.experiments.series import Series, SeriesParams
 
     params = params_from_args(args, SeriesParams, save_records=bool(args.run_file))

@@ -57,6 +57,22 @@ class Waveform:
     max_drive_v: float
     output_limit_v: float
 
+    def info(self) -> dict:
+        """What this record holds, as a generator stores it with the samples
+        (``WaveformGenerator.write_waveform(..., info=)``) and reports it back in
+        ``playback()``: name, frequency (Hz), first-harmonic amplitude (V), B, harmonics
+        ``[n, amplitude_v, phase_rad]``, sample rate and length."""
+        first = next((h for h in self.harmonics if h[0] == 1), None)
+        return {
+            "record": self.name,
+            "freq_hz": float(self.freq_hz),
+            "drive_v": float(first[1]) if first is not None else float(self.peak_v),
+            "B": float(self.B),
+            "harmonics": [[int(h[0]), float(h[1]), float(h[2])] for h in self.harmonics],
+            "sample_rate_hz": float(self.sample_rate_hz),
+            "n_samples": int(self.n_samples),
+        }
+
     def volts(self) -> np.ndarray:
         """The record in volts (samples_norm * gain_v)."""
         return self.samples_norm * self.gain_v

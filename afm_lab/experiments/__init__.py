@@ -7,7 +7,7 @@ run_path=None, zloop=None) -> Result``: ``progress(fraction, status)``, a cooper
 a result object with ``status``.
 
 * ``base``: ``Procedure``, ``ProcedureResult``, ``Progress`` (sub-ranges, time remaining),
-  ``Context``, ``make_safe``.
+  ``Context``; ``safety``: ``withdraw``, ``make_safe`` (hold | withdraw), ``stop_all`` (STOP).
 * ``tune``: ``Tune`` / ``TuneParams`` / ``TuneResult``, ``fit_resonance``.
 * ``calibrate``: ``Calibrate`` (force curve, nm/V), ``fit_contact_slope``.
 * ``approach``: ``Approach`` (250 nm / 26 nm steps, hand-over to the Z loop),

@@ -128,6 +128,7 @@ class Approach(Procedure):
     ``result``'s ``zloop`` attribute, not serialized)."""
 
     name = "approach"
+    resources = ("generator", "digitizer", "z", "positioner")
 
     def __init__(self, params: ApproachParams | None = None) -> None:
         super().__init__(params or ApproachParams())
@@ -269,7 +270,7 @@ class Approach(Procedure):
         res.error_stop_v = self._error_v(ctx)
         slope = (res.error_free_v - res.error_stop_v) / max(a_free - res.stop_amplitude_v, 1e-12)
         res.reference_v = res.error_stop_v + slope * (setpoint_v - res.stop_amplitude_v)
-        loop = make_zloop(rig, self.z.z_v, res.reference_v, p.kp, p.ki, p.filter_tau_s)
+        loop = make_zloop(rig, self.z.z_v, res.reference_v, p.kp, p.ki, p.filter_tau_s, lease=ctx.lease("z"))
         self.zloop = loop
         run_loop_for(ctx, loop, p.handover_s)
         res.engaged = True

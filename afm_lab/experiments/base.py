@@ -5,11 +5,18 @@ can be cancelled cooperatively (a ``threading.Event``) at any point, writes its 
 into one run file and returns a result object. The GUI, the CLI and the demo all run the
 same ``Procedure.run``.
 
-Safe state. If a procedure is cancelled or fails, ``make_safe`` leaves the rig in the
-thesis's shutdown order (section 3.3.3; docs/architecture.md, "Threads and processes"):
-stop the Z loop holding the last Z command, then switch the drive off (abort the
-generator) and abort the digitizer. The run file is still finalized (so it is valid),
-with ``status`` = ``"cancelled"`` or ``"failed"`` in its ``procedure`` result.
+Ownership. A procedure holds the instruments it uses (``resources``) for the whole run,
+as ``"the <name>"``: ``run`` acquires them before anything is sent and refuses at once
+with ``InstrumentBusy`` naming the holder when another job has one. A Z loop handed in
+(``run(zloop=...)``) that is running is borrowed from its holder; one that is not runs
+under the procedure's own lease.
+
+Safe state. If a procedure is cancelled or fails, ``experiments.safety.make_safe`` puts
+the rig in its safe state (``safe_state``: ``hold`` is the thesis's shutdown order,
+section 3.3.3: Z loop stopped holding Z, drive off, digitizer aborted; ``withdraw``, the
+default, then retracts Z and backs the positioner off). The run file is still finalized
+(so it is valid), with ``status`` = ``"cancelled"`` or ``"failed"`` in its ``procedure``
+result.
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ from pathlib import Path
 from typing import Any, ClassVar, Callable
 
 from afm_lab.errors import Cancelled, InputError
+from afm_lab.experiments.safety import check_safe_state, make_safe
 
 ProgressFn = Callable[[float, str], None]
 
@@ -94,12 +102,21 @@ class Context:
     meanwhile, whichever the clock: ``afm_lab.clock``).
     """
 
-    def __init__(self, rig, progress: Progress, cancel: threading.Event, writer) -> None:
+    def __init__(self, rig, progress: Progress, cancel: threading.Event, writer, leases: list | None = None) -> None:
         self.rig = rig
         self.progress = progress
         self.cancel = cancel
         self.writer = writer
         self.clock = rig.clock
+        self.leases = list(leases or [])
+
+    def lease(self, resource: str):
+        """The procedure's lease holding ``resource`` (for a Z loop it runs itself);
+        InputError when the procedure does not hold it."""
+        for lease in self.leases:
+            if resource in lease.resources:
+                return lease
+        raise InputError("resource", resource, "one the procedure holds (Procedure.resources)")
 
     def check(self) -> None:
         """Raise ``Cancelled`` if the operator asked to stop."""
@@ -166,52 +183,6 @@ def params_dict(params: Any) -> dict:
     return dict(params or {})
 
 
-def make_safe(rig, zloop=None) -> dict:
-    """Put the rig in its safe state and say what was done.
-
-    Order (thesis section 3.3.3): stop the Z loop holding the last Z command, then switch the drive
-    off and abort the digitizer. Every step is attempted even if an earlier one fails.
-    """
-    done: dict[str, Any] = {}
-    if zloop is not None:
-        try:
-            if hasattr(zloop, "hold"):
-                zloop.hold()
-            if hasattr(zloop, "stop"):
-                zloop.stop()
-            done["zloop"] = "stopped, Z held"
-        except Exception as exc:  # noqa: BLE001 - keep making the rest safe
-            done["zloop"] = f"error: {exc}"
-    try:
-        done["z_command_v"] = float(last_z_command_v(rig))
-    except Exception:  # noqa: BLE001 - not every backend can report it
-        done["z_command_v"] = None
-    try:
-        rig.generator.abort()
-        done["drive"] = "off"
-    except Exception as exc:  # noqa: BLE001
-        done["drive"] = f"error: {exc}"
-    try:
-        rig.digitizer.abort()
-        done["digitizer"] = "aborted"
-    except Exception as exc:  # noqa: BLE001
-        done["digitizer"] = f"error: {exc}"
-    return done
-
-
-def last_z_command_v(rig) -> float:
-    """The Z command (DAQ volts) the rig holds now, from the DAQ backend when it can say."""
-    daq = rig.daq
-    for name in ("output_v", "output_value", "last_output_v"):
-        fn = getattr(daq, name, None)
-        if callable(fn):
-            return float(fn(rig.z_channel))
-    values = getattr(daq, "outputs", None) or getattr(daq, "_outputs", None)
-    if isinstance(values, dict) and rig.z_channel in values:
-        return float(values[rig.z_channel])
-    raise AttributeError("the DAQ backend does not report its output")
-
-
 def _utc_now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
@@ -227,6 +198,13 @@ class Procedure:
     """
 
     name = "procedure"
+    #: The rig resources the procedure holds while it runs (``instruments.ownership``).
+    resources: ClassVar[tuple[str, ...]] = ("generator", "digitizer", "z")
+
+    @property
+    def holder(self) -> str:
+        """How ownership messages name this procedure (``"the approach"``)."""
+        return f"the {self.name}"
 
     def __init__(self, params) -> None:
         self.params = params
@@ -262,22 +240,53 @@ class Procedure:
                 pass
         return snap
 
-    def run(self, rig, progress: ProgressFn | Progress | None = None, cancel: threading.Event | None = None,
-            run_path: str | Path | None = None, zloop=None) -> ProcedureResult:
-        """Run the procedure on ``rig``; see the class docstring."""
-        from afm_lab.runfile import RunWriter  # runfile sits below experiments
+    def _take_resources(self, rig, zloop, cancel: threading.Event) -> list:
+        """Leases for ``resources`` (borrowing a running ``zloop``'s), all or none."""
+        wanted = [r for r in self.resources if r != "positioner" or getattr(rig, "positioner", None) is not None]
+        leases: list = []
+        try:
+            if "z" in wanted and zloop is not None and zloop.lease is not None:
+                leases.append(rig.ownership.borrow(zloop.lease, self.holder, cancel=cancel.set))
+                wanted.remove("z")
+            if wanted:
+                leases.append(rig.ownership.acquire(self.holder, wanted, cancel=cancel.set))
+        except BaseException:
+            for lease in reversed(leases):
+                lease.release()
+            raise
+        if zloop is not None and zloop.lease is None and "z" in self.resources:
+            zloop.run_under(next(le for le in leases if "z" in le.resources))
+        return leases
 
+    def run(self, rig, progress: ProgressFn | Progress | None = None, cancel: threading.Event | None = None,
+            run_path: str | Path | None = None, zloop=None, safe_state: str | None = None) -> ProcedureResult:
+        """Run the procedure on ``rig``; see the class docstring. ``safe_state``
+        (``hold`` | ``withdraw``, default the rig's) is what a cancel or a failure leaves."""
         log.info("%s: start on the %s rig, %s", self.name, getattr(rig, "backend", "?"), self.params)
+        if safe_state is not None:
+            check_safe_state(safe_state)
         self.validate(rig)
         log.info("%s: parameters valid", self.name)
         if zloop is not None:
             self.zloop = zloop
-        prog = as_progress(progress)
         cancel = cancel if cancel is not None else threading.Event()
+        leases = self._take_resources(rig, zloop, cancel)
+        try:
+            return self._run_holding(rig, progress, cancel, run_path, safe_state, leases)
+        finally:
+            for lease in reversed(leases):
+                lease.release()
+            for loop in {id(x): x for x in (zloop, self.zloop) if x is not None}.values():
+                loop.run_under(None)  # a loop left running (engaged) now holds Z itself
+
+    def _run_holding(self, rig, progress, cancel: threading.Event, run_path, safe_state, leases) -> ProcedureResult:
+        from afm_lab.runfile import RunWriter  # runfile sits below experiments
+
+        prog = as_progress(progress)
         writer = RunWriter(run_path, note=f"afm_lab {self.name}", settings=self.settings(rig)) if run_path else None
         if writer is not None:
             log.info("%s: writing the run file %s", self.name, run_path)
-        ctx = Context(rig, prog, cancel, writer)
+        ctx = Context(rig, prog, cancel, writer, leases)
         t0 = time.perf_counter()
         rig_t0 = rig.clock.now()
         status, message = STATUS_COMPLETED, ""
@@ -287,15 +296,15 @@ class Procedure:
             log.info("%s: executing", self.name)
             result = self.execute(ctx)
         except Cancelled as exc:
-            safe = make_safe(rig, self.zloop)
+            safe = make_safe(rig, self.zloop, safe_state)
             result = self.partial_result()
             status, message = STATUS_CANCELLED, str(exc)
         except KeyboardInterrupt as exc:  # Ctrl-C in the CLI: safe, file kept, then re-raised
-            safe = make_safe(rig, self.zloop)
+            safe = make_safe(rig, self.zloop, safe_state)
             result = self.partial_result()
             status, message, error = STATUS_CANCELLED, "interrupted (Ctrl-C)", exc
         except Exception as exc:
-            safe = make_safe(rig, self.zloop)
+            safe = make_safe(rig, self.zloop, safe_state)
             result = self.partial_result()
             status, message, error = STATUS_FAILED, f"{type(exc).__name__}: {exc}", exc
         result.status = status

@@ -131,6 +131,7 @@ class Calibrate(Procedure):
     """
 
     name = "calibrate"
+    resources = ("generator", "digitizer", "z", "positioner")
 
     def __init__(self, params: CalibrateParams | None = None) -> None:
         super().__init__(params or CalibrateParams())

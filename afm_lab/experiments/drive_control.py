@@ -157,11 +157,11 @@ class DriveControl:
         samples = self._scaled(wf, gain)
         if self.caps.scripting:
             for name in WAVEFORM_NAMES:
-                gen.write_waveform(name, samples)
+                gen.write_waveform(name, samples, info=wf.info())
             gen.write_script(burst_script(WAVEFORM_NAMES, trigger=0, script_name=SCRIPT_NAME))
             gen.initiate(SCRIPT_NAME)
         else:
-            gen.write_waveform(WAVEFORM_NAMES[0], samples)
+            gen.write_waveform(WAVEFORM_NAMES[0], samples, info=wf.info())
             gen.initiate(None)
         self._slot = WAVEFORM_NAMES[0]
         self.current = wf
@@ -189,7 +189,7 @@ class DriveControl:
         nxt = WAVEFORM_NAMES[1] if playing == WAVEFORM_NAMES[0] else WAVEFORM_NAMES[0]
         # Overwrite in place: the running script names both slots, so the idle slot cannot
         # be deleted; writing a waveform that is not playing is allowed.
-        self.gen.write_waveform(nxt, self._scaled(wf, self._gain_v()))
+        self.gen.write_waveform(nxt, self._scaled(wf, self._gain_v()), info=wf.info())
         self._queued, self._queued_slot = wf, nxt
         return nxt
 

@@ -139,6 +139,7 @@ class Tune(Procedure):
     """Tuning procedure; ``Tune(TuneParams(...)).run(rig, progress, cancel, run_path)``."""
 
     name = "tune"
+    resources = ("generator", "digitizer")
 
     def __init__(self, params: TuneParams | None = None) -> None:
         super().__init__(params or TuneParams())

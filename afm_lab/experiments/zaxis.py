@@ -94,14 +94,16 @@ def _remember(rig, z_v: float) -> None:
 
 
 def make_zloop(rig, z_start_v: float, reference_v: float, kp: float | None = None, ki: float | None = None,
-               filter_tau_s: float | None = None) -> ZLoop:
+               filter_tau_s: float | None = None, lease=None) -> ZLoop:
     """A Z loop starting bumplessly at ``z_start_v`` with ``reference_v``; the default PI
-    of the chain unless ``kp``/``ki`` are given."""
+    of the chain unless ``kp``/``ki`` are given. ``lease``: the procedure's lease on
+    ``"z"`` the loop runs under (``Context.lease``)."""
     if kp is None or ki is None:
         controller = ZController.default()
     else:
         controller = ZController.from_pi(kp, ki)
-    return ZLoop(rig, controller, filter_tau_s=filter_tau_s, reference_v=reference_v, initial_output_v=z_start_v)
+    return ZLoop(rig, controller, filter_tau_s=filter_tau_s, reference_v=reference_v, initial_output_v=z_start_v,
+                 lease=lease)
 
 
 def run_loop_for(ctx, zloop: ZLoop, dt_s: float) -> None:

@@ -19,7 +19,7 @@ import numpy as np
 from afm_lab.config.limits import FGEN_5421, FgenLimits
 from afm_lab.errors import LimitExceeded, NotConnected
 from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Script, parse_scripts, waveform_names
-from afm_lab.instruments.base import Closing, GeneratorCapabilities
+from afm_lab.instruments.base import Closing, GeneratorCapabilities, Playback
 from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gain
 from afm_lab.sim.plant.fgen_player import FgenPlayer
 
@@ -59,6 +59,7 @@ class SimFgen(Closing):
         self._gain_v = 1.0
         self._waveforms = _WaveTable()  # lower-case name -> samples
         self._names: dict[str, str] = {}  # lower-case name -> name as written
+        self._info: dict[str, dict] = {}  # lower-case name -> what its writer said it holds
         self._scripts: dict[str, Script] = {}
         self._running_script: Script | None = None
         self._open = True
@@ -108,8 +109,9 @@ class SimFgen(Closing):
         return self._gain_v
 
     # ------------------------------------------------------------------ waveforms
-    def write_waveform(self, name: str, samples_norm) -> None:
-        """Store a named waveform (normalized samples)."""
+    def write_waveform(self, name: str, samples_norm, info: dict | None = None) -> None:
+        """Store a named waveform (normalized samples) and what it holds (``info``,
+        reported by ``playback``)."""
         self._check_open()
         rules = self._rules
         data = rules.check_waveform(name, samples_norm)
@@ -123,6 +125,7 @@ class SimFgen(Closing):
             rules.check_not_playing(name, self.playing())
             dict.__setitem__(self._waveforms, key, data)
             self._names[key] = name
+            self._info[key] = dict(info or {})
 
     def delete_waveform(self, name: str) -> None:
         self._check_open()
@@ -136,6 +139,7 @@ class SimFgen(Closing):
             self.plant.sync()
             dict.__delitem__(self._waveforms, key)
             del self._names[key]
+            self._info.pop(key, None)
 
     def waveform_names(self) -> list[str]:
         return sorted(self._names.values())
@@ -205,6 +209,24 @@ class SimFgen(Closing):
 
     def is_running(self) -> bool:
         return self._running_script is not None and self.plant.generating
+
+    def playback(self) -> Playback:
+        """What the virtual card outputs now (from the plant's script player): the
+        playing record, the one the next trigger (or the script) switches to, and what
+        their writers declared."""
+        self._check_open()
+        running = self.is_running()
+        playing = self.plant.playing() if running else None
+        queued = self.plant.queued() if running else None
+        name = lambda n: self._names.get(n.lower(), n) if n is not None else None  # noqa: E731
+        return Playback(
+            running=running,
+            script=self._running_script.name if self._running_script is not None else None,
+            playing=name(playing), queued=name(queued),
+            sample_rate_hz=self._fs, gain_v=self._gain_v,
+            playing_info=dict(self._info.get(playing.lower(), {})) if playing else {},
+            queued_info=dict(self._info.get(queued.lower(), {})) if queued else {},
+        )
 
     def close(self) -> None:
         if self._open and self._running_script is not None:

@@ -22,7 +22,7 @@ from PySide6.QtCore import QObject, Signal
 from afm_lab.clock import WallClock
 from afm_lab.config.settings import RigSettings, load_rig_settings
 from afm_lab.errors import AfmLabError, DriverMissing
-from afm_lab.experiments.base import make_safe
+from afm_lab.experiments.safety import make_safe
 from afm_lab.instruments.rig import build_rig
 from afm_lab.ui.instrument_log import log_rig
 from afm_lab.ui.workers import JobRunner

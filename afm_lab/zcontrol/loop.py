@@ -31,7 +31,7 @@ import numpy as np
 
 from afm_lab.clock import DUE_TOLERANCE_S, Task
 from afm_lab.config.limits import LAB
-from afm_lab.errors import InputError
+from afm_lab.errors import InputError, ReadbackUnavailable
 from afm_lab.zcontrol.controller import ZController
 from afm_lab.zcontrol.resolution import z_resolution_nm
 from afm_lab.zcontrol.summary import rms
@@ -133,6 +133,16 @@ def _pct(a: np.ndarray, q: float) -> float:
     return float(np.percentile(a, q)) if a.size else math.nan
 
 
+def present_z_v(rig) -> float:
+    """The present Z output of ``rig`` (``Rig.z_output_v``) for a bumpless start;
+    InputError when the DAQ cannot report it."""
+    try:
+        return float(rig.z_output_v())
+    except (ReadbackUnavailable, AttributeError, NotImplementedError) as exc:
+        raise InputError("initial_output_v", None, "the starting Z command in DAQ volts (z_start_v)",
+                         f"the DAQ cannot report its present Z output: {exc}") from None
+
+
 class ZLoop:
     """Z drift loop on a ``Rig``: reads ``rig.daq.read(rig.error_channel)``, writes
     ``rig.daq.write(rig.z_channel, volts)``, times itself on ``rig.clock``.
@@ -140,7 +150,15 @@ class ZLoop:
     ``controller`` defaults to ``ZController.default(period_s)``; if given, its period must
     equal ``period_s`` (when ``period_s`` is given). ``filter_tau_s`` and ``reference_v``,
     when given, are set on the controller. ``initial_output_v`` is where Z starts (the
-    loop takes over bumplessly from there).
+    loop takes over bumplessly from there); None (default) reads the present Z back from
+    the rig (``Rig.z_output_v``) and refuses with ``InputError`` when the DAQ cannot tell,
+    instead of assuming 0 V (on hardware that would be a Z jump of up to the whole range).
+
+    Ownership: while running, the loop holds the rig's ``"z"`` resource as ``holder``
+    (``instruments.ownership``); a procedure that works through the loop borrows
+    ``lease``. A procedure that runs a loop of its own passes its lease as ``lease`` (the
+    loop then takes nothing itself). STOP (``Ownership.cancel_all``) holds Z and stops
+    the loop.
 
     ``gil_switch_interval_s``: while the loop has a thread of its own (wall clock), the
     interpreter's thread switch interval (``sys.setswitchinterval``, process-wide, default
@@ -162,10 +180,12 @@ class ZLoop:
         period_s: float | None = None,
         filter_tau_s: float | None = None,
         reference_v: float | None = None,
-        initial_output_v: float = 0.0,
+        initial_output_v: float | None = None,
         history_max_ticks: int = 2_000_000,
         gil_switch_interval_s: float | None = 5e-4,
         realtime_priority: int | None = None,
+        holder: str = "the Z loop",
+        lease=None,
     ) -> None:
         if controller is None:
             controller = ZController.default(LAB.zloop_period_s if period_s is None else period_s)
@@ -192,7 +212,12 @@ class ZLoop:
             controller.set_filter_tau_s(filter_tau_s)
         if reference_v is not None:
             controller.set_reference_v(reference_v)
+        if initial_output_v is None:
+            initial_output_v = present_z_v(rig)
         controller.set_initial_output_v(initial_output_v)
+        self.holder = holder
+        self._given_lease = lease
+        self._own_lease = None
         self._history = _History(history_max_ticks)
         self._t0: float | None = None  # deadline grid origin
         self._k = 0  # index of the next deadline
@@ -261,6 +286,9 @@ class ZLoop:
         ``enabled`` closes the loop first (False keeps the controller as it is)."""
         if self.running:
             raise InputError("start", "running", "the loop is not already running")
+        ownership = getattr(self.rig, "ownership", None)
+        if self._given_lease is None and self._own_lease is None and ownership is not None:
+            self._own_lease = ownership.acquire(self.holder, ("z",), cancel=self._cancel)
         self._report = None
         if enabled:
             self.controller.enable()
@@ -290,7 +318,30 @@ class ZLoop:
                 self._hold_last_z()
                 self._report = self.report()
                 self._t0 = None  # a restart starts a new deadline grid
+            if self._own_lease is not None:
+                self._own_lease.release()
+                self._own_lease = None
             return self._report
+
+    @property
+    def lease(self):
+        """The ownership lease the loop runs under (its own while running, or the one it
+        was given), None when it holds nothing."""
+        return self._given_lease if self._given_lease is not None else self._own_lease
+
+    def run_under(self, lease) -> None:
+        """Run under ``lease``, e.g. a procedure's, instead of taking ``"z"`` itself; None
+        goes back to taking its own (at once when the loop is running, e.g. after the
+        approach that engaged it ends: the loop then holds Z as ``holder``)."""
+        self._given_lease = lease
+        ownership = getattr(self.rig, "ownership", None)
+        if lease is None and self.running and self._own_lease is None and ownership is not None:
+            self._own_lease = ownership.acquire(self.holder, ("z",), cancel=self._cancel)
+
+    def _cancel(self) -> None:
+        """STOP from any thread: freeze the controller, end the ticks."""
+        self.hold()
+        self.stop(timeout_s=0.05)
 
     def run_for(self, duration_s: float) -> ZLoopReport:
         """Let ``duration_s`` of clock time pass with the loop running (started if it is

@@ -200,6 +200,31 @@ class FgenPlayer:
             return float(nxt.samples[0])
         return nxt.value
 
+    def queued(self) -> str | None:
+        """The waveform output after the current run ends: at the next script trigger
+        for a record held by ``repeat until``, else when the run ends by itself (None
+        when the script ends or waits for a trigger first)."""
+        if not isinstance(self._current, Generate):
+            return None
+        twin = copy.copy(self)
+        twin._frames = [copy.copy(f) for f in self._frames]
+        twin._latched = set(self._latched)
+        loop = twin._frames[-1].loop
+        if loop is not None and loop.until_trigger is not None:
+            twin._latched.add(loop.until_trigger)
+        if loop is not None and loop.forever:
+            return self._current.waveform
+        twin._skip_whole_records(math.inf)
+        twin._finish_item()
+        for _ in range(8):  # finite holds between records
+            it = twin.item()
+            if it.kind == "record":
+                return it.name
+            if it.kind == "done" or not math.isfinite(it.length):
+                return None
+            twin._finish_item()
+        return None
+
     # ------------------------------------------------------------------ events
     def latch(self, trigger: int) -> None:
         """A software script trigger arrives now."""

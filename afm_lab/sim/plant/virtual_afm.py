@@ -563,6 +563,12 @@ class VirtualAFM:
             self._sync_now()
             return self._stepper.gen.player.playing() if self._stepper.gen is not None else None
 
+    def queued(self) -> str | None:
+        """Waveform the player switches to after the current run (``FgenPlayer.queued``)."""
+        with self.lock:
+            self._sync_now()
+            return self._stepper.gen.player.queued() if self._stepper.gen is not None else None
+
     @property
     def generating(self) -> bool:
         return self._stepper.gen is not None
