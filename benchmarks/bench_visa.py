@@ -55,8 +55,7 @@ def _bench_backend_upload(repeats: int) -> None:
         samples = np.sin(2 * np.pi * 295 * np.arange(n_arb) / n_arb)
         target_s = 0.2
         for text in (False, True):
-            backend = VisaAwg(info["resources"]["generator"], resource_manager=rm, timeout_s=120.0,
-                              text_upload=text)
+            backend = VisaAwg(info["resources"]["generator"], {"timeout_s": 120.0, "text_upload": text}, resource_manager=rm)
 
             times = []
             for _ in range(1 if text else repeats):

@@ -59,7 +59,7 @@ def main() -> None:
     plant = VirtualAFM(clock=WallClock())
     script = parse_script("script s\nrepeat forever\ngenerate tone\nend repeat\nend script")
     plant.start_generation(FgenPlayer(script, {"tone": wf.samples_norm}), wf.sample_rate_hz, wf.gain_v)
-    sim = _ticks(SimDaq(plant), args.ticks, period_s)
+    sim = _ticks(SimDaq(plant=plant), args.ticks, period_s)
 
     rm = pyvisa.ResourceManager("@py")
     with SimInstrumentServers(awg_port=0, scope_port=0, daq_port=0) as srv:

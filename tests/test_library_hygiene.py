@@ -13,7 +13,8 @@ from afm_lab.cli.main import main
 from afm_lab.errors import NotConnected
 from afm_lab.experiments.base import Procedure, ProcedureResult
 from afm_lab.instruments.base import Closing, Rig
-from afm_lab.instruments.rig import BACKEND_CLASSES, build_sim_rig
+from afm_lab.config.backends import BACKENDS, factory_path
+from afm_lab.instruments.rig import build_sim_rig
 from afm_lab.runfile import open_run
 
 
@@ -110,7 +111,8 @@ def test_rig_is_a_context_manager_that_closes_everything():
 
 
 def test_every_backend_is_a_context_manager():
-    for (backend, instrument), (module, cls_name, _runtime) in BACKEND_CLASSES.items():
+    for backend, instrument in ((b, i) for b, info in BACKENDS.items() for i in info.instruments):
+        module, cls_name = factory_path(backend, instrument)
         cls = getattr(importlib.import_module(module), cls_name)
         assert issubclass(cls, Closing), f"{backend} {instrument}: {cls_name}"
         assert "close" in {n for c in cls.__mro__ if c is not Closing for n in vars(c)}, cls_name

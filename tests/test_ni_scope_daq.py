@@ -143,8 +143,7 @@ def test_daq_single_point_read_and_write(daq):
 def test_daq_more_channels_and_range(monkeypatch):
     monkeypatch.setattr(fake_nidaqmx, "DEVICES", {"PXI1Slot4"})
     monkeypatch.setattr(fake_nidaqmx, "INPUT_V", {"PXI1Slot4/ai3": 2.0, "PXI1Slot4/ai0": 0.5})
-    d = NiDaq("PXI1Slot4", driver_module=fake_nidaqmx, inputs=("ai0", "ai3"), outputs=("ao0", "ao1"),
-              ai_range_v=1.0)
+    d = NiDaq("PXI1Slot4", {"ai_range_v": 1.0}, driver_module=fake_nidaqmx, inputs=("ai0", "ai3"), outputs=("ao0", "ao1"))
     assert d.read("ai3") == 1.0  # clipped at the 1 V range by the ADC
     assert d.read("ai0") == 0.5
     assert d.input_range_v("ai3") == (-1.0, 1.0)
@@ -166,7 +165,7 @@ def test_daq_rules_before_driver(daq):
     with pytest.raises(InputError):
         NiDaq("Dev1", driver_module=fake_nidaqmx, inputs=("ai16",))
     with pytest.raises(LimitExceeded):
-        NiDaq("Dev1", driver_module=fake_nidaqmx, ai_range_v=2.0)
+        NiDaq("Dev1", {"ai_range_v": 2.0}, driver_module=fake_nidaqmx)
 
 
 def test_daq_driver_error_translated():

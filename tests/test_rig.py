@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import tomllib
 
@@ -9,6 +10,7 @@ import pytest
 
 from afm_lab.cli.main import main
 from afm_lab.clock import VirtualClock, WallClock
+from afm_lab.config import backends as backends_module
 from afm_lab.config.settings import (
     InstrumentSettings,
     RigSettings,
@@ -17,7 +19,6 @@ from afm_lab.config.settings import (
     save_rig_settings,
 )
 from afm_lab.errors import DriverMissing, InputError, InstrumentError
-from afm_lab.instruments import rig as rig_module
 from afm_lab.instruments.rig import backend_table, build_rig, build_sim_rig
 from afm_lab.instruments.sim_daq import SimDaq
 from afm_lab.instruments.sim_fgen import SimFgen
@@ -89,8 +90,9 @@ def test_ni_generator_message_names_its_runtime():
 
 
 def test_missing_backend_module_is_a_clear_instrument_error(monkeypatch):
-    monkeypatch.setitem(rig_module.BACKEND_CLASSES, ("visa", "generator"),
-                        ("afm_lab.instruments.no_such_backend", "VisaAwg", "VISA (pyvisa)"))
+    visa = backends_module.BACKENDS["visa"]
+    factories = {**visa.factories, "generator": "afm_lab.instruments.no_such_backend:VisaAwg"}
+    monkeypatch.setitem(backends_module.BACKENDS, "visa", dataclasses.replace(visa, factories=factories))
     with pytest.raises(InstrumentError, match="not part of this installation.*--backend sim"):
         build_rig(RigSettings(generator=InstrumentSettings("visa")))
 

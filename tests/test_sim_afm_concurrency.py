@@ -59,8 +59,8 @@ def _engaged(clock) -> tuple[VirtualAFM, SimDaq, SimScope]:
     clock.sleep(0.005)
     plant.engage(0.8 * plant.free_amplitude_nm)
     plant.error_setpoint_v = plant.rms_amplitude_v()
-    scope = SimScope(plant)
-    return plant, SimDaq(plant), scope
+    scope = SimScope(plant=plant)
+    return plant, SimDaq(plant=plant), scope
 
 
 def _fetch_in_thread(scope: SimScope, n: int) -> tuple[threading.Thread, dict]:

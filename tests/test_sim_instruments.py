@@ -85,7 +85,7 @@ def test_bad_waveforms_are_refused_before_anything_changes(rig, samples, field):
 
 def test_memory_overflow_counts_every_stored_waveform():
     rig = build_sim_rig()
-    g = SimFgen(rig.plant, memory_samples=3000)
+    g = SimFgen(options={"memory_samples": 3000}, plant=rig.plant)
     g.write_waveform("A", _wave(2000))
     before = _snapshot(g)
     with pytest.raises(LimitExceeded, match="memory: 1000 samples free"):

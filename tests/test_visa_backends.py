@@ -65,8 +65,8 @@ def sessions(servers, rm):
 
 @pytest.fixture
 def backends(servers, rm):
-    awg = VisaAwg(servers.resources["generator"], resource_manager=rm, timeout_s=30.0)
-    scope = VisaScope(servers.resources["digitizer"], resource_manager=rm, timeout_s=30.0)
+    awg = VisaAwg(servers.resources["generator"], {"timeout_s": 30.0}, resource_manager=rm)
+    scope = VisaScope(servers.resources["digitizer"], {"timeout_s": 30.0}, resource_manager=rm)
     yield awg, scope
     awg.close()
     scope.close()
@@ -321,7 +321,7 @@ def test_default_visa_library_and_a_missing_one(servers):
     finally:
         awg.close()
     with pytest.raises(InstrumentError) as err:
-        VisaScope(servers.resources["digitizer"], visa_library="@no_such_visa")
+        VisaScope(servers.resources["digitizer"], {"visa_library": "@no_such_visa"})
     assert "@no_such_visa" in str(err.value)
 
 
@@ -331,13 +331,13 @@ def test_connection_failures_are_instrument_errors(rm):
     port = dead.getsockname()[1]
     dead.close()  # nothing listens here now
     with pytest.raises(InstrumentError):
-        VisaAwg(f"TCPIP::127.0.0.1::{port}::SOCKET", resource_manager=rm, timeout_s=1.0)
+        VisaAwg(f"TCPIP::127.0.0.1::{port}::SOCKET", {"timeout_s": 1.0}, resource_manager=rm)
     mute = socket.socket()
     mute.bind(("127.0.0.1", 0))
     mute.listen(1)  # accepts (backlog) but never answers
     try:
         with pytest.raises(InstrumentTimeout):
-            VisaScope(f"TCPIP::127.0.0.1::{mute.getsockname()[1]}::SOCKET", resource_manager=rm, timeout_s=0.3)
+            VisaScope(f"TCPIP::127.0.0.1::{mute.getsockname()[1]}::SOCKET", {"timeout_s": 0.3}, resource_manager=rm)
     finally:
         mute.close()
 

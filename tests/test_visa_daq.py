@@ -55,7 +55,7 @@ def servers():
 
 @pytest.fixture
 def daq(servers, rm):
-    backend = VisaDaq(servers.resources["daq"], resource_manager=rm, timeout_s=10.0)
+    backend = VisaDaq(servers.resources["daq"], {"timeout_s": 10.0}, resource_manager=rm)
     yield backend
     backend.close()
 
@@ -72,7 +72,7 @@ def _drive_at_resonance(servers, rm, free_amplitude_nm: float = 24.0) -> VisaAwg
     cfg = servers.plant.config
     wf = design_biharmonic(cfg.resonance_hz, free_amplitude_nm / cfg.drive_gain_nm_per_v, 0.0,
                            sample_rate_hz=AWG_FS, n_samples=AWG_N, fgen=AWG_33500B, name="tone")
-    awg = VisaAwg(servers.resources["generator"], resource_manager=rm, timeout_s=30.0)
+    awg = VisaAwg(servers.resources["generator"], {"timeout_s": 30.0}, resource_manager=rm)
     awg.configure(wf.sample_rate_hz, wf.gain_v)
     awg.write_waveform(wf.name, wf.samples_norm)
     awg.initiate()
@@ -240,7 +240,7 @@ def test_visa_daq_refuses_bad_requests_before_sending_anything(daq, servers):
             call()
     assert servers.daq.executed == before
     with pytest.raises(LimitExceeded):
-        VisaDaq(servers.resources["daq"], ai_range_v=7.0)  # before connecting
+        VisaDaq(servers.resources["daq"], {"ai_range_v": 7.0})  # before connecting
 
 
 def test_refused_query_raises_the_instruments_error_not_a_bare_timeout(servers, rm):
@@ -269,7 +269,7 @@ def test_instrument_refusal_becomes_instrument_error(daq, servers, raw):
 def test_quantized_plant_gives_16_bit_codes_both_ways(rm):
     srv = SimInstrumentServers(awg_port=0, scope_port=0, config=VirtualAFMConfig(quantize=True)).start()
     try:
-        daq = VisaDaq(srv.resources["daq"], resource_manager=rm, ai_range_v=1.25)
+        daq = VisaDaq(srv.resources["daq"], {"ai_range_v": 1.25}, resource_manager=rm)
         try:
             daq.write("ao0", 0.123456)
             lsb_out = 20.0 / (2**16 - 1)
@@ -400,7 +400,7 @@ def test_z_loop_on_a_full_visa_rig_holds_the_amplitude_against_drift(servers):
 
 def test_daq_opened_on_the_wrong_instrument_fails_clearly_and_closes_its_session(servers, rm):
     with pytest.raises(InstrumentError, match="failed") as err:
-        VisaDaq(servers.resources["generator"], resource_manager=rm, reset=False)  # the AWG port
+        VisaDaq(servers.resources["generator"], {"reset": False}, resource_manager=rm)  # the AWG port
     assert "-10" in str(err.value)  # the AWG refused the channel-list syntax (-102 / -113)
     t_end = time.monotonic() + 5.0
     while servers.awg_server.client_count and time.monotonic() < t_end:
@@ -418,7 +418,7 @@ def test_approach_on_a_full_visa_rig_engages_the_servers_cantilever(rm):
         # No SCPI instrument moves the coarse motor (the Nanoscope drives it): a stand-in
         # on the server's plant, so the approach moves the cantilever the VISA
         # instruments drive, record and Z-control.
-        rig.positioner = SimPositioner(srv.plant)
+        rig.positioner = SimPositioner(plant=srv.plant)
         proc = Approach(ApproachParams(freq_hz=294.9e3, drive_v=0.025, setpoint_fraction=0.7, handover_s=2.0))
         try:
             res = proc.run(rig)

@@ -170,7 +170,7 @@ def test_awg_text_upload_sends_comma_separated_dac_codes():
         ("SOUR1:DATA:ARB:DAC t1,0,1,-1,32767,-32767,5,6,7", None),
         ("SYST:ERR?", OK),
     ])
-    awg = VisaAwg("TCPIP::192.0.2.1::5025::SOCKET", resource_manager=_Manager(ex), text_upload=True)
+    awg = VisaAwg("TCPIP::192.0.2.1::5025::SOCKET", {"text_upload": True}, resource_manager=_Manager(ex))
     awg.write_waveform("t1", codes / 32767.0)
     assert ex.done()
 
@@ -315,5 +315,5 @@ def test_awg_attached_with_reset_false_leaves_a_running_output_playing():
         ("SOUR1:VOLT?", "+5.000000000000000E-02"),
         ("SYST:ERR?", OK),
     ])
-    awg = VisaAwg("TCPIP::192.0.2.1::5025::SOCKET", resource_manager=_Manager(ex), reset=False)
+    awg = VisaAwg("TCPIP::192.0.2.1::5025::SOCKET", {"reset": False}, resource_manager=_Manager(ex))
     assert ex.done() and awg.gain_v() == pytest.approx(0.025)

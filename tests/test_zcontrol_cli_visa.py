@@ -64,7 +64,7 @@ def test_zloop_on_the_served_visa_rig_takes_up_the_servers_drift(servers, tmp_pa
     # tapping at 75 % of the free amplitude with the error reading 0 there.
     wf = design_biharmonic(cfg.resonance_hz, 24.0 / cfg.drive_gain_nm_per_v, 0.0, sample_rate_hz=AWG_FS,
                            n_samples=AWG_N, fgen=AWG_33500B, name="tone")
-    awg = VisaAwg(servers.resources["generator"], visa_library="@py", timeout_s=30.0)
+    awg = VisaAwg(servers.resources["generator"], {"visa_library": "@py", "timeout_s": 30.0})
     try:
         awg.configure(wf.sample_rate_hz, wf.gain_v)
         awg.write_waveform(wf.name, wf.samples_norm)

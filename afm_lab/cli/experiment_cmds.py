@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 from afm_lab.cli.common import Parser, add_param_options, emit_json, params_from_args
+from afm_lab.config.backends import BACKEND_NAMES
 from afm_lab.errors import InputError
 
 #: Keys of ``demo --json``.
@@ -109,7 +110,7 @@ def procedure_parser(name: str) -> argparse.ArgumentParser:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backend", default="sim", choices=("sim", "ni", "visa"), help="instrument backend")
+    p.add_argument("--backend", default="sim", choices=BACKEND_NAMES, help="instrument backend")
     p.add_argument("--config", default=None, help="rig settings (TOML) for --backend ni|visa")
     p.add_argument("--seed", type=int, default=0, help="sim: noise seed")
     p.add_argument("--ideal", action="store_true", help="sim: imperfections off (noise, drift, creep, quantization)")

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import sys
 
-BACKEND_CHOICES = ("sim", "ni", "visa")
+from afm_lab.config.backends import BACKEND_NAMES
+
 #: What the ``gui`` extra installs (``pip install 'afm_lab[gui]'``).
 GUI_MODULES = ("PySide6", "pyqtgraph", "shiboken6")
 
@@ -16,7 +17,7 @@ def register(sub) -> None:
         help="operator GUI (drive, Z control, acquisition, experiments, simulation studies)",
         description="Start the operator GUI. The default backend is the virtual AFM in wall-clock time.",
     )
-    p.add_argument("--backend", choices=BACKEND_CHOICES, default=None,
+    p.add_argument("--backend", choices=BACKEND_NAMES, default=None,
                    help="instruments to use (default: the --config file's, else sim: the virtual AFM)")
     p.add_argument("--config", metavar="FILE", default=None, help="lab settings (TOML)")
     p.add_argument("--screenshot", metavar="FILE", default=None,

@@ -14,12 +14,11 @@ import math
 import sys
 
 from afm_lab.cli.common import add_param_options, emit_json, progress_line
+from afm_lab.config.backends import BACKEND_NAMES
 from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
 from afm_lab.parsing import parse_float_list
 
-#: Backends ``--backend`` offers (every instrument on the one backend).
-ZLOOP_BACKENDS = ("sim", "ni", "visa")
 #: Keys of ``zloop --json`` (stable: scripts read them); a step adds ``STEP_KEYS``.
 ZLOOP_KEYS = ("error_rms_v", "z_travel_nm", "periods", "overruns", "period_mean_s", "period_p99_s")
 STEP_KEYS = ("amplitude_before_v", "amplitude_after_v")
@@ -28,7 +27,7 @@ STEP_KEYS = ("amplitude_before_v", "amplitude_after_v")
 def register(sub) -> None:
     """Add ``zloop`` to the afm-lab parser."""
     p = sub.add_parser("zloop", help="run the Z-piezo drift loop and report its error and timing")
-    p.add_argument("--backend", default=None, choices=ZLOOP_BACKENDS,
+    p.add_argument("--backend", default=None, choices=BACKEND_NAMES,
                    help="every instrument on this backend (default sim; visa: the benchtop AWG, scope and "
                         "DAQ, e.g. afm-lab serve-sim on 127.0.0.1)")
     p.add_argument("--config", default=None, metavar="FILE",

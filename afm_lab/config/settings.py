@@ -7,8 +7,9 @@ File layout (every key optional)::
     clock = "virtual"            # "virtual" or "wall"
     seed = 0
     [rig.generator]
-    backend = "sim"              # "sim", "ni" or "visa"
+    backend = "sim"              # a backend of config.backends: "sim", "ni" or "visa"
     resource = "PXI1Slot2"
+    options = {}                 # the backend's options (instruments.base: constructor)
     [rig.digitizer]
     backend = "sim"
     resource = "PXI1Slot3"
@@ -37,7 +38,6 @@ from afm_lab.config.backends import BACKEND_NAMES, backends_for
 from afm_lab.config.limits import SAFETY, SCPI
 from afm_lab.errors import InputError
 
-BACKENDS = BACKEND_NAMES
 #: Which backends exist for each instrument a rig file names (from ``config.backends``;
 #: the coarse positioner follows the plant: only simulated rigs have one).
 INSTRUMENT_BACKENDS = {name: backends_for(name) for name in ("generator", "digitizer", "daq")}
@@ -114,8 +114,8 @@ class RigSettings:
     def with_backend(cls, backend: str, **kw) -> "RigSettings":
         """Every instrument on ``backend``, e.g. for ``--backend ni`` (``visa``: the
         benchtop AWG, scope and DAQ, e.g. the three servers of ``afm-lab serve-sim``)."""
-        if backend not in BACKENDS:
-            raise InputError("backend", backend, f"one of {BACKENDS}")
+        if backend not in BACKEND_NAMES:
+            raise InputError("backend", backend, f"one of {BACKEND_NAMES}")
         daq = backend if backend in INSTRUMENT_BACKENDS["daq"] else "sim"
         return cls(InstrumentSettings(backend), InstrumentSettings(backend), InstrumentSettings(daq), **kw)
 

@@ -160,9 +160,10 @@ class DriveControl:
                 gen.write_waveform(name, samples, info=wf.info())
             gen.write_script(burst_script(WAVEFORM_NAMES, trigger=0, script_name=SCRIPT_NAME))
             gen.initiate(SCRIPT_NAME)
-        else:
+        else:  # a one-record burst script: the benchtop backends emulate these
             gen.write_waveform(WAVEFORM_NAMES[0], samples, info=wf.info())
-            gen.initiate(None)
+            gen.write_script(burst_script(WAVEFORM_NAMES[:1], trigger=0, script_name=SCRIPT_NAME))
+            gen.initiate(SCRIPT_NAME)
         self._slot = WAVEFORM_NAMES[0]
         self.current = wf
         self._queued = self._queued_slot = None

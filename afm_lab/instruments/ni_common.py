@@ -28,6 +28,7 @@ from types import ModuleType
 from typing import Iterator
 
 from afm_lab.errors import DriverMissing, InstrumentError, InstrumentTimeout, NotConnected
+from afm_lab.instruments.backend_options import check_options
 from afm_lab.instruments.base import Closing
 
 
@@ -55,6 +56,19 @@ _MISSING_RUNTIME_ERRORS = frozenset(
 #: -200284 SAMPLES_NOT_YET_AVAILABLE, -200474 OPERATION_TIMED_OUT,
 #: -200221 TIMEOUT_EXCEEDED (NI-DAQmx).
 TIMEOUT_CODES = frozenset({-1074126845, -200284, -200474, -200221})
+
+
+#: Keys of nimi-python's session ``options`` dict (``nifgen.Session(options=...)``,
+#: ``niscope.Session(options=...)``).
+NI_SESSION_OPTIONS = ("range_check", "query_instrument_status", "cache", "simulate",
+                      "record_value_coersions", "driver_setup", "interchange_check")
+
+
+def session_options(options: dict | None, what: str) -> dict:
+    """The nimi-python session options in ``options`` (a rig file's ``options`` table);
+    InputError naming an unknown key and the allowed ones."""
+    checked = check_options(options, dict.fromkeys(NI_SESSION_OPTIONS), what)
+    return {k: v for k, v in checked.items() if v is not None}
 
 
 def load_driver(driver: NiDriver) -> ModuleType:

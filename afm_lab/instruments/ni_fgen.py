@@ -15,9 +15,9 @@ existing one of the same size first rewinds with ``set_next_write_position``) ->
 
 Every rule afm_lab can check itself (|x| <= 1, quantum, minimum size, memory, script names
 only written waveforms, nothing rewritten while it plays, no configuration changes while
-generating) is checked BEFORE the driver is called. The card cannot say which waveform is
-playing; ``playing()`` replays the script timeline on the host (``ni_fgen_playback``,
-which documents the approximation).
+generating) is checked BEFORE the driver is called. NI-FGEN cannot report which record
+is playing: ``playing()`` and ``playback()`` estimate it on the host from the clock, the
+script and the trigger times (``ni_fgen_playback``, which documents the approximation).
 """
 
 from __future__ import annotations
@@ -30,10 +30,11 @@ from afm_lab.clock import WallClock
 from afm_lab.config.limits import FGEN_5421
 from afm_lab.errors import InstrumentError, LimitExceeded
 from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Script, parse_scripts, waveform_names
-from afm_lab.instruments.base import GeneratorCapabilities
-from afm_lab.instruments.ni_common import NIFGEN, NiSessionBackend, load_driver
+from afm_lab.instruments.backend_options import check_resource
+from afm_lab.instruments.base import GeneratorCapabilities, Playback
+from afm_lab.instruments.ni_common import NIFGEN, NiSessionBackend, load_driver, session_options
 from afm_lab.instruments.ni_common import runtime_present as _runtime_present
-from afm_lab.instruments.ni_fgen_playback import PlaybackLog, finished_at, playing_at
+from afm_lab.instruments.ni_fgen_playback import PlaybackLog, finished_at, playing_at, queued_at
 from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gain
 
 
@@ -46,22 +47,25 @@ class NiFgen(NiSessionBackend):
     """A PXI-5421 in script mode.
 
     ``resource``: NI-FGEN resource name (e.g. ``"PXI1Slot2"``); ``options``: the
-    driver's options dict (e.g. ``{"simulate": True, ...}``); ``channel``: output
-    channel; ``clock``: host time source for the playing-waveform bookkeeping.
-    Raises ``DriverMissing`` without the runtime, ``InstrumentError`` if the card refuses.
+    driver's session options (``NI_SESSION_OPTIONS``, e.g. ``{"simulate": True}``);
+    ``clock``: host time source for the playback estimate; ``plant`` is accepted for the
+    one constructor shape and not used. Keyword-only hooks: ``channel`` (output
+    channel), ``driver_module`` (a fake ``nifgen``). Raises InputError for an unknown
+    option, ``DriverMissing`` without the runtime, ``InstrumentError`` if the card refuses.
     """
 
     _driver = NIFGEN
 
-    def __init__(self, resource: str, options: dict | None = None, *,
-                 driver_module: ModuleType | None = None, channel: str = "0",
-                 clock=None) -> None:
-        self.resource = resource
+    def __init__(self, resource: str, options: dict | None = None, *, clock=None, plant=None,
+                 driver_module: ModuleType | None = None, channel: str = "0") -> None:
+        options = session_options(options, "NiFgen")
+        self.resource = check_resource(resource, "NiFgen")
         self._drv = driver_module if driver_module is not None else load_driver(NIFGEN)
         self._channel = channel
         self._clock = clock if clock is not None else WallClock()
         self._session = None
         self._lengths: dict[str, int] = {}
+        self._info: dict[str, dict] = {}  # waveform -> what its writer said it holds
         self._scripts: dict[str, Script] = {}
         self._last_script: str | None = None
         self._running: Script | None = None
@@ -157,8 +161,9 @@ class NiFgen(NiSessionBackend):
         """The checked samples (``waveform_rules``, with the card's quantum and minimum)."""
         return self._rules.check_waveform(name, samples_norm)
 
-    def write_waveform(self, name: str, samples_norm: np.ndarray) -> None:
-        """Store a named waveform (normalized samples). Raises LimitExceeded for |x| > 1,
+    def write_waveform(self, name: str, samples_norm: np.ndarray, info: dict | None = None) -> None:
+        """Store a named waveform (normalized samples) and what it holds (``info``,
+        reported by ``playback``). Raises LimitExceeded for |x| > 1,
         a length off the quantum or below the minimum, memory overflow, or rewriting the
         waveform being played or resizing one while generating."""
         s = self._open()
@@ -186,6 +191,7 @@ class NiFgen(NiSessionBackend):
                 s.channels[self._channel].allocate_named_waveform(name, n)
             self._lengths[name] = n
             s.channels[self._channel].write_waveform(name, data)
+        self._info[name] = dict(info or {})
 
     def delete_waveform(self, name: str) -> None:
         """Remove a waveform from the card (not while generating; the driver forbids it)."""
@@ -196,6 +202,7 @@ class NiFgen(NiSessionBackend):
         with self._call(f"delete waveform {name!r}"):
             s.channels[self._channel].delete_waveform(name)
         del self._lengths[name]
+        self._info.pop(name, None)
 
     def waveform_names(self) -> list[str]:
         self._open()
@@ -221,9 +228,13 @@ class NiFgen(NiSessionBackend):
 
     # ------------------------------------------------------------------ run
     def initiate(self, script_name: str | None = None) -> None:
-        """Start generating ``script_name`` (default: the last script written)."""
+        """Start generating ``script_name`` (None: the script written last). LimitExceeded
+        when no such script is written, it names a waveform deleted since, or the card is
+        generating."""
         s = self._open()
         name = script_name if script_name is not None else self._last_script
+        if name is None:
+            raise LimitExceeded("script_name", None, "a written script (write_script first)")
         if name not in self._scripts:
             raise LimitExceeded("script_name", name, f"a written script {sorted(self._scripts)}")
         script = self._scripts[name]
@@ -266,6 +277,25 @@ class NiFgen(NiSessionBackend):
         if self._running is None:
             return None
         return playing_at(self._running, self._lengths, self._log, self._clock.now())
+
+    def playback(self) -> Playback:
+        """What the card outputs now, ESTIMATED: NI-FGEN cannot report the playing record,
+        so the playing and queued waveforms are replayed on the host from the clock, the
+        script and the trigger times (``ni_fgen_playback``; near a record boundary they
+        can be a record off for a driver latency). Sample rate and gain are the card's
+        coerced values read back at ``configure``."""
+        self._open()
+        running = self.is_running()
+        playing = queued = None
+        if running and self._running is not None and self._log is not None:
+            now = self._clock.now()
+            playing = playing_at(self._running, self._lengths, self._log, now)
+            queued = queued_at(self._running, self._lengths, self._log, now, self.capabilities.script_triggers)
+        return Playback(
+            running=running, script=self._running.name if running and self._running is not None else None,
+            playing=playing, queued=queued, sample_rate_hz=self._sample_rate_hz, gain_v=self._gain_v,
+            playing_info=dict(self._info.get(playing, {})) if playing else {},
+            queued_info=dict(self._info.get(queued, {})) if queued else {})
 
     def is_running(self) -> bool:
         """True from initiate until abort, or until a finite script has played out."""

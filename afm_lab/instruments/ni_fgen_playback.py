@@ -32,8 +32,9 @@ WAITING = None
 
 
 class _Found(Exception):
-    def __init__(self, name: str | None) -> None:
+    def __init__(self, name: str | None, end: float | None = None) -> None:
         self.name = name
+        self.end = end  # sample clock at which the found record (or wait) ends, if known
 
 
 class _Finished(Exception):
@@ -102,12 +103,12 @@ class _Run:
         if isinstance(stmt, Generate):
             end = t + self.lengths[stmt.waveform]
             if t <= self.now < end:
-                raise _Found(stmt.waveform)
+                raise _Found(stmt.waveform, end)
             return end
         if isinstance(stmt, Wait):
             end = t + stmt.samples
             if t <= self.now < end:
-                raise _Found(WAITING)
+                raise _Found(WAITING, end)
             return end
         if isinstance(stmt, ClearTrigger):
             self.consume(stmt.trigger, t)
@@ -162,17 +163,33 @@ class _Run:
 
 
 def _evaluate(script: Script, lengths: dict[str, int], log: PlaybackLog, now_s: float):
-    """(finished, name at now_s) for one generation."""
+    """(finished, name at now_s, end of that record in sample clocks or None)."""
     fs = log.sample_rate_hz
     now = (now_s - log.start_s) * fs
     if now < 0:
-        return False, None
+        return False, None, None
     triggers = {k: [(x - log.start_s) * fs for x in v] for k, v in log.triggers_s.items()}
     try:
         _Run(lengths, triggers, now).block(script.body, 0.0)
     except _Found as found:
-        return False, found.name
-    return True, None  # the script ran to its end before now
+        return False, found.name, found.end
+    return True, None, None  # the script ran to its end before now
+
+
+def queued_at(script: Script, lengths: dict[str, int], log: PlaybackLog, now_s: float,
+              triggers: int = 4) -> str | None:
+    """Name of the waveform that follows the record playing at ``now_s`` if a script
+    trigger (any of ``triggers``) were sent now: the next record of a ``repeat until``
+    block, or the script's next step. None while waiting, stopped or at the script's
+    end. The same replay as ``playing_at``, with the hypothetical triggers added."""
+    _, name, end = _evaluate(script, lengths, log, now_s)
+    if name is None or end is None:
+        return None
+    what_if = PlaybackLog(log.start_s, log.sample_rate_hz, {k: list(v) for k, v in log.triggers_s.items()})
+    for index in range(triggers):
+        what_if.add_trigger(index, now_s)
+    # half a sample into the next record: clear of the float edge at the boundary
+    return _evaluate(script, lengths, what_if, log.start_s + (end + 0.5) / log.sample_rate_hz)[1]
 
 
 def playing_at(script: Script, lengths: dict[str, int], log: PlaybackLog, now_s: float) -> str | None:

@@ -26,7 +26,8 @@ from afm_lab.errors import InputError, LimitExceeded
 from afm_lab.instruments.base import AcquisitionStatus, Record, TriggerMode
 from afm_lab.instruments.digitizer_rules import (check_fetch_window, check_horizontal, check_trigger_mode,
                                                  check_vertical)
-from afm_lab.instruments.ni_common import NISCOPE, NiSessionBackend, load_driver
+from afm_lab.instruments.backend_options import check_resource
+from afm_lab.instruments.ni_common import NISCOPE, NiSessionBackend, load_driver, session_options
 from afm_lab.instruments.ni_common import runtime_present as _runtime_present
 
 #: Input channels of the PXI-5122.
@@ -41,15 +42,19 @@ def runtime_present() -> bool:
 class NiScope(NiSessionBackend):
     """A PXI-5122 acquiring one record at a time on one channel.
 
-    ``resource``: NI-SCOPE resource name (``"PXI1Slot3"``); ``options``: driver options;
-    ``clock``: host time used for ``Record.t0_s`` (the trigger instant as the host saw it).
+    ``resource``: NI-SCOPE resource name (``"PXI1Slot3"``); ``options``: the driver's
+    session options (``ni_common.NI_SESSION_OPTIONS``); ``clock``: host time used for
+    ``Record.t0_s`` (the trigger instant as the host saw it); ``plant`` is accepted for
+    the one constructor shape and not used; ``driver_module``: a fake ``niscope``.
+    Raises InputError for an unknown option, ``DriverMissing`` without the runtime.
     """
 
     _driver = NISCOPE
 
-    def __init__(self, resource: str, options: dict | None = None, *,
-                 driver_module: ModuleType | None = None, clock=None) -> None:
-        self.resource = resource
+    def __init__(self, resource: str, options: dict | None = None, *, clock=None, plant=None,
+                 driver_module: ModuleType | None = None) -> None:
+        options = session_options(options, "NiScope")
+        self.resource = check_resource(resource, "NiScope")
         self._drv = driver_module if driver_module is not None else load_driver(NISCOPE)
         self._clock = clock if clock is not None else WallClock()
         self._session = None
@@ -64,9 +69,17 @@ class NiScope(NiSessionBackend):
         with self._call("open"):
             self._session = self._drv.Session(resource_name=resource, id_query=False,
                                               reset_device=False, options=dict(options or {}))
-            self._max_rate_hz = float(self._session.max_real_time_sampling_rate)
-            self._sample_rate_hz = float(self._session.horz_sample_rate)
-            self._record_samples = int(self._session.horz_record_length)
+        try:
+            with self._call("read the card's settings"):
+                self._max_rate_hz = float(self._session.max_real_time_sampling_rate)
+                self._sample_rate_hz = float(self._session.horz_sample_rate)
+                self._record_samples = int(self._session.horz_record_length)
+        except BaseException:
+            try:
+                self.close()
+            except Exception:  # noqa: BLE001 - the open failure is the one to report
+                pass
+            raise
 
     # ------------------------------------------------------------------ plumbing
     def _require_idle(self, what: str) -> None:

@@ -19,6 +19,7 @@ import math
 
 from afm_lab.config.limits import DAQ_6221, DaqLimits
 from afm_lab.errors import LimitExceeded, NotConnected
+from afm_lab.instruments.backend_options import check_options, check_resource, require_plant
 from afm_lab.instruments.base import ERROR_SIGNAL_CHANNEL, Z_COMMAND_CHANNEL, Closing
 from afm_lab.sim.plant.quantize import quantize_v
 
@@ -26,13 +27,16 @@ from afm_lab.sim.plant.quantize import quantize_v
 class SimDaq(Closing):
     """``AnalogIO`` backed by a ``VirtualAFM`` plant."""
 
-    def __init__(self, plant, resource: str = "sim-daq", limits: DaqLimits = DAQ_6221) -> None:
-        self.plant = plant
-        self.resource = resource
+    def __init__(self, resource: str = "sim-daq", options: dict | None = None, *, clock=None, plant=None,
+                 limits: DaqLimits = DAQ_6221) -> None:
+        """``plant``: the ``VirtualAFM`` (required; its clock is the one used). No options
+        (InputError for any key, or for a missing plant)."""
+        check_options(options, {}, "SimDaq")
+        self.resource = check_resource(resource, "SimDaq")
+        self.plant = require_plant(plant, "SimDaq")
         self._limits = limits
         self._ai_range = (-max(limits.ai_ranges_v), max(limits.ai_ranges_v))
         self._ao_range = (limits.ao_min_v, limits.ao_max_v)
-        self._ao_v = {Z_COMMAND_CHANNEL: 0.0}
         self._open = True
 
     def _check_open(self) -> None:
@@ -40,16 +44,20 @@ class SimDaq(Closing):
             raise NotConnected(f"DAQ {self.resource!r} is closed")
 
     def input_channels(self) -> list[str]:
+        self._check_open()
         return [ERROR_SIGNAL_CHANNEL]
 
     def output_channels(self) -> list[str]:
+        self._check_open()
         return [Z_COMMAND_CHANNEL]
 
     def input_range_v(self, channel: str) -> tuple[float, float]:
+        self._check_open()
         self._check_channel(channel, self.input_channels())
         return self._ai_range
 
     def output_range_v(self, channel: str) -> tuple[float, float]:
+        self._check_open()
         self._check_channel(channel, self.output_channels())
         return self._ao_range
 
@@ -79,11 +87,13 @@ class SimDaq(Closing):
         if self.plant.config.quantize:
             value_v = quantize_v(value_v, lo, hi, self._limits.resolution_bits)
         self.plant.set_z_command_v(float(value_v))
-        self._ao_v[channel] = float(value_v)
 
     def output_v(self, channel: str = Z_COMMAND_CHANNEL) -> float:
-        """Last value written to an output (after quantization), volts."""
-        return self._ao_v[channel]
+        """The output's present value (after quantization), volts: the virtual AFM's Z
+        command, so it survives a new session on the same plant like a real card's."""
+        self._check_open()
+        self._check_channel(channel, self.output_channels())
+        return float(self.plant.z_command_v)
 
     def close(self) -> None:
         self._open = False

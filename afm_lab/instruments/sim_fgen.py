@@ -19,6 +19,7 @@ import numpy as np
 from afm_lab.config.limits import FGEN_5421, FgenLimits
 from afm_lab.errors import LimitExceeded, NotConnected
 from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Script, parse_scripts, waveform_names
+from afm_lab.instruments.backend_options import check_options, check_resource, require_plant
 from afm_lab.instruments.base import Closing, GeneratorCapabilities, Playback
 from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gain
 from afm_lab.sim.plant.fgen_player import FgenPlayer
@@ -48,10 +49,16 @@ class SimFgen(Closing):
         notes="simulated PXI-5421 (virtual AFM)",
     )
 
-    def __init__(self, plant, resource: str = "sim-fgen", limits: FgenLimits = FGEN_5421,
-                 memory_samples: int | None = None) -> None:
-        self.plant = plant
-        self.resource = resource
+    def __init__(self, resource: str = "sim-fgen", options: dict | None = None, *, clock=None, plant=None,
+                 limits: FgenLimits = FGEN_5421) -> None:
+        """``plant``: the ``VirtualAFM`` (required; its clock is the one used, ``clock`` is
+        accepted for the one constructor shape). ``options``: ``memory_samples`` (a
+        smaller card memory, samples; default the card's). Raises InputError for a
+        missing plant or an unknown option."""
+        opts = check_options(options, {"memory_samples": None}, "SimFgen")
+        self.resource = check_resource(resource, "SimFgen")
+        self.plant = require_plant(plant, "SimFgen")
+        memory_samples = opts["memory_samples"]
         self._limits = limits
         self._rules = WaveformRules.from_limits(limits, memory_samples, max_waveforms=MAX_WAVEFORMS)
         self._memory = self._rules.memory_samples
@@ -61,27 +68,34 @@ class SimFgen(Closing):
         self._names: dict[str, str] = {}  # lower-case name -> name as written
         self._info: dict[str, dict] = {}  # lower-case name -> what its writer said it holds
         self._scripts: dict[str, Script] = {}
+        self._last_script: str | None = None  # initiate(None) starts it
         self._running_script: Script | None = None
         self._open = True
 
     # ------------------------------------------------------------------ limits
     def max_sample_rate_hz(self) -> float:
+        self._check_open()
         return self._limits.max_sample_rate_hz
 
     def memory_samples(self) -> int:
+        self._check_open()
         return self._memory
 
     def waveform_quantum_samples(self) -> int:
+        self._check_open()
         return self._limits.waveform_quantum_samples
 
     def min_waveform_samples(self) -> int:
+        self._check_open()
         return self._limits.min_waveform_samples
 
     def output_limit_v(self) -> float:
+        self._check_open()
         return self._limits.output_limit_v
 
     def memory_used_samples(self) -> int:
         """Samples taken by the stored waveforms."""
+        self._check_open()
         return sum(len(w) for w in self._waveforms.values())
 
     # ------------------------------------------------------------------ helpers
@@ -103,9 +117,11 @@ class SimFgen(Closing):
         self._fs, self._gain_v = fs, gain
 
     def sample_rate_hz(self) -> float:
+        self._check_open()
         return self._fs
 
     def gain_v(self) -> float:
+        self._check_open()
         return self._gain_v
 
     # ------------------------------------------------------------------ waveforms
@@ -142,10 +158,12 @@ class SimFgen(Closing):
             self._info.pop(key, None)
 
     def waveform_names(self) -> list[str]:
+        self._check_open()
         return sorted(self._names.values())
 
     def waveform(self, name: str) -> np.ndarray:
         """The stored samples of a waveform (read-only array)."""
+        self._check_open()
         return self._waveforms[name]
 
     # ------------------------------------------------------------------ scripts
@@ -163,20 +181,25 @@ class SimFgen(Closing):
                 raise LimitExceeded("script", script.name, "cannot overwrite the running script")
         for script in scripts:
             self._scripts[script.name] = script
+        if scripts:
+            self._last_script = scripts[-1].name
 
     def script_names(self) -> list[str]:
+        self._check_open()
         return sorted(self._scripts)
 
     # ------------------------------------------------------------------ run
     def initiate(self, script_name: str | None = None) -> None:
-        """Start generating ``script_name`` (or the only stored script) now."""
+        """Start generating ``script_name`` (None: the script written last) now.
+        LimitExceeded when no such script is written, it names a waveform deleted since,
+        or the generator is running."""
         self._check_open()
         if self.is_running():
             raise LimitExceeded("initiate", "while generating", "abort the generation first")
         if script_name is None:
-            if len(self._scripts) != 1:
-                raise LimitExceeded("script_name", None, f"name one of {sorted(self._scripts)}")
-            script_name = next(iter(self._scripts))
+            if self._last_script is None:
+                raise LimitExceeded("script_name", None, "a written script (write_script first)")
+            script_name = self._last_script
         if script_name not in self._scripts:
             raise LimitExceeded("script_name", script_name, f"a written script ({sorted(self._scripts)})")
         script = self._scripts[script_name]
@@ -203,11 +226,13 @@ class SimFgen(Closing):
         self.plant.send_trigger(index)
 
     def playing(self) -> str | None:
+        self._check_open()
         if self._running_script is None:
             return None
         return self.plant.playing()
 
     def is_running(self) -> bool:
+        self._check_open()
         return self._running_script is not None and self.plant.generating
 
     def playback(self) -> Playback:

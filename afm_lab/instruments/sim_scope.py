@@ -22,6 +22,7 @@ import numpy as np
 
 from afm_lab.config.limits import SCOPE_5122, ScopeLimits
 from afm_lab.errors import InstrumentTimeout, LimitExceeded, NotConnected
+from afm_lab.instruments.backend_options import check_options, check_resource, require_plant
 from afm_lab.instruments.base import Closing, Record
 from afm_lab.instruments.digitizer_rules import (check_fetch_window, check_horizontal, check_trigger_mode,
                                                  check_vertical)
@@ -36,9 +37,13 @@ _WALL_POLL_S = 1e-3
 class SimScope(Closing):
     """``Digitizer`` backed by a ``VirtualAFM`` plant."""
 
-    def __init__(self, plant, resource: str = "sim-scope", limits: ScopeLimits = SCOPE_5122) -> None:
-        self.plant = plant
-        self.resource = resource
+    def __init__(self, resource: str = "sim-scope", options: dict | None = None, *, clock=None, plant=None,
+                 limits: ScopeLimits = SCOPE_5122) -> None:
+        """``plant``: the ``VirtualAFM`` (required; its clock is the one used). No options
+        (InputError for any key, or for a missing plant)."""
+        check_options(options, {}, "SimScope")
+        self.resource = check_resource(resource, "SimScope")
+        self.plant = require_plant(plant, "SimScope")
         self._limits = limits
         self._range_vpp = 4.0 if 4.0 in limits.vertical_ranges_vpp else limits.vertical_ranges_vpp[-1]
         self._offset_v = 0.0
@@ -52,12 +57,15 @@ class SimScope(Closing):
 
     # ------------------------------------------------------------------ limits
     def max_sample_rate_hz(self) -> float:
+        self._check_open()
         return self._limits.max_sample_rate_hz
 
     def max_record_samples(self) -> int:
+        self._check_open()
         return self._limits.max_record_samples
 
     def vertical_ranges_vpp(self) -> tuple[float, ...]:
+        self._check_open()
         return self._limits.vertical_ranges_vpp
 
     def _check_open(self) -> None:
@@ -82,9 +90,11 @@ class SimScope(Closing):
         self._trigger = check_trigger_mode(mode)
 
     def sample_rate_hz(self) -> float:
+        self._check_open()
         return self._fs
 
     def record_samples(self) -> int:
+        self._check_open()
         return self._n
 
     # ------------------------------------------------------------------ acquisition
@@ -156,12 +166,14 @@ class SimScope(Closing):
                           self.plant.config.quantize)
 
     def record_info(self) -> Record:
+        self._check_open()
         cap = self._capture
         t0 = cap.t0_s if cap is not None else 0.0
         return Record(np.zeros(0), self._fs, t0_s=t0, vertical_range_vpp=self._range_vpp,
                       channel=self._channel, meta={"offset_v": self._offset_v, "resource": self.resource})
 
     def abort(self) -> None:
+        self._check_open()
         self.plant.cancel_capture()
         self._capture = None
         self._armed = False

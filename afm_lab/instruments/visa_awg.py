@@ -11,10 +11,9 @@ What a benchtop AWG cannot do that the PXI-5421 does, and what this backend does
 * No NI-FGEN scripts. The backend emulates the subset procedures use, in software:
   ``write_script`` accepts burst scripts only (``afm_lab.drive.burst_script``: a
   ``repeat forever`` of ``generate`` / ``repeat until scriptTriggerN`` + ``generate``);
-  ``initiate(script)`` outputs its first waveform; ``send_script_trigger(N)`` selects the
-  next waveform at once (a restart, not at the end of the record). Without a script,
-  "write next waveform, switch = select it": ``initiate(None)`` and a trigger output the
-  waveform written most recently.
+  ``initiate(script)`` (None: the script written last, as on every backend) outputs its
+  first waveform; ``send_script_trigger(N)`` selects the next waveform at once (a
+  restart, not at the end of the record). ``playback()`` reports the emulated sequence.
 * One gain for everything (``VOLT`` is Vpp, so gain_v = Vpp / 2); the offset is kept 0.
 * No per-waveform delete in volatile memory: ``delete_waveform`` forgets the waveform at
   once and frees the instrument's memory (``DATA:VOL:CLE`` and a re-upload of the kept
@@ -45,8 +44,9 @@ import numpy as np
 from afm_lab.config.limits import AWG_33500B, SCPI, FgenLimits
 from afm_lab.errors import InstrumentError, LimitExceeded
 from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Generate, Repeat, Script, parse_scripts
-from afm_lab.instruments.base import GeneratorCapabilities
-from afm_lab.instruments.visa_common import ScpiBackend, visa_runtime_present
+from afm_lab.instruments.base import GeneratorCapabilities, Playback
+from afm_lab.instruments.backend_options import flag
+from afm_lab.instruments.visa_common import ScpiBackend, visa_options, visa_runtime_present
 from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gain
 
 #: The backend's own reading of the 33500B programming guide (never the emulator's
@@ -100,9 +100,12 @@ def burst_sequence(script: Script) -> tuple[list[str], int | None]:
 
 
 class VisaAwg(ScpiBackend):
-    """33500B-style AWG, channel 1. ``visa_library`` "" = pyvisa's default (falls back to
-    pyvisa-py), "@py" = pyvisa-py; ``reset`` sends ``*RST;*CLS`` and clears the
-    instrument's volatile waveforms on open; ``log(text)`` sees the SCPI traffic."""
+    """33500B-style AWG, channel 1. ``options``: ``visa_library``, ``timeout_s``,
+    ``reset`` (``visa_common.VISA_OPTIONS``; also clears the instrument's volatile
+    waveforms on open) and ``text_upload`` (DAC codes as text instead of a binary block).
+    Keyword-only hooks: ``resource_manager``, ``log(text)`` (sees the SCPI traffic),
+    ``limits``; ``clock`` and ``plant`` are accepted for the one constructor shape and
+    not used."""
 
     kind = "generator"
     capabilities = GeneratorCapabilities(
@@ -112,15 +115,15 @@ class VisaAwg(ScpiBackend):
         max_waveforms=MAX_WAVEFORMS,
         notes=("benchtop AWG over VISA: switching restarts the output (phase jump; wait for "
                "the cantilever to settle); no scripts: burst scripts are emulated in software "
-               "(a trigger selects the next waveform at once); without a script the waveform "
-               "written last is the one initiate/trigger selects"),
+               "(a trigger selects the next waveform at once)"),
     )
 
-    def __init__(self, resource: str = DEFAULT_RESOURCE, visa_library: str = "", timeout_s: float = 5.0,
-                 resource_manager=None, reset: bool = True, limits: FgenLimits = AWG_33500B, log=None,
-                 text_upload: bool = False) -> None:
+    def __init__(self, resource: str = DEFAULT_RESOURCE, options: dict | None = None, *, clock=None,
+                 plant=None, resource_manager=None, log=None, limits: FgenLimits = AWG_33500B) -> None:
+        opts = visa_options(options, {"text_upload": False}, "VisaAwg")
+        reset = opts["reset"]
         self._limits = limits
-        self._text_upload = bool(text_upload)
+        self._text_upload = flag(opts["text_upload"], "VisaAwg options.text_upload")
         self._max_fs = limits.max_sample_rate_hz
         self._rules = WaveformRules.from_limits(
             limits, max_waveforms=MAX_WAVEFORMS, name_ok=valid_waveform_name,
@@ -146,8 +149,11 @@ class VisaAwg(ScpiBackend):
             self._fs = self._io.query_float("SOUR1:FUNC:ARB:SRAT?")
             self._gain_v = self._io.query_float("SOUR1:VOLT?") / 2.0
 
-        super().__init__(resource, visa_library, timeout_s, resource_manager, reset, log, setup=setup)
+        super().__init__(resource, opts, resource_manager=resource_manager, log=log, setup=setup)
         self._waves: dict[str, tuple[str, np.ndarray]] = {}  # lower name -> (name, int16 codes)
+        self._info: dict[str, dict] = {}  # lower name -> what its writer said it holds
+        self._last_script: str | None = None  # initiate(None) starts it
+        self._running_script: str | None = None
         self._order: list[str] = []  # lower names, oldest written first
         self._stale_samples = 0  # deleted here, still in the instrument's memory
         self._scripts: dict[str, tuple[list[str], int | None]] = {}
@@ -158,6 +164,7 @@ class VisaAwg(ScpiBackend):
     # ------------------------------------------------------------------ limits
     def max_sample_rate_hz(self) -> float:
         """Highest arbitrary sample rate: the lower of ``limits`` and the instrument's."""
+        self._check_open()
         return self._max_fs
 
     def _verify(self) -> None:
@@ -174,19 +181,24 @@ class VisaAwg(ScpiBackend):
                                   f"burst off, trigger IMM): read back {answer[:80]!r}")
 
     def memory_samples(self) -> int:
+        self._check_open()
         return self._limits.memory_samples
 
     def waveform_quantum_samples(self) -> int:
+        self._check_open()
         return self._limits.waveform_quantum_samples
 
     def min_waveform_samples(self) -> int:
+        self._check_open()
         return self._limits.min_waveform_samples
 
     def output_limit_v(self) -> float:
+        self._check_open()
         return self._limits.output_limit_v
 
     def memory_used_samples(self) -> int:
         """Samples of instrument memory taken (kept waveforms + deleted, not yet freed)."""
+        self._check_open()
         return sum(len(c) for _, c in self._waves.values()) + self._stale_samples
 
     # ------------------------------------------------------------------ configuration
@@ -214,14 +226,17 @@ class VisaAwg(ScpiBackend):
         self._fs, self._gain_v = fs, gain
 
     def sample_rate_hz(self) -> float:
+        self._check_open()
         return self._fs
 
     def gain_v(self) -> float:
+        self._check_open()
         return self._gain_v
 
     # ------------------------------------------------------------------ waveforms
-    def write_waveform(self, name: str, samples_norm) -> None:
-        """Store a named waveform as int16 DAC codes (``DATA:ARB:DAC``, binary block)."""
+    def write_waveform(self, name: str, samples_norm, info: dict | None = None) -> None:
+        """Store a named waveform as int16 DAC codes (``DATA:ARB:DAC``, binary block) and
+        what it holds (``info``, reported by ``playback``)."""
         self._check_open()
         rules = self._rules
         data = rules.check_waveform(name, samples_norm)
@@ -241,6 +256,7 @@ class VisaAwg(ScpiBackend):
         codes = np.rint(data * DAC_FULL_SCALE).astype(np.int16)
         self._upload(name, codes)
         self._waves[key] = (name, codes)
+        self._info[key] = dict(info or {})
         if key in self._order:
             self._order.remove(key)
         self._order.append(key)
@@ -273,11 +289,13 @@ class VisaAwg(ScpiBackend):
         if self._sequence is not None and key in {n.lower() for n in self._sequence}:
             raise LimitExceeded("name", name, "the running script uses this waveform")
         self._stale_samples += len(self._waves.pop(key)[1])
+        self._info.pop(key, None)
         self._order.remove(key)
         if not self.is_running():
             self._compact()
 
     def waveform_names(self) -> list[str]:
+        self._check_open()
         return sorted(name for name, _ in self._waves.values())
 
     # ------------------------------------------------------------------ scripts (emulated)
@@ -294,8 +312,11 @@ class VisaAwg(ScpiBackend):
                                     f"generates only written waveforms (not written: {', '.join(missing)})")
             parsed[script.name] = (names, trigger)
         self._scripts.update(parsed)
+        if parsed:
+            self._last_script = list(parsed)[-1]
 
     def script_names(self) -> list[str]:
+        self._check_open()
         return sorted(self._scripts)
 
     # ------------------------------------------------------------------ run
@@ -304,39 +325,39 @@ class VisaAwg(ScpiBackend):
         self._io.check(f"output {name!r}")
 
     def initiate(self, script_name: str | None = None) -> None:
-        """Output the script's first waveform (or, with no script, the waveform written
-        last) from its first sample."""
+        """Output the first waveform of ``script_name`` (None: the script written last)
+        from its first sample. LimitExceeded when no such script is written, it names a
+        waveform deleted since, or the output is on."""
         self._check_open()
         if self.is_running():
             raise LimitExceeded("initiate", "while generating", "abort the generation first")
-        if script_name is None and len(self._scripts) == 1:
-            script_name = next(iter(self._scripts))
-        if script_name is not None:
-            if script_name not in self._scripts:
-                raise LimitExceeded("script_name", script_name, f"a written script ({sorted(self._scripts)})")
-            names, trigger = self._scripts[script_name]
-            missing = sorted(n for n in names if n.lower() not in self._waves)
-            if missing:
-                raise LimitExceeded("script", script_name, f"waveforms deleted since: {', '.join(missing)}")
-            self._select(self._waves[names[0].lower()][0])
-            self._sequence, self._seq_index, self._seq_trigger = names, 0, trigger
-            return
-        if not self._order:
-            raise LimitExceeded("initiate", "no waveform", "write a waveform first")
-        self._select(self._waves[self._order[-1]][0])
-        self._sequence = None
+        if script_name is None:
+            if self._last_script is None:
+                raise LimitExceeded("script_name", None, "a written script (write_script first)")
+            script_name = self._last_script
+        if script_name not in self._scripts:
+            raise LimitExceeded("script_name", script_name, f"a written script ({sorted(self._scripts)})")
+        names, trigger = self._scripts[script_name]
+        missing = sorted(n for n in names if n.lower() not in self._waves)
+        if missing:
+            raise LimitExceeded("script", script_name, f"waveforms deleted since: {', '.join(missing)}")
+        self._select(self._waves[names[0].lower()][0])
+        self._sequence, self._seq_index, self._seq_trigger = names, 0, trigger
+        self._running_script = script_name
 
     def abort(self) -> None:
         self._check_open()
         self._io.write("OUTP1 OFF")
         self._io.check("abort")
         self._sequence = None
+        self._running_script = None
         if self._stale_samples:
             self._compact()
 
     def send_script_trigger(self, index: int = 0) -> None:
-        """Switch now (restarting the output): to the script's next waveform, or without
-        a script to the waveform written last."""
+        """Switch now (restarting the output) to the script's next waveform.
+        LimitExceeded when stopped or when no script of this session runs (an output
+        found on at open)."""
         self._check_open()
         if isinstance(index, bool) or not (isinstance(index, int) and 0 <= index < SCRIPT_TRIGGER_COUNT):
             raise LimitExceeded("index", index, f"0 <= index < {SCRIPT_TRIGGER_COUNT}")
@@ -348,7 +369,7 @@ class VisaAwg(ScpiBackend):
             self._seq_index = (self._seq_index + 1) % len(self._sequence)
             self._select(self._waves[self._sequence[self._seq_index].lower()][0])
             return
-        self._select(self._waves[self._order[-1]][0])
+        raise LimitExceeded("send_script_trigger", "no script", "initiate a script of this session first")
 
     def playing(self) -> str | None:
         """Name of the waveform being output (asked from the instrument), None when off."""
@@ -360,6 +381,29 @@ class VisaAwg(ScpiBackend):
         name = name.strip().strip('"')
         entry = self._waves.get(name.lower())
         return entry[0] if entry is not None else (name or None)
+
+    def playback(self) -> Playback:
+        """What the AWG outputs now: output state, the selected waveform, sample rate and
+        amplitude asked from the instrument in one query; the queued waveform is the next
+        of the emulated script's sequence (the one the next trigger selects)."""
+        self._check_open()
+        answer = self._io.query("OUTP1?;:SOUR1:FUNC:ARB?;:SOUR1:FUNC:ARB:SRAT?;:SOUR1:VOLT?")
+        fields = [f.strip() for f in answer.split(";")]
+        try:
+            state, arb, fs, vpp = fields[0], fields[1].strip('"'), float(fields[2]), float(fields[3])
+        except (IndexError, ValueError):
+            raise InstrumentError(f"{self.resource}: OUTP?/FUNC:ARB?/SRAT?/VOLT? answered {answer[:80]!r}") from None
+        running = state in ("1", "ON")
+        entry = self._waves.get(arb.lower())
+        playing = (entry[0] if entry is not None else (arb or None)) if running else None
+        queued = None
+        if running and self._sequence is not None:
+            queued = self._sequence[(self._seq_index + 1) % len(self._sequence)]
+        return Playback(
+            running=running, script=self._running_script if running else None, playing=playing, queued=queued,
+            sample_rate_hz=fs, gain_v=vpp / 2.0,
+            playing_info=dict(self._info.get(playing.lower(), {})) if playing else {},
+            queued_info=dict(self._info.get(queued.lower(), {})) if queued else {})
 
     def is_running(self) -> bool:
         self._check_open()

@@ -13,7 +13,8 @@ from __future__ import annotations
 import functools
 import threading
 
-from afm_lab.errors import InstrumentError, InstrumentTimeout, NotConnected
+from afm_lab.errors import InputError, InstrumentError, InstrumentTimeout, NotConnected
+from afm_lab.instruments.backend_options import check_options, check_resource, flag, positive_seconds
 from afm_lab.instruments.base import Closing
 
 #: Errors drained per check at most (an instrument's queue is 20-30 deep).
@@ -267,22 +268,39 @@ class ScpiSession:
                 pass
 
 
+#: Options every VISA backend takes (the rig file's ``options`` table), with defaults:
+#: the VISA library ("" = pyvisa's default, falling back to pyvisa-py; "@py" = pyvisa-py),
+#: the I/O timeout and whether to send ``*RST;*CLS`` on open.
+VISA_OPTIONS = {"visa_library": "", "timeout_s": 5.0, "reset": True}
+
+
+def visa_options(options: dict | None, extra: dict, what: str) -> dict:
+    """``VISA_OPTIONS`` plus the backend's ``extra`` keys, updated with ``options`` and
+    checked: InputError naming an unknown key (and the allowed ones) or a bad value."""
+    opts = check_options(options, {**VISA_OPTIONS, **extra}, what)
+    if not isinstance(opts["visa_library"], str):
+        raise InputError(f"{what} options.visa_library", opts["visa_library"], "a string (\"@py\": pyvisa-py)")
+    opts["timeout_s"] = positive_seconds(opts["timeout_s"], f"{what} options.timeout_s")
+    flag(opts["reset"], f"{what} options.reset")
+    return opts
+
+
 class ScpiBackend(Closing):
     """Life cycle shared by the VISA backends: ``__init__`` opens the session, reads
     ``*IDN?`` (``idn``), sends ``*RST;*CLS`` when ``reset``, runs ``setup()`` (the
     backend's own configuration commands), checks the error queue, and closes the
-    session again if any of that fails. ``kind`` names the instrument in messages."""
+    session again if any of that fails. ``kind`` names the instrument in messages;
+    ``opts`` are the checked options (``visa_options``)."""
 
     kind = "instrument"
 
-    def __init__(self, resource: str, visa_library: str = "", timeout_s: float = 5.0,
-                 resource_manager=None, reset: bool = True, log=None, setup=None) -> None:
-        self.resource = resource
-        self._timeout_s = float(timeout_s)
-        self._io = ScpiSession(resource, visa_library, timeout_s, resource_manager, log)
+    def __init__(self, resource: str, opts: dict, *, resource_manager=None, log=None, setup=None) -> None:
+        self.resource = check_resource(resource, type(self).__name__)
+        self._timeout_s = float(opts["timeout_s"])
+        self._io = ScpiSession(resource, opts["visa_library"], self._timeout_s, resource_manager, log)
         try:
             self.idn = self._io.query("*IDN?")
-            if reset:
+            if opts["reset"]:
                 self._io.write("*RST;*CLS")
             if setup is not None:
                 setup()

@@ -29,7 +29,7 @@ import numbers
 from afm_lab.config.limits import DAQ_BENCHTOP, SCPI, DaqLimits
 from afm_lab.errors import InstrumentError, LimitExceeded
 from afm_lab.instruments.base import ERROR_SIGNAL_CHANNEL, Z_COMMAND_CHANNEL
-from afm_lab.instruments.visa_common import ScpiBackend, visa_runtime_present
+from afm_lab.instruments.visa_common import ScpiBackend, visa_options, visa_runtime_present
 
 DEFAULT_RESOURCE = f"TCPIP::127.0.0.1::{SCPI.daq_port}::SOCKET"
 runtime_present = visa_runtime_present  # probed by ``afm-lab instruments list``
@@ -42,28 +42,31 @@ OUTPUTS = {Z_COMMAND_CHANNEL: OUTPUT_CHANNEL}
 
 
 class VisaDaq(ScpiBackend):
-    """U2300A-series DAQ. ``visa_library`` "" = pyvisa's default (falls back to
-    pyvisa-py), "@py" = pyvisa-py; ``reset`` sends ``*RST;*CLS`` on open (``*RST`` sets
-    the output to 0 V); ``ai_range_v`` is the +/- input range (one of
-    ``limits.ai_ranges_v``, default the widest); ``log(text)`` sees the SCPI traffic."""
+    """U2300A-series DAQ. ``options``: ``visa_library``, ``timeout_s``, ``reset``
+    (``visa_common.VISA_OPTIONS``; ``*RST`` sets the output to 0 V) and ``ai_range_v``
+    (the +/- input range, one of ``limits.ai_ranges_v``; default the widest).
+    Keyword-only hooks: ``resource_manager``, ``log(text)`` (sees the SCPI traffic),
+    ``limits``; ``clock`` and ``plant`` are accepted for the one constructor shape and
+    not used. InputError / LimitExceeded for bad options before anything is opened."""
 
     kind = "DAQ"
 
-    def __init__(self, resource: str = DEFAULT_RESOURCE, visa_library: str = "", timeout_s: float = 5.0,
-                 resource_manager=None, reset: bool = True, log=None, limits: DaqLimits = DAQ_BENCHTOP,
-                 ai_range_v: float | None = None) -> None:
+    def __init__(self, resource: str = DEFAULT_RESOURCE, options: dict | None = None, *, clock=None,
+                 plant=None, resource_manager=None, log=None, limits: DaqLimits = DAQ_BENCHTOP) -> None:
+        opts = visa_options(options, {"ai_range_v": None}, "VisaDaq")
         self._limits = limits
-        range_v = max(limits.ai_ranges_v) if ai_range_v is None else ai_range_v
+        range_v = max(limits.ai_ranges_v) if opts["ai_range_v"] is None else opts["ai_range_v"]
         self._check_ai_range(range_v)
         self._ai_range_v = float(range_v)
-        super().__init__(resource, visa_library, timeout_s, resource_manager, reset, log,
-                         setup=self._send_range)
+        super().__init__(resource, opts, resource_manager=resource_manager, log=log, setup=self._send_range)
 
     # ------------------------------------------------------------------ channels
     def input_channels(self) -> list[str]:
+        self._check_open()
         return list(INPUTS)
 
     def output_channels(self) -> list[str]:
+        self._check_open()
         return list(OUTPUTS)
 
     @staticmethod
@@ -73,10 +76,12 @@ class VisaDaq(ScpiBackend):
         return table[channel]
 
     def input_range_v(self, channel: str) -> tuple[float, float]:
+        self._check_open()
         self._channel(channel, INPUTS)
         return (-self._ai_range_v, self._ai_range_v)
 
     def output_range_v(self, channel: str) -> tuple[float, float]:
+        self._check_open()
         self._channel(channel, OUTPUTS)
         return (self._limits.ao_min_v, self._limits.ao_max_v)
 

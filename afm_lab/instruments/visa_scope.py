@@ -43,7 +43,7 @@ from afm_lab.errors import InstrumentError, InstrumentTimeout, LimitExceeded
 from afm_lab.instruments.base import Record
 from afm_lab.instruments.digitizer_rules import (check_fetch_window, check_horizontal, check_trigger_mode,
                                                  check_vertical)
-from afm_lab.instruments.visa_common import ScpiBackend, visa_runtime_present
+from afm_lab.instruments.visa_common import ScpiBackend, visa_options, visa_runtime_present
 
 DEFAULT_RESOURCE = f"TCPIP::127.0.0.1::{SCPI.scope_port}::SOCKET"
 runtime_present = visa_runtime_present  # probed by ``afm-lab instruments list``
@@ -60,14 +60,16 @@ _RTOL = 1e-6
 
 
 class VisaScope(ScpiBackend):
-    """InfiniiVision-style scope. ``visa_library`` "" = pyvisa's default (falls back to
-    pyvisa-py), "@py" = pyvisa-py; ``reset`` sends ``*RST;*CLS`` on open."""
+    """InfiniiVision-style scope. ``options``: ``visa_library``, ``timeout_s``, ``reset``
+    (``visa_common.VISA_OPTIONS``). ``clock``: the rig's clock (``Record.t0_s``);
+    ``plant`` is accepted for the one constructor shape and not used. Keyword-only
+    hooks: ``resource_manager``, ``log(text)``, ``limits``."""
 
     kind = "digitizer"
 
-    def __init__(self, resource: str = DEFAULT_RESOURCE, visa_library: str = "", timeout_s: float = 5.0,
-                 resource_manager=None, reset: bool = True, limits: ScopeLimits = SCOPE_INFINIIVISION,
-                 log=None, clock=None) -> None:
+    def __init__(self, resource: str = DEFAULT_RESOURCE, options: dict | None = None, *, clock=None,
+                 plant=None, resource_manager=None, log=None, limits: ScopeLimits = SCOPE_INFINIIVISION) -> None:
+        opts = visa_options(options, {}, "VisaScope")
         self._limits = limits
         self._clock = clock if clock is not None else WallClock()
         self._t_dig_s = 0.0
@@ -80,7 +82,7 @@ class VisaScope(ScpiBackend):
         self._armed = False
         self._started_at: float | None = None  # perf_counter when :DIG was sent
         self._record: tuple[np.ndarray, list[float]] | None = None  # volts, preamble
-        super().__init__(resource, visa_library, timeout_s, resource_manager, reset, log, setup=self._setup)
+        super().__init__(resource, opts, resource_manager=resource_manager, log=log, setup=self._setup)
 
     def _setup(self) -> None:
         self._io.write(":STOP;:ACQ:TYPE NORM;:ACQ:MODE RTIM;:TIM:MODE MAIN;:TIM:REF LEFT;:TRIG:SWE AUTO;"
@@ -90,12 +92,15 @@ class VisaScope(ScpiBackend):
 
     # ------------------------------------------------------------------ limits
     def max_sample_rate_hz(self) -> float:
+        self._check_open()
         return self._limits.max_sample_rate_hz
 
     def max_record_samples(self) -> int:
+        self._check_open()
         return self._limits.max_record_samples
 
     def vertical_ranges_vpp(self) -> tuple[float, ...]:
+        self._check_open()
         return self._limits.vertical_ranges_vpp
 
     # ------------------------------------------------------------------ configuration
@@ -154,9 +159,11 @@ class VisaScope(ScpiBackend):
         self._trigger = check_trigger_mode(mode)
 
     def sample_rate_hz(self) -> float:
+        self._check_open()
         return self._fs
 
     def record_samples(self) -> int:
+        self._check_open()
         return self._n
 
     # ------------------------------------------------------------------ acquisition
@@ -226,6 +233,7 @@ class VisaScope(ScpiBackend):
 
     def record_info(self) -> Record:
         """Time base of the current record (t0 from the preamble once fetched)."""
+        self._check_open()
         pre = self._record[1] if self._record is not None else None
         fs = 1.0 / pre[4] if pre else self._fs
         t0 = self._t_dig_s + (pre[5] if pre else 0.0)
@@ -234,11 +242,15 @@ class VisaScope(ScpiBackend):
                             "preamble": list(pre) if pre else None})
 
     def abort(self) -> None:
+        self._check_open()
+        self._forget_record()
+
+    def _forget_record(self) -> None:
         self._armed = False
         self._started_at = None
         self._record = None
 
     def close(self) -> None:
         """Close the session (idempotent)."""
-        self.abort()
+        self._forget_record()
         super().close()

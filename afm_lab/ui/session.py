@@ -20,6 +20,7 @@ from typing import Any, Callable
 from PySide6.QtCore import QObject, Signal
 
 from afm_lab.clock import WallClock
+from afm_lab.config.backends import BACKEND_NAMES, backend_info
 from afm_lab.config.settings import RigSettings, load_rig_settings
 from afm_lab.errors import AfmLabError, DriverMissing
 from afm_lab.experiments.safety import make_safe
@@ -29,13 +30,8 @@ from afm_lab.ui.workers import JobRunner
 
 log = logging.getLogger("afm_lab.ui.session")
 
-BACKENDS = ("sim", "ni", "visa")
-
-BACKEND_LABELS = {
-    "sim": "virtual AFM (simulation, wall clock)",
-    "ni": "NI PXI hardware",
-    "visa": "VISA instruments",
-}
+BACKENDS = BACKEND_NAMES
+BACKEND_LABELS = {name: backend_info(name).label for name in BACKEND_NAMES}
 
 SIM_HINT = "start in simulation with:  afm-lab gui --backend sim"
 
@@ -141,8 +137,9 @@ class Session(QObject):
 
     def backend_label(self) -> str:
         label = BACKEND_LABELS.get(self.backend, self.backend)
-        if self.backend == "sim" and self.rig is not None and getattr(self.rig.clock, "is_virtual", False):
-            label = "virtual AFM (simulation, virtual clock)"
+        if self.backend == "sim" and self.rig is not None:
+            clock = "virtual" if getattr(self.rig.clock, "is_virtual", False) else "wall"
+            label = f"{label}, {clock} clock"
         return f"{self.backend}: {label}" if self.connected else f"{self.backend}: not connected"
 
     def new_run_path(self, kind: str) -> Path:

@@ -16,7 +16,12 @@ channel, writing an output channel; an AO value outside the channel's [min, max]
 any call after ``close`` fails.
 
 The wiring is module state: ``INPUT_V[physical] = volts`` is what an AI reads, and
-``OUTPUT_V[physical]`` records the last AO value (tests reset them).
+``OUTPUT_V[physical]`` is the present AO value, per device, kept across tasks and sessions
+like the card's output (a test can set it to open on a card whose output is non-zero;
+tests reset them). The M-series internal channels ``<device>/_aoN_vs_aognd`` are AI
+channels that read ``OUTPUT_V["<device>/aoN"]`` (0 V at power-up); a device listed in
+``NO_INTERNAL_CHANNELS`` refuses them (``PHYSICAL_CHAN_DOES_NOT_EXIST``), as cards
+without the internal multiplexer do.
 """
 
 from __future__ import annotations
@@ -68,6 +73,8 @@ errors = types.SimpleNamespace(Error=Error, DaqError=DaqError, DaqNotFoundError=
 DEVICES = {"Dev1"}
 INPUT_V: dict[str, float] = {}
 OUTPUT_V: dict[str, float] = {}
+#: Devices without internal channels (``_aoN_vs_aognd`` does not exist there).
+NO_INTERNAL_CHANNELS: set[str] = set()
 
 _INVALID_CHANNEL = -200170  # PHYSICAL_CHAN_DOES_NOT_EXIST
 _OUT_OF_RANGE = -200077  # INVALID_ATTRIBUTE_VALUE / value out of range
@@ -77,9 +84,21 @@ _WRONG_DIRECTION = -200451
 _CHAN_ALREADY_IN_TASK = -200489
 
 _PHYS = re.compile(r"^(\w+)/(ai|ao)([0-9]+)$")
+_INTERNAL_AO = re.compile(r"^(\w+)/_ao([0-9]+)_vs_aognd$")
+
+
+def _internal_source(physical):
+    """The AO physical channel an internal ``_aoN_vs_aognd`` channel measures, or None."""
+    m = _INTERNAL_AO.match(physical)
+    if not m or m.group(1) not in DEVICES or m.group(1) in NO_INTERNAL_CHANNELS \
+            or int(m.group(2)) >= DAQ_6221.ao_channel_count:
+        return None
+    return f"{m.group(1)}/ao{m.group(2)}"
 
 
 def _check_physical(task, physical, kind):
+    if kind == "ai" and _internal_source(physical) is not None:
+        return
     m = _PHYS.match(physical)
     count = DAQ_6221.ai_channel_count if kind == "ai" else DAQ_6221.ao_channel_count
     if not m or m.group(1) not in DEVICES or m.group(2) != kind or int(m.group(3)) >= count:
@@ -161,7 +180,9 @@ class Task:
         self.calls.append("read")
         values = []
         for phys, (_, lo, hi) in self._chans.items():
-            values.append(min(max(INPUT_V.get(phys, 0.0), lo), hi))  # the ADC clips at the range
+            source = _internal_source(phys)
+            volts = OUTPUT_V.get(source, 0.0) if source is not None else INPUT_V.get(phys, 0.0)
+            values.append(min(max(volts, lo), hi))  # the ADC clips at the range
         return values[0] if len(values) == 1 else values
 
     def write(self, data, auto_start=True, timeout=10.0):
