@@ -19,7 +19,7 @@ import pyvisa
 
 from afm_lab.clock import WallClock
 from afm_lab.config.limits import AWG_33500B, LAB
-from afm_lab.drive import design_biharmonic
+from afm_lab.drive import burst_script, design_biharmonic
 from afm_lab.instruments.sim_daq import SimDaq
 from afm_lab.instruments.visa_awg import VisaAwg
 from afm_lab.instruments.visa_daq import VisaDaq
@@ -66,6 +66,7 @@ def main() -> None:
         awg = VisaAwg(srv.resources["generator"], resource_manager=rm)
         awg.configure(wf.sample_rate_hz, wf.gain_v)
         awg.write_waveform(wf.name, wf.samples_norm)
+        awg.write_script(burst_script([wf.name]))
         awg.initiate()
         daq = VisaDaq(srv.resources["daq"], resource_manager=rm)
         visa = _ticks(daq, args.ticks, period_s)

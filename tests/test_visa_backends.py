@@ -210,24 +210,35 @@ def test_awg_write_initiate_playing_and_switch_by_restart(backends, servers):
     awg.configure(AWG_FS, wf.gain_v)
     assert awg.sample_rate_hz() == AWG_FS and awg.gain_v() == pytest.approx(wf.gain_v)
     assert float(servers.awg.channels[1].vpp_open) == pytest.approx(2 * wf.gain_v)
-    awg.write_waveform("first", wf.samples_norm)
+    awg.write_waveform("first", wf.samples_norm, info={"freq_hz": 295e3})
     assert awg.playing() is None and not awg.is_running()
+    with pytest.raises(LimitExceeded, match="write_script"):
+        awg.initiate()  # no script written: initiate(None) plays the script written last
+    awg.write_waveform("second", -wf.samples_norm)
+    awg.write_script(burst_script(["first", "second"], trigger=0, script_name="pair"))
     awg.initiate()
     assert awg.is_running() and awg.playing() == "first"
+    pb = awg.playback()
+    assert (pb.running, pb.script, pb.playing, pb.queued) == (True, "pair", "first", "second")
+    assert pb.playing_info == {"freq_hz": 295e3} and pb.queued_info == {}
+    assert pb.sample_rate_hz == AWG_FS and pb.gain_v == pytest.approx(wf.gain_v)
     with pytest.raises(LimitExceeded):
         awg.write_waveform("first", wf.samples_norm)  # playing
     with pytest.raises(LimitExceeded):
         awg.configure(AWG_FS, 0.1)  # running
     with pytest.raises(LimitExceeded):
         awg.initiate()
-    awg.write_waveform("second", -wf.samples_norm)
-    awg.send_script_trigger(0)  # no script: select the waveform written last (restart)
-    assert awg.playing() == "second"
+    awg.send_script_trigger(0)  # the next waveform of the script (a restart)
+    assert awg.playing() == "second" and awg.playback().queued == "first"
     assert awg.waveform_names() == ["first", "second"]
     awg.abort()
     assert not awg.is_running() and not servers.plant.generating
+    assert awg.playback().playing is None and not awg.playback().running
     with pytest.raises(LimitExceeded):
         awg.send_script_trigger(0)
+    awg.delete_waveform("second")
+    with pytest.raises(LimitExceeded, match="deleted since"):
+        awg.initiate()
 
 
 def test_awg_emulates_burst_scripts_in_software(backends):
@@ -262,9 +273,9 @@ def test_awg_delete_frees_memory_once_the_output_is_off(backends, servers, sessi
     half = np.zeros(AWG_33500B.memory_samples // 2)
     awg.write_waveform("keep", np.zeros(1000))
     awg.write_waveform("big1", half)
-    awg.initiate()  # plays big1 (written last)
     awg.write_waveform("small", np.zeros(1000))
-    awg.send_script_trigger(0)  # now "small" plays
+    awg.write_script(burst_script(["small"]))
+    awg.initiate()  # "small" plays
     awg.delete_waveform("big1")
     assert awg.waveform_names() == ["keep", "small"]
     assert awg.memory_used_samples() == 2000 + half.size  # still in the instrument
@@ -296,6 +307,7 @@ def test_closed_backends_raise_not_connected_and_switch_the_output_off(servers, 
     awg = VisaAwg(servers.resources["generator"], resource_manager=rm)
     scope = VisaScope(servers.resources["digitizer"], resource_manager=rm)
     awg.write_waveform("w", np.zeros(16))
+    awg.write_script(burst_script(["w"]))
     awg.initiate()
     assert servers.awg.channels[1].output
     awg.close()
@@ -303,7 +315,9 @@ def test_closed_backends_raise_not_connected_and_switch_the_output_off(servers, 
     awg.close()  # idempotent
     assert not servers.awg.channels[1].output
     for call in (lambda: awg.playing(), lambda: awg.write_waveform("x", np.zeros(16)),
-                 lambda: scope.initiate(), lambda: scope.fetch(0, 1)):
+                 lambda: awg.playback(), lambda: awg.sample_rate_hz(), lambda: awg.waveform_names(),
+                 lambda: scope.initiate(), lambda: scope.fetch(0, 1), lambda: scope.record_info(),
+                 lambda: scope.abort(), lambda: scope.max_sample_rate_hz()):
         with pytest.raises(NotConnected):
             call()
     # the life cycle is visa_common.ScpiBackend's (the DAQ's too)
@@ -347,6 +361,7 @@ def test_scope_acquisition_cycle_status_and_fetch(backends, servers):
     wf = design_biharmonic(295e3, 0.025, 0.0, sample_rate_hz=AWG_FS, n_samples=AWG_N // 10, fgen=AWG_33500B)
     awg.configure(AWG_FS, wf.gain_v)
     awg.write_waveform("tone", wf.samples_norm)
+    awg.write_script(burst_script(["tone"]))
     awg.initiate()
     time.sleep(0.02)
     scope.configure_vertical(4.0, 0.0, "0")

@@ -15,7 +15,7 @@ import pyvisa
 
 from afm_lab.config.limits import AWG_33500B, DAQ_BENCHTOP, LAB, Z_CHAIN
 from afm_lab.config.settings import InstrumentSettings, RigSettings
-from afm_lab.drive import design_biharmonic
+from afm_lab.drive import burst_script, design_biharmonic
 from afm_lab.errors import InstrumentError, LimitExceeded, NotConnected
 from afm_lab.experiments.zaxis import ZAxis
 from afm_lab.instruments.base import AnalogIO
@@ -75,6 +75,7 @@ def _drive_at_resonance(servers, rm, free_amplitude_nm: float = 24.0) -> VisaAwg
     awg = VisaAwg(servers.resources["generator"], {"timeout_s": 30.0}, resource_manager=rm)
     awg.configure(wf.sample_rate_hz, wf.gain_v)
     awg.write_waveform(wf.name, wf.samples_norm)
+    awg.write_script(burst_script([wf.name]))
     awg.initiate()
     return awg
 
@@ -338,6 +339,7 @@ def test_z_loop_on_a_full_visa_rig_holds_the_amplitude_against_drift(servers):
                                n_samples=AWG_N, fgen=AWG_33500B, name="tone")
         rig.generator.configure(wf.sample_rate_hz, wf.gain_v)
         rig.generator.write_waveform(wf.name, wf.samples_norm)
+        rig.generator.write_script(burst_script([wf.name]))
         rig.generator.initiate()
         time.sleep(SETTLE_S)
         plant.engage(0.75 * plant.amplitude_nm())  # test set-up on the server's plant

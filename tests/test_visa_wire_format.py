@@ -16,6 +16,7 @@ import pytest
 import pyvisa.util
 
 from afm_lab.config.limits import SCPI
+from afm_lab.drive import burst_script
 from afm_lab.errors import InstrumentError, LimitExceeded
 from afm_lab.instruments.visa_awg import VisaAwg
 from afm_lab.instruments.visa_daq import VisaDaq
@@ -140,13 +141,20 @@ def test_awg_configure_upload_initiate_and_close_exchanges():
         ("SOUR1:FUNC ARB;:SOUR1:FUNC:ARB w1;:OUTP1 ON", None),
         ("SYST:ERR?", OK),
         ("OUTP1?;:SOUR1:FUNC:ARB?", '1;"w1"'),
+        # playback: output state, waveform, rate and amplitude in one query
+        ("OUTP1?;:SOUR1:FUNC:ARB?;:SOUR1:FUNC:ARB:SRAT?;:SOUR1:VOLT?",
+         '1;"W1";+1.000000000000000E+07;+1.000000000000000E+00'),
         ("OUTP1 OFF;*OPC?", "1"),
     ])
     awg = VisaAwg("TCPIP::192.0.2.1::5025::SOCKET", resource_manager=_Manager(ex))
     awg.configure(10e6, 0.5)
-    awg.write_waveform("w1", samples)
+    awg.write_waveform("w1", samples, info={"freq_hz": 1e5})
+    awg.write_script(burst_script(["w1"]))  # emulated: nothing is sent
     awg.initiate()
     assert awg.playing() == "w1"
+    pb = awg.playback()
+    assert (pb.running, pb.script, pb.playing, pb.queued) == (True, "main", "w1", "w1")
+    assert (pb.sample_rate_hz, pb.gain_v, pb.playing_info) == (1e7, 0.5, {"freq_hz": 1e5})
     awg.close()
     assert ex.done()
 

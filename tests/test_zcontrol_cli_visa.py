@@ -18,7 +18,7 @@ from afm_lab.cli.main import main
 from afm_lab.cli.zloop_cmds import ZLOOP_KEYS
 from afm_lab.config.limits import AWG_33500B, LAB
 from afm_lab.config.settings import InstrumentSettings, RigSettings, dumps_toml
-from afm_lab.drive import design_biharmonic
+from afm_lab.drive import burst_script, design_biharmonic
 from afm_lab.instruments.visa_awg import VisaAwg
 from afm_lab.sim.emulators.server import SimInstrumentServers
 from afm_lab.zcontrol import default_pi_gains, z_nm_per_daq_v
@@ -68,6 +68,7 @@ def test_zloop_on_the_served_visa_rig_takes_up_the_servers_drift(servers, tmp_pa
     try:
         awg.configure(wf.sample_rate_hz, wf.gain_v)
         awg.write_waveform(wf.name, wf.samples_norm)
+        awg.write_script(burst_script([wf.name]))
         awg.initiate()
         time.sleep(SETTLE_S)
         plant.engage(0.75 * plant.amplitude_nm())
