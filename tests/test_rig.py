@@ -174,6 +174,6 @@ def test_cli_instruments_list_json(capsys):
     assert set(doc) == {"backends"}
     keys = {"backend", "instrument", "module", "class", "runtime", "importable", "runtime_present", "detail"}
     assert all(set(row) == keys for row in doc["backends"])
-    assert {r["backend"] for r in doc["backends"]} == {"sim", "ni", "visa"}
+    assert {r["backend"] for r in doc["backends"]} == set(backends_module.BACKEND_NAMES)
     assert main(["instruments", "list"]) == 0
     assert "NI-DAQmx" in capsys.readouterr().out
