@@ -7,10 +7,11 @@ VISA against an in-process ``serve-sim``) and, its non-destructive part, by
 ``afm-lab rig check`` against whatever rig is connected.
 
 Construction. One shape: ``Class(resource, options=None, *, clock=None, plant=None)``
-plus keyword-only hooks for tests (``driver_module``, ``resource_manager``, ``limits``).
-``resource`` names the instrument (MAX name, VISA resource, ``"sim-fgen"``); ``options``
-is the rig file's ``options`` table (NI: driver session options; VISA: ``visa_library``,
-``timeout_s``, ``reset``, ...; unknown keys raise ``InputError``); ``clock`` is the rig's
+plus keyword-only hooks for tests (``driver_module``, ``resource_manager``, ``limits``,
+``log``, ...). ``resource`` names the instrument (MAX name, VISA resource, ``"sim-fgen"``);
+``options`` is the rig file's ``options`` table (NI-FGEN / NI-SCOPE: driver session
+options; NI-DAQmx: ``ai_range_v``, ``z_readback``; VISA: ``visa_library``, ``timeout_s``,
+``reset``, ...; unknown keys raise ``InputError``); ``clock`` is the rig's
 clock (record times, playback estimates); ``plant`` is the virtual AFM and is required by
 simulated instruments only. Opening either succeeds or raises (``DriverMissing`` without
 a runtime, ``InstrumentError`` otherwise) with nothing left open.
