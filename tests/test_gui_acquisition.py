@@ -156,7 +156,7 @@ def test_closing_during_acquisition_keeps_a_valid_run_file(qtbot, tmp_path):
     if rec.n_samples < 4_000_000:
         assert rec.meta["partial"] is True
     assert not list((tmp_path / "runs").glob(".*.part"))  # no half-written files left
-    assert not session.rig.generator.is_running() if session.rig is not None else True
+    assert not session.rig.plant.generating if session.rig is not None else True  # closed: ask the plant
 
 
 def test_display_analysis_is_the_analysis_modules_own():

@@ -85,7 +85,7 @@ def test_loop_step_moves_the_charts_and_close_holds_z(qtbot, window):
     assert not loop.running
     held = loop.controller.last_output_v
     daq = rig.daq.wrapped if hasattr(rig.daq, "wrapped") else rig.daq
-    assert daq.output_v(rig.z_channel) == pytest.approx(held, abs=1e-3)
+    assert rig.plant.z_command_v == pytest.approx(held, abs=1e-3)  # the DAQ is closed: ask the plant
     assert not loop.controller.enabled
 
 
