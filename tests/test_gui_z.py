@@ -84,7 +84,6 @@ def test_loop_step_moves_the_charts_and_close_holds_z(qtbot, window):
     window.close()
     assert not loop.running
     held = loop.controller.last_output_v
-    daq = rig.daq.wrapped if hasattr(rig.daq, "wrapped") else rig.daq
     assert rig.plant.z_command_v == pytest.approx(held, abs=1e-3)  # the DAQ is closed: ask the plant
     assert not loop.controller.enabled
 
