@@ -86,6 +86,10 @@ class LagDriftPlant:
         self.z_v = float(value_v)
         self.writes.append((self.clock.now(), float(value_v)))
 
+    def output_v(self, channel) -> float:
+        """The Z command in effect (this fake knows it exactly)."""
+        return self.z_v
+
     def close(self) -> None:
         self.closed = True
 

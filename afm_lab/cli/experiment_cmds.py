@@ -6,6 +6,11 @@ demo, ``--ideal`` to switch them off; ``--seed`` fixes the noise), or with ``--b
 ni|visa --config FILE`` against hardware. Procedures that need an engaged tip (freqresp,
 series) approach first on the same rig. Progress goes to stderr; ``--json`` prints one
 JSON object on stdout: the procedure's scalar results (the keys of its result object).
+
+Safe state. ``--safe-state hold|withdraw`` (default the rig's ``[rig] safe_state``,
+``withdraw``) is what a failed or cancelled procedure leaves and what every command does
+when it ends (``experiments.safety.make_safe``): ``hold`` switches the drive off and
+keeps Z where it is, ``withdraw`` also retracts Z and backs the positioner off.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import sys
 from pathlib import Path
 
 from afm_lab.cli.common import Parser, add_param_options, emit_json, params_from_args
+from afm_lab.config.limits import SAFETY
 from afm_lab.errors import InputError
 
 #: Keys of ``demo --json``.
@@ -114,6 +120,10 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="sim: noise seed")
     p.add_argument("--ideal", action="store_true", help="sim: imperfections off (noise, drift, creep, quantization)")
     p.add_argument("--run-file", default=None, help="write the run file here (.h5; must not exist)")
+    p.add_argument("--safe-state", default=None, choices=SAFETY.safe_states,
+                   help="what a failure, a cancel and the end of the command leave: hold (drive off, Z kept) "
+                        "or withdraw (also Z retracted, positioner backed off); default the rig's "
+                        f"[rig] safe_state ({SAFETY.safe_state})")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -158,6 +168,14 @@ def _finish(args, result, summary: dict) -> int:
     return 0 if result.status == "completed" else (130 if result.status == "cancelled" else 1)
 
 
+def _end_safe(args, rig, zloop=None) -> dict:
+    """The command ends: put the rig in the chosen safe state (``--safe-state``, default
+    the rig's) with ``zloop`` stopped first."""
+    from afm_lab.experiments.safety import make_safe
+
+    return make_safe(rig, zloop, args.safe_state)
+
+
 def _approach_params(args):
     """The approach the approach/freqresp/series commands run, from their options."""
     from afm_lab.experiments.approach import ApproachParams
@@ -168,7 +186,7 @@ def _approach_params(args):
 def _approach_first(args, rig):
     from afm_lab.experiments.approach import Approach
 
-    res = Approach(_approach_params(args)).run(rig, progress=_progress(args, "approach"))
+    res = Approach(_approach_params(args)).run(rig, progress=_progress(args, "approach"), safe_state=args.safe_state)
     if not res.completed:
         raise InputError("approach", res.status, "a completed approach before the measurement", res.message)
     return res
@@ -181,7 +199,9 @@ def _tune(args) -> int:
     params = params_from_args(args, TuneParams, **points)
     rig = _rig(args)
     try:
-        res = Tune(params).run(rig, progress=_progress(args, "tune"), run_path=_run_path(args, "tune"))
+        res = Tune(params).run(rig, progress=_progress(args, "tune"), run_path=_run_path(args, "tune"),
+                               safe_state=args.safe_state)
+        _end_safe(args, rig)
         return _finish(args, res, res.summary())
     finally:
         rig.close()
@@ -193,7 +213,9 @@ def _calibrate(args) -> int:
     params = params_from_args(args, CalibrateParams)
     rig = _rig(args)
     try:
-        res = Calibrate(params).run(rig, progress=_progress(args, "calibrate"), run_path=_run_path(args, "calibrate"))
+        res = Calibrate(params).run(rig, progress=_progress(args, "calibrate"), run_path=_run_path(args, "calibrate"),
+                                    safe_state=args.safe_state)
+        _end_safe(args, rig)
         return _finish(args, res, res.summary())
     finally:
         rig.close()
@@ -201,21 +223,20 @@ def _calibrate(args) -> int:
 
 def _approach(args) -> int:
     from afm_lab.experiments.approach import Approach
-    from afm_lab.experiments.safety import make_safe
 
     params = _approach_params(args)
     rig = _rig(args)
     try:
         proc = Approach(params)
-        res = proc.run(rig, progress=_progress(args, "approach"), run_path=_run_path(args, "approach"))
-        make_safe(rig, proc.zloop)  # the command ends: hold Z, drive off
+        res = proc.run(rig, progress=_progress(args, "approach"), run_path=_run_path(args, "approach"),
+                       safe_state=args.safe_state)
+        _end_safe(args, rig, proc.zloop)
         return _finish(args, res, res.summary())
     finally:
         rig.close()
 
 
 def _freqresp(args) -> int:
-    from afm_lab.experiments.safety import make_safe
     from afm_lab.experiments.freqresp import FreqResp, FreqRespParams
 
     # Without distances the loop sets the approach's setpoint before the sweep.
@@ -232,8 +253,8 @@ def _freqresp(args) -> int:
         slope = (appr.error_free_v - appr.error_stop_v) / (appr.free_amplitude_v - appr.stop_amplitude_v)
         proc = FreqResp(params(appr.free_amplitude_v, slope))
         res = proc.run(rig, progress=_progress(args, "freqresp"), run_path=_run_path(args, "freqresp"),
-                       zloop=appr.zloop)
-        make_safe(rig, appr.zloop)
+                       zloop=appr.zloop, safe_state=args.safe_state)
+        _end_safe(args, rig, appr.zloop)
         summary = res.summary()
         summary["curves"] = [c.to_dict() for c in res.curves]
         return _finish(args, res, summary)
@@ -242,7 +263,6 @@ def _freqresp(args) -> int:
 
 
 def _series(args) -> int:
-    from afm_lab.experiments.safety import make_safe
     from afm_lab.experiments.series import Series, SeriesParams
 
     params = params_from_args(args, SeriesParams, save_records=bool(args.run_file))
@@ -251,8 +271,9 @@ def _series(args) -> int:
         proc = Series(params)
         proc.validate(rig)  # refuse bad input before the approach moves anything
         appr = _approach_first(args, rig)
-        res = proc.run(rig, progress=_progress(args, "series"), run_path=_run_path(args, "series"), zloop=appr.zloop)
-        make_safe(rig, appr.zloop)
+        res = proc.run(rig, progress=_progress(args, "series"), run_path=_run_path(args, "series"), zloop=appr.zloop,
+                       safe_state=args.safe_state)
+        _end_safe(args, rig, appr.zloop)
         summary = res.summary()
         summary["changes_v"] = res.changes_by_group()
         return _finish(args, res, summary)

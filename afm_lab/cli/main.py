@@ -16,11 +16,20 @@ from afm_lab.cli import (
     experiment_cmds,
     gui_cmds,
     instrument_cmds,
+    safety_cmds,
     sim_cmds,
     visa_cmds,
     zloop_cmds,
 )
-from afm_lab.errors import Cancelled, InputError, InstrumentError
+from afm_lab.errors import Cancelled, InputError, InstrumentBusy, InstrumentError, ReadbackUnavailable
+
+#: Exit statuses: 0 done, 1 an instrument error (``ReadbackUnavailable`` included) or a
+#: procedure that failed, 2 bad input (nothing was sent), 3 an instrument held by another
+#: job (``InstrumentBusy``; nothing was sent), 130 cancelled or interrupted.
+EXIT_INSTRUMENT_ERROR = 1
+EXIT_INPUT_ERROR = 2
+EXIT_BUSY = 3
+EXIT_CANCELLED = 130
 
 #: Modules that register subcommands (``module.register(subparsers)``), in help order.
 COMMAND_MODULES = (
@@ -28,6 +37,7 @@ COMMAND_MODULES = (
     drive_cmds,  # drive design, drive plan
     instrument_cmds,  # instruments list
     zloop_cmds,  # zloop
+    safety_cmds,  # withdraw
     analysis_cmds,  # analyze, runs
     experiment_cmds,  # demo, tune, calibrate, approach, freqresp, series
     visa_cmds,  # serve-sim
@@ -115,16 +125,22 @@ def main(argv: list[str] | None = None) -> int:
             result = args.func(args)
     except InputError as exc:
         sys.stderr.write(f"afm-lab: error: {exc}\n")
-        return 2
+        return EXIT_INPUT_ERROR
     except Cancelled as exc:
         sys.stderr.write(f"afm-lab: cancelled: {exc}\n")
-        return 130
+        return EXIT_CANCELLED
+    except InstrumentBusy as exc:
+        sys.stderr.write(f"afm-lab: busy: {exc}\n")
+        return EXIT_BUSY
+    except ReadbackUnavailable as exc:
+        sys.stderr.write(f"afm-lab: read-back unavailable: {exc}\n")
+        return EXIT_INSTRUMENT_ERROR
     except InstrumentError as exc:
         sys.stderr.write(f"afm-lab: instrument error: {exc}\n")
-        return 1
+        return EXIT_INSTRUMENT_ERROR
     except KeyboardInterrupt:
         sys.stderr.write("afm-lab: interrupted\n")
-        return 130
+        return EXIT_CANCELLED
     return int(result or 0)
 
 

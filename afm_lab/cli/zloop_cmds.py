@@ -54,6 +54,9 @@ def register(sub) -> None:
                    help="amplitude setpoint (V RMS) to report amplitudes on hardware (sim knows its own)")
     p.add_argument("--realtime-priority", type=int, default=None,
                    help="wall clock: run the loop thread at SCHED_FIFO with this priority (1-99) if allowed")
+    p.add_argument("--z-start-v", type=float, default=None,
+                   help="Z command (DAQ volts) the loop takes over from, for a DAQ that cannot read its "
+                        "output back (default: the read-back, bumpless)")
     p.add_argument("--seed", type=int, default=None, help="sim: random seed (default 0, or the config's seed)")
     p.add_argument("--plant-numerics", default="fast", choices=("fast", "default"),
                    help="sim: 'fast' = FAST_PLANT_NUMERICS (same error trace to ~1e-5 V, ~5x cheaper)")
@@ -204,12 +207,19 @@ def _build_rig(args):
     return build_rig(settings, clock=clock)
 
 
-def _initial_z_v(rig) -> float:
-    """Where the loop takes Z over: the DAQ's present output on hardware that can read
-    it back (bumpless), 0 V on a simulated rig (engaged at Z = 0)."""
-    if rig.plant is not None or not hasattr(rig.daq, "output_v"):
-        return 0.0
-    return float(rig.daq.output_v(rig.z_channel))
+def _initial_z_v(args, rig) -> float:
+    """Where the loop takes Z over: ``--z-start-v`` when given, else the DAQ's read-back
+    of its present Z output (bumpless, ``Rig.z_output_v``). InputError naming
+    ``--z-start-v`` when the DAQ cannot tell (never an assumed 0 V)."""
+    if args.z_start_v is not None:
+        return float(args.z_start_v)
+    from afm_lab.errors import ReadbackUnavailable
+
+    try:
+        return float(rig.z_output_v())
+    except ReadbackUnavailable as exc:
+        raise InputError("z_start_v", None, "give --z-start-v VOLTS, the Z command in effect (DAQ volts)",
+                         f"the DAQ cannot report its present Z output: {exc}") from None
 
 
 def _setpoint_v(args, rig) -> float | None:
@@ -236,7 +246,7 @@ def _zloop(args: argparse.Namespace) -> int:
     controller = _controller(args)
     rig = _build_rig(args)
     try:
-        loop = ZLoop(rig, controller, realtime_priority=args.realtime_priority, initial_output_v=_initial_z_v(rig))
+        loop = ZLoop(rig, controller, realtime_priority=args.realtime_priority, initial_output_v=_initial_z_v(args, rig))
         if args.step_nm is not None:
             # Refuse a step the output cannot take before anything runs.
             controller.check_step_v(args.step_nm / controller.nm_per_v)

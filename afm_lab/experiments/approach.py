@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from afm_lab.config.limits import LAB
+from afm_lab.config.limits import LAB, SAFETY
 from afm_lab.config.params import param, validate_params
 from afm_lab.errors import InputError, InstrumentError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
@@ -31,8 +31,8 @@ from afm_lab.experiments.drive_control import DriveControl
 from afm_lab.experiments.measure import digitizer_rate_param, photodiode_param, AmplitudeMeter, expected_amplitude_v
 from afm_lab.experiments.zaxis import ZAxis, make_zloop, run_loop_for
 
-#: Thesis section 3.3.4: motor steps of 250 nm, then 26 nm once the amplitude falls.
-COARSE_STEP_NM = 250.0
+#: Thesis section 3.3.4: motor steps of 250 nm (``SAFETY.coarse_step_nm``, the step the
+#: withdraw backs off by too), then 26 nm once the amplitude falls.
 FINE_STEP_NM = 26.0
 
 
@@ -52,7 +52,7 @@ class ApproachParams:
                                      max_inclusive=False, cli="setpoint",
                                      help="amplitude fraction of free to stop at and hold with the Z loop "
                                           "(between collapse and detect)")
-    coarse_step_nm: float = param(COARSE_STEP_NM, unit="nm", label="coarse step", min=0, min_inclusive=False,
+    coarse_step_nm: float = param(SAFETY.coarse_step_nm, unit="nm", label="coarse step", min=0, min_inclusive=False,
                                   help="positioner step while the amplitude is free (less than the Z work range)")
     fine_step_nm: float = param(FINE_STEP_NM, unit="nm", label="fine step", min=0, min_inclusive=False,
                                 help="positioner step once the amplitude falls (at most the coarse step)")
@@ -210,7 +210,7 @@ class Approach(Procedure):
         p, res, rig = self.params, self._res, ctx.rig
         if self.zloop is not None:
             self.zloop.stop()
-        self.z = ZAxis(rig, self.zloop)
+        self.z = ZAxis(rig)
         self.zloop = None  # a new loop is made at the hand-over
         drive = self.drive = DriveControl(rig)
         wf = drive.set(p.freq_hz, p.drive_v, 0.0, sleep=ctx.sleep)

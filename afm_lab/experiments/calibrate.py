@@ -153,7 +153,7 @@ class Calibrate(Procedure):
         p, res, rig = self.params, self._res, ctx.rig
         if self.zloop is not None:  # the ramp drives Z directly: the loop must let go
             self.zloop.stop()
-        z = self.z = ZAxis(rig, self.zloop)
+        z = self.z = ZAxis(rig)
         drive = self.drive = DriveControl(rig)
         guess_v = expected_amplitude_v(p.drive_v, p.photodiode_nm_per_v_guess)
         meter = AmplitudeMeter(rig, p.digitizer_rate_hz, p.cycles_per_block, expected_peak_v=guess_v, cancel=ctx.cancel)

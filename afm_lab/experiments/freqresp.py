@@ -226,7 +226,7 @@ class FreqResp(Procedure):
             self.zloop.ensure_running()  # it ticks (held or holding a distance) while the sweep waits
         self.meter = AmplitudeMeter(rig, p.digitizer_rate_hz, p.cycles_per_block, expected_peak_v=guess,
                                     cancel=ctx.cancel, clock=ctx.clock)
-        z = ZAxis(rig, self.zloop)
+        z = ZAxis(rig)
         distances = list(p.setpoint_fractions) if p.setpoint_fractions is not None else [None]
         ref0 = self.zloop.controller.reference_v if self.zloop is not None else None
         if distances[0] is not None and self.zloop is None:
@@ -240,8 +240,6 @@ class FreqResp(Procedure):
                 self._set_distance(ctx, self.zloop, frac)
             elif self.zloop is not None:
                 self.zloop.hold()
-            if self.zloop is not None:
-                z.note_loop_output(self.zloop)
             plant = getattr(rig, "plant", None)
             for b in p.B_values:
                 b = float(b)

@@ -52,6 +52,17 @@ def check_safe_state(value: str) -> str:
     return value
 
 
+def check_withdraw(slew_nm_per_s=None, coarse_steps=None) -> None:
+    """InputError unless ``slew_nm_per_s`` (nm/s) is in 0 < slew <= 1e6 and
+    ``coarse_steps`` an integer 0..1000 (None: not checked)."""
+    slew, steps = slew_nm_per_s, coarse_steps
+    if slew is not None and (isinstance(slew, bool) or not isinstance(slew, (int, float))
+                             or not (math.isfinite(slew) and 0 < slew <= 1e6)):
+        raise InputError("withdraw_slew_nm_per_s", slew, "0 < nm/s <= 1e6")
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or not 0 <= steps <= 1000):
+        raise InputError("withdraw_coarse_steps", steps, "an integer 0..1000")
+
+
 def _stop_loop(zloop) -> str:
     if zloop is None:
         return "none"
@@ -72,10 +83,7 @@ def withdraw(rig, *, zloop=None, slew_nm_per_s: float | None = None, coarse_step
     a withdraw always finishes. Raises InputError for a bad slew or step count."""
     slew = rig.withdraw_slew_nm_per_s if slew_nm_per_s is None else slew_nm_per_s
     steps = rig.withdraw_coarse_steps if coarse_steps is None else coarse_steps
-    if isinstance(slew, bool) or not isinstance(slew, (int, float)) or not (math.isfinite(slew) and 0 < slew <= 1e6):
-        raise InputError("withdraw_slew_nm_per_s", slew, "0 < nm/s <= 1e6")
-    if isinstance(steps, bool) or not isinstance(steps, int) or not 0 <= steps <= 1000:
-        raise InputError("withdraw_coarse_steps", steps, "an integer 0..1000")
+    check_withdraw(slew, steps)
     report = progress or (lambda fraction, status: None)
     clock = rig.clock
     t0 = clock.now()

@@ -305,7 +305,7 @@ class Series(Procedure):
         if self.zloop is None:
             raise InputError("zloop", None, "a Z loop holding the amplitude (run the approach first)")
         res.step_nm = self.step_nm = self.actual_step_nm()
-        z = ZAxis(rig, self.zloop)
+        z = ZAxis(rig)
         drive = self.drive = DriveControl(rig)
         b_values = [float(bq) * p.q for bq in p.b_over_q]
         peaks = [drive.design(p.freq_hz, p.drive_v, b).peak_v for b in b_values]
@@ -349,7 +349,6 @@ class Series(Procedure):
                     self._records.append((f"bq{bq:g}_rep{it:02d}", rec,
                                           {"b_over_q": float(bq), "B": b, "iteration": it, "step_nm": self.step_nm,
                                            "step_time_s": t_step, "freq_hz": wf.freq_hz}))
-                z.note_loop_output(self.zloop)
                 k += 1
         self.zloop.set_step_v(0.0)
         self.zloop.enable()

@@ -2,8 +2,8 @@
 loop a procedure hands over to.
 
 ``ZAxis`` writes the Z command (DAQ volts before the x50 amplifier) within the chain's
-limits (``afm_lab.zcontrol.resolution``) and remembers the last value per rig, because
-the ``AnalogIO`` protocol has no read-back of an output. Positive extension brings the
+limits (``afm_lab.zcontrol.resolution``); where Z is comes from the DAQ's read-back
+(``Rig.z_output_v``), never from a remembered value. Positive extension brings the
 sample towards the tip (``config.limits.ZChain``).
 
 Letting time pass with the loop in control needs nothing special: the procedure makes
@@ -15,17 +15,16 @@ virtual clock; ``afm_lab.clock``).
 from __future__ import annotations
 
 import math
-import weakref
 
 from afm_lab.errors import LimitExceeded
 from afm_lab.zcontrol import ZController, ZLoop, z_command_limits_v, z_nm_per_daq_v
 
-#: Last Z command written per rig (``id(rig)`` -> volts); the DAQ starts at 0 V.
-_LAST_Z_V: dict[int, float] = {}
-
 
 class ZAxis:
-    """Direct Z command on ``rig.daq`` / ``rig.z_channel`` (volts and nm)."""
+    """Direct Z command on ``rig.daq`` / ``rig.z_channel`` (volts and nm).
+
+    ``zloop`` is accepted and unused (callers that passed a loop so the axis would
+    remember its output: the read-back knows it now)."""
 
     def __init__(self, rig, zloop=None) -> None:
         self.rig = rig
@@ -33,20 +32,12 @@ class ZAxis:
         rlo, rhi = rig.daq.output_range_v(rig.z_channel)
         self.min_v, self.max_v = max(lo, rlo), min(hi, rhi)
         self.nm_per_v = z_nm_per_daq_v()
-        if zloop is not None:
-            _remember(rig, zloop.controller.last_output_v)
 
     @property
     def z_v(self) -> float:
-        """The Z command in effect (DAQ volts): the DAQ's read-back when the backend has
-        one (``output_v``), else the last value written through a ``ZAxis`` or a loop."""
-        readback = getattr(self.rig.daq, "output_v", None)
-        if callable(readback):
-            try:
-                return float(readback(self.rig.z_channel))
-            except Exception:  # noqa: BLE001 - fall back to what was written
-                pass
-        return _LAST_Z_V.get(id(self.rig), 0.0)
+        """The Z command in effect (DAQ volts), read back from the DAQ
+        (``Rig.z_output_v``); ``ReadbackUnavailable`` when the DAQ cannot tell."""
+        return self.rig.z_output_v()
 
     @property
     def z_nm(self) -> float:
@@ -67,7 +58,6 @@ class ZAxis:
             raise LimitExceeded("z_command_v", z_v, f"{self.min_v:g}..{self.max_v:g} V (piezo range)")
         z_v = min(max(z_v, self.min_v), self.max_v)
         self.rig.daq.write(self.rig.z_channel, z_v)
-        _remember(self.rig, z_v)
         return z_v
 
     def set_nm(self, z_nm: float) -> float:
@@ -81,16 +71,6 @@ class ZAxis:
         """Lowest extension (sample furthest from the tip); always safe."""
         return self.set_v(self.min_v)
 
-    def note_loop_output(self, zloop) -> None:
-        """Record the Z command the loop left (after it ran or stopped)."""
-        _remember(self.rig, zloop.controller.last_output_v)
-
-
-def _remember(rig, z_v: float) -> None:
-    key = id(rig)
-    if key not in _LAST_Z_V:
-        weakref.finalize(rig, _LAST_Z_V.pop, key, None)  # ids are reused after a rig dies
-    _LAST_Z_V[key] = float(z_v)
 
 
 def make_zloop(rig, z_start_v: float, reference_v: float, kp: float | None = None, ki: float | None = None,
@@ -111,4 +91,3 @@ def run_loop_for(ctx, zloop: ZLoop, dt_s: float) -> None:
     not running, keeping its enabled/held state), checking ``ctx`` for cancel."""
     zloop.ensure_running()
     ctx.sleep(dt_s)
-    _remember(ctx.rig, zloop.controller.last_output_v)

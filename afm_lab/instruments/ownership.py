@@ -136,6 +136,22 @@ class Ownership:
             lease.borrower = child
             return child
 
+    def hand_over(self, lease: Lease) -> None:
+        """Release ``lease`` for good, leaving its resources with its borrower when it is
+        lent (a Z loop stopped by the procedure that borrowed it: the procedure goes on
+        holding Z); a plain release otherwise."""
+        with self._lock:
+            child = lease.borrower
+            if lease.released or child is None:
+                self._release(lease)
+                return
+            lease.borrower = None
+            lease.released = True
+            child.lender = None
+            for r in lease.resources:
+                if self._held.get(r) is lease:
+                    self._held[r] = child
+
     def _release(self, lease: Lease) -> None:
         with self._lock:
             if lease.released:

@@ -319,7 +319,8 @@ class ZLoop:
                 self._report = self.report()
                 self._t0 = None  # a restart starts a new deadline grid
             if self._own_lease is not None:
-                self._own_lease.release()
+                # Lent to a procedure that stops the loop to drive Z itself: Z stays its.
+                self.rig.ownership.hand_over(self._own_lease)
                 self._own_lease = None
             return self._report
 

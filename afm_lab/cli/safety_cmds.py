@@ -1,0 +1,73 @@
+"""``afm-lab withdraw``: retract the tip now (``experiments.safety.withdraw``).
+
+The rig is ``--backend sim|ni|visa`` (every instrument on that backend, default
+resources) or ``--config FILE`` (a rig TOML; its ``[rig] withdraw_slew_nm_per_s`` and
+``withdraw_coarse_steps`` are the defaults of the options below). Z ramps from its
+read-back value to the fully retracted end at the slew, then the coarse positioner (sim
+only) backs off. ``--json`` prints ``WITHDRAW_KEYS``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from afm_lab.cli.common import emit_json
+
+#: Backends ``--backend`` offers (every instrument on the one backend).
+WITHDRAW_BACKENDS = ("sim", "ni", "visa")
+#: Keys of ``withdraw --json`` (stable: scripts read them; ``WithdrawResult``'s fields).
+WITHDRAW_KEYS = ("z_output_v", "z_extension_nm", "coarse_steps", "elapsed_s")
+
+
+def register(sub) -> None:
+    """Add ``withdraw`` to the afm-lab parser."""
+    p = sub.add_parser("withdraw", help="retract Z to its end at a limited slew and back the positioner off")
+    p.add_argument("--backend", default=None, choices=WITHDRAW_BACKENDS,
+                   help="every instrument on this backend (default sim)")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="rig TOML ([rig] table: backends, resources, withdraw_slew_nm_per_s, "
+                        "withdraw_coarse_steps) instead of --backend")
+    p.add_argument("--slew-nm-per-s", type=float, default=None,
+                   help="Z slew while retracting (nm/s; default the rig's, 5000)")
+    p.add_argument("--coarse-steps", type=int, default=None,
+                   help="coarse-positioner steps away from the tip after Z (default the rig's, 4; "
+                        "none on a rig without a positioner)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_withdraw)
+
+
+def _build_rig(args):
+    """The rig ``--backend``/``--config`` name: virtual clock when simulated, wall clock
+    on hardware; VISA instruments open without ``*RST`` (it would jump Z)."""
+    from afm_lab.cli.zloop_cmds import zloop_rig_settings
+    from afm_lab.clock import VirtualClock, WallClock
+    from afm_lab.config.settings import INSTRUMENT_BACKENDS
+    from afm_lab.instruments.rig import build_rig
+
+    settings = zloop_rig_settings(args)
+    for name in INSTRUMENT_BACKENDS:
+        inst = getattr(settings, name)
+        if inst.backend == "visa":
+            inst.options.setdefault("reset", False)
+    return build_rig(settings, clock=VirtualClock() if settings.all_sim else WallClock())
+
+
+def _withdraw(args: argparse.Namespace) -> int:
+    from afm_lab.cli.common import progress_line
+    from afm_lab.experiments.safety import check_withdraw, withdraw
+
+    check_withdraw(args.slew_nm_per_s, args.coarse_steps)  # before any instrument is opened
+    rig = _build_rig(args)
+    try:
+        result = withdraw(rig, slew_nm_per_s=args.slew_nm_per_s, coarse_steps=args.coarse_steps,
+                          progress=progress_line("withdraw"))
+    finally:
+        rig.close()
+    out = result.to_dict()
+    if args.json:
+        emit_json({k: out[k] for k in WITHDRAW_KEYS})
+    else:
+        for key in WITHDRAW_KEYS:
+            sys.stdout.write(f"{key}: {out[key]}\n")
+    return 0
