@@ -1,0 +1,379 @@
+"""Ownership in procedures, WITHDRAW, STOP and the safe state, on the virtual AFM.
+
+Threads are used where two jobs must run at once; every wait is on an event (with a
+generous hang guard), never a timed assertion.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import numpy as np
+import pytest
+
+from afm_lab.acquisition import acquire_record
+from afm_lab.cli.main import EXIT_BUSY, main
+from afm_lab.cli.safety_cmds import WITHDRAW_KEYS
+from afm_lab.clock import WallClock
+from afm_lab.config.limits import SAFETY
+from afm_lab.errors import InputError, InstrumentBusy, InstrumentError, ReadbackUnavailable
+from afm_lab.experiments.approach import Approach, ApproachParams
+from afm_lab.experiments.base import Procedure
+from afm_lab.experiments.drive_control import DriveControl
+from afm_lab.experiments.freqresp import FreqResp, FreqRespParams
+from afm_lab.experiments.safety import stop_all, withdraw
+from afm_lab.experiments.tune import Tune, TuneParams
+from afm_lab.experiments.zaxis import ZAxis
+from afm_lab.instruments.rig import build_sim_rig
+from afm_lab.runfile import open_run
+from afm_lab.sim.plant.config import VirtualAFMConfig
+from afm_lab.zcontrol import ZLoop, z_command_limits_v, z_nm_per_daq_v
+
+#: Hang guard for joins and event waits (not a speed target).
+GUARD_S = 120.0
+SMALL_TUNE = TuneParams(coarse_points=7, fine_points=7)
+
+
+def _retracted_v(rig) -> float:
+    return max(z_command_limits_v()[0], rig.daq.output_range_v(rig.z_channel)[0])
+
+
+def _engaged_rig():
+    rig = build_sim_rig(config=VirtualAFMConfig(initial_gap_nm=300.0))
+    appr = Approach(ApproachParams()).run(rig)
+    assert appr.completed and appr.engaged
+    return rig, appr
+
+
+def _record_writes(rig) -> list[float]:
+    """Record every Z value written to the DAQ from now on."""
+    writes: list[float] = []
+    write = rig.daq.write
+
+    def recording(channel, value_v):
+        if channel == rig.z_channel:
+            writes.append(float(value_v))
+        return write(channel, value_v)
+
+    rig.daq.write = recording
+    return writes
+
+
+# ------------------------------------------------------------------ two jobs, one rig
+def test_a_second_procedure_is_refused_at_once_naming_the_running_one():
+    rig = build_sim_rig(config=VirtualAFMConfig(initial_gap_nm=300.0))
+    paused, resume = threading.Event(), threading.Event()
+
+    def pause_once(fraction, status=""):
+        if not paused.is_set():
+            paused.set()
+            assert resume.wait(GUARD_S)
+
+    out: dict = {}
+
+    def first():
+        out["result"] = Approach(ApproachParams()).run(rig, progress=pause_once)
+
+    t = threading.Thread(target=first)
+    t.start()
+    try:
+        assert paused.wait(GUARD_S)
+        before = rig.generator.playback()
+        z_before = rig.z_output_v()
+        with pytest.raises(InstrumentBusy, match="^the approach holds the ") as err:
+            Tune(SMALL_TUNE).run(rig)
+        assert str(err.value).count("\n") == 0 and "the tune cannot start" in str(err.value)
+        assert rig.generator.playback() == before and rig.z_output_v() == z_before  # nothing was sent
+        assert rig.ownership.holder_of("generator") == "the approach"
+    finally:
+        resume.set()
+        t.join(GUARD_S)
+    res = out["result"]
+    assert res.completed and res.engaged and res.trace_step  # the first one's data intact
+    assert rig.ownership.holders() == {"z": "the Z loop"}
+
+
+def test_a_job_holding_the_generator_makes_the_tune_refuse_naming_it():
+    rig = build_sim_rig()
+    before = rig.generator.playback()
+    with rig.lease("the drive sweep", "generator"):
+        with pytest.raises(InstrumentBusy, match="the drive sweep holds the generator"):
+            Tune(SMALL_TUNE).run(rig)
+        assert rig.generator.playback() == before and not rig.generator.is_running()
+        assert rig.ownership.holders() == {"generator": "the drive sweep"}  # the digitizer was not kept
+    assert Tune(SMALL_TUNE).run(rig).completed  # free again
+
+
+def test_a_procedure_borrows_a_running_loop_and_gives_it_back():
+    rig, appr = _engaged_rig()
+    loop = appr.zloop
+    assert loop.running and rig.ownership.holder_of("z") == "the Z loop"
+    seen: list[dict] = []
+    params = FreqRespParams(start_hz=290e3, stop_hz=300e3, step_hz=5000.0, B_values=(0.0,),
+                            free_amplitude_v=appr.free_amplitude_v, acquire_cycles=60)
+    res = FreqResp(params).run(rig, progress=lambda f, s="": seen.append(rig.ownership.holders()), zloop=loop)
+    assert res.completed
+    assert seen and all(h == {r: "the freqresp" for r in ("generator", "digitizer", "z")} for h in seen)
+    assert loop.running and rig.ownership.holders() == {"z": "the Z loop"} and loop.lease.active
+
+
+def test_a_procedure_that_stops_a_borrowed_loop_keeps_z_until_it_ends():
+    rig, appr = _engaged_rig()
+    old = appr.zloop
+    seen: list[dict] = []
+    proc = Approach(ApproachParams())
+    res = proc.run(rig, progress=lambda f, s="": seen.append(rig.ownership.holders()), zloop=old)
+    assert res.completed and not old.running and proc.zloop is not old
+    # The approach stopped the old loop at once; Z stayed the approach's the whole time.
+    assert all(h.get("z") == "the approach" for h in seen)
+    assert rig.ownership.holders() == {"z": "the Z loop"} and proc.zloop.lease.active
+
+
+# ------------------------------------------------------------------ withdraw
+def test_withdraw_from_engaged_retracts_at_the_slew_and_backs_the_positioner_off():
+    rig, appr = _engaged_rig()
+    plant = rig.plant
+    assert plant.gap_nm() < plant.free_amplitude_nm  # engaged: the tip taps
+    z0_v, pos0_nm = rig.z_output_v(), rig.positioner.position_nm()
+    writes = _record_writes(rig)
+    res = withdraw(rig, zloop=appr.zloop, slew_nm_per_s=20000.0, coarse_steps=3)
+    assert not appr.zloop.running
+    assert res.z_output_v == rig.z_output_v() == pytest.approx(_retracted_v(rig))
+    assert res.z_extension_nm == pytest.approx(res.z_output_v * z_nm_per_daq_v())
+    assert res.coarse_steps == 3
+    assert rig.positioner.position_nm() == pytest.approx(pos0_nm - 3 * SAFETY.coarse_step_nm)
+    assert plant.gap_nm() > plant.free_amplitude_nm > 0  # ground truth: out of contact
+    # Slew-limited: no DAQ write jumps more than slew x update interval.
+    max_dv = 20000.0 / z_nm_per_daq_v() * SAFETY.withdraw_update_s
+    path = np.array([z0_v, *writes])
+    assert len(writes) > 5 and np.max(np.abs(np.diff(path))) <= max_dv * (1 + 1e-9)
+    assert np.all(np.diff(path) <= 0)  # only ever away from the sample
+    assert res.elapsed_s >= (z0_v - _retracted_v(rig)) * z_nm_per_daq_v() / 20000.0 - SAFETY.withdraw_update_s
+
+
+def test_withdraw_refuses_a_bad_slew_before_moving_anything():
+    rig = build_sim_rig()
+    writes = _record_writes(rig)
+    with pytest.raises(InputError, match="withdraw_slew_nm_per_s"):
+        withdraw(rig, slew_nm_per_s=-1.0)
+    with pytest.raises(InputError, match="withdraw_coarse_steps"):
+        withdraw(rig, coarse_steps=2.5)
+    assert writes == []
+
+
+# ------------------------------------------------------------------ STOP
+class HoldDrive(Procedure):
+    """A procedure that plays the drive and waits until it is cancelled."""
+
+    name = "drive hold"
+    resources = ("generator",)
+
+    def __init__(self, started: threading.Event) -> None:
+        super().__init__(None)
+        self.started = started
+
+    def execute(self, ctx):
+        DriveControl(ctx.rig).set(294.9e3, 0.025, 0.0, sleep=ctx.sleep)
+        self.started.set()
+        while True:
+            ctx.sleep(0.01)
+
+
+@pytest.mark.parametrize("safe_state", ["withdraw", "hold"])
+def test_stop_all_ends_the_loop_an_acquisition_and_a_procedure(safe_state):
+    rig = build_sim_rig(clock=WallClock(), config=VirtualAFMConfig(initial_gap_nm=300.0))
+    ZAxis(rig).set_v(0.5)
+    loop = ZLoop(rig)  # bumpless from the read-back 0.5 V
+    loop.hold()
+    loop.start(enabled=False)
+    out: dict = {}
+    drive_on = threading.Event()
+    proc = HoldDrive(drive_on)
+
+    def run_procedure():
+        out["procedure"] = proc.run(rig, safe_state="hold")
+
+    acq_cancel, acq_holding = threading.Event(), threading.Event()
+
+    def run_acquisition():
+        with rig.lease("the acquisition", "digitizer", cancel=acq_cancel.set):
+            acq_holding.set()
+            try:
+                acquire_record(rig.digitizer, sample_rate_hz=10e6, record_samples=2_000_000,
+                               cancel=acq_cancel, clock=rig.clock)
+                out["acquisition"] = "completed"
+            except InstrumentError as exc:
+                out["acquisition"] = f"error: {exc}"
+            except Exception as exc:  # noqa: BLE001 - Cancelled is the expected end
+                out["acquisition"] = type(exc).__name__
+
+    threads = [threading.Thread(target=run_procedure), threading.Thread(target=run_acquisition)]
+    for t in threads:
+        t.start()
+    try:
+        assert drive_on.wait(GUARD_S) and acq_holding.wait(GUARD_S)
+        assert rig.ownership.holders() == {"z": "the Z loop", "generator": "the drive hold",
+                                           "digitizer": "the acquisition"}
+        assert loop.running and rig.generator.is_running()
+        done = stop_all(rig, zloop=loop, safe_state=safe_state)
+    finally:
+        acq_cancel.set()
+        for t in threads:
+            t.join(GUARD_S)
+    assert not any(t.is_alive() for t in threads)
+    assert set(done["cancelled"]) == {"the Z loop", "the drive hold", "the acquisition"}
+    assert out["procedure"].status == "cancelled"
+    assert out["acquisition"] in ("AcquisitionCancelled", "completed") or out["acquisition"].startswith("error")
+    assert not loop.running and not rig.generator.is_running()
+    assert rig.ownership.holders() == {}
+    if safe_state == "withdraw":
+        assert rig.z_output_v() == pytest.approx(_retracted_v(rig))
+        assert done["withdraw"]["z_output_v"] == pytest.approx(_retracted_v(rig))
+    else:
+        assert rig.z_output_v() == pytest.approx(0.5) and "withdraw" not in done
+
+
+# ------------------------------------------------------------------ faults
+class FailingFetch:
+    """Wraps ``rig.digitizer.fetch``: raises InstrumentError from call ``n`` on."""
+
+    def __init__(self, rig, n: int) -> None:
+        self.calls = 0
+        self.n = n
+        self._fetch = rig.digitizer.fetch
+        rig.digitizer.fetch = self
+
+    def __call__(self, *args, **kw):
+        self.calls += 1
+        if self.calls >= self.n:
+            raise InstrumentError("sim-scope: fetch failed (injected)")
+        return self._fetch(*args, **kw)
+
+
+@pytest.mark.parametrize("safe_state", ["hold", "withdraw"])
+def test_an_instrument_fault_leaves_the_configured_safe_state(safe_state, tmp_path):
+    rig = build_sim_rig(config=VirtualAFMConfig(initial_gap_nm=300.0))
+    rig.safe_state = safe_state  # the rig's configuration, no per-run override
+    ZAxis(rig).set_v(0.4)
+    fault = FailingFetch(rig, 5)
+    path = tmp_path / "tune.h5"
+    with pytest.raises(InstrumentError, match="injected"):
+        Tune(SMALL_TUNE).run(rig, run_path=path)
+    assert fault.calls >= 5
+    assert not rig.generator.is_running()
+    expected_v = 0.4 if safe_state == "hold" else _retracted_v(rig)
+    assert rig.z_output_v() == pytest.approx(expected_v)
+    run = open_run(path)
+    assert run.complete and run.results["procedure"]["status"] == "failed"
+    assert run.results["procedure"]["safe_state"]["safe_state"] == safe_state
+    assert rig.ownership.holders() == {}
+
+
+def test_a_procedure_refuses_an_unknown_safe_state_before_anything():
+    rig = build_sim_rig()
+    with pytest.raises(InputError, match="safe_state"):
+        Tune(SMALL_TUNE).run(rig, safe_state="bogus")
+    assert not rig.generator.is_running() and rig.ownership.holders() == {}
+
+
+# ------------------------------------------------------------------ bumpless start
+def test_the_loop_starts_bumpless_from_a_non_zero_read_back():
+    rig = build_sim_rig()
+    rig.daq.write(rig.z_channel, 0.7)
+    writes = _record_writes(rig)
+    loop = ZLoop(rig)
+    loop.hold()
+    loop.run_ticks(3)
+    loop.stop()
+    assert writes and all(w == pytest.approx(0.7) for w in writes)
+
+
+def test_the_loop_refuses_to_guess_where_z_is(monkeypatch):
+    rig = build_sim_rig()
+
+    def cannot_tell(channel):
+        raise ReadbackUnavailable("sim-daq: ao0 not written since the session opened")
+
+    monkeypatch.setattr(rig.daq, "output_v", cannot_tell)
+    with pytest.raises(InputError, match="initial_output_v.*z_start_v"):
+        ZLoop(rig)
+    with pytest.raises(ReadbackUnavailable):
+        ZAxis(rig).z_v
+    loop = ZLoop(rig, initial_output_v=0.2)  # a given start is taken as given
+    assert loop.controller.last_output_v == pytest.approx(0.2)
+
+
+def test_zloop_cli_start_names_the_z_start_option(monkeypatch):
+    from argparse import Namespace
+
+    from afm_lab.cli.zloop_cmds import _initial_z_v
+
+    rig = build_sim_rig()
+    rig.daq.write(rig.z_channel, -0.3)
+    assert _initial_z_v(Namespace(z_start_v=None), rig) == pytest.approx(-0.3)
+    assert _initial_z_v(Namespace(z_start_v=0.25), rig) == 0.25
+
+    def cannot_tell(channel):
+        raise ReadbackUnavailable("fake DAQ: no read-back")
+
+    monkeypatch.setattr(rig.daq, "output_v", cannot_tell)
+    with pytest.raises(InputError, match="--z-start-v"):
+        _initial_z_v(Namespace(z_start_v=None), rig)
+
+
+# ------------------------------------------------------------------ CLI
+def test_withdraw_cli_prints_exactly_its_keys(capsys):
+    assert main(["withdraw", "--backend", "sim", "--coarse-steps", "2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert tuple(out) == WITHDRAW_KEYS
+    assert out["coarse_steps"] == 2 and out["z_output_v"] == pytest.approx(z_command_limits_v()[0])
+
+
+def test_withdraw_cli_refuses_a_bad_slew_in_one_line(capsys):
+    assert main(["withdraw", "--slew-nm-per-s", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "withdraw_slew_nm_per_s" in err
+
+
+def test_safe_state_option_refuses_bogus_in_one_line(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["tune", "--safe-state", "bogus"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--safe-state" in err and "bogus" in err
+
+
+def test_tune_cli_with_safe_state_hold(capsys):
+    assert main(["tune", "--safe-state", "hold", "--ideal", "--coarse-points", "7", "--fine-points", "7",
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["status"] == "completed" and out["f0_hz"] > 0
+
+
+def test_busy_and_readback_errors_reach_the_user_as_one_line(monkeypatch, capsys):
+    from afm_lab.cli import safety_cmds
+
+    def busy(args):
+        raise InstrumentBusy("digitizer", "the approach", "the withdraw")
+
+    monkeypatch.setattr(safety_cmds, "_withdraw", busy)
+    assert main(["withdraw"]) == EXIT_BUSY
+    err = capsys.readouterr().err
+    assert err == "afm-lab: busy: the approach holds the digitizer (the withdraw cannot start)\n"
+
+    def unknown(args):
+        raise ReadbackUnavailable("sim-daq: ao0 cannot be read back")
+
+    monkeypatch.setattr(safety_cmds, "_withdraw", unknown)
+    assert main(["withdraw"]) == 1
+    assert capsys.readouterr().err.count("\n") == 1
+
+
+def test_every_procedure_declares_what_it_uses():
+    from afm_lab.experiments.calibrate import Calibrate
+    from afm_lab.experiments.series import Series
+
+    assert set(Tune.resources) == {"generator", "digitizer"}
+    assert set(Approach.resources) == set(Calibrate.resources) == {"generator", "digitizer", "z", "positioner"}
+    assert set(FreqResp.resources) == set(Series.resources) == {"generator", "digitizer", "z"}
