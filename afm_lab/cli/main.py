@@ -16,6 +16,7 @@ from afm_lab.cli import (
     experiment_cmds,
     gui_cmds,
     instrument_cmds,
+    rig_cmds,
     sim_cmds,
     visa_cmds,
     zloop_cmds,
@@ -27,6 +28,7 @@ COMMAND_MODULES = (
     sim_cmds,  # sweep, branches, sensitivity, step, figures
     drive_cmds,  # drive design, drive plan
     instrument_cmds,  # instruments list
+    rig_cmds,  # rig check
     zloop_cmds,  # zloop
     analysis_cmds,  # analyze, runs
     experiment_cmds,  # demo, tune, calibrate, approach, freqresp, series
