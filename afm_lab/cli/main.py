@@ -16,6 +16,7 @@ from afm_lab.cli import (
     experiment_cmds,
     gui_cmds,
     instrument_cmds,
+    rig_cmds,
     safety_cmds,
     sim_cmds,
     visa_cmds,
@@ -36,6 +37,7 @@ COMMAND_MODULES = (
     sim_cmds,  # sweep, branches, sensitivity, step, figures
     drive_cmds,  # drive design, drive plan
     instrument_cmds,  # instruments list
+    rig_cmds,  # rig check
     zloop_cmds,  # zloop
     safety_cmds,  # withdraw
     analysis_cmds,  # analyze, runs
