@@ -13,7 +13,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import logging
-from typing import TYPE_CHECKING
+from typing import Any, TYPE_CHECKING
 
 from afm_lab.clock import VirtualClock, WallClock
 from afm_lab.config.backends import BACKENDS, INSTRUMENTS, factory_path
@@ -121,7 +121,7 @@ def build_rig(settings: RigSettings | None = None, clock=None) -> Rig:
         from afm_lab.sim.plant.virtual_afm import VirtualAFM
 
         plant = VirtualAFM(plant_config_from(settings.plant, settings.seed), clock)
-    opened: dict[str, object] = {}
+    opened: dict[str, Any] = {}  # instrument name -> backend object (each meets its protocol)
     try:
         for name in INSTRUMENTS:
             if name in chosen:
