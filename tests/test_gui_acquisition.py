@@ -49,7 +49,7 @@ def test_acquire_with_progress_save_and_reopen(qtbot, window, tmp_path):
     panel = window.show_panel("acquisition")
     seen = _acquire(qtbot, panel, 600_000)  # 3 fetch chunks of 2^18 samples
     log_text = window.log_panel.text()  # what was sent to the instruments
-    assert "generator sim-fgen.write_waveform('drivea', <100000 samples>)" in log_text
+    assert "generator sim-fgen.write_waveform('drivea', <100000 samples>, info=" in log_text
     assert "generator sim-fgen.initiate('burst')" in log_text
     assert "digitizer sim-scope.configure_horizontal(2.5e+07, 600000)" in log_text
     assert seen and seen[-1] == pytest.approx(1.0)

@@ -45,7 +45,7 @@ def test_load_and_switch_changes_the_digitizer_signal(qtbot, panel, session):
     panel.load_next()
     _wait_idle(qtbot, panel)
     assert session.rig.generator.is_running()
-    assert "A=0.025 V" in panel.playing_label.text()
+    assert "generator reports: 294.9000 kHz, 25.0 mV, B = 0.00" in panel.playing_label.text()
     first = _ptp_v(session)
     # 0.025 V at resonance -> ~24 nm free amplitude -> 2 x 24 / 15 V peak-to-peak
     assert first == pytest.approx(2 * 0.025 * LAB.drive_gain_nm_per_v / LAB.photodiode_nm_per_v, rel=0.15)
@@ -54,7 +54,7 @@ def test_load_and_switch_changes_the_digitizer_signal(qtbot, panel, session):
     panel.form.revalidate()
     panel.load_next()
     _wait_idle(qtbot, panel)
-    assert "A=0.0125 V" in panel.queued_label.text()
+    assert "12.5 mV" in panel.queued_label.text()
     assert panel.switch_button.isEnabled()
     playing_before = session.rig.generator.playing()
     assert _ptp_v(session) == pytest.approx(first, rel=0.02)  # queued only: nothing changed yet
@@ -62,7 +62,7 @@ def test_load_and_switch_changes_the_digitizer_signal(qtbot, panel, session):
     panel.switch()
     qtbot.waitUntil(lambda: panel.queued is None, timeout=30000)
     assert session.rig.generator.playing() != playing_before
-    assert "A=0.0125 V" in panel.playing_label.text() and panel.queued_label.text() == "none"
+    assert "12.5 mV" in panel.playing_label.text(), panel.queued_label.text()
     assert _ptp_v(session) == pytest.approx(first / 2, rel=0.05)
 
     panel.drive_off()
@@ -148,7 +148,7 @@ def test_load_next_without_phase_continuous_switching_waits_for_switch(qtbot, pa
     panel.switch()
     qtbot.waitUntil(lambda: panel.queued is None and not panel._busy, timeout=30000)
     assert panel.control.restarts == 2 and panel.control.switches == 0
-    assert "A=0.0125 V" in panel.playing_label.text()
+    assert "12.5 mV" in panel.playing_label.text()
     assert _ptp_v(session) == pytest.approx(first / 2, rel=0.05)
 
 

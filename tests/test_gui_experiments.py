@@ -15,6 +15,7 @@ from afm_lab.ui.main_window import MainWindow
 from afm_lab.ui.persistence import open_settings
 from afm_lab.ui.session import Session
 from afm_lab.ui.z_panel import ZPanel
+from afm_lab.zcontrol import z_command_limits_v
 
 
 @pytest.fixture
@@ -80,7 +81,12 @@ def test_entries_refused_at_the_field(qtbot, panel):
     assert not panel.start_button.isEnabled() and "approach" in panel.form_error.text()
 
 
-def test_closing_during_an_experiment_keeps_the_run_file_and_holds_z(qtbot, tmp_path):
+def _retracted_v(rig) -> float:
+    """The fully retracted Z command (the withdraw's target, DAQ volts)."""
+    return max(z_command_limits_v()[0], rig.daq.output_range_v(rig.z_channel)[0])
+
+
+def test_closing_during_an_experiment_keeps_the_run_file_and_withdraws(qtbot, tmp_path):
     session = Session.open("sim", runs_dir=tmp_path / "runs")  # wall clock, as the GUI runs
     panels = (("z", ZPanel), ("experiments", ExperimentsPanel))
     w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=panels)
@@ -104,8 +110,11 @@ def test_closing_during_an_experiment_keeps_the_run_file_and_holds_z(qtbot, tmp_
     assert run.complete and run.results["procedure"]["status"] == "cancelled"
     assert run.results["procedure"]["safe_state"]["zloop"] == "stopped, Z held"
     assert not loop.running and not loop.controller.enabled
+    # the rig's safe state (withdraw, the default): Z at the fully retracted end
+    assert rig.safe_state == "withdraw"
+    assert run.results["procedure"]["safe_state"]["withdraw"]["z_output_v"] == pytest.approx(_retracted_v(rig))
     daq = rig.daq.wrapped if hasattr(rig.daq, "wrapped") else rig.daq
-    assert daq.output_v(rig.z_channel) == pytest.approx(loop.controller.last_output_v, abs=1e-3)
+    assert daq.output_v(rig.z_channel) == pytest.approx(_retracted_v(rig), abs=1e-9)
     assert not list((tmp_path / "runs").glob(".*.part"))
 
 

@@ -12,6 +12,7 @@ import pytest
 from PySide6.QtWidgets import QPushButton
 
 from afm_lab.errors import Cancelled, InputError
+from afm_lab.instruments.ownership import Ownership
 from afm_lab.ui.drive_panel import DrivePanel
 from afm_lab.ui.fields import NumberField, ValidatedForm
 from afm_lab.ui.main_window import MainWindow
@@ -244,8 +245,9 @@ def test_menus_and_reset_layout(qtbot, tmp_path):
 
 
 def test_session_shutdown_order_is_make_safe_then_close(qtbot):
-    """Workers, panel hooks, then experiments.base.make_safe (Z loop stopped holding Z,
-    drive off, digitizer aborted), then the instruments closed."""
+    """Workers, panel hooks, then experiments.safety.make_safe in the rig's safe state
+    (here hold: Z loop stopped holding Z, drive off, digitizer aborted), then the
+    instruments closed."""
     from types import SimpleNamespace
 
     calls = []
@@ -256,14 +258,15 @@ def test_session_shutdown_order_is_make_safe_then_close(qtbot):
     rig = SimpleNamespace(generator=SimpleNamespace(abort=rec("generator.abort")),
                           digitizer=SimpleNamespace(abort=rec("digitizer.abort")),
                           daq=SimpleNamespace(output_v=rec("daq.output_v", 0.25)), z_channel="ao0",
-                          close=rec("rig.close"), clock=None)
+                          close=rec("rig.close"), clock=None, safe_state="hold", ownership=Ownership())
+    rig.z_output_v = lambda: rig.daq.output_v(rig.z_channel)
     session = Session(rig, "sim", "")
     session.runner.shutdown = rec("workers", True)
     session.add_shutdown_hook(rec("panel hook"))
     session.zloop = SimpleNamespace(hold=rec("zloop.hold"), stop=rec("zloop.stop"))
     done = session.shutdown()
-    assert calls == ["workers", "panel hook", "zloop.hold", "zloop.stop", "daq.output_v", "generator.abort",
-                     "digitizer.abort", "rig.close"]
+    assert calls == ["workers", "panel hook", "zloop.hold", "zloop.stop", "generator.abort", "digitizer.abort",
+                     "daq.output_v", "rig.close"]
     assert done["zloop"] == "stopped, Z held" and done["z_command_v"] == 0.25 and done["drive"] == "off"
     assert done["instruments"] == "closed" and not session.connected
     assert session.shutdown() == {}  # once

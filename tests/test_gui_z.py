@@ -79,8 +79,10 @@ def test_loop_step_moves_the_charts_and_close_holds_z(qtbot, window):
     z.enable()
     qtbot.waitUntil(lambda: bool(history()["enabled"][-1]), timeout=30000)
 
-    # closing the window: loop stopped, Z held at its last output
+    # closing the window puts the rig in its configured safe state; "hold": loop
+    # stopped, Z held at its last output
     rig = window.session.rig
+    rig.safe_state = "hold"
     window.close()
     assert not loop.running
     held = loop.controller.last_output_v

@@ -4,7 +4,9 @@ smooth to zoom and pan), an expanded view of a selected section (Figure 3.18), t
 band-pass filtered signal and the per-cycle amplitude; save to a run file, export text,
 reopen a run file.
 
-Acquiring is ``afm_lab.acquisition.acquire_record``; the filtered signal and amplitudes
+Acquiring is ``afm_lab.acquisition.acquire_record``, in a job holding the digitizer
+("the acquisition"; refused with one line naming the holder while another job has it);
+the filtered signal and amplitudes
 come from ``afm_lab.analysis``; files from ``afm_lab.runfile``. Nothing acquired is lost:
 a record that was not saved (or a partial one left by a cancel) is saved to the runs
 directory when the window closes.
@@ -27,7 +29,7 @@ from afm_lab.analysis.amplitude import drive_frequency, per_cycle_amplitude
 from afm_lab.analysis.filters import DEFAULT_ORDER, bandpass, bandwidth_or_default
 from afm_lab.config.limits import SCOPE_5122
 from afm_lab.config.params import describe
-from afm_lab.errors import InputError
+from afm_lab.errors import InputError, InstrumentBusy
 from afm_lab.instruments.base import Record
 from afm_lab.ui import plots
 from afm_lab.ui.fields import ValidatedForm, number_field_from
@@ -45,6 +47,8 @@ DEFAULT_RECORD_SAMPLES = ACQ_FIELDS["record_samples"].default
 #: Cycles shown in the expanded view at first (the thesis's Figure 3.18 shows a few tens).
 EXPANDED_CYCLES = 30
 RECORD_NAME = "photodiode"
+#: How ownership messages name an acquisition ("the acquisition cannot start").
+ACQ_HOLDER = "the acquisition"
 
 
 #: Relative size of the filter's edge transient that the per-cycle display still shows
@@ -279,7 +283,14 @@ class AcquisitionPanel(Panel):
             # The plot's envelope is made here, so the GUI thread never scans 4 M samples.
             return rec, plots.Overview.of(rec.volts, rec.dt_s)
 
-        self.job = self.session.runner.submit(work, "acquisition")
+        try:
+            job = self.session.submit_holding(ACQ_HOLDER, ("digitizer",), work, "acquisition")
+        except InstrumentBusy as exc:
+            self.form_error.setText(str(exc))
+            self.form_error.show()
+            self.status_message.emit(str(exc))
+            return None
+        self.job = job
         self.progress.bind(self.job)
         self.job.succeeded.connect(self._on_record)
         self.job.cancelled.connect(self._on_cancelled)

@@ -6,8 +6,12 @@ Design and checks come from ``afm_lab.drive``; loading and switching from the pu
 ``start`` / ``queue`` / ``switch`` / ``playing`` / ``queued`` of
 ``afm_lab.experiments.drive_control.DriveControl`` (two waveform slots in a burst script,
 gain shared by both; a restart where the generator cannot switch phase-continuously).
-Instrument calls run on workers; the panel polls at a few hertz whether the drive is
-still on (a procedure's safe state may have switched it off).
+Instrument calls run on workers that hold the generator for as long as they use it
+(``Session.submit_holding``: "the drive", "the drive sweep"); a request while another
+job holds it is refused with one line naming the holder. The Playing and Queued lines
+are read back from the generator (``WaveformGenerator.playback()``) at ``READBACK_HZ``
+and after every action, so they show what really plays: a sweep's present point, what
+is left after a cancelled sweep, a procedure's drive, or "off".
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from afm_lab.config.params import describe
 from afm_lab.drive.entries import DriveEntries
 from afm_lab.drive import DIRECTIONS, free_response_nm, plan_sweep
 from afm_lab.drive.waveform import evaluate
-from afm_lab.errors import InputError
+from afm_lab.errors import Cancelled, InputError, InstrumentBusy, InstrumentError
 from afm_lab.sim.physics.params import THESIS_MODEL
 from afm_lab.ui import plots
 from afm_lab.ui.drive_entries import (
@@ -42,8 +46,36 @@ from afm_lab.ui.widgets import (Panel, ProgressBox, column, error_label, form_gr
 
 log = logging.getLogger("afm_lab.ui.drive")
 
+#: Read-back refresh of the Playing / Queued lines (Hz).
+READBACK_HZ = 4.0
+
+#: Jobs' names in ownership messages ("the drive sweep holds the generator").
+DRIVE_HOLDER = "the drive"
+SWEEP_HOLDER = "the drive sweep"
+
+
+def describe_record(info: dict, name: str | None) -> str:
+    """What a generator says one of its records holds (``Playback.playing_info``):
+    ``"294.9000 kHz, 25.0 mV, B = 0.00 (record drivea)"``; the record name alone when
+    its writer declared nothing."""
+    where = f"record {name}" if name else "unnamed record"
+    if "freq_hz" not in info:
+        return f"{where} (no description stored with it)"
+    text = f"{float(info['freq_hz']) / 1e3:.4f} kHz"
+    if "drive_v" in info:
+        text += f", {float(info['drive_v']) * 1e3:.1f} mV"
+    if "B" in info:
+        text += f", B = {float(info['B']):.2f}"
+    return f"{text} ({where})"
+
+
 #: The design entries' descriptions (defaults, units, tooltips), shared with ``afm-lab drive``.
 DRIVE_FIELDS = {d.name: d for d in describe(DriveEntries)}
+
+def _same_drive(a: dict, b: dict) -> bool:
+    """Two records' declared contents are the same drive (frequency, amplitude, B)."""
+    return all(a.get(k) == b.get(k) for k in ("freq_hz", "drive_v", "B", "harmonics"))
+
 
 class DrivePanel(Panel):
     """Design, load and switch the cantilever drive."""
@@ -59,6 +91,9 @@ class DrivePanel(Panel):
         self.design: DriveDesign | None = None
         self.plan = None
         self._busy = False
+        self.sweep_job = None
+        self.readback = None  # the generator's last Playback
+        self._set_by: tuple[str | None, str] | None = None  # (record, procedure) of a drive set elsewhere
 
         self.mode = QComboBox(self)
         self.mode.setObjectName("drive_mode")
@@ -91,12 +126,17 @@ class DrivePanel(Panel):
                                          "script trigger: the queued waveform plays from the end of the current "
                                          "record (a generator without phase-continuous switching restarts)")
         self.stop_button = make_button("Drive off", self, self.drive_off)
-        self.playing_label = QLabel("off", self)
+        self.playing_label = QLabel("generator reports: off", self)
         self.playing_label.setObjectName("drive_playing")
+        self.playing_label.setToolTip("read back from the generator (playback), not what was last asked")
         self.queued_label = QLabel("none", self)
         self.queued_label.setObjectName("drive_queued")
         for lab in (self.playing_label, self.queued_label):
             lab.setWordWrap(True)
+            lab.setTextInteractionFlags(Qt.TextSelectableByMouse)
+        self.busy_label = error_label(self)
+        self.busy_label.setObjectName("drive_busy")
+        self.busy_label.hide()
         gen_grid = QGridLayout()
         gen_grid.addWidget(QLabel("Playing:", self), 0, 0)
         gen_grid.addWidget(self.playing_label, 0, 1, 1, 2)
@@ -105,8 +145,9 @@ class DrivePanel(Panel):
         gen_grid.addWidget(self.load_button, 2, 0)
         gen_grid.addWidget(self.switch_button, 2, 1)
         gen_grid.addWidget(self.stop_button, 2, 2)
+        gen_grid.addWidget(self.busy_label, 3, 0, 1, 3)
         gen_grid.setColumnStretch(1, 1)
-        gen_box = QGroupBox("Generator", self)
+        gen_box = QGroupBox("Generator (read back)", self)
         gen_box.setLayout(gen_grid)
 
         # sweep plan
@@ -161,7 +202,7 @@ class DrivePanel(Panel):
         self.direction.currentIndexChanged.connect(self.plan_form.schedule)
 
         self._poll = QTimer(self)
-        self._poll.setInterval(200)  # 5 Hz: is the drive still on
+        self._poll.setInterval(int(1000 / READBACK_HZ))
         self._poll.timeout.connect(self._poll_generator)
         self._poll.start()
         session.rig_changed.connect(self._on_rig_changed)
@@ -245,7 +286,9 @@ class DrivePanel(Panel):
         connected = self.session.connected
         self.form.set_allowed(connected and not self._busy)
         self.switch_button.setEnabled(connected and not self._busy and self.queued is not None)
-        self.stop_button.setEnabled(connected and not self._busy and self.playing is not None)
+        on = self.readback is not None and self.readback.running
+        self.stop_button.setEnabled(connected and not self._busy and self.control is not None
+                                    and (on or self.playing is not None))
         self.play_button.setEnabled(connected and not self._busy and self.plan is not None)
 
     def _drive_control(self, d: DriveDesign):
@@ -277,13 +320,16 @@ class DrivePanel(Panel):
         def work(ctx):
             return load_next(dc, d)
 
-        job = self.session.runner.submit(work, "drive load")
+        job = self._submit(DRIVE_HOLDER, work, "drive load")
+        if job is None:
+            return
         job.succeeded.connect(lambda outcome: self._loaded(d, outcome))
         job.failed.connect(self._failed)
         job.done.connect(self._job_done)
 
     def _loaded(self, d: DriveDesign, outcome) -> None:
         kind, slot = outcome
+        self._set_by = None
         if kind == "started":
             self.playing, self.queued = d, None
             self.status_message.emit(f"drive on: {d.describe()}")
@@ -315,13 +361,16 @@ class DrivePanel(Panel):
             log.info("switched to %s%s", wf.name, " (generator restarted)" if restart else " at the record boundary")
             return wf
 
-        job = self.session.runner.submit(work, "drive switch")
+        job = self._submit(DRIVE_HOLDER, work, "drive switch")
+        if job is None:
+            return
         job.succeeded.connect(lambda _wf: self._switched())
         job.failed.connect(self._failed)
         job.done.connect(self._job_done)
-        self.queued_label.setText(f"{self.queued.describe()} - switching...")
+        self.queued_label.setText(f"{self.queued_label.text()} - switching...")
 
     def _switched(self) -> None:
+        self._set_by = None
         self.playing, self.queued = self.queued, None
         self._refresh_labels()
         if self.playing is not None:
@@ -332,9 +381,13 @@ class DrivePanel(Panel):
         if not self.session.connected or self.control is None:
             return
         dc = self.control
-        job = self.session.runner.submit(lambda ctx: dc.stop(), "drive off")
+        self._busy = True
+        job = self._submit(DRIVE_HOLDER, lambda ctx: dc.stop(), "drive off")
+        if job is None:
+            return
         job.succeeded.connect(lambda _r: self._off())
         job.failed.connect(self._failed)
+        job.done.connect(self._job_done)
 
     def _off(self) -> None:
         self.playing = self.queued = None
@@ -349,17 +402,45 @@ class DrivePanel(Panel):
 
     def _job_done(self) -> None:
         self._busy = False
+        self._refresh_labels()
+
+    def _submit(self, holder: str, work, name: str):
+        """Run ``work`` as a job holding the generator (``_busy`` is already set); None
+        when another job holds it: the refusal (one line naming the holder) is shown and
+        whatever holds the generator goes on untouched."""
+        def guarded(ctx):
+            try:
+                return work(ctx)
+            except Cancelled:
+                raise
+            except Exception as exc:
+                if ctx.cancelled:  # STOP switched the generator off under the job: stopped, not broken
+                    raise Cancelled(f"stopped ({exc})") from exc
+                raise
+
+        try:
+            job = self.session.submit_holding(holder, ("generator",), guarded, name)
+        except InstrumentBusy as exc:
+            self._busy = False
+            self.show_refusal(str(exc))
+            self._update_buttons()
+            return None
+        self.busy_label.hide()
         self._update_buttons()
+        return job
+
+    def show_refusal(self, text: str) -> None:
+        """One line saying who holds the generator (the panel's error line and the status bar)."""
+        self.busy_label.setText(text)
+        self.busy_label.show()
+        self.status_message.emit(text)
 
     @Slot()
     def _poll_generator(self) -> None:
-        """Follow the generator: when something switched the drive off (a procedure's safe
-        state), show it off."""
-        if not self.session.connected or self.control is None or self._busy:
-            return
-        if self.playing is not None and self.control.playing is None:
-            self.playing = self.queued = None
-            self._refresh_labels()
+        """Follow the generator (``READBACK_HZ``): the Playing / Queued lines show what it
+        reports; when something switched the drive off (STOP, a procedure's safe state)
+        the panel forgets what it had loaded."""
+        self._refresh_labels()
 
     @Slot(object, str)
     def _on_drive_set_elsewhere(self, dc, source: str) -> None:
@@ -367,6 +448,7 @@ class DrivePanel(Panel):
         self.control = dc
         self.queued = None
         wf = dc.playing
+        self._set_by = (dc.playing_slot, source)
         if wf is None:
             self.playing = None
         else:
@@ -379,8 +461,6 @@ class DrivePanel(Panel):
                 f0 = LAB.resonance_hz
             self.playing = DriveDesign("biharmonic", wf, wf.freq_hz / f0, q, gain)
         self._refresh_labels()
-        if self.playing is not None:
-            self.playing_label.setText(f"{self.playing.describe()} (set by {source})")
 
     @Slot(dict)
     def _on_lab_values(self, values: dict) -> None:
@@ -390,16 +470,54 @@ class DrivePanel(Panel):
                 self.f[key].set_text(f"{float(value):.7g}")  # measured values: 7 digits are plenty
         self.form.revalidate()
 
+    def read_back(self):
+        """The generator's ``playback()`` (None without a rig); the Playing line says why
+        when the generator cannot tell."""
+        if not self.session.connected:
+            self.readback = None
+            return None
+        try:
+            self.readback = self.session.rig.generator.playback()
+        except (InstrumentError, NotImplementedError, AttributeError) as exc:
+            self.readback = None
+            self.playing_label.setText(f"generator read-back unavailable: {exc}")
+            self.queued_label.setText("unknown")
+        return self.readback
+
     def _refresh_labels(self) -> None:
-        self.playing_label.setText(self.playing.describe() if self.playing else "off")
-        queued = self.queued.describe() if self.queued else "none"
-        if self.queued is not None and self.control is not None and self.control.switch_restarts:
-            queued += " (Switch restarts the generator)"
-        self.queued_label.setText(queued)
+        """Playing / Queued from the generator's read-back (never from what was asked)."""
+        pb = self.read_back()
+        if pb is None:
+            if not self.session.connected:
+                self.playing_label.setText("generator reports: nothing (not connected)")
+                self.queued_label.setText("none")
+            self._update_buttons()
+            return
+        if not pb.running:
+            self.playing_label.setText("generator reports: off")
+            self.queued_label.setText("none")
+            if not self._busy:  # switched off elsewhere (STOP, a procedure's safe state)
+                self.playing = self.queued = None
+        else:
+            playing = "generator reports: " + describe_record(pb.playing_info, pb.playing)
+            if self._set_by is not None and self._set_by[0] is not None and self._set_by[0].lower() == (pb.playing or "").lower():
+                playing += f", set by {self._set_by[1]}"
+            self.playing_label.setText(playing)
+            if pb.queued is None:
+                queued = "none"
+            elif pb.queued_info and _same_drive(pb.queued_info, pb.playing_info):
+                queued = f"the same drive (record {pb.queued})"
+            else:
+                queued = describe_record(pb.queued_info, pb.queued)
+            if self.queued is not None and self.control is not None and self.control.switch_restarts:
+                # Written, but not in the generator's script: Switch restarts with it.
+                queued = f"{self.queued.describe()}, loaded (Switch restarts the generator)"
+            self.queued_label.setText(queued)
         self._update_buttons()
 
     def _on_rig_changed(self) -> None:
         self.control = None
+        self._set_by = None
         self.playing = self.queued = None
         self._refresh_labels()
         self.form.revalidate()
@@ -469,13 +587,17 @@ class DrivePanel(Panel):
 
         log.info("sweep: %d points %g..%g Hz, A=%.4g V, B=%.4g", len(plan.points), plan.start_hz, plan.stop_hz,
                  drive_v, b)
-        job = self.session.runner.submit(work, "drive sweep")
+        job = self._submit(SWEEP_HOLDER, work, "drive sweep")
+        if job is None:
+            return
+        self.sweep_job = job
         self.plan_progress.bind(job)
         job.succeeded.connect(lambda wf: self._swept(d, wf))
         job.failed.connect(self._failed)
         job.done.connect(self._job_done)
 
     def _swept(self, d: DriveDesign, wf) -> None:
+        self._set_by = None
         self.playing = DriveDesign(d.mode, wf, wf.freq_hz / d.waveform.freq_hz * d.beta, d.Q, d.drive_gain_nm_per_v)
         self.queued = None
         self._refresh_labels()

@@ -8,6 +8,9 @@ procedure's own ``validate`` checks the entries against the rig before Start is 
 worker: progress with time remaining, cancel, live plots of the result as it grows, a
 results table, and the run file the procedure writes. After an approach the Z loop it
 hands over to becomes the session's loop (Z panel, frequency response, series).
+``Procedure.run`` holds the procedure's instruments for the run (borrowing a running Z
+loop); when another job holds one, the start is refused before anything is sent and the
+error line names the holder ("the drive sweep holds the generator").
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from PySide6.QtWidgets import (QCheckBox, QComboBox, QFormLayout, QGroupBox, QLa
                                QTableWidgetItem, QVBoxLayout, QWidget)
 
 from afm_lab.config.params import Param, describe
-from afm_lab.errors import InputError
+from afm_lab.errors import InputError, InstrumentBusy
 from afm_lab.experiments.approach import Approach, ApproachParams
 from afm_lab.experiments.base import ProcedureResult
 from afm_lab.experiments.calibrate import Calibrate, CalibrateParams
@@ -196,6 +199,7 @@ class ExperimentsPanel(Panel):
         super().__init__(parent)
         self.session = session
         self.job = None
+        self._refusal = ""  # the last start refused by ownership (shown in the error line)
         self.procedure = None
         self.result = None
         self.specs = {s.key: s for s in EXPERIMENTS}
@@ -345,12 +349,15 @@ class ExperimentsPanel(Panel):
             return proc.run(rig, progress=progress, cancel=ctx.cancel_event, run_path=run_path, zloop=zloop)
 
         log.info("experiment %s started, run file %s", key, run_path)
+        self._refusal = ""
         self.job = self.session.runner.submit(work, f"experiment {key}")
+        self.job.makes_safe_itself = True  # Procedure.run leaves the rig safe when it fails
         self.progress.bind(self.job)
         self.job.partial.connect(self._draw)
         self.job.succeeded.connect(lambda res, k=key: self._finished(k, res))
         self.job.failed.connect(self._failed)
         self.job.done.connect(self._revalidate)
+        self.job.done.connect(self._show_refusal)  # after _revalidate, which clears the error line
         self._revalidate()
         return self.job
 
@@ -400,10 +407,23 @@ class ExperimentsPanel(Panel):
             log.info("%s results carried over: %s", key, {k: f"{v:.6g}" for k, v in updates.items()})
 
     def _failed(self, exc) -> None:
+        if isinstance(exc, InstrumentBusy):
+            # Refused before anything was sent (Procedure.run takes its resources first):
+            # one line naming the holder; the job holding them goes on.
+            self._refusal = str(exc)
+            self.run_label.setText("not started (no run file)")
+            self.status_message.emit(str(exc))
+            return
         if isinstance(exc, InputError):
             self.validators[self.key].mark_error(exc)
         self.run_label.setText(f"failed: {exc}")
         self.status_message.emit(f"experiment failed: {exc}")
+
+    def _show_refusal(self) -> None:
+        if self._refusal:
+            self.form_error.setText(self._refusal)
+            self.form_error.show()
+            self._refusal = ""
 
     def _clear_plot(self) -> None:
         self.plot.clear()

@@ -2,8 +2,11 @@
 
 The title and the status bar name the live backend. When the backend could not open
 (e.g. no NI runtime), the status bar and a non-blocking dialog say so and offer to start
-the virtual AFM instead. Closing the window stops everything in the safe order (see
-``Session.shutdown``) and saves the layout and every panel's last entries.
+the virtual AFM instead. The safety bar (STOP, WITHDRAW, who holds which instrument;
+``afm_lab.ui.safety_bar``) sits above the panels whatever tab is open; Esc and Ctrl+.
+press STOP. Closing the window stops everything in the safe order (see
+``Session.shutdown``: the rig ends in its configured safe state) and saves the layout
+and every panel's last entries.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ import logging
 from pathlib import Path
 
 from PySide6.QtCore import QSettings, Qt, QTimer, Slot
-from PySide6.QtGui import QAction, QCloseEvent, QImage, QKeySequence
+from PySide6.QtGui import QAction, QCloseEvent, QImage, QKeySequence, QShortcut
 from PySide6.QtWidgets import (
     QApplication,
     QDockWidget,
@@ -33,12 +36,16 @@ from afm_lab.ui.acquisition_panel import AcquisitionPanel
 from afm_lab.ui.drive_panel import DrivePanel
 from afm_lab.ui.experiments_panel import ExperimentsPanel
 from afm_lab.ui.log_panel import LogPanel
+from afm_lab.ui.safety_bar import SafetyBar
 from afm_lab.ui.session import SIM_HINT, Session
 from afm_lab.ui.studies_panel import StudiesPanel
 from afm_lab.ui.widgets import Panel
 from afm_lab.ui.z_panel import ZPanel
 
 log = logging.getLogger("afm_lab.ui")
+
+#: Keys that press STOP anywhere in the window.
+STOP_SHORTCUTS = ("Esc", "Ctrl+.")
 
 #: Panels in tab order: (key, Panel subclass built as ``cls(session, window)``).
 PANELS = (
@@ -82,10 +89,20 @@ class MainWindow(QMainWindow):
         bl.setContentsMargins(8, 4, 8, 4)
         bl.addWidget(self.banner_text, 1)
         bl.addWidget(banner_sim)
+        # STOP / WITHDRAW above everything else, whatever tab is open.
+        self.safety = SafetyBar(session, self)
+        self.safety.status_message.connect(self.show_status)
+        self.stop_shortcuts = []
+        for keys in STOP_SHORTCUTS:
+            sc = QShortcut(QKeySequence(keys), self)
+            sc.setContext(Qt.WindowShortcut)
+            sc.activated.connect(lambda: self.safety.stop())
+            self.stop_shortcuts.append(sc)
         central = QWidget(self)
         cl = QVBoxLayout(central)
         cl.setContentsMargins(0, 0, 0, 0)
         cl.setSpacing(2)
+        cl.addWidget(self.safety)
         cl.addWidget(self.banner)
         cl.addWidget(self.tabs, 1)
         self.setCentralWidget(central)
@@ -302,6 +319,7 @@ class MainWindow(QMainWindow):
         # Procedures first (they make the rig safe and finalize their run files), then
         # each panel's own stop/save, then the rest of the safe order in the session
         # (Z loop holding Z, drive off, instruments closed); the window state last.
+        self.safety.shutdown()
         try:
             self.session.runner.shutdown()
             for panel in self.panels.values():

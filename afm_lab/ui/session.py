@@ -5,8 +5,13 @@ Opening a backend calls the rig builder (``afm_lab.instruments.rig``); a missing
 runtime (``DriverMissing``) or any other instrument error leaves the session without a
 rig and with a one-line message telling the operator how to start in simulation, instead
 of a traceback. Shutdown order (docs/architecture.md, "Threads and processes"): cancel
-procedures and wait for the workers, then ``experiments.base.make_safe`` (stop the Z loop
-holding Z, switch the drive off, abort the digitizer), then close the instruments.
+procedures and wait for the workers, then ``experiments.safety.make_safe`` in the rig's
+configured safe state (``Rig.safe_state``: hold, or hold and withdraw), then close the
+instruments.
+
+Ownership: a panel's job that uses an instrument holds it (``submit_holding``: a lease
+on the rig, taken before the job starts, released when its function returns), so a
+conflicting request is refused at once with ``InstrumentBusy`` naming the holder.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ from PySide6.QtCore import QObject, Signal
 
 from afm_lab.clock import WallClock
 from afm_lab.config.settings import RigSettings, load_rig_settings
-from afm_lab.errors import AfmLabError, DriverMissing
+from afm_lab.errors import AfmLabError, DriverMissing, NotConnected
 from afm_lab.experiments.safety import make_safe
 from afm_lab.instruments.rig import build_rig
 from afm_lab.ui.instrument_log import log_rig
@@ -173,6 +178,28 @@ class Session(QObject):
                 snap[name] = {"error": str(exc)}
         return snap
 
+    # -- jobs holding instruments --
+    def submit_holding(self, holder: str, resources: tuple[str, ...], fn: Callable, name: str):
+        """Hold ``resources`` of the rig for ``holder`` (``"the drive sweep"``) and run
+        ``fn(context)`` as a job that keeps them until it returns; STOP (the lease's
+        cancel) cancels the job. Raises ``InstrumentBusy`` naming the present holder
+        (nothing is started) and ``NotConnected`` without a rig."""
+        if not self.connected:
+            raise NotConnected("no instruments are connected")
+        job_box: list = []
+        lease = self.rig.lease(holder, *resources, cancel=lambda: job_box[0].cancel() if job_box else None)
+
+        def work(ctx):
+            try:
+                return fn(ctx)
+            finally:
+                lease.release()
+
+        job = self.runner.submit(work, name)
+        job_box.append(job)
+        job.done.connect(lease.release)  # a job refused at shutdown never ran its function
+        return job
+
     # -- shutdown --
     def add_shutdown_hook(self, hook: Callable[[], None]) -> None:
         self._shutdown_hooks.append(hook)
@@ -191,9 +218,8 @@ class Session(QObject):
             except Exception as exc:  # noqa: BLE001 - keep shutting down
                 log.warning("shutdown step failed: %s", exc)
         if self.rig is not None:
-            # The procedures' own safe state: stop the loop holding Z, drive off, digitizer
-            # aborted (experiments.base.make_safe), then close the instruments.
-            done.update(make_safe(self.rig, self.zloop))
+            # The rig's configured safe state, then close the instruments.
+            done.update(make_safe(self.rig, self.zloop, self.rig.safe_state))
             try:
                 self.rig.close()
                 done["instruments"] = "closed"

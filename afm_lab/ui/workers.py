@@ -101,6 +101,11 @@ class Job(QObject):
         self.last_fraction = 0.0
         self.result: Any = None
         self.error: BaseException | None = None
+        #: True for jobs whose function puts the rig in its safe state itself when it
+        #: fails (procedures): the window does not do it a second time.
+        self.makes_safe_itself = False
+        #: "work" or "safety" (``JobRunner.submit``).
+        self.lane = "work"
         self.state = "new"  # new, running, succeeded, failed, cancelled
         self._delivered = False
         self._timer = QTimer(self)
@@ -219,7 +224,12 @@ def _lower_worker_priority() -> None:
 
 
 class JobRunner(QObject):
-    """Owns the worker threads and the jobs in flight (so they are not garbage collected)."""
+    """Owns the worker threads and the jobs in flight (so they are not garbage collected).
+
+    Two lanes: ``"work"`` (a pool shared by the panels' jobs) and ``"safety"`` (one
+    thread of its own, for WITHDRAW and the withdraw part of STOP): a safe-state action
+    never waits behind a full pool, and ``cancel_all`` does not touch it.
+    """
 
     job_started = Signal(object)
     job_done = Signal(object)
@@ -228,6 +238,9 @@ class JobRunner(QObject):
         super().__init__(parent)
         self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="afm-ui",
                                                                initializer=_lower_worker_priority)
+        # Not niced: a withdraw must not be starved by the panels' workers.
+        self._safety_executor = concurrent.futures.ThreadPoolExecutor(max_workers=1,
+                                                                      thread_name_prefix="afm-ui-safety")
         self._jobs: list[Job] = []
         self._closed = False
 
@@ -236,8 +249,9 @@ class JobRunner(QObject):
         """False once ``shutdown`` began: new jobs are refused (ended as cancelled)."""
         return not self._closed
 
-    def submit(self, fn: Callable[[JobContext], Any], name: str = "job") -> Job:
-        """Start ``fn(context)`` on a worker thread and return its ``Job``.
+    def submit(self, fn: Callable[[JobContext], Any], name: str = "job", lane: str = "work") -> Job:
+        """Start ``fn(context)`` on a worker thread and return its ``Job``; ``lane``
+        ``"safety"`` runs it on the safety thread (see the class docstring).
 
         Connect to the job's signals right after this call: the outcome arrives through
         the event loop, never before control returns to it. After ``shutdown`` began
@@ -247,13 +261,16 @@ class JobRunner(QObject):
         """
         # No Qt parent: the job is owned by Python, kept alive by ``_jobs`` until it is
         # done and then freed with the last reference (no deleteLater/parent races).
+        if lane not in ("work", "safety"):
+            raise ValueError(f"lane {lane!r} is not 'work' or 'safety'")
         job = Job(fn, name=name)
+        job.lane = lane
         if self._closed:
             log.info("%s not started: shutting down", name)
             return job.refuse("not started: the window is closing")
         self._jobs.append(job)
         job.done.connect(self._on_job_done)
-        job.start(self._executor)
+        job.start(self._safety_executor if lane == "safety" else self._executor)
         log.info("started %s", name)
         self.job_started.emit(job)
         return job
@@ -268,15 +285,29 @@ class JobRunner(QObject):
     def active(self) -> list[Job]:
         return [j for j in self._jobs if j.is_running()]
 
-    def cancel_all(self) -> None:
+    def cancel_all(self) -> list[str]:
+        """Ask every job of the work lane to stop; returns their names."""
+        asked = []
         for job in list(self._jobs):
-            job.cancel()
+            if job.lane == "work" and job.is_running():
+                job.cancel()
+                asked.append(job.name)
+        return asked
 
     def wait_all(self, timeout_s: float = 10.0) -> bool:
         """Block until every running job's function returned; True if all did in time."""
         deadline = time.perf_counter() + timeout_s
         ok = True
         for job in list(self._jobs):
+            ok &= job.wait(max(0.0, deadline - time.perf_counter()))
+        return ok
+
+    def wait_work(self, timeout_s: float = 10.0) -> bool:
+        """Block until every job of the work lane returned (any thread; the safety lane
+        waits so for cancelled jobs to unwind); True if they did in time."""
+        deadline = time.perf_counter() + timeout_s
+        ok = True
+        for job in [j for j in list(self._jobs) if j.lane == "work"]:
             ok &= job.wait(max(0.0, deadline - time.perf_counter()))
         return ok
 
@@ -290,4 +321,5 @@ class JobRunner(QObject):
         for job in list(self._jobs):
             job.deliver_now()
         self._executor.shutdown(wait=ok, cancel_futures=True)
+        self._safety_executor.shutdown(wait=ok, cancel_futures=True)
         return ok

@@ -6,7 +6,11 @@ so the cost does not grow with the run); loop health (period, jitter, overruns) 
 the Z resolution of the chain (eq. 16).
 
 The controller and the deadline-timed loop are ``afm_lab.zcontrol``; the loop runs in its
-own thread, the panel only reads its history on a timer.
+own thread, the panel only reads its history on a timer. The present Z is the rig's
+read-back (``Rig.z_output_v``) and nothing else: "unknown" when the DAQ cannot tell, and
+then Start loop asks for the starting Z. While a procedure has borrowed the loop (the
+approach, the series), the operator's actions on it are refused with one line naming
+the procedure (``Lease.require``).
 """
 
 from __future__ import annotations
@@ -15,11 +19,13 @@ import logging
 import math
 
 import numpy as np
+from dataclasses import dataclass
+
 from PySide6.QtCore import QTimer, Slot
 from PySide6.QtWidgets import QComboBox, QGridLayout, QGroupBox, QLabel, QWidget
 
-from afm_lab.config.params import describe
-from afm_lab.errors import InputError
+from afm_lab.config.params import describe, param
+from afm_lab.errors import InputError, InstrumentBusy, InstrumentError
 from afm_lab.ui import plots
 from afm_lab.ui.fields import ValidatedForm, number_field_from
 from afm_lab.ui.widgets import (Panel, column, error_label, form_group, hbox, make_button, panel_layout,
@@ -41,6 +47,20 @@ HEALTH_EVERY = 5
 Z_FIELDS = {d.name: d for d in describe(ZLoopSettings)}
 #: The operator step entry's description.
 STEP_FIELD = describe(ZStepSettings)[0]
+
+
+@dataclass(frozen=True)
+class ZStartSettings:
+    """Where a loop starts when the DAQ cannot report its present Z output."""
+
+    z_start_v: float | None = param(None, unit="V", label="Starting Z", kind="float",
+                                    help="Z command (DAQ volts) the loop starts from; asked for only when the DAQ "
+                                         "cannot report its present Z output",
+                                    none_means="the DAQ's read-back of the present Z")
+
+
+#: The starting-Z entry's description.
+Z_START_FIELD = describe(ZStartSettings)[0]
 
 
 def history_ticks(window_s: float, period_s: float) -> int | None:
@@ -106,6 +126,13 @@ class ZPanel(Panel):
         self.stop_button = make_button("Stop (hold Z)", self, self.stop_loop, "z_stop")
         self.state_label = QLabel("no loop", self)
         self.state_label.setObjectName("z_state")
+        self.z_start = number_field_from(Z_START_FIELD)
+        self.z_start.setObjectName("z_start_v")
+        self.z_start_label = QLabel(Z_START_FIELD.label, self)
+        self.z_start_label.setToolTip(Z_START_FIELD.help_text())
+        self.busy_label = error_label(self)
+        self.busy_label.setObjectName("z_busy")
+        self.busy_label.hide()
         grid = QGridLayout()
         grid.addWidget(self.start_button, 0, 0)
         grid.addWidget(self.apply_button, 0, 1)
@@ -113,6 +140,9 @@ class ZPanel(Panel):
         grid.addWidget(self.hold_button, 1, 1)
         grid.addWidget(self.stop_button, 2, 0, 1, 2)
         grid.addWidget(self.state_label, 3, 0, 1, 2)
+        grid.addWidget(self.z_start_label, 4, 0)
+        grid.addWidget(self.z_start, 4, 1)
+        grid.addWidget(self.busy_label, 5, 0, 1, 2)
         loop_box = QGroupBox("Loop", self)
         loop_box.setLayout(grid)
 
@@ -131,7 +161,10 @@ class ZPanel(Panel):
         health_box = form_group("Loop health", [
             (label, self.h[key]) for key, label in (
                 ("ticks", "Ticks"), ("period", "Period"), ("jitter", "Jitter"), ("overruns", "Overruns"),
-                ("compute", "Compute"), ("output", "Z output"), ("resolution", "Z resolution"))], self)
+                ("compute", "Compute"), ("output", "Present Z (read back)"), ("resolution", "Z resolution"))],
+                                self)
+        self.h["output"].setObjectName("z_present")
+        self.present_z_v: float | None = None  # the last read-back, None when unknown
 
         # strip charts
         self.window = QComboBox(self)
@@ -237,7 +270,11 @@ class ZPanel(Panel):
         elif running:
             self.state_label.setText("running, " + ("enabled" if loop.controller.enabled else "held"))
         else:
-            self.state_label.setText(f"stopped, Z held at {loop.controller.last_output_v:.5g} V")
+            self.state_label.setText("stopped, Z held where it was")
+        # Asked for only when the DAQ cannot say where Z is (a bumpless start needs it).
+        ask = connected and not running and self.present_z_v is None
+        self.z_start_label.setVisible(ask)
+        self.z_start.setVisible(ask)
 
     def show_controller(self, ctl) -> None:
         """Show a controller's settings in the entries (the session's loop may come from a
@@ -257,26 +294,78 @@ class ZPanel(Panel):
         self.form.revalidate()
 
     # -- actions --
+    def read_present_z(self) -> float | None:
+        """The rig's read-back of the Z output (``Rig.z_output_v``), None when the DAQ
+        cannot tell (or no rig); shown as the present Z."""
+        z_v = None
+        if self.session.connected:
+            try:
+                z_v = float(self.session.rig.z_output_v())
+            except (InstrumentError, NotImplementedError, AttributeError):
+                z_v = None
+        self.present_z_v = z_v
+        if z_v is None:
+            self.h["output"].setText("unknown (the DAQ cannot report it)" if self.session.connected else "-")
+        else:
+            self.h["output"].setText(f"{z_v:+.5g} V = {z_v * self._nm_per_v:+.4g} nm")
+        return z_v
+
+    def _require(self, action: str) -> bool:
+        """False (and one line naming the holder) while a procedure has borrowed the loop."""
+        loop = self.loop
+        lease = loop.lease if loop is not None else None
+        if lease is None:
+            return True
+        try:
+            lease.require(action)
+        except InstrumentBusy as exc:
+            self._refuse(str(exc))
+            return False
+        return True
+
+    def _refuse(self, text: str) -> None:
+        self.busy_label.setText(text)
+        self.busy_label.show()
+        self.status_message.emit(text)
+
     @Slot()
     def start_loop(self) -> None:
-        """Start a loop with the entered controller, bumplessly from the present Z."""
+        """Start a loop with the entered controller, bumplessly from the present Z (the
+        rig's read-back; the Starting Z entry when the DAQ cannot tell)."""
         ctl = self.form.revalidate()
         if ctl is None or not self.session.connected:
             return
         if self.loop is not None and self.loop.running:
             return
-        from afm_lab.experiments.zaxis import ZAxis
-
         rig = self.session.rig
-        z_start = self.loop.controller.last_output_v if self.loop is not None else ZAxis(rig).z_v
+        z_start = None
+        if self.read_present_z() is None:
+            try:
+                z_start = Z_START_FIELD.parse(self.z_start.text())
+            except InputError as exc:
+                self.z_start.mark_invalid(exc.limit)
+                return
+            if z_start is None:
+                self._update_buttons()
+                self.z_start.mark_invalid("the DAQ cannot report the present Z: enter the starting Z")
+                self.status_message.emit("Z loop: enter the starting Z (the DAQ cannot report its present output)")
+                return
         try:
             loop = ZLoop(rig, ctl, initial_output_v=z_start)
             loop.start(enabled=True)
+        except InstrumentBusy as exc:
+            self._refuse(str(exc))
+            return
         except InputError as exc:
-            self.form.mark_error(exc)
+            if exc.field == "initial_output_v":
+                self.z_start.mark_invalid(exc.limit)
+            else:
+                self.form.mark_error(exc)
             self.status_message.emit(f"Z loop: {exc}")
             return
-        log.info("Z loop started: %s, from %.5g V", ctl.settings(), z_start)
+        self.busy_label.hide()
+        self.z_start.clear_mark()
+        log.info("Z loop started: %s, from %.5g V", ctl.settings(), loop.controller.last_output_v)
         self._last_ticks = -1
         self.session.set_zloop(loop)
         self.status_message.emit("Z loop running")
@@ -284,7 +373,7 @@ class ZPanel(Panel):
     @Slot()
     def apply_live(self) -> None:
         loop = self.loop
-        if loop is None:
+        if loop is None or not self._require("the filter/reference change"):
             return
         try:
             loop.controller.set_filter_tau_s(self.f["filter_tau_s"].value())
@@ -297,27 +386,26 @@ class ZPanel(Panel):
 
     @Slot()
     def enable(self) -> None:
-        if self.loop is not None:
+        if self.loop is not None and self._require("the Z loop's enable"):
             self.loop.enable()
             log.info("Z loop enabled")
         self._update_buttons()
 
     @Slot()
     def hold(self) -> None:
-        if self.loop is not None:
+        if self.loop is not None and self._require("the Z loop's hold"):
             self.loop.hold()
             log.info("Z loop held")
         self._update_buttons()
 
     @Slot()
-    def stop_loop(self) -> None:
+    def stop_loop(self, force: bool = False) -> None:
+        """Stop the loop holding Z; refused while a procedure has borrowed it (STOP in
+        the safety bar stops everything). ``force``: the window is closing."""
         loop = self.loop
-        if loop is None:
+        if loop is None or not (force or self._require("stopping the Z loop")):
             return
         report = loop.stop()
-        from afm_lab.experiments.zaxis import ZAxis
-
-        ZAxis(self.session.rig, loop)  # procedures continue from the held Z
         log.info("Z loop stopped, Z held at %.5g V: %d ticks, %d overruns", report.last_output_v, report.ticks,
                  report.overruns)
         self.refresh(force=True)
@@ -327,6 +415,8 @@ class ZPanel(Panel):
         dz = self.step_form.revalidate()
         loop = self.loop
         if dz is None or loop is None or not loop.running:
+            return
+        if not self._require("the Z step"):
             return
         try:
             total_v = loop.step_nm(sign * dz)
@@ -346,16 +436,21 @@ class ZPanel(Panel):
     # -- charts --
     @Slot()
     def refresh(self, force: bool = False) -> None:
-        """Strip charts from the newest ticks of the loop's history, ticks and Z output
-        (timer, 10 Hz); the loop-health statistics every ``HEALTH_EVERY`` refreshes."""
+        """Strip charts from the newest ticks of the loop's history and the tick count
+        (timer, 10 Hz); the present Z (read back) and the loop-health statistics every
+        ``HEALTH_EVERY`` refreshes."""
+        self._refreshes += 1
+        slow = force or self._refreshes % HEALTH_EVERY == 1
+        if slow and (force or self.isVisible()):
+            self.read_present_z()  # also with the loop stopped: a withdraw moves Z
         loop = self.loop
-        if loop is None:
-            return
-        if not force and not self.isVisible():
+        if loop is None or (not force and not self.isVisible()):
             self._update_buttons()
             return  # charts of a hidden tab are redrawn when it is shown
         ticks = loop.ticks
         if ticks == self._last_ticks and not force:
+            if slow:
+                self._update_buttons()
             return
         self._last_ticks = ticks
         window = WINDOWS_S.get(self.window.currentText(), 30.0)
@@ -369,10 +464,7 @@ class ZPanel(Panel):
             self.zv_curve.setData(x, h["output_v"][i0:])
             self.znm_curve.setData(x, h["output_v"][i0:] * self._nm_per_v * 1e-9)
         self.h["ticks"].setText(str(ticks))
-        out_v = loop.controller.last_output_v
-        self.h["output"].setText(f"{out_v:+.5g} V = {out_v * self._nm_per_v:+.4g} nm")
-        self._refreshes += 1
-        if force or self._refreshes % HEALTH_EVERY == 1:
+        if slow:
             self._show_health(loop)
         self._update_buttons()
 
@@ -398,4 +490,4 @@ class ZPanel(Panel):
         self._timer.stop()
         loop = self.loop
         if loop is not None and loop.running:
-            self.stop_loop()
+            self.stop_loop(force=True)
