@@ -88,6 +88,7 @@ class SafetyBar(QFrame):
         self.withdraw_job = None
         self.last_stop: dict | None = None
         self.last_withdraw = None  # the last WithdrawResult
+        self._closed = False
 
         self.stop_button = QPushButton("STOP", self)
         self.stop_button.setObjectName("safety_stop")
@@ -245,6 +246,8 @@ class SafetyBar(QFrame):
     @Slot(object)
     def _on_job_done(self, job) -> None:
         """A panel's job lost its instrument: put the rig in its safe state and say so."""
+        if self._closed:
+            return  # the window is closing: Session.shutdown makes the rig safe
         if job.lane != "work" or job.state != "failed" or not lost_instrument(job.error):
             return
         if job.makes_safe_itself:
@@ -253,6 +256,7 @@ class SafetyBar(QFrame):
         self.stop(reason=f"{job.name} failed ({job.error}); safe state")
 
     def shutdown(self) -> None:
+        self._closed = True
         self._timer.stop()
 
 

@@ -208,6 +208,7 @@ class ZPanel(Panel):
         session.snapshot_sections["zloop"] = self.snapshot
         self._on_kind()
         self.step_form.revalidate()
+        self.read_present_z()
         self._update_buttons()
 
     # -- persistence --
