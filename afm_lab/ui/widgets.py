@@ -16,6 +16,7 @@ from PySide6.QtWidgets import (
     QProgressBar,
     QPushButton,
     QScrollArea,
+    QSizePolicy,
     QSplitter,
     QTableWidget,
     QVBoxLayout,
@@ -108,7 +109,12 @@ class ProgressBox(QWidget):
         self.status = QLabel("idle", self)
         self.status.setMinimumWidth(120)
         self.status.setTextInteractionFlags(Qt.TextSelectableByMouse)
+        # A long status (a sweep's point, the time left) must not widen the panel's
+        # control column past its splitter width (the column would be clipped).
+        self.status.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Preferred)
         self.eta = QLabel("", self)
+        self.eta.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Preferred)
+        self.eta.setMinimumWidth(60)
         self.cancel_button = QPushButton("Cancel", self)
         self.cancel_button.setEnabled(False)
         self.cancel_button.clicked.connect(self._cancel)
@@ -116,7 +122,7 @@ class ProgressBox(QWidget):
         row.setContentsMargins(0, 0, 0, 0)
         row.addWidget(self.bar, 2)
         row.addWidget(self.status, 3)
-        row.addWidget(self.eta)
+        row.addWidget(self.eta, 2)
         row.addWidget(self.cancel_button)
         self.job: Job | None = None
         self._last_status = ""
@@ -139,6 +145,7 @@ class ProgressBox(QWidget):
         if status:
             self._last_status = status
             self.status.setText(status)
+            self.status.setToolTip(status)  # in full, when the row is too narrow
         if self.job is not None:
             self.eta.setText(
                 f"{format_duration(self.job.elapsed_s())} elapsed, {format_duration(self.job.remaining_s())} left"
