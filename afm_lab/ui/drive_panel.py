@@ -10,7 +10,7 @@ Instrument calls run on workers that hold the generator for as long as they use 
 (``Session.submit_holding``: "the drive", "the drive sweep"); a request while another
 job holds it is refused with one line naming the holder. The Playing and Queued lines
 are read back from the generator (``WaveformGenerator.playback()``) at ``READBACK_HZ``
-and after every action, so they show what really plays: a sweep's present point, what
+while the tab is on show, when it is shown and after every action, so they show what really plays: a sweep's present point, what
 is left after a cancelled sweep, a procedure's drive, or "off".
 """
 
@@ -439,7 +439,13 @@ class DrivePanel(Panel):
     def _poll_generator(self) -> None:
         """Follow the generator (``READBACK_HZ``): the Playing / Queued lines show what it
         reports; when something switched the drive off (STOP, a procedure's safe state)
-        the panel forgets what it had loaded."""
+        the panel forgets what it had loaded. A hidden tab is not polled (no instrument
+        traffic for nobody); it reads back when shown."""
+        if self.isVisible():
+            self._refresh_labels()
+
+    def showEvent(self, event) -> None:  # noqa: N802 - Qt name
+        super().showEvent(event)
         self._refresh_labels()
 
     @Slot(object, str)
