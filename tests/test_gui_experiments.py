@@ -82,8 +82,9 @@ def test_entries_refused_at_the_field(qtbot, panel):
 
 
 def _retracted_v(rig) -> float:
-    """The fully retracted Z command (the withdraw's target, DAQ volts)."""
-    return max(z_command_limits_v()[0], rig.daq.output_range_v(rig.z_channel)[0])
+    """The fully retracted Z command (the withdraw's target, DAQ volts; the chain's limits
+    lie inside the simulated DAQ's range, and the rig may be closed already)."""
+    return z_command_limits_v()[0]
 
 
 def test_closing_during_an_experiment_keeps_the_run_file_and_withdraws(qtbot, tmp_path):
@@ -113,8 +114,7 @@ def test_closing_during_an_experiment_keeps_the_run_file_and_withdraws(qtbot, tm
     # the rig's safe state (withdraw, the default): Z at the fully retracted end
     assert rig.safe_state == "withdraw"
     assert run.results["procedure"]["safe_state"]["withdraw"]["z_output_v"] == pytest.approx(_retracted_v(rig))
-    daq = rig.daq.wrapped if hasattr(rig.daq, "wrapped") else rig.daq
-    assert daq.output_v(rig.z_channel) == pytest.approx(_retracted_v(rig), abs=1e-9)
+    assert rig.plant.z_command_v == pytest.approx(_retracted_v(rig), abs=1e-9)  # ground truth: the DAQ is closed
     assert not list((tmp_path / "runs").glob(".*.part"))
 
 

@@ -246,8 +246,8 @@ def test_menus_and_reset_layout(qtbot, tmp_path):
 
 def test_session_shutdown_order_is_make_safe_then_close(qtbot):
     """Workers, panel hooks, then experiments.safety.make_safe in the rig's safe state
-    (here hold: Z loop stopped holding Z, drive off, digitizer aborted), then the
-    instruments closed."""
+    (here hold: Z loop frozen, drive off, digitizer aborted, then the loop's ticks
+    ended), then the instruments closed."""
     from types import SimpleNamespace
 
     calls = []
@@ -265,8 +265,8 @@ def test_session_shutdown_order_is_make_safe_then_close(qtbot):
     session.add_shutdown_hook(rec("panel hook"))
     session.zloop = SimpleNamespace(hold=rec("zloop.hold"), stop=rec("zloop.stop"))
     done = session.shutdown()
-    assert calls == ["workers", "panel hook", "zloop.hold", "zloop.stop", "generator.abort", "digitizer.abort",
-                     "daq.output_v", "rig.close"]
+    assert calls == ["workers", "panel hook", "zloop.hold", "generator.abort", "digitizer.abort", "zloop.hold",
+                     "zloop.stop", "daq.output_v", "rig.close"]
     assert done["zloop"] == "stopped, Z held" and done["z_command_v"] == 0.25 and done["drive"] == "off"
     assert done["instruments"] == "closed" and not session.connected
     assert session.shutdown() == {}  # once

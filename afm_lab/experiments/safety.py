@@ -3,9 +3,13 @@ CLI (``afm-lab withdraw``, ``--safe-state``) and the GUI's safety buttons call.
 
 Safe states (``config.limits.SAFETY.safe_states``, per rig ``Rig.safe_state``):
 
-* ``hold``: the thesis's shutdown order (section 3.3.3): the Z loop stops holding its
-  last Z command, the drive is switched off (generator aborted), the digitizer aborted.
-  The tip stays where it was: on the surface if it was engaged.
+* ``hold``: the thesis's shutdown order (section 3.3.3): every Z loop running on the
+  rig (``Ownership.loops``, a procedure's own loop too) is frozen at its last Z command,
+  then the drive is switched off (generator aborted) and the digitizer aborted, then the
+  loops' ticks are ended (waiting for a tick in progress). Freezing first is what makes
+  switching the drive off safe: a running loop would chase the vanishing amplitude by
+  pressing the sample into the tip. The tip stays where it was: on the surface if it was
+  engaged.
 * ``withdraw`` (default): ``hold``, then Z ramps to the fully retracted end at
   ``Rig.withdraw_slew_nm_per_s`` and the coarse positioner backs off
   ``Rig.withdraw_coarse_steps`` steps.
@@ -13,7 +17,8 @@ Safe states (``config.limits.SAFETY.safe_states``, per rig ``Rig.safe_state``):
 Safety overrides ownership: these functions act on the instruments whoever holds them
 (a STOP must not wait for a stuck job), after asking every holder to stop
 (``Ownership.cancel_all``). One safe-state action runs at a time per rig
-(``Ownership.safety``); a second one waiting behind it finds Z already retracted.
+(``Ownership.safety``); a second one waiting behind it finds Z already retracted and
+the positioner where the first left it, and takes no further coarse steps.
 """
 
 from __future__ import annotations
@@ -63,11 +68,25 @@ def check_withdraw(slew_nm_per_s=None, coarse_steps=None) -> None:
         raise InputError("withdraw_coarse_steps", steps, "an integer 0..1000")
 
 
-def _stop_loop(zloop) -> str:
-    if zloop is None:
+def _loops(rig, zloop) -> list:
+    """Every Z loop running on ``rig`` (``Ownership.loops``) plus ``zloop``."""
+    loops = list(rig.ownership.loops)
+    if zloop is not None and zloop not in loops:
+        loops.append(zloop)
+    return loops
+
+
+def _hold_loops(loops) -> None:
+    for loop in loops:
+        loop.hold()  # instant: the controller stops moving Z (the drive may go off next)
+
+
+def _stop_loops(loops) -> str:
+    if not loops:
         return "none"
-    zloop.hold()
-    zloop.stop()
+    for loop in loops:
+        loop.hold()
+        loop.stop()
     return "stopped, Z held"
 
 
@@ -88,7 +107,7 @@ def withdraw(rig, *, zloop=None, slew_nm_per_s: float | None = None, coarse_step
     clock = rig.clock
     t0 = clock.now()
     with rig.ownership.safety:
-        _stop_loop(zloop)
+        _stop_loops(_loops(rig, zloop))
         lo_v, hi_v = z_command_limits_v()
         rlo, rhi = rig.daq.output_range_v(rig.z_channel)
         target_v = max(lo_v, rlo)
@@ -112,14 +131,25 @@ def withdraw(rig, *, zloop=None, slew_nm_per_s: float | None = None, coarse_step
                 clock.sleep_until(start + k * dt_s)
         done_steps = 0
         positioner = getattr(rig, "positioner", None)
-        if positioner is not None:
+        if positioner is not None and not _unchanged_since_withdraw(rig, target_v, z_v):
             for _ in range(steps):
                 positioner.move_nm(-SAFETY.coarse_step_nm)
                 done_steps += 1
         report(1.0, "withdrawn")
         z_now = rig.z_output_v()
+        rig.ownership.withdrawn_at = (z_now, positioner.position_nm() if positioner is not None else math.nan)
     return WithdrawResult(z_output_v=z_now, z_extension_nm=z_now * nm_per_v, coarse_steps=done_steps,
                           elapsed_s=clock.now() - t0)
+
+
+def _unchanged_since_withdraw(rig, target_v: float, z_v: float | None) -> bool:
+    """True when the last withdraw left the rig as it is now (Z at the retracted end,
+    the positioner where it was): backing off again would only add steps."""
+    last = rig.ownership.withdrawn_at
+    positioner = getattr(rig, "positioner", None)
+    if last is None or z_v is None or positioner is None or z_v > target_v + 1e-9:
+        return False
+    return math.isclose(positioner.position_nm(), last[1], abs_tol=1e-6)
 
 
 def make_safe(rig, zloop=None, safe_state: str | None = None) -> dict:
@@ -129,9 +159,10 @@ def make_safe(rig, zloop=None, safe_state: str | None = None) -> dict:
     if an earlier one fails; a failed step reads ``"error: ..."``."""
     state = check_safe_state(rig.safe_state if safe_state is None else safe_state)
     done: dict[str, Any] = {"safe_state": state}
+    loops = _loops(rig, zloop)
     with rig.ownership.safety:
         try:
-            done["zloop"] = _stop_loop(zloop)
+            _hold_loops(loops)
         except Exception as exc:  # noqa: BLE001 - keep making the rest safe
             done["zloop"] = f"error: {exc}"
         try:
@@ -144,6 +175,10 @@ def make_safe(rig, zloop=None, safe_state: str | None = None) -> dict:
             done["digitizer"] = "aborted"
         except Exception as exc:  # noqa: BLE001
             done["digitizer"] = f"error: {exc}"
+        try:  # after the drive: the held controllers no longer move Z meanwhile
+            done.setdefault("zloop", _stop_loops(loops))
+        except Exception as exc:  # noqa: BLE001
+            done["zloop"] = f"error: {exc}"
         if state == "withdraw":
             try:
                 done["withdraw"] = withdraw(rig).to_dict()

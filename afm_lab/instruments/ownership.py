@@ -25,6 +25,7 @@ driver.
 from __future__ import annotations
 
 import threading
+import weakref
 from typing import Callable, Iterable
 
 from afm_lab.errors import InputError, InstrumentBusy
@@ -101,6 +102,13 @@ class Ownership:
         self._held: dict[str, Lease] = {}  # resource -> the lease that owns it (the lender when lent)
         #: Held while a safe state (STOP, withdraw) is applied: one at a time per rig.
         self.safety = threading.RLock()
+        #: Every Z loop running on the rig, whoever holds ``z`` (a procedure's own loop
+        #: too): the safe state freezes them all before the drive goes off.
+        self.loops: weakref.WeakSet = weakref.WeakSet()
+        #: Where the last withdraw left Z and the positioner ((z_v, position_nm)): a
+        #: second withdraw finding the rig unchanged (STOP after a cancelled procedure's
+        #: own withdraw) takes no further coarse steps.
+        self.withdrawn_at: tuple[float, float] | None = None
 
     @staticmethod
     def _check_names(resources: Iterable[str]) -> frozenset[str]:
@@ -193,9 +201,15 @@ class Ownership:
             return out
 
     def cancel_all(self) -> list[str]:
-        """Ask every job holding something to stop (its ``cancel`` callback); returns the
-        holders asked. Does not wait and does not release: each job releases as it
+        """Ask every job holding something to stop (its ``cancel`` callback), after
+        freezing every running Z loop (``ZLoop.hold``: Z stops moving at once); returns
+        the holders asked. Does not wait and does not release: each job releases as it
         unwinds."""
+        for loop in list(self.loops):
+            try:
+                loop.hold()
+            except Exception:  # noqa: BLE001 - keep stopping the rest
+                pass
         asked = []
         for lease in self.leases():
             if lease.cancel is not None:

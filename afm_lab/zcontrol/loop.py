@@ -297,6 +297,8 @@ class ZLoop:
         assert self._t0 is not None  # set by _anchor
         self._task = self.clock.every(self.period_s, self._tick_guarded, start_s=self._t0 + self._k * self.period_s,
                                       name="zloop", thread_init=self._thread_init)
+        if ownership is not None:
+            ownership.loops.add(self)
 
     def ensure_running(self) -> None:
         """``start`` unless running, keeping the controller's enabled/held state."""
@@ -310,6 +312,9 @@ class ZLoop:
         task = self._task
         if task is not None:
             task.cancel(timeout_s)
+        ownership = getattr(self.rig, "ownership", None)
+        if ownership is not None:
+            ownership.loops.discard(self)
         with self._stop_lock:
             if self._saved_switch_interval_s is not None:
                 sys.setswitchinterval(self._saved_switch_interval_s)
@@ -340,9 +345,12 @@ class ZLoop:
             self._own_lease = ownership.acquire(self.holder, ("z",), cancel=self._cancel)
 
     def _cancel(self) -> None:
-        """STOP from any thread: freeze the controller, end the ticks."""
+        """STOP from any thread: freeze the controller and end the ticks without waiting
+        (the safe state's ``stop`` then waits for a tick in progress)."""
         self.hold()
-        self.stop(timeout_s=0.05)
+        task = self._task
+        if task is not None:
+            task.cancel(timeout_s=0.0)
 
     def run_for(self, duration_s: float) -> ZLoopReport:
         """Let ``duration_s`` of clock time pass with the loop running (started if it is

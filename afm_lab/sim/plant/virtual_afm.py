@@ -83,6 +83,9 @@ class VirtualAFM:
         self.on_capture_chunk = None
         self._z_queue: list[tuple[float, float]] = []  # (clock time s, volts), time order
         self._z_lock = threading.Lock()  # guards _z_queue (the DAQ queues without `lock`)
+        #: A generator stop requested while another thread integrates a record: (clock
+        #: time s, idle sample rate), applied exactly there (guarded by ``_z_lock``).
+        self._gen_stop: tuple[float, float | None] | None = None
         self._sync_depths: dict[int, int] = {}  # thread id -> nested full syncs running
         # Ids of the threads integrating, replaced (never mutated) under `lock` so the DAQ
         # side may read it without the lock; and (plant time s, RMS mean square) as of
@@ -163,10 +166,13 @@ class VirtualAFM:
         chunks = 0
         while True:
             self._apply_due_z_commands()
+            self._apply_due_generator_stop()
             if stepper.t_s >= t_end:
                 break
             with self._z_lock:
                 t_stop = min(t_end, self._z_queue[0][0]) if self._z_queue else t_end
+                if self._gen_stop is not None:
+                    t_stop = min(t_stop, self._gen_stop[0])
             if not stepper.advance_until(t_stop):
                 continue
             chunks += 1
@@ -187,6 +193,14 @@ class VirtualAFM:
                     return
                 _t_w, volts = self._z_queue.pop(0)
             self._apply_z_command_v(volts)
+
+    def _apply_due_generator_stop(self) -> None:
+        with self._z_lock:
+            pending = self._gen_stop
+            if pending is None or pending[0] > self._stepper.t_s:
+                return
+            self._gen_stop = None
+        self._stepper.stop_generation(pending[1])
 
     def _between_chunks(self, cap: Capture) -> None:
         """Hand the lock to waiting threads (DAQ reads) between two digitizer chunks, and
@@ -542,12 +556,25 @@ class VirtualAFM:
         """The simulated generator starts playing ``player`` now."""
         with self.lock:
             self._sync_now()
+            self._apply_due_generator_stop()
+            with self._z_lock:
+                self._gen_stop = None
             self._stepper.start_generation(player, sample_rate_hz, gain_v)
 
     def stop_generation(self, idle_sample_rate_hz: float | None = None) -> None:
-        """The generator stops now (output 0 V)."""
+        """The generator stops now (output 0 V), at the clock time of the call. Like an
+        abort on the card, it never waits for a digitizer record being integrated
+        elsewhere: the stop is queued with its time and applied exactly there (STOP
+        reaches the drive at once)."""
+        t_call = self.clock.now()
+        if self._record_in_progress_elsewhere():
+            with self._z_lock:
+                self._gen_stop = (t_call, idle_sample_rate_hz)
+            return
         with self.lock:
             self._sync_now()
+            with self._z_lock:
+                self._gen_stop = None
             self._stepper.stop_generation(idle_sample_rate_hz)
 
     def send_trigger(self, index: int) -> None:
@@ -571,7 +598,8 @@ class VirtualAFM:
 
     @property
     def generating(self) -> bool:
-        return self._stepper.gen is not None
+        """True while the generator outputs (False from a queued stop's request on)."""
+        return self._stepper.gen is not None and self._gen_stop is None
 
     # ================================================================ digitizer side
     def start_capture(self, t0_s: float, sample_rate_hz: float, n_samples: int,
