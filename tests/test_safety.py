@@ -22,7 +22,7 @@ from afm_lab.experiments.approach import Approach, ApproachParams
 from afm_lab.experiments.base import Procedure
 from afm_lab.experiments.drive_control import DriveControl
 from afm_lab.experiments.freqresp import FreqResp, FreqRespParams
-from afm_lab.experiments.safety import stop_all, withdraw
+from afm_lab.experiments.safety import make_safe, stop_all, withdraw
 from afm_lab.experiments.tune import Tune, TuneParams
 from afm_lab.experiments.zaxis import ZAxis
 from afm_lab.instruments.rig import build_sim_rig
@@ -150,6 +150,34 @@ def test_withdraw_from_engaged_retracts_at_the_slew_and_backs_the_positioner_off
     assert len(writes) > 5 and np.max(np.abs(np.diff(path))) <= max_dv * (1 + 1e-9)
     assert np.all(np.diff(path) <= 0)  # only ever away from the sample
     assert res.elapsed_s >= (z0_v - _retracted_v(rig)) * z_nm_per_daq_v() / 20000.0 - SAFETY.withdraw_update_s
+
+
+def test_the_safe_state_freezes_a_loop_nobody_passed_in():
+    """The approach's own loop keeps tapping after it completes (it holds Z itself now);
+    make_safe without a zloop argument still finds it (Ownership.loops) and stops it
+    before switching the drive off, and a withdraw does too."""
+    rig, appr = _engaged_rig()
+    loop = appr.zloop
+    assert loop.running and rig.ownership.holder_of("z") == "the Z loop"
+    done = make_safe(rig, safe_state="hold")
+    assert done["zloop"] == "stopped, Z held" and not loop.running and not loop.controller.enabled
+    assert rig.ownership.holder_of("z") is None and loop not in rig.ownership.loops
+    loop.start()
+    assert loop in rig.ownership.loops
+    withdraw(rig)
+    assert not loop.running and rig.z_output_v() == pytest.approx(_retracted_v(rig))
+
+
+def test_a_second_withdraw_on_an_unchanged_rig_takes_no_more_coarse_steps():
+    """STOP after a cancelled procedure's own withdraw: the positioner backs off once;
+    after it has moved, a withdraw backs off again."""
+    rig, _appr = _engaged_rig()
+    pos0 = rig.positioner.position_nm()
+    assert withdraw(rig, coarse_steps=2).coarse_steps == 2
+    again = withdraw(rig, coarse_steps=2)
+    assert again.coarse_steps == 0 and rig.positioner.position_nm() == pytest.approx(pos0 - 2 * SAFETY.coarse_step_nm)
+    rig.positioner.move_nm(100.0)
+    assert withdraw(rig, coarse_steps=2).coarse_steps == 2
 
 
 def test_withdraw_refuses_a_bad_slew_before_moving_anything():

@@ -280,3 +280,33 @@ def test_a_wall_clock_fetch_integrates_the_record_while_it_is_acquired():
     ref_scope.initiate()
     ref = ref_scope.fetch(0, n)
     assert np.allclose(volts, ref, rtol=0, atol=5e-5 * np.abs(ref).max())
+
+
+def test_a_generator_stop_while_a_record_is_integrated_elsewhere_lands_at_its_clock_time(monkeypatch):
+    """STOP never waits for a record: a generator stop requested while another thread
+    integrates a digitizer window is queued with its clock time (no lock taken) and the
+    integration switches the drive off exactly there: the record equals the one where the
+    stop happened with the plant up to date."""
+    n = 100_000  # 4 ms
+    lagging, _daq, scope_l = _engaged(HandClock())
+    t0 = lagging.clock.now()
+    scope_l.configure_horizontal(DIG_FS, n)
+    scope_l.initiate()
+    cap = scope_l._capture
+    lagging.clock.t = t0 + 1.5e-3
+    monkeypatch.setattr(lagging, "_record_in_progress_elsewhere", lambda: True)
+    computed_before = cap.computed
+    lagging.stop_generation()
+    assert cap.computed == computed_before  # nothing integrated, no lock waited for
+    assert not lagging.generating  # the request counts at once
+    monkeypatch.undo()
+    lagging.clock.t = cap.t_end_s
+    rec_lagging = scope_l.fetch(0, n)
+    assert lagging._stepper.gen is None
+
+    plant, _d, scope = _engaged(VirtualClock())
+    scope.configure_horizontal(DIG_FS, n)
+    scope.initiate()
+    plant.clock.advance(1.5e-3)
+    plant.stop_generation()
+    assert np.array_equal(rec_lagging, scope.fetch(0, n))
