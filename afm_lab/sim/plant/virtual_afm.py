@@ -563,11 +563,14 @@ class VirtualAFM:
 
     def stop_generation(self, idle_sample_rate_hz: float | None = None) -> None:
         """The generator stops now (output 0 V), at the clock time of the call. Like an
-        abort on the card, it never waits for a digitizer record being integrated
-        elsewhere: the stop is queued with its time and applied exactly there (STOP
-        reaches the drive at once)."""
+        abort on the card it returns at once (STOP reaches the drive without waiting for
+        the simulation): the stop is queued with its time and applied exactly there."""
         t_call = self.clock.now()
-        if self._record_in_progress_elsewhere():
+        # The plant is integrated lazily: when it is behind t_call (or another thread is
+        # integrating a record), integrating up to t_call here could take many ms.
+        # Queue the stop with its time instead; the next integration applies it exactly
+        # there (at most one chunk late for a sync that began after t_call).
+        if self._record_in_progress_elsewhere() or self._stepper.t_s < t_call:
             with self._z_lock:
                 self._gen_stop = (t_call, idle_sample_rate_hz)
             return
