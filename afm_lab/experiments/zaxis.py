@@ -21,12 +21,10 @@ from afm_lab.zcontrol import ZController, ZLoop, z_command_limits_v, z_nm_per_da
 
 
 class ZAxis:
-    """Direct Z command on ``rig.daq`` / ``rig.z_channel`` (volts and nm).
+    """Direct Z command on ``rig.daq`` / ``rig.z_channel`` (volts and nm); the Z in
+    effect is the DAQ's read-back (``Rig.z_output_v``)."""
 
-    ``zloop`` is accepted and unused (callers that passed a loop so the axis would
-    remember its output: the read-back knows it now)."""
-
-    def __init__(self, rig, zloop=None) -> None:
+    def __init__(self, rig) -> None:
         self.rig = rig
         lo, hi = z_command_limits_v()
         rlo, rhi = rig.daq.output_range_v(rig.z_channel)
