@@ -17,7 +17,7 @@ from afm_lab.cli.main import EXIT_BUSY, main
 from afm_lab.cli.safety_cmds import WITHDRAW_KEYS
 from afm_lab.clock import WallClock
 from afm_lab.config.limits import SAFETY
-from afm_lab.errors import InputError, InstrumentBusy, InstrumentError, ReadbackUnavailable
+from afm_lab.errors import Cancelled, InputError, InstrumentBusy, InstrumentError, ReadbackUnavailable
 from afm_lab.experiments.approach import Approach, ApproachParams
 from afm_lab.experiments.base import Procedure
 from afm_lab.experiments.drive_control import DriveControl
@@ -128,6 +128,34 @@ def test_a_procedure_that_stops_a_borrowed_loop_keeps_z_until_it_ends():
     # The approach stopped the old loop at once; Z stayed the approach's the whole time.
     assert all(h.get("z") == "the approach" for h in seen)
     assert rig.ownership.holders() == {"z": "the Z loop"} and proc.zloop.lease.active
+
+
+def test_a_loop_stopped_by_its_borrower_restarts_under_the_borrowers_lease():
+    """A procedure that stopped the loop it borrowed (it keeps Z) may start it again:
+    the loop then runs under the procedure's lease, not a second one of its own."""
+    rig = build_sim_rig()
+    loop = ZLoop(rig)
+    loop.start()
+    lease = rig.ownership.borrow(loop.lease, "the series")
+    loop.stop()
+    assert rig.ownership.holder_of("z") == "the series"
+    loop.ensure_running()
+    assert loop.running and loop.lease is lease and rig.ownership.holder_of("z") == "the series"
+    loop.stop()
+
+
+def test_after_stop_a_procedure_cannot_restart_the_loop_but_the_operator_can():
+    rig = build_sim_rig()
+    loop = ZLoop(rig)
+    loop.start()
+    rig.ownership.cancel_all()  # STOP
+    assert not loop.running and not loop.controller.enabled
+    with pytest.raises(Cancelled, match="STOP"):
+        loop.ensure_running()
+    loop.stop()
+    loop.start()  # the operator's explicit start
+    assert loop.running and rig.ownership.holder_of("z") == "the Z loop"
+    loop.stop()
 
 
 # ------------------------------------------------------------------ withdraw

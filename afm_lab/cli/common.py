@@ -123,3 +123,20 @@ def progress_line(prefix: str, stream=None) -> Callable[[float, str], None]:
         out.flush()
 
     return report
+
+
+def rig_settings_from(args):
+    """The ``RigSettings`` that ``--config`` / ``--backend`` name (``--backend`` alone: every
+    instrument on it with default resources, sim when neither is given; both: the backend
+    must be the config's). Raises InputError."""
+    from afm_lab.config.settings import INSTRUMENT_BACKENDS, RigSettings, load_rig_settings
+    from afm_lab.errors import InputError
+
+    if args.config is None:
+        return RigSettings.with_backend(args.backend or "sim")
+    settings = load_rig_settings(args.config)
+    backends = {getattr(settings, n).backend for n in INSTRUMENT_BACKENDS}
+    if args.backend is not None and backends != {args.backend}:
+        raise InputError("backend", args.backend,
+                         f"the config's backends ({', '.join(sorted(backends))}); give --backend or --config")
+    return settings

@@ -11,34 +11,18 @@ from __future__ import annotations
 import argparse
 import sys
 
-from afm_lab.cli.common import emit_json
+from afm_lab.cli.common import emit_json, rig_settings_from
 from afm_lab.config.backends import BACKEND_NAMES
-from afm_lab.errors import InputError
 
 #: Keys of ``rig check --json``, in order.
 CHECK_KEYS = ("backend", "checks", "passed", "failed")
-
-
-def rig_settings(args):
-    """The ``RigSettings`` ``--config`` / ``--backend`` name (``--backend`` alone: every
-    instrument on it with default resources; both: the backend must be the config's)."""
-    from afm_lab.config.settings import INSTRUMENT_BACKENDS, RigSettings, load_rig_settings
-
-    if args.config is None:
-        return RigSettings.with_backend(args.backend or "sim")
-    settings = load_rig_settings(args.config)
-    backends = {getattr(settings, n).backend for n in INSTRUMENT_BACKENDS}
-    if args.backend is not None and backends != {args.backend}:
-        raise InputError("backend", args.backend,
-                         f"the config's backends ({', '.join(sorted(backends))}); give --backend or --config")
-    return settings
 
 
 def open_rig(args):
     """The rig to check (opened here, closed by the caller)."""
     from afm_lab.instruments.rig import build_rig
 
-    return build_rig(rig_settings(args))
+    return build_rig(rig_settings_from(args))
 
 
 def check_result(rig) -> dict:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from afm_lab.cli.common import emit_json
+from afm_lab.cli.common import emit_json, rig_settings_from
 
 #: Backends ``--backend`` offers (every instrument on the one backend).
 WITHDRAW_BACKENDS = ("sim", "ni", "visa")
@@ -40,12 +40,11 @@ def register(sub) -> None:
 def _build_rig(args):
     """The rig ``--backend``/``--config`` name: virtual clock when simulated, wall clock
     on hardware; VISA instruments open without ``*RST`` (it would jump Z)."""
-    from afm_lab.cli.zloop_cmds import zloop_rig_settings
     from afm_lab.clock import VirtualClock, WallClock
     from afm_lab.config.settings import INSTRUMENT_BACKENDS
     from afm_lab.instruments.rig import build_rig
 
-    settings = zloop_rig_settings(args)
+    settings = rig_settings_from(args)
     for name in INSTRUMENT_BACKENDS:
         inst = getattr(settings, name)
         if inst.backend == "visa":

@@ -13,7 +13,7 @@ import argparse
 import math
 import sys
 
-from afm_lab.cli.common import add_param_options, emit_json, progress_line
+from afm_lab.cli.common import add_param_options, emit_json, progress_line, rig_settings_from
 from afm_lab.config.backends import BACKEND_NAMES
 from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
@@ -152,25 +152,10 @@ def _engage_with_drift(rig, drift_nm_per_s: float):
     return rig
 
 
-def zloop_rig_settings(args):
-    """The ``RigSettings`` that ``--config`` / ``--backend`` name (``--backend`` alone: every
-    instrument on it, default resources; both: the backend must be the config's)."""
-    from afm_lab.config.settings import INSTRUMENT_BACKENDS, RigSettings, load_rig_settings
-
-    if args.config is None:
-        return RigSettings.with_backend(args.backend or "sim")
-    settings = load_rig_settings(args.config)
-    backends = {getattr(settings, n).backend for n in INSTRUMENT_BACKENDS}
-    if args.backend is not None and backends != {args.backend}:
-        raise InputError("backend", args.backend,
-                         f"the config's backends ({', '.join(sorted(backends))}); give --backend or --config")
-    return settings
-
-
 def _build_rig(args):
     from afm_lab.clock import VirtualClock, WallClock
 
-    settings = zloop_rig_settings(args)
+    settings = rig_settings_from(args)
     simulated = settings.all_sim
     if simulated:
         clock_name = args.clock or (settings.clock if args.config is not None else "virtual")

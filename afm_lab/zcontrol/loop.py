@@ -31,7 +31,7 @@ import numpy as np
 
 from afm_lab.clock import DUE_TOLERANCE_S, Task
 from afm_lab.config.limits import LAB
-from afm_lab.errors import InputError, ReadbackUnavailable
+from afm_lab.errors import Cancelled, InputError, ReadbackUnavailable
 from afm_lab.zcontrol.controller import ZController
 from afm_lab.zcontrol.resolution import z_resolution_nm
 from afm_lab.zcontrol.summary import rms
@@ -216,6 +216,7 @@ class ZLoop:
             initial_output_v = present_z_v(rig)
         controller.set_initial_output_v(initial_output_v)
         self.holder = holder
+        self._halted_by_stop = False
         self._given_lease = lease
         self._own_lease = None
         self._history = _History(history_max_ticks)
@@ -286,6 +287,7 @@ class ZLoop:
         ``enabled`` closes the loop first (False keeps the controller as it is)."""
         if self.running:
             raise InputError("start", "running", "the loop is not already running")
+        self._halted_by_stop = False
         ownership = getattr(self.rig, "ownership", None)
         if self._given_lease is None and self._own_lease is None and ownership is not None:
             self._own_lease = ownership.acquire(self.holder, ("z",), cancel=self._cancel)
@@ -301,7 +303,11 @@ class ZLoop:
             ownership.loops.add(self)
 
     def ensure_running(self) -> None:
-        """``start`` unless running, keeping the controller's enabled/held state."""
+        """``start`` unless running, keeping the controller's enabled/held state.
+        Raises ``Cancelled`` after a STOP ended the loop (``Ownership.cancel_all``): a
+        procedure must not restart it behind the operator's back; ``start`` may."""
+        if self._halted_by_stop:
+            raise Cancelled("the Z loop was stopped (STOP)")
         if not self.running:
             self.start(enabled=False)
 
@@ -324,9 +330,13 @@ class ZLoop:
                 self._report = self.report()
                 self._t0 = None  # a restart starts a new deadline grid
             if self._own_lease is not None:
-                # Lent to a procedure that stops the loop to drive Z itself: Z stays its.
+                # Lent to a procedure that stops the loop to drive Z itself: Z stays its,
+                # and a restart by that procedure runs under its lease.
+                borrower = self._own_lease.borrower
                 self.rig.ownership.hand_over(self._own_lease)
                 self._own_lease = None
+                if borrower is not None and self._given_lease is None:
+                    self._given_lease = borrower
             return self._report
 
     @property
@@ -347,6 +357,7 @@ class ZLoop:
     def _cancel(self) -> None:
         """STOP from any thread: freeze the controller and end the ticks without waiting
         (the safe state's ``stop`` then waits for a tick in progress)."""
+        self._halted_by_stop = True
         self.hold()
         task = self._task
         if task is not None:
