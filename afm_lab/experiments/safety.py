@@ -180,15 +180,23 @@ def make_safe(rig, zloop=None, safe_state: str | None = None) -> dict:
         except Exception as exc:  # noqa: BLE001
             done["zloop"] = f"error: {exc}"
         if state == "withdraw":
-            try:
-                done["withdraw"] = withdraw(rig).to_dict()
-            except Exception as exc:  # noqa: BLE001
-                done["withdraw"] = f"error: {exc}"
-        try:
-            done["z_command_v"] = rig.z_output_v()
-        except Exception:  # noqa: BLE001 - a DAQ that cannot tell (ReadbackUnavailable) or is gone
-            done["z_command_v"] = None
+            _withdraw_into(done, rig)
+        _z_into(done, rig)
     return done
+
+
+def _withdraw_into(done: dict, rig) -> None:
+    try:
+        done["withdraw"] = withdraw(rig).to_dict()
+    except Exception as exc:  # noqa: BLE001 - the safe state reports, never raises
+        done["withdraw"] = f"error: {exc}"
+
+
+def _z_into(done: dict, rig) -> None:
+    try:
+        done["z_command_v"] = rig.z_output_v()
+    except Exception:  # noqa: BLE001 - a DAQ that cannot tell (ReadbackUnavailable) or is gone
+        done["z_command_v"] = None
 
 
 def stop_all(rig, *, zloop=None, safe_state: str | None = None) -> dict:
@@ -204,14 +212,8 @@ def stop_all(rig, *, zloop=None, safe_state: str | None = None) -> dict:
     done["hold_reached_s"] = time.perf_counter() - t0
     if state == "withdraw":
         with rig.ownership.safety:
-            try:
-                done["withdraw"] = withdraw(rig).to_dict()
-            except Exception as exc:  # noqa: BLE001
-                done["withdraw"] = f"error: {exc}"
-            try:
-                done["z_command_v"] = rig.z_output_v()
-            except Exception:  # noqa: BLE001
-                done["z_command_v"] = None
+            _withdraw_into(done, rig)
+            _z_into(done, rig)
     done["safe_state"] = state
     done["cancelled"] = asked
     return done
