@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from afm_lab.config.limits import SCOPE_5122, ScopeLimits
-from afm_lab.errors import InstrumentTimeout, LimitExceeded, NotConnected
+from afm_lab.errors import InstrumentError, InstrumentTimeout, LimitExceeded, NotConnected
 from afm_lab.instruments.backend_options import check_options, check_resource, require_plant
 from afm_lab.instruments.base import Closing, Record
 from afm_lab.instruments.digitizer_rules import (check_fetch_window, check_horizontal, check_trigger_mode,
@@ -143,6 +143,8 @@ class SimScope(Closing):
                     f"{t_ready - clock.now():.3g} s > timeout {timeout_s:g} s")
             self._wait_for(t_ready)
         self.plant.sync()
+        if self._capture is not cap:
+            raise InstrumentError(f"{self.resource}: the record was aborted while it was being fetched")
         if cap.filled < need:
             raise InstrumentTimeout(f"fetch: only {cap.filled} of {need} samples are ready")
         return self._digitize(cap.volts[offset_samples:need])

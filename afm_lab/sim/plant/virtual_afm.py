@@ -86,6 +86,9 @@ class VirtualAFM:
         #: A generator stop requested while another thread integrates a record: (clock
         #: time s, idle sample rate), applied exactly there (guarded by ``_z_lock``).
         self._gen_stop: tuple[float, float | None] | None = None
+        #: A digitizer window aborted while another thread integrates it: dropped by that
+        #: thread at its next chunk end (an abort never waits for the record).
+        self._cancel_cap: Capture | None = None
         self._sync_depths: dict[int, int] = {}  # thread id -> nested full syncs running
         # Ids of the threads integrating, replaced (never mutated) under `lock` so the DAQ
         # side may read it without the lock; and (plant time s, RMS mean square) as of
@@ -167,6 +170,11 @@ class VirtualAFM:
         while True:
             self._apply_due_z_commands()
             self._apply_due_generator_stop()
+            cancel = self._cancel_cap
+            if cancel is not None:
+                self._cancel_cap = None
+                if stepper.capture is cancel:
+                    stepper.capture = None
             if stepper.t_s >= t_end:
                 break
             with self._z_lock:
@@ -630,5 +638,12 @@ class VirtualAFM:
             return cap
 
     def cancel_capture(self) -> None:
+        """Drop the digitizer window (abort). Never waits for a record another thread is
+        integrating: that thread drops it at its next chunk end."""
+        cap = self._stepper.capture
+        if cap is not None and self._record_in_progress_elsewhere():
+            self._cancel_cap = cap
+            return
         with self.lock:
+            self._cancel_cap = None
             self._stepper.capture = None
