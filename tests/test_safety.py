@@ -208,6 +208,55 @@ def test_a_second_withdraw_on_an_unchanged_rig_takes_no_more_coarse_steps():
     assert withdraw(rig, coarse_steps=2).coarse_steps == 2
 
 
+def test_a_withdraw_holds_z_and_the_positioner_so_a_loop_cannot_undo_it():
+    """While the ramp runs nobody else gets Z or the positioner; a job that held Z is
+    displaced (its lease refuses to act)."""
+    rig, appr = _engaged_rig()
+    seen: list = []
+
+    def during(fraction, status):
+        if 0 < fraction < 1 and not seen:
+            try:
+                rig.lease("someone else", "z")
+            except InstrumentBusy as exc:
+                seen.append(str(exc))
+            try:
+                ZLoop(rig, initial_output_v=0.0).start()
+            except InstrumentBusy as exc:
+                seen.append(str(exc))
+
+    old = rig.lease("the drive sweep", "generator")  # untouched by the withdraw
+    res = withdraw(rig, slew_nm_per_s=2000.0, progress=during)
+    assert seen == ["the withdraw holds the DAQ's Z channels (someone else cannot start)",
+                    "the withdraw holds the DAQ's Z channels (the Z loop cannot start)"]
+    assert res.z_output_v == pytest.approx(_retracted_v(rig)) and rig.z_output_v() == pytest.approx(res.z_output_v)
+    assert rig.ownership.holders() == {"generator": "the drive sweep"} and old.active
+
+
+def test_a_lease_seized_by_the_safe_state_refuses_to_act():
+    rig = build_sim_rig()
+    job = rig.lease("the approach", "z", "positioner")
+    seized = rig.ownership.seize("the withdraw", ("z",))
+    with pytest.raises(InstrumentBusy, match=r"the withdraw holds .*\(taken from the approach by the safe state\)"):
+        job.require("the approach's next step")
+    seized.release()
+    job.release()  # harmless: the resources are not its any more
+    assert rig.ownership.holders() == {"positioner": "the approach"} or rig.ownership.holders() == {}
+
+
+def test_withdraw_on_a_daq_without_read_back_reports_what_it_wrote_and_backs_off_once(monkeypatch):
+    rig = build_sim_rig()
+
+    def cannot_tell(channel):
+        raise ReadbackUnavailable("fake DAQ: no read-back")
+
+    monkeypatch.setattr(rig.daq, "output_v", cannot_tell)
+    first = withdraw(rig, coarse_steps=2)
+    assert first.z_output_v == pytest.approx(_retracted_v(rig)) and first.coarse_steps == 2
+    assert rig.plant.z_command_v == pytest.approx(_retracted_v(rig))
+    assert make_safe(rig)["withdraw"]["coarse_steps"] == 0  # the rig is as the first left it
+
+
 def test_withdraw_refuses_a_bad_slew_before_moving_anything():
     rig = build_sim_rig()
     writes = _record_writes(rig)
@@ -368,7 +417,9 @@ def test_zloop_cli_start_names_the_z_start_option(monkeypatch):
     rig = build_sim_rig()
     rig.daq.write(rig.z_channel, -0.3)
     assert _initial_z_v(Namespace(z_start_v=None), rig) == pytest.approx(-0.3)
-    assert _initial_z_v(Namespace(z_start_v=0.25), rig) == 0.25
+    assert _initial_z_v(Namespace(z_start_v=-0.3005), rig) == pytest.approx(-0.3)  # agrees: the read-back
+    with pytest.raises(InputError, match="z_start_v=0.25.*read-back -0.3000 V"):
+        _initial_z_v(Namespace(z_start_v=0.25), rig)  # a Z jump of 220 nm: refused
 
     def cannot_tell(channel):
         raise ReadbackUnavailable("fake DAQ: no read-back")
@@ -376,6 +427,7 @@ def test_zloop_cli_start_names_the_z_start_option(monkeypatch):
     monkeypatch.setattr(rig.daq, "output_v", cannot_tell)
     with pytest.raises(InputError, match="--z-start-v"):
         _initial_z_v(Namespace(z_start_v=None), rig)
+    assert _initial_z_v(Namespace(z_start_v=0.25), rig) == 0.25  # what it is for
 
 
 # ------------------------------------------------------------------ CLI

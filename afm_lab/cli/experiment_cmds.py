@@ -19,7 +19,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from afm_lab.cli.common import Parser, add_param_options, emit_json, params_from_args
+from afm_lab.cli.common import Parser, add_param_options, emit_json, params_from_args, rig_settings_from
 from afm_lab.config.backends import BACKEND_NAMES
 from afm_lab.config.limits import SAFETY
 from afm_lab.errors import InputError
@@ -116,8 +116,9 @@ def procedure_parser(name: str) -> argparse.ArgumentParser:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backend", default="sim", choices=BACKEND_NAMES, help="instrument backend")
-    p.add_argument("--config", default=None, help="rig settings (TOML) for --backend ni|visa")
+    p.add_argument("--backend", default=None, choices=BACKEND_NAMES,
+                   help="instrument backend (default sim; with --config it must be the config's)")
+    p.add_argument("--config", default=None, help="rig settings (TOML): instruments, plant, safe state")
     p.add_argument("--seed", type=int, default=0, help="sim: noise seed")
     p.add_argument("--ideal", action="store_true", help="sim: imperfections off (noise, drift, creep, quantization)")
     p.add_argument("--run-file", default=None, help="write the run file here (.h5; must not exist)")
@@ -129,7 +130,10 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def _rig(args):
-    if args.backend == "sim":
+    """The rig: ``--config`` when given (always read; a different ``--backend`` is
+    refused), else every instrument on ``--backend`` (sim: the demo's virtual AFM, or
+    the ideal one with ``--ideal``)."""
+    if args.config is None and args.backend in (None, "sim"):
         from afm_lab.experiments.demo import demo_rig
 
         if args.ideal:
@@ -137,11 +141,9 @@ def _rig(args):
 
             return build_sim_rig(seed=args.seed)
         return demo_rig(args.seed)
-    from afm_lab.config.settings import RigSettings, load_rig_settings
     from afm_lab.instruments.rig import build_rig
 
-    settings = load_rig_settings(args.config) if args.config else RigSettings.with_backend(args.backend)
-    return build_rig(settings)
+    return build_rig(rig_settings_from(args))
 
 
 def _progress(args, name: str):
@@ -171,7 +173,8 @@ def _finish(args, result, summary: dict) -> int:
 
 def _end_safe(args, rig, zloop=None) -> dict:
     """The command ends: put the rig in the chosen safe state (``--safe-state``, default
-    the rig's) with ``zloop`` stopped first."""
+    the rig's) with ``zloop`` stopped first; what was done is the JSON's ``end_state``
+    (``safe_state`` there is what a failure or cancel did, empty when completed)."""
     from afm_lab.experiments.safety import make_safe
 
     return make_safe(rig, zloop, args.safe_state)
@@ -202,8 +205,8 @@ def _tune(args) -> int:
     try:
         res = Tune(params).run(rig, progress=_progress(args, "tune"), run_path=_run_path(args, "tune"),
                                safe_state=args.safe_state)
-        _end_safe(args, rig)
-        return _finish(args, res, res.summary())
+        end = _end_safe(args, rig)
+        return _finish(args, res, {**res.summary(), "end_state": end})
     finally:
         rig.close()
 
@@ -216,8 +219,8 @@ def _calibrate(args) -> int:
     try:
         res = Calibrate(params).run(rig, progress=_progress(args, "calibrate"), run_path=_run_path(args, "calibrate"),
                                     safe_state=args.safe_state)
-        _end_safe(args, rig)
-        return _finish(args, res, res.summary())
+        end = _end_safe(args, rig)
+        return _finish(args, res, {**res.summary(), "end_state": end})
     finally:
         rig.close()
 
@@ -231,8 +234,8 @@ def _approach(args) -> int:
         proc = Approach(params)
         res = proc.run(rig, progress=_progress(args, "approach"), run_path=_run_path(args, "approach"),
                        safe_state=args.safe_state)
-        _end_safe(args, rig, proc.zloop)
-        return _finish(args, res, res.summary())
+        end = _end_safe(args, rig, proc.zloop)
+        return _finish(args, res, {**res.summary(), "end_state": end})
     finally:
         rig.close()
 
@@ -255,8 +258,8 @@ def _freqresp(args) -> int:
         proc = FreqResp(params(appr.free_amplitude_v, slope))
         res = proc.run(rig, progress=_progress(args, "freqresp"), run_path=_run_path(args, "freqresp"),
                        zloop=appr.zloop, safe_state=args.safe_state)
-        _end_safe(args, rig, appr.zloop)
-        summary = res.summary()
+        end = _end_safe(args, rig, appr.zloop)
+        summary = {**res.summary(), "end_state": end}
         summary["curves"] = [c.to_dict() for c in res.curves]
         return _finish(args, res, summary)
     finally:
@@ -274,8 +277,8 @@ def _series(args) -> int:
         appr = _approach_first(args, rig)
         res = proc.run(rig, progress=_progress(args, "series"), run_path=_run_path(args, "series"), zloop=appr.zloop,
                        safe_state=args.safe_state)
-        _end_safe(args, rig, appr.zloop)
-        summary = res.summary()
+        end = _end_safe(args, rig, appr.zloop)
+        summary = {**res.summary(), "end_state": end}
         summary["changes_v"] = res.changes_by_group()
         return _finish(args, res, summary)
     finally:

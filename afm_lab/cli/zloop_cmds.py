@@ -191,19 +191,30 @@ def _build_rig(args):
     return build_rig(settings, clock=clock)
 
 
+#: How far ``--z-start-v`` may be from a working read-back (a few DAQ codes), V.
+Z_START_TOLERANCE_V = 2e-3
+
+
 def _initial_z_v(args, rig) -> float:
-    """Where the loop takes Z over: ``--z-start-v`` when given, else the DAQ's read-back
-    of its present Z output (bumpless, ``Rig.z_output_v``). InputError naming
-    ``--z-start-v`` when the DAQ cannot tell (never an assumed 0 V)."""
-    if args.z_start_v is not None:
-        return float(args.z_start_v)
+    """Where the loop takes Z over: the DAQ's read-back of its present Z output
+    (bumpless, ``Rig.z_output_v``), or ``--z-start-v`` when the DAQ cannot tell.
+    InputError naming ``--z-start-v`` when it is needed and missing (never an assumed
+    0 V), or when it disagrees with a working read-back (a Z jump)."""
     from afm_lab.errors import ReadbackUnavailable
 
     try:
-        return float(rig.z_output_v())
+        present_v = float(rig.z_output_v())
     except ReadbackUnavailable as exc:
+        if args.z_start_v is not None:
+            return float(args.z_start_v)
         raise InputError("z_start_v", None, "give --z-start-v VOLTS, the Z command in effect (DAQ volts)",
                          f"the DAQ cannot report its present Z output: {exc}") from None
+    if args.z_start_v is not None and abs(args.z_start_v - present_v) > Z_START_TOLERANCE_V:
+        # A start away from the read-back would be a Z jump on the first tick.
+        raise InputError("z_start_v", args.z_start_v, f"the DAQ's read-back {present_v:.4f} V (within "
+                         f"{Z_START_TOLERANCE_V * 1e3:g} mV), or leave it out: it is for a DAQ that cannot "
+                         "read its output back")
+    return present_v
 
 
 def _setpoint_v(args, rig) -> float | None:

@@ -137,6 +137,12 @@ class SafetyDefaults:
     #: Z slew while withdrawing: the full 3.52 um piezo range in about 0.7 s, slow
     #: enough for the x50 amplifier and the piezo (no ringing), fast against drift.
     withdraw_slew_nm_per_s: float = 5000.0
+    #: Allowed withdraw slews: slow enough to be safe for any scanner, fast enough that a
+    #: full-range withdraw ends within a minute (3520 nm at 100 nm/s: 35 s).
+    withdraw_slew_min_nm_per_s: float = 100.0
+    withdraw_slew_max_nm_per_s: float = 100_000.0
+    #: Coarse steps a withdraw may take.
+    withdraw_coarse_steps_max: int = 1000
     #: DAQ update interval of the withdraw ramp (each write moves Z by slew x interval).
     withdraw_update_s: float = 0.002
     #: Coarse-positioner steps taken away from the tip after Z is retracted.

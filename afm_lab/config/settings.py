@@ -28,6 +28,7 @@ its other tables (other areas' settings); ``dumps_toml`` writes a fresh document
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -99,12 +100,7 @@ class RigSettings:
             raise InputError("rig.seed", self.seed, "an integer")
         if self.safe_state not in SAFETY.safe_states:
             raise InputError("rig.safe_state", self.safe_state, f"one of {SAFETY.safe_states}")
-        slew = self.withdraw_slew_nm_per_s
-        if isinstance(slew, bool) or not isinstance(slew, (int, float)) or not (0 < slew <= 1e6):
-            raise InputError("rig.withdraw_slew_nm_per_s", slew, "0 < nm/s <= 1e6")
-        steps = self.withdraw_coarse_steps
-        if isinstance(steps, bool) or not isinstance(steps, int) or not (0 <= steps <= 1000):
-            raise InputError("rig.withdraw_coarse_steps", steps, "an integer 0..1000")
+        check_withdraw_settings(self.withdraw_slew_nm_per_s, self.withdraw_coarse_steps, prefix="rig.")
 
     @property
     def all_sim(self) -> bool:
@@ -121,6 +117,20 @@ class RigSettings:
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def check_withdraw_settings(slew_nm_per_s=None, coarse_steps=None, prefix: str = "") -> None:
+    """InputError unless ``slew_nm_per_s`` (nm/s) lies in ``SAFETY``'s slew range and
+    ``coarse_steps`` is an integer 0..``SAFETY.withdraw_coarse_steps_max`` (None: not
+    checked). The one check of the rig file, the CLI and ``experiments.safety``."""
+    lo, hi = SAFETY.withdraw_slew_min_nm_per_s, SAFETY.withdraw_slew_max_nm_per_s
+    slew, steps = slew_nm_per_s, coarse_steps
+    if slew is not None and (isinstance(slew, bool) or not isinstance(slew, (int, float))
+                             or not (math.isfinite(slew) and lo <= slew <= hi)):
+        raise InputError(f"{prefix}withdraw_slew_nm_per_s", slew, f"{lo:g} <= nm/s <= {hi:g}")
+    top = SAFETY.withdraw_coarse_steps_max
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or not 0 <= steps <= top):
+        raise InputError(f"{prefix}withdraw_coarse_steps", steps, f"an integer 0..{top}")
 
 
 # ----------------------------------------------------------------------------- TOML I/O

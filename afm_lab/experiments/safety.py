@@ -29,6 +29,7 @@ from dataclasses import asdict, dataclass
 from typing import Any, Callable
 
 from afm_lab.config.limits import SAFETY
+from afm_lab.config.settings import check_withdraw_settings
 from afm_lab.errors import InputError, ReadbackUnavailable
 from afm_lab.zcontrol import z_command_limits_v, z_nm_per_daq_v
 
@@ -58,14 +59,9 @@ def check_safe_state(value: str) -> str:
 
 
 def check_withdraw(slew_nm_per_s=None, coarse_steps=None) -> None:
-    """InputError unless ``slew_nm_per_s`` (nm/s) is in 0 < slew <= 1e6 and
-    ``coarse_steps`` an integer 0..1000 (None: not checked)."""
-    slew, steps = slew_nm_per_s, coarse_steps
-    if slew is not None and (isinstance(slew, bool) or not isinstance(slew, (int, float))
-                             or not (math.isfinite(slew) and 0 < slew <= 1e6)):
-        raise InputError("withdraw_slew_nm_per_s", slew, "0 < nm/s <= 1e6")
-    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or not 0 <= steps <= 1000):
-        raise InputError("withdraw_coarse_steps", steps, "an integer 0..1000")
+    """InputError unless the slew (nm/s) and the coarse steps are allowed
+    (``config.settings.check_withdraw_settings``; None: not checked)."""
+    check_withdraw_settings(slew_nm_per_s, coarse_steps)
 
 
 def _loops(rig, zloop) -> list:
@@ -104,50 +100,65 @@ def withdraw(rig, *, zloop=None, slew_nm_per_s: float | None = None, coarse_step
     steps = rig.withdraw_coarse_steps if coarse_steps is None else coarse_steps
     check_withdraw(slew, steps)
     report = progress or (lambda fraction, status: None)
-    clock = rig.clock
-    t0 = clock.now()
+    t0 = rig.clock.now()
+    positioner = getattr(rig, "positioner", None)
     with rig.ownership.safety:
         _stop_loops(_loops(rig, zloop))
-        lo_v, hi_v = z_command_limits_v()
-        rlo, rhi = rig.daq.output_range_v(rig.z_channel)
-        target_v = max(lo_v, rlo)
-        nm_per_v = z_nm_per_daq_v()
+        # Nobody else moves Z or the sample until the withdraw is done (a Z loop started
+        # meanwhile would undo it).
+        held = rig.ownership.seize("the withdraw", ("z", "positioner") if positioner is not None else ("z",))
         try:
-            z_v = rig.z_output_v()
-        except ReadbackUnavailable:
-            z_v = None
-        if z_v is None or z_v <= target_v:
-            rig.daq.write(rig.z_channel, target_v)
-        else:
-            dt_s = SAFETY.withdraw_update_s
-            dv = slew / nm_per_v * dt_s
-            n = max(1, math.ceil((z_v - target_v) / dv))
-            start = clock.now()
-            for k in range(1, n + 1):
-                v = target_v if k == n else z_v - k * dv
-                rig.daq.write(rig.z_channel, v)
-                if k % 25 == 0:
-                    report(0.9 * k / n, f"withdrawing Z: {v * nm_per_v:.0f} nm")
-                clock.sleep_until(start + k * dt_s)
-        done_steps = 0
-        positioner = getattr(rig, "positioner", None)
-        if positioner is not None and not _unchanged_since_withdraw(rig, target_v, z_v):
-            for _ in range(steps):
-                positioner.move_nm(-SAFETY.coarse_step_nm)
-                done_steps += 1
-        report(1.0, "withdrawn")
+            return _withdraw_holding(rig, slew, steps, report, t0, positioner)
+        finally:
+            held.release()
+
+
+def _withdraw_holding(rig, slew: float, steps: int, report, t0: float, positioner) -> WithdrawResult:
+    """The withdraw's ramp and back-off (the caller holds ``z`` and ``positioner``)."""
+    clock = rig.clock
+    lo_v, hi_v = z_command_limits_v()
+    rlo, rhi = rig.daq.output_range_v(rig.z_channel)
+    target_v = max(lo_v, rlo)
+    nm_per_v = z_nm_per_daq_v()
+    try:
+        z_v = rig.z_output_v()
+    except ReadbackUnavailable:
+        z_v = None
+    if z_v is None or z_v <= target_v:
+        rig.daq.write(rig.z_channel, target_v)
+    else:
+        dt_s = SAFETY.withdraw_update_s
+        dv = slew / nm_per_v * dt_s
+        n = max(1, math.ceil((z_v - target_v) / dv))
+        start = clock.now()
+        for k in range(1, n + 1):
+            v = target_v if k == n else z_v - k * dv
+            rig.daq.write(rig.z_channel, v)
+            if k % 25 == 0:
+                report(0.9 * k / n, f"withdrawing Z: {v * nm_per_v:.0f} nm")
+            clock.sleep_until(start + k * dt_s)
+    done_steps = 0
+    if positioner is not None and not _unchanged_since_withdraw(rig):
+        for _ in range(steps):
+            positioner.move_nm(-SAFETY.coarse_step_nm)
+            done_steps += 1
+    report(1.0, "withdrawn")
+    try:
         z_now = rig.z_output_v()
-        rig.ownership.withdrawn_at = (z_now, positioner.position_nm() if positioner is not None else math.nan)
-    return WithdrawResult(z_output_v=z_now, z_extension_nm=z_now * nm_per_v, coarse_steps=done_steps,
-                          elapsed_s=clock.now() - t0)
+    except ReadbackUnavailable:  # a DAQ that cannot tell: what was written last
+        z_now = target_v
+    rig.ownership.withdrawn_at = (z_now, positioner.position_nm() if positioner is not None else math.nan)
+    return WithdrawResult(z_output_v=z_now, z_extension_nm=round(z_now * nm_per_v, 6), coarse_steps=done_steps,
+                      elapsed_s=clock.now() - t0)
 
 
-def _unchanged_since_withdraw(rig, target_v: float, z_v: float | None) -> bool:
-    """True when the last withdraw left the rig as it is now (Z at the retracted end,
-    the positioner where it was): backing off again would only add steps."""
+def _unchanged_since_withdraw(rig) -> bool:
+    """True when the positioner is where the last withdraw left it: with Z at the
+    retracted end again, the rig is then as that withdraw left it, and backing off again
+    would only add steps (a STOP after a cancelled procedure's own withdraw)."""
     last = rig.ownership.withdrawn_at
     positioner = getattr(rig, "positioner", None)
-    if last is None or z_v is None or positioner is None or z_v > target_v + 1e-9:
+    if last is None or positioner is None:
         return False
     return math.isclose(positioner.position_nm(), last[1], abs_tol=1e-6)
 
@@ -160,21 +171,8 @@ def make_safe(rig, zloop=None, safe_state: str | None = None) -> dict:
     state = check_safe_state(rig.safe_state if safe_state is None else safe_state)
     done: dict[str, Any] = {"safe_state": state}
     loops = _loops(rig, zloop)
+    _hold_now(rig, loops, done)
     with rig.ownership.safety:
-        try:
-            _hold_loops(loops)
-        except Exception as exc:  # noqa: BLE001 - keep making the rest safe
-            done["zloop"] = f"error: {exc}"
-        try:
-            rig.generator.abort()
-            done["drive"] = "off"
-        except Exception as exc:  # noqa: BLE001
-            done["drive"] = f"error: {exc}"
-        try:
-            rig.digitizer.abort()
-            done["digitizer"] = "aborted"
-        except Exception as exc:  # noqa: BLE001
-            done["digitizer"] = f"error: {exc}"
         try:  # after the drive: the held controllers no longer move Z meanwhile
             done.setdefault("zloop", _stop_loops(loops))
         except Exception as exc:  # noqa: BLE001
@@ -183,6 +181,26 @@ def make_safe(rig, zloop=None, safe_state: str | None = None) -> dict:
             _withdraw_into(done, rig)
         _z_into(done, rig)
     return done
+
+
+def _hold_now(rig, loops, done: dict) -> None:
+    """Freeze the loops, drive off, digitizer aborted. Idempotent and never waiting for
+    another safe-state action (a STOP during a slow withdraw switches the drive off at
+    once)."""
+    try:
+        _hold_loops(loops)
+    except Exception as exc:  # noqa: BLE001 - keep making the rest safe
+        done["zloop"] = f"error: {exc}"
+    try:
+        rig.generator.abort()
+        done["drive"] = "off"
+    except Exception as exc:  # noqa: BLE001
+        done["drive"] = f"error: {exc}"
+    try:
+        rig.digitizer.abort()
+        done["digitizer"] = "aborted"
+    except Exception as exc:  # noqa: BLE001
+        done["digitizer"] = f"error: {exc}"
 
 
 def _withdraw_into(done: dict, rig) -> None:
@@ -203,13 +221,17 @@ def stop_all(rig, *, zloop=None, safe_state: str | None = None) -> dict:
     """STOP: ask every job holding an instrument to stop (``Ownership.cancel_all``), then
     put the rig in its safe state (``make_safe``) without waiting for the jobs. Returns
     ``make_safe``'s dict plus ``cancelled`` (the holders asked) and ``hold_reached_s``
-    (wall seconds from the request until the loop, the drive and the digitizer were
-    stopped; ``benchmarks/bench_stop.py`` holds it against ``SAFETY.stop_deadline_s``)."""
+    (wall seconds from the request until every loop was frozen, the drive off and the
+    digitizer aborted, without waiting for a withdraw in progress;
+    ``benchmarks/bench_stop.py`` holds it against ``SAFETY.stop_deadline_s``)."""
     t0 = time.perf_counter()
-    asked = rig.ownership.cancel_all()
     state = check_safe_state(rig.safe_state if safe_state is None else safe_state)
-    done = make_safe(rig, zloop, "hold")
-    done["hold_reached_s"] = time.perf_counter() - t0
+    asked = rig.ownership.cancel_all()
+    held: dict = {}
+    _hold_now(rig, _loops(rig, zloop), held)
+    hold_s = time.perf_counter() - t0
+    done = make_safe(rig, zloop, "hold")  # repeats the (idempotent) hold, ends the loops' ticks
+    done["hold_reached_s"] = hold_s
     if state == "withdraw":
         with rig.ownership.safety:
             _withdraw_into(done, rig)

@@ -272,6 +272,9 @@ class CoarsePositioner(Protocol):
     def close(self) -> None: ...
 
 
+#: How long ``Rig.close`` waits for a withdraw in progress before closing anyway, s.
+CLOSE_WAIT_S = 60.0
+
 #: Default channel names (the thesis's wiring, Table 3.1): the Nanoscope RMS error signal
 #: comes into AI0, the Z-piezo command (before the x50 amplifier) leaves on AO0.
 ERROR_SIGNAL_CHANNEL = "ai0"
@@ -319,7 +322,17 @@ class Rig(Closing):
         return float(self.daq.output_v(self.z_channel))
 
     def close(self) -> None:
-        """Close every instrument; errors while closing one do not stop the others."""
+        """Close every instrument (after a safe-state action in progress, e.g. a withdraw,
+        has finished: at most ``CLOSE_WAIT_S``); errors while closing one do not stop the
+        others."""
+        waited = self.ownership.safety.acquire(timeout=CLOSE_WAIT_S)
+        try:
+            self._close_instruments()
+        finally:
+            if waited:
+                self.ownership.safety.release()
+
+    def _close_instruments(self) -> None:
         errors = []
         for inst in (self.generator, self.digitizer, self.daq, self.positioner):
             if inst is None:

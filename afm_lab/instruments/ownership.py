@@ -57,14 +57,19 @@ class Lease:
         self.lender = lender
         self.borrower: Lease | None = None
         self.released = False
+        self.revoked_by: str | None = None  # who seized its resources (``Ownership.seize``)
 
     @property
     def active(self) -> bool:
-        """Held and not lent to a borrower."""
-        return not self.released and self.borrower is None
+        """Held, not lent to a borrower and not seized by the safe state."""
+        return not self.released and self.borrower is None and self.revoked_by is None
 
     def require(self, action: str = "") -> None:
-        """Raise ``InstrumentBusy`` unless this lease may act now (held, not lent)."""
+        """Raise ``InstrumentBusy`` unless this lease may act now (held, not lent, not
+        seized)."""
+        if self.revoked_by is not None and not self.released:
+            raise InstrumentBusy(sorted(self.resources)[0], self.revoked_by, action,
+                                 what=f"{_names(self.resources)} (taken from {self.holder} by the safe state)")
         if self.released:
             raise InstrumentBusy(sorted(self.resources)[0], "nobody", action or self.holder,
                                  what=f"{_names(self.resources)} any more (the lease was released)")
@@ -143,6 +148,24 @@ class Ownership:
             child = Lease(self, holder, lease.resources, cancel, lender=lease)
             lease.borrower = child
             return child
+
+    def seize(self, holder: str, resources: Iterable[str]) -> Lease:
+        """Take ``resources`` for ``holder`` whoever holds them (the safe state: a
+        withdraw must not wait for a job that has not unwound yet). Displaced leases are
+        revoked (``require`` refuses them, releasing them later is harmless); requests
+        of others are refused while the returned lease is held."""
+        wanted = self._check_names(resources)
+        with self._lock:
+            lease = Lease(self, holder, wanted, None)
+            for r in wanted:
+                old = self._held.get(r)
+                if old is not None and old is not lease:
+                    chain: Lease | None = old
+                    while chain is not None:
+                        chain.revoked_by = holder
+                        chain = chain.borrower
+                self._held[r] = lease
+            return lease
 
     def hand_over(self, lease: Lease) -> None:
         """Release ``lease`` for good, leaving its resources with its borrower when it is

@@ -43,7 +43,8 @@ OUTPUTS = {Z_COMMAND_CHANNEL: OUTPUT_CHANNEL}
 
 class VisaDaq(ScpiBackend):
     """U2300A-series DAQ. ``options``: ``visa_library``, ``timeout_s``, ``reset``
-    (``visa_common.VISA_OPTIONS``; ``*RST`` sets the output to 0 V) and ``ai_range_v``
+    (``visa_common.VISA_OPTIONS``, but default False here: ``*RST`` sets the output to
+    0 V, a Z jump of up to the whole piezo range on open) and ``ai_range_v``
     (the +/- input range, one of ``limits.ai_ranges_v``; default the widest).
     Keyword-only hooks: ``resource_manager``, ``log(text)`` (sees the SCPI traffic),
     ``limits``; ``clock`` and ``plant`` are accepted for the one constructor shape and
@@ -53,7 +54,7 @@ class VisaDaq(ScpiBackend):
 
     def __init__(self, resource: str = DEFAULT_RESOURCE, options: dict | None = None, *, clock=None,
                  plant=None, resource_manager=None, log=None, limits: DaqLimits = DAQ_BENCHTOP) -> None:
-        opts = visa_options(options, {"ai_range_v": None}, "VisaDaq")
+        opts = visa_options(options, {"ai_range_v": None, "reset": False}, "VisaDaq")
         self._limits = limits
         range_v = max(limits.ai_ranges_v) if opts["ai_range_v"] is None else opts["ai_range_v"]
         self._check_ai_range(range_v)
