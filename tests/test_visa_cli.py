@@ -27,12 +27,13 @@ def _spawn(*args: str) -> subprocess.Popen:
 def test_serve_sim_serves_pyvisa_until_signalled(sig):
     import pyvisa
 
-    proc = _spawn("--awg-port", "0", "--scope-port", "0", "--json")
+    proc = _spawn("--awg-port", "0", "--scope-port", "0", "--daq-port", "0", "--json")
     try:
         info = json.loads(proc.stdout.readline())
         assert info["host"] == "127.0.0.1"
-        assert info["resources"]["generator"] == f"TCPIP::127.0.0.1::{info['awg_port']}::SOCKET"
-        assert set(info) == {"host", "awg_port", "scope_port", "resources"}
+        for instrument, port in (("generator", "awg_port"), ("digitizer", "scope_port"), ("daq", "daq_port")):
+            assert info["resources"][instrument] == f"TCPIP::127.0.0.1::{info[port]}::SOCKET"
+        assert set(info) == {"host", "awg_port", "scope_port", "daq_port", "resources"}
         rm = pyvisa.ResourceManager("@py")
         try:
             for res in info["resources"].values():
@@ -62,9 +63,12 @@ def test_serve_sim_refuses_a_non_loopback_host():
 
 def test_serve_sim_in_process_with_duration_restores_signal_handlers(capsys):
     before = signal.getsignal(signal.SIGTERM)
-    assert main(["serve-sim", "--awg-port", "0", "--scope-port", "0", "--duration-s", "0", "--json", "--demo"]) == 0
+    assert main(["serve-sim", "--awg-port", "0", "--scope-port", "0", "--daq-port", "0", "--duration-s", "0",
+                 "--json", "--demo"]) == 0
     captured = capsys.readouterr()
-    assert json.loads(captured.out)["scope_port"] > 0
+    info = json.loads(captured.out)
+    assert info["scope_port"] > 0 and info["daq_port"] > 0
+    assert info["resources"]["daq"] == f"TCPIP::127.0.0.1::{info['daq_port']}::SOCKET"
     assert "stopped" in captured.err
     assert signal.getsignal(signal.SIGTERM) is before
 

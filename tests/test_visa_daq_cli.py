@@ -77,8 +77,8 @@ def test_serve_sim_in_process_json_has_the_daq_resource(capsys):
     assert main(["serve-sim", "--awg-port", "0", "--scope-port", "0", "--daq-port", "0", "--duration-s", "0",
                  "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
-    assert set(doc) == {"host", "awg_port", "scope_port", "resources"}
-    assert doc["resources"]["daq"].startswith("TCPIP::127.0.0.1::")
+    assert set(doc) == {"host", "awg_port", "scope_port", "daq_port", "resources"}
+    assert doc["resources"]["daq"] == f"TCPIP::127.0.0.1::{doc['daq_port']}::SOCKET"
 
 
 def test_instruments_list_shows_the_visa_daq(capsys):

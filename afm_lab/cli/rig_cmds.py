@@ -1,6 +1,8 @@
 """``afm-lab rig check [--backend NAME] [--config FILE] [--json]``: the non-destructive
 part of the backend contract (``instruments.selfcheck``) against the rig that is
 connected. Exit status 0 when every check passes, 1 when one fails, 2 for bad input.
+A rig that cannot be opened (no driver runtime, nothing listening) is one failed check
+named ``open`` whose detail is the error.
 
 JSON: ``{"backend", "checks": [{"name", "ok", "detail"}], "passed", "failed"}``
 (``passed`` / ``failed`` are counts).
@@ -18,11 +20,28 @@ from afm_lab.config.backends import BACKEND_NAMES
 CHECK_KEYS = ("backend", "checks", "passed", "failed")
 
 
-def open_rig(args):
-    """The rig to check (opened here, closed by the caller)."""
+def open_rig(settings):
+    """The rig ``settings`` describe, to check (opened here, closed by the caller)."""
     from afm_lab.instruments.rig import build_rig
 
-    return build_rig(rig_settings_from(args))
+    return build_rig(settings)
+
+
+def backend_label(settings) -> str:
+    """The backend name ``rig check`` reports for ``settings`` (as ``Rig.backend``: one
+    name, or ``generator=ni, digitizer=ni, daq=sim`` for a mixed rig)."""
+    from afm_lab.config.settings import INSTRUMENT_BACKENDS
+
+    chosen = {n: getattr(settings, n).backend for n in INSTRUMENT_BACKENDS}
+    names = set(chosen.values())
+    return names.pop() if len(names) == 1 else ", ".join(f"{n}={b}" for n, b in chosen.items())
+
+
+def open_failed_result(backend: str, exc: Exception) -> dict:
+    """The ``--json`` object when the rig cannot be opened: one failed check ``open``."""
+    detail = " ".join(str(exc).split()) or type(exc).__name__
+    return {"backend": backend, "checks": [{"name": "open", "ok": False, "detail": detail}],
+            "passed": 0, "failed": 1}
 
 
 def check_result(rig) -> dict:
@@ -45,11 +64,20 @@ def _print_table(result: dict, out=None) -> None:
 
 
 def _check(args: argparse.Namespace) -> int:
-    rig = open_rig(args)
+    from afm_lab.errors import InputError, InstrumentError
+
+    settings = rig_settings_from(args)  # InputError: bad input, exit 2 (not a failed check)
     try:
-        result = check_result(rig)
-    finally:
-        rig.close()
+        rig = open_rig(settings)
+    except InputError:
+        raise
+    except InstrumentError as exc:  # no runtime, nothing listening, ...: the check "open" fails
+        result = open_failed_result(backend_label(settings), exc)
+    else:
+        try:
+            result = check_result(rig)
+        finally:
+            rig.close()
     if args.json:
         emit_json(result)
     else:

@@ -5,9 +5,9 @@ front the same virtual AFM, so a rig with ``backend = "visa"`` for the generator
 digitizer and DAQ drives, records and Z-controls one cantilever.
 
 ``--json`` prints one JSON object on stdout once the servers listen: ``host``,
-``awg_port``, ``scope_port``, ``resources`` (``generator``, ``digitizer``, ``daq``: VISA
-resource strings for ``[rig.generator]`` / ``[rig.digitizer]`` / ``[rig.daq]`` with
-``backend = "visa"``; the DAQ's port is the one in ``resources.daq``).
+``awg_port``, ``scope_port``, ``daq_port``, ``resources`` (``generator``, ``digitizer``,
+``daq``: VISA resource strings for ``[rig.generator]`` / ``[rig.digitizer]`` /
+``[rig.daq]`` with ``backend = "visa"``).
 Port 0 picks a free port (the JSON / the stderr line tell which).
 """
 
@@ -65,7 +65,8 @@ def _serve_sim(args) -> int:
         sys.stderr.flush()
         if args.json:
             emit_json({"host": args.host, "awg_port": servers.awg_server.port,
-                       "scope_port": servers.scope_server.port, "resources": res})
+                       "scope_port": servers.scope_server.port, "daq_port": servers.daq_server.port,
+                       "resources": res})
         stop.wait(args.duration_s)
     finally:
         servers.stop()

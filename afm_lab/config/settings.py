@@ -93,6 +93,10 @@ class RigSettings:
                 raise InputError(f"rig.{name}.backend", inst.backend, f"one of {allowed}")
             if not isinstance(inst.resource, str):
                 raise InputError(f"rig.{name}.resource", inst.resource, "a string")
+            if not isinstance(inst.options, dict):
+                raise InputError(f"rig.{name}.options", inst.options, "a table of the backend's options")
+        if not isinstance(self.plant, dict):
+            raise InputError("rig.plant", self.plant, "a table of VirtualAFMConfig fields")
         if self.clock not in CLOCKS:
             raise InputError("rig.clock", self.clock, f"one of {CLOCKS}")
         if not (isinstance(self.seed, int) and not isinstance(self.seed, bool)):
@@ -132,7 +136,10 @@ def _instrument_from(d: Any, name: str) -> InstrumentSettings:
     unknown = set(d) - {"backend", "resource", "options"}
     if unknown:
         raise InputError(f"rig.{name}.{sorted(unknown)[0]}", d[sorted(unknown)[0]], "keys backend, resource, options")
-    return InstrumentSettings(str(d.get("backend", "sim")), d.get("resource", ""), dict(d.get("options", {})))
+    options = d.get("options", {})
+    # Wrong types are left for RigSettings.validate, which names the key.
+    return InstrumentSettings(d.get("backend", "sim"), d.get("resource", ""),
+                              dict(options) if isinstance(options, dict) else options)
 
 
 def rig_settings_from_dict(data: dict) -> RigSettings:
@@ -146,13 +153,14 @@ def rig_settings_from_dict(data: dict) -> RigSettings:
     if unknown:
         key = sorted(unknown)[0]
         raise InputError(f"rig.{key}", rig[key], f"keys {', '.join(keys)}")
+    plant = rig.get("plant", {})
     return RigSettings(
         generator=_instrument_from(rig.get("generator"), "generator"),
         digitizer=_instrument_from(rig.get("digitizer"), "digitizer"),
         daq=_instrument_from(rig.get("daq"), "daq"),
         clock=rig.get("clock", "virtual"),
         seed=rig.get("seed", 0),
-        plant=dict(rig.get("plant", {})),
+        plant=dict(plant) if isinstance(plant, dict) else plant,
         safe_state=rig.get("safe_state", SAFETY.safe_state),
         withdraw_slew_nm_per_s=rig.get("withdraw_slew_nm_per_s", SAFETY.withdraw_slew_nm_per_s),
         withdraw_coarse_steps=rig.get("withdraw_coarse_steps", SAFETY.withdraw_coarse_steps),

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import socket
 
 import pytest
 
@@ -78,6 +79,48 @@ def test_rig_check_refuses_bad_input_with_one_line(capsys, tmp_path):
     assert rc == 2 and res is None and len(err.strip().splitlines()) == 1 and "config" in err
 
 
+def _unused_port() -> int:
+    """A loopback port nothing listens on (bound, then closed again)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_rig_that_cannot_be_opened_is_one_failed_check_named_open(capsys):
+    rc, res, _, err = _run(capsys, "--backend", "ni", "--json")  # no NI runtime on this machine
+    assert rc == 1, err
+    assert tuple(res) == rig_cmds.CHECK_KEYS and res["backend"] == "ni"
+    assert (res["passed"], res["failed"]) == (0, 1)
+    [check] = res["checks"]
+    assert check["name"] == "open" and not check["ok"] and "NI-FGEN" in check["detail"]
+    assert len(check["detail"].splitlines()) == 1
+
+
+def test_visa_ports_where_nothing_listens_fail_the_open_check(tmp_path, capsys):
+    resource = f"TCPIP::127.0.0.1::{_unused_port()}::SOCKET"
+    settings = RigSettings(*(InstrumentSettings("visa", resource, dict(VISA_OPTIONS)) for _ in range(3)),
+                           clock="wall")
+    path = tmp_path / "rig.toml"
+    path.write_text(dumps_toml({"rig": settings.as_dict()}), encoding="utf-8")
+    rc, res, _, err = _run(capsys, "--config", str(path), "--json")
+    assert rc == 1, err
+    assert res["backend"] == "visa" and (res["passed"], res["failed"]) == (0, 1)
+    assert res["checks"][0]["name"] == "open" and resource in res["checks"][0]["detail"]
+    rc, res, out, _ = _run(capsys, "--config", str(path))  # the table, with that one row
+    assert rc == 1 and res is None
+    lines = out.splitlines()
+    assert lines[0] == "rig check on visa" and lines[1].split()[:2] == ["FAIL", "open"]
+    assert lines[-1] == "0 passed, 1 failed"
+
+
+def test_a_bad_option_is_bad_input_not_a_failed_check(tmp_path, capsys):
+    path = tmp_path / "rig.toml"
+    path.write_text('[rig.generator]\noptions = { no_such_option = 1 }\n', encoding="utf-8")
+    rc, res, out, err = _run(capsys, "--config", str(path), "--json")
+    assert rc == 2 and res is None and out == ""
+    assert len(err.strip().splitlines()) == 1 and "no_such_option" in err
+
+
 # ------------------------------------------------------------------ broken instruments
 class _Proxy:
     """The real instrument with one behaviour changed."""
@@ -142,7 +185,7 @@ def test_a_broken_instrument_fails_exactly_its_checks(case):
 
 @pytest.mark.parametrize("case", sorted(BROKEN))
 def test_rig_check_exits_1_naming_the_failed_checks(case, monkeypatch, capsys):
-    monkeypatch.setattr(rig_cmds, "open_rig", lambda args: _broken_rig(case))
+    monkeypatch.setattr(rig_cmds, "open_rig", lambda settings: _broken_rig(case))
     rc, res, _, _ = _run(capsys, "--json")
     assert rc == 1
     assert {c["name"] for c in res["checks"] if not c["ok"]} == BROKEN[case][2]

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
+import typing
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
@@ -194,31 +196,69 @@ def demo_config(seed: int = 0, **changes) -> VirtualAFMConfig:
     return replace(base, **changes) if changes else base
 
 
+def _allowed(hint: Any) -> tuple[type, ...]:
+    """The plain types a field annotation admits (``float | None`` -> (float, NoneType))."""
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        return tuple(t for arg in typing.get_args(hint) for t in _allowed(arg))
+    origin = typing.get_origin(hint)
+    return (origin if isinstance(origin, type) else hint,)
+
+
+def _check_field_type(where: str, value: Any, hint: Any) -> None:
+    """Raise InputError naming ``where`` unless ``value`` (from TOML) suits ``hint``: a
+    bool for ``bool``, an integer (not a bool) for ``int``, any number for ``float``, a
+    string for ``str``, a list for ``tuple`` / arrays; None only where the default is."""
+    allowed = _allowed(hint)
+    accepts = {
+        bool: lambda v: isinstance(v, bool),
+        int: lambda v: isinstance(v, int) and not isinstance(v, bool),
+        float: lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
+        str: lambda v: isinstance(v, str),
+        tuple: lambda v: isinstance(v, (list, tuple)),
+        np.ndarray: lambda v: isinstance(v, (list, tuple, np.ndarray)),
+        type(None): lambda v: v is None,
+    }
+    if any(accepts.get(t, lambda v: True)(value) for t in allowed):
+        return
+    words = {bool: "true or false", int: "an integer", float: "a number", str: "a string",
+             tuple: "a list", np.ndarray: "a list of lists (nm)"}
+    what = " or ".join(dict.fromkeys(words[t] for t in allowed if t in words))
+    raise InputError(where, value, what or "a value of the field's type")
+
+
+def _checked_fields(cls: type, values: dict, where: str) -> dict:
+    """``values`` after checking each key is a field of the dataclass ``cls`` with a value
+    of its type (InputError naming ``where.key``); nested tables are left to the caller."""
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    for key, value in values.items():
+        if key not in names:
+            raise InputError(f"{where}.{key}", value, f"a field of {cls.__name__} ({', '.join(sorted(names))})")
+        if not dataclasses.is_dataclass(hints[key]):
+            _check_field_type(f"{where}.{key}", value, hints[key])
+    return values
+
+
 def plant_config_from(overrides: dict, seed: int = 0):
     """Build a ``VirtualAFMConfig`` from a dict of field overrides (``demo = true`` starts
     from ``demo_config``; ``surface`` is a table of ``SampleSurface`` fields; ``model`` a
-    table of ``CantileverModel`` fields). Unknown keys raise InputError."""
+    table of ``CantileverModel`` fields). Unknown keys and values of the wrong type (a
+    string for a number, a number for a flag, ...) raise InputError naming
+    ``rig.plant.<key>``."""
+    if not isinstance(overrides, dict) and overrides is not None:
+        raise InputError("rig.plant", overrides, "a table of VirtualAFMConfig fields")
     ov = dict(overrides or {})
-    demo = bool(ov.pop("demo", False))
+    demo = ov.pop("demo", False)
+    if not isinstance(demo, bool):
+        raise InputError("rig.plant.demo", demo, "true or false")
     base = demo_config(seed=seed) if demo else VirtualAFMConfig(seed=seed)
-    names = {f.name for f in dataclasses.fields(VirtualAFMConfig)}
-    changes: dict[str, Any] = {}
-    for key, value in ov.items():
-        if key not in names:
-            raise InputError(f"rig.plant.{key}", value, f"a field of VirtualAFMConfig ({', '.join(sorted(names))})")
-        if key == "surface":
-            if not isinstance(value, dict):
-                raise InputError("rig.plant.surface", value, "a table of SampleSurface fields")
-            try:
-                value = SampleSurface(**value)
-            except TypeError as exc:
-                raise InputError("rig.plant.surface", value, "fields kind, height_nm, step_x_nm, step_height_nm", str(exc)) from None
-        elif key == "model":
-            if not isinstance(value, dict):
-                raise InputError("rig.plant.model", value, "a table of CantileverModel fields")
-            try:
-                value = THESIS_MODEL.with_(**value)
-            except TypeError as exc:
-                raise InputError("rig.plant.model", value, "fields of CantileverModel", str(exc)) from None
-        changes[key] = value
+    changes: dict[str, Any] = dict(_checked_fields(VirtualAFMConfig, ov, "rig.plant"))
+    for key, cls in (("surface", SampleSurface), ("model", CantileverModel)):
+        if key not in changes:
+            continue
+        table = changes[key]
+        if not isinstance(table, dict):
+            raise InputError(f"rig.plant.{key}", table, f"a table of {cls.__name__} fields")
+        _checked_fields(cls, table, f"rig.plant.{key}")
+        changes[key] = SampleSurface(**table) if key == "surface" else THESIS_MODEL.with_(**table)
     return base.with_(**changes) if changes else base
