@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -485,3 +486,30 @@ def test_every_procedure_declares_what_it_uses():
     assert set(Tune.resources) == {"generator", "digitizer"}
     assert set(Approach.resources) == set(Calibrate.resources) == {"generator", "digitizer", "z", "positioner"}
     assert set(FreqResp.resources) == set(Series.resources) == {"generator", "digitizer", "z"}
+
+
+def test_ctrl_c_during_a_cli_withdraw_lets_it_finish_then_exits_130(tmp_path):
+    """A withdraw is not stopped halfway: SIGINT while Z ramps is noted, the withdraw ends
+    at the retracted end with the back-off, the JSON says where, exit status 130."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parents[1]), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen([sys.executable, "-m", "afm_lab", "withdraw", "--backend", "sim", "--slew-nm-per-s", "100",
+                             "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
+    seen: list[str] = []
+    reader = threading.Thread(target=lambda: seen.extend(iter(lambda: proc.stderr.read(1), "")), daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 120
+    while "withdrawing Z" not in "".join(seen) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    out = proc.stdout.read()
+    assert proc.wait(120) == 130
+    reader.join(10)
+    res = json.loads(out)
+    assert res["z_output_v"] == pytest.approx(z_command_limits_v()[0]) and res["coarse_steps"] == SAFETY.withdraw_coarse_steps
+    assert "withdraw in progress, it finishes first" in "".join(seen)

@@ -10,6 +10,8 @@ only) backs off. ``--json`` prints ``WITHDRAW_KEYS``.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
 
 from afm_lab.cli.common import emit_json, rig_settings_from
@@ -52,6 +54,28 @@ def _build_rig(args):
     return build_rig(settings, clock=VirtualClock() if settings.all_sim else WallClock())
 
 
+@contextlib.contextmanager
+def _finishing_on_ctrl_c():
+    """Ctrl-C (SIGINT) during a withdraw does not stop it halfway (Z part-way retracted,
+    no back-off): it says so and the withdraw finishes; the command then prints where it
+    left the rig and exits 130. Yields the list of signals received."""
+    interrupted: list[int] = []
+
+    def note(signum, frame):
+        interrupted.append(signum)
+        sys.stderr.write("afm-lab: withdraw in progress, it finishes first\n")
+
+    try:
+        previous = signal.signal(signal.SIGINT, note)
+    except ValueError:  # not the main thread (tests, embedding): nothing to guard
+        yield interrupted
+        return
+    try:
+        yield interrupted
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def _withdraw(args: argparse.Namespace) -> int:
     from afm_lab.cli.common import progress_line
     from afm_lab.experiments.safety import check_withdraw, withdraw
@@ -59,8 +83,9 @@ def _withdraw(args: argparse.Namespace) -> int:
     check_withdraw(args.slew_nm_per_s, args.coarse_steps)  # before any instrument is opened
     rig = _build_rig(args)
     try:
-        result = withdraw(rig, slew_nm_per_s=args.slew_nm_per_s, coarse_steps=args.coarse_steps,
-                          progress=progress_line("withdraw"))
+        with _finishing_on_ctrl_c() as interrupted:
+            result = withdraw(rig, slew_nm_per_s=args.slew_nm_per_s, coarse_steps=args.coarse_steps,
+                              progress=progress_line("withdraw"))
     finally:
         rig.close()
     out = result.to_dict()
@@ -69,4 +94,4 @@ def _withdraw(args: argparse.Namespace) -> int:
     else:
         for key in WITHDRAW_KEYS:
             sys.stdout.write(f"{key}: {out[key]}\n")
-    return 0
+    return 130 if interrupted else 0
