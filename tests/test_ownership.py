@@ -81,3 +81,11 @@ def test_cancel_all_asks_borrowers_first_and_keeps_going_past_a_failing_callback
     assert asked.index("series") < asked.index("loop") and "gen" in asked
     assert set(holders) == {"the Z loop", "the series", "the drive sweep"}
     assert own.holders()["z"] == "the series"  # cancel asks; it does not release
+
+
+def test_a_lease_of_another_rig_cannot_be_borrowed():
+    mine, other = Ownership(), Ownership()
+    lease = other.acquire("the Z loop", ["z"])
+    with pytest.raises(InputError, match="another rig"):
+        mine.borrow(lease, "the approach")
+    assert lease.active and mine.holders() == {}

@@ -143,6 +143,8 @@ class Ownership:
     def borrow(self, lease: Lease, holder: str, *, cancel: Callable[[], None] | None = None) -> Lease:
         """Take over ``lease``'s resources for ``holder`` until the returned lease is
         released. Raises ``InstrumentBusy`` when ``lease`` is released or already lent."""
+        if lease._ownership is not self:
+            raise InputError("lease", lease, "a lease of this rig (it belongs to another rig's instruments)")
         with self._lock:
             lease.require(holder)
             child = Lease(self, holder, lease.resources, cancel, lender=lease)
