@@ -326,3 +326,25 @@ def test_drive_read_back_after_a_cancelled_sweep(qtbot, window):
     assert drive.playing_label.text().startswith(
         f"generator reports: {pb.playing_info['freq_hz'] / 1e3:.4f} kHz, {pb.playing_info['drive_v'] * 1e3:.1f} mV")
     assert pb.playing_info["freq_hz"] < drive.plan.points[-1].freq_hz  # not the plan's end
+
+
+def test_stop_during_a_slow_withdraw_switches_the_drive_off_at_once(qtbot, window):
+    """STOP while a withdraw ramps: the drive goes off now, not after the ramp; the rest
+    of the STOP follows the withdraw. WITHDRAW itself also leaves the drive off."""
+    w = window
+    rig = w.session.rig
+    rig.withdraw_slew_nm_per_s = 200.0  # the full range takes ~9 s
+    drive = w.show_panel("drive")
+    click(qtbot, drive.load_button)
+    qtbot.waitUntil(lambda: rig.generator.playback().running, timeout=20000)
+    rig.daq.write(rig.z_channel, 1.0)  # Z well above the retracted end
+    click(qtbot, w.safety.withdraw_button)
+    qtbot.waitUntil(lambda: _holder(w, "z") == "the withdraw", timeout=20000)
+    rig.generator.initiate(None)  # someone switched the drive back on meanwhile (a script)
+    assert rig.generator.playback().running
+    click(qtbot, w.safety.stop_button)
+    assert not rig.generator.playback().running  # at once, the withdraw still ramping
+    assert w.safety.withdraw_job.is_running() and "a withdraw is running" in w.safety.state_label.text()
+    qtbot.waitUntil(lambda: not w.safety.withdraw_job.is_running(), timeout=60000)
+    qtbot.waitUntil(lambda: _holder(w, "z") is None, timeout=60000)
+    assert rig.z_output_v() == pytest.approx(_retracted_v(rig)) and not rig.generator.playback().running

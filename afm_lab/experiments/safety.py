@@ -217,6 +217,21 @@ def _z_into(done: dict, rig) -> None:
         done["z_command_v"] = None
 
 
+def hold_now(rig, *, zloop=None) -> dict:
+    """The first, immediate part of STOP: ask every holder to stop
+    (``Ownership.cancel_all``: every Z loop frozen at once), switch the drive off and
+    abort the digitizer, without waiting for anything (not for a withdraw in progress,
+    not for a job to unwind). Returns ``drive``, ``digitizer``, ``cancelled`` (holders
+    asked) and ``hold_reached_s`` (wall seconds)."""
+    t0 = time.perf_counter()
+    asked = rig.ownership.cancel_all()
+    done: dict[str, Any] = {}
+    _hold_now(rig, _loops(rig, zloop), done)
+    done["cancelled"] = asked
+    done["hold_reached_s"] = time.perf_counter() - t0
+    return done
+
+
 def stop_all(rig, *, zloop=None, safe_state: str | None = None) -> dict:
     """STOP: ask every job holding an instrument to stop (``Ownership.cancel_all``), then
     put the rig in its safe state (``make_safe``) without waiting for the jobs. Returns
@@ -224,14 +239,11 @@ def stop_all(rig, *, zloop=None, safe_state: str | None = None) -> dict:
     (wall seconds from the request until every loop was frozen, the drive off and the
     digitizer aborted, without waiting for a withdraw in progress;
     ``benchmarks/bench_stop.py`` holds it against ``SAFETY.stop_deadline_s``)."""
-    t0 = time.perf_counter()
     state = check_safe_state(rig.safe_state if safe_state is None else safe_state)
-    asked = rig.ownership.cancel_all()
-    held: dict = {}
-    _hold_now(rig, _loops(rig, zloop), held)
-    hold_s = time.perf_counter() - t0
+    held = hold_now(rig, zloop=zloop)
     done = make_safe(rig, zloop, "hold")  # repeats the (idempotent) hold, ends the loops' ticks
-    done["hold_reached_s"] = hold_s
+    done["hold_reached_s"] = held["hold_reached_s"]
+    asked = held["cancelled"]
     if state == "withdraw":
         with rig.ownership.safety:
             _withdraw_into(done, rig)

@@ -21,7 +21,8 @@ from PySide6.QtCore import QTimer, Signal, Slot
 from PySide6.QtWidgets import QFrame, QHBoxLayout, QLabel, QProgressBar, QPushButton, QVBoxLayout, QWidget
 
 from afm_lab.errors import InputError, InstrumentError, ReadbackUnavailable
-from afm_lab.experiments.safety import make_safe, stop_all, withdraw
+from afm_lab.config.limits import SAFETY
+from afm_lab.experiments.safety import hold_now, make_safe, stop_all, withdraw
 
 log = logging.getLogger("afm_lab.ui.safety")
 
@@ -57,9 +58,12 @@ def describe_holders(holders: dict[str, str]) -> str:
 
 
 def describe_withdraw(result) -> str:
-    """One line for a ``WithdrawResult``: Z output (V), extension (nm), coarse steps."""
-    return (f"withdrawn: Z output {result.z_output_v:+.4f} V = {result.z_extension_nm:+.1f} nm, "
-            f"{result.coarse_steps} coarse steps back, in {result.elapsed_s:.2f} s")
+    """One line for a ``WithdrawResult``: Z output (V), extension (nm), coarse steps
+    (or that the rig was already withdrawn, e.g. by the cancelled procedure itself)."""
+    where = f"Z output {result.z_output_v:+.4f} V = {result.z_extension_nm:+.1f} nm"
+    if result.coarse_steps == 0 and result.elapsed_s < SAFETY.withdraw_update_s:
+        return f"already withdrawn: {where}"
+    return f"withdrawn: {where}, {result.coarse_steps} coarse steps back, in {result.elapsed_s:.2f} s"
 
 
 def describe_hold(done: dict) -> str:
@@ -173,10 +177,12 @@ class SafetyBar(QFrame):
         state = rig.safe_state
         lock = rig.ownership.safety
         if not lock.acquire(blocking=False):
-            # A withdraw holds the rig's safety lock: waiting for it here would freeze the
-            # window, so the STOP queues behind it (it then finds Z retracted).
+            # A withdraw holds the rig's safety lock: the drive goes off now (hold_now does
+            # not wait for it); waiting for the rest here would freeze the window, so the
+            # rest of the STOP queues behind the withdraw (it then finds Z retracted).
             zloop = self.session.zloop
-            self._say(f"{reason}: a withdraw is running; the rest of the stop follows it")
+            held = hold_now(rig, zloop=zloop)
+            self._say(f"{reason}: {describe_hold(held)}; a withdraw is running, the rest of the stop follows it")
             self._start_safety_job(lambda ctx: stop_all(rig, zloop=zloop, safe_state=state), "stop")
             return None
         try:
@@ -193,14 +199,16 @@ class SafetyBar(QFrame):
 
     @Slot()
     def withdraw(self):
-        """Cancel every GUI job, then retract Z and back the positioner off on the safety
-        lane (progress in the bar, the result in the status line). Returns the job."""
+        """Cancel every GUI job, then (on the safety lane, once they have unwound) the
+        withdraw safe state: loops stopped, drive off, digitizer aborted, Z retracted, the
+        positioner backed off (progress in the bar, the result in the status line).
+        Returns the job."""
         if not self.session.connected:
             return None
         if self.withdraw_job is not None and self.withdraw_job.is_running():
             return self.withdraw_job
         self.session.runner.cancel_all()
-        return self._start_withdraw("WITHDRAW")
+        return self._start_withdraw("WITHDRAW", hold_again=True)  # the withdraw safe state: drive off too
 
     def _start_withdraw(self, reason: str, hold_again: bool = False, withdraw_too: bool = True):
         """On the safety lane: wait for the cancelled jobs, the hold again
