@@ -292,7 +292,7 @@ class VirtualClock:
                 finally:
                     cond.acquire()
                     self._runner = outer
-                    if again:
+                    if again and task.active:  # it may have been cancelled from another thread meanwhile
                         self._push(task)
                     cond.notify_all()
 

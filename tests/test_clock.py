@@ -234,3 +234,21 @@ def test_one_waiting_code_path_runs_the_z_loop_on_either_clock(clock_cls):
     rep = loop.stop()
     assert rep.ticks >= 3 and not loop.running
     assert rig.daq.z_v == rep.last_output_v
+
+
+def test_a_task_cancelled_from_another_thread_right_after_its_run_is_not_queued_again():
+    """The window between a periodic run and its re-queueing: a cancel landing there
+    (another thread's ``stop``) must simply end the task, not trip the queue."""
+    clock = VirtualClock()
+    runs = []
+    task = clock.every(0.01, lambda tick: runs.append(tick), name="loop")
+    plain = task._run_once
+
+    def run_then_cancelled_elsewhere():
+        again = plain()
+        task._done.set()  # what a cancel from another thread does meanwhile
+        return again
+
+    task._run_once = run_then_cancelled_elsewhere
+    clock.advance(0.05)  # would raise AssertionError in the scheduler before
+    assert len(runs) == 1 and not task.active and clock.pending() == 0

@@ -250,10 +250,11 @@ def test_scope_rate_that_is_not_a_whole_multiple_is_an_error():
 
 
 # ----------------------------------------------------------------------------- U2300A
-def _daq_open() -> list:
+def _daq_open(reset: bool = False) -> list:
+    """The DAQ's open: no ``*RST`` unless asked (it would set the Z output to 0 V)."""
     return [
         ("*IDN?", "Keysight Technologies,U2351A,TW50000001,A.02.04"),
-        ("*RST;*CLS", None),
+        *([("*RST;*CLS", None)] if reset else []),
         ("ROUT:CHAN:POL BIP,(@101,201);:ROUT:CHAN:RANG 10,(@101)", None),
         ("SYST:ERR?", OK),
         ("ROUT:CHAN:RANG? (@101);:ROUT:CHAN:POL? (@101,201)", "+10;BIP,BIP"),
@@ -275,9 +276,15 @@ def test_daq_open_read_write_and_read_back_exchanges():
     assert ex.done()
 
 
+def test_daq_reset_on_open_only_when_asked():
+    ex = _Exchange(_daq_open(reset=True))
+    VisaDaq("TCPIP::192.0.2.3::5025::SOCKET", {"reset": True}, resource_manager=_Manager(ex))
+    assert ex.done()
+
+
 def test_daq_range_read_back_mismatch_is_an_error():
     steps = _daq_open()
-    steps[4] = (steps[4][0], "+10;UNIP,BIP")
+    steps[3] = (steps[3][0], "+10;UNIP,BIP")
     ex = _Exchange(steps)
     with pytest.raises(InstrumentError, match="bipolar"):
         VisaDaq("TCPIP::192.0.2.3::5025::SOCKET", resource_manager=_Manager(ex))
