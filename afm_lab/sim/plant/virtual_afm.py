@@ -638,12 +638,18 @@ class VirtualAFM:
             return cap
 
     def cancel_capture(self) -> None:
-        """Drop the digitizer window (abort). Never waits for a record another thread is
-        integrating: that thread drops it at its next chunk end."""
+        """Drop the digitizer window (abort). Never waits for the plant lock: when another
+        thread holds it (integrating a record, a DAQ sync), that thread or the next
+        integration drops the window at its next chunk end."""
         cap = self._stepper.capture
-        if cap is not None and self._record_in_progress_elsewhere():
-            self._cancel_cap = cap
+        if cap is None:
             return
-        with self.lock:
+        self._cancel_cap = cap  # dropped by whoever integrates next, if not here
+        if not self.lock.acquire(blocking=False):
+            return
+        try:
+            if self._cancel_cap is cap and self._stepper.capture is cap:
+                self._stepper.capture = None
             self._cancel_cap = None
-            self._stepper.capture = None
+        finally:
+            self.lock.release()
