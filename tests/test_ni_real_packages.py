@@ -165,3 +165,16 @@ def test_backends_import_the_drivers_lazily():
             "print(sorted(m for m in ('nifgen', 'niscope', 'nidaqmx') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("package", [nifgen, niscope])
+def test_the_session_option_keys_we_accept_are_the_ones_nimi_python_maps(package):
+    """Every ``options`` key a rig file may give an NI session is one nimi-python turns
+    into its IVI option (an unknown key would be passed through as ``key=0``)."""
+    convert = package._converters.convert_init_with_options_dictionary
+    for key in ni_common.NI_SESSION_OPTIONS:
+        if key == "driver_setup":
+            assert convert({key: {"Model": "5421"}}) == "DriverSetup=Model:5421"
+            continue
+        text = convert({key: True})
+        assert text.endswith("=1") and text != f"{key}=1", (key, text)

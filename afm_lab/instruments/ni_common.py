@@ -59,9 +59,10 @@ TIMEOUT_CODES = frozenset({-1074126845, -200284, -200474, -200221})
 
 
 #: Keys of nimi-python's session ``options`` dict (``nifgen.Session(options=...)``,
-#: ``niscope.Session(options=...)``).
-NI_SESSION_OPTIONS = ("range_check", "query_instrument_status", "cache", "simulate",
-                      "record_value_coersions", "driver_setup", "interchange_check")
+#: ``niscope.Session(options=...)``), as its ``convert_init_with_options_dictionary`` maps
+#: them (checked against the installed packages in tests/test_ni_real_packages.py).
+NI_SESSION_OPTIONS = ("range_check", "query_instr_status", "cache", "simulate",
+                      "record_coercions", "driver_setup", "interchange_check")
 
 
 def session_options(options: dict | None, what: str) -> dict:
