@@ -35,7 +35,7 @@ from afm_lab.instruments.base import GeneratorCapabilities, Playback
 from afm_lab.instruments.ni_common import NIFGEN, NiSessionBackend, load_driver, session_options
 from afm_lab.instruments.ni_common import runtime_present as _runtime_present
 from afm_lab.instruments.ni_fgen_playback import PlaybackLog, finished_at, playing_at, queued_at
-from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gain
+from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gain, script_to_initiate
 
 
 def runtime_present() -> bool:
@@ -232,11 +232,7 @@ class NiFgen(NiSessionBackend):
         when no such script is written, it names a waveform deleted since, or the card is
         generating."""
         s = self._open()
-        name = script_name if script_name is not None else self._last_script
-        if name is None:
-            raise LimitExceeded("script_name", None, "a written script (write_script first)")
-        if name not in self._scripts:
-            raise LimitExceeded("script_name", name, f"a written script {sorted(self._scripts)}")
+        name = script_to_initiate(script_name, self._last_script, self._scripts)
         script = self._scripts[name]
         missing = sorted(waveform_names(script) - set(self._lengths))
         if missing:

@@ -21,7 +21,7 @@ from afm_lab.errors import LimitExceeded, NotConnected
 from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Script, parse_scripts, waveform_names
 from afm_lab.instruments.backend_options import check_options, check_resource, require_plant
 from afm_lab.instruments.base import Closing, GeneratorCapabilities, Playback
-from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gain
+from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gain, script_to_initiate
 from afm_lab.sim.plant.fgen_player import FgenPlayer
 
 #: Waveforms the simulated card stores at once.
@@ -196,12 +196,7 @@ class SimFgen(Closing):
         self._check_open()
         if self.is_running():
             raise LimitExceeded("initiate", "while generating", "abort the generation first")
-        if script_name is None:
-            if self._last_script is None:
-                raise LimitExceeded("script_name", None, "a written script (write_script first)")
-            script_name = self._last_script
-        if script_name not in self._scripts:
-            raise LimitExceeded("script_name", script_name, f"a written script ({sorted(self._scripts)})")
+        script_name = script_to_initiate(script_name, self._last_script, self._scripts)
         script = self._scripts[script_name]
         missing = sorted(n for n in waveform_names(script) if n not in self._waveforms)
         if missing:

@@ -47,7 +47,7 @@ from afm_lab.fgen_script import SCRIPT_TRIGGER_COUNT, Generate, Repeat, Script, 
 from afm_lab.instruments.base import GeneratorCapabilities, Playback
 from afm_lab.instruments.backend_options import flag
 from afm_lab.instruments.visa_common import ScpiBackend, visa_options, visa_runtime_present
-from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gain
+from afm_lab.instruments.waveform_rules import WaveformRules, check_rate_and_gain, script_to_initiate
 
 #: The backend's own reading of the 33500B programming guide (never the emulator's
 #: constants, so a misunderstanding shared by both cannot pass the tests): the lowest
@@ -331,12 +331,7 @@ class VisaAwg(ScpiBackend):
         self._check_open()
         if self.is_running():
             raise LimitExceeded("initiate", "while generating", "abort the generation first")
-        if script_name is None:
-            if self._last_script is None:
-                raise LimitExceeded("script_name", None, "a written script (write_script first)")
-            script_name = self._last_script
-        if script_name not in self._scripts:
-            raise LimitExceeded("script_name", script_name, f"a written script ({sorted(self._scripts)})")
+        script_name = script_to_initiate(script_name, self._last_script, self._scripts)
         names, trigger = self._scripts[script_name]
         missing = sorted(n for n in names if n.lower() not in self._waves)
         if missing:

@@ -117,3 +117,16 @@ def check_rate_and_gain(sample_rate_hz: float, gain_v: float, max_sample_rate_hz
     if not (math.isfinite(gain) and gain <= output_limit_v and (gain > 0 if min_gain_v is None else gain >= min_gain_v)):
         raise LimitExceeded("gain_v", gain_v, f"{low} gain_v <= {output_limit_v:g} V{gain_note}")
     return fs, gain
+
+
+def script_to_initiate(script_name: str | None, last_script: str | None, scripts) -> str:
+    """The script ``initiate(script_name)`` starts, by the backend contract: the named one,
+    or with None the script written last. LimitExceeded when none is written or the name
+    is not a written script."""
+    if script_name is None:
+        if last_script is None:
+            raise LimitExceeded("script_name", None, "a written script (write_script first)")
+        script_name = last_script
+    if script_name not in scripts:
+        raise LimitExceeded("script_name", script_name, f"a written script ({sorted(scripts)})")
+    return script_name
