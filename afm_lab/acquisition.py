@@ -190,6 +190,11 @@ def acquire_record(digitizer: Digitizer, sample_rate_hz: float = SCOPE_5122.defa
                     fail(PartialAcquisition, f"digitizer status query failed: {exc}", exc)
                 if status == "complete":
                     break
+                if status == "idle":  # initiated, then aborted by another thread (a STOP)
+                    if is_cancelled():
+                        fail(AcquisitionCancelled, "acquisition cancelled while waiting for the record", None)
+                    fail(PartialAcquisition, f"the digitizer was aborted before the record completed; 0 of "
+                         f"{record_samples} samples fetched", None)
                 if now() > deadline:
                     fail(PartialAcquisition, f"the record did not complete within {timeout_s:g} s beyond its "
                          f"{record_samples / sample_rate_hz:g} s duration (status {status!r}); 0 of "

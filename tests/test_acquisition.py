@@ -240,3 +240,32 @@ def test_unexpected_error_leaves_the_digitizer_aborted():
     with pytest.raises(KeyboardInterrupt):
         acquire_record(dig, 25e6, 1000, 1.0, chunk_samples=400, clock=dig.clock, progress=progress)
     assert dig.aborted
+
+
+class AbortedDigitizer(FakeDigitizer):
+    """Goes back to idle after initiate, as a card aborted by another thread (a STOP) does."""
+
+    def acquisition_status(self):
+        return "idle"
+
+
+def test_record_aborted_from_outside_ends_at_once_not_at_the_timeout():
+    clock = VirtualClock()
+    dig = AbortedDigitizer(clock)
+    with pytest.raises(PartialAcquisition, match="aborted before the record completed") as info:
+        acquire_record(dig, sample_rate_hz=10e6, record_samples=1000, clock=clock, timeout_s=30.0)
+    assert clock.now() < 1e-3  # no wait for the 30 s timeout
+    assert info.value.record.volts.size == 0
+
+
+def test_record_aborted_and_cancelled_is_reported_as_cancelled():
+    clock = VirtualClock()
+    calls = {"n": 0}
+
+    def cancel():  # False at the first check, True once the card has gone idle
+        calls["n"] += 1
+        return calls["n"] > 1
+
+    with pytest.raises(AcquisitionCancelled):
+        acquire_record(AbortedDigitizer(clock), sample_rate_hz=10e6, record_samples=1000, clock=clock,
+                       cancel=cancel)

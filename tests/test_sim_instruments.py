@@ -335,3 +335,19 @@ def test_the_plant_runs_on_the_wall_clock_too():
     v = rig.daq.read("ai0")
     assert v > 0.1  # the cantilever rings up in real time (no setpoint: error = RMS)
     assert rig.plant.time_s > 0.02
+
+
+def test_status_query_during_an_abort_from_another_thread_reports_idle(rig, monkeypatch):
+    # A STOP aborts the digitizer while a status query is inside plant.sync(): the query
+    # must answer (idle), not fail on the record it read a moment before.
+    s = rig.digitizer
+    s.configure_horizontal(25e6, 100_000)
+    s.initiate()
+    real_sync = rig.plant.sync
+
+    def sync_then_abort():
+        real_sync()
+        s.abort()
+
+    monkeypatch.setattr(rig.plant, "sync", sync_then_abort)
+    assert s.acquisition_status() == "idle"

@@ -121,10 +121,13 @@ class SimScope(Closing):
 
     def acquisition_status(self) -> str:
         self._check_open()
-        if self._capture is None:
+        cap = self._capture  # one read: an abort from another thread may clear it meanwhile
+        if cap is None:
             return "in_progress" if self._armed else "idle"
         self.plant.sync()
-        return "complete" if self._capture.complete else "in_progress"
+        if self._capture is not cap:
+            return "idle"  # aborted while this query ran
+        return "complete" if cap.complete else "in_progress"
 
     def fetch(self, offset_samples: int, num_samples: int, timeout_s: float = 5.0) -> np.ndarray:
         """Volts of samples [offset, offset + num) of the current record."""
