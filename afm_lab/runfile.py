@@ -101,6 +101,7 @@ import numpy as np
 
 from afm_lab.config.limits import SCOPE_5122, SCOPE_INFINIIVISION
 from afm_lab.errors import InputError
+from afm_lab.files import check_new_file, claim_final_name, fsync_file, make_folder, write_atomic
 from afm_lab.instruments.base import Record
 from afm_lab.provenance import provenance
 
@@ -167,11 +168,6 @@ def _check_name(name: str, field_name: str) -> str:
     if not isinstance(name, str) or not name or "/" in name or name in (".", ".."):
         raise InputError(field_name, name, "a non-empty name without '/'")
     return name
-
-
-def _refuse_existing(path: Path, field_name: str = "path") -> None:
-    if path.exists():
-        raise InputError(field_name, str(path), "a file name that does not exist yet", "refusing to overwrite")
 
 
 def _storage_kw(n_values: int, shape: tuple | None = None) -> dict:
@@ -335,9 +331,8 @@ class RunWriter:
 
     def __init__(self, path: str | os.PathLike, note: str = "", settings: Mapping | None = None,
                  run_id: str | None = None, keep_partial_on_abort: bool = False) -> None:
-        self.path = Path(path)
-        _refuse_existing(self.path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = check_new_file(path, "run file")
+        make_folder(self.path.parent, "run file")
         self.run_id = run_id or str(uuid.uuid4())
         self.tmp_path = self.path.parent / f".{self.path.name}.{self.run_id[:8]}.part"
         self.keep_partial_on_abort = keep_partial_on_abort
@@ -603,17 +598,8 @@ class RunWriter:
         f.close()
         self._file = None
         self._closed = True
-        try:
-            os.link(self.tmp_path, self.path)  # atomic, and refuses an existing name
-        except FileExistsError:
-            raise InputError("path", str(self.path), "a file name that does not exist yet",
-                             f"refusing to overwrite; the run is kept as {self.tmp_path}") from None
-        except OSError:
-            # Filesystems without hard links: check, then rename (small race accepted).
-            _refuse_existing(self.path)
-            os.replace(self.tmp_path, self.path)
-            return self.path
-        os.unlink(self.tmp_path)
+        fsync_file(self.tmp_path)
+        claim_final_name(self.tmp_path, self.path, "run file")
         return self.path
 
     close = finalize
@@ -862,31 +848,6 @@ def recover_run(part_path: str | os.PathLike, path: str | os.PathLike, note: str
     return Path(path)
 
 
-def _atomic_write(path: str | os.PathLike, write, mode: str = "wb", **open_kw) -> Path:
-    """Write a new file through a hidden temporary name in the same directory, then claim
-    the final name with ``os.link`` (which refuses an existing name); the temporary name
-    is always removed. ``write(fh)`` fills the file. Raises InputError for an existing
-    ``path`` (before and at the moment of claiming)."""
-    p = Path(path)
-    _refuse_existing(p)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.parent / f".{p.name}.{uuid.uuid4().hex[:8]}.part"
-    try:
-        with open(tmp, mode, **open_kw) as fh:
-            write(fh)
-        try:
-            os.link(tmp, p)
-        except FileExistsError:
-            raise InputError("path", str(p), "a file name that does not exist yet", "refusing to overwrite") from None
-        except OSError:
-            _refuse_existing(p)
-            os.replace(tmp, p)
-    finally:
-        if tmp.exists():
-            os.unlink(tmp)
-    return p
-
-
 def _cells(column: Any, fmt: str | None) -> list[str]:
     if isinstance(column, np.ndarray) and column.dtype.kind in "biuf":
         if fmt is not None and column.dtype.kind == "f":
@@ -912,7 +873,7 @@ def _csv_cell(value: Any) -> str:
     return text
 
 
-def export_text(record: Record, path: str | os.PathLike, fmt: str | None = None) -> Path:
+def export_text(record: Record, path: str | os.PathLike, fmt: str | None = None, *, overwrite: bool = False) -> Path:
     """Write a record as the thesis's text format: one voltage per line, nothing else.
 
     By default each value is written as Python's shortest round-trip form (reads back
@@ -921,10 +882,11 @@ def export_text(record: Record, path: str | os.PathLike, fmt: str | None = None)
     like run files.
     """
     volts = np.asarray(record.volts, dtype=float).ravel()
-    return _atomic_write(path, lambda fh: _write_lines(fh, [volts], fmt), "w", encoding="ascii", newline="\n")
+    return write_atomic(path, lambda fh: _write_lines(fh, [volts], fmt), mode="w", encoding="ascii", newline="\n",
+                        overwrite=overwrite)
 
 
-def export_record_csv(record: Record, path: str | os.PathLike, fmt: str | None = None) -> Path:
+def export_record_csv(record: Record, path: str | os.PathLike, fmt: str | None = None, *, overwrite: bool = False) -> Path:
     """Write a record as CSV: header ``time_s,volts``, then one sample per row (time =
     t0_s + i / sample_rate_hz; values in shortest round-trip form unless ``fmt``).
     Refuses to overwrite (InputError); written atomically."""
@@ -936,10 +898,10 @@ def export_record_csv(record: Record, path: str | os.PathLike, fmt: str | None =
         if volts.size:
             _write_lines(fh, [time_s, volts], fmt)
 
-    return _atomic_write(path, write, "w", encoding="ascii", newline="\n")
+    return write_atomic(path, write, mode="w", encoding="ascii", newline="\n", overwrite=overwrite)
 
 
-def export_table_csv(columns: Mapping[str, Any], path: str | os.PathLike) -> Path:
+def export_table_csv(columns: Mapping[str, Any], path: str | os.PathLike, *, overwrite: bool = False) -> Path:
     """Write a table (name -> 1-D column) as CSV with a header row of the column names
     (``afm-lab analyze groups`` reads the ``groups`` table back). Numbers in shortest
     round-trip form; text quoted when needed. Refuses to overwrite; written atomically."""
@@ -952,10 +914,10 @@ def export_table_csv(columns: Mapping[str, Any], path: str | os.PathLike) -> Pat
         if len(next(iter(cols.values()))):
             _write_lines(fh, list(cols.values()), None)
 
-    return _atomic_write(path, write, "w", encoding="utf-8", newline="\n")
+    return write_atomic(path, write, mode="w", encoding="utf-8", newline="\n", overwrite=overwrite)
 
 
-def export_gwy(image: RunImage, path: str | os.PathLike) -> Path:
+def export_gwy(image: RunImage, path: str | os.PathLike, *, overwrite: bool = False) -> Path:
     """Write an image as a Gwyddion ``.gwy`` file (one GwyDataField channel, with its
     title, real size, offsets and SI units; prefixed units such as nm are converted to
     the base unit, as Gwyddion expects). Uses the ``gwyfile`` package. Refuses to
@@ -973,10 +935,10 @@ def export_gwy(image: RunImage, path: str | os.PathLike) -> Path:
     container = GwyContainer()
     container["/0/data/title"] = image.title or "image"
     container["/0/data"] = field
-    return _atomic_write(path, lambda fh: fh.write(b"GWYP" + container.serialize()))
+    return write_atomic(path, lambda fh: fh.write(b"GWYP" + container.serialize()), overwrite=overwrite)
 
 
-def export_gsf(image: RunImage, path: str | os.PathLike) -> Path:
+def export_gsf(image: RunImage, path: str | os.PathLike, *, overwrite: bool = False) -> Path:
     """Write an image as a Gwyddion Simple Field ``.gsf`` file (own writer of the
     published format: ``afm_lab.analysis.io_images.gsf_bytes``). The samples are stored
     as float32, as the format defines. Refuses to overwrite; written atomically."""
@@ -987,7 +949,7 @@ def export_gsf(image: RunImage, path: str | os.PathLike) -> Path:
     buf = gsf_bytes(np.asarray(image.data, dtype=np.float64) * z_factor, x_real=image.x_real * xy_factor,
                     y_real=image.y_real * xy_factor, x_offset=image.x_offset * xy_factor,
                     y_offset=image.y_offset * xy_factor, xy_units=xy_unit, z_units=z_unit, title=image.title)
-    return _atomic_write(path, lambda fh: fh.write(buf))
+    return write_atomic(path, lambda fh: fh.write(buf), overwrite=overwrite)
 
 
 def read_text_record(path: str | os.PathLike, sample_rate_hz: float) -> Record:
