@@ -27,7 +27,7 @@ import socket
 import sys
 import uuid
 from pathlib import Path
-from typing import IO, Any, Callable, Iterator
+from typing import IO, Any, Callable
 
 from afm_lab.errors import InputError, InstrumentBusy
 
