@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 from typing import Any, Callable
 
@@ -20,8 +21,13 @@ class Parser(argparse.ArgumentParser):
     parameter dataclass, whose module is slow to import, so ``afm-lab --help`` and the
     other commands do not pay for it."""
 
+    #: What counts as a negative number rather than an option: argparse's own pattern
+    #: misses exponents, so ``--reference-v -1e6`` read "-1e6" as a missing argument.
+    NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE)
+
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
+        self._negative_number_matcher = self.NEGATIVE_NUMBER
         self._deferred: list[Callable[[argparse.ArgumentParser], None]] = []
 
     def error(self, message: str) -> None:  # type: ignore[override]

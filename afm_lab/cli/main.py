@@ -4,8 +4,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import datetime as _dt
 import logging
+import os
 import sys
+import tempfile
+import traceback
+import warnings
 from typing import Iterator
 
 from afm_lab import __version__
@@ -23,11 +28,16 @@ from afm_lab.cli import (
     zloop_cmds,
 )
 from afm_lab.errors import Cancelled, InputError, InstrumentBusy, InstrumentError, ReadbackUnavailable
+from afm_lab.files import write_text
 
-#: Exit statuses: 0 done, 1 an instrument error (``ReadbackUnavailable`` included) or a
-#: procedure that failed, 2 bad input (nothing was sent), 3 an instrument held by another
-#: job (``InstrumentBusy``; nothing was sent), 130 cancelled or interrupted.
+#: Exit statuses: 0 done, 1 an instrument error (``ReadbackUnavailable`` included), a
+#: procedure that failed, a full disk, a closed output pipe or an internal error (one
+#: line; the traceback goes to a crash file), 2 bad input (nothing was sent), 3 an
+#: instrument or output folder held by another job (``InstrumentBusy``; nothing was
+#: sent), 130 cancelled or interrupted.
 EXIT_INSTRUMENT_ERROR = 1
+#: A failure that is neither bad input nor an instrument's: disk full, a closed pipe, a bug.
+EXIT_FAILED = 1
 EXIT_INPUT_ERROR = 2
 EXIT_BUSY = 3
 EXIT_CANCELLED = 130
@@ -124,7 +134,12 @@ def main(argv: list[str] | None = None) -> int:
         with logging_to(args.log_file, args.log_level):
             logging.getLogger("afm_lab.cli").info("afm-lab %s: %s", __version__, " ".join(
                 sys.argv[1:] if argv is None else argv))
-            result = args.func(args)
+            with warnings.catch_warnings():
+                # Python warnings (numpy overflow, a library's deprecation) go to the log,
+                # not beside the one line the operator reads; afm_lab's own warnings are
+                # log records and still reach stderr.
+                warnings.showwarning = _log_warning
+                result = args.func(args)
     except InputError as exc:
         sys.stderr.write(f"afm-lab: error: {exc}\n")
         return EXIT_INPUT_ERROR
@@ -143,7 +158,61 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write("afm-lab: interrupted\n")
         return EXIT_CANCELLED
+    except BrokenPipeError:
+        # `afm-lab sweep ... | head -1`: the reader left. Python would print a traceback
+        # when it flushes stdout at exit, so stdout is pointed at devnull first.
+        _silence_stdout()
+        sys.stderr.write("afm-lab: error: the output pipe was closed by its reader\n")
+        return EXIT_FAILED
+    except OSError as exc:  # a full disk, a vanished folder: one line, no traceback
+        where = f": {exc.filename}" if getattr(exc, "filename", None) else ""
+        sys.stderr.write(f"afm-lab: error: {exc.strerror or type(exc).__name__}{where}\n")
+        return EXIT_FAILED
+    except Exception as exc:  # noqa: BLE001 - the last line of defence: never a traceback
+        crash = _write_crash_report(exc, argv)
+        sys.stderr.write(f"afm-lab: internal error: {type(exc).__name__}: {_one_line(exc)} "
+                         f"(traceback in {crash})\n")
+        return EXIT_FAILED
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:
+        _silence_stdout()
+        sys.stderr.write("afm-lab: error: the output pipe was closed by its reader\n")
+        return EXIT_FAILED
     return int(result or 0)
+
+
+def _log_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    logging.getLogger("afm_lab.cli").info("%s: %s (%s:%s)", category.__name__, message, filename, lineno)
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text[:300] + ("..." if len(text) > 300 else "")
+
+
+def _silence_stdout() -> None:
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
+def _write_crash_report(exc: BaseException, argv: list[str] | None) -> str:
+    """The traceback of an unexpected error, for a bug report: into the log (when one is
+    open) and a file in the temporary folder. Returns where it went."""
+    text = "".join(traceback.format_exception(exc))
+    logging.getLogger("afm_lab.cli").debug("internal error:\n%s", text)
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    path = os.path.join(tempfile.gettempdir(), f"afm_lab_crash_{stamp}_{os.getpid()}.txt")
+    try:
+        write_text(path, f"afm-lab {__version__}: {' '.join(sys.argv[1:] if argv is None else argv)}\n{text}",
+                   overwrite=True)
+    except Exception:  # noqa: BLE001 - nowhere to write: the message still names the error
+        return "nowhere: the temporary folder is not writable"
+    return path
 
 
 if __name__ == "__main__":
