@@ -79,6 +79,22 @@ def _nearest_existing(folder: Path) -> Path:
     return p
 
 
+def _creatable_in(folder: Path) -> str | None:
+    """Why no file can be created in the existing ``folder`` (None when one can). A real
+    probe: permission bits do not tell (root, read-only mounts, /proc and /sys)."""
+    probe = temp_name(folder / "probe")
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except OSError as exc:
+        return _reason(exc)
+    os.close(fd)
+    try:
+        os.unlink(probe)
+    except OSError:
+        pass
+    return None
+
+
 def check_new_file(path: str | os.PathLike, field: str = "path", overwrite: bool = False) -> Path:
     """Check that ``path`` can be created (or, with ``overwrite``, replaced) now.
 
@@ -104,6 +120,9 @@ def check_new_file(path: str | os.PathLike, field: str = "path", overwrite: bool
         raise OutputError(field, p, "a path whose folders are folders", f"{base} is a file")
     if not os.access(base, os.W_OK | os.X_OK):
         raise OutputError(field, p, "a path in a writable folder", f"{base} is not writable")
+    why = _creatable_in(base)
+    if why is not None:
+        raise OutputError(field, p, "a path in a writable folder", f"no file can be created in {base}: {why}")
     return p
 
 
@@ -119,6 +138,9 @@ def check_output_folder(folder: str | os.PathLike, field: str = "out") -> Path:
         raise OutputError(field, p, "a path whose folders are folders", f"{base} is a file")
     if not os.access(base, os.W_OK | os.X_OK):
         raise OutputError(field, p, "a writable folder", f"{base} is not writable")
+    why = _creatable_in(base)
+    if why is not None:
+        raise OutputError(field, p, "a writable folder", f"no file can be created in {base}: {why}")
     return p
 
 

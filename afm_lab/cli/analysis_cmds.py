@@ -13,6 +13,7 @@ from pathlib import Path
 
 from afm_lab.cli.common import emit_json
 from afm_lab.errors import InputError
+from afm_lab.files import check_new_file
 
 #: Record-meta / settings keys read from run files (what writers should store).
 FREQ_META_KEYS = ("freq_hz", "drive_freq_hz")
@@ -72,7 +73,8 @@ def register(sub) -> None:
     s.set_defaults(func=cmd_runs_show)
     e = runs_sub.add_parser("export", help="export a record (text, CSV), a table (CSV) or an image (Gwyddion .gwy/.gsf)")
     e.add_argument("file")
-    e.add_argument("out", help="output file (must not exist)")
+    e.add_argument("out", help="output file (must not exist unless --overwrite)")
+    e.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     e.add_argument("--format", choices=EXPORT_FORMATS,
                    help="text: one value per line (thesis format); csv: time_s,volts rows or a table; gwy/gsf: "
                         "an image for Gwyddion (default: from OUT's extension, else text)")
@@ -295,9 +297,7 @@ def _pick_dataset(run, fmt: str, name: str | None) -> tuple[str, str]:
 def cmd_runs_export(args) -> int:
     from afm_lab import runfile
 
-    out_path = Path(args.out)
-    if out_path.exists():
-        raise InputError("out", str(out_path), "a file name that does not exist yet", "refusing to overwrite")
+    out_path = check_new_file(args.out, "out", args.overwrite)  # before the run file is read
     fmt = _export_format(args, out_path)
     if args.record is not None and args.dataset is not None:
         raise InputError("--record", args.record, "either --record or --dataset, not both")
@@ -308,19 +308,19 @@ def cmd_runs_export(args) -> int:
     if kind == "records":
         rec = run.records[name]
         write = runfile.export_text if fmt == "text" else runfile.export_record_csv
-        written = write(rec, out_path)
+        written = write(rec, out_path, overwrite=args.overwrite)
         out |= {"n_samples": rec.n_samples, "sample_rate_hz": rec.sample_rate_hz}
         line = (f"wrote {rec.n_samples} samples of {kind}/{name} to {written} as {fmt} "
                 f"(sample rate {rec.sample_rate_hz:g} Hz)")
     elif kind == "tables":
         cols = run.tables[name]
-        written = runfile.export_table_csv(cols, out_path)
+        written = runfile.export_table_csv(cols, out_path, overwrite=args.overwrite)
         n_rows = int(len(next(iter(cols.values())))) if cols else 0
         out |= {"n_rows": n_rows, "columns": list(cols)}
         line = f"wrote {n_rows} rows of {kind}/{name} ({', '.join(cols)}) to {written}"
     else:
         im = run.images[name]
-        written = (runfile.export_gwy if fmt == "gwy" else runfile.export_gsf)(im, out_path)
+        written = (runfile.export_gwy if fmt == "gwy" else runfile.export_gsf)(im, out_path, overwrite=args.overwrite)
         out |= {"shape": list(im.data.shape), "x_real": im.x_real, "y_real": im.y_real, "xy_units": im.xy_units,
                 "z_units": im.z_units}
         line = (f"wrote {kind}/{name} ({im.data.shape[1]} x {im.data.shape[0]} px, {im.x_real:g} x {im.y_real:g} "

@@ -5,11 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-import numpy as np
-
 from afm_lab.cli.common import add_param_options, emit_json
 from afm_lab.config.limits import FGEN_5421, LAB
 from afm_lab.errors import InputError
+from afm_lab.files import check_new_file, save_npy
 
 #: Keys of ``drive design --json`` (stable; ``script`` only with --script).
 DESIGN_KEYS = ("freq_hz", "freq_error_hz", "cycles", "samples", "peak_v", "gain_v", "max_B")
@@ -44,6 +43,7 @@ def register(sub) -> None:
     d.add_argument("--script", action="store_true",
                    help="also emit the burst-switching script (NAME, then NAME_next on each trigger)")
     d.add_argument("--out", default=None, help="write the normalized samples to this .npy file")
+    d.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     d.add_argument("--json", action="store_true", help="print one JSON object")
     d.set_defaults(func=_design)
 
@@ -89,6 +89,8 @@ def _print_lines(result: dict) -> None:
 def _design(args: argparse.Namespace) -> int:
     from afm_lab.drive import burst_script, design_biharmonic, design_trajectory
 
+    if args.out:  # before any work: a bad path is one line, nothing computed
+        check_new_file(args.out, "out", args.overwrite)
     memory = _memory_samples(args.memory_bytes)
     common = dict(
         sample_rate_hz=args.fs, n_samples=args.samples, memory_samples=memory,
@@ -122,8 +124,7 @@ def _design(args: argparse.Namespace) -> int:
     if args.script:
         result["script"] = burst_script([wave.name, f"{wave.name}_next"])
     if args.out:
-        with open(args.out, "wb") as fh:
-            np.save(fh, wave.samples_norm)
+        save_npy(args.out, wave.samples_norm, overwrite=args.overwrite, field="out")
     if args.json:
         emit_json(result)
     else:

@@ -23,9 +23,10 @@ from afm_lab.cli.common import Parser, add_param_options, emit_json, params_from
 from afm_lab.config.backends import BACKEND_NAMES
 from afm_lab.config.limits import SAFETY
 from afm_lab.errors import InputError
+from afm_lab.files import check_new_file
 
 #: Keys of ``demo --json``.
-DEMO_KEYS = ("status", "message", "out", "previous_out", "report_html", "summary_json", "run_files", "elapsed_s",
+DEMO_KEYS = ("status", "message", "out", "report_html", "summary_json", "run_files", "elapsed_s",
              "rig_time_s", "f0_hz", "q", "conversion_nm_per_v", "loop_fraction", "drop_freq_hz", "groups")
 
 
@@ -33,8 +34,11 @@ def register(sub) -> None:
     """Add the experiment subcommands to the afm-lab parser."""
     p = sub.add_parser("demo", help="the whole study against the virtual AFM -> DIR/report.html")
     p.add_argument("--out", required=True,
-                   help="output directory (report.html, summary.json, runs/); an earlier demo there is "
-                        "renamed to DIR-<timestamp>, never overwritten")
+                   help="output directory (report.html, summary.json, runs/), claimed for the run (one writer "
+                        "at a time); a folder holding an earlier run's files is refused unless --overwrite")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing output file: the earlier run's files in --out, each one when its "
+                        "new version is complete (the folder is never removed)")
     p.add_argument("--quick", action="store_true", help="smaller sweeps and series (about 1 min)")
     p.add_argument("--seed", type=int, default=0, help="noise seed of the virtual AFM")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -47,7 +51,7 @@ def register(sub) -> None:
             p.defer(lambda parser, n=name: add_procedure_options(parser, n))
         else:
             add_procedure_options(p, name)
-        p.set_defaults(func=_HANDLERS[name])
+        p.set_defaults(func=_output_checked(_HANDLERS[name]))
 
 
 #: The procedure commands, in help order.
@@ -121,7 +125,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="rig settings (TOML): instruments, plant, safe state")
     p.add_argument("--seed", type=int, default=0, help="sim: noise seed")
     p.add_argument("--ideal", action="store_true", help="sim: imperfections off (noise, drift, creep, quantization)")
-    p.add_argument("--run-file", default=None, help="write the run file here (.h5; must not exist)")
+    p.add_argument("--run-file", default=None,
+                   help="write the run file here (.h5; must not exist: run files are never overwritten)")
     p.add_argument("--safe-state", default=None, choices=SAFETY.safe_states,
                    help="what a failure, a cancel and the end of the command leave: hold (drive off, Z kept) "
                         "or withdraw (also Z retracted, positioner backed off); default the rig's "
@@ -155,10 +160,18 @@ def _progress(args, name: str):
 def _run_path(args, default_name: str):
     if not args.run_file:
         return None
-    p = Path(args.run_file)
-    if p.exists():
-        raise InputError("run-file", str(p), "a file name that does not exist yet", "refusing to overwrite")
-    return p
+    return check_new_file(args.run_file, "run-file")
+
+
+def _output_checked(handler):
+    """``handler`` with ``--run-file`` checked first (before the rig is built or anything
+    moves): a bad path is one line, exit 2."""
+    def run(args) -> int:
+        _run_path(args, "")
+        return handler(args)
+
+    run.__doc__ = handler.__doc__
+    return run
 
 
 def _finish(args, result, summary: dict) -> int:
@@ -291,14 +304,14 @@ _HANDLERS = {"tune": _tune, "calibrate": _calibrate, "approach": _approach, "fre
 def _demo(args) -> int:
     from afm_lab.experiments.demo import run_demo, terminal_progress
 
-    demo = run_demo(args.out, quick=args.quick, seed=args.seed, progress=terminal_progress())
+    demo = run_demo(args.out, quick=args.quick, seed=args.seed, progress=terminal_progress(),
+                    overwrite=args.overwrite)
     s = demo.summary
     curves = s.get("frequency_response", {}).get("curves", [])
     out = {
         "status": demo.status,
         "message": demo.message,
         "out": str(Path(args.out)),
-        "previous_out": demo.previous_out,
         "report_html": demo.report_html,
         "summary_json": demo.summary_json,
         "run_files": demo.run_files,

@@ -23,6 +23,7 @@ def register(sub) -> None:
     p.add_argument("--screenshot", metavar="FILE", default=None,
                    help="render offscreen, save a PNG after --exit-after-s seconds and exit "
                         "(a FILE containing {panel} saves one PNG per panel)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output file (--screenshot)")
     p.add_argument("--exit-after-s", metavar="N", type=float, default=None,
                    help="close the window after N seconds (default with --screenshot: 3)")
     p.add_argument("--size", metavar="WxH", default=None, help="window size, e.g. 1280x720")
@@ -46,6 +47,24 @@ def _parse_size(text: str | None) -> tuple[int, int] | None:
     return w, h
 
 
+def check_screenshot(pattern: str, overwrite: bool = False) -> None:
+    """Check ``--screenshot`` before the GUI starts: a new PNG name (an existing file only
+    with ``overwrite``) in a writable folder; a ``{panel}`` pattern must not match an
+    existing file either. Raises OutputError naming ``screenshot``."""
+    import glob
+
+    from afm_lab.files import check_new_file
+
+    if "{panel}" not in pattern:
+        check_new_file(pattern, "screenshot", overwrite)
+        return
+    check_new_file(pattern.replace("{panel}", "panel"), "screenshot", True)  # the folder and the kind of path
+    if not overwrite:
+        taken = sorted(glob.glob("*".join(glob.escape(part) for part in pattern.split("{panel}"))))
+        if taken:
+            check_new_file(taken[0], "screenshot", False)
+
+
 def _no_display() -> bool:
     """True on Linux without an X11/Wayland display and no Qt platform chosen."""
     import os
@@ -59,7 +78,12 @@ def run(args) -> int:
     """Start the GUI; returns the exit status."""
     from afm_lab.errors import InputError
 
+    from afm_lab.files import check_output_folder
+
     size = _parse_size(args.size)
+    if args.screenshot is not None:
+        check_screenshot(args.screenshot, args.overwrite)
+    check_output_folder(args.runs, "runs")
     if args.exit_after_s is not None and args.exit_after_s < 0:
         raise InputError("exit-after-s", args.exit_after_s, ">= 0 s")
     try:
@@ -79,4 +103,5 @@ def run(args) -> int:
                          "(or QT_QPA_PLATFORM=offscreen)\n")
         return 1
     return run_gui(backend=args.backend, config_path=args.config, screenshot=args.screenshot,
-                   exit_after_s=args.exit_after_s, settings_path=args.settings, runs_dir=args.runs, size=size)
+                   exit_after_s=args.exit_after_s, settings_path=args.settings, runs_dir=args.runs, size=size,
+                   overwrite=args.overwrite)

@@ -10,6 +10,7 @@ import numpy as np
 
 from afm_lab.cli.common import emit_json, progress_line
 from afm_lab.errors import InputError
+from afm_lab.files import check_new_file, write_atomic
 from afm_lab.parsing import parse_float_list, parse_range
 from afm_lab.sim.physics.params import FORCE_MODELS, CantileverModel
 from afm_lab.sim.physics.steady import IntegrationSettings, check_beta, check_xs
@@ -233,6 +234,8 @@ def cmd_sensitivity(args) -> int:
 def cmd_step(args) -> int:
     from afm_lab.sim.physics import studies
 
+    if args.trace_csv:  # before the integration: a bad path is one line, nothing computed
+        check_new_file(args.trace_csv, "trace-csv", args.overwrite)
     model, xs, beta = _sens_args(args)
     res = studies.step_response(model, beta, xs, args.dxs, args.b, harmonics=_harmonics(args),
                                 settings=_settings(args),
@@ -241,8 +244,10 @@ def cmd_step(args) -> int:
     _warn_max([beta] if res.hit_max_periods else [], "step")
     _warn_prep_drop(res.prep_drop_beta, beta)
     if args.trace_csv:
-        np.savetxt(args.trace_csv, np.column_stack([res.tau, res.x]), delimiter=",",
-                   header="tau (normalized time),x/A0 (deflection)", comments="")
+        data = np.column_stack([res.tau, res.x])
+        write_atomic(args.trace_csv, lambda fh: np.savetxt(fh, data, delimiter=",", comments="",
+                                                           header="tau (normalized time),x/A0 (deflection)"),
+                     mode="w", encoding="utf-8", newline="\n", overwrite=args.overwrite, field="trace-csv")
     if args.json:
         emit_json(res.to_json())
     else:
@@ -257,7 +262,7 @@ def cmd_figures(args) -> int:
 
     only = [x.strip() for x in args.only.split(",") if x.strip()] if args.only else None
     paths = write_figures(args.out, only=only, scheduler=args.scheduler, max_workers=args.workers,
-                          stream=sys.stderr)
+                          stream=sys.stderr, overwrite=args.overwrite)
     if args.json:
         emit_json({"figures": paths, "out": args.out})
     else:
@@ -298,10 +303,12 @@ def register(sub) -> None:
             p.add_argument("--step-tau", type=float, default=1000.0, help="step time in the trace (tau)")
             p.add_argument("--post-tau", type=float, default=3000.0, help="trace length after the step (tau)")
             p.add_argument("--trace-csv", default=None, help="write the deflection trace to this CSV")
+            p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
         p.set_defaults(func=func)
 
     p = sub.add_parser("figures", help="write thesis figures 3.6-4.7 and the fold map (PNG + CSV)")
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--out", required=True, help="output directory (claimed for the run: one writer at a time)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing output files in --out (each atomically)")
     p.add_argument("--only", default=None, help="comma-separated figure numbers (or folds), e.g. 3.6,4.6,folds")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address")
     p.add_argument("--workers", type=int, default=None, help="local worker processes")

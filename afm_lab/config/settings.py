@@ -38,6 +38,7 @@ from typing import Any
 from afm_lab.config.backends import BACKEND_NAMES, backends_for
 from afm_lab.config.limits import SAFETY, SCPI
 from afm_lab.errors import InputError
+from afm_lab.files import write_text
 
 #: Which backends exist for each instrument a rig file names (from ``config.backends``;
 #: the coarse positioner follows the plant: only simulated rigs have one).
@@ -285,6 +286,5 @@ def save_rig_settings(settings: RigSettings, path: str | os.PathLike) -> None:
         rig = tomlkit.table()
         _update_table(rig, new["rig"])
         doc["rig"] = rig
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(tomlkit.dumps(doc), encoding="utf-8")
-    os.replace(tmp, p)
+    # Saving edits the file: replacing it is the point (atomically, never half written).
+    write_text(p, tomlkit.dumps(doc), overwrite=True, field="config")

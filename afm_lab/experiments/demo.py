@@ -12,14 +12,14 @@ thesis's 15 repeats and 1000-cycle windows (< 5 min on a 2-core machine).
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from afm_lab.config.limits import LAB
-from afm_lab.errors import InputError
+from afm_lab.files import (LOCK_NAME, FolderLock, OutputError, check_output_folder, claim_final_name, make_folder,
+                           temp_name, write_json)
 from afm_lab.experiments.approach import Approach, ApproachParams
 from afm_lab.experiments.base import STATUS_COMPLETED, Progress, as_progress, make_safe
 from afm_lab.experiments.calibrate import Calibrate, CalibrateParams
@@ -83,29 +83,20 @@ class DemoResult:
     #: Live objects for the report (not serialized): the series' step records and the loop.
     series_records: list = field(default_factory=list, repr=False)
     zloop: object = field(default=None, repr=False)
-    previous_out: str | None = None
     stage_times: dict = field(default_factory=dict)  # stage -> (start, end) rig seconds
 
 
-def set_aside_previous(out: Path) -> Path | None:
-    """Rename a non-empty ``out`` to ``<out>-<UTC time of its newest file>`` (with a
-    counter if taken) and return the new name; None when ``out`` is absent or empty.
-    Raises InputError when ``out`` is a file."""
-    if out.exists() and not out.is_dir():
-        raise InputError("out", str(out), "a directory (or a name that does not exist yet)")
-    if not out.exists() or not any(out.iterdir()):
-        return None
-    import datetime as _dt
-
-    newest = max((p.stat().st_mtime for p in out.rglob("*")), default=out.stat().st_mtime)
-    stamp = _dt.datetime.fromtimestamp(newest, _dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-    target = out.with_name(f"{out.name}-{stamp}")
-    k = 1
-    while target.exists():
-        k += 1
-        target = out.with_name(f"{out.name}-{stamp}-{k}")
-    out.rename(target)
-    return target
+def check_demo_folder(out: Path, overwrite: bool = False) -> None:
+    """Refuse an output folder that holds files of an earlier run (anything but the lock
+    file), unless ``overwrite``: then its files are replaced one by one, each atomically,
+    and the folder itself is never removed or renamed. Raises OutputError (``out``)."""
+    if not out.is_dir() or overwrite:
+        return
+    held = sorted(p.name for p in out.iterdir() if p.name != LOCK_NAME)
+    if held:
+        raise OutputError("out", out, "a new or empty folder",
+                          f"it holds an earlier run's files ({', '.join(held[:3])}{', ...' if len(held) > 3 else ''}); "
+                          "pass --overwrite to replace them, or choose another folder")
 
 
 def demo_rig(seed: int = 0):
@@ -119,20 +110,29 @@ def demo_rig(seed: int = 0):
 
 def run_demo(out_dir: str | Path, quick: bool = False, seed: int = 0, progress=None,
              cancel: threading.Event | None = None, rig=None, write_report: bool = True,
-             settings: DemoSettings | None = None) -> DemoResult:
-    """Run the whole demo into ``out_dir``. A non-empty ``out_dir`` (an earlier demo) is
-    first renamed to ``<out_dir>-<timestamp>`` (``set_aside_previous``): nothing is
-    overwritten and ``make demo`` can be run again.
+             settings: DemoSettings | None = None, overwrite: bool = False) -> DemoResult:
+    """Run the whole demo into the folder ``out_dir``, claimed (``FolderLock``) for the
+    whole run. A folder holding an earlier run's files is refused unless ``overwrite``;
+    then each file is replaced atomically when its new version is complete (run files
+    too), so an interrupted run leaves the earlier files, never a half file.
 
     ``settings`` overrides what ``quick`` selects (tests use an even smaller demo).
     ``progress(fraction, status)`` receives overall progress; ``cancel`` stops it at the
     next cancel point (the rig is left safe, the run files written so far are valid).
-    Returns a ``DemoResult``; raises InputError for an unusable ``out_dir``.
+    Returns a ``DemoResult``; raises OutputError (an InputError) for an unusable
+    ``out_dir`` and FolderBusy (an InstrumentBusy) when another writer holds it, both
+    before anything runs.
     """
-    out = Path(out_dir)
-    previous = set_aside_previous(out)
-    runs = out / "runs"
-    runs.mkdir(parents=True, exist_ok=True)
+    out = check_output_folder(out_dir, "out")
+    with FolderLock(out, owner="afm-lab demo", requester="this demo"):
+        # checked under the lock: the earlier run's files cannot change meanwhile
+        check_demo_folder(out, overwrite)
+        return _run_demo(out, quick, seed, progress, cancel, rig, write_report, settings, overwrite)
+
+
+def _run_demo(out: Path, quick: bool, seed: int, progress, cancel: threading.Event | None, rig,
+              write_report: bool, settings: DemoSettings | None, overwrite: bool) -> DemoResult:
+    runs = make_folder(out / "runs", "out")
     s = settings if settings is not None else DemoSettings.for_mode(quick, seed)
     prog = as_progress(progress)
     cancel = cancel if cancel is not None else threading.Event()
@@ -140,9 +140,6 @@ def run_demo(out_dir: str | Path, quick: bool = False, seed: int = 0, progress=N
     t0 = time.perf_counter()
     rig_t0 = rig.clock.now()
     demo = DemoResult(out_dir=str(out), settings=dict(s.__dict__))
-    demo.previous_out = str(previous) if previous is not None else None
-    if previous is not None:
-        prog(0.0, f"demo: the previous demo in {out} was kept as {previous}")
     # Each stage's share of the progress bar, from measured stage times (bench_experiments).
     if s.quick:
         shares = {"tune": (0.0, 0.05), "calibrate": (0.05, 0.15), "approach": (0.15, 0.27),
@@ -155,13 +152,18 @@ def run_demo(out_dir: str | Path, quick: bool = False, seed: int = 0, progress=N
     def stage(name: str, proc, **kw):
         lo, hi = shares[name]
         path = runs / f"{len(demo.results) + 1:02d}_{name}.h5"
+        # Run files refuse an existing name; replacing an earlier run's file happens
+        # once the new one is complete (a hidden name until then).
+        run_path = temp_name(path) if overwrite and path.exists() else path
         t_start = rig.clock.now()
         try:
-            res = proc.run(rig, progress=prog.sub(lo, hi), cancel=cancel, run_path=path, **kw)
+            res = proc.run(rig, progress=prog.sub(lo, hi), cancel=cancel, run_path=run_path, **kw)
         except Exception as exc:  # noqa: BLE001 - the report shows what the stages got
             res = proc.partial_result()
             res.status, res.message = "failed", f"{type(exc).__name__}: {exc}"
-            res.run_path = str(path) if path.exists() else None
+            res.run_path = str(run_path) if run_path.exists() else None
+        if run_path != path and res.run_path == str(run_path):
+            res.run_path = str(claim_final_name(run_path, path, "out", overwrite=True))
         demo.results[name] = res
         demo.stage_times[name] = (t_start, rig.clock.now())
         if res.run_path:
@@ -213,11 +215,11 @@ def run_demo(out_dir: str | Path, quick: bool = False, seed: int = 0, progress=N
         from afm_lab.runfile import json_default
 
         prog(0.96 if not s.quick else 0.9, "report: figures")
-        demo.report_html, demo.summary_json, demo.summary = _write(out, demo, rig)
+        demo.report_html, demo.summary_json, demo.summary = _write(out, demo, rig, overwrite=overwrite)
         demo.elapsed_s = time.perf_counter() - t0
-        # elapsed_s in the summary includes the report itself
+        # elapsed_s in the summary includes the report itself (this run's own file: replaced)
         demo.summary["elapsed_s"] = demo.elapsed_s
-        Path(demo.summary_json).write_text(json.dumps(demo.summary, indent=2, default=json_default))
+        write_json(demo.summary_json, demo.summary, overwrite=True, field="out", default=json_default)
     prog(1.0, "demo done" if demo.status == STATUS_COMPLETED else f"demo {demo.status}")
     return demo
 

@@ -13,7 +13,6 @@ the run files written.
 from __future__ import annotations
 
 import html
-import json
 import math
 from pathlib import Path
 
@@ -21,6 +20,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from afm_lab.experiments.tune import oscillator_amplitude
+from afm_lab.files import make_folder, save_figure, write_json, write_text
 from afm_lab.provenance import provenance
 from afm_lab.runfile import json_default
 
@@ -45,9 +45,14 @@ def _subplots(*args, figsize=None, **kw):
     return fig, fig.subplots(*args, **kw)
 
 
+#: May the report's files replace existing ones (``demo --overwrite``)? Set by
+#: ``write_report`` for one call; the figure functions read it.
+_WRITE = {"overwrite": False}
+
+
 def _save(fig, path: Path) -> str:
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, overwrite=_WRITE["overwrite"], field="out", dpi=110)
     return path.name
 
 
@@ -285,11 +290,19 @@ def build_summary(demo, core_curves: dict) -> dict:
     return out
 
 
-def write_report(out_dir: str | Path, demo, rig) -> tuple[str, str, dict]:
-    """Write figures, ``report.html`` and ``summary.json`` into ``out_dir``; returns
-    (html path, json path, summary dict)."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+def write_report(out_dir: str | Path, demo, rig, overwrite: bool = False) -> tuple[str, str, dict]:
+    """Write figures, ``report.html`` and ``summary.json`` into ``out_dir``, each file
+    atomically (an existing one is replaced only with ``overwrite``); returns (html path,
+    json path, summary dict). Raises OutputError (``out``)."""
+    out = make_folder(out_dir, "out")
+    _WRITE["overwrite"] = overwrite
+    try:
+        return _write_report(out, demo, rig, overwrite)
+    finally:
+        _WRITE["overwrite"] = False
+
+
+def _write_report(out: Path, demo, rig, overwrite: bool) -> tuple[str, str, dict]:
     r = demo.results
     figs: dict[str, str] = {}
     core = {}
@@ -314,10 +327,8 @@ def write_report(out_dir: str | Path, demo, rig) -> tuple[str, str, dict]:
         figs["zloop"] = fig_zloop(zloop, out / "zloop.png", getattr(demo, "stage_times", None))
     summary = build_summary(demo, core)
     summary["figures"] = figs
-    json_path = out / "summary.json"
-    json_path.write_text(json.dumps(summary, indent=2, default=json_default))
-    html_path = out / "report.html"
-    html_path.write_text(_html(summary, figs))
+    json_path = write_json(out / "summary.json", summary, overwrite=overwrite, field="out", default=json_default)
+    html_path = write_text(out / "report.html", _html(summary, figs), overwrite=overwrite, field="out")
     return str(html_path), str(json_path), summary
 
 

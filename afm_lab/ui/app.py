@@ -50,14 +50,17 @@ def build_window(backend: str | None = "sim", config_path: str | None = None, se
 
 def run_gui(backend: str | None = "sim", config_path: str | None = None, screenshot: str | None = None,
             exit_after_s: float | None = None, settings_path: str | None = None,
-            runs_dir: str | Path = "runs", size: tuple[int, int] | None = None) -> int:
+            runs_dir: str | Path = "runs", size: tuple[int, int] | None = None, overwrite: bool = False) -> int:
     """Run the GUI until the window closes; returns the exit status.
 
     ``screenshot``: render offscreen and save a PNG after ``exit_after_s`` seconds of live
-    operation (a path containing ``{panel}`` saves one PNG per panel), then exit.
+    operation (a path containing ``{panel}`` saves one PNG per panel), then exit; an
+    existing file is replaced only with ``overwrite``.
     ``exit_after_s`` alone closes the window after that many seconds.
     """
     from PySide6.QtCore import QTimer
+
+    from afm_lab.errors import InputError
 
     app = ensure_app(offscreen=screenshot is not None)
     tmp_settings = None
@@ -78,14 +81,14 @@ def run_gui(backend: str | None = "sim", config_path: str | None = None, screens
         if screenshot is not None:
             try:
                 if "{panel}" in screenshot:
-                    paths = window.save_panel_screenshots(screenshot)
+                    paths = window.save_panel_screenshots(screenshot, overwrite)
                 else:
-                    paths = [window.save_screenshot(screenshot)]
+                    paths = [window.save_screenshot(screenshot, overwrite)]
                 for p in paths:
                     print(f"screenshot saved: {p}")
-            except OSError as exc:
-                print(f"afm-lab: error: {exc}")
-                status["code"] = 1
+            except InputError as exc:  # OutputError: the name appeared meanwhile, disk full
+                sys.stderr.write(f"afm-lab: error: {exc}\n")
+                status["code"] = 2
         window.close()
         app.quit()
 

@@ -31,6 +31,8 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
+from afm_lab.errors import InputError
+from afm_lab.files import check_new_file
 from afm_lab.ui import gui_gc
 from afm_lab.ui.acquisition_panel import AcquisitionPanel
 from afm_lab.ui.drive_panel import DrivePanel
@@ -39,7 +41,7 @@ from afm_lab.ui.log_panel import LogPanel
 from afm_lab.ui.safety_bar import SafetyBar
 from afm_lab.ui.session import SIM_HINT, Session
 from afm_lab.ui.studies_panel import StudiesPanel
-from afm_lab.ui.widgets import Panel
+from afm_lab.ui.widgets import Panel, save_png
 from afm_lab.ui.z_panel import ZPanel
 
 log = logging.getLogger("afm_lab.ui")
@@ -190,7 +192,10 @@ class MainWindow(QMainWindow):
     def _screenshot_dialog(self) -> None:
         path, _ = QFileDialog.getSaveFileName(self, "Save window screenshot", "afm_lab.png", "PNG image (*.png)")
         if path:
-            self.show_status(f"saved {self.save_screenshot(path)}")
+            try:  # the dialog has asked before replacing an existing file
+                self.show_status(f"saved {self.save_screenshot(path, overwrite=True, field='path')}")
+            except InputError as exc:
+                self.show_status(f"not saved: {exc}")
 
     # -- backend display --
     def _update_backend_display(self) -> None:
@@ -268,19 +273,20 @@ class MainWindow(QMainWindow):
             self.tabs.setCurrentIndex(tab)
 
     # -- screenshots --
-    def save_screenshot(self, path: str | Path) -> Path:
-        """Render the window (works offscreen) and save it as PNG."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+    def save_screenshot(self, path: str | Path, overwrite: bool = False, field: str = "screenshot") -> Path:
+        """Render the window (works offscreen) and save it as PNG (atomically; an existing
+        file only with ``overwrite``). Raises OutputError naming ``field``."""
+        path = check_new_file(path, field, overwrite)
         # A 256-colour palette and the strongest PNG compression keep documentation
         # screenshots small (a widget screenshot has few colours).
         image = self.grab().toImage().convertToFormat(QImage.Format_Indexed8, Qt.AutoColor | Qt.ThresholdDither)
-        if not image.save(str(path), "PNG", 0):
-            raise OSError(f"could not write {path}")
-        return path
+        return save_png(image, path, overwrite=overwrite, field=field, quality=0)
 
-    def save_panel_screenshots(self, pattern: str) -> list[Path]:
-        """One PNG per panel; ``pattern`` contains ``{panel}`` (e.g. ``docs/screenshots/{panel}.png``)."""
+    def save_panel_screenshots(self, pattern: str, overwrite: bool = False) -> list[Path]:
+        """One PNG per panel; ``pattern`` contains ``{panel}`` (e.g. ``docs/screenshots/{panel}.png``).
+        Every name is checked before the first is written (OutputError)."""
+        for key in self.panels:
+            check_new_file(pattern.format(panel=key), "screenshot", overwrite)
         out = []
         current = self.tabs.currentIndex()
         for key, panel in self.panels.items():
@@ -289,7 +295,7 @@ class MainWindow(QMainWindow):
             # before it is rendered; GUI thread only.
             for _ in range(3):
                 QApplication.processEvents()
-            out.append(self.save_screenshot(pattern.format(panel=key)))
+            out.append(self.save_screenshot(pattern.format(panel=key), overwrite))
         self.tabs.setCurrentIndex(current)
         return out
 

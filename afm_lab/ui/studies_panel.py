@@ -20,6 +20,7 @@ from PySide6.QtWidgets import QCheckBox, QComboBox, QFileDialog, QTableWidgetIte
 
 from afm_lab.parsing import parse_float_list, parse_range
 from afm_lab.errors import InputError
+from afm_lab.files import check_new_file, write_atomic
 from afm_lab.sim.physics import studies
 from afm_lab.sim.physics.drives import check_b
 from afm_lab.sim.physics.linear import free_amplitude_norm
@@ -28,7 +29,7 @@ from afm_lab.sim.physics.steady import check_beta, check_xs
 from afm_lab.ui import plots
 from afm_lab.ui.fields import NumberField, ValidatedForm
 from afm_lab.ui.widgets import (Panel, ProgressBox, column, error_label, form_group, hbox, make_button, make_table,
-                                panel_layout, vsplit)
+                                panel_layout, save_png, vsplit)
 
 log = logging.getLogger("afm_lab.ui.studies")
 
@@ -257,16 +258,17 @@ def _branch_summary(segment: str, beta) -> str:
     return f"{what} at beta = {beta:.4f}" if beta is not None else f"no {what} in the range"
 
 
-def write_curves_csv(path: str | Path, curves: list[Curve]) -> Path:
-    """One row per point: curve label, x name, x, y name, y."""
-    path = Path(path)
-    with path.open("w", newline="") as fh:
+def write_curves_csv(path: str | Path, curves: list[Curve], overwrite: bool = False) -> Path:
+    """One row per point: curve label, x name, x, y name, y. Written atomically; an
+    existing file only with ``overwrite`` (OutputError otherwise)."""
+    def fill(fh) -> None:
         w = csv.writer(fh)
         w.writerow(["curve", "x_name", "x", "y_name", "y"])
         for c in curves:
             for x, y in zip(np.asarray(c.x, float), np.asarray(c.y, float)):
                 w.writerow([c.label, c.x_name, f"{x:.10g}", c.y_name, f"{y:.10g}"])
-    return path
+
+    return write_atomic(path, fill, mode="w", encoding="utf-8", newline="", overwrite=overwrite)
 
 
 class StudiesPanel(Panel):
@@ -468,17 +470,18 @@ class StudiesPanel(Panel):
             self.start()
 
     # -- export --
-    def export_png(self, path: str | Path) -> Path:
+    def export_png(self, path: str | Path, overwrite: bool = False) -> Path:
+        """The plot as a 1200 px wide PNG (atomic; an existing file only with ``overwrite``)."""
         from pyqtgraph.exporters import ImageExporter
 
-        path = Path(path)
+        path = check_new_file(path, "path", overwrite)
         exporter = ImageExporter(self.plot.plotItem)
         exporter.parameters()["width"] = 1200
-        exporter.export(str(path))
-        return path
+        return save_png(exporter.export(toBytes=True), path, overwrite=overwrite)
 
-    def export_csv(self, path: str | Path) -> Path:
-        return write_curves_csv(path, self.curves)
+    def export_csv(self, path: str | Path, overwrite: bool = False) -> Path:
+        """The curves as CSV (``write_curves_csv``)."""
+        return write_curves_csv(path, self.curves, overwrite)
 
     def _export_dialog(self, kind: str) -> None:
         if not self.curves:
@@ -487,5 +490,9 @@ class StudiesPanel(Panel):
         filt = "PNG image (*.png)" if kind == "png" else "CSV table (*.csv)"
         path, _ = QFileDialog.getSaveFileName(self, f"Export {kind.upper()}", f"study.{kind}", filt)
         if path:
-            out = self.export_png(path) if kind == "png" else self.export_csv(path)
+            try:  # the dialog has asked before replacing an existing file
+                out = self.export_png(path, True) if kind == "png" else self.export_csv(path, True)
+            except InputError as exc:
+                self.status_message.emit(f"not exported: {exc}")
+                return
             self.status_message.emit(f"exported {out}")

@@ -23,7 +23,26 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
+from afm_lab.files import write_bytes
 from afm_lab.ui.workers import Job
+
+
+def save_png(image, path, overwrite: bool = False, field: str = "path", quality: int = -1):
+    """Write a ``QImage`` as a PNG file through ``afm_lab.files`` (atomic, new names only
+    unless ``overwrite``): encoded in memory, then written. ``quality`` 0 is the strongest
+    compression. Returns the path; raises OutputError."""
+    from PySide6.QtCore import QBuffer, QByteArray, QIODevice
+
+    data = QByteArray()
+    buf = QBuffer(data)
+    buf.open(QIODevice.WriteOnly)
+    ok = image.save(buf, "PNG", quality)
+    buf.close()
+    if not ok:
+        from afm_lab.files import OutputError
+
+        raise OutputError(field, path, "an image that can be encoded as PNG", f"{image.width()}x{image.height()}")
+    return write_bytes(path, bytes(data.data()), overwrite=overwrite, field=field)
 
 
 class Panel(QWidget):

@@ -12,6 +12,7 @@ import argparse
 import pathlib
 import sys
 
+from afm_lab.files import write_text
 from afm_lab.sim.emulators import awg, daq, scope
 
 DOC_PATH = pathlib.Path(__file__).resolve().parents[3] / "docs" / "emulators.md"
@@ -68,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.check:
         current = DOC_PATH.read_text() if DOC_PATH.exists() else ""
         return 0 if current == text else 1
-    DOC_PATH.write_text(text)
+    write_text(DOC_PATH, text, overwrite=True, field="docs")  # regenerating the page is the point
     return 0
 
 

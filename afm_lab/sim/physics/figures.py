@@ -23,6 +23,7 @@ from typing import Callable
 
 import numpy as np
 
+from afm_lab.files import FolderLock, check_new_file, check_output_folder, save_figure, write_atomic
 from afm_lab.sim.physics import studies
 from afm_lab.sim.physics.linear import free_amplitude_norm
 from afm_lab.sim.physics.params import CantileverModel
@@ -45,12 +46,23 @@ def _subplots(*args, figsize=None, **kw):
     return fig, fig.subplots(*args, **kw)
 
 
+#: How the figure functions write (set by :func:`write_figures` for one call): may an
+#: existing file be replaced (``figures --overwrite``)?
+_WRITE = {"overwrite": False}
+
+
 def _write_csv(path: str, header: list[str], rows) -> None:
-    with open(path, "w", newline="") as fh:
+    def fill(fh) -> None:
         w = csv.writer(fh)
         w.writerow(header)
         for row in rows:
             w.writerow(["" if v is None else (f"{v:.8g}" if isinstance(v, float) else v) for v in row])
+
+    write_atomic(path, fill, mode="w", newline="", encoding="utf-8", overwrite=_WRITE["overwrite"], field="out")
+
+
+def _save_png(fig, path_png: str) -> None:
+    save_figure(fig, path_png, overwrite=_WRITE["overwrite"], field="out", dpi=110)
 
 
 #: Frequencies where a study hit the max period count (filled per figure, reported).
@@ -77,7 +89,7 @@ def _sweep_rows(results, label_fn):
 def _finish(fig, ax, path_png: str) -> None:
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path_png, dpi=110)
+    _save_png(fig, path_png)
 
 
 def _branches(model, grid_kw, cases, beta_lo=0.9, beta_hi=1.8):
@@ -253,7 +265,7 @@ def fig_4_5(model, out_dir, grid_kw):
     axes[0].set_ylabel(AMP_LABEL)
     fig.suptitle("Fig 4.5: forward and reverse sweeps, single vs bi-harmonic drive")
     fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "fig_4_5.png"), dpi=110)
+    _save_png(fig, os.path.join(out_dir, "fig_4_5.png"))
     rows = _sweep_rows(res, lambda r: f"B={r.B:g};xs={r.xs_norm:g}")
     _write_csv(os.path.join(out_dir, "fig_4_5.csv"), ["curve", "segment", "beta", "amplitude_norm", "amplitude_h1_norm"], rows)
     _write_branches_csv(os.path.join(out_dir, "fig_4_5_branches.csv"), brs, lambda b: f"B={b.B:g};xs={b.xs:g}")
@@ -297,7 +309,7 @@ def fig_4_6(model, out_dir, grid_kw):
         rows += [[title, "period", float(t), float(a)] for t, a in zip(r.period_tau, pp_nm)]
     fig.suptitle("Fig 4.6: response to a 0.75 nm step in sample height ($x_s$ = 0.5)")
     fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "fig_4_6.png"), dpi=110)
+    _save_png(fig, os.path.join(out_dir, "fig_4_6.png"))
     for (title, _), r in zip(cases, res):
         rows += [[title, "trace", float(t), float(x * a0_nm)] for t, x in zip(r.tau[::5], r.x[::5])]
     _write_csv(os.path.join(out_dir, "fig_4_6.csv"), ["case", "kind", "tau", "value_nm"], rows)
@@ -372,19 +384,50 @@ def _fmt(v):
     return str(v)
 
 
+#: Figures that also write ``fig_X_Y_branches.csv`` (the continued branches).
+BRANCH_FIGURES = ("3.6", "3.7", "4.4", "4.5")
+
+
+def figure_files(name: str) -> list[str]:
+    """The file names figure ``name`` writes (PNG, CSV and, for :data:`BRANCH_FIGURES`,
+    the branches CSV)."""
+    stem = f"fig_{name.replace('.', '_')}"
+    return [f"{stem}.png", f"{stem}.csv"] + ([f"{stem}_branches.csv"] if name in BRANCH_FIGURES else [])
+
+
 def write_figures(out_dir: str, *, only=None, model: CantileverModel | None = None, executor=None,
-                  scheduler: str | None = None, max_workers: int | None = None, stream=None) -> list[str]:
-    """Compute and write the figures (``only``: subset of :data:`FIGURES`). Returns the
-    PNG paths. One progress line per figure goes to ``stream`` (default stderr)."""
+                  scheduler: str | None = None, max_workers: int | None = None, stream=None,
+                  overwrite: bool = False) -> list[str]:
+    """Compute and write the figures (``only``: subset of :data:`FIGURES`) into the folder
+    ``out_dir``, which is claimed (``FolderLock``) for the whole call. Returns the PNG
+    paths. One progress line per figure goes to ``stream`` (default stderr).
+
+    Every file is written atomically; an existing one is refused before anything is
+    computed unless ``overwrite``. Raises InputError (``only``), OutputError (``out``:
+    unusable folder, existing file) or FolderBusy (another writer holds the folder)."""
     from afm_lab.errors import InputError
 
     names = list(FIGURES) if not only else list(only)
     for n in names:
         if n not in FIGURE_FUNCS:
             raise InputError("only", n, f"one of {', '.join(FIGURES)}")
+    check_output_folder(out_dir, "out")
+    with FolderLock(out_dir, owner="afm-lab figures"):
+        # checked under the lock, before the (minutes of) computing
+        for n in names:
+            for fname in figure_files(n):
+                check_new_file(os.path.join(out_dir, fname), "out", overwrite)
+        _WRITE["overwrite"] = overwrite
+        try:
+            return _compute_and_write(out_dir, names, model, executor, scheduler, max_workers, stream)
+        finally:
+            _WRITE["overwrite"] = False
+
+
+def _compute_and_write(out_dir: str, names: list[str], model: CantileverModel | None, executor,
+                       scheduler: str | None, max_workers: int | None, stream) -> list[str]:
     model = model or CantileverModel()
     out = stream if stream is not None else sys.stderr
-    os.makedirs(out_dir, exist_ok=True)
     own = None
     if executor in (None, "process") and scheduler is None:
         # One pool for all figures: worker start-up (imports, cached kernels) is paid once.
