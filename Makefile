@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/afm-lab demo --out runs/demo
+	$(BIN)/afm-lab demo --out runs/demo --overwrite
 
 # Lint and type-check first; pytest runs last so its closing line ends the output.
 test: lint

@@ -25,6 +25,7 @@ import json
 import os
 import socket
 import sys
+import time
 import uuid
 from pathlib import Path
 from typing import IO, Any, Callable
@@ -354,10 +355,17 @@ def folder_holder(folder: str | os.PathLike) -> str | None:
         if _lock_fd(fd):
             _unlock_fd(fd)
             return None
-        try:
-            info = json.loads(path.read_text(encoding="utf-8") or "{}")
-        except (OSError, ValueError):
-            info = {}
+        info: Any = {}
+        # The holder writes its description just after taking the lock: a racing
+        # second writer may look in between, so give it a moment (at most ~0.5 s).
+        for _ in range(50):
+            try:
+                info = json.loads(path.read_text(encoding="utf-8") or "{}")
+            except (OSError, ValueError):
+                info = {}
+            if info:
+                break
+            time.sleep(0.01)
         return _describe(info if isinstance(info, dict) else {})
     finally:
         os.close(fd)

@@ -18,7 +18,7 @@ from afm_lab.cli.experiment_cmds import DEMO_KEYS
 from afm_lab.cli.main import main
 from afm_lab.errors import InputError
 from afm_lab.experiments import demo as demo_mod
-from afm_lab.experiments.demo import SERIES_B_OVER_Q, DemoSettings, run_demo, set_aside_previous
+from afm_lab.experiments.demo import SERIES_B_OVER_Q, DemoSettings, run_demo
 from afm_lab.runfile import open_run
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -113,17 +113,17 @@ def test_demo_report_figures_summary_and_run_files(demo_run):
     assert series_run.records and all(v.startswith("uint16 codes") for v in series_run.record_storage.values())
 
 
-def test_demo_keeps_a_previous_demo_instead_of_overwriting(tmp_path):
+def test_demo_refuses_a_folder_holding_an_earlier_run_and_renames_nothing(tmp_path):
     out = tmp_path / "demo"
     out.mkdir()
     (out / "summary.json").write_text("{}")
-    moved = set_aside_previous(out)
-    assert moved is not None and moved.name.startswith("demo-") and (moved / "summary.json").read_text() == "{}"
-    assert not out.exists()
-    assert set_aside_previous(out) is None  # nothing there: nothing to keep
-    out.write_text("a file")
-    with pytest.raises(InputError, match="out"):
+    with pytest.raises(InputError, match="out=.*--overwrite"):
         run_demo(out)
+    assert (out / "summary.json").read_text() == "{}"  # untouched, nothing set aside
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demo"]
+    (tmp_path / "f").write_text("a file")
+    with pytest.raises(InputError, match="out"):
+        run_demo(tmp_path / "f")
 
 
 def test_calibrate_cli_json(capsys):
