@@ -25,7 +25,7 @@ lint: $(STAMP)
 	$(BIN)/mypy
 
 figures: $(STAMP)
-	$(BIN)/afm-lab figures --out runs/figures
+	$(BIN)/afm-lab figures --out runs/figures --overwrite
 
 bench: $(STAMP)
 	for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

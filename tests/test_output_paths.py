@@ -37,13 +37,11 @@ def _call_name(func: ast.expr) -> tuple[str | None, str]:
     return None, ""
 
 
-def _params(scopes: list[ast.AST]) -> set[str]:
-    names: set[str] = set()
-    for s in scopes:
-        args = getattr(s, "args", None)
-        if isinstance(args, ast.arguments):
-            names |= {a.arg for a in args.posonlyargs + args.args + args.kwonlyargs}
-    return names
+def _params(scope: ast.AST) -> frozenset[str]:
+    args = getattr(scope, "args", None)
+    if not isinstance(args, ast.arguments):
+        return frozenset()
+    return frozenset(a.arg for a in args.posonlyargs + args.args + args.kwonlyargs)
 
 
 def _mode(call: ast.Call, index: int) -> str:
@@ -58,13 +56,13 @@ def direct_writes(source: str, rel: str) -> list[str]:
     tree = ast.parse(source)
     found: list[str] = []
 
-    def visit(node: ast.AST, scopes: list[ast.AST]) -> None:
+    def visit(node: ast.AST, params: frozenset[str]) -> None:
         if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
-            scopes = scopes + [node]
+            params = params | _params(node)  # names of enclosing functions' parameters
         if isinstance(node, ast.Call):
             base, name = _call_name(node.func)
             first = node.args[0] if node.args else None
-            into_handle = isinstance(first, ast.Name) and first.id in _params(scopes)
+            into_handle = isinstance(first, ast.Name) and first.id in params
             bad = False
             if name in WRITERS_TO_FIRST_ARG and first is not None and not into_handle:
                 # .save(buf, ...) into a local QBuffer is fine; a str/path target is not
@@ -86,9 +84,9 @@ def direct_writes(source: str, rel: str) -> list[str]:
             if bad:
                 found.append(f"{rel}:{node.lineno} {ast.unparse(node.func)}(...)")
         for child in ast.iter_child_nodes(node):
-            visit(child, scopes)
+            visit(child, params)
 
-    visit(tree, [])
+    visit(tree, frozenset())
     return found
 
 
