@@ -6,6 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from PySide6.QtCore import Qt
+
+from afm_lab.errors import InputError
+from afm_lab.ui import acquisition_panel
 
 from afm_lab.runfile import open_run, read_text_record
 from afm_lab.ui.acquisition_panel import AcquisitionPanel
@@ -45,7 +49,7 @@ def _acquire(qtbot, panel, samples: int):
     return seen
 
 
-def test_acquire_with_progress_save_and_reopen(qtbot, window, tmp_path):
+def test_acquire_with_progress_save_and_reopen(qtbot, window, tmp_path, monkeypatch):
     panel = window.show_panel("acquisition")
     seen = _acquire(qtbot, panel, 600_000)  # 3 fetch chunks of 2^18 samples
     log_text = window.log_panel.text()  # what was sent to the instruments
@@ -86,6 +90,16 @@ def test_acquire_with_progress_save_and_reopen(qtbot, window, tmp_path):
     text = panel.export_text(tmp_path / "record.txt")
     back = read_text_record(text, rec.sample_rate_hz)
     np.testing.assert_array_equal(back.volts, rec.volts)
+    with pytest.raises(InputError, match="--overwrite"):  # the method keeps refusing an existing file
+        panel.export_text(text)
+    # the Export button: the dialog asked "replace?" already, so the chosen file is replaced
+    text.write_text("old\n")
+    messages = []
+    panel.status_message.connect(messages.append)
+    monkeypatch.setattr(acquisition_panel.QFileDialog, "getSaveFileName", lambda *a, **k: (str(text), ""))
+    qtbot.mouseClick(panel.export_button, Qt.MouseButton.LeftButton)
+    assert messages and messages[-1].startswith("exported")
+    assert read_text_record(text, rec.sample_rate_hz).volts.size == rec.volts.size
 
     # reopen in the panel
     panel.record = None

@@ -434,10 +434,12 @@ class AcquisitionPanel(Panel):
         self._update_buttons()
         return out
 
-    def export_text(self, path: str | Path) -> Path:
+    def export_text(self, path: str | Path, overwrite: bool = False) -> Path:
+        """Write the record as text (one value per line); an existing file only with
+        ``overwrite`` (the file dialog has asked the operator already)."""
         from afm_lab.runfile import export_text
 
-        out = export_text(self.record, path)
+        out = export_text(self.record, path, overwrite=overwrite)
         log.info("record exported as text to %s", out)
         return out
 
@@ -457,7 +459,7 @@ class AcquisitionPanel(Panel):
                                               "Text (*.txt)")
         if path:
             try:
-                self.status_message.emit(f"exported {self.export_text(path)}")
+                self.status_message.emit(f"exported {self.export_text(path, overwrite=True)}")
             except InputError as exc:
                 self.status_message.emit(str(exc))
 
