@@ -99,8 +99,8 @@ from typing import Any, Mapping
 import h5py
 import numpy as np
 
-from afm_lab.config.limits import SCOPE_5122, SCOPE_INFINIIVISION
-from afm_lab.errors import InputError
+from afm_lab.config.limits import INPUT_FILES, SCOPE_5122, SCOPE_INFINIIVISION
+from afm_lab.errors import InputError, InputFileError
 from afm_lab.files import check_new_file, claim_final_name, fsync_file, make_folder, write_atomic
 from afm_lab.instruments.base import Record
 from afm_lab.provenance import provenance
@@ -731,52 +731,102 @@ def _attr_str(value: Any) -> str:
     return value.decode() if isinstance(value, bytes) else str(value)
 
 
-def open_run(path: str | os.PathLike) -> RunData:
+#: What ``open_run`` expects (the "needs ..." of its one-line errors).
+RUN_FILE_EXPECTED = "an existing file holding an afm_lab run (HDF5)"
+
+
+def open_run(path: str | os.PathLike, field: str = "run file") -> RunData:
     """Read a run file (or a ``.part`` file left by a crash) into a ``RunData``.
 
-    Raises InputError (one line) when the file is missing, not HDF5 or not a run file.
+    ``field`` names the option the path came from. Raises InputFileError (one line
+    naming ``field``, the path, what was expected and what was found) when the file is
+    missing, a folder, not HDF5, not a run file or damaged: a group that is a dataset,
+    records of strings, a sample rate that is not a finite number > 0, a dataset larger
+    than ``INPUT_FILES.max_dataset_values``.
     """
-    p = Path(path)
-    if not p.is_file():
-        raise InputError("run file", str(p), "an existing file")
+    p = InputFileError.check_path(path, field, RUN_FILE_EXPECTED)
     try:
         f = h5py.File(p, "r")
-    except OSError as exc:
-        raise InputError("run file", str(p), "an HDF5 run file", str(exc).splitlines()[0]) from None
+    except (OSError, ValueError) as exc:
+        raise InputFileError.from_error(field, p, "an afm_lab run file (HDF5)", exc) from None
     try:
         with f:
             return _read_run(f, p)
-    except InputError:
+    except InputFileError:
         raise
-    except (KeyError, OSError, ValueError, TypeError) as exc:  # damaged or foreign layout
-        raise InputError("run file", str(p), "a readable afm_lab run file",
-                         (str(exc).splitlines() or [type(exc).__name__])[0]) from None
+    except InputError as exc:  # a check of the contents (_BadRun and the Record checks)
+        found = f"found {exc.value!r}" if isinstance(exc.value, (int, float)) else f"found {exc.value}"
+        raise InputFileError(field, p, f"{exc.field}: {exc.limit}", f"{found}; {exc.detail}" if exc.detail else found) \
+            from None
+    except (KeyError, OSError, ValueError, TypeError, AttributeError, IndexError, RuntimeError,
+            UnicodeDecodeError) as exc:  # damaged or foreign layout
+        raise InputFileError.from_error(field, p, "a readable afm_lab run file", exc) from None
+
+
+class _BadRun(InputError):
+    """Something in a run file is not what the format says (``open_run`` names the file)."""
+
+
+def _group(f: h5py.File, name: str, required: bool = True) -> h5py.Group | None:
+    obj = f.get(name)
+    if obj is None and not required:
+        return None
+    if not isinstance(obj, h5py.Group):
+        raise _BadRun(f"/{name}", "nothing" if obj is None else "a dataset", "a group")
+    return obj
+
+
+def _values(ds: h5py.Dataset, where: str, ndim: int) -> np.ndarray:
+    """The numeric array of ``ds`` (``ndim`` dimensions), refused before reading when it
+    is strings/objects or larger than ``INPUT_FILES.max_dataset_values``."""
+    if not isinstance(ds, h5py.Dataset):
+        raise _BadRun(where, "a group", "a dataset")
+    if ds.dtype.kind not in "biuf":
+        raise _BadRun(where, f"values of type {ds.dtype}", "numeric values")
+    if ds.ndim != ndim:
+        raise _BadRun(where, f"shape {ds.shape}", f"a {ndim}-D dataset")
+    if ds.size > INPUT_FILES.max_dataset_values:
+        raise _BadRun(where, f"shape {ds.shape}", f"at most {INPUT_FILES.max_dataset_values} values")
+    return ds[()]
+
+
+def _record_of(where: str, volts: np.ndarray, a) -> Record:
+    fs = float(a["sample_rate_hz"])
+    if not (math.isfinite(fs) and fs > 0):
+        raise _BadRun(f"{where} sample_rate_hz", fs, "a finite sample rate > 0 Hz")
+    t0 = float(a["t0_s"])
+    if not math.isfinite(t0):
+        raise _BadRun(f"{where} t0_s", t0, "a finite start time, s")
+    meta = json.loads(_attr_str(a["meta_json"]))
+    if not isinstance(meta, dict):
+        raise _BadRun(f"{where} meta_json", type(meta).__name__, "a JSON object")
+    return Record(volts=volts, sample_rate_hz=fs, t0_s=t0, vertical_range_vpp=float(a["vertical_range_vpp"]),
+                  channel=_attr_str(a["channel"]), meta=meta)
 
 
 def _read_record_v1(ds: h5py.Dataset) -> Record:
-    a = ds.attrs
-    return Record(volts=ds[()], sample_rate_hz=float(a["sample_rate_hz"]), t0_s=float(a["t0_s"]),
-                  vertical_range_vpp=float(a["vertical_range_vpp"]), channel=_attr_str(a["channel"]),
-                  meta=json.loads(_attr_str(a["meta_json"])))
+    return _record_of(ds.name, _values(ds, ds.name, 1), ds.attrs)
 
 
 def _read_record_v2(g: h5py.Group) -> Record:
     a = g.attrs
+    where = f"{g.name}/{_attr_str(a.get('signal', 'volts'))}"
     ds = g[_attr_str(a.get("signal", "volts"))]
-    raw = ds[()]
+    raw = _values(ds, where, 1)
     if "scale_factor" in ds.attrs:  # integer codes: the float view (the writer checked it is exact)
         volts = float(ds.attrs["add_offset"]) + raw.astype(np.float64) * float(ds.attrs["scale_factor"])
     else:
         volts = raw
-    return Record(volts=volts, sample_rate_hz=float(a["sample_rate_hz"]), t0_s=float(a["t0_s"]),
-                  vertical_range_vpp=float(a["vertical_range_vpp"]), channel=_attr_str(a["channel"]),
-                  meta=json.loads(_attr_str(a["meta_json"])))
+    return _record_of(g.name, volts, a)
 
 
 def _read_run(f: h5py.File, p: Path) -> RunData:
     fmt = _attr_str(f.attrs.get("format", ""))
     if fmt not in READ_FORMATS:
-        raise InputError("run file", str(p), f"an HDF5 file with format in {READ_FORMATS}")
+        raise _BadRun("format", fmt, f"an HDF5 file with format in {READ_FORMATS}")
+    settings = json.loads(_attr_str(f.attrs["settings_json"]))
+    if not isinstance(settings, dict):
+        raise _BadRun("settings_json", type(settings).__name__, "a JSON object")
     data = RunData(
         path=p,
         run_id=_attr_str(f.attrs["run_id"]),
@@ -785,11 +835,13 @@ def _read_run(f: h5py.File, p: Path) -> RunData:
         finished_utc=_attr_str(f.attrs.get("finished_utc", "")),
         note=_attr_str(f.attrs.get("note", "")),
         complete=bool(f.attrs.get("complete", False)),
-        settings=json.loads(_attr_str(f.attrs["settings_json"])),
+        settings=settings,
         provenance=json.loads(_attr_str(f.attrs["provenance_json"])) if "provenance_json" in f.attrs else {},
         format=fmt,
     )
-    for name, obj in f[_RECORDS].items():
+    records = _group(f, _RECORDS)
+    assert records is not None
+    for name, obj in records.items():
         if "written_utc" not in obj.attrs:  # the last attribute add_record writes
             data.incomplete_records.append(name)
             continue
@@ -799,26 +851,34 @@ def _read_run(f: h5py.File, p: Path) -> RunData:
         else:
             data.records[name] = _read_record_v2(obj)
             data.record_storage[name] = _attr_str(obj.attrs.get("stored_as", ""))
-    for name, g in (f[_IMAGES].items() if _IMAGES in f else ()):
+    images = _group(f, _IMAGES, required=False)
+    for name, g in (images.items() if images is not None else ()):
         a = g.attrs
         data.images[name] = RunImage(
-            data=g["data"][()], x_real=float(a["x_real"]), y_real=float(a["y_real"]),
+            data=_values(g["data"], f"{g.name}/data", 2), x_real=float(a["x_real"]), y_real=float(a["y_real"]),
             xy_units=_attr_str(a.get("xy_units", "")), z_units=_attr_str(a.get("z_units", "")),
             x_offset=float(a.get("x_offset", 0.0)), y_offset=float(a.get("y_offset", 0.0)),
             title=_attr_str(a.get("title", name)))
-    for name, grp in f[_TABLES].items():
+    tables = _group(f, _TABLES)
+    assert tables is not None
+    for name, grp in tables.items():
         order = json.loads(_attr_str(grp.attrs["columns_json"]))
         cols, units = {}, {}
         for c in order:
             ds = grp[c]
-            v = ds[()]
-            if h5py.check_string_dtype(ds.dtype) is not None:
-                v = np.array([s.decode() if isinstance(s, bytes) else s for s in v])
+            if isinstance(ds, h5py.Dataset) and h5py.check_string_dtype(ds.dtype) is not None:
+                if ds.ndim != 1 or ds.size > INPUT_FILES.max_dataset_values:
+                    raise _BadRun(ds.name, f"shape {ds.shape}", "a 1-D column")
+                v = np.array([s.decode() if isinstance(s, bytes) else s for s in ds[()]])
+            else:
+                v = _values(ds, ds.name, 1)
             cols[c] = v
             units[c] = _attr_str(ds.attrs.get("units", ""))
         data.tables[name] = cols
         data.table_units[name] = units
-    for name, text in f[_RESULTS].attrs.items():
+    results = _group(f, _RESULTS)
+    assert results is not None
+    for name, text in results.attrs.items():
         if name == "NX_class":
             continue
         data.results[name] = json.loads(_attr_str(text))
@@ -952,22 +1012,34 @@ def export_gsf(image: RunImage, path: str | os.PathLike, *, overwrite: bool = Fa
     return write_atomic(path, lambda fh: fh.write(buf), overwrite=overwrite)
 
 
-def read_text_record(path: str | os.PathLike, sample_rate_hz: float) -> Record:
-    """Read a one-value-per-line text record (thesis format) as a ``Record``.
+def read_text_record(path: str | os.PathLike, sample_rate_hz: float, field: str = "text record",
+                     rate_field: str = "sample_rate_hz") -> Record:
+    """Read a one-value-per-line text record (thesis format) as a ``Record`` sampled at
+    ``sample_rate_hz`` (Hz, within ``INPUT_FILES``' range). ``field`` / ``rate_field``
+    name the options the path and the rate came from.
 
-    Raises InputError when the file is missing, empty or holds non-numbers.
+    Raises InputError naming ``rate_field`` for a bad rate, InputFileError naming
+    ``field`` when the file is missing, a folder, unreadable, too large, empty, binary or
+    holds anything but finite numbers.
     """
-    p = Path(path)
-    if not (sample_rate_hz > 0 and math.isfinite(sample_rate_hz)):
-        raise InputError("sample_rate_hz", sample_rate_hz, "> 0")
-    if not p.is_file():
-        raise InputError("text record", str(p), "an existing file")
+    lo, hi = INPUT_FILES.min_sample_rate_hz, INPUT_FILES.max_sample_rate_hz
+    if isinstance(sample_rate_hz, bool) or not (math.isfinite(sample_rate_hz) and lo <= sample_rate_hz <= hi):
+        raise InputError(rate_field, sample_rate_hz, f"{lo:g} <= Hz <= {hi:g}")
+    expected = "a text record (one number per line)"
+    raw = InputFileError.read_bytes(path, field, expected, INPUT_FILES.max_file_bytes)
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputFileError(field, path, expected, f"binary data: byte {exc.start} is not UTF-8") from None
     try:
         with warnings.catch_warnings():  # an empty file is reported below, not warned about
             warnings.simplefilter("ignore", UserWarning)
-            volts = np.loadtxt(p, dtype=float, ndmin=1)
+            volts = np.loadtxt(text.splitlines(), dtype=float, ndmin=1)
     except ValueError as exc:
-        raise InputError("text record", str(p), "one number per line", str(exc).splitlines()[0]) from None
+        raise InputFileError.from_error(field, path, expected, exc) from None
     if volts.ndim != 1 or volts.size == 0:
-        raise InputError("text record", str(p), "a non-empty column of numbers (one value per line)")
-    return Record(volts=volts, sample_rate_hz=float(sample_rate_hz), meta={"source": str(p)})
+        raise InputFileError(field, path, expected, "no values" if volts.size == 0 else f"shape {volts.shape}")
+    bad = int(np.count_nonzero(~np.isfinite(volts)))
+    if bad:
+        raise InputFileError(field, path, f"{expected}: finite values", f"{bad} NaN/inf values")
+    return Record(volts=volts, sample_rate_hz=float(sample_rate_hz), meta={"source": str(path)})

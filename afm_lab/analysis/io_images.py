@@ -31,12 +31,14 @@ import math
 import re
 import struct
 import warnings
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from afm_lab.errors import InputError
+from afm_lab.config.limits import INPUT_FILES
+from afm_lab.errors import InputError, InputFileError
 
 GWY_MAGIC = b"GWYP"
 _SCALARS = {"b": ("<?", 1), "c": ("<c", 1), "i": ("<i", 4), "q": ("<q", 8), "d": ("<d", 8)}
@@ -47,7 +49,7 @@ class GwyFormatError(InputError):
     """The bytes are not a well-formed GWY file."""
 
     def __init__(self, detail: str, offset: int) -> None:
-        super().__init__("gwy file", f"byte {offset}", "a well-formed Gwyddion GWYP file", detail)
+        super().__init__("gwy file", f"byte {offset}", "a well-formed Gwyddion GWYP file", f"{detail}, at byte {offset}")
 
 
 @dataclass
@@ -68,6 +70,7 @@ class _Reader:
     def __init__(self, buf: bytes) -> None:
         self.buf = buf
         self.pos = 0
+        self.depth = 0  # nesting of objects now being read (bounded: no RecursionError)
 
     def need(self, n: int) -> None:
         if self.pos + n > len(self.buf):
@@ -88,18 +91,22 @@ class _Reader:
         return value
 
     def obj(self) -> GwyObject:
+        if self.depth >= INPUT_FILES.max_gwy_depth:
+            raise GwyFormatError(f"objects nested deeper than {INPUT_FILES.max_gwy_depth}", self.pos)
         name = self.cstring()
         size = self.unpack("<I", 4)
         end = self.pos + size
         if end > len(self.buf):
             raise GwyFormatError(f"object {name!r} claims {size} bytes beyond the end", self.pos)
         out = GwyObject(name)
+        self.depth += 1
         while self.pos < end:
             key = self.cstring()
             self.need(1)
             kind = chr(self.buf[self.pos])
             self.pos += 1
             out.components[key] = self.value(kind, key)
+        self.depth -= 1
         if self.pos != end:
             raise GwyFormatError(f"object {name!r} size mismatch", self.pos)
         return out
@@ -141,11 +148,21 @@ def parse_gwy(buf: bytes) -> GwyObject:
 def _datafield_array(df: GwyObject) -> np.ndarray:
     try:
         xres, yres, data = int(df["xres"]), int(df["yres"]), df["data"]
-    except (KeyError, TypeError):
+    except (KeyError, TypeError, ValueError):
         raise GwyFormatError("GwyDataField without xres/yres/data", 0) from None
+    _check_size(xres, yres)
     if not isinstance(data, np.ndarray) or data.size != xres * yres:
         raise GwyFormatError(f"GwyDataField data holds {getattr(data, 'size', '?')} values, not {xres}x{yres}", 0)
     return data.reshape(yres, xres).astype(float)
+
+
+def _check_size(nx: int, ny: int) -> None:
+    """InputError unless an image of ``nx`` x ``ny`` values (from a file's header) is at
+    least 2 x 2 and at most ``INPUT_FILES.max_image_values`` (checked before reading it)."""
+    if nx < 2 or ny < 2:
+        raise InputError("image size", f"{nx}x{ny}", "at least 2 x 2 pixels")
+    if nx * ny > INPUT_FILES.max_image_values:
+        raise InputError("image size", f"{nx}x{ny}", f"at most {INPUT_FILES.max_image_values} values")
 
 
 @dataclass(frozen=True)
@@ -212,8 +229,8 @@ def _real(df: GwyObject, key: str, default: float) -> float:
     return v
 
 
-def _read_gwy(p: Path) -> ImageSet:
-    top = parse_gwy(p.read_bytes())
+def _read_gwy(p: Path, buf: bytes) -> ImageSet:
+    top = parse_gwy(buf)
     channels: dict[str, np.ndarray] = {}
     geometry: dict[str, ChannelGeometry] = {}
     keys = sorted((k for k in top.components if re.fullmatch(r"/\d+/data", k)), key=lambda k: int(k.split("/")[1]))
@@ -222,14 +239,14 @@ def _read_gwy(p: Path) -> ImageSet:
         if not isinstance(df, GwyObject) or df.type_name != "GwyDataField":
             continue
         title = str(top.get(key + "/title", f"channel {key.split('/')[1]}"))
-        arr = _datafield_array(df)
-        channels[title] = arr
+        channels[title] = _check2d(_datafield_array(df), p)
         # Gwyddion's defaults for a field without them: 1 x 1 in no unit.
         geometry[title] = ChannelGeometry(_real(df, "xreal", 1.0), _real(df, "yreal", 1.0), _real(df, "xoff", 0.0),
                                           _real(df, "yoff", 0.0), _unitstr(df.get("si_unit_xy")),
                                           _unitstr(df.get("si_unit_z")))
     if not channels:
-        raise InputError("gwy file", str(p), "at least one GwyDataField channel (/N/data)")
+        raise InputError("gwy file", str(p), "a Gwyddion file with at least one GwyDataField channel (/N/data)",
+                         "none found")
     return _with_geometry(ImageSet(p, channels), geometry)
 
 
@@ -291,10 +308,11 @@ def gsf_bytes(data, x_real: float | None = None, y_real: float | None = None, x_
 def parse_gsf(buf: bytes, where: str = "gsf file") -> tuple[np.ndarray, ChannelGeometry, str]:
     """(data as float64, geometry, title) of the bytes of a GSF file; InputError when malformed."""
     if not buf.startswith(GSF_MAGIC):
-        raise InputError(where, buf[:len(GSF_MAGIC)], "a file starting with 'Gwyddion Simple Field 1.0'")
+        raise InputError(where, "", "a file starting with 'Gwyddion Simple Field 1.0'",
+                         f"it starts with {buf[:16]!r}" if buf else "it is empty")
     end = buf.find(b"\0", len(GSF_MAGIC))
     if end < 0:
-        raise InputError(where, "no NUL", "a header ended by NUL padding")
+        raise InputError(where, "", "a header ended by NUL padding", "no NUL byte")
     head: dict[str, str] = {}
     for line in buf[len(GSF_MAGIC):end].decode("utf-8", errors="replace").split("\n"):
         if "=" in line:
@@ -307,54 +325,93 @@ def parse_gsf(buf: bytes, where: str = "gsf file") -> tuple[np.ndarray, ChannelG
                                float(head.get("XOffset", 0.0)), float(head.get("YOffset", 0.0)),
                                head.get("XYUnits", ""), head.get("ZUnits", ""))
     except (KeyError, ValueError) as exc:
-        raise InputError(where, str(exc), "XRes, YRes (integers) and numeric XReal/YReal/offsets") from None
-    if nx < 1 or ny < 1 or len(buf) - start != 4 * nx * ny or buf[end:start].strip(b"\0"):
+        raise InputError(where, "", "XRes, YRes (integers) and numeric XReal/YReal/offsets", f"bad or missing {exc}") from None
+    _check_size(nx, ny)
+    if len(buf) - start != 4 * nx * ny or buf[end:start].strip(b"\0"):
         raise InputError(where, f"{len(buf) - start} data bytes",
                          f"{4 * nx * ny} bytes of {nx}x{ny} float32 after the padding")
     data = np.frombuffer(buf, dtype="<f4", count=nx * ny, offset=start).reshape(ny, nx).astype(np.float64)
     return data, geom, head.get("Title", "")
 
 
-def _read_gsf(p: Path) -> ImageSet:
-    data, geom, title = parse_gsf(p.read_bytes(), str(p))
+def _read_gsf(p: Path, buf: bytes) -> ImageSet:
+    data, geom, title = parse_gsf(buf, str(p))
     name = title or "image"
     return _with_geometry(ImageSet(p, {name: _check2d(data, p)}), {name: geom})
 
 
-def load_image(path: str | Path) -> ImageSet:
+#: What each extension's file must be (the "needs ..." of the one-line error).
+EXPECTED = {".gwy": "a Gwyddion .gwy file", ".gsf": "a Gwyddion Simple Field .gsf file",
+            ".npy": "a NumPy .npy file of a 2-D numeric array", ".npz": "a NumPy .npz file of 2-D numeric arrays"}
+
+
+def load_image(path: str | Path, field: str = "file") -> ImageSet:
     """Read an image file by extension: ``.gwy``; ``.gsf``; ``.npy`` (2-D, or 3-D with two layers =
     trace, retrace); ``.npz`` (each 2-D array a channel); ``.png``/``.jpg``/... pictures
     (converted to grey like MATLAB's ``rgb2gray``); anything else as a whitespace/
     comma separated text matrix (``#`` comments allowed, e.g. Gwyddion ASCII export).
-    Raises InputError with one line for missing, unreadable or non-2-D data."""
+
+    ``field`` names the option the path came from. Raises InputFileError (one line
+    naming ``field``, the path, what was expected and what was found) for a missing,
+    unreadable, corrupt, truncated or non-2-D file, or one larger than
+    ``INPUT_FILES`` allows (checked from the header before the data is read)."""
     p = Path(path)
-    if not p.is_file():
-        raise InputError("image file", str(p), "an existing file")
     ext = p.suffix.lower()
+    expected = EXPECTED.get(ext, "a picture" if ext in RASTER_EXTENSIONS else "a text matrix of numbers")
+    InputFileError.check_path(p, field, expected)
     try:
-        if ext == ".gwy":
-            return _read_gwy(p)
-        if ext == ".gsf":
-            return _read_gsf(p)
-        if ext == ".npy":
-            arr = np.load(p, allow_pickle=False)
-            if arr.ndim == 3 and arr.shape[0] == 2:
-                return ImageSet(p, {"trace": arr[0].astype(float), "retrace": arr[1].astype(float)})
-            return ImageSet(p, {"image": _check2d(arr, p)})
-        if ext in RASTER_EXTENSIONS:
-            return ImageSet(p, {"image": _read_raster(p)})
-        if ext == ".npz":
-            with np.load(p, allow_pickle=False) as z:
-                chans = {k: _check2d(z[k], p) for k in z.files}
-            if not chans:
-                raise InputError("image file", str(p), "at least one 2-D array")
-            return ImageSet(p, chans)
-        return ImageSet(p, {"image": _check2d(_load_text(p), p)})
-    except InputError:
+        return _load(p, ext)
+    except InputFileError:
         raise
-    except (OSError, ValueError, EOFError) as exc:
-        raise InputError("image file", str(p), "a readable image (.gwy, .npy, .npz or a text matrix)",
-                         str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
+    except InputError as exc:  # a check of the contents: keep what it expected and found
+        found = exc.detail or (f"{exc.field} {exc.value}" if exc.value not in ("", str(p)) else "")
+        raise InputFileError(field, p, exc.limit or expected, found) from None
+    except (OSError, ValueError, EOFError, SyntaxError, KeyError, MemoryError, RecursionError,
+            struct.error, zipfile.BadZipFile) as exc:
+        raise InputFileError.from_error(field, p, expected, exc) from None
+
+
+def _load(p: Path, ext: str) -> ImageSet:
+    if ext in (".gwy", ".gsf"):
+        buf = InputFileError.read_bytes(p, "file", EXPECTED[ext], INPUT_FILES.max_file_bytes)
+        return _read_gwy(p, buf) if ext == ".gwy" else _read_gsf(p, buf)
+    if ext == ".npy":
+        with p.open("rb") as fh:
+            _check_npy_header(fh)
+        arr = np.load(p, allow_pickle=False)
+        if arr.ndim == 3 and arr.shape[0] == 2:
+            return ImageSet(p, {"trace": _check2d(arr[0], p), "retrace": _check2d(arr[1], p)})
+        return ImageSet(p, {"image": _check2d(arr, p)})
+    if ext in RASTER_EXTENSIONS:
+        return ImageSet(p, {"image": _read_raster(p)})
+    if ext == ".npz":
+        with zipfile.ZipFile(p) as zf:  # each member's header is checked before its data is read
+            for info in zf.infolist():
+                with zf.open(info) as fh:
+                    _check_npy_header(fh)
+        with np.load(p, allow_pickle=False) as z:
+            chans = {k: _check2d(z[k], p) for k in z.files}
+        if not chans:
+            raise InputError("image file", str(p), "at least one 2-D array", "the archive is empty")
+        return ImageSet(p, chans)
+    if p.stat().st_size > INPUT_FILES.max_file_bytes:
+        raise InputError("image file", str(p), f"at most {INPUT_FILES.max_file_bytes} bytes",
+                         f"{p.stat().st_size} bytes")
+    return ImageSet(p, {"image": _check2d(_load_text(p), p)})
+
+
+def _check_npy_header(fh) -> None:
+    """InputError unless the .npy header at ``fh`` describes a numeric array of at most
+    ``INPUT_FILES.max_image_values`` values (object arrays are never unpickled)."""
+    version = np.lib.format.read_magic(fh)
+    shape, _fortran, dtype = (np.lib.format.read_array_header_1_0(fh) if version == (1, 0)
+                              else np.lib.format.read_array_header_2_0(fh))
+    if dtype.kind not in "biuf":
+        raise InputError("image file", "", "numeric values (no objects, strings or records)", f"dtype {dtype}")
+    n = math.prod(shape)
+    if n > 2 * INPUT_FILES.max_image_values:  # two layers: trace and retrace
+        raise InputError("image file", "", f"at most {INPUT_FILES.max_image_values} values per image",
+                         f"shape {shape}")
 
 
 #: Screenshots / exported pictures (the thesis's B.3 read a JPEG): converted to grey.
@@ -364,9 +421,15 @@ RGB_TO_GRAY = (0.2989, 0.5870, 0.1140)
 
 
 def _read_raster(p: Path) -> np.ndarray:
-    from matplotlib import image as mpimg  # matplotlib reads PNG itself and others via Pillow
+    from matplotlib import image as mpimg  # matplotlib reads pictures via Pillow
+    from PIL import Image
 
-    arr = np.asarray(mpimg.imread(p), dtype=float)
+    with Image.open(p) as im:  # the header only: the size is checked before decoding
+        nx, ny = im.size
+    _check_size(nx, ny)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", Image.DecompressionBombWarning)
+        arr = np.asarray(mpimg.imread(p), dtype=float)
     if arr.ndim == 3:
         arr = arr[..., :3] @ np.asarray(RGB_TO_GRAY)
     if arr.max() <= 1.0 and p.suffix.lower() == ".png":
@@ -384,9 +447,11 @@ def _load_text(p: Path) -> np.ndarray:
 
 def _check2d(arr: np.ndarray, p: Path) -> np.ndarray:
     a = np.asarray(arr)
-    if a.ndim != 2 or min(a.shape) < 2 or a.dtype.kind not in "biuf":
+    if a.dtype.kind not in "biuf":
+        raise InputError("image file", str(p), "a numeric 2-D matrix of at least 2 x 2", f"values of type {a.dtype}")
+    if a.ndim != 2 or min(a.shape) < 2:
         raise InputError("image file", str(p), "a numeric 2-D matrix of at least 2 x 2", f"got shape {a.shape}")
     a = a.astype(float)
     if not np.all(np.isfinite(a)):
-        raise InputError("image file", str(p), "finite values only")
+        raise InputError("image file", str(p), "finite values only", f"{int(np.sum(~np.isfinite(a)))} NaN/inf values")
     return a

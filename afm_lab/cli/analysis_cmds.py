@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from afm_lab.cli.common import emit_json
-from afm_lab.errors import InputError
+from afm_lab.errors import InputError, InputFileError
 
 #: Record-meta / settings keys read from run files (what writers should store).
 FREQ_META_KEYS = ("freq_hz", "drive_freq_hz")
@@ -101,12 +101,18 @@ def _positive(name: str, value):
     return value
 
 
-def _is_hdf5(path: Path) -> bool:
+#: Extensions of run files: ``analyze record`` reads these as HDF5 whatever they hold.
+RUN_FILE_EXTENSIONS = (".h5", ".hdf5", ".nxs", ".part")
+
+
+def _is_run_file(path: Path) -> bool:
+    if path.suffix.lower() in RUN_FILE_EXTENSIONS:
+        return True
     try:
         with path.open("rb") as fh:
             return fh.read(8) == b"\x89HDF\r\n\x1a\n"
     except OSError as exc:
-        raise InputError("file", str(path), "a readable file", str(exc)) from None
+        raise InputFileError("file", path, "a run file or text record", exc.strerror or type(exc).__name__) from None
 
 
 def _lookup(mapping: dict, keys) -> float | None:
@@ -122,14 +128,12 @@ def cmd_analyze_record(args) -> int:
     from afm_lab.config.limits import LAB
     from afm_lab.runfile import open_run, read_text_record
 
-    path = Path(args.file)
-    if not path.is_file():
-        raise InputError("file", str(path), "an existing run file or text record")
+    path = InputFileError.check_path(args.file, "file", "an existing run file (.h5) or text record")
     freq_hz = _positive("--freq-hz", args.freq_hz)
     step_nm = args.step_nm
     name = args.record
-    if _is_hdf5(path):
-        run = open_run(path)
+    if _is_run_file(path):
+        run = open_run(path, field="file")
         rec = run.record(args.record)
         name = name or next(k for k, v in run.records.items() if v is rec)
         if freq_hz is None:
@@ -141,7 +145,7 @@ def cmd_analyze_record(args) -> int:
     else:
         if args.fs is None:
             raise InputError("--fs", None, "the sample rate in Hz, required for a text record")
-        rec = read_text_record(path, _positive("--fs", args.fs))
+        rec = read_text_record(path, args.fs, field="file", rate_field="--fs")
     res = analyze_record(
         rec, freq_hz=freq_hz, bandwidth_hz=_positive("--bandwidth-hz", args.bandwidth_hz), order=args.order,
         apply_filter=not args.no_filter, step_cycle=args.step_cycle, step_time_s=args.step_time_s,
@@ -201,13 +205,13 @@ def cmd_analyze_image(args) -> int:
     from afm_lab.analysis.images import THESIS_THRESHOLD, sharpness_radius, trace_retrace_rms
     from afm_lab.analysis.io_images import load_image
 
-    img = load_image(args.file)
+    img = load_image(args.file, field="file")
     threshold = THESIS_THRESHOLD if args.threshold is None else args.threshold
     if not math.isfinite(threshold):
         raise InputError("--threshold", args.threshold, "a finite number")
     pair = None
     if args.retrace:
-        pair = (_pick_channel(img, args.channel), load_image(args.retrace).first())
+        pair = (_pick_channel(img, args.channel), load_image(args.retrace, field="--retrace").first())
     elif args.channel is None:
         pair = img.trace_retrace()
     main_image = pair[0] if pair is not None else _pick_channel(img, args.channel)
@@ -226,7 +230,7 @@ def cmd_analyze_image(args) -> int:
 def cmd_runs_show(args) -> int:
     from afm_lab.runfile import open_run
 
-    run = open_run(args.file)
+    run = open_run(args.file, field="file")
     out = run.summary()
     if args.settings:
         out["settings"] = run.settings
@@ -302,7 +306,7 @@ def cmd_runs_export(args) -> int:
     if args.record is not None and args.dataset is not None:
         raise InputError("--record", args.record, "either --record or --dataset, not both")
     name = f"records/{args.record}" if args.record is not None else args.dataset
-    run = runfile.open_run(args.file)
+    run = runfile.open_run(args.file, field="file")
     kind, name = _pick_dataset(run, fmt, name)
     out: dict = {"format": fmt, "dataset": f"{kind}/{name}"}
     if kind == "records":

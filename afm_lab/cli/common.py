@@ -131,16 +131,33 @@ def progress_line(prefix: str, stream=None) -> Callable[[float, str], None]:
     return report
 
 
+def load_config(path):
+    """The ``RigSettings`` of the ``--config`` file ``path``, refused at load (InputError
+    naming the key and the file) for anything a backend or the virtual AFM would refuse
+    later: unknown option keys, wrong types, bad ``[rig.plant]`` fields."""
+    from afm_lab.config.settings import load_rig_settings
+    from afm_lab.errors import InputError
+    from afm_lab.instruments.rig import check_settings
+
+    settings = load_rig_settings(path, field="--config")
+    try:
+        check_settings(settings)
+    except InputError as exc:
+        where = f"in --config {path}"
+        raise InputError(exc.field, exc.value, exc.limit, f"{exc.detail}; {where}" if exc.detail else where) from None
+    return settings
+
+
 def rig_settings_from(args):
     """The ``RigSettings`` that ``--config`` / ``--backend`` name (``--backend`` alone: every
     instrument on it with default resources, sim when neither is given; both: the backend
     must be the config's). Raises InputError."""
-    from afm_lab.config.settings import INSTRUMENT_BACKENDS, RigSettings, load_rig_settings
+    from afm_lab.config.settings import INSTRUMENT_BACKENDS, RigSettings
     from afm_lab.errors import InputError
 
     if args.config is None:
         return RigSettings.with_backend(args.backend or "sim")
-    settings = load_rig_settings(args.config)
+    settings = load_config(args.config)
     backends = {getattr(settings, n).backend for n in INSTRUMENT_BACKENDS}
     if args.backend is not None and backends != {args.backend}:
         raise InputError("backend", args.backend,

@@ -62,6 +62,11 @@ def run(args) -> int:
     size = _parse_size(args.size)
     if args.exit_after_s is not None and args.exit_after_s < 0:
         raise InputError("exit-after-s", args.exit_after_s, ">= 0 s")
+    if args.config is not None:
+        # A bad file ends here with exit 2 and one line, not in a window with no rig.
+        from afm_lab.cli.common import load_config
+
+        load_config(args.config)
     try:
         import PySide6  # noqa: F401 - the gui extra; afm_lab.ui imports them lazily
         import pyqtgraph  # noqa: F401

@@ -17,7 +17,7 @@ import signal
 import sys
 import threading
 
-from afm_lab.cli.common import emit_json
+from afm_lab.cli.common import emit_json, load_config
 from afm_lab.config.limits import SCPI
 
 #: Default models (kept in step with afm_lab.sim.emulators; not imported here so the CLI
@@ -27,7 +27,6 @@ AWG_DEFAULT, SCOPE_DEFAULT, DAQ_DEFAULT = "33522B", "DSOX3024T", "U2351A"
 
 def _serve_sim(args) -> int:
     from afm_lab.clock import WallClock
-    from afm_lab.config.settings import load_rig_settings
     from afm_lab.sim.plant.config import plant_config_from
     from afm_lab.errors import InputError
     from afm_lab.sim.emulators.server import SimInstrumentServers, check_host
@@ -44,7 +43,7 @@ def _serve_sim(args) -> int:
                 raise InputError(field, port, f"a port other than --{other.replace('_', '-')}")
     if args.duration_s is not None and not args.duration_s >= 0:
         raise InputError("duration_s", args.duration_s, ">= 0")
-    overrides = dict(load_rig_settings(args.config).plant) if args.config else {}
+    overrides = dict(load_config(args.config).plant) if args.config else {}
     if args.demo:
         overrides["demo"] = True
     plant = VirtualAFM(plant_config_from(overrides, args.seed), WallClock())

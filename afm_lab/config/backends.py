@@ -24,17 +24,26 @@ INSTRUMENTS: tuple[str, ...] = ("generator", "digitizer", "daq", "positioner")
 @dataclass(frozen=True)
 class BackendInfo:
     """One backend: ``name`` (``--backend``), ``label`` (GUI, status bar), ``runtime``
-    (the driver stack it needs) and ``factories``: instrument -> ``"module:Class"``."""
+    (the driver stack it needs), ``factories``: instrument -> ``"module:Class"`` and
+    ``option_keys``: instrument -> the keys its ``options`` table may hold (a rig file
+    is checked against them when it is loaded, before any instrument is opened; each
+    constructor refuses the same unknown keys, tests/test_bad_files.py compares them)."""
 
     name: str
     label: str
     runtime: str
     factories: dict[str, str]
+    option_keys: dict[str, tuple[str, ...]]
 
     @property
     def instruments(self) -> tuple[str, ...]:
         return tuple(i for i in INSTRUMENTS if i in self.factories)
 
+
+#: nimi-python session options (NI-FGEN, NI-SCOPE) and the options every VISA backend takes.
+_NI_SESSION_OPTIONS = ("range_check", "query_instr_status", "cache", "simulate", "record_coercions", "driver_setup",
+                       "interchange_check")
+_VISA_OPTIONS = ("visa_library", "timeout_s", "reset")
 
 BACKENDS: dict[str, BackendInfo] = {
     "sim": BackendInfo("sim", "virtual AFM (simulated instruments)", "virtual AFM", {
@@ -42,17 +51,18 @@ BACKENDS: dict[str, BackendInfo] = {
         "digitizer": "afm_lab.instruments.sim_scope:SimScope",
         "daq": "afm_lab.instruments.sim_daq:SimDaq",
         "positioner": "afm_lab.instruments.sim_positioner:SimPositioner",
-    }),
+    }, {"generator": ("memory_samples",), "digitizer": (), "daq": (), "positioner": ()}),
     "ni": BackendInfo("ni", "NI PXI (PXI-5421, PXI-5122, PXI-6221)", "NI-FGEN / NI-SCOPE / NI-DAQmx", {
         "generator": "afm_lab.instruments.ni_fgen:NiFgen",
         "digitizer": "afm_lab.instruments.ni_scope:NiScope",
         "daq": "afm_lab.instruments.ni_daq:NiDaq",
-    }),
+    }, {"generator": _NI_SESSION_OPTIONS, "digitizer": _NI_SESSION_OPTIONS, "daq": ("ai_range_v", "z_readback")}),
     "visa": BackendInfo("visa", "benchtop over VISA (33500B AWG, InfiniiVision X scope, U2300A DAQ)", "VISA (pyvisa)", {
         "generator": "afm_lab.instruments.visa_awg:VisaAwg",
         "digitizer": "afm_lab.instruments.visa_scope:VisaScope",
         "daq": "afm_lab.instruments.visa_daq:VisaDaq",
-    }),
+    }, {"generator": _VISA_OPTIONS + ("text_upload",), "digitizer": _VISA_OPTIONS,
+        "daq": _VISA_OPTIONS + ("ai_range_v",)}),
 }
 
 BACKEND_NAMES: tuple[str, ...] = tuple(BACKENDS)

@@ -224,3 +224,26 @@ DAQ_BENCHTOP = DaqLimits(
     ai_channel_count=1,
     ao_channel_count=1,
 )
+
+
+# ----------------------------------------------------------------------------- input files
+@dataclass(frozen=True)
+class InputFileLimits:
+    """What afm_lab reads from a data or config file before it refuses it (checked from
+    the header or the size, before anything large is allocated)."""
+
+    #: Largest file read whole (a .gwy, .gsf, text record or rig TOML), bytes.
+    max_file_bytes: int = 1 << 30
+    #: Largest image (values of one channel: 8192 x 8192 float64 = 512 MB).
+    max_image_values: int = 1 << 26
+    #: Largest dataset read from a run file (a record, a table column, an image), values
+    #: (2 GB of float64; a compressed dataset can claim far more than its file holds).
+    max_dataset_values: int = 1 << 28
+    #: Deepest nesting of GWY objects (Gwyddion's own files nest 3-4 deep).
+    max_gwy_depth: int = 64
+    #: Sample rate range of a text record (``analyze record --fs``), Hz.
+    min_sample_rate_hz: float = 1e-3
+    max_sample_rate_hz: float = 1e12
+
+
+INPUT_FILES = InputFileLimits()

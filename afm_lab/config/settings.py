@@ -35,9 +35,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from afm_lab.config.backends import BACKEND_NAMES, backends_for
-from afm_lab.config.limits import SAFETY, SCPI
-from afm_lab.errors import InputError
+from afm_lab.config.backends import BACKEND_NAMES, BACKENDS, backends_for
+from afm_lab.config.limits import INPUT_FILES, SAFETY, SCPI
+from afm_lab.errors import InputError, InputFileError
 
 #: Which backends exist for each instrument a rig file names (from ``config.backends``;
 #: the coarse positioner follows the plant: only simulated rigs have one).
@@ -96,12 +96,19 @@ class RigSettings:
                 raise InputError(f"rig.{name}.resource", inst.resource, "a string")
             if not isinstance(inst.options, dict):
                 raise InputError(f"rig.{name}.options", inst.options, "a table of the backend's options")
+            # Refused here, before any instrument of the rig is opened (the backend's
+            # constructor would refuse it too, but only after the others were opened).
+            known = BACKENDS[inst.backend].option_keys.get(name, ())
+            unknown = sorted(str(k) for k in inst.options if k not in known)
+            if unknown:
+                raise InputError(f"rig.{name}.options.{unknown[0]}", inst.options[unknown[0]],
+                                 f"an option of the {inst.backend} {name} ({', '.join(known) or 'none'})")
         if not isinstance(self.plant, dict):
             raise InputError("rig.plant", self.plant, "a table of VirtualAFMConfig fields")
         if self.clock not in CLOCKS:
             raise InputError("rig.clock", self.clock, f"one of {CLOCKS}")
-        if not (isinstance(self.seed, int) and not isinstance(self.seed, bool)):
-            raise InputError("rig.seed", self.seed, "an integer")
+        if not (isinstance(self.seed, int) and not isinstance(self.seed, bool) and 0 <= self.seed < 2**63):
+            raise InputError("rig.seed", self.seed, "an integer 0 <= seed < 2**63")
         if self.safe_state not in SAFETY.safe_states:
             raise InputError("rig.safe_state", self.safe_state, f"one of {SAFETY.safe_states}")
         check_withdraw_settings(self.withdraw_slew_nm_per_s, self.withdraw_coarse_steps, prefix="rig.")
@@ -177,16 +184,27 @@ def rig_settings_from_dict(data: dict) -> RigSettings:
     )
 
 
-def load_rig_settings(path: str | os.PathLike) -> RigSettings:
-    """Read the ``[rig]`` table of a TOML file; InputError on a missing file or bad TOML."""
-    p = Path(path)
+def load_rig_settings(path: str | os.PathLike, field: str = "config") -> RigSettings:
+    """Read the ``[rig]`` table of a TOML file. ``field`` names the option the path came
+    from (``--config``). Raises InputFileError (naming ``field`` and the path) for a
+    missing, unreadable, binary, oversized or invalid TOML file, and InputError naming
+    the key (and the file) for a bad value."""
+    expected = "an existing TOML file"
+    raw = InputFileError.read_bytes(path, field, expected, INPUT_FILES.max_file_bytes)
     try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError("config", str(p), "an existing TOML file") from None
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputFileError(field, path, "a TOML text file (UTF-8)",
+                             f"binary data: byte {exc.start} is not UTF-8") from None
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise InputError("config", str(p), "valid TOML", str(exc)) from None
-    return rig_settings_from_dict(data)
+        raise InputFileError.from_error(field, path, "valid TOML", exc) from None
+    try:
+        return rig_settings_from_dict(data)
+    except InputError as exc:  # keep the key as the field; say which file holds it
+        where = f"in {field} {path}"
+        raise InputError(exc.field, exc.value, exc.limit, f"{exc.detail}; {where}" if exc.detail else where) from None
 
 
 def _without_none(d: dict) -> dict:

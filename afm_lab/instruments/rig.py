@@ -93,6 +93,16 @@ def _close_all(opened: dict) -> None:
             pass
 
 
+def check_settings(settings: RigSettings) -> None:
+    """Everything ``build_rig`` would refuse in ``settings`` before opening an instrument,
+    checked without opening one: the settings (backends, option keys, types) and the
+    virtual AFM's ``plant`` overrides. Raises InputError naming the key."""
+    from afm_lab.sim.plant.config import plant_config_from
+
+    settings.validate()
+    plant_config_from(settings.plant, settings.seed)
+
+
 def build_rig(settings: RigSettings | None = None, clock=None) -> Rig:
     """The rig the settings describe, every instrument opened with ``open_instrument``
     on its backend. Simulated instruments share one ``VirtualAFM`` (config from
