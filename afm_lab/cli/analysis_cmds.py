@@ -172,7 +172,7 @@ def cmd_analyze_groups(args) -> int:
     from afm_lab.analysis.stats import group_statistics
     from afm_lab.analysis.tables import read_group_csv
 
-    groups = read_group_csv(args.file, value_column=args.column, label_column=args.label_column)
+    groups = read_group_csv(args.file, value_column=args.column, label_column=args.label_column, field="file")
     result = group_statistics(groups, baseline=args.baseline)
     rows = [{k: g.as_dict()[k] for k in GROUP_KEYS} for g in result]
     if args.json:

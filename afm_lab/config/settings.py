@@ -200,6 +200,8 @@ def load_rig_settings(path: str | os.PathLike, field: str = "config") -> RigSett
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputFileError.from_error(field, path, "valid TOML", exc) from None
+    if "rig" not in data:  # an emptied or foreign file: refused, not run on the defaults
+        raise InputFileError(field, path, "a rig TOML file with a [rig] table", "no [rig] table")
     try:
         return rig_settings_from_dict(data)
     except InputError as exc:  # keep the key as the field; say which file holds it
