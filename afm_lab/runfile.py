@@ -754,7 +754,7 @@ def open_run(path: str | os.PathLike, field: str = "run file") -> RunData:
             return _read_run(f, p)
     except InputFileError:
         raise
-    except InputError as exc:  # a check of the contents (_BadRun and the Record checks)
+    except InputError as exc:  # a check of the contents (_BadRun): name the HDF5 path that is wrong
         found = f"found {exc.value!r}" if isinstance(exc.value, (int, float)) else f"found {exc.value}"
         raise InputFileError(field, p, f"{exc.field}: {exc.limit}", f"{found}; {exc.detail}" if exc.detail else found) \
             from None
