@@ -88,8 +88,10 @@ import dataclasses
 import datetime as _dt
 import enum
 import json
+import logging
 import math
 import os
+import shutil
 import uuid
 import warnings
 from dataclasses import dataclass, field
@@ -100,8 +102,9 @@ import h5py
 import numpy as np
 
 from afm_lab.config.limits import SCOPE_5122, SCOPE_INFINIIVISION
-from afm_lab.errors import InputError
-from afm_lab.files import check_new_file, claim_final_name, fsync_file, make_folder, write_atomic
+from afm_lab.errors import AfmLabError, InputError
+from afm_lab.files import (PART_SUFFIX, OutputError, check_new_file, claim_final_name, fsync_file, fsync_folder,
+                           make_folder, save_npy, write_atomic)
 from afm_lab.instruments.base import Record
 from afm_lab.provenance import provenance
 
@@ -127,6 +130,15 @@ DEFLATE_LEVEL = 1
 KNOWN_DIGITIZER_BITS = tuple(sorted({SCOPE_INFINIIVISION.resolution_bits, SCOPE_5122.resolution_bits}))
 #: Settings lists up to this length are copied as array attributes under /settings.
 SETTINGS_ATTR_MAX_ITEMS = 1024
+#: The journal's line file inside ``.<name>.<id8>.journal.part/``.
+JOURNAL_LINES = "journal.jsonl"
+#: Array payloads up to this many values go into the journal line itself (exact: floats
+#: as their shortest round-trip text); larger ones into a ``.npy`` beside it.
+JOURNAL_INLINE_MAX_VALUES = 256
+#: Chunk length of table columns that grow row by row (``RunWriter.append_rows``).
+ROW_CHUNK = 256
+
+log = logging.getLogger("afm_lab.runfile")
 
 
 def _utc_now() -> str:
@@ -314,6 +326,148 @@ def _numeric(ds_or_array) -> bool:
     return np.dtype(ds_or_array.dtype).kind in "biuf"
 
 
+def journal_path(part_path: str | os.PathLike) -> Path:
+    """The journal folder beside a run's ``.part`` file (``.<name>.<id8>.journal.part``)."""
+    p = Path(part_path)
+    stem = p.name[:-len(PART_SUFFIX)] if p.name.endswith(PART_SUFFIX) else p.name
+    return p.parent / f"{stem}.journal{PART_SUFFIX}"
+
+
+def _array_ref(folder: Path, seq: int, index: int, array: np.ndarray) -> dict:
+    """Store one array payload: inline (small numbers/text) or as a ``.npy`` file."""
+    if array.size <= JOURNAL_INLINE_MAX_VALUES and array.dtype.kind in "biufU":
+        return {"dtype": array.dtype.str, "shape": list(array.shape), "values": array.ravel().tolist()}
+    if array.dtype.kind == "O":
+        array = array.astype(str)
+    name = f"{seq:06d}_{index}.npy"
+    save_npy(folder / name, array, field="run journal")  # atomic: complete before its line
+    return {"npy": name}
+
+
+def _load_array(folder: Path, ref: Mapping) -> np.ndarray:
+    if "npy" in ref:
+        return np.load(folder / str(ref["npy"]), allow_pickle=False)
+    return np.asarray(ref["values"], dtype=np.dtype(ref["dtype"])).reshape(ref["shape"])
+
+
+class _Journal:
+    """Append-only log of what a ``RunWriter`` stored: one JSON line per item (flushed and
+    fsynced), array payloads written (atomically) before their line. Read back by
+    ``read_journal``; ``recover_run`` rebuilds a run from it when the HDF5 is damaged."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        try:
+            folder.mkdir()
+            self._fh = open(folder / JOURNAL_LINES, "ab")
+        except OSError as exc:
+            raise OutputError("run journal", folder, "a folder that can be created",
+                              exc.strerror or type(exc).__name__) from None
+        self._seq = 0
+        if os.name == "posix":  # held while the writer lives: ``journal_in_use`` (dropped on a kill)
+            import fcntl
+
+            try:
+                fcntl.flock(self._fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                pass
+        fsync_folder(folder.parent)
+
+    def add(self, kind: str, name: str, attrs: Mapping | None = None,
+            arrays: Mapping[str, np.ndarray] | None = None) -> None:
+        """Append one item (``kind``: run/record/table/table_rows/image/result/settings/note)."""
+        seq = self._seq
+        refs = {key: _array_ref(self.folder, seq, i, np.asarray(a)) for i, (key, a) in enumerate((arrays or {}).items())}
+        entry = {"seq": seq, "kind": kind, "name": name, "utc": _utc_now(), "attrs": dict(attrs or {}), "arrays": refs}
+        line = json.dumps(entry, default=_json_default, allow_nan=True).encode() + b"\n"
+        try:
+            self._fh.write(line)
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+        except OSError as exc:
+            raise OutputError("run journal", self.folder / JOURNAL_LINES, "a file that can be written",
+                              exc.strerror or type(exc).__name__) from None
+        self._seq += 1
+        log.debug("run file %s: wrote %s %s", self.folder.name, kind, name)
+
+    def close(self) -> None:
+        try:
+            self._fh.close()
+        except OSError:
+            pass
+
+    def remove(self) -> None:
+        self.close()
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+@dataclass
+class JournalItem:
+    """One journal line read back: ``arrays`` loaded (None when a payload is missing)."""
+
+    seq: int
+    kind: str
+    name: str
+    attrs: dict
+    arrays: dict[str, np.ndarray] | None
+    utc: str = ""
+
+
+def read_journal(folder: str | os.PathLike) -> tuple[list[JournalItem], int]:
+    """The items of a run journal, in order, and the number of lines that could not be
+    used (a torn or garbled line, a payload missing). A torn last line (a kill while it
+    was written) is the expected case and is simply left out. Raises InputError when the
+    folder holds no journal."""
+    lines_path = Path(folder) / JOURNAL_LINES
+    try:
+        raw = lines_path.read_bytes()
+    except OSError:
+        raise InputError("run journal", str(folder), f"a folder holding {JOURNAL_LINES}") from None
+    items: list[JournalItem] = []
+    bad = 0
+    pieces = raw.split(b"\n")
+    torn = pieces.pop()  # text after the last newline: a line whose write never finished
+    bad += bool(torn.strip())
+    for line in pieces:
+        if not line.strip():
+            continue
+        try:
+            entry = json.loads(line)
+            refs = entry.get("arrays") or {}
+            try:
+                arrays: dict[str, np.ndarray] | None = {k: _load_array(Path(folder), r) for k, r in refs.items()}
+            except (OSError, ValueError, KeyError, TypeError):
+                arrays = None
+                bad += 1
+            items.append(JournalItem(int(entry["seq"]), str(entry["kind"]), str(entry["name"]),
+                                     dict(entry.get("attrs") or {}), arrays, str(entry.get("utc", ""))))
+        except (ValueError, KeyError, TypeError, AttributeError):
+            bad += 1
+    return items, bad
+
+
+def _rows_to_columns(rows: Mapping[str, Any] | list) -> dict[str, np.ndarray]:
+    """``append_rows`` input as equal-length 1-D columns (InputError otherwise)."""
+    if isinstance(rows, (list, tuple)):
+        if not rows or not all(isinstance(r, Mapping) for r in rows):
+            raise InputError("rows", type(rows).__name__, "a dict of columns or a non-empty list of row dicts")
+        names = list(rows[0])
+        if any(list(r) != names for r in rows):
+            raise InputError("rows", [sorted(r) for r in rows][:3], "rows with the same columns")
+        rows = {c: [r[c] for r in rows] for c in names}
+    if not isinstance(rows, Mapping) or not rows:
+        raise InputError("rows", type(rows).__name__, "a dict of columns with at least one column")
+    cols = {str(c): np.atleast_1d(np.asarray(v)) for c, v in rows.items()}
+    if any(v.ndim != 1 for v in cols.values()) or len({v.shape[0] for v in cols.values()}) != 1 \
+            or next(iter(cols.values())).shape[0] == 0:
+        raise InputError("rows", {c: v.shape for c, v in cols.items()}, "1-D columns of one equal, non-zero length")
+    return cols
+
+
+def _h5_column(v: np.ndarray) -> np.ndarray:
+    return v.astype(h5py.string_dtype()) if v.dtype.kind == "U" else v
+
+
 class RunWriter:
     """Write one run file. Use as a context manager::
 
@@ -327,16 +481,33 @@ class RunWriter:
 
     ``path`` must not exist (InputError otherwise); its directory is created if needed.
     Not thread-safe: call it from one thread (workers hand records to that thread).
+
+    ``journal`` (default on) keeps the crash journal beside the ``.part`` file (see the
+    module docstring, "Crash safety"); ``recover_run`` writes without one.
+    ``created_utc`` overrides the creation time (a recovered run keeps its own).
     """
 
     def __init__(self, path: str | os.PathLike, note: str = "", settings: Mapping | None = None,
-                 run_id: str | None = None, keep_partial_on_abort: bool = False) -> None:
+                 run_id: str | None = None, keep_partial_on_abort: bool = False, journal: bool = True,
+                 created_utc: str | None = None) -> None:
         self.path = check_new_file(path, "run file")
         make_folder(self.path.parent, "run file")
         self.run_id = run_id or str(uuid.uuid4())
-        self.tmp_path = self.path.parent / f".{self.path.name}.{self.run_id[:8]}.part"
+        token = self.run_id.replace("-", "")[:8]
+        self.tmp_path = self.path.parent / f".{self.path.name}.{token}{PART_SUFFIX}"
+        while self.tmp_path.exists() or journal_path(self.tmp_path).exists():  # e.g. recovering a run under its name
+            token = uuid.uuid4().hex[:8]
+            self.tmp_path = self.path.parent / f".{self.path.name}.{token}{PART_SUFFIX}"
+        #: The journal folder (None when written without one).
+        self.journal_path: Path | None = journal_path(self.tmp_path) if journal else None
         self.keep_partial_on_abort = keep_partial_on_abort
-        self._file: h5py.File | None = h5py.File(self.tmp_path, "w-")
+        self._interrupted = False
+        self._journal: _Journal | None = None
+        try:
+            self._file: h5py.File | None = h5py.File(self.tmp_path, "w-")
+        except OSError as exc:
+            raise OutputError("run file", self.path, "a file that can be created",
+                              (str(exc).splitlines() or [type(exc).__name__])[0]) from None
         self._closed = False
         f = self._file
         f.attrs["NX_class"] = "NXroot"
@@ -344,19 +515,32 @@ class RunWriter:
         f.attrs["run_id"] = self.run_id
         #: ``afm_lab.provenance.provenance()`` of the writing process (also in the file).
         self.provenance = _write_provenance(f)
-        f.attrs["created_utc"] = _utc_now()
+        f.attrs["created_utc"] = created_utc or _utc_now()
         f.attrs["finished_utc"] = ""
         f.attrs["note"] = str(note)
         f.attrs["complete"] = False
+        f.attrs["interrupted"] = False
         try:
             self._store_settings(dict(settings or {}))
+            for name, nx_class in ((_RECORDS, "NXentry"), (_TABLES, "NXentry"), (_IMAGES, "NXentry"),
+                                   (_RESULTS, "NXcollection")):
+                f.create_group(name).attrs["NX_class"] = nx_class
+            f.flush()
+            if self.journal_path is not None:
+                self._journal = _Journal(self.journal_path)
+                self._journal.add("run", self.path.name, {
+                    "format": FORMAT_NAME, "run_id": self.run_id, "created_utc": _attr_str(f.attrs["created_utc"]),
+                    "note": str(note), "path": str(self.path), "part": self.tmp_path.name,
+                    "provenance": self.provenance})
+                self._journal.add("settings", "", {"json": _attr_str(f.attrs["settings_json"])})
         except BaseException:
             self.abort()
             raise
-        for name, nx_class in ((_RECORDS, "NXentry"), (_TABLES, "NXentry"), (_IMAGES, "NXentry"),
-                               (_RESULTS, "NXcollection")):
-            f.create_group(name).attrs["NX_class"] = nx_class
-        f.flush()
+
+    def _log(self, kind: str, name: str, attrs: Mapping | None = None,
+             arrays: Mapping[str, np.ndarray] | None = None) -> None:
+        if self._journal is not None:
+            self._journal.add(kind, name, attrs, arrays)
 
     # -- context manager --
     def __enter__(self) -> "RunWriter":
@@ -385,6 +569,7 @@ class RunWriter:
         f = self._f()
         f.attrs["note"] = str(note)
         f.flush()
+        self._log("note", "", {"note": str(note)})
 
     def _store_settings(self, settings: dict) -> None:
         f = self._f()
@@ -395,7 +580,9 @@ class RunWriter:
     def set_settings(self, settings: Mapping) -> None:
         """Replace the settings snapshot (any JSON-able nested dict, stored exactly)."""
         self._store_settings(dict(settings))
-        self._f().flush()
+        f = self._f()
+        f.flush()
+        self._log("settings", "", {"json": _attr_str(f.attrs["settings_json"])})
 
     def update_settings(self, **sections: Any) -> None:
         """Set top-level sections of the snapshot (``drive=..., zloop=...``), keeping others."""
@@ -404,6 +591,7 @@ class RunWriter:
         current.update(sections)
         self._store_settings(current)
         f.flush()
+        self._log("settings", "", {"json": _attr_str(f.attrs["settings_json"])})
 
     def _set_default(self) -> None:
         """NeXus ``default`` chain: the root shows records, else images, else tables."""
@@ -481,6 +669,13 @@ class RunWriter:
             raise
         self._set_default()
         f.flush()
+        attrs = {"sample_rate_hz": fs, "t0_s": float(record.t0_s), "vertical_range_vpp": float(record.vertical_range_vpp),
+                 "channel": str(record.channel), "meta_json": meta_json}
+        if grid is not None:  # the codes: a quarter of the bytes, the volts back bit for bit
+            attrs |= {"scale_factor": grid[1], "add_offset": grid[2], "resolution_bits": grid[3]}
+            self._log("record", name, attrs, {"volts": grid[0]})
+        else:
+            self._log("record", name, attrs, {"volts": volts})
 
     def add_table(self, name: str, columns: Mapping[str, Any] | np.ndarray,
                   units: Mapping[str, str] | None = None, signal: str | None = None,
@@ -524,6 +719,8 @@ class RunWriter:
             raise
         self._set_default()
         f.flush()
+        self._log("table", name, {"units": {c: str(units.get(c, "")) for c in cols}, "signal": signal, "axes": axes},
+                  cols)
 
     def add_image(self, name: str, data: Any, x_real: float | None = None, y_real: float | None = None,
                   xy_units: str = "m", z_units: str = "", x_offset: float = 0.0, y_offset: float = 0.0,
@@ -575,6 +772,7 @@ class RunWriter:
             raise
         self._set_default()
         f.flush()
+        self._log("image", name, dict(attrs), {"data": arr})
 
     def add_result(self, name: str, result: Mapping) -> None:
         """Store a small JSON-able result dict under ``/results`` (replaces the same name)."""
@@ -582,7 +780,80 @@ class RunWriter:
         _check_name(name, "result name")
         if name == "NX_class":
             raise InputError("result name", name, "a name other than NX_class (the group's NeXus class)")
-        f[_RESULTS].attrs[name] = _to_json(dict(result), "result")
+        text = _to_json(dict(result), "result")
+        f[_RESULTS].attrs[name] = text
+        f.flush()
+        self._log("result", name, {"json": text})
+
+    def append_rows(self, table: str, rows: Mapping[str, Any] | list, units: Mapping[str, str] | None = None,
+                    signal: str | None = None, axes: str | None = None) -> int:
+        """Append rows to ``/tables/<table>`` (created on the first call), for tables that
+        grow point by point while a procedure runs; returns the table's row count.
+
+        ``rows``: a dict column -> value (one row) or column -> 1-D values (several rows),
+        or a list of such one-row dicts. The first call fixes the columns, their order and
+        ``units`` / ``signal`` / ``axes``; later calls must give the same columns
+        (InputError otherwise). The HDF5 columns are resizable; the journal gets only the
+        new rows.
+        """
+        f = self._f()
+        _check_name(table, "table name")
+        cols = _rows_to_columns(rows)
+        grp_all = f[_TABLES]
+        if table not in grp_all:
+            units = dict(units or {})
+            try:
+                grp = grp_all.create_group(table)
+                grp.attrs["columns_json"] = json.dumps(list(cols))
+                for c, v in cols.items():
+                    _check_name(c, "column name")
+                    ds = grp.create_dataset(c, data=_h5_column(v), maxshape=(None,), chunks=(ROW_CHUNK,))
+                    ds.attrs["units"] = str(units.get(c, ""))
+                _table_nexus(grp, cols, signal, axes)
+            except BaseException:
+                if table in grp_all:
+                    del grp_all[table]
+                raise
+            n_total = len(next(iter(cols.values())))
+            self._set_default()
+        else:
+            grp = grp_all[table]
+            order = json.loads(_attr_str(grp.attrs["columns_json"]))
+            if sorted(order) != sorted(cols):
+                raise InputError("row columns", sorted(cols), f"the columns of table {table}: {order}")
+            n_old = int(grp[order[0]].shape[0])
+            k = len(next(iter(cols.values())))
+            done: list[str] = []
+            try:
+                for c in order:
+                    ds = grp[c]
+                    if ds.maxshape[0] is not None:  # written whole by add_table: make it growable
+                        old, attrs = ds[()], dict(ds.attrs)
+                        del grp[c]
+                        ds = grp.create_dataset(c, data=old, maxshape=(None,), chunks=(ROW_CHUNK,))
+                        ds.attrs.update(attrs)
+                    ds.resize((n_old + k,))
+                    done.append(c)
+                    ds[n_old:] = _h5_column(cols[c])
+            except BaseException:
+                for c in done:  # every column keeps the same length
+                    grp[c].resize((n_old,))
+                raise
+            n_total = n_old + k
+            cols = {c: cols[c] for c in order}
+            units = {c: _attr_str(grp[c].attrs.get("units", "")) for c in order}
+        f.flush()
+        self._log("table_rows", table, {"units": {c: str((units or {}).get(c, "")) for c in cols},
+                                        "signal": signal, "axes": axes}, cols)
+        return n_total
+
+    def mark_interrupted(self) -> None:
+        """Mark the run as salvaged from an interrupted one: ``finalize`` then leaves
+        ``complete`` False and ``finished_utc`` empty and sets ``interrupted`` True
+        (``recover_run`` uses it)."""
+        f = self._f()
+        self._interrupted = True
+        f.attrs["interrupted"] = True
         f.flush()
 
     # -- ending --
@@ -593,13 +864,18 @@ class RunWriter:
         ``tmp_path``, nothing is overwritten).
         """
         f = self._f()
-        f.attrs["finished_utc"] = _utc_now()
-        f.attrs["complete"] = True
+        if self._interrupted:
+            f.attrs["recovered_utc"] = _utc_now()
+        else:
+            f.attrs["finished_utc"] = _utc_now()
+        f.attrs["complete"] = not self._interrupted
         f.close()
         self._file = None
         self._closed = True
         fsync_file(self.tmp_path)
-        claim_final_name(self.tmp_path, self.path, "run file")
+        claim_final_name(self.tmp_path, self.path, "run file")  # on failure the journal stays too
+        if self._journal is not None:
+            self._journal.remove()
         return self.path
 
     close = finalize
@@ -615,11 +891,15 @@ class RunWriter:
         finally:
             self._file = None
             self._closed = True
+            if self._journal is not None:
+                self._journal.close()
             if not self.keep_partial_on_abort:
                 try:
                     os.unlink(self.tmp_path)
                 except FileNotFoundError:
                     pass
+                if self._journal is not None:
+                    self._journal.remove()
 
 
 @dataclass
@@ -660,6 +940,8 @@ class RunData:
     format: str = FORMAT_NAME
     #: How each record is stored ("uint16 codes (14-bit)", "float64").
     record_storage: dict[str, str] = field(default_factory=dict)
+    #: True for a run salvaged by ``recover_run`` from one that was interrupted.
+    interrupted: bool = False
 
     def record(self, name: str | None = None) -> Record:
         """The named record (or the only/first one when ``name`` is None)."""
@@ -680,6 +962,7 @@ class RunData:
             "created_utc": self.created_utc,
             "finished_utc": self.finished_utc,
             "complete": self.complete,
+            "interrupted": self.interrupted,
             "note": self.note,
             "settings_sections": sorted(self.settings),
             "records": [
@@ -785,6 +1068,7 @@ def _read_run(f: h5py.File, p: Path) -> RunData:
         finished_utc=_attr_str(f.attrs.get("finished_utc", "")),
         note=_attr_str(f.attrs.get("note", "")),
         complete=bool(f.attrs.get("complete", False)),
+        interrupted=bool(f.attrs.get("interrupted", False)),
         settings=json.loads(_attr_str(f.attrs["settings_json"])),
         provenance=json.loads(_attr_str(f.attrs["provenance_json"])) if "provenance_json" in f.attrs else {},
         format=fmt,
@@ -825,26 +1109,211 @@ def _read_run(f: h5py.File, p: Path) -> RunData:
     return data
 
 
-def recover_run(part_path: str | os.PathLike, path: str | os.PathLike, note: str | None = None) -> Path:
-    """Salvage a ``.part`` file left by a crash into a new run file at ``path``.
+class NothingToRecover(AfmLabError):
+    """A ``.part`` (or its journal) holds nothing that can be salvaged (the CLI exits 1)."""
 
-    Copies the settings, every completely written record, the tables and results; keeps
-    the run id; marks the result ``recovered_from`` (with the names of incomplete records
-    left out). ``path`` must not exist. Returns the new path.
+
+#: The first bytes of every HDF5 file (the superblock signature at offset 0).
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+
+def part_of_journal(journal: str | os.PathLike) -> Path:
+    """The run ``.part`` file a journal folder (``.<name>.<id8>.journal.part``) belongs to."""
+    j = Path(journal)
+    suffix = f".journal{PART_SUFFIX}"
+    stem = j.name[:-len(suffix)] if j.name.endswith(suffix) else j.name
+    return j.parent / f"{stem}{PART_SUFFIX}"
+
+
+def final_name_of_part(part_path: str | os.PathLike) -> Path:
+    """The final name a run ``.part`` (``.<name>.<id8>.part``) or its journal was written
+    for; InputError when the name does not have that form."""
+    p = Path(part_path)
+    if p.name.endswith(f".journal{PART_SUFFIX}"):
+        p = part_of_journal(p)
+    parts = p.name.split(".")
+    # "", name pieces..., id8, "part"
+    if not (p.name.startswith(".") and p.name.endswith(PART_SUFFIX) and len(parts) >= 4 and parts[-2]):
+        raise InputError("part", str(part_path), "a hidden .<name>.<id>.part file left by a run writer")
+    return p.parent / ".".join(parts[1:-2])
+
+
+def is_run_part(path: str | os.PathLike) -> bool:
+    """True when ``path`` is a run writer's temporary (an HDF5 ``.part`` or a journal, or a
+    ``.part`` with a journal beside it), False for other writers' temporaries."""
+    p = Path(path)
+    if p.is_dir():
+        return (p / JOURNAL_LINES).is_file()
+    if journal_path(p).is_dir():
+        return True
+    try:
+        with open(p, "rb") as fh:
+            return fh.read(len(HDF5_SIGNATURE)) == HDF5_SIGNATURE
+    except OSError:
+        return False
+
+
+def journal_in_use(journal: str | os.PathLike) -> bool:
+    """True while a live ``RunWriter`` holds the journal (its OS lock; dropped on a kill)."""
+    lines = Path(journal) / JOURNAL_LINES
+    if os.name != "posix":
+        return False
+    import fcntl
+
+    try:
+        fd = os.open(lines, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return True
+    finally:
+        os.close(fd)  # closing drops the lock we may have taken
+    return False
+
+
+def _journal_state(items: list[JournalItem]) -> dict:
+    """What the journal says the run held: header, settings, note, records, tables
+    (rows appended in order), images, results, and the items that cannot be used."""
+    st: dict[str, Any] = {"header": {}, "settings": None, "note": None, "records": {}, "tables": {},
+                          "images": {}, "results": {}, "incomplete": []}
+    for it in items:
+        a = it.attrs
+        try:
+            if it.kind == "run":
+                st["header"] = a
+                st["note"] = a.get("note", "")
+            elif it.kind == "settings":
+                st["settings"] = json.loads(a["json"])
+            elif it.kind == "note":
+                st["note"] = str(a["note"])
+            elif it.kind == "result":
+                st["results"][it.name] = json.loads(a["json"])
+            elif it.arrays is None:
+                st["incomplete"].append(f"{it.kind}/{it.name}")
+            elif it.kind == "record":
+                raw = it.arrays["volts"]
+                volts = (float(a["add_offset"]) + raw.astype(np.float64) * float(a["scale_factor"])
+                         if "scale_factor" in a else raw)
+                st["records"][it.name] = Record(volts=volts, sample_rate_hz=float(a["sample_rate_hz"]),
+                                                t0_s=float(a["t0_s"]), vertical_range_vpp=float(a["vertical_range_vpp"]),
+                                                channel=str(a["channel"]), meta=json.loads(a["meta_json"]))
+            elif it.kind in ("table", "table_rows"):
+                old = st["tables"].get(it.name)
+                if it.kind == "table_rows" and old is not None:
+                    old["cols"] = {c: np.concatenate([v, it.arrays[c]]) for c, v in old["cols"].items()}
+                else:
+                    st["tables"][it.name] = {"cols": dict(it.arrays), "units": dict(a.get("units") or {}),
+                                             "signal": a.get("signal"), "axes": a.get("axes")}
+            elif it.kind == "image":
+                st["images"][it.name] = RunImage(
+                    data=it.arrays["data"], x_real=float(a["x_real"]), y_real=float(a["y_real"]),
+                    xy_units=str(a.get("xy_units", "")), z_units=str(a.get("z_units", "")),
+                    x_offset=float(a.get("x_offset", 0.0)), y_offset=float(a.get("y_offset", 0.0)),
+                    title=str(a.get("title", it.name)))
+        except (KeyError, ValueError, TypeError) as exc:
+            log.debug("journal item %s/%s unusable: %s", it.kind, it.name, exc)
+            st["incomplete"].append(f"{it.kind}/{it.name}")
+    return st
+
+
+def recover_run(part_path: str | os.PathLike, path: str | os.PathLike, note: str | None = None) -> Path:
+    """Salvage a ``.part`` file left by a crash (or its journal folder) into a new run file
+    at ``path``; returns the new path.
+
+    Copies what the HDF5 ``.part`` holds when it opens, and adds from the journal every
+    item the HDF5 lacks (all of them when the HDF5 is damaged or missing; a table from
+    whichever holds more rows). The new file keeps the run id and creation time, has
+    ``interrupted`` = True and ``complete`` = False (``complete`` means "finished
+    normally"; a recovered copy of a complete run file stays complete), and the result
+    ``recovered_from`` {path, created_utc, items, incomplete, sources}. ``path`` must not
+    exist (OutputError). Raises InputError for a path that does not exist and
+    NothingToRecover when neither the HDF5 nor a journal can be read.
     """
-    src = open_run(part_path)
-    with RunWriter(path, note=src.note if note is None else note, settings=src.settings, run_id=src.run_id) as run:
-        for name, rec in src.records.items():
-            run.add_record(name, rec)
-        for name, cols in src.tables.items():
-            run.add_table(name, cols, units=src.table_units.get(name))
-        for name, im in src.images.items():
-            run.add_image(name, im.data, x_real=im.x_real, y_real=im.y_real, xy_units=im.xy_units,
+    given = Path(part_path)
+    if given.is_dir():
+        part, jdir = part_of_journal(given), given
+    else:
+        part, jdir = given, journal_path(given)
+    if not part.exists() and not jdir.is_dir():
+        raise InputError("part", str(given), "an existing .part file or journal folder")
+    src: RunData | None = None
+    why = ""
+    if part.is_file():
+        try:
+            src = open_run(part)
+        except InputError as exc:
+            why = str(exc)
+    items: list[JournalItem] = []
+    bad = 0
+    if (jdir / JOURNAL_LINES).is_file():
+        items, bad = read_journal(jdir)
+    js = _journal_state(items) if items else None
+    if src is None and (js is None or not js["header"]):
+        raise NothingToRecover(f"nothing to recover from {given}: " + (why or "not a run file") +
+                               ("" if js is not None else "; no readable journal beside it"))
+    sources, done, incomplete = [], [], []
+    if src is not None:
+        sources.append("hdf5")
+        incomplete += [f"records/{n}" for n in src.incomplete_records]
+        base = {"records": dict(src.records), "tables": {n: {"cols": c, "units": src.table_units.get(n, {})}
+                                                       for n, c in src.tables.items()},
+                "images": dict(src.images), "results": dict(src.results)}
+        settings, run_note, run_id, created = src.settings, src.note, src.run_id, src.created_utc
+        interrupted = not src.complete
+    else:
+        assert js is not None
+        h = js["header"]
+        base = {"records": {}, "tables": {}, "images": {}, "results": {}}
+        settings = js["settings"] if js["settings"] is not None else {}
+        run_note, run_id, created = js["note"] or "", str(h.get("run_id") or uuid.uuid4()), str(h.get("created_utc", ""))
+        interrupted = True
+    from_journal = 0
+    if js is not None:
+        incomplete += [i for i in js["incomplete"] if i not in incomplete]
+        for kind in ("records", "images", "results"):
+            for n, v in js[kind].items():
+                if n not in base[kind]:
+                    base[kind][n] = v
+                    from_journal += 1
+                    if kind == "records":
+                        incomplete = [i for i in incomplete if i != f"records/{n}"]
+        for n, t in js["tables"].items():
+            have = base["tables"].get(n)
+            n_rows = len(next(iter(t["cols"].values()))) if t["cols"] else 0
+            if have is None or not have["cols"] or n_rows > len(next(iter(have["cols"].values()))):
+                base["tables"][n] = t
+                from_journal += 1
+    if from_journal:
+        sources.append("journal")
+    if bad:
+        incomplete.append(f"{bad} journal line(s) unreadable (the item being written when the run stopped)")
+    with RunWriter(path, note=run_note if note is None else note, settings=settings, run_id=run_id, journal=False,
+                   created_utc=created or None) as run:
+        if interrupted:
+            run.mark_interrupted()
+        for n, rec in base["records"].items():
+            run.add_record(n, rec)
+            done.append(f"records/{n}")
+        for n, t in base["tables"].items():
+            if not t["cols"]:
+                continue
+            run.add_table(n, t["cols"], units=t.get("units"), signal=t.get("signal"), axes=t.get("axes"))
+            done.append(f"tables/{n}")
+        for n, im in base["images"].items():
+            run.add_image(n, im.data, x_real=im.x_real, y_real=im.y_real, xy_units=im.xy_units,
                           z_units=im.z_units, x_offset=im.x_offset, y_offset=im.y_offset, title=im.title)
-        for name, res in src.results.items():
-            run.add_result(name, res)
-        run.add_result("recovered_from", {"path": str(part_path), "created_utc": src.created_utc,
-                                          "incomplete_records": src.incomplete_records})
+            done.append(f"images/{n}")
+        for n, res in base["results"].items():
+            if n == "recovered_from":
+                continue
+            run.add_result(n, res)
+            done.append(f"results/{n}")
+        run.add_result("recovered_from", {"path": str(given), "created_utc": created, "items": done,
+                                          "incomplete": incomplete, "sources": sources,
+                                          "incomplete_records": [i.split("/", 1)[1] for i in incomplete
+                                                                 if i.startswith("records/")]})
     return Path(path)
 
 

@@ -15,7 +15,7 @@ import pytest
 import afm_lab
 from afm_lab.errors import InputError
 from afm_lab.instruments.base import Record
-from afm_lab.runfile import RunWriter, export_text, open_run, read_text_record, recover_run
+from afm_lab.runfile import RunWriter, export_text, journal_path, open_run, read_text_record, recover_run
 
 SETTINGS = {
     "drive": {"freq_hz": 294_900.123456789, "A_v": 0.025, "B": 0.1, "harmonics": [1, 2], "name": "bi-harmonic"},
@@ -166,8 +166,9 @@ def test_killed_writer_leaves_no_final_file_and_earlier_runs_intact(tmp_path):
     assert not target.exists()
     assert earlier.read_bytes() == before
     assert open_run(earlier).record("a").n_samples == 500
-    parts = [p for p in tmp_path.iterdir() if p.name.startswith(".killed.h5.")]
+    parts = [p for p in tmp_path.iterdir() if p.name.startswith(".killed.h5.") and p.is_file()]
     assert len(parts) == 1
+    assert journal_path(parts[0]).is_dir()  # the crash journal beside it
     survivor = open_run(parts[0])
     assert not survivor.complete
     assert np.array_equal(survivor.record("r0").volts, np.zeros(200_000))
@@ -175,7 +176,8 @@ def test_killed_writer_leaves_no_final_file_and_earlier_runs_intact(tmp_path):
     assert "r2" not in survivor.records  # half-written: never offered as data
     saved = recover_run(parts[0], tmp_path / "recovered.h5")
     rec = open_run(saved)
-    assert rec.complete and rec.run_id == survivor.run_id and list(rec.records) == ["r0", "r1"]
+    assert rec.interrupted and not rec.complete
+    assert rec.run_id == survivor.run_id and list(rec.records) == ["r0", "r1"]
     assert rec.results["recovered_from"]["path"] == str(parts[0])
 
 
