@@ -847,6 +847,10 @@ class RunWriter:
                                         "signal": signal, "axes": axes}, cols)
         return n_total
 
+    def result_names(self) -> list[str]:
+        """Names of the results stored so far."""
+        return [n for n in self._f()[_RESULTS].attrs if n != "NX_class"]
+
     def mark_interrupted(self) -> None:
         """Mark the run as salvaged from an interrupted one: ``finalize`` then leaves
         ``complete`` False and ``finished_utc`` empty and sets ``interrupted`` True
@@ -1257,7 +1261,7 @@ def recover_run(part_path: str | os.PathLike, path: str | os.PathLike, note: str
     if src is not None:
         sources.append("hdf5")
         incomplete += [f"records/{n}" for n in src.incomplete_records]
-        base = {"records": dict(src.records), "tables": {n: {"cols": c, "units": src.table_units.get(n, {})}
+        base: dict[str, dict[str, Any]] = {"records": dict(src.records), "tables": {n: {"cols": c, "units": src.table_units.get(n, {})}
                                                        for n, c in src.tables.items()},
                 "images": dict(src.images), "results": dict(src.results)}
         settings, run_note, run_id, created = src.settings, src.note, src.run_id, src.created_utc

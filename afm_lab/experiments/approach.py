@@ -26,7 +26,7 @@ import numpy as np
 from afm_lab.config.limits import LAB, SAFETY
 from afm_lab.config.params import param, validate_params
 from afm_lab.errors import InputError, InstrumentError
-from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
+from afm_lab.experiments.base import Context, Procedure, ProcedureResult, RowTable, require
 from afm_lab.experiments.drive_control import DriveControl
 from afm_lab.experiments.measure import digitizer_rate_param, photodiode_param, AmplitudeMeter, expected_amplitude_v
 from afm_lab.experiments.zaxis import ZAxis, make_zloop, run_loop_for
@@ -38,6 +38,12 @@ FINE_STEP_NM = 26.0
 
 class AmplitudeCollapse(InstrumentError):
     """The amplitude collapsed during the approach; Z was retracted fully."""
+
+
+#: Units of the ``trace`` table's columns.
+TRACE_UNITS = {"positioner_nm": "nm", "z_nm": "nm", "amplitude_v": "V"}
+#: Wall seconds of trace rows written together (a kill loses at most these).
+TRACE_BATCH_S = 0.2
 
 
 @dataclass
@@ -134,6 +140,7 @@ class Approach(Procedure):
         super().__init__(params or ApproachParams())
         self._res = ApproachResult()
         self.drive: DriveControl | None = None
+        self._trace_rows: RowTable | None = None
 
     def validate(self, rig) -> None:
         p = self.params
@@ -155,11 +162,15 @@ class Approach(Procedure):
     # -- pieces ------------------------------------------------------------------------
     def _trace(self, kind: str, amp: float) -> None:
         r = self._res
-        r.trace_step.append(len(r.trace_step))
+        row = {"step": len(r.trace_step), "kind": kind, "positioner_nm": r.positioner_travel_nm,
+               "z_nm": self.z.z_nm, "amplitude_v": amp}
+        r.trace_step.append(row["step"])
         r.trace_kind.append(kind)
         r.trace_positioner_nm.append(r.positioner_travel_nm)
-        r.trace_z_nm.append(self.z.z_nm)
+        r.trace_z_nm.append(row["z_nm"])
         r.trace_amplitude_v.append(amp)
+        if self._trace_rows is not None:
+            self._trace_rows.add(row)
 
     def _read(self, ctx: Context, z_nm: float, kind: str) -> float:
         self.z.set_nm(z_nm)
@@ -212,8 +223,12 @@ class Approach(Procedure):
             self.zloop.stop()
         self.z = ZAxis(rig)
         self.zloop = None  # a new loop is made at the hand-over
+        # Each probe goes into the run file as it is made, in batches: a probe takes a few
+        # ms on the simulator and an append ~1-3 ms (bench_runfile.py).
+        self._trace_rows = ctx.rows("trace", TRACE_UNITS, batch_s=TRACE_BATCH_S)
         drive = self.drive = DriveControl(rig)
         wf = drive.set(p.freq_hz, p.drive_v, 0.0, sleep=ctx.sleep)
+        ctx.update_settings(drive=wf.as_dict())
         self.f = wf.freq_hz
         guess_v = expected_amplitude_v(p.drive_v, p.photodiode_nm_per_v)
         self.meter = AmplitudeMeter(rig, p.digitizer_rate_hz, p.cycles_per_block, expected_peak_v=guess_v,
@@ -272,6 +287,7 @@ class Approach(Procedure):
         res.reference_v = res.error_stop_v + slope * (setpoint_v - res.stop_amplitude_v)
         loop = make_zloop(rig, self.z.z_v, res.reference_v, p.kp, p.ki, p.filter_tau_s, lease=ctx.lease("z"))
         self.zloop = loop
+        ctx.update_settings(zloop=loop.controller.settings())
         run_loop_for(ctx, loop, p.handover_s)
         res.engaged = True
         r, _, _ = self.meter.wait_steady(self.f, rel_tol=p.settle_rel_tol, check=ctx.check)
@@ -283,12 +299,7 @@ class Approach(Procedure):
         return res
 
     def write_results(self, writer, result: ApproachResult) -> None:
-        if result.trace_step:
-            writer.add_table("trace", {"step": np.array(result.trace_step), "kind": np.array(result.trace_kind),
-                                       "positioner_nm": np.array(result.trace_positioner_nm),
-                                       "z_nm": np.array(result.trace_z_nm),
-                                       "amplitude_v": np.array(result.trace_amplitude_v)},
-                             units={"positioner_nm": "nm", "z_nm": "nm", "amplitude_v": "V"})
+        # the trace table was written step by step (execute)
         writer.add_result("approach", result.summary())
         if self.zloop is not None:
             writer.update_settings(zloop=self.zloop.controller.settings())

@@ -11,6 +11,14 @@ with ``InstrumentBusy`` naming the holder when another job has one. A Z loop han
 (``run(zloop=...)``) that is running is borrowed from its holder; one that is not runs
 under the procedure's own lease.
 
+Writing as it goes. A procedure writes each measurement into the run file as soon as it
+is made (``Context.add_record``, ``Context.rows(...).add``, ``Context.update_settings``;
+no-ops without a run file), so a killed process loses at most the item in progress: the
+run file's journal (``afm_lab.runfile``) keeps every item written, and ``afm-lab runs
+recover`` turns what is left into a run file marked ``interrupted``. ``write_results``
+at the end only adds what is not written yet (summary results, tables computed at the
+end).
+
 Safe state. If a procedure is cancelled or fails, ``experiments.safety.make_safe`` puts
 the rig in its safe state (``safe_state``: ``hold`` is the thesis's shutdown order,
 section 3.3.3: Z loop stopped holding Z, drive off, digitizer aborted; ``withdraw``, the
@@ -109,6 +117,30 @@ class Context:
         self.writer = writer
         self.clock = rig.clock
         self.leases = list(leases or [])
+        self._row_tables: list[RowTable] = []
+
+    # -- writing as it goes (no-ops without a run file) --
+    def add_record(self, name: str, record, meta: dict | None = None) -> None:
+        """Write one record into the run file now (``RunWriter.add_record``)."""
+        if self.writer is not None:
+            self.writer.add_record(name, record, meta=meta)
+
+    def update_settings(self, **sections: Any) -> None:
+        """Update settings sections in the run file now (``RunWriter.update_settings``)."""
+        if self.writer is not None:
+            self.writer.update_settings(**sections)
+
+    def rows(self, table: str, units: dict | None = None, batch_s: float = 0.0) -> "RowTable":
+        """A table the procedure appends to row by row (see ``RowTable``)."""
+        t = RowTable(self.writer, table, units, batch_s)
+        self._row_tables.append(t)
+        return t
+
+    def flush_rows(self) -> None:
+        """Write the rows still held by every ``RowTable`` (the framework calls it when
+        ``execute`` ends, however it ends)."""
+        for t in self._row_tables:
+            t.flush()
 
     def lease(self, resource: str):
         """The procedure's lease holding ``resource`` (for a Z loop it runs itself);
@@ -139,6 +171,45 @@ class Context:
             if now >= t_end:
                 return
             self.clock.sleep_until(min(t_end, now + slice_s))
+
+
+class RowTable:
+    """Rows of one run-file table written while the procedure runs.
+
+    ``add(row)`` (a dict column -> value) appends the row with ``RunWriter.append_rows``,
+    at once when ``batch_s`` is 0, else when ``batch_s`` wall seconds have passed since
+    the last write (each append costs ~1-3 ms of HDF5 and an fsync, measured; short
+    steps batch them); ``flush()`` writes what is held. Without a run file nothing is
+    written.
+    """
+
+    def __init__(self, writer, table: str, units: dict | None = None, batch_s: float = 0.0,
+                 time_fn: Callable[[], float] = time.perf_counter) -> None:
+        self.writer = writer
+        self.table = table
+        self.units = dict(units or {})
+        self.batch_s = float(batch_s)
+        self._time_fn = time_fn
+        self._held: list[dict] = []
+        self._last = time_fn()
+        self.n_written = 0
+
+    def add(self, row: dict) -> None:
+        """Append one row (written now or with the next batch)."""
+        if self.writer is None:
+            return
+        self._held.append(dict(row))
+        if self.batch_s <= 0 or self._time_fn() - self._last >= self.batch_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write the rows held (no-op when none are, or the run file is closed)."""
+        if not self._held or self.writer is None or not self.writer.is_open:
+            return
+        rows, self._held = self._held, []
+        self.writer.append_rows(self.table, rows, units=self.units)
+        self.n_written += len(rows)
+        self._last = self._time_fn()
 
 
 @dataclass
@@ -222,8 +293,9 @@ class Procedure:
         return ProcedureResult()
 
     def write_results(self, writer, result: ProcedureResult) -> None:
-        """Write ``result`` (complete or partial) into the run file; called on success,
-        cancel and failure alike."""
+        """Write what ``execute`` has not written yet of ``result`` (complete or partial:
+        summary results, tables computed at the end) into the run file; called on
+        success, cancel and failure alike, after the rows held are flushed."""
 
     # -- framework --
     def settings(self, rig) -> dict:
@@ -307,6 +379,12 @@ class Procedure:
             safe = make_safe(rig, self.zloop, safe_state)
             result = self.partial_result()
             status, message, error = STATUS_FAILED, f"{type(exc).__name__}: {exc}", exc
+        if writer is not None and writer.is_open:
+            try:
+                ctx.flush_rows()
+            except Exception as exc:  # noqa: BLE001 - reported with the result below
+                log.warning("%s: rows not all written: %s", self.name, exc)
+                message = message or f"rows not all written: {exc}"
         result.status = status
         result.message = message or result.message
         result.safe_state = safe

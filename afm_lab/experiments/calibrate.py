@@ -33,6 +33,10 @@ from afm_lab.experiments.measure import digitizer_rate_param, AmplitudeMeter, ex
 from afm_lab.experiments.zaxis import ZAxis
 
 
+#: Units of the ``approach`` and ``retract`` tables' columns.
+RAMP_UNITS = {"z_nm": "nm", "amplitude_v": "V"}
+
+
 @dataclass
 class CalibrateParams:
     """Force-calibration request (Hz, V, nm, s)."""
@@ -158,6 +162,7 @@ class Calibrate(Procedure):
         guess_v = expected_amplitude_v(p.drive_v, p.photodiode_nm_per_v_guess)
         meter = AmplitudeMeter(rig, p.digitizer_rate_hz, p.cycles_per_block, expected_peak_v=guess_v, cancel=ctx.cancel)
         wf = drive.set(p.freq_hz, p.drive_v, 0.0, sleep=ctx.sleep)
+        ctx.update_settings(drive=wf.as_dict())
         f = res.freq_hz = wf.freq_hz
         res.drive_v = p.drive_v
 
@@ -203,11 +208,14 @@ class Calibrate(Procedure):
         max_travel = back_off + 2.0 * a_free_nm_guess
         n_max = int(math.ceil(max_travel / p.ramp_step_nm))
         zn = z_start
+        # each ramp point is in the run file once measured
+        approach_rows, retract_rows = ctx.rows("approach", RAMP_UNITS), ctx.rows("retract", RAMP_UNITS)
         for i in range(n_max + 1):
             zn = z.clamp_nm(z_start + i * p.ramp_step_nm)
             a = read(zn)
             res.z_approach_nm.append(zn)
             res.amplitude_approach_v.append(a)
+            approach_rows.add({"z_nm": zn, "amplitude_v": a})
             ctx.report(0.3 + 0.45 * i / n_max, f"calibrate: approach Z {zn:.1f} nm, {a:.3f} V")
             if a < p.stop_fraction * a_free or zn >= z.max_nm:
                 break
@@ -217,6 +225,7 @@ class Calibrate(Procedure):
                 a = read(zb)
                 res.z_retract_nm.append(zb)
                 res.amplitude_retract_v.append(a)
+                retract_rows.add({"z_nm": zb, "amplitude_v": a})
                 ctx.report(0.75 + 0.2 * (i + 1) / n_back, f"calibrate: retract Z {zb:.1f} nm, {a:.3f} V")
         z.set_nm(z_start)
         self.z_touch_nm = z_touch
@@ -233,14 +242,7 @@ class Calibrate(Procedure):
         return res
 
     def write_results(self, writer, result: CalibrateResult) -> None:
-        if result.z_approach_nm:
-            writer.add_table("approach", {"z_nm": np.array(result.z_approach_nm),
-                                          "amplitude_v": np.array(result.amplitude_approach_v)},
-                             units={"z_nm": "nm", "amplitude_v": "V"})
-        if result.z_retract_nm:
-            writer.add_table("retract", {"z_nm": np.array(result.z_retract_nm),
-                                         "amplitude_v": np.array(result.amplitude_retract_v)},
-                             units={"z_nm": "nm", "amplitude_v": "V"})
+        # the approach/retract tables were written point by point (execute)
         writer.add_result("calibration", result.summary())
         if self.drive is not None and self.drive.current is not None:
             writer.update_settings(drive=self.drive.current.as_dict())

@@ -153,6 +153,15 @@ class FreqRespResult(ProcedureResult):
         return d
 
 
+#: Units of the ``curve<i>`` tables' columns.
+CURVE_UNITS = {"freq_hz": "Hz", "amplitude_v": "V", "amplitude_p2p_v": "V", "gap_nm_true": "nm"}
+
+
+def _curve_result(curve: "FreqRespCurve") -> dict:
+    """A curve's scalar results (its points are in its table)."""
+    return {k: v for k, v in curve.to_dict().items() if not isinstance(v, list)}
+
+
 class FreqResp(Procedure):
     """Frequency response; needs ``zloop`` (from the approach) when distances are set."""
 
@@ -246,6 +255,8 @@ class FreqResp(Procedure):
                 label = (f"A/A0={frac:g}" if frac is not None else "held Z") + f", B={b:g}"
                 curve = FreqRespCurve(label, b, frac, z.z_nm, None)
                 res.curves.append(curve)
+                i_curve = len(res.curves) - 1
+                rows = ctx.rows(f"curve{i_curve}", CURVE_UNITS)  # each point is in the run file once measured
                 # Start from rest, like the physics core's sweeps.
                 drive.stop()
                 ctx.sleep(p.rest_s)
@@ -266,9 +277,16 @@ class FreqResp(Procedure):
                     curve.amplitude_p2p_v.append(float(np.mean(cyc.amplitude_v)))
                     curve.settle_blocks.append(int(blocks))
                     curve.converged.append(bool(ok))
+                    row = {"freq_hz": wf.freq_hz, "leg": pt.leg, "amplitude_v": curve.amplitude_v[-1],
+                           "amplitude_p2p_v": curve.amplitude_p2p_v[-1], "settle_blocks": int(blocks),
+                           "converged": bool(ok)}
                     if plant is not None:
                         curve.gap_nm_true_points.append(float(plant.gap_nm()))
+                        row["gap_nm_true"] = curve.gap_nm_true_points[-1]
+                    rows.add(row)
                 curve.find_branches()
+                if ctx.writer is not None:
+                    ctx.writer.add_result(f"curve{i_curve}", _curve_result(curve))
                 k_sweep += 1
         # Leave the drive at the reference frequency, single harmonic, and the loop held
         # with the reference it had (the next procedure's enable returns to that distance).
@@ -278,17 +296,9 @@ class FreqResp(Procedure):
         return res
 
     def write_results(self, writer, result: FreqRespResult) -> None:
+        # the curve tables were written point by point, each finished curve's result after it (execute)
         for i, c in enumerate(result.curves):
-            if not c.freq_hz:
-                continue
-            writer.add_table(f"curve{i}", {"freq_hz": np.array(c.freq_hz), "leg": np.array(c.leg),
-                                           "amplitude_v": np.array(c.amplitude_v),
-                                           "amplitude_p2p_v": np.array(c.amplitude_p2p_v),
-                                           "settle_blocks": np.array(c.settle_blocks),
-                                           "converged": np.array(c.converged),
-                                           **({"gap_nm_true": np.array(c.gap_nm_true_points)}
-                                              if len(c.gap_nm_true_points) == len(c.freq_hz) else {})},
-                             units={"freq_hz": "Hz", "amplitude_v": "V", "amplitude_p2p_v": "V", "gap_nm_true": "nm"})
-            writer.add_result(f"curve{i}", {k: v for k, v in c.to_dict().items() if not isinstance(v, list)})
+            if c.freq_hz and f"curve{i}" not in writer.result_names():  # the curve in progress
+                writer.add_result(f"curve{i}", _curve_result(c))
         writer.add_result("freqresp", result.summary())
         writer.update_settings(plan=self.plan.as_dict() if hasattr(self, "plan") else {})

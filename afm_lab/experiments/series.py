@@ -104,6 +104,11 @@ class SeriesParams:
     save_records: bool = param(True, unit="", label="save records", help="keep each step's record in the run file")
 
 
+#: Units of the ``steps`` table's columns.
+STEP_UNITS = {"before_v": "V", "after_v": "V", "change_v": "V", "sensitivity_v_per_nm": "V/nm", "z_nm": "nm",
+              "gap_nm_true": "nm"}
+
+
 @dataclass
 class SeriesRow:
     b_over_q: float
@@ -316,9 +321,12 @@ class Series(Procedure):
         plant = getattr(rig, "plant", None)
         total = len(b_values) * p.repeats
         k = 0
+        steps = ctx.rows("steps", STEP_UNITS)  # each step's row and record are in the run file once measured
+        ctx.update_settings(zloop=self.zloop.controller.settings())
         for bq, b in zip(p.b_over_q, b_values):
             ctx.report(k / total, f"series B/Q={bq:g}: settling")
             wf = drive.set(p.freq_hz, p.drive_v, b, sleep=ctx.sleep)
+            ctx.update_settings(drive=wf.as_dict())
             res.freq_hz = wf.freq_hz
             self.zloop.enable()
             r = self._settle_group(ctx, meter, wf.freq_hz)
@@ -342,13 +350,17 @@ class Series(Procedure):
                                             "applied it outside the planned window each time)")
                 rec, ana, t_step, detected = got
                 s = ana.step
-                res.rows.append(SeriesRow(float(bq), b, it, s.before.mean, s.after.mean, s.change,
-                                          float(s.sensitivity) if s.sensitivity is not None else math.nan,
-                                          int(s.step.onset_cycle), int(detected), z.z_nm, gap))
+                row = SeriesRow(float(bq), b, it, s.before.mean, s.after.mean, s.change,
+                                float(s.sensitivity) if s.sensitivity is not None else math.nan,
+                                int(s.step.onset_cycle), int(detected), z.z_nm, gap)
                 if p.save_records:
-                    self._records.append((f"bq{bq:g}_rep{it:02d}", rec,
-                                          {"b_over_q": float(bq), "B": b, "iteration": it, "step_nm": self.step_nm,
-                                           "step_time_s": t_step, "freq_hz": wf.freq_hz}))
+                    name = f"bq{bq:g}_rep{it:02d}"
+                    meta = {"b_over_q": float(bq), "B": b, "iteration": it, "step_nm": self.step_nm,
+                            "step_time_s": t_step, "freq_hz": wf.freq_hz}
+                    self._records.append((name, rec, meta))
+                    ctx.add_record(name, rec, meta)  # the record first: a row always has its record
+                res.rows.append(row)
+                steps.add({k_: math.nan if v is None else v for k_, v in row.__dict__.items()})
                 k += 1
         self.zloop.set_step_v(0.0)
         self.zloop.enable()
@@ -357,14 +369,7 @@ class Series(Procedure):
         return res
 
     def write_results(self, writer, result: SeriesResult) -> None:
-        for name, rec, meta in self._records:
-            writer.add_record(name, rec, meta=meta)
-        if result.rows:
-            cols = {k: np.array([getattr(r, k) if getattr(r, k) is not None else math.nan for r in result.rows])
-                    for k in SeriesRow.__dataclass_fields__}
-            writer.add_table("steps", cols, units={"before_v": "V", "after_v": "V", "change_v": "V",
-                                                   "sensitivity_v_per_nm": "V/nm", "z_nm": "nm",
-                                                   "gap_nm_true": "nm"})
+        # the records and the steps table were written step by step (execute)
         if result.groups:
             writer.add_table("groups", {
                 "label": np.array([g["label"] for g in result.groups]),

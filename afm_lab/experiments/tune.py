@@ -76,6 +76,10 @@ def fit_resonance(freqs_hz, amplitudes_v, stderr_v=None) -> ResonanceFit:
                         float(np.sqrt(np.mean(resid**2))))
 
 
+#: Units of the ``sweep`` table's columns.
+SWEEP_UNITS = {"freq_hz": "Hz", "amplitude_v": "V", "stderr_v": "V"}
+
+
 @dataclass
 class TuneParams:
     """Tuning request. Frequencies in Hz, volts at the generator, nm of free amplitude.
@@ -165,6 +169,13 @@ class Tune(Procedure):
         reading, _, _ = meter.wait_steady(wf.freq_hz, rel_tol=self.params.settle_rel_tol, check=ctx.check)
         return wf.freq_hz, reading
 
+    def _point(self, sweep, freq_hz: float, reading) -> None:
+        res = self._res
+        res.freqs_hz.append(freq_hz)
+        res.amplitudes_v.append(reading.amplitude_v)
+        res.stderr_v.append(reading.stderr_v)
+        sweep.add({"freq_hz": freq_hz, "amplitude_v": reading.amplitude_v, "stderr_v": reading.stderr_v})
+
     def execute(self, ctx: Context) -> TuneResult:
         p, res, rig = self.params, self._res, ctx.rig
         res.sweep_drive_v = p.sweep_drive_v
@@ -175,6 +186,7 @@ class Tune(Procedure):
                                cancel=ctx.cancel)
         n_total = p.coarse_points + p.fine_points + 1
         done = 0
+        sweep = ctx.rows("sweep", SWEEP_UNITS)  # each point is in the run file once measured
         centre = p.nominal_hz
         for attempt in range(p.max_span_moves + 1):
             coarse = np.linspace(centre - p.span_hz / 2, centre + p.span_hz / 2, p.coarse_points)
@@ -182,9 +194,7 @@ class Tune(Procedure):
             for f in coarse:
                 ctx.report(min(done / n_total, 0.5), f"tune coarse {f / 1e3:.2f} kHz")
                 f_act, r = self._measure(ctx, drive, meter, float(f), p.sweep_drive_v)
-                res.freqs_hz.append(f_act)
-                res.amplitudes_v.append(r.amplitude_v)
-                res.stderr_v.append(r.stderr_v)
+                self._point(sweep, f_act, r)
                 done += 1
             k = int(np.argmax(res.amplitudes_v[first:]))
             if 0 < k < p.coarse_points - 1:
@@ -208,9 +218,7 @@ class Tune(Procedure):
         for f in np.linspace(f_peak - half, f_peak + half, p.fine_points):
             ctx.report(done / n_total, f"tune fine {f / 1e3:.3f} kHz")
             f_act, r = self._measure(ctx, drive, meter, float(f), p.sweep_drive_v)
-            res.freqs_hz.append(f_act)
-            res.amplitudes_v.append(r.amplitude_v)
-            res.stderr_v.append(r.stderr_v)
+            self._point(sweep, f_act, r)
             done += 1
         fit = fit_resonance(res.freqs_hz, res.amplitudes_v, res.stderr_v)
         res.f0_hz, res.q = fit.f0_hz, fit.q
@@ -236,11 +244,7 @@ class Tune(Procedure):
         return res
 
     def write_results(self, writer, result: TuneResult) -> None:
-        if result.freqs_hz:
-            writer.add_table("sweep", {"freq_hz": np.array(result.freqs_hz),
-                                       "amplitude_v": np.array(result.amplitudes_v),
-                                       "stderr_v": np.array(result.stderr_v)},
-                             units={"freq_hz": "Hz", "amplitude_v": "V", "stderr_v": "V"})
+        # the sweep table was written point by point (execute)
         writer.add_result("tune", result.summary())
         drive = getattr(self, "drive", None)
         if drive is not None and drive.current is not None:
