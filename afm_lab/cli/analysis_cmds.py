@@ -81,9 +81,15 @@ def register(sub) -> None:
     e.add_argument("--record", help="record name (same as --dataset records/NAME)")
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=cmd_runs_export)
-    rc = runs_sub.add_parser("recover", help="salvage the .part file a crash left into a new run file")
-    rc.add_argument("part", help="the .<name>.<id>.part file")
-    rc.add_argument("out", help="new run file (must not exist)")
+    rc = runs_sub.add_parser("recover", help="salvage the .part file (and journal) a crash left into a run file "
+                                             "marked interrupted; list and clean stale .part files")
+    rc.add_argument("part", nargs="?", help="the .<name>.<id>.part file (or its .journal.part folder)")
+    rc.add_argument("out", nargs="?", help="new run file (must not exist; default: the name the run was meant "
+                                           "for, else <stem>.recovered.h5)")
+    rc.add_argument("--folder", help="recover every stale run .part under this folder instead")
+    rc.add_argument("--clean", action="store_true", help="with --folder: also delete stale .part files that are "
+                                                         "not runs (interrupted exports, empty temporaries)")
+    rc.add_argument("--keep", action="store_true", help="keep the .part and its journal after recovering")
     rc.add_argument("--json", action="store_true", help="print one JSON object")
     rc.set_defaults(func=cmd_runs_recover)
 
@@ -332,14 +338,130 @@ def cmd_runs_export(args) -> int:
     return 0
 
 
-def cmd_runs_recover(args) -> int:
-    from afm_lab.runfile import open_run, recover_run
+def _recover_out(part: Path) -> Path:
+    """The default output of ``runs recover PART``: the run's final name, else
+    ``<stem>.recovered.h5`` beside it (InputError when both exist)."""
+    from afm_lab.runfile import final_name_of_part
 
-    written = recover_run(args.part, args.out)
-    summary = open_run(written).summary()
+    final = final_name_of_part(part)
+    if not final.exists():
+        return final
+    alt = final.with_name(f"{final.stem}.recovered.h5")
+    if alt.exists():
+        raise InputError("out", str(alt), "a file name that does not exist yet",
+                         f"{final} and {alt.name} exist; name the output")
+    return alt
+
+
+def _remove_part(part: Path) -> list[str]:
+    """Delete a run .part and its journal (whichever exist); returns what was removed."""
+    import shutil
+
+    from afm_lab.runfile import journal_path, part_of_journal
+
+    if part.is_dir():
+        part = part_of_journal(part)
+    removed = []
+    for p in (part, journal_path(part)):
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(str(p))
+        elif p.exists():
+            p.unlink()
+            removed.append(str(p))
+    return removed
+
+
+def _recover_one(part: Path, out: Path | None, keep: bool) -> tuple[dict, list[str]]:
+    from afm_lab.errors import InstrumentBusy
+    from afm_lab.runfile import journal_in_use, journal_path, open_run, recover_run
+
+    jdir = part if part.is_dir() else journal_path(part)
+    if journal_in_use(jdir):
+        raise InstrumentBusy("run file", "a live afm-lab writer", what=f"{part} (it is still being written)")
+    target = out if out is not None else _recover_out(part)
+    written = recover_run(part, target)
+    data = open_run(written)
+    info = {"part": str(part), "path": str(written), "records": list(data.records), "tables": list(data.tables),
+            "results": sorted(data.results), "incomplete": data.results["recovered_from"]["incomplete"]}
+    return info, ([] if keep else _remove_part(part))
+
+
+def cmd_runs_recover(args) -> int:
+    from afm_lab.runfile import NothingToRecover
+
+    if args.folder is not None:
+        if args.part is not None:
+            raise InputError("part", args.part, "either PART or --folder, not both")
+        return _recover_folder(args)
+    if args.clean:
+        raise InputError("clean", True, "only with --folder")
+    if args.part is None:
+        raise InputError("part", None, "a .part file to recover (or --folder DIR)")
+    part = Path(args.part)
+    if not part.exists():
+        raise InputError("part", str(part), "an existing .part file or journal folder")
+    if not part.name.endswith(".part"):
+        raise InputError("part", str(part), "a hidden .<name>.<id>.part file left by a run writer")
+    try:
+        info, removed = _recover_one(part, Path(args.out) if args.out else None, args.keep)
+    except NothingToRecover as exc:
+        sys.stderr.write(f"afm-lab: error: {exc}\n")
+        return 1
     if args.json:
-        emit_json({"file": str(written), "records": [r["name"] for r in summary["records"]],
-                   "incomplete_records": open_run(args.part).incomplete_records})
+        emit_json(info | {"removed": removed})
     else:
-        print(f"recovered {len(summary['records'])} records into {written}")
+        print(f"recovered {len(info['records'])} records, {len(info['tables'])} tables, {len(info['results'])} "
+              f"results into {info['path']} (marked interrupted)" +
+              (f"; lost: {', '.join(info['incomplete'])}" if info["incomplete"] else "") +
+              (f"; removed {len(removed)} temporaries" if removed else ""))
     return 0
+
+
+def _recover_folder(args) -> int:
+    import shutil
+
+    from afm_lab.errors import AfmLabError
+    from afm_lab.files import check_output_folder, stale_parts
+    from afm_lab.runfile import is_run_part, journal_in_use, journal_path, part_of_journal
+
+    folder = Path(args.folder)
+    check_output_folder(folder, "folder")
+    if not folder.is_dir():
+        raise InputError("folder", str(folder), "an existing folder")
+    if args.out is not None:
+        raise InputError("out", args.out, "no output name with --folder (each run gets its own)")
+    recovered: list[dict] = []
+    removed: list[str] = []
+    failed: list[dict] = []
+    seen: set[Path] = set()
+    for p in stale_parts(folder):
+        if p in seen or not (p.exists() or p.is_symlink()):
+            continue
+        if is_run_part(p):
+            part = part_of_journal(p) if p.is_dir() else p
+            seen |= {part, journal_path(part)}
+            if journal_in_use(journal_path(part)):
+                continue  # a live writer's
+            try:
+                info, gone = _recover_one(part if part.exists() else p, None, args.keep)
+                recovered.append(info)
+                removed += gone
+            except (AfmLabError, OSError) as exc:
+                failed.append({"part": str(p), "error": str(exc)})
+        elif args.clean:
+            try:
+                shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+                removed.append(str(p))
+            except OSError as exc:
+                failed.append({"part": str(p), "error": exc.strerror or type(exc).__name__})
+    if args.json:
+        emit_json({"recovered": [{k: r[k] for k in ("part", "path", "records", "tables", "results")}
+                                 for r in recovered], "removed": removed, "failed": failed})
+    else:
+        for r in recovered:
+            print(f"recovered {r['part']} -> {r['path']} ({len(r['records'])} records, {len(r['tables'])} tables)")
+        for f in failed:
+            print(f"failed {f['part']}: {f['error']}")
+        print(f"{len(recovered)} recovered, {len(removed)} removed, {len(failed)} failed")
+    return 1 if failed else 0

@@ -1,0 +1,95 @@
+"""Kill -9 of a procedure at seeded random moments: the run folder then holds either the
+complete run file or a ``.part`` that ``afm-lab runs recover`` turns into a readable file
+holding every measurement the log showed as written before the kill."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from afm_lab.runfile import open_run
+
+REPO = Path(__file__).resolve().parents[1]
+#: The tune the test kills: small, so that a run lasts about a second on the simulator.
+TUNE_ARGV = ["tune", "--points", "10", "--log-level", "DEBUG"]
+#: Kills drawn from this seed: each waits until a random number of points is written
+#: (0 .. all 21), then a random fraction of a point's time, so the moments spread over the
+#: run whatever the machine's speed (a point takes 45 ms idle, 200 ms on a busy machine).
+SEED = 20261217
+N_KILLS = 4
+N_POINTS = 21
+MAX_EXTRA_S = 0.15
+START_TIMEOUT_S = 120.0
+ROW_LINE = "wrote table_rows sweep"
+
+
+def _env() -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def _start_and_kill(folder: Path, after_rows: int, delay_s: float) -> int:
+    """Run the tune into ``folder``, kill -9 it ``delay_s`` after the log shows
+    ``after_rows`` sweep points written (or the run ended); returns the number of sweep
+    rows the log shows as written before the kill."""
+    folder.mkdir()
+    log = folder / "log.txt"
+    proc = subprocess.Popen([sys.executable, "-m", "afm_lab", *TUNE_ARGV, "--run-file", str(folder / "tune.h5"),
+                             "--log-file", str(log)], cwd=str(folder), env=_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t_end = time.monotonic() + START_TIMEOUT_S
+        while True:
+            text = log.read_text() if log.exists() else ""
+            if "tune: executing" in text and text.count(ROW_LINE) >= after_rows or proc.poll() is not None:
+                break
+            assert time.monotonic() < t_end, "the tune did not start"
+            time.sleep(0.01)
+        time.sleep(delay_s)
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return log.read_text().count(ROW_LINE)
+
+
+def test_tune_killed_at_random_moments_is_recovered_with_every_logged_point(tmp_path):
+    rng = np.random.default_rng(SEED)
+    moments = zip(rng.integers(0, N_POINTS + 1, N_KILLS), rng.uniform(0.0, MAX_EXTRA_S, N_KILLS))
+    logged = {}
+    for i, (after_rows, delay) in enumerate(moments):
+        logged[f"kill{i}"] = _start_and_kill(tmp_path / f"kill{i}", int(after_rows), float(delay))
+    # One command recovers every folder (stale .part files are found recursively).
+    out = subprocess.run([sys.executable, "-m", "afm_lab", "runs", "recover", "--folder", str(tmp_path), "--json"],
+                         cwd=str(tmp_path), env=_env(), capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["failed"] == []
+    recovered = {Path(r["path"]).parent.name for r in report["recovered"]}
+    for name, n_rows in logged.items():
+        folder = tmp_path / name
+        assert [p.name for p in folder.iterdir() if p.name.startswith(".")] == [], "a temporary was left"
+        run_file = folder / "tune.h5"
+        data = open_run(run_file)  # the complete file or the recovered one, under the run's name
+        if name in recovered:
+            assert data.interrupted and not data.complete
+            assert data.results["recovered_from"]["path"].startswith(str(folder))
+        else:
+            assert data.complete and not data.interrupted
+        rows = len(data.tables["sweep"]["freq_hz"]) if "sweep" in data.tables else 0
+        assert rows >= n_rows, f"{name}: {n_rows} points logged as written, {rows} recovered"
+        with h5py.File(run_file, "r") as f:  # plain HDF5 readers see the same
+            assert bool(f.attrs["interrupted"]) == (name in recovered)
+    assert recovered, "no kill landed inside a run (the delays are too long for this machine)"
