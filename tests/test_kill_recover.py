@@ -15,6 +15,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from afm_lab.cli.main import main
 from afm_lab.runfile import open_run
 
 REPO = Path(__file__).resolve().parents[1]
@@ -65,17 +66,15 @@ def _start_and_kill(folder: Path, after_rows: int, delay_s: float) -> int:
     return log.read_text().count(ROW_LINE)
 
 
-def test_tune_killed_at_random_moments_is_recovered_with_every_logged_point(tmp_path):
+def test_tune_killed_at_random_moments_is_recovered_with_every_logged_point(tmp_path, capsys):
     rng = np.random.default_rng(SEED)
     moments = zip(rng.integers(0, N_POINTS + 1, N_KILLS), rng.uniform(0.0, MAX_EXTRA_S, N_KILLS))
-    logged = {}
-    for i, (after_rows, delay) in enumerate(moments):
-        logged[f"kill{i}"] = _start_and_kill(tmp_path / f"kill{i}", int(after_rows), float(delay))
+    logged = {f"kill{i}": _start_and_kill(tmp_path / f"kill{i}", int(after_rows), float(delay))
+              for i, (after_rows, delay) in enumerate(moments)}
     # One command recovers every folder (stale .part files are found recursively).
-    out = subprocess.run([sys.executable, "-m", "afm_lab", "runs", "recover", "--folder", str(tmp_path), "--json"],
-                         cwd=str(tmp_path), env=_env(), capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    report = json.loads(out.stdout)
+    capsys.readouterr()
+    assert main(["runs", "recover", "--folder", str(tmp_path), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
     assert report["failed"] == []
     recovered = {Path(r["path"]).parent.name for r in report["recovered"]}
     for name, n_rows in logged.items():

@@ -222,3 +222,84 @@ def test_recovering_under_the_original_name(tmp_path):
     assert out == tmp_path / "r.h5"
     _assert_recovered(out)
     assert run.tmp_path.is_file()  # the source is left for the caller to remove
+
+
+# -- afm-lab runs recover -------------------------------------------------------------
+def _cli(argv, capsys):
+    from afm_lab.cli.main import main
+
+    capsys.readouterr()
+    rc = main(argv)
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_cli_recover_one_part_under_its_own_name(tmp_path, capsys):
+    run = _killed_run(tmp_path)
+    rc, out, err = _cli(["runs", "recover", str(run.tmp_path), "--json"], capsys)
+    assert rc == 0, err
+    info = json.loads(out)
+    assert info["path"] == str(tmp_path / "r.h5") and sorted(info["records"]) == ["coded", "float"]
+    assert not run.tmp_path.exists() and not run.journal_path.exists()  # removed after the recovery
+    _assert_recovered(tmp_path / "r.h5")
+    # a second crash of a run with the same name: the name is taken -> <stem>.recovered.h5, --keep keeps the part
+    run3 = _killed_run_named(tmp_path, "r.h5")
+    rc, out, err = _cli(["runs", "recover", str(run3.tmp_path), "--keep"], capsys)
+    assert rc == 0, err
+    assert "r.recovered.h5" in out and "marked interrupted" in out
+    assert run3.tmp_path.exists() and run3.journal_path.exists()
+    _assert_recovered(tmp_path / "r.recovered.h5")
+    rc, out, err = _cli(["runs", "recover", str(run3.tmp_path)], capsys)  # both names taken
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "name the output" in err
+
+
+def _killed_run_named(folder, name: str) -> RunWriter:
+    """Like ``_killed_run`` for a final name that already exists (the writer checks it)."""
+    tmp = folder / f"_{name}"
+    run = RunWriter(tmp, note="n", settings={"a": 1}, keep_partial_on_abort=True)
+    _fill(run)
+    run.abort()
+    part = folder / run.tmp_path.name.replace(f"._{name}.", f".{name}.")
+    run.tmp_path.rename(part)
+    run.journal_path.rename(journal_path(part))
+    run.tmp_path, run.journal_path = part, journal_path(part)
+    return run
+
+
+@pytest.mark.parametrize("make, status, message", [
+    (lambda d: d / ".missing.h5.12345678.part", 2, "existing"),
+    (lambda d: (d / "plain.h5").write_bytes(b"x") and d / "plain.h5", 2, ".part"),
+    (lambda d: (d / ".x.h5.12345678.part").write_bytes(b"") or d / ".x.h5.12345678.part", 1, "nothing to recover"),
+])
+def test_cli_recover_errors_are_one_line(tmp_path, capsys, make, status, message):
+    rc, out, err = _cli(["runs", "recover", str(make(tmp_path))], capsys)
+    assert rc == status
+    assert len(err.strip().splitlines()) == 1 and message in err
+    assert not (tmp_path / "x.h5").exists()
+
+
+def test_cli_recover_folder_recovers_cleans_and_skips_live_writers(tmp_path, capsys):
+    sub = tmp_path / "day1"
+    sub.mkdir()
+    dead = _killed_run(sub)
+    live = RunWriter(tmp_path / "live.h5")
+    live.add_result("x", {"v": 1})
+    export_part = tmp_path / ".table.csv.1234abcd.part"
+    export_part.write_text("freq_hz,amplitude_v\n1,2\n")
+    empty = tmp_path / ".img.png.deadbeef.part"
+    empty.write_bytes(b"")
+    rc, out, err = _cli(["runs", "recover", "--folder", str(tmp_path), "--json"], capsys)
+    assert rc == 0, err
+    report = json.loads(out)
+    assert [r["path"] for r in report["recovered"]] == [str(sub / "r.h5")]
+    assert set(report["recovered"][0]) == {"part", "path", "records", "tables", "results"}
+    assert sorted(report["removed"]) == sorted([str(dead.tmp_path), str(dead.journal_path)])
+    assert export_part.exists() and empty.exists() and report["failed"] == []  # not without --clean
+    assert live.tmp_path.exists() and live.journal_path.exists()  # a live writer's parts are left alone
+    rc, out, err = _cli(["runs", "recover", "--folder", str(tmp_path), "--clean", "--json"], capsys)
+    assert rc == 0, err
+    report = json.loads(out)
+    assert report["recovered"] == [] and sorted(report["removed"]) == sorted([str(export_part), str(empty)])
+    live.finalize()
+    assert open_run(tmp_path / "live.h5").complete
+    _assert_recovered(sub / "r.h5")
