@@ -8,7 +8,9 @@ without knowing afm_lab)::
                              attrs: format, run_id (uuid4), software_version, git_commit
                              ("" when unknown), git_dirty (absent when unknown),
                              provenance_json, created_utc, finished_utc, note,
-                             settings_json, complete (bool)
+                             settings_json, complete (bool: finished normally),
+                             interrupted (bool: salvaged by ``recover_run``; then
+                             also recovered_utc, and finished_utc stays "")
     /provenance              NX_class=NXcollection; attrs: python, <package>_version
                              (installed packages only; ``afm_lab.provenance``)
     /settings/<section>      NX_class=NXcollection; one attribute per scalar setting
@@ -63,7 +65,7 @@ as ``z_step_nm``; settings sections are named ``drive``, ``generator``, ``digiti
 ``zloop`` and ``plant``.
 
 Crash safety. A ``RunWriter`` writes to a hidden temporary file in the destination
-directory (``.<name>.<uuid>.part``) and only gives it the final name in ``finalize``;
+directory (``.<name>.<id8>.part``, id8 from the run id) and only gives it the final name in ``finalize``;
 the final name is claimed with ``os.link`` (fails if the name exists, so an existing file
 is never replaced) and the temporary name is then removed. A crash at any point leaves
 no file under the final name. After every record/table/result the file is flushed
@@ -72,6 +74,32 @@ readable with ``open_run`` (the tests kill a writer mid-record and read it back)
 record that fails while being written (exception) is deleted again before the error
 propagates, so the run can continue. Copy-on-finalize was rejected: it doubles the I/O
 for 32 MB records and gains nothing over flush-per-item for the failure modes above.
+
+The journal. HDF5 is not crash-safe between flushes (a kill in the middle of a write can
+leave a file h5py cannot open), so beside the ``.part`` the writer keeps a hidden folder
+``.<name>.<id8>.journal.part/`` (listed by ``afm_lab.files.stale_parts``) holding an
+append-only ``journal.jsonl``: one JSON line per item (kind run/settings/note/record/
+table/table_rows/image/result, name, attrs, utc and its array payloads), each written
+with flush + fsync after its payloads. Payloads of more than ``JOURNAL_INLINE_MAX_VALUES``
+values are ``.npy`` files written atomically (``afm_lab.files.save_npy``) before the line;
+smaller ones (a table row) sit in the line (floats as their shortest round-trip text, so
+exact). A record on a code grid is journalled as its uint16 codes. Every ``add_*``,
+``append_rows``, ``set_settings``/``update_settings`` and ``set_note`` writes the HDF5
+(then flushes) and then the journal line, and logs ``wrote <kind> <name>`` at DEBUG on
+``afm_lab.runfile``: what is logged is in the journal. A torn last line (a kill while it
+was written) is ignored when reading. The writer holds an OS lock on the journal while
+it lives (``journal_in_use``; dropped on a kill). ``finalize`` removes the journal after
+the final name is claimed; ``abort`` removes it unless ``keep_partial_on_abort``. Cost
+(``benchmarks/bench_runfile.py``, 4 M samples): 14-bit codes 0.32 -> 0.39 s, float64
+0.28 -> 0.57 s; a one-row append ~8 -> ~12 ms on a busy 2-core machine.
+
+Recovery. ``recover_run(part, path)`` copies what the HDF5 ``.part`` holds when it opens
+and adds from the journal every item it lacks (everything, when the HDF5 is damaged or
+gone; a table from whichever holds more rows). The new file keeps the run id and
+creation time, says ``interrupted`` = True, ``complete`` = False, and carries the result
+``recovered_from`` {path, created_utc, items, incomplete, sources}; it is an ordinary
+afm_lab.run/2 file for ``open_run`` and plain h5py. ``afm-lab runs recover`` wraps it (one
+part, or every stale part of a folder; ``--clean`` deletes stale non-run temporaries).
 Exports (``export_text``, ``export_csv``, ``export_gwy``, ``export_gsf``) use the same
 temporary-name-then-link path and refuse an existing target.
 

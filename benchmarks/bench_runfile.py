@@ -4,8 +4,10 @@ float64 dataset).
 
 Two records: a 14-bit digitizer record (the PXI-5122's code grid, stored as uint16 codes
 + compressed time axis) and a float64 record with no code grid (stored as float64).
-Also the deflate level and the time-axis choice. Prints figures; no pass/fail targets
-except that the code record's round trip is exact.
+Also the deflate level and the time-axis choice, and the cost of the crash journal
+(``RunWriter(journal=...)``: each record's samples again as a ``.npy``, fsynced) on the
+same records and on table rows appended one at a time. Prints figures; no pass/fail
+targets except that the code record's round trip is exact.
 """
 
 from __future__ import annotations
@@ -44,12 +46,12 @@ def timed(fn, repeats: int = 3):
     return best, out
 
 
-def bench_record(tmp: Path, label: str, rec: Record) -> tuple[float, float, float]:
-    paths = iter(tmp / f"{label}_{i}.h5" for i in range(100))
+def bench_record(tmp: Path, label: str, rec: Record, journal: bool = True) -> tuple[float, float, float]:
+    paths = iter(tmp / f"{label}_{journal}_{i}.h5" for i in range(100))
 
     def write():
         p = next(paths)
-        with RunWriter(p) as run:
+        with RunWriter(p, journal=journal) as run:
             run.add_record("r", rec)
         return p
 
@@ -95,10 +97,33 @@ def main() -> int:
         rows.append(("  time axis float32, shuffle+gzip 1", bench_raw(tmp, "t32", t32, **kw1)))
         rows.append(("  time axis float64, shuffle+gzip 1", bench_raw(tmp, "t64", 1.5 + np.arange(N) / FS, **kw1)))
         rows.append(("  time axis float64, contiguous", bench_raw(tmp, "t64c", 1.5 + np.arange(N) / FS)))
+        journal_rows = []
+        for label, rec in (("14-bit codes", Record(coded, FS, vertical_range_vpp=RANGE_VPP)),
+                           ("float64", Record(volts, FS, vertical_range_vpp=RANGE_VPP))):
+            _, t_with, _ = bench_record(tmp, f"j_{label[:2]}", rec, journal=True)
+            _, t_without, _ = bench_record(tmp, f"n_{label[:2]}", rec, journal=False)
+            journal_rows.append((label, t_without, t_with))
+        row_costs = [(j, bench_rows(tmp, j)) for j in (False, True)]
     base = rows[0][1][0]
     for label, (size, t_w, t_r) in rows:
         print(f"{label:50s} {size:8.2f} {t_w:9.3f} {t_r:8.3f}   ({size / base:5.1%} of run/1 size)")
+    print()
+    print("crash journal, 4 M-sample record          write s without   with journal   ratio")
+    for label, t_without, t_with in journal_rows:
+        print(f"  {label:40s} {t_without:12.3f} {t_with:14.3f} {t_with / t_without:7.2f}")
+    (_, t_no), (_, t_yes) = row_costs
+    print(f"  append_rows, one 5-column row per call, ms  {1e3 * t_no:8.2f} {1e3 * t_yes:14.2f} {t_yes / t_no:7.2f}")
     return 0
+
+
+def bench_rows(tmp: Path, journal: bool, n: int = 200) -> float:
+    """Seconds per ``append_rows`` call of one 5-column row (the approach trace's shape)."""
+    with RunWriter(tmp / f"rows_{journal}.h5", journal=journal) as run:
+        t0 = time.perf_counter()
+        for i in range(n):
+            run.append_rows("trace", {"step": i, "kind": "coarse", "positioner_nm": 250.0 * i, "z_nm": 1e3,
+                                      "amplitude_v": 0.4})
+        return (time.perf_counter() - t0) / n
 
 
 if __name__ == "__main__":
