@@ -92,3 +92,33 @@ def test_tune_killed_at_random_moments_is_recovered_with_every_logged_point(tmp_
         with h5py.File(run_file, "r") as f:  # plain HDF5 readers see the same
             assert bool(f.attrs["interrupted"]) == (name in recovered)
     assert recovered, "no kill landed inside a run (the delays are too long for this machine)"
+
+
+def test_each_tune_point_is_in_the_journal_when_the_next_starts(tmp_path):
+    """In process: at every progress report, every point measured so far is already in
+    the run file's journal (and HDF5), not only at the end."""
+    from afm_lab.experiments.demo import demo_rig
+    from afm_lab.experiments.tune import Tune, TuneParams
+    from afm_lab.runfile import read_journal
+
+    rig = demo_rig(0)
+    proc = Tune(TuneParams(coarse_points=6, fine_points=6))
+    seen: list[tuple[int, int]] = []
+    run_path = tmp_path / "tune.h5"
+
+    def progress(fraction: float, status: str) -> None:
+        journals = list(tmp_path.glob(".tune.h5.*.journal.part"))
+        if not journals or not status.startswith("tune "):
+            return
+        items, _ = read_journal(journals[0])
+        rows = sum(len(i.arrays["freq_hz"]) for i in items if i.kind == "table_rows" and i.arrays)
+        seen.append((len(proc.partial_result().freqs_hz), rows))
+
+    try:
+        res = proc.run(rig, progress=progress, run_path=run_path)
+    finally:
+        rig.close()
+    assert res.completed, res.message
+    assert len(seen) >= 12 and all(measured == rows for measured, rows in seen)
+    assert len(open_run(run_path).tables["sweep"]["freq_hz"]) == 12
+    assert [p.name for p in tmp_path.iterdir()] == ["tune.h5"]  # the journal went with finalize
