@@ -168,7 +168,8 @@ def test_runs_recover(capsys, tmp_path):
     run = RunWriter(tmp_path / "crashed.h5", keep_partial_on_abort=True)
     run.add_record("a", Record(np.arange(5.0), FS))
     run.abort()
-    code, out, err = run_cli(capsys, "runs", "recover", str(run.tmp_path), str(tmp_path / "saved.h5"), "--json")
+    code, out, err = run_cli(capsys, "runs", "recover", str(run.tmp_path), str(tmp_path / "saved.h5"), "--json",
+                             "--keep")
     assert code == 0, err
     assert one_json(out)["records"] == ["a"]
     code, out, err = run_cli(capsys, "runs", "recover", str(run.tmp_path), str(tmp_path / "saved.h5"))
