@@ -90,8 +90,9 @@ exact). A record on a code grid is journalled as its uint16 codes. Every ``add_*
 was written) is ignored when reading. The writer holds an OS lock on the journal while
 it lives (``journal_in_use``; dropped on a kill). ``finalize`` removes the journal after
 the final name is claimed; ``abort`` removes it unless ``keep_partial_on_abort``. Cost
-(``benchmarks/bench_runfile.py``, 4 M samples): 14-bit codes 0.32 -> 0.39 s, float64
-0.28 -> 0.57 s; a one-row append ~8 -> ~12 ms on a busy 2-core machine.
+(``benchmarks/bench_runfile.py``, 4 M samples, a shared 2-core machine): 14-bit codes
+x1.1-1.25 (0.21 -> 0.24 s), float64 x1.6-2 (0.19 -> 0.31 s); a one-row append 1.6 -> 2-6
+ms (the fsync).
 
 Recovery. ``recover_run(part, path)`` copies what the HDF5 ``.part`` holds when it opens
 and adds from the journal every item it lacks (everything, when the HDF5 is damaged or
@@ -531,6 +532,7 @@ class RunWriter:
         self.keep_partial_on_abort = keep_partial_on_abort
         self._interrupted = False
         self._journal: _Journal | None = None
+        self._growing: dict[str, tuple[list[str], dict[str, str], dict[str, h5py.Dataset]]] = {}
         try:
             self._file: h5py.File | None = h5py.File(self.tmp_path, "w-")
         except OSError as exc:
@@ -833,47 +835,62 @@ class RunWriter:
             try:
                 grp = grp_all.create_group(table)
                 grp.attrs["columns_json"] = json.dumps(list(cols))
+                handles = {}
                 for c, v in cols.items():
                     _check_name(c, "column name")
-                    ds = grp.create_dataset(c, data=_h5_column(v), maxshape=(None,), chunks=(ROW_CHUNK,))
+                    ds = handles[c] = grp.create_dataset(c, data=_h5_column(v), maxshape=(None,), chunks=(ROW_CHUNK,))
                     ds.attrs["units"] = str(units.get(c, ""))
                 _table_nexus(grp, cols, signal, axes)
             except BaseException:
                 if table in grp_all:
                     del grp_all[table]
                 raise
+            # order, units and dataset handles, so that each later append is only a resize + write
+            self._growing[table] = (list(cols), {c: str(units.get(c, "")) for c in cols}, handles)
             n_total = len(next(iter(cols.values())))
             self._set_default()
         else:
-            grp = grp_all[table]
-            order = json.loads(_attr_str(grp.attrs["columns_json"]))
+            if table not in self._growing:
+                self._growing[table] = self._make_growable(grp_all[table])
+            order, col_units, handles = self._growing[table]
             if sorted(order) != sorted(cols):
                 raise InputError("row columns", sorted(cols), f"the columns of table {table}: {order}")
-            n_old = int(grp[order[0]].shape[0])
+            n_old = int(handles[order[0]].shape[0])
             k = len(next(iter(cols.values())))
             done: list[str] = []
             try:
                 for c in order:
-                    ds = grp[c]
-                    if ds.maxshape[0] is not None:  # written whole by add_table: make it growable
-                        old, attrs = ds[()], dict(ds.attrs)
-                        del grp[c]
-                        ds = grp.create_dataset(c, data=old, maxshape=(None,), chunks=(ROW_CHUNK,))
-                        ds.attrs.update(attrs)
+                    ds = handles[c]
                     ds.resize((n_old + k,))
                     done.append(c)
                     ds[n_old:] = _h5_column(cols[c])
             except BaseException:
                 for c in done:  # every column keeps the same length
-                    grp[c].resize((n_old,))
+                    handles[c].resize((n_old,))
                 raise
             n_total = n_old + k
             cols = {c: cols[c] for c in order}
-            units = {c: _attr_str(grp[c].attrs.get("units", "")) for c in order}
+            units = col_units
         f.flush()
         self._log("table_rows", table, {"units": {c: str((units or {}).get(c, "")) for c in cols},
                                         "signal": signal, "axes": axes}, cols)
         return n_total
+
+    @staticmethod
+    def _make_growable(grp: h5py.Group) -> tuple[list[str], dict[str, str], dict[str, h5py.Dataset]]:
+        """Order, units and resizable dataset handles of an existing table (columns
+        written whole by ``add_table`` are rewritten as resizable ones)."""
+        order = json.loads(_attr_str(grp.attrs["columns_json"]))
+        handles = {}
+        for c in order:
+            ds = grp[c]
+            if ds.maxshape[0] is not None:
+                old, attrs = ds[()], dict(ds.attrs)
+                del grp[c]
+                ds = grp.create_dataset(c, data=old, maxshape=(None,), chunks=(ROW_CHUNK,))
+                ds.attrs.update(attrs)
+            handles[c] = ds
+        return order, {c: _attr_str(handles[c].attrs.get("units", "")) for c in order}, handles
 
     def result_names(self) -> list[str]:
         """Names of the results stored so far."""

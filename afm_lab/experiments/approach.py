@@ -224,7 +224,7 @@ class Approach(Procedure):
         self.z = ZAxis(rig)
         self.zloop = None  # a new loop is made at the hand-over
         # Each probe goes into the run file as it is made, in batches: a probe takes a few
-        # ms on the simulator and an append ~1-3 ms (bench_runfile.py).
+        # ms on the simulator and an append 2-6 ms (bench_runfile.py).
         self._trace_rows = ctx.rows("trace", TRACE_UNITS, batch_s=TRACE_BATCH_S)
         drive = self.drive = DriveControl(rig)
         wf = drive.set(p.freq_hz, p.drive_v, 0.0, sleep=ctx.sleep)

@@ -178,8 +178,8 @@ class RowTable:
 
     ``add(row)`` (a dict column -> value) appends the row with ``RunWriter.append_rows``,
     at once when ``batch_s`` is 0, else when ``batch_s`` wall seconds have passed since
-    the last write (each append costs ~1-3 ms of HDF5 and an fsync, measured; short
-    steps batch them); ``flush()`` writes what is held. Without a run file nothing is
+    the last write (an append costs 2-6 ms, mostly the journal's fsync:
+    ``benchmarks/bench_runfile.py``; short steps batch them); ``flush()`` writes what is held. Without a run file nothing is
     written.
     """
 
