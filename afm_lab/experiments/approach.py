@@ -223,8 +223,8 @@ class Approach(Procedure):
             self.zloop.stop()
         self.z = ZAxis(rig)
         self.zloop = None  # a new loop is made at the hand-over
-        # Each probe goes into the run file as it is made, in batches: a probe takes a few
-        # ms on the simulator and an append 2-6 ms (bench_runfile.py).
+        # Each probe goes into the run file as it is made, in batches: a probe takes ~18 ms
+        # on the simulator (396 in 7.2 s, measured) and an append 2-6 ms (bench_runfile.py).
         self._trace_rows = ctx.rows("trace", TRACE_UNITS, batch_s=TRACE_BATCH_S)
         drive = self.drive = DriveControl(rig)
         wf = drive.set(p.freq_hz, p.drive_v, 0.0, sleep=ctx.sleep)
