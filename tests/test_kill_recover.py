@@ -122,3 +122,64 @@ def test_each_tune_point_is_in_the_journal_when_the_next_starts(tmp_path):
     assert len(seen) >= 12 and all(measured == rows for measured, rows in seen)
     assert len(open_run(run_path).tables["sweep"]["freq_hz"]) == 12
     assert [p.name for p in tmp_path.iterdir()] == ["tune.h5"]  # the journal went with finalize
+
+
+class _Points:
+    """A procedure writing rows and records as it goes, failing or cancelled at a point."""
+
+    @staticmethod
+    def make(fail_at: int | None = None, cancel_at: int | None = None, break_results: bool = False):
+        from afm_lab.experiments.base import Procedure, ProcedureResult
+        from afm_lab.instruments.base import Record
+
+        class Points(Procedure):
+            name = "points"
+            resources = ()
+
+            def execute(self, ctx):
+                rows = ctx.rows("points", {"x_nm": "nm"})
+                for i in range(5):
+                    if i == fail_at:
+                        raise RuntimeError("jammed")
+                    if i == cancel_at:
+                        ctx.cancel.set()
+                    ctx.report(i / 5, f"point {i}")
+                    ctx.add_record(f"r{i}", Record(np.full(10, float(i)), 1e6))
+                    rows.add({"x_nm": float(i)})
+                return ProcedureResult()
+
+            def write_results(self, writer, result):
+                if break_results:
+                    raise OSError(28, "No space left on device")
+                writer.add_result("points", {"n": 5})
+
+        return Points({})
+
+
+def test_failed_and_cancelled_procedures_keep_what_they_measured(tmp_path):
+    import pytest
+
+    from afm_lab.instruments.rig import build_sim_rig
+
+    rig = build_sim_rig()
+    try:
+        res = _Points.make(cancel_at=3).run(rig, run_path=tmp_path / "c.h5")
+        assert res.status == "cancelled"
+        data = open_run(tmp_path / "c.h5")
+        assert list(data.records) == ["r0", "r1", "r2"] and data.tables["points"]["x_nm"].tolist() == [0, 1, 2]
+        assert data.results["procedure"]["status"] == "cancelled"
+        with pytest.raises(RuntimeError, match="jammed"):
+            _Points.make(fail_at=2).run(rig, run_path=tmp_path / "f.h5")
+        assert list(open_run(tmp_path / "f.h5").records) == ["r0", "r1"]
+        # The run completes but its final write fails: the .part and journal stay, recoverable.
+        with pytest.raises(OSError):
+            _Points.make(break_results=True).run(rig, run_path=tmp_path / "b.h5")
+        assert not (tmp_path / "b.h5").exists()
+        part = next(tmp_path.glob(".b.h5.*[0-9a-f].part"))
+        from afm_lab.runfile import recover_run
+
+        data = open_run(recover_run(part, tmp_path / "b.h5"))
+        assert len(data.records) == 5 and data.tables["points"]["x_nm"].tolist() == [0, 1, 2, 3, 4]
+        assert data.interrupted
+    finally:
+        rig.close()

@@ -412,6 +412,8 @@ class Procedure:
                 log.info("%s: run file written: %s", self.name, result.run_path)
             except BaseException:
                 if writer.is_open:
+                    # keep what was measured: the .part and its journal stay for `afm-lab runs recover`
+                    writer.keep_partial_on_abort = True
                     writer.abort()
                 raise
         if error is not None:
