@@ -330,7 +330,7 @@ def _write_settings_groups(f: h5py.File, settings: Mapping) -> None:
 
 
 def _safe_h5_name(name: str) -> str:
-    name = name.replace("/", "_")
+    name = name.replace("/", "_").replace("\x00", "_")  # HDF5 ends a name at NUL: "\x00" would be ""
     return name if name not in ("", ".", "..") else f"_{name}"
 
 
