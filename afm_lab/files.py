@@ -433,3 +433,80 @@ class FolderLock:
     def __exit__(self, *exc: Any) -> None:
         self.release()
 
+
+
+# ---------------------------------------------------------------------- append-only logs
+class AppendLog:
+    """An append-only file whose every line is on the disk when ``append`` returns
+    (flush + fsync): the one kind of file afm_lab writes in place, because a torn last
+    line is all a kill can leave and readers ignore it (the run-file journal). The writer
+    holds an OS lock on it while it lives (``log_in_use``; dropped when the process dies).
+    Raises OutputError when the file cannot be opened or written."""
+
+    def __init__(self, path: str | os.PathLike, field: str = "log") -> None:
+        self.path = Path(path)
+        self.field = field
+        try:
+            self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise OutputError(field, self.path, "a file that can be created", _reason(exc)) from None
+        _lock_fd(self._fd)  # best effort: the log works without it, only ``log_in_use`` needs it
+        fsync_folder(self.path.parent)
+
+    def append(self, data: bytes) -> None:
+        """Append ``data`` and make it durable before returning."""
+        if self._fd is None:
+            raise OutputError(self.field, self.path, "an open log", "it was closed")
+        try:
+            view = memoryview(data)
+            while view:
+                n = os.write(self._fd, view)
+                view = view[n:]
+            os.fsync(self._fd)
+        except OSError as exc:
+            raise OutputError(self.field, self.path, "a file that can be written", _reason(exc)) from None
+
+    def close(self) -> None:
+        """Close (idempotent); the OS lock goes with the descriptor."""
+        fd, self._fd = self._fd, None
+        if fd is not None:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+def log_in_use(path: str | os.PathLike) -> bool:
+    """True while a live ``AppendLog`` holds the file at ``path``."""
+    try:
+        fd = os.open(path, os.O_RDWR)
+    except OSError:
+        return False
+    try:
+        if _lock_fd(fd):
+            _unlock_fd(fd)
+            return False
+        return True
+    finally:
+        os.close(fd)
+
+
+def remove_part(path: str | os.PathLike) -> list[str]:
+    """Delete a writer's leftover: a hidden ``.part`` file, or a ``.part`` folder with
+    everything in it. Anything not named like one is refused (OutputError), so a wrong
+    argument cannot delete real data. Returns the paths removed (none when missing)."""
+    import shutil
+
+    p = Path(path)
+    if not (p.name.startswith(".") and p.name.endswith(PART_SUFFIX)):
+        raise OutputError("part", p, "a hidden '.<name>...part' file or folder left by a writer")
+    if p.is_dir() and not p.is_symlink():
+        shutil.rmtree(p, ignore_errors=True)
+        return [str(p)]
+    if p.exists() or p.is_symlink():
+        try:
+            p.unlink()
+        except OSError as exc:
+            raise OutputError("part", p, "a file that can be removed", _reason(exc)) from None
+        return [str(p)]
+    return []

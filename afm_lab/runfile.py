@@ -120,7 +120,6 @@ import json
 import logging
 import math
 import os
-import shutil
 import uuid
 import warnings
 from dataclasses import dataclass, field
@@ -132,8 +131,8 @@ import numpy as np
 
 from afm_lab.config.limits import INPUT_FILES, SCOPE_5122, SCOPE_INFINIIVISION
 from afm_lab.errors import AfmLabError, InputError, InputFileError
-from afm_lab.files import (PART_SUFFIX, OutputError, check_new_file, claim_final_name, fsync_file, fsync_folder,
-                           make_folder, save_npy, write_atomic)
+from afm_lab.files import (PART_SUFFIX, AppendLog, OutputError, check_new_file, claim_final_name, fsync_file,
+                           fsync_folder, log_in_use, make_folder, remove_part, save_npy, write_atomic)
 from afm_lab.instruments.base import Record
 from afm_lab.provenance import provenance
 
@@ -388,18 +387,12 @@ class _Journal:
         self.folder = folder
         try:
             folder.mkdir()
-            self._fh = open(folder / JOURNAL_LINES, "ab")
         except OSError as exc:
             raise OutputError("run journal", folder, "a folder that can be created",
                               exc.strerror or type(exc).__name__) from None
+        # held (OS lock) while the writer lives: ``journal_in_use``; dropped on a kill
+        self._log = AppendLog(folder / JOURNAL_LINES, field="run journal")
         self._seq = 0
-        if os.name == "posix":  # held while the writer lives: ``journal_in_use`` (dropped on a kill)
-            import fcntl
-
-            try:
-                fcntl.flock(self._fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                pass
         fsync_folder(folder.parent)
 
     def add(self, kind: str, name: str, attrs: Mapping | None = None,
@@ -408,26 +401,16 @@ class _Journal:
         seq = self._seq
         refs = {key: _array_ref(self.folder, seq, i, np.asarray(a)) for i, (key, a) in enumerate((arrays or {}).items())}
         entry = {"seq": seq, "kind": kind, "name": name, "utc": _utc_now(), "attrs": dict(attrs or {}), "arrays": refs}
-        line = json.dumps(entry, default=_json_default, allow_nan=True).encode() + b"\n"
-        try:
-            self._fh.write(line)
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
-        except OSError as exc:
-            raise OutputError("run journal", self.folder / JOURNAL_LINES, "a file that can be written",
-                              exc.strerror or type(exc).__name__) from None
+        self._log.append(json.dumps(entry, default=_json_default, allow_nan=True).encode() + b"\n")
         self._seq += 1
         log.debug("run file %s: wrote %s %s", self.folder.name, kind, name)
 
     def close(self) -> None:
-        try:
-            self._fh.close()
-        except OSError:
-            pass
+        self._log.close()
 
     def remove(self) -> None:
         self.close()
-        shutil.rmtree(self.folder, ignore_errors=True)
+        remove_part(self.folder)
 
 
 @dataclass
@@ -1264,22 +1247,7 @@ def is_run_part(path: str | os.PathLike) -> bool:
 
 def journal_in_use(journal: str | os.PathLike) -> bool:
     """True while a live ``RunWriter`` holds the journal (its OS lock; dropped on a kill)."""
-    lines = Path(journal) / JOURNAL_LINES
-    if os.name != "posix":
-        return False
-    import fcntl
-
-    try:
-        fd = os.open(lines, os.O_RDONLY)
-    except OSError:
-        return False
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        return True
-    finally:
-        os.close(fd)  # closing drops the lock we may have taken
-    return False
+    return log_in_use(Path(journal) / JOURNAL_LINES)
 
 
 def _journal_state(items: list[JournalItem]) -> dict:

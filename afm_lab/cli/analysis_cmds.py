@@ -359,21 +359,12 @@ def _recover_out(part: Path) -> Path:
 
 def _remove_part(part: Path) -> list[str]:
     """Delete a run .part and its journal (whichever exist); returns what was removed."""
-    import shutil
-
+    from afm_lab.files import remove_part
     from afm_lab.runfile import journal_path, part_of_journal
 
     if part.is_dir():
         part = part_of_journal(part)
-    removed = []
-    for p in (part, journal_path(part)):
-        if p.is_dir():
-            shutil.rmtree(p, ignore_errors=True)
-            removed.append(str(p))
-        elif p.exists():
-            p.unlink()
-            removed.append(str(p))
-    return removed
+    return remove_part(part) + remove_part(journal_path(part))
 
 
 def _recover_one(part: Path, out: Path | None, keep: bool) -> tuple[dict, list[str]]:
@@ -423,10 +414,8 @@ def cmd_runs_recover(args) -> int:
 
 
 def _recover_folder(args) -> int:
-    import shutil
-
     from afm_lab.errors import AfmLabError
-    from afm_lab.files import check_output_folder, stale_parts
+    from afm_lab.files import check_output_folder, remove_part, stale_parts
     from afm_lab.runfile import is_run_part, journal_in_use, journal_path, part_of_journal
 
     folder = Path(args.folder)
@@ -455,10 +444,9 @@ def _recover_folder(args) -> int:
                 failed.append({"part": str(p), "error": str(exc)})
         elif args.clean:
             try:
-                shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
-                removed.append(str(p))
-            except OSError as exc:
-                failed.append({"part": str(p), "error": exc.strerror or type(exc).__name__})
+                removed += remove_part(p)
+            except InputError as exc:
+                failed.append({"part": str(p), "error": str(exc)})
     if args.json:
         emit_json({"recovered": [{k: r[k] for k in ("part", "path", "records", "tables", "results")}
                                  for r in recovered], "removed": removed, "failed": failed})
