@@ -12,7 +12,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from afm_lab.config.params import describe
+from afm_lab.config.limits import SIZES
+from afm_lab.config.params import Param, describe, validate_params
+from afm_lab.errors import InputError
 
 
 class Parser(argparse.ArgumentParser):
@@ -68,21 +70,65 @@ def add_param_options(parser: argparse.ArgumentParser, params_cls, *, only=None,
             action = parser.add_argument(*names, dest=d.name, action=argparse.BooleanOptionalAction,
                                          default=d.default)
             action.help = text  # without argparse's own "(default: ...)": the text says it
-        elif d.kind == "floats":  # comma-separated text, parsed (and named in errors) by params_from_args
-            parser.add_argument(*names, dest=d.name, default=d.default, metavar="X,Y,...", help=text)
+        elif d.kind == "floats":  # parsed and checked as it is read: an error names the field
+            parser.add_argument(*names, dest=d.name, type=param_type(d), default=d.default, metavar="X,Y,...",
+                                help=text)
         elif d.kind == "str":
             parser.add_argument(*names, dest=d.name, default=d.default, choices=d.choices or None, help=text)
         else:
-            parser.add_argument(*names, dest=d.name, type=int if d.kind == "int" else float, default=d.default,
+            parser.add_argument(*names, dest=d.name, type=param_type(d), default=d.default,
                                 metavar="N" if d.kind == "int" else "X", help=text)
         added.append(d.name)
     return added
 
 
+def param_type(desc: Param) -> Callable[[str], Any]:
+    """An argparse ``type`` that parses an option's text with ``desc`` and checks it
+    against the field's kind and limits (``Param.parse``), so a bad value is refused as
+    the command line is read, in one line naming the field (``argparse`` exit 2)."""
+
+    def parse(text: str) -> Any:
+        try:
+            return desc.parse(text)
+        except InputError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+
+    parse.__name__ = desc.kind  # argparse names the type in its "invalid ... value" message
+    return parse
+
+
+def checked(name: str, kind: str = "float", *, unit: str = "", optional: bool = False, **limits) -> Callable[[str], Any]:
+    """``param_type`` for a plain option: the value of field ``name`` of ``kind``
+    ("float", "int") within ``limits`` (``Param``'s ``min``, ``max``, ``min_inclusive``,
+    ``max_inclusive``, ``limit_note``)."""
+    desc = Param(default=None, unit=unit, label=name, help="", kind=kind, name=name, optional=optional, **limits)
+    parse = param_type(desc)
+    parse.limit_text = desc.limit_text()  # type: ignore[attr-defined]
+    return parse
+
+
+def limit_help(text: str, type_fn: Callable[[str], Any]) -> str:
+    """``text`` with the limits of a ``checked`` type appended (for ``--help``)."""
+    limit = getattr(type_fn, "limit_text", "")
+    return f"{text}; {limit}".replace("%", "%%") if limit else text
+
+
+def check_seed(seed: int, field: str = "seed") -> int:
+    """A noise seed numpy accepts (0 .. ``SIZES.max_seed``); raises InputError."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SIZES.max_seed:
+        raise InputError(field, seed, f"a whole number 0 <= x <= {SIZES.max_seed}")
+    return seed
+
+
+#: The ``type`` of every ``--seed`` option.
+SEED = checked("seed", "int", min=0, max=SIZES.max_seed)
+
+
 def params_from_args(args: argparse.Namespace, params_cls, skip=(), **overrides):
     """An instance of ``params_cls`` from the options ``add_param_options`` added (fields
-    absent from ``args`` or in ``skip`` keep their defaults; ``overrides`` win). Text of
-    a ``"floats"`` field is parsed; raises InputError naming the field."""
+    absent from ``args`` or in ``skip`` keep their defaults; ``overrides`` win), every
+    field checked against its description (``validate_params``) before it is used.
+    Text of a ``"floats"`` field is parsed; raises InputError naming the field."""
     kwargs = {}
     for d in describe(params_cls):
         if d.name in skip or not hasattr(args, d.name):
@@ -92,7 +138,9 @@ def params_from_args(args: argparse.Namespace, params_cls, skip=(), **overrides)
             value = d.parse(value)
         kwargs[d.name] = value
     kwargs.update(overrides)
-    return params_cls(**kwargs)
+    params = params_cls(**kwargs)
+    validate_params(params)
+    return params
 
 
 def to_jsonable(obj: Any) -> Any:
@@ -136,7 +184,6 @@ def rig_settings_from(args):
     instrument on it with default resources, sim when neither is given; both: the backend
     must be the config's). Raises InputError."""
     from afm_lab.config.settings import INSTRUMENT_BACKENDS, RigSettings, load_rig_settings
-    from afm_lab.errors import InputError
 
     if args.config is None:
         return RigSettings.with_backend(args.backend or "sim")

@@ -7,9 +7,34 @@ import sys
 
 import numpy as np
 
-from afm_lab.cli.common import add_param_options, emit_json
-from afm_lab.config.limits import FGEN_5421, LAB
+from afm_lab.cli.common import add_param_options, checked, emit_json, limit_help
+from afm_lab.config.limits import FGEN_5421, GAMMA_LIMIT, LAB, SIZES, Z_CHAIN
 from afm_lab.errors import InputError
+
+#: The checked values of the drive options (``--help`` shows each limit).
+FREQ_HZ = dict(unit="Hz", min=0, min_inclusive=False, max=FGEN_5421.max_sample_rate_hz / 2)
+MEMORY_BYTES = checked("memory_bytes", "int", unit="bytes", min=FGEN_5421.bytes_per_sample,
+                       max=FGEN_5421.largest_memory_bytes, limit_note="(the largest memory option of the card)")
+SAMPLES = checked("samples", "int", min=1, max=FGEN_5421.largest_memory_bytes // FGEN_5421.bytes_per_sample)
+FS = checked("fs", unit="S/s", min=0, min_inclusive=False, max=FGEN_5421.max_sample_rate_hz)
+#: Waveform names: what every generator backend accepts (an identifier) and short.
+WAVEFORM_NAME_MAX_CHARS = 12
+
+
+def _opt(parser, name: str, type_fn, text: str, **kw) -> None:
+    parser.add_argument(name, type=type_fn, help=limit_help(text, type_fn), **kw)
+
+
+def check_waveform_name(name: str) -> str:
+    """A waveform name every backend stores: a letter, then letters, digits or ``_``,
+    at most ``WAVEFORM_NAME_MAX_CHARS`` characters (``NAME_next`` is added for the burst
+    script). Raises InputError("name")."""
+    ok = (0 < len(name) <= WAVEFORM_NAME_MAX_CHARS and name.isascii() and name.isidentifier()
+          and name[0].isalpha())
+    if not ok:
+        raise InputError("name", name, f"a letter, then letters, digits or _, at most {WAVEFORM_NAME_MAX_CHARS} "
+                                       "characters")
+    return name
 
 #: Keys of ``drive design --json`` (stable; ``script`` only with --script).
 DESIGN_KEYS = ("freq_hz", "freq_error_hz", "cycles", "samples", "peak_v", "gain_v", "max_B")
@@ -24,23 +49,30 @@ def register(sub) -> None:
     drive.set_defaults(func=lambda args: (drive.print_help(), 2)[1])
 
     d = drive_sub.add_parser("design", help="design one drive record (direct A, B or a trajectory K, gamma)")
-    d.add_argument("--freq-hz", type=float, required=True, help="requested drive frequency (Hz)")
-    d.add_argument("--drive-v", type=float, help="direct design: first-harmonic amplitude A (V)")
-    d.add_argument("--B", type=float, default=None, help="direct design: 2nd-harmonic ratio B (eq. 22); 0 = tapping")
-    d.add_argument("--K-nm", type=float, help="trajectory design: free amplitude K (nm, eq. 18)")
-    d.add_argument("--gamma", type=float, default=0.0, help="trajectory design: valley parameter, -1/4 < gamma < 1/4")
+    _opt(d, "--freq-hz", checked("freq_hz", **FREQ_HZ), "requested drive frequency (Hz)", required=True)
+    _opt(d, "--drive-v", checked("drive_v", unit="V", min=0, min_inclusive=False, max=FGEN_5421.output_limit_v),
+         "direct design: first-harmonic amplitude A (V)")
+    _opt(d, "--B", checked("B"), "direct design: 2nd-harmonic ratio B (eq. 22); 0 = tapping", default=None)
+    _opt(d, "--K-nm", checked("K_nm", unit="nm", min=0, min_inclusive=False, max=Z_CHAIN.piezo_extension_nm),
+         "trajectory design: free amplitude K (nm, eq. 18)")
+    _opt(d, "--gamma", checked("gamma", min=-GAMMA_LIMIT, max=GAMMA_LIMIT, min_inclusive=False, max_inclusive=False),
+         "trajectory design: valley parameter", default=0.0)
     # --Q, --k (--k-n-per-m), --drive-gain-nm-per-v: the Drive panel's descriptions
     # (drive.entries), added when the command is used (the drive package is slow to import).
     d.defer(lambda parser: _add_entry_options(parser, CANTILEVER_OPTIONS))
-    d.add_argument("--resonance-hz", type=float, default=None, help="resonance (default: the drive frequency)")
-    d.add_argument("--fs", type=float, default=FGEN_5421.max_sample_rate_hz, help="sample rate (S/s)")
-    d.add_argument("--samples", type=int, default=LAB.drive_record_samples, help="record length N")
+    _opt(d, "--resonance-hz", checked("resonance_hz", **FREQ_HZ), "resonance (default: the drive frequency)",
+         default=None)
+    _opt(d, "--fs", FS, "sample rate (S/s)", default=FGEN_5421.max_sample_rate_hz)
+    _opt(d, "--samples", SAMPLES, "record length N", default=LAB.drive_record_samples)
     d.add_argument("--min-freq-error", action="store_true",
                    help="choose N <= --samples that minimizes the frequency error")
-    d.add_argument("--memory-bytes", type=int, default=FGEN_5421.memory_bytes,
-                   help="generator memory (default: the standard 5421's)")
-    d.add_argument("--output-limit-v", type=float, default=FGEN_5421.output_limit_v, help="peak output limit (V)")
-    d.add_argument("--name", default="drive", help="waveform name")
+    _opt(d, "--memory-bytes", MEMORY_BYTES, "generator memory (default: the standard 5421's)",
+         default=FGEN_5421.memory_bytes)
+    _opt(d, "--output-limit-v", checked("output_limit_v", unit="V", min=0, min_inclusive=False,
+                                        max=FGEN_5421.output_limit_v, limit_note="(the card's limit)"),
+         "peak output limit (V): may lower the card's, not raise it", default=FGEN_5421.output_limit_v)
+    d.add_argument("--name", default="drive", type=_waveform_name, help="waveform name (a letter, then letters, "
+                   f"digits or _, at most {WAVEFORM_NAME_MAX_CHARS} characters)")
     d.add_argument("--script", action="store_true",
                    help="also emit the burst-switching script (NAME, then NAME_next on each trigger)")
     d.add_argument("--out", default=None, help="write the normalized samples to this .npy file")
@@ -48,15 +80,17 @@ def register(sub) -> None:
     d.set_defaults(func=_design)
 
     p = drive_sub.add_parser("plan", help="plan a frequency sweep (quantized points, settle and acquire times)")
-    p.add_argument("--start-hz", type=float, required=True)
-    p.add_argument("--stop-hz", type=float, required=True)
-    p.add_argument("--step-hz", type=float, required=True)
+    _opt(p, "--start-hz", checked("start_hz", **FREQ_HZ), "first frequency (Hz)", required=True)
+    _opt(p, "--stop-hz", checked("stop_hz", **FREQ_HZ), "last frequency (Hz)", required=True)
+    _opt(p, "--step-hz", checked("step_hz", **FREQ_HZ), "frequency step (Hz)", required=True)
     p.add_argument("--direction", default="up", help="up, down or up-down")
-    p.add_argument("--fs", type=float, default=FGEN_5421.max_sample_rate_hz, help="sample rate (S/s)")
-    p.add_argument("--samples", type=int, default=LAB.drive_record_samples, help="record length N")
+    _opt(p, "--fs", FS, "sample rate (S/s)", default=FGEN_5421.max_sample_rate_hz)
+    _opt(p, "--samples", SAMPLES, "record length N", default=LAB.drive_record_samples)
     p.defer(lambda parser: _add_entry_options(parser, ("Q",)))  # the settle time is >= 8Q cycles
-    p.add_argument("--memory-bytes", type=int, default=FGEN_5421.memory_bytes)
-    p.add_argument("--acquire-cycles", type=int, default=LAB.step_window_cycles)
+    _opt(p, "--memory-bytes", MEMORY_BYTES, "generator memory (default: the standard 5421's)",
+         default=FGEN_5421.memory_bytes)
+    _opt(p, "--acquire-cycles", checked("acquire_cycles", "int", min=1, max=SIZES.max_count),
+         "cycles acquired per point", default=LAB.step_window_cycles)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_plan)
 
@@ -70,6 +104,13 @@ def _add_entry_options(parser, names) -> None:
     from afm_lab.drive.entries import DriveEntries
 
     add_param_options(parser, DriveEntries, only=names)
+
+
+def _waveform_name(text: str) -> str:
+    try:
+        return check_waveform_name(text)
+    except InputError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def _memory_samples(memory_bytes: int) -> int:

@@ -19,7 +19,16 @@ import argparse
 import sys
 from pathlib import Path
 
-from afm_lab.cli.common import Parser, add_param_options, emit_json, params_from_args, rig_settings_from
+from afm_lab.cli.common import (
+    SEED,
+    Parser,
+    add_param_options,
+    emit_json,
+    limit_help,
+    param_type,
+    params_from_args,
+    rig_settings_from,
+)
 from afm_lab.config.backends import BACKEND_NAMES
 from afm_lab.config.limits import SAFETY
 from afm_lab.errors import InputError
@@ -36,7 +45,7 @@ def register(sub) -> None:
                    help="output directory (report.html, summary.json, runs/); an earlier demo there is "
                         "renamed to DIR-<timestamp>, never overwritten")
     p.add_argument("--quick", action="store_true", help="smaller sweeps and series (about 1 min)")
-    p.add_argument("--seed", type=int, default=0, help="noise seed of the virtual AFM")
+    p.add_argument("--seed", type=SEED, default=0, help=limit_help("noise seed of the virtual AFM", SEED))
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_demo)
 
@@ -103,8 +112,14 @@ def add_procedure_options(p: argparse.ArgumentParser, name: str) -> None:
     for cls, names in procedure_options(name):
         add_param_options(p, cls, only=names)
     if name == "tune":
-        p.add_argument("--points", type=int, default=None,
-                       help="shorthand: sets both --coarse-points and --fine-points")
+        import dataclasses
+
+        from afm_lab.config.params import description
+        from afm_lab.experiments.tune import TuneParams
+
+        points = dataclasses.replace(description(TuneParams, "coarse_points"), name="points")
+        p.add_argument("--points", type=param_type(points), default=None,
+                       help=f"shorthand: sets both --coarse-points and --fine-points; {points.limit_text()}")
 
 
 def procedure_parser(name: str) -> argparse.ArgumentParser:
@@ -119,7 +134,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", default=None, choices=BACKEND_NAMES,
                    help="instrument backend (default sim; with --config it must be the config's)")
     p.add_argument("--config", default=None, help="rig settings (TOML): instruments, plant, safe state")
-    p.add_argument("--seed", type=int, default=0, help="sim: noise seed")
+    p.add_argument("--seed", type=SEED, default=0, help=limit_help("sim: noise seed", SEED))
     p.add_argument("--ideal", action="store_true", help="sim: imperfections off (noise, drift, creep, quantization)")
     p.add_argument("--run-file", default=None, help="write the run file here (.h5; must not exist)")
     p.add_argument("--safe-state", default=None, choices=SAFETY.safe_states,
@@ -187,6 +202,13 @@ def _approach_params(args):
     return params_from_args(args, ApproachParams)
 
 
+def _validate_approach(args, rig) -> None:
+    """The approach's checks (its fields, then those that depend on the rig)."""
+    from afm_lab.experiments.approach import Approach
+
+    Approach(_approach_params(args)).validate(rig)
+
+
 def _approach_first(args, rig):
     from afm_lab.experiments.approach import Approach
 
@@ -252,7 +274,8 @@ def _freqresp(args) -> int:
 
     rig = _rig(args)
     try:
-        FreqResp(params(1.0, 1.0)).validate(rig)  # refuse bad input before the approach
+        _validate_approach(args, rig)  # refuse bad input before the approach moves anything
+        FreqResp(params(1.0, 1.0)).validate(rig)
         appr = _approach_first(args, rig)
         slope = (appr.error_free_v - appr.error_stop_v) / (appr.free_amplitude_v - appr.stop_amplitude_v)
         proc = FreqResp(params(appr.free_amplitude_v, slope))
@@ -273,7 +296,8 @@ def _series(args) -> int:
     rig = _rig(args)
     try:
         proc = Series(params)
-        proc.validate(rig)  # refuse bad input before the approach moves anything
+        _validate_approach(args, rig)  # refuse bad input before the approach moves anything
+        proc.validate(rig)
         appr = _approach_first(args, rig)
         res = proc.run(rig, progress=_progress(args, "series"), run_path=_run_path(args, "series"), zloop=appr.zloop,
                        safe_state=args.safe_state)

@@ -4,7 +4,16 @@ from __future__ import annotations
 
 import sys
 
+from afm_lab.cli.common import checked, limit_help
 from afm_lab.config.backends import BACKEND_NAMES
+from afm_lab.config.limits import SIZES
+
+#: ``--exit-after-s``: a finite time within the longest run the GUI is asked to last.
+EXIT_AFTER_S = checked("exit_after_s", unit="s", min=0, max=SIZES.max_duration_s)
+#: Bytes per pixel of a window's (and a screenshot's) ARGB image.
+BYTES_PER_PIXEL = 4
+SIZE_LIMIT_TEXT = (f"at least {SIZES.min_window_px[0]}x{SIZES.min_window_px[1]}, at most "
+                   f"{SIZES.max_window_px} per side")
 
 #: What the ``gui`` extra installs (``pip install 'afm_lab[gui]'``).
 GUI_MODULES = ("PySide6", "pyqtgraph", "shiboken6")
@@ -23,9 +32,10 @@ def register(sub) -> None:
     p.add_argument("--screenshot", metavar="FILE", default=None,
                    help="render offscreen, save a PNG after --exit-after-s seconds and exit "
                         "(a FILE containing {panel} saves one PNG per panel)")
-    p.add_argument("--exit-after-s", metavar="N", type=float, default=None,
-                   help="close the window after N seconds (default with --screenshot: 3)")
-    p.add_argument("--size", metavar="WxH", default=None, help="window size, e.g. 1280x720")
+    p.add_argument("--exit-after-s", metavar="N", type=EXIT_AFTER_S, default=None,
+                   help=limit_help("close the window after N seconds (default with --screenshot: 3)", EXIT_AFTER_S))
+    p.add_argument("--size", metavar="WxH", default=None,
+                   help=f"window size, e.g. 1280x720; {SIZE_LIMIT_TEXT}")
     p.add_argument("--settings", metavar="FILE", default=None,
                    help="GUI state file (INI) instead of the per-user default")
     p.add_argument("--runs", metavar="DIR", default="runs", help="directory for run files (default: runs)")
@@ -41,8 +51,13 @@ def _parse_size(text: str | None) -> tuple[int, int] | None:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise InputError("size", text, "WIDTHxHEIGHT in pixels, e.g. 1280x720") from None
-    if w < 320 or h < 240:
-        raise InputError("size", text, "at least 320x240")
+    min_w, min_h = SIZES.min_window_px
+    if not (min_w <= w <= SIZES.max_window_px and min_h <= h <= SIZES.max_window_px):
+        raise InputError("size", text, SIZE_LIMIT_TEXT)
+    image_bytes = w * h * BYTES_PER_PIXEL
+    if image_bytes > SIZES.max_array_bytes:  # one window image, before Qt allocates it
+        raise InputError("size", text, f"a window image within {SIZES.max_array_bytes} bytes",
+                         f"needs {image_bytes} bytes")
     return w, h
 
 
@@ -57,11 +72,7 @@ def _no_display() -> bool:
 
 def run(args) -> int:
     """Start the GUI; returns the exit status."""
-    from afm_lab.errors import InputError
-
     size = _parse_size(args.size)
-    if args.exit_after_s is not None and args.exit_after_s < 0:
-        raise InputError("exit-after-s", args.exit_after_s, ">= 0 s")
     try:
         import PySide6  # noqa: F401 - the gui extra; afm_lab.ui imports them lazily
         import pyqtgraph  # noqa: F401

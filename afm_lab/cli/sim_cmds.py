@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 
 import numpy as np
 
-from afm_lab.cli.common import emit_json, progress_line
+from afm_lab.cli.common import checked, emit_json, limit_help, progress_line
+from afm_lab.config.limits import SIM_INPUT, SIZES
 from afm_lab.errors import InputError
 from afm_lab.parsing import parse_float_list, parse_range
 from afm_lab.sim.physics.params import FORCE_MODELS, CantileverModel
@@ -17,19 +19,48 @@ from afm_lab.sim.physics.sweep import PEAK_DXS, SWEEP_METHODS
 from afm_lab.sim.physics.drives import check_b
 
 
+#: The checked values of the simulation options (``--help`` shows each limit; the finer
+#: lower bounds are the library's: ``IntegrationSettings``, ``check_b``).
+Q = checked("q", min=0, min_inclusive=False, max=SIM_INPUT.max_q)
+STEPS_PER_PERIOD = checked("steps_per_period", "int", min=1, max=SIM_INPUT.max_steps_per_period)
+TOL = checked("tol", min=0, min_inclusive=False, max=SIZES.max_rel_tol)
+MAX_PERIODS = checked("max_periods", "int", min=1, max=SIM_INPUT.max_periods)
+BETA = checked("beta", min=0, min_inclusive=False, max=SIM_INPUT.max_beta)
+DXS = checked("dxs", min=-SIM_INPUT.max_xs, max=SIM_INPUT.max_xs)
+STEP_TAU = checked("step_tau", unit="tau", min=0, max=SIM_INPUT.max_trace_tau)
+POST_TAU = checked("post_tau", unit="tau", min=0, min_inclusive=False, max=SIM_INPUT.max_trace_tau)
+WORKERS = checked("workers", "int", min=1, max=SIZES.max_workers)
+XS_LIMIT = f"a finite xs, 0 < xs <= {SIM_INPUT.max_xs:g} (normalized by A0)"
+
+
+def _check_xs(xs: float, field: str = "xs") -> float:
+    """``check_xs`` and the upper bound of the CLI (``SIM_INPUT.max_xs``)."""
+    if not (math.isfinite(xs) and 0 < xs <= SIM_INPUT.max_xs):
+        raise InputError(field, xs, XS_LIMIT)
+    return check_xs(xs)
+
+
+def _check_beta(beta: float, field: str = "beta") -> float:
+    if not (math.isfinite(beta) and 0 < beta <= SIM_INPUT.max_beta):
+        raise InputError(field, beta, f"a finite beta, 0 < beta <= {SIM_INPUT.max_beta:g}")
+    return check_beta(beta, field)
+
+
 def _add_common(p: argparse.ArgumentParser, xs_help: str) -> None:
-    p.add_argument("--xs", required=True, help=xs_help)
-    p.add_argument("--B", dest="b", type=float, default=0.0,
+    p.add_argument("--xs", required=True, help=f"{xs_help}; each {XS_LIMIT}")
+    p.add_argument("--B", dest="b", type=checked("B"), default=0.0,
                    help="bi-harmonic second-harmonic gain B (|B| < 3Q/4; 0 = single harmonic)")
     p.add_argument("--harmonics", default=None,
                    help="general periodic drive N:AMPLITUDE:PHASE_RAD,... (amplitudes relative to A; "
                         "overrides --B), e.g. 1:1:0,3:0.5:1.57")
     p.add_argument("--force", choices=[k for k in FORCE_MODELS if k != "none"], default="dmt",
                    help="tip-sample force model (default dmt)")
-    p.add_argument("--q", type=float, default=None, help="quality factor (default: thesis 100)")
-    p.add_argument("--steps-per-period", type=int, default=None, help="RK4 steps per drive period")
-    p.add_argument("--tol", type=float, default=None, help="steady-state tolerance (normalized by A0)")
-    p.add_argument("--max-periods", type=int, default=None, help="give up a frequency point after this many periods")
+    p.add_argument("--q", type=Q, default=None, help=limit_help("quality factor (default: thesis 100)", Q))
+    p.add_argument("--steps-per-period", type=STEPS_PER_PERIOD, default=None,
+                   help=limit_help("RK4 steps per drive period (>= 16)", STEPS_PER_PERIOD))
+    p.add_argument("--tol", type=TOL, default=None, help=limit_help("steady-state tolerance (normalized by A0)", TOL))
+    p.add_argument("--max-periods", type=MAX_PERIODS, default=None,
+                   help=limit_help("give up a frequency point after this many periods", MAX_PERIODS))
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
@@ -42,21 +73,35 @@ def _model(args) -> CantileverModel:
     return model
 
 
-def _harmonics(args):
-    """Parse --harmonics into [(n, amplitude, phase_rad)] (None when not given)."""
-    if not args.harmonics:
+def _harmonics(args, q: float | None = None):
+    """Parse --harmonics into a Drive of (n, amplitude, phase_rad) terms (None when not
+    given): each N a whole number 1 <= N <= the steps per period / 4 (resolved by the
+    integrator), given once; amplitude and phase finite, |amplitude| below the B limit
+    3Q/4 of the model (``q``). Raises InputError("harmonics")."""
+    if args.harmonics is None:
         return None
+    from afm_lab.sim.physics.drives import Drive, b_limit
+    from afm_lab.sim.physics.params import THESIS_MODEL
+
+    amp_limit = b_limit(THESIS_MODEL.q if q is None else q)
+    n_max = (args.steps_per_period or IntegrationSettings().steps_per_period) // 4
+    rule = (f"N:AMPLITUDE:PHASE_RAD terms, each N a whole number 1 <= N <= {n_max} given once, "
+            f"|AMPLITUDE| < {amp_limit:g}, PHASE_RAD finite")
     terms = []
+    seen: set[int] = set()
     for part in args.harmonics.split(","):
         fields = part.split(":")
         try:
             if len(fields) != 3:
                 raise ValueError
-            terms.append((int(fields[0]), float(fields[1]), float(fields[2])))
+            n, amp, phase = int(fields[0]), float(fields[1]), float(fields[2])
         except ValueError:
-            raise InputError("harmonics", part, "N:AMPLITUDE:PHASE_RAD with a whole number N >= 1") from None
-    from afm_lab.sim.physics.drives import Drive
-
+            raise InputError("harmonics", part, rule) from None
+        if not (1 <= n <= n_max and n not in seen and math.isfinite(amp) and abs(amp) < amp_limit
+                and math.isfinite(phase)):
+            raise InputError("harmonics", part, rule)
+        seen.add(n)
+        terms.append((n, amp, phase))
     return Drive.from_list(terms)
 
 
@@ -100,10 +145,13 @@ def cmd_sweep(args) -> int:
     if not xs_list:
         raise InputError("xs", args.xs, "one or more finite xs > 0 (normalized by A0)")
     for xs in xs_list:
-        check_xs(xs)
-    betas = parse_range(args.beta, "beta")
+        _check_xs(xs)
+    betas = parse_range(args.beta, "beta", max_points=SIZES.max_points)
     studies.check_betas(betas)
+    for beta in (betas.min(), betas.max()):
+        _check_beta(float(beta))
     settings = _settings(args)
+    harmonics = _harmonics(args, model.q)
     progress = _progress("sweep", args.quiet)
     if len(xs_list) == 1:
         if args.scheduler is not None or args.workers is not None:
@@ -113,11 +161,11 @@ def cmd_sweep(args) -> int:
                 "comma-separated xs to spread sweeps over %s", "scheduler" if args.scheduler else "workers",
                 "the Dask cluster" if args.scheduler else "worker processes")
         results = [studies.amplitude_sweep(model, betas, xs_list[0], args.b, args.direction,
-                                           harmonics=_harmonics(args), settings=settings, progress=progress,
+                                           harmonics=harmonics, settings=settings, progress=progress,
                                            method=args.method)]
     else:
         results = studies.amplitude_sweeps(model, betas, xs_list, args.b, args.direction, settings=settings,
-                                           harmonics=_harmonics(args), method=args.method,
+                                           harmonics=harmonics, method=args.method,
                                            scheduler=args.scheduler, max_workers=args.workers,
                                            progress=progress)
     for r in results:
@@ -161,15 +209,19 @@ def cmd_branches(args) -> int:
     if ":" in args.beta and ":" not in args.xs:
         parameter = "beta"
         lo, hi = _parse_lo_hi(args.beta, "beta")
-        fixed = dict(xs_norm=check_xs(_one_float(args.xs, "xs")))
+        _check_beta(lo)
+        _check_beta(hi)
+        fixed = dict(xs_norm=_check_xs(_one_float(args.xs, "xs")))
     elif ":" in args.xs and ":" not in args.beta:
         parameter = "xs"
         lo, hi = _parse_lo_hi(args.xs, "xs")
-        fixed = dict(beta=check_beta(_one_float(args.beta, "beta")))
+        _check_xs(lo)
+        _check_xs(hi)
+        fixed = dict(beta=_check_beta(_one_float(args.beta, "beta")))
     else:
         raise InputError("beta/xs", f"{args.beta} / {args.xs}", "one of them LO:HI (the continued one), the other one number")
     settings = _settings(args) if (args.steps_per_period or args.tol or args.max_periods) else None
-    br = continue_branch(model, parameter, lo, hi, B=args.b, harmonics=_harmonics(args), settings=settings,
+    br = continue_branch(model, parameter, lo, hi, B=args.b, harmonics=_harmonics(args, model.q), settings=settings,
                          progress=_progress("branches", args.quiet), **fixed)
     if br.failure is not None:
         f = br.failure
@@ -201,23 +253,26 @@ def _warn_prep_drop(drop_beta, beta: float) -> None:
 
 def _sens_args(args):
     model = _model(args)
-    xs = check_xs(float(_one_float(args.xs, "xs")))
-    beta = check_beta(args.beta)
+    xs = _check_xs(float(_one_float(args.xs, "xs")))
+    beta = _check_beta(args.beta)
     return model, xs, beta
 
 
 def _one_float(text: str, field: str) -> float:
     try:
-        return float(text)
+        value = float(text)
     except ValueError:
         raise InputError(field, text, "one number") from None
+    if not math.isfinite(value):
+        raise InputError(field, text, "one finite number")
+    return value
 
 
 def cmd_sensitivity(args) -> int:
     from afm_lab.sim.physics import studies
 
     model, xs, beta = _sens_args(args)
-    res = studies.sensitivity(model, beta, xs, args.dxs, args.b, harmonics=_harmonics(args),
+    res = studies.sensitivity(model, beta, xs, args.dxs, args.b, harmonics=_harmonics(args, model.q),
                               settings=_settings(args),
                               progress=_progress("sensitivity", args.quiet))
     _warn_max([beta] if res.hit_max_periods else [], "sensitivity")
@@ -230,12 +285,34 @@ def cmd_sensitivity(args) -> int:
     return 0
 
 
+#: Samples of the step trace kept per RK4 step (``step_response``'s default decimation)
+#: and bytes per kept sample (tau and x, float64).
+TRACE_DECIMATION = 4
+TRACE_BYTES_PER_SAMPLE = 16
+
+
+def _check_trace_size(args, beta: float, settings: IntegrationSettings) -> None:
+    """Refuse a step trace whose length (step time + trace after it) or memory is over
+    the limits, estimated before anything is integrated. Raises InputError("post_tau")."""
+    total_tau = args.step_tau + args.post_tau
+    if total_tau > SIM_INPUT.max_trace_tau:
+        raise InputError("post_tau", args.post_tau, f"step_tau + post_tau <= {SIM_INPUT.max_trace_tau:g} tau",
+                         f"step_tau + post_tau = {total_tau:g}")
+    periods = total_tau * beta / (2.0 * math.pi) + 1
+    trace_bytes = int(periods * settings.steps_per_period / TRACE_DECIMATION * TRACE_BYTES_PER_SAMPLE)
+    if trace_bytes > SIZES.max_array_bytes:
+        raise InputError("post_tau", args.post_tau, f"a trace within {SIZES.max_array_bytes} bytes",
+                         f"estimated {trace_bytes} bytes at {settings.steps_per_period} steps per period")
+
+
 def cmd_step(args) -> int:
     from afm_lab.sim.physics import studies
 
     model, xs, beta = _sens_args(args)
-    res = studies.step_response(model, beta, xs, args.dxs, args.b, harmonics=_harmonics(args),
-                                settings=_settings(args),
+    settings = _settings(args)
+    _check_trace_size(args, beta, settings)
+    res = studies.step_response(model, beta, xs, args.dxs, args.b, harmonics=_harmonics(args, model.q),
+                                settings=settings,
                                 step_tau=args.step_tau, post_tau=args.post_tau,
                                 progress=_progress("step", args.quiet))
     _warn_max([beta] if res.hit_max_periods else [], "step")
@@ -253,9 +330,14 @@ def cmd_step(args) -> int:
 
 
 def cmd_figures(args) -> int:
-    from afm_lab.sim.physics.figures import write_figures
+    from afm_lab.sim.physics.figures import FIGURES, write_figures
 
-    only = [x.strip() for x in args.only.split(",") if x.strip()] if args.only else None
+    only = None
+    if args.only is not None:
+        only = [x.strip() for x in args.only.split(",") if x.strip()]
+        unknown = [x for x in only if x not in FIGURES]
+        if not only or unknown:
+            raise InputError("only", args.only, f"comma-separated names among {', '.join(FIGURES)}")
     paths = write_figures(args.out, only=only, scheduler=args.scheduler, max_workers=args.workers,
                           stream=sys.stderr)
     if args.json:
@@ -273,7 +355,8 @@ def register(sub) -> None:
     p.add_argument("--beta", default="0.9:1.1:0.001", help="START:STOP:STEP of beta = omega/omega0")
     p.add_argument("--direction", choices=["forward", "reverse", "both"], default="forward")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address for several xs")
-    p.add_argument("--workers", type=int, default=None, help="local worker processes for several xs")
+    p.add_argument("--workers", type=WORKERS, default=None,
+                   help=limit_help("local worker processes for several xs", WORKERS))
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.add_argument("--method", choices=list(SWEEP_METHODS), default="shooting",
                    help="shooting: Newton on the period map from the previous orbit (default, faster, same "
@@ -290,13 +373,15 @@ def register(sub) -> None:
                                  ("step", "time history of a step in sample height (Fig 4.6)", cmd_step)):
         p = sub.add_parser(name, help=helptext)
         _add_common(p, "normalized offset xs = gap/A0 before the step")
-        p.add_argument("--beta", type=float, default=1.0, help="drive frequency beta = omega/omega0")
-        p.add_argument("--dxs", type=float, default=-0.1 if name == "sensitivity" else PEAK_DXS,
-                       help="step in xs (negative: sample rises towards the tip)")
+        p.add_argument("--beta", type=BETA, default=1.0, help=limit_help("drive frequency beta = omega/omega0", BETA))
+        p.add_argument("--dxs", type=DXS, default=-0.1 if name == "sensitivity" else PEAK_DXS,
+                       help=limit_help("step in xs (negative: sample rises towards the tip)", DXS))
         p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
         if name == "step":
-            p.add_argument("--step-tau", type=float, default=1000.0, help="step time in the trace (tau)")
-            p.add_argument("--post-tau", type=float, default=3000.0, help="trace length after the step (tau)")
+            p.add_argument("--step-tau", type=STEP_TAU, default=1000.0,
+                           help=limit_help("step time in the trace (tau)", STEP_TAU))
+            p.add_argument("--post-tau", type=POST_TAU, default=3000.0,
+                           help=limit_help("trace length after the step (tau)", POST_TAU))
             p.add_argument("--trace-csv", default=None, help="write the deflection trace to this CSV")
         p.set_defaults(func=func)
 
@@ -304,6 +389,6 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--only", default=None, help="comma-separated figure numbers (or folds), e.g. 3.6,4.6,folds")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address")
-    p.add_argument("--workers", type=int, default=None, help="local worker processes")
+    p.add_argument("--workers", type=WORKERS, default=None, help=limit_help("local worker processes", WORKERS))
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(func=cmd_figures)

@@ -31,6 +31,8 @@ class FgenLimits:
     bytes_per_sample: int = 2
     #: Peak output the experiment allows before the drive piezo saturates (thesis eq. 23).
     output_limit_v: float = 10.0
+    #: The largest onboard memory the card is sold with (an option above the standard's).
+    largest_memory_bytes: int = 256 * 1024 * 1024
     #: Waveforms loaded at once for burst switching (one plays, the next is written).
     buffers_for_switching: int = 2
 
@@ -158,12 +160,65 @@ class SafetyDefaults:
     stop_deadline_s: float = 0.100
 
 
+@dataclass(frozen=True)
+class InputSizes:
+    """How large an operator's request may grow: every command estimates its size
+    (points, memory, duration) from its input before any work starts and refuses one
+    over these, in one line naming the field and the estimate."""
+
+    #: Points of one computed grid (a beta range of ``sweep``, a frequency plan).
+    max_points: int = 1_000_000
+    #: Points measured one by one on the rig (tune's sweeps, a procedure's steps).
+    max_measured_points: int = 10_000
+    #: Repeats, blocks, steps or moves one procedure may count up to.
+    max_count: int = 100_000
+    #: Memory one request may allocate for its arrays (a trace, a GUI window's pixels).
+    max_array_bytes: int = 2 * 1024**3
+    #: The longest single wait, settle or hand-over of a procedure, and a GUI's run time.
+    max_duration_s: float = 24 * 3600.0
+    #: Worker processes of a parallel study.
+    max_workers: int = 256
+    #: Noise seeds: what numpy's generators accept (0 .. 2**32 - 1).
+    max_seed: int = 2**32 - 1
+    #: GUI window size (pixels per side).
+    min_window_px: tuple[int, int] = (320, 240)
+    max_window_px: int = 16384
+    #: Largest PI gain of the Z loop (beyond it the controller output overflows).
+    max_loop_gain: float = 1e6
+    #: A relative tolerance is a fraction of the value.
+    max_rel_tol: float = 1.0
+
+
+@dataclass(frozen=True)
+class SimInputLimits:
+    """Bounds of the normalized simulation inputs (``sweep``, ``branches``,
+    ``sensitivity``, ``step``): beyond them the model means nothing or the work does not
+    fit in memory or time."""
+
+    #: Quality factor: cantilevers reach about 1e5 in vacuum.
+    max_q: float = 1e6
+    #: Offset xs = gap / A0 and frequency beta = omega / omega0: far past any interaction
+    #: or resonance.
+    max_xs: float = 100.0
+    max_beta: float = 100.0
+    #: RK4 steps per drive period and periods per frequency point.
+    max_steps_per_period: int = 100_000
+    max_periods: int = 10_000_000
+    #: Cantilever stiffness and drive gain (free amplitude per drive volt) of a design.
+    max_k_n_per_m: float = 1e4
+    max_drive_gain_nm_per_v: float = 1e6
+    #: Normalized time of a step trace (step time + trace after it), tau.
+    max_trace_tau: float = 1e6
+
+
 FGEN_5421 = FgenLimits()
 SCOPE_5122 = ScopeLimits()
 DAQ_6221 = DaqLimits()
 Z_CHAIN = ZChain()
 LAB = LabDefaults()
 SAFETY = SafetyDefaults()
+SIZES = InputSizes()
+SIM_INPUT = SimInputLimits()
 
 
 # ----------------------------------------------------------------------------- benchtop (VISA)

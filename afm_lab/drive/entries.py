@@ -2,13 +2,14 @@
 panel's fields are generated from them, and ``afm-lab drive design``/``plan`` take the
 cantilever entries they share with it (Q, k, drive gain) from the same descriptions. The
 limits are the designers' (``design_biharmonic``/``design_trajectory`` raise InputError);
-the descriptions carry defaults, units and help."""
+the descriptions carry defaults, units and help, and the cantilever's positive bounds
+(so a value the chosen design does not use is still refused)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from afm_lab.config.limits import FGEN_5421, LAB
+from afm_lab.config.limits import FGEN_5421, LAB, SIM_INPUT
 from afm_lab.config.params import param
 from afm_lab.sim.physics.params import THESIS_MODEL
 
@@ -25,9 +26,13 @@ class DriveEntries:
     B: float = param(0.0, unit="", label="B", help="second-harmonic gain B (eq. 22)")
     K_nm: float = param(20.0, unit="nm", label="K", help="trajectory amplitude K (eq. 18)")
     gamma: float = param(0.1, unit="", label="gamma", help="valley parameter: broad 0..1/4, narrow -1/4..0")
-    Q: float = param(THESIS_MODEL.q, unit="", label="Q", help="quality factor (from tuning)")
-    k_n_per_m: float = param(THESIS_MODEL.k_n_per_m, unit="N/m", label="k", help="cantilever stiffness", cli="k")
-    drive_gain_nm_per_v: float = param(LAB.drive_gain_nm_per_v, unit="nm/V", label="Drive gain",
+    Q: float = param(THESIS_MODEL.q, unit="", label="Q", min=0, min_inclusive=False,
+                 max=SIM_INPUT.max_q, help="quality factor (from tuning)")
+    k_n_per_m: float = param(THESIS_MODEL.k_n_per_m, unit="N/m", label="k", min=0, min_inclusive=False,
+                             max=SIM_INPUT.max_k_n_per_m,
+                             help="cantilever stiffness", cli="k")
+    drive_gain_nm_per_v: float = param(LAB.drive_gain_nm_per_v, unit="nm/V", label="Drive gain", min=0,
+                                       min_inclusive=False, max=SIM_INPUT.max_drive_gain_nm_per_v,
                                        help="free amplitude per drive volt at resonance (from calibration)")
     resonance_hz: float = param(LAB.resonance_hz, unit="Hz", label="Resonance",
                                 help="cantilever resonance (from tuning)")

@@ -23,12 +23,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from afm_lab.config.limits import LAB, SAFETY
+from afm_lab.config.limits import FGEN_5421, LAB, SAFETY, SIZES
 from afm_lab.config.params import param, validate_params
 from afm_lab.errors import InputError, InstrumentError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import digitizer_rate_param, photodiode_param, AmplitudeMeter, expected_amplitude_v
+from afm_lab.experiments.measure import MAX_DRIVE_FREQ_HZ, Z_RANGE_NM, digitizer_rate_param, photodiode_param, AmplitudeMeter, expected_amplitude_v
 from afm_lab.experiments.zaxis import ZAxis, make_zloop, run_loop_for
 
 #: Thesis section 3.3.4: motor steps of 250 nm (``SAFETY.coarse_step_nm``, the step the
@@ -44,9 +44,9 @@ class AmplitudeCollapse(InstrumentError):
 class ApproachParams:
     """Approach request (Hz, V, nm, s; fractions of the free amplitude)."""
 
-    freq_hz: float = param(LAB.resonance_hz, unit="Hz", label="drive frequency", min=0, min_inclusive=False,
+    freq_hz: float = param(LAB.resonance_hz, unit="Hz", label="drive frequency", max=MAX_DRIVE_FREQ_HZ, min=0, min_inclusive=False,
                            help="drive frequency, from tuning")
-    drive_v: float = param(LAB.drive_v, unit="V", label="drive amplitude", min=0, min_inclusive=False,
+    drive_v: float = param(LAB.drive_v, unit="V", label="drive amplitude", max=FGEN_5421.output_limit_v, min=0, min_inclusive=False,
                            help="drive amplitude A, from tuning")
     setpoint_fraction: float = param(0.8, unit="", label="setpoint", min=0, max=1, min_inclusive=False,
                                      max_inclusive=False, cli="setpoint",
@@ -65,31 +65,31 @@ class ApproachParams:
                                           "approach ends")
     probe_step_fraction: float = param(0.3, unit="", label="probe step", min=0, max=0.5, min_inclusive=False,
                                        help="Z extension step as a fraction of the free amplitude")
-    fine_probe_step_nm: float = param(1.0, unit="nm", label="fine probe step", min=0, min_inclusive=False,
+    fine_probe_step_nm: float = param(1.0, unit="nm", label="fine probe step", max=Z_RANGE_NM, min=0, min_inclusive=False,
                                       help="Z extension step near the setpoint")
     z_work_fraction: float = param(0.7, unit="", label="Z work fraction", min=0.2, max=0.9,
                                    help="fraction of the Z range the approach works in")
-    max_coarse_steps: int = param(400, unit="", label="coarse steps", min=1,
+    max_coarse_steps: int = param(400, unit="", label="coarse steps", max=SIZES.max_count, min=1,
                                   help="positioner coarse steps allowed")
-    max_fine_steps: int = param(60, unit="", label="fine steps", min=1, help="positioner fine steps allowed")
-    handover_s: float = param(8.0, unit="s", label="hand-over time", min=0,
+    max_fine_steps: int = param(60, unit="", label="fine steps", max=SIZES.max_count, min=1, help="positioner fine steps allowed")
+    handover_s: float = param(8.0, unit="s", label="hand-over time", max=SIZES.max_duration_s, min=0,
                               help="time the Z loop runs before its amplitude is measured")
-    error_reads: int = param(8, unit="", label="error reads", min=1,
+    error_reads: int = param(8, unit="", label="error reads", max=SIZES.max_count, min=1,
                              help="readings of the error signal averaged at free and at the stop")
-    kp: float | None = param(None, unit="V/V", label="loop Kp", kind="float", min=0,
+    kp: float | None = param(None, unit="V/V", label="loop Kp", max=SIZES.max_loop_gain, kind="float", min=0,
                              none_means="the chain's default PI (also when Ki is empty)",
                              help="proportional gain of the Z loop's PI")
-    ki: float | None = param(None, unit="V/(V s)", label="loop Ki", kind="float", min=0,
+    ki: float | None = param(None, unit="V/(V s)", label="loop Ki", max=SIZES.max_loop_gain, kind="float", min=0,
                              none_means="the chain's default PI (also when Kp is empty)",
                              help="integral gain of the Z loop's PI")
-    filter_tau_s: float | None = param(None, unit="s", label="loop filter", kind="float", min=0,
+    filter_tau_s: float | None = param(None, unit="s", label="loop filter", max=SIZES.max_duration_s, kind="float", min=0,
                                        none_means="the loop's default",
                                        help="time constant of the Z loop's error filter")
     photodiode_nm_per_v: float = photodiode_param()
-    cycles_per_block: int = param(100, unit="cycles", label="cycles per reading", min=1,
+    cycles_per_block: int = param(100, unit="cycles", label="cycles per reading", max=SIZES.max_count, min=1,
                                   help="drive cycles per amplitude reading")
     digitizer_rate_hz: float = digitizer_rate_param()
-    settle_rel_tol: float = param(3e-3, unit="", label="settle tolerance", min=0, min_inclusive=False,
+    settle_rel_tol: float = param(3e-3, unit="", label="settle tolerance", max=SIZES.max_rel_tol, min=0, min_inclusive=False,
                                   help="relative change between readings that counts as steady")
 
 

@@ -24,12 +24,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import stats
 
-from afm_lab.config.limits import LAB
+from afm_lab.config.limits import FGEN_5421, LAB, SIZES
 from afm_lab.config.params import param, validate_params
+from afm_lab.zcontrol import z_resolution_nm
 from afm_lab.errors import InputError, InstrumentError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import digitizer_rate_param, AmplitudeMeter, expected_amplitude_v
+from afm_lab.experiments.measure import MAX_DRIVE_FREQ_HZ, Z_RANGE_NM, digitizer_rate_param, AmplitudeMeter, expected_amplitude_v
 from afm_lab.experiments.zaxis import ZAxis
 
 
@@ -37,11 +38,11 @@ from afm_lab.experiments.zaxis import ZAxis
 class CalibrateParams:
     """Force-calibration request (Hz, V, nm, s)."""
 
-    freq_hz: float = param(LAB.resonance_hz, unit="Hz", label="drive frequency", min=0, min_inclusive=False,
+    freq_hz: float = param(LAB.resonance_hz, unit="Hz", label="drive frequency", max=MAX_DRIVE_FREQ_HZ, min=0, min_inclusive=False,
                            help="drive frequency, from tuning")
-    drive_v: float = param(LAB.drive_v, unit="V", label="drive amplitude", min=0, min_inclusive=False,
+    drive_v: float = param(LAB.drive_v, unit="V", label="drive amplitude", max=FGEN_5421.output_limit_v, min=0, min_inclusive=False,
                            help="drive amplitude A, from tuning")
-    ramp_step_nm: float = param(1.0, unit="nm", label="ramp step", min=0, min_inclusive=False,
+    ramp_step_nm: float = param(1.0, unit="nm", label="ramp step", max=Z_RANGE_NM, min=0, min_inclusive=False,
                                 help="Z step of the force curve")
     search_step_fraction: float = param(0.4, unit="", label="search step", min=0, max=0.5, min_inclusive=False,
                                         help="Z step of the surface search, as a fraction of the free amplitude")
@@ -57,21 +58,21 @@ class CalibrateParams:
     fit_high_fraction: float = param(0.8, unit="", label="fit to", min=0, max=1, min_inclusive=False,
                                      max_inclusive=False,
                                      help="highest amplitude fraction of free in the slope fit")
-    back_off_nm: float | None = param(None, unit="nm", label="back-off", kind="float", min=0,
+    back_off_nm: float | None = param(None, unit="nm", label="back-off", max=Z_RANGE_NM, kind="float", min=0,
                                       none_means="twice the free amplitude + 20 nm",
                                       help="Z retraction below the touch point where the ramp starts")
-    creep_wait_s: float = param(6.0, unit="s", label="creep wait", min=0,
+    creep_wait_s: float = param(6.0, unit="s", label="creep wait", max=SIZES.max_duration_s, min=0,
                                 help="wait for piezo creep before the ramp")
-    max_coarse_moves: int = param(10, unit="", label="coarse moves", min=0,
+    max_coarse_moves: int = param(10, unit="", label="coarse moves", max=SIZES.max_count, min=0,
                                   help="positioner moves allowed while searching for the surface")
     retract_leg: bool = param(True, unit="", label="retract leg", help="record the way back as well")
-    photodiode_nm_per_v_guess: float = param(LAB.photodiode_nm_per_v, unit="nm/V", label="conversion guess",
+    photodiode_nm_per_v_guess: float = param(LAB.photodiode_nm_per_v, unit="nm/V", label="conversion guess", max=Z_RANGE_NM,
                                              min=0, min_inclusive=False,
                                              help="conversion factor assumed before the fit (sizes the search steps)")
-    cycles_per_block: int = param(100, unit="cycles", label="cycles per reading", min=1,
+    cycles_per_block: int = param(100, unit="cycles", label="cycles per reading", max=SIZES.max_count, min=1,
                                   help="drive cycles per amplitude reading")
     digitizer_rate_hz: float = digitizer_rate_param()
-    settle_rel_tol: float = param(3e-3, unit="", label="settle tolerance", min=0, min_inclusive=False,
+    settle_rel_tol: float = param(3e-3, unit="", label="settle tolerance", max=SIZES.max_rel_tol, min=0, min_inclusive=False,
                                   help="relative change between readings that counts as steady")
 
 
@@ -144,6 +145,9 @@ class Calibrate(Procedure):
         require(p.stop_fraction < p.fit_low_fraction < p.fit_high_fraction < p.touch_fraction,
                 "fit fractions", (p.stop_fraction, p.fit_low_fraction, p.fit_high_fraction, p.touch_fraction),
                 "0 < stop < fit_low < fit_high < touch < 1")
+        # A step below one Z code moves nothing: the ramp would never reach the stop.
+        require(p.ramp_step_nm >= z_resolution_nm(), "ramp_step_nm", p.ramp_step_nm,
+                f">= one Z code ({z_resolution_nm():.4g} nm)")
         DriveControl(rig).design(p.freq_hz, p.drive_v)
 
     def partial_result(self) -> CalibrateResult:

@@ -26,14 +26,14 @@ import numpy as np
 
 from afm_lab.analysis.amplitude import per_cycle_amplitude
 from afm_lab.analysis.lockin import lockin
-from afm_lab.config.limits import LAB
+from afm_lab.config.limits import FGEN_5421, LAB, SIZES
 from afm_lab.config.params import param, validate_params
 from afm_lab.drive import plan_sweep
 from afm_lab.drive.plan import DIRECTIONS
 from afm_lab.errors import InputError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import digitizer_rate_param, AmplitudeMeter, expected_amplitude_v
+from afm_lab.experiments.measure import MAX_DRIVE_FREQ_HZ, digitizer_rate_param, AmplitudeMeter, expected_amplitude_v
 from afm_lab.experiments.zaxis import ZAxis, run_loop_for
 from afm_lab.sim.physics.studies import JUMP_FRACTION, find_drop, find_jump
 
@@ -63,15 +63,15 @@ class FreqRespParams:
     distance drifts as little as possible during the sweep.
     """
 
-    start_hz: float = param(LAB.resonance_hz - 3e3, unit="Hz", label="start frequency", min=0, min_inclusive=False,
+    start_hz: float = param(LAB.resonance_hz - 3e3, unit="Hz", label="start frequency", max=MAX_DRIVE_FREQ_HZ, min=0, min_inclusive=False,
                             help="first frequency of the sweep")
-    stop_hz: float = param(LAB.resonance_hz + 6e3, unit="Hz", label="stop frequency", min=0, min_inclusive=False,
+    stop_hz: float = param(LAB.resonance_hz + 6e3, unit="Hz", label="stop frequency", max=MAX_DRIVE_FREQ_HZ, min=0, min_inclusive=False,
                            help="last frequency of the sweep")
-    step_hz: float = param(100.0, unit="Hz", label="frequency step", min=0, min_inclusive=False,
+    step_hz: float = param(100.0, unit="Hz", label="frequency step", max=MAX_DRIVE_FREQ_HZ, min=0, min_inclusive=False,
                            help="frequency step (the thesis uses 100 Hz)")
     direction: str = param("up", unit="", label="direction", choices=DIRECTIONS,
                            help="sweep direction (up-down: up, then back down)")
-    drive_v: float = param(LAB.drive_v, unit="V", label="drive amplitude", min=0, min_inclusive=False,
+    drive_v: float = param(LAB.drive_v, unit="V", label="drive amplitude", max=FGEN_5421.output_limit_v, min=0, min_inclusive=False,
                            help="drive amplitude A")
     B_values: tuple = param((0.0,), unit="", label="B values", min_items=1, cli="B",
                             help="bi-harmonic B values (eq. 22), one sweep each")
@@ -79,26 +79,26 @@ class FreqRespParams:
                                              min_inclusive=False, max_inclusive=False, cli="distances",
                                              none_means="hold the Z as it is (after an approach: its setpoint)",
                                              help="amplitude fractions of free the Z loop sets before each sweep")
-    reference_hz: float = param(LAB.resonance_hz, unit="Hz", label="reference frequency", min=0,
+    reference_hz: float = param(LAB.resonance_hz, unit="Hz", label="reference frequency", max=MAX_DRIVE_FREQ_HZ, min=0,
                                 min_inclusive=False, help="drive frequency at which the distances are set")
     free_amplitude_v: float | None = param(None, unit="V", label="free amplitude", kind="float", min=0,
                                            min_inclusive=False, none_means="unknown (no distances can be set)",
                                            help="free amplitude at the reference frequency, from the approach")
     error_per_amplitude: float = param(1.0 / math.sqrt(2.0), unit="V/V", label="error per amplitude",
                                        help="change of the error signal per volt of amplitude, from the approach")
-    distance_settle_s: float = param(6.0, unit="s", label="distance settle", min=0,
+    distance_settle_s: float = param(6.0, unit="s", label="distance settle", max=SIZES.max_duration_s, min=0,
                                      help="loop time per correction while a distance is set")
-    rest_s: float = param(2e-3, unit="s", label="rest", min=0, help="drive off before each sweep (ring-down)")
-    acquire_cycles: int = param(300, unit="cycles", label="acquired cycles", min=20,
+    rest_s: float = param(2e-3, unit="s", label="rest", max=SIZES.max_duration_s, min=0, help="drive off before each sweep (ring-down)")
+    acquire_cycles: int = param(300, unit="cycles", label="acquired cycles", max=SIZES.max_count, min=20,
                                 help="cycles acquired per frequency")
-    cycles_per_block: int = param(100, unit="cycles", label="cycles per reading", min=20,
+    cycles_per_block: int = param(100, unit="cycles", label="cycles per reading", max=SIZES.max_count, min=20,
                                   help="drive cycles per steady-state reading")
-    settle_rel_tol: float = param(2e-3, unit="", label="settle tolerance", min=0, min_inclusive=False,
+    settle_rel_tol: float = param(2e-3, unit="", label="settle tolerance", max=SIZES.max_rel_tol, min=0, min_inclusive=False,
                                   help="relative change between readings that counts as steady")
-    max_settle_blocks: int = param(40, unit="", label="settle readings", min=1,
+    max_settle_blocks: int = param(40, unit="", label="settle readings", max=SIZES.max_count, min=1,
                                    help="readings allowed per frequency before moving on unsettled")
     digitizer_rate_hz: float = digitizer_rate_param()
-    record_resolution_hz: float | None = param(None, unit="Hz", label="record resolution", kind="float", min=0,
+    record_resolution_hz: float | None = param(None, unit="Hz", label="record resolution", max=MAX_DRIVE_FREQ_HZ, kind="float", min=0,
                                                min_inclusive=False, none_means="the frequency step",
                                                help="frequency resolution of the drive records")
 
@@ -174,7 +174,12 @@ class FreqResp(Procedure):
                                n_samples=drive.n_samples, acquire_cycles=p.acquire_cycles,
                                digitizer_rate_hz=p.digitizer_rate_hz)
         for b in p.B_values:
-            drive.design(p.stop_hz, p.drive_v, float(b))  # peak within the output limit
+            try:
+                drive.design(p.stop_hz, p.drive_v, float(b))  # peak within the output limit
+            except InputError as err:
+                if err.field != "peak_v":
+                    raise
+                raise InputError("B_values", float(b), err.limit, err.detail) from None
 
     def partial_result(self) -> FreqRespResult:
         return self._res
@@ -183,6 +188,9 @@ class FreqResp(Procedure):
         p = self.params
         res_hz = p.record_resolution_hz if p.record_resolution_hz is not None else p.step_hz
         require(res_hz > 0, "record_resolution_hz", res_hz, "> 0 Hz")
+        if p.record_resolution_hz is not None:  # the sweep's steps must be resolved by the records
+            require(p.record_resolution_hz <= p.step_hz, "record_resolution_hz", p.record_resolution_hz,
+                    f"<= step_hz ({p.step_hz:g} Hz)")
         base = DriveControl(rig)
         quantum = int(rig.generator.waveform_quantum_samples())
         # Round N up: the resolution fs/N must not exceed the step.

@@ -16,7 +16,7 @@ import numpy as np
 
 from afm_lab.acquisition import acquire_record
 from afm_lab.analysis.lockin import fit_amplitude
-from afm_lab.config.limits import LAB
+from afm_lab.config.limits import FGEN_5421, LAB, SCOPE_5122, Z_CHAIN
 from afm_lab.config.params import param
 
 #: Digitizer range headroom over the expected peak (2 x peak x headroom <= range).
@@ -24,17 +24,24 @@ RANGE_HEADROOM = 1.3
 #: Digitizer sample rate the procedures record the photodiode at (S/s): > 30 samples per
 #: cycle near resonance, records of a few hundred cycles stay short.
 PROCEDURE_DIGITIZER_RATE_HZ = 10e6
+#: Bounds the procedures' fields share: a drive frequency below the generator's Nyquist
+#: frequency; a length (Z step, amplitude, nm per V of photodiode signal) within the Z
+#: range of the scanner.
+MAX_DRIVE_FREQ_HZ = FGEN_5421.max_sample_rate_hz / 2
+Z_RANGE_NM = Z_CHAIN.piezo_extension_nm
 
 
 def digitizer_rate_param(what: str = "readings"):
     """The procedures' digitizer-rate field (one description for every procedure)."""
     return param(PROCEDURE_DIGITIZER_RATE_HZ, unit="S/s", label="digitizer rate", min=0, min_inclusive=False,
+                 max=SCOPE_5122.max_sample_rate_hz,
                  help=f"digitizer sample rate of the {what}")
 
 
 def photodiode_param(help: str = "amplitude conversion factor, from calibration"):
     """The procedures' photodiode conversion field (nm of amplitude per V)."""
     return param(LAB.photodiode_nm_per_v, unit="nm/V", label="amplitude conversion", min=0, min_inclusive=False,
+                 max=Z_RANGE_NM,
                  help=help)
 
 

@@ -29,12 +29,12 @@ import numpy as np
 
 from afm_lab.analysis.record import analyze_record
 from afm_lab.analysis.stats import group_statistics
-from afm_lab.config.limits import LAB
+from afm_lab.config.limits import FGEN_5421, GAMMA_LIMIT, LAB, SCOPE_5122, SIM_INPUT, SIZES
 from afm_lab.config.params import param, validate_params
 from afm_lab.errors import InputError, InstrumentTimeout
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import digitizer_rate_param, photodiode_param, AmplitudeMeter, choose_range_vpp, expected_amplitude_v
+from afm_lab.experiments.measure import MAX_DRIVE_FREQ_HZ, Z_RANGE_NM, digitizer_rate_param, photodiode_param, AmplitudeMeter, choose_range_vpp, expected_amplitude_v
 from afm_lab.experiments.zaxis import ZAxis, run_loop_for
 from afm_lab.instruments.base import Record
 from afm_lab.zcontrol import z_resolution_nm
@@ -67,38 +67,38 @@ class SeriesParams:
     of amplitude (the loop dithers between codes; ``photodiode_nm_per_v`` converts), at
     most ``group_settle_max_s``."""
 
-    freq_hz: float = param(LAB.resonance_hz, unit="Hz", label="drive frequency", min=0, min_inclusive=False,
+    freq_hz: float = param(LAB.resonance_hz, unit="Hz", label="drive frequency", max=MAX_DRIVE_FREQ_HZ, min=0, min_inclusive=False,
                            help="drive frequency, from tuning")
-    drive_v: float = param(LAB.drive_v, unit="V", label="drive amplitude", min=0, min_inclusive=False,
+    drive_v: float = param(LAB.drive_v, unit="V", label="drive amplitude", max=FGEN_5421.output_limit_v, min=0, min_inclusive=False,
                            help="drive amplitude A, from tuning")
-    q: float = param(100.0, unit="", label="quality factor", min=0, min_inclusive=False,
+    q: float = param(100.0, unit="", label="quality factor", max=SIM_INPUT.max_q, min=0, min_inclusive=False,
                      help="quality factor that converts B/Q to B, from tuning")
-    b_over_q: tuple = param(LAB.series_b_over_q, unit="", label="B/Q values", min_items=1,
+    b_over_q: tuple = param(LAB.series_b_over_q, unit="", label="B/Q values", min=-3 * GAMMA_LIMIT, max=3 * GAMMA_LIMIT, min_inclusive=False, max_inclusive=False, limit_note="(|B| < 3Q/4)", min_items=1,
                             help="B/Q of each group; every group is compared with B = 0")
-    repeats: int = param(LAB.step_repeats, unit="", label="repeats", min=2,
+    repeats: int = param(LAB.step_repeats, unit="", label="repeats", max=SIZES.max_count, min=2,
                          limit_note="(the statistics need two per group)", help="steps per B/Q group")
-    step_nm: float = param(0.75, unit="nm", label="Z step",
+    step_nm: float = param(0.75, unit="nm", label="Z step", min=-Z_RANGE_NM, max=Z_RANGE_NM,
                            help="Z step, non-zero; positive moves the sample towards the tip")
-    window_cycles: int = param(LAB.step_window_cycles, unit="cycles", label="window", min=10,
+    window_cycles: int = param(LAB.step_window_cycles, unit="cycles", label="window", max=SIZES.max_count, min=10,
                                help="cycles averaged before and after the step")
-    transient_cycles: int = param(300, unit="cycles", label="transient", min=0,
+    transient_cycles: int = param(300, unit="cycles", label="transient", max=SIZES.max_count, min=0,
                                   help="cycles left out after the step (the loop's transient)")
-    margin_cycles: int = param(100, unit="cycles", label="margin", min=0,
+    margin_cycles: int = param(100, unit="cycles", label="margin", max=SIZES.max_count, min=0,
                                help="extra cycles recorded at each end")
-    group_settle_s: float = param(3.0, unit="s", label="group settle", min=0,
+    group_settle_s: float = param(3.0, unit="s", label="group settle", max=SIZES.max_duration_s, min=0,
                                   help="least settling time of the loop after a change of B")
-    group_settle_max_s: float = param(40.0, unit="s", label="group settle max", min=0,
+    group_settle_max_s: float = param(40.0, unit="s", label="group settle max", max=SIZES.max_duration_s, min=0,
                                       help="most settling time of the loop after a change of B")
-    group_settle_rel_tol: float = param(1e-3, unit="", label="group settle tolerance", min=0,
+    group_settle_rel_tol: float = param(1e-3, unit="", label="group settle tolerance", max=SIZES.max_rel_tol, min=0,
                                         min_inclusive=False,
                                         help="relative amplitude change per group_settle_s that counts as settled")
-    repeat_settle_s: float = param(0.3, unit="s", label="repeat settle", min=0,
+    repeat_settle_s: float = param(0.3, unit="s", label="repeat settle", max=SIZES.max_duration_s, min=0,
                                    help="loop time between repeats, after the step is removed")
     quantize_step: bool = param(True, unit="", label="whole Z codes",
                                 help="round the step to a whole number of Z-chain codes")
     photodiode_nm_per_v: float = photodiode_param()
     digitizer_rate_hz: float = digitizer_rate_param("records")
-    bandwidth_hz: float | None = param(None, unit="Hz", label="band-pass width", kind="float", min=0,
+    bandwidth_hz: float | None = param(None, unit="Hz", label="band-pass width", max=SCOPE_5122.max_sample_rate_hz / 2, kind="float", min=0,
                                        min_inclusive=False, none_means="the analysis default (relative to f)",
                                        help="band-pass bandwidth of the record analysis")
     save_records: bool = param(True, unit="", label="save records", help="keep each step's record in the run file")
@@ -156,7 +156,12 @@ class Series(Procedure):
                     f"at least half a Z code ({z_resolution_nm():.4g} nm)")
         drive = DriveControl(rig)
         for bq in p.b_over_q:
-            drive.design(p.freq_hz, p.drive_v, float(bq) * p.q)
+            try:
+                drive.design(p.freq_hz, p.drive_v, float(bq) * p.q)
+            except InputError as err:  # B = B/Q x q: the entry is B/Q
+                if err.field != "peak_v":
+                    raise
+                raise InputError("b_over_q", float(bq), err.limit, err.detail) from None
         n = self._record_samples(0.0)  # the slack shrinks to what the record memory leaves
         max_n = int(rig.digitizer.max_record_samples())
         if n > max_n:

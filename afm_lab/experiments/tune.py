@@ -16,12 +16,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import curve_fit
 
-from afm_lab.config.limits import LAB
+from afm_lab.config.limits import FGEN_5421, LAB, SIZES
 from afm_lab.config.params import param, validate_params
 from afm_lab.errors import InputError, LimitExceeded
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
 from afm_lab.experiments.drive_control import DriveControl
-from afm_lab.experiments.measure import digitizer_rate_param, photodiode_param, AmplitudeMeter, expected_amplitude_v
+from afm_lab.experiments.measure import MAX_DRIVE_FREQ_HZ, Z_RANGE_NM, digitizer_rate_param, photodiode_param, AmplitudeMeter, expected_amplitude_v
 from afm_lab.sim.physics.linear import free_amplitude_norm
 
 
@@ -86,27 +86,27 @@ class TuneParams:
     (up to ``max_span_moves`` times) before the fine pass.
     """
 
-    nominal_hz: float = param(LAB.resonance_hz, unit="Hz", label="nominal resonance", min=0, min_inclusive=False,
+    nominal_hz: float = param(LAB.resonance_hz, unit="Hz", label="nominal resonance", max=MAX_DRIVE_FREQ_HZ, min=0, min_inclusive=False,
                               help="centre of the coarse sweep")
-    span_hz: float = param(20e3, unit="Hz", label="sweep span", min=0, min_inclusive=False,
+    span_hz: float = param(20e3, unit="Hz", label="sweep span", max=MAX_DRIVE_FREQ_HZ, min=0, min_inclusive=False,
                            help="width of the coarse sweep (less than the nominal frequency)")
-    coarse_points: int = param(21, unit="", label="coarse points", min=5, help="frequencies of the coarse sweep")
-    fine_points: int = param(25, unit="", label="fine points", min=5,
+    coarse_points: int = param(21, unit="", label="coarse points", max=SIZES.max_measured_points, min=5, help="frequencies of the coarse sweep")
+    fine_points: int = param(25, unit="", label="fine points", max=SIZES.max_measured_points, min=5,
                              help="frequencies of the fine sweep around the coarse peak")
-    fine_linewidths: float = param(3.0, unit="", label="fine half-width", min=0, min_inclusive=False,
+    fine_linewidths: float = param(3.0, unit="", label="fine half-width", max=SIZES.max_measured_points, min=0, min_inclusive=False,
                                    help="half-width of the fine sweep in line widths f0/Q")
-    sweep_drive_v: float = param(0.01, unit="V", label="sweep drive", min=0, min_inclusive=False,
+    sweep_drive_v: float = param(0.01, unit="V", label="sweep drive", max=FGEN_5421.output_limit_v, min=0, min_inclusive=False,
                                  help="drive amplitude during the sweep (within the output limit)")
-    target_free_amplitude_nm: float = param(LAB.free_amplitude_nm, unit="nm", label="target free amplitude",
+    target_free_amplitude_nm: float = param(LAB.free_amplitude_nm, unit="nm", label="target free amplitude", max=Z_RANGE_NM,
                                             min=0, min_inclusive=False, cli="target-nm",
                                             help="free amplitude the drive is set for at f0")
     photodiode_nm_per_v: float = photodiode_param("photodiode factor that converts the target amplitude to volts")
-    cycles_per_block: int = param(150, unit="cycles", label="cycles per reading", min=20,
+    cycles_per_block: int = param(150, unit="cycles", label="cycles per reading", max=SIZES.max_count, min=20,
                                   help="drive cycles per amplitude reading")
     digitizer_rate_hz: float = digitizer_rate_param()
-    settle_rel_tol: float = param(2e-3, unit="", label="settle tolerance", min=0, min_inclusive=False,
+    settle_rel_tol: float = param(2e-3, unit="", label="settle tolerance", max=SIZES.max_rel_tol, min=0, min_inclusive=False,
                                   help="relative change between readings that counts as steady")
-    max_span_moves: int = param(3, unit="", label="span moves", min=0,
+    max_span_moves: int = param(3, unit="", label="span moves", max=SIZES.max_count, min=0,
                                 help="times the span may move to an edge holding the peak")
 
 

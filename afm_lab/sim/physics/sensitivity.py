@@ -221,8 +221,10 @@ def step_response(
     ``amplitude_after``. Raises InputError, Cancelled.
     """
     beta, xs_norm, dxs = _check_step(beta, xs_norm, dxs)
-    if not (step_tau >= 0 and post_tau > 0):
-        raise InputError("post_tau", post_tau, "step_tau >= 0 and post_tau > 0")
+    if not (math.isfinite(step_tau) and step_tau >= 0):
+        raise InputError("step_tau", step_tau, "a finite time >= 0 (tau)")
+    if not (math.isfinite(post_tau) and post_tau > 0):
+        raise InputError("post_tau", post_tau, "a finite time > 0 (tau)")
     drive, solver, state, before, periods, hit, drop = _prepared_solver(
         model, beta, xs_norm, B, harmonics, settings, prep_start_beta, prep_step_beta, progress, 0.8, cancel)
     period = 2.0 * math.pi / beta
