@@ -63,10 +63,11 @@ def test_procedure_logs_each_stage(tmp_path, caplog):
 
 def test_cli_log_file_and_level(tmp_path, capsys):
     log = tmp_path / "night.log"
-    # A procedure refused before it touches an instrument: its start is logged all the same.
-    assert main(["--log-file", str(log), "tune", "--span-hz", "-5", "--json"]) == 2
+    # A procedure refused before it touches an instrument (a cross-field limit, checked
+    # when it starts): its start is logged all the same.
+    assert main(["--log-file", str(log), "tune", "--span-hz", "300000", "--json"]) == 2
     text = log.read_text(encoding="utf-8")
-    assert "INFO afm_lab.cli: afm-lab " in text and "tune --span-hz -5" in text
+    assert "INFO afm_lab.cli: afm-lab " in text and "tune --span-hz 300000" in text
     assert "INFO afm_lab.experiments: tune: start on the sim rig" in text
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "span_hz" in err[0]  # INFO goes to the file, not to stderr

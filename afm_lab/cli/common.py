@@ -46,7 +46,11 @@ class Parser(argparse.ArgumentParser):
 
     def parse_known_args(self, args=None, namespace=None):  # type: ignore[override]
         self.populate()
-        return super().parse_known_args(args, namespace)
+        namespace, extras = super().parse_known_args(args, namespace)
+        bad = next((v for v in vars(namespace).values() if isinstance(v, InvalidValue)), None)
+        if bad is not None:  # the command runs no further than raising it (main: one line, exit 2)
+            namespace.func = bad.raise_error
+        return namespace, extras
 
     def format_help(self) -> str:
         self.populate()
@@ -70,9 +74,8 @@ def add_param_options(parser: argparse.ArgumentParser, params_cls, *, only=None,
             action = parser.add_argument(*names, dest=d.name, action=argparse.BooleanOptionalAction,
                                          default=d.default)
             action.help = text  # without argparse's own "(default: ...)": the text says it
-        elif d.kind == "floats":  # parsed and checked as it is read: an error names the field
-            parser.add_argument(*names, dest=d.name, type=param_type(d), default=d.default, metavar="X,Y,...",
-                                help=text)
+        elif d.kind == "floats":  # comma-separated text, parsed (and named in errors) by params_from_args
+            parser.add_argument(*names, dest=d.name, default=d.default, metavar="X,Y,...", help=text)
         elif d.kind == "str":
             parser.add_argument(*names, dest=d.name, default=d.default, choices=d.choices or None, help=text)
         else:
@@ -82,18 +85,34 @@ def add_param_options(parser: argparse.ArgumentParser, params_cls, *, only=None,
     return added
 
 
+class InvalidValue:
+    """An option's value that failed its check (``param_type``): ``Parser`` makes the
+    command raise ``error`` instead of running, so the operator reads the same one line
+    (``afm-lab: error: field=value is out of range: limit``, exit 2) as for any other
+    bad input, and nothing is started."""
+
+    def __init__(self, error: InputError) -> None:
+        self.error = error
+
+    def raise_error(self, args=None) -> int:
+        raise self.error
+
+    def __repr__(self) -> str:
+        return f"InvalidValue({self.error})"
+
+
 def param_type(desc: Param) -> Callable[[str], Any]:
     """An argparse ``type`` that parses an option's text with ``desc`` and checks it
-    against the field's kind and limits (``Param.parse``), so a bad value is refused as
-    the command line is read, in one line naming the field (``argparse`` exit 2)."""
+    against the field's kind and limits (``Param.parse``); a bad value becomes an
+    ``InvalidValue`` naming the field, raised before the command starts."""
 
     def parse(text: str) -> Any:
         try:
             return desc.parse(text)
         except InputError as err:
-            raise argparse.ArgumentTypeError(str(err)) from None
+            return InvalidValue(err)
 
-    parse.__name__ = desc.kind  # argparse names the type in its "invalid ... value" message
+    parse.__name__ = desc.kind
     return parse
 
 
@@ -134,6 +153,8 @@ def params_from_args(args: argparse.Namespace, params_cls, skip=(), **overrides)
         if d.name in skip or not hasattr(args, d.name):
             continue
         value = getattr(args, d.name)
+        if isinstance(value, InvalidValue):
+            raise value.error
         if isinstance(value, str) and d.kind == "floats":
             value = d.parse(value)
         kwargs[d.name] = value

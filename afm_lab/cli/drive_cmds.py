@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 
-from afm_lab.cli.common import add_param_options, checked, emit_json, limit_help
+from afm_lab.cli.common import InvalidValue, add_param_options, checked, emit_json, limit_help
 from afm_lab.config.limits import FGEN_5421, GAMMA_LIMIT, LAB, SIZES, Z_CHAIN
 from afm_lab.errors import InputError
 
@@ -106,11 +106,11 @@ def _add_entry_options(parser, names) -> None:
     add_param_options(parser, DriveEntries, only=names)
 
 
-def _waveform_name(text: str) -> str:
+def _waveform_name(text: str):
     try:
         return check_waveform_name(text)
     except InputError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
+        return InvalidValue(err)
 
 
 def _memory_samples(memory_bytes: int) -> int:

@@ -25,7 +25,7 @@ Q = checked("q", min=0, min_inclusive=False, max=SIM_INPUT.max_q)
 STEPS_PER_PERIOD = checked("steps_per_period", "int", min=1, max=SIM_INPUT.max_steps_per_period)
 TOL = checked("tol", min=0, min_inclusive=False, max=SIZES.max_rel_tol)
 MAX_PERIODS = checked("max_periods", "int", min=1, max=SIM_INPUT.max_periods)
-BETA = checked("beta", min=0, min_inclusive=False, max=SIM_INPUT.max_beta)
+BETA = checked("beta", max=SIM_INPUT.max_beta)  # > 0: check_beta
 DXS = checked("dxs", min=-SIM_INPUT.max_xs, max=SIM_INPUT.max_xs)
 STEP_TAU = checked("step_tau", unit="tau", min=0, max=SIM_INPUT.max_trace_tau)
 POST_TAU = checked("post_tau", unit="tau", min=0, min_inclusive=False, max=SIM_INPUT.max_trace_tau)
@@ -35,15 +35,17 @@ XS_LIMIT = f"a finite xs, 0 < xs <= {SIM_INPUT.max_xs:g} (normalized by A0)"
 
 def _check_xs(xs: float, field: str = "xs") -> float:
     """``check_xs`` and the upper bound of the CLI (``SIM_INPUT.max_xs``)."""
-    if not (math.isfinite(xs) and 0 < xs <= SIM_INPUT.max_xs):
+    xs = check_xs(xs)
+    if xs > SIM_INPUT.max_xs:
         raise InputError(field, xs, XS_LIMIT)
-    return check_xs(xs)
+    return xs
 
 
 def _check_beta(beta: float, field: str = "beta") -> float:
-    if not (math.isfinite(beta) and 0 < beta <= SIM_INPUT.max_beta):
+    beta = check_beta(beta, field)
+    if beta > SIM_INPUT.max_beta:
         raise InputError(field, beta, f"a finite beta, 0 < beta <= {SIM_INPUT.max_beta:g}")
-    return check_beta(beta, field)
+    return beta
 
 
 def _add_common(p: argparse.ArgumentParser, xs_help: str) -> None:
