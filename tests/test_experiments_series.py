@@ -78,8 +78,10 @@ def test_series_refuses_bad_requests_before_anything_moves():
         Series(SeriesParams(repeats=1)).run(rig)
     with pytest.raises(InputError, match="step_nm"):
         Series(SeriesParams(step_nm=0.0)).run(rig)
-    with pytest.raises(InputError, match="peak_v"):  # B = 4 Q: the drive peak exceeds 10 V
+    with pytest.raises(InputError, match="b_over_q"):  # B = 4 Q: beyond |B| < 3Q/4
         Series(SeriesParams(b_over_q=(0.0, 4.0))).run(rig)
+    with pytest.raises(InputError, match="b_over_q=0.5 .*output limit"):  # B = 0.5 Q = 500: the peak exceeds 10 V
+        Series(SeriesParams(b_over_q=(0.0, 0.5), q=1000.0)).run(rig)
     with pytest.raises(InputError, match="zloop"):  # no engaged Z loop
         Series(SeriesParams(b_over_q=(0.0,))).run(rig)
     assert not rig.generator.is_running()

@@ -15,6 +15,7 @@ import signal
 import sys
 
 from afm_lab.cli.common import emit_json, rig_settings_from
+from afm_lab.config.limits import SAFETY
 
 #: Backends ``--backend`` offers (every instrument on the one backend).
 WITHDRAW_BACKENDS = ("sim", "ni", "visa")
@@ -31,9 +32,11 @@ def register(sub) -> None:
                    help="rig TOML ([rig] table: backends, resources, withdraw_slew_nm_per_s, "
                         "withdraw_coarse_steps) instead of --backend")
     p.add_argument("--slew-nm-per-s", type=float, default=None,
-                   help="Z slew while retracting (nm/s; default the rig's, 5000)")
+                   help=f"Z slew while retracting (nm/s; {SAFETY.withdraw_slew_min_nm_per_s:g} <= x <= "
+                        f"{SAFETY.withdraw_slew_max_nm_per_s:g}; default the rig's, {SAFETY.withdraw_slew_nm_per_s:g})")
     p.add_argument("--coarse-steps", type=int, default=None,
-                   help="coarse-positioner steps away from the tip after Z (default the rig's, 4; "
+                   help=f"coarse-positioner steps away from the tip after Z (0 <= x <= "
+                        f"{SAFETY.withdraw_coarse_steps_max}; default the rig's, {SAFETY.withdraw_coarse_steps}; "
                         "none on a rig without a positioner)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_withdraw)
