@@ -66,6 +66,7 @@ class Param:
         """The allowed values, in the field's unit: ``"> 0 Hz"``, ``"0 < x <= 0.5"``,
         ``"one of up, down"``; empty when anything of the kind goes."""
         unit = f" {self.unit}" if self.unit else ""
+        _num = _int_text if self.kind == "int" else _float_text  # a count in full: 4294967295
         lo_op = ">=" if self.min_inclusive else ">"
         hi_op = "<=" if self.max_inclusive else "<"
         if self.min is not None and self.max is not None:
@@ -185,8 +186,12 @@ class Param:
             raise InputError(self.name, shown, self.limit_text())
 
 
-def _num(x: float) -> str:
+def _float_text(x: float) -> str:
     return f"{x:g}"
+
+
+def _int_text(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() else f"{x:g}"
 
 
 def _kind_of(default: Any) -> str:
