@@ -271,7 +271,7 @@ NAMED = [
     (["approach", "--handover-s", "1e9"], "handover_s"),
     (["demo", "--out", "d", "--seed", "-1"], "seed"),
     (["tune", "--seed", "-1"], "seed"),
-    (["tune", "--coarse-points", "1e8"], "coarse-points"),
+    (["tune", "--coarse-points", "1e8"], "coarse_points"),
     (["tune", "--coarse-points", "100000000"], "coarse_points"),
     (["tune", "--points", "100000000"], "points"),
     (["tune", "--target-nm", "1e9"], "target_free_amplitude_nm"),
