@@ -91,7 +91,6 @@ def _no_display() -> bool:
 
 def run(args) -> int:
     """Start the GUI; returns the exit status."""
-
     from afm_lab.files import check_output_folder
 
     size = _parse_size(args.size)
