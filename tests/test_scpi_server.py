@@ -121,14 +121,15 @@ def test_port_in_use_is_an_instrument_error(servers):
 
 
 # ----------------------------------------------------------------------------- serving
-def test_several_clients_share_the_instrument_and_its_error_queue(servers):
+def test_several_clients_share_the_instrument_not_the_error_queue(servers):
     a, b, c = servers.connect(), servers.connect(), servers.connect("scope")
     assert a.query("*IDN?").startswith("Keysight Technologies,33522B,")
     assert c.query("*IDN?").startswith("KEYSIGHT TECHNOLOGIES,DSOX3024T,")
     assert a.query("SOUR1:VOLT 0.4;*OPC?") == "1"  # done before b asks
     assert float(b.query("SOUR1:VOLT?")) == pytest.approx(0.4)
     assert a.query("*OPC?;NOPE") == "1"
-    assert b.errors() == [-113]  # one queue per instrument, as on a LAN instrument
+    assert b.errors() == []  # each connection has its own error queue
+    assert a.errors() == [-113]
     results = []
 
     def worker(client):
@@ -175,7 +176,7 @@ def test_client_disconnecting_while_waiting_for_a_record_is_cleaned_up(servers):
     s.close()
     assert _wait_for(lambda: servers.scope_server.client_count == 0, timeout_s=30.0)
     t = servers.connect("scope")
-    assert t.errors() == [-410]  # the abandoned query
+    assert t.errors() == []  # the abandoned query's -410 went to its own (closed) session
     assert t.query("*IDN?").startswith(IDN_MAKERS)
 
 
@@ -300,6 +301,7 @@ def test_server_turns_away_clients_beyond_the_limit(servers):
         first = RawClient(small.port)
         assert first.query("*OPC?") == "1"
         second = RawClient(small.port)
+        assert "connection limit of 1 clients" in second.readline().decode()  # told, then closed
         with pytest.raises((ConnectionError, OSError)):
             second.query("*OPC?")
         assert small.refused == 1

@@ -109,6 +109,8 @@ class LabDefaults:
     zloop_period_s: float = 0.030
     zloop_filter_tau_s: float = 2.0
     zloop_reference_v: float = 0.0
+    #: Longest time Z may stay at an output limit before ``afm-lab zloop`` fails (s).
+    zloop_max_saturation_s: float = 1.0
     #: Thermal drift range of the scanner (section 2.4).
     drift_nm_per_s_range: tuple[float, float] = field(default=(0.01, 0.2))
     #: Cycles averaged before / after a Z step (section 4.3.1).
@@ -207,6 +209,12 @@ class ScpiNetwork:
     awg_port: int = 5025
     scope_port: int = 5026
     daq_port: int = 5027
+    #: Clients one port serves at once (``serve-sim --max-clients``); one more is told
+    #: so in one line and closed.
+    max_clients: int = 8
+    #: A client silent for longer than this (s) is dropped when the port is full and a
+    #: new client connects (``serve-sim --idle-timeout-s``).
+    idle_timeout_s: float = 60.0
 
 
 SCPI = ScpiNetwork()

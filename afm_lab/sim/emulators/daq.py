@@ -199,9 +199,9 @@ class BenchtopDaq(ScpiInstrument):
         return float(value)
 
     # ------------------------------------------------------------------ parsing helpers
-    def execute(self, message: bytes, gone=None) -> bytes:
+    def execute(self, message: bytes, gone=None, errors=None) -> bytes:
         """Run one program message (channel-list expressions made strings first)."""
-        return super().execute(expressions_to_strings(message), gone)
+        return super().execute(expressions_to_strings(message), gone, errors)
 
     @staticmethod
     def _is_list(a: Args, i: int) -> bool:

@@ -8,9 +8,12 @@ command is -113; one that matches except for its suffix is -114.
 
 ``ScpiInstrument.execute(message)`` runs one program message unit by unit and returns
 the response bytes (units' answers joined by ``;``, a newline at the end), or ``b""``.
-Every error goes to the instrument's one error queue; a query that fails answers
-nothing (SCPI); after a command error (-1xx) the rest of the message is skipped, after
-an execution error (-2xx) the next unit still runs. A header without a leading colon
+Every error goes to the error queue of the session that sent the message (each
+client connection of the server has its own, so one client's garbage never shows in
+another's ``SYST:ERR?``; ``execute`` without a queue uses the instrument's own,
+``default_errors``); a query that fails answers nothing (SCPI); after a command error
+(-1xx) the rest of the message is skipped, after an execution error (-2xx) the next
+unit still runs. A header without a leading colon
 after ``;`` is first tried relative to the previous command's path (SCPI compound
 headers), then from the root.
 
@@ -236,7 +239,8 @@ class ScpiInstrument:
     firmware = ""
 
     def __init__(self, error_queue_depth: int) -> None:
-        self.errors = ErrorQueue(error_queue_depth)
+        self.error_queue_depth = int(error_queue_depth)
+        self.default_errors = ErrorQueue(error_queue_depth)
         self.lock = threading.Lock()
         self.tree = CommandTree()
         #: (spec, "set"/"query"/"set/query", description) of every command, in the order
@@ -265,6 +269,17 @@ class ScpiInstrument:
         self.tree.add(spec, set_handler, query_handler)
         forms = "/".join(f for f, h in (("set", set_handler), ("query", query_handler)) if h is not None)
         self.command_table.append((spec, forms, what))
+
+    @property
+    def errors(self) -> ErrorQueue:
+        """The error queue of the session whose message runs in this thread (the
+        instrument's ``default_errors`` outside a served session)."""
+        queue = getattr(self._requester, "errors", None)
+        return self.default_errors if queue is None else queue
+
+    def new_error_queue(self) -> ErrorQueue:
+        """An empty error queue of this instrument's depth (one per client session)."""
+        return ErrorQueue(self.error_queue_depth)
 
     # -- to override ------------------------------------------------------------------
     def _register(self) -> None:
@@ -304,10 +319,12 @@ class ScpiInstrument:
         check = getattr(self._requester, "gone", None)
         return bool(check()) if check is not None else False
 
-    def execute(self, message: bytes, gone=None) -> bytes:
+    def execute(self, message: bytes, gone=None, errors: ErrorQueue | None = None) -> bytes:
         """Run one program message; the response line (or ``b""``). ``gone()`` (optional)
-        tells whether the sender has disconnected, so a long wait can stop early."""
+        tells whether the sender has disconnected, so a long wait can stop early;
+        ``errors`` is the sender's error queue (None: ``default_errors``)."""
         self._requester.gone = gone
+        self._requester.errors = errors
         responses: list[bytes] = []
         path: list[str] = []
         units = parse_units(message)

@@ -1,11 +1,19 @@
 """Threaded raw-socket SCPI servers (the "SOCKET" VISA resource, port 5025 style).
 
-``ScpiServer`` serves one ``ScpiInstrument`` to any number of clients (up to
-``max_clients`` at once, one thread each); every client has its own input framing, the
-instrument (and its error queue) is shared, as on a LAN instrument. A client that
-disconnects, also in the middle of a command or block, is closed and forgotten. Any byte
-sequence is survivable: framing and parse faults become SCPI errors, an exception in a
-handler becomes -200, and nothing a client sends can stop the accept loop.
+``ScpiServer`` serves one ``ScpiInstrument`` to up to ``max_clients`` clients at once
+(default ``SCPI.max_clients``, one thread each). The instrument's state is shared; every
+client has its own input framing and its own error queue (a session's ``SYST:ERR?`` and
+``*CLS`` see only the errors its own messages caused, so a garbage line from one client
+can never be taken by another as its own). A client over the limit is sent one line
+(``ERROR: ... connection limit ...``) and closed, and the refusal is logged; before
+refusing, the server drops the clients that have been silent for longer than
+``idle_timeout_s`` (default ``SCPI.idle_timeout_s``; closed without a message, which
+a waiting client would misread as an answer), so idle connections cannot lock the
+port. A client that disconnects, also in the middle of a command or block, is closed
+and forgotten. Any byte sequence is survivable: framing and parse faults become SCPI
+errors, an exception in a handler becomes -200, and nothing a client sends can stop
+the accept loop. ``pause()`` / ``resume()`` stall and release the execution of received
+messages (fault injection: a server that stops answering for a while).
 
 ``SimInstrumentServers`` puts the AWG, the oscilloscope and the DAQ (error signal in,
 Z command out) in front of one ``VirtualAFM``. By default the servers bind only to 127.0.0.1; another host is refused
@@ -15,8 +23,11 @@ Z command out) in front of one ``VirtualAFM``. By default the servers bind only 
 from __future__ import annotations
 
 import ipaddress
+import logging
+import math
 import socket
 import threading
+import time
 
 from afm_lab.clock import WallClock
 from afm_lab.config.limits import SCPI
@@ -30,6 +41,8 @@ from afm_lab.sim.emulators.errors import ScpiError
 from afm_lab.sim.emulators.instrument import ScpiInstrument
 from afm_lab.sim.emulators.parser import Fault, MessageFramer
 from afm_lab.sim.emulators.scope import InfiniiVisionScope
+
+log = logging.getLogger("afm_lab.sim.emulators")
 
 DEFAULT_HOST = "127.0.0.1"
 #: How often blocking socket calls wake up to look at the stop flag, seconds.
@@ -77,11 +90,27 @@ def _peer_gone(sock: socket.socket) -> bool:
         return True
 
 
+def check_client_limits(max_clients, idle_timeout_s) -> None:
+    """InputError unless ``max_clients`` is a whole number 1..1024 and ``idle_timeout_s``
+    a finite number of seconds > 0."""
+    if isinstance(max_clients, bool) or not isinstance(max_clients, int) or not 1 <= max_clients <= MAX_CLIENTS:
+        raise InputError("max_clients", max_clients, f"a whole number 1 .. {MAX_CLIENTS}")
+    if isinstance(idle_timeout_s, bool) or not isinstance(idle_timeout_s, (int, float)) \
+            or not (math.isfinite(idle_timeout_s) and idle_timeout_s > 0):
+        raise InputError("idle_timeout_s", idle_timeout_s, "a finite number of seconds > 0")
+
+
+#: Most clients one port may be configured to serve (one thread each).
+MAX_CLIENTS = 1024
+
+
 class _Client:
-    def __init__(self, sock: socket.socket, addr) -> None:
+    def __init__(self, sock: socket.socket, addr, errors) -> None:
         self.sock = sock
         self.addr = addr
+        self.errors = errors  # this session's SCPI error queue
         self.thread: threading.Thread | None = None
+        self.last_active_s = time.monotonic()
 
 
 class ScpiServer:
@@ -91,15 +120,20 @@ class ScpiServer:
     """
 
     def __init__(self, instrument: ScpiInstrument, host: str = DEFAULT_HOST, port: int = 0,
-                 allow_remote: bool = False, max_clients: int = 16, name: str = "scpi") -> None:
+                 allow_remote: bool = False, max_clients: int = SCPI.max_clients, name: str = "scpi",
+                 idle_timeout_s: float = SCPI.idle_timeout_s) -> None:
         check_host(host, allow_remote)
         if not (isinstance(port, int) and 0 <= port <= 65535):
             raise InputError("port", port, "0 .. 65535 (0: any free port)")
+        check_client_limits(max_clients, idle_timeout_s)
         self.instrument = instrument
         self.host = host
         self.port = port
         self.max_clients = int(max_clients)
+        self.idle_timeout_s = float(idle_timeout_s)
         self.name = name
+        self._running = threading.Event()  # cleared by pause()
+        self._running.set()
         self._listener: socket.socket | None = None
         self._stop = threading.Event()
         self._accept_thread: threading.Thread | None = None
@@ -107,6 +141,15 @@ class ScpiServer:
         self._lock = threading.Lock()
         self.connections = 0  # accepted so far
         self.refused = 0  # turned away (too many clients)
+        self.dropped_idle = 0  # closed after idle_timeout_s to make room
+
+    def pause(self) -> None:
+        """Stop executing received messages (they wait, in order) until ``resume()``."""
+        self._running.clear()
+
+    def resume(self) -> None:
+        """Execute the messages received while paused, and go on serving."""
+        self._running.set()
 
     @property
     def client_count(self) -> int:
@@ -184,21 +227,54 @@ class ScpiServer:
                 if self._stop.is_set():
                     return
                 continue
-            with self._lock:
-                full = len(self._clients) >= self.max_clients
-            if full:
-                self.refused += 1
-                sock.close()
+            if not self._make_room():
+                self._refuse(sock, addr)
                 continue
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             sock.settimeout(_POLL_S)
-            client = _Client(sock, addr)
+            client = _Client(sock, addr, self.instrument.new_error_queue())
             client.thread = threading.Thread(target=self._serve, args=(client,), daemon=True,
                                              name=f"{self.name}-client-{self.connections}")
             with self._lock:
                 self._clients.add(client)
                 self.connections += 1
             client.thread.start()
+
+    def _make_room(self) -> bool:
+        """True when a new client fits, after dropping the clients silent for longer
+        than ``idle_timeout_s`` if the port is full."""
+        with self._lock:
+            if len(self._clients) < self.max_clients:
+                return True
+            now = time.monotonic()
+            idle = [c for c in self._clients if now - c.last_active_s > self.idle_timeout_s]
+            for client in idle:
+                self._clients.discard(client)
+        for client in idle:
+            self.dropped_idle += 1
+            log.warning("%s server: dropped client %s, silent for %.0f s (idle timeout %g s), to make room",
+                        self.name, client.addr, now - client.last_active_s, self.idle_timeout_s)
+            try:
+                client.sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+        return bool(idle)
+
+    def _refuse(self, sock: socket.socket, addr) -> None:
+        """Tell a client over the limit so in one line, close it and log it."""
+        self.refused += 1
+        message = (f"ERROR: {self.name} server on port {self.port}: connection limit of {self.max_clients} "
+                   f"clients reached (a client silent for {self.idle_timeout_s:g} s is dropped to make room); "
+                   "connection closed")
+        log.warning("%s server: refused client %s: %d clients connected (the limit)", self.name, addr,
+                    self.max_clients)
+        try:
+            sock.settimeout(_POLL_S)
+            sock.sendall(message.encode("ascii") + b"\n")
+        except OSError:
+            pass
+        finally:
+            sock.close()
 
     def _serve(self, client: _Client) -> None:
         framer = MessageFramer(MAX_MESSAGE_BYTES, MAX_BLOCK_BYTES)
@@ -211,17 +287,22 @@ class ScpiServer:
                     continue
                 if not data:
                     return  # the client closed (maybe mid-message: the partial input is dropped)
+                client.last_active_s = time.monotonic()
                 for item in framer.feed(data):
                     if isinstance(item, Fault):
-                        inst.errors.push(ScpiError(item.code, item.detail))
+                        client.errors.push(ScpiError(item.code, item.detail))
                         continue
+                    while not self._running.wait(_POLL_S):  # paused (fault injection)
+                        if self._stop.is_set():
+                            return
                     try:
-                        response = inst.execute(item, gone=lambda: _peer_gone(client.sock))
+                        response = inst.execute(item, gone=lambda: _peer_gone(client.sock), errors=client.errors)
                     except Exception as exc:  # noqa: BLE001 - keep serving whatever happened
-                        inst.errors.push(ScpiError(-200, f"internal: {type(exc).__name__}"))
+                        client.errors.push(ScpiError(-200, f"internal: {type(exc).__name__}"))
                         response = b""
                     if response:
                         self._send(client, response)
+                    client.last_active_s = time.monotonic()
         except OSError:
             return  # reset by the peer, or shut down by stop()
         finally:
@@ -253,17 +334,21 @@ class SimInstrumentServers:
 
     ``awg_model`` / ``scope_model`` / ``daq_model``: the model each instrument is (its
     ``*IDN?``, channels and limits): keys of ``awg.MODELS`` (33509B .. 33522B),
-    ``scope.MODELS`` (DSOX1102G, DSO-X 2024A, DSOX3024T ...), ``daq.MODELS`` (U2331A ...)."""
+    ``scope.MODELS`` (DSOX1102G, DSO-X 2024A, DSOX3024T ...), ``daq.MODELS`` (U2331A ...).
+    ``max_clients`` / ``idle_timeout_s``: each port's connection limit and idle time
+    (``ScpiServer``)."""
 
     def __init__(self, plant=None, host: str = DEFAULT_HOST, awg_port: int = SCPI.awg_port,
                  scope_port: int = SCPI.scope_port, allow_remote: bool = False, config=None,
                  daq_port: int | None = None, awg_model: str = _awg.DEFAULT_MODEL,
-                 scope_model: str = _scope.DEFAULT_MODEL, daq_model: str = _daq.DEFAULT_MODEL) -> None:
+                 scope_model: str = _scope.DEFAULT_MODEL, daq_model: str = _daq.DEFAULT_MODEL,
+                 max_clients: int = SCPI.max_clients, idle_timeout_s: float = SCPI.idle_timeout_s) -> None:
         for field, value, table in (("awg_model", awg_model, _awg.MODELS), ("scope_model", scope_model,
                                     _scope.MODELS), ("daq_model", daq_model, _daq.MODELS)):
             if value not in table:
                 raise InputError(field, value, f"one of {sorted(table)}")
         check_host(host, allow_remote)
+        check_client_limits(max_clients, idle_timeout_s)
         if daq_port is None:
             daq_port = 0 if awg_port == 0 and scope_port == 0 else SCPI.daq_port
         if plant is None:
@@ -274,9 +359,10 @@ class SimInstrumentServers:
         self.awg = Awg33500(plant, awg_model)
         self.scope = InfiniiVisionScope(plant, scope_model)
         self.daq = BenchtopDaq(plant, daq_model)
-        self.awg_server = ScpiServer(self.awg, host, awg_port, allow_remote, name="awg")
-        self.scope_server = ScpiServer(self.scope, host, scope_port, allow_remote, name="scope")
-        self.daq_server = ScpiServer(self.daq, host, daq_port, allow_remote, name="daq")
+        limits = {"max_clients": max_clients, "idle_timeout_s": idle_timeout_s}
+        self.awg_server = ScpiServer(self.awg, host, awg_port, allow_remote, name="awg", **limits)
+        self.scope_server = ScpiServer(self.scope, host, scope_port, allow_remote, name="scope", **limits)
+        self.daq_server = ScpiServer(self.daq, host, daq_port, allow_remote, name="daq", **limits)
 
     def _servers(self) -> tuple[ScpiServer, ...]:
         return (self.awg_server, self.scope_server, self.daq_server)
