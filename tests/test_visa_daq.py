@@ -257,8 +257,10 @@ def test_refused_query_raises_the_instruments_error_not_a_bare_timeout(servers, 
 
 
 def test_instrument_refusal_becomes_instrument_error(daq, servers, raw):
-    raw.write("SYST:ERR?;FOO")  # another client leaves an error in the shared queue
+    raw.write("SYST:ERR?;FOO")  # another client's error stays in that client's queue
     raw.read()
+    daq.write("ao0", 0.1)
+    daq._io.write("FOO")  # this session's own refusal
     with pytest.raises(InstrumentError, match="-113") as err:
         daq.write("ao0", 0.2)
     assert not isinstance(err.value, LimitExceeded)

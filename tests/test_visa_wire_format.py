@@ -254,7 +254,7 @@ def _daq_open(reset: bool = False) -> list:
     """The DAQ's open: no ``*RST`` unless asked (it would set the Z output to 0 V)."""
     return [
         ("*IDN?", "Keysight Technologies,U2351A,TW50000001,A.02.04"),
-        *([("*RST;*CLS", None)] if reset else []),
+        ("*RST;*CLS" if reset else "*CLS", None),  # *CLS: earlier errors are not this session's
         ("ROUT:CHAN:POL BIP,(@101,201);:ROUT:CHAN:RANG 10,(@101)", None),
         ("SYST:ERR?", OK),
         ("ROUT:CHAN:RANG? (@101);:ROUT:CHAN:POL? (@101,201)", "+10;BIP,BIP"),
@@ -284,7 +284,7 @@ def test_daq_reset_on_open_only_when_asked():
 
 def test_daq_range_read_back_mismatch_is_an_error():
     steps = _daq_open()
-    steps[3] = (steps[3][0], "+10;UNIP,BIP")
+    steps[4] = (steps[4][0], "+10;UNIP,BIP")
     ex = _Exchange(steps)
     with pytest.raises(InstrumentError, match="bipolar"):
         VisaDaq("TCPIP::192.0.2.3::5025::SOCKET", resource_manager=_Manager(ex))
@@ -314,13 +314,16 @@ def test_backends_and_emulators_share_no_code_and_no_instrument_constants():
         assert not any(name.startswith("afm_lab.instruments") for name in names), path.name
         limits = {n for n in names if n.startswith("afm_lab.config.limits.")}
         assert limits <= {"afm_lab.config.limits.SCPI"}, (path.name, limits)  # network settings only
-    # What both may read: ports, nothing about an instrument's behaviour.
-    assert {f.name for f in dataclasses.fields(SCPI)} == {"awg_port", "scope_port", "daq_port"}
+    # What both may read: ports and the server's connection limits, nothing about an
+    # instrument's behaviour.
+    assert {f.name for f in dataclasses.fields(SCPI)} == {"awg_port", "scope_port", "daq_port", "max_clients",
+                                                          "idle_timeout_s"}
 
 
 def test_awg_attached_with_reset_false_leaves_a_running_output_playing():
     ex = _Exchange([
         ("*IDN?", "Keysight Technologies,33522B,MY52000002,4.00-1.19-2.00-58-00"),
+        ("*CLS", None),  # no *RST: the output keeps playing; earlier errors are not this session's
         ("OUTP1?", "1"),
         ("OUTP1:LOAD INF;:SOUR1:VOLT:UNIT VPP;:FORM:BORD NORM", None),  # display-only settings
         ("SYST:ERR?", OK),

@@ -11,6 +11,7 @@ pyvisa's default, falling back to pyvisa-py when no vendor VISA is installed.
 from __future__ import annotations
 
 import functools
+import socket
 import threading
 
 from afm_lab.errors import InputError, InstrumentError, InstrumentTimeout, NotConnected
@@ -19,6 +20,10 @@ from afm_lab.instruments.base import Closing
 
 #: Errors drained per check at most (an instrument's queue is 20-30 deep).
 _MAX_DRAIN = 64
+#: Resynchronization: how long the input must stay quiet to count as drained (s, at
+#: most the I/O timeout), and how many stale lines may come before the marker's answer.
+_DRAIN_QUIET_S = 0.05
+_MAX_STALE_LINES = 1000
 
 
 def _import_pyvisa():
@@ -96,6 +101,26 @@ def _set_nodelay(pyvisa, rm, session) -> bool:
         return False
 
 
+def _raw_socket(rm, session) -> socket.socket | None:
+    """The TCP socket under a pyvisa-py raw-socket session (None for another VISA
+    library), used to notice a peer that has closed the connection."""
+    try:
+        sock = rm.visalib.sessions[session.session].interface
+    except Exception:  # noqa: BLE001 - another VISA library
+        return None
+    return sock if isinstance(sock, socket.socket) else None
+
+
+def _socket_closed(sock: socket.socket) -> bool:
+    """True when the peer has closed or reset the connection (peeks, consumes nothing)."""
+    try:
+        return sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
+    except (BlockingIOError, InterruptedError):
+        return False
+    except OSError:
+        return True
+
+
 def _locked(method):
     """Run a ``ScpiSession`` method under the session's lock (one exchange at a time)."""
 
@@ -119,6 +144,20 @@ class ScpiSession:
     (timeouts become ``InstrumentTimeout``, a lost connection ``InstrumentError``);
     ``check`` reads ``SYST:ERR?`` until ``0`` and raises ``InstrumentError`` listing the
     errors. ``log`` (if given) receives every line sent (``"> ..."``) and read (``"< ..."``).
+
+    Stale replies: after a query timed out or was answered with something unexpected
+    (``mark_stale``), the answer may still arrive and would be read as the next one.
+    The next exchange therefore resynchronizes first: it discards the input until it
+    has been quiet for 50 ms, then sends the marker query (``*IDN?`` once the identity
+    is known, ``set_marker``) and discards lines until the marker's own answer arrives
+    (InstrumentTimeout if it does not, and the session stays stale).
+
+    A dead peer (connection closed, reset or refused): with pyvisa-py the socket is
+    peeked before every exchange and after a timeout, so a closed connection raises
+    ``InstrumentError`` ("connection closed") at the next exchange, or at the latest
+    one I/O timeout (``timeout_s``) into an exchange that was waiting for an answer
+    (pyvisa-py itself waits out the timeout on a closed socket); the session is then
+    closed, later calls raise ``NotConnected`` at once.
     """
 
     def __init__(self, resource: str, visa_library: str = "", timeout_s: float = 5.0,
@@ -128,6 +167,22 @@ class ScpiSession:
         self._rm, self._session = open_resource(resource, visa_library, timeout_s, resource_manager)
         self._log = log
         self.timeout_s = float(timeout_s)
+        self._sock = _raw_socket(self._rm, self._session)
+        self._stale = False
+        self._marker: tuple[str, str] = ("*OPC?", "1")
+
+    def set_marker(self, query: str, answer: str) -> None:
+        """The query whose known ``answer`` ends a resynchronization (``*IDN?`` and the
+        identity: no stale reply other than an identity can be taken for it)."""
+        self._marker = (query, answer)
+
+    def mark_stale(self) -> None:
+        """The input may hold a reply nobody read: resynchronize before the next exchange."""
+        self._stale = True
+
+    @property
+    def stale(self) -> bool:
+        return self._stale
 
     @property
     def is_open(self) -> bool:
@@ -137,6 +192,56 @@ class ScpiSession:
         if self._session is None:
             raise NotConnected(f"VISA resource {self.resource!r} is closed")
         return self._session
+
+    def _ready(self, what: str):
+        """The session for the next exchange: the peer checked, stale input discarded."""
+        session = self._s()
+        self._check_alive(what)
+        if self._stale:
+            self._resync(session, what)
+        return session
+
+    def _check_alive(self, what: str) -> None:
+        """InstrumentError (and the session closed) when the peer closed the connection."""
+        if self._sock is not None and _socket_closed(self._sock):
+            self.close()
+            raise InstrumentError(f"{self.resource}: {what!r} failed: connection closed by the instrument")
+
+    def _resync(self, session, what: str) -> None:
+        pyvisa = _import_pyvisa()
+        timeout_ms = session.timeout
+        try:
+            session.timeout = max(1, int(round(min(_DRAIN_QUIET_S, self.timeout_s) * 1000)))
+            for _ in range(_MAX_STALE_LINES):
+                try:
+                    stale = session.read_raw()
+                except pyvisa.errors.VisaIOError:
+                    break  # quiet: drained
+                self._note("< (stale, discarded) " + stale.decode("ascii", "replace").strip()[:60])
+            session.timeout = timeout_ms
+            query, answer = self._marker
+            self._note("> " + query + " (resync)")
+            session.write(query)
+            for _ in range(_MAX_STALE_LINES):
+                line = session.read().strip()
+                if line == answer:
+                    self._stale = False
+                    return
+                self._note("< (stale, discarded) " + line[:60])
+        except Exception as exc:  # noqa: BLE001 - pyvisa raises several types here
+            self._check_alive(what)
+            raise self._translate(exc, f"{self._marker[0]} (resynchronizing before {what})") from None
+        finally:
+            session.timeout = timeout_ms
+        raise InstrumentError(f"{self.resource}: no answer {self._marker[1]!r} to {self._marker[0]!r} among "
+                              f"{_MAX_STALE_LINES} lines (resynchronizing before {what!r})")
+
+    def _failed(self, exc: Exception, what: str) -> Exception:
+        """The afm_lab error for a failed exchange; a timeout leaves the input stale,
+        a closed peer raises at once."""
+        self._check_alive(what)
+        self._stale = True
+        return self._translate(exc, what)
 
     def _translate(self, exc: Exception, what: str) -> Exception:
         pyvisa = _import_pyvisa()
@@ -155,64 +260,69 @@ class ScpiSession:
 
     @_locked
     def write(self, command: str) -> None:
+        session = self._ready(command)
         self._note("> " + command)
         try:
-            self._s().write(command)
+            session.write(command)
         except (NotConnected, InstrumentError):
             raise
         except Exception as exc:  # noqa: BLE001
-            raise self._translate(exc, command) from None
+            raise self._failed(exc, command) from None
 
     @_locked
     def query(self, command: str) -> str:
+        session = self._ready(command)
         self._note("> " + command)
         try:
-            answer = self._s().query(command).strip()
+            answer = session.query(command).strip()
         except (NotConnected, InstrumentError):
             raise
         except Exception as exc:  # noqa: BLE001
-            raise self._translate(exc, command) from None
+            raise self._failed(exc, command) from None
         self._note("< " + answer)
         return answer
 
     @_locked
     def write_block(self, header: str, values, datatype: str, big_endian: bool) -> None:
         """``header`` followed by an IEEE 488.2 definite-length block of ``values``."""
+        session = self._ready(header)
         self._note(f"> {header}<block of {len(values)} {datatype}>")
         try:
-            self._s().write_binary_values(header, values, datatype=datatype, is_big_endian=big_endian)
+            session.write_binary_values(header, values, datatype=datatype, is_big_endian=big_endian)
         except (NotConnected, InstrumentError):
             raise
         except Exception as exc:  # noqa: BLE001
-            raise self._translate(exc, header) from None
+            raise self._failed(exc, header) from None
 
     @_locked
     def write_block_bytes(self, header: str, payload: bytes) -> None:
         """``header`` + an IEEE 488.2 definite-length block of ``payload`` (bytes already in
         the instrument's order) + the terminator, in one raw write (no per-value packing)."""
+        session = self._ready(header)
         self._note(f"> {header}<block of {len(payload)} bytes>")
         digits = str(len(payload)).encode("ascii")
         message = b"".join((header.encode("ascii"), b"#", str(len(digits)).encode("ascii"), digits, payload, b"\n"))
         try:
-            self._s().write_raw(message)
+            session.write_raw(message)
         except (NotConnected, InstrumentError):
             raise
         except Exception as exc:  # noqa: BLE001
-            raise self._translate(exc, header) from None
+            raise self._failed(exc, header) from None
 
     @_locked
     def query_block(self, command: str, datatype: str, big_endian: bool):
         """The definite-length block answering ``command`` as a numpy array."""
         import numpy as np
 
+        session = self._ready(command)
         self._note("> " + command)
         try:
-            data = self._s().query_binary_values(command, datatype=datatype, is_big_endian=big_endian,
-                                                 container=np.array)
+            data = session.query_binary_values(command, datatype=datatype, is_big_endian=big_endian,
+                                               container=np.array)
         except (NotConnected, InstrumentError):
             raise
         except Exception as exc:  # noqa: BLE001
-            raise self._translate(exc, command) from None
+            raise self._failed(exc, command) from None
         self._note(f"< <block of {len(data)} {datatype}>")
         return data
 
@@ -225,7 +335,9 @@ class ScpiSession:
             answer = self.query(command)
         except InstrumentTimeout as timeout:
             try:
-                errs = self.errors()
+                errs = self.errors()  # resynchronizes first: the late answer is discarded
+            except NotConnected:
+                raise
             except InstrumentError:
                 errs = []
             if errs:
@@ -234,6 +346,7 @@ class ScpiSession:
         try:
             return float(answer)
         except ValueError:
+            self._stale = True  # maybe an earlier query's late answer: ours may follow
             raise InstrumentError(f"{self.resource}: {command!r} answered {answer[:60]!r}, not a number") from None
 
     @_locked
@@ -247,6 +360,7 @@ class ScpiSession:
                 if int(code) == 0:
                     break
             except ValueError:
+                self._stale = True  # not an error entry: a stale reply, ours may follow
                 out.append(entry)
                 break
             out.append(entry)
@@ -287,9 +401,12 @@ def visa_options(options: dict | None, extra: dict, what: str) -> dict:
 
 class ScpiBackend(Closing):
     """Life cycle shared by the VISA backends: ``__init__`` opens the session, reads
-    ``*IDN?`` (``idn``), sends ``*RST;*CLS`` when ``reset``, runs ``setup()`` (the
-    backend's own configuration commands), checks the error queue, and closes the
-    session again if any of that fails. ``kind`` names the instrument in messages;
+    ``*IDN?`` (``idn``; an answer that is not an identity, such as a server's "connection
+    limit reached" line, is an InstrumentError quoting it), sends ``*RST;*CLS`` when
+    ``reset``, else ``*CLS`` (errors queued before this session are not taken for its
+    own), runs ``setup()`` (the backend's own configuration commands), checks the error
+    queue, and closes the session again if any of that fails. The identity is the
+    session's resynchronization marker (``ScpiSession.set_marker``). ``kind`` names the instrument in messages;
     ``opts`` are the checked options (``visa_options``)."""
 
     kind = "instrument"
@@ -300,8 +417,10 @@ class ScpiBackend(Closing):
         self._io = ScpiSession(resource, opts["visa_library"], self._timeout_s, resource_manager, log)
         try:
             self.idn = self._io.query("*IDN?")
-            if opts["reset"]:
-                self._io.write("*RST;*CLS")
+            if self.idn.count(",") < 3:  # IEEE 488.2: maker,model,serial,firmware
+                raise InstrumentError(f"{resource}: *IDN? answered {self.idn[:200]!r}, not an identity")
+            self._io.set_marker("*IDN?", self.idn)
+            self._io.write("*RST;*CLS" if opts["reset"] else "*CLS")
             if setup is not None:
                 setup()
             self._io.check("open")
