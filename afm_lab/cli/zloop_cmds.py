@@ -10,6 +10,7 @@ output: the drive and the engage are the operator's.
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 import sys
 
@@ -20,7 +21,11 @@ from afm_lab.errors import InputError
 from afm_lab.parsing import parse_float_list
 
 #: Keys of ``zloop --json`` (stable: scripts read them); a step adds ``STEP_KEYS``.
-ZLOOP_KEYS = ("error_rms_v", "z_travel_nm", "periods", "overruns", "period_mean_s", "period_p99_s")
+#: ``fault``: null, or ``{"type", "message", "tick", "t_s"}``; ``saturation``: ``{"ticks",
+#: "fraction", "first_s", "last_s", "longest_s"}`` (ticks at an output limit; times in s
+#: since the first tick, first/last null when none): ``ZLoop`` telemetry.
+ZLOOP_KEYS = ("error_rms_v", "z_travel_nm", "periods", "overruns", "period_mean_s", "period_p99_s", "fault",
+              "saturation")
 STEP_KEYS = ("amplitude_before_v", "amplitude_after_v")
 
 
@@ -59,6 +64,9 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=None, help="sim: random seed (default 0, or the config's seed)")
     p.add_argument("--plant-numerics", default="fast", choices=("fast", "default"),
                    help="sim: 'fast' = FAST_PLANT_NUMERICS (same error trace to ~1e-5 V, ~5x cheaper)")
+    p.add_argument("--max-saturation-s", type=float, default=LAB.zloop_max_saturation_s,
+                   help="exit status 1 when Z stays at an output limit longer than this (s, default "
+                        f"{LAB.zloop_max_saturation_s:g})")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_zloop)
 
@@ -231,6 +239,8 @@ def _zloop(args: argparse.Namespace) -> int:
 
     if not (math.isfinite(args.duration_s) and args.duration_s > 0):
         raise InputError("duration_s", args.duration_s, "a finite number of seconds > 0")
+    if not (math.isfinite(args.max_saturation_s) and args.max_saturation_s > 0):
+        raise InputError("max_saturation_s", args.max_saturation_s, "a finite number of seconds > 0")
     at_s = None
     if args.step_nm is not None:
         at_s = args.duration_s / 2 if args.at_s is None else args.at_s
@@ -255,14 +265,19 @@ def _zloop(args: argparse.Namespace) -> int:
             "overruns": report.overruns,
             "period_mean_s": report.period_mean_s,
             "period_p99_s": report.period_p99_s,
+            "fault": report.fault_info,
+            "saturation": report.saturation,
         }
         if at_s is not None:
-            around = error_around_step(loop.history(), at_s)
             setpoint = _setpoint_v(args, rig)
             if setpoint is None:
                 raise InputError("setpoint_v", None, "give --setpoint-v to report amplitudes on hardware")
-            result["amplitude_before_v"] = around["error_before_v"] + setpoint
-            result["amplitude_after_v"] = around["error_after_v"] + setpoint
+            if report.fault_info is None:
+                around = error_around_step(loop.history(), at_s)
+                result["amplitude_before_v"] = around["error_before_v"] + setpoint
+                result["amplitude_after_v"] = around["error_after_v"] + setpoint
+            else:  # the loop stopped early: the windows around the step may hold no tick
+                result["amplitude_before_v"] = result["amplitude_after_v"] = None
     finally:
         rig.close()
     if args.json:
@@ -270,9 +285,29 @@ def _zloop(args: argparse.Namespace) -> int:
     else:
         for key, value in result.items():
             sys.stdout.write(f"{key}: {value}\n")
-        if report.fault:
-            sys.stdout.write(f"fault: {report.fault}\n")
-    return 1 if report.fault else 0
+    problem = _problem(report, args.max_saturation_s)
+    if problem is None:
+        return 0
+    # The loop logs its fault as an error, shown on stderr: that is the one line, unless
+    # the log level hides it.
+    if report.fault_info is None or not logging.getLogger("afm_lab.zcontrol").isEnabledFor(logging.ERROR):
+        sys.stderr.write(f"afm-lab: zloop: {problem}\n")
+    return 1
+
+
+def _problem(report, max_saturation_s: float) -> str | None:
+    """One line for a fault, else for Z at an output limit longer than
+    ``max_saturation_s``; None when the run is clean."""
+    fault = report.fault_info
+    if fault is not None:
+        return (f"the loop stopped on a fault at tick {fault['tick']} (t = {fault['t_s']:.3f} s): "
+                f"{fault['type']}: {fault['message']}")
+    sat = report.saturation
+    if sat["longest_s"] > max_saturation_s:
+        return (f"Z stayed at an output limit for {sat['longest_s']:.3g} s (longer than --max-saturation-s "
+                f"{max_saturation_s:g} s; {sat['ticks']} of {report.ticks} ticks at the limit, first at "
+                f"{sat['first_s']:.3f} s, last at {sat['last_s']:.3f} s)")
+    return None
 
 
 def _run(loop, rig, args, at_s):
@@ -289,8 +324,15 @@ def _run(loop, rig, args, at_s):
     try:
         for mark_s, what in marks:
             while clock.now() - t0 < mark_s - 1e-12 and loop.running:
-                clock.sleep_until(min(t0 + mark_s, clock.now() + slice_s))
+                try:
+                    clock.sleep_until(min(t0 + mark_s, clock.now() + slice_s))
+                except Exception:
+                    if loop.fault is None:
+                        raise
+                    break  # the loop's fault (a virtual clock raises it here): the report has it
                 progress(min(1.0, (clock.now() - t0) / args.duration_s), f"t={clock.now() - t0:.1f} s")
+            if not loop.running:
+                break
             if what == "step":
                 loop.step_nm(args.step_nm)
     finally:

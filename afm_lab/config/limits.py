@@ -107,6 +107,9 @@ class LabDefaults:
     #: Photodiode amplitude conversion factor from force calibration.
     photodiode_nm_per_v: float = 15.0
     zloop_period_s: float = 0.030
+    #: Loop periods the Z controller accepts (s): a DAQ read + write takes about a
+    #: millisecond, and beyond 10 s the loop no longer follows thermal drift.
+    zloop_period_range_s: tuple[float, float] = field(default=(1e-3, 10.0))
     zloop_filter_tau_s: float = 2.0
     zloop_reference_v: float = 0.0
     #: Longest time Z may stay at an output limit before ``afm-lab zloop`` fails (s).

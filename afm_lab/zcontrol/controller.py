@@ -36,6 +36,10 @@ from afm_lab.zcontrol.resolution import z_command_limits_v, z_nm_per_daq_v
 #: A continuous pole closer to the origin than this (relative to the largest pole
 #: magnitude, or absolutely) counts as an integrator.
 _ORIGIN_TOL = 1e-9
+#: Largest |pole| x period a ZOH discretization takes: such a pole has died out 1e6
+#: time constants before the next sample already; beyond it the matrix exponential
+#: overflows (``den = 1e-300, 1``).
+MAX_POLE_TIMES_PERIOD = 1e6
 
 
 @dataclass(frozen=True)
@@ -68,6 +72,11 @@ class DiscreteSS:
         return out
 
 
+def _coeffs(arr) -> list[float]:
+    """Coefficients as plain floats (for messages: ``[1e-300, 1.0]``)."""
+    return [float(x) for x in np.ravel(arr)]
+
+
 def _trim(coeffs, field: str) -> np.ndarray:
     try:
         arr = np.atleast_1d(np.asarray(coeffs, dtype=float))
@@ -96,39 +105,62 @@ def check_continuous_tf(num, den) -> tuple[np.ndarray, np.ndarray]:
     den_a = _trim(den, "den")
     if num_a.size > den_a.size:
         raise InputError(
-            "num", list(num_a), f"degree <= denominator degree {den_a.size - 1}",
+            "num", _coeffs(num_a), f"degree <= denominator degree {den_a.size - 1}",
             "the transfer function is improper (more zeros than poles)",
         )
     poles = np.roots(den_a) if den_a.size > 1 else np.zeros(0)
     scale = max(1.0, float(np.max(np.abs(poles)))) if poles.size else 1.0
     at_origin = np.abs(poles) <= _ORIGIN_TOL * scale
     if np.count_nonzero(at_origin) > 1:
-        raise InputError("den", list(den_a), "at most one pole at s = 0",
+        raise InputError("den", _coeffs(den_a), "at most one pole at s = 0",
                          "two or more integrators make the loop unstable-looking")
     others = poles[~at_origin]
     if np.any(others.real >= -_ORIGIN_TOL * scale):
         bad = [complex(p) for p in others if p.real >= -_ORIGIN_TOL * scale]
-        raise InputError("den", list(den_a), "every pole except one integrator in Re(s) < 0",
+        raise InputError("den", _coeffs(den_a), "every pole except one integrator in Re(s) < 0",
                          f"unstable-looking poles {bad}")
     # Low-frequency gain sign: ratio of the lowest-order non-zero coefficients.
     n_low = num_a[np.nonzero(num_a)[0][-1]]
     d_low = den_a[np.nonzero(den_a)[0][-1]]
     if n_low / d_low < 0:
-        raise InputError("num", list(num_a), "positive low-frequency gain",
+        raise InputError("num", _coeffs(num_a), "positive low-frequency gain",
                          "a negative gain is positive feedback here; use polarity=-1 if the chain is inverted")
     return num_a, den_a
 
 
-def discretize_zoh(num, den, period_s: float) -> DiscreteSS:
-    """ZOH discretization of C(s) at ``period_s`` with ``scipy.signal.cont2discrete``."""
+def discretize_zoh(num, den, period_s: float, field: str = "den") -> DiscreteSS:
+    """ZOH discretization of C(s) at ``period_s`` with ``scipy.signal.cont2discrete``.
+
+    InputError naming ``field`` for a pole faster than ``MAX_POLE_TIMES_PERIOD /
+    period_s`` rad/s, or coefficients whose state space is not finite (a vanishing
+    leading coefficient)."""
     _check_period(period_s)
-    a, b, c, d = signal.tf2ss(num, den)
+    den_a = np.atleast_1d(np.asarray(den, dtype=float))
+    with np.errstate(all="ignore"):
+        poles = np.roots(den_a) if den_a.size > 1 else np.zeros(0)
+        if poles.size and not (np.all(np.isfinite(poles))
+                               and float(np.max(np.abs(poles))) * period_s <= MAX_POLE_TIMES_PERIOD):
+            raise InputError(field, _coeffs(den_a), f"poles with |s| <= {MAX_POLE_TIMES_PERIOD / period_s:.3g} rad/s "
+                             f"({MAX_POLE_TIMES_PERIOD:g} / period_s)", "a vanishing leading coefficient?")
+        try:
+            a, b, c, d = signal.tf2ss(num, den)
+        except (ValueError, np.linalg.LinAlgError, ZeroDivisionError):
+            a = None
+        if a is None or not all(np.all(np.isfinite(m)) for m in (a, b, c, d)):
+            raise InputError(field, _coeffs(den_a), "coefficients with a finite state space",
+                             "a vanishing leading coefficient or a huge gain?")
     if a.size == 0:
         return DiscreteSS(np.zeros((0, 0)), np.zeros(0), np.zeros(0), float(np.ravel(d)[0]), period_s)
-    ad, bd, cd, dd, _ = signal.cont2discrete((a, b, c, d), period_s, method="zoh")
+    try:
+        ad, bd, cd, dd, _ = signal.cont2discrete((a, b, c, d), period_s, method="zoh")
+    except (ValueError, np.linalg.LinAlgError):
+        ad = None
+    if ad is None or not all(np.all(np.isfinite(m)) for m in (ad, bd, cd, dd)):
+        raise InputError(field, _coeffs(den_a), f"a transfer function a ZOH at {period_s:g} s can represent",
+                         "the discrete state space is not finite")
     eig = np.abs(np.linalg.eigvals(ad))
     if np.any(eig > 1.0 + 1e-9):  # cannot happen after the continuous check; kept as a guard
-        raise InputError("den", list(den), "discrete poles inside the unit circle", f"|z| = {eig.max()}")
+        raise InputError(field, _coeffs(den), "discrete poles inside the unit circle", f"|z| = {eig.max()}")
     return DiscreteSS(np.asarray(ad, float), np.ravel(bd).astype(float), np.ravel(cd).astype(float),
                       float(np.ravel(dd)[0]), period_s)
 
@@ -139,7 +171,7 @@ def low_pass_zoh(tau_s: float, period_s: float) -> DiscreteSS:
         raise InputError("filter_tau_s", tau_s, "a finite number >= 0 (0 = no filter)")
     if tau_s == 0:
         return DiscreteSS(np.zeros((0, 0)), np.zeros(0), np.zeros(0), 1.0, period_s)
-    return discretize_zoh([1.0], [tau_s, 1.0], period_s)
+    return discretize_zoh([1.0], [tau_s, 1.0], period_s, field="filter_tau_s")
 
 
 def _real(value) -> float | None:
@@ -156,6 +188,15 @@ def _real(value) -> float | None:
 def _check_period(period_s: float) -> None:
     if not ((_real(period_s) or 0.0) > 0):
         raise InputError("period_s", period_s, "a finite number of seconds > 0")
+
+
+def check_loop_period(period_s: float) -> None:
+    """InputError unless ``period_s`` is within ``LAB.zloop_period_range_s`` (seconds):
+    a shorter period than a DAQ read and write take is an overrun on every tick."""
+    lo, hi = LAB.zloop_period_range_s
+    x = _real(period_s)
+    if x is None or not lo <= x <= hi:
+        raise InputError("period_s", period_s, f"{lo:g} <= period <= {hi:g} s")
 
 
 @dataclass(frozen=True)
@@ -195,7 +236,7 @@ class ZController:
         anti_windup: bool = True,
         initial_output_v: float = 0.0,
     ) -> None:
-        _check_period(period_s)
+        check_loop_period(period_s)
         self.num, self.den = check_continuous_tf(num, den)
         self.period_s = float(period_s)
         self.ss = discretize_zoh(self.num, self.den, self.period_s)
@@ -477,9 +518,17 @@ def default_pi_gains(
         k = z_nm_per_daq_v() / LAB.photodiode_nm_per_v / math.sqrt(2.0)
     if not (k > 0 and math.isfinite(k)):
         raise InputError("plant_gain_v_per_v", k, "a finite number > 0")
-    if filter_tau_s <= 0:
+    if not (_real(filter_tau_s) is not None and filter_tau_s >= 0):
+        raise InputError("filter_tau_s", filter_tau_s, "a finite number >= 0 (0 = no filter)")
+    if filter_tau_s == 0:
         return 0.0, 1.0 / k  # no filter: plain integrator with a 1 s closed-loop time constant
     kp = 1.0 / k
-    wn = (1.0 + k * kp) / (2.0 * damping * filter_tau_s)
-    ki = filter_tau_s * wn**2 / k
+    try:
+        wn = (1.0 + k * kp) / (2.0 * damping * filter_tau_s)
+        ki = filter_tau_s * wn**2 / k
+    except (OverflowError, ZeroDivisionError):
+        ki = math.inf
+    if not math.isfinite(ki):
+        raise InputError("filter_tau_s", filter_tau_s, "a time constant the default PI gains can follow",
+                         f"ki would be {ki}")
     return kp, ki

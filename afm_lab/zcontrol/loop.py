@@ -15,6 +15,22 @@ test), deterministically and as fast as the CPU allows. ``stop()`` (safe from an
 thread, any number of times) cancels the task, holds the last Z and returns a
 ``ZLoopReport``. ``run_for(duration_s)`` / ``run_ticks(n)`` start the loop if needed and
 let that much time / that many ticks pass (tests, the CLI).
+
+What went wrong is part of the telemetry (``health()``, ``status()``, the report):
+``fault`` (None, or ``{"type", "message", "tick", "t_s"}``: the exception that stopped
+the loop, the tick it happened in and when, seconds since the loop's first tick) and
+``saturation`` (``{"ticks", "fraction", "first_s", "last_s", "longest_s"}``: ticks whose
+command was clipped at an output limit, their share of all ticks, the first and last
+of them and the longest unbroken stretch at the limit, seconds as above; counted as the
+ticks run, so not limited by the history's length).
+
+Faults: an exception in a tick (an ``InstrumentError`` from the DAQ: a timeout, a lost
+connection) ends the loop at once: the controller is held and the last Z command is
+written again (best effort: on a dead connection that write fails at once, and the
+fault says so), then the clock task ends; ``running`` turns False. With the VISA DAQ
+(``instruments.visa_common``) a dead server is therefore reported, and the loop
+stopped, within one I/O timeout of the exchange in progress (``timeout_s``, 5 s by
+default), and at the next tick when the connection is seen closed before it.
 """
 
 from __future__ import annotations
@@ -124,9 +140,49 @@ class ZLoopReport:
     saturated_ticks: int
     fault: str | None = None
     settings: dict = field(default_factory=dict)
+    #: The fault as ``{"type", "message", "tick", "t_s"}`` (None without one).
+    fault_info: dict | None = None
+    #: ``{"ticks", "fraction", "first_s", "last_s", "longest_s"}`` (see the module doc).
+    saturation: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+class _SaturationCount:
+    """Ticks at an output limit and their stretches, counted tick by tick (times in
+    seconds since the loop's first tick). Updated by the loop's thread; read as a
+    consistent copy under a lock."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.ticks_total = 0
+        self.ticks = 0
+        self.first_s: float | None = None
+        self.last_s: float | None = None
+        self.longest_s = 0.0
+        self._run_start_s: float | None = None  # start of the stretch in progress
+
+    def add(self, t_s: float, saturated: bool, period_s: float) -> None:
+        with self._lock:
+            self.ticks_total += 1
+            if not saturated:
+                self._run_start_s = None
+                return
+            self.ticks += 1
+            if self.first_s is None:
+                self.first_s = t_s
+            if self._run_start_s is None:
+                self._run_start_s = t_s
+            self.last_s = t_s
+            # A stretch lasts from its first tick to the end of its last tick's period.
+            self.longest_s = max(self.longest_s, t_s - self._run_start_s + period_s)
+
+    def as_dict(self) -> dict:
+        with self._lock:
+            fraction = self.ticks / self.ticks_total if self.ticks_total else 0.0
+            return {"ticks": self.ticks, "fraction": fraction, "first_s": self.first_s, "last_s": self.last_s,
+                    "longest_s": self.longest_s}
 
 
 def _pct(a: np.ndarray, q: float) -> float:
@@ -227,6 +283,9 @@ class ZLoop:
         self._overruns = 0
         self._missed = 0
         self._fault: str | None = None
+        self._fault_info: dict | None = None
+        self._saturation = _SaturationCount()
+        self._t_first: float | None = None  # start of the first tick: origin of fault/saturation times
         self._task: Task | None = None  # the clock's handle of the registered tick
         self._stop_lock = threading.Lock()
         self._report: ZLoopReport | None = None
@@ -280,6 +339,22 @@ class ZLoop:
     def fault(self) -> str | None:
         """Why the loop stopped on its own (an instrument error), else None."""
         return self._fault
+
+    @property
+    def fault_info(self) -> dict | None:
+        """The fault as ``{"type", "message", "tick", "t_s"}``, else None."""
+        return None if self._fault_info is None else dict(self._fault_info)
+
+    def saturation(self) -> dict:
+        """``{"ticks", "fraction", "first_s", "last_s", "longest_s"}``: ticks at an
+        output limit so far (see the module docstring)."""
+        return self._saturation.as_dict()
+
+    def status(self) -> dict:
+        """Everything a panel shows, cheap to poll: ``running``, ``ticks``, ``fault``
+        (``fault_info``), ``saturation`` and the timing ``health()``."""
+        return {"running": self.running, "ticks": self._ticks, "fault": self.fault_info,
+                "saturation": self.saturation(), "health": self.health()}
 
     # -- running --------------------------------------------------------------------------
     def start(self, enabled: bool = True) -> None:
@@ -432,10 +507,22 @@ class ZLoop:
         try:
             self._tick(tick)
         except Exception as exc:
-            self._fault = f"{type(exc).__name__}: {exc}"
-            log.error("Z loop stopped by a fault at tick %d: %s", self._ticks, self._fault)
+            self._record_fault(exc)
+            info = self._fault_info or {}
+            log.error("Z loop stopped by a fault at tick %d (t = %.3f s): %s", self._ticks, info.get("t_s", 0.0),
+                      self._fault)
             self._hold_last_z()
             raise
+
+    def _record_fault(self, exc: BaseException, what: str = "") -> None:
+        """Keep the first fault: its text, and type/message/tick/time for the telemetry."""
+        if self._fault is not None:
+            return
+        message = f"{what}{exc}"
+        self._fault = f"{what}{type(exc).__name__}: {exc}"
+        t_s = self.clock.now()
+        self._fault_info = {"type": type(exc).__name__, "message": message, "tick": self._ticks,
+                            "t_s": t_s - (t_s if self._t_first is None else self._t_first)}
 
     def _tick(self, tick) -> None:
         """One tick, due at ``tick.due_s`` (the clock calls it; ``tick.skipped``: the
@@ -456,6 +543,9 @@ class ZLoop:
             self._missed += tick.skipped
             log.warning("Z loop overrun at tick %d: started %.3f ms late (period %.3f ms), %d deadline(s) skipped",
                         self._ticks, 1e3 * jitter, 1e3 * period, tick.skipped)
+        if self._t_first is None:
+            self._t_first = t_start
+        self._saturation.add(t_start - self._t_first, bool(res.saturated), period)
         actual_period = math.nan if self._prev_start is None else t_start - self._prev_start
         self._history.append((
             t_start, deadline, error_v, res.filtered_error_v, res.control_v, res.step_v, res.output_v,
@@ -470,7 +560,7 @@ class ZLoop:
         try:
             self._daq.write(self._ao, self.controller.last_output_v)
         except Exception as exc:  # noqa: BLE001 - the report carries it
-            self._fault = self._fault or f"hold failed: {type(exc).__name__}: {exc}"
+            self._record_fault(exc, "hold failed: ")
 
     # -- what happened ----------------------------------------------------------------
     def history(self, last_n: int | None = None) -> dict[str, np.ndarray]:
@@ -497,6 +587,8 @@ class ZLoop:
             "compute_mean_s": float(h["compute_s"].mean()) if h["compute_s"].size else math.nan,
             "compute_max_s": float(h["compute_s"].max()) if h["compute_s"].size else math.nan,
             "thread_priority": self._thread_priority,
+            "fault": self.fault_info,
+            "saturation": self.saturation(),
         }
 
     def report(self) -> ZLoopReport:
@@ -522,6 +614,8 @@ class ZLoop:
             last_output_v=self.controller.last_output_v,
             saturated_ticks=int(np.count_nonzero(h["saturated"])),
             fault=self._fault,
+            fault_info=self.fault_info,
+            saturation=self.saturation(),
             settings={**self.controller.settings(), "z_resolution_nm": z_resolution_nm(),
                       "error_channel": self._ai, "z_channel": self._ao},
         )
