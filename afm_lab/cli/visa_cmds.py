@@ -9,10 +9,15 @@ digitizer and DAQ drives, records and Z-controls one cantilever.
 ``daq``: VISA resource strings for ``[rig.generator]`` / ``[rig.digitizer]`` /
 ``[rig.daq]`` with ``backend = "visa"``).
 Port 0 picks a free port (the JSON / the stderr line tell which).
+
+Each port serves ``--max-clients`` clients at once, each with its own SCPI error queue;
+one more is told so in one line and closed, after the clients silent for longer than
+``--idle-timeout-s`` have been dropped to make room (``sim.emulators.server``).
 """
 
 from __future__ import annotations
 
+import math
 import signal
 import sys
 import threading
@@ -30,7 +35,7 @@ def _serve_sim(args) -> int:
     from afm_lab.config.settings import load_rig_settings
     from afm_lab.sim.plant.config import plant_config_from
     from afm_lab.errors import InputError
-    from afm_lab.sim.emulators.server import SimInstrumentServers, check_host
+    from afm_lab.sim.emulators.server import SimInstrumentServers, check_client_limits, check_host
     from afm_lab.sim.plant.virtual_afm import VirtualAFM
 
     check_host(args.host, args.allow_remote)
@@ -42,8 +47,10 @@ def _serve_sim(args) -> int:
         for other, other_port in ports[:i]:
             if port == other_port and port != 0:
                 raise InputError(field, port, f"a port other than --{other.replace('_', '-')}")
-    if args.duration_s is not None and not args.duration_s >= 0:
-        raise InputError("duration_s", args.duration_s, ">= 0")
+    if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s >= 0):
+        raise InputError("duration_s", args.duration_s, "a finite number of seconds >= 0 (leave it out to serve "
+                         "until Ctrl-C / SIGTERM)")
+    check_client_limits(args.max_clients, args.idle_timeout_s)
     overrides = dict(load_rig_settings(args.config).plant) if args.config else {}
     if args.demo:
         overrides["demo"] = True
@@ -55,7 +62,8 @@ def _serve_sim(args) -> int:
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
     servers = SimInstrumentServers(plant, args.host, args.awg_port, args.scope_port, args.allow_remote,
                                    daq_port=args.daq_port, awg_model=args.awg_model,
-                                   scope_model=args.scope_model, daq_model=args.daq_model)
+                                   scope_model=args.scope_model, daq_model=args.daq_model,
+                                   max_clients=args.max_clients, idle_timeout_s=args.idle_timeout_s)
     try:
         servers.start()
         res = servers.resources
@@ -98,5 +106,11 @@ def register(sub) -> None:
     p.add_argument("--config", default=None, help="TOML file whose [rig.plant] overrides the virtual AFM")
     p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds "
                    "(default: until Ctrl-C / SIGTERM)")
+    p.add_argument("--max-clients", type=int, default=SCPI.max_clients,
+                   help=f"clients each port serves at once; one more is told so and closed (default "
+                        f"{SCPI.max_clients})")
+    p.add_argument("--idle-timeout-s", type=float, default=SCPI.idle_timeout_s,
+                   help="a client silent this long is dropped when its port is full and another connects "
+                        f"(s, default {SCPI.idle_timeout_s:g})")
     p.add_argument("--json", action="store_true", help="print one JSON object (ports, resources) when serving")
     p.set_defaults(func=_serve_sim)
