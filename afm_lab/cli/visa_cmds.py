@@ -28,6 +28,8 @@ from afm_lab.config.limits import SCPI
 #: Default models (kept in step with afm_lab.sim.emulators; not imported here so the CLI
 #: parser does not load the simulator).
 AWG_DEFAULT, SCOPE_DEFAULT, DAQ_DEFAULT = "33522B", "DSOX3024T", "U2351A"
+#: Longest ``--duration-s`` (s): a year; leave it out to serve until stopped.
+MAX_DURATION_S = 366 * 24 * 3600.0
 
 
 def _serve_sim(args) -> int:
@@ -47,9 +49,12 @@ def _serve_sim(args) -> int:
         for other, other_port in ports[:i]:
             if port == other_port and port != 0:
                 raise InputError(field, port, f"a port other than --{other.replace('_', '-')}")
-    if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s >= 0):
-        raise InputError("duration_s", args.duration_s, "a finite number of seconds >= 0 (leave it out to serve "
-                         "until Ctrl-C / SIGTERM)")
+    if args.duration_s is not None and not (math.isfinite(args.duration_s)
+                                            and 0 <= args.duration_s <= MAX_DURATION_S):
+        raise InputError("duration_s", args.duration_s, f"0 <= duration <= {MAX_DURATION_S:g} s (leave it out to "
+                         "serve until Ctrl-C / SIGTERM)")
+    if args.seed < 0:
+        raise InputError("seed", args.seed, "a whole number >= 0")
     check_client_limits(args.max_clients, args.idle_timeout_s)
     overrides = dict(load_rig_settings(args.config).plant) if args.config else {}
     if args.demo:

@@ -237,8 +237,12 @@ def _zloop(args: argparse.Namespace) -> int:
     from afm_lab.zcontrol import ZLoop
     from afm_lab.zcontrol.summary import error_around_step
 
-    if not (math.isfinite(args.duration_s) and args.duration_s > 0):
-        raise InputError("duration_s", args.duration_s, "a finite number of seconds > 0")
+    if not (math.isfinite(args.duration_s) and 0 < args.duration_s <= LAB.zloop_max_duration_s):
+        raise InputError("duration_s", args.duration_s, f"0 < duration <= {LAB.zloop_max_duration_s:g} s")
+    if args.seed is not None and args.seed < 0:
+        raise InputError("seed", args.seed, "a whole number >= 0")
+    if args.z_start_v is not None and not math.isfinite(args.z_start_v):
+        raise InputError("z_start_v", args.z_start_v, "a finite number of DAQ volts")
     if not (math.isfinite(args.max_saturation_s) and args.max_saturation_s > 0):
         raise InputError("max_saturation_s", args.max_saturation_s, "a finite number of seconds > 0")
     at_s = None

@@ -112,8 +112,13 @@ class LabDefaults:
     zloop_period_range_s: tuple[float, float] = field(default=(1e-3, 10.0))
     zloop_filter_tau_s: float = 2.0
     zloop_reference_v: float = 0.0
+    #: Longest feedback-filter time constant (s): far slower than any drift worth
+    #: following, and the filter's steady state stays well conditioned.
+    zloop_max_filter_tau_s: float = 1000.0
     #: Longest time Z may stay at an output limit before ``afm-lab zloop`` fails (s).
     zloop_max_saturation_s: float = 1.0
+    #: Longest ``afm-lab zloop --duration-s`` (s): a week of drift control.
+    zloop_max_duration_s: float = 7 * 24 * 3600.0
     #: Thermal drift range of the scanner (section 2.4).
     drift_nm_per_s_range: tuple[float, float] = field(default=(0.01, 0.2))
     #: Cycles averaged before / after a Z step (section 4.3.1).

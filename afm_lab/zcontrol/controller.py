@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
-from afm_lab.config.limits import LAB
+from afm_lab.config.limits import DAQ_6221, LAB
 from afm_lab.errors import InputError, LimitExceeded
 from afm_lab.zcontrol.resolution import z_command_limits_v, z_nm_per_daq_v
 
@@ -165,10 +165,21 @@ def discretize_zoh(num, den, period_s: float, field: str = "den") -> DiscreteSS:
                       float(np.ravel(dd)[0]), period_s)
 
 
+MAX_FILTER_TAU_S = LAB.zloop_max_filter_tau_s
+#: Largest |reference| of the error signal (V): the widest DAQ input range.
+MAX_REFERENCE_V = max(DAQ_6221.ai_ranges_v)
+
+
+def check_filter_tau_s(tau_s: float) -> None:
+    """InputError unless 0 <= ``tau_s`` <= ``MAX_FILTER_TAU_S`` seconds (0: no filter)."""
+    x = _real(tau_s)
+    if x is None or not 0 <= x <= MAX_FILTER_TAU_S:
+        raise InputError("filter_tau_s", tau_s, f"0 <= tau <= {MAX_FILTER_TAU_S:g} s (0 = no filter)")
+
+
 def low_pass_zoh(tau_s: float, period_s: float) -> DiscreteSS:
     """First-order low-pass 1/(tau s + 1), ZOH-discretized; ``tau_s = 0`` is a pass-through."""
-    if not (math.isfinite(tau_s) and tau_s >= 0):
-        raise InputError("filter_tau_s", tau_s, "a finite number >= 0 (0 = no filter)")
+    check_filter_tau_s(tau_s)
     if tau_s == 0:
         return DiscreteSS(np.zeros((0, 0)), np.zeros(0), np.zeros(0), 1.0, period_s)
     return discretize_zoh([1.0], [tau_s, 1.0], period_s, field="filter_tau_s")
@@ -300,8 +311,9 @@ class ZController:
 
     def set_reference_v(self, reference_v: float) -> None:
         """Reference the filtered error is compared with (V, default 0)."""
-        if _real(reference_v) is None:
-            raise InputError("reference_v", reference_v, "a finite number of volts")
+        x = _real(reference_v)
+        if x is None or abs(x) > MAX_REFERENCE_V:
+            raise InputError("reference_v", reference_v, f"|reference| <= {MAX_REFERENCE_V:g} V (the error input range)")
         with self._lock:
             self.reference_v = float(reference_v)
 
@@ -518,8 +530,7 @@ def default_pi_gains(
         k = z_nm_per_daq_v() / LAB.photodiode_nm_per_v / math.sqrt(2.0)
     if not (k > 0 and math.isfinite(k)):
         raise InputError("plant_gain_v_per_v", k, "a finite number > 0")
-    if not (_real(filter_tau_s) is not None and filter_tau_s >= 0):
-        raise InputError("filter_tau_s", filter_tau_s, "a finite number >= 0 (0 = no filter)")
+    check_filter_tau_s(filter_tau_s)
     if filter_tau_s == 0:
         return 0.0, 1.0 / k  # no filter: plain integrator with a 1 s closed-loop time constant
     kp = 1.0 / k
