@@ -12,6 +12,7 @@ import argparse
 import pathlib
 import sys
 
+from afm_lab.config.limits import SCPI
 from afm_lab.sim.emulators import awg, daq, scope
 
 DOC_PATH = pathlib.Path(__file__).resolve().parents[3] / "docs" / "emulators.md"
@@ -48,7 +49,11 @@ def render_markdown() -> str:
            "tables; do not edit by hand. Upper-case letters are the short form (the short or the long",
            "form is accepted), `[...]` is optional, `{1,2}` are the numeric suffixes a node takes. A",
            "command that is not listed answers -113 (Undefined header) in `SYST:ERR?`, a suffix",
-           "outside the list -114; a set form used as a query (or the reverse) -113.", ""]
+           "outside the list -114; a set form used as a query (or the reverse) -113. Every client",
+           "connection has its own error queue (`SYST:ERR?`, `*CLS`); a port serves `--max-clients`",
+           f"clients at once (default {SCPI.max_clients}) and drops clients idle for `--idle-timeout-s` "
+           f"(default {SCPI.idle_timeout_s:g} s)",
+           "when it is full.", ""]
     for title, cls, models, default, option in sections:
         inst = cls(_NoPlant(), default)
         out += [f"## {title}", "", _first_line(cls.__module__ and sys.modules[cls.__module__].__doc__), "",

@@ -252,13 +252,13 @@ class ScpiInstrument:
         add = self.add
         add("*IDN", None, lambda a: self._no_args(a) or self.idn(), "identity: maker,model,serial,firmware")
         add("*RST", lambda a: self._no_args(a) or self.reset(), None, "reset to the power-on defaults")
-        add("*CLS", lambda a: self._no_args(a) or self.errors.clear(), None, "clear the error queue")
+        add("*CLS", lambda a: self._no_args(a) or self.errors.clear(), None, "clear this session's error queue")
         add("*OPC", lambda a: self._no_args(a), lambda a: self._no_args(a) or self.wait_complete() or "1",
             "operation complete (the query waits for pending operations)")
         add("*WAI", lambda a: self._no_args(a) or self.wait_complete(), None, "wait for pending operations")
         add("*TST", None, lambda a: self._no_args(a) or "0", "self-test (0 = passed)")
         add("SYSTem:ERRor[:NEXT]", None, lambda a: self._no_args(a) or self.errors.pop(),
-            "oldest error of the queue (0,\"No error\" when empty)")
+            "oldest error of this session's queue (0,\"No error\" when empty)")
         add("SYSTem:VERSion", None, lambda a: self._no_args(a) or "1999.0", "SCPI version")
         self._register()
         self.reset()
