@@ -185,3 +185,22 @@ def test_a_killed_serve_sim_process_stops_the_loop_within_a_few_timeouts(rm):
         if proc.poll() is None:
             proc.kill()
             proc.wait(30)
+
+
+def test_a_paused_server_stops_the_loop_on_a_timeout_and_the_session_recovers(servers, rm):
+    daq = _daq(servers.resources["daq"], rm)
+    loop = _held_loop(daq)
+    try:
+        assert _wait_for(lambda: loop.ticks >= 3, 10 * TIMEOUT_S)
+        t0 = time.monotonic()
+        servers.daq_server.pause()
+        assert _wait_for(lambda: not loop.running, 4 * TIMEOUT_S)
+        assert time.monotonic() - t0 < 4 * TIMEOUT_S  # the read's timeout, the resync's, the hold's
+        assert loop.fault_info["type"] == "InstrumentTimeout"
+        assert not loop.controller.enabled
+        servers.daq_server.resume()  # the late replies arrive; none is read as an answer
+        assert daq.output_v("ao0") == pytest.approx(loop.controller.last_output_v, abs=1e-3)
+        assert daq.errors() == []
+    finally:
+        loop.stop()
+        daq.close()

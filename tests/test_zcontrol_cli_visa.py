@@ -140,7 +140,10 @@ def test_zloop_config_of_a_simulated_rig_matches_backend_sim(tmp_path, capsys):
     rc, from_flags, _ = _run(capsys, "--backend", "sim", "--seed", "3", "--drift-nm-per-s", "0.2",
                              "--duration-s", "20", "--json")
     assert rc == 0
-    assert from_config == pytest.approx(from_flags, rel=1e-12)  # same plant, same drift, same loop
+    numbers = [k for k, v in from_flags.items() if isinstance(v, (int, float))]
+    # Same plant, same drift, same loop.
+    assert {k: from_config[k] for k in numbers} == pytest.approx({k: from_flags[k] for k in numbers}, rel=1e-12)
+    assert from_config["fault"] == from_flags["fault"] and from_config["saturation"] == from_flags["saturation"]
     # The slow default loop (2 s feedback filter) trails the ramp by about a second.
     assert from_config["z_travel_nm"] == pytest.approx(0.2 * 20, rel=0.1)
     # The command line's drift wins over the file's.

@@ -170,6 +170,7 @@ class ScpiSession:
         self._sock = _raw_socket(self._rm, self._session)
         self._stale = False
         self._marker: tuple[str, str] = ("*OPC?", "1")
+        self._markers_unanswered = 0  # marker queries sent whose answer has not been read
 
     def set_marker(self, query: str, answer: str) -> None:
         """The query whose known ``answer`` ends a resynchronization (``*IDN?`` and the
@@ -208,6 +209,9 @@ class ScpiSession:
             raise InstrumentError(f"{self.resource}: {what!r} failed: connection closed by the instrument")
 
     def _resync(self, session, what: str) -> None:
+        """Discard stale input: drain until quiet, then send the marker query and read
+        until the answers of every marker still unanswered (an earlier resync's that
+        timed out, and this one's) have arrived."""
         pyvisa = _import_pyvisa()
         timeout_ms = session.timeout
         try:
@@ -217,16 +221,23 @@ class ScpiSession:
                     stale = session.read_raw()
                 except pyvisa.errors.VisaIOError:
                     break  # quiet: drained
-                self._note("< (stale, discarded) " + stale.decode("ascii", "replace").strip()[:60])
+                text = stale.decode("ascii", "replace").strip()
+                if text == self._marker[1] and self._markers_unanswered > 0:
+                    self._markers_unanswered -= 1  # an earlier resync's marker, answered late
+                self._note("< (stale, discarded) " + text[:60])
             session.timeout = timeout_ms
             query, answer = self._marker
             self._note("> " + query + " (resync)")
             session.write(query)
+            self._markers_unanswered += 1
             for _ in range(_MAX_STALE_LINES):
                 line = session.read().strip()
                 if line == answer:
-                    self._stale = False
-                    return
+                    self._markers_unanswered -= 1
+                    if self._markers_unanswered == 0:
+                        self._stale = False
+                        return
+                    continue
                 self._note("< (stale, discarded) " + line[:60])
         except Exception as exc:  # noqa: BLE001 - pyvisa raises several types here
             self._check_alive(what)

@@ -174,7 +174,7 @@ def check_filter_tau_s(tau_s: float) -> None:
     """InputError unless 0 <= ``tau_s`` <= ``MAX_FILTER_TAU_S`` seconds (0: no filter)."""
     x = _real(tau_s)
     if x is None or not 0 <= x <= MAX_FILTER_TAU_S:
-        raise InputError("filter_tau_s", tau_s, f"0 <= tau <= {MAX_FILTER_TAU_S:g} s (0 = no filter)")
+        raise InputError("filter_tau_s", tau_s, f"a number of seconds >= 0 and <= {MAX_FILTER_TAU_S:g} (0 = no filter)")
 
 
 def low_pass_zoh(tau_s: float, period_s: float) -> DiscreteSS:

@@ -28,9 +28,12 @@ Faults: an exception in a tick (an ``InstrumentError`` from the DAQ: a timeout, 
 connection) ends the loop at once: the controller is held and the last Z command is
 written again (best effort: on a dead connection that write fails at once, and the
 fault says so), then the clock task ends; ``running`` turns False. With the VISA DAQ
-(``instruments.visa_common``) a dead server is therefore reported, and the loop
-stopped, within one I/O timeout of the exchange in progress (``timeout_s``, 5 s by
-default), and at the next tick when the connection is seen closed before it.
+(``instruments.visa_common``, I/O timeout ``timeout_s``, 5 s by default): a server that
+closed the connection (it died, or was stopped) ends the loop at the next tick, or
+within one timeout when a tick was waiting for an answer; a server that stops
+answering with the connection open (paused, hung) within three (the read, the
+resynchronization before its error check, the hold's check). ``tests/test_visa_faults.py``
+holds the loop to these bounds with one timeout to spare.
 """
 
 from __future__ import annotations
