@@ -109,8 +109,18 @@ class LabDefaults:
     #: Photodiode amplitude conversion factor from force calibration.
     photodiode_nm_per_v: float = 15.0
     zloop_period_s: float = 0.030
+    #: Loop periods the Z controller accepts (s): a DAQ read + write takes about a
+    #: millisecond, and beyond 10 s the loop no longer follows thermal drift.
+    zloop_period_range_s: tuple[float, float] = field(default=(1e-3, 10.0))
     zloop_filter_tau_s: float = 2.0
     zloop_reference_v: float = 0.0
+    #: Longest feedback-filter time constant (s): far slower than any drift worth
+    #: following, and the filter's steady state stays well conditioned.
+    zloop_max_filter_tau_s: float = 1000.0
+    #: Longest time Z may stay at an output limit before ``afm-lab zloop`` fails (s).
+    zloop_max_saturation_s: float = 1.0
+    #: Longest ``afm-lab zloop --duration-s`` (s): a week of drift control.
+    zloop_max_duration_s: float = 7 * 24 * 3600.0
     #: Thermal drift range of the scanner (section 2.4).
     drift_nm_per_s_range: tuple[float, float] = field(default=(0.01, 0.2))
     #: Cycles averaged before / after a Z step (section 4.3.1).
@@ -262,6 +272,12 @@ class ScpiNetwork:
     awg_port: int = 5025
     scope_port: int = 5026
     daq_port: int = 5027
+    #: Clients one port serves at once (``serve-sim --max-clients``); one more is told
+    #: so in one line and closed.
+    max_clients: int = 8
+    #: A client silent for longer than this (s) is dropped when the port is full and a
+    #: new client connects (``serve-sim --idle-timeout-s``).
+    idle_timeout_s: float = 60.0
 
 
 SCPI = ScpiNetwork()
