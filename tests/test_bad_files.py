@@ -211,11 +211,14 @@ GENERIC_CASES = [
 
 
 @pytest.mark.parametrize("fmt, variant, i", GENERIC_CASES)
-def test_a_corrupt_input_file_is_refused_in_one_line(tmp_path, capsys, fmt, variant, i):
-    if variant == "unreadable" and os.geteuid() == 0:
-        pytest.skip("root reads files without read permission")
+def test_a_corrupt_input_file_is_refused_in_one_line(tmp_path, capsys, monkeypatch, fmt, variant, i):
     np.save(tmp_path / "good.npy", _image(7))  # the trace of the --retrace case
     path = _make_variant(tmp_path, fmt, variant)
+    if variant == "unreadable" and os.geteuid() == 0:
+        # root reads anything: show the readers what any other user sees (os.access says no)
+        real_access = os.access
+        monkeypatch.setattr(os, "access", lambda p, mode, *a, **k: False if (
+            Path(p) == path and mode & os.R_OK) else real_access(p, mode, *a, **k))
     argv = FORMATS[fmt][2][i](str(path), str(tmp_path / "out.txt"))
     line = refused(capsys, tmp_path, argv, (str(path),))
     assert re.search(r"=('[^']*'|\S+) cannot be used: needs ", line), line

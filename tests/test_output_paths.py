@@ -226,11 +226,15 @@ def test_an_unusable_path_is_one_line_and_nothing_is_written(key, case, tmp_path
     assert not Path(f"/proc/x{FILE_OPTIONS[key][3]}").exists()
 
 
-@pytest.mark.skipif(sys.platform.startswith("win") or os.geteuid() == 0, reason="root writes anywhere")
-def test_a_read_only_folder_is_refused_before_the_work(tmp_path, capsys):
+@pytest.mark.skipif(sys.platform.startswith("win"), reason="POSIX permission bits")
+def test_a_read_only_folder_is_refused_before_the_work(tmp_path, capsys, monkeypatch):
     ro = tmp_path / "ro"
     ro.mkdir()
     ro.chmod(0o555)
+    if os.geteuid() == 0:  # root writes anywhere: show the check what any other user sees
+        real_access = os.access
+        monkeypatch.setattr(os, "access", lambda p, mode, *a, **k: False if (
+            Path(p) == ro and mode & os.W_OK) else real_access(p, mode, *a, **k))
     try:
         assert main(_step(str(ro / "t.csv"))) == 2
         _one_error_line(capsys, "trace-csv")
