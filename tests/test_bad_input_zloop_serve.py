@@ -102,7 +102,10 @@ def _check(capsys, tmp_path, monkeypatch, argv: list[str], field: str) -> None:
     assert len(lines) == 1, (argv, err)
     assert "Traceback" not in err
     line = lines[0]
-    assert (f"{field}=" in line if not field.startswith("--") else f"argument {field}" in line), (argv, line)
+    # a value argparse cannot convert is named as the option (argparse) or as its field
+    named = (f"{field}=",) if not field.startswith("--") else (
+        f"argument {field}", f"{field[2:].replace('-', '_')}=", f"{field[2:]}=")
+    assert any(n in line for n in named), (argv, line)
     assert not any(tmp_path.iterdir()), (argv, list(tmp_path.iterdir()))
 
 
