@@ -106,11 +106,11 @@ def _visa_context(monkeypatch, servers) -> dict:
     for inst in (servers.awg, servers.scope, servers.daq):
         execute = inst.execute
 
-        def recording(message, gone=None, _execute=execute, _name=type(inst).__name__):
+        def recording(message, _execute=execute, _name=type(inst).__name__, **kw):
             text = bytes(message)[:200].decode("ascii", "replace")
             if not all(part.strip().endswith("?") for part in text.split(";")):
                 received.append(f"{_name}: {text[:60]}")
-            return _execute(message, gone=gone)
+            return _execute(message, **kw)  # gone=, errors= (the connection's own queue)
 
         monkeypatch.setattr(inst, "execute", recording)
     return {"servers": servers, "sent": lambda: list(received)}
