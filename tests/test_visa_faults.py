@@ -55,9 +55,23 @@ def _rig(daq: VisaDaq) -> SimpleNamespace:
                            z_output_v=lambda: daq.output_v("ao0"))
 
 
+def _warm_up(daq: VisaDaq, attempts: int = 30) -> None:
+    """Read until the server answers within the test's short timeout: a freshly started
+    server's first answers (the plant's first integration) can take longer on a loaded
+    machine, and that is not the fault these tests are about."""
+    for _ in range(attempts):
+        try:
+            daq.read("ai0")
+            return
+        except InstrumentError:
+            continue
+    raise AssertionError("the server never answered within the timeout")
+
+
 def _held_loop(daq: VisaDaq) -> ZLoop:
     """A running loop with the controller held: every tick still reads AI and writes AO
     (and checks the error queue), Z does not move."""
+    _warm_up(daq)
     loop = ZLoop(_rig(daq), ZController.default())
     loop.start(enabled=False)
     return loop
