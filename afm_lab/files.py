@@ -96,24 +96,103 @@ def _creatable_in(folder: Path) -> str | None:
     return None
 
 
-def check_new_file(path: str | os.PathLike, field: str = "path", overwrite: bool = False) -> Path:
+#: The hint of a refusal to replace an existing file (commands with ``--overwrite``).
+OVERWRITE_HINT = "refusing to overwrite; pass --overwrite to replace it"
+#: The hint for run files: nothing replaces one (a run is data that cannot be re-taken).
+RUN_FILE_HINT = "run files are never overwritten; choose a new name"
+#: What a writer's temporary names add to the final name, at most: ``.<name>.<8 hex>.part``
+#: and the run-file journal folder beside it, ``.<name>.<8 hex>.journal.part``.
+TEMP_NAME_EXTRA = len(".") + len(".") + 8 + len(".journal") + len(PART_SUFFIX)
+#: Offsets where an HDF5 file's signature may sit (0, then doubling from 512).
+_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+_HDF5_OFFSETS = (0,) + tuple(512 << k for k in range(24))
+
+
+def is_hdf5_file(path: str | os.PathLike) -> bool:
+    """True when ``path`` is a file that holds an HDF5 signature (a run file, whatever its
+    name): read at the offsets the HDF5 format allows, no h5py needed. False when unreadable."""
+    try:
+        with open(path, "rb") as fh:
+            size = os.fstat(fh.fileno()).st_size
+            for offset in _HDF5_OFFSETS:
+                if offset + len(_HDF5_SIGNATURE) > size:
+                    break
+                fh.seek(offset)
+                if fh.read(len(_HDF5_SIGNATURE)) == _HDF5_SIGNATURE:
+                    return True
+    except OSError:
+        return False
+    return False
+
+
+def _normalized(path: str | os.PathLike) -> Path:
+    """``path`` with ``.`` and ``..`` resolved in the text (``a/x/../b`` -> ``a/b``): a
+    folder chain is never created through a name that only appears in ``..`` steps."""
+    return Path(os.path.normpath(os.fspath(path)))
+
+
+def _limit(folder: Path, name: str, default: int) -> int:
+    try:
+        value = os.pathconf(folder, name)
+    except (OSError, ValueError, AttributeError):
+        return default
+    return value if value and value > 0 else default
+
+
+def _exists(p: Path) -> bool:
+    try:
+        return p.exists() or p.is_symlink()
+    except OSError:  # e.g. a name too long to look up
+        return False
+
+
+def _check_lengths(field: str, p: Path, last_extra: int, path_extra: int) -> None:
+    """Refuse a path component longer than the file system's NAME_MAX (the last one plus
+    ``last_extra`` bytes a temporary name adds) or a path (plus ``path_extra``) reaching
+    PATH_MAX, before the path is looked up at all (that would fail with ENAMETOOLONG)."""
+    base = p.parent
+    while not _exists(base) and base != base.parent:
+        base = base.parent
+    name_max = _limit(base, "PC_NAME_MAX", 255)
+    path_max = _limit(base, "PC_PATH_MAX", 4096)
+    parts = p.parts
+    for i, part in enumerate(parts):
+        extra = last_extra if i == len(parts) - 1 else 0
+        n = len(os.fsencode(part))
+        if n + extra > name_max:
+            more = f" and {extra} for a temporary name" if extra else ""
+            raise OutputError(field, p, f"names of at most {name_max} bytes{more}",
+                              f"{part[:16]}... has {n} bytes")
+    n = len(os.fsencode(os.path.abspath(p))) + path_extra
+    if n >= path_max:
+        raise OutputError(field, p, f"a path shorter than {path_max} bytes",
+                          f"{n} bytes with the names written inside it")
+
+
+def check_new_file(path: str | os.PathLike, field: str = "path", overwrite: bool = False,
+                   hint: str | None = None) -> Path:
     """Check that ``path`` can be created (or, with ``overwrite``, replaced) now.
 
-    Refuses an existing file (unless ``overwrite``), a folder, a folder chain that runs
-    into a file, or a folder that is not writable. Missing folders are fine (writers
-    create them). Returns the path. Raises OutputError naming ``field``.
+    Refuses an empty path, an existing file (unless ``overwrite``), an HDF5 run file
+    even with ``overwrite`` (run files are never overwritten), a folder, a folder chain
+    that runs into a file, a name longer than the file system allows, or a folder that
+    is not writable. Missing folders are fine (writers create them). ``hint`` replaces
+    the refusal's advice (default: pass --overwrite), for commands without that option.
+    Returns the path with ``.``/``..`` resolved. Raises OutputError naming ``field``.
     """
-    if isinstance(path, bool) or not isinstance(path, (str, os.PathLike)) or str(path) == "":
+    if isinstance(path, bool) or not isinstance(path, (str, os.PathLike)) or os.fspath(path) == "":
         raise OutputError(field, path, "a file path")
-    p = Path(path)
-    if "\x00" in str(p):
-        raise OutputError(field, p, "a file path without NUL characters")
+    if "\x00" in os.fspath(path):
+        raise OutputError(field, path, "a file path without NUL characters")
+    p = _normalized(path)
+    _check_lengths(field, p, TEMP_NAME_EXTRA, TEMP_NAME_EXTRA)
     if p.is_dir():
         raise OutputError(field, p, "a file path, not a folder")
     if p.exists() or p.is_symlink():
+        if p.is_file() and is_hdf5_file(p):
+            raise OutputError(field, p, "a file name that does not exist yet", f"it is a run file; {RUN_FILE_HINT}")
         if not overwrite:
-            raise OutputError(field, p, "a file name that does not exist yet",
-                              "refusing to overwrite; pass --overwrite to replace it")
+            raise OutputError(field, p, "a file name that does not exist yet", hint or OVERWRITE_HINT)
         if not p.is_file():
             raise OutputError(field, p, "a regular file to overwrite")
     base = _nearest_existing(p.parent)
@@ -128,10 +207,16 @@ def check_new_file(path: str | os.PathLike, field: str = "path", overwrite: bool
 
 
 def check_output_folder(folder: str | os.PathLike, field: str = "out") -> Path:
-    """Check that ``folder`` is (or can be created as) a writable folder. Returns it."""
-    if isinstance(folder, bool) or not isinstance(folder, (str, os.PathLike)) or str(folder) == "":
+    """Check that ``folder`` is (or can be created as) a writable folder whose names fit
+    the file system. Returns it with ``.``/``..`` resolved (``a/x/../b`` -> ``a/b``), so
+    nothing is created under a name that only appears in ``..`` steps. Raises OutputError."""
+    if isinstance(folder, bool) or not isinstance(folder, (str, os.PathLike)) or os.fspath(folder) == "":
         raise OutputError(field, folder, "a folder path")
-    p = Path(folder)
+    if "\x00" in os.fspath(folder):
+        raise OutputError(field, folder, "a folder path without NUL characters")
+    p = _normalized(folder)
+    # room for the files written inside: the lock file, writers' temporary names
+    _check_lengths(field, p, 0, len(os.sep + LOCK_NAME) + TEMP_NAME_EXTRA)
     if p.exists() and not p.is_dir():
         raise OutputError(field, p, "a folder", "it is a file")
     base = _nearest_existing(p)
@@ -384,7 +469,7 @@ class FolderLock:
     """
 
     def __init__(self, folder: str | os.PathLike, owner: str = "", requester: str = "") -> None:
-        self.folder = Path(folder)
+        self.folder = _normalized(folder)
         self.owner = owner or f"afm-lab (pid {os.getpid()})"
         self.requester = requester
         self._fd: int | None = None

@@ -131,8 +131,8 @@ import numpy as np
 
 from afm_lab.config.limits import INPUT_FILES, SCOPE_5122, SCOPE_INFINIIVISION
 from afm_lab.errors import AfmLabError, InputError, InputFileError
-from afm_lab.files import (PART_SUFFIX, AppendLog, OutputError, check_new_file, claim_final_name, fsync_file,
-                           fsync_folder, log_in_use, make_folder, remove_part, save_npy, write_atomic)
+from afm_lab.files import (PART_SUFFIX, RUN_FILE_HINT, AppendLog, OutputError, check_new_file, claim_final_name,
+                           fsync_file, fsync_folder, log_in_use, make_folder, remove_part, save_npy, write_atomic)
 from afm_lab.instruments.base import Record
 from afm_lab.provenance import provenance
 
@@ -502,7 +502,7 @@ class RunWriter:
     def __init__(self, path: str | os.PathLike, note: str = "", settings: Mapping | None = None,
                  run_id: str | None = None, keep_partial_on_abort: bool = False, journal: bool = True,
                  created_utc: str | None = None) -> None:
-        self.path = check_new_file(path, "run file")
+        self.path = check_new_file(path, "run file", hint=RUN_FILE_HINT)
         make_folder(self.path.parent, "run file")
         self.run_id = run_id or str(uuid.uuid4())
         token = self.run_id.replace("-", "")[:8]

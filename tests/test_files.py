@@ -145,3 +145,47 @@ def test_stale_parts_lists_left_over_temporary_files(tmp_path):
     assert sorted(names) == [".a.txt.1234abcd.part", ".r.h5.deadbeef.part"]
     with FolderLock(tmp_path / "sub"):  # a folder being written is left alone
         assert [p.name for p in stale_parts(tmp_path)] == [".a.txt.1234abcd.part"]
+
+
+def test_paths_are_normalized_before_anything_is_created(tmp_path):
+    from afm_lab.files import check_output_folder, make_folder
+
+    odd = tmp_path / "a" / "x" / ".." / ".." / "a"
+    assert check_output_folder(odd) == tmp_path / "a"
+    assert make_folder(odd) == tmp_path / "a"
+    assert check_new_file(tmp_path / "a" / "y" / ".." / "f.txt") == tmp_path / "a" / "f.txt"
+    with FolderLock(tmp_path / "b" / "z" / ".." / ".." / "b"):
+        pass
+    assert sorted(p.name for p in tmp_path.rglob("*")) == [".afm_lab.lock", "a", "b"]
+
+
+def test_names_longer_than_the_file_system_allows_are_refused(tmp_path):
+    name_max = os.pathconf(tmp_path, "PC_NAME_MAX")
+    with pytest.raises(OutputError, match=r"^f='.*' cannot be written: needs names of at most"):
+        check_new_file(tmp_path / ("a" * (name_max + 1)), "f")
+    with pytest.raises(OutputError, match="temporary name"):
+        check_new_file(tmp_path / ("a" * (name_max - 5)), "f")  # fits, but its .part name would not
+    with pytest.raises(OutputError, match="a path shorter than"):
+        check_new_file(tmp_path / "/".join(["a" * 200] * 25) / "f", "f")
+    with pytest.raises(OutputError, match="names of at most"):
+        write_text(tmp_path / ("b" * (name_max + 1)) / "f.txt", "x")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_hint_and_run_files(tmp_path):
+    from afm_lab.files import RUN_FILE_HINT, is_hdf5_file
+
+    taken = tmp_path / "t.txt"
+    taken.write_text("x")
+    with pytest.raises(OutputError, match="pass --overwrite"):
+        check_new_file(taken)
+    with pytest.raises(OutputError, match="choose a new name") as info:
+        check_new_file(taken, hint=RUN_FILE_HINT)
+    assert "--overwrite" not in str(info.value)
+    h5 = tmp_path / "r.bin"
+    h5.write_bytes(b"\0" * 512 + b"\x89HDF\r\n\x1a\n" + b"\0" * 100)  # a user block before the signature
+    assert is_hdf5_file(h5) and not is_hdf5_file(taken)
+    with pytest.raises(OutputError, match="run files are never overwritten"):
+        check_new_file(h5, overwrite=True)
+    with pytest.raises(OutputError, match="a file path"):
+        check_new_file("")

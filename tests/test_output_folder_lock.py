@@ -153,3 +153,14 @@ def test_two_racing_writers_exactly_one_proceeds(tmp_path):
     busy = next(line for line in lines if line.startswith("busy"))
     winner = racers[[line.startswith("got") for line in lines].index(True)]
     assert f"pid {winner.pid}" in busy
+
+
+def test_a_held_folder_named_through_dot_dots_gets_nothing_created_inside(tmp_path, capsys, cheap_demo):
+    out = tmp_path / "dm"
+    holder = _start_holder(out, "afm-lab demo")
+    try:
+        assert main(["demo", "--quick", "--out", str(out / "x" / ".." / ".." / "dm")]) == 3
+        _busy_line(capsys, holder.pid)
+        assert sorted(p.name for p in out.iterdir()) == [".afm_lab.lock", "first.txt"]
+    finally:
+        _stop(holder)

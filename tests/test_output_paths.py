@@ -349,3 +349,187 @@ def test_report_files_are_written_atomically_and_refuse_existing(tmp_path):
     with pytest.raises(OutputError, match="out="):
         report._save(fig, tmp_path / "a.png")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png"]
+
+
+# ---------------------------------------------------------------- hostile paths
+def test_runs_export_refuses_to_write_over_the_run_it_reads(tmp_path, capsys, run_file):
+    import shutil
+
+    own = tmp_path / "self.h5"
+    shutil.copyfile(run_file, own)
+    os.link(own, tmp_path / "alias.h5")
+    before = own.read_bytes()
+    for out in (str(own), str(tmp_path / "sub" / ".." / "self.h5"), str(tmp_path / "alias.h5")):
+        assert main(["runs", "export", str(own), out, "--format", "csv", "--overwrite"]) == 2, out
+        _one_error_line(capsys, "out")
+    assert own.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["alias.h5", "self.h5"]
+
+
+def test_runs_export_never_overwrites_a_run_file(tmp_path, capsys, run_file):
+    import shutil
+
+    other = tmp_path / "other.dat"  # a run file under any name: its content says so
+    shutil.copyfile(run_file, other)
+    before = other.read_bytes()
+    assert main(["runs", "export", str(run_file), str(other), "--format", "csv", "--overwrite"]) == 2
+    assert "run files are never overwritten" in _one_error_line(capsys, "out")
+    assert other.read_bytes() == before
+
+
+def _no_gui(monkeypatch):
+    """``afm_lab.ui.app`` replaced: the checks must end the command before Qt starts."""
+    import types
+
+    fake = types.ModuleType("afm_lab.ui.app")
+    fake.run_gui = lambda **kw: pytest.fail("the GUI started")  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "afm_lab.ui.app", fake)
+
+
+def _settings_gui(settings: str, tmp_path: Path) -> list[str]:
+    return ["gui", "--settings", settings, "--screenshot", str(tmp_path / "s.png"), "--exit-after-s", "0"]
+
+
+@pytest.mark.parametrize("content", ["random bytes", "not ini lines", "nul byte"])
+def test_gui_refuses_a_corrupt_settings_file_and_leaves_it_alone(content, tmp_path, capsys, monkeypatch):
+    _no_gui(monkeypatch)
+    rng = np.random.default_rng(14)
+    data = {"random bytes": rng.integers(0, 256, 500, dtype=np.uint8).tobytes(),
+            "not ini lines": b"[drive]\nfreq=1\nthis is a shopping list\n",
+            "nul byte": b"[drive]\nfreq=1\x00\n"}[content]
+    path = tmp_path / "bad" / "s.ini"
+    path.parent.mkdir()
+    path.write_bytes(data)
+    assert main(_settings_gui(str(path), tmp_path)) == 2
+    _one_error_line(capsys, "settings")
+    assert path.read_bytes() == data
+    assert sorted(p.name for p in path.parent.iterdir()) == ["s.ini"]
+
+
+@pytest.mark.parametrize("case", ["a folder", "under a file", "read-only folder", "empty"])
+def test_gui_refuses_an_unusable_settings_path(case, tmp_path, capsys, monkeypatch):
+    _no_gui(monkeypatch)
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    (tmp_path / "plain").write_text("x")
+    path = {"a folder": str(tmp_path), "under a file": str(tmp_path / "plain" / "s.ini"),
+            "read-only folder": str(ro / "s.ini"), "empty": ""}[case]
+    ro.chmod(0o555)
+    if os.geteuid() == 0:  # root writes anywhere: show the check what any other user sees
+        real_access = os.access
+        monkeypatch.setattr(os, "access", lambda p, mode, *a, **k: False if (
+            Path(p) == ro and mode & os.W_OK) else real_access(p, mode, *a, **k))
+    try:
+        assert main(_settings_gui(path, tmp_path)) == 2
+        _one_error_line(capsys, "settings")
+    finally:
+        ro.chmod(0o755)
+
+
+def test_a_settings_file_qt_wrote_is_accepted(tmp_path):
+    pytest.importorskip("PySide6")
+    from PySide6.QtCore import QByteArray, QSettings
+
+    from afm_lab.cli.gui_cmds import check_settings
+
+    path = tmp_path / "s.ini"
+    qs = QSettings(str(path), QSettings.IniFormat)
+    qs.setValue("top", "x")
+    qs.beginGroup("drive panel")
+    qs.setValue("freq", "300 kHz é=;#[x]")
+    qs.setValue("splitter", QByteArray(bytes(range(256))))
+    qs.setValue("on", True)
+    qs.setValue("nested/key", "a\nb")
+    qs.endGroup()
+    qs.sync()
+    del qs
+    check_settings(str(path))
+    path.write_text("; a comment\n# another\n\n[General]\r\nkey = value\n", encoding="utf-8")
+    check_settings(str(path))
+
+
+@pytest.mark.parametrize("name", ["x.jpg", "x.png.txt", "x", "a{bogus}.png", "a{panel}{x}.png", "a}.png"])
+def test_gui_screenshot_name_must_be_png_with_only_the_panel_placeholder(name, tmp_path, capsys, monkeypatch):
+    _no_gui(monkeypatch)
+    assert main(["gui", "--screenshot", str(tmp_path / name), "--exit-after-s", "0"]) == 2
+    _one_error_line(capsys, "screenshot")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_run_file_refusals_do_not_suggest_an_option_that_does_not_exist(tmp_path, capsys, run_file):
+    taken = tmp_path / "t1.h5"
+    taken.write_bytes(b"earlier")
+    assert main(_tune(str(taken))) == 2
+    line = _one_error_line(capsys, "run-file")
+    assert "run files are never overwritten; choose a new name" in line and "--overwrite" not in line
+    part = tmp_path / ".r.h5.0123abcd.part"
+    part.write_bytes(b"")
+    for out in (taken, run_file):  # any existing file, and a run file
+        assert main(["runs", "recover", str(part), str(out)]) == 2
+        line = _one_error_line(capsys, "out")
+        assert "run files are never overwritten" in line and "--overwrite" not in line
+    assert taken.read_bytes() == b"earlier"
+
+
+@pytest.mark.parametrize("key", ["step --trace-csv", "tune --run-file", "drive design --out", "runs export"])
+@pytest.mark.parametrize("case", ["name", "name with its temporary name", "path"])
+def test_too_long_names_are_one_line_naming_the_option(key, case, tmp_path, capsys, run_file):
+    suffix = FILE_OPTIONS[key][3]
+    path = {"name": str(tmp_path / ("a" * 300 + suffix)),
+            "name with its temporary name": str(tmp_path / ("a" * (250 - len(suffix)) + suffix)),
+            "path": str(tmp_path / "/".join(["b" * 200] * 25) / f"x{suffix}")}[case]
+    assert main(_argv(key, path, run=run_file)) == 2
+    _one_error_line(capsys, FILE_OPTIONS[key][1])
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_too_long_folder_names_are_one_line(tmp_path, capsys):
+    for out in (str(tmp_path / ("d" * 300)), str(tmp_path / "/".join(["d" * 200] * 25))):
+        assert main(["figures", "--only", "4.3", "--out", out]) == 2
+        _one_error_line(capsys, "out")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_empty_paths_are_refused_naming_the_option(tmp_path, capsys, run_file, monkeypatch):
+    _no_gui(monkeypatch)
+    monkeypatch.chdir(tmp_path)
+    part = tmp_path / ".r.h5.0123abcd.part"
+    part.write_bytes(b"")
+    image = tmp_path / "img.npy"
+    np.save(image, np.zeros((4, 4)))
+    cases = {
+        "trace-csv": _step(""), "run-file": _tune(""), "out": _drive_design(""),
+        "--retrace": ["analyze", "image", str(image), "--retrace", ""],
+        "settings": ["gui", "--settings", "", "--screenshot", "s.png", "--exit-after-s", "0"],
+        "screenshot": ["gui", "--screenshot", "", "--exit-after-s", "0"],
+        "log-file": ["--log-file", "", "analyze", "image", str(image)],
+    }
+    for field, argv in cases.items():
+        assert main(argv) == 2, field
+        _one_error_line(capsys, field)
+    assert main(["runs", "recover", str(part), ""]) == 2
+    _one_error_line(capsys, "out")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [part.name, image.name]
+
+
+def test_demo_leftovers_of_an_interrupted_run_are_not_an_earlier_run(tmp_path, capsys, monkeypatch):
+    from afm_lab.experiments import demo as demo_mod
+    from afm_lab.files import LOCK_NAME
+
+    def cheap(out, *args):
+        (out / "report.html").write_text("this demo")
+        return demo_mod.DemoResult(out_dir=str(out))
+
+    monkeypatch.setattr(demo_mod, "_run_demo", cheap)
+    out = tmp_path / "dm"
+    (out / "runs" / ".01_tune.h5.0123abcd.journal.part").mkdir(parents=True)
+    (out / "runs" / ".01_tune.h5.0123abcd.part").write_bytes(b"half")
+    (out / ".report.html.89abcdef.part").write_text("half")
+    (out / LOCK_NAME).write_text("{}")
+    assert main(_demo(str(out))) == 0
+    assert (out / "report.html").read_text() == "this demo"
+    assert (out / "runs" / ".01_tune.h5.0123abcd.part").read_bytes() == b"half"  # kept for runs recover
+    (out / "report.html").unlink()
+    (out / "runs" / "01_tune.h5").write_bytes(b"a finished run")
+    assert main(_demo(str(out))) == 2
+    assert "runs" in _one_error_line(capsys, "out")

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from afm_lab.cli.common import emit_json
 from afm_lab.errors import InputError, InputFileError
-from afm_lab.files import check_new_file
+from afm_lab.files import RUN_FILE_HINT, check_new_file
 
 #: Record-meta / settings keys read from run files (what writers should store).
 FREQ_META_KEYS = ("freq_hz", "drive_freq_hz")
@@ -213,12 +213,14 @@ def cmd_analyze_image(args) -> int:
     from afm_lab.analysis.images import THESIS_THRESHOLD, sharpness_radius, trace_retrace_rms
     from afm_lab.analysis.io_images import load_image
 
+    if args.retrace == "":
+        raise InputError("--retrace", "", "a file path (the retrace image)")
     img = load_image(args.file, field="file")
     threshold = THESIS_THRESHOLD if args.threshold is None else args.threshold
     if not math.isfinite(threshold):
         raise InputError("--threshold", args.threshold, "a finite number")
     pair = None
-    if args.retrace:
+    if args.retrace is not None:  # an empty name is refused by load_image, not ignored
         pair = (_pick_channel(img, args.channel), load_image(args.retrace, field="--retrace").first())
     elif args.channel is None:
         pair = img.trace_retrace()
@@ -304,10 +306,27 @@ def _pick_dataset(run, fmt: str, name: str | None) -> tuple[str, str]:
     return found[0], bare
 
 
+def _not_the_input(file: str, out: str) -> None:
+    """Refuse an export whose output is the run file it reads (same file under any name:
+    a link, ``./``, ``..``), even with --overwrite. Raises OutputError naming ``out``."""
+    import os
+
+    from afm_lab.files import OutputError
+
+    try:
+        same = os.path.samefile(file, out)
+    except (OSError, ValueError):  # either one missing (or not a path): not the same file
+        same = bool(file) and os.path.abspath(file) == os.path.abspath(out)
+    if same:
+        raise OutputError("out", out, "a file other than the run file it exports from",
+                          f"it is {file}; run files are never overwritten")
+
+
 def cmd_runs_export(args) -> int:
     from afm_lab import runfile
 
-    out_path = check_new_file(args.out, "out", args.overwrite)  # before the run file is read
+    _not_the_input(args.file, args.out)
+    out_path = check_new_file(args.out, "out", args.overwrite)  # before the run file is read; never a run file
     fmt = _export_format(args, out_path)
     if args.record is not None and args.dataset is not None:
         raise InputError("--record", args.record, "either --record or --dataset, not both")
@@ -399,7 +418,8 @@ def cmd_runs_recover(args) -> int:
     if not part.name.endswith(".part"):
         raise InputError("part", str(part), "a hidden .<name>.<id>.part file left by a run writer")
     try:
-        info, removed = _recover_one(part, Path(args.out) if args.out else None, args.keep)
+        out = None if args.out is None else check_new_file(args.out, "out", hint=RUN_FILE_HINT)
+        info, removed = _recover_one(part, out, args.keep)
     except NothingToRecover as exc:
         sys.stderr.write(f"afm-lab: error: {exc}\n")
         return 1

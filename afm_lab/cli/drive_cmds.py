@@ -131,7 +131,7 @@ def _print_lines(result: dict) -> None:
 def _design(args: argparse.Namespace) -> int:
     from afm_lab.drive import burst_script, design_biharmonic, design_trajectory
 
-    if args.out:  # before any work: a bad path is one line, nothing computed
+    if args.out is not None:  # before any work: a bad (or empty) path is one line, nothing computed
         check_new_file(args.out, "out", args.overwrite)
     memory = _memory_samples(args.memory_bytes)
     common = dict(
@@ -165,7 +165,7 @@ def _design(args: argparse.Namespace) -> int:
     }
     if args.script:
         result["script"] = burst_script([wave.name, f"{wave.name}_next"])
-    if args.out:
+    if args.out is not None:
         save_npy(args.out, wave.samples_norm, overwrite=args.overwrite, field="out")
     if args.json:
         emit_json(result)

@@ -32,7 +32,7 @@ from afm_lab.cli.common import (
 from afm_lab.config.backends import BACKEND_NAMES
 from afm_lab.config.limits import SAFETY
 from afm_lab.errors import InputError
-from afm_lab.files import check_new_file
+from afm_lab.files import RUN_FILE_HINT, check_new_file
 
 #: Keys of ``demo --json``.
 DEMO_KEYS = ("status", "message", "out", "report_html", "summary_json", "run_files", "elapsed_s",
@@ -173,9 +173,9 @@ def _progress(args, name: str):
 
 
 def _run_path(args, default_name: str):
-    if not args.run_file:
+    if args.run_file is None:  # an empty name is refused below, not ignored
         return None
-    return check_new_file(args.run_file, "run-file")
+    return check_new_file(args.run_file, "run-file", hint=RUN_FILE_HINT)
 
 
 def _output_checked(handler):

@@ -15,6 +15,12 @@ BYTES_PER_PIXEL = 4
 SIZE_LIMIT_TEXT = (f"at least {SIZES.min_window_px[0]}x{SIZES.min_window_px[1]}, at most "
                    f"{SIZES.max_window_px} per side")
 
+#: ``--screenshot``: the suffix of what is written, and the one placeholder a name may hold.
+SCREENSHOT_SUFFIX = ".png"
+PANEL_PLACEHOLDER = "{panel}"
+#: ``--settings``: larger than any GUI state file (a few kB), small enough to read at once.
+SETTINGS_MAX_BYTES = 16 * 1024 * 1024
+
 #: What the ``gui`` extra installs (``pip install 'afm_lab[gui]'``).
 GUI_MODULES = ("PySide6", "pyqtgraph", "shiboken6")
 
@@ -64,20 +70,70 @@ def _parse_size(text: str | None) -> tuple[int, int] | None:
 
 def check_screenshot(pattern: str, overwrite: bool = False) -> None:
     """Check ``--screenshot`` before the GUI starts: a new PNG name (an existing file only
-    with ``overwrite``) in a writable folder; a ``{panel}`` pattern must not match an
+    with ``overwrite``) in a writable folder, ending in ``.png`` (the bytes written are
+    PNG), with no placeholder but ``{panel}``; a ``{panel}`` pattern must not match an
     existing file either. Raises OutputError naming ``screenshot``."""
     import glob
 
-    from afm_lab.files import check_new_file
+    from afm_lab.files import OutputError, check_new_file
 
-    if "{panel}" not in pattern:
+    if not pattern.lower().endswith(SCREENSHOT_SUFFIX):
+        raise OutputError("screenshot", pattern, f"a {SCREENSHOT_SUFFIX} file name",
+                          "the screenshot is written as PNG")
+    if "{" in pattern.replace(PANEL_PLACEHOLDER, "") or "}" in pattern.replace(PANEL_PLACEHOLDER, ""):
+        raise OutputError("screenshot", pattern, f"no placeholder but {PANEL_PLACEHOLDER} (and no other braces)")
+    if PANEL_PLACEHOLDER not in pattern:
         check_new_file(pattern, "screenshot", overwrite)
         return
-    check_new_file(pattern.replace("{panel}", "panel"), "screenshot", True)  # the folder and the kind of path
+    check_new_file(pattern.replace(PANEL_PLACEHOLDER, "panel"), "screenshot", True)  # the folder and the kind of path
     if not overwrite:
-        taken = sorted(glob.glob("*".join(glob.escape(part) for part in pattern.split("{panel}"))))
+        taken = sorted(glob.glob("*".join(glob.escape(part) for part in pattern.split(PANEL_PLACEHOLDER))))
         if taken:
             check_new_file(taken[0], "screenshot", False)
+
+
+def _settings_line_ok(line: str) -> bool:
+    """A line QSettings' INI format writes or skips: blank, a ``;``/``#`` comment, a
+    ``[section]`` or ``key=value`` (with a non-empty key)."""
+    text = line.strip()
+    if not text or text[0] in ";#":
+        return True
+    if text.startswith("[") and text.endswith("]"):
+        return True
+    key, sep, _ = text.partition("=")
+    return bool(sep and key.strip())
+
+
+def check_settings(path: str) -> None:
+    """Check ``--settings`` before Qt starts: a file path in a writable folder; an existing
+    file must be a writable settings (INI) file: UTF-8 text of ``[section]``,
+    ``key=value``, blank and comment lines. Qt would read anything and replace it on
+    exit, so a wrong file given by mistake would be lost. Raises InputError naming
+    ``settings``; the file is only read."""
+    import os
+
+    from afm_lab.errors import InputError
+    from afm_lab.files import check_new_file
+
+    p = check_new_file(path, "settings", overwrite=True)  # a folder, under a file, a read-only folder
+    if not p.exists():
+        return
+    if not os.access(p, os.R_OK | os.W_OK):
+        raise InputError("settings", str(p), "a settings file that can be read and written",
+                         "no read/write permission")
+    if p.stat().st_size > SETTINGS_MAX_BYTES:
+        raise InputError("settings", str(p), f"a settings (INI) file of at most {SETTINGS_MAX_BYTES} bytes")
+    try:
+        text = p.read_bytes().decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InputError("settings", str(p), "a settings (INI) file of UTF-8 text",
+                         f"byte {exc.start} is not UTF-8; the file is left as it is") from None
+    except OSError as exc:
+        raise InputError("settings", str(p), "a readable settings file", exc.strerror or type(exc).__name__) from None
+    for n, line in enumerate(text.splitlines(), 1):
+        if "\x00" in line or not _settings_line_ok(line):
+            raise InputError("settings", str(p), "a settings (INI) file: [section], key=value, blank or comment "
+                             "lines", f"line {n} is none of these; the file is left as it is")
 
 
 def _no_display() -> bool:
@@ -96,6 +152,8 @@ def run(args) -> int:
     size = _parse_size(args.size)
     if args.screenshot is not None:
         check_screenshot(args.screenshot, args.overwrite)
+    if args.settings is not None:
+        check_settings(args.settings)
     check_output_folder(args.runs, "runs")
     if args.config is not None:
         # A bad file ends here with exit 2 and one line, not in a window with no rig.

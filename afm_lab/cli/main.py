@@ -95,7 +95,7 @@ def logging_to(log_file: str | None, level_name: str | None) -> Iterator[None]:
     Removed again on exit, so ``main`` can run many times in one process (tests)."""
     logger = logging.getLogger("afm_lab")
     handlers: list[logging.Handler] = []
-    if log_file:
+    if log_file is not None:  # an empty name is refused (below), not ignored
         try:
             file_handler: logging.Handler = logging.FileHandler(log_file, encoding="utf-8")
         except OSError as exc:

@@ -311,7 +311,7 @@ def _check_trace_size(args, beta: float, settings: IntegrationSettings) -> None:
 def cmd_step(args) -> int:
     from afm_lab.sim.physics import studies
 
-    if args.trace_csv:  # before the integration: a bad path is one line, nothing computed
+    if args.trace_csv is not None:  # before the integration: a bad (or empty) path is one line
         check_new_file(args.trace_csv, "trace-csv", args.overwrite)
     model, xs, beta = _sens_args(args)
     settings = _settings(args)
@@ -322,7 +322,7 @@ def cmd_step(args) -> int:
                                 progress=_progress("step", args.quiet))
     _warn_max([beta] if res.hit_max_periods else [], "step")
     _warn_prep_drop(res.prep_drop_beta, beta)
-    if args.trace_csv:
+    if args.trace_csv is not None:
         data = np.column_stack([res.tau, res.x])
         write_atomic(args.trace_csv, lambda fh: np.savetxt(fh, data, delimiter=",", comments="",
                                                            header="tau (normalized time),x/A0 (deflection)"),

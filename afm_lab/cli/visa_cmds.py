@@ -54,7 +54,7 @@ def _serve_sim(args) -> int:
                          "serve until Ctrl-C / SIGTERM)")
     check_seed(args.seed)
     check_client_limits(args.max_clients, args.idle_timeout_s)
-    overrides = dict(load_config(args.config).plant) if args.config else {}
+    overrides = dict(load_config(args.config).plant) if args.config is not None else {}
     if args.demo:
         overrides["demo"] = True
     plant = VirtualAFM(plant_config_from(overrides, args.seed), WallClock())

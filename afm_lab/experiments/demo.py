@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from afm_lab.config.limits import LAB
-from afm_lab.files import (LOCK_NAME, FolderLock, OutputError, check_output_folder, claim_final_name, make_folder,
-                           temp_name, write_json)
+from afm_lab.files import (LOCK_NAME, PART_SUFFIX, FolderLock, OutputError, check_output_folder, claim_final_name,
+                           make_folder, temp_name, write_json)
 from afm_lab.experiments.approach import Approach, ApproachParams
 from afm_lab.experiments.base import STATUS_COMPLETED, Progress, as_progress, make_safe
 from afm_lab.experiments.calibrate import Calibrate, CalibrateParams
@@ -86,13 +86,24 @@ class DemoResult:
     stage_times: dict = field(default_factory=dict)  # stage -> (start, end) rig seconds
 
 
+def _leftover(p: Path) -> bool:
+    """True for what holds no earlier result: the lock file, a writer's hidden ``.part``
+    temporary (``afm-lab runs recover`` salvages those), a folder of nothing else."""
+    if p.name == LOCK_NAME or (p.name.startswith(".") and p.name.endswith(PART_SUFFIX)):
+        return True
+    if p.is_dir() and not p.is_symlink():
+        return all(_leftover(q) for q in p.iterdir())
+    return False
+
+
 def check_demo_folder(out: Path, overwrite: bool = False) -> None:
     """Refuse an output folder that holds files of an earlier run (anything but the lock
-    file), unless ``overwrite``: then its files are replaced one by one, each atomically,
-    and the folder itself is never removed or renamed. Raises OutputError (``out``)."""
+    file and an interrupted run's hidden ``.part`` leftovers), unless ``overwrite``: then
+    its files are replaced one by one, each atomically, and the folder itself is never
+    removed or renamed. Raises OutputError (``out``)."""
     if not out.is_dir() or overwrite:
         return
-    held = sorted(p.name for p in out.iterdir() if p.name != LOCK_NAME)
+    held = sorted(p.name for p in out.iterdir() if not _leftover(p))
     if held:
         raise OutputError("out", out, "a new or empty folder",
                           f"it holds an earlier run's files ({', '.join(held[:3])}{', ...' if len(held) > 3 else ''}); "
