@@ -99,7 +99,7 @@ def _creatable_in(folder: Path) -> str | None:
 #: The hint of a refusal to replace an existing file (commands with ``--overwrite``).
 OVERWRITE_HINT = "refusing to overwrite; pass --overwrite to replace it"
 #: The hint for run files: nothing replaces one (a run is data that cannot be re-taken).
-RUN_FILE_HINT = "run files are never overwritten; choose a new name"
+RUN_FILE_HINT = "refusing to overwrite: run files are never overwritten; choose a new name"
 #: What a writer's temporary names add to the final name, at most: ``.<name>.<8 hex>.part``
 #: and the run-file journal folder beside it, ``.<name>.<8 hex>.journal.part``.
 TEMP_NAME_EXTRA = len(".") + len(".") + 8 + len(".journal") + len(PART_SUFFIX)
