@@ -108,31 +108,31 @@ def check_settings(path: str) -> None:
     """Check ``--settings`` before Qt starts: a file path in a writable folder; an existing
     file must be a writable settings (INI) file: UTF-8 text of ``[section]``,
     ``key=value``, blank and comment lines. Qt would read anything and replace it on
-    exit, so a wrong file given by mistake would be lost. Raises InputError naming
+    exit, so a wrong file given by mistake would be lost. Raises InputFileError naming
     ``settings``; the file is only read."""
     import os
 
-    from afm_lab.errors import InputError
+    from afm_lab.errors import InputFileError
     from afm_lab.files import check_new_file
 
     p = check_new_file(path, "settings", overwrite=True)  # a folder, under a file, a read-only folder
     if not p.exists():
         return
     if not os.access(p, os.R_OK | os.W_OK):
-        raise InputError("settings", str(p), "a settings file that can be read and written",
+        raise InputFileError("settings", str(p), "a settings file that can be read and written",
                          "no read/write permission")
     if p.stat().st_size > SETTINGS_MAX_BYTES:
-        raise InputError("settings", str(p), f"a settings (INI) file of at most {SETTINGS_MAX_BYTES} bytes")
+        raise InputFileError("settings", str(p), f"a settings (INI) file of at most {SETTINGS_MAX_BYTES} bytes")
     try:
         text = p.read_bytes().decode("utf-8-sig")
     except UnicodeDecodeError as exc:
-        raise InputError("settings", str(p), "a settings (INI) file of UTF-8 text",
+        raise InputFileError("settings", str(p), "a settings (INI) file of UTF-8 text",
                          f"byte {exc.start} is not UTF-8; the file is left as it is") from None
     except OSError as exc:
-        raise InputError("settings", str(p), "a readable settings file", exc.strerror or type(exc).__name__) from None
+        raise InputFileError("settings", str(p), "a readable settings file", exc.strerror or type(exc).__name__) from None
     for n, line in enumerate(text.splitlines(), 1):
         if "\x00" in line or not _settings_line_ok(line):
-            raise InputError("settings", str(p), "a settings (INI) file: [section], key=value, blank or comment "
+            raise InputFileError("settings", str(p), "a settings (INI) file: [section], key=value, blank or comment "
                              "lines", f"line {n} is none of these; the file is left as it is")
 
 
