@@ -20,13 +20,14 @@ def _gui(tmp_path, *args, timeout=90):
 
 def test_screenshot_mode_saves_the_live_window(tmp_path):
     out = tmp_path / "shot.png"
-    proc = _gui(tmp_path, "--backend", "sim", "--screenshot", str(out), "--exit-after-s", "2", "--size", "1280x720")
+    proc = _gui(tmp_path, "--backend", "sim", "--screenshot", str(out), "--exit-after-s", "4", "--size", "1280x720")
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
     img = QImage(str(out))
     assert (img.width(), img.height()) == (1280, 720)
     assert f"screenshot saved: {out}" in proc.stdout
-    # the demo record acquired in those seconds was kept (nothing acquired is lost)
+    # the demo record acquired in those seconds was kept (nothing acquired is lost; 4 s, not
+    # 2: on a loaded 2-core machine the first record can take longer than 2 s)
     assert list((tmp_path / "runs").glob("acquisition-*.h5"))
 
 
