@@ -1,5 +1,5 @@
 """`python -m afm_lab` is the same as the `afm-lab` console script."""
 
-from afm_lab.cli.main import main
+from afm_lab.cli import entry
 
-raise SystemExit(main())
+raise SystemExit(entry())

@@ -14,7 +14,7 @@ ROOT = Path(afm_lab.__file__).parent
 #: Higher numbers may import lower (or equal) ones.
 LAYERS = {
     "__init__": 0, "__main__": 9, "errors": 0, "clock": 0, "fgen_script": 0, "config": 0,
-    "data": 0, "__version__": 0, "parsing": 0, "provenance": 0, "files": 0,
+    "data": 0, "__version__": 0, "parsing": 0, "provenance": 0, "files": 0, "interrupts": 0,
     "sim": 1,
     "instruments": 2,
     "analysis": 3,

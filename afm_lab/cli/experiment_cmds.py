@@ -29,6 +29,7 @@ from afm_lab.cli.common import (
     params_from_args,
     rig_settings_from,
 )
+from afm_lab import interrupts
 from afm_lab.config.backends import BACKEND_NAMES
 from afm_lab.config.limits import SAFETY
 from afm_lab.errors import InputError
@@ -199,6 +200,33 @@ def _finish(args, result, summary: dict) -> int:
     return 0 if result.status == "completed" else (130 if result.status == "cancelled" else 1)
 
 
+def _run(args, proc, rig, name: str, **kw):
+    """``proc.run(rig, ...)`` with the command's progress and safe state; a Ctrl-C still
+    prints the partial result (status ``cancelled``) with ``--json`` before it goes on up
+    to ``main`` (one line, exit 130)."""
+    try:
+        return proc.run(rig, progress=_progress(args, name), safe_state=args.safe_state, **kw)
+    except KeyboardInterrupt as exc:
+        got = interrupts.details(exc)
+        if args.json and got is not None and got.result is not None:
+            emit_json({**got.result.summary(), "end_state": got.safe_state})
+        raise
+
+
+def _shared_writer(args, proc, rig, run_path):
+    """The run file of a command that approaches first, open from the start so the
+    approach's trace is in it (and in its journal) too; None without ``--run-file``."""
+    return proc.open_writer(rig, run_path) if run_path is not None else None
+
+
+def _keep_partial(writer) -> None:
+    """A shared run file still open when the command ends early: keep the ``.part`` and
+    its journal for ``afm-lab runs recover``."""
+    if writer is not None and writer.is_open:
+        writer.keep_partial_on_abort = True
+        writer.abort()
+
+
 def _end_safe(args, rig, zloop=None) -> dict:
     """The command ends: put the rig in the chosen safe state (``--safe-state``, default
     the rig's) with ``zloop`` stopped first; what was done is the JSON's ``end_state``
@@ -222,10 +250,12 @@ def _validate_approach(args, rig) -> None:
     Approach(_approach_params(args)).validate(rig)
 
 
-def _approach_first(args, rig):
+def _approach_first(args, rig, writer=None):
+    """The approach before a measurement, into the measurement's run file (``writer``,
+    left open for it) when there is one."""
     from afm_lab.experiments.approach import Approach
 
-    res = Approach(_approach_params(args)).run(rig, progress=_progress(args, "approach"), safe_state=args.safe_state)
+    res = _run(args, Approach(_approach_params(args)), rig, "approach", writer=writer, keep_open=True)
     if not res.completed:
         raise InputError("approach", res.status, "a completed approach before the measurement", res.message)
     return res
@@ -238,8 +268,7 @@ def _tune(args) -> int:
     params = params_from_args(args, TuneParams, **points)
     rig = _rig(args)
     try:
-        res = Tune(params).run(rig, progress=_progress(args, "tune"), run_path=_run_path(args, "tune"),
-                               safe_state=args.safe_state)
+        res = _run(args, Tune(params), rig, "tune", run_path=_run_path(args, "tune"))
         end = _end_safe(args, rig)
         return _finish(args, res, {**res.summary(), "end_state": end})
     finally:
@@ -252,8 +281,7 @@ def _calibrate(args) -> int:
     params = params_from_args(args, CalibrateParams)
     rig = _rig(args)
     try:
-        res = Calibrate(params).run(rig, progress=_progress(args, "calibrate"), run_path=_run_path(args, "calibrate"),
-                                    safe_state=args.safe_state)
+        res = _run(args, Calibrate(params), rig, "calibrate", run_path=_run_path(args, "calibrate"))
         end = _end_safe(args, rig)
         return _finish(args, res, {**res.summary(), "end_state": end})
     finally:
@@ -267,8 +295,7 @@ def _approach(args) -> int:
     rig = _rig(args)
     try:
         proc = Approach(params)
-        res = proc.run(rig, progress=_progress(args, "approach"), run_path=_run_path(args, "approach"),
-                       safe_state=args.safe_state)
+        res = _run(args, proc, rig, "approach", run_path=_run_path(args, "approach"))
         end = _end_safe(args, rig, proc.zloop)
         return _finish(args, res, {**res.summary(), "end_state": end})
     finally:
@@ -286,19 +313,22 @@ def _freqresp(args) -> int:
                                 drive_v=args.drive_v, free_amplitude_v=free_v, error_per_amplitude=slope)
 
     rig = _rig(args)
+    writer = None
     try:
         _validate_approach(args, rig)  # refuse bad input before the approach moves anything
-        FreqResp(params(1.0, 1.0)).validate(rig)
-        appr = _approach_first(args, rig)
+        first = FreqResp(params(1.0, 1.0))
+        first.validate(rig)
+        writer = _shared_writer(args, first, rig, _run_path(args, "freqresp"))
+        appr = _approach_first(args, rig, writer)
         slope = (appr.error_free_v - appr.error_stop_v) / (appr.free_amplitude_v - appr.stop_amplitude_v)
         proc = FreqResp(params(appr.free_amplitude_v, slope))
-        res = proc.run(rig, progress=_progress(args, "freqresp"), run_path=_run_path(args, "freqresp"),
-                       zloop=appr.zloop, safe_state=args.safe_state)
+        res = _run(args, proc, rig, "freqresp", writer=writer, zloop=appr.zloop)
         end = _end_safe(args, rig, appr.zloop)
         summary = {**res.summary(), "end_state": end}
         summary["curves"] = [c.to_dict() for c in res.curves]
         return _finish(args, res, summary)
     finally:
+        _keep_partial(writer)
         rig.close()
 
 
@@ -307,18 +337,20 @@ def _series(args) -> int:
 
     params = params_from_args(args, SeriesParams, save_records=bool(args.run_file))
     rig = _rig(args)
+    writer = None
     try:
         proc = Series(params)
         _validate_approach(args, rig)  # refuse bad input before the approach moves anything
         proc.validate(rig)
-        appr = _approach_first(args, rig)
-        res = proc.run(rig, progress=_progress(args, "series"), run_path=_run_path(args, "series"), zloop=appr.zloop,
-                       safe_state=args.safe_state)
+        writer = _shared_writer(args, proc, rig, _run_path(args, "series"))
+        appr = _approach_first(args, rig, writer)
+        res = _run(args, proc, rig, "series", writer=writer, zloop=appr.zloop)
         end = _end_safe(args, rig, appr.zloop)
         summary = {**res.summary(), "end_state": end}
         summary["changes_v"] = res.changes_by_group()
         return _finish(args, res, summary)
     finally:
+        _keep_partial(writer)
         rig.close()
 
 

@@ -13,7 +13,7 @@ import traceback
 import warnings
 from typing import Iterator
 
-from afm_lab import __version__
+from afm_lab import __version__, interrupts
 from afm_lab.cli.common import Parser
 from afm_lab.cli import (
     analysis_cmds,
@@ -95,6 +95,8 @@ def logging_to(log_file: str | None, level_name: str | None) -> Iterator[None]:
     Removed again on exit, so ``main`` can run many times in one process (tests)."""
     logger = logging.getLogger("afm_lab")
     handlers: list[logging.Handler] = []
+    if log_file is not None and not log_file.strip():
+        raise InputError("log-file", log_file, "a file name (an empty one names no file)")
     if log_file:
         try:
             file_handler: logging.Handler = logging.FileHandler(log_file, encoding="utf-8")
@@ -125,12 +127,16 @@ def logging_to(log_file: str | None, level_name: str | None) -> Iterator[None]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
+    """Run one ``afm-lab`` command (``argv``, default ``sys.argv[1:]``); returns the exit
+    status (``EXIT_*``). Every error is one line on stderr. The console script is
+    ``afm_lab.cli.entry``, which also covers this module's imports."""
+    interrupts.clear()
     try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if not getattr(args, "func", None):
+            parser.print_help()
+            return 2
         with logging_to(args.log_file, args.log_level):
             logging.getLogger("afm_lab.cli").info("afm-lab %s: %s", __version__, " ".join(
                 sys.argv[1:] if argv is None else argv))
@@ -155,8 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     except InstrumentError as exc:
         sys.stderr.write(f"afm-lab: instrument error: {exc}\n")
         return EXIT_INSTRUMENT_ERROR
-    except KeyboardInterrupt:
-        sys.stderr.write("afm-lab: interrupted\n")
+    except KeyboardInterrupt as exc:
+        sys.stderr.write(interrupted_line(interrupts.details(exc)) + "\n")
         return EXIT_CANCELLED
     except BrokenPipeError:
         # `afm-lab sweep ... | head -1`: the reader left. Python would print a traceback
@@ -179,7 +185,34 @@ def main(argv: list[str] | None = None) -> int:
         _silence_stdout()
         sys.stderr.write("afm-lab: error: the output pipe was closed by its reader\n")
         return EXIT_FAILED
+    if interrupts.requested():  # a Ctrl-C swallowed after the last cancel check
+        sys.stderr.write(interrupted_line(None) + "\n")
+        return EXIT_CANCELLED
     return int(result or 0)
+
+
+def interrupted_line(details: interrupts.InterruptDetails | None) -> str:
+    """The one line for a Ctrl-C: what the procedure stopped by it did (``details``)."""
+    if details is None:
+        return "afm-lab: interrupted"
+    line = f"afm-lab: interrupted; rig made safe ({_safe_text(details.safe_state)})"
+    if details.run_path:
+        line += f"; run file kept: {details.run_path}"
+    return line
+
+
+def _safe_text(done: dict) -> str:
+    """``make_safe``'s dict in words: "drive off, Z withdrawn" (a failed step says so)."""
+    drive = done.get("drive", "")
+    parts = ["drive off" if drive == "off" else f"drive: {drive or 'unknown'}"]
+    if done.get("safe_state") == "withdraw":
+        withdrawn = done.get("withdraw")
+        parts.append("Z withdrawn" if isinstance(withdrawn, dict) else f"withdraw: {withdrawn}")
+    else:
+        parts.append("Z held")
+    parts += [f"{k}: {v}" for k, v in done.items()
+              if k not in ("drive", "withdraw") and isinstance(v, str) and v.startswith("error")]
+    return ", ".join(parts)
 
 
 def _log_warning(message, category, filename, lineno, file=None, line=None) -> None:

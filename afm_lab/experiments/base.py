@@ -38,6 +38,7 @@ from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Callable
 
+from afm_lab import interrupts
 from afm_lab.errors import Cancelled, InputError
 from afm_lab.experiments.safety import check_safe_state, make_safe
 
@@ -105,9 +106,10 @@ def as_progress(progress: ProgressFn | Progress | None) -> Progress:
 class Context:
     """What a running procedure uses besides the rig: progress, cancel, the run file.
 
-    ``check()`` raises ``Cancelled`` when the cancel event is set; ``sleep(dt_s)`` waits
-    on the rig's clock in small slices, checking for cancel (a running Z loop ticks
-    meanwhile, whichever the clock: ``afm_lab.clock``).
+    ``check()`` raises ``Cancelled`` when the cancel event is set, and ``KeyboardInterrupt``
+    when a Ctrl-C was recorded (``afm_lab.interrupts``: one Python swallowed still stops
+    the run); ``sleep(dt_s)`` waits on the rig's clock in small slices, checking for
+    cancel (a running Z loop ticks meanwhile, whichever the clock: ``afm_lab.clock``).
     """
 
     def __init__(self, rig, progress: Progress, cancel: threading.Event, writer, leases: list | None = None) -> None:
@@ -151,7 +153,9 @@ class Context:
         raise InputError("resource", resource, "one the procedure holds (Procedure.resources)")
 
     def check(self) -> None:
-        """Raise ``Cancelled`` if the operator asked to stop."""
+        """Raise ``Cancelled`` if the operator asked to stop, ``KeyboardInterrupt`` if a
+        Ctrl-C was recorded (``afm_lab.interrupts.check``)."""
+        interrupts.check()
         if self.cancel.is_set():
             raise Cancelled("cancelled by the operator")
 
@@ -265,7 +269,15 @@ class Procedure:
     parameters (``InputError`` before anything touches an instrument), opens the run file,
     runs ``execute``, and on cancel or failure puts the rig in the safe state; the run file
     is finalized in every case. Cancel returns a result with ``status="cancelled"``;
-    other errors are re-raised after the run file is closed.
+    other errors are re-raised after the run file is closed. A Ctrl-C
+    (``KeyboardInterrupt``) is re-raised carrying ``afm_lab.interrupts.InterruptDetails``
+    (safe state, run file, partial result) for the one line the CLI prints.
+
+    One run file for several procedures (the approach before a frequency response): the
+    caller opens the ``RunWriter`` and hands it in as ``writer`` (instead of ``run_path``);
+    ``keep_open=True`` leaves it open when the procedure completes, for the next one (its
+    settings go under the section named after the procedure, its framework result under
+    ``<name>_procedure``). A procedure that does not complete finalizes it in any case.
     """
 
     name = "procedure"
@@ -331,9 +343,11 @@ class Procedure:
         return leases
 
     def run(self, rig, progress: ProgressFn | Progress | None = None, cancel: threading.Event | None = None,
-            run_path: str | Path | None = None, zloop=None, safe_state: str | None = None) -> ProcedureResult:
+            run_path: str | Path | None = None, zloop=None, safe_state: str | None = None, writer=None,
+            keep_open: bool = False) -> ProcedureResult:
         """Run the procedure on ``rig``; see the class docstring. ``safe_state``
-        (``hold`` | ``withdraw``, default the rig's) is what a cancel or a failure leaves."""
+        (``hold`` | ``withdraw``, default the rig's) is what a cancel or a failure leaves;
+        ``writer``/``keep_open``: a run file shared with the procedure after this one."""
         log.info("%s: start on the %s rig, %s", self.name, getattr(rig, "backend", "?"), self.params)
         if safe_state is not None:
             check_safe_state(safe_state)
@@ -344,19 +358,29 @@ class Procedure:
         cancel = cancel if cancel is not None else threading.Event()
         leases = self._take_resources(rig, zloop, cancel)
         try:
-            return self._run_holding(rig, progress, cancel, run_path, safe_state, leases)
+            return self._run_holding(rig, progress, cancel, run_path, safe_state, leases, writer, keep_open)
         finally:
             for lease in reversed(leases):
                 lease.release()
             for loop in {id(x): x for x in (zloop, self.zloop) if x is not None}.values():
                 loop.run_under(None)  # a loop left running (engaged) now holds Z itself
 
-    def _run_holding(self, rig, progress, cancel: threading.Event, run_path, safe_state, leases) -> ProcedureResult:
+    def open_writer(self, rig, run_path: str | Path):
+        """A ``RunWriter`` at ``run_path`` with this procedure's note and settings (what
+        ``run`` opens; a caller opens it itself to share it: ``run(writer=...)``)."""
         from afm_lab.runfile import RunWriter  # runfile sits below experiments
 
+        return RunWriter(run_path, note=f"afm_lab {self.name}", settings=self.settings(rig))
+
+    def _run_holding(self, rig, progress, cancel: threading.Event, run_path, safe_state, leases,
+                     writer=None, keep_open: bool = False) -> ProcedureResult:
         prog = as_progress(progress)
-        writer = RunWriter(run_path, note=f"afm_lab {self.name}", settings=self.settings(rig)) if run_path else None
-        if writer is not None:
+        if writer is not None:  # shared: an earlier phase's settings under its name, the last one's on top
+            settings = self.settings(rig)
+            writer.update_settings(**({self.name: settings} if keep_open else settings))
+            log.info("%s: writing into the run file %s", self.name, writer.path)
+        elif run_path:
+            writer = self.open_writer(rig, run_path)
             log.info("%s: writing the run file %s", self.name, run_path)
         ctx = Context(rig, prog, cancel, writer, leases)
         t0 = time.perf_counter()
@@ -371,7 +395,7 @@ class Procedure:
             safe = make_safe(rig, self.zloop, safe_state)
             result = self.partial_result()
             status, message = STATUS_CANCELLED, str(exc)
-        except KeyboardInterrupt as exc:  # Ctrl-C in the CLI: safe, file kept, then re-raised
+        except KeyboardInterrupt as exc:  # Ctrl-C in the CLI: safe, file kept, then re-raised with details
             safe = make_safe(rig, self.zloop, safe_state)
             result = self.partial_result()
             status, message, error = STATUS_CANCELLED, "interrupted (Ctrl-C)", exc
@@ -392,8 +416,11 @@ class Procedure:
         result.rig_time_s = rig.clock.now() - rig_t0
         if status == STATUS_COMPLETED:
             log.info("%s: completed in %.3g s (rig time %.3g s)", self.name, result.elapsed_s, result.rig_time_s)
+        elif isinstance(error, KeyboardInterrupt):  # the CLI says it in its one line
+            log.info("%s: %s (%s); rig made safe: %s", self.name, status, message, safe)
         else:
             log.warning("%s: %s (%s); rig made safe: %s", self.name, status, message, safe)
+        leave_open = keep_open and status == STATUS_COMPLETED
         if writer is not None:
             try:
                 try:
@@ -406,16 +433,23 @@ class Procedure:
                         "elapsed_s": result.elapsed_s, "rig_time_s": result.rig_time_s, "finished_utc": _utc_now()}
                 if error is not None:
                     info["traceback"] = "".join(traceback.format_exception(error))[-4000:]
-                writer.add_result("procedure", info)
-                writer.finalize()
-                result.run_path = str(writer.path)
-                log.info("%s: run file written: %s", self.name, result.run_path)
-            except BaseException:
+                writer.add_result(f"{self.name}_procedure" if leave_open else "procedure", info)
+                if not leave_open:
+                    writer.finalize()
+                    result.run_path = str(writer.path)
+                    log.info("%s: run file written: %s", self.name, result.run_path)
+            except BaseException as exc:
                 if writer.is_open:
                     # keep what was measured: the .part and its journal stay for `afm-lab runs recover`
                     writer.keep_partial_on_abort = True
                     writer.abort()
+                if isinstance(error, KeyboardInterrupt):
+                    interrupts.attach(error, interrupts.InterruptDetails(safe, str(writer.tmp_path), result))
+                    if exc is not error:
+                        raise error from exc
                 raise
+        if isinstance(error, KeyboardInterrupt):
+            interrupts.attach(error, interrupts.InterruptDetails(safe, result.run_path, result))
         if error is not None:
             raise error
         if status == STATUS_COMPLETED:

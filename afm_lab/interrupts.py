@@ -1,0 +1,76 @@
+"""Ctrl-C requests that a swallowed ``KeyboardInterrupt`` cannot lose.
+
+Python raises ``KeyboardInterrupt`` wherever the main thread happens to be; inside a
+ctypes callback (numba/llvmlite compiling) the exception is printed and dropped, and the
+run would go on. The CLI installs ``install_handler``'s SIGINT handler, which records the
+request here before raising; the procedures' cancel checks (``experiments.base.Context``)
+call ``check`` so a dropped interrupt still stops the run at the next check.
+
+``attach``/``details`` carry what a procedure did on the way out (safe state, run file,
+partial result) on the re-raised ``KeyboardInterrupt``, so the CLI can say it in one line.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from dataclasses import dataclass, field
+from typing import Any
+
+_requested = threading.Event()
+
+
+def request() -> None:
+    """Record a Ctrl-C (what the SIGINT handler does before raising)."""
+    _requested.set()
+
+
+def requested() -> bool:
+    """True once a Ctrl-C was recorded and not cleared."""
+    return _requested.is_set()
+
+
+def clear() -> None:
+    """Forget a recorded Ctrl-C (the CLI, at the start of each command)."""
+    _requested.clear()
+
+
+def check() -> None:
+    """Raise ``KeyboardInterrupt`` when a Ctrl-C was recorded."""
+    if _requested.is_set():
+        raise KeyboardInterrupt
+
+
+def _on_sigint(signum, frame) -> None:
+    _requested.set()
+    raise KeyboardInterrupt
+
+
+def install_handler() -> Any:
+    """Make SIGINT record the request, then raise ``KeyboardInterrupt`` as Python's
+    default handler does. Returns the previous handler; a no-op (None) outside the main
+    thread, where signal handlers cannot be set."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGINT, _on_sigint)
+
+
+@dataclass
+class InterruptDetails:
+    """What a procedure did when Ctrl-C stopped it: ``safe_state`` (``make_safe``'s dict),
+    ``run_path`` (the run file kept, finalized or a ``.part``), ``result`` (the partial
+    result object)."""
+
+    safe_state: dict = field(default_factory=dict)
+    run_path: str | None = None
+    result: Any = None
+
+
+def attach(exc: BaseException, details: InterruptDetails) -> None:
+    """Hang ``details`` on ``exc`` (the ``KeyboardInterrupt`` being re-raised)."""
+    exc.afm_lab_interrupt = details  # type: ignore[attr-defined]
+
+
+def details(exc: BaseException) -> InterruptDetails | None:
+    """The details ``attach`` hung on ``exc``, or None."""
+    return getattr(exc, "afm_lab_interrupt", None)
