@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import sys
 
 from afm_lab.cli.common import checked, limit_help
@@ -160,6 +161,13 @@ def run(args) -> int:
         from afm_lab.cli.common import load_config
 
         load_config(args.config)
+    # The CLI's Ctrl-C handler records a request that stops procedures at their next
+    # check (afm_lab.interrupts); a GUI session must not inherit one from the terminal:
+    # its jobs are stopped with STOP. Python's own handler is put back.
+    from afm_lab import interrupts
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    interrupts.clear()
     try:
         import PySide6  # noqa: F401 - the gui extra; afm_lab.ui imports them lazily
         import pyqtgraph  # noqa: F401
