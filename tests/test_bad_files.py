@@ -445,6 +445,11 @@ TOML_TRAPS = [
     ("rig-not-a-table", b"rig = 5\n", "rig"),
     ("bad-toml", b"[rig\n", "valid TOML"),
     ("slew-nan", b"[rig]\nwithdraw_slew_nm_per_s = nan\n", "rig.withdraw_slew_nm_per_s"),
+    ("seed-huge", b"[rig]\nseed = 99999999999999\n", "rig.seed"),
+    ("plant-seed-negative", b"[rig.plant]\nseed = -1\n", "rig.plant.seed"),
+    ("plant-seed-huge", b"[rig.plant]\nseed = 99999999999999999999\n", "rig.plant.seed"),
+    ("plant-q-negative", b"[rig.plant]\nq = -5\n", "rig.plant.q"),
+    ("plant-surface-kind", b'[rig.plant]\nsurface = { kind = "x" }\n', "rig.plant.surface.kind"),
 ]
 CONFIG_COMMANDS = [argv_of("{}", "") for argv_of in FORMATS["toml"][2]]
 

@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from afm_lab.config.backends import BACKEND_NAMES, BACKENDS, backends_for
-from afm_lab.config.limits import INPUT_FILES, SAFETY, SCPI
+from afm_lab.config.limits import INPUT_FILES, SAFETY, SCPI, SIZES
 from afm_lab.errors import InputError, InputFileError
 from afm_lab.files import write_text
 
@@ -108,8 +108,9 @@ class RigSettings:
             raise InputError("rig.plant", self.plant, "a table of VirtualAFMConfig fields")
         if self.clock not in CLOCKS:
             raise InputError("rig.clock", self.clock, f"one of {CLOCKS}")
-        if not (isinstance(self.seed, int) and not isinstance(self.seed, bool) and 0 <= self.seed < 2**63):
-            raise InputError("rig.seed", self.seed, "an integer 0 <= seed < 2**63")
+        # The range of every --seed option and of [rig.plant] seed: what numpy accepts.
+        if not (isinstance(self.seed, int) and not isinstance(self.seed, bool) and 0 <= self.seed <= SIZES.max_seed):
+            raise InputError("rig.seed", self.seed, f"a whole number 0 <= x <= {SIZES.max_seed}")
         if self.safe_state not in SAFETY.safe_states:
             raise InputError("rig.safe_state", self.safe_state, f"one of {SAFETY.safe_states}")
         check_withdraw_settings(self.withdraw_slew_nm_per_s, self.withdraw_coarse_steps, prefix="rig.")

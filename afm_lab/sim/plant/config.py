@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from afm_lab.config.limits import LAB
+from afm_lab.config.limits import LAB, SIZES
 from afm_lab.errors import InputError
 from afm_lab.sim.physics.params import THESIS_MODEL, CantileverModel
 from afm_lab.sim.physics.steady import DEFAULT_STEPS_PER_PERIOD
@@ -159,6 +159,9 @@ class VirtualAFMConfig:
                 raise InputError(name, value, "a whole number >= 1")
         if self.max_settle_cycles is not None and not self.max_settle_cycles >= 1:
             raise InputError("max_settle_cycles", self.max_settle_cycles, ">= 1")
+        # The same range as every --seed option: what numpy's generators accept.
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= SIZES.max_seed:
+            raise InputError("seed", self.seed, f"a whole number 0 <= x <= {SIZES.max_seed}")
 
     @property
     def q_value(self) -> float:
@@ -243,7 +246,8 @@ def plant_config_from(overrides: dict, seed: int = 0):
     """Build a ``VirtualAFMConfig`` from a dict of field overrides (``demo = true`` starts
     from ``demo_config``; ``surface`` is a table of ``SampleSurface`` fields; ``model`` a
     table of ``CantileverModel`` fields). Unknown keys and values of the wrong type (a
-    string for a number, a number for a flag, ...) raise InputError naming
+    string for a number, a number for a flag, ...) and values out of range (a negative
+    ``q``, a ``seed`` beyond ``SIZES.max_seed``, ...) raise InputError naming
     ``rig.plant.<key>``."""
     if not isinstance(overrides, dict) and overrides is not None:
         raise InputError("rig.plant", overrides, "a table of VirtualAFMConfig fields")
@@ -260,5 +264,20 @@ def plant_config_from(overrides: dict, seed: int = 0):
         if not isinstance(table, dict):
             raise InputError(f"rig.plant.{key}", table, f"a table of {cls.__name__} fields")
         _checked_fields(cls, table, f"rig.plant.{key}")
-        changes[key] = SampleSurface(**table) if key == "surface" else THESIS_MODEL.with_(**table)
-    return base.with_(**changes) if changes else base
+        try:
+            changes[key] = SampleSurface(**table) if key == "surface" else THESIS_MODEL.with_(**table)
+        except InputError as exc:
+            raise _in_table(exc, f"rig.plant.{key}") from None
+    try:
+        return base.with_(**changes) if changes else base
+    except InputError as exc:
+        raise _in_table(exc, "rig.plant") from None
+
+
+def _in_table(exc: InputError, where: str) -> InputError:
+    """``exc`` with its field named as the key of the TOML table ``where`` (``q`` ->
+    ``rig.plant.q``; ``surface.kind`` -> ``rig.plant.surface.kind``)."""
+    name = exc.field
+    if where.endswith(".surface") and name.startswith("surface."):
+        name = name[len("surface."):]
+    return InputError(f"{where}.{name}", exc.value, exc.limit, exc.detail)
