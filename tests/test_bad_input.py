@@ -64,7 +64,7 @@ EXEMPT = {
     "--settings": "a GUI state file",
     "--config": "a rig file (the config suite)",
     "--log-file": "an output path",
-    "--scheduler": "a Dask scheduler address, checked when the cluster is reached",
+    "--scheduler": "a Dask scheduler address (its form and reachability: test_bad_input_review)",
 }
 
 FLOAT_VALUES = ("-1", "0", "nan", "inf", "-inf", "1e308", "abc", "")

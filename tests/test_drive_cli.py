@@ -71,8 +71,8 @@ def test_design_text_output(capsys):
     "argv, field, limit",
     [
         (DESIGN[:6] + ["--B", "500"], "peak_v", "largest B for A=0.025 V is 399"),
-        (DESIGN + ["--memory-bytes", "2000000"], "n_samples", "largest N that fits: 500000"),
-        (DESIGN[:8] + ["--samples", "1000001"], "n_samples", "multiple of 4"),
+        (DESIGN + ["--memory-bytes", "2000000"], "samples", "largest N that fits: 500000"),
+        (DESIGN[:8] + ["--samples", "1000001"], "samples", "multiple of 4"),
         (DESIGN[:6] + ["--fs", "1e9"], "fs", "<= 1e+08"),
         (["drive", "design", "--freq-hz", "294900", "--K-nm", "20", "--gamma", "0.3"], "gamma", "-0.25 < x < 0.25"),
         (["drive", "design", "--freq-hz", "294900"], "drive", "give either --drive-v"),

@@ -13,10 +13,21 @@ from afm_lab.files import check_new_file, save_npy
 
 #: The checked values of the drive options (``--help`` shows each limit).
 FREQ_HZ = dict(unit="Hz", min=0, min_inclusive=False, max=FGEN_5421.max_sample_rate_hz / 2)
-MEMORY_BYTES = checked("memory_bytes", "int", unit="bytes", min=FGEN_5421.bytes_per_sample,
-                       max=FGEN_5421.largest_memory_bytes, limit_note="(the largest memory option of the card)")
-SAMPLES = checked("samples", "int", min=1, max=FGEN_5421.largest_memory_bytes // FGEN_5421.bytes_per_sample)
-FS = checked("fs", unit="S/s", min=0, min_inclusive=False, max=FGEN_5421.max_sample_rate_hz)
+#: Memory must hold the switching buffers of the smallest waveform.
+MIN_MEMORY_BYTES = FGEN_5421.buffers_for_switching * FGEN_5421.min_waveform_samples * FGEN_5421.bytes_per_sample
+MEMORY_BYTES = checked("memory_bytes", "int", unit="bytes", min=MIN_MEMORY_BYTES,
+                       max=FGEN_5421.largest_memory_bytes,
+                       limit_note=f"({FGEN_5421.buffers_for_switching} records of the minimum "
+                                  f"{FGEN_5421.min_waveform_samples} samples .. the largest memory option of the card)")
+SAMPLES = checked("samples", "int", min=FGEN_5421.min_waveform_samples,
+                  max=FGEN_5421.largest_memory_bytes // FGEN_5421.bytes_per_sample,
+                  limit_note=f"(a multiple of {FGEN_5421.waveform_quantum_samples}; two records must fit "
+                             "in --memory-bytes)")
+FS = checked("fs", unit="S/s", min=FGEN_5421.min_sample_rate_hz, max=FGEN_5421.max_sample_rate_hz,
+             limit_note=f"({FGEN_5421.model})")
+#: The drive library's names of the values these options give (its errors are
+#: reported under the option's name).
+LIBRARY_FIELDS = {"n_samples": "samples", "sample_rate_hz": "fs", "memory_samples": "memory_bytes"}
 #: Waveform names: what every generator backend accepts (an identifier) and short.
 WAVEFORM_NAME_MAX_CHARS = 12
 
@@ -114,6 +125,19 @@ def _waveform_name(text: str):
         return InvalidValue(err)
 
 
+def _as_option(exc: InputError) -> InputError:
+    """``exc`` with a drive-library field renamed to its option (``n_samples`` ->
+    ``samples``; ``memory_samples`` -> ``memory_bytes``, value and limit in bytes)."""
+    name = LIBRARY_FIELDS.get(exc.field)
+    if name is None:
+        return exc
+    if name == "memory_bytes":
+        per = FGEN_5421.bytes_per_sample
+        value = exc.value * per if isinstance(exc.value, int) else exc.value
+        return type(exc)(name, value, f"{exc.limit} ({per} bytes per sample)", exc.detail)
+    return type(exc)(name, exc.value, exc.limit, exc.detail)
+
+
 def _memory_samples(memory_bytes: int) -> int:
     if memory_bytes <= 0:
         raise InputError("memory_bytes", memory_bytes, "a whole number of bytes > 0")
@@ -129,6 +153,13 @@ def _print_lines(result: dict) -> None:
 
 
 def _design(args: argparse.Namespace) -> int:
+    try:
+        return _design_checked(args)
+    except InputError as exc:
+        raise _as_option(exc) from None
+
+
+def _design_checked(args: argparse.Namespace) -> int:
     from afm_lab.drive import burst_script, design_biharmonic, design_trajectory
 
     if args.out:  # before any work: a bad path is one line, nothing computed
@@ -177,11 +208,14 @@ def _design(args: argparse.Namespace) -> int:
 def _plan(args: argparse.Namespace) -> int:
     from afm_lab.drive import plan_sweep
 
-    plan = plan_sweep(
-        args.start_hz, args.stop_hz, args.step_hz, args.direction, sample_rate_hz=args.fs,
-        n_samples=args.samples, Q=args.Q, memory_samples=_memory_samples(args.memory_bytes),
-        acquire_cycles=args.acquire_cycles,
-    )
+    try:
+        plan = plan_sweep(
+            args.start_hz, args.stop_hz, args.step_hz, args.direction, sample_rate_hz=args.fs,
+            n_samples=args.samples, Q=args.Q, memory_samples=_memory_samples(args.memory_bytes),
+            acquire_cycles=args.acquire_cycles,
+        )
+    except InputError as exc:
+        raise _as_option(exc) from None
     result = plan.as_dict()
     if args.json:
         emit_json(result)

@@ -9,10 +9,11 @@ import sys
 
 import numpy as np
 
-from afm_lab.cli.common import checked, emit_json, limit_help, progress_line
+from afm_lab.cli.common import InvalidValue, checked, emit_json, limit_help, progress_line
 from afm_lab.config.limits import SIM_INPUT, SIZES
 from afm_lab.errors import InputError
 from afm_lab.files import check_new_file, write_atomic
+from afm_lab.sim.physics.parallel import SCHEDULER_CONNECT_TIMEOUT_S, SCHEDULER_FORM, check_scheduler_address
 from afm_lab.parsing import parse_float_list, parse_range
 from afm_lab.sim.physics.params import FORCE_MODELS, CantileverModel
 from afm_lab.sim.physics.steady import IntegrationSettings, check_beta, check_xs
@@ -157,7 +158,7 @@ def cmd_sweep(args) -> int:
     harmonics = _harmonics(args, model.q)
     progress = _progress("sweep", args.quiet)
     if len(xs_list) == 1:
-        if args.scheduler is not None or args.workers is not None:
+        if args.scheduler is not None or args.workers is not None:  # (an empty --scheduler is refused)
             # One sweep is one task: it runs here, in this process, not on the cluster.
             logging.getLogger("afm_lab.cli").warning(
                 "--%s is not used for a single --xs (one sweep runs in this process); give several "
@@ -355,13 +356,27 @@ def cmd_figures(args) -> int:
     return 0
 
 
+def _scheduler(text: str):
+    """``--scheduler``: the address checked for its form at parse time (an
+    ``InvalidValue`` naming scheduler otherwise, so nothing starts)."""
+    try:
+        return check_scheduler_address(text)
+    except InputError as err:
+        return InvalidValue(err)
+
+
+SCHEDULER_HELP = (f"Dask scheduler address, {SCHEDULER_FORM}; refused (exit 2) when it does not answer "
+                  f"within {SCHEDULER_CONNECT_TIMEOUT_S:g} s")
+
+
 def register(sub) -> None:
     """Add sweep, branches, sensitivity, step and figures to the afm-lab parser."""
     p = sub.add_parser("sweep", help="amplitude response over beta (forward/reverse/both)")
     _add_common(p, "normalized offset(s) xs = gap/A0, comma-separated for several")
     p.add_argument("--beta", default="0.9:1.1:0.001", help="START:STOP:STEP of beta = omega/omega0")
     p.add_argument("--direction", choices=["forward", "reverse", "both"], default="forward")
-    p.add_argument("--scheduler", default=None, help="Dask scheduler address for several xs")
+    p.add_argument("--scheduler", type=_scheduler, default=None, metavar="ADDRESS",
+                   help=f"{SCHEDULER_HELP} (used for several xs)")
     p.add_argument("--workers", type=WORKERS, default=None,
                    help=limit_help("local worker processes for several xs", WORKERS))
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -397,7 +412,7 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="output directory (claimed for the run: one writer at a time)")
     p.add_argument("--overwrite", action="store_true", help="replace existing output files in --out (each atomically)")
     p.add_argument("--only", default=None, help="comma-separated figure numbers (or folds), e.g. 3.6,4.6,folds")
-    p.add_argument("--scheduler", default=None, help="Dask scheduler address")
+    p.add_argument("--scheduler", type=_scheduler, default=None, metavar="ADDRESS", help=SCHEDULER_HELP)
     p.add_argument("--workers", type=WORKERS, default=None, help=limit_help("local worker processes", WORKERS))
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(func=cmd_figures)

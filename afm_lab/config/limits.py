@@ -22,6 +22,8 @@ class FgenLimits:
 
     model: str = "NI PXI-5421"
     max_sample_rate_hz: float = 100e6
+    #: Slowest sample clock the card generates (its specifications: 10 S/s .. 100 MS/s).
+    min_sample_rate_hz: float = 10.0
     #: Waveform lengths must be a multiple of this many samples.
     waveform_quantum_samples: int = 4
     #: Smallest waveform the card accepts in script mode.
@@ -240,6 +242,7 @@ SIM_INPUT = SimInputLimits()
 AWG_33500B = FgenLimits(
     model="Keysight 33500B series",
     max_sample_rate_hz=250e6,
+    min_sample_rate_hz=1e-6,  # the 33500B's arbitrary-waveform rate reaches 1 uSa/s
     waveform_quantum_samples=1,
     min_waveform_samples=8,
     memory_bytes=1_000_000 * 2,

@@ -22,11 +22,13 @@ def check_positive(field: str, value: float) -> float:
 
 
 def check_sample_rate(sample_rate_hz: float, fgen: FgenLimits = FGEN_5421) -> float:
-    """Sample rate in (0, max_sample_rate_hz]."""
+    """Sample rate (S/s) in [min_sample_rate_hz, max_sample_rate_hz] of ``fgen``; raises
+    InputError / LimitExceeded naming sample_rate_hz."""
     rate = check_positive("sample_rate_hz", sample_rate_hz)
-    if rate > fgen.max_sample_rate_hz:
+    if not fgen.min_sample_rate_hz <= rate <= fgen.max_sample_rate_hz:
         raise LimitExceeded(
-            "sample_rate_hz", sample_rate_hz, f"<= {fgen.max_sample_rate_hz:g} S/s ({fgen.model})"
+            "sample_rate_hz", sample_rate_hz,
+            f"{fgen.min_sample_rate_hz:g} <= S/s <= {fgen.max_sample_rate_hz:g} ({fgen.model})",
         )
     return rate
 

@@ -244,9 +244,15 @@ def quantize_frequency(
     freq_hz: float, sample_rate_hz: float, n_samples: int
 ) -> tuple[float, int]:
     """(actual_freq_hz, cycles): the nearest frequency with a whole number of cycles in a
-    record of ``n_samples`` at ``sample_rate_hz``. Raises LimitExceeded below one cycle."""
+    record of ``n_samples`` at ``sample_rate_hz`` (S/s). Raises InputError for a frequency
+    or rate that is not a finite number > 0, LimitExceeded below one cycle or when the
+    cycle count overflows (a vanishing rate)."""
     freq = check_positive("freq_hz", freq_hz)
-    resolution = sample_rate_hz / n_samples
+    rate = check_positive("sample_rate_hz", sample_rate_hz)
+    resolution = rate / n_samples
+    if not math.isfinite(freq / resolution):  # a rate so low that no record length helps
+        raise LimitExceeded("sample_rate_hz", sample_rate_hz, f"a rate that gives freq_hz={freq:g} a finite "
+                            f"number of cycles in {n_samples} samples")
     cycles = int(round(freq / resolution))
     if cycles < 1:
         raise LimitExceeded(

@@ -9,19 +9,55 @@ A failing task does not throw the grid away: the other tasks finish, and the fai
 reported per task (``TaskFailure``: which task, which error). On a Dask cluster the
 workers must run the same afm_lab version as the client (checked before any task is
 sent; a mismatch is refused: results of another version would not be reproducible).
+A scheduler address is checked for its form (``check_scheduler_address``) before anything
+starts; a scheduler that does not answer within ``SCHEDULER_CONNECT_TIMEOUT_S`` is refused
+with InputError naming ``scheduler`` and the address (exit status 2 in the CLI, like a
+cluster whose workers run another version).
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import ipaddress
 import multiprocessing
 import os
+import re
 from dataclasses import dataclass
 from typing import Any, Callable, Optional, Sequence
 
 from afm_lab.errors import Cancelled, InputError
 
 ON_ERROR = ("raise", "keep")
+#: Seconds to wait for a Dask scheduler to answer before the run is refused.
+SCHEDULER_CONNECT_TIMEOUT_S = 5.0
+SCHEDULER_FORM = "tcp://HOST:PORT with a host name or IP address and a port 1..65535"
+_HOST_NAME = re.compile(r"^(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$")
+
+
+def check_scheduler_address(address: str, field: str = "scheduler") -> str:
+    """``address`` if it is a Dask scheduler address ``tcp://HOST:PORT`` (HOST a host
+    name, an IPv4 address or a bracketed IPv6 address; PORT 1..65535); raises
+    InputError naming ``field`` otherwise. Nothing is contacted."""
+    text = address.strip() if isinstance(address, str) else address
+    if not isinstance(text, str) or not text.startswith("tcp://"):
+        raise InputError(field, address, SCHEDULER_FORM)
+    rest = text[len("tcp://"):]
+    host, sep, port = rest.rpartition(":")
+    if not sep or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise InputError(field, address, SCHEDULER_FORM, "the port must be 1..65535")
+    if host.startswith("[") and host.endswith("]"):
+        try:
+            ipaddress.IPv6Address(host[1:-1])
+        except ValueError:
+            raise InputError(field, address, SCHEDULER_FORM, f"{host} is not an IPv6 address") from None
+    elif re.fullmatch(r"[0-9.]+", host):
+        try:
+            ipaddress.IPv4Address(host)
+        except ValueError:
+            raise InputError(field, address, SCHEDULER_FORM, f"{host} is not an IPv4 address") from None
+    elif not _HOST_NAME.match(host):
+        raise InputError(field, address, SCHEDULER_FORM, f"{host!r} is not a host name")
+    return text
 
 
 @dataclass(frozen=True)
@@ -144,7 +180,13 @@ def run_grid(
             from distributed import Client
         except ImportError:  # pragma: no cover - dask is an optional extra
             raise InputError("scheduler", scheduler, "needs the 'dask' extra (pip install afm_lab[dask])") from None
-        client = Client(scheduler, timeout=10)
+        check_scheduler_address(scheduler)
+        try:
+            client = Client(scheduler, timeout=SCHEDULER_CONNECT_TIMEOUT_S)
+        except Exception as exc:  # noqa: BLE001 - unreachable, or something else answers (it may send garbage)
+            raise InputError("scheduler", scheduler,
+                             f"a Dask scheduler that answers within {SCHEDULER_CONNECT_TIMEOUT_S:g} s",
+                             f"{type(exc).__name__}: {exc}".splitlines()[0]) from None
         try:
             check_worker_versions(client, scheduler)
         except BaseException:
