@@ -346,8 +346,8 @@ EXPECTED = {".gwy": "a Gwyddion .gwy file", ".gsf": "a Gwyddion Simple Field .gs
 
 
 def load_image(path: str | Path, field: str = "file") -> ImageSet:
-    """Read an image file by extension: ``.gwy``; ``.gsf``; ``.npy`` (2-D, or 3-D with two layers =
-    trace, retrace); ``.npz`` (each 2-D array a channel); ``.png``/``.jpg``/... pictures
+    """Read an image file by extension: ``.gwy``; ``.gsf``; ``.npy`` (one 2-D array; a 3-D stack is
+    refused); ``.npz`` (each 2-D array a channel); ``.png``/``.jpg``/... pictures
     (converted to grey like MATLAB's ``rgb2gray``); anything else as a whitespace/
     comma separated text matrix (``#`` comments allowed, e.g. Gwyddion ASCII export).
 
@@ -379,8 +379,9 @@ def _load(p: Path, ext: str) -> ImageSet:
         with p.open("rb") as fh:
             _check_npy_header(fh)
         arr = np.load(p, allow_pickle=False)
-        if arr.ndim == 3 and arr.shape[0] == 2:
-            return ImageSet(p, {"trace": _check2d(arr[0], p), "retrace": _check2d(arr[1], p)})
+        if arr.ndim != 2:  # a stack is ambiguous (which layer is the image?): one image per .npy
+            raise InputError("image file", str(p), "a 2-D array (trace and retrace: an .npz with arrays trace "
+                             "and retrace, or --retrace FILE)", f"got shape {arr.shape}")
         return ImageSet(p, {"image": _check2d(arr, p)})
     if ext in RASTER_EXTENSIONS:
         return ImageSet(p, {"image": _read_raster(p)})

@@ -14,10 +14,10 @@ import logging
 import math
 import sys
 
-from afm_lab.cli.common import add_param_options, check_seed, emit_json, progress_line, rig_settings_from
+from afm_lab.cli.common import SEED, add_param_options, checked, emit_json, limit_help, progress_line, rig_settings_from
 from afm_lab.config.backends import BACKEND_NAMES
-from afm_lab.config.limits import LAB
-from afm_lab.errors import InputError
+from afm_lab.config.limits import DAQ_6221, LAB
+from afm_lab.errors import InputError, LimitExceeded
 from afm_lab.parsing import parse_float_list
 
 #: Keys of ``zloop --json`` (stable: scripts read them); a step adds ``STEP_KEYS``.
@@ -27,6 +27,21 @@ from afm_lab.parsing import parse_float_list
 ZLOOP_KEYS = ("error_rms_v", "z_travel_nm", "periods", "overruns", "period_mean_s", "period_p99_s", "fault",
               "saturation")
 STEP_KEYS = ("amplitude_before_v", "amplitude_after_v")
+
+#: The checked values of the plain options (``--help`` shows each limit).
+DURATION_S = checked("duration_s", unit="s", min=0, min_inclusive=False, max=LAB.zloop_max_duration_s)
+#: Largest drift the CLI accepts (nm/s): 50x the thesis's worst case, to stress the loop.
+MAX_DRIFT_NM_PER_S = 10.0
+DRIFT_NM_PER_S = checked("drift_nm_per_s", unit="nm/s", min=-MAX_DRIFT_NM_PER_S, max=MAX_DRIFT_NM_PER_S)
+STEP_NM = checked("step_nm", unit="nm")  # its range (the output span in nm): checked with the rig
+AT_S = checked("at_s", unit="s")
+#: An RMS amplitude the error input can read: at most the DAQ's largest input range.
+SETPOINT_V = checked("setpoint_v", unit="V", min=0, min_inclusive=False, max=max(DAQ_6221.ai_ranges_v),
+                     limit_note="(RMS; the DAQ's largest input range)")
+REALTIME_PRIORITY = checked("realtime_priority", "int", min=1, max=99, limit_note="(SCHED_FIFO)")
+Z_START_V = checked("z_start_v", unit="V")  # its range (the Z output's): checked with the rig
+MAX_SATURATION_S = checked("max_saturation_s", unit="s", min=0, min_inclusive=False)
+POLARITY = checked("polarity", "int", choices=(1, -1))
 
 
 def register(sub) -> None:
@@ -40,31 +55,37 @@ def register(sub) -> None:
     p.add_argument("--clock", default=None, choices=("virtual", "wall"),
                    help="virtual: as fast as the CPU allows; wall: real time (default: virtual for a "
                         "simulated rig, wall on hardware)")
-    p.add_argument("--duration-s", type=float, default=60.0, help="how long to run (s of the chosen clock)")
-    p.add_argument("--drift-nm-per-s", type=float, default=None,
-                   help="sim: thermal drift, positive = sample towards the tip (nm/s; section 2.4: 0.01-0.2; "
-                        "default 0, or the config's [rig.plant] drift_nm_per_s)")
+    p.add_argument("--duration-s", type=DURATION_S, default=60.0,
+                   help=limit_help("how long to run (s of the chosen clock)", DURATION_S))
+    p.add_argument("--drift-nm-per-s", type=DRIFT_NM_PER_S, default=None,
+                   help=limit_help("sim: thermal drift, positive = sample towards the tip (nm/s; section 2.4: "
+                                   "0.01-0.2; default 0, or the config's [rig.plant] drift_nm_per_s)", DRIFT_NM_PER_S))
     # --kp --ki --num --den --period-s --filter-tau-s --reference-v: from the Z panel's
     # descriptions (zcontrol.settings), added when the command is used (the import is slow).
     p.defer(_add_controller_options)
-    p.add_argument("--polarity", type=int, default=1, choices=(1, -1),
-                   help="+1: negative error lowers Z (retracts), the chain's sign")
+    p.add_argument("--polarity", type=POLARITY, default=1,
+                   help="+1: negative error lowers Z (retracts), the chain's sign; or -1")
     p.add_argument("--open-loop", action="store_true", help="hold the controller (drift is not corrected)")
-    p.add_argument("--step-nm", type=float, default=None,
+    p.add_argument("--step-nm", type=STEP_NM, default=None,
                    help="operator Z step (nm, positive = sample towards the tip); for a clean step lower "
-                        "the integral gain as the thesis does, e.g. --kp 0 --ki 0.004")
-    p.add_argument("--at-s", type=float, default=None, help="when to apply the step (default: half-way)")
-    p.add_argument("--setpoint-v", type=float, default=None,
-                   help="amplitude setpoint (V RMS) to report amplitudes on hardware (sim knows its own)")
-    p.add_argument("--realtime-priority", type=int, default=None,
-                   help="wall clock: run the loop thread at SCHED_FIFO with this priority (1-99) if allowed")
-    p.add_argument("--z-start-v", type=float, default=None,
+                        "the integral gain as the thesis does, e.g. --kp 0 --ki 0.004; |step| within the Z "
+                        "output span")
+    p.add_argument("--at-s", type=AT_S, default=None,
+                   help="when to apply the step (s, 0 < at_s < duration_s; default: half-way)")
+    p.add_argument("--setpoint-v", type=SETPOINT_V, default=None,
+                   help=limit_help("amplitude setpoint (V RMS) to report amplitudes on hardware (sim knows its own)",
+                                   SETPOINT_V))
+    p.add_argument("--realtime-priority", type=REALTIME_PRIORITY, default=None,
+                   help=limit_help("wall clock: run the loop thread at SCHED_FIFO with this priority if allowed",
+                                   REALTIME_PRIORITY))
+    p.add_argument("--z-start-v", type=Z_START_V, default=None,
                    help="Z command (DAQ volts) the loop takes over from, for a DAQ that cannot read its "
                         "output back (default: the read-back, bumpless)")
-    p.add_argument("--seed", type=int, default=None, help="sim: random seed (default 0, or the config's seed)")
+    p.add_argument("--seed", type=SEED, default=None,
+                   help=limit_help("sim: random seed (default 0, or the config's seed)", SEED))
     p.add_argument("--plant-numerics", default="fast", choices=("fast", "default"),
                    help="sim: 'fast' = FAST_PLANT_NUMERICS (same error trace to ~1e-5 V, ~5x cheaper)")
-    p.add_argument("--max-saturation-s", type=float, default=LAB.zloop_max_saturation_s,
+    p.add_argument("--max-saturation-s", type=MAX_SATURATION_S, default=LAB.zloop_max_saturation_s,
                    help="exit status 1 when Z stays at an output limit longer than this (s, default "
                         f"{LAB.zloop_max_saturation_s:g})")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -136,10 +157,6 @@ def build_zloop_sim_rig(clock=None, *, drift_nm_per_s: float = 0.0, seed: int = 
     numerics = dict(FAST_PLANT_NUMERICS) if fast_numerics else {}
     numerics.update(config)
     return _engage_with_drift(build_sim_rig(clock=clock, plant=numerics, seed=seed), drift_nm_per_s)
-
-
-#: Largest drift the CLI accepts (nm/s): 50x the thesis's worst case, to stress the loop.
-MAX_DRIFT_NM_PER_S = 10.0
 
 
 def _check_drift(drift_nm_per_s: float) -> None:
@@ -237,14 +254,8 @@ def _zloop(args: argparse.Namespace) -> int:
     from afm_lab.zcontrol import ZLoop
     from afm_lab.zcontrol.summary import error_around_step
 
-    if not (math.isfinite(args.duration_s) and 0 < args.duration_s <= LAB.zloop_max_duration_s):
-        raise InputError("duration_s", args.duration_s, f"0 < duration <= {LAB.zloop_max_duration_s:g} s")
-    if args.seed is not None:
-        check_seed(args.seed)
-    if args.z_start_v is not None and not math.isfinite(args.z_start_v):
-        raise InputError("z_start_v", args.z_start_v, "a finite number of DAQ volts")
-    if not (math.isfinite(args.max_saturation_s) and args.max_saturation_s > 0):
-        raise InputError("max_saturation_s", args.max_saturation_s, "a finite number of seconds > 0")
+    # duration_s, seed, z_start_v, max_saturation_s, setpoint_v, step_nm: checked by
+    # their option types (the Parser refuses a bad one before this runs).
     at_s = None
     if args.step_nm is not None:
         at_s = args.duration_s / 2 if args.at_s is None else args.at_s
@@ -257,8 +268,12 @@ def _zloop(args: argparse.Namespace) -> int:
     try:
         loop = ZLoop(rig, controller, realtime_priority=args.realtime_priority, initial_output_v=_initial_z_v(args, rig))
         if args.step_nm is not None:
-            # Refuse a step the output cannot take before anything runs.
-            controller.check_step_v(args.step_nm / controller.nm_per_v)
+            # Refuse a step the output cannot take before anything runs (named in nm, as given).
+            try:
+                controller.check_step_v(args.step_nm / controller.nm_per_v)
+            except LimitExceeded:
+                span_nm = abs((controller.output_limits_v[1] - controller.output_limits_v[0]) * controller.nm_per_v)
+                raise LimitExceeded("step_nm", args.step_nm, f"|step| <= {span_nm:g} nm (the Z output span)") from None
         if args.open_loop:
             loop.hold()
         report = _run(loop, rig, args, at_s)
