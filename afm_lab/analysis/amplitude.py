@@ -82,9 +82,11 @@ def per_cycle_amplitude(volts: np.ndarray, sample_rate_hz: float, freq_hz: float
 
 def drive_frequency(volts: np.ndarray, sample_rate_hz: float, freq_hz: float | None) -> tuple[float, str]:
     """The drive frequency to analyse at and where it came from: ``(freq_hz, "given")``,
-    or when ``freq_hz`` is None ``(estimate_frequency(volts, sample_rate_hz), "estimated")``."""
+    or when ``freq_hz`` is None ``(estimate_frequency(volts, sample_rate_hz), "estimated")``.
+    Raises InputError naming freq_hz for a given frequency outside (0, Nyquist)."""
     if freq_hz is None:
         return estimate_frequency(volts, sample_rate_hz), "estimated"
+    check_below_nyquist("freq_hz", freq_hz, freq_hz, sample_rate_hz)
     return freq_hz, "given"
 
 

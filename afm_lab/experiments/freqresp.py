@@ -29,6 +29,7 @@ from afm_lab.analysis.lockin import lockin
 from afm_lab.config.limits import FGEN_5421, LAB, SIZES
 from afm_lab.config.params import param, validate_params
 from afm_lab.drive import plan_sweep
+from afm_lab.drive.limits import largest_record_samples
 from afm_lab.drive.plan import DIRECTIONS
 from afm_lab.errors import InputError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
@@ -179,9 +180,20 @@ class FreqResp(Procedure):
             require(p.free_amplitude_v is not None and p.free_amplitude_v > 0, "free_amplitude_v",
                     p.free_amplitude_v, "> 0 V (needed to set distances by amplitude)")
         drive = self._drive_control(rig)
-        self.plan = plan_sweep(p.start_hz, p.stop_hz, p.step_hz, p.direction, sample_rate_hz=drive.sample_rate_hz,
-                               n_samples=drive.n_samples, acquire_cycles=p.acquire_cycles,
-                               digitizer_rate_hz=p.digitizer_rate_hz)
+        try:
+            self.plan = plan_sweep(p.start_hz, p.stop_hz, p.step_hz, p.direction,
+                                   sample_rate_hz=drive.sample_rate_hz, n_samples=drive.n_samples,
+                                   acquire_cycles=p.acquire_cycles, digitizer_rate_hz=p.digitizer_rate_hz)
+        except InputError as err:
+            if err.field != "n_samples":
+                raise
+            # The record length follows from the resolution: name the option that set it.
+            largest = largest_record_samples(FGEN_5421.memory_samples)  # what plan_sweep checks against
+            field = "record_resolution_hz" if p.record_resolution_hz is not None else "step_hz"
+            value = p.record_resolution_hz if p.record_resolution_hz is not None else p.step_hz
+            raise InputError(field, value, f">= {drive.sample_rate_hz / largest:g} Hz (fs/N: "
+                             f"{drive.sample_rate_hz:g} S/s over the longest record that fits the generator's "
+                             f"memory, {largest} samples)") from None
         for b in p.B_values:
             try:
                 drive.design(p.stop_hz, p.drive_v, float(b))  # peak within the output limit
