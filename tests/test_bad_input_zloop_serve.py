@@ -64,7 +64,7 @@ ZLOOP_CASES = [
     (["--realtime-priority", "0"], "realtime_priority"),
     (["--realtime-priority", "100"], "realtime_priority"),
     (["--seed", "-1"], "seed"),
-    (["--seed", "1e3"], "--seed"),
+    (["--seed", "1.5"], "seed"),
     (["--z-start-v", "nan"], "z_start_v"),
     (["--z-start-v", "100"], "z_start_v"),
     (["--polarity", "2"], "--polarity"),

@@ -79,7 +79,7 @@ def test_pi_and_tf_entries_from_the_command_line(capsys):
         (["--num", "1"], "den"),
         (["--kp", "-1"], "kp"),
         (["--drift-nm-per-s", "50"], "drift_nm_per_s"),
-        (["--step-nm", "5000", "--duration-s", "2"], "step_v"),
+        (["--step-nm", "5000", "--duration-s", "2"], "step_nm"),
         (["--backend", "ni", "--clock", "virtual"], "clock"),
     ],
 )

@@ -24,7 +24,8 @@ from afm_lab.sim.physics.drives import check_b
 #: The checked values of the simulation options (``--help`` shows each limit; the finer
 #: lower bounds are the library's: ``IntegrationSettings``, ``check_b``).
 Q = checked("q", min=0, min_inclusive=False, max=SIM_INPUT.max_q)
-STEPS_PER_PERIOD = checked("steps_per_period", "int", min=1, max=SIM_INPUT.max_steps_per_period)
+STEPS_PER_PERIOD = checked("steps_per_period", "int", min=SIM_INPUT.min_steps_per_period,
+                           max=SIM_INPUT.max_steps_per_period)
 TOL = checked("tol", min=0, min_inclusive=False, max=SIZES.max_rel_tol)
 MAX_PERIODS = checked("max_periods", "int", min=1, max=SIM_INPUT.max_periods)
 BETA = checked("beta", max=SIM_INPUT.max_beta)  # > 0: check_beta
@@ -61,7 +62,7 @@ def _add_common(p: argparse.ArgumentParser, xs_help: str) -> None:
                    help="tip-sample force model (default dmt)")
     p.add_argument("--q", type=Q, default=None, help=limit_help("quality factor (default: thesis 100)", Q))
     p.add_argument("--steps-per-period", type=STEPS_PER_PERIOD, default=None,
-                   help=limit_help("RK4 steps per drive period (>= 16)", STEPS_PER_PERIOD))
+                   help=limit_help("RK4 steps per drive period", STEPS_PER_PERIOD))
     p.add_argument("--tol", type=TOL, default=None, help=limit_help("steady-state tolerance (normalized by A0)", TOL))
     p.add_argument("--max-periods", type=MAX_PERIODS, default=None,
                    help=limit_help("give up a frequency point after this many periods", MAX_PERIODS))

@@ -213,7 +213,9 @@ class SimInputLimits:
     #: or resonance.
     max_xs: float = 100.0
     max_beta: float = 100.0
-    #: RK4 steps per drive period and periods per frequency point.
+    #: RK4 steps per drive period (fewer than the minimum cannot resolve the drive's
+    #: harmonics) and periods per frequency point.
+    min_steps_per_period: int = 16
     max_steps_per_period: int = 100_000
     max_periods: int = 10_000_000
     #: Cantilever stiffness and drive gain (free amplitude per drive volt) of a design.

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from afm_lab.config.limits import SIM_INPUT
 from afm_lab.errors import InputError
 from afm_lab.sim.physics import kernels
 from afm_lab.sim.physics.drives import Drive, DriveTables, drive_tables
@@ -44,8 +45,9 @@ class IntegrationSettings:
     max_h_omega: float = DEFAULT_MAX_H_OMEGA
 
     def __post_init__(self) -> None:
-        if not (int(self.steps_per_period) == self.steps_per_period and self.steps_per_period >= 16):
-            raise InputError("steps_per_period", self.steps_per_period, "a whole number >= 16")
+        low = SIM_INPUT.min_steps_per_period
+        if not (int(self.steps_per_period) == self.steps_per_period and self.steps_per_period >= low):
+            raise InputError("steps_per_period", self.steps_per_period, f"a whole number >= {low}")
         if not (self.tol > 0 and math.isfinite(self.tol)):
             raise InputError("tol", self.tol, "a finite number > 0")
         if not (int(self.window) == self.window and self.window >= 2):
