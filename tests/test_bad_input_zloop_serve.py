@@ -125,3 +125,12 @@ def test_bad_zloop_option_is_one_line_exit_2(capsys, tmp_path, monkeypatch, args
 def test_bad_serve_sim_option_is_one_line_exit_2(capsys, tmp_path, monkeypatch, args, field):
     _check(capsys, tmp_path, monkeypatch,
            ["serve-sim", "--awg-port", "0", "--scope-port", "0", "--daq-port", "0", "--duration-s", "0", *args], field)
+
+
+@pytest.mark.parametrize(("args", "field"), [
+    (["--max-clients", "1e9"], "max_clients"), (["--max-clients", "abc"], "max_clients"),
+    (["--awg-port", "70000"], "awg_port"), (["--daq-port", "x"], "daq_port"),
+    (["--idle-timeout-s", "0"], "idle_timeout_s"), (["--seed", "-1"], "seed"),
+])
+def test_serve_sim_plain_options_name_their_field_and_limit(capsys, tmp_path, monkeypatch, args, field):
+    _check(capsys, tmp_path, monkeypatch, ["serve-sim", "--duration-s", "0.1", *args], field)

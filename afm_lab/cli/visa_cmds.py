@@ -22,7 +22,7 @@ import signal
 import sys
 import threading
 
-from afm_lab.cli.common import check_seed, emit_json, load_config
+from afm_lab.cli.common import SEED, check_seed, checked, emit_json, load_config
 from afm_lab.config.limits import SCPI
 
 #: Default models (kept in step with afm_lab.sim.emulators; not imported here so the CLI
@@ -92,10 +92,10 @@ def register(sub) -> None:
     p = sub.add_parser("serve-sim", help="serve the virtual AFM as SCPI AWG + oscilloscope + DAQ on loopback sockets")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; "
                    "a non-loopback address needs --allow-remote)")
-    p.add_argument("--awg-port", type=int, default=SCPI.awg_port, help=f"AWG port (default {SCPI.awg_port})")
-    p.add_argument("--scope-port", type=int, default=SCPI.scope_port,
+    p.add_argument("--awg-port", type=checked("awg_port", "int", min=0, max=65535), default=SCPI.awg_port, help=f"AWG port (default {SCPI.awg_port})")
+    p.add_argument("--scope-port", type=checked("scope_port", "int", min=0, max=65535), default=SCPI.scope_port,
                    help=f"oscilloscope port (default {SCPI.scope_port})")
-    p.add_argument("--daq-port", type=int, default=SCPI.daq_port,
+    p.add_argument("--daq-port", type=checked("daq_port", "int", min=0, max=65535), default=SCPI.daq_port,
                    help=f"DAQ port: error signal in (101), Z command out (201) (default {SCPI.daq_port})")
     p.add_argument("--awg-model", default=AWG_DEFAULT, help=f"33500B model the AWG answers as "
                    f"(*IDN?, channels, limits; default {AWG_DEFAULT}; e.g. 33511B, 33522B)")
@@ -104,15 +104,16 @@ def register(sub) -> None:
     p.add_argument("--daq-model", default=DAQ_DEFAULT, help=f"U2300A model of the DAQ (default {DAQ_DEFAULT}; "
                    "e.g. U2331A)")
     p.add_argument("--allow-remote", action="store_true", help="allow binding a non-loopback address")
-    p.add_argument("--seed", type=int, default=0, help="seed of the virtual AFM's noise")
+    p.add_argument("--seed", type=SEED, default=0, help="seed of the virtual AFM's noise")
     p.add_argument("--demo", action="store_true", help="imperfections on (noise, drift, quantization)")
     p.add_argument("--config", default=None, help="TOML file whose [rig.plant] overrides the virtual AFM")
-    p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds "
-                   "(default: until Ctrl-C / SIGTERM)")
-    p.add_argument("--max-clients", type=int, default=SCPI.max_clients,
+    p.add_argument("--duration-s", type=checked("duration_s", "float", min=0.0, max=MAX_DURATION_S), default=None,
+                   help="stop after this many seconds (default: until Ctrl-C / SIGTERM)")
+    p.add_argument("--max-clients", type=checked("max_clients", "int", min=1), default=SCPI.max_clients,
                    help=f"clients each port serves at once; one more is told so and closed (default "
                         f"{SCPI.max_clients})")
-    p.add_argument("--idle-timeout-s", type=float, default=SCPI.idle_timeout_s,
+    p.add_argument("--idle-timeout-s", type=checked("idle_timeout_s", "float", min=0.0, min_inclusive=False),
+                   default=SCPI.idle_timeout_s,
                    help="a client silent this long is dropped when its port is full and another connects "
                         f"(s, default {SCPI.idle_timeout_s:g})")
     p.add_argument("--json", action="store_true", help="print one JSON object (ports, resources) when serving")
