@@ -195,14 +195,7 @@ def check_new_file(path: str | os.PathLike, field: str = "path", overwrite: bool
             raise OutputError(field, p, "a file name that does not exist yet", hint or OVERWRITE_HINT)
         if not p.is_file():
             raise OutputError(field, p, "a regular file to overwrite")
-    base = _nearest_existing(p.parent)
-    if not base.is_dir():
-        raise OutputError(field, p, "a path whose folders are folders", f"{base} is a file")
-    if not os.access(base, os.W_OK | os.X_OK):
-        raise OutputError(field, p, "a path in a writable folder", f"{base} is not writable")
-    why = _creatable_in(base)
-    if why is not None:
-        raise OutputError(field, p, "a path in a writable folder", f"no file can be created in {base}: {why}")
+    _check_writable_base(field, p, p.parent, "a path in a writable folder")
     return p
 
 
@@ -219,15 +212,21 @@ def check_output_folder(folder: str | os.PathLike, field: str = "out") -> Path:
     _check_lengths(field, p, 0, len(os.sep + LOCK_NAME) + TEMP_NAME_EXTRA)
     if p.exists() and not p.is_dir():
         raise OutputError(field, p, "a folder", "it is a file")
-    base = _nearest_existing(p)
+    _check_writable_base(field, p, p, "a writable folder")
+    return p
+
+
+def _check_writable_base(field: str, p: Path, folder: Path, needs: str) -> None:
+    """OutputError unless the nearest existing ancestor of ``folder`` (``folder`` itself
+    when it exists) is a folder in which a file can be created now."""
+    base = _nearest_existing(folder)
     if not base.is_dir():
         raise OutputError(field, p, "a path whose folders are folders", f"{base} is a file")
     if not os.access(base, os.W_OK | os.X_OK):
-        raise OutputError(field, p, "a writable folder", f"{base} is not writable")
+        raise OutputError(field, p, needs, f"{base} is not writable")
     why = _creatable_in(base)
     if why is not None:
-        raise OutputError(field, p, "a writable folder", f"no file can be created in {base}: {why}")
-    return p
+        raise OutputError(field, p, needs, f"no file can be created in {base}: {why}")
 
 
 def make_folder(folder: str | os.PathLike, field: str = "out") -> Path:
