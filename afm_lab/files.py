@@ -239,9 +239,8 @@ def make_folder(folder: str | os.PathLike, field: str = "out") -> Path:
     return p
 
 
-def fsync_file(path: Path) -> None:
-    """Flush a closed file's data to the disk (for files written by other libraries, e.g.
-    h5py, before they get their final name)."""
+def _fsync_path(path: Path) -> None:
+    """fsync what ``path`` names (a file or a folder), best effort."""
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:
@@ -254,20 +253,16 @@ def fsync_file(path: Path) -> None:
         os.close(fd)
 
 
+def fsync_file(path: Path) -> None:
+    """Flush a closed file's data to the disk (for files written by other libraries, e.g.
+    h5py, before they get their final name)."""
+    _fsync_path(path)
+
+
 def fsync_folder(folder: Path) -> None:
     """Make a rename in ``folder`` durable (no-op where folders cannot be opened)."""
-    if sys.platform.startswith("win"):
-        return
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+    if not sys.platform.startswith("win"):
+        _fsync_path(folder)
 
 
 def claim_final_name(tmp: Path, path: Path, field: str = "path", overwrite: bool = False) -> Path:
