@@ -27,3 +27,26 @@ def _collect_qt_garbage_in_the_main_thread(request):
     from afm_lab.ui import gui_gc
 
     gui_gc.uninstall()
+
+
+@pytest.fixture(scope="module")
+def rm():
+    """A pyvisa-py resource manager (the VISA tests' client side)."""
+    import pyvisa
+
+    manager = pyvisa.ResourceManager("@py")
+    yield manager
+    manager.close()
+
+
+@pytest.fixture
+def servers():
+    """The virtual AFM's AWG, scope and DAQ served on ephemeral loopback ports (a module
+    that needs other settings defines its own ``servers``)."""
+    from afm_lab.sim.emulators.server import SimInstrumentServers
+
+    srv = SimInstrumentServers(awg_port=0, scope_port=0, daq_port=0).start()
+    try:
+        yield srv
+    finally:
+        srv.stop()

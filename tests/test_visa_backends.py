@@ -8,7 +8,6 @@ import time
 
 import numpy as np
 import pytest
-import pyvisa
 from scipy.optimize import minimize_scalar
 
 from afm_lab.config.limits import AWG_33500B
@@ -39,13 +38,6 @@ def servers():
         yield srv
     finally:
         srv.stop()
-
-
-@pytest.fixture(scope="module")
-def rm():
-    manager = pyvisa.ResourceManager("@py")
-    yield manager
-    manager.close()
 
 
 @pytest.fixture

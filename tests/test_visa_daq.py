@@ -11,7 +11,6 @@ import time
 
 import numpy as np
 import pytest
-import pyvisa
 
 from afm_lab.config.limits import AWG_33500B, DAQ_BENCHTOP, LAB, Z_CHAIN
 from afm_lab.config.settings import InstrumentSettings, RigSettings
@@ -35,22 +34,6 @@ NM_PER_DAQ_V = Z_CHAIN.hv_amplifier_gain * Z_CHAIN.piezo_sensitivity_nm_per_v
 #: RMS photodiode volts per nm of (first-harmonic) amplitude.
 V_PER_NM = 1.0 / LAB.photodiode_nm_per_v / math.sqrt(2.0)
 SETTLE_S = 0.05  # cantilever (8Q/omega0 = 2.7 ms) and RMS converter (1 ms) settle well within
-
-
-@pytest.fixture(scope="module")
-def rm():
-    manager = pyvisa.ResourceManager("@py")
-    yield manager
-    manager.close()
-
-
-@pytest.fixture
-def servers():
-    srv = SimInstrumentServers(awg_port=0, scope_port=0, daq_port=0).start()
-    try:
-        yield srv
-    finally:
-        srv.stop()
 
 
 @pytest.fixture

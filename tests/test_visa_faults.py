@@ -16,7 +16,6 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
-import pyvisa
 
 from afm_lab.clock import WallClock
 from afm_lab.errors import InstrumentError, InstrumentTimeout, NotConnected
@@ -27,22 +26,6 @@ from afm_lab.zcontrol import ZController, ZLoop
 ROOT = Path(__file__).resolve().parents[1]
 #: The backends' I/O timeout in these tests (s); every bound below is a multiple of it.
 TIMEOUT_S = 1.0
-
-
-@pytest.fixture(scope="module")
-def rm():
-    manager = pyvisa.ResourceManager("@py")
-    yield manager
-    manager.close()
-
-
-@pytest.fixture
-def servers():
-    srv = SimInstrumentServers(awg_port=0, scope_port=0, daq_port=0).start()
-    try:
-        yield srv
-    finally:
-        srv.stop()
 
 
 def _daq(resource: str, rm) -> VisaDaq:

@@ -48,15 +48,6 @@ def _visa_config(tmp_path, servers) -> str:
     return str(path)
 
 
-@pytest.fixture
-def servers():
-    srv = SimInstrumentServers(awg_port=0, scope_port=0, daq_port=0).start()
-    try:
-        yield srv
-    finally:
-        srv.stop()
-
-
 def test_zloop_on_the_served_visa_rig_takes_up_the_servers_drift(servers, tmp_path, capsys):
     plant = servers.plant
     cfg = plant.config
