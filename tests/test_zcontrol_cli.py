@@ -29,6 +29,9 @@ def test_virtual_drift_run_prints_exactly_the_issue_keys(capsys):
     assert res["periods"] == 10_000 and res["overruns"] == 0
     assert res["period_mean_s"] == pytest.approx(LAB.zloop_period_s)
     assert res["period_p99_s"] == pytest.approx(LAB.zloop_period_s)
+    # |period - 30 ms| (the issue's figures): zero on a virtual clock, float noise aside.
+    assert res["period_p99_error_ms"] == pytest.approx(0.0, abs=1e-6)
+    assert res["period_max_error_ms"] == pytest.approx(0.0, abs=1e-6)
     assert res["error_rms_v"] < 0.014
     assert res["z_travel_nm"] == pytest.approx(0.2 * 300, rel=0.02)
     assert "zloop" in err  # progress went to stderr, stdout holds one object
@@ -47,6 +50,15 @@ def test_wall_clock_run_gives_the_same_keys(capsys):
     assert tuple(res) == ZLOOP_KEYS
     assert res["periods"] >= 3  # ~20 at 30 ms; real time only guarantees that the loop ran
     assert res["period_mean_s"] > 0 and res["period_p99_s"] >= res["period_mean_s"] * 0.5
+    assert 0.0 <= res["period_p99_error_ms"] <= res["period_max_error_ms"] < 1e3 * 0.6
+
+
+def test_human_output_prints_every_key(capsys):
+    rc = main(["zloop", "--duration-s", "1"])
+    out, _ = capsys.readouterr()
+    assert rc == 0
+    assert [line.split(":")[0] for line in out.splitlines()] == list(ZLOOP_KEYS)
+    assert "period_p99_error_ms: " in out and "period_max_error_ms: " in out
 
 
 def test_step_adds_the_amplitude_before_and_after(capsys):

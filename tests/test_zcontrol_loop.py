@@ -72,10 +72,12 @@ def test_an_overrun_is_counted_and_skipped_without_catch_up_burst(caplog):
     loop = ZLoop(rig)
     with caplog.at_level("WARNING", logger="afm_lab.zcontrol"):
         loop.run_ticks(30)
-    assert [r.getMessage() for r in caplog.records if "overrun" in r.getMessage()] == [
-        "Z loop overrun at tick 10: started 45.000 ms late (period 30.000 ms), 1 deadline(s) skipped"
+        assert not caplog.records  # aggregated: no line before the interval has passed
+        h = loop.history()
+        loop.stop()
+    assert [r.getMessage() for r in caplog.records] == [
+        "Z loop stopped: 1 overrun in 30 ticks (0.9 s; 1 deadline skipped), worst 45.0 ms late"
     ]
-    h = loop.history()
     # Tick index 9 (due at 9 periods) runs 2.5 periods; tick index 10, due at 10
     # periods, starts at 11.5: late by 1.5 periods -> overrun; deadline 11 is skipped.
     assert h["jitter_s"][10] == pytest.approx(1.5 * PERIOD)

@@ -24,8 +24,10 @@ from afm_lab.parsing import parse_float_list
 #: ``fault``: null, or ``{"type", "message", "tick", "t_s"}``; ``saturation``: ``{"ticks",
 #: "fraction", "first_s", "last_s", "longest_s"}`` (ticks at an output limit; times in s
 #: since the first tick, first/last null when none): ``ZLoop`` telemetry.
-ZLOOP_KEYS = ("error_rms_v", "z_travel_nm", "periods", "overruns", "period_mean_s", "period_p99_s", "fault",
-              "saturation")
+#: ``period_p99_error_ms`` / ``period_max_error_ms``: |start-to-start period - nominal
+#: period|, p99 and max over the run (ms).
+ZLOOP_KEYS = ("error_rms_v", "z_travel_nm", "periods", "overruns", "period_mean_s", "period_p99_s",
+              "period_p99_error_ms", "period_max_error_ms", "fault", "saturation")
 STEP_KEYS = ("amplitude_before_v", "amplitude_after_v")
 
 #: The checked values of the plain options (``--help`` shows each limit).
@@ -284,6 +286,8 @@ def _zloop(args: argparse.Namespace) -> int:
             "overruns": report.overruns,
             "period_mean_s": report.period_mean_s,
             "period_p99_s": report.period_p99_s,
+            "period_p99_error_ms": report.period_p99_error_ms,
+            "period_max_error_ms": report.period_max_error_ms,
             "fault": report.fault_info,
             "saturation": report.saturation,
         }

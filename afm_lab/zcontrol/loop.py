@@ -4,8 +4,12 @@ Scheduling: ``start()`` registers the tick with the rig's clock as a periodic ta
 (``clock.every``, ``afm_lab.clock``): tick ``k`` is due at ``t0 + k * period``. The next
 deadline is the previous one plus a period, never "work then sleep(period)", so the
 schedule does not drift. A tick that starts more than one period late is an overrun: it
-is logged and counted, the deadlines already missed are skipped (no catch-up burst) and
-the schedule stays on the same grid (``clock.next_grid_index``).
+is counted, the deadlines already missed are skipped (no catch-up burst) and the
+schedule stays on the same grid (``clock.next_grid_index``). Overruns are logged
+aggregated, one WARNING line per ``OVERRUN_LOG_INTERVAL_S`` at most (``Z loop: 7
+overruns in the last 1.0 s (12 deadlines skipped), worst 48.3 ms late; 19 since
+start``), written by the loop's thread at the first tick after the interval, plus one
+summary at ``stop()`` when the run had any.
 
 Who runs the ticks is the clock's business, not the loop's: a ``WallClock`` runs them in
 the task's own daemon thread (named ``zloop``; it lowers the interpreter's switch
@@ -44,6 +48,7 @@ import os
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -53,9 +58,19 @@ from afm_lab.config.limits import LAB
 from afm_lab.errors import Cancelled, InputError, ReadbackUnavailable
 from afm_lab.zcontrol.controller import ZController
 from afm_lab.zcontrol.resolution import z_resolution_nm
-from afm_lab.zcontrol.summary import rms
+from afm_lab.zcontrol.summary import percentiles, rms
 
 log = logging.getLogger("afm_lab.zcontrol")
+
+#: At most one overrun line per this much clock time (s): a loaded machine can make every
+#: tick late, and a line per overrun buries everything else in the log.
+OVERRUN_LOG_INTERVAL_S = 1.0
+#: ``health()["overruns_recent"]`` counts the overruns in this much clock time before now
+#: (s): long enough for a status-bar indicator to be seen, short enough to clear.
+OVERRUN_RECENT_S = 10.0
+#: Percentiles in ``health()`` are over this many newest ticks (about 1 min at 30 ms), so
+#: a GUI polling at 10 Hz costs the same after an hour as after a second.
+HEALTH_WINDOW_TICKS = 2000
 
 #: Per-tick record fields (float arrays unless listed in ``_BOOL_FIELDS``).
 HISTORY_FIELDS = (
@@ -123,12 +138,16 @@ class _History:
 
 @dataclass
 class ZLoopReport:
-    """Summary of a run (volts, seconds, nanometres as named)."""
+    """Summary of a run (volts, seconds, milliseconds, nanometres as named): counts, means
+    and maxima over the whole run, percentiles over the history kept (``history_max_ticks``)."""
 
     ticks: int
     duration_s: float
     period_mean_s: float
     period_p99_s: float
+    #: |start-to-start period - nominal period|: p99 over the history, max over the run (ms).
+    period_p99_error_ms: float
+    period_max_error_ms: float
     jitter_p50_s: float
     jitter_p99_s: float
     jitter_max_s: float
@@ -188,8 +207,124 @@ class _SaturationCount:
                     "longest_s": self.longest_s}
 
 
-def _pct(a: np.ndarray, q: float) -> float:
-    return float(np.percentile(a, q)) if a.size else math.nan
+class _Timing:
+    """Running timing figures of the run, updated tick by tick by the loop's thread:
+    counts, sums and maxima (their cost does not grow with the run), the overruns of the
+    last ``OVERRUN_RECENT_S`` and the aggregated overrun log line. Times are clock
+    seconds; read as a consistent copy under a lock."""
+
+    def __init__(self, period_s: float) -> None:
+        self._lock = threading.Lock()
+        self.period_s = period_s
+        self.ticks = 0
+        self.t_first: float | None = None
+        self.t_last: float | None = None
+        self.periods = 0  # start-to-start periods seen (the first tick has none)
+        self.period_sum_s = 0.0
+        self.period_error_max_s = 0.0
+        self.jitter_max_s = -math.inf
+        self.compute_sum_s = 0.0
+        self.compute_max_s = 0.0
+        self.overruns = 0
+        self.missed = 0
+        self.late_max_s = 0.0  # lateness of the worst overrun
+        self.last_overrun_t: float | None = None
+        self._recent: deque[float] = deque()  # start times of the overruns in the recent window
+        self._final_overruns = 0  # overruns covered by the last final line
+        self._win_t: float | None = None  # first overrun not yet logged
+        self._win_overruns = 0
+        self._win_skipped = 0
+        self._win_late_max_s = 0.0
+
+    def add(self, t_s: float, period_s: float, jitter_s: float, compute_s: float, overrun: bool,
+            skipped: int) -> str | None:
+        """Count one tick; returns the overrun line to log when one is due (the first
+        tick at least ``OVERRUN_LOG_INTERVAL_S`` after the first overrun not yet logged)."""
+        with self._lock:
+            self.ticks += 1
+            if self.t_first is None:
+                self.t_first = t_s
+            self.t_last = t_s
+            if period_s == period_s:  # not NaN: the first tick has no period
+                self.periods += 1
+                self.period_sum_s += period_s
+                err = abs(period_s - self.period_s)
+                if err > self.period_error_max_s:
+                    self.period_error_max_s = err
+            if jitter_s > self.jitter_max_s:
+                self.jitter_max_s = jitter_s
+            self.compute_sum_s += compute_s
+            if compute_s > self.compute_max_s:
+                self.compute_max_s = compute_s
+            if overrun:
+                self.overruns += 1
+                self.missed += skipped
+                self.last_overrun_t = t_s
+                if jitter_s > self.late_max_s:
+                    self.late_max_s = jitter_s
+                recent = self._recent
+                recent.append(t_s)
+                while recent[0] < t_s - OVERRUN_RECENT_S:
+                    recent.popleft()
+                if self._win_t is None:
+                    self._win_t = t_s
+                self._win_overruns += 1
+                self._win_skipped += skipped
+                if jitter_s > self._win_late_max_s:
+                    self._win_late_max_s = jitter_s
+            if self._win_t is None or t_s - self._win_t < OVERRUN_LOG_INTERVAL_S - DUE_TOLERANCE_S:
+                return None
+            n = self._win_overruns
+            line = (f"Z loop: {n} overrun{'s' if n != 1 else ''} in the last {t_s - self._win_t:.1f} s "
+                    f"({self._win_skipped} deadline{'s' if self._win_skipped != 1 else ''} skipped), worst "
+                    f"{1e3 * self._win_late_max_s:.1f} ms late; {self.overruns} since start")
+            self._win_t, self._win_overruns, self._win_skipped, self._win_late_max_s = None, 0, 0, 0.0
+            return line
+
+    def final_line(self) -> str | None:
+        """The summary for ``stop()``: the run's overruns, when some are not yet covered
+        by a final line (None otherwise); drops the pending window (the total has it)."""
+        with self._lock:
+            self._win_t, self._win_overruns, self._win_skipped, self._win_late_max_s = None, 0, 0, 0.0
+            if self.overruns == 0 or self.overruns == self._final_overruns:
+                return None
+            self._final_overruns = self.overruns
+            run_s = (self.t_last or 0.0) - (self.t_first or 0.0) + self.period_s
+            n = self.overruns
+            return (f"Z loop stopped: {n} overrun{'s' if n != 1 else ''} in {self.ticks} ticks ({run_s:.1f} s; "
+                    f"{self.missed} deadline{'s' if self.missed != 1 else ''} skipped), worst "
+                    f"{1e3 * self.late_max_s:.1f} ms late")
+
+    def as_dict(self, now_s: float) -> dict:
+        """The running figures (NaN where there is no tick yet; see ``ZLoop.health``)."""
+        with self._lock:
+            t_first = self.t_first
+            nan = math.nan
+            return {
+                "ticks": self.ticks,
+                "period_mean_s": self.period_sum_s / self.periods if self.periods else nan,
+                "period_max_error_ms": 1e3 * self.period_error_max_s if self.periods else nan,
+                "jitter_max_s": self.jitter_max_s if self.ticks else nan,
+                "compute_mean_s": self.compute_sum_s / self.ticks if self.ticks else nan,
+                "compute_max_s": self.compute_max_s if self.ticks else nan,
+                "overruns": self.overruns,
+                "missed_ticks": self.missed,
+                "overruns_recent": sum(1 for t in self._recent if t >= now_s - OVERRUN_RECENT_S),
+                "last_overrun_s": (None if self.last_overrun_t is None or t_first is None
+                                   else self.last_overrun_t - t_first),
+            }
+
+
+def _spread(h: dict[str, np.ndarray], period_s: float) -> dict:
+    """Percentiles of the ticks in ``h`` (``period_s`` and ``jitter_s`` arrays of a
+    history copy): period p99 (s), jitter p50/p99 (s), p99 of |period - ``period_s``|
+    (ms). NaN where there is no value."""
+    periods = h["period_s"][np.isfinite(h["period_s"])]
+    (period_p99_s,) = percentiles(periods, (99,))
+    (error_p99_s,) = percentiles(np.abs(periods - period_s), (99,))
+    jitter_p50_s, jitter_p99_s = percentiles(h["jitter_s"], (50, 99))
+    return {"period_p99_s": period_p99_s, "jitter_p50_s": jitter_p50_s, "jitter_p99_s": jitter_p99_s,
+            "period_p99_error_ms": 1e3 * error_p99_s}
 
 
 def present_z_v(rig) -> float:
@@ -283,8 +418,7 @@ class ZLoop:
         self._k = 0  # index of the next deadline
         self._prev_start: float | None = None
         self._ticks = 0
-        self._overruns = 0
-        self._missed = 0
+        self._timing = _Timing(self.period_s)
         self._fault: str | None = None
         self._fault_info: dict | None = None
         self._saturation = _SaturationCount()
@@ -392,7 +526,8 @@ class ZLoop:
     def stop(self, timeout_s: float = 5.0) -> ZLoopReport:
         """End the loop, hold the last Z, return the report. Safe from any thread and
         more than once (later calls return the same report). Waits up to ``timeout_s``
-        for a tick in progress (an instrument call) to finish."""
+        for a tick in progress (an instrument call) to finish. Logs one summary line of
+        the run's overruns when there were any."""
         task = self._task
         if task is not None:
             task.cancel(timeout_s)
@@ -406,6 +541,9 @@ class ZLoop:
             if self._report is None:
                 self._hold_last_z()
                 self._report = self.report()
+                line = self._timing.final_line()
+                if line is not None:
+                    log.warning(line)
                 self._t0 = None  # a restart starts a new deadline grid
             if self._own_lease is not None:
                 # Lent to a procedure that stops the loop to drive Z itself: Z stays its,
@@ -541,15 +679,14 @@ class ZLoop:
         self._daq.write(self._ao, res.output_v)
         compute = time.perf_counter() - c0
         overrun = jitter > period
-        if overrun:
-            self._overruns += 1
-            self._missed += tick.skipped
-            log.warning("Z loop overrun at tick %d: started %.3f ms late (period %.3f ms), %d deadline(s) skipped",
-                        self._ticks, 1e3 * jitter, 1e3 * period, tick.skipped)
         if self._t_first is None:
             self._t_first = t_start
         self._saturation.add(t_start - self._t_first, bool(res.saturated), period)
         actual_period = math.nan if self._prev_start is None else t_start - self._prev_start
+        # Formatted only when a line is due (at most one per OVERRUN_LOG_INTERVAL_S).
+        line = self._timing.add(t_start, actual_period, jitter, compute, overrun, tick.skipped)
+        if line is not None:
+            log.warning(line)
         self._history.append((
             t_start, deadline, error_v, res.filtered_error_v, res.control_v, res.step_v, res.output_v,
             actual_period, jitter, compute, t_write, overrun, res.saturated, res.enabled,
@@ -574,43 +711,63 @@ class ZLoop:
         return self._history.copy(last_n=last_n)
 
     def health(self) -> dict:
-        """Timing health: ticks, period mean/p99, jitter p50/p99/max, overruns, compute."""
-        h = self._history.copy(("period_s", "jitter_s", "compute_s"))
-        periods = h["period_s"][np.isfinite(h["period_s"])]
-        jit = h["jitter_s"]
+        """Timing health, cheap to poll however long the run (times in s unless ``_ms``).
+
+        Over the whole run (running figures, updated tick by tick): ``ticks``,
+        ``period_mean_s``, ``period_max_error_ms`` (largest |start-to-start period -
+        nominal period|), ``jitter_max_s`` (start - deadline), ``overruns``,
+        ``missed_ticks`` (deadlines skipped), ``compute_mean_s``, ``compute_max_s``
+        (read + controller + write), ``last_overrun_s`` (start of the latest overrun, s
+        since the loop's first tick; None without one).
+        Over the newest ``HEALTH_WINDOW_TICKS`` ticks: ``period_p99_s``,
+        ``period_p99_error_ms``, ``jitter_p50_s``, ``jitter_p99_s``.
+        Over the last ``OVERRUN_RECENT_S`` of clock time: ``overruns_recent``.
+        Also ``thread_priority``, ``fault`` (``fault_info``) and ``saturation``.
+        NaN where there is no tick (or no period) yet."""
+        running = self._timing.as_dict(self.clock.now())
+        spread = _spread(self._history.copy(("period_s", "jitter_s"), last_n=HEALTH_WINDOW_TICKS), self.period_s)
         return {
-            "ticks": self._ticks,
-            "period_mean_s": float(periods.mean()) if periods.size else math.nan,
-            "period_p99_s": _pct(periods, 99),
-            "jitter_p50_s": _pct(jit, 50),
-            "jitter_p99_s": _pct(jit, 99),
-            "jitter_max_s": float(jit.max()) if jit.size else math.nan,
-            "overruns": self._overruns,
-            "missed_ticks": self._missed,
-            "compute_mean_s": float(h["compute_s"].mean()) if h["compute_s"].size else math.nan,
-            "compute_max_s": float(h["compute_s"].max()) if h["compute_s"].size else math.nan,
+            "ticks": running["ticks"],
+            "period_mean_s": running["period_mean_s"],
+            "period_p99_s": spread["period_p99_s"],
+            "period_p99_error_ms": spread["period_p99_error_ms"],
+            "period_max_error_ms": running["period_max_error_ms"],
+            "jitter_p50_s": spread["jitter_p50_s"],
+            "jitter_p99_s": spread["jitter_p99_s"],
+            "jitter_max_s": running["jitter_max_s"],
+            "overruns": running["overruns"],
+            "missed_ticks": running["missed_ticks"],
+            "overruns_recent": running["overruns_recent"],
+            "last_overrun_s": running["last_overrun_s"],
+            "compute_mean_s": running["compute_mean_s"],
+            "compute_max_s": running["compute_max_s"],
             "thread_priority": self._thread_priority,
             "fault": self.fault_info,
             "saturation": self.saturation(),
         }
 
     def report(self) -> ZLoopReport:
-        """Report of everything recorded so far."""
-        h = self._history.copy()
-        hl = self.health()
+        """Report of everything recorded so far: percentiles over the whole history kept,
+        counts, means and maxima over the whole run (``ZLoopReport``)."""
+        h = self._history.copy(("t_s", "period_s", "jitter_s", "error_v", "filtered_error_v", "output_v",
+                                "saturated"))
+        running = self._timing.as_dict(self.clock.now())
+        spread = _spread(h, self.period_s)
         out = h["output_v"]
         return ZLoopReport(
             ticks=self._ticks,
             duration_s=float(h["t_s"][-1] - h["t_s"][0] + self.period_s) if out.size else 0.0,
-            period_mean_s=hl["period_mean_s"],
-            period_p99_s=hl["period_p99_s"],
-            jitter_p50_s=hl["jitter_p50_s"],
-            jitter_p99_s=hl["jitter_p99_s"],
-            jitter_max_s=hl["jitter_max_s"],
-            overruns=self._overruns,
-            missed_ticks=self._missed,
-            compute_mean_s=hl["compute_mean_s"],
-            compute_max_s=hl["compute_max_s"],
+            period_mean_s=running["period_mean_s"],
+            period_p99_s=spread["period_p99_s"],
+            period_p99_error_ms=spread["period_p99_error_ms"],
+            period_max_error_ms=running["period_max_error_ms"],
+            jitter_p50_s=spread["jitter_p50_s"],
+            jitter_p99_s=spread["jitter_p99_s"],
+            jitter_max_s=running["jitter_max_s"],
+            overruns=running["overruns"],
+            missed_ticks=running["missed_ticks"],
+            compute_mean_s=running["compute_mean_s"],
+            compute_max_s=running["compute_max_s"],
             error_rms_v=rms(h["error_v"]),
             filtered_error_rms_v=rms(h["filtered_error_v"]),
             z_travel_nm=float((out.max() - out.min()) * self.controller.nm_per_v) if out.size else 0.0,

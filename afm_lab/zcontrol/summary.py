@@ -39,3 +39,22 @@ def rms(values) -> float:
     a = np.asarray(values, dtype=float)
     a = a[np.isfinite(a)]
     return float(np.sqrt(np.mean(a**2))) if a.size else math.nan
+
+
+def percentiles(values: np.ndarray, qs: tuple[float, ...]) -> list[float]:
+    """Percentiles ``qs`` (0-100) of a 1-D float array, linear between order statistics
+    as ``np.percentile`` does, from one partial sort (``np.percentile`` costs ~10x more on
+    the few thousand values a polled health window holds). NaN each when empty."""
+    a = np.asarray(values, dtype=float).ravel()
+    n = a.size
+    if n == 0:
+        return [math.nan] * len(qs)
+    pos = [q / 100.0 * (n - 1) for q in qs]
+    kth = sorted({int(math.floor(p)) for p in pos} | {min(int(math.floor(p)) + 1, n - 1) for p in pos})
+    part = np.partition(a, kth)
+    out = []
+    for p in pos:
+        i = int(math.floor(p))
+        lo, hi = float(part[i]), float(part[min(i + 1, n - 1)])
+        out.append(lo + (hi - lo) * (p - i))
+    return out
