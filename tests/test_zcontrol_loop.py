@@ -224,7 +224,10 @@ def test_wall_clock_thread_runs_and_reports_health():
     assert sys.getswitchinterval() == before
     assert rep.ticks >= 3
     health = loop.health()
-    assert set(health) >= {"period_mean_s", "jitter_p50_s", "jitter_p99_s", "jitter_max_s", "overruns"}
+    assert set(health) >= {"period_mean_s", "jitter_p50_s", "jitter_p99_s", "jitter_max_s", "overruns",
+                           "period_p99_error_ms", "period_max_error_ms", "overruns_recent", "last_overrun_s"}
+    assert 0.0 <= health["period_p99_error_ms"] <= health["period_max_error_ms"]
+    assert health["overruns_recent"] <= health["overruns"] == rep.overruns
     assert np.isfinite(rep.period_mean_s) and rep.jitter_max_s >= 0.0
 
 
