@@ -76,7 +76,7 @@ def test_cancel_approach_during_the_loop_hand_over(tmp_path):
     read, reads = rig.daq.read, []
 
     def counting_read(channel):
-        if seen and seen[-1] >= 0.88:
+        if seen and "handing over" in seen[-1]:
             reads.append(channel)
             if len(reads) > 60:
                 ev.set()
@@ -84,7 +84,7 @@ def test_cancel_approach_during_the_loop_hand_over(tmp_path):
 
     rig.daq.read = counting_read
     proc = Approach(ApproachParams(handover_s=20.0))
-    res = proc.run(rig, progress=lambda f, s="": seen.append(f), cancel=ev, run_path=tmp_path / "a.h5")
+    res = proc.run(rig, progress=lambda f, s="": seen.append(s), cancel=ev, run_path=tmp_path / "a.h5")
     assert proc.zloop is not None and 30 < proc.zloop.ticks < 200
     run = assert_safe_and_valid(rig, res, tmp_path / "a.h5", zloop=proc.zloop)
     assert not res.engaged and res.fine_steps >= 1
@@ -127,12 +127,15 @@ def test_cancel_series(engaged, tmp_path):
 
 def test_progress_sub_ranges_and_time_remaining():
     got = []
-    ticks = iter([0.0, 1.0, 2.0, 3.0])
+    ticks = iter([0.0, 1.0, 2.0, 2.0, 2.0, 2.25, 3.5])  # the parent reads the time too
     p = Progress(lambda f, s: got.append((round(f, 6), s)), time_fn=lambda: next(ticks))
     child = p.sub(0.5, 1.0)
     child(0.5, "half of the second half")
     assert got == [(0.75, "half of the second half")]
     assert child.remaining_s() == pytest.approx(1.0)  # half done after 1 s: 1 s to go
+    # No report since: the estimate counts down, then says "estimating" (None), never frozen.
+    assert child.remaining_s() == pytest.approx(0.75)
+    assert child.remaining_s() is None
     assert Progress().remaining_s() is None
 
 

@@ -116,11 +116,16 @@ def test_sweep_plan_and_play(qtbot, panel, session):
     panel.plan_form.revalidate()
     panel.make_plan()
     assert panel.plan_table.rowCount() == 5
-    assert "5 points" in panel.plan_summary.text()
+    assert "5 points" in panel.plan_summary.text() and "planned total" in panel.plan_summary.text()
     panel.play_sweep()
+    etas: list[str] = []
+    panel.plan_progress.job.progress.connect(lambda f, s: etas.append(panel.plan_progress.eta.text()))
     with qtbot.waitSignal(panel.plan_progress.job.succeeded, timeout=20000):
         pass
     assert panel.plan_progress.bar.value() == 1000
+    # While sweeping: elapsed / remaining from the points done.
+    assert any("elapsed /" in e and "remaining" in e and "points)" in e for e in etas), etas
+    assert panel.point_overhead_s >= 0.0  # measured by this sweep, for the next plan
     assert "295100.0 Hz" in panel.plan_progress.status.text()
     assert "295.1000 kHz" in panel.playing_label.text()
     panel.p["step_hz"].set_text("10")  # below the 100 Hz record resolution

@@ -1,7 +1,9 @@
 """Frequency sweep plans: quantized points, settle time and acquisition window per point.
 
 Points switch at record boundaries (burst switching), so settle and acquisition times
-are whole records. The settle time is at least 8Q drive cycles: eq. 15 gives 8Q in
+are whole records. Each point also costs its switch-over: up to one record waiting for the
+boundary, and the work of designing and writing the next record (``point_overhead_s``),
+so ``SweepPlan.total_s`` is what a sweep takes, not only what it plays. The settle time is at least 8Q drive cycles: eq. 15 gives 8Q in
 normalized time tau = w0 t (8Q/(2 pi) cycles); the thesis quotes 2.7 ms for Q = 100 at
 294.9 kHz, which is 8Q *cycles*, so the plan uses the longer, conservative 8Q cycles.
 """
@@ -9,6 +11,7 @@ normalized time tau = w0 t (8Q/(2 pi) cycles); the thesis quotes 2.7 ms for Q = 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -21,6 +24,13 @@ from afm_lab.sim.physics.linear import settling_time_norm
 from afm_lab.sim.physics.params import CantileverModel
 
 DIRECTIONS = ("up", "down", "up-down")
+
+#: Wall seconds a sweep point costs besides settle, acquisition and the record boundary:
+#: design the record, write it into the idle slot, poll for the switch. Measured on the
+#: wall-clock virtual AFM with the Drive panel's default 10 MS/s x 100 000-sample records
+#: (``benchmarks/bench_sweep_plan.py``): 40-90 ms per point, 60 ms on a quiet machine.
+#: Callers that have measured their own pass ``point_overhead_s``.
+POINT_OVERHEAD_S = 0.060
 
 
 @dataclass(frozen=True)
@@ -38,6 +48,13 @@ class SweepPoint:
     acquire_records: int
     acquire_s: float
     acquire_samples: int  # digitizer samples covering the acquisition window
+    switch_s: float = 0.0  # waiting for the record boundary (one record at most)
+    overhead_s: float = 0.0  # designing and writing the record (``POINT_OVERHEAD_S``)
+
+    @property
+    def total_s(self) -> float:
+        """Time the point takes: switch-over, work, settle and acquisition (s)."""
+        return self.switch_s + self.overhead_s + self.settle_s + self.acquire_s
 
 
 @dataclass(frozen=True)
@@ -57,11 +74,25 @@ class SweepPlan:
     acquire_cycles: int
     digitizer_rate_hz: float
     points: tuple[SweepPoint, ...]
+    point_overhead_s: float = POINT_OVERHEAD_S
 
     @property
     def total_s(self) -> float:
-        """Time to play the whole sweep (settle + acquire at every point)."""
+        """Time the whole sweep takes (s): every point's ``total_s``."""
+        return sum(p.total_s for p in self.points)
+
+    @property
+    def play_s(self) -> float:
+        """Time the drive plays settled or acquiring (s): settle + acquire at every point."""
         return sum(p.settle_s + p.acquire_s for p in self.points)
+
+    def remaining_s(self, points_done: int, elapsed_s: float) -> float:
+        """Time left after ``points_done`` points took ``elapsed_s`` wall seconds (s): the
+        plan's time for the points left, scaled by how the done ones compared with it."""
+        done = self.points[:max(points_done, 0)]
+        left = sum(p.total_s for p in self.points[len(done):])
+        planned = sum(p.total_s for p in done)
+        return left * (elapsed_s / planned if planned > 0 and elapsed_s > 0 else 1.0)
 
     @property
     def freqs_hz(self) -> np.ndarray:
@@ -71,6 +102,7 @@ class SweepPlan:
         out = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "points"}
         out["n_points"] = len(self.points)
         out["total_s"] = self.total_s
+        out["play_s"] = self.play_s
         out["points"] = [asdict(p) for p in self.points]
         return out
 
@@ -88,13 +120,15 @@ def plan_sweep(
     digitizer_rate_hz: float = SCOPE_5122.default_sample_rate_hz,
     top_harmonic: int = 2,
     fgen: FgenLimits = FGEN_5421,
+    point_overhead_s: float = POINT_OVERHEAD_S,
 ) -> SweepPlan:
     """Plan a sweep from ``start_hz`` to ``stop_hz`` (inclusive when on the grid) in
     ``step_hz`` steps, ``direction`` "up", "down" or "up-down" (up, then back down
     without repeating the top point). Each point is quantized to the record; the step
     must be at least the record's resolution fs/N so points stay distinct. Settle time
     >= 8Q cycles (whole records); acquisition window ``acquire_cycles`` cycles (whole
-    records) and the digitizer samples covering it at ``digitizer_rate_hz``."""
+    records) and the digitizer samples covering it at ``digitizer_rate_hz``; each point's
+    switch-over is one record plus ``point_overhead_s`` (s, >= 0) of work."""
     if direction not in DIRECTIONS:
         raise InputError("direction", direction, f"one of {', '.join(DIRECTIONS)}")
     start = check_positive("start_hz", start_hz)
@@ -107,6 +141,9 @@ def plan_sweep(
     q = check_positive("Q", Q)
     acquire = int(check_positive("acquire_cycles", acquire_cycles))
     scope_rate = check_positive("digitizer_rate_hz", digitizer_rate_hz)
+    overhead = float(point_overhead_s)
+    if not math.isfinite(overhead) or overhead < 0:
+        raise InputError("point_overhead_s", point_overhead_s, "a finite time >= 0 s")
     if scope_rate > SCOPE_5122.max_sample_rate_hz:
         raise LimitExceeded("digitizer_rate_hz", digitizer_rate_hz, f"<= {SCOPE_5122.max_sample_rate_hz:g} S/s")
     resolution = rate / n
@@ -144,11 +181,39 @@ def plan_sweep(
             index=i, leg=leg, requested_hz=float(req), freq_hz=freq, freq_error_hz=freq - float(req),
             cycles=cycles, settle_records=settle_records, settle_s=settle_records * record_s,
             acquire_records=acquire_records, acquire_s=acquire_records * record_s,
-            acquire_samples=samples,
+            acquire_samples=samples, switch_s=record_s, overhead_s=overhead,
         ))
     return SweepPlan(
         direction=direction, start_hz=start, stop_hz=stop, step_hz=step, sample_rate_hz=rate,
         n_samples=n, record_s=record_s, resolution_hz=resolution, Q=q,
         settle_cycles=settle_cycles, acquire_cycles=acquire, digitizer_rate_hz=scope_rate,
-        points=tuple(points),
+        points=tuple(points), point_overhead_s=overhead,
     )
+
+
+def run_sweep(plan: SweepPlan, set_point, clock, report=None, check=None, time_fn=None):
+    """Step through ``plan``: ``set_point(point)`` switches the drive to the point (at a
+    record boundary) and returns what it played; the point is then held for its settle
+    + acquisition time on ``clock`` (the rig's), sleeping in slices of at most 20 ms.
+    ``report(done, elapsed_s, remaining_s, point)`` is called as each point starts
+    (``done`` points finished, wall seconds from ``time_fn``, ``SweepPlan.remaining_s``);
+    ``check()`` between slices is the caller's cancel point. Returns the last value of
+    ``set_point``."""
+    time_fn = time_fn or time.perf_counter
+    t0 = time_fn()
+    last = None
+    for i, p in enumerate(plan.points):
+        if check is not None:
+            check()
+        if report is not None:
+            elapsed = time_fn() - t0
+            report(i, elapsed, plan.remaining_s(i, elapsed), p)
+        last = set_point(p)
+        t_end = clock.now() + p.settle_s + p.acquire_s
+        while clock.now() < t_end:
+            if check is not None:
+                check()
+            clock.sleep(min(0.02, max(0.0, t_end - clock.now())))
+    if report is not None and plan.points:
+        report(len(plan.points), time_fn() - t0, 0.0, plan.points[-1])
+    return last

@@ -14,11 +14,17 @@ Hand-over: the error signal (Nanoscope RMS amplitude minus its setpoint) is read
 free amplitude and at the stopping point; the loop's reference is the error value that
 corresponds to the requested amplitude on the line through those two readings. The loop
 then runs for ``handover_s`` and the amplitude it settles at is measured.
+
+Time estimate: ``ApproachTimeModel`` counts the work left (probes and rig seconds of
+waiting) and prices it at the wall cost measured so far; the approach reports it at every
+probe and every quarter second of the hand-over (``Context.report(remaining_s=...)``).
 """
 
 from __future__ import annotations
 
 import math
+import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -129,6 +135,179 @@ class ApproachResult(ProcedureResult):
     ARRAY_FIELDS = ("trace_step", "trace_kind", "trace_positioner_nm", "trace_z_nm", "trace_amplitude_v")
 
 
+#: Probe durations averaged for the wall cost of a probe: the recent ones, as the
+#: machine's load changes during an approach.
+COST_WINDOW_PROBES = 32
+#: Rig seconds of hand-over between two progress reports.
+HANDOVER_REPORT_S = 0.25
+
+
+def motor_step_margin_nm(step_nm: float, probe_nm: float) -> float:
+    """How much further than ``step_nm`` Z retracts before a motor step (nm)."""
+    return max(0.1 * step_nm, 2.0 * probe_nm)
+
+
+class ApproachTimeModel:
+    """The approach's model of its own work, and the wall time left at the cost measured.
+
+    Work is counted in probes (one ``wait_steady`` amplitude reading each) and rig seconds
+    of waiting (error-signal readings, the hand-over). Known counts: the extension to
+    the working point, the probes of one motor step, ``handover_s``. Not known: the
+    number of coarse steps (the surface is where it is): one before the first, then as
+    many more as were completed (``at_most`` uses ``max_coarse_steps``); the fine steps,
+    from the amplitude left above the setpoint (it falls about one nm per nm of gap).
+    The wall time is the probes left times the mean wall time of the recent probes plus
+    the waiting left times the wall/rig ratio measured while waiting (1 before any).
+
+    The procedure calls ``start_phase``, ``probe_done`` and ``waited``; ``time_fn`` is
+    the wall clock (tests pass a virtual clock's ``now`` to make it deterministic).
+    """
+
+    def __init__(self, p: ApproachParams, freq_hz: float, probe_nm: float, z_extend_nm: float,
+                 time_fn=time.perf_counter) -> None:
+        self.p = p
+        self.time_fn = time_fn
+        self.t0 = self._last = time_fn()
+        self.phase = "free"
+        self.block_rig_s = p.cycles_per_block / freq_hz
+        self.set_probe(probe_nm, z_extend_nm)
+        fine_margin = motor_step_margin_nm(p.fine_step_nm, p.fine_probe_step_nm)
+        self.fine_margin_nm = fine_margin
+        self.fine_step_probes = self._count(p.fine_step_nm + fine_margin, p.fine_probe_step_nm)
+        self.in_step = 0  # probes made in the current extension
+        self.coarse_steps = 0
+        self.fine_steps = 0
+        self.fine_left_nm = math.nan  # amplitude above the setpoint at the working point (nm)
+        self.handover_done_s = 0.0
+        self.probes = 0
+        self._costs: deque[float] = deque(maxlen=COST_WINDOW_PROBES)
+        self._wait_rig_s = 0.0
+        self._wait_wall_s = 0.0
+        self._handover_ratio = False
+
+    @staticmethod
+    def _count(span_nm: float, step_nm: float) -> int:
+        return max(1, int(math.ceil(span_nm / step_nm - 1e-9)))
+
+    def set_probe(self, probe_nm: float, z_extend_nm: float) -> None:
+        """The probe step (nm) and the extension to the working point (nm), once the free
+        amplitude is known."""
+        step = self.p.coarse_step_nm
+        self.extend_probes = self._count(z_extend_nm, probe_nm)
+        self.coarse_step_probes = self._count(step + motor_step_margin_nm(step, probe_nm), probe_nm)
+
+    # -- what the procedure tells it --
+    def start_phase(self, phase: str, fine_left_nm: float | None = None) -> None:
+        """``extend``, ``coarse`` (one more coarse step), ``fine`` (one more fine step;
+        ``fine_left_nm``: the amplitude above the setpoint at the working point, nm),
+        ``handover`` (the error readings at the stop, then the loop), ``done``."""
+        self.phase = phase
+        self.in_step = 0
+        if fine_left_nm is not None:
+            self.fine_left_nm = fine_left_nm
+        if phase == "coarse":
+            self.coarse_steps += 1
+        elif phase == "fine":
+            self.fine_steps += 1
+
+    def probe_done(self) -> None:
+        """One probe made (its wall cost is the time since the last event)."""
+        now = self.time_fn()
+        self._costs.append(now - self._last)
+        self._last = now
+        self.probes += 1
+        self.in_step += 1
+
+    def waited(self, rig_s: float) -> None:
+        """``rig_s`` rig seconds of waiting ended now (their wall cost: since the last event)."""
+        now = self.time_fn()
+        # The loop's ticks make the hand-over's rig seconds cost more than the readings'
+        # on a virtual clock: its ratio replaces theirs once measured.
+        if self.phase == "handover" and self._wait_rig_s > 0 and not self._handover_ratio:
+            self._wait_rig_s = self._wait_wall_s = 0.0
+            self._handover_ratio = True
+        self._wait_wall_s += now - self._last
+        self._wait_rig_s += rig_s
+        self._last = now
+        if self.phase == "handover":
+            self.handover_done_s += rig_s
+
+    # -- estimates --
+    @property
+    def probe_cost_s(self) -> float | None:
+        """Mean wall seconds of the recent probes (None before the first)."""
+        return sum(self._costs) / len(self._costs) if self._costs else None
+
+    @property
+    def wait_ratio(self) -> float:
+        """Wall seconds per rig second of waiting (1 before any was measured)."""
+        return self._wait_wall_s / self._wait_rig_s if self._wait_rig_s > 0 else 1.0
+
+    def _fine_steps_left(self) -> tuple[int, int]:
+        """(fine steps left after the current one, probes of the last one)."""
+        p = self.p
+        left_nm = self.fine_left_nm if math.isfinite(self.fine_left_nm) else p.fine_step_nm / 2
+        more = max(0, int(math.floor(max(left_nm, 0.0) / p.fine_step_nm)))
+        last_nm = max(left_nm - more * p.fine_step_nm, 0.0) + self.fine_margin_nm
+        return more, min(self.fine_step_probes, self._count(last_nm, p.fine_probe_step_nm))
+
+    def probes_left(self, at_most: bool = False) -> float:
+        """Probes still to make (expected, or the most the step limits allow)."""
+        p, ph = self.p, self.phase
+        n = 0.0
+        if ph == "free":
+            n += 1
+        if ph in ("free", "extend"):
+            n += max(self.extend_probes - (self.in_step if ph == "extend" else 0), 0)
+        if ph in ("free", "extend", "coarse"):
+            if ph == "coarse":
+                n += max(self.coarse_step_probes - self.in_step, 0)
+            cap = p.max_coarse_steps - self.coarse_steps
+            # after the current step, as many as were completed (one before any)
+            guess = self.coarse_steps - 1 if ph == "coarse" else 1
+            more = cap if at_most else min(guess, cap)
+            n += more * self.coarse_step_probes
+        if ph in ("free", "extend", "coarse", "fine"):
+            if at_most:
+                n += (p.max_fine_steps - self.fine_steps + (ph == "fine")) * self.fine_step_probes
+            elif ph != "fine":
+                more, last = self._fine_steps_left()
+                n += more * self.fine_step_probes + last
+            else:
+                more, last = self._fine_steps_left()
+                if more == 0:  # this step reaches the setpoint
+                    n += max(last - self.in_step, 1)
+                else:
+                    n += max(self.fine_step_probes - self.in_step, 0) + (more - 1) * self.fine_step_probes + last
+        if ph != "done":
+            n += 1  # the loop's amplitude after the hand-over
+        return n
+
+    def wait_left_s(self) -> float:
+        """Rig seconds of waiting still to come (error readings, hand-over)."""
+        p = self.p
+        errors = p.error_reads * LAB.zloop_period_s
+        if self.phase == "done":
+            return 0.0
+        if self.phase == "handover":
+            return max(errors + p.handover_s - self.handover_done_s, 0.0)
+        return (2 * errors if self.phase == "free" else errors) + p.handover_s
+
+    def remaining_s(self, at_most: bool = False) -> float | None:
+        """Wall seconds left (None before the first probe gave a cost)."""
+        cost = self.probe_cost_s
+        if cost is None:
+            return None
+        return self.probes_left(at_most) * cost + self.wait_left_s() * self.wait_ratio
+
+    def fraction(self, remaining_s: float | None) -> float:
+        """The share of the work done in wall time: elapsed / (elapsed + remaining)."""
+        if remaining_s is None:
+            return 0.0
+        elapsed = self.time_fn() - self.t0
+        return elapsed / max(elapsed + remaining_s, 1e-12)
+
+
 class Approach(Procedure):
     """Approach; on success ``self.zloop`` is the Z loop holding the amplitude (also in
     ``result``'s ``zloop`` attribute, not serialized)."""
@@ -141,6 +320,11 @@ class Approach(Procedure):
         self._res = ApproachResult()
         self.drive: DriveControl | None = None
         self._trace_rows: RowTable | None = None
+        #: Wall clock of the time model (tests give it a virtual clock's ``now``).
+        self.time_fn = time.perf_counter
+        self.model: ApproachTimeModel | None = None
+        self._fraction = 0.0
+        self._status = ""
 
     def validate(self, rig) -> None:
         p = self.params
@@ -177,6 +361,7 @@ class Approach(Procedure):
         r, _, _ = self.meter.wait_steady(self.f, rel_tol=self.params.settle_rel_tol, check=ctx.check)
         self._res.probes += 1
         self._trace(kind, r.amplitude_v)
+        self._probe_done(ctx)
         if r.amplitude_v < self.params.collapse_fraction * self._res.free_amplitude_v:
             self.z.retract_fully()
             raise AmplitudeCollapse(
@@ -195,11 +380,17 @@ class Approach(Procedure):
                 return zn, a
         return None
 
+    def _probe_nm(self, amplitude_v: float) -> float:
+        """Z probe step (nm) for a free amplitude of ``amplitude_v``."""
+        p = self.params
+        return max(min(p.probe_step_fraction * amplitude_v * p.photodiode_nm_per_v, p.fine_step_nm),
+                   p.fine_probe_step_nm)
+
     def _motor_step(self, ctx: Context, step_nm: float, z_hold: float, probe_nm: float, stop_below_v: float,
                     kind: str):
         """Retract Z by more than ``step_nm``, move the sample ``step_nm`` closer, extend
         back to ``z_hold`` probing; returns what ``_extend`` returns."""
-        margin = max(0.1 * step_nm, 2.0 * probe_nm)
+        margin = motor_step_margin_nm(step_nm, probe_nm)
         z_back = z_hold - step_nm - margin
         if z_back < self.z.min_nm:
             raise InputError("coarse_step_nm", step_nm, "smaller than the Z travel below the working point")
@@ -214,7 +405,41 @@ class Approach(Procedure):
         for _ in range(self.params.error_reads):
             ctx.sleep(LAB.zloop_period_s)
             vals.append(float(ctx.rig.daq.read(ctx.rig.error_channel)))
+        if self.model is not None:
+            self.model.waited(self.params.error_reads * LAB.zloop_period_s)
         return float(np.mean(vals))
+
+    # -- progress from the time model --
+    def _report(self, ctx: Context, status: str | None = None) -> None:
+        """Report the model's time left and the share done (never going back)."""
+        if status is not None:
+            self._status = status
+        remaining = self.model.remaining_s() if self.model is not None else None
+        if self.model is not None and remaining is not None:
+            self._fraction = max(self._fraction, min(self.model.fraction(remaining), 0.99))
+        ctx.report(self._fraction, self._status, remaining_s=remaining)
+
+    def _probe_done(self, ctx: Context) -> None:
+        if self.model is not None:
+            self.model.probe_done()
+        self._report(ctx)
+
+    def _at_most(self) -> str:
+        """The longest the approach can still take (every step limit used)."""
+        m = self.model
+        worst = m.remaining_s(at_most=True) if m is not None else None
+        return "" if worst is None else f"; at most {worst:.0f} s more"
+
+    def _hand_over(self, ctx: Context, loop) -> None:
+        """Run ``loop`` for ``handover_s``, reporting every ``HANDOVER_REPORT_S``."""
+        left = self.params.handover_s
+        while left > 1e-12:
+            dt = min(HANDOVER_REPORT_S, left)
+            run_loop_for(ctx, loop, dt)
+            left -= dt
+            if self.model is not None:
+                self.model.waited(dt)
+            self._report(ctx)
 
     # -- the procedure -----------------------------------------------------------------
     def execute(self, ctx: Context) -> ApproachResult:
@@ -234,8 +459,12 @@ class Approach(Procedure):
         self.meter = AmplitudeMeter(rig, p.digitizer_rate_hz, p.cycles_per_block, expected_peak_v=guess_v,
                                     cancel=ctx.cancel)
         res.setpoint_fraction = p.setpoint_fraction
+        z_work = self.z.min_nm + p.z_work_fraction * (self.z.max_nm - self.z.min_nm)
+        model = self.model = ApproachTimeModel(p, self.f, self._probe_nm(guess_v), z_work - self.z.min_nm,
+                                               time_fn=self.time_fn)
+        self._fraction = 0.0
         # Free amplitude with Z fully retracted (thesis step 4 then extends Z).
-        ctx.report(0.01, "approach: free amplitude")
+        self._report(ctx, "approach: free amplitude")
         self.z.retract_fully()
         r, _, _ = self.meter.wait_steady(self.f, rel_tol=p.settle_rel_tol, check=ctx.check)
         res.free_amplitude_v = a_free = r.amplitude_v
@@ -243,14 +472,15 @@ class Approach(Procedure):
             raise InstrumentError(f"free amplitude {a_free:.3g} V is below half the expected {guess_v:.3g} V "
                                   "with Z retracted: the sample may already touch; move it away first")
         self._trace("free", a_free)
+        probe = self._probe_nm(a_free)
+        model.set_probe(probe, z_work - self.z.min_nm)
+        model.probe_done()
         res.error_free_v = self._error_v(ctx)
-        a_free_nm = a_free * p.photodiode_nm_per_v
-        probe = max(min(p.probe_step_fraction * a_free_nm, p.fine_step_nm), p.fine_probe_step_nm)
         detect_v = p.detect_fraction * a_free
         setpoint_v = res.setpoint_amplitude_v = p.setpoint_fraction * a_free
-        z_work = self.z.min_nm + p.z_work_fraction * (self.z.max_nm - self.z.min_nm)
         # Coarse: bring Z out to the working point, then 250 nm motor steps.
-        ctx.report(0.03, "approach: extending Z to the working point")
+        model.start_phase("extend")
+        self._report(ctx, "approach: extending Z to the working point")
         hit = self._extend(ctx, self.z.min_nm, z_work, probe, detect_v, "extend")
         while hit is None:
             if res.coarse_steps >= p.max_coarse_steps:
@@ -258,13 +488,14 @@ class Approach(Procedure):
                 raise InstrumentError(f"no surface after {res.coarse_steps} coarse steps "
                                       f"({res.positioner_travel_nm:.0f} nm); Z retracted")
             res.coarse_steps += 1
-            ctx.report(min(0.05 + 0.6 * res.coarse_steps / p.max_coarse_steps, 0.65),
-                       f"approach: coarse step {res.coarse_steps} ({res.positioner_travel_nm + p.coarse_step_nm:.0f} nm)")
+            model.start_phase("coarse")
+            self._report(ctx, f"approach: coarse step {res.coarse_steps} "
+                              f"({res.positioner_travel_nm + p.coarse_step_nm:.0f} nm){self._at_most()}")
             hit = self._motor_step(ctx, p.coarse_step_nm, z_work, probe, detect_v, "coarse")
         z_hit, a_hit = hit
         # Fine: the amplitude has started to fall. 26 nm motor steps; each extension back
         # to the previous contact point uses fine probes and stops at the setpoint.
-        ctx.report(0.7, f"approach: amplitude falling ({a_hit / a_free:.2f} of free); fine steps")
+        self._report(ctx, f"approach: amplitude falling ({a_hit / a_free:.2f} of free); fine steps")
         # Each fine step backs Z off by more than the step first, so even a coarse probe
         # that overshot the setpoint is redone gently with fine probes.
         fine_probe = p.fine_probe_step_nm
@@ -276,21 +507,25 @@ class Approach(Procedure):
                 raise InstrumentError(f"amplitude did not reach {p.setpoint_fraction:g} of free after "
                                       f"{res.fine_steps} fine steps; Z retracted")
             res.fine_steps += 1
-            ctx.report(min(0.7 + 0.02 * res.fine_steps, 0.85), f"approach: fine step {res.fine_steps}")
+            model.start_phase("fine", fine_left_nm=(res.trace_amplitude_v[-1] - setpoint_v) * p.photodiode_nm_per_v)
+            self._report(ctx, f"approach: fine step {res.fine_steps}{self._at_most()}")
             stop = self._motor_step(ctx, p.fine_step_nm, z_ref, fine_probe, setpoint_v, "fine")
         res.z_stop_nm, res.stop_amplitude_v = stop
         res.stop_fraction = res.stop_amplitude_v / a_free
         # Hand-over to the Z loop.
-        ctx.report(0.88, "approach: handing over to the Z loop")
+        model.start_phase("handover")
+        self._report(ctx, "approach: handing over to the Z loop")
         res.error_stop_v = self._error_v(ctx)
         slope = (res.error_free_v - res.error_stop_v) / max(a_free - res.stop_amplitude_v, 1e-12)
         res.reference_v = res.error_stop_v + slope * (setpoint_v - res.stop_amplitude_v)
         loop = make_zloop(rig, self.z.z_v, res.reference_v, p.kp, p.ki, p.filter_tau_s, lease=ctx.lease("z"))
         self.zloop = loop
         ctx.update_settings(zloop=loop.controller.settings())
-        run_loop_for(ctx, loop, p.handover_s)
+        self._hand_over(ctx, loop)
         res.engaged = True
         r, _, _ = self.meter.wait_steady(self.f, rel_tol=p.settle_rel_tol, check=ctx.check)
+        model.probe_done()
+        model.start_phase("done")
         res.loop_amplitude_v = r.amplitude_v
         res.loop_fraction = r.amplitude_v / a_free
         res.z_loop_nm = loop.controller.last_output_v * self.z.nm_per_v

@@ -53,10 +53,17 @@ STATUS_FAILED = "failed"
 
 class Progress:
     """Progress of one procedure: forwards ``(fraction, status)`` to a callback and
-    estimates the time remaining from the wall time spent so far.
+    estimates the time remaining.
+
+    ``remaining_s()`` is the procedure's own estimate when its last report gave one
+    (``remaining_s=``, from a time model of its work), else an extrapolation of the wall
+    time spent over the fraction done, taken at the last report. Either counts down
+    between reports, and turns into None ("estimating") once it has run out, so a long
+    step without reports never shows a frozen number.
 
     ``sub(start, stop)`` returns a child whose 0..1 maps onto ``start..stop`` of this one,
-    so the demo can give each procedure its share of the bar.
+    so the demo can give each procedure its share of the bar (a child's own estimate
+    covers the child only and is not passed up).
     """
 
     def __init__(self, callback: ProgressFn | None = None, start: float = 0.0, stop: float = 1.0,
@@ -69,11 +76,21 @@ class Progress:
         self._t0 = time_fn()
         self.fraction = 0.0
         self.status = ""
+        # (estimate in wall s, wall time it was made, from the procedure's model): one
+        # tuple, replaced whole, so a GUI thread reading it sees a consistent pair.
+        self._estimate: tuple[float, float, bool] | None = None
 
-    def __call__(self, fraction: float, status: str = "") -> None:
+    def __call__(self, fraction: float, status: str = "", remaining_s: float | None = None) -> None:
         fraction = min(max(float(fraction), 0.0), 1.0)
+        now = self._time_fn()
         self.fraction = fraction
         self.status = status
+        if remaining_s is not None:
+            self._estimate = (max(0.0, float(remaining_s)), now, True)
+        elif fraction > 1e-6:
+            self._estimate = ((now - self._t0) * (1.0 - fraction) / fraction, now, False)
+        else:
+            self._estimate = None
         overall = self._start + (self._stop - self._start) * fraction
         if self._parent is not None:
             self._parent(overall, status)
@@ -89,11 +106,21 @@ class Progress:
         return self._time_fn() - self._t0
 
     def remaining_s(self) -> float | None:
-        """Estimated wall seconds left (linear in the fraction done); None before any
-        progress has been made."""
-        if self.fraction <= 1e-6:
+        """Estimated wall seconds left, counted down since the last report (see the class
+        docstring); None before any progress and once the estimate has run out."""
+        est = self._estimate
+        if est is None:
             return None
-        return self.elapsed_s() * (1.0 - self.fraction) / self.fraction
+        if est[0] == 0.0:
+            return 0.0
+        left = est[0] - (self._time_fn() - est[1])
+        return left if left > 0.0 else None
+
+    @property
+    def modelled(self) -> bool:
+        """True when the last estimate came from the procedure's own time model."""
+        est = self._estimate
+        return est is not None and est[2]
 
 
 def as_progress(progress: ProgressFn | Progress | None) -> Progress:
@@ -159,11 +186,13 @@ class Context:
         if self.cancel.is_set():
             raise Cancelled("cancelled by the operator")
 
-    def report(self, fraction: float, status: str = "") -> None:
-        """Report progress, then check for cancel (so every report is a cancel point)."""
+    def report(self, fraction: float, status: str = "", remaining_s: float | None = None) -> None:
+        """Report progress, then check for cancel (so every report is a cancel point).
+        ``remaining_s``: the procedure's own estimate of the wall seconds left (from a
+        model of its work); without it the time left is extrapolated from ``fraction``."""
         if status and status != self.progress.status:  # a new step, not every point
             log.debug("%s (%.0f %%)", status, 100.0 * fraction)
-        self.progress(fraction, status)
+        self.progress(fraction, status, remaining_s)
         self.check()
 
     def sleep(self, dt_s: float, slice_s: float = 0.05) -> None:

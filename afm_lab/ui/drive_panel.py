@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 
 import numpy as np
 from PySide6.QtCore import Qt, QTimer, Slot
@@ -26,7 +27,7 @@ from PySide6.QtWidgets import QCheckBox, QComboBox, QGridLayout, QGroupBox, QLab
 from afm_lab.config.limits import LAB
 from afm_lab.config.params import describe
 from afm_lab.drive.entries import DriveEntries
-from afm_lab.drive import DIRECTIONS, free_response_nm, plan_sweep
+from afm_lab.drive import DIRECTIONS, POINT_OVERHEAD_S, free_response_nm, plan_sweep, run_sweep
 from afm_lab.drive.waveform import evaluate
 from afm_lab.errors import Cancelled, InputError, InstrumentBusy, InstrumentError
 from afm_lab.sim.physics.params import THESIS_MODEL
@@ -41,8 +42,8 @@ from afm_lab.ui.drive_entries import (
     load_next,
 )
 from afm_lab.ui.fields import NumberField, ValidatedForm, number_field_from
-from afm_lab.ui.widgets import (Panel, ProgressBox, column, error_label, form_group, make_button, make_table,
-                                panel_layout, vsplit)
+from afm_lab.ui.widgets import (Panel, ProgressBox, column, error_label, form_group, format_duration, make_button,
+                                make_table, panel_layout, vsplit)
 
 log = logging.getLogger("afm_lab.ui.drive")
 
@@ -77,6 +78,11 @@ def _same_drive(a: dict, b: dict) -> bool:
     return all(a.get(k) == b.get(k) for k in ("freq_hz", "drive_v", "B", "harmonics"))
 
 
+
+def _seconds(t_s: float) -> str:
+    """A duration for the sweep's time line: tenths below 10 s, else ``format_duration``."""
+    return f"{t_s:.1f} s" if t_s < 10 else format_duration(t_s)
+
 class DrivePanel(Panel):
     """Design, load and switch the cantilever drive."""
 
@@ -90,6 +96,10 @@ class DrivePanel(Panel):
         self.queued: DriveDesign | None = None
         self.design: DriveDesign | None = None
         self.plan = None
+        #: Wall seconds per sweep point beyond settle, acquisition and one record, as the
+        #: last sweep measured (the next plan's total uses it).
+        self.point_overhead_s = POINT_OVERHEAD_S
+        self._sweep_eta: tuple[int, float, float] | None = None  # (points done, elapsed s, left s)
         self._busy = False
         self.sweep_job = None
         self.readback = None  # the generator's last Playback
@@ -535,8 +545,9 @@ class DrivePanel(Panel):
         n = d.waveform.n_samples if d else DEFAULT_SAMPLES
         q = d.Q if d else THESIS_MODEL.q
         return plan_sweep(v["start_hz"], v["stop_hz"], v["step_hz"], v["direction"], sample_rate_hz=rate,
-                          n_samples=n, Q=q, **({"memory_samples": generator_limits(self.session)["memory_samples"]}
-                                               if self.session.connected else {}))
+                          n_samples=n, Q=q, point_overhead_s=self.point_overhead_s,
+                          **({"memory_samples": generator_limits(self.session)["memory_samples"]}
+                             if self.session.connected else {}))
 
     @Slot()
     def make_plan(self) -> None:
@@ -548,12 +559,11 @@ class DrivePanel(Panel):
         self.plan_table.setRowCount(len(pts))
         for row, p in enumerate(pts):
             for col, text in enumerate((str(p.index), p.leg, f"{p.freq_hz:.3f}", f"{p.freq_error_hz:+.3g}",
-                                        f"{(p.settle_s + p.acquire_s) * 1e3:.3g}")):
+                                        f"{p.total_s * 1e3:.3g}")):
                 self.plan_table.setItem(row, col, QTableWidgetItem(text))
         self.plan_summary.setStyleSheet("")
         self.plan_summary.show()
-        self.plan_summary.setText(f"{len(pts)} points, resolution {plan.resolution_hz:g} Hz, "
-                                  f"settle {plan.settle_cycles} cycles; total {plan.total_s:.3g} s")
+        self.plan_summary.setText(self._plan_text(plan))
         self.status_message.emit(f"sweep plan: {len(pts)} points, {plan.total_s:.3g} s")
         self._update_buttons()
 
@@ -575,20 +585,24 @@ class DrivePanel(Panel):
 
         def work(ctx):
             clock = self.session.rig.clock
+            n = len(plan.points)
 
             def sleep(dt_s):
                 ctx.check_cancel()
                 clock.sleep(dt_s)
 
-            last = None
-            for i, p in enumerate(plan.points):
-                ctx.check_cancel()
-                last = dc.set(p.requested_hz, drive_v, b, sleep=sleep)
-                ctx.report(i / len(plan.points), f"{p.leg} {last.freq_hz:.1f} Hz ({i + 1}/{len(plan.points)})")
-                t_end = clock.now() + p.settle_s + p.acquire_s
-                while clock.now() < t_end:
-                    sleep(min(0.02, max(0.0, t_end - clock.now())))
-            ctx.report(1.0, f"sweep done at {last.freq_hz:.1f} Hz")
+            def report(done, elapsed_s, remaining_s, p):
+                self._sweep_eta = (done, elapsed_s, remaining_s)
+                text = (f"{p.leg} {p.freq_hz:.1f} Hz ({done + 1}/{n})" if done < n
+                        else f"sweep done at {p.freq_hz:.1f} Hz")
+                ctx.report(done / n, text)
+
+            t0 = time.perf_counter()
+            last = run_sweep(plan, lambda p: dc.set(p.requested_hz, drive_v, b, sleep=sleep), clock,
+                             report=report, check=ctx.check_cancel)
+            # What a point costs beyond its records, for the next plan's total.
+            extra = (time.perf_counter() - t0 - plan.play_s) / n - plan.record_s
+            self.point_overhead_s = max(extra, 0.0)
             return last
 
         log.info("sweep: %d points %g..%g Hz, A=%.4g V, B=%.4g", len(plan.points), plan.start_hz, plan.stop_hz,
@@ -597,10 +611,27 @@ class DrivePanel(Panel):
         if job is None:
             return
         self.sweep_job = job
+        self._sweep_eta = None
         self.plan_progress.bind(job)
+        # After bind: this slot runs after the box's own, so its time line is the one shown.
+        job.progress.connect(self._show_sweep_eta)
         job.succeeded.connect(lambda wf: self._swept(d, wf))
         job.failed.connect(self._failed)
         job.done.connect(self._job_done)
+
+    def _plan_text(self, plan) -> str:
+        return (f"{len(plan.points)} points, resolution {plan.resolution_hz:g} Hz, settle {plan.settle_cycles} "
+                f"cycles; planned total {_seconds(plan.total_s)} "
+                f"({plan.point_overhead_s * 1e3:.0f} ms per point switching)")
+
+    def _show_sweep_eta(self, *_args) -> None:
+        """Elapsed / remaining of the sweep, from the points done (``SweepPlan.remaining_s``)."""
+        eta, plan = self._sweep_eta, self.plan
+        if eta is None or plan is None:
+            return
+        done, elapsed_s, left_s = eta
+        self.plan_progress.eta.setText(f"{_seconds(elapsed_s)} elapsed / {_seconds(left_s)} remaining "
+                                       f"({done}/{len(plan.points)} points)")
 
     def _swept(self, d: DriveDesign, wf) -> None:
         self._set_by = None

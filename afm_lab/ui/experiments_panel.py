@@ -18,28 +18,41 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
-from PySide6.QtCore import Qt, Slot
+from PySide6.QtCore import Qt, QTimer, Slot
 from PySide6.QtWidgets import (QCheckBox, QComboBox, QFormLayout, QGroupBox, QLabel, QStackedWidget,
                                QTableWidgetItem, QVBoxLayout, QWidget)
 
 from afm_lab.config.params import Param, describe
 from afm_lab.errors import InputError, InstrumentBusy
 from afm_lab.experiments.approach import Approach, ApproachParams
-from afm_lab.experiments.base import ProcedureResult
+from afm_lab.experiments.base import Progress, ProcedureResult
 from afm_lab.experiments.calibrate import Calibrate, CalibrateParams
 from afm_lab.experiments.freqresp import FreqResp, FreqRespParams
 from afm_lab.experiments.series import Series, SeriesParams
 from afm_lab.experiments.tune import Tune, TuneParams, oscillator_amplitude
 from afm_lab.ui import plots
 from afm_lab.ui.fields import NumberField, ValidatedForm
-from afm_lab.ui.widgets import (ColumnScroll, Panel, ProgressBox, column, error_label, hbox, make_button,
-                                make_table, panel_layout, vsplit)
+from afm_lab.ui.widgets import (ColumnScroll, Panel, ProgressBox, column, error_label, format_duration, hbox,
+                                make_button, make_table, panel_layout, vsplit)
+from afm_lab.ui.workers import REFRESH_HZ
 
 log = logging.getLogger("afm_lab.ui.experiments")
+
+#: Milliseconds between refreshes of the time left while a procedure runs (it counts
+#: down between reports, so a long step never shows a frozen number).
+ETA_REFRESH_MS = 500
+
+
+def eta_text(elapsed_s: float, remaining_s: float | None) -> str:
+    """The time line under a running procedure: elapsed, and the time left or
+    "estimating" when the procedure's estimate has run out (or none was made yet)."""
+    left = "estimating" if remaining_s is None else f"{format_duration(remaining_s)} left"
+    return f"{format_duration(elapsed_s)} elapsed, {left}"
 
 PlotSeries = list[tuple[str, np.ndarray, np.ndarray, dict]]  # (label, x, y, style)
 
@@ -214,6 +227,10 @@ class ExperimentsPanel(Panel):
         self.start_button = make_button("Start", self, self.start, "experiment_start")
         self.form_error = error_label(self)
         self.progress = ProgressBox(self)
+        self._run_progress: Progress | None = None  # the running procedure's (set by its worker)
+        self._eta_timer = QTimer(self)
+        self._eta_timer.setInterval(ETA_REFRESH_MS)
+        self._eta_timer.timeout.connect(self._show_eta)
         self.run_label = QLabel("", self)
         self.run_label.setObjectName("experiment_run_file")
         self.run_label.setWordWrap(True)
@@ -339,20 +356,34 @@ class ExperimentsPanel(Panel):
         live = spec.live
 
         def work(ctx):
+            published = [-1e9]
+
             def progress(fraction, status=""):
                 ctx.report(fraction, status)
+                # Procedures report every probe; the plots refresh at REFRESH_HZ at most,
+                # so building their data more often is wasted work.
+                now = time.perf_counter()
+                if now - published[0] < 1.0 / REFRESH_HZ and fraction < 1.0:
+                    return
+                published[0] = now
                 try:
                     ctx.publish(live(proc.partial_result()))
                 except Exception:  # noqa: BLE001 - a live view must never stop a procedure
                     pass
 
-            return proc.run(rig, progress=progress, cancel=ctx.cancel_event, run_path=run_path, zloop=zloop)
+            prog = self._run_progress = Progress(progress)
+            return proc.run(rig, progress=prog, cancel=ctx.cancel_event, run_path=run_path, zloop=zloop)
 
         log.info("experiment %s started, run file %s", key, run_path)
         self._refusal = ""
         self.job = self.session.runner.submit(work, f"experiment {key}")
         self.job.makes_safe_itself = True  # Procedure.run leaves the rig safe when it fails
+        self._run_progress = None
         self.progress.bind(self.job)
+        # After bind: this slot runs after the box's own, so its time line is the one shown.
+        self.job.progress.connect(self._show_eta)
+        self.job.done.connect(self._eta_timer.stop)
+        self._eta_timer.start()
         self.job.partial.connect(self._draw)
         self.job.succeeded.connect(lambda res, k=key: self._finished(k, res))
         self.job.failed.connect(self._failed)
@@ -360,6 +391,14 @@ class ExperimentsPanel(Panel):
         self.job.done.connect(self._show_refusal)  # after _revalidate, which clears the error line
         self._revalidate()
         return self.job
+
+    def _show_eta(self, *_args) -> None:
+        """Elapsed and time left of the running procedure (its own estimate, counting
+        down between reports; ``Progress.remaining_s``)."""
+        job, prog = self.job, self._run_progress
+        if job is None or not job.is_running() or prog is None:
+            return
+        self.progress.eta.setText(eta_text(job.elapsed_s(), prog.remaining_s()))
 
     def _finished(self, key: str, res) -> None:
         self.result = res
