@@ -47,7 +47,9 @@ def test_settle_time_is_at_least_8Q_cycles_in_whole_records():
         assert p.settle_s * p.freq_hz >= 8 * plan.Q
         assert p.acquire_records * p.cycles >= plan.acquire_cycles == LAB.step_window_cycles
         assert p.acquire_samples == math.ceil(plan.acquire_cycles / p.freq_hz * SCOPE_5122.default_sample_rate_hz)
-    assert plan.total_s == pytest.approx(sum(p.settle_s + p.acquire_s for p in plan.points))
+    assert plan.play_s == pytest.approx(sum(p.settle_s + p.acquire_s for p in plan.points))
+    # Each point also waits up to one record for the switch and costs its design and write.
+    assert plan.total_s == pytest.approx(plan.play_s + len(plan.points) * (plan.record_s + plan.point_overhead_s))
     # Higher Q settles longer.
     slow = plan_sweep(294_000, 296_000, 2_500, "up", sample_rate_hz=100e6, n_samples=40_000, Q=1000)
     assert slow.points[0].settle_records > plan.points[0].settle_records
@@ -70,7 +72,7 @@ def test_plan_as_dict_is_json_ready():
     assert d["n_points"] == 3 and len(d["points"]) == 3
     assert set(d["points"][0]) == {
         "index", "leg", "requested_hz", "freq_hz", "freq_error_hz", "cycles", "settle_records",
-        "settle_s", "acquire_records", "acquire_s", "acquire_samples",
+        "settle_s", "acquire_records", "acquire_s", "acquire_samples", "switch_s", "overhead_s",
     }
     assert d["n_samples"] == LAB.drive_record_samples
 

@@ -462,6 +462,9 @@ class Approach(Procedure):
         z_work = self.z.min_nm + p.z_work_fraction * (self.z.max_nm - self.z.min_nm)
         model = self.model = ApproachTimeModel(p, self.f, self._probe_nm(guess_v), z_work - self.z.min_nm,
                                                time_fn=self.time_fn)
+        # Elapsed counts from the run's start (validation, leases, the drive set-up), as
+        # the CLI and GUI count it, so their extrapolation from the fraction agrees.
+        model.t0 -= ctx.progress.elapsed_s()
         self._fraction = 0.0
         # Free amplitude with Z fully retracted (thesis step 4 then extends Z).
         self._report(ctx, "approach: free amplitude")
