@@ -28,8 +28,9 @@ DIRECTIONS = ("up", "down", "up-down")
 #: Wall seconds a sweep point costs besides settle, acquisition and the record boundary:
 #: design the record, write it into the idle slot, poll for the switch. Measured on the
 #: wall-clock virtual AFM with the Drive panel's default 10 MS/s x 100 000-sample records
-#: (``benchmarks/bench_sweep_plan.py``): 40-90 ms per point, 60 ms on a quiet machine.
-#: Callers that have measured their own pass ``point_overhead_s``.
+#: (``benchmarks/bench_sweep_plan.py``, 2 cores): 60 ms per point at load 2, 110-320 ms
+#: at load 5-11 (about 20 ms design, 25 ms write, the rest polling the virtual card for
+#: the switch). The Drive panel re-plans with what its last sweep measured.
 POINT_OVERHEAD_S = 0.060
 
 
