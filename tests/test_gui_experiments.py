@@ -154,9 +154,14 @@ def test_approach_hands_its_loop_to_the_session_and_the_series_uses_it(qtbot, tm
     assert not exp.start_button.isEnabled()  # no loop yet
     _choose(exp, "approach")
     exp.start()
+    etas: list[str] = []
+    exp.job.progress.connect(lambda f, s: etas.append(exp.progress.eta.text()))
     with qtbot.waitSignal(exp.job.succeeded, timeout=60000):
         pass
     assert exp.result.status == "completed" and exp.result.engaged
+    # The approach's own estimate, moving as it works (not one frozen figure).
+    lefts = [e.split(", ")[1] for e in etas if e.endswith(" left")]
+    assert len(set(lefts)) >= 3, etas
     assert session.zloop is exp.result.zloop
     z = w.panels["z"]
     z.refresh(force=True)
