@@ -1,0 +1,315 @@
+"""Real time under load: the engaged 30 ms Z loop and the GUI event loop while the GUI
+acquires, analyses, plots and simulates, with one extra CPU-bound process beside it.
+
+What runs, in this order (all in this process but the burner):
+
+1. one extra CPU-bound process (a pure-Python busy loop at normal priority), started
+   here and terminated in a ``finally`` (also on Ctrl-C; it also ends by itself when
+   this process is gone);
+2. the main window offscreen on the virtual AFM, wall clock (``Session.open("sim")``);
+3. engage: the operator's path in the Experiments panel: "Approach" chosen, the
+   hand-over shortened to ``--handover-s``, Start clicked; the approach engages the tip
+   and hands over to its Z loop, which becomes the session's loop (the Z panel's);
+4. for ``--duration-s`` (default 300 s), through the panels' own actions
+   (``benchmarks/_gui_load.py``): back-to-back 4 M-sample acquisitions, each analysed and
+   plotted by the Acquisition panel; a drive sweep in the Drive panel (re-planned and
+   replayed when it ends); a simulation study (restarted when it ends); a 5 ms QTimer
+   probes the event loop's lateness;
+5. STOP clicked on the safety bar, timed until the rig is held (drive off, the loop
+   stopped with its controller held); when the rig's safe state is ``withdraw`` the
+   time until the withdraw is done is printed too.
+
+Loop figures come from the loop's own history over the measured window (4): ``ticks``,
+``overruns`` (ticks that started more than a period late), the p99 and max of
+|period - 30 ms| in ms. GUI figures: the probe's lateness p99 (``gui_latency_p99_ms``)
+and max (``gui_block_max_ms``). Targets (normal priority, no ``--realtime-priority``):
+0 overruns, p99 |period - 30 ms| < 2 ms, max < 10 ms, event-loop lateness p99 < 50 ms,
+no block > 200 ms, STOP held within ``SAFETY.stop_deadline_s``.
+
+``--with-cli-s N`` then runs ``afm-lab zloop --clock wall --duration-s N --json`` in a
+subprocess, the burner still running, and prints its period and overrun figures.
+
+Figures are printed line by line with their targets and PASS/FAIL; the last line is one
+JSON object: ``ticks``, ``overruns``, ``period_p99_error_ms``, ``period_max_error_ms``,
+``gui_latency_p99_ms``, ``gui_block_max_ms``, ``stop_to_safe_ms``, then extra keys.
+Exit status 1 when a target is missed (or the approach did not engage).
+
+    .venv/bin/python benchmarks/bench_realtime.py [--duration-s 300] [--with-cli-s 60]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import numpy as np  # noqa: E402
+from _gui_load import Gui, Load, Probe, lateness_stats, start_burner, stop_burner  # noqa: E402
+
+TARGETS = {  # key: (limit, how it is compared)
+    "overruns": (0, "=="),
+    "period_p99_error_ms": (2.0, "<"),
+    "period_max_error_ms": (10.0, "<"),
+    "gui_latency_p99_ms": (50.0, "<"),
+    "gui_block_max_ms": (200.0, "<="),
+}
+KEYS = ("ticks", "overruns", "period_p99_error_ms", "period_max_error_ms", "gui_latency_p99_ms",
+        "gui_block_max_ms", "stop_to_safe_ms")
+#: How often the plant's lag behind the wall clock is sampled during the window (s).
+LAG_EVERY_S = 0.1
+
+
+def _sigterm(_signo, _frame):
+    raise KeyboardInterrupt  # the finally blocks stop the burner and close the window
+
+
+def loop_figures(loop, t_from_s: float, t_to_s: float) -> dict:
+    """Ticks, overruns and |period - period_s| p99 / max (ms) of ``loop``'s history for the
+    ticks that started in [t_from_s, t_to_s) (rig clock seconds)."""
+    h = loop.history()
+    sel = (h["t_s"] >= t_from_s) & (h["t_s"] < t_to_s)
+    periods = h["period_s"][sel]
+    periods = periods[np.isfinite(periods)]
+    err_ms = np.abs(periods - loop.period_s) * 1e3
+    jitter_ms = h["jitter_s"][sel] * 1e3
+    return {
+        "ticks": int(np.count_nonzero(sel)),
+        "overruns": int(np.count_nonzero(h["overrun"][sel])),
+        "period_p99_error_ms": float(np.percentile(err_ms, 99)) if err_ms.size else math.nan,
+        "period_max_error_ms": float(err_ms.max()) if err_ms.size else math.nan,
+        "period_mean_ms": float(periods.mean() * 1e3) if periods.size else math.nan,
+        "jitter_p99_ms": float(np.percentile(jitter_ms, 99)) if jitter_ms.size else math.nan,
+        "compute_max_ms": float(h["compute_s"][sel].max() * 1e3) if np.any(sel) else math.nan,
+        "expected_ticks": int(round((t_to_s - t_from_s) / loop.period_s)),
+    }
+
+
+def engage(gui: Gui, probe: Probe, handover_s: float, timeout_s: float) -> tuple[object | None, float, str]:
+    """Run the approach from the Experiments panel as an operator (Start clicked);
+    returns (the session's Z loop or None, seconds it took, a message)."""
+    from PySide6.QtCore import Qt
+    from PySide6.QtTest import QTest
+
+    exp = gui.window.show_panel("experiments")
+    exp.choice.setCurrentIndex(exp.choice.findData("approach"))
+    exp.set_params("approach", handover_s=handover_s)
+    if not exp.start_button.isEnabled():
+        return None, 0.0, f"approach refused: {exp.form_error.text()}"
+    t0 = time.perf_counter()
+    QTest.mouseClick(exp.start_button, Qt.LeftButton)
+    if exp.job is None:
+        return None, 0.0, "approach did not start"
+    done = probe.wait_until(lambda: not exp.job.is_running(), timeout_s, step_s=0.2)
+    took = time.perf_counter() - t0
+    if not done:
+        return None, took, f"approach still running after {timeout_s:g} s"
+    res = exp.result
+    if res is None or not getattr(res, "engaged", False):
+        why = getattr(res, "message", "") if res is not None else str(exp.job.error)
+        return None, took, f"approach did not engage: {why}"
+    loop = gui.session.zloop
+    if loop is None or not loop.running:
+        return None, took, "approach engaged but no Z loop is running"
+    return loop, took, "engaged"
+
+
+def press_stop(gui: Gui, probe: Probe, loop, timeout_s: float = 30.0) -> dict:
+    """Click STOP on the safety bar; ms until the drive is off and the loop is stopped
+    with its controller held (``stop_to_safe_ms``), and, for the ``withdraw`` safe state,
+    until the safety lane's withdraw is done (``stop_to_withdrawn_ms``)."""
+    from PySide6.QtCore import Qt
+    from PySide6.QtTest import QTest
+
+    rig = gui.session.rig
+    bar = gui.window.safety
+
+    def held() -> bool:
+        return (not rig.generator.is_running()) and (not loop.running) and not loop.controller.enabled
+
+    out: dict = {}
+    t0 = time.perf_counter()
+    QTest.mouseClick(bar.stop_button, Qt.LeftButton)
+    while not held():
+        if time.perf_counter() - t0 > timeout_s:
+            break
+        gui.app.processEvents()
+        time.sleep(0.001)
+    out["stop_to_safe_ms"] = (time.perf_counter() - t0) * 1e3 if held() else math.nan
+    if rig.safe_state == "withdraw":
+        job = bar.withdraw_job
+        ok = probe.wait_until(lambda: job is None or not job.is_running(), timeout_s, step_s=0.01)
+        out["stop_to_withdrawn_ms"] = (time.perf_counter() - t0) * 1e3 if ok else math.nan
+    out["safe_state"] = rig.safe_state
+    return out
+
+
+def run_cli(seconds: float) -> dict:
+    """``afm-lab zloop --clock wall --duration-s N --json`` in a subprocess; its JSON
+    (``{}`` and a message printed when it fails)."""
+    cmd = [sys.executable, "-m", "afm_lab", "zloop", "--clock", "wall", "--duration-s", f"{seconds:g}", "--json"]
+    try:
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=seconds + 120)
+    except subprocess.TimeoutExpired:
+        print(f"cli zloop: no answer within {seconds + 120:g} s")
+        return {}
+    lines = [ln for ln in done.stdout.splitlines() if ln.strip().startswith("{")]
+    if done.returncode not in (0, 1) or not lines:
+        print(f"cli zloop: exit {done.returncode}: {done.stderr.strip()[-300:]}")
+        return {}
+    return json.loads(lines[-1])
+
+
+def print_cli(res: dict) -> None:
+    """The CLI run's period and overrun keys (the error keys when it has them, else the
+    period p99 it always reports)."""
+    if not res:
+        return
+    p99_err = res.get("period_p99_error_ms")
+    max_err = res.get("period_max_error_ms")
+    if p99_err is None and res.get("period_p99_s") is not None:
+        p99_err = abs(res["period_p99_s"] - 0.030) * 1e3
+        how = " (from period_p99_s: |p99 period - 30 ms|)"
+    else:
+        how = ""
+    print(f"cli zloop: {res.get('periods')} ticks, {res.get('overruns')} overruns, period mean "
+          f"{1e3 * res.get('period_mean_s', math.nan):.3f} ms, p99 |period - 30 ms| "
+          f"{p99_err if p99_err is not None else math.nan:.3f} ms{how}"
+          + (f", max {max_err:.3f} ms" if max_err is not None else ""))
+
+
+def _finite(value):
+    """NaN as null (the JSON line stays standard JSON)."""
+    return None if isinstance(value, float) and not math.isfinite(value) else value
+
+
+def check(key: str, value: float) -> bool:
+    limit, op = TARGETS[key]
+    if not math.isfinite(value):
+        return False
+    return {"==": value == limit, "<": value < limit, "<=": value <= limit}[op]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration-s", type=float, default=300.0, help="length of the measured window (s)")
+    ap.add_argument("--with-cli-s", type=float, default=None,
+                    help="then run `afm-lab zloop --clock wall` this long beside the burner (s)")
+    ap.add_argument("--handover-s", type=float, default=2.0, help="the approach's hand-over time (s)")
+    ap.add_argument("--approach-timeout-s", type=float, default=600.0, help="give up engaging after this (s)")
+    ap.add_argument("--no-burner", action="store_true", help="without the extra CPU-bound process")
+    args = ap.parse_args()
+    if not (math.isfinite(args.duration_s) and args.duration_s > 0):
+        ap.error(f"--duration-s must be > 0, not {args.duration_s}")
+
+    from afm_lab.config.limits import SAFETY
+
+    signal.signal(signal.SIGTERM, _sigterm)
+    lifetime_s = args.approach_timeout_s + args.duration_s + (args.with_cli_s or 0.0) + 300.0
+    burner = None
+    gui = None
+    out: dict = {}
+    cli: dict = {}
+    try:
+        burner = None if args.no_burner else start_burner(lifetime_s)
+        gui = Gui(prefix="afm-bench-rt-")
+        if not gui.ok:
+            print(f"cannot open the virtual AFM: {gui.message}")
+            return 1
+        probe = Probe()
+        probe.run_for(0.5)  # first paints
+        loop, approach_s, message = engage(gui, probe, args.handover_s, args.approach_timeout_s)
+        print(f"approach (Experiments panel, Start clicked): {message} in {approach_s:.1f} s")
+        if loop is None:
+            print(json.dumps({k: None for k in KEYS} | {"approach_s": approach_s, "engaged": False}))
+            return 1
+        rig = gui.session.rig
+        load = Load(gui.window)
+        load.start()
+        lags: list[float] = []
+        t_from = rig.clock.now()
+        late_parts = []
+        end = time.perf_counter() + args.duration_s
+        while time.perf_counter() < end:
+            late_parts.append(probe.run_for(min(LAG_EVERY_S, max(end - time.perf_counter(), 0.001))))
+            lags.append(rig.clock.now() - getattr(rig.plant, "time_s", rig.clock.now()))
+        t_to = rig.clock.now()
+        load.stop()
+        late = np.concatenate(late_parts) if late_parts else np.zeros(0)
+        gui_stats = lateness_stats(late)
+        figs = loop_figures(loop, t_from, t_to)
+        loop_status = loop.status()
+        stop = press_stop(gui, probe, loop)
+        probe.stop()
+        out = {
+            "ticks": figs["ticks"],
+            "overruns": figs["overruns"],
+            "period_p99_error_ms": figs["period_p99_error_ms"],
+            "period_max_error_ms": figs["period_max_error_ms"],
+            "gui_latency_p99_ms": gui_stats["p99"],
+            "gui_block_max_ms": gui_stats["max"],
+            "stop_to_safe_ms": stop["stop_to_safe_ms"],
+            "stop_to_withdrawn_ms": stop.get("stop_to_withdrawn_ms"),
+            "safe_state": stop["safe_state"],
+            "expected_ticks": figs["expected_ticks"],
+            "period_mean_ms": figs["period_mean_ms"],
+            "jitter_p99_ms": figs["jitter_p99_ms"],
+            "compute_max_ms": figs["compute_max_ms"],
+            "loop_fault": loop_status["fault"],
+            "plant_lag_max_s": max(lags) if lags else math.nan,
+            "records": load.counts["records"],
+            "sweeps": load.counts["sweeps"],
+            "studies": load.counts["studies"],
+            "approach_s": approach_s,
+            "duration_s": args.duration_s,
+            "burner": burner is not None,
+            "load_average": os.getloadavg()[0],
+            "cpus": os.cpu_count(),
+        }
+        gui.close()
+        gui = None
+        if args.with_cli_s:
+            cli = run_cli(args.with_cli_s)
+            out["cli"] = {k: cli.get(k) for k in ("periods", "overruns", "period_mean_s", "period_p99_s",
+                                                  "period_p99_error_ms", "period_max_error_ms")} if cli else None
+    except KeyboardInterrupt:
+        print("interrupted")
+        return 130
+    finally:
+        if gui is not None:
+            gui.close()
+        stop_burner(burner)
+
+    ok = True
+    print(f"load: {out['records']} records x 4 M samples, {out['sweeps']} sweeps, {out['studies']} studies in "
+          f"{args.duration_s:g} s; burner {'on' if out['burner'] else 'off'}; load average "
+          f"{out['load_average']:.2f} on {out['cpus']} cores; plant lag max {out['plant_lag_max_s']:.2f} s")
+    print(f"ticks: {out['ticks']} (expected {out['expected_ticks']}), period mean {out['period_mean_ms']:.3f} ms, "
+          f"jitter p99 {out['jitter_p99_ms']:.2f} ms, compute max {out['compute_max_ms']:.1f} ms, "
+          f"fault {out['loop_fault']}")
+    for key, unit in (("overruns", ""), ("period_p99_error_ms", " ms"), ("period_max_error_ms", " ms"),
+                      ("gui_latency_p99_ms", " ms"), ("gui_block_max_ms", " ms")):
+        good = check(key, out[key])
+        ok &= good
+        limit, op = TARGETS[key]
+        print(f"{key}: {out[key]:.6g}{unit} ({'PASS' if good else 'FAIL'}: target {op} {limit:g}{unit})")
+    stop_ok = math.isfinite(out["stop_to_safe_ms"]) and out["stop_to_safe_ms"] < SAFETY.stop_deadline_s * 1e3
+    ok &= stop_ok and out["loop_fault"] is None
+    print(f"stop_to_safe_ms: {out['stop_to_safe_ms']:.1f} ms ({'PASS' if stop_ok else 'FAIL'}: target < "
+          f"{SAFETY.stop_deadline_s * 1e3:g} ms)" + (f"; withdrawn after {out['stop_to_withdrawn_ms']:.0f} ms"
+                                                     if out.get("stop_to_withdrawn_ms") is not None else ""))
+    if args.with_cli_s:
+        print_cli(cli)
+    ordered = {k: out[k] for k in KEYS} | {k: v for k, v in out.items() if k not in KEYS}
+    print(json.dumps({k: _finite(v) for k, v in ordered.items()}))
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
