@@ -91,6 +91,72 @@ def loop_figures(loop, t_from_s: float, t_to_s: float) -> dict:
     }
 
 
+def overrun_causes(loop, t_from_s: float, t_to_s: float) -> dict:
+    """Splits the window's overruns: ``after_long_tick`` (the previous tick computed for
+    more than a period: its DAQ calls waited, e.g. on the plant lock) and ``late_wakeup``
+    (the previous tick was short: the loop thread woke late, GIL or CPU)."""
+    h = loop.history()
+    sel = np.flatnonzero((h["t_s"] >= t_from_s) & (h["t_s"] < t_to_s) & h["overrun"])
+    long_prev = [i for i in sel if i > 0 and h["compute_s"][i - 1] > loop.period_s]
+    return {"after_long_tick": len(long_prev), "late_wakeup": int(sel.size - len(long_prev))}
+
+
+#: Frames of a thread that is waiting (not a GIL holder): left out of the GIL probe's list.
+_WAITING_FILES = {"threading.py", "queue.py", "selectors.py", "thread.py"}
+_WAITING_FUNCS = {"run_for", "wait_until"}
+
+
+class GilProbe:
+    """A thread that sleeps 1 ms in a loop; when it wakes more than ``late_ms`` late,
+    something held the GIL (or the CPU): it records where every other thread is at that
+    moment (the holder has just let go), weighted by the lateness (``--diagnose``)."""
+
+    def __init__(self, late_ms: float = 10.0) -> None:
+        import threading
+
+        self.late_s = late_ms * 1e-3
+        self.blame: dict[str, float] = {}
+        self.worst_s = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="gil-probe", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        import threading
+        import traceback
+
+        me = threading.get_ident()
+        names = {}
+        while not self._stop.is_set():
+            t0 = time.perf_counter()
+            time.sleep(0.001)
+            late = time.perf_counter() - t0 - 0.001
+            if late < self.late_s:
+                continue
+            self.worst_s = max(self.worst_s, late)
+            frames = sys._current_frames()
+            if any(ident not in names for ident in frames):
+                names = {t.ident: t.name for t in threading.enumerate()}
+            for ident, frame in frames.items():
+                if ident == me:
+                    continue
+                top = traceback.extract_stack(frame, limit=1)[-1]
+                if os.path.basename(top.filename) in _WAITING_FILES or top.name in _WAITING_FUNCS:
+                    continue  # a thread that waits does not hold the GIL
+                where = f"{names.get(ident, ident)}: {os.path.basename(top.filename)}:{top.lineno} {top.name}"
+                self.blame[where] = self.blame.get(where, 0.0) + late
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+
+    def report(self, n: int = 10) -> None:
+        print(f"GIL/CPU probe: worst wake-up {1e3 * self.worst_s:.0f} ms late; where the other busy threads were "
+              f"when it woke (one of them held the GIL; seconds of lateness, top {n}):")
+        for where, late in sorted(self.blame.items(), key=lambda kv: -kv[1])[:n]:
+            print(f"  {late:7.2f} s  {where}")
+
+
 def engage(gui: Gui, probe: Probe, handover_s: float, timeout_s: float) -> tuple[object | None, float, str]:
     """Run the approach from the Experiments panel as an operator (Start clicked);
     returns (the session's Z loop or None, seconds it took, a message)."""
@@ -204,6 +270,8 @@ def main() -> int:
     ap.add_argument("--handover-s", type=float, default=2.0, help="the approach's hand-over time (s)")
     ap.add_argument("--approach-timeout-s", type=float, default=600.0, help="give up engaging after this (s)")
     ap.add_argument("--no-burner", action="store_true", help="without the extra CPU-bound process")
+    ap.add_argument("--diagnose", action="store_true",
+                    help="also run a 1 ms GIL/CPU probe thread and print where the other threads were when it woke late")
     args = ap.parse_args()
     if not (math.isfinite(args.duration_s) and args.duration_s > 0):
         ap.error(f"--duration-s must be > 0, not {args.duration_s}")
@@ -214,6 +282,7 @@ def main() -> int:
     lifetime_s = args.approach_timeout_s + args.duration_s + (args.with_cli_s or 0.0) + 300.0
     burner = None
     gui = None
+    gil = None
     out: dict = {}
     cli: dict = {}
     try:
@@ -231,6 +300,7 @@ def main() -> int:
             return 1
         rig = gui.session.rig
         load = Load(gui.window)
+        gil = GilProbe() if args.diagnose else None
         load.start()
         lags: list[float] = []
         t_from = rig.clock.now()
@@ -243,7 +313,10 @@ def main() -> int:
         load.stop()
         late = np.concatenate(late_parts) if late_parts else np.zeros(0)
         gui_stats = lateness_stats(late)
+        if gil is not None:
+            gil.stop()
         figs = loop_figures(loop, t_from, t_to)
+        causes = overrun_causes(loop, t_from, t_to)
         loop_status = loop.status()
         stop = press_stop(gui, probe, loop)
         probe.stop()
@@ -262,6 +335,8 @@ def main() -> int:
             "jitter_p99_ms": figs["jitter_p99_ms"],
             "compute_max_ms": figs["compute_max_ms"],
             "loop_fault": loop_status["fault"],
+            "overruns_after_long_tick": causes["after_long_tick"],
+            "overruns_late_wakeup": causes["late_wakeup"],
             "plant_lag_max_s": max(lags) if lags else math.nan,
             "records": load.counts["records"],
             "sweeps": load.counts["sweeps"],
@@ -293,6 +368,10 @@ def main() -> int:
     print(f"ticks: {out['ticks']} (expected {out['expected_ticks']}), period mean {out['period_mean_ms']:.3f} ms, "
           f"jitter p99 {out['jitter_p99_ms']:.2f} ms, compute max {out['compute_max_ms']:.1f} ms, "
           f"fault {out['loop_fault']}")
+    print(f"overruns after a tick that computed longer than a period: {out['overruns_after_long_tick']}; "
+          f"after an on-time tick (late wake-up): {out['overruns_late_wakeup']}")
+    if gil is not None:
+        gil.report()
     for key, unit in (("overruns", ""), ("period_p99_error_ms", " ms"), ("period_max_error_ms", " ms"),
                       ("gui_latency_p99_ms", " ms"), ("gui_block_max_ms", " ms")):
         good = check(key, out[key])
