@@ -9,6 +9,7 @@ measures and prints.
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -92,11 +93,19 @@ class Gui:
 
 class Probe:
     """A ``PROBE_MS`` QTimer on the event loop; ``run_for`` spins the loop and returns the
-    probe's lateness (ms, one value per interval)."""
+    probe's lateness (ms, one value per interval).
+
+    Ctrl-C and SIGTERM end the event loop and raise ``KeyboardInterrupt`` from
+    ``run_for`` (an exception raised inside a Qt slot would be printed and swallowed), so
+    the benchmark's ``finally`` runs."""
 
     def __init__(self) -> None:
         from PySide6.QtCore import QElapsedTimer, QTimer
 
+        self.interrupted = False
+        self._loop = None
+        for signo in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signo, self._on_signal)
         self.ticks: list[float] = []
         self._clock = QElapsedTimer()
         self._clock.start()
@@ -111,10 +120,21 @@ class Probe:
 
         self.ticks.clear()
         loop = QEventLoop()
+        self._loop = loop
         QTimer.singleShot(int(seconds * 1000), loop.quit)
-        loop.exec()
+        if not self.interrupted:
+            loop.exec()
+        self._loop = None
+        if self.interrupted:
+            raise KeyboardInterrupt
         dt = np.diff(np.array(self.ticks))
         return np.maximum(dt - PROBE_MS, 0.0)
+
+    def _on_signal(self, _signo, _frame) -> None:
+        # Runs in the main thread between Qt callbacks: quit the loop, raise after it.
+        self.interrupted = True
+        if self._loop is not None:
+            self._loop.quit()
 
     def wait_until(self, cond, timeout_s: float, step_s: float = 0.05) -> bool:
         """Spin the event loop until ``cond()`` (True) or ``timeout_s`` passed (False)."""

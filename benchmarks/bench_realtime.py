@@ -40,6 +40,7 @@ Exit status 1 when a target is missed (or the approach did not engage).
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import math
 import os
@@ -62,12 +63,10 @@ TARGETS = {  # key: (limit, how it is compared)
 }
 KEYS = ("ticks", "overruns", "period_p99_error_ms", "period_max_error_ms", "gui_latency_p99_ms",
         "gui_block_max_ms", "stop_to_safe_ms")
+#: Closing the window after an interrupt longer than this (s) dumps every thread's stack.
+CLOSE_WATCHDOG_S = 60.0
 #: How often the plant's lag behind the wall clock is sampled during the window (s).
 LAG_EVERY_S = 0.1
-
-
-def _sigterm(_signo, _frame):
-    raise KeyboardInterrupt  # the finally blocks stop the burner and close the window
 
 
 def loop_figures(loop, t_from_s: float, t_to_s: float) -> dict:
@@ -278,7 +277,9 @@ def main() -> int:
 
     from afm_lab.config.limits import SAFETY
 
-    signal.signal(signal.SIGTERM, _sigterm)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1: every thread's stack on stderr
+    # Until the probe takes over Ctrl-C / SIGTERM (then they quit the event loop first).
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     lifetime_s = args.approach_timeout_s + args.duration_s + (args.with_cli_s or 0.0) + 300.0
     burner = None
     gui = None
@@ -358,7 +359,12 @@ def main() -> int:
         return 130
     finally:
         if gui is not None:
-            gui.close()
+            # Closing runs the safe order (jobs unwound, withdraw): say where it hangs, if it does.
+            faulthandler.dump_traceback_later(CLOSE_WATCHDOG_S)
+            try:
+                gui.close()
+            finally:
+                faulthandler.cancel_dump_traceback_later()
         stop_burner(burner)
 
     ok = True
