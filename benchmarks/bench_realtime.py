@@ -102,13 +102,14 @@ def overrun_causes(loop, t_from_s: float, t_to_s: float) -> dict:
 
 #: Frames of a thread that is waiting (not a GIL holder): left out of the GIL probe's list.
 _WAITING_FILES = {"threading.py", "queue.py", "selectors.py", "thread.py"}
-_WAITING_FUNCS = {"run_for", "wait_until"}
+_WAITING_FUNCS = {"run_for", "wait_until", "acquire", "wait"}
 
 
 class GilProbe:
     """A thread that sleeps 1 ms in a loop; when it wakes more than ``late_ms`` late,
-    something held the GIL (or the CPU): it records where every other thread is at that
-    moment (the holder has just let go), weighted by the lateness (``--diagnose``)."""
+    something held the GIL (or the CPU): it records where every other thread that is not
+    waiting is at that moment (a GIL holder has just let go), weighted by the lateness
+    (``--diagnose``)."""
 
     def __init__(self, late_ms: float = 10.0) -> None:
         import threading
@@ -151,7 +152,8 @@ class GilProbe:
 
     def report(self, n: int = 10) -> None:
         print(f"GIL/CPU probe: worst wake-up {1e3 * self.worst_s:.0f} ms late; where the other busy threads were "
-              f"when it woke (one of them held the GIL; seconds of lateness, top {n}):")
+              f"when it woke (GIL holders, or CPU competitors when inside a nogil kernel; seconds of lateness, "
+              f"top {n}):")
         for where, late in sorted(self.blame.items(), key=lambda kv: -kv[1])[:n]:
             print(f"  {late:7.2f} s  {where}")
 
