@@ -111,7 +111,9 @@ class Probe:
         self._clock.start()
         self._timer = QTimer()
         self._timer.setInterval(PROBE_MS)
-        self._timer.timeout.connect(lambda: self.ticks.append(self._clock.nsecsElapsed() * 1e-6))
+        #: perf_counter of the latest probe tick (a watchdog thread sees a blocked event loop).
+        self.last_tick_s = time.perf_counter()
+        self._timer.timeout.connect(self._tick)
         self._timer.start()
 
     def run_for(self, seconds: float) -> np.ndarray:
@@ -129,6 +131,10 @@ class Probe:
             raise KeyboardInterrupt
         dt = np.diff(np.array(self.ticks))
         return np.maximum(dt - PROBE_MS, 0.0)
+
+    def _tick(self) -> None:
+        self.ticks.append(self._clock.nsecsElapsed() * 1e-6)
+        self.last_tick_s = time.perf_counter()
 
     def _on_signal(self, _signo, _frame) -> None:
         # Runs in the main thread between Qt callbacks: quit the loop, raise after it.

@@ -16,8 +16,9 @@ What runs, in this order (all in this process but the burner):
    replayed when it ends); a simulation study (restarted when it ends); a 5 ms QTimer
    probes the event loop's lateness;
 5. STOP clicked on the safety bar, timed until the rig is held (drive off, the loop
-   stopped with its controller held); when the rig's safe state is ``withdraw`` the
-   time until the withdraw is done is printed too.
+   stopped with its controller held; seen by a watcher thread, so the time is right
+   even when the click keeps the GUI thread longer, which is printed as well); when the
+   rig's safe state is ``withdraw`` the time until the withdraw is done too.
 
 Loop figures come from the loop's own history over the measured window (4): ``ticks``,
 ``overruns`` (ticks that started more than a period late), the p99 and max of
@@ -111,11 +112,15 @@ class GilProbe:
     waiting is at that moment (a GIL holder has just let go), weighted by the lateness
     (``--diagnose``)."""
 
-    def __init__(self, late_ms: float = 10.0) -> None:
+    def __init__(self, gui_probe: Probe | None = None, late_ms: float = 10.0, gui_block_ms: float = 100.0) -> None:
         import threading
 
         self.late_s = late_ms * 1e-3
+        self.gui_probe = gui_probe
+        self.gui_block_s = gui_block_ms * 1e-3
         self.blame: dict[str, float] = {}
+        #: Where the GUI thread was while its event loop had not run for ``gui_block_ms``.
+        self.gui_blame: dict[str, float] = {}
         self.worst_s = 0.0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="gil-probe", daemon=True)
@@ -127,10 +132,18 @@ class GilProbe:
 
         me = threading.get_ident()
         names = {}
+        main = threading.main_thread().ident
         while not self._stop.is_set():
             t0 = time.perf_counter()
             time.sleep(0.001)
-            late = time.perf_counter() - t0 - 0.001
+            t1 = time.perf_counter()
+            late = t1 - t0 - 0.001
+            if self.gui_probe is not None and t1 - self.gui_probe.last_tick_s > self.gui_block_s:
+                frame = sys._current_frames().get(main)
+                if frame is not None:
+                    stack = traceback.extract_stack(frame, limit=3)
+                    where = " < ".join(f"{os.path.basename(f.filename)}:{f.lineno} {f.name}" for f in stack[::-1])
+                    self.gui_blame[where] = self.gui_blame.get(where, 0.0) + (t1 - t0)
             if late < self.late_s:
                 continue
             self.worst_s = max(self.worst_s, late)
@@ -156,6 +169,11 @@ class GilProbe:
               f"top {n}):")
         for where, late in sorted(self.blame.items(), key=lambda kv: -kv[1])[:n]:
             print(f"  {late:7.2f} s  {where}")
+        if self.gui_probe is not None:
+            print(f"GUI thread while its event loop stood still for more than {1e3 * self.gui_block_s:.0f} ms "
+                  f"(seconds, innermost frame first, top {n}):")
+            for where, secs in sorted(self.gui_blame.items(), key=lambda kv: -kv[1])[:n]:
+                print(f"  {secs:7.2f} s  {where}")
 
 
 def engage(gui: Gui, probe: Probe, handover_s: float, timeout_s: float) -> tuple[object | None, float, str]:
@@ -188,9 +206,13 @@ def engage(gui: Gui, probe: Probe, handover_s: float, timeout_s: float) -> tuple
 
 
 def press_stop(gui: Gui, probe: Probe, loop, timeout_s: float = 30.0) -> dict:
-    """Click STOP on the safety bar; ms until the drive is off and the loop is stopped
-    with its controller held (``stop_to_safe_ms``), and, for the ``withdraw`` safe state,
-    until the safety lane's withdraw is done (``stop_to_withdrawn_ms``)."""
+    """Click STOP on the safety bar. ``stop_to_safe_ms``: until the drive is off and the
+    loop stopped with its controller held, seen by a watcher thread (so a GUI thread
+    stuck in the click does not hide when the rig got there); ``stop_click_ms``: how long
+    the click kept the GUI thread; for the ``withdraw`` safe state
+    ``stop_to_withdrawn_ms``: until the safety lane's withdraw is done."""
+    import threading
+
     from PySide6.QtCore import Qt
     from PySide6.QtTest import QTest
 
@@ -200,15 +222,25 @@ def press_stop(gui: Gui, probe: Probe, loop, timeout_s: float = 30.0) -> dict:
     def held() -> bool:
         return (not rig.generator.is_running()) and (not loop.running) and not loop.controller.enabled
 
+    reached: list[float] = []
+    quit_watch = threading.Event()
+
+    def watch() -> None:
+        while not quit_watch.is_set():
+            if held():
+                reached.append(time.perf_counter())
+                return
+            time.sleep(0.0005)
+
+    watcher = threading.Thread(target=watch, name="stop-watch", daemon=True)
     out: dict = {}
     t0 = time.perf_counter()
+    watcher.start()
     QTest.mouseClick(bar.stop_button, Qt.LeftButton)
-    while not held():
-        if time.perf_counter() - t0 > timeout_s:
-            break
-        gui.app.processEvents()
-        time.sleep(0.001)
-    out["stop_to_safe_ms"] = (time.perf_counter() - t0) * 1e3 if held() else math.nan
+    out["stop_click_ms"] = (time.perf_counter() - t0) * 1e3
+    watcher.join(timeout_s)
+    quit_watch.set()
+    out["stop_to_safe_ms"] = (reached[0] - t0) * 1e3 if reached else math.nan
     if rig.safe_state == "withdraw":
         job = bar.withdraw_job
         ok = probe.wait_until(lambda: job is None or not job.is_running(), timeout_s, step_s=0.01)
@@ -303,7 +335,7 @@ def main() -> int:
             return 1
         rig = gui.session.rig
         load = Load(gui.window)
-        gil = GilProbe() if args.diagnose else None
+        gil = GilProbe(probe) if args.diagnose else None
         load.start()
         lags: list[float] = []
         t_from = rig.clock.now()
@@ -331,6 +363,7 @@ def main() -> int:
             "gui_latency_p99_ms": gui_stats["p99"],
             "gui_block_max_ms": gui_stats["max"],
             "stop_to_safe_ms": stop["stop_to_safe_ms"],
+            "stop_click_ms": stop["stop_click_ms"],
             "stop_to_withdrawn_ms": stop.get("stop_to_withdrawn_ms"),
             "safe_state": stop["safe_state"],
             "expected_ticks": figs["expected_ticks"],
@@ -389,8 +422,9 @@ def main() -> int:
     stop_ok = math.isfinite(out["stop_to_safe_ms"]) and out["stop_to_safe_ms"] < SAFETY.stop_deadline_s * 1e3
     ok &= stop_ok and out["loop_fault"] is None
     print(f"stop_to_safe_ms: {out['stop_to_safe_ms']:.1f} ms ({'PASS' if stop_ok else 'FAIL'}: target < "
-          f"{SAFETY.stop_deadline_s * 1e3:g} ms)" + (f"; withdrawn after {out['stop_to_withdrawn_ms']:.0f} ms"
-                                                     if out.get("stop_to_withdrawn_ms") is not None else ""))
+          f"{SAFETY.stop_deadline_s * 1e3:g} ms); the click held the GUI thread {out['stop_click_ms']:.0f} ms"
+          + (f"; withdrawn after {out['stop_to_withdrawn_ms']:.0f} ms"
+             if out.get("stop_to_withdrawn_ms") is not None else ""))
     if args.with_cli_s:
         print_cli(cli)
     ordered = {k: out[k] for k in KEYS} | {k: v for k, v in out.items() if k not in KEYS}
