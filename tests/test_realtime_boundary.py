@@ -106,6 +106,8 @@ def test_the_loop_ticks_while_a_gui_callback_blocks_the_event_loop(qtbot, tmp_pa
         qtbot.waitUntil(lambda: "to" in window, timeout=20000)
         assert loop.running and loop.fault is None
         assert _ticks_between(loop, window["from"], window["to"]) >= MIN_TICKS
+        z.stop_loop()  # the operator's Stop (hold Z)
+        check_telemetry(loop)
     finally:
         session.shutdown()
 
