@@ -50,8 +50,22 @@ class HandClock:
         return self.t
 
 
+_PLANTS: list[VirtualAFM] = []
+
+
+@pytest.fixture(autouse=True)
+def _stop_pacers():
+    """Wall-clock plants run a pacer thread: stop every one a test made."""
+    yield
+    while _PLANTS:
+        _PLANTS.pop().close()
+
+
 def _engaged(clock) -> tuple[VirtualAFM, SimDaq, SimScope]:
-    plant = VirtualAFM(VirtualAFMConfig(), clock)
+    # The hand-set clock tests the lazy (pacer-less) wall-clock paths: no pacer thread
+    # integrating behind the test's back.
+    plant = VirtualAFM(VirtualAFMConfig(), clock, pacer=False if isinstance(clock, HandClock) else None)
+    _PLANTS.append(plant)
     k = np.arange(100_000)
     wave = {"A": np.cos(2 * np.pi * 295 * k / k.size)}
     script = parse_script("script s\nrepeat forever\ngenerate A\nend repeat\nend script")

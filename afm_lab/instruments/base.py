@@ -321,6 +321,12 @@ class Rig(Closing):
         ``ReadbackUnavailable`` when the DAQ cannot tell (never assumed 0 V)."""
         return float(self.daq.output_v(self.z_channel))
 
+    def plant_lag_s(self) -> float | None:
+        """How far the simulated plant is behind real time, s (its ``realtime_status``
+        ``lag_s``; 0.0 on a virtual clock), or None on hardware. Cheap and lock-free."""
+        status = getattr(self.plant, "realtime_status", None)
+        return None if status is None else float(status()["lag_s"])
+
     def close(self) -> None:
         """Close every instrument (after a safe-state action in progress, e.g. a withdraw,
         has finished: at most ``CLOSE_WAIT_S``); errors while closing one do not stop the

@@ -7,10 +7,12 @@ both directions are rounded to 16-bit codes (section 3.3.1, eq. 16); reads are c
 the input range.
 
 Like the real card, the DAQ never waits for the digitizer: reads and writes go through
-``VirtualAFM.daq_error_signal_v`` / ``set_z_command_v``, which take no lock while another
-thread integrates a record and otherwise wait at most one digitizer chunk for the plant. While a record is being integrated the plant may lag the clock
-(wall clock): a read then returns the error signal as of the latest integrated instant,
-and a write is applied at the clock time it was made (see ``afm_lab.sim.plant.virtual_afm``).
+``VirtualAFM.daq_error_signal_v`` / ``set_z_command_v``. On a wall clock the plant's pacer
+thread keeps it integrated and these calls take no lock at all (microseconds): a read
+returns the error signal as of the latest integrated instant, a write is applied at the
+clock time it was made. Without a pacer (virtual clock) they integrate up to now, at most
+one digitizer chunk while another thread integrates a record (see
+``afm_lab.sim.plant.virtual_afm``).
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ class SimDaq(Closing):
         self._ai_range = (-max(limits.ai_ranges_v), max(limits.ai_ranges_v))
         self._ao_range = (limits.ao_min_v, limits.ao_max_v)
         self._open = True
+        self.plant.attach()  # keeps the plant's pacer running while open (wall clock)
 
     def _check_open(self) -> None:
         if not self._open:
@@ -96,4 +99,6 @@ class SimDaq(Closing):
         return float(self.plant.z_command_v)
 
     def close(self) -> None:
-        self._open = False
+        if self._open:
+            self._open = False
+            self.plant.detach()

@@ -71,6 +71,7 @@ class SimFgen(Closing):
         self._last_script: str | None = None  # initiate(None) starts it
         self._running_script: Script | None = None
         self._open = True
+        self.plant.attach()  # keeps the plant's pacer running while open (wall clock)
 
     # ------------------------------------------------------------------ limits
     def max_sample_rate_hz(self) -> float:
@@ -249,7 +250,13 @@ class SimFgen(Closing):
         )
 
     def close(self) -> None:
-        if self._open and self._running_script is not None:
-            self.plant.stop_generation()
-        self._running_script = None
-        self._open = False
+        if not self._open:
+            self._running_script = None
+            return
+        try:
+            if self._running_script is not None:
+                self.plant.stop_generation()
+        finally:
+            self._running_script = None
+            self._open = False
+            self.plant.detach()

@@ -54,6 +54,7 @@ class SimScope(Closing):
         self._armed = False
         self._capture = None
         self._open = True
+        self.plant.attach()  # keeps the plant's pacer running while open (wall clock)
 
     # ------------------------------------------------------------------ limits
     def max_sample_rate_hz(self) -> float:
@@ -184,6 +185,10 @@ class SimScope(Closing):
         self._armed = False
 
     def close(self) -> None:
-        if self._open:
+        if not self._open:
+            return
+        try:
             self.abort()
-        self._open = False
+        finally:
+            self._open = False
+            self.plant.detach()

@@ -15,6 +15,8 @@ from scipy.signal import lfilter
 #: Simulated time per digitizer chunk, s: a record is integrated in chunks of this length
 #: and the plant lock is handed over between two (about 1.4 ms of compute at 25 MS/s).
 CAPTURE_CHUNK_S = 1e-3
+#: Samples per numpy / lfilter call when converting (no call holds the GIL for long).
+CONVERT_PIECE = 1 << 16
 #: Digitizer channels of the virtual AFM.
 PHOTODIODE_CHANNEL = "0"
 DRIVE_MONITOR_CHANNEL = "1"
@@ -57,22 +59,26 @@ class Capture:
         return self.t0_s + k / self.sample_rate_hz
 
     def convert(self, to_volts_x: float, to_volts_drive: float) -> None:
-        """Turn newly integrated samples into volts (band limit, then noise)."""
-        a, b = self.filled, self.computed
-        if b <= a:
-            return
+        """Turn newly integrated samples into volts (band limit, then noise), in pieces of
+        at most ``CONVERT_PIECE`` samples (the filter state carries over: bit-identical
+        to one call)."""
+        start, b = self.filled, self.computed
+        for a in range(start, b, CONVERT_PIECE):
+            self._convert_piece(a, min(a + CONVERT_PIECE, b), to_volts_x, to_volts_drive)
+        self.filled = max(self.filled, b)
+
+    def _convert_piece(self, a: int, b: int, to_volts_x: float, to_volts_drive: float) -> None:
         if self.channel == DRIVE_MONITOR_CHANNEL:
-            self.volts[a:b] = self.drive_norm[a:b] * to_volts_drive
-        else:
-            seg = self.x_norm[a:b] * to_volts_x
-            if self._lp is not None:
-                if self._zi is None:
-                    self._zi = np.array([seg[0] * -self._lp[1][1]])
-                seg, self._zi = lfilter(self._lp[0], self._lp[1], seg, zi=self._zi)
-            if self._noise is not None:
-                seg = seg + self._noise[a:b]
-            self.volts[a:b] = seg
-        self.filled = b
+            np.multiply(self.drive_norm[a:b], to_volts_drive, out=self.volts[a:b])
+            return
+        seg = self.x_norm[a:b] * to_volts_x
+        if self._lp is not None:
+            if self._zi is None:
+                self._zi = np.array([seg[0] * -self._lp[1][1]])
+            seg, self._zi = lfilter(self._lp[0], self._lp[1], seg, zi=self._zi)
+        if self._noise is not None:
+            seg = seg + self._noise[a:b]
+        self.volts[a:b] = seg
 
     @property
     def complete(self) -> bool:

@@ -58,6 +58,22 @@ class PlantLock:
             self._owner = None
         self._lock.release()
 
+    def try_acquire(self) -> bool:
+        """Take the lock only if it is free (or already held by this thread), without
+        counting as a waiter (a hand-over does not wait for this caller). True if taken."""
+        me = threading.get_ident()
+        if self._owner == me:
+            self._lock.acquire()
+            self._depth += 1
+            return True
+        if not self._lock.acquire(False):
+            return False
+        self._owner = me
+        self._depth = 1
+        with self._meta:
+            self._grants += 1
+        return True
+
     __enter__ = acquire
 
     def __exit__(self, *exc) -> None:

@@ -41,6 +41,7 @@ import bisect
 import contextlib
 import math
 import threading
+import weakref
 
 import numpy as np
 
@@ -56,9 +57,37 @@ from afm_lab.sim.plant.lock import PlantLock
 from afm_lab.sim.plant.stepping import PlantStepper
 
 
-#: Noise samples drawn per call (a concurrent error-signal read waits at most that long
-#: for the shared generator).
+#: Noise samples drawn (and scaled) per call: no numpy call over a whole record holds the
+#: GIL for long, and a concurrent error-signal read waits at most that long for the
+#: shared generator.
 _NOISE_PIECE = 1 << 16
+#: Name of the pacer thread (wall clock: keeps the plant integrated up to real time).
+PACER_THREAD_NAME = "plant"
+#: How long the pacer sleeps once the plant has caught up with the clock, s. A sync costs
+#: about 1.5 ms whatever its length (settling the orbit dominates), so shorter intervals
+#: only burn CPU; the DAQ's reading is at most this (plus one sync) old (measured:
+#: benchmarks/bench_zloop.py prints the lag).
+PACER_INTERVAL_S = 5e-3
+#: Digitizer chunks the pacer integrates per lock session (then it checks whether it is
+#: asked to stop, so a close never waits for a whole record).
+PACER_CHUNKS = 8
+#: Longest ``stop_pacer`` waits for the pacer thread to end, s.
+PACER_JOIN_S = 2.0
+#: Lag of the plant behind the clock below which it counts as keeping up with real time, s.
+KEEPING_UP_LAG_S = 0.1
+
+
+def _pace(plant_ref, stop: threading.Event) -> None:
+    """The pacer thread's loop: integrate the plant up to now, sleep, again. Holds the
+    plant only weakly between rounds (a plant nobody keeps ends its pacer)."""
+    while not stop.is_set():
+        plant = plant_ref()
+        if plant is None:
+            return
+        behind = plant._pace_once()
+        del plant
+        if not behind:
+            stop.wait(PACER_INTERVAL_S)
 
 
 class VirtualAFM:
@@ -76,7 +105,9 @@ class VirtualAFM:
     it to act while a record is being computed).
     """
 
-    def __init__(self, config: VirtualAFMConfig | None = None, clock=None) -> None:
+    def __init__(self, config: VirtualAFMConfig | None = None, clock=None, *, pacer: bool | None = None) -> None:
+        """``pacer``: run the pacer thread (``start_pacer``); default: on a non-virtual
+        clock. Tests of the lazy wall-clock paths pass False."""
         self.config = config if config is not None else VirtualAFMConfig()
         self.clock = clock if clock is not None else VirtualClock()
         self.lock = PlantLock()
@@ -113,6 +144,22 @@ class VirtualAFM:
         #: The cantilever, the generation playing, the capture and the plant time.
         self._stepper = PlantStepper(cfg, t0, self._gap_norm_at)
         self._latest: tuple[float, float] = (t0, 0.0)
+        # The pacer (wall clock): while it runs (`_paced`) the DAQ side never takes
+        # `lock`. `_pacer_guard` orders start/stop; `_users` counts attached instruments.
+        self._pacer: threading.Thread | None = None
+        self._pacer_stop: threading.Event | None = None
+        self._pacer_guard = threading.Lock()
+        self._paced = False
+        self._users = 0
+        self._lag_max_s = 0.0
+        # The DAQ's error noise on a paced plant: its own stream, so a read never waits
+        # for a record's noise draw on the shared generator (wall clock: not reproducible
+        # anyway).
+        self._daq_rng = self._rng
+        self._want_pacer = bool(pacer if pacer is not None else not self.clock.is_virtual)
+        if self._want_pacer:
+            self._daq_rng = np.random.Generator(self._rng.bit_generator.jumped())
+            self.start_pacer()
 
     @property
     def skipped_periods(self) -> float:
@@ -136,11 +183,13 @@ class VirtualAFM:
         with self.lock:
             self._sync_now()
 
-    def _sync_now(self) -> None:
-        """``sync`` for a caller holding the lock. Held once (not nested), the lock is
-        handed over between digitizer chunks, and this thread counts as integrating."""
+    def _sync_now(self, t_end: float | None = None, capture_chunks: float = math.inf) -> None:
+        """``sync`` for a caller holding the lock (up to ``t_end``, s, default now; at most
+        ``capture_chunks`` digitizer chunks). Held once (not nested), the lock is handed
+        over between digitizer chunks, and this thread counts as integrating."""
+        t_end = self.clock.now() if t_end is None else t_end
         if not self.lock.held_once():
-            self._advance_to(self.clock.now())
+            self._advance_to(t_end, capture_chunks=capture_chunks)
             return
         me = threading.get_ident()
         depths = self._sync_depths
@@ -148,7 +197,7 @@ class VirtualAFM:
         self._sync_tids = frozenset(depths)
         self._publish_latest()
         try:
-            self._advance_to(self.clock.now(), hand_over=True)
+            self._advance_to(t_end, hand_over=True, capture_chunks=capture_chunks)
         finally:
             left = depths[me] - 1
             if left:
@@ -193,6 +242,7 @@ class VirtualAFM:
                 self._between_chunks(cap)
         if stepper.capture is not None:
             stepper.convert_capture()
+        self._publish_latest()
 
     def _apply_due_z_commands(self) -> None:
         while True:
@@ -219,7 +269,8 @@ class VirtualAFM:
 
     def _publish_latest(self) -> None:
         """Publish (plant time, RMS mean square) for DAQ reads that do not take the lock
-        (caller holds it; called when a sync starts and at every digitizer chunk end)."""
+        (caller holds it; called when a sync starts, at every digitizer chunk end and when
+        an integration ends)."""
         self._latest = (self._stepper.t_s, float(self._stepper.state[sk.ST_MS]))
 
     def _integrating_elsewhere(self) -> bool:
@@ -249,6 +300,98 @@ class VirtualAFM:
     def time_s(self) -> float:
         """Plant time (s): how far it has been integrated."""
         return self._stepper.t_s
+
+    # ================================================================ pacer (wall clock)
+    def start_pacer(self) -> None:
+        """Start the pacer: a daemon thread named ``PACER_THREAD_NAME`` that keeps the
+        plant integrated up to ``clock.now()`` (handing the lock over between digitizer
+        chunks), sleeping ``PACER_INTERVAL_S`` once caught up. While it runs the DAQ side
+        answers from the published state and queues its writes, without the lock. No-op
+        when it runs already or on a virtual clock (there reads integrate up to now)."""
+        if self.clock.is_virtual:
+            return
+        with self._pacer_guard:
+            if self._pacer is not None:
+                return
+            stop = threading.Event()
+            thread = threading.Thread(target=_pace, args=(weakref.ref(self), stop), name=PACER_THREAD_NAME,
+                                      daemon=True)
+            self._pacer, self._pacer_stop = thread, stop
+            weakref.finalize(self, stop.set)  # a plant dropped without close ends its pacer
+            self._paced = True
+            thread.start()
+
+    def stop_pacer(self) -> None:
+        """Stop the pacer thread and wait (at most ``PACER_JOIN_S``) for it to end; the
+        plant then integrates lazily again (reads and writes sync as on a virtual clock,
+        at most one chunk per DAQ call). Idempotent."""
+        with self._pacer_guard:
+            thread, stop = self._pacer, self._pacer_stop
+            self._pacer = self._pacer_stop = None
+            self._paced = False
+        if thread is None or stop is None:
+            return
+        stop.set()
+        if thread is not threading.current_thread():
+            thread.join(PACER_JOIN_S)
+
+    close = stop_pacer
+
+    @property
+    def pacer_running(self) -> bool:
+        """True while the pacer thread runs."""
+        thread = self._pacer
+        return thread is not None and thread.is_alive()
+
+    def attach(self) -> None:
+        """An instrument starts using the plant (the simulated instruments call it when
+        opened): restarts the pacer if the last instrument's ``detach`` stopped it."""
+        with self._pacer_guard:
+            self._users += 1
+            restart = self._users == 1 and self._pacer is None and self._want_pacer
+        if restart:
+            self.start_pacer()
+
+    def detach(self) -> None:
+        """An instrument stops using the plant (its ``close``): the last one stops the
+        pacer, so a closed rig leaves no thread behind."""
+        with self._pacer_guard:
+            self._users = max(self._users - 1, 0)
+            last = self._users == 0
+        if last:
+            self.stop_pacer()
+
+    def _pace_once(self) -> bool:
+        """One pacer round: integrate up to now (at most ``PACER_CHUNKS`` digitizer
+        chunks). Skipped while another thread integrates (it publishes) or holds the lock
+        (it syncs before it lets go). True if it stopped short of now (more to do)."""
+        self._note_lag()
+        if self._integrating_elsewhere() or not self.lock.try_acquire():
+            return False
+        try:
+            t_end = self.clock.now()
+            self._sync_now(t_end, capture_chunks=PACER_CHUNKS)
+            return self._stepper.t_s < t_end
+        finally:
+            self.lock.release()
+
+    def _note_lag(self) -> float:
+        """Lag of the published plant time behind the clock now, s (>= 0); keeps the
+        maximum (lock-free: a lost update between two racing callers only delays it)."""
+        lag = max(self.clock.now() - self._latest[0], 0.0)
+        if lag > self._lag_max_s:
+            self._lag_max_s = lag
+        return lag
+
+    def realtime_status(self) -> dict:
+        """How far the plant is behind real time, lock-free (the GUI polls it):
+        ``plant_time_s`` (latest integrated instant published, s), ``lag_s`` (clock now
+        minus it, s, >= 0; 0.0 on a virtual clock), ``lag_max_s`` (largest since the plant
+        was built, s), ``keeping_up`` (lag below ``KEEPING_UP_LAG_S``), ``pacer_running``."""
+        plant_t = self._latest[0]
+        lag = 0.0 if self.clock.is_virtual else self._note_lag()
+        return {"plant_time_s": plant_t, "lag_s": lag, "lag_max_s": self._lag_max_s,
+                "keeping_up": lag < KEEPING_UP_LAG_S, "pacer_running": self.pacer_running}
 
     # ================================================================ Z chain and gap
     def _piezo_nm(self) -> float:
@@ -287,6 +430,9 @@ class VirtualAFM:
         exactly there by the integration."""
         t_call = self.clock.now()
         volts = float(volts)
+        if self._paced:  # the pacer integrates: queue, lock-free, applied exactly at t_call
+            self._queue_z_command(t_call, volts)
+            return
         # A record is being integrated elsewhere: the plant is behind t_call (but for a
         # sync that began after t_call: then at most one chunk late). Queue, lock-free.
         if self._record_in_progress_elsewhere():
@@ -395,7 +541,11 @@ class VirtualAFM:
         waiting for a digitizer record (at most one chunk): when the plant is behind the
         clock it is the error as of the latest integrated instant (``time_s``). While
         another thread integrates a record it does not even take the lock: it answers
-        from the state published at the latest chunk end."""
+        from the state published at the latest chunk end. While the pacer runs (wall
+        clock) it never takes the lock: it answers from the state the latest
+        integration published (``realtime_status`` says how old)."""
+        if self._paced:
+            return self._error_from_ms(self._latest[1], self._daq_rng)
         if self._record_in_progress_elsewhere():
             return self._error_from_ms(self._latest[1])
         with self.lock:
@@ -405,11 +555,11 @@ class VirtualAFM:
     def _error_at_plant_time(self) -> float:
         return self._error_from_ms(float(self._stepper.state[sk.ST_MS]))
 
-    def _error_from_ms(self, mean_square: float) -> float:
+    def _error_from_ms(self, mean_square: float, rng: np.random.Generator | None = None) -> float:
         rms_v = math.sqrt(max(mean_square, 0.0)) * self._a0_nm / self.config.photodiode_nm_per_v
         err = rms_v - self.error_setpoint_v
         if self.config.error_noise_v > 0:
-            err += self.config.error_noise_v * float(self._rng.standard_normal())
+            err += self.config.error_noise_v * float((self._rng if rng is None else rng).standard_normal())
         return err
 
     def _rms_v(self) -> float:
@@ -459,6 +609,7 @@ class VirtualAFM:
                 yield
             finally:
                 self._stepper.settle_tol_override = saved
+                self._publish_latest()  # a settled orbit is what the DAQ reads next
 
     def orbit(self, settle: bool = True) -> dict:
         """Steady orbit for the drive and gap now, on a copy of the state: keys
@@ -628,8 +779,9 @@ class VirtualAFM:
         if cfg.photodiode_noise_v > 0 and channel == PHOTODIODE_CHANNEL:
             noise = np.empty(n)
             for a in range(0, n, _NOISE_PIECE):
-                self._rng.standard_normal(out=noise[a:a + _NOISE_PIECE])
-            noise *= cfg.photodiode_noise_v
+                piece = noise[a:a + _NOISE_PIECE]
+                self._rng.standard_normal(out=piece)
+                piece *= cfg.photodiode_noise_v
         cap = Capture(t0_s, sample_rate_hz, n, channel, noise, bw)
         with self.lock:
             self._sync_now()
