@@ -8,7 +8,11 @@ the plant's default numerics:
   records at 25 MS/s on a second virtual AFM (virtual clock, so as fast as the CPU
   allows): pure CPU / GIL load next to the loop.
 * ``record (same plant)``: the digitizer of the loop's own rig records back to back (wall
-  clock), so the loop's AI reads share the plant lock with the record's integration.
+  clock), so the plant integrates records while the loop reads and writes it.
+
+On the wall clock the plant's pacer thread integrates it; the loop's DAQ calls only read
+the published state and queue writes. Each case also prints the plant's largest lag
+behind real time during the run (``VirtualAFM.realtime_status()["lag_s"]``, polled) and the pacer's CPU share.
 
 Prints the period mean, jitter p50/p99/max (tick start - deadline), compute time (read +
 controller + write, includes waiting for the plant lock) and overruns of each, and the
@@ -29,6 +33,8 @@ from afm_lab.config.limits import LAB, SCOPE_5122
 from afm_lab.zcontrol import ZLoop
 
 JITTER_TARGET_S = 2e-3
+#: How often the benchmark polls the plant's lag, s.
+LAG_POLL_S = 0.01
 
 
 def _rig(seed: int, clock=None):
@@ -64,17 +70,51 @@ def run_case(duration_s: float, load_samples: int | None, same_plant: bool = Fal
         load_rig = rig if same_plant else _rig(seed + 1, clock=VirtualClock())
         worker = threading.Thread(target=_record_worker, args=(load_rig, load_samples, stop, counts), daemon=True)
         worker.start()
+    pacer_cpu0 = _pacer_cpu_s()
     loop.start()
-    time.sleep(duration_s)
+    lag_max_s = _watch_lag(rig.plant, duration_s)
     priority = loop.health()["thread_priority"]
     report = loop.stop()
+    pacer_cpu = _pacer_cpu_s() - pacer_cpu0
     stop.set()
     if worker is not None:
         worker.join(30.0)
     rig.close()
     if load_rig is not None and load_rig is not rig:
         load_rig.close()
-    return {"report": report, "priority": priority, **counts}
+    return {"report": report, "priority": priority, "lag_max_s": lag_max_s,
+            "pacer_cpu_share": pacer_cpu / duration_s, **counts}
+
+
+def _watch_lag(plant, duration_s: float) -> float:
+    """Poll the plant's lag (as the GUI does) for ``duration_s``; the largest seen, s (the
+    plant's own ``lag_max_s`` also counts the set-up before the loop started)."""
+    worst = 0.0
+    end = time.perf_counter() + duration_s
+    while time.perf_counter() < end:
+        worst = max(worst, plant.realtime_status()["lag_s"])
+        time.sleep(LAG_POLL_S)
+    return worst
+
+
+def _pacer_cpu_s() -> float:
+    """CPU time (s) of the plant pacer threads alive now (Linux /proc; 0 elsewhere)."""
+    import os
+
+    from afm_lab.sim.plant.virtual_afm import PACER_THREAD_NAME
+
+    total = 0.0
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    for th in threading.enumerate():
+        if th.name != PACER_THREAD_NAME or th.native_id is None:
+            continue
+        try:
+            with open(f"/proc/self/task/{th.native_id}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / tick  # utime + stime
+    return total
 
 
 def _print(label: str, res: dict) -> None:
@@ -86,6 +126,7 @@ def _print(label: str, res: dict) -> None:
           + (f", digitizer records {res['records']} ({res['seconds'] / max(res['records'], 1):.2f} s each)"
              if res["records"] else "")
           + ("" if r.fault is None else f", FAULT {r.fault}"))
+    print(f"  plant lag max {1e3 * res['lag_max_s']:.1f} ms, pacer CPU {100 * res['pacer_cpu_share']:.0f} %")
     ok = r.jitter_p99_s < JITTER_TARGET_S and r.overruns == 0
     print(f"  target p99 jitter < {1e3 * JITTER_TARGET_S:.0f} ms and no overruns: {'met' if ok else 'NOT met'}")
 

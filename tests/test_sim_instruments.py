@@ -332,9 +332,16 @@ def test_the_plant_runs_on_the_wall_clock_too():
     rig = build_sim_rig(clock=WallClock())
     _running(rig)
     time.sleep(0.02)
+    # The DAQ reads what the plant's pacer has integrated: wait (bounded) until it is there.
+    t_read = rig.clock.now()
+    for _ in range(10_000):
+        if rig.plant.realtime_status()["plant_time_s"] >= t_read:
+            break
+        time.sleep(1e-3)
     v = rig.daq.read("ai0")
     assert v > 0.1  # the cantilever rings up in real time (no setpoint: error = RMS)
     assert rig.plant.time_s > 0.02
+    rig.close()
 
 
 def test_status_query_during_an_abort_from_another_thread_reports_idle(rig, monkeypatch):
