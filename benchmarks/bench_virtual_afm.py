@@ -10,6 +10,11 @@ back to back while this thread reads the error signal and writes Z through the D
 calls with no record running and against "full-sync" reads (``plant.sync()`` before the
 read: what the DAQ did before records were chunked, it waited for the record).
 
+The record lines also print compute / record duration: above 1 the plant falls behind
+real time during a record (its pacer catches up afterwards; ``realtime_status`` tells).
+The same-plant DAQ figures are with the plant's pacer thread integrating (the DAQ only
+reads published state and queues writes).
+
 Times are CPU time of the calling thread (``time.thread_time``): compute, without the
 waits a shared machine adds. Same-process references, so ratios compare between machines: the physics core's
 ``SteadyStateSolver.run_periods`` over the same number of cycles (200 steps per period),
@@ -164,7 +169,8 @@ def main() -> int:
         ok &= rec_s < RECORD_TARGET_S
         print(f"record {N_RECORD} samples at {FS_DIG / 1e6:g} MS/s ({cycles} cycles), generator "
               f"{gen_fs / 1e6:g} MS/s: {rec_s * 1e3:.0f} ms (target < {RECORD_TARGET_S * 1e3:.0f} ms, "
-              f"{rec_s / ref_s:.2f} x reference)")
+              f"{rec_s / ref_s:.2f} x reference; {rec_s / (N_RECORD / FS_DIG):.2f} x real time: "
+              f"on a wall clock the plant lags the clock by that factor during a record)")
     times, full_s, rel_amp = bench_advance()
     mean_s, p99_s = times.mean(), np.quantile(times, 0.99)
     ok &= p99_s < ADVANCE_TARGET_S

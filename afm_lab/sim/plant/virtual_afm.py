@@ -1,9 +1,15 @@
 """The virtual AFM: a cantilever driven by the simulated generator's actual sample stream,
 a Z piezo chain, a sample surface, a photodiode and the Nanoscope RMS error signal.
 
-The plant is *lazy*: it integrates up to ``clock.now()`` whenever an instrument reads or
-writes it (``sync()``), under one re-entrant lock (``PlantLock``), so any number of
-threads may share it. Time stepping (lazy, multi-rate, with the approximations it makes)
+The plant integrates up to ``clock.now()`` whenever an instrument reads or writes it
+(``sync()``), under one re-entrant lock (``PlantLock``), so any number of threads may
+share it. On a wall clock a pacer thread (``start_pacer``, named ``PACER_THREAD_NAME``)
+also keeps it integrated up to real time, and the DAQ side (``daq_error_signal_v``,
+``set_z_command_v``) then never takes the lock nor integrates: a read answers from the
+state published by the latest integration, a write is queued with its clock time and
+applied exactly there (microseconds, whatever holds the lock). ``realtime_status()``
+says how far the plant is behind real time. Without a pacer (a virtual clock; tests of
+the lazy wall-clock paths) the rules below apply. Time stepping (lazy, multi-rate, with the approximations it makes)
 is documented in ``afm_lab.sim.plant.stepping``: digitizer windows are integrated step by
 step, everything else settles the orbit, skips whole drive periods and integrates a tail.
 
@@ -64,9 +70,10 @@ _NOISE_PIECE = 1 << 16
 #: Name of the pacer thread (wall clock: keeps the plant integrated up to real time).
 PACER_THREAD_NAME = "plant"
 #: How long the pacer sleeps once the plant has caught up with the clock, s. A sync costs
-#: about 1.5 ms whatever its length (settling the orbit dominates), so shorter intervals
-#: only burn CPU; the DAQ's reading is at most this (plus one sync) old (measured:
-#: benchmarks/bench_zloop.py prints the lag).
+#: about 1 ms of CPU whatever its length (settling the orbit dominates), so the interval
+#: trades CPU for how old the DAQ's reading is. Measured idle on the engaged Z-loop rig
+#: (loaded 2-core machine): 2 ms -> pacer 26-32 % of a core, lag p50 2.5-3 ms; 5 ms ->
+#: 15-17 %, p50 5 ms; 10 ms -> 11 %, p50 8 ms (benchmarks/bench_zloop.py prints both).
 PACER_INTERVAL_S = 5e-3
 #: Digitizer chunks the pacer integrates per lock session (then it checks whether it is
 #: asked to stop, so a close never waits for a whole record).
