@@ -12,8 +12,10 @@ mode, ``send_software_trigger``) fixes the record's start time t0 on the clock;
 ``acquisition_status`` is ``in_progress`` until the clock passes the end of the window;
 ``fetch`` waits on the clock (``sleep_until``; instant on a virtual clock) for the samples
 it asks for and raises ``InstrumentTimeout`` if they would not be ready in ``timeout_s``;
-on a wall clock it integrates the record while waiting (the digitizer's thread pays for
-the record, never the DAQ's: see ``afm_lab.sim.plant.virtual_afm``).
+on a wall clock it integrates the record while waiting, taking turns with the plant's
+pacer thread (the DAQ never pays for a record: see ``afm_lab.sim.plant.virtual_afm``).
+Digitizing runs in pieces (``sim.plant.quantize.digitize_v``), so a 4 M-sample fetch
+never holds the GIL for long.
 """
 
 from __future__ import annotations
