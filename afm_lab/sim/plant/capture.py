@@ -22,6 +22,15 @@ PHOTODIODE_CHANNEL = "0"
 DRIVE_MONITOR_CHANNEL = "1"
 
 
+def _zeros(n: int) -> np.ndarray:
+    """``np.zeros(n)`` zeroed in pieces: a 32 MB ``np.zeros`` served from the heap is one
+    memset with the GIL held (5 ms, measured), a piece of ``CONVERT_PIECE`` is ~50 us."""
+    out = np.empty(n)
+    for a in range(0, n, CONVERT_PIECE):
+        out[a:a + CONVERT_PIECE] = 0.0
+    return out
+
+
 class Capture:
     """One digitizer window being filled by the plant: ``n_samples`` at ``sample_rate_hz``
     from ``t0_s`` on ``channel``. ``filled`` samples are ready in ``volts`` (analog volts
@@ -36,9 +45,9 @@ class Capture:
         # Only the channel's own quantity is kept (a 1-element array tells the kernel to
         # skip the other one), so a 4 M-sample record costs two arrays, not three.
         monitor = channel == DRIVE_MONITOR_CHANNEL
-        self.x_norm = np.zeros(1 if monitor else self.n_samples)
-        self.drive_norm = np.zeros(self.n_samples if monitor else 1)
-        self.volts = np.zeros(self.n_samples)
+        self.x_norm = _zeros(1 if monitor else self.n_samples)
+        self.drive_norm = _zeros(self.n_samples if monitor else 1)
+        self.volts = _zeros(self.n_samples)
         self.computed = 0  # samples integrated
         #: Samples per integration chunk (chunk ends at multiples of it: the cut points
         #: do not depend on which thread integrates or when).
