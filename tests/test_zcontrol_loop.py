@@ -173,6 +173,28 @@ def test_threaded_stop_from_another_thread_twice_holds_the_last_z():
     assert again.ticks >= 500
 
 
+def test_halt_holds_z_at_once_and_the_report_comes_with_the_next_stop():
+    # STOP's safe state halts the loops without copying their history (a long one takes
+    # hundreds of ms to copy); the report is built when stop() is asked for it.
+    rig = make_rig(drift_nm_per_s=0.2)
+    loop = ZLoop(rig)
+    loop.run_ticks(50)
+    loop.halt()
+    assert not loop.running and not loop.controller.enabled
+    assert loop._report is None  # not built by halt
+    n_writes, z_v = len(rig.daq.writes), rig.daq.z_v
+    loop.halt()  # idempotent: no second hold write
+    assert len(rig.daq.writes) == n_writes
+    report = loop.stop()
+    assert report.ticks == 50 and report.last_output_v == z_v
+    assert len(rig.daq.writes) == n_writes  # stop after halt holds nothing again
+    assert loop.stop() is report
+    loop.start()  # a restart runs and is held again by the next halt
+    loop.run_ticks(3)
+    loop.halt()
+    assert loop.stop().ticks == 53
+
+
 def test_stop_from_inside_the_loop_thread_does_not_deadlock():
     holder = {}
 

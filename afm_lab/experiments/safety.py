@@ -82,7 +82,7 @@ def _stop_loops(loops) -> str:
         return "none"
     for loop in loops:
         loop.hold()
-        loop.stop()
+        loop.halt()  # the report (a copy of the whole history) is built when asked for
     return "stopped, Z held"
 
 

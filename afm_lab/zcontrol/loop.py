@@ -426,6 +426,7 @@ class ZLoop:
         self._task: Task | None = None  # the clock's handle of the registered tick
         self._stop_lock = threading.Lock()
         self._report: ZLoopReport | None = None
+        self._halted = True  # no ticks since the last stop (or ever): stop() holds only once
         if gil_switch_interval_s is not None and not (0 < gil_switch_interval_s <= 0.1):
             raise InputError("gil_switch_interval_s", gil_switch_interval_s, "0 < interval <= 0.1 s, or None")
         self._switch_interval_s = gil_switch_interval_s
@@ -504,6 +505,7 @@ class ZLoop:
         if self._given_lease is None and self._own_lease is None and ownership is not None:
             self._own_lease = ownership.acquire(self.holder, ("z",), cancel=self._cancel)
         self._report = None
+        self._halted = False
         if enabled:
             self.controller.enable()
         if self._t0 is None:
@@ -528,6 +530,16 @@ class ZLoop:
         more than once (later calls return the same report). Waits up to ``timeout_s``
         for a tick in progress (an instrument call) to finish. Logs one summary line of
         the run's overruns when there were any."""
+        self.halt(timeout_s)
+        with self._stop_lock:
+            if self._report is None:
+                self._report = self.report()
+            return self._report
+
+    def halt(self, timeout_s: float = 5.0) -> None:
+        """``stop()`` without building the report (copying a long history takes a few
+        hundred ms after hours of ticks: STOP and the safe state must not wait for it);
+        a later ``stop()`` or ``report()`` gives it. Safe from any thread, idempotent."""
         task = self._task
         if task is not None:
             task.cancel(timeout_s)
@@ -538,9 +550,9 @@ class ZLoop:
             if self._saved_switch_interval_s is not None:
                 sys.setswitchinterval(self._saved_switch_interval_s)
                 self._saved_switch_interval_s = None
-            if self._report is None:
+            if not self._halted:
+                self._halted = True
                 self._hold_last_z()
-                self._report = self.report()
                 line = self._timing.final_line()
                 if line is not None:
                     log.warning(line)
@@ -553,7 +565,6 @@ class ZLoop:
                 self._own_lease = None
                 if borrower is not None and self._given_lease is None:
                     self._given_lease = borrower
-            return self._report
 
     @property
     def lease(self):
