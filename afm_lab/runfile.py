@@ -124,7 +124,7 @@ import uuid
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import h5py
 import numpy as np
@@ -1402,14 +1402,17 @@ def _cells(column: Any, fmt: str | None) -> list[str]:
     return [_csv_cell(v) for v in column]
 
 
-def _write_lines(fh, columns: list, fmt: str | None) -> None:
-    """Rows of comma-separated cells, written in blocks of 2^18 rows."""
+def _write_lines(fh, columns: list, fmt: str | None, progress: Callable[[float], None] | None = None) -> None:
+    """Rows of comma-separated cells, written in blocks of 2^18 rows; ``progress(fraction)``
+    after each block (it may raise, e.g. ``Cancelled``, to stop the export)."""
     n = len(columns[0])
     for start in range(0, n, 1 << 18):
         parts = [_cells(c[start:start + (1 << 18)], fmt) for c in columns]
         rows = parts[0] if len(parts) == 1 else (",".join(row) for row in zip(*parts))
         fh.write("\n".join(rows))
         fh.write("\n")
+        if progress is not None:
+            progress(min(1.0, (start + (1 << 18)) / n))
 
 
 def _csv_cell(value: Any) -> str:
@@ -1419,17 +1422,19 @@ def _csv_cell(value: Any) -> str:
     return text
 
 
-def export_text(record: Record, path: str | os.PathLike, fmt: str | None = None, *, overwrite: bool = False) -> Path:
+def export_text(record: Record, path: str | os.PathLike, fmt: str | None = None, *, overwrite: bool = False,
+                progress: Callable[[float], None] | None = None) -> Path:
     """Write a record as the thesis's text format: one voltage per line, nothing else.
 
     By default each value is written as Python's shortest round-trip form (reads back
     bit-exactly; about 5 s for 4 M samples); ``fmt`` (e.g. ``"%.6e"``) trades exactness
     for size. Refuses to overwrite (InputError). Written to a temporary name and renamed,
-    like run files.
+    like run files. ``progress(fraction)`` is called after each block of lines (an
+    exception it raises stops the export and leaves no file).
     """
     volts = np.asarray(record.volts, dtype=float).ravel()
-    return write_atomic(path, lambda fh: _write_lines(fh, [volts], fmt), mode="w", encoding="ascii", newline="\n",
-                        overwrite=overwrite)
+    return write_atomic(path, lambda fh: _write_lines(fh, [volts], fmt, progress), mode="w", encoding="ascii",
+                        newline="\n", overwrite=overwrite)
 
 
 def export_record_csv(record: Record, path: str | os.PathLike, fmt: str | None = None, *, overwrite: bool = False) -> Path:

@@ -97,8 +97,8 @@ def test_acquire_with_progress_save_and_reopen(qtbot, window, tmp_path, monkeypa
     messages = []
     panel.status_message.connect(messages.append)
     monkeypatch.setattr(acquisition_panel.QFileDialog, "getSaveFileName", lambda *a, **k: (str(text), ""))
-    qtbot.mouseClick(panel.export_button, Qt.MouseButton.LeftButton)
-    assert messages and messages[-1].startswith("exported")
+    qtbot.mouseClick(panel.export_button, Qt.MouseButton.LeftButton)  # on a worker
+    qtbot.waitUntil(lambda: bool(messages) and messages[-1].startswith("exported"), timeout=20000)
     assert read_text_record(text, rec.sample_rate_hz).volts.size == rec.volts.size
 
     # reopen in the panel

@@ -35,6 +35,7 @@ from afm_lab.ui import plots
 from afm_lab.ui.fields import ValidatedForm, number_field_from
 from afm_lab.ui.widgets import (Panel, ProgressBox, column, error_label, form_group, make_button, panel_layout,
                                 vsplit)
+from afm_lab.ui.workers import Job
 
 log = logging.getLogger("afm_lab.ui.acquisition")
 
@@ -75,6 +76,30 @@ class RecordAnalysisView:
     def shown(self) -> slice:
         """The cycles the plot and the statistics use (filter settling trimmed)."""
         return slice(self.edge_cycles, self.cycle_amplitude_v.size - self.edge_cycles)
+
+
+@dataclass
+class AnalysisDisplay:
+    """What the GUI thread needs to show an analysis, prepared on the worker: the shown
+    cycles' curve (at most ``plots.CURVE_POINTS`` points), their statistics and the
+    filtered signal's envelope (for the expanded view)."""
+
+    cycle_x_s: np.ndarray
+    cycle_y_v: np.ndarray
+    n_shown: int
+    mean_v: float
+    std_v: float
+    filtered: plots.Envelope | None
+
+
+def display_of(view: RecordAnalysisView, dt_s: float) -> AnalysisDisplay:
+    """The plots' share of ``view`` (worker: it reads every cycle and filtered sample)."""
+    shown = view.shown
+    a = view.cycle_amplitude_v[shown]
+    x, y = plots.decimate_minmax(view.cycle_time_s[shown], a)
+    filtered = plots.Envelope.of(view.filtered_v, dt_s) if view.filtered_v is not None else None
+    return AnalysisDisplay(x, y, int(a.size), float(a.mean()) if a.size else float("nan"),
+                           float(a.std()) if a.size else float("nan"), filtered)
 
 
 def edge_settling_cycles(freq_hz: float, bandwidth_hz: float, n_cycles: int, order: int = DEFAULT_ORDER,
@@ -136,10 +161,13 @@ class AcquisitionPanel(Panel):
         self.session = session
         self.record: Record | None = None
         self.view: RecordAnalysisView | None = None
+        self.envelope: plots.Envelope | None = None  # the record's, made on the acquiring worker
+        self.display: AnalysisDisplay | None = None
         self.unsaved = False
         self.saved_path: Path | None = None
         self.job = None
         self.analysis_job = None
+        self.file_job = None  # a save or an export on a worker
 
         dig = session.rig.digitizer if session.connected else None
         ranges = dig.vertical_ranges_vpp() if dig is not None else SCOPE_5122.vertical_ranges_vpp
@@ -178,8 +206,8 @@ class AcquisitionPanel(Panel):
         # files
         self.note = QLineEdit(self)
         self.note.setPlaceholderText("note stored with the run")
-        self.save_button = make_button("Save run", self, lambda: self.save(), "acq_save")
-        self.export_button = make_button("Export text", self, self._export_dialog)
+        self.save_button = make_button("Save run", self, lambda: self.start_save(), "acq_save")
+        self.export_button = make_button("Export text", self, self._export_dialog, "acq_export")
         self.open_button = make_button("Open run", self, self.open_dialog)
         self.file_info = QLabel("no record", self)
         self.file_info.setObjectName("acq_file_info")
@@ -262,8 +290,9 @@ class AcquisitionPanel(Panel):
         running = self.job is not None and self.job.is_running()
         self.form.set_allowed(self.session.connected and not running)
         have = self.record is not None
-        self.save_button.setEnabled(have and self.unsaved)
-        self.export_button.setEnabled(have)
+        writing = self.file_job is not None and self.file_job.is_running()
+        self.save_button.setEnabled(have and self.unsaved and not writing)
+        self.export_button.setEnabled(have and not writing)
         self.analysis_form.set_allowed(have and not (self.analysis_job is not None and self.analysis_job.is_running()))
 
     # -- acquiring --
@@ -281,7 +310,7 @@ class AcquisitionPanel(Panel):
         def work(ctx):
             rec = acquisition.acquire_record(rig.digitizer, progress=ctx.report, cancel=ctx.cancel_event, **kwargs)
             # The plot's envelope is made here, so the GUI thread never scans 4 M samples.
-            return rec, plots.Overview.of(rec.volts, rec.dt_s)
+            return rec, plots.Envelope.of(rec.volts, rec.dt_s)
 
         try:
             job = self.session.submit_holding(ACQ_HOLDER, ("digitizer",), work, "acquisition")
@@ -303,7 +332,7 @@ class AcquisitionPanel(Panel):
         exc = self.job.error if self.job is not None else None
         rec = getattr(exc, "record", None)
         if rec is not None and rec.n_samples > 0:
-            self.set_record(rec, unsaved=True)
+            self.show_record(rec, unsaved=True)
             self.status_message.emit(f"acquisition cancelled: kept {rec.n_samples} samples (not saved yet)")
         else:
             self.status_message.emit("acquisition cancelled")
@@ -311,38 +340,57 @@ class AcquisitionPanel(Panel):
     def _on_failed(self, exc) -> None:
         rec = getattr(exc, "record", None)
         if rec is not None and rec.n_samples > 0:
-            self.set_record(rec, unsaved=True)
+            self.show_record(rec, unsaved=True)
         if isinstance(exc, InputError):
             self.form.mark_error(exc)
         self.status_message.emit(f"acquisition failed: {exc}")
 
     @Slot(object)
     def _on_record(self, outcome) -> None:
-        rec, overview = outcome
-        self.set_record(rec, unsaved=True, overview=overview)
+        rec, envelope = outcome
+        self.set_record(rec, unsaved=True, envelope=envelope)
         self.status_message.emit(f"acquired {rec.n_samples} samples at {rec.sample_rate_hz / 1e6:g} MS/s")
 
-    def set_record(self, rec: Record, unsaved: bool, path: Path | None = None,
-                   overview: plots.Overview | None = None) -> None:
-        """Show a record (new, partial or reopened) and analyse it on a worker."""
-        self.record = rec
-        self.view = None
+    def show_record(self, rec: Record, unsaved: bool, path: Path | None = None) -> Job | None:
+        """Show a record that arrived without its envelope (a partial one, a reopened
+        run): the envelope is made on a worker, then ``set_record``. Returns the job."""
+        self.record = rec  # kept at once: a close meanwhile saves it
         self.unsaved = unsaved
         self.saved_path = path
-        self.full_trace.set_record(rec.volts, rec.dt_s, overview)
+        self._describe(rec, path)
+        job = self.session.runner.submit(lambda ctx: plots.Envelope.of(rec.volts, rec.dt_s), "record envelope")
+        job.succeeded.connect(lambda env, rec=rec: self.set_record(rec, unsaved, path, env)
+                              if rec is self.record else None)
+        return job
+
+    def set_record(self, rec: Record, unsaved: bool, path: Path | None = None,
+                   envelope: plots.Envelope | None = None) -> None:
+        """Show a record (new, partial or reopened) and analyse it on a worker. Pass the
+        ``envelope`` made on a worker (``plots.Envelope.of``): without it the GUI thread
+        reads every sample."""
+        self.record = rec
+        self.view = None
+        self.display = None
+        self.unsaved = unsaved
+        self.saved_path = path
+        self.envelope = envelope if envelope is not None else plots.Envelope.of(rec.volts, rec.dt_s)
+        self.full_trace.set_record(rec.volts, rec.dt_s, self.envelope)
         if rec.n_samples > 1:
             self.region.show()
             span = min((rec.n_samples - 1) * rec.dt_s, EXPANDED_CYCLES / self._guess_freq_hz(rec))
             self.region.setRegion((0.0, span))
         self.cycle_curve.setData([], [])
         self.expanded_filtered.setData([], [])
+        self._describe(rec, path)
+        self._update_expanded()
+        self._update_buttons()
+        self.analyze()
+
+    def _describe(self, rec: Record, path: Path | None) -> None:
         partial = " (partial)" if rec.meta.get("partial") else ""
         where = f"saved: {path}" if path else "not saved yet"
         self.file_info.setText(f"{rec.n_samples} samples{partial}, {rec.n_samples / rec.sample_rate_hz * 1e3:.4g} ms; "
                                f"{where}")
-        self._update_expanded()
-        self._update_buttons()
-        self.analyze()
 
     def _guess_freq_hz(self, rec: Record) -> float:
         v = self.analysis_form.result or {}
@@ -358,26 +406,30 @@ class AcquisitionPanel(Panel):
         if rec is None or v is None:
             return
         apply_filter = self.show_filtered.isChecked()
-        job = self.session.runner.submit(
-            lambda ctx: analyze_for_display(rec, v["freq_hz"], v["bandwidth_hz"], apply_filter), "record analysis")
+
+        def work(ctx):
+            view = analyze_for_display(rec, v["freq_hz"], v["bandwidth_hz"], apply_filter)
+            return view, display_of(view, rec.dt_s)
+
+        job = self.session.runner.submit(work, "record analysis")
         self.analysis_job = job
-        job.succeeded.connect(lambda view, rec=rec: self._on_view(rec, view))
+        job.succeeded.connect(lambda out, rec=rec: self._on_view(rec, *out))
         job.failed.connect(self._on_analysis_failed)
         job.done.connect(self._update_buttons)
         self._update_buttons()
 
-    def _on_view(self, rec: Record, view: RecordAnalysisView) -> None:
+    def _on_view(self, rec: Record, view: RecordAnalysisView, display: AnalysisDisplay) -> None:
         if rec is not self.record:
             return  # a newer record arrived meanwhile
         self.view = view
-        shown = view.shown
-        self.cycle_curve.setData(view.cycle_time_s[shown], view.cycle_amplitude_v[shown])
+        self.display = display
+        # small arrays only: the worker decimated the curve (plots.CURVE_POINTS at most)
+        self.cycle_curve.setData(display.cycle_x_s, display.cycle_y_v)
         self.cycle_plot.enableAutoRange()
-        a = view.cycle_amplitude_v[shown]
         edges = f" ({view.edge_cycles} filter-settling cycles at each end not shown)" if view.edge_cycles else ""
         self.analysis_info.setText(
             f"f = {view.freq_hz:.1f} Hz ({view.freq_source}), band {view.bandwidth_hz:.4g} Hz; "
-            f"{a.size} cycles{edges}, amplitude {a.mean():.4g} V +- {a.std():.2g} V")
+            f"{display.n_shown} cycles{edges}, amplitude {display.mean_v:.4g} V +- {display.std_v:.2g} V")
         if view.freq_source == "estimated" and rec.n_samples > 1:
             # The first cycles past the filter's settling (the record start when unfiltered).
             t0 = float(view.cycle_time_s[view.edge_cycles]) if view.cycle_time_s.size else 0.0
@@ -398,22 +450,25 @@ class AcquisitionPanel(Panel):
         lo, hi = self.region.getRegion()
         i0 = max(0, int(np.floor(lo * rec.sample_rate_hz)))
         i1 = min(rec.n_samples, int(np.ceil(hi * rec.sample_rate_hz)) + 1)
-        if i1 <= i0:
+        if i1 <= i0 or self.envelope is None:
             return
-        t = np.arange(i0, i1) / rec.sample_rate_hz
-        self.expanded_raw.setData(t, np.asarray(rec.volts[i0:i1], dtype=float))
+        # A section of at most plots.CURVE_POINTS points, from the workers' envelopes:
+        # dragging the section over the whole record costs no more than a short one.
+        self.expanded_raw.setData(*self.envelope.span(i0, i1))
         self.expanded_plot.enableAutoRange()
-        if self.view is not None and self.view.filtered_v is not None and self.show_filtered.isChecked():
-            self.expanded_filtered.setData(t, self.view.filtered_v[i0:i1])
+        filtered = self.display.filtered if self.display is not None else None
+        if filtered is not None and self.show_filtered.isChecked():
+            self.expanded_filtered.setData(*filtered.span(i0, i1))
         else:
             self.expanded_filtered.setData([], [])
 
     # -- files --
     def save(self, path: str | Path | None = None) -> Path | None:
-        """Write the record (and its analysis) to a run file; returns the path.
+        """Write the record (and its analysis) to a run file now, in the calling thread;
+        returns the path (None when it could not be written: one line in the status bar).
 
-        Synchronous: h5py writes ~32 MB in well under a second, and the caller (button,
-        shutdown) needs the file on disk when this returns.
+        For the window's close (the file must be on disk when this returns) and for
+        scripts; the Save button uses ``start_save`` (a worker).
         """
         rec = self.record
         if rec is None:
@@ -426,30 +481,97 @@ class AcquisitionPanel(Panel):
             self.status_message.emit(f"could not save: {exc}")
             log.warning("could not save the record: %s", exc)
             return None
-        self.unsaved = False
-        self.saved_path = out
-        self.file_info.setText(f"{rec.n_samples} samples; saved: {out}")
-        log.info("record saved to %s", out)
-        self.status_message.emit(f"saved {out}")
-        self._update_buttons()
+        self._on_saved(rec, out)
         return out
 
+    def start_save(self, path: str | Path | None = None) -> Job | None:
+        """Write the run file on a worker (the Save button): the file buttons are
+        disabled meanwhile, a status message says when it is done or why it failed.
+        Returns the job (None without a record or while a file is being written)."""
+        rec = self.record
+        if rec is None or self._writing():
+            return None
+        path = Path(path) if path is not None else self.session.new_run_path("acquisition")
+        settings, note, view = self.session.settings_snapshot(), self.note.text(), self.view
+        meta = {"partial": bool(rec.meta.get("partial", False))}
+
+        def work(ctx):
+            ctx.report(0.0, f"saving {path.name}")
+            return save_record_run(path, rec, settings, note, view, meta=meta)
+
+        job = self._start_file_job(work, "run file save", "could not save")
+        job.succeeded.connect(lambda out, rec=rec: self._on_saved(rec, out))
+        return job
+
+    def _on_saved(self, rec: Record, out: Path) -> None:
+        log.info("record saved to %s", out)
+        self.status_message.emit(f"saved {out}")
+        if rec is self.record:
+            self.unsaved = False
+            self.saved_path = out
+            self.file_info.setText(f"{rec.n_samples} samples; saved: {out}")
+        self._update_buttons()
+
     def export_text(self, path: str | Path, overwrite: bool = False) -> Path:
-        """Write the record as text (one value per line); an existing file only with
-        ``overwrite`` (the file dialog has asked the operator already)."""
+        """Write the record as text (one value per line) now, in the calling thread; an
+        existing file only with ``overwrite``. The Export button uses
+        ``start_export_text`` (a worker: 4 M samples take seconds)."""
         from afm_lab.runfile import export_text
 
         out = export_text(self.record, path, overwrite=overwrite)
         log.info("record exported as text to %s", out)
         return out
 
+    def start_export_text(self, path: str | Path, overwrite: bool = False) -> Job | None:
+        """Export the record as text on a worker, with progress (Cancel stops it and
+        leaves no file); returns at once with the job (None without a record or while a
+        file is being written). A status message says when it is done or why not."""
+        from afm_lab.runfile import export_text
+
+        rec = self.record
+        if rec is None or self._writing():
+            return None
+
+        def work(ctx):
+            def progress(fraction: float) -> None:
+                ctx.check_cancel()
+                ctx.report(fraction, f"exporting text: {int(100 * fraction)} %")
+
+            ctx.report(0.0, "exporting text")
+            return export_text(rec, path, overwrite=overwrite, progress=progress)
+
+        job = self._start_file_job(work, "text export", "not exported")
+
+        def done(out):
+            log.info("record exported as text to %s", out)
+            self.status_message.emit(f"exported {out}")
+
+        job.succeeded.connect(done)
+        return job
+
+    def _writing(self) -> bool:
+        return self.file_job is not None and self.file_job.is_running()
+
+    def _start_file_job(self, work, name: str, failed_text: str) -> Job:
+        """Run a file write on a worker; its failure (or cancel) is one status line."""
+        job = self.session.runner.submit(work, name)
+        self.file_job = job
+        if not (self.job is not None and self.job.is_running()):
+            self.progress.bind(job)  # the acquisition's progress has the box otherwise
+        job.failed.connect(lambda exc: self.status_message.emit(f"{failed_text}: {exc}"))
+        job.cancelled.connect(lambda: self.status_message.emit(f"{failed_text}: cancelled"))
+        job.done.connect(self._update_buttons)
+        self._update_buttons()
+        return job
+
     def open_run(self, path: str | Path) -> Record:
-        """Show the record of a run file (the thesis's offline look at an acquisition)."""
+        """Read the record of a run file and show it (the thesis's offline look at an
+        acquisition); the plots follow once a worker has made its envelope."""
         from afm_lab.runfile import open_run
 
         data = open_run(path)
         rec = data.record(RECORD_NAME if RECORD_NAME in data.records else None)
-        self.set_record(rec, unsaved=False, path=Path(path))
+        self.show_record(rec, unsaved=False, path=Path(path))
         return rec
 
     def _export_dialog(self) -> None:
@@ -458,18 +580,22 @@ class AcquisitionPanel(Panel):
         path, _ = QFileDialog.getSaveFileName(self, "Export text (one value per line)", "record.txt",
                                               "Text (*.txt)")
         if path:
-            try:
-                self.status_message.emit(f"exported {self.export_text(path, overwrite=True)}")
-            except InputError as exc:
-                self.status_message.emit(str(exc))
+            self.start_export_text(path, overwrite=True)  # the dialog asked before replacing
 
     def open_dialog(self) -> None:
         path, _ = QFileDialog.getOpenFileName(self, "Open run file", str(self.session.runs_dir), "Run files (*.h5)")
-        if path:
-            try:
-                self.open_run(path)
-            except InputError as exc:
-                self.status_message.emit(str(exc))
+        if not path:
+            return
+        from afm_lab.runfile import open_run
+
+        def work(ctx):
+            data = open_run(path)
+            rec = data.record(RECORD_NAME if RECORD_NAME in data.records else None)
+            return rec, plots.Envelope.of(rec.volts, rec.dt_s)
+
+        job = self.session.runner.submit(work, "run file open")
+        job.succeeded.connect(lambda out: self.set_record(out[0], unsaved=False, path=Path(path), envelope=out[1]))
+        job.failed.connect(lambda exc: self.status_message.emit(f"not opened: {exc}"))
 
     # -- lifecycle --
     def shutdown(self) -> None:

@@ -86,6 +86,33 @@ def set_curve(item: pg.PlotDataItem, x, y) -> None:
     item.setData(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
 
 
+#: Most points handed to a plot item per curve (the envelope of 8192 bins: each bin's
+#: maximum and minimum; a 4K screen is 3840 px wide). A longer curve is min/max
+#: decimated on the worker that produced it, so the GUI thread sets small arrays only.
+CURVE_POINTS = 16384
+
+
+def decimate_minmax(x, y, max_points: int = CURVE_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """At most ``max_points`` points of the curve (x, y) for a plot: the curve itself
+    when it is that short, else each run of consecutive points reduced to its first x
+    (twice) with the run's maximum then minimum y (what peak downsampling draws). Runs
+    on a worker (it reads every point)."""
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    n = y.size
+    if n <= max_points:
+        return x, y
+    bins = max(1, max_points // 2)
+    per = int(np.ceil(n / bins))
+    m = int(np.ceil(n / per))
+    pad = m * per - n
+    yp = np.concatenate([y, np.full(pad, y[-1])]) if pad else y  # repeating the last value keeps min/max
+    yy = yp.reshape(m, per)
+    out_y = np.empty(2 * m)
+    out_y[0::2], out_y[1::2] = yy.max(axis=1), yy.min(axis=1)
+    return np.repeat(x[::per], 2), out_y
+
+
 class Overview:
     """Min/max envelope of a long uniformly sampled trace: bin start times repeated
     twice and each bin's maximum then minimum (what peak downsampling draws). Build it
@@ -99,36 +126,99 @@ class Overview:
         self.dt_s = dt_s
 
     @classmethod
-    def of(cls, volts: np.ndarray, dt_s: float, bins: int = 8192) -> "Overview":
+    def of(cls, volts: np.ndarray, dt_s: float, bins: int = CURVE_POINTS // 2) -> "Overview":
+        """The envelope of ``volts`` in at most ``bins`` bins (2 * bins points)."""
+        return Envelope.of(volts, dt_s, max_points=2 * bins).overview
+
+
+class Envelope:
+    """Min/max pyramid of a long uniformly sampled trace (``dt_s`` per sample), built on
+    a worker: levels of bins of ``FACTOR``, ``FACTOR**2``, ... samples, each bin's
+    maximum and minimum, up to the first level of at most ``max_points / 2`` bins (the
+    ``overview``). ``span(i0, i1, max_points)`` then gives any section of the trace as
+    at most ``max_points`` points (raw samples when they fit) by slicing the finest level
+    that fits: the GUI thread's work is proportional to the points drawn, not to the
+    record."""
+
+    FACTOR = 4
+
+    def __init__(self, volts: np.ndarray, dt_s: float, levels: list, overview: Overview) -> None:
+        self.volts = volts
+        self.dt_s = float(dt_s)
+        #: (samples per bin, bin maxima, bin minima), finest first.
+        self.levels = levels
+        self.overview = overview
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.volts.size)
+
+    @classmethod
+    def of(cls, volts, dt_s: float, max_points: int = CURVE_POINTS) -> "Envelope":
         v = np.asarray(volts, dtype=float)
         n = v.size
+        levels: list = []
         if n == 0:
-            return cls(np.zeros(0), np.zeros(0), 0, dt_s)
-        per = max(1, int(np.ceil(n / bins)))
-        m = n // per
-        head = v[: m * per].reshape(m, per)
-        hi, lo = head.max(axis=1), head.min(axis=1)
-        starts = np.arange(m) * per
-        if m * per < n:  # the last, shorter bin
-            tail = v[m * per:]
-            hi, lo = np.append(hi, tail.max()), np.append(lo, tail.min())
-            starts = np.append(starts, m * per)
-        x = np.repeat(starts * dt_s, 2)
-        y = np.empty(2 * hi.size)
-        y[0::2], y[1::2] = hi, lo
-        return cls(x, y, n, dt_s)
+            return cls(v, dt_s, levels, Overview(np.zeros(0), np.zeros(0), 0, dt_s))
+        hi = lo = v
+        per = 1
+        while 2 * hi.size > max_points:
+            f = cls.FACTOR
+            pad = (-hi.size) % f
+            if pad:  # repeating the last bin keeps every bin's min/max
+                hi = np.concatenate([hi, np.full(pad, hi[-1])])
+                lo = np.concatenate([lo, np.full(pad, lo[-1])])
+            hi, lo = hi.reshape(-1, f).max(axis=1), lo.reshape(-1, f).min(axis=1)
+            per *= f
+            levels.append((per, hi, lo))
+        x, y = cls._points(per, hi, lo, 0, hi.size, dt_s) if levels else (np.arange(n) * dt_s, v)
+        return cls(v, dt_s, levels, Overview(x, y, n, dt_s))
+
+    @staticmethod
+    def _points(per: int, hi: np.ndarray, lo: np.ndarray, b0: int, b1: int, dt_s: float):
+        x = np.repeat(np.arange(b0, b1) * (per * dt_s), 2)
+        y = np.empty(2 * (b1 - b0))
+        y[0::2], y[1::2] = hi[b0:b1], lo[b0:b1]
+        return x, y
+
+    def level_for(self, n_samples: int, max_points: int = CURVE_POINTS) -> int:
+        """Samples per point of the finest level showing ``n_samples`` samples in at most
+        ``max_points`` points (1: raw samples)."""
+        if n_samples <= max_points:
+            return 1
+        for per, _, _ in self.levels:
+            if 2 * int(np.ceil(n_samples / per)) <= max_points:
+                return per
+        return self.levels[-1][0] if self.levels else 1
+
+    def span(self, i0: int, i1: int, max_points: int = CURVE_POINTS, per: int | None = None):
+        """Samples ``i0:i1`` as (time s, volts) of at most about ``max_points`` points
+        (raw samples when they fit, else the min/max envelope of the finest level that
+        fits; ``per`` forces a level)."""
+        i0, i1 = max(0, int(i0)), min(self.n_samples, int(i1))
+        if i1 <= i0:
+            return np.zeros(0), np.zeros(0)
+        per = self.level_for(i1 - i0, max_points) if per is None else per
+        if per == 1:
+            return np.arange(i0, i1) * self.dt_s, np.asarray(self.volts[i0:i1], dtype=float)
+        for p, hi, lo in self.levels:
+            if p == per:
+                return self._points(p, hi, lo, i0 // p, min(hi.size, -(-i1 // p)), self.dt_s)
+        raise ValueError(f"no level of {per} samples per bin")
 
 
 class LongRecordCurve:
     """A multi-million-sample trace that stays smooth to zoom and pan.
 
-    Wide views show the ``Overview`` envelope (a few thousand points); once the visible
-    span holds at most ``detail_samples`` samples, the raw samples of that span are
-    drawn on top (pyqtgraph's peak downsampling and clip-to-view then work on at most
-    that many). Auto-range follows the whole record (the detail item ignores bounds).
+    Wide views show the ``Overview`` envelope (a few thousand points); zoomed in, the
+    visible span (with a margin for panning) from the finest level of the ``Envelope``
+    that fits in ``CURVE_POINTS / 2`` points, or the raw samples once the span holds at
+    most ``detail_samples / 2`` samples. Every update hands the plot at most
+    ``max(CURVE_POINTS, detail_samples)`` points. Auto-range follows the whole record
+    (the detail item ignores bounds).
     """
 
-    def __init__(self, plot: pg.PlotWidget, i: int = 0, detail_samples: int = 400_000) -> None:
+    def __init__(self, plot: pg.PlotWidget, i: int = 0, detail_samples: int = 65_536) -> None:
         configure_long_record(plot)
         self.plot = plot
         self.detail_samples = int(detail_samples)
@@ -138,24 +228,31 @@ class LongRecordCurve:
         self.detail_item.setClipToView(True)
         plot.addItem(self.detail_item, ignoreBounds=True)
         self._pen = pen(i, 1.0)
-        self.volts: np.ndarray | None = None
-        self.overview: Overview | None = None
-        self._shown: tuple[int, int] | None = None
+        self.envelope: Envelope | None = None
+        self._shown: tuple[int, int, int] | None = None  # (samples per point, j0, j1)
         plot.getViewBox().sigXRangeChanged.connect(self._on_range)
 
-    def set_record(self, volts: np.ndarray, dt_s: float, overview: Overview | None = None) -> None:
-        """Show a trace (time from 0 at ``dt_s`` per sample)."""
-        self.volts = np.asarray(volts)
-        self.overview = overview if overview is not None else Overview.of(self.volts, dt_s)
+    @property
+    def overview(self) -> Overview | None:
+        return None if self.envelope is None else self.envelope.overview
+
+    @property
+    def volts(self) -> np.ndarray | None:
+        return None if self.envelope is None else self.envelope.volts
+
+    def set_record(self, volts: np.ndarray, dt_s: float, envelope: Envelope | None = None) -> None:
+        """Show a trace (time from 0 at ``dt_s`` per sample). Pass the ``envelope`` made on
+        a worker: without it the GUI thread reads every sample."""
+        self.envelope = envelope if envelope is not None else Envelope.of(volts, dt_s)
         self._shown = None
         self.detail_item.setData([], [])
         self.overview_item.setPen(self._pen)
-        self.overview_item.setData(self.overview.x, self.overview.y)
+        self.overview_item.setData(self.envelope.overview.x, self.envelope.overview.y)
         self.plot.enableAutoRange()
         self._on_range()
 
     def clear(self) -> None:
-        self.volts = self.overview = None
+        self.envelope = None
         self._shown = None
         self.overview_item.setData([], [])
         self.detail_item.setData([], [])
@@ -167,23 +264,29 @@ class LongRecordCurve:
         return 0 if x is None else int(len(x))
 
     def _on_range(self, *_args) -> None:
-        if self.volts is None or self.overview is None or self.volts.size == 0:
+        env = self.envelope
+        if env is None or env.n_samples == 0:
             return
         lo, hi = self.plot.getViewBox().viewRange()[0]
-        dt = self.overview.dt_s
-        n = self.volts.size
+        dt = env.dt_s
+        n = env.n_samples
         i0 = max(0, int(np.floor(lo / dt)) - 1)
         i1 = min(n, int(np.ceil(hi / dt)) + 2)
-        if i1 - i0 <= self.detail_samples and i1 > i0:
-            # Zoomed in: raw samples of the visible span (plus a margin for panning).
-            span = i1 - i0
-            j0, j1 = max(0, i0 - span // 2), min(n, i1 + span // 2)
-            if self._shown is None or not (self._shown[0] <= i0 and i1 <= self._shown[1]) \
-                    or (self._shown[1] - self._shown[0]) > 4 * span:
-                self._shown = (j0, j1)
-                self.detail_item.setData(np.arange(j0, j1) * dt, np.asarray(self.volts[j0:j1], dtype=float))
-                self.overview_item.setPen(None)
-        elif self._shown is not None:
-            self._shown = None
-            self.detail_item.setData([], [])
-            self.overview_item.setPen(self._pen)
+        if i1 <= i0:
+            return
+        span = i1 - i0
+        per = 1 if 2 * span <= self.detail_samples else env.level_for(span, CURVE_POINTS // 2)
+        coarsest = env.levels[-1][0] if env.levels else 1
+        if per >= coarsest and per > 1:
+            if self._shown is not None:  # zoomed out: the overview
+                self._shown = None
+                self.detail_item.setData([], [])
+                self.overview_item.setPen(self._pen)
+            return
+        shown = self._shown
+        if shown is not None and shown[0] == per and shown[1] <= i0 and i1 <= shown[2]:
+            return  # panning inside the margin already drawn
+        j0, j1 = max(0, i0 - span // 2), min(n, i1 + span // 2)
+        self._shown = (per, j0, j1)
+        self.detail_item.setData(*env.span(j0, j1, per=per))
+        self.overview_item.setPen(None)
