@@ -4,7 +4,10 @@ The title and the status bar name the live backend. When the backend could not o
 (e.g. no NI runtime), the status bar and a non-blocking dialog say so and offer to start
 the virtual AFM instead. The safety bar (STOP, WITHDRAW, who holds which instrument;
 ``afm_lab.ui.safety_bar``) sits above the panels whatever tab is open; Esc and Ctrl+.
-press STOP. Closing the window stops everything in the safe order (see
+press STOP. The status bar also shows the Z loop's ticks and overruns (in a warning
+colour while it overran in the last ``OVERRUN_WARN_S``) and, on the virtual AFM, how
+far its plant is behind real time; both polled at ``STATUS_HZ`` (cheap, lock-free
+calls). Closing the window stops everything in the safe order (see
 ``Session.shutdown``: the rig ends in its configured safe state) and saves the layout
 and every panel's last entries.
 """
@@ -12,6 +15,8 @@ and every panel's last entries.
 from __future__ import annotations
 
 import logging
+import math
+import time
 from pathlib import Path
 
 from PySide6.QtCore import QSettings, Qt, QTimer, Slot
@@ -57,6 +62,16 @@ PANELS = (
     ("experiments", ExperimentsPanel),
     ("studies", StudiesPanel),
 )
+
+#: Refresh of the status bar's Z-loop and plant-lag indicators (Hz; at most 4).
+STATUS_HZ = 2.0
+#: The Z-loop indicator is in the warning colour while the loop overran in this many
+#: seconds before.
+OVERRUN_WARN_S = 10.0
+#: The virtual AFM's lag behind real time is shown once it exceeds this (s).
+LAG_SHOW_S = 0.1
+#: Colours of the indicators: fine, warning, fault.
+OK_COLOR, WARN_COLOR, FAULT_COLOR = "#1b5e20", "#b36b00", "#b00020"
 
 DEFAULT_SIZE = (1440, 900)
 APP_NAME = "afm_lab"
@@ -124,6 +139,21 @@ class MainWindow(QMainWindow):
         self.sim_button.setObjectName("start_sim_button")
         self.sim_button.clicked.connect(self.switch_to_simulation)
         self.statusBar().addPermanentWidget(self.sim_button)
+        self.zloop_status = QLabel(self)
+        self.zloop_status.setObjectName("zloop_status")
+        self.zloop_status.hide()
+        self.statusBar().addPermanentWidget(self.zloop_status)
+        self.lag_status = QLabel(self)
+        self.lag_status.setObjectName("plant_lag")
+        self.lag_status.setStyleSheet(f"QLabel {{ padding: 0 6px; color: {WARN_COLOR}; }}")
+        self.lag_status.hide()
+        self.statusBar().addPermanentWidget(self.lag_status)
+        # (monotonic time, overruns) when the overrun count last grew
+        self._overruns_seen: tuple[float, int] = (-math.inf, 0)
+        self.status_timer = QTimer(self)
+        self.status_timer.setInterval(int(1000 / STATUS_HZ))
+        self.status_timer.timeout.connect(self.refresh_status)
+        self.status_timer.start()
 
         self.panels: dict[str, Panel] = {}
         for key, cls in panels:
@@ -138,6 +168,9 @@ class MainWindow(QMainWindow):
         self.demo = None  # the screenshot mode's LiveDemo
         if not session.connected:
             QTimer.singleShot(0, self._show_backend_problem)
+        self.refresh_status()
+        # The window's long-lived objects out of later full collections (gui_gc.freeze).
+        gui_gc.freeze()
 
     # -- panels --
     def _add_panel(self, key: str, cls: type[Panel]) -> None:
@@ -211,6 +244,59 @@ class MainWindow(QMainWindow):
         if not self.session.connected:
             self.banner_text.setText(self.session.message or "No instruments are connected.")
             self.statusBar().showMessage(f"no instruments; {SIM_HINT}")
+
+    @Slot()
+    def refresh_status(self) -> None:
+        """The Z-loop indicator and the virtual AFM's lag (timer, ``STATUS_HZ``)."""
+        self._show_zloop(self.session.zloop)
+        lag_s = None
+        rig = self.session.rig if self.session.connected else None
+        plant_lag_s = getattr(rig, "plant_lag_s", None)
+        if callable(plant_lag_s):
+            try:
+                lag_s = plant_lag_s()
+            except Exception as exc:  # noqa: BLE001 - an indicator must never break the window
+                log.debug("plant lag unavailable: %s", exc)
+        show = lag_s is not None and math.isfinite(lag_s) and lag_s > LAG_SHOW_S
+        if show:
+            self.lag_status.setText(f"virtual AFM {lag_s:.1f} s behind real time")
+            self.lag_status.setToolTip("the simulated plant cannot keep up with the wall clock (CPU load); "
+                                       "simulated times stay consistent, but run slower than real time")
+        self.lag_status.setVisible(show)
+
+    def _show_zloop(self, loop) -> None:
+        if loop is None:
+            self.zloop_status.hide()
+            return
+        try:
+            h = loop.health()
+        except Exception as exc:  # noqa: BLE001 - an indicator must never break the window
+            log.debug("Z loop health unavailable: %s", exc)
+            return
+        overruns = int(h.get("overruns", 0))
+        now = time.monotonic()
+        if overruns > self._overruns_seen[1]:
+            self._overruns_seen = (now, overruns)
+        elif overruns < self._overruns_seen[1]:  # a new loop
+            self._overruns_seen = (-math.inf, overruns)
+        recent = h.get("overruns_recent")
+        warn = (now - self._overruns_seen[0] <= OVERRUN_WARN_S) or bool(recent)
+        fault = h.get("fault")
+        state = "" if getattr(loop, "running", False) else ", stopped"
+        text = (f"Z loop: {int(h.get('ticks', 0))} ticks, {overruns} overruns "
+                f"({int(h.get('missed_ticks', 0))} missed){state}")
+        if fault:
+            text += f", fault: {fault.get('type', '')}"
+        color = FAULT_COLOR if fault else WARN_COLOR if warn else OK_COLOR
+        self.zloop_status.setText(text)
+        self.zloop_status.setToolTip(f"fault: {fault.get('message', '')}" if fault else
+                                     f"overrun in the last {OVERRUN_WARN_S:g} s" if warn else
+                                     f"no overrun in the last {OVERRUN_WARN_S:g} s")
+        self.zloop_status.setProperty("warning", bool(warn or fault))
+        if self.zloop_status.property("color") != color:  # a style sheet change restyles: only on change
+            self.zloop_status.setProperty("color", color)
+            self.zloop_status.setStyleSheet(f"QLabel {{ padding: 0 6px; color: {color}; }}")
+        self.zloop_status.show()
 
     @Slot(str)
     def show_status(self, text: str) -> None:
@@ -322,6 +408,7 @@ class MainWindow(QMainWindow):
         if self._closed:
             return {}
         self._closed = True
+        self.status_timer.stop()
         # Procedures first (they make the rig safe and finalize their run files), then
         # each panel's own stop/save, then the rest of the safe order in the session
         # (Z loop holding Z, drive off, instruments closed); the window state last.

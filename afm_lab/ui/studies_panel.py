@@ -343,6 +343,9 @@ class StudiesPanel(Panel):
         self.plot.setObjectName("study_plot")
         self.legend = plots.add_side_legend(self.plot)  # many curves fill the view: keep it beside
         self.legend.setVisible(False)
+        #: The plotted items: (look key, item, data shown), in the order of ``self.curves``.
+        self._items: list[tuple] = []
+        self._labels: tuple[str, str] | None = None
         self.table = make_table(self, ["curve", "result"])
         self.right_splitter = vsplit(self, self.plot, self.table)
         self.right_splitter.setStretchFactor(0, 4)
@@ -441,27 +444,59 @@ class StudiesPanel(Panel):
         self._overlay_base = []
         self._redraw()
 
+    @staticmethod
+    def _curve_key(c) -> tuple:
+        """What an item's look depends on: an item whose key is unchanged only gets new data."""
+        return (c.label, bool(c.style.get("points_only")), c.style.get("symbol", "o"),
+                str(c.style.get("style", Qt.SolidLine)), len(c.x) <= 30)
+
     def _redraw(self) -> None:
-        self.plot.clear()
-        self.legend.clear()
+        """Show ``self.curves``: only what changed is redrawn (a partial result every
+        refresh of a running study must not rebuild every item, legend entry and axis
+        label on the GUI thread)."""
+        keys = [self._curve_key(c) for c in self.curves]
+        keep = 0
+        while keep < min(len(keys), len(self._items)) and self._items[keep][0] == keys[keep]:
+            keep += 1
+        for _key, item, _data in self._items[keep:]:
+            self.plot.removeItem(item)  # and its legend entry
+        del self._items[keep:]
         for i, c in enumerate(self.curves):
-            pen = plots.pen(i, 2, c.style.get("style", Qt.SolidLine))
-            symbol = "o" if len(c.x) <= 30 else None
-            if c.style.get("points_only"):  # folds, period doublings: markers only
-                self.plot.plot(np.asarray(c.x, float), np.asarray(c.y, float), pen=None, name=c.label,
-                               symbol=c.style.get("symbol", "o"), symbolSize=10, symbolBrush=pen.color())
+            x, y = np.asarray(c.x, float), np.asarray(c.y, float)
+            if i < keep:
+                _key, item, (x0, y0) = self._items[i]
+                if not (x.shape == x0.shape and np.array_equal(x, x0) and np.array_equal(y, y0, equal_nan=True)):
+                    item.setData(x, y)
+                    self._items[i] = (_key, item, (x, y))
                 continue
-            self.plot.plot(np.asarray(c.x, float), np.asarray(c.y, float), pen=pen, name=c.label, symbol=symbol,
-                           symbolSize=5, symbolBrush=pen.color())
-        self.legend.setVisible(bool(self.curves))
+            pen = plots.pen(i, 2, c.style.get("style", Qt.SolidLine))
+            if c.style.get("points_only"):  # folds, period doublings: markers only
+                item = self.plot.plot(x, y, pen=None, name=c.label, symbol=c.style.get("symbol", "o"), symbolSize=10,
+                                      symbolBrush=pen.color())
+            else:
+                symbol = "o" if len(c.x) <= 30 else None
+                item = self.plot.plot(x, y, pen=pen, name=c.label, symbol=symbol, symbolSize=5,
+                                      symbolBrush=pen.color())
+            self._items.append((keys[i], item, (x, y)))
+        if self.legend.isVisible() != bool(self.curves):
+            self.legend.setVisible(bool(self.curves))
         if self.curves:
-            self.plot.setLabel("bottom", self.curves[-1].x_name)
-            self.plot.setLabel("left", self.curves[-1].y_name)
-        self.table.setRowCount(len(self.curves))
+            labels = (self.curves[-1].x_name, self.curves[-1].y_name)
+            if labels != self._labels:  # an axis relabel re-lays out the plot
+                self._labels = labels
+                self.plot.setLabel("bottom", labels[0])
+                self.plot.setLabel("left", labels[1])
+        if self.table.rowCount() != len(self.curves):
+            self.table.setRowCount(len(self.curves))
+        changed = False
         for row, c in enumerate(self.curves):
-            self.table.setItem(row, 0, QTableWidgetItem(c.label))
-            self.table.setItem(row, 1, QTableWidgetItem(c.summary))
-        self.table.resizeColumnToContents(0)
+            for col, text in ((0, c.label), (1, c.summary)):
+                cell = self.table.item(row, col)
+                if cell is None or cell.text() != text:
+                    self.table.setItem(row, col, QTableWidgetItem(text))
+                    changed = True
+        if changed:
+            self.table.resizeColumnToContents(0)
 
     def start_live(self, demo: bool = False) -> None:
         """Screenshot mode: show a thesis figure (Fig. 3.7 takes about a second)."""

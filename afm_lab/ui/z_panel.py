@@ -153,17 +153,20 @@ class ZPanel(Panel):
         step_box = form_group("Operator step", [(STEP_FIELD.label, self.step), [self.step_up, self.step_down],
                                                 self.step_total], self)
 
-        self.h = {k: QLabel("-", self) for k in ("ticks", "period", "jitter", "overruns", "compute", "output",
-                                                  "resolution")}
+        self.h = {k: QLabel("-", self) for k in ("ticks", "period", "jitter", "overruns", "compute", "saturation",
+                                                  "fault", "output", "resolution")}
         self.h["resolution"].setText(f"{z_resolution_nm():.4g} nm (eq. 16: 16-bit DAQ, x50, 3.52 um)")
         for lab in self.h.values():
             lab.setWordWrap(True)
         health_box = form_group("Loop health", [
             (label, self.h[key]) for key, label in (
                 ("ticks", "Ticks"), ("period", "Period"), ("jitter", "Jitter"), ("overruns", "Overruns"),
-                ("compute", "Compute"), ("output", "Present Z (read back)"), ("resolution", "Z resolution"))],
+                ("compute", "Compute"), ("saturation", "Saturation"), ("fault", "Fault"),
+                ("output", "Present Z (read back)"), ("resolution", "Z resolution"))],
                                 self)
         self.h["output"].setObjectName("z_present")
+        self.h["saturation"].setObjectName("z_saturation")
+        self.h["fault"].setObjectName("z_fault")
         self.present_z_v: float | None = None  # the last read-back, None when unknown
 
         # strip charts
@@ -270,6 +273,8 @@ class ZPanel(Panel):
             self.state_label.setText("no loop")
         elif running:
             self.state_label.setText("running, " + ("enabled" if loop.controller.enabled else "held"))
+        elif getattr(loop, "fault", None):
+            self.state_label.setText(f"stopped by a fault, Z held: {loop.fault}")
         else:
             self.state_label.setText("stopped, Z held where it was")
         # Asked for only when the DAQ cannot say where Z is (a bumpless start needs it).
@@ -480,6 +485,19 @@ class ZPanel(Panel):
                                  f"{ms(hl['jitter_max_s'])} max")
         self.h["overruns"].setText(f"{hl['overruns']} ({hl['missed_ticks']} ticks missed)")
         self.h["compute"].setText(f"{ms(hl['compute_mean_s'])} mean, {ms(hl['compute_max_s'])} max")
+        sat = hl.get("saturation") or {}
+        if sat.get("ticks"):
+            self.h["saturation"].setText(f"{sat['ticks']} ticks ({100 * sat.get('fraction', 0.0):.3g} %) at the "
+                                         f"output limit, longest {ms(sat.get('longest_s', math.nan))}")
+        else:
+            self.h["saturation"].setText("none")
+        fault = hl.get("fault")
+        self.h["fault"].setText("none" if not fault else
+                                f"{fault.get('type', '')}: {fault.get('message', '')} "
+                                f"(tick {fault.get('tick', '?')})")
+        style = "QLabel { color: #b00020; }" if fault else ""
+        if self.h["fault"].styleSheet() != style:  # restyling costs: only on change
+            self.h["fault"].setStyleSheet(style)
 
     def showEvent(self, event) -> None:  # noqa: N802 - Qt name
         super().showEvent(event)

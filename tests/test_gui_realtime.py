@@ -1,0 +1,229 @@
+"""Nothing heavy on the GUI thread: a text export runs on a worker (control returns at
+once, the file appears later), a record arriving hands every plot at most
+``plots.CURVE_POINTS`` points per curve, the window's long-lived objects are out of later
+garbage collections, a study's partial results redraw only what changed, and the status
+bar shows the Z loop's overruns and the virtual AFM's lag."""
+
+from __future__ import annotations
+
+import gc
+import threading
+
+import numpy as np
+import pytest
+
+from afm_lab.instruments.base import Record
+from afm_lab.ui import plots
+from afm_lab.ui.acquisition_panel import AcquisitionPanel
+from afm_lab.ui.main_window import OVERRUN_WARN_S, MainWindow
+from afm_lab.ui.persistence import open_settings
+from afm_lab.ui.session import Session
+from afm_lab.ui.studies_panel import Curve, StudiesPanel
+
+FS = 25e6
+F_HZ = FS / 84.75  # about the thesis's 294.9 kHz at 25 MS/s
+
+
+def _record(n: int, seed: int = 3) -> Record:
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / FS
+    return Record(1.6 * np.sin(2 * np.pi * F_HZ * t) + 0.01 * rng.standard_normal(n), FS)
+
+
+@pytest.fixture
+def window(qtbot, tmp_path):
+    session = Session.open("sim", runs_dir=tmp_path / "runs")
+    assert session.connected, session.message
+    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=(("acquisition", AcquisitionPanel),))
+    qtbot.addWidget(w)
+    w.show()
+    yield w
+    w.close()
+
+
+def _show(qtbot, panel, rec: Record) -> None:
+    """Hand a record over as an acquisition does: envelope made off the GUI thread."""
+    panel.set_record(rec, unsaved=True, envelope=plots.Envelope.of(rec.volts, rec.dt_s))
+    qtbot.waitUntil(lambda: panel.view is not None, timeout=60000)
+
+
+def test_text_export_returns_at_once_and_the_file_appears_later(qtbot, window, tmp_path):
+    panel = window.show_panel("acquisition")
+    rec = _record(1_000_000)
+    _show(qtbot, panel, rec)
+    messages: list[str] = []
+    panel.status_message.connect(messages.append)
+    path = tmp_path / "record.txt"
+    job = panel.start_export_text(path)
+    # control is back in the event loop before the file exists (it is written under a
+    # temporary name and renamed when complete)
+    assert job is not None and job.is_running() and not path.exists()
+    assert not panel.export_button.isEnabled() and not panel.save_button.isEnabled()
+    assert panel.start_export_text(tmp_path / "other.txt") is None  # one file job at a time
+    qtbot.waitUntil(lambda: path.exists() and not job.is_running(), timeout=60000)
+    qtbot.waitUntil(lambda: bool(messages) and messages[-1] == f"exported {path}", timeout=10000)
+    assert panel.export_button.isEnabled()
+    assert panel.progress.bar.value() == 1000  # the export's progress, to the end
+    assert sum(1 for _ in path.open()) == rec.n_samples
+
+
+def test_text_export_error_is_one_line(qtbot, window, tmp_path):
+    panel = window.show_panel("acquisition")
+    _show(qtbot, panel, _record(20_000))
+    path = tmp_path / "exists.txt"
+    path.write_text("old\n")
+    messages: list[str] = []
+    panel.status_message.connect(messages.append)
+    job = panel.start_export_text(path)  # not overwrite: refused, on the worker
+    qtbot.waitUntil(lambda: not job.is_running(), timeout=20000)
+    qtbot.waitUntil(lambda: bool(messages), timeout=10000)
+    assert messages[-1].startswith("not exported: ") and "\n" not in messages[-1]
+    assert path.read_text() == "old\n"
+
+
+def test_save_button_writes_the_run_file_on_a_worker(qtbot, window):
+    panel = window.show_panel("acquisition")
+    _show(qtbot, panel, _record(200_000))
+    job = panel.start_save()
+    assert job is not None and panel.unsaved and not panel.save_button.isEnabled()
+    qtbot.waitUntil(lambda: not panel.unsaved, timeout=30000)
+    assert panel.saved_path is not None and panel.saved_path.exists()
+
+
+def test_a_record_arriving_hands_each_plot_at_most_curve_points(qtbot, window):
+    panel = window.show_panel("acquisition")
+    rec = _record(2_000_000)  # 23 600 cycles: more than CURVE_POINTS cycle amplitudes
+    threads: list[str] = []
+    real_of = plots.Envelope.of
+
+    def spy(*args, **kwargs):
+        threads.append(threading.current_thread().name)
+        return real_of(*args, **kwargs)
+
+    env = plots.Envelope.of(rec.volts, rec.dt_s)
+    panel.set_record(rec, unsaved=True, envelope=env)
+    qtbot.waitUntil(lambda: panel.view is not None, timeout=60000)
+    n = plots.CURVE_POINTS
+
+    def points(item) -> int:
+        x, _ = item.getData()
+        return 0 if x is None else len(x)
+
+    assert 0 < panel.full_trace.drawn_points() <= n
+    assert panel.view.cycle_amplitude_v.size > n  # the analysis keeps every cycle ...
+    assert 0 < points(panel.cycle_curve) <= n  # ... the plot gets a min/max decimation
+    y = panel.cycle_curve.yData
+    shown = panel.view.cycle_amplitude_v[panel.view.shown]
+    assert y.max() == shown.max() and y.min() == shown.min()
+    # the whole record as the expanded section: still at most n points, raw and filtered
+    plots.Envelope.of = spy
+    try:
+        panel.region.setRegion((0.0, rec.n_samples / FS))
+        assert 0 < points(panel.expanded_raw) <= n and 0 < points(panel.expanded_filtered) <= n
+        # zoom the record to a few cycles: raw samples; to a wide span: an envelope level
+        vb = panel.full_plot.getViewBox()
+        for lo, hi in ((0.010, 0.0101), (0.0, 0.03), (0.0, 0.07)):
+            vb.setXRange(lo, hi, padding=0)
+            assert panel.full_trace.drawn_points() <= max(n, panel.full_trace.detail_samples)
+    finally:
+        plots.Envelope.of = real_of
+    assert threads == []  # nothing re-scanned the record on the GUI thread
+
+
+def test_envelope_spans_keep_every_extreme():
+    rng = np.random.default_rng(11)
+    v = rng.standard_normal(1_234_567)
+    env = plots.Envelope.of(v, 1e-3)
+    assert env.overview.x.size <= plots.CURVE_POINTS
+    assert env.overview.y.max() == v.max() and env.overview.y.min() == v.min()
+    for i0, i1 in ((0, 100), (1000, 40_000), (5, 1_000_000), (0, v.size)):
+        x, y = env.span(i0, i1)
+        assert 0 < x.size <= plots.CURVE_POINTS + 8
+        assert y.max() >= v[i0:i1].max() and y.min() <= v[i0:i1].min()
+    x, y = env.span(10, 60)
+    np.testing.assert_array_equal(y, v[10:60])  # short spans are the raw samples
+    np.testing.assert_array_equal(x, np.arange(10, 60) * 1e-3)
+    xs, ys = plots.decimate_minmax(np.arange(50_000.0), v[:50_000], 1000)
+    assert xs.size <= 1000 and ys.max() == v[:50_000].max() and ys.min() == v[:50_000].min()
+
+
+def test_long_lived_objects_are_frozen_out_of_collections(window):
+    assert gc.get_freeze_count() > 10_000  # the window's objects: full collections skip them
+
+
+def test_study_partial_results_redraw_only_what_changed(qtbot):
+    session = Session(None, "sim", "")
+    panel = StudiesPanel(session)
+    qtbot.addWidget(panel)
+    x = np.linspace(0.9, 1.1, 200)
+    first = Curve("xs = 0.4", x, np.sin(x), "beta", "amplitude", "done")
+    growing = Curve("xs = 0.5", x[:50], np.cos(x[:50]), "beta", "amplitude", "running")
+    panel._on_partial([first, growing])
+    items = [it for _k, it, _d in panel._items]
+    panel._on_partial([first, Curve("xs = 0.5", x[:120], np.cos(x[:120]), "beta", "amplitude", "running")])
+    assert [it for _k, it, _d in panel._items] == items  # same items, new data for the growing curve
+    assert items[1].xData.size == 120 and items[0].xData.size == 200
+    assert len(panel.legend.items) == 2
+    panel.clear()
+    assert panel._items == [] and len(panel.legend.items) == 0
+    session.shutdown()
+
+
+class FakeLoop:
+    """A loop whose health reports what the test says."""
+
+    def __init__(self, overruns: int, ticks: int = 1000, fault=None, recent=None) -> None:
+        self.running = fault is None
+        self.h = {"ticks": ticks, "overruns": overruns, "missed_ticks": 2 * overruns, "fault": fault}
+        if recent is not None:
+            self.h["overruns_recent"] = recent
+
+    def health(self) -> dict:
+        return dict(self.h)
+
+
+@pytest.fixture
+def bare_window(qtbot, tmp_path):
+    session = Session.open("sim", runs_dir=tmp_path / "runs")
+    assert session.connected, session.message
+    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=())
+    qtbot.addWidget(w)
+    yield w
+    w.close()
+
+
+def test_status_bar_shows_z_loop_overruns(bare_window, monkeypatch):
+    w = bare_window
+    w.refresh_status()
+    assert not w.zloop_status.isVisibleTo(w)  # no loop, no indicator
+    w.session.zloop = FakeLoop(overruns=0)
+    w.refresh_status()
+    assert w.zloop_status.isVisibleTo(w) and "0 overruns" in w.zloop_status.text()
+    assert w.zloop_status.property("warning") is False
+    w.session.zloop.h.update(overruns=3, missed_ticks=7)
+    w.refresh_status()
+    assert "3 overruns (7 missed)" in w.zloop_status.text() and w.zloop_status.property("warning") is True
+    # no new overrun for longer than the warning window: back to the normal colour
+    import afm_lab.ui.main_window as mw
+
+    now = mw.time.monotonic()
+    monkeypatch.setattr(mw.time, "monotonic", lambda: now + OVERRUN_WARN_S + 1)
+    w.refresh_status()
+    assert w.zloop_status.property("warning") is False and "3 overruns" in w.zloop_status.text()
+    w.session.zloop.h["overruns_recent"] = 1  # the loop's own count of recent overruns
+    w.refresh_status()
+    assert w.zloop_status.property("warning") is True
+    w.session.zloop = FakeLoop(overruns=3, fault={"type": "InstrumentError", "message": "DAQ gone", "tick": 9})
+    w.refresh_status()
+    assert "fault: InstrumentError" in w.zloop_status.text() and "stopped" in w.zloop_status.text()
+    w.session.zloop = None
+
+
+@pytest.mark.parametrize("lag_s, shown", [(1.5, True), (None, False), (0.05, False)])
+def test_plant_lag_label(bare_window, monkeypatch, lag_s, shown):
+    w = bare_window
+    monkeypatch.setattr(w.session.rig, "plant_lag_s", lambda: lag_s, raising=False)
+    w.refresh_status()
+    assert w.lag_status.isVisibleTo(w) is shown
+    if shown:
+        assert w.lag_status.text() == "virtual AFM 1.5 s behind real time"
