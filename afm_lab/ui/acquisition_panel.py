@@ -10,6 +10,11 @@ the filtered signal and amplitudes
 come from ``afm_lab.analysis``; files from ``afm_lab.runfile``. Nothing acquired is lost:
 a record that was not saved (or a partial one left by a cancel) is saved to the runs
 directory when the window closes.
+
+The GUI thread never reads a whole record: the acquiring worker makes its envelope
+(``plots.Envelope``), the analysis worker the decimated cycle curve and the filtered
+signal's envelope (``display_of``), and Save run, Export text and Open run write or read
+on workers (the file buttons are disabled meanwhile; a status line says how it ended).
 """
 
 from __future__ import annotations
