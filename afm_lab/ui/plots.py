@@ -131,6 +131,15 @@ class Overview:
         return Envelope.of(volts, dt_s, max_points=2 * bins).overview
 
 
+def _bin_points(per: int, hi: np.ndarray, lo: np.ndarray, b0: int, b1: int, dt_s: float):
+    """Bins ``b0:b1`` of ``per`` samples as plot points: each bin's start time twice, its
+    maximum then its minimum."""
+    x = np.repeat(np.arange(b0, b1) * (per * dt_s), 2)
+    y = np.empty(2 * (b1 - b0))
+    y[0::2], y[1::2] = hi[b0:b1], lo[b0:b1]
+    return x, y
+
+
 class Envelope:
     """Min/max pyramid of a long uniformly sampled trace (``dt_s`` per sample), built on
     a worker: levels of bins of ``FACTOR``, ``FACTOR**2``, ... samples, each bin's
@@ -171,15 +180,8 @@ class Envelope:
             hi, lo = hi.reshape(-1, f).max(axis=1), lo.reshape(-1, f).min(axis=1)
             per *= f
             levels.append((per, hi, lo))
-        x, y = cls._points(per, hi, lo, 0, hi.size, dt_s) if levels else (np.arange(n) * dt_s, v)
+        x, y = _bin_points(per, hi, lo, 0, hi.size, dt_s) if levels else (np.arange(n) * dt_s, v)
         return cls(v, dt_s, levels, Overview(x, y, n, dt_s))
-
-    @staticmethod
-    def _points(per: int, hi: np.ndarray, lo: np.ndarray, b0: int, b1: int, dt_s: float):
-        x = np.repeat(np.arange(b0, b1) * (per * dt_s), 2)
-        y = np.empty(2 * (b1 - b0))
-        y[0::2], y[1::2] = hi[b0:b1], lo[b0:b1]
-        return x, y
 
     def level_for(self, n_samples: int, max_points: int = CURVE_POINTS) -> int:
         """Samples per point of the finest level showing ``n_samples`` samples in at most
@@ -203,7 +205,7 @@ class Envelope:
             return np.arange(i0, i1) * self.dt_s, np.asarray(self.volts[i0:i1], dtype=float)
         for p, hi, lo in self.levels:
             if p == per:
-                return self._points(p, hi, lo, i0 // p, min(hi.size, -(-i1 // p)), self.dt_s)
+                return _bin_points(p, hi, lo, i0 // p, min(hi.size, -(-i1 // p)), self.dt_s)
         raise ValueError(f"no level of {per} samples per bin")
 
 
