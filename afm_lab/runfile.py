@@ -1402,17 +1402,25 @@ def _cells(column: Any, fmt: str | None) -> list[str]:
     return [_csv_cell(v) for v in column]
 
 
+#: Rows formatted per block of a text export: ``map(repr, ...)`` and ``str.join`` are
+#: single C calls holding the GIL, so a block must stay short (4096 rows: a few ms) for
+#: the GUI thread and the Z loop thread to keep running while a worker exports.
+_LINE_BLOCK = 1 << 12
+
+
 def _write_lines(fh, columns: list, fmt: str | None, progress: Callable[[float], None] | None = None) -> None:
-    """Rows of comma-separated cells, written in blocks of 2^18 rows; ``progress(fraction)``
-    after each block (it may raise, e.g. ``Cancelled``, to stop the export)."""
+    """Rows of comma-separated cells, written in blocks of ``_LINE_BLOCK`` rows;
+    ``progress(fraction)`` every 64 blocks and at the end (it may raise, e.g.
+    ``Cancelled``, to stop the export)."""
     n = len(columns[0])
-    for start in range(0, n, 1 << 18):
-        parts = [_cells(c[start:start + (1 << 18)], fmt) for c in columns]
+    for k, start in enumerate(range(0, n, _LINE_BLOCK)):
+        parts = [_cells(c[start:start + _LINE_BLOCK], fmt) for c in columns]
         rows = parts[0] if len(parts) == 1 else (",".join(row) for row in zip(*parts))
         fh.write("\n".join(rows))
         fh.write("\n")
-        if progress is not None:
-            progress(min(1.0, (start + (1 << 18)) / n))
+        end = start + _LINE_BLOCK
+        if progress is not None and (k % 64 == 63 or end >= n):
+            progress(min(1.0, end / n))
 
 
 def _csv_cell(value: Any) -> str:

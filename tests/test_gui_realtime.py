@@ -227,3 +227,18 @@ def test_plant_lag_label(bare_window, monkeypatch, lag_s, shown):
     assert w.lag_status.isVisibleTo(w) is shown
     if shown:
         assert w.lag_status.text() == "virtual AFM 1.5 s behind real time"
+
+
+def test_cancelled_text_export_leaves_no_file(qtbot, window, tmp_path):
+    panel = window.show_panel("acquisition")
+    _show(qtbot, panel, _record(600_000))
+    messages: list[str] = []
+    panel.status_message.connect(messages.append)
+    path = tmp_path / "record.txt"
+    job = panel.start_export_text(path)
+    job.cancel()  # the Cancel button of the progress box
+    qtbot.waitUntil(lambda: not job.is_running(), timeout=30000)
+    qtbot.waitUntil(lambda: bool(messages), timeout=10000)
+    assert job.state == "cancelled" and messages[-1] == "not exported: cancelled"
+    assert not path.exists() and not list(tmp_path.glob(".record.txt.*"))
+    assert panel.export_button.isEnabled()
