@@ -29,7 +29,9 @@ import pyqtgraph as pg
 from PySide6.QtCore import Qt, Slot
 from PySide6.QtWidgets import QCheckBox, QComboBox, QFileDialog, QLabel, QLineEdit, QWidget
 
-from afm_lab import acquisition
+# runfile (and h5py) imported at start-up: a first import in the middle of a session holds
+# the GIL for 0.1-0.3 s (extension modules initialise), stalling the GUI and the Z loop.
+from afm_lab import acquisition, runfile
 from afm_lab.analysis.amplitude import drive_frequency, per_cycle_amplitude
 from afm_lab.analysis.filters import DEFAULT_ORDER, bandpass, bandwidth_or_default
 from afm_lab.config.limits import SCOPE_5122
@@ -142,9 +144,7 @@ def save_record_run(path: Path, record: Record, settings: dict, note: str = "",
                     view: RecordAnalysisView | None = None, meta: dict | None = None) -> Path:
     """One run file holding the record, its settings and (if present) the per-cycle
     amplitudes; written atomically by ``RunWriter``."""
-    from afm_lab.runfile import RunWriter
-
-    with RunWriter(path, note=note, settings=settings) as run:
+    with runfile.RunWriter(path, note=note, settings=settings) as run:
         run.add_record(RECORD_NAME, record, meta=meta or {})
         if view is not None:
             run.add_table("per_cycle_amplitude", {"time_s": view.cycle_time_s, "amplitude_v": view.cycle_amplitude_v},
@@ -521,9 +521,7 @@ class AcquisitionPanel(Panel):
         """Write the record as text (one value per line) now, in the calling thread; an
         existing file only with ``overwrite``. The Export button uses
         ``start_export_text`` (a worker: 4 M samples take seconds)."""
-        from afm_lab.runfile import export_text
-
-        out = export_text(self.record, path, overwrite=overwrite)
+        out = runfile.export_text(self.record, path, overwrite=overwrite)
         log.info("record exported as text to %s", out)
         return out
 
@@ -531,8 +529,6 @@ class AcquisitionPanel(Panel):
         """Export the record as text on a worker, with progress (Cancel stops it and
         leaves no file); returns at once with the job (None without a record or while a
         file is being written). A status message says when it is done or why not."""
-        from afm_lab.runfile import export_text
-
         rec = self.record
         if rec is None or self._writing():
             return None
@@ -543,7 +539,7 @@ class AcquisitionPanel(Panel):
                 ctx.report(fraction, f"exporting text: {int(100 * fraction)} %")
 
             ctx.report(0.0, "exporting text")
-            return export_text(rec, path, overwrite=overwrite, progress=progress)
+            return runfile.export_text(rec, path, overwrite=overwrite, progress=progress)
 
         job = self._start_file_job(work, "text export", "not exported")
 
@@ -572,9 +568,7 @@ class AcquisitionPanel(Panel):
     def open_run(self, path: str | Path) -> Record:
         """Read the record of a run file and show it (the thesis's offline look at an
         acquisition); the plots follow once a worker has made its envelope."""
-        from afm_lab.runfile import open_run
-
-        data = open_run(path)
+        data = runfile.open_run(path)
         rec = data.record(RECORD_NAME if RECORD_NAME in data.records else None)
         self.show_record(rec, unsaved=False, path=Path(path))
         return rec
@@ -591,10 +585,9 @@ class AcquisitionPanel(Panel):
         path, _ = QFileDialog.getOpenFileName(self, "Open run file", str(self.session.runs_dir), "Run files (*.h5)")
         if not path:
             return
-        from afm_lab.runfile import open_run
 
         def work(ctx):
-            data = open_run(path)
+            data = runfile.open_run(path)
             rec = data.record(RECORD_NAME if RECORD_NAME in data.records else None)
             return rec, plots.Envelope.of(rec.volts, rec.dt_s)
 
