@@ -149,7 +149,7 @@ class Envelope:
     that fits: the GUI thread's work is proportional to the points drawn, not to the
     record."""
 
-    FACTOR = 4
+    FACTOR = 4  # the level step (``of`` combines 4 bins element-wise)
 
     def __init__(self, volts: np.ndarray, dt_s: float, levels: list, overview: Overview) -> None:
         self.volts = volts
@@ -177,7 +177,9 @@ class Envelope:
             if pad:  # repeating the last bin keeps every bin's min/max
                 hi = np.concatenate([hi, np.full(pad, hi[-1])])
                 lo = np.concatenate([lo, np.full(pad, lo[-1])])
-            hi, lo = hi.reshape(-1, f).max(axis=1), lo.reshape(-1, f).min(axis=1)
+            # element-wise over strided views: a reduction along an axis of 4 is ~20x slower
+            hi = np.maximum(np.maximum(hi[0::4], hi[1::4]), np.maximum(hi[2::4], hi[3::4]))
+            lo = np.minimum(np.minimum(lo[0::4], lo[1::4]), np.minimum(lo[2::4], lo[3::4]))
             per *= f
             levels.append((per, hi, lo))
         x, y = _bin_points(per, hi, lo, 0, hi.size, dt_s) if levels else (np.arange(n) * dt_s, v)
