@@ -180,9 +180,10 @@ class WallClock:
 
     is_virtual = False
 
-    def __init__(self, spin_s: float = 0.0015) -> None:
+    def __init__(self, spin_s: float = 0.001) -> None:
         self._t0 = time.perf_counter()
         self._spin_s = spin_s
+        self._sleeper = threading.Event()  # never set: a precise timed wait
 
     def now(self) -> float:
         return time.perf_counter() - self._t0
@@ -202,12 +203,16 @@ class WallClock:
             if remaining <= 0:
                 return True
             if remaining > self._spin_s:
-                if stop is not None:
-                    stop.wait(remaining - self._spin_s)
-                else:
-                    time.sleep(remaining - self._spin_s)
+                # A futex wait (Event.wait) wakes within ~0.3 ms here; time.sleep overshoots
+                # by up to 3 ms (measured on the 2-core VM).
+                (stop if stop is not None else self._sleeper).wait(remaining - self._spin_s)
             else:
-                time.sleep(0)  # yield the GIL while spinning the last ~ms
+                # Spin the last part without sleeping: time.sleep(0) in this loop made the
+                # thread start up to 2.5 ms late (p99 of a 30 ms grid, measured); a busy
+                # thread still gets the GIL at the switch interval.
+                while self.now() < t_s:
+                    pass
+                return not (stop is not None and stop.is_set())
 
     def every(self, period_s: float, fn: Callable[[Tick], None], start_s: float | None = None, *,
               name: str = "task", thread_init: Callable[[], None] | None = None) -> Task:
