@@ -247,7 +247,7 @@ def test_menus_and_reset_layout(qtbot, tmp_path):
 def test_session_shutdown_order_is_make_safe_then_close(qtbot):
     """Workers, panel hooks, then experiments.safety.make_safe in the rig's safe state
     (here hold: Z loop frozen, drive off, digitizer aborted, then the loop's ticks
-    ended), then the instruments closed."""
+    ended by ``halt``, which does not build the report), then the instruments closed."""
     from types import SimpleNamespace
 
     calls = []
@@ -263,10 +263,10 @@ def test_session_shutdown_order_is_make_safe_then_close(qtbot):
     session = Session(rig, "sim", "")
     session.runner.shutdown = rec("workers", True)
     session.add_shutdown_hook(rec("panel hook"))
-    session.zloop = SimpleNamespace(hold=rec("zloop.hold"), stop=rec("zloop.stop"))
+    session.zloop = SimpleNamespace(hold=rec("zloop.hold"), halt=rec("zloop.halt"))
     done = session.shutdown()
     assert calls == ["workers", "panel hook", "zloop.hold", "generator.abort", "digitizer.abort", "zloop.hold",
-                     "zloop.stop", "daq.output_v", "rig.close"]
+                     "zloop.halt", "daq.output_v", "rig.close"]
     assert done["zloop"] == "stopped, Z held" and done["z_command_v"] == 0.25 and done["drive"] == "off"
     assert done["instruments"] == "closed" and not session.connected
     assert session.shutdown() == {}  # once
