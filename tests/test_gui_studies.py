@@ -1,9 +1,11 @@
-"""Simulation studies panel: run a sweep on a worker, overlay, export PNG/CSV, refuse bad
+"""Simulation studies panel: run a sweep in a study process, overlay, export PNG/CSV, refuse bad
 entries at the field."""
 
 from __future__ import annotations
 
 import csv
+import multiprocessing
+import os
 
 import numpy as np
 import pytest
@@ -40,6 +42,9 @@ def test_sweep_runs_on_worker_and_matches_the_sim_core(qtbot, panel, tmp_path):
     panel.free.setChecked(False)
     _run(qtbot, panel)
     assert [c.label for c in panel.curves] == ["xs=0.4 B=0 forward"]
+    # computed in a child process, not on a thread of the GUI's, and no child left
+    assert panel.study_pid is not None and panel.study_pid != os.getpid()
+    assert multiprocessing.active_children() == []
     expected = amplitude_sweep(CantileverModel(), np.arange(0.95, 1.05 + 1e-9, 0.01), 0.4, 0.0, "forward")
     np.testing.assert_allclose(panel.curves[0].y, expected.amplitude, rtol=1e-9)
     assert panel.table.rowCount() == 1
@@ -146,5 +151,7 @@ def test_branches_study_shows_unstable_branch_and_folds(qtbot, panel):
     dashed = [c for c in panel.curves if "unstable" in c.label]
     from PySide6.QtCore import Qt
 
-    assert all(c.style["style"] == Qt.DashLine for c in dashed)
+    from afm_lab.ui.studies_panel import LINE_STYLES
+
+    assert all(LINE_STYLES[c.style["style"]] == Qt.DashLine for c in dashed)
     assert panel.table.rowCount() == len(panel.curves)

@@ -3,8 +3,8 @@ periodic orbits: unstable parts dashed, folds as triangles), sensitivity, step r
 sensitivity from the physics core (``afm_lab.sim.physics.studies``), curves overlaid, exported as
 PNG or CSV. Presets reproduce the thesis's Figures 3.6 to 4.7 at a click.
 
-The panel only collects parameters, calls the study functions on a worker thread and
-plots what they return.
+The panel only collects parameters and plots what the study returns; the study computes
+in a child process (``afm_lab.experiments.studies_run``), relayed by a worker thread.
 """
 
 from __future__ import annotations
@@ -18,14 +18,11 @@ import numpy as np
 from PySide6.QtCore import Qt, Slot
 from PySide6.QtWidgets import QCheckBox, QComboBox, QFileDialog, QTableWidgetItem, QWidget
 
-from afm_lab.parsing import parse_float_list, parse_range
 from afm_lab.errors import InputError
+from afm_lab.experiments import studies_run
+from afm_lab.experiments.studies_run import Curve, StudySpec, validate_spec
 from afm_lab.files import check_new_file, write_atomic
-from afm_lab.sim.physics import studies
-from afm_lab.sim.physics.drives import check_b
-from afm_lab.sim.physics.linear import free_amplitude_norm
 from afm_lab.sim.physics.params import CantileverModel
-from afm_lab.sim.physics.steady import check_beta, check_xs
 from afm_lab.ui import plots
 from afm_lab.ui.fields import NumberField, ValidatedForm
 from afm_lab.ui.widgets import (Panel, ProgressBox, column, error_label, form_group, hbox, make_button, make_table,
@@ -69,193 +66,18 @@ PRESETS: dict[str, dict] = {
 DEMO_PRESET = "Figure 3.7: several distances"
 #: Sweep directions: the study's own three, plus forward and reverse each from rest.
 DIRECTIONS = ("forward", "reverse", "both", "forward + reverse")
-#: Frequency step of the peak-sensitivity search (as in ``afm_lab.sim.physics.figures`` Fig. 4.7).
-PEAK_BETA_STEP = 0.004
 
 
-@dataclass
-class Curve:
-    """One plotted curve and a one-line summary for the results table."""
-
-    label: str
-    x: np.ndarray
-    y: np.ndarray
-    x_name: str
-    y_name: str
-    summary: str = ""
-    style: dict = field(default_factory=dict)
+#: Line styles of the curves (``Curve.style["style"]``, plain data from the compute side).
+LINE_STYLES = {"solid": Qt.SolidLine, "dash": Qt.DashLine, "dot": Qt.DotLine}
 
 
-@dataclass
-class StudySpec:
-    """A validated request: what to run, with parsed values."""
-
-    study: str
-    model: CantileverModel
-    xs_values: list[float]
-    B_values: list[float]
-    betas: np.ndarray
-    direction: str
-    dxs: float
-    beta_step: float
-    free: bool
-
-    def n_tasks(self) -> int:
-        n = len(self.xs_values) * len(self.B_values)
-        if self.study == "sensitivity" and self.betas.size > 1:
-            n *= self.betas.size
-        return n
-
-
-def validate_spec(values: dict) -> StudySpec:
-    """Parse and check the panel's entries with the sim module's own checks."""
-    model = CantileverModel(q=values["q"], free_amplitude_nm=values["free_amplitude_nm"])
-    xs_values = parse_float_list(values["xs"], "xs")
-    if not xs_values:
-        raise InputError("xs", values["xs"], "one or more xs > 0, comma-separated")
-    for xs in xs_values:
-        check_xs(xs)
-    b_values = parse_float_list(values["B"], "B")
-    if not b_values:
-        raise InputError("B", values["B"], "one or more B values, comma-separated")
-    for b in b_values:
-        check_b(b, model.q)
-    study = values["study"]
-    betas = studies.check_betas(parse_range(values["beta"], "beta"))
-    beta_step = check_beta(values["beta_step"], "beta_step")
-    dxs = values["dxs"]
-    if study in ("sensitivity", "step", "peak"):
-        if dxs == 0:
-            raise InputError("dxs", dxs, "a non-zero step in xs")
-        for xs in xs_values:
-            if xs + dxs <= 0:
-                raise InputError("dxs", dxs, f"xs + dxs > 0 (xs = {xs:g})")
-    return StudySpec(study, model, xs_values, b_values, betas, values["direction"], dxs, beta_step,
-                     bool(values.get("free")))
-
-
-def run_study(spec: StudySpec, ctx) -> list[Curve]:
-    """Run the study on a worker (``ctx`` is a ``JobContext``); publishes partial curves."""
-    curves: list[Curve] = []
-    n = max(1, spec.n_tasks())
-    done = [0]
-
-    def sub(fraction: float, status: str = "") -> None:
-        ctx.report((done[0] + fraction) / n, status)
-
-    model, cancel = spec.model, ctx.cancel_event
-    if spec.study == "sweep":
-        if spec.free:
-            curves.append(Curve("free response", spec.betas,
-                                free_amplitude_norm(spec.betas, model.q, model.drive_amplitude_norm),
-                                "beta", "A/A0", "linear cantilever, no tip-sample force",
-                                {"style": Qt.DotLine}))
-        for b in spec.B_values:
-            for xs in spec.xs_values:
-                directions = ["forward", "reverse"] if spec.direction == "forward + reverse" else [spec.direction]
-                for k, direction in enumerate(directions):
-                    def part(f, status="", k=k, m=len(directions)):
-                        sub((k + f) / m, status)
-
-                    r = studies.amplitude_sweep(model, spec.betas, xs, b, direction, progress=part, cancel=cancel)
-                    for seg in ("forward", "reverse"):
-                        bx, amp, _ = r.segment_arrays(seg)
-                        if bx.size:
-                            summary = _branch_summary(seg, r.drop_beta if seg == "forward" else r.jump_beta)
-                            curves.append(Curve(f"xs={xs:g} B={b:g} {seg}", bx, amp, "beta", "A/A0", summary,
-                                                {"style": Qt.SolidLine if seg == "forward" else Qt.DashLine}))
-                done[0] += 1
-                ctx.publish(list(curves))
-    elif spec.study == "branches":
-        lo, hi = float(np.min(spec.betas)), float(np.max(spec.betas))
-        if not hi > lo:
-            raise InputError("beta", f"{lo:g}", "a range START:STOP (the continuation runs from START to STOP)")
-        for b in spec.B_values:
-            for xs in spec.xs_values:
-                br = studies.continue_branch(model, "beta", lo, hi, xs_norm=xs, B=b, progress=sub, cancel=cancel)
-                curves += branch_curves(br)
-                done[0] += 1
-                ctx.publish(list(curves))
-    elif spec.study == "sensitivity":
-        by_xs = spec.betas.size == 1 and len(spec.xs_values) > 1
-        if by_xs:
-            beta = float(spec.betas[0])
-            for b in spec.B_values:
-                s_vals = []
-                for xs in spec.xs_values:
-                    s_vals.append(studies.sensitivity(model, beta, xs, spec.dxs, b, progress=sub,
-                                                      cancel=cancel).sensitivity)
-                    done[0] += 1
-                    partial = curves + [Curve(f"B/Q={b / model.q:g} (B={b:g})", np.array(spec.xs_values[: len(s_vals)]),
-                                              np.array(s_vals), "xs", "S")]
-                    ctx.publish(partial)
-                curves.append(Curve(f"B/Q={b / model.q:g} (B={b:g})", np.array(spec.xs_values), np.array(s_vals),
-                                    "xs", "S", f"beta = {beta:g}, max S = {max(s_vals):.4g}"))
-        else:
-            for b in spec.B_values:
-                for xs in spec.xs_values:
-                    s_vals = []
-                    for beta in spec.betas:
-                        s_vals.append(studies.sensitivity(model, float(beta), xs, spec.dxs, b, progress=sub,
-                                                          cancel=cancel).sensitivity)
-                        done[0] += 1
-                        ctx.publish(curves + [Curve(f"xs={xs:g} B={b:g}", spec.betas[: len(s_vals)],
-                                                    np.array(s_vals), "beta", "S")])
-                    curves.append(Curve(f"xs={xs:g} B={b:g}", spec.betas, np.array(s_vals), "beta", "S",
-                                        f"max S = {max(s_vals):.4g}"))
-    elif spec.study == "step":
-        for b in spec.B_values:
-            for xs in spec.xs_values:
-                r = studies.step_response(model, spec.beta_step, xs, spec.dxs, b, progress=sub, cancel=cancel)
-                curves.append(Curve(f"xs={xs:g}->{xs + spec.dxs:g} B={b:g} beta={spec.beta_step:g}",
-                                    r.period_tau, r.period_amplitude, "tau", "A/A0 per period",
-                                    f"S = {r.sensitivity:.4g}, settling {r.settling_tau:.0f} tau "
-                                    f"({r.settling_periods} periods)"))
-                done[0] += 1
-                ctx.publish(list(curves))
-    elif spec.study == "peak":
-        for b in spec.B_values:
-            s_vals, xs_done = [], []
-            for xs in spec.xs_values:
-                p = studies.peak_sensitivity_point(model, xs, b, dxs=spec.dxs, beta_step=PEAK_BETA_STEP,
-                                                   progress=sub, cancel=cancel)
-                done[0] += 1
-                if p.sensitivity is not None:
-                    s_vals.append(p.sensitivity)
-                    xs_done.append(xs)
-                ctx.publish(curves + [Curve(f"B={b:g}", np.array(xs_done), np.array(s_vals), "xs", "peak S")])
-            curves.append(Curve(f"B={b:g}", np.array(xs_done), np.array(s_vals), "xs", "peak S",
-                                f"{len(s_vals)} of {len(spec.xs_values)} distances have a drop"))
-    ctx.report(1.0, f"{len(curves)} curves")
-    return curves
-
-
-def branch_curves(br) -> list[Curve]:
-    """Curves of a continued branch: stable parts solid, unstable dashed, folds as points."""
-    name = f"xs={br.xs:g} B={br.B:g}"
-    curves = []
-    for k, (stable, v, a) in enumerate(br.segments()):
-        kind = "stable" if stable else "unstable"
-        curves.append(Curve(f"{name} {kind} #{k + 1}", v, a, "beta", "A/A0",
-                            f"{len(v)} orbits, |mu|max {'< 1' if stable else '> 1'}",
-                            {"style": Qt.SolidLine if stable else Qt.DashLine}))
-    if br.folds:
-        text = ", ".join(f"{f.kind} {f.beta:.4f}" for f in br.folds)
-        curves.append(Curve(f"{name} folds", np.array([f.beta for f in br.folds]),
-                            np.array([f.amplitude for f in br.folds]), "beta", "A/A0", f"folds: {text}",
-                            {"points_only": True, "symbol": "t"}))
-    if br.period_doublings:
-        curves.append(Curve(f"{name} period doublings", np.array([p.beta for p in br.period_doublings]),
-                            np.array([p.amplitude for p in br.period_doublings]), "beta", "A/A0",
-                            f"{len(br.period_doublings)} period doubling(s)", {"points_only": True, "symbol": "s"}))
-    if br.failure is not None:
-        curves[-1].summary += f"; Newton failed at beta={br.failure['beta']:.4f}"
-    return curves
-
-
-def _branch_summary(segment: str, beta) -> str:
-    what = "drop" if segment == "forward" else "jump"
-    return f"{what} at beta = {beta:.4f}" if beta is not None else f"no {what} in the range"
+def run_study(spec: StudySpec, ctx, on_started=None) -> list[Curve]:
+    """Run the study on a worker (``ctx`` is a ``JobContext``): it computes in a child
+    process (``studies_run.run_in_process``) whose progress and partial curves arrive in
+    ``ctx.report`` / ``ctx.publish``; the job's cancel ends it."""
+    return studies_run.run_in_process(spec, ctx.report, ctx.publish, ctx.cancel_event, name=spec.study,
+                                      on_started=on_started)
 
 
 def write_curves_csv(path: str | Path, curves: list[Curve], overwrite: bool = False) -> Path:
@@ -283,6 +105,8 @@ class StudiesPanel(Panel):
         self._live: list[Curve] = []
         self._overlay_base: list[Curve] = []
         self.job = None
+        #: Process id of the running (or last) study's child process.
+        self.study_pid: int | None = None
 
         self.preset = QComboBox(self)
         self.preset.setObjectName("study_preset")
@@ -311,7 +135,7 @@ class StudiesPanel(Panel):
         self.f_beta = NumberField("beta", "0.9:1.1:0.002", "", "beta range START:STOP:STEP or one value",
                                   kind="text")
         self.f_beta_step = NumberField("beta_step", 1.0, "", "drive frequency of the step response")
-        self.f_dxs = NumberField("dxs", studies.PEAK_DXS, "x A0", "step in xs (negative: sample rises)")
+        self.f_dxs = NumberField("dxs", studies_run.DEFAULT_DXS, "x A0", "step in xs (negative: sample rises)")
 
         box = form_group("Study", [
             ("Preset", self.preset), ("Study", self.study), ("Q", self.f_q), ("A0", self.f_a0), ("xs", self.f_xs),
@@ -414,12 +238,17 @@ class StudiesPanel(Panel):
         self._redraw()
         self.run_button.setEnabled(False)
         log.info("study %s: xs=%s B=%s", spec.study, spec.xs_values, spec.B_values)
-        self.job = self.session.runner.submit(lambda ctx: run_study(spec, ctx), f"study {spec.study}")
+        self.study_pid = None
+        self.job = self.session.runner.submit(lambda ctx: run_study(spec, ctx, self._set_pid), f"study {spec.study}")
         self.progress.bind(self.job)
         self.job.partial.connect(self._on_partial)
         self.job.succeeded.connect(self._on_done)
         self.job.failed.connect(self._on_failed)
         self.job.done.connect(lambda: self.form.revalidate())
+
+    def _set_pid(self, pid: int) -> None:
+        self.study_pid = pid  # worker thread: a plain attribute, read by tests and logs
+        log.info("study process %d started", pid)
 
     @Slot(object)
     def _on_partial(self, curves) -> None:
@@ -448,7 +277,7 @@ class StudiesPanel(Panel):
     def _curve_key(c) -> tuple:
         """What an item's look depends on: an item whose key is unchanged only gets new data."""
         return (c.label, bool(c.style.get("points_only")), c.style.get("symbol", "o"),
-                str(c.style.get("style", Qt.SolidLine)), len(c.x) <= 30)
+                c.style.get("style", "solid"), len(c.x) <= 30)
 
     def _redraw(self) -> None:
         """Show ``self.curves``: only what changed is redrawn (a partial result every
@@ -469,7 +298,7 @@ class StudiesPanel(Panel):
                     item.setData(x, y)
                     self._items[i] = (_key, item, (x, y))
                 continue
-            pen = plots.pen(i, 2, c.style.get("style", Qt.SolidLine))
+            pen = plots.pen(i, 2, LINE_STYLES[c.style.get("style", "solid")])
             if c.style.get("points_only"):  # folds, period doublings: markers only
                 item = self.plot.plot(x, y, pen=None, name=c.label, symbol=c.style.get("symbol", "o"), symbolSize=10,
                                       symbolBrush=pen.color())
