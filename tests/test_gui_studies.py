@@ -155,3 +155,39 @@ def test_branches_study_shows_unstable_branch_and_folds(qtbot, panel):
 
     assert all(LINE_STYLES[c.style["style"]] == Qt.DashLine for c in dashed)
     assert panel.table.rowCount() == len(panel.curves)
+
+
+def _start_long_study(qtbot, panel):
+    panel.f_xs.set_text("0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8")
+    panel.f_beta.set_text("0.9:1.6:0.0005")
+    panel.direction.setCurrentText("both")
+    panel.form.revalidate()
+    panel.start()
+    qtbot.waitUntil(lambda: panel.study_pid is not None, timeout=60000)
+    return panel.study_pid
+
+
+def test_a_killed_study_process_is_one_error_line(qtbot, panel):
+    import signal
+
+    messages: list[str] = []
+    panel.status_message.connect(messages.append)
+    pid = _start_long_study(qtbot, panel)
+    assert pid != os.getpid()
+    with qtbot.waitSignal(panel.job.failed, timeout=15000):
+        os.kill(pid, signal.SIGKILL)
+    (line,) = [m for m in messages if m.startswith("study failed")]
+    assert "\n" not in line and "study sweep" in line
+    assert panel.run_button.isEnabled() or panel.job.state == "failed"
+    assert multiprocessing.active_children() == []
+
+
+def test_closing_the_session_ends_the_study_process(qtbot):
+    session = Session(None, "sim", "")
+    panel = StudiesPanel(session)
+    qtbot.addWidget(panel)
+    pid = _start_long_study(qtbot, panel)
+    session.shutdown()
+    assert multiprocessing.active_children() == []
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)
