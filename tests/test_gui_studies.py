@@ -34,7 +34,7 @@ def _run(qtbot, panel):
         pass
 
 
-def test_sweep_runs_on_worker_and_matches_the_sim_core(qtbot, panel, tmp_path):
+def test_sweep_runs_in_a_study_process_and_matches_the_sim_core(qtbot, panel, tmp_path):
     panel.f_xs.set_text("0.4")
     panel.f_b.set_text("0")
     panel.f_beta.set_text("0.95:1.05:0.01")

@@ -100,3 +100,51 @@ def test_a_killed_child_is_one_error_line_naming_the_study():
     text = str(err.value)
     assert "\n" not in text and "study sweep" in text and "without a result" in text
     assert multiprocessing.active_children() == []
+
+
+_ORPHAN_PARENT = """
+import threading
+from afm_lab.experiments.studies_run import DEFAULT_DXS, run_in_process, validate_spec
+
+if __name__ == "__main__":
+    spec = validate_spec(dict(q=100.0, free_amplitude_nm=10.0, xs="0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8", B="0",
+                              beta="0.9:1.6:0.0005", beta_step=1.0, dxs=DEFAULT_DXS, study="sweep",
+                              direction="both", free=True))
+    run_in_process(spec, lambda f, s="": None, lambda c: None, threading.Event(),
+                   on_started=lambda pid: print(pid, flush=True))
+"""
+
+
+def _gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] == "Z"  # exited, not yet reaped
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="needs /proc")
+def test_an_orphaned_child_stops_by_itself(tmp_path):
+    """The GUI process killed (no shutdown): its study process ends at its next cancel check."""
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    import afm_lab
+
+    script = tmp_path / "parent.py"
+    script.write_text(_ORPHAN_PARENT)
+    env = dict(os.environ, PYTHONPATH=str(Path(afm_lab.__file__).parent.parent))
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                              env=env, text=True)
+    try:
+        assert parent.stdout is not None
+        child = int(parent.stdout.readline())
+    finally:
+        parent.kill()
+        parent.wait(10)
+    end = time.monotonic() + 15.0
+    while not _gone(child) and time.monotonic() < end:
+        time.sleep(0.1)
+    assert _gone(child)

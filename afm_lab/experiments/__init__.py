@@ -16,6 +16,8 @@ a result object with ``status``.
 * ``series``: ``Series`` (step sensitivity over B/Q, group statistics).
 * ``demo``: ``run_demo`` (the whole study against the virtual AFM), ``report``: its
   HTML/PNG/JSON report.
+* ``studies_run``: the Studies panel's simulation studies as plain data
+  (``compute_study``), run in a child process (``run_in_process``).
 * helpers: ``drive_control.DriveControl`` (designs, loads and switches drive records by
   the generator's capabilities), ``measure.AmplitudeMeter``, ``zaxis.ZAxis`` /
   ``run_loop_for``.

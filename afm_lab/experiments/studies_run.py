@@ -286,15 +286,18 @@ def _child_main(spec: StudySpec, conn, cancel_event, parent_pid: int) -> None:
         conn.send(("partial", curves))
 
     try:
-        result = compute_study(spec, report, publish, _ChildCancel(cancel_event, parent_pid))
-        flush()
-        conn.send(("done", result))
-    except Cancelled as exc:
-        conn.send(("cancelled", str(exc)))
-    except InputError as exc:  # rebuilt in the parent (an InputError does not pickle)
-        conn.send(("input_error", exc.field, exc.value, exc.limit, exc.detail))
-    except Exception as exc:  # noqa: BLE001 - reported to the parent as one line
-        conn.send(("error", type(exc).__name__, str(exc)))
+        try:
+            result = compute_study(spec, report, publish, _ChildCancel(cancel_event, parent_pid))
+            flush()
+            conn.send(("done", result))
+        except Cancelled as exc:
+            conn.send(("cancelled", str(exc)))
+        except InputError as exc:  # rebuilt in the parent (an InputError does not pickle)
+            conn.send(("input_error", exc.field, exc.value, exc.limit, exc.detail))
+        except Exception as exc:  # noqa: BLE001 - reported to the parent as one line
+            conn.send(("error", type(exc).__name__, " ".join(str(exc).split())))  # one line
+    except OSError:  # broken pipe: the parent is gone, nobody to tell
+        pass
     finally:
         conn.close()
 
