@@ -1,9 +1,11 @@
-"""Simulation studies panel: run a sweep on a worker, overlay, export PNG/CSV, refuse bad
+"""Simulation studies panel: run a sweep in a study process, overlay, export PNG/CSV, refuse bad
 entries at the field."""
 
 from __future__ import annotations
 
 import csv
+import multiprocessing
+import os
 
 import numpy as np
 import pytest
@@ -32,7 +34,7 @@ def _run(qtbot, panel):
         pass
 
 
-def test_sweep_runs_on_worker_and_matches_the_sim_core(qtbot, panel, tmp_path):
+def test_sweep_runs_in_a_study_process_and_matches_the_sim_core(qtbot, panel, tmp_path):
     panel.f_xs.set_text("0.4")
     panel.f_b.set_text("0")
     panel.f_beta.set_text("0.95:1.05:0.01")
@@ -40,6 +42,9 @@ def test_sweep_runs_on_worker_and_matches_the_sim_core(qtbot, panel, tmp_path):
     panel.free.setChecked(False)
     _run(qtbot, panel)
     assert [c.label for c in panel.curves] == ["xs=0.4 B=0 forward"]
+    # computed in a child process, not on a thread of the GUI's, and no child left
+    assert panel.study_pid is not None and panel.study_pid != os.getpid()
+    assert multiprocessing.active_children() == []
     expected = amplitude_sweep(CantileverModel(), np.arange(0.95, 1.05 + 1e-9, 0.01), 0.4, 0.0, "forward")
     np.testing.assert_allclose(panel.curves[0].y, expected.amplitude, rtol=1e-9)
     assert panel.table.rowCount() == 1
@@ -146,5 +151,43 @@ def test_branches_study_shows_unstable_branch_and_folds(qtbot, panel):
     dashed = [c for c in panel.curves if "unstable" in c.label]
     from PySide6.QtCore import Qt
 
-    assert all(c.style["style"] == Qt.DashLine for c in dashed)
+    from afm_lab.ui.studies_panel import LINE_STYLES
+
+    assert all(LINE_STYLES[c.style["style"]] == Qt.DashLine for c in dashed)
     assert panel.table.rowCount() == len(panel.curves)
+
+
+def _start_long_study(qtbot, panel):
+    panel.f_xs.set_text("0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8")
+    panel.f_beta.set_text("0.9:1.6:0.0005")
+    panel.direction.setCurrentText("both")
+    panel.form.revalidate()
+    panel.start()
+    qtbot.waitUntil(lambda: panel.study_pid is not None, timeout=60000)
+    return panel.study_pid
+
+
+def test_a_killed_study_process_is_one_error_line(qtbot, panel):
+    import signal
+
+    messages: list[str] = []
+    panel.status_message.connect(messages.append)
+    pid = _start_long_study(qtbot, panel)
+    assert pid != os.getpid()
+    with qtbot.waitSignal(panel.job.failed, timeout=15000):
+        os.kill(pid, signal.SIGKILL)
+    (line,) = [m for m in messages if m.startswith("study failed")]
+    assert "\n" not in line and "study sweep" in line
+    assert panel.run_button.isEnabled() or panel.job.state == "failed"
+    assert multiprocessing.active_children() == []
+
+
+def test_closing_the_session_ends_the_study_process(qtbot):
+    session = Session(None, "sim", "")
+    panel = StudiesPanel(session)
+    qtbot.addWidget(panel)
+    pid = _start_long_study(qtbot, panel)
+    session.shutdown()
+    assert multiprocessing.active_children() == []
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)
