@@ -9,7 +9,7 @@ Convention (the physics engine's): a drive is sum_n a_n cos(n w t + phi_n), harm
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Iterable
 
 import numpy as np
@@ -31,6 +31,11 @@ Harmonic = tuple[int, float, float]
 class Waveform:
     """One designed drive record, ready for a generator.
 
+    A ``Waveform`` is checked when it is made (``build_waveform``: every limit) but its
+    samples are synthesized only when ``samples_norm`` is first read, on the thread that
+    loads it: designing (and so validating) a drive costs no O(N) work, which keeps the
+    GUI thread's form checks short. ``samples_ready`` says whether they exist yet.
+
     ``samples_norm`` (float64 in [-1, 1]) times ``gain_v`` gives volts; ``gain_v`` is the
     true peak of the designed continuous waveform (``peak_v`` is the same number).
     ``freq_hz`` is the quantized frequency (``cycles`` whole cycles in ``n_samples``
@@ -42,7 +47,6 @@ class Waveform:
     """
 
     name: str
-    samples_norm: np.ndarray
     gain_v: float
     sample_rate_hz: float
     freq_hz: float
@@ -56,6 +60,24 @@ class Waveform:
     max_B: float
     max_drive_v: float
     output_limit_v: float
+    #: The synthesized record (None until ``samples_norm`` is first read).
+    _samples: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def samples_norm(self) -> np.ndarray:
+        """The record normalized to the true peak (float64 in [-1, 1], ``n_samples``
+        long), synthesized on first use and kept. Two threads reading it at once may both
+        synthesize; the results are identical."""
+        samples = self._samples
+        if samples is None:
+            samples = normalized_samples(self.harmonics, self.cycles, self.n_samples, self.peak_v)
+            object.__setattr__(self, "_samples", samples)  # a cache, not a change of value
+        return samples
+
+    @property
+    def samples_ready(self) -> bool:
+        """True once ``samples_norm`` has been synthesized."""
+        return self._samples is not None
 
     def info(self) -> dict:
         """What this record holds, as a generator stores it with the samples
@@ -297,16 +319,38 @@ def choose_record_length(
     return int(n[best[-1]])
 
 
+#: Samples per piece of the synthesis: each numpy call on a piece holds the GIL well
+#: under a millisecond, so a worker synthesizing a long record never stalls the Z loop
+#: or the GUI thread (a whole 1 M-sample ``np.cos`` holds it for tens of ms).
+SYNTH_CHUNK_SAMPLES = 2**16
+
+
 def synthesize(harmonics: tuple[Harmonic, ...], cycles: int, n_samples: int) -> np.ndarray:
     """Volts of sample i = sum_n a_n cos(2 pi n cycles i / N + phi_n), i = 0..N-1.
 
     The phase index is reduced modulo N in integers, so the record holds exactly
-    ``cycles`` periods and its last sample wraps onto its first."""
-    index = np.arange(n_samples, dtype=np.int64)
+    ``cycles`` periods and its last sample wraps onto its first. Computed in pieces of
+    ``SYNTH_CHUNK_SAMPLES``."""
     out = np.zeros(n_samples)
-    for n, amp, phase in harmonics:
-        k = (index * (n * cycles % n_samples)) % n_samples
-        out += amp * np.cos(2 * math.pi * k / n_samples + phase)
+    for start in range(0, n_samples, SYNTH_CHUNK_SAMPLES):
+        stop = min(start + SYNTH_CHUNK_SAMPLES, n_samples)
+        index = np.arange(start, stop, dtype=np.int64)
+        piece = out[start:stop]
+        for n, amp, phase in harmonics:
+            k = (index * (n * cycles % n_samples)) % n_samples
+            piece += amp * np.cos(2 * math.pi * k / n_samples + phase)
+    return out
+
+
+def normalized_samples(
+    harmonics: tuple[Harmonic, ...], cycles: int, n_samples: int, peak_v: float
+) -> np.ndarray:
+    """``synthesize`` divided by the true peak ``peak_v`` (V) and clipped to [-1, 1] (the
+    sampled record never exceeds the continuous peak but for rounding), in pieces."""
+    out = synthesize(harmonics, cycles, n_samples)
+    for start in range(0, n_samples, SYNTH_CHUNK_SAMPLES):
+        piece = out[start:start + SYNTH_CHUNK_SAMPLES]
+        np.clip(piece / peak_v, -1.0, 1.0, out=piece)
     return out
 
 
@@ -318,9 +362,11 @@ def build_waveform(
     n_samples: int,
     output_limit_v: float,
 ) -> Waveform:
-    """Quantize, synthesize and normalize; refuse a true peak above ``output_limit_v``
-    (stating the largest B for this A and the largest A for this B). The record length
-    and sample rate must already be checked."""
+    """Quantize and check; refuse a true peak above ``output_limit_v`` (stating the
+    largest B for this A and the largest A for this B). The record length and sample rate
+    must already be checked. The samples are not computed here: the returned
+    ``Waveform`` synthesizes them when ``samples_norm`` is first read (O(N), a worker's
+    job); everything else, every check included, costs O(harmonics)."""
     harm = normalize_harmonics(harmonics)
     freq_hz, cycles = quantize_frequency(requested_freq_hz, sample_rate_hz, n_samples)
     check_nyquist(freq_hz, max(n for n, _, _ in harm), sample_rate_hz)
@@ -340,10 +386,8 @@ def build_waveform(
             f"{max_drive:.6g} V)",
         )
     max_b = max_B_for(harm, output_limit_v) if a1 > 0 else float("nan")
-    samples = np.clip(synthesize(harm, cycles, n_samples) / peak, -1.0, 1.0)
     return Waveform(
         name=name,
-        samples_norm=samples,
         gain_v=peak,
         sample_rate_hz=float(sample_rate_hz),
         freq_hz=freq_hz,

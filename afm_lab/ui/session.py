@@ -9,6 +9,9 @@ procedures and wait for the workers, then ``experiments.safety.make_safe`` in th
 configured safe state (``Rig.safe_state``: hold, or hold and withdraw), then close the
 instruments.
 
+A simulated rig's plant kernels are loaded once in ``open`` (``warm_up_plant_kernels``)
+so none is loaded mid-session.
+
 Ownership: a panel's job that uses an instrument holds it (``submit_holding``: a lease
 on the rig, taken before the job starts, released when its function returns), so a
 conflicting request is refused at once with ``InstrumentBusy`` naming the holder.
@@ -19,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import logging
+import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -29,7 +33,8 @@ from afm_lab.config.backends import BACKEND_NAMES, backend_info
 from afm_lab.config.settings import RigSettings, load_rig_settings
 from afm_lab.errors import AfmLabError, DriverMissing, NotConnected
 from afm_lab.experiments.safety import make_safe
-from afm_lab.instruments.rig import build_rig
+from afm_lab.instruments.base import ERROR_SIGNAL_CHANNEL
+from afm_lab.instruments.rig import build_rig, build_sim_rig
 from afm_lab.ui.instrument_log import log_rig
 from afm_lab.ui.workers import JobRunner
 
@@ -50,6 +55,46 @@ def load_settings(config_path: str | None, backend: str | None):
         base = RigSettings.with_backend(backend)
         settings = dataclasses.replace(settings, generator=base.generator, digitizer=base.digitizer, daq=base.daq)
     return settings
+
+
+def warm_up_plant_kernels(rig) -> float:
+    """Load the virtual AFM's compiled kernels before the session is used, so that no
+    worker or Z-loop tick loads numba's cached code mid-session (it holds the GIL while
+    it loads, ~0.4 s the first time). Runs the code paths a session uses (a drive
+    playing, a DAQ read, a short digitizer record) on a throwaway simulated rig with the
+    same plant settings and its own virtual clock: ``rig`` itself is not touched. Does
+    nothing for a rig without a plant. Returns the seconds it took; a failure is logged,
+    never raised (the session then loads the kernels on first use)."""
+    plant = getattr(rig, "plant", None)
+    config = getattr(plant, "config", None)
+    if config is None:
+        return 0.0
+    from afm_lab.drive import burst_script, design_biharmonic
+
+    t0 = time.perf_counter()
+    try:
+        spare = build_sim_rig(config=config)
+        try:
+            gen, scope = spare.generator, spare.digitizer
+            wf = design_biharmonic(config.resonance_hz, 0.1 * gen.output_limit_v(), 0.0,
+                                   sample_rate_hz=10e6, n_samples=10_000, name="warmup")
+            gen.configure(wf.sample_rate_hz, wf.gain_v)
+            gen.write_waveform(wf.name, wf.samples_norm)
+            gen.write_script(burst_script([wf.name]))
+            gen.initiate()
+            spare.clock.advance(1e-3)
+            spare.daq.read(ERROR_SIGNAL_CHANNEL)
+            scope.configure_vertical(10.0)
+            scope.configure_horizontal(25e6, 2000)
+            scope.initiate()
+            scope.fetch(0, 2000)
+        finally:
+            spare.close()
+    except Exception as exc:  # noqa: BLE001 - a warm-up must never stop a session opening
+        log.warning("plant kernel warm-up failed: %s: %s", type(exc).__name__, exc)
+    took_s = time.perf_counter() - t0
+    log.info("plant kernels loaded in %.3f s", took_s)
+    return took_s
 
 
 def settings_backend(settings) -> str:
@@ -118,6 +163,7 @@ class Session(QObject):
             return cls(None, backend, f"cannot open the {backend} instruments ({type(exc).__name__}: {exc}). "
                        f"To {SIM_HINT}", settings, runs_dir, parent)
         log.info("backend %s open", backend)
+        warm_up_plant_kernels(rig)  # before any window or worker uses the rig
         return cls(log_rig(rig), getattr(rig, "backend", backend), "", settings, runs_dir, parent)
 
     def replace_rig(self, rig, backend: str) -> None:
