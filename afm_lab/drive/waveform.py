@@ -211,7 +211,8 @@ def true_peak(harmonics: Iterable[Harmonic]) -> float:
     best = int(np.argmax(values))
     step = 2 * math.pi / grid_n
     res = minimize_scalar(
-        lambda t: -abs(float(evaluate(harmonics, t))),
+        # math on one phase: numpy's per-call overhead made this most of a design's time
+        lambda t: -abs(sum(a * math.cos(n * t + p) for n, a, p in harmonics)),
         bounds=(theta[best] - step, theta[best] + step),
         method="bounded",
         options={"xatol": 1e-12},

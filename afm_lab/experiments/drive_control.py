@@ -15,7 +15,8 @@ that needs more gain than is configured forces a restart.
 
 Public API (procedures use ``set``; the GUI's Drive panel the finer steps):
 
-* ``design(freq_hz, drive_v, B)`` -> ``Waveform`` (checked, nothing loaded);
+* ``design(freq_hz, drive_v, B)`` -> ``Waveform`` (checked, nothing loaded, no samples
+  computed: cheap enough for a GUI-thread ``validate``; ``start``/``queue`` synthesize);
 * ``set(freq_hz, drive_v, B, sleep)``: design, then queue + switch, or start;
 * ``start(waveform)``: (re)start the generator with a designed ``Waveform``;
 * ``queue(waveform)``: make it the next waveform without changing what plays;
@@ -33,6 +34,7 @@ import numpy as np
 
 from afm_lab.config.limits import FGEN_5421, LAB
 from afm_lab.drive import burst_script, design_biharmonic
+from afm_lab.drive.waveform import SYNTH_CHUNK_SAMPLES
 from afm_lab.errors import InputError, InstrumentTimeout
 from afm_lab.sim.physics.linear import settling_time_norm
 
@@ -251,7 +253,15 @@ class DriveControl:
         return float(self.gen.gain_v())
 
     def _scaled(self, wf, gain_v: float) -> np.ndarray:
-        return np.clip(wf.samples_norm * (wf.gain_v / gain_v), -1.0, 1.0)
+        # In pieces: a whole-record multiply and clip would hold the GIL for tens of ms.
+        src = wf.samples_norm
+        out = np.empty_like(src)
+        ratio = wf.gain_v / gain_v
+        for start in range(0, src.size, SYNTH_CHUNK_SAMPLES):
+            piece = slice(start, start + SYNTH_CHUNK_SAMPLES)
+            np.multiply(src[piece], ratio, out=out[piece])
+            np.clip(out[piece], -1.0, 1.0, out=out[piece])
+        return out
 
     def stop(self) -> None:
         """Switch the drive off (anything queued is dropped)."""

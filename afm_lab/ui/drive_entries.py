@@ -51,7 +51,9 @@ def generator_limits(session) -> dict:
 
 
 def design_from_values(values: dict, limits: dict) -> DriveDesign:
-    """Call the drive module with the panel's entries; raises InputError naming the field."""
+    """Call the drive module with the panel's entries; raises InputError naming the field.
+    Every limit is checked but no sample is computed (the record is synthesized when a
+    worker loads it), so this is cheap enough for every keystroke on the GUI thread."""
     mode = values["mode"]
     n = values["n_samples"]
     common = dict(sample_rate_hz=values["sample_rate_hz"], n_samples=n,
