@@ -12,6 +12,7 @@ import threading
 
 import numpy as np
 import pytest
+from test_sim_afm_concurrency import HandClock
 
 from afm_lab.clock import VirtualClock, WallClock
 from afm_lab.fgen_script import parse_script
@@ -25,27 +26,6 @@ from afm_lab.sim.plant.virtual_afm import KEEPING_UP_LAG_S, PACER_THREAD_NAME, V
 
 STATUS_KEYS = {"plant_time_s", "lag_s", "lag_max_s", "keeping_up", "pacer_running"}
 
-
-class HandClock:
-    """A non-virtual clock (the wall-clock code paths) whose time the test sets."""
-
-    is_virtual = False
-
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def now(self) -> float:
-        return self.t
-
-    def sleep_until(self, t_s: float) -> None:
-        self.t = max(self.t, t_s)
-
-    def sleep(self, dt_s: float) -> None:
-        self.t += max(dt_s, 0.0)
-
-    def advance(self, dt_s: float) -> float:
-        self.sleep(dt_s)
-        return self.t
 
 
 @pytest.fixture
