@@ -27,7 +27,6 @@ from afm_lab.sim.plant.virtual_afm import KEEPING_UP_LAG_S, PACER_THREAD_NAME, V
 STATUS_KEYS = {"plant_time_s", "lag_s", "lag_max_s", "keeping_up", "pacer_running"}
 
 
-
 @pytest.fixture
 def closing():
     """Plants and rigs a test makes, closed afterwards (no pacer thread leaks)."""
