@@ -613,7 +613,9 @@ def test_gui_opening_a_corrupt_run_file_shows_one_status_line(qtbot, tmp_path, m
         for path in (bad, junk, tmp_path / "missing.h5", tmp_path):
             monkeypatch.setattr(acquisition_panel.QFileDialog, "getOpenFileName",
                                 staticmethod(lambda *a, p=path, **k: (str(p), "")))
-            panel.open_dialog()
+            n_before = len(messages)
+            panel.open_dialog()  # the file is opened on a worker: its one line comes later
+            qtbot.waitUntil(lambda n=n_before: len(messages) > n, timeout=20000)
     assert len(messages) == 4
     for path, text in zip((bad, junk, tmp_path / "missing.h5", tmp_path), messages):
         assert "\n" not in text and str(path) in text and "cannot be used" in text

@@ -57,7 +57,7 @@ def _serve_sim(args) -> int:
     overrides = dict(load_config(args.config).plant) if args.config is not None else {}
     if args.demo:
         overrides["demo"] = True
-    plant = VirtualAFM(plant_config_from(overrides, args.seed), WallClock())
+    plant = VirtualAFM(plant_config_from(overrides, args.seed), WallClock(), pacer=False)  # lazy: see sim/emulators/server.py
     stop = threading.Event()
     previous = {}
     if threading.current_thread() is threading.main_thread():

@@ -354,7 +354,10 @@ class SimInstrumentServers:
         if plant is None:
             from afm_lab.sim.plant.virtual_afm import VirtualAFM
 
-            plant = VirtualAFM(config, WallClock())
+            # Lazy, without a pacer: a SCPI DAQ read integrates up to its own time, so the
+            # error it answers is never older than the request (the pacer's published
+            # state lagged the drift by ~1 s in tests/test_visa_daq.py).
+            plant = VirtualAFM(config, WallClock(), pacer=False)
         self.plant = plant
         self.awg = Awg33500(plant, awg_model)
         self.scope = InfiniiVisionScope(plant, scope_model)
@@ -381,13 +384,18 @@ class SimInstrumentServers:
         return self
 
     def stop(self) -> None:
-        """Stop the servers, switch the drive off and end the acquisition (the Z command
-        keeps its value)."""
+        """Stop the servers, switch the drive off, end the acquisition and stop the plant's
+        pacer thread (the Z command keeps its value)."""
         for server in reversed(self._servers()):
             server.stop()
         self.daq.close()
         self.scope.close()
         self.awg.close()
+        # The plant's pacer thread (wall clock) ends with the servers: left running, every
+        # stopped server set kept integrating a plant nobody reads (tests ran dozens).
+        close = getattr(self.plant, "close", None)
+        if callable(close):
+            close()
 
     @property
     def resources(self) -> dict[str, str]:
