@@ -537,7 +537,7 @@ def test_serve_sim_serves_the_config_plant(tmp_path, capsys, monkeypatch):
     seen = []
 
     class Capture:
-        def __init__(self, config, clock):
+        def __init__(self, config, clock, **options):
             seen.append(config)
             raise _Built()
 
