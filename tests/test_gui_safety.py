@@ -60,13 +60,24 @@ def _plan_sweep(qtbot, drive, start_hz: float, stop_hz: float, step_hz: float) -
     click(qtbot, drive.plan_button)
 
 
-def _start_experiment(qtbot, w, key: str):
+def _start_experiment(qtbot, w, key: str, by_click: bool = True):
+    """Start procedure ``key`` with the Start button (``by_click``), or through the
+    button's slot: the second line of defence behind a button the guard disabled."""
     exp = w.show_panel("experiments")
     exp.choice.setCurrentIndex(exp.choice.findData(key))
     exp.validators[key].revalidate()
-    click(qtbot, exp.start_button)
+    if by_click:
+        click(qtbot, exp.start_button)
+    else:
+        exp.start()
     assert exp.job is not None
     return exp
+
+
+def _disabled_for(qtbot, w, button, reason: str) -> None:
+    """``button`` is disabled by the conflict guard with ``reason`` in its tooltip."""
+    qtbot.waitUntil(lambda: not button.isEnabled(), timeout=20000)
+    assert button.toolTip() == reason
 
 
 def _holder(w, resource: str):
@@ -83,7 +94,11 @@ def test_tune_refused_while_the_drive_sweep_holds_the_generator(qtbot, window):
     assert _holder(w, "generator") == "the drive sweep"
     assert "the drive sweep (generator)" in w.safety.holders_label.text()
 
-    exp = _start_experiment(qtbot, w, "tune")
+    exp = w.show_panel("experiments")
+    exp.choice.setCurrentIndex(exp.choice.findData("tune"))
+    _disabled_for(qtbot, w, exp.start_button, "the drive sweep holds the generator")
+    # behind the disabled button, the refusal after a click is still there
+    exp = _start_experiment(qtbot, w, "tune", by_click=False)
     qtbot.waitUntil(lambda: not exp.job.is_running(), timeout=20000)
     assert exp.form_error.text() == "the drive sweep holds the generator (the tune cannot start)"
     assert exp.form_error.isVisible() and "not started" in exp.run_label.text()
@@ -108,7 +123,8 @@ def test_acquire_refused_while_the_approach_holds_the_digitizer(qtbot, vwindow):
     exp = _start_experiment(qtbot, w, "approach")
     qtbot.waitUntil(lambda: _holder(w, "digitizer") == "the approach", timeout=20000)
     acq = w.show_panel("acquisition")
-    click(qtbot, acq.acquire_button)
+    _disabled_for(qtbot, w, acq.acquire_button, "the approach holds the digitizer")
+    acq.acquire()  # the second line of defence behind the disabled button
     assert acq.job is None
     assert acq.form_error.text() == "the approach holds the digitizer (the acquisition cannot start)"
     assert "the approach holds the digitizer" in w.statusBar().currentMessage()
@@ -116,6 +132,7 @@ def test_acquire_refused_while_the_approach_holds_the_digitizer(qtbot, vwindow):
     assert exp.job.state == "succeeded" and exp.result.status == "completed" and exp.result.engaged
     # afterwards the digitizer is free again: Acquire runs
     assert _holder(w, "digitizer") is None
+    qtbot.waitUntil(acq.acquire_button.isEnabled, timeout=5000)
     click(qtbot, acq.acquire_button)
     assert acq.job is not None
     qtbot.waitUntil(lambda: not acq.job.is_running(), timeout=60000)
@@ -128,7 +145,8 @@ def test_drive_buttons_refused_while_a_procedure_holds_the_generator(qtbot, vwin
     qtbot.waitUntil(lambda: _holder(w, "generator") == "the tune", timeout=20000)
     drive = w.show_panel("drive")
     drive.form.revalidate()
-    click(qtbot, drive.load_button)
+    _disabled_for(qtbot, w, drive.load_button, "the tune holds the generator")
+    drive.load_next()  # the second line of defence behind the disabled button
     assert drive.busy_label.text() == "the tune holds the generator (the drive cannot start)"
     assert drive.busy_label.isVisible() and not drive.loading
     assert exp.job.is_running()  # the tune goes on
@@ -296,7 +314,8 @@ def test_z_actions_refused_while_a_procedure_borrowed_the_loop(qtbot, window):
     borrowed = rig.ownership.borrow(loop.lease, "the series")
     try:
         before = z.step_total.text()
-        click(qtbot, z.step_up)
+        _disabled_for(qtbot, w, z.step_up, "the series holds the DAQ's Z channels")
+        z.apply_step(+1)  # the second line of defence behind the disabled button
         assert z.busy_label.text().startswith("the series holds the DAQ's Z channels")
         assert "(the Z step cannot start)" in z.busy_label.text()
         assert z.step_total.text() == before and loop.controller.step_v == 0.0
@@ -304,6 +323,8 @@ def test_z_actions_refused_while_a_procedure_borrowed_the_loop(qtbot, window):
         assert loop.running  # not stopped under the procedure's feet
     finally:
         borrowed.release()
+    qtbot.waitUntil(z.step_up.isEnabled, timeout=5000)  # the loop's own again
+    assert z.step_up.toolTip() == ""
     click(qtbot, z.step_up)
     assert loop.controller.step_v != 0.0
 

@@ -4,7 +4,13 @@ The title and the status bar name the live backend. When the backend could not o
 (e.g. no NI runtime), the status bar and a non-blocking dialog say so and offer to start
 the virtual AFM instead. The safety bar (STOP, WITHDRAW, who holds which instrument;
 ``afm_lab.ui.safety_bar``) sits above the panels whatever tab is open; Esc and Ctrl+.
-press STOP. The status bar also shows the Z loop's ticks and overruns (in a warning
+press STOP and F12 WITHDRAW, from any panel, also while an entry has focus (application
+shortcuts). The start buttons of the panels are registered with the bar's conflict guard
+(``widgets.ConflictGuard``, ``MainWindow._guard_buttons``): each is disabled, with the
+reason as its tooltip and in the status bar, while another job holds an instrument its
+job needs. Status messages stay until the next one replaces them, the full text on
+hover of the status bar, and every one goes to the log (``afm_lab.ui.status``: info,
+failures as warnings). The status bar also shows the Z loop's ticks and overruns (in a warning
 colour while it overran in the last ``OVERRUN_WARN_S``) and, on the virtual AFM, how
 far its plant is behind real time; both polled at ``STATUS_HZ`` (cheap, lock-free
 calls). Closing the window stops everything in the safe order (see
@@ -19,7 +25,7 @@ import math
 import time
 from pathlib import Path
 
-from PySide6.QtCore import QSettings, Qt, QTimer, Slot
+from PySide6.QtCore import QEvent, QSettings, Qt, QTimer, Slot
 from PySide6.QtGui import QAction, QCloseEvent, QImage, QKeySequence, QShortcut
 from PySide6.QtWidgets import (
     QApplication,
@@ -51,8 +57,22 @@ from afm_lab.ui.z_panel import ZPanel
 
 log = logging.getLogger("afm_lab.ui")
 
-#: Keys that press STOP anywhere in the window.
+#: Keys that press STOP anywhere in the application.
 STOP_SHORTCUTS = ("Esc", "Ctrl+.")
+#: Keys that press WITHDRAW anywhere in the application.
+WITHDRAW_SHORTCUTS = ("F12",)
+#: Words that make a status message a warning in the log (a refusal, a failure).
+WARNING_WORDS = ("fail", "error", "refused", "cannot", "not saved", "not started", "holds the", "unavailable",
+                 "disabled", "lost", "fault")
+
+status_log = logging.getLogger("afm_lab.ui.status")
+
+
+def status_level(text: str) -> int:
+    """The log level of a status message: WARNING for a refusal or a failure (see
+    ``WARNING_WORDS``), INFO otherwise."""
+    lowered = text.lower()
+    return logging.WARNING if any(w in lowered for w in WARNING_WORDS) else logging.INFO
 
 #: Panels in tab order: (key, Panel subclass built as ``cls(session, window)``).
 PANELS = (
@@ -108,13 +128,11 @@ class MainWindow(QMainWindow):
         bl.addWidget(banner_sim)
         # STOP / WITHDRAW above everything else, whatever tab is open.
         self.safety = SafetyBar(session, self)
-        self.safety.status_message.connect(self.show_status)
-        self.stop_shortcuts = []
-        for keys in STOP_SHORTCUTS:
-            sc = QShortcut(QKeySequence(keys), self)
-            sc.setContext(Qt.WindowShortcut)
-            sc.activated.connect(lambda: self.safety.stop())
-            self.stop_shortcuts.append(sc)
+        self.safety.status_message.connect(self._show_safety_status)
+        self._status_text = ""  # the message on show (a widget's status tip only covers it)
+        self._conflict_text = ""  # the conflict guard's last message
+        self.stop_shortcuts = [self._shortcut(keys, lambda: self.safety.stop()) for keys in STOP_SHORTCUTS]
+        self.withdraw_shortcuts = [self._shortcut(keys, self.safety.withdraw) for keys in WITHDRAW_SHORTCUTS]
         central = QWidget(self)
         cl = QVBoxLayout(central)
         cl.setContentsMargins(0, 0, 0, 0)
@@ -158,6 +176,7 @@ class MainWindow(QMainWindow):
         self.panels: dict[str, Panel] = {}
         for key, cls in panels:
             self._add_panel(key, cls)
+        self._guard_buttons()
 
         self.session.rig_changed.connect(self._on_rig_changed)
         self._update_backend_display()
@@ -183,6 +202,47 @@ class MainWindow(QMainWindow):
         panel.status_message.connect(self.show_status)
         self.panels[key] = panel
         self.tabs.addTab(panel, panel.title)
+
+    def _shortcut(self, keys: str, slot) -> QShortcut:
+        """An application-wide shortcut: it works from any panel (and a floating log),
+        also while an entry has the focus."""
+        sc = QShortcut(QKeySequence(keys), self)
+        sc.setContext(Qt.ApplicationShortcut)
+        sc.activated.connect(slot)
+        return sc
+
+    def _guard_buttons(self) -> None:
+        """Register the panels' start buttons with the conflict guard: what each one's job
+        holds, and the panel's own holders (never Cancel, STOP, WITHDRAW, Hold or Stop)."""
+        from afm_lab.ui.acquisition_panel import ACQ_HOLDER
+        from afm_lab.ui.drive_panel import DRIVE_HOLDER, SWEEP_HOLDER
+
+        guard = self.safety.conflicts
+        guard.status_message.connect(self._show_conflict)
+        guard.freed.connect(self._show_freed)
+        loop_holder = "the Z loop"
+        drive = self.panels.get("drive")
+        if drive is not None:
+            self.safety.drive_panel = drive
+            for button in (drive.load_button, drive.switch_button, drive.stop_button, drive.play_button):
+                guard.register(button, ("generator",), own=(DRIVE_HOLDER, SWEEP_HOLDER))
+        z = self.panels.get("z")
+        if z is not None:
+            guard.register(z.start_button, ("z",), own=(loop_holder,))
+            # these act through the session's loop: only a borrower of it is in the way
+            for button in (z.apply_button, z.enable_button, z.step_up, z.step_down):
+                guard.register(button, ("z",), shared=(loop_holder,))
+        acq = self.panels.get("acquisition")
+        if acq is not None:
+            guard.register(acq.acquire_button, ("digitizer",), own=(ACQ_HOLDER,))
+        exp = self.panels.get("experiments")
+        if exp is not None:
+            own = tuple(f"the {spec.procedure.name}" for spec in exp.specs.values())
+            # a procedure borrows the running Z loop: the loop holding Z is no conflict
+            guard.register(exp.start_button, lambda: exp.specs[exp.key].procedure.resources,
+                           label=lambda: f"Start {exp.key}", own=own, shared=(loop_holder,))
+            exp.choice.currentIndexChanged.connect(guard.refresh)
+        self.safety.refresh()
 
     def show_panel(self, key: str) -> Panel:
         panel = self.panels[key]
@@ -243,7 +303,7 @@ class MainWindow(QMainWindow):
         self.banner.setVisible(not self.session.connected)
         if not self.session.connected:
             self.banner_text.setText(self.session.message or "No instruments are connected.")
-            self.statusBar().showMessage(f"no instruments; {SIM_HINT}")
+            self.show_status(f"no instruments; {SIM_HINT}", logging.WARNING)
 
     @Slot()
     def refresh_status(self) -> None:
@@ -299,8 +359,42 @@ class MainWindow(QMainWindow):
         self.zloop_status.show()
 
     @Slot(str)
-    def show_status(self, text: str) -> None:
-        self.statusBar().showMessage(text, 10000)
+    def show_status(self, text: str, level: int | None = None) -> None:
+        """Show ``text`` in the status bar until the next message (no timeout), in full on
+        hover, and log it (``level``, default ``status_level(text)``)."""
+        status_log.log(status_level(text) if level is None else level, "%s", text)
+        self._set_status(text)
+
+    def _set_status(self, text: str) -> None:
+        self._status_text = text
+        bar = self.statusBar()
+        bar.showMessage(text)
+        bar.setToolTip(text)
+
+    @Slot(str)
+    def _show_safety_status(self, text: str) -> None:
+        self._set_status(text)  # the safety bar has logged it (as a warning)
+
+    @Slot(str)
+    def _show_conflict(self, text: str) -> None:
+        self._conflict_text = text
+        self.show_status(text, logging.INFO)
+
+    @Slot(str)
+    def _show_freed(self, text: str) -> None:
+        # Only over the guard's own message: never over a job's outcome.
+        if self._conflict_text and self._status_text == self._conflict_text:
+            self._conflict_text = ""
+            self.show_status(text, logging.INFO)
+
+    def event(self, event) -> bool:  # noqa: D102 - Qt name
+        # A widget's status tip (a menu entry under the mouse) shows in place of the
+        # message; when it goes (an empty tip) the message comes back instead of a blank.
+        if event.type() == QEvent.StatusTip:
+            tip = event.tip()
+            self.statusBar().showMessage(tip or self._status_text)
+            return True
+        return super().event(event)
 
     def _show_backend_problem(self) -> None:
         box = QMessageBox(QMessageBox.Warning, "Instruments not available",
@@ -329,7 +423,7 @@ class MainWindow(QMainWindow):
     @Slot()
     def _on_rig_changed(self) -> None:
         self._update_backend_display()
-        self.statusBar().showMessage(f"now using {self.session.backend_label()}", 10000)
+        self.show_status(f"now using {self.session.backend_label()}")
 
     # -- persistence --
     def save_settings(self) -> None:
@@ -432,4 +526,4 @@ class MainWindow(QMainWindow):
         event.accept()
 
 
-__all__ = ["MainWindow", "PANELS", "SIM_HINT"]
+__all__ = ["MainWindow", "PANELS", "SIM_HINT", "STOP_SHORTCUTS", "WITHDRAW_SHORTCUTS", "status_level"]

@@ -11,11 +11,25 @@ safe state is ``withdraw``, the withdraw ramp with progress. WITHDRAW cancels ev
 job and, once they have unwound, runs ``experiments.safety.withdraw`` on the safety lane. A job that fails with an
 instrument error (a lost instrument) puts the rig in its safe state the same way, and
 the bar says so. Nothing here talks to an instrument directly.
+
+State, one row beside the buttons (refreshed at ``REFRESH_HZ`` and on every job and rig
+event): the drive as the generator reads it back (the Drive panel's ``read_back()``,
+reused: read at 4 Hz while the Drive tab is on show, and by the bar while it is hidden
+at most every ``DRIVE_STALE_S`` and only while nothing holds the digitizer, so the GUI
+thread never waits behind a record; an older reading says its age), the Z loop (running
+/ held / off, from every loop on the rig), the tip (engaged / withdrawn / unknown, from
+what the rig knows: the last approach's outcome, the last withdraw, whatever moved Z
+since), the Z-loop overruns since the window opened (summed over every loop, never
+reset), the "held by" line and the rig's safe state. The bar's ``conflicts``
+(``widgets.ConflictGuard``) disables, on the same refresh, the buttons whose job needs
+an instrument another job holds.
 """
 
 from __future__ import annotations
 
 import logging
+import time
+import weakref
 
 from PySide6.QtCore import QTimer, Signal, Slot
 from PySide6.QtWidgets import QFrame, QHBoxLayout, QLabel, QProgressBar, QPushButton, QVBoxLayout, QWidget
@@ -23,14 +37,24 @@ from PySide6.QtWidgets import QFrame, QHBoxLayout, QLabel, QProgressBar, QPushBu
 from afm_lab.errors import InputError, InstrumentError, ReadbackUnavailable
 from afm_lab.config.limits import SAFETY
 from afm_lab.experiments.safety import hold_now, make_safe, stop_all, withdraw
+from afm_lab.ui.widgets import ConflictGuard
 
 log = logging.getLogger("afm_lab.ui.safety")
 
 #: How long the safety lane waits for cancelled jobs to unwind before it goes on (s).
 UNWIND_WAIT_S = 10.0
 
-#: Refresh of the "held by" line and the buttons' state (Hz).
+#: Refresh of the "held by" line, the indicators and the buttons' state (Hz).
 REFRESH_HZ = 4.0
+#: A drive read-back older than this (s) is read again by the bar while the Drive tab is
+#: hidden (when nothing holds the digitizer), and shown with its age.
+DRIVE_STALE_S = 1.0
+#: Holders whose hold on Z does not move the tip: the Z loop (it holds the amplitude)
+#: and the withdraw (it says where it left Z).
+Z_KEEPERS = ("the Z loop", "the withdraw")
+
+#: Colours of the indicators: normal, attention, fault.
+TEXT_COLOR, ATTENTION_COLOR, FAULT_COLOR = "#202020", "#b36b00", "#b00020"
 
 STOP_STYLE = ("QPushButton { background: #c62828; color: white; font-weight: bold; font-size: 15pt;"
               " padding: 4px 22px; border-radius: 4px; }"
@@ -79,6 +103,37 @@ def describe_hold(done: dict) -> str:
     return text
 
 
+def describe_drive(pb, age_s: float | None = None) -> str:
+    """The bar's drive indicator from a generator ``Playback`` (None: not known):
+    ``"drive on: 294.9000 kHz, 25.0 mV, B = 0.00"``, ``"drive off"``; ``age_s`` (s) of an
+    older reading is added (``"(read 12 s ago)"``)."""
+    if pb is None:
+        text = "drive: unknown"
+    elif not pb.running:
+        text = "drive off"
+    else:
+        info = pb.playing_info or {}
+        if "freq_hz" in info:
+            text = f"drive on: {float(info['freq_hz']) / 1e3:.4f} kHz"
+            if "drive_v" in info:
+                text += f", {float(info['drive_v']) * 1e3:.1f} mV"
+            if "B" in info:
+                text += f", B = {float(info['B']):.2f}"
+        else:
+            text = f"drive on: record {pb.playing or '?'}"
+    if age_s is not None and age_s >= DRIVE_STALE_S:
+        text += f" (read {age_s:.0f} s ago)"
+    return text
+
+
+def loop_state(loop) -> str:
+    """``"running"`` (closed loop), ``"held"`` (ticking, controller held) or ``"off"``."""
+    if loop is None or not getattr(loop, "running", False):
+        return "off"
+    controller = getattr(loop, "controller", None)
+    return "running" if controller is None or controller.enabled else "held"
+
+
 class SafetyBar(QFrame):
     """STOP, WITHDRAW, the "held by" line and the last safety action's outcome."""
 
@@ -94,16 +149,17 @@ class SafetyBar(QFrame):
         self.last_withdraw = None  # the last WithdrawResult
         self._closed = False
 
-        self.stop_button = QPushButton("STOP", self)
+        self.stop_button = QPushButton("&STOP", self)
         self.stop_button.setObjectName("safety_stop")
         self.stop_button.setStyleSheet(STOP_STYLE)
-        self.stop_button.setToolTip("Esc or Ctrl+.: stop every job at once (drive off, Z loop held, digitizer "
-                                    "aborted), then the rig's safe state")
+        self.stop_button.setToolTip("Esc, Ctrl+. or Alt+S: stop every job at once (drive off, Z loop held, "
+                                    "digitizer aborted), then the rig's safe state")
         self.stop_button.clicked.connect(lambda: self.stop())
-        self.withdraw_button = QPushButton("WITHDRAW", self)
+        self.withdraw_button = QPushButton("&WITHDRAW", self)
         self.withdraw_button.setObjectName("safety_withdraw")
         self.withdraw_button.setStyleSheet(WITHDRAW_STYLE)
-        self.withdraw_button.setToolTip("stop every job, then retract Z fully and back the coarse positioner off")
+        self.withdraw_button.setToolTip("F12 or Alt+W: stop every job, then retract Z fully and back the coarse "
+                                        "positioner off")
         self.withdraw_button.clicked.connect(self.withdraw)
         self.progress = QProgressBar(self)
         self.progress.setObjectName("safety_progress")
@@ -118,6 +174,30 @@ class SafetyBar(QFrame):
         self.holders_label.setWordWrap(True)
         self.safe_state_label = QLabel("", self)
         self.safe_state_label.setObjectName("safety_safe_state")
+        # The indicators: one row of short labels (readable at 1024 px), the details on hover.
+        self.drive_label = QLabel("drive: unknown", self)
+        self.drive_label.setObjectName("safety_drive")
+        self.zloop_label = QLabel("Z loop: off", self)
+        self.zloop_label.setObjectName("safety_zloop")
+        self.tip_label = QLabel("tip: unknown", self)
+        self.tip_label.setObjectName("safety_tip")
+        self.overruns_label = QLabel("overruns: 0", self)
+        self.overruns_label.setObjectName("safety_overruns")
+        self.overruns_label.setToolTip("Z-loop overruns since the window opened, summed over every loop")
+
+        #: Buttons disabled while another job holds what they need (registered by the window).
+        self.conflicts = ConflictGuard(session, self)
+        #: The Drive panel (its ``readback`` / ``read_back()``); set by the window.
+        self.drive_panel = None
+        self._drive_seen: tuple[object, float] = (None, -1.0)  # (Playback, monotonic s when first seen)
+        self._drive_dirty = True  # the drive may have changed since the last reading
+        #: Z-loop overruns since the window opened, over every loop (never reset).
+        self.overruns_total = 0
+        self._overruns_by_loop: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+        #: What the rig knows of the tip: "engaged", "withdrawn" or "unknown", and why.
+        self.tip = "unknown"
+        self.tip_why = "no approach or withdraw since the window opened"
+        self._withdrawn_seen = None  # the rig's ``ownership.withdrawn_at`` when last looked at
 
         row = QHBoxLayout(self)
         row.setContentsMargins(6, 4, 6, 4)
@@ -128,38 +208,176 @@ class SafetyBar(QFrame):
         cl = QVBoxLayout(col)
         cl.setContentsMargins(8, 0, 0, 0)
         cl.setSpacing(0)
+        ind = QHBoxLayout()
+        ind.setSpacing(14)
+        for lab in (self.drive_label, self.zloop_label, self.tip_label, self.overruns_label):
+            ind.addWidget(lab)
+        ind.addStretch(1)
+        ind.addWidget(self.safe_state_label)
+        cl.addLayout(ind)
         cl.addWidget(self.holders_label)
         cl.addWidget(self.state_label)
         row.addWidget(col, 1)
-        row.addWidget(self.safe_state_label)
+        self.state_label.hide()  # no room taken before the first safety action
 
         self._timer = QTimer(self)
         self._timer.setInterval(int(1000 / REFRESH_HZ))
         self._timer.timeout.connect(self.refresh)
         self._timer.start()
-        session.rig_changed.connect(self.refresh)
+        session.rig_changed.connect(self._on_rig_changed)
+        session.zloop_changed.connect(self.refresh)
         session.runner.job_done.connect(self._on_job_done)
         session.runner.job_started.connect(lambda _job: self.refresh())  # the new job's lease at once
-        self.refresh()
+        self._on_rig_changed()
 
     # -- display --
     @Slot()
     def refresh(self) -> None:
-        """Buttons enabled while a rig is connected; who holds what; the safe state."""
+        """Buttons enabled while a rig is connected; who holds what; the indicators; the
+        conflicting buttons disabled."""
         connected = self.session.connected
         self.stop_button.setEnabled(connected)
         withdrawing = self.withdraw_job is not None and self.withdraw_job.is_running()
         self.withdraw_button.setEnabled(connected and not withdrawing)
+        loops = self._loops()
+        self._count_overruns(loops)
+        self._show_zloop(loops)
         if not connected:
             self.holders_label.setText("no instruments connected")
             self.safe_state_label.setText("")
+            self.drive_label.setText("drive: not connected")
+            self._show_tip()
+            self.conflicts.refresh()
             return
         rig = self.session.rig
-        self.holders_label.setText(describe_holders(rig.ownership.holders()))
+        holders = rig.ownership.holders()
+        self.holders_label.setText(describe_holders(holders))
         self.safe_state_label.setText(f"safe state: {rig.safe_state}")
+        self._show_drive(holders)
+        self._follow_tip(rig, holders, loops)
+        self._show_tip()
+        self.conflicts.refresh()
+
+    # -- indicators --
+    def _loops(self) -> list:
+        """The session's Z loop and every loop running on the rig (a procedure's own)."""
+        out = [] if self.session.zloop is None else [self.session.zloop]
+        if self.session.connected:
+            try:
+                running = list(self.session.rig.ownership.loops)
+            except RuntimeError:  # the set changed under the copy (a loop starting): next time
+                running = []
+            out += [lp for lp in running if all(lp is not o for o in out)]
+        return out
+
+    def _count_overruns(self, loops) -> None:
+        """Add what each loop overran since the last look (a loop seen for the first time
+        counts from 0: its count is of its own run)."""
+        for loop in loops:
+            try:
+                n = int(loop.health().get("overruns", 0))
+            except Exception as exc:  # noqa: BLE001 - an indicator must never break the window
+                log.debug("Z loop health unavailable: %s", exc)
+                continue
+            try:
+                seen = self._overruns_by_loop.get(loop, 0)
+                self._overruns_by_loop[loop] = max(n, seen)
+            except TypeError:  # not weakly referenceable: counted from its own start each time
+                seen = 0
+            if n > seen:
+                self.overruns_total += n - seen
+        self.overruns_label.setText(f"overruns: {self.overruns_total}")
+        self._color(self.overruns_label, ATTENTION_COLOR if self.overruns_total else TEXT_COLOR)
+
+    def _show_zloop(self, loops) -> None:
+        states = [loop_state(lp) for lp in loops]
+        state = "running" if "running" in states else "held" if "held" in states else "off"
+        fault = next((getattr(lp, "fault", None) for lp in loops if getattr(lp, "fault", None)), None)
+        text = f"Z loop: {state}" + (", fault" if fault and state == "off" else "")
+        self.zloop_label.setText(text)
+        self.zloop_label.setToolTip(f"stopped by a fault: {fault}" if fault and state == "off" else
+                                    {"running": "the loop holds the amplitude at the setpoint",
+                                     "held": "the loop ticks with its controller held: Z does not follow",
+                                     "off": "no Z loop running: Z stays where it was left"}[state])
+        self._color(self.zloop_label, FAULT_COLOR if fault and state == "off" else
+                    ATTENTION_COLOR if state == "held" else TEXT_COLOR)
+
+    def _show_drive(self, holders: dict) -> None:
+        panel = self.drive_panel
+        if panel is None:
+            self.drive_label.setText("drive: unknown")
+            self.drive_label.setToolTip("no Drive panel: the generator is not read back")
+            return
+        now = time.monotonic()
+        pb, first_s = self._drive_seen
+        if panel.readback is not pb:
+            pb, first_s = panel.readback, now
+            self._drive_dirty = False
+        elif (not panel.isVisible() and (self._drive_dirty or now - first_s >= DRIVE_STALE_S)
+              and "digitizer" not in holders):
+            # The Drive tab is hidden, so it does not read back; nothing holds the
+            # digitizer, so no record is being made that the read-back would wait for.
+            pb, first_s = panel.read_back(), now
+            self._drive_dirty = False
+        self._drive_seen = (pb, first_s)
+        self.drive_label.setText(describe_drive(pb, now - first_s))
+        if pb is not None and pb.running:
+            from afm_lab.ui.drive_panel import describe_record
+
+            tip = "generator reports: " + describe_record(pb.playing_info or {}, pb.playing)
+            if pb.queued is not None:
+                tip += "; queued: " + describe_record(pb.queued_info or {}, pb.queued)
+        else:
+            tip = "read back from the generator (playback), not what was last asked"
+        holder = holders.get("generator")
+        if holder:
+            tip += f"; {holder} holds the generator"
+        self.drive_label.setToolTip(tip)
+
+    def _follow_tip(self, rig, holders: dict, loops) -> None:
+        """Engaged / withdrawn / unknown from what the rig knows (no instrument traffic)."""
+        withdrawn_at = rig.ownership.withdrawn_at
+        if withdrawn_at is not None and withdrawn_at is not self._withdrawn_seen:
+            self._withdrawn_seen = withdrawn_at
+            self._set_tip("withdrawn", "Z retracted and the positioner backed off by the last withdraw")
+            return
+        mover = holders.get("positioner")
+        z_holder = holders.get("z")
+        zloop = self.session.zloop
+        lease = getattr(zloop, "lease", None)
+        borrowed = lease is not None and getattr(lease, "borrower", None) is not None
+        if mover is None and z_holder is not None and z_holder not in Z_KEEPERS and not borrowed:
+            mover = z_holder  # a procedure driving Z itself
+        if mover is not None and mover != "the withdraw":
+            self._set_tip("unknown", f"{mover} moves the tip")
+        elif self.tip == "withdrawn" and any(loop_state(lp) == "running" for lp in loops):
+            self._set_tip("unknown", "a Z loop is closed after the withdraw: it moves Z")
+
+    def _set_tip(self, state: str, why: str) -> None:
+        self.tip, self.tip_why = state, why
+
+    def _show_tip(self) -> None:
+        self.tip_label.setText(f"tip: {self.tip}")
+        self.tip_label.setToolTip(self.tip_why)
+        self._color(self.tip_label, ATTENTION_COLOR if self.tip == "engaged" else TEXT_COLOR)
+
+    @staticmethod
+    def _color(label: QLabel, color: str) -> None:
+        if label.property("color") != color:  # a style sheet change restyles: only on change
+            label.setProperty("color", color)
+            label.setStyleSheet(f"QLabel {{ color: {color}; }}")
+
+    def _on_rig_changed(self) -> None:
+        self._drive_seen = (None, time.monotonic())
+        self._drive_dirty = True
+        self._withdrawn_seen = self.session.rig.ownership.withdrawn_at if self.session.connected else None
+        self._set_tip("unknown", "no approach or withdraw since the instruments were opened")
+        self.refresh()
 
     def _say(self, text: str) -> None:
         self.state_label.setText(text)
+        self.state_label.setToolTip(text)  # in full, when the bar is too narrow
+        self.state_label.show()
         self.status_message.emit(text)
         log.warning("%s", text)
 
@@ -191,6 +409,7 @@ class SafetyBar(QFrame):
             lock.release()
         done["jobs_cancelled"] = asked_jobs
         self.last_stop = done
+        self._drive_dirty = True  # the drive went off: read it back again
         then = "; withdrawing..." if state == "withdraw" else " (safe state: hold)"
         self._say(f"{reason}: {describe_hold(done)}{then}")
         self._start_withdraw(reason, hold_again=True, withdraw_too=state == "withdraw")
@@ -253,9 +472,22 @@ class SafetyBar(QFrame):
 
     @Slot(object)
     def _on_job_done(self, job) -> None:
-        """A panel's job lost its instrument: put the rig in its safe state and say so."""
+        """A job ended: what it tells about the tip (an approach's outcome); the
+        indicators and buttons at once. A panel's job that lost its instrument: put the
+        rig in its safe state and say so."""
         if self._closed:
             return  # the window is closing: Session.shutdown makes the rig safe
+        self._drive_dirty = True  # a job may have changed the drive
+        engaged = getattr(job.result, "engaged", None) if job.state == "succeeded" else None
+        if engaged is not None and self.session.connected:
+            withdrawn_at = self.session.rig.ownership.withdrawn_at
+            if engaged:
+                self._withdrawn_seen = withdrawn_at  # an earlier withdraw is history now
+                self._set_tip("engaged", f"{job.name}: engaged, handed over to the Z loop")
+            elif withdrawn_at is self._withdrawn_seen:  # (a withdraw of its own says "withdrawn")
+                self._set_tip("unknown", f"{job.name} ended without engaging: "
+                              f"{getattr(job.result, 'status', '?')}")
+        self.refresh()
         if job.lane != "work" or job.state != "failed" or not lost_instrument(job.error):
             return
         if job.makes_safe_itself:
@@ -268,4 +500,4 @@ class SafetyBar(QFrame):
         self._timer.stop()
 
 
-__all__ = ["SafetyBar", "describe_holders", "describe_withdraw", "lost_instrument"]
+__all__ = ["SafetyBar", "describe_drive", "describe_holders", "describe_withdraw", "loop_state", "lost_instrument"]

@@ -1,12 +1,14 @@
 """Small shared widgets: the panel base class, a job progress box (bar, status, time
 remaining, cancel), a scrolling control column and the layout helpers every panel uses
-(form group boxes, buttons, error line, columns, splitters, the panel layout)."""
+(form group boxes, buttons, error line, columns, splitters, the panel layout) and the
+conflict guard (buttons disabled, with the reason, while another job holds what they
+need)."""
 
 from __future__ import annotations
 
 from typing import Callable, Iterable, Union
 
-from PySide6.QtCore import QSettings, QSize, Qt, Signal, Slot
+from PySide6.QtCore import QObject, QSettings, QSize, Qt, Signal, Slot
 from PySide6.QtWidgets import (
     QFormLayout,
     QGroupBox,
@@ -323,3 +325,156 @@ def panel_layout(panel: QWidget, columns: Iterable[QWidget], main: QWidget, size
     for w in below:
         outer.addWidget(w)
     return splitter
+
+
+# -- conflicts: buttons disabled before the click ------------------------------------------
+Resources = Union[tuple, Callable[[], tuple]]
+
+
+def describe_conflict(holders: dict[str, str], own: Iterable[str] = ()) -> str:
+    """Why a button is disabled, in operator words, from ``{resource: holder}`` of the
+    resources it needs that others hold: ``"the approach holds the digitizer"`` (several
+    resources of one holder joined with "and"); ``"running: the drive sweep"`` when the
+    holder is the panel's own job (``own``). Empty when nothing is held."""
+    from afm_lab.instruments.ownership import RESOURCES
+
+    by: dict[str, list[str]] = {}
+    for resource, holder in holders.items():
+        by.setdefault(holder, []).append(RESOURCES.get(resource, resource))
+    own = set(own)
+    parts = [f"running: {h}" if h in own else f"{h} holds {' and '.join(names)}" for h, names in by.items()]
+    return "; ".join(parts)
+
+
+class _Guarded:
+    """One registered button: the gate widget around it and what it needs."""
+
+    def __init__(self, button: QPushButton, gate: QWidget | None, resources: Resources, label,
+                 own: tuple[str, ...], shared: tuple[str, ...]) -> None:
+        self.button = button
+        self.gate = gate
+        self.resources = resources
+        self.label = label
+        self.own = own
+        self.shared = shared
+        self.reason = ""  # why it is disabled now ("" while free)
+        self.tooltip = ""  # the button's own tooltip while it is disabled
+
+    def needs(self) -> tuple:
+        return tuple(self.resources() if callable(self.resources) else self.resources)
+
+    def name(self) -> str:
+        text = self.label() if callable(self.label) else self.label
+        return text or self.button.text().replace("&", "")
+
+
+def _gate(button: QPushButton) -> QWidget | None:
+    """Put ``button`` inside a borderless widget of its own at the same place in its
+    layout (None when it is not in a layout). Disabling the gate disables the button
+    without touching the button's own enabled state: whatever the panel sets meanwhile
+    (entries valid, busy) is what the button shows once the gate opens (Qt: a child is
+    enabled when its parent is, unless it was explicitly disabled)."""
+    parent = button.parentWidget()
+    layout = parent.layout() if parent is not None else None
+    if layout is None:
+        return None
+    gate = QWidget(parent)
+    gate.setObjectName(f"{button.objectName() or 'button'}_gate")
+    if layout.replaceWidget(button, gate) is None:
+        gate.deleteLater()
+        return None
+    row = QHBoxLayout(gate)
+    row.setContentsMargins(0, 0, 0, 0)
+    row.setSpacing(0)
+    row.addWidget(button)
+    gate.setSizePolicy(button.sizePolicy())
+    return gate
+
+
+class ConflictGuard(QObject):
+    """Buttons whose job would conflict with a running one are disabled before the click.
+
+    ``register(button, resources)`` names the rig resources the button's job holds
+    (``instruments.ownership.RESOURCES``; a callable when they depend on a choice, e.g.
+    the chosen procedure). ``refresh()`` (the safety bar's timer and its job/rig events)
+    disables every registered button one of whose resources another job holds, with the
+    reason as its tooltip ("the approach holds the digitizer"), and emits
+    ``status_message`` with the reasons of the buttons that have just become disabled
+    (not for the panel's own running job);
+    once the resources are free the button gets its own tooltip and state back (and
+    ``freed`` says which buttons are back). ``own``: the panel's own holders (the button
+    is disabled with "running: <holder>"); ``shared``: holders the job works through, not
+    against (the Z loop that a procedure borrows). The panels' own refusal after a click
+    stays as the second line of defence. Reads ``rig.ownership`` only: no instrument
+    traffic.
+    """
+
+    status_message = Signal(str)
+    freed = Signal(str)
+
+    def __init__(self, session, parent: QObject | None = None) -> None:
+        super().__init__(parent)
+        self.session = session
+        self.entries: list[_Guarded] = []
+
+    def register(self, button: QPushButton, resources: Resources, label=None, own: Iterable[str] = (),
+                 shared: Iterable[str] = ()) -> None:
+        """Guard ``button`` (see the class docstring); ``label`` (text or callable) names
+        it in the status bar (default its text)."""
+        entry = _Guarded(button, _gate(button), resources, label, tuple(own), tuple(shared))
+        self.entries.append(entry)
+        self._apply(entry, self._reason(entry))
+
+    def reason_for(self, button: QPushButton) -> str:
+        """Why ``button`` is disabled by the guard now ("" when it is not)."""
+        return next((e.reason for e in self.entries if e.button is button), "")
+
+    def _reason(self, entry: _Guarded) -> str:
+        if not self.session.connected:
+            return ""
+        ownership = self.session.rig.ownership
+        held = {}
+        for resource in entry.needs():
+            holder = ownership.holder_of(resource)
+            if holder is not None and holder not in entry.shared:
+                held[resource] = holder
+        return describe_conflict(held, entry.own)
+
+    def _apply(self, entry: _Guarded, reason: str) -> bool:
+        """Set ``entry`` to ``reason`` ("" opens it); True when it changed."""
+        if reason == entry.reason:
+            return False
+        button = entry.button
+        if not entry.reason:
+            entry.tooltip = button.toolTip()
+        entry.reason = reason
+        if entry.gate is not None:
+            entry.gate.setEnabled(not reason)
+        else:  # not in a layout: the button itself (the panel's own state is not kept)
+            button.setEnabled(not reason)
+        button.setToolTip(reason or entry.tooltip)
+        return True
+
+    @Slot()
+    def refresh(self) -> None:
+        """Disable / enable the registered buttons from who holds what now."""
+        blocked: dict[str, list[str]] = {}
+        opened: list[str] = []
+        for entry in self.entries:
+            try:
+                reason = self._reason(entry)
+            except Exception:  # noqa: BLE001 - an indicator must never break the window
+                continue
+            was = entry.reason
+            if self._apply(entry, reason):
+                if reason:
+                    blocked.setdefault(reason, []).append(entry.name())
+                elif was:
+                    opened.append(entry.name())
+        # A panel's own running job is no news to the operator who started it: its
+        # buttons say so on hover only.
+        news = [r for r in blocked if not r.startswith("running: ")]
+        if news:
+            self.status_message.emit("; ".join(f"{', '.join(blocked[r])} disabled ({r})" for r in news))
+        if opened:
+            self.freed.emit(f"{', '.join(opened)}: no other job holds what they need now")
