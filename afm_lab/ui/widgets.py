@@ -466,8 +466,10 @@ class ConflictGuard(QObject):
             except Exception:  # noqa: BLE001 - an indicator must never break the window
                 continue
             was = entry.reason
+            # What the panel itself wants now (the gate keeps the button's own state).
+            wanted = not entry.button.testAttribute(Qt.WA_ForceDisabled)
             if self._apply(entry, reason):
-                if reason:
+                if reason and wanted:  # a button the panel had disabled anyway is no news
                     blocked.setdefault(reason, []).append(entry.name())
                 elif was:
                     opened.append(entry.name())
