@@ -12,6 +12,7 @@ from afm_lab.clock import VirtualClock
 from afm_lab.errors import NotConnected, ReadbackUnavailable
 from afm_lab.ui.main_window import PANELS, MainWindow
 from afm_lab.ui.persistence import open_settings
+from afm_lab.ui.safety_bar import describe_drive
 from afm_lab.ui.session import Session
 from afm_lab.zcontrol import z_command_limits_v
 
@@ -347,6 +348,8 @@ def test_drive_read_back_after_a_cancelled_sweep(qtbot, window):
     assert drive.playing_label.text().startswith(
         f"generator reports: {pb.playing_info['freq_hz'] / 1e3:.4f} kHz, {pb.playing_info['drive_v'] * 1e3:.1f} mV")
     assert pb.playing_info["freq_hz"] < drive.plan.points[-1].freq_hz  # not the plan's end
+    w.safety.refresh()  # the safety bar shows the same read-back
+    assert w.safety.drive_label.text() == describe_drive(pb)
 
 
 def test_stop_during_a_slow_withdraw_switches_the_drive_off_at_once(qtbot, window):

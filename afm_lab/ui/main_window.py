@@ -6,7 +6,7 @@ the virtual AFM instead. The safety bar (STOP, WITHDRAW, who holds which instrum
 ``afm_lab.ui.safety_bar``) sits above the panels whatever tab is open; Esc and Ctrl+.
 press STOP and F12 WITHDRAW, from any panel, also while an entry has focus (application
 shortcuts). The start buttons of the panels are registered with the bar's conflict guard
-(``widgets.ConflictGuard``, ``MainWindow._guard_buttons``): each is disabled, with the
+(``widgets.ConflictGuard``, ``MainWindow.guard_buttons``): each is disabled, with the
 reason as its tooltip and in the status bar, while another job holds an instrument its
 job needs. Status messages stay until the next one replaces them, the full text on
 hover of the status bar, and every one goes to the log (``afm_lab.ui.status``: info,
@@ -176,7 +176,7 @@ class MainWindow(QMainWindow):
         self.panels: dict[str, Panel] = {}
         for key, cls in panels:
             self._add_panel(key, cls)
-        self._guard_buttons()
+        self.guard_buttons()
 
         self.session.rig_changed.connect(self._on_rig_changed)
         self._update_backend_display()
@@ -211,7 +211,7 @@ class MainWindow(QMainWindow):
         sc.activated.connect(slot)
         return sc
 
-    def _guard_buttons(self) -> None:
+    def guard_buttons(self) -> None:
         """Register the panels' start buttons with the conflict guard: what each one's job
         holds, and the panel's own holders (never Cancel, STOP, WITHDRAW, Hold or Stop)."""
         from afm_lab.ui.acquisition_panel import ACQ_HOLDER

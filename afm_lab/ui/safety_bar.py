@@ -317,7 +317,11 @@ class SafetyBar(QFrame):
               and "digitizer" not in holders):
             # The Drive tab is hidden, so it does not read back; nothing holds the
             # digitizer, so no record is being made that the read-back would wait for.
-            pb, first_s = panel.read_back(), now
+            try:
+                pb, first_s = panel.read_back(), now
+            except Exception as exc:  # noqa: BLE001 - an indicator must never break the window
+                log.debug("drive read-back unavailable: %s", exc)
+                pb = None
             self._drive_dirty = False
         self._drive_seen = (pb, first_s)
         self.drive_label.setText(describe_drive(pb, now - first_s))
