@@ -49,7 +49,7 @@ from afm_lab.ui.acquisition_panel import AcquisitionPanel
 from afm_lab.ui.drive_panel import DrivePanel
 from afm_lab.ui.experiments_panel import ExperimentsPanel
 from afm_lab.ui.log_panel import LogPanel
-from afm_lab.ui.safety_bar import SafetyBar
+from afm_lab.ui.safety_bar import ZLOOP_HOLDER, SafetyBar
 from afm_lab.ui.session import SIM_HINT, Session
 from afm_lab.ui.studies_panel import StudiesPanel
 from afm_lab.ui.widgets import Panel, save_png
@@ -220,7 +220,7 @@ class MainWindow(QMainWindow):
         guard = self.safety.conflicts
         guard.status_message.connect(self._show_conflict)
         guard.freed.connect(self._show_freed)
-        loop_holder = "the Z loop"
+        loop_holder = ZLOOP_HOLDER
         drive = self.panels.get("drive")
         if drive is not None:
             self.safety.drive_panel = drive

@@ -49,9 +49,12 @@ REFRESH_HZ = 4.0
 #: A drive read-back older than this (s) is read again by the bar while the Drive tab is
 #: hidden (when nothing holds the digitizer), and shown with its age.
 DRIVE_STALE_S = 1.0
+#: How ownership names a Z loop of its own (``ZLoop``'s default holder) and the withdraw
+#: (``experiments.safety.withdraw``).
+ZLOOP_HOLDER, WITHDRAW_HOLDER = "the Z loop", "the withdraw"
 #: Holders whose hold on Z does not move the tip: the Z loop (it holds the amplitude)
 #: and the withdraw (it says where it left Z).
-Z_KEEPERS = ("the Z loop", "the withdraw")
+Z_KEEPERS = (ZLOOP_HOLDER, WITHDRAW_HOLDER)
 
 #: Colours of the indicators: normal, attention, fault.
 TEXT_COLOR, ATTENTION_COLOR, FAULT_COLOR = "#202020", "#b36b00", "#b00020"
@@ -352,7 +355,7 @@ class SafetyBar(QFrame):
         borrowed = lease is not None and getattr(lease, "borrower", None) is not None
         if mover is None and z_holder is not None and z_holder not in Z_KEEPERS and not borrowed:
             mover = z_holder  # a procedure driving Z itself
-        if mover is not None and mover != "the withdraw":
+        if mover is not None and mover != WITHDRAW_HOLDER:
             self._set_tip("unknown", f"{mover} moves the tip")
         elif self.tip == "withdrawn" and any(loop_state(lp) == "running" for lp in loops):
             self._set_tip("unknown", "a Z loop is closed after the withdraw: it moves Z")
