@@ -47,6 +47,9 @@ def register(sub) -> None:
     p.add_argument("--settings", metavar="FILE", default=None,
                    help="GUI state file (INI) instead of the per-user default")
     p.add_argument("--runs", metavar="DIR", default="runs", help="directory for run files (default: runs)")
+    p.add_argument("--preset", metavar="FILE", default=None,
+                   help="fill the entries from a settings preset (TOML, File > Save preset); "
+                        "nothing is applied to the instruments")
     p.set_defaults(func=run)
 
 
@@ -179,6 +182,12 @@ def run(args) -> int:
         return 1
     from afm_lab.ui.app import run_gui
 
+    preset = getattr(args, "preset", None)
+    if preset is not None:
+        # A file that is no preset ends here with exit 2 and one line, before a window opens.
+        from afm_lab.ui.presets import read_preset
+
+        read_preset(preset, "preset")
     if args.screenshot is None and _no_display():
         sys.stderr.write("afm-lab: error: no display to open the window on (DISPLAY / WAYLAND_DISPLAY are not set); "
                          "run it on a desktop, or render offscreen with --screenshot FILE --exit-after-s N "
@@ -186,4 +195,4 @@ def run(args) -> int:
         return 1
     return run_gui(backend=args.backend, config_path=args.config, screenshot=args.screenshot,
                    exit_after_s=args.exit_after_s, settings_path=args.settings, runs_dir=args.runs, size=size,
-                   overwrite=args.overwrite)
+                   overwrite=args.overwrite, preset=preset)

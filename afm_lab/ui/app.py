@@ -37,26 +37,32 @@ def ensure_app(offscreen: bool = False):
 
 
 def build_window(backend: str | None = "sim", config_path: str | None = None, settings_path: str | None = None,
-                 runs_dir: str | Path = "runs", clock=None):
-    """Open the session and build the main window (not shown)."""
+                 runs_dir: str | Path = "runs", clock=None, preset: str | None = None):
+    """Open the session and build the main window (not shown); ``preset`` fills the
+    entries from a settings preset (``afm_lab.ui.presets``; problems are reported in the
+    window, nothing is applied to the instruments)."""
     from afm_lab.ui.main_window import MainWindow
     from afm_lab.ui.persistence import open_settings
     from afm_lab.ui.session import Session
 
     session = Session.open(backend, config_path=config_path, runs_dir=runs_dir, clock=clock)
     window = MainWindow(session, open_settings(settings_path))
+    if preset is not None:
+        window.presets.load(preset)
     return window
 
 
 def run_gui(backend: str | None = "sim", config_path: str | None = None, screenshot: str | None = None,
             exit_after_s: float | None = None, settings_path: str | None = None,
-            runs_dir: str | Path = "runs", size: tuple[int, int] | None = None, overwrite: bool = False) -> int:
+            runs_dir: str | Path = "runs", size: tuple[int, int] | None = None, overwrite: bool = False,
+            preset: str | None = None) -> int:
     """Run the GUI until the window closes; returns the exit status.
 
     ``screenshot``: render offscreen and save a PNG after ``exit_after_s`` seconds of live
     operation (a path containing ``{panel}`` saves one PNG per panel), then exit; an
     existing file is replaced only with ``overwrite``.
-    ``exit_after_s`` alone closes the window after that many seconds.
+    ``exit_after_s`` alone closes the window after that many seconds. ``preset`` fills
+    the entries from a settings preset at start.
     """
     from PySide6.QtCore import QTimer
 
@@ -70,7 +76,7 @@ def run_gui(backend: str | None = "sim", config_path: str | None = None, screens
 
         tmp_settings = tempfile.TemporaryDirectory(prefix="afm-lab-gui-")
         settings_path = str(Path(tmp_settings.name) / "gui.ini")
-    window = build_window(backend, config_path, settings_path, runs_dir)
+    window = build_window(backend, config_path, settings_path, runs_dir, preset=preset)
     if size is not None:
         window.resize(*size)
     window.show()

@@ -9,7 +9,9 @@ colour while it overran in the last ``OVERRUN_WARN_S``) and, on the virtual AFM,
 far its plant is behind real time; both polled at ``STATUS_HZ`` (cheap, lock-free
 calls). Closing the window stops everything in the safe order (see
 ``Session.shutdown``: the rig ends in its configured safe state) and saves the layout
-and every panel's last entries.
+and every panel's last entries. File > Save preset / Load preset / Recent presets keep
+named sets of every panel's entries (``afm_lab.ui.presets``); F1 opens the guide at the
+section of the panel on show (``afm_lab.ui.help_viewer``); Ctrl+Q quits.
 """
 
 from __future__ import annotations
@@ -42,7 +44,9 @@ from afm_lab.ui import gui_gc
 from afm_lab.ui.acquisition_panel import AcquisitionPanel
 from afm_lab.ui.drive_panel import DrivePanel
 from afm_lab.ui.experiments_panel import ExperimentsPanel
+from afm_lab.ui.help_viewer import PANEL_HEADINGS, HelpViewer, about_text
 from afm_lab.ui.log_panel import LogPanel
+from afm_lab.ui.presets import PresetMenu
 from afm_lab.ui.safety_bar import SafetyBar
 from afm_lab.ui.session import SIM_HINT, Session
 from afm_lab.ui.studies_panel import StudiesPanel
@@ -53,6 +57,9 @@ log = logging.getLogger("afm_lab.ui")
 
 #: Keys that press STOP anywhere in the window.
 STOP_SHORTCUTS = ("Esc", "Ctrl+.")
+#: Quit (File > Quit) and the current panel's help (Help > Help for this panel).
+QUIT_SHORTCUT = "Ctrl+Q"
+HELP_SHORTCUT = "F1"
 
 #: Panels in tab order: (key, Panel subclass built as ``cls(session, window)``).
 PANELS = (
@@ -162,6 +169,9 @@ class MainWindow(QMainWindow):
         self.session.rig_changed.connect(self._on_rig_changed)
         self._update_backend_display()
         self._default_state = self.saveState()  # for View > Reset layout
+        self.presets = PresetMenu(self)
+        self.help_viewer: HelpViewer | None = None
+        self.about_box: QMessageBox | None = None
         self._build_menus()
         self.restore_settings()
         self.dialog: QMessageBox | None = None
@@ -198,19 +208,63 @@ class MainWindow(QMainWindow):
             open_run.triggered.connect(lambda: (self.show_panel("acquisition"),
                                                 self.panels["acquisition"].open_dialog()))
             file_menu.addAction(open_run)
+        file_menu.addSeparator()
+        self.presets.add_to(file_menu)  # Save preset... / Load preset... / Recent presets
+        file_menu.addSeparator()
         shot = QAction("Save window &screenshot...", self)
         shot.triggered.connect(self._screenshot_dialog)
         file_menu.addAction(shot)
         file_menu.addSeparator()
         quit_action = QAction("&Quit", self)
-        quit_action.setShortcut(QKeySequence.Quit)
+        quit_action.setObjectName("quit_action")
+        # Ctrl+Q itself: the platform's QKeySequence.Quit is empty on Windows.
+        quit_action.setShortcut(QKeySequence(QUIT_SHORTCUT))
+        quit_action.setShortcutContext(Qt.WindowShortcut)
         quit_action.triggered.connect(self.close)
         file_menu.addAction(quit_action)
+        self.addAction(quit_action)  # active with the menu bar hidden too
         view_menu = self.menuBar().addMenu("&View")
         view_menu.addAction(self.log_dock.toggleViewAction())
         reset = QAction("&Reset layout", self)
         reset.triggered.connect(self.reset_layout)
         view_menu.addAction(reset)
+        help_menu = self.menuBar().addMenu("&Help")
+        self.help_action = QAction("&Help for this panel", self)
+        self.help_action.setObjectName("help_action")
+        self.help_action.setShortcut(QKeySequence(HELP_SHORTCUT))
+        self.help_action.setShortcutContext(Qt.WindowShortcut)
+        self.help_action.triggered.connect(self.show_help)
+        help_menu.addAction(self.help_action)
+        self.addAction(self.help_action)
+        about = QAction("&About afm_lab", self)
+        about.setObjectName("about_action")
+        about.triggered.connect(self.show_about)
+        help_menu.addAction(about)
+
+    # -- help --
+    def current_panel_key(self) -> str | None:
+        """The key of the panel on show (None without panels)."""
+        widget = self.tabs.currentWidget()
+        return next((k for k, p in self.panels.items() if p is widget), None)
+
+    @Slot()
+    def show_help(self) -> HelpViewer:
+        """Open the guide (docs/gui.md) at the section of the panel on show (F1)."""
+        if self.help_viewer is None:
+            self.help_viewer = HelpViewer(self)
+        key = self.current_panel_key()
+        heading = PANEL_HEADINGS.get(key or "", "")
+        if not self.help_viewer.show_section(heading) and heading:
+            self.show_status(f"help: no section {heading!r} in the guide; showing its start")
+        return self.help_viewer
+
+    @Slot()
+    def show_about(self) -> None:
+        box = QMessageBox(QMessageBox.Information, f"About {APP_NAME}", about_text(self.session.backend_label()),
+                          QMessageBox.Ok, self)
+        box.setObjectName("about_dialog")
+        self.about_box = box
+        box.open()  # non-blocking
 
     @Slot()
     def reset_layout(self) -> None:
