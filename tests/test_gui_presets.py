@@ -219,7 +219,7 @@ def test_bad_values_are_reported_by_panel_and_field_and_the_rest_loads(qtbot, wi
     report = w.presets.last_report
     problems = "\n".join(report.problems)
     # each bad value: its panel, its field (label and key), what it had to be; not loaded
-    assert "Acquisition: " in problems and "(record_samples) = 'lots' not loaded: a number" in problems
+    assert "Acquisition: Record length (record_samples) = 'lots' not loaded: a number" in problems
     assert acq.f["record_samples"].text() == record_before and not acq.f["record_samples"].is_marked()
     assert "Experiments: " in problems and "(approach.setpoint_fraction) = '5' not loaded" in problems
     assert exp.param_forms["approach"].fields["setpoint_fraction"].text() == setpoint_before

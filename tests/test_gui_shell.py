@@ -235,7 +235,7 @@ def test_menus_and_reset_layout(qtbot, tmp_path):
     qtbot.addWidget(w)
     w.show()
     titles = [a.text() for a in w.menuBar().actions()]
-    assert titles == ["&File", "&View"]
+    assert titles == ["&File", "&View", "&Help"]
     w.log_dock.hide()
     w.reset_layout()
     assert w.log_dock.isVisible()
@@ -370,3 +370,115 @@ def test_screenshot_demo_takes_its_first_record_only_once_the_drive_is_on(qtbot,
     loading["on"] = False
     qtbot.waitUntil(lambda: w.panels["acquisition"].job is not None, timeout=10000)
     w.close()
+
+
+# -- keyboard and help ----------------------------------------------------------------------
+def _activate(qtbot, w) -> None:
+    """Make ``w`` the active window (window shortcuts act only there)."""
+    from PySide6.QtWidgets import QApplication
+
+    w.activateWindow()
+    qtbot.waitUntil(lambda: QApplication.activeWindow() is w, timeout=5000)
+
+
+def test_every_panel_has_its_section_in_the_guide():
+    """F1 opens docs/gui.md at a panel's heading: each panel of the window has one, and
+    the guide holds it (a renamed heading fails here, not silently in the viewer)."""
+    from afm_lab.ui.help_viewer import PANEL_HEADINGS, guide_markdown, guide_path, headings
+    from afm_lab.ui.main_window import PANELS
+
+    assert guide_path().is_file()
+    found = headings(guide_markdown())
+    for key, _cls in PANELS:
+        assert key in PANEL_HEADINGS, key
+        assert PANEL_HEADINGS[key] in found, (key, PANEL_HEADINGS[key])
+    assert "![" not in guide_markdown()  # screenshots are left out of the viewer
+
+
+def test_f1_opens_the_guide_at_the_section_of_the_panel_on_show(qtbot, tmp_path):
+    from PySide6.QtCore import Qt
+    from PySide6.QtGui import QTextCursor
+
+    from afm_lab.ui.help_viewer import PANEL_HEADINGS
+    from afm_lab.ui.main_window import PANELS
+
+    session = Session.open("sim", runs_dir=tmp_path / "runs")
+    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=PANELS)
+    qtbot.addWidget(w)
+    w.show()
+    qtbot.waitExposed(w)
+    bar = w.tabs.tabBar()
+    for index, (key, _cls) in enumerate(PANELS):
+        qtbot.mouseClick(bar, Qt.LeftButton, pos=bar.tabRect(index).center())  # the operator picks the tab
+        assert w.tabs.currentWidget() is w.panels[key]
+        _activate(qtbot, w)
+        qtbot.keyClick(w, Qt.Key_F1)
+        viewer = w.help_viewer
+        assert viewer is not None and viewer.isVisible()
+        heading = PANEL_HEADINGS[key]
+        assert viewer.section == heading
+        # the heading is the text cursor's block, and on show in the view
+        cursor = viewer.browser.textCursor()
+        assert cursor.block().text() == heading and cursor.block().blockFormat().headingLevel() == 2
+        shown = viewer.browser.viewport().rect()
+        assert shown.intersects(viewer.browser.cursorRect(QTextCursor(cursor.block()))), key
+        viewer.hide()
+    # the same from the Help menu (the action carries F1)
+    assert w.help_action.shortcut().toString() == "F1"
+    w.close()
+
+
+def test_help_menu_has_panel_help_and_about(qtbot, tmp_path):
+    w = MainWindow(Session(None, "sim", ""), open_settings(str(tmp_path / "gui.ini")), panels=())
+    qtbot.addWidget(w)
+    help_menu = next(a.menu() for a in w.menuBar().actions() if a.text() == "&Help")
+    texts = [a.text() for a in help_menu.actions()]
+    assert texts == ["&Help for this panel", "&About afm_lab"]
+    help_menu.actions()[1].trigger()
+    assert w.about_box is not None and "afm_lab" in w.about_box.text() and "Backend" in w.about_box.text()
+    w.about_box.close()
+    viewer = w.show_help()  # no panel on show: the guide's start
+    assert viewer.isVisible() and viewer.section == "" and viewer.browser.verticalScrollBar().value() == 0
+    w.close()
+
+
+def test_file_and_help_menu_items_have_unique_mnemonics(qtbot, tmp_path):
+    import re
+
+    w = MainWindow(Session(None, "sim", ""), open_settings(str(tmp_path / "gui.ini")),
+                   panels=(("studies", StudiesPanel),))
+    qtbot.addWidget(w)
+    for top in w.menuBar().actions():
+        if top.text() not in ("&File", "&Help"):
+            continue
+        letters = [re.search(r"&(\w)", a.text()).group(1).lower() for a in top.menu().actions()
+                   if not a.isSeparator()]
+        assert len(letters) == len(set(letters)), (top.text(), letters)
+    w.close()
+
+
+def test_ctrl_q_closes_the_window_and_leaves_the_rig_safe(qtbot, tmp_path, monkeypatch):
+    from PySide6.QtCore import Qt
+
+    from afm_lab.clock import VirtualClock
+    from afm_lab.ui.main_window import PANELS
+
+    session = Session.open("sim", runs_dir=tmp_path / "runs", clock=VirtualClock())
+    rig = session.rig
+    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=PANELS)
+    qtbot.addWidget(w)
+    w.show()
+    qtbot.waitExposed(w)
+    drive = w.show_panel("drive")
+    drive.form.revalidate()
+    qtbot.mouseClick(drive.load_button, Qt.LeftButton)  # the drive on: something to stop
+    qtbot.waitUntil(lambda: rig.generator.playback().running, timeout=30000)
+    done = {}
+    shutdown = session.shutdown
+    monkeypatch.setattr(session, "shutdown", lambda *a, **k: done.update(shutdown(*a, **k)) or done)
+    _activate(qtbot, w)
+    qtbot.keyClick(w, Qt.Key_Q, Qt.ControlModifier)
+    qtbot.waitUntil(lambda: not w.isVisible(), timeout=30000)
+    assert done["drive"] == "off" and done["instruments"] == "closed", done
+    assert not session.connected
+    assert w.shutdown() == {}  # closed once
