@@ -398,6 +398,7 @@ def test_every_panel_has_its_section_in_the_guide():
 def test_f1_opens_the_guide_at_the_section_of_the_panel_on_show(qtbot, tmp_path):
     from PySide6.QtCore import Qt
     from PySide6.QtGui import QTextCursor
+    from PySide6.QtWidgets import QApplication
 
     from afm_lab.ui.help_viewer import PANEL_HEADINGS
     from afm_lab.ui.main_window import PANELS
@@ -423,8 +424,14 @@ def test_f1_opens_the_guide_at_the_section_of_the_panel_on_show(qtbot, tmp_path)
         shown = viewer.browser.viewport().rect()
         assert shown.intersects(viewer.browser.cursorRect(QTextCursor(cursor.block()))), key
         viewer.hide()
-    # the same from the Help menu (the action carries F1)
-    assert w.help_action.shortcut().toString() == "F1"
+    assert w.help_action.shortcut().toString() == "F1"  # shown beside Help > Help for this panel
+    # Esc in the help window presses STOP (as anywhere in the window), not just "close"
+    viewer = w.show_help()
+    viewer.activateWindow()
+    qtbot.waitUntil(lambda: QApplication.activeWindow() is viewer, timeout=5000)
+    assert w.safety.last_stop is None
+    qtbot.keyClick(viewer.browser, Qt.Key_Escape)
+    qtbot.waitUntil(lambda: w.safety.last_stop is not None, timeout=5000)
     w.close()
 
 

@@ -252,6 +252,10 @@ class MainWindow(QMainWindow):
         """Open the guide (docs/gui.md) at the section of the panel on show (F1)."""
         if self.help_viewer is None:
             self.help_viewer = HelpViewer(self)
+            # The STOP keys press STOP from the help window too (Esc must not just close it).
+            for keys in STOP_SHORTCUTS:
+                sc = QShortcut(QKeySequence(keys), self.help_viewer)
+                sc.activated.connect(lambda: self.safety.stop())
         key = self.current_panel_key()
         heading = PANEL_HEADINGS.get(key or "", "")
         if not self.help_viewer.show_section(heading) and heading:
@@ -263,8 +267,9 @@ class MainWindow(QMainWindow):
         box = QMessageBox(QMessageBox.Information, f"About {APP_NAME}", about_text(self.session.backend_label()),
                           QMessageBox.Ok, self)
         box.setObjectName("about_dialog")
+        box.setWindowModality(Qt.NonModal)  # STOP stays usable while it is open
         self.about_box = box
-        box.open()  # non-blocking
+        box.show()
 
     @Slot()
     def reset_layout(self) -> None:

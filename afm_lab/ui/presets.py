@@ -354,7 +354,7 @@ class PresetMenu(QObject):
         self.recent_menu = QMenu("&Recent presets", window)
         self.recent_menu.setObjectName("preset_recent_menu")
         self.recent_menu.aboutToShow.connect(self.rebuild_recent)
-        self.rebuild_recent()
+        self.rebuild_recent(prune=False)
 
     def add_to(self, menu: QMenu) -> None:
         """Put the three entries into ``menu`` (the File menu)."""
@@ -395,9 +395,11 @@ class PresetMenu(QObject):
         return gone
 
     @Slot()
-    def rebuild_recent(self) -> None:
-        """The Recent presets submenu from the list (missing files pruned first)."""
-        self.prune()
+    def rebuild_recent(self, prune: bool = True) -> None:
+        """The Recent presets submenu from the list (missing files pruned first, with a
+        message, unless ``prune`` is False: at start the status bar says other things)."""
+        if prune:
+            self.prune()
         self.recent_menu.clear()
         paths = self.recent()
         for n, p in enumerate(paths, 1):
@@ -442,9 +444,9 @@ class PresetMenu(QObject):
         log.warning("%s", text)
         box = QMessageBox(QMessageBox.Warning, title, text, QMessageBox.Ok, self.window)
         box.setObjectName("preset_message")
-        box.setWindowModality(Qt.WindowModal)
+        box.setWindowModality(Qt.NonModal)  # STOP and every panel stay usable while it is open
         self.dialog = box
-        box.open()  # non-blocking: the window stays usable
+        box.show()
 
     # -- save and load --
     def save(self, path: str | Path, overwrite: bool = False) -> Path | None:
