@@ -107,6 +107,7 @@ def test_save_and_load_restores_every_panel_and_touches_no_instrument(qtbot, win
     assert data["preset"]["afm_lab_version"] == str(__version__) and data["preset"]["created_utc"].endswith("Z")
     assert data["drive"]["B"] == "2.5" and data["experiments"]["approach"]["setpoint_fraction"] == "0.7"
     assert "splitter" not in data["drive"]  # layout stays in the settings store
+    assert data["drive"]["mode"] == w.panels["drive"].mode.currentData()  # a choice by its key
 
     _set_entries(qtbot, w, "1", "3", "400000", "0.6", "0.5")
     qtbot.mouseClick(acq.show_filtered, Qt.LeftButton)
@@ -253,9 +254,11 @@ def test_build_window_loads_a_preset(qtbot, tmp_path):
     from afm_lab.ui.app import build_window
 
     path = tmp_path / "p.toml"
-    path.write_text(presets.preset_text({"drive": {"B": "3.5"}}))
+    path.write_text(presets.preset_text({"drive": {"B": "3.5", "mode": "single"}, "z": {"kind": "PI: kp + ki/s"}}))
     w = build_window("sim", settings_path=str(tmp_path / "gui.ini"), runs_dir=tmp_path / "runs", preset=str(path))
     qtbot.addWidget(w)
     assert w.panels["drive"].f["B"].text() == "3.5"
+    assert w.panels["drive"].mode.currentData() == "single"  # by key
+    assert w.panels["z"].kind.currentData() == "pi"  # by label
     assert w.presets.last_report.problems == []
     w.close()

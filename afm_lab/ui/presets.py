@@ -11,14 +11,15 @@ a ``[preset]`` header (preset format, afm_lab version, creation time)::
     created_utc = "2026-12-17T16:40:00Z"
 
     [drive]
-    mode = "bi-harmonic"
+    mode = "biharmonic"
     freq_hz = "294.9k"
 
     [experiments.approach]
     setpoint_fraction = "0.8"
 
-Entries are stored as the text the operator typed (``"294.9k"`` stays as it is); a file
-written by hand may give numbers. Writing goes through ``afm_lab.files`` (atomic, an
+Entries are stored as the text the operator typed (``"294.9k"`` stays as it is), choices
+by their key where they have one; a file written by hand may give numbers, and a choice
+by its label. Writing goes through ``afm_lab.files`` (atomic, an
 existing file only when the save dialog confirmed it); reading uses ``tomllib``, writing
 ``tomlkit`` (as the rig settings do).
 
@@ -181,10 +182,13 @@ def preset_entries(panel: "Panel") -> dict[str, QWidget]:
 
 
 def panel_values(panel: "Panel") -> dict[str, Any]:
-    """The preset section of ``panel``: each entry's state as the settings store keeps it."""
+    """The preset section of ``panel``: each entry's state as the settings store keeps it,
+    except that a choice with a key (``biharmonic``) is saved by its key: a preset then
+    survives a reworded label."""
     out: dict[str, Any] = {}
     for key, w in preset_entries(panel).items():
-        value = widget_value(w)
+        data = w.currentData() if isinstance(w, QComboBox) else None
+        value = data if isinstance(data, str) and data else widget_value(w)
         if value is not None:
             out[key] = value
     return out
