@@ -7,7 +7,7 @@ a ``[preset]`` header (preset format, afm_lab version, creation time)::
 
     [preset]
     format = 1
-    afm_lab_version = "0.4.1"
+    afm_lab_version = "0.2.0"
     created_utc = "2026-12-17T16:40:00Z"
 
     [drive]
