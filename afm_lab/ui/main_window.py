@@ -313,11 +313,9 @@ class MainWindow(QMainWindow):
     def show_help(self) -> HelpViewer:
         """Open the guide (docs/gui.md) at the section of the panel on show (F1)."""
         if self.help_viewer is None:
+            # The STOP keys are application-wide shortcuts, so they press STOP from the
+            # help window too; a second Esc shortcut here would make Esc ambiguous (neither fires).
             self.help_viewer = HelpViewer(self)
-            # The STOP keys press STOP from the help window too (Esc must not just close it).
-            for keys in STOP_SHORTCUTS:
-                sc = QShortcut(QKeySequence(keys), self.help_viewer)
-                sc.activated.connect(lambda: self.safety.stop())
         key = self.current_panel_key()
         heading = PANEL_HEADINGS.get(key or "", "")
         if not self.help_viewer.show_section(heading) and heading:
