@@ -85,9 +85,10 @@ ACCEPTED = {
     ("freqresp", "--B-values", "-1"), ("freqresp", "--B-values", "0"),
     ("freqresp", "--setpoint-fractions", ""),  # empty: hold Z where the approach left it
     ("series", "--b-over-q", "0"), ("series", "--step-nm", "-1"),  # a step away from the tip
-    # Zero is "none" for these: no wait, no filter, no moves, pure I or pure P control.
+    # Zero is "none" for these: no wait, no filter, no moves. (A lone --kp 0 or --ki 0 is
+    # refused: the approach takes both gains or neither.)
     *{(cmd, opt, "0") for cmd, opt in (
-        ("approach", "--filter-tau-s"), ("approach", "--handover-s"), ("approach", "--ki"), ("approach", "--kp"),
+        ("approach", "--filter-tau-s"), ("approach", "--handover-s"),
         ("calibrate", "--back-off-nm"), ("calibrate", "--creep-wait-s"), ("calibrate", "--max-coarse-moves"),
         ("freqresp", "--distance-settle-s"), ("freqresp", "--rest-s"), ("gui", "--exit-after-s"),
         ("series", "--group-settle-max-s"), ("series", "--group-settle-s"), ("series", "--margin-cycles"),

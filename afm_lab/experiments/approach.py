@@ -35,7 +35,7 @@ from afm_lab.errors import InputError, InstrumentError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, RowTable, require
 from afm_lab.experiments.drive_control import DriveControl
 from afm_lab.experiments.measure import MAX_DRIVE_FREQ_HZ, Z_RANGE_NM, digitizer_rate_param, photodiode_param, AmplitudeMeter, expected_amplitude_v
-from afm_lab.experiments.zaxis import ZAxis, make_zloop, run_loop_for
+from afm_lab.experiments.zaxis import ZAxis, make_zloop, pi_controller, run_loop_for
 
 #: Thesis section 3.3.4: motor steps of 250 nm (``SAFETY.coarse_step_nm``, the step the
 #: withdraw backs off by too), then 26 nm once the amplitude falls.
@@ -89,10 +89,10 @@ class ApproachParams:
     error_reads: int = param(8, unit="", label="error reads", max=SIZES.max_count, min=1,
                              help="readings of the error signal averaged at free and at the stop")
     kp: float | None = param(None, unit="V/V", label="loop Kp", max=SIZES.max_loop_gain, kind="float", min=0,
-                             none_means="the chain's default PI (also when Ki is empty)",
+                             none_means="the chain's default PI (Ki empty too; Kp without Ki is refused)",
                              help="proportional gain of the Z loop's PI")
     ki: float | None = param(None, unit="V/(V s)", label="loop Ki", max=SIZES.max_loop_gain, kind="float", min=0,
-                             none_means="the chain's default PI (also when Kp is empty)",
+                             none_means="the chain's default PI (Kp empty too; Ki without Kp is refused)",
                              help="integral gain of the Z loop's PI")
     filter_tau_s: float | None = param(None, unit="s", label="loop filter", max=SIZES.max_duration_s, kind="float", min=0,
                                        none_means="the loop's default",
@@ -133,6 +133,46 @@ class ApproachResult(ProcedureResult):
     trace_amplitude_v: list = field(default_factory=list)
 
     ARRAY_FIELDS = ("trace_step", "trace_kind", "trace_positioner_nm", "trace_z_nm", "trace_amplitude_v")
+
+
+#: Trace points of an approach's engaging phase: the fine steps and the loop's reading.
+ENGAGING_KINDS = ("fine", "loop")
+#: Probes before the one that found the surface that the contact view shows (the free
+#: level the amplitude fell from).
+CONTACT_CONTEXT_PROBES = 3
+#: Probes the contact view follows before the surface is found (where Z is working now).
+CONTACT_FOLLOW_PROBES = 40
+
+
+def sample_travel_nm(res: ApproachResult) -> np.ndarray:
+    """Sample travel towards the tip of each trace point (nm): the coarse positioner's
+    travel plus the Z extension (both close the gap), the approach plot's x."""
+    n = min(len(res.trace_positioner_nm), len(res.trace_z_nm))
+    return np.asarray(res.trace_positioner_nm[:n], float) + np.asarray(res.trace_z_nm[:n], float)
+
+
+def contact_points(res: ApproachResult) -> slice:
+    """The trace points around contact (a slice of the trace): from
+    ``CONTACT_CONTEXT_PROBES`` probes before the one that found the surface (the last
+    point before the first fine step) to the end; before the surface is found, the last
+    ``CONTACT_FOLLOW_PROBES`` probes (where the approach is working)."""
+    kinds = list(res.trace_kind)
+    n = min(len(kinds), len(res.trace_positioner_nm), len(res.trace_z_nm), len(res.trace_amplitude_v))
+    first = next((i for i, k in enumerate(kinds[:n]) if k in ENGAGING_KINDS), None)
+    if first is None:
+        return slice(max(n - CONTACT_FOLLOW_PROBES, 0), n)
+    return slice(max(first - 1 - CONTACT_CONTEXT_PROBES, 0), n)
+
+
+def contact_range_nm(res: ApproachResult, pad_fraction: float = 0.05, min_span_nm: float = 1.0):
+    """The sample-travel range (nm) of ``contact_points``, padded by ``pad_fraction`` of
+    its span (at least ``min_span_nm`` wide); None before any trace point."""
+    x = sample_travel_nm(res)[contact_points(res)]
+    if x.size == 0:
+        return None
+    lo, hi = float(np.min(x)), float(np.max(x))
+    pad = max(pad_fraction * (hi - lo), 0.5 * max(min_span_nm - (hi - lo), 0.0))
+    return lo - pad, hi + pad
 
 
 #: Probe durations averaged for the wall cost of a probe: the recent ones, as the
@@ -339,6 +379,9 @@ class Approach(Procedure):
         require(p.coarse_step_nm < 0.9 * p.z_work_fraction * span, "coarse_step_nm",
                 p.coarse_step_nm, f"< {0.9 * p.z_work_fraction * span:.0f} nm (Z must retract by more than one step)")
         DriveControl(rig).design(p.freq_hz, p.drive_v)
+        # The controller the hand-over will build, built now: a gain without the other,
+        # or gains the loop would refuse, stop the approach before anything moves.
+        pi_controller(p.kp, p.ki, p.filter_tau_s)
 
     def partial_result(self) -> ApproachResult:
         return self._res

@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import math
 
-from afm_lab.errors import LimitExceeded
-from afm_lab.zcontrol import ZController, ZLoop, z_command_limits_v, z_nm_per_daq_v
+from afm_lab.config.limits import LAB
+from afm_lab.errors import InputError, LimitExceeded
+from afm_lab.zcontrol import ZController, ZLoop, default_pi_gains, z_command_limits_v, z_nm_per_daq_v
 
 
 class ZAxis:
@@ -71,17 +72,32 @@ class ZAxis:
 
 
 
+def pi_controller(kp: float | None = None, ki: float | None = None,
+                  filter_tau_s: float | None = None) -> ZController:
+    """The Z loop's PI controller the entries describe: ``kp`` (V/V) and ``ki``
+    (V/(V s)) both given, or neither for the chain's default PI matched to the filter
+    (``default_pi_gains``); ``filter_tau_s`` (s, None: the loop's default) is set on it.
+    Raises InputError naming the missing gain when only one is given, and whatever the
+    controller refuses (both 0, a filter beyond its limit), so a procedure's ``validate``
+    refuses what the loop would before anything moves."""
+    if (kp is None) != (ki is None):
+        missing, given = ("ki", "kp") if ki is None else ("kp", "ki")
+        raise InputError(missing, None, f"a value too when {given} is given (give both gains, or neither "
+                                        "for the chain's default PI)")
+    tau_s = LAB.zloop_filter_tau_s if filter_tau_s is None else filter_tau_s
+    if kp is None or ki is None:
+        kp, ki = default_pi_gains(filter_tau_s=tau_s)
+    return ZController.from_pi(kp, ki, filter_tau_s=tau_s)
+
+
 def make_zloop(rig, z_start_v: float, reference_v: float, kp: float | None = None, ki: float | None = None,
                filter_tau_s: float | None = None, lease=None) -> ZLoop:
-    """A Z loop starting bumplessly at ``z_start_v`` with ``reference_v``; the default PI
-    of the chain unless ``kp``/``ki`` are given. ``lease``: the procedure's lease on
-    ``"z"`` the loop runs under (``Context.lease``)."""
-    if kp is None or ki is None:
-        controller = ZController.default()
-    else:
-        controller = ZController.from_pi(kp, ki)
-    return ZLoop(rig, controller, filter_tau_s=filter_tau_s, reference_v=reference_v, initial_output_v=z_start_v,
-                 lease=lease)
+    """A Z loop starting bumplessly at ``z_start_v`` with ``reference_v``, its controller
+    from ``pi_controller(kp, ki, filter_tau_s)`` (InputError when only one gain is
+    given). ``lease``: the procedure's lease on ``"z"`` the loop runs under
+    (``Context.lease``)."""
+    controller = pi_controller(kp, ki, filter_tau_s)
+    return ZLoop(rig, controller, reference_v=reference_v, initial_output_v=z_start_v, lease=lease)
 
 
 def run_loop_for(ctx, zloop: ZLoop, dt_s: float) -> None:

@@ -4,9 +4,11 @@ step-sensitivity series from ``afm_lab.experiments``.
 The entry form of each procedure is generated from its parameter dataclass's
 descriptions (``afm_lab.config.params``: label, unit, tooltip, default, kind and limits,
 the same the CLI options are generated from), so the GUI repeats none of them; the
-procedure's own ``validate`` checks the entries against the rig before Start is enabled. A run goes on a
-worker: progress with time remaining, cancel, live plots of the result as it grows, a
-results table, and the run file the procedure writes. After an approach the Z loop it
+procedure's own ``validate`` checks the entries against the rig before Start is enabled
+(as they are typed, and at once on Enter, which never starts anything). A run goes on a
+worker: progress with time remaining, cancel, live plots of the result as it grows (the
+approach also in a second view around contact), a summary and a results table with labels
+and units (``experiments.result_text``), and the run file the procedure writes. After an approach the Z loop it
 hands over to becomes the session's loop (Z panel, frequency response, series).
 ``Procedure.run`` holds the procedure's instruments for the run (borrowing a running Z
 loop); when another job holds one, the start is refused before anything is sent and the
@@ -15,7 +17,6 @@ error line names the holder ("the drive sweep holds the generator").
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import time
@@ -24,15 +25,17 @@ from typing import Any, Callable
 
 import numpy as np
 from PySide6.QtCore import Qt, QTimer, Slot
-from PySide6.QtWidgets import (QCheckBox, QComboBox, QFormLayout, QGroupBox, QLabel, QStackedWidget,
+from PySide6.QtWidgets import (QCheckBox, QComboBox, QFormLayout, QGroupBox, QLabel, QSplitter, QStackedWidget,
                                QTableWidgetItem, QVBoxLayout, QWidget)
 
 from afm_lab.config.params import Param, describe
 from afm_lab.errors import InputError, InstrumentBusy
-from afm_lab.experiments.approach import Approach, ApproachParams
-from afm_lab.experiments.base import Progress, ProcedureResult
+from afm_lab.experiments.approach import (ENGAGING_KINDS, Approach, ApproachParams, contact_points, contact_range_nm,
+                                          sample_travel_nm)
+from afm_lab.experiments.base import Progress
 from afm_lab.experiments.calibrate import Calibrate, CalibrateParams
 from afm_lab.experiments.freqresp import FreqResp, FreqRespParams
+from afm_lab.experiments.result_text import result_rows, result_summary
 from afm_lab.experiments.series import Series, SeriesParams
 from afm_lab.experiments.tune import Tune, TuneParams, oscillator_amplitude
 from afm_lab.ui import plots
@@ -55,6 +58,8 @@ def eta_text(elapsed_s: float, remaining_s: float | None) -> str:
     return f"{format_duration(elapsed_s)} elapsed, {left}"
 
 PlotSeries = list[tuple[str, np.ndarray, np.ndarray, dict]]  # (label, x, y, style)
+#: The second view of a procedure (the approach around contact): its series and x range.
+ZoomView = tuple[PlotSeries, tuple[float, float] | None]
 
 
 @dataclass(frozen=True)
@@ -69,6 +74,8 @@ class ExperimentSpec:
     y_label: str
     live: Callable[[Any], PlotSeries]
     needs_loop: bool = False
+    zoom: Callable[[Any], ZoomView] | None = None
+    zoom_title: str = ""
 
 
 def _arr(values) -> np.ndarray:
@@ -92,21 +99,28 @@ def _calibrate_live(res) -> PlotSeries:
     return out
 
 
-#: Approach trace points taken once the amplitude has started to fall.
-_ENGAGING_KINDS = ("fine", "loop")
-
-
-def _approach_live(res) -> PlotSeries:
-    # Sample travel towards the tip: the coarse positioner's travel plus the Z extension
-    # (both reduce the gap). Points of the fine steps and the loop in a second colour.
-    n = min(len(res.trace_positioner_nm), len(res.trace_z_nm), len(res.trace_amplitude_v), len(res.trace_kind))
-    x = _arr(res.trace_positioner_nm[:n]) + _arr(res.trace_z_nm[:n])
-    a = _arr(res.trace_amplitude_v[:n])
-    engaging = np.array([k in _ENGAGING_KINDS for k in list(res.trace_kind[:n])], dtype=bool)
+def _approach_series(res, part: slice | None = None) -> PlotSeries:
+    # x: sample travel towards the tip (approach.sample_travel_nm). Points of the fine
+    # steps and the loop in a second colour.
+    x = sample_travel_nm(res)
+    n = min(x.size, len(res.trace_amplitude_v), len(res.trace_kind))
+    x, a = x[:n], _arr(res.trace_amplitude_v[:n])
+    engaging = np.array([k in ENGAGING_KINDS for k in list(res.trace_kind[:n])], dtype=bool)
+    if part is not None:
+        x, a, engaging = x[part], a[part], engaging[part]
     out: PlotSeries = [("free / coarse approach", x[~engaging], a[~engaging], {"symbol": "o", "line": False})]
     if engaging.any():
         out.append(("fine steps and Z loop", x[engaging], a[engaging], {"symbol": "o", "line": False}))
     return out
+
+
+def _approach_live(res) -> PlotSeries:
+    return _approach_series(res)
+
+
+def _approach_zoom(res) -> ZoomView:
+    """The points around contact (``approach.contact_points``) and their x range."""
+    return _approach_series(res, contact_points(res)), contact_range_nm(res)
 
 
 def _freqresp_live(res) -> PlotSeries:
@@ -147,7 +161,8 @@ EXPERIMENTS = (
     ExperimentSpec("calibrate", "Calibrate (force curve, nm/V)", Calibrate, CalibrateParams,
                    "Z extension (nm)", "amplitude (V)", _calibrate_live),
     ExperimentSpec("approach", "Approach (engage, hand over to the Z loop)", Approach, ApproachParams,
-                   "sample travel towards the tip: coarse + Z (nm)", "amplitude (V)", _approach_live),
+                   "sample travel towards the tip: coarse + Z (nm)", "amplitude (V)", _approach_live,
+                   zoom=_approach_zoom, zoom_title="around contact"),
     ExperimentSpec("freqresp", "Frequency response", FreqResp, FreqRespParams,
                    "drive frequency (Hz)", "first-harmonic amplitude (V)", _freqresp_live),
     ExperimentSpec("series", "Step-sensitivity series (B/Q groups)", Series, SeriesParams,
@@ -224,9 +239,11 @@ class ExperimentsPanel(Panel):
         self.choice.setSizeAdjustPolicy(QComboBox.AdjustToMinimumContentsLengthWithIcon)
         self.choice.setMinimumContentsLength(14)
         self.stack = QStackedWidget(self)
-        self.start_button = make_button("Start", self, self.start, "experiment_start")
+        # Alt+T (S is the safety bar's STOP); Enter in an entry only validates.
+        self.start_button = make_button("S&tart", self, self.start, "experiment_start")
         self.form_error = error_label(self)
         self.progress = ProgressBox(self)
+        self.progress.cancel_button.setText("&Cancel")
         self._run_progress: Progress | None = None  # the running procedure's (set by its worker)
         self._eta_timer = QTimer(self)
         self._eta_timer.setInterval(ETA_REFRESH_MS)
@@ -245,6 +262,8 @@ class ExperimentsPanel(Panel):
                                       guarded=[self.start_button], form_error=self.form_error, parent=self)
             for box in form.checks.values():
                 box.toggled.connect(validator.schedule)
+            for entry in form.fields.values():
+                entry.edit.returnPressed.connect(validator.revalidate)  # marks errors now; starts nothing
             self.validators[spec.key] = validator
         self.choice.currentIndexChanged.connect(self._on_choice)
 
@@ -260,8 +279,22 @@ class ExperimentsPanel(Panel):
         self.plot.setObjectName("experiment_plot")
         self.legend = plots.add_side_legend(self.plot)  # curves of a sweep fill the view
         self.legend.setVisible(False)
+        # The approach's engage points sit at the end of microns of travel: a second view
+        # ranged to them keeps the contact readable (the full view stays beside it).
+        self.zoom_plot = plots.make_plot(self, si_prefix=False)
+        self.zoom_plot.setObjectName("experiment_zoom_plot")
+        self.plot_splitter = QSplitter(Qt.Horizontal, self)
+        self.plot_splitter.addWidget(self.plot)
+        self.plot_splitter.addWidget(self.zoom_plot)
+        self.plot_splitter.setStretchFactor(0, 3)
+        self.plot_splitter.setStretchFactor(1, 2)
+        self.summary = QLabel("", self)
+        self.summary.setObjectName("experiment_summary")
+        self.summary.setWordWrap(True)
+        self.summary.setTextInteractionFlags(Qt.TextSelectableByMouse)
         self.table = make_table(self, ["result", "value"], "experiment_results")
-        self.right_splitter = vsplit(self, self.plot, self.table)
+        results = column(self, self.summary, (self.table, 1), stretch=False)
+        self.right_splitter = vsplit(self, self.plot_splitter, results)
         self.splitter = panel_layout(self, (left,), self.right_splitter, [360, 900], below=(self.progress,),
                                      scroll=False)
 
@@ -272,7 +305,7 @@ class ExperimentsPanel(Panel):
     # -- persistence --
     def persistent(self):
         out: dict[str, QWidget] = {"experiment": self.choice, "splitter": self.splitter,
-                                   "right_splitter": self.right_splitter}
+                                   "right_splitter": self.right_splitter, "plot_splitter": self.plot_splitter}
         for key, form in self.param_forms.items():
             out.update({f"{key}.{n}": w for n, w in form.fields.items()})
             out.update({f"{key}.{n}": w for n, w in form.checks.items()})
@@ -299,6 +332,11 @@ class ExperimentsPanel(Panel):
         if spec is not None:
             self.plot.setLabel("bottom", spec.x_label)
             self.plot.setLabel("left", spec.y_label)
+            self.zoom_plot.setVisible(spec.zoom is not None)
+            if spec.zoom is not None:
+                self.zoom_plot.setTitle(spec.zoom_title)
+                self.zoom_plot.setLabel("bottom", spec.x_label)
+                self.zoom_plot.setLabel("left", spec.y_label)
         self._revalidate()
 
     def _revalidate(self) -> None:
@@ -352,8 +390,9 @@ class ExperimentsPanel(Panel):
         self.result = None
         self._clear_plot()
         self.table.setRowCount(0)
+        self.summary.clear()
         self.run_label.setText(f"writing {run_path}")
-        live = spec.live
+        views = self._views
 
         def work(ctx):
             published = [-1e9]
@@ -367,7 +406,7 @@ class ExperimentsPanel(Panel):
                     return
                 published[0] = now
                 try:
-                    ctx.publish(live(proc.partial_result()))
+                    ctx.publish(views(spec, proc.partial_result()))
                 except Exception:  # noqa: BLE001 - a live view must never stop a procedure
                     pass
 
@@ -404,11 +443,12 @@ class ExperimentsPanel(Panel):
         self.result = res
         spec = self.specs[key]
         try:
-            self._draw(spec.live(res))
+            self._draw(self._views(spec, res))
         except Exception as exc:  # noqa: BLE001
             log.warning("could not plot the %s result: %s", key, exc)
         summary = res.summary() if hasattr(res, "summary") else res.to_dict()
-        self._fill_table(summary)
+        self._fill_table(key, summary)
+        self.summary.setText("\n".join(result_summary(key, res)))
         self.run_label.setText(f"run file: {res.run_path}" if res.run_path else "no run file")
         loop = getattr(res, "zloop", None)
         if loop is not None:
@@ -466,40 +506,54 @@ class ExperimentsPanel(Panel):
 
     def _clear_plot(self) -> None:
         self.plot.clear()
+        self.zoom_plot.clear()
         self.legend.clear()
         self.legend.setVisible(False)
 
-    @Slot(object)
-    def _draw(self, series: PlotSeries) -> None:
-        self._clear_plot()
+    @staticmethod
+    def _views(spec: ExperimentSpec, res) -> tuple[PlotSeries, ZoomView | None]:
+        """The main view's series and the second view's (None without one) of ``res``;
+        built on the worker while the procedure runs."""
+        return spec.live(res), (spec.zoom(res) if spec.zoom is not None else None)
+
+    @staticmethod
+    def _plot_series(plot, series: PlotSeries) -> None:
         for i, (label, x, y, style) in enumerate(series):
             n = min(len(x), len(y))
             if n == 0:
                 continue
+            x, y = np.asarray(x[:n], float), np.asarray(y[:n], float)
+            if n > plots.CURVE_POINTS:  # a long approach: evenly spaced points, the last kept
+                keep = np.unique(np.linspace(0, n - 1, plots.CURVE_POINTS).astype(int))
+                x, y = x[keep], y[keep]
             pen = plots.pen(i, 2, style.get("style", Qt.SolidLine))
-            symbol = style.get("symbol")
-            self.plot.plot(np.asarray(x[:n], float), np.asarray(y[:n], float),
-                           pen=pen if style.get("line", True) else None, name=label, symbol=symbol,
-                           symbolSize=6, symbolBrush=pen.color(), symbolPen=None)
-        self.legend.setVisible(len(self.legend.items) > 1)  # one curve: the axis labels say it all
+            plot.plot(x, y, pen=pen if style.get("line", True) else None, name=label, symbol=style.get("symbol"),
+                      symbolSize=6, symbolBrush=pen.color(), symbolPen=None)
 
-    def _fill_table(self, summary: dict) -> None:
-        rows = []
-        common = [f.name for f in dataclasses.fields(ProcedureResult)]
-        ordered = [k for k in summary if k not in common] + [k for k in common if k in summary]
-        for k in ordered:
-            v = summary[k]
-            if isinstance(v, (list, dict)) and k != "safe_state":
-                continue
-            if isinstance(v, float):
-                text = f"{v:.6g}"
-            else:
-                text = str(v)
-            rows.append((k, text))
+    @Slot(object)
+    def _draw(self, views) -> None:
+        series, zoom = views
+        self._clear_plot()
+        self._plot_series(self.plot, series)
+        self.legend.setVisible(len(self.legend.items) > 1)  # one curve: the axis labels say it all
+        if zoom is not None:
+            zoom_series, x_range = zoom
+            self._plot_series(self.zoom_plot, zoom_series)
+            if x_range is not None:
+                self.zoom_plot.setXRange(*x_range, padding=0)
+                self.zoom_plot.enableAutoRange(axis="y")
+
+    def _fill_table(self, key: str, summary: dict) -> None:
+        """Labelled rows with units (``result_text.result_rows``), the key's help on hover."""
+        rows = result_rows(key, summary)
         self.table.setRowCount(len(rows))
-        for r, (k, text) in enumerate(rows):
-            self.table.setItem(r, 0, QTableWidgetItem(k))
-            self.table.setItem(r, 1, QTableWidgetItem(text))
+        for r, row in enumerate(rows):
+            for c, text in enumerate((row.label, row.text)):
+                item = QTableWidgetItem(text)
+                item.setToolTip(row.tooltip or text)
+                if c == 1:
+                    item.setToolTip(text if not row.tooltip else f"{text}\n{row.tooltip}")
+                self.table.setItem(r, c, item)
         self.table.resizeColumnToContents(0)
 
     def shutdown(self) -> None:
