@@ -46,6 +46,10 @@ from afm_lab.ui.workers import REFRESH_HZ
 
 log = logging.getLogger("afm_lab.ui.experiments")
 
+#: Share of the plots' width the view around contact gets when shown with less than
+#: ``ZOOM_MIN_SHARE`` of it.
+ZOOM_SHARE = 0.45
+ZOOM_MIN_SHARE = 0.25
 #: Milliseconds between refreshes of the time left while a procedure runs (it counts
 #: down between reports, so a long step never shows a frozen number).
 ETA_REFRESH_MS = 500
@@ -161,7 +165,7 @@ EXPERIMENTS = (
     ExperimentSpec("calibrate", "Calibrate (force curve, nm/V)", Calibrate, CalibrateParams,
                    "Z extension (nm)", "amplitude (V)", _calibrate_live),
     ExperimentSpec("approach", "Approach (engage, hand over to the Z loop)", Approach, ApproachParams,
-                   "sample travel towards the tip: coarse + Z (nm)", "amplitude (V)", _approach_live,
+                   "sample travel: coarse + Z (nm)", "amplitude (V)", _approach_live,
                    zoom=_approach_zoom, zoom_title="around contact"),
     ExperimentSpec("freqresp", "Frequency response", FreqResp, FreqRespParams,
                    "drive frequency (Hz)", "first-harmonic amplitude (V)", _freqresp_live),
@@ -283,6 +287,9 @@ class ExperimentsPanel(Panel):
         # ranged to them keeps the contact readable (the full view stays beside it).
         self.zoom_plot = plots.make_plot(self, si_prefix=False)
         self.zoom_plot.setObjectName("experiment_zoom_plot")
+        # The key goes inside the zoom (its lower left stays clear: the amplitude falls
+        # to the right), so the full view needs no side legend taking its width.
+        self.zoom_legend = plots.add_legend(self.zoom_plot, "bottom left")
         self.plot_splitter = QSplitter(Qt.Horizontal, self)
         self.plot_splitter.addWidget(self.plot)
         self.plot_splitter.addWidget(self.zoom_plot)
@@ -317,7 +324,15 @@ class ExperimentsPanel(Panel):
 
     def first_show(self) -> None:
         if "right_splitter" not in self.restored_keys:
-            self.share_splitter(self.right_splitter, (0.7, 0.3))
+            self.share_splitter(self.right_splitter, (0.6, 0.4))  # the summary and a few rows in view
+        self._share_zoom()
+
+    def _share_zoom(self) -> None:
+        """Give the view around contact a readable share of the plots' width when it is
+        shown with less (a hidden widget's share is 0)."""
+        sizes = self.plot_splitter.sizes()
+        if self.zoom_plot.isVisibleTo(self) and sum(sizes) > 0 and sizes[1] < ZOOM_MIN_SHARE * sum(sizes):
+            self.share_splitter(self.plot_splitter, (1 - ZOOM_SHARE, ZOOM_SHARE))
 
     # -- choice and validation --
     @property
@@ -335,8 +350,9 @@ class ExperimentsPanel(Panel):
             self.zoom_plot.setVisible(spec.zoom is not None)
             if spec.zoom is not None:
                 self.zoom_plot.setTitle(spec.zoom_title)
-                self.zoom_plot.setLabel("bottom", spec.x_label)
+                self.zoom_plot.setLabel("bottom", "sample travel (nm)")
                 self.zoom_plot.setLabel("left", spec.y_label)
+                self._share_zoom()
         self._revalidate()
 
     def _revalidate(self) -> None:
@@ -509,6 +525,7 @@ class ExperimentsPanel(Panel):
         self.zoom_plot.clear()
         self.legend.clear()
         self.legend.setVisible(False)
+        self.zoom_legend.clear()
 
     @staticmethod
     def _views(spec: ExperimentSpec, res) -> tuple[PlotSeries, ZoomView | None]:
@@ -517,7 +534,7 @@ class ExperimentsPanel(Panel):
         return spec.live(res), (spec.zoom(res) if spec.zoom is not None else None)
 
     @staticmethod
-    def _plot_series(plot, series: PlotSeries) -> None:
+    def _plot_series(plot, series: PlotSeries, named: bool = True) -> None:
         for i, (label, x, y, style) in enumerate(series):
             n = min(len(x), len(y))
             if n == 0:
@@ -527,14 +544,15 @@ class ExperimentsPanel(Panel):
                 keep = np.unique(np.linspace(0, n - 1, plots.CURVE_POINTS).astype(int))
                 x, y = x[keep], y[keep]
             pen = plots.pen(i, 2, style.get("style", Qt.SolidLine))
-            plot.plot(x, y, pen=pen if style.get("line", True) else None, name=label, symbol=style.get("symbol"),
+            plot.plot(x, y, pen=pen if style.get("line", True) else None, name=label if named else None,
+                      symbol=style.get("symbol"),
                       symbolSize=6, symbolBrush=pen.color(), symbolPen=None)
 
     @Slot(object)
     def _draw(self, views) -> None:
         series, zoom = views
         self._clear_plot()
-        self._plot_series(self.plot, series)
+        self._plot_series(self.plot, series, named=zoom is None)  # with a zoom, its legend says it
         self.legend.setVisible(len(self.legend.items) > 1)  # one curve: the axis labels say it all
         if zoom is not None:
             zoom_series, x_range = zoom
