@@ -190,13 +190,18 @@ def _output_checked(handler):
     return run
 
 
-def _finish(args, result, summary: dict) -> int:
+def _finish(args, result, summary: dict, name: str) -> int:
+    """Print the result (``--json``: the summary's keys; else the summary lines and the
+    labelled rows of ``experiments.result_text``, as the GUI shows them); the exit status."""
     if args.json:
         emit_json(summary)
     else:
-        for k, v in summary.items():
-            if not isinstance(v, (list, dict)):
-                sys.stdout.write(f"{k}: {v}\n")
+        from afm_lab.experiments.result_text import result_rows, result_summary
+
+        for line in result_summary(name, result):
+            sys.stdout.write(f"{line}\n")
+        for row in result_rows(name, summary):
+            sys.stdout.write(f"  {row.label}: {row.text}\n")
     return 0 if result.status == "completed" else (130 if result.status == "cancelled" else 1)
 
 
@@ -270,7 +275,7 @@ def _tune(args) -> int:
     try:
         res = _run(args, Tune(params), rig, "tune", run_path=_run_path(args, "tune"))
         end = _end_safe(args, rig)
-        return _finish(args, res, {**res.summary(), "end_state": end})
+        return _finish(args, res, {**res.summary(), "end_state": end}, "tune")
     finally:
         rig.close()
 
@@ -283,7 +288,7 @@ def _calibrate(args) -> int:
     try:
         res = _run(args, Calibrate(params), rig, "calibrate", run_path=_run_path(args, "calibrate"))
         end = _end_safe(args, rig)
-        return _finish(args, res, {**res.summary(), "end_state": end})
+        return _finish(args, res, {**res.summary(), "end_state": end}, "calibrate")
     finally:
         rig.close()
 
@@ -297,7 +302,7 @@ def _approach(args) -> int:
         proc = Approach(params)
         res = _run(args, proc, rig, "approach", run_path=_run_path(args, "approach"))
         end = _end_safe(args, rig, proc.zloop)
-        return _finish(args, res, {**res.summary(), "end_state": end})
+        return _finish(args, res, {**res.summary(), "end_state": end}, "approach")
     finally:
         rig.close()
 
@@ -326,7 +331,7 @@ def _freqresp(args) -> int:
         end = _end_safe(args, rig, appr.zloop)
         summary = {**res.summary(), "end_state": end}
         summary["curves"] = [c.to_dict() for c in res.curves]
-        return _finish(args, res, summary)
+        return _finish(args, res, summary, "freqresp")
     finally:
         _keep_partial(writer)
         rig.close()
@@ -348,7 +353,7 @@ def _series(args) -> int:
         end = _end_safe(args, rig, appr.zloop)
         summary = {**res.summary(), "end_state": end}
         summary["changes_v"] = res.changes_by_group()
-        return _finish(args, res, summary)
+        return _finish(args, res, summary, "series")
     finally:
         _keep_partial(writer)
         rig.close()

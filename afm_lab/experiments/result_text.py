@@ -51,7 +51,7 @@ RESULT_KEYS: dict[str, ResultKey] = {
     "drive_v": ResultKey("drive amplitude set", "V", "drive amplitude A set for the free amplitude"),
     "drive_freq_hz": ResultKey("drive frequency set", "Hz"),
     "free_amplitude_v": ResultKey("free amplitude", "V", "amplitude far from the surface"),
-    "free_amplitude_nm": ResultKey("free amplitude", "nm", "amplitude far from the surface"),
+    "free_amplitude_nm": ResultKey("free amplitude in nm", "nm", "amplitude far from the surface"),
     "drive_gain_nm_per_v": ResultKey("drive gain", "nm/V", "free amplitude per volt of drive at f0"),
     "span_moves": ResultKey("span moves", "", "times the sweep span moved to find the peak"),
     # calibrate
