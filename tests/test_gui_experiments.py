@@ -17,6 +17,10 @@ from afm_lab.ui.session import Session
 from afm_lab.ui.z_panel import ZPanel
 from afm_lab.zcontrol import z_command_limits_v
 
+#: How long a procedure may take before the test calls it hung (a guard, not a speed
+#: check: an approach takes 30-100 s of wall time on a loaded two-core machine).
+HANG_MS = 300_000
+
 
 @pytest.fixture
 def panel(qtbot, tmp_path):
@@ -42,7 +46,7 @@ def test_quick_frequency_response(qtbot, panel):
     panel.start()
     panel.job.partial.connect(lambda s: partials.append(s))
     panel.job.progress.connect(lambda f, s: etas.append(panel.progress.eta.text()))
-    with qtbot.waitSignal(panel.job.succeeded, timeout=60000):
+    with qtbot.waitSignal(panel.job.succeeded, timeout=HANG_MS):
         pass
     res = panel.result
     assert res.status == "completed"
@@ -128,7 +132,7 @@ def test_tune_results_carry_over_to_the_drive_and_the_next_procedures(qtbot, tmp
     _choose(exp, "tune")
     exp.set_params("tune", coarse_points=11, fine_points=9, nominal_hz=295_500)
     exp.start()
-    with qtbot.waitSignal(exp.job.succeeded, timeout=60000):
+    with qtbot.waitSignal(exp.job.succeeded, timeout=HANG_MS):
         pass
     res = exp.result
     assert res.status == "completed" and res.f0_hz == pytest.approx(294_900, rel=1e-3)
@@ -156,7 +160,7 @@ def test_approach_hands_its_loop_to_the_session_and_the_series_uses_it(qtbot, tm
     exp.start()
     etas: list[str] = []
     exp.job.progress.connect(lambda f, s: etas.append(exp.progress.eta.text()))
-    with qtbot.waitSignal(exp.job.succeeded, timeout=60000):
+    with qtbot.waitSignal(exp.job.succeeded, timeout=HANG_MS):
         pass
     assert exp.result.status == "completed" and exp.result.engaged
     # The approach's own estimate, moving as it works (not one frozen figure).
@@ -175,7 +179,7 @@ def test_approach_hands_its_loop_to_the_session_and_the_series_uses_it(qtbot, tm
     exp.set_params("series", b_over_q=(0.0,), repeats=2)
     assert exp.start_button.isEnabled(), exp.form_error.text()
     exp.start()
-    with qtbot.waitSignal(exp.job.succeeded, timeout=60000):
+    with qtbot.waitSignal(exp.job.succeeded, timeout=HANG_MS):
         pass
     res = exp.result
     assert res.status == "completed" and len(res.rows) == 2

@@ -56,7 +56,7 @@ def test_an_approach_shows_a_summary_labelled_rows_and_the_contact_view(qtbot, p
     assert panel.job is None  # Enter validated; it started nothing
     qtbot.mouseClick(panel.start_button, Qt.LeftButton)
     assert panel.job is not None
-    with qtbot.waitSignal(panel.job.done, timeout=180000):
+    with qtbot.waitSignal(panel.job.done, timeout=300_000):
         pass
     res = panel.result
     assert res is not None and res.status == "completed" and res.engaged, panel.run_label.text()
