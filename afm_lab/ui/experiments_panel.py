@@ -566,11 +566,10 @@ class ExperimentsPanel(Panel):
         rows = result_rows(key, summary)
         self.table.setRowCount(len(rows))
         for r, row in enumerate(rows):
-            for c, text in enumerate((row.label, row.text)):
+            full = "\n".join(t for t in (row.text, row.tooltip) if t)  # never cut: the whole text on hover
+            for c, (text, tip) in enumerate(((row.label, row.tooltip or row.label), (row.text, full))):
                 item = QTableWidgetItem(text)
-                item.setToolTip(row.tooltip or text)
-                if c == 1:
-                    item.setToolTip(text if not row.tooltip else f"{text}\n{row.tooltip}")
+                item.setToolTip(tip)
                 self.table.setItem(r, c, item)
         self.table.resizeColumnToContents(0)
 
