@@ -61,7 +61,9 @@ def eta_text(elapsed_s: float, remaining_s: float | None) -> str:
     left = "estimating" if remaining_s is None else f"{format_duration(remaining_s)} left"
     return f"{format_duration(elapsed_s)} elapsed, {left}"
 
-PlotSeries = list[tuple[str, np.ndarray, np.ndarray, dict]]  # (label, x, y, style)
+#: (label, x, y, style); style: "style" (pen), "symbol", "line" (False: points only),
+#: "key" (False: not in the legend).
+PlotSeries = list[tuple[str, np.ndarray, np.ndarray, dict]]
 #: The second view of a procedure (the approach around contact): its series and x range.
 ZoomView = tuple[PlotSeries, tuple[float, float] | None]
 
@@ -123,8 +125,13 @@ def _approach_live(res) -> PlotSeries:
 
 
 def _approach_zoom(res) -> ZoomView:
-    """The points around contact (``approach.contact_points``) and their x range."""
-    return _approach_series(res, contact_points(res)), contact_range_nm(res)
+    """The points around contact (``approach.contact_points``), the setpoint amplitude
+    across them (dashed, once the free amplitude is known) and their x range."""
+    series, x_range = _approach_series(res, contact_points(res)), contact_range_nm(res)
+    sp = float(res.setpoint_amplitude_v)
+    if x_range is not None and math.isfinite(sp):
+        series.append(("setpoint", np.array(x_range), np.array([sp, sp]), {"style": Qt.DashLine, "key": False}))
+    return series, x_range
 
 
 def _freqresp_live(res) -> PlotSeries:
@@ -544,7 +551,7 @@ class ExperimentsPanel(Panel):
                 keep = np.unique(np.linspace(0, n - 1, plots.CURVE_POINTS).astype(int))
                 x, y = x[keep], y[keep]
             pen = plots.pen(i, 2, style.get("style", Qt.SolidLine))
-            plot.plot(x, y, pen=pen if style.get("line", True) else None, name=label if named else None,
+            plot.plot(x, y, pen=pen if style.get("line", True) else None, name=label if named and style.get("key", True) else None,
                       symbol=style.get("symbol"),
                       symbolSize=6, symbolBrush=pen.color(), symbolPen=None)
 
