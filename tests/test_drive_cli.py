@@ -70,7 +70,7 @@ def test_design_text_output(capsys):
 @pytest.mark.parametrize(
     "argv, field, limit",
     [
-        (DESIGN[:6] + ["--B", "500"], "peak_v", "largest B for A=0.025 V is 399"),
+        (DESIGN[:6] + ["--B", "500"], "B", "-399 <= B <= 399 for A = 0.025 V"),
         (DESIGN + ["--memory-bytes", "2000000"], "samples", "largest N that fits: 500000"),
         (DESIGN[:8] + ["--samples", "1000001"], "samples", "multiple of 4"),
         (DESIGN[:6] + ["--fs", "1e9"], "fs", "<= 1e+08"),

@@ -136,9 +136,10 @@ def test_peak_refusal_states_largest_B_and_largest_A():
         design_biharmonic(F0, 0.5, 30.0, FS, 40_000)
     err = info.value
     msg = str(err)
-    assert err.field == "peak_v" and err.value == pytest.approx(15.5)
-    assert "largest B for A=0.5 V is 19" in msg
-    assert "largest A for B=30 is 0.322581 V" in msg
+    # A alone fits: B is what is refused, with its range for this A and the A this B needs.
+    assert err.field == "B" and err.value == 30.0
+    assert "-19 <= B <= 19 for A = 0.5 V" in msg
+    assert "this B needs A <= 0.322581 V" in msg
     assert "10 V" in msg and "\n" not in msg
     # A alone too large: no B fits, and the largest A is still stated.
     with pytest.raises(LimitExceeded, match="no B fits.*largest A for B=0 is 10 V"):

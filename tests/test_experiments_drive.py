@@ -55,8 +55,10 @@ def test_generator_without_phase_continuous_switching_restarts_and_tune_still_wo
 
 def test_drive_refuses_a_peak_above_the_output_limit_before_touching_the_generator():
     rig = build_sim_rig()
-    with pytest.raises(LimitExceeded, match="peak_v"):
+    with pytest.raises(LimitExceeded, match=r"^B=10\.0 is out of range: -4 <= B <= 4 for A = 2 V"):
         DriveControl(rig).set(294.9e3, 2.0, B=10.0)
+    with pytest.raises(LimitExceeded, match="peak_v"):
+        DriveControl(rig).set(294.9e3, 12.0, B=0.0)
     assert not rig.generator.is_running()
 
 

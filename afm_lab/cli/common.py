@@ -24,8 +24,10 @@ class Parser(argparse.ArgumentParser):
     other commands do not pay for it."""
 
     #: What counts as a negative number rather than an option: argparse's own pattern
-    #: misses exponents, so ``--reference-v -1e6`` read "-1e6" as a missing argument.
-    NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE)
+    #: misses exponents, so ``--reference-v -1e6`` read "-1e6" as a missing argument, and
+    #: SI prefixes and units (``--B -1.5k``, ``--reference-v -2mV``: ``parse_number``).
+    NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?[a-zA-Z%/()µμ]*$|^-(inf|infinity|nan)$",
+                                 re.IGNORECASE)
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -103,7 +105,8 @@ class InvalidValue:
 
 def param_type(desc: Param) -> Callable[[str], Any]:
     """An argparse ``type`` that parses an option's text with ``desc`` and checks it
-    against the field's kind and limits (``Param.parse``); a bad value becomes an
+    against the field's kind and limits (``Param.parse``: SI prefixes and the field's
+    unit as in the GUI, ``--freq-hz 294.9k``, ``--freq-hz "294.9 kHz"``); a bad value becomes an
     ``InvalidValue`` naming the field, raised before the command starts."""
 
     def parse(text: str) -> Any:

@@ -232,6 +232,23 @@ Z_CHAIN = ZChain()
 LAB = LabDefaults()
 SAFETY = SafetyDefaults()
 SIZES = InputSizes()
+
+
+@dataclass(frozen=True)
+class EntrySteps:
+    """What one Up/Down key press adds to the entries an operator nudges (``Param.step``;
+    PageUp/PageDown ten of them), in each entry's unit. Gains: about a tenth of the
+    default PI gains (``default_pi_gains``: kp 0.05, ki 0.04)."""
+
+    freq_step_hz: float = 10.0
+    drive_step_v: float = 0.001
+    b_step: float = 0.1
+    setpoint_step: float = 0.01
+    reference_step_v: float = 0.01
+    gain_step: float = 0.005
+
+
+STEPS = EntrySteps()
 SIM_INPUT = SimInputLimits()
 
 

@@ -22,7 +22,7 @@ from numbers import Integral, Real
 from typing import Any
 
 from afm_lab.errors import InputError
-from afm_lab.parsing import parse_float_list
+from afm_lab.parsing import parse_float_list, parse_number
 
 #: Key of the description in ``dataclasses.Field.metadata``.
 METADATA_KEY = "afm_lab.param"
@@ -37,7 +37,9 @@ class Param:
     ``optional`` allows None, whose meaning ``none_means`` states; ``choices`` lists the
     allowed values; ``min_items`` the fewest elements of a ``"floats"`` value;
     ``limit_note`` is appended to the limit text (why the limit is there). ``cli`` is an
-    extra, shorter option name kept for the command line (e.g. ``"target-nm"``)."""
+    extra, shorter option name kept for the command line (e.g. ``"target-nm"``).
+    ``step`` (in ``unit``) is what the entry's Up/Down keys add or take away (None: one
+    unit of the last digit typed)."""
 
     default: Any
     unit: str
@@ -55,6 +57,7 @@ class Param:
     min_items: int = 0
     limit_note: str = ""
     cli: str = ""
+    step: float | None = None
 
     # -- texts -------------------------------------------------------------------------
     @property
@@ -114,12 +117,14 @@ class Param:
     # -- parsing and checking ---------------------------------------------------------
     def parse(self, text: str) -> Any:
         """Parse an entry's text into a value of the field's kind, then ``check`` it.
+        Numbers are read by ``afm_lab.parsing.parse_number`` in the field's unit (SI
+        prefixes and units as operators type them: ``294.9k``, ``294.9 kHz``, ``0.75 nm``).
         Empty text is None for an optional field. Raises InputError naming the field."""
         text = str(text).strip()
         if text == "" and self.optional:
             return None
         if self.kind == "floats":
-            return self.check(tuple(parse_float_list(text, self.name)))
+            return self.check(tuple(parse_float_list(text, self.name, self.unit)))
         if self.kind == "str":
             return self.check(text)
         if self.kind == "bool":
@@ -128,11 +133,11 @@ class Param:
                 raise InputError(self.name, text, "true or false")
             return self.check(low in ("true", "1", "yes", "on"))
         try:
-            number = float(text)
-        except ValueError:
-            raise InputError(self.name, text, "a number" + (" (or empty)" if self.optional else "")) from None
+            number = parse_number(text, self.name, self.unit)
+        except InputError as err:
+            raise InputError(self.name, text, err.limit + (" (or empty)" if self.optional else "")) from None
         if self.kind == "int":
-            if not math.isfinite(number) or number != int(number):
+            if number != int(number):
                 raise InputError(self.name, text, "a whole number")
             return self.check(int(number))
         return self.check(number)
@@ -211,12 +216,14 @@ def _kind_of(default: Any) -> str:
 def param(default: Any, *, unit: str, label: str, help: str, kind: str | None = None,
           min: float | None = None, max: float | None = None, min_inclusive: bool = True,
           max_inclusive: bool = True, optional: bool | None = None, none_means: str = "",
-          choices: tuple = (), min_items: int = 0, limit_note: str = "", cli: str = ""):
+          choices: tuple = (), min_items: int = 0, limit_note: str = "", cli: str = "",
+          step: float | None = None):
     """A dataclass field whose metadata holds the parameter's description (``Param``).
 
     ``unit`` is required (``""`` for a unitless value). ``kind`` defaults from the
     default's type (a None default needs it); ``optional`` defaults to ``default is
-    None``. Raises TypeError for an unknown kind or a default outside the limits.
+    None``; ``step`` (in ``unit``, > 0) is the entry's Up/Down nudge. Raises TypeError for
+    an unknown kind, a default outside the limits or a step that is not a positive number.
     """
     if kind is None:
         kind = _kind_of(default)
@@ -227,7 +234,9 @@ def param(default: Any, *, unit: str, label: str, help: str, kind: str | None = 
     desc = Param(default=default, unit=unit, label=label, help=help, kind=kind, min=min, max=max,
                  min_inclusive=min_inclusive, max_inclusive=max_inclusive, optional=optional,
                  none_means=none_means, choices=tuple(choices), min_items=min_items, limit_note=limit_note,
-                 cli=cli, name=label)
+                 cli=cli, name=label, step=step)
+    if step is not None and not (isinstance(step, Real) and math.isfinite(step) and step > 0):
+        raise TypeError(f"parameter step must be a positive number, not {step!r}")
     try:
         desc.check(default)
     except InputError as err:

@@ -32,7 +32,7 @@ from afm_lab.drive.waveform import (
     quantize_frequency,
     wrap_phase,
 )
-from afm_lab.errors import InputError
+from afm_lab.errors import InputError, LimitExceeded
 from afm_lab.sim.physics.linear import transfer_norm
 
 
@@ -94,12 +94,24 @@ def design_biharmonic(
 ) -> Waveform:
     """The bi-harmonic drive of eq. 22, A[cos wt + B cos 2wt] with A = ``drive_v`` (V);
     B = 0 is ordinary single-harmonic tapping. The true peak must stay within the output
-    limit; the refusal states the largest B for this A (eq. 23) and the largest A for
-    this B."""
+    limit. When A alone fits but A(1 + |B|) does not, B is what is refused (field
+    ``B``, the range of B for this A from eq. 23, symmetric in sign, and the largest A
+    for this B); when A alone breaks the limit, the peak is (field ``peak_v``). Raises
+    InputError / LimitExceeded."""
     a = check_positive("drive_v", drive_v)
     if not math.isfinite(float(B)):
         raise InputError("B", B, "a finite number")
-    harmonics = [(1, a, 0.0)] + ([(2, a * float(B), 0.0)] if B != 0 else [])
+    b = float(B)
+    limit_v = check_output_limit(output_limit_v, fgen)
+    if b != 0 and a <= limit_v < a * (1.0 + abs(b)):
+        # A[cos + B cos 2] peaks at A(1 + |B|) (eq. 23), whichever the sign of B.
+        largest = limit_v / a - 1.0
+        raise LimitExceeded(
+            "B", B,
+            f"-{largest:.6g} <= B <= {largest:.6g} for A = {a:g} V (the peak A(1 + |B|) must stay "
+            f"within the {limit_v:g} V output limit; this B needs A <= {limit_v / (1.0 + abs(b)):.6g} V)",
+        )
+    harmonics = [(1, a, 0.0)] + ([(2, a * b, 0.0)] if b != 0 else [])
     return design_harmonics(
         freq_hz, harmonics, sample_rate_hz, n_samples, memory_samples, output_limit_v,
         name, minimize_freq_error, fgen,

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from afm_lab.config.limits import FGEN_5421, LAB, SIM_INPUT
+from afm_lab.config.limits import FGEN_5421, LAB, SIM_INPUT, STEPS
 from afm_lab.config.params import param
 from afm_lab.sim.physics.params import THESIS_MODEL
 
@@ -20,10 +20,11 @@ class DriveEntries:
     the cantilever (Q, k, drive gain, resonance) and the record (sample rate, length).
     The record default is the DriveControl's (10 MS/s, 100 Hz resolution at 1e5 samples)."""
 
-    freq_hz: float = param(LAB.resonance_hz, unit="Hz", label="Frequency",
+    freq_hz: float = param(LAB.resonance_hz, step=STEPS.freq_step_hz, unit="Hz", label="Frequency",
                            help="drive frequency (quantized to the record)")
-    drive_v: float = param(LAB.drive_v, unit="V", label="A", help="first-harmonic amplitude A")
-    B: float = param(0.0, unit="", label="B", help="second-harmonic gain B (eq. 22)")
+    drive_v: float = param(LAB.drive_v, step=STEPS.drive_step_v, unit="V", label="A", help="first-harmonic amplitude A")
+    B: float = param(0.0, step=STEPS.b_step, unit="", label="B", help="second-harmonic gain B (eq. 22)",
+                   limit_note="-(limit/A - 1) <= B <= limit/A - 1: the peak A(1 + |B|) within the output limit (eq. 23)")
     K_nm: float = param(20.0, unit="nm", label="K", help="trajectory amplitude K (eq. 18)")
     gamma: float = param(0.1, unit="", label="gamma", help="valley parameter: broad 0..1/4, narrow -1/4..0")
     Q: float = param(THESIS_MODEL.q, unit="", label="Q", min=0, min_inclusive=False,
@@ -34,7 +35,7 @@ class DriveEntries:
     drive_gain_nm_per_v: float = param(LAB.drive_gain_nm_per_v, unit="nm/V", label="Drive gain", min=0,
                                        min_inclusive=False, max=SIM_INPUT.max_drive_gain_nm_per_v,
                                        help="free amplitude per drive volt at resonance (from calibration)")
-    resonance_hz: float = param(LAB.resonance_hz, unit="Hz", label="Resonance",
+    resonance_hz: float = param(LAB.resonance_hz, step=STEPS.freq_step_hz, unit="Hz", label="Resonance",
                                 help="cantilever resonance (from tuning)")
     sample_rate_hz: float = param(FGEN_5421.max_sample_rate_hz / 10, unit="S/s", label="Sample rate",
                                   help="generator sample rate")

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from afm_lab.config.limits import FGEN_5421, LAB, SAFETY, SIZES
+from afm_lab.config.limits import FGEN_5421, LAB, SAFETY, SIZES, STEPS
 from afm_lab.config.params import param, validate_params
 from afm_lab.errors import InputError, InstrumentError
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, RowTable, require
@@ -56,11 +56,11 @@ TRACE_BATCH_S = 0.2
 class ApproachParams:
     """Approach request (Hz, V, nm, s; fractions of the free amplitude)."""
 
-    freq_hz: float = param(LAB.resonance_hz, unit="Hz", label="drive frequency", max=MAX_DRIVE_FREQ_HZ, min=0, min_inclusive=False,
+    freq_hz: float = param(LAB.resonance_hz, step=STEPS.freq_step_hz, unit="Hz", label="drive frequency", max=MAX_DRIVE_FREQ_HZ, min=0, min_inclusive=False,
                            help="drive frequency, from tuning")
-    drive_v: float = param(LAB.drive_v, unit="V", label="drive amplitude", max=FGEN_5421.output_limit_v, min=0, min_inclusive=False,
+    drive_v: float = param(LAB.drive_v, step=STEPS.drive_step_v, unit="V", label="drive amplitude", max=FGEN_5421.output_limit_v, min=0, min_inclusive=False,
                            help="drive amplitude A, from tuning")
-    setpoint_fraction: float = param(0.8, unit="", label="setpoint", min=0, max=1, min_inclusive=False,
+    setpoint_fraction: float = param(0.8, step=STEPS.setpoint_step, unit="", label="setpoint", min=0, max=1, min_inclusive=False,
                                      max_inclusive=False, cli="setpoint",
                                      help="amplitude fraction of free to stop at and hold with the Z loop "
                                           "(between collapse and detect)")
@@ -88,10 +88,10 @@ class ApproachParams:
                               help="time the Z loop runs before its amplitude is measured")
     error_reads: int = param(8, unit="", label="error reads", max=SIZES.max_count, min=1,
                              help="readings of the error signal averaged at free and at the stop")
-    kp: float | None = param(None, unit="V/V", label="loop Kp", max=SIZES.max_loop_gain, kind="float", min=0,
+    kp: float | None = param(None, step=STEPS.gain_step, unit="V/V", label="loop Kp", max=SIZES.max_loop_gain, kind="float", min=0,
                              none_means="the chain's default PI (also when Ki is empty)",
                              help="proportional gain of the Z loop's PI")
-    ki: float | None = param(None, unit="V/(V s)", label="loop Ki", max=SIZES.max_loop_gain, kind="float", min=0,
+    ki: float | None = param(None, step=STEPS.gain_step, unit="V/(V s)", label="loop Ki", max=SIZES.max_loop_gain, kind="float", min=0,
                              none_means="the chain's default PI (also when Kp is empty)",
                              help="integral gain of the Z loop's PI")
     filter_tau_s: float | None = param(None, unit="s", label="loop filter", max=SIZES.max_duration_s, kind="float", min=0,

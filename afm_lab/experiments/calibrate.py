@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import stats
 
-from afm_lab.config.limits import FGEN_5421, LAB, SIZES
+from afm_lab.config.limits import FGEN_5421, LAB, SIZES, STEPS
 from afm_lab.config.params import param, validate_params
 from afm_lab.zcontrol import z_resolution_nm
 from afm_lab.errors import InputError, InstrumentError
@@ -42,9 +42,9 @@ RAMP_UNITS = {"z_nm": "nm", "amplitude_v": "V"}
 class CalibrateParams:
     """Force-calibration request (Hz, V, nm, s)."""
 
-    freq_hz: float = param(LAB.resonance_hz, unit="Hz", label="drive frequency", max=MAX_DRIVE_FREQ_HZ, min=0, min_inclusive=False,
+    freq_hz: float = param(LAB.resonance_hz, step=STEPS.freq_step_hz, unit="Hz", label="drive frequency", max=MAX_DRIVE_FREQ_HZ, min=0, min_inclusive=False,
                            help="drive frequency, from tuning")
-    drive_v: float = param(LAB.drive_v, unit="V", label="drive amplitude", max=FGEN_5421.output_limit_v, min=0, min_inclusive=False,
+    drive_v: float = param(LAB.drive_v, step=STEPS.drive_step_v, unit="V", label="drive amplitude", max=FGEN_5421.output_limit_v, min=0, min_inclusive=False,
                            help="drive amplitude A, from tuning")
     ramp_step_nm: float = param(1.0, unit="nm", label="ramp step", max=Z_RANGE_NM, min=0, min_inclusive=False,
                                 help="Z step of the force curve")

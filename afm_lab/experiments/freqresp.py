@@ -26,7 +26,7 @@ import numpy as np
 
 from afm_lab.analysis.amplitude import per_cycle_amplitude
 from afm_lab.analysis.lockin import lockin
-from afm_lab.config.limits import FGEN_5421, LAB, SIZES
+from afm_lab.config.limits import FGEN_5421, LAB, SIZES, STEPS
 from afm_lab.config.params import param, validate_params
 from afm_lab.drive import plan_sweep
 from afm_lab.drive.limits import largest_record_samples
@@ -72,7 +72,7 @@ class FreqRespParams:
                            help="frequency step (the thesis uses 100 Hz)")
     direction: str = param("up", unit="", label="direction", choices=DIRECTIONS,
                            help="sweep direction (up-down: up, then back down)")
-    drive_v: float = param(LAB.drive_v, unit="V", label="drive amplitude", max=FGEN_5421.output_limit_v, min=0, min_inclusive=False,
+    drive_v: float = param(LAB.drive_v, step=STEPS.drive_step_v, unit="V", label="drive amplitude", max=FGEN_5421.output_limit_v, min=0, min_inclusive=False,
                            help="drive amplitude A")
     B_values: tuple = param((0.0,), unit="", label="B values", min_items=1, cli="B",
                             help="bi-harmonic B values (eq. 22), one sweep each")
@@ -198,7 +198,7 @@ class FreqResp(Procedure):
             try:
                 drive.design(p.stop_hz, p.drive_v, float(b))  # peak within the output limit
             except InputError as err:
-                if err.field != "peak_v":
+                if err.field not in ("peak_v", "B"):  # the peak, or B for this A
                     raise
                 raise InputError("B_values", float(b), err.limit, err.detail) from None
 

@@ -29,7 +29,7 @@ import numpy as np
 
 from afm_lab.analysis.record import analyze_record
 from afm_lab.analysis.stats import group_statistics
-from afm_lab.config.limits import FGEN_5421, GAMMA_LIMIT, LAB, SCOPE_5122, SIM_INPUT, SIZES
+from afm_lab.config.limits import FGEN_5421, GAMMA_LIMIT, LAB, SCOPE_5122, SIM_INPUT, SIZES, STEPS
 from afm_lab.config.params import param, validate_params
 from afm_lab.errors import InputError, InstrumentTimeout
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
@@ -67,9 +67,9 @@ class SeriesParams:
     of amplitude (the loop dithers between codes; ``photodiode_nm_per_v`` converts), at
     most ``group_settle_max_s``."""
 
-    freq_hz: float = param(LAB.resonance_hz, unit="Hz", label="drive frequency", max=MAX_DRIVE_FREQ_HZ, min=0, min_inclusive=False,
+    freq_hz: float = param(LAB.resonance_hz, step=STEPS.freq_step_hz, unit="Hz", label="drive frequency", max=MAX_DRIVE_FREQ_HZ, min=0, min_inclusive=False,
                            help="drive frequency, from tuning")
-    drive_v: float = param(LAB.drive_v, unit="V", label="drive amplitude", max=FGEN_5421.output_limit_v, min=0, min_inclusive=False,
+    drive_v: float = param(LAB.drive_v, step=STEPS.drive_step_v, unit="V", label="drive amplitude", max=FGEN_5421.output_limit_v, min=0, min_inclusive=False,
                            help="drive amplitude A, from tuning")
     q: float = param(100.0, unit="", label="quality factor", max=SIM_INPUT.max_q, min=0, min_inclusive=False,
                      help="quality factor that converts B/Q to B, from tuning")
@@ -164,7 +164,7 @@ class Series(Procedure):
             try:
                 drive.design(p.freq_hz, p.drive_v, float(bq) * p.q)
             except InputError as err:  # B = B/Q x q: the entry is B/Q
-                if err.field != "peak_v":
+                if err.field not in ("peak_v", "B"):  # the peak, or B for this A
                     raise
                 raise InputError("b_over_q", float(bq), err.limit, err.detail) from None
         n = self._record_samples(0.0)  # the slack shrinks to what the record memory leaves

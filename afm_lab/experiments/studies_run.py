@@ -24,6 +24,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from afm_lab.config.params import param
 from afm_lab.errors import Cancelled, InputError, InstrumentError
 from afm_lab.parsing import parse_float_list, parse_range
 from afm_lab.sim.physics import studies
@@ -44,6 +45,28 @@ POLL_S = 0.1
 PROGRESS_HZ = 20.0
 #: Nice value of the study process: the GUI process (its Z loop) preempts it on busy cores.
 STUDY_PROCESS_NICE = 5
+
+
+_MODEL = CantileverModel()
+
+
+@dataclass(frozen=True)
+class StudyEntries:
+    """Descriptions of the Studies panel's entries (``afm_lab.config.params``): its fields
+    are generated from them. The limits are the sim module's (``validate_spec`` raises
+    InputError naming the field); the descriptions carry defaults, units and help."""
+
+    q: float = param(_MODEL.q, unit="", label="Q", help="quality factor Q", step=1.0)
+    free_amplitude_nm: float = param(_MODEL.free_amplitude_nm, unit="nm", label="A0", help="free amplitude A0")
+    xs: tuple = param((0.4,), unit="x A0", label="xs", kind="floats",
+                      help="tip-sample distances in free amplitudes, comma-separated (each > 0)")
+    B: tuple = param((0.0,), unit="", label="B", kind="floats",
+                     help="bi-harmonic gains B, comma-separated (|B| < 3Q/4)")
+    beta: str = param("0.9:1.1:0.002", unit="", label="beta",
+                      help="drive frequency / resonance: START:STOP:STEP or one value")
+    beta_step: float = param(1.0, unit="", label="beta (step)", help="drive frequency / resonance of the step response",
+                             step=0.01)
+    dxs: float = param(DEFAULT_DXS, unit="x A0", label="dxs", help="step in xs (negative: the sample rises)")
 
 
 @dataclass
@@ -94,12 +117,12 @@ def validate_spec(values: dict) -> StudySpec:
     ``beta``, ``beta_step``, ``dxs``, ``study``, ``direction``, ``free``) with the sim
     module's own checks. Raises InputError naming the field."""
     model = CantileverModel(q=values["q"], free_amplitude_nm=values["free_amplitude_nm"])
-    xs_values = parse_float_list(values["xs"], "xs")
+    xs_values = parse_float_list(values["xs"], "xs", "x A0")  # SI prefixes as in every entry
     if not xs_values:
         raise InputError("xs", values["xs"], "one or more xs > 0, comma-separated")
     for xs in xs_values:
         check_xs(xs)
-    b_values = parse_float_list(values["B"], "B")
+    b_values = parse_float_list(values["B"], "B", "")
     if not b_values:
         raise InputError("B", values["B"], "one or more B values, comma-separated")
     for b in b_values:

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import curve_fit
 
-from afm_lab.config.limits import FGEN_5421, LAB, SIZES
+from afm_lab.config.limits import FGEN_5421, LAB, SIZES, STEPS
 from afm_lab.config.params import param, validate_params
 from afm_lab.errors import InputError, LimitExceeded
 from afm_lab.experiments.base import Context, Procedure, ProcedureResult, require
@@ -99,7 +99,7 @@ class TuneParams:
                              help="frequencies of the fine sweep around the coarse peak")
     fine_linewidths: float = param(3.0, unit="", label="fine half-width", max=SIZES.max_measured_points, min=0, min_inclusive=False,
                                    help="half-width of the fine sweep in line widths f0/Q")
-    sweep_drive_v: float = param(0.01, unit="V", label="sweep drive", max=FGEN_5421.output_limit_v, min=0, min_inclusive=False,
+    sweep_drive_v: float = param(0.01, step=STEPS.drive_step_v, unit="V", label="sweep drive", max=FGEN_5421.output_limit_v, min=0, min_inclusive=False,
                                  help="drive amplitude during the sweep (within the output limit)")
     target_free_amplitude_nm: float = param(LAB.free_amplitude_nm, unit="nm", label="target free amplitude", max=Z_RANGE_NM,
                                             min=0, min_inclusive=False, cli="target-nm",

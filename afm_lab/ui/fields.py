@@ -5,21 +5,30 @@ validator supplied by the panel (which calls the owning module, e.g. the drive's
 ``design_biharmonic``); when that raises ``InputError``, the field named by
 ``err.field`` is outlined in red and shows ``err.limit`` beneath it, and the guarded
 buttons (Load, Start, ...) stay disabled until the entries are valid again.
+
+Numbers are typed as operators type them (``afm_lab.parsing.parse_number``): ``294.9k``,
+``294.9 kHz``, ``25M``, ``0.75 nm``, in the field's unit. Up/Down nudge the value by the
+field's step (PageUp/PageDown and Shift+Up/Down by ten steps), clamped to its limits;
+Return/Enter emits ``submitted``.
 """
 
 from __future__ import annotations
 
-import math
 from typing import Any, Callable, Iterable
 
-from PySide6.QtCore import QObject, QTimer, Signal, Slot
+from PySide6.QtCore import QEvent, QObject, Qt, QTimer, Signal, Slot
 from PySide6.QtWidgets import QHBoxLayout, QLabel, QLineEdit, QVBoxLayout, QWidget
 
 from afm_lab.config.params import Param
 from afm_lab.errors import InputError
+from afm_lab.parsing import nudge_text, parse_number
 
 _INVALID_STYLE = "QLineEdit { border: 2px solid #c62828; background: #fff3f3; }"
 _ERROR_LABEL_STYLE = "color: #c62828; font-size: 9pt;"
+
+
+#: Keys that nudge a number entry, and by how many steps.
+_NUDGE_KEYS = {Qt.Key_Up: 1, Qt.Key_Down: -1, Qt.Key_PageUp: 10, Qt.Key_PageDown: -10}
 
 
 class NumberField(QWidget):
@@ -27,9 +36,16 @@ class NumberField(QWidget):
     error line beneath it.
 
     ``kind`` is ``"float"``, ``"int"`` or ``"text"`` (kept as text, parsed by the owner).
+    Numbers are read in ``unit`` with SI prefixes (``parse_number``). ``step`` (in
+    ``unit``; None: one unit of the last digit typed) is the Up/Down nudge, ten of them
+    for PageUp/PageDown or with Shift; ``minimum``/``maximum`` clamp it. ``nudge``
+    (default: a number kind) allows it on a ``"text"`` entry that holds one number (an
+    optional number). A nudge sets the text, so ``edited`` is emitted as for typing.
+    ``submitted`` is emitted on Return/Enter (``edit.returnPressed``).
     """
 
     edited = Signal()
+    submitted = Signal()
 
     def __init__(
         self,
@@ -39,10 +55,19 @@ class NumberField(QWidget):
         tooltip: str = "",
         kind: str = "float",
         parent: QWidget | None = None,
+        step: float | None = None,
+        minimum: float | None = None,
+        maximum: float | None = None,
+        nudge: bool | None = None,
     ) -> None:
         super().__init__(parent)
         self.key = key
         self.kind = kind
+        self.unit = unit
+        self.step = step
+        self.minimum = minimum
+        self.maximum = maximum
+        self.nudges = kind in ("float", "int") if nudge is None else nudge
         self.edit = QLineEdit(self._format(default), self)
         self.edit.setObjectName(f"field_{key}")
         self.edit.setMinimumWidth(70)
@@ -66,6 +91,37 @@ class NumberField(QWidget):
         box.addLayout(row)
         box.addWidget(self.error_label)
         self.edit.textChanged.connect(self.edited)
+        self.edit.returnPressed.connect(self.submitted)
+        self.edit.installEventFilter(self)
+
+    def eventFilter(self, watched: QObject, event: QEvent) -> bool:  # noqa: N802 (Qt's name)
+        if watched is self.edit and event.type() == QEvent.KeyPress and self.nudges:
+            steps = _NUDGE_KEYS.get(event.key())  # type: ignore[attr-defined]
+            if steps is not None:
+                if event.modifiers() & Qt.ShiftModifier and abs(steps) == 1:  # type: ignore[attr-defined]
+                    steps *= 10
+                self.nudge(steps)
+                return True
+        return super().eventFilter(watched, event)
+
+    def nudge(self, steps: int) -> bool:
+        """Move the entry by ``steps`` steps (``nudge_text``: as the operator wrote it,
+        clamped to the limits). False, and the text unchanged, when it holds no number."""
+        text = self.text()
+        if not text:
+            return False
+        step = self.step
+        if self.kind == "int" and step is None:
+            step = 1.0
+        try:
+            new_text, _value = nudge_text(text, steps, self.key, self.unit, step, self.minimum, self.maximum)
+        except InputError:
+            return False
+        if self.kind == "int" and not float(_value).is_integer():
+            return False
+        if new_text != self.edit.text():
+            self.edit.setText(new_text)
+        return True
 
     @staticmethod
     def _format(value: Any) -> str:
@@ -83,16 +139,12 @@ class NumberField(QWidget):
         self.edit.setText(self._format(value))
 
     def value(self) -> Any:
-        """The parsed entry; raises ``InputError`` naming this field when it is not a number."""
+        """The parsed entry (in ``unit``, SI prefixes read by ``parse_number``); raises
+        ``InputError`` naming this field when it is not a number in that unit."""
         text = self.text()
         if self.kind == "text":
             return text
-        try:
-            number = float(text)
-        except ValueError:
-            raise InputError(self.key, text, "a number is required") from None
-        if not math.isfinite(number):
-            raise InputError(self.key, text, "a finite number is required")
+        number = parse_number(text, self.key, self.unit)
         if self.kind == "int":
             if number != int(number):
                 raise InputError(self.key, text, "a whole number is required")
@@ -124,10 +176,15 @@ def number_field_from(d: Param, key: str | None = None, parent: QWidget | None =
     ``Param.format`` writes it), its unit beside the entry and ``Param.help_text`` (the
     CLI's ``--help`` line) as the tooltip. ``key`` (default the field name) names the
     entry. A required number parses as one; an optional or a list field stays text for
-    the owner to parse (``Param.parse``: empty is None)."""
+    the owner to parse (``Param.parse``: empty is None). The description's ``step``
+    and inclusive limits set the Up/Down nudge and its clamp."""
     numeric = d.kind in ("float", "int") and not d.optional
+    # Clamp a nudge to inclusive limits only: an exclusive one (> 0) is left to the check.
     field = NumberField(key or d.name, d.format(d.default), d.unit, d.help_text(),
-                        kind=d.kind if numeric else "text", parent=parent)
+                        kind=d.kind if numeric else "text", parent=parent, step=d.step,
+                        minimum=d.min if d.min_inclusive else None,
+                        maximum=d.max if d.max_inclusive else None,
+                        nudge=d.kind in ("float", "int"))
     if d.optional and d.none_means:
         # an empty optional entry means something: say what, in the entry itself
         field.edit.setPlaceholderText(f"empty: {d.none_means}")

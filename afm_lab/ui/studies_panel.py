@@ -19,11 +19,11 @@ from PySide6.QtWidgets import QCheckBox, QComboBox, QFileDialog, QTableWidgetIte
 
 from afm_lab.errors import InputError
 from afm_lab.experiments import studies_run
-from afm_lab.experiments.studies_run import Curve, StudySpec, validate_spec
+from afm_lab.config.params import describe
+from afm_lab.experiments.studies_run import Curve, StudyEntries, StudySpec, validate_spec
 from afm_lab.files import check_new_file, write_atomic
-from afm_lab.sim.physics.params import CantileverModel
 from afm_lab.ui import plots
-from afm_lab.ui.fields import NumberField, ValidatedForm
+from afm_lab.ui.fields import ValidatedForm, number_field_from
 from afm_lab.ui.widgets import (Panel, ProgressBox, column, error_label, form_group, hbox, make_button, make_table,
                                 panel_layout, save_png, vsplit)
 
@@ -37,7 +37,8 @@ STUDIES = {
     "peak": "Peak sensitivity (Fig. 4.7)",
 }
 
-_DEFAULT_MODEL = CantileverModel()
+#: The entries' descriptions (defaults, units, tooltips): ``studies_run.StudyEntries``.
+STUDY_FIELDS = {d.name: d for d in describe(StudyEntries)}
 
 #: Thesis figures as parameter presets (the same parameters as ``afm_lab.sim.physics.figures``).
 PRESETS: dict[str, dict] = {
@@ -127,19 +128,19 @@ class StudiesPanel(Panel):
         self.free.setChecked(True)
         self.overlay = QCheckBox("keep earlier curves", self)
 
-        self.f_q = NumberField("q", _DEFAULT_MODEL.q, "", "quality factor Q")
-        self.f_a0 = NumberField("free_amplitude_nm", _DEFAULT_MODEL.free_amplitude_nm, "nm", "free amplitude A0")
-        self.f_xs = NumberField("xs", "0.4", "x A0", "tip-sample distances, comma-separated", kind="text")
-        self.f_b = NumberField("B", "0", "", "bi-harmonic gains B, comma-separated (|B| < 3Q/4)", kind="text")
-        self.f_beta = NumberField("beta", "0.9:1.1:0.002", "", "beta range START:STOP:STEP or one value",
-                                  kind="text")
-        self.f_beta_step = NumberField("beta_step", 1.0, "", "drive frequency of the step response")
-        self.f_dxs = NumberField("dxs", studies_run.DEFAULT_DXS, "x A0", "step in xs (negative: sample rises)")
+        # The entries from their descriptions (``studies_run.StudyEntries``): defaults,
+        # units and tooltips in one place.
+        self.fields = {d.name: number_field_from(d) for d in STUDY_FIELDS.values()}
+        self.f_q, self.f_a0, self.f_xs, self.f_b, self.f_beta, self.f_beta_step, self.f_dxs = (
+            self.fields[k] for k in ("q", "free_amplitude_nm", "xs", "B", "beta", "beta_step", "dxs"))
+
+        def row(key: str):
+            return (STUDY_FIELDS[key].label, self.fields[key])
 
         box = form_group("Study", [
-            ("Preset", self.preset), ("Study", self.study), ("Q", self.f_q), ("A0", self.f_a0), ("xs", self.f_xs),
-            ("B", self.f_b), ("beta", self.f_beta), ("Direction", self.direction), ("beta (step)", self.f_beta_step),
-            ("dxs", self.f_dxs), ("", self.free), ("", self.overlay)], self)
+            ("Preset", self.preset), ("Study", self.study), row("q"), row("free_amplitude_nm"), row("xs"),
+            row("B"), row("beta"), ("Direction", self.direction), row("beta_step"),
+            row("dxs"), ("", self.free), ("", self.overlay)], self)
         self.form_layout = box.layout()
         self.form_error = error_label(self)
 
@@ -149,8 +150,6 @@ class StudiesPanel(Panel):
         self.clear_button = make_button("Clear", self, self.clear)
         self.progress = ProgressBox(self)
 
-        self.fields = {"q": self.f_q, "free_amplitude_nm": self.f_a0, "xs": self.f_xs, "B": self.f_b,
-                       "beta": self.f_beta, "beta_step": self.f_beta_step, "dxs": self.f_dxs}
         self.form = ValidatedForm(
             self.fields, validate_spec, guarded=[self.run_button], form_error=self.form_error,
             aliases={"beta_start": "beta", "beta_stop": "beta", "free_amplitude_nm": "free_amplitude_nm"},

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from afm_lab.config.limits import LAB
+from afm_lab.config.limits import LAB, STEPS
 from afm_lab.config.params import param
 
 _PI_NOTE = "the PI gain matched to the Z chain and the filter tau"
@@ -18,9 +18,9 @@ class ZLoopSettings:
     """The Z loop's controller: PI gains, or a transfer function num(s)/den(s) instead,
     the loop period, the feedback low-pass and the reference of the RMS error."""
 
-    kp: float | None = param(None, unit="V/V", label="kp", help="proportional gain", kind="float",
+    kp: float | None = param(None, step=STEPS.gain_step, unit="V/V", label="kp", help="proportional gain", kind="float",
                              none_means=_PI_NOTE)
-    ki: float | None = param(None, unit="V/(V s)", label="ki", help="integral gain", kind="float",
+    ki: float | None = param(None, step=STEPS.gain_step, unit="V/(V s)", label="ki", help="integral gain", kind="float",
                              none_means=_PI_NOTE)
     num: tuple | None = param(None, unit="", label="num(s)", kind="floats",
                               help="controller numerator coefficients, highest power of s first (instead of PI)",
@@ -31,7 +31,7 @@ class ZLoopSettings:
     period_s: float = param(LAB.zloop_period_s, unit="s", label="Period", help="loop period (deadline scheduled)")
     filter_tau_s: float = param(LAB.zloop_filter_tau_s, unit="s", label="Filter tau",
                                 help="feedback low-pass time constant")
-    reference_v: float = param(LAB.zloop_reference_v, unit="V", label="Reference",
+    reference_v: float = param(LAB.zloop_reference_v, step=STEPS.reference_step_v, unit="V", label="Reference",
                                help="reference of the RMS error")
 
 
