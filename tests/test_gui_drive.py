@@ -83,11 +83,11 @@ def test_design_shows_quantized_frequency_and_largest_B(qtbot, panel):
 
 
 def test_invalid_entries_are_refused_at_the_field(qtbot, panel):
-    panel.f["B"].set_text("500")  # A(1 + B) > 10 V
+    panel.f["B"].set_text("500")  # A(1 + B) > 10 V: B is what is wrong for this A, not A
     panel.form.revalidate()
     assert not panel.load_button.isEnabled()
-    assert panel.f["drive_v"].is_marked()
-    assert "largest B" in panel.f["drive_v"].error_text()
+    assert panel.f["B"].is_marked() and not panel.f["drive_v"].is_marked()
+    assert "-399 <= B <= 399 for A = 0.025 V" in panel.f["B"].error_text()
     panel.f["B"].set_text("0")
     panel.f["n_samples"].set_text("100002")  # not a multiple of the 4-sample quantum
     panel.form.revalidate()
