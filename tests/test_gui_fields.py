@@ -178,3 +178,25 @@ def test_studies_fields_come_from_their_descriptions(qtbot):
         assert panel.f_a0.is_marked() and "a value in nm" in panel.f_a0.error_text()
     finally:
         session.shutdown()
+
+
+def test_procedure_entries_nudge_by_their_described_step(qtbot, session):
+    from afm_lab.ui.experiments_panel import ExperimentsPanel
+
+    exp = ExperimentsPanel(session)
+    qtbot.addWidget(exp)
+    approach = exp.param_forms["approach"].fields
+    setpoint = approach["setpoint_fraction"]
+    qtbot.keyClick(setpoint.edit, Qt.Key_Up)
+    assert setpoint.value() == "0.81"  # a text entry: the form parses it (Param.parse)
+    qtbot.keyClick(setpoint.edit, Qt.Key_PageUp)
+    assert setpoint.value() == "0.91"
+    kp = approach["kp"]
+    _type(qtbot, kp, "0.05")
+    qtbot.keyClick(kp.edit, Qt.Key_Up)
+    assert kp.text() == "0.055"
+    freq = approach["freq_hz"]
+    _type(qtbot, freq, "294.9k")
+    qtbot.keyClick(freq.edit, Qt.Key_Down)
+    assert freq.text() == "294.89k"
+    assert exp.param_forms["approach"].descriptions["freq_hz"].parse(freq.text()) == 294890.0

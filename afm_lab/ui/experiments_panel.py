@@ -181,7 +181,9 @@ class ParamsForm(QWidget):
                 self.checks[d.name] = box
                 layout.addRow(label, box)
                 continue
-            field = NumberField(d.name, d.format(d.default), d.unit, d.help_text(), kind="text")
+            field = NumberField(d.name, d.format(d.default), d.unit, d.help_text(), kind="text", step=d.step,
+                                minimum=d.min if d.min_inclusive else None,
+                                maximum=d.max if d.max_inclusive else None, nudge=d.kind in ("float", "int"))
             self.fields[d.name] = field
             layout.addRow(label, field)
 
