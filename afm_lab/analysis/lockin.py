@@ -99,3 +99,87 @@ def fit_amplitude(volts: np.ndarray, sample_rate_hz: float, freq_hz: float, t0_s
     phase = float(math.atan2(-coef[2], coef[1]))
     stderr = sigma * math.sqrt(2.0 / n)
     return amp, phase, stderr
+
+
+#: Samples demodulated per numpy call by ``CycleLockin.of`` (a 4 M-sample record is done
+#: in pieces: each call stays short and the temporaries small).
+PIECE_SAMPLES = 1 << 18
+
+
+@dataclass
+class CycleLockin:
+    """Running sums of the complex demodulates of a record, cycle by cycle, so that the
+    lock-in over any section of whole drive cycles costs two look-ups (a selection
+    dragged over a 4 M-sample record is read without touching the samples).
+
+    Cycle k spans samples ``starts[k]:starts[k + 1]``, ``starts[k] = floor(k fs / f)``;
+    ``sums[h][k]`` is the sum of ``v exp(-j 2 pi n f t)`` over cycles 0..k-1 for
+    ``harmonics[h]`` = n, with t from the record's first sample (the phase reference of
+    :func:`lockin`)."""
+
+    freq_hz: float
+    sample_rate_hz: float
+    harmonics: tuple[int, ...]
+    starts: np.ndarray
+    sums: np.ndarray  # (len(harmonics), n_cycles + 1) complex
+
+    @property
+    def n_cycles(self) -> int:
+        return int(self.starts.size - 1)
+
+    @classmethod
+    def of(cls, volts: np.ndarray, sample_rate_hz: float, freq_hz: float,
+           harmonics: tuple[int, ...] = (1, 2)) -> "CycleLockin":
+        """Demodulate ``volts`` (V) sampled at ``sample_rate_hz`` at ``harmonics`` times
+        ``freq_hz`` (Hz), by whole cycles, in pieces of ``PIECE_SAMPLES`` samples. Raises
+        InputError for a harmonic at or above Nyquist or a record shorter than a cycle."""
+        x = None
+        for n in harmonics:
+            x = _check(volts, sample_rate_hz, freq_hz, n)
+        if x is None:
+            raise InputError("harmonics", harmonics, "at least one harmonic")
+        period = sample_rate_hz / freq_hz
+        n_cycles = int(x.size // period)
+        if n_cycles < 1:
+            raise InputError("volts", x.size, f"at least one cycle ({period:.1f} samples)")
+        starts = np.floor(np.arange(n_cycles + 1) * period).astype(np.int64)
+        end = int(starts[-1])
+        sums = np.zeros((len(harmonics), n_cycles + 1), dtype=complex)
+        running = np.zeros(len(harmonics), dtype=complex)  # sum over samples before the piece
+        w = 2 * np.pi * freq_hz / sample_rate_hz
+        for i0 in range(0, end, PIECE_SAMPLES):
+            i1 = min(end, i0 + PIECE_SAMPLES)
+            # cycle boundaries b in (i0, i1]: the prefix sum up to sample b - 1
+            k_lo, k_hi = np.searchsorted(starts, [i0 + 1, i1 + 1], side="left")
+            at = starts[k_lo:k_hi] - i0 - 1
+            base = np.exp(-1j * w * np.arange(i0, i1))
+            ref = base
+            for h, n in enumerate(harmonics):
+                if h:
+                    ref = base ** n if n != harmonics[h - 1] + 1 else ref * base
+                cs = np.cumsum(x[i0:i1] * ref)
+                sums[h, k_lo:k_hi] = running[h] + cs[at]
+                running[h] += cs[-1]
+        return cls(float(freq_hz), float(sample_rate_hz), tuple(int(n) for n in harmonics), starts, sums)
+
+    def cycles_in(self, i0: int, i1: int) -> tuple[int, int]:
+        """The whole cycles (k0, k1: cycles k0..k1-1) inside samples ``i0:i1``; at least one
+        (the nearest) when the section is shorter than a cycle."""
+        k0 = int(np.searchsorted(self.starts, i0, side="left"))
+        k1 = int(np.searchsorted(self.starts, i1, side="right")) - 1
+        k0 = min(max(k0, 0), self.n_cycles - 1)
+        k1 = min(max(k1, k0 + 1), self.n_cycles)
+        return k0, k1
+
+    def over(self, i0: int = 0, i1: int | None = None) -> list[LockinResult]:
+        """Amplitude (V, peak) and phase (rad) at each harmonic over the whole cycles inside
+        samples ``i0:i1`` (default the whole record), as :func:`lockin` gives for them."""
+        k0, k1 = self.cycles_in(int(i0), self.starts[-1] if i1 is None else int(i1))
+        n = int(self.starts[k1] - self.starts[k0])
+        mid_s = 0.5 * (self.starts[k0] + self.starts[k1] - 1) / self.sample_rate_hz
+        out = []
+        for h, harmonic in enumerate(self.harmonics):
+            z = 2.0 / n * (self.sums[h, k1] - self.sums[h, k0])
+            out.append(LockinResult(harmonic, harmonic * self.freq_hz, float(abs(z)), float(np.angle(z)),
+                                    float(mid_s)))
+        return out

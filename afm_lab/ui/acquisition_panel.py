@@ -1,8 +1,10 @@
 """Acquisition panel: sample rate, record length, vertical range and trigger; Acquire with
 progress and cancel; the record plotted with peak downsampling (a 4 M-sample record stays
-smooth to zoom and pan), an expanded view of a selected section (Figure 3.18), the
-band-pass filtered signal and the per-cycle amplitude; save to a run file, export text,
-reopen a run file.
+smooth to zoom and pan), an expanded view of a selected section (Figure 3.18; raw under
+the band-pass filtered signal), the per-cycle amplitude as a binned mean with a mean +- sigma
+band, the record's spectrum around the drive's harmonics and lock-in readouts of the
+amplitude and phase at f and 2f over the selected section; save to a run file, export
+text, reopen a run file.
 
 Acquiring is ``afm_lab.acquisition.acquire_record``, in a job holding the digitizer
 ("the acquisition"; refused with one line naming the holder while another job has it);
@@ -13,7 +15,8 @@ directory when the window closes.
 
 The GUI thread never reads a whole record: the acquiring worker makes its envelope
 (``plots.Envelope``), the analysis worker the decimated cycle curve and the filtered
-signal's envelope (``display_of``), and Save run, Export text and Open run write or read
+signal's envelope, the spectrum and the lock-in's running sums (``display_of``: dragging
+the selection then costs two look-ups per harmonic), and Save run, Export text and Open run write or read
 on workers (the file buttons are disabled meanwhile; a status line says how it ended).
 """
 
@@ -27,16 +30,18 @@ from pathlib import Path
 import numpy as np
 import pyqtgraph as pg
 from PySide6.QtCore import Qt, Slot
-from PySide6.QtWidgets import QCheckBox, QComboBox, QFileDialog, QLabel, QLineEdit, QWidget
+from PySide6.QtWidgets import QCheckBox, QComboBox, QFileDialog, QLabel, QLineEdit, QSplitter, QWidget
 
 # runfile (and h5py) imported at start-up: a first import in the middle of a session holds
 # the GIL for 0.1-0.3 s (extension modules initialise), stalling the GUI and the Z loop.
 from afm_lab import acquisition, runfile
 from afm_lab.analysis.amplitude import drive_frequency, per_cycle_amplitude
 from afm_lab.analysis.filters import DEFAULT_ORDER, bandpass, bandwidth_or_default
+from afm_lab.analysis.lockin import CycleLockin
+from afm_lab.analysis.spectrum import HarmonicSpectrum, harmonic_spectrum
 from afm_lab.config.limits import SCOPE_5122
 from afm_lab.config.params import describe
-from afm_lab.errors import InputError, InstrumentBusy
+from afm_lab.errors import InputError, InstrumentBusy, InstrumentError
 from afm_lab.instruments.base import Record
 from afm_lab.ui import plots
 from afm_lab.ui.fields import ValidatedForm, number_field_from
@@ -54,6 +59,12 @@ ANALYSIS_FIELDS = {d.name: d for d in describe(acquisition.RecordAnalysisSetting
 DEFAULT_RECORD_SAMPLES = ACQ_FIELDS["record_samples"].default
 #: Cycles shown in the expanded view at first (the thesis's Figure 3.18 shows a few tens).
 EXPANDED_CYCLES = 30
+#: Harmonics the lock-in reads out (the bi-harmonic drive's f and 2f).
+LOCKIN_HARMONICS = (1, 2)
+#: Harmonics of the drive marked in the spectrum view (f, 2f, 3f, 4f).
+SPECTRUM_HARMONICS = 4
+#: The raw trace's colour in the expanded view: light, under the filtered one.
+RAW_COLOUR = "#9ecae1"
 RECORD_NAME = "photodiode"
 #: How ownership messages name an acquisition ("the acquisition cannot start").
 ACQ_HOLDER = "the acquisition"
@@ -62,6 +73,11 @@ ACQ_HOLDER = "the acquisition"
 #: Relative size of the filter's edge transient that the per-cycle display still shows
 #: (1e-4: below the photodiode noise of a 10 ms record).
 EDGE_TOLERANCE = 1e-4
+
+
+def _harmonic_name(n: int) -> str:
+    """``f``, ``2f``, ``3f`` ..."""
+    return "f" if n == 1 else f"{n}f"
 
 
 @dataclass
@@ -88,25 +104,62 @@ class RecordAnalysisView:
 @dataclass
 class AnalysisDisplay:
     """What the GUI thread needs to show an analysis, prepared on the worker: the shown
-    cycles' curve (at most ``plots.CURVE_POINTS`` points), their statistics and the
-    filtered signal's envelope (for the expanded view)."""
+    cycles binned to a mean line and a mean +- sigma band (``plots.BAND_BINS`` points),
+    their statistics, the filtered signal's envelope (for the expanded view), the raw
+    record's spectrum around the drive's harmonics and its lock-in sums (None when the
+    record is too short for them)."""
 
     cycle_x_s: np.ndarray
-    cycle_y_v: np.ndarray
+    cycle_mean_v: np.ndarray
+    cycle_std_v: np.ndarray
     n_shown: int
     mean_v: float
     std_v: float
     filtered: plots.Envelope | None
+    spectrum: HarmonicSpectrum | None = None
+    lockin: CycleLockin | None = None
+    #: The drive's harmonics (n) the generator reported playing (empty: unknown).
+    drive_harmonics: tuple[int, ...] = ()
 
 
-def display_of(view: RecordAnalysisView, dt_s: float) -> AnalysisDisplay:
-    """The plots' share of ``view`` (worker: it reads every cycle and filtered sample)."""
+def display_of(view: RecordAnalysisView, record: Record, drive_harmonics: tuple[int, ...] = ()) -> AnalysisDisplay:
+    """The plots' share of ``view`` of ``record`` (worker: it reads every cycle and
+    sample). The spectrum and the lock-in are of the raw record at the view's frequency
+    (the filter would remove 2f); a record too short for them has neither."""
+    dt_s = record.dt_s
     shown = view.shown
     a = view.cycle_amplitude_v[shown]
-    x, y = plots.decimate_minmax(view.cycle_time_s[shown], a)
+    x, mean, std = plots.binned_mean_std(view.cycle_time_s[shown], a)
     filtered = plots.Envelope.of(view.filtered_v, dt_s) if view.filtered_v is not None else None
-    return AnalysisDisplay(x, y, int(a.size), float(a.mean()) if a.size else float("nan"),
-                           float(a.std()) if a.size else float("nan"), filtered)
+    fs = float(record.sample_rate_hz)
+    try:
+        spectrum = harmonic_spectrum(record.volts, fs, view.freq_hz, SPECTRUM_HARMONICS,
+                                     max_bins=plots.CURVE_POINTS // 2)
+    except InputError:
+        spectrum = None
+    harmonics = tuple(n for n in LOCKIN_HARMONICS if n * view.freq_hz < fs / 2)
+    try:
+        lock = CycleLockin.of(record.volts, fs, view.freq_hz, harmonics) if harmonics else None
+    except InputError:
+        lock = None
+    return AnalysisDisplay(x, mean, std, int(a.size), float(a.mean()) if a.size else float("nan"),
+                           float(a.std()) if a.size else float("nan"), filtered, spectrum, lock,
+                           tuple(drive_harmonics))
+
+
+def drive_readback(generator) -> dict:
+    """What the generator reports playing (``Playback.playing_info``: ``freq_hz``,
+    ``harmonics`` ...), empty when it is off or cannot tell."""
+    try:
+        pb = generator.playback()
+    except (InstrumentError, NotImplementedError, AttributeError):
+        return {}
+    return dict(pb.playing_info) if pb.running and pb.playing_info else {}
+
+
+def format_lockin(result) -> str:
+    """One readout line: amplitude (V, SI prefix) and phase (degrees)."""
+    return f"{pg.siFormat(result.amplitude, precision=4, suffix='V')}, {math.degrees(result.phase_rad):+.1f}°"
 
 
 def edge_settling_cycles(freq_hz: float, bandwidth_hz: float, n_cycles: int, order: int = DEFAULT_ORDER,
@@ -126,13 +179,18 @@ def edge_settling_cycles(freq_hz: float, bandwidth_hz: float, n_cycles: int, ord
 
 
 def analyze_for_display(record: Record, freq_hz: float | None, bandwidth_hz: float | None,
-                        apply_filter: bool) -> RecordAnalysisView:
+                        apply_filter: bool, drive_hz: float | None = None) -> RecordAnalysisView:
     """Band-pass and per-cycle amplitude of a record, by the analysis module (worker):
     the frequency and default band are ``analysis.amplitude.drive_frequency`` and
-    ``analysis.filters.bandwidth_or_default``, as in ``analysis.record.analyze_record``."""
+    ``analysis.filters.bandwidth_or_default``, as in ``analysis.record.analyze_record``;
+    with no ``freq_hz`` entered, ``drive_hz`` (Hz, the generator's read-back) comes
+    before an estimate from the spectrum."""
     volts = np.asarray(record.volts, dtype=float)
     fs = float(record.sample_rate_hz)
-    freq_hz, source = drive_frequency(volts, fs, freq_hz)
+    if freq_hz is None and drive_hz is not None and 0 < drive_hz < fs / 2:
+        freq_hz, source = float(drive_hz), "drive read-back"
+    else:
+        freq_hz, source = drive_frequency(volts, fs, freq_hz)
     bw = bandwidth_or_default(freq_hz, bandwidth_hz)
     filtered = bandpass(volts, fs, freq_hz, bw) if apply_filter else None
     cycles = per_cycle_amplitude(filtered if filtered is not None else volts, fs, freq_hz)
@@ -168,6 +226,7 @@ class AcquisitionPanel(Panel):
         self.view: RecordAnalysisView | None = None
         self.envelope: plots.Envelope | None = None  # the record's, made on the acquiring worker
         self.display: AnalysisDisplay | None = None
+        self.drive_info: dict = {}  # what the generator reported playing with this record
         self.unsaved = False
         self.saved_path: Path | None = None
         self.job = None
@@ -188,7 +247,7 @@ class AcquisitionPanel(Panel):
         self.trigger.setCurrentText(ACQ_FIELDS["trigger"].default)
         self.trigger.setToolTip(ACQ_FIELDS["trigger"].help_text())
 
-        self.acquire_button = make_button("Acquire", self, self.acquire, "acq_acquire")
+        self.acquire_button = make_button("&Acquire", self, self.acquire, "acq_acquire")
         self.progress = ProgressBox(self)
         self.form_error = error_label(self)
         acq_box = form_group("Digitizer", [
@@ -201,19 +260,31 @@ class AcquisitionPanel(Panel):
         self.a = {name: number_field_from(d) for name, d in ANALYSIS_FIELDS.items()}
         self.show_filtered = QCheckBox("band-pass filtered signal", self)
         self.show_filtered.setChecked(True)
-        self.analyze_button = make_button("Analyse again", self, self.analyze)
+        self.analyze_button = make_button("A&nalyse again", self, self.analyze, "acq_analyze")
         self.analysis_info = QLabel("", self)
         self.analysis_info.setWordWrap(True)
         an_box = form_group("Filter and per-cycle amplitude", [
             *((ANALYSIS_FIELDS[key].label, w) for key, w in self.a.items()), self.show_filtered,
             self.analyze_button, self.analysis_info], self)
 
+        # lock-in readouts over the selected section
+        self.lockin_labels = {n: QLabel("-", self) for n in LOCKIN_HARMONICS}
+        for n, lab in self.lockin_labels.items():
+            lab.setObjectName(f"acq_lockin_{n}f")
+            lab.setTextInteractionFlags(Qt.TextSelectableByMouse)
+            lab.setToolTip(f"amplitude (peak) and phase at {_harmonic_name(n)} over the whole drive cycles of "
+                           "the selected section of the raw record; phase relative to the record's first sample")
+        self.lockin_info = QLabel("", self)
+        self.lockin_info.setWordWrap(True)
+        lock_box = form_group("Lock-in (selected section, raw record)", [
+            *((_harmonic_name(n), lab) for n, lab in self.lockin_labels.items()), self.lockin_info], self)
+
         # files
         self.note = QLineEdit(self)
         self.note.setPlaceholderText("note stored with the run")
-        self.save_button = make_button("Save run", self, lambda: self.start_save(), "acq_save")
-        self.export_button = make_button("Export text", self, self._export_dialog, "acq_export")
-        self.open_button = make_button("Open run", self, self.open_dialog)
+        self.save_button = make_button("Save &run", self, lambda: self.start_save(), "acq_save")
+        self.export_button = make_button("&Export text", self, self._export_dialog, "acq_export")
+        self.open_button = make_button("&Open run", self, self.open_dialog, "acq_open")
         self.file_info = QLabel("no record", self)
         self.file_info.setObjectName("acq_file_info")
         self.file_info.setWordWrap(True)
@@ -225,25 +296,39 @@ class AcquisitionPanel(Panel):
         self.full_plot = plots.make_plot(self, "time since the record start", "photodiode", "s", "V",
                                          title="Record (drag the shaded section to expand it)")
         self.full_trace = plots.LongRecordCurve(self.full_plot, 0)
-        self.region = pg.LinearRegionItem(brush=pg.mkBrush(255, 165, 0, 40))
+        # Drawn and grabbable at least 14 px wide: 30 cycles of a 4 M-sample record are
+        # 0.06 % of the record, less than a pixel.
+        self.region = plots.SelectionRegion(brush=pg.mkBrush(255, 165, 0, 60))
         self.region.setZValue(10)
         self.full_plot.addItem(self.region)
         self.region.hide()
         self.region.sigRegionChanged.connect(self._update_expanded)
-        # The key is in the title: a legend box would cover the curve (it fills the view).
-        self.expanded_plot = plots.make_plot(self, "time", "photodiode", "s", "V")
-        plots.title_with_key(self.expanded_plot, "Expanded view of the selected section (Fig. 3.18):",
-                             (("raw", 0), ("band-pass filtered", 1)))
-        self.expanded_raw = self.expanded_plot.plot(pen=plots.pen(0, 1), name="raw")
-        self.expanded_filtered = self.expanded_plot.plot(pen=plots.pen(1, 1.5), name="band-pass filtered")
-        self.cycle_plot = plots.make_plot(self, "time", "amplitude", "s", "V",
-                                          title="Per-cycle amplitude (half peak-to-peak of each drive cycle)")
-        plots.configure_long_record(self.cycle_plot)
-        self.cycle_curve = plots.curve_for_long_record(self.cycle_plot, 2)
+        # The legend sits beside the view: a box on it would cover the curves (they fill it).
+        self.expanded_plot = plots.make_plot(self, "time", "photodiode", "s", "V",
+                                             title="Expanded view of the selected section (Fig. 3.18)")
+        plots.add_side_legend(self.expanded_plot)
+        # raw light and wide under the filtered line: both stay visible where they coincide
+        self.expanded_raw = self.expanded_plot.plot(pen=pg.mkPen(RAW_COLOUR, width=2.5), name="raw")
+        self.expanded_filtered = self.expanded_plot.plot(pen=plots.pen(1, 1.2), name="band-pass filtered")
+        self.expanded_raw.setZValue(0)
+        self.expanded_filtered.setZValue(1)
+        self.cycle_plot = plots.make_plot(self, "time", "amplitude", "s", "V")
+        plots.title_with_key(self.cycle_plot, "Per-cycle amplitude (half peak-to-peak):",
+                             (("binned mean", 2), ("mean ± σ band", 2)))
+        self.cycle_band = plots.MeanBand(self.cycle_plot, 2, name="binned mean")
+        self.cycle_curve = self.cycle_band.mean
+        self.spectrum_plot = plots.make_plot(self, "frequency", "power", "Hz", "dBV")
+        self.spectrum_plot.getAxis("left").enableAutoSIPrefix(False)  # "kdBV" would mislead
+        self.spectrum_plot.setTitle("Spectrum of the record (Welch, Hann), drive harmonics marked")
+        self.spectrum_curve = self.spectrum_plot.plot(pen=plots.pen(0, 1.0))
+        self.harmonic_lines: list[pg.InfiniteLine] = []
 
-        self.right_splitter = vsplit(self, self.full_plot, self.expanded_plot, self.cycle_plot)
-        self.splitter = panel_layout(self, (column(self, acq_box, an_box, file_box),), self.right_splitter,
-                                     [340, 1000], below=(self.progress,))
+        self.bottom_splitter = QSplitter(Qt.Horizontal, self)
+        self.bottom_splitter.addWidget(self.cycle_plot)
+        self.bottom_splitter.addWidget(self.spectrum_plot)
+        self.right_splitter = vsplit(self, self.full_plot, self.expanded_plot, self.bottom_splitter)
+        self.splitter = panel_layout(self, (column(self, acq_box, an_box, lock_box, file_box),),
+                                     self.right_splitter, [340, 1000], below=(self.progress,))
 
         self.form = ValidatedForm(self.f, self._validate, guarded=[self.acquire_button], form_error=self.form_error,
                                   extra=lambda: {"vertical_range_vpp": self.vrange.currentData(),
@@ -253,6 +338,11 @@ class AcquisitionPanel(Panel):
         self.analysis_form = ValidatedForm(self.a, self._validate_analysis, guarded=[self.analyze_button],
                                            parent=self)
         self.show_filtered.toggled.connect(self._update_expanded)
+        # Enter validates the digitizer entries, and analyses again in the analysis ones
+        for field in self.f.values():
+            field.edit.returnPressed.connect(self.form.revalidate)
+        for field in self.a.values():
+            field.edit.returnPressed.connect(self.analyze)
         session.snapshot_sections["acquisition"] = self.snapshot
         session.rig_changed.connect(self.form.revalidate)
         self.form.revalidate()
@@ -262,7 +352,8 @@ class AcquisitionPanel(Panel):
     # -- persistence / snapshot --
     def persistent(self):
         return {"vertical_range": self.vrange, "trigger": self.trigger, "show_filtered": self.show_filtered,
-                "splitter": self.splitter, "right_splitter": self.right_splitter, **self.f,
+                "splitter": self.splitter, "right_splitter": self.right_splitter,
+                "bottom_splitter": self.bottom_splitter, **self.f,
                 **{f"analysis_{k}": w for k, w in self.a.items()}}
 
     def restore_state(self, settings) -> None:
@@ -272,7 +363,9 @@ class AcquisitionPanel(Panel):
 
     def first_show(self) -> None:
         if "right_splitter" not in self.restored_keys:
-            self.share_splitter(self.right_splitter, (0.4, 0.35, 0.25))
+            self.share_splitter(self.right_splitter, (0.34, 0.33, 0.33))
+        if "bottom_splitter" not in self.restored_keys:
+            self.share_splitter(self.bottom_splitter, (0.5, 0.5))
 
     def snapshot(self) -> dict:
         return {"sample_rate_hz": self.f["sample_rate_hz"].text(), "record_samples": self.f["record_samples"].text(),
@@ -315,7 +408,7 @@ class AcquisitionPanel(Panel):
         def work(ctx):
             rec = acquisition.acquire_record(rig.digitizer, progress=ctx.report, cancel=ctx.cancel_event, **kwargs)
             # The plot's envelope is made here, so the GUI thread never scans 4 M samples.
-            return rec, plots.Envelope.of(rec.volts, rec.dt_s)
+            return rec, plots.Envelope.of(rec.volts, rec.dt_s), drive_readback(rig.generator)
 
         try:
             job = self.session.submit_holding(ACQ_HOLDER, ("digitizer",), work, "acquisition")
@@ -352,14 +445,15 @@ class AcquisitionPanel(Panel):
 
     @Slot(object)
     def _on_record(self, outcome) -> None:
-        rec, envelope = outcome
-        self.set_record(rec, unsaved=True, envelope=envelope)
+        rec, envelope, drive_info = outcome
+        self.set_record(rec, unsaved=True, envelope=envelope, drive_info=drive_info)
         self.status_message.emit(f"acquired {rec.n_samples} samples at {rec.sample_rate_hz / 1e6:g} MS/s")
 
     def show_record(self, rec: Record, unsaved: bool, path: Path | None = None) -> Job | None:
         """Show a record that arrived without its envelope (a partial one, a reopened
         run): the envelope is made on a worker, then ``set_record``. Returns the job."""
         self.record = rec  # kept at once: a close meanwhile saves it
+        self.drive_info = {}
         self.unsaved = unsaved
         self.saved_path = path
         self._describe(rec, path)
@@ -369,13 +463,16 @@ class AcquisitionPanel(Panel):
         return job
 
     def set_record(self, rec: Record, unsaved: bool, path: Path | None = None,
-                   envelope: plots.Envelope | None = None) -> None:
+                   envelope: plots.Envelope | None = None, drive_info: dict | None = None) -> None:
         """Show a record (new, partial or reopened) and analyse it on a worker. Pass the
         ``envelope`` made on a worker (``plots.Envelope.of``): without it the GUI thread
-        reads every sample."""
+        reads every sample. ``drive_info``: what the generator reported playing when the
+        record was taken (``drive_readback``; its frequency is the analysis's unless one
+        is entered, its harmonics are marked in the spectrum)."""
         self.record = rec
         self.view = None
         self.display = None
+        self.drive_info = dict(drive_info or {})
         self.unsaved = unsaved
         self.saved_path = path
         self.envelope = envelope if envelope is not None else plots.Envelope.of(rec.volts, rec.dt_s)
@@ -384,7 +481,12 @@ class AcquisitionPanel(Panel):
             self.region.show()
             span = min((rec.n_samples - 1) * rec.dt_s, EXPANDED_CYCLES / self._guess_freq_hz(rec))
             self.region.setRegion((0.0, span))
-        self.cycle_curve.setData([], [])
+        self.cycle_band.set([], [], [])
+        self.spectrum_curve.setData([], [])
+        self._set_harmonic_lines(None, ())
+        for lab in self.lockin_labels.values():
+            lab.setText("-")
+        self.lockin_info.setText("")
         self.expanded_filtered.setData([], [])
         self._describe(rec, path)
         self._update_expanded()
@@ -401,6 +503,8 @@ class AcquisitionPanel(Panel):
         v = self.analysis_form.result or {}
         if v.get("freq_hz"):
             return float(v["freq_hz"])
+        if self.drive_info.get("freq_hz"):
+            return float(self.drive_info["freq_hz"])
         return rec.sample_rate_hz / 100.0  # ~ 100 samples per cycle until the analysis knows
 
     # -- analysis --
@@ -411,10 +515,13 @@ class AcquisitionPanel(Panel):
         if rec is None or v is None:
             return
         apply_filter = self.show_filtered.isChecked()
+        drive_hz = self.drive_info.get("freq_hz")
+        drive_harmonics = tuple(int(h[0]) for h in self.drive_info.get("harmonics", ()) if float(h[1]) != 0.0)
 
         def work(ctx):
-            view = analyze_for_display(rec, v["freq_hz"], v["bandwidth_hz"], apply_filter)
-            return view, display_of(view, rec.dt_s)
+            view = analyze_for_display(rec, v["freq_hz"], v["bandwidth_hz"], apply_filter,
+                                       float(drive_hz) if drive_hz else None)
+            return view, display_of(view, rec, drive_harmonics if view.freq_source == "drive read-back" else ())
 
         job = self.session.runner.submit(work, "record analysis")
         self.analysis_job = job
@@ -428,14 +535,21 @@ class AcquisitionPanel(Panel):
             return  # a newer record arrived meanwhile
         self.view = view
         self.display = display
-        # small arrays only: the worker decimated the curve (plots.CURVE_POINTS at most)
-        self.cycle_curve.setData(display.cycle_x_s, display.cycle_y_v)
+        # small arrays only: the worker binned the cycles and made the spectrum
+        self.cycle_band.set(display.cycle_x_s, display.cycle_mean_v, display.cycle_std_v)
         self.cycle_plot.enableAutoRange()
+        spec = display.spectrum
+        if spec is not None:
+            self.spectrum_curve.setData(spec.freq_hz, spec.power_dbv)
+            self.spectrum_plot.enableAutoRange()
+        else:
+            self.spectrum_curve.setData([], [])
+        self._set_harmonic_lines(spec, display.drive_harmonics)
         edges = f" ({view.edge_cycles} filter-settling cycles at each end not shown)" if view.edge_cycles else ""
         self.analysis_info.setText(
             f"f = {view.freq_hz:.1f} Hz ({view.freq_source}), band {view.bandwidth_hz:.4g} Hz; "
-            f"{display.n_shown} cycles{edges}, amplitude {display.mean_v:.4g} V +- {display.std_v:.2g} V")
-        if view.freq_source == "estimated" and rec.n_samples > 1:
+            f"{display.n_shown} cycles{edges}, amplitude {display.mean_v:.4g} V ± {display.std_v:.2g} V (mean ± σ)")
+        if view.freq_source != "given" and rec.n_samples > 1:
             # The first cycles past the filter's settling (the record start when unfiltered).
             t0 = float(view.cycle_time_s[view.edge_cycles]) if view.cycle_time_s.size else 0.0
             self.region.setRegion((t0, min(t0 + EXPANDED_CYCLES / view.freq_hz, rec.n_samples / rec.sample_rate_hz)))
@@ -445,6 +559,37 @@ class AcquisitionPanel(Panel):
         if isinstance(exc, InputError):
             self.analysis_form.mark_error(exc)
         self.analysis_info.setText(f"analysis failed: {exc}")
+        self.analysis_info.setToolTip(str(exc))
+
+    def _set_harmonic_lines(self, spec: HarmonicSpectrum | None, drive_harmonics: tuple[int, ...]) -> None:
+        """Vertical lines at the drive's harmonics, labelled f, 2f, ...: solid where the
+        generator reported the drive has a component, dashed elsewhere."""
+        for line in self.harmonic_lines:
+            self.spectrum_plot.removeItem(line)
+        self.harmonic_lines = []
+        if spec is None:
+            return
+        for n, line_hz in spec.harmonics:
+            style = Qt.SolidLine if n in drive_harmonics else Qt.DashLine
+            line = pg.InfiniteLine(line_hz, angle=90, movable=False, pen=pg.mkPen(plots.color(1), width=1, style=style),
+                                   label=_harmonic_name(n), labelOpts={"position": 0.92, "color": plots.color(1)})
+            self.spectrum_plot.addItem(line, ignoreBounds=True)
+            self.harmonic_lines.append(line)
+
+    def _update_lockin(self, i0: int, i1: int) -> None:
+        """The lock-in readouts over samples ``i0:i1`` (two look-ups per harmonic)."""
+        lock = self.display.lockin if self.display is not None else None
+        if lock is None:
+            for lab in self.lockin_labels.values():
+                lab.setText("-")
+            self.lockin_info.setText("record too short for the lock-in" if self.display is not None else "")
+            return
+        k0, k1 = lock.cycles_in(i0, i1)
+        for result in lock.over(i0, i1):
+            if result.harmonic in self.lockin_labels:
+                self.lockin_labels[result.harmonic].setText(format_lockin(result))
+        self.lockin_info.setText(f"{k1 - k0} drive cycles at f = {lock.freq_hz / 1e3:.4f} kHz "
+                                 f"(from {lock.starts[k0] / lock.sample_rate_hz * 1e3:.4g} ms)")
 
     @Slot()
     def _update_expanded(self, *_args) -> None:
@@ -457,6 +602,7 @@ class AcquisitionPanel(Panel):
         i1 = min(rec.n_samples, int(np.ceil(hi * rec.sample_rate_hz)) + 1)
         if i1 <= i0 or self.envelope is None:
             return
+        self._update_lockin(i0, i1)
         # A section of at most plots.CURVE_POINTS points, from the workers' envelopes:
         # dragging the section over the whole record costs no more than a short one.
         self.expanded_raw.setData(*self.envelope.span(i0, i1))

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pyqtgraph as pg
-from PySide6.QtCore import Qt
-from PySide6.QtWidgets import QSizePolicy
+from PySide6.QtCore import QRectF, Qt
+from PySide6.QtWidgets import QGraphicsItem, QSizePolicy
 
 #: Colour cycle with good contrast on white (Tableau 10).
 PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf",
@@ -294,3 +294,89 @@ class LongRecordCurve:
         self._shown = (per, j0, j1)
         self.detail_item.setData(*env.span(j0, j1, per=per))
         self.overview_item.setPen(None)
+
+
+#: Bins of the per-cycle amplitude's mean +- sigma band (a few pixels each on a full-HD
+#: plot: the band reads as a band, not as a block of zigzags).
+BAND_BINS = 400
+
+
+def binned_mean_std(x, y, max_bins: int = BAND_BINS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(bin centre x, mean y, standard deviation y) of ``y`` in at most ``max_bins`` runs
+    of consecutive points (every point its own bin, sigma 0, when there are fewer).
+    Runs on a worker (it reads every point)."""
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    n = y.size
+    if n == 0:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    bins = min(n, max(1, int(max_bins)))
+    edges = np.linspace(0, n, bins + 1).astype(np.int64)
+    counts = np.diff(edges)
+    s = np.add.reduceat(y, edges[:-1])
+    s2 = np.add.reduceat(y * y, edges[:-1])
+    mean = s / counts
+    std = np.sqrt(np.maximum(s2 / counts - mean * mean, 0.0))
+    xc = np.add.reduceat(x, edges[:-1]) / counts
+    return xc, mean, std
+
+
+class MeanBand:
+    """A binned mean line over a light mean +- sigma band (``binned_mean_std``'s output),
+    colour ``i`` of the palette; ``set(x, mean, std)`` on the GUI thread sets small
+    arrays only."""
+
+    def __init__(self, plot: pg.PlotWidget, i: int = 0, name: str = "mean", band_name: str = "mean ± σ") -> None:
+        c = pg.mkColor(color(i))
+        self.upper = pg.PlotDataItem(pen=None)
+        self.lower = pg.PlotDataItem(pen=None)
+        self.band = pg.FillBetweenItem(self.upper, self.lower, brush=pg.mkBrush(c.red(), c.green(), c.blue(), 70))
+        self.band.setZValue(-1)
+        plot.addItem(self.upper)
+        plot.addItem(self.lower)
+        plot.addItem(self.band)
+        self.mean = plot.plot(pen=pen(i, 1.5), name=name)
+        legend = plot.getPlotItem().legend
+        if legend is not None:
+            legend.addItem(self.band, band_name)
+
+    def set(self, x, mean, std) -> None:
+        x, mean, std = (np.asarray(a, dtype=float) for a in (x, mean, std))
+        self.mean.setData(x, mean)
+        self.upper.setData(x, mean + std)
+        self.lower.setData(x, mean - std)
+
+
+class SelectionRegion(pg.LinearRegionItem):
+    """A vertical region that stays grabbable however narrow it is against the view (30
+    drive cycles of a 4 M-sample record are 0.06 % of it): it is drawn, and takes drags,
+    at least ``min_px`` pixels wide around its centre, while ``getRegion`` stays the
+    true selection. A press inside it moves it; its edges, marked with arrow handles,
+    resize it (grabbed just outside)."""
+
+    def __init__(self, min_px: float = 14.0, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.min_px = float(min_px)
+        for line, marker in zip(self.lines, ("|>", "<|")):
+            line.addMarker(marker, position=0.95, size=10.0)
+            # under the region: a press inside it moves the whole selection (a narrow
+            # one's edges would take it and resize instead); each edge is still
+            # grabbed just outside the region
+            line.setFlag(QGraphicsItem.GraphicsItemFlag.ItemStacksBehindParent)
+
+    def boundingRect(self):
+        # a copy: the base class keeps the rect it returns as its cache
+        br = QRectF(super().boundingRect())
+        px = self.pixelWidth()
+        want = self.min_px * px if px else 0.0
+        if br.width() < want:
+            centre = br.center().x()
+            br.setLeft(centre - want / 2)
+            br.setRight(centre + want / 2)
+        return br
+
+    def viewTransformChanged(self) -> None:
+        # a zoom changes how many data units min_px is
+        self.prepareGeometryChange()
+        super().viewTransformChanged()
+
