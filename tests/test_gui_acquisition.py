@@ -9,7 +9,7 @@ import pytest
 from PySide6.QtCore import Qt
 
 from afm_lab.errors import InputError
-from afm_lab.ui import acquisition_panel
+from afm_lab.ui import acquisition_panel, plots
 
 from afm_lab.runfile import open_run, read_text_record
 from afm_lab.ui.acquisition_panel import AcquisitionPanel
@@ -63,12 +63,15 @@ def test_acquire_with_progress_save_and_reopen(qtbot, window, tmp_path, monkeypa
     # the drive (294.9 kHz, 0.025 V -> ~24 nm -> ~1.6 V amplitude) is what the analysis finds
     assert panel.view.freq_hz == pytest.approx(294_900, rel=1e-3)
     assert np.median(panel.view.cycle_amplitude_v) == pytest.approx(1.6, rel=0.1)
-    y = panel.cycle_curve.yData  # the data given to the plot (what is drawn is downsampled)
+    y = panel.cycle_curve.yData  # the data given to the plot
     view = panel.view
     # filter settling is left out of the plot at both ends: ln(1e4) / (pi bw sin(pi/4)),
     # 21 cycles at the default 20 % band
     assert view.edge_cycles == 21
-    np.testing.assert_array_equal(y, view.cycle_amplitude_v[view.edge_cycles:-view.edge_cycles])
+    shown = slice(view.edge_cycles, -view.edge_cycles)
+    _, mean, std = plots.binned_mean_std(view.cycle_time_s[shown], view.cycle_amplitude_v[shown])
+    np.testing.assert_array_equal(y, mean)  # the binned mean of the shown cycles (with its sigma band)
+    np.testing.assert_array_equal(panel.cycle_band.upper.yData, mean + std)
     assert "21 filter-settling cycles" in panel.analysis_info.text()
     lo, _ = panel.region.getRegion()  # the expanded view starts past the settling too
     assert lo == pytest.approx(view.cycle_time_s[view.edge_cycles])

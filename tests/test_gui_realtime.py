@@ -111,10 +111,12 @@ def test_a_record_arriving_hands_each_plot_at_most_curve_points(qtbot, window):
 
     assert 0 < panel.full_trace.drawn_points() <= n
     assert panel.view.cycle_amplitude_v.size > n  # the analysis keeps every cycle ...
-    assert 0 < points(panel.cycle_curve) <= n  # ... the plot gets a min/max decimation
+    assert 0 < points(panel.cycle_curve) <= plots.BAND_BINS  # ... the plot a binned mean
+    for item in (panel.cycle_band.upper, panel.cycle_band.lower, panel.spectrum_curve):
+        assert 0 < points(item) <= n  # the mean +- sigma band, the spectrum
     y = panel.cycle_curve.yData
     shown = panel.view.cycle_amplitude_v[panel.view.shown]
-    assert y.max() == shown.max() and y.min() == shown.min()
+    assert shown.min() <= y.min() and y.max() <= shown.max()
     # the whole record as the expanded section: still at most n points, raw and filtered
     plots.Envelope.of = spy
     try:

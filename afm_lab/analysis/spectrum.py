@@ -25,6 +25,10 @@ PIECE_SAMPLES = 1 << 20
 MAX_SEGMENT_SAMPLES = 1 << 16
 #: Power floor for the dB scale (1e-20 V^2 = -200 dBV): a zero bin stays finite.
 FLOOR_V2 = 1e-20
+#: Range shown below the strongest line (dB): beyond any digitizer's dynamic range (a
+#: 14-bit card has about 86 dB), so a noiseless simulated record's window leakage does
+#: not stretch the scale to the floor.
+DYNAMIC_RANGE_DB = 150.0
 
 
 @dataclass
@@ -53,10 +57,10 @@ class HarmonicSpectrum:
 def harmonic_spectrum(volts: np.ndarray, sample_rate_hz: float, drive_hz: float, n_harmonics: int = 4,
                       max_bins: int = 8192) -> HarmonicSpectrum:
     """Welch power spectrum (dBV) of ``volts`` (V, sampled at ``sample_rate_hz``) from 0 Hz
-    to ``n_harmonics + 0.5`` times the drive frequency ``drive_hz`` (or Nyquist), at most
-    ``max_bins`` bins in that span (the segment is shortened to fit). Raises InputError
-    for a drive frequency outside (0, Nyquist), fewer than 16 samples or ``n_harmonics``
-    < 1."""
+    to ``n_harmonics + 0.5`` times the drive frequency ``drive_hz`` (or Nyquist), floored
+    ``DYNAMIC_RANGE_DB`` below its strongest bin, in at most ``max_bins`` bins (the
+    segment is shortened to fit). Raises InputError for a drive frequency outside
+    (0, Nyquist), fewer than 16 samples or ``n_harmonics`` < 1."""
     x = check_signal(volts)
     check_sample_rate(sample_rate_hz)
     check_below_nyquist("drive_hz", drive_hz, drive_hz, sample_rate_hz)
@@ -85,5 +89,6 @@ def harmonic_spectrum(volts: np.ndarray, sample_rate_hz: float, drive_hz: float,
     keep = f <= span_hz
     power = total[keep] / weight
     harmonics = [(n, n * drive_hz) for n in range(1, n_harmonics + 1) if n * drive_hz < min(span_hz, nyquist)]
-    return HarmonicSpectrum(f[keep], 10.0 * np.log10(np.maximum(power, FLOOR_V2)), float(drive_hz), harmonics,
+    floor = max(FLOOR_V2, float(power.max()) * 10.0 ** (-DYNAMIC_RANGE_DB / 10.0))
+    return HarmonicSpectrum(f[keep], 10.0 * np.log10(np.maximum(power, floor)), float(drive_hz), harmonics,
                             float(sample_rate_hz / seg))

@@ -313,13 +313,16 @@ class AcquisitionPanel(Panel):
         self.expanded_raw.setZValue(0)
         self.expanded_filtered.setZValue(1)
         self.cycle_plot = plots.make_plot(self, "time", "amplitude", "s", "V")
-        plots.title_with_key(self.cycle_plot, "Per-cycle amplitude (half peak-to-peak):",
-                             (("binned mean", 2), ("mean ± σ band", 2)))
+        self.cycle_plot.setToolTip("half peak-to-peak of each drive cycle, binned: the mean line over a "
+                                   "mean ± σ band")
+        plots.title_with_key(self.cycle_plot, "Per-cycle amplitude", (("mean ± σ", 2),))
         self.cycle_band = plots.MeanBand(self.cycle_plot, 2, name="binned mean")
         self.cycle_curve = self.cycle_band.mean
         self.spectrum_plot = plots.make_plot(self, "frequency", "power", "Hz", "dBV")
         self.spectrum_plot.getAxis("left").enableAutoSIPrefix(False)  # "kdBV" would mislead
-        self.spectrum_plot.setTitle("Spectrum of the record (Welch, Hann), drive harmonics marked")
+        self.spectrum_plot.setTitle("Spectrum, drive harmonics marked")
+        self.spectrum_plot.setToolTip("power spectrum of the raw record (Welch, Hann window) in dB re 1 V rms; "
+                                      "solid lines: harmonics the drive has, dashed: the others")
         self.spectrum_curve = self.spectrum_plot.plot(pen=plots.pen(0, 1.0))
         self.harmonic_lines: list[pg.InfiniteLine] = []
 

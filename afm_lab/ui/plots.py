@@ -296,9 +296,9 @@ class LongRecordCurve:
         self.overview_item.setPen(None)
 
 
-#: Bins of the per-cycle amplitude's mean +- sigma band (a few pixels each on a full-HD
+#: Bins of the per-cycle amplitude's mean +- sigma band (several pixels each on a full-HD
 #: plot: the band reads as a band, not as a block of zigzags).
-BAND_BINS = 400
+BAND_BINS = 200
 
 
 def binned_mean_std(x, y, max_bins: int = BAND_BINS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -330,12 +330,11 @@ class MeanBand:
         c = pg.mkColor(color(i))
         self.upper = pg.PlotDataItem(pen=None)
         self.lower = pg.PlotDataItem(pen=None)
-        self.band = pg.FillBetweenItem(self.upper, self.lower, brush=pg.mkBrush(c.red(), c.green(), c.blue(), 70))
+        self.band = pg.FillBetweenItem(self.upper, self.lower, brush=pg.mkBrush(c.red(), c.green(), c.blue(), 90))
         self.band.setZValue(-1)
-        plot.addItem(self.upper)
-        plot.addItem(self.lower)
-        plot.addItem(self.band)
-        self.mean = plot.plot(pen=pen(i, 1.5), name=name)
+        for item in (self.upper, self.lower, self.band):
+            plot.addItem(item, ignoreBounds=item is self.band)  # the path's bounds hold the origin
+        self.mean = plot.plot(pen=pen(i, 1.2), name=name)
         legend = plot.getPlotItem().legend
         if legend is not None:
             legend.addItem(self.band, band_name)
