@@ -304,3 +304,96 @@ def test_realtime_priority_is_asked_for_in_the_loop_thread_only():
     assert vloop.health()["thread_priority"] == "caller"
     with pytest.raises(InputError):
         ZLoop(make_rig(), realtime_priority=0)
+
+
+def _tick_changes(h) -> np.ndarray:
+    return np.abs(np.diff(h["output_v"]))
+
+
+@pytest.mark.parametrize("new", [
+    lambda kp, ki: ZController.from_pi(3 * kp, 0.25 * ki, PERIOD),
+    lambda kp, ki: ZController.from_tf([kp, 4 * ki], [1.0, 0.0], PERIOD),  # a PI as a transfer function
+    lambda kp, ki: ZController.from_tf([0.1 * kp, kp, ki], [0.2, 1.0, 0.0], PERIOD),  # PI with a lag pole
+])
+def test_set_controller_while_running_is_bumpless_and_in_effect_afterwards(new):
+    # Against drift the loop's output keeps changing; the switch must not add a jump.
+    rig = make_rig(drift_nm_per_s=max(LAB.drift_nm_per_s_range))
+    loop = ZLoop(rig)
+    kp0, ki0 = loop.controller.kp, loop.controller.ki
+    loop.run_for(20.0)
+    loop.step_nm(0.5)  # a step in effect carries over
+    loop.run_for(5.0)
+    normal = float(np.max(_tick_changes(loop.history(last_n=100))))
+    ctl = new(kp0, ki0)
+    n_before = loop.ticks
+    loop.set_controller(ctl)
+    assert loop.status()["controller_pending"]  # waits for the next tick boundary
+    assert loop.status()["controller"]["kp"] == kp0
+    loop.run_ticks(50)
+    h = loop.history()
+    around = h["output_v"][n_before - 1 : n_before + 50]
+    # The switch tick outputs the previous output (|dz| within one tick's normal change);
+    # afterwards Z moves at the new controller's pace (here up to 4x the integral gain),
+    # never by the controller's whole contribution (about 500x a tick's change here).
+    assert abs(around[1] - around[0]) <= normal
+    assert np.max(np.abs(np.diff(around))) <= 5 * normal
+    assert abs(around[0] - h["step_v"][-1]) > 100 * normal  # what a restart from rest would jump
+    st = loop.status()
+    assert not st["controller_pending"] and loop.controller is ctl
+    assert st["controller"] == ctl.settings() and st["controller"]["num"] == list(map(float, ctl.num))
+    assert h["step_v"][-1] == pytest.approx(0.5 / ctl.nm_per_v)
+    assert h["enabled"][-1]
+    # the new gains act: the closed loop still removes the drift error
+    loop.run_for(60.0)
+    err_nm = loop.history(last_n=100)["error_v"] / rig.daq.v_per_nm
+    assert np.max(np.abs(err_nm)) < 1.0
+    assert loop.stop().settings["num"] == list(map(float, ctl.num))
+
+
+def test_set_controller_pi_integral_is_previous_output_minus_kp_e():
+    rig = make_rig(drift_nm_per_s=max(LAB.drift_nm_per_s_range))
+    loop = ZLoop(rig)
+    loop.run_for(10.0)
+    last_v = loop.controller.last_output_v
+    ctl = ZController.from_pi(2 * loop.controller.kp, loop.controller.ki, PERIOD)
+    loop.set_controller(ctl)
+    loop.run_ticks(1)
+    h = loop.history(last_n=1)
+    # the switch tick outputs the previous output; its control part is kp e + ki x with
+    # the integral lined up as (previous output - step - kp e) / ki
+    assert h["output_v"][0] == pytest.approx(last_v, abs=1e-12)
+    e_c = h["filtered_error_v"][0] - ctl.reference_v
+    x_after = float(ctl._x[0])
+    x_switch = x_after - ctl.ss.b[0] * e_c
+    assert ctl.ss.c[0] * x_switch + ctl.kp * e_c == pytest.approx(last_v - h["step_v"][0], abs=1e-12)
+
+
+def test_set_controller_keeps_hold_and_refuses_another_period_or_a_non_controller():
+    rig = make_rig()
+    loop = ZLoop(rig)
+    loop.run_for(2.0)
+    loop.hold()
+    loop.run_ticks(2)
+    held_v = loop.controller.last_output_v
+    before = loop.controller
+    with pytest.raises(InputError) as err:
+        loop.set_controller(ZController.default(2 * PERIOD))
+    assert err.value.field == "period_s" and "restart" in str(err.value)
+    with pytest.raises(InputError) as err:
+        loop.set_controller({"kp": 1.0})  # type: ignore[arg-type]
+    assert err.value.field == "controller"
+    assert loop.controller is before and not loop.status()["controller_pending"]
+    ctl = ZController.from_pi(0.1, 0.2, PERIOD)
+    loop.set_controller(ctl)
+    loop.run_ticks(5)
+    assert loop.controller is ctl and not ctl.enabled  # still held, Z where it was
+    np.testing.assert_allclose(loop.history(last_n=5)["output_v"], held_v, atol=1e-12)
+    loop.enable()
+    loop.run_ticks(1)
+    assert loop.history(last_n=1)["output_v"][0] == pytest.approx(held_v, abs=1e-12)  # bumpless enable
+    # stopped: in effect at once
+    loop.stop()
+    other = ZController.from_pi(0.2, 0.3, PERIOD)
+    loop.set_controller(other)
+    assert loop.controller is other and loop.status()["controller"]["kp"] == 0.2
+    assert other.last_output_v == pytest.approx(ctl.last_output_v)

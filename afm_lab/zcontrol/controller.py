@@ -17,7 +17,8 @@ inverting amplifier, or a setpoint defined the other way round).
 
 Thread safety: ``set_step_v``/``add_step_nm``/``enable``/``hold``/``set_reference_v`` may
 be called from any thread; they take effect at the next tick. ``tick`` itself is called by
-one thread (the loop).
+one thread (the loop). A new controller takes over from a running one bumplessly with
+``take_over_from`` (the loop calls it at a tick boundary: ``ZLoop.set_controller``).
 """
 
 from __future__ import annotations
@@ -270,6 +271,7 @@ class ZController:
         self._pending_enable: bool | None = None
         self._held_control_v = 0.0
         self._bumpless_pending = True  # the first tick lines the state up with the output
+        self._line_up_at_rest = False  # a take-over lines it up with the modes at rest
         self._last_output_v = 0.0
         self.set_initial_output_v(initial_output_v)
 
@@ -432,7 +434,11 @@ class ZController:
         ss = self.ss
         if enabled:
             if self._bumpless_pending:
-                self._line_up_state(self._held_control_v, e_c)
+                if self._line_up_at_rest:
+                    self._line_up_state_at_rest(self._held_control_v, e_c)
+                    self._line_up_at_rest = False
+                else:
+                    self._line_up_state(self._held_control_v, e_c)
                 self._bumpless_pending = False
             control = float(ss.c @ self._x) + ss.d * e_c if ss.n_states else ss.d * e_c
         else:
@@ -485,6 +491,73 @@ class ZController:
             return
         resid = control_v - (float(ss.c @ self._x) + ss.d * e_c)
         self._x = self._x + ss.c * (resid / cc)
+
+    def take_over_from(self, previous: "ZController") -> None:
+        """Bumpless controller change: continue where ``previous`` (the controller in
+        effect until now) left off, from the next tick.
+
+        Taken over: the operator step (and a step or enable/hold still pending), the
+        enabled/held state, the last output and the held control part, and the feedback
+        filter's state when both filters have the same time constant (otherwise this
+        filter starts at steady state on the next reading). The controller state is then
+        lined up at the next enabled tick (``_line_up_state``) so that its output for the
+        error of that tick equals the previous controller's last control part: no jump
+        in Z (``_line_up_state_at_rest``). For a PI (``u = kp e + ki x``) that is
+        ``ki x = u_last - kp e``: the new integral takes up whatever the new proportional
+        term does not give. For a general transfer function its modes other than the
+        integrator start at their steady state for the present error (no transient of
+        their own after the switch) and the integrator takes up the rest; without an
+        integrator, the least-norm correction along C. Output limits and the reference
+        stay this controller's own."""
+        if previous is self:
+            return
+        with previous._lock:
+            snap = (previous._step_v, previous._pending_step_v, previous._enabled, previous._pending_enable,
+                    previous._held_control_v, previous._last_output_v, previous.filter_tau_s,
+                    previous._xf.copy(), previous._filter_primed)
+        step, pend_step, enabled, pend_enable, held, last, tau, xf, primed = snap
+        lo, hi = self.output_limits_v
+        with self._lock:
+            self._step_v, self._pending_step_v = step, pend_step
+            self._enabled, self._pending_enable = enabled, pend_enable
+            self._last_output_v = min(max(last, lo), hi)
+            self._held_control_v = self._last_output_v - step if last != self._last_output_v else held
+            if tau == self.filter_tau_s and xf.shape == self._xf.shape:
+                self._xf, self._filter_primed = xf, primed
+            self._x = np.zeros(self.ss.n_states)
+            self._bumpless_pending = True
+            self._line_up_at_rest = True
+
+    def _line_up_state_at_rest(self, control_v: float, e_c: float) -> None:
+        """Bumpless take-over: the state whose modes other than the integrator sit at
+        their steady state for the error ``e_c`` (they do not relax after the switch), the
+        integrator taking up the rest so that C x + D e = ``control_v``. For a PI that is
+        the integral = (``control_v`` - kp e) / ki. Without an integrator (or with modes
+        the eigen-decomposition cannot separate: repeated poles) the steady state plus the
+        least-norm correction along C (``_line_up_state``)."""
+        ss = self.ss
+        n = ss.n_states
+        if n == 0:
+            return
+        lam, vec = np.linalg.eig(ss.a)
+        integ = np.abs(lam - 1.0) < 1e-9
+        ok = np.linalg.cond(vec) < 1e8 and np.count_nonzero(integ) <= 1
+        if ok:
+            b_m = np.linalg.solve(vec, ss.b.astype(complex))
+            c_m = ss.c @ vec
+            z = np.zeros(n, dtype=complex)
+            rest = ~integ
+            z[rest] = b_m[rest] * e_c / (1.0 - lam[rest])
+            if np.any(integ):
+                i = int(np.flatnonzero(integ)[0])
+                if abs(c_m[i]) > 0:
+                    z[i] = (control_v - ss.d * e_c - complex(c_m[rest] @ z[rest])) / c_m[i]
+            x = np.real(vec @ z)
+            if np.all(np.isfinite(x)):
+                self._x = x
+                if np.any(integ):
+                    return
+        self._line_up_state(control_v, e_c)
 
     def reset(self, output_v: float = 0.0) -> None:
         """Forget the history; the next tick outputs ``output_v`` (bumpless)."""

@@ -383,12 +383,7 @@ class ZLoop:
     ) -> None:
         if controller is None:
             controller = ZController.default(LAB.zloop_period_s if period_s is None else period_s)
-        if period_s is not None and not math.isclose(period_s, controller.period_s, rel_tol=1e-12):
-            raise InputError("period_s", period_s, f"equal to the controller's period {controller.period_s} s",
-                             "the controller was discretized for its own period")
         self.rig = rig
-        self.controller = controller
-        self.period_s = controller.period_s
         self.clock = rig.clock
         self._daq = rig.daq
         self._ai = rig.error_channel
@@ -398,10 +393,11 @@ class ZLoop:
             available = list(getattr(self._daq, chans)())
             if name not in available:
                 raise InputError(what, name, f"one of {available}")
-        lo, hi = controller.output_limits_v
-        rlo, rhi = self._daq.output_range_v(self._ao)
-        if rlo > lo or rhi < hi:
-            controller.set_output_limits_v(max(lo, rlo), min(hi, rhi))
+        self._fit_controller(controller, period_s)
+        self.controller = controller
+        self.period_s = controller.period_s
+        self._controller_lock = threading.Lock()
+        self._pending_controller: ZController | None = None
         if filter_tau_s is not None:
             controller.set_filter_tau_s(filter_tau_s)
         if reference_v is not None:
@@ -460,6 +456,50 @@ class ZLoop:
         """Change the reference the filtered error is held at (V), from the next tick."""
         self.controller.set_reference_v(reference_v)
 
+    def _fit_controller(self, controller, period_s: float | None, running: bool = False) -> None:
+        """The checks a controller passes before it runs this loop (at construction and
+        at ``set_controller``): a ``ZController`` discretized for ``period_s`` (when
+        given; ``running``: the loop's period, which stays); its output limits are
+        narrowed to the DAQ's Z output range. InputError naming ``controller`` or
+        ``period_s``."""
+        if not isinstance(controller, ZController):
+            raise InputError("controller", type(controller).__name__, "a ZController (from_pi / from_tf)")
+        if period_s is not None and not math.isclose(period_s, controller.period_s, rel_tol=1e-12):
+            if running:
+                raise InputError("period_s", controller.period_s, f"the loop's period {period_s:g} s",
+                                 "a new period needs a restart of the loop (Stop, then Start)")
+            raise InputError("period_s", period_s, f"equal to the controller's period {controller.period_s} s",
+                             "the controller was discretized for its own period")
+        lo, hi = controller.output_limits_v
+        rlo, rhi = self._daq.output_range_v(self._ao)
+        if rlo > lo or rhi < hi:
+            controller.set_output_limits_v(max(lo, rlo), min(hi, rhi))
+
+    def set_controller(self, controller: ZController) -> None:
+        """Replace the controller, bumplessly, e.g. new PI gains typed while the loop runs
+        (any thread). Running: the new controller takes over at the next tick boundary
+        (``ZController.take_over_from``: the step, hold state and last output carry over
+        and its state is lined up so Z does not jump); stopped: at once. ``status()``
+        reports the controller in effect. InputError (nothing changes) for anything but
+        a ``ZController``, or one discretized for another period than the loop's
+        (``period_s``: the deadline grid stays)."""
+        self._fit_controller(controller, self.period_s, running=True)
+        with self._controller_lock:
+            if self.running:
+                self._pending_controller = controller
+                return
+            self._pending_controller = None
+            controller.take_over_from(self.controller)
+            self.controller = controller
+
+    def _switch_controller(self) -> None:
+        """At a tick boundary (loop thread): put a controller from ``set_controller`` in effect."""
+        with self._controller_lock:
+            new, self._pending_controller = self._pending_controller, None
+            if new is not None:
+                new.take_over_from(self.controller)
+                self.controller = new
+
     @property
     def z_resolution_nm(self) -> float:
         """Smallest Z move of the chain (thesis eq. 16), nm."""
@@ -490,9 +530,12 @@ class ZLoop:
 
     def status(self) -> dict:
         """Everything a panel shows, cheap to poll: ``running``, ``ticks``, ``fault``
-        (``fault_info``), ``saturation`` and the timing ``health()``."""
+        (``fault_info``), ``saturation``, the timing ``health()``, ``controller`` (the
+        settings of the controller IN EFFECT: kp, ki, num, den, filter, reference, ...)
+        and ``controller_pending`` (a ``set_controller`` waiting for the next tick)."""
         return {"running": self.running, "ticks": self._ticks, "fault": self.fault_info,
-                "saturation": self.saturation(), "health": self.health()}
+                "saturation": self.saturation(), "health": self.health(),
+                "controller": self.controller.settings(), "controller_pending": self._pending_controller is not None}
 
     # -- running --------------------------------------------------------------------------
     def start(self, enabled: bool = True) -> None:
@@ -683,6 +726,8 @@ class ZLoop:
         deadline = tick.due_s
         t_start = self.clock.now()
         jitter = t_start - deadline
+        if self._pending_controller is not None:
+            self._switch_controller()
         c0 = time.perf_counter()
         error_v = float(self._daq.read(self._ai))
         res = self.controller.tick(error_v)
