@@ -6,7 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from PySide6.QtCore import Qt
 
+from afm_lab.cli.zloop_cmds import prepare_sim_tapping
+from afm_lab.clock import VirtualClock
 from afm_lab.ui.drive_panel import DrivePanel
 from afm_lab.ui.main_window import MainWindow
 from afm_lab.ui.persistence import open_settings
@@ -116,3 +119,101 @@ def test_invalid_controller_refused_at_the_field(qtbot, window):
     assert z.step.is_marked() and not z.step_up.isEnabled()
     z.stop_loop()
     assert not loop.running and "Z held" in z.state_label.text()
+
+
+@pytest.fixture
+def engaged_window(qtbot, tmp_path):
+    """The window on a virtual clock with the virtual AFM tapping at the setpoint (the
+    way ``afm-lab zloop`` sets it up) and a slow drift, so the loop has work to do."""
+    session = Session.open("sim", runs_dir=tmp_path / "runs", clock=VirtualClock())
+    assert session.connected, session.message
+    prepare_sim_tapping(session.rig)
+    session.rig.plant.set_drift_nm_per_s(0.5)
+    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=PANELS)
+    qtbot.addWidget(w)
+    w.show()
+    yield w
+    w.close()
+
+
+def _type(qtbot, field, text: str) -> None:
+    field.edit.selectAll()
+    field.edit.clear()
+    qtbot.keyClicks(field.edit, text)
+
+
+def _pass_time(w, seconds: float) -> None:
+    """Let the rig's virtual time pass (the loop ticks meanwhile), as a procedure waiting would."""
+    w.session.rig.clock.sleep(seconds)
+
+
+def test_typed_gains_take_effect_bumplessly_while_the_loop_runs(qtbot, engaged_window):
+    w = engaged_window
+    z = w.show_panel("z")
+    qtbot.waitUntil(lambda: z.start_button.isEnabled(), timeout=5000)
+    qtbot.mouseClick(z.start_button, Qt.LeftButton)
+    loop = w.session.zloop
+    assert loop is not None and loop.running
+    _pass_time(w, 3.0)
+    kp0, ki0 = loop.controller.kp, loop.controller.ki
+    qtbot.waitUntil(lambda: f"kp {kp0:.6g} V/V" in z.effect_label.text(), timeout=5000)
+    assert z.apply_button.isEnabled() and z.apply_button.text() == "&Apply"
+
+    # typed but not applied: marked as such, the loop untouched
+    _type(qtbot, z.f["kp"], f"{2 * kp0:.6g}")
+    qtbot.waitUntil(lambda: "kp" in z.edited, timeout=5000)
+    assert "italic" in z.f["kp"].edit.styleSheet()
+    assert z.f["kp"].edit.toolTip().startswith(f"edited, not applied (in effect: {kp0:.6g})")
+    assert "ki" not in z.edited
+    assert loop.status()["controller"]["kp"] == kp0
+
+    # Enter applies it at the next tick, without a jump in Z
+    normal = float(np.max(np.abs(np.diff(loop.history(last_n=30)["output_v"]))))
+    assert normal > 0  # the loop follows the drift: Z moves every tick
+    n_switch = loop.ticks
+    qtbot.keyClick(z.f["kp"].edit, Qt.Key_Return)
+    assert "applied" in w.statusBar().currentMessage()
+    _pass_time(w, 1.0)
+    st = loop.status()
+    assert st["controller"]["kp"] == pytest.approx(2 * kp0, rel=1e-5)
+    assert st["controller"]["ki"] == pytest.approx(ki0, rel=1e-9)  # as the entry shows it, 10 digits
+    qtbot.waitUntil(lambda: f"kp {2 * kp0:.6g} V/V" in z.effect_label.text(), timeout=5000)
+    qtbot.waitUntil(lambda: not z.edited and "italic" not in z.f["kp"].edit.styleSheet(), timeout=5000)
+    out = loop.history()["output_v"]
+    assert abs(out[n_switch] - out[n_switch - 1]) <= max(normal, 1e-9)  # the switch tick
+    assert np.max(np.abs(np.diff(out[n_switch - 1 : n_switch + 30]))) <= 5 * max(normal, 1e-9)
+    assert w.session.rig.plant.z_command_v == pytest.approx(loop.controller.last_output_v, abs=1e-3)
+
+    # ki typed, the Apply button clicked
+    _type(qtbot, z.f["ki"], f"{0.5 * ki0:.6g}")
+    qtbot.waitUntil(lambda: "ki" in z.edited, timeout=5000)
+    qtbot.mouseClick(z.apply_button, Qt.LeftButton)
+    _pass_time(w, 0.1)
+    assert loop.status()["controller"]["ki"] == pytest.approx(0.5 * ki0, rel=1e-5)
+    qtbot.waitUntil(lambda: f"ki {0.5 * ki0:.6g} V/(V s)" in z.effect_label.text() and not z.edited,
+                    timeout=5000)
+
+    # a bad gain is refused at its field; the loop keeps the gains in effect
+    _type(qtbot, z.f["kp"], "-1")
+    qtbot.keyClick(z.f["kp"].edit, Qt.Key_Return)
+    assert z.f["kp"].is_marked() and ">= 0" in z.f["kp"].error_text()
+    assert "not applied" in w.statusBar().currentMessage()
+    _pass_time(w, 0.1)
+    assert loop.status()["controller"]["kp"] == pytest.approx(2 * kp0, rel=1e-5)
+    _type(qtbot, z.f["kp"], f"{2 * kp0:.6g}")
+    # another period needs a restart: refused at the period entry
+    _type(qtbot, z.f["period_s"], "0.05")
+    qtbot.keyClick(z.f["period_s"].edit, Qt.Key_Return)
+    assert z.f["period_s"].is_marked() and "restart" in z.f["period_s"].error_text()
+    assert loop.period_s == pytest.approx(0.03) and loop.running
+
+    # with the loop off, Enter only validates
+    _type(qtbot, z.f["period_s"], "0.03")
+    qtbot.mouseClick(z.stop_button, Qt.LeftButton)
+    assert not loop.running and not z.apply_button.isEnabled()
+    qtbot.waitUntil(lambda: "no loop running" in z.effect_label.text(), timeout=5000)
+    ticks = loop.ticks
+    _type(qtbot, z.f["kp"], f"{3 * kp0:.6g}")
+    qtbot.keyClick(z.f["kp"].edit, Qt.Key_Return)
+    assert not loop.running and loop.ticks == ticks and w.session.zloop is loop
+    assert loop.controller.kp == pytest.approx(2 * kp0, rel=1e-5) and not z.edited

@@ -11,6 +11,13 @@ read-back (``Rig.z_output_v``) and nothing else: "unknown" when the DAQ cannot t
 then Start loop asks for the starting Z. While a procedure has borrowed the loop (the
 approach, the series), the operator's actions on it are refused with one line naming
 the procedure (``Lease.require``).
+
+Changes while the loop runs: *Apply* (or Enter in a controller entry) hands the
+controller the entries describe to the running loop (``ZLoop.set_controller``: bumpless,
+at the next tick); with the loop off, Enter only validates. The controller IN EFFECT
+(from ``ZLoop.status()``) is shown under the entries, and an entry that differs from it
+is marked "edited, not applied" (italic on yellow, the value in effect in its tooltip):
+nothing is shown as if it were in effect when it is not.
 """
 
 from __future__ import annotations
@@ -45,6 +52,12 @@ HEALTH_EVERY = 5
 
 #: The controller entries' descriptions (defaults, units, tooltips), shared with ``afm-lab zloop``.
 Z_FIELDS = {d.name: d for d in describe(ZLoopSettings)}
+#: Entries that describe the controller: Enter in one applies them to a running loop.
+CONTROLLER_KEYS = ("kp", "ki", "num", "den", "period_s", "filter_tau_s", "reference_v")
+#: Look of an entry that differs from the controller in effect ("edited, not applied").
+EDITED_STYLE = "QLineEdit { font-style: italic; background: #fff4b8; }"
+EDITED_COMBO_STYLE = "QComboBox { font-style: italic; background: #fff4b8; }"
+
 #: The operator step entry's description.
 STEP_FIELD = describe(ZStepSettings)[0]
 
@@ -69,6 +82,27 @@ def history_ticks(window_s: float, period_s: float) -> int | None:
     if window_s <= 0:
         return None
     return int(math.ceil(window_s / period_s)) + 2
+
+
+def _same(a, b) -> bool:
+    """Equal settings values (numbers to 1e-9 relative, lists element-wise, None)."""
+    if a is None or b is None:
+        return a is None and b is None
+    if isinstance(a, (list, tuple)) or isinstance(b, (list, tuple)):
+        a_l, b_l = list(np.ravel(a)), list(np.ravel(b))
+        return len(a_l) == len(b_l) and all(_same(x, y) for x, y in zip(a_l, b_l))
+    return math.isclose(float(a), float(b), rel_tol=1e-9, abs_tol=1e-15)
+
+
+def edited_entries(entered: dict, in_effect: dict, kind: str) -> dict[str, object]:
+    """The controller entries whose value differs from the controller in effect:
+    ``{key: value in effect}``. ``entered``: the settings the entries give
+    (``ZController.settings()`` of the validated entries, or the entries parsed one by
+    one, missing where they do not parse); ``kind`` "pi" or "tf" (the hidden entries of
+    the other kind are not compared)."""
+    keys = ["period_s", "filter_tau_s", "reference_v", "polarity"]
+    keys += ["kp", "ki"] if kind == "pi" else ["num", "den"]
+    return {k: in_effect.get(k) for k in keys if k in entered and not _same(entered[k], in_effect.get(k))}
 
 
 def controller_from_values(v: dict) -> ZController:
@@ -110,20 +144,32 @@ class ZPanel(Panel):
         self.polarity.addItem("-1 (inverted chain)", -1)
         self.f = {name: number_field_from(d) for name, d in Z_FIELDS.items()}
         self.form_error = error_label(self)
+        self.effect_label = QLabel("In effect: no loop running", self)
+        self.effect_label.setObjectName("z_in_effect")
+        self.effect_label.setWordWrap(True)
+        self.effect_label.setToolTip("the controller the running loop uses now (its status); entries that differ "
+                                     "are marked 'edited, not applied' until Apply")
+        self._tips = {k: f.edit.toolTip() for k, f in self.f.items()}
+        self._polarity_tip = "sign of the action against the error"
+        self.polarity.setToolTip(self._polarity_tip)
+        self._effect: dict | None = None  # settings of the controller in effect (loop running)
+        self._effect_pending = False  # an Apply waits for the loop's next tick
+        self.edited: dict[str, object] = {}  # entries marked "edited, not applied": value in effect
         ctl_box = form_group("Controller", [
             ("Controller", self.kind),
             *((Z_FIELDS[key].label, self.f[key]) for key in (
                 "kp", "ki", "num", "den", "period_s", "filter_tau_s", "reference_v")),
-            ("Polarity", self.polarity), self.form_error], self)
+            ("Polarity", self.polarity), self.form_error, self.effect_label], self)
         self.ctl_rows = ctl_box.layout()
 
-        self.start_button = make_button("Start loop", self, self.start_loop, "z_start",
+        self.start_button = make_button("Start &loop", self, self.start_loop, "z_start",
                                         "start the loop thread with these settings (bumpless from the present Z)")
-        self.apply_button = make_button("Apply filter/reference", self, self.apply_live, None,
-                                        "change the filter time constant and the reference of the running loop")
-        self.enable_button = make_button("Enable", self, self.enable, "z_enable")
-        self.hold_button = make_button("Hold", self, self.hold, "z_hold")
-        self.stop_button = make_button("Stop (hold Z)", self, self.stop_loop, "z_stop")
+        self.apply_button = make_button("&Apply", self, self.apply_live, "z_apply",
+                                        "put the entered gains, filter and reference in effect in the running loop, "
+                                        "bumplessly at its next tick (Enter in an entry does the same)")
+        self.enable_button = make_button("&Enable", self, self.enable, "z_enable")
+        self.hold_button = make_button("H&old", self, self.hold, "z_hold")
+        self.stop_button = make_button("Sto&p (hold Z)", self, self.stop_loop, "z_stop")
         self.state_label = QLabel("no loop", self)
         self.state_label.setObjectName("z_state")
         self.z_start = number_field_from(Z_START_FIELD)
@@ -147,8 +193,8 @@ class ZPanel(Panel):
         loop_box.setLayout(grid)
 
         self.step = number_field_from(STEP_FIELD)
-        self.step_up = make_button("Step up (towards tip)", self, lambda: self.apply_step(+1), "z_step_up")
-        self.step_down = make_button("Step down", self, lambda: self.apply_step(-1), "z_step_down")
+        self.step_up = make_button("Step &up (towards tip)", self, lambda: self.apply_step(+1), "z_step_up")
+        self.step_down = make_button("Step &down", self, lambda: self.apply_step(-1), "z_step_down")
         self.step_total = QLabel("total step 0 nm", self)
         step_box = form_group("Operator step", [(STEP_FIELD.label, self.step), [self.step_up, self.step_down],
                                                 self.step_total], self)
@@ -199,6 +245,11 @@ class ZPanel(Panel):
                                                  "polarity": self.polarity.currentData()}, parent=self)
         self.kind.currentIndexChanged.connect(self._on_kind)
         self.polarity.currentIndexChanged.connect(self.form.schedule)
+        # the marks are redrawn after each validation (which clears the entries' styles)
+        self.form.validated.connect(self._mark_edited)
+        self.form.invalidated.connect(self._mark_edited)
+        for key in CONTROLLER_KEYS:
+            self.f[key].edit.returnPressed.connect(self.on_return)
         self.step_form = ValidatedForm({"dz_nm": self.step}, self._validate_step,
                                        guarded=[self.step_up, self.step_down], aliases={"step_v": "dz_nm"},
                                        parent=self)
@@ -265,6 +316,8 @@ class ZPanel(Panel):
         connected = self.session.connected
         self.form.set_allowed(connected and not running)
         self.apply_button.setEnabled(running)
+        if not running and self._effect is not None:
+            self._show_effect(None)
         self.enable_button.setEnabled(running and not loop.controller.enabled)
         self.hold_button.setEnabled(running and loop.controller.enabled)
         self.stop_button.setEnabled(running)
@@ -377,18 +430,120 @@ class ZPanel(Panel):
         self.status_message.emit("Z loop running")
 
     @Slot()
-    def apply_live(self) -> None:
+    def on_return(self) -> None:
+        """Enter in a controller entry: apply to the running loop; with the loop off,
+        only validate (Start loop starts with the entries)."""
         loop = self.loop
-        if loop is None or not self._require("the filter/reference change"):
-            return
+        if loop is not None and loop.running:
+            self.apply_live()
+        else:
+            self.form.revalidate()
+
+    @Slot()
+    def apply_live(self) -> bool:
+        """Put the controller the entries describe (gains or transfer function, filter,
+        reference, polarity) in effect in the running loop, bumplessly at its next tick
+        (``ZLoop.set_controller``). Refusals mark the entry (a bad gain, another period:
+        that needs a restart) and say so in the status bar. True when handed over."""
+        loop = self.loop
+        if loop is None or not loop.running:
+            self.form.revalidate()
+            return False
+        if not self._require("the controller change"):
+            return False
+        ctl = self.form.revalidate()
+        if ctl is None:
+            err = self.form.error
+            self.status_message.emit(f"Z loop: not applied: {err}" if err is not None else "Z loop: not applied")
+            return False
         try:
-            loop.controller.set_filter_tau_s(self.f["filter_tau_s"].value())
-            loop.controller.set_reference_v(self.f["reference_v"].value())
+            loop.set_controller(ctl)
         except InputError as exc:
             self.form.mark_error(exc)
-            return
-        log.info("Z loop: filter tau %.4g s, reference %.4g V", loop.controller.filter_tau_s,
-                 loop.controller.reference_v)
+            self.status_message.emit(f"Z loop: not applied: {exc}")
+            return False
+        st = ctl.settings()
+        log.info("Z loop: controller applied while running: %s", st)
+        self._effect_pending = True
+        self._show_effect(loop.status())
+        self.status_message.emit("Z loop: applied (bumpless, at the next tick): " + self._describe(st))
+        return True
+
+    # -- what is in effect --
+    @staticmethod
+    def _describe(st: dict) -> str:
+        """One line of a controller's settings with the entries' labels and units."""
+        def item(key: str, value) -> str:
+            d = Z_FIELDS[key]
+            text = ", ".join(f"{v:.6g}" for v in value) if isinstance(value, (list, tuple)) else f"{value:.6g}"
+            return f"{d.label} {text}" + (f" {d.unit}" if d.unit else "")
+
+        keys = ("kp", "ki") if st.get("kp") is not None and st.get("ki") is not None else ("num", "den")
+        parts = [item(k, st[k]) for k in (*keys, "filter_tau_s", "reference_v", "period_s")]
+        return "; ".join(parts) + f"; polarity {int(st['polarity']):+d}"
+
+    def _show_effect(self, status: dict | None) -> None:
+        """Show the controller in effect (``ZLoop.status()``; None: no running loop) and
+        mark the entries that differ from it."""
+        if status is None or not status.get("running"):
+            self._effect, self._effect_pending = None, False
+            text = "In effect: no loop running (Start loop uses the entries)"
+        else:
+            self._effect = status["controller"]
+            self._effect_pending = bool(status.get("controller_pending"))
+            text = "In effect: " + self._describe(self._effect)
+            if self._effect_pending:
+                text += " (the applied controller takes over at the next tick)"
+        if self.effect_label.text() != text:
+            self.effect_label.setText(text)
+        self._mark_edited()
+
+    def _entered_settings(self) -> dict:
+        """The settings the entries give: the validated controller's, else the entries
+        that parse one by one."""
+        ctl = self.form.result
+        if ctl is not None:
+            return ctl.settings()
+        out: dict = {"polarity": self.polarity.currentData()}
+        for key in CONTROLLER_KEYS:
+            try:
+                value = Z_FIELDS[key].parse(self.f[key].text())
+            except (InputError, ValueError):
+                continue
+            if value is not None:
+                out[key] = list(value) if isinstance(value, tuple) else value
+        return out
+
+    @Slot()
+    def _mark_edited(self, *_args) -> None:
+        """Mark each entry that differs from the controller in effect ("edited, not
+        applied"); entries marked invalid keep that mark."""
+        eff = self._effect
+        if eff is None or self._effect_pending:
+            edited: dict[str, object] = {}
+        else:
+            edited = edited_entries(self._entered_settings(), eff, self.kind.currentData())
+        self.edited = edited
+        for key, f in self.f.items():
+            if f.is_marked():
+                continue  # the invalid mark says more
+            if key in edited:
+                value = edited[key]
+                shown = ", ".join(f"{v:.6g}" for v in value) if isinstance(value, (list, tuple)) else \
+                    ("none: the other controller kind" if value is None else f"{value:.6g}")
+                tip = f"edited, not applied (in effect: {shown}); Apply or Enter puts it in effect"
+                if f.edit.styleSheet() != EDITED_STYLE:
+                    f.edit.setStyleSheet(EDITED_STYLE)
+                f.edit.setToolTip(f"{tip}\n{self._tips[key]}")
+            elif f.edit.styleSheet() == EDITED_STYLE:
+                f.edit.setStyleSheet("")
+                f.edit.setToolTip(self._tips[key])
+        if "polarity" in edited:
+            self.polarity.setStyleSheet(EDITED_COMBO_STYLE)
+            self.polarity.setToolTip(f"edited, not applied (in effect: {int(edited['polarity']):+d})")
+        elif self.polarity.styleSheet():
+            self.polarity.setStyleSheet("")
+            self.polarity.setToolTip(self._polarity_tip)
 
     @Slot()
     def enable(self) -> None:
@@ -470,12 +625,14 @@ class ZPanel(Panel):
             self.zv_curve.setData(x, h["output_v"][i0:])
             self.znm_curve.setData(x, h["output_v"][i0:] * self._nm_per_v * 1e-9)
         self.h["ticks"].setText(str(ticks))
-        if slow:
-            self._show_health(loop)
+        if slow or self._effect_pending or (self._effect is None and loop.running):
+            st = loop.status()  # statistics over the whole run: a few times a second is enough
+            self._show_effect(st)
+            if slow:
+                self._show_health(st["health"])
         self._update_buttons()
 
-    def _show_health(self, loop) -> None:
-        hl = loop.health()  # statistics over the whole run: a few times a second is enough
+    def _show_health(self, hl: dict) -> None:
 
         def ms(v):
             return "-" if not math.isfinite(v) else f"{1e3 * v:.3g} ms"
