@@ -391,9 +391,14 @@ def test_set_controller_keeps_hold_and_refuses_another_period_or_a_non_controlle
     loop.enable()
     loop.run_ticks(1)
     assert loop.history(last_n=1)["output_v"][0] == pytest.approx(held_v, abs=1e-12)  # bumpless enable
-    # stopped: in effect at once
+    # applied just before a stop: in effect (held) once stopped, nothing left pending
+    late = ZController.from_pi(0.15, 0.25, PERIOD)
+    loop.set_controller(late)
     loop.stop()
+    assert loop.controller is late and not late.enabled and not loop.status()["controller_pending"]
+    assert late.last_output_v == pytest.approx(ctl.last_output_v)
+    # stopped: in effect at once
     other = ZController.from_pi(0.2, 0.3, PERIOD)
     loop.set_controller(other)
     assert loop.controller is other and loop.status()["controller"]["kp"] == 0.2
-    assert other.last_output_v == pytest.approx(ctl.last_output_v)
+    assert other.last_output_v == pytest.approx(late.last_output_v)

@@ -596,6 +596,7 @@ class ZLoop:
             if not self._halted:
                 self._halted = True
                 self._hold_last_z()
+                self._switch_controller()  # one applied just before the stop: in effect, held
                 line = self._timing.final_line()
                 if line is not None:
                     log.warning(line)
