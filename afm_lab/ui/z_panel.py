@@ -150,8 +150,7 @@ class ZPanel(Panel):
         self.effect_label.setToolTip("the controller the running loop uses now (its status); entries that differ "
                                      "are marked 'edited, not applied' until Apply")
         self._tips = {k: f.edit.toolTip() for k, f in self.f.items()}
-        self._polarity_tip = "sign of the action against the error"
-        self.polarity.setToolTip(self._polarity_tip)
+        self._polarity_tip = self.polarity.toolTip()
         self._effect: dict | None = None  # settings of the controller in effect (loop running)
         self._effect_pending = False  # an Apply waits for the loop's next tick
         self.edited: dict[str, object] = {}  # entries marked "edited, not applied": value in effect
