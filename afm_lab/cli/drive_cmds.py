@@ -6,13 +6,15 @@ import argparse
 import sys
 
 
-from afm_lab.cli.common import InvalidValue, add_param_options, checked, emit_json, limit_help
+from afm_lab.cli.common import InvalidValue, add_param_options, checked, emit_json, limit_help, param_type
 from afm_lab.config.limits import FGEN_5421, GAMMA_LIMIT, LAB, SIZES, Z_CHAIN
+from afm_lab.config.params import DRIVE_FREQ_LIMITS, SweepPlanEntries, describe
 from afm_lab.errors import InputError
 from afm_lab.files import check_new_file, save_npy
 
-#: The checked values of the drive options (``--help`` shows each limit).
-FREQ_HZ = dict(unit="Hz", min=0, min_inclusive=False, max=FGEN_5421.max_sample_rate_hz / 2)
+#: The checked values of the drive options (``--help`` shows each limit); a frequency's
+#: limits are the sweep plan's descriptions' (``afm_lab.config.params``).
+FREQ_HZ = dict(unit="Hz", **DRIVE_FREQ_LIMITS)
 #: Memory must hold the switching buffers of the smallest waveform.
 MIN_MEMORY_BYTES = FGEN_5421.buffers_for_switching * FGEN_5421.min_waveform_samples * FGEN_5421.bytes_per_sample
 MEMORY_BYTES = checked("memory_bytes", "int", unit="bytes", min=MIN_MEMORY_BYTES,
@@ -92,10 +94,14 @@ def register(sub) -> None:
     d.set_defaults(func=_design)
 
     p = drive_sub.add_parser("plan", help="plan a frequency sweep (quantized points, settle and acquire times)")
-    _opt(p, "--start-hz", checked("start_hz", **FREQ_HZ), "first frequency (Hz)", required=True)
-    _opt(p, "--stop-hz", checked("stop_hz", **FREQ_HZ), "last frequency (Hz)", required=True)
-    _opt(p, "--step-hz", checked("step_hz", **FREQ_HZ), "frequency step (Hz)", required=True)
-    p.add_argument("--direction", default="up", help="up, down or up-down")
+    # The Drive panel's sweep-plan fields come from the same descriptions; here the
+    # frequencies are required (no default sweep) and the direction defaults.
+    for d in describe(SweepPlanEntries):
+        if d.kind == "str":
+            p.add_argument(d.option, dest=d.name, type=param_type(d), default=d.default, help=d.help_text())
+        else:
+            p.add_argument(d.option, dest=d.name, type=param_type(d), required=True,
+                           help=f"{d.help} [{d.unit}]; {d.limit_text()}".replace("%", "%%"))
     _opt(p, "--fs", FS, "sample rate (S/s)", default=FGEN_5421.max_sample_rate_hz)
     _opt(p, "--samples", SAMPLES, "record length N", default=LAB.drive_record_samples)
     p.defer(lambda parser: _add_entry_options(parser, ("Q",)))  # the settle time is >= 8Q cycles

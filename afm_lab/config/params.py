@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from numbers import Integral, Real
 from typing import Any
 
+from afm_lab.config.limits import FGEN_5421, LAB
 from afm_lab.errors import InputError
 from afm_lab.parsing import parse_float_list
 
@@ -261,3 +262,35 @@ def validate_params(params) -> None:
     kind and limits; raises InputError(field, value, limit) for the first that breaks one."""
     for desc in describe(params):
         desc.check(getattr(params, desc.name))
+
+
+# -- drive sweep plans and switching (the Drive panel and ``afm-lab drive``) ----------------
+#: Limits of a drive frequency (Hz): above 0, below the Nyquist frequency of the
+#: generator's top sample rate (``afm-lab drive design/plan`` and the sweep plan).
+DRIVE_FREQ_LIMITS = dict(min=0.0, min_inclusive=False, max=FGEN_5421.max_sample_rate_hz / 2,
+                         limit_note=f"(half the {FGEN_5421.model}'s top sample rate)")
+#: Sweep directions (``afm_lab.drive.plan.DIRECTIONS``).
+SWEEP_DIRECTIONS = ("up", "down", "up-down")
+
+
+@dataclass(frozen=True)
+class SweepPlanEntries:
+    """A frequency sweep of the drive: first and last frequency, step, direction."""
+
+    start_hz: float = param(LAB.resonance_hz - 5e3, unit="Hz", label="Start", help="first frequency of the sweep",
+                            **DRIVE_FREQ_LIMITS)
+    stop_hz: float = param(LAB.resonance_hz + 5e3, unit="Hz", label="Stop",
+                           help="last frequency of the sweep (>= start)", **DRIVE_FREQ_LIMITS)
+    step_hz: float = param(100.0, unit="Hz", label="Step",
+                           help="frequency step (at least the record's resolution fs/N)", **DRIVE_FREQ_LIMITS)
+    direction: str = param("up", unit="", label="Direction", help="up, down, or up then back down",
+                           choices=SWEEP_DIRECTIONS)
+
+
+@dataclass(frozen=True)
+class DriveSwitchEntries:
+    """How the Drive panel loads records: the gain headroom of a (re)started record."""
+
+    gain_headroom: float = param(1.5, unit="x peak", label="B headroom", min=1.0, max=10.0,
+                                 help="gain at a (re)start as a multiple of the record's peak: a later B or A whose "
+                                      "peak is up to this factor larger switches phase-continuously, no restart")

@@ -17,13 +17,14 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from afm_lab.config.limits import FGEN_5421, LAB, SCOPE_5122, FgenLimits
+from afm_lab.config.params import SWEEP_DIRECTIONS
 from afm_lab.drive.limits import check_nyquist, check_positive, check_record_length, check_sample_rate
 from afm_lab.drive.waveform import quantize_frequency
 from afm_lab.errors import InputError, LimitExceeded
 from afm_lab.sim.physics.linear import settling_time_norm
 from afm_lab.sim.physics.params import CantileverModel
 
-DIRECTIONS = ("up", "down", "up-down")
+DIRECTIONS = SWEEP_DIRECTIONS
 
 #: Wall seconds a sweep point costs besides settle, acquisition and the record boundary:
 #: design the record, write it into the idle slot, poll for the switch. Measured on the

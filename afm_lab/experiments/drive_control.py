@@ -23,7 +23,14 @@ Public API (procedures use ``set``; the GUI's Drive panel the finer steps):
 * ``switch(sleep, wait)``: play the queued waveform (script trigger at the record
   boundary, or a restart when the generator cannot switch phase-continuously);
 * ``playing`` / ``queued`` (``Waveform`` or None), ``playing_slot`` / ``queued_slot``,
-  ``switch_restarts``, ``can_switch_continuously(waveform)``, ``running``, ``stop()``.
+  ``switch_restarts``, ``can_switch_continuously(waveform)``, ``running``, ``stop()``;
+* ``restart_reason(waveform)``: why playing it would restart the generator (None: it is a
+  phase-continuous switch), ``queued_restart_reason``: the same for what is queued.
+
+Gain headroom: ``start`` sets the gain to the record's peak times ``gain_headroom`` (within
+the output limit), so a later record whose peak is up to that factor larger (a larger B
+at the same A, a larger A) still fits the gain and switches phase-continuously with the Z
+loop left running. The price is DAC resolution: the samples use 1/headroom of full scale.
 """
 
 from __future__ import annotations
@@ -53,6 +60,8 @@ class DriveControl:
 
     def __init__(self, rig, sample_rate_hz: float = FGEN_5421.max_sample_rate_hz / 10,
                  n_samples: int = LAB.drive_record_samples // 10, gain_headroom: float = 1.0) -> None:
+        if not (isinstance(gain_headroom, (int, float)) and math.isfinite(gain_headroom) and gain_headroom >= 1.0):
+            raise InputError("gain_headroom", gain_headroom, ">= 1 (the gain is the record's peak times it)")
         self.rig = rig
         self.gen = rig.generator
         self.caps = self.gen.capabilities
@@ -63,6 +72,7 @@ class DriveControl:
         self._slot = None  # name of the waveform slot playing
         self._queued = None  # Waveform waiting for switch()
         self._queued_slot = None  # slot it was written to (None: switch() restarts)
+        self._queued_reason: str | None = None  # why switch() restarts
         self.restarts = 0
         self.switches = 0
 
@@ -135,8 +145,32 @@ class DriveControl:
         """Whether ``wf`` can be queued into the idle slot and switched in at the record
         boundary: the generator scripts with phase-continuous switching, it is playing a
         record of this DriveControl, and ``wf``'s peak fits the configured gain."""
-        return bool(self.caps.scripting and self.caps.phase_continuous_switching and self.running
-                    and self.current is not None and wf.peak_v <= self._gain_v() * (1 + 1e-12))
+        return self.restart_reason(wf) is None
+
+    def restart_reason(self, wf) -> str | None:
+        """None when ``wf`` would be a phase-continuous switch at the record boundary,
+        else one line saying why playing it restarts the generator (no phase-continuous
+        switching, drive off, another sample rate, or its peak volts above the gain set;
+        the gain is the first record's peak times ``gain_headroom``)."""
+        if not (self.caps.scripting and self.caps.phase_continuous_switching):
+            return "this generator cannot switch phase-continuously"
+        if not self.running or self.current is None:
+            return "the drive is off (or was set by someone else): it starts"
+        if not math.isclose(float(wf.sample_rate_hz), self.sample_rate_hz, rel_tol=1e-12):
+            return f"the record needs another sample rate ({float(wf.sample_rate_hz):g} S/s)"
+        gain_v = self._gain_v()
+        if wf.peak_v > gain_v * (1 + 1e-12):
+            return (f"its peak {wf.peak_v:.4g} V is above the gain set, {gain_v:.4g} V "
+                    f"(B headroom {self.gain_headroom:g}: a larger headroom avoids the restart)")
+        return None
+
+    @property
+    def queued_restart_reason(self) -> str | None:
+        """Why ``switch()`` will restart the generator, None when it switches
+        phase-continuously or nothing is queued."""
+        if self.queued is None or self._queued_slot is not None:
+            return None
+        return self._queued_reason or "the switch restarts the generator"
 
     # -- actions -------------------------------------------------------------------------
     def start(self, wf) -> str:
@@ -185,8 +219,9 @@ class DriveControl:
         self._check_rate(wf)
         if self.playing is None:
             raise InputError("queue", "drive off", "a playing drive to queue behind (start it first)")
-        if not self.can_switch_continuously(wf):
-            self._queued, self._queued_slot = wf, None
+        reason = self.restart_reason(wf)
+        if reason is not None:
+            self._queued, self._queued_slot, self._queued_reason = wf, None, reason
             return None
         playing = self.gen.playing() or self._slot
         nxt = WAVEFORM_NAMES[1] if playing == WAVEFORM_NAMES[0] else WAVEFORM_NAMES[0]
