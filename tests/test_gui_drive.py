@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from PySide6.QtCore import Qt
+from PySide6.QtWidgets import QMessageBox
 
 from afm_lab.acquisition import acquire_record
 from afm_lab.config.limits import LAB
@@ -149,8 +151,12 @@ def test_load_next_without_phase_continuous_switching_waits_for_switch(qtbot, pa
     panel.load_next()
     _wait_idle(qtbot, panel)
     assert "Switch restarts the generator" in panel.queued_label.text()
+    assert "cannot switch phase-continuously" in panel.queued_label.text()
     assert panel.control.restarts == 1 and _ptp_v(session) == pytest.approx(first, rel=0.02)
     panel.switch()
+    box = panel.restart_box  # a restart is asked first
+    assert box is not None and panel.control.restarts == 1
+    qtbot.mouseClick(box.button(QMessageBox.Yes), Qt.LeftButton)
     qtbot.waitUntil(lambda: panel.queued is None and not panel._busy, timeout=30000)
     assert panel.control.restarts == 2 and panel.control.switches == 0
     assert "12.5 mV" in panel.playing_label.text()

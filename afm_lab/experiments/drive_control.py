@@ -49,6 +49,28 @@ WAVEFORM_NAMES = ("drivea", "driveb")
 SCRIPT_NAME = "burst"
 
 
+def restart_reason(caps, playing_ours: bool, sample_rate_hz: float, gain_v: float, gain_headroom: float,
+                   wf) -> str | None:
+    """Why playing the ``Waveform`` ``wf`` after the present record restarts the generator,
+    or None when it switches in phase-continuously at the record boundary.
+
+    ``caps``: the generator's ``GeneratorCapabilities``; ``playing_ours``: a record of the
+    DriveControl is playing; ``sample_rate_hz`` its rate (S/s); ``gain_v`` the generator's
+    gain (V, peak of a full-scale sample; a panel may pass its read-back) and
+    ``gain_headroom`` the factor it was set with. Pure: asks no instrument.
+    """
+    if not (caps.scripting and caps.phase_continuous_switching):
+        return "this generator cannot switch phase-continuously"
+    if not playing_ours:
+        return "the drive is off (or was not started by this control): it starts"
+    if not math.isclose(float(wf.sample_rate_hz), float(sample_rate_hz), rel_tol=1e-12):
+        return f"the record needs another sample rate ({float(wf.sample_rate_hz):g} S/s)"
+    if wf.peak_v > gain_v * (1 + 1e-12):
+        return (f"its peak {wf.peak_v:.4g} V is above the gain set, {gain_v:.4g} V "
+                f"(B headroom {gain_headroom:g}: a larger headroom avoids the restart)")
+    return None
+
+
 class DriveControl:
     """Loads and switches bi-harmonic drive records on ``rig.generator``.
 
@@ -149,20 +171,11 @@ class DriveControl:
 
     def restart_reason(self, wf) -> str | None:
         """None when ``wf`` would be a phase-continuous switch at the record boundary,
-        else one line saying why playing it restarts the generator (no phase-continuous
-        switching, drive off, another sample rate, or its peak volts above the gain set;
-        the gain is the first record's peak times ``gain_headroom``)."""
-        if not (self.caps.scripting and self.caps.phase_continuous_switching):
-            return "this generator cannot switch phase-continuously"
-        if not self.running or self.current is None:
-            return "the drive is off (or was set by someone else): it starts"
-        if not math.isclose(float(wf.sample_rate_hz), self.sample_rate_hz, rel_tol=1e-12):
-            return f"the record needs another sample rate ({float(wf.sample_rate_hz):g} S/s)"
-        gain_v = self._gain_v()
-        if wf.peak_v > gain_v * (1 + 1e-12):
-            return (f"its peak {wf.peak_v:.4g} V is above the gain set, {gain_v:.4g} V "
-                    f"(B headroom {self.gain_headroom:g}: a larger headroom avoids the restart)")
-        return None
+        else one line saying why playing it restarts the generator (``restart_reason``
+        of the module, with the generator's present state)."""
+        running = self.running
+        return restart_reason(self.caps, running and self.current is not None, self.sample_rate_hz,
+                              self._gain_v() if running else 0.0, self.gain_headroom, wf)
 
     @property
     def queued_restart_reason(self) -> str | None:

@@ -22,12 +22,13 @@ import time
 
 import numpy as np
 from PySide6.QtCore import Qt, QTimer, Slot
-from PySide6.QtWidgets import QCheckBox, QComboBox, QGridLayout, QGroupBox, QLabel, QTableWidgetItem, QWidget
+from PySide6.QtWidgets import (QCheckBox, QComboBox, QGridLayout, QGroupBox, QLabel, QMessageBox, QTableWidgetItem,
+                               QWidget)
 
 from afm_lab.config.limits import LAB
-from afm_lab.config.params import describe
+from afm_lab.config.params import DriveSwitchEntries, SweepPlanEntries, describe, description
 from afm_lab.drive.entries import DriveEntries
-from afm_lab.drive import DIRECTIONS, POINT_OVERHEAD_S, free_response_nm, plan_sweep, run_sweep
+from afm_lab.drive import POINT_OVERHEAD_S, free_response_nm, plan_sweep, run_sweep
 from afm_lab.drive.waveform import evaluate
 from afm_lab.errors import Cancelled, InputError, InstrumentBusy, InstrumentError
 from afm_lab.sim.physics.params import THESIS_MODEL
@@ -41,7 +42,7 @@ from afm_lab.ui.drive_entries import (
     generator_limits,
     load_next,
 )
-from afm_lab.ui.fields import NumberField, ValidatedForm, number_field_from
+from afm_lab.ui.fields import ValidatedForm, number_field_from
 from afm_lab.ui.widgets import (Panel, ProgressBox, column, error_label, form_group, format_duration, make_button,
                                 make_table, panel_layout, vsplit)
 
@@ -72,6 +73,13 @@ def describe_record(info: dict, name: str | None) -> str:
 
 #: The design entries' descriptions (defaults, units, tooltips), shared with ``afm-lab drive``.
 DRIVE_FIELDS = {d.name: d for d in describe(DriveEntries)}
+#: The sweep plan's entries (``afm-lab drive plan`` takes the same descriptions).
+PLAN_FIELDS = {d.name: d for d in describe(SweepPlanEntries)}
+#: The gain headroom of a (re)started record (``DriveControl.gain_headroom``).
+HEADROOM = description(DriveSwitchEntries, "gain_headroom")
+#: Points of the one-period drive curves (design and playing), far below ``plots.CURVE_POINTS``.
+PERIOD_POINTS = 400
+
 
 def _same_drive(a: dict, b: dict) -> bool:
     """Two records' declared contents are the same drive (frequency, amplitude, B)."""
@@ -82,6 +90,13 @@ def _same_drive(a: dict, b: dict) -> bool:
 def _seconds(t_s: float) -> str:
     """A duration for the sweep's time line: tenths below 10 s, else ``format_duration``."""
     return f"{t_s:.1f} s" if t_s < 10 else format_duration(t_s)
+
+
+def _drive_text(info: dict) -> str:
+    """``f = 294.9000 kHz, A = 25.0 mV, B = 0.00`` from a record's declared contents."""
+    return (f"f = {float(info['freq_hz']) / 1e3:.4f} kHz, A = {float(info['drive_v']) * 1e3:.1f} mV, "
+            f"B = {float(info['B']):.2f}")
+
 
 class DrivePanel(Panel):
     """Design, load and switch the cantilever drive."""
@@ -130,18 +145,28 @@ class DrivePanel(Panel):
         self.form_error = error_label(self)
 
         # generator
-        self.load_button = make_button("Load next", self, self.load_next, "drive_load",
-                                       "write the design as the next waveform (starts the drive if it is off)")
-        self.switch_button = make_button("Switch", self, self.switch, "drive_switch",
+        self.load_button = make_button("&Load next", self, self.load_next, "drive_load",
+                                       "write the design as the next waveform (starts the drive if it is off); "
+                                       "Enter in a design field does the same while the drive plays")
+        self.switch_button = make_button("Swi&tch", self, self.switch, "drive_switch",
                                          "script trigger: the queued waveform plays from the end of the current "
-                                         "record (a generator without phase-continuous switching restarts)")
-        self.stop_button = make_button("Drive off", self, self.drive_off)
+                                         "record; a switch that restarts the generator asks first and holds "
+                                         "the Z loop during it")
+        self.stop_button = make_button("&Drive off", self, self.drive_off, "drive_off")
+        self.restore_button = make_button("&Restore previous drive", self, self.restore_previous, "drive_restore")
+        self.restore_button.setEnabled(False)
+        self.restore_button.setToolTip("nothing to restore: no procedure has changed the drive")
+        self.headroom = number_field_from(HEADROOM, parent=self)
+        self.next_switch_label = QLabel("-", self)
+        self.next_switch_label.setObjectName("drive_next_switch")
+        self.next_switch_label.setToolTip("whether the design would switch in phase-continuously or restart "
+                                          "the generator (from its read-back gain)")
         self.playing_label = QLabel("generator reports: off", self)
         self.playing_label.setObjectName("drive_playing")
         self.playing_label.setToolTip("read back from the generator (playback), not what was last asked")
         self.queued_label = QLabel("none", self)
         self.queued_label.setObjectName("drive_queued")
-        for lab in (self.playing_label, self.queued_label):
+        for lab in (self.playing_label, self.queued_label, self.next_switch_label):
             lab.setWordWrap(True)
             lab.setTextInteractionFlags(Qt.TextSelectableByMouse)
         self.busy_label = error_label(self)
@@ -152,37 +177,45 @@ class DrivePanel(Panel):
         gen_grid.addWidget(self.playing_label, 0, 1, 1, 2)
         gen_grid.addWidget(QLabel("Queued:", self), 1, 0)
         gen_grid.addWidget(self.queued_label, 1, 1, 1, 2)
-        gen_grid.addWidget(self.load_button, 2, 0)
-        gen_grid.addWidget(self.switch_button, 2, 1)
-        gen_grid.addWidget(self.stop_button, 2, 2)
-        gen_grid.addWidget(self.busy_label, 3, 0, 1, 3)
+        gen_grid.addWidget(QLabel("Design:", self), 2, 0)
+        gen_grid.addWidget(self.next_switch_label, 2, 1, 1, 2)
+        gen_grid.addWidget(QLabel(HEADROOM.label, self), 3, 0)
+        gen_grid.addWidget(self.headroom, 3, 1, 1, 2)
+        gen_grid.addWidget(self.load_button, 4, 0)
+        gen_grid.addWidget(self.switch_button, 4, 1)
+        gen_grid.addWidget(self.stop_button, 4, 2)
+        gen_grid.addWidget(self.restore_button, 5, 0, 1, 3)
+        gen_grid.addWidget(self.busy_label, 6, 0, 1, 3)
         gen_grid.setColumnStretch(1, 1)
         gen_box = QGroupBox("Generator (read back)", self)
         gen_box.setLayout(gen_grid)
 
         # sweep plan
-        self.p = {
-            "start_hz": NumberField("start_hz", LAB.resonance_hz - 5e3, "Hz"),
-            "stop_hz": NumberField("stop_hz", LAB.resonance_hz + 5e3, "Hz"),
-            "step_hz": NumberField("step_hz", 100.0, "Hz"),
-        }
+        self.p = {name: number_field_from(d, parent=self) for name, d in PLAN_FIELDS.items() if d.kind != "str"}
+        direction = PLAN_FIELDS["direction"]
         self.direction = QComboBox(self)
-        self.direction.addItems(list(DIRECTIONS))
-        self.plan_button = make_button("Plan sweep", self, self.make_plan)
-        self.play_button = make_button("Play sweep", self, self.play_sweep, "drive_play_sweep",
+        self.direction.addItems(list(direction.choices))
+        self.direction.setCurrentText(direction.default)
+        self.direction.setToolTip(direction.help_text())
+        self.plan_button = make_button("&Plan sweep", self, self.make_plan, "drive_plan",
+                                       "quantize the sweep's points to the record (Enter in a sweep field)")
+        self.play_button = make_button("Pla&y sweep", self, self.play_sweep, "drive_play_sweep",
                                        "step the drive through the plan (switching at record boundaries)")
         self.play_button.setEnabled(False)
         self.plan_summary = QLabel("", self)
         self.plan_summary.setWordWrap(True)
         self.plan_progress = ProgressBox(self)
         plan_box = form_group("Frequency sweep plan", [
-            ("Start", self.p["start_hz"]), ("Stop", self.p["stop_hz"]), ("Step", self.p["step_hz"]),
-            ("Direction", self.direction), [self.plan_button, self.play_button], self.plan_summary,
-            self.plan_progress], self)
+            *((PLAN_FIELDS[k].label, w) for k, w in self.p.items()), (direction.label, self.direction),
+            [self.plan_button, self.play_button], self.plan_summary, self.plan_progress], self)
 
         # plots
         self.drive_plot = plots.make_plot(self, "time", "drive", "s", "V", title="One period of the drive")
-        self.drive_curve = self.drive_plot.plot(pen=plots.pen(0, 2))
+        self.drive_curve = self.drive_plot.plot(pen=plots.pen(0, 2), name="design being edited")
+        # What the generator plays, from its read-back (the record's declared harmonics).
+        self.playing_curve = self.drive_plot.plot(pen=plots.pen(3, 2, Qt.DashLine), name="playing (read back)")
+        self._playing_drawn: object = ()  # the read-back info last drawn (redrawn only when it changes)
+        self._title_drive_plot()
         self.traj_plot = plots.make_plot(self, "time", "free deflection", "s", "m",
                                          title="Predicted free trajectory")
         # The key is in the title (set with the design): a legend box would cover the curve.
@@ -206,10 +239,30 @@ class DrivePanel(Panel):
         self.form.invalidated.connect(self._clear_design)
         self.mode.currentIndexChanged.connect(self._on_mode)
         self.minimize.toggled.connect(self.form.schedule)
+        self.headroom_form = ValidatedForm({"gain_headroom": self.headroom}, lambda v: HEADROOM.check(v["gain_headroom"]),
+                                           parent=self)
+        self.headroom_form.validated.connect(self._on_headroom)
+        self.headroom_form.invalidated.connect(self._on_headroom)
         self.plan_form = ValidatedForm(self.p, self._plan_from_values, guarded=[self.plan_button],
                                        form_error=self.plan_summary,
                                        extra=lambda: {"direction": self.direction.currentText()}, parent=self)
         self.direction.currentIndexChanged.connect(self.plan_form.schedule)
+        # Enter in a field is the group's main action (see ``_enter_in_design``).
+        for field in self.f.values():
+            field.edit.returnPressed.connect(self._enter_in_design)
+        for field in self.p.values():
+            field.edit.returnPressed.connect(self.make_plan)
+        self.headroom.edit.returnPressed.connect(self.headroom_form.revalidate)
+        #: What to restore after a procedure changed the drive: a DriveDesign, "off", or None.
+        self.previous = None
+        self._previous_source = ""
+        #: The drive playing the last time the generator was free and read back as the
+        #: panel believed (a DriveDesign, "off", or None: unknown).
+        self._free_drive = None
+        self._held_before = None  # _free_drive when another job was first seen holding the generator
+        self._hold_seen = False
+        self._restore_note = ""  # why there is nothing to restore
+        self.restart_box: QMessageBox | None = None  # the question before a restarting switch
 
         self._poll = QTimer(self)
         self._poll.setInterval(int(1000 / READBACK_HZ))
@@ -220,6 +273,7 @@ class DrivePanel(Panel):
         session.lab_values_changed.connect(self._on_lab_values)
         session.snapshot_sections["drive"] = self.snapshot
         self._on_mode()
+        self.headroom_form.revalidate()
         self.plan_form.revalidate()
         self._update_buttons()
 
@@ -229,13 +283,14 @@ class DrivePanel(Panel):
 
     # -- persistence --
     def persistent(self):
-        return {"mode": self.mode, "minimize": self.minimize, "direction": self.direction,
+        return {"mode": self.mode, "minimize": self.minimize, "direction": self.direction, "headroom": self.headroom,
                 "splitter": self.splitter, "right_splitter": self.right_splitter, **self.f,
                 **{f"plan_{k}": w for k, w in self.p.items()}}
 
     def restore_state(self, settings) -> None:
         super().restore_state(settings)
         self._on_mode()
+        self.headroom_form.revalidate()
         self.plan_form.revalidate()
 
     def snapshot(self) -> dict:
@@ -270,7 +325,7 @@ class DrivePanel(Panel):
         self.r["peak"].setText(f"{wf.peak_v:.5g} V (limit {wf.output_limit_v:g} V)")
         self.r["max_B"].setText(f"{wf.max_B:.5g}" if math.isfinite(wf.max_B) else "none fits")
         self.r["max_A"].setText(f"{wf.max_drive_v:.5g} V for B = {wf.B:.4g}")
-        theta = np.linspace(0.0, 2 * math.pi, 400)
+        theta = np.linspace(0.0, 2 * math.pi, PERIOD_POINTS)
         t_s = theta / (2 * math.pi * wf.freq_hz)
         self.drive_curve.setData(t_s, evaluate(wf.harmonics, theta))
         free = free_response_nm(wf.harmonics, d.beta, d.Q, d.drive_gain_nm_per_v)
@@ -282,6 +337,7 @@ class DrivePanel(Panel):
         else:
             self.target_curve.setData([], [])
         plots.title_with_key(self.traj_plot, "Predicted free trajectory:", key)
+        self._show_next_switch()
         self._update_buttons()
 
     @Slot(object)
@@ -289,17 +345,61 @@ class DrivePanel(Panel):
         self.design = None
         for lab in self.r.values():
             lab.setText("-")
+        self.drive_curve.setData([], [])
+        self.next_switch_label.setText("-")
         self._update_buttons()
 
     # -- generator --
+    def _generator_holder(self) -> str | None:
+        """Who holds the generator now (None: free, or no rig)."""
+        if not self.session.connected:
+            return None
+        ownership = getattr(self.session.rig, "ownership", None)
+        return None if ownership is None else ownership.holder_of("generator")
+
     def _update_buttons(self) -> None:
         connected = self.session.connected
-        self.form.set_allowed(connected and not self._busy)
-        self.switch_button.setEnabled(connected and not self._busy and self.queued is not None)
+        free = connected and not self._busy
+        self.form.set_allowed(free and self.headroom_form.is_valid())
+        self.switch_button.setEnabled(free and self.queued is not None)
         on = self.readback is not None and self.readback.running
-        self.stop_button.setEnabled(connected and not self._busy and self.control is not None
-                                    and (on or self.playing is not None))
-        self.play_button.setEnabled(connected and not self._busy and self.plan is not None)
+        self.stop_button.setEnabled(free and self.control is not None and (on or self.playing is not None))
+        self.play_button.setEnabled(free and self.plan is not None)
+        self._update_restore()
+
+    def _update_restore(self) -> None:
+        """Restore previous drive: enabled when a procedure changed the drive and nothing
+        holds the generator; otherwise the tooltip says why not."""
+        prev, source = self.previous, self._previous_source or "procedure"
+        holder = self._generator_holder()
+        if prev is None:
+            reason = self._restore_note or "nothing to restore: no procedure has changed the drive"
+        elif not self.session.connected:
+            reason = "not connected"
+        elif holder is not None:
+            reason = f"{holder} holds the generator"
+        elif self._busy:
+            reason = "the drive panel is loading or switching"
+        else:
+            reason = None
+        self.restore_button.setEnabled(reason is None)
+        if reason is not None:
+            self.restore_button.setToolTip(reason)
+        elif prev == "off":
+            self.restore_button.setToolTip(f"switch the drive off, as it was before the {source}")
+        else:
+            self.restore_button.setToolTip(f"play again what played before the {source}: {prev.describe()}")
+
+    def _headroom_value(self) -> float:
+        result = self.headroom_form.result
+        return float(result) if self.headroom_form.is_valid() else float(HEADROOM.default)
+
+    @Slot(object)
+    def _on_headroom(self, _result) -> None:
+        if self.control is not None and self.headroom_form.is_valid():
+            self.control.gain_headroom = self._headroom_value()  # used at the next (re)start
+        self._show_next_switch()
+        self._update_buttons()
 
     def _drive_control(self, d: DriveDesign):
         from afm_lab.experiments.drive_control import DriveControl
@@ -307,19 +407,72 @@ class DrivePanel(Panel):
         wf = d.waveform
         dc = self.control
         if dc is None or dc.rig is not self.session.rig or dc.sample_rate_hz != wf.sample_rate_hz:
-            dc = DriveControl(self.session.rig, sample_rate_hz=wf.sample_rate_hz, n_samples=wf.n_samples)
+            dc = DriveControl(self.session.rig, sample_rate_hz=wf.sample_rate_hz, n_samples=wf.n_samples,
+                              gain_headroom=self._headroom_value())
             self.control = dc
+        else:
+            dc.gain_headroom = self._headroom_value()
         return dc
 
+    def _restart_reason(self, d: DriveDesign) -> str | None:
+        """Whether ``d`` would switch in phase-continuously, from the last read-back (no
+        instrument call): None if so, else why it restarts the generator."""
+        from afm_lab.experiments.drive_control import restart_reason
+
+        pb, dc = self.readback, self.control
+        if not self.session.connected or pb is None:
+            return "no read-back from the generator"
+        ours = pb.running and dc is not None and dc.current is not None
+        rate = dc.sample_rate_hz if dc is not None else pb.sample_rate_hz
+        return restart_reason(self.session.rig.generator.capabilities, ours, rate, pb.gain_v,
+                              self._headroom_value(), d.waveform)
+
+    def _show_next_switch(self) -> None:
+        """The Design line: what loading the design being edited would do."""
+        d, pb = self.design, self.readback
+        if d is None:
+            text = "-"
+        elif pb is None or not pb.running:
+            text = "Load next starts the drive with it (the drive is off)"
+        else:
+            reason = self._restart_reason(d)
+            if reason is None:
+                text = (f"phase-continuous switch (peak {d.waveform.peak_v:.4g} V within the gain "
+                        f"{pb.gain_v:.4g} V set)")
+            else:
+                text = f"Switch restarts the generator: {reason}"
+        self.next_switch_label.setText(text)
+
+    def _running_loop(self):
+        """The session's Z loop when it runs with the controller enabled (a restart holds it)."""
+        loop = self.session.zloop
+        if loop is not None and loop.running and loop.controller.enabled:
+            return loop
+        return None
+
     @Slot()
+    def _enter_in_design(self) -> None:
+        """Enter in a design field: check the design; while the drive plays, also Load
+        next (it only queues: nothing audible changes until Switch). With the drive off
+        Enter does not start it (a keypress should not switch the cantilever drive on)."""
+        d = self.form.revalidate()
+        if d is None:
+            return
+        if self.readback is not None and self.readback.running:
+            self.load_next()
+        else:
+            self.status_message.emit(f"design checked: {d.describe()}; press Load next to start the drive")
+
     @property
     def loading(self) -> bool:
         """True while a drive load or switch runs on a worker."""
         return self._busy
 
+    @Slot()
     def load_next(self) -> None:
-        """Write the current design as the next waveform; if the drive is off (or the new
-        record needs another sample rate or more gain) the generator restarts with it."""
+        """Write the current design as the next waveform; if the drive is off the
+        generator starts with it. A record that cannot switch in phase-continuously is
+        kept for Switch, which restarts the generator (asking first)."""
         d = self.form.revalidate()
         if d is None or not self.session.connected or self._busy:
             return
@@ -345,46 +498,192 @@ class DrivePanel(Panel):
             self.status_message.emit(f"drive on: {d.describe()}")
         else:
             self.queued = d
-            how = "at the record boundary" if slot is not None else "by restarting the generator"
-            self.status_message.emit(f"queued: {d.describe()} (press Switch: it plays {how})")
+            how = ("a phase-continuous switch at the record boundary" if slot is not None
+                   else "a restart of the generator (it asks first)")
+            self.status_message.emit(f"queued: {d.describe()} (press Switch: {how})")
         self._refresh_labels()
 
-    @Slot()
-    def switch(self) -> None:
-        """Play the queued waveform: the script trigger switches at the end of the current
-        record (``DriveControl.switch``), or the generator restarts when it cannot switch
-        phase-continuously. The worker waits for the change."""
-        if self.queued is None or self.control is None or not self.session.connected or self._busy:
-            return
-        dc = self.control
+    def _ask_restart(self, reason: str, proceed) -> None:
+        """Ask before a switch that restarts the generator (non-blocking box: the window
+        stays live); ``proceed()`` runs on Yes, nothing happens otherwise."""
+        loop = self._running_loop()
+        box = QMessageBox(QMessageBox.Question, "Restart the generator?",
+                          f"This switch restarts the generator: {reason}.", QMessageBox.Yes | QMessageBox.Cancel,
+                          self)
+        box.setObjectName("drive_restart_box")
+        box.setInformativeText("The drive stops and starts again (a transient at the tip). "
+                               + ("The Z loop is held during the restart and enabled again once the "
+                                  "cantilever has settled." if loop is not None else "The Z loop is not running."))
+        box.setDefaultButton(QMessageBox.Cancel)
+
+        def answered(_result) -> None:
+            self.restart_box = None
+            if box.clickedButton() is not None and box.standardButton(box.clickedButton()) == QMessageBox.Yes:
+                proceed()
+            else:
+                self.status_message.emit("restart not done: the drive plays on unchanged")
+            box.deleteLater()
+
+        box.finished.connect(answered)
+        self.restart_box = box
+        box.open()
+
+    def _holding_loop(self, play, q: float):
+        """A worker's ``work(ctx)``: ``play(sleep)`` restarting the generator with the Z
+        loop held (when it runs enabled), then, once the cantilever has settled (8Q
+        cycles), enabled again. After a failure or a STOP the loop stays held (running)."""
+        loop = self._running_loop()
         clock = self.session.rig.clock
-        self._busy = True
-        self._update_buttons()
+        dc = self.control
 
         def work(ctx):
             def sleep(dt_s):
                 ctx.check_cancel()
                 clock.sleep(dt_s)
 
-            restart = dc.switch_restarts
+            if loop is not None:
+                loop.hold()
+            out = play(sleep)
+            if loop is not None:
+                sleep(dc.settle_s(q) if dc is not None else 0.0)
+                if loop.running:
+                    loop.enable()
+            return out, loop is not None
+
+        return work
+
+    @Slot()
+    def switch(self) -> None:
+        """Play the queued waveform: the script trigger switches at the end of the current
+        record (``DriveControl.switch``, the Z loop left running); when that needs a
+        restart of the generator, ask first and hold the Z loop during it."""
+        if self.queued is None or self.control is None or not self.session.connected or self._busy:
+            return
+        reason = self.control.queued_restart_reason
+        if reason is not None:
+            self._ask_restart(reason, self._run_switch)
+            return
+        self._run_switch()
+
+    def _run_switch(self) -> None:
+        if self.queued is None or self.control is None or not self.session.connected or self._busy:
+            return
+        dc = self.control
+        restart = dc.switch_restarts
+
+        def play(sleep):
             wf = dc.switch(sleep=sleep)
             log.info("switched to %s%s", wf.name, " (generator restarted)" if restart else " at the record boundary")
             return wf
 
+        q = self.queued.Q
+        self._busy = True
+        self._update_buttons()
+        if restart:
+            work = self._holding_loop(play, q)
+        else:
+            def work(ctx):
+                clock = self.session.rig.clock
+
+                def sleep(dt_s):
+                    ctx.check_cancel()
+                    clock.sleep(dt_s)
+                return play(sleep), False
+
         job = self._submit(DRIVE_HOLDER, work, "drive switch")
         if job is None:
             return
-        job.succeeded.connect(lambda _wf: self._switched())
+        job.succeeded.connect(lambda out: self._switched(restart, out[1]))
         job.failed.connect(self._failed)
         job.done.connect(self._job_done)
         self.queued_label.setText(f"{self.queued_label.text()} - switching...")
 
-    def _switched(self) -> None:
+    def _switched(self, restart: bool = False, held: bool = False) -> None:
         self._set_by = None
         self.playing, self.queued = self.queued, None
         self._refresh_labels()
         if self.playing is not None:
-            self.status_message.emit(f"now playing: {self.playing.describe()}")
+            how = ("generator restarted" + ("; the Z loop was held during it and is enabled again" if held else "")
+                   if restart else "phase-continuous switch")
+            self.status_message.emit(f"now playing: {self.playing.describe()} ({how})")
+
+    @Slot()
+    def restore_previous(self) -> None:
+        """Play again the drive that played before a procedure changed it (one click):
+        a phase-continuous switch when it fits the gain, else a restart (asked first
+        while the drive plays, the Z loop held); "off" switches the drive off."""
+        prev = self.previous
+        if prev is None or not self.session.connected or self._busy:
+            return
+        holder = self._generator_holder()
+        if holder is not None:
+            self.show_refusal(f"{holder} holds the generator (the drive cannot be restored)")
+            return
+        if prev == "off":
+            dc = self.control
+            self._busy = True
+            self._update_buttons()
+            job = self._submit(DRIVE_HOLDER, lambda ctx: dc.stop() if dc is not None else self.session.rig.generator.abort(),
+                               "drive restore")
+            if job is None:
+                return
+            job.succeeded.connect(lambda _r: self._restored("off"))
+            job.failed.connect(self._failed)
+            job.done.connect(self._job_done)
+            return
+        dc = self._drive_control(prev)
+        reason = dc.restart_reason(prev.waveform)
+        if reason is not None and dc.running:
+            self._ask_restart(reason, lambda: self._run_restore(prev, restart=True))
+        else:
+            self._run_restore(prev, restart=reason is not None)
+
+    def _run_restore(self, prev: DriveDesign, restart: bool) -> None:
+        if not self.session.connected or self._busy:
+            return
+        dc = self._drive_control(prev)
+        wf = prev.waveform
+
+        def play(sleep):
+            if restart:
+                dc.start(wf)
+            else:
+                dc.queue(wf)
+                dc.switch(sleep=sleep)
+            return wf
+
+        self._busy = True
+        self._update_buttons()
+        if restart:
+            work = self._holding_loop(play, prev.Q)
+        else:
+            clock = self.session.rig.clock
+
+            def work(ctx):
+                def sleep(dt_s):
+                    ctx.check_cancel()
+                    clock.sleep(dt_s)
+                return play(sleep), False
+
+        job = self._submit(DRIVE_HOLDER, work, "drive restore")
+        if job is None:
+            return
+        job.succeeded.connect(lambda _out: self._restored(prev))
+        job.failed.connect(self._failed)
+        job.done.connect(self._job_done)
+
+    def _restored(self, prev) -> None:
+        source = self._previous_source or "procedure"
+        self._set_by = None
+        self.previous = None
+        self._restore_note = f"restored the drive of before the {source}"
+        if prev == "off":
+            self.playing = self.queued = None
+            self.status_message.emit(f"restored: the drive is off, as before the {source}")
+        else:
+            self.playing, self.queued = prev, None
+            self.status_message.emit(f"restored the drive of before the {source}: {prev.describe()}")
+        self._refresh_labels()
 
     @Slot()
     def drive_off(self) -> None:
@@ -407,7 +706,11 @@ class DrivePanel(Panel):
     def _failed(self, exc) -> None:
         if isinstance(exc, InputError):
             self.form.mark_error(exc)  # same marking as validation
-        self.status_message.emit(f"drive: {exc}")
+        text = f"drive: {exc}"
+        loop = self.session.zloop
+        if loop is not None and loop.running and not loop.controller.enabled:
+            text += " (the Z loop stays held: enable it on the Z panel once the drive is right)"
+        self.status_message.emit(text)
         self._refresh_labels()
 
     def _job_done(self) -> None:
@@ -460,7 +763,10 @@ class DrivePanel(Panel):
 
     @Slot(object, str)
     def _on_drive_set_elsewhere(self, dc, source: str) -> None:
-        """A procedure played its own drive: follow its DriveControl (slots, gain)."""
+        """A procedure played its own drive: follow its DriveControl (slots, gain), say
+        what it changed (status bar) and offer to restore what played before it."""
+        before = self._held_before if self._hold_seen else self._free_drive
+        self._hold_seen, self._held_before = False, None
         self.control = dc
         self.queued = None
         wf = dc.playing
@@ -476,6 +782,22 @@ class DrivePanel(Panel):
             except InputError:
                 f0 = LAB.resonance_hz
             self.playing = DriveDesign("biharmonic", wf, wf.freq_hz / f0, q, gain)
+        now = "the drive is off" if wf is None else "now " + _drive_text(wf.info())
+        if before is None:
+            self.previous = None
+            self._restore_note = f"the drive before the {source} was not set from this panel: nothing to restore"
+            self.status_message.emit(f"the {source} set the drive: {now}")
+        elif (before == "off" and wf is None) or (
+                isinstance(before, DriveDesign) and wf is not None and _same_drive(before.waveform.info(), wf.info())):
+            self.previous = None
+            self._restore_note = f"the {source} left the drive as it was: nothing to restore"
+            self.status_message.emit(f"the {source} left the drive as it was ({now})")
+        else:
+            self.previous, self._previous_source = before, source
+            was = "off" if before == "off" else before.describe()
+            text = f"the {source} changed the drive: {now} (before: {was}; Restore previous drive plays that again)"
+            # After the procedure's own "completed" line, which is sent right after this signal.
+            QTimer.singleShot(0, lambda: self.status_message.emit(text))
         self._refresh_labels()
 
     @Slot(dict)
@@ -500,6 +822,45 @@ class DrivePanel(Panel):
             self.queued_label.setText("unknown")
         return self.readback
 
+    def _follow_holder(self, pb) -> None:
+        """Keep what played while the generator was last free (the drive a Restore goes
+        back to); when another job takes the generator, freeze that until it is done."""
+        holder = self._generator_holder()
+        if holder is not None and holder not in (DRIVE_HOLDER, SWEEP_HOLDER):
+            if not self._hold_seen:
+                self._hold_seen, self._held_before = True, self._free_drive
+            return
+        if holder is not None or self._busy:
+            return
+        if not pb.running:
+            known = "off" if self.playing is None else None
+        elif self.playing is not None and _same_drive(pb.playing_info, self.playing.waveform.info()):
+            known = self.playing
+        else:
+            known = None
+        if known is not None and self._hold_seen:
+            self._hold_seen, self._held_before = False, None  # the job left the drive as the panel knew it
+        self._free_drive = known
+
+    def _draw_playing(self, pb) -> None:
+        """One period of what the generator plays (its read-back harmonics, dashed)."""
+        info = pb.playing_info if pb is not None and pb.running else None
+        if info == self._playing_drawn:
+            return
+        self._playing_drawn = info
+        harmonics = (info or {}).get("harmonics")
+        if not harmonics or "freq_hz" not in info:
+            self.playing_curve.setData([], [])
+        else:
+            theta = np.linspace(0.0, 2 * math.pi, PERIOD_POINTS)
+            self.playing_curve.setData(theta / (2 * math.pi * float(info["freq_hz"])), evaluate(harmonics, theta))
+        self._title_drive_plot()
+
+    def _title_drive_plot(self) -> None:
+        key = [("design being edited", 0)]
+        key.append(("playing (read back), dashed", 3) if self._playing_drawn else ("nothing playing", 3))
+        plots.title_with_key(self.drive_plot, "One period:", key)
+
     def _refresh_labels(self) -> None:
         """Playing / Queued from the generator's read-back (never from what was asked)."""
         pb = self.read_back()
@@ -507,8 +868,10 @@ class DrivePanel(Panel):
             if not self.session.connected:
                 self.playing_label.setText("generator reports: nothing (not connected)")
                 self.queued_label.setText("none")
+            self._draw_playing(None)
             self._update_buttons()
             return
+        self._follow_holder(pb)
         if not pb.running:
             self.playing_label.setText("generator reports: off")
             self.queued_label.setText("none")
@@ -525,16 +888,23 @@ class DrivePanel(Panel):
                 queued = f"the same drive (record {pb.queued})"
             else:
                 queued = describe_record(pb.queued_info, pb.queued)
-            if self.queued is not None and self.control is not None and self.control.switch_restarts:
-                # Written, but not in the generator's script: Switch restarts with it.
-                queued = f"{self.queued.describe()}, loaded (Switch restarts the generator)"
+                if self.queued is not None:
+                    queued += ": Switch is a phase-continuous switch at the record boundary (Z loop kept running)"
+            reason = self.control.queued_restart_reason if self.queued is not None and self.control is not None else None
+            if reason is not None:
+                # Written nowhere yet: Switch restarts the generator with it.
+                queued = f"{self.queued.describe()}, loaded (Switch restarts the generator: {reason})"
             self.queued_label.setText(queued)
+        self._draw_playing(pb)
+        self._show_next_switch()
         self._update_buttons()
 
     def _on_rig_changed(self) -> None:
         self.control = None
         self._set_by = None
         self.playing = self.queued = None
+        self.previous = self._free_drive = self._held_before = None
+        self._hold_seen = False
         self._refresh_labels()
         self.form.revalidate()
 

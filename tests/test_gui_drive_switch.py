@@ -1,0 +1,237 @@
+"""Drive panel, operated through its widgets against the virtual AFM: the Playing line
+follows the generator's read-back during a sweep and after a cancelled one; a B change
+within the gain headroom switches phase-continuously with the Z loop left running; one
+beyond it asks first and holds the loop during the restart; after a tune changed the
+drive, Restore previous drive plays the earlier drive again."""
+
+from __future__ import annotations
+
+import pytest
+from PySide6.QtCore import Qt
+from PySide6.QtWidgets import QMessageBox
+
+from afm_lab.clock import VirtualClock
+from afm_lab.ui.drive_panel import DrivePanel, describe_record
+from afm_lab.ui.experiments_panel import ExperimentsPanel
+from afm_lab.ui.main_window import MainWindow
+from afm_lab.ui.persistence import open_settings
+from afm_lab.ui.session import Session
+from afm_lab.ui.z_panel import ZPanel
+
+
+def _window(qtbot, tmp_path, panels, clock=None):
+    session = Session.open("sim", runs_dir=tmp_path / "runs", clock=clock)
+    assert session.connected, session.message
+    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=panels)
+    qtbot.addWidget(w)
+    w.show()
+    return w
+
+
+@pytest.fixture
+def window(qtbot, tmp_path):
+    """Drive and Z panels on the wall clock (a sweep plays while the panel polls)."""
+    w = _window(qtbot, tmp_path, (("drive", DrivePanel), ("z", ZPanel)))
+    yield w
+    w.close()
+
+
+@pytest.fixture
+def vwindow(qtbot, tmp_path):
+    """Drive and Z panels on a virtual clock: the Z loop ticks when the test (or a drive
+    job) lets time pass, however loaded the machine is."""
+    w = _window(qtbot, tmp_path, (("drive", DrivePanel), ("z", ZPanel)), VirtualClock())
+    yield w
+    w.close()
+
+
+def click(qtbot, button) -> None:
+    assert button.isVisible() and button.isEnabled(), (button.text(), button.toolTip())
+    qtbot.mouseClick(button, Qt.LeftButton)
+
+
+def type_into(qtbot, field, text: str, enter: bool = False) -> None:
+    field.edit.selectAll()
+    qtbot.keyClicks(field.edit, text)
+    if enter:
+        qtbot.keyClick(field.edit, Qt.Key_Return)
+
+
+def expected_playing(session) -> str:
+    pb = session.rig.generator.playback()
+    return "generator reports: " + (describe_record(pb.playing_info, pb.playing) if pb.running else "off")
+
+
+def drive_part(label: str) -> str:
+    """The drive a Playing line names, without the waveform slot ("(record drivea)")."""
+    return label.split(" (record ")[0]
+
+
+def start_drive(qtbot, drive) -> None:
+    drive.form.revalidate()
+    click(qtbot, drive.load_button)
+    qtbot.waitUntil(lambda: not drive.loading and drive.playing is not None, timeout=30000)
+
+
+def start_loop(qtbot, w):
+    z = w.show_panel("z")
+    z.form.revalidate()
+    click(qtbot, z.start_button)
+    loop = w.session.zloop
+    assert loop is not None and loop.running
+    w.session.rig.clock.sleep(20 * loop.period_s)  # virtual time: the loop ticks
+    assert loop.ticks >= 5
+    return z, loop
+
+
+def spy_initiate(session, loop) -> list:
+    """Record, at every generator (re)start, whether the Z loop was running and enabled."""
+    gen = session.rig.generator
+    seen: list = []
+    initiate = gen.initiate
+
+    def spied(*args, **kwargs):
+        seen.append((loop.running, loop.controller.enabled))
+        return initiate(*args, **kwargs)
+
+    gen.initiate = spied
+    return seen
+
+
+def test_playing_label_follows_the_readback_during_a_sweep_and_after_cancel(qtbot, window):
+    w = window
+    drive = w.show_panel("drive")
+    gen = w.session.rig.generator
+    for key, value in (("start_hz", "292000"), ("stop_hz", "298000"), ("step_hz", "100")):
+        type_into(qtbot, drive.p[key], value)
+    qtbot.keyClick(drive.p["step_hz"].edit, Qt.Key_Return)  # Enter plans the sweep
+    qtbot.waitUntil(lambda: drive.plan is not None, timeout=5000)
+    assert drive.plan_table.rowCount() == 61
+    click(qtbot, drive.play_button)
+    job = drive.sweep_job
+    first_khz = f"{drive.plan.points[0].freq_hz / 1e3:.4f} kHz"
+    # during the sweep: the Playing line is the generator's read-back at a later point
+    qtbot.waitUntil(lambda: gen.playback().running and first_khz not in drive.playing_label.text()
+                    and drive.playing_label.text() == expected_playing(w.session), timeout=30000)
+    assert job.is_running()
+    click(qtbot, drive.plan_progress.cancel_button)
+    qtbot.waitUntil(lambda: not job.is_running(), timeout=30000)
+    assert job.state != "succeeded"
+    # afterwards: the whole Playing line equals what the generator reports (read back on the panel's timer)
+    qtbot.waitUntil(lambda: drive.playing_label.text() == expected_playing(w.session), timeout=10000)
+    assert drive.playing_label.text().startswith("generator reports: ")
+
+
+def test_b_change_within_headroom_switches_with_the_loop_running(qtbot, vwindow):
+    w = vwindow
+    drive = w.show_panel("drive")
+    assert drive.headroom.text() == "1.5"  # the description's default
+    type_into(qtbot, drive.f["B"], "0.2")
+    start_drive(qtbot, drive)
+    z, loop = start_loop(qtbot, w)
+    w.show_panel("drive")
+    seen = spy_initiate(w.session, loop)
+    restarts = drive.control.restarts
+    # B 0.2 -> 0.5: peak 30 mV -> 37.5 mV, within 1.5 x 30 mV: no restart
+    type_into(qtbot, drive.f["B"], "0.5", enter=True)  # Enter = Load next while the drive plays
+    qtbot.waitUntil(lambda: drive.queued is not None and not drive.loading, timeout=30000)
+    assert "phase-continuous switch" in drive.queued_label.text(), drive.queued_label.text()
+    click(qtbot, drive.switch_button)
+    assert drive.restart_box is None  # no question: nothing restarts
+    qtbot.waitUntil(lambda: drive.queued is None and not drive.loading, timeout=30000)
+    assert drive.control.restarts == restarts and drive.control.switches == 1
+    assert seen == []  # the generator was never restarted
+    assert loop.running and loop.controller.enabled
+    qtbot.waitUntil(lambda: drive.playing_label.text() == expected_playing(w.session), timeout=10000)
+    assert "B = 0.50" in drive.playing_label.text()
+
+
+def test_b_change_beyond_headroom_asks_and_holds_the_loop_during_the_restart(qtbot, vwindow):
+    w = vwindow
+    drive = w.show_panel("drive")
+    start_drive(qtbot, drive)  # B = 0: peak 25 mV, gain 37.5 mV
+    z, loop = start_loop(qtbot, w)
+    w.show_panel("drive")
+    seen = spy_initiate(w.session, loop)
+    restarts = drive.control.restarts
+    type_into(qtbot, drive.f["B"], "1", enter=True)  # peak 50 mV > 37.5 mV
+    qtbot.waitUntil(lambda: drive.queued is not None and not drive.loading, timeout=30000)
+    assert "Switch restarts the generator" in drive.queued_label.text()
+    assert "above the gain set" in drive.queued_label.text()
+    click(qtbot, drive.switch_button)
+    box = drive.restart_box
+    assert box is not None and box.isVisible()
+    assert "restarts the generator" in box.text() and "held" in box.informativeText()
+    assert drive.control.restarts == restarts  # nothing happens before the answer
+    qtbot.mouseClick(box.button(QMessageBox.Yes), Qt.LeftButton)
+    qtbot.waitUntil(lambda: drive.queued is None and not drive.loading, timeout=30000)
+    assert drive.control.restarts == restarts + 1
+    assert seen == [(True, False)]  # at the restart: loop running, held
+    assert loop.running and loop.controller.enabled  # and enabled again after it
+    qtbot.waitUntil(lambda: "running, enabled" in z.state_label.text(), timeout=10000)
+    assert "Z loop was held" in w.statusBar().currentMessage()
+    assert "B = 1.00" in drive.playing_label.text()
+
+
+def test_cancelled_restart_changes_nothing(qtbot, vwindow):
+    w = vwindow
+    drive = w.show_panel("drive")
+    start_drive(qtbot, drive)
+    type_into(qtbot, drive.f["B"], "1", enter=True)
+    qtbot.waitUntil(lambda: drive.queued is not None and not drive.loading, timeout=30000)
+    before = w.session.rig.generator.playback().playing_info
+    click(qtbot, drive.switch_button)
+    box = drive.restart_box
+    qtbot.mouseClick(box.button(QMessageBox.Cancel), Qt.LeftButton)
+    assert drive.restart_box is None and drive.queued is not None
+    assert w.session.rig.generator.playback().playing_info == before
+    assert "restart not done" in w.statusBar().currentMessage()
+
+
+def test_enter_with_the_drive_off_only_checks_the_design(qtbot, vwindow):
+    w = vwindow
+    drive = w.show_panel("drive")
+    type_into(qtbot, drive.f["drive_v"], "0.02", enter=True)
+    assert not drive.loading and not w.session.rig.generator.is_running()
+    assert "press Load next" in w.statusBar().currentMessage()
+
+
+def test_restore_previous_drive_after_a_tune(qtbot, tmp_path):
+    w = _window(qtbot, tmp_path, (("drive", DrivePanel), ("experiments", ExperimentsPanel)), VirtualClock())
+    try:
+        drive = w.show_panel("drive")
+        assert not drive.restore_button.isEnabled()
+        assert "nothing to restore" in drive.restore_button.toolTip()
+        type_into(qtbot, drive.f["freq_hz"], "296000")
+        type_into(qtbot, drive.f["drive_v"], "0.02")
+        type_into(qtbot, drive.f["B"], "0.3")
+        start_drive(qtbot, drive)
+        mine = expected_playing(w.session)
+        assert "296.0000 kHz, 20.0 mV, B = 0.30" in mine
+        qtbot.waitUntil(lambda: drive.playing_label.text() == mine, timeout=10000)
+
+        exp = w.show_panel("experiments")
+        exp.choice.setCurrentIndex(exp.choice.findData("tune"))
+        exp.set_params("tune", coarse_points=11, fine_points=9, nominal_hz=295_500)
+        exp.validators["tune"].revalidate()
+        click(qtbot, exp.start_button)
+        with qtbot.waitSignal(exp.job.done, timeout=120000):
+            pass
+        assert exp.result.status == "completed"
+        message = w.statusBar().currentMessage()
+        assert w.session.rig.generator.playback().playing_info != {} or "off" in message
+        assert "the tune changed the drive: " in message and "296.0000 kHz" in message, message
+
+        drive = w.show_panel("drive")
+        qtbot.waitUntil(lambda: drive.restore_button.isEnabled(), timeout=10000)
+        assert "play again what played before the tune" in drive.restore_button.toolTip()
+        click(qtbot, drive.restore_button)
+        box = drive.restart_box
+        if box is not None:  # the tune's gain was too small for the earlier drive: a restart, asked first
+            qtbot.mouseClick(box.button(QMessageBox.Yes), Qt.LeftButton)
+        qtbot.waitUntil(lambda: not drive.loading and drive.playing_label.text() == expected_playing(w.session)
+                        and drive_part(drive.playing_label.text()) == drive_part(mine), timeout=30000)
+        assert not drive.restore_button.isEnabled()
+        assert "restored the drive of before the tune" in w.statusBar().currentMessage()
+    finally:
+        w.close()
