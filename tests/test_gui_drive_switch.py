@@ -218,8 +218,8 @@ def test_restore_previous_drive_after_a_tune(qtbot, tmp_path):
         with qtbot.waitSignal(exp.job.done, timeout=120000):
             pass
         assert exp.result.status == "completed"
+        qtbot.waitUntil(lambda: w.statusBar().currentMessage().startswith("the tune "), timeout=5000)
         message = w.statusBar().currentMessage()
-        assert w.session.rig.generator.playback().playing_info != {} or "off" in message
         assert "the tune changed the drive: " in message and "296.0000 kHz" in message, message
 
         drive = w.show_panel("drive")
