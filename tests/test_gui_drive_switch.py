@@ -225,6 +225,13 @@ def test_restore_previous_drive_after_a_tune(qtbot, tmp_path):
         drive = w.show_panel("drive")
         qtbot.waitUntil(lambda: drive.restore_button.isEnabled(), timeout=10000)
         assert "play again what played before the tune" in drive.restore_button.toolTip()
+        # while a job holds the generator, Restore is disabled and says who holds it
+        click(qtbot, drive.plan_button)
+        click(qtbot, drive.play_button)
+        qtbot.waitUntil(lambda: not drive.restore_button.isEnabled(), timeout=5000)
+        assert drive.restore_button.toolTip() == "the drive sweep holds the generator"
+        click(qtbot, drive.plan_progress.cancel_button)
+        qtbot.waitUntil(lambda: not drive.sweep_job.is_running() and drive.restore_button.isEnabled(), timeout=30000)
         click(qtbot, drive.restore_button)
         box = drive.restart_box
         if box is not None:  # the tune's gain was too small for the earlier drive: a restart, asked first

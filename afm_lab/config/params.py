@@ -267,8 +267,8 @@ def validate_params(params) -> None:
 # -- drive sweep plans and switching (the Drive panel and ``afm-lab drive``) ----------------
 #: Limits of a drive frequency (Hz): above 0, below the Nyquist frequency of the
 #: generator's top sample rate (``afm-lab drive design/plan`` and the sweep plan).
-DRIVE_FREQ_LIMITS = dict(min=0.0, min_inclusive=False, max=FGEN_5421.max_sample_rate_hz / 2,
-                         limit_note=f"(half the {FGEN_5421.model}'s top sample rate)")
+DRIVE_FREQ_LIMITS: dict[str, Any] = dict(min=0.0, min_inclusive=False, max=FGEN_5421.max_sample_rate_hz / 2,
+                                         limit_note=f"(half the {FGEN_5421.model}'s top sample rate)")
 #: Sweep directions (``afm_lab.drive.plan.DIRECTIONS``).
 SWEEP_DIRECTIONS = ("up", "down", "up-down")
 

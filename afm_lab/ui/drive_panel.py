@@ -215,6 +215,8 @@ class DrivePanel(Panel):
         # What the generator plays, from its read-back (the record's declared harmonics).
         self.playing_curve = self.drive_plot.plot(pen=plots.pen(3, 2, Qt.DashLine), name="playing (read back)")
         self._playing_drawn: object = ()  # the read-back info last drawn (redrawn only when it changes)
+        self.drive_plot.setToolTip("solid: the design being edited; dashed: what the generator plays, drawn "
+                                   "from its read-back (the harmonics the playing record declares)")
         self._title_drive_plot()
         self.traj_plot = plots.make_plot(self, "time", "free deflection", "s", "m",
                                          title="Predicted free trajectory")
@@ -631,9 +633,9 @@ class DrivePanel(Panel):
             job.failed.connect(self._failed)
             job.done.connect(self._job_done)
             return
-        dc = self._drive_control(prev)
-        reason = dc.restart_reason(prev.waveform)
-        if reason is not None and dc.running:
+        self._drive_control(prev)
+        reason = self._restart_reason(prev)  # from the read-back: no instrument call here
+        if reason is not None and self.readback is not None and self.readback.running:
             self._ask_restart(reason, lambda: self._run_restore(prev, restart=True))
         else:
             self._run_restore(prev, restart=reason is not None)
@@ -645,11 +647,11 @@ class DrivePanel(Panel):
         wf = prev.waveform
 
         def play(sleep):
-            if restart:
-                dc.start(wf)
-            else:
+            if dc.can_switch_continuously(wf):
                 dc.queue(wf)
                 dc.switch(sleep=sleep)
+            else:
+                dc.start(wf)
             return wf
 
         self._busy = True
@@ -857,8 +859,7 @@ class DrivePanel(Panel):
         self._title_drive_plot()
 
     def _title_drive_plot(self) -> None:
-        key = [("design being edited", 0)]
-        key.append(("playing (read back), dashed", 3) if self._playing_drawn else ("nothing playing", 3))
+        key = [("design", 0), ("playing (dashed)" if self._playing_drawn else "nothing playing", 3)]
         plots.title_with_key(self.drive_plot, "One period:", key)
 
     def _refresh_labels(self) -> None:
