@@ -6,6 +6,8 @@ drive, Restore previous drive plays the earlier drive again."""
 
 from __future__ import annotations
 
+import argparse
+
 import pytest
 from PySide6.QtCore import Qt
 from PySide6.QtWidgets import QMessageBox
@@ -242,3 +244,43 @@ def test_restore_previous_drive_after_a_tune(qtbot, tmp_path):
         assert "restored the drive of before the tune" in w.statusBar().currentMessage()
     finally:
         w.close()
+
+
+def test_restart_reason_and_headroom_of_the_drive_control():
+    """The pure decision behind the Queued line: phase-continuous only on a scripting
+    generator playing our record whose gain covers the new peak."""
+    from afm_lab.drive import design_biharmonic
+    from afm_lab.errors import InputError
+    from afm_lab.experiments.drive_control import DriveControl, restart_reason
+    from afm_lab.instruments.base import GeneratorCapabilities
+
+    caps = GeneratorCapabilities()
+    wf = design_biharmonic(294_900, 0.025, 0.5, sample_rate_hz=1e7, n_samples=100_000)
+    assert wf.peak_v == pytest.approx(0.0375, rel=0.02)
+    assert restart_reason(caps, True, 1e7, 0.0375 * 1.01, 1.5, wf) is None
+    assert "above the gain set" in restart_reason(caps, True, 1e7, 0.025, 1.0, wf)
+    assert "drive is off" in restart_reason(caps, False, 1e7, 0.0375, 1.5, wf)
+    assert "sample rate" in restart_reason(caps, True, 2e7, 0.0375, 1.5, wf)
+    benchtop = GeneratorCapabilities(phase_continuous_switching=False)
+    assert "cannot switch phase-continuously" in restart_reason(benchtop, True, 1e7, 1.0, 1.5, wf)
+    with pytest.raises(InputError, match="gain_headroom"):
+        DriveControl(None, gain_headroom=0.5)  # refused before the rig is touched
+
+
+def test_drive_plan_options_come_from_the_sweep_plan_descriptions():
+    from afm_lab.cli.main import build_parser
+    from afm_lab.config.params import SweepPlanEntries, describe
+
+    parser = build_parser()
+    for name in ("drive", "plan"):
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        parser = sub.choices[name]
+    plan = parser
+    for d in describe(SweepPlanEntries):
+        action = next(a for a in plan._actions if a.dest == d.name)
+        assert d.option in action.option_strings
+        assert d.limit_text() in action.help
+        if d.kind == "str":
+            assert action.default == d.default
+        else:
+            assert action.required
