@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint figures bench gui clean clean-cache
+.PHONY: demo test lint figures bench gui screenshots clean clean-cache
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -32,6 +32,18 @@ bench: $(STAMP)
 
 gui: $(STAMP)
 	$(BIN)/afm-lab gui
+
+# The README's and docs/gui.md's screenshots: every panel at the default size and at
+# 1024x768 (the smallest supported screen), live on the virtual AFM; the banner without NI.
+screenshots: $(STAMP)
+	mkdir -p runs
+	for size in default 1024x768; do rm -f runs/screenshots.ini; \
+	  if [ $$size = default ]; then name='{panel}.png'; opt=''; else name="{panel}_$$size.png"; opt="--size $$size"; fi; \
+	  $(BIN)/afm-lab gui --backend sim --settings runs/screenshots.ini --screenshot "docs/screenshots/$$name" \
+	    --exit-after-s 16 --overwrite $$opt || exit 1; done
+	rm -f runs/screenshots.ini
+	$(BIN)/afm-lab gui --backend ni --settings runs/screenshots.ini --screenshot docs/screenshots/no_ni_runtime.png \
+	  --exit-after-s 1 --size 1024x768 --overwrite
 
 # numba's cache only notices changes to the file a kernel is defined in; after editing a
 # kernel another module inlines (sim/physics/forces.py, sim/physics/kernels.py), drop the cache.

@@ -221,7 +221,9 @@ class DrivePanel(Panel):
         self.traj_plot = plots.make_plot(self, "time", "free deflection", "s", "m",
                                          title="Predicted free trajectory")
         # The key is in the title (set with the design): a legend box would cover the curve.
-        self.traj_curve = self.traj_plot.plot(pen=plots.pen(1, 2), name="predicted (linear model)")
+        self.traj_plot.setToolTip("solid: the free trajectory the linear model predicts for the design; dashed: "
+                                  "the trajectory requested (eq. 18), for a trajectory-shaped drive")
+        self.traj_curve = self.traj_plot.plot(pen=plots.pen(1, 2), name="predicted (linear model)")  # key in the title: "predicted"
         self.target_curve = self.traj_plot.plot(pen=plots.pen(2, 1.5, Qt.DashLine), name="requested (eq. 18)")
         self.plan_table = make_table(self, ["#", "leg", "f (Hz)", "error (Hz)", "settle + acquire (ms)"])
 
@@ -332,13 +334,13 @@ class DrivePanel(Panel):
         self.drive_curve.setData(t_s, evaluate(wf.harmonics, theta))
         free = free_response_nm(wf.harmonics, d.beta, d.Q, d.drive_gain_nm_per_v)
         self.traj_curve.setData(t_s, evaluate(free, theta) * 1e-9)
-        key = [("predicted (linear model)", 1)]
+        key = [("predicted", 1)]
         if d.target_nm is not None:
             self.target_curve.setData(t_s, evaluate(d.target_nm, theta) * 1e-9)
-            key.append(("requested (eq. 18), dashed", 2))
+            key.append(("requested", 2))
         else:
             self.target_curve.setData([], [])
-        plots.title_with_key(self.traj_plot, "Predicted free trajectory:", key)
+        plots.title_with_key(self.traj_plot, "Free trajectory:", key)
         self._show_next_switch()
         self._update_buttons()
 
@@ -859,7 +861,7 @@ class DrivePanel(Panel):
         self._title_drive_plot()
 
     def _title_drive_plot(self) -> None:
-        key = [("design", 0), ("playing (dashed)" if self._playing_drawn else "nothing playing", 3)]
+        key = [("design", 0), ("playing" if self._playing_drawn else "nothing playing", 3)]
         plots.title_with_key(self.drive_plot, "One period:", key)
 
     def _refresh_labels(self) -> None:

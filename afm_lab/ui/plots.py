@@ -60,12 +60,17 @@ def add_side_legend(plot: pg.PlotWidget):
     return legend
 
 
+#: Font size of a colour key in a plot title (pt).
+KEY_FONT_PT = 8
+
+
 def title_with_key(plot: pg.PlotWidget, title: str, key) -> None:
     """Title the plot with a colour key of its curves, ``key`` = ((name, colour index),
     ...): for plots whose curves fill the whole view, where a legend box would cover
     them."""
     names = ", ".join(f'<span style="color:{color(i)}">&#9644; {name}</span>' for name, i in key)
-    plot.setTitle(f"{title} {names}")
+    # The key in a smaller font than the title, so both fit across a plot 1024 px screens leave.
+    plot.setTitle(f'{title} <span style="font-size:{KEY_FONT_PT}pt">{names}</span>')
 
 
 def configure_long_record(plot: pg.PlotWidget) -> None:

@@ -128,14 +128,14 @@ class ProgressBox(QWidget):
         self.bar.setTextVisible(True)
         self.bar.setFormat("%p%")
         self.status = QLabel("idle", self)
-        self.status.setMinimumWidth(120)
+        self.status.setMinimumWidth(90)
         self.status.setTextInteractionFlags(Qt.TextSelectableByMouse)
         # A long status (a sweep's point, the time left) must not widen the panel's
         # control column past its splitter width (the column would be clipped).
         self.status.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Preferred)
         self.eta = QLabel("", self)
         self.eta.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Preferred)
-        self.eta.setMinimumWidth(60)
+        self.eta.setMinimumWidth(50)
         self.cancel_button = QPushButton("Cancel", self)
         self.cancel_button.setEnabled(False)
         self.cancel_button.clicked.connect(self._cancel)

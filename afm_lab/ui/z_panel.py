@@ -226,7 +226,7 @@ class ZPanel(Panel):
         self.zv_plot = plots.make_plot(self, "", "Z command", None, "V", title="Z output (DAQ volts)")
         self.zv_curve = self.zv_plot.plot(pen=plots.pen(2, 2))
         self.znm_plot = plots.make_plot(self, "time, relative to the latest tick", "Z extension", "s", "m",
-                                        title="Z output (extension, + = sample towards the tip)")
+                                        title="Z output (+ = sample towards the tip)")
         self.znm_curve = self.znm_plot.plot(pen=plots.pen(3, 2))
         for p in (self.err_plot, self.zv_plot):
             p.setXLink(self.znm_plot)
