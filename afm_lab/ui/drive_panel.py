@@ -223,7 +223,7 @@ class DrivePanel(Panel):
         # The key is in the title (set with the design): a legend box would cover the curve.
         self.traj_plot.setToolTip("solid: the free trajectory the linear model predicts for the design; dashed: "
                                   "the trajectory requested (eq. 18), for a trajectory-shaped drive")
-        self.traj_curve = self.traj_plot.plot(pen=plots.pen(1, 2), name="predicted (linear model)")  # key in the title: "predicted"
+        self.traj_curve = self.traj_plot.plot(pen=plots.pen(1, 2), name="predicted (linear model)")
         self.target_curve = self.traj_plot.plot(pen=plots.pen(2, 1.5, Qt.DashLine), name="requested (eq. 18)")
         self.plan_table = make_table(self, ["#", "leg", "f (Hz)", "error (Hz)", "settle + acquire (ms)"])
 
