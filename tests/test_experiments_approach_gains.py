@@ -69,3 +69,11 @@ def test_cli_help_says_a_lone_gain_is_refused(capsys):
         main(["approach", "--help"])
     out = " ".join(capsys.readouterr().out.split())
     assert "Kp without Ki is refused" in out and "also when Ki is empty" not in out
+
+
+@pytest.mark.parametrize("gains, missing", [(["--kp", "0.05"], "ki"), (["--ki", "0.5"], "kp")])
+def test_zloop_cli_refuses_a_lone_gain_like_the_approach(capsys, gains, missing):
+    status = main(["zloop", "--duration-s", "1", *gains])
+    err = capsys.readouterr().err
+    assert status == 2 and len(err.strip().splitlines()) == 1, err
+    assert "a value too when" in err and f"{missing}" in err and "Traceback" not in err, err

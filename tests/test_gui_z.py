@@ -217,3 +217,17 @@ def test_typed_gains_take_effect_bumplessly_while_the_loop_runs(qtbot, engaged_w
     qtbot.keyClick(z.f["kp"].edit, Qt.Key_Return)
     assert not loop.running and loop.ticks == ticks and w.session.zloop is loop
     assert loop.controller.kp == pytest.approx(2 * kp0, rel=1e-5) and not z.edited
+
+
+def test_a_lone_typed_gain_marks_the_other_and_start_stays_off(qtbot, window):
+    """Kp typed without Ki (or the reverse) is refused at the empty field, as the
+    approach and ``afm-lab zloop`` refuse it: never filled in from the default."""
+    z = window.show_panel("z")
+    _type(qtbot, z.f["kp"], "0.05")
+    qtbot.keyClick(z.f["kp"].edit, Qt.Key_Return)
+    qtbot.waitUntil(lambda: z.f["ki"].is_marked(), timeout=5000)
+    assert "kp is given" in z.f["ki"].error_text() and not z.start_button.isEnabled()
+    _type(qtbot, z.f["ki"], "0.5")
+    qtbot.keyClick(z.f["ki"].edit, Qt.Key_Return)
+    qtbot.waitUntil(lambda: z.start_button.isEnabled(), timeout=5000)
+    assert not z.f["ki"].is_marked() and not z.f["kp"].is_marked()

@@ -101,7 +101,7 @@ def _add_controller_options(parser) -> None:
 
 
 def _controller(args):
-    from afm_lab.zcontrol import ZController, default_pi_gains
+    from afm_lab.zcontrol import ZController, pi_gains_or_default
 
     kw = dict(filter_tau_s=args.filter_tau_s, reference_v=args.reference_v, polarity=args.polarity)
     if args.num is not None or args.den is not None:
@@ -111,9 +111,8 @@ def _controller(args):
             raise InputError("kp", args.kp, "either --kp/--ki or --num/--den, not both")
         return ZController.from_tf(parse_float_list(args.num, "num"), parse_float_list(args.den, "den"),
                                    args.period_s, **kw)
-    kp0, ki0 = default_pi_gains(filter_tau_s=args.filter_tau_s)
-    return ZController.from_pi(kp0 if args.kp is None else args.kp, ki0 if args.ki is None else args.ki,
-                               args.period_s, **kw)
+    kp, ki = pi_gains_or_default(args.kp, args.ki, filter_tau_s=args.filter_tau_s)
+    return ZController.from_pi(kp, ki, args.period_s, **kw)
 
 
 #: Plant numerics for long virtual-clock runs: one tail period and a looser settle test

@@ -17,8 +17,8 @@ from __future__ import annotations
 import math
 
 from afm_lab.config.limits import LAB
-from afm_lab.errors import InputError, LimitExceeded
-from afm_lab.zcontrol import ZController, ZLoop, default_pi_gains, z_command_limits_v, z_nm_per_daq_v
+from afm_lab.errors import LimitExceeded
+from afm_lab.zcontrol import ZController, ZLoop, pi_gains_or_default, z_command_limits_v, z_nm_per_daq_v
 
 
 class ZAxis:
@@ -80,13 +80,8 @@ def pi_controller(kp: float | None = None, ki: float | None = None,
     Raises InputError naming the missing gain when only one is given, and whatever the
     controller refuses (both 0, a filter beyond its limit), so a procedure's ``validate``
     refuses what the loop would before anything moves."""
-    if (kp is None) != (ki is None):
-        missing, given = ("ki", "kp") if ki is None else ("kp", "ki")
-        raise InputError(missing, None, f"a value too when {given} is given (give both gains, or neither "
-                                        "for the chain's default PI)")
     tau_s = LAB.zloop_filter_tau_s if filter_tau_s is None else filter_tau_s
-    if kp is None or ki is None:
-        kp, ki = default_pi_gains(filter_tau_s=tau_s)
+    kp, ki = pi_gains_or_default(kp, ki, filter_tau_s=tau_s)
     return ZController.from_pi(kp, ki, filter_tau_s=tau_s)
 
 

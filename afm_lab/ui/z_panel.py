@@ -37,7 +37,7 @@ from afm_lab.ui import plots
 from afm_lab.ui.fields import ValidatedForm, number_field_from
 from afm_lab.ui.widgets import (Panel, column, error_label, form_group, hbox, make_button, panel_layout,
                                 vsplit)
-from afm_lab.zcontrol import ZController, ZLoop, default_pi_gains, z_nm_per_daq_v, z_resolution_nm
+from afm_lab.zcontrol import ZController, ZLoop, pi_gains_or_default, z_nm_per_daq_v, z_resolution_nm
 from afm_lab.zcontrol.settings import ZLoopSettings, ZStepSettings
 
 log = logging.getLogger("afm_lab.ui.z")
@@ -106,14 +106,14 @@ def edited_entries(entered: dict, in_effect: dict, kind: str) -> dict[str, objec
 
 
 def controller_from_values(v: dict) -> ZController:
-    """Build (and so validate) the controller the entries describe. An empty kp or ki is
-    the chain's PI gain for the filter tau; an empty num or den is the PI controller's
+    """Build (and so validate) the controller the entries describe. Empty kp and ki are
+    the chain's PI gains for the filter tau (one of them alone is refused, naming the
+    other: ``pi_gains_or_default``); an empty num or den is the PI controller's
     (kp, ki) over (1, 0) (``ZLoopSettings``)."""
     kw = dict(filter_tau_s=v["filter_tau_s"], reference_v=v["reference_v"], polarity=int(v["polarity"]))
     given = {k: Z_FIELDS[k].parse(v[k]) for k in ("kp", "ki", "num", "den")}
-    kp0, ki0 = default_pi_gains(filter_tau_s=v["filter_tau_s"])
-    kp = kp0 if given["kp"] is None else given["kp"]
-    ki = ki0 if given["ki"] is None else given["ki"]
+    if v["kind"] == "pi" or given["num"] is None:
+        kp, ki = pi_gains_or_default(given["kp"], given["ki"], filter_tau_s=v["filter_tau_s"])
     if v["kind"] == "pi":
         return ZController.from_pi(kp, ki, v["period_s"], **kw)
     num = (kp, ki) if given["num"] is None else given["num"]

@@ -14,6 +14,7 @@ from afm_lab.zcontrol.controller import (
     default_pi_gains,
     discretize_zoh,
     low_pass_zoh,
+    pi_gains_or_default,
 )
 from afm_lab.zcontrol.loop import HISTORY_FIELDS, ZLoop, ZLoopReport
 from afm_lab.zcontrol.resolution import z_command_limits_v, z_nm_per_daq_v, z_resolution_nm
@@ -29,6 +30,7 @@ __all__ = [
     "default_pi_gains",
     "discretize_zoh",
     "low_pass_zoh",
+    "pi_gains_or_default",
     "z_command_limits_v",
     "z_nm_per_daq_v",
     "z_resolution_nm",

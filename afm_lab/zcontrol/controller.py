@@ -616,3 +616,18 @@ def default_pi_gains(
         raise InputError("filter_tau_s", filter_tau_s, "a time constant the default PI gains can follow",
                          f"ki would be {ki}")
     return kp, ki
+
+
+def pi_gains_or_default(kp: float | None, ki: float | None,
+                        filter_tau_s: float = LAB.zloop_filter_tau_s) -> tuple[float, float]:
+    """The PI gains (kp in V/V, ki in V/(V s)) an operator gave: both, or neither for
+    ``default_pi_gains(filter_tau_s=filter_tau_s)``. Raises InputError naming the missing
+    gain when only one is given: one gain beside a default the operator never saw would
+    be a loop nobody asked for."""
+    if (kp is None) != (ki is None):
+        missing, given = ("ki", "kp") if ki is None else ("kp", "ki")
+        raise InputError(missing, None, f"a value too when {given} is given (give both gains, or neither "
+                                        "for the chain's default PI)")
+    if kp is None or ki is None:
+        return default_pi_gains(filter_tau_s=filter_tau_s)
+    return kp, ki

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from afm_lab.config.limits import LAB, STEPS
 from afm_lab.config.params import param
 
-_PI_NOTE = "the PI gain matched to the Z chain and the filter tau"
+_PI_NOTE = "the PI gain matched to the Z chain and the filter tau (both gains empty; one alone is refused)"
 
 
 @dataclass(frozen=True)
