@@ -17,17 +17,15 @@ from afm_lab.ui.drive_panel import DrivePanel
 from afm_lab.ui.main_window import MainWindow
 from afm_lab.ui.persistence import open_settings
 from afm_lab.ui.session import Session
+from gui_window import open_window
 
 PANELS = (("drive", DrivePanel), ("acquisition", AcquisitionPanel))
 
 
 @pytest.fixture
 def window(qtbot, tmp_path):
-    session = Session.open("sim", runs_dir=tmp_path / "runs")
-    assert session.connected, session.message
-    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=PANELS)
-    qtbot.addWidget(w)
-    w.show()
+    w = open_window(qtbot, tmp_path, PANELS)
+    session = w.session
     drive = w.panels["drive"]
     drive.load_next()
     qtbot.waitUntil(lambda: drive.playing is not None, timeout=10000)

@@ -20,9 +20,7 @@ from afm_lab.instruments.base import Record
 from afm_lab.ui import plots
 from afm_lab.ui.acquisition_panel import AcquisitionPanel
 from afm_lab.ui.drive_panel import DrivePanel
-from afm_lab.ui.main_window import MainWindow
-from afm_lab.ui.persistence import open_settings
-from afm_lab.ui.session import Session
+from gui_window import open_window
 
 PANELS = (("drive", DrivePanel), ("acquisition", AcquisitionPanel))
 B = 0.5
@@ -34,11 +32,8 @@ PHASE_TOL_DEG = 0.1
 
 @pytest.fixture
 def window(qtbot, tmp_path):
-    session = Session.open("sim", runs_dir=tmp_path / "runs")
-    assert session.connected, session.message
-    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=PANELS)
-    qtbot.addWidget(w)
-    w.show()
+    w = open_window(qtbot, tmp_path, PANELS)
+    session = w.session
     drive = w.panels["drive"]
     drive.f["B"].set_text(str(B))  # a bi-harmonic drive: A [cos wt + B cos 2wt]
     drive.form.revalidate()

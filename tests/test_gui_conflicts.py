@@ -14,22 +14,16 @@ from PySide6.QtGui import QStatusTipEvent
 from PySide6.QtWidgets import QApplication
 
 from afm_lab.clock import VirtualClock
-from afm_lab.ui.main_window import PANELS, MainWindow, status_level
-from afm_lab.ui.persistence import open_settings
+from afm_lab.ui.main_window import PANELS, status_level
 from afm_lab.ui.safety_bar import describe_drive
-from afm_lab.ui.session import Session
+from gui_window import open_window
 
 #: Every panel but the studies (they use no instrument).
 RIG_PANELS = tuple(p for p in PANELS if p[0] != "studies")
 
 
 def _window(qtbot, tmp_path, clock=None, panels=RIG_PANELS):
-    session = Session.open("sim", runs_dir=tmp_path / "runs", clock=clock)
-    assert session.connected, session.message
-    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=panels)
-    qtbot.addWidget(w)
-    w.show()
-    return w
+    return open_window(qtbot, tmp_path, panels, clock)
 
 
 @pytest.fixture

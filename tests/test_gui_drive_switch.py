@@ -15,19 +15,12 @@ from PySide6.QtWidgets import QMessageBox
 from afm_lab.clock import VirtualClock
 from afm_lab.ui.drive_panel import DrivePanel, describe_record
 from afm_lab.ui.experiments_panel import ExperimentsPanel
-from afm_lab.ui.main_window import MainWindow
-from afm_lab.ui.persistence import open_settings
-from afm_lab.ui.session import Session
 from afm_lab.ui.z_panel import ZPanel
+from gui_window import open_window
 
 
 def _window(qtbot, tmp_path, panels, clock=None):
-    session = Session.open("sim", runs_dir=tmp_path / "runs", clock=clock)
-    assert session.connected, session.message
-    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=panels)
-    qtbot.addWidget(w)
-    w.show()
-    return w
+    return open_window(qtbot, tmp_path, panels, clock)
 
 
 @pytest.fixture

@@ -10,23 +10,17 @@ from PySide6.QtCore import Qt
 
 from afm_lab.clock import VirtualClock
 from afm_lab.errors import NotConnected, ReadbackUnavailable
-from afm_lab.ui.main_window import PANELS, MainWindow
-from afm_lab.ui.persistence import open_settings
+from afm_lab.ui.main_window import PANELS
 from afm_lab.ui.safety_bar import describe_drive
-from afm_lab.ui.session import Session
 from afm_lab.zcontrol import z_command_limits_v
+from gui_window import open_window
 
 #: Every panel but the studies (they use no instrument).
 RIG_PANELS = tuple(p for p in PANELS if p[0] != "studies")
 
 
 def _window(qtbot, tmp_path, clock=None):
-    session = Session.open("sim", runs_dir=tmp_path / "runs", clock=clock)
-    assert session.connected, session.message
-    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=RIG_PANELS)
-    qtbot.addWidget(w)
-    w.show()
-    return w
+    return open_window(qtbot, tmp_path, RIG_PANELS, clock)
 
 
 @pytest.fixture

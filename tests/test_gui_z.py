@@ -16,17 +16,14 @@ from afm_lab.ui.persistence import open_settings
 from afm_lab.ui.session import Session
 from afm_lab.ui.z_panel import ZPanel
 from afm_lab.zcontrol import z_nm_per_daq_v, z_resolution_nm
+from gui_window import open_window
 
 PANELS = (("drive", DrivePanel), ("z", ZPanel))
 
 
 @pytest.fixture
 def window(qtbot, tmp_path):
-    session = Session.open("sim", runs_dir=tmp_path / "runs")
-    assert session.connected, session.message
-    w = MainWindow(session, open_settings(str(tmp_path / "gui.ini")), panels=PANELS)
-    qtbot.addWidget(w)
-    w.show()
+    w = open_window(qtbot, tmp_path, PANELS)
     yield w
     w.close()
 
