@@ -91,10 +91,10 @@ def test_an_approach_disables_acquire_tune_sweep_and_z_start_then_f12_withdraws(
     _disabled_with(qtbot, drive.load_button, "the approach holds the generator")
     _disabled_with(qtbot, z.start_button, "the approach holds the DAQ's Z channels")
     status = w.statusBar().currentMessage()
-    for part in ("Acquire disabled (the approach holds the digitizer)",
-                 "Start loop disabled (the approach holds the DAQ's Z channels)",
-                 "Load next, Play sweep disabled (the approach holds the generator)"):
-        assert part in status, status
+    # the reason first, grouped by holder: a narrow status bar keeps what matters
+    reason = "the approach holds the generator, the digitizer and the DAQ's Z channels: "
+    assert status.startswith(reason) and status.endswith(" disabled"), status
+    assert set(status[len(reason):-len(" disabled")].split(", ")) == {"Load next", "Play sweep", "Start loop", "Acquire"}
     assert "Enable" not in status  # disabled anyway (no loop): no news
     assert w.statusBar().toolTip() == status  # in full on hover
     # Tune: the same Start button, held by the panel's own running approach
@@ -170,7 +170,7 @@ def test_a_drive_sweep_disables_tune_and_load_but_not_acquire(qtbot, window):
     assert _holder(w, "generator") == "the drive sweep"
     _disabled_with(qtbot, exp.start_button, "the drive sweep holds the generator")
     _disabled_with(qtbot, drive.load_button, "running: the drive sweep")
-    assert "Start tune disabled (the drive sweep holds the generator)" in w.statusBar().currentMessage()
+    assert "the drive sweep holds the generator: Start tune disabled" in w.statusBar().currentMessage()
     assert acq.acquire_button.isEnabled() and acq.acquire_button.toolTip() == ""  # the digitizer is free
     assert drive.plan_progress.cancel_button.isEnabled()
     # what plays, in the bar: the generator's read-back
@@ -279,3 +279,132 @@ def test_status_messages_stay_in_full_and_are_logged(qtbot, window, monkeypatch)
     assert bar.currentMessage() == long and bar.toolTip() == long  # never truncated
     qtbot.waitUntil(lambda: long in w.log_panel.text(), timeout=5000)
     assert status_level(long) == logging.WARNING and status_level(text) == logging.INFO
+
+
+# -- the operator review: the bar's state, disabled buttons' reasons -------------------------
+def _retracted_v(rig) -> float:
+    from afm_lab.zcontrol import z_command_limits_v
+
+    return max(z_command_limits_v()[0], rig.daq.output_range_v(rig.z_channel)[0])
+
+
+def test_withdraw_pressed_again_while_withdrawing_says_so_and_the_tip_reads_withdrawing(qtbot, window):
+    w = window
+    rig = w.session.rig
+    bar = w.safety
+    rig.withdraw_slew_nm_per_s = 200.0  # the full range takes seconds
+    rig.daq.write(rig.z_channel, 1.0)  # Z well above the retracted end
+    click(qtbot, bar.withdraw_button)
+    job = bar.withdraw_job
+    qtbot.waitUntil(lambda: _holder(w, "z") == "the withdraw", timeout=20000)
+    qtbot.waitUntil(lambda: bar.tip_label.text() == "tip: withdrawing", timeout=5000)
+    # never disabled: a second press is harmless and says so
+    click(qtbot, bar.withdraw_button)
+    assert bar.withdraw_job is job and job.is_running()
+    assert bar.state_label.text() == "WITHDRAW: already withdrawing; it goes on"
+    assert w.statusBar().currentMessage() == "WITHDRAW: already withdrawing; it goes on"
+    assert bar.stop_button.isEnabled()
+    qtbot.waitUntil(lambda: not job.is_running(), timeout=60000)
+    assert rig.z_output_v() == pytest.approx(_retracted_v(rig))
+    qtbot.waitUntil(lambda: bar.tip_label.text() == "tip: withdrawn", timeout=5000)
+    assert bar.state_label.text().startswith("WITHDRAW: withdrawn: Z output")
+    assert bar.withdraw_button.isEnabled()
+
+
+def test_the_last_withdraw_line_is_marked_earlier_once_an_approach_engaged(qtbot, vwindow):
+    w = vwindow
+    bar = w.safety
+    click(qtbot, bar.withdraw_button)
+    qtbot.waitUntil(lambda: bar.last_withdraw is not None and not bar.withdraw_job.is_running(), timeout=60000)
+    qtbot.waitUntil(lambda: bar.tip_label.text() == "tip: withdrawn", timeout=5000)
+    line = bar.state_label.text()
+    assert line.startswith("WITHDRAW: withdrawn: Z output")
+    exp = w.show_panel("experiments")
+    _choose(qtbot, exp, "approach")
+    click(qtbot, exp.start_button)
+    qtbot.waitUntil(lambda: not exp.job.is_running(), timeout=180000)
+    assert exp.result.engaged
+    qtbot.waitUntil(lambda: bar.tip_label.text() == "tip: engaged", timeout=5000)
+    assert bar.zloop_label.text() == "Z loop: running"
+    # the withdraw is history: said so, with its time, not beside "engaged" as if now
+    text = bar.state_label.text()
+    assert text.startswith("earlier (") and text.endswith(f"): {line}"), text
+    assert bar.state_label.toolTip() == text
+
+
+def test_stop_shows_the_drive_off_at_once_and_invites_no_restore(qtbot, vwindow):
+    w = vwindow
+    rig = w.session.rig
+    bar = w.safety
+    drive = w.show_panel("drive")
+    click(qtbot, drive.load_button)
+    qtbot.waitUntil(lambda: rig.generator.playback().running and not drive.loading, timeout=20000)
+    qtbot.waitUntil(lambda: bar.drive_label.text().startswith("drive on: "), timeout=5000)
+    exp = w.show_panel("experiments")  # the Drive tab hidden: the bar reads back itself
+    _choose(qtbot, exp, "approach")
+    click(qtbot, exp.start_button)
+    qtbot.waitUntil(lambda: _holder(w, "positioner") == "the approach", timeout=20000)
+    field = next(iter(exp.param_forms["approach"].fields.values()))
+    field.edit.setFocus()
+    w.activateWindow()
+    qtbot.keyClick(field.edit, Qt.Key_Escape)
+    # at once: never the old "on" beside a STOP that switched it off
+    assert not rig.generator.playback().running
+    assert bar.drive_label.text() in ("drive off", "drive off (commanded), read-back pending")
+    stop_line = bar.state_label.text()
+    assert stop_line.startswith("STOP: drive off") and "asked to stop: the approach;" in stop_line
+    qtbot.waitUntil(lambda: not exp.job.is_running(), timeout=60000)
+    qtbot.waitUntil(lambda: bar.last_withdraw is not None and not bar.withdraw_job.is_running(), timeout=60000)
+    qtbot.waitUntil(lambda: rig.ownership.holders() == {}, timeout=10000)
+    qtbot.waitUntil(lambda: bar.drive_label.text() == "drive off", timeout=10000)  # read back
+    # whatever the cancelled procedure said about the drive, nothing invites turning it on
+    assert "Restore previous drive" not in w.statusBar().currentMessage()
+    assert w.statusBar().currentMessage() == bar.state_label.text()
+    assert bar.state_label.text().startswith("STOP: ")
+
+
+def test_esc_stops_a_running_approach_after_a_box_of_the_window_closed(qtbot, vwindow):
+    from PySide6.QtWidgets import QMessageBox
+
+    w = vwindow
+    rig = w.session.rig
+    exp = w.show_panel("experiments")
+    _choose(qtbot, exp, "approach")
+    click(qtbot, exp.start_button)
+    qtbot.waitUntil(lambda: _holder(w, "positioner") == "the approach", timeout=20000)
+    w.activateWindow()
+    w.findChild(type(w.help_action), "about_action").trigger()  # Help > About
+    box = w.about_box
+    qtbot.waitUntil(box.isVisible, timeout=5000)
+    box.activateWindow()
+    qtbot.waitUntil(lambda: QApplication.activeWindow() is box, timeout=5000)
+    click(qtbot, box.button(QMessageBox.Ok))
+    qtbot.waitUntil(lambda: not box.isVisible(), timeout=5000)
+    qtbot.waitUntil(lambda: QApplication.activeWindow() is w, timeout=5000)  # the window again
+    field = next(iter(exp.param_forms["approach"].fields.values()))
+    qtbot.keyClick(field.edit, Qt.Key_Escape)
+    assert bar_stopped(w)
+    qtbot.waitUntil(lambda: not exp.job.is_running(), timeout=60000)
+    assert exp.result.status == "cancelled" and not rig.generator.playback().running
+    qtbot.waitUntil(lambda: rig.ownership.holders() == {}, timeout=30000)
+
+
+def bar_stopped(w) -> bool:
+    return w.safety.last_stop is not None and w.safety.state_label.text().startswith("STOP: ")
+
+
+def test_hold_line_names_each_job_asked_once():
+    from afm_lab.ui.safety_bar import describe_hold
+
+    text = describe_hold({"drive": "off", "zloop": "stopped, Z held", "digitizer": "aborted",
+                          "cancelled": ["the approach", "the approach", "the Z loop"]})
+    assert text.endswith("; asked to stop: the approach, the Z loop")
+
+
+def test_describe_blocked_puts_the_holder_first():
+    from afm_lab.ui.widgets import describe_blocked
+
+    text = describe_blocked({"the approach": (["digitizer", "generator", "z"], ["Load next", "Acquire"]),
+                             "the tune": (["generator"], ["Play sweep"])})
+    assert text == ("the approach holds the generator, the digitizer and the DAQ's Z channels: "
+                    "Load next, Acquire disabled; the tune holds the generator: Play sweep disabled")

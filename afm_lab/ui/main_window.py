@@ -31,6 +31,7 @@ from PySide6.QtCore import QEvent, QSettings, Qt, QTimer, Slot
 from PySide6.QtGui import QAction, QCloseEvent, QImage, QKeySequence, QShortcut
 from PySide6.QtWidgets import (
     QApplication,
+    QDialog,
     QDockWidget,
     QFileDialog,
     QFrame,
@@ -70,6 +71,11 @@ WARNING_WORDS = ("fail", "error", "refused", "cannot", "not saved", "not started
                  "disabled", "lost", "fault")
 
 status_log = logging.getLogger("afm_lab.ui.status")
+
+#: Words of a message inviting the operator to switch the drive back on (the Drive
+#: panel's "a procedure changed the drive" notice). After STOP / WITHDRAW such a message
+#: is logged, but the safety action's outcome stays on show.
+DRIVE_ON_INVITES = ("Restore previous drive",)
 
 
 def status_level(text: str) -> int:
@@ -199,6 +205,12 @@ class MainWindow(QMainWindow):
         self.demo = None  # the screenshot mode's LiveDemo
         if not session.connected:
             QTimer.singleShot(0, self._show_backend_problem)
+        # A box of the window closing gives the window back the activation (offscreen and
+        # on some platforms nothing does): the STOP keys are application shortcuts and
+        # reach STOP only while one of the application's windows is active.
+        app = QApplication.instance()
+        if app is not None:
+            app.installEventFilter(self)
         self.refresh_status()
         # The window's long-lived objects out of later full collections (gui_gc.freeze).
         gui_gc.freeze()
@@ -422,6 +434,10 @@ class MainWindow(QMainWindow):
         """Show ``text`` in the status bar until the next message (no timeout), in full on
         hover, and log it (``level``, default ``status_level(text)``)."""
         status_log.log(status_level(text) if level is None else level, "%s", text)
+        if self.safety.after_safety_action and any(w in text for w in DRIVE_ON_INVITES):
+            # an emergency stop must not be followed by an invitation to drive again
+            self._set_status(self.safety.state_label.text() or text)
+            return
         self._set_status(text)
 
     def _set_status(self, text: str) -> None:
@@ -454,6 +470,27 @@ class MainWindow(QMainWindow):
             self.statusBar().showMessage(tip or self._status_text)
             return True
         return super().event(event)
+
+    def eventFilter(self, watched, event) -> bool:  # noqa: N802 - Qt name
+        if event.type() == QEvent.Hide and isinstance(watched, QDialog) and self._owns(watched):
+            QTimer.singleShot(0, self._reactivate)
+        return False
+
+    def _owns(self, widget) -> bool:
+        """True for a window opened by this window or one of its panels."""
+        parent = widget.parentWidget()
+        while parent is not None:
+            if parent is self:
+                return True
+            parent = parent.parentWidget()
+        return False
+
+    @Slot()
+    def _reactivate(self) -> None:
+        """After one of the window's boxes closed: activate the window again when no window
+        of the application is active (the STOP keys need one)."""
+        if not self._closed and self.isVisible() and QApplication.activeWindow() is None:
+            self.activateWindow()
 
     def _show_backend_problem(self) -> None:
         box = QMessageBox(QMessageBox.Warning, "Instruments not available",
@@ -562,6 +599,9 @@ class MainWindow(QMainWindow):
             return {}
         self._closed = True
         self.status_timer.stop()
+        app = QApplication.instance()
+        if app is not None:
+            app.removeEventFilter(self)
         # Procedures first (they make the rig safe and finalize their run files), then
         # each panel's own stop/save, then the rest of the safe order in the session
         # (Z loop holding Z, drive off, instruments closed); the window state last.

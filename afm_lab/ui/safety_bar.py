@@ -49,6 +49,11 @@ REFRESH_HZ = 4.0
 #: A drive read-back older than this (s) is read again by the bar while the Drive tab is
 #: hidden (when nothing holds the digitizer), and shown with its age.
 DRIVE_STALE_S = 1.0
+#: The drive indicator after STOP / WITHDRAW switched the drive off, until the
+#: generator has been read back since.
+DRIVE_OFF_PENDING = "drive off (commanded), read-back pending"
+#: The tip indicator while a withdraw runs (or is about to, once the jobs have unwound).
+TIP_WITHDRAWING = "withdrawing"
 #: How ownership names a Z loop of its own (``ZLoop``'s default holder) and the withdraw
 #: (``experiments.safety.withdraw``).
 ZLOOP_HOLDER, WITHDRAW_HOLDER = "the Z loop", "the withdraw"
@@ -58,6 +63,8 @@ Z_KEEPERS = (ZLOOP_HOLDER, WITHDRAW_HOLDER)
 
 #: Colours of the indicators: normal, attention, fault.
 TEXT_COLOR, ATTENTION_COLOR, FAULT_COLOR = "#202020", "#b36b00", "#b00020"
+#: Colour of a last-action line the state has moved on from.
+OLD_COLOR = "#808080"
 
 STOP_STYLE = ("QPushButton { background: #c62828; color: white; font-weight: bold; font-size: 15pt;"
               " padding: 4px 22px; border-radius: 4px; }"
@@ -100,16 +107,20 @@ def describe_hold(done: dict) -> str:
     text = ", ".join(parts)
     if "hold_reached_s" in done:
         text += f" in {done['hold_reached_s'] * 1e3:.0f} ms"
-    asked = done.get("cancelled") or []
+    asked = list(dict.fromkeys(done.get("cancelled") or []))  # a job and its borrowed lease: one name
     if asked:
         text += "; asked to stop: " + ", ".join(asked)
     return text
 
 
-def describe_drive(pb, age_s: float | None = None) -> str:
+def describe_drive(pb, age_s: float | None = None, off_commanded: bool = False) -> str:
     """The bar's drive indicator from a generator ``Playback`` (None: not known):
     ``"drive on: 294.9000 kHz, 25.0 mV, B = 0.00"``, ``"drive off"``; ``age_s`` (s) of an
-    older reading is added (``"(read 12 s ago)"``)."""
+    older reading is added (``"(read 12 s ago)"``). ``off_commanded``: the reading is
+    from before a STOP / WITHDRAW switched the drive off (``DRIVE_OFF_PENDING``, never a
+    stale "on")."""
+    if off_commanded and (pb is None or pb.running):
+        return DRIVE_OFF_PENDING
     if pb is None:
         text = "drive: unknown"
     elif not pb.running:
@@ -201,6 +212,19 @@ class SafetyBar(QFrame):
         self.tip = "unknown"
         self.tip_why = "no approach or withdraw since the window opened"
         self._withdrawn_seen = None  # the rig's ``ownership.withdrawn_at`` when last looked at
+        #: The drive reading that was current when STOP / WITHDRAW switched the drive
+        #: off (the indicator says "read-back pending" until a newer one).
+        self._drive_before_off: object = None
+        self._drive_off_pending = False
+        self._drive_on: bool | None = None  # what the drive indicator says now
+        #: ``ownership.withdrawn_at`` when the running withdraw job started.
+        self._withdraw_from: object = None
+        #: The last safety action's line: (text, wall-clock time, the state it described
+        #: or None until the safety lane is idle); marked as earlier once the state moves on.
+        self._said: tuple[str, str, tuple | None] | None = None
+        #: Set by STOP / WITHDRAW, cleared when the operator starts a job: the window
+        #: then lets no message invite switching the drive back on.
+        self.after_safety_action = False
 
         row = QHBoxLayout(self)
         row.setContentsMargins(6, 4, 6, 4)
@@ -230,7 +254,7 @@ class SafetyBar(QFrame):
         session.rig_changed.connect(self._on_rig_changed)
         session.zloop_changed.connect(self.refresh)
         session.runner.job_done.connect(self._on_job_done)
-        session.runner.job_started.connect(lambda _job: self.refresh())  # the new job's lease at once
+        session.runner.job_started.connect(self._on_job_started)
         self._on_rig_changed()
 
     # -- display --
@@ -240,8 +264,8 @@ class SafetyBar(QFrame):
         conflicting buttons disabled."""
         connected = self.session.connected
         self.stop_button.setEnabled(connected)
-        withdrawing = self.withdraw_job is not None and self.withdraw_job.is_running()
-        self.withdraw_button.setEnabled(connected and not withdrawing)
+        # Never disabled: a second press while withdrawing says so (``withdraw``).
+        self.withdraw_button.setEnabled(connected)
         loops = self._loops()
         self._count_overruns(loops)
         self._show_zloop(loops)
@@ -259,7 +283,33 @@ class SafetyBar(QFrame):
         self._show_drive(holders)
         self._follow_tip(rig, holders, loops)
         self._show_tip()
+        self._age_last_action(loops)
         self.conflicts.refresh()
+
+    def safety_job_running(self) -> bool:
+        """True while a STOP's or WITHDRAW's part on the safety lane runs."""
+        return self.withdraw_job is not None and self.withdraw_job.is_running()
+
+    def _state_key(self, loops) -> tuple:
+        states = [loop_state(lp) for lp in loops]
+        return (self.tip, "running" in states, "held" in states, bool(self._drive_on))
+
+    def _age_last_action(self, loops) -> None:
+        """Once the rig's state has moved on from what the last safety action's line
+        describes (an approach engaged after a WITHDRAW, a drive loaded after a STOP),
+        the line says it is earlier, with its time, in grey."""
+        if self._said is None or self.safety_job_running():
+            return
+        text, at, key = self._said
+        now = self._state_key(loops)
+        if key is None:
+            self._said = (text, at, now)
+        elif key != now:
+            old = f"earlier ({at}): {text}"
+            self.state_label.setText(old)
+            self.state_label.setToolTip(old)
+            self._color(self.state_label, OLD_COLOR)
+            self._said = None
 
     # -- indicators --
     def _loops(self) -> list:
@@ -310,14 +360,16 @@ class SafetyBar(QFrame):
         if panel is None:
             self.drive_label.setText("drive: unknown")
             self.drive_label.setToolTip("no Drive panel: the generator is not read back")
+            self._drive_on = None
             return
         now = time.monotonic()
         pb, first_s = self._drive_seen
         if panel.readback is not pb:
             pb, first_s = panel.readback, now
             self._drive_dirty = False
-        elif (not panel.isVisible() and (self._drive_dirty or now - first_s >= DRIVE_STALE_S)
-              and "digitizer" not in holders):
+        elif (not panel.isVisible() and "digitizer" not in holders
+              and (self._drive_dirty or now - first_s >= DRIVE_STALE_S
+                   or (self._drive_off_pending and pb is self._drive_before_off))):
             # The Drive tab is hidden, so it does not read back; nothing holds the
             # digitizer, so no record is being made that the read-back would wait for.
             try:
@@ -326,9 +378,15 @@ class SafetyBar(QFrame):
                 log.debug("drive read-back unavailable: %s", exc)
                 pb = None
             self._drive_dirty = False
+        if self._drive_off_pending and pb is not self._drive_before_off and pb is not None:
+            self._drive_off_pending = False  # read back since the drive was switched off
+        pending = self._drive_off_pending
         self._drive_seen = (pb, first_s)
-        self.drive_label.setText(describe_drive(pb, now - first_s))
-        if pb is not None and pb.running:
+        self._drive_on = None if pending else (pb.running if pb is not None else None)
+        self.drive_label.setText(describe_drive(pb, now - first_s, off_commanded=pending))
+        if pending:
+            tip = "STOP / WITHDRAW switched the drive off; the generator is read back once no record is being made"
+        elif pb is not None and pb.running:
             from afm_lab.ui.drive_panel import describe_record
 
             tip = "generator reports: " + describe_record(pb.playing_info or {}, pb.playing)
@@ -342,8 +400,16 @@ class SafetyBar(QFrame):
         self.drive_label.setToolTip(tip)
 
     def _follow_tip(self, rig, holders: dict, loops) -> None:
-        """Engaged / withdrawn / unknown from what the rig knows (no instrument traffic)."""
+        """Engaged / withdrawing / withdrawn / unknown from what the rig knows (no
+        instrument traffic)."""
         withdrawn_at = rig.ownership.withdrawn_at
+        ramping = WITHDRAW_HOLDER in (holders.get("z"), holders.get("positioner"))
+        if ramping or (self._withdraw_from is not None and self.safety_job_running()
+                       and withdrawn_at is self._withdraw_from[0]):
+            # the withdraw ramps Z and backs the positioner off (or will, once the
+            # cancelled jobs have unwound): the tip is on its way out
+            self._set_tip(TIP_WITHDRAWING, "a withdraw moves the tip away from the surface")
+            return
         if withdrawn_at is not None and withdrawn_at is not self._withdrawn_seen:
             self._withdrawn_seen = withdrawn_at
             self._set_tip("withdrawn", "Z retracted and the positioner backed off by the last withdraw")
@@ -357,6 +423,8 @@ class SafetyBar(QFrame):
             mover = z_holder  # a procedure driving Z itself
         if mover is not None and mover != WITHDRAW_HOLDER:
             self._set_tip("unknown", f"{mover} moves the tip")
+        elif self.tip == TIP_WITHDRAWING:  # the withdraw ended without a result (failed)
+            self._set_tip("unknown", "the withdraw did not report where it left the tip")
         elif self.tip == "withdrawn" and any(loop_state(lp) == "running" for lp in loops):
             self._set_tip("unknown", "a Z loop is closed after the withdraw: it moves Z")
 
@@ -366,13 +434,21 @@ class SafetyBar(QFrame):
     def _show_tip(self) -> None:
         self.tip_label.setText(f"tip: {self.tip}")
         self.tip_label.setToolTip(self.tip_why)
-        self._color(self.tip_label, ATTENTION_COLOR if self.tip == "engaged" else TEXT_COLOR)
+        self._color(self.tip_label, ATTENTION_COLOR if self.tip in ("engaged", TIP_WITHDRAWING) else TEXT_COLOR)
 
     @staticmethod
     def _color(label: QLabel, color: str) -> None:
         if label.property("color") != color:  # a style sheet change restyles: only on change
             label.setProperty("color", color)
             label.setStyleSheet(f"QLabel {{ color: {color}; }}")
+
+    def _drive_switched_off(self) -> None:
+        """STOP / WITHDRAW switched the drive off: the reading on show is from before,
+        so the indicator says "off (commanded), read-back pending" until a newer one
+        (read at once when nothing holds the digitizer)."""
+        self._drive_before_off = self._drive_seen[0]
+        self._drive_off_pending = True
+        self._drive_dirty = True
 
     def _on_rig_changed(self) -> None:
         self._drive_seen = (None, time.monotonic())
@@ -384,7 +460,10 @@ class SafetyBar(QFrame):
     def _say(self, text: str) -> None:
         self.state_label.setText(text)
         self.state_label.setToolTip(text)  # in full, when the bar is too narrow
+        self._color(self.state_label, TEXT_COLOR)
         self.state_label.show()
+        # its state is taken once the safety lane is idle (``_age_last_action``)
+        self._said = (text, time.strftime("%H:%M:%S"), None)
         self.status_message.emit(text)
         log.warning("%s", text)
 
@@ -407,6 +486,8 @@ class SafetyBar(QFrame):
             # rest of the STOP queues behind the withdraw (it then finds Z retracted).
             zloop = self.session.zloop
             held = hold_now(rig, zloop=zloop)
+            self.after_safety_action = True
+            self._drive_switched_off()
             self._say(f"{reason}: {describe_hold(held)}; a withdraw is running, the rest of the stop follows it")
             self._start_safety_job(lambda ctx: stop_all(rig, zloop=zloop, safe_state=state), "stop")
             return None
@@ -416,7 +497,8 @@ class SafetyBar(QFrame):
             lock.release()
         done["jobs_cancelled"] = asked_jobs
         self.last_stop = done
-        self._drive_dirty = True  # the drive went off: read it back again
+        self.after_safety_action = True
+        self._drive_switched_off()
         then = "; withdrawing..." if state == "withdraw" else " (safe state: hold)"
         self._say(f"{reason}: {describe_hold(done)}{then}")
         self._start_withdraw(reason, hold_again=True, withdraw_too=state == "withdraw")
@@ -431,9 +513,13 @@ class SafetyBar(QFrame):
         Returns the job."""
         if not self.session.connected:
             return None
-        if self.withdraw_job is not None and self.withdraw_job.is_running():
+        if self.safety_job_running():
+            # Harmless: the withdraw (or a STOP's) already runs; a second one is not queued.
+            doing = "withdrawing" if self.tip == TIP_WITHDRAWING else "a STOP is making the rig safe"
+            self._say(f"WITHDRAW: already {doing}; it goes on")
             return self.withdraw_job
         self.session.runner.cancel_all()
+        self.after_safety_action = True
         return self._start_withdraw("WITHDRAW", hold_again=True)  # the withdraw safe state: drive off too
 
     def _start_withdraw(self, reason: str, hold_again: bool = False, withdraw_too: bool = True):
@@ -453,6 +539,7 @@ class SafetyBar(QFrame):
 
         job = self._start_safety_job(work, "withdraw" if withdraw_too else "hold")
         self.withdraw_job = job
+        self._withdraw_from = (rig.ownership.withdrawn_at,) if withdraw_too else None
         job.succeeded.connect(lambda res: self._withdrawn(reason, res))
         self.refresh()
         return job
@@ -471,10 +558,24 @@ class SafetyBar(QFrame):
             self._say(f"{reason}: every job stopped; rig held (safe state: hold)")
             return
         self.last_withdraw = result
+        if self.session.connected:  # the tip's state before the line's (so it is not "earlier")
+            self._withdrawn_seen = self.session.rig.ownership.withdrawn_at
+        self._set_tip("withdrawn", "Z retracted and the positioner backed off by the last withdraw")
+        self._show_tip()
         self._say(f"{reason}: {describe_withdraw(result)}")
 
     def _safety_job_done(self) -> None:
         self.progress.hide()
+        self._withdraw_from = None
+        self._drive_switched_off()  # every safety job switches the drive off (the hold again)
+        self.refresh()
+
+    @Slot(object)
+    def _on_job_started(self, job) -> None:
+        """The new job's lease at once; an operator's new job ends the "after a safety
+        action" time."""
+        if job.lane != "safety":
+            self.after_safety_action = False
         self.refresh()
 
     @Slot(object)

@@ -399,8 +399,9 @@ class ConflictGuard(QObject):
     the chosen procedure). ``refresh()`` (the safety bar's timer and its job/rig events)
     disables every registered button one of whose resources another job holds, with the
     reason as its tooltip ("the approach holds the digitizer"), and emits
-    ``status_message`` with the reasons of the buttons that have just become disabled
-    (not for the panel's own running job);
+    ``status_message`` with the reasons of the buttons that have just become disabled,
+    grouped by holder and the reason first (``describe_blocked``; not for the panel's
+    own running job);
     once the resources are free the button gets its own tooltip and state back (and
     ``freed`` says which buttons are back). ``own``: the panel's own holders (the button
     is disabled with "running: <holder>"); ``shared``: holders the job works through, not
@@ -423,22 +424,23 @@ class ConflictGuard(QObject):
         it in the status bar (default its text)."""
         entry = _Guarded(button, _gate(button), resources, label, tuple(own), tuple(shared))
         self.entries.append(entry)
-        self._apply(entry, self._reason(entry))
+        self._apply(entry, describe_conflict(self._held(entry), entry.own))
 
     def reason_for(self, button: QPushButton) -> str:
         """Why ``button`` is disabled by the guard now ("" when it is not)."""
         return next((e.reason for e in self.entries if e.button is button), "")
 
-    def _reason(self, entry: _Guarded) -> str:
+    def _held(self, entry: _Guarded) -> dict[str, str]:
+        """``{resource: holder}`` of what ``entry`` needs that another job holds."""
         if not self.session.connected:
-            return ""
+            return {}
         ownership = self.session.rig.ownership
         held = {}
         for resource in entry.needs():
             holder = ownership.holder_of(resource)
             if holder is not None and holder not in entry.shared:
                 held[resource] = holder
-        return describe_conflict(held, entry.own)
+        return held
 
     def _apply(self, entry: _Guarded, reason: str) -> bool:
         """Set ``entry`` to ``reason`` ("" opens it); True when it changed."""
@@ -458,25 +460,51 @@ class ConflictGuard(QObject):
     @Slot()
     def refresh(self) -> None:
         """Disable / enable the registered buttons from who holds what now."""
-        blocked: dict[str, list[str]] = {}
+        # holder -> (resources it holds that the newly disabled buttons need, their names)
+        blocked: dict[str, tuple[list[str], list[str]]] = {}
         opened: list[str] = []
         for entry in self.entries:
             try:
-                reason = self._reason(entry)
+                held = self._held(entry)
             except Exception:  # noqa: BLE001 - an indicator must never break the window
                 continue
+            reason = describe_conflict(held, entry.own)
             was = entry.reason
             # What the panel itself wants now (the gate keeps the button's own state).
             wanted = not entry.button.testAttribute(Qt.WA_ForceDisabled)
             if self._apply(entry, reason):
                 if reason and wanted:  # a button the panel had disabled anyway is no news
-                    blocked.setdefault(reason, []).append(entry.name())
+                    # A panel's own running job is no news to the operator who started
+                    # it: its buttons say so on hover only.
+                    for resource, holder in held.items():
+                        if holder not in entry.own:
+                            resources, names = blocked.setdefault(holder, ([], []))
+                            if resource not in resources:
+                                resources.append(resource)
+                            if entry.name() not in names:
+                                names.append(entry.name())
                 elif was:
                     opened.append(entry.name())
-        # A panel's own running job is no news to the operator who started it: its
-        # buttons say so on hover only.
-        news = [r for r in blocked if not r.startswith("running: ")]
-        if news:
-            self.status_message.emit("; ".join(f"{', '.join(blocked[r])} disabled ({r})" for r in news))
+        if blocked:
+            self.status_message.emit(describe_blocked(blocked))
         if opened:
             self.freed.emit(f"{', '.join(opened)}: no other job holds what they need now")
+
+
+def _and(items: list[str]) -> str:
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
+
+
+def describe_blocked(blocked: dict[str, tuple[list[str], list[str]]]) -> str:
+    """The status line for buttons just disabled, the reason first so that a narrow
+    status bar keeps it: ``{"the approach": (["generator", "digitizer"], ["Load next",
+    "Acquire"])}`` -> ``"the approach holds the generator and the digitizer: Load next,
+    Acquire disabled"`` (holders joined with "; ")."""
+    from afm_lab.instruments.ownership import ALL_RESOURCES, RESOURCES
+
+    parts = []
+    for holder, (resources, names) in blocked.items():
+        ordered = sorted(resources, key=lambda r: ALL_RESOURCES.index(r) if r in ALL_RESOURCES else len(ALL_RESOURCES))
+        what = _and([RESOURCES.get(r, r) for r in ordered])
+        parts.append(f"{holder} holds {what}: {', '.join(names)} disabled")
+    return "; ".join(parts)
