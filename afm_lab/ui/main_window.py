@@ -7,8 +7,9 @@ the virtual AFM instead. The safety bar (STOP, WITHDRAW, who holds which instrum
 press STOP and F12 WITHDRAW, from any panel, also while an entry has focus (application
 shortcuts). The start buttons of the panels are registered with the bar's conflict guard
 (``widgets.ConflictGuard``, ``MainWindow.guard_buttons``): each is disabled, with the
-reason as its tooltip and in the status bar, while another job holds an instrument its
-job needs. Status messages stay until the next one replaces them, the full text on
+reason as its tooltip and in the status bar (the holder first), while another job holds
+an instrument its job needs. When a box of the window (or of a panel) closes, the window
+is activated again if nothing else is, so the STOP keys work at once. Status messages stay until the next one replaces them, the full text on
 hover of the status bar, and every one goes to the log (``afm_lab.ui.status``: info,
 failures as warnings). The status bar also shows the Z loop's ticks and overruns (in a warning
 colour while it overran in the last ``OVERRUN_WARN_S``) and, on the virtual AFM, how

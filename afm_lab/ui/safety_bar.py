@@ -12,6 +12,13 @@ job and, once they have unwound, runs ``experiments.safety.withdraw`` on the saf
 instrument error (a lost instrument) puts the rig in its safe state the same way, and
 the bar says so. Nothing here talks to an instrument directly.
 
+WITHDRAW is never disabled: pressed while a safety action runs it says "already
+withdrawing" and changes nothing. The last action's line is greyed and marked
+"earlier (time)" once the state has moved on from it; after STOP / WITHDRAW the drive
+reads "off (commanded), read-back pending" until the generator is read back, never a
+stale "on"; ``after_safety_action`` (until the operator starts a job) lets the window
+keep messages that invite switching the drive back on off the status bar.
+
 State, one row beside the buttons (refreshed at ``REFRESH_HZ`` and on every job and rig
 event): the drive as the generator reads it back (the Drive panel's ``read_back()``,
 reused: read at 4 Hz while the Drive tab is on show, and by the bar while it is hidden
@@ -19,7 +26,7 @@ at most every ``DRIVE_STALE_S`` and only while nothing holds the digitizer, so t
 thread never waits behind a record; an older reading says its age), the Z loop (running
 / held / off, from every loop on the rig), the tip (engaged / withdrawn / unknown, from
 what the rig knows: the last approach's outcome, the last withdraw, whatever moved Z
-since), the Z-loop overruns since the window opened (summed over every loop, never
+since; "withdrawing" while a withdraw runs), the Z-loop overruns since the window opened (summed over every loop, never
 reset), the "held by" line and the rig's safe state. The bar's ``conflicts``
 (``widgets.ConflictGuard``) disables, on the same refresh, the buttons whose job needs
 an instrument another job holds.
@@ -159,6 +166,7 @@ class SafetyBar(QFrame):
         self.setObjectName("safety_bar")
         self.setStyleSheet("#safety_bar { background: #fafafa; border-bottom: 1px solid #c0c0c0; }")
         self.withdraw_job = None
+        self._safety_jobs: list = []  # every safety-lane job not yet done
         self.last_stop: dict | None = None
         self.last_withdraw = None  # the last WithdrawResult
         self._closed = False
@@ -287,8 +295,8 @@ class SafetyBar(QFrame):
         self.conflicts.refresh()
 
     def safety_job_running(self) -> bool:
-        """True while a STOP's or WITHDRAW's part on the safety lane runs."""
-        return self.withdraw_job is not None and self.withdraw_job.is_running()
+        """True while a STOP's or WITHDRAW's part on the safety lane runs (or waits)."""
+        return any(job.is_running() for job in self._safety_jobs)
 
     def _state_key(self, loops) -> tuple:
         states = [loop_state(lp) for lp in loops]
@@ -546,6 +554,7 @@ class SafetyBar(QFrame):
 
     def _start_safety_job(self, fn, name: str):
         job = self.session.runner.submit(fn, name, lane="safety")
+        self._safety_jobs = [j for j in self._safety_jobs if j.is_running()] + [job]
         self.progress.setValue(0)
         self.progress.show()
         job.progress.connect(lambda f, _s: self.progress.setValue(int(round(1000 * f))))
