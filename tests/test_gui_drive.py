@@ -77,7 +77,7 @@ def test_design_shows_quantized_frequency_and_largest_B(qtbot, panel):
     panel.form.revalidate()
     wf = panel.design.waveform
     assert wf.freq_hz == pytest.approx(294900.0)  # 100 Hz resolution at 10 MS/s, 1e5 samples
-    assert "294900.000000 Hz" in panel.r["freq"].text()
+    assert panel.r["freq"].text() == "294900 Hz (steps of 100 Hz)"  # digits of the resolution, no float noise
     assert "-37" in panel.r["error"].text()
     assert float(panel.r["max_B"].text()) == pytest.approx(wf.output_limit_v / 0.025 - 1, rel=1e-6)  # eq. 23
     x, y = panel.drive_curve.getData()
@@ -151,7 +151,7 @@ def test_load_next_without_phase_continuous_switching_waits_for_switch(qtbot, pa
     panel.load_next()
     _wait_idle(qtbot, panel)
     assert "Switch restarts the generator" in panel.queued_label.text()
-    assert "cannot switch phase-continuously" in panel.queued_label.text()
+    assert "cannot switch phase-continuously" in panel.queued_label.toolTip()  # the details on hover
     assert panel.control.restarts == 1 and _ptp_v(session) == pytest.approx(first, rel=0.02)
     panel.switch()
     box = panel.restart_box  # a restart is asked first

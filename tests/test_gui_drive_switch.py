@@ -130,7 +130,7 @@ def test_b_change_within_headroom_switches_with_the_loop_running(qtbot, vwindow)
     # B 0.2 -> 0.5: peak 30 mV -> 37.5 mV, within 1.5 x 30 mV: no restart
     type_into(qtbot, drive.f["B"], "0.5", enter=True)  # Enter = Load next while the drive plays
     qtbot.waitUntil(lambda: drive.queued is not None and not drive.loading, timeout=30000)
-    assert "phase-continuous switch" in drive.queued_label.text(), drive.queued_label.text()
+    assert "phase-continuous Switch" in drive.queued_label.text(), drive.queued_label.text()
     click(qtbot, drive.switch_button)
     assert drive.restart_box is None  # no question: nothing restarts
     qtbot.waitUntil(lambda: drive.queued is None and not drive.loading, timeout=30000)
@@ -152,7 +152,7 @@ def test_b_change_beyond_headroom_asks_and_holds_the_loop_during_the_restart(qtb
     type_into(qtbot, drive.f["B"], "1", enter=True)  # peak 50 mV > 37.5 mV
     qtbot.waitUntil(lambda: drive.queued is not None and not drive.loading, timeout=30000)
     assert "Switch restarts the generator" in drive.queued_label.text()
-    assert "above the gain set" in drive.queued_label.text()
+    assert "above the gain set" in drive.queued_label.toolTip()  # the details on hover
     click(qtbot, drive.switch_button)
     box = drive.restart_box
     assert box is not None and box.isVisible()

@@ -60,7 +60,7 @@ def test_loop_step_moves_the_charts_and_close_holds_z(qtbot, window):
     x, zv = z.zv_curve.xData, z.zv_curve.yData
     znm = z.znm_curve.yData
     assert x[-1] == 0.0 and np.all(np.diff(x) > 0)
-    np.testing.assert_allclose(znm, zv * z_nm_per_daq_v() * 1e-9)
+    np.testing.assert_allclose(znm, zv * z_nm_per_daq_v())  # in nm (the axis reads nm)
     assert zv[-1] - before > 0.9 * 10.0 / z_nm_per_daq_v()  # the step shows up in the Z chart
     assert z.err_curve.yData.size == zv.size and z.ferr_curve.yData.size == zv.size
     assert int(z.h["ticks"].text()) >= ticks_at_step

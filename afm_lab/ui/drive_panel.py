@@ -77,6 +77,10 @@ DRIVE_FIELDS = {d.name: d for d in describe(DriveEntries)}
 PLAN_FIELDS = {d.name: d for d in describe(SweepPlanEntries)}
 #: The gain headroom of a (re)started record (``DriveControl.gain_headroom``).
 HEADROOM = description(DriveSwitchEntries, "gain_headroom")
+#: Normal tooltips of the Queued and Design lines (the details of a restart go before them).
+QUEUED_TIP = "the waveform waiting for Switch, read back from the generator"
+DESIGN_TIP = ("whether the design being edited would switch in phase-continuously or restart the generator "
+              "(from its read-back gain)")
 #: Points of the one-period drive curves (design and playing), far below ``plots.CURVE_POINTS``.
 PERIOD_POINTS = 400
 
@@ -85,6 +89,39 @@ def _same_drive(a: dict, b: dict) -> bool:
     """Two records' declared contents are the same drive (frequency, amplitude, B)."""
     return all(a.get(k) == b.get(k) for k in ("freq_hz", "drive_v", "B", "harmonics"))
 
+
+
+def explain_enabled(button, reason: str | None) -> None:
+    """Enable ``button`` when ``reason`` is None, else disable it with ``reason`` as its
+    tooltip; the button's normal tooltip (as it was first seen here) comes back once it
+    is enabled again. A tooltip set by someone else meanwhile (the conflict guard's
+    "the approach holds the generator") is left to them."""
+    normal = button.property("normal_tip")
+    if normal is None:
+        normal = button.toolTip()
+        button.setProperty("normal_tip", normal)
+    mine = button.property("why_disabled") or ""
+    button.setEnabled(reason is None)
+    if button.toolTip() not in (normal, mine):
+        return
+    text = normal if reason is None else reason
+    if button.toolTip() != text:
+        button.setToolTip(text)
+    button.setProperty("why_disabled", reason or "")
+
+
+def quantized_text(freq_hz: float, resolution_hz: float) -> str:
+    """A quantized frequency to a hundredth of its resolution (``294900 Hz`` at 100 Hz
+    steps, ``294900.00 Hz`` at 1 Hz), with the resolution."""
+    decimals = max(0, math.ceil(-math.log10(resolution_hz / 100))) if resolution_hz > 0 else 6
+    return f"{freq_hz:.{decimals}f} Hz (steps of {resolution_hz:.4g} Hz)"
+
+
+def _playing_key(pb) -> tuple | None:
+    """What a read-back says plays (record and its declared contents); None when off or unknown."""
+    if pb is None or not pb.running:
+        return None
+    return (pb.playing, repr(sorted((pb.playing_info or {}).items())))
 
 
 def _seconds(t_s: float) -> str:
@@ -152,20 +189,21 @@ class DrivePanel(Panel):
                                          "script trigger: the queued waveform plays from the end of the current "
                                          "record; a switch that restarts the generator asks first and holds "
                                          "the Z loop during it")
-        self.stop_button = make_button("&Drive off", self, self.drive_off, "drive_off")
+        self.stop_button = make_button("&Drive off", self, self.drive_off, "drive_off",
+                                       "switch the drive off (the Z loop keeps running: STOP stops everything)")
         self.restore_button = make_button("&Restore previous drive", self, self.restore_previous, "drive_restore")
         self.restore_button.setEnabled(False)
         self.restore_button.setToolTip("nothing to restore: no procedure has changed the drive")
         self.headroom = number_field_from(HEADROOM, parent=self)
         self.next_switch_label = QLabel("-", self)
         self.next_switch_label.setObjectName("drive_next_switch")
-        self.next_switch_label.setToolTip("whether the design would switch in phase-continuously or restart "
-                                          "the generator (from its read-back gain)")
+        self.next_switch_label.setToolTip(DESIGN_TIP)
         self.playing_label = QLabel("generator reports: off", self)
         self.playing_label.setObjectName("drive_playing")
         self.playing_label.setToolTip("read back from the generator (playback), not what was last asked")
         self.queued_label = QLabel("none", self)
         self.queued_label.setObjectName("drive_queued")
+        self.queued_label.setToolTip(QUEUED_TIP)
         for lab in (self.playing_label, self.queued_label, self.next_switch_label):
             lab.setWordWrap(True)
             lab.setTextInteractionFlags(Qt.TextSelectableByMouse)
@@ -267,6 +305,8 @@ class DrivePanel(Panel):
         self._hold_seen = False
         self._restore_note = ""  # why there is nothing to restore
         self.restart_box: QMessageBox | None = None  # the question before a restarting switch
+        self._restart_asked_on: tuple | None = None  # _playing_key when it was asked
+        self._restart_void = ""  # why the open question no longer holds (closed by the panel)
 
         self._poll = QTimer(self)
         self._poll.setInterval(int(1000 / READBACK_HZ))
@@ -322,7 +362,7 @@ class DrivePanel(Panel):
     def _show_design(self, d: DriveDesign) -> None:
         self.design = d
         wf = d.waveform
-        self.r["freq"].setText(f"{wf.freq_hz:.6f} Hz")
+        self.r["freq"].setText(quantized_text(wf.freq_hz, wf.sample_rate_hz / wf.n_samples))
         self.r["error"].setText(f"{wf.freq_error_hz:+.4g} Hz (requested {wf.requested_freq_hz:g} Hz)")
         self.r["cycles"].setText(f"{wf.cycles} in {wf.n_samples} samples")
         self.r["record"].setText(f"{wf.record_s * 1e3:.4g} ms at {wf.sample_rate_hz / 1e6:g} MS/s")
@@ -365,11 +405,34 @@ class DrivePanel(Panel):
         connected = self.session.connected
         free = connected and not self._busy
         self.form.set_allowed(free and self.headroom_form.is_valid())
-        self.switch_button.setEnabled(free and self.queued is not None)
+        if not connected:
+            busy: str | None = "not connected"
+        elif self._busy:
+            busy = "the drive panel is loading, switching or sweeping: wait for it (STOP stops it)"
+        else:
+            busy = None
+        self._explain_load(busy)
+        explain_enabled(self.switch_button, busy or (None if self.queued is not None
+                                                     else "nothing queued: Load next first"))
         on = self.readback is not None and self.readback.running
-        self.stop_button.setEnabled(free and self.control is not None and (on or self.playing is not None))
-        self.play_button.setEnabled(free and self.plan is not None)
+        if not (on or self.playing is not None):
+            off_reason: str | None = "the drive is off"
+        elif self.control is None:
+            off_reason = "the drive playing was not started here: STOP switches any drive off"
+        else:
+            off_reason = None
+        explain_enabled(self.stop_button, busy or off_reason)
+        explain_enabled(self.play_button, busy or (None if self.plan is not None else "no sweep plan: Plan sweep first"))
         self._update_restore()
+
+    def _explain_load(self, busy: str | None) -> None:
+        """Load next's tooltip says why it is disabled (its state is the design form's)."""
+        if busy is None and not self.headroom_form.is_valid():
+            busy = f"{HEADROOM.label} is not valid"
+        elif busy is None and not self.form.is_valid():
+            err = self.form.error
+            busy = f"the design is not valid ({err.field}: {err.limit})" if err is not None else "no valid design"
+        explain_enabled(self.load_button, busy)
 
     def _update_restore(self) -> None:
         """Restore previous drive: enabled when a procedure changed the drive and nothing
@@ -434,18 +497,21 @@ class DrivePanel(Panel):
     def _show_next_switch(self) -> None:
         """The Design line: what loading the design being edited would do."""
         d, pb = self.design, self.readback
+        tip = DESIGN_TIP
         if d is None:
             text = "-"
         elif pb is None or not pb.running:
-            text = "Load next starts the drive with it (the drive is off)"
+            text = "Load next starts the drive with it"
         else:
             reason = self._restart_reason(d)
+            peak = f"peak {d.waveform.peak_v * 1e3:.4g} mV, gain {pb.gain_v * 1e3:.4g} mV"
             if reason is None:
-                text = (f"phase-continuous switch (peak {d.waveform.peak_v:.4g} V within the gain "
-                        f"{pb.gain_v:.4g} V set)")
+                text = f"phase-continuous switch ({peak})"
             else:
-                text = f"Switch restarts the generator: {reason}"
+                text = f"Switch would restart the generator ({peak})"
+                tip = f"Switch would restart the generator: {reason}\n{DESIGN_TIP}"
         self.next_switch_label.setText(text)
+        self.next_switch_label.setToolTip(tip)
 
     def _running_loop(self):
         """The session's Z loop when it runs with the controller enabled (a restart holds it)."""
@@ -519,18 +585,40 @@ class DrivePanel(Panel):
                                + ("The Z loop is held during the restart and enabled again once the "
                                   "cantilever has settled." if loop is not None else "The Z loop is not running."))
         box.setDefaultButton(QMessageBox.Cancel)
+        # Not modal: STOP, WITHDRAW and their keys must work while the question is open.
+        box.setWindowModality(Qt.NonModal)
+        box.setWindowFlag(Qt.WindowStaysOnTopHint, True)
+        asked_on = _playing_key(self.readback)
+        self._restart_void = ""
 
         def answered(_result) -> None:
             self.restart_box = None
-            if box.clickedButton() is not None and box.standardButton(box.clickedButton()) == QMessageBox.Yes:
+            void = self._restart_void
+            yes = box.clickedButton() is not None and box.standardButton(box.clickedButton()) == QMessageBox.Yes
+            if yes and not void and _playing_key(self.read_back()) != asked_on:
+                void = "the drive changed while the question was open"
+            if yes and not void:
                 proceed()
+            elif void:
+                self.status_message.emit(f"restart not done: {void}; nothing was restarted")
             else:
                 self.status_message.emit("restart not done: the drive plays on unchanged")
             box.deleteLater()
 
         box.finished.connect(answered)
         self.restart_box = box
-        box.open()
+        self._restart_asked_on = asked_on
+        box.show()
+
+    def _void_restart_question(self, pb) -> None:
+        """Close the restart question when the drive it was asked about no longer plays
+        (STOP, WITHDRAW or a procedure changed it): a later Yes must not restart anything."""
+        box = self.restart_box
+        if box is None or _playing_key(pb) == self._restart_asked_on:
+            return
+        self._restart_void = ("the drive went off (STOP or a safe state) while the question was open"
+                              if pb is None or not pb.running else "the drive changed while the question was open")
+        box.done(QMessageBox.Cancel)
 
     def _holding_loop(self, play, q: float):
         """A worker's ``work(ctx)``: ``play(sleep)`` restarting the generator with the Z
@@ -758,7 +846,7 @@ class DrivePanel(Panel):
         reports; when something switched the drive off (STOP, a procedure's safe state)
         the panel forgets what it had loaded. A hidden tab is not polled (no instrument
         traffic for nobody); it reads back when shown."""
-        if self.isVisible():
+        if self.isVisible() or self.restart_box is not None:
             self._refresh_labels()
 
     def showEvent(self, event) -> None:  # noqa: N802 - Qt name
@@ -871,13 +959,16 @@ class DrivePanel(Panel):
             if not self.session.connected:
                 self.playing_label.setText("generator reports: nothing (not connected)")
                 self.queued_label.setText("none")
+            self._void_restart_question(None)
             self._draw_playing(None)
             self._update_buttons()
             return
         self._follow_holder(pb)
+        self._void_restart_question(pb)
         if not pb.running:
             self.playing_label.setText("generator reports: off")
             self.queued_label.setText("none")
+            self.queued_label.setToolTip(QUEUED_TIP)
             if not self._busy:  # switched off elsewhere (STOP, a procedure's safe state)
                 self.playing = self.queued = None
         else:
@@ -885,6 +976,8 @@ class DrivePanel(Panel):
             if self._set_by is not None and self._set_by[0] is not None and self._set_by[0].lower() == (pb.playing or "").lower():
                 playing += f", set by {self._set_by[1]}"
             self.playing_label.setText(playing)
+            # One or two short lines (the panel is narrow at 1024 x 768); the details on hover.
+            tip = QUEUED_TIP
             if pb.queued is None:
                 queued = "none"
             elif pb.queued_info and _same_drive(pb.queued_info, pb.playing_info):
@@ -892,12 +985,16 @@ class DrivePanel(Panel):
             else:
                 queued = describe_record(pb.queued_info, pb.queued)
                 if self.queued is not None:
-                    queued += ": Switch is a phase-continuous switch at the record boundary (Z loop kept running)"
+                    queued += ": phase-continuous Switch"
+                    tip = ("Switch is a phase-continuous switch at the record boundary (the Z loop keeps "
+                           "running)\n" + QUEUED_TIP)
             reason = self.control.queued_restart_reason if self.queued is not None and self.control is not None else None
             if reason is not None:
                 # Written nowhere yet: Switch restarts the generator with it.
-                queued = f"{self.queued.describe()}, loaded (Switch restarts the generator: {reason})"
+                queued = f"{self.queued.describe()}: Switch restarts the generator"
+                tip = f"loaded, not written: Switch restarts the generator with it: {reason}\n{QUEUED_TIP}"
             self.queued_label.setText(queued)
+            self.queued_label.setToolTip(tip)
         self._draw_playing(pb)
         self._show_next_switch()
         self._update_buttons()
@@ -990,7 +1087,7 @@ class DrivePanel(Panel):
         job.progress.connect(self._show_sweep_eta)
         job.succeeded.connect(lambda wf: self._swept(d, wf))
         job.failed.connect(self._failed)
-        job.done.connect(self._job_done)
+        job.done.connect(lambda: self._sweep_ended(d, dc))
 
     def _plan_text(self, plan) -> str:
         return (f"{len(plan.points)} points, resolution {plan.resolution_hz:g} Hz, settle {plan.settle_cycles} "
@@ -1005,6 +1102,18 @@ class DrivePanel(Panel):
         done, elapsed_s, left_s = eta
         self.plan_progress.eta.setText(f"{_seconds(elapsed_s)} elapsed / {_seconds(left_s)} remaining "
                                        f"({done}/{len(plan.points)} points)")
+
+    def _sweep_ended(self, d: DriveDesign, dc) -> None:
+        """However the sweep ended (done, cancelled, failed), the point it left playing
+        is this panel's drive: a procedure started next can be undone back to it."""
+        self._busy = False
+        wf = dc.playing  # the last point set, None when the generator is off
+        if wf is not None and (self.playing is None or self.playing.waveform is not wf):
+            self._set_by = None
+            self.playing = DriveDesign(d.mode, wf, wf.freq_hz / d.waveform.freq_hz * d.beta, d.Q,
+                                       d.drive_gain_nm_per_v)
+            self.queued = None
+        self._refresh_labels()
 
     def _swept(self, d: DriveDesign, wf) -> None:
         self._set_by = None

@@ -31,13 +31,16 @@ from dataclasses import dataclass
 from PySide6.QtCore import QTimer, Slot
 from PySide6.QtWidgets import QComboBox, QGridLayout, QGroupBox, QLabel, QWidget
 
+from afm_lab.config.limits import DAQ_6221, Z_CHAIN
 from afm_lab.config.params import describe, param
 from afm_lab.errors import InputError, InstrumentBusy, InstrumentError
 from afm_lab.ui import plots
+from afm_lab.ui.drive_panel import explain_enabled
 from afm_lab.ui.fields import ValidatedForm, number_field_from
 from afm_lab.ui.widgets import (Panel, column, error_label, form_group, hbox, make_button, panel_layout,
                                 vsplit)
 from afm_lab.zcontrol import ZController, ZLoop, pi_gains_or_default, z_nm_per_daq_v, z_resolution_nm
+from afm_lab.zcontrol.resolution import daq_lsb_v
 from afm_lab.zcontrol.settings import ZLoopSettings, ZStepSettings
 
 log = logging.getLogger("afm_lab.ui.z")
@@ -58,6 +61,10 @@ CONTROLLER_KEYS = ("kp", "ki", "num", "den", "period_s", "filter_tau_s", "refere
 EDITED_STYLE = "QLineEdit { font-style: italic; background: #fff4b8; }"
 EDITED_COMBO_STYLE = "QComboBox { font-style: italic; background: #fff4b8; }"
 
+#: Loop-health times are shown to this resolution (s): below a microsecond a software
+#: loop's timing is float noise, not jitter.
+HEALTH_RESOLUTION_S = 1e-6
+
 #: The operator step entry's description.
 STEP_FIELD = describe(ZStepSettings)[0]
 
@@ -74,6 +81,21 @@ class ZStartSettings:
 
 #: The starting-Z entry's description.
 Z_START_FIELD = describe(ZStartSettings)[0]
+
+
+def ms_text(t_s: float) -> str:
+    """A loop-health time in ms, rounded to ``HEALTH_RESOLUTION_S`` ("-" when not finite)."""
+    if not math.isfinite(t_s):
+        return "-"
+    return f"{round(t_s / HEALTH_RESOLUTION_S) * HEALTH_RESOLUTION_S * 1e3:.3g} ms"
+
+
+def z_text(z_v: float, nm_per_v: float) -> str:
+    """A Z command as ``+1.25 V = +500 nm``; below half a DAQ code it is 0 (float noise:
+    the DAQ cannot output it)."""
+    if abs(z_v) < daq_lsb_v() / 2:
+        z_v = 0.0
+    return f"{z_v:+.5g} V = {z_v * nm_per_v:+.4g} nm"
 
 
 def history_ticks(window_s: float, period_s: float) -> int | None:
@@ -111,14 +133,25 @@ def controller_from_values(v: dict) -> ZController:
     other: ``pi_gains_or_default``); an empty num or den is the PI controller's
     (kp, ki) over (1, 0) (``ZLoopSettings``)."""
     kw = dict(filter_tau_s=v["filter_tau_s"], reference_v=v["reference_v"], polarity=int(v["polarity"]))
-    given = {k: Z_FIELDS[k].parse(v[k]) for k in ("kp", "ki", "num", "den")}
-    if v["kind"] == "pi" or given["num"] is None:
-        kp, ki = pi_gains_or_default(given["kp"], given["ki"], filter_tau_s=v["filter_tau_s"])
-    if v["kind"] == "pi":
+    if v["kind"] == "pi":  # the transfer-function entries are hidden and unused: not read
+        kp, ki = _pi_gains(v)
         return ZController.from_pi(kp, ki, v["period_s"], **kw)
-    num = (kp, ki) if given["num"] is None else given["num"]
-    den = (1.0, 0.0) if given["den"] is None else given["den"]
+    num, den = (Z_FIELDS[k].parse(v[k]) for k in ("num", "den"))
+    if num is None:
+        # An empty num is kp + ki/s: the (hidden) PI entries are read, an error in them
+        # is shown at the num entry the operator sees.
+        try:
+            num = _pi_gains(v)
+        except InputError as exc:
+            raise InputError("num", v["num"], f"empty num(s) is the PI controller, but {exc}") from None
+    den = (1.0, 0.0) if den is None else den
     return ZController.from_tf(num, den, v["period_s"], **kw)
+
+
+def _pi_gains(v: dict) -> tuple[float, float]:
+    """kp, ki from the entries (both empty: the chain's gains for the filter tau)."""
+    kp, ki = (Z_FIELDS[k].parse(v[k]) for k in ("kp", "ki"))
+    return pi_gains_or_default(kp, ki, filter_tau_s=v["filter_tau_s"])
 
 
 class ZPanel(Panel):
@@ -166,9 +199,12 @@ class ZPanel(Panel):
         self.apply_button = make_button("&Apply", self, self.apply_live, "z_apply",
                                         "put the entered gains, filter and reference in effect in the running loop, "
                                         "bumplessly at its next tick (Enter in an entry does the same)")
-        self.enable_button = make_button("&Enable", self, self.enable, "z_enable")
-        self.hold_button = make_button("H&old", self, self.hold, "z_hold")
-        self.stop_button = make_button("Sto&p (hold Z)", self, self.stop_loop, "z_stop")
+        self.enable_button = make_button("&Enable", self, self.enable, "z_enable",
+                                         "close the loop again: the controller follows the error from the held Z")
+        self.hold_button = make_button("H&old", self, self.hold, "z_hold",
+                                       "freeze the controller output (Z stays where it is; the loop keeps running)")
+        self.stop_button = make_button("Sto&p (hold Z)", self, self.stop_loop, "z_stop",
+                                       "stop the loop thread, holding Z at its last output")
         self.state_label = QLabel("no loop", self)
         self.state_label.setObjectName("z_state")
         self.z_start = number_field_from(Z_START_FIELD)
@@ -192,15 +228,18 @@ class ZPanel(Panel):
         loop_box.setLayout(grid)
 
         self.step = number_field_from(STEP_FIELD)
-        self.step_up = make_button("Step &up (towards tip)", self, lambda: self.apply_step(+1), "z_step_up")
-        self.step_down = make_button("Step &down", self, lambda: self.apply_step(-1), "z_step_down")
+        self.step_up = make_button("Step &up (towards tip)", self, lambda: self.apply_step(+1), "z_step_up",
+                                   "add the step to the controller output: the sample moves towards the tip")
+        self.step_down = make_button("Step &down", self, lambda: self.apply_step(-1), "z_step_down",
+                                     "subtract the step from the controller output: the sample moves away")
         self.step_total = QLabel("total step 0 nm", self)
         step_box = form_group("Operator step", [(STEP_FIELD.label, self.step), [self.step_up, self.step_down],
                                                 self.step_total], self)
 
         self.h = {k: QLabel("-", self) for k in ("ticks", "period", "jitter", "overruns", "compute", "saturation",
                                                   "fault", "output", "resolution")}
-        self.h["resolution"].setText(f"{z_resolution_nm():.4g} nm (eq. 16: 16-bit DAQ, x50, 3.52 um)")
+        self.h["resolution"].setText(f"{z_resolution_nm():.4g} nm (eq. 16: {DAQ_6221.resolution_bits}-bit DAQ, "
+                                     f"x{Z_CHAIN.hv_amplifier_gain:g}, {Z_CHAIN.piezo_extension_nm / 1e3:.3g} µm)")
         for lab in self.h.values():
             lab.setWordWrap(True)
         health_box = form_group("Loop health", [
@@ -225,8 +264,9 @@ class ZPanel(Panel):
         self.ferr_curve = self.err_plot.plot(pen=plots.pen(1, 2), name="filtered error")
         self.zv_plot = plots.make_plot(self, "", "Z command", None, "V", title="Z output (DAQ volts)")
         self.zv_curve = self.zv_plot.plot(pen=plots.pen(2, 2))
-        self.znm_plot = plots.make_plot(self, "time, relative to the latest tick", "Z extension", "s", "m",
+        self.znm_plot = plots.make_plot(self, "time, relative to the latest tick", "Z extension", "s", "nm",
                                         title="Z output (+ = sample towards the tip)")
+        self.znm_plot.getAxis("left").enableAutoSIPrefix(False)  # nm as the operator reads Z, also when empty
         self.znm_curve = self.znm_plot.plot(pen=plots.pen(3, 2))
         for p in (self.err_plot, self.zv_plot):
             p.setXLink(self.znm_plot)
@@ -314,13 +354,32 @@ class ZPanel(Panel):
         running = loop is not None and loop.running
         connected = self.session.connected
         self.form.set_allowed(connected and not running)
-        self.apply_button.setEnabled(running)
         if not running and self._effect is not None:
             self._show_effect(None)
-        self.enable_button.setEnabled(running and not loop.controller.enabled)
-        self.hold_button.setEnabled(running and loop.controller.enabled)
-        self.stop_button.setEnabled(running)
+        # Every disabled button says why (its tooltip), the normal tooltip back once enabled.
+        off = None if running else ("not connected" if not connected else
+                                    "no loop running: Start loop first" if loop is None else
+                                    "the loop is stopped (Z held): Start loop first")
+        enabled = running and loop.controller.enabled
+        explain_enabled(self.apply_button, None if running else "no loop running: Start loop applies the entries")
+        explain_enabled(self.enable_button, off or ("the loop is enabled already" if enabled else None))
+        explain_enabled(self.hold_button, off or (None if enabled else "the loop is held already: Enable closes it"))
+        explain_enabled(self.stop_button, off)
         self.step_form.set_allowed(running)
+        step_err = self.step_form.error
+        step_why = off or (f"the step is not valid: {step_err.limit}" if step_err is not None else
+                           None if self.step_form.is_valid() else "no valid step entered")
+        for button in (self.step_up, self.step_down):
+            explain_enabled(button, step_why)
+        if running:
+            start_why: str | None = "the loop runs: Apply puts changed entries in effect"
+        elif not connected:
+            start_why = "not connected"
+        elif self.form.error is not None:
+            start_why = f"the controller entries are not valid ({self.form.error.field}: {self.form.error.limit})"
+        else:
+            start_why = None if self.form.is_valid() else "the controller entries are not checked yet"
+        explain_enabled(self.start_button, start_why)
         if loop is None:
             self.state_label.setText("no loop")
         elif running:
@@ -365,7 +424,7 @@ class ZPanel(Panel):
         if z_v is None:
             self.h["output"].setText("unknown (the DAQ cannot report it)" if self.session.connected else "-")
         else:
-            self.h["output"].setText(f"{z_v:+.5g} V = {z_v * self._nm_per_v:+.4g} nm")
+            self.h["output"].setText(z_text(z_v, self._nm_per_v))
         return z_v
 
     def _require(self, action: str) -> bool:
@@ -584,7 +643,7 @@ class ZPanel(Panel):
             self.step.mark_invalid(exc.limit)
             return
         log.info("Z step %+g nm (total %.4g nm = %.5g V)", sign * dz, total_v * self._nm_per_v, total_v)
-        self.step_total.setText(f"total step {total_v * self._nm_per_v:+.4g} nm ({total_v:+.5g} V)")
+        self.step_total.setText(f"total step {z_text(total_v, self._nm_per_v)}")
 
     def _on_loop_changed(self) -> None:
         self._last_ticks = -1
@@ -622,7 +681,7 @@ class ZPanel(Panel):
             self.err_curve.setData(x, h["error_v"][i0:])
             self.ferr_curve.setData(x, h["filtered_error_v"][i0:])
             self.zv_curve.setData(x, h["output_v"][i0:])
-            self.znm_curve.setData(x, h["output_v"][i0:] * self._nm_per_v * 1e-9)
+            self.znm_curve.setData(x, h["output_v"][i0:] * self._nm_per_v)
         self.h["ticks"].setText(str(ticks))
         if slow or self._effect_pending or (self._effect is None and loop.running):
             st = loop.status()  # statistics over the whole run: a few times a second is enough
@@ -632,10 +691,7 @@ class ZPanel(Panel):
         self._update_buttons()
 
     def _show_health(self, hl: dict) -> None:
-
-        def ms(v):
-            return "-" if not math.isfinite(v) else f"{1e3 * v:.3g} ms"
-
+        ms = ms_text
         self.h["period"].setText(f"{ms(hl['period_mean_s'])} mean, {ms(hl['period_p99_s'])} p99")
         self.h["jitter"].setText(f"{ms(hl['jitter_p50_s'])} p50, {ms(hl['jitter_p99_s'])} p99, "
                                  f"{ms(hl['jitter_max_s'])} max")
