@@ -277,3 +277,116 @@ def test_drive_plan_options_come_from_the_sweep_plan_descriptions():
             assert action.default == d.default
         else:
             assert action.required
+
+
+def _open_restart_question(qtbot, w):
+    """Load next, B beyond the headroom, Switch: the restart question is open."""
+    drive = w.show_panel("drive")
+    start_drive(qtbot, drive)  # B = 0: peak 25 mV, gain 37.5 mV
+    type_into(qtbot, drive.f["B"], "3", enter=True)  # peak 100 mV: Switch restarts the generator
+    qtbot.waitUntil(lambda: drive.queued is not None and not drive.loading, timeout=30000)
+    click(qtbot, drive.switch_button)
+    box = drive.restart_box
+    assert box is not None and box.isVisible()
+    assert not box.isModal() and box.windowModality() == Qt.NonModal  # STOP and its keys stay live
+    assert box.windowFlags() & Qt.WindowStaysOnTopHint
+    return drive, box
+
+
+@pytest.mark.parametrize("on_box, keys", [(False, (Qt.Key_Period, Qt.ControlModifier)),
+                                          (False, (Qt.Key_Escape, Qt.NoModifier)),
+                                          (True, (Qt.Key_Escape, Qt.NoModifier))],
+                         ids=["ctrl+.", "esc", "esc-in-the-box"])
+def test_stop_key_while_the_restart_question_is_open_stops_and_closes_it(qtbot, vwindow, on_box, keys):
+    w = vwindow
+    z, loop = start_loop(qtbot, w)
+    drive, box = _open_restart_question(qtbot, w)
+    seen = spy_initiate(w.session, loop)
+    restarts = drive.control.restarts
+    said: list = []
+    drive.status_message.connect(said.append)
+    target = box if on_box else w  # the main window, the question still open; or the question itself
+    target.activateWindow()
+    qtbot.keyClick(target, *keys)
+    assert w.safety.last_stop is not None  # STOP happened
+    qtbot.waitUntil(lambda: drive.restart_box is None and not box.isVisible(), timeout=5000)
+    assert any(m.startswith("restart not done: the drive went off") for m in said), said
+    assert seen == [] and drive.control.restarts == restarts  # and nothing restarted after it
+    assert not w.session.rig.generator.playback().running
+
+
+def test_stop_button_clicks_through_the_restart_question_and_a_late_yes_restarts_nothing(qtbot, vwindow):
+    w = vwindow
+    z, loop = start_loop(qtbot, w)
+    drive, box = _open_restart_question(qtbot, w)
+    seen = spy_initiate(w.session, loop)
+    restarts = drive.control.restarts
+    # the box is not modal: the mouse reaches STOP
+    qtbot.mouseClick(w.safety.stop_button, Qt.LeftButton)
+    assert w.safety.last_stop is not None
+    # Yes at once, before the panel has read the generator back: still no restart, and why
+    qtbot.mouseClick(box.button(QMessageBox.Yes), Qt.LeftButton)
+    assert drive.restart_box is None
+    assert "restart not done" in w.statusBar().currentMessage()
+    assert "nothing was restarted" in w.statusBar().currentMessage()
+    w.session.rig.clock.sleep(0.1)
+    qtbot.wait(300)  # a poll of the panel
+    assert seen == [] and drive.control.restarts == restarts and not drive.loading
+    assert not w.session.rig.generator.playback().running
+
+
+def test_restore_after_a_tune_goes_back_to_what_a_cancelled_sweep_left_playing(qtbot, tmp_path):
+    """The drive before the tune was the point this panel's own (cancelled) sweep left
+    playing: Restore previous drive plays that again."""
+    w = _window(qtbot, tmp_path, (("drive", DrivePanel), ("experiments", ExperimentsPanel)), VirtualClock())
+    try:
+        drive = w.show_panel("drive")
+        gen = w.session.rig.generator
+        start_drive(qtbot, drive)
+        type_into(qtbot, drive.f["B"], "2.5", enter=True)  # queued; Switch restarts (asked first)
+        qtbot.waitUntil(lambda: drive.queued is not None and not drive.loading, timeout=30000)
+        click(qtbot, drive.switch_button)
+        qtbot.mouseClick(drive.restart_box.button(QMessageBox.Yes), Qt.LeftButton)
+        qtbot.waitUntil(lambda: drive.queued is None and not drive.loading, timeout=30000)
+        # a plan below the drive playing (294.9 kHz): any point of it is the sweep's
+        for key, value in (("start_hz", "290 kHz"), ("stop_hz", "294k"), ("step_hz", "100")):
+            type_into(qtbot, drive.p[key], value)
+        qtbot.keyClick(drive.p["step_hz"].edit, Qt.Key_Return)
+        qtbot.waitUntil(lambda: drive.plan is not None, timeout=5000)
+        click(qtbot, drive.play_button)
+        job = drive.sweep_job
+        first_hz = drive.plan.points[0].freq_hz
+
+        def later_point() -> bool:
+            pb = gen.playback()
+            return pb.running and first_hz < float(pb.playing_info.get("freq_hz", 0)) < 294_500
+
+        qtbot.waitUntil(later_point, timeout=30000)
+        click(qtbot, drive.plan_progress.cancel_button)
+        qtbot.waitUntil(lambda: not job.is_running() and not drive.loading, timeout=30000)
+        assert job.state != "succeeded"
+        left = expected_playing(w.session)  # the sweep's point where it was cancelled, B = 2.50
+        assert "B = 2.50" in left and "294.9000 kHz" not in left
+        qtbot.waitUntil(lambda: drive.playing_label.text() == left, timeout=10000)
+
+        exp = w.show_panel("experiments")
+        exp.choice.setCurrentIndex(exp.choice.findData("tune"))
+        exp.set_params("tune", coarse_points=11, fine_points=9, nominal_hz=295_500)
+        exp.validators["tune"].revalidate()
+        click(qtbot, exp.start_button)
+        with qtbot.waitSignal(exp.job.done, timeout=120000):
+            pass
+        assert exp.result.status == "completed"
+
+        drive = w.show_panel("drive")
+        qtbot.waitUntil(lambda: drive.restore_button.isEnabled(), timeout=10000)
+        assert "play again what played before the tune" in drive.restore_button.toolTip()
+        click(qtbot, drive.restore_button)
+        box = drive.restart_box
+        if box is not None:  # the tune's gain was too small for the earlier drive: a restart, asked first
+            qtbot.mouseClick(box.button(QMessageBox.Yes), Qt.LeftButton)
+        qtbot.waitUntil(lambda: not drive.loading and drive.playing_label.text() == expected_playing(w.session)
+                        and drive_part(drive.playing_label.text()) == drive_part(left), timeout=30000)
+        assert "restored the drive of before the tune" in w.statusBar().currentMessage()
+    finally:
+        w.close()
