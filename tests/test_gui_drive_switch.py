@@ -390,3 +390,30 @@ def test_restore_after_a_tune_goes_back_to_what_a_cancelled_sweep_left_playing(q
         assert "restored the drive of before the tune" in w.statusBar().currentMessage()
     finally:
         w.close()
+
+
+def test_switch_says_why_it_is_disabled_and_the_lines_stay_short_at_1024x768(qtbot, vwindow):
+    w = vwindow
+    w.resize(1024, 768)
+    drive = w.show_panel("drive")
+    normal = drive.switch_button.property("normal_tip")
+    assert normal and "script trigger" in normal
+    assert not drive.switch_button.isEnabled()
+    assert drive.switch_button.toolTip() == "nothing queued: Load next first"
+    assert not drive.play_button.isEnabled() and drive.play_button.toolTip() == "no sweep plan: Plan sweep first"
+    assert not drive.stop_button.isEnabled() and drive.stop_button.toolTip() == "the drive is off"
+    start_drive(qtbot, drive)
+    qtbot.waitUntil(lambda: drive.stop_button.isEnabled(), timeout=10000)
+    assert drive.stop_button.toolTip() == drive.stop_button.property("normal_tip")
+    type_into(qtbot, drive.f["B"], "3", enter=True)  # beyond the headroom: the long restart reasons
+    qtbot.waitUntil(lambda: drive.queued is not None and not drive.loading, timeout=30000)
+    qtbot.waitUntil(lambda: drive.switch_button.isEnabled(), timeout=10000)
+    assert drive.switch_button.toolTip() == normal  # its own tooltip back
+    assert drive.queued_label.text().endswith(": Switch restarts the generator")
+    assert "above the gain set" in drive.queued_label.toolTip()
+    assert drive.next_switch_label.text().startswith("Switch would restart the generator")
+    assert "above the gain set" in drive.next_switch_label.toolTip()
+    qtbot.wait(50)  # the layout settles
+    for label in (drive.queued_label, drive.next_switch_label):
+        lines = label.height() / label.fontMetrics().lineSpacing()
+        assert lines < 2.6, (label.text(), lines)  # at most two lines at 1024 x 768

@@ -228,3 +228,83 @@ def test_a_lone_typed_gain_marks_the_other_and_start_stays_off(qtbot, window):
     qtbot.keyClick(z.f["ki"].edit, Qt.Key_Return)
     qtbot.waitUntil(lambda: z.start_button.isEnabled(), timeout=5000)
     assert not z.f["ki"].is_marked() and not z.f["kp"].is_marked()
+
+
+def test_hidden_entries_of_the_other_controller_kind_never_block_start(qtbot, window):
+    """PI chosen: a bad transfer-function entry (hidden) is not read; the form error
+    only names entries on show. A transfer function with an empty num uses kp, ki: a
+    bad (hidden) kp is shown at the num entry."""
+    z = window.show_panel("z")
+    assert z.kind.currentData() == "pi"
+    z.kind.setCurrentIndex(z.kind.findData("tf"))
+    _type(qtbot, z.f["num"], "abc")
+    qtbot.keyClick(z.f["num"].edit, Qt.Key_Return)
+    assert z.f["num"].is_marked() and not z.start_button.isEnabled()
+    assert "not valid (num" in z.start_button.toolTip()  # the disabled Start says why
+    z.kind.setCurrentIndex(z.kind.findData("pi"))  # num is hidden now
+    qtbot.waitUntil(lambda: z.start_button.isEnabled(), timeout=5000)
+    assert not z.form_error.isVisible() and not z.f["num"].is_marked()
+    assert z.start_button.toolTip() == z.start_button.property("normal_tip")  # its own tooltip back
+
+    _type(qtbot, z.f["num"], "")
+    _type(qtbot, z.f["kp"], "-5")
+    _type(qtbot, z.f["ki"], "1")
+    qtbot.keyClick(z.f["ki"].edit, Qt.Key_Return)
+    assert z.f["kp"].is_marked() and not z.start_button.isEnabled()
+    z.kind.setCurrentIndex(z.kind.findData("tf"))  # kp hidden, num empty: num is kp + ki/s
+    qtbot.waitUntil(lambda: z.f["num"].is_marked(), timeout=5000)
+    assert "empty num(s) is the PI controller" in z.f["num"].error_text() and "kp" in z.f["num"].error_text()
+    assert z.form_error.text().startswith("num:") and not z.start_button.isEnabled()
+    _type(qtbot, z.f["num"], "0.05, 0.5")  # a num of its own: the PI entries are not used
+    qtbot.keyClick(z.f["num"].edit, Qt.Key_Return)
+    qtbot.waitUntil(lambda: z.start_button.isEnabled(), timeout=5000)
+
+
+def test_disabled_loop_buttons_say_why(qtbot, window):
+    z = window.show_panel("z")
+    # the buttons' own tooltips (shown while enabled)
+    normal = {b: b.property("normal_tip") for b in (z.apply_button, z.enable_button, z.hold_button, z.stop_button,
+                                                    z.step_up, z.step_down)}
+    assert all(normal.values())
+    z.refresh(force=True)
+    assert not z.apply_button.isEnabled()
+    assert z.apply_button.toolTip() == "no loop running: Start loop applies the entries"
+    for b in (z.enable_button, z.hold_button, z.stop_button, z.step_up, z.step_down):
+        assert not b.isEnabled() and b.toolTip().startswith("no loop running"), (b.text(), b.toolTip())
+    qtbot.waitUntil(lambda: z.start_button.isEnabled(), timeout=5000)
+    qtbot.mouseClick(z.start_button, Qt.LeftButton)
+    loop = window.session.zloop
+    assert loop is not None and loop.running
+    z.refresh(force=True)
+    for b in (z.apply_button, z.hold_button, z.stop_button, z.step_up, z.step_down):
+        assert b.isEnabled() and b.toolTip() == normal[b], b.text()
+    assert not z.enable_button.isEnabled() and z.enable_button.toolTip() == "the loop is enabled already"
+    # the panel's reason, or the conflict guard's (the Z loop holds Z)
+    assert not z.start_button.isEnabled() and z.start_button.toolTip() in (
+        "the loop runs: Apply puts changed entries in effect", "running: the Z loop")
+    qtbot.mouseClick(z.hold_button, Qt.LeftButton)
+    assert not z.hold_button.isEnabled() and "held already" in z.hold_button.toolTip()
+    assert z.enable_button.isEnabled() and z.enable_button.toolTip() == normal[z.enable_button]
+    _type(qtbot, z.step, "0")
+    qtbot.keyClick(z.step.edit, Qt.Key_Return)
+    qtbot.waitUntil(lambda: not z.step_up.isEnabled(), timeout=5000)
+    z.refresh(force=True)
+    assert z.step_up.toolTip().startswith("the step is not valid: a step size > 0 nm")
+    qtbot.mouseClick(z.stop_button, Qt.LeftButton)
+    assert not loop.running
+    assert z.stop_button.toolTip() == "the loop is stopped (Z held): Start loop first"
+    assert z.hold_button.toolTip() == "the loop is stopped (Z held): Start loop first"
+
+
+def test_health_and_present_z_texts_carry_no_float_noise(qtbot, window):
+    from afm_lab.ui.z_panel import ms_text, z_text
+    from afm_lab.zcontrol.resolution import daq_lsb_v
+
+    assert ms_text(3.55e-15) == "0 ms" and ms_text(0.0305) == "30.5 ms" and ms_text(float("nan")) == "-"
+    assert z_text(9.9101e-19, z_nm_per_daq_v()) == "+0 V = +0 nm"
+    assert z_text(-4.4, 400.0) == "-4.4 V = -1760 nm"
+    assert z_text(daq_lsb_v(), 400.0).startswith("+0.00030518 V")  # one DAQ code is shown
+    z = window.show_panel("z")
+    assert "µm" in z.h["resolution"].text() and " um" not in z.h["resolution"].text()
+    axis = z.znm_plot.getAxis("left")
+    assert axis.labelUnits == "nm" and not axis.autoSIPrefix  # the empty chart reads nm, not (m)

@@ -142,7 +142,10 @@ def controller_from_values(v: dict) -> ZController:
         # is shown at the num entry the operator sees.
         try:
             num = _pi_gains(v)
+            ZController.from_pi(*num, v["period_s"], **kw)  # the gains' own checks (kp >= 0, ...)
         except InputError as exc:
+            if str(exc.field) not in ("kp", "ki"):
+                raise
             raise InputError("num", v["num"], f"empty num(s) is the PI controller, but {exc}") from None
     den = (1.0, 0.0) if den is None else den
     return ZController.from_tf(num, den, v["period_s"], **kw)
@@ -287,11 +290,15 @@ class ZPanel(Panel):
         # the marks are redrawn after each validation (which clears the entries' styles)
         self.form.validated.connect(self._mark_edited)
         self.form.invalidated.connect(self._mark_edited)
+        self.form.validated.connect(lambda *_: self._update_buttons())  # Start says why it is disabled
+        self.form.invalidated.connect(lambda *_: self._update_buttons())
         for key in CONTROLLER_KEYS:
             self.f[key].edit.returnPressed.connect(self.on_return)
         self.step_form = ValidatedForm({"dz_nm": self.step}, self._validate_step,
                                        guarded=[self.step_up, self.step_down], aliases={"step_v": "dz_nm"},
                                        parent=self)
+        self.step_form.validated.connect(lambda *_: self._update_buttons())
+        self.step_form.invalidated.connect(lambda *_: self._update_buttons())
 
         self._timer = QTimer(self)
         self._timer.setInterval(int(1000 / CHART_HZ))
