@@ -574,8 +574,10 @@ class DrivePanel(Panel):
         self._refresh_labels()
 
     def _ask_restart(self, reason: str, proceed) -> None:
-        """Ask before a switch that restarts the generator (non-blocking box: the window
-        stays live); ``proceed()`` runs on Yes, nothing happens otherwise."""
+        """Ask before a switch that restarts the generator: a non-modal box on top, so
+        STOP, WITHDRAW and their keys work while it is open. ``proceed()`` runs on Yes if
+        the generator still plays what it played when asked (read back); a STOP meanwhile
+        closes the box (``_void_restart_question``) and nothing restarts."""
         loop = self._running_loop()
         box = QMessageBox(QMessageBox.Question, "Restart the generator?",
                           f"This switch restarts the generator: {reason}.", QMessageBox.Yes | QMessageBox.Cancel,
