@@ -265,7 +265,7 @@ def test_disabled_loop_buttons_say_why(qtbot, window):
     # the buttons' own tooltips (shown while enabled)
     normal = {b: b.property("normal_tip") for b in (z.apply_button, z.enable_button, z.hold_button, z.stop_button,
                                                     z.step_up, z.step_down)}
-    assert all(normal.values())
+    assert all(normal[b] for b in (z.apply_button, z.enable_button, z.hold_button, z.stop_button))
     z.refresh(force=True)
     assert not z.apply_button.isEnabled()
     assert z.apply_button.toolTip() == "no loop running: Start loop applies the entries"

@@ -231,10 +231,9 @@ class ZPanel(Panel):
         loop_box.setLayout(grid)
 
         self.step = number_field_from(STEP_FIELD)
-        self.step_up = make_button("Step &up (towards tip)", self, lambda: self.apply_step(+1), "z_step_up",
-                                   "add the step to the controller output: the sample moves towards the tip")
-        self.step_down = make_button("Step &down", self, lambda: self.apply_step(-1), "z_step_down",
-                                     "subtract the step from the controller output: the sample moves away")
+        # No tooltip of their own (the labels say it): a tooltip on them says why they are disabled.
+        self.step_up = make_button("Step &up (towards tip)", self, lambda: self.apply_step(+1), "z_step_up")
+        self.step_down = make_button("Step &down", self, lambda: self.apply_step(-1), "z_step_down")
         self.step_total = QLabel("total step 0 nm", self)
         step_box = form_group("Operator step", [(STEP_FIELD.label, self.step), [self.step_up, self.step_down],
                                                 self.step_total], self)
