@@ -43,7 +43,8 @@ from afm_lab.ui.drive_entries import (
     load_next,
 )
 from afm_lab.ui.fields import ValidatedForm, number_field_from
-from afm_lab.ui.widgets import (Panel, ProgressBox, column, error_label, form_group, format_duration, make_button,
+from afm_lab.ui.widgets import (Panel, ProgressBox, column, error_label, explain_enabled, form_group, format_duration,
+                                make_button,
                                 make_table, panel_layout, vsplit)
 
 log = logging.getLogger("afm_lab.ui.drive")
@@ -89,25 +90,6 @@ def _same_drive(a: dict, b: dict) -> bool:
     """Two records' declared contents are the same drive (frequency, amplitude, B)."""
     return all(a.get(k) == b.get(k) for k in ("freq_hz", "drive_v", "B", "harmonics"))
 
-
-
-def explain_enabled(button, reason: str | None) -> None:
-    """Enable ``button`` when ``reason`` is None, else disable it with ``reason`` as its
-    tooltip; the button's normal tooltip (as it was first seen here) comes back once it
-    is enabled again. A tooltip set by someone else meanwhile (the conflict guard's
-    "the approach holds the generator") is left to them."""
-    normal = button.property("normal_tip")
-    if normal is None:
-        normal = button.toolTip()
-        button.setProperty("normal_tip", normal)
-    mine = button.property("why_disabled") or ""
-    button.setEnabled(reason is None)
-    if button.toolTip() not in (normal, mine):
-        return
-    text = normal if reason is None else reason
-    if button.toolTip() != text:
-        button.setToolTip(text)
-    button.setProperty("why_disabled", reason or "")
 
 
 def quantized_text(freq_hz: float, resolution_hz: float) -> str:

@@ -327,6 +327,25 @@ def panel_layout(panel: QWidget, columns: Iterable[QWidget], main: QWidget, size
     return splitter
 
 
+def explain_enabled(button, reason: str | None) -> None:
+    """Enable ``button`` when ``reason`` is None, else disable it with ``reason`` as its
+    tooltip; the button's normal tooltip (as it was first seen here) comes back once it
+    is enabled again. A tooltip set by someone else meanwhile (the conflict guard's
+    "the approach holds the generator") is left to them."""
+    normal = button.property("normal_tip")
+    if normal is None:
+        normal = button.toolTip()
+        button.setProperty("normal_tip", normal)
+    mine = button.property("why_disabled") or ""
+    button.setEnabled(reason is None)
+    if button.toolTip() not in (normal, mine):
+        return
+    text = normal if reason is None else reason
+    if button.toolTip() != text:
+        button.setToolTip(text)
+    button.setProperty("why_disabled", reason or "")
+
+
 # -- conflicts: buttons disabled before the click ------------------------------------------
 Resources = Union[tuple, Callable[[], tuple]]
 

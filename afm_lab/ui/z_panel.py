@@ -35,9 +35,8 @@ from afm_lab.config.limits import DAQ_6221, Z_CHAIN
 from afm_lab.config.params import describe, param
 from afm_lab.errors import InputError, InstrumentBusy, InstrumentError
 from afm_lab.ui import plots
-from afm_lab.ui.drive_panel import explain_enabled
 from afm_lab.ui.fields import ValidatedForm, number_field_from
-from afm_lab.ui.widgets import (Panel, column, error_label, form_group, hbox, make_button, panel_layout,
+from afm_lab.ui.widgets import (Panel, column, error_label, explain_enabled, form_group, hbox, make_button, panel_layout,
                                 vsplit)
 from afm_lab.zcontrol import ZController, ZLoop, pi_gains_or_default, z_nm_per_daq_v, z_resolution_nm
 from afm_lab.zcontrol.resolution import daq_lsb_v
