@@ -44,8 +44,7 @@ from afm_lab.ui.drive_entries import (
 )
 from afm_lab.ui.fields import ValidatedForm, number_field_from
 from afm_lab.ui.widgets import (Panel, ProgressBox, column, error_label, explain_enabled, form_group, format_duration,
-                                make_button,
-                                make_table, panel_layout, vsplit)
+                                make_button, make_table, panel_layout, vsplit)
 
 log = logging.getLogger("afm_lab.ui.drive")
 
