@@ -45,7 +45,8 @@ class AcquisitionSettings:
     sample_rate_hz: float = param(SCOPE_5122.default_sample_rate_hz, unit="S/s", label="Sample rate",
                                   help="digitizer sample rate")
     record_samples: int = param(1_000_000, unit="samples", label="Record length",
-                                help="record length (1 M samples: 40 ms at 25 MS/s; the card takes up to 4 M)")
+                                help="record length (1 M samples: 40 ms at 25 MS/s; the card takes up to 4 M)",
+                                min=1)
     vertical_range_vpp: float = param(10.0, unit="Vpp", label="Vertical range",
                                       help="input range, peak to peak (one of the digitizer's ranges)")
     trigger: str = param("immediate", unit="", label="Trigger", choices=TRIGGER_MODES,

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import re
+import sys
 from decimal import Decimal
 
 import numpy as np
@@ -125,8 +126,10 @@ def parse_number(text: str, field: str, unit: str = "") -> float:
     both as a unit and as a bare prefix (``5 m`` in a nm field), the unit wins (5 m).
     The decimal text is scaled exactly (``0.1k`` is the float nearest 100, not 0.1*1000).
 
-    Raises InputError naming ``field`` for empty text, text that is no number, inf or
-    nan, an unknown prefix or a unit other than the field's (``5 Hz`` in a V field)."""
+    ``-0`` is read as 0. Raises InputError naming ``field`` for empty text, text that is
+    no number, inf or nan, a nonzero number too small for a float (``1e-400``, which would
+    otherwise become 0), an unknown prefix or a unit other than the field's (``5 Hz`` in a
+    V field)."""
     raw = str(text)
     stripped = raw.strip()
     match = _NUMBER.match(stripped)
@@ -142,10 +145,15 @@ def parse_number(text: str, field: str, unit: str = "") -> float:
     if exponent is None:
         expected = f"a value in {unit} (with an SI prefix if wanted)" if unit else "a plain number (an SI prefix allowed, no unit)"
         raise InputError(field, raw, expected)
-    value = float(Decimal(number).scaleb(exponent))
+    exact = Decimal(number).scaleb(exponent)
+    value = float(exact)
     if not math.isfinite(value):
         raise InputError(field, raw, "a finite number")
-    return value
+    if value == 0 and exact != 0:
+        # a nonzero entry that underflowed: refused rather than silently taken as 0
+        raise InputError(field, raw, f"0 or a magnitude of at least {sys.float_info.min:.3g}"
+                         + (f" {unit}" if unit else ""))
+    return value + 0.0  # "-0" is 0 (-0.0 + 0.0 == +0.0)
 
 
 def format_si(value: float, unit: str = "") -> str:
@@ -182,12 +190,18 @@ def _decimal_text(d: Decimal) -> str:
 
 
 def nudge_text(text: str, steps: int, field: str, unit: str = "", step: float | None = None,
-               minimum: float | None = None, maximum: float | None = None) -> tuple[str, float]:
+               minimum: float | None = None, maximum: float | None = None,
+               min_inclusive: bool = True, max_inclusive: bool = True,
+               on_grid: bool = False) -> tuple[str, float]:
     """The entry ``text`` moved by ``steps`` steps, written as the operator wrote it (same
     prefix and unit): ``step`` (in ``unit``) or, when None, one unit of the last digit
-    typed (``294.9k`` -> ``295.0k``). The result is clamped to ``minimum``/``maximum``
-    (in ``unit``). Returns (text, value in ``unit``); raises InputError as
-    ``parse_number`` for text that is no number."""
+    typed (``294.9k`` -> ``295.0k``). ``on_grid``: ``step`` is the value's quantum (a
+    record length in multiples of 4), and the result lands on a multiple of it. An
+    integer-looking entry stays integer-looking (``399`` + 1.0 -> ``400``, not ``400.0``).
+    The result never passes ``minimum``/``maximum`` (in ``unit``): it is clamped to an
+    inclusive limit; a move onto or past an exclusive one (``> 0``) leaves the entry as it
+    is. Returns (text, value in ``unit``); raises InputError as ``parse_number`` for text
+    that is no number."""
     parse_number(text, field, unit)  # the refusal, if any, is parse_number's
     match = _NUMBER.match(text.strip())
     assert match is not None
@@ -197,16 +211,31 @@ def nudge_text(text: str, steps: int, field: str, unit: str = "", step: float | 
         increment = Decimal(1).scaleb(number.as_tuple().exponent)  # type: ignore[arg-type]
     else:
         increment = Decimal(repr(float(step))).normalize().scaleb(-exponent)
+    if on_grid and step is not None:
+        # to the grid first: the next multiple in the direction of the move
+        below = (number / increment).to_integral_value(rounding="ROUND_FLOOR") * increment
+        if below != number:
+            number = below if steps < 0 else below + increment
+            steps -= 1 if steps > 0 else -1
     moved = number + steps * increment
     value = float(moved.scaleb(exponent))
     clamp = None
-    if minimum is not None and value < minimum:
+    if minimum is not None and (value < minimum or (not min_inclusive and value <= minimum)):
         clamp = minimum
-    elif maximum is not None and value > maximum:
+        inclusive = min_inclusive
+    elif maximum is not None and (value > maximum or (not max_inclusive and value >= maximum)):
         clamp = maximum
+        inclusive = max_inclusive
     if clamp is not None:
+        if not inclusive:
+            return text.strip(), float(parse_number(text, field, unit))
         moved = Decimal(repr(float(clamp))).scaleb(-exponent)
-        value = float(clamp)
+        if on_grid and step is not None:  # the last multiple within the limit
+            rounding = "ROUND_FLOOR" if clamp == maximum else "ROUND_CEILING"
+            moved = (moved / increment).to_integral_value(rounding=rounding) * increment
+        value = float(moved.scaleb(exponent))
+    if "." not in match.group(1) and "e" not in match.group(1).lower() and moved == moved.to_integral_value():
+        moved = moved.quantize(Decimal(1))  # no ".0" added to an integer-looking entry
     digits = _decimal_text(moved)
     spacer = " " if match.group(2)[:1].isspace() else ""
     return (digits + spacer + suffix if suffix else digits), value

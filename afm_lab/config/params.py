@@ -40,7 +40,8 @@ class Param:
     ``limit_note`` is appended to the limit text (why the limit is there). ``cli`` is an
     extra, shorter option name kept for the command line (e.g. ``"target-nm"``).
     ``step`` (in ``unit``) is what the entry's Up/Down keys add or take away (None: one
-    unit of the last digit typed)."""
+    unit of the last digit typed); ``on_grid``: the step is the value's quantum (a record
+    length in multiples of 4 samples) and a nudge lands on a multiple of it."""
 
     default: Any
     unit: str
@@ -59,6 +60,7 @@ class Param:
     limit_note: str = ""
     cli: str = ""
     step: float | None = None
+    on_grid: bool = False
 
     # -- texts -------------------------------------------------------------------------
     @property
@@ -218,12 +220,13 @@ def param(default: Any, *, unit: str, label: str, help: str, kind: str | None = 
           min: float | None = None, max: float | None = None, min_inclusive: bool = True,
           max_inclusive: bool = True, optional: bool | None = None, none_means: str = "",
           choices: tuple = (), min_items: int = 0, limit_note: str = "", cli: str = "",
-          step: float | None = None):
+          step: float | None = None, on_grid: bool = False):
     """A dataclass field whose metadata holds the parameter's description (``Param``).
 
     ``unit`` is required (``""`` for a unitless value). ``kind`` defaults from the
     default's type (a None default needs it); ``optional`` defaults to ``default is
-    None``; ``step`` (in ``unit``, > 0) is the entry's Up/Down nudge. Raises TypeError for
+    None``; ``step`` (in ``unit``, > 0) is the entry's Up/Down nudge (``on_grid``: it is
+    the value's quantum). Raises TypeError for
     an unknown kind, a default outside the limits or a step that is not a positive number.
     """
     if kind is None:
@@ -235,7 +238,7 @@ def param(default: Any, *, unit: str, label: str, help: str, kind: str | None = 
     desc = Param(default=default, unit=unit, label=label, help=help, kind=kind, min=min, max=max,
                  min_inclusive=min_inclusive, max_inclusive=max_inclusive, optional=optional,
                  none_means=none_means, choices=tuple(choices), min_items=min_items, limit_note=limit_note,
-                 cli=cli, name=label, step=step)
+                 cli=cli, name=label, step=step, on_grid=on_grid)
     if step is not None and not (isinstance(step, Real) and math.isfinite(step) and step > 0):
         raise TypeError(f"parameter step must be a positive number, not {step!r}")
     try:

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from afm_lab.config.limits import FGEN_5421, LAB, SIM_INPUT, STEPS
-from afm_lab.config.params import param
+from afm_lab.config.params import DRIVE_FREQ_LIMITS, param
 from afm_lab.sim.physics.params import THESIS_MODEL
 
 
@@ -21,8 +21,9 @@ class DriveEntries:
     The record default is the DriveControl's (10 MS/s, 100 Hz resolution at 1e5 samples)."""
 
     freq_hz: float = param(LAB.resonance_hz, step=STEPS.freq_step_hz, unit="Hz", label="Frequency",
-                           help="drive frequency (quantized to the record)")
-    drive_v: float = param(LAB.drive_v, step=STEPS.drive_step_v, unit="V", label="A", help="first-harmonic amplitude A")
+                           help="drive frequency (quantized to the record)", **DRIVE_FREQ_LIMITS)
+    drive_v: float = param(LAB.drive_v, step=STEPS.drive_step_v, unit="V", label="A", help="first-harmonic amplitude A",
+                           min=0, min_inclusive=False, max=FGEN_5421.output_limit_v)
     B: float = param(0.0, step=STEPS.b_step, unit="", label="B", help="second-harmonic gain B (eq. 22)",
                    limit_note="-(limit/A - 1) <= B <= limit/A - 1: the peak A(1 + |B|) within the output limit (eq. 23)")
     K_nm: float = param(20.0, unit="nm", label="K", help="trajectory amplitude K (eq. 18)")
@@ -36,8 +37,9 @@ class DriveEntries:
                                        min_inclusive=False, max=SIM_INPUT.max_drive_gain_nm_per_v,
                                        help="free amplitude per drive volt at resonance (from calibration)")
     resonance_hz: float = param(LAB.resonance_hz, step=STEPS.freq_step_hz, unit="Hz", label="Resonance",
-                                help="cantilever resonance (from tuning)")
+                                help="cantilever resonance (from tuning)", **DRIVE_FREQ_LIMITS)
     sample_rate_hz: float = param(FGEN_5421.max_sample_rate_hz / 10, unit="S/s", label="Sample rate",
                                   help="generator sample rate")
     n_samples: int = param(LAB.drive_record_samples // 10, unit="samples", label="Record length",
-                           help="record length N")
+                           help="record length N", min=FGEN_5421.min_waveform_samples,
+                           step=FGEN_5421.waveform_quantum_samples, on_grid=True)

@@ -208,8 +208,8 @@ class ParamsForm(QWidget):
                 layout.addRow(label, box)
                 continue
             field = NumberField(d.name, d.format(d.default), d.unit, d.help_text(), kind="text", step=d.step,
-                                minimum=d.min if d.min_inclusive else None,
-                                maximum=d.max if d.max_inclusive else None, nudge=d.kind in ("float", "int"))
+                                minimum=d.min, maximum=d.max, min_inclusive=d.min_inclusive,
+                                max_inclusive=d.max_inclusive, on_grid=d.on_grid, nudge=d.kind in ("float", "int"))
             self.fields[d.name] = field
             layout.addRow(label, field)
 

@@ -27,6 +27,9 @@ _INVALID_STYLE = "QLineEdit { border: 2px solid #c62828; background: #fff3f3; }"
 _ERROR_LABEL_STYLE = "color: #c62828; font-size: 9pt;"
 
 
+#: What an empty optional entry shows (the tooltip says what empty means in full).
+EMPTY_PLACEHOLDER = "empty: auto"
+
 #: Keys that nudge a number entry, and by how many steps.
 _NUDGE_KEYS = {Qt.Key_Up: 1, Qt.Key_Down: -1, Qt.Key_PageUp: 10, Qt.Key_PageDown: -10}
 
@@ -38,7 +41,11 @@ class NumberField(QWidget):
     ``kind`` is ``"float"``, ``"int"`` or ``"text"`` (kept as text, parsed by the owner).
     Numbers are read in ``unit`` with SI prefixes (``parse_number``). ``step`` (in
     ``unit``; None: one unit of the last digit typed) is the Up/Down nudge, ten of them
-    for PageUp/PageDown or with Shift; ``minimum``/``maximum`` clamp it. ``nudge``
+    for PageUp/PageDown or with Shift; ``minimum``/``maximum`` bound it (inclusive: the
+    nudge clamps to it; exclusive: a nudge onto or past it is not made); ``on_grid``: the
+    step is the value's quantum and a nudge lands on a multiple of it. ``check`` (e.g.
+    ``Param.check``) is applied by ``value`` to a parsed number: the field's own limits,
+    checked before the panel's whole-form check. ``nudge``
     (default: a number kind) allows it on a ``"text"`` entry that holds one number (an
     optional number). A nudge sets the text, so ``edited`` is emitted as for typing.
     ``submitted`` is emitted on Return/Enter (``edit.returnPressed``).
@@ -59,6 +66,10 @@ class NumberField(QWidget):
         minimum: float | None = None,
         maximum: float | None = None,
         nudge: bool | None = None,
+        min_inclusive: bool = True,
+        max_inclusive: bool = True,
+        on_grid: bool = False,
+        check: Callable[[Any], Any] | None = None,
     ) -> None:
         super().__init__(parent)
         self.key = key
@@ -67,6 +78,10 @@ class NumberField(QWidget):
         self.step = step
         self.minimum = minimum
         self.maximum = maximum
+        self.min_inclusive = min_inclusive
+        self.max_inclusive = max_inclusive
+        self.on_grid = on_grid
+        self._check = check
         self.nudges = kind in ("float", "int") if nudge is None else nudge
         self.edit = QLineEdit(self._format(default), self)
         self.edit.setObjectName(f"field_{key}")
@@ -114,7 +129,8 @@ class NumberField(QWidget):
         if self.kind == "int" and step is None:
             step = 1.0
         try:
-            new_text, _value = nudge_text(text, steps, self.key, self.unit, step, self.minimum, self.maximum)
+            new_text, _value = nudge_text(text, steps, self.key, self.unit, step, self.minimum, self.maximum,
+                                          self.min_inclusive, self.max_inclusive, self.on_grid)
         except InputError:
             return False
         if self.kind == "int" and not float(_value).is_integer():
@@ -144,11 +160,16 @@ class NumberField(QWidget):
         text = self.text()
         if self.kind == "text":
             return text
-        number = parse_number(text, self.key, self.unit)
+        number: float | int = parse_number(text, self.key, self.unit)
         if self.kind == "int":
             if number != int(number):
                 raise InputError(self.key, text, "a whole number is required")
-            return int(number)
+            number = int(number)
+        if self._check is not None:
+            try:
+                self._check(number)
+            except InputError as err:  # named as this field, the text as typed
+                raise InputError(self.key, text, err.limit, err.detail) from None
         return number
 
     # -- marking --
@@ -176,18 +197,20 @@ def number_field_from(d: Param, key: str | None = None, parent: QWidget | None =
     ``Param.format`` writes it), its unit beside the entry and ``Param.help_text`` (the
     CLI's ``--help`` line) as the tooltip. ``key`` (default the field name) names the
     entry. A required number parses as one; an optional or a list field stays text for
-    the owner to parse (``Param.parse``: empty is None). The description's ``step``
-    and inclusive limits set the Up/Down nudge and its clamp."""
+    the owner to parse (``Param.parse``: empty is None). The description's ``step`` and
+    limits set the Up/Down nudge and its bounds; a number is checked against the
+    description (``Param.check``) when read, so the field is marked for its own limit.
+    An optional entry shows the short placeholder ``empty: auto`` (what empty means, in
+    full, is in the tooltip)."""
     numeric = d.kind in ("float", "int") and not d.optional
-    # Clamp a nudge to inclusive limits only: an exclusive one (> 0) is left to the check.
     field = NumberField(key or d.name, d.format(d.default), d.unit, d.help_text(),
                         kind=d.kind if numeric else "text", parent=parent, step=d.step,
-                        minimum=d.min if d.min_inclusive else None,
-                        maximum=d.max if d.max_inclusive else None,
-                        nudge=d.kind in ("float", "int"))
+                        minimum=d.min, maximum=d.max, min_inclusive=d.min_inclusive,
+                        max_inclusive=d.max_inclusive, on_grid=d.on_grid,
+                        nudge=d.kind in ("float", "int"), check=d.check if numeric else None)
     if d.optional and d.none_means:
-        # an empty optional entry means something: say what, in the entry itself
-        field.edit.setPlaceholderText(f"empty: {d.none_means}")
+        # short, so it is never cut off in a narrow entry; the tooltip says it in full
+        field.edit.setPlaceholderText(EMPTY_PLACEHOLDER)
     return field
 
 

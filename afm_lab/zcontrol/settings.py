@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from afm_lab.config.limits import LAB, STEPS
+from afm_lab.config.limits import LAB, SIZES, STEPS
 from afm_lab.config.params import param
 
 _PI_NOTE = "the PI gain matched to the Z chain and the filter tau (both gains empty; one alone is refused)"
@@ -19,18 +19,20 @@ class ZLoopSettings:
     the loop period, the feedback low-pass and the reference of the RMS error."""
 
     kp: float | None = param(None, step=STEPS.gain_step, unit="V/V", label="kp", help="proportional gain", kind="float",
-                             none_means=_PI_NOTE)
+                             min=0, max=SIZES.max_loop_gain, none_means=_PI_NOTE)
     ki: float | None = param(None, step=STEPS.gain_step, unit="V/(V s)", label="ki", help="integral gain", kind="float",
-                             none_means=_PI_NOTE)
+                             min=0, max=SIZES.max_loop_gain, none_means=_PI_NOTE)
     num: tuple | None = param(None, unit="", label="num(s)", kind="floats",
                               help="controller numerator coefficients, highest power of s first (instead of PI)",
                               none_means="PI control with kp, ki")
     den: tuple | None = param(None, unit="", label="den(s)", kind="floats",
                               help="controller denominator coefficients, highest power of s first",
                               none_means="PI control (1, 0)")
-    period_s: float = param(LAB.zloop_period_s, unit="s", label="Period", help="loop period (deadline scheduled)")
+    period_s: float = param(LAB.zloop_period_s, unit="s", label="Period", help="loop period (deadline scheduled)",
+                             min=LAB.zloop_period_range_s[0], max=LAB.zloop_period_range_s[1])
     filter_tau_s: float = param(LAB.zloop_filter_tau_s, unit="s", label="Filter tau",
-                                help="feedback low-pass time constant")
+                                help="feedback low-pass time constant (0: no filter)", min=0,
+                                max=LAB.zloop_max_filter_tau_s)
     reference_v: float = param(LAB.zloop_reference_v, step=STEPS.reference_step_v, unit="V", label="Reference",
                                help="reference of the RMS error")
 
