@@ -8,6 +8,7 @@ import pytest
 from PySide6.QtCore import Qt
 
 from afm_lab.config.limits import STEPS
+from afm_lab.errors import InputError
 from afm_lab.ui.drive_panel import DrivePanel
 from afm_lab.ui.fields import NumberField
 from afm_lab.ui.session import Session
@@ -200,3 +201,61 @@ def test_procedure_entries_nudge_by_their_described_step(qtbot, session):
     qtbot.keyClick(freq.edit, Qt.Key_Down)
     assert freq.text() == "294.89k"
     assert exp.param_forms["approach"].descriptions["freq_hz"].parse(freq.text()) == 294890.0
+
+
+def test_record_length_steps_by_its_quantum(qtbot, panel):
+    n = panel.f["n_samples"]
+    _type(qtbot, n, "100000")
+    qtbot.keyClick(n.edit, Qt.Key_Up)
+    assert n.text() == "100004"
+    _type(qtbot, n, "100k")  # typed with a prefix: stepped in kind, still by 4 samples
+    qtbot.keyClick(n.edit, Qt.Key_Up)
+    assert n.value() == 100004
+    _type(qtbot, n, "100002")  # off the grid: the next multiple in the key's direction
+    qtbot.keyClick(n.edit, Qt.Key_Down)
+    assert n.text() == "100000"
+    _validated(qtbot, panel)
+    assert not n.is_marked() and panel.load_button.isEnabled()
+
+
+def test_a_never_nudges_to_zero_or_below(qtbot, panel):
+    a = panel.f["drive_v"]
+    _type(qtbot, a, "25 mV")
+    for _ in range(30):
+        qtbot.keyClick(a.edit, Qt.Key_Down)
+    assert a.text() == "1 mV"  # A > 0: the last step above the limit
+    for _ in range(3):
+        qtbot.keyClick(a.edit, Qt.Key_Down)
+    assert a.text() == "1 mV"
+    _validated(qtbot, panel)
+    assert not a.is_marked()
+
+
+def test_b_page_up_keeps_an_integer_entry_integer(qtbot, panel):
+    b = panel.f["B"]
+    _type(qtbot, b, "389")
+    qtbot.keyClick(b.edit, Qt.Key_PageUp)
+    assert b.text() == "390"  # not "390.0"
+    _validated(qtbot, panel)
+    assert not b.is_marked()
+
+
+@pytest.mark.parametrize("key, text", [("resonance_hz", "5 Hz"), ("resonance_hz", "1e300"), ("Q", "1e300"),
+                                       ("freq_hz", "1e300"), ("drive_v", "-5 mV"), ("n_samples", "8")])
+def test_entries_an_operator_would_question_are_marked(qtbot, panel, key, text):
+    _type(qtbot, panel.f[key], text)
+    _validated(qtbot, panel)
+    field = panel.f[key]
+    assert field.is_marked() and not panel.load_button.isEnabled(), (key, text, field.error_text())
+    others = [k for k, f in panel.f.items() if f.is_marked() and k != key]
+    assert others == []
+
+
+def test_an_underflow_is_refused_and_minus_zero_is_zero(qtbot):
+    field = NumberField("handover_s", 8.0, "s", minimum=0)
+    qtbot.addWidget(field)
+    _type(qtbot, field, "-0")
+    assert field.value() == 0.0 and str(field.value()) == "0.0"
+    _type(qtbot, field, "1e-400")
+    with pytest.raises(InputError, match="magnitude of at least"):
+        field.value()

@@ -215,3 +215,24 @@ def test_cli_refuses_bad_or_out_of_range_si_entries_in_one_line(capsys, argv, fi
     lines = captured.err.strip().splitlines()
     assert captured.out == "" and len(lines) == 1
     assert lines[0].startswith(f"afm-lab: error: {field}=") and limit in lines[0], lines[0]
+
+
+def test_minus_zero_reads_as_zero_and_an_underflow_is_refused():
+
+    value = parse_number("-0", "handover_s", "s")
+    assert value == 0.0 and math.copysign(1.0, value) == 1.0
+    with pytest.raises(InputError, match="handover_s.*magnitude of at least"):
+        parse_number("1e-400", "handover_s", "s")
+    assert parse_number("0e-400", "handover_s", "s") == 0.0  # a zero typed as zero is 0
+
+
+def test_nudges_respect_quanta_exclusive_limits_and_integer_entries():
+
+    assert nudge_text("100000", 1, "n", "samples", 4, 16, None, on_grid=True)[0] == "100004"
+    assert nudge_text("100k", 1, "n", "samples", 4, 16, None, on_grid=True)[0] == "100.004k"
+    assert nudge_text("100002", 1, "n", "samples", 4, 16, None, on_grid=True)[0] == "100004"
+    assert nudge_text("20", -10, "n", "samples", 4, 16, None, on_grid=True)[0] == "16"
+    assert nudge_text("1 mV", -3, "A", "V", 0.001, 0, 10, min_inclusive=False)[0] == "1 mV"
+    assert nudge_text("399", 10, "B", "", 0.1)[0] == "400"
+    assert nudge_text("399.5", 10, "B", "", 0.1)[0] == "400.5"
+    assert nudge_text("9.5", 10, "A", "V", 0.1, 0, 10)[0] == "10.0"  # clamped to the limit

@@ -221,6 +221,9 @@ class SimInputLimits:
     #: Cantilever stiffness and drive gain (free amplitude per drive volt) of a design.
     max_k_n_per_m: float = 1e4
     max_drive_gain_nm_per_v: float = 1e6
+    #: Cantilever resonance: AFM cantilevers resonate from about 1 kHz (soft contact
+    #: levers) to a few MHz; below this a typed resonance is a slip (5 Hz for 5 kHz).
+    min_resonance_hz: float = 1e3
     #: Normalized time of a step trace (step time + trace after it), tau.
     max_trace_tau: float = 1e6
 

@@ -37,7 +37,8 @@ class DriveEntries:
                                        min_inclusive=False, max=SIM_INPUT.max_drive_gain_nm_per_v,
                                        help="free amplitude per drive volt at resonance (from calibration)")
     resonance_hz: float = param(LAB.resonance_hz, step=STEPS.freq_step_hz, unit="Hz", label="Resonance",
-                                help="cantilever resonance (from tuning)", **DRIVE_FREQ_LIMITS)
+                                help="cantilever resonance (from tuning)", min=SIM_INPUT.min_resonance_hz,
+                                max=DRIVE_FREQ_LIMITS["max"], limit_note=DRIVE_FREQ_LIMITS["limit_note"])
     sample_rate_hz: float = param(FGEN_5421.max_sample_rate_hz / 10, unit="S/s", label="Sample rate",
                                   help="generator sample rate")
     n_samples: int = param(LAB.drive_record_samples // 10, unit="samples", label="Record length",
