@@ -94,6 +94,7 @@ def test_save_and_load_restores_every_panel_and_touches_no_instrument(qtbot, win
     w = window
     rig = w.session.rig
     path = tmp_path / "presets" / "lab.toml"
+    path.parent.mkdir()  # the file dialog offers existing folders only
     _set_entries(qtbot, w, "2.5", "1.5", "200000", "0.7", "0.95:1.05:0.01")
     acq = w.panels["acquisition"]
     qtbot.mouseClick(acq.show_filtered, Qt.LeftButton)  # a check box
@@ -262,3 +263,41 @@ def test_build_window_loads_a_preset(qtbot, tmp_path):
     assert w.panels["z"].kind.currentData() == "pi"  # by label
     assert w.presets.last_report.problems == []
     w.close()
+
+
+def test_every_bad_z_value_of_a_preset_is_reported_and_none_is_loaded(qtbot, window, tmp_path, monkeypatch):
+    w = window
+    z = w.panels["z"]
+    path = tmp_path / "z.toml"
+    path.write_text("[preset]\nformat = 1\n[z]\nkp = '-1'\nki = ''\nperiod_s = '0'\n")
+    period_before, kp_before = z.f["period_s"].text(), z.f["kp"].text()
+    _patch_dialogs(monkeypatch, open_path=path)
+    _choose(qtbot, w, "File", "Load preset...")
+    problems = "\n".join(w.presets.last_report.problems)
+    assert "(kp) = '-1' not loaded" in problems and "(period_s) = '0' not loaded" in problems, problems
+    assert len(w.presets.last_report.problems) == 2
+    assert z.f["period_s"].text() == period_before and z.f["kp"].text() == kp_before
+    assert not z.f["period_s"].is_marked() and not z.f["kp"].is_marked()
+    w.presets.dialog.close()
+
+
+def test_a_table_where_a_value_belongs_is_reported_as_a_table(qtbot, window, tmp_path, monkeypatch):
+    w = window
+    path = tmp_path / "t.toml"
+    path.write_text("[preset]\nformat = 1\n[acquisition]\nrecord_samples = {a=1}\n")
+    _patch_dialogs(monkeypatch, open_path=path)
+    _choose(qtbot, w, "File", "Load preset...")
+    problems = w.presets.last_report.problems
+    assert len(problems) == 1 and "(record_samples) = {'a': 1} not loaded: a table, expected a value" in problems[0]
+    w.presets.dialog.close()
+
+
+def test_save_into_a_folder_that_does_not_exist_is_refused(qtbot, window, tmp_path, monkeypatch):
+    w = window
+    target = tmp_path / "no_such_folder" / "x.toml"
+    _patch_dialogs(monkeypatch, save_path=target)
+    _choose(qtbot, w, "File", "Save preset...")
+    assert not target.parent.exists()
+    status = w.statusBar().currentMessage()
+    assert "not saved" in status and "no_such_folder" in status and "preset saved" not in status
+    w.presets.dialog.close()

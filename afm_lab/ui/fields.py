@@ -44,8 +44,9 @@ class NumberField(QWidget):
     for PageUp/PageDown or with Shift; ``minimum``/``maximum`` bound it (inclusive: the
     nudge clamps to it; exclusive: a nudge onto or past it is not made); ``on_grid``: the
     step is the value's quantum and a nudge lands on a multiple of it. ``check`` (e.g.
-    ``Param.check``) is applied by ``value`` to a parsed number: the field's own limits,
-    checked before the panel's whole-form check. ``nudge``
+    ``Param.check``) is applied by ``value`` to a parsed number (to the text of a
+    ``"text"`` entry, e.g. ``Param.parse``): the field's own limits, checked before the
+    panel's whole-form check. ``nudge``
     (default: a number kind) allows it on a ``"text"`` entry that holds one number (an
     optional number). A nudge sets the text, so ``edited`` is emitted as for typing.
     ``submitted`` is emitted on Return/Enter (``edit.returnPressed``).
@@ -159,6 +160,8 @@ class NumberField(QWidget):
         ``InputError`` naming this field when it is not a number in that unit."""
         text = self.text()
         if self.kind == "text":
+            if self._check is not None:
+                self._check(text)  # e.g. ``Param.parse``: the owner parses it again
             return text
         number: float | int = parse_number(text, self.key, self.unit)
         if self.kind == "int":
@@ -207,11 +210,17 @@ def number_field_from(d: Param, key: str | None = None, parent: QWidget | None =
                         kind=d.kind if numeric else "text", parent=parent, step=d.step,
                         minimum=d.min, maximum=d.max, min_inclusive=d.min_inclusive,
                         max_inclusive=d.max_inclusive, on_grid=d.on_grid,
-                        nudge=d.kind in ("float", "int"), check=d.check if numeric else None)
+                        nudge=d.kind in ("float", "int"), check=d.check if numeric else _parse_check(d))
     if d.optional and d.none_means:
         # short, so it is never cut off in a narrow entry; the tooltip says it in full
         field.edit.setPlaceholderText(EMPTY_PLACEHOLDER)
     return field
+
+
+def _parse_check(d: Param) -> Callable[[str], Any]:
+    """A text entry's own check: ``d.parse`` of the text (its kind and limits; empty is
+    None for an optional one), raising InputError named after the description."""
+    return d.parse
 
 
 class ValidatedForm(QObject):

@@ -38,7 +38,7 @@ import logging
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping, cast
+from typing import TYPE_CHECKING, Any, Iterable, Mapping, cast
 
 from PySide6.QtCore import QObject, QSettings, Qt, Signal, Slot
 from PySide6.QtGui import QAction
@@ -57,7 +57,7 @@ from PySide6.QtWidgets import (
 )
 
 from afm_lab.errors import InputError, InputFileError
-from afm_lab.files import write_text
+from afm_lab.files import OutputError, write_text
 from afm_lab.ui.fields import NumberField, ValidatedForm
 from afm_lab.ui.persistence import ValueStore, is_layout, set_widget_value, widget_value
 
@@ -116,14 +116,22 @@ def _nest(values: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+def _flatten(table: Mapping[str, Any], known: Iterable[str] = ()) -> dict[str, Any]:
+    """A section's table with sub-tables as dotted keys (``tune.f_hz``, as ``_nest``
+    writes them); a table under a key that is itself an entry (``known``) stays a table,
+    so the entry refuses it as a table rather than as unknown dotted keys."""
+    known = set(known)
     out: dict[str, Any] = {}
-    for key, value in table.items():
-        name = f"{prefix}.{key}" if prefix else str(key)
-        if isinstance(value, dict):
-            out.update(_flatten(value, name))
-        else:
-            out[name] = value
+
+    def walk(sub: Mapping[str, Any], prefix: str) -> None:
+        for key, value in sub.items():
+            name = f"{prefix}.{key}" if prefix else str(key)
+            if isinstance(value, dict) and name not in known:
+                walk(value, name)
+            else:
+                out[name] = value
+
+    walk(table, "")
     return out
 
 
@@ -213,6 +221,8 @@ def checked_value(w: QWidget, key: str, value: Any) -> Any:
     """``value`` from a preset as entry ``w`` stores it; InputError naming ``key`` when it
     cannot be (a table or list, a choice the entry does not offer, a number outside a spin
     box's range, a check box given anything but true/false)."""
+    if isinstance(value, dict):
+        raise InputError(key, value, "a table, expected a value")
     if isinstance(w, (NumberField, QLineEdit)):
         if isinstance(value, bool) or not isinstance(value, (str, int, float)):
             raise InputError(key, value, "a text or a number")
@@ -329,7 +339,7 @@ def load_preset_into(panels: Mapping[str, "Panel"], data: Mapping[str, Any], pat
         if panel is None or not isinstance(table, dict):
             report.problems.append(f"unknown section [{section}] ignored")
             continue
-        load_into_panel(panel, _flatten(table), report, section)
+        load_into_panel(panel, _flatten(table, preset_entries(panel)), report, section)
     return report
 
 
@@ -460,6 +470,9 @@ class PresetMenu(QObject):
         sections = {key: panel_values(panel) for key, panel in panels.items()}
         titles = {key: panel.title for key, panel in panels.items()}
         try:
+            folder = Path(path).expanduser().parent
+            if not folder.is_dir():  # as the file dialog would: a preset goes into a folder that exists
+                raise OutputError("preset", path, "a file in an existing folder", f"no folder {folder}")
             out = write_text(path, preset_text(sections, titles), overwrite=overwrite, field="preset")
         except InputError as exc:
             self._error("Preset not saved", f"preset not saved: {exc}")
