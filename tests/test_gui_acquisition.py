@@ -201,3 +201,46 @@ def test_display_analysis_is_the_analysis_modules_own():
     assert np.ptp(a[e - 8:-(e - 8)]) > 2e-3 * np.median(a)  # 8 cycles fewer trimmed: the ringing shows
     given = analyze_for_display(rec, 295_000.0, 30e3, False)
     assert given.freq_source == "given" and given.bandwidth_hz == 30e3 and given.edge_cycles == 0
+
+
+def test_acquisition_text_at_1024x768_is_si_and_whole(qtbot, tmp_path):
+    """Band and amplitude in SI prefixes (``58.88 kHz``, ``85 µV``, not ``5.888e+04``),
+    the lock-in text not cut off at the bottom of its column, and a short placeholder on
+    the optional Drive f entry (its meaning in full in the tooltip)."""
+    import re
+
+    from afm_lab.ui.widgets import ColumnScroll
+
+    w = open_window(qtbot, tmp_path, PANELS)
+    w.resize(1024, 768)
+    drive = w.panels["drive"]
+    qtbot.mouseClick(drive.load_button, Qt.LeftButton)
+    qtbot.waitUntil(lambda: drive.playing is not None, timeout=10000)
+    panel = w.show_panel("acquisition")
+    _type(qtbot, panel.f["record_samples"], "200k")
+    qtbot.waitUntil(panel.acquire_button.isEnabled, timeout=5000)
+    qtbot.mouseClick(panel.acquire_button, Qt.LeftButton)
+    qtbot.waitUntil(lambda: panel.view is not None and bool(panel.lockin_info.text()), timeout=30000)
+    info = panel.analysis_info.text()
+    assert re.search(r"band \d+(\.\d+)? kHz;", info), info
+    assert re.search(r"amplitude \d\.\d+ V ± \d+(\.\d+)? [µm]?V \(mean", info), info
+    assert "e+" not in info and "e-" not in info
+    for scroll in panel.findChildren(ColumnScroll):
+        bar = scroll.verticalScrollBar()
+        bar.setValue(bar.maximum())  # as the operator scrolls to the end of the column
+    qtbot.wait(50)
+    for label in (panel.lockin_info, panel.analysis_info, *panel.lockin_labels.values()):
+        assert label.height() >= label.heightForWidth(label.width()), label.text()
+        scroll = next(s for s in panel.findChildren(ColumnScroll) if s.isAncestorOf(label))
+        bottom = label.mapTo(scroll.viewport(), label.rect().bottomLeft()).y()
+        assert bottom <= scroll.viewport().height(), label.text()
+    freq = panel.a["freq_hz"].edit
+    assert len(freq.placeholderText()) <= 12 and "estimated from the spectrum" in freq.toolTip()
+    w.close()
+
+
+def _type(qtbot, field, text: str) -> None:
+    """Replace an entry's text by typing (select all, then the new text)."""
+    field.edit.setFocus()
+    qtbot.keyClick(field.edit, Qt.Key_A, Qt.ControlModifier)
+    qtbot.keyClicks(field.edit, text)

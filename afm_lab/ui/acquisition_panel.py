@@ -43,6 +43,7 @@ from afm_lab.config.limits import SCOPE_5122
 from afm_lab.config.params import describe
 from afm_lab.errors import InputError, InstrumentBusy, InstrumentError
 from afm_lab.instruments.base import Record
+from afm_lab.parsing import format_si
 from afm_lab.ui import plots
 from afm_lab.ui.fields import ValidatedForm, number_field_from
 from afm_lab.ui.widgets import (Panel, ProgressBox, column, error_label, form_group, make_button, panel_layout,
@@ -155,6 +156,14 @@ def drive_readback(generator) -> dict:
     except (InstrumentError, NotImplementedError, AttributeError):
         return {}
     return dict(pb.playing_info) if pb.running and pb.playing_info else {}
+
+
+def si_text(value: float, unit: str, digits: int = 4) -> str:
+    """``value`` (in ``unit``) rounded to ``digits`` significant digits, with an SI prefix
+    (``format_si``; micro written µ): ``58880.2, "Hz"`` -> ``"58.88 kHz"``, ``8.5e-05, "V"``
+    -> ``"85 µV"``. Raises InputError for inf or nan."""
+    text = format_si(float(f"{value:.{digits}g}"), unit)
+    return text.replace(f" u{unit}", f" µ{unit}")
 
 
 def format_lockin(result) -> str:
@@ -550,8 +559,9 @@ class AcquisitionPanel(Panel):
         self._set_harmonic_lines(spec, display.drive_harmonics)
         edges = f" ({view.edge_cycles} filter-settling cycles at each end not shown)" if view.edge_cycles else ""
         self.analysis_info.setText(
-            f"f = {view.freq_hz:.1f} Hz ({view.freq_source}), band {view.bandwidth_hz:.4g} Hz; "
-            f"{display.n_shown} cycles{edges}, amplitude {display.mean_v:.4g} V ± {display.std_v:.2g} V (mean ± σ)")
+            f"f = {view.freq_hz:.1f} Hz ({view.freq_source}), band {si_text(view.bandwidth_hz, 'Hz')}; "
+            f"{display.n_shown} cycles{edges}, amplitude {si_text(display.mean_v, 'V')} ± "
+            f"{si_text(display.std_v, 'V', 2)} (mean ± σ)")
         if view.freq_source != "given" and rec.n_samples > 1:
             # The first cycles past the filter's settling (the record start when unfiltered).
             t0 = float(view.cycle_time_s[view.edge_cycles]) if view.cycle_time_s.size else 0.0
