@@ -6,7 +6,7 @@ Enter validates and starts nothing; the buttons' mnemonics."""
 from __future__ import annotations
 
 import pytest
-from PySide6.QtCore import Qt
+from PySide6.QtCore import QPointF, Qt
 
 from afm_lab.clock import VirtualClock
 from afm_lab.ui.experiments_panel import ExperimentsPanel
@@ -49,7 +49,7 @@ def _rows(panel):
     return {t.item(r, 0).text(): t.item(r, 1).text() for r in range(t.rowCount())}
 
 
-def test_an_approach_shows_a_summary_labelled_rows_and_the_contact_view(qtbot, panel):
+def test_an_approach_shows_a_summary_labelled_rows_and_the_contact_view(qtbot, panel, tmp_path):
     _choose(panel, "approach")
     _type(qtbot, panel, "approach", "handover_s", "1")
     assert panel.start_button.isEnabled(), panel.form_error.text()
@@ -80,6 +80,19 @@ def test_an_approach_shows_a_summary_labelled_rows_and_the_contact_view(qtbot, p
     assert x_hi - x_lo < 0.2 * (f_hi - f_lo)  # readable around contact, the full view beside it
     items = zoom.getPlotItem().listDataItems()
     assert items and all(it.getData()[0].size <= len(res.trace_kind) for it in items)
+    # its key covers neither the contact points nor the dashed setpoint line
+    legend = panel.zoom_legend
+    assert legend.isVisible() and legend.items
+    box = legend.sceneBoundingRect()
+    vb = zoom.getPlotItem().getViewBox()
+    (vx_lo, vx_hi), (vy_lo, vy_hi) = vb.viewRange()
+    for item in items:
+        for x, y in zip(*item.getData()):
+            if vx_lo <= x <= vx_hi and vy_lo <= y <= vy_hi:
+                assert not box.contains(vb.mapViewToScene(QPointF(x, y))), (x, y)
+    setpoint = vb.mapViewToScene(QPointF(x_lo, res.setpoint_amplitude_v)).y()
+    assert box.top() > setpoint  # the key is wholly below the setpoint line
+    panel.grab().save(str(tmp_path / "approach.png"))
     # the other procedures have no second view
     _choose(panel, "tune")
     assert not panel.zoom_plot.isVisible()

@@ -46,6 +46,8 @@ from afm_lab.ui.workers import REFRESH_HZ
 
 log = logging.getLogger("afm_lab.ui.experiments")
 
+#: Share of the view around contact, at its bottom, kept free of points for its key.
+ZOOM_KEY_ROOM = 0.3
 #: Share of the plots' width the view around contact gets when shown with less than
 #: ``ZOOM_MIN_SHARE`` of it.
 ZOOM_SHARE = 0.45
@@ -296,8 +298,9 @@ class ExperimentsPanel(Panel):
         # ranged to them keeps the contact readable (the full view stays beside it).
         self.zoom_plot = plots.make_plot(self, si_prefix=False)
         self.zoom_plot.setObjectName("experiment_zoom_plot")
-        # The key goes inside the zoom (its lower left stays clear: the amplitude falls
-        # to the right), so the full view needs no side legend taking its width.
+        # The key goes in the zoom's lower left, below every point and the setpoint line
+        # (``ZOOM_KEY_ROOM`` of the view is kept free for it), so the full view needs no
+        # side legend taking its width.
         self.zoom_legend = plots.add_legend(self.zoom_plot, "bottom left")
         self.plot_splitter = QSplitter(Qt.Horizontal, self)
         self.plot_splitter.addWidget(self.plot)
@@ -568,7 +571,16 @@ class ExperimentsPanel(Panel):
             self._plot_series(self.zoom_plot, zoom_series)
             if x_range is not None:
                 self.zoom_plot.setXRange(*x_range, padding=0)
-                self.zoom_plot.enableAutoRange(axis="y")
+                ys = [np.asarray(y, float) for _label, _x, y, _style in zoom_series if len(y)]
+                y_all = np.concatenate(ys) if ys else np.empty(0)
+                y_all = y_all[np.isfinite(y_all)]
+                if y_all.size:
+                    # the points in the upper part of the view, the key in the free room below
+                    lo, hi = float(y_all.min()), float(y_all.max())
+                    span = max(hi - lo, 1e-3 * max(abs(hi), 1e-12))
+                    self.zoom_plot.setYRange(lo - ZOOM_KEY_ROOM / (1 - ZOOM_KEY_ROOM) * span, hi, padding=0.05)
+                else:
+                    self.zoom_plot.enableAutoRange(axis="y")
 
     def _fill_table(self, key: str, summary: dict) -> None:
         """Labelled rows with units (``result_text.result_rows``), the key's help on hover."""
