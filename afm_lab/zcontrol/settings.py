@@ -19,9 +19,9 @@ class ZLoopSettings:
     the loop period, the feedback low-pass and the reference of the RMS error."""
 
     kp: float | None = param(None, step=STEPS.gain_step, unit="V/V", label="kp", help="proportional gain", kind="float",
-                             min=0, max=SIZES.max_loop_gain, none_means=_PI_NOTE)
+                             max=SIZES.max_loop_gain, none_means=_PI_NOTE)
     ki: float | None = param(None, step=STEPS.gain_step, unit="V/(V s)", label="ki", help="integral gain", kind="float",
-                             min=0, max=SIZES.max_loop_gain, none_means=_PI_NOTE)
+                             max=SIZES.max_loop_gain, none_means=_PI_NOTE)
     num: tuple | None = param(None, unit="", label="num(s)", kind="floats",
                               help="controller numerator coefficients, highest power of s first (instead of PI)",
                               none_means="PI control with kp, ki")
@@ -31,8 +31,7 @@ class ZLoopSettings:
     period_s: float = param(LAB.zloop_period_s, unit="s", label="Period", help="loop period (deadline scheduled)",
                              min=LAB.zloop_period_range_s[0], max=LAB.zloop_period_range_s[1])
     filter_tau_s: float = param(LAB.zloop_filter_tau_s, unit="s", label="Filter tau",
-                                help="feedback low-pass time constant (0: no filter)", min=0,
-                                max=LAB.zloop_max_filter_tau_s)
+                                help="feedback low-pass time constant (0: no filter)")
     reference_v: float = param(LAB.zloop_reference_v, step=STEPS.reference_step_v, unit="V", label="Reference",
                                help="reference of the RMS error")
 
