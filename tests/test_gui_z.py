@@ -193,7 +193,7 @@ def test_typed_gains_take_effect_bumplessly_while_the_loop_runs(qtbot, engaged_w
     # a bad gain is refused at its field; the loop keeps the gains in effect
     _type(qtbot, z.f["kp"], "-1")
     qtbot.keyClick(z.f["kp"].edit, Qt.Key_Return)
-    assert z.f["kp"].is_marked() and ">= 0" in z.f["kp"].error_text()
+    assert z.f["kp"].is_marked() and "0 <= x" in z.f["kp"].error_text()  # its description: 0 <= kp <= max gain
     assert "not applied" in w.statusBar().currentMessage()
     _pass_time(w, 0.1)
     assert loop.status()["controller"]["kp"] == pytest.approx(2 * kp0, rel=1e-5)

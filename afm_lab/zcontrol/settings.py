@@ -19,9 +19,9 @@ class ZLoopSettings:
     the loop period, the feedback low-pass and the reference of the RMS error."""
 
     kp: float | None = param(None, step=STEPS.gain_step, unit="V/V", label="kp", help="proportional gain", kind="float",
-                             max=SIZES.max_loop_gain, none_means=_PI_NOTE)
+                             min=0, max=SIZES.max_loop_gain, none_means=_PI_NOTE)
     ki: float | None = param(None, step=STEPS.gain_step, unit="V/(V s)", label="ki", help="integral gain", kind="float",
-                             max=SIZES.max_loop_gain, none_means=_PI_NOTE)
+                             min=0, max=SIZES.max_loop_gain, none_means=_PI_NOTE)
     num: tuple | None = param(None, unit="", label="num(s)", kind="floats",
                               help="controller numerator coefficients, highest power of s first (instead of PI)",
                               none_means="PI control with kp, ki")
