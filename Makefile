@@ -40,7 +40,7 @@ screenshots: $(STAMP)
 	for size in default 1024x768; do rm -f runs/screenshots.ini; \
 	  if [ $$size = default ]; then name='{panel}.png'; opt=''; else name="{panel}_$$size.png"; opt="--size $$size"; fi; \
 	  $(BIN)/afm-lab gui --backend sim --settings runs/screenshots.ini --screenshot "docs/screenshots/$$name" \
-	    --exit-after-s 16 --overwrite $$opt || exit 1; done
+	    --exit-after-s 40 --overwrite $$opt || exit 1; done
 	rm -f runs/screenshots.ini
 	$(BIN)/afm-lab gui --backend ni --settings runs/screenshots.ini --screenshot docs/screenshots/no_ni_runtime.png \
 	  --exit-after-s 1 --size 1024x768 --overwrite
