@@ -92,3 +92,29 @@ def test_no_panel_clips_its_plots_titles_buttons_or_labels(window, qtbot, size_p
             problems[key] = found
     window.resize(default)
     assert not problems, problems
+
+
+#: Alt+letters the menus and the safety bar own (File, View, Help; STOP, WITHDRAW).
+RESERVED_MNEMONICS = set("fvhsw")
+
+
+def _mnemonic(text: str) -> str | None:
+    i = text.replace("&&", "").find("&")
+    return text.replace("&&", "")[i + 1].lower() if i >= 0 else None
+
+
+def test_every_button_on_every_panel_has_its_own_mnemonic(window):
+    problems = {}
+    for key, panel in window.panels.items():
+        seen: dict[str, str] = {}
+        for button in panel.findChildren(QAbstractButton):
+            text = button.text()
+            if not text or type(button).__name__ in ("QCheckBox", "QRadioButton", "QToolButton"):
+                continue
+            letter = _mnemonic(text)
+            if letter is None or letter in RESERVED_MNEMONICS or letter in seen:
+                problems.setdefault(key, []).append(f"{text!r} (taken by {seen.get(letter)!r})" if letter in seen
+                                                    else repr(text))
+            elif letter is not None:
+                seen[letter] = text
+    assert not problems, problems

@@ -144,10 +144,10 @@ class StudiesPanel(Panel):
         self.form_layout = box.layout()
         self.form_error = error_label(self)
 
-        self.run_button = make_button("Run study", self, self.start, "study_run")
-        self.png_button = make_button("Export PNG...", self, lambda: self._export_dialog("png"))
-        self.csv_button = make_button("Export CSV...", self, lambda: self._export_dialog("csv"))
-        self.clear_button = make_button("Clear", self, self.clear)
+        self.run_button = make_button("&Run study", self, self.start, "study_run")
+        self.png_button = make_button("Export &PNG...", self, lambda: self._export_dialog("png"))
+        self.csv_button = make_button("E&xport CSV...", self, lambda: self._export_dialog("csv"))
+        self.clear_button = make_button("C&lear", self, self.clear)
         self.progress = ProgressBox(self)
 
         self.form = ValidatedForm(

@@ -136,7 +136,7 @@ class ProgressBox(QWidget):
         self.eta = QLabel("", self)
         self.eta.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Preferred)
         self.eta.setMinimumWidth(50)
-        self.cancel_button = QPushButton("Cancel", self)
+        self.cancel_button = QPushButton("&Cancel", self)
         self.cancel_button.setEnabled(False)
         self.cancel_button.clicked.connect(self._cancel)
         row = QHBoxLayout(self)
