@@ -30,7 +30,10 @@ GUIDE = Path("docs") / "gui.md"
 #: The viewer's first size (px); the operator may resize it.
 VIEWER_SIZE = (760, 640)
 
+#: A whole line that is an image, and an image inside a line (a table cell): the viewer
+#: shows the text only; an image becomes its alt text.
 _IMAGE_LINE = re.compile(r"^\s*!\[[^\]]*\]\([^)]*\)\s*$", re.MULTILINE)
+_IMAGE = re.compile(r"!\[([^\]]*)\]\([^)]*\)")
 
 
 def guide_path() -> Path:
@@ -39,7 +42,7 @@ def guide_path() -> Path:
 
 
 def guide_markdown(path: Path | None = None) -> str:
-    """The guide's Markdown without its image lines; a short note when the file is not
+    """The guide's Markdown without its images (a table cell keeps the alt text); a short note when the file is not
     there (an installed copy without the source tree)."""
     p = guide_path() if path is None else path
     try:
@@ -47,7 +50,7 @@ def guide_markdown(path: Path | None = None) -> str:
     except OSError as exc:
         return (f"# The operator GUI\n\nThe guide ({GUIDE}) is not available here: {exc.strerror or exc}. "
                 "It is in the afm_lab source repository.\n")
-    return _IMAGE_LINE.sub("", text)
+    return _IMAGE.sub(r"\1", _IMAGE_LINE.sub("", text))
 
 
 def headings(markdown: str) -> list[str]:
