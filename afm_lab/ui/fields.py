@@ -286,7 +286,10 @@ class ValidatedForm(QObject):
 
     def values(self) -> dict[str, Any]:
         """Parsed values of every field; raises ``InputError`` for the first bad one."""
-        out = {key: f.value() for key, f in self.fields.items()}
+        # A hidden text entry (e.g. the transfer function's num in PI mode) is not checked
+        # here: its owner parses it again if it uses it, so an entry the operator cannot see
+        # never blocks the form by itself.
+        out = {key: f.text() if f.kind == "text" and f.isHidden() else f.value() for key, f in self.fields.items()}
         if self._extra is not None:
             out.update(self._extra())
         return out
