@@ -603,6 +603,18 @@ class DrivePanel(Panel):
                               if pb is None or not pb.running else "the drive changed while the question was open")
         box.done(QMessageBox.Cancel)
 
+    def _playing_work(self, play):
+        """The job body of a switch without restart: ``play(sleep)`` with a sleep on the
+        rig's clock that honours the job's cancel; returns (what play returned, False)."""
+        clock = self.session.rig.clock
+
+        def work(ctx):
+            def sleep(dt_s):
+                ctx.check_cancel()
+                clock.sleep(dt_s)
+            return play(sleep), False
+        return work
+
     def _holding_loop(self, play, q: float):
         """A worker's ``work(ctx)``: ``play(sleep)`` restarting the generator with the Z
         loop held (when it runs enabled), then, once the cantilever has settled (8Q
@@ -657,13 +669,7 @@ class DrivePanel(Panel):
         if restart:
             work = self._holding_loop(play, q)
         else:
-            def work(ctx):
-                clock = self.session.rig.clock
-
-                def sleep(dt_s):
-                    ctx.check_cancel()
-                    clock.sleep(dt_s)
-                return play(sleep), False
+            work = self._playing_work(play)
 
         job = self._submit(DRIVE_HOLDER, work, "drive switch")
         if job is None:
@@ -732,13 +738,7 @@ class DrivePanel(Panel):
         if restart:
             work = self._holding_loop(play, prev.Q)
         else:
-            clock = self.session.rig.clock
-
-            def work(ctx):
-                def sleep(dt_s):
-                    ctx.check_cancel()
-                    clock.sleep(dt_s)
-                return play(sleep), False
+            work = self._playing_work(play)
 
         job = self._submit(DRIVE_HOLDER, work, "drive restore")
         if job is None:
