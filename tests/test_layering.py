@@ -7,6 +7,8 @@ name a layer at or below the module's own. The CLI sits on top and may use anyth
 import ast
 from pathlib import Path
 
+import pytest
+
 import afm_lab
 
 ROOT = Path(afm_lab.__file__).parent
@@ -97,16 +99,19 @@ def _top_level_imports(path: Path) -> set[str]:
     return names
 
 
-def test_sim_has_three_rooms():
-    """``sim/`` holds physics, the plant and the emulators, nothing else at its top."""
+def test_sim_has_four_rooms():
+    """``sim/`` holds physics, the plant, the emulators and simulated imaging, nothing
+    else at its top."""
     sim = ROOT / "sim"
     top = sorted(p.name for p in sim.iterdir() if not p.name.startswith("__pycache__"))
-    assert top == ["__init__.py", "emulators", "physics", "plant"], top
+    assert top == ["__init__.py", "emulators", "imaging", "physics", "plant"], top
 
 
-def test_physics_imports_no_plant_or_emulator():
+@pytest.mark.parametrize("room", ["physics", "imaging"])
+def test_physics_and_imaging_import_no_plant_or_emulator(room):
+    """Simulated imaging builds on the physics core alone, as the physics does."""
     bad = []
-    for path in sorted((ROOT / "sim" / "physics").rglob("*.py")):
+    for path in sorted((ROOT / "sim" / room).rglob("*.py")):
         for lineno, target in _imports(path):
             if target.startswith(("afm_lab.sim.plant", "afm_lab.sim.emulators")):
                 bad.append(f"{path.name}:{lineno} imports {target}")
