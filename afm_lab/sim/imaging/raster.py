@@ -99,7 +99,10 @@ class _IdealModel:
 
 def make_model(entries: ScanEntries, cantilever: CantileverModel = THESIS_MODEL,
                resonance_hz: float = LAB.resonance_hz, second_modulus_gpa: float | None = None):
-    """The plant model ``entries.model`` names, ready to engage."""
+    """The plant model ``entries.model`` names, ready to engage (``models`` for the
+    contract). ``second_modulus_gpa``: the sample modulus of material 1 (None: one
+    material)."""
+    # TODO(contract): the envelope and full models replace the stand-in here.
     return _IdealModel(entries, cantilever, resonance_hz)
 
 

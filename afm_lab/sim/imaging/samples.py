@@ -87,3 +87,73 @@ class Grating:
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+
+@dataclass(frozen=True, eq=False)
+class ArraySample:
+    """Any topography given as a height map (rows along y, columns along x, nm) that
+    covers ``x_real_um`` by ``y_real_um`` from the origin; heights between the grid
+    points are interpolated linearly, positions outside it take the nearest edge value.
+    ``name`` says where it came from (a file name)."""
+
+    heights_nm: np.ndarray
+    x_real_um: float
+    y_real_um: float
+    name: str = "array"
+    materials: np.ndarray | None = None
+    second_modulus_gpa: float | None = None
+    kind: str = "array"
+
+    def __post_init__(self) -> None:
+        h = np.asarray(self.heights_nm, dtype=float)
+        if h.ndim != 2 or min(h.shape) < 2:
+            raise InputError("heights", getattr(h, "shape", None), "a 2-D height map of at least 2 x 2")
+        if not np.all(np.isfinite(h)):
+            raise InputError("heights", "non-finite values", "finite heights (nm)")
+        _positive("x_real_um", self.x_real_um)
+        _positive("y_real_um", self.y_real_um)
+        object.__setattr__(self, "heights_nm", h)
+
+    def _grid_index(self, x_um: np.ndarray, y_um: float) -> tuple[np.ndarray, np.ndarray, int, int, float]:
+        ny, nx = self.heights_nm.shape
+        gx = np.clip(np.asarray(x_um, dtype=float) / self.x_real_um * (nx - 1), 0.0, nx - 1)
+        gy = min(max(float(y_um) / self.y_real_um * (ny - 1), 0.0), ny - 1)
+        ix = np.minimum(gx.astype(np.int64), nx - 2)
+        iy = min(int(gy), ny - 2)
+        return gx - ix, ix, iy, iy + 1, gy - iy
+
+    def height_nm(self, x_um: np.ndarray, y_um: float) -> np.ndarray:
+        fx, ix, iy0, iy1, fy = self._grid_index(x_um, y_um)
+        h = self.heights_nm
+        row = (1.0 - fy) * h[iy0] + fy * h[iy1]
+        return (1.0 - fx) * row[ix] + fx * row[ix + 1]
+
+    def material(self, x_um: np.ndarray, y_um: float) -> np.ndarray:
+        if self.materials is None or self.second_modulus_gpa is None:
+            return np.zeros(np.shape(x_um), dtype=np.int8)
+        fx, ix, iy0, _, fy = self._grid_index(x_um, y_um)
+        iy = iy0 + int(round(fy))
+        col = np.minimum(ix + np.rint(fx).astype(np.int64), self.heights_nm.shape[1] - 1)
+        return (np.asarray(self.materials)[iy, col] != 0).astype(np.int8)
+
+    def as_dict(self) -> dict:
+        ny, nx = self.heights_nm.shape
+        return {"kind": self.kind, "name": self.name, "x_real_um": self.x_real_um, "y_real_um": self.y_real_um,
+                "shape": [ny, nx], "second_modulus_gpa": self.second_modulus_gpa}
+
+
+#: The built-in samples by the name the CLI and the GUI use (``make_sample``).
+SAMPLE_CLASSES: dict[str, type] = {"grating": Grating}
+
+
+def make_sample(kind: str, **fields) -> Sample:
+    """A built-in sample by name with its fields (None values take the defaults).
+    Raises InputError for an unknown kind or a bad field."""
+    cls = SAMPLE_CLASSES.get(kind)
+    if cls is None:
+        raise InputError("sample", kind, f"one of {', '.join(SAMPLE_CLASSES)} or a height-map file")
+    known = {f for f in cls.__dataclass_fields__ if f != "kind"}
+    unknown = sorted(set(fields) - known)
+    if unknown:
+        raise InputError(unknown[0], fields[unknown[0]], f"not a field of the {kind} sample ({', '.join(sorted(known))})")
+    return cls(**{k: v for k, v in fields.items() if v is not None})
