@@ -9,6 +9,8 @@ gains raise Z for a positive error."""
 
 from __future__ import annotations
 
+import math
+
 from numba import njit
 
 
@@ -28,3 +30,16 @@ def pi_update(integral_nm, error_nm, kp, ki_per_s, dt_s, z_min_nm, z_max_nm):
     elif z < z_min_nm:
         z = z_min_nm
     return z, integral_nm
+
+
+@njit(cache=True, nogil=True)
+def lockin(cos_sum, sin_sum, n_samples):
+    """The controller's amplitude detector: first-harmonic amplitude and phase from
+    the sums of x cos(theta) and x sin(theta) over ``n_samples`` samples spanning whole
+    drive periods (theta = the drive's phase). Returns (amplitude, phase_deg), the
+    amplitude in the unit of x, the phase the lag behind the drive's cos (a free
+    cantilever at resonance lags by 90 degrees)."""
+    scale = 2.0 / n_samples
+    a = scale * cos_sum
+    b = scale * sin_sum
+    return math.hypot(a, b), math.degrees(math.atan2(b, a))
