@@ -14,6 +14,8 @@ Contract (``PlantModel``):
   (the surface under the tip at that tick) and ``materials`` (int8); returns
   ``(z_nm, amplitude_nm, phase_deg)`` arrays, one value per tick, and advances
   ``state`` in place so the next path continues from it.
+* optional ``extra(state) -> dict``: what the result records beside the images
+  (``ImageResult.extra``), e.g. ``z_saturated_ticks``.
 """
 
 from __future__ import annotations
@@ -21,6 +23,13 @@ from __future__ import annotations
 from typing import Protocol
 
 import numpy as np
+
+from afm_lab.config.limits import Z_CHAIN
+
+#: Z's range (nm above the sample's base plane) in both plant models: the Z piezo's full
+#: extension (thesis eq. 17), its bottom at the base plane. Z held at an end is counted
+#: (``ImageResult.extra["z_saturated_ticks"]``): there the feedback has lost the surface.
+Z_RANGE_NM = (0.0, Z_CHAIN.piezo_extension_nm)
 
 
 class PlantModel(Protocol):

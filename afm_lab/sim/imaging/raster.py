@@ -22,7 +22,7 @@ import numpy as np
 from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
 from afm_lab.sim.imaging.samples import Sample
-from afm_lab.sim.imaging.settings import ScanEntries, check_scan
+from afm_lab.sim.imaging.settings import MODELS, ScanEntries, check_scan
 from afm_lab.sim.physics.params import THESIS_MODEL, CantileverModel
 
 #: The images of a scan, by name (each trace and retrace): what they hold and their unit.
@@ -79,31 +79,23 @@ def _bin(values: np.ndarray, pix: np.ndarray, counts: np.ndarray) -> np.ndarray:
     return np.bincount(pix, weights=values, minlength=counts.size) / counts
 
 
-class _IdealModel:
-    """Stand-in while the plant models are built: tracks the surface perfectly."""
-
-    name = "ideal"
-
-    def __init__(self, entries: ScanEntries, cantilever: CantileverModel, resonance_hz: float):
-        self.tick_s = 1.0 / entries.feedback_rate_hz
-        self.free_amplitude_nm = cantilever.free_amplitude_nm
-        self.setpoint_nm = entries.setpoint_fraction * self.free_amplitude_nm
-
-    def engage(self, height_nm: float, material: int = 0):
-        return {"gap0_nm": self.setpoint_nm}
-
-    def run_path(self, heights_nm, materials, state):
-        z = heights_nm + state["gap0_nm"]
-        return z, np.full_like(z, self.setpoint_nm), np.zeros_like(z)
-
-
 def make_model(entries: ScanEntries, cantilever: CantileverModel = THESIS_MODEL,
                resonance_hz: float = LAB.resonance_hz, second_modulus_gpa: float | None = None):
     """The plant model ``entries.model`` names, ready to engage (``models`` for the
-    contract). ``second_modulus_gpa``: the sample modulus of material 1 (None: one
-    material)."""
-    # TODO(contract): the envelope and full models replace the stand-in here.
-    return _IdealModel(entries, cantilever, resonance_hz)
+    contract): ``"envelope"`` (``models_envelope.EnvelopeModel``) or ``"full"``
+    (``models_full.FullModel``, imported only when asked for). ``second_modulus_gpa``:
+    the sample modulus of material 1 (None: one material). Raises InputError for an
+    unknown model or bad entries."""
+    if entries.model == "envelope":
+        from afm_lab.sim.imaging.models_envelope import EnvelopeModel
+
+        return EnvelopeModel(entries, cantilever, resonance_hz, second_modulus_gpa)
+    if entries.model == "full":
+        # Lazy: the full model's kernels compile only for a full-model scan.
+        from afm_lab.sim.imaging.models_full import FullModel
+
+        return FullModel(entries, cantilever, resonance_hz, second_modulus_gpa)
+    raise InputError("model", entries.model, f"one of {MODELS}")
 
 
 def scan_image(sample: Sample, entries: ScanEntries, *, cantilever: CantileverModel = THESIS_MODEL,
@@ -155,6 +147,9 @@ def scan_image(sample: Sample, entries: ScanEntries, *, cantilever: CantileverMo
         result.elapsed_s = time.perf_counter() - t0
         if on_line is not None:
             on_line(i, result)
+    extra = getattr(model, "extra", None)
+    if callable(extra):
+        result.extra.update(extra(state))
     result.complete = result.lines_done == entries.lines
     result.elapsed_s = time.perf_counter() - t0
     return result
