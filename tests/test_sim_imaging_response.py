@@ -31,10 +31,17 @@ def surface():
     return rs.response_surface(THESIS_MODEL, 1.0, 0.0, cache_dir=False)
 
 
+#: Phase interpolation error allowed against direct settles (deg), away from jumps.
+PHASE_INTERP_TOL_DEG = 0.1
+
+
 def _smooth_cells(s, margin: int = 2) -> np.ndarray:
-    """Grid cells away from a jump of the branch (slope > 4: the tapping slope is ~1)."""
+    """Grid cells away from a jump of the branch: where the phase changes by more than 5
+    degrees in one cell (elsewhere < 1.5) or the amplitude's slope exceeds 1.5 (the
+    tapping slope is ~1). At the attractive-to-repulsive jump the phase falls by ~40
+    degrees within one cell."""
     slope = np.abs(np.diff(s.amplitude_norm)) / np.diff(s.xs_norm)
-    bad = slope > 4.0
+    bad = (slope > 1.5) | (np.abs(np.diff(s.phase_deg)) > 5.0)
     for _ in range(margin):
         bad[1:] |= bad[:-1].copy()
         bad[:-1] |= bad[1:].copy()
@@ -94,6 +101,18 @@ def test_interpolation_matches_direct_settles_off_the_grid(B):
     assert sel.sum() > 0.95 * d.xs_norm.size
     err = np.abs(s.amplitude_at(d.xs_norm[sel]) - d.amplitude_norm[sel])
     assert err.max() < INTERP_TOL, (float(err.max()), float(d.xs_norm[sel][np.argmax(err)]))
+    perr = np.abs(s.phase_at(d.xs_norm[sel]) - d.phase_deg[sel])
+    assert perr.max() < PHASE_INTERP_TOL_DEG, (float(perr.max()), float(d.xs_norm[sel][np.argmax(perr)]))
+
+
+def test_the_approach_branch_jumps_from_attractive_to_repulsive(surface):
+    """Lowered from far away at resonance, the tip first taps in the attractive regime
+    (phase above 90) and jumps to the repulsive one (below 90) within one grid cell."""
+    dphase = np.diff(surface.phase_deg)  # along ascending xs: the jump is a rise
+    j = int(np.argmax(dphase))
+    assert dphase[j] > 20.0
+    assert surface.phase_deg[j] < 90.0 < surface.phase_deg[j + 1]
+    assert 0.85 < surface.xs_norm[j] < 1.0
 
 
 def test_memory_cache_hit_returns_the_same_arrays():

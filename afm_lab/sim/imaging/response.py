@@ -6,7 +6,7 @@ For one cantilever model (its sample modulus included), operating drive frequenc
 ``beta`` and bi-harmonic gain ``B``, the surface holds, on a uniform grid of the
 normalized rest gap xs (gap / A0), the steady first-harmonic amplitude (x A0) and its
 phase (degrees behind the drive's cos, the ``feedback.lockin`` convention: a free
-cantilever at resonance lags by 90). The grid runs from far above the sample (the
+cantilever at resonance lags by 90; unwrapped along the grid). The grid runs from far above the sample (the
 lowest point of the free swing ``SurfaceGrid.clearance_norm`` above the surface, where
 the amplitude is the free amplitude) down to ``SurfaceGrid.xs_min_fraction`` of the
 free amplitude, well below the lowest setpoint the envelope model allows.
@@ -253,6 +253,9 @@ def compute_surface(model: CantileverModel, beta: float, B: float = 0.0, grid: S
         a, ph = lockin(float(out[kernels.OUT_H1_COS]), float(out[kernels.OUT_H1_SIN]), pmap.n)
         amp[i] = a
         phase[i] = ph
+    # Unwrapped along the grid, so the envelope's relaxation between neighbours never
+    # crosses the +-180 degree cut.
+    phase = np.degrees(np.unwrap(np.radians(phase)))
     key = surface_key(model, beta, B, grid, settings)
     return ResponseSurface(xs_norm=xs, amplitude_norm=amp, phase_deg=phase, free_amplitude_norm=free_a,
                            free_phase_deg=free_ph, beta=beta, B=float(B), e_sample_gpa=model.e_sample_gpa,
