@@ -174,3 +174,18 @@ def test_z_at_its_range_is_counted():
 def test_setpoint_below_the_surface_is_refused():
     with pytest.raises(InputError, match="setpoint_fraction"):
         make_model(_entries(setpoint_fraction=MIN_SETPOINT_FRACTION / 2))
+
+
+def test_the_amplitude_relaxes_with_the_resonator_time_constant():
+    """Feedback off (kp = ki = 0, Z held): after a 2 nm rise of the surface the amplitude
+    moves toward the surface's new steady value as exp(-t / tau_A), tau_A = 2Q / omega0."""
+    model = make_model(_entries(kp=0.0, ki_per_s=0.0))
+    assert model.tau_a_s == pytest.approx(2 * THESIS_MODEL.q / (2 * np.pi * 294.9e3))
+    state = model.engage(50.0)
+    n = 40
+    z, amp, _ = model.run_path(np.full(n, 52.0), np.zeros(n, np.int8), state)
+    assert np.all(z == z[0])
+    a_ss = float(model.surfaces[0].amplitude_at((z[0] - 52.0) / model.a0_nm)) * model.a0_nm
+    t = model.tick_s * np.arange(1, n + 1)
+    expected = a_ss + (model.setpoint_nm - a_ss) * np.exp(-t / model.tau_a_s)
+    np.testing.assert_allclose(amp, expected, rtol=0, atol=1e-9)

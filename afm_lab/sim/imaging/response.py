@@ -35,7 +35,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +47,7 @@ from afm_lab.sim.physics import kernels
 from afm_lab.sim.physics.drives import Drive
 from afm_lab.sim.physics.linear import transfer_norm
 from afm_lab.sim.physics.params import CantileverModel
-from afm_lab.sim.physics.shooting import ShootingSolver, linear_state
+from afm_lab.sim.physics.shooting import NEWTON_MAX_ITER, ShootingSolver, linear_state
 from afm_lab.sim.physics.steady import IntegrationSettings, check_beta
 
 #: Bump when the surface's computation or file layout changes: old cache files are then
@@ -103,8 +103,7 @@ class ResponseSurface:
     key: str
     compute_s: float
     source: str = "computed"
-    fallbacks: int = 0  #: points that needed integration (the branch's folds)
-    meta: dict = field(default_factory=dict)
+    fallbacks: int = 0  #: points that needed integration (where the branch ends at a fold)
 
     def __post_init__(self) -> None:
         for a in (self.xs_norm, self.amplitude_norm, self.phase_deg):
@@ -246,7 +245,7 @@ def compute_surface(model: CantileverModel, beta: float, B: float = 0.0, grid: S
     fallbacks = 0
     for i in range(xs.size - 1, -1, -1):
         p = solver.settle(state, beta, float(xs[i]))
-        if p.periods > 10:
+        if p.periods > NEWTON_MAX_ITER:  # more than Newton alone can use: it integrated
             fallbacks += 1
         # One more period from the orbit's initial state gives its first-harmonic sums.
         _, _, out = pmap.evaluate(state, beta, float(xs[i]))
