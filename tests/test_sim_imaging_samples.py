@@ -11,6 +11,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy import ndimage
 
 from afm_lab.config.limits import SIZES
@@ -53,6 +55,24 @@ def test_grating_height_pitch_and_duty_from_sampling(pitch_um, duty, edge_um):
     up10, _ = _crossings(x, h, 1.5)
     up90, _ = _crossings(x, h, 13.5)
     assert np.allclose(up90 - up10, 0.8 * edge_um, atol=2 * dx)
+
+
+@settings(derandomize=True, max_examples=60, deadline=None)
+@given(st.floats(1.0, 500.0), st.floats(0.05, 5.0), st.floats(0.05, 0.95), st.floats(0.0, 0.99), st.floats(-90, 90))
+def test_any_grating_is_raised_for_its_duty_cycle_on_average(height_nm, pitch_um, duty, edge_share, angle_deg):
+    """The ramps are symmetric about half height, so the mean height over whole periods
+    is the step height times the duty cycle, at any edge width and angle."""
+    edge_um = edge_share * min(duty, 1 - duty) * pitch_um / 2
+    g = Grating(step_height_nm=height_nm, pitch_um=pitch_um, duty_cycle=duty, edge_width_um=edge_um,
+                angle_deg=angle_deg)
+    a = math.radians(angle_deg)
+    if abs(math.cos(a)) < 0.05:
+        return  # the lines run (almost) along x: a line does not cross whole periods
+    span_um = 20 * pitch_um / abs(math.cos(a))
+    x = (np.arange(40_000) + 0.5) * (span_um / 40_000)
+    h = g.height_nm(x, 0.37)
+    assert h.min() >= 0.0 and h.max() <= height_nm * (1 + 1e-12)
+    assert h.mean() == pytest.approx(height_nm * duty, rel=2e-3, abs=1e-9)
 
 
 def test_grating_lines_are_material_one_only_with_a_second_modulus():

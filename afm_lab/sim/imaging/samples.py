@@ -25,6 +25,7 @@ from functools import cached_property
 from typing import Any, ClassVar, Protocol
 
 import numpy as np
+from numba import njit
 from scipy import fft as sfft
 
 from afm_lab.config.limits import SIZES, Z_CHAIN
@@ -123,6 +124,71 @@ def _whole(sample, name: str) -> None:
         object.__setattr__(sample, name, int(value))
 
 
+# -- kernels: one pass over a line's positions, no temporaries (the raster calls them
+# with every feedback tick of every line) ------------------------------------------------
+@njit(cache=True, nogil=True)
+def _grating_profile(x_um, pitch_um, top_um, edge_um, cos_a, y_periods):
+    """Fraction of the step (0..1) at each x: position u within the period of
+    x cos(a) / pitch + y_periods; raised on [e, top], ramps over [0, e] and [top, top + e]."""
+    out = np.empty(x_um.size)
+    scale = cos_a / pitch_um
+    for i in range(x_um.size):
+        u = x_um[i] * scale + y_periods
+        u = (u - math.floor(u)) * pitch_um
+        if edge_um == 0.0:
+            out[i] = 1.0 if u < top_um else 0.0
+        else:
+            # the ramps do not overlap (e < half the top and the trench): one of the two
+            # clipped lines is 1 wherever the other is below it
+            rise = min(max(u / edge_um, 0.0), 1.0)
+            fall = min(max((top_um + edge_um - u) / edge_um, 0.0), 1.0)
+            out[i] = rise + fall - 1.0
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _periodic_row(row, x_um, step_um):
+    """Linear interpolation in a periodic row of grid points ``step_um`` apart."""
+    n = row.size
+    out = np.empty(x_um.size)
+    for i in range(x_um.size):
+        g = x_um[i] / step_um
+        g -= n * math.floor(g / n)
+        j = int(g)
+        if j >= n:  # rounding of a tiny negative x
+            j = n - 1
+        f = g - j
+        j1 = j + 1 if j + 1 < n else 0
+        out[i] = row[j] + f * (row[j1] - row[j])
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _particle_line(x_um, starts_um, xc_um, dy2_um2, r_um, r_nm, want_height):
+    """Heights (nm) or 0/1 material on one line crossing particles whose chords start at
+    ``starts_um`` (sorted; disjoint for non-overlapping discs, so the last chord starting
+    at or before x is the only one that can hold it)."""
+    out = np.zeros(x_um.size)
+    m = starts_um.size
+    if m == 0:
+        return out
+    r2 = r_um * r_um
+    for i in range(x_um.size):
+        x = x_um[i]
+        k = np.searchsorted(starts_um, x, side="right") - 1
+        if k < 0:
+            continue
+        rho2 = (x - xc_um[k]) ** 2 + dy2_um2[k]
+        if rho2 < r2:
+            out[i] = r_nm + 1e3 * math.sqrt(r2 - rho2) if want_height else 1.0
+    return out
+
+
+def _positions(x_um) -> np.ndarray:
+    """x as a contiguous 1-D float array for the kernels (the caller's shape is restored)."""
+    return np.ascontiguousarray(np.asarray(x_um, dtype=float).reshape(-1))
+
+
 # -- built-in samples -------------------------------------------------------------------
 @dataclass(frozen=True)
 class Grating:
@@ -157,22 +223,11 @@ class Grating:
     def _profile(self, x_um: np.ndarray, y_um: float) -> np.ndarray:
         """Fraction of the step (0..1): raised on [e, top] of each period with linear
         ramps over [0, e] and [top, top + e] (e the edge width)."""
-        u = np.asarray(x_um, dtype=float) * (1.0 / self.pitch_um)
-        if self.angle_deg != 0.0:
-            a = math.radians(self.angle_deg)
-            u = u * math.cos(a) + float(y_um) * math.sin(a) / self.pitch_um
-        u -= np.floor(u)  # position within the period, 0..1 (floor, not np.mod: 10x faster)
-        u *= self.pitch_um
-        e = self.edge_width_um
-        top = self.duty_cycle * self.pitch_um
-        if e == 0.0:
-            return (u < top).astype(float)
-        # The ramps do not overlap (e < half the top and the trench): one of the two
-        # clipped lines is 1 wherever the other is below it.
-        rise = np.clip(u * (1.0 / e), 0.0, 1.0)
-        rise += np.clip((top + e - u) * (1.0 / e), 0.0, 1.0)
-        rise -= 1.0
-        return rise
+        a = math.radians(self.angle_deg)
+        cos_a, y_periods = (1.0, 0.0) if a == 0.0 else (math.cos(a), float(y_um) * math.sin(a) / self.pitch_um)
+        out = _grating_profile(_positions(x_um), self.pitch_um, self.duty_cycle * self.pitch_um,
+                               self.edge_width_um, cos_a, y_periods)
+        return out.reshape(np.shape(x_um))
 
     def height_nm(self, x_um: np.ndarray, y_um: float) -> np.ndarray:
         return self.step_height_nm * self._profile(x_um, y_um)
@@ -320,17 +375,7 @@ class RoughSurface:
         fy = gy - math.floor(gy)
         iy = int(math.floor(gy)) % n
         row = (1.0 - fy) * g[iy] + fy * g[(iy + 1) % n]
-        row = np.append(row, row[0])  # the grid wraps: point n is point 0
-        gx = np.asarray(x_um, dtype=float) * (1.0 / step)
-        gx -= n * np.floor(gx * (1.0 / n))  # into one period (floor, not np.mod: 10x faster)
-        np.clip(gx, 0.0, math.nextafter(n, 0.0), out=gx)  # rounding could land on n
-        ix = gx.astype(np.int64)
-        gx -= ix
-        out = row[ix + 1]
-        out -= row[ix]
-        out *= gx
-        out += row[ix]
-        return out
+        return _periodic_row(row, _positions(x_um), step).reshape(np.shape(x_um))
 
     def material(self, x_um: np.ndarray, y_um: float) -> np.ndarray:
         if self.second_modulus_gpa is None:
@@ -433,44 +478,28 @@ class Particles:
         c.setflags(write=False)
         return c
 
-    def _on_line(self, x_um: np.ndarray, y_um: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """For each x: the index of the particle whose chord on the line holds it (-1:
-        none), and the chords' centres and dy^2. Chords of non-overlapping discs on one
-        line are disjoint, so one sorted search finds the only candidate."""
+    def _line(self, x_um: np.ndarray, y_um: float, want_height: bool) -> np.ndarray:
+        """Heights (nm) or material (0/1) of the line ``y_um`` at ``x_um``: only the
+        particles the line crosses take part (centres sorted by y)."""
         c, r = self.centers_um, self.radius_um
-        x = np.asarray(x_um, dtype=float)
         y = float(y_um)
         a, b = np.searchsorted(c[:, 1], [y - r, y + r])
         near = c[a:b]
         dy2 = (near[:, 1] - y) ** 2
-        keep = dy2 < r * r
-        near, dy2 = near[keep], dy2[keep]
+        near, dy2 = near[dy2 < r * r], dy2[dy2 < r * r]
         order = np.argsort(near[:, 0], kind="stable")
-        xc, dy2 = near[order, 0], dy2[order]
-        half = np.sqrt(r * r - dy2)
-        if xc.size == 0:
-            return np.full(x.shape, -1, dtype=np.int64), xc, dy2
-        k = np.searchsorted(xc - half, x, side="right") - 1
-        kk = np.maximum(k, 0)
-        inside = (k >= 0) & ((x - xc[kk]) ** 2 + dy2[kk] < r * r)
-        return np.where(inside, kk, -1), xc, dy2
+        xc, dy2 = np.ascontiguousarray(near[order, 0]), np.ascontiguousarray(dy2[order])
+        starts = xc - np.sqrt(r * r - dy2)
+        out = _particle_line(_positions(x_um), starts, xc, dy2, r, self.radius_nm, want_height)
+        return out.reshape(np.shape(x_um))
 
     def height_nm(self, x_um: np.ndarray, y_um: float) -> np.ndarray:
-        k, xc, dy2 = self._on_line(x_um, y_um)
-        x = np.asarray(x_um, dtype=float)
-        h = np.zeros(x.shape)
-        hit = k >= 0
-        if hit.any():
-            kk = k[hit]
-            rho2 = (x[hit] - xc[kk]) ** 2 + dy2[kk]
-            r = self.radius_um
-            h[hit] = self.radius_nm + 1e3 * np.sqrt(np.maximum(r * r - rho2, 0.0))
-        return h
+        return self._line(x_um, y_um, True)
 
     def material(self, x_um: np.ndarray, y_um: float) -> np.ndarray:
         if self.second_modulus_gpa is None:
             return _no_material(x_um)
-        return (self._on_line(x_um, y_um)[0] >= 0).astype(np.int8)
+        return self._line(x_um, y_um, False).astype(np.int8)
 
     def as_dict(self) -> dict:
         return _fields_dict(self)
