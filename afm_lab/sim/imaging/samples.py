@@ -66,7 +66,8 @@ MAX_HEIGHT_NM = Z_CHAIN.piezo_extension_nm
 #: The side of the square a sample generates by default and at most (um): the scan's.
 _SIZE = description(ScanEntries, "size_um")
 DEFAULT_SIZE_UM = float(_SIZE.default)
-MAX_SIZE_UM = float(_SIZE.max if _SIZE.max is not None else 100.0)
+assert _SIZE.max is not None
+MAX_SIZE_UM = float(_SIZE.max)
 #: Rough surface: grid points per correlation length (bilinear interpolation between
 #: them is within about 0.5 % of the RMS), and the shortest period of the generated
 #: grid in correlation lengths (so its statistics hold on a small scan too).
@@ -192,17 +193,18 @@ def _positions(x_um) -> np.ndarray:
 # -- built-in samples -------------------------------------------------------------------
 @dataclass(frozen=True)
 class Grating:
-    """A calibration grating: lines along y, period ``pitch_um`` along x, raised for
+    """A calibration grating: lines along y, period ``pitch_um`` across them, raised for
     ``duty_cycle`` of each period (measured at half height) by ``step_height_nm``, with
     linear edges ``edge_width_um`` wide (0: vertical). ``angle_deg`` turns the lines
-    counter-clockwise (the profile runs along x cos(angle) + y sin(angle)). With a second
-    modulus the raised lines are material 1."""
+    counter-clockwise (the profile runs along x cos(angle) + y sin(angle); along x the
+    period is then pitch / cos(angle)). With a second modulus the raised lines are
+    material 1."""
 
     kind: ClassVar[str] = "grating"
 
     step_height_nm: float = param(20.0, unit="nm", label="Step height", help="height of the raised lines",
                                   min=0.0, min_inclusive=False, max=MAX_HEIGHT_NM, step=1.0)
-    pitch_um: float = param(1.0, unit="um", label="Pitch", help="period of the lines along x", min=0.0,
+    pitch_um: float = param(1.0, unit="um", label="Pitch", help="period of the lines (across them)", min=0.0,
                             min_inclusive=False, max=MAX_SIZE_UM, step=0.1)
     duty_cycle: float = param(0.5, unit="", label="Duty cycle",
                               help="fraction of each period that is raised (at half height)", min=0.0,
