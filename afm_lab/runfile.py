@@ -101,8 +101,8 @@ creation time, says ``interrupted`` = True, ``complete`` = False, and carries th
 ``recovered_from`` {path, created_utc, items, incomplete, sources}; it is an ordinary
 afm_lab.run/2 file for ``open_run`` and plain h5py. ``afm-lab runs recover`` wraps it (one
 part, or every stale part of a folder; ``--clean`` deletes stale non-run temporaries).
-Exports (``export_text``, ``export_csv``, ``export_gwy``, ``export_gsf``) use the same
-temporary-name-then-link path and refuse an existing target.
+Exports (``export_text``, ``export_csv``, ``export_gwy``, ``export_gwy_channels``, ``export_gsf``)
+use the same temporary-name-then-link path and refuse an existing target.
 
 Settings are stored exactly as one JSON string (``settings_json``), so any JSON-able
 nested dict round-trips (floats are written with ``repr`` precision; tuples come back as
@@ -1476,24 +1476,45 @@ def export_table_csv(columns: Mapping[str, Any], path: str | os.PathLike, *, ove
     return write_atomic(path, write, mode="w", encoding="utf-8", newline="\n", overwrite=overwrite)
 
 
-def export_gwy(image: RunImage, path: str | os.PathLike, *, overwrite: bool = False) -> Path:
-    """Write an image as a Gwyddion ``.gwy`` file (one GwyDataField channel, with its
-    title, real size, offsets and SI units; prefixed units such as nm are converted to
-    the base unit, as Gwyddion expects). Uses the ``gwyfile`` package. Refuses to
-    overwrite; written atomically."""
-    from gwyfile.objects import GwyContainer, GwyDataField
+def _gwy_datafield(image: RunImage):
+    """A ``gwyfile`` GwyDataField of ``image`` in base SI units (nm -> m, um -> m)."""
+    from gwyfile.objects import GwyDataField
 
     from afm_lab.analysis.io_images import si_base_unit
 
     xy_unit, xy_factor = si_base_unit(image.xy_units)
     z_unit, z_factor = si_base_unit(image.z_units)
     data = np.ascontiguousarray(np.asarray(image.data, dtype=np.float64) * z_factor)
-    field = GwyDataField(data, xreal=float(image.x_real) * xy_factor, yreal=float(image.y_real) * xy_factor,
-                         xoff=float(image.x_offset) * xy_factor, yoff=float(image.y_offset) * xy_factor,
-                         si_unit_xy=xy_unit, si_unit_z=z_unit)
+    return GwyDataField(data, xreal=float(image.x_real) * xy_factor, yreal=float(image.y_real) * xy_factor,
+                        xoff=float(image.x_offset) * xy_factor, yoff=float(image.y_offset) * xy_factor,
+                        si_unit_xy=xy_unit, si_unit_z=z_unit)
+
+
+def export_gwy(image: RunImage, path: str | os.PathLike, *, overwrite: bool = False) -> Path:
+    """Write an image as a Gwyddion ``.gwy`` file (one GwyDataField channel, with its
+    title, real size, offsets and SI units; prefixed units such as nm are converted to
+    the base unit, as Gwyddion expects). Uses the ``gwyfile`` package. Refuses to
+    overwrite; written atomically."""
+    return export_gwy_channels([image], path, overwrite=overwrite)
+
+
+def export_gwy_channels(images: list[RunImage], path: str | os.PathLike, *, overwrite: bool = False) -> Path:
+    """Write several images as the channels ``/0/data``, ``/1/data``, ... of one Gwyddion
+    ``.gwy`` file, in order, each with its title (``/N/data/title``; default
+    ``image N``), real size, offsets and base SI units (as ``export_gwy``). Raises
+    InputError for an empty list or an image that is not 2-D; refuses to overwrite;
+    written atomically."""
+    from gwyfile.objects import GwyContainer
+
+    if not images:
+        raise InputError("gwy channels", 0, "at least one image")
     container = GwyContainer()
-    container["/0/data/title"] = image.title or "image"
-    container["/0/data"] = field
+    for i, image in enumerate(images):
+        arr = np.asarray(image.data, dtype=float)
+        if arr.ndim != 2 or min(arr.shape) < 1:
+            raise InputError("gwy channel", image.title or i, "a 2-D image", f"shape {arr.shape}")
+        container[f"/{i}/data/title"] = image.title or f"image {i}"
+        container[f"/{i}/data"] = _gwy_datafield(image)
     return write_atomic(path, lambda fh: fh.write(b"GWYP" + container.serialize()), overwrite=overwrite)
 
 

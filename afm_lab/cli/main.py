@@ -20,6 +20,7 @@ from afm_lab.cli import (
     drive_cmds,
     experiment_cmds,
     gui_cmds,
+    image_cmds,
     instrument_cmds,
     rig_cmds,
     safety_cmds,
@@ -52,6 +53,7 @@ COMMAND_MODULES = (
     safety_cmds,  # withdraw
     analysis_cmds,  # analyze, runs
     experiment_cmds,  # demo, tune, calibrate, approach, freqresp, series
+    image_cmds,  # image scan, image compare
     visa_cmds,  # serve-sim
     gui_cmds,  # gui
 )

@@ -31,7 +31,7 @@ class ScanEntries:
     pixels: int = param(128, unit="px", label="Pixels", help="pixels per line (fast axis)", min=2, max=MAX_PIXELS)
     lines: int = param(128, unit="lines", label="Lines", help="lines per image (slow axis)", min=1, max=MAX_LINES)
     line_rate_hz: float = param(1.0, unit="Hz", label="Line rate", help="lines per second (trace + retrace)",
-                                min=0.0, min_inclusive=False, max=100.0, step=0.1)
+                                cli="rate-hz", min=0.0, min_inclusive=False, max=100.0, step=0.1)
     setpoint_fraction: float = param(0.8, unit="x A free", label="Setpoint",
                                      help="amplitude setpoint as a fraction of the free amplitude", min=0.0,
                                      min_inclusive=False, max=1.0, max_inclusive=False, step=0.05)

@@ -1,0 +1,245 @@
+"""``afm-lab image scan|compare``: simulated raster scans of known samples (or a height
+map from a file) under amplitude feedback, with errors against the true topography.
+
+The scan's options come from ``ScanEntries`` (``--size-um``, ``--pixels``, ``--lines``,
+``--rate-hz``, ``--B``, ``--setpoint-fraction``, ``--model``, ...); the sample's from the
+fields of the built-in samples (``samples.SAMPLE_CLASSES``: ``--step-height-nm``,
+``--pitch-um``, ...), one option per field name shared by the samples that have it and
+refused with one line for a sample that has no such field."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+from typing import Any
+
+from afm_lab.cli.common import Parser, add_param_options, emit_json, params_from_args, progress_line
+from afm_lab.errors import InputError
+
+#: Progress lines per scan on stderr (at most; one per line for shorter scans).
+PROGRESS_LINES = 20
+
+
+def register(sub) -> None:
+    """Add ``image scan`` and ``image compare`` to the afm-lab parser."""
+    im = sub.add_parser("image", help="simulated imaging: raster scans of known samples against the truth")
+    im_sub = im.add_subparsers(dest="image_command", metavar="WHAT", parser_class=type(im))
+    im.set_defaults(func=lambda args: _missing(im))
+
+    s = im_sub.add_parser("scan", help="scan one image -> run file (.h5), .gwy, PNGs; errors against the truth")
+    s.add_argument("--out", help="run file to write (HDF5; never overwritten)")
+    s.add_argument("--gwy", help="Gwyddion .gwy export of every channel and the truth")
+    s.add_argument("--png-dir", help="folder for the PNGs (height trace/retrace, truth, error, line profile)")
+    _common(s, b_list=False)
+    s.set_defaults(func=cmd_image_scan)
+
+    c = im_sub.add_parser("compare", help="scan the same sample at several B: the Table 4.5 analogue")
+    c.add_argument("--out-dir", help="folder for one run file per B (scan_B<B>.h5)")
+    c.add_argument("--gwy", action="store_true", help="also a .gwy per B in --out-dir")
+    c.add_argument("--png", action="store_true", help="also the PNGs per B in --out-dir")
+    _common(c, b_list=True)
+    c.set_defaults(func=cmd_image_compare)
+
+
+def _missing(parser: argparse.ArgumentParser) -> int:
+    parser.print_help(sys.stderr)
+    return 2
+
+
+def _common(p: argparse.ArgumentParser, b_list: bool) -> None:
+    p.add_argument("--sample", default="grating",
+                   help="a built-in sample (grating, ...) or a height-map file (.gwy, .gsf, .npy, .npz, text; "
+                        "a map without geometry spans --size-um and holds nm); default grating")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing .gwy or PNG (run files: never)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    if b_list:
+        p.add_argument("--B", dest="b_values", default="0,2,10", metavar="B,B,...",
+                       help="bi-harmonic gains to compare, comma-separated (default 0,2,10)")
+    if isinstance(p, Parser):  # added when used: the imaging modules load numpy and numba
+        p.defer(lambda parser: _add_generated(parser, b_list))
+    else:
+        _add_generated(p, b_list)
+
+
+def _add_generated(p: argparse.ArgumentParser, b_list: bool) -> None:
+    from afm_lab.sim.imaging.settings import ScanEntries
+
+    taken = add_param_options(p, ScanEntries, skip=("B",) if b_list else ())
+    for name, (option, classes) in sample_options(taken).items():
+        p.add_argument(option, dest=f"sample_{name}", default=None, metavar="X",
+                       help=f"{_label(name)} of the {' / '.join(classes)} sample (default: the sample's)")
+
+
+def sample_options(taken=()) -> dict[str, tuple[str, list[str]]]:
+    """Field name -> (option, the sample kinds that have it) for every field of the
+    built-in samples (``SAMPLE_CLASSES``): ``--field-name``, or ``--sample-field-name``
+    when a scan option (``taken``) already uses the name."""
+    from afm_lab.sim.imaging.samples import SAMPLE_CLASSES
+
+    out: dict[str, tuple[str, list[str]]] = {}
+    for kind, cls in SAMPLE_CLASSES.items():
+        for f in dataclasses.fields(cls):
+            if f.name == "kind" or not f.init:
+                continue
+            if f.name not in out:
+                option = f"--{f.name.replace('_', '-')}"
+                out[f.name] = (f"--sample-{f.name.replace('_', '-')}" if f.name in taken else option, [])
+            out[f.name][1].append(kind)
+    return out
+
+
+def _label(name: str) -> str:
+    """``step_height_nm`` -> "step height [nm]" (help text)."""
+    unit = _unit_of(name)
+    words = name.rsplit("_", 1)[0] if unit else name
+    return words.replace("_", " ") + (f" [{unit}]" if unit else "")
+
+
+def _unit_of(name: str) -> str:
+    """The unit a field name carries (``pitch_um`` -> "um"), for ``parse_number``."""
+    suffix = name.rsplit("_", 1)[-1]
+    return {"nm": "nm", "um": "um", "gpa": "GPa", "hz": "Hz", "deg": "deg"}.get(suffix, "")
+
+
+def _field_value(cls, name: str, option: str, text: str) -> Any:
+    from afm_lab.parsing import parse_number
+
+    f = next(f for f in dataclasses.fields(cls) if f.name == name)
+    default = f.default
+    if isinstance(default, str):
+        return text
+    value = parse_number(text, option, _unit_of(name))
+    if isinstance(default, bool) or (isinstance(default, int) and not isinstance(default, bool)):
+        if not (math.isfinite(value) and value == int(value)):
+            raise InputError(option, text, "a whole number")
+        return int(value)
+    return value
+
+
+def sample_from_args(args):
+    """The sample ``--sample`` and the sample options name. Raises InputError naming the
+    option (an option the chosen sample has no field for is refused)."""
+    from afm_lab.experiments.imaging import sample_from_spec
+    from afm_lab.sim.imaging.samples import SAMPLE_CLASSES
+
+    spec = args.sample
+    if spec is None or not str(spec).strip():
+        raise InputError("--sample", spec, "a sample name or a height-map file")
+    cls = SAMPLE_CLASSES.get(spec)
+    fields: dict[str, Any] = {}
+    for name, (option, kinds) in sample_options(_scan_option_names()).items():
+        text = getattr(args, f"sample_{name}", None)
+        if text is None:
+            continue
+        if cls is None or spec not in kinds:
+            what = f"the {spec} sample" if cls is not None else "a height-map file sample"
+            raise InputError(option, text, f"an option of the {' / '.join(kinds)} sample, not of {what}")
+        fields[name] = _field_value(cls, name, option, text)
+    if cls is None:
+        return sample_from_spec(spec, size_um=args.size_um)
+    return sample_from_spec(spec, **fields)
+
+
+def _scan_option_names() -> tuple[str, ...]:
+    from afm_lab.config.params import describe
+    from afm_lab.sim.imaging.settings import ScanEntries
+
+    return tuple(d.name for d in describe(ScanEntries))
+
+
+def _entries(args, **overrides):
+    from afm_lab.sim.imaging.settings import ScanEntries, check_scan
+
+    return check_scan(params_from_args(args, ScanEntries, **overrides))
+
+
+def _progress(args, n_lines: int, what: str = "scan"):
+    """``on_line`` printing a progress line with an ETA to stderr (none with --json)."""
+    if args.json:
+        return None
+    report = progress_line(f"image {what}")
+    every = max(1, math.ceil(n_lines / PROGRESS_LINES))
+
+    def on_line(i: int, result) -> None:
+        done = i + 1
+        if done % every and done != n_lines:
+            return
+        eta = result.elapsed_s / done * (n_lines - done)
+        report(done / n_lines, f"line {done}/{n_lines}, ETA {eta:.0f} s")
+
+    return on_line
+
+
+def _fmt(v, spec: str = ".4g") -> str:
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+
+
+def cmd_image_scan(args) -> int:
+    from afm_lab.experiments.imaging import run_scan
+
+    entries = _entries(args)
+    sample = sample_from_args(args)
+    for name in ("out", "gwy", "png_dir"):
+        if getattr(args, name) is not None and not str(getattr(args, name)).strip():
+            raise InputError(f"--{name.replace('_', '-')}", getattr(args, name), "a path (an empty one names none)")
+    report = run_scan(sample, entries, out=args.out, gwy=args.gwy, png_dir=args.png_dir, overwrite=args.overwrite,
+                      on_line=_progress(args, entries.lines))
+    s = report.summary()
+    if args.json:
+        out = dict(s)
+        out.update(status=report.status, model=report.result.model)
+        emit_json(out)
+    else:
+        print(f"{report.status}: {s['lines']}/{entries.lines} lines x {s['pixels']} px of {sample.kind}, "
+              f"model {report.result.model}, B = {entries.B:g}, {entries.line_rate_hz:g} Hz, "
+              f"{_fmt(s['elapsed_s'], '.3g')} s")
+        print(f"height error RMS {_fmt(s['height_error_rms_nm'])} nm, at edges {_fmt(s['edge_error_rms_nm'])} nm; "
+              f"trace-retrace RMS {_fmt(s['trace_retrace_rms_nm'])} nm; "
+              f"sharpness radius {_fmt(s['sharpness_radius'], '.5f')}")
+        for f in s["files"]:
+            print(f"wrote {f}")
+    return 0 if report.status == "completed" else 130
+
+
+def cmd_image_compare(args) -> int:
+    from afm_lab.config.params import description
+    from afm_lab.experiments.imaging import check_b_values, compare_table, run_compare
+    from afm_lab.parsing import parse_float_list
+    from afm_lab.sim.imaging.settings import ScanEntries
+
+    desc = description(ScanEntries, "B")
+    b_values = [desc.check(b) for b in parse_float_list(str(args.b_values), "B")]
+    entries = _entries(args)
+    check_b_values(b_values, entries)
+    if len(set(b_values)) != len(b_values):
+        raise InputError("B", args.b_values, "different values (one scan and one run file per B)")
+    if args.out_dir is not None and not str(args.out_dir).strip():
+        raise InputError("--out-dir", args.out_dir, "a folder path (an empty one names none)")
+    if (args.gwy or args.png) and args.out_dir is None:
+        raise InputError("--out-dir", None, "a folder for the .gwy / PNG files (--gwy, --png)")
+    sample = sample_from_args(args)
+    on_line = None
+    if not args.json:
+        report = progress_line("image compare")
+        n = len(b_values) * entries.lines
+        every = max(1, math.ceil(n / PROGRESS_LINES))
+
+        def on_line(k: int, i: int, result) -> None:
+            done = k * entries.lines + i + 1
+            if done % every == 0 or done == n:
+                eta = result.elapsed_s / (i + 1) * (n - done)
+                report(done / n, f"B = {b_values[k]:g}: line {i + 1}/{entries.lines}, ETA {eta:.0f} s")
+
+    rows = run_compare(sample, entries, b_values, out_dir=args.out_dir, gwy=args.gwy, png=args.png,
+                       overwrite=args.overwrite, on_line=on_line)
+    files = [f for row in rows for f in row["files"]]
+    if args.json:
+        emit_json({"rows": rows, "files": files})
+    else:
+        print(compare_table(rows))
+        for f in files:
+            print(f"wrote {f}")
+    complete = len(rows) == len(b_values) and all(r["lines"] == entries.lines for r in rows)
+    return 0 if complete else 130
