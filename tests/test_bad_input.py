@@ -41,6 +41,8 @@ BASE = {
     "freqresp": [],
     "series": [],
     "gui": [],
+    "image scan": ["--pixels", "16", "--lines", "4"],
+    "image compare": ["--pixels", "16", "--lines", "4", "--B", "0,2"],
 }
 #: Subcommands left to other suites (their options are another part's checks).
 SKIPPED_COMMANDS = {
@@ -64,6 +66,9 @@ EXEMPT = {
     "--settings": "a GUI state file",
     "--config": "a rig file (the config suite)",
     "--log-file": "an output path",
+    "--gwy": "an output path",
+    "--png-dir": "an output folder",
+    "--out-dir": "an output folder",
     "--scheduler": "a Dask scheduler address (its form and reachability: test_bad_input_review)",
 }
 
@@ -94,6 +99,11 @@ ACCEPTED = {
         ("series", "--group-settle-max-s"), ("series", "--group-settle-s"), ("series", "--margin-cycles"),
         ("series", "--repeat-settle-s"), ("series", "--transient-cycles"), ("tune", "--max-span-moves"),
         ("withdraw", "--coarse-steps"))},
+    # Imaging: a P-only or I-only feedback, a grating with vertical edges; the samples set
+    # no upper limit on a step height, pitch or modulus (sim/imaging/samples.py).
+    *{(cmd, opt, value) for cmd in ("image scan", "image compare") for opt, value in (
+        ("--kp", "0"), ("--ki-per-s", "0"), ("--edge-width-um", "0"), ("--step-height-nm", "1e308"),
+        ("--pitch-um", "1e308"), ("--second-modulus-gpa", "1e308"))},
 }
 
 
@@ -156,6 +166,7 @@ def no_work(monkeypatch, tmp_path):
     import afm_lab.cli.rig_cmds as rig_cmds
     import afm_lab.experiments.base as base
     import afm_lab.experiments.demo as demo
+    import afm_lab.experiments.imaging as imaging
     import afm_lab.experiments.safety as safety
     import afm_lab.sim.physics.figures as figures
     import afm_lab.sim.physics.parallel as parallel
@@ -169,6 +180,7 @@ def no_work(monkeypatch, tmp_path):
     monkeypatch.setattr(figures, "write_figures", _stop)
     monkeypatch.setattr(base.Procedure, "_run_holding", _stop)
     monkeypatch.setattr(demo, "run_demo", _stop)
+    monkeypatch.setattr(imaging, "scan_image", _stop)
     monkeypatch.setattr(safety, "withdraw", _stop)
     monkeypatch.setattr(rig_cmds, "open_rig", _stop)
     monkeypatch.setattr(app, "run_gui", _stop)

@@ -206,3 +206,15 @@ def test_compare_gives_one_row_per_b_and_a_table(tmp_path):
     with pytest.raises(InputError) as err:  # every B checked before the first scan
         run_compare(Grating(), SMALL, [0.0, 80.0], out_dir=tmp_path / "cmp2")
     assert err.value.field == "B" and not (tmp_path / "cmp2").exists()
+
+
+def test_ctrl_c_keeps_the_lines_done_in_the_run_file(tmp_path):
+    def on_line(i, r):
+        if i == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_scan(Grating(), SMALL, out=tmp_path / "int.h5", on_line=on_line)
+    with h5py.File(tmp_path / "int.h5", "r") as f:
+        assert f["images/height_trace/data"].shape == (3, SMALL.pixels)
+        assert json.loads(f["results"].attrs["procedure"])["status"] == "cancelled"

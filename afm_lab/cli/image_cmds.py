@@ -5,7 +5,8 @@ The scan's options come from ``ScanEntries`` (``--size-um``, ``--pixels``, ``--l
 ``--rate-hz``, ``--B``, ``--setpoint-fraction``, ``--model``, ...); the sample's from the
 fields of the built-in samples (``samples.SAMPLE_CLASSES``: ``--step-height-nm``,
 ``--pitch-um``, ...), one option per field name shared by the samples that have it and
-refused with one line for a sample that has no such field."""
+refused with one line for a sample that has no such field. Their values are finite
+numbers >= 0 (sizes, counts, seeds, moduli); the sample checks its own limits."""
 
 from __future__ import annotations
 
@@ -111,6 +112,10 @@ def _field_value(cls, name: str, option: str, text: str) -> Any:
     if isinstance(default, str):
         return text
     value = parse_number(text, option, _unit_of(name))
+    if not (math.isfinite(value) and value >= 0):  # every sample field is a size, count, seed or modulus
+        raise InputError(option, text, "a finite number >= 0")
+    if name.endswith("_gpa") and value == 0:  # a modulus of zero is no material
+        raise InputError(option, text, "> 0 GPa")
     if isinstance(default, bool) or (isinstance(default, int) and not isinstance(default, bool)):
         if not (math.isfinite(value) and value == int(value)):
             raise InputError(option, text, "a whole number")

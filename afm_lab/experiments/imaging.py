@@ -322,7 +322,7 @@ def _image_png(data: np.ndarray, im: RunImage, title: str, label: str, path: Pat
 def _write_pngs(result: ImageResult, images: dict[str, RunImage], paths: list[Path], overwrite: bool) -> list[Path]:
     by_name = dict(zip(PNG_NAMES, paths))
     e = result.entries
-    tag = f"B = {e.B:g}, {e.line_rate_hz:g} Hz, {e.model}"
+    tag = f"B = {e.B:g}, {e.line_rate_hz:g} Hz, {result.model}"
     written = []
     for name in ("height_trace", "height_retrace", "truth"):
         im = images[name]

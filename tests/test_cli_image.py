@@ -1,0 +1,169 @@
+"""`afm-lab image scan|compare`: the stable JSON keys, the metrics against `afm-lab analyze
+image` on the exported files, the compare table, bad input (exit 2, one line, no file)
+and outputs that exist. Small scans (16 px) so the tests stay fast."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+pytest.importorskip("gwyfile")
+
+from afm_lab.cli.main import main  # noqa: E402
+from afm_lab.experiments.imaging import COMPARE_KEYS, SUMMARY_KEYS  # noqa: E402
+
+SMALL = ("--size-um", "2", "--pixels", "16", "--lines", "12", "--rate-hz", "5", "--feedback-rate-hz", "2k")
+
+
+def run_cli(capsys, *argv):
+    try:
+        code = main([str(a) for a in argv])
+    except SystemExit as exc:  # argparse's own usage errors
+        code = exc.code
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def one_json(out: str) -> dict:
+    lines = [line for line in out.splitlines() if line.strip()]
+    assert len(lines) == 1
+    return json.loads(lines[0])
+
+
+def test_scan_json_keys_are_the_stable_ones(capsys, tmp_path):
+    code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--B", "2", "--setpoint-fraction", "0.7",
+                             "--pitch-um", "0.5", "--out", tmp_path / "s.h5", "--json")
+    assert code == 0, err
+    assert err == ""  # no progress lines with --json
+    s = one_json(out)
+    assert list(s)[:len(SUMMARY_KEYS)] == list(SUMMARY_KEYS)
+    assert set(s) - set(SUMMARY_KEYS) <= {"status", "model"}
+    assert s["lines"] == 12 and s["pixels"] == 16 and s["files"] == [str(tmp_path / "s.h5")]
+    for key in ("height_error_rms_nm", "edge_error_rms_nm", "trace_retrace_rms_nm", "sharpness_radius"):
+        assert isinstance(s[key], float)
+    with h5py.File(tmp_path / "s.h5", "r") as f:
+        settings = json.loads(f.attrs["settings_json"])
+    assert settings["scan"]["line_rate_hz"] == 5.0 and settings["scan"]["B"] == 2.0
+    assert settings["scan"]["setpoint_fraction"] == 0.7 and settings["sample"]["pitch_um"] == 0.5
+
+
+def test_scan_text_output_and_progress(capsys, tmp_path):
+    code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--png-dir", tmp_path / "png")
+    assert code == 0, err
+    assert "height error RMS" in out and "sharpness radius" in out
+    assert "line 12/12" in err.splitlines()[-1] and "ETA" in err
+    assert len(list((tmp_path / "png").glob("*.png"))) == 5
+
+
+def test_metrics_match_analyze_image_on_the_exported_files(capsys, tmp_path):
+    code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--out", tmp_path / "s.h5", "--gwy", tmp_path / "s.gwy",
+                             "--json")
+    assert code == 0, err
+    s = one_json(out)
+    # the .gwy alone: analyze finds the height trace/retrace pair by its titles
+    code, out, err = run_cli(capsys, "analyze", "image", tmp_path / "s.gwy", "--json")
+    assert code == 0, err
+    a = one_json(out)
+    assert a["sharpness_radius"] == pytest.approx(s["sharpness_radius"], rel=1e-9)
+    assert a["trace_retrace_rms"] == pytest.approx(s["trace_retrace_rms_nm"] * 1e-9, rel=1e-9, abs=1e-21)  # in m
+    # the trace channel against a second export holding the retrace (`runs export`)
+    code, _, err = run_cli(capsys, "runs", "export", tmp_path / "s.h5", tmp_path / "retrace.gwy", "--dataset",
+                           "height_retrace")
+    assert code == 0, err
+    code, out, err = run_cli(capsys, "analyze", "image", tmp_path / "s.gwy", "--channel", "Height (trace)",
+                             "--retrace", tmp_path / "retrace.gwy", "--json")
+    assert code == 0, err
+    b = one_json(out)
+    assert b["sharpness_radius"] == pytest.approx(s["sharpness_radius"], rel=1e-9)
+    assert b["trace_retrace_rms"] == pytest.approx(s["trace_retrace_rms_nm"] * 1e-9, rel=1e-9, abs=1e-21)
+
+
+def test_scan_of_an_npy_topography(capsys, tmp_path):
+    rng = np.random.default_rng(7)
+    np.save(tmp_path / "topo.npy", rng.normal(0.0, 2.0, (16, 16)))
+    code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--sample", tmp_path / "topo.npy", "--gwy",
+                             tmp_path / "topo.gwy", "--json")
+    assert code == 0, err
+    assert one_json(out)["files"] == [str(tmp_path / "topo.gwy")]
+
+
+def test_compare_prints_one_row_per_b(capsys, tmp_path):
+    code, out, err = run_cli(capsys, "image", "compare", *SMALL, "--B", "0,2,10", "--out-dir", tmp_path / "cmp",
+                             "--gwy", "--json")
+    assert code == 0, err
+    c = one_json(out)
+    assert list(c) == ["rows", "files"]
+    assert [r["B"] for r in c["rows"]] == [0.0, 2.0, 10.0]
+    assert all(list(r) == list(COMPARE_KEYS) for r in c["rows"])
+    assert len(c["files"]) == 6 and all((tmp_path / "cmp" / name).exists() for name in
+                                        ("scan_B0.h5", "scan_B2.h5", "scan_B10.h5", "scan_B10.gwy"))
+    code, out, err = run_cli(capsys, "image", "compare", *SMALL, "--B", "0,5")
+    assert code == 0, err
+    table = out.strip().splitlines()
+    assert len(table) == 3 and table[0].split()[:3] == ["B", "B/Q", "sharpness"]
+    assert [line.split()[0] for line in table[1:]] == ["0", "5"]
+
+
+BAD = {
+    "pixels": ("scan", "--pixels", "1"),
+    "lines": ("scan", "--lines", "0"),
+    "rate": ("scan", "--rate-hz", "0"),
+    "size": ("scan", "--size-um", "-2"),
+    "setpoint": ("scan", "--setpoint-fraction", "1.2"),
+    "B": ("scan", "--B", "80"),
+    "feedback_too_slow": ("scan", "--feedback-rate-hz", "100"),
+    "model": ("scan", "--model", "exact"),
+    "unknown_sample": ("scan", "--sample", "moon"),
+    "missing_file": ("scan", "--sample", "missing.npy"),
+    "empty_sample": ("scan", "--sample", ""),
+    "sample_field_value": ("scan", "--pitch-um", "0"),
+    "sample_field_text": ("scan", "--duty-cycle", "half"),
+    "field_on_file": ("scan", "--sample", "TOPO", "--pitch-um", "1"),
+    "nan_file": ("scan", "--sample", "NANTOPO"),
+    "compare_B_range": ("compare", "--B", "0,80"),
+    "compare_B_text": ("compare", "--B", "0,x"),
+    "compare_B_twice": ("compare", "--B", "2,2"),
+    "compare_gwy_without_dir": ("compare", "--gwy"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_input_exits_2_with_one_line_and_no_file(capsys, tmp_path, case):
+    rng = np.random.default_rng(1)
+    np.save(tmp_path / "topo.npy", rng.normal(0.0, 1.0, (8, 8)))
+    nan = rng.normal(0.0, 1.0, (8, 8))
+    nan[2, 2] = np.nan
+    np.save(tmp_path / "nan.npy", nan)
+    command, *extra = BAD[case]
+    extra = [str(tmp_path / "topo.npy") if a == "TOPO" else str(tmp_path / "nan.npy") if a == "NANTOPO" else a
+             for a in extra]
+    outputs = (("--out", tmp_path / "o" / "s.h5", "--gwy", tmp_path / "o" / "s.gwy") if command == "scan"
+               else () if case == "compare_gwy_without_dir" else ("--out-dir", tmp_path / "o"))
+    code, out, err = run_cli(capsys, "image", command, *SMALL, *extra, *outputs)
+    assert code == 2
+    assert out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "error" in lines[0], err
+    assert not (tmp_path / "o").exists()
+
+
+def test_existing_outputs_are_refused_without_overwrite(capsys, tmp_path):
+    (tmp_path / "s.gwy").write_bytes(b"old")
+    code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--out", tmp_path / "s.h5", "--gwy", tmp_path / "s.gwy")
+    assert code == 2 and "--overwrite" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "s.h5").exists() and (tmp_path / "s.gwy").read_bytes() == b"old"
+    code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--out", tmp_path / "s.h5", "--gwy", tmp_path / "s.gwy",
+                             "--overwrite", "--json")
+    assert code == 0, err
+    assert (tmp_path / "s.gwy").read_bytes()[:4] == b"GWYP"
+    # a run file is never overwritten
+    code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--out", tmp_path / "s.h5", "--overwrite")
+    assert code == 2 and "run file" in err
+    code, out, err = run_cli(capsys, "image", "compare", *SMALL, "--B", "0,2", "--out-dir", tmp_path / "cmp")
+    assert code == 0, err
+    code, out, err = run_cli(capsys, "image", "compare", *SMALL, "--B", "3,2", "--out-dir", tmp_path / "cmp")
+    assert code == 2 and "scan_B2.h5" in err
+    assert not (tmp_path / "cmp" / "scan_B3.h5").exists()  # refused before the first scan
