@@ -167,3 +167,27 @@ def test_existing_outputs_are_refused_without_overwrite(capsys, tmp_path):
     code, out, err = run_cli(capsys, "image", "compare", *SMALL, "--B", "3,2", "--out-dir", tmp_path / "cmp")
     assert code == 2 and "scan_B2.h5" in err
     assert not (tmp_path / "cmp" / "scan_B3.h5").exists()  # refused before the first scan
+
+
+def test_scan_options_come_from_the_scan_descriptions():
+    import argparse
+
+    from afm_lab.cli.main import build_parser
+    from afm_lab.config.params import describe
+    from afm_lab.sim.imaging.settings import ScanEntries
+
+    for command in ("scan", "compare"):
+        parser = build_parser()
+        for name in ("image", command):
+            parser = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[name]
+        parser.populate()
+        for d in describe(ScanEntries):
+            action = next(a for a in parser._actions if a.dest == d.name or (d.name == "B" and a.dest == "b_values"))
+            if action.dest == "b_values":  # compare: a list of B
+                assert "--B" in action.option_strings
+                continue
+            assert d.option in action.option_strings
+            assert action.help.replace("%%", "%") == d.help_text() and action.default == d.default
+        rate = next(a for a in parser._actions if a.dest == "line_rate_hz")
+        assert "--rate-hz" in rate.option_strings
+        assert "--pitch-um" in next(a for a in parser._actions if a.dest == "sample_pitch_um").option_strings
