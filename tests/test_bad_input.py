@@ -99,11 +99,10 @@ ACCEPTED = {
         ("series", "--group-settle-max-s"), ("series", "--group-settle-s"), ("series", "--margin-cycles"),
         ("series", "--repeat-settle-s"), ("series", "--transient-cycles"), ("tune", "--max-span-moves"),
         ("withdraw", "--coarse-steps"))},
-    # Imaging: a P-only or I-only feedback, a grating with vertical edges; the samples set
-    # no upper limit on a step height, pitch or modulus (sim/imaging/samples.py).
+    # Imaging: a P-only or I-only feedback, a grating with vertical edges.
     *{(cmd, opt, value) for cmd in ("image scan", "image compare") for opt, value in (
-        ("--kp", "0"), ("--ki-per-s", "0"), ("--edge-width-um", "0"), ("--step-height-nm", "1e308"),
-        ("--pitch-um", "1e308"), ("--second-modulus-gpa", "1e308"))},
+        ("--kp", "0"), ("--ki-per-s", "0"), ("--edge-width-um", "0"), ("--angle-deg", "0"),
+        ("--angle-deg", "-1"))},
 }
 
 

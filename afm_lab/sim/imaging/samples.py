@@ -85,10 +85,15 @@ _DRAWS_PER_PARTICLE = 1000
 
 
 # -- field descriptions shared by several samples (one description each) ---------------
+#: Largest modulus a sample region may have (GPa): ten times diamond's, past any solid.
+MAX_MODULUS_GPA = 1e4
+
+
 def _second_modulus():
     return param(None, kind="float", unit="GPa", label="Second modulus",
                  help="Young's modulus of the sample's second material region (phase contrast)",
-                 min=0.0, min_inclusive=False, none_means="one material everywhere")
+                 min=0.0, min_inclusive=False, max=MAX_MODULUS_GPA, none_means="one material everywhere",
+                 limit_note="(diamond, the stiffest solid, is about 1200 GPa)")
 
 
 def _edge_width(default: float, where: str):
