@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from afm_lab.errors import InputError
+from afm_lab.sim.imaging.models import Z_RANGE_NM
 from afm_lab.sim.imaging.models_full import STEPS_PER_PERIOD, FullModel, periods_per_tick
 from afm_lab.sim.imaging.raster import scan_image
 from afm_lab.sim.imaging.samples import Grating
@@ -47,7 +48,7 @@ def test_steps_per_period_keeps_the_steady_amplitude_of_200_steps(b):
 def test_tick_is_whole_drive_periods_and_setpoint_follows_the_free_amplitude():
     m = _model(feedback_rate_hz=50e3, setpoint_fraction=0.7)
     assert m.name == "full"
-    assert m.n_periods == periods_per_tick(294.9e3, 50e3) == 6
+    assert m.periods_per_tick == periods_per_tick(294.9e3, 50e3) == 6
     assert m.tick_s == pytest.approx(6 / 294.9e3)
     assert m.free_amplitude_nm == pytest.approx(A0_NM, abs=1e-3)  # at resonance, single drive
     assert m.setpoint_nm == pytest.approx(0.7 * m.free_amplitude_nm)
@@ -140,6 +141,24 @@ def test_run_path_refuses_mismatched_materials():
     state = m.engage(0.0)
     with pytest.raises(InputError, match="materials"):
         m.run_path(np.zeros(10), np.zeros(9, np.int8), state)
+
+
+def test_engage_refuses_a_z_beyond_its_range_and_extra_counts_saturation():
+    m = _model()
+    with pytest.raises(InputError, match="height_nm"):
+        m.engage(Z_RANGE_NM[1])
+    state = m.engage(0.0)
+    # A pit 30 nm below the base plane (deeper than the free swing) with Z at the bottom
+    # of its range: the tip never reaches it, Z sits at the limit and every such tick
+    # is counted.
+    h = np.full(400, -30.0)
+    z, amp, _ = m.run_path(h, np.zeros(h.size, np.int8), state)
+    at_limit = int(np.count_nonzero(z == Z_RANGE_NM[0]))
+    assert at_limit > 200
+    assert np.abs(amp[-50:] - m.free_amplitude_nm).max() < 0.01
+    extra = m.extra(state)
+    assert extra["z_saturated_ticks"] == state.z_saturated_ticks == at_limit
+    assert extra["steps_per_period"] == STEPS_PER_PERIOD and extra["periods_per_tick"] == m.periods_per_tick
 
 
 def test_bad_entries_are_refused_before_any_integration():

@@ -22,6 +22,13 @@ from typing import Protocol
 
 import numpy as np
 
+from afm_lab.config.limits import Z_CHAIN
+
+#: Z's range (nm above the sample's base plane) in both plant models: the Z piezo's full
+#: extension (thesis eq. 17), its bottom at the base plane. Z held at an end is counted
+#: (``ImageResult.extra["z_saturated_ticks"]``): there the feedback has lost the surface.
+Z_RANGE_NM = (0.0, Z_CHAIN.piezo_extension_nm)
+
 
 class PlantModel(Protocol):
     name: str

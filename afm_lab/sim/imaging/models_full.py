@@ -1,7 +1,7 @@
 """The full plant model of a scan: the cantilever integrated cycle by cycle (thesis
 eq. 12, the physics core's RK4 period kernel) under the imaging feedback.
 
-Each feedback tick integrates ``n_periods`` whole drive periods with the rest gap
+Each feedback tick integrates ``periods_per_tick`` whole drive periods with the rest gap
 xs = (z - h) / A0 held (h: the surface under the tip at that tick, z: the last PI
 update), sums the first-harmonic products over the tick, measures amplitude and phase
 with the controller's detector (``feedback.lockin``, the same one the envelope model's
@@ -21,9 +21,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from afm_lab.config.limits import LAB, Z_CHAIN
+from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
 from afm_lab.sim.imaging.feedback import lockin, pi_update
+from afm_lab.sim.imaging.models import Z_RANGE_NM
 from afm_lab.sim.imaging.settings import ScanEntries, check_scan
 from afm_lab.sim.physics import kernels
 from afm_lab.sim.physics.drives import Drive, drive_tables
@@ -36,10 +37,6 @@ from afm_lab.sim.physics.steady import DEFAULT_MAX_H_OMEGA, IntegrationSettings,
 #: 1e-2 A0 off (tests/test_sim_imaging_full.py checks the 1e-3 A0 bound). A quarter of
 #: the steps of the default, so four times faster.
 STEPS_PER_PERIOD = 48
-#: Z range of the imaging feedback (nm above the sample's base plane): the scanner's Z
-#: piezo extension (``Z_CHAIN``), from the base plane up.
-Z_MIN_NM = 0.0
-Z_MAX_NM = Z_CHAIN.piezo_extension_nm
 #: Engage: rest-gap step of the approach from far above (A0), and the bisection's final
 #: bracket width (A0; 1e-5 A0 is 0.2 pm at A0 = 20 nm).
 ENGAGE_STEP = 0.02
@@ -56,12 +53,14 @@ APPROACH_MARGIN = 0.1
 @dataclass
 class FullState:
     """A full model's state between paths: Z and the PI integral (nm), the cantilever's
-    normalized [x, v], and the engage gap (nm) that gave the setpoint."""
+    normalized [x, v], the engage gap (nm) that gave the setpoint and the ticks so far
+    at which Z sat at an end of ``models.Z_RANGE_NM``."""
 
     z_nm: float
     integral_nm: float
     gap0_nm: float
     xv: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    z_saturated_ticks: int = 0
 
 
 @njit(cache=True, nogil=True)
@@ -70,16 +69,18 @@ def run_ticks(heights_nm, materials, xv, zi, drive_half, cos_tab, sin_tab, fp0, 
     """Run one feedback tick per element of ``heights_nm`` (surface under the tip, nm)
     and ``materials`` (int8, 1: force params ``fp1``, else ``fp0``).
 
-    ``xv`` = [x, v] (normalized) and ``zi`` = [z_nm, integral_nm] are advanced in place.
-    Per tick: ``n_periods`` drive periods at the rest gap (z - h) / ``a0_nm``, the
-    lock-in over the tick, then a PI update with error = setpoint - amplitude (nm).
-    ``z_out[k]`` is the Z held during tick k (nm), ``amp_out[k]`` the amplitude (nm) and
-    ``phase_out[k]`` the phase (deg behind the drive) measured during it."""
+    ``xv`` = [x, v] (normalized) and ``zi`` = [z_nm, integral_nm, ticks with Z at a
+    limit] are advanced in place. Per tick: ``n_periods`` drive periods at the rest gap
+    (z - h) / ``a0_nm``, the lock-in over the tick, then a PI update with error =
+    setpoint - amplitude (nm). ``amp_out[k]`` and ``phase_out[k]`` (deg behind the
+    drive) are measured during tick k, ``z_out[k]`` is Z after its update (nm; the
+    envelope model's convention, so the two compare tick by tick)."""
     out = np.zeros(kernels.OUT_SIZE)
     empty = np.empty(0)
     n_samples = n_periods * cos_tab.shape[0]
     z = zi[0]
     integral = zi[1]
+    saturated = zi[2]
     for k in range(heights_nm.shape[0]):
         xs = (z - heights_nm[k]) / a0_nm
         fp = fp1 if materials[k] == 1 else fp0
@@ -91,12 +92,15 @@ def run_ticks(heights_nm, materials, xv, zi, drive_half, cos_tab, sin_tab, fp0, 
             s_sum += out[kernels.OUT_H1_SIN]
         amp, phase = lockin(c_sum, s_sum, n_samples)
         amp_nm = amp * a0_nm
+        z, integral = pi_update(integral, setpoint_nm - amp_nm, kp, ki_per_s, dt_s, z_min_nm, z_max_nm)
+        if z <= z_min_nm or z >= z_max_nm:
+            saturated += 1.0
         z_out[k] = z
         amp_out[k] = amp_nm
         phase_out[k] = phase
-        z, integral = pi_update(integral, setpoint_nm - amp_nm, kp, ki_per_s, dt_s, z_min_nm, z_max_nm)
     zi[0] = z
     zi[1] = integral
+    zi[2] = saturated
 
 
 def periods_per_tick(drive_hz: float, feedback_rate_hz: float) -> int:
@@ -122,8 +126,8 @@ class FullModel:
         self.beta = float(entries.beta)
         self.drive = Drive.biharmonic(entries.B, cantilever.q)
         drive_hz = self.beta * resonance_hz
-        self.n_periods = periods_per_tick(drive_hz, entries.feedback_rate_hz)
-        self.tick_s = self.n_periods / drive_hz
+        self.periods_per_tick = periods_per_tick(drive_hz, entries.feedback_rate_hz)
+        self.tick_s = self.periods_per_tick / drive_hz
         self.steps_per_period = int(steps_per_period)
         self.a0_nm = cantilever.free_amplitude_nm
         self._tables = drive_tables(self.drive, self.beta, cantilever.drive_amplitude_norm, self.steps_per_period)
@@ -159,19 +163,20 @@ class FullModel:
         fp = self._fp1 if material == 1 else self._fp0
         out = np.zeros(kernels.OUT_SIZE)
         c_sum = s_sum = 0.0
-        for _ in range(self.n_periods):
+        for _ in range(self.periods_per_tick):
             kernels._one_period(xv, t.drive_half, t.cos_tab, t.sin_tab, fp, float(xs_norm), self._inv_q, t.h,
                                 DEFAULT_MAX_H_OMEGA, np.empty(0), out)
             c_sum += out[kernels.OUT_H1_COS]
             s_sum += out[kernels.OUT_H1_SIN]
-        amp, _ = lockin(c_sum, s_sum, self.n_periods * self.steps_per_period)
+        amp, _ = lockin(c_sum, s_sum, self.periods_per_tick * self.steps_per_period)
         return amp * self.a0_nm
 
     def engage(self, height_nm: float, material: int = 0) -> FullState:
         """Approach from far above (rest gap stepped down, the cantilever's state carried)
         until the steady amplitude falls to the setpoint, then bisect the rest gap on
         the approach branch. Returns the engaged state over a surface at ``height_nm``.
-        Raises InputError when no gap down to contact gives the setpoint."""
+        Raises InputError when no gap down to contact gives the setpoint, or when Z
+        would leave ``models.Z_RANGE_NM``."""
         xv = self._free_xv.copy()
         xs_hi = -self._free_x_min + APPROACH_MARGIN
         amp = self.steady_amplitude_nm(xv, xs_hi, material)
@@ -202,6 +207,8 @@ class FullModel:
                 xs_lo = mid
         gap0_nm = xs_hi * self.a0_nm
         z_nm = float(height_nm) + gap0_nm
+        if not (Z_RANGE_NM[0] <= z_nm <= Z_RANGE_NM[1]):
+            raise InputError("height_nm", height_nm, f"Z = height + gap within {Z_RANGE_NM} nm")
         return FullState(z_nm=z_nm, integral_nm=z_nm, gap0_nm=gap0_nm, xv=xv_hi)
 
     def run_path(self, heights_nm: np.ndarray, materials: np.ndarray,
@@ -215,12 +222,20 @@ class FullModel:
         z_out = np.empty(h.size)
         amp_out = np.empty(h.size)
         phase_out = np.empty(h.size)
-        zi = np.array([state.z_nm, state.integral_nm])
+        zi = np.array([state.z_nm, state.integral_nm, float(state.z_saturated_ticks)])
         t = self._tables
         e = self.entries
         run_ticks(h, m, state.xv, zi, t.drive_half, t.cos_tab, t.sin_tab, self._fp0, self._fp1, self._inv_q, t.h,
-                  DEFAULT_MAX_H_OMEGA, self.n_periods, self.a0_nm, self.setpoint_nm, float(e.kp),
-                  float(e.ki_per_s), self.tick_s, Z_MIN_NM, Z_MAX_NM, z_out, amp_out, phase_out)
+                  DEFAULT_MAX_H_OMEGA, self.periods_per_tick, self.a0_nm, self.setpoint_nm, float(e.kp),
+                  float(e.ki_per_s), self.tick_s, float(Z_RANGE_NM[0]), float(Z_RANGE_NM[1]), z_out, amp_out,
+                  phase_out)
         state.z_nm = float(zi[0])
         state.integral_nm = float(zi[1])
+        state.z_saturated_ticks = int(zi[2])
         return z_out, amp_out, phase_out
+
+    def extra(self, state: FullState) -> dict:
+        """What a result records beside the images (``ImageResult.extra``): Z saturation
+        and the integration's resolution."""
+        return {"z_saturated_ticks": state.z_saturated_ticks, "z_range_nm": list(Z_RANGE_NM),
+                "periods_per_tick": self.periods_per_tick, "steps_per_period": self.steps_per_period}
