@@ -3,10 +3,17 @@
 Qt runs offscreen (no display in CI); every random number is seeded by the tests.
 """
 
+import atexit
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
 os.environ.setdefault("MPLBACKEND", "Agg")
+# Simulated imaging caches its response surfaces on disk: the suite keeps its own cache
+# (computed once per run, shared with the CLI subprocesses), never the user's.
+os.environ["AFM_LAB_CACHE_DIR"] = tempfile.mkdtemp(prefix="afm_lab-test-cache-")
+atexit.register(shutil.rmtree, os.environ["AFM_LAB_CACHE_DIR"], True)
 
 
 import gc
