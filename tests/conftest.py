@@ -4,9 +4,12 @@ Qt runs offscreen (no display in CI); every random number is seeded by the tests
 """
 
 import atexit
+import gc
 import os
 import shutil
 import tempfile
+
+import pytest
 
 os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
 os.environ.setdefault("MPLBACKEND", "Agg")
@@ -15,10 +18,6 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ["AFM_LAB_CACHE_DIR"] = tempfile.mkdtemp(prefix="afm_lab-test-cache-")
 atexit.register(shutil.rmtree, os.environ["AFM_LAB_CACHE_DIR"], True)
 
-
-import gc
-
-import pytest
 
 
 @pytest.fixture(autouse=True)
