@@ -9,7 +9,8 @@ import pytest
 
 from afm_lab.errors import InputError
 from afm_lab.sim.imaging.models import Z_RANGE_NM
-from afm_lab.sim.imaging.models_full import STEPS_PER_PERIOD, FullModel, periods_per_tick
+from afm_lab.sim.imaging.models import periods_per_tick
+from afm_lab.sim.imaging.models_full import STEPS_PER_PERIOD, FullModel
 from afm_lab.sim.imaging.raster import scan_image
 from afm_lab.sim.imaging.samples import Grating
 from afm_lab.sim.imaging.settings import ScanEntries

@@ -30,6 +30,7 @@ import dataclasses
 import math
 import os
 from collections.abc import Callable, Sequence
+from typing import Any
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -159,7 +160,7 @@ class ScanReport:
     def summary(self) -> dict:
         """The stable summary (``SUMMARY_KEYS``)."""
         r = self.result
-        out = {"lines": r.lines_done, "pixels": r.entries.pixels, "elapsed_s": r.elapsed_s}
+        out: dict[str, Any] = {"lines": r.lines_done, "pixels": r.entries.pixels, "elapsed_s": r.elapsed_s}
         for key in SUMMARY_KEYS[3:-1]:
             out[key] = self.metrics.get(key)
         out["files"] = list(self.files)
@@ -274,7 +275,7 @@ def run_scan(sample: Sample, entries: ScanEntries, *, out: str | os.PathLike | N
         report.files.append(report.run_path)
     if gwy_path is not None and images:
         report.files.append(str(export_gwy_channels(list(images.values()), gwy_path, overwrite=overwrite)))
-    if pngs and images:
+    if pngs and images and png_dir is not None:
         make_folder(png_dir, "png-dir")
         report.files += [str(p) for p in _write_pngs(result, images, pngs, overwrite)]
     return report
@@ -358,6 +359,13 @@ def check_b_values(b_values: Sequence[float], entries: ScanEntries) -> list[Scan
     return [check_scan(dataclasses.replace(entries, B=float(b))) for b in b_values]
 
 
+def _line_of(on_line: Callable[[int, int, ImageResult], None] | None, k: int):
+    """The per-scan line callback of scan ``k`` of a comparison (None: none)."""
+    if on_line is None:
+        return None
+    return lambda i, r: on_line(k, i, r)
+
+
 def run_compare(sample: Sample, entries: ScanEntries, b_values: Sequence[float], *,
                 out_dir: str | os.PathLike | None = None, gwy: bool = False, png: bool = False,
                 overwrite: bool = False, on_line: Callable[[int, int, ImageResult], None] | None = None,
@@ -370,26 +378,25 @@ def run_compare(sample: Sample, entries: ScanEntries, b_values: Sequence[float],
     path is checked before the first scan; a cancel ends the set after the scan it
     stopped. Raises InputError."""
     per_b = check_b_values(b_values, entries)
-    plans = []
+    plans: list[tuple[ScanEntries, Path | None]] = []
     if out_dir is not None:
         check_output_folder(out_dir, "out-dir")
         for e in per_b:
-            stem = Path(out_dir) / compare_name(e.B)
-            check_new_file(stem.with_suffix(".h5"), "out-dir", hint=RUN_FILE_HINT)
+            base = Path(out_dir) / compare_name(e.B)
+            check_new_file(base.with_suffix(".h5"), "out-dir", hint=RUN_FILE_HINT)
             if gwy:
-                check_new_file(stem.with_suffix(".gwy"), "out-dir", overwrite=overwrite)
+                check_new_file(base.with_suffix(".gwy"), "out-dir", overwrite=overwrite)
             if png:
                 for p in png_paths(out_dir, compare_name(e.B)):
                     check_new_file(p, "out-dir", overwrite=overwrite)
     for e in per_b:
-        stem = Path(out_dir) / compare_name(e.B) if out_dir is not None else None
-        plans.append((e, stem))
+        plans.append((e, Path(out_dir) / compare_name(e.B) if out_dir is not None else None))
     rows = []
     for k, (e, stem) in enumerate(plans):
         report = run_scan(sample, e, out=stem.with_suffix(".h5") if stem is not None else None,
                           gwy=stem.with_suffix(".gwy") if stem is not None and gwy else None,
                           png_dir=out_dir if png else None, png_prefix=compare_name(e.B), overwrite=overwrite,
-                          on_line=(lambda i, r, k=k: on_line(k, i, r)) if on_line is not None else None,
+                          on_line=_line_of(on_line, k),
                           cancelled=cancelled, cantilever=cantilever)
         s = report.summary()
         row = {"B": e.B, "B_over_Q": e.B / cantilever.q}

@@ -43,3 +43,8 @@ class PlantModel(Protocol):
 
     def run_path(self, heights_nm: np.ndarray, materials: np.ndarray, state) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         ...
+
+
+def periods_per_tick(drive_hz: float, feedback_rate_hz: float) -> int:
+    """Whole drive periods in one feedback tick: max(1, round(f_drive / f_feedback))."""
+    return max(1, int(round(drive_hz / feedback_rate_hz)))

@@ -24,7 +24,7 @@ from numba import njit
 
 from afm_lab.errors import InputError
 from afm_lab.sim.imaging.feedback import pi_update
-from afm_lab.sim.imaging.models import Z_RANGE_NM
+from afm_lab.sim.imaging.models import Z_RANGE_NM, periods_per_tick
 from afm_lab.sim.imaging.response import ResponseSurface, response_surface
 from afm_lab.sim.imaging.settings import ScanEntries
 from afm_lab.sim.physics.params import CantileverModel
@@ -122,7 +122,7 @@ class EnvelopeModel:
         self.entries = entries
         self.cantilever = cantilever
         drive_hz = entries.beta * resonance_hz
-        periods = max(1, int(round(drive_hz / entries.feedback_rate_hz)))
+        periods = periods_per_tick(drive_hz, entries.feedback_rate_hz)
         self.periods_per_tick = periods
         self.tick_s = periods / drive_hz
         self.tau_a_s = 2.0 * cantilever.q / (2.0 * math.pi * resonance_hz)

@@ -24,7 +24,7 @@ from numba import njit
 from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
 from afm_lab.sim.imaging.feedback import lockin, pi_update
-from afm_lab.sim.imaging.models import Z_RANGE_NM
+from afm_lab.sim.imaging.models import Z_RANGE_NM, periods_per_tick
 from afm_lab.sim.imaging.settings import ScanEntries, check_scan
 from afm_lab.sim.physics import kernels
 from afm_lab.sim.physics.drives import Drive, drive_tables
@@ -101,11 +101,6 @@ def run_ticks(heights_nm, materials, xv, zi, drive_half, cos_tab, sin_tab, fp0, 
     zi[0] = z
     zi[1] = integral
     zi[2] = saturated
-
-
-def periods_per_tick(drive_hz: float, feedback_rate_hz: float) -> int:
-    """Whole drive periods in one feedback tick: max(1, round(f_drive / f_feedback))."""
-    return max(1, int(round(drive_hz / feedback_rate_hz)))
 
 
 class FullModel:
