@@ -85,7 +85,9 @@ ACCEPTED = {
     # Empty is "unset" for these optional fields: the default rule (their help says which).
     *{(cmd, opt, "") for cmd, opt in (
         ("approach", "--kp"), ("approach", "--ki"), ("approach", "--filter-tau-s"), ("calibrate", "--back-off-nm"),
-        ("freqresp", "--record-resolution-hz"), ("series", "--bandwidth-hz"))},
+        ("freqresp", "--record-resolution-hz"), ("series", "--bandwidth-hz"), ("image scan", "--gamma"),
+        ("image compare", "--gamma"))},
+    ("image scan", "--gamma", "0"),  # eq. 18 without its valley term (compare: refused beside --B)
     ("step", "--step-tau", "0"),  # the step at the start of the trace
     ("freqresp", "--B-values", "-1"), ("freqresp", "--B-values", "0"),
     ("freqresp", "--setpoint-fractions", ""),  # empty: hold Z where the approach left it

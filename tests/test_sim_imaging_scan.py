@@ -189,3 +189,28 @@ def test_the_amplitude_relaxes_with_the_resonator_time_constant():
     t = model.tick_s * np.arange(1, n + 1)
     expected = a_ss + (model.setpoint_nm - a_ss) * np.exp(-t / model.tau_a_s)
     np.testing.assert_allclose(amp, expected, rtol=0, atol=1e-9)
+
+
+def test_a_trajectory_shaped_drive_scans_and_its_free_response_is_eq_18():
+    """``gamma`` gives the trajectory-shaped drive: its free linear response is eq. 18
+    with K = 1 (x A0), its second harmonic about 3 gamma Q; a scan with it runs."""
+    import math
+
+    from afm_lab.sim.physics.drives import trajectory_drive, valley_trajectory_terms
+    from afm_lab.sim.physics.linear import transfer_norm
+
+    q, beta, gamma = THESIS_MODEL.q, 1.0, 0.1
+    drive = trajectory_drive(gamma, beta, q)
+    want = {n: a * complex(math.cos(p), math.sin(p)) for n, a, p in valley_trajectory_terms(1.0, gamma)}
+    for n, a, p in drive.harmonics:
+        x = a * complex(math.cos(p), math.sin(p)) / q * complex(transfer_norm(n * beta, q))
+        assert abs(x - want[n]) < 1e-12
+    assert abs(drive.b - 3 * gamma * q) / (3 * gamma * q) < 1e-3
+    result = scan_image(Grating(), ScanEntries(pixels=16, lines=2, line_rate_hz=4.0, gamma=gamma))
+    assert result.complete and np.all(np.isfinite(result.image("height")))
+
+
+def test_gamma_and_b_together_are_refused():
+    with pytest.raises(InputError) as err:
+        scan_image(Grating(), ScanEntries(pixels=16, lines=2, gamma=0.1, B=5.0))
+    assert err.value.field == "gamma"

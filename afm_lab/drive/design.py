@@ -16,7 +16,7 @@ import math
 from dataclasses import dataclass
 from typing import Iterable
 
-from afm_lab.config.limits import FGEN_5421, GAMMA_LIMIT, FgenLimits
+from afm_lab.config.limits import FGEN_5421, GAMMA_LIMIT, FgenLimits  # noqa: F401 (re-exported by afm_lab.drive)
 from afm_lab.drive.limits import (
     check_output_limit,
     check_positive,
@@ -33,6 +33,7 @@ from afm_lab.drive.waveform import (
     wrap_phase,
 )
 from afm_lab.errors import InputError, LimitExceeded
+from afm_lab.sim.physics.drives import check_gamma, invert_free_response, valley_trajectory_terms
 from afm_lab.sim.physics.linear import transfer_norm
 
 
@@ -142,9 +143,8 @@ def invert_linear_model(
     """Drive harmonics (V) whose free response is ``trajectory`` (nm): per harmonic
     D_n = X_n Q / (g G(j n beta)), the exact linear model of ``sim.physics.linear``."""
     out = []
-    for n, amp_nm, phase in trajectory:
-        g = complex(transfer_norm(n * beta, Q))
-        d = amp_nm * complex(math.cos(phase), math.sin(phase)) * Q / (drive_gain_nm_per_v * g)
+    for n, d in invert_free_response(trajectory, beta, Q):
+        d = d / drive_gain_nm_per_v
         out.append((n, abs(d), wrap_phase(math.atan2(d.imag, d.real))))
     return tuple(out)
 
@@ -231,28 +231,9 @@ class TrajectoryDesign:
         return out
 
 
-def check_gamma(gamma: float) -> float:
-    """Valley parameter in (-1/4, 1/4); the refusal states the range."""
-    try:
-        value = float(gamma)
-    except (TypeError, ValueError):
-        raise InputError("gamma", gamma, "a number") from None
-    if not (-GAMMA_LIMIT < value < GAMMA_LIMIT):
-        raise InputError(
-            "gamma", gamma,
-            f"-{GAMMA_LIMIT:g} < gamma < {GAMMA_LIMIT:g} (broad valley 0 <= gamma < "
-            f"{GAMMA_LIMIT:g}, narrow valley -{GAMMA_LIMIT:g} < gamma <= 0)",
-        )
-    return value
-
-
 def valley_trajectory(K_nm: float, gamma: float) -> tuple[Harmonic, ...]:
-    """Eq. 18 in cosine harmonics: K sin(theta) = K cos(theta - pi/2) and
-    K gamma sin(2 theta - pi/2) = -K gamma cos(2 theta)."""
-    harm = [(1, K_nm, -math.pi / 2)]
-    if gamma != 0:
-        harm.append((2, -K_nm * gamma, 0.0))
-    return normalize_harmonics(harm)
+    """Eq. 18 in cosine harmonics (nm), tidied (``sim.physics.drives.valley_trajectory_terms``)."""
+    return normalize_harmonics(valley_trajectory_terms(K_nm, gamma))
 
 
 def design_trajectory(

@@ -26,7 +26,7 @@ from afm_lab.errors import InputError
 from afm_lab.sim.imaging.feedback import pi_update
 from afm_lab.sim.imaging.models import Z_RANGE_NM, periods_per_tick
 from afm_lab.sim.imaging.response import ResponseSurface, response_surface
-from afm_lab.sim.imaging.settings import ScanEntries
+from afm_lab.sim.imaging.settings import ScanEntries, scan_drive
 from afm_lab.sim.physics.params import CantileverModel
 
 #: Lowest setpoint fraction the envelope model accepts: the response surface ends at
@@ -128,10 +128,11 @@ class EnvelopeModel:
         self.tau_a_s = 2.0 * cantilever.q / (2.0 * math.pi * resonance_hz)
         self.decay = math.exp(-self.tick_s / self.tau_a_s)
         self.a0_nm = cantilever.free_amplitude_nm
-        s0 = response_surface(cantilever, entries.beta, entries.B, cache_dir=cache_dir)
+        drive = scan_drive(entries, cantilever.q)
+        s0 = response_surface(cantilever, entries.beta, drive, cache_dir=cache_dir)
         surfaces = [s0]
         if second_modulus_gpa is not None:
-            s1 = response_surface(cantilever.with_(e_sample_gpa=float(second_modulus_gpa)), entries.beta, entries.B,
+            s1 = response_surface(cantilever.with_(e_sample_gpa=float(second_modulus_gpa)), entries.beta, drive,
                                   cache_dir=cache_dir)
             surfaces.append(s1)
         self.surfaces: list[ResponseSurface] = surfaces

@@ -25,9 +25,9 @@ from afm_lab.config.limits import LAB
 from afm_lab.errors import InputError
 from afm_lab.sim.imaging.feedback import lockin, pi_update
 from afm_lab.sim.imaging.models import Z_RANGE_NM, periods_per_tick
-from afm_lab.sim.imaging.settings import ScanEntries, check_scan
+from afm_lab.sim.imaging.settings import ScanEntries, check_scan, scan_drive
 from afm_lab.sim.physics import kernels
-from afm_lab.sim.physics.drives import Drive, drive_tables
+from afm_lab.sim.physics.drives import drive_tables
 from afm_lab.sim.physics.params import THESIS_MODEL, CantileverModel
 from afm_lab.sim.physics.steady import DEFAULT_MAX_H_OMEGA, IntegrationSettings, SteadyStateSolver
 
@@ -119,7 +119,7 @@ class FullModel:
         self.entries = entries
         self.cantilever = cantilever
         self.beta = float(entries.beta)
-        self.drive = Drive.biharmonic(entries.B, cantilever.q)
+        self.drive = scan_drive(entries, cantilever.q)
         drive_hz = self.beta * resonance_hz
         self.periods_per_tick = periods_per_tick(drive_hz, entries.feedback_rate_hz)
         self.tick_s = self.periods_per_tick / drive_hz
@@ -147,7 +147,7 @@ class FullModel:
     def _far_xs(self) -> float:
         # Far enough that the force is nil for any allowed drive (|x| < 1 + |B| / 3Q
         # roughly): a few free amplitudes plus the second harmonic's excursion.
-        return 3.0 + abs(self.entries.B) / self.cantilever.q
+        return 3.0 + sum(abs(a) for n, a, _ in self.drive.harmonics if n >= 2) / self.cantilever.q
 
     def steady_amplitude_nm(self, xv: np.ndarray, xs_norm: float, material: int = 0) -> float:
         """Settle ``xv`` ([x, v], in place) at the rest gap ``xs_norm`` (A0) and return

@@ -52,7 +52,7 @@ from afm_lab.sim.physics.steady import IntegrationSettings, check_beta
 
 #: Bump when the surface's computation or file layout changes: old cache files are then
 #: never read (their key differs).
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 #: Environment variable naming the disk cache folder (overrides the user cache folder).
 CACHE_ENV = "AFM_LAB_CACHE_DIR"
 
@@ -134,12 +134,20 @@ class ResponseSurface:
         return float(self.xs_norm[i] + t * (self.xs_norm[i + 1] - self.xs_norm[i]))
 
 
-def drive_of(model: CantileverModel, B: float) -> Drive:
-    """The drive of a surface: single harmonic at B = 0, else bi-harmonic (|B| < 3Q/4)."""
+#: A surface's drive: a bi-harmonic gain B (0: single harmonic) or any periodic ``Drive``
+#: (a trajectory-shaped one: ``settings.scan_drive``).
+DriveSpec = float | Drive
+
+
+def drive_of(model: CantileverModel, B: DriveSpec) -> Drive:
+    """The drive of a surface: a ``Drive`` as given, else single harmonic at B = 0 and
+    bi-harmonic otherwise (|B| < 3Q/4)."""
+    if isinstance(B, Drive):
+        return B
     return Drive.biharmonic(float(B), model.q)
 
 
-def free_response(model: CantileverModel, beta: float, B: float = 0.0) -> tuple[float, float]:
+def free_response(model: CantileverModel, beta: float, B: DriveSpec = 0.0) -> tuple[float, float]:
     """(first-harmonic amplitude x A0, phase deg behind the drive's cos) of the free
     cantilever far from the sample at ``beta`` (x f0) under drive B; the second harmonic
     of a bi-harmonic drive does not change the first. Raises InputError for bad input."""
@@ -153,7 +161,7 @@ def free_response(model: CantileverModel, beta: float, B: float = 0.0) -> tuple[
     return abs(c), -math.degrees(math.atan2(c.imag, c.real))
 
 
-def free_amplitude_norm(model: CantileverModel, beta: float, B: float = 0.0) -> float:
+def free_amplitude_norm(model: CantileverModel, beta: float, B: DriveSpec = 0.0) -> float:
     """The first-harmonic amplitude far from the sample (x A0) at ``beta`` (x f0) under
     drive B: what ``setpoint_fraction`` multiplies. Raises InputError for bad input."""
     return free_response(model, beta, B)[0]
@@ -184,10 +192,12 @@ def default_cache_folder() -> Path:
     return base / "afm_lab" / "response"
 
 
-def surface_key(model: CantileverModel, beta: float, B: float, grid: SurfaceGrid,
+def surface_key(model: CantileverModel, beta: float, B: DriveSpec, grid: SurfaceGrid,
                 settings: IntegrationSettings) -> str:
-    """Hash of every input of a surface and ``FORMAT_VERSION`` (hex)."""
-    inputs = {"format": FORMAT_VERSION, "model": model.as_dict(), "beta": float(beta), "B": float(B),
+    """Hash of every input of a surface (the drive's every harmonic) and
+    ``FORMAT_VERSION`` (hex)."""
+    inputs = {"format": FORMAT_VERSION, "model": model.as_dict(), "beta": float(beta),
+              "drive": drive_of(model, B).as_list(),
               "grid": asdict(grid), "settings": asdict(settings)}
     text = json.dumps(inputs, sort_keys=True, default=repr)
     return hashlib.sha256(text.encode()).hexdigest()[:32]
@@ -226,7 +236,7 @@ def _save(path: Path, s: ResponseSurface) -> bool:
 
 
 # -- computation ----------------------------------------------------------------------
-def compute_surface(model: CantileverModel, beta: float, B: float = 0.0, grid: SurfaceGrid | None = None,
+def compute_surface(model: CantileverModel, beta: float, B: DriveSpec = 0.0, grid: SurfaceGrid | None = None,
                     settings: IntegrationSettings | None = None) -> ResponseSurface:
     """Compute a surface (no cache): the approach branch from the top of the grid down.
     Raises InputError for bad input."""
@@ -257,14 +267,15 @@ def compute_surface(model: CantileverModel, beta: float, B: float = 0.0, grid: S
     phase = np.degrees(np.unwrap(np.radians(phase)))
     key = surface_key(model, beta, B, grid, settings)
     return ResponseSurface(xs_norm=xs, amplitude_norm=amp, phase_deg=phase, free_amplitude_norm=free_a,
-                           free_phase_deg=free_ph, beta=beta, B=float(B), e_sample_gpa=model.e_sample_gpa,
+                           free_phase_deg=free_ph, beta=beta, B=drive.b, e_sample_gpa=model.e_sample_gpa,
                            key=key, compute_s=time.perf_counter() - t0, source="computed", fallbacks=fallbacks)
 
 
-def response_surface(model: CantileverModel, beta: float, B: float = 0.0, *, grid: SurfaceGrid | None = None,
+def response_surface(model: CantileverModel, beta: float, B: DriveSpec = 0.0, *, grid: SurfaceGrid | None = None,
                      settings: IntegrationSettings | None = None,
                      cache_dir: str | os.PathLike | None | bool = None) -> ResponseSurface:
-    """The surface for (model, beta x f0, B), from memory, disk or computed (and cached).
+    """The surface for (model, beta x f0, drive B or a ``Drive``), from memory, disk or
+    computed (and cached).
 
     ``cache_dir``: the disk cache folder (None: ``default_cache_folder()``; False: no
     disk cache). A folder that cannot be written or read is skipped silently.

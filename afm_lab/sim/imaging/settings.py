@@ -5,8 +5,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from afm_lab.config.limits import GAMMA_LIMIT
 from afm_lab.config.params import param, validate_params
 from afm_lab.errors import InputError
+from afm_lab.sim.physics.drives import Drive, trajectory_drive
 
 #: Plant models of a scan: the full cantilever integration and the envelope model.
 MODELS = ("envelope", "full")
@@ -46,15 +48,32 @@ class ScanEntries:
                         max=1.5, step=0.005)
     B: float = param(0.0, unit="", label="B", help="bi-harmonic gain B (0: single harmonic; |B| < 3Q/4)",
                      min=-75.0, max=75.0, max_inclusive=False, min_inclusive=False, step=1.0)
+    gamma: float | None = param(None, kind="float", unit="", label="Trajectory gamma",
+                                help="trajectory-shaped drive: the valley parameter of x = sin t + gamma "
+                                     "sin(2t - pi/2) (eq. 18; broad valley > 0, narrow < 0), B then unused",
+                                min=-GAMMA_LIMIT, max=GAMMA_LIMIT, min_inclusive=False, max_inclusive=False,
+                                none_means="the drive is cos + B cos 2 (single harmonic at B = 0)", step=0.01)
     model: str = param("envelope", unit="", label="Model",
                        help="envelope: amplitude dynamics on the steady-state surface (fast); full: the "
                             "cantilever integrated cycle by cycle (exact, slow)", choices=MODELS)
+
+
+def scan_drive(entries: ScanEntries, q: float) -> Drive:
+    """The drive of a scan: trajectory-shaped when ``gamma`` is set (its harmonics at
+    the scan's ``beta``), else bi-harmonic of gain B (single harmonic at B = 0) for a
+    cantilever of quality ``q``. Raises InputError."""
+    if entries.gamma is not None:
+        return trajectory_drive(entries.gamma, entries.beta, q)
+    return Drive.biharmonic(entries.B, q)
 
 
 def check_scan(entries: ScanEntries) -> ScanEntries:
     """Validate every field and the cross-field limits; returns ``entries``.
     Raises InputError(field, value, limit)."""
     validate_params(entries)
+    if entries.gamma is not None and entries.B != 0:
+        raise InputError("gamma", entries.gamma, f"either a trajectory gamma or a bi-harmonic B (B = {entries.B:g}), "
+                                                 "not both")
     if entries.feedback_rate_hz > 0 and entries.pixels * entries.line_rate_hz * 2 > entries.feedback_rate_hz:
         raise InputError("feedback_rate_hz", entries.feedback_rate_hz,
                          f">= one update per pixel (2 x pixels x line rate = "

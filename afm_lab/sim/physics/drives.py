@@ -20,6 +20,7 @@ import numpy as np
 
 from afm_lab.config.limits import GAMMA_LIMIT
 from afm_lab.errors import InputError
+from afm_lab.sim.physics.linear import transfer_norm
 
 
 
@@ -78,6 +79,57 @@ class Drive:
 
     def as_list(self) -> list[list[float]]:
         return [[n, a, p] for n, a, p in self.harmonics]
+
+
+def check_gamma(gamma: float) -> float:
+    """Valley parameter of eq. 18 in (-1/4, 1/4); the refusal states the range."""
+    try:
+        value = float(gamma)
+    except (TypeError, ValueError):
+        raise InputError("gamma", gamma, "a number") from None
+    if not (-GAMMA_LIMIT < value < GAMMA_LIMIT):
+        raise InputError(
+            "gamma", gamma,
+            f"-{GAMMA_LIMIT:g} < gamma < {GAMMA_LIMIT:g} (broad valley 0 <= gamma < "
+            f"{GAMMA_LIMIT:g}, narrow valley -{GAMMA_LIMIT:g} < gamma <= 0)",
+        )
+    return value
+
+
+def valley_trajectory_terms(K: float, gamma: float) -> list[tuple[int, float, float]]:
+    """Eq. 18, x(theta) = K[sin theta + gamma sin(2 theta - pi/2)], in cosine harmonics
+    (n, amplitude, phase_rad): K sin(theta) = K cos(theta - pi/2) and
+    K gamma sin(2 theta - pi/2) = -K gamma cos(2 theta). Amplitudes in K's unit."""
+    terms = [(1, float(K), -math.pi / 2)]
+    if gamma != 0:
+        terms.append((2, -float(K) * float(gamma), 0.0))
+    return terms
+
+
+def invert_free_response(trajectory, beta: float, q: float) -> list[tuple[int, complex]]:
+    """Per harmonic n, the complex drive D_n (relative to the drive that gives the free
+    amplitude at resonance, the normalization of ``Drive``) whose free linear response
+    at ``beta`` is the trajectory's harmonic X_n: D_n = X_n Q / G(j n beta)."""
+    out = []
+    for n, amp, phase in trajectory:
+        g = complex(transfer_norm(n * beta, q))
+        out.append((int(n), float(amp) * complex(math.cos(phase), math.sin(phase)) * q / g))
+    return out
+
+
+def trajectory_drive(gamma: float, beta: float, q: float) -> Drive:
+    """The trajectory-shaped drive (section 3.3, eq. 18-19): the drive whose free
+    response at ``beta`` is eq. 18 with K = 1 (the free amplitude A0), so the tip's
+    motion has the broad (gamma > 0) or narrow (gamma < 0) valley. Its second harmonic
+    is about 3 gamma Q (the thesis's B)."""
+    check_gamma(gamma)
+    if not (math.isfinite(beta) and beta > 0):
+        raise InputError("beta", beta, "a finite beta > 0")
+    terms = []
+    for n, d in invert_free_response(valley_trajectory_terms(1.0, gamma), beta, q):
+        if abs(d) > 0:
+            terms.append((n, abs(d), math.atan2(d.imag, d.real)))
+    return Drive.from_list(terms)
 
 
 @dataclass(frozen=True)
