@@ -10,32 +10,17 @@ import numpy as np
 import pytest
 
 from afm_lab.analysis.tables import TABLE_4_1_CSV
-from afm_lab.cli.main import main
 from afm_lab.config.limits import LAB, SCOPE_5122
 from afm_lab.instruments.base import Record
 from afm_lab.runfile import RunWriter, export_text
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from cli_run import one_json, run_cli  # noqa: E402
 from test_analysis_images import grains, write_gwy  # noqa: E402
 from test_analysis_records import step_record  # noqa: E402
 
 FS = SCOPE_5122.default_sample_rate_hz
 F = LAB.resonance_hz
-
-
-def run_cli(capsys, *argv):
-    try:
-        code = main(list(argv))
-    except SystemExit as exc:  # argparse's own usage errors
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def one_json(out: str) -> dict:
-    lines = [line for line in out.splitlines() if line.strip()]
-    assert len(lines) == 1
-    return json.loads(lines[0])
 
 
 @pytest.fixture()

@@ -10,27 +10,10 @@ import h5py
 import numpy as np
 import pytest
 
-pytest.importorskip("gwyfile")
-
-from afm_lab.cli.main import main  # noqa: E402
-from afm_lab.experiments.imaging import COMPARE_KEYS, SUMMARY_KEYS  # noqa: E402
+from afm_lab.experiments.imaging import COMPARE_KEYS, SUMMARY_KEYS
+from cli_run import one_json, run_cli
 
 SMALL = ("--size-um", "2", "--pixels", "16", "--lines", "12", "--rate-hz", "5", "--feedback-rate-hz", "2k")
-
-
-def run_cli(capsys, *argv):
-    try:
-        code = main([str(a) for a in argv])
-    except SystemExit as exc:  # argparse's own usage errors
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def one_json(out: str) -> dict:
-    lines = [line for line in out.splitlines() if line.strip()]
-    assert len(lines) == 1
-    return json.loads(lines[0])
 
 
 def test_scan_json_keys_are_the_stable_ones(capsys, tmp_path):

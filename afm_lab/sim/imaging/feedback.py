@@ -17,8 +17,10 @@ from numba import njit
 @njit(cache=True, nogil=True)
 def pi_update(integral_nm, error_nm, kp, ki_per_s, dt_s, z_min_nm, z_max_nm):
     """One PI update. ``error_nm`` = setpoint - amplitude (positive: too close, so Z
-    must rise). Returns (z_nm, integral_nm): z = kp * error + integral, the integral
-    advanced by ki * error * dt and clamped to the Z range (anti-windup by clamping)."""
+    must rise). Returns (z_nm, integral_nm, at_limit): z = kp * error + integral, the
+    integral advanced by ki * error * dt and clamped to the Z range (anti-windup by
+    clamping); ``at_limit`` is 1.0 when Z sits at either end of its range (saturated),
+    else 0.0, so a kernel can count saturated ticks."""
     integral_nm += ki_per_s * error_nm * dt_s
     if integral_nm > z_max_nm:
         integral_nm = z_max_nm
@@ -29,7 +31,8 @@ def pi_update(integral_nm, error_nm, kp, ki_per_s, dt_s, z_min_nm, z_max_nm):
         z = z_max_nm
     elif z < z_min_nm:
         z = z_min_nm
-    return z, integral_nm
+    at_limit = 1.0 if (z <= z_min_nm or z >= z_max_nm) else 0.0
+    return z, integral_nm, at_limit
 
 
 @njit(cache=True, nogil=True)

@@ -87,9 +87,8 @@ def envelope_path(heights_nm, materials, xs0_norm, inv_dx_norm, amp_tab_nm, phas
         p_ss = _interp_row(phase_tab_deg, m, u)
         amp = a_ss + (amp - a_ss) * decay
         phase = p_ss + (phase - p_ss) * decay
-        z, integral = pi_update(integral, setpoint_nm - amp, kp, ki_per_s, tick_s, z_min_nm, z_max_nm)
-        if z <= z_min_nm or z >= z_max_nm:
-            saturated += 1.0
+        z, integral, at_limit = pi_update(integral, setpoint_nm - amp, kp, ki_per_s, tick_s, z_min_nm, z_max_nm)
+        saturated += at_limit
         z_out[i] = z
         amp_out[i] = amp
         phase_out[i] = phase

@@ -92,9 +92,8 @@ def run_ticks(heights_nm, materials, xv, zi, drive_half, cos_tab, sin_tab, fp0, 
             s_sum += out[kernels.OUT_H1_SIN]
         amp, phase = lockin(c_sum, s_sum, n_samples)
         amp_nm = amp * a0_nm
-        z, integral = pi_update(integral, setpoint_nm - amp_nm, kp, ki_per_s, dt_s, z_min_nm, z_max_nm)
-        if z <= z_min_nm or z >= z_max_nm:
-            saturated += 1.0
+        z, integral, at_limit = pi_update(integral, setpoint_nm - amp_nm, kp, ki_per_s, dt_s, z_min_nm, z_max_nm)
+        saturated += at_limit
         z_out[k] = z
         amp_out[k] = amp_nm
         phase_out[k] = phase
