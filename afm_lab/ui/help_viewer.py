@@ -24,6 +24,7 @@ PANEL_HEADINGS = {
     "acquisition": "Acquisition",
     "experiments": "Experiments",
     "studies": "Simulation studies",
+    "imaging": "Imaging",
 }
 #: The guide, relative to the source tree's root.
 GUIDE = Path("docs") / "gui.md"

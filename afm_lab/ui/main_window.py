@@ -53,6 +53,7 @@ from afm_lab.ui.acquisition_panel import AcquisitionPanel
 from afm_lab.ui.drive_panel import DrivePanel
 from afm_lab.ui.experiments_panel import ExperimentsPanel
 from afm_lab.ui.help_viewer import PANEL_HEADINGS, HelpViewer, about_text
+from afm_lab.ui.imaging_panel import ImagingPanel
 from afm_lab.ui.log_panel import LogPanel
 from afm_lab.ui.presets import PresetMenu
 from afm_lab.ui.safety_bar import ZLOOP_HOLDER, SafetyBar
@@ -97,6 +98,7 @@ PANELS = (
     ("acquisition", AcquisitionPanel),
     ("experiments", ExperimentsPanel),
     ("studies", StudiesPanel),
+    ("imaging", ImagingPanel),
 )
 
 #: Refresh of the status bar's Z-loop and plant-lag indicators (Hz; at most 4).
@@ -267,6 +269,13 @@ class MainWindow(QMainWindow):
             guard.register(exp.start_button, lambda: exp.specs[exp.key].procedure.resources,
                            label=lambda: f"Start {exp.key}", own=own, shared=(loop_holder,))
             exp.choice.currentIndexChanged.connect(guard.refresh)
+        imaging = self.panels.get("imaging")
+        if imaging is not None:
+            # A simulated scan holds no instrument (no guard entry). STOP and WITHDRAW
+            # cancel it through the runner's cancel_all; the keys also end it directly,
+            # so they work without instruments too (STOP is disabled then).
+            for sc in self.stop_shortcuts + self.withdraw_shortcuts:
+                sc.activated.connect(imaging.cancel_scan)
         self.safety.refresh()
 
     def show_panel(self, key: str) -> Panel:

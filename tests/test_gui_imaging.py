@@ -1,0 +1,324 @@
+"""Imaging panel, operated through its widgets on the virtual AFM's window: SI entry,
+refused entries marked at the field with Start refused, a scan whose image rows fill as
+its lines arrive, the metrics table and the run file, Esc cancelling a scan (partial run
+file kept), the sample kinds' fields built from their dataclasses, a height map loaded
+from a .npy file.
+
+Small scans (16 x 8 px) keep it fast. No physics numbers are asserted here: the plant
+models have their own tests; this checks what the operator sees."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+
+import numpy as np
+import pytest
+from PySide6.QtCore import Qt
+
+from afm_lab.errors import InputError
+from afm_lab.experiments.imaging import run_scan, sample_from_spec
+from afm_lab.runfile import open_run
+from afm_lab.sim.imaging import samples
+from afm_lab.sim.imaging.samples import Grating
+from afm_lab.sim.imaging.settings import ScanEntries
+from afm_lab.ui import imaging_panel
+from afm_lab.ui.imaging_panel import FROM_FILE, ImagingPanel
+from gui_window import open_window
+
+PIXELS, LINES = 16, 8
+PANELS = (("imaging", ImagingPanel),)
+
+
+@pytest.fixture
+def window(qtbot, tmp_path):
+    w = open_window(qtbot, tmp_path, PANELS)
+    yield w
+    w.close()
+
+
+def _type(qtbot, field, text: str) -> None:
+    field.edit.clear()
+    qtbot.keyClicks(field.edit, text)
+    qtbot.keyClick(field.edit, Qt.Key_Return)
+
+
+def _small_scan(qtbot, panel) -> None:
+    _type(qtbot, panel.fields["pixels"], str(PIXELS))
+    _type(qtbot, panel.fields["lines"], str(LINES))
+    qtbot.waitUntil(panel.start_button.isEnabled, timeout=5000)
+
+
+def _click(qtbot, button) -> None:
+    assert button.isVisible() and button.isEnabled(), (button.text(), button.toolTip())
+    qtbot.mouseClick(button, Qt.LeftButton)
+
+
+def _writes_run_files(tmp_path) -> bool:
+    """True once ``run_scan`` writes its run file (the contract's first version did not)."""
+    out = tmp_path / "probe" / "probe.h5"
+    run_scan(Grating(), ScanEntries(pixels=4, lines=2), out=out)
+    return out.exists()
+
+
+def _loads_height_maps(tmp_path) -> bool:
+    """True once ``sample_from_spec`` loads a height-map file."""
+    path = tmp_path / "probe.npy"
+    np.save(path, np.zeros((4, 4)))
+    try:
+        sample_from_spec(str(path))
+    except InputError:
+        return False
+    return True
+
+
+def _gated(monkeypatch, gate_line: int) -> threading.Event:
+    """The panel's scan pauses after line ``gate_line`` until the returned event is set or
+    the scan is cancelled (so the test sees a scan in progress, deterministically)."""
+    release = threading.Event()
+    real = imaging_panel.run_scan
+
+    def scan(sample, entries, **kw):
+        on_line, cancelled = kw["on_line"], kw["cancelled"]
+
+        def gated(i, result):
+            on_line(i, result)
+            if i == gate_line:
+                while not (release.wait(0.01) or cancelled()):
+                    pass
+
+        return real(sample, entries, **{**kw, "on_line": gated})
+
+    monkeypatch.setattr(imaging_panel, "run_scan", scan)
+    return release
+
+
+def _rows_filled(view) -> int:
+    return int(np.isfinite(view.item.image).all(axis=1).sum())
+
+
+def test_si_entry_and_enter_give_the_scan_entries(qtbot, window):
+    panel = window.panels["imaging"]
+    _type(qtbot, panel.fields["size_um"], "1.5u")  # a bare prefix in a um field: 1.5 um
+    _type(qtbot, panel.fields["line_rate_hz"], "500m")  # 0.5 Hz
+    _type(qtbot, panel.fields["feedback_rate_hz"], "20k")
+    qtbot.waitUntil(lambda: panel.form.is_valid(), timeout=5000)
+    entries, _out = panel.form.result
+    assert entries.size_um == pytest.approx(1.5)
+    assert entries.line_rate_hz == pytest.approx(0.5)
+    assert entries.feedback_rate_hz == pytest.approx(20e3)
+    assert panel.start_button.isEnabled()
+    # the entries are the CLI's: same labels, units and tooltips from ScanEntries
+    assert panel.fields["size_um"].unit == "um"
+    form = panel.fields["size_um"].parentWidget().layout()
+    assert form.labelForField(panel.fields["size_um"]).text() == "Scan size"
+    assert "side of the square scan" in panel.fields["size_um"].edit.toolTip()
+
+
+@pytest.mark.parametrize("key, text, limit", [("pixels", "0", "2 <= x <= 4096 px"),
+                                               ("B", "1e6", "-75 < x < 75")])
+def test_a_bad_value_is_marked_and_start_refused_with_the_limit(qtbot, window, key, text, limit):
+    panel = window.panels["imaging"]
+    _type(qtbot, panel.fields[key], text)
+    field = panel.fields[key]
+    qtbot.waitUntil(field.is_marked, timeout=5000)
+    assert limit in field.error_text()
+    assert not panel.start_button.isEnabled()
+    assert "Start refused" in window.statusBar().currentMessage()
+    assert limit in window.statusBar().currentMessage()
+    # put right, Start is back
+    _type(qtbot, field, str(imaging_panel.SCAN_FIELDS[key].default))
+    qtbot.waitUntil(panel.start_button.isEnabled, timeout=5000)
+    assert not field.is_marked()
+
+
+def test_cross_field_limit_marks_the_feedback_rate(qtbot, window):
+    panel = window.panels["imaging"]
+    _type(qtbot, panel.fields["pixels"], "4096")
+    _type(qtbot, panel.fields["line_rate_hz"], "100")
+    field = panel.fields["feedback_rate_hz"]
+    qtbot.waitUntil(field.is_marked, timeout=5000)
+    assert "one update per pixel" in field.error_text()
+    assert not panel.start_button.isEnabled()
+
+
+def test_start_fills_the_images_line_by_line_then_shows_the_metrics(qtbot, window, tmp_path, monkeypatch):
+    panel = window.panels["imaging"]
+    window.show_panel("imaging")
+    writes = _writes_run_files(tmp_path)
+    release = _gated(monkeypatch, gate_line=2)
+    _small_scan(qtbot, panel)
+    _click(qtbot, panel.start_button)
+    job = panel.job
+    assert job is not None and job.is_running()
+    assert not panel.start_button.isEnabled()  # one scan at a time
+    # the first three lines are on show while the scan waits after line 2
+    qtbot.waitUntil(lambda: _rows_filled(panel.height_view) == 3, timeout=10000)
+    assert panel.height_view.item.image.shape == (LINES, PIXELS)
+    assert np.isnan(panel.height_view.item.image[3:]).all()
+    assert _rows_filled(panel.error_view) == 3
+    assert panel.progress.status.text() == "line 3 of 8"
+    trace = panel.profile_curves["trace"].getData()
+    assert len(trace[0]) == PIXELS and np.isfinite(trace[1]).all()
+    release.set()
+    with qtbot.waitSignal(job.done, timeout=20000):
+        pass
+    assert job.state == "succeeded", job.error
+    assert _rows_filled(panel.height_view) == LINES and _rows_filled(panel.error_view) == LINES
+    # the retrace images are on the selector
+    qtbot.keyClick(panel.direction, Qt.Key_Down)
+    assert panel.direction.currentText() == "retrace"
+    assert _rows_filled(panel.height_view) == LINES
+    # the metrics, labelled with units
+    labels = [panel.table.item(r, 0).text() for r in range(panel.table.rowCount())]
+    for label in ("status", "lines scanned", "height error RMS", "edge error RMS", "trace-retrace RMS",
+                  "sharpness radius", "wall time", "files"):
+        assert label in labels
+    values = {panel.table.item(r, 0).text(): panel.table.item(r, 1).text() for r in range(panel.table.rowCount())}
+    assert values["status"] == "complete" and values["lines scanned"] == str(LINES)
+    assert "scan done" in window.statusBar().currentMessage()
+    assert panel.start_button.isEnabled()
+    if not writes:
+        pytest.skip("run_scan does not write run files yet (the contract's first version)")
+    run_path = panel.report.files[0]
+    assert str(run_path) in values["files"]
+    assert open_run(run_path) is not None
+    assert str(run_path).startswith(str(window.session.runs_dir))
+
+
+def test_esc_cancels_a_scan_and_keeps_the_partial_run_file(qtbot, window, tmp_path, monkeypatch):
+    panel = window.panels["imaging"]
+    window.show_panel("imaging")
+    writes = _writes_run_files(tmp_path)
+    _gated(monkeypatch, gate_line=1)  # released only by the cancel
+    _small_scan(qtbot, panel)
+    out = tmp_path / "chosen.h5"
+    _type(qtbot, panel.run_file, str(out))
+    qtbot.waitUntil(panel.start_button.isEnabled, timeout=5000)
+    _click(qtbot, panel.start_button)
+    job = panel.job
+    qtbot.waitUntil(lambda: _rows_filled(panel.height_view) == 2, timeout=10000)
+    with qtbot.waitSignal(job.done, timeout=20000):
+        qtbot.keyClick(window, Qt.Key_Escape)  # STOP
+    assert job.state == "cancelled"
+    values = {panel.table.item(r, 0).text(): panel.table.item(r, 1).text() for r in range(panel.table.rowCount())}
+    assert values["status"] == f"cancelled (2 of {LINES} lines)"
+    assert _rows_filled(panel.height_view) == 2
+    assert panel.report is not None and not panel.report.result.complete
+    if not writes:
+        pytest.skip("run_scan does not write run files yet (the contract's first version)")
+    assert out.exists() and open_run(out) is not None
+    # the chosen name now exists: the next scan needs another (run files are never overwritten)
+    qtbot.waitUntil(panel.run_file.is_marked, timeout=5000)
+    assert not panel.start_button.isEnabled()
+
+
+def test_cancel_button_ends_a_scan(qtbot, window, monkeypatch):
+    panel = window.panels["imaging"]
+    window.show_panel("imaging")
+    _gated(monkeypatch, gate_line=0)
+    _small_scan(qtbot, panel)
+    _click(qtbot, panel.start_button)
+    job = panel.job
+    qtbot.waitUntil(lambda: _rows_filled(panel.height_view) == 1, timeout=10000)
+    with qtbot.waitSignal(job.done, timeout=20000):
+        _click(qtbot, panel.progress.cancel_button)
+    assert job.state == "cancelled"
+    assert "cancelled after 1 of 8 lines" in window.statusBar().currentMessage()
+
+
+@dataclasses.dataclass(frozen=True)
+class _Bumps:
+    """A test sample kind: the panel must build its entries from these fields alone."""
+
+    bump_height_nm: float = 5.0
+    bump_width_um: float = 0.3
+    count: int = 3
+    second_modulus_gpa: float | None = None
+    kind: str = "bumps"
+
+    def height_nm(self, x_um, y_um):
+        return self.bump_height_nm * (np.sin(np.asarray(x_um) * np.pi * self.count) > 0)
+
+    def material(self, x_um, y_um):
+        return np.zeros(np.shape(x_um), dtype=np.int8)
+
+    def as_dict(self):
+        return dataclasses.asdict(self)
+
+
+def test_another_sample_kind_rebuilds_its_fields(qtbot, tmp_path, monkeypatch):
+    monkeypatch.setitem(samples.SAMPLE_CLASSES, "bumps", _Bumps)
+    w = open_window(qtbot, tmp_path, PANELS)
+    try:
+        panel = w.panels["imaging"]
+        assert "pitch_um" in panel.sample_entries  # the grating's
+        combo = panel.sample_kind
+        combo.setFocus()
+        while combo.currentText() != "bumps":
+            qtbot.keyClick(combo, Qt.Key_Down)
+        assert set(panel.sample_entries) == {"bump_height_nm", "bump_width_um", "count", "second_modulus_gpa"}
+        assert panel.sample_entries["bump_height_nm"].unit == "nm"
+        assert panel.sample_entries["bump_width_um"].unit == "um"
+        assert panel.sample_entries["second_modulus_gpa"].unit == "GPa"
+        assert panel.sample_entries["count"].text() == "3"
+        _type(qtbot, panel.sample_entries["bump_width_um"], "250n")  # 0.25 um
+        qtbot.waitUntil(lambda: panel.sample_form.is_valid(), timeout=5000)
+        assert panel.sample_form.result.bump_width_um == pytest.approx(0.25)
+        _type(qtbot, panel.sample_entries["count"], "2.5")
+        qtbot.waitUntil(panel.sample_entries["count"].is_marked, timeout=5000)
+        assert not panel.start_button.isEnabled()
+    finally:
+        w.close()
+
+
+def test_grating_field_refused_by_the_sample_is_marked(qtbot, window):
+    panel = window.panels["imaging"]
+    _type(qtbot, panel.sample_entries["duty_cycle"], "1.5")
+    field = panel.sample_entries["duty_cycle"]
+    qtbot.waitUntil(field.is_marked, timeout=5000)
+    assert "between 0 and 1" in field.error_text()
+    assert not panel.start_button.isEnabled()
+    assert "duty_cycle" in window.statusBar().currentMessage()
+
+
+def test_from_file_loads_a_npy_height_map_and_scans_it(qtbot, window, tmp_path, monkeypatch):
+    panel = window.panels["imaging"]
+    window.show_panel("imaging")
+    rng = np.random.default_rng(7)
+    heights = rng.normal(0.0, 2.0, (12, 20))
+    path = tmp_path / "topography.npy"
+    np.save(path, heights)
+    asked = []
+
+    def choose(*args, **kw):
+        asked.append(args)
+        return str(path), "Height maps"
+
+    monkeypatch.setattr(imaging_panel.QFileDialog, "getOpenFileName", staticmethod(choose))
+    combo = panel.sample_kind
+    combo.setFocus()
+    qtbot.keyClick(combo, Qt.Key_End)  # the last entry: From file...
+    assert combo.currentText() == FROM_FILE and asked
+    if not _loads_height_maps(tmp_path):
+        qtbot.waitUntil(lambda: "not loaded" in window.statusBar().currentMessage(), timeout=10000)
+        assert not panel.start_button.isEnabled()
+        pytest.skip("sample_from_spec does not load height-map files yet (the contract's first version)")
+    qtbot.waitUntil(lambda: panel.file_sample is not None, timeout=10000)
+    assert panel.sample_entries == {}  # a height map has no typed-in fields
+    assert "topography.npy" in panel.sample_file.text()
+    _small_scan(qtbot, panel)
+    qtbot.mouseClick(panel.gwy, Qt.LeftButton)
+    assert panel.gwy.isChecked()
+    _click(qtbot, panel.start_button)
+    with qtbot.waitSignal(panel.job.done, timeout=20000):
+        pass
+    assert panel.job.state == "succeeded", panel.job.error
+    assert _rows_filled(panel.height_view) == LINES
+    if not _writes_run_files(tmp_path):
+        pytest.skip("run_scan does not write run files yet (the contract's first version)")
+    import gwyfile
+
+    gwy = [f for f in panel.report.files if str(f).endswith(".gwy")]
+    assert gwy, panel.report.files
+    assert gwyfile.load(str(gwy[0])) is not None
