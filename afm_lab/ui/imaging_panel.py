@@ -233,6 +233,7 @@ class ImageView:
         self.plot.showGrid(x=False, y=False)
         self.item = pg.ImageItem(axisOrder="row-major")
         self.item.setObjectName(f"{name}_item")
+        self.item.setBorder(pg.mkPen("#888888"))  # the scan's square shows before any line (and on a flat image)
         self.plot.addItem(self.item)
         self.bar = pg.ColorBarItem(values=(0.0, 1.0), colorMap="viridis" if not symmetric else "CET-D1",
                                    interactive=False, width=14, label="nm")
@@ -326,7 +327,7 @@ class ImagingPanel(Panel):
         self.gwy = QCheckBox("also export .gwy (Gwyddion)", self)
         self.gwy.setObjectName("scan_gwy")
         self.gwy.setToolTip("write the images as a .gwy file beside the run file (same name)")
-        out_group = form_group("Output", [("Run file", self.run_file), [self.browse_button], ("", self.gwy)], self)
+        out_group = form_group("Output", [("Run file", self.run_file), [self.gwy, self.browse_button]], self)
 
         self.form_error = error_label(self)
         self.start_button = make_button("S&tart scan", self, self.start, "scan_start",
@@ -345,7 +346,13 @@ class ImagingPanel(Panel):
             f.submitted.connect(self.form.revalidate)
         self.run_file.submitted.connect(self.form.revalidate)
 
-        controls = column(self, sample_group, scan_group, out_group, self.form_error, hbox(self.start_button))
+        controls = column(self, sample_group, scan_group, out_group, self.form_error)
+        # Start beside the progress, below the column: on show whatever the column's scroll
+        self.run_row = QWidget(self)
+        run_row = hbox(self.start_button, self.progress)
+        run_row.setContentsMargins(0, 0, 0, 0)
+        run_row.setStretch(1, 1)
+        self.run_row.setLayout(run_row)
 
         # -- images, profile, results --
         self.direction = QComboBox(self)
@@ -358,10 +365,12 @@ class ImagingPanel(Panel):
         self.images = QSplitter(self)
         self.images.addWidget(self.height_view.plot)
         self.images.addWidget(self.error_view.plot)
-        images_box = column(self, hbox(QLabel("Images", self), self.direction), (self.images, 1), stretch=False)
+        top = hbox(QLabel("Images", self), self.direction)
+        top.addStretch(1)
+        images_box = column(self, top, (self.images, 1), stretch=False)
         self.profile = plots.make_plot(self, "x", "height", x_units="um", y_units="nm", si_prefix=False)
         self.profile.setObjectName("scan_profile")
-        plots.title_with_key(self.profile, "Line profile", (("trace", 0), ("retrace", 1), ("truth", 2)))
+        plots.title_with_key(self.profile, "Line", (("trace", 0), ("retrace", 1), ("truth", 2)))
         self.profile_curves = {name: self.profile.plot(pen=plots.pen(i, 1.5)) for i, name in
                                enumerate(("trace", "retrace", "truth"))}
         self.table = make_table(self, ["result", "value"], "scan_results")
@@ -373,7 +382,7 @@ class ImagingPanel(Panel):
         self.right_splitter = vsplit(self, images_box, self.lower)
         self.right_splitter.setStretchFactor(0, 3)
         self.right_splitter.setStretchFactor(1, 2)
-        self.splitter = panel_layout(self, (controls,), self.right_splitter, [330, 900], below=(self.progress,))
+        self.splitter = panel_layout(self, (controls,), self.right_splitter, [330, 900], below=(self.run_row,))
 
         self.sample_kind.currentIndexChanged.connect(self._on_kind_changed)
         self.sample_kind.activated.connect(self._on_kind_activated)
@@ -384,11 +393,14 @@ class ImagingPanel(Panel):
     def first_show(self) -> None:
         if "right_splitter" not in self.restored_keys:
             self.share_splitter(self.right_splitter, (0.6, 0.4))
+        if "lower_splitter" not in self.restored_keys:
+            self.share_splitter(self.lower, (0.6, 0.4))
 
     # -- persistence --
     def persistent(self):
         return {"sample_kind": self.sample_kind, "model": self.model, "direction": self.direction, "gwy": self.gwy,
-                "splitter": self.splitter, "right_splitter": self.right_splitter, **self.fields}
+                "splitter": self.splitter, "right_splitter": self.right_splitter, "lower_splitter": self.lower,
+                "images_splitter": self.images, **self.fields}
 
     def restore_state(self, settings) -> None:
         super().restore_state(settings)
@@ -572,10 +584,11 @@ class ImagingPanel(Panel):
         self._reset_views(entries)
         sink = LineSink()
         self._sink = sink
-        log.info("scan %s: %d x %d px at %g Hz, B = %g, model %s -> %s", self.kind, entries.pixels, entries.lines,
+        what = f"the {self.kind} sample" if self.kind != FROM_FILE else Path(self.file_path or "a file").name
+        log.info("scan of %s: %d x %d px at %g Hz, B = %g, model %s -> %s", what, entries.pixels, entries.lines,
                  entries.line_rate_hz, entries.B, entries.model, out)
         self.job = self.session.runner.submit(lambda ctx: scan_job(sample, entries, out, gwy, ctx, sink),
-                                              f"scan of the {self.kind if self.kind != FROM_FILE else 'file'} sample")
+                                              f"scan of {what}")
         self.progress.bind(self.job)
         self.job.partial.connect(self._on_lines)
         self.job.succeeded.connect(self._on_done)
