@@ -208,7 +208,8 @@ def test_bad_values_are_reported_by_panel_and_field_and_the_rest_loads(qtbot, wi
     text = path.read_text()
     text = text.replace('freq_hz = "294900"\n', 'freq_hz = "295000"\nno_such_entry = 1\n', 1)  # drive's first
     text = text.replace('record_samples = "1000000"', 'record_samples = "lots"')
-    text = text.replace('setpoint_fraction = "0.8"', 'setpoint_fraction = "5"')
+    # the Experiments panel's (the Imaging panel's setpoint, later in the file, stays)
+    text = text.replace('setpoint_fraction = "0.8"', 'setpoint_fraction = "5"', 1)
     text = text.replace('coarse_step_nm = "250"', 'coarse_step_nm = "300"')
     text = text.replace('mode = "', 'mode = "quadratic"\nold_mode = "', 1)
     text += '\n[nope]\nx = 1\n'
