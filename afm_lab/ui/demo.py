@@ -4,8 +4,9 @@ A new operator should see a microscope at work, not a Z loop pushing a free cant
 towards a sample it never reaches. So the demo does what an operator does, through the
 panels' own public actions (the same procedures and calls the buttons use):
 
-1. the Drive panel switches the drive on (its ``start_live``) and the Simulation studies
-   panel runs a thesis figure (its ``start_live(demo=True)``);
+1. the Drive panel switches the drive on (its ``start_live``), the Simulation studies
+   panel runs a thesis figure and the Imaging panel a small scan of the default grating
+   (their ``start_live(demo=True)``; the scan holds no instrument);
 2. a short record of the free oscillation is acquired (Acquisition panel);
 3. the Approach procedure engages the tip and hands over to its Z loop (Experiments
    panel; the Z panel then shows that loop holding the amplitude);
