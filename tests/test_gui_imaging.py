@@ -322,3 +322,38 @@ def test_from_file_loads_a_npy_height_map_and_scans_it(qtbot, window, tmp_path, 
     gwy = [f for f in panel.report.files if str(f).endswith(".gwy")]
     assert gwy, panel.report.files
     assert gwyfile.load(str(gwy[0])) is not None
+
+
+def test_each_line_reaches_the_gui_as_a_copy_of_that_line_only():
+    from afm_lab.sim.imaging.raster import scan_image
+    from afm_lab.ui.imaging_panel import LINE_ROWS, LineSink, line_copy
+
+    sink = LineSink()
+    result = scan_image(Grating(), ScanEntries(pixels=PIXELS, lines=LINES),
+                        on_line=lambda i, r: sink.add(line_copy(i, r)))
+    lines = sink.drain()
+    assert [line["index"] for line in lines] == list(range(LINES)) and sink.drain() == []
+    for line in lines:
+        for key in (*LINE_ROWS, "truth", "x_um"):
+            assert line[key].shape == (PIXELS,)
+        assert not np.shares_memory(line["height_trace"], result.images["height_trace"])
+    np.testing.assert_array_equal(lines[-1]["height_retrace"], result.images["height_retrace"][-1])
+
+
+def test_entries_and_sample_kind_come_back_in_the_next_session(qtbot, tmp_path, monkeypatch):
+    monkeypatch.setitem(samples.SAMPLE_CLASSES, "bumps", _Bumps)
+    w = open_window(qtbot, tmp_path, PANELS)
+    panel = w.panels["imaging"]
+    _type(qtbot, panel.fields["size_um"], "1.5")
+    panel.sample_kind.setFocus()
+    while panel.sample_kind.currentText() != "bumps":
+        qtbot.keyClick(panel.sample_kind, Qt.Key_Down)
+    w.close()
+    w2 = open_window(qtbot, tmp_path, PANELS)
+    try:
+        p2 = w2.panels["imaging"]
+        assert p2.fields["size_um"].text() == "1.5"
+        assert p2.sample_kind.currentText() == "bumps" and "bump_height_nm" in p2.sample_entries
+        qtbot.waitUntil(p2.start_button.isEnabled, timeout=5000)
+    finally:
+        w2.close()
