@@ -66,7 +66,7 @@ def _loads_height_maps(tmp_path) -> bool:
     path = tmp_path / "probe.npy"
     np.save(path, np.zeros((4, 4)))
     try:
-        sample_from_spec(str(path))
+        sample_from_spec(str(path), size_um=2.0)
     except InputError:
         return False
     return True

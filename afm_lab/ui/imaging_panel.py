@@ -20,7 +20,7 @@ import dataclasses
 import logging
 import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import pyqtgraph as pg
@@ -118,7 +118,7 @@ def sample_fields(cls: type) -> list[SampleField]:
     order; ``kind`` and fields without a plain default left out)."""
     out = []
     for f in dataclasses.fields(cls):
-        if f.name in HIDDEN_SAMPLE_FIELDS or f.default is dataclasses.MISSING:
+        if f.name in HIDDEN_SAMPLE_FIELDS or not f.init or f.default is dataclasses.MISSING:
             continue
         d = f.default
         if isinstance(d, bool):
@@ -178,11 +178,14 @@ class ScanCancelled(Cancelled):
         self.report = report
 
 
-def scan_job(sample, entries: ScanEntries, out: Path, gwy: Path | None, ctx, sink: LineSink) -> ScanReport:
-    """Run the scan on a worker (``ctx`` a ``JobContext``): each finished line goes to
-    ``sink`` (a copy of its rows) and the progress to ``ctx.report``; the job's cancel
-    ends the scan before its next line. Raises ``ScanCancelled`` (with the report) for a
-    scan ended early."""
+def scan_job(make: Callable[[ScanEntries], Any], entries: ScanEntries, out: Path, gwy: Path | None, ctx,
+             sink: LineSink) -> ScanReport:
+    """Run the scan on a worker (``ctx`` a ``JobContext``) of the sample ``make(entries)``
+    returns (a height map is loaded here, sized by the scan as on the CLI): each finished
+    line goes to ``sink`` (a copy of its rows) and the progress to ``ctx.report``; the
+    job's cancel ends the scan before its next line. Raises ``ScanCancelled`` (with the
+    report) for a scan ended early."""
+    sample = make(entries)
 
     def on_line(i: int, result) -> None:
         sink.add(line_copy(i, result))
@@ -465,7 +468,7 @@ class ImagingPanel(Panel):
                     "y_real_um" in info else "")
             grid = f", {shape[1]} x {shape[0]} points" if shape else ""
             self.sample_file.setText(f"{Path(self.file_path or '').name}{grid}{size}")
-            self.sample_file.setToolTip(self.file_path or "")
+            self.sample_file.setToolTip(f"{self.file_path}; a map without its own size spans the scan")
             self.sample_file.show()
         elif self.kind == FROM_FILE:
             self.sample_file.setText("no file loaded: choose From file... again")
@@ -495,10 +498,12 @@ class ImagingPanel(Panel):
                 self.load_file(path)
 
     def load_file(self, path: str | Path):
-        """Load a height map as the sample (``sample_from_spec(path)``) and choose it; the
-        load runs on a worker. Returns the job."""
+        """Load a height map as the sample (``sample_from_spec(path, size_um=...)``: a map
+        without its own size spans the scan, as on the CLI) and choose it; the load runs on
+        a worker, and again, at the scan's size, when the scan starts. Returns the job."""
         path = str(path)
-        job = self.session.runner.submit(lambda ctx: sample_from_spec(path), "load height map")
+        size_um = self._entries_or_default().size_um
+        job = self.session.runner.submit(lambda ctx: sample_from_spec(path, size_um=size_um), "load height map")
         self.sample_file.setText(f"loading {Path(path).name}...")
         self.sample_file.show()
 
@@ -579,6 +584,14 @@ class ImagingPanel(Panel):
         if out is None:
             out = self.session.new_run_path("image")
         gwy = out.with_suffix(".gwy") if self.gwy.isChecked() else None
+        if self.kind == FROM_FILE and self.file_path is not None:
+            path = self.file_path
+
+            def make(e: ScanEntries):  # on the worker, sized by this scan
+                return sample_from_spec(path, size_um=e.size_um)
+        else:
+            def make(e: ScanEntries):
+                return sample
         self.report = None
         self.table.setRowCount(0)
         self._reset_views(entries)
@@ -587,7 +600,7 @@ class ImagingPanel(Panel):
         what = f"the {self.kind} sample" if self.kind != FROM_FILE else Path(self.file_path or "a file").name
         log.info("scan of %s: %d x %d px at %g Hz, B = %g, model %s -> %s", what, entries.pixels, entries.lines,
                  entries.line_rate_hz, entries.B, entries.model, out)
-        self.job = self.session.runner.submit(lambda ctx: scan_job(sample, entries, out, gwy, ctx, sink),
+        self.job = self.session.runner.submit(lambda ctx: scan_job(make, entries, out, gwy, ctx, sink),
                                               f"scan of {what}")
         self.progress.bind(self.job)
         self.job.partial.connect(self._on_lines)
