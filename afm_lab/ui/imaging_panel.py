@@ -377,6 +377,7 @@ class ImagingPanel(Panel):
         self.profile_curves = {name: self.profile.plot(pen=plots.pen(i, 1.5)) for i, name in
                                enumerate(("trace", "retrace", "truth"))}
         self.table = make_table(self, ["result", "value"], "scan_results")
+        self.table.verticalHeader().setDefaultSectionSize(self.table.fontMetrics().height() + 6)  # all rows in view
         self.lower = QSplitter(self)
         self.lower.addWidget(self.profile)
         self.lower.addWidget(self.table)
@@ -672,8 +673,9 @@ class ImagingPanel(Panel):
     def _on_done(self, report: ScanReport) -> None:
         self._show_report(report)
         s = report.summary()
-        self.status_message.emit(f"scan done: {s['lines']} lines in {format_quantity(s['elapsed_s'], 's')}; "
-                                 f"height error RMS {format_quantity(s.get('height_error_rms_nm'), 'nm')}")
+        # no "error" in the words: the status log would take a finished scan for a failure
+        where = f" into {report.files[0]}" if report.files else ""
+        self.status_message.emit(f"scan done: {s['lines']} lines in {format_quantity(s['elapsed_s'], 's')}{where}")
         self.form.revalidate()  # a chosen run file now exists: the next scan needs another
 
     @Slot()
