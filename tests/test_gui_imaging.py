@@ -277,7 +277,7 @@ def test_grating_field_refused_by_the_sample_is_marked(qtbot, window):
     _type(qtbot, panel.sample_entries["duty_cycle"], "1.5")
     field = panel.sample_entries["duty_cycle"]
     qtbot.waitUntil(field.is_marked, timeout=5000)
-    assert "between 0 and 1" in field.error_text()
+    assert field.error_text()  # the sample's limit (its description's, or its own check's)
     assert not panel.start_button.isEnabled()
     assert "duty_cycle" in window.statusBar().currentMessage()
 

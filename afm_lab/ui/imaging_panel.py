@@ -28,7 +28,7 @@ from PySide6.QtCore import QRectF, Slot
 from PySide6.QtWidgets import (QCheckBox, QComboBox, QFileDialog, QFormLayout, QLabel, QSplitter, QTableWidgetItem,
                                QWidget)
 
-from afm_lab.config.params import Param, describe
+from afm_lab.config.params import METADATA_KEY, Param, describe
 from afm_lab.errors import Cancelled, InputError
 from afm_lab.experiments.imaging import SUMMARY_KEYS, ScanReport, run_scan, sample_from_spec
 from afm_lab.experiments.result_text import RESULT_KEYS, ResultKey, format_quantity
@@ -89,18 +89,23 @@ def label_of(name: str) -> str:
 @dataclasses.dataclass(frozen=True)
 class SampleField:
     """One entry of a sample kind, from its dataclass field: ``kind`` float, int, bool,
-    str, or ``"optional"`` (a number or empty for None)."""
+    str, or ``"optional"`` (a number or empty for None). ``desc``: the field's parameter
+    description when it has one (``param(...)``: label, unit, limits, help from there)."""
 
     name: str
     default: Any
     kind: str
     unit: str
     label: str
+    desc: Param | None = None
 
-    def parse(self, text: str) -> Any:
-        """The entry's value (numbers in ``unit``, SI prefixes allowed: ``parse_number``);
-        empty is None for an optional field. Raises InputError naming the field."""
-        text = text.strip()
+    def parse(self, value: Any) -> Any:
+        """The entry's value from its text (numbers in ``unit``, SI prefixes allowed:
+        ``parse_number``; empty is None for an optional field) or an already parsed
+        number (checked against the description). Raises InputError naming the field."""
+        if self.desc is not None:
+            return self.desc.parse(value) if isinstance(value, str) else self.desc.check(value)
+        text = str(value).strip()
         if self.kind == "str":
             return text
         if self.kind == "optional" and text == "":
@@ -115,10 +120,17 @@ class SampleField:
 
 def sample_fields(cls: type) -> list[SampleField]:
     """The entries of a sample class, from its dataclass fields with defaults (in
-    order; ``kind`` and fields without a plain default left out)."""
+    order): a field's parameter description when it has one, else its default's type
+    and the unit its name ends in; ``kind`` and fields without a plain default left out."""
     out = []
     for f in dataclasses.fields(cls):
         if f.name in HIDDEN_SAMPLE_FIELDS or not f.init or f.default is dataclasses.MISSING:
+            continue
+        desc = f.metadata.get(METADATA_KEY)
+        if isinstance(desc, Param) and desc.kind in ("float", "int", "bool", "str"):
+            desc = dataclasses.replace(desc, name=f.name)
+            kind = "optional" if desc.optional and desc.kind != "bool" else desc.kind
+            out.append(SampleField(f.name, desc.default, kind, desc.unit, desc.label, desc))
             continue
         d = f.default
         if isinstance(d, bool):
@@ -431,7 +443,8 @@ class ImagingPanel(Panel):
         cls = SAMPLE_CLASSES.get(kind)
         for spec in sample_fields(cls) if cls is not None else []:
             self.sample_specs[spec.name] = spec
-            tip = f"{spec.label} of the {kind} sample" + (f" [{spec.unit}]" if spec.unit else "")
+            tip = (spec.desc.help_text() if spec.desc is not None else
+                   f"{spec.label} of the {kind} sample" + (f" [{spec.unit}]" if spec.unit else ""))
             if spec.kind == "bool":
                 box = QCheckBox(self.sample_box)
                 box.setObjectName(f"sample_{spec.name}")
@@ -440,14 +453,19 @@ class ImagingPanel(Panel):
                 self.sample_checks[spec.name] = box
                 self.sample_layout.addRow(spec.label, box)
                 continue
-            if spec.kind == "optional":
-                tip += "; empty: " + ("one material everywhere" if spec.name == "second_modulus_gpa" else "unset")
-            default = "" if spec.default is None else spec.default
-            field = NumberField(spec.name, default, spec.unit, tip,
-                                kind=spec.kind if spec.kind in ("float", "int") else "text",
-                                parent=self.sample_box, nudge=spec.kind != "str", check=None)
-            if spec.kind == "optional":
-                field.edit.setPlaceholderText("empty: none")
+            if spec.desc is not None:  # its description: unit, limits, step, tooltip (the CLI's help)
+                field = number_field_from(spec.desc, parent=self.sample_box)
+                if spec.kind == "optional" and not field.edit.placeholderText():
+                    field.edit.setPlaceholderText("empty: none")
+            else:
+                if spec.kind == "optional":
+                    tip += "; empty: " + ("one material everywhere" if spec.name == "second_modulus_gpa" else "unset")
+                default = "" if spec.default is None else spec.default
+                field = NumberField(spec.name, default, spec.unit, tip,
+                                    kind=spec.kind if spec.kind in ("float", "int") else "text",
+                                    parent=self.sample_box, nudge=spec.kind != "str", check=None)
+                if spec.kind == "optional":
+                    field.edit.setPlaceholderText("empty: none")
             field.edit.setObjectName(f"sample_{spec.name}")
             field.submitted.connect(lambda: self.sample_form and self.sample_form.revalidate())
             self.sample_entries[spec.name] = field
@@ -483,7 +501,7 @@ class ImagingPanel(Panel):
             if self.file_sample is None:
                 raise InputError("sample", "no file", "a height-map file (choose From file...)")
             return self.file_sample
-        fields = {name: self.sample_specs[name].parse(str(v)) for name, v in values.items()}
+        fields = {name: self.sample_specs[name].parse(v) for name, v in values.items()}
         fields.update({name: box.isChecked() for name, box in self.sample_checks.items()})
         return sample_from_spec(self.kind, **fields)
 
