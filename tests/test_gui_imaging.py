@@ -16,8 +16,6 @@ import numpy as np
 import pytest
 from PySide6.QtCore import Qt
 
-from afm_lab.errors import InputError
-from afm_lab.experiments.imaging import run_scan, sample_from_spec
 from afm_lab.runfile import open_run
 from afm_lab.sim.imaging import samples
 from afm_lab.sim.imaging.samples import Grating
@@ -52,24 +50,6 @@ def _small_scan(qtbot, panel) -> None:
 def _click(qtbot, button) -> None:
     assert button.isVisible() and button.isEnabled(), (button.text(), button.toolTip())
     qtbot.mouseClick(button, Qt.LeftButton)
-
-
-def _writes_run_files(tmp_path) -> bool:
-    """True once ``run_scan`` writes its run file (the contract's first version did not)."""
-    out = tmp_path / "probe" / "probe.h5"
-    run_scan(Grating(), ScanEntries(pixels=4, lines=2), out=out)
-    return out.exists()
-
-
-def _loads_height_maps(tmp_path) -> bool:
-    """True once ``sample_from_spec`` loads a height-map file."""
-    path = tmp_path / "probe.npy"
-    np.save(path, np.zeros((4, 4)))
-    try:
-        sample_from_spec(str(path), size_um=2.0)
-    except InputError:
-        return False
-    return True
 
 
 def _gated(monkeypatch, gate_line: int) -> threading.Event:
@@ -107,7 +87,10 @@ def test_si_entry_and_enter_give_the_scan_entries(qtbot, window):
     assert entries.size_um == pytest.approx(1.5)
     assert entries.line_rate_hz == pytest.approx(0.5)
     assert entries.feedback_rate_hz == pytest.approx(20e3)
+    assert entries.gamma is None  # empty: the bi-harmonic drive of B
     assert panel.start_button.isEnabled()
+    _type(qtbot, panel.fields["gamma"], "0.1")  # a trajectory-shaped drive
+    qtbot.waitUntil(lambda: panel.form.is_valid() and panel.form.result[0].gamma == pytest.approx(0.1), timeout=5000)
     # the entries are the CLI's: same labels, units and tooltips from ScanEntries
     assert panel.fields["size_um"].unit == "um"
     form = panel.fields["size_um"].parentWidget().layout()
@@ -145,7 +128,6 @@ def test_cross_field_limit_marks_the_feedback_rate(qtbot, window):
 def test_start_fills_the_images_line_by_line_then_shows_the_metrics(qtbot, window, tmp_path, monkeypatch):
     panel = window.panels["imaging"]
     window.show_panel("imaging")
-    writes = _writes_run_files(tmp_path)
     release = _gated(monkeypatch, gate_line=2)
     _small_scan(qtbot, panel)
     _click(qtbot, panel.start_button)
@@ -178,8 +160,6 @@ def test_start_fills_the_images_line_by_line_then_shows_the_metrics(qtbot, windo
     assert values["status"] == "complete" and values["lines scanned"] == str(LINES)
     assert "scan done" in window.statusBar().currentMessage()
     assert panel.start_button.isEnabled()
-    if not writes:
-        pytest.skip("run_scan does not write run files yet (the contract's first version)")
     run_path = panel.report.files[0]
     assert str(run_path) in values["files"]
     assert open_run(run_path) is not None
@@ -189,7 +169,6 @@ def test_start_fills_the_images_line_by_line_then_shows_the_metrics(qtbot, windo
 def test_esc_cancels_a_scan_and_keeps_the_partial_run_file(qtbot, window, tmp_path, monkeypatch):
     panel = window.panels["imaging"]
     window.show_panel("imaging")
-    writes = _writes_run_files(tmp_path)
     _gated(monkeypatch, gate_line=1)  # released only by the cancel
     _small_scan(qtbot, panel)
     out = tmp_path / "chosen.h5"
@@ -205,8 +184,6 @@ def test_esc_cancels_a_scan_and_keeps_the_partial_run_file(qtbot, window, tmp_pa
     assert values["status"] == f"cancelled (2 of {LINES} lines)"
     assert _rows_filled(panel.height_view) == 2
     assert panel.report is not None and not panel.report.result.complete
-    if not writes:
-        pytest.skip("run_scan does not write run files yet (the contract's first version)")
     assert out.exists() and open_run(out) is not None
     # the chosen name now exists: the next scan needs another (run files are never overwritten)
     qtbot.waitUntil(panel.run_file.is_marked, timeout=5000)
@@ -300,10 +277,6 @@ def test_from_file_loads_a_npy_height_map_and_scans_it(qtbot, window, tmp_path, 
     combo.setFocus()
     qtbot.keyClick(combo, Qt.Key_End)  # the last entry: From file...
     assert combo.currentText() == FROM_FILE and asked
-    if not _loads_height_maps(tmp_path):
-        qtbot.waitUntil(lambda: "not loaded" in window.statusBar().currentMessage(), timeout=10000)
-        assert not panel.start_button.isEnabled()
-        pytest.skip("sample_from_spec does not load height-map files yet (the contract's first version)")
     qtbot.waitUntil(lambda: panel.file_sample is not None, timeout=10000)
     assert panel.sample_entries == {}  # a height map has no typed-in fields
     assert "topography.npy" in panel.sample_file.text()
@@ -315,8 +288,6 @@ def test_from_file_loads_a_npy_height_map_and_scans_it(qtbot, window, tmp_path, 
         pass
     assert panel.job.state == "succeeded", panel.job.error
     assert _rows_filled(panel.height_view) == LINES
-    if not _writes_run_files(tmp_path):
-        pytest.skip("run_scan does not write run files yet (the contract's first version)")
     import gwyfile
 
     gwy = [f for f in panel.report.files if str(f).endswith(".gwy")]

@@ -549,6 +549,9 @@ class ImagingPanel(Panel):
         """The scan entries (``check_scan``) and the chosen run file (None: a new name at
         Start). Raises InputError naming the field."""
         out_text = str(values.pop("run_file", "")).strip()
+        # An optional entry (gamma) stays text: its description parses it (empty: None).
+        values = {k: SCAN_FIELDS[k].parse(v) if k in SCAN_FIELDS and isinstance(v, str) and SCAN_FIELDS[k].kind != "str"
+                  else v for k, v in values.items()}
         entries = check_scan(ScanEntries(**values))
         out = check_new_file(out_text, "run_file") if out_text else None
         return entries, out
