@@ -2,9 +2,11 @@
 noise and drift on and a fixed seed.
 
 tune -> calibrate -> approach -> frequency response (B = 0 and one bi-harmonic B) ->
-step-sensitivity series for B/Q in {0, 0.05, 0.1, 0.15} -> report (``report.html`` with
-PNG figures and ``summary.json`` in the output directory, one run file per procedure in
-``DIR/runs``).
+step-sensitivity series for B/Q in {0, 0.05, 0.1, 0.15} -> simulated imaging (a
+calibration grating scanned at B/Q = 0, 0.05, 0.1 as the thesis's Table 4.5, envelope
+model, errors against the true topography) -> report (``report.html`` with PNG figures
+and ``summary.json`` in the output directory, one run file per procedure and per image
+in ``DIR/runs``, the scans' PNGs in ``DIR/imaging``).
 
 ``quick`` shrinks the sweeps and repeats for tests (< 1 min); the full demo keeps the
 thesis's 15 repeats and 1000-cycle windows (< 5 min on a 2-core machine).
@@ -21,7 +23,7 @@ from afm_lab.config.limits import LAB
 from afm_lab.files import (LOCK_NAME, PART_SUFFIX, FolderLock, OutputError, check_output_folder, claim_final_name,
                            make_folder, temp_name, write_json)
 from afm_lab.experiments.approach import Approach, ApproachParams
-from afm_lab.experiments.base import STATUS_COMPLETED, Progress, as_progress, make_safe
+from afm_lab.experiments.base import STATUS_CANCELLED, STATUS_COMPLETED, STATUS_FAILED, Progress, as_progress, make_safe
 from afm_lab.experiments.calibrate import Calibrate, CalibrateParams
 from afm_lab.experiments.freqresp import FreqResp, FreqRespParams
 from afm_lab.experiments.series import Series, SeriesParams
@@ -35,6 +37,10 @@ SERIES_B_OVER_Q = LAB.series_b_over_q
 FREQRESP_B = 2.0
 #: Nominal resonance entered for tuning (the cantilever box's range centre, section 3.3.2).
 TUNE_NOMINAL_HZ = 300e3
+
+#: B/Q of the imaging section: the settings of the thesis's Table 4.5
+#: (``report.THESIS_TABLE_4_5_SHARPNESS``).
+IMAGING_B_OVER_Q = (0.0, 0.05, 0.1)
 
 
 @dataclass
@@ -55,6 +61,14 @@ class DemoSettings:
     series_step_nm: float = 0.75
     tune_coarse_points: int = 31
     tune_fine_points: int = 31
+    #: The imaging section: a grating (``sim.imaging.samples.Grating`` defaults) scanned
+    #: with the envelope model; 64 x 32 px at 1 Hz keeps it within seconds.
+    imaging_b_over_q: tuple = IMAGING_B_OVER_Q
+    imaging_size_um: float = 2.0
+    imaging_pixels: int = 64
+    imaging_lines: int = 32
+    imaging_line_rate_hz: float = 1.0
+    imaging_model: str = "envelope"
 
     @classmethod
     def for_mode(cls, quick: bool, seed: int = 0) -> "DemoSettings":
@@ -84,6 +98,9 @@ class DemoResult:
     series_records: list = field(default_factory=list, repr=False)
     zloop: object = field(default=None, repr=False)
     stage_times: dict = field(default_factory=dict)  # stage -> (start, end) rig seconds
+    #: The imaging section: ``status``, ``message``, ``sample`` (its as_dict),
+    #: ``scans`` (one dict per B: ``B``, ``b_over_q``, ``report`` (ScanReport), ``metrics``).
+    imaging: dict = field(default_factory=dict)
 
 
 def _leftover(p: Path) -> bool:
@@ -154,10 +171,10 @@ def _run_demo(out: Path, quick: bool, seed: int, progress, cancel: threading.Eve
     # Each stage's share of the progress bar, from measured stage times (bench_experiments).
     if s.quick:
         shares = {"tune": (0.0, 0.05), "calibrate": (0.05, 0.15), "approach": (0.15, 0.27),
-                  "freqresp": (0.27, 0.46), "series": (0.46, 0.9)}
+                  "freqresp": (0.27, 0.46), "series": (0.46, 0.8), "imaging": (0.8, 0.9)}
     else:
         shares = {"tune": (0.0, 0.02), "calibrate": (0.02, 0.05), "approach": (0.05, 0.08),
-                  "freqresp": (0.08, 0.76), "series": (0.76, 0.96)}
+                  "freqresp": (0.08, 0.72), "series": (0.72, 0.9), "imaging": (0.9, 0.96)}
     zloop = None
 
     def stage(name: str, proc, **kw):
@@ -218,6 +235,9 @@ def _run_demo(out: Path, quick: bool, seed: int, progress, cancel: threading.Eve
     finally:
         if demo.status != STATUS_COMPLETED or cancel.is_set():
             make_safe(rig, zloop)
+    if demo.status == STATUS_COMPLETED and not cancel.is_set():
+        # Simulation only (no instrument): the rig stays as the series left it.
+        _imaging(demo, s, out, runs, prog.sub(*shares["imaging"]), cancel, overwrite)
     demo.zloop = zloop
     demo.elapsed_s = time.perf_counter() - t0
     demo.rig_time_s = rig.clock.now() - rig_t0
@@ -233,6 +253,67 @@ def _run_demo(out: Path, quick: bool, seed: int, progress, cancel: threading.Eve
         write_json(demo.summary_json, demo.summary, overwrite=True, field="out", default=json_default)
     prog(1.0, "demo done" if demo.status == STATUS_COMPLETED else f"demo {demo.status}")
     return demo
+
+
+def imaging_entries(s: DemoSettings, B: float):
+    """The scan entries of the demo's imaging section at the bi-harmonic gain ``B``:
+    the settings' size, pixels, lines, line rate, setpoint and model, the rest the
+    scan's defaults (``ScanEntries``). Raises InputError for bad settings."""
+    from afm_lab.sim.imaging.settings import ScanEntries, check_scan
+
+    return check_scan(ScanEntries(size_um=s.imaging_size_um, pixels=s.imaging_pixels, lines=s.imaging_lines,
+                                  line_rate_hz=s.imaging_line_rate_hz, setpoint_fraction=s.setpoint_fraction,
+                                  B=B, model=s.imaging_model))
+
+
+def _imaging(demo: DemoResult, s: DemoSettings, out: Path, runs: Path, prog: Progress,
+             cancel: threading.Event, overwrite: bool) -> None:
+    """The imaging section: a grating scanned at each of ``s.imaging_b_over_q`` (B = B/Q
+    x the scan cantilever's Q) through ``experiments.imaging.run_scan``, one run file
+    each in ``runs`` and its PNGs in ``out/imaging/B<B>``; the metrics against the truth
+    into ``demo.imaging``. A failure or a cancel ends the section (and sets the demo's
+    status); the scans finished before it stay."""
+    from afm_lab.analysis.ground_truth import image_metrics
+    from afm_lab.experiments.imaging import run_scan, sample_from_spec
+    from afm_lab.sim.physics.params import THESIS_MODEL
+
+    sample = sample_from_spec("grating")
+    info: dict = {"status": STATUS_COMPLETED, "message": "", "sample": sample.as_dict(), "q": THESIS_MODEL.q,
+                  "scans": []}
+    demo.imaging = info
+    n = len(s.imaging_b_over_q)
+    first = len(demo.results) + 1  # run files numbered on after the procedures'
+    for k, b_over_q in enumerate(s.imaging_b_over_q):
+        B = float(b_over_q) * THESIS_MODEL.q
+        label = f"imaging: B = {B:g} (B/Q = {b_over_q:g})"
+        sub = prog.sub(k / n, (k + 1) / n)
+        sub(0.0, label)
+        try:
+            entries = imaging_entries(s, B)
+            png_dir = make_folder(out / "imaging" / f"B{B:g}", "out")
+
+            def on_line(i: int, result, sub=sub, label=label, lines=entries.lines) -> None:
+                sub((i + 1) / lines, f"{label}, line {i + 1}/{lines}")
+
+            report = run_scan(sample, entries, out=runs / f"{first + k:02d}_image_B{B:g}.h5", png_dir=png_dir,
+                              overwrite=overwrite, on_line=on_line, cancelled=cancel.is_set)
+        except Exception as exc:  # noqa: BLE001 - the report shows what the section got
+            info["status"], info["message"] = STATUS_FAILED, f"B = {B:g}: {type(exc).__name__}: {exc}"
+            break
+        r = report.result
+        if r.lines_done == 0:
+            info["status"], info["message"] = STATUS_CANCELLED, f"cancelled before B = {B:g}"
+            break
+        # run_scan computes the metrics; the same function fills them in if it gave none.
+        metrics = dict(report.metrics) if report.metrics else image_metrics(
+            r.image("height", "trace"), r.image("height", "retrace"), r.truth_nm)
+        info["scans"].append({"B": B, "b_over_q": float(b_over_q), "report": report, "metrics": metrics})
+        demo.run_files += [f for f in report.files if str(f).endswith(".h5")]
+        if not r.complete:
+            info["status"], info["message"] = STATUS_CANCELLED, f"cancelled at B = {B:g}, line {r.lines_done}"
+            break
+    if info["status"] != STATUS_COMPLETED:
+        demo.status, demo.message = info["status"], f"imaging: {info['message']}"
 
 
 def terminal_progress(stream=None, min_interval_s: float = 0.5):
@@ -257,4 +338,5 @@ def terminal_progress(stream=None, min_interval_s: float = 0.5):
     return report
 
 
-__all__ = ["DemoResult", "DemoSettings", "Progress", "demo_rig", "run_demo", "terminal_progress"]
+__all__ = ["DemoResult", "DemoSettings", "Progress", "demo_rig", "imaging_entries", "run_demo",
+           "terminal_progress"]

@@ -6,8 +6,9 @@ running this leaves an interactive session's backend alone.
 It shows the resonance found (sweep + fit), the force calibration (amplitude vs Z, the
 contact-region fit), the approach trace, the frequency-response curves (with the physics
 core's sweep for the same parameters overlaid when the rig is simulated: ground truth,
-never used for control), one step record, the sensitivity table with significance, and
-the run files written.
+never used for control), one step record, the sensitivity table with significance, the
+simulated images of a grating at the Table 4.5 settings with their errors against the
+true topography, and the run files written.
 """
 
 from __future__ import annotations
@@ -196,6 +197,80 @@ def fig_zloop(zloop, path: Path, stage_times: dict | None = None) -> str:
     return _save(fig, path)
 
 
+#: The thesis's Table 4.5: Fourier sharpness radius (Appendix B.3) of its images at each
+#: B/Q. A coated silicon sample, 512 lines: only the trend is comparable with the radii
+#: of the demo's simulated grating.
+THESIS_TABLE_4_5_SHARPNESS = {0.0: 0.03930, 0.05: 0.04780, 0.1: 0.07019}
+
+#: Columns of the imaging table that come from a scan's metrics (``ScanReport.summary``).
+IMAGING_METRICS = ("sharpness_radius", "trace_retrace_rms_nm", "height_error_rms_nm", "edge_error_rms_nm")
+
+
+def fig_imaging(scans: list, path: Path) -> str:
+    """One row per scan (B): the trace height image, the trace amplitude-error image
+    and the middle line's profile (trace, retrace, truth)."""
+    fig, axes = _subplots(len(scans), 3, figsize=(10.0, 2.9 * len(scans) + 0.4), squeeze=False)
+    truth = scans[0]["report"].result.truth_nm
+    finite = truth[np.isfinite(truth)]
+    lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+    pad = 0.15 * (hi - lo or 1.0)
+    for row, scan in zip(axes, scans):
+        r = scan["report"].result
+        size = r.entries.size_um
+        extent = (0.0, size, 0.0, size)
+        title = f"B = {scan['B']:g} (B/Q = {scan['b_over_q']:g})"
+        im = row[0].imshow(r.image("height", "trace"), origin="lower", extent=extent, cmap="afmhot",
+                           vmin=lo - pad, vmax=hi + pad, interpolation="nearest", aspect="equal")
+        fig.colorbar(im, ax=row[0], label="height (nm)")
+        row[0].set_title(f"{title}: height, trace", fontsize=9)
+        err = r.image("error", "trace")
+        span = float(np.nanmax(np.abs(err))) if np.isfinite(err).any() else 0.0
+        span = span if span > 0 else 1.0
+        im = row[1].imshow(err, origin="lower", extent=extent, cmap="RdBu_r", vmin=-span, vmax=span,
+                           interpolation="nearest", aspect="equal")
+        fig.colorbar(im, ax=row[1], label="amplitude error (nm)")
+        row[1].set_title("amplitude error, trace", fontsize=9)
+        for ax in row[:2]:
+            ax.set_xlabel("x (um)", fontsize=8)
+            ax.set_ylabel("y (um)", fontsize=8)
+        i = max(r.lines_done - 1, 0) // 2 if not r.complete else r.entries.lines // 2
+        row[2].plot(r.x_um, r.truth_nm[i], "k--", lw=1.0, label="truth")
+        row[2].plot(r.x_um, r.image("height", "trace")[i], "-", lw=1.0, color="C0", label="trace")
+        row[2].plot(r.x_um, r.image("height", "retrace")[i], "-", lw=1.0, color="C3", alpha=0.8, label="retrace")
+        row[2].set_xlabel("x (um)", fontsize=8)
+        row[2].set_ylabel("height (nm)", fontsize=8)
+        row[2].set_title(f"line {i + 1}: trace, retrace, truth", fontsize=9)
+        row[2].legend(fontsize=7)
+        row[2].grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def imaging_summary(imaging: dict, thesis: dict) -> dict:
+    """The imaging section's JSON: sample, scan settings and one row per B with the
+    scan's stable summary (``ScanReport.summary``) and the thesis's Table 4.5 radius at
+    that B/Q (None where it has none)."""
+    rows = []
+    for scan in imaging.get("scans", []):
+        rep = scan["report"]
+        row = {"B": scan["B"], "b_over_q": scan["b_over_q"]} | rep.summary()
+        for key in IMAGING_METRICS:
+            if row.get(key) is None:
+                row[key] = scan["metrics"].get(key)
+        row["model"] = rep.result.model
+        row["complete"] = rep.result.complete
+        row["thesis_sharpness_radius"] = next(
+            (v for k, v in thesis.items() if math.isclose(k, scan["b_over_q"], abs_tol=1e-9)), None)
+        rows.append(row)
+    entries = {}
+    if imaging.get("scans"):
+        from dataclasses import asdict
+
+        entries = {k: v for k, v in asdict(imaging["scans"][0]["report"].result.entries).items() if k != "B"}
+    return {"status": imaging.get("status"), "message": imaging.get("message", ""),
+            "sample": imaging.get("sample"), "q": imaging.get("q"), "entries": entries, "rows": rows,
+            "thesis_table_4_5": [{"b_over_q": k, "sharpness_radius": v} for k, v in thesis.items()]}
+
+
 def physics_core_curves(freq_result, tune, rig, at: str = "drop") -> dict:
     """The physics core's forward sweep for each measured curve, at the true gap of the
     simulated plant (ground truth), normalized by the free amplitude of the drive.
@@ -287,6 +362,9 @@ def build_summary(demo, core_curves: dict) -> dict:
         out["sensitivity"] = {"status": s.status, "step_nm": s.step_nm, "alpha": ALPHA, "groups": groups,
                               "significance_p": SIGNIFICANCE_KEY, "significance_test": SIGNIFICANCE_TEST,
                               "comparisons": n_comparisons, "changes_v": s.changes_by_group()}
+    imaging = getattr(demo, "imaging", None)
+    if imaging:
+        out["imaging"] = imaging_summary(imaging, THESIS_TABLE_4_5_SHARPNESS)
     return out
 
 
@@ -325,6 +403,9 @@ def _write_report(out: Path, demo, rig, overwrite: bool) -> tuple[str, str, dict
     zloop = getattr(demo, "zloop", None)
     if zloop is not None and zloop.ticks:
         figs["zloop"] = fig_zloop(zloop, out / "zloop.png", getattr(demo, "stage_times", None))
+    scans = (getattr(demo, "imaging", None) or {}).get("scans")
+    if scans:
+        figs["imaging"] = fig_imaging(scans, out / "imaging.png")
     summary = build_summary(demo, core)
     summary["figures"] = figs
     json_path = write_json(out / "summary.json", summary, overwrite=overwrite, field="out", default=json_default)
@@ -341,6 +422,39 @@ def _provenance_line(p: dict) -> str:
     pkgs = ", ".join(f"{k} {v}" for k, v in p.get("packages", {}).items() if v is not None)
     return (f"<p>Written by afm_lab {html.escape(str(p.get('software_version')))}, {html.escape(state)}; "
             f"Python {html.escape(str(p.get('python')))}; {html.escape(pkgs)}.</p>")
+
+
+def _imaging_html(im: dict, fig: str | None) -> str:
+    """Section 6: the imaging table (with the thesis's Table 4.5 beside it) and figure."""
+    e = im.get("entries", {})
+    smp = im.get("sample") or {}
+    rows = [[_fmt(r["B"], "g"), _fmt(r["b_over_q"], "g"), _fmt(r["sharpness_radius"], ".4f"),
+             _fmt(r["thesis_sharpness_radius"], ".4f"), _fmt(r["trace_retrace_rms_nm"], ".3f"),
+             _fmt(r["height_error_rms_nm"], ".3f"), _fmt(r["edge_error_rms_nm"], ".3f"),
+             f"{r['lines']} x {r['pixels']}", _fmt(r["elapsed_s"], ".1f"), html.escape(str(r["model"]))]
+            for r in im["rows"]]
+    status = "" if im.get("status") == "completed" else (
+        f"<p class='bad'>Imaging {html.escape(str(im.get('status')))}: {html.escape(im.get('message', ''))}</p>")
+    files = [f for r in im["rows"] for f in r["files"]]
+    return "\n".join([
+        "<h2>6. Simulated imaging against the true topography (cf. Table 4.5)</h2>",
+        f"<p>A calibration grating (step {_fmt(smp.get('step_height_nm'), 'g')} nm, pitch "
+        f"{_fmt(smp.get('pitch_um'), 'g')} um, duty cycle {_fmt(smp.get('duty_cycle'), 'g')}, edges "
+        f"{_fmt(smp.get('edge_width_um'), 'g')} um wide) scanned over {_fmt(e.get('size_um'), 'g')} um at "
+        f"{_fmt(e.get('line_rate_hz'), 'g')} Hz line rate, trace and retrace, amplitude feedback at setpoint "
+        f"{_fmt(e.get('setpoint_fraction'), 'g')} of the free amplitude (kp {_fmt(e.get('kp'), 'g')}, ki "
+        f"{_fmt(e.get('ki_per_s'), 'g')} /s, {_fmt(e.get('feedback_rate_hz'), 'g')} Hz), "
+        f"{html.escape(str(e.get('model', '')))} model, Q = {_fmt(im.get('q'), 'g')}. Errors are against the "
+        "sample's true heights with the mean offset removed; edge error over the pixels next to the steps.</p>",
+        status,
+        _table(rows, ["B", "B/Q", "sharpness radius", "thesis Table 4.5 radius", "trace-retrace RMS (nm)",
+                      "height error RMS (nm)", "edge error RMS (nm)", "lines x pixels", "wall time (s)", "model"]),
+        "<p>The thesis's radii (Table 4.5) come from 512-line images of a coated silicon sample, not this "
+        "grating: only the trend with B/Q is comparable, not the values. The radius depends on the "
+        "image's content as much as on its sharpness.</p>",
+        f"<img src='{fig}' alt='simulated images'>" if fig else "",
+        ("<p>Files of the scans:</p><ul>" + "".join(f"<li><code>{html.escape(str(f))}</code></li>" for f in files)
+         + "</ul>") if files else ""])
 
 
 def _html(summary: dict, figs: dict) -> str:
@@ -414,6 +528,8 @@ def _html(summary: dict, figs: dict) -> str:
     for key, alt in (("series", "sensitivity"), ("step", "step record"), ("zloop", "Z loop")):
         if key in figs:
             parts.append(f"<img src='{figs[key]}' alt='{alt}'>")
+    if "imaging" in summary:
+        parts.append(_imaging_html(summary["imaging"], figs.get("imaging")))
     parts.append("<h2>Run files</h2><ul>" + "".join(
         f"<li><code>{html.escape(str(p))}</code></li>" for p in summary["run_files"]) + "</ul>")
     parts.append("<p>summary.json holds every number on this page.</p></body></html>")
