@@ -18,7 +18,7 @@ from afm_lab.cli.experiment_cmds import DEMO_KEYS
 from afm_lab.cli.main import main
 from afm_lab.errors import InputError
 from afm_lab.experiments import demo as demo_mod
-from afm_lab.experiments.demo import SERIES_B_OVER_Q, DemoSettings, run_demo
+from afm_lab.experiments.demo import IMAGING_B_OVER_Q, SERIES_B_OVER_Q, DemoResult, DemoSettings, run_demo
 from afm_lab.runfile import open_run
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -31,7 +31,7 @@ def tiny_settings(quick: bool, seed: int = 0) -> DemoSettings:
     base = _QUICK(True, seed)
     return replace(base, freqresp_start_hz=291e3, freqresp_stop_hz=363e3, freqresp_step_hz=3000.0,
                    freqresp_acquire_cycles=60, series_repeats=2, series_window_cycles=120,
-                   tune_coarse_points=9, tune_fine_points=9)
+                   tune_coarse_points=9, tune_fine_points=9, imaging_pixels=16, imaging_lines=6)
 
 
 @pytest.fixture(scope="module")
@@ -63,24 +63,27 @@ def test_demo_cli_prints_one_json_object(demo_run):
     assert obj["f0_hz"] == pytest.approx(294.9e3, abs=0.01 * 294.9e3 / 100)
     assert obj["conversion_nm_per_v"] == pytest.approx(15.0, rel=0.01)
     assert [g["label"] for g in obj["groups"]] == [f"{b:g}" for b in SERIES_B_OVER_Q]
+    assert [row["b_over_q"] for row in obj["imaging"]] == list(IMAGING_B_OVER_Q)
 
 
 def test_demo_report_figures_summary_and_run_files(demo_run):
     _, _, out = demo_run
     summary = json.loads((out / "summary.json").read_text())
-    for key in ("resonance", "calibration", "approach", "frequency_response", "sensitivity", "run_files", "figures"):
+    for key in ("resonance", "calibration", "approach", "frequency_response", "sensitivity", "imaging", "run_files",
+                "figures"):
         assert key in summary
     assert summary["settings"]["seed"] == 7 and summary["settings"]["quick"] is True
     html = (out / "report.html").read_text()
-    assert set(summary["figures"]) == {"tune", "calibration", "approach", "freqresp", "series", "step", "zloop"}
+    assert set(summary["figures"]) == {"tune", "calibration", "approach", "freqresp", "series", "step", "zloop",
+                                       "imaging"}
     for name in summary["figures"].values():
         png = out / name
         assert png.read_bytes()[:8] == PNG_MAGIC and png.stat().st_size > 10_000
         assert f"src='{name}'" in html
     # Stages, in order, each with a complete run file.
     names = [Path(p).name for p in summary["run_files"]]
-    assert names == ["01_tune.h5", "02_calibrate.h5", "03_approach.h5", "04_freqresp.h5", "05_series.h5"]
-    for p in summary["run_files"]:
+    assert names[:5] == ["01_tune.h5", "02_calibrate.h5", "03_approach.h5", "04_freqresp.h5", "05_series.h5"]
+    for p in summary["run_files"][:5]:
         run = open_run(p)
         assert run.complete and run.results["procedure"]["status"] == "completed"
         assert str(p) in html
@@ -111,6 +114,96 @@ def test_demo_report_figures_summary_and_run_files(demo_run):
     series_run = open_run(summary["run_files"][-1])
     assert series_run.provenance == provenance()
     assert series_run.records and all(v.startswith("uint16 codes") for v in series_run.record_storage.values())
+
+
+def test_demo_imaging_section_table_images_and_files(demo_run):
+    _, _, out = demo_run
+    summary = json.loads((out / "summary.json").read_text())
+    html = (out / "report.html").read_text()
+    im = summary["imaging"]
+    assert im["status"] == "completed" and im["sample"]["kind"] == "grating"
+    assert im["entries"]["model"] == "envelope" and im["entries"]["pixels"] == 16 and im["entries"]["lines"] == 6
+    rows = im["rows"]
+    # One row per Table 4.5 setting, B = B/Q x Q of the scan's cantilever (Q = 100).
+    assert [r["b_over_q"] for r in rows] == list(IMAGING_B_OVER_Q)
+    assert [r["B"] for r in rows] == pytest.approx([b * im["q"] for b in IMAGING_B_OVER_Q])
+    assert [r["thesis_sharpness_radius"] for r in rows] == [0.0393, 0.0478, 0.07019]
+    for r in rows:
+        assert (r["lines"], r["pixels"]) == (6, 16) and r["complete"] is True
+        # "ideal": raster's stand-in tracker until the plant models are merged.
+        assert r["model"] in ("envelope", "ideal")
+        assert 0.0 < r["sharpness_radius"] <= 1.0
+        for key in ("trace_retrace_rms_nm", "height_error_rms_nm", "edge_error_rms_nm"):
+            assert r[key] is not None and 0.0 <= r[key] < 20.0  # finite, below the 20 nm step
+        for f in r["files"]:
+            assert Path(f).is_file()
+            if f.endswith(".png"):
+                assert Path(f).read_bytes()[:8] == PNG_MAGIC
+    # The scans' run files, if run_scan wrote them, follow the procedures' in run_files,
+    # numbered on; each holds the true topography's scan.
+    scan_runs = [f for r in rows for f in r["files"] if f.endswith(".h5")]
+    assert summary["run_files"][5:] == scan_runs
+    assert [Path(f).name for f in scan_runs] in ([], [f"{6 + k:02d}_image_B{r['B']:g}.h5" for k, r in enumerate(rows)])
+    for f in scan_runs:
+        assert open_run(f).complete and f in html
+    # The table with the thesis's values beside it, and the figure.
+    assert "Simulated imaging" in html and "Table 4.5" in html and "only the trend" in html
+    for v in ("0.0393", "0.0478", "0.0702"):
+        assert v in html
+    assert "sharpness radius" in html and "trace-retrace RMS (nm)" in html and "edge error RMS (nm)" in html
+    assert f"src='{summary['figures']['imaging']}'" in html
+
+
+def _imaging_only(tmp_path, cancel=None, progress=None) -> DemoResult:
+    """The demo's imaging section alone (no rig): what ``run_demo`` does after the series."""
+    s = replace(tiny_settings(True), imaging_pixels=8, imaging_lines=3)
+    demo = DemoResult(out_dir=str(tmp_path), settings=dict(s.__dict__))
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    import threading
+
+    demo_mod._imaging(demo, s, tmp_path, runs, demo_mod.as_progress(progress),
+                      cancel if cancel is not None else threading.Event(), overwrite=False)
+    return demo
+
+
+def test_demo_imaging_cancelled_keeps_the_scans_done_and_reports_them(tmp_path):
+    import threading
+
+    from afm_lab.experiments.report import write_report
+
+    cancel = threading.Event()
+    seen = []
+
+    def progress(fraction, status=""):
+        seen.append(status)
+        if "B = 5" in status and "line 2/" in status:
+            cancel.set()  # during the second scan, after its second line
+
+    demo = _imaging_only(tmp_path, cancel, progress)
+    assert demo.status == "cancelled" and demo.message.startswith("imaging:") and "B = 5" in demo.message
+    scans = demo.imaging["scans"]
+    assert [sc["B"] for sc in scans] == [0.0, 5.0]
+    assert scans[0]["report"].result.complete and not scans[1]["report"].result.complete
+    assert scans[1]["report"].result.lines_done == 2
+    assert any(st.startswith("imaging: B = 0") for st in seen)
+    _, json_path, summary = write_report(tmp_path / "report", demo, rig=None)
+    assert [r["complete"] for r in summary["imaging"]["rows"]] == [True, False]
+    assert summary["imaging"]["status"] == "cancelled"
+    html = (tmp_path / "report" / "report.html").read_text()
+    assert "Imaging cancelled" in html and "imaging" in summary["figures"]
+
+
+def test_demo_imaging_failure_is_the_demo_status_with_the_reason(tmp_path, monkeypatch):
+    from afm_lab.experiments import imaging
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("response surface unavailable")
+
+    monkeypatch.setattr(imaging, "run_scan", broken)
+    demo = _imaging_only(tmp_path)
+    assert demo.status == "failed" and "imaging" in demo.message and "response surface unavailable" in demo.message
+    assert demo.imaging["scans"] == [] and demo.run_files == []
 
 
 def test_demo_refuses_a_folder_holding_an_earlier_run_and_renames_nothing(tmp_path):
@@ -157,3 +250,4 @@ def test_demo_reports_a_failed_stage_and_leaves_the_rig_safe(tmp_path, monkeypat
     assert summary["status"] == "failed" and summary["approach"]["status"] == "failed"
     assert open_run(demo.run_files[-1]).results["procedure"]["status"] == "failed"
     assert (tmp_path / "d" / "report.html").exists() and "tune" in summary["figures"]
+    assert "imaging" not in summary  # the demo ends at the failed stage

@@ -37,7 +37,8 @@ from afm_lab.files import RUN_FILE_HINT, check_new_file
 
 #: Keys of ``demo --json``.
 DEMO_KEYS = ("status", "message", "out", "report_html", "summary_json", "run_files", "elapsed_s",
-             "rig_time_s", "f0_hz", "q", "conversion_nm_per_v", "loop_fraction", "drop_freq_hz", "groups")
+             "rig_time_s", "f0_hz", "q", "conversion_nm_per_v", "loop_fraction", "drop_freq_hz", "groups",
+             "imaging")
 
 
 def register(sub) -> None:
@@ -384,6 +385,8 @@ def _demo(args) -> int:
         "loop_fraction": s.get("approach", {}).get("loop_fraction"),
         "drop_freq_hz": {c["label"]: c["drop_freq_hz"] for c in curves},
         "groups": s.get("sensitivity", {}).get("groups", []),
+        # one row per B of the imaging section: the scan's summary keys, B, B/Q
+        "imaging": s.get("imaging", {}).get("rows", []),
     }
     if args.json:
         emit_json(out)

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from afm_lab.config.limits import LAB
+from afm_lab.errors import InputError
 from afm_lab.files import (LOCK_NAME, PART_SUFFIX, FolderLock, OutputError, check_output_folder, claim_final_name,
                            make_folder, temp_name, write_json)
 from afm_lab.experiments.approach import Approach, ApproachParams
@@ -304,9 +305,14 @@ def _imaging(demo: DemoResult, s: DemoSettings, out: Path, runs: Path, prog: Pro
         if r.lines_done == 0:
             info["status"], info["message"] = STATUS_CANCELLED, f"cancelled before B = {B:g}"
             break
-        # run_scan computes the metrics; the same function fills them in if it gave none.
-        metrics = dict(report.metrics) if report.metrics else image_metrics(
-            r.image("height", "trace"), r.image("height", "retrace"), r.truth_nm)
+        # run_scan computes the metrics; the same function fills them in if it gave none
+        # (none for a scan cancelled too early for an image: the table shows "-").
+        metrics = dict(report.metrics)
+        if not metrics:
+            try:
+                metrics = image_metrics(r.image("height", "trace"), r.image("height", "retrace"), r.truth_nm)
+            except InputError:
+                metrics = {}
         info["scans"].append({"B": B, "b_over_q": float(b_over_q), "report": report, "metrics": metrics})
         demo.run_files += [f for f in report.files if str(f).endswith(".h5")]
         if not r.complete:
