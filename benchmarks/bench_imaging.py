@@ -1,11 +1,13 @@
 """Simulated imaging speed: raster scans of a grating, trace and retrace, with each plant
 model, against the physics core's own integration speed in the same run.
 
+0. warm-up: a one-line scan with each model at B = 0, so the kernels are compiled (or
+   loaded from numba's cache) before anything is timed; its time is printed.
 1. ``envelope``: 256 x 256 px at 1 Hz line rate with the envelope model (target < 30 s,
-   the response surface included). Scanned twice in this process: the first (cold)
-   scan computes the response surface unless it is cached on disk and compiles the
-   kernels unless numba's cache has them; the second (cached) reuses them. The target
-   applies to the cold figure.
+   the response surface included). Scanned twice: the first (cold) scan computes the
+   response surface at ``--B`` (the surface cache is an empty temporary folder and the
+   in-memory cache is cleared first); the second (cached) reuses it. The target applies
+   to the cold figure.
 2. ``full``: 64 x 64 px with the full cantilever integration (target < 120 s) at
    ``--full-rate-hz`` line rate (default 4 Hz, the full model's recommended rate for
    64-pixel lines; printed).
@@ -17,7 +19,8 @@ model, against the physics core's own integration speed in the same run.
 ``--quick`` is a smoke run (64 lines of 64 px for the envelope model, 8 lines of 16 px
 for the full one); its 256- and 64-line figures are extrapolated from the lines scanned
 (a scan's time grows with its lines: the ticks per line are set by the line rate and the
-feedback rate), and the targets are checked on the extrapolation.
+feedback rate; the cold scan's surface time, cold minus cached, is added once), and the
+targets are checked on the extrapolation.
 
 Figures are printed line by line with their targets and PASS/FAIL; the last line is one
 JSON object (``envelope_256_s``, ``envelope_256_cached_s``, ``full_64_s``,
@@ -31,9 +34,12 @@ is missed.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import math
+import os
 import sys
+import tempfile
 import time
 from dataclasses import replace
 
@@ -87,6 +93,27 @@ def timed_scan(entries: ScanEntries) -> tuple[ImageResult, float, int]:
     return result, wall, ticks
 
 
+def fresh_surface_cache(folder: str) -> None:
+    """Point the response surface's disk cache at ``folder`` and empty its memory cache
+    (``sim.imaging.response``; nothing to do before the envelope model exists)."""
+    os.environ["AFM_LAB_CACHE_DIR"] = folder
+    try:
+        response = importlib.import_module("afm_lab.sim.imaging.response")
+    except ModuleNotFoundError:
+        return
+    clear = getattr(response, "clear_memory_cache", None)
+    if clear is not None:
+        clear()
+
+
+def warm_up(base: ScanEntries) -> float:
+    """One short line with each model at B = 0 (kernels compiled); returns wall s."""
+    t0 = time.perf_counter()
+    for model in ("envelope", "full"):
+        timed_scan(replace(base, B=0.0, pixels=4, lines=1, line_rate_hz=50.0, model=model))
+    return time.perf_counter() - t0
+
+
 def _verdict(key: str, value: float) -> tuple[bool, str]:
     ok = math.isfinite(value) and value < TARGETS_S[key]
     return ok, f"{'PASS' if ok else 'FAIL'}: target < {TARGETS_S[key]:g} s"
@@ -108,17 +135,23 @@ def main(argv=None) -> int:
     full_entries = replace(base, pixels=full_px, lines=full_lines, line_rate_hz=args.full_rate_hz, model="full")
     drive_hz = base.beta * LAB.resonance_hz
 
-    ref_before = core_periods_per_s(args.B, base.beta, args.reference_s)
-    print(f"reference: physics core run_periods at B = {args.B:g}, beta {base.beta:g}, xs {REFERENCE_XS:g}: "
-          f"{ref_before:,.0f} periods/s")
-
-    _, cold_s, env_ticks = timed_scan(env_entries)
-    env_result, cached_s, _ = timed_scan(env_entries)
+    cache = tempfile.TemporaryDirectory(prefix="bench_imaging_")
+    try:
+        fresh_surface_cache(cache.name)
+        print(f"warm-up (kernels, B = 0 surface): {warm_up(base):.2f} s")
+        ref_before = core_periods_per_s(args.B, base.beta, args.reference_s)
+        print(f"reference: physics core run_periods at B = {args.B:g}, beta {base.beta:g}, xs {REFERENCE_XS:g}: "
+              f"{ref_before:,.0f} periods/s")
+        _, cold_s, env_ticks = timed_scan(env_entries)
+        env_result, cached_s, _ = timed_scan(env_entries)
+    finally:
+        cache.cleanup()
     scale_env = ENVELOPE_SIZE[1] / env_lines
     env_ticks_per_s = env_ticks / cached_s
+    surface_s = max(cold_s - cached_s, 0.0)
     print(f"envelope ({env_result.model}): {env_px} x {env_lines} px, 1 Hz, trace + retrace, {env_ticks:,} ticks "
-          f"of {env_result.tick_s * 1e6:.0f} us: cold {cold_s:.2f} s, cached {cached_s:.2f} s "
-          f"({env_ticks_per_s:,.0f} ticks/s)")
+          f"of {env_result.tick_s * 1e6:.0f} us: cold {cold_s:.2f} s (surface ~{surface_s:.2f} s), cached "
+          f"{cached_s:.2f} s ({env_ticks_per_s:,.0f} ticks/s)")
 
     full_result, full_wall, full_ticks = timed_scan(full_entries)
     scale_full = FULL_SIZE[1] / full_lines
@@ -134,7 +167,7 @@ def main(argv=None) -> int:
           f"{full_periods_per_s / ref:.3f}")
 
     out = {
-        "envelope_256_s": cold_s * scale_env,
+        "envelope_256_s": surface_s + cached_s * scale_env,
         "envelope_256_cached_s": cached_s * scale_env,
         "full_64_s": full_wall * scale_full,
         "envelope_ticks_per_s": env_ticks_per_s,
@@ -150,6 +183,8 @@ def main(argv=None) -> int:
         "envelope_size": [env_px, env_lines],
         "full_size": [full_px, full_lines],
         "envelope_measured_s": cold_s,
+        "envelope_cached_measured_s": cached_s,
+        "surface_s": surface_s,
         "full_measured_s": full_wall,
     }
     how = f" (extrapolated from {env_lines} lines)" if args.quick else ""

@@ -296,8 +296,17 @@ def _imaging(demo: DemoResult, s: DemoSettings, out: Path, runs: Path, prog: Pro
             def on_line(i: int, result, sub=sub, label=label, lines=entries.lines) -> None:
                 sub((i + 1) / lines, f"{label}, line {i + 1}/{lines}")
 
-            report = run_scan(sample, entries, out=runs / f"{first + k:02d}_image_B{B:g}.h5", png_dir=png_dir,
-                              overwrite=overwrite, on_line=on_line, cancelled=cancel.is_set)
+            path = runs / f"{first + k:02d}_image_B{B:g}.h5"
+            # Run files are never overwritten: an earlier run's is replaced once the new
+            # one is complete (a hidden name until then), as the procedures' are.
+            run_path = temp_name(path) if overwrite and path.exists() else path
+            report = run_scan(sample, entries, out=run_path, png_dir=png_dir, overwrite=overwrite,
+                              on_line=on_line, cancelled=cancel.is_set)
+            if run_path != path and str(run_path) in map(str, report.files):
+                final = str(claim_final_name(run_path, path, "out", overwrite=True))
+                report.files = [final if str(f) == str(run_path) else str(f) for f in report.files]
+                if getattr(report, "run_path", None) is not None:
+                    setattr(report, "run_path", final)  # noqa: B010 - a field of the completed ScanReport
         except Exception as exc:  # noqa: BLE001 - the report shows what the section got
             info["status"], info["message"] = STATUS_FAILED, f"B = {B:g}: {type(exc).__name__}: {exc}"
             break
@@ -314,7 +323,7 @@ def _imaging(demo: DemoResult, s: DemoSettings, out: Path, runs: Path, prog: Pro
             except InputError:
                 metrics = {}
         info["scans"].append({"B": B, "b_over_q": float(b_over_q), "report": report, "metrics": metrics})
-        demo.run_files += [f for f in report.files if str(f).endswith(".h5")]
+        demo.run_files += [str(f) for f in report.files if str(f).endswith(".h5")]
         if not r.complete:
             info["status"], info["message"] = STATUS_CANCELLED, f"cancelled at B = {B:g}, line {r.lines_done}"
             break
