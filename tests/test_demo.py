@@ -111,7 +111,7 @@ def test_demo_report_figures_summary_and_run_files(demo_run):
 
     assert summary["provenance"] == provenance()
     assert "commit" in html or "not a git checkout" in html
-    series_run = open_run(summary["run_files"][-1])
+    series_run = open_run(summary["run_files"][4])  # 05_series.h5
     assert series_run.provenance == provenance()
     assert series_run.records and all(v.startswith("uint16 codes") for v in series_run.record_storage.values())
 
@@ -139,6 +139,10 @@ def test_demo_imaging_section_table_images_and_files(demo_run):
             assert Path(f).is_file()
             if f.endswith(".png"):
                 assert Path(f).read_bytes()[:8] == PNG_MAGIC
+            if f.endswith(".gwy"):  # Gwyddion's format, read back with gwyfile
+                import gwyfile
+
+                assert Path(f).name == f"image_B{r['B']:g}.gwy" and gwyfile.load(f)
     # The scans' run files, if run_scan wrote them, follow the procedures' in run_files,
     # numbered on; each holds the true topography's scan.
     scan_runs = [f for r in rows for f in r["files"] if f.endswith(".h5")]

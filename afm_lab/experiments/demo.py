@@ -6,7 +6,7 @@ step-sensitivity series for B/Q in {0, 0.05, 0.1, 0.15} -> simulated imaging (a
 calibration grating scanned at B/Q = 0, 0.05, 0.1 as the thesis's Table 4.5, envelope
 model, errors against the true topography) -> report (``report.html`` with PNG figures
 and ``summary.json`` in the output directory, one run file per procedure and per image
-in ``DIR/runs``, the scans' PNGs in ``DIR/imaging``).
+in ``DIR/runs``, the scans' ``.gwy`` exports in ``DIR/imaging``).
 
 ``quick`` shrinks the sweeps and repeats for tests (< 1 min); the full demo keeps the
 thesis's 15 repeats and 1000-cycle windows (< 5 min on a 2-core machine).
@@ -70,6 +70,9 @@ class DemoSettings:
     imaging_lines: int = 32
     imaging_line_rate_hz: float = 1.0
     imaging_model: str = "envelope"
+    #: run_scan's own PNGs per scan (five, a few seconds each here); without them the
+    #: report's imaging figure shows every scan's images and profile.
+    imaging_pngs: bool = False
 
     @classmethod
     def for_mode(cls, quick: bool, seed: int = 0) -> "DemoSettings":
@@ -271,8 +274,9 @@ def _imaging(demo: DemoResult, s: DemoSettings, out: Path, runs: Path, prog: Pro
              cancel: threading.Event, overwrite: bool) -> None:
     """The imaging section: a grating scanned at each of ``s.imaging_b_over_q`` (B = B/Q
     x the scan cantilever's Q) through ``experiments.imaging.run_scan``, one run file
-    each in ``runs`` and its PNGs in ``out/imaging/B<B>``; the metrics against the truth
-    into ``demo.imaging``. A failure or a cancel ends the section (and sets the demo's
+    each in ``runs``, its Gwyddion export in ``out/imaging/image_B<B>.gwy`` (and
+    run_scan's PNGs in ``out/imaging/B<B>/`` with ``s.imaging_pngs``); the metrics
+    against the truth into ``demo.imaging``. A failure or a cancel ends the section (and sets the demo's
     status); the scans finished before it stay."""
     from afm_lab.analysis.ground_truth import image_metrics
     from afm_lab.experiments.imaging import run_scan, sample_from_spec
@@ -291,7 +295,8 @@ def _imaging(demo: DemoResult, s: DemoSettings, out: Path, runs: Path, prog: Pro
         sub(0.0, label)
         try:
             entries = imaging_entries(s, B)
-            png_dir = make_folder(out / "imaging" / f"B{B:g}", "out")
+            folder = make_folder(out / "imaging", "out")
+            png_dir = make_folder(folder / f"B{B:g}", "out") if s.imaging_pngs else None
 
             def on_line(i: int, result, sub=sub, label=label, lines=entries.lines) -> None:
                 sub((i + 1) / lines, f"{label}, line {i + 1}/{lines}")
@@ -300,8 +305,8 @@ def _imaging(demo: DemoResult, s: DemoSettings, out: Path, runs: Path, prog: Pro
             # Run files are never overwritten: an earlier run's is replaced once the new
             # one is complete (a hidden name until then), as the procedures' are.
             run_path = temp_name(path) if overwrite and path.exists() else path
-            report = run_scan(sample, entries, out=run_path, png_dir=png_dir, overwrite=overwrite,
-                              on_line=on_line, cancelled=cancel.is_set)
+            report = run_scan(sample, entries, out=run_path, gwy=folder / f"image_B{B:g}.gwy", png_dir=png_dir,
+                              overwrite=overwrite, on_line=on_line, cancelled=cancel.is_set)
             if run_path != path and str(run_path) in map(str, report.files):
                 final = str(claim_final_name(run_path, path, "out", overwrite=True))
                 report.files = [final if str(f) == str(run_path) else str(f) for f in report.files]
