@@ -276,8 +276,9 @@ def _imaging(demo: DemoResult, s: DemoSettings, out: Path, runs: Path, prog: Pro
     x the scan cantilever's Q) through ``experiments.imaging.run_scan``, one run file
     each in ``runs``, its Gwyddion export in ``out/imaging/image_B<B>.gwy`` (and
     run_scan's PNGs in ``out/imaging/B<B>/`` with ``s.imaging_pngs``); the metrics
-    against the truth into ``demo.imaging``. A failure or a cancel ends the section (and sets the demo's
-    status); the scans finished before it stay."""
+    against the truth into ``demo.imaging``. A failure or a cancel ends the section and
+    sets the demo's status; the scans finished before it stay (a cancelled scan with its
+    lines done)."""
     from afm_lab.analysis.ground_truth import image_metrics
     from afm_lab.experiments.imaging import run_scan, sample_from_spec
     from afm_lab.sim.physics.params import THESIS_MODEL
