@@ -13,8 +13,9 @@ model, against the physics core's own integration speed in the same run.
    64-pixel lines; printed).
 3. reference: the physics core's ``SteadyStateSolver.run_periods`` at the scan's
    operating point (drive periods per second), measured before and after the scans, so
-   the full model's periods per second can be read as a ratio on a loaded machine;
-   and each scan's feedback ticks per second.
+   the full model's periods per second can be read as a ratio on a loaded machine (also
+   per RK4 step: the two integrate with different steps per period); and each scan's
+   feedback ticks per second.
 
 ``--quick`` is a smoke run (64 lines of 64 px for the envelope model, 8 lines of 16 px
 for the full one); its 256- and 64-line figures are extrapolated from the lines scanned
@@ -51,7 +52,7 @@ from afm_lab.sim.imaging.samples import Grating
 from afm_lab.sim.imaging.settings import ScanEntries, check_scan
 from afm_lab.sim.physics.drives import Drive
 from afm_lab.sim.physics.params import THESIS_MODEL
-from afm_lab.sim.physics.steady import SteadyStateSolver
+from afm_lab.sim.physics.steady import IntegrationSettings, SteadyStateSolver
 
 TARGETS_S = {"envelope_256_s": 30.0, "full_64_s": 120.0}
 #: Sizes the targets are stated for (pixels, lines).
@@ -114,6 +115,16 @@ def warm_up(base: ScanEntries) -> float:
     return time.perf_counter() - t0
 
 
+def full_steps_per_period() -> int | None:
+    """RK4 steps per drive period of the full model (``models_full.STEPS_PER_PERIOD``),
+    None before it exists."""
+    try:
+        full = importlib.import_module("afm_lab.sim.imaging.models_full")
+    except ModuleNotFoundError:
+        return None
+    return getattr(full, "STEPS_PER_PERIOD", None)
+
+
 def _verdict(key: str, value: float) -> tuple[bool, str]:
     ok = math.isfinite(value) and value < TARGETS_S[key]
     return ok, f"{'PASS' if ok else 'FAIL'}: target < {TARGETS_S[key]:g} s"
@@ -125,7 +136,7 @@ def main(argv=None) -> int:
     ap.add_argument("--full-rate-hz", type=float, default=FULL_RATE_HZ,
                     help=f"line rate of the full-model scan (default {FULL_RATE_HZ:g} Hz)")
     ap.add_argument("--B", type=float, default=10.0, help="bi-harmonic gain of every scan (default 10: B/Q = 0.1)")
-    ap.add_argument("--reference-s", type=float, default=3.0, help="wall seconds of each reference run")
+    ap.add_argument("--reference-s", type=float, default=5.0, help="wall seconds of each reference run")
     args = ap.parse_args(argv)
 
     env_px, env_lines = QUICK_ENVELOPE_SIZE if args.quick else ENVELOPE_SIZE
@@ -164,7 +175,13 @@ def main(argv=None) -> int:
     ref_after = core_periods_per_s(args.B, base.beta, args.reference_s)
     ref = 0.5 * (ref_before + ref_after)
     print(f"reference after the scans: {ref_after:,.0f} periods/s (mean {ref:,.0f}); full model / core: "
-          f"{full_periods_per_s / ref:.3f}")
+          f"{full_periods_per_s / ref:.3f} in periods/s")
+    core_steps = IntegrationSettings().steps_per_period
+    full_steps = full_steps_per_period()
+    per_step = None
+    if full_steps:
+        per_step = full_periods_per_s * full_steps / (ref * core_steps)
+        print(f"  per RK4 step (full model {full_steps} steps per period, core {core_steps}): {per_step:.3f}")
 
     out = {
         "envelope_256_s": surface_s + cached_s * scale_env,
@@ -176,6 +193,9 @@ def main(argv=None) -> int:
         "core_periods_per_s": ref,
         "full_rate_hz": args.full_rate_hz,
         "full_over_core": full_periods_per_s / ref,
+        "full_over_core_per_step": per_step,
+        "full_steps_per_period": full_steps,
+        "core_steps_per_period": core_steps,
         "B": args.B,
         "quick": args.quick,
         "envelope_model": env_result.model,
