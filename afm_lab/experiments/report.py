@@ -451,7 +451,8 @@ def _imaging_html(im: dict, fig: str | None) -> str:
                       "height error RMS (nm)", "edge error RMS (nm)", "lines x pixels", "wall time (s)", "model"]),
         "<p>The thesis's radii (Table 4.5) come from 512-line images of a coated silicon sample, not this "
         "grating: only the trend with B/Q is comparable, not the values. The radius depends on the "
-        "image's content as much as on its sharpness.</p>",
+        "image's content as much as on its sharpness: on a grating the feedback tracks well it is set by "
+        "the grating's own spectrum, while the errors against the truth still separate the settings.</p>",
         f"<img src='{fig}' alt='simulated images'>" if fig else "",
         ("<p>Files of the scans:</p><ul>" + "".join(f"<li><code>{html.escape(str(f))}</code></li>" for f in files)
          + "</ul>") if files else ""])
