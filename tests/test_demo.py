@@ -130,8 +130,7 @@ def test_demo_imaging_section_table_images_and_files(demo_run):
     assert [r["thesis_sharpness_radius"] for r in rows] == [0.0393, 0.0478, 0.07019]
     for r in rows:
         assert (r["lines"], r["pixels"]) == (6, 16) and r["complete"] is True
-        # "ideal": raster's stand-in tracker until the plant models are merged.
-        assert r["model"] in ("envelope", "ideal")
+        assert r["model"] == "envelope"
         assert 0.0 < r["sharpness_radius"] <= 1.0
         for key in ("trace_retrace_rms_nm", "height_error_rms_nm", "edge_error_rms_nm"):
             assert r[key] is not None and 0.0 <= r[key] < 20.0  # finite, below the 20 nm step
@@ -143,13 +142,14 @@ def test_demo_imaging_section_table_images_and_files(demo_run):
                 import gwyfile
 
                 assert Path(f).name == f"image_B{r['B']:g}.gwy" and gwyfile.load(f)
-    # The scans' run files, if run_scan wrote them, follow the procedures' in run_files,
-    # numbered on; each holds the true topography's scan.
+    # The scans' run files follow the procedures' in run_files, numbered on; each holds
+    # the scan and its true topography.
     scan_runs = [f for r in rows for f in r["files"] if f.endswith(".h5")]
     assert summary["run_files"][5:] == scan_runs
-    assert [Path(f).name for f in scan_runs] in ([], [f"{6 + k:02d}_image_B{r['B']:g}.h5" for k, r in enumerate(rows)])
+    assert [Path(f).name for f in scan_runs] == [f"{6 + k:02d}_image_B{r['B']:g}.h5" for k, r in enumerate(rows)]
     for f in scan_runs:
-        assert open_run(f).complete and f in html
+        run = open_run(f)
+        assert run.complete and f in html and "truth" in run.images and "height_trace" in run.images
     # The table with the thesis's values beside it, and the figure.
     assert "Simulated imaging" in html and "Table 4.5" in html and "only the trend" in html
     for v in ("0.0393", "0.0478", "0.0702"):
