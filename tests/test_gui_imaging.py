@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+from typing import ClassVar
 
 import numpy as np
 import pytest
 from PySide6.QtCore import Qt
 
+from afm_lab.config.params import param
 from afm_lab.runfile import open_run
 from afm_lab.sim.imaging import samples
 from afm_lab.sim.imaging.samples import Grating
@@ -206,13 +208,14 @@ def test_cancel_button_ends_a_scan(qtbot, window, monkeypatch):
 
 @dataclasses.dataclass(frozen=True)
 class _Bumps:
-    """A test sample kind: the panel must build its entries from these fields alone."""
+    """A test sample kind: the panel must build its entries from these fields' descriptions alone."""
 
-    bump_height_nm: float = 5.0
-    bump_width_um: float = 0.3
-    count: int = 3
-    second_modulus_gpa: float | None = None
-    kind: str = "bumps"
+    bump_height_nm: float = param(5.0, unit="nm", label="Bump height", help="height of a bump", min=0.0)
+    bump_width_um: float = param(0.3, unit="um", label="Bump width", help="width of a bump", min=0.0)
+    count: int = param(3, unit="", label="Count", help="bumps per um", min=1)
+    second_modulus_gpa: float | None = param(None, kind="float", unit="GPa", label="Second modulus",
+                                             help="modulus of the bumps", min=0.0, none_means="one material")
+    kind: ClassVar[str] = "bumps"
 
     def height_nm(self, x_um, y_um):
         return self.bump_height_nm * (np.sin(np.asarray(x_um) * np.pi * self.count) > 0)
@@ -221,7 +224,7 @@ class _Bumps:
         return np.zeros(np.shape(x_um), dtype=np.int8)
 
     def as_dict(self):
-        return dataclasses.asdict(self)
+        return {"kind": self.kind, **dataclasses.asdict(self)}
 
 
 def test_another_sample_kind_rebuilds_its_fields(qtbot, tmp_path, monkeypatch):

@@ -92,35 +92,28 @@ def sample_options(taken=()) -> dict[str, tuple[str, list[str]]]:
 
 
 def _label(name: str) -> str:
-    """``step_height_nm`` -> "step height [nm]" (help text)."""
-    unit = _unit_of(name)
-    words = name.rsplit("_", 1)[0] if unit else name
-    return words.replace("_", " ") + (f" [{unit}]" if unit else "")
+    """``step_height_nm`` -> "Step height [nm]" (help text), from the first sample
+    that describes the field."""
+    from afm_lab.config.params import describe
+    from afm_lab.sim.imaging.samples import SAMPLE_CLASSES
 
-
-def _unit_of(name: str) -> str:
-    """The unit a field name carries (``pitch_um`` -> "um"), for ``parse_number``."""
-    suffix = name.rsplit("_", 1)[-1]
-    return {"nm": "nm", "um": "um", "gpa": "GPa", "hz": "Hz", "deg": "deg"}.get(suffix, "")
+    for cls in SAMPLE_CLASSES.values():
+        for d in describe(cls):
+            if d.name == name:
+                return d.label + (f" [{d.unit}]" if d.unit else "")
+    return name.replace("_", " ")
 
 
 def _field_value(cls, name: str, option: str, text: str) -> Any:
-    from afm_lab.parsing import parse_number
+    """The value of sample option ``option`` for sample class ``cls``: parsed and checked
+    by that sample's own description of the field (SI prefixes, its unit, its limits).
+    Raises InputError naming the option."""
+    from afm_lab.config.params import description
 
-    f = next(f for f in dataclasses.fields(cls) if f.name == name)
-    default = f.default
-    if isinstance(default, str):
-        return text
-    value = parse_number(text, option, _unit_of(name))
-    if not (math.isfinite(value) and value >= 0):  # every sample field is a size, count, seed or modulus
-        raise InputError(option, text, "a finite number >= 0")
-    if name.endswith("_gpa") and value == 0:  # a modulus of zero is no material
-        raise InputError(option, text, "> 0 GPa")
-    if isinstance(default, bool) or (isinstance(default, int) and not isinstance(default, bool)):
-        if not (math.isfinite(value) and value == int(value)):
-            raise InputError(option, text, "a whole number")
-        return int(value)
-    return value
+    try:
+        return description(cls, name).parse(text)
+    except InputError as err:
+        raise InputError(option, text, err.limit) from None
 
 
 def sample_from_args(args):

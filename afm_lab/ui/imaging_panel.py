@@ -28,12 +28,11 @@ from PySide6.QtCore import QRectF, Slot
 from PySide6.QtWidgets import (QCheckBox, QComboBox, QFileDialog, QFormLayout, QLabel, QSplitter, QTableWidgetItem,
                                QWidget)
 
-from afm_lab.config.params import METADATA_KEY, Param, describe
+from afm_lab.config.params import Param, describe
 from afm_lab.errors import Cancelled, InputError
 from afm_lab.experiments.imaging import SUMMARY_KEYS, ScanReport, run_scan, sample_from_spec
 from afm_lab.experiments.result_text import RESULT_KEYS, ResultKey, format_quantity
 from afm_lab.files import check_new_file
-from afm_lab.parsing import parse_number
 from afm_lab.sim.imaging.samples import SAMPLE_CLASSES
 from afm_lab.sim.imaging.settings import ScanEntries, check_scan
 from afm_lab.ui import plots
@@ -49,8 +48,6 @@ SCAN_FIELDS: dict[str, Param] = {d.name: d for d in describe(ScanEntries)}
 FROM_FILE = "From file..."
 #: Height-map files a sample can be loaded from (``experiments.imaging.sample_from_spec``).
 FILE_FILTER = "Height maps (*.gwy *.gsf *.npy *.npz *.txt *.csv *.dat);;All files (*)"
-#: Units of a sample field, by the suffix of its name (the project's naming rule).
-UNIT_SUFFIXES = {"_nm": "nm", "_um": "um", "_gpa": "GPa", "_deg": "deg", "_hz": "Hz"}
 #: Sample fields not entered by the operator.
 HIDDEN_SAMPLE_FIELDS = ("kind",)
 #: Rows of the results table not described in ``result_text.RESULT_KEYS`` (label, unit, help).
@@ -68,24 +65,6 @@ SCAN_RESULT_KEYS: dict[str, ResultKey] = {
 DEMO_SCAN = {"pixels": 64, "lines": 32, "line_rate_hz": 5.0}
 
 
-def unit_of(name: str) -> str:
-    """The unit of a sample field from the suffix of its name (``pitch_um`` -> um; "" for
-    none)."""
-    for suffix, unit in UNIT_SUFFIXES.items():
-        if name.endswith(suffix):
-            return unit
-    return ""
-
-
-def label_of(name: str) -> str:
-    """An entry label from a field name: the unit suffix dropped, words capitalised
-    (``step_height_nm`` -> Step height)."""
-    unit = unit_of(name)
-    base = name[: -len(unit) - 1] if unit else name
-    words = base.replace("_", " ").strip()
-    return words[:1].upper() + words[1:]
-
-
 @dataclasses.dataclass(frozen=True)
 class SampleField:
     """One entry of a sample kind, from its dataclass field: ``kind`` float, int, bool,
@@ -97,55 +76,25 @@ class SampleField:
     kind: str
     unit: str
     label: str
-    desc: Param | None = None
+    desc: Param
 
     def parse(self, value: Any) -> Any:
-        """The entry's value from its text (numbers in ``unit``, SI prefixes allowed:
-        ``parse_number``; empty is None for an optional field) or an already parsed
-        number (checked against the description). Raises InputError naming the field."""
-        if self.desc is not None:
-            return self.desc.parse(value) if isinstance(value, str) else self.desc.check(value)
-        text = str(value).strip()
-        if self.kind == "str":
-            return text
-        if self.kind == "optional" and text == "":
-            return None
-        number = parse_number(text, self.name, self.unit)
-        if self.kind == "int":
-            if number != int(number):
-                raise InputError(self.name, text, "a whole number")
-            return int(number)
-        return number
+        """The entry's value from its text (numbers in ``unit``, SI prefixes allowed;
+        empty is None for an optional field) or an already parsed number, checked
+        against the field's description. Raises InputError naming the field."""
+        return self.desc.parse(value) if isinstance(value, str) else self.desc.check(value)
 
 
 def sample_fields(cls: type) -> list[SampleField]:
-    """The entries of a sample class, from its dataclass fields with defaults (in
-    order): a field's parameter description when it has one, else its default's type
-    and the unit its name ends in; ``kind`` and fields without a plain default left out."""
+    """The entries of a sample class, from its fields' parameter descriptions
+    (``param(...)``: label, unit, limits, help), in order; ``kind`` left out. Raises
+    TypeError for a field without a description (``config.params.describe``)."""
     out = []
-    for f in dataclasses.fields(cls):
-        if f.name in HIDDEN_SAMPLE_FIELDS or not f.init or f.default is dataclasses.MISSING:
+    for desc in describe(cls):
+        if desc.name in HIDDEN_SAMPLE_FIELDS:
             continue
-        desc = f.metadata.get(METADATA_KEY)
-        if isinstance(desc, Param) and desc.kind in ("float", "int", "bool", "str"):
-            desc = dataclasses.replace(desc, name=f.name)
-            kind = "optional" if desc.optional and desc.kind != "bool" else desc.kind
-            out.append(SampleField(f.name, desc.default, kind, desc.unit, desc.label, desc))
-            continue
-        d = f.default
-        if isinstance(d, bool):
-            kind = "bool"
-        elif isinstance(d, int):
-            kind = "int"
-        elif isinstance(d, float):
-            kind = "float"
-        elif isinstance(d, str):
-            kind = "str"
-        elif d is None:
-            kind = "optional"
-        else:
-            continue  # arrays and the like are not typed in
-        out.append(SampleField(f.name, d, kind, unit_of(f.name), label_of(f.name)))
+        kind = "optional" if desc.optional and desc.kind != "bool" else desc.kind
+        out.append(SampleField(desc.name, desc.default, kind, desc.unit, desc.label, desc))
     return out
 
 
