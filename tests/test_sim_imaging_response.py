@@ -199,3 +199,16 @@ def test_bad_input_is_refused_before_any_work():
     with pytest.raises(InputError, match="step_norm"):
         rs.SurfaceGrid(step_norm=0.0)
     assert math.isfinite(rs.free_amplitude_norm(THESIS_MODEL, 1.2, 0.0))
+
+
+@pytest.mark.parametrize("e_sample_gpa", [1.0, 2.0, 70.0])
+def test_the_phase_keeps_the_free_end_in_its_range_for_soft_and_stiff_samples(e_sample_gpa):
+    """The phase is unwrapped from the free end down: free at resonance it lags 90 deg,
+    and at a tapping setpoint it is one of the two energy-balance values sin(phi) = A /
+    A_free (the attractive regime above 90 deg on a soft sample, the repulsive one below
+    on a stiff one), never a turn away (a 1 GPa sample once read -233 deg)."""
+    s = rs.response_surface(THESIS_MODEL.with_(e_sample_gpa=e_sample_gpa), 1.0, 0.0, cache_dir=False)
+    assert s.phase_deg[-1] == pytest.approx(90.0, abs=0.1)
+    phase = float(s.phase_at(s.gap_for_amplitude(0.8 * s.free_amplitude_norm)))
+    assert 0.0 < phase < 180.0
+    assert math.sin(math.radians(phase)) == pytest.approx(0.8, abs=5e-3)

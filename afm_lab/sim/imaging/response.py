@@ -52,7 +52,7 @@ from afm_lab.sim.physics.steady import IntegrationSettings, check_beta
 
 #: Bump when the surface's computation or file layout changes: old cache files are then
 #: never read (their key differs).
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 #: Environment variable naming the disk cache folder (overrides the user cache folder).
 CACHE_ENV = "AFM_LAB_CACHE_DIR"
 
@@ -263,8 +263,10 @@ def compute_surface(model: CantileverModel, beta: float, B: DriveSpec = 0.0, gri
         amp[i] = a
         phase[i] = ph
     # Unwrapped along the grid, so the envelope's relaxation between neighbours never
-    # crosses the +-180 degree cut.
-    phase = np.degrees(np.unwrap(np.radians(phase)))
+    # crosses the +-180 degree cut; from the free end down, so the free phase (90 deg at
+    # resonance) keeps its value and a turn can only appear deep in contact, where the
+    # amplitude is nearly gone and the phase means little.
+    phase = np.degrees(np.unwrap(np.radians(phase[::-1])))[::-1]
     key = surface_key(model, beta, B, grid, settings)
     return ResponseSurface(xs_norm=xs, amplitude_norm=amp, phase_deg=phase, free_amplitude_norm=free_a,
                            free_phase_deg=free_ph, beta=beta, B=drive.b, e_sample_gpa=model.e_sample_gpa,

@@ -517,9 +517,12 @@ class ArraySample:
     """Any topography given as a height map (rows along y, columns along x, nm) that
     covers ``x_real_um`` by ``y_real_um`` from the origin, pixel (i, j) centred at
     ((j + 0.5) x_real / columns, (i + 0.5) y_real / rows) as in Gwyddion's files, so a
-    scan of the same size and pixels samples the map's own pixels. Heights between pixel
-    centres are interpolated bilinearly; positions beyond the outer centres take the
-    nearest edge value. ``materials`` (the map's shape, nonzero = material 1) is used
+    scan of the same size and pixels has its lines and pixel centres on the map's.
+    Heights between pixel centres are interpolated bilinearly (the surface is
+    continuous, as a real one is); positions beyond the outer centres take the nearest
+    edge value. A scan's truth is the mean height under each pixel's path, so at the
+    map's own pixel count it is the map smoothed by that interpolation across each
+    pixel (a step between two pixels shows as a ramp), not the map's values. ``materials`` (the map's shape, nonzero = material 1) is used
     with a ``second_modulus_gpa`` (nearest pixel). ``name`` says where it came from (a
     file name)."""
 
