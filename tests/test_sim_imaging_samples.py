@@ -403,3 +403,14 @@ def test_array_sample_bad_input_names_the_field(kw, field):
     with pytest.raises(InputError) as err:
         ArraySample(**args)
     assert err.value.field == field
+
+
+def test_a_step_outside_the_scan_is_refused_before_any_work():
+    """A step at 5 um in a 2 um scan would give a flat image and zero errors."""
+    from afm_lab.sim.imaging.raster import scan_image
+    from afm_lab.sim.imaging.settings import ScanEntries
+
+    with pytest.raises(InputError) as err:
+        scan_image(Step(position_um=5.0), ScanEntries(size_um=2.0, pixels=16, lines=2))
+    assert err.value.field == "position_um" and "inside the scan" in err.value.limit
+    assert scan_image(Step(position_um=1.0), ScanEntries(size_um=2.0, pixels=16, lines=1, line_rate_hz=8.0)).complete

@@ -108,6 +108,9 @@ def scan_image(sample: Sample, entries: ScanEntries, *, cantilever: CantileverMo
     result so far; ``cancelled()`` is asked before each line and ends the scan early
     (``complete=False``). Raises InputError for bad entries (before any work)."""
     check_scan(entries)
+    sample_check = getattr(sample, "check_scan", None)  # a sample that must lie inside the scan (a step)
+    if sample_check is not None:
+        sample_check(entries.size_um)
     if resonance_hz <= 0 or not math.isfinite(resonance_hz):
         raise InputError("resonance_hz", resonance_hz, "a finite frequency > 0")
     t0 = time.perf_counter()

@@ -35,7 +35,9 @@ from afm_lab.sim.imaging.settings import ScanEntries
 
 
 class Sample(Protocol):
-    """What a raster scan needs of a sample."""
+    """What a raster scan needs of a sample. A sample may also have
+    ``check_scan(size_um)``, which the raster calls before any work to refuse a scan
+    that misses what the sample is (``Step``: the step outside the scan)."""
 
     @property
     def kind(self) -> str:
@@ -282,6 +284,13 @@ class Step:
         """Fraction of the step's height (0 low side, 1 upper side)."""
         r = self._rise(x_um)
         return r if self.step_height_nm > 0 else 1.0 - r
+
+    def check_scan(self, size_um: float) -> None:
+        """Refuse a scan that would not cross the step (its position outside 0 .. the
+        scan size): its image would be flat and every error zero. Raises InputError."""
+        if not (0.0 < self.position_um < size_um):
+            raise InputError("position_um", self.position_um,
+                             f"inside the scan: 0 < x < {size_um:g} um (the scan size), or the image is flat")
 
     def height_nm(self, x_um: np.ndarray, y_um: float) -> np.ndarray:
         return abs(self.step_height_nm) * self._upper(x_um)
