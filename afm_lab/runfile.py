@@ -514,6 +514,7 @@ class RunWriter:
         self.journal_path: Path | None = journal_path(self.tmp_path) if journal else None
         self.keep_partial_on_abort = keep_partial_on_abort
         self._interrupted = False
+        self._incomplete = False
         self._journal: _Journal | None = None
         self._growing: dict[str, tuple[list[str], dict[str, str], dict[str, h5py.Dataset]]] = {}
         try:
@@ -888,6 +889,15 @@ class RunWriter:
         f.attrs["interrupted"] = True
         f.flush()
 
+    def mark_incomplete(self) -> None:
+        """Mark the run as stopped before its end (a cancelled or interrupted scan):
+        ``finalize`` then leaves ``complete`` False and sets ``interrupted`` True, with
+        ``finished_utc`` the time it stopped."""
+        f = self._f()
+        self._incomplete = True
+        f.attrs["interrupted"] = True
+        f.flush()
+
     # -- ending --
     def finalize(self) -> Path:
         """Mark the run complete, close it and give it its final name; returns the path.
@@ -900,7 +910,7 @@ class RunWriter:
             f.attrs["recovered_utc"] = _utc_now()
         else:
             f.attrs["finished_utc"] = _utc_now()
-        f.attrs["complete"] = not self._interrupted
+        f.attrs["complete"] = not (self._interrupted or self._incomplete)
         f.close()
         self._file = None
         self._closed = True

@@ -174,3 +174,41 @@ def test_scan_options_come_from_the_scan_descriptions():
         rate = next(a for a in parser._actions if a.dest == "line_rate_hz")
         assert "--rate-hz" in rate.option_strings
         assert "--pitch-um" in next(a for a in parser._actions if a.dest == "sample_pitch_um").option_strings
+
+
+@pytest.fixture
+def ctrl_c_at_line_3(monkeypatch):
+    """``scan_image`` raising KeyboardInterrupt after its third line (a Ctrl-C mid-scan)."""
+    import afm_lab.experiments.imaging as imaging
+
+    real = imaging.scan_image
+
+    def scan(sample, entries, on_line=None, **kw):
+        def line(i, r):
+            on_line(i, r)
+            if i == 2:
+                raise KeyboardInterrupt
+
+        return real(sample, entries, on_line=line, **kw)
+
+    monkeypatch.setattr(imaging, "scan_image", scan)
+
+
+def test_a_ctrl_c_scan_prints_its_summary_and_names_the_file_kept(capsys, tmp_path, ctrl_c_at_line_3):
+    code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--out", tmp_path / "s.h5", "--json")
+    assert code == 130, err
+    s = one_json(out)
+    assert s["status"] == "cancelled" and s["lines"] == 3 and s["files"] == [str(tmp_path / "s.h5")]
+    with h5py.File(tmp_path / "s.h5", "r") as f:
+        assert not f.attrs["complete"] and f.attrs["interrupted"]
+    code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--out", tmp_path / "t.h5")
+    assert code == 130, err
+    assert out.startswith("cancelled: 3/12 lines") and f"kept the partial run file {tmp_path / 't.h5'}" in out
+
+
+def test_a_ctrl_c_compare_prints_the_rows_so_far(capsys, tmp_path, ctrl_c_at_line_3):
+    code, out, err = run_cli(capsys, "image", "compare", *SMALL, "--B", "0,2", "--out-dir", tmp_path / "cf", "--json")
+    assert code == 130, err
+    got = one_json(out)
+    assert [r["B"] for r in got["rows"]] == [0.0] and got["rows"][0]["lines"] == 3
+    assert got["files"] == [str(tmp_path / "cf" / "scan_B0.h5")]

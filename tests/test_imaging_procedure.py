@@ -218,3 +218,73 @@ def test_ctrl_c_keeps_the_lines_done_in_the_run_file(tmp_path):
     with h5py.File(tmp_path / "int.h5", "r") as f:
         assert f["images/height_trace/data"].shape == (3, SMALL.pixels)
         assert json.loads(f["results"].attrs["procedure"])["status"] == "cancelled"
+
+
+def test_compare_names_keep_the_decimals_and_a_clash_is_refused_before_any_scan(tmp_path):
+    one = ScanEntries(size_um=2.0, pixels=16, lines=2, line_rate_hz=5.0, feedback_rate_hz=2000.0)
+    run_compare(Grating(), one, [0.1, 0.2], out_dir=tmp_path / "cf")
+    assert sorted(p.name for p in (tmp_path / "cf").iterdir()) == ["scan_B0.1.h5", "scan_B0.2.h5"]
+    lines = []
+    with pytest.raises(InputError) as err:  # both are scan_B1e-07 under %g
+        run_compare(Grating(), one, [1e-7, 1.0000001e-7], out_dir=tmp_path / "cf2",
+                    on_line=lambda k, i, r: lines.append(i))
+    assert err.value.field == "B" and lines == [] and not (tmp_path / "cf2").exists()
+
+
+def test_a_stopped_scan_file_is_marked_incomplete_and_interrupted(tmp_path):
+    seen = []
+    run_scan(Grating(), SMALL, out=tmp_path / "c.h5", on_line=lambda i, r: seen.append(i),
+             cancelled=lambda: len(seen) >= 3)
+
+    def on_line(i, r):
+        if i == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_scan(Grating(), SMALL, out=tmp_path / "k.h5", on_line=on_line)
+    for name in ("c.h5", "k.h5"):
+        with h5py.File(tmp_path / name, "r") as f:
+            assert not f.attrs["complete"] and f.attrs["interrupted"]
+    run_scan(Grating(), SMALL, out=tmp_path / "done.h5")
+    with h5py.File(tmp_path / "done.h5", "r") as f:
+        assert f.attrs["complete"] and not f.attrs["interrupted"]
+
+
+def test_a_killed_scan_keeps_its_lines_in_the_journal_for_recover(tmp_path):
+    from afm_lab.experiments.imaging import LINES_TABLE
+    from afm_lab.runfile import recover_run
+
+    def on_line(i, r):
+        if i == 3:
+            raise RuntimeError("killed")  # stands for the process dying: the run file is never finished
+
+    with pytest.raises(RuntimeError):
+        run_scan(Grating(), SMALL, out=tmp_path / "kill.h5", on_line=on_line)
+    assert not (tmp_path / "kill.h5").exists()
+    part = next(p for p in tmp_path.iterdir() if p.name.endswith(".part"))
+    run = open_run(recover_run(part, tmp_path / "back.h5"))
+    table = run.tables[LINES_TABLE]
+    assert sorted(set(table["line"].tolist())) == [0, 1, 2, 3]
+    assert len(table["height_trace"]) == 4 * SMALL.pixels
+    assert np.all(np.isfinite(table["height_trace"])) and np.all(np.isfinite(table["truth"]))
+
+
+def test_a_one_line_scan_reports_the_edge_error():
+    one = ScanEntries(size_um=2.0, pixels=32, lines=1, line_rate_hz=5.0, feedback_rate_hz=2000.0)
+    report = run_scan(Grating(), one)
+    assert report.summary()["edge_error_rms_nm"] is not None
+    assert report.summary()["sharpness_radius"] is None
+
+
+def test_no_feedback_and_a_scan_beyond_the_limits_are_refused_in_one_line():
+    from afm_lab.sim.imaging.settings import check_scan, estimate_scan
+
+    with pytest.raises(InputError) as err:
+        check_scan(ScanEntries(kp=0.0, ki_per_s=0.0))
+    assert err.value.field == "ki_per_s" and "kp or ki > 0" in str(err.value)
+    check_scan(ScanEntries(kp=0.0))  # integral only: feedback
+    huge = ScanEntries(pixels=4096, lines=4096, model="full", line_rate_hz=0.01)
+    assert estimate_scan(huge).cpu_s > 24 * 3600
+    with pytest.raises(InputError) as err:
+        check_scan(huge)
+    assert err.value.field == "lines" and "\n" not in str(err.value)

@@ -16,6 +16,7 @@ import math
 import sys
 from typing import Any
 
+from afm_lab import interrupts
 from afm_lab.cli.common import Parser, add_param_options, emit_json, params_from_args, progress_line
 from afm_lab.errors import InputError
 
@@ -182,8 +183,14 @@ def cmd_image_scan(args) -> int:
     for name in ("out", "gwy", "png_dir"):
         if getattr(args, name) is not None and not str(getattr(args, name)).strip():
             raise InputError(f"--{name.replace('_', '-')}", getattr(args, name), "a path (an empty one names none)")
-    report = run_scan(sample, entries, out=args.out, gwy=args.gwy, png_dir=args.png_dir, overwrite=args.overwrite,
-                      on_line=_progress(args, entries.lines))
+    try:
+        report = run_scan(sample, entries, out=args.out, gwy=args.gwy, png_dir=args.png_dir,
+                          overwrite=args.overwrite, on_line=_progress(args, entries.lines))
+    except KeyboardInterrupt as exc:  # Ctrl-C: the summary of the lines done, the partial file kept
+        got = interrupts.details(exc)
+        if got is None or got.result is None:
+            raise
+        report = got.result
     s = report.summary()
     if args.json:
         out = dict(s)
@@ -197,7 +204,8 @@ def cmd_image_scan(args) -> int:
               f"trace-retrace RMS {_fmt(s['trace_retrace_rms_nm'])} nm; "
               f"sharpness radius {_fmt(s['sharpness_radius'], '.5f')}")
         for f in s["files"]:
-            print(f"wrote {f}")
+            partial = report.status != "completed" and f == report.run_path
+            print(f"kept the partial run file {f}" if partial else f"wrote {f}")
     return 0 if report.status == "completed" else 130
 
 
@@ -230,8 +238,14 @@ def cmd_image_compare(args) -> int:
                 eta = result.elapsed_s / (i + 1) * (n - done)
                 report(done / n, f"B = {b_values[k]:g}: line {i + 1}/{entries.lines}, ETA {eta:.0f} s")
 
-    rows = run_compare(sample, entries, b_values, out_dir=args.out_dir, gwy=args.gwy, png=args.png,
-                       overwrite=args.overwrite, on_line=on_line)
+    try:
+        rows = run_compare(sample, entries, b_values, out_dir=args.out_dir, gwy=args.gwy, png=args.png,
+                           overwrite=args.overwrite, on_line=on_line)
+    except KeyboardInterrupt as exc:  # Ctrl-C: the rows so far, the partial file kept
+        got = interrupts.details(exc)
+        if got is None or not isinstance(got.result, list):
+            raise
+        rows = got.result
     files = [f for row in rows for f in row["files"]]
     if args.json:
         emit_json({"rows": rows, "files": files})

@@ -19,9 +19,13 @@ The run file (``afm_lab.runfile``): settings ``scan`` (the ``ScanEntries``), ``s
 resonance); images ``height_trace``, ``height_retrace``, ``error_trace``,
 ``error_retrace``, ``phase_trace``, ``phase_retrace`` and ``truth`` (x/y in um, z in nm
 or deg; the lines scanned only: a cancelled scan stores its first ``lines_done``
-rows); the table ``psd_fast_axis`` of the height trace; results ``metrics``
-(``analysis.ground_truth.image_metrics`` plus lines done and completeness) and
-``procedure`` (status ``completed`` or ``cancelled``, as every procedure writes).
+rows); the table ``psd_fast_axis`` of the height trace; the table ``scan_lines``
+(``LINES_TABLE``: every line's pixels as scanned, appended line by line, so a killed
+run's journal keeps them and ``afm-lab runs recover`` gives them back as this table,
+not as images); results ``metrics`` (``analysis.ground_truth.image_metrics`` plus
+lines done and completeness) and ``procedure`` (status ``completed`` or ``cancelled``,
+as every procedure writes). A scan stopped before its last line (cancel, Ctrl-C) is
+finalized with ``complete`` False and ``interrupted`` True at the root.
 """
 
 from __future__ import annotations
@@ -173,14 +177,9 @@ def scan_metrics(result: ImageResult) -> dict:
     n = result.lines_done
     out: dict = {"height_error_rms_nm": None, "edge_error_rms_nm": None, "trace_retrace_rms_nm": None,
                  "sharpness_radius": None}
-    if n >= 2:  # a spectrum (the sharpness radius) needs two lines
+    if n >= 1:  # one line: the errors (edges too), no spectrum (image_metrics gives None)
         out.update(image_metrics(result.image("height", "trace")[:n], result.image("height", "retrace")[:n],
                                  result.truth_nm[:n]))
-    elif n == 1:  # one line: the errors, no spectrum
-        trace, retrace = result.image("height", "trace")[:1], result.image("height", "retrace")[:1]
-        err = height_error_nm(trace, result.truth_nm[:1])
-        out["height_error_rms_nm"] = float(np.sqrt(np.mean(err**2)))
-        out["trace_retrace_rms_nm"] = float(np.sqrt(np.mean((trace - retrace) ** 2)))
     out["lines_done"] = n
     out["complete"] = bool(result.complete)
     return out
@@ -250,28 +249,46 @@ def run_scan(sample: Sample, entries: ScanEntries, *, out: str | os.PathLike | N
         return interrupts.requested() or (cancelled is not None and bool(cancelled()))
 
     latest: list[ImageResult] = []
+    run = (RunWriter(out_path, note=note or f"simulated image of {sample.kind}",
+                     settings=scan_settings(sample, entries, None, cantilever, resonance_hz))
+           if out_path is not None else None)
 
     def line_done(i: int, r: ImageResult) -> None:
         if not latest:
             latest.append(r)
+        if run is not None:  # journalled as scanned: a killed run keeps its lines (afm-lab runs recover)
+            run.append_rows(LINES_TABLE, _line_rows(r, i), units=_LINE_UNITS)
         if on_line is not None:
             on_line(i, r)
 
     try:
-        result = scan_image(sample, entries, cantilever=cantilever, resonance_hz=resonance_hz, on_line=line_done,
-                            cancelled=stop)
-    except KeyboardInterrupt:  # Ctrl-C mid-line: keep the lines done in the run file, then stop
-        if latest and out_path is not None and latest[0].lines_done:
-            part = latest[0]
-            part.complete = False
-            report = ScanReport(result=part, metrics=scan_metrics(part), status=STATUS_CANCELLED)
-            _write_run(out_path, sample, part, report, _run_images(part), cantilever, resonance_hz, note)
+        try:
+            result = scan_image(sample, entries, cantilever=cantilever, resonance_hz=resonance_hz,
+                                on_line=line_done, cancelled=stop)
+        except KeyboardInterrupt as exc:  # Ctrl-C mid-line: keep the lines done in the run file, then stop
+            part = latest[0] if latest else None
+            kept: str | None = None
+            report = None
+            if part is not None:
+                part.complete = False
+                report = ScanReport(result=part, metrics=scan_metrics(part), status=STATUS_CANCELLED)
+                if run is not None and part.lines_done:
+                    kept = str(_write_run(run, sample, part, report, _run_images(part), cantilever,
+                                          resonance_hz))
+                    report.run_path = kept
+                    report.files.append(kept)
+            interrupts.attach(exc, interrupts.InterruptDetails({}, kept, report))
+            raise
+    except BaseException:
+        if run is not None and run.is_open:
+            run.keep_partial_on_abort = True  # the .part and its journal stay for `afm-lab runs recover`
+            run.abort()
         raise
     report = ScanReport(result=result, metrics=scan_metrics(result),
                         status=STATUS_COMPLETED if result.complete else STATUS_CANCELLED)
     images = _run_images(result) if result.lines_done else {}
-    if out_path is not None:
-        report.run_path = str(_write_run(out_path, sample, result, report, images, cantilever, resonance_hz, note))
+    if run is not None:
+        report.run_path = str(_write_run(run, sample, result, report, images, cantilever, resonance_hz))
         report.files.append(report.run_path)
     if gwy_path is not None and images:
         report.files.append(str(export_gwy_channels(list(images.values()), gwy_path, overwrite=overwrite)))
@@ -281,24 +298,47 @@ def run_scan(sample: Sample, entries: ScanEntries, *, out: str | os.PathLike | N
     return report
 
 
-def _write_run(path: Path, sample: Sample, result: ImageResult, report: ScanReport, images: dict[str, RunImage],
-               cantilever: CantileverModel, resonance_hz: float, note: str) -> Path:
+#: The run-file table of the lines as scanned (one row per pixel of each line done:
+#: ``line``, ``x_um``, every image's value): appended line by line, so the journal
+#: holds them when the process is killed (``afm-lab runs recover`` gives this table).
+LINES_TABLE = "scan_lines"
+
+_LINE_UNITS = {"line": "", "x_um": "um", **{k: ("nm" if k == "truth" else CHANNELS[k.split("_")[0]])
+                                           for k in IMAGE_TITLES}}
+
+
+def _line_rows(r: ImageResult, i: int) -> dict[str, np.ndarray]:
+    """The ``LINES_TABLE`` rows of line ``i`` of ``r`` (one per pixel)."""
+    rows: dict[str, np.ndarray] = {"line": np.full(r.entries.pixels, i, dtype=np.int64),
+                                   "x_um": np.asarray(r.x_um, dtype=float)}
+    for key in IMAGE_TITLES:
+        rows[key] = np.asarray(r.truth_nm[i] if key == "truth" else r.images[key][i], dtype=float)
+    return rows
+
+
+def _write_run(run: RunWriter, sample: Sample, result: ImageResult, report: ScanReport,
+               images: dict[str, RunImage], cantilever: CantileverModel, resonance_hz: float) -> Path:
+    """Finish the run file ``run``: settings, images, PSD, results; a scan stopped
+    before its last line is marked incomplete (``complete`` False, ``interrupted``
+    True). Returns its final path."""
     settings = scan_settings(sample, result.entries, result, cantilever, resonance_hz)
-    with RunWriter(path, note=note or f"simulated image of {sample.kind}", settings=settings) as run:
-        for name, im in images.items():
-            run.add_image(name, im.data, x_real=im.x_real, y_real=im.y_real, xy_units=im.xy_units,
-                          z_units=im.z_units, title=im.title)
-        if result.lines_done >= 2:  # the PSD needs at least 2 x 2 pixels
-            freq, psd = psd_fast_axis(images["height_trace"].data,
-                                      pixel_size=result.entries.size_um / result.entries.pixels)
-            run.add_table("psd_fast_axis", {"freq_per_um": freq, "psd_nm2_um": psd},
-                          units={"freq_per_um": "1/um", "psd_nm2_um": "nm^2 um"})
-        run.add_result("metrics", report.metrics)
-        run.add_result("procedure", {"name": "image_scan", "status": report.status,
-                                     "message": "" if result.complete else
-                                     f"cancelled after {result.lines_done} of {result.entries.lines} lines",
-                                     "elapsed_s": result.elapsed_s})
-    return path
+    run.update_settings(plant=settings["plant"])
+    if not result.complete:
+        run.mark_incomplete()
+    for name, im in images.items():
+        run.add_image(name, im.data, x_real=im.x_real, y_real=im.y_real, xy_units=im.xy_units,
+                      z_units=im.z_units, title=im.title)
+    if result.lines_done >= 2:  # the PSD needs at least 2 x 2 pixels
+        freq, psd = psd_fast_axis(images["height_trace"].data,
+                                  pixel_size=result.entries.size_um / result.entries.pixels)
+        run.add_table("psd_fast_axis", {"freq_per_um": freq, "psd_nm2_um": psd},
+                      units={"freq_per_um": "1/um", "psd_nm2_um": "nm^2 um"})
+    run.add_result("metrics", report.metrics)
+    run.add_result("procedure", {"name": "image_scan", "status": report.status,
+                                 "message": "" if result.complete else
+                                 f"cancelled after {result.lines_done} of {result.entries.lines} lines",
+                                 "elapsed_s": result.elapsed_s})
+    return run.finalize()
 
 
 def _subplots(**kw):
@@ -378,30 +418,45 @@ def run_compare(sample: Sample, entries: ScanEntries, b_values: Sequence[float],
     path is checked before the first scan; a cancel ends the set after the scan it
     stopped. Raises InputError."""
     per_b = check_b_values(b_values, entries)
+    names = [compare_name(e.B) for e in per_b]
+    clash = next((n for n in names if names.count(n) > 1), None)
+    if clash is not None:
+        same = [f"{e.B!r}" for e, n in zip(per_b, names) if n == clash]
+        raise InputError("B", ",".join(same), f"B values with different file names (both give {clash})")
     plans: list[tuple[ScanEntries, Path | None]] = []
     if out_dir is not None:
         check_output_folder(out_dir, "out-dir")
-        for e in per_b:
-            base = Path(out_dir) / compare_name(e.B)
-            check_new_file(base.with_suffix(".h5"), "out-dir", hint=RUN_FILE_HINT)
+        for name in names:
+            check_new_file(Path(out_dir) / f"{name}.h5", "out-dir", hint=RUN_FILE_HINT)
             if gwy:
-                check_new_file(base.with_suffix(".gwy"), "out-dir", overwrite=overwrite)
+                check_new_file(Path(out_dir) / f"{name}.gwy", "out-dir", overwrite=overwrite)
             if png:
-                for p in png_paths(out_dir, compare_name(e.B)):
+                for p in png_paths(out_dir, name):
                     check_new_file(p, "out-dir", overwrite=overwrite)
-    for e in per_b:
-        plans.append((e, Path(out_dir) / compare_name(e.B) if out_dir is not None else None))
-    rows = []
-    for k, (e, stem) in enumerate(plans):
-        report = run_scan(sample, e, out=stem.with_suffix(".h5") if stem is not None else None,
-                          gwy=stem.with_suffix(".gwy") if stem is not None and gwy else None,
-                          png_dir=out_dir if png else None, png_prefix=compare_name(e.B), overwrite=overwrite,
-                          on_line=_line_of(on_line, k),
-                          cancelled=cancelled, cantilever=cantilever)
+    for e, name in zip(per_b, names):
+        plans.append((e, Path(out_dir) / name if out_dir is not None else None))
+    rows: list[dict] = []
+
+    def row_of(e: ScanEntries, report: ScanReport) -> dict:
         s = report.summary()
         row = {"B": e.B, "B_over_Q": e.B / cantilever.q}
         row.update({key: s[key] for key in COMPARE_KEYS if key in s})
-        rows.append({key: row[key] for key in COMPARE_KEYS})
+        return {key: row[key] for key in COMPARE_KEYS}
+
+    for k, (e, stem) in enumerate(plans):
+        try:
+                report = run_scan(sample, e, out=Path(f"{stem}.h5") if stem is not None else None,
+                              gwy=Path(f"{stem}.gwy") if stem is not None and gwy else None,
+                              png_dir=out_dir if png else None, png_prefix=compare_name(e.B),
+                              overwrite=overwrite, on_line=_line_of(on_line, k), cancelled=cancelled,
+                              cantilever=cantilever)
+        except KeyboardInterrupt as exc:  # the rows so far (the stopped scan's too) ride on the interrupt
+            got = interrupts.details(exc)
+            if got is not None and isinstance(got.result, ScanReport):
+                rows.append(row_of(e, got.result))
+            interrupts.attach(exc, interrupts.InterruptDetails({}, got.run_path if got else None, rows))
+            raise
+        rows.append(row_of(e, report))
         if report.status != STATUS_COMPLETED:
             break
     return rows

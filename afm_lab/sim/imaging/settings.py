@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from afm_lab.config.limits import GAMMA_LIMIT
+from afm_lab.config.limits import GAMMA_LIMIT, SIZES
 from afm_lab.config.params import param, validate_params
 from afm_lab.errors import InputError
 from afm_lab.sim.physics.drives import Drive, trajectory_drive
@@ -67,9 +67,51 @@ def scan_drive(entries: ScanEntries, q: float) -> Drive:
     return Drive.biharmonic(entries.B, q)
 
 
+#: Feedback ticks per second of CPU time of the envelope model (``benchmarks/
+#: bench_imaging.py``: about 10 M ticks/s cached, docs/imaging.md "Speed").
+ENVELOPE_TICKS_PER_CPU_S = 1e7
+
+#: CPU seconds per second of scan time of the full model (``benchmarks/bench_imaging.py``
+#: and the physics core's figures: 1.0-1.8 s, docs/imaging_models.md "Cost").
+FULL_CPU_S_PER_SCAN_S = 1.5
+
+#: Arrays of one image size a scan holds (six images and the truth).
+IMAGE_ARRAYS = 7
+
+#: Arrays of one half line's ticks a scan holds while it scans a line (x, pixel index,
+#: height, amplitude, phase, truth and their work copies: an upper bound).
+TICK_ARRAYS = 8
+
+
+@dataclass(frozen=True)
+class ScanEstimate:
+    """What a scan will cost, before any work: ``ticks`` (feedback updates, trace and
+    retrace), ``memory_bytes`` (images x channels x 8 B plus one line's tick arrays),
+    ``cpu_s`` (seconds of CPU, from the measured speeds above) and ``scan_s`` (the
+    scan's own duration, s)."""
+
+    ticks: int
+    memory_bytes: int
+    cpu_s: float
+    scan_s: float
+
+
+def estimate_scan(entries: ScanEntries) -> ScanEstimate:
+    """The cost of scanning ``entries`` (``ScanEstimate``): every figure an estimate from
+    the entries alone, none from running the model."""
+    scan_s = entries.lines / entries.line_rate_hz
+    half_line_ticks = max(entries.pixels, round(0.5 / entries.line_rate_hz * entries.feedback_rate_hz))
+    ticks = 2 * half_line_ticks * entries.lines
+    memory = 8 * (IMAGE_ARRAYS * entries.pixels * entries.lines + TICK_ARRAYS * half_line_ticks)
+    cpu_s = scan_s * FULL_CPU_S_PER_SCAN_S if entries.model == "full" else ticks / ENVELOPE_TICKS_PER_CPU_S
+    return ScanEstimate(ticks=int(ticks), memory_bytes=int(memory), cpu_s=float(cpu_s), scan_s=float(scan_s))
+
+
 def check_scan(entries: ScanEntries) -> ScanEntries:
-    """Validate every field and the cross-field limits; returns ``entries``.
-    Raises InputError(field, value, limit)."""
+    """Validate every field and the cross-field limits (some feedback: kp or ki > 0;
+    the ``estimate_scan`` memory within ``SIZES.max_array_bytes`` and CPU time within
+    ``SIZES.max_duration_s``); returns ``entries``. Raises InputError(field, value,
+    limit)."""
     validate_params(entries)
     if entries.gamma is not None and entries.B != 0:
         raise InputError("gamma", entries.gamma, f"either a trajectory gamma or a bi-harmonic B (B = {entries.B:g}), "
@@ -78,4 +120,15 @@ def check_scan(entries: ScanEntries) -> ScanEntries:
         raise InputError("feedback_rate_hz", entries.feedback_rate_hz,
                          f">= one update per pixel (2 x pixels x line rate = "
                          f"{2 * entries.pixels * entries.line_rate_hz:g} Hz)")
+    if entries.kp == 0 and entries.ki_per_s == 0:
+        raise InputError("ki_per_s", entries.ki_per_s, "kp or ki > 0 (with both 0 there is no feedback)")
+    est = estimate_scan(entries)
+    if est.memory_bytes > SIZES.max_array_bytes:
+        raise InputError("pixels", entries.pixels,
+                         f"a scan within {SIZES.max_array_bytes / 1e9:.3g} GB of arrays "
+                         f"(pixels x lines {entries.pixels} x {entries.lines} needs about {est.memory_bytes / 1e9:.3g} GB)")
+    if est.cpu_s > SIZES.max_duration_s:
+        raise InputError("lines", entries.lines,
+                         f"a scan of at most {SIZES.max_duration_s:g} s of computing (the {entries.model} model needs "
+                         f"about {est.cpu_s:.3g} s for {entries.lines} lines at {entries.line_rate_hz:g} Hz)")
     return entries
