@@ -212,3 +212,48 @@ def test_a_ctrl_c_compare_prints_the_rows_so_far(capsys, tmp_path, ctrl_c_at_lin
     got = one_json(out)
     assert [r["B"] for r in got["rows"]] == [0.0] and got["rows"][0]["lines"] == 3
     assert got["files"] == [str(tmp_path / "cf" / "scan_B0.h5")]
+
+
+def _refusal(capsys, *argv) -> str:
+    code, out, err = run_cli(capsys, "image", "scan", *SMALL, *argv)
+    lines = err.strip().splitlines()
+    assert code == 2 and out == "" and len(lines) == 1, err
+    return lines[0]
+
+
+def test_misleading_sample_refusals_name_the_sample_and_the_cause(capsys, tmp_path):
+    np.save(tmp_path / "line.npy", np.zeros(8))
+    np.save(tmp_path / "stack.npy", np.zeros((2, 8, 8)))
+    np.save(tmp_path / "huge.npy", np.full((8, 8), 1e300))
+    from afm_lab.runfile import RunWriter
+
+    with RunWriter(tmp_path / "run.h5") as w:
+        w.add_result("x", {"a": 1})
+    for name in ("line.npy", "stack.npy"):
+        line = _refusal(capsys, "--sample", tmp_path / name)
+        assert "--sample" in line and "--retrace" not in line and "2-D height map" in line
+    line = _refusal(capsys, "--sample", tmp_path / "huge.npy")
+    assert "--sample" in line and "height_nm" not in line
+    line = _refusal(capsys, "--sample", tmp_path / "run.h5")
+    assert "afm-lab runs export" in line and "utf-8" not in line
+    line = _refusal(capsys, "--pixels", "1e308")
+    assert "1e+308" in line and "0" * 20 not in line
+
+
+def test_the_channel_loaded_is_recorded_and_chosen_with_channel(capsys, tmp_path):
+    rng = np.random.default_rng(2)
+    a, b = rng.normal(0.0, 1.0, (8, 8)), 5.0 + rng.normal(0.0, 1.0, (8, 8))
+    np.savez(tmp_path / "two.npz", a=a, b=b)
+    code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--sample", tmp_path / "two.npz", "--out",
+                             tmp_path / "a.h5", "--json")
+    assert code == 0, err
+    code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--sample", tmp_path / "two.npz", "--channel", "b",
+                             "--out", tmp_path / "b.h5", "--json")
+    assert code == 0, err
+    for name, channel in (("a.h5", "a"), ("b.h5", "b")):
+        with h5py.File(tmp_path / name, "r") as f:
+            source = json.loads(f.attrs["settings_json"])["sample"]["source"]
+        assert source["file"] == str(tmp_path / "two.npz") and source["channel"] == channel
+        assert source["channels"] == ["a", "b"] and source["pixels"] == [8, 8] and source["z_to_nm"] == 1.0
+    line = _refusal(capsys, "--sample", tmp_path / "two.npz", "--channel", "c", "--out", tmp_path / "c.h5")
+    assert "--channel" in line and "a, b" in line and not (tmp_path / "c.h5").exists()

@@ -54,6 +54,9 @@ def _common(p: argparse.ArgumentParser, b_list: bool) -> None:
     p.add_argument("--sample", default="grating",
                    help="a built-in sample (grating, ...) or a height-map file (.gwy, .gsf, .npy, .npz, text; "
                         "a map without geometry spans --size-um and holds nm); default grating")
+    p.add_argument("--channel", metavar="NAME",
+                   help="the channel (.gwy/.gsf title) or .npz array of a height-map --sample to scan "
+                        "(default: the first height channel / array; the choice is stored in the run file)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing .gwy or PNG (run files: never)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     if b_list:
@@ -137,8 +140,8 @@ def sample_from_args(args):
             raise InputError(option, text, f"an option of the {' / '.join(kinds)} sample, not of {what}")
         fields[name] = _field_value(cls, name, option, text)
     if cls is None:
-        return sample_from_spec(spec, size_um=args.size_um)
-    return sample_from_spec(spec, **fields)
+        return sample_from_spec(spec, channel=args.channel, size_um=args.size_um)
+    return sample_from_spec(spec, channel=args.channel, **fields)
 
 
 def _scan_option_names() -> tuple[str, ...]:

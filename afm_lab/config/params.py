@@ -142,7 +142,12 @@ class Param:
         if self.kind == "int":
             if number != int(number):
                 raise InputError(self.name, text, "a whole number")
-            return self.check(int(number))
+            try:
+                return self.check(int(number))
+            except InputError as err:  # a huge count as 1e+308, not its 309 digits
+                if abs(number) < 1e15 or err.field != self.name:
+                    raise
+                raise InputError(self.name, f"{number:g}", err.limit) from None
         return self.check(number)
 
     def check(self, value: Any) -> Any:
@@ -199,7 +204,8 @@ def _float_text(x: float) -> str:
 
 
 def _int_text(x: float) -> str:
-    return str(int(x)) if float(x).is_integer() else f"{x:g}"
+    # in full up to 1e15 (4294967295); beyond, a huge value as 1e+308, not 309 digits
+    return str(int(x)) if float(x).is_integer() and abs(x) < 1e15 else f"{x:g}"
 
 
 def _kind_of(default: Any) -> str:

@@ -49,7 +49,7 @@ from afm_lab.errors import InputError
 from afm_lab.files import RUN_FILE_HINT, check_new_file, check_output_folder, make_folder, save_figure
 from afm_lab.runfile import RunImage, RunWriter, export_gwy_channels
 from afm_lab.sim.imaging.raster import CHANNELS, ImageResult, scan_image
-from afm_lab.sim.imaging.samples import SAMPLE_CLASSES, ArraySample, Sample, make_sample
+from afm_lab.sim.imaging.samples import MAX_HEIGHT_NM, SAMPLE_CLASSES, ArraySample, Sample, make_sample
 from afm_lab.sim.imaging.settings import ScanEntries, check_scan
 from afm_lab.sim.physics.params import THESIS_MODEL, CantileverModel
 
@@ -89,28 +89,66 @@ def _is_file_spec(spec: str) -> bool:
     return bool(p.suffix) or os.sep in spec or "/" in spec or p.exists()
 
 
-def sample_from_spec(spec: str, **fields) -> Sample:
+def sample_from_spec(spec: str, channel: str | None = None, **fields) -> Sample:
     """A built-in sample by name (``grating``, ...: ``samples.make_sample`` with
     ``fields``) or a height map loaded from a file path (``.gwy``, ``.gsf``, ``.npy``,
     ``.npz`` or a text matrix; see the module for units and size). A file sample takes
     the fields ``size_um`` (the real size of a map without geometry, um; required
-    then) and ``second_modulus_gpa`` is refused (a file has no material map). Raises
-    InputError naming ``sample`` / ``--sample`` or the field."""
+    then) and ``channel`` (the channel title or ``.npz`` array name to scan; default
+    the first height channel / array); ``second_modulus_gpa`` is refused (a file has no
+    material map). What was loaded (file, channel, size, z factor to nm) is the
+    sample's ``source``. Raises InputError naming ``sample`` / ``--sample``,
+    ``--channel`` or the field."""
     spec = str(spec)
     if spec in SAMPLE_CLASSES or not _is_file_spec(spec):
         fields.pop("size_um", None)
+        if channel is not None:
+            raise InputError("--channel", channel, "a channel of a height-map file sample, not of a built-in one")
         return make_sample(spec, **fields)
     size_um = fields.pop("size_um", None)
     bad = sorted(k for k, v in fields.items() if v is not None)
     if bad:
         raise InputError(bad[0], fields[bad[0]], "not a field of a height-map file sample (it has none)")
-    return _sample_from_file(Path(spec), size_um)
+    return _sample_from_file(Path(spec), size_um, channel)
 
 
-def _height_channel(img: ImageSet) -> tuple[str, np.ndarray, float, float | None, float | None]:
-    """(name, heights in nm, z factor, x real um, y real um) of the first height channel."""
+_HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
+_FILE_KINDS = "a height-map file (.gwy, .gsf, .npy, .npz, text)"
+
+
+def _check_file_kind(path: Path) -> None:
+    """Refuse, before loading, the files ``load_image`` would misread as a sample: a run
+    file (HDF5) and an ``.npy`` that is not one 2-D array."""
+    if not path.is_file():
+        return
+    with path.open("rb") as fh:
+        head = fh.read(len(_HDF5_MAGIC))
+    if head == _HDF5_MAGIC or path.suffix.lower() in (".h5", ".hdf5", ".nxs"):
+        raise InputError("--sample", str(path), _FILE_KINDS,
+                         "unsupported format (a run file: export an image first with afm-lab runs export)")
+    if path.suffix.lower() == ".npy":
+        try:
+            with path.open("rb") as fh:
+                version = np.lib.format.read_magic(fh)
+                shape = (np.lib.format.read_array_header_1_0(fh) if version == (1, 0)
+                         else np.lib.format.read_array_header_2_0(fh))[0]
+        except (ValueError, OSError):
+            return  # load_image says what is wrong with it
+        if len(shape) != 2:
+            raise InputError("--sample", str(path), "an .npy holding one 2-D height map (rows y, columns x, nm)",
+                             f"got shape {tuple(shape)}")
+
+
+def _height_channel(img: ImageSet, channel: str | None = None
+                    ) -> tuple[str, np.ndarray, float, float | None, float | None]:
+    """(name, heights in nm, z factor, x real um, y real um) of ``channel`` or else the
+    first height channel."""
+    if channel is not None and channel not in img.channels:
+        raise InputError("--channel", channel, f"a channel of {img.path.name}: " + ", ".join(img.channels))
     found = []
     for name, data in img.channels.items():
+        if channel is not None and name != channel:
+            continue
         geom = img.geometry.get(name)
         if geom is None:
             return name, np.asarray(data, dtype=float), 1.0, None, None
@@ -127,13 +165,14 @@ def _height_channel(img: ImageSet) -> tuple[str, np.ndarray, float, float | None
             return name, np.asarray(data, dtype=float) * z_to_nm, z_to_nm, None, None
         raise InputError("--sample", str(img.path), "a height map whose x/y size is a length",
                          f"channel {name} has x/y unit {geom.xy_unit!r}")
-    raise InputError("--sample", str(img.path), "a height channel (z unit a length: m, nm, ...)",
-                     "found " + "; ".join(found))
+    raise InputError("--channel" if channel is not None else "--sample", channel or str(img.path),
+                     "a height channel (z unit a length: m, nm, ...)", "found " + "; ".join(found))
 
 
-def _sample_from_file(path: Path, size_um: float | None) -> ArraySample:
+def _sample_from_file(path: Path, size_um: float | None, channel: str | None = None) -> ArraySample:
+    _check_file_kind(path)
     img = load_image(path, field="--sample")
-    name, heights_nm, _, x_um, y_um = _height_channel(img)
+    name, heights_nm, z_to_nm, x_um, y_um = _height_channel(img, channel)
     if min(heights_nm.shape) < MIN_MAP_PIXELS:
         raise InputError("--sample", str(path), f"a height map of at least {MIN_MAP_PIXELS} x {MIN_MAP_PIXELS} pixels",
                          f"channel {name} is {heights_nm.shape[1]} x {heights_nm.shape[0]}")
@@ -141,13 +180,20 @@ def _sample_from_file(path: Path, size_um: float | None) -> ArraySample:
     if bad:
         raise InputError("--sample", str(path), "a height map without NaN or infinite pixels",
                          f"channel {name} has {bad}")
+    peak = float(np.max(np.abs(heights_nm)))
+    if peak > MAX_HEIGHT_NM:
+        raise InputError("--sample", str(path), f"heights within +-{MAX_HEIGHT_NM:g} nm (the Z range)",
+                         f"channel {name} reaches {peak:.3g} nm")
     if x_um is None or y_um is None:
         if size_um is None:
             raise InputError("size_um", None, "the real size of a height map without geometry (.npy, .npz, text)")
         if not (math.isfinite(size_um) and size_um > 0):
             raise InputError("size_um", size_um, "> 0 um")
         x_um = y_um = float(size_um)
-    return ArraySample(heights_nm, x_real_um=float(x_um), y_real_um=float(y_um), name=path.name)
+    ny, nx = heights_nm.shape
+    source = {"file": str(path), "channel": name, "channels": list(img.channels), "pixels": [ny, nx],
+              "z_to_nm": z_to_nm}
+    return ArraySample(heights_nm, x_real_um=float(x_um), y_real_um=float(y_um), name=path.name, source=source)
 
 
 @dataclass

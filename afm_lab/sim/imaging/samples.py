@@ -530,6 +530,9 @@ class ArraySample:
     materials: np.ndarray | None = None
     second_modulus_gpa: float | None = None
     kind: str = "array"
+    #: Where the map was loaded from (file, channel or array name, size in pixels, the
+    #: z factor to nm); stored in the run file's ``settings/sample``. None: not a file.
+    source: dict | None = None
 
     def __post_init__(self) -> None:
         h = np.asarray(self.heights_nm, dtype=float)
@@ -577,7 +580,8 @@ class ArraySample:
     def as_dict(self) -> dict:
         ny, nx = self.heights_nm.shape
         return {"kind": self.kind, "name": self.name, "x_real_um": self.x_real_um, "y_real_um": self.y_real_um,
-                "shape": [ny, nx], "second_modulus_gpa": self.second_modulus_gpa}
+                "shape": [ny, nx], "second_modulus_gpa": self.second_modulus_gpa,
+                **({"source": dict(self.source)} if self.source is not None else {})}
 
 
 #: The built-in samples by the name the CLI and the GUI use (``make_sample``).
