@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from afm_lab.experiments.imaging import COMPARE_KEYS, SUMMARY_KEYS
+from afm_lab.experiments.imaging import COMPARE_KEYS, PNG_NAMES, SUMMARY_KEYS
 from cli_run import one_json, run_cli
 
 SMALL = ("--size-um", "2", "--pixels", "16", "--lines", "12", "--rate-hz", "5", "--feedback-rate-hz", "2k")
@@ -38,7 +38,7 @@ def test_scan_text_output_and_progress(capsys, tmp_path):
     assert code == 0, err
     assert "height error RMS" in out and "sharpness radius" in out
     assert "line 12/12" in err.splitlines()[-1] and "ETA" in err
-    assert len(list((tmp_path / "png").glob("*.png"))) == 5
+    assert len(list((tmp_path / "png").glob("*.png"))) == len(PNG_NAMES) == 6  # the phase trace too
 
 
 def test_metrics_match_analyze_image_on_the_exported_files(capsys, tmp_path):
@@ -257,3 +257,12 @@ def test_the_channel_loaded_is_recorded_and_chosen_with_channel(capsys, tmp_path
         assert source["channels"] == ["a", "b"] and source["pixels"] == [8, 8] and source["z_to_nm"] == 1.0
     line = _refusal(capsys, "--sample", tmp_path / "two.npz", "--channel", "c", "--out", tmp_path / "c.h5")
     assert "--channel" in line and "a, b" in line and not (tmp_path / "c.h5").exists()
+
+
+def test_sample_option_help_shows_each_samples_default_and_limits(capsys):
+    code, out, err = run_cli(capsys, "image", "scan", "--help")
+    assert code == 0
+    text = " ".join(out.split())
+    assert "default: grating 0.02, step 0" in text  # --edge-width-um: one name, two defaults
+    assert "default: grating 20, step 20; limits: grating 0 < x" in text
+    assert "(default: the sample's)" not in text

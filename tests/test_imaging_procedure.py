@@ -288,3 +288,21 @@ def test_no_feedback_and_a_scan_beyond_the_limits_are_refused_in_one_line():
     with pytest.raises(InputError) as err:
         check_scan(huge)
     assert err.value.field == "lines" and "\n" not in str(err.value)
+
+
+def test_line_profile_says_the_truth_is_shifted_and_a_phase_png_is_written(tmp_path, monkeypatch):
+    import afm_lab.experiments.imaging as imaging
+
+    legends = {}
+    real = imaging.save_figure
+
+    def save(fig, path, **kw):
+        legends[path.name] = [t.get_text() for ax in fig.axes if ax.get_legend() for t in ax.get_legend().get_texts()]
+        legends[path.name + ":title"] = [ax.get_title() for ax in fig.axes]
+        return real(fig, path, **kw)
+
+    monkeypatch.setattr(imaging, "save_figure", save)
+    run_scan(Grating(), SMALL, png_dir=tmp_path)
+    assert any("mean offset" in t for t in legends["line_profile.png"])
+    assert (tmp_path / "phase_trace.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert legends["phase_trace.png:title"][0].startswith("Phase (trace)")

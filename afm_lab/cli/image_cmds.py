@@ -33,7 +33,7 @@ def register(sub) -> None:
     s = im_sub.add_parser("scan", help="scan one image -> run file (.h5), .gwy, PNGs; errors against the truth")
     s.add_argument("--out", help="run file to write (HDF5; never overwritten)")
     s.add_argument("--gwy", help="Gwyddion .gwy export of every channel and the truth")
-    s.add_argument("--png-dir", help="folder for the PNGs (height trace/retrace, truth, error, line profile)")
+    s.add_argument("--png-dir", help="folder for the PNGs (height trace/retrace, truth, error, line profile, phase trace)")
     _common(s, b_list=False)
     s.set_defaults(func=cmd_image_scan)
 
@@ -73,8 +73,7 @@ def _add_generated(p: argparse.ArgumentParser, b_list: bool) -> None:
 
     taken = add_param_options(p, ScanEntries, skip=("B",) if b_list else ())
     for name, (option, classes) in sample_options(taken).items():
-        p.add_argument(option, dest=f"sample_{name}", default=None, metavar="X",
-                       help=f"{_label(name)} of the {' / '.join(classes)} sample (default: the sample's)")
+        p.add_argument(option, dest=f"sample_{name}", default=None, metavar="X", help=_sample_help(name, classes))
 
 
 def sample_options(taken=()) -> dict[str, tuple[str, list[str]]]:
@@ -93,6 +92,25 @@ def sample_options(taken=()) -> dict[str, tuple[str, list[str]]]:
                 out[f.name] = (f"--sample-{f.name.replace('_', '-')}" if f.name in taken else option, [])
             out[f.name][1].append(kind)
     return out
+
+
+def _sample_help(name: str, kinds: list[str]) -> str:
+    """The help of sample option ``name``: its label, then each sample's default and
+    limits from the sample's own description ("default: grating 20, step 20; limits:
+    grating 0 < x <= 3520 nm, step ..."); one limit when the samples share it."""
+    from afm_lab.config.params import description
+    from afm_lab.sim.imaging.samples import SAMPLE_CLASSES
+
+    defaults, limits = [], {}
+    for kind in kinds:
+        d = description(SAMPLE_CLASSES[kind], name)
+        defaults.append(f"{kind} {d.format(d.default) or 'unset'}")
+        limits[kind] = d.limit_text()
+    text = f"{_label(name)}; default: {', '.join(defaults)}"
+    if len(set(limits.values())) == 1:
+        only = next(iter(limits.values()))
+        return text + (f"; limits: {only}" if only else "")
+    return text + "; limits: " + ", ".join(f"{k} {v or 'none'}" for k, v in limits.items())
 
 
 def _label(name: str) -> str:

@@ -78,7 +78,7 @@ IMAGE_TITLES = {
 }
 
 #: The PNGs ``run_scan`` writes into ``png_dir`` (suffixes after the prefix).
-PNG_NAMES = ("height_trace", "height_retrace", "truth", "height_error", "line_profile")
+PNG_NAMES = ("height_trace", "height_retrace", "truth", "height_error", "line_profile", "phase_trace")
 
 _LENGTH_TO_NM = 1e9
 _LENGTH_TO_UM = 1e6
@@ -421,8 +421,9 @@ def _write_pngs(result: ImageResult, images: dict[str, RunImage], paths: list[Pa
     fig, ax = _subplots()
     offset = float(np.nanmean(images["height_trace"].data - images["truth"].data))
     for key, style in (("height_trace", "-"), ("height_retrace", "--"), ("truth", ":")):
-        shift = offset if key == "truth" else 0.0
-        ax.plot(result.x_um, images[key].data[row] + shift, style, label=images[key].title)
+        shift = offset if key == "truth" else 0.0  # the image's height is relative: the truth drawn at its level
+        label = images[key].title + (f" + {offset:.3g} nm (the mean offset of the trace)" if key == "truth" else "")
+        ax.plot(result.x_um, images[key].data[row] + shift, style, label=label)
     ax.set_xlabel("x (um)")
     ax.set_ylabel("height (nm)")
     ax.set_title(f"Line {row + 1}: trace, retrace, truth ({tag})")
@@ -430,6 +431,8 @@ def _write_pngs(result: ImageResult, images: dict[str, RunImage], paths: list[Pa
     ax.grid(alpha=0.3)
     fig.tight_layout()
     written.append(save_figure(fig, by_name["line_profile"], overwrite=overwrite, field="png-dir", dpi=100))
+    im = images["phase_trace"]
+    written.append(_image_png(im.data, im, f"{im.title} ({tag})", "phase (deg)", by_name["phase_trace"], overwrite))
     return written
 
 
