@@ -74,3 +74,20 @@ def attach(exc: BaseException, details: InterruptDetails) -> None:
 def details(exc: BaseException) -> InterruptDetails | None:
     """The details ``attach`` hung on ``exc``, or None."""
     return getattr(exc, "afm_lab_interrupt", None)
+
+
+class sigterm_as_interrupt:
+    """Within the block, SIGTERM acts as a Ctrl-C (recorded, then ``KeyboardInterrupt``),
+    so a terminated command keeps its partial run file as Ctrl-C does; the previous
+    handler comes back on exit. A no-op outside the main thread."""
+
+    def __enter__(self) -> "sigterm_as_interrupt":
+        self._old: Any = None
+        self._set = threading.current_thread() is threading.main_thread()
+        if self._set:
+            self._old = signal.signal(signal.SIGTERM, _on_sigint)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._set:
+            signal.signal(signal.SIGTERM, self._old if self._old is not None else signal.SIG_DFL)

@@ -266,3 +266,30 @@ def test_sample_option_help_shows_each_samples_default_and_limits(capsys):
     assert "default: grating 0.02, step 0" in text  # --edge-width-um: one name, two defaults
     assert "default: grating 20, step 20; limits: grating 0 < x" in text
     assert "(default: the sample's)" not in text
+
+
+def test_sigterm_mid_scan_keeps_the_lines_done_as_ctrl_c_does(capsys, tmp_path, monkeypatch):
+    import os
+    import signal
+
+    import afm_lab.experiments.imaging as imaging
+
+    real = imaging.scan_image
+
+    def scan(sample, entries, on_line=None, **kw):
+        def line(i, r):
+            on_line(i, r)
+            if i == 2:
+                os.kill(os.getpid(), signal.SIGTERM)  # delivered to the handler before the next line
+
+        return real(sample, entries, on_line=line, **kw)
+
+    monkeypatch.setattr(imaging, "scan_image", scan)
+    before = signal.getsignal(signal.SIGTERM)
+    code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--out", tmp_path / "s.h5", "--json")
+    assert code == 130, err
+    s = one_json(out)
+    assert s["status"] == "cancelled" and 3 <= s["lines"] < 12
+    with h5py.File(tmp_path / "s.h5", "r") as f:
+        assert not f.attrs["complete"] and f.attrs["interrupted"]
+    assert signal.getsignal(signal.SIGTERM) == before

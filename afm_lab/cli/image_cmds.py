@@ -205,8 +205,9 @@ def cmd_image_scan(args) -> int:
         if getattr(args, name) is not None and not str(getattr(args, name)).strip():
             raise InputError(f"--{name.replace('_', '-')}", getattr(args, name), "a path (an empty one names none)")
     try:
-        report = run_scan(sample, entries, out=args.out, gwy=args.gwy, png_dir=args.png_dir,
-                          overwrite=args.overwrite, on_line=_progress(args, entries.lines))
+        with interrupts.sigterm_as_interrupt():  # kill (SIGTERM) keeps the lines done as Ctrl-C does
+            report = run_scan(sample, entries, out=args.out, gwy=args.gwy, png_dir=args.png_dir,
+                              overwrite=args.overwrite, on_line=_progress(args, entries.lines))
     except KeyboardInterrupt as exc:  # Ctrl-C: the summary of the lines done, the partial file kept
         got = interrupts.details(exc)
         if got is None or got.result is None:
@@ -260,8 +261,9 @@ def cmd_image_compare(args) -> int:
                 report(done / n, f"B = {b_values[k]:g}: line {i + 1}/{entries.lines}, ETA {eta:.0f} s")
 
     try:
-        rows = run_compare(sample, entries, b_values, out_dir=args.out_dir, gwy=args.gwy, png=args.png,
-                           overwrite=args.overwrite, on_line=on_line)
+        with interrupts.sigterm_as_interrupt():  # kill (SIGTERM) keeps the lines done as Ctrl-C does
+            rows = run_compare(sample, entries, b_values, out_dir=args.out_dir, gwy=args.gwy, png=args.png,
+                               overwrite=args.overwrite, on_line=on_line)
     except KeyboardInterrupt as exc:  # Ctrl-C: the rows so far, the partial file kept
         got = interrupts.details(exc)
         if got is None or not isinstance(got.result, list):
