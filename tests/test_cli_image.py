@@ -285,8 +285,13 @@ def test_sigterm_mid_scan_keeps_the_lines_done_as_ctrl_c_does(capsys, tmp_path, 
         return real(sample, entries, on_line=line, **kw)
 
     monkeypatch.setattr(imaging, "scan_image", scan)
+    from afm_lab import interrupts
+
     before = signal.getsignal(signal.SIGTERM)
-    code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--out", tmp_path / "s.h5", "--json")
+    try:
+        code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--out", tmp_path / "s.h5", "--json")
+    finally:
+        interrupts.clear()  # the request the handler recorded: later tests scan in this process
     assert code == 130, err
     s = one_json(out)
     assert s["status"] == "cancelled" and 3 <= s["lines"] < 12
