@@ -9,8 +9,9 @@ several B (the Table 4.5 analogue, ``compare_table``).
 
 Height maps from files. ``.gwy`` / ``.gsf`` carry their geometry: the first channel
 whose z unit is a length (m, nm, ...; or no unit) is the topography, converted to nm,
-and its real size (in a length unit) is the map's size. ``.npy``, ``.npz`` (first
-array) and text matrices carry none: their values are heights in nm and the map spans
+and its real size (in a length unit) is the map's size (``channel``: another channel by
+its title). ``.npy``, ``.npz`` (the first array, or ``channel`` by name) and text
+matrices carry none: their values are heights in nm and the map spans
 the scan square (``size_um`` by ``size_um``), so a measured image re-imaged at its own
 size reproduces it pixel for pixel.
 
