@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from afm_lab.experiments.imaging import COMPARE_KEYS, SUMMARY_KEYS
+from afm_lab.experiments.imaging import COMPARE_KEYS, PNG_NAMES, SUMMARY_KEYS
 from cli_run import one_json, run_cli
 
 SMALL = ("--size-um", "2", "--pixels", "16", "--lines", "12", "--rate-hz", "5", "--feedback-rate-hz", "2k")
@@ -38,7 +38,7 @@ def test_scan_text_output_and_progress(capsys, tmp_path):
     assert code == 0, err
     assert "height error RMS" in out and "sharpness radius" in out
     assert "line 12/12" in err.splitlines()[-1] and "ETA" in err
-    assert len(list((tmp_path / "png").glob("*.png"))) == 5
+    assert len(list((tmp_path / "png").glob("*.png"))) == len(PNG_NAMES) == 6  # the phase trace too
 
 
 def test_metrics_match_analyze_image_on_the_exported_files(capsys, tmp_path):
@@ -174,3 +174,127 @@ def test_scan_options_come_from_the_scan_descriptions():
         rate = next(a for a in parser._actions if a.dest == "line_rate_hz")
         assert "--rate-hz" in rate.option_strings
         assert "--pitch-um" in next(a for a in parser._actions if a.dest == "sample_pitch_um").option_strings
+
+
+@pytest.fixture
+def ctrl_c_at_line_3(monkeypatch):
+    """``scan_image`` raising KeyboardInterrupt after its third line (a Ctrl-C mid-scan)."""
+    import afm_lab.experiments.imaging as imaging
+
+    real = imaging.scan_image
+
+    def scan(sample, entries, on_line=None, **kw):
+        def line(i, r):
+            on_line(i, r)
+            if i == 2:
+                raise KeyboardInterrupt
+
+        return real(sample, entries, on_line=line, **kw)
+
+    monkeypatch.setattr(imaging, "scan_image", scan)
+
+
+def test_a_ctrl_c_scan_prints_its_summary_and_names_the_file_kept(capsys, tmp_path, ctrl_c_at_line_3):
+    code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--out", tmp_path / "s.h5", "--json")
+    assert code == 130, err
+    s = one_json(out)
+    assert s["status"] == "cancelled" and s["lines"] == 3 and s["files"] == [str(tmp_path / "s.h5")]
+    with h5py.File(tmp_path / "s.h5", "r") as f:
+        assert not f.attrs["complete"] and f.attrs["interrupted"]
+    code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--out", tmp_path / "t.h5")
+    assert code == 130, err
+    assert out.startswith("cancelled: 3/12 lines") and f"kept the partial run file {tmp_path / 't.h5'}" in out
+
+
+def test_a_ctrl_c_compare_prints_the_rows_so_far(capsys, tmp_path, ctrl_c_at_line_3):
+    code, out, err = run_cli(capsys, "image", "compare", *SMALL, "--B", "0,2", "--out-dir", tmp_path / "cf", "--json")
+    assert code == 130, err
+    got = one_json(out)
+    assert [r["B"] for r in got["rows"]] == [0.0] and got["rows"][0]["lines"] == 3
+    assert got["files"] == [str(tmp_path / "cf" / "scan_B0.h5")]
+
+
+def _refusal(capsys, *argv) -> str:
+    code, out, err = run_cli(capsys, "image", "scan", *SMALL, *argv)
+    lines = err.strip().splitlines()
+    assert code == 2 and out == "" and len(lines) == 1, err
+    return lines[0]
+
+
+def test_misleading_sample_refusals_name_the_sample_and_the_cause(capsys, tmp_path):
+    np.save(tmp_path / "line.npy", np.zeros(8))
+    np.save(tmp_path / "stack.npy", np.zeros((2, 8, 8)))
+    np.save(tmp_path / "huge.npy", np.full((8, 8), 1e300))
+    from afm_lab.runfile import RunWriter
+
+    with RunWriter(tmp_path / "run.h5") as w:
+        w.add_result("x", {"a": 1})
+    for name in ("line.npy", "stack.npy"):
+        line = _refusal(capsys, "--sample", tmp_path / name)
+        assert "--sample" in line and "--retrace" not in line and "2-D height map" in line
+    line = _refusal(capsys, "--sample", tmp_path / "huge.npy")
+    assert "--sample" in line and "height_nm" not in line
+    line = _refusal(capsys, "--sample", tmp_path / "run.h5")
+    assert "afm-lab runs export" in line and "utf-8" not in line
+    line = _refusal(capsys, "--pixels", "1e308")
+    assert "1e+308" in line and "0" * 20 not in line
+
+
+def test_the_channel_loaded_is_recorded_and_chosen_with_channel(capsys, tmp_path):
+    rng = np.random.default_rng(2)
+    a, b = rng.normal(0.0, 1.0, (8, 8)), 5.0 + rng.normal(0.0, 1.0, (8, 8))
+    np.savez(tmp_path / "two.npz", a=a, b=b)
+    code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--sample", tmp_path / "two.npz", "--out",
+                             tmp_path / "a.h5", "--json")
+    assert code == 0, err
+    code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--sample", tmp_path / "two.npz", "--channel", "b",
+                             "--out", tmp_path / "b.h5", "--json")
+    assert code == 0, err
+    for name, channel in (("a.h5", "a"), ("b.h5", "b")):
+        with h5py.File(tmp_path / name, "r") as f:
+            source = json.loads(f.attrs["settings_json"])["sample"]["source"]
+        assert source["file"] == str(tmp_path / "two.npz") and source["channel"] == channel
+        assert source["channels"] == ["a", "b"] and source["pixels"] == [8, 8] and source["z_to_nm"] == 1.0
+    line = _refusal(capsys, "--sample", tmp_path / "two.npz", "--channel", "c", "--out", tmp_path / "c.h5")
+    assert "--channel" in line and "a, b" in line and not (tmp_path / "c.h5").exists()
+
+
+def test_sample_option_help_shows_each_samples_default_and_limits(capsys):
+    code, out, err = run_cli(capsys, "image", "scan", "--help")
+    assert code == 0
+    text = " ".join(out.split())
+    assert "default: grating 0.02, step 0" in text  # --edge-width-um: one name, two defaults
+    assert "default: grating 20, step 20; limits: grating 0 < x" in text
+    assert "(default: the sample's)" not in text
+
+
+def test_sigterm_mid_scan_keeps_the_lines_done_as_ctrl_c_does(capsys, tmp_path, monkeypatch):
+    import os
+    import signal
+
+    import afm_lab.experiments.imaging as imaging
+
+    real = imaging.scan_image
+
+    def scan(sample, entries, on_line=None, **kw):
+        def line(i, r):
+            on_line(i, r)
+            if i == 2:
+                os.kill(os.getpid(), signal.SIGTERM)  # delivered to the handler before the next line
+
+        return real(sample, entries, on_line=line, **kw)
+
+    monkeypatch.setattr(imaging, "scan_image", scan)
+    from afm_lab import interrupts
+
+    before = signal.getsignal(signal.SIGTERM)
+    try:
+        code, out, err = run_cli(capsys, "image", "scan", *SMALL, "--out", tmp_path / "s.h5", "--json")
+    finally:
+        interrupts.clear()  # the request the handler recorded: later tests scan in this process
+    assert code == 130, err
+    s = one_json(out)
+    assert s["status"] == "cancelled" and 3 <= s["lines"] < 12
+    with h5py.File(tmp_path / "s.h5", "r") as f:
+        assert not f.attrs["complete"] and f.attrs["interrupted"]
+    assert signal.getsignal(signal.SIGTERM) == before

@@ -16,6 +16,7 @@ import math
 import sys
 from typing import Any
 
+from afm_lab import interrupts
 from afm_lab.cli.common import Parser, add_param_options, emit_json, params_from_args, progress_line
 from afm_lab.errors import InputError
 
@@ -32,7 +33,7 @@ def register(sub) -> None:
     s = im_sub.add_parser("scan", help="scan one image -> run file (.h5), .gwy, PNGs; errors against the truth")
     s.add_argument("--out", help="run file to write (HDF5; never overwritten)")
     s.add_argument("--gwy", help="Gwyddion .gwy export of every channel and the truth")
-    s.add_argument("--png-dir", help="folder for the PNGs (height trace/retrace, truth, error, line profile)")
+    s.add_argument("--png-dir", help="folder for the PNGs (height trace/retrace, truth, error, line profile, phase trace)")
     _common(s, b_list=False)
     s.set_defaults(func=cmd_image_scan)
 
@@ -53,6 +54,9 @@ def _common(p: argparse.ArgumentParser, b_list: bool) -> None:
     p.add_argument("--sample", default="grating",
                    help="a built-in sample (grating, ...) or a height-map file (.gwy, .gsf, .npy, .npz, text; "
                         "a map without geometry spans --size-um and holds nm); default grating")
+    p.add_argument("--channel", metavar="NAME",
+                   help="the channel (.gwy/.gsf title) or .npz array of a height-map --sample to scan "
+                        "(default: the first height channel / array; the choice is stored in the run file)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing .gwy or PNG (run files: never)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     if b_list:
@@ -69,8 +73,7 @@ def _add_generated(p: argparse.ArgumentParser, b_list: bool) -> None:
 
     taken = add_param_options(p, ScanEntries, skip=("B",) if b_list else ())
     for name, (option, classes) in sample_options(taken).items():
-        p.add_argument(option, dest=f"sample_{name}", default=None, metavar="X",
-                       help=f"{_label(name)} of the {' / '.join(classes)} sample (default: the sample's)")
+        p.add_argument(option, dest=f"sample_{name}", default=None, metavar="X", help=_sample_help(name, classes))
 
 
 def sample_options(taken=()) -> dict[str, tuple[str, list[str]]]:
@@ -89,6 +92,25 @@ def sample_options(taken=()) -> dict[str, tuple[str, list[str]]]:
                 out[f.name] = (f"--sample-{f.name.replace('_', '-')}" if f.name in taken else option, [])
             out[f.name][1].append(kind)
     return out
+
+
+def _sample_help(name: str, kinds: list[str]) -> str:
+    """The help of sample option ``name``: its label, then each sample's default and
+    limits from the sample's own description ("default: grating 20, step 20; limits:
+    grating 0 < x <= 3520 nm, step ..."); one limit when the samples share it."""
+    from afm_lab.config.params import description
+    from afm_lab.sim.imaging.samples import SAMPLE_CLASSES
+
+    defaults, limits = [], {}
+    for kind in kinds:
+        d = description(SAMPLE_CLASSES[kind], name)
+        defaults.append(f"{kind} {d.format(d.default) or 'unset'}")
+        limits[kind] = d.limit_text()
+    text = f"{_label(name)}; default: {', '.join(defaults)}"
+    if len(set(limits.values())) == 1:
+        only = next(iter(limits.values()))
+        return text + (f"; limits: {only}" if only else "")
+    return text + "; limits: " + ", ".join(f"{k} {v or 'none'}" for k, v in limits.items())
 
 
 def _label(name: str) -> str:
@@ -136,8 +158,8 @@ def sample_from_args(args):
             raise InputError(option, text, f"an option of the {' / '.join(kinds)} sample, not of {what}")
         fields[name] = _field_value(cls, name, option, text)
     if cls is None:
-        return sample_from_spec(spec, size_um=args.size_um)
-    return sample_from_spec(spec, **fields)
+        return sample_from_spec(spec, channel=args.channel, size_um=args.size_um)
+    return sample_from_spec(spec, channel=args.channel, **fields)
 
 
 def _scan_option_names() -> tuple[str, ...]:
@@ -182,8 +204,15 @@ def cmd_image_scan(args) -> int:
     for name in ("out", "gwy", "png_dir"):
         if getattr(args, name) is not None and not str(getattr(args, name)).strip():
             raise InputError(f"--{name.replace('_', '-')}", getattr(args, name), "a path (an empty one names none)")
-    report = run_scan(sample, entries, out=args.out, gwy=args.gwy, png_dir=args.png_dir, overwrite=args.overwrite,
-                      on_line=_progress(args, entries.lines))
+    try:
+        with interrupts.sigterm_as_interrupt():  # kill (SIGTERM) keeps the lines done as Ctrl-C does
+            report = run_scan(sample, entries, out=args.out, gwy=args.gwy, png_dir=args.png_dir,
+                              overwrite=args.overwrite, on_line=_progress(args, entries.lines))
+    except KeyboardInterrupt as exc:  # Ctrl-C: the summary of the lines done, the partial file kept
+        got = interrupts.details(exc)
+        if got is None or got.result is None:
+            raise
+        report = got.result
     s = report.summary()
     if args.json:
         out = dict(s)
@@ -197,7 +226,8 @@ def cmd_image_scan(args) -> int:
               f"trace-retrace RMS {_fmt(s['trace_retrace_rms_nm'])} nm; "
               f"sharpness radius {_fmt(s['sharpness_radius'], '.5f')}")
         for f in s["files"]:
-            print(f"wrote {f}")
+            partial = report.status != "completed" and f == report.run_path
+            print(f"kept the partial run file {f}" if partial else f"wrote {f}")
     return 0 if report.status == "completed" else 130
 
 
@@ -230,8 +260,15 @@ def cmd_image_compare(args) -> int:
                 eta = result.elapsed_s / (i + 1) * (n - done)
                 report(done / n, f"B = {b_values[k]:g}: line {i + 1}/{entries.lines}, ETA {eta:.0f} s")
 
-    rows = run_compare(sample, entries, b_values, out_dir=args.out_dir, gwy=args.gwy, png=args.png,
-                       overwrite=args.overwrite, on_line=on_line)
+    try:
+        with interrupts.sigterm_as_interrupt():  # kill (SIGTERM) keeps the lines done as Ctrl-C does
+            rows = run_compare(sample, entries, b_values, out_dir=args.out_dir, gwy=args.gwy, png=args.png,
+                               overwrite=args.overwrite, on_line=on_line)
+    except KeyboardInterrupt as exc:  # Ctrl-C: the rows so far, the partial file kept
+        got = interrupts.details(exc)
+        if got is None or not isinstance(got.result, list):
+            raise
+        rows = got.result
     files = [f for row in rows for f in row["files"]]
     if args.json:
         emit_json({"rows": rows, "files": files})

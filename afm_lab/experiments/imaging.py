@@ -9,8 +9,9 @@ several B (the Table 4.5 analogue, ``compare_table``).
 
 Height maps from files. ``.gwy`` / ``.gsf`` carry their geometry: the first channel
 whose z unit is a length (m, nm, ...; or no unit) is the topography, converted to nm,
-and its real size (in a length unit) is the map's size. ``.npy``, ``.npz`` (first
-array) and text matrices carry none: their values are heights in nm and the map spans
+and its real size (in a length unit) is the map's size (``channel``: another channel by
+its title). ``.npy``, ``.npz`` (the first array, or ``channel`` by name) and text
+matrices carry none: their values are heights in nm and the map spans
 the scan square (``size_um`` by ``size_um``), so a measured image re-imaged at its own
 size reproduces it pixel for pixel.
 
@@ -19,9 +20,13 @@ The run file (``afm_lab.runfile``): settings ``scan`` (the ``ScanEntries``), ``s
 resonance); images ``height_trace``, ``height_retrace``, ``error_trace``,
 ``error_retrace``, ``phase_trace``, ``phase_retrace`` and ``truth`` (x/y in um, z in nm
 or deg; the lines scanned only: a cancelled scan stores its first ``lines_done``
-rows); the table ``psd_fast_axis`` of the height trace; results ``metrics``
-(``analysis.ground_truth.image_metrics`` plus lines done and completeness) and
-``procedure`` (status ``completed`` or ``cancelled``, as every procedure writes).
+rows); the table ``psd_fast_axis`` of the height trace; the table ``scan_lines``
+(``LINES_TABLE``: every line's pixels as scanned, appended line by line, so a killed
+run's journal keeps them and ``afm-lab runs recover`` gives them back as this table,
+not as images); results ``metrics`` (``analysis.ground_truth.image_metrics`` plus
+lines done and completeness) and ``procedure`` (status ``completed`` or ``cancelled``,
+as every procedure writes). A scan stopped before its last line (cancel, Ctrl-C) is
+finalized with ``complete`` False and ``interrupted`` True at the root.
 """
 
 from __future__ import annotations
@@ -45,7 +50,7 @@ from afm_lab.errors import InputError
 from afm_lab.files import RUN_FILE_HINT, check_new_file, check_output_folder, make_folder, save_figure
 from afm_lab.runfile import RunImage, RunWriter, export_gwy_channels
 from afm_lab.sim.imaging.raster import CHANNELS, ImageResult, scan_image
-from afm_lab.sim.imaging.samples import SAMPLE_CLASSES, ArraySample, Sample, make_sample
+from afm_lab.sim.imaging.samples import MAX_HEIGHT_NM, SAMPLE_CLASSES, ArraySample, Sample, make_sample
 from afm_lab.sim.imaging.settings import ScanEntries, check_scan
 from afm_lab.sim.physics.params import THESIS_MODEL, CantileverModel
 
@@ -74,7 +79,7 @@ IMAGE_TITLES = {
 }
 
 #: The PNGs ``run_scan`` writes into ``png_dir`` (suffixes after the prefix).
-PNG_NAMES = ("height_trace", "height_retrace", "truth", "height_error", "line_profile")
+PNG_NAMES = ("height_trace", "height_retrace", "truth", "height_error", "line_profile", "phase_trace")
 
 _LENGTH_TO_NM = 1e9
 _LENGTH_TO_UM = 1e6
@@ -85,28 +90,66 @@ def _is_file_spec(spec: str) -> bool:
     return bool(p.suffix) or os.sep in spec or "/" in spec or p.exists()
 
 
-def sample_from_spec(spec: str, **fields) -> Sample:
+def sample_from_spec(spec: str, channel: str | None = None, **fields) -> Sample:
     """A built-in sample by name (``grating``, ...: ``samples.make_sample`` with
     ``fields``) or a height map loaded from a file path (``.gwy``, ``.gsf``, ``.npy``,
     ``.npz`` or a text matrix; see the module for units and size). A file sample takes
     the fields ``size_um`` (the real size of a map without geometry, um; required
-    then) and ``second_modulus_gpa`` is refused (a file has no material map). Raises
-    InputError naming ``sample`` / ``--sample`` or the field."""
+    then) and ``channel`` (the channel title or ``.npz`` array name to scan; default
+    the first height channel / array); ``second_modulus_gpa`` is refused (a file has no
+    material map). What was loaded (file, channel, size, z factor to nm) is the
+    sample's ``source``. Raises InputError naming ``sample`` / ``--sample``,
+    ``--channel`` or the field."""
     spec = str(spec)
     if spec in SAMPLE_CLASSES or not _is_file_spec(spec):
         fields.pop("size_um", None)
+        if channel is not None:
+            raise InputError("--channel", channel, "a channel of a height-map file sample, not of a built-in one")
         return make_sample(spec, **fields)
     size_um = fields.pop("size_um", None)
     bad = sorted(k for k, v in fields.items() if v is not None)
     if bad:
         raise InputError(bad[0], fields[bad[0]], "not a field of a height-map file sample (it has none)")
-    return _sample_from_file(Path(spec), size_um)
+    return _sample_from_file(Path(spec), size_um, channel)
 
 
-def _height_channel(img: ImageSet) -> tuple[str, np.ndarray, float, float | None, float | None]:
-    """(name, heights in nm, z factor, x real um, y real um) of the first height channel."""
+_HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
+_FILE_KINDS = "a height-map file (.gwy, .gsf, .npy, .npz, text)"
+
+
+def _check_file_kind(path: Path) -> None:
+    """Refuse, before loading, the files ``load_image`` would misread as a sample: a run
+    file (HDF5) and an ``.npy`` that is not one 2-D array."""
+    if not path.is_file():
+        return
+    with path.open("rb") as fh:
+        head = fh.read(len(_HDF5_MAGIC))
+    if head == _HDF5_MAGIC or path.suffix.lower() in (".h5", ".hdf5", ".nxs"):
+        raise InputError("--sample", str(path), _FILE_KINDS,
+                         "unsupported format (a run file: export an image first with afm-lab runs export)")
+    if path.suffix.lower() == ".npy":
+        try:
+            with path.open("rb") as fh:
+                version = np.lib.format.read_magic(fh)
+                shape = (np.lib.format.read_array_header_1_0(fh) if version == (1, 0)
+                         else np.lib.format.read_array_header_2_0(fh))[0]
+        except (ValueError, OSError):
+            return  # load_image says what is wrong with it
+        if len(shape) != 2:
+            raise InputError("--sample", str(path), "an .npy holding one 2-D height map (rows y, columns x, nm)",
+                             f"got shape {tuple(shape)}")
+
+
+def _height_channel(img: ImageSet, channel: str | None = None
+                    ) -> tuple[str, np.ndarray, float, float | None, float | None]:
+    """(name, heights in nm, z factor, x real um, y real um) of ``channel`` or else the
+    first height channel."""
+    if channel is not None and channel not in img.channels:
+        raise InputError("--channel", channel, f"a channel of {img.path.name}: " + ", ".join(img.channels))
     found = []
     for name, data in img.channels.items():
+        if channel is not None and name != channel:
+            continue
         geom = img.geometry.get(name)
         if geom is None:
             return name, np.asarray(data, dtype=float), 1.0, None, None
@@ -123,13 +166,14 @@ def _height_channel(img: ImageSet) -> tuple[str, np.ndarray, float, float | None
             return name, np.asarray(data, dtype=float) * z_to_nm, z_to_nm, None, None
         raise InputError("--sample", str(img.path), "a height map whose x/y size is a length",
                          f"channel {name} has x/y unit {geom.xy_unit!r}")
-    raise InputError("--sample", str(img.path), "a height channel (z unit a length: m, nm, ...)",
-                     "found " + "; ".join(found))
+    raise InputError("--channel" if channel is not None else "--sample", channel or str(img.path),
+                     "a height channel (z unit a length: m, nm, ...)", "found " + "; ".join(found))
 
 
-def _sample_from_file(path: Path, size_um: float | None) -> ArraySample:
+def _sample_from_file(path: Path, size_um: float | None, channel: str | None = None) -> ArraySample:
+    _check_file_kind(path)
     img = load_image(path, field="--sample")
-    name, heights_nm, _, x_um, y_um = _height_channel(img)
+    name, heights_nm, z_to_nm, x_um, y_um = _height_channel(img, channel)
     if min(heights_nm.shape) < MIN_MAP_PIXELS:
         raise InputError("--sample", str(path), f"a height map of at least {MIN_MAP_PIXELS} x {MIN_MAP_PIXELS} pixels",
                          f"channel {name} is {heights_nm.shape[1]} x {heights_nm.shape[0]}")
@@ -137,13 +181,20 @@ def _sample_from_file(path: Path, size_um: float | None) -> ArraySample:
     if bad:
         raise InputError("--sample", str(path), "a height map without NaN or infinite pixels",
                          f"channel {name} has {bad}")
+    peak = float(np.max(np.abs(heights_nm)))
+    if peak > MAX_HEIGHT_NM:
+        raise InputError("--sample", str(path), f"heights within +-{MAX_HEIGHT_NM:g} nm (the Z range)",
+                         f"channel {name} reaches {peak:.3g} nm")
     if x_um is None or y_um is None:
         if size_um is None:
             raise InputError("size_um", None, "the real size of a height map without geometry (.npy, .npz, text)")
         if not (math.isfinite(size_um) and size_um > 0):
             raise InputError("size_um", size_um, "> 0 um")
         x_um = y_um = float(size_um)
-    return ArraySample(heights_nm, x_real_um=float(x_um), y_real_um=float(y_um), name=path.name)
+    ny, nx = heights_nm.shape
+    source = {"file": str(path), "channel": name, "channels": list(img.channels), "pixels": [ny, nx],
+              "z_to_nm": z_to_nm}
+    return ArraySample(heights_nm, x_real_um=float(x_um), y_real_um=float(y_um), name=path.name, source=source)
 
 
 @dataclass
@@ -173,14 +224,9 @@ def scan_metrics(result: ImageResult) -> dict:
     n = result.lines_done
     out: dict = {"height_error_rms_nm": None, "edge_error_rms_nm": None, "trace_retrace_rms_nm": None,
                  "sharpness_radius": None}
-    if n >= 2:  # a spectrum (the sharpness radius) needs two lines
+    if n >= 1:  # one line: the errors (edges too), no spectrum (image_metrics gives None)
         out.update(image_metrics(result.image("height", "trace")[:n], result.image("height", "retrace")[:n],
                                  result.truth_nm[:n]))
-    elif n == 1:  # one line: the errors, no spectrum
-        trace, retrace = result.image("height", "trace")[:1], result.image("height", "retrace")[:1]
-        err = height_error_nm(trace, result.truth_nm[:1])
-        out["height_error_rms_nm"] = float(np.sqrt(np.mean(err**2)))
-        out["trace_retrace_rms_nm"] = float(np.sqrt(np.mean((trace - retrace) ** 2)))
     out["lines_done"] = n
     out["complete"] = bool(result.complete)
     return out
@@ -250,28 +296,46 @@ def run_scan(sample: Sample, entries: ScanEntries, *, out: str | os.PathLike | N
         return interrupts.requested() or (cancelled is not None and bool(cancelled()))
 
     latest: list[ImageResult] = []
+    run = (RunWriter(out_path, note=note or f"simulated image of {sample.kind}",
+                     settings=scan_settings(sample, entries, None, cantilever, resonance_hz))
+           if out_path is not None else None)
 
     def line_done(i: int, r: ImageResult) -> None:
         if not latest:
             latest.append(r)
+        if run is not None:  # journalled as scanned: a killed run keeps its lines (afm-lab runs recover)
+            run.append_rows(LINES_TABLE, _line_rows(r, i), units=_LINE_UNITS)
         if on_line is not None:
             on_line(i, r)
 
     try:
-        result = scan_image(sample, entries, cantilever=cantilever, resonance_hz=resonance_hz, on_line=line_done,
-                            cancelled=stop)
-    except KeyboardInterrupt:  # Ctrl-C mid-line: keep the lines done in the run file, then stop
-        if latest and out_path is not None and latest[0].lines_done:
-            part = latest[0]
-            part.complete = False
-            report = ScanReport(result=part, metrics=scan_metrics(part), status=STATUS_CANCELLED)
-            _write_run(out_path, sample, part, report, _run_images(part), cantilever, resonance_hz, note)
+        try:
+            result = scan_image(sample, entries, cantilever=cantilever, resonance_hz=resonance_hz,
+                                on_line=line_done, cancelled=stop)
+        except KeyboardInterrupt as exc:  # Ctrl-C mid-line: keep the lines done in the run file, then stop
+            part = latest[0] if latest else None
+            kept: str | None = None
+            report = None
+            if part is not None:
+                part.complete = False
+                report = ScanReport(result=part, metrics=scan_metrics(part), status=STATUS_CANCELLED)
+                if run is not None and part.lines_done:
+                    kept = str(_write_run(run, sample, part, report, _run_images(part), cantilever,
+                                          resonance_hz))
+                    report.run_path = kept
+                    report.files.append(kept)
+            interrupts.attach(exc, interrupts.InterruptDetails({}, kept, report))
+            raise
+    except BaseException:
+        if run is not None and run.is_open:
+            run.keep_partial_on_abort = True  # the .part and its journal stay for `afm-lab runs recover`
+            run.abort()
         raise
     report = ScanReport(result=result, metrics=scan_metrics(result),
                         status=STATUS_COMPLETED if result.complete else STATUS_CANCELLED)
     images = _run_images(result) if result.lines_done else {}
-    if out_path is not None:
-        report.run_path = str(_write_run(out_path, sample, result, report, images, cantilever, resonance_hz, note))
+    if run is not None:
+        report.run_path = str(_write_run(run, sample, result, report, images, cantilever, resonance_hz))
         report.files.append(report.run_path)
     if gwy_path is not None and images:
         report.files.append(str(export_gwy_channels(list(images.values()), gwy_path, overwrite=overwrite)))
@@ -281,24 +345,47 @@ def run_scan(sample: Sample, entries: ScanEntries, *, out: str | os.PathLike | N
     return report
 
 
-def _write_run(path: Path, sample: Sample, result: ImageResult, report: ScanReport, images: dict[str, RunImage],
-               cantilever: CantileverModel, resonance_hz: float, note: str) -> Path:
+#: The run-file table of the lines as scanned (one row per pixel of each line done:
+#: ``line``, ``x_um``, every image's value): appended line by line, so the journal
+#: holds them when the process is killed (``afm-lab runs recover`` gives this table).
+LINES_TABLE = "scan_lines"
+
+_LINE_UNITS = {"line": "", "x_um": "um", **{k: ("nm" if k == "truth" else CHANNELS[k.split("_")[0]])
+                                           for k in IMAGE_TITLES}}
+
+
+def _line_rows(r: ImageResult, i: int) -> dict[str, np.ndarray]:
+    """The ``LINES_TABLE`` rows of line ``i`` of ``r`` (one per pixel)."""
+    rows: dict[str, np.ndarray] = {"line": np.full(r.entries.pixels, i, dtype=np.int64),
+                                   "x_um": np.asarray(r.x_um, dtype=float)}
+    for key in IMAGE_TITLES:
+        rows[key] = np.asarray(r.truth_nm[i] if key == "truth" else r.images[key][i], dtype=float)
+    return rows
+
+
+def _write_run(run: RunWriter, sample: Sample, result: ImageResult, report: ScanReport,
+               images: dict[str, RunImage], cantilever: CantileverModel, resonance_hz: float) -> Path:
+    """Finish the run file ``run``: settings, images, PSD, results; a scan stopped
+    before its last line is marked incomplete (``complete`` False, ``interrupted``
+    True). Returns its final path."""
     settings = scan_settings(sample, result.entries, result, cantilever, resonance_hz)
-    with RunWriter(path, note=note or f"simulated image of {sample.kind}", settings=settings) as run:
-        for name, im in images.items():
-            run.add_image(name, im.data, x_real=im.x_real, y_real=im.y_real, xy_units=im.xy_units,
-                          z_units=im.z_units, title=im.title)
-        if result.lines_done >= 2:  # the PSD needs at least 2 x 2 pixels
-            freq, psd = psd_fast_axis(images["height_trace"].data,
-                                      pixel_size=result.entries.size_um / result.entries.pixels)
-            run.add_table("psd_fast_axis", {"freq_per_um": freq, "psd_nm2_um": psd},
-                          units={"freq_per_um": "1/um", "psd_nm2_um": "nm^2 um"})
-        run.add_result("metrics", report.metrics)
-        run.add_result("procedure", {"name": "image_scan", "status": report.status,
-                                     "message": "" if result.complete else
-                                     f"cancelled after {result.lines_done} of {result.entries.lines} lines",
-                                     "elapsed_s": result.elapsed_s})
-    return path
+    run.update_settings(plant=settings["plant"])
+    if not result.complete:
+        run.mark_incomplete()
+    for name, im in images.items():
+        run.add_image(name, im.data, x_real=im.x_real, y_real=im.y_real, xy_units=im.xy_units,
+                      z_units=im.z_units, title=im.title)
+    if result.lines_done >= 2:  # the PSD needs at least 2 x 2 pixels
+        freq, psd = psd_fast_axis(images["height_trace"].data,
+                                  pixel_size=result.entries.size_um / result.entries.pixels)
+        run.add_table("psd_fast_axis", {"freq_per_um": freq, "psd_nm2_um": psd},
+                      units={"freq_per_um": "1/um", "psd_nm2_um": "nm^2 um"})
+    run.add_result("metrics", report.metrics)
+    run.add_result("procedure", {"name": "image_scan", "status": report.status,
+                                 "message": "" if result.complete else
+                                 f"cancelled after {result.lines_done} of {result.entries.lines} lines",
+                                 "elapsed_s": result.elapsed_s})
+    return run.finalize()
 
 
 def _subplots(**kw):
@@ -335,8 +422,9 @@ def _write_pngs(result: ImageResult, images: dict[str, RunImage], paths: list[Pa
     fig, ax = _subplots()
     offset = float(np.nanmean(images["height_trace"].data - images["truth"].data))
     for key, style in (("height_trace", "-"), ("height_retrace", "--"), ("truth", ":")):
-        shift = offset if key == "truth" else 0.0
-        ax.plot(result.x_um, images[key].data[row] + shift, style, label=images[key].title)
+        shift = offset if key == "truth" else 0.0  # the image's height is relative: the truth drawn at its level
+        label = images[key].title + (f" + {offset:.3g} nm (the mean offset of the trace)" if key == "truth" else "")
+        ax.plot(result.x_um, images[key].data[row] + shift, style, label=label)
     ax.set_xlabel("x (um)")
     ax.set_ylabel("height (nm)")
     ax.set_title(f"Line {row + 1}: trace, retrace, truth ({tag})")
@@ -344,6 +432,8 @@ def _write_pngs(result: ImageResult, images: dict[str, RunImage], paths: list[Pa
     ax.grid(alpha=0.3)
     fig.tight_layout()
     written.append(save_figure(fig, by_name["line_profile"], overwrite=overwrite, field="png-dir", dpi=100))
+    im = images["phase_trace"]
+    written.append(_image_png(im.data, im, f"{im.title} ({tag})", "phase (deg)", by_name["phase_trace"], overwrite))
     return written
 
 
@@ -378,30 +468,45 @@ def run_compare(sample: Sample, entries: ScanEntries, b_values: Sequence[float],
     path is checked before the first scan; a cancel ends the set after the scan it
     stopped. Raises InputError."""
     per_b = check_b_values(b_values, entries)
+    names = [compare_name(e.B) for e in per_b]
+    clash = next((n for n in names if names.count(n) > 1), None)
+    if clash is not None:
+        same = [f"{e.B!r}" for e, n in zip(per_b, names) if n == clash]
+        raise InputError("B", ",".join(same), f"B values with different file names (both give {clash})")
     plans: list[tuple[ScanEntries, Path | None]] = []
     if out_dir is not None:
         check_output_folder(out_dir, "out-dir")
-        for e in per_b:
-            base = Path(out_dir) / compare_name(e.B)
-            check_new_file(base.with_suffix(".h5"), "out-dir", hint=RUN_FILE_HINT)
+        for name in names:
+            check_new_file(Path(out_dir) / f"{name}.h5", "out-dir", hint=RUN_FILE_HINT)
             if gwy:
-                check_new_file(base.with_suffix(".gwy"), "out-dir", overwrite=overwrite)
+                check_new_file(Path(out_dir) / f"{name}.gwy", "out-dir", overwrite=overwrite)
             if png:
-                for p in png_paths(out_dir, compare_name(e.B)):
+                for p in png_paths(out_dir, name):
                     check_new_file(p, "out-dir", overwrite=overwrite)
-    for e in per_b:
-        plans.append((e, Path(out_dir) / compare_name(e.B) if out_dir is not None else None))
-    rows = []
-    for k, (e, stem) in enumerate(plans):
-        report = run_scan(sample, e, out=stem.with_suffix(".h5") if stem is not None else None,
-                          gwy=stem.with_suffix(".gwy") if stem is not None and gwy else None,
-                          png_dir=out_dir if png else None, png_prefix=compare_name(e.B), overwrite=overwrite,
-                          on_line=_line_of(on_line, k),
-                          cancelled=cancelled, cantilever=cantilever)
+    for e, name in zip(per_b, names):
+        plans.append((e, Path(out_dir) / name if out_dir is not None else None))
+    rows: list[dict] = []
+
+    def row_of(e: ScanEntries, report: ScanReport) -> dict:
         s = report.summary()
         row = {"B": e.B, "B_over_Q": e.B / cantilever.q}
         row.update({key: s[key] for key in COMPARE_KEYS if key in s})
-        rows.append({key: row[key] for key in COMPARE_KEYS})
+        return {key: row[key] for key in COMPARE_KEYS}
+
+    for k, (e, stem) in enumerate(plans):
+        try:
+                report = run_scan(sample, e, out=Path(f"{stem}.h5") if stem is not None else None,
+                              gwy=Path(f"{stem}.gwy") if stem is not None and gwy else None,
+                              png_dir=out_dir if png else None, png_prefix=compare_name(e.B),
+                              overwrite=overwrite, on_line=_line_of(on_line, k), cancelled=cancelled,
+                              cantilever=cantilever)
+        except KeyboardInterrupt as exc:  # the rows so far (the stopped scan's too) ride on the interrupt
+            got = interrupts.details(exc)
+            if got is not None and isinstance(got.result, ScanReport):
+                rows.append(row_of(e, got.result))
+            interrupts.attach(exc, interrupts.InterruptDetails({}, got.run_path if got else None, rows))
+            raise
+        rows.append(row_of(e, report))
         if report.status != STATUS_COMPLETED:
             break
     return rows
