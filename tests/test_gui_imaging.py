@@ -18,6 +18,7 @@ import pytest
 from PySide6.QtCore import Qt
 
 from afm_lab.config.params import param
+from afm_lab.experiments.result_text import format_quantity
 from afm_lab.runfile import open_run
 from afm_lab.sim.imaging import samples
 from afm_lab.sim.imaging.samples import Grating
@@ -111,10 +112,11 @@ def test_a_bad_value_is_marked_and_start_refused_with_the_limit(qtbot, window, k
     assert not panel.start_button.isEnabled()
     assert "Start refused" in window.statusBar().currentMessage()
     assert limit in window.statusBar().currentMessage()
-    # put right, Start is back
+    # put right, Start is back and the refusal in the status bar is replaced
     _type(qtbot, field, str(imaging_panel.SCAN_FIELDS[key].default))
     qtbot.waitUntil(panel.start_button.isEnabled, timeout=5000)
     assert not field.is_marked()
+    assert window.statusBar().currentMessage() == "Imaging: entries OK"
 
 
 def test_cross_field_limit_marks_the_feedback_rate(qtbot, window):
@@ -156,9 +158,16 @@ def test_start_fills_the_images_line_by_line_then_shows_the_metrics(qtbot, windo
     # the metrics, labelled with units
     labels = [panel.table.item(r, 0).text() for r in range(panel.table.rowCount())]
     for label in ("status", "lines scanned", "height error RMS", "edge error RMS", "trace-retrace RMS",
-                  "sharpness radius", "wall time", "files"):
+                  "sharpness radius", "wall time", "scan time (simulated)", "files"):
         assert label in labels
+    # the simulated scan time (lines / line rate) beside the wall time
+    assert labels.index("scan time (simulated)") == labels.index("wall time") + 1
     values = {panel.table.item(r, 0).text(): panel.table.item(r, 1).text() for r in range(panel.table.rowCount())}
+    rate = panel.report.result.entries.line_rate_hz
+    assert values["scan time (simulated)"] == format_quantity(LINES / rate, "s")
+    # each value in full in its tooltip (the cell may elide it)
+    for r in range(panel.table.rowCount()):
+        assert panel.table.item(r, 1).text() in panel.table.item(r, 1).toolTip()
     assert values["status"] == "complete" and values["lines scanned"] == str(LINES)
     assert "scan done" in window.statusBar().currentMessage()
     assert panel.start_button.isEnabled()
@@ -331,3 +340,129 @@ def test_entries_and_sample_kind_come_back_in_the_next_session(qtbot, tmp_path, 
         qtbot.waitUntil(p2.start_button.isEnabled, timeout=5000)
     finally:
         w2.close()
+
+
+def _choose_kind(qtbot, combo, kind: str) -> None:
+    combo.setFocus()
+    key = Qt.Key_Down if combo.findText(kind) > combo.currentIndex() else Qt.Key_Up
+    while combo.currentText() != kind:
+        qtbot.keyClick(combo, key)
+
+
+def test_each_kinds_sample_entries_are_kept_and_come_back_next_session(qtbot, tmp_path):
+    w = open_window(qtbot, tmp_path, PANELS)
+    panel = w.panels["imaging"]
+    _type(qtbot, panel.sample_entries["pitch_um"], "0.75")
+    _choose_kind(qtbot, panel.sample_kind, "step")
+    assert "pitch_um" not in panel.sample_entries
+    _type(qtbot, panel.sample_entries["step_height_nm"], "33")
+    _choose_kind(qtbot, panel.sample_kind, "grating")
+    assert panel.sample_entries["pitch_um"].text() == "0.75"  # the grating's, as typed
+    qtbot.waitUntil(lambda: panel.sample_form.is_valid(), timeout=5000)
+    assert panel.sample_form.result.pitch_um == pytest.approx(0.75)
+    _choose_kind(qtbot, panel.sample_kind, "step")
+    assert panel.sample_entries["step_height_nm"].text() == "33"
+    w.close()
+    w2 = open_window(qtbot, tmp_path, PANELS)
+    try:
+        p2 = w2.panels["imaging"]
+        assert p2.sample_kind.currentText() == "step"
+        assert p2.sample_entries["step_height_nm"].text() == "33"
+        _choose_kind(qtbot, p2.sample_kind, "grating")
+        assert p2.sample_entries["pitch_um"].text() == "0.75"
+        qtbot.waitUntil(p2.start_button.isEnabled, timeout=5000)
+    finally:
+        w2.close()
+
+
+def test_a_flat_line_profile_is_not_zoomed_into_rounding_noise(qtbot, window):
+    panel = window.panels["imaging"]
+    window.show_panel("imaging")
+    entries = panel.form.result[0]
+    x = np.linspace(0.0, entries.size_um, entries.pixels)
+    flat = np.linspace(0.0, 6e-15, entries.pixels)  # a flat line: rounding noise only
+    line = {key: flat.copy() for key in imaging_panel.LINE_ROWS}
+    line.update(index=0, lines_done=1, lines=entries.lines, truth=np.zeros_like(x), x_um=x, elapsed_s=0.1)
+    sink = imaging_panel.LineSink()
+    sink.add(line)
+    panel._on_lines(sink)
+
+    def y_span() -> float:
+        lo, hi = panel.profile.getPlotItem().viewRange()[1]
+        return hi - lo
+
+    qtbot.waitUntil(lambda: y_span() >= imaging_panel.MIN_SPAN_NM, timeout=5000)
+    # the colour bars' rule: the same minimum span
+    lo, hi = panel.height_view.bar.levels()
+    assert hi - lo == pytest.approx(imaging_panel.MIN_SPAN_NM)
+
+
+def test_progress_says_what_happens_before_the_first_line(qtbot, window, monkeypatch):
+    panel = window.panels["imaging"]
+    window.show_panel("imaging")
+    building = threading.Event()
+    release = threading.Event()
+    real = imaging_panel.run_scan
+
+    def scan(sample, entries, **kw):  # the model "is being built" until released
+        building.set()
+        release.wait(20)
+        return real(sample, entries, **kw)
+
+    monkeypatch.setattr(imaging_panel, "run_scan", scan)
+    _small_scan(qtbot, panel)
+    _click(qtbot, panel.start_button)
+    qtbot.waitUntil(building.is_set, timeout=10000)
+    qtbot.wait(1)  # queued progress reaches the GUI thread
+    assert "computing the response surface" in panel.progress.status.text()
+    assert "%" not in panel.progress.status.text()
+    release.set()
+    with qtbot.waitSignal(panel.job.done, timeout=20000):
+        pass
+    assert panel.job.state == "succeeded", panel.job.error
+
+
+def test_cancel_tooltip_says_stop_and_withdraw_also_make_the_rig_safe(window):
+    tip = window.panels["imaging"].progress.cancel_button.toolTip()
+    assert "STOP" in tip and "WITHDRAW" in tip and "safe state" in tip
+
+
+def _choose_file(monkeypatch, path) -> None:
+    monkeypatch.setattr(imaging_panel.QFileDialog, "getOpenFileName",
+                        staticmethod(lambda *a, **k: (str(path), "Height maps")))
+
+
+def test_from_file_without_a_file_says_to_choose_one(qtbot, window, monkeypatch):
+    panel = window.panels["imaging"]
+    window.show_panel("imaging")
+    _choose_file(monkeypatch, "")  # the dialog cancelled
+    _choose_kind(qtbot, panel.sample_kind, FROM_FILE)
+    qtbot.waitUntil(lambda: not panel.start_button.isEnabled(), timeout=5000)
+    assert "choose a height-map file (From file...)" in panel.sample_error.text()
+    assert "out of range" not in panel.sample_error.text()
+    assert "out of range" not in window.statusBar().currentMessage()
+
+
+def test_a_rejected_file_is_said_at_the_sample_and_the_good_one_stays(qtbot, window, tmp_path, monkeypatch):
+    panel = window.panels["imaging"]
+    window.show_panel("imaging")
+    good = tmp_path / "topography.npy"
+    np.save(good, np.random.default_rng(3).normal(0.0, 2.0, (12, 20)))
+    _choose_file(monkeypatch, good)
+    _choose_kind(qtbot, panel.sample_kind, FROM_FILE)
+    qtbot.waitUntil(lambda: panel.file_sample is not None, timeout=10000)
+    size = panel.form.result[0].size_um
+    assert f"{size:g} x {size:g} um" in panel.sample_file.text()
+    # the scan size changes: the size shown follows (the map is re-sized to the scan)
+    _type(qtbot, panel.fields["size_um"], "1.25")
+    qtbot.waitUntil(lambda: "1.25 x 1.25 um" in panel.sample_file.text(), timeout=5000)
+    # a bad file next: rejected, said at the sample; the good one stays active
+    bad = tmp_path / "broken.npy"
+    bad.write_text("not a height map")
+    job = panel.load_file(bad)
+    qtbot.waitUntil(lambda: not job.is_running(), timeout=10000)
+    qtbot.waitUntil(lambda: "rejected" in panel.sample_file.text(), timeout=5000)
+    text = panel.sample_file.text()
+    assert "broken.npy rejected" in text and "topography.npy stays active" in text
+    assert "broken.npy" in panel.sample_error.text() and panel.sample_error.isVisible()
+    assert panel.file_path == str(good)

@@ -24,9 +24,9 @@ from typing import Any, Callable
 
 import numpy as np
 import pyqtgraph as pg
-from PySide6.QtCore import QRectF, Slot
+from PySide6.QtCore import QRectF, Qt, Slot
 from PySide6.QtWidgets import (QCheckBox, QComboBox, QFileDialog, QFormLayout, QLabel, QSplitter, QTableWidgetItem,
-                               QWidget)
+                               QVBoxLayout, QWidget)
 
 from afm_lab.config.params import Param, describe
 from afm_lab.errors import Cancelled, InputError
@@ -61,6 +61,13 @@ SCAN_RESULT_KEYS: dict[str, ResultKey] = {
                                                          "(thesis B.3)"),
     "files": ResultKey("files", "", "files written"),
 }
+#: The smallest height span shown (nm), by the colour bars and the line profile alike: a
+#: flat image or line is shown as flat, not zoomed into its rounding noise.
+MIN_SPAN_NM = 1.0
+#: What the progress says before the first line arrives (the model is built first).
+PREPARING = "computing the response surface / engaging..."
+#: Height-map files without their own x/y size: such a map spans the scan (re-sized to it).
+SCAN_SIZED_SUFFIXES = (".npy", ".npz", ".txt", ".csv", ".dat")
 #: The demo scan of screenshot mode: a grating, small enough to finish in seconds.
 DEMO_SCAN = {"pixels": 64, "lines": 32, "line_rate_hz": 5.0}
 
@@ -146,6 +153,7 @@ def scan_job(make: Callable[[ScanEntries], Any], entries: ScanEntries, out: Path
     line goes to ``sink`` (a copy of its rows) and the progress to ``ctx.report``; the
     job's cancel ends the scan before its next line. Raises ``ScanCancelled`` (with the
     report) for a scan ended early."""
+    ctx.report(0.0, PREPARING)
     sample = make(entries)
 
     def on_line(i: int, result) -> None:
@@ -175,7 +183,27 @@ def summary_rows(report: ScanReport) -> list[tuple[str, str, str]]:
         else:
             text = format_quantity(value, desc.unit)
         rows.append((desc.label, text, desc.help))
+        if key == "elapsed_s":
+            rows.append(("scan time (simulated)", format_quantity(r.lines_done / r.entries.line_rate_hz, "s"),
+                         "the time the scanned lines take on the rig: lines / line rate (trace and retrace each)"))
     return rows
+
+
+def shown_span(lo: float, hi: float, min_span: float = MIN_SPAN_NM) -> tuple[float, float]:
+    """The range shown for values from ``lo`` to ``hi``: at least ``min_span`` wide,
+    centred on the values (one rule for the colour bars and the line profile)."""
+    if hi - lo < min_span:
+        mid = 0.5 * (lo + hi)
+        return mid - 0.5 * min_span, mid + 0.5 * min_span
+    return lo, hi
+
+
+class NoFileChosen(InputError):
+    """A file sample without a file: says what to do (not ``sample='no file' is out of range``)."""
+
+    def __init__(self) -> None:
+        super().__init__("sample", None, "choose a height-map file (From file...)")
+        self.args = ("choose a height-map file (From file...)",)
 
 
 def _finite_range(values: np.ndarray) -> tuple[float, float] | None:
@@ -223,9 +251,18 @@ class ImageView:
             if self.symmetric:
                 m = max(abs(lo), abs(hi))
                 lo, hi = -m, m
-            if hi - lo < 1e-6:  # a flat image (a perfect tracker's error): a small span around it
-                lo, hi = lo - 0.5, hi + 0.5
-            self.bar.setLevels((lo, hi))
+            self.bar.setLevels(shown_span(lo, hi))  # a flat image (a perfect tracker's error): 1 nm around it
+
+
+@dataclasses.dataclass
+class SamplePage:
+    """One sample kind's entries: its box of fields, check boxes, their descriptions and form."""
+
+    box: QWidget
+    entries: dict[str, NumberField]
+    checks: dict[str, QCheckBox]
+    specs: dict[str, SampleField]
+    form: ValidatedForm
 
 
 class ImagingPanel(Panel):
@@ -241,6 +278,7 @@ class ImagingPanel(Panel):
         self.file_sample = None  # the sample loaded from a file (From file...)
         self.file_path: str | None = None
         self._sample_kind: str | None = None
+        self._rejected = ""  # "<file> rejected": the last file chosen that did not load
         self._said_error = ""
         self._sink: LineSink | None = None
         self._current: dict | None = None  # the last line shown (its profile)
@@ -257,15 +295,20 @@ class ImagingPanel(Panel):
         self.sample_file = QLabel("", self)
         self.sample_file.setObjectName("sample_file")
         self.sample_file.setWordWrap(True)
+        # one page of entries per kind, all built now: a kind's typed entries stay while
+        # another kind is chosen, and each kind's are saved (``persistent``)
         self.sample_box = QWidget(self)
-        self.sample_layout = QFormLayout(self.sample_box)
-        self.sample_layout.setContentsMargins(0, 0, 0, 0)
-        self.sample_layout.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
+        pages_layout = QVBoxLayout(self.sample_box)
+        pages_layout.setContentsMargins(0, 0, 0, 0)
         self.sample_entries: dict[str, NumberField] = {}
         self.sample_checks: dict[str, QCheckBox] = {}
         self.sample_specs: dict[str, SampleField] = {}
         self.sample_error = error_label(self)
         self.sample_form: ValidatedForm | None = None
+        self.sample_pages: dict[str, SamplePage] = {}
+        for kind in [*SAMPLE_CLASSES, FROM_FILE]:
+            self.sample_pages[kind] = self._make_page(kind)
+            pages_layout.addWidget(self.sample_pages[kind].box)
         sample_group = form_group("Sample", [("Sample", self.sample_kind), self.sample_file, self.sample_box,
                                              self.sample_error], self)
 
@@ -298,13 +341,15 @@ class ImagingPanel(Panel):
                                         "scan the sample (trace and retrace of every line)")
         self.progress = ProgressBox(self)
         self.progress.cancel_button.setObjectName("scan_cancel")
-        self.progress.cancel_button.setToolTip("end the scan after the line in progress (the partial run file is "
-                                               "kept, marked incomplete)")
+        self.progress.cancel_button.setToolTip("end the scan after the line in progress, and nothing else (the "
+                                               "partial run file is kept, marked incomplete); STOP (Esc) and "
+                                               "WITHDRAW (F12) end it too and also put the rig in its safe state")
         self.form = ValidatedForm({**self.fields, "run_file": self.run_file}, self._validate_scan,
                                   form_error=self.form_error, extra=lambda: {"model": self.model.currentText()},
                                   parent=self)
         self.model.currentIndexChanged.connect(self.form.schedule)
         self.form.validated.connect(self._update_start)
+        self.form.validated.connect(self._on_scan_entries)
         self.form.invalidated.connect(self._on_invalid)
         for f in self.fields.values():
             f.submitted.connect(self.form.revalidate)
@@ -339,6 +384,8 @@ class ImagingPanel(Panel):
                                enumerate(("trace", "retrace", "truth"))}
         self.table = make_table(self, ["result", "value"], "scan_results")
         self.table.verticalHeader().setDefaultSectionSize(self.table.fontMetrics().height() + 6)  # all rows in view
+        self.table.setTextElideMode(Qt.ElideMiddle)  # a long value (the files) elided, in full in its tooltip
+        self.table.setWordWrap(False)
         self.lower = QSplitter(self)
         self.lower.addWidget(self.profile)
         self.lower.addWidget(self.table)
@@ -365,66 +412,78 @@ class ImagingPanel(Panel):
     def persistent(self):
         return {"sample_kind": self.sample_kind, "model": self.model, "direction": self.direction, "gwy": self.gwy,
                 "splitter": self.splitter, "right_splitter": self.right_splitter, "lower_splitter": self.lower,
-                "images_splitter": self.images, **self.fields}
+                "images_splitter": self.images, **self.fields, **self._sample_widgets()}
+
+    def _sample_widgets(self) -> dict[str, QWidget]:
+        """Every kind's sample entries, keyed ``sample_<kind>_<field>``: each kind's come back."""
+        out: dict[str, QWidget] = {}
+        for kind, page in self.sample_pages.items():
+            for name, w in {**page.entries, **page.checks}.items():
+                out[f"sample_{kind}_{name}"] = w
+        return out
 
     def restore_state(self, settings) -> None:
         super().restore_state(settings)
         if self.sample_kind.currentText() == FROM_FILE and self.file_sample is None:
             self.sample_kind.setCurrentIndex(0)  # the file is not loaded again unasked
         self.form.revalidate()
+        if self.sample_form is not None:
+            self.sample_form.revalidate()
 
     # -- sample --
     @property
     def kind(self) -> str:
         return self.sample_kind.currentText()
 
+    def _make_page(self, kind: str) -> SamplePage:
+        """A kind's entries, from its dataclass fields' descriptions, and their form (a file
+        sample has none: its label says what was loaded). Hidden until the kind is chosen."""
+        box = QWidget(self.sample_box)
+        layout = QFormLayout(box)
+        layout.setContentsMargins(0, 0, 0, 0)
+        layout.setFieldGrowthPolicy(QFormLayout.AllNonFixedFieldsGrow)
+        entries: dict[str, NumberField] = {}
+        checks: dict[str, QCheckBox] = {}
+        specs: dict[str, SampleField] = {}
+        cls = SAMPLE_CLASSES.get(kind)
+        for spec in sample_fields(cls) if cls is not None else []:
+            specs[spec.name] = spec
+            if spec.kind == "bool":
+                check = QCheckBox(box)
+                check.setObjectName(f"sample_{spec.name}")
+                check.setChecked(bool(spec.default))
+                check.setToolTip(spec.desc.help_text())
+                checks[spec.name] = check
+                layout.addRow(spec.label, check)
+                continue
+            field = number_field_from(spec.desc, parent=box)  # unit, limits, step, tooltip (the CLI's help)
+            if spec.kind == "optional" and not field.edit.placeholderText():
+                field.edit.setPlaceholderText("empty: none")
+            field.edit.setObjectName(f"sample_{spec.name}")
+            entries[spec.name] = field
+            layout.addRow(spec.label, field)
+        form = ValidatedForm(entries, lambda values, k=kind: self._validate_sample(k, values),
+                             form_error=self.sample_error, parent=self)
+        page = SamplePage(box, entries, checks, specs, form)
+        for field in entries.values():
+            field.submitted.connect(form.revalidate)
+        for check in checks.values():
+            check.toggled.connect(form.schedule)
+        form.validated.connect(self._update_start)
+        form.invalidated.connect(lambda err, f=form: self._on_invalid(err) if f is self.sample_form else None)
+        box.hide()
+        return page
+
     def _build_sample_fields(self, kind: str) -> None:
-        """The chosen kind's entries, from its dataclass fields (defaults, units from the
-        names); a file sample has none (its label says what was loaded)."""
+        """Show the chosen kind's entries (kept as typed while another kind was on show)."""
         if kind == self._sample_kind:
             return
         self._sample_kind = kind
-        while self.sample_layout.rowCount():
-            self.sample_layout.removeRow(0)
-        if self.sample_form is not None:
-            self.sample_form.deleteLater()
-        self.sample_entries, self.sample_checks, self.sample_specs = {}, {}, {}
-        cls = SAMPLE_CLASSES.get(kind)
-        for spec in sample_fields(cls) if cls is not None else []:
-            self.sample_specs[spec.name] = spec
-            tip = (spec.desc.help_text() if spec.desc is not None else
-                   f"{spec.label} of the {kind} sample" + (f" [{spec.unit}]" if spec.unit else ""))
-            if spec.kind == "bool":
-                box = QCheckBox(self.sample_box)
-                box.setObjectName(f"sample_{spec.name}")
-                box.setChecked(bool(spec.default))
-                box.setToolTip(tip)
-                self.sample_checks[spec.name] = box
-                self.sample_layout.addRow(spec.label, box)
-                continue
-            if spec.desc is not None:  # its description: unit, limits, step, tooltip (the CLI's help)
-                field = number_field_from(spec.desc, parent=self.sample_box)
-                if spec.kind == "optional" and not field.edit.placeholderText():
-                    field.edit.setPlaceholderText("empty: none")
-            else:
-                if spec.kind == "optional":
-                    tip += "; empty: " + ("one material everywhere" if spec.name == "second_modulus_gpa" else "unset")
-                default = "" if spec.default is None else spec.default
-                field = NumberField(spec.name, default, spec.unit, tip,
-                                    kind=spec.kind if spec.kind in ("float", "int") else "text",
-                                    parent=self.sample_box, nudge=spec.kind != "str", check=None)
-                if spec.kind == "optional":
-                    field.edit.setPlaceholderText("empty: none")
-            field.edit.setObjectName(f"sample_{spec.name}")
-            field.submitted.connect(lambda: self.sample_form and self.sample_form.revalidate())
-            self.sample_entries[spec.name] = field
-            self.sample_layout.addRow(spec.label, field)
-        self.sample_form = ValidatedForm(self.sample_entries, self._validate_sample, form_error=self.sample_error,
-                                         parent=self)
-        self.sample_form.validated.connect(self._update_start)
-        self.sample_form.invalidated.connect(self._on_invalid)
-        for box in self.sample_checks.values():
-            box.toggled.connect(self.sample_form.schedule)
+        for k, page in self.sample_pages.items():
+            page.box.setVisible(k == kind)
+        page = self.sample_pages[kind]
+        self.sample_entries, self.sample_checks, self.sample_specs = page.entries, page.checks, page.specs
+        self.sample_form = page.form
         self._show_file_label()
         self.sample_form.revalidate()
 
@@ -435,24 +494,33 @@ class ImagingPanel(Panel):
             size = (f", {info['x_real_um']:g} x {info['y_real_um']:g} um" if "x_real_um" in info and
                     "y_real_um" in info else "")
             grid = f", {shape[1]} x {shape[0]} points" if shape else ""
-            self.sample_file.setText(f"{Path(self.file_path or '').name}{grid}{size}")
+            if Path(self.file_path or "").suffix.lower() in SCAN_SIZED_SUFFIXES:  # spans the scan, at its size
+                s_um = self._entries_or_default().size_um
+                size = f", {s_um:g} x {s_um:g} um (the scan's size)"
+            text = f"{Path(self.file_path or '').name}{grid}{size}"
+            if self._rejected:
+                text = f"{self._rejected}; {Path(self.file_path or '').name} stays active: {text}"
+            self.sample_file.setText(text)
             self.sample_file.setToolTip(f"{self.file_path}; a map without its own size spans the scan")
             self.sample_file.show()
         elif self.kind == FROM_FILE:
-            self.sample_file.setText("no file loaded: choose From file... again")
+            self.sample_file.setText((f"{self._rejected}; " if self._rejected else "")
+                                     + "no file loaded: choose From file... again")
             self.sample_file.show()
         else:
             self.sample_file.hide()
 
-    def _validate_sample(self, values: dict[str, Any]):
-        """The sample the entries make (``sample_from_spec``); InputError names the field."""
-        if self.kind == FROM_FILE:
+    def _validate_sample(self, kind: str, values: dict[str, Any]):
+        """The sample the entries of ``kind`` make (``sample_from_spec``); InputError names
+        the field."""
+        if kind == FROM_FILE:
             if self.file_sample is None:
-                raise InputError("sample", "no file", "a height-map file (choose From file...)")
+                raise NoFileChosen()
             return self.file_sample
-        fields = {name: self.sample_specs[name].parse(v) for name, v in values.items()}
-        fields.update({name: box.isChecked() for name, box in self.sample_checks.items()})
-        return sample_from_spec(self.kind, **fields)
+        page = self.sample_pages[kind]
+        fields = {name: page.specs[name].parse(v) for name, v in values.items()}
+        fields.update({name: box.isChecked() for name, box in page.checks.items()})
+        return sample_from_spec(kind, **fields)
 
     @Slot(int)
     def _on_kind_changed(self, _index: int) -> None:
@@ -476,7 +544,7 @@ class ImagingPanel(Panel):
         self.sample_file.show()
 
         def loaded(sample) -> None:
-            self.file_sample, self.file_path = sample, path
+            self.file_sample, self.file_path, self._rejected = sample, path, ""
             if self.kind != FROM_FILE:
                 self.sample_kind.setCurrentText(FROM_FILE)
             self._show_file_label()
@@ -485,7 +553,10 @@ class ImagingPanel(Panel):
             self.status_message.emit(f"sample loaded from {path}")
 
         def failed(exc) -> None:
+            self._rejected = f"{Path(path).name} rejected"
             self._show_file_label()
+            self.sample_error.setText(f"height map {Path(path).name} not loaded: {exc}")
+            self.sample_error.show()
             self.status_message.emit(f"height map not loaded: {exc}")
 
         job.succeeded.connect(loaded)
@@ -522,9 +593,15 @@ class ImagingPanel(Panel):
 
     @Slot()
     def _update_start(self, *_args) -> None:
-        if self._entries_valid():
-            self._said_error = ""
+        if self._entries_valid() and self._said_error:
+            self._said_error = ""  # the "Start refused" in the status bar is out of date: replaced
+            self.status_message.emit("Imaging: entries OK")
         self.start_button.setEnabled(self._entries_valid() and not self.running)
+
+    @Slot(object)
+    def _on_scan_entries(self, _result) -> None:
+        if self.kind == FROM_FILE:
+            self._show_file_label()  # a map without its own size is re-sized to the scan
 
     @property
     def running(self) -> bool:
@@ -574,6 +651,7 @@ class ImagingPanel(Panel):
         self.job = self.session.runner.submit(lambda ctx: scan_job(make, entries, out, gwy, ctx, sink),
                                               f"scan of {what}")
         self.progress.bind(self.job)
+        self.progress.status.setText(PREPARING)  # the first line comes only after the model is built
         self.job.partial.connect(self._on_lines)
         self.job.succeeded.connect(self._on_done)
         self.job.cancelled.connect(self._on_cancelled)
@@ -618,6 +696,17 @@ class ImagingPanel(Panel):
         self.profile_curves["trace"].setData(c["x_um"], c["height_trace"])
         self.profile_curves["retrace"].setData(c["x_um"], c["height_retrace"])
         self.profile_curves["truth"].setData(c["x_um"], c["truth"])
+        self._range_profile(c)
+
+    def _range_profile(self, line: dict) -> None:
+        """The profile's y range: automatic, but never narrower than ``MIN_SPAN_NM`` (a flat
+        line is not zoomed into its rounding noise; the colour bars' rule)."""
+        span = _finite_range(np.concatenate([line["height_trace"], line["height_retrace"], line["truth"]]))
+        plot = self.profile.getPlotItem()
+        if span is not None and span[1] - span[0] < MIN_SPAN_NM:
+            plot.setYRange(*shown_span(*span), padding=0.05)
+        else:
+            plot.enableAutoRange(axis="y")
 
     @Slot()
     def _redraw_images(self, *_args) -> None:
@@ -634,8 +723,9 @@ class ImagingPanel(Panel):
         for r, (label, text, tip) in enumerate(rows):
             for col, value in ((0, label), (1, text)):
                 cell = QTableWidgetItem(value)
-                if tip:
-                    cell.setToolTip(tip)
+                full = f"{text}\n{tip}" if col == 1 and tip else (text if col == 1 else tip)
+                if full:
+                    cell.setToolTip(full)  # the value in full (elided in the cell when the column is narrow)
                 self.table.setItem(r, col, cell)
         self.table.resizeColumnToContents(0)
 
