@@ -158,13 +158,13 @@ def test_start_fills_the_images_line_by_line_then_shows_the_metrics(qtbot, windo
     # the metrics, labelled with units
     labels = [panel.table.item(r, 0).text() for r in range(panel.table.rowCount())]
     for label in ("status", "lines scanned", "height error RMS", "edge error RMS", "trace-retrace RMS",
-                  "sharpness radius", "wall time", "scan time (simulated)", "files"):
+                  "sharpness radius", "wall time", "simulated time", "files"):
         assert label in labels
     # the simulated scan time (lines / line rate) beside the wall time
-    assert labels.index("scan time (simulated)") == labels.index("wall time") + 1
+    assert labels.index("simulated time") == labels.index("wall time") + 1
     values = {panel.table.item(r, 0).text(): panel.table.item(r, 1).text() for r in range(panel.table.rowCount())}
     rate = panel.report.result.entries.line_rate_hz
-    assert values["scan time (simulated)"] == format_quantity(LINES / rate, "s")
+    assert values["simulated time"] == format_quantity(LINES / rate, "s")
     # each value in full in its tooltip (the cell may elide it)
     for r in range(panel.table.rowCount()):
         assert panel.table.item(r, 1).text() in panel.table.item(r, 1).toolTip()
@@ -180,6 +180,8 @@ def test_start_fills_the_images_line_by_line_then_shows_the_metrics(qtbot, windo
 def test_esc_cancels_a_scan_and_keeps_the_partial_run_file(qtbot, window, tmp_path, monkeypatch):
     panel = window.panels["imaging"]
     window.show_panel("imaging")
+    window.resize(1024, 768)  # the smallest screen the panels are laid out for
+    qtbot.waitUntil(lambda: (window.width(), window.height()) == (1024, 768), timeout=5000)
     _gated(monkeypatch, gate_line=1)  # released only by the cancel
     _small_scan(qtbot, panel)
     out = tmp_path / "chosen.h5"
@@ -193,6 +195,13 @@ def test_esc_cancels_a_scan_and_keeps_the_partial_run_file(qtbot, window, tmp_pa
     assert job.state == "cancelled"
     values = {panel.table.item(r, 0).text(): panel.table.item(r, 1).text() for r in range(panel.table.rowCount())}
     assert values["status"] == f"cancelled (2 of {LINES} lines)"
+    # at 1024 x 768 every row is in view and the status is not cut (a long value: in full in its tooltip)
+    table = panel.table
+    qtbot.waitUntil(lambda: table.verticalHeader().length() <= table.viewport().height(), timeout=5000)
+    assert not table.verticalScrollBar().isVisible()
+    status = table.item(0, 1)
+    assert table.fontMetrics().horizontalAdvance(status.text()) + 8 <= table.columnWidth(1)
+    assert status.text() in status.toolTip()
     assert _rows_filled(panel.height_view) == 2
     assert panel.report is not None and not panel.report.result.complete
     assert out.exists() and open_run(out) is not None

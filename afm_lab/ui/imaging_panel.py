@@ -184,7 +184,7 @@ def summary_rows(report: ScanReport) -> list[tuple[str, str, str]]:
             text = format_quantity(value, desc.unit)
         rows.append((desc.label, text, desc.help))
         if key == "elapsed_s":
-            rows.append(("scan time (simulated)", format_quantity(r.lines_done / r.entries.line_rate_hz, "s"),
+            rows.append(("simulated time", format_quantity(r.lines_done / r.entries.line_rate_hz, "s"),
                          "the time the scanned lines take on the rig: lines / line rate (trace and retrace each)"))
     return rows
 
@@ -383,7 +383,9 @@ class ImagingPanel(Panel):
         self.profile_curves = {name: self.profile.plot(pen=plots.pen(i, 1.5)) for i, name in
                                enumerate(("trace", "retrace", "truth"))}
         self.table = make_table(self, ["result", "value"], "scan_results")
-        self.table.verticalHeader().setDefaultSectionSize(self.table.fontMetrics().height() + 6)  # all rows in view
+        rows_px = self.table.fontMetrics().height() + 2  # compact rows: all in view at 1024 x 768
+        self.table.verticalHeader().setMinimumSectionSize(rows_px)
+        self.table.verticalHeader().setDefaultSectionSize(rows_px)
         self.table.setTextElideMode(Qt.ElideMiddle)  # a long value (the files) elided, in full in its tooltip
         self.table.setWordWrap(False)
         self.lower = QSplitter(self)
@@ -392,8 +394,9 @@ class ImagingPanel(Panel):
         self.lower.setStretchFactor(0, 3)
         self.lower.setStretchFactor(1, 2)
         self.right_splitter = vsplit(self, images_box, self.lower)
-        self.right_splitter.setStretchFactor(0, 3)
-        self.right_splitter.setStretchFactor(1, 2)
+        # an equal share of a resize: the results keep their rows in view on a smaller window
+        self.right_splitter.setStretchFactor(0, 1)
+        self.right_splitter.setStretchFactor(1, 1)
         self.splitter = panel_layout(self, (controls,), self.right_splitter, [330, 900], below=(self.run_row,))
 
         self.sample_kind.currentIndexChanged.connect(self._on_kind_changed)
@@ -404,9 +407,9 @@ class ImagingPanel(Panel):
 
     def first_show(self) -> None:
         if "right_splitter" not in self.restored_keys:
-            self.share_splitter(self.right_splitter, (0.6, 0.4))
+            self.share_splitter(self.right_splitter, (0.55, 0.45))  # all result rows in view at 1024 x 768
         if "lower_splitter" not in self.restored_keys:
-            self.share_splitter(self.lower, (0.6, 0.4))
+            self.share_splitter(self.lower, (0.52, 0.48))
 
     # -- persistence --
     def persistent(self):
