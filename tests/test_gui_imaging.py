@@ -143,7 +143,8 @@ def test_start_fills_the_images_line_by_line_then_shows_the_metrics(qtbot, windo
     assert panel.height_view.item.image.shape == (LINES, PIXELS)
     assert np.isnan(panel.height_view.item.image[3:]).all()
     assert _rows_filled(panel.error_view) == 3
-    assert panel.progress.status.text() == "line 3 of 8"
+    # the progress and the rows are polled separately: a look may fall between a line's rows and its progress
+    qtbot.waitUntil(lambda: panel.progress.status.text() == "line 3 of 8", timeout=10000)
     trace = panel.profile_curves["trace"].getData()
     assert len(trace[0]) == PIXELS and np.isfinite(trace[1]).all()
     release.set()
