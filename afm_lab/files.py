@@ -358,6 +358,15 @@ def save_npy(path: str | os.PathLike, array: Any, *, overwrite: bool = False, fi
                         overwrite=overwrite, field=field)
 
 
+def save_npz(path: str | os.PathLike, *, overwrite: bool = False, field: str = "path", **arrays: Any) -> Path:
+    """``write_atomic`` of named arrays in NumPy's ``.npz`` format (uncompressed, no
+    pickles: every value must be a plain array or number)."""
+    import numpy as np
+
+    return write_atomic(path, lambda fh: np.savez(fh, **{k: np.asarray(v) for k, v in arrays.items()}),
+                        overwrite=overwrite, field=field)
+
+
 def save_figure(fig: Any, path: str | os.PathLike, *, overwrite: bool = False, field: str = "path",
                 **savefig_kw: Any) -> Path:
     """``write_atomic`` of a matplotlib figure; the format follows the suffix of ``path``."""

@@ -152,3 +152,29 @@ def test_ctrl_c_leaves_the_rig_safe_and_the_file_valid_then_propagates(rig, tmp_
     assert not rig.generator.is_running()
     run = open_run(tmp_path / "k.h5")
     assert run.complete and run.results["procedure"]["status"] == "cancelled"
+
+
+def test_an_instrument_error_after_the_stop_is_the_cancellation(rig, tmp_path):
+    """STOP sets the cancel event and aborts the instruments at once, so the call in
+    progress fails (a fetch of an aborted record): the procedure ends cancelled, not
+    failed, and the reason keeps the error."""
+    from afm_lab.errors import InstrumentError
+    from afm_lab.experiments.base import Procedure
+
+    class AbortedMidFetch(Procedure):
+        name = "aborted mid-fetch"
+        resources = ("digitizer",)
+
+        def execute(self, ctx):
+            ctx.cancel.set()  # the operator's STOP ...
+            raise InstrumentError("sim-scope: the record was aborted while it was being fetched")  # ... then this
+
+    class FailsAlone(AbortedMidFetch):
+        def execute(self, ctx):
+            raise InstrumentError("sim-scope: a real fault")
+
+    res = AbortedMidFetch(None).run(rig, run_path=tmp_path / "a.h5")
+    assert res.status == "cancelled" and "aborted while it was being fetched" in res.message
+    with pytest.raises(InstrumentError, match="a real fault"):  # a fault without a stop is raised
+        FailsAlone(None).run(rig, run_path=tmp_path / "b.h5")
+    assert open_run(tmp_path / "b.h5").results["procedure"]["status"] == "failed"

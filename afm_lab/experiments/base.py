@@ -431,7 +431,12 @@ class Procedure:
         except Exception as exc:
             safe = make_safe(rig, self.zloop, safe_state)
             result = self.partial_result()
-            status, message, error = STATUS_FAILED, f"{type(exc).__name__}: {exc}", exc
+            if ctx.cancel.is_set():
+                # The stop came first: STOP aborts the instruments at once, so the call in
+                # progress (a fetch, a wait) fails; that is the cancellation, not a fault.
+                status, message = STATUS_CANCELLED, f"cancelled by the operator (then {type(exc).__name__}: {exc})"
+            else:
+                status, message, error = STATUS_FAILED, f"{type(exc).__name__}: {exc}", exc
         if writer is not None and writer.is_open:
             try:
                 ctx.flush_rows()

@@ -29,7 +29,6 @@ folder that cannot be written is skipped silently (memory only).
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import math
 import os
@@ -41,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from afm_lab.errors import InputError
-from afm_lab.files import write_atomic
+from afm_lab.files import save_npz
 from afm_lab.sim.imaging.feedback import lockin
 from afm_lab.sim.physics import kernels
 from afm_lab.sim.physics.drives import Drive
@@ -222,14 +221,12 @@ def _load(path: Path, key: str) -> ResponseSurface | None:
 
 
 def _save(path: Path, s: ResponseSurface) -> bool:
-    buf = io.BytesIO()
-    np.savez(buf, key=np.array(s.key), xs_norm=s.xs_norm, amplitude_norm=s.amplitude_norm, phase_deg=s.phase_deg,
-             free_amplitude_norm=s.free_amplitude_norm, free_phase_deg=s.free_phase_deg, beta=s.beta, B=s.B,
-             e_sample_gpa=s.e_sample_gpa, compute_s=s.compute_s, fallbacks=s.fallbacks)
-    data = buf.getvalue()
     try:
         # Two processes computing the same key write the same content: overwrite is safe.
-        write_atomic(path, lambda fh: fh.write(data), overwrite=True, field="cache")
+        save_npz(path, overwrite=True, field="cache", key=np.array(s.key), xs_norm=s.xs_norm,
+                 amplitude_norm=s.amplitude_norm, phase_deg=s.phase_deg, free_amplitude_norm=s.free_amplitude_norm,
+                 free_phase_deg=s.free_phase_deg, beta=s.beta, B=s.B, e_sample_gpa=s.e_sample_gpa,
+                 compute_s=s.compute_s, fallbacks=s.fallbacks)
     except (InputError, OSError):
         return False  # read-only or missing cache folder: memory only
     return True
