@@ -81,6 +81,15 @@ RESULT_KEYS: dict[str, ResultKey] = {
     # frequency response, series
     "curves": ResultKey("curve", "", "one frequency sweep"),
     "groups": ResultKey("group", "", "steps of one B/Q, compared with B = 0"),
+    # a simulated scan (experiments.imaging.ScanReport.summary; the Imaging panel)
+    "lines": ResultKey("lines scanned", "", "lines done (trace and retrace each)"),
+    "pixels": ResultKey("pixels per line", ""),
+    "height_error_rms_nm": ResultKey("height error RMS", "nm", "height image minus the truth, mean offset removed"),
+    "edge_error_rms_nm": ResultKey("edge error RMS", "nm", "the height error at the sample's edges"),
+    "trace_retrace_rms_nm": ResultKey("trace-retrace RMS", "nm", "RMS difference of trace and retrace heights"),
+    "sharpness_radius": ResultKey("sharpness radius", "", "Fourier sharpness radius of the height image "
+                                                         "(thesis B.3)"),
+    "files": ResultKey("files", "", "files written"),
 }
 
 #: Keys every procedure's result has, shown after the procedure's own.

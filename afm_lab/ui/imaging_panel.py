@@ -50,17 +50,6 @@ FROM_FILE = "From file..."
 FILE_FILTER = "Height maps (*.gwy *.gsf *.npy *.npz *.txt *.csv *.dat);;All files (*)"
 #: Sample fields not entered by the operator.
 HIDDEN_SAMPLE_FIELDS = ("kind",)
-#: Rows of the results table not described in ``result_text.RESULT_KEYS`` (label, unit, help).
-SCAN_RESULT_KEYS: dict[str, ResultKey] = {
-    "lines": ResultKey("lines scanned", "", "lines done (trace and retrace each)"),
-    "pixels": ResultKey("pixels per line", ""),
-    "height_error_rms_nm": ResultKey("height error RMS", "nm", "height image minus the truth, mean offset removed"),
-    "edge_error_rms_nm": ResultKey("edge error RMS", "nm", "the height error at the sample's edges"),
-    "trace_retrace_rms_nm": ResultKey("trace-retrace RMS", "nm", "RMS difference of trace and retrace heights"),
-    "sharpness_radius": ResultKey("sharpness radius", "", "Fourier sharpness radius of the height image "
-                                                         "(thesis B.3)"),
-    "files": ResultKey("files", "", "files written"),
-}
 #: The smallest height span shown (nm), by the colour bars and the line profile alike: a
 #: flat image or line is shown as flat, not zoomed into its rounding noise.
 MIN_SPAN_NM = 1.0
@@ -176,7 +165,7 @@ def summary_rows(report: ScanReport) -> list[tuple[str, str, str]]:
              "a cancelled scan keeps its partial run file, marked incomplete"),
             ("plant model", str(r.model), "the plant model that computed the scan")]
     for key in SUMMARY_KEYS:
-        desc = SCAN_RESULT_KEYS.get(key) or RESULT_KEYS.get(key) or ResultKey(key)
+        desc = RESULT_KEYS.get(key) or ResultKey(key)
         value = summary.get(key)
         if key == "files":
             text = ", ".join(str(v) for v in value) if value else "none written"
