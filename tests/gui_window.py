@@ -18,3 +18,11 @@ def open_window(qtbot, tmp_path, panels=None, clock=None) -> MainWindow:
     qtbot.addWidget(w)
     w.show()
     return w
+
+
+def closed(widget) -> bool:
+    """True once ``widget`` is hidden or already deleted by Qt (a closed box is
+    deleted later, and touching a deleted one raises)."""
+    import shiboken6
+
+    return not shiboken6.isValid(widget) or not widget.isVisible()

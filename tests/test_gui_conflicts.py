@@ -16,7 +16,7 @@ from PySide6.QtWidgets import QApplication
 from afm_lab.clock import VirtualClock
 from afm_lab.ui.main_window import PANELS, status_level
 from afm_lab.ui.safety_bar import describe_drive
-from gui_window import open_window
+from gui_window import closed, open_window
 
 #: Every panel but the studies (they use no instrument).
 RIG_PANELS = tuple(p for p in PANELS if p[0] != "studies")
@@ -379,7 +379,7 @@ def test_esc_stops_a_running_approach_after_a_box_of_the_window_closed(qtbot, vw
     box.activateWindow()
     qtbot.waitUntil(lambda: QApplication.activeWindow() is box, timeout=5000)
     click(qtbot, box.button(QMessageBox.Ok))
-    qtbot.waitUntil(lambda: not box.isVisible(), timeout=5000)
+    qtbot.waitUntil(lambda: closed(box), timeout=5000)
     qtbot.waitUntil(lambda: QApplication.activeWindow() is w, timeout=5000)  # the window again
     field = next(iter(exp.param_forms["approach"].fields.values()))
     qtbot.keyClick(field.edit, Qt.Key_Escape)

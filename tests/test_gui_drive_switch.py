@@ -16,7 +16,7 @@ from afm_lab.clock import VirtualClock
 from afm_lab.ui.drive_panel import DrivePanel, describe_record
 from afm_lab.ui.experiments_panel import ExperimentsPanel
 from afm_lab.ui.z_panel import ZPanel
-from gui_window import open_window
+from gui_window import closed, open_window
 
 
 def _window(qtbot, tmp_path, panels, clock=None):
@@ -309,7 +309,7 @@ def test_stop_key_while_the_restart_question_is_open_stops_and_closes_it(qtbot, 
     target.activateWindow()
     qtbot.keyClick(target, *keys)
     assert w.safety.last_stop is not None  # STOP happened
-    qtbot.waitUntil(lambda: drive.restart_box is None and not box.isVisible(), timeout=5000)
+    qtbot.waitUntil(lambda: drive.restart_box is None and closed(box), timeout=5000)
     assert any(m.startswith("restart not done: the drive went off") for m in said), said
     assert seen == [] and drive.control.restarts == restarts  # and nothing restarted after it
     assert not w.session.rig.generator.playback().running
