@@ -180,10 +180,19 @@ class WallClock:
 
     is_virtual = False
 
-    def __init__(self, spin_s: float = 0.001) -> None:
-        self._t0 = time.perf_counter()
+    def __init__(self, spin_s: float = 0.001, *, origin_perf_s: float | None = None) -> None:
+        """``origin_perf_s``: the ``time.perf_counter()`` value that is clock time 0 (default:
+        now). ``perf_counter`` is the system-wide monotonic clock on Linux, so a child
+        process given its parent's ``origin_perf_s`` reads the same clock times."""
+        self._t0 = time.perf_counter() if origin_perf_s is None else float(origin_perf_s)
         self._spin_s = spin_s
         self._sleeper = threading.Event()  # never set: a precise timed wait
+
+    @property
+    def origin_perf_s(self) -> float:
+        """The ``time.perf_counter()`` value of clock time 0 (to share this clock with a
+        child process)."""
+        return self._t0
 
     def now(self) -> float:
         return time.perf_counter() - self._t0

@@ -34,6 +34,10 @@ class InputError(AfmLabError, ValueError):
             msg += f" ({detail})"
         super().__init__(msg)
 
+    def __reduce__(self):
+        # Picklable with its fields (a refusal travels back from the Z loop's process).
+        return (type(self), (self.field, self.value, self.limit, self.detail))
+
 
 class InstrumentError(AfmLabError):
     """Something went wrong talking to (or simulating) an instrument."""

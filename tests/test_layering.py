@@ -80,7 +80,7 @@ def test_gui_holds_no_physics_or_instrument_backends():
 #: (only inside functions, when a simulated instrument is built) and ``serve-sim``.
 PLANT_IMPORTERS = {"afm_lab.instruments.sim_fgen", "afm_lab.instruments.sim_scope",
                    "afm_lab.instruments.sim_daq", "afm_lab.instruments.sim_positioner"}
-LAZY_PLANT_IMPORTERS = {"afm_lab.instruments.rig", "afm_lab.cli.visa_cmds"}
+LAZY_PLANT_IMPORTERS = {"afm_lab.instruments.rig", "afm_lab.instruments.daq_process", "afm_lab.cli.visa_cmds"}
 EMULATOR_IMPORTERS = {"afm_lab.cli.visa_cmds"}
 
 

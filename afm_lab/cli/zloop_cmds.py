@@ -77,6 +77,10 @@ def register(sub) -> None:
     p.add_argument("--setpoint-v", type=SETPOINT_V, default=None,
                    help=limit_help("amplitude setpoint (V RMS) to report amplitudes on hardware (sim knows its own)",
                                    SETPOINT_V))
+    p.add_argument("--loop-host", default=LAB.zloop_host, choices=("auto", "process", "thread"),
+                   help="wall clock: where the loop ticks: 'process' (its own process, the DAQ opened there), "
+                        "'thread' (this process), 'auto' (its own process for the simulated or a VISA DAQ; "
+                        f"default {LAB.zloop_host})")
     p.add_argument("--realtime-priority", type=REALTIME_PRIORITY, default=None,
                    help=limit_help("wall clock: run the loop thread at SCHED_FIFO with this priority if allowed",
                                    REALTIME_PRIORITY))
@@ -252,7 +256,7 @@ def _setpoint_v(args, rig) -> float | None:
 
 
 def _zloop(args: argparse.Namespace) -> int:
-    from afm_lab.zcontrol import ZLoop
+    from afm_lab.zcontrol import ProcessZLoop, new_zloop
     from afm_lab.zcontrol.summary import error_around_step
 
     # duration_s, seed, z_start_v, max_saturation_s, setpoint_v, step_nm: checked by
@@ -267,7 +271,11 @@ def _zloop(args: argparse.Namespace) -> int:
     controller = _controller(args)
     rig = _build_rig(args)
     try:
-        loop = ZLoop(rig, controller, realtime_priority=args.realtime_priority, initial_output_v=_initial_z_v(args, rig))
+        loop = new_zloop(rig, controller, host=args.loop_host, realtime_priority=args.realtime_priority,
+                         initial_output_v=_initial_z_v(args, rig))
+        logging.getLogger("afm_lab.zcontrol").info(
+            "Z loop ticking in %s", f"its own process (pid {loop.process_pid})"
+            if isinstance(loop, ProcessZLoop) else "this process")
         if args.step_nm is not None:
             # Refuse a step the output cannot take before anything runs (named in nm, as given).
             try:

@@ -111,6 +111,12 @@ class LabDefaults:
     #: Photodiode amplitude conversion factor from force calibration.
     photodiode_nm_per_v: float = 15.0
     zloop_period_s: float = 0.030
+    #: Where a wall-clock Z loop ticks: ``"process"`` (its own process, the DAQ opened
+    #: there: nothing in the GUI's process can delay a tick), ``"thread"`` (a thread of
+    #: the caller's process) or ``"auto"`` (its own process when the rig's DAQ can be
+    #: reached from one: the simulated or a VISA DAQ; a thread otherwise, and always on a
+    #: virtual clock). ``zcontrol.loop_process``.
+    zloop_host: str = "auto"
     #: Loop periods the Z controller accepts (s): a DAQ read + write takes about a
     #: millisecond, and beyond 10 s the loop no longer follows thermal drift.
     zloop_period_range_s: tuple[float, float] = field(default=(1e-3, 10.0))

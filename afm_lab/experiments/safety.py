@@ -32,6 +32,7 @@ from afm_lab.config.limits import SAFETY
 from afm_lab.config.settings import check_withdraw_settings
 from afm_lab.errors import InputError, ReadbackUnavailable
 from afm_lab.zcontrol import z_command_limits_v, z_nm_per_daq_v
+from afm_lab.zcontrol.ramp import ramp_z_v
 
 SAFE_STATES = SAFETY.safe_states
 
@@ -124,19 +125,9 @@ def _withdraw_holding(rig, slew: float, steps: int, report, t0: float, positione
         z_v = rig.z_output_v()
     except ReadbackUnavailable:
         z_v = None
-    if z_v is None or z_v <= target_v:
-        rig.daq.write(rig.z_channel, target_v)
-    else:
-        dt_s = SAFETY.withdraw_update_s
-        dv = slew / nm_per_v * dt_s
-        n = max(1, math.ceil((z_v - target_v) / dv))
-        start = clock.now()
-        for k in range(1, n + 1):
-            v = target_v if k == n else z_v - k * dv
-            rig.daq.write(rig.z_channel, v)
-            if k % 25 == 0:
-                report(0.9 * k / n, f"withdrawing Z: {v * nm_per_v:.0f} nm")
-            clock.sleep_until(start + k * dt_s)
+    ramp_z_v(lambda v: rig.daq.write(rig.z_channel, v), clock, z_v, target_v, slew / nm_per_v,
+             SAFETY.withdraw_update_s,
+             lambda fraction, v: report(0.9 * fraction, f"withdrawing Z: {v * nm_per_v:.0f} nm"))
     done_steps = 0
     if positioner is not None and not _unchanged_since_withdraw(rig):
         for _ in range(steps):

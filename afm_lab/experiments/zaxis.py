@@ -18,7 +18,7 @@ import math
 
 from afm_lab.config.limits import LAB
 from afm_lab.errors import LimitExceeded
-from afm_lab.zcontrol import ZController, ZLoop, pi_gains_or_default, z_command_limits_v, z_nm_per_daq_v
+from afm_lab.zcontrol import ZController, ZLoop, new_zloop, pi_gains_or_default, z_command_limits_v, z_nm_per_daq_v
 
 
 class ZAxis:
@@ -92,7 +92,7 @@ def make_zloop(rig, z_start_v: float, reference_v: float, kp: float | None = Non
     given). ``lease``: the procedure's lease on ``"z"`` the loop runs under
     (``Context.lease``)."""
     controller = pi_controller(kp, ki, filter_tau_s)
-    return ZLoop(rig, controller, reference_v=reference_v, initial_output_v=z_start_v, lease=lease)
+    return new_zloop(rig, controller, reference_v=reference_v, initial_output_v=z_start_v, lease=lease)
 
 
 def run_loop_for(ctx, zloop: ZLoop, dt_s: float) -> None:

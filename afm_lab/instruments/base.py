@@ -308,6 +308,9 @@ class Rig(Closing):
     withdraw_slew_nm_per_s: float = SAFETY.withdraw_slew_nm_per_s
     withdraw_coarse_steps: int = SAFETY.withdraw_coarse_steps
     ownership: Ownership = field(default_factory=Ownership)
+    #: ``callable(rig)`` run first by ``close`` (a Z loop's host process ends there, its
+    #: loops holding Z, before the instruments close).
+    closers: list = field(default_factory=list)
 
     def lease(self, holder: str, *resources: str, cancel=None) -> Lease:
         """Hold ``resources`` (``"generator"``, ``"digitizer"``, ``"z"``,
@@ -340,6 +343,11 @@ class Rig(Closing):
 
     def _close_instruments(self) -> None:
         errors = []
+        for closer in list(self.closers):
+            try:
+                closer(self)
+            except Exception as exc:  # noqa: BLE001 - keep closing the rest
+                errors.append(exc)
         for inst in (self.generator, self.digitizer, self.daq, self.positioner):
             if inst is None:
                 continue

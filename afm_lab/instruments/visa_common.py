@@ -424,6 +424,7 @@ class ScpiBackend(Closing):
 
     def __init__(self, resource: str, opts: dict, *, resource_manager=None, log=None, setup=None) -> None:
         self.resource = check_resource(resource, type(self).__name__)
+        self.options = dict(opts)  # as opened (a Z loop's process opens its own session with them)
         self._timeout_s = float(opts["timeout_s"])
         self._io = ScpiSession(resource, opts["visa_library"], self._timeout_s, resource_manager, log)
         try:

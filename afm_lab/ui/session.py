@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import logging
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -37,6 +38,7 @@ from afm_lab.instruments.base import ERROR_SIGNAL_CHANNEL
 from afm_lab.instruments.rig import build_rig, build_sim_rig
 from afm_lab.ui.instrument_log import log_rig
 from afm_lab.ui.workers import JobRunner
+from afm_lab.zcontrol.loop_process import prewarm as prewarm_loop_host
 
 log = logging.getLogger("afm_lab.ui.session")
 
@@ -164,6 +166,9 @@ class Session(QObject):
                        f"To {SIM_HINT}", settings, runs_dir, parent)
         log.info("backend %s open", backend)
         warm_up_plant_kernels(rig)  # before any window or worker uses the rig
+        # The Z loop's own process, spawned now on a thread (about 0.5 s) so Start loop
+        # and the approach's hand-over do not wait for it on the GUI thread.
+        threading.Thread(target=prewarm_loop_host, args=(rig,), name="zloop-prewarm", daemon=True).start()
         return cls(log_rig(rig), getattr(rig, "backend", backend), "", settings, runs_dir, parent)
 
     def replace_rig(self, rig, backend: str) -> None:

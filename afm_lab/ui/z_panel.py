@@ -38,7 +38,7 @@ from afm_lab.ui import plots
 from afm_lab.ui.fields import ValidatedForm, number_field_from
 from afm_lab.ui.widgets import (Panel, column, error_label, explain_enabled, form_group, hbox, make_button, panel_layout,
                                 vsplit)
-from afm_lab.zcontrol import ZController, ZLoop, pi_gains_or_default, z_nm_per_daq_v, z_resolution_nm
+from afm_lab.zcontrol import ZController, ZLoop, new_zloop, pi_gains_or_default, z_nm_per_daq_v, z_resolution_nm
 from afm_lab.zcontrol.resolution import daq_lsb_v
 from afm_lab.zcontrol.settings import ZLoopSettings, ZStepSettings
 
@@ -473,7 +473,7 @@ class ZPanel(Panel):
                 self.status_message.emit("Z loop: enter the starting Z (the DAQ cannot report its present output)")
                 return
         try:
-            loop = ZLoop(rig, ctl, initial_output_v=z_start)
+            loop = new_zloop(rig, ctl, initial_output_v=z_start)
             loop.start(enabled=True)
         except InstrumentBusy as exc:
             self._refuse(str(exc))

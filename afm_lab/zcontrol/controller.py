@@ -28,7 +28,6 @@ import threading
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import signal
 
 from afm_lab.config.limits import DAQ_6221, LAB
 from afm_lab.errors import InputError, LimitExceeded
@@ -135,6 +134,8 @@ def discretize_zoh(num, den, period_s: float, field: str = "den") -> DiscreteSS:
     InputError naming ``field`` for a pole faster than ``MAX_POLE_TIMES_PERIOD /
     period_s`` rad/s, or coefficients whose state space is not finite (a vanishing
     leading coefficient)."""
+    from scipy import signal  # here, not at import: the Z loop's process starts without scipy
+
     _check_period(period_s)
     den_a = np.atleast_1d(np.asarray(den, dtype=float))
     with np.errstate(all="ignore"):
@@ -302,6 +303,16 @@ class ZController:
         return cls.from_pi(kp, ki, period_s, **kw)
 
     # -- settings (any thread) ----------------------------------------------------------
+    def __getstate__(self) -> dict:
+        """Pickled without its lock (a controller is sent to the Z loop's process)."""
+        state = self.__dict__.copy()
+        del state["_lock"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
+
     def set_filter_tau_s(self, tau_s: float) -> None:
         """Change the feedback filter time constant (resets the filter at the next tick)."""
         filt = low_pass_zoh(tau_s, self.period_s)

@@ -58,6 +58,7 @@ from afm_lab.config.limits import LAB
 from afm_lab.errors import Cancelled, InputError, ReadbackUnavailable
 from afm_lab.zcontrol.controller import ZController
 from afm_lab.zcontrol.resolution import z_resolution_nm
+from afm_lab.zcontrol.sched import request_short_slice
 from afm_lab.zcontrol.summary import percentiles, rms
 
 log = logging.getLogger("afm_lab.zcontrol")
@@ -360,6 +361,9 @@ class ZLoop:
     hands the GIL back to a waking loop within about this time instead of 5 ms. The
     previous value is restored by ``stop()``. ``None`` leaves it alone.
 
+    ``latency_slice_s`` (own thread only): ask for this short time slice at normal
+    priority (``zcontrol.sched.request_short_slice``); the loop's own process does.
+
     ``realtime_priority`` (1-99, opt-in, own thread only): the loop thread asks Linux for
     ``SCHED_FIFO`` at this priority so other processes cannot delay its wake-ups; when
     the OS refuses (no permission, not Linux) it runs at normal priority and says so in
@@ -380,6 +384,7 @@ class ZLoop:
         realtime_priority: int | None = None,
         holder: str = "the Z loop",
         lease=None,
+        latency_slice_s: float | None = None,
     ) -> None:
         if controller is None:
             controller = ZController.default(LAB.zloop_period_s if period_s is None else period_s)
@@ -430,6 +435,9 @@ class ZLoop:
         if realtime_priority is not None and not (isinstance(realtime_priority, int) and 1 <= realtime_priority <= 99):
             raise InputError("realtime_priority", realtime_priority, "a whole number 1..99, or None")
         self._realtime_priority = realtime_priority
+        if latency_slice_s is not None and not (1e-4 <= latency_slice_s <= 0.1):
+            raise InputError("latency_slice_s", latency_slice_s, "0.1 ms <= slice <= 100 ms, or None")
+        self._latency_slice_s = latency_slice_s
         self._thread_priority = "caller"  # what the ticks ran at: caller / normal / SCHED_FIFO n
 
     # -- operator actions (any thread) ---------------------------------------------------
@@ -548,6 +556,19 @@ class ZLoop:
         if self._given_lease is None and self._own_lease is None and ownership is not None:
             self._own_lease = ownership.acquire(self.holder, ("z",), cancel=self._cancel)
         self._report = None
+        try:
+            self._start_ticks(enabled)
+        except BaseException:
+            if self._own_lease is not None:
+                self._own_lease.release()
+                self._own_lease = None
+            raise
+        if ownership is not None:
+            ownership.loops.add(self)
+
+    def _start_ticks(self, enabled: bool) -> None:
+        """Register the tick with the clock (the engine part of ``start``; ownership is
+        the caller's)."""
         self._halted = False
         if enabled:
             self.controller.enable()
@@ -556,8 +577,6 @@ class ZLoop:
         assert self._t0 is not None  # set by _anchor
         self._task = self.clock.every(self.period_s, self._tick_guarded, start_s=self._t0 + self._k * self.period_s,
                                       name="zloop", thread_init=self._thread_init)
-        if ownership is not None:
-            ownership.loops.add(self)
 
     def ensure_running(self) -> None:
         """``start`` unless running, keeping the controller's enabled/held state.
@@ -583,12 +602,26 @@ class ZLoop:
         """``stop()`` without building the report (copying a long history takes a few
         hundred ms after hours of ticks: STOP and the safe state must not wait for it);
         a later ``stop()`` or ``report()`` gives it. Safe from any thread, idempotent."""
-        task = self._task
-        if task is not None:
-            task.cancel(timeout_s)
+        self._end_ticks(timeout_s)
         ownership = getattr(self.rig, "ownership", None)
         if ownership is not None:
             ownership.loops.discard(self)
+        with self._stop_lock:
+            if self._own_lease is not None:
+                # Lent to a procedure that stops the loop to drive Z itself: Z stays its,
+                # and a restart by that procedure runs under its lease.
+                borrower = self._own_lease.borrower
+                self.rig.ownership.hand_over(self._own_lease)
+                self._own_lease = None
+                if borrower is not None and self._given_lease is None:
+                    self._given_lease = borrower
+
+    def _end_ticks(self, timeout_s: float) -> None:
+        """End the ticks (waiting up to ``timeout_s`` for one in progress) and hold the
+        last Z once (the engine part of ``halt``; ownership is the caller's)."""
+        task = self._task
+        if task is not None:
+            task.cancel(timeout_s)
         with self._stop_lock:
             if self._saved_switch_interval_s is not None:
                 sys.setswitchinterval(self._saved_switch_interval_s)
@@ -601,14 +634,6 @@ class ZLoop:
                 if line is not None:
                     log.warning(line)
                 self._t0 = None  # a restart starts a new deadline grid
-            if self._own_lease is not None:
-                # Lent to a procedure that stops the loop to drive Z itself: Z stays its,
-                # and a restart by that procedure runs under its lease.
-                borrower = self._own_lease.borrower
-                self.rig.ownership.hand_over(self._own_lease)
-                self._own_lease = None
-                if borrower is not None and self._given_lease is None:
-                    self._given_lease = borrower
 
     @property
     def lease(self):
@@ -630,6 +655,10 @@ class ZLoop:
         (the safe state's ``stop`` then waits for a tick in progress)."""
         self._halted_by_stop = True
         self.hold()
+        self._cancel_ticks()
+
+    def _cancel_ticks(self) -> None:
+        """No further ticks, without waiting for one in progress (STOP's first move)."""
         task = self._task
         if task is not None:
             task.cancel(timeout_s=0.0)
@@ -690,6 +719,8 @@ class ZLoop:
 
     def _raise_priority(self) -> None:
         self._thread_priority = "normal"
+        if self._latency_slice_s is not None and request_short_slice(self._latency_slice_s):
+            self._thread_priority = f"normal, {self._latency_slice_s * 1e3:g} ms slice"
         if self._realtime_priority is None:
             return
         try:

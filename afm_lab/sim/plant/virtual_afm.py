@@ -46,6 +46,7 @@ from __future__ import annotations
 import bisect
 import contextlib
 import math
+import os
 import threading
 import weakref
 
@@ -58,6 +59,7 @@ from afm_lab.sim.physics import stream_kernel as sk
 from afm_lab.sim.physics.linear import transfer_norm
 from afm_lab.sim.plant.capture import DRIVE_MONITOR_CHANNEL, PHOTODIODE_CHANNEL, Capture
 from afm_lab.sim.plant.config import DEFAULT_SETTLE_TOL_NORM, SampleSurface, VirtualAFMConfig
+from afm_lab.sim.plant.z_bridge import error_from_mean_square
 from afm_lab.sim.plant.fgen_player import FgenPlayer
 from afm_lab.sim.plant.lock import PlantLock
 from afm_lab.sim.plant.stepping import PlantStepper
@@ -78,6 +80,12 @@ PACER_INTERVAL_S = 5e-3
 #: Digitizer chunks the pacer integrates per lock session (then it checks whether it is
 #: asked to stop, so a close never waits for a whole record).
 PACER_CHUNKS = 8
+#: The pacer thread's nice value once a Z loop ticks in its own process (``open_z_bridge``):
+#: the plant's integration is the heaviest CPU user of the rig's process, and the loop's
+#: process must win a core from it at every deadline. (A loop ticking in this process
+#: shares the pacer's GIL: a niced pacer preempted while holding it would delay the
+#: loop more, so the pacer keeps normal priority then.)
+PACER_NICE_BESIDE_LOOP_PROCESS = 10
 #: Longest ``stop_pacer`` waits for the pacer thread to end, s.
 PACER_JOIN_S = 2.0
 #: Lag of the plant behind the clock below which it counts as keeping up with real time, s.
@@ -87,14 +95,26 @@ KEEPING_UP_LAG_S = 0.1
 def _pace(plant_ref, stop: threading.Event) -> None:
     """The pacer thread's loop: integrate the plant up to now, sleep, again. Holds the
     plant only weakly between rounds (a plant nobody keeps ends its pacer)."""
+    niced = False
     while not stop.is_set():
         plant = plant_ref()
         if plant is None:
             return
+        if not niced and plant._bridge is not None:
+            niced = True
+            _lower_this_thread(PACER_NICE_BESIDE_LOOP_PROCESS)
         behind = plant._pace_once()
         del plant
         if not behind:
             stop.wait(PACER_INTERVAL_S)
+
+
+def _lower_this_thread(nice: int) -> None:
+    """Raise the calling thread's nice value to ``nice`` (Linux: per thread; best effort)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+    except (AttributeError, OSError):  # not Linux, or not allowed
+        pass
 
 
 class VirtualAFM:
@@ -151,6 +171,7 @@ class VirtualAFM:
         #: The cantilever, the generation playing, the capture and the plant time.
         self._stepper = PlantStepper(cfg, t0, self._gap_norm_at)
         self._latest: tuple[float, float] = (t0, 0.0)
+        self._bridge = None  # z_bridge.ZBridge once a Z loop's process uses the plant
         # The pacer (wall clock): while it runs (`_paced`) the DAQ side never takes
         # `lock`. `_pacer_guard` orders start/stop; `_users` counts attached instruments.
         self._pacer: threading.Thread | None = None
@@ -224,6 +245,7 @@ class VirtualAFM:
         stepper = self._stepper
         chunks = 0
         while True:
+            self._drain_bridge()
             self._apply_due_z_commands()
             self._apply_due_generator_stop()
             cancel = self._cancel_cap
@@ -277,8 +299,48 @@ class VirtualAFM:
     def _publish_latest(self) -> None:
         """Publish (plant time, RMS mean square) for DAQ reads that do not take the lock
         (caller holds it; called when a sync starts, at every digitizer chunk end and when
-        an integration ends)."""
-        self._latest = (self._stepper.t_s, float(self._stepper.state[sk.ST_MS]))
+        an integration ends), in this process and to a Z loop's process (``z_bridge``)."""
+        latest = (self._stepper.t_s, float(self._stepper.state[sk.ST_MS]))
+        self._latest = latest
+        bridge = self._bridge
+        if bridge is not None:
+            cfg = self.config
+            bridge.publish(latest[0], latest[1], self._a0_nm / cfg.photodiode_nm_per_v, self.error_setpoint_v,
+                           cfg.error_noise_v, cfg.quantize)
+
+    # ================================================================ DAQ bridge (a Z loop's process)
+    def open_z_bridge(self) -> str:
+        """Open (once) the shared memory through which a Z loop in another process reads
+        the error signal and writes Z (``sim.plant.z_bridge``); starts the pacer (the
+        bridge needs the plant integrated up to real time). Returns the block's name.
+        InputError on a virtual clock (a loop on it runs in this process)."""
+        if self.clock.is_virtual:
+            raise InputError("clock", "virtual", "a wall clock (a Z loop in its own process needs real time)")
+        from afm_lab.sim.plant.z_bridge import ZBridge
+
+        with self._pacer_guard:
+            if self._bridge is None:
+                bridge = ZBridge()
+                bridge.set_latest_z_v(self.z_command_v)
+                self._bridge = bridge
+                weakref.finalize(self, bridge.close)
+        with self.lock:
+            self._publish_latest()
+        self._want_pacer = True
+        self.start_pacer()
+        return self._bridge.name
+
+    def _drain_bridge(self) -> None:
+        """Queue the Z commands the loop's process wrote since the last call, each at its
+        clock time (lock-free, like a paced DAQ write)."""
+        bridge = self._bridge
+        if bridge is None:
+            return
+        commands = bridge.drain()
+        if commands:
+            with self._z_lock:
+                for entry in commands:
+                    bisect.insort(self._z_queue, entry, key=lambda e: e[0])
 
     def _integrating_elsewhere(self) -> bool:
         """True while another thread is inside a (hand-over) sync: the DAQ then does not
@@ -342,7 +404,13 @@ class VirtualAFM:
         if thread is not threading.current_thread():
             thread.join(PACER_JOIN_S)
 
-    close = stop_pacer
+    def close(self) -> None:
+        """Stop the pacer and close the DAQ bridge of a Z loop's process, if one was
+        opened (that loop's next DAQ call then fails). Idempotent."""
+        self.stop_pacer()
+        bridge, self._bridge = self._bridge, None
+        if bridge is not None:
+            bridge.close()
 
     @property
     def pacer_running(self) -> bool:
@@ -373,6 +441,7 @@ class VirtualAFM:
         chunks). Skipped while another thread integrates (it publishes) or holds the lock
         (it syncs before it lets go). True if it stopped short of now (more to do)."""
         self._note_lag()
+        self._drain_bridge()
         if self._integrating_elsewhere() or not self.lock.try_acquire():
             return False
         try:
@@ -437,6 +506,7 @@ class VirtualAFM:
         exactly there by the integration."""
         t_call = self.clock.now()
         volts = float(volts)
+        self._drain_bridge()  # the loop's process wrote before this call
         if self._paced:  # the pacer integrates: queue, lock-free, applied exactly at t_call
             self._queue_z_command(t_call, volts)
             return
@@ -467,6 +537,7 @@ class VirtualAFM:
     def z_command_v(self) -> float:
         """The Z command the DAQ outputs now (the latest written, even if the plant has
         not integrated up to its time yet), volts."""
+        self._drain_bridge()
         with self._z_lock:
             return self._z_queue[-1][1] if self._z_queue else self._z_cmd_v
 
@@ -563,11 +634,9 @@ class VirtualAFM:
         return self._error_from_ms(float(self._stepper.state[sk.ST_MS]))
 
     def _error_from_ms(self, mean_square: float, rng: np.random.Generator | None = None) -> float:
-        rms_v = math.sqrt(max(mean_square, 0.0)) * self._a0_nm / self.config.photodiode_nm_per_v
-        err = rms_v - self.error_setpoint_v
-        if self.config.error_noise_v > 0:
-            err += self.config.error_noise_v * float((self._rng if rng is None else rng).standard_normal())
-        return err
+        cfg = self.config
+        return error_from_mean_square(mean_square, self._a0_nm / cfg.photodiode_nm_per_v, self.error_setpoint_v,
+                                      cfg.error_noise_v, self._rng if rng is None else rng)
 
     def _rms_v(self) -> float:
         ms = max(float(self._stepper.state[sk.ST_MS]), 0.0)
