@@ -337,6 +337,10 @@ def main() -> int:
         load = Load(gui.window)
         gil = GilProbe(probe) if args.diagnose else None
         load.start()
+        # The floor: a bare process on the same 30 ms grid, beside the same load.
+        bare_script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_bare_probe.py")
+        bare = subprocess.Popen([sys.executable, bare_script, f"{args.duration_s:g}"], stdout=subprocess.PIPE,
+                                text=True)
         lags: list[float] = []
         t_from = rig.clock.now()
         late_parts = []
@@ -346,6 +350,11 @@ def main() -> int:
             lags.append(rig.clock.now() - getattr(rig.plant, "time_s", rig.clock.now()))
         t_to = rig.clock.now()
         load.stop()
+        try:
+            bare_out = json.loads(bare.communicate(timeout=30)[0])
+        except (subprocess.TimeoutExpired, ValueError):
+            bare.kill()
+            bare_out = {}
         late = np.concatenate(late_parts) if late_parts else np.zeros(0)
         gui_stats = lateness_stats(late)
         if gil is not None:
@@ -371,6 +380,9 @@ def main() -> int:
             "jitter_p99_ms": figs["jitter_p99_ms"],
             "compute_max_ms": figs["compute_max_ms"],
             "loop_fault": loop_status["fault"],
+            "loop_host": "process" if hasattr(loop, "process_pid") else "thread",
+            "bare_probe_period_p99_error_ms": bare_out.get("period_p99_error_ms"),
+            "bare_probe_period_max_error_ms": bare_out.get("period_max_error_ms"),
             "overruns_after_long_tick": causes["after_long_tick"],
             "overruns_late_wakeup": causes["late_wakeup"],
             "plant_lag_max_s": max(lags) if lags else math.nan,
@@ -409,6 +421,9 @@ def main() -> int:
     print(f"ticks: {out['ticks']} (expected {out['expected_ticks']}), period mean {out['period_mean_ms']:.3f} ms, "
           f"jitter p99 {out['jitter_p99_ms']:.2f} ms, compute max {out['compute_max_ms']:.1f} ms, "
           f"fault {out['loop_fault']}")
+    print(f"Z loop ticking in {'its own process' if out['loop_host'] == 'process' else 'a thread of the GUI'}; "
+          f"a bare process on the same grid beside the same load (the machine's floor): p99 / max "
+          f"|period - 30 ms| {out['bare_probe_period_p99_error_ms']} / {out['bare_probe_period_max_error_ms']} ms")
     print(f"overruns after a tick that computed longer than a period: {out['overruns_after_long_tick']}; "
           f"after an on-time tick (late wake-up): {out['overruns_late_wakeup']}")
     if gil is not None:
