@@ -57,12 +57,16 @@ class DriverMissing(InstrumentError):
     def __init__(self, runtime: str, package: str, instrument: str = "") -> None:
         self.runtime = runtime
         self.package = package
+        self.instrument = instrument
         what = f" for the {instrument}" if instrument else ""
         super().__init__(
             f"the {runtime} driver runtime{what} is not installed (Python package "
             f"'{package}' cannot reach it); install {runtime} from NI, or run with "
             f"--backend sim to use the virtual AFM"
         )
+
+    def __reduce__(self):
+        return (type(self), (self.runtime, self.package, self.instrument))
 
 
 class LimitExceeded(InstrumentError, InputError):
@@ -88,10 +92,14 @@ class InstrumentBusy(AfmLabError):
         self.resource = resource
         self.holder = holder
         self.requester = requester
+        self.what = what
         msg = f"{holder} holds {what or 'the ' + resource}"
         if requester:
             msg += f" ({requester} cannot start)"
         super().__init__(msg)
+
+    def __reduce__(self):
+        return (type(self), (self.resource, self.holder, self.requester, self.what))
 
 
 class ReadbackUnavailable(InstrumentError):

@@ -191,7 +191,11 @@ PARENT_SCRIPT = textwrap.dedent('''
         loop.hold()
         loop.start(enabled=False)  # held at 0.5 V: the safe state's effect is plain
         time.sleep(0.3)
-        print(loop.process_pid, loop.ticks, flush=True)
+        ticks = loop.ticks
+        if sys.argv[3] == "withdrawn":  # this side withdrew Z itself, then dies
+            loop.halt()
+            daq.write(rig.z_channel, -4.0)
+        print(loop.process_pid, ticks, flush=True)
         time.sleep(600)
 
     if __name__ == "__main__":
@@ -199,30 +203,40 @@ PARENT_SCRIPT = textwrap.dedent('''
 ''')
 
 
-@pytest.mark.parametrize("safe_state", ["hold", "withdraw"])
-def test_kill_9_of_the_gui_side_leaves_z_in_the_configured_safe_state(servers, tmp_path, safe_state):
+@pytest.mark.parametrize("safe_state, before", [("hold", "running"), ("withdraw", "running"),
+                                                ("withdraw", "withdrawn")])
+def test_kill_9_of_the_gui_side_leaves_z_in_the_configured_safe_state(servers, tmp_path, safe_state, before):
+    """``withdrawn``: the GUI side had retracted Z past the loop's last output before it
+    died: the host's withdraw starts from the read-back, it never pushes Z back out."""
     script = tmp_path / "gui_side.py"
     script.write_text(PARENT_SCRIPT)
-    proc = subprocess.Popen([sys.executable, str(script), servers.resources["daq"], safe_state],
+    proc = subprocess.Popen([sys.executable, str(script), servers.resources["daq"], safe_state, before],
                             stdout=subprocess.PIPE, text=True)
+    seen: list[float] = []
     try:
         line = proc.stdout.readline()
         child_pid, ticks = (int(x) for x in line.split())
         assert ticks >= 3
-        assert servers.plant.z_command_v == pytest.approx(0.5, abs=1e-3)
+        expected_v = -4.0 if before == "withdrawn" else 0.5
+        assert servers.plant.z_command_v == pytest.approx(expected_v, abs=1e-3)
         proc.kill()  # SIGKILL: no atexit, no shutdown; only the pipe's EOF tells the host
         proc.wait(10)
         # the host notices, holds, withdraws when configured, closes its session and exits
-        assert _gone(child_pid, 20.0)
+        deadline = time.monotonic() + 20.0
+        while not _gone(child_pid, 0.01) and time.monotonic() < deadline:
+            seen.append(servers.plant.z_command_v)
+        assert _gone(child_pid, 0.01)
     finally:
         if proc.poll() is None:
             proc.kill()
     z_v = servers.plant.z_command_v
+    lo_v, _hi = z_command_limits_v()
     if safe_state == "hold":
         assert z_v == pytest.approx(0.5, abs=1e-3)
     else:
-        lo_v, _hi = z_command_limits_v()
         assert z_v == pytest.approx(max(lo_v, -10.0), abs=1e-3)  # the retracted end
+    if before == "withdrawn":
+        assert max(seen, default=z_v) <= -4.0 + 1e-3  # never back towards the sample
 
 
 def test_bridge_delivers_z_commands_in_order_and_counts_overwritten_ones():
@@ -242,6 +256,118 @@ def test_bridge_delivers_z_commands_in_order_and_counts_overwritten_ones():
         got = bridge.drain()
         assert len(got) == RING_ENTRIES and got[-1][1] == pytest.approx((RING_ENTRIES + 4) * 1e-4)
         assert bridge._lost == 5
+        view.close()
+    finally:
+        bridge.close()
+
+
+def test_the_gui_runs_its_loop_in_the_host_and_survives_the_host_dying(qtbot, tmp_path):
+    from afm_lab.ui.drive_panel import DrivePanel
+    from afm_lab.ui.z_panel import ZPanel
+    from gui_window import open_window
+
+    w = open_window(qtbot, tmp_path, (("drive", DrivePanel), ("z", ZPanel)))
+    try:
+        z = w.show_panel("z")
+        z.form.revalidate()
+        z.start_loop()
+        loop = w.session.zloop
+        assert isinstance(loop, ProcessZLoop)  # the GUI's rig wraps its instruments: still its own process
+        qtbot.waitUntil(lambda: loop.ticks >= 5, timeout=30000)
+        os.kill(loop.process_pid, signal.SIGKILL)
+        qtbot.wait(600)  # the panel's refreshes meet the dead host: no exception escapes
+        assert not loop.running and "LoopProcessError" in (loop.fault or "")
+        z.stop_loop()
+        qtbot.wait(200)
+        assert loop.report().fault is not None
+    finally:
+        w.close()
+
+
+def test_make_safe_withdraws_when_the_host_is_dead(wall_rig):
+    from afm_lab.experiments.safety import make_safe
+
+    loop = ProcessZLoop(wall_rig, ZController.from_pi(0.05, 0.04), initial_output_v=0.5)
+    loop.hold()
+    loop.start(enabled=False)
+    time.sleep(0.2)
+    os.kill(loop.process_pid, signal.SIGKILL)
+    time.sleep(0.2)
+    done = make_safe(wall_rig, loop, safe_state="withdraw")
+    assert not str(done.get("withdraw", "")).startswith("error"), done
+    lo_v, _hi = z_command_limits_v()
+    assert wall_rig.z_output_v() == pytest.approx(max(lo_v, -10.0), abs=1e-3)
+    assert loop not in wall_rig.ownership.loops
+
+
+def test_a_reply_left_unread_does_not_answer_the_next_call(wall_rig):
+    loop = ProcessZLoop(wall_rig, ZController.from_pi(0.05, 0.04))
+    loop.start()
+    try:
+        host = loop._host
+        with host._lock:  # a call interrupted after its request was sent (Ctrl-C): its reply stays unread
+            host._conn.send((next(host._seq), loop._id, "loop", "ticks", (), {}))
+        assert loop.controller.enabled is True
+        assert isinstance(loop.status(), dict) and isinstance(loop.ticks, int)
+    finally:
+        loop.stop()
+
+
+def test_ctrl_c_does_not_reach_the_host_and_a_hung_host_does_not_hold_up_stop(wall_rig):
+    loop = ProcessZLoop(wall_rig, ZController.from_pi(0.05, 0.04))
+    loop.start()
+    os.kill(loop.process_pid, signal.SIGINT)  # the terminal's Ctrl-C reaches the process group
+    time.sleep(0.2)
+    ticks = loop.ticks
+    time.sleep(0.2)
+    assert loop.running and loop.ticks > ticks
+    os.kill(loop.process_pid, signal.SIGSTOP)  # hung
+    try:
+        t0 = time.perf_counter()
+        wall_rig.ownership.cancel_all()  # STOP
+        assert time.perf_counter() - t0 < 2.0
+        assert not loop.running
+    finally:
+        try:
+            os.kill(loop.process_pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+    loop.halt()
+
+
+def test_sigterm_to_the_host_holds_and_ends_it(wall_rig):
+    loop = ProcessZLoop(wall_rig, ZController.from_pi(0.05, 0.04))
+    loop.start()
+    time.sleep(0.2)
+    os.kill(loop.process_pid, signal.SIGTERM)
+    assert _gone(loop.process_pid, 10.0)
+    assert not loop.running
+    loop.halt()
+
+
+def test_bridge_drains_each_command_once_with_two_readers():
+    import threading
+
+    bridge = ZBridge()
+    try:
+        view = ZBridgeView(bridge.name, WallClock(), seed=1)
+        got: list = []
+        stop = threading.Event()
+
+        def reader():
+            while not stop.is_set():
+                got.extend(bridge.drain())
+
+        readers = [threading.Thread(target=reader) for _ in range(2)]
+        for t in readers:
+            t.start()
+        for k in range(2000):
+            view.set_z_command_v(k * 1e-4)
+        stop.set()
+        for t in readers:
+            t.join()
+        got.extend(bridge.drain())
+        assert sorted(v for _t, v in got) == pytest.approx([k * 1e-4 for k in range(2000)])
         view.close()
     finally:
         bridge.close()

@@ -22,7 +22,7 @@ from __future__ import annotations
 def process_spec(rig) -> dict | None:
     """How a child process reaches ``rig.daq`` (a picklable dict), or None when it cannot
     (the loop then runs in this process). Opens the virtual AFM's bridge when needed."""
-    daq = rig.daq
+    daq = getattr(rig.daq, "wrapped", rig.daq)  # the GUI wraps instruments to log their commands
     cls = type(daq).__name__
     base = {"error_channel": rig.error_channel, "z_channel": rig.z_channel, "safe_state": rig.safe_state,
             "withdraw_slew_nm_per_s": rig.withdraw_slew_nm_per_s}

@@ -166,10 +166,11 @@ class Session(QObject):
                        f"To {SIM_HINT}", settings, runs_dir, parent)
         log.info("backend %s open", backend)
         warm_up_plant_kernels(rig)  # before any window or worker uses the rig
+        rig = log_rig(rig)
         # The Z loop's own process, spawned now on a thread (about 0.5 s) so Start loop
         # and the approach's hand-over do not wait for it on the GUI thread.
         threading.Thread(target=prewarm_loop_host, args=(rig,), name="zloop-prewarm", daemon=True).start()
-        return cls(log_rig(rig), getattr(rig, "backend", backend), "", settings, runs_dir, parent)
+        return cls(rig, getattr(rig, "backend", backend), "", settings, runs_dir, parent)
 
     def replace_rig(self, rig, backend: str) -> None:
         """Adopt a newly opened rig (e.g. the operator switched to simulation)."""

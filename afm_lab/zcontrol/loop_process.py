@@ -37,10 +37,15 @@ import atexit
 import itertools
 import logging
 import multiprocessing as mp
+import multiprocessing.util  # noqa: F401 - its exit handler first, so ours (registered below) runs before it
 import os
 import pickle
+import math
 import threading
 import time
+import weakref
+
+import numpy as np
 
 from afm_lab.errors import InstrumentError
 from afm_lab.zcontrol.loop import ZLoop, ZLoopReport
@@ -53,6 +58,9 @@ START_TIMEOUT_S = 30.0
 #: Longest wait for one answer of the host (a ``halt`` waits up to its own timeout on
 #: top of this).
 CALL_TIMEOUT_S = 10.0
+#: Longest wait for STOP's hold through the host's urgent thread (s): a host silent that
+#: long is killed (the DAQ keeps its last output).
+URGENT_TIMEOUT_S = 0.5
 #: How often the host checks that its parent still exists (s).
 ORPHAN_POLL_S = 0.25
 #: The host's clock spins (busy-waits) this long before each deadline. Short on purpose:
@@ -67,7 +75,7 @@ HOST_NAME = "afm-lab-zloop"
 
 _LOOP_PROPS = frozenset({"running", "ticks", "fault", "fault_info", "period_s"})
 _LOOP_CALLS = frozenset({"start", "halt", "stop", "set_controller", "status", "health", "history", "report",
-                         "saturation", "next_tick_s", "raise_fault", "cancel_ticks"})
+                         "saturation", "next_tick_s", "raise_fault"})
 _CTL_PROPS = frozenset({"enabled", "step_v", "last_output_v", "reference_v", "nm_per_v", "output_limits_v",
                         "period_s", "filter_tau_s", "polarity", "anti_windup"})
 _CTL_CALLS = frozenset({"enable", "hold", "add_step_nm", "set_step_v", "set_reference_v", "settings",
@@ -105,137 +113,180 @@ class _ChildRig:
 
 
 def _safe_exit(rig: _ChildRig, loops: dict, spec: dict) -> None:
-    """The parent is gone: hold every loop, then withdraw when that is the safe state."""
+    """The parent is gone: hold every loop, then withdraw when that is the safe state,
+    ramping from where the DAQ says Z is now (the parent may have moved it since a
+    loop last wrote: a withdraw already done is not undone)."""
+    from afm_lab.config.limits import SAFETY
     from afm_lab.zcontrol.ramp import ramp_z_v
     from afm_lab.zcontrol.resolution import z_command_limits_v, z_nm_per_daq_v
 
-    last_v = None
-    for loop in loops.values():
+    running = [loop for loop in loops.values() if loop.running]
+    for loop in running:
         try:
             loop.halt(timeout_s=1.0)
-            last_v = loop.controller.last_output_v
         except Exception:  # noqa: BLE001 - hold the others
             log.exception("Z loop process: holding a loop failed")
-    if spec.get("safe_state") == "withdraw":
+    if spec.get("safe_state") != "withdraw":
+        return
+    try:
+        lo_v, _hi = z_command_limits_v()
+        rlo, _rhi = rig.daq.output_range_v(rig.z_channel)
+        target_v = max(lo_v, rlo)
         try:
-            lo_v, _hi = z_command_limits_v()
-            rlo, _rhi = rig.daq.output_range_v(rig.z_channel)
-            target_v = max(lo_v, rlo)
-            if last_v is None:
-                last_v = rig.z_output_v()
-            slew_v_per_s = float(spec["withdraw_slew_nm_per_s"]) / z_nm_per_daq_v()
-            from afm_lab.config.limits import SAFETY
-
-            ramp_z_v(lambda v: rig.daq.write(rig.z_channel, v), rig.clock, last_v, target_v, slew_v_per_s,
-                     SAFETY.withdraw_update_s)
-        except Exception:  # noqa: BLE001 - nothing more can be done without the parent
-            log.exception("Z loop process: withdraw after the parent was lost failed")
+            from_v: float | None = rig.z_output_v()
+        except Exception:  # noqa: BLE001 - unknown: one write of the retracted end (the safe direction)
+            from_v = None
+        slew_v_per_s = float(spec["withdraw_slew_nm_per_s"]) / z_nm_per_daq_v()
+        ramp_z_v(lambda v: rig.daq.write(rig.z_channel, v), rig.clock, from_v, target_v, slew_v_per_s,
+                 SAFETY.withdraw_update_s)
+    except Exception:  # noqa: BLE001 - nothing more can be done without the parent
+        log.exception("Z loop process: withdraw after the parent was lost failed")
 
 
-def host_main(conn, spec: dict, origin_perf_s: float, parent_pid: int, log_queue=None, log_level: int = 0) -> None:
-    """The host process: open the DAQ, serve loop calls until told to close or the
-    parent is gone (then the safe state). Its log records (overrun lines, faults) go to
-    the parent's logging through ``log_queue``. Run by ``multiprocessing`` (spawn)."""
+class _Serving:
+    """The host's state: its loops, and the end (once) with the safe exit when lost."""
+
+    def __init__(self, rig: _ChildRig, spec: dict) -> None:
+        self.rig = rig
+        self.spec = spec
+        self.loops: dict[int, ZLoop] = {}
+        self._end_lock = threading.Lock()
+        self._ended = False
+
+    def end(self, lost: bool) -> None:
+        """Halt (``lost``: the safe exit) and close the DAQ, once, from any thread."""
+        with self._end_lock:
+            if self._ended:
+                return
+            self._ended = True
+            if lost:
+                log.warning("Z loop process: the parent process is gone; leaving Z in the safe state (%s)",
+                            self.spec.get("safe_state"))
+                _safe_exit(self.rig, self.loops, self.spec)
+            else:
+                for loop in list(self.loops.values()):
+                    try:
+                        loop.halt()
+                    except Exception:  # noqa: BLE001 - closing anyway
+                        pass
+            try:
+                self.rig.daq.close()
+            except Exception:  # noqa: BLE001 - exiting anyway
+                pass
+
+
+def host_main(conn, urgent, spec: dict, origin_perf_s: float, parent_pid: int, log_queue=None,
+              log_level: int = 0) -> None:
+    """The host process: open the DAQ, serve loop calls (``conn``) and STOP's hold and
+    cancel (``urgent``, a thread of its own, never queued behind a call) until told to
+    close or the parent is gone (then the safe state). SIGINT (the terminal's Ctrl-C
+    reaches the whole process group) is ignored: the parent decides; SIGTERM counts as
+    the parent gone. Its log records go to the parent through ``log_queue``. Run by
+    ``multiprocessing`` (spawn)."""
     import logging.handlers
+    import signal
 
     from afm_lab.clock import WallClock
     from afm_lab.instruments.daq_process import open_daq
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     if log_queue is not None:
         root = logging.getLogger()
         root.handlers[:] = [logging.handlers.QueueHandler(log_queue)]
         logging.getLogger("afm_lab").setLevel(log_level or logging.WARNING)
-
-    try:
-        os.nice(-1)  # only root may; a normal user keeps normal priority
-    except OSError:
-        pass
     clock = WallClock(spin_s=HOST_SPIN_S, origin_perf_s=origin_perf_s)
     try:
         daq = open_daq(spec, clock)
     except BaseException as exc:  # noqa: BLE001 - the parent raises it
-        conn.send(("error", _portable(exc)))
+        conn.send((0, "error", _portable(exc)))
         conn.close()
         return
-    rig = _ChildRig(daq, clock, spec)
-    loops: dict[int, ZLoop] = {}
-    lost = threading.Event()
-    done = threading.Event()
+    serving = _Serving(_ChildRig(daq, clock, spec), spec)
+
+    def lost_exit(*_args) -> None:
+        serving.end(lost=True)
+        os._exit(0)
+
+    signal.signal(signal.SIGTERM, lost_exit)
 
     def watch_parent() -> None:
-        while not done.wait(ORPHAN_POLL_S):
+        while True:
+            time.sleep(ORPHAN_POLL_S)
             if os.getppid() != parent_pid:
-                lost.set()
+                lost_exit()  # a recv blocked in another thread is not woken by a close
+
+    def serve_urgent() -> None:
+        try:
+            while True:
+                seq, loop_id, name = urgent.recv()
+                loop = serving.loops.get(loop_id)
                 try:
-                    conn.close()  # wakes the command loop's recv
-                except OSError:
-                    pass
-                return
+                    if loop is not None:
+                        loop.controller.hold()
+                        if name == "cancel":
+                            loop._cancel_ticks()
+                    urgent.send((seq, "ok", None))
+                except Exception as exc:  # noqa: BLE001 - raised again in the parent
+                    urgent.send((seq, "error", _portable(exc)))
+        except (EOFError, OSError):
+            return
 
     threading.Thread(target=watch_parent, name="parent-watch", daemon=True).start()
-    conn.send(("ready", os.getpid()))
+    threading.Thread(target=serve_urgent, name="urgent", daemon=True).start()
+    lost = True
     try:
+        conn.send((0, "ready", os.getpid()))
         while True:
-            try:
-                msg = conn.recv()
-            except (EOFError, OSError):
-                lost.set()
-                break
+            msg = conn.recv()
             if msg == "close":
-                for loop in loops.values():
-                    loop.halt()
-                conn.send(("ok", None))
+                lost = False
+                serving.end(lost=False)
+                conn.send((0, "ok", None))
                 break
-            conn.send(_serve(rig, loops, msg))
+            conn.send(_serve(serving, msg))
+    except BaseException:  # noqa: BLE001 - EOF, a broken pipe, anything: the parent is gone
+        pass
     finally:
-        done.set()
-        if lost.is_set():
-            _safe_exit(rig, loops, spec)
-        try:
-            daq.close()
-        except Exception:  # noqa: BLE001 - exiting anyway
-            pass
+        serving.end(lost=lost)
 
 
-def _serve(rig: _ChildRig, loops: dict, msg: tuple) -> tuple:
-    loop_id, target, name, args, kwargs = msg
+def _serve(serving: _Serving, msg: tuple) -> tuple:
+    seq, loop_id, target, name, args, kwargs = msg
+    loops = serving.loops
     try:
         if name == "__new__":
-            loop = ZLoop(rig, *args, latency_slice_s=HOST_SLICE_S, **kwargs)
+            loop = ZLoop(serving.rig, *args, latency_slice_s=HOST_SLICE_S, **kwargs)
             loops[loop_id] = loop
-            return "ok", {"period_s": loop.period_s}
+            return seq, "ok", {"period_s": loop.period_s}
         if name == "__del__":
             loop = loops.pop(loop_id, None)
             if loop is not None:
                 loop.halt()
-            return "ok", None
+            return seq, "ok", None
         loop = loops[loop_id]
         if target == "loop":
             if name in _LOOP_PROPS:
-                return "ok", getattr(loop, name)
+                return seq, "ok", getattr(loop, name)
             if name == "start":
                 loop._start_ticks(*args)
-                return "ok", None
+                return seq, "ok", None
             if name == "halt":
                 loop._end_ticks(*args)
-                return "ok", None
-            if name == "cancel_ticks":
-                loop._cancel_ticks()
-                return "ok", None
+                return seq, "ok", None
             if name == "raise_fault":
                 loop._raise_fault()
-                return "ok", None
+                return seq, "ok", None
             if name in _LOOP_CALLS:
-                return "ok", getattr(loop, name)(*args, **kwargs)
+                return seq, "ok", getattr(loop, name)(*args, **kwargs)
         elif target == "controller":
             ctl = loop.controller
             if name in _CTL_PROPS:
-                return "ok", getattr(ctl, name)
+                return seq, "ok", getattr(ctl, name)
             if name in _CTL_CALLS:
-                return "ok", getattr(ctl, name)(*args, **kwargs)
-        return "error", InstrumentError(f"the Z loop's process has no {target}.{name}")
+                return seq, "ok", getattr(ctl, name)(*args, **kwargs)
+        return seq, "error", InstrumentError(f"the Z loop's process has no {target}.{name}")
     except BaseException as exc:  # noqa: BLE001 - raised again in the parent
-        return "error", _portable(exc)
+        return seq, "error", _portable(exc)
 
 
 # ============================================================== parent side
@@ -245,48 +296,69 @@ class _Host:
     def __init__(self, spec: dict, clock) -> None:
         ctx = mp.get_context("spawn")
         self._conn, child_conn = ctx.Pipe()
+        self._urgent, child_urgent = ctx.Pipe()
         self._log_queue = ctx.Queue()
         level = logging.getLogger("afm_lab").getEffectiveLevel()
         self._proc = ctx.Process(target=host_main, name=HOST_NAME, daemon=True,
-                                 args=(child_conn, spec, clock.origin_perf_s, os.getpid(), self._log_queue, level))
+                                 args=(child_conn, child_urgent, spec, clock.origin_perf_s, os.getpid(),
+                                       self._log_queue, level))
+        self._lock = threading.Lock()
+        self._urgent_lock = threading.Lock()
+        self._seq = itertools.count(1)
+        self._ids = itertools.count(1)
+        self._forget: list[int] = []  # loops dropped by the parent: removed in the host at the next call
+        self._dead: str | None = None
         self._proc.start()
         child_conn.close()
+        child_urgent.close()
         self._log_thread = threading.Thread(target=self._relay_log, name="zloop-log", daemon=True)
         self._log_thread.start()
-        self._lock = threading.Lock()
-        self._ids = itertools.count(1)
-        self._dead: str | None = None
-        with self._lock:
-            status, value = self._answer(START_TIMEOUT_S, "start")
-        if status == "error":
-            self._proc.join(2.0)
-            raise value
+        try:
+            with self._lock:
+                status, value = self._answer(0, START_TIMEOUT_S, "start")
+            if status == "error":
+                raise value
+        except BaseException:
+            self.close(timeout_s=2.0)
+            raise
         self.pid = int(value)
 
     @property
     def alive(self) -> bool:
         return self._dead is None and self._proc.is_alive()
 
+    def new_id(self) -> int:
+        return next(self._ids)
+
+    def forget(self, loop_id: int) -> None:
+        """A loop the parent dropped (its finalizer): the host drops it at the next call
+        (no call from here: a finalizer may run inside a call of this thread)."""
+        self._forget.append(loop_id)
+
     def _relay_log(self) -> None:
         """The host's log records, handled by this process's loggers in order."""
         while True:
             try:
                 record = self._log_queue.get()
-            except (EOFError, OSError, ValueError):
+            except (EOFError, OSError, ValueError, TypeError):  # TypeError: the queue closed under it
                 return
             if record is None:
                 return
             logging.getLogger(record.name).handle(record)
 
-    def new_id(self) -> int:
-        return next(self._ids)
-
-    def _answer(self, timeout_s: float, what: str) -> tuple:
+    def _answer(self, seq: int, timeout_s: float, what: str, conn=None) -> tuple:
+        """The reply to request ``seq`` (stale replies, of a call interrupted here before
+        its answer was read, are dropped): ``(status, value)``."""
+        conn = self._conn if conn is None else conn
+        deadline = time.monotonic() + timeout_s
         try:
-            if not self._conn.poll(timeout_s):
-                self._kill(f"did not answer {what} within {timeout_s:g} s")
-            return self._conn.recv()
-        except (EOFError, OSError, BrokenPipeError):
+            while True:
+                if not conn.poll(max(deadline - time.monotonic(), 0.0)):
+                    self._kill(f"did not answer {what} within {timeout_s:g} s")
+                got, status, value = conn.recv()
+                if got == seq:
+                    return status, value
+        except (EOFError, OSError):
             self._kill(f"ended (exit code {self._proc.exitcode}) during {what}")
             raise  # not reached
 
@@ -300,42 +372,73 @@ class _Host:
 
     def call(self, loop_id: int, target: str, name: str, *args, timeout_s: float = CALL_TIMEOUT_S, **kwargs):
         """One call in the host; its exception is raised here. LoopProcessError when the
-        host is dead or silent."""
+        host is dead or silent (it is then killed)."""
         with self._lock:
             if self._dead is not None:
                 raise LoopProcessError(self._dead)
-            try:
-                self._conn.send((loop_id, target, name, args, kwargs))
-            except (OSError, BrokenPipeError):
-                self._kill(f"ended (exit code {self._proc.exitcode})")
-            status, value = self._answer(timeout_s, f"{target}.{name}")
+            while self._forget:
+                self._call_locked(self._forget.pop(), "loop", "__del__", (), {}, CALL_TIMEOUT_S)
+            status, value = self._call_locked(loop_id, target, name, args, kwargs, timeout_s)
         if status == "error":
             raise value
         return value
 
+    def _call_locked(self, loop_id, target, name, args, kwargs, timeout_s) -> tuple:
+        seq = next(self._seq)
+        try:
+            self._conn.send((seq, loop_id, target, name, args, kwargs))
+        except OSError:
+            self._kill(f"ended (exit code {self._proc.exitcode})")
+        return self._answer(seq, timeout_s, f"{target}.{name}")
+
+    def urgent(self, loop_id: int, name: str) -> None:
+        """STOP's ``hold`` / ``cancel`` (hold and end the ticks) through the host's urgent
+        thread, never behind another call; a host silent for ``URGENT_TIMEOUT_S`` is
+        killed (the DAQ then keeps its last output: Z held). LoopProcessError then."""
+        with self._urgent_lock:
+            if self._dead is not None:
+                raise LoopProcessError(self._dead)
+            seq = next(self._seq)
+            try:
+                self._urgent.send((seq, loop_id, name))
+            except OSError:
+                self._kill(f"ended (exit code {self._proc.exitcode})")
+            status, value = self._answer(seq, URGENT_TIMEOUT_S, name, self._urgent)
+        if status == "error":
+            raise value
+
     def close(self, timeout_s: float = 5.0) -> None:
         """Halt its loops and end the process (killed if it does not end in time)."""
-        with self._lock:
+        got = self._lock.acquire(timeout=timeout_s)
+        try:
             if self._dead is None:
                 try:
                     self._conn.send("close")
                     if self._conn.poll(timeout_s):
                         self._conn.recv()
-                except (EOFError, OSError, BrokenPipeError):
+                except (EOFError, OSError):
                     pass
                 self._dead = "the Z loop's process was closed"
+        finally:
+            if got:
+                self._lock.release()
         self._proc.join(timeout_s)
         if self._proc.is_alive():
             self._proc.kill()
             self._proc.join(1.0)
-        try:
-            self._conn.close()
-        except OSError:
-            pass
+        for conn in (self._conn, self._urgent):
+            try:
+                conn.close()
+            except OSError:
+                pass
         try:
             self._log_queue.put(None)  # ends the relay after the host's last records
         except (OSError, ValueError):
             pass
+        if self._log_thread is not threading.current_thread():
+            self._log_thread.join(1.0)
+        if not self._log_thread.is_alive():
+            self._log_queue.close()
 
 
 #: Values of ``LAB.zloop_host`` / ``--loop-host``.
@@ -374,7 +477,12 @@ def supported(rig) -> bool:
     clock = getattr(rig, "clock", None)
     if clock is None or getattr(clock, "is_virtual", True) or not hasattr(clock, "origin_perf_s"):
         return False
-    return type(rig.daq).__name__ in ("SimDaq", "VisaDaq")
+    return type(_bare_daq(rig)).__name__ in ("SimDaq", "VisaDaq")
+
+
+def _bare_daq(rig):
+    """The rig's DAQ backend itself (the GUI wraps instruments to log their commands)."""
+    return getattr(rig.daq, "wrapped", rig.daq)
 
 
 def host_for(rig) -> _Host:
@@ -385,13 +493,16 @@ def host_for(rig) -> _Host:
     from afm_lab.instruments.daq_process import process_spec
 
     with _HOSTS_LOCK:
-        entry = _HOSTS.get(id(rig))
-        if entry is not None and entry[0] is rig and entry[1].alive:
-            return entry[1]
+        entry = _HOSTS.pop(id(rig), None)
+        if entry is not None:
+            if entry[0] is rig and entry[1].alive:
+                _HOSTS[id(rig)] = entry
+                return entry[1]
+            entry[1].close(timeout_s=1.0)  # dead (or another rig's at a reused id): its threads and pipes go
         spec = process_spec(rig) if supported(rig) else None
         if spec is None:
             raise InputError("loop_host", "process", "a wall-clock rig with the simulated or a VISA DAQ",
-                             f"the {type(rig.daq).__name__} runs its loop in this process")
+                             f"the {type(_bare_daq(rig)).__name__} runs its loop in this process")
         host = _Host(spec, rig.clock)
         _HOSTS[id(rig)] = (rig, host)
         closers = getattr(rig, "closers", None)
@@ -480,6 +591,50 @@ class ProcessZLoop(ZLoop):
         self.period_s = float(info["period_s"])
         self.controller = RemoteController(self._host, self._id)
         self.process_pid = self._host.pid
+        self._cache: dict = {}  # the latest answers, given again once the host is dead
+        weakref.finalize(self, self._host.forget, self._id)
+
+    # -- the host gone: the latest answers, the fault said ------------------------
+    def _dead_fault(self, exc: LoopProcessError) -> dict:
+        return {"type": "LoopProcessError", "message": str(exc), "tick": self._cache.get("ticks"), "t_s": None}
+
+    def _cached_call(self, name: str, *args):
+        try:
+            value = self._call(name, *args)
+        except LoopProcessError as exc:
+            if name not in self._cache:
+                raise
+            value = self._cache[name]
+            if isinstance(value, dict) and "fault" in value:
+                value = {**value, "fault": self._dead_fault(exc)}
+                if "running" in value:
+                    value["running"] = False
+            return value
+        self._cache[name] = value
+        return value
+
+    def hold(self) -> None:
+        """Freeze the controller (STOP's first move), through the host's urgent thread:
+        never behind another call. A dead or silent host cannot move Z any more: logged,
+        and the loop leaves the rig's running loops."""
+        try:
+            self._host.urgent(self._id, "hold")
+        except LoopProcessError as exc:
+            log.error("Z loop: %s; the DAQ holds what it was last given", exc)
+            self._forget_loop()
+
+    disable = hold
+
+    def _cancel_ticks(self) -> None:
+        try:
+            self._host.urgent(self._id, "cancel")
+        except LoopProcessError:
+            self._forget_loop()
+
+    def _forget_loop(self) -> None:
+        ownership = getattr(self.rig, "ownership", None)
+        if ownership is not None:
+            ownership.loops.discard(self)
 
     def _call(self, name: str, *args, **kwargs):
         return self._host.call(self._id, "loop", name, *args, **kwargs)
@@ -492,13 +647,9 @@ class ProcessZLoop(ZLoop):
         try:
             self._call("halt", timeout_s, timeout_s=CALL_TIMEOUT_S + timeout_s)
         except LoopProcessError as exc:  # a dead host ticks no more; say so once
-            log.error("Z loop: %s; the DAQ holds what it was last given", exc)
-
-    def _cancel_ticks(self) -> None:
-        try:
-            self._call("cancel_ticks")
-        except LoopProcessError:
-            pass
+            if not self._cache.get("said_dead"):
+                self._cache["said_dead"] = True
+                log.error("Z loop: %s; the DAQ holds what it was last given", exc)
 
     def _raise_fault(self) -> None:
         self._call("raise_fault")
@@ -515,7 +666,7 @@ class ProcessZLoop(ZLoop):
 
     @property
     def ticks(self) -> int:
-        return int(self._call("ticks"))
+        return int(self._cached_call("ticks"))
 
     @property
     def fault(self) -> str | None:
@@ -532,19 +683,49 @@ class ProcessZLoop(ZLoop):
             return {"type": "LoopProcessError", "message": str(exc), "tick": None, "t_s": None}
 
     def saturation(self) -> dict:
-        return self._call("saturation")
+        return self._cached_call("saturation")
 
     def status(self) -> dict:
-        return self._call("status")
+        return self._cached_call("status")
 
     def health(self) -> dict:
-        return self._call("health")
+        return self._cached_call("health")
 
     def history(self, last_n: int | None = None):
-        return self._call("history", last_n)
+        try:
+            return self._call("history", last_n)
+        except LoopProcessError:
+            from afm_lab.zcontrol.loop import HISTORY_FIELDS
+
+            return {name: np.zeros(0) for name in HISTORY_FIELDS}  # the host took its history with it
 
     def report(self) -> ZLoopReport:
-        return self._call("report")
+        """The host's report; once the host is dead, one from the latest status it gave
+        (counts and timing figures; error figures NaN), with the fault."""
+        try:
+            value = self._call("report")
+        except LoopProcessError as exc:
+            return self._report_without_host(exc)
+        self._cache["report"] = value
+        return value
+
+    def _report_without_host(self, exc: LoopProcessError) -> ZLoopReport:
+        status = self._cache.get("status") or {}
+        h = dict(status.get("health") or self._cache.get("health") or {})
+        nan = math.nan
+        fault = self._dead_fault(exc)
+        return ZLoopReport(
+            ticks=int(h.get("ticks", self._cache.get("ticks", 0)) or 0), duration_s=nan,
+            period_mean_s=h.get("period_mean_s", nan), period_p99_s=h.get("period_p99_s", nan),
+            period_p99_error_ms=h.get("period_p99_error_ms", nan),
+            period_max_error_ms=h.get("period_max_error_ms", nan), jitter_p50_s=h.get("jitter_p50_s", nan),
+            jitter_p99_s=h.get("jitter_p99_s", nan), jitter_max_s=h.get("jitter_max_s", nan),
+            overruns=int(h.get("overruns", 0)), missed_ticks=int(h.get("missed_ticks", 0)),
+            compute_mean_s=h.get("compute_mean_s", nan), compute_max_s=h.get("compute_max_s", nan),
+            error_rms_v=nan, filtered_error_rms_v=nan, z_travel_nm=nan,
+            last_output_v=(status.get("controller") or {}).get("last_output_v", nan), saturated_ticks=0,
+            fault=f"LoopProcessError: {exc}", settings=dict(status.get("controller") or {}), fault_info=fault,
+            saturation=dict(status.get("saturation") or {}))
 
     def next_tick_s(self) -> float | None:
         return self._call("next_tick_s")

@@ -307,6 +307,7 @@ class VirtualAFM:
             cfg = self.config
             bridge.publish(latest[0], latest[1], self._a0_nm / cfg.photodiode_nm_per_v, self.error_setpoint_v,
                            cfg.error_noise_v, cfg.quantize)
+            bridge.set_latest_z_v(self._z_cmd_v)
 
     # ================================================================ DAQ bridge (a Z loop's process)
     def open_z_bridge(self) -> str:
@@ -434,7 +435,7 @@ class VirtualAFM:
             self._users = max(self._users - 1, 0)
             last = self._users == 0
         if last:
-            self.stop_pacer()
+            self.close()  # the pacer, and the bridge of a Z loop's process (opened again on demand)
 
     def _pace_once(self) -> bool:
         """One pacer round: integrate up to now (at most ``PACER_CHUNKS`` digitizer

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from multiprocessing import shared_memory
 
@@ -37,7 +38,7 @@ _SETPOINT = 4  # error setpoint, V
 _NOISE = 5  # error noise (1 sigma), V
 _QUANTIZE = 6  # 1.0 when the DAQ rounds to its codes
 _Z_COUNT = 7  # Z commands written into the ring so far (the loop's process)
-_Z_LATEST = 8  # the plant's Z command when the bridge was opened or last drained, V
+_Z_LATEST = 8  # the plant's Z command as of its latest publish, V
 _CLOSED = 9  # 1.0 once the plant closed the bridge
 HEADER = 16
 #: Ring length: at 30 ms per command the plant may stop draining for 2 min before one is lost.
@@ -65,6 +66,7 @@ class ZBridge:
         self._a[:] = 0.0
         self._drained = 0
         self._lost = 0
+        self._drain_lock = threading.Lock()  # the pacer and any Z read-back drain
 
     @property
     def name(self) -> str:
@@ -96,6 +98,10 @@ class ZBridge:
         """Z commands written by the loop's process since the last call, in order:
         [(clock time s, volts)]. Commands overwritten in the ring before they were
         drained (the plant stalled for minutes) are counted and logged."""
+        with self._drain_lock:
+            return self._drain_locked()
+
+    def _drain_locked(self) -> list[tuple[float, float]]:
         a = self._a
         if a is None:
             return []
@@ -163,6 +169,7 @@ class ZBridgeView:
         self._rng = np.random.default_rng(seed)
         self._written = int(self._a[_Z_COUNT])
         self._last_z_v: float | None = None
+        self._last_z_t = -math.inf
         self._last_whole: tuple[float, float, float, float, float] | None = None
 
     def _check(self) -> None:
@@ -205,10 +212,15 @@ class ZBridgeView:
         self._written = k + 1
         a[_Z_COUNT] = float(k + 1)  # after the entry: the plant sees it whole
         self._last_z_v = float(volts)
+        self._last_z_t = t
 
     @property
     def z_command_v(self) -> float:
-        return self._last_z_v if self._last_z_v is not None else float(self._a[_Z_LATEST])
+        """The Z command now: this process's latest write, unless the plant has integrated
+        past it (then the plant's, which includes writes made in its own process since)."""
+        if self._last_z_v is not None and self._last_z_t >= self.published()[0]:
+            return self._last_z_v
+        return float(self._a[_Z_LATEST])
 
     def plant_time_s(self) -> float:
         return self.published()[0]
