@@ -78,6 +78,9 @@ _LOOP_CALLS = frozenset({"start", "halt", "stop", "set_controller", "status", "h
                          "saturation", "next_tick_s", "raise_fault"})
 _CTL_PROPS = frozenset({"enabled", "step_v", "last_output_v", "reference_v", "nm_per_v", "output_limits_v",
                         "period_s", "filter_tau_s", "polarity", "anti_windup"})
+#: Read at a halt, given again once the host is closed or dead (``RemoteController.snapshot``).
+_SNAPSHOT_PROPS = ("enabled", "step_v", "last_output_v", "reference_v", "nm_per_v", "output_limits_v",
+                   "period_s")
 _CTL_CALLS = frozenset({"enable", "hold", "add_step_nm", "set_step_v", "set_reference_v", "settings",
                         "set_filter_tau_s", "check_step_v"})
 
@@ -280,6 +283,10 @@ def _serve(serving: _Serving, msg: tuple) -> tuple:
                 return seq, "ok", getattr(loop, name)(*args, **kwargs)
         elif target == "controller":
             ctl = loop.controller
+            if name == "__state__":
+                state = {n: getattr(ctl, n) for n in _SNAPSHOT_PROPS}
+                state["settings"] = ctl.settings()
+                return seq, "ok", state
             if name in _CTL_PROPS:
                 return seq, "ok", getattr(ctl, name)
             if name in _CTL_CALLS:
@@ -551,13 +558,42 @@ class RemoteController:
     def __init__(self, host: _Host, loop_id: int) -> None:
         self._host = host
         self._id = loop_id
+        self._cache: dict = {}  # the latest reads: what a closed or dead host last said
 
     def __getattr__(self, name: str):
         if name in _CTL_PROPS:
-            return self._host.call(self._id, "controller", name)
+            try:
+                value = self._host.call(self._id, "controller", name)
+            except LoopProcessError:
+                if name in self._cache:
+                    return self._cache[name]
+                raise
+            self._cache[name] = value
+            return value
+        if name == "settings":
+            return self._settings
         if name in _CTL_CALLS:
             return lambda *args, **kwargs: self._host.call(self._id, "controller", name, *args, **kwargs)
         raise AttributeError(name)
+
+    def _settings(self) -> dict:
+        try:
+            value = self._host.call(self._id, "controller", "settings")
+        except LoopProcessError:
+            if "settings" in self._cache:
+                return dict(self._cache["settings"])
+            raise
+        self._cache["settings"] = value
+        return value
+
+    def snapshot(self) -> None:
+        """Read what a panel or a report asks of a stopped loop's controller, while the
+        host still answers (the loop's halt calls it)."""
+        try:
+            state = self._host.call(self._id, "controller", "__state__")
+        except LoopProcessError:
+            return
+        self._cache.update(state)
 
 
 class ProcessZLoop(ZLoop):
@@ -646,6 +682,8 @@ class ProcessZLoop(ZLoop):
     def _end_ticks(self, timeout_s: float) -> None:
         try:
             self._call("halt", timeout_s, timeout_s=CALL_TIMEOUT_S + timeout_s)
+            self.controller.snapshot()
+            self._cached_call("status")
         except LoopProcessError as exc:  # a dead host ticks no more; say so once
             if not self._cache.get("said_dead"):
                 self._cache["said_dead"] = True
