@@ -262,9 +262,9 @@ def _serve(serving: _Serving, msg: tuple) -> tuple:
             loops[loop_id] = loop
             return seq, "ok", {"period_s": loop.period_s}
         if name == "__del__":
-            loop = loops.pop(loop_id, None)
-            if loop is not None:
-                loop.halt()
+            dropped = loops.pop(loop_id, None)
+            if dropped is not None:
+                dropped.halt()
             return seq, "ok", None
         loop = loops[loop_id]
         if target == "loop":
@@ -625,7 +625,7 @@ class ProcessZLoop(ZLoop):
                                gil_switch_interval_s=gil_switch_interval_s, realtime_priority=realtime_priority,
                                timeout_s=START_TIMEOUT_S)
         self.period_s = float(info["period_s"])
-        self.controller = RemoteController(self._host, self._id)
+        self.controller: RemoteController = RemoteController(self._host, self._id)  # type: ignore[assignment]
         self.process_pid = self._host.pid
         self._cache: dict = {}  # the latest answers, given again once the host is dead
         weakref.finalize(self, self._host.forget, self._id)
