@@ -173,6 +173,10 @@ class Clock(Protocol):
     def schedule(self, t_s: float, fn: Callable[[], None], *, name: str = "task") -> Task:
         """Run ``fn()`` once at ``t_s``."""
 
+    def shared_origin(self) -> float | None:
+        """What another process needs to read the same clock (``clock_sharing``), or None
+        when no other process can (a virtual clock)."""
+
 
 class WallClock:
     """Real time from ``time.perf_counter``; sleeps with a short spin before the deadline
@@ -192,6 +196,11 @@ class WallClock:
     def origin_perf_s(self) -> float:
         """The ``time.perf_counter()`` value of clock time 0 (to share this clock with a
         child process)."""
+        return self._t0
+
+    def shared_origin(self) -> float | None:
+        """What another process needs to read this clock (``clock_sharing``): the
+        ``perf_counter`` origin."""
         return self._t0
 
     def now(self) -> float:
@@ -269,6 +278,11 @@ class VirtualClock:
     """
 
     is_virtual = True
+
+    def shared_origin(self) -> float | None:
+        """None: simulated time moves in this process's sleeps; no other process can
+        read it."""
+        return None
 
     def __init__(self, start_s: float = 0.0) -> None:
         self._t = float(start_s)
@@ -358,3 +372,9 @@ class VirtualClock:
                 return task
             return None
         return None
+
+
+def clock_sharing(origin: float, spin_s: float = 0.001) -> WallClock:
+    """In another process, the clock whose ``shared_origin()`` was ``origin``: the same
+    clock times (``perf_counter`` is system-wide on Linux)."""
+    return WallClock(spin_s, origin_perf_s=origin)

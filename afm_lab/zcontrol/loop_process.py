@@ -189,7 +189,7 @@ def host_main(conn, urgent, spec: dict, origin_perf_s: float, parent_pid: int, l
     import logging.handlers
     import signal
 
-    from afm_lab.clock import WallClock
+    from afm_lab.clock import clock_sharing
     from afm_lab.instruments.daq_process import open_daq
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -197,7 +197,7 @@ def host_main(conn, urgent, spec: dict, origin_perf_s: float, parent_pid: int, l
         root = logging.getLogger()
         root.handlers[:] = [logging.handlers.QueueHandler(log_queue)]
         logging.getLogger("afm_lab").setLevel(log_level or logging.WARNING)
-    clock = WallClock(spin_s=HOST_SPIN_S, origin_perf_s=origin_perf_s)
+    clock = clock_sharing(origin_perf_s, spin_s=HOST_SPIN_S)
     try:
         daq = open_daq(spec, clock)
     except BaseException as exc:  # noqa: BLE001 - the parent raises it
@@ -307,7 +307,7 @@ class _Host:
         self._log_queue = ctx.Queue()
         level = logging.getLogger("afm_lab").getEffectiveLevel()
         self._proc = ctx.Process(target=host_main, name=HOST_NAME, daemon=True,
-                                 args=(child_conn, child_urgent, spec, clock.origin_perf_s, os.getpid(),
+                                 args=(child_conn, child_urgent, spec, clock.shared_origin(), os.getpid(),
                                        self._log_queue, level))
         self._lock = threading.Lock()
         self._urgent_lock = threading.Lock()
@@ -482,7 +482,8 @@ def supported(rig) -> bool:
     """True when ``rig``'s loop can run in a process of its own: a wall clock and a DAQ
     that a child process can reach (``instruments.daq_process``)."""
     clock = getattr(rig, "clock", None)
-    if clock is None or getattr(clock, "is_virtual", True) or not hasattr(clock, "origin_perf_s"):
+    shared_origin = getattr(clock, "shared_origin", None)
+    if shared_origin is None or shared_origin() is None:  # a clock another process cannot read
         return False
     return type(_bare_daq(rig)).__name__ in ("SimDaq", "VisaDaq")
 
