@@ -160,6 +160,8 @@ def test_closing_the_rig_ends_the_host_process(wall_rig):
     pid = loop.process_pid
     wall_rig.close()
     assert _gone(pid, 10.0)
+    assert not loop.running and loop.fault is None  # closed, not failed
+    assert loop.report().fault is None
 
 
 def _gone(pid: int, timeout_s: float) -> bool:

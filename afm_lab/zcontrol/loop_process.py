@@ -315,6 +315,7 @@ class _Host:
         self._ids = itertools.count(1)
         self._forget: list[int] = []  # loops dropped by the parent: removed in the host at the next call
         self._dead: str | None = None
+        self.closed = False  # ended by close(): not a fault of its loops
         self._proc.start()
         child_conn.close()
         child_urgent.close()
@@ -426,6 +427,7 @@ class _Host:
                 except (EOFError, OSError):
                     pass
                 self._dead = "the Z loop's process was closed"
+                self.closed = True
         finally:
             if got:
                 self._lock.release()
@@ -632,7 +634,11 @@ class ProcessZLoop(ZLoop):
         weakref.finalize(self, self._host.forget, self._id)
 
     # -- the host gone: the latest answers, the fault said ------------------------
-    def _dead_fault(self, exc: LoopProcessError) -> dict:
+    def _dead_fault(self, exc: LoopProcessError) -> dict | None:
+        """The fault a dead host is; None when it was closed (Rig.close) and had none."""
+        if self._host.closed:
+            status = self._cache.get("status") or {}
+            return status.get("fault")
         return {"type": "LoopProcessError", "message": str(exc), "tick": self._cache.get("ticks"), "t_s": None}
 
     def _cached_call(self, name: str, *args):
@@ -712,14 +718,17 @@ class ProcessZLoop(ZLoop):
         try:
             return self._call("fault")
         except LoopProcessError as exc:
-            return f"LoopProcessError: {exc}"
+            info = self._dead_fault(exc)
+            if info is None:
+                return None
+            return f"{info['type']}: {info['message']}"
 
     @property
     def fault_info(self) -> dict | None:
         try:
             return self._call("fault_info")
         except LoopProcessError as exc:
-            return {"type": "LoopProcessError", "message": str(exc), "tick": None, "t_s": None}
+            return self._dead_fault(exc)
 
     def saturation(self) -> dict:
         return self._cached_call("saturation")
@@ -763,7 +772,8 @@ class ProcessZLoop(ZLoop):
             compute_mean_s=h.get("compute_mean_s", nan), compute_max_s=h.get("compute_max_s", nan),
             error_rms_v=nan, filtered_error_rms_v=nan, z_travel_nm=nan,
             last_output_v=(status.get("controller") or {}).get("last_output_v", nan), saturated_ticks=0,
-            fault=f"LoopProcessError: {exc}", settings=dict(status.get("controller") or {}), fault_info=fault,
+            fault=None if fault is None else f"{fault['type']}: {fault['message']}",
+            settings=dict(status.get("controller") or {}), fault_info=fault,
             saturation=dict(status.get("saturation") or {}))
 
     def next_tick_s(self) -> float | None:
