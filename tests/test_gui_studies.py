@@ -15,6 +15,12 @@ from afm_lab.sim.physics.params import CantileverModel
 from afm_lab.ui.persistence import open_settings
 from afm_lab.ui.session import Session
 from afm_lab.ui.studies_panel import PRESETS, StudiesPanel
+from afm_lab.zcontrol.loop_process import HOST_NAME
+
+
+def study_children() -> list:
+    """The study processes still alive (a Z loop's host of another test's rig is not one)."""
+    return [p for p in multiprocessing.active_children() if p.name != HOST_NAME]
 
 
 @pytest.fixture
@@ -44,7 +50,7 @@ def test_sweep_runs_in_a_study_process_and_matches_the_sim_core(qtbot, panel, tm
     assert [c.label for c in panel.curves] == ["xs=0.4 B=0 forward"]
     # computed in a child process, not on a thread of the GUI's, and no child left
     assert panel.study_pid is not None and panel.study_pid != os.getpid()
-    assert multiprocessing.active_children() == []
+    assert study_children() == []
     expected = amplitude_sweep(CantileverModel(), np.arange(0.95, 1.05 + 1e-9, 0.01), 0.4, 0.0, "forward")
     np.testing.assert_allclose(panel.curves[0].y, expected.amplitude, rtol=1e-9)
     assert panel.table.rowCount() == 1
@@ -179,7 +185,7 @@ def test_a_killed_study_process_is_one_error_line(qtbot, panel):
     (line,) = [m for m in messages if m.startswith("study failed")]
     assert "\n" not in line and "study sweep" in line
     assert panel.run_button.isEnabled() or panel.job.state == "failed"
-    assert multiprocessing.active_children() == []
+    assert study_children() == []
 
 
 def test_closing_the_session_ends_the_study_process(qtbot):
@@ -188,6 +194,6 @@ def test_closing_the_session_ends_the_study_process(qtbot):
     qtbot.addWidget(panel)
     pid = _start_long_study(qtbot, panel)
     session.shutdown()
-    assert multiprocessing.active_children() == []
+    assert study_children() == []
     with pytest.raises(ProcessLookupError):
         os.kill(pid, 0)

@@ -16,8 +16,14 @@ import pytest
 from afm_lab.errors import Cancelled, InputError
 from afm_lab.experiments.studies_run import (DEFAULT_DXS, StudyProcessError, compute_study, run_in_process,
                                              validate_spec)
+from afm_lab.zcontrol.loop_process import HOST_NAME
 
 WAIT_S = 60.0  # a spawned child imports numpy, numba and the physics core first
+
+
+def study_children() -> list:
+    """The study processes still alive (a Z loop's host of another test's rig is not one)."""
+    return [p for p in multiprocessing.active_children() if p.name != HOST_NAME]
 
 
 def _spec(**over):
@@ -38,7 +44,7 @@ def test_study_runs_in_another_process_with_the_same_curves_in_order():
     curves = run_in_process(spec, lambda f, s="": events.append(("progress", f, s)),
                             lambda c: events.append(("partial", c)), threading.Event(), on_started=pids.append)
     assert pids and pids[0] != os.getpid()
-    assert multiprocessing.active_children() == []
+    assert study_children() == []
 
     expected = compute_study(spec, lambda f, s="": None, lambda c: None)
     assert [c.label for c in curves] == [c.label for c in expected]
@@ -61,7 +67,7 @@ def test_a_study_input_error_reaches_the_caller_as_input_error():
     with pytest.raises(InputError) as err:
         run_in_process(spec, lambda f, s="": None, lambda c: None, threading.Event())
     assert err.value.field == "beta"
-    assert multiprocessing.active_children() == []
+    assert study_children() == []
 
 
 def _start_long(cancel: threading.Event):
@@ -87,7 +93,7 @@ def test_cancel_ends_the_child_within_seconds():
     cancel.set()
     with pytest.raises(Cancelled):
         future.result(timeout=10.0)
-    assert multiprocessing.active_children() == []
+    assert study_children() == []
     with pytest.raises(ProcessLookupError):
         os.kill(pid, 0)
 
@@ -99,7 +105,7 @@ def test_a_killed_child_is_one_error_line_naming_the_study():
         future.result(timeout=10.0)
     text = str(err.value)
     assert "\n" not in text and "study sweep" in text and "without a result" in text
-    assert multiprocessing.active_children() == []
+    assert study_children() == []
 
 
 _ORPHAN_PARENT = """

@@ -373,3 +373,33 @@ def test_bridge_drains_each_command_once_with_two_readers():
         view.close()
     finally:
         bridge.close()
+
+
+def _hosts_alive() -> list:
+    import multiprocessing
+
+    from afm_lab.zcontrol.loop_process import HOST_NAME
+    return [p for p in multiprocessing.active_children() if p.name == HOST_NAME]
+
+
+@pytest.mark.parametrize("close_after_s", [0.0, 0.05, 0.3])
+def test_a_rig_closed_while_its_host_starts_on_a_thread_leaves_no_host(close_after_s):
+    # Session.open starts the host on a thread; a session closed at once must not leave a
+    # host behind (Rig.close's closers may run before the thread registers close_host).
+    import threading
+
+    from afm_lab.zcontrol.loop_process import prewarm
+    before = {p.pid for p in _hosts_alive()}
+    rig = build_sim_rig(clock=WallClock(), plant={"tail_periods": 1, "settle_tol_norm": 1e-4})
+    thread = threading.Thread(target=prewarm, args=(rig, "process"))
+    thread.start()
+    time.sleep(close_after_s)
+    rig.close()
+    thread.join(timeout=60)
+    assert not thread.is_alive()
+    deadline = time.monotonic() + 10
+    while [p for p in _hosts_alive() if p.pid not in before] and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert [p for p in _hosts_alive() if p.pid not in before] == []
+    with pytest.raises(LoopProcessError, match="closed"):
+        host_for(rig)

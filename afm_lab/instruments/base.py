@@ -311,6 +311,9 @@ class Rig(Closing):
     #: ``callable(rig)`` run first by ``close`` (a Z loop's host process ends there, its
     #: loops holding Z, before the instruments close).
     closers: list = field(default_factory=list)
+    #: Set when ``close`` begins: a helper started on a thread (the Z loop's host) that
+    #: finds it set ends what it started, since the closers may have run already.
+    closing: bool = field(default=False, init=False, compare=False)
 
     def lease(self, holder: str, *resources: str, cancel=None) -> Lease:
         """Hold ``resources`` (``"generator"``, ``"digitizer"``, ``"z"``,
@@ -342,6 +345,7 @@ class Rig(Closing):
                 self.ownership.safety.release()
 
     def _close_instruments(self) -> None:
+        self.closing = True
         errors = []
         for closer in list(self.closers):
             try:

@@ -509,6 +509,8 @@ def host_for(rig) -> _Host:
                 _HOSTS[id(rig)] = entry
                 return entry[1]
             entry[1].close(timeout_s=1.0)  # dead (or another rig's at a reused id): its threads and pipes go
+        if getattr(rig, "closing", False):
+            raise LoopProcessError("the rig is closed: no Z loop process for it")
         spec = process_spec(rig) if supported(rig) else None
         if spec is None:
             raise InputError("loop_host", "process", "a wall-clock rig with the simulated or a VISA DAQ",
@@ -518,7 +520,12 @@ def host_for(rig) -> _Host:
         closers = getattr(rig, "closers", None)
         if closers is not None and close_host not in closers:
             closers.append(close_host)  # Rig.close ends it first
-        return host
+    if getattr(rig, "closing", False):
+        # Rig.close began while the host started (a prewarm thread): its closers may have
+        # run before close_host was among them, so this host is ended here.
+        close_host(rig)
+        raise LoopProcessError("the rig was closed while its Z loop process started")
+    return host
 
 
 def prewarm(rig, host: str | None = None) -> None:
