@@ -122,6 +122,10 @@ class GilProbe:
         #: Where the GUI thread was while its event loop had not run for ``gui_block_ms``.
         self.gui_blame: dict[str, float] = {}
         self.worst_s = 0.0
+        #: The GUI thread's blocks longer than ``gui_block_ms``: (start s after the
+        #: probe began, length s, {stack of the GUI thread: samples}, {other busy threads: samples}).
+        self.episodes: list[tuple[float, float, dict[str, int], dict[str, int]]] = []
+        self._t0 = time.perf_counter()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="gil-probe", daemon=True)
         self._thread.start()
@@ -133,17 +137,40 @@ class GilProbe:
         me = threading.get_ident()
         names = {}
         main = threading.main_thread().ident
+        episode = None
         while not self._stop.is_set():
             t0 = time.perf_counter()
             time.sleep(0.001)
             t1 = time.perf_counter()
             late = t1 - t0 - 0.001
-            if self.gui_probe is not None and t1 - self.gui_probe.last_tick_s > self.gui_block_s:
-                frame = sys._current_frames().get(main)
+            blocked = self.gui_probe is not None and t1 - self.gui_probe.last_tick_s > self.gui_block_s
+            if blocked:
+                frames = sys._current_frames()
+                if any(ident not in names for ident in frames):
+                    names = {t.ident: t.name for t in threading.enumerate()}
+                frame = frames.get(main)
                 if frame is not None:
                     stack = traceback.extract_stack(frame, limit=3)
                     where = " < ".join(f"{os.path.basename(f.filename)}:{f.lineno} {f.name}" for f in stack[::-1])
                     self.gui_blame[where] = self.gui_blame.get(where, 0.0) + (t1 - t0)
+                    if episode is None:
+                        episode = (self.gui_probe.last_tick_s - self._t0, {}, {})
+                    deep = traceback.extract_stack(frame, limit=8)
+                    key = " < ".join(f"{os.path.basename(f.filename)}:{f.lineno} {f.name}" for f in deep[::-1])
+                    episode[1][key] = episode[1].get(key, 0) + 1
+                    for ident, other in frames.items():
+                        if ident in (me, main):
+                            continue
+                        top = traceback.extract_stack(other, limit=1)[-1]
+                        if os.path.basename(top.filename) in _WAITING_FILES or top.name in _WAITING_FUNCS:
+                            continue
+                        name = names.get(ident, ident)
+                        k = f"{name}: {os.path.basename(top.filename)}:{top.lineno} {top.name}"
+                        episode[2][k] = episode[2].get(k, 0) + 1
+            elif episode is not None:
+                length = self.gui_probe.last_tick_s - self._t0 - episode[0]
+                self.episodes.append((episode[0], length, episode[1], episode[2]))
+                episode = None
             if late < self.late_s:
                 continue
             self.worst_s = max(self.worst_s, late)
@@ -174,6 +201,15 @@ class GilProbe:
                   f"(seconds, innermost frame first, top {n}):")
             for where, secs in sorted(self.gui_blame.items(), key=lambda kv: -kv[1])[:n]:
                 print(f"  {secs:7.2f} s  {where}")
+            worst = sorted(self.episodes, key=lambda e: -e[1])[:5]
+            print(f"GUI blocks: {len(self.episodes)} longer than {1e3 * self.gui_block_s:.0f} ms; the longest "
+                  f"(start s, length ms; the GUI thread's stacks, then other busy threads, by samples):")
+            for start, length, gui_stacks, others in worst:
+                print(f"  at {start:8.2f} s: {1e3 * length:6.0f} ms")
+                for key, count in sorted(gui_stacks.items(), key=lambda kv: -kv[1])[:3]:
+                    print(f"      GUI {count:4d}x {key}")
+                for key, count in sorted(others.items(), key=lambda kv: -kv[1])[:4]:
+                    print(f"      bg  {count:4d}x {key}")
 
 
 def engage(gui: Gui, probe: Probe, handover_s: float, timeout_s: float) -> tuple[object | None, float, str]:

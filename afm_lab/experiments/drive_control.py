@@ -244,6 +244,11 @@ class DriveControl:
         self._queued, self._queued_slot = wf, nxt
         return nxt
 
+    def _plant_lag_s(self) -> float:
+        lag = getattr(self.rig, "plant_lag_s", None)
+        value = lag() if lag is not None else None
+        return 0.0 if value is None else float(value)
+
     def switch(self, sleep=None, wait: bool = True):
         """Play the queued waveform; returns it.
 
@@ -272,7 +277,9 @@ class DriveControl:
         waited = 0.0
         step = record_s / 8.0
         while gen.playing() != nxt:
-            if waited > 3.0 * record_s + 1e-3:
+            # A simulated plant behind real time switches that much later (its read-back
+            # is at the plant's time): its lag is allowed on top of the three records.
+            if waited > 3.0 * record_s + 1e-3 + self._plant_lag_s():
                 raise InstrumentTimeout(f"generator did not switch to {nxt!r} within {waited:.4g} s")
             sleep(step)
             waited += step

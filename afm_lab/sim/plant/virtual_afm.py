@@ -171,6 +171,10 @@ class VirtualAFM:
         #: The cantilever, the generation playing, the capture and the plant time.
         self._stepper = PlantStepper(cfg, t0, self._gap_norm_at)
         self._latest: tuple[float, float] = (t0, 0.0)
+        #: (playing, queued) waveform names as of the latest integrated instant, published
+        #: with ``_latest`` while the pacer runs: the generator's read-back answers from it
+        #: without the lock (a GUI thread never waits for, or does, an integration).
+        self._player_seen: tuple[str | None, str | None] = (None, None)
         self._bridge = None  # z_bridge.ZBridge once a Z loop's process uses the plant
         # The pacer (wall clock): while it runs (`_paced`) the DAQ side never takes
         # `lock`. `_pacer_guard` orders start/stop; `_users` counts attached instruments.
@@ -302,12 +306,20 @@ class VirtualAFM:
         an integration ends), in this process and to a Z loop's process (``z_bridge``)."""
         latest = (self._stepper.t_s, float(self._stepper.state[sk.ST_MS]))
         self._latest = latest
+        if self._paced:
+            self._publish_player()
         bridge = self._bridge
         if bridge is not None:
             cfg = self.config
             bridge.publish(latest[0], latest[1], self._a0_nm / cfg.photodiode_nm_per_v, self.error_setpoint_v,
                            cfg.error_noise_v, cfg.quantize)
             bridge.set_latest_z_v(self._z_cmd_v)
+
+    def _publish_player(self) -> None:
+        """Publish what the generation plays and queues at the plant time (caller holds
+        the lock)."""
+        gen = self._stepper.gen
+        self._player_seen = (None, None) if gen is None else (gen.player.playing(), gen.player.queued())
 
     # ================================================================ DAQ bridge (a Z loop's process)
     def open_z_bridge(self) -> str:
@@ -380,6 +392,8 @@ class VirtualAFM:
         when it runs already or on a virtual clock (there reads integrate up to now)."""
         if self.clock.is_virtual:
             return
+        with self.lock:
+            self._publish_player()  # read back from here on, until the pacer publishes
         with self._pacer_guard:
             if self._pacer is not None:
                 return
@@ -796,6 +810,7 @@ class VirtualAFM:
             with self._z_lock:
                 self._gen_stop = None
             self._stepper.start_generation(player, sample_rate_hz, gain_v)
+            self._publish_player()
 
     def stop_generation(self, idle_sample_rate_hz: float | None = None) -> None:
         """The generator stops now (output 0 V), at the clock time of the call. Like an
@@ -815,6 +830,7 @@ class VirtualAFM:
             with self._z_lock:
                 self._gen_stop = None
             self._stepper.stop_generation(idle_sample_rate_hz)
+            self._publish_player()
 
     def send_trigger(self, index: int) -> None:
         """Software script trigger, latched now."""
@@ -822,15 +838,23 @@ class VirtualAFM:
             self._sync_now()
             if self._stepper.gen is not None:
                 self._stepper.gen.player.latch(index)
+            self._publish_player()
 
     def playing(self) -> str | None:
-        """Waveform being output now (None when stopped or holding)."""
+        """Waveform being output now (None when stopped or holding). While the pacer runs:
+        at the latest integrated instant (``realtime_status``'s ``plant_time_s``),
+        without the lock; otherwise the plant is integrated up to now first."""
+        if self._paced:
+            return None if self._gen_stop is not None else self._player_seen[0]
         with self.lock:
             self._sync_now()
             return self._stepper.gen.player.playing() if self._stepper.gen is not None else None
 
     def queued(self) -> str | None:
-        """Waveform the player switches to after the current run (``FgenPlayer.queued``)."""
+        """Waveform the player switches to after the current run (``FgenPlayer.queued``);
+        like ``playing``, from the published state while the pacer runs."""
+        if self._paced:
+            return None if self._gen_stop is not None else self._player_seen[1]
         with self.lock:
             self._sync_now()
             return self._stepper.gen.player.queued() if self._stepper.gen is not None else None
