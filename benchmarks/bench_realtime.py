@@ -48,6 +48,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -103,7 +104,17 @@ def overrun_causes(loop, t_from_s: float, t_to_s: float) -> dict:
 
 #: Frames of a thread that is waiting (not a GIL holder): left out of the GIL probe's list.
 _WAITING_FILES = {"threading.py", "queue.py", "selectors.py", "thread.py"}
-_WAITING_FUNCS = {"run_for", "wait_until", "acquire", "wait"}
+_WAITING_FUNCS = {"run_for", "wait_until", "acquire", "wait", "_recv", "_recv_bytes", "poll", "select"}
+
+
+def _schedstat(tid: int) -> tuple[int, ...]:
+    """(ns on a CPU, ns runnable but waiting for one, time slices) of thread ``tid``
+    (Linux ``/proc/self/task/<tid>/schedstat``); () elsewhere."""
+    try:
+        with open(f"/proc/self/task/{tid}/schedstat") as f:
+            return tuple(int(v) for v in f.read().split())
+    except (OSError, ValueError):
+        return ()
 
 
 class GilProbe:
@@ -124,7 +135,7 @@ class GilProbe:
         self.worst_s = 0.0
         #: The GUI thread's blocks longer than ``gui_block_ms``: (start s after the
         #: probe began, length s, {stack of the GUI thread: samples}, {other busy threads: samples}).
-        self.episodes: list[tuple[float, float, dict[str, int], dict[str, int]]] = []
+        self.episodes: list[tuple] = []
         self._t0 = time.perf_counter()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="gil-probe", daemon=True)
@@ -138,6 +149,7 @@ class GilProbe:
         names = {}
         main = threading.main_thread().ident
         episode = None
+        main_tid = threading.main_thread().native_id
         while not self._stop.is_set():
             t0 = time.perf_counter()
             time.sleep(0.001)
@@ -154,7 +166,7 @@ class GilProbe:
                     where = " < ".join(f"{os.path.basename(f.filename)}:{f.lineno} {f.name}" for f in stack[::-1])
                     self.gui_blame[where] = self.gui_blame.get(where, 0.0) + (t1 - t0)
                     if episode is None:
-                        episode = (self.gui_probe.last_tick_s - self._t0, {}, {})
+                        episode = (self.gui_probe.last_tick_s - self._t0, {}, {}, _schedstat(main_tid))
                     deep = traceback.extract_stack(frame, limit=8)
                     key = " < ".join(f"{os.path.basename(f.filename)}:{f.lineno} {f.name}" for f in deep[::-1])
                     episode[1][key] = episode[1].get(key, 0) + 1
@@ -169,7 +181,9 @@ class GilProbe:
                         episode[2][k] = episode[2].get(k, 0) + 1
             elif episode is not None:
                 length = self.gui_probe.last_tick_s - self._t0 - episode[0]
-                self.episodes.append((episode[0], length, episode[1], episode[2]))
+                now = _schedstat(main_tid)
+                spent = tuple(b - a for a, b in zip(episode[3], now)) if episode[3] and now else ()
+                self.episodes.append((episode[0], length, episode[1], episode[2], spent))
                 episode = None
             if late < self.late_s:
                 continue
@@ -204,8 +218,10 @@ class GilProbe:
             worst = sorted(self.episodes, key=lambda e: -e[1])[:5]
             print(f"GUI blocks: {len(self.episodes)} longer than {1e3 * self.gui_block_s:.0f} ms; the longest "
                   f"(start s, length ms; the GUI thread's stacks, then other busy threads, by samples):")
-            for start, length, gui_stacks, others in worst:
-                print(f"  at {start:8.2f} s: {1e3 * length:6.0f} ms")
+            for start, length, gui_stacks, others, spent in worst:
+                sched = (f" (GUI thread on a CPU {spent[0] * 1e-6:.0f} ms, waiting for one {spent[1] * 1e-6:.0f} ms, "
+                         f"asleep (GIL, I/O) the rest)" if spent else "")
+                print(f"  at {start:8.2f} s: {1e3 * length:6.0f} ms{sched}")
                 for key, count in sorted(gui_stacks.items(), key=lambda kv: -kv[1])[:3]:
                     print(f"      GUI {count:4d}x {key}")
                 for key, count in sorted(others.items(), key=lambda kv: -kv[1])[:4]:
@@ -339,6 +355,8 @@ def main() -> int:
     ap.add_argument("--handover-s", type=float, default=2.0, help="the approach's hand-over time (s)")
     ap.add_argument("--approach-timeout-s", type=float, default=600.0, help="give up engaging after this (s)")
     ap.add_argument("--no-burner", action="store_true", help="without the extra CPU-bound process")
+    ap.add_argument("--profile-gui", action="store_true",
+                    help="profile the GUI thread's Python work during the window (cProfile; slows it)")
     ap.add_argument("--diagnose", action="store_true",
                     help="also run a 1 ms GIL/CPU probe thread and print where the other threads were when it woke late")
     args = ap.parse_args()
@@ -354,6 +372,7 @@ def main() -> int:
     burner = None
     gui = None
     gil = None
+    profiler = None
     out: dict = {}
     cli: dict = {}
     try:
@@ -379,12 +398,21 @@ def main() -> int:
                                 text=True)
         lags: list[float] = []
         t_from = rig.clock.now()
+        gui_sched_from = _schedstat(threading.main_thread().native_id)
+        if args.profile_gui:
+            import cProfile
+
+            profiler = cProfile.Profile()
+            profiler.enable()  # this thread only: the GUI thread's Python work
         late_parts = []
         end = time.perf_counter() + args.duration_s
         while time.perf_counter() < end:
             late_parts.append(probe.run_for(min(LAG_EVERY_S, max(end - time.perf_counter(), 0.001))))
             lags.append(rig.clock.now() - getattr(rig.plant, "time_s", rig.clock.now()))
         t_to = rig.clock.now()
+        if profiler is not None:
+            profiler.disable()
+        gui_sched = [b - a for a, b in zip(gui_sched_from, _schedstat(threading.main_thread().native_id))]
         load.stop()
         try:
             bare_out = json.loads(bare.communicate(timeout=30)[0])
@@ -422,6 +450,8 @@ def main() -> int:
             "overruns_after_long_tick": causes["after_long_tick"],
             "overruns_late_wakeup": causes["late_wakeup"],
             "plant_lag_max_s": max(lags) if lags else math.nan,
+            "gui_thread_cpu_s": gui_sched[0] * 1e-9 if gui_sched else math.nan,
+            "gui_thread_runqueue_s": gui_sched[1] * 1e-9 if gui_sched else math.nan,
             "records": load.counts["records"],
             "sweeps": load.counts["sweeps"],
             "studies": load.counts["studies"],
@@ -464,6 +494,11 @@ def main() -> int:
           f"after an on-time tick (late wake-up): {out['overruns_late_wakeup']}")
     if gil is not None:
         gil.report()
+    if profiler is not None:
+        import pstats
+
+        print("GUI thread's Python work during the window (cProfile, top 30 by own time):")
+        pstats.Stats(profiler, stream=sys.stdout).sort_stats("tottime").print_stats(30)
     for key, unit in (("overruns", ""), ("period_p99_error_ms", " ms"), ("period_max_error_ms", " ms"),
                       ("gui_latency_p99_ms", " ms"), ("gui_block_max_ms", " ms")):
         good = check(key, out[key])

@@ -210,10 +210,13 @@ class MainWindow(QMainWindow):
             QTimer.singleShot(0, self._show_backend_problem)
         # A box of the window closing gives the window back the activation (offscreen and
         # on some platforms nothing does): the STOP keys are application shortcuts and
-        # reach STOP only while one of the application's windows is active.
+        # reach STOP only while one of the application's windows is active. A box gets
+        # an event filter when it takes the focus (the focus-window signal), not the
+        # application: an application-wide filter calls Python, and takes the GIL, for
+        # every event of the application.
         app = QApplication.instance()
         if app is not None:
-            app.installEventFilter(self)
+            app.focusWindowChanged.connect(self._on_focus_window)
         self.refresh_status()
         # The window's long-lived objects out of later full collections (gui_gc.freeze).
         gui_gc.freeze()
@@ -481,8 +484,20 @@ class MainWindow(QMainWindow):
             return True
         return super().event(event)
 
+    @Slot(object)
+    def _on_focus_window(self, window) -> None:
+        """A box of this window that takes the focus is watched (``eventFilter``) until
+        it hides."""
+        if window is None:
+            return
+        box = next((w for w in QApplication.topLevelWidgets()
+                    if isinstance(w, QDialog) and w.windowHandle() is window), None)
+        if box is not None and self._owns(box) and not box.property("afm_watched"):
+            box.setProperty("afm_watched", True)
+            box.installEventFilter(self)
+
     def eventFilter(self, watched, event) -> bool:  # noqa: N802 - Qt name
-        if event.type() == QEvent.Hide and isinstance(watched, QDialog) and self._owns(watched):
+        if event.type() == QEvent.Hide and isinstance(watched, QDialog):
             QTimer.singleShot(0, self._reactivate)
         return False
 
@@ -611,7 +626,10 @@ class MainWindow(QMainWindow):
         self.status_timer.stop()
         app = QApplication.instance()
         if app is not None:
-            app.removeEventFilter(self)
+            try:
+                app.focusWindowChanged.disconnect(self._on_focus_window)
+            except (RuntimeError, TypeError):  # not connected
+                pass
         # Procedures first (they make the rig safe and finalize their run files), then
         # each panel's own stop/save, then the rest of the safe order in the session
         # (Z loop holding Z, drive off, instruments closed); the window state last.
