@@ -200,6 +200,11 @@ class FgenPlayer:
             return float(nxt.samples[0])
         return nxt.value
 
+    def position_key(self) -> tuple:
+        """Where the player is in its script, record offsets aside: equal keys give equal
+        ``playing()`` and ``queued()`` (a cheap test before computing ``queued`` again)."""
+        return (id(self._current), tuple((f.index, f.passes_left) for f in self._frames), frozenset(self._latched))
+
     def queued(self) -> str | None:
         """The waveform output after the current run ends: at the next script trigger
         for a record held by ``repeat until``, else when the run ends by itself (None

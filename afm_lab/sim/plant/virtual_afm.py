@@ -175,6 +175,7 @@ class VirtualAFM:
         #: with ``_latest`` while the pacer runs: the generator's read-back answers from it
         #: without the lock (a GUI thread never waits for, or does, an integration).
         self._player_seen: tuple[str | None, str | None] = (None, None)
+        self._player_key: tuple | None = None
         self._bridge = None  # z_bridge.ZBridge once a Z loop's process uses the plant
         # The pacer (wall clock): while it runs (`_paced`) the DAQ side never takes
         # `lock`. `_pacer_guard` orders start/stop; `_users` counts attached instruments.
@@ -319,7 +320,12 @@ class VirtualAFM:
         """Publish what the generation plays and queues at the plant time (caller holds
         the lock)."""
         gen = self._stepper.gen
-        self._player_seen = (None, None) if gen is None else (gen.player.playing(), gen.player.queued())
+        if gen is None:
+            self._player_seen, self._player_key = (None, None), None
+            return
+        key = (id(gen.player), gen.player.position_key())
+        if key != self._player_key:  # queued() walks a copy of the script: only when it moved
+            self._player_seen, self._player_key = (gen.player.playing(), gen.player.queued()), key
 
     # ================================================================ DAQ bridge (a Z loop's process)
     def open_z_bridge(self) -> str:
@@ -810,6 +816,7 @@ class VirtualAFM:
             with self._z_lock:
                 self._gen_stop = None
             self._stepper.start_generation(player, sample_rate_hz, gain_v)
+            self._player_key = None  # a new player may reuse the old one's id
             self._publish_player()
 
     def stop_generation(self, idle_sample_rate_hz: float | None = None) -> None:
