@@ -497,8 +497,10 @@ def main() -> int:
     if profiler is not None:
         import pstats
 
-        print("GUI thread's Python work during the window (cProfile, top 30 by own time):")
-        pstats.Stats(profiler, stream=sys.stdout).sort_stats("tottime").print_stats(30)
+        print("GUI thread's Python work during the window (cProfile, top 30 by own time, top 45 by cumulative time):")
+        stats = pstats.Stats(profiler, stream=sys.stdout)
+        stats.sort_stats("tottime").print_stats(30)
+        stats.sort_stats("cumulative").print_stats(45)
     for key, unit in (("overruns", ""), ("period_p99_error_ms", " ms"), ("period_max_error_ms", " ms"),
                       ("gui_latency_p99_ms", " ms"), ("gui_block_max_ms", " ms")):
         good = check(key, out[key])

@@ -99,7 +99,7 @@ def test_spectrum_peaks_at_the_drive_harmonics_and_the_lockin_reads_the_raw_reco
     floor = np.median(y[near_2f])
     assert y[near_2f].max() > floor + 20  # the 2f line stands > 20 dB above the floor
     # the drive's harmonics are marked and labelled; f and 2f (both in the drive) solid
-    labels = {line.label.format: line for line in panel.harmonic_lines}
+    labels = {line.label.format: line for line in panel.harmonic_lines if line.isVisible()}
     assert set(labels) == {"f", "2f", "3f", "4f"}
     assert labels["f"].value() == pytest.approx(f) and labels["2f"].value() == pytest.approx(2 * f)
     assert labels["2f"].pen.style() == Qt.SolidLine and labels["3f"].pen.style() == Qt.DashLine

@@ -403,3 +403,42 @@ def test_a_rig_closed_while_its_host_starts_on_a_thread_leaves_no_host(close_aft
     assert [p for p in _hosts_alive() if p.pid not in before] == []
     with pytest.raises(LoopProcessError, match="closed"):
         host_for(rig)
+
+
+def test_gui_thread_reads_share_one_round_trip_and_an_action_makes_them_fresh(wall_rig, monkeypatch):
+    import threading
+
+    from afm_lab.zcontrol import loop_process
+
+    loop = new_zloop(wall_rig, ZController.from_pi(0.05, 0.04))
+    loop.start()
+    try:
+        calls = []
+        real = loop._host.call
+        monkeypatch.setattr(loop._host, "call", lambda *a, **k: (calls.append(a[2]), real(*a, **k))[1])
+        monkeypatch.setattr(loop_process, "READ_MAX_AGE_S", 60.0)  # this test's reads: all within one age
+        loop._reads_changed()
+        for _ in range(5):  # what the panels and the status bar ask each refresh
+            assert loop.running and loop.controller.enabled and loop.fault is None
+            assert loop.ticks >= 0 and "overruns" in loop.health() and loop.saturation() is not None
+            loop.status()
+            loop.controller.last_output_v
+        assert calls == ["__reads__"]
+        h = loop.health()
+        h["overruns"] = -1  # a caller's own copy
+        assert loop.health()["overruns"] != -1
+
+        ref_v = loop.controller.reference_v
+        loop.controller.set_reference_v(ref_v + 0.01)  # an action: the next read asks again
+        assert loop.controller.reference_v == pytest.approx(ref_v + 0.01)
+        loop.hold()
+        assert not loop.controller.enabled
+
+        seen = []  # another thread (a procedure) asks the host each time
+        del calls[:]
+        t = threading.Thread(target=lambda: seen.extend([loop.running, loop.running, loop.ticks]))
+        t.start()
+        t.join(10)
+        assert calls == ["running", "running", "ticks"] and seen[0] is True
+    finally:
+        loop.stop()

@@ -577,17 +577,22 @@ class AcquisitionPanel(Panel):
     def _set_harmonic_lines(self, spec: HarmonicSpectrum | None, drive_harmonics: tuple[int, ...]) -> None:
         """Vertical lines at the drive's harmonics, labelled f, 2f, ...: solid where the
         generator reported the drive has a component, dashed elsewhere."""
-        for line in self.harmonic_lines:
-            self.spectrum_plot.removeItem(line)
-        self.harmonic_lines = []
-        if spec is None:
-            return
-        for n, line_hz in spec.harmonics:
-            style = Qt.SolidLine if n in drive_harmonics else Qt.DashLine
-            line = pg.InfiniteLine(line_hz, angle=90, movable=False, pen=pg.mkPen(plots.color(1), width=1, style=style),
-                                   label=_harmonic_name(n), labelOpts={"position": 0.92, "color": plots.color(1)})
+        harmonics = list(spec.harmonics) if spec is not None else []
+        # The lines are kept and moved, not made again for every record: a labelled line
+        # costs a few ms to build on the GUI thread.
+        while len(self.harmonic_lines) < len(harmonics):
+            line = pg.InfiniteLine(0.0, angle=90, movable=False, label="",
+                                   labelOpts={"position": 0.92, "color": plots.color(1)})
             self.spectrum_plot.addItem(line, ignoreBounds=True)
             self.harmonic_lines.append(line)
+        for line, (n, line_hz) in zip(self.harmonic_lines, harmonics):
+            style = Qt.SolidLine if n in drive_harmonics else Qt.DashLine
+            line.setPen(pg.mkPen(plots.color(1), width=1, style=style))
+            line.setValue(line_hz)
+            line.label.setFormat(_harmonic_name(n))
+            line.show()
+        for line in self.harmonic_lines[len(harmonics):]:
+            line.hide()
 
     def _update_lockin(self, i0: int, i1: int) -> None:
         """The lock-in readouts over samples ``i0:i1`` (two look-ups per harmonic)."""

@@ -91,10 +91,11 @@ def set_curve(item: pg.PlotDataItem, x, y) -> None:
     item.setData(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
 
 
-#: Most points handed to a plot item per curve (the envelope of 8192 bins: each bin's
-#: maximum and minimum; a 4K screen is 3840 px wide). A longer curve is min/max
-#: decimated on the worker that produced it, so the GUI thread sets small arrays only.
-CURVE_POINTS = 16384
+#: Most points handed to a plot item per curve (the envelope of 4096 bins: each bin's
+#: maximum and minimum, a bin per pixel column of a plot as wide as a 4K screen, 3840
+#: px). A longer curve is min/max decimated on the worker that produced it, so the GUI
+#: thread sets small arrays only; twice the bins doubled the paint time of a record.
+CURVE_POINTS = 8192
 
 
 def decimate_minmax(x, y, max_points: int = CURVE_POINTS) -> tuple[np.ndarray, np.ndarray]:

@@ -83,6 +83,13 @@ _SNAPSHOT_PROPS = ("enabled", "step_v", "last_output_v", "reference_v", "nm_per_
                    "period_s")
 _CTL_CALLS = frozenset({"enable", "hold", "add_step_nm", "set_step_v", "set_reference_v", "settings",
                         "set_filter_tau_s", "check_step_v"})
+#: Reads made on the main (GUI) thread within this age share one round trip to the host
+#: (``__reads__``: the panels and the status bar ask several each refresh, and each
+#: round trip waits for the host to be scheduled). Any action through the loop or its
+#: controller clears them; other threads (procedures) always ask the host. Seconds.
+READ_MAX_AGE_S = 0.1
+#: What one ``__reads__`` round trip answers (the loop's; the controller's under "controller").
+_READS = frozenset({"running", "ticks", "fault", "fault_info", "health", "status", "saturation"})
 
 
 class LoopProcessError(InstrumentError):
@@ -268,6 +275,11 @@ def _serve(serving: _Serving, msg: tuple) -> tuple:
             return seq, "ok", None
         loop = loops[loop_id]
         if target == "loop":
+            if name == "__reads__":
+                reads = {n: getattr(loop, n) for n in _READS & _LOOP_PROPS}
+                reads.update({n: getattr(loop, n)() for n in _READS - _LOOP_PROPS})
+                reads["controller"] = {n: getattr(loop.controller, n) for n in _CTL_PROPS}
+                return seq, "ok", reads
             if name in _LOOP_PROPS:
                 return seq, "ok", getattr(loop, name)
             if name == "start":
@@ -565,15 +577,19 @@ class RemoteController:
     answered there (``settings()``, ``enabled``, ``last_output_v``, ``set_reference_v``,
     ``add_step_nm``, ...), so they describe the controller in effect."""
 
-    def __init__(self, host: _Host, loop_id: int) -> None:
+    def __init__(self, host: _Host, loop_id: int, reads=None, changed=None) -> None:
         self._host = host
         self._id = loop_id
         self._cache: dict = {}  # the latest reads: what a closed or dead host last said
+        self._reads = reads  # the loop's shared GUI-thread reads (None: none), ``changed`` clears them
+        self._changed = changed
 
     def __getattr__(self, name: str):
         if name in _CTL_PROPS:
             try:
-                value = self._host.call(self._id, "controller", name)
+                shared = self._reads() if self._reads is not None else None
+                value = shared["controller"][name] if shared is not None else \
+                    self._host.call(self._id, "controller", name)
             except LoopProcessError:
                 if name in self._cache:
                     return self._cache[name]
@@ -583,8 +599,17 @@ class RemoteController:
         if name == "settings":
             return self._settings
         if name in _CTL_CALLS:
-            return lambda *args, **kwargs: self._host.call(self._id, "controller", name, *args, **kwargs)
+            return lambda *args, **kwargs: self._act(name, *args, **kwargs)
         raise AttributeError(name)
+
+    def _act(self, name: str, *args, **kwargs):
+        if self._changed is not None:
+            self._changed()
+        try:
+            return self._host.call(self._id, "controller", name, *args, **kwargs)
+        finally:
+            if self._changed is not None:
+                self._changed()
 
     def _settings(self) -> dict:
         try:
@@ -635,9 +660,28 @@ class ProcessZLoop(ZLoop):
                                gil_switch_interval_s=gil_switch_interval_s, realtime_priority=realtime_priority,
                                timeout_s=START_TIMEOUT_S)
         self.period_s = float(info["period_s"])
-        self.controller: RemoteController = RemoteController(self._host, self._id)  # type: ignore[assignment]
+        self._shared: tuple[float, dict] | None = None  # (monotonic s, __reads__) for the GUI thread
+        self.controller: RemoteController = RemoteController(  # type: ignore[assignment]
+            self._host, self._id, reads=self._shared_reads, changed=self._reads_changed)
         self.process_pid = self._host.pid
         self._cache: dict = {}  # the latest answers, given again once the host is dead
+
+    # -- the GUI thread's reads: one round trip per READ_MAX_AGE_S ------------------
+    def _shared_reads(self) -> dict | None:
+        """Every read of ``_READS`` in one answer, at most ``READ_MAX_AGE_S`` old, on the
+        main thread; None on any other thread (it asks the host each time)."""
+        if threading.current_thread() is not threading.main_thread():
+            return None
+        shared = self._shared
+        now = time.monotonic()
+        if shared is not None and now - shared[0] <= READ_MAX_AGE_S:
+            return shared[1]
+        reads = self._host.call(self._id, "loop", "__reads__")
+        self._shared = (now, reads)
+        return reads
+
+    def _reads_changed(self) -> None:
+        self._shared = None
         weakref.finalize(self, self._host.forget, self._id)
 
     # -- the host gone: the latest answers, the fault said ------------------------
@@ -650,7 +694,12 @@ class ProcessZLoop(ZLoop):
 
     def _cached_call(self, name: str, *args):
         try:
-            value = self._call(name, *args)
+            shared = self._shared_reads() if name in _READS and not args else None
+            if shared is not None:
+                value = shared[name]
+                value = dict(value) if isinstance(value, dict) else value  # each caller its own
+            else:
+                value = self._call(name, *args)
         except LoopProcessError as exc:
             if name not in self._cache:
                 raise
@@ -667,6 +716,7 @@ class ProcessZLoop(ZLoop):
         """Freeze the controller (STOP's first move), through the host's urgent thread:
         never behind another call. A dead or silent host cannot move Z any more: logged,
         and the loop leaves the rig's running loops."""
+        self._shared = None
         try:
             self._host.urgent(self._id, "hold")
         except LoopProcessError as exc:
@@ -676,6 +726,7 @@ class ProcessZLoop(ZLoop):
     disable = hold
 
     def _cancel_ticks(self) -> None:
+        self._shared = None
         try:
             self._host.urgent(self._id, "cancel")
         except LoopProcessError:
@@ -687,7 +738,13 @@ class ProcessZLoop(ZLoop):
             ownership.loops.discard(self)
 
     def _call(self, name: str, *args, **kwargs):
-        return self._host.call(self._id, "loop", name, *args, **kwargs)
+        if name in _READS:
+            return self._host.call(self._id, "loop", name, *args, **kwargs)
+        self._shared = None  # an action: the shared reads are out of date, before and after it
+        try:
+            return self._host.call(self._id, "loop", name, *args, **kwargs)
+        finally:
+            self._shared = None
 
     # -- engine: in the host -------------------------------------------------------
     def _start_ticks(self, enabled: bool) -> None:
@@ -712,7 +769,8 @@ class ProcessZLoop(ZLoop):
     @property
     def running(self) -> bool:
         try:
-            return bool(self._call("running"))
+            shared = self._shared_reads()
+            return bool(shared["running"] if shared is not None else self._call("running"))
         except LoopProcessError:
             return False
 
@@ -723,7 +781,8 @@ class ProcessZLoop(ZLoop):
     @property
     def fault(self) -> str | None:
         try:
-            return self._call("fault")
+            shared = self._shared_reads()
+            return shared["fault"] if shared is not None else self._call("fault")
         except LoopProcessError as exc:
             info = self._dead_fault(exc)
             if info is None:
@@ -733,7 +792,8 @@ class ProcessZLoop(ZLoop):
     @property
     def fault_info(self) -> dict | None:
         try:
-            return self._call("fault_info")
+            shared = self._shared_reads()
+            return shared["fault_info"] if shared is not None else self._call("fault_info")
         except LoopProcessError as exc:
             return self._dead_fault(exc)
 
