@@ -70,3 +70,12 @@ def test_read_back_follows_the_trigger_once_the_plant_has_integrated_the_switch(
         assert not pb.running and pb.playing is None
     finally:
         rig.close()
+
+
+def test_capture_arrays_start_zeroed_at_every_size():
+    import numpy as np
+
+    from afm_lab.sim.plant.capture import _zeros
+    for n in (0, 1, 7, 1 << 16, (1 << 16) + 3, 4_000_000):
+        z = _zeros(n)
+        assert z.shape == (n,) and z.dtype == np.float64 and not z.any()

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 from scipy.signal import lfilter
 
 #: Simulated time per digitizer chunk, s: a record is integrated in chunks of this length
@@ -22,12 +23,18 @@ PHOTODIODE_CHANNEL = "0"
 DRIVE_MONITOR_CHANNEL = "1"
 
 
+@njit("void(float64[::1])", cache=True, nogil=True)
+def _fill_zero(out):  # pragma: no cover - compiled
+    for i in range(out.size):
+        out[i] = 0.0
+
+
 def _zeros(n: int) -> np.ndarray:
-    """``np.zeros(n)`` zeroed in pieces: a 32 MB ``np.zeros`` served from the heap is one
-    memset with the GIL held (5 ms, measured), a piece of ``CONVERT_PIECE`` is ~50 us."""
+    """``np.zeros(n)`` zeroed without the GIL: a 32 MB ``np.zeros`` served from the heap
+    is one memset with the GIL held (5 ms, measured); zeroing it in numpy pieces still
+    took the page faults of fresh memory with the GIL held (tens of ms under load)."""
     out = np.empty(n)
-    for a in range(0, n, CONVERT_PIECE):
-        out[a:a + CONVERT_PIECE] = 0.0
+    _fill_zero(out)
     return out
 
 
