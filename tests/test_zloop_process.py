@@ -442,3 +442,24 @@ def test_gui_thread_reads_share_one_round_trip_and_an_action_makes_them_fresh(wa
         assert calls == ["running", "running", "ticks"] and seen[0] is True
     finally:
         loop.stop()
+
+
+def test_a_dropped_loop_is_freed_at_once_and_forgotten_in_the_host_once(wall_rig):
+    import gc
+    import weakref
+
+    loop = new_zloop(wall_rig, ZController.from_pi(0.05, 0.04))
+    host = loop._host
+    loop.start()
+    for _ in range(3):  # controller actions and GUI-thread reads
+        loop.controller.set_reference_v(loop.controller.reference_v)
+        assert loop.running
+    loop.stop()
+    loop_id, ref = loop._id, weakref.ref(loop)
+    gc.disable()  # freed by its reference count: no cycle through its controller
+    try:
+        del loop
+        assert ref() is None
+    finally:
+        gc.enable()
+    assert host._forget.count(loop_id) == 1

@@ -64,6 +64,9 @@ EXPANDED_CYCLES = 30
 LOCKIN_HARMONICS = (1, 2)
 #: Harmonics of the drive marked in the spectrum view (f, 2f, 3f, 4f).
 SPECTRUM_HARMONICS = 4
+#: Frequency bins of the record's spectrum (its Welch segment: the resolution bandwidth);
+#: a choice of the analysis, not of the plot (``plots.CURVE_POINTS`` bounds what is drawn).
+SPECTRUM_BINS = 8192
 #: The raw trace's colour in the expanded view: light, under the filtered one.
 RAW_COLOUR = "#9ecae1"
 RECORD_NAME = "photodiode"
@@ -135,7 +138,7 @@ def display_of(view: RecordAnalysisView, record: Record, drive_harmonics: tuple[
     fs = float(record.sample_rate_hz)
     try:
         spectrum = harmonic_spectrum(record.volts, fs, view.freq_hz, SPECTRUM_HARMONICS,
-                                     max_bins=plots.CURVE_POINTS // 2)
+                                     max_bins=SPECTRUM_BINS)
     except InputError:
         spectrum = None
     harmonics = tuple(n for n in LOCKIN_HARMONICS if n * view.freq_hz < fs / 2)
@@ -586,11 +589,11 @@ class AcquisitionPanel(Panel):
             self.spectrum_plot.addItem(line, ignoreBounds=True)
             self.harmonic_lines.append(line)
         for line, (n, line_hz) in zip(self.harmonic_lines, harmonics):
+            line.show()  # first: pyqtgraph does not update the label of a hidden line
             style = Qt.SolidLine if n in drive_harmonics else Qt.DashLine
             line.setPen(pg.mkPen(plots.color(1), width=1, style=style))
             line.setValue(line_hz)
             line.label.setFormat(_harmonic_name(n))
-            line.show()
         for line in self.harmonic_lines[len(harmonics):]:
             line.hide()
 

@@ -485,6 +485,10 @@ class SafetyBar(QFrame):
         if not self.session.connected:
             return None
         rig = self.session.rig
+        # Who holds what, before the runner's jobs are asked (a job asked first may give
+        # its lease back before stop_all looks: the line still names it).
+        holding = list(dict.fromkeys(rig.ownership.holders().values()))
+        asked_jobs = self.session.runner.cancel_all()
         state = rig.safe_state
         lock = rig.ownership.safety
         if not lock.acquire(blocking=False):
@@ -493,19 +497,17 @@ class SafetyBar(QFrame):
             # rest of the STOP queues behind the withdraw (it then finds Z retracted).
             zloop = self.session.zloop
             held = hold_now(rig, zloop=zloop)
-            self.session.runner.cancel_all()
             self.after_safety_action = True
             self._drive_switched_off()
             self._say(f"{reason}: {describe_hold(held)}; a withdraw is running, the rest of the stop follows it")
             self._start_safety_job(lambda ctx: stop_all(rig, zloop=zloop, safe_state=state), "stop")
             return None
         try:
-            # The holders are asked first (stop_all): a job asked by the runner first may
-            # release its lease before stop_all looks, and the line would not name it.
             done = stop_all(rig, zloop=self.session.zloop, safe_state="hold")
         finally:
             lock.release()
-        done["jobs_cancelled"] = self.session.runner.cancel_all()
+        done["cancelled"] = list(dict.fromkeys(holding + list(done.get("cancelled") or [])))
+        done["jobs_cancelled"] = asked_jobs
         self.last_stop = done
         self.after_safety_action = True
         self._drive_switched_off()

@@ -34,6 +34,7 @@ in that process's sleeps; the deterministic tests).
 from __future__ import annotations
 
 import atexit
+import copy
 import itertools
 import logging
 import multiprocessing as mp
@@ -524,6 +525,12 @@ def host_for(rig) -> _Host:
         if getattr(rig, "closing", False):
             raise LoopProcessError("the rig is closed: no Z loop process for it")
         spec = process_spec(rig) if supported(rig) else None
+        if spec is not None and getattr(rig, "closing", False):
+            # Closed while the bridge opened: the plant's bridge and pacer end again here.
+            plant_close = getattr(getattr(rig, "plant", None), "close", None)
+            if plant_close is not None:
+                plant_close()
+            raise LoopProcessError("the rig is closed: no Z loop process for it")
         if spec is None:
             raise InputError("loop_host", "process", "a wall-clock rig with the simulated or a VISA DAQ",
                              f"the {type(_bare_daq(rig)).__name__} runs its loop in this process")
@@ -588,7 +595,7 @@ class RemoteController:
         if name in _CTL_PROPS:
             try:
                 shared = self._reads() if self._reads is not None else None
-                value = shared["controller"][name] if shared is not None else \
+                value = copy.deepcopy(shared["controller"][name]) if shared is not None else \
                     self._host.call(self._id, "controller", name)
             except LoopProcessError:
                 if name in self._cache:
@@ -661,10 +668,23 @@ class ProcessZLoop(ZLoop):
                                timeout_s=START_TIMEOUT_S)
         self.period_s = float(info["period_s"])
         self._shared: tuple[float, dict] | None = None  # (monotonic s, __reads__) for the GUI thread
+        self._shared_gen = 0  # bumped by every action: a reply older than one is not kept
+        me = weakref.ref(self)  # the controller must not keep its loop alive (finalize below)
+
+        def reads() -> dict | None:
+            loop = me()
+            return loop._shared_reads() if loop is not None else None
+
+        def changed() -> None:
+            loop = me()
+            if loop is not None:
+                loop._reads_changed()
+
         self.controller: RemoteController = RemoteController(  # type: ignore[assignment]
-            self._host, self._id, reads=self._shared_reads, changed=self._reads_changed)
+            self._host, self._id, reads=reads, changed=changed)
         self.process_pid = self._host.pid
         self._cache: dict = {}  # the latest answers, given again once the host is dead
+        weakref.finalize(self, self._host.forget, self._id)
 
     # -- the GUI thread's reads: one round trip per READ_MAX_AGE_S ------------------
     def _shared_reads(self) -> dict | None:
@@ -676,13 +696,23 @@ class ProcessZLoop(ZLoop):
         now = time.monotonic()
         if shared is not None and now - shared[0] <= READ_MAX_AGE_S:
             return shared[1]
+        gen = self._shared_gen
         reads = self._host.call(self._id, "loop", "__reads__")
-        self._shared = (now, reads)
-        return reads
+        if gen == self._shared_gen:  # no action meanwhile (a worker's): the answer is current
+            self._shared = (now, reads)
+        return reads  # shared: readers copy what they hand out (``_item``)
 
     def _reads_changed(self) -> None:
+        self._shared_gen += 1
         self._shared = None
-        weakref.finalize(self, self._host.forget, self._id)
+
+    def start(self, enabled: bool = True) -> None:
+        self._reads_changed()  # decided on the host's present answer, not a shared one
+        super().start(enabled)
+
+    def ensure_running(self) -> None:
+        self._reads_changed()
+        super().ensure_running()
 
     # -- the host gone: the latest answers, the fault said ------------------------
     def _dead_fault(self, exc: LoopProcessError) -> dict | None:
@@ -696,8 +726,7 @@ class ProcessZLoop(ZLoop):
         try:
             shared = self._shared_reads() if name in _READS and not args else None
             if shared is not None:
-                value = shared[name]
-                value = dict(value) if isinstance(value, dict) else value  # each caller its own
+                value = copy.deepcopy(shared[name])  # each caller its own dicts
             else:
                 value = self._call(name, *args)
         except LoopProcessError as exc:
@@ -716,7 +745,7 @@ class ProcessZLoop(ZLoop):
         """Freeze the controller (STOP's first move), through the host's urgent thread:
         never behind another call. A dead or silent host cannot move Z any more: logged,
         and the loop leaves the rig's running loops."""
-        self._shared = None
+        self._reads_changed()
         try:
             self._host.urgent(self._id, "hold")
         except LoopProcessError as exc:
@@ -726,7 +755,7 @@ class ProcessZLoop(ZLoop):
     disable = hold
 
     def _cancel_ticks(self) -> None:
-        self._shared = None
+        self._reads_changed()
         try:
             self._host.urgent(self._id, "cancel")
         except LoopProcessError:
@@ -740,11 +769,11 @@ class ProcessZLoop(ZLoop):
     def _call(self, name: str, *args, **kwargs):
         if name in _READS:
             return self._host.call(self._id, "loop", name, *args, **kwargs)
-        self._shared = None  # an action: the shared reads are out of date, before and after it
+        self._reads_changed()  # an action: the shared reads are out of date, before and after it
         try:
             return self._host.call(self._id, "loop", name, *args, **kwargs)
         finally:
-            self._shared = None
+            self._reads_changed()
 
     # -- engine: in the host -------------------------------------------------------
     def _start_ticks(self, enabled: bool) -> None:
@@ -793,7 +822,7 @@ class ProcessZLoop(ZLoop):
     def fault_info(self) -> dict | None:
         try:
             shared = self._shared_reads()
-            return shared["fault_info"] if shared is not None else self._call("fault_info")
+            return copy.deepcopy(shared["fault_info"]) if shared is not None else self._call("fault_info")
         except LoopProcessError as exc:
             return self._dead_fault(exc)
 
