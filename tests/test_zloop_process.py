@@ -423,7 +423,8 @@ def test_gui_thread_reads_share_one_round_trip_and_an_action_makes_them_fresh(wa
             assert loop.ticks >= 0 and "overruns" in loop.health() and loop.saturation() is not None
             loop.status()
             loop.controller.last_output_v
-        assert calls == ["__reads__"]
+            loop.history(10)  # a query, not an action: the shared reads stay
+        assert calls == ["__reads__"] + ["history"] * 5
         h = loop.health()
         h["overruns"] = -1  # a caller's own copy
         assert loop.health()["overruns"] != -1

@@ -91,6 +91,8 @@ _CTL_CALLS = frozenset({"enable", "hold", "add_step_nm", "set_step_v", "set_refe
 READ_MAX_AGE_S = 0.1
 #: What one ``__reads__`` round trip answers (the loop's; the controller's under "controller").
 _READS = frozenset({"running", "ticks", "fault", "fault_info", "health", "status", "saturation"})
+#: Loop calls that change nothing (the shared reads stay); every other call is an action.
+_QUERIES = _READS | {"history", "report", "next_tick_s"}
 
 
 class LoopProcessError(InstrumentError):
@@ -700,7 +702,7 @@ class ProcessZLoop(ZLoop):
         reads = self._host.call(self._id, "loop", "__reads__")
         if gen == self._shared_gen:  # no action meanwhile (a worker's): the answer is current
             self._shared = (now, reads)
-        return reads  # shared: readers copy what they hand out (``_item``)
+        return reads  # shared: each reader deep-copies the part it hands out
 
     def _reads_changed(self) -> None:
         self._shared_gen += 1
@@ -767,7 +769,7 @@ class ProcessZLoop(ZLoop):
             ownership.loops.discard(self)
 
     def _call(self, name: str, *args, **kwargs):
-        if name in _READS:
+        if name in _QUERIES:  # the Z panel's history each refresh must not void the shared reads
             return self._host.call(self._id, "loop", name, *args, **kwargs)
         self._reads_changed()  # an action: the shared reads are out of date, before and after it
         try:
