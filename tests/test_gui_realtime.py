@@ -2,15 +2,18 @@
 once, the file appears later), a record arriving hands every plot at most
 ``plots.CURVE_POINTS`` points per curve, the window's long-lived objects are out of later
 garbage collections, a study's partial results redraw only what changed, and the status
-bar shows the Z loop's overruns and the virtual AFM's lag."""
+bar shows the Z loop's overruns and the virtual AFM's lag; a record's four plots repaint
+one per paint pass, so the event loop runs between them."""
 
 from __future__ import annotations
 
 import gc
 import threading
+import time
 
 import numpy as np
 import pytest
+from PySide6.QtCore import QEvent, QObject
 
 from afm_lab.instruments.base import Record
 from afm_lab.ui import plots
@@ -130,6 +133,83 @@ def test_a_record_arriving_hands_each_plot_at_most_curve_points(qtbot, window):
     finally:
         plots.Envelope.of = real_of
     assert threads == []  # nothing re-scanned the record on the GUI thread
+
+
+class _PaintPasses(QObject):
+    """Numbers the window's paint passes (its update requests) and notes in which pass
+    each plot's view was painted."""
+
+    def __init__(self, window, plots_by_name: dict) -> None:
+        super().__init__()
+        self.window = window
+        self.names = {w.viewport(): name for name, w in plots_by_name.items()}
+        self.passes = 0
+        self.painted: list[tuple[str, int]] = []
+        window.installEventFilter(self)
+        for viewport in self.names:
+            viewport.installEventFilter(self)
+
+    def eventFilter(self, obj, event):  # noqa: N802 - Qt's name
+        if obj is self.window and event.type() == QEvent.Type.UpdateRequest:
+            self.passes += 1
+        elif event.type() == QEvent.Type.Paint and obj in self.names:
+            self.painted.append((self.names[obj], self.passes))
+        return False
+
+
+def test_a_record_repaints_its_four_plots_one_per_paint_pass(qtbot, window):
+    panel = window.show_panel("acquisition")
+    _show(qtbot, panel, _record(200_000))
+    qtbot.waitUntil(lambda: not panel.plot_repaint.held(), timeout=10000)
+    order = ("record", "expanded", "cycles", "spectrum")
+    by_name = dict(zip(order, (panel.full_plot, panel.expanded_plot, panel.cycle_plot, panel.spectrum_plot)))
+    probe = _PaintPasses(window, by_name)
+    qtbot.wait(500)  # the previous record's last repaints (pyqtgraph paints a plot again after an autorange)
+    probe.painted.clear()
+    panel.set_record(_record(400_000, seed=4), unsaved=True)
+    # the data are on the plot items at once; only the painting is held
+    assert panel.full_trace.overview.n_samples == 400_000
+    assert [w for w in panel.plot_repaint.held()] == list(by_name.values())
+    assert all(not w.updatesEnabled() for w in by_name.values())
+    qtbot.waitUntil(lambda: panel.view is not None and not panel.plot_repaint.held(), timeout=60000)
+    deadline = time.monotonic() + 2.0  # the last one's paint pass
+    while {name for name, _ in probe.painted} != set(order) and time.monotonic() < deadline:
+        qtbot.wait(20)
+    assert {name for name, _ in probe.painted} == set(order), probe.painted
+    passes: dict[int, set[str]] = {}
+    for name, k in probe.painted:
+        passes.setdefault(k, set()).add(name)
+    assert all(len(names) == 1 for names in passes.values()), passes  # never two plots in one pass
+    first = [name for name, _ in sorted(probe.painted, key=lambda p: p[1])]
+    assert list(dict.fromkeys(first))[:1] == ["record"]  # the record's trace first
+
+
+def test_a_staggered_group_releases_one_widget_after_another_and_can_release_all(qtbot):
+    from PySide6.QtWidgets import QVBoxLayout, QWidget
+
+    top = QWidget()
+    qtbot.addWidget(top)
+    layout = QVBoxLayout(top)
+    widgets = [plots.make_plot(top) for _ in range(3)]
+    for w in widgets:
+        layout.addWidget(w)
+    top.show()
+    group = plots.StaggeredRepaint(widgets, gap_ms=50, parent=top)
+    group.stagger()
+    assert group.held() == widgets and not any(w.updatesEnabled() for w in widgets)
+    qtbot.waitUntil(lambda: len(group.held()) == 2, timeout=2000)
+    assert widgets[0].updatesEnabled() and not widgets[1].updatesEnabled()
+    qtbot.waitUntil(lambda: len(group.held()) == 1, timeout=2000)  # once the first has painted
+    group.stagger()  # again before the group is through: every widget held anew, in order
+    assert group.held() == widgets and not widgets[0].updatesEnabled()
+    group.release_all()
+    assert group.held() == [] and all(w.updatesEnabled() for w in widgets)
+    group.stagger()
+    qtbot.waitUntil(lambda: not group.held(), timeout=2000)
+    assert all(w.updatesEnabled() for w in widgets)
+    top.hide()  # hidden widgets do not paint: the group goes through anyway
+    group.stagger()
+    qtbot.waitUntil(lambda: not group.held(), timeout=2000)
 
 
 def test_envelope_spans_keep_every_extreme():

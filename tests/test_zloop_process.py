@@ -59,6 +59,35 @@ def test_new_zloop_runs_a_wall_clock_sim_loop_in_its_own_process_and_a_virtual_o
         vrig.close()
 
 
+@pytest.mark.skipif(not hasattr(os, "getsid"), reason="sessions are a POSIX notion")
+def test_the_host_leads_a_session_of_its_own_and_says_so_in_its_health(wall_rig):
+    """Its own scheduling group under the kernel's automatic task groups (zcontrol.sched):
+    the parent's session's CPU-bound work cannot crowd it. Still the parent's child."""
+    loop = ProcessZLoop(wall_rig, ZController.from_pi(0.05, 0.04))
+    loop.start()
+    try:
+        pid = loop.process_pid
+        assert os.getsid(pid) == pid != os.getsid(0)
+        with open(f"/proc/{pid}/stat") as f:  # the field after the name in parentheses
+            assert int(f.read().rsplit(")", 1)[1].split()[1]) == os.getpid()
+        assert "own session" in loop.health()["thread_priority"]
+    finally:
+        loop.halt()
+
+
+def test_own_session_makes_a_child_a_session_leader_and_refuses_quietly_when_it_cannot():
+    from afm_lab.zcontrol import sched
+
+    code = "from afm_lab.zcontrol import sched, loop_process; import os; " \
+           "print(sched.in_own_session(), sched.own_session(), os.getsid(0) == os.getpid(), sched.own_session(), " \
+           "loop_process.HOST_SPIN_S)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    # a leader already cannot make another session: still True, nothing raised; the host
+    # does not spin before its deadlines (a spinning thread waits for the scheduler's tick)
+    assert out.stdout.split() == ["False", "True", "True", "True", "0.0"]
+    assert sched.in_own_session() == (os.getsid(0) == os.getpid())
+
+
 def test_the_loop_keeps_its_deadline_while_this_process_holds_the_gil_for_2_s(wall_rig):
     loop = ProcessZLoop(wall_rig, ZController.from_pi(0.05, 0.04))
     loop.start()

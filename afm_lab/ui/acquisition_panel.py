@@ -337,6 +337,9 @@ class AcquisitionPanel(Panel):
                                       "solid lines: harmonics the drive has, dashed: the others")
         self.spectrum_curve = self.spectrum_plot.plot(pen=plots.pen(0, 1.0))
         self.harmonic_lines: list[pg.InfiniteLine] = []
+        # A record changes all four plots: they repaint one per pass, the record's first.
+        self.plot_repaint = plots.StaggeredRepaint((self.full_plot, self.expanded_plot, self.cycle_plot,
+                                               self.spectrum_plot), parent=self)
 
         self.bottom_splitter = QSplitter(Qt.Horizontal, self)
         self.bottom_splitter.addWidget(self.cycle_plot)
@@ -506,6 +509,7 @@ class AcquisitionPanel(Panel):
         self._describe(rec, path)
         self._update_expanded()
         self._update_buttons()
+        self.plot_repaint.stagger()
         self.analyze()
 
     def _describe(self, rec: Record, path: Path | None) -> None:
@@ -570,6 +574,7 @@ class AcquisitionPanel(Panel):
             t0 = float(view.cycle_time_s[view.edge_cycles]) if view.cycle_time_s.size else 0.0
             self.region.setRegion((t0, min(t0 + EXPANDED_CYCLES / view.freq_hz, rec.n_samples / rec.sample_rate_hz)))
         self._update_expanded()
+        self.plot_repaint.stagger()
 
     def _on_analysis_failed(self, exc) -> None:
         if isinstance(exc, InputError):

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pyqtgraph as pg
-from PySide6.QtCore import QRectF, Qt
+from PySide6.QtCore import QEvent, QObject, QRectF, Qt, QTimer
 from PySide6.QtWidgets import QGraphicsItem, QSizePolicy
 
 #: Colour cycle with good contrast on white (Tableau 10).
@@ -385,3 +385,91 @@ class SelectionRegion(pg.LinearRegionItem):
         self.prepareGeometryChange()
         super().viewTransformChanged()
 
+
+
+#: Time from one plot's paint to the next plot's release in a ``StaggeredRepaint`` (ms):
+#: the event loop handles what came in (clicks, keys, timers) in between.
+REPAINT_GAP_MS = 5
+#: A released plot that has not painted after this long (ms; hidden, or a busy machine)
+#: no longer holds the next one back.
+REPAINT_WAIT_MS = 250
+
+
+class StaggeredRepaint(QObject):
+    """Repaints a group of plot widgets one at a time, each in a paint pass of its own.
+
+    Why: Qt paints every widget of a window that changed in one pass. A new record
+    changes the Acquisition panel's four plots together, and the pass took about 100 ms
+    of the GUI thread's CPU (axes and curves, pyqtgraph), 250-550 ms of wall time beside
+    the operator's load on the 2-core machine (``benchmarks/bench_realtime.py
+    --diagnose``), with clicks, keys and STOP waiting meanwhile. ``stagger()`` holds the
+    group's repaints (``setUpdatesEnabled(False)``) and lets them go one by one in the
+    group's order: the next once the one before has painted and ``gap_ms`` passed
+    without another paint of it (pyqtgraph paints a plot again when the first paint
+    changed its range or axes), or after ``REPAINT_WAIT_MS`` when it does not paint.
+
+    Only the painting waits: the data are set on the plot items at once (what a test or
+    an export reads is there already).
+    """
+
+    def __init__(self, widgets, gap_ms: int = REPAINT_GAP_MS, parent: QObject | None = None) -> None:
+        super().__init__(parent)
+        self.widgets = list(widgets)
+        self.gap_ms = int(gap_ms)
+        self._held: list = []
+        self._painting = None  # the released widget's viewport, until it paints
+        self._timer = QTimer(self)
+        self._timer.setSingleShot(True)
+        self._timer.timeout.connect(self._release_next)
+
+    def stagger(self) -> None:
+        """Hold every widget of the group, then release them one at a time, the first at
+        the next turn of the event loop (call after changing what several plots show)."""
+        self._stop_watching()
+        for w in self.widgets:
+            if w not in self._held:
+                w.setUpdatesEnabled(False)
+        self._held = list(self.widgets)
+        self._timer.start(0)
+
+    def held(self) -> list:
+        """The widgets whose repaint is still held, next first."""
+        return list(self._held)
+
+    def release_all(self) -> None:
+        """Let every held widget repaint now (all in the next pass)."""
+        self._timer.stop()
+        self._stop_watching()
+        while self._held:
+            self._held.pop(0).setUpdatesEnabled(True)
+
+    def eventFilter(self, obj, event) -> bool:  # noqa: N802 - Qt's name
+        if obj is self._painting and event.type() == QEvent.Type.Paint:
+            # Seen as the paint begins. Armed from a posted call, so the gap starts after
+            # this pass and after any repaint this paint asks for (posted during it).
+            QTimer.singleShot(0, self, self._arm)
+        return False
+
+    def _arm(self) -> None:
+        if self._painting is not None:
+            self._timer.start(self.gap_ms)
+
+    def _stop_watching(self) -> None:
+        if self._painting is not None:
+            self._painting.removeEventFilter(self)
+            self._painting = None
+
+    def _release_next(self) -> None:
+        self._stop_watching()
+        if not self._held:
+            return
+        w = self._held.pop(0)
+        w.setUpdatesEnabled(True)  # schedules its whole repaint
+        if not self._held:
+            return
+        if w.isVisible():
+            self._painting = w.viewport() if hasattr(w, "viewport") else w
+            self._painting.installEventFilter(self)
+            self._timer.start(REPAINT_WAIT_MS)
+        else:
+            self._timer.start(0)

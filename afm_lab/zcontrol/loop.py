@@ -58,7 +58,7 @@ from afm_lab.config.limits import LAB
 from afm_lab.errors import Cancelled, InputError, ReadbackUnavailable
 from afm_lab.zcontrol.controller import ZController
 from afm_lab.zcontrol.resolution import z_resolution_nm
-from afm_lab.zcontrol.sched import request_short_slice
+from afm_lab.zcontrol.sched import in_own_session, request_short_slice
 from afm_lab.zcontrol.summary import percentiles, rms
 
 log = logging.getLogger("afm_lab.zcontrol")
@@ -721,6 +721,8 @@ class ZLoop:
         self._thread_priority = "normal"
         if self._latency_slice_s is not None and request_short_slice(self._latency_slice_s):
             self._thread_priority = f"normal, {self._latency_slice_s * 1e3:g} ms slice"
+            if in_own_session():
+                self._thread_priority += ", own session"
         if self._realtime_priority is None:
             return
         try:

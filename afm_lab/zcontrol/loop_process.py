@@ -64,11 +64,13 @@ CALL_TIMEOUT_S = 10.0
 URGENT_TIMEOUT_S = 0.5
 #: How often the host checks that its parent still exists (s).
 ORPHAN_POLL_S = 0.25
-#: The host's clock spins (busy-waits) this long before each deadline. Short on purpose:
-#: measured on the 2-core VM with three CPU-bound processes beside a thread on a 30 ms
-#: grid, spinning the last 5 ms made the p99 lateness 16 ms against 3-5 ms for 1 ms (a
-#: spinning thread uses its time slice up and is preempted right at the deadline).
-HOST_SPIN_S = 0.001
+#: The host's clock spins (busy-waits) this long before each deadline: not at all. A
+#: thread that spins runs past its short slice and, at its next wake, waits for the
+#: scheduler's tick (up to 4 ms) instead of preempting (``zcontrol.sched``). Measured on
+#: the 2-core VM, three CPU-bound processes beside a thread on a 30 ms grid, with the
+#: slice and a session of its own: p99 |period - 30 ms| 0.04-0.07 ms without a spin,
+#: 2.4-3 ms spinning 0.5-1 ms.
+HOST_SPIN_S = 0.0
 #: Time slice the host's loop thread asks for (``zcontrol.sched``): wakes preempt sooner.
 HOST_SLICE_S = 1e-4
 #: Process name (``ps``) and thread name of the host.
@@ -201,8 +203,12 @@ def host_main(conn, urgent, spec: dict, origin_perf_s: float, parent_pid: int, l
 
     from afm_lab.clock import clock_sharing
     from afm_lab.instruments.daq_process import open_daq
+    from afm_lab.zcontrol.sched import own_session
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # A scheduling group of its own: the parent's session's CPU-bound work (GUI, plant,
+    # analyses, studies) cannot crowd it (zcontrol.sched).
+    own_session()
     if log_queue is not None:
         root = logging.getLogger()
         root.handlers[:] = [logging.handlers.QueueHandler(log_queue)]
