@@ -1,14 +1,24 @@
-"""A bare normal-priority process waking on a 30 ms grid, nothing else: run beside a
-benchmark's measured window, its lateness is the floor any normal-priority process (the
-Z loop's included) gets from the machine under that load. Prints one JSON object:
-``{"ticks", "period_p99_error_ms", "period_max_error_ms"}``.
+"""A bare normal-priority process waking on a 30 ms grid, nothing else, run beside a
+benchmark's measured window. Two kinds:
 
-    python benchmarks/_bare_probe.py SECONDS
+- ``plain``: no scheduling requests, a 1 ms spin before each deadline (what the Z loop
+  did before ``zcontrol.sched``): what any ordinary program gets under that load;
+- ``host``: the Z-loop host's requests (a session of its own, the host's time slice, its
+  spin, ``zcontrol.loop_process``) and no work at all: the best the host's ticks can get
+  from the machine at normal priority, the floor for the loop's own figures.
+
+Prints one JSON object: ``{"kind", "ticks", "period_p99_error_ms", "period_max_error_ms",
+"late_perf_s"}``, the last the ``time.perf_counter()`` times (system-wide on Linux) at
+which it woke more than ``LATE_S`` late (at most ``LATE_KEPT``), to set beside another
+process's late wake-ups.
+
+    python benchmarks/_bare_probe.py SECONDS [plain|host]
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import threading
 import time
@@ -16,29 +26,45 @@ import time
 import numpy as np
 
 PERIOD_S = 0.030
-SPIN_S = 0.001  # as the Z loop's clock
+PLAIN_SPIN_S = 0.001
+LATE_S = 0.005
+LATE_KEPT = 200
 
 
 def main() -> int:
     seconds = float(sys.argv[1])
+    kind = sys.argv[2] if len(sys.argv) > 2 else "plain"
+    spin_s = PLAIN_SPIN_S
+    if kind == "host":
+        sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+        from afm_lab.zcontrol.loop_process import HOST_SLICE_S, HOST_SPIN_S
+        from afm_lab.zcontrol.sched import own_session, request_short_slice
+
+        own_session()
+        request_short_slice(HOST_SLICE_S)
+        spin_s = HOST_SPIN_S
+    elif kind != "plain":
+        raise SystemExit(f"kind: {kind!r}, expected plain or host")
     wait = threading.Event()
     t0 = time.perf_counter()
     starts = []
+    late = []
     k = 1
     while True:
         due = t0 + k * PERIOD_S
         if due > t0 + seconds:
             break
-        remaining = due - time.perf_counter()
-        if remaining > SPIN_S:
-            wait.wait(remaining - SPIN_S)
+        while (remaining := due - time.perf_counter()) > spin_s:
+            wait.wait(remaining - spin_s)
         while time.perf_counter() < due:
             pass
         starts.append(time.perf_counter())
+        if starts[-1] - due > LATE_S and len(late) < LATE_KEPT:
+            late.append(starts[-1])
         k += 1
     err_ms = np.abs(np.diff(starts) - PERIOD_S) * 1e3
-    print(json.dumps({"ticks": len(starts), "period_p99_error_ms": float(np.percentile(err_ms, 99)),
-                      "period_max_error_ms": float(err_ms.max())}))
+    print(json.dumps({"kind": kind, "ticks": len(starts), "period_p99_error_ms": float(np.percentile(err_ms, 99)),
+                      "period_max_error_ms": float(err_ms.max()), "late_perf_s": late}))
     return 0
 
 

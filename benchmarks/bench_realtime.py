@@ -27,6 +27,14 @@ and max (``gui_block_max_ms``). Targets (normal priority, no ``--realtime-priori
 0 overruns, p99 |period - 30 ms| < 2 ms, max < 10 ms, event-loop lateness p99 < 50 ms,
 no block > 200 ms, STOP held within ``SAFETY.stop_deadline_s``.
 
+Beside the window run two bare processes on the same 30 ms grid
+(``benchmarks/_bare_probe.py``): a plain one, and one with the loop host's scheduling
+requests (a session of its own, the host's slice, no spin), the floor for the loop's
+figures on this machine under this load; the loop's ticks more than 5 ms late are
+counted, and how many of them that probe also woke late within 30 ms of (the whole
+machine stalled). ``steal_s``: CPU time the hypervisor took from the virtual machine
+during the window.
+
 ``--with-cli-s N`` then runs ``afm-lab zloop --clock wall --duration-s N --json`` in a
 subprocess, the burner still running, and prints its period and overrun figures.
 
@@ -92,6 +100,19 @@ def loop_figures(loop, t_from_s: float, t_to_s: float) -> dict:
     }
 
 
+def late_together(loop, origin_perf_s: float, t_from_s: float, t_to_s: float, other_late_perf_s, late_s: float = 0.005,
+                  within_s: float = 0.030) -> tuple[int, int]:
+    """(ticks of ``loop`` in the window that started more than ``late_s`` late, how many
+    of them another process also woke late within ``within_s`` of: ``other_late_perf_s``,
+    ``perf_counter`` times): late together means the whole machine stalled."""
+    h = loop.history()
+    sel = (h["t_s"] >= t_from_s) & (h["t_s"] < t_to_s) & (h["jitter_s"] > late_s)
+    starts = h["t_s"][sel] + origin_perf_s
+    other = np.asarray(sorted(other_late_perf_s), dtype=float)
+    together = sum(1 for t in starts if other.size and np.min(np.abs(other - t)) < within_s)
+    return int(starts.size), int(together)
+
+
 def overrun_causes(loop, t_from_s: float, t_to_s: float) -> dict:
     """Splits the window's overruns: ``after_long_tick`` (the previous tick computed for
     more than a period: its DAQ calls waited, e.g. on the plant lock) and ``late_wakeup``
@@ -115,6 +136,17 @@ def _schedstat(tid: int) -> tuple[int, ...]:
             return tuple(int(v) for v in f.read().split())
     except (OSError, ValueError):
         return ()
+
+
+def _steal_s() -> float:
+    """CPU time the hypervisor took from this virtual machine's CPUs so far, summed over
+    them (s; ``steal`` of ``/proc/stat``); NaN where not known."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return math.nan
 
 
 class GilProbe:
@@ -347,6 +379,10 @@ def check(key: str, value: float) -> bool:
     return {"==": value == limit, "<": value < limit, "<=": value <= limit}[op]
 
 
+def _ms(value) -> str:
+    return "n/a" if value is None else f"{value:.2f}"
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration-s", type=float, default=300.0, help="length of the measured window (s)")
@@ -392,13 +428,15 @@ def main() -> int:
         load = Load(gui.window)
         gil = GilProbe(probe) if args.diagnose else None
         load.start()
-        # The floor: a bare process on the same 30 ms grid, beside the same load.
+        # Bare processes on the same 30 ms grid, beside the same load: a plain one, and
+        # one with the loop host's scheduling requests (the floor for the loop's figures).
         bare_script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_bare_probe.py")
-        bare = subprocess.Popen([sys.executable, bare_script, f"{args.duration_s:g}"], stdout=subprocess.PIPE,
-                                text=True)
+        bares = {kind: subprocess.Popen([sys.executable, bare_script, f"{args.duration_s:g}", kind],
+                                        stdout=subprocess.PIPE, text=True) for kind in ("plain", "host")}
         lags: list[float] = []
         t_from = rig.clock.now()
         gui_sched_from = _schedstat(threading.main_thread().native_id)
+        steal_from = _steal_s()
         if args.profile_gui:
             import cProfile
 
@@ -413,18 +451,25 @@ def main() -> int:
         if profiler is not None:
             profiler.disable()
         gui_sched = [b - a for a, b in zip(gui_sched_from, _schedstat(threading.main_thread().native_id))]
+        steal_s = _steal_s() - steal_from
         load.stop()
-        try:
-            bare_out = json.loads(bare.communicate(timeout=30)[0])
-        except (subprocess.TimeoutExpired, ValueError):
-            bare.kill()
-            bare_out = {}
+        bare_outs = {}
+        for kind, bare in bares.items():
+            try:
+                bare_outs[kind] = json.loads(bare.communicate(timeout=30)[0])
+            except (subprocess.TimeoutExpired, ValueError):
+                bare.kill()
+                bare_outs[kind] = {}
         late = np.concatenate(late_parts) if late_parts else np.zeros(0)
         gui_stats = lateness_stats(late)
         if gil is not None:
             gil.stop()
         figs = loop_figures(loop, t_from, t_to)
         causes = overrun_causes(loop, t_from, t_to)
+        origin = getattr(rig.clock, "origin_perf_s", None)
+        late_ticks, late_with_probe = (late_together(loop, origin, t_from, t_to,
+                                                     bare_outs["host"].get("late_perf_s", ()))
+                                       if origin is not None else (None, None))
         loop_status = loop.status()
         stop = press_stop(gui, probe, loop)
         probe.stop()
@@ -445,8 +490,12 @@ def main() -> int:
             "compute_max_ms": figs["compute_max_ms"],
             "loop_fault": loop_status["fault"],
             "loop_host": "process" if hasattr(loop, "process_pid") else "thread",
-            "bare_probe_period_p99_error_ms": bare_out.get("period_p99_error_ms"),
-            "bare_probe_period_max_error_ms": bare_out.get("period_max_error_ms"),
+            "bare_probe_period_p99_error_ms": bare_outs["plain"].get("period_p99_error_ms"),
+            "bare_probe_period_max_error_ms": bare_outs["plain"].get("period_max_error_ms"),
+            "host_probe_period_p99_error_ms": bare_outs["host"].get("period_p99_error_ms"),
+            "host_probe_period_max_error_ms": bare_outs["host"].get("period_max_error_ms"),
+            "loop_late_ticks": late_ticks,
+            "loop_late_with_host_probe_late": late_with_probe,
             "overruns_after_long_tick": causes["after_long_tick"],
             "overruns_late_wakeup": causes["late_wakeup"],
             "plant_lag_max_s": max(lags) if lags else math.nan,
@@ -459,6 +508,7 @@ def main() -> int:
             "duration_s": args.duration_s,
             "burner": burner is not None,
             "load_average": os.getloadavg()[0],
+            "steal_s": steal_s,
             "cpus": os.cpu_count(),
         }
         gui.close()
@@ -483,13 +533,18 @@ def main() -> int:
     ok = True
     print(f"load: {out['records']} records x 4 M samples, {out['sweeps']} sweeps, {out['studies']} studies in "
           f"{args.duration_s:g} s; burner {'on' if out['burner'] else 'off'}; load average "
-          f"{out['load_average']:.2f} on {out['cpus']} cores; plant lag max {out['plant_lag_max_s']:.2f} s")
+          f"{out['load_average']:.2f} on {out['cpus']} cores; plant lag max {out['plant_lag_max_s']:.2f} s; "
+          f"CPU time taken by the hypervisor (steal) {out['steal_s']:.2f} s")
     print(f"ticks: {out['ticks']} (expected {out['expected_ticks']}), period mean {out['period_mean_ms']:.3f} ms, "
           f"jitter p99 {out['jitter_p99_ms']:.2f} ms, compute max {out['compute_max_ms']:.1f} ms, "
           f"fault {out['loop_fault']}")
     print(f"Z loop ticking in {'its own process' if out['loop_host'] == 'process' else 'a thread of the GUI'}; "
-          f"a bare process on the same grid beside the same load (the machine's floor): p99 / max "
-          f"|period - 30 ms| {out['bare_probe_period_p99_error_ms']} / {out['bare_probe_period_max_error_ms']} ms")
+          f"bare processes on the same grid beside the same load, p99 / max |period - 30 ms|: plain "
+          f"{_ms(out['bare_probe_period_p99_error_ms'])} / {_ms(out['bare_probe_period_max_error_ms'])} ms, "
+          f"with the host's scheduling requests (the floor for the loop) "
+          f"{_ms(out['host_probe_period_p99_error_ms'])} / {_ms(out['host_probe_period_max_error_ms'])} ms")
+    print(f"loop ticks more than 5 ms late: {out['loop_late_ticks']}, of which the host-like probe also woke more "
+          f"than 5 ms late within 30 ms (the machine stalled): {out['loop_late_with_host_probe_late']}")
     print(f"overruns after a tick that computed longer than a period: {out['overruns_after_long_tick']}; "
           f"after an on-time tick (late wake-up): {out['overruns_late_wakeup']}")
     if gil is not None:

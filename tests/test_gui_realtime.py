@@ -184,6 +184,18 @@ def test_a_record_repaints_its_four_plots_one_per_paint_pass(qtbot, window):
     assert list(dict.fromkeys(first))[:1] == ["record"]  # the record's trace first
 
 
+def test_a_screenshot_while_plots_are_held_renders_them_all(qtbot, window, tmp_path):
+    panel = window.show_panel("acquisition")
+    _show(qtbot, panel, _record(200_000))
+    panel.set_record(_record(300_000, seed=5), unsaved=True)
+    assert panel.plot_repaint.held()  # a grab now would render the held plots stale
+    out = window.save_screenshot(tmp_path / "now.png")
+    assert out.exists() and panel.plot_repaint.held() == []
+    assert all(w.updatesEnabled() for w in (panel.full_plot, panel.expanded_plot, panel.cycle_plot,
+                                            panel.spectrum_plot))
+    qtbot.waitUntil(lambda: panel.view is not None, timeout=60000)
+
+
 def test_a_staggered_group_releases_one_widget_after_another_and_can_release_all(qtbot):
     from PySide6.QtWidgets import QVBoxLayout, QWidget
 

@@ -48,7 +48,7 @@ from PySide6.QtWidgets import (
 
 from afm_lab.errors import InputError
 from afm_lab.files import check_new_file
-from afm_lab.ui import gui_gc
+from afm_lab.ui import gui_gc, plots
 from afm_lab.ui.acquisition_panel import AcquisitionPanel
 from afm_lab.ui.drive_panel import DrivePanel
 from afm_lab.ui.experiments_panel import ExperimentsPanel
@@ -580,6 +580,7 @@ class MainWindow(QMainWindow):
         path = check_new_file(path, field, overwrite)
         # A 256-colour palette and the strongest PNG compression keep documentation
         # screenshots small (a widget screenshot has few colours).
+        plots.release_held_repaints()  # a plot whose repaint is held would render stale
         image = self.grab().toImage().convertToFormat(QImage.Format_Indexed8, Qt.AutoColor | Qt.ThresholdDither)
         return save_png(image, path, overwrite=overwrite, field=field, quality=0)
 

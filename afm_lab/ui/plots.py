@@ -3,6 +3,8 @@ charts fed from a history snapshot."""
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 import pyqtgraph as pg
 from PySide6.QtCore import QEvent, QObject, QRectF, Qt, QTimer
@@ -409,11 +411,15 @@ class StaggeredRepaint(QObject):
     changed its range or axes), or after ``REPAINT_WAIT_MS`` when it does not paint.
 
     Only the painting waits: the data are set on the plot items at once (what a test or
-    an export reads is there already).
+    an export reads is there already). A held widget does not render in ``grab()``:
+    ``release_held_repaints()`` first (the window's screenshot does).
     """
+
+    _groups: "weakref.WeakSet[StaggeredRepaint]" = weakref.WeakSet()
 
     def __init__(self, widgets, gap_ms: int = REPAINT_GAP_MS, parent: QObject | None = None) -> None:
         super().__init__(parent)
+        StaggeredRepaint._groups.add(self)
         self.widgets = list(widgets)
         self.gap_ms = int(gap_ms)
         self._held: list = []
@@ -473,3 +479,13 @@ class StaggeredRepaint(QObject):
             self._timer.start(REPAINT_WAIT_MS)
         else:
             self._timer.start(0)
+
+
+def release_held_repaints() -> None:
+    """Let every ``StaggeredRepaint`` group's held widgets repaint now (before rendering
+    a window into an image: a held widget renders stale or blank)."""
+    for group in list(StaggeredRepaint._groups):
+        try:
+            group.release_all()
+        except RuntimeError:  # its Qt side already deleted
+            pass
