@@ -9,7 +9,7 @@ benchmark's measured window. Two kinds:
 
 Prints one JSON object: ``{"kind", "ticks", "period_p99_error_ms", "period_max_error_ms",
 "late_perf_s"}``, the last the ``time.perf_counter()`` times (system-wide on Linux) at
-which it woke more than ``LATE_S`` late (at most ``LATE_KEPT``), to set beside another
+which it woke more than ``LATE_S`` late, to set beside another
 process's late wake-ups.
 
     python benchmarks/_bare_probe.py SECONDS [plain|host]
@@ -28,7 +28,6 @@ import numpy as np
 PERIOD_S = 0.030
 PLAIN_SPIN_S = 0.001
 LATE_S = 0.005
-LATE_KEPT = 200
 
 
 def main() -> int:
@@ -59,7 +58,7 @@ def main() -> int:
         while time.perf_counter() < due:
             pass
         starts.append(time.perf_counter())
-        if starts[-1] - due > LATE_S and len(late) < LATE_KEPT:
+        if starts[-1] - due > LATE_S:
             late.append(starts[-1])
         k += 1
     err_ms = np.abs(np.diff(starts) - PERIOD_S) * 1e3

@@ -101,12 +101,14 @@ def loop_figures(loop, t_from_s: float, t_to_s: float) -> dict:
 
 
 def late_together(loop, origin_perf_s: float, t_from_s: float, t_to_s: float, other_late_perf_s, late_s: float = 0.005,
-                  within_s: float = 0.030) -> tuple[int, int]:
+                  within_s: float = 0.030) -> tuple[int, int | None]:
     """(ticks of ``loop`` in the window that started more than ``late_s`` late, how many
     of them another process also woke late within ``within_s`` of: ``other_late_perf_s``,
     ``perf_counter`` times): late together means the whole machine stalled."""
     h = loop.history()
     sel = (h["t_s"] >= t_from_s) & (h["t_s"] < t_to_s) & (h["jitter_s"] > late_s)
+    if other_late_perf_s is None:
+        return int(np.count_nonzero(sel)), None
     starts = h["t_s"][sel] + origin_perf_s
     other = np.asarray(sorted(other_late_perf_s), dtype=float)
     together = sum(1 for t in starts if other.size and np.min(np.abs(other - t)) < within_s)
@@ -411,6 +413,7 @@ def main() -> int:
     profiler = None
     out: dict = {}
     cli: dict = {}
+    bares: dict = {}
     try:
         burner = None if args.no_burner else start_burner(lifetime_s)
         gui = Gui(prefix="afm-bench-rt-")
@@ -468,7 +471,7 @@ def main() -> int:
         causes = overrun_causes(loop, t_from, t_to)
         origin = getattr(rig.clock, "origin_perf_s", None)
         late_ticks, late_with_probe = (late_together(loop, origin, t_from, t_to,
-                                                     bare_outs["host"].get("late_perf_s", ()))
+                                                     bare_outs["host"].get("late_perf_s"))
                                        if origin is not None else (None, None))
         loop_status = loop.status()
         stop = press_stop(gui, probe, loop)
@@ -529,6 +532,10 @@ def main() -> int:
             finally:
                 faulthandler.cancel_dump_traceback_later()
         stop_burner(burner)
+        for bare in bares.values():  # the host-like probe leads its own session: Ctrl-C misses it
+            if bare.poll() is None:
+                bare.kill()
+                bare.wait()
 
     ok = True
     print(f"load: {out['records']} records x 4 M samples, {out['sweeps']} sweeps, {out['studies']} studies in "

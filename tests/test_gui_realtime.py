@@ -184,16 +184,51 @@ def test_a_record_repaints_its_four_plots_one_per_paint_pass(qtbot, window):
     assert list(dict.fromkeys(first))[:1] == ["record"]  # the record's trace first
 
 
+def _curve_pixels(path, widget, window) -> int:
+    """Blue pixels (the record trace's colour, ``plots.color(0)``, after the screenshot's
+    256-colour palette) inside ``widget``'s area of a saved screenshot."""
+    from PySide6.QtCore import QPoint
+    from PySide6.QtGui import QImage
+
+    image = QImage(str(path)).convertToFormat(QImage.Format.Format_RGB32)
+    origin = widget.mapTo(window, QPoint(0, 0))
+    count = 0
+    for y in range(origin.y(), origin.y() + widget.height(), 2):
+        for x in range(origin.x(), origin.x() + widget.width(), 2):
+            c = image.pixelColor(x, y)
+            if c.blue() - c.red() > 80 and c.blue() - c.green() > 40:
+                count += 1
+    return count
+
+
 def test_a_screenshot_while_plots_are_held_renders_them_all(qtbot, window, tmp_path):
     panel = window.show_panel("acquisition")
-    _show(qtbot, panel, _record(200_000))
+    qtbot.wait(200)  # the empty plots painted
     panel.set_record(_record(300_000, seed=5), unsaved=True)
     assert panel.plot_repaint.held()  # a grab now would render the held plots stale
-    out = window.save_screenshot(tmp_path / "now.png")
-    assert out.exists() and panel.plot_repaint.held() == []
+    now = window.save_screenshot(tmp_path / "now.png")
+    assert panel.plot_repaint.held() == []
     assert all(w.updatesEnabled() for w in (panel.full_plot, panel.expanded_plot, panel.cycle_plot,
                                             panel.spectrum_plot))
-    qtbot.waitUntil(lambda: panel.view is not None, timeout=60000)
+    qtbot.waitUntil(lambda: panel.view is not None and not panel.plot_repaint.held(), timeout=60000)
+    qtbot.wait(300)
+    later = window.save_screenshot(tmp_path / "later.png")
+    # the trace was in the first screenshot already, as in one taken once everything painted
+    drawn_now, drawn_later = _curve_pixels(now, panel.full_plot, window), _curve_pixels(later, panel.full_plot, window)
+    assert drawn_later > 200 and drawn_now > 0.7 * drawn_later, (drawn_now, drawn_later)
+
+
+def test_showing_the_panel_again_repaints_its_plots_one_per_pass(qtbot, window):
+    panel = window.show_panel("acquisition")
+    _show(qtbot, panel, _record(200_000))
+    qtbot.waitUntil(lambda: not panel.plot_repaint.held(), timeout=10000)
+    panel.hide()
+    panel.set_record(_record(300_000, seed=6), unsaved=True)
+    qtbot.waitUntil(lambda: not panel.plot_repaint.held(), timeout=10000)  # hidden: let go at once
+    panel.show()
+    assert panel.plot_repaint.held() == [panel.full_plot, panel.expanded_plot, panel.cycle_plot,
+                                         panel.spectrum_plot]
+    qtbot.waitUntil(lambda: panel.view is not None and not panel.plot_repaint.held(), timeout=60000)
 
 
 def test_a_staggered_group_releases_one_widget_after_another_and_can_release_all(qtbot):
@@ -206,22 +241,27 @@ def test_a_staggered_group_releases_one_widget_after_another_and_can_release_all
     for w in widgets:
         layout.addWidget(w)
     top.show()
-    group = plots.StaggeredRepaint(widgets, gap_ms=50, parent=top)
+    # a long gap: a stalled test process cannot skip a step between two checks
+    group = plots.StaggeredRepaint(widgets, gap_ms=1000, parent=top)
     group.stagger()
     assert group.held() == widgets and not any(w.updatesEnabled() for w in widgets)
-    qtbot.waitUntil(lambda: len(group.held()) == 2, timeout=2000)
+    qtbot.waitUntil(lambda: len(group.held()) == 2, timeout=5000)
     assert widgets[0].updatesEnabled() and not widgets[1].updatesEnabled()
-    qtbot.waitUntil(lambda: len(group.held()) == 1, timeout=2000)  # once the first has painted
+    qtbot.waitUntil(lambda: len(group.held()) == 1, timeout=5000)  # once the first has painted
     group.stagger()  # again before the group is through: every widget held anew, in order
     assert group.held() == widgets and not widgets[0].updatesEnabled()
     group.release_all()
     assert group.held() == [] and all(w.updatesEnabled() for w in widgets)
     group.stagger()
-    qtbot.waitUntil(lambda: not group.held(), timeout=2000)
+    qtbot.waitUntil(lambda: not group.held(), timeout=10000)
     assert all(w.updatesEnabled() for w in widgets)
     top.hide()  # hidden widgets do not paint: the group goes through anyway
     group.stagger()
-    qtbot.waitUntil(lambda: not group.held(), timeout=2000)
+    qtbot.waitUntil(lambda: not group.held(), timeout=10000)
+    group.stagger()
+    widgets[1].deleteLater()  # a widget gone while held does not stop the others
+    qtbot.waitUntil(lambda: not group.held(), timeout=10000)
+    assert widgets[0].updatesEnabled() and widgets[2].updatesEnabled()
 
 
 def test_envelope_spans_keep_every_extreme():

@@ -76,8 +76,6 @@ def test_the_host_leads_a_session_of_its_own_and_says_so_in_its_health(wall_rig)
 
 
 def test_own_session_makes_a_child_a_session_leader_and_refuses_quietly_when_it_cannot():
-    from afm_lab.zcontrol import sched
-
     code = "from afm_lab.zcontrol import sched, loop_process; import os; " \
            "print(sched.in_own_session(), sched.own_session(), os.getsid(0) == os.getpid(), sched.own_session(), " \
            "loop_process.HOST_SPIN_S)"
@@ -85,7 +83,6 @@ def test_own_session_makes_a_child_a_session_leader_and_refuses_quietly_when_it_
     # a leader already cannot make another session: still True, nothing raised; the host
     # does not spin before its deadlines (a spinning thread waits for the scheduler's tick)
     assert out.stdout.split() == ["False", "True", "True", "True", "0.0"]
-    assert sched.in_own_session() == (os.getsid(0) == os.getpid())
 
 
 def test_the_loop_keeps_its_deadline_while_this_process_holds_the_gil_for_2_s(wall_rig):
@@ -347,7 +344,7 @@ def test_a_reply_left_unread_does_not_answer_the_next_call(wall_rig):
 def test_ctrl_c_does_not_reach_the_host_and_a_hung_host_does_not_hold_up_stop(wall_rig):
     loop = ProcessZLoop(wall_rig, ZController.from_pi(0.05, 0.04))
     loop.start()
-    os.kill(loop.process_pid, signal.SIGINT)  # the terminal's Ctrl-C reaches the process group
+    os.kill(loop.process_pid, signal.SIGINT)  # a Ctrl-C sent to it anyway (the terminal's reaches only the parent now)
     time.sleep(0.2)
     ticks = loop.ticks
     time.sleep(0.2)

@@ -379,6 +379,12 @@ class AcquisitionPanel(Panel):
         self.form.revalidate()
         self.analysis_form.revalidate()
 
+    def showEvent(self, event) -> None:  # noqa: N802 - Qt's name
+        # Hidden, the plots were let go at once: coming into view, one per paint pass.
+        super().showEvent(event)
+        if self.record is not None:
+            self.plot_repaint.stagger()
+
     def first_show(self) -> None:
         if "right_splitter" not in self.restored_keys:
             self.share_splitter(self.right_splitter, (0.34, 0.33, 0.33))

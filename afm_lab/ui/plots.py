@@ -430,12 +430,18 @@ class StaggeredRepaint(QObject):
 
     def stagger(self) -> None:
         """Hold every widget of the group, then release them one at a time, the first at
-        the next turn of the event loop (call after changing what several plots show)."""
+        the next turn of the event loop (call after changing what several plots show,
+        and when the group comes into view: hidden, they were let go at once)."""
         self._stop_watching()
+        held = []
         for w in self.widgets:
-            if w not in self._held:
-                w.setUpdatesEnabled(False)
-        self._held = list(self.widgets)
+            try:
+                if w not in self._held:
+                    w.setUpdatesEnabled(False)
+            except RuntimeError:  # its Qt side already deleted
+                continue
+            held.append(w)
+        self._held = held
         self._timer.start(0)
 
     def held(self) -> list:
@@ -447,22 +453,26 @@ class StaggeredRepaint(QObject):
         self._timer.stop()
         self._stop_watching()
         while self._held:
-            self._held.pop(0).setUpdatesEnabled(True)
+            _enable_updates(self._held.pop(0))
 
     def eventFilter(self, obj, event) -> bool:  # noqa: N802 - Qt's name
         if obj is self._painting and event.type() == QEvent.Type.Paint:
             # Seen as the paint begins. Armed from a posted call, so the gap starts after
             # this pass and after any repaint this paint asks for (posted during it).
-            QTimer.singleShot(0, self, self._arm)
+            self._timer.stop()  # the fallback: it did paint
+            QTimer.singleShot(0, self, lambda viewport=obj: self._arm(viewport))
         return False
 
-    def _arm(self) -> None:
-        if self._painting is not None:
+    def _arm(self, viewport) -> None:
+        if self._painting is viewport:  # not a call left over from a widget before
             self._timer.start(self.gap_ms)
 
     def _stop_watching(self) -> None:
         if self._painting is not None:
-            self._painting.removeEventFilter(self)
+            try:
+                self._painting.removeEventFilter(self)
+            except RuntimeError:  # its Qt side already deleted
+                pass
             self._painting = None
 
     def _release_next(self) -> None:
@@ -470,7 +480,9 @@ class StaggeredRepaint(QObject):
         if not self._held:
             return
         w = self._held.pop(0)
-        w.setUpdatesEnabled(True)  # schedules its whole repaint
+        if not _enable_updates(w):  # schedules its whole repaint
+            self._timer.start(0)
+            return
         if not self._held:
             return
         if w.isVisible():
@@ -479,6 +491,15 @@ class StaggeredRepaint(QObject):
             self._timer.start(REPAINT_WAIT_MS)
         else:
             self._timer.start(0)
+
+
+def _enable_updates(w) -> bool:
+    """``w.setUpdatesEnabled(True)``; False when its Qt side is already deleted."""
+    try:
+        w.setUpdatesEnabled(True)
+        return True
+    except RuntimeError:
+        return False
 
 
 def release_held_repaints() -> None:

@@ -194,9 +194,10 @@ def host_main(conn, urgent, spec: dict, origin_perf_s: float, parent_pid: int, l
               log_level: int = 0) -> None:
     """The host process: open the DAQ, serve loop calls (``conn``) and STOP's hold and
     cancel (``urgent``, a thread of its own, never queued behind a call) until told to
-    close or the parent is gone (then the safe state). SIGINT (the terminal's Ctrl-C
-    reaches the whole process group) is ignored: the parent decides; SIGTERM counts as
-    the parent gone. Its log records go to the parent through ``log_queue``. Run by
+    close or the parent is gone (then the safe state). It leads a session of its
+    own (``zcontrol.sched.own_session``), so the terminal's signals (Ctrl-C, Ctrl-Z, a
+    hang-up) reach only the parent; SIGINT is ignored as well: the parent decides. SIGTERM
+    counts as the parent gone. Its log records go to the parent through ``log_queue``. Run by
     ``multiprocessing`` (spawn)."""
     import logging.handlers
     import signal
