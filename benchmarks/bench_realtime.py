@@ -32,8 +32,9 @@ Beside the window run two bare processes on the same 30 ms grid
 requests (a session of its own, the host's slice, no spin), the floor for the loop's
 figures on this machine under this load; the loop's ticks more than 5 ms late are
 counted, and how many of them that probe also woke late within 30 ms of (the whole
-machine stalled). ``steal_s``: CPU time the hypervisor took from the virtual machine
-during the window.
+machine stalled), and how many had the hypervisor take CPU time from the virtual
+machine close by (``benchmarks/_steal_probe.py`` samples ``/proc/stat`` every 5 ms).
+``steal_s``: CPU time the hypervisor took from the virtual machine during the window.
 
 ``--with-cli-s N`` then runs ``afm-lab zloop --clock wall --duration-s N --json`` in a
 subprocess, the burner still running, and prints its period and overrun figures.
@@ -98,6 +99,11 @@ def loop_figures(loop, t_from_s: float, t_to_s: float) -> dict:
         "compute_max_ms": float(h["compute_s"][sel].max() * 1e3) if np.any(sel) else math.nan,
         "expected_ticks": int(round((t_to_s - t_from_s) / loop.period_s)),
     }
+
+
+#: A late tick counts as beside the hypervisor's steal when a 5 ms sample that saw steal
+#: grow is this close (s; the counter's resolution is 10 ms).
+STEAL_WITHIN_S = 0.025
 
 
 def late_together(loop, origin_perf_s: float, t_from_s: float, t_to_s: float, other_late_perf_s, late_s: float = 0.005,
@@ -436,6 +442,9 @@ def main() -> int:
         bare_script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_bare_probe.py")
         bares = {kind: subprocess.Popen([sys.executable, bare_script, f"{args.duration_s:g}", kind],
                                         stdout=subprocess.PIPE, text=True) for kind in ("plain", "host")}
+        # When the hypervisor took CPU time from this VM, to set beside the late ticks.
+        bares["steal"] = subprocess.Popen([sys.executable, bare_script.replace("_bare_probe", "_steal_probe"),
+                                           f"{args.duration_s:g}"], stdout=subprocess.PIPE, text=True)
         lags: list[float] = []
         t_from = rig.clock.now()
         gui_sched_from = _schedstat(threading.main_thread().native_id)
@@ -473,6 +482,10 @@ def main() -> int:
         late_ticks, late_with_probe = (late_together(loop, origin, t_from, t_to,
                                                      bare_outs["host"].get("late_perf_s"))
                                        if origin is not None else (None, None))
+        steal_events = bare_outs["steal"].get("events")
+        _, late_with_steal = (late_together(loop, origin, t_from, t_to, [e[0] for e in steal_events],
+                                            within_s=STEAL_WITHIN_S)
+                              if origin is not None and steal_events is not None else (None, None))
         loop_status = loop.status()
         stop = press_stop(gui, probe, loop)
         probe.stop()
@@ -499,6 +512,8 @@ def main() -> int:
             "host_probe_period_max_error_ms": bare_outs["host"].get("period_max_error_ms"),
             "loop_late_ticks": late_ticks,
             "loop_late_with_host_probe_late": late_with_probe,
+            "loop_late_with_steal": late_with_steal,
+            "steal_events": len(steal_events) if steal_events is not None else None,
             "overruns_after_long_tick": causes["after_long_tick"],
             "overruns_late_wakeup": causes["late_wakeup"],
             "plant_lag_max_s": max(lags) if lags else math.nan,
@@ -551,7 +566,9 @@ def main() -> int:
           f"with the host's scheduling requests (the floor for the loop) "
           f"{_ms(out['host_probe_period_p99_error_ms'])} / {_ms(out['host_probe_period_max_error_ms'])} ms")
     print(f"loop ticks more than 5 ms late: {out['loop_late_ticks']}, of which the host-like probe also woke more "
-          f"than 5 ms late within 30 ms (the machine stalled): {out['loop_late_with_host_probe_late']}")
+          f"than 5 ms late within 30 ms (the machine stalled): {out['loop_late_with_host_probe_late']}, "
+          f"the hypervisor took CPU time within {STEAL_WITHIN_S * 1e3:g} ms: {out['loop_late_with_steal']} "
+          f"(steal seen in {out['steal_events']} samples of 5 ms)")
     print(f"overruns after a tick that computed longer than a period: {out['overruns_after_long_tick']}; "
           f"after an on-time tick (late wake-up): {out['overruns_late_wakeup']}")
     if gil is not None:
