@@ -415,11 +415,9 @@ class StaggeredRepaint(QObject):
     ``release_held_repaints()`` first (the window's screenshot does).
     """
 
-    _groups: "weakref.WeakSet[StaggeredRepaint]" = weakref.WeakSet()
-
     def __init__(self, widgets, gap_ms: int = REPAINT_GAP_MS, parent: QObject | None = None) -> None:
         super().__init__(parent)
-        StaggeredRepaint._groups.add(self)
+        _STAGGERED.add(self)
         self.widgets = list(widgets)
         self.gap_ms = int(gap_ms)
         self._held: list = []
@@ -493,6 +491,10 @@ class StaggeredRepaint(QObject):
             self._timer.start(0)
 
 
+#: Every live ``StaggeredRepaint`` (``release_held_repaints``).
+_STAGGERED: "weakref.WeakSet[StaggeredRepaint]" = weakref.WeakSet()
+
+
 def _enable_updates(w) -> bool:
     """``w.setUpdatesEnabled(True)``; False when its Qt side is already deleted."""
     try:
@@ -505,7 +507,7 @@ def _enable_updates(w) -> bool:
 def release_held_repaints() -> None:
     """Let every ``StaggeredRepaint`` group's held widgets repaint now (before rendering
     a window into an image: a held widget renders stale or blank)."""
-    for group in list(StaggeredRepaint._groups):
+    for group in list(_STAGGERED):
         try:
             group.release_all()
         except RuntimeError:  # its Qt side already deleted
