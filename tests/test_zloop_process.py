@@ -289,6 +289,52 @@ def test_bridge_delivers_z_commands_in_order_and_counts_overwritten_ones():
         bridge.close()
 
 
+def test_a_plant_whose_time_stands_still_makes_the_error_read_time_out():
+    """A stopped virtual AFM (Ctrl-Z of its process: the host, in a session of its own,
+    goes on) is an instrument that stopped answering, not a frozen error to integrate."""
+    from afm_lab.errors import InstrumentTimeout
+    from afm_lab.sim.plant.z_bridge import PLANT_STALE_S
+
+    bridge = ZBridge()
+    clock = VirtualClock()
+    try:
+        view = ZBridgeView(bridge.name, clock, seed=1)
+        bridge.publish(1.0, 0.25, 2.0, 0.3, 0.0, False)
+        view.daq_error_signal_v()
+        clock.sleep(PLANT_STALE_S * 0.9)
+        view.daq_error_signal_v()  # slow, not stopped
+        clock.sleep(PLANT_STALE_S * 0.2)
+        with pytest.raises(InstrumentTimeout, match="has not moved"):
+            view.daq_error_signal_v()
+        bridge.publish(1.1, 0.25, 2.0, 0.3, 0.0, False)  # going again
+        view.daq_error_signal_v()
+        clock.sleep(PLANT_STALE_S * 0.9)
+        view.daq_error_signal_v()
+        view.close()
+    finally:
+        bridge.close()
+
+
+def test_a_loop_whose_plant_stops_faults_and_holds_z(wall_rig):
+    loop = ProcessZLoop(wall_rig, ZController.from_pi(0.05, 0.04))
+    loop.start()
+    try:
+        time.sleep(0.3)
+        assert loop.running and loop.fault is None
+        wall_rig.plant.stop_pacer()  # the plant publishes no more (as if its process stopped)
+        # A read on this side would integrate the plant lazily again: none is made here.
+        deadline = time.monotonic() + 30
+        while loop.fault is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert loop.fault is not None and "has not moved" in loop.fault
+        assert not loop.running
+        z = loop.controller.last_output_v
+        time.sleep(0.3)
+        assert loop.controller.last_output_v == z and not loop.controller.enabled  # held
+    finally:
+        loop.halt()
+
+
 def test_the_gui_runs_its_loop_in_the_host_and_survives_the_host_dying(qtbot, tmp_path):
     from afm_lab.ui.drive_panel import DrivePanel
     from afm_lab.ui.z_panel import ZPanel

@@ -136,6 +136,15 @@ class ZBridge:
             pass
 
 
+#: A Z loop's error read raises ``InstrumentTimeout`` once the plant's published time has
+#: stood still this long (wall s): the virtual AFM's process is stopped (Ctrl-Z in its
+#: terminal, SIGSTOP) or hung, and a loop going on would integrate a frozen error until
+#: Z saturates (the loop's fault holds Z instead). The plant publishes every few ms when
+#: idle and at every digitizer chunk while integrating a record; 5 s leaves room for a
+#: parent that holds its GIL for seconds.
+PLANT_STALE_S = 5.0
+
+
 class _Config:
     """What ``SimDaq`` reads of the plant's ``config``."""
 
@@ -171,6 +180,8 @@ class ZBridgeView:
         self._last_z_v: float | None = None
         self._last_z_t = -math.inf
         self._last_whole: tuple[float, float, float, float, float] | None = None
+        self._plant_t_seen: float | None = None  # the plant time last seen moving, and when
+        self._plant_t_seen_at = 0.0
 
     def _check(self) -> None:
         if self._a[_CLOSED] != 0.0:
@@ -197,8 +208,19 @@ class ZBridgeView:
         return self._last_whole
 
     def daq_error_signal_v(self) -> float:
+        """The error signal (V) from the plant's latest state. Raises ``NotConnected``
+        when the plant closed the bridge, ``InstrumentTimeout`` when its time has not
+        moved for ``PLANT_STALE_S``."""
         self._check()
-        _t, ms, scale, setpoint, noise = self.published()
+        t, ms, scale, setpoint, noise = self.published()
+        now = self.clock.now()
+        if t != self._plant_t_seen:
+            self._plant_t_seen, self._plant_t_seen_at = t, now
+        elif now - self._plant_t_seen_at > PLANT_STALE_S:
+            from afm_lab.errors import InstrumentTimeout
+
+            raise InstrumentTimeout(f"the virtual AFM's time has not moved for {now - self._plant_t_seen_at:.1f} s "
+                                    f"(its process is stopped or hung; limit {PLANT_STALE_S:g} s)")
         return error_from_mean_square(ms, scale, setpoint, noise, self._rng)
 
     def set_z_command_v(self, volts: float) -> None:
