@@ -5,14 +5,17 @@ benchmark's measured window. Two kinds:
   did before ``zcontrol.sched``): what any ordinary program gets under that load;
 - ``host``: the Z-loop host's requests (a session of its own, the host's time slice, its
   spin, ``zcontrol.loop_process``) and no work at all: the best the host's ticks can get
-  from the machine at normal priority, the floor for the loop's own figures.
+  from the machine at normal priority, the floor for the loop's own figures;
+- ``fifo``: ``SCHED_FIFO`` 50, no spin (where permitted; else it says ``refused``):
+  what is left when the scheduler's sharing is out of the way (the machine: hypervisor,
+  kernel).
 
 Prints one JSON object: ``{"kind", "ticks", "period_p99_error_ms", "period_max_error_ms",
 "late_perf_s"}``, the last the ``time.perf_counter()`` times (system-wide on Linux) at
 which it woke more than ``LATE_S`` late, to set beside another
 process's late wake-ups.
 
-    python benchmarks/_bare_probe.py SECONDS [plain|host]
+    python benchmarks/_bare_probe.py SECONDS [plain|host|fifo]
 """
 
 from __future__ import annotations
@@ -42,8 +45,16 @@ def main() -> int:
         own_session()
         request_short_slice(HOST_SLICE_S)
         spin_s = HOST_SPIN_S
+    elif kind == "fifo":  # not a normal-priority floor: to tell the scheduler's share from the machine's
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+        except (AttributeError, OSError) as exc:  # no privilege, or not Linux
+            print(json.dumps({"kind": kind, "refused": str(exc), "ticks": 0, "period_p99_error_ms": None,
+                              "period_max_error_ms": None, "late_perf_s": None}))
+            return 0
+        spin_s = 0.0
     elif kind != "plain":
-        raise SystemExit(f"kind: {kind!r}, expected plain or host")
+        raise SystemExit(f"kind: {kind!r}, expected plain, host or fifo")
     wait = threading.Event()
     t0 = time.perf_counter()
     starts = []

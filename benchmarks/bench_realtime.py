@@ -27,10 +27,11 @@ and max (``gui_block_max_ms``). Targets (normal priority, no ``--realtime-priori
 0 overruns, p99 |period - 30 ms| < 2 ms, max < 10 ms, event-loop lateness p99 < 50 ms,
 no block > 200 ms, STOP held within ``SAFETY.stop_deadline_s``.
 
-Beside the window run two bare processes on the same 30 ms grid
+Beside the window run bare processes on the same 30 ms grid
 (``benchmarks/_bare_probe.py``): a plain one, and one with the loop host's scheduling
 requests (a session of its own, the host's slice, no spin), the floor for the loop's
-figures on this machine under this load; the loop's ticks more than 5 ms late are
+figures on this machine under this load, and (where permitted) one at ``SCHED_FIFO``:
+what the machine itself leaves any process (hypervisor, kernel); the loop's ticks more than 5 ms late are
 counted, and how many of them that probe also woke late within 30 ms of (the whole
 machine stalled), and how many had the hypervisor take CPU time from the virtual
 machine close by (``benchmarks/_steal_probe.py`` samples ``/proc/stat`` every 5 ms).
@@ -441,7 +442,7 @@ def main() -> int:
         # one with the loop host's scheduling requests (the floor for the loop's figures).
         bare_script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_bare_probe.py")
         bares = {kind: subprocess.Popen([sys.executable, bare_script, f"{args.duration_s:g}", kind],
-                                        stdout=subprocess.PIPE, text=True) for kind in ("plain", "host")}
+                                        stdout=subprocess.PIPE, text=True) for kind in ("plain", "host", "fifo")}
         # When the hypervisor took CPU time from this VM, to set beside the late ticks.
         bares["steal"] = subprocess.Popen([sys.executable, bare_script.replace("_bare_probe", "_steal_probe"),
                                            f"{args.duration_s:g}"], stdout=subprocess.PIPE, text=True)
@@ -510,6 +511,8 @@ def main() -> int:
             "bare_probe_period_max_error_ms": bare_outs["plain"].get("period_max_error_ms"),
             "host_probe_period_p99_error_ms": bare_outs["host"].get("period_p99_error_ms"),
             "host_probe_period_max_error_ms": bare_outs["host"].get("period_max_error_ms"),
+            "fifo_probe_period_p99_error_ms": bare_outs["fifo"].get("period_p99_error_ms"),
+            "fifo_probe_period_max_error_ms": bare_outs["fifo"].get("period_max_error_ms"),
             "loop_late_ticks": late_ticks,
             "loop_late_with_host_probe_late": late_with_probe,
             "loop_late_with_steal": late_with_steal,
@@ -564,7 +567,9 @@ def main() -> int:
           f"bare processes on the same grid beside the same load, p99 / max |period - 30 ms|: plain "
           f"{_ms(out['bare_probe_period_p99_error_ms'])} / {_ms(out['bare_probe_period_max_error_ms'])} ms, "
           f"with the host's scheduling requests (the floor for the loop) "
-          f"{_ms(out['host_probe_period_p99_error_ms'])} / {_ms(out['host_probe_period_max_error_ms'])} ms")
+          f"{_ms(out['host_probe_period_p99_error_ms'])} / {_ms(out['host_probe_period_max_error_ms'])} ms, "
+          f"at SCHED_FIFO where permitted (what the machine leaves any process) "
+          f"{_ms(out['fifo_probe_period_p99_error_ms'])} / {_ms(out['fifo_probe_period_max_error_ms'])} ms")
     print(f"loop ticks more than 5 ms late: {out['loop_late_ticks']}, of which the host-like probe also woke more "
           f"than 5 ms late within 30 ms (the machine stalled): {out['loop_late_with_host_probe_late']}, "
           f"the hypervisor took CPU time within {STEAL_WITHIN_S * 1e3:g} ms: {out['loop_late_with_steal']} "
