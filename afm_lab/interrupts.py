@@ -13,6 +13,7 @@ partial result) on the re-raised ``KeyboardInterrupt``, so the CLI can say it in
 from __future__ import annotations
 
 import signal
+import sys
 import threading
 from dataclasses import dataclass, field
 from typing import Any
@@ -46,12 +47,31 @@ def _on_sigint(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+def _quiet_dropped_interrupt(unraisable) -> None:
+    """``sys.unraisablehook``: a ``KeyboardInterrupt`` Python could not raise (it landed
+    in a weakref callback, a finalizer, a ctypes callback) is recorded already and acted
+    on at the next ``check``: no traceback for the operator. Anything else goes to the
+    hook that was there before."""
+    if isinstance(unraisable.exc_value, KeyboardInterrupt) and _requested.is_set():
+        return
+    _previous_unraisablehook(unraisable)
+
+
+_previous_unraisablehook = sys.unraisablehook
+
+
 def install_handler() -> Any:
     """Make SIGINT record the request, then raise ``KeyboardInterrupt`` as Python's
-    default handler does. Returns the previous handler; a no-op (None) outside the main
-    thread, where signal handlers cannot be set."""
+    default handler does; an interrupt Python drops (printed as "Exception ignored" with
+    a traceback) is kept quiet, since the request is recorded. Returns the previous
+    handler; a no-op (None) outside the main thread, where signal handlers cannot be
+    set."""
+    global _previous_unraisablehook
     if threading.current_thread() is not threading.main_thread():
         return None
+    if sys.unraisablehook is not _quiet_dropped_interrupt:
+        _previous_unraisablehook = sys.unraisablehook
+        sys.unraisablehook = _quiet_dropped_interrupt
     return signal.signal(signal.SIGINT, _on_sigint)
 
 

@@ -189,3 +189,38 @@ def test_the_gui_does_not_inherit_a_recorded_ctrl_c(tmp_path, monkeypatch, capsy
         signal.signal(signal.SIGINT, signal.default_int_handler)
         interrupts.clear()
     capsys.readouterr()
+
+
+#: A Ctrl-C that lands in a weakref callback: Python cannot raise it there, prints
+#: "Exception ignored in ..." with a traceback and goes on.
+DROPPED_IN_CALLBACK = """
+import os, signal, sys, weakref
+from afm_lab import interrupts
+if sys.argv[1] == "installed":
+    interrupts.install_handler()
+class Thing:
+    pass
+thing = Thing()
+def callback(_ref):
+    os.kill(os.getpid(), signal.SIGINT)
+    for _ in range(10_000):  # the handler runs between two bytecodes of this function
+        pass
+ref = weakref.ref(thing, callback)
+del thing
+print("went on", interrupts.requested(), flush=True)
+try:
+    interrupts.check()
+except KeyboardInterrupt:
+    print("stopped at the check", flush=True)
+"""
+
+
+@pytest.mark.parametrize("handler", ["installed", "default"])
+def test_a_ctrl_c_dropped_in_a_callback_is_quiet_and_still_stops_at_the_next_check(handler):
+    proc = subprocess.run([sys.executable, "-c", DROPPED_IN_CALLBACK, handler], env=_env(), capture_output=True,
+                          text=True, timeout=60)
+    if handler == "installed":
+        assert proc.stdout.split("\n")[:2] == ["went on True", "stopped at the check"], proc
+        assert "Traceback" not in proc.stderr and "Exception ignored" not in proc.stderr, proc.stderr
+    else:  # what the handler keeps the operator from seeing
+        assert "Exception ignored" in proc.stderr and "KeyboardInterrupt" in proc.stderr, proc
