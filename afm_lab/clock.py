@@ -178,19 +178,37 @@ class Clock(Protocol):
         when no other process can (a virtual clock)."""
 
 
+#: A pre-wake (``WallClock(prewake_s=...)``) is skipped when less than this would be left
+#: to wait after it (s): the second wait would be no wait at all.
+_PREWAKE_MIN_REST_S = 0.001
+
+
 class WallClock:
     """Real time from ``time.perf_counter``; sleeps with a short spin before the deadline
     so a 30 ms loop keeps sub-millisecond jitter. Each task gets its own daemon thread."""
 
     is_virtual = False
 
-    def __init__(self, spin_s: float = 0.001, *, origin_perf_s: float | None = None) -> None:
+    def __init__(self, spin_s: float = 0.001, *, origin_perf_s: float | None = None,
+                 prewake_s: float = 0.0) -> None:
         """``origin_perf_s``: the ``time.perf_counter()`` value that is clock time 0 (default:
         now). ``perf_counter`` is the system-wide monotonic clock on Linux, so a child
-        process given its parent's ``origin_perf_s`` reads the same clock times."""
+        process given its parent's ``origin_perf_s`` reads the same clock times.
+        ``prewake_s`` (s, >= 0): a wait longer than this first wakes this long before its
+        deadline, then waits the rest (the Z loop's host: ``loop_process.HOST_PREWAKE_S``).
+        Raises ``ValueError`` for a negative or non-finite ``spin_s`` or ``prewake_s``."""
+        for name, value in (("spin_s", spin_s), ("prewake_s", prewake_s)):
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}: {value!r}, expected a finite number >= 0 (s)")
         self._t0 = time.perf_counter() if origin_perf_s is None else float(origin_perf_s)
         self._spin_s = spin_s
+        self._prewake_s = prewake_s
         self._sleeper = threading.Event()  # never set: a precise timed wait
+
+    @property
+    def prewake_s(self) -> float:
+        """How long before a deadline a longer wait first wakes (s; 0: it does not)."""
+        return self._prewake_s
 
     @property
     def origin_perf_s(self) -> float:
@@ -220,6 +238,10 @@ class WallClock:
             remaining = t_s - self.now()
             if remaining <= 0:
                 return True
+            if self._prewake_s and remaining > self._prewake_s + _PREWAKE_MIN_REST_S:
+                # Wake early once, then wait the rest: see loop_process.HOST_PREWAKE_S.
+                (stop if stop is not None else self._sleeper).wait(remaining - self._prewake_s)
+                continue
             if remaining > self._spin_s:
                 # A futex wait (Event.wait) wakes within ~0.3 ms here; time.sleep overshoots
                 # by up to 3 ms (measured on the 2-core VM).
@@ -374,7 +396,8 @@ class VirtualClock:
         return None
 
 
-def clock_sharing(origin: float, spin_s: float = 0.001) -> WallClock:
+def clock_sharing(origin: float, spin_s: float = 0.001, prewake_s: float = 0.0) -> WallClock:
     """In another process, the clock whose ``shared_origin()`` was ``origin``: the same
-    clock times (``perf_counter`` is system-wide on Linux)."""
-    return WallClock(spin_s, origin_perf_s=origin)
+    clock times (``perf_counter`` is system-wide on Linux). ``spin_s``, ``prewake_s``: as
+    for ``WallClock``."""
+    return WallClock(spin_s, origin_perf_s=origin, prewake_s=prewake_s)

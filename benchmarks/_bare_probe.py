@@ -4,7 +4,7 @@ benchmark's measured window. Two kinds:
 - ``plain``: no scheduling requests, a 1 ms spin before each deadline (what the Z loop
   did before ``zcontrol.sched``): what any ordinary program gets under that load;
 - ``host``: the Z-loop host's requests (a session of its own, the host's time slice, its
-  spin, ``zcontrol.loop_process``) and no work at all: the best the host's ticks can get
+  spin and its pre-wake, ``zcontrol.loop_process``) and no work at all: the best the host's ticks can get
   from the machine at normal priority, the floor for the loop's own figures;
 - ``fifo``: ``SCHED_FIFO`` 50, no spin (where permitted; else it says ``refused``):
   what is left when the scheduler's sharing is out of the way (the machine: hypervisor,
@@ -37,14 +37,16 @@ def main() -> int:
     seconds = float(sys.argv[1])
     kind = sys.argv[2] if len(sys.argv) > 2 else "plain"
     spin_s = PLAIN_SPIN_S
+    prewake_s = 0.0
     if kind == "host":
         sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-        from afm_lab.zcontrol.loop_process import HOST_SLICE_S, HOST_SPIN_S
+        from afm_lab.zcontrol.loop_process import HOST_PREWAKE_S, HOST_SLICE_S, HOST_SPIN_S
         from afm_lab.zcontrol.sched import own_session, request_short_slice
 
         own_session()
         request_short_slice(HOST_SLICE_S)
         spin_s = HOST_SPIN_S
+        prewake_s = HOST_PREWAKE_S
     elif kind == "fifo":  # not a normal-priority floor: to tell the scheduler's share from the machine's
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
@@ -64,6 +66,8 @@ def main() -> int:
         due = t0 + k * PERIOD_S
         if due > t0 + seconds:
             break
+        if prewake_s and due - time.perf_counter() > prewake_s + 0.001:
+            wait.wait(due - prewake_s - time.perf_counter())
         while (remaining := due - time.perf_counter()) > spin_s:
             wait.wait(remaining - spin_s)
         while time.perf_counter() < due:

@@ -252,3 +252,65 @@ def test_a_task_cancelled_from_another_thread_right_after_its_run_is_not_queued_
     task._run_once = run_then_cancelled_elsewhere
     clock.advance(0.05)  # would raise AssertionError in the scheduler before
     assert len(runs) == 1 and not task.active and clock.pending() == 0
+
+
+class _FakeTime:
+    """perf_counter that moves only when the clock's timed wait is called (records it)."""
+
+    def __init__(self) -> None:
+        self.t_s = 100.0
+        self.waits_s: list[float] = []
+
+    def perf_counter(self) -> float:
+        return self.t_s
+
+    def wait(self, timeout_s: float) -> bool:
+        self.waits_s.append(timeout_s)
+        self.t_s += timeout_s
+        return False
+
+
+def _clock_on_fake_time(monkeypatch, **kwargs) -> tuple[WallClock, _FakeTime]:
+    import afm_lab.clock as clock_mod
+
+    fake = _FakeTime()
+    monkeypatch.setattr(clock_mod.time, "perf_counter", fake.perf_counter)
+    clock = WallClock(**kwargs)
+    monkeypatch.setattr(clock, "_sleeper", fake)
+    return clock, fake
+
+
+def test_a_wall_clock_with_a_prewake_wakes_that_long_before_a_deadline_then_waits_the_rest(monkeypatch):
+    """The Z loop host's pre-wake (loop_process.HOST_PREWAKE_S): one wake 5 ms ahead,
+    then the rest of the wait; no spin."""
+    clock, fake = _clock_on_fake_time(monkeypatch, spin_s=0.0, prewake_s=0.005)
+    clock.sleep_until(clock.now() + 0.030)
+    assert fake.waits_s == pytest.approx([0.025, 0.005])
+    fake.waits_s.clear()
+    clock.sleep_until(clock.now() + 0.0055)  # less than 1 ms would be left after a pre-wake
+    assert fake.waits_s == pytest.approx([0.0055])
+
+
+def test_a_wall_clock_without_a_prewake_waits_once_to_its_spin(monkeypatch):
+    clock, fake = _clock_on_fake_time(monkeypatch, spin_s=0.0)
+    assert clock.prewake_s == 0.0
+    clock.sleep_until(clock.now() + 0.030)
+    assert fake.waits_s == pytest.approx([0.030])
+
+
+@pytest.mark.parametrize("kwargs", [{"prewake_s": -0.001}, {"prewake_s": float("nan")}, {"spin_s": -1.0},
+                                    {"spin_s": float("inf")}])
+def test_a_wall_clock_refuses_a_negative_or_non_finite_spin_or_prewake(kwargs):
+    with pytest.raises(ValueError) as err:
+        WallClock(**kwargs)
+    assert next(iter(kwargs)) in str(err.value)
+
+
+def test_the_z_loop_host_clock_shares_the_origin_with_the_hosts_prewake_and_no_spin():
+    from afm_lab.zcontrol.loop_process import HOST_PREWAKE_S, HOST_SPIN_S, host_clock
+
+    parent = WallClock()
+    clock = host_clock(parent.shared_origin())
+    assert clock.origin_perf_s == parent.origin_perf_s
+    assert clock.prewake_s == HOST_PREWAKE_S > 0.004  # more than one 250 Hz scheduler tick
+    assert HOST_SPIN_S == 0.0

@@ -71,6 +71,17 @@ ORPHAN_POLL_S = 0.25
 #: slice and a session of its own: p99 |period - 30 ms| 0.04-0.07 ms without a spin,
 #: 2.4-3 ms spinning 0.5-1 ms.
 HOST_SPIN_S = 0.0
+#: The host's clock wakes this long before each deadline, then waits the rest (s). Why
+#: (traced with the kernel's scheduler events under the GUI benchmark's load, 2-core VM,
+#: 250 Hz tick): a tick's 0.2 ms of work leaves the loop's scheduling entity owing CPU
+#: time to the CPU-bound ones it ran ahead of; a wake with that debt does not preempt
+#: them and waits for the scheduler's next tick (up to 4 ms): 4 % of the loop's wakes,
+#: against 0.5 % for a bare probe doing no work. A wake more than one tick ahead settles
+#: the debt away from the deadline, and the deadline's own wake follows a run of a few
+#: microseconds: 1.4 % of those were late. ``bench_realtime.py``, 60 s runs, p99
+#: |period - 30 ms|: median 3.6 ms in 14 runs without (none below 2 ms), 2.6 ms in 13
+#: runs with (4 below 2 ms).
+HOST_PREWAKE_S = 0.005
 #: Time slice the host's loop thread asks for (``zcontrol.sched``): wakes preempt sooner.
 HOST_SLICE_S = 1e-4
 #: Process name (``ps``) and thread name of the host.
@@ -190,6 +201,14 @@ class _Serving:
                 pass
 
 
+def host_clock(origin_perf_s: float):
+    """The host's wall clock: the parent's clock times (``origin_perf_s``, its
+    ``shared_origin()``), no spin (``HOST_SPIN_S``) and the pre-wake (``HOST_PREWAKE_S``)."""
+    from afm_lab.clock import clock_sharing
+
+    return clock_sharing(origin_perf_s, spin_s=HOST_SPIN_S, prewake_s=HOST_PREWAKE_S)
+
+
 def host_main(conn, urgent, spec: dict, origin_perf_s: float, parent_pid: int, log_queue=None,
               log_level: int = 0) -> None:
     """The host process: open the DAQ, serve loop calls (``conn``) and STOP's hold and
@@ -202,7 +221,6 @@ def host_main(conn, urgent, spec: dict, origin_perf_s: float, parent_pid: int, l
     import logging.handlers
     import signal
 
-    from afm_lab.clock import clock_sharing
     from afm_lab.instruments.daq_process import open_daq
     from afm_lab.zcontrol.sched import own_session
 
@@ -214,7 +232,7 @@ def host_main(conn, urgent, spec: dict, origin_perf_s: float, parent_pid: int, l
         root = logging.getLogger()
         root.handlers[:] = [logging.handlers.QueueHandler(log_queue)]
         logging.getLogger("afm_lab").setLevel(log_level or logging.WARNING)
-    clock = clock_sharing(origin_perf_s, spin_s=HOST_SPIN_S)
+    clock = host_clock(origin_perf_s)
     try:
         daq = open_daq(spec, clock)
     except BaseException as exc:  # noqa: BLE001 - the parent raises it
