@@ -37,6 +37,12 @@ machine stalled), and how many had the hypervisor take CPU time from the virtual
 machine close by (``benchmarks/_steal_probe.py`` samples ``/proc/stat`` every 5 ms).
 ``steal_s``: CPU time the hypervisor took from the virtual machine during the window.
 
+``--sched-trace`` (root, Linux tracefs) records the kernel's scheduler events during the
+window and says, for the loop's thread, how often it waited for a CPU while runnable,
+how often it was moved to another CPU, and when the whole machine stood still (no event
+on any CPU: the hypervisor), set beside the loop's late ticks
+(``benchmarks/_sched_trace.py``; JSON key ``sched_trace``).
+
 ``--with-cli-s N`` then runs ``afm-lab zloop --clock wall --duration-s N --json`` in a
 subprocess, the burner still running, and prints its period and overrun figures.
 
@@ -64,6 +70,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import numpy as np  # noqa: E402
+import _sched_trace as sched_trace  # noqa: E402
 from _gui_load import Gui, Load, Probe, lateness_stats, start_burner, stop_burner  # noqa: E402
 
 TARGETS = {  # key: (limit, how it is compared)
@@ -107,7 +114,12 @@ def loop_figures(loop, t_from_s: float, t_to_s: float) -> dict:
 STEAL_WITHIN_S = 0.025
 
 
-def late_together(loop, origin_perf_s: float, t_from_s: float, t_to_s: float, other_late_perf_s, late_s: float = 0.005,
+#: A loop tick that started more than this late (s) is a late tick in the figures below.
+LATE_TICK_S = 0.005
+
+
+def late_together(loop, origin_perf_s: float, t_from_s: float, t_to_s: float, other_late_perf_s,
+                  late_s: float = LATE_TICK_S,
                   within_s: float = 0.030) -> tuple[int, int | None]:
     """(ticks of ``loop`` in the window that started more than ``late_s`` late, how many
     of them another process also woke late within ``within_s`` of: ``other_late_perf_s``,
@@ -402,6 +414,9 @@ def main() -> int:
     ap.add_argument("--no-burner", action="store_true", help="without the extra CPU-bound process")
     ap.add_argument("--profile-gui", action="store_true",
                     help="profile the GUI thread's Python work during the window (cProfile; slows it)")
+    ap.add_argument("--sched-trace", action="store_true",
+                    help="record the kernel's scheduler events during the window (tracefs, root) and say why the "
+                         "loop thread's wake-ups waited (benchmarks/_sched_trace.py)")
     ap.add_argument("--diagnose", action="store_true",
                     help="also run a 1 ms GIL/CPU probe thread and print where the other threads were when it woke late")
     args = ap.parse_args()
@@ -418,6 +433,7 @@ def main() -> int:
     gui = None
     gil = None
     profiler = None
+    tracing = None
     out: dict = {}
     cli: dict = {}
     bares: dict = {}
@@ -447,6 +463,7 @@ def main() -> int:
         bares["steal"] = subprocess.Popen([sys.executable, bare_script.replace("_bare_probe", "_steal_probe"),
                                            f"{args.duration_s:g}"], stdout=subprocess.PIPE, text=True)
         lags: list[float] = []
+        tracing, trace_refused = sched_trace.start() if args.sched_trace else (None, "")
         t_from = rig.clock.now()
         gui_sched_from = _schedstat(threading.main_thread().native_id)
         steal_from = _steal_s()
@@ -461,6 +478,8 @@ def main() -> int:
             late_parts.append(probe.run_for(min(LAG_EVERY_S, max(end - time.perf_counter(), 0.001))))
             lags.append(rig.clock.now() - getattr(rig.plant, "time_s", rig.clock.now()))
         t_to = rig.clock.now()
+        trace_text = tracing.stop() if tracing is not None else None
+        tracing = None
         if profiler is not None:
             profiler.disable()
         gui_sched = [b - a for a, b in zip(gui_sched_from, _schedstat(threading.main_thread().native_id))]
@@ -487,6 +506,17 @@ def main() -> int:
         _, late_with_steal = (late_together(loop, origin, t_from, t_to, [e[0] for e in steal_events],
                                             within_s=STEAL_WITHIN_S)
                               if origin is not None and steal_events is not None else (None, None))
+        sched = None
+        if args.sched_trace:
+            loop_tid = sched_trace.busiest_thread(loop.process_pid) if hasattr(loop, "process_pid") else None
+            if trace_text is None or loop_tid is None or origin is None:
+                sched = {"refused": trace_refused or "the loop's thread is not in a process of its own"}
+            else:
+                h = loop.history()
+                sel = (h["t_s"] >= t_from) & (h["t_s"] < t_to) & (h["jitter_s"] > LATE_TICK_S)
+                starts = h["t_s"][sel] + origin
+                sched = sched_trace.analyse(trace_text, loop_tid, origin + t_from, origin + t_to,
+                                            list(zip(starts - h["jitter_s"][sel], starts)))
         loop_status = loop.status()
         stop = press_stop(gui, probe, loop)
         probe.stop()
@@ -532,6 +562,8 @@ def main() -> int:
             "steal_s": steal_s,
             "cpus": os.cpu_count(),
         }
+        if sched is not None:
+            out["sched_trace"] = sched
         gui.close()
         gui = None
         if args.with_cli_s:
@@ -550,6 +582,8 @@ def main() -> int:
             finally:
                 faulthandler.cancel_dump_traceback_later()
         stop_burner(burner)
+        if tracing is not None:  # interrupted inside the window: tracefs back as it was
+            tracing.stop()
         for bare in bares.values():  # the host-like probe leads its own session: Ctrl-C misses it
             if bare.poll() is None:
                 bare.kill()
@@ -574,6 +608,18 @@ def main() -> int:
           f"than 5 ms late within 30 ms (the machine stalled): {out['loop_late_with_host_probe_late']}, "
           f"the hypervisor took CPU time within {STEAL_WITHIN_S * 1e3:g} ms: {out['loop_late_with_steal']} "
           f"(steal seen in {out['steal_events']} samples of 5 ms)")
+    if "sched_trace" in out:
+        st = out["sched_trace"]
+        if "refused" in st:
+            print(f"scheduler trace: not recorded: {st['refused']}")
+        else:
+            print(f"scheduler trace (loop thread): {st['wakes']} wake-ups, runnable but not on a CPU for more than "
+                  f"1 ms {st['late_1ms']}, 5 ms {st['late_5ms']} (longest {st['wait_max_ms']:.1f} ms); placed on "
+                  f"another CPU {st['migrated']} ({st['migrated_late_5ms']} of them waited > 5 ms); the whole machine "
+                  f"stood still (no event on any CPU > {sched_trace.FREEZE_S * 1e3:g} ms) {st['freezes']} times, "
+                  f"longest {st['freeze_max_ms']:.1f} ms, {st['freeze_total_ms']:.0f} ms in all; "
+                  f"{st['late_5ms_in_freeze']} of the 5 ms waits overlapped one, and {st['late_ticks_in_freeze']} of the "
+                  f"{st['late_ticks']} ticks more than {LATE_TICK_S * 1e3:g} ms late")
     print(f"overruns after a tick that computed longer than a period: {out['overruns_after_long_tick']}; "
           f"after an on-time tick (late wake-up): {out['overruns_late_wakeup']}")
     if gil is not None:
