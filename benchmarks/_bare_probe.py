@@ -3,8 +3,8 @@ benchmark's measured window. Two kinds:
 
 - ``plain``: no scheduling requests, a 1 ms spin before each deadline (what the Z loop
   did before ``zcontrol.sched``): what any ordinary program gets under that load;
-- ``host``: the Z-loop host's requests (a session of its own, the host's time slice, its
-  spin and its pre-wake, ``zcontrol.loop_process``) and no work at all: the best the host's ticks can get
+- ``host``: the Z-loop host's requests (its session, the host's time slice, its spin and
+  its pre-wake, ``zcontrol.loop_process``) and no work at all: the best the host's ticks can get
   from the machine at normal priority, the floor for the loop's own figures;
 - ``fifo``: ``SCHED_FIFO`` 50, no spin (where permitted; else it says ``refused``):
   what is left when the scheduler's sharing is out of the way (the machine: hypervisor,
@@ -40,10 +40,11 @@ def main() -> int:
     prewake_s = 0.0
     if kind == "host":
         sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-        from afm_lab.zcontrol.loop_process import HOST_PREWAKE_S, HOST_SLICE_S, HOST_SPIN_S
+        from afm_lab.zcontrol.loop_process import HOST_OWN_SESSION, HOST_PREWAKE_S, HOST_SLICE_S, HOST_SPIN_S
         from afm_lab.zcontrol.sched import own_session, request_short_slice
 
-        own_session()
+        if HOST_OWN_SESSION:
+            own_session()
         request_short_slice(HOST_SLICE_S)
         spin_s = HOST_SPIN_S
         prewake_s = HOST_PREWAKE_S

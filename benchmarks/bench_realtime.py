@@ -584,7 +584,7 @@ def main() -> int:
         stop_burner(burner)
         if tracing is not None:  # interrupted inside the window: tracefs back as it was
             tracing.stop()
-        for bare in bares.values():  # the host-like probe leads its own session: Ctrl-C misses it
+        for bare in bares.values():  # killed on every exit (a probe in a session of its own misses Ctrl-C)
             if bare.poll() is None:
                 bare.kill()
                 bare.wait()

@@ -255,13 +255,14 @@ def test_a_task_cancelled_from_another_thread_right_after_its_run_is_not_queued_
 
 
 class _FakeTime:
-    """perf_counter that moves only when the clock's timed wait is called (records it)."""
+    """The clock's time, moved only by its timed wait (which records each timeout).
+    Binary fractions of a second keep the sums exact."""
 
     def __init__(self) -> None:
-        self.t_s = 100.0
+        self.t_s = 0.0
         self.waits_s: list[float] = []
 
-    def perf_counter(self) -> float:
+    def now(self) -> float:
         return self.t_s
 
     def wait(self, timeout_s: float) -> bool:
@@ -271,31 +272,29 @@ class _FakeTime:
 
 
 def _clock_on_fake_time(monkeypatch, **kwargs) -> tuple[WallClock, _FakeTime]:
-    import afm_lab.clock as clock_mod
-
     fake = _FakeTime()
-    monkeypatch.setattr(clock_mod.time, "perf_counter", fake.perf_counter)
     clock = WallClock(**kwargs)
+    monkeypatch.setattr(clock, "now", fake.now)  # this clock only: other threads keep real time
     monkeypatch.setattr(clock, "_sleeper", fake)
     return clock, fake
 
 
 def test_a_wall_clock_with_a_prewake_wakes_that_long_before_a_deadline_then_waits_the_rest(monkeypatch):
-    """The Z loop host's pre-wake (loop_process.HOST_PREWAKE_S): one wake 5 ms ahead,
-    then the rest of the wait; no spin."""
-    clock, fake = _clock_on_fake_time(monkeypatch, spin_s=0.0, prewake_s=0.005)
-    clock.sleep_until(clock.now() + 0.030)
-    assert fake.waits_s == pytest.approx([0.025, 0.005])
+    """The Z loop host's pre-wake (loop_process.HOST_PREWAKE_S): one wake that long
+    ahead, then the rest of the wait; no spin."""
+    clock, fake = _clock_on_fake_time(monkeypatch, spin_s=0.0, prewake_s=1 / 128)
+    clock.sleep_until(1 / 32)
+    assert fake.waits_s == [1 / 32 - 1 / 128, 1 / 128]
     fake.waits_s.clear()
-    clock.sleep_until(clock.now() + 0.0055)  # less than 1 ms would be left after a pre-wake
-    assert fake.waits_s == pytest.approx([0.0055])
+    clock.sleep_until(fake.t_s + 1 / 128 + 1 / 1024)  # less than 1 ms would be left after a pre-wake
+    assert fake.waits_s == [1 / 128 + 1 / 1024]
 
 
 def test_a_wall_clock_without_a_prewake_waits_once_to_its_spin(monkeypatch):
     clock, fake = _clock_on_fake_time(monkeypatch, spin_s=0.0)
     assert clock.prewake_s == 0.0
-    clock.sleep_until(clock.now() + 0.030)
-    assert fake.waits_s == pytest.approx([0.030])
+    clock.sleep_until(1 / 32)
+    assert fake.waits_s == [1 / 32]
 
 
 @pytest.mark.parametrize("kwargs", [{"prewake_s": -0.001}, {"prewake_s": float("nan")}, {"spin_s": -1.0},

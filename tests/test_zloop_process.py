@@ -20,6 +20,7 @@ from afm_lab.errors import Cancelled, InputError, LimitExceeded
 from afm_lab.instruments.rig import build_sim_rig
 from afm_lab.sim.plant.z_bridge import RING_ENTRIES, ZBridge, ZBridgeView, error_from_mean_square
 from afm_lab.zcontrol import ProcessZLoop, ZController, ZLoop, new_zloop, z_command_limits_v
+from afm_lab.zcontrol import loop_process
 from afm_lab.zcontrol.loop_process import LoopProcessError, close_host, host_for, supported
 
 PERIOD_S = 0.03
@@ -60,17 +61,19 @@ def test_new_zloop_runs_a_wall_clock_sim_loop_in_its_own_process_and_a_virtual_o
 
 
 @pytest.mark.skipif(not hasattr(os, "getsid"), reason="sessions are a POSIX notion")
-def test_the_host_leads_a_session_of_its_own_and_says_so_in_its_health(wall_rig):
-    """Its own scheduling group under the kernel's automatic task groups (zcontrol.sched):
-    the parent's session's CPU-bound work cannot crowd it. Still the parent's child."""
+def test_the_host_stays_in_its_parents_session_as_its_child(wall_rig):
+    """In the parent's scheduling group (loop_process.HOST_OWN_SESSION: alone in a group
+    of its own the loop was starved for up to 77 ms now and then under load)."""
+    assert loop_process.HOST_OWN_SESSION is False
     loop = ProcessZLoop(wall_rig, ZController.from_pi(0.05, 0.04))
     loop.start()
     try:
         pid = loop.process_pid
-        assert os.getsid(pid) == pid != os.getsid(0)
+        assert os.getsid(pid) == os.getsid(0) and os.getpgid(pid) == os.getpgid(0)
         with open(f"/proc/{pid}/stat") as f:  # the field after the name in parentheses
             assert int(f.read().rsplit(")", 1)[1].split()[1]) == os.getpid()
-        assert "own session" in loop.health()["thread_priority"]
+        priority = loop.health()["thread_priority"]
+        assert "slice" in priority and "own session" not in priority
     finally:
         loop.halt()
 
@@ -409,11 +412,14 @@ def test_ctrl_c_does_not_reach_the_host_and_a_hung_host_does_not_hold_up_stop(wa
     loop.halt()
 
 
-def test_sigterm_to_the_host_holds_and_ends_it(wall_rig):
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
+def test_sigterm_or_a_hang_up_to_the_host_holds_and_ends_it(wall_rig, signum):
+    """SIGHUP too: the host shares its parent's terminal, whose hang-up would otherwise
+    end it without its safe state."""
     loop = ProcessZLoop(wall_rig, ZController.from_pi(0.05, 0.04))
     loop.start()
     time.sleep(0.2)
-    os.kill(loop.process_pid, signal.SIGTERM)
+    os.kill(loop.process_pid, signum)
     assert _gone(loop.process_pid, 10.0)
     assert not loop.running
     loop.halt()

@@ -82,6 +82,15 @@ HOST_SPIN_S = 0.0
 #: |period - 30 ms|: median 3.6 ms in 14 runs without (none below 2 ms), 2.6 ms in 13
 #: runs with (4 below 2 ms).
 HOST_PREWAKE_S = 0.005
+#: Whether the host leads a session of its own (``zcontrol.sched.own_session``): no.
+#: Under the kernel's automatic task groups a session is one scheduling group; alone in
+#: one, the loop wakes on time more often (p99 |period - 30 ms| median 2.1 ms against
+#: 3.0 ms in four pairs of 60 s ``bench_realtime.py`` runs), but now and then its group
+#: is starved of a CPU for 10-77 ms, most often after a move to the other CPU
+#: (``--sched-trace``: longest wait while runnable 11-51 ms; 0-2 overruns a run). In
+#: the parent's group, among the GUI's threads, the longest such wait was 5-27 ms and no
+#: run had an overrun. A missed period costs the loop more than a millisecond of jitter.
+HOST_OWN_SESSION = False
 #: Time slice the host's loop thread asks for (``zcontrol.sched``): wakes preempt sooner.
 HOST_SLICE_S = 1e-4
 #: Process name (``ps``) and thread name of the host.
@@ -213,10 +222,10 @@ def host_main(conn, urgent, spec: dict, origin_perf_s: float, parent_pid: int, l
               log_level: int = 0) -> None:
     """The host process: open the DAQ, serve loop calls (``conn``) and STOP's hold and
     cancel (``urgent``, a thread of its own, never queued behind a call) until told to
-    close or the parent is gone (then the safe state). It leads a session of its
-    own (``zcontrol.sched.own_session``), so the terminal's signals (Ctrl-C, Ctrl-Z, a
-    hang-up) reach only the parent; SIGINT is ignored as well: the parent decides. SIGTERM
-    counts as the parent gone. Its log records go to the parent through ``log_queue``. Run by
+    close or the parent is gone (then the safe state). It stays in its parent's session
+    and process group (``HOST_OWN_SESSION``): SIGINT (Ctrl-C) is ignored, the parent
+    decides; SIGTERM and SIGHUP (the terminal gone) count as the parent gone; Ctrl-Z stops
+    it with the parent (and the virtual AFM's plant). Its log records go to the parent through ``log_queue``. Run by
     ``multiprocessing`` (spawn)."""
     import logging.handlers
     import signal
@@ -225,9 +234,8 @@ def host_main(conn, urgent, spec: dict, origin_perf_s: float, parent_pid: int, l
     from afm_lab.zcontrol.sched import own_session
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    # A scheduling group of its own: the parent's session's CPU-bound work (GUI, plant,
-    # analyses, studies) cannot crowd it (zcontrol.sched).
-    own_session()
+    if HOST_OWN_SESSION:
+        own_session()
     if log_queue is not None:
         root = logging.getLogger()
         root.handlers[:] = [logging.handlers.QueueHandler(log_queue)]
@@ -246,6 +254,7 @@ def host_main(conn, urgent, spec: dict, origin_perf_s: float, parent_pid: int, l
         os._exit(0)
 
     signal.signal(signal.SIGTERM, lost_exit)
+    signal.signal(signal.SIGHUP, lost_exit)
 
     def watch_parent() -> None:
         while True:
