@@ -178,8 +178,8 @@ class Clock(Protocol):
         when no other process can (a virtual clock)."""
 
 
-#: A pre-wake (``WallClock(prewake_s=...)``) is skipped when less than this would be left
-#: to wait after it (s): the second wait would be no wait at all.
+#: A pre-wake (``WallClock(prewake_s=...)``) is skipped when the wait up to it would be
+#: shorter than this (s): waking twice so close together gains nothing.
 _PREWAKE_MIN_REST_S = 0.001
 
 
@@ -194,8 +194,8 @@ class WallClock:
         """``origin_perf_s``: the ``time.perf_counter()`` value that is clock time 0 (default:
         now). ``perf_counter`` is the system-wide monotonic clock on Linux, so a child
         process given its parent's ``origin_perf_s`` reads the same clock times.
-        ``prewake_s`` (s, >= 0): a wait longer than this first wakes this long before its
-        deadline, then waits the rest (the Z loop's host: ``loop_process.HOST_PREWAKE_S``).
+        ``prewake_s`` (s, >= 0): a wait longer than this (plus 1 ms) first wakes this long
+        before its deadline, then waits the rest (the Z loop's host: ``loop_process.HOST_PREWAKE_S``).
         Raises ``ValueError`` for a negative or non-finite ``spin_s`` or ``prewake_s``."""
         for name, value in (("spin_s", spin_s), ("prewake_s", prewake_s)):
             if not (math.isfinite(value) and value >= 0):

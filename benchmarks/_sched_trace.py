@@ -33,8 +33,7 @@ from dataclasses import dataclass
 TRACEFS = "/sys/kernel/tracing"
 #: The scheduler tick is an hrtimer on each busy CPU: its expiries show a CPU was running.
 EVENTS = ("sched/sched_waking", "sched/sched_switch", "sched/sched_migrate_task", "timer/hrtimer_expire_entry")
-#: Per-CPU ring buffer (kB): a minute of a loaded 2-core machine is about 40 MB of text
-#: and well under this in the binary buffer.
+#: Ring buffer per CPU (kB): 300 s of the benchmark's load on 2 cores fitted.
 BUFFER_KB = 200_000
 #: No event on any CPU for longer than this (s): the machine stood still.
 FREEZE_S = 0.008
@@ -50,16 +49,14 @@ class SchedTrace:
     saved: dict[str, str]
 
     def stop(self) -> str:
-        _write("tracing_on", "0")
+        """The trace's text; tracefs back as it was (every setting tried, the first
+        failure raised after)."""
         try:
+            _write("tracing_on", "0")
             with open(os.path.join(TRACEFS, "trace")) as f:
                 return f.read()
         finally:
-            for event in EVENTS:
-                _write(f"events/{event}/enable", "0")
-            for name, value in self.saved.items():
-                _write(name, value)
-            _write("trace", "")
+            _restore(self.saved)
 
 
 def _write(name: str, value: str) -> None:
@@ -72,13 +69,38 @@ def _read(name: str) -> str:
         return f.read().strip()
 
 
+def _restore(saved: dict[str, str]) -> None:
+    failure: OSError | None = None
+    for name, value in [*saved.items(), ("trace", "")]:
+        try:
+            _write(name, value)
+        except OSError as exc:
+            failure = failure or exc
+    if failure is not None:
+        raise failure
+
+
+def _saved_settings() -> dict[str, str]:
+    """What ``start`` changes, as it is now (written back in this order by ``stop``)."""
+    saved = {f"events/{event}/enable": _read(f"events/{event}/enable")[:1] for event in EVENTS}
+    clock = re.search(r"\[([^\]]+)\]", _read("trace_clock"))
+    if clock is not None:
+        saved["trace_clock"] = clock.group(1)
+    size = _read("buffer_size_kb").split()[0]  # "7 (expanded: 1408)" before first use; "X" if CPUs differ
+    if size.isdigit():
+        saved["buffer_size_kb"] = size
+    saved["tracing_on"] = _read("tracing_on")
+    return saved
+
+
 def start() -> tuple[SchedTrace | None, str]:
     """Start recording; ``(trace, "")``, or ``(None, why not)`` where tracefs cannot be
-    written (not root, not mounted, not Linux)."""
+    written (not root, not mounted, not Linux), tracefs put back."""
     try:
-        clock = _read("trace_clock")
-        saved = {"buffer_size_kb": _read("buffer_size_kb"),
-                 "trace_clock": re.search(r"\[(\w+)\]", clock).group(1) if "[" in clock else clock}
+        saved = _saved_settings()
+    except OSError as exc:
+        return None, f"tracefs not readable here ({exc.__class__.__name__}: {exc})"
+    try:
         _write("tracing_on", "0")
         _write("trace", "")
         _write("trace_clock", "mono")
@@ -86,9 +108,26 @@ def start() -> tuple[SchedTrace | None, str]:
         for event in EVENTS:
             _write(f"events/{event}/enable", "1")
         _write("tracing_on", "1")
-    except (OSError, AttributeError) as exc:
+    except OSError as exc:
+        try:
+            _restore(saved)
+        except OSError:
+            pass
         return None, f"tracefs not writable here ({exc.__class__.__name__}: {exc})"
     return SchedTrace(saved), ""
+
+
+def most_woken(text: str, tids) -> int | None:
+    """Of the threads ``tids``, the one the trace shows woken most often (a 30 ms loop's
+    thread among its process's others); None when none was woken."""
+    counts = dict.fromkeys(int(t) for t in tids)
+    for line in text.splitlines():
+        if "sched_waking" in line:
+            m = re.search(r" pid=(\d+) ", line)
+            if m is not None and int(m.group(1)) in counts:
+                counts[int(m.group(1))] = (counts[int(m.group(1))] or 0) + 1
+    woken = {t: n for t, n in counts.items() if n}
+    return max(woken, key=woken.__getitem__) if woken else None
 
 
 def analyse(text: str, tid: int, t_from_s: float | None = None, t_to_s: float | None = None,
@@ -96,7 +135,7 @@ def analyse(text: str, tid: int, t_from_s: float | None = None, t_to_s: float | 
     """The figures of the module's docstring for thread ``tid`` from a trace's text,
     between ``t_from_s`` and ``t_to_s`` (``time.perf_counter`` times; default: all).
     ``late_ticks``: (due, started) ``perf_counter`` times of the loop's late ticks; how
-    many of them overlapped a freeze is ``late_ticks_in_freeze``."""
+    many of them overlapped a freeze is ``late_ticks_in_freeze``. Also ``tid``."""
     waking: tuple[float, bool] | None = None
     last_cpu: int | None = None
     waits: list[tuple[float, float, bool]] = []  # (woken s, on a CPU s, migrated)
@@ -117,7 +156,12 @@ def analyse(text: str, tid: int, t_from_s: float | None = None, t_to_s: float | 
             waking = (ts, False)
         elif event == "sched_migrate_task" and int(fields.get("pid", -1)) == tid and waking is not None:
             waking = (waking[0], True)
-        elif event == "sched_switch" and int(fields.get("next_pid", -1)) == tid:
+        elif event == "sched_switch" and int(fields.get("prev_pid", -1)) == tid:
+            waking = None  # woken while still on a CPU: that wake had no wait
+            last_cpu = cpu
+            if int(fields.get("next_pid", -1)) != tid:
+                continue
+        if event == "sched_switch" and int(fields.get("next_pid", -1)) == tid:
             migrated = waking[1] or (last_cpu is not None and cpu != last_cpu) if waking else False
             if waking is not None:
                 waits.append((waking[0], ts, migrated))
@@ -127,6 +171,7 @@ def analyse(text: str, tid: int, t_from_s: float | None = None, t_to_s: float | 
     in_freeze = sum(1 for a, b in late5 if any(fa < b and a < fb for fa, fb in freezes))
     lengths = [fb - fa for fa, fb in freezes]
     return {
+        "tid": tid,
         "wakes": len(waits),
         "late_1ms": sum(1 for a, b, _ in waits if b - a > 0.001),
         "late_5ms": len(late5),
@@ -142,20 +187,9 @@ def analyse(text: str, tid: int, t_from_s: float | None = None, t_to_s: float | 
     }
 
 
-def busiest_thread(pid: int) -> int | None:
-    """Of process ``pid``'s threads, the one that has been switched to most often (its
-    loop thread, for the Z loop's host); None when ``/proc`` cannot tell."""
-    best, best_n = None, -1
+def threads_of(pid: int) -> list[int]:
+    """The thread IDs of process ``pid`` (``/proc``); empty when it cannot tell."""
     try:
-        tids = os.listdir(f"/proc/{pid}/task")
-    except OSError:
-        return None
-    for tid in tids:
-        try:
-            with open(f"/proc/{pid}/task/{tid}/status") as f:
-                counts = [int(line.split()[1]) for line in f if line.startswith(("voluntary_ctxt", "nonvoluntary_ctxt"))]
-        except (OSError, ValueError, IndexError):
-            continue
-        if sum(counts) > best_n:
-            best, best_n = int(tid), sum(counts)
-    return best
+        return sorted(int(t) for t in os.listdir(f"/proc/{pid}/task"))
+    except (OSError, ValueError):
+        return []

@@ -29,7 +29,7 @@ no block > 200 ms, STOP held within ``SAFETY.stop_deadline_s``.
 
 Beside the window run bare processes on the same 30 ms grid
 (``benchmarks/_bare_probe.py``): a plain one, and one with the loop host's scheduling
-requests (a session of its own, the host's slice, no spin), the floor for the loop's
+requests (its session, the host's slice, no spin, its pre-wake), the floor for the loop's
 figures on this machine under this load, and (where permitted) one at ``SCHED_FIFO``:
 what the machine itself leaves any process (hypervisor, kernel); the loop's ticks more than 5 ms late are
 counted, and how many of them that probe also woke late within 30 ms of (the whole
@@ -478,8 +478,8 @@ def main() -> int:
             late_parts.append(probe.run_for(min(LAG_EVERY_S, max(end - time.perf_counter(), 0.001))))
             lags.append(rig.clock.now() - getattr(rig.plant, "time_s", rig.clock.now()))
         t_to = rig.clock.now()
-        trace_text = tracing.stop() if tracing is not None else None
-        tracing = None
+        started_trace, tracing = tracing, None  # stopped once, also if stopping fails
+        trace_text = started_trace.stop() if started_trace is not None else None
         if profiler is not None:
             profiler.disable()
         gui_sched = [b - a for a, b in zip(gui_sched_from, _schedstat(threading.main_thread().native_id))]
@@ -508,7 +508,8 @@ def main() -> int:
                               if origin is not None and steal_events is not None else (None, None))
         sched = None
         if args.sched_trace:
-            loop_tid = sched_trace.busiest_thread(loop.process_pid) if hasattr(loop, "process_pid") else None
+            host_tids = sched_trace.threads_of(loop.process_pid) if hasattr(loop, "process_pid") else []
+            loop_tid = sched_trace.most_woken(trace_text, host_tids) if trace_text is not None else None
             if trace_text is None or loop_tid is None or origin is None:
                 sched = {"refused": trace_refused or "the loop's thread is not in a process of its own"}
             else:
@@ -574,6 +575,11 @@ def main() -> int:
         print("interrupted")
         return 130
     finally:
+        if tracing is not None:  # interrupted inside the window: tracefs back as it was, first
+            try:
+                tracing.stop()
+            except OSError as exc:
+                print(f"tracefs not put back: {exc}")
         if gui is not None:
             # Closing runs the safe order (jobs unwound, withdraw): say where it hangs, if it does.
             faulthandler.dump_traceback_later(CLOSE_WATCHDOG_S)
@@ -582,8 +588,6 @@ def main() -> int:
             finally:
                 faulthandler.cancel_dump_traceback_later()
         stop_burner(burner)
-        if tracing is not None:  # interrupted inside the window: tracefs back as it was
-            tracing.stop()
         for bare in bares.values():  # killed on every exit (a probe in a session of its own misses Ctrl-C)
             if bare.poll() is None:
                 bare.kill()

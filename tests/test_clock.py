@@ -313,3 +313,17 @@ def test_the_z_loop_host_clock_shares_the_origin_with_the_hosts_prewake_and_no_s
     assert clock.origin_perf_s == parent.origin_perf_s
     assert clock.prewake_s == HOST_PREWAKE_S > 0.004  # more than one 250 Hz scheduler tick
     assert HOST_SPIN_S == 0.0
+
+
+def test_a_task_on_a_clock_with_a_prewake_ends_promptly_when_cancelled_in_its_first_wait():
+    clock = WallClock(spin_s=0.0, prewake_s=0.005)
+    runs = []
+    task = clock.every(1.0, runs.append, start_s=clock.now() + 1.0, name="slow")
+    time.sleep(0.05)  # in the wait up to the pre-wake
+    t0 = time.monotonic()
+    task.cancel()
+    deadline = t0 + THREAD_WAIT_S
+    while task.active:
+        assert time.monotonic() < deadline
+        time.sleep(0.005)
+    assert time.monotonic() - t0 < 0.5 and runs == []

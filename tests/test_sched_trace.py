@@ -80,13 +80,73 @@ def test_a_window_leaves_out_what_is_outside_it():
 def test_no_tracefs_is_a_reason_not_an_error(monkeypatch, tmp_path):
     monkeypatch.setattr(sched_trace, "TRACEFS", str(tmp_path / "absent"))
     trace, why = sched_trace.start()
-    assert trace is None and "tracefs not writable" in why
+    assert trace is None and "tracefs not" in why
 
 
-def test_the_busiest_thread_of_this_process_is_one_of_its_threads():
+def test_the_loop_thread_is_the_most_woken_of_its_process_and_threads_are_listed():
     import os
-    import threading
 
-    tid = sched_trace.busiest_thread(os.getpid())
-    assert tid is None or tid in {t.native_id for t in threading.enumerate()} or tid == os.getpid()
-    assert sched_trace.busiest_thread(2**22 + 12345) is None  # no such process
+    text = _trace(False)
+    assert sched_trace.most_woken(text, [77, LOOP, 5]) == LOOP
+    assert sched_trace.most_woken(text, [5]) is None
+    assert os.getpid() in sched_trace.threads_of(os.getpid())
+    assert sched_trace.threads_of(2**22 + 12345) == []  # no such process
+
+
+def test_a_wake_while_still_on_a_cpu_is_not_paired_with_a_later_switch_in():
+    """Woken while running, then preempted and switched back in: not a wait."""
+    lines = [_switch_to(1.000, 1), _wake(1.001, 1),
+             _line(1.002, 1, "sched_switch", f"prev_comm=python prev_pid={LOOP} prev_prio=120 prev_state=R ==> "
+                                             "next_comm=python next_pid=100 next_prio=120"),
+             _switch_to(1.050, 1)]
+    got = sched_trace.analyse("\n".join(lines), LOOP)
+    assert got["wakes"] == 0 and got["late_5ms"] == 0
+
+
+def _fake_tracefs(root: Path, *, size: str = "7 (expanded: 1408)") -> None:
+    for event in sched_trace.EVENTS:
+        (root / "events" / event).mkdir(parents=True)
+        (root / "events" / event / "enable").write_text("0\n")
+    (root / "trace_clock").write_text("[local] global counter uptime perf mono mono_raw boot x86-tsc\n")
+    (root / "buffer_size_kb").write_text(size + "\n")
+    (root / "tracing_on").write_text("1\n")
+    (root / "trace").write_text("# tracer: nop\n")
+
+
+def test_start_and_stop_put_tracefs_back_as_it_was(monkeypatch, tmp_path):
+    _fake_tracefs(tmp_path)
+    monkeypatch.setattr(sched_trace, "TRACEFS", str(tmp_path))
+    trace, why = sched_trace.start()
+    assert why == "" and (tmp_path / "trace_clock").read_text() == "mono"
+    assert (tmp_path / "buffer_size_kb").read_text() == str(sched_trace.BUFFER_KB)
+    (tmp_path / "trace").write_text("# tracer: nop\n")  # what the kernel recorded
+    assert trace.stop().startswith("# tracer")
+    assert (tmp_path / "trace").read_text() == ""  # cleared
+    assert (tmp_path / "trace_clock").read_text() == "local"
+    assert (tmp_path / "buffer_size_kb").read_text() == "7"  # the "expanded" note is not a value
+    assert (tmp_path / "tracing_on").read_text() == "1"
+    assert all((tmp_path / "events" / e / "enable").read_text() == "0" for e in sched_trace.EVENTS)
+
+
+def test_a_start_that_fails_halfway_puts_tracefs_back(monkeypatch, tmp_path):
+    _fake_tracefs(tmp_path, size="X")
+    (tmp_path / "events" / sched_trace.EVENTS[-1] / "enable").unlink()  # an event this kernel lacks
+    (tmp_path / "events" / sched_trace.EVENTS[-1]).rmdir()
+    monkeypatch.setattr(sched_trace, "TRACEFS", str(tmp_path))
+    trace, why = sched_trace.start()
+    assert trace is None and "not readable" in why  # found before anything was changed
+    assert (tmp_path / "trace_clock").read_text().startswith("[local]")
+    _fake_tracefs(tmp_path / "b")
+    monkeypatch.setattr(sched_trace, "TRACEFS", str(tmp_path / "b"))
+    real_write = sched_trace._write
+
+    def failing_write(name, value):
+        if name == "buffer_size_kb" and value == str(sched_trace.BUFFER_KB):
+            raise OSError(12, "Cannot allocate memory")
+        real_write(name, value)
+
+    monkeypatch.setattr(sched_trace, "_write", failing_write)
+    trace, why = sched_trace.start()
+    assert trace is None and "not writable" in why and "allocate" in why
+    assert (tmp_path / "b" / "trace_clock").read_text() == "local"
+    assert (tmp_path / "b" / "tracing_on").read_text() == "1"

@@ -5,6 +5,7 @@ order, a kill -9 of the parent leaves Z in the configured safe state)."""
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import subprocess
@@ -293,8 +294,8 @@ def test_bridge_delivers_z_commands_in_order_and_counts_overwritten_ones():
 
 
 def test_a_plant_whose_time_stands_still_makes_the_error_read_time_out():
-    """A stopped virtual AFM (Ctrl-Z of its process: the host, in a session of its own,
-    goes on) is an instrument that stopped answering, not a frozen error to integrate."""
+    """A stopped virtual AFM (SIGSTOP of its process, or hung; the host goes on) is an
+    instrument that stopped answering, not a frozen error to integrate."""
     from afm_lab.errors import InstrumentTimeout
     from afm_lab.sim.plant.z_bridge import PLANT_STALE_S
 
@@ -390,10 +391,10 @@ def test_a_reply_left_unread_does_not_answer_the_next_call(wall_rig):
         loop.stop()
 
 
-def test_ctrl_c_does_not_reach_the_host_and_a_hung_host_does_not_hold_up_stop(wall_rig):
+def test_the_host_ignores_ctrl_c_and_a_hung_host_does_not_hold_up_stop(wall_rig):
     loop = ProcessZLoop(wall_rig, ZController.from_pi(0.05, 0.04))
     loop.start()
-    os.kill(loop.process_pid, signal.SIGINT)  # a Ctrl-C sent to it anyway (the terminal's reaches only the parent now)
+    os.kill(loop.process_pid, signal.SIGINT)  # the terminal's Ctrl-C reaches it too: ignored, the parent decides
     time.sleep(0.2)
     ticks = loop.ticks
     time.sleep(0.2)
@@ -413,16 +414,33 @@ def test_ctrl_c_does_not_reach_the_host_and_a_hung_host_does_not_hold_up_stop(wa
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
-def test_sigterm_or_a_hang_up_to_the_host_holds_and_ends_it(wall_rig, signum):
+def test_sigterm_or_a_hang_up_to_the_host_holds_and_ends_it(wall_rig, signum, caplog):
     """SIGHUP too: the host shares its parent's terminal, whose hang-up would otherwise
-    end it without its safe state."""
+    end it without its safe state. Its safe exit says so (relayed to this process)."""
+    caplog.set_level(logging.WARNING, logger="afm_lab")
     loop = ProcessZLoop(wall_rig, ZController.from_pi(0.05, 0.04))
     loop.start()
     time.sleep(0.2)
     os.kill(loop.process_pid, signum)
     assert _gone(loop.process_pid, 10.0)
     assert not loop.running
+    deadline = time.monotonic() + 5.0
+    while "the parent process is gone" not in caplog.text:  # the relay is asynchronous
+        assert time.monotonic() < deadline, caplog.text
+        time.sleep(0.05)
     loop.halt()
+
+
+def test_ctrl_backslash_sigquit_does_not_end_the_host(wall_rig):
+    loop = ProcessZLoop(wall_rig, ZController.from_pi(0.05, 0.04))
+    loop.start()
+    try:
+        ticks = loop.ticks
+        os.kill(loop.process_pid, signal.SIGQUIT)
+        time.sleep(0.5)
+        assert not _gone(loop.process_pid, 0.1) and loop.running and loop.ticks > ticks
+    finally:
+        loop.halt()
 
 
 def test_bridge_drains_each_command_once_with_two_readers():

@@ -223,9 +223,10 @@ def host_main(conn, urgent, spec: dict, origin_perf_s: float, parent_pid: int, l
     """The host process: open the DAQ, serve loop calls (``conn``) and STOP's hold and
     cancel (``urgent``, a thread of its own, never queued behind a call) until told to
     close or the parent is gone (then the safe state). It stays in its parent's session
-    and process group (``HOST_OWN_SESSION``): SIGINT (Ctrl-C) is ignored, the parent
-    decides; SIGTERM and SIGHUP (the terminal gone) count as the parent gone; Ctrl-Z stops
-    it with the parent (and the virtual AFM's plant). Its log records go to the parent through ``log_queue``. Run by
+    and process group (``HOST_OWN_SESSION``): SIGINT and SIGQUIT (Ctrl-C, Ctrl-\\) are
+    ignored, the parent decides; SIGTERM and SIGHUP (the terminal gone) count as the
+    parent gone (the safe exit runs in a thread of its own); Ctrl-Z stops it with the
+    parent (and the virtual AFM's plant). Its log records go to the parent through ``log_queue``. Run by
     ``multiprocessing`` (spawn)."""
     import logging.handlers
     import signal
@@ -234,6 +235,7 @@ def host_main(conn, urgent, spec: dict, origin_perf_s: float, parent_pid: int, l
     from afm_lab.zcontrol.sched import own_session
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGQUIT, signal.SIG_IGN)  # Ctrl-\ too: the parent decides
     if HOST_OWN_SESSION:
         own_session()
     if log_queue is not None:
@@ -253,8 +255,15 @@ def host_main(conn, urgent, spec: dict, origin_perf_s: float, parent_pid: int, l
         serving.end(lost=True)
         os._exit(0)
 
-    signal.signal(signal.SIGTERM, lost_exit)
-    signal.signal(signal.SIGHUP, lost_exit)
+    def on_lost_signal(*_args) -> None:
+        # Not in the handler itself: the main thread it interrupts may be inside
+        # serving.end() already (its lock), and a second signal would nest.
+        for signum in (signal.SIGTERM, signal.SIGHUP):
+            signal.signal(signum, signal.SIG_IGN)
+        threading.Thread(target=lost_exit, name="lost-exit").start()
+
+    signal.signal(signal.SIGTERM, on_lost_signal)
+    signal.signal(signal.SIGHUP, on_lost_signal)
 
     def watch_parent() -> None:
         while True:

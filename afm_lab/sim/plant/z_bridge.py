@@ -137,8 +137,8 @@ class ZBridge:
 
 
 #: A Z loop's error read raises ``InstrumentTimeout`` once the plant's published time has
-#: stood still this long (wall s): the virtual AFM's process is stopped (Ctrl-Z in its
-#: terminal, SIGSTOP) or hung, and a loop going on would integrate a frozen error until
+#: stood still this long (wall s): the virtual AFM's process is stopped (SIGSTOP; Ctrl-Z
+#: stops a loop's host with it) or hung, and a loop going on would integrate a frozen error until
 #: Z saturates (the loop's fault holds Z instead). The plant publishes every few ms when
 #: idle and at every digitizer chunk while integrating a record; 5 s leaves room for a
 #: parent that holds its GIL for seconds.
