@@ -118,6 +118,12 @@ STEAL_WITHIN_S = 0.025
 LATE_TICK_S = 0.005
 
 
+def late_tick_mask(history: dict, t_from_s: float, t_to_s: float, late_s: float = LATE_TICK_S) -> np.ndarray:
+    """Which of a loop's ``history()`` ticks fall in the window and started more than
+    ``late_s`` late."""
+    return (history["t_s"] >= t_from_s) & (history["t_s"] < t_to_s) & (history["jitter_s"] > late_s)
+
+
 def late_together(loop, origin_perf_s: float, t_from_s: float, t_to_s: float, other_late_perf_s,
                   late_s: float = LATE_TICK_S,
                   within_s: float = 0.030) -> tuple[int, int | None]:
@@ -125,7 +131,7 @@ def late_together(loop, origin_perf_s: float, t_from_s: float, t_to_s: float, ot
     of them another process also woke late within ``within_s`` of: ``other_late_perf_s``,
     ``perf_counter`` times): late together means the whole machine stalled."""
     h = loop.history()
-    sel = (h["t_s"] >= t_from_s) & (h["t_s"] < t_to_s) & (h["jitter_s"] > late_s)
+    sel = late_tick_mask(h, t_from_s, t_to_s, late_s)
     if other_late_perf_s is None:
         return int(np.count_nonzero(sel)), None
     starts = h["t_s"][sel] + origin_perf_s
@@ -514,7 +520,7 @@ def main() -> int:
                 sched = {"refused": trace_refused or "the loop's thread is not in a process of its own"}
             else:
                 h = loop.history()
-                sel = (h["t_s"] >= t_from) & (h["t_s"] < t_to) & (h["jitter_s"] > LATE_TICK_S)
+                sel = late_tick_mask(h, t_from, t_to)
                 starts = h["t_s"][sel] + origin
                 sched = sched_trace.analyse(trace_text, loop_tid, origin + t_from, origin + t_to,
                                             list(zip(starts - h["jitter_s"][sel], starts)))

@@ -64,7 +64,7 @@ def test_new_zloop_runs_a_wall_clock_sim_loop_in_its_own_process_and_a_virtual_o
 @pytest.mark.skipif(not hasattr(os, "getsid"), reason="sessions are a POSIX notion")
 def test_the_host_stays_in_its_parents_session_as_its_child(wall_rig):
     """In the parent's scheduling group (loop_process.HOST_OWN_SESSION: alone in a group
-    of its own the loop was starved for up to 77 ms now and then under load)."""
+    of its own the loop was starved for up to 100 ms now and then under load)."""
     assert loop_process.HOST_OWN_SESSION is False
     loop = ProcessZLoop(wall_rig, ZController.from_pi(0.05, 0.04))
     loop.start()

@@ -73,20 +73,20 @@ ORPHAN_POLL_S = 0.25
 HOST_SPIN_S = 0.0
 #: The host's clock wakes this long before each deadline, then waits the rest (s). Why
 #: (traced with the kernel's scheduler events under the GUI benchmark's load, 2-core VM,
-#: 250 Hz tick): a tick's 0.2 ms of work leaves the loop's scheduling entity owing CPU
-#: time to the CPU-bound ones it ran ahead of; a wake with that debt does not preempt
-#: them and waits for the scheduler's next tick (up to 4 ms): 4 % of the loop's wakes,
-#: against 0.5 % for a bare probe doing no work. A wake more than one tick ahead settles
-#: the debt away from the deadline, and the deadline's own wake follows a run of a few
+#: 250 Hz tick): 4 % of the loop's wakes did not preempt the CPU-bound work beside them
+#: and waited for the scheduler's next tick (up to 4 ms), against 0.5 % for a bare
+#: probe doing no work and 17 % for one spinning 1 ms; likely (inferred, not probed) the
+#: tick's 0.2 ms of work leaves the loop owing CPU time (EEVDF lag), so its next wake is
+#: not eligible. A wake more than one tick ahead takes that wait away from the deadline, and the deadline's own wake follows a run of a few
 #: microseconds: 1.4 % of those were late. ``bench_realtime.py``, 60 s runs, p99
-#: |period - 30 ms|: median 3.6 ms in 14 runs without (none below 2 ms), 2.6 ms in 13
-#: runs with (4 below 2 ms).
+#: |period - 30 ms| (host then in a session of its own): median 3.6 ms in 14 runs
+#: without (none below 2 ms), 2.6 ms in 13 runs with (4 below 2 ms).
 HOST_PREWAKE_S = 0.005
 #: Whether the host leads a session of its own (``zcontrol.sched.own_session``): no.
 #: Under the kernel's automatic task groups a session is one scheduling group; alone in
 #: one, the loop wakes on time more often (p99 |period - 30 ms| median 2.1 ms against
 #: 3.0 ms in four pairs of 60 s ``bench_realtime.py`` runs), but now and then its group
-#: is starved of a CPU for 10-77 ms, most often after a move to the other CPU
+#: is starved of a CPU for 10-100 ms, most often after a move to the other CPU
 #: (``--sched-trace``: longest wait while runnable 11-51 ms; 0-2 overruns a run). In
 #: the parent's group, among the GUI's threads, the longest such wait was 5-27 ms and no
 #: run had an overrun. A missed period costs the loop more than a millisecond of jitter.

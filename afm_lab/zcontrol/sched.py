@@ -16,7 +16,7 @@ studies, the virtual plant, anything started from the same terminal) no longer c
 with it thread by thread. Measured with the short slice and no spin before the deadline
 (``zcontrol.loop_process.HOST_SPIN_S``), three CPU-bound processes beside it: p99 of
 |period - 30 ms| 0.04-0.07 ms, against 2.4-4 ms without its own session. Beside the
-GUI's load, though, a group of its own was now and then starved for 10-77 ms, so the Z
+GUI's load, though, a group of its own was now and then starved for 10-100 ms, so the Z
 loop's host does not use it (``loop_process.HOST_OWN_SESSION``).
 
 Why no spin: a thread that busy-waits the last millisecond runs past its 0.1 ms slice
