@@ -7,6 +7,7 @@ the overruns since the window opened, and status messages stay and are logged.""
 from __future__ import annotations
 
 import logging
+import threading
 
 import pytest
 from PySide6.QtCore import Qt
@@ -361,6 +362,34 @@ def test_stop_shows_the_drive_off_at_once_and_invites_no_restore(qtbot, vwindow)
     assert "Restore previous drive" not in w.statusBar().currentMessage()
     assert w.statusBar().currentMessage() == bar.state_label.text()
     assert bar.state_label.text().startswith("STOP: ")
+
+
+def test_stop_while_the_drive_panel_loads_a_record_leaves_the_drive_off(qtbot, vwindow, monkeypatch):
+    """STOP pressed while the Load job writes the record: the job's start is refused (its
+    lease was cancelled), so the drive is off from the STOP on, not switched on after it."""
+    w = vwindow
+    rig = w.session.rig
+    drive = w.show_panel("drive")
+    writing, stopped = threading.Event(), threading.Event()
+    generator = rig.generator.wrapped  # under the GUI's instrument log
+    write = generator.write_waveform
+
+    def slow_write(*args, **kwargs):
+        write(*args, **kwargs)
+        writing.set()
+        assert stopped.wait(60.0)
+
+    monkeypatch.setattr(generator, "write_waveform", slow_write)
+    click(qtbot, drive.load_button)
+    qtbot.waitUntil(writing.is_set, timeout=20000)
+    assert drive.control.lease is not None and drive.control.lease.holder == "the drive"
+    w.safety.stop()
+    stopped.set()
+    qtbot.waitUntil(lambda: not drive.loading, timeout=20000)
+    assert not rig.generator.playback().running
+    qtbot.waitUntil(lambda: rig.ownership.holders() == {}, timeout=20000)
+    assert not rig.generator.playback().running
+    assert drive.control.lease.cancelled
 
 
 def test_esc_stops_a_running_approach_after_a_box_of_the_window_closed(qtbot, vwindow):

@@ -3,10 +3,17 @@ hand-over and STOP's cancel callbacks, without instruments."""
 
 from __future__ import annotations
 
+import dataclasses
+import threading
+
 import pytest
 
-from afm_lab.errors import InputError, InstrumentBusy
+from afm_lab.errors import Cancelled, InputError, InstrumentBusy
+from afm_lab.instruments import ownership as ownership_module
 from afm_lab.instruments.ownership import Ownership
+
+#: Hang guard for joins and event waits (not a speed target).
+GUARD_S = 60.0
 
 
 def test_acquire_is_all_or_nothing_and_names_the_holder():
@@ -89,3 +96,83 @@ def test_a_lease_of_another_rig_cannot_be_borrowed():
     with pytest.raises(InputError, match="another rig"):
         mine.borrow(lease, "the approach")
     assert lease.active and mine.holders() == {}
+
+
+def test_after_stop_a_cancelled_lease_starts_nothing_and_a_new_one_may():
+    own = Ownership()
+    job = own.acquire("the approach", ("generator", "positioner"), cancel=lambda: None)
+    loop = own.acquire("the Z loop", ("z",), cancel=lambda: None)
+    proc = own.borrow(loop, "the series")  # no cancel of its own: its lender's counts
+    quiet = own.acquire("the rig check", ("digitizer",))  # no cancel: not asked
+    with job.starting("the drive"):
+        pass  # before STOP: allowed
+    own.cancel_all()
+    assert job.cancelled and loop.cancelled and not quiet.cancelled
+    with pytest.raises(Cancelled, match=r"^the approach was stopped \(STOP\): the drive not started$"):
+        with job.starting("the drive"):
+            raise AssertionError("the block must not run")
+    with pytest.raises(Cancelled, match="the series was stopped"):
+        with proc.starting("the Z loop"):
+            raise AssertionError("the block must not run")
+    with quiet.starting("an acquisition"):
+        pass
+    for lease in (proc, loop, job):
+        lease.release()
+    again = own.acquire("the approach", ("generator",), cancel=lambda: None)
+    with again.starting("the drive"):  # the operator's next job starts normally
+        pass
+
+
+def test_stop_waits_for_a_start_in_progress_then_refuses_the_next(monkeypatch):
+    """What a job started inside the gate went out before STOP's abort (which stops it);
+    nothing goes out after: cancel_all cannot slip in between a job's check and its start."""
+    monkeypatch.setattr(ownership_module, "SAFETY", dataclasses.replace(ownership_module.SAFETY,
+                                                                        start_gate_wait_s=GUARD_S))
+    own = Ownership()
+    job = own.acquire("the approach", ("generator",), cancel=lambda: order.append("asked"))
+    order: list[str] = []
+    inside, go = threading.Event(), threading.Event()
+
+    def start():
+        with job.starting("the drive"):
+            inside.set()
+            assert go.wait(GUARD_S)
+            order.append("started")
+
+    starter = threading.Thread(target=start)
+    starter.start()
+    assert inside.wait(GUARD_S)
+    stopper = threading.Thread(target=own.cancel_all)
+    stopper.start()
+    stopper.join(0.05)
+    assert stopper.is_alive() and not job.cancelled  # held at the gate (for up to GUARD_S)
+    go.set()
+    starter.join(GUARD_S)
+    stopper.join(GUARD_S)
+    assert order == ["started", "asked"] and job.cancelled
+    with pytest.raises(Cancelled):
+        with job.starting("the drive"):
+            pass
+
+
+def test_stop_does_not_wait_long_for_a_start_that_hangs(monkeypatch):
+    monkeypatch.setattr(ownership_module, "SAFETY", dataclasses.replace(ownership_module.SAFETY,
+                                                                        start_gate_wait_s=0.01))
+    own = Ownership()
+    job = own.acquire("the approach", ("generator",), cancel=lambda: None)
+    inside, go = threading.Event(), threading.Event()
+
+    def hung_start():
+        with job.starting("the drive"):
+            inside.set()
+            go.wait(GUARD_S)  # an instrument that stopped answering
+
+    starter = threading.Thread(target=hung_start)
+    starter.start()
+    try:
+        assert inside.wait(GUARD_S)
+        assert own.cancel_all() == ["the approach"]  # returns after the gate wait
+        assert job.cancelled
+    finally:
+        go.set()
+        starter.join(GUARD_S)

@@ -20,12 +20,13 @@ from afm_lab.clock import WallClock
 from afm_lab.config.limits import SAFETY
 from afm_lab.errors import Cancelled, InputError, InstrumentBusy, InstrumentError, ReadbackUnavailable
 from afm_lab.experiments.approach import Approach, ApproachParams
-from afm_lab.experiments.base import Procedure
+from afm_lab.experiments.base import Context, Procedure, Progress
 from afm_lab.experiments.drive_control import DriveControl
 from afm_lab.experiments.freqresp import FreqResp, FreqRespParams
-from afm_lab.experiments.safety import make_safe, stop_all, withdraw
+from afm_lab.experiments.safety import hold_now, make_safe, stop_all, withdraw
 from afm_lab.experiments.tune import Tune, TuneParams
 from afm_lab.experiments.zaxis import ZAxis
+from afm_lab.instruments import ownership as ownership_module
 from afm_lab.instruments.rig import build_sim_rig
 from afm_lab.runfile import open_run
 from afm_lab.sim.plant.config import VirtualAFMConfig
@@ -284,6 +285,101 @@ class HoldDrive(Procedure):
         self.started.set()
         while True:
             ctx.sleep(0.01)
+
+
+# ------------------------------------------------------------------ nothing starts after STOP
+def test_a_stop_while_a_job_loads_the_drive_leaves_it_off(monkeypatch):
+    """STOP lands while the job writes the record (its longest step, before initiate):
+    the drive stays off, where it used to start until the safe state's second pass."""
+    rig = build_sim_rig()
+    cancel = threading.Event()
+    lease = rig.lease("the approach", "generator", cancel=cancel.set)
+    dc = DriveControl(rig, lease=lease)
+    wf = dc.design(rig.plant.config.resonance_hz, 0.1)
+    write = rig.generator.write_waveform
+    stops: list[dict] = []
+
+    def write_then_stop(*args, **kwargs):
+        write(*args, **kwargs)
+        if not stops:
+            stops.append(hold_now(rig))  # STOP, as if from the GUI thread meanwhile
+
+    monkeypatch.setattr(rig.generator, "write_waveform", write_then_stop)
+    with pytest.raises(Cancelled, match=r"the approach was stopped \(STOP\): the drive not started"):
+        dc.start(wf)
+    assert stops[0]["cancelled"] == ["the approach"] and cancel.is_set()
+    assert not rig.generator.playback().running
+    lease.release()
+
+
+def test_after_stop_a_job_cannot_switch_the_drive_to_its_next_record():
+    rig = build_sim_rig()
+    lease = rig.lease("the series", "generator", cancel=lambda: None)
+    dc = DriveControl(rig, lease=lease)
+    f = rig.plant.config.resonance_hz
+    dc.start(dc.design(f, 0.1))
+    slot = rig.generator.playing()
+    assert dc.queue(dc.design(f + 100.0, 0.1)) is not None  # a phase-continuous switch
+    rig.ownership.cancel_all()  # only the request to stop: the drive still plays
+    with pytest.raises(Cancelled, match="the switch to the next record not started"):
+        dc.switch(wait=False)
+    rig.clock.advance(10 * dc.current.record_s)
+    assert rig.generator.playing() == slot and dc.switches == 0
+    lease.release()
+
+
+def test_after_stop_a_procedure_cannot_start_its_own_z_loop():
+    rig = build_sim_rig()
+    lease = rig.lease("the approach", "z", cancel=lambda: None)
+    loop = ZLoop(rig, lease=lease)
+    rig.ownership.cancel_all()
+    with pytest.raises(Cancelled, match="the Z loop not started"):
+        loop.start()
+    assert not loop.running and loop not in rig.ownership.loops
+    lease.release()
+
+
+def test_a_procedures_starts_refuse_after_stop_or_its_own_cancel():
+    rig = build_sim_rig()
+    cancel = threading.Event()
+    lease = rig.lease("the approach", "positioner", cancel=cancel.set)
+    ctx = Context(rig, Progress(), cancel, None, [lease])
+    moved = []
+    with ctx.starting("positioner", "a coarse step"):
+        moved.append(1)
+    cancel.set()  # the runner's cancel, before STOP reaches the ownership
+    with pytest.raises(Cancelled, match="cancelled by the operator"):
+        with ctx.starting("positioner", "a coarse step"):
+            moved.append(2)
+    cancel.clear()
+    rig.ownership.cancel_all()
+    with pytest.raises(Cancelled, match="a coarse step not started"):
+        with ctx.starting("positioner", "a coarse step"):
+            moved.append(3)
+    assert moved == [1]
+    with pytest.raises(InputError, match="resource"):
+        ctx.starting("generator", "the drive").__enter__()
+    lease.release()
+
+
+def test_the_approach_starts_the_drive_its_loop_and_every_coarse_step_through_the_gate(monkeypatch):
+    gated: list[tuple[str, str]] = []
+    starting = ownership_module.Lease.starting
+
+    def recording(self, action):
+        gated.append((self.holder, action))
+        return starting(self, action)
+
+    monkeypatch.setattr(ownership_module.Lease, "starting", recording)
+    rig = build_sim_rig(config=VirtualAFMConfig(initial_gap_nm=300.0))
+    moves = []
+    move = rig.positioner.move_nm
+    rig.positioner.move_nm = lambda d: (moves.append(d), move(d))[1]
+    appr = Approach(ApproachParams()).run(rig)
+    assert appr.completed and appr.engaged and moves
+    assert gated.count(("the approach", "a coarse step")) == len(moves)
+    assert ("the approach", "the drive") in gated and ("the approach", "the Z loop") in gated
+    appr.zloop.stop()
 
 
 @pytest.mark.parametrize("safe_state", ["withdraw", "hold"])

@@ -176,6 +176,9 @@ class SafetyDefaults:
     safe_states: tuple[str, ...] = ("withdraw", "hold")
     #: STOP reaches the safe state within this time (``benchmarks/bench_stop.py``).
     stop_deadline_s: float = 0.100
+    #: Longest STOP waits for a job's start in progress (``Lease.starting``: one
+    #: instrument call) before it goes on regardless: half the deadline.
+    start_gate_wait_s: float = 0.050
 
 
 @dataclass(frozen=True)

@@ -440,8 +440,8 @@ class Approach(Procedure):
         if z_back < self.z.min_nm:
             raise InputError("coarse_step_nm", step_nm, "smaller than the Z travel below the working point")
         self.z.set_nm(z_back)
-        ctx.check()
-        ctx.rig.positioner.move_nm(step_nm)
+        with ctx.starting("positioner", "a coarse step"):  # never one after STOP
+            ctx.rig.positioner.move_nm(step_nm)
         self._res.positioner_travel_nm += step_nm
         return self._extend(ctx, z_back, z_hold, probe_nm, stop_below_v, kind)
 
@@ -496,7 +496,7 @@ class Approach(Procedure):
         # Each probe goes into the run file as it is made, in batches: a probe takes ~18 ms
         # on the simulator (396 in 7.2 s, measured) and an append 2-6 ms (bench_runfile.py).
         self._trace_rows = ctx.rows("trace", TRACE_UNITS, batch_s=TRACE_BATCH_S)
-        drive = self.drive = DriveControl(rig)
+        drive = self.drive = DriveControl(rig, lease=ctx.lease("generator"))
         wf = drive.set(p.freq_hz, p.drive_v, 0.0, sleep=ctx.sleep)
         ctx.update_settings(drive=wf.as_dict())
         self.f = wf.freq_hz

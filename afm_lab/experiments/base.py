@@ -29,6 +29,7 @@ result.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import logging
 import threading
@@ -36,7 +37,7 @@ import time
 import traceback
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
-from typing import Any, ClassVar, Callable
+from typing import Any, ClassVar, Callable, Iterator
 
 from afm_lab import interrupts
 from afm_lab.errors import Cancelled, InputError
@@ -178,6 +179,16 @@ class Context:
             if resource in lease.resources:
                 return lease
         raise InputError("resource", resource, "one the procedure holds (Procedure.resources)")
+
+    @contextlib.contextmanager
+    def starting(self, resource: str, action: str) -> Iterator[None]:
+        """Start ``action`` (one instrument call in the ``with`` block) on ``resource``
+        inside the rig's start gate (``Lease.starting``): raises ``Cancelled`` when STOP
+        or the operator has stopped the procedure, so nothing is started after a STOP;
+        InputError when the procedure does not hold ``resource``."""
+        with self.lease(resource).starting(action):
+            self.check()
+            yield
 
     def check(self) -> None:
         """Raise ``Cancelled`` if the operator asked to stop, ``KeyboardInterrupt`` if a

@@ -162,7 +162,7 @@ class Calibrate(Procedure):
         if self.zloop is not None:  # the ramp drives Z directly: the loop must let go
             self.zloop.stop()
         z = self.z = ZAxis(rig)
-        drive = self.drive = DriveControl(rig)
+        drive = self.drive = DriveControl(rig, lease=ctx.lease("generator"))
         guess_v = expected_amplitude_v(p.drive_v, p.photodiode_nm_per_v_guess)
         meter = AmplitudeMeter(rig, p.digitizer_rate_hz, p.cycles_per_block, expected_peak_v=guess_v, cancel=ctx.cancel)
         wf = drive.set(p.freq_hz, p.drive_v, 0.0, sleep=ctx.sleep)
@@ -201,7 +201,8 @@ class Calibrate(Procedure):
             # Retract, then move the sample closer by less than the Z range: the gap at
             # full retraction ends larger than it was at full extension.
             z.retract_fully()
-            rig.positioner.move_nm((z.max_nm - z.min_nm) - 2.0 * a_free_nm_guess)
+            with ctx.starting("positioner", "a coarse move"):  # never one after STOP
+                rig.positioner.move_nm((z.max_nm - z.min_nm) - 2.0 * a_free_nm_guess)
             res.coarse_moves += 1
         back_off = p.back_off_nm if p.back_off_nm is not None else 2.0 * a_free_nm_guess + 20.0
         z_start = z.clamp_nm(z_touch - back_off)

@@ -31,10 +31,16 @@ Gain headroom: ``start`` sets the gain to the record's peak times ``gain_headroo
 the output limit), so a later record whose peak is up to that factor larger (a larger B
 at the same A, a larger A) still fits the gain and switches phase-continuously with the Z
 loop left running. The price is DAC resolution: the samples use 1/headroom of full scale.
+
+STOP. With a ``lease`` (the job's hold on the generator), the two calls that put a new
+record on the output, ``initiate`` and the script trigger, go through
+``Lease.starting``: once STOP has cancelled the lease they raise ``Cancelled`` instead,
+so a job caught between STOP and its next cancel check cannot switch the drive back on.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -81,7 +87,8 @@ class DriveControl:
     """
 
     def __init__(self, rig, sample_rate_hz: float = FGEN_5421.max_sample_rate_hz / 10,
-                 n_samples: int = LAB.drive_record_samples // 10, gain_headroom: float = 1.0) -> None:
+                 n_samples: int = LAB.drive_record_samples // 10, gain_headroom: float = 1.0,
+                 lease=None) -> None:
         if not (isinstance(gain_headroom, (int, float)) and math.isfinite(gain_headroom) and gain_headroom >= 1.0):
             raise InputError("gain_headroom", gain_headroom, ">= 1 (the gain is the record's peak times it)")
         self.rig = rig
@@ -97,6 +104,9 @@ class DriveControl:
         self._queued_reason: str | None = None  # why switch() restarts
         self.restarts = 0
         self.switches = 0
+        #: The job's ``Lease`` on the generator (None: starts are not gated, e.g. the CLI
+        #: that owns the whole process); settable, for a control that serves job after job.
+        self.lease = lease
 
     # -- design ----------------------------------------------------------------------------
     def design(self, freq_hz: float, drive_v: float, B: float = 0.0):
@@ -204,14 +214,13 @@ class DriveControl:
         gain = max(gain, wf.peak_v)
         gen.configure(self.sample_rate_hz, gain)
         samples = self._scaled(wf, gain)
-        if self.caps.scripting:
-            for name in WAVEFORM_NAMES:
-                gen.write_waveform(name, samples, info=wf.info())
-            gen.write_script(burst_script(WAVEFORM_NAMES, trigger=0, script_name=SCRIPT_NAME))
-            gen.initiate(SCRIPT_NAME)
-        else:  # a one-record burst script: the benchtop backends emulate these
-            gen.write_waveform(WAVEFORM_NAMES[0], samples, info=wf.info())
-            gen.write_script(burst_script(WAVEFORM_NAMES[:1], trigger=0, script_name=SCRIPT_NAME))
+        # A benchtop AWG without phase-continuous switching gets a one-record burst script
+        # (its backend emulates scripts).
+        slots = WAVEFORM_NAMES if self.caps.scripting else WAVEFORM_NAMES[:1]
+        for name in slots:
+            gen.write_waveform(name, samples, info=wf.info())
+        gen.write_script(burst_script(slots, trigger=0, script_name=SCRIPT_NAME))
+        with self._starting("the drive"):
             gen.initiate(SCRIPT_NAME)
         self._slot = WAVEFORM_NAMES[0]
         self.current = wf
@@ -267,7 +276,8 @@ class DriveControl:
             self.start(wf)
             return wf
         gen = self.gen
-        gen.send_script_trigger(0)
+        with self._starting("the switch to the next record"):
+            gen.send_script_trigger(0)
         self.switches += 1
         if not wait:
             return wf
@@ -298,6 +308,10 @@ class DriveControl:
         if now == nxt:
             self.current, self._slot = self._queued, nxt
             self._queued = self._queued_slot = None
+
+    def _starting(self, action: str):
+        """The lease's start gate around one start (a no-op without a lease)."""
+        return self.lease.starting(action) if self.lease is not None else contextlib.nullcontext()
 
     def _check_rate(self, wf) -> None:
         if not math.isclose(float(wf.sample_rate_hz), self.sample_rate_hz, rel_tol=1e-12):

@@ -247,7 +247,8 @@ class FreqResp(Procedure):
         p, res, rig = self.params, self._res, ctx.rig
         res.free_amplitude_v = p.free_amplitude_v
         drive = self.drive = self._drive_control(rig)
-        self.ref_drive = DriveControl(rig)
+        drive.lease = ctx.lease("generator")
+        self.ref_drive = DriveControl(rig, lease=drive.lease)
         peaks = [drive.design(p.stop_hz, p.drive_v, float(b)).peak_v for b in p.B_values]
         drive.gain_headroom = max(peaks) / min(peaks)
         guess = (p.free_amplitude_v or expected_amplitude_v(p.drive_v))

@@ -316,7 +316,7 @@ class Series(Procedure):
             raise InputError("zloop", None, "a Z loop holding the amplitude (run the approach first)")
         res.step_nm = self.step_nm = self.actual_step_nm()
         z = ZAxis(rig)
-        drive = self.drive = DriveControl(rig)
+        drive = self.drive = DriveControl(rig, lease=ctx.lease("generator"))
         b_values = [float(bq) * p.q for bq in p.b_over_q]
         peaks = [drive.design(p.freq_hz, p.drive_v, b).peak_v for b in b_values]
         drive.gain_headroom = max(peaks) / peaks[0]

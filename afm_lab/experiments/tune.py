@@ -180,7 +180,7 @@ class Tune(Procedure):
         p, res, rig = self.params, self._res, ctx.rig
         res.sweep_drive_v = p.sweep_drive_v
         res.photodiode_nm_per_v = p.photodiode_nm_per_v
-        drive = self.drive = DriveControl(rig)
+        drive = self.drive = DriveControl(rig, lease=ctx.lease("generator"))
         expected_v = expected_amplitude_v(p.sweep_drive_v, p.photodiode_nm_per_v)
         meter = AmplitudeMeter(rig, p.digitizer_rate_hz, p.cycles_per_block, expected_peak_v=expected_v,
                                cancel=ctx.cancel)

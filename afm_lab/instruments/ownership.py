@@ -18,6 +18,15 @@ lender gets it back when the borrower releases.
 STOP. ``cancel_all`` calls every active lease's ``cancel`` callback (borrowers first) so
 the jobs unwind; ``experiments.safety`` then puts the rig in its safe state.
 
+The start gate. A job's thread may be about to start something (the drive, a coarse
+step, its own Z loop) at the moment STOP switches the drive off; started after, it would
+undo the STOP until the safe state's second pass. So a job starts such things inside
+``Lease.starting``: it holds the rig's start gate and refuses (``Cancelled``) once STOP
+has cancelled the lease, and ``cancel_all`` marks the leases cancelled holding the same
+gate. Whatever was started went out before STOP's abort, which then stops it; nothing
+goes out after. ``cancel_all`` waits at most ``SAFETY.start_gate_wait_s`` for the gate
+(an instrument that stops answering inside it must not hold up STOP).
+
 The same object serves every backend: ownership is a property of the rig, not of a
 driver.
 """
@@ -26,9 +35,11 @@ from __future__ import annotations
 
 import threading
 import weakref
-from typing import Callable, Iterable
+from contextlib import contextmanager
+from typing import Callable, Iterable, Iterator
 
-from afm_lab.errors import InputError, InstrumentBusy
+from afm_lab.config.limits import SAFETY
+from afm_lab.errors import Cancelled, InputError, InstrumentBusy
 
 #: Resource name -> how a message names it.
 RESOURCES: dict[str, str] = {
@@ -58,6 +69,7 @@ class Lease:
         self.borrower: Lease | None = None
         self.released = False
         self.revoked_by: str | None = None  # who seized its resources (``Ownership.seize``)
+        self.cancelled = False  # STOP asked its holder to stop (``Ownership.cancel_all``)
 
     @property
     def active(self) -> bool:
@@ -79,6 +91,20 @@ class Lease:
                 b = b.borrower
             raise InstrumentBusy(sorted(self.resources)[0], b.holder, action,
                                  what=f"{_names(self.resources)} (borrowed from {self.holder})")
+
+    @contextmanager
+    def starting(self, action: str) -> Iterator[None]:
+        """Hold the rig's start gate while the caller starts ``action`` (``"the drive"``)
+        in its ``with`` block, so a STOP cannot slip in between: raises ``Cancelled``
+        when STOP has cancelled this lease (or the lease it borrows from). Keep the
+        block to the one instrument call that starts something: STOP waits for it."""
+        with self._ownership._start_gate:
+            lease: Lease | None = self
+            while lease is not None:
+                if lease.cancelled:
+                    raise Cancelled(f"{self.holder} was stopped (STOP): {action} not started")
+                lease = lease.lender
+            yield
 
     def release(self) -> None:
         """Give the resources back (to the lender when borrowed)."""
@@ -105,6 +131,9 @@ class Ownership:
     def __init__(self) -> None:
         self._lock = threading.RLock()
         self._held: dict[str, Lease] = {}  # resource -> the lease that owns it (the lender when lent)
+        # Held by ``Lease.starting`` around one start, and by ``cancel_all`` (see the
+        # module docstring); reentrant so a start inside a start cannot deadlock.
+        self._start_gate = threading.RLock()
         #: Held while a safe state (STOP, withdraw) is applied: one at a time per rig.
         self.safety = threading.RLock()
         #: Every Z loop running on the rig, whoever holds ``z`` (a procedure's own loop
@@ -228,19 +257,27 @@ class Ownership:
     def cancel_all(self) -> list[str]:
         """Ask every job holding something to stop (its ``cancel`` callback), after
         freezing every running Z loop (``ZLoop.hold``: Z stops moving at once); returns
-        the holders asked. Does not wait and does not release: each job releases as it
-        unwinds."""
-        for loop in list(self.loops):
-            try:
-                loop.hold()
-            except Exception:  # noqa: BLE001 - keep stopping the rest
-                pass
-        asked = []
-        for lease in self.leases():
-            if lease.cancel is not None:
+        the holders asked. Each lease asked is marked ``cancelled`` so its
+        ``Lease.starting`` refuses from now on; this holds the start gate (waiting at
+        most ``SAFETY.start_gate_wait_s`` for a start in progress). Does not wait for
+        the jobs and does not release: each job releases as it unwinds."""
+        gated = self._start_gate.acquire(timeout=SAFETY.start_gate_wait_s)
+        try:
+            for loop in list(self.loops):
                 try:
-                    lease.cancel()
-                except Exception:  # noqa: BLE001 - keep asking the others
+                    loop.hold()
+                except Exception:  # noqa: BLE001 - keep stopping the rest
                     pass
-                asked.append(lease.holder)
-        return asked
+            asked = []
+            for lease in self.leases():
+                if lease.cancel is not None:
+                    lease.cancelled = True
+                    try:
+                        lease.cancel()
+                    except Exception:  # noqa: BLE001 - keep asking the others
+                        pass
+                    asked.append(lease.holder)
+            return asked
+        finally:
+            if gated:
+                self._start_gate.release()

@@ -796,7 +796,11 @@ class DrivePanel(Panel):
         """Run ``work`` as a job holding the generator (``_busy`` is already set); None
         when another job holds it: the refusal (one line naming the holder) is shown and
         whatever holds the generator goes on untouched."""
+        dc = self.control
+
         def guarded(ctx):
+            if dc is not None:  # its starts go through the job's lease (refused after STOP)
+                dc.lease = ctx.lease
             try:
                 return work(ctx)
             except Cancelled:

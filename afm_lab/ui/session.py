@@ -239,6 +239,7 @@ class Session(QObject):
         lease = self.rig.lease(holder, *resources, cancel=lambda: job_box[0].cancel() if job_box else None)
 
         def work(ctx):
+            ctx.lease = lease
             try:
                 return fn(ctx)
             finally:

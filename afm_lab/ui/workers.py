@@ -37,6 +37,8 @@ class JobContext:
 
     def __init__(self) -> None:
         self.cancel_event = threading.Event()
+        #: The job's ownership lease when it holds instruments (``Session.submit_holding``).
+        self.lease = None
         self._lock = threading.Lock()
         self._progress: tuple[float, str] | None = None
         self._partial: Any = None

@@ -42,6 +42,7 @@ holds the loop to these bounds with one timeout to spare.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -551,20 +552,24 @@ class ZLoop:
         ``enabled`` closes the loop first (False keeps the controller as it is)."""
         if self.running:
             raise InputError("start", "running", "the loop is not already running")
-        self._halted_by_stop = False
         ownership = getattr(self.rig, "ownership", None)
-        if self._given_lease is None and self._own_lease is None and ownership is not None:
-            self._own_lease = ownership.acquire(self.holder, ("z",), cancel=self._cancel)
-        self._report = None
-        try:
-            self._start_ticks(enabled)
-        except BaseException:
-            if self._own_lease is not None:
-                self._own_lease.release()
-                self._own_lease = None
-            raise
-        if ownership is not None:
-            ownership.loops.add(self)
+        given = self._given_lease
+        # Under a job's lease the start goes through its start gate: a procedure caught
+        # between STOP and its next cancel check cannot start a loop that moves Z.
+        with given.starting("the Z loop") if given is not None else contextlib.nullcontext():
+            self._halted_by_stop = False
+            if given is None and self._own_lease is None and ownership is not None:
+                self._own_lease = ownership.acquire(self.holder, ("z",), cancel=self._cancel)
+            self._report = None
+            try:
+                self._start_ticks(enabled)
+            except BaseException:
+                if self._own_lease is not None:
+                    self._own_lease.release()
+                    self._own_lease = None
+                raise
+            if ownership is not None:
+                ownership.loops.add(self)
 
     def _start_ticks(self, enabled: bool) -> None:
         """Register the tick with the clock (the engine part of ``start``; ownership is
