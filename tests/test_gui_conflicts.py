@@ -364,31 +364,39 @@ def test_stop_shows_the_drive_off_at_once_and_invites_no_restore(qtbot, vwindow)
     assert bar.state_label.text().startswith("STOP: ")
 
 
-def test_stop_while_the_drive_panel_loads_a_record_leaves_the_drive_off(qtbot, vwindow, monkeypatch):
-    """STOP pressed while the Load job writes the record: the job's start is refused (its
-    lease was cancelled), so the drive is off from the STOP on, not switched on after it."""
+@pytest.mark.parametrize("action", ["stop", "withdraw"])
+def test_stop_while_the_drive_panel_loads_a_record_leaves_the_drive_off(qtbot, vwindow, monkeypatch, action):
+    """STOP (or WITHDRAW) pressed while the Load job writes the record: the job's start is
+    refused (its lease was cancelled), so the drive is never initiated after it."""
     w = vwindow
     rig = w.session.rig
     drive = w.show_panel("drive")
     writing, stopped = threading.Event(), threading.Event()
     generator = rig.generator.wrapped  # under the GUI's instrument log
-    write = generator.write_waveform
+    write, initiate = generator.write_waveform, generator.initiate
+    initiated_after_stop: list[bool] = []
 
     def slow_write(*args, **kwargs):
         write(*args, **kwargs)
         writing.set()
         assert stopped.wait(60.0)
 
+    def recording_initiate(*args, **kwargs):
+        initiated_after_stop.append(stopped.is_set())
+        return initiate(*args, **kwargs)
+
     monkeypatch.setattr(generator, "write_waveform", slow_write)
+    monkeypatch.setattr(generator, "initiate", recording_initiate)
     click(qtbot, drive.load_button)
-    qtbot.waitUntil(writing.is_set, timeout=20000)
-    assert drive.control.lease is not None and drive.control.lease.holder == "the drive"
-    w.safety.stop()
-    stopped.set()
+    try:
+        qtbot.waitUntil(writing.is_set, timeout=20000)
+        assert drive.control.lease is not None and drive.control.lease.holder == "the drive"
+        getattr(w.safety, action)()
+    finally:
+        stopped.set()
     qtbot.waitUntil(lambda: not drive.loading, timeout=20000)
-    assert not rig.generator.playback().running
     qtbot.waitUntil(lambda: rig.ownership.holders() == {}, timeout=20000)
-    assert not rig.generator.playback().running
+    assert initiated_after_stop == [] and not rig.generator.playback().running
     assert drive.control.lease.cancelled
 
 

@@ -172,7 +172,40 @@ def test_stop_does_not_wait_long_for_a_start_that_hangs(monkeypatch):
     try:
         assert inside.wait(GUARD_S)
         assert own.cancel_all() == ["the approach"]  # returns after the gate wait
-        assert job.cancelled
+        assert starter.is_alive() and job.cancelled  # not after the hung start
     finally:
         go.set()
         starter.join(GUARD_S)
+
+
+def test_a_start_that_outlasts_stops_wait_undoes_itself(monkeypatch):
+    monkeypatch.setattr(ownership_module, "SAFETY", dataclasses.replace(ownership_module.SAFETY,
+                                                                        start_gate_wait_s=0.0))
+    own = Ownership()
+    job = own.acquire("the approach", ("generator",), cancel=lambda: None)
+    undone: list[str] = []
+    with pytest.raises(Cancelled, match=r"^the approach was stopped \(STOP\): the drive undone$"):
+        with job.starting("the drive", undo=lambda: undone.append("drive off")):
+            threading.Thread(target=own.cancel_all).run()  # STOP, not waiting for the gate
+    assert undone == ["drive off"]
+    other = own.acquire("the calibrate", ("positioner",), cancel=lambda: None)
+    with pytest.raises(Cancelled, match="a coarse move done; nothing more starts"):
+        with other.starting("a coarse move"):  # no undo: the step stays done
+            own.cancel_all()
+
+
+def test_a_seized_or_released_lease_starts_nothing_but_a_lent_one_may():
+    own = Ownership()
+    loop = own.acquire("the Z loop", ("z",))
+    proc = own.borrow(loop, "the series")
+    with loop.starting("the Z loop"):  # the borrower restarting the loop it borrowed
+        pass
+    own.seize("the withdraw", ("z",))
+    with pytest.raises(InstrumentBusy, match="the withdraw"):
+        with proc.starting("the Z loop"):
+            pass
+    drive = own.acquire("the drive", ("generator",))
+    drive.release()
+    with pytest.raises(InstrumentBusy, match="released"):
+        with drive.starting("the drive"):
+            pass

@@ -339,6 +339,28 @@ def test_after_stop_a_procedure_cannot_start_its_own_z_loop():
     lease.release()
 
 
+def test_after_stop_a_job_cannot_close_its_loop_again_nor_restart_a_borrowed_one():
+    rig = build_sim_rig()
+    loop = ZLoop(rig)
+    loop.start(enabled=False)
+    proc = rig.ownership.borrow(loop.lease, "the freqresp", cancel=lambda: None)
+    own_loop = ZLoop(rig, lease=rig.lease("the approach", "generator", cancel=lambda: None))
+    own_loop.hold()
+    rig.ownership.cancel_all()
+    with pytest.raises(Cancelled, match="closing the Z loop not started"):
+        own_loop.enable()
+    assert not own_loop.controller.enabled
+    assert not loop.running
+    with pytest.raises(Cancelled, match="the Z loop not started"):
+        loop.start(enabled=False)  # the ensure_running race: past its check, then STOP
+    assert not loop.running
+    proc.release()
+    loop.stop()
+    loop.start()  # the operator's explicit start after the safe state: a fresh lease
+    assert loop.running and loop.controller.enabled
+    loop.stop()
+
+
 def test_a_procedures_starts_refuse_after_stop_or_its_own_cancel():
     rig = build_sim_rig()
     cancel = threading.Event()
@@ -366,9 +388,9 @@ def test_the_approach_starts_the_drive_its_loop_and_every_coarse_step_through_th
     gated: list[tuple[str, str]] = []
     starting = ownership_module.Lease.starting
 
-    def recording(self, action):
+    def recording(self, action, undo=None):
         gated.append((self.holder, action))
-        return starting(self, action)
+        return starting(self, action, undo)
 
     monkeypatch.setattr(ownership_module.Lease, "starting", recording)
     rig = build_sim_rig(config=VirtualAFMConfig(initial_gap_nm=300.0))

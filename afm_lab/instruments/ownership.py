@@ -23,9 +23,12 @@ step, its own Z loop) at the moment STOP switches the drive off; started after, 
 undo the STOP until the safe state's second pass. So a job starts such things inside
 ``Lease.starting``: it holds the rig's start gate and refuses (``Cancelled``) once STOP
 has cancelled the lease, and ``cancel_all`` marks the leases cancelled holding the same
-gate. Whatever was started went out before STOP's abort, which then stops it; nothing
-goes out after. ``cancel_all`` waits at most ``SAFETY.start_gate_wait_s`` for the gate
-(an instrument that stops answering inside it must not hold up STOP).
+gate. A start either went out before STOP marked the lease, and STOP's abort (or hold)
+that follows stops it, or it is refused. ``cancel_all`` waits at most
+``SAFETY.start_gate_wait_s`` for the gate (an instrument that stops answering inside it
+must not hold up STOP); a start still running then finds its lease cancelled when it
+returns and undoes itself (``starting``'s ``undo``). A coarse step in progress cannot be
+undone: it completes, and the procedure stops after it.
 
 The same object serves every backend: ownership is a property of the rig, not of a
 driver.
@@ -93,18 +96,38 @@ class Lease:
                                  what=f"{_names(self.resources)} (borrowed from {self.holder})")
 
     @contextmanager
-    def starting(self, action: str) -> Iterator[None]:
+    def starting(self, action: str, undo: Callable[[], None] | None = None) -> Iterator[None]:
         """Hold the rig's start gate while the caller starts ``action`` (``"the drive"``)
-        in its ``with`` block, so a STOP cannot slip in between: raises ``Cancelled``
-        when STOP has cancelled this lease (or the lease it borrows from). Keep the
-        block to the one instrument call that starts something: STOP waits for it."""
+        in its ``with`` block, so a STOP cannot slip in between. Raises ``Cancelled``
+        when STOP has cancelled this lease (or the lease it borrows from), and
+        ``InstrumentBusy`` when it was released or seized by the safe state (a lent lease
+        may start: its borrower restarts the loop it borrowed).
+
+        A start that took longer than STOP waits for the gate (``cancel_all``) may find
+        the lease cancelled when it returns: then ``undo`` (switch the drive off again,
+        freeze the loop) is called and ``Cancelled`` raised. Keep the block to the one
+        instrument call that starts something: STOP waits for it."""
         with self._ownership._start_gate:
-            lease: Lease | None = self
-            while lease is not None:
-                if lease.cancelled:
-                    raise Cancelled(f"{self.holder} was stopped (STOP): {action} not started")
-                lease = lease.lender
+            self._refuse_if_stopped(action, "not started")
+            if self.released or self.revoked_by is not None:
+                self.require(action)
             yield
+            if self._stopped():
+                if undo is not None:
+                    undo()
+                self._refuse_if_stopped(action, "undone" if undo is not None else "done; nothing more starts")
+
+    def _stopped(self) -> bool:
+        lease: Lease | None = self
+        while lease is not None:
+            if lease.cancelled:
+                return True
+            lease = lease.lender
+        return False
+
+    def _refuse_if_stopped(self, action: str, what: str) -> None:
+        if self._stopped():
+            raise Cancelled(f"{self.holder} was stopped (STOP): {action} {what}")
 
     def release(self) -> None:
         """Give the resources back (to the lender when borrowed)."""
@@ -254,6 +277,13 @@ class Ownership:
                 out.extend(reversed(chain))
             return out
 
+    def _hold_loops(self) -> None:
+        for loop in list(self.loops):
+            try:
+                loop.hold()
+            except Exception:  # noqa: BLE001 - keep stopping the rest
+                pass
+
     def cancel_all(self) -> list[str]:
         """Ask every job holding something to stop (its ``cancel`` callback), after
         freezing every running Z loop (``ZLoop.hold``: Z stops moving at once); returns
@@ -261,13 +291,10 @@ class Ownership:
         ``Lease.starting`` refuses from now on; this holds the start gate (waiting at
         most ``SAFETY.start_gate_wait_s`` for a start in progress). Does not wait for
         the jobs and does not release: each job releases as it unwinds."""
+        self._hold_loops()  # first, without waiting for anything
         gated = self._start_gate.acquire(timeout=SAFETY.start_gate_wait_s)
         try:
-            for loop in list(self.loops):
-                try:
-                    loop.hold()
-                except Exception:  # noqa: BLE001 - keep stopping the rest
-                    pass
+            self._hold_loops()  # and any loop started while STOP waited for the gate
             asked = []
             for lease in self.leases():
                 if lease.cancel is not None:

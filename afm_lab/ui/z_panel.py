@@ -33,7 +33,7 @@ from PySide6.QtWidgets import QComboBox, QGridLayout, QGroupBox, QLabel, QWidget
 
 from afm_lab.config.limits import DAQ_6221, Z_CHAIN
 from afm_lab.config.params import describe, param
-from afm_lab.errors import InputError, InstrumentBusy, InstrumentError
+from afm_lab.errors import Cancelled, InputError, InstrumentBusy, InstrumentError
 from afm_lab.ui import plots
 from afm_lab.ui.fields import ValidatedForm, number_field_from
 from afm_lab.ui.widgets import (Panel, column, error_label, explain_enabled, form_group, hbox, make_button, panel_layout,
@@ -611,8 +611,12 @@ class ZPanel(Panel):
     @Slot()
     def enable(self) -> None:
         if self.loop is not None and self._require("the Z loop's enable"):
-            self.loop.enable()
-            log.info("Z loop enabled")
+            try:
+                self.loop.enable()
+            except Cancelled as exc:  # a STOP still making the rig safe (behind a withdraw)
+                self._refuse(f"Z loop not enabled: {exc}")
+            else:
+                log.info("Z loop enabled")
         self._update_buttons()
 
     @Slot()

@@ -443,8 +443,11 @@ class ZLoop:
 
     # -- operator actions (any thread) ---------------------------------------------------
     def enable(self) -> None:
-        """Close the loop (bumpless)."""
-        self.controller.enable()
+        """Close the loop (bumpless). Raises ``Cancelled`` once STOP has cancelled the
+        lease it runs under (a job must not close it again behind the STOP's hold)."""
+        held = self.lease
+        with held.starting("closing the Z loop", undo=self.hold) if held is not None else contextlib.nullcontext():
+            self.controller.enable()
 
     def hold(self) -> None:
         """Freeze the controller's contribution; the step still applies."""
@@ -553,12 +556,12 @@ class ZLoop:
         if self.running:
             raise InputError("start", "running", "the loop is not already running")
         ownership = getattr(self.rig, "ownership", None)
-        given = self._given_lease
-        # Under a job's lease the start goes through its start gate: a procedure caught
-        # between STOP and its next cancel check cannot start a loop that moves Z.
-        with given.starting("the Z loop") if given is not None else contextlib.nullcontext():
+        held = self.lease  # a job's, or the loop's own still held (a restart of a lent loop)
+        # Through the lease's start gate: a procedure caught between STOP and its next
+        # cancel check cannot start a loop that moves Z (``Lease.starting``).
+        with held.starting("the Z loop", undo=self._cancel) if held is not None else contextlib.nullcontext():
             self._halted_by_stop = False
-            if given is None and self._own_lease is None and ownership is not None:
+            if held is None and ownership is not None:
                 self._own_lease = ownership.acquire(self.holder, ("z",), cancel=self._cancel)
             self._report = None
             try:
