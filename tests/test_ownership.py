@@ -186,12 +186,16 @@ def test_a_start_that_outlasts_stops_wait_undoes_itself(monkeypatch):
     undone: list[str] = []
     with pytest.raises(Cancelled, match=r"^the approach was stopped \(STOP\): the drive undone$"):
         with job.starting("the drive", undo=lambda: undone.append("drive off")):
-            threading.Thread(target=own.cancel_all).run()  # STOP, not waiting for the gate
+            stop = threading.Thread(target=own.cancel_all)  # STOP, from another thread
+            stop.start()
+            stop.join(GUARD_S)  # it did not wait for the gate this start holds
     assert undone == ["drive off"]
     other = own.acquire("the calibrate", ("positioner",), cancel=lambda: None)
     with pytest.raises(Cancelled, match="a coarse move done; nothing more starts"):
         with other.starting("a coarse move"):  # no undo: the step stays done
-            own.cancel_all()
+            stop = threading.Thread(target=own.cancel_all)
+            stop.start()
+            stop.join(GUARD_S)
 
 
 def test_a_seized_or_released_lease_starts_nothing_but_a_lent_one_may():

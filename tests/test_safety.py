@@ -6,6 +6,7 @@ generous hang guard), never a timed assertion.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
 from pathlib import Path
@@ -308,6 +309,29 @@ def test_a_stop_while_a_job_loads_the_drive_leaves_it_off(monkeypatch):
     with pytest.raises(Cancelled, match=r"the approach was stopped \(STOP\): the drive not started"):
         dc.start(wf)
     assert stops[0]["cancelled"] == ["the approach"] and cancel.is_set()
+    assert not rig.generator.playback().running
+    lease.release()
+
+
+def test_a_drive_start_that_outlasts_stops_wait_is_switched_off_again(monkeypatch):
+    """STOP's wait for the gate ran out while a slow ``initiate`` was still going (its abort
+    came first): the start undoes itself when it returns."""
+    monkeypatch.setattr(ownership_module, "SAFETY", dataclasses.replace(ownership_module.SAFETY,
+                                                                        start_gate_wait_s=0.0))
+    rig = build_sim_rig()
+    lease = rig.lease("the tune", "generator", cancel=lambda: None)
+    dc = DriveControl(rig, lease=lease)
+    initiate = rig.generator.initiate
+
+    def slow_initiate(*args, **kwargs):
+        stop = threading.Thread(target=hold_now, args=(rig,))  # STOP, from another thread
+        stop.start()
+        stop.join(GUARD_S)  # it did not wait for the gate this start holds
+        initiate(*args, **kwargs)
+
+    monkeypatch.setattr(rig.generator, "initiate", slow_initiate)
+    with pytest.raises(Cancelled, match="the drive undone"):
+        dc.start(dc.design(rig.plant.config.resonance_hz, 0.1))
     assert not rig.generator.playback().running
     lease.release()
 

@@ -220,7 +220,7 @@ class DriveControl:
         for name in slots:
             gen.write_waveform(name, samples, info=wf.info())
         gen.write_script(burst_script(slots, trigger=0, script_name=SCRIPT_NAME))
-        with self._starting("the drive"):
+        with self._starting("the drive", undo=gen.abort):
             gen.initiate(SCRIPT_NAME)
         self._slot = WAVEFORM_NAMES[0]
         self.current = wf
@@ -309,9 +309,9 @@ class DriveControl:
             self.current, self._slot = self._queued, nxt
             self._queued = self._queued_slot = None
 
-    def _starting(self, action: str):
+    def _starting(self, action: str, undo=None):
         """The lease's start gate around one start (a no-op without a lease)."""
-        return self.lease.starting(action) if self.lease is not None else contextlib.nullcontext()
+        return self.lease.starting(action, undo) if self.lease is not None else contextlib.nullcontext()
 
     def _check_rate(self, wf) -> None:
         if not math.isclose(float(wf.sample_rate_hz), self.sample_rate_hz, rel_tol=1e-12):
