@@ -336,6 +336,26 @@ def test_a_drive_start_that_outlasts_stops_wait_is_switched_off_again(monkeypatc
     lease.release()
 
 
+def test_a_switch_cancelled_after_its_trigger_returns_once_the_new_record_plays():
+    """The trigger is out when the job is cancelled: the generator switches at the record
+    boundary anyway, so the job waits for it and leaves what plays (a cancelled sweep's
+    last point), not a record about to change under the display."""
+    rig = build_sim_rig()
+    dc = DriveControl(rig)
+    f = rig.plant.config.resonance_hz
+    dc.start(dc.design(f, 0.1))
+    before = rig.generator.playing()
+    nxt = dc.queue(dc.design(f + 100.0, 0.1))
+
+    def cancelled_sleep(dt_s):
+        raise Cancelled("cancelled by the operator")
+
+    with pytest.raises(Cancelled):
+        dc.switch(sleep=cancelled_sleep)
+    assert rig.generator.playing() == nxt != before
+    assert dc.playing.freq_hz == pytest.approx(f + 100.0, abs=100.0) and dc.queued is None
+
+
 def test_after_stop_a_job_cannot_switch_the_drive_to_its_next_record():
     rig = build_sim_rig()
     lease = rig.lease("the series", "generator", cancel=lambda: None)

@@ -48,7 +48,7 @@ import numpy as np
 from afm_lab.config.limits import FGEN_5421, LAB
 from afm_lab.drive import burst_script, design_biharmonic
 from afm_lab.drive.waveform import SYNTH_CHUNK_SAMPLES
-from afm_lab.errors import InputError, InstrumentTimeout
+from afm_lab.errors import Cancelled, InputError, InstrumentTimeout
 from afm_lab.sim.physics.linear import settling_time_norm
 
 WAVEFORM_NAMES = ("drivea", "driveb")
@@ -284,17 +284,38 @@ class DriveControl:
         # The switch happens at the end of the record playing now: wait for it.
         sleep = sleep or self.rig.clock.sleep
         record_s = self.current.record_s if self.current is not None else wf.record_s
+        try:
+            self._wait_switch(nxt, record_s, sleep)
+        except Cancelled:
+            # The trigger is out: the generator switches at the record boundary whatever
+            # the job does. Wait for it (bounded, not cancellable) so that what the job
+            # leaves is what plays, not a record about to change.
+            try:
+                self._wait_switch(nxt, record_s, self.rig.clock.sleep, give_up=True)
+            except Exception:  # noqa: BLE001 - the cancel is what the caller hears
+                pass
+            raise
+        self._follow_switch()
+        return wf
+
+    def _wait_switch(self, nxt: str, record_s: float, sleep, give_up: bool = False) -> None:
+        """Sleep in eighths of a record until slot ``nxt`` plays. InstrumentTimeout after
+        three records (plus the plant's lag); ``give_up``: return then instead, and at
+        once when the generator no longer runs (STOP switched it off)."""
         waited = 0.0
         step = record_s / 8.0
-        while gen.playing() != nxt:
+        while (now := self.gen.playing()) != nxt:
+            if give_up and now is None:
+                return
             # A simulated plant behind real time switches that much later (its read-back
             # is at the plant's time): its lag is allowed on top of the three records.
             if waited > 3.0 * record_s + 1e-3 + self._plant_lag_s():
+                if give_up:
+                    return
                 raise InstrumentTimeout(f"generator did not switch to {nxt!r} within {waited:.4g} s")
             sleep(step)
             waited += step
         self._follow_switch()
-        return wf
 
     def _follow_switch(self) -> None:
         """Promote the queued waveform once its slot plays (after the script trigger)."""
