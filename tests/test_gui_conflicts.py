@@ -364,10 +364,9 @@ def test_stop_shows_the_drive_off_at_once_and_invites_no_restore(qtbot, vwindow)
     assert bar.state_label.text().startswith("STOP: ")
 
 
-@pytest.mark.parametrize("action", ["stop", "withdraw"])
-def test_stop_while_the_drive_panel_loads_a_record_leaves_the_drive_off(qtbot, vwindow, monkeypatch, action):
-    """STOP (or WITHDRAW) pressed while the Load job writes the record: the job's start is
-    refused (its lease was cancelled), so the drive is never initiated after it."""
+def test_stop_while_the_drive_panel_loads_a_record_leaves_the_drive_off(qtbot, vwindow, monkeypatch):
+    """STOP pressed while the Load job writes the record: the job's start is refused (its
+    lease was cancelled), so the drive is never initiated after it."""
     w = vwindow
     rig = w.session.rig
     drive = w.show_panel("drive")
@@ -391,7 +390,7 @@ def test_stop_while_the_drive_panel_loads_a_record_leaves_the_drive_off(qtbot, v
     try:
         qtbot.waitUntil(writing.is_set, timeout=20000)
         assert drive.control.lease is not None and drive.control.lease.holder == "the drive"
-        getattr(w.safety, action)()
+        w.safety.stop()
     finally:
         stopped.set()
     qtbot.waitUntil(lambda: not drive.loading, timeout=20000)

@@ -178,6 +178,35 @@ def test_stop_does_not_wait_long_for_a_start_that_hangs(monkeypatch):
         starter.join(GUARD_S)
 
 
+def test_a_start_does_not_wait_long_for_the_gate_another_start_holds(monkeypatch):
+    monkeypatch.setattr(ownership_module, "SAFETY", dataclasses.replace(ownership_module.SAFETY,
+                                                                        start_gate_wait_s=0.01))
+    own = Ownership()
+    hung = own.acquire("the tune", ("generator",), cancel=lambda: None)
+    loop = own.acquire("the Z loop", ("z",), cancel=lambda: None)
+    inside, go = threading.Event(), threading.Event()
+
+    def hung_start():
+        with hung.starting("the drive"):
+            inside.set()
+            go.wait(GUARD_S)  # an instrument that stopped answering
+
+    starter = threading.Thread(target=hung_start)
+    starter.start()
+    try:
+        assert inside.wait(GUARD_S)
+        with loop.starting("closing the Z loop"):  # the GUI thread's Enable: not frozen
+            pass
+        assert starter.is_alive()
+        own.cancel_all()
+        with pytest.raises(Cancelled):  # ungated, the checks still refuse after STOP
+            with loop.starting("closing the Z loop"):
+                pass
+    finally:
+        go.set()
+        starter.join(GUARD_S)
+
+
 def test_a_start_that_outlasts_stops_wait_undoes_itself(monkeypatch):
     monkeypatch.setattr(ownership_module, "SAFETY", dataclasses.replace(ownership_module.SAFETY,
                                                                         start_gate_wait_s=0.0))

@@ -356,6 +356,31 @@ def test_a_switch_cancelled_after_its_trigger_returns_once_the_new_record_plays(
     assert dc.playing.freq_hz == pytest.approx(f + 100.0, abs=100.0) and dc.queued is None
 
 
+def test_the_wait_for_a_cancelled_switch_ends_though_the_plant_falls_behind(monkeypatch):
+    rig = build_sim_rig()
+    dc = DriveControl(rig)
+    f = rig.plant.config.resonance_hz
+    dc.start(dc.design(f, 0.1))
+    stuck = rig.generator.playing()
+    dc.queue(dc.design(f + 100.0, 0.1))
+    lag = [0.0]
+
+    def falling_behind():  # a stalled plant: its lag grows faster than the wait
+        lag[0] += dc.current.record_s
+        assert lag[0] < 100 * dc.current.record_s, "the wait kept moving its limit"
+        return lag[0]
+
+    monkeypatch.setattr(rig, "plant_lag_s", falling_behind, raising=False)
+    monkeypatch.setattr(rig.generator, "playing", lambda: stuck)  # never switches
+
+    def cancelled_sleep(dt_s):
+        raise Cancelled("cancelled by the operator")
+
+    with pytest.raises(Cancelled):
+        dc.switch(sleep=cancelled_sleep)
+    assert lag[0] < 10 * dc.current.record_s  # gave up after about three records
+
+
 def test_after_stop_a_job_cannot_switch_the_drive_to_its_next_record():
     rig = build_sim_rig()
     lease = rig.lease("the series", "generator", cancel=lambda: None)

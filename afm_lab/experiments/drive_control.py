@@ -301,15 +301,17 @@ class DriveControl:
     def _wait_switch(self, nxt: str, record_s: float, sleep, give_up: bool = False) -> None:
         """Sleep in eighths of a record until slot ``nxt`` plays. InstrumentTimeout after
         three records (plus the plant's lag); ``give_up``: return then instead, and at
-        once when the generator no longer runs (STOP switched it off)."""
+        once when the generator no longer runs (STOP switched it off), the lag taken once
+        (a plant stalled on a wall clock would otherwise keep the limit ahead)."""
         waited = 0.0
         step = record_s / 8.0
+        lag_s = self._plant_lag_s() if give_up else None
         while (now := self.gen.playing()) != nxt:
             if give_up and now is None:
                 return
             # A simulated plant behind real time switches that much later (its read-back
             # is at the plant's time): its lag is allowed on top of the three records.
-            if waited > 3.0 * record_s + 1e-3 + self._plant_lag_s():
+            if waited > 3.0 * record_s + 1e-3 + (self._plant_lag_s() if lag_s is None else lag_s):
                 if give_up:
                     return
                 raise InstrumentTimeout(f"generator did not switch to {nxt!r} within {waited:.4g} s")

@@ -105,9 +105,14 @@ class Lease:
 
         A start that took longer than STOP waits for the gate (``cancel_all``) may find
         the lease cancelled when it returns: then ``undo`` (switch the drive off again,
-        freeze the loop) is called and ``Cancelled`` raised. Keep the block to the one
-        instrument call that starts something: STOP waits for it."""
-        with self._ownership._start_gate:
+        freeze the loop) is called and ``Cancelled`` raised. The gate itself is waited
+        for at most ``SAFETY.start_gate_wait_s`` too (another job's start that hangs must
+        not freeze, say, the GUI thread's Enable): without it, the check after the block
+        and ``undo`` still keep a STOP meanwhile. Keep the block to the one instrument
+        call that starts something: STOP waits for it."""
+        gate = self._ownership._start_gate
+        gated = gate.acquire(timeout=SAFETY.start_gate_wait_s)
+        try:
             self._refuse_if_stopped(action, "not started")
             if self.released or self.revoked_by is not None:
                 self.require(action)
@@ -116,6 +121,9 @@ class Lease:
                 if undo is not None:
                     undo()
                 self._refuse_if_stopped(action, "undone" if undo is not None else "done; nothing more starts")
+        finally:
+            if gated:
+                gate.release()
 
     def _stopped(self) -> bool:
         lease: Lease | None = self

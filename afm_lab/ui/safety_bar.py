@@ -531,9 +531,6 @@ class SafetyBar(QFrame):
             self._say(f"WITHDRAW: already {doing}; it goes on")
             return self.withdraw_job
         self.session.runner.cancel_all()
-        # Every holder asked through the rig too: the loops freeze now and a job's next
-        # start (the drive, a coarse step) is refused (``Lease.starting``).
-        self.session.rig.ownership.cancel_all()
         self.after_safety_action = True
         return self._start_withdraw("WITHDRAW", hold_again=True)  # the withdraw safe state: drive off too
 

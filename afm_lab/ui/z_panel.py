@@ -613,7 +613,7 @@ class ZPanel(Panel):
         if self.loop is not None and self._require("the Z loop's enable"):
             try:
                 self.loop.enable()
-            except Cancelled as exc:  # a STOP still making the rig safe (behind a withdraw)
+            except (Cancelled, InstrumentBusy) as exc:  # a STOP still making the rig safe, a withdraw
                 self._refuse(f"Z loop not enabled: {exc}")
             else:
                 log.info("Z loop enabled")
