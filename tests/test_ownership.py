@@ -3,6 +3,7 @@ hand-over and STOP's cancel callbacks, without instruments."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import threading
 
@@ -126,8 +127,7 @@ def test_after_stop_a_cancelled_lease_starts_nothing_and_a_new_one_may():
 def test_stop_waits_for_a_start_in_progress_then_refuses_the_next(monkeypatch):
     """What a job started inside the gate went out before STOP's abort (which stops it);
     nothing goes out after: cancel_all cannot slip in between a job's check and its start."""
-    monkeypatch.setattr(ownership_module, "SAFETY", dataclasses.replace(ownership_module.SAFETY,
-                                                                        start_gate_wait_s=GUARD_S))
+    _gate_wait(monkeypatch, GUARD_S)
     own = Ownership()
     job = own.acquire("the approach", ("generator",), cancel=lambda: order.append("asked"))
     order: list[str] = []
@@ -155,46 +155,53 @@ def test_stop_waits_for_a_start_in_progress_then_refuses_the_next(monkeypatch):
             pass
 
 
-def test_stop_does_not_wait_long_for_a_start_that_hangs(monkeypatch):
+def _gate_wait(monkeypatch, wait_s: float) -> None:
+    """Set ``SAFETY.start_gate_wait_s`` as the ownership module reads it."""
     monkeypatch.setattr(ownership_module, "SAFETY", dataclasses.replace(ownership_module.SAFETY,
-                                                                        start_gate_wait_s=0.01))
-    own = Ownership()
-    job = own.acquire("the approach", ("generator",), cancel=lambda: None)
+                                                                        start_gate_wait_s=wait_s))
+
+
+@contextlib.contextmanager
+def _hung_start(lease):
+    """A thread inside ``lease.starting`` that does not return (an instrument that
+    stopped answering) while the block runs; yields the thread, released at the end.
+    Cancelled meanwhile, the start raises when it returns (kept in ``thread.refused``)."""
     inside, go = threading.Event(), threading.Event()
 
-    def hung_start():
-        with job.starting("the drive"):
-            inside.set()
-            go.wait(GUARD_S)  # an instrument that stopped answering
+    def hung():
+        try:
+            with lease.starting("the drive"):
+                inside.set()
+                go.wait(GUARD_S)
+        except Cancelled as exc:
+            starter.refused = exc  # type: ignore[attr-defined]
 
-    starter = threading.Thread(target=hung_start)
+    starter = threading.Thread(target=hung)
     starter.start()
     try:
         assert inside.wait(GUARD_S)
-        assert own.cancel_all() == ["the approach"]  # returns after the gate wait
-        assert starter.is_alive() and job.cancelled  # not after the hung start
+        yield starter
     finally:
         go.set()
         starter.join(GUARD_S)
 
 
+def test_stop_does_not_wait_long_for_a_start_that_hangs(monkeypatch):
+    _gate_wait(monkeypatch, 0.01)
+    own = Ownership()
+    job = own.acquire("the approach", ("generator",), cancel=lambda: None)
+    with _hung_start(job) as starter:
+        assert own.cancel_all() == ["the approach"]  # returns after the gate wait
+        assert starter.is_alive() and job.cancelled  # not after the hung start
+    assert "the drive done; nothing more starts" in str(starter.refused)
+
+
 def test_a_start_does_not_wait_long_for_the_gate_another_start_holds(monkeypatch):
-    monkeypatch.setattr(ownership_module, "SAFETY", dataclasses.replace(ownership_module.SAFETY,
-                                                                        start_gate_wait_s=0.01))
+    _gate_wait(monkeypatch, 0.01)
     own = Ownership()
     hung = own.acquire("the tune", ("generator",), cancel=lambda: None)
     loop = own.acquire("the Z loop", ("z",), cancel=lambda: None)
-    inside, go = threading.Event(), threading.Event()
-
-    def hung_start():
-        with hung.starting("the drive"):
-            inside.set()
-            go.wait(GUARD_S)  # an instrument that stopped answering
-
-    starter = threading.Thread(target=hung_start)
-    starter.start()
-    try:
-        assert inside.wait(GUARD_S)
+    with _hung_start(hung) as starter:
         with loop.starting("closing the Z loop"):  # the GUI thread's Enable: not frozen
             pass
         assert starter.is_alive()
@@ -202,14 +209,10 @@ def test_a_start_does_not_wait_long_for_the_gate_another_start_holds(monkeypatch
         with pytest.raises(Cancelled):  # ungated, the checks still refuse after STOP
             with loop.starting("closing the Z loop"):
                 pass
-    finally:
-        go.set()
-        starter.join(GUARD_S)
 
 
 def test_a_start_that_outlasts_stops_wait_undoes_itself(monkeypatch):
-    monkeypatch.setattr(ownership_module, "SAFETY", dataclasses.replace(ownership_module.SAFETY,
-                                                                        start_gate_wait_s=0.0))
+    _gate_wait(monkeypatch, 0.0)
     own = Ownership()
     job = own.acquire("the approach", ("generator",), cancel=lambda: None)
     undone: list[str] = []
