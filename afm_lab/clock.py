@@ -7,7 +7,8 @@ deadline grid) and ``schedule(t_s, fn)`` (``fn()`` once). Both return a ``Task``
 has.
 
 ``WallClock`` is real time (``time.perf_counter``); each registered task runs in its own
-daemon thread, deadline-timed (a short spin before each deadline keeps sub-millisecond
+daemon thread (or, ``every(spread=True)``, in one per CPU, the first awake running each
+deadline), deadline-timed (a short spin before each deadline keeps sub-millisecond
 jitter).
 
 ``VirtualClock`` is simulated time and a small discrete-event scheduler: tasks wait in a
@@ -41,6 +42,7 @@ import heapq
 import itertools
 import logging
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -92,11 +94,17 @@ class Task:
         self._k = 0
         self._done = threading.Event()
         self._run_lock = threading.RLock()  # held while fn runs: cancel() waits for it
-        self._thread: threading.Thread | None = None
+        self._threads: list[threading.Thread] = []  # a wall clock's: one, or one per CPU (``spread``)
 
     @property
     def active(self) -> bool:
         return not self._done.is_set()
+
+    @property
+    def thread_count(self) -> int:
+        """Threads a wall clock runs the task in (``WallClock.every(spread=True)``: one
+        per CPU); 0 on a virtual clock."""
+        return len(self._threads)
 
     @property
     def runs(self) -> int:
@@ -108,23 +116,35 @@ class Task:
         """When the next run is due (clock s), None once inactive."""
         if not self.active:
             return None
-        return self.start_s if self.period_s is None else self.start_s + self._k * self.period_s
+        return self.start_s if self.period_s is None else self._due_of(self._k)
+
+    def _due_of(self, k: int) -> float:
+        """Clock time grid index ``k`` of a periodic task is due (s)."""
+        assert self.period_s is not None
+        return self.start_s + k * self.period_s
 
     def cancel(self, timeout_s: float = 5.0) -> None:
         """No further runs. From another thread, waits up to ``timeout_s`` for a run in
-        progress to return; from inside the task, returns at once."""
+        progress to return; from inside the task (any of its threads), returns at once."""
         self._done.set()
-        thread = self._thread
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout_s)
-        if self._run_lock.acquire(timeout=timeout_s):
+        threads = list(self._threads)
+        if threading.current_thread() in threads:
+            return  # a sibling waiting for the run lock would wait for this run: no join
+        end = time.monotonic() + timeout_s
+        for thread in threads:
+            thread.join(max(end - time.monotonic(), 0.0))
+        if self._run_lock.acquire(timeout=max(end - time.monotonic(), 0.0)):
             self._run_lock.release()
 
-    def _run_once(self) -> bool:
-        """Run the task now (the clock decided it is due); True if it should run again."""
+    def _run_once(self, k: int | None = None) -> bool:
+        """Run the task now (the clock decided it is due); True if it should run again.
+        ``k``: the grid index the calling thread waited for; when another thread of the
+        task has run it already (``spread``), nothing runs."""
         with self._run_lock:
             if self._done.is_set():
                 return False
+            if k is not None and k != self._k:
+                return True
             if self.period_s is None:
                 self._done.set()
                 try:
@@ -167,8 +187,9 @@ class Clock(Protocol):
         """Same as ``sleep_until(now() + dt_s)``."""
 
     def every(self, period_s: float, fn: Callable[[Tick], None], start_s: float | None = None, *,
-              name: str = "task", thread_init: Callable[[], None] | None = None) -> Task:
-        """Run ``fn(tick)`` at ``start_s + k * period_s`` (default start: now)."""
+              name: str = "task", thread_init: Callable[[], None] | None = None, spread: bool = False) -> Task:
+        """Run ``fn(tick)`` at ``start_s + k * period_s`` (default start: now). ``spread``:
+        on a wall clock, one waiting thread per CPU (``WallClock.every``)."""
 
     def schedule(self, t_s: float, fn: Callable[[], None], *, name: str = "task") -> Task:
         """Run ``fn()`` once at ``t_s``."""
@@ -255,41 +276,76 @@ class WallClock:
                 return not (stop is not None and stop.is_set())
 
     def every(self, period_s: float, fn: Callable[[Tick], None], start_s: float | None = None, *,
-              name: str = "task", thread_init: Callable[[], None] | None = None) -> Task:
+              name: str = "task", thread_init: Callable[[], None] | None = None, spread: bool = False) -> Task:
         """Run ``fn(tick)`` on the grid ``start_s + k * period_s`` in a new daemon thread
         named ``name``. ``thread_init()`` runs first in that thread (thread priority);
-        returns once it has. An exception in ``fn`` ends the task (``Task.error``)."""
+        returns once it has. An exception in ``fn`` ends the task (``Task.error``).
+
+        ``spread``: one such thread per CPU this thread may run on (``os.sched_getaffinity``),
+        each pinned to its CPU; at each deadline the first of them awake runs ``fn`` and
+        the others go on to the next. A deadline is then late only when every CPU is slow
+        to run its thread, not when the one CPU the kernel woke a single thread on is busy
+        (``loop_process.HOST_SPREAD``). ``fn`` runs in any of them, one run at a time, and
+        ``thread_init`` runs in each. One thread where only one CPU is allowed or pinning
+        is refused."""
         task = Task(self, fn, self.now() if start_s is None else start_s, period_s, name)
-        self._start_thread(task, thread_init)
+        cpus = _cpus_to_spread_over() if spread else [None]
+        for cpu in cpus:
+            self._start_thread(task, thread_init, cpu)
         return task
 
     def schedule(self, t_s: float, fn: Callable[[], None], *, name: str = "task") -> Task:
         """Run ``fn()`` once at ``t_s`` in a new daemon thread."""
         task = Task(self, fn, t_s, None, name)
-        self._start_thread(task, None)
+        self._start_thread(task, None, None)
         return task
 
-    def _start_thread(self, task: Task, thread_init) -> None:
+    def _start_thread(self, task: Task, thread_init, cpu: int | None) -> None:
         started = threading.Event()
 
         def main() -> None:
             try:
                 try:
+                    if cpu is not None:
+                        _pin_this_thread(cpu)
                     if thread_init is not None:
                         thread_init()
                 finally:
                     started.set()
-                while self._wait_until(task.next_due_s or 0.0, task._done) and task._run_once():
-                    pass
+                while True:
+                    k = task._k
+                    due = task._due_of(k) if task.period_s is not None else task.start_s
+                    if not (self._wait_until(due, task._done) and task._run_once(k)):
+                        break
             except BaseException as exc:  # noqa: BLE001 - the task's owner reads Task.error
                 if task.error is None:
                     task.error = exc
                 task._done.set()
                 log.debug("task %s ended by %s: %s", task.name, type(exc).__name__, exc)
 
-        task._thread = threading.Thread(target=main, name=task.name, daemon=True)
-        task._thread.start()
+        thread = threading.Thread(target=main, name=task.name, daemon=True)
+        task._threads.append(thread)
+        thread.start()
         started.wait()
+
+
+def _cpus_to_spread_over() -> list[int | None]:
+    """The CPUs the calling thread may run on (``[None]``: one unpinned thread, where
+    there is one CPU or the OS cannot tell)."""
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        return [None]
+    return list(cpus) if len(cpus) > 1 else [None]
+
+
+def _pin_this_thread(cpu: int) -> None:
+    """Run the calling thread on ``cpu`` only (Linux: per thread; best effort: a refusal,
+    e.g. a CPU taken away meanwhile, leaves it unpinned)."""
+    try:
+        os.sched_setaffinity(0, {cpu})
+    except (AttributeError, OSError) as exc:
+        log.debug("thread %s not pinned to CPU %d: %s", threading.current_thread().name, cpu, exc)
 
 
 class VirtualClock:
@@ -355,10 +411,10 @@ class VirtualClock:
         return self.now()
 
     def every(self, period_s: float, fn: Callable[[Tick], None], start_s: float | None = None, *,
-              name: str = "task", thread_init: Callable[[], None] | None = None) -> Task:
+              name: str = "task", thread_init: Callable[[], None] | None = None, spread: bool = False) -> Task:
         """Run ``fn(tick)`` at ``start_s + k * period_s`` (default start: now) inside the
-        sleeps that pass those times. ``thread_init`` is not called: the task has no
-        thread of its own."""
+        sleeps that pass those times. ``thread_init`` is not called and ``spread`` means
+        nothing: the task has no thread of its own."""
         task = Task(self, fn, self.now() if start_s is None else start_s, period_s, name)
         with self._cond:
             self._push(task)

@@ -29,8 +29,9 @@ no block > 200 ms, STOP held within ``SAFETY.stop_deadline_s``.
 
 Beside the window run bare processes on the same 30 ms grid
 (``benchmarks/_bare_probe.py``): a plain one, and one with the loop host's scheduling
-requests (its session, the host's slice, no spin, its pre-wake), the floor for the loop's
-figures on this machine under this load, and (where permitted) one at ``SCHED_FIFO``:
+requests (its session, the host's slice, no spin, its pre-wake, one waiting thread per
+CPU), the floor for the loop's figures on this machine under this load, the same with one
+waiting thread (what the spread over the CPUs buys), and (where permitted) one at ``SCHED_FIFO``:
 what the machine itself leaves any process (hypervisor, kernel); the loop's ticks more than 5 ms late are
 counted, and how many of them that probe also woke late within 30 ms of (the whole
 machine stalled), and how many had the hypervisor take CPU time from the virtual
@@ -105,6 +106,7 @@ def loop_figures(loop, t_from_s: float, t_to_s: float) -> dict:
         "period_mean_ms": float(periods.mean() * 1e3) if periods.size else math.nan,
         "jitter_p99_ms": float(np.percentile(jitter_ms, 99)) if jitter_ms.size else math.nan,
         "compute_max_ms": float(h["compute_s"][sel].max() * 1e3) if np.any(sel) else math.nan,
+        "compute_p99_ms": float(np.percentile(h["compute_s"][sel], 99) * 1e3) if np.any(sel) else math.nan,
         "expected_ticks": int(round((t_to_s - t_from_s) / loop.period_s)),
     }
 
@@ -464,7 +466,7 @@ def main() -> int:
         # one with the loop host's scheduling requests (the floor for the loop's figures).
         bare_script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_bare_probe.py")
         bares = {kind: subprocess.Popen([sys.executable, bare_script, f"{args.duration_s:g}", kind],
-                                        stdout=subprocess.PIPE, text=True) for kind in ("plain", "host", "fifo")}
+                                        stdout=subprocess.PIPE, text=True) for kind in ("plain", "host", "single", "fifo")}
         # When the hypervisor took CPU time from this VM, to set beside the late ticks.
         bares["steal"] = subprocess.Popen([sys.executable, bare_script.replace("_bare_probe", "_steal_probe"),
                                            f"{args.duration_s:g}"], stdout=subprocess.PIPE, text=True)
@@ -542,6 +544,7 @@ def main() -> int:
             "period_mean_ms": figs["period_mean_ms"],
             "jitter_p99_ms": figs["jitter_p99_ms"],
             "compute_max_ms": figs["compute_max_ms"],
+            "compute_p99_ms": figs["compute_p99_ms"],
             "loop_fault": loop_status["fault"],
             "loop_host": "process" if hasattr(loop, "process_pid") else "thread",
             "bare_probe_period_p99_error_ms": bare_outs["plain"].get("period_p99_error_ms"),
@@ -550,6 +553,8 @@ def main() -> int:
             "host_probe_period_max_error_ms": bare_outs["host"].get("period_max_error_ms"),
             "fifo_probe_period_p99_error_ms": bare_outs["fifo"].get("period_p99_error_ms"),
             "fifo_probe_period_max_error_ms": bare_outs["fifo"].get("period_max_error_ms"),
+            "single_probe_period_p99_error_ms": bare_outs["single"].get("period_p99_error_ms"),
+            "single_probe_period_max_error_ms": bare_outs["single"].get("period_max_error_ms"),
             "loop_late_ticks": late_ticks,
             "loop_late_with_host_probe_late": late_with_probe,
             "loop_late_with_steal": late_with_steal,
@@ -605,13 +610,15 @@ def main() -> int:
           f"{out['load_average']:.2f} on {out['cpus']} cores; plant lag max {out['plant_lag_max_s']:.2f} s; "
           f"CPU time taken by the hypervisor (steal) {out['steal_s']:.2f} s")
     print(f"ticks: {out['ticks']} (expected {out['expected_ticks']}), period mean {out['period_mean_ms']:.3f} ms, "
-          f"jitter p99 {out['jitter_p99_ms']:.2f} ms, compute max {out['compute_max_ms']:.1f} ms, "
+          f"jitter p99 {out['jitter_p99_ms']:.2f} ms, compute (read to write) p99 {out['compute_p99_ms']:.2f} ms, max {out['compute_max_ms']:.1f} ms, "
           f"fault {out['loop_fault']}")
     print(f"Z loop ticking in {'its own process' if out['loop_host'] == 'process' else 'a thread of the GUI'}; "
           f"bare processes on the same grid beside the same load, p99 / max |period - 30 ms|: plain "
           f"{_ms(out['bare_probe_period_p99_error_ms'])} / {_ms(out['bare_probe_period_max_error_ms'])} ms, "
           f"with the host's scheduling requests (the floor for the loop) "
           f"{_ms(out['host_probe_period_p99_error_ms'])} / {_ms(out['host_probe_period_max_error_ms'])} ms, "
+          f"the same with one waiting thread instead of one per CPU "
+          f"{_ms(out['single_probe_period_p99_error_ms'])} / {_ms(out['single_probe_period_max_error_ms'])} ms, "
           f"at SCHED_FIFO where permitted (what the machine leaves any process) "
           f"{_ms(out['fifo_probe_period_p99_error_ms'])} / {_ms(out['fifo_probe_period_max_error_ms'])} ms")
     print(f"loop ticks more than 5 ms late: {out['loop_late_ticks']}, of which the host-like probe also woke more "

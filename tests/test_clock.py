@@ -327,3 +327,119 @@ def test_a_task_on_a_clock_with_a_prewake_ends_promptly_when_cancelled_in_its_fi
         assert time.monotonic() < deadline
         time.sleep(0.005)
     assert time.monotonic() - t0 < 0.5 and runs == []
+
+
+# -- a periodic task spread over the CPUs (WallClock.every(spread=True)) ------------------
+def _allowed_cpus() -> set[int]:
+    import os
+
+    return set(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else set()
+
+
+def _wait_for(cond, what: str) -> None:
+    t_end = time.monotonic() + THREAD_WAIT_S
+    while not cond():
+        assert time.monotonic() < t_end, what
+        time.sleep(0.005)
+
+
+def _note_run(clock, tick, runs: list, early: list) -> None:
+    """Record a run (grid index, thread) and, in ``early``, how long before its deadline
+    it started if it did."""
+    runs.append((tick.index, threading.get_ident()))
+    if clock.now() < tick.due_s:
+        early.append(tick.due_s - clock.now())
+
+
+@pytest.mark.skipif(len(_allowed_cpus()) < 2, reason="one waiting thread per CPU needs two CPUs")
+def test_a_spread_task_waits_in_one_thread_pinned_to_each_cpu_and_runs_each_deadline_once():
+    import os
+
+    clock = WallClock()
+    pinned = []
+    runs: list[tuple[int, int]] = []  # (grid index, thread id)
+    early: list[float] = []
+    task = clock.every(0.005, lambda tick: _note_run(clock, tick, runs, early), name="spread",
+                       thread_init=lambda: pinned.append(frozenset(os.sched_getaffinity(0))), spread=True)
+    try:
+        assert task.thread_count == len(_allowed_cpus())
+        assert sorted(pinned, key=min) == [frozenset({c}) for c in sorted(_allowed_cpus())]  # init in each, pinned
+        _wait_for(lambda: len(runs) >= 40, "40 runs")
+    finally:
+        task.cancel()
+    indices = [k for k, _ in runs]
+    assert indices == sorted(set(indices))  # each deadline once, in order (a late one may skip ahead)
+    assert early == []  # none run before it was due (by a thread that had waited for the one before)
+    assert all(not t.is_alive() for t in task._threads)  # cancel ended every thread
+    assert os.sched_getaffinity(0) == _allowed_cpus()  # the caller's thread is not pinned
+
+
+@pytest.mark.skipif(len(_allowed_cpus()) < 2, reason="one waiting thread per CPU needs two CPUs")
+def test_a_spread_task_keeps_its_deadlines_while_one_of_its_threads_cannot_run(monkeypatch):
+    """What the spread is for: the CPU one thread is on does not run it (here: it never
+    returns from its wait until released); the other threads take every deadline, and the
+    stuck one, released, does not run a deadline already taken."""
+    clock = WallClock()
+    release = threading.Event()
+    stuck: list[int] = []
+    plain = WallClock._wait_until
+
+    def wait_until(self, t_s, stop):
+        result = plain(self, t_s, stop)
+        if threading.current_thread().name == "spread" and not stuck:
+            stuck.append(threading.get_ident())  # the first thread to wake stays asleep
+            release.wait(THREAD_WAIT_S)
+        return result
+
+    monkeypatch.setattr(WallClock, "_wait_until", wait_until)
+    runs: list[tuple[int, int]] = []
+    early: list[float] = []
+    task = clock.every(0.005, lambda tick: _note_run(clock, tick, runs, early), name="spread", spread=True)
+    try:
+        _wait_for(lambda: len(runs) >= 30, "30 runs without the stuck thread")
+        assert stuck and all(ident != stuck[0] for _, ident in runs)
+        n_before = len(runs)
+        release.set()  # it goes on with the deadline it waited for, long taken
+        _wait_for(lambda: len(runs) >= n_before + 10, "10 more runs")
+    finally:
+        release.set()
+        task.cancel()
+    indices = [k for k, _ in runs]
+    assert indices == sorted(set(indices))  # no deadline twice, none run again by the released thread
+    assert early == []  # nor the next one ahead of its time
+
+
+@pytest.mark.skipif(len(_allowed_cpus()) < 2, reason="one waiting thread per CPU needs two CPUs")
+def test_a_spread_task_cancelled_from_inside_or_failing_ends_every_thread_at_once():
+    clock = WallClock()
+    box: dict = {}
+
+    def cancel_at_3(tick):
+        if tick.index == 3:
+            t0 = time.monotonic()
+            box["task"].cancel(timeout_s=30.0)  # a sibling may wait for this run's lock: no join
+            box["cancel_s"] = time.monotonic() - t0
+
+    box["task"] = task = clock.every(0.005, cancel_at_3, clock.now() + 0.2, name="spread", spread=True)
+    _wait_for(lambda: all(not t.is_alive() for t in task._threads), "every thread ended")
+    assert box["cancel_s"] < 5.0 and not task.active and task.error is None
+
+    def fail(tick):
+        raise RuntimeError("read failed")
+
+    failing = clock.every(0.005, fail, name="spread", spread=True)
+    _wait_for(lambda: all(not t.is_alive() for t in failing._threads), "every thread ended after the error")
+    assert isinstance(failing.error, RuntimeError) and not failing.active
+
+
+def test_spread_means_one_thread_on_a_single_cpu_and_nothing_on_a_virtual_clock(monkeypatch):
+    import os
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    task = WallClock().every(0.005, lambda tick: None, name="spread", spread=True)
+    try:
+        assert task.thread_count == 1
+    finally:
+        task.cancel()
+    vtask = VirtualClock().every(0.005, lambda tick: None, spread=True)
+    assert vtask.thread_count == 0 and vtask.active

@@ -3,6 +3,7 @@ faults, closed loop vs open loop."""
 
 from __future__ import annotations
 
+import os
 import threading
 
 import numpy as np
@@ -18,6 +19,8 @@ PERIOD = LAB.zloop_period_s
 #: Generous bound for waits on a loop thread (a loaded CI machine may be slow to schedule
 #: it); the waits return as soon as the condition holds.
 THREAD_WAIT_S = 60.0
+#: CPUs this process may run on (a loop spread over them needs two).
+N_CPUS = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
 
 
 def wait_for(condition, timeout_s: float = THREAD_WAIT_S) -> None:
@@ -251,6 +254,30 @@ def test_wall_clock_thread_runs_and_reports_health():
     assert 0.0 <= health["period_p99_error_ms"] <= health["period_max_error_ms"]
     assert health["overruns_recent"] <= health["overruns"] == rep.overruns
     assert np.isfinite(rep.period_mean_s) and rep.jitter_max_s >= 0.0
+
+
+@pytest.mark.skipif(N_CPUS < 2, reason="one waiting thread per CPU needs two CPUs")
+def test_a_loop_spread_over_the_cpus_ticks_each_deadline_once_and_restores_the_switch_interval_once():
+    """``spread_over_cpus`` (the loop's own process): one waiting thread per CPU, the
+    thread init (switch interval, slice) run in each; the interval saved once, so the
+    stop restores the caller's, not the lowered one."""
+    import sys
+
+    rig = make_rig(clock=WallClock())
+    loop = ZLoop(rig, ZController.default(0.01), spread_over_cpus=True, latency_slice_s=1e-4)
+    before = sys.getswitchinterval()
+    loop.start()
+    try:
+        assert sys.getswitchinterval() == pytest.approx(min(before, 5e-4))
+        wait_for(lambda: loop.ticks >= 20)
+        assert loop.health()["thread_priority"].endswith(f"woken on {N_CPUS} CPUs")
+    finally:
+        rep = loop.stop()
+    assert sys.getswitchinterval() == before
+    h = loop.history()
+    assert rep.ticks == h["t_s"].size >= 20
+    assert np.all(np.diff(h["deadline_s"]) > 0)  # no deadline ticked twice
+    assert rig.daq.z_v == rep.last_output_v
 
 
 def test_loop_checks_channels_period_and_narrows_limits_to_the_daq():

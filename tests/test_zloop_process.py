@@ -75,6 +75,9 @@ def test_the_host_stays_in_its_parents_session_as_its_child(wall_rig):
             assert int(f.read().rsplit(")", 1)[1].split()[1]) == os.getpid()
         priority = loop.health()["thread_priority"]
         assert "slice" in priority and "own session" not in priority
+        n_cpus = len(os.sched_getaffinity(pid)) if hasattr(os, "sched_getaffinity") else 1
+        assert loop_process.HOST_SPREAD is True  # one waiting thread per CPU: see its comment
+        assert priority.endswith(f"woken on {n_cpus} CPUs") if n_cpus > 1 else "woken" not in priority
     finally:
         loop.halt()
 

@@ -365,6 +365,11 @@ class ZLoop:
     ``latency_slice_s`` (own thread only): ask for this short time slice at normal
     priority (``zcontrol.sched.request_short_slice``); the loop's own process does.
 
+    ``spread_over_cpus`` (own thread only): wait for each deadline in one thread per CPU,
+    each pinned to its CPU, the first awake ticking (``clock.WallClock.every(spread=True)``),
+    so a tick is late only when every CPU is slow to run its thread; the loop's own
+    process does (``loop_process.HOST_SPREAD``).
+
     ``realtime_priority`` (1-99, opt-in, own thread only): the loop thread asks Linux for
     ``SCHED_FIFO`` at this priority so other processes cannot delay its wake-ups; when
     the OS refuses (no permission, not Linux) it runs at normal priority and says so in
@@ -386,6 +391,7 @@ class ZLoop:
         holder: str = "the Z loop",
         lease=None,
         latency_slice_s: float | None = None,
+        spread_over_cpus: bool = False,
     ) -> None:
         if controller is None:
             controller = ZController.default(LAB.zloop_period_s if period_s is None else period_s)
@@ -439,6 +445,7 @@ class ZLoop:
         if latency_slice_s is not None and not (1e-4 <= latency_slice_s <= 0.1):
             raise InputError("latency_slice_s", latency_slice_s, "0.1 ms <= slice <= 100 ms, or None")
         self._latency_slice_s = latency_slice_s
+        self._spread_over_cpus = bool(spread_over_cpus)
         self._thread_priority = "caller"  # what the ticks ran at: caller / normal / SCHED_FIFO n
 
     # -- operator actions (any thread) ---------------------------------------------------
@@ -584,7 +591,10 @@ class ZLoop:
             self._anchor()
         assert self._t0 is not None  # set by _anchor
         self._task = self.clock.every(self.period_s, self._tick_guarded, start_s=self._t0 + self._k * self.period_s,
-                                      name="zloop", thread_init=self._thread_init)
+                                      name="zloop", thread_init=self._thread_init,
+                                      spread=self._spread_over_cpus)
+        if self._task.thread_count > 1:
+            self._thread_priority += f", woken on {self._task.thread_count} CPUs"
 
     def ensure_running(self) -> None:
         """``start`` unless running, keeping the controller's enabled/held state.
@@ -720,7 +730,7 @@ class ZLoop:
     def _thread_init(self) -> None:
         """Run by the clock in the loop's own thread (a wall clock's), before the first
         tick: hand the GIL back fast and ask for real-time priority when configured."""
-        if self._switch_interval_s is not None:
+        if self._switch_interval_s is not None and self._saved_switch_interval_s is None:  # once: spread threads
             self._saved_switch_interval_s = sys.getswitchinterval()
             sys.setswitchinterval(min(self._switch_interval_s, self._saved_switch_interval_s))
         self._raise_priority()

@@ -91,6 +91,14 @@ HOST_PREWAKE_S = 0.005
 #: the parent's group, among the GUI's threads, the longest such wait was 5-27 ms and no
 #: run had an overrun. A missed period costs the loop more than a millisecond of jitter.
 HOST_OWN_SESSION = False
+#: Whether the host waits for each deadline in one thread per CPU, each pinned to its
+#: CPU, the first awake ticking (``ZLoop(spread_over_cpus=True)``): yes. Why (2-core VM,
+#: ``bench_realtime.py`` 60 s runs, the GUI's load and a CPU-bound process beside): a
+#: single waiting thread is woken on one CPU, and when that CPU's running work is not
+#: preempted it waits there up to a scheduler tick or more while the other CPU could
+#: have run it; a bare probe with the host's other requests got p99 |period - 30 ms|
+#: 3.7-3.9 ms with one thread, 0.06-0.09 ms with one per CPU, in the same runs.
+HOST_SPREAD = True
 #: Time slice the host's loop thread asks for (``zcontrol.sched``): wakes preempt sooner.
 HOST_SLICE_S = 1e-4
 #: Process name (``ps``) and thread name of the host.
@@ -311,7 +319,7 @@ def _serve(serving: _Serving, msg: tuple) -> tuple:
     loops = serving.loops
     try:
         if name == "__new__":
-            loop = ZLoop(serving.rig, *args, latency_slice_s=HOST_SLICE_S, **kwargs)
+            loop = ZLoop(serving.rig, *args, latency_slice_s=HOST_SLICE_S, spread_over_cpus=HOST_SPREAD, **kwargs)
             loops[loop_id] = loop
             return seq, "ok", {"period_s": loop.period_s}
         if name == "__del__":
