@@ -95,6 +95,8 @@ class Task:
         self._done = threading.Event()
         self._run_lock = threading.RLock()  # held while fn runs: cancel() waits for it
         self._threads: list[threading.Thread] = []  # a wall clock's: one, or one per CPU (``spread``)
+        #: The CPUs its threads are pinned to (``WallClock.every(spread=True)``), in start order.
+        self.pinned_cpus: list[int] = []
 
     @property
     def active(self) -> bool:
@@ -286,8 +288,9 @@ class WallClock:
         the others go on to the next. A deadline is then late only when every CPU is slow
         to run its thread, not when the one CPU the kernel woke a single thread on is busy
         (``loop_process.HOST_SPREAD``). ``fn`` runs in any of them, one run at a time, and
-        ``thread_init`` runs in each. One thread where only one CPU is allowed or pinning
-        is refused."""
+        ``thread_init`` runs in each (after the pinning); a thread ``fn`` starts inherits
+        its CPU. One thread where only one CPU is allowed; a thread whose pinning is
+        refused waits unpinned (``Task.pinned_cpus`` lists the CPUs pinned to)."""
         task = Task(self, fn, self.now() if start_s is None else start_s, period_s, name)
         cpus = _cpus_to_spread_over() if spread else [None]
         for cpu in cpus:
@@ -306,8 +309,8 @@ class WallClock:
         def main() -> None:
             try:
                 try:
-                    if cpu is not None:
-                        _pin_this_thread(cpu)
+                    if cpu is not None and _pin_this_thread(cpu):
+                        task.pinned_cpus.append(cpu)
                     if thread_init is not None:
                         thread_init()
                 finally:
@@ -339,13 +342,15 @@ def _cpus_to_spread_over() -> list[int | None]:
     return list(cpus) if len(cpus) > 1 else [None]
 
 
-def _pin_this_thread(cpu: int) -> None:
-    """Run the calling thread on ``cpu`` only (Linux: per thread; best effort: a refusal,
-    e.g. a CPU taken away meanwhile, leaves it unpinned)."""
+def _pin_this_thread(cpu: int) -> bool:
+    """Run the calling thread on ``cpu`` only (Linux: per thread); True when it is. Best
+    effort: a refusal (a CPU taken away meanwhile) leaves it unpinned."""
     try:
         os.sched_setaffinity(0, {cpu})
+        return True
     except (AttributeError, OSError) as exc:
         log.debug("thread %s not pinned to CPU %d: %s", threading.current_thread().name, cpu, exc)
+        return False
 
 
 class VirtualClock:

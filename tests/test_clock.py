@@ -384,9 +384,11 @@ def test_a_spread_task_keeps_its_deadlines_while_one_of_its_threads_cannot_run(m
     stuck: list[int] = []
     plain = WallClock._wait_until
 
+    first = threading.Lock()
+
     def wait_until(self, t_s, stop):
         result = plain(self, t_s, stop)
-        if threading.current_thread().name == "spread" and not stuck:
+        if threading.current_thread().name == "spread" and first.acquire(blocking=False):
             stuck.append(threading.get_ident())  # the first thread to wake stays asleep
             release.wait(THREAD_WAIT_S)
         return result
@@ -413,14 +415,17 @@ def test_a_spread_task_keeps_its_deadlines_while_one_of_its_threads_cannot_run(m
 def test_a_spread_task_cancelled_from_inside_or_failing_ends_every_thread_at_once():
     clock = WallClock()
     box: dict = {}
+    registered = threading.Event()
 
     def cancel_at_3(tick):
         if tick.index == 3:
+            registered.wait(THREAD_WAIT_S)  # box["task"] is set once every() has returned
             t0 = time.monotonic()
             box["task"].cancel(timeout_s=30.0)  # a sibling may wait for this run's lock: no join
             box["cancel_s"] = time.monotonic() - t0
 
-    box["task"] = task = clock.every(0.005, cancel_at_3, clock.now() + 0.2, name="spread", spread=True)
+    box["task"] = task = clock.every(0.005, cancel_at_3, name="spread", spread=True)
+    registered.set()
     _wait_for(lambda: all(not t.is_alive() for t in task._threads), "every thread ended")
     assert box["cancel_s"] < 5.0 and not task.active and task.error is None
 
@@ -443,3 +448,20 @@ def test_spread_means_one_thread_on_a_single_cpu_and_nothing_on_a_virtual_clock(
         task.cancel()
     vtask = VirtualClock().every(0.005, lambda tick: None, spread=True)
     assert vtask.thread_count == 0 and vtask.active
+
+
+@pytest.mark.skipif(len(_allowed_cpus()) < 2, reason="one waiting thread per CPU needs two CPUs")
+def test_a_spread_task_whose_pinning_is_refused_waits_unpinned_and_says_so(monkeypatch):
+    import os
+
+    def refuse(pid, cpus):
+        raise OSError(22, "Invalid argument")
+
+    monkeypatch.setattr(os, "sched_setaffinity", refuse)
+    runs = []
+    task = WallClock().every(0.005, lambda tick: runs.append(tick.index), name="spread", spread=True)
+    try:
+        _wait_for(lambda: len(runs) >= 5, "5 runs")
+        assert task.thread_count == len(_allowed_cpus()) and task.pinned_cpus == []
+    finally:
+        task.cancel()

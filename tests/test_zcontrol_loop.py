@@ -265,15 +265,20 @@ def test_a_loop_spread_over_the_cpus_ticks_each_deadline_once_and_restores_the_s
 
     rig = make_rig(clock=WallClock())
     loop = ZLoop(rig, ZController.default(0.01), spread_over_cpus=True, latency_slice_s=1e-4)
-    before = sys.getswitchinterval()
-    loop.start()
+    caller_interval = sys.getswitchinterval()
+    sys.setswitchinterval(5e-3)  # above the loop's: a second save would keep the lowered one
     try:
-        assert sys.getswitchinterval() == pytest.approx(min(before, 5e-4))
-        wait_for(lambda: loop.ticks >= 20)
-        assert loop.health()["thread_priority"].endswith(f"woken on {N_CPUS} CPUs")
+        loop.start()
+        try:
+            assert sys.getswitchinterval() == pytest.approx(5e-4)
+            wait_for(lambda: loop.ticks >= 20)
+            priority = loop.health()["thread_priority"]
+        finally:
+            rep = loop.stop()
+        assert sys.getswitchinterval() == pytest.approx(5e-3)
     finally:
-        rep = loop.stop()
-    assert sys.getswitchinterval() == before
+        sys.setswitchinterval(caller_interval)
+    assert priority.endswith(f"woken on {N_CPUS} CPUs") and " / " not in priority  # one answer for all
     h = loop.history()
     assert rep.ticks == h["t_s"].size >= 20
     assert np.all(np.diff(h["deadline_s"]) > 0)  # no deadline ticked twice

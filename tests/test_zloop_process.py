@@ -78,8 +78,24 @@ def test_the_host_stays_in_its_parents_session_as_its_child(wall_rig):
         n_cpus = len(os.sched_getaffinity(pid)) if hasattr(os, "sched_getaffinity") else 1
         assert loop_process.HOST_SPREAD is True  # one waiting thread per CPU: see its comment
         assert priority.endswith(f"woken on {n_cpus} CPUs") if n_cpus > 1 else "woken" not in priority
+        if n_cpus > 1:  # the waiting threads pinned one to each CPU; every other thread of the host free
+            allowed = [_cpus_allowed(pid, tid) for tid in os.listdir(f"/proc/{pid}/task")]
+            pinned = sorted((a for a in allowed if len(a) == 1), key=min)
+            assert pinned == [{c} for c in sorted(os.sched_getaffinity(pid))]
+            assert all(a == os.sched_getaffinity(pid) for a in allowed if len(a) > 1) and len(allowed) > n_cpus
     finally:
         loop.halt()
+
+
+def _cpus_allowed(pid: int, tid: str) -> set[int]:
+    """The CPUs thread ``tid`` of process ``pid`` may run on (Linux /proc)."""
+    with open(f"/proc/{pid}/task/{tid}/status") as f:
+        line = next(x for x in f if x.startswith("Cpus_allowed_list:"))
+    cpus: set[int] = set()
+    for part in line.split(":", 1)[1].strip().split(","):
+        lo, _, hi = part.partition("-")
+        cpus.update(range(int(lo), int(hi or lo) + 1))
+    return cpus
 
 
 def test_own_session_makes_a_child_a_session_leader_and_refuses_quietly_when_it_cannot():

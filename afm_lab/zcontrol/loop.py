@@ -447,6 +447,7 @@ class ZLoop:
         self._latency_slice_s = latency_slice_s
         self._spread_over_cpus = bool(spread_over_cpus)
         self._thread_priority = "caller"  # what the ticks ran at: caller / normal / SCHED_FIFO n
+        self._thread_priorities: list[str] = []  # what each of the loop's threads got (``_raise_priority``)
 
     # -- operator actions (any thread) ---------------------------------------------------
     def enable(self) -> None:
@@ -590,11 +591,12 @@ class ZLoop:
         if self._t0 is None:
             self._anchor()
         assert self._t0 is not None  # set by _anchor
+        self._thread_priorities = []
         self._task = self.clock.every(self.period_s, self._tick_guarded, start_s=self._t0 + self._k * self.period_s,
                                       name="zloop", thread_init=self._thread_init,
                                       spread=self._spread_over_cpus)
-        if self._task.thread_count > 1:
-            self._thread_priority += f", woken on {self._task.thread_count} CPUs"
+        if len(self._task.pinned_cpus) > 1:
+            self._thread_priority += f", woken on {len(self._task.pinned_cpus)} CPUs"
 
     def ensure_running(self) -> None:
         """``start`` unless running, keeping the controller's enabled/held state.
@@ -736,19 +738,25 @@ class ZLoop:
         self._raise_priority()
 
     def _raise_priority(self) -> None:
-        self._thread_priority = "normal"
+        """Ask for this thread's priority; ``_thread_priority`` says what the loop's
+        threads got (each one's, joined with " / " when they differ: ``spread_over_cpus``)."""
+        self._thread_priorities.append(self._priority_for_this_thread())  # the clock starts them one by one
+        self._thread_priority = " / ".join(dict.fromkeys(self._thread_priorities))
+
+    def _priority_for_this_thread(self) -> str:
+        got = "normal"
         if self._latency_slice_s is not None and request_short_slice(self._latency_slice_s):
-            self._thread_priority = f"normal, {self._latency_slice_s * 1e3:g} ms slice"
+            got = f"normal, {self._latency_slice_s * 1e3:g} ms slice"
             if in_own_session():
-                self._thread_priority += ", own session"
+                got += ", own session"
         if self._realtime_priority is None:
-            return
+            return got
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._realtime_priority))
         except (AttributeError, OSError) as exc:  # not Linux, or not permitted
             log.info("Z loop: SCHED_FIFO %d refused (%s); running at normal priority", self._realtime_priority, exc)
-            return
-        self._thread_priority = f"SCHED_FIFO {self._realtime_priority}"
+            return got
+        return f"SCHED_FIFO {self._realtime_priority}"
 
     def _tick_guarded(self, tick) -> None:
         try:

@@ -250,6 +250,12 @@ def host_main(conn, urgent, spec: dict, origin_perf_s: float, parent_pid: int, l
         root = logging.getLogger()
         root.handlers[:] = [logging.handlers.QueueHandler(log_queue)]
         logging.getLogger("afm_lab").setLevel(log_level or logging.WARNING)
+        # The queue starts its feeder thread at the first put: here, from this unpinned
+        # thread, not from a tick's thread pinned to one CPU (``HOST_SPREAD``), whose
+        # affinity a thread it starts inherits. The parent drops it (below its level).
+        log_queue.put(logging.makeLogRecord({"name": "afm_lab.zloop", "levelno": logging.DEBUG,
+                                             "levelname": "DEBUG", "msg": "Z loop host %d started",
+                                             "args": (os.getpid(),)}))
     clock = host_clock(origin_perf_s)
     try:
         daq = open_daq(spec, clock)
@@ -418,7 +424,9 @@ class _Host:
                 return
             if record is None:
                 return
-            logging.getLogger(record.name).handle(record)
+            logger = logging.getLogger(record.name)
+            if logger.isEnabledFor(record.levelno):
+                logger.handle(record)
 
     def _answer(self, seq: int, timeout_s: float, what: str, conn=None) -> tuple:
         """The reply to request ``seq`` (stale replies, of a call interrupted here before
