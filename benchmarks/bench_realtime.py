@@ -39,7 +39,9 @@ machine close by (``benchmarks/_steal_probe.py`` samples ``/proc/stat`` every 5 
 ``steal_s``: CPU time the hypervisor took from the virtual machine during the window.
 
 ``--sched-trace`` (root, Linux tracefs) records the kernel's scheduler events during the
-window and says, for the loop's thread, how often it waited for a CPU while runnable,
+window and says, for the loop's thread (the host's most-woken one: with one waiting
+thread per CPU, ``loop_process.HOST_SPREAD``, one of them, which ticks only when it
+is the first awake), how often it waited for a CPU while runnable,
 how often it was moved to another CPU, and when the whole machine stood still (no event
 on any CPU: the hypervisor), set beside the loop's late ticks
 (``benchmarks/_sched_trace.py``; JSON key ``sched_trace``).
