@@ -52,8 +52,9 @@ ZLOOP_CASES = [
     (["--max-saturation-s", "abc"], "--max-saturation-s"),
     (["--at-s", "1"], "at_s"),
     (["--step-nm", "1", "--at-s", "1e308"], "at_s"),
-    (["--step-nm", "1e9"], "step_nm"),
-    (["--step-nm", "5000"], "step_nm"),
+    (["--step-nm", "1e9", "--duration-s", "5"], "step_nm"),  # a run long enough for the step's windows
+    (["--step-nm", "5000", "--duration-s", "5"], "step_nm"),
+    (["--step-nm", "1"], "at_s"),  # 0.5 s: no room for the windows around the step
     (["--step-nm", "nan"], "step_nm"),
     (["--setpoint-v", "inf"], "setpoint_v"),
     (["--setpoint-v", "nan"], "setpoint_v"),

@@ -87,6 +87,8 @@ def test_pi_and_tf_entries_from_the_command_line(capsys):
         (["--duration-s", "-1"], "duration_s"),
         (["--step-nm", "0.75", "--at-s", "12", "--duration-s", "10"], "at_s"),
         (["--at-s", "2"], "at_s"),
+        (["--step-nm", "0.75", "--at-s", "0.5", "--duration-s", "10"], "at_s"),  # no window before it
+        (["--step-nm", "0.75", "--at-s", "9.9", "--duration-s", "10"], "at_s"),  # no window after it
         (["--num", "1,2,3", "--den", "1,1"], "num"),
         (["--num", "1"], "den"),
         (["--kp", "-1"], "kp"),
@@ -105,3 +107,58 @@ def test_ni_backend_without_the_runtime_names_it(capsys):
     rc, res, err = _run(capsys, "--backend", "ni", "--clock", "wall", "--duration-s", "1", "--json")
     assert rc == 1 and res is None
     assert "driver runtime" in err and "--backend sim" in err
+
+
+def test_a_step_on_a_wall_clock_is_measured_where_it_happened(capsys):
+    """The loop's history holds clock times, which on a wall clock start before the loop
+    does (the rig was built first): the windows are placed from the loop's start."""
+    rc, res, _ = _run(capsys, "--clock", "wall", "--step-nm", "0.75", "--at-s", "1.2", "--duration-s", "1.8",
+                      "--json")
+    assert rc == 0
+    drop_nm = (res["amplitude_before_v"] - res["amplitude_after_v"]) / V_PER_NM
+    assert 0.5 < drop_nm < 0.8  # the wall-clock plant: a little noisier than the virtual clock's
+    assert res["thread_priority"] not in (None, "caller")
+
+
+def test_the_thread_priority_is_reported(capsys):
+    rc, res, _ = _run(capsys, "--duration-s", "1", "--json")
+    assert rc == 0 and res["thread_priority"] == "caller"  # a virtual clock: the caller's sleeps tick
+
+
+def test_a_loop_process_killed_mid_run_is_one_fault_line_with_the_counts_it_last_gave(capsys, monkeypatch):
+    import os
+    import signal
+    import threading
+
+    from afm_lab.zcontrol import ProcessZLoop
+
+    plain_start = ProcessZLoop.start
+
+    def start_then_kill(self, *args, **kwargs):
+        plain_start(self, *args, **kwargs)
+        threading.Timer(1.5, os.kill, (self.process_pid, signal.SIGKILL)).start()
+
+    monkeypatch.setattr(ProcessZLoop, "start", start_then_kill)
+    rc, res, err = _run(capsys, "--clock", "wall", "--loop-host", "process", "--duration-s", "4", "--json")
+    assert rc == 1
+    assert res["fault"]["type"] == "LoopProcessError" and res["fault"]["t_s"] is None
+    assert res["periods"] >= 3  # what the host said at the last progress line, not 0
+    assert "internal error" not in err and "Traceback" not in err
+    # The one line on stderr: the loop's own error record.
+    assert [line for line in err.splitlines() if "process ended" in line or "stopped on a fault" in line] == [
+        "afm-lab: ERROR: afm_lab.zcontrol: Z loop: the Z loop's process ended (exit code -9); the DAQ holds what "
+        "it was last given"]
+
+
+def test_a_fault_without_tick_or_time_and_an_empty_saturation_make_one_line():
+    from types import SimpleNamespace
+
+    from afm_lab.cli.zloop_cmds import _problem
+
+    report = SimpleNamespace(fault_info={"type": "LoopProcessError", "message": "gone", "tick": None, "t_s": None},
+                             saturation={}, ticks=0)
+    assert _problem(report, 1.0) == "the loop stopped on a fault: LoopProcessError: gone"
+    report.fault_info = {"type": "E", "message": "m", "tick": 7, "t_s": None}
+    assert _problem(report, 1.0) == "the loop stopped on a fault at tick 7: E: m"
+    report.fault_info = None
+    assert _problem(report, 1.0) is None  # a dead host gave no saturation figures: nothing to flag

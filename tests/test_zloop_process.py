@@ -75,6 +75,9 @@ def test_the_host_stays_in_its_parents_session_as_its_child(wall_rig):
             assert int(f.read().rsplit(")", 1)[1].split()[1]) == os.getpid()
         priority = loop.health()["thread_priority"]
         assert "slice" in priority and "own session" not in priority
+        if sys.platform.startswith("linux"):  # its OS name, for ps / top / pgrep
+            with open(f"/proc/{pid}/comm") as f:
+                assert f.read().strip() == loop_process.HOST_NAME
         n_cpus = len(os.sched_getaffinity(pid)) if hasattr(os, "sched_getaffinity") else 1
         assert loop_process.HOST_SPREAD is True  # one waiting thread per CPU: see its comment
         assert priority.endswith(f"woken on {n_cpus} CPUs") if n_cpus > 1 else "woken" not in priority
@@ -579,3 +582,22 @@ def test_a_dropped_loop_is_freed_at_once_and_forgotten_in_the_host_once(wall_rig
     finally:
         gc.enable()
     assert host._forget.count(loop_id) == 1
+
+
+def test_the_safe_exit_marks_each_running_loop_faulted_before_it_holds_it():
+    """A SIGTERM sent to the host alone: the parent, racing it, may still read the loop;
+    it must read a fault, not a run that ended cleanly."""
+    order = []
+
+    class Loop:
+        running = True
+
+        def _record_fault(self, exc):
+            order.append(("fault", type(exc).__name__, str(exc)))
+
+        def halt(self, timeout_s):
+            order.append(("halt", timeout_s))
+
+    loop_process._safe_exit(None, {1: Loop()}, {"safe_state": "hold"})
+    assert [o[0] for o in order] == ["fault", "halt"]
+    assert order[0][1] == "LoopProcessError" and "ended from outside" in order[0][2] and "hold" in order[0][2]

@@ -25,9 +25,11 @@ from afm_lab.parsing import parse_float_list
 #: "fraction", "first_s", "last_s", "longest_s"}`` (ticks at an output limit; times in s
 #: since the first tick, first/last null when none): ``ZLoop`` telemetry.
 #: ``period_p99_error_ms`` / ``period_max_error_ms``: |start-to-start period - nominal
-#: period|, p99 and max over the run (ms).
+#: period|, p99 and max over the run (ms). ``thread_priority``: what the loop's thread(s)
+#: ran at (``ZLoop.health()``: "caller" on a virtual clock, "normal, 0.1 ms slice, woken
+#: on 2 CPUs", "SCHED_FIFO 10", ...), null when the loop's process is gone.
 ZLOOP_KEYS = ("error_rms_v", "z_travel_nm", "periods", "overruns", "period_mean_s", "period_p99_s",
-              "period_p99_error_ms", "period_max_error_ms", "fault", "saturation")
+              "period_p99_error_ms", "period_max_error_ms", "fault", "saturation", "thread_priority")
 STEP_KEYS = ("amplitude_before_v", "amplitude_after_v")
 
 #: The checked values of the plain options (``--help`` shows each limit).
@@ -73,7 +75,8 @@ def register(sub) -> None:
                         "the integral gain as the thesis does, e.g. --kp 0 --ki 0.004; |step| within the Z "
                         "output span")
     p.add_argument("--at-s", type=AT_S, default=None,
-                   help="when to apply the step (s, 0 < at_s < duration_s; default: half-way)")
+                   help="when to apply the step (s after the start; the amplitude windows before and after it "
+                        "must fit in the run, the error names them; default: half-way)")
     p.add_argument("--setpoint-v", type=SETPOINT_V, default=None,
                    help=limit_help("amplitude setpoint (V RMS) to report amplitudes on hardware (sim knows its own)",
                                    SETPOINT_V))
@@ -257,15 +260,20 @@ def _setpoint_v(args, rig) -> float | None:
 
 def _zloop(args: argparse.Namespace) -> int:
     from afm_lab.zcontrol import ProcessZLoop, new_zloop
-    from afm_lab.zcontrol.summary import error_around_step
+    from afm_lab.zcontrol.summary import STEP_AFTER_S, STEP_AFTER_START_S, STEP_BEFORE_S, error_around_step
 
     # duration_s, seed, z_start_v, max_saturation_s, setpoint_v, step_nm: checked by
     # their option types (the Parser refuses a bad one before this runs).
     at_s = None
     if args.step_nm is not None:
         at_s = args.duration_s / 2 if args.at_s is None else args.at_s
-        if not (math.isfinite(at_s) and 0 < at_s < args.duration_s):
-            raise InputError("at_s", at_s, f"0 < at_s < duration_s ({args.duration_s} s)")
+        # The amplitudes are means over windows before and after the step: both must fit
+        # in the run, refused before it starts, not after it.
+        last_s = args.duration_s - (STEP_AFTER_START_S + STEP_AFTER_S)
+        if not (math.isfinite(at_s) and STEP_BEFORE_S <= at_s <= last_s):
+            raise InputError("at_s", at_s, f"{STEP_BEFORE_S:g} s <= at_s <= duration_s - "
+                             f"{STEP_AFTER_START_S + STEP_AFTER_S:g} s ({max(last_s, 0.0):g} s): the "
+                             f"amplitude windows before and after the step within the run")
     elif args.at_s is not None:
         raise InputError("at_s", args.at_s, "only with --step-nm")
     controller = _controller(args)
@@ -285,7 +293,7 @@ def _zloop(args: argparse.Namespace) -> int:
                 raise LimitExceeded("step_nm", args.step_nm, f"|step| <= {span_nm:g} nm (the Z output span)") from None
         if args.open_loop:
             loop.hold()
-        report = _run(loop, rig, args, at_s)
+        report, t0_s = _run(loop, rig, args, at_s)
         result = {
             "error_rms_v": report.error_rms_v,
             "z_travel_nm": report.z_travel_nm,
@@ -297,13 +305,14 @@ def _zloop(args: argparse.Namespace) -> int:
             "period_max_error_ms": report.period_max_error_ms,
             "fault": report.fault_info,
             "saturation": report.saturation,
+            "thread_priority": _thread_priority(loop),
         }
         if at_s is not None:
             setpoint = _setpoint_v(args, rig)
             if setpoint is None:
                 raise InputError("setpoint_v", None, "give --setpoint-v to report amplitudes on hardware")
             if report.fault_info is None:
-                around = error_around_step(loop.history(), at_s)
+                around = error_around_step(loop.history(), t0_s + at_s)  # history: clock times
                 result["amplitude_before_v"] = around["error_before_v"] + setpoint
                 result["amplitude_after_v"] = around["error_after_v"] + setpoint
             else:  # the loop stopped early: the windows around the step may hold no tick
@@ -330,14 +339,28 @@ def _problem(report, max_saturation_s: float) -> str | None:
     ``max_saturation_s``; None when the run is clean."""
     fault = report.fault_info
     if fault is not None:
-        return (f"the loop stopped on a fault at tick {fault['tick']} (t = {fault['t_s']:.3f} s): "
-                f"{fault['type']}: {fault['message']}")
+        # A dead loop process knows neither its last tick nor its time for sure: null.
+        where = ", ".join(part for part in (
+            f"tick {fault['tick']}" if fault.get("tick") is not None else "",
+            f"t = {fault['t_s']:.3f} s" if fault.get("t_s") is not None else "") if part)
+        return f"the loop stopped on a fault{f' at {where}' if where else ''}: {fault['type']}: {fault['message']}"
     sat = report.saturation
-    if sat["longest_s"] > max_saturation_s:
+    if sat.get("longest_s", 0.0) > max_saturation_s:
         return (f"Z stayed at an output limit for {sat['longest_s']:.3g} s (longer than --max-saturation-s "
                 f"{max_saturation_s:g} s; {sat['ticks']} of {report.ticks} ticks at the limit, first at "
                 f"{sat['first_s']:.3f} s, last at {sat['last_s']:.3f} s)")
     return None
+
+
+def _thread_priority(loop) -> str | None:
+    """What the loop's threads ran at (``health()["thread_priority"]``), None when its
+    process cannot tell any more."""
+    from afm_lab.errors import InstrumentError
+
+    try:
+        return loop.health().get("thread_priority")
+    except InstrumentError:  # LoopProcessError: the process is gone and never told
+        return None
 
 
 def _run(loop, rig, args, at_s):
@@ -349,7 +372,10 @@ def _run(loop, rig, args, at_s):
     t0 = clock.now()
     marks = [(at_s, "step")] if at_s is not None else []
     marks.append((args.duration_s, "end"))
+    from afm_lab.zcontrol import ProcessZLoop
+
     slice_s = min(1.0, max(args.duration_s / 10, args.period_s))
+    remote = isinstance(loop, ProcessZLoop)
     loop.start(enabled=not args.open_loop)
     try:
         for mark_s, what in marks:
@@ -361,10 +387,12 @@ def _run(loop, rig, args, at_s):
                         raise
                     break  # the loop's fault (a virtual clock raises it here): the report has it
                 progress(min(1.0, (clock.now() - t0) / args.duration_s), f"t={clock.now() - t0:.1f} s")
+                if remote:
+                    loop.status()  # kept by the loop: the counts a report gives if its process dies
             if not loop.running:
                 break
             if what == "step":
                 loop.step_nm(args.step_nm)
     finally:
         report = loop.stop()
-    return report
+    return report, t0

@@ -34,6 +34,7 @@ in that process's sleeps; the deterministic tests).
 from __future__ import annotations
 
 import atexit
+import ctypes
 import copy
 import itertools
 import logging
@@ -41,6 +42,7 @@ import multiprocessing as mp
 import multiprocessing.util  # noqa: F401 - its exit handler first, so ours (registered below) runs before it
 import os
 import pickle
+import sys
 import math
 import threading
 import time
@@ -165,6 +167,10 @@ def _safe_exit(rig: _ChildRig, loops: dict, spec: dict) -> None:
 
     running = [loop for loop in loops.values() if loop.running]
     for loop in running:
+        # A fault, so that whoever still reads the loop (a parent racing a SIGTERM sent
+        # to this process alone) is not told the run ended cleanly.
+        loop._record_fault(LoopProcessError(f"the Z loop's process was ended from outside (a signal, or its "
+                                            f"parent gone): Z held, safe state {spec.get('safe_state')}"))
         try:
             loop.halt(timeout_s=1.0)
         except Exception:  # noqa: BLE001 - hold the others
@@ -244,6 +250,7 @@ def host_main(conn, urgent, spec: dict, origin_perf_s: float, parent_pid: int, l
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGQUIT, signal.SIG_IGN)  # Ctrl-\ too: the parent decides
+    _name_this_process(HOST_NAME)
     if HOST_OWN_SESSION:
         own_session()
     if log_queue is not None:
@@ -318,6 +325,18 @@ def host_main(conn, urgent, spec: dict, origin_perf_s: float, parent_pid: int, l
         pass
     finally:
         serving.end(lost=lost)
+
+
+def _name_this_process(name: str) -> None:
+    """Give the calling thread, here the host's main thread and so its process, the OS
+    name ``name`` (Linux ``prctl(PR_SET_NAME)``, 15 bytes): ``ps``, ``top`` and ``pgrep
+    afm-lab-zloop`` show it. Elsewhere nothing changes."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(15, name.encode()[:15], 0, 0, 0)  # 15: PR_SET_NAME
+    except (OSError, AttributeError):
+        pass
 
 
 def _serve(serving: _Serving, msg: tuple) -> tuple:
