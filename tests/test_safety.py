@@ -22,7 +22,7 @@ from afm_lab.config.limits import SAFETY
 from afm_lab.errors import Cancelled, InputError, InstrumentBusy, InstrumentError, ReadbackUnavailable
 from afm_lab.experiments.approach import Approach, ApproachParams
 from afm_lab.experiments.base import Context, Procedure, Progress
-from afm_lab.experiments.drive_control import DriveControl
+from afm_lab.experiments.drive_control import CANCELLED_SWITCH_EXTRA_LAG_S, DriveControl
 from afm_lab.experiments.freqresp import FreqResp, FreqRespParams
 from afm_lab.experiments.safety import hold_now, make_safe, stop_all, withdraw
 from afm_lab.experiments.tune import Tune, TuneParams
@@ -364,10 +364,10 @@ def test_the_wait_for_a_cancelled_switch_ends_though_the_plant_falls_behind(monk
     stuck = rig.generator.playing()
     dc.queue(dc.design(f + 100.0, 0.1))
     lag = [0.0]
+    record_s = dc.current.record_s
 
     def falling_behind():  # a stalled plant: its lag grows faster than the wait
-        lag[0] += dc.current.record_s
-        assert lag[0] < 100 * dc.current.record_s, "the wait kept moving its limit"
+        lag[0] += record_s
         return lag[0]
 
     monkeypatch.setattr(rig, "plant_lag_s", falling_behind, raising=False)
@@ -376,9 +376,38 @@ def test_the_wait_for_a_cancelled_switch_ends_though_the_plant_falls_behind(monk
     def cancelled_sleep(dt_s):
         raise Cancelled("cancelled by the operator")
 
+    t0_s = rig.clock.now()
     with pytest.raises(Cancelled):
         dc.switch(sleep=cancelled_sleep)
-    assert lag[0] < 10 * dc.current.record_s  # gave up after about three records
+    # Followed for at most CANCELLED_SWITCH_EXTRA_LAG_S more than the lag it first read,
+    # then given up: three records, that lag, the extra and one step.
+    waited_s = rig.clock.now() - t0_s
+    assert waited_s <= 3 * record_s + 1e-3 + 2 * record_s + CANCELLED_SWITCH_EXTRA_LAG_S + record_s / 8 + 1e-9
+
+
+def test_the_wait_for_a_cancelled_switch_follows_a_plant_that_falls_behind_meanwhile(monkeypatch):
+    """What the fresh-clone run saw: the plant fell further behind during the wait, and a
+    wait bound to the lag it read first gave up just before the generator switched."""
+    rig = build_sim_rig()
+    dc = DriveControl(rig)
+    f = rig.plant.config.resonance_hz
+    dc.start(dc.design(f, 0.1))
+    first = rig.generator.playing()
+    nxt = dc.queue(dc.design(f + 100.0, 0.1))
+    record_s = dc.current.record_s
+    t_lag_s = rig.clock.now() + 2 * record_s  # from here the plant is 8 records behind
+    t_switch_s = rig.clock.now() + 10 * record_s  # and gets to the boundary that late
+
+    monkeypatch.setattr(rig, "plant_lag_s", lambda: 8 * record_s if rig.clock.now() >= t_lag_s else 0.0,
+                        raising=False)
+    monkeypatch.setattr(rig.generator, "playing", lambda: nxt if rig.clock.now() >= t_switch_s else first)
+
+    def cancelled_sleep(dt_s):
+        raise Cancelled("cancelled by the operator")
+
+    with pytest.raises(Cancelled):
+        dc.switch(sleep=cancelled_sleep)
+    assert rig.generator.playing() == nxt and dc.queued is None  # waited for it, and follows what plays
 
 
 def test_after_stop_a_job_cannot_switch_the_drive_to_its_next_record():

@@ -53,6 +53,12 @@ from afm_lab.sim.physics.linear import settling_time_norm
 
 WAVEFORM_NAMES = ("drivea", "driveb")
 SCRIPT_NAME = "burst"
+#: How much further behind real time a simulated plant may fall while a cancelled
+#: switch waits for its record boundary, and still be followed (s). Under a loaded
+#: machine the plant falls behind during the wait (a fresh-clone test run saw the
+#: generator switch after the wait had given up on the lag it read first); past this a
+#: plant that stands still no longer keeps the wait going.
+CANCELLED_SWITCH_EXTRA_LAG_S = 1.0
 
 
 def restart_reason(caps, playing_ours: bool, sample_rate_hz: float, gain_v: float, gain_headroom: float,
@@ -301,17 +307,20 @@ class DriveControl:
     def _wait_switch(self, nxt: str, record_s: float, sleep, give_up: bool = False) -> None:
         """Sleep in eighths of a record until slot ``nxt`` plays. InstrumentTimeout after
         three records (plus the plant's lag); ``give_up``: return then instead, and at
-        once when the generator no longer runs (STOP switched it off), the lag taken once
-        (a plant stalled on a wall clock would otherwise keep the limit ahead)."""
+        once when the generator no longer runs (STOP switched it off), following a plant
+        that falls further behind by at most ``CANCELLED_SWITCH_EXTRA_LAG_S``."""
         waited = 0.0
         step = record_s / 8.0
-        lag_s = self._plant_lag_s() if give_up else None
+        lag0_s = self._plant_lag_s() if give_up else 0.0
         while (now := self.gen.playing()) != nxt:
             if give_up and now is None:
                 return
             # A simulated plant behind real time switches that much later (its read-back
             # is at the plant's time): its lag is allowed on top of the three records.
-            if waited > 3.0 * record_s + 1e-3 + (self._plant_lag_s() if lag_s is None else lag_s):
+            lag_s = self._plant_lag_s()
+            if give_up:
+                lag_s = min(lag_s, lag0_s + CANCELLED_SWITCH_EXTRA_LAG_S)
+            if waited > 3.0 * record_s + 1e-3 + lag_s:
                 if give_up:
                     return
                 raise InstrumentTimeout(f"generator did not switch to {nxt!r} within {waited:.4g} s")
