@@ -336,33 +336,36 @@ def test_a_drive_start_that_outlasts_stops_wait_is_switched_off_again(monkeypatc
     lease.release()
 
 
+def _queued_switch():
+    """A simulated rig's drive playing one record with the next one queued: (rig, its
+    DriveControl, the slot playing, the slot queued)."""
+    rig = build_sim_rig()
+    dc = DriveControl(rig)
+    f = rig.plant.config.resonance_hz
+    dc.start(dc.design(f, 0.1))
+    first = rig.generator.playing()
+    return rig, dc, first, dc.queue(dc.design(f + 100.0, 0.1))
+
+
+def _cancelled_sleep(dt_s):
+    """The job's sleep once the operator has cancelled it."""
+    raise Cancelled("cancelled by the operator")
+
+
 def test_a_switch_cancelled_after_its_trigger_returns_once_the_new_record_plays():
     """The trigger is out when the job is cancelled: the generator switches at the record
     boundary anyway, so the job waits for it and leaves what plays (a cancelled sweep's
     last point), not a record about to change under the display."""
-    rig = build_sim_rig()
-    dc = DriveControl(rig)
-    f = rig.plant.config.resonance_hz
-    dc.start(dc.design(f, 0.1))
-    before = rig.generator.playing()
-    nxt = dc.queue(dc.design(f + 100.0, 0.1))
-
-    def cancelled_sleep(dt_s):
-        raise Cancelled("cancelled by the operator")
-
+    rig, dc, before, nxt = _queued_switch()
     with pytest.raises(Cancelled):
-        dc.switch(sleep=cancelled_sleep)
+        dc.switch(sleep=_cancelled_sleep)
     assert rig.generator.playing() == nxt != before
+    f = rig.plant.config.resonance_hz
     assert dc.playing.freq_hz == pytest.approx(f + 100.0, abs=100.0) and dc.queued is None
 
 
 def test_the_wait_for_a_cancelled_switch_ends_though_the_plant_falls_behind(monkeypatch):
-    rig = build_sim_rig()
-    dc = DriveControl(rig)
-    f = rig.plant.config.resonance_hz
-    dc.start(dc.design(f, 0.1))
-    stuck = rig.generator.playing()
-    dc.queue(dc.design(f + 100.0, 0.1))
+    rig, dc, stuck, _ = _queued_switch()
     lag = [0.0]
     record_s = dc.current.record_s
 
@@ -372,13 +375,9 @@ def test_the_wait_for_a_cancelled_switch_ends_though_the_plant_falls_behind(monk
 
     monkeypatch.setattr(rig, "plant_lag_s", falling_behind, raising=False)
     monkeypatch.setattr(rig.generator, "playing", lambda: stuck)  # never switches
-
-    def cancelled_sleep(dt_s):
-        raise Cancelled("cancelled by the operator")
-
     t0_s = rig.clock.now()
     with pytest.raises(Cancelled):
-        dc.switch(sleep=cancelled_sleep)
+        dc.switch(sleep=_cancelled_sleep)
     # Followed for at most CANCELLED_SWITCH_EXTRA_LAG_S more than the lag it first read,
     # then given up: three records, that lag, the extra and one step.
     waited_s = rig.clock.now() - t0_s
@@ -388,25 +387,15 @@ def test_the_wait_for_a_cancelled_switch_ends_though_the_plant_falls_behind(monk
 def test_the_wait_for_a_cancelled_switch_follows_a_plant_that_falls_behind_meanwhile(monkeypatch):
     """What the fresh-clone run saw: the plant fell further behind during the wait, and a
     wait bound to the lag it read first gave up just before the generator switched."""
-    rig = build_sim_rig()
-    dc = DriveControl(rig)
-    f = rig.plant.config.resonance_hz
-    dc.start(dc.design(f, 0.1))
-    first = rig.generator.playing()
-    nxt = dc.queue(dc.design(f + 100.0, 0.1))
+    rig, dc, first, nxt = _queued_switch()
     record_s = dc.current.record_s
     t_lag_s = rig.clock.now() + 2 * record_s  # from here the plant is 8 records behind
     t_switch_s = rig.clock.now() + 10 * record_s  # and gets to the boundary that late
-
     monkeypatch.setattr(rig, "plant_lag_s", lambda: 8 * record_s if rig.clock.now() >= t_lag_s else 0.0,
                         raising=False)
     monkeypatch.setattr(rig.generator, "playing", lambda: nxt if rig.clock.now() >= t_switch_s else first)
-
-    def cancelled_sleep(dt_s):
-        raise Cancelled("cancelled by the operator")
-
     with pytest.raises(Cancelled):
-        dc.switch(sleep=cancelled_sleep)
+        dc.switch(sleep=_cancelled_sleep)
     assert rig.generator.playing() == nxt and dc.queued is None  # waited for it, and follows what plays
 
 
