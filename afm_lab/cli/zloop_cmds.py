@@ -367,13 +367,13 @@ def _run(loop, rig, args, at_s):
     """Start the loop on the rig's clock and let ``duration_s`` pass in slices (progress
     on stderr), applying the step at ``at_s``; the clock runs the ticks (the loop's own
     thread on a wall clock, inside these sleeps on a virtual one)."""
+    from afm_lab.zcontrol import ProcessZLoop
+
     progress = progress_line("zloop")
     clock = rig.clock
     t0 = clock.now()
     marks = [(at_s, "step")] if at_s is not None else []
     marks.append((args.duration_s, "end"))
-    from afm_lab.zcontrol import ProcessZLoop
-
     slice_s = min(1.0, max(args.duration_s / 10, args.period_s))
     remote = isinstance(loop, ProcessZLoop)
     loop.start(enabled=not args.open_loop)

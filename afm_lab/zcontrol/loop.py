@@ -446,7 +446,6 @@ class ZLoop:
             raise InputError("latency_slice_s", latency_slice_s, "0.1 ms <= slice <= 100 ms, or None")
         self._latency_slice_s = latency_slice_s
         self._spread_over_cpus = bool(spread_over_cpus)
-        self._thread_priority = "caller"  # what the ticks ran at: caller / normal / SCHED_FIFO n
         self._thread_priorities: list[str] = []  # what each of the loop's threads got (``_raise_priority``)
 
     # -- operator actions (any thread) ---------------------------------------------------
@@ -595,8 +594,6 @@ class ZLoop:
         self._task = self.clock.every(self.period_s, self._tick_guarded, start_s=self._t0 + self._k * self.period_s,
                                       name="zloop", thread_init=self._thread_init,
                                       spread=self._spread_over_cpus)
-        if len(self._task.pinned_cpus) > 1:
-            self._thread_priority += f", woken on {len(self._task.pinned_cpus)} CPUs"
 
     def ensure_running(self) -> None:
         """``start`` unless running, keeping the controller's enabled/held state.
@@ -738,10 +735,19 @@ class ZLoop:
         self._raise_priority()
 
     def _raise_priority(self) -> None:
-        """Ask for this thread's priority; ``_thread_priority`` says what the loop's
-        threads got (each one's, joined with " / " when they differ: ``spread_over_cpus``)."""
+        """Ask for this thread's priority and note what it got (``_thread_priority``)."""
         self._thread_priorities.append(self._priority_for_this_thread())  # the clock starts them one by one
-        self._thread_priority = " / ".join(dict.fromkeys(self._thread_priorities))
+
+    @property
+    def _thread_priority(self) -> str:
+        """What the ticks ran at: "caller" (a virtual clock's sleeps), else each thread's
+        priority (joined with " / " where they differ) and, spread, how many CPUs."""
+        if not self._thread_priorities:
+            return "caller"
+        text = " / ".join(dict.fromkeys(self._thread_priorities))
+        task = self._task
+        pinned = len(task.pinned_cpus) if task is not None else 0
+        return f"{text}, woken on {pinned} CPUs" if pinned > 1 else text
 
     def _priority_for_this_thread(self) -> str:
         got = "normal"
